@@ -1,0 +1,44 @@
+"""openral: the robot perception bus.
+
+One GStreamer pipeline per camera owns the frames; consumers (detectors, policies) attach as tee
+branches at run time and detach when done. See :mod:`openral.bus` to start.
+"""
+
+from __future__ import annotations
+
+from openral.errors import (
+    BranchExists,
+    BranchNotAttached,
+    BusError,
+    DetectorError,
+    FrameError,
+    GpuError,
+    ManifestError,
+    ManifestProblem,
+    OpenralError,
+    SidecarError,
+    SkillError,
+    SkillNotFound,
+    SourceError,
+    SpecError,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "BranchExists",
+    "BranchNotAttached",
+    "BusError",
+    "DetectorError",
+    "FrameError",
+    "GpuError",
+    "ManifestError",
+    "ManifestProblem",
+    "OpenralError",
+    "SidecarError",
+    "SkillError",
+    "SkillNotFound",
+    "SourceError",
+    "SpecError",
+    "__version__",
+]

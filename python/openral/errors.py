@@ -1,0 +1,110 @@
+"""The openral exception hierarchy.
+
+Every error openral raises derives from :class:`OpenralError`. The native extension maps each
+variant of its core crates' error enums onto one of these classes (see
+``crates/openral-py/src/errors.rs``), so Python code can catch precisely what it can handle.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+__all__ = [
+    "BranchExists",
+    "BranchNotAttached",
+    "BusError",
+    "DetectorError",
+    "FrameError",
+    "GpuError",
+    "ManifestError",
+    "ManifestProblem",
+    "OpenralError",
+    "SidecarError",
+    "SkillError",
+    "SkillNotFound",
+    "SourceError",
+    "SpecError",
+]
+
+
+class OpenralError(Exception):
+    """Root of every error raised by openral."""
+
+
+class BusError(OpenralError):
+    """A camera bus operation failed (pipeline, state change, branch plumbing)."""
+
+
+class SourceError(BusError):
+    """The camera source could not be opened or failed while streaming."""
+
+
+class SpecError(BusError, ValueError):
+    """A source or branch specification is invalid (format, size, rate, depth)."""
+
+
+class FrameError(BusError, ValueError):
+    """A frame pushed into the bus does not match the source's declared shape or dtype."""
+
+
+class BranchNotAttached(BusError):
+    """The branch is not (or no longer) attached to the bus."""
+
+
+class BranchExists(BusError):
+    """A branch with this name is already attached to the bus."""
+
+
+class GpuError(OpenralError):
+    """CUDA, NVRTC or a GPU surface operation failed, or no GPU is available."""
+
+
+class DetectorError(OpenralError):
+    """A detector could not be built or failed on a frame."""
+
+
+class SidecarError(DetectorError):
+    """The VLM sidecar process could not be reached, timed out or answered badly."""
+
+
+class SkillError(OpenralError):
+    """A skill could not be activated, cancelled or parsed from a tool call."""
+
+
+class SkillNotFound(SkillError, KeyError):
+    """No skill of that name is in the registry."""
+
+    def __str__(self) -> str:  # KeyError quotes its argument; keep the message readable.
+        return str(self.args[0]) if self.args else ""
+
+
+@dataclass(frozen=True)
+class ManifestProblem:
+    """One problem found in a manifest.
+
+    Attributes:
+        loc: Dotted field path inside the manifest (``"detector.labels"``), or ``""`` for the file.
+        code: A stable snake_case code (``"missing"``, ``"extra_forbidden"``, ``"bad_uri"``, ...).
+        message: What is wrong, in words.
+    """
+
+    loc: str
+    code: str
+    message: str
+
+    def __str__(self) -> str:
+        where = self.loc or "<file>"
+        return f"{where}: {self.message} [{self.code}]"
+
+
+class ManifestError(OpenralError, ValueError):
+    """A manifest could not be read or failed validation.
+
+    The message names the file; :attr:`errors` lists every problem found.
+    """
+
+    def __init__(self, path: str, errors: list[ManifestProblem]) -> None:
+        self.path = path
+        self.errors = list(errors)
+        lines = "\n".join(f"  - {e}" for e in self.errors)
+        super().__init__(f"invalid manifest {path}: {len(self.errors)} problem(s)\n{lines}")
