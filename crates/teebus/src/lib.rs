@@ -1,1 +1,75 @@
-pub fn x(){}
+//! # teebus — the openral camera bus
+//!
+//! One GStreamer pipeline per camera owns the frames. Consumers attach to its tee as branches at
+//! run time and detach when done; two permanent legs (policy and observability) are never
+//! disturbed, whatever a branch's consumer does.
+//!
+//! ```no_run
+//! use std::time::Duration;
+//! use teebus::{BranchSpec, CameraPipeline, PipelineOptions, PixelFormat, SourceSpec};
+//!
+//! let source = SourceSpec::TestPattern {
+//!     width: 1280, height: 720, fps: 60.0, pattern: "smpte".into(), format: PixelFormat::Rgb,
+//! };
+//! let bus = CameraPipeline::new(source, PipelineOptions::default())?;
+//! bus.start()?;
+//! let mut spec = BranchSpec::new("det", PixelFormat::Rgb);
+//! spec.width = Some(640);
+//! spec.height = Some(640);
+//! let branch = bus.attach(spec)?;
+//! if let Some(frame) = branch.pull(Duration::from_secs(1))? {
+//!     println!("frame {} {}x{}", frame.seq, frame.width, frame.height);
+//! }
+//! bus.detach(&branch)?;
+//! assert_eq!(bus.policy().stats().gaps, 0);
+//! bus.stop()?;
+//! # Ok::<(), teebus::Error>(())
+//! ```
+
+mod error;
+mod format;
+mod frame;
+pub mod meta;
+mod pipeline;
+mod source;
+mod stats;
+mod tee;
+
+pub use error::{Error, Result};
+pub use format::PixelFormat;
+pub use frame::Frame;
+pub use pipeline::{
+    BusEvent, BusState, CameraPipeline, EventKind, Leg, PipelineOptions, OBSERVE_SINK, POLICY_SINK,
+    TEE_NAME,
+};
+pub use source::{SourceSpec, SOURCE_BIN};
+pub use stats::{BranchStats, LegStats};
+pub use tee::{Branch, BranchSpec, Memory, Resize, TeeManager, BRANCH_PREFIX};
+
+use std::sync::LazyLock;
+
+pub(crate) static CAT: LazyLock<gst::DebugCategory> = LazyLock::new(|| {
+    gst::DebugCategory::new(
+        "openral-teebus",
+        gst::DebugColorFlags::empty(),
+        Some("openral camera bus"),
+    )
+});
+
+/// Initialises GStreamer once per process (safe to call any number of times).
+pub fn init() -> Result<()> {
+    static INIT: std::sync::OnceLock<std::result::Result<(), String>> = std::sync::OnceLock::new();
+    INIT.get_or_init(|| gst::init().map_err(|e| e.to_string()))
+        .clone()
+        .map_err(Error::Init)
+}
+
+/// The GStreamer version string of the loaded library.
+pub fn gstreamer_version() -> String {
+    gst::version_string().to_string()
+}
+
+/// Whether a GStreamer element factory is installed.
+pub fn has_element(factory: &str) -> bool {
+    init().is_ok() && gst::ElementFactory::find(factory).is_some()
+}

@@ -1,0 +1,50 @@
+//! The error type of the camera bus.
+
+/// Everything that can go wrong on the camera bus.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// GStreamer could not be initialised.
+    #[error("GStreamer could not be initialised: {0}")]
+    Init(String),
+    /// A source or branch specification is invalid (format, size, rate, depth, name).
+    #[error("invalid specification: {0}")]
+    Spec(String),
+    /// The camera source could not be opened, or failed while streaming.
+    #[error("source error: {0}")]
+    Source(String),
+    /// A frame pushed into an appsrc source does not match its declared shape.
+    #[error("bad frame: {0}")]
+    Frame(String),
+    /// The branch is not (or no longer) attached.
+    #[error("branch '{0}' is not attached")]
+    BranchNotAttached(String),
+    /// A branch with this name is already attached.
+    #[error("a branch named '{0}' is already attached")]
+    BranchExists(String),
+    /// A GStreamer element the operation needs is not installed.
+    #[error(
+        "GStreamer element '{0}' is not available (install the GStreamer plugin that provides it)"
+    )]
+    MissingElement(String),
+    /// The operation is not valid in the bus's current state.
+    #[error("{0}")]
+    State(String),
+    /// A GStreamer call failed.
+    #[error("GStreamer: {0}")]
+    Gst(String),
+}
+
+/// `Result` with the camera bus [`Error`].
+pub type Result<T> = std::result::Result<T, Error>;
+
+impl From<gst::glib::BoolError> for Error {
+    fn from(e: gst::glib::BoolError) -> Self {
+        Error::Gst(e.to_string())
+    }
+}
+
+impl From<gst::StateChangeError> for Error {
+    fn from(e: gst::StateChangeError) -> Self {
+        Error::Gst(e.to_string())
+    }
+}

@@ -1,0 +1,139 @@
+//! A frame delivered to a consumer: the mapped GStreamer buffer plus its identity.
+//!
+//! The frame keeps the buffer mapped for as long as it lives, so consumers read the pixels in
+//! place (the Python binding exposes them through the buffer protocol, without a copy).
+
+use crate::meta::{read_identity, unix_now_ns};
+use crate::{Error, PixelFormat, Result};
+use std::sync::Arc;
+
+/// One video frame, mapped read-only.
+pub struct Frame {
+    map: gst::MappedBuffer<gst::buffer::Readable>,
+    /// Per-source sequence number.
+    pub seq: u64,
+    /// Presentation timestamp of the buffer, in ns, if it has one.
+    pub pts_ns: Option<u64>,
+    /// Capture time, ns since the Unix epoch.
+    pub capture_ns: u64,
+    /// Width in pixels.
+    pub width: u32,
+    /// Height in pixels.
+    pub height: u32,
+    /// Bytes per row of plane 0.
+    pub stride: usize,
+    /// Offset of plane 0 in the buffer.
+    pub offset: usize,
+    /// Pixel format.
+    pub format: PixelFormat,
+    /// Width of the source frame this one was made from (before branch scaling).
+    pub source_width: u32,
+    /// Height of the source frame this one was made from.
+    pub source_height: u32,
+    /// The sensor this frame came from.
+    pub sensor_id: Arc<str>,
+}
+
+impl std::fmt::Debug for Frame {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Frame")
+            .field("seq", &self.seq)
+            .field("pts_ns", &self.pts_ns)
+            .field("width", &self.width)
+            .field("height", &self.height)
+            .field("format", &self.format)
+            .field("sensor_id", &self.sensor_id)
+            .finish()
+    }
+}
+
+impl Frame {
+    /// Wraps a sample pulled from an appsink.
+    pub fn from_sample(sample: &gst::Sample, sensor_id: Arc<str>) -> Result<Frame> {
+        let caps = sample
+            .caps()
+            .ok_or_else(|| Error::Gst("sample without caps".into()))?;
+        let info = gst_video::VideoInfo::from_caps(caps)
+            .map_err(|e| Error::Gst(format!("sample caps are not raw video: {e}")))?;
+        let format = PixelFormat::from_video_format(info.format()).ok_or_else(|| {
+            Error::Spec(format!(
+                "frame format {:?} is not a bus format",
+                info.format()
+            ))
+        })?;
+        let buffer = sample
+            .buffer_owned()
+            .ok_or_else(|| Error::Gst("sample without buffer".into()))?;
+        let (mut stride, mut offset) = (info.stride()[0] as usize, info.offset()[0]);
+        if let Some(vmeta) = buffer.meta::<gst_video::VideoMeta>() {
+            stride = vmeta.stride()[0] as usize;
+            offset = vmeta.offset()[0];
+        }
+        let id = read_identity(&buffer).unwrap_or_default();
+        let pts_ns = buffer.pts().map(|t| t.nseconds());
+        let map = buffer
+            .into_mapped_buffer_readable()
+            .map_err(|_| Error::Gst("could not map buffer".into()))?;
+        let frame = Frame {
+            map,
+            seq: id.seq,
+            pts_ns,
+            capture_ns: if id.capture_ns > 0 {
+                id.capture_ns
+            } else {
+                unix_now_ns()
+            },
+            width: info.width(),
+            height: info.height(),
+            stride,
+            offset,
+            format,
+            source_width: if id.source_width > 0 {
+                id.source_width
+            } else {
+                info.width()
+            },
+            source_height: if id.source_height > 0 {
+                id.source_height
+            } else {
+                info.height()
+            },
+            sensor_id,
+        };
+        if let Some(c) = format.channels() {
+            let need = frame.offset
+                + frame.stride * (frame.height as usize).saturating_sub(1)
+                + frame.width as usize * c;
+            if frame.map.len() < need {
+                return Err(Error::Gst(format!(
+                    "buffer of {} bytes is too small for {}x{} {} (stride {})",
+                    frame.map.len(),
+                    frame.width,
+                    frame.height,
+                    format,
+                    frame.stride
+                )));
+            }
+        }
+        Ok(frame)
+    }
+
+    /// The pixels: for packed formats, plane 0 from its first byte to the end of its last row;
+    /// for planar formats, the whole buffer.
+    pub fn data(&self) -> &[u8] {
+        match self.format.channels() {
+            Some(c) => {
+                let end = self.offset
+                    + self.stride * (self.height as usize).saturating_sub(1)
+                    + self.width as usize * c;
+                &self.map[self.offset..end]
+            }
+            None => self.map.as_slice(),
+        }
+    }
+
+    /// Age of the frame now (capture → now), in µs.
+    pub fn age_us(&self) -> u64 {
+        unix_now_ns().saturating_sub(self.capture_ns) / 1000
+    }
+}

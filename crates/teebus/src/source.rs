@@ -1,0 +1,690 @@
+//! Camera sources: what the bus reads frames from, and how each becomes a source bin.
+//!
+//! Every source is built as a bin named `openral_src` with one ghost `src` pad that carries raw
+//! video in the source's native format (no conversion: branches convert for themselves):
+//!
+//! ```text
+//! test pattern : videotestsrc is-live ! capsfilter ──────────────────────────────► ghost src
+//! file / uri   : uridecodebin ─(video pad)─► clocksync (non-live) | queue (live) ─► ghost src
+//!                              └(other pads)► fakesink
+//! v4l2         : v4l2src ! [capsfilter] ! decodebin ─► queue ─────────────────────► ghost src
+//! images, app  : appsrc is-live do-timestamp ────────────────────────────────────► ghost src
+//! ```
+//!
+//! A bin can be torn down and rebuilt while the rest of the pipeline plays: that is how live
+//! sources reconnect and how files loop.
+
+use crate::{Error, PixelFormat, Result};
+use gst::prelude::*;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+/// Name of the source bin inside the camera pipeline.
+pub const SOURCE_BIN: &str = "openral_src";
+
+const IMAGE_EXTENSIONS: [&str; 7] = ["png", "jpg", "jpeg", "bmp", "ppm", "pnm", "webp"];
+
+/// Where the bus reads frames from.
+#[derive(Clone, Debug, PartialEq)]
+pub enum SourceSpec {
+    /// GStreamer's live test pattern.
+    TestPattern {
+        /// Frame width.
+        width: u32,
+        /// Frame height.
+        height: u32,
+        /// Frames per second.
+        fps: f64,
+        /// `videotestsrc` pattern name (`smpte`, `ball`, `black`, ...).
+        pattern: String,
+        /// Pixel format produced.
+        format: PixelFormat,
+    },
+    /// A media file or URI, decoded with `uridecodebin`.
+    Uri {
+        /// The URI (`file:///...`, `rtsp://...`, `http://...`).
+        uri: String,
+        /// Start again from the beginning at end of stream.
+        looping: bool,
+    },
+    /// A V4L2 capture device.
+    V4l2 {
+        /// Device node, e.g. `/dev/video0`.
+        device: String,
+        /// Requested width, if any.
+        width: Option<u32>,
+        /// Requested height, if any.
+        height: Option<u32>,
+        /// Requested frame rate, if any.
+        fps: Option<f64>,
+    },
+    /// Still images played as a live stream.
+    Images {
+        /// Image files, in play order.
+        paths: Vec<PathBuf>,
+        /// Frames per second.
+        fps: f64,
+        /// Scale every image to this width (and height); `None` keeps each image's size.
+        width: Option<u32>,
+        /// See `width`.
+        height: Option<u32>,
+        /// Start again after the last image (otherwise end of stream).
+        looping: bool,
+    },
+    /// Frames pushed by the application (`CameraPipeline::push`).
+    AppSrc {
+        /// Frame width.
+        width: u32,
+        /// Frame height.
+        height: u32,
+        /// Nominal frames per second.
+        fps: f64,
+        /// Pixel format of pushed frames.
+        format: PixelFormat,
+    },
+}
+
+fn check_size(what: &str, width: u32, height: u32) -> Result<()> {
+    if width == 0 || height == 0 || width > 16384 || height > 16384 {
+        return Err(Error::Spec(format!(
+            "{what}: size {width}x{height} is invalid (each side must be 1..=16384)"
+        )));
+    }
+    Ok(())
+}
+
+fn check_fps(what: &str, fps: f64) -> Result<()> {
+    if !fps.is_finite() || fps <= 0.0 || fps > 1000.0 {
+        return Err(Error::Spec(format!(
+            "{what}: frame rate {fps} is invalid (must be > 0 and <= 1000)"
+        )));
+    }
+    Ok(())
+}
+
+fn check_optional_size(what: &str, width: Option<u32>, height: Option<u32>) -> Result<()> {
+    match (width, height) {
+        (None, None) => Ok(()),
+        (Some(w), Some(h)) => check_size(what, w, h),
+        _ => Err(Error::Spec(format!(
+            "{what}: give both width and height, or neither"
+        ))),
+    }
+}
+
+impl SourceSpec {
+    /// A file path: checked to exist, turned into a `file://` URI.
+    pub fn file(path: impl AsRef<Path>, looping: bool) -> Result<SourceSpec> {
+        let path = path.as_ref();
+        if !path.is_file() {
+            return Err(Error::Source(format!("file not found: {}", path.display())));
+        }
+        let abs = path
+            .canonicalize()
+            .map_err(|e| Error::Source(format!("{}: {e}", path.display())))?;
+        let uri = gst::glib::filename_to_uri(&abs, None)
+            .map_err(|e| Error::Source(format!("{}: {e}", abs.display())))?;
+        Ok(SourceSpec::Uri {
+            uri: uri.to_string(),
+            looping,
+        })
+    }
+
+    /// Expands a list of files and folders into the image files they name, sorted per folder.
+    pub fn expand_images(inputs: &[PathBuf]) -> Result<Vec<PathBuf>> {
+        let mut out = Vec::new();
+        for p in inputs {
+            if p.is_dir() {
+                let mut found: Vec<PathBuf> = std::fs::read_dir(p)
+                    .map_err(|e| Error::Source(format!("{}: {e}", p.display())))?
+                    .filter_map(|e| e.ok().map(|e| e.path()))
+                    .filter(|f| {
+                        f.is_file()
+                            && f.extension().and_then(|x| x.to_str()).is_some_and(|x| {
+                                IMAGE_EXTENSIONS.contains(&x.to_lowercase().as_str())
+                            })
+                    })
+                    .collect();
+                found.sort();
+                if found.is_empty() {
+                    return Err(Error::Source(format!(
+                        "no images ({}) in folder {}",
+                        IMAGE_EXTENSIONS.join(", "),
+                        p.display()
+                    )));
+                }
+                out.extend(found);
+            } else if p.is_file() {
+                out.push(p.clone());
+            } else {
+                return Err(Error::Source(format!("image not found: {}", p.display())));
+            }
+        }
+        if out.is_empty() {
+            return Err(Error::Spec("images: no image paths given".into()));
+        }
+        Ok(out)
+    }
+
+    /// Checks sizes, rates and paths; called when a pipeline is built.
+    pub fn validate(&self) -> Result<()> {
+        match self {
+            SourceSpec::TestPattern {
+                width, height, fps, ..
+            } => {
+                check_size("test pattern", *width, *height)?;
+                check_fps("test pattern", *fps)
+            }
+            SourceSpec::Uri { uri, .. } => {
+                if !uri_is_valid(uri) {
+                    return Err(Error::Spec(format!("'{uri}' is not a valid URI")));
+                }
+                if let Some(rest) = uri.strip_prefix("file://") {
+                    if let Ok((path, _)) = gst::glib::filename_from_uri(uri) {
+                        if !path.is_file() {
+                            return Err(Error::Source(format!(
+                                "file not found: {}",
+                                path.display()
+                            )));
+                        }
+                    } else {
+                        return Err(Error::Spec(format!(
+                            "'file://{rest}' is not a valid file URI"
+                        )));
+                    }
+                }
+                Ok(())
+            }
+            SourceSpec::V4l2 {
+                device,
+                width,
+                height,
+                fps,
+            } => {
+                if !Path::new(device).exists() {
+                    return Err(Error::Source(format!("V4L2 device not found: {device}")));
+                }
+                check_optional_size("v4l2", *width, *height)?;
+                if let Some(f) = fps {
+                    check_fps("v4l2", *f)?;
+                }
+                Ok(())
+            }
+            SourceSpec::Images {
+                paths,
+                fps,
+                width,
+                height,
+                ..
+            } => {
+                check_fps("images", *fps)?;
+                check_optional_size("images", *width, *height)?;
+                if paths.is_empty() {
+                    return Err(Error::Spec("images: no image paths given".into()));
+                }
+                for p in paths {
+                    if !p.is_file() {
+                        return Err(Error::Source(format!("image not found: {}", p.display())));
+                    }
+                }
+                Ok(())
+            }
+            SourceSpec::AppSrc {
+                width,
+                height,
+                fps,
+                format,
+            } => {
+                check_size("appsrc", *width, *height)?;
+                check_fps("appsrc", *fps)?;
+                if format.channels().is_none() {
+                    return Err(Error::Spec(format!(
+                        "appsrc: format {format} is planar; push a packed format (RGB, BGR, RGBA, BGRA, RGBx, BGRx, GRAY8)"
+                    )));
+                }
+                Ok(())
+            }
+        }
+    }
+
+    /// Whether the source produces frames in real time on its own (and so should reconnect).
+    pub fn is_live(&self) -> bool {
+        match self {
+            SourceSpec::TestPattern { .. }
+            | SourceSpec::V4l2 { .. }
+            | SourceSpec::Images { .. }
+            | SourceSpec::AppSrc { .. } => true,
+            SourceSpec::Uri { uri, .. } => {
+                let scheme = uri.split(':').next().unwrap_or("").to_ascii_lowercase();
+                matches!(
+                    scheme.as_str(),
+                    "rtsp" | "rtsps" | "rtspt" | "udp" | "rtp" | "srt" | "v4l2"
+                )
+            }
+        }
+    }
+
+    /// Whether end of stream restarts the source.
+    pub fn loops(&self) -> bool {
+        matches!(
+            self,
+            SourceSpec::Uri { looping: true, .. } | SourceSpec::Images { looping: true, .. }
+        )
+    }
+
+    /// A short description for logs and events.
+    pub fn describe(&self) -> String {
+        match self {
+            SourceSpec::TestPattern {
+                width,
+                height,
+                fps,
+                pattern,
+                format,
+            } => format!("test pattern {pattern} {width}x{height}@{fps} {format}"),
+            SourceSpec::Uri { uri, .. } => uri.clone(),
+            SourceSpec::V4l2 { device, .. } => format!("v4l2 {device}"),
+            SourceSpec::Images { paths, fps, .. } => format!("{} image(s) @{fps}", paths.len()),
+            SourceSpec::AppSrc {
+                width,
+                height,
+                format,
+                ..
+            } => format!("appsrc {width}x{height} {format}"),
+        }
+    }
+}
+
+/// RFC 3986 scheme followed by `://` (what GStreamer's URI handlers accept).
+fn uri_is_valid(uri: &str) -> bool {
+    let Some((scheme, rest)) = uri.split_once("://") else {
+        return false;
+    };
+    let mut chars = scheme.chars();
+    chars.next().is_some_and(|c| c.is_ascii_alphabetic())
+        && chars.all(|c| c.is_ascii_alphanumeric() || "+-.".contains(c))
+        && !rest.is_empty()
+}
+
+pub(crate) fn make(factory: &str, name: Option<&str>) -> Result<gst::Element> {
+    let mut b = gst::ElementFactory::make(factory);
+    if let Some(n) = name {
+        b = b.name(n);
+    }
+    b.build()
+        .map_err(|_| Error::MissingElement(factory.to_string()))
+}
+
+fn fraction(fps: f64) -> gst::Fraction {
+    gst::Fraction::approximate_f64(fps).unwrap_or_else(|| gst::Fraction::new(30, 1))
+}
+
+/// A decoded still image, ready to be pushed again and again without copying.
+#[derive(Clone)]
+pub(crate) struct StillImage {
+    caps: gst::Caps,
+    buffer: gst::Buffer,
+}
+
+/// Decodes one image file with GStreamer into a packed RGB buffer (scaled if asked).
+pub(crate) fn decode_image(path: &Path, size: Option<(u32, u32)>) -> Result<StillImage> {
+    let fail =
+        |why: String| Error::Source(format!("cannot decode image {}: {why}", path.display()));
+    let pipeline = gst::Pipeline::new();
+    let src = make("filesrc", None)?;
+    src.set_property("location", path.to_string_lossy().as_ref());
+    let decode = make("decodebin", None)?;
+    let convert = make("videoconvert", None)?;
+    let scale = make("videoscale", None)?;
+    let filter = make("capsfilter", None)?;
+    let mut caps = gst::Caps::builder("video/x-raw").field("format", "RGB");
+    if let Some((w, h)) = size {
+        caps = caps
+            .field("width", w as i32)
+            .field("height", h as i32)
+            .field("pixel-aspect-ratio", gst::Fraction::new(1, 1));
+        scale.set_property("add-borders", false);
+    }
+    filter.set_property("caps", caps.build());
+    let sink = gst_app::AppSink::builder()
+        .sync(false)
+        .max_buffers(1)
+        .build();
+    pipeline.add_many([&src, &decode, &convert, &scale, &filter, sink.upcast_ref()])?;
+    src.link(&decode)?;
+    gst::Element::link_many([&convert, &scale, &filter, sink.upcast_ref()])?;
+    let convert_sink = convert
+        .static_pad("sink")
+        .ok_or_else(|| fail("no sink pad".into()))?;
+    let weak = convert_sink.downgrade();
+    decode.connect_pad_added(move |_, pad| {
+        if let Some(sinkpad) = weak.upgrade() {
+            if !sinkpad.is_linked() {
+                let _ = pad.link(&sinkpad);
+            }
+        }
+    });
+    let result = (|| {
+        pipeline
+            .set_state(gst::State::Paused)
+            .map_err(|_| fail("the decoder refused the file".into()))?;
+        let bus = pipeline.bus().ok_or_else(|| fail("no bus".into()))?;
+        let deadline = Instant::now() + Duration::from_secs(10);
+        loop {
+            if let Some(sample) = sink.try_pull_preroll(gst::ClockTime::from_mseconds(20)) {
+                let caps = sample.caps_owned().ok_or_else(|| fail("no caps".into()))?;
+                let buffer = sample
+                    .buffer_owned()
+                    .ok_or_else(|| fail("no buffer".into()))?;
+                return Ok(StillImage { caps, buffer });
+            }
+            while let Some(msg) = bus.pop_filtered(&[gst::MessageType::Error]) {
+                if let gst::MessageView::Error(e) = msg.view() {
+                    return Err(fail(e.error().to_string()));
+                }
+            }
+            if Instant::now() > deadline {
+                return Err(fail("timed out".into()));
+            }
+        }
+    })();
+    let _ = pipeline.set_state(gst::State::Null);
+    result
+}
+
+/// Plays decoded still images into an appsrc at a fixed rate, on its own thread.
+pub(crate) struct ImagePusher {
+    stop: Arc<(Mutex<bool>, Condvar)>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl ImagePusher {
+    pub(crate) fn start(
+        appsrc: gst_app::AppSrc,
+        images: Arc<Vec<StillImage>>,
+        fps: f64,
+        looping: bool,
+    ) -> Result<ImagePusher> {
+        let stop = Arc::new((Mutex::new(false), Condvar::new()));
+        let stop2 = stop.clone();
+        let period = Duration::from_secs_f64(1.0 / fps);
+        let thread = std::thread::Builder::new()
+            .name("openral-images".into())
+            .spawn(move || {
+                let mut next = Instant::now();
+                let mut current_caps: Option<gst::Caps> = None;
+                let mut i = 0usize;
+                loop {
+                    {
+                        let (lock, cv) = &*stop2;
+                        let Ok(mut stopped) = lock.lock() else { return };
+                        loop {
+                            if *stopped {
+                                return;
+                            }
+                            let now = Instant::now();
+                            if now >= next {
+                                break;
+                            }
+                            let Ok((g, _)) = cv.wait_timeout(stopped, next - now) else {
+                                return;
+                            };
+                            stopped = g;
+                        }
+                    }
+                    if i >= images.len() {
+                        if !looping {
+                            let _ = appsrc.end_of_stream();
+                            return;
+                        }
+                        i = 0;
+                    }
+                    let img = &images[i];
+                    if current_caps.as_ref() != Some(&img.caps) {
+                        appsrc.set_caps(Some(&img.caps));
+                        current_caps = Some(img.caps.clone());
+                    }
+                    match appsrc.push_buffer(img.buffer.clone()) {
+                        Ok(_) | Err(gst::FlowError::Flushing) => {}
+                        Err(_) => return,
+                    }
+                    i += 1;
+                    next += period;
+                    // After a stall (e.g. PAUSED) don't burst to catch up.
+                    let now = Instant::now();
+                    if now > next + period * 4 {
+                        next = now;
+                    }
+                }
+            })
+            .map_err(|e| Error::Gst(format!("cannot start image thread: {e}")))?;
+        Ok(ImagePusher {
+            stop,
+            thread: Some(thread),
+        })
+    }
+
+    pub(crate) fn stop(&mut self) {
+        let (lock, cv) = &*self.stop;
+        if let Ok(mut s) = lock.lock() {
+            *s = true;
+        }
+        cv.notify_all();
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for ImagePusher {
+    fn drop(&mut self) {
+        self.stop();
+    }
+}
+
+/// A built source bin and the handles the pipeline needs to drive it.
+pub(crate) struct BuiltSource {
+    pub bin: gst::Bin,
+    /// The appsrc of `Images` / `AppSrc` sources.
+    pub appsrc: Option<gst_app::AppSrc>,
+    /// The sink pad an offset is applied to when a non-live source restarts mid-run.
+    pub offset_pad: Option<gst::Pad>,
+}
+
+fn ghost(bin: &gst::Bin, target: &gst::Element) -> Result<()> {
+    let pad = target
+        .static_pad("src")
+        .ok_or_else(|| Error::Gst("source element without src pad".into()))?;
+    let ghost = gst::GhostPad::builder_with_target(&pad)?
+        .name("src")
+        .build();
+    bin.add_pad(&ghost)?;
+    Ok(())
+}
+
+/// Links the first raw video pad a decodebin exposes to `target`; other pads go to fakesinks so
+/// that unlinked audio or subtitle streams cannot stop the demuxer.
+fn link_decoded_pads(decode: &gst::Element, bin: &gst::Bin, target: &gst::Element) -> Result<()> {
+    let sink = target
+        .static_pad("sink")
+        .ok_or_else(|| Error::Gst("target without sink pad".into()))?;
+    let weak_sink = sink.downgrade();
+    let weak_bin = bin.downgrade();
+    decode.connect_pad_added(move |_, pad| {
+        let caps = pad.current_caps().unwrap_or_else(|| pad.query_caps(None));
+        let is_video = caps
+            .structure(0)
+            .is_some_and(|s| s.name().starts_with("video/"));
+        if let (true, Some(sink)) = (is_video, weak_sink.upgrade()) {
+            if !sink.is_linked() {
+                if let Err(e) = pad.link(&sink) {
+                    gst::warning!(crate::CAT, obj = pad, "cannot link decoded pad: {e:?}");
+                }
+                return;
+            }
+        }
+        let Some(bin) = weak_bin.upgrade() else {
+            return;
+        };
+        let Ok(fake) = gst::ElementFactory::make("fakesink")
+            .property("sync", false)
+            .property("async", false)
+            .build()
+        else {
+            return;
+        };
+        if bin.add(&fake).is_ok() {
+            let _ = fake.sync_state_with_parent();
+            if let Some(fsink) = fake.static_pad("sink") {
+                let _ = pad.link(&fsink);
+            }
+        }
+    });
+    Ok(())
+}
+
+pub(crate) fn build_source(spec: &SourceSpec) -> Result<BuiltSource> {
+    let bin = gst::Bin::with_name(SOURCE_BIN);
+    match spec {
+        SourceSpec::TestPattern {
+            width,
+            height,
+            fps,
+            pattern,
+            format,
+        } => {
+            let src = make("videotestsrc", None)?;
+            src.set_property("is-live", true);
+            src.set_property_from_str("pattern", pattern);
+            let filter = make("capsfilter", None)?;
+            filter.set_property(
+                "caps",
+                gst::Caps::builder("video/x-raw")
+                    .field("format", format.as_str())
+                    .field("width", *width as i32)
+                    .field("height", *height as i32)
+                    .field("framerate", fraction(*fps))
+                    .build(),
+            );
+            bin.add_many([&src, &filter])?;
+            src.link(&filter)?;
+            ghost(&bin, &filter)?;
+            Ok(BuiltSource {
+                bin,
+                appsrc: None,
+                offset_pad: None,
+            })
+        }
+        SourceSpec::Uri { uri, .. } => {
+            let decode = make("uridecodebin", None)?;
+            decode.set_property("uri", uri);
+            let out = if spec.is_live() {
+                make("queue", None)?
+            } else {
+                make("clocksync", None)?
+            };
+            bin.add_many([&decode, &out])?;
+            link_decoded_pads(&decode, &bin, &out)?;
+            ghost(&bin, &out)?;
+            Ok(BuiltSource {
+                bin,
+                appsrc: None,
+                offset_pad: out.static_pad("sink"),
+            })
+        }
+        SourceSpec::V4l2 {
+            device,
+            width,
+            height,
+            fps,
+        } => {
+            let src = make("v4l2src", None)?;
+            src.set_property("device", device);
+            let filter = make("capsfilter", None)?;
+            let mut jpeg = gst::Structure::new_empty("image/jpeg");
+            let mut raw = gst::Structure::new_empty("video/x-raw");
+            for s in [&mut raw, &mut jpeg] {
+                if let (Some(w), Some(h)) = (width, height) {
+                    s.set("width", *w as i32);
+                    s.set("height", *h as i32);
+                }
+                if let Some(f) = fps {
+                    s.set("framerate", fraction(*f));
+                }
+            }
+            filter.set_property(
+                "caps",
+                gst::Caps::builder_full()
+                    .structure(raw)
+                    .structure(jpeg)
+                    .build(),
+            );
+            let decode = make("decodebin", None)?;
+            let out = make("queue", None)?;
+            bin.add_many([&src, &filter, &decode, &out])?;
+            gst::Element::link_many([&src, &filter, &decode])?;
+            link_decoded_pads(&decode, &bin, &out)?;
+            ghost(&bin, &out)?;
+            Ok(BuiltSource {
+                bin,
+                appsrc: None,
+                offset_pad: None,
+            })
+        }
+        SourceSpec::Images { .. } | SourceSpec::AppSrc { .. } => {
+            let caps = match spec {
+                SourceSpec::AppSrc {
+                    width,
+                    height,
+                    fps,
+                    format,
+                } => Some(
+                    gst::Caps::builder("video/x-raw")
+                        .field("format", format.as_str())
+                        .field("width", *width as i32)
+                        .field("height", *height as i32)
+                        .field("framerate", fraction(*fps))
+                        .build(),
+                ),
+                _ => None,
+            };
+            let mut b = gst_app::AppSrc::builder()
+                .is_live(true)
+                .format(gst::Format::Time)
+                .do_timestamp(true)
+                .block(false)
+                .max_buffers(4)
+                .leaky_type(gst_app::AppLeakyType::Downstream);
+            if let Some(c) = &caps {
+                b = b.caps(c);
+            }
+            let appsrc = b.build();
+            bin.add(&appsrc)?;
+            ghost(&bin, appsrc.upcast_ref())?;
+            Ok(BuiltSource {
+                bin,
+                appsrc: Some(appsrc),
+                offset_pad: None,
+            })
+        }
+    }
+}
+
+/// Shared stop flag for helper threads that must notice a pipeline shutting down.
+#[derive(Default)]
+pub(crate) struct StopFlag(AtomicBool);
+
+impl StopFlag {
+    pub(crate) fn set(&self) {
+        self.0.store(true, Ordering::Release);
+    }
+    pub(crate) fn clear(&self) {
+        self.0.store(false, Ordering::Release);
+    }
+    pub(crate) fn is_set(&self) -> bool {
+        self.0.load(Ordering::Acquire)
+    }
+}

@@ -1,0 +1,558 @@
+//! Live tee branches: attach a consumer to the camera's tee while it plays, detach it when done.
+//!
+//! ```text
+//!                          ┌─► (permanent legs: policy, observability)
+//! source ─► tee ───────────┤
+//!  openral_cam_tee         └─► request pad ─► [ queue leaky=downstream max-size-buffers=N
+//!  allow-not-linked=true                         ─► (rate limit probe) ─► convert/scale
+//!                                                ─► capsfilter ─► appsink ]  openral_branch_<name>
+//! ```
+//!
+//! Attach: build the branch bin, add it, request a tee src pad, block it with a pad probe, link,
+//! sync the bin's state with the pipeline, unblock. Detach: block the tee pad with an IDLE probe
+//! and unlink inside it, release the request pad, set the bin to NULL, remove it.
+//!
+//! Isolation: the queue is leaky, so whatever the consumer does (never pulls, pulls slowly, dies),
+//! the tee's streaming thread never waits on a branch. The appsink does not drop: when the
+//! consumer is behind, the branch thread waits in the appsink and the queue leaks the oldest
+//! frames, so every drop is counted in one place.
+//!
+//! Lock order: `TeeManager::branches` is taken alone and never held across a GStreamer call that
+//! can wait on a streaming thread (detach takes the entry out of the map first).
+
+use crate::source::make;
+use crate::stats::{BranchCounters, BranchStats};
+use crate::{Error, Frame, PixelFormat, Result};
+use gst::prelude::*;
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{mpsc, Arc, Mutex};
+use std::time::{Duration, Instant};
+
+/// Prefix of every branch bin's name.
+pub const BRANCH_PREFIX: &str = "openral_branch_";
+
+/// How a branch fits the source frame into its requested size.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Resize {
+    /// Scale each axis independently to the requested size.
+    #[default]
+    Stretch,
+    /// Keep the aspect ratio and pad with black borders.
+    Letterbox,
+}
+
+/// Where a branch's frames live.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Memory {
+    /// System memory (the only kind a CPU consumer can read).
+    #[default]
+    System,
+}
+
+/// What a consumer wants from the camera.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BranchSpec {
+    /// Unique name of the branch on this bus.
+    pub name: String,
+    /// Pixel format delivered.
+    pub format: PixelFormat,
+    /// Delivered width; `None` keeps the source's.
+    pub width: Option<u32>,
+    /// Delivered height; `None` keeps the source's.
+    pub height: Option<u32>,
+    /// Deliver at most this many frames per second; `None` for every frame.
+    pub max_fps: Option<f64>,
+    /// Frames the leaky queue holds before it drops the oldest.
+    pub queue_depth: u32,
+    /// How to fit the frame into `width` x `height`.
+    pub resize: Resize,
+    /// Where frames live.
+    pub memory: Memory,
+}
+
+impl BranchSpec {
+    /// A system-memory branch of the given name and format at the source's size.
+    pub fn new(name: impl Into<String>, format: PixelFormat) -> BranchSpec {
+        BranchSpec {
+            name: name.into(),
+            format,
+            width: None,
+            height: None,
+            max_fps: None,
+            queue_depth: 2,
+            resize: Resize::Stretch,
+            memory: Memory::System,
+        }
+    }
+
+    /// Checks the spec; every problem is a [`Error::Spec`] naming the field.
+    pub fn validate(&self) -> Result<()> {
+        if self.name.is_empty()
+            || self.name.len() > 64
+            || !self
+                .name
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-' || c == '.')
+        {
+            return Err(Error::Spec(format!(
+                "branch name '{}' is invalid (1-64 characters of A-Z a-z 0-9 _ - .)",
+                self.name
+            )));
+        }
+        match (self.width, self.height) {
+            (None, None) => {}
+            (Some(w), Some(h)) if w > 0 && h > 0 && w <= 16384 && h <= 16384 => {}
+            (Some(w), Some(h)) => {
+                return Err(Error::Spec(format!(
+                    "branch '{}': size {w}x{h} is invalid (each side must be 1..=16384)",
+                    self.name
+                )))
+            }
+            _ => {
+                return Err(Error::Spec(format!(
+                    "branch '{}': give both width and height, or neither",
+                    self.name
+                )))
+            }
+        }
+        if let Some(f) = self.max_fps {
+            if !f.is_finite() || f <= 0.0 {
+                return Err(Error::Spec(format!(
+                    "branch '{}': max_fps {f} is invalid (must be > 0, or None for every frame)",
+                    self.name
+                )));
+            }
+        }
+        if self.queue_depth == 0 || self.queue_depth > 1024 {
+            return Err(Error::Spec(format!(
+                "branch '{}': queue_depth {} is invalid (1..=1024)",
+                self.name, self.queue_depth
+            )));
+        }
+        if self.resize == Resize::Letterbox && self.width.is_none() {
+            return Err(Error::Spec(format!(
+                "branch '{}': letterbox needs a width and height",
+                self.name
+            )));
+        }
+        Ok(())
+    }
+}
+
+struct BranchInner {
+    spec: BranchSpec,
+    bin: gst::Bin,
+    queue: gst::Element,
+    appsink: gst_app::AppSink,
+    teepad: Mutex<Option<gst::Pad>>,
+    counters: Arc<BranchCounters>,
+    attached: AtomicBool,
+    error: Mutex<Option<String>>,
+    sensor_id: Arc<str>,
+}
+
+/// A handle on an attached (or formerly attached) branch. Cheap to clone.
+#[derive(Clone)]
+pub struct Branch {
+    inner: Arc<BranchInner>,
+}
+
+impl std::fmt::Debug for Branch {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Branch")
+            .field("name", &self.inner.spec.name)
+            .field("attached", &self.is_attached())
+            .finish()
+    }
+}
+
+impl Branch {
+    /// The branch's name.
+    pub fn name(&self) -> &str {
+        &self.inner.spec.name
+    }
+
+    /// The spec it was attached with.
+    pub fn spec(&self) -> &BranchSpec {
+        &self.inner.spec
+    }
+
+    /// Whether it is still attached.
+    pub fn is_attached(&self) -> bool {
+        self.inner.attached.load(Ordering::Acquire)
+    }
+
+    /// The last error an element of this branch posted, if any.
+    pub fn last_error(&self) -> Option<String> {
+        self.inner.error.lock().ok().and_then(|e| e.clone())
+    }
+
+    pub(crate) fn set_error(&self, message: String) {
+        if let Ok(mut e) = self.inner.error.lock() {
+            *e = Some(message);
+        }
+    }
+
+    /// Counters of this branch.
+    pub fn stats(&self) -> BranchStats {
+        let queued = self.inner.queue.property::<u32>("current-level-buffers") as u64;
+        self.inner.counters.snapshot(queued)
+    }
+
+    /// The next frame, waiting up to `timeout`; `Ok(None)` on timeout or end of stream.
+    ///
+    /// Errors with [`Error::BranchNotAttached`] once the branch is detached.
+    pub fn pull(&self, timeout: Duration) -> Result<Option<Frame>> {
+        if !self.is_attached() {
+            return Err(Error::BranchNotAttached(self.inner.spec.name.clone()));
+        }
+        let timeout = gst::ClockTime::from_nseconds(timeout.as_nanos() as u64);
+        let Some(sample) = self.inner.appsink.try_pull_sample(timeout) else {
+            if !self.is_attached() {
+                return Err(Error::BranchNotAttached(self.inner.spec.name.clone()));
+            }
+            return Ok(None);
+        };
+        let frame = Frame::from_sample(&sample, self.inner.sensor_id.clone())?;
+        self.inner.counters.delivered.fetch_add(1, Ordering::AcqRel);
+        self.inner
+            .counters
+            .last_lag_us
+            .store(frame.age_us(), Ordering::Release);
+        Ok(Some(frame))
+    }
+
+    /// Whether the branch has seen end of stream.
+    pub fn is_eos(&self) -> bool {
+        self.inner.appsink.is_eos()
+    }
+
+    fn same(&self, other: &Branch) -> bool {
+        Arc::ptr_eq(&self.inner, &other.inner)
+    }
+}
+
+/// Drops buffers so that at most `max_fps` pass; counts what leaves the queue.
+pub(crate) fn install_rate_limit(
+    pad: &gst::Pad,
+    max_fps: Option<f64>,
+    counters: Option<Arc<BranchCounters>>,
+) -> Option<gst::PadProbeId> {
+    let interval = max_fps.map(|f| Duration::from_secs_f64(1.0 / f));
+    // A little slack so that a source slightly faster than the limit doesn't halve the rate.
+    let slack = interval.map(|i| (i / 20).min(Duration::from_millis(4)));
+    let last: Mutex<Option<Instant>> = Mutex::new(None);
+    pad.add_probe(gst::PadProbeType::BUFFER, move |_, _| {
+        if let Some(c) = &counters {
+            c.dequeued.fetch_add(1, Ordering::AcqRel);
+        }
+        let (Some(interval), Some(slack)) = (interval, slack) else {
+            return gst::PadProbeReturn::Ok;
+        };
+        let now = Instant::now();
+        let Ok(mut last) = last.lock() else {
+            return gst::PadProbeReturn::Ok;
+        };
+        match *last {
+            Some(t) if now.duration_since(t) + slack < interval => {
+                if let Some(c) = &counters {
+                    c.rate_limited.fetch_add(1, Ordering::AcqRel);
+                }
+                gst::PadProbeReturn::Drop
+            }
+            _ => {
+                *last = Some(now);
+                gst::PadProbeReturn::Ok
+            }
+        }
+    })
+}
+
+/// Builds `queue ! convert/scale ! capsfilter ! appsink` for a spec, inside `bin`.
+/// Returns (queue, appsink); the bin gets a ghost `sink` pad on the queue.
+pub(crate) fn build_leg(
+    bin: &gst::Bin,
+    format: PixelFormat,
+    size: Option<(u32, u32)>,
+    resize: Resize,
+    queue_depth: u32,
+    appsink_drops: bool,
+) -> Result<(gst::Element, gst_app::AppSink)> {
+    let queue = make("queue", None)?;
+    queue.set_property_from_str("leaky", "downstream");
+    queue.set_property("max-size-buffers", queue_depth);
+    queue.set_property("max-size-bytes", 0u32);
+    queue.set_property("max-size-time", 0u64);
+    queue.set_property("silent", true);
+    let mut chain: Vec<gst::Element> = vec![queue.clone()];
+    if let Ok(cs) = make("videoconvertscale", None) {
+        chain.push(cs);
+    } else {
+        chain.push(make("videoconvert", None)?);
+        if size.is_some() {
+            chain.push(make("videoscale", None)?);
+        }
+    }
+    if let Some(scaler) = chain.last() {
+        if scaler.find_property("add-borders").is_some() {
+            scaler.set_property("add-borders", resize == Resize::Letterbox);
+        }
+    }
+    let filter = make("capsfilter", None)?;
+    let mut caps = gst::Caps::builder("video/x-raw").field("format", format.as_str());
+    if let Some((w, h)) = size {
+        caps = caps
+            .field("width", w as i32)
+            .field("height", h as i32)
+            .field("pixel-aspect-ratio", gst::Fraction::new(1, 1));
+    }
+    filter.set_property("caps", caps.build());
+    chain.push(filter);
+    let appsink = gst_app::AppSink::builder()
+        .sync(false)
+        .async_(false)
+        .max_buffers(1)
+        .drop(appsink_drops)
+        .wait_on_eos(false)
+        .enable_last_sample(false)
+        .build();
+    chain.push(appsink.clone().upcast());
+    bin.add_many(chain.iter())?;
+    gst::Element::link_many(chain.iter())?;
+    let qsink = queue
+        .static_pad("sink")
+        .ok_or_else(|| Error::Gst("queue without sink pad".into()))?;
+    let ghost = gst::GhostPad::builder_with_target(&qsink)?
+        .name("sink")
+        .build();
+    bin.add_pad(&ghost)?;
+    Ok((queue, appsink))
+}
+
+/// Attaches and detaches branches on the camera tee.
+pub struct TeeManager {
+    pipeline: gst::Pipeline,
+    tee: gst::Element,
+    sensor_id: Arc<str>,
+    branches: Mutex<HashMap<String, Branch>>,
+    next_id: AtomicU64,
+}
+
+impl TeeManager {
+    pub(crate) fn new(pipeline: gst::Pipeline, tee: gst::Element, sensor_id: Arc<str>) -> Self {
+        TeeManager {
+            pipeline,
+            tee,
+            sensor_id,
+            branches: Mutex::new(HashMap::new()),
+            next_id: AtomicU64::new(0),
+        }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, HashMap<String, Branch>> {
+        // A panic while holding this lock cannot leave the map half-updated: keep using it.
+        self.branches.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// The branches attached now.
+    pub fn branches(&self) -> Vec<Branch> {
+        let mut v: Vec<Branch> = self.lock().values().cloned().collect();
+        v.sort_by(|a, b| a.name().cmp(b.name()));
+        v
+    }
+
+    /// The attached branch that contains this object, if any.
+    pub fn branch_of(&self, obj: &gst::Object) -> Option<Branch> {
+        self.lock()
+            .values()
+            .find(|b| {
+                obj.has_as_ancestor(&b.inner.bin) || obj == b.inner.bin.upcast_ref::<gst::Object>()
+            })
+            .cloned()
+    }
+
+    /// Attaches a branch while the pipeline runs (or before it starts).
+    pub fn attach(&self, spec: BranchSpec) -> Result<Branch> {
+        spec.validate()?;
+        let id = self.next_id.fetch_add(1, Ordering::AcqRel);
+        let bin = gst::Bin::with_name(&format!("{BRANCH_PREFIX}{}_{id}", spec.name));
+        let size = spec.width.zip(spec.height);
+        let (queue, appsink) = build_leg(
+            &bin,
+            spec.format,
+            size,
+            spec.resize,
+            spec.queue_depth,
+            false,
+        )?;
+        let counters = Arc::new(BranchCounters::default());
+        {
+            let c = counters.clone();
+            let qsink = queue
+                .static_pad("sink")
+                .ok_or_else(|| Error::Gst("queue without sink pad".into()))?;
+            qsink.add_probe(gst::PadProbeType::BUFFER, move |_, _| {
+                c.received.fetch_add(1, Ordering::AcqRel);
+                gst::PadProbeReturn::Ok
+            });
+            let qsrc = queue
+                .static_pad("src")
+                .ok_or_else(|| Error::Gst("queue without src pad".into()))?;
+            install_rate_limit(&qsrc, spec.max_fps, Some(counters.clone()));
+        }
+        let branch = Branch {
+            inner: Arc::new(BranchInner {
+                spec,
+                bin,
+                queue,
+                appsink,
+                teepad: Mutex::new(None),
+                counters,
+                attached: AtomicBool::new(false),
+                error: Mutex::new(None),
+                sensor_id: self.sensor_id.clone(),
+            }),
+        };
+        {
+            let mut map = self.lock();
+            if map.contains_key(branch.name()) {
+                return Err(Error::BranchExists(branch.name().to_string()));
+            }
+            map.insert(branch.name().to_string(), branch.clone());
+        }
+        if let Err(e) = self.link(&branch) {
+            self.lock().remove(branch.name());
+            self.teardown(&branch);
+            return Err(e);
+        }
+        branch.inner.attached.store(true, Ordering::Release);
+        gst::debug!(
+            crate::CAT,
+            obj = &self.tee,
+            "attached branch {}",
+            branch.name()
+        );
+        Ok(branch)
+    }
+
+    fn link(&self, branch: &Branch) -> Result<()> {
+        let bin = &branch.inner.bin;
+        self.pipeline.add(bin)?;
+        let sink = bin
+            .static_pad("sink")
+            .ok_or_else(|| Error::Gst("branch bin without sink pad".into()))?;
+        let teepad = self
+            .tee
+            .request_pad_simple("src_%u")
+            .ok_or_else(|| Error::Gst("the tee refused a new src pad".into()))?;
+        if let Ok(mut p) = branch.inner.teepad.lock() {
+            *p = Some(teepad.clone());
+        }
+        // Hold data back on the new pad until the branch is linked and playing.
+        let block = teepad.add_probe(gst::PadProbeType::BLOCK_DOWNSTREAM, |_, _| {
+            gst::PadProbeReturn::Ok
+        });
+        let linked = teepad
+            .link(&sink)
+            .map_err(|e| Error::Gst(format!("cannot link branch: {e:?}")))
+            .and_then(|_| bin.sync_state_with_parent().map_err(Error::from));
+        if let Some(id) = block {
+            teepad.remove_probe(id);
+        }
+        linked
+    }
+
+    /// Detaches a branch; a second detach of the same handle is [`Error::BranchNotAttached`].
+    pub fn detach(&self, branch: &Branch) -> Result<()> {
+        {
+            let mut map = self.lock();
+            match map.get(branch.name()) {
+                Some(b) if b.same(branch) => {
+                    map.remove(branch.name());
+                }
+                _ => return Err(Error::BranchNotAttached(branch.name().to_string())),
+            }
+        }
+        branch.inner.attached.store(false, Ordering::Release);
+        self.teardown(branch);
+        gst::debug!(
+            crate::CAT,
+            obj = &self.tee,
+            "detached branch {}",
+            branch.name()
+        );
+        Ok(())
+    }
+
+    /// Detaches every branch; returns how many there were.
+    pub fn detach_all(&self) -> usize {
+        let all: Vec<Branch> = self.lock().drain().map(|(_, b)| b).collect();
+        for b in &all {
+            b.inner.attached.store(false, Ordering::Release);
+            self.teardown(b);
+        }
+        all.len()
+    }
+
+    fn teardown(&self, branch: &Branch) {
+        let bin = &branch.inner.bin;
+        let teepad = branch.inner.teepad.lock().ok().and_then(|mut p| p.take());
+        if let Some(teepad) = teepad {
+            let sink = bin.static_pad("sink");
+            let (tx, rx) = mpsc::sync_channel::<()>(1);
+            let weak_sink = sink.as_ref().map(|p| p.downgrade());
+            // IDLE: runs now if no buffer is in flight on the pad, else right after it.
+            let id = teepad.add_probe(gst::PadProbeType::IDLE, move |pad, _| {
+                if let Some(sink) = weak_sink.as_ref().and_then(|w| w.upgrade()) {
+                    let _ = pad.unlink(&sink);
+                }
+                let _ = tx.try_send(());
+                gst::PadProbeReturn::Remove
+            });
+            if rx.recv_timeout(Duration::from_secs(2)).is_err() {
+                gst::warning!(
+                    crate::CAT,
+                    obj = &teepad,
+                    "tee pad never idle; unlinking anyway"
+                );
+                if let Some(id) = id {
+                    teepad.remove_probe(id);
+                }
+                if let Some(sink) = &sink {
+                    let _ = teepad.unlink(sink);
+                }
+            }
+            self.tee.release_request_pad(&teepad);
+        }
+        let _ = bin.set_state(gst::State::Null);
+        if bin.parent().is_some() {
+            let _ = self.pipeline.remove(bin);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn spec_validation_names_the_field() {
+        let mut s = BranchSpec::new("det", PixelFormat::Rgb);
+        assert!(s.validate().is_ok());
+        s.width = Some(0);
+        s.height = Some(10);
+        assert!(matches!(s.validate(), Err(Error::Spec(m)) if m.contains("size")));
+        s.width = Some(10);
+        s.height = None;
+        assert!(matches!(s.validate(), Err(Error::Spec(m)) if m.contains("both")));
+        let mut s = BranchSpec::new("det", PixelFormat::Rgb);
+        s.queue_depth = 0;
+        assert!(matches!(s.validate(), Err(Error::Spec(m)) if m.contains("queue_depth")));
+        let mut s = BranchSpec::new("det", PixelFormat::Rgb);
+        s.max_fps = Some(-1.0);
+        assert!(matches!(s.validate(), Err(Error::Spec(m)) if m.contains("max_fps")));
+        let s = BranchSpec::new("bad name!", PixelFormat::Rgb);
+        assert!(matches!(s.validate(), Err(Error::Spec(m)) if m.contains("name")));
+    }
+}

@@ -1,0 +1,268 @@
+//! Real pipelines: attach/detach under load, isolation, leaks, sources and faults.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use teebus::{
+    BranchSpec, BusState, CameraPipeline, Error, EventKind, PipelineOptions, PixelFormat,
+    SourceSpec, BRANCH_PREFIX,
+};
+
+fn pattern(width: u32, height: u32, fps: f64) -> SourceSpec {
+    SourceSpec::TestPattern {
+        width,
+        height,
+        fps,
+        pattern: "ball".into(),
+        format: PixelFormat::Rgba,
+    }
+}
+
+fn started(spec: SourceSpec) -> CameraPipeline {
+    let bus = CameraPipeline::new(spec, PipelineOptions::default()).expect("pipeline");
+    bus.start().expect("start");
+    bus
+}
+
+fn det(name: &str, w: u32, h: u32) -> BranchSpec {
+    let mut s = BranchSpec::new(name, PixelFormat::Rgb);
+    s.width = Some(w);
+    s.height = Some(h);
+    s
+}
+
+/// Waits for the policy leg to receive `n` more frames after now.
+#[track_caller]
+fn wait_policy_frames(bus: &CameraPipeline, n: u64) {
+    let start = bus.policy().stats().received;
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while bus.policy().stats().received < start + n {
+        assert!(
+            Instant::now() < deadline,
+            "policy leg stalled: {:?}",
+            bus.policy().stats()
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+fn branch_bins(bus: &CameraPipeline) -> usize {
+    use gst::prelude::*;
+    bus.gst_pipeline()
+        .children()
+        .iter()
+        .filter(|e| e.name().starts_with(BRANCH_PREFIX))
+        .count()
+}
+
+fn tee_src_pads(bus: &CameraPipeline) -> usize {
+    use gst::prelude::*;
+    bus.tee().src_pads().len()
+}
+
+#[test]
+fn branch_delivers_scaled_frames_with_identity() {
+    let bus = started(pattern(640, 480, 60.0));
+    let b = bus.attach(det("det", 320, 320)).expect("attach");
+    let f = b
+        .pull(Duration::from_secs(5))
+        .expect("pull")
+        .expect("a frame");
+    assert_eq!((f.width, f.height, f.format), (320, 320, PixelFormat::Rgb));
+    assert_eq!((f.source_width, f.source_height), (640, 480));
+    assert!(f.data().len() >= 320 * 3);
+    assert!(f.capture_ns > 1_600_000_000_000_000_000);
+    let p = bus
+        .policy()
+        .latest(Duration::from_secs(2))
+        .expect("latest")
+        .expect("policy frame");
+    assert_eq!((p.width, p.height, p.format), (640, 480, PixelFormat::Rgb));
+    bus.detach(&b).expect("detach");
+    assert!(matches!(bus.detach(&b), Err(Error::BranchNotAttached(_))));
+    assert!(matches!(
+        b.pull(Duration::from_millis(1)),
+        Err(Error::BranchNotAttached(_))
+    ));
+    assert_eq!(bus.policy().stats().gaps, 0);
+}
+
+#[test]
+fn thousand_cycles_zero_gaps_and_no_leaks() {
+    let bus = started(pattern(320, 240, 60.0));
+    wait_policy_frames(&bus, 5);
+    bus.policy().reset_stats();
+    let base_pads = tee_src_pads(&bus);
+    for i in 0..1000 {
+        let b = bus
+            .attach(det(&format!("c{}", i % 3), 64, 64))
+            .expect("attach");
+        if i % 100 == 0 {
+            assert!(
+                b.pull(Duration::from_secs(5)).expect("pull").is_some(),
+                "cycle {i}: no frame"
+            );
+        }
+        bus.detach(&b).expect("detach");
+    }
+    wait_policy_frames(&bus, 5);
+    let s = bus.policy().stats();
+    assert_eq!(s.gaps, 0, "{s:?}");
+    assert!(s.received > 10);
+    assert_eq!(branch_bins(&bus), 0);
+    assert_eq!(tee_src_pads(&bus), base_pads);
+}
+
+#[test]
+fn concurrent_attach_detach_from_four_threads() {
+    let bus = Arc::new(started(pattern(320, 240, 60.0)));
+    wait_policy_frames(&bus, 3);
+    bus.policy().reset_stats();
+    let threads: Vec<_> = (0..4)
+        .map(|t| {
+            let bus = bus.clone();
+            std::thread::spawn(move || {
+                for i in 0..100 {
+                    let b = bus
+                        .attach(det(&format!("t{t}_{}", i % 2), 32, 32))
+                        .expect("attach");
+                    bus.detach(&b).expect("detach");
+                }
+            })
+        })
+        .collect();
+    for t in threads {
+        t.join().expect("thread");
+    }
+    wait_policy_frames(&bus, 3);
+    assert_eq!(bus.policy().stats().gaps, 0);
+    assert_eq!(branch_bins(&bus), 0);
+    assert!(bus.branches().is_empty());
+}
+
+#[test]
+fn a_branch_nobody_reads_and_a_slow_one_cost_the_policy_nothing() {
+    let bus = started(pattern(320, 240, 60.0));
+    wait_policy_frames(&bus, 3);
+    let idle = bus.attach(det("idle", 64, 64)).expect("attach");
+    let slow = bus.attach(det("slow", 64, 64)).expect("attach");
+    bus.policy().reset_stats();
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_secs(2) {
+        let _ = slow.pull(Duration::from_millis(1)).expect("pull");
+        std::thread::sleep(Duration::from_millis(160));
+    }
+    let s = bus.policy().stats();
+    assert_eq!(s.gaps, 0, "{s:?}");
+    assert!(s.received >= 60, "{s:?}");
+    let is = idle.stats();
+    assert!(
+        is.received >= 60 && is.dropped > 0 && is.delivered == 0,
+        "{is:?}"
+    );
+    let ss = slow.stats();
+    assert!(ss.delivered >= 5 && ss.dropped > 0, "{ss:?}");
+    bus.stop().expect("stop");
+    assert!(!idle.is_attached() && !slow.is_attached());
+    assert!(matches!(
+        bus.detach(&idle),
+        Err(Error::BranchNotAttached(_))
+    ));
+    assert_eq!(bus.state(), BusState::Stopped);
+}
+
+#[test]
+fn max_fps_limits_delivery() {
+    let bus = started(pattern(160, 120, 60.0));
+    let mut spec = det("limited", 32, 32);
+    spec.max_fps = Some(5.0);
+    let b = bus.attach(spec).expect("attach");
+    let t0 = Instant::now();
+    let mut n = 0;
+    while t0.elapsed() < Duration::from_secs(2) {
+        if b.pull(Duration::from_millis(50)).expect("pull").is_some() {
+            n += 1;
+        }
+    }
+    assert!((8..=13).contains(&n), "got {n} frames in 2 s at max 5 fps");
+    assert!(b.stats().rate_limited > 50);
+}
+
+#[test]
+fn duplicate_name_is_an_error_and_bad_specs_are_rejected() {
+    let bus = started(pattern(160, 120, 30.0));
+    let b = bus.attach(det("x", 32, 32)).expect("attach");
+    assert!(matches!(
+        bus.attach(det("x", 32, 32)),
+        Err(Error::BranchExists(_))
+    ));
+    assert!(matches!(bus.attach(det("y", 0, 32)), Err(Error::Spec(_))));
+    bus.detach(&b).expect("detach");
+    assert!(bus.attach(det("x", 32, 32)).is_ok());
+}
+
+#[test]
+fn images_source_eos_then_detach() {
+    let dir = std::env::temp_dir().join(format!("teebus-imgs-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    // Make two PNGs with GStreamer itself.
+    for (i, pat) in ["smpte", "ball"].iter().enumerate() {
+        let path = dir.join(format!("{i}.png"));
+        let desc = format!(
+            "videotestsrc num-buffers=1 pattern={pat} ! video/x-raw,width=96,height=64 ! pngenc ! filesink location={}",
+            path.display()
+        );
+        teebus::init().expect("init");
+        use gst::prelude::*;
+        let p = gst::parse::launch(&desc).expect("launch");
+        p.set_state(gst::State::Playing).expect("play");
+        let bus = p.bus().expect("bus");
+        let _ = bus.timed_pop_filtered(
+            gst::ClockTime::from_seconds(5),
+            &[gst::MessageType::Eos, gst::MessageType::Error],
+        );
+        p.set_state(gst::State::Null).expect("null");
+    }
+    let spec = SourceSpec::Images {
+        paths: SourceSpec::expand_images(&[dir.clone()]).expect("expand"),
+        fps: 20.0,
+        width: None,
+        height: None,
+        looping: false,
+    };
+    let bus = started(spec);
+    let b = bus.attach(det("d", 48, 32)).expect("attach");
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while bus.state() != BusState::Eos {
+        assert!(Instant::now() < deadline, "no EOS; state {:?}", bus.state());
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    assert_eq!(bus.source_frames(), 2);
+    let ev: Vec<_> = std::iter::from_fn(|| bus.next_event(Duration::from_millis(10))).collect();
+    assert!(ev.iter().any(|e| e.kind == EventKind::Eos), "{ev:?}");
+    bus.detach(&b).expect("detach at EOS");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn missing_file_and_bad_uri_are_source_errors() {
+    assert!(
+        matches!(SourceSpec::file("/nonexistent/x.mp4", false), Err(Error::Source(m)) if m.contains("/nonexistent/x.mp4"))
+    );
+    let spec = SourceSpec::Uri {
+        uri: "rtsp://127.0.0.1:9/none".into(),
+        looping: false,
+    };
+    let bus = CameraPipeline::new(
+        spec,
+        PipelineOptions {
+            start_timeout: Duration::from_secs(10),
+            ..Default::default()
+        },
+    )
+    .expect("build");
+    let err = bus.start().expect_err("unreachable");
+    assert!(
+        matches!(&err, Error::Source(m) if m.contains("rtsp://127.0.0.1:9/none")),
+        "{err}"
+    );
+}
