@@ -37,6 +37,7 @@ pub const POLICY_SINK: &str = "openral_policy";
 pub const OBSERVE_SINK: &str = "openral_observe";
 const EVENT_LOG: usize = 512;
 const RESTART_MESSAGE: &str = "openral-restart";
+const SOURCE_EOS_MESSAGE: &str = "openral-source-eos";
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|p| p.into_inner())
@@ -273,6 +274,14 @@ impl Stamper {
                         }
                         gst::EventView::Segment(s) => {
                             st.segment = s.segment().downcast_ref::<gst::ClockTime>().cloned();
+                        }
+                        gst::EventView::Eos(_) => {
+                            // Reported from here, not from the pipeline's EOS message: that one
+                            // waits for every sink, and a branch nobody reads never gets there.
+                            if let Some(p) = me.pipeline.upgrade() {
+                                let s = gst::Structure::new_empty(SOURCE_EOS_MESSAGE);
+                                let _ = p.post_message(gst::message::Application::builder(s).src(&p).build());
+                            }
                         }
                         _ => {}
                     },
@@ -961,6 +970,17 @@ impl Inner {
         self.push_event(EventKind::Error, message, origin, None);
     }
 
+    fn source_ended(&self, origin: String) {
+        {
+            let mut st = lock(&self.status);
+            if matches!(st.state, BusState::Eos | BusState::Stopped | BusState::Error) {
+                return;
+            }
+            st.state = BusState::Eos;
+        }
+        self.push_event(EventKind::Eos, "end of stream".into(), origin, None);
+    }
+
     fn handle(&self, msg: &gst::Message) {
         let origin_obj = msg.src();
         let origin = origin_obj
@@ -1005,9 +1025,9 @@ impl Inner {
             gst::MessageView::Warning(w) => {
                 self.push_event(EventKind::Warning, w.error().to_string(), origin, None);
             }
-            gst::MessageView::Eos(_) => {
-                lock(&self.status).state = BusState::Eos;
-                self.push_event(EventKind::Eos, "end of stream".into(), origin, None);
+            gst::MessageView::Eos(_) => self.source_ended(origin),
+            gst::MessageView::Application(a) if a.structure().is_some_and(|s| s.name() == SOURCE_EOS_MESSAGE) => {
+                self.source_ended(origin)
             }
             gst::MessageView::Application(a) => {
                 if a.structure().is_some_and(|s| s.name() == RESTART_MESSAGE)

@@ -1,0 +1,549 @@
+//! `openral._native` camera-bus classes: conversion between Python values and `teebus` types.
+
+use crate::errors;
+use pyo3::buffer::PyUntypedBuffer;
+use pyo3::ffi;
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyList};
+use std::ffi::{c_int, c_void};
+use std::path::PathBuf;
+use std::time::Duration;
+use teebus::{BranchSpec, CameraPipeline, PipelineOptions, PixelFormat, Resize, SourceSpec};
+
+fn timeout(seconds: f64) -> Duration {
+    if seconds.is_finite() && seconds > 0.0 {
+        Duration::from_secs_f64(seconds.min(1e6))
+    } else {
+        Duration::ZERO
+    }
+}
+
+fn format(name: &str) -> PyResult<PixelFormat> {
+    PixelFormat::parse(name).map_err(errors::bus)
+}
+
+/// A size or count from Python: negative or huge values are a SpecError naming the field, not an
+/// OverflowError from the conversion.
+fn dim(what: &str, v: Option<i64>) -> PyResult<Option<u32>> {
+    match v {
+        None => Ok(None),
+        Some(v) if (0..=u32::MAX as i64).contains(&v) => Ok(Some(v as u32)),
+        Some(v) => Err(errors::bus(teebus::Error::Spec(format!("{what} {v} is invalid (must be >= 0)")))),
+    }
+}
+
+fn need_dim(what: &str, v: Option<i64>) -> PyResult<u32> {
+    dim(what, v)?.ok_or_else(|| errors::bus(teebus::Error::Spec(format!("source: '{what}' is required"))))
+}
+
+fn source_from_dict(d: &Bound<'_, PyDict>) -> PyResult<SourceSpec> {
+    fn get<'py, T: for<'a> FromPyObject<'a, 'py>>(d: &Bound<'py, PyDict>, k: &str) -> PyResult<Option<T>> {
+        match d.get_item(k)? {
+            Some(v) if !v.is_none() => Ok(Some(v.extract::<T>().map_err(Into::into)?)),
+            _ => Ok(None),
+        }
+    }
+    fn need<'py, T: for<'a> FromPyObject<'a, 'py>>(d: &Bound<'py, PyDict>, k: &str) -> PyResult<T> {
+        get(d, k)?.ok_or_else(|| errors::bus(teebus::Error::Spec(format!("source: '{k}' is required"))))
+    }
+    let kind: String = need(d, "kind")?;
+    let spec = match kind.as_str() {
+        "test_pattern" => SourceSpec::TestPattern {
+            width: need_dim("width", get(d, "width")?)?,
+            height: need_dim("height", get(d, "height")?)?,
+            fps: need(d, "fps")?,
+            pattern: get(d, "pattern")?.unwrap_or_else(|| "smpte".to_string()),
+            format: format(&get::<String>(d, "format")?.unwrap_or_else(|| "RGB".into()))?,
+        },
+        "file" => SourceSpec::file(need::<PathBuf>(d, "path")?, get(d, "loop")?.unwrap_or(false)).map_err(errors::bus)?,
+        "uri" => SourceSpec::Uri {
+            uri: need(d, "uri")?,
+            looping: get(d, "loop")?.unwrap_or(false),
+        },
+        "v4l2" => SourceSpec::V4l2 {
+            device: need(d, "device")?,
+            width: dim("width", get(d, "width")?)?,
+            height: dim("height", get(d, "height")?)?,
+            fps: get(d, "fps")?,
+        },
+        "images" => SourceSpec::Images {
+            paths: SourceSpec::expand_images(&need::<Vec<PathBuf>>(d, "paths")?).map_err(errors::bus)?,
+            fps: need(d, "fps")?,
+            width: dim("width", get(d, "width")?)?,
+            height: dim("height", get(d, "height")?)?,
+            looping: get(d, "loop")?.unwrap_or(true),
+        },
+        "appsrc" => SourceSpec::AppSrc {
+            width: need_dim("width", get(d, "width")?)?,
+            height: need_dim("height", get(d, "height")?)?,
+            fps: need(d, "fps")?,
+            format: format(&get::<String>(d, "format")?.unwrap_or_else(|| "RGB".into()))?,
+        },
+        other => {
+            return Err(errors::bus(teebus::Error::Spec(format!(
+                "unknown source kind '{other}' (test_pattern, file, uri, v4l2, images, appsrc)"
+            ))))
+        }
+    };
+    Ok(spec)
+}
+
+/// A video frame; exposes its pixels through the buffer protocol (read-only, no copy).
+#[pyclass(module = "openral._native", frozen)]
+pub struct Frame {
+    inner: teebus::Frame,
+    shape: [ffi::Py_ssize_t; 3],
+    strides: [ffi::Py_ssize_t; 3],
+    ndim: c_int,
+}
+
+impl Frame {
+    fn new(inner: teebus::Frame) -> Frame {
+        let (shape, strides, ndim) = match inner.format.channels() {
+            Some(c) => (
+                [inner.height as isize, inner.width as isize, c as isize],
+                [inner.stride as isize, c as isize, 1],
+                3,
+            ),
+            None => ([inner.data().len() as isize, 0, 0], [1, 0, 0], 1),
+        };
+        Frame {
+            inner,
+            shape,
+            strides,
+            ndim,
+        }
+    }
+}
+
+#[pymethods]
+impl Frame {
+    /// Per-source sequence number.
+    #[getter]
+    fn seq(&self) -> u64 {
+        self.inner.seq
+    }
+    /// Presentation timestamp (ns), or None.
+    #[getter]
+    fn pts_ns(&self) -> Option<u64> {
+        self.inner.pts_ns
+    }
+    /// Capture time, ns since the Unix epoch.
+    #[getter]
+    fn capture_ns(&self) -> u64 {
+        self.inner.capture_ns
+    }
+    #[getter]
+    fn width(&self) -> u32 {
+        self.inner.width
+    }
+    #[getter]
+    fn height(&self) -> u32 {
+        self.inner.height
+    }
+    /// Pixel format name ("RGB", ...).
+    #[getter]
+    fn format(&self) -> &'static str {
+        self.inner.format.as_str()
+    }
+    #[getter]
+    fn sensor_id(&self) -> &str {
+        &self.inner.sensor_id
+    }
+    /// Bytes per row of the pixel data.
+    #[getter]
+    fn stride(&self) -> usize {
+        self.inner.stride
+    }
+    /// Width of the source frame this one was scaled from.
+    #[getter]
+    fn source_width(&self) -> u32 {
+        self.inner.source_width
+    }
+    /// Height of the source frame this one was scaled from.
+    #[getter]
+    fn source_height(&self) -> u32 {
+        self.inner.source_height
+    }
+    /// The pixels as a read-only numpy array (HxWxC uint8 for packed formats), without a copy.
+    #[getter]
+    fn array<'py>(slf: &Bound<'py, Self>) -> PyResult<Bound<'py, PyAny>> {
+        slf.py().import("numpy")?.getattr("asarray")?.call1((slf,))
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "Frame(seq={}, {}x{} {}, sensor_id={:?})",
+            self.inner.seq, self.inner.width, self.inner.height, self.inner.format, &*self.inner.sensor_id
+        )
+    }
+
+    unsafe fn __getbuffer__(slf: Bound<'_, Self>, view: *mut ffi::Py_buffer, flags: c_int) -> PyResult<()> {
+        if view.is_null() {
+            return Err(pyo3::exceptions::PyBufferError::new_err("view is null"));
+        }
+        if (flags & ffi::PyBUF_WRITABLE) == ffi::PyBUF_WRITABLE {
+            return Err(pyo3::exceptions::PyBufferError::new_err("frames are read-only"));
+        }
+        let this = slf.get();
+        let data = this.inner.data();
+        let contiguous = this.ndim == 1 || this.strides[0] == this.shape[1] * this.shape[2];
+        if (flags & ffi::PyBUF_STRIDES) != ffi::PyBUF_STRIDES && !contiguous {
+            return Err(pyo3::exceptions::PyBufferError::new_err(
+                "frame rows are padded: request a strided buffer (numpy.asarray does)",
+            ));
+        }
+        // SAFETY: `view` is a valid Py_buffer the interpreter asked us to fill; the pointers we
+        // store (data, shape, strides) live inside this frozen object, which the view keeps alive
+        // through `obj`.
+        unsafe {
+            (*view).obj = slf.clone().into_any().into_ptr();
+            (*view).buf = data.as_ptr() as *mut c_void;
+            (*view).len = data.len() as ffi::Py_ssize_t;
+            (*view).readonly = 1;
+            (*view).itemsize = 1;
+            (*view).format = if (flags & ffi::PyBUF_FORMAT) == ffi::PyBUF_FORMAT {
+                c"B".as_ptr() as *mut _
+            } else {
+                std::ptr::null_mut()
+            };
+            (*view).ndim = this.ndim;
+            (*view).shape = if (flags & ffi::PyBUF_ND) == ffi::PyBUF_ND {
+                this.shape.as_ptr() as *mut _
+            } else {
+                std::ptr::null_mut()
+            };
+            (*view).strides = if (flags & ffi::PyBUF_STRIDES) == ffi::PyBUF_STRIDES {
+                this.strides.as_ptr() as *mut _
+            } else {
+                std::ptr::null_mut()
+            };
+            (*view).suboffsets = std::ptr::null_mut();
+            (*view).internal = std::ptr::null_mut();
+        }
+        Ok(())
+    }
+
+    unsafe fn __releasebuffer__(&self, _view: *mut ffi::Py_buffer) {}
+}
+
+/// Counters of a permanent leg.
+#[pyclass(module = "openral._native", frozen, get_all)]
+pub struct LegStats {
+    received: u64,
+    gaps: u64,
+    last_seq: Option<u64>,
+    max_interarrival_ms: f64,
+    p50_interarrival_ms: f64,
+    p99_interarrival_ms: f64,
+    fps: f64,
+}
+
+impl From<teebus::LegStats> for LegStats {
+    fn from(s: teebus::LegStats) -> Self {
+        LegStats {
+            received: s.received,
+            gaps: s.gaps,
+            last_seq: s.last_seq,
+            max_interarrival_ms: s.max_interarrival_ms,
+            p50_interarrival_ms: s.p50_interarrival_ms,
+            p99_interarrival_ms: s.p99_interarrival_ms,
+            fps: s.fps,
+        }
+    }
+}
+
+#[pymethods]
+impl LegStats {
+    fn __repr__(&self) -> String {
+        format!(
+            "LegStats(received={}, gaps={}, max_interarrival_ms={:.3}, p99_interarrival_ms={:.3}, fps={:.2})",
+            self.received, self.gaps, self.max_interarrival_ms, self.p99_interarrival_ms, self.fps
+        )
+    }
+}
+
+/// Counters of a branch.
+#[pyclass(module = "openral._native", frozen, get_all)]
+pub struct BranchStats {
+    received: u64,
+    dropped: u64,
+    rate_limited: u64,
+    delivered: u64,
+    last_lag_us: u64,
+}
+
+#[pymethods]
+impl BranchStats {
+    fn __repr__(&self) -> String {
+        format!(
+            "BranchStats(received={}, dropped={}, rate_limited={}, delivered={}, last_lag_us={})",
+            self.received, self.dropped, self.rate_limited, self.delivered, self.last_lag_us
+        )
+    }
+}
+
+/// A tee branch handle.
+#[pyclass(module = "openral._native", frozen)]
+pub struct NativeBranch {
+    pub(crate) inner: teebus::Branch,
+}
+
+#[pymethods]
+impl NativeBranch {
+    #[getter]
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+    #[getter]
+    fn attached(&self) -> bool {
+        self.inner.is_attached()
+    }
+    #[getter]
+    fn eos(&self) -> bool {
+        self.inner.is_eos()
+    }
+    fn last_error(&self) -> Option<String> {
+        self.inner.last_error()
+    }
+    /// The next frame, or None after `timeout` seconds. Releases the GIL while waiting.
+    fn pull(&self, py: Python<'_>, timeout: f64) -> PyResult<Option<Frame>> {
+        let b = self.inner.clone();
+        let t = self::timeout(timeout);
+        let f = py.detach(move || b.pull(t)).map_err(errors::bus)?;
+        Ok(f.map(Frame::new))
+    }
+    fn stats(&self) -> BranchStats {
+        let s = self.inner.stats();
+        BranchStats {
+            received: s.received,
+            dropped: s.dropped,
+            rate_limited: s.rate_limited,
+            delivered: s.delivered,
+            last_lag_us: s.last_lag_us,
+        }
+    }
+}
+
+/// One camera pipeline.
+#[pyclass(module = "openral._native", frozen)]
+pub struct NativeBus {
+    inner: CameraPipeline,
+}
+
+#[pymethods]
+impl NativeBus {
+    #[new]
+    #[pyo3(signature = (source, sensor_id, policy_format, observability_fps, reconnect, start_timeout_s))]
+    fn new(
+        py: Python<'_>,
+        source: &Bound<'_, PyDict>,
+        sensor_id: String,
+        policy_format: &str,
+        observability_fps: Option<f64>,
+        reconnect: Option<bool>,
+        start_timeout_s: f64,
+    ) -> PyResult<Self> {
+        let spec = source_from_dict(source)?;
+        let opts = PipelineOptions {
+            sensor_id,
+            policy_format: format(policy_format)?,
+            observability_fps,
+            reconnect,
+            start_timeout: timeout(start_timeout_s),
+            ..PipelineOptions::default()
+        };
+        let inner = py.detach(move || CameraPipeline::new(spec, opts)).map_err(errors::bus)?;
+        Ok(NativeBus { inner })
+    }
+
+    fn start(&self, py: Python<'_>) -> PyResult<()> {
+        py.detach(|| self.inner.start()).map_err(errors::bus)
+    }
+    fn stop(&self, py: Python<'_>) -> PyResult<()> {
+        py.detach(|| self.inner.stop()).map_err(errors::bus)
+    }
+    fn pause(&self, py: Python<'_>) -> PyResult<()> {
+        py.detach(|| self.inner.pause()).map_err(errors::bus)
+    }
+    #[getter]
+    fn state(&self) -> &'static str {
+        self.inner.state().as_str()
+    }
+    #[getter]
+    fn sensor_id(&self) -> String {
+        self.inner.sensor_id().to_string()
+    }
+    #[getter]
+    fn source_frames(&self) -> u64 {
+        self.inner.source_frames()
+    }
+    #[getter]
+    fn is_live(&self) -> bool {
+        self.inner.source().is_live()
+    }
+    fn describe_source(&self) -> String {
+        self.inner.source().describe()
+    }
+    fn last_error(&self) -> Option<String> {
+        self.inner.last_error()
+    }
+
+    #[pyo3(signature = (name, format, width, height, max_fps, queue_depth, resize))]
+    #[allow(clippy::too_many_arguments)]
+    fn attach(
+        &self,
+        py: Python<'_>,
+        name: String,
+        format: &str,
+        width: Option<i64>,
+        height: Option<i64>,
+        max_fps: Option<f64>,
+        queue_depth: i64,
+        resize: &str,
+    ) -> PyResult<NativeBranch> {
+        let width = dim("width", width)?;
+        let height = dim("height", height)?;
+        let queue_depth = dim("queue_depth", Some(queue_depth))?.unwrap_or(0);
+        let resize = match resize {
+            "stretch" => Resize::Stretch,
+            "letterbox" => Resize::Letterbox,
+            other => {
+                return Err(errors::bus(teebus::Error::Spec(format!(
+                    "resize '{other}' is invalid (stretch or letterbox)"
+                ))))
+            }
+        };
+        let mut spec = BranchSpec::new(name, self::format(format)?);
+        spec.width = width;
+        spec.height = height;
+        spec.max_fps = max_fps;
+        spec.queue_depth = queue_depth;
+        spec.resize = resize;
+        let b = py.detach(|| self.inner.attach(spec)).map_err(errors::bus)?;
+        Ok(NativeBranch { inner: b })
+    }
+
+    fn detach(&self, py: Python<'_>, branch: &NativeBranch) -> PyResult<()> {
+        py.detach(|| self.inner.detach(&branch.inner)).map_err(errors::bus)
+    }
+
+    fn branches(&self) -> Vec<NativeBranch> {
+        self.inner
+            .branches()
+            .into_iter()
+            .map(|inner| NativeBranch { inner })
+            .collect()
+    }
+
+    fn policy_latest(&self, py: Python<'_>, timeout: f64) -> PyResult<Option<Frame>> {
+        let t = self::timeout(timeout);
+        let f = py.detach(|| self.inner.policy().latest(t)).map_err(errors::bus)?;
+        Ok(f.map(Frame::new))
+    }
+    fn policy_stats(&self) -> LegStats {
+        self.inner.policy().stats().into()
+    }
+    fn policy_reset_stats(&self) {
+        self.inner.policy().reset_stats()
+    }
+    fn observability_latest(&self, py: Python<'_>, timeout: f64) -> PyResult<Option<Frame>> {
+        let t = self::timeout(timeout);
+        let f = py.detach(|| self.inner.observability().latest(t)).map_err(errors::bus)?;
+        Ok(f.map(Frame::new))
+    }
+    fn observability_stats(&self) -> LegStats {
+        self.inner.observability().stats().into()
+    }
+    fn observability_reset_stats(&self) {
+        self.inner.observability().reset_stats()
+    }
+
+    /// Pushes an HxWxC uint8 array (any object with the buffer protocol) into an appsrc source.
+    #[pyo3(signature = (frame, capture_ns=None))]
+    fn push(&self, py: Python<'_>, frame: &Bound<'_, PyAny>, capture_ns: Option<u64>) -> PyResult<()> {
+        let bad = |m: String| errors::bus(teebus::Error::Frame(m));
+        let buf = PyUntypedBuffer::get(frame)
+            .map_err(|_| bad(format!("expected a numpy uint8 array, got {}", frame.get_type().name().map(|n| n.to_string()).unwrap_or_default())))?;
+        let fmt = buf.format().to_string_lossy().to_string();
+        if buf.item_size() != 1 || !matches!(fmt.as_str(), "B" | "=B" | "<B" | ">B" | "|B") {
+            return Err(bad(format!("expected dtype uint8, got buffer format '{fmt}' with item size {}", buf.item_size())));
+        }
+        let shape = buf.shape().to_vec();
+        let strides = buf.strides().to_vec();
+        let (h, w, c) = match shape.as_slice() {
+            [h, w, c] => (*h, *w, *c),
+            [h, w] => (*h, *w, 1),
+            _ => return Err(bad(format!("expected an HxWxC array, got shape {shape:?}"))),
+        };
+        let row_ok = match strides.as_slice() {
+            [_, sw, sc] => *sc == 1 && *sw == c as isize,
+            [_, sw] => *sw == 1,
+            _ => false,
+        };
+        if !row_ok || strides[0] < (w * c) as isize || h == 0 {
+            return Err(bad(format!(
+                "expected C-contiguous rows (use numpy.ascontiguousarray), got strides {strides:?}"
+            )));
+        }
+        let row_bytes = strides[0] as usize;
+        let len = row_bytes * (h - 1) + w * c;
+        // SAFETY: the buffer stays acquired (and its exporter alive) until `buf` drops below;
+        // we only read `len` bytes, which the shape and strides above guarantee exist.
+        let data = unsafe { std::slice::from_raw_parts(buf.buf_ptr() as *const u8, len) };
+        let r = py.detach(|| self.inner.push(data, h, w, c, row_bytes, capture_ns));
+        drop(buf);
+        r.map_err(errors::bus)
+    }
+
+    fn end_of_stream(&self) -> PyResult<()> {
+        self.inner.end_of_stream().map_err(errors::bus)
+    }
+
+    /// The next bus event as a dict, or None after `timeout` seconds.
+    fn next_event<'py>(&self, py: Python<'py>, timeout: f64) -> PyResult<Option<Bound<'py, PyDict>>> {
+        let t = self::timeout(timeout);
+        let Some(e) = py.detach(|| self.inner.next_event(t)) else {
+            return Ok(None);
+        };
+        let d = PyDict::new(py);
+        d.set_item("kind", e.kind.as_str())?;
+        d.set_item("message", e.message)?;
+        d.set_item("origin", e.origin)?;
+        d.set_item("branch", e.branch)?;
+        d.set_item("at_ns", e.at_ns)?;
+        Ok(Some(d))
+    }
+
+    /// Names of the pipeline's top-level elements (for leak checks).
+    fn element_names<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyList>> {
+        use gst::prelude::*;
+        let names: Vec<String> = self
+            .inner
+            .gst_pipeline()
+            .children()
+            .iter()
+            .map(|e| e.name().to_string())
+            .collect();
+        PyList::new(py, names)
+    }
+
+    /// Number of src pads on the camera tee (the two legs plus one per branch).
+    fn tee_src_pads(&self) -> usize {
+        use gst::prelude::*;
+        self.inner.tee().src_pads().len()
+    }
+}
+
+/// The GStreamer version loaded.
+#[pyfunction]
+pub fn gstreamer_version() -> PyResult<String> {
+    teebus::init().map_err(errors::bus)?;
+    Ok(teebus::gstreamer_version())
+}
+
+/// Whether a GStreamer element factory is installed.
+#[pyfunction]
+pub fn has_element(name: &str) -> bool {
+    teebus::has_element(name)
+}

@@ -1,0 +1,519 @@
+"""The camera bus: one GStreamer pipeline per camera, consumers as live tee branches.
+
+Example:
+    >>> from openral.bus import BranchSpec, CameraBus, Source
+    >>> with CameraBus(Source.test_pattern(width=320, height=240, fps=30), sensor_id="cam0") as bus:
+    ...     b = bus.attach(BranchSpec(name="det", format="RGB", width=64, height=64))
+    ...     f = b.pull(timeout=5.0)
+    ...     bus.detach(b)
+    >>> f is not None and f.array.shape == (64, 64, 3)
+    True
+
+The pipeline lives in Rust (``crates/teebus``); this module converts arguments, names things and
+adds the Python conveniences (context manager, consumer threads, typed events).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import TracebackType
+from typing import Any, Literal
+
+from openral import _native
+from openral._native import BranchStats, Frame, LegStats
+from openral.errors import BranchNotAttached, SpecError
+
+__all__ = [
+    "Branch",
+    "BranchSpec",
+    "BranchStats",
+    "BusEvent",
+    "CameraBus",
+    "Consumer",
+    "Frame",
+    "Leg",
+    "LegStats",
+    "Source",
+    "default_photos_dir",
+]
+
+log = logging.getLogger("openral.bus")
+
+PathLike = str | Path
+
+
+def default_photos_dir() -> Path:
+    """The folder of real photos the embedded default source plays (public domain / CC0)."""
+    return Path(__file__).parent / "data" / "photos"
+
+
+@dataclass(frozen=True)
+class Source:
+    """Where a bus reads frames from. Build one with the class methods.
+
+    Attributes:
+        kind: ``test_pattern``, ``file``, ``uri``, ``v4l2``, ``images`` or ``appsrc``.
+        params: The source's parameters, as passed to the native pipeline.
+    """
+
+    kind: str
+    params: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def test_pattern(
+        cls,
+        width: int = 1280,
+        height: int = 720,
+        fps: float = 30,
+        *,
+        pattern: str = "smpte",
+        format: str = "RGB",
+    ) -> Source:
+        """GStreamer's live test pattern (``videotestsrc is-live=true``)."""
+        return cls(
+            "test_pattern",
+            {
+                "width": width,
+                "height": height,
+                "fps": float(fps),
+                "pattern": pattern,
+                "format": format,
+            },
+        )
+
+    @classmethod
+    def file(cls, path: PathLike, loop: bool = False) -> Source:
+        """A media file, decoded and played in real time; ``loop`` restarts it at the end."""
+        return cls("file", {"path": str(path), "loop": loop})
+
+    @classmethod
+    def uri(cls, uri: str, loop: bool = False) -> Source:
+        """Any URI GStreamer can decode: ``rtsp://`` (live, reconnects), ``http://``, ``file://``."""
+        return cls("uri", {"uri": uri, "loop": loop})
+
+    @classmethod
+    def rtsp(cls, uri: str) -> Source:
+        """An RTSP camera (same as :meth:`uri`)."""
+        return cls.uri(uri)
+
+    @classmethod
+    def v4l2(
+        cls,
+        device: str = "/dev/video0",
+        *,
+        width: int | None = None,
+        height: int | None = None,
+        fps: float | None = None,
+    ) -> Source:
+        """A V4L2 capture device (raw or MJPEG)."""
+        return cls(
+            "v4l2",
+            {
+                "device": device,
+                "width": width,
+                "height": height,
+                "fps": None if fps is None else float(fps),
+            },
+        )
+
+    @classmethod
+    def images(
+        cls,
+        paths_or_dir: PathLike | Sequence[PathLike],
+        fps: float = 10,
+        *,
+        width: int | None = None,
+        height: int | None = None,
+        loop: bool = True,
+    ) -> Source:
+        """Still images (a folder, or a list of files and folders) played as a live stream."""
+        if isinstance(paths_or_dir, str | Path):
+            paths = [str(paths_or_dir)]
+        else:
+            paths = [str(p) for p in paths_or_dir]
+        return cls(
+            "images",
+            {"paths": paths, "fps": float(fps), "width": width, "height": height, "loop": loop},
+        )
+
+    @classmethod
+    def appsrc(cls, width: int, height: int, fps: float = 30, format: str = "RGB") -> Source:
+        """Frames pushed from Python with :meth:`CameraBus.push` (simulation, replay)."""
+        return cls(
+            "appsrc", {"width": width, "height": height, "fps": float(fps), "format": format}
+        )
+
+    @classmethod
+    def default(cls, fps: float = 2) -> Source:
+        """The embedded default: bundled real photos played as a live camera."""
+        return cls.images(default_photos_dir(), fps=fps)
+
+    @classmethod
+    def parse(cls, text: str) -> Source:
+        """Parses a command-line source: ``default``, ``test[:WxH@FPS]``, ``v4l2:/dev/video0``,
+        ``images:DIR[@FPS]``, a URI, a file, or a folder of images."""
+        if text in ("", "default"):
+            return cls.default()
+        if text.startswith("test"):
+            spec = text.partition(":")[2] or "1280x720@30"
+            size, _, fps = spec.partition("@")
+            w, _, h = size.partition("x")
+            try:
+                return cls.test_pattern(int(w), int(h), float(fps or 30))
+            except ValueError:
+                raise SpecError(f"source '{text}': expected test:WIDTHxHEIGHT@FPS") from None
+        if text.startswith("v4l2:"):
+            return cls.v4l2(text.removeprefix("v4l2:"))
+        if text.startswith("images:"):
+            where, _, fps = text.removeprefix("images:").partition("@")
+            return cls.images(where, fps=float(fps or 10))
+        if "://" in text:
+            return cls.uri(text)
+        if Path(text).is_dir():
+            return cls.images(text)
+        return cls.file(text)
+
+    def describe(self) -> str:
+        """A short human description."""
+        p = self.params
+        if self.kind == "test_pattern":
+            return f"test pattern {p['width']}x{p['height']}@{p['fps']:g}"
+        if self.kind == "images":
+            return f"images {', '.join(p['paths'])} @{p['fps']:g} fps"
+        if self.kind == "file":
+            return f"file {p['path']}"
+        if self.kind == "uri":
+            return str(p["uri"])
+        if self.kind == "v4l2":
+            return f"v4l2 {p['device']}"
+        return f"appsrc {p['width']}x{p['height']} {p['format']}"
+
+    def _native_dict(self) -> dict[str, Any]:
+        return {"kind": self.kind, **self.params}
+
+
+@dataclass(frozen=True)
+class BranchSpec:
+    """What a consumer wants from the camera.
+
+    Attributes:
+        name: Unique on the bus (letters, digits, ``_ - .``).
+        format: Pixel format delivered (``RGB``, ``BGR``, ``RGBA``, ``BGRA``, ``RGBx``, ``BGRx``,
+            ``GRAY8``, ``NV12``, ``I420``).
+        width: Delivered width (with ``height``); ``None`` keeps the source size.
+        height: Delivered height.
+        max_fps: At most this many frames per second; ``None`` for every frame.
+        queue_depth: Frames the branch's leaky queue holds before dropping the oldest.
+        resize: ``stretch`` or ``letterbox`` (black borders, aspect kept).
+        memory: ``system`` (CPU memory).
+    """
+
+    name: str
+    format: str = "RGB"
+    width: int | None = None
+    height: int | None = None
+    max_fps: float | None = None
+    queue_depth: int = 2
+    resize: Literal["stretch", "letterbox"] = "stretch"
+    memory: Literal["system"] = "system"
+
+
+@dataclass(frozen=True)
+class BusEvent:
+    """Something the bus reported: an error, end of stream, a reconnect, a branch failure.
+
+    Attributes:
+        kind: ``error``, ``warning``, ``eos``, ``source_lost``, ``reconnecting``,
+            ``reconnected``, ``looped`` or ``branch_error``.
+        message: In words.
+        origin: GStreamer element path it came from.
+        branch: The branch concerned, for ``branch_error``.
+        at_ns: When, ns since the Unix epoch.
+    """
+
+    kind: str
+    message: str
+    origin: str
+    branch: str | None
+    at_ns: int
+
+
+class Leg:
+    """A permanent leg of the bus (policy or observability): latest-frame delivery."""
+
+    def __init__(self, native: _native.NativeBus, which: Literal["policy", "observability"]):
+        self._native = native
+        self._which = which
+
+    @property
+    def name(self) -> str:
+        """``policy`` or ``observability``."""
+        return self._which
+
+    def latest(self, timeout: float = 1.0) -> Frame | None:
+        """The newest frame not yet returned, waiting up to ``timeout`` s (GIL released)."""
+        if self._which == "policy":
+            return self._native.policy_latest(timeout)
+        return self._native.observability_latest(timeout)
+
+    def stats(self) -> LegStats:
+        """What reached the leg's sink pad, counted in Rust (independent of reads)."""
+        if self._which == "policy":
+            return self._native.policy_stats()
+        return self._native.observability_stats()
+
+    def reset_stats(self) -> None:
+        """Starts a new measurement window."""
+        if self._which == "policy":
+            self._native.policy_reset_stats()
+        else:
+            self._native.observability_reset_stats()
+
+
+class Consumer:
+    """A Python thread that pulls a branch and calls a function on every frame.
+
+    An exception in the function is logged and counted; it never reaches the bus.
+    """
+
+    def __init__(self, branch: Branch, fn: Callable[[Frame], object], stop_on_error: bool):
+        self.branch = branch
+        self.calls = 0
+        self.errors: list[BaseException] = []
+        self._fn = fn
+        self._stop_on_error = stop_on_error
+        self._stop = threading.Event()
+        self._thread = threading.Thread(
+            target=self._run, name=f"openral-consumer-{branch.name}", daemon=True
+        )
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                frame = self.branch.pull(timeout=0.2)
+            except BranchNotAttached:
+                return
+            if frame is None:
+                continue
+            self.calls += 1
+            try:
+                self._fn(frame)
+            except Exception as e:  # the consumer's bug stays in the consumer
+                self.errors.append(e)
+                log.warning("consumer of branch %s raised: %r", self.branch.name, e)
+                if self._stop_on_error:
+                    return
+
+    @property
+    def running(self) -> bool:
+        """Whether the thread is still pulling."""
+        return self._thread.is_alive()
+
+    def stop(self, timeout: float = 2.0) -> None:
+        """Stops pulling and waits for the thread."""
+        self._stop.set()
+        self._thread.join(timeout)
+
+
+class Branch:
+    """An attached tee branch. Pull frames from it; detach it with :meth:`CameraBus.detach`."""
+
+    def __init__(self, native: _native.NativeBranch, spec: BranchSpec):
+        self._native = native
+        self.spec = spec
+
+    @property
+    def name(self) -> str:
+        """The branch's name."""
+        return self._native.name
+
+    @property
+    def attached(self) -> bool:
+        """Whether it is still attached."""
+        return self._native.attached
+
+    @property
+    def eos(self) -> bool:
+        """Whether the branch has seen end of stream."""
+        return self._native.eos
+
+    @property
+    def last_error(self) -> str | None:
+        """The last error an element of this branch reported."""
+        return self._native.last_error()
+
+    def pull(self, timeout: float = 1.0) -> Frame | None:
+        """The next frame, or ``None`` after ``timeout`` s; raises BranchNotAttached once detached."""
+        return self._native.pull(timeout)
+
+    def frames(self, timeout: float = 1.0) -> Iterator[Frame]:
+        """Iterates frames until the branch is detached or ``timeout`` s pass without one."""
+        while True:
+            try:
+                f = self.pull(timeout)
+            except BranchNotAttached:
+                return
+            if f is None:
+                return
+            yield f
+
+    def consume(self, fn: Callable[[Frame], object], *, stop_on_error: bool = False) -> Consumer:
+        """Calls ``fn(frame)`` on every frame from a thread of its own."""
+        return Consumer(self, fn, stop_on_error)
+
+    def stats(self) -> BranchStats:
+        """received, dropped (by the leaky queue), rate_limited, delivered, last_lag_us."""
+        return self._native.stats()
+
+    def __repr__(self) -> str:
+        return f"Branch({self.name!r}, attached={self.attached})"
+
+
+class CameraBus:
+    """One camera's pipeline: a source, a tee, the policy and observability legs, and branches.
+
+    Args:
+        source: Where frames come from (:class:`Source`).
+        sensor_id: The camera's identifier, carried by every frame.
+        policy_format: Pixel format of the policy and observability legs.
+        observability_fps: Rate of the observability leg (``None``: every frame).
+        reconnect: Rebuild a failed source with backoff (default: for live sources).
+        start_timeout: Seconds :meth:`start` waits for the first frame.
+    """
+
+    def __init__(
+        self,
+        source: Source,
+        sensor_id: str = "cam0",
+        *,
+        policy_format: str = "RGB",
+        observability_fps: float | None = 10.0,
+        reconnect: bool | None = None,
+        start_timeout: float = 10.0,
+    ):
+        self.source = source
+        self._native = _native.NativeBus(
+            source._native_dict(),
+            sensor_id,
+            policy_format,
+            observability_fps,
+            reconnect,
+            start_timeout,
+        )
+        self._branches: dict[str, Branch] = {}
+        self._lock = threading.Lock()
+        self.policy = Leg(self._native, "policy")
+        self.observability = Leg(self._native, "observability")
+
+    @property
+    def sensor_id(self) -> str:
+        """The camera's identifier."""
+        return self._native.sensor_id
+
+    @property
+    def state(self) -> str:
+        """``created``, ``playing``, ``paused``, ``eos``, ``error`` or ``stopped``."""
+        return self._native.state
+
+    @property
+    def last_error(self) -> str | None:
+        """The last fatal error, if any."""
+        return self._native.last_error()
+
+    @property
+    def source_frames(self) -> int:
+        """Buffers the source has produced (the next sequence number)."""
+        return self._native.source_frames
+
+    def start(self) -> CameraBus:
+        """Plays the pipeline and waits for the first frame; raises SourceError if it can't."""
+        self._native.start()
+        return self
+
+    def stop(self) -> None:
+        """Stops the pipeline and detaches every branch. Idempotent."""
+        self._native.stop()
+        with self._lock:
+            self._branches.clear()
+
+    def pause(self) -> None:
+        """Pauses the pipeline."""
+        self._native.pause()
+
+    def __enter__(self) -> CameraBus:
+        return self.start()
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.stop()
+
+    def attach(self, spec: BranchSpec) -> Branch:
+        """Attaches a branch while the pipeline plays."""
+        if spec.memory != "system":
+            raise SpecError(f"branch '{spec.name}': memory '{spec.memory}' is not available here")
+        native = self._native.attach(
+            spec.name,
+            spec.format,
+            spec.width,
+            spec.height,
+            spec.max_fps,
+            spec.queue_depth,
+            spec.resize,
+        )
+        b = Branch(native, spec)
+        with self._lock:
+            self._branches[b.name] = b
+        return b
+
+    def detach(self, branch: Branch) -> None:
+        """Detaches a branch; detaching it again raises :class:`openral.BranchNotAttached`."""
+        self._native.detach(branch._native)
+        with self._lock:
+            if self._branches.get(branch.name) is branch:
+                del self._branches[branch.name]
+
+    def branches(self) -> list[Branch]:
+        """The branches attached now."""
+        live = {b.name for b in self._native.branches()}
+        with self._lock:
+            return [b for n, b in sorted(self._branches.items()) if n in live]
+
+    def push(self, frame: Any, capture_ns: int | None = None) -> None:
+        """Pushes an HxWxC uint8 array into an ``appsrc`` source (FrameError if it doesn't fit)."""
+        self._native.push(frame, capture_ns)
+
+    def end_of_stream(self) -> None:
+        """Ends an ``appsrc`` source's stream."""
+        self._native.end_of_stream()
+
+    def next_event(self, timeout: float = 0.0) -> BusEvent | None:
+        """The next event the bus reported, waiting up to ``timeout`` s."""
+        d = self._native.next_event(timeout)
+        return None if d is None else BusEvent(**d)
+
+    def events(self) -> list[BusEvent]:
+        """Every event reported since the last call, without waiting."""
+        out = []
+        while (e := self.next_event(0.0)) is not None:
+            out.append(e)
+        return out
+
+    def element_names(self) -> list[str]:
+        """Names of the pipeline's top-level elements (for leak checks)."""
+        return self._native.element_names()
+
+    def tee_src_pads(self) -> int:
+        """Number of src pads on the camera tee (two legs plus one per branch)."""
+        return self._native.tee_src_pads()
+
+    def __repr__(self) -> str:
+        return f"CameraBus({self.source.describe()!r}, sensor_id={self.sensor_id!r}, state={self.state})"

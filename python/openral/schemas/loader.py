@@ -1,0 +1,254 @@
+"""Read an ``rskill.yaml`` into a manifest, turning every failure into one ``ManifestError``.
+
+Whatever goes wrong — the file is missing, the YAML is broken, the document is not a mapping, or
+fields fail validation — :func:`load_manifest` raises :class:`openral.ManifestError` naming the
+file, with one :class:`openral.ManifestProblem` per problem: its dotted field path
+(``detector.labels``, ``preprocessing.std[1]``) and a stable snake_case code.
+
+Codes: ``file_not_found``, ``unreadable``, ``yaml_syntax``, ``duplicate_key``, ``empty_file``,
+``not_a_mapping``, ``missing``, ``extra_forbidden``, ``forbidden_for_kind``, ``unknown_kind``,
+``unsupported_schema_version``, ``wrong_type``, ``out_of_range``, ``bad_length``, ``bad_value``,
+``bad_uri``, ``labels_file_missing``, ``labels_empty``, ``duplicate_label``, ``incompatible``.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Hashable, Mapping
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydantic import ValidationError
+from pydantic_core import ErrorDetails
+
+from openral.errors import ManifestError, ManifestProblem
+from openral.schemas.manifest import MANIFEST_ADAPTER, MANIFEST_KINDS, AnyManifest
+
+__all__ = [
+    "MANIFEST_FILENAME",
+    "load_manifest",
+    "manifest_file",
+    "manifest_json_schema",
+    "parse_manifest",
+    "problems_from_validation",
+]
+
+MANIFEST_FILENAME = "rskill.yaml"
+"""The manifest's file name inside a skill folder."""
+
+# pydantic error types → our stable codes. Our own validators already raise with our codes.
+_CODES: dict[str, str] = {
+    "missing": "missing",
+    "extra_forbidden": "extra_forbidden",
+    "union_tag_not_found": "missing",
+    "union_tag_invalid": "unknown_kind",
+    "greater_than": "out_of_range",
+    "greater_than_equal": "out_of_range",
+    "less_than": "out_of_range",
+    "less_than_equal": "out_of_range",
+    "finite_number": "out_of_range",
+    "too_short": "bad_length",
+    "too_long": "bad_length",
+    "string_too_short": "bad_length",
+    "string_too_long": "bad_length",
+    "literal_error": "bad_value",
+    "enum": "bad_value",
+    "string_pattern_mismatch": "bad_value",
+    "value_error": "bad_value",
+    "assertion_error": "bad_value",
+}
+_WRONG_TYPE_SUFFIXES = ("_type", "_parsing", "_from_float")
+_OUR_CODES = frozenset(
+    {
+        "missing",
+        "wrong_type",
+        "out_of_range",
+        "bad_length",
+        "bad_value",
+        "bad_uri",
+        "labels_file_missing",
+        "labels_empty",
+        "duplicate_label",
+        "forbidden_for_kind",
+        "unsupported_schema_version",
+        "incompatible",
+    }
+)
+
+
+def _code(error_type: str) -> str:
+    if error_type in _OUR_CODES:
+        return error_type
+    if error_type in _CODES:
+        return _CODES[error_type]
+    if error_type.endswith(_WRONG_TYPE_SUFFIXES) or error_type == "model_attributes_type":
+        return "wrong_type"
+    return "bad_value"
+
+
+def _dotted(loc: tuple[int | str, ...]) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += f".{part}" if out else str(part)
+    return out
+
+
+def _message(err: ErrorDetails, code: str) -> str:
+    error_type = err["type"]
+    value = err.get("input")
+    if error_type == "missing":
+        return "required field is missing"
+    if error_type == "extra_forbidden":
+        return f"unknown field {err['loc'][-1]!r}"
+    if error_type == "union_tag_not_found":
+        return f"kind is missing; one of {', '.join(MANIFEST_KINDS)}"
+    if error_type == "union_tag_invalid":
+        tag = value.get("kind") if isinstance(value, Mapping) else value
+        return f"unknown kind {tag!r}; one of {', '.join(MANIFEST_KINDS)}"
+    message = err["msg"]
+    if code == "wrong_type" and error_type not in _OUR_CODES:
+        message = f"{message} (got {type(value).__name__} {value!r})"
+        if error_type == "string_type" and isinstance(value, int | float):
+            message += "; quote the value in YAML"
+    return message
+
+
+def problems_from_validation(exc: ValidationError) -> list[ManifestProblem]:
+    """One :class:`~openral.ManifestProblem` per pydantic error, with our codes and paths."""
+    problems: list[ManifestProblem] = []
+    for err in exc.errors(include_url=False):
+        loc = tuple(err["loc"])
+        if err["type"] in {"union_tag_not_found", "union_tag_invalid"}:
+            loc = ("kind",)
+        elif loc and loc[0] in MANIFEST_KINDS:
+            loc = loc[1:]  # the discriminated union prefixes the tag
+        code = _code(err["type"])
+        problems.append(ManifestProblem(loc=_dotted(loc), code=code, message=_message(err, code)))
+    return problems
+
+
+def parse_manifest(
+    data: object, *, skill_dir: str | os.PathLike[str], source: str | None = None
+) -> AnyManifest:
+    """Validate already-parsed YAML/JSON data as a manifest.
+
+    Args:
+        data: The document (a mapping).
+        skill_dir: The skill folder; relative paths in the manifest resolve against it.
+        source: What to name in the error (defaults to ``<skill_dir>/rskill.yaml``).
+
+    Returns:
+        The manifest, of the class its ``kind`` names.
+
+    Raises:
+        openral.ManifestError: Listing every problem found.
+    """
+    folder = Path(skill_dir)
+    where = source if source is not None else str(folder / MANIFEST_FILENAME)
+    if not isinstance(data, Mapping):
+        kind = "nothing" if data is None else type(data).__name__
+        code = "empty_file" if data is None else "not_a_mapping"
+        raise ManifestError(
+            where, [ManifestProblem("", code, f"the manifest must be a YAML mapping, got {kind}")]
+        )
+    try:
+        return MANIFEST_ADAPTER.validate_python(data, context={"skill_dir": folder})
+    except ValidationError as exc:
+        raise ManifestError(where, problems_from_validation(exc)) from None
+
+
+class _ManifestYamlLoader(yaml.SafeLoader):
+    """A safe loader that rejects duplicate keys (plain PyYAML keeps the last one silently)."""
+
+
+def _construct_mapping(loader: yaml.SafeLoader, node: yaml.MappingNode) -> dict[Any, Any]:
+    loader.flatten_mapping(node)
+    seen: set[Hashable] = set()
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=True)
+        if isinstance(key, Hashable):
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    "while constructing a mapping",
+                    node.start_mark,
+                    f"found duplicate key {key!r}",
+                    key_node.start_mark,
+                )
+            seen.add(key)
+    return loader.construct_mapping(node, deep=True)
+
+
+_ManifestYamlLoader.add_constructor(
+    yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG,
+    _construct_mapping,
+)
+
+
+def manifest_file(path: str | os.PathLike[str]) -> Path:
+    """The ``rskill.yaml`` of a skill folder, or ``path`` itself if it names a file."""
+    p = Path(path)
+    return p / MANIFEST_FILENAME if p.is_dir() else p
+
+
+def load_manifest(path: str | os.PathLike[str]) -> AnyManifest:
+    """Load and validate a manifest.
+
+    Args:
+        path: A skill folder (holding ``rskill.yaml``) or the manifest file itself.
+
+    Returns:
+        The manifest; its :attr:`skill_dir` is the file's folder.
+
+    Raises:
+        openral.ManifestError: The file is missing or unreadable, the YAML is broken or not a
+            mapping, or validation failed; ``errors`` lists each problem.
+
+    Example:
+        >>> from openral.skills import default_skill_dirs
+        >>> m = load_manifest(default_skill_dirs()[0] / "nanodet-coco")
+        >>> m.kind, m.resolved_engine
+        ('detector', 'nanodet_onnx')
+    """
+    file = manifest_file(path).absolute()
+    where = str(file)
+    try:
+        raw = file.read_bytes()
+    except FileNotFoundError:
+        raise ManifestError(
+            where, [ManifestProblem("", "file_not_found", "no such file")]
+        ) from None
+    except OSError as exc:
+        raise ManifestError(where, [ManifestProblem("", "unreadable", str(exc))]) from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ManifestError(
+            where, [ManifestProblem("", "unreadable", f"not UTF-8 text: {exc}")]
+        ) from None
+    try:
+        data = yaml.load(text, Loader=_ManifestYamlLoader)  # a SafeLoader subclass
+    except yaml.YAMLError as exc:
+        code = "yaml_syntax"
+        if isinstance(exc, yaml.constructor.ConstructorError) and "duplicate key" in str(
+            exc.problem
+        ):
+            code = "duplicate_key"
+        raise ManifestError(where, [ManifestProblem("", code, _yaml_message(exc))]) from None
+    return parse_manifest(data, skill_dir=file.parent, source=where)
+
+
+def _yaml_message(exc: yaml.YAMLError) -> str:
+    if isinstance(exc, yaml.MarkedYAMLError):
+        mark = exc.problem_mark
+        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
+        return f"{where}{exc.problem or exc}"
+    return str(exc)
+
+
+def manifest_json_schema() -> dict[str, Any]:
+    """The JSON schema of ``rskill.yaml`` (for editors and documentation)."""
+    return MANIFEST_ADAPTER.json_schema()

@@ -1,0 +1,453 @@
+"""The reasoner's tool palette: skills from the registry, offered as JSON-schema tools.
+
+:func:`build_tool_palette` filters the registry to the skills the reasoner may run — ``role: s1``
+(palette inclusion; a detector has no actuation authority) and through the licence guard
+(``license.commercial_use`` true, unless ``allow_noncommercial``) — and offers three tools:
+
+- ``ExecuteSkill``: activate a skill (for a detector: attach its tee branch and publish
+  ``ObjectsMetadata``). ``skill`` is an enum of the palette's skills.
+- ``CancelSkill``: deactivate the active skill (for a detector: detach its branch).
+- ``SetDetectorQuery``: retarget the open-vocabulary detector through the
+  ``/openral/perception/detector_query`` channel. Offered only when a ``vlm_sidecar`` skill is in
+  the palette: that engine takes a free-text query at run time. ``zeroshot_hf`` (OmDet-Turbo)
+  is open-vocabulary too, but its vocabulary is fixed by its labels file and its text
+  embeddings are computed once, so a query tool would promise something it cannot do.
+
+The palette renders for any tool-calling API (:meth:`ToolPalette.to_openai`,
+:meth:`ToolPalette.to_anthropic`, or the neutral :attr:`ToolPalette.tools`) and parses the
+model's calls back with :meth:`ToolPalette.parse_call`, validated against this palette.
+
+Example:
+    >>> from openral.skills import SkillRegistry
+    >>> palette = build_tool_palette(SkillRegistry.default())
+    >>> [t.name for t in palette.tools]
+    ['ExecuteSkill', 'CancelSkill']
+    >>> palette.parse_call("ExecuteSkill", '{"skill": "nanodet-coco", "deadline_s": 30}')
+    ExecuteSkill(tool='ExecuteSkill', skill='nanodet-coco', goal_params_json=None, deadline_s=30.0)
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, field_validator
+
+from openral.errors import SkillError
+from openral.schemas import AnyManifest, DetectorManifest
+from openral.skills.registry import SkillRegistry
+
+__all__ = [
+    "DETECTOR_QUERY_TOPIC",
+    "AnyToolCall",
+    "CancelSkill",
+    "ExecuteSkill",
+    "ReasonerToolCall",
+    "SetDetectorQuery",
+    "ToolCallError",
+    "ToolPalette",
+    "ToolSpec",
+    "build_tool_palette",
+]
+
+DETECTOR_QUERY_TOPIC = "/openral/perception/detector_query"
+"""The std_msgs/String topic that ``SetDetectorQuery`` publishes to."""
+
+_SKILL_NAME = r"^[a-z0-9][a-z0-9-]*$"
+
+
+class ToolCallError(SkillError, ValueError):
+    """A reasoner's tool call does not fit the palette (unknown tool or skill, bad arguments).
+
+    Attributes:
+        tool: The tool name the call used.
+        problems: What is wrong, one entry per problem.
+    """
+
+    def __init__(self, tool: str, problems: list[str]) -> None:
+        self.tool = tool
+        self.problems = list(problems)
+        super().__init__(f"bad call to tool {tool!r}: " + "; ".join(self.problems))
+
+
+class _Call(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+    def arguments(self) -> dict[str, Any]:
+        """The arguments as a model would send them (``tool`` and unset fields left out)."""
+        return self.model_dump(exclude={"tool"}, exclude_none=True)
+
+
+class ExecuteSkill(_Call):
+    """Activate one skill of the palette.
+
+    Attributes:
+        skill: The skill's name.
+        goal_params_json: Optional goal parameters, a JSON object in a string (a string keeps the
+            tool schema closed, which strict tool-calling modes require).
+        deadline_s: Optional: deactivate the skill after this many seconds.
+    """
+
+    tool: Literal["ExecuteSkill"] = "ExecuteSkill"
+    skill: Annotated[str, Field(pattern=_SKILL_NAME)]
+    goal_params_json: str | None = None
+    deadline_s: Annotated[float, Field(gt=0)] | None = None
+
+    @field_validator("goal_params_json")
+    @classmethod
+    def _check_goal_params(cls, value: str | None) -> str | None:
+        if value is not None:
+            try:
+                parsed = json.loads(value)
+            except json.JSONDecodeError as exc:
+                raise ValueError(f"goal_params_json is not valid JSON: {exc}") from None
+            if not isinstance(parsed, dict):
+                raise ValueError(
+                    f"goal_params_json must be a JSON object, got {type(parsed).__name__}"
+                )
+        return value
+
+    @property
+    def goal_params(self) -> dict[str, Any]:
+        """``goal_params_json`` decoded (empty when not given)."""
+        if self.goal_params_json is None:
+            return {}
+        parsed: dict[str, Any] = json.loads(self.goal_params_json)
+        return parsed
+
+
+class CancelSkill(_Call):
+    """Deactivate the active skill.
+
+    Attributes:
+        skill: Optional: cancel only if this skill is the active one.
+        reason: Optional: why, for the logs.
+    """
+
+    tool: Literal["CancelSkill"] = "CancelSkill"
+    skill: Annotated[str, Field(pattern=_SKILL_NAME)] | None = None
+    reason: str | None = None
+
+
+class SetDetectorQuery(_Call):
+    """Retarget the open-vocabulary (VLM sidecar) detector.
+
+    Attributes:
+        query: What to look for, in free text (e.g. ``"red mug, bread knife"``).
+    """
+
+    tool: Literal["SetDetectorQuery"] = "SetDetectorQuery"
+    query: Annotated[str, Field(min_length=1)]
+
+    @field_validator("query")
+    @classmethod
+    def _check_query(cls, value: str) -> str:
+        if not value.strip():
+            raise ValueError("query must not be blank")
+        return value
+
+
+ReasonerToolCall = Annotated[
+    ExecuteSkill | CancelSkill | SetDetectorQuery, Field(discriminator="tool")
+]
+"""A parsed tool call; ``tool`` tells which."""
+
+AnyToolCall = ExecuteSkill | CancelSkill | SetDetectorQuery
+
+_CALL_ADAPTER: TypeAdapter[AnyToolCall] = TypeAdapter(ReasonerToolCall)
+
+
+@dataclass(frozen=True)
+class ToolSpec:
+    """One tool, API-neutral.
+
+    Attributes:
+        name: The tool's name (``ExecuteSkill``, ...).
+        description: What the tool does, for the model.
+        parameters: JSON schema (an object schema) of the arguments.
+    """
+
+    name: str
+    description: str
+    parameters: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        """``{"name", "description", "parameters"}`` (a deep copy)."""
+        return {
+            "name": self.name,
+            "description": self.description,
+            "parameters": copy.deepcopy(self.parameters),
+        }
+
+
+def _object_schema(properties: dict[str, Any], required: list[str]) -> dict[str, Any]:
+    return {
+        "type": "object",
+        "properties": properties,
+        "required": required,
+        "additionalProperties": False,
+    }
+
+
+def _skill_line(m: AnyManifest) -> str:
+    return f"- {m.name}: {' '.join(m.description.split())}"
+
+
+class ToolPalette:
+    """The tools offered to the reasoner, built by :func:`build_tool_palette`.
+
+    Attributes:
+        skills: Names of the skills ``ExecuteSkill`` may activate, sorted.
+        query_skills: Names of the retargetable (``vlm_sidecar``) skills among them.
+        excluded: Skill name → why it is not in the palette.
+        allow_noncommercial: Whether the licence guard let non-commercial skills in.
+    """
+
+    def __init__(
+        self,
+        manifests: list[AnyManifest],
+        *,
+        excluded: Mapping[str, str] | None = None,
+        allow_noncommercial: bool = False,
+    ) -> None:
+        """Offer tools for ``manifests`` (already filtered; use :func:`build_tool_palette`).
+
+        Args:
+            manifests: The skills to offer.
+            excluded: Skills left out and why (kept for display).
+            allow_noncommercial: Recorded for display.
+        """
+        self._manifests = {m.name: m for m in sorted(manifests, key=lambda m: m.name)}
+        self.skills: tuple[str, ...] = tuple(self._manifests)
+        self.query_skills: tuple[str, ...] = tuple(
+            m.name
+            for m in self._manifests.values()
+            if isinstance(m, DetectorManifest) and m.is_retargetable
+        )
+        self.excluded: dict[str, str] = dict(excluded or {})
+        self.allow_noncommercial = allow_noncommercial
+        self._tools = self._build_tools()
+
+    @property
+    def tools(self) -> list[ToolSpec]:
+        """The tools, API-neutral: ExecuteSkill and CancelSkill (when any skill is offered), then
+        SetDetectorQuery (when a retargetable skill is)."""
+        return list(self._tools)
+
+    @property
+    def tool_names(self) -> tuple[str, ...]:
+        """Names of the offered tools."""
+        return tuple(t.name for t in self._tools)
+
+    def manifest(self, skill: str) -> AnyManifest:
+        """The manifest of an offered skill.
+
+        Raises:
+            ToolCallError: ``skill`` is not in the palette.
+        """
+        try:
+            return self._manifests[skill]
+        except KeyError:
+            raise ToolCallError("ExecuteSkill", [self._not_offered(skill)]) from None
+
+    def to_openai(self) -> list[dict[str, Any]]:
+        """Tools in the OpenAI Chat Completions form: ``{"type": "function", "function": ...}``."""
+        return [{"type": "function", "function": t.to_dict()} for t in self._tools]
+
+    def to_anthropic(self) -> list[dict[str, Any]]:
+        """Tools in the Anthropic Messages form: ``{"name", "description", "input_schema"}``."""
+        return [
+            {
+                "name": t.name,
+                "description": t.description,
+                "input_schema": copy.deepcopy(t.parameters),
+            }
+            for t in self._tools
+        ]
+
+    def parse_call(
+        self, name: str, arguments: Mapping[str, Any] | str | None = None
+    ) -> ReasonerToolCall:
+        """Parse a model's tool call and check it against this palette.
+
+        Args:
+            name: The tool name the model called.
+            arguments: Its arguments: a mapping, or the JSON text most APIs deliver
+                (``None`` or ``""`` mean no arguments).
+
+        Returns:
+            The call, as :class:`ExecuteSkill`, :class:`CancelSkill` or :class:`SetDetectorQuery`.
+
+        Raises:
+            ToolCallError: The tool is not offered, the arguments are not a JSON object, do not
+                validate (missing, extra or mistyped fields), or name a skill not in the palette.
+        """
+        if name not in self.tool_names:
+            offered = ", ".join(self.tool_names) or "none"
+            why = ""
+            if name == "SetDetectorQuery":
+                why = " (SetDetectorQuery needs a vlm_sidecar skill in the palette)"
+            raise ToolCallError(name, [f"tool not offered{why}; this palette offers: {offered}"])
+        args = self._decode(name, arguments)
+        if "tool" in args:
+            raise ToolCallError(name, ["tool: unknown field 'tool'"])
+        try:
+            call = _CALL_ADAPTER.validate_python({"tool": name, **args})
+        except ValidationError as exc:
+            problems = []
+            for err in exc.errors(include_url=False):
+                loc = ".".join(str(p) for p in err["loc"][1:]) or "arguments"
+                if err["type"] == "extra_forbidden":
+                    message = f"unknown field {err['loc'][-1]!r}"
+                elif err["type"] == "value_error" and "error" in err.get("ctx", {}):
+                    message = str(err["ctx"]["error"])
+                else:
+                    message = err["msg"]
+                problems.append(f"{loc}: {message}")
+            raise ToolCallError(name, problems) from exc
+        if (
+            isinstance(call, ExecuteSkill | CancelSkill)
+            and call.skill is not None
+            and call.skill not in self._manifests
+        ):
+            raise ToolCallError(name, [f"skill: {self._not_offered(call.skill)}"])
+        return call
+
+    def _not_offered(self, skill: str) -> str:
+        why = f" ({self.excluded[skill]})" if skill in self.excluded else ""
+        offered = ", ".join(self.skills) or "none"
+        return f"{skill!r} is not in the palette{why}; offered: {offered}"
+
+    @staticmethod
+    def _decode(name: str, arguments: Mapping[str, Any] | str | None) -> dict[str, Any]:
+        if arguments is None:
+            return {}
+        if isinstance(arguments, str):
+            if not arguments.strip():
+                return {}
+            try:
+                decoded = json.loads(arguments)
+            except json.JSONDecodeError as exc:
+                raise ToolCallError(name, [f"arguments are not valid JSON: {exc}"]) from None
+        else:
+            decoded = arguments
+        if not isinstance(decoded, Mapping):
+            raise ToolCallError(
+                name, [f"arguments must be a JSON object, got {type(decoded).__name__}"]
+            )
+        if not all(isinstance(k, str) for k in decoded):
+            raise ToolCallError(name, ["argument names must be strings"])
+        return dict(decoded)
+
+    def _build_tools(self) -> list[ToolSpec]:
+        if not self.skills:
+            return []
+        manifests = list(self._manifests.values())
+        skill_enum = {"type": "string", "enum": list(self.skills)}
+        execute = ToolSpec(
+            name="ExecuteSkill",
+            description=(
+                "Activate one rSkill. Activating a detector attaches it to the camera and "
+                "starts publishing the objects it sees (ObjectsMetadata on "
+                "/openral/perception/objects); detectors never move the robot. One skill is "
+                "active at a time: activating another replaces it. Available skills:\n"
+                + "\n".join(_skill_line(m) for m in manifests)
+            ),
+            parameters=_object_schema(
+                {
+                    "skill": {**skill_enum, "description": "Name of the skill to activate."},
+                    "goal_params_json": {
+                        "type": "string",
+                        "description": (
+                            "Optional goal parameters as a JSON object encoded in a string, "
+                            'e.g. "{\\"max_fps\\": 2}". Omit for the skill\'s defaults.'
+                        ),
+                    },
+                    "deadline_s": {
+                        "type": "number",
+                        "exclusiveMinimum": 0,
+                        "description": "Optional: deactivate the skill after this many seconds.",
+                    },
+                },
+                ["skill"],
+            ),
+        )
+        cancel = ToolSpec(
+            name="CancelSkill",
+            description=(
+                "Deactivate the active rSkill (a detector stops and detaches from the camera). "
+                "Give skill to cancel only if that skill is the active one."
+            ),
+            parameters=_object_schema(
+                {
+                    "skill": {
+                        **skill_enum,
+                        "description": "Optional: the skill expected to be active.",
+                    },
+                    "reason": {"type": "string", "description": "Optional: why, for the logs."},
+                },
+                [],
+            ),
+        )
+        tools = [execute, cancel]
+        if self.query_skills:
+            tools.append(
+                ToolSpec(
+                    name="SetDetectorQuery",
+                    description=(
+                        "Tell the open-vocabulary detector ("
+                        + ", ".join(self.query_skills)
+                        + ") what to look for from now on; it publishes the text on "
+                        f"{DETECTOR_QUERY_TOPIC}. Use short noun phrases separated by commas, "
+                        "e.g. 'red mug, bread knife, drawer handle'. It takes effect while that "
+                        "detector is active."
+                    ),
+                    parameters=_object_schema(
+                        {
+                            "query": {
+                                "type": "string",
+                                "minLength": 1,
+                                "description": "What to look for, in free text.",
+                            }
+                        },
+                        ["query"],
+                    ),
+                )
+            )
+        return tools
+
+
+def _exclusion(m: AnyManifest, allow_noncommercial: bool) -> str | None:
+    if not isinstance(m, DetectorManifest) or m.role != "s1":
+        return "not role s1"
+    if not m.license.commercial_use and not allow_noncommercial:
+        licence = m.license.weights_license or m.license.spdx
+        return f"non-commercial licence ({licence}); pass allow_noncommercial=True to offer it"
+    return None
+
+
+def build_tool_palette(registry: SkillRegistry, allow_noncommercial: bool = False) -> ToolPalette:
+    """Build the reasoner's palette from the registry.
+
+    A skill is offered when its manifest says ``role: s1`` (only detectors have a role today) and
+    it passes the licence guard: ``license.commercial_use`` is true, or ``allow_noncommercial``.
+
+    Args:
+        registry: Where the skills come from (its current state; refresh it first if needed).
+        allow_noncommercial: Offer skills whose licence forbids commercial use (research setups).
+
+    Returns:
+        The palette; :attr:`ToolPalette.excluded` says why each other skill is left out.
+    """
+    offered: list[AnyManifest] = []
+    excluded: dict[str, str] = {}
+    for m in registry.list():
+        reason = _exclusion(m, allow_noncommercial)
+        if reason is None:
+            offered.append(m)
+        else:
+            excluded[m.name] = reason
+    return ToolPalette(offered, excluded=excluded, allow_noncommercial=allow_noncommercial)

@@ -1,0 +1,3 @@
+# Invalid on purpose: a list, not a mapping.
+- kind: detector
+- name: corpus

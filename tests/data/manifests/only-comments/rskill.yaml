@@ -1,0 +1,1 @@
+# Invalid on purpose: comments only, no document.

@@ -1,0 +1,10 @@
+# Invalid on purpose: ros_action carries no weights.
+schema_version: '0.1'
+kind: ros_action
+name: corpus-ros
+version: 0.1.0
+description: An action-server skill for the invalid-manifest corpus.
+action_server: /arm/pick
+action_type: my_pkg/action/Pick
+license: {spdx: Apache-2.0, commercial_use: true}
+weights_uri: model.onnx

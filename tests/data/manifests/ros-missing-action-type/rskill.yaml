@@ -1,0 +1,8 @@
+# Invalid on purpose: ros_action needs action_type.
+schema_version: '0.1'
+kind: ros_action
+name: corpus-ros
+version: 0.1.0
+description: An action-server skill for the invalid-manifest corpus.
+action_server: /arm/pick
+license: {spdx: Apache-2.0, commercial_use: true}

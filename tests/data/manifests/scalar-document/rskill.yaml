@@ -1,0 +1,2 @@
+# Invalid on purpose: a bare string.
+just a string

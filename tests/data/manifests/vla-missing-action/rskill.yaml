@@ -1,0 +1,9 @@
+# Invalid on purpose: a vla needs an action contract.
+schema_version: '0.1'
+kind: vla
+name: corpus-vla
+version: 0.1.0
+description: A policy for the invalid-manifest corpus.
+model_family: openvla
+weights_uri: hf://example/policy-7b
+license: {spdx: MIT, weights_license: MIT, commercial_use: true}

@@ -1,0 +1,301 @@
+"""The camera bus through its Python API: real GStreamer pipelines, no mocks."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import openral
+from openral.bus import BranchSpec, CameraBus, Source, default_photos_dir
+
+from helpers import wait_for
+
+
+def det(name: str = "det", w: int = 64, h: int = 64, **kw: object) -> BranchSpec:
+    return BranchSpec(name=name, format="RGB", width=w, height=h, **kw)  # type: ignore[arg-type]
+
+
+@pytest.fixture
+def live60():
+    with CameraBus(Source.test_pattern(320, 240, 60, pattern="ball"), sensor_id="cam0") as bus:
+        wait_for(lambda: bus.policy.stats().received >= 3, what="first policy frames")
+        yield bus
+
+
+def policy_saw_every_frame(bus: CameraBus, since_seq: int) -> None:
+    """The policy leg received every source frame after ``since_seq`` (no gaps)."""
+    s = bus.policy.stats()
+    assert s.gaps == 0, s
+    assert s.last_seq is not None and s.last_seq > since_seq
+
+
+def test_contract_of_the_issue_example():
+    with CameraBus(Source.test_pattern(width=1280, height=720, fps=60), sensor_id="cam0") as bus:
+        f = bus.policy.latest(timeout=1.0)
+        assert f is not None and f.sensor_id == "cam0" and (f.width, f.height) == (1280, 720)
+        s = bus.policy.stats()
+        assert s.received >= 1 and s.gaps == 0
+        assert s.max_interarrival_ms >= 0 and s.p99_interarrival_ms >= 0
+        b = bus.attach(
+            BranchSpec(name="det", format="RGB", width=640, height=640, max_fps=None, queue_depth=2)
+        )
+        f = b.pull(timeout=1.0)
+        assert f is not None
+        assert (f.width, f.height, f.format) == (640, 640, "RGB")
+        assert f.array.shape == (640, 640, 3) and f.array.dtype == np.uint8
+        assert not f.array.flags.writeable
+        assert f.seq >= 0 and f.pts_ns is not None and f.capture_ns > 1.6e18
+        st = b.stats()
+        assert st.received >= 1 and st.delivered == 1 and st.dropped >= 0
+        assert [x.name for x in bus.branches()] == ["det"]
+        bus.detach(b)
+        with pytest.raises(openral.BranchNotAttached):
+            bus.detach(b)
+        assert bus.branches() == []
+
+
+def test_thousand_attach_detach_cycles_zero_gaps_no_leaks(live60: CameraBus):
+    bus = live60
+    base_elements = sorted(bus.element_names())
+    base_pads = bus.tee_src_pads()
+    bus.policy.reset_stats()
+    seq0 = bus.source_frames
+    for i in range(1000):
+        b = bus.attach(det(f"c{i % 4}"))
+        if i % 200 == 0:
+            assert b.pull(timeout=5.0) is not None
+        bus.detach(b)
+    wait_for(lambda: bus.policy.stats().received >= 5, what="policy frames")
+    policy_saw_every_frame(bus, seq0)
+    assert sorted(bus.element_names()) == base_elements
+    assert bus.tee_src_pads() == base_pads == 2
+
+
+def test_isolation_unread_slow_and_raising_consumers(live60: CameraBus):
+    bus = live60
+    unread = bus.attach(det("unread"))
+    slow = bus.attach(det("slow"))
+    raising = bus.attach(det("raising"))
+
+    def boom(_frame: object) -> None:
+        raise RuntimeError("consumer bug")
+
+    consumer = raising.consume(boom)
+    bus.policy.reset_stats()
+    seq0 = bus.source_frames
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 2.0:  # 10x slower than the 60 fps source
+        slow.pull(timeout=0.01)
+        time.sleep(1 / 6)
+    s = bus.policy.stats()
+    frames_made = bus.source_frames - seq0
+    assert s.gaps == 0, s
+    # Every frame the source made in the window reached the policy leg (allow those in flight).
+    assert s.received >= frames_made - 3, (s, frames_made)
+    assert unread.stats().dropped > 50 and unread.stats().delivered == 0
+    assert slow.stats().dropped > 50 and slow.stats().delivered >= 5
+    assert consumer.calls > 10 and len(consumer.errors) == consumer.calls
+    assert consumer.running
+    consumer.stop()
+    for b in (unread, slow, raising):
+        bus.detach(b)
+
+
+def test_concurrent_attach_detach_from_four_threads(live60: CameraBus):
+    bus = live60
+    bus.policy.reset_stats()
+    errors: list[BaseException] = []
+
+    def churn(t: int) -> None:
+        try:
+            for i in range(100):
+                b = bus.attach(det(f"t{t}-{i % 2}", 32, 32))
+                bus.detach(b)
+        except BaseException as e:
+            errors.append(e)
+
+    threads = [threading.Thread(target=churn, args=(t,)) for t in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    assert bus.branches() == []
+    wait_for(lambda: bus.policy.stats().received >= 3, what="policy frames")
+    assert bus.policy.stats().gaps == 0
+    assert bus.tee_src_pads() == 2
+
+
+def test_detach_after_stop_and_stop_detaches_everything():
+    bus = CameraBus(Source.test_pattern(160, 120, 30)).start()
+    a, b = bus.attach(det("a")), bus.attach(det("b"))
+    bus.stop()
+    assert not a.attached and not b.attached and bus.state == "stopped"
+    with pytest.raises(openral.BranchNotAttached):
+        bus.detach(a)
+    with pytest.raises(openral.BranchNotAttached):
+        a.pull(timeout=0.01)
+    bus.stop()  # idempotent
+
+
+def test_detach_during_eos(video_file: Path):
+    with CameraBus(Source.file(video_file)) as bus:
+        b = bus.attach(det("eos"))
+        wait_for(lambda: bus.state == "eos", timeout=15, what="end of stream")
+        assert bus.source_frames == 60
+        assert any(e.kind == "eos" for e in bus.events())
+        bus.detach(b)
+        assert bus.tee_src_pads() == 2
+
+
+def test_file_source_delivers_and_loops(video_file: Path):
+    with CameraBus(Source.file(video_file, loop=True)) as bus:
+        b = bus.attach(det("f", 32, 32))
+        assert b.pull(timeout=5.0) is not None
+        wait_for(lambda: bus.source_frames > 75, timeout=15, what="second pass of the file")
+        kinds = {e.kind for e in bus.events()}
+        assert "looped" in kinds and bus.state == "playing"
+        assert bus.policy.stats().gaps == 0
+
+
+def test_images_source_plays_photos_as_a_live_stream():
+    photos = sorted(default_photos_dir().glob("*.jpg"))
+    assert len(photos) >= 4
+    with CameraBus(Source.images(photos, fps=20)) as bus:
+        sizes = set()
+        wait_for(lambda: bus.source_frames >= len(photos) + 1, what="a full pass over the photos")
+        for _ in range(len(photos) * 2):
+            f = bus.policy.latest(timeout=1.0)
+            assert f is not None
+            sizes.add((f.width, f.height))
+        assert len(sizes) >= 3  # each photo keeps its own size
+        b = bus.attach(det("d", 96, 96))
+        f = b.pull(timeout=2.0)
+        assert f is not None and f.array.shape == (96, 96, 3)
+        assert (f.source_width, f.source_height) in sizes
+
+
+def test_appsrc_push_delivers_exactly_what_was_pushed():
+    with CameraBus(Source.appsrc(width=64, height=48, fps=30, format="RGB")) as bus:
+        b = bus.attach(BranchSpec(name="same", format="RGB"))
+        rng = np.random.default_rng(0)
+        frame = rng.integers(0, 255, size=(48, 64, 3), dtype=np.uint8)
+        bus.push(frame, capture_ns=123_456_789)
+        f = b.pull(timeout=2.0)
+        assert f is not None
+        assert np.array_equal(f.array, frame)
+        assert f.capture_ns == 123_456_789 and f.seq == 0
+        bus.push(np.ascontiguousarray(frame[::-1]))
+        f2 = b.pull(timeout=2.0)
+        assert f2 is not None and f2.seq == 1 and np.array_equal(f2.array, frame[::-1])
+
+
+@pytest.mark.parametrize(
+    ("bad", "needle"),
+    [
+        (np.zeros((48, 64, 4), np.uint8), "48x64x3"),
+        (np.zeros((64, 48, 3), np.uint8), "48x64x3"),
+        (np.zeros((48, 64, 3), np.float32), "uint8"),
+        (np.zeros((48, 64), np.uint8), "48x64x3"),
+        (np.zeros((48, 128, 3), np.uint8)[:, ::2], "contiguous"),
+        ("not an array", "numpy uint8 array"),
+    ],
+)
+def test_appsrc_rejects_wrongly_shaped_frames(bad: object, needle: str):
+    with CameraBus(Source.appsrc(width=64, height=48, fps=30)) as bus:
+        with pytest.raises(openral.FrameError, match=needle):
+            bus.push(bad)
+        bus.push(np.zeros((48, 64, 3), np.uint8))  # and the bus still works
+
+
+@pytest.mark.parametrize(
+    ("make", "exc", "needle"),
+    [
+        (lambda: CameraBus(Source.test_pattern(320, 240, 30, format="YUV9000")),
+         openral.SpecError, "YUV9000"),
+        (lambda: CameraBus(Source.test_pattern(0, 240, 30)), openral.SpecError, "0x240"),
+        (lambda: CameraBus(Source.test_pattern(-5, 240, 30)), openral.SpecError, "-5"),
+        (lambda: CameraBus(Source.test_pattern(320, 240, 0)), openral.SpecError, "frame rate"),
+        (lambda: CameraBus(Source.file("/nonexistent/clip.mp4")), openral.SourceError,
+         "/nonexistent/clip.mp4"),
+        (lambda: CameraBus(Source.images("/nonexistent/photos")), openral.SourceError,
+         "/nonexistent/photos"),
+        (lambda: CameraBus(Source.uri("not a uri")), openral.SpecError, "not a uri"),
+        (lambda: CameraBus(Source.v4l2("/dev/video-missing")), openral.SourceError,
+         "/dev/video-missing"),
+    ],
+)
+def test_bad_sources_are_typed_errors(make, exc, needle):
+    with pytest.raises(exc, match=needle):
+        make()
+
+
+def test_unreachable_uri_fails_start_with_a_source_error():
+    bus = CameraBus(Source.uri("rtsp://127.0.0.1:9/cam"), start_timeout=10)
+    with pytest.raises(openral.SourceError, match="rtsp://127.0.0.1:9/cam"):
+        bus.start()
+    bus = CameraBus(Source.uri("http://127.0.0.1:9/stream.mjpg"), start_timeout=10)
+    with pytest.raises(openral.SourceError, match="127.0.0.1:9"):
+        bus.start()
+
+
+def test_corrupt_file_is_reported_not_swallowed(tmp_path: Path):
+    bad = tmp_path / "bad.mp4"
+    bad.write_bytes(b"\x00\x00\x00\x18ftypmp42" + b"garbage" * 100)
+    bus = CameraBus(Source.file(bad), start_timeout=10)
+    with pytest.raises(openral.SourceError, match="bad.mp4"):
+        bus.start()
+    assert bus.last_error
+
+
+@pytest.mark.parametrize(
+    ("spec", "needle"),
+    [
+        (BranchSpec(name="x", format="NOPE"), "NOPE"),
+        (BranchSpec(name="x", width=0, height=10), "0x10"),
+        (BranchSpec(name="x", width=-1, height=10), "-1"),
+        (BranchSpec(name="x", width=10), "both"),
+        (BranchSpec(name="x", queue_depth=0), "queue_depth"),
+        (BranchSpec(name="x", max_fps=0), "max_fps"),
+        (BranchSpec(name="no spaces"), "name"),
+        (BranchSpec(name="x", resize="crop"), "resize"),  # type: ignore[arg-type]
+    ],
+)
+def test_bad_branch_specs_are_spec_errors(live60: CameraBus, spec: BranchSpec, needle: str):
+    with pytest.raises(openral.SpecError, match=needle):
+        live60.attach(spec)
+    assert live60.tee_src_pads() == 2
+
+
+def test_duplicate_branch_name(live60: CameraBus):
+    b = live60.attach(det("same"))
+    with pytest.raises(openral.BranchExists):
+        live60.attach(det("same"))
+    live60.detach(b)
+
+
+def test_max_fps_and_letterbox(live60: CameraBus):
+    b = live60.attach(det("lb", 128, 128, max_fps=5.0, resize="letterbox"))
+    got = [next(b.frames(timeout=2.0))]
+    t0, n = time.monotonic(), 0
+    while time.monotonic() - t0 < 2.0:
+        if b.pull(timeout=0.05) is not None:
+            n += 1
+    assert 7 <= n <= 13, n
+    assert got and got[0].array.shape == (128, 128, 3)
+    a = got[0].array
+    # 320x240 letterboxed into 128x128: rows at the top and bottom are black borders.
+    assert a[:8].max() == 0 and a[-8:].max() == 0 and a[40:88].max() > 0
+    assert b.stats().rate_limited > 0
+
+
+def test_observability_leg_is_rate_limited(live60: CameraBus):
+    live60.observability.reset_stats()
+    time.sleep(1.5)
+    s = live60.observability.stats()
+    assert 8 <= s.received <= 20, s  # 10 fps default
+    assert live60.observability.latest(timeout=1.0) is not None
