@@ -430,6 +430,14 @@ class CameraBus:
         """Buffers the source has produced (the next sequence number)."""
         return self._native.source_frames
 
+    def source_cpu_per_frame_us(self, reset: bool = False) -> float:
+        """Mean CPU µs the source's streaming thread spends per frame (producing it plus the tee's
+        fan-out to every leg and branch); ``reset`` starts a new window after reading."""
+        v = self._native.source_cpu_per_frame_us()
+        if reset:
+            self._native.reset_source_cpu()
+        return v
+
     def start(self) -> CameraBus:
         """Plays the pipeline and waits for the first frame; raises SourceError if it can't."""
         self._native.start()

@@ -382,6 +382,13 @@ impl NativeBus {
     fn is_live(&self) -> bool {
         self.inner.source().is_live()
     }
+    /// Mean CPU µs the source's streaming thread spends per frame (produce + tee fan-out).
+    fn source_cpu_per_frame_us(&self) -> f64 {
+        self.inner.source_cpu_per_frame_us()
+    }
+    fn reset_source_cpu(&self) {
+        self.inner.reset_source_cpu()
+    }
     fn describe_source(&self) -> String {
         self.inner.source().describe()
     }

@@ -193,9 +193,30 @@ struct StamperState {
     segment: Option<gst::FormattedSegment<gst::ClockTime>>,
 }
 
+/// CPU time the calling thread has used, in ns (`CLOCK_THREAD_CPUTIME_ID`).
+fn thread_cpu_ns() -> u64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime only writes the timespec we pass.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    if rc != 0 {
+        return 0;
+    }
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// CPU time of the source's streaming thread between consecutive buffers: everything that
+/// thread does per frame, including the tee's fan-out to every leg and branch.
+#[derive(Default)]
+struct SourceCpu {
+    last: Option<(std::thread::ThreadId, u64)>,
+    total_ns: u64,
+    frames: u64,
+}
+
 /// Gives every source buffer its sequence number and capture time (tee sink pad probe).
 struct Stamper {
     next_seq: AtomicU64,
+    cpu: Mutex<SourceCpu>,
     state: Mutex<StamperState>,
     live: bool,
     pipeline: gst::glib::WeakRef<gst::Pipeline>,
@@ -231,7 +252,21 @@ impl Stamper {
         now.saturating_sub(age)
     }
 
+    fn account_cpu(&self) {
+        let now = thread_cpu_ns();
+        let me = std::thread::current().id();
+        let mut c = lock(&self.cpu);
+        if let Some((tid, prev)) = c.last {
+            if tid == me && now >= prev {
+                c.total_ns += now - prev;
+                c.frames += 1;
+            }
+        }
+        c.last = Some((me, now));
+    }
+
     fn stamp(&self, buffer: &mut gst::BufferRef, st: &StamperState) {
+        self.account_cpu();
         let seq = self.next_seq.fetch_add(1, Ordering::AcqRel);
         if let Some(reference) = &st.reference {
             add_seq(buffer, reference, seq);
@@ -430,6 +465,7 @@ impl CameraPipeline {
         )?;
         let stamper = Arc::new(Stamper {
             next_seq: AtomicU64::new(0),
+            cpu: Mutex::new(SourceCpu::default()),
             state: Mutex::new(StamperState::default()),
             live: spec.is_live(),
             pipeline: pipeline.downgrade(),
@@ -624,6 +660,22 @@ impl CameraPipeline {
     /// Buffers the source has produced so far (the next sequence number).
     pub fn source_frames(&self) -> u64 {
         self.inner.stamper.frames()
+    }
+
+    /// Mean CPU time (µs) the source's streaming thread spends per frame since the last reset:
+    /// producing the frame plus the tee's fan-out to every leg and branch.
+    pub fn source_cpu_per_frame_us(&self) -> f64 {
+        let c = lock(&self.inner.stamper.cpu);
+        if c.frames == 0 {
+            0.0
+        } else {
+            c.total_ns as f64 / c.frames as f64 / 1e3
+        }
+    }
+
+    /// Starts a new window for [`Self::source_cpu_per_frame_us`].
+    pub fn reset_source_cpu(&self) {
+        *lock(&self.inner.stamper.cpu) = SourceCpu::default();
     }
 
     /// The bus's state.

@@ -1,1 +1,31 @@
-"""openral command line."""
+"""openral command line: ``openral run | doctor | skills``.
+
+``openral run`` is the main job: a camera bus on the embedded default source (real photos played
+as a live stream) with the default detector attached, shown live in the console.
+"""
+
+from __future__ import annotations
+
+import typer
+
+from openral.cli.doctor import doctor
+from openral.cli.run import run
+from openral.cli.skills import skills_app
+
+__all__ = ["app", "main"]
+
+app = typer.Typer(
+    name="openral",
+    help="openral: the robot perception bus.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+app.command("run")(run)
+app.command("doctor")(doctor)
+app.add_typer(skills_app, name="skills")
+
+
+def main() -> None:
+    """Entry point of the ``openral`` script."""
+    app()

@@ -1,0 +1,75 @@
+# openral — the single entry point: `make demo` (set up + main job) and `make test` (set up + every check).
+#
+#   make demo        apt packages, venv, build, then `openral run` on the embedded default
+#   make test        same set-up, then cargo fmt/clippy/test, ruff, mypy, pytest
+#   make bench       same set-up, then the benchmarks (tables printed, JSON in bench/out/)
+#   make wheel       build the abi3 wheel into dist/
+#   VENV=path        use another virtual environment (default .venv)
+
+VENV ?= .venv
+PYTHON ?= python3
+PY := $(VENV)/bin/python
+DEMO_SECONDS ?= 20
+# Cargo artifacts are kept between runs so a second `make test` rebuilds little.
+export CARGO_TARGET_DIR ?= $(CURDIR)/target
+export CARGO_BUILD_JOBS ?= 2
+export PYO3_PYTHON := $(abspath $(PY))
+
+APT_PACKAGES := pkg-config libgstreamer1.0-dev libgstreamer-plugins-base1.0-dev \
+  libgstreamer-plugins-bad1.0-dev gstreamer1.0-plugins-base gstreamer1.0-plugins-good \
+  gstreamer1.0-plugins-bad gstreamer1.0-plugins-ugly gstreamer1.0-tools
+SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+DEPS_STAMP := $(VENV)/.openral-deps
+SYSTEM_STAMP := $(CARGO_TARGET_DIR)/.openral-system
+
+# Where the onnxruntime wheel keeps its shared library (the detect crate's tests load it).
+ORT_LIB = $(shell $(PY) -c "import glob,os,onnxruntime as o; print(sorted(glob.glob(os.path.join(os.path.dirname(o.__file__),'capi','libonnxruntime.so*')))[-1])" 2>/dev/null)
+
+.PHONY: all system venv build demo test check-rust check-python bench wheel clean
+
+all: build
+
+system: $(SYSTEM_STAMP)
+$(SYSTEM_STAMP): Makefile
+	@missing=$$(for p in $(APT_PACKAGES); do dpkg-query -W -f='$${Status}\n' $$p 2>/dev/null | grep -q "install ok installed" || echo $$p; done); \
+	if [ -n "$$missing" ]; then \
+	  echo "installing system packages: $$missing"; \
+	  $(SUDO) apt-get update -q && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -q --no-install-recommends $$missing; \
+	fi
+	@mkdir -p $(dir $@) && touch $@
+
+venv: $(DEPS_STAMP)
+$(DEPS_STAMP): pyproject.toml tools/pydeps.py | $(SYSTEM_STAMP)
+	@[ -x $(PY) ] || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip "maturin>=1.9.4,<2"
+	$(PY) tools/pydeps.py dev > $(VENV)/requirements.txt
+	$(PY) -m pip install -q -r $(VENV)/requirements.txt
+	@touch $@
+
+build: $(DEPS_STAMP)
+	$(VENV)/bin/maturin develop --release -q
+
+demo: build
+	$(VENV)/bin/openral run --duration $(DEMO_SECONDS)
+
+check-rust: build
+	cargo fmt --all --check
+	cargo clippy --workspace --all-targets --release -q -- -D warnings
+	ORT_DYLIB_PATH="$(ORT_LIB)" cargo test --release -q -p teebus -p detect -p nvmm
+
+check-python: build
+	$(VENV)/bin/ruff check python tests bench tools
+	$(VENV)/bin/ruff format --check python tests bench tools
+	$(VENV)/bin/mypy
+	$(PY) -m pytest
+
+test: check-rust check-python
+
+bench: build
+	$(PY) -m bench.attach_detach
+
+wheel: $(DEPS_STAMP)
+	$(VENV)/bin/maturin build --release -o dist
+
+clean:
+	rm -rf $(CARGO_TARGET_DIR) dist

@@ -1,0 +1,548 @@
+//! Python face of `crates/detect`: numpy ⇄ `ImageView`/slices, `detect::Error` →
+//! `openral.errors.DetectorError`. Conversion and error mapping only; every behaviour
+//! (sampling, decoding, validation) lives in the `detect` crate.
+//!
+//! Registered into `openral._native` by [`register`]:
+//! `init_onnxruntime`, `onnxruntime_info`, `preprocess`, `preprocess_transform`,
+//! `decode_nanodet`, `decode_rtdetr`, and the class `OnnxDetector`.
+//!
+//! Frames are borrowed, not copied, while the GIL is released: the caller must not mutate a
+//! frame array from another thread during the call.
+
+use std::path::PathBuf;
+use std::sync::Mutex;
+
+use ::detect as det;
+use numpy::{
+    IxDyn, PyArray1, PyArray3, PyArray4, PyArrayDyn, PyArrayMethods, PyReadonlyArray3,
+    PyUntypedArrayMethods,
+};
+use pyo3::exceptions::PyRuntimeError;
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyType};
+
+/// One detection as Python sees it: `(class_id, score, x1, y1, x2, y2)` in frame pixels.
+type PyDetection = (u32, f32, f32, f32, f32, f32);
+
+/// Builds an `openral.errors.DetectorError` with `message` (and `.code` when given).
+fn detector_error(py: Python<'_>, message: String, code: Option<&'static str>) -> PyErr {
+    let class = py
+        .import("openral.errors")
+        .and_then(|m| m.getattr("DetectorError"))
+        .and_then(|c| c.cast_into::<PyType>().map_err(PyErr::from));
+    let err = match class {
+        Ok(cls) => PyErr::from_type(cls, message),
+        Err(_) => return PyRuntimeError::new_err(format!("DetectorError: {message}")),
+    };
+    if let Some(code) = code {
+        // Best effort: the message already says everything.
+        let _ = err.value(py).setattr("code", code);
+    }
+    err
+}
+
+/// Maps every `detect::Error` to `DetectorError`, with the variant's stable `.code`.
+fn to_py(e: det::Error) -> PyErr {
+    Python::attach(|py| detector_error(py, e.to_string(), Some(e.code())))
+}
+
+/// A `DetectorError` for bad arguments (`.code = "bad_argument"`).
+fn bad_argument(message: String) -> PyErr {
+    Python::attach(|py| detector_error(py, message, Some("bad_argument")))
+}
+
+fn parse<T>(what: &str, value: &str, f: fn(&str) -> Option<T>, allowed: &str) -> PyResult<T> {
+    f(value).ok_or_else(|| bad_argument(format!("unknown {what} {value:?}; expected {allowed}")))
+}
+
+fn describe_array(obj: &Bound<'_, PyAny>) -> String {
+    let attr = |name: &str| {
+        obj.getattr(name)
+            .and_then(|v| v.str().map(|s| s.to_string()))
+            .ok()
+    };
+    match (attr("dtype"), attr("shape")) {
+        (Some(dtype), Some(shape)) => format!("a {dtype} array of shape {shape}"),
+        _ => format!(
+            "a {}",
+            obj.get_type()
+                .name()
+                .map(|n| n.to_string())
+                .unwrap_or_else(|_| "non-array".into())
+        ),
+    }
+}
+
+/// Borrows an HxWxC uint8 C-contiguous array as a readonly numpy view.
+fn frame_array<'py>(frame: &Bound<'py, PyAny>) -> PyResult<PyReadonlyArray3<'py, u8>> {
+    let arr = frame.cast::<PyArray3<u8>>().map_err(|_| {
+        bad_argument(format!(
+            "frame must be a uint8 numpy array of shape (H, W, C) with C in {{3, 4}}; got {}",
+            describe_array(frame)
+        ))
+    })?;
+    if !arr.is_c_contiguous() {
+        return Err(bad_argument(
+            "frame must be C-contiguous (use numpy.ascontiguousarray)".into(),
+        ));
+    }
+    arr.try_readonly()
+        .map_err(|e| bad_argument(format!("frame cannot be borrowed: {e}")))
+}
+
+/// The `ImageView` of a borrowed frame in `input_format`.
+fn image_view<'a>(
+    arr: &'a PyReadonlyArray3<'_, u8>,
+    input_format: &str,
+) -> PyResult<det::ImageView<'a>> {
+    let format = parse(
+        "input_format",
+        input_format,
+        det::PixelFormat::parse,
+        "RGB, BGR, RGBA, BGRA, RGBx or BGRx",
+    )?;
+    let (h, w, c) = match arr.shape() {
+        &[h, w, c] => (h, w, c),
+        other => {
+            return Err(bad_argument(format!(
+                "frame shape {other:?} is not (H, W, C)"
+            )))
+        }
+    };
+    if c != format.bytes_per_pixel() {
+        return Err(bad_argument(format!(
+            "input_format {input_format} needs {} channels, the frame has {c}",
+            format.bytes_per_pixel()
+        )));
+    }
+    let data = arr
+        .as_slice()
+        .map_err(|e| bad_argument(format!("frame is not contiguous: {e}")))?;
+    det::ImageView::packed(data, w, h, format).map_err(to_py)
+}
+
+#[allow(clippy::too_many_arguments)] // mirrors the Python signature
+fn preprocess_config(
+    width: usize,
+    height: usize,
+    color_order: &str,
+    scale: f32,
+    mean: [f32; 3],
+    std: [f32; 3],
+    resize: &str,
+    pad_value: u8,
+) -> PyResult<det::PreprocessConfig> {
+    Ok(det::PreprocessConfig {
+        width,
+        height,
+        color_order: parse(
+            "color_order",
+            color_order,
+            det::ColorOrder::parse,
+            "RGB or BGR",
+        )?,
+        scale,
+        mean,
+        std,
+        resize: parse(
+            "resize",
+            resize,
+            det::ResizeMode::parse,
+            "stretch or letterbox",
+        )?,
+        pad_value,
+    })
+}
+
+fn transform_tuple(t: det::Transform) -> (f32, f32, f32, f32) {
+    (t.scale_x, t.scale_y, t.pad_x, t.pad_y)
+}
+
+fn transform_from(t: Option<(f32, f32, f32, f32)>) -> det::Transform {
+    t.map_or_else(
+        det::Transform::identity,
+        |(scale_x, scale_y, pad_x, pad_y)| det::Transform {
+            scale_x,
+            scale_y,
+            pad_x,
+            pad_y,
+        },
+    )
+}
+
+fn py_detections(dets: &[det::Detection]) -> Vec<PyDetection> {
+    dets.iter()
+        .map(|d| (d.class_id, d.score, d.x1, d.y1, d.x2, d.y2))
+        .collect()
+}
+
+/// Borrows a C-contiguous numpy array of `T` as a flat slice, with its shape.
+fn flat<'py, T: numpy::Element>(
+    what: &str,
+    obj: &Bound<'py, PyAny>,
+) -> PyResult<numpy::PyReadonlyArrayDyn<'py, T>> {
+    let arr = obj.cast::<PyArrayDyn<T>>().map_err(|_| {
+        bad_argument(format!(
+            "{what} must be a {} numpy array; got {}",
+            std::any::type_name::<T>(),
+            describe_array(obj)
+        ))
+    })?;
+    if !arr.is_c_contiguous() {
+        return Err(bad_argument(format!("{what} must be C-contiguous")));
+    }
+    arr.try_readonly()
+        .map_err(|e| bad_argument(format!("{what} cannot be borrowed: {e}")))
+}
+
+fn slice_of<'a, T: numpy::Element>(
+    what: &str,
+    arr: &'a numpy::PyReadonlyArrayDyn<'_, T>,
+) -> PyResult<&'a [T]> {
+    arr.as_slice()
+        .map_err(|e| bad_argument(format!("{what} is not contiguous: {e}")))
+}
+
+fn info_dict<'py>(py: Python<'py>, info: &det::RuntimeInfo) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    d.set_item("path", info.path.to_string_lossy().into_owned())?;
+    d.set_item("version", &info.version)?;
+    d.set_item("providers", info.providers.clone())?;
+    Ok(d)
+}
+
+/// Loads ONNX Runtime from `path` (absolute path of `libonnxruntime.so.1.*`), or from
+/// `$ORT_DYLIB_PATH` when `path` is None; once per process.
+///
+/// Returns `{"path", "version", "providers"}`. Raises `DetectorError` (`.code`
+/// `runtime_missing`, `runtime_too_old`, `runtime_load`, `runtime_conflict`).
+#[pyfunction]
+#[pyo3(signature = (path=None))]
+fn init_onnxruntime(py: Python<'_>, path: Option<PathBuf>) -> PyResult<Bound<'_, PyDict>> {
+    let info = py
+        .detach(|| det::runtime::init(path.as_deref()))
+        .map_err(to_py)?;
+    info_dict(py, &info)
+}
+
+/// The loaded runtime's `{"path", "version", "providers"}`, or None before `init_onnxruntime`.
+#[pyfunction]
+fn onnxruntime_info(py: Python<'_>) -> PyResult<Option<Bound<'_, PyDict>>> {
+    det::runtime::info().map(|i| info_dict(py, i)).transpose()
+}
+
+/// HxWxC uint8 frame → float32 `[1, 3, height, width]` model input (see `crates/detect`
+/// `preprocess.rs` for the exact arithmetic).
+#[pyfunction]
+#[pyo3(signature = (frame, width, height, color_order, scale, mean, std, resize, pad_value, input_format="RGB"))]
+#[allow(clippy::too_many_arguments)] // mirrors the Python signature
+fn preprocess<'py>(
+    py: Python<'py>,
+    frame: &Bound<'py, PyAny>,
+    width: usize,
+    height: usize,
+    color_order: &str,
+    scale: f32,
+    mean: [f32; 3],
+    std: [f32; 3],
+    resize: &str,
+    pad_value: u8,
+    input_format: &str,
+) -> PyResult<Bound<'py, PyArray4<f32>>> {
+    let cfg = preprocess_config(
+        width,
+        height,
+        color_order,
+        scale,
+        mean,
+        std,
+        resize,
+        pad_value,
+    )?;
+    cfg.validate().map_err(to_py)?;
+    let arr = frame_array(frame)?;
+    let view = image_view(&arr, input_format)?;
+    let out = PyArray4::<f32>::zeros(py, [1, 3, height, width], false);
+    {
+        let mut rw = out
+            .try_readwrite()
+            .map_err(|e| bad_argument(format!("output cannot be borrowed: {e}")))?;
+        let dst = rw
+            .as_slice_mut()
+            .map_err(|e| bad_argument(format!("output is not contiguous: {e}")))?;
+        py.detach(|| det::preprocess(&view, &cfg, dst))
+            .map_err(to_py)?;
+    }
+    Ok(out)
+}
+
+/// The `(scale_x, scale_y, pad_x, pad_y)` that maps model-input pixels back to a
+/// `frame_w x frame_h` frame under `resize` (`x_frame = (x - pad_x) / scale_x`).
+#[pyfunction]
+fn preprocess_transform(
+    frame_w: usize,
+    frame_h: usize,
+    width: usize,
+    height: usize,
+    resize: &str,
+) -> PyResult<(f32, f32, f32, f32)> {
+    let cfg = preprocess_config(width, height, "RGB", 1.0, [0.0; 3], [1.0; 3], resize, 0)?;
+    det::Transform::for_frame(frame_w, frame_h, &cfg)
+        .map(transform_tuple)
+        .map_err(to_py)
+}
+
+/// NanoDet outputs (float32 arrays, any order: matched by shape) → detections in frame pixels.
+#[pyfunction]
+#[pyo3(signature = (outputs, input_w, input_h, frame_w, frame_h, transform=None, num_classes=80, reg_max=10, strides=vec![8, 16, 32], score_threshold=0.35, nms_iou=0.5))]
+#[allow(clippy::too_many_arguments)] // mirrors the Python signature
+fn decode_nanodet(
+    py: Python<'_>,
+    outputs: Vec<Bound<'_, PyAny>>,
+    input_w: usize,
+    input_h: usize,
+    frame_w: usize,
+    frame_h: usize,
+    transform: Option<(f32, f32, f32, f32)>,
+    num_classes: usize,
+    reg_max: usize,
+    strides: Vec<usize>,
+    score_threshold: f32,
+    nms_iou: f32,
+) -> PyResult<Vec<PyDetection>> {
+    let params = det::NanoDetParams {
+        input_width: input_w,
+        input_height: input_h,
+        strides,
+        num_classes,
+        reg_max,
+        score_threshold,
+        nms_iou,
+    };
+    let arrays = outputs
+        .iter()
+        .enumerate()
+        .map(|(i, o)| flat::<f32>(&format!("outputs[{i}]"), o))
+        .collect::<PyResult<Vec<_>>>()?;
+    let shapes: Vec<Vec<i64>> = arrays
+        .iter()
+        .map(|a| a.shape().iter().map(|&d| d as i64).collect())
+        .collect();
+    let mut tensors = Vec::with_capacity(arrays.len());
+    for (i, (a, s)) in arrays.iter().zip(&shapes).enumerate() {
+        tensors.push((s.as_slice(), slice_of(&format!("outputs[{i}]"), a)?));
+    }
+    let t = transform_from(transform);
+    let dets = py
+        .detach(|| {
+            let (scores, boxes) = det::match_nanodet_outputs(&tensors, &params)?;
+            det::decode_nanodet(&scores, &boxes, &params, &t, (frame_w, frame_h))
+        })
+        .map_err(to_py)?;
+    Ok(py_detections(&dets))
+}
+
+/// RT-DETR / D-FINE deploy outputs of one image (`labels` int64, `boxes` float32 xyxy in the
+/// pixels of the `orig_target_sizes` fed, `scores` float32; a leading batch axis of 1 is fine)
+/// → detections in frame pixels. `transform` maps those pixels to the frame (default identity).
+#[pyfunction]
+#[pyo3(signature = (labels, boxes, scores, score_threshold, frame_w, frame_h, transform=None))]
+#[allow(clippy::too_many_arguments)] // mirrors the Python signature
+fn decode_rtdetr(
+    labels: &Bound<'_, PyAny>,
+    boxes: &Bound<'_, PyAny>,
+    scores: &Bound<'_, PyAny>,
+    score_threshold: f32,
+    frame_w: usize,
+    frame_h: usize,
+    transform: Option<(f32, f32, f32, f32)>,
+) -> PyResult<Vec<PyDetection>> {
+    let (l, b, s) = (
+        flat::<i64>("labels", labels)?,
+        flat::<f32>("boxes", boxes)?,
+        flat::<f32>("scores", scores)?,
+    );
+    let dets = det::decode_rtdetr(
+        slice_of("labels", &l)?,
+        slice_of("boxes", &b)?,
+        slice_of("scores", &s)?,
+        score_threshold,
+        &transform_from(transform),
+        (frame_w, frame_h),
+    )
+    .map_err(to_py)?;
+    Ok(py_detections(&dets))
+}
+
+/// An ONNX detector (NanoDet or RT-DETR deploy format) on ONNX Runtime's CPU provider.
+#[pyclass(frozen, name = "OnnxDetector", module = "openral._native")]
+pub struct OnnxDetector {
+    // One session must not run concurrently; the lock is taken with the GIL released.
+    inner: Mutex<det::OnnxDetector>,
+    engine: &'static str,
+    input_size: (usize, usize),
+    model_path: String,
+}
+
+impl OnnxDetector {
+    fn with<R>(&self, f: impl FnOnce(&mut det::OnnxDetector) -> det::Result<R>) -> PyResult<R> {
+        let mut guard = self.inner.lock().map_err(|_| {
+            bad_argument("the detector is unusable after a panic in an earlier call".into())
+        })?;
+        f(&mut guard).map_err(to_py)
+    }
+}
+
+#[pymethods]
+impl OnnxDetector {
+    /// Loads `model_path` and checks it against `engine` (`nanodet` / `nanodet_onnx`,
+    /// `rtdetr` / `rtdetr_onnx` / `dfine`). Loads ONNX Runtime from `$ORT_DYLIB_PATH` if
+    /// `init_onnxruntime` has not run.
+    #[new]
+    #[pyo3(signature = (model_path, engine, input_w, input_h, color_order, scale, mean, std, resize, pad_value, num_classes, score_threshold, nms_iou, intra_threads=None))]
+    #[allow(clippy::too_many_arguments)] // mirrors the Python signature
+    fn new(
+        py: Python<'_>,
+        model_path: PathBuf,
+        engine: &str,
+        input_w: usize,
+        input_h: usize,
+        color_order: &str,
+        scale: f32,
+        mean: [f32; 3],
+        std: [f32; 3],
+        resize: &str,
+        pad_value: u8,
+        num_classes: usize,
+        score_threshold: f32,
+        nms_iou: f32,
+        intra_threads: Option<usize>,
+    ) -> PyResult<Self> {
+        let engine = parse(
+            "engine",
+            engine,
+            det::Engine::parse,
+            "nanodet_onnx or rtdetr_onnx",
+        )?;
+        let config = det::DetectorConfig {
+            engine,
+            preprocess: preprocess_config(
+                input_w,
+                input_h,
+                color_order,
+                scale,
+                mean,
+                std,
+                resize,
+                pad_value,
+            )?,
+            num_classes,
+            score_threshold,
+            nms_iou,
+            intra_threads,
+        };
+        let model_path_str = model_path.to_string_lossy().into_owned();
+        let inner = py
+            .detach(|| det::OnnxDetector::load(&model_path, config))
+            .map_err(to_py)?;
+        Ok(OnnxDetector {
+            inner: Mutex::new(inner),
+            engine: match engine {
+                det::Engine::NanoDet => "nanodet_onnx",
+                det::Engine::RtDetr => "rtdetr_onnx",
+            },
+            input_size: (input_w, input_h),
+            model_path: model_path_str,
+        })
+    }
+
+    /// Detects objects in an HxWxC uint8 frame (GIL released).
+    ///
+    /// Returns `(detections, timings)`: `[(class_id, score, x1, y1, x2, y2), ...]` in frame
+    /// pixels, highest score first, and `{"preprocess_us", "infer_us", "decode_us"}`.
+    #[pyo3(signature = (frame, input_format="RGB"))]
+    fn detect<'py>(
+        &self,
+        py: Python<'py>,
+        frame: &Bound<'py, PyAny>,
+        input_format: &str,
+    ) -> PyResult<(Vec<PyDetection>, Bound<'py, PyDict>)> {
+        let arr = frame_array(frame)?;
+        let view = image_view(&arr, input_format)?;
+        let out = py.detach(|| self.with(|d| d.detect(&view)))?;
+        let timings = PyDict::new(py);
+        timings.set_item("preprocess_us", out.timings.preprocess_us)?;
+        timings.set_item("infer_us", out.timings.infer_us)?;
+        timings.set_item("decode_us", out.timings.decode_us)?;
+        Ok((py_detections(&out.detections), timings))
+    }
+
+    /// Runs the model on a preprocessed float32 `[1, 3, H, W]` input; returns
+    /// `[(name, array), ...]` in the model's output order (RT-DETR gets
+    /// `orig_target_sizes = (W, H)`).
+    fn run_raw<'py>(
+        &self,
+        py: Python<'py>,
+        input: &Bound<'py, PyAny>,
+    ) -> PyResult<Vec<(String, Bound<'py, PyAny>)>> {
+        let arr = flat::<f32>("input", input)?;
+        let data = slice_of("input", &arr)?;
+        let raw = py.detach(|| self.with(|d| d.run_raw(data)))?;
+        raw.into_iter()
+            .map(|r| {
+                let dims: Vec<usize> = r.shape.iter().map(|&d| d.max(0) as usize).collect();
+                let array = match r.data {
+                    det::TensorData::F32(v) => {
+                        PyArray1::from_vec(py, v).reshape(IxDyn(&dims))?.into_any()
+                    }
+                    det::TensorData::I64(v) => {
+                        PyArray1::from_vec(py, v).reshape(IxDyn(&dims))?.into_any()
+                    }
+                };
+                Ok((r.name, array))
+            })
+            .collect()
+    }
+
+    /// The model's inputs and outputs (names, element types, shapes), as text.
+    fn describe(&self) -> PyResult<String> {
+        self.with(|d| Ok(d.describe()))
+    }
+
+    /// `nanodet_onnx` or `rtdetr_onnx`.
+    #[getter]
+    fn engine(&self) -> &'static str {
+        self.engine
+    }
+
+    /// `(width, height)` of the model input.
+    #[getter]
+    fn input_size(&self) -> (usize, usize) {
+        self.input_size
+    }
+
+    /// The model file.
+    #[getter]
+    fn model_path(&self) -> &str {
+        &self.model_path
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "OnnxDetector(engine={:?}, input_size={:?}, model_path={:?})",
+            self.engine, self.input_size, self.model_path
+        )
+    }
+}
+
+/// Adds this module's functions and classes to `openral._native`.
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(init_onnxruntime, m)?)?;
+    m.add_function(wrap_pyfunction!(onnxruntime_info, m)?)?;
+    m.add_function(wrap_pyfunction!(preprocess, m)?)?;
+    m.add_function(wrap_pyfunction!(preprocess_transform, m)?)?;
+    m.add_function(wrap_pyfunction!(decode_nanodet, m)?)?;
+    m.add_function(wrap_pyfunction!(decode_rtdetr, m)?)?;
+    m.add_class::<OnnxDetector>()?;
+    Ok(())
+}

@@ -1,0 +1,135 @@
+"""The capability probe: what this host offers the perception bus.
+
+Nothing here imports torch, transformers or rclpy; optional packages are found with
+``importlib.util.find_spec`` and the CUDA driver is asked through its C API with ctypes.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import importlib.metadata
+import importlib.util
+from dataclasses import dataclass, field
+
+from openral import _native
+
+__all__ = ["CudaDevice", "Platform", "detect_platform", "GST_ELEMENTS"]
+
+#: Elements the doctor reports, grouped by what they are for.
+GST_ELEMENTS: dict[str, tuple[str, ...]] = {
+    "core": ("tee", "queue", "appsrc", "appsink", "videotestsrc", "clocksync"),
+    "convert": ("videoconvertscale", "videoconvert", "videoscale"),
+    "decode": ("uridecodebin", "decodebin", "jpegdec", "avdec_h264", "pngdec"),
+    "capture": ("v4l2src", "rtspsrc", "souphttpsrc"),
+    "cuda": ("cudaupload", "cudadownload", "nvh264dec", "nvh265dec", "nvjpegdec"),
+    "deepstream": ("nvvideoconvert", "nvstreammux", "nvinfer"),
+}
+
+
+@dataclass(frozen=True)
+class CudaDevice:
+    """One CUDA device as the driver reports it."""
+
+    index: int
+    name: str
+    compute_capability: tuple[int, int]
+    total_memory_mb: int
+
+
+@dataclass(frozen=True)
+class Platform:
+    """What the host offers. See :func:`detect_platform`."""
+
+    gstreamer: str
+    elements: dict[str, bool]
+    cuda_driver: str | None
+    cuda_devices: list[CudaDevice] = field(default_factory=list)
+    cuda_error: str | None = None
+    onnxruntime: str | None = None
+    ort_providers: list[str] = field(default_factory=list)
+    packages: dict[str, str | None] = field(default_factory=dict)
+
+    @property
+    def has_cuda(self) -> bool:
+        """A CUDA driver with at least one device."""
+        return bool(self.cuda_devices)
+
+    @property
+    def gst_cuda(self) -> bool:
+        """GStreamer's nvcodec CUDA memory elements are registered."""
+        return self.elements.get("cudaupload", False) and self.elements.get("cudadownload", False)
+
+    @property
+    def deepstream(self) -> bool:
+        """DeepStream / NVMM elements are registered."""
+        return self.elements.get("nvvideoconvert", False)
+
+
+def _probe_cuda() -> tuple[str | None, list[CudaDevice], str | None]:
+    try:
+        lib = ctypes.CDLL("libcuda.so.1")
+    except OSError as e:
+        return None, [], f"no CUDA driver (libcuda.so.1: {e})"
+    if lib.cuInit(0) != 0:
+        return None, [], "cuInit failed (driver present but no usable device)"
+    ver = ctypes.c_int(0)
+    lib.cuDriverGetVersion(ctypes.byref(ver))
+    driver = f"{ver.value // 1000}.{(ver.value % 1000) // 10}"
+    count = ctypes.c_int(0)
+    lib.cuDeviceGetCount(ctypes.byref(count))
+    devices = []
+    for i in range(count.value):
+        dev = ctypes.c_int(0)
+        if lib.cuDeviceGet(ctypes.byref(dev), i) != 0:
+            continue
+        name = ctypes.create_string_buffer(256)
+        lib.cuDeviceGetName(name, 256, dev)
+        major, minor = ctypes.c_int(0), ctypes.c_int(0)
+        lib.cuDeviceGetAttribute(ctypes.byref(major), 75, dev)  # COMPUTE_CAPABILITY_MAJOR
+        lib.cuDeviceGetAttribute(ctypes.byref(minor), 76, dev)  # COMPUTE_CAPABILITY_MINOR
+        mem = ctypes.c_size_t(0)
+        lib.cuDeviceTotalMem_v2(ctypes.byref(mem), dev)
+        devices.append(
+            CudaDevice(i, name.value.decode(errors="replace"), (major.value, minor.value),
+                       mem.value // (1 << 20))
+        )
+    return driver, devices, None
+
+
+def _version(dist: str) -> str | None:
+    try:
+        return importlib.metadata.version(dist)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+def detect_platform() -> Platform:
+    """Probes GStreamer, the CUDA driver, ONNX Runtime and the optional Python packages."""
+    elements = {e: _native.has_element(e) for group in GST_ELEMENTS.values() for e in group}
+    driver, devices, cuda_error = _probe_cuda()
+    ort_version, providers = None, []
+    if importlib.util.find_spec("onnxruntime") is not None:
+        import onnxruntime
+
+        ort_version = str(onnxruntime.__version__)
+        providers = list(onnxruntime.get_available_providers())
+    packages = {
+        name: _version(dist)
+        for name, dist in (
+            ("torch", "torch"),
+            ("transformers", "transformers"),
+            ("rclpy", "ros-rclpy"),
+            ("pyzmq", "pyzmq"),
+            ("nvidia-cuda-nvrtc", "nvidia-cuda-nvrtc"),
+        )
+    }
+    return Platform(
+        gstreamer=_native.gstreamer_version(),
+        elements=elements,
+        cuda_driver=driver,
+        cuda_devices=devices,
+        cuda_error=cuda_error,
+        onnxruntime=ort_version,
+        ort_providers=providers,
+        packages=packages,
+    )
