@@ -60,7 +60,14 @@ class GpuError(OpenralError):
 
 
 class DetectorError(OpenralError):
-    """A detector could not be built or failed on a frame."""
+    """A detector could not be built or failed on a frame.
+
+    Attributes:
+        code: A stable snake_case code when the native layer raised it (``runtime_missing``,
+            ``model_load``, ``model_mismatch``, ``bad_frame``, ``bad_argument``, ...).
+    """
+
+    code: str = "detector_error"
 
 
 class SidecarError(DetectorError):

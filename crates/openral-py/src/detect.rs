@@ -17,39 +17,13 @@ use numpy::{
     IxDyn, PyArray1, PyArray3, PyArray4, PyArrayDyn, PyArrayMethods, PyReadonlyArray3,
     PyUntypedArrayMethods,
 };
-use pyo3::exceptions::PyRuntimeError;
 use pyo3::prelude::*;
-use pyo3::types::{PyDict, PyType};
+use pyo3::types::PyDict;
 
 /// One detection as Python sees it: `(class_id, score, x1, y1, x2, y2)` in frame pixels.
 type PyDetection = (u32, f32, f32, f32, f32, f32);
 
-/// Builds an `openral.errors.DetectorError` with `message` (and `.code` when given).
-fn detector_error(py: Python<'_>, message: String, code: Option<&'static str>) -> PyErr {
-    let class = py
-        .import("openral.errors")
-        .and_then(|m| m.getattr("DetectorError"))
-        .and_then(|c| c.cast_into::<PyType>().map_err(PyErr::from));
-    let err = match class {
-        Ok(cls) => PyErr::from_type(cls, message),
-        Err(_) => return PyRuntimeError::new_err(format!("DetectorError: {message}")),
-    };
-    if let Some(code) = code {
-        // Best effort: the message already says everything.
-        let _ = err.value(py).setattr("code", code);
-    }
-    err
-}
-
-/// Maps every `detect::Error` to `DetectorError`, with the variant's stable `.code`.
-fn to_py(e: det::Error) -> PyErr {
-    Python::attach(|py| detector_error(py, e.to_string(), Some(e.code())))
-}
-
-/// A `DetectorError` for bad arguments (`.code = "bad_argument"`).
-fn bad_argument(message: String) -> PyErr {
-    Python::attach(|py| detector_error(py, message, Some("bad_argument")))
-}
+use crate::errors::{detect as to_py, detector_bad_argument as bad_argument};
 
 fn parse<T>(what: &str, value: &str, f: fn(&str) -> Option<T>, allowed: &str) -> PyResult<T> {
     f(value).ok_or_else(|| bad_argument(format!("unknown {what} {value:?}; expected {allowed}")))

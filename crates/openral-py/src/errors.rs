@@ -7,16 +7,21 @@ use pyo3::exceptions::PyRuntimeError;
 use pyo3::prelude::*;
 use pyo3::types::PyType;
 
-/// Builds an instance of `openral.errors.<class>` with `message`.
-pub fn openral_error(py: Python<'_>, class: &str, message: String) -> PyErr {
+/// Builds an instance of `openral.errors.<class>` with `message` (and a stable `.code`).
+pub fn openral_error(py: Python<'_>, class: &str, message: String, code: Option<&str>) -> PyErr {
     let cls = py
         .import("openral.errors")
         .and_then(|m| m.getattr(class))
         .and_then(|c| c.cast_into::<PyType>().map_err(PyErr::from));
-    match cls {
+    let err = match cls {
         Ok(cls) => PyErr::from_type(cls, message),
-        Err(_) => PyRuntimeError::new_err(format!("{class}: {message}")),
+        Err(_) => return PyRuntimeError::new_err(format!("{class}: {message}")),
+    };
+    if let Some(code) = code {
+        // Best effort: the message already says everything.
+        let _ = err.value(py).setattr("code", code);
     }
+    err
 }
 
 /// The Python class of each camera-bus error.
@@ -30,5 +35,15 @@ pub fn bus(e: teebus::Error) -> PyErr {
         E::BranchExists(_) => "BranchExists",
         E::Init(_) | E::MissingElement(_) | E::State(_) | E::Gst(_) => "BusError",
     };
-    Python::attach(|py| openral_error(py, class, e.to_string()))
+    Python::attach(|py| openral_error(py, class, e.to_string(), None))
+}
+
+/// Every inference error is a `DetectorError`, with the variant's stable `.code`.
+pub fn detect(e: detect::Error) -> PyErr {
+    Python::attach(|py| openral_error(py, "DetectorError", e.to_string(), Some(e.code())))
+}
+
+/// A `DetectorError` for bad arguments (`.code = "bad_argument"`).
+pub fn detector_bad_argument(message: String) -> PyErr {
+    Python::attach(|py| openral_error(py, "DetectorError", message, Some("bad_argument")))
 }

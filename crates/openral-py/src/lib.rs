@@ -2,6 +2,7 @@
 //! behaviour lives in `teebus`, `detect` and friends, and the public Python API in `openral.*`.
 
 mod bus;
+mod detect;
 mod errors;
 
 use pyo3::prelude::*;
@@ -15,6 +16,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<bus::BranchStats>()?;
     m.add_function(wrap_pyfunction!(bus::gstreamer_version, m)?)?;
     m.add_function(wrap_pyfunction!(bus::has_element, m)?)?;
+    detect::register(m)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }

@@ -1,0 +1,595 @@
+//! ONNX Runtime sessions wrapped as detectors: load + validate a model against its engine,
+//! then `detect(frame)` = preprocess → `Session::run` → decode.
+//!
+//! ```text
+//!  ImageView ──Preprocessor──▶ input buffer [1,3,H,W] (reused) ──Session::run──▶ outputs
+//!                                                                   │
+//!          Vec<Detection> ◀── decode_nanodet / decode_rtdetr ◀──────┘ (matched by shape / name)
+//! ```
+
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use ort::session::builder::GraphOptimizationLevel;
+use ort::session::{Session, SessionOutputs};
+use ort::value::{Outlet, TensorElementType, TensorRef, ValueType};
+
+use crate::decode::{
+    decode_nanodet, decode_rtdetr, match_nanodet_outputs, nanodet_expected, Detection,
+    NanoDetLevels, NanoDetParams,
+};
+use crate::error::{Error, Result};
+use crate::preprocess::{ImageView, PreprocessConfig, Preprocessor, ResizeMode, Transform};
+use crate::runtime;
+
+/// Which output format (and decoder) a model has.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Engine {
+    /// NanoDet: one image input, per-stride sigmoid scores + DFL box regression, NMS.
+    NanoDet,
+    /// RT-DETR / D-FINE deploy format: `images` + `orig_target_sizes` in,
+    /// `labels`/`boxes`/`scores` out, no NMS.
+    RtDetr,
+}
+
+impl Engine {
+    /// Parses `nanodet` / `nanodet_onnx` and `rtdetr` / `rtdetr_onnx` / `dfine`
+    /// (case-insensitive; the manifest's `engine` names are accepted as is).
+    pub fn parse(name: &str) -> Option<Engine> {
+        match name.to_ascii_lowercase().as_str() {
+            "nanodet" | "nanodet_onnx" => Some(Engine::NanoDet),
+            "rtdetr" | "rtdetr_onnx" | "rt-detr" | "dfine" | "d-fine" => Some(Engine::RtDetr),
+            _ => None,
+        }
+    }
+}
+
+/// How to build and run a detector.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DetectorConfig {
+    /// Output format of the model.
+    pub engine: Engine,
+    /// Input geometry and normalisation.
+    pub preprocess: PreprocessConfig,
+    /// Number of classes the model predicts.
+    pub num_classes: usize,
+    /// Detections need a score above this.
+    pub score_threshold: f32,
+    /// Per-class NMS IoU threshold (NanoDet; unused by RT-DETR).
+    pub nms_iou: f32,
+    /// ONNX Runtime intra-op threads; `None` lets ONNX Runtime choose (one per core).
+    pub intra_threads: Option<usize>,
+}
+
+impl DetectorConfig {
+    /// The bundled NanoDet-g COCO 416 model's configuration.
+    pub fn nanodet_coco_416() -> Self {
+        let p = NanoDetParams::coco_416();
+        DetectorConfig {
+            engine: Engine::NanoDet,
+            preprocess: PreprocessConfig::nanodet_416(),
+            num_classes: p.num_classes,
+            score_threshold: p.score_threshold,
+            nms_iou: p.nms_iou,
+            intra_threads: None,
+        }
+    }
+
+    /// An RT-DETR / D-FINE deploy model at 640x640 (RGB / 255, stretch).
+    pub fn rtdetr_640(num_classes: usize) -> Self {
+        DetectorConfig {
+            engine: Engine::RtDetr,
+            preprocess: PreprocessConfig::rtdetr_640(),
+            num_classes,
+            score_threshold: 0.5,
+            nms_iou: 0.5,
+            intra_threads: None,
+        }
+    }
+
+    /// Checks the thresholds and the preprocessing.
+    ///
+    /// # Errors
+    /// [`Error::BadConfig`] naming the value.
+    pub fn validate(&self) -> Result<()> {
+        self.preprocess.validate()?;
+        let bad = |reason: String| Err(Error::BadConfig { reason });
+        if self.num_classes == 0 {
+            return bad("num_classes must be at least 1".into());
+        }
+        if !(0.0..=1.0).contains(&self.score_threshold) {
+            return bad(format!(
+                "score_threshold {} is outside 0..1",
+                self.score_threshold
+            ));
+        }
+        if !(0.0..=1.0).contains(&self.nms_iou) {
+            return bad(format!("nms_iou {} is outside 0..1", self.nms_iou));
+        }
+        if self.intra_threads == Some(0) {
+            return bad("intra_threads must be at least 1 (or unset)".into());
+        }
+        Ok(())
+    }
+
+    fn nanodet_params(&self) -> NanoDetParams {
+        NanoDetParams {
+            input_width: self.preprocess.width,
+            input_height: self.preprocess.height,
+            strides: vec![8, 16, 32],
+            num_classes: self.num_classes,
+            reg_max: 10,
+            score_threshold: self.score_threshold,
+            nms_iou: self.nms_iou,
+        }
+    }
+}
+
+/// Wall time of each stage of one [`OnnxDetector::detect`] call, in microseconds.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Timings {
+    /// Resize + normalise into the input tensor.
+    pub preprocess_us: u64,
+    /// `Session::run`.
+    pub infer_us: u64,
+    /// Output matching + decoding + NMS.
+    pub decode_us: u64,
+}
+
+/// Detections of one frame and what they cost.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DetectOutput {
+    /// Sorted by score, highest first, in frame pixels.
+    pub detections: Vec<Detection>,
+    /// Stage timings.
+    pub timings: Timings,
+}
+
+/// Element data of a raw output tensor.
+#[derive(Clone, Debug, PartialEq)]
+pub enum TensorData {
+    /// float32 elements.
+    F32(Vec<f32>),
+    /// int64 elements.
+    I64(Vec<i64>),
+}
+
+/// One output tensor as the model produced it, for recording and debugging.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RawOutput {
+    /// Output name in the graph.
+    pub name: String,
+    /// Dimensions.
+    pub shape: Vec<i64>,
+    /// Row-major elements.
+    pub data: TensorData,
+}
+
+/// Engine-specific names resolved at load.
+#[derive(Clone, Debug)]
+enum Layout {
+    NanoDet {
+        input: String,
+        params: NanoDetParams,
+    },
+    RtDetr,
+}
+
+const RTDETR_IMAGES: &str = "images";
+const RTDETR_SIZES: &str = "orig_target_sizes";
+const RTDETR_LABELS: &str = "labels";
+const RTDETR_BOXES: &str = "boxes";
+const RTDETR_SCORES: &str = "scores";
+
+/// A loaded detector model. `Send`: it may move to (and run on) another thread; `detect`
+/// takes `&mut self` because one ONNX Runtime session must not run concurrently.
+#[derive(Debug)]
+pub struct OnnxDetector {
+    session: Session,
+    path: PathBuf,
+    config: DetectorConfig,
+    layout: Layout,
+    pre: Preprocessor,
+    // The input tensor's storage, written in place every frame.
+    input: Vec<f32>,
+}
+
+fn describe_outlets(outlets: &[Outlet]) -> String {
+    outlets
+        .iter()
+        .map(|o| format!("{} {}", o.name(), describe_type(o.dtype())))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+fn describe_type(t: &ValueType) -> String {
+    match t {
+        ValueType::Tensor { ty, shape, .. } => format!("{ty} {shape:?}"),
+        other => format!("{other:?}"),
+    }
+}
+
+fn describe_model(session: &Session) -> String {
+    format!(
+        "inputs [{}], outputs [{}]",
+        describe_outlets(session.inputs()),
+        describe_outlets(session.outputs())
+    )
+}
+
+/// A tensor outlet's element type and shape, or `None` for non-tensors.
+fn tensor_of(o: &Outlet) -> Option<(TensorElementType, &[i64])> {
+    match o.dtype() {
+        ValueType::Tensor { ty, shape, .. } => Some((*ty, &shape[..])),
+        _ => None,
+    }
+}
+
+/// A declared dimension matches when equal or dynamic (negative).
+fn dim_ok(declared: i64, wanted: usize) -> bool {
+    declared < 0 || usize::try_from(declared).is_ok_and(|d| d == wanted)
+}
+
+fn ort_err(e: impl std::fmt::Display) -> String {
+    e.to_string()
+}
+
+impl OnnxDetector {
+    /// Loads `model_path` and checks its inputs and outputs against `config.engine`.
+    ///
+    /// Loads the runtime from `$ORT_DYLIB_PATH` first if [`runtime::init`] has not run.
+    ///
+    /// # Errors
+    /// [`Error::BadConfig`]; the runtime errors of [`runtime::init`]; [`Error::ModelLoad`] for
+    /// a missing or corrupt file; [`Error::ModelMismatch`] when the graph does not fit the
+    /// engine or the configured input size.
+    pub fn load(model_path: impl AsRef<Path>, config: DetectorConfig) -> Result<Self> {
+        config.validate()?;
+        if runtime::info().is_none() {
+            runtime::init(None)?;
+        }
+        let path = model_path.as_ref().to_path_buf();
+        let model_err = |reason: String| Error::ModelLoad {
+            path: path.clone(),
+            reason,
+        };
+        if !path.is_file() {
+            return Err(model_err("no such file".into()));
+        }
+        let threads = config.intra_threads;
+        let built = catch_unwind(AssertUnwindSafe(
+            || -> std::result::Result<Session, String> {
+                let mut builder = Session::builder()
+                    .map_err(ort_err)?
+                    .with_optimization_level(GraphOptimizationLevel::Level3)
+                    .map_err(ort_err)?;
+                if let Some(n) = threads {
+                    builder = builder.with_intra_threads(n).map_err(ort_err)?;
+                }
+                builder.commit_from_file(&path).map_err(ort_err)
+            },
+        ));
+        let session = match built {
+            Ok(Ok(s)) => s,
+            Ok(Err(reason)) => return Err(model_err(reason)),
+            Err(_) => return Err(model_err("ONNX Runtime panicked loading the model".into())),
+        };
+        let layout = match config.engine {
+            Engine::NanoDet => validate_nanodet(&session, &config)?,
+            Engine::RtDetr => validate_rtdetr(&session, &config)?,
+        };
+        let pre = Preprocessor::new(config.preprocess.clone())?;
+        let input = vec![0.0; config.preprocess.tensor_len()];
+        Ok(OnnxDetector {
+            session,
+            path,
+            config,
+            layout,
+            pre,
+            input,
+        })
+    }
+
+    /// The model file.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The configuration it was loaded with.
+    pub fn config(&self) -> &DetectorConfig {
+        &self.config
+    }
+
+    /// The model's inputs and outputs, as text (names, element types, shapes).
+    pub fn describe(&self) -> String {
+        describe_model(&self.session)
+    }
+
+    /// Detects objects in one frame.
+    ///
+    /// # Errors
+    /// [`Error::BadFrame`]; [`Error::Inference`] when ONNX Runtime fails;
+    /// [`Error::ModelMismatch`] when the outputs produced do not have the expected shapes.
+    pub fn detect(&mut self, image: &ImageView<'_>) -> Result<DetectOutput> {
+        let t0 = Instant::now();
+        let transform = self.pre.run(image, &mut self.input)?;
+        let t1 = Instant::now();
+        let frame = (image.width, image.height);
+        let (w, h) = (self.config.preprocess.width, self.config.preprocess.height);
+        let (detections, t2) = match &self.layout {
+            Layout::NanoDet { params, .. } => {
+                let outputs = run_session(&mut self.session, &self.input, w, h, None)?;
+                let t2 = Instant::now();
+                let (scores, boxes) = nanodet_outputs(&outputs, params)?;
+                (
+                    decode_nanodet(&scores, &boxes, params, &transform, frame)?,
+                    t2,
+                )
+            }
+            Layout::RtDetr => {
+                // Stretch: ask for boxes in frame pixels directly, as the deploy format intends.
+                // Letterbox: boxes in model-input pixels, mapped back through the transform.
+                let (sizes, to_frame) = match self.config.preprocess.resize {
+                    ResizeMode::Stretch => ([image.width, image.height], Transform::identity()),
+                    ResizeMode::Letterbox => ([w, h], transform),
+                };
+                let outputs = run_session(&mut self.session, &self.input, w, h, Some(sizes))?;
+                let t2 = Instant::now();
+                let (labels, boxes, scores) = rtdetr_outputs(&outputs)?;
+                let dets = decode_rtdetr(
+                    labels,
+                    boxes,
+                    scores,
+                    self.config.score_threshold,
+                    &to_frame,
+                    frame,
+                )?;
+                (dets, t2)
+            }
+        };
+        let t3 = Instant::now();
+        Ok(DetectOutput {
+            detections,
+            timings: Timings {
+                preprocess_us: micros(t1 - t0),
+                infer_us: micros(t2 - t1),
+                decode_us: micros(t3 - t2),
+            },
+        })
+    }
+
+    /// Runs the model on an already preprocessed `[1, 3, H, W]` input and returns every output
+    /// as produced (for recording fixtures and debugging). RT-DETR gets
+    /// `orig_target_sizes = (W, H)`, so its boxes are in model-input pixels.
+    ///
+    /// # Errors
+    /// [`Error::BadConfig`] for a wrong input length; [`Error::Inference`].
+    pub fn run_raw(&mut self, input: &[f32]) -> Result<Vec<RawOutput>> {
+        let (w, h) = (self.config.preprocess.width, self.config.preprocess.height);
+        if input.len() != self.config.preprocess.tensor_len() {
+            return Err(Error::BadConfig {
+                reason: format!(
+                    "input holds {} floats, a 1x3x{h}x{w} tensor needs {}",
+                    input.len(),
+                    self.config.preprocess.tensor_len()
+                ),
+            });
+        }
+        let sizes = match self.layout {
+            Layout::NanoDet { .. } => None,
+            Layout::RtDetr => Some([w, h]),
+        };
+        let outputs = run_session(&mut self.session, input, w, h, sizes)?;
+        let mut raw = Vec::with_capacity(outputs.len());
+        for (name, value) in &outputs {
+            let data = if let Ok((shape, data)) = value.try_extract_tensor::<f32>() {
+                (shape.to_vec(), TensorData::F32(data.to_vec()))
+            } else if let Ok((shape, data)) = value.try_extract_tensor::<i64>() {
+                (shape.to_vec(), TensorData::I64(data.to_vec()))
+            } else {
+                return Err(Error::Inference(format!(
+                    "output {name} is not a float32 or int64 tensor ({:?})",
+                    value.dtype()
+                )));
+            };
+            raw.push(RawOutput {
+                name: name.to_string(),
+                shape: data.0,
+                data: data.1,
+            });
+        }
+        Ok(raw)
+    }
+
+    /// The name of the model's image input.
+    pub fn input_name(&self) -> &str {
+        match &self.layout {
+            Layout::NanoDet { input, .. } => input,
+            Layout::RtDetr => RTDETR_IMAGES,
+        }
+    }
+}
+
+fn micros(d: std::time::Duration) -> u64 {
+    u64::try_from(d.as_micros()).unwrap_or(u64::MAX)
+}
+
+/// Runs the session on `input` viewed as `[1, 3, h, w]` (no copy), plus
+/// `orig_target_sizes = [[w, h]]` for RT-DETR.
+fn run_session<'s>(
+    session: &'s mut Session,
+    input: &[f32],
+    w: usize,
+    h: usize,
+    sizes: Option<[usize; 2]>,
+) -> Result<SessionOutputs<'s>> {
+    let inference = |e: ort::Error| Error::Inference(e.to_string());
+    let run = catch_unwind(AssertUnwindSafe(move || -> Result<SessionOutputs<'s>> {
+        // Moving the borrow in makes this closure FnOnce, so the outputs may borrow it for 's.
+        let session = session;
+        let image = TensorRef::from_array_view(([1usize, 3, h, w], input)).map_err(inference)?;
+        match sizes {
+            None => session.run(ort::inputs![image]).map_err(inference),
+            Some([sw, sh]) => {
+                let wh = [
+                    i64::try_from(sw).unwrap_or(i64::MAX),
+                    i64::try_from(sh).unwrap_or(i64::MAX),
+                ];
+                let sizes =
+                    TensorRef::from_array_view(([1usize, 2], &wh[..])).map_err(inference)?;
+                session
+                    .run(ort::inputs![RTDETR_IMAGES => image, RTDETR_SIZES => sizes])
+                    .map_err(inference)
+            }
+        }
+    }));
+    run.unwrap_or_else(|_| Err(Error::Inference("ONNX Runtime panicked".into())))
+}
+
+/// Collects the produced float32 outputs and sorts them into strides by shape.
+fn nanodet_outputs<'o>(
+    outputs: &'o SessionOutputs<'_>,
+    params: &NanoDetParams,
+) -> Result<NanoDetLevels<'o>> {
+    let mut tensors = Vec::with_capacity(outputs.len());
+    for name in outputs.keys() {
+        let Some(value) = outputs.get(name) else {
+            continue;
+        };
+        match value.try_extract_tensor::<f32>() {
+            Ok((shape, data)) => tensors.push((&shape[..], data)),
+            Err(_) => {
+                return Err(Error::ModelMismatch {
+                    expected: nanodet_expected(params),
+                    found: format!("output {name} of type {:?}", value.dtype()),
+                })
+            }
+        }
+    }
+    match_nanodet_outputs(&tensors, params)
+}
+
+fn rtdetr_outputs<'o>(
+    outputs: &'o SessionOutputs<'_>,
+) -> Result<(&'o [i64], &'o [f32], &'o [f32])> {
+    let get = |name: &str| {
+        outputs.get(name).ok_or_else(|| Error::ModelMismatch {
+            expected: format!("an output named {name}"),
+            found: format!("outputs {:?}", outputs.keys().collect::<Vec<_>>()),
+        })
+    };
+    let mismatch = |name: &str, ty: &str, e: ort::Error| Error::ModelMismatch {
+        expected: format!("{name} as {ty}"),
+        found: e.to_string(),
+    };
+    let (_, labels) = get(RTDETR_LABELS)?
+        .try_extract_tensor::<i64>()
+        .map_err(|e| mismatch(RTDETR_LABELS, "int64", e))?;
+    let (_, boxes) = get(RTDETR_BOXES)?
+        .try_extract_tensor::<f32>()
+        .map_err(|e| mismatch(RTDETR_BOXES, "float32", e))?;
+    let (_, scores) = get(RTDETR_SCORES)?
+        .try_extract_tensor::<f32>()
+        .map_err(|e| mismatch(RTDETR_SCORES, "float32", e))?;
+    Ok((labels, boxes, scores))
+}
+
+fn check_image_input(o: &Outlet, cfg: &PreprocessConfig) -> bool {
+    matches!(tensor_of(o), Some((TensorElementType::Float32, [n, c, h, w]))
+        if dim_ok(*n, 1) && dim_ok(*c, 3) && dim_ok(*h, cfg.height) && dim_ok(*w, cfg.width))
+}
+
+fn validate_nanodet(session: &Session, config: &DetectorConfig) -> Result<Layout> {
+    let params = config.nanodet_params();
+    let mismatch = || Error::ModelMismatch {
+        expected: nanodet_expected(&params),
+        found: describe_model(session),
+    };
+    if params.num_classes == params.box_columns() {
+        return Err(Error::BadConfig {
+            reason: format!(
+                "num_classes {} equals the box-regression width; outputs cannot be told apart",
+                params.num_classes
+            ),
+        });
+    }
+    let [input] = session.inputs() else {
+        return Err(mismatch());
+    };
+    if !check_image_input(input, &config.preprocess) {
+        return Err(mismatch());
+    }
+    let points = params.points();
+    let mut seen_scores = vec![false; points.len()];
+    let mut seen_boxes = vec![false; points.len()];
+    if session.outputs().len() != 2 * points.len() {
+        return Err(mismatch());
+    }
+    for o in session.outputs() {
+        let Some((TensorElementType::Float32, [b, n, c])) = tensor_of(o) else {
+            return Err(mismatch());
+        };
+        if !dim_ok(*b, 1) {
+            return Err(mismatch());
+        }
+        // Dynamic dimensions are resolved by the produced shapes at the first run.
+        if *n < 0 || *c < 0 {
+            continue;
+        }
+        let Some(level) = points.iter().position(|&p| dim_ok(*n, p)) else {
+            return Err(mismatch());
+        };
+        let seen = if dim_ok(*c, params.num_classes) {
+            &mut seen_scores[level]
+        } else if dim_ok(*c, params.box_columns()) {
+            &mut seen_boxes[level]
+        } else {
+            return Err(mismatch());
+        };
+        if std::mem::replace(seen, true) {
+            return Err(mismatch());
+        }
+    }
+    Ok(Layout::NanoDet {
+        input: input.name().to_string(),
+        params,
+    })
+}
+
+fn validate_rtdetr(session: &Session, config: &DetectorConfig) -> Result<Layout> {
+    let cfg = &config.preprocess;
+    let expected = format!(
+        "RT-DETR deploy format: inputs {RTDETR_IMAGES} float32 [1, 3, {}, {}] and \
+         {RTDETR_SIZES} int64 [1, 2]; outputs {RTDETR_LABELS} int64 [1, Q], \
+         {RTDETR_BOXES} float32 [1, Q, 4], {RTDETR_SCORES} float32 [1, Q]",
+        cfg.height, cfg.width
+    );
+    let mismatch = || Error::ModelMismatch {
+        expected: expected.clone(),
+        found: describe_model(session),
+    };
+    let input = |name: &str| session.inputs().iter().find(|o| o.name() == name);
+    let output = |name: &str| session.outputs().iter().find(|o| o.name() == name);
+    if session.inputs().len() != 2 {
+        return Err(mismatch());
+    }
+    let images_ok = input(RTDETR_IMAGES).is_some_and(|o| check_image_input(o, cfg));
+    let sizes_ok = input(RTDETR_SIZES).is_some_and(|o| {
+        matches!(tensor_of(o), Some((TensorElementType::Int64, [n, two])) if dim_ok(*n, 1) && dim_ok(*two, 2))
+    });
+    let labels_ok = output(RTDETR_LABELS).is_some_and(
+        |o| matches!(tensor_of(o), Some((TensorElementType::Int64, [n, _])) if dim_ok(*n, 1)),
+    );
+    let boxes_ok = output(RTDETR_BOXES).is_some_and(|o| {
+        matches!(tensor_of(o), Some((TensorElementType::Float32, [n, _, four])) if dim_ok(*n, 1) && dim_ok(*four, 4))
+    });
+    let scores_ok = output(RTDETR_SCORES).is_some_and(
+        |o| matches!(tensor_of(o), Some((TensorElementType::Float32, [n, _])) if dim_ok(*n, 1)),
+    );
+    if images_ok && sizes_ok && labels_ok && boxes_ok && scores_ok {
+        Ok(Layout::RtDetr)
+    } else {
+        Err(mismatch())
+    }
+}

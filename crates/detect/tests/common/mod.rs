@@ -1,0 +1,52 @@
+//! Helpers shared by the integration tests: fixture paths, photos, JSON, the runtime.
+#![allow(dead_code, clippy::unwrap_used, clippy::expect_used)]
+
+use std::path::PathBuf;
+
+/// `tests/fixtures/detect` of the repository.
+pub fn fixtures() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/detect")
+}
+
+/// The bundled NanoDet model (copied into the repository under rskills/).
+pub fn nanodet_model() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../rskills/nanodet-coco/nanodet-g-416-coco.onnx")
+}
+
+pub fn json(name: &str) -> serde_json::Value {
+    let text = std::fs::read_to_string(fixtures().join(name)).expect("fixture JSON");
+    serde_json::from_str(&text).expect("valid JSON")
+}
+
+/// A photo fixture: packed RGB bytes, width, height.
+pub fn photo(name: &str) -> (Vec<u8>, usize, usize) {
+    let index = json("photos.json");
+    let meta = &index[name];
+    let w = meta["width"].as_u64().unwrap() as usize;
+    let h = meta["height"].as_u64().unwrap() as usize;
+    let bytes = std::fs::read(fixtures().join(meta["file"].as_str().unwrap())).unwrap();
+    assert_eq!(bytes.len(), w * h * 3, "{name}: size");
+    (bytes, w, h)
+}
+
+/// Loads ONNX Runtime from $ORT_DYLIB_PATH, or returns `None` after printing why the caller
+/// should skip.
+pub fn runtime(test: &str) -> Option<detect::RuntimeInfo> {
+    match std::env::var_os("ORT_DYLIB_PATH") {
+        Some(p) if std::path::Path::new(&p).is_file() => {}
+        _ => {
+            eprintln!(
+                "SKIP {test}: ORT_DYLIB_PATH does not name a libonnxruntime (pip install \
+                 onnxruntime; export ORT_DYLIB_PATH=.../onnxruntime/capi/libonnxruntime.so.1.*)"
+            );
+            return None;
+        }
+    }
+    Some(detect::runtime::init(None).expect("ONNX Runtime loads from ORT_DYLIB_PATH"))
+}
+
+#[track_caller]
+pub fn assert_close(a: f32, b: f32, tol: f32, what: &str) {
+    assert!((a - b).abs() <= tol, "{what}: {a} vs {b} (tolerance {tol})");
+}
