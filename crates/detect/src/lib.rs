@@ -18,6 +18,7 @@
 //! | [`preprocess`] | [`ImageView`] → normalised NCHW fp32 (stretch or letterbox, bilinear) |
 //! | [`decode`] | [`decode_nanodet`] (DFL + per-class NMS), [`decode_rtdetr`] (deploy format) |
 //! | [`session`] | [`OnnxDetector`]: load, validate, `detect`, `run_raw` |
+//! | [`runner`] | [`DetectorRunner`]: a detector on a camera-bus branch, on its own thread |
 //!
 //! ## Preprocess and decode (no runtime needed)
 //! ```
@@ -77,6 +78,7 @@
 pub mod decode;
 mod error;
 pub mod preprocess;
+pub mod runner;
 pub mod runtime;
 pub mod session;
 
@@ -88,6 +90,7 @@ pub use preprocess::{
     preprocess, ColorOrder, ImageView, PixelFormat, PreprocessConfig, Preprocessor, ResizeMode,
     Transform,
 };
+pub use runner::{DetectorRunner, FrameDetections, RunnerStats};
 pub use runtime::RuntimeInfo;
 pub use session::{
     DetectOutput, DetectorConfig, Engine, OnnxDetector, RawOutput, TensorData, Timings,

@@ -9,8 +9,9 @@
 //! Frames are borrowed, not copied, while the GIL is released: the caller must not mutate a
 //! frame array from another thread during the call.
 
+use std::collections::HashMap;
 use std::path::PathBuf;
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 
 use ::detect as det;
 use numpy::{
@@ -352,7 +353,7 @@ fn decode_rtdetr(
 #[pyclass(frozen, name = "OnnxDetector", module = "openral._native")]
 pub struct OnnxDetector {
     // One session must not run concurrently; the lock is taken with the GIL released.
-    inner: Mutex<det::OnnxDetector>,
+    inner: Arc<Mutex<det::OnnxDetector>>,
     engine: &'static str,
     input_size: (usize, usize),
     model_path: String,
@@ -420,7 +421,7 @@ impl OnnxDetector {
             .detach(|| det::OnnxDetector::load(&model_path, config))
             .map_err(to_py)?;
         Ok(OnnxDetector {
-            inner: Mutex::new(inner),
+            inner: Arc::new(Mutex::new(inner)),
             engine: match engine {
                 det::Engine::NanoDet => "nanodet_onnx",
                 det::Engine::RtDetr => "rtdetr_onnx",
@@ -511,6 +512,7 @@ impl OnnxDetector {
 
 /// Adds this module's functions and classes to `openral._native`.
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<NativeRunner>()?;
     m.add_function(wrap_pyfunction!(init_onnxruntime, m)?)?;
     m.add_function(wrap_pyfunction!(onnxruntime_info, m)?)?;
     m.add_function(wrap_pyfunction!(preprocess, m)?)?;
@@ -519,4 +521,71 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(decode_rtdetr, m)?)?;
     m.add_class::<OnnxDetector>()?;
     Ok(())
+}
+
+/// One frame's detections from a [`NativeRunner`]: `(seq, capture_ns, sensor_id, frame_w,
+/// frame_h, [(class_id, score, x1, y1, x2, y2)], {"preprocess_us", "infer_us", "decode_us",
+/// "total_us"})`.
+type PyFrameDetections = (u64, u64, String, u32, u32, Vec<PyDetection>, HashMap<&'static str, u64>);
+
+/// A detector on a bus branch, run on a Rust thread (`detect::DetectorRunner`).
+#[pyclass(frozen, name = "NativeRunner", module = "openral._native")]
+pub struct NativeRunner {
+    inner: det::DetectorRunner,
+}
+
+#[pymethods]
+impl NativeRunner {
+    #[new]
+    fn new(branch: &crate::bus::NativeBranch, detector: &OnnxDetector) -> PyResult<Self> {
+        let runner = det::DetectorRunner::spawn(branch.inner.clone(), detector.inner.clone()).map_err(to_py)?;
+        Ok(NativeRunner { inner: runner })
+    }
+
+    /// The next frame's detections, or None after `timeout` s (GIL released while waiting).
+    fn next(&self, py: Python<'_>, timeout: f64) -> Option<PyFrameDetections> {
+        let t = std::time::Duration::from_secs_f64(timeout.clamp(0.0, 1e6));
+        let r = py.detach(|| self.inner.next(t))?;
+        let dets = r
+            .detections
+            .iter()
+            .map(|d| (d.class_id, d.score, d.x1, d.y1, d.x2, d.y2))
+            .collect();
+        let timings = HashMap::from([
+            ("preprocess_us", r.timings.preprocess_us),
+            ("infer_us", r.timings.infer_us),
+            ("decode_us", r.timings.decode_us),
+            ("total_us", r.total_us),
+        ]);
+        Some((r.seq, r.capture_ns, r.sensor_id.to_string(), r.frame_width, r.frame_height, dets, timings))
+    }
+
+    #[getter]
+    fn running(&self) -> bool {
+        self.inner.is_running()
+    }
+
+    fn last_error(&self) -> Option<String> {
+        self.inner.last_error()
+    }
+
+    /// `{"processed", "results_dropped", "errors", "infer_ms_p50", "infer_ms_p99",
+    /// "total_ms_p50", "total_ms_p99"}`.
+    fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let s = self.inner.stats();
+        let d = PyDict::new(py);
+        d.set_item("processed", s.processed)?;
+        d.set_item("results_dropped", s.results_dropped)?;
+        d.set_item("errors", s.errors)?;
+        d.set_item("infer_ms_p50", s.infer_ms_p50)?;
+        d.set_item("infer_ms_p99", s.infer_ms_p99)?;
+        d.set_item("total_ms_p50", s.total_ms_p50)?;
+        d.set_item("total_ms_p99", s.total_ms_p99)?;
+        Ok(d)
+    }
+
+    /// Stops the thread (GIL released while it finishes its frame).
+    fn stop(&self, py: Python<'_>) {
+        py.detach(|| self.inner.stop());
+    }
 }

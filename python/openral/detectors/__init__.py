@@ -1,0 +1,69 @@
+"""Detectors in tiers, built from rSkill manifests, and the runner that attaches them to a bus.
+
+Example:
+    >>> import numpy as np
+    >>> from openral.detectors import DetectorTier, build_manifest_detector
+    >>> from openral.skills import SkillRegistry
+    >>> det = build_manifest_detector(SkillRegistry.default().get("nanodet-coco"))
+    >>> det.tier is DetectorTier.CPU_ONNX
+    True
+    >>> det.detect(np.zeros((240, 320, 3), np.uint8)).detections
+    []
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from openral.detectors.base import DEFAULT_MAX_FPS, Detector, DetectorTier, metadata_from_boxes
+from openral.detectors.onnx import OnnxCpuDetector, find_onnxruntime_library, load_onnxruntime
+from openral.detectors.runner import CallbackSink, DetectorRunner, JsonlSink, RunnerStats, Sink
+from openral.errors import DetectorError
+from openral.platform import Platform, detect_platform
+from openral.schemas import AnyManifest, DetectorManifest
+
+__all__ = [
+    "DEFAULT_MAX_FPS",
+    "CallbackSink",
+    "Detector",
+    "DetectorRunner",
+    "DetectorTier",
+    "JsonlSink",
+    "OnnxCpuDetector",
+    "Platform",
+    "RunnerStats",
+    "Sink",
+    "build_manifest_detector",
+    "detect_platform",
+    "find_onnxruntime_library",
+    "load_onnxruntime",
+    "metadata_from_boxes",
+    "select_tier",
+]
+
+
+def select_tier(manifest: DetectorManifest, platform: Platform | None = None) -> tuple[DetectorTier, str]:
+    """The tier a manifest's detector gets on this host, and why."""
+    engine = manifest.resolved_engine
+    if engine == "zeroshot_hf":
+        return DetectorTier.ZEROSHOT_HF, "engine zeroshot_hf runs OmDet-Turbo in process"
+    if engine == "vlm_sidecar":
+        return DetectorTier.VLM_SIDECAR, "engine vlm_sidecar runs in its own venv over ZMQ"
+    return DetectorTier.CPU_ONNX, "ONNX engine on ONNX Runtime's CPU provider"
+
+
+def build_manifest_detector(manifest: AnyManifest, *, weights: Path | None = None) -> Detector:
+    """Builds the detector a manifest describes, on the tier the capability probe picks.
+
+    Raises:
+        DetectorError: the manifest is not a detector, its weights are missing (the message says
+            where it looked and how to provide them), or its engine can't run here.
+    """
+    if not isinstance(manifest, DetectorManifest):
+        raise DetectorError(f"{manifest.name}: kind '{manifest.kind}' is not a detector")
+    tier, why = select_tier(manifest)
+    if tier is DetectorTier.CPU_ONNX:
+        return OnnxCpuDetector(manifest, weights=weights)
+    e = DetectorError(f"{manifest.name}: tier {tier.value} ({why}) is not available in this build")
+    e.code = "tier_unavailable"
+    raise e

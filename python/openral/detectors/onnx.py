@@ -1,0 +1,125 @@
+"""The CPU tier: ONNX models run by ONNX Runtime from Rust (``crates/detect``).
+
+The runtime library is the one the ``onnxruntime`` wheel installs; it is found here (an absolute
+path, as ``ort``'s ``load-dynamic`` needs) and loaded once per process.
+"""
+
+from __future__ import annotations
+
+import glob
+import importlib.util
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from openral import _native
+from openral.detectors.base import Detector, DetectorTier, metadata_from_boxes
+from openral.errors import DetectorError
+from openral.schemas import DetectorManifest, HfRef, ObjectsMetadata
+
+__all__ = ["OnnxCpuDetector", "find_onnxruntime_library", "load_onnxruntime"]
+
+
+def find_onnxruntime_library() -> Path:
+    """The absolute path of ``libonnxruntime.so.*`` from the installed ``onnxruntime`` wheel.
+
+    ``$ORT_DYLIB_PATH`` wins when set. Raises DetectorError (code ``runtime_missing``) saying where
+    it looked and how to provide it.
+    """
+    env = os.environ.get("ORT_DYLIB_PATH")
+    if env:
+        p = Path(env)
+        if p.is_file():
+            return p.resolve()
+        raise _missing(f"$ORT_DYLIB_PATH={env} does not exist")
+    spec = importlib.util.find_spec("onnxruntime")
+    if spec is None or not spec.submodule_search_locations:
+        raise _missing("the onnxruntime package is not installed")
+    searched = []
+    for loc in spec.submodule_search_locations:
+        pattern = os.path.join(loc, "capi", "libonnxruntime.so*")
+        searched.append(pattern)
+        found = sorted(glob.glob(pattern), key=len)
+        if found:
+            return Path(found[-1]).resolve()
+    raise _missing(f"no libonnxruntime.so in {', '.join(searched)}")
+
+
+def _missing(why: str) -> DetectorError:
+    e = DetectorError(
+        f"ONNX Runtime not found: {why}. Install it with `pip install onnxruntime` "
+        "(or onnxruntime-gpu), or point $ORT_DYLIB_PATH at libonnxruntime.so."
+    )
+    e.code = "runtime_missing"
+    return e
+
+
+def load_onnxruntime() -> dict[str, Any]:
+    """Loads ONNX Runtime into the process (once) and returns {path, version, providers}."""
+    info = _native.onnxruntime_info()
+    if info is not None:
+        return info
+    return _native.init_onnxruntime(str(find_onnxruntime_library()))
+
+
+def _weights_path(manifest: DetectorManifest) -> Path:
+    w = manifest.resolve_weights()
+    if isinstance(w, HfRef):
+        e = DetectorError(
+            f"{manifest.name}: weights {manifest.weights_uri} are on the Hugging Face hub; the "
+            "ONNX tier needs a local file — download it and set weights_uri to its path"
+        )
+        e.code = "weights_missing"
+        raise e
+    if not w.is_file():
+        e = DetectorError(
+            f"{manifest.name}: model file not found: {w} (weights_uri '{manifest.weights_uri}' in "
+            f"{manifest.skill_dir / 'rskill.yaml'}). See {manifest.skill_dir / 'README.md'} for "
+            "how to obtain it, then place it there or point weights_uri at it."
+        )
+        e.code = "weights_missing"
+        raise e
+    return w
+
+
+class OnnxCpuDetector(Detector):
+    """A NanoDet or RT-DETR ONNX model on ONNX Runtime's CPU provider, all per-frame work in Rust."""
+
+    tier = DetectorTier.CPU_ONNX
+
+    def __init__(self, manifest: DetectorManifest, weights: Path | None = None):
+        super().__init__(manifest)
+        pre = manifest.preprocessing
+        if pre is None:
+            raise DetectorError(f"{manifest.name}: ONNX engines need a preprocessing block")
+        self.runtime = load_onnxruntime()
+        self.weights = weights or _weights_path(manifest)
+        c = manifest.detector
+        w, h = c.input_size
+        nms = c.nms_iou if c.nms_iou is not None else 1.0
+        self.native = _native.OnnxDetector(
+            str(self.weights),
+            self.engine,
+            w,
+            h,
+            str(pre.color_order),
+            float(pre.scale),
+            [float(v) for v in pre.mean],
+            [float(v) for v in pre.std],
+            str(pre.resize),
+            int(pre.pad_value),
+            len(self.labels),
+            float(c.score_threshold if c.score_threshold is not None else 0.0),
+            float(nms),
+        )
+
+    def detect(self, frame_rgb: np.ndarray[Any, Any], sensor_id: str = "cam0") -> ObjectsMetadata:
+        """Runs the model on an HxWx3 uint8 RGB frame (DetectorError on a wrong dtype/shape)."""
+        stamp = time.time_ns()
+        boxes, _timings = self.native.detect(frame_rgb, "RGB")
+        return metadata_from_boxes(
+            boxes, self.labels, stamp_ns=stamp, sensor_id=sensor_id, model_id=self.model_id
+        )

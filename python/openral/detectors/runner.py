@@ -1,0 +1,300 @@
+"""``DetectorRunner``: a detector attached to a camera bus as a tee branch, feeding sinks.
+
+For the CPU ONNX tier, frames are pulled, preprocessed, inferred and decoded on a Rust thread
+(``detect::DetectorRunner``); Python only receives the detections and hands them to the sinks.
+Other tiers (Python engines) run on a Python thread that pulls the branch with the GIL released.
+A sink that raises is logged and counted, never fatal; a detector that raises stops the runner
+(its branch is detached) and is reported in :meth:`DetectorRunner.stats` — the bus keeps running.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import IO, Protocol
+
+from openral import _native
+from openral.bus import Branch, BranchSpec, BranchStats, CameraBus
+from openral.detectors.base import Detector, metadata_from_boxes
+from openral.detectors.onnx import OnnxCpuDetector
+from openral.errors import BranchNotAttached
+from openral.schemas import ObjectsMetadata
+
+__all__ = ["CallbackSink", "DetectorRunner", "JsonlSink", "RunnerStats", "Sink"]
+
+log = logging.getLogger("openral.detectors")
+
+
+class Sink(Protocol):
+    """Receives every ``ObjectsMetadata`` a runner produces."""
+
+    def __call__(self, meta: ObjectsMetadata) -> object: ...
+
+
+class CallbackSink:
+    """Calls a Python function with each result."""
+
+    def __init__(self, fn: Callable[[ObjectsMetadata], object]):
+        self.fn = fn
+
+    def __call__(self, meta: ObjectsMetadata) -> object:
+        return self.fn(meta)
+
+
+class JsonlSink:
+    """Appends each result as one JSON line to a file (flushed per line)."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh: IO[str] = self.path.open("a", encoding="utf-8")
+        self._lock = threading.Lock()
+
+    def __call__(self, meta: ObjectsMetadata) -> None:
+        with self._lock:
+            self._fh.write(meta.to_json_line() + "\n")
+            self._fh.flush()
+
+    def close(self) -> None:
+        """Closes the file."""
+        with self._lock:
+            self._fh.close()
+
+
+@dataclass(frozen=True)
+class RunnerStats:
+    """What a runner has done.
+
+    Attributes:
+        frames_processed: Frames run through the detector.
+        inference_ms_p50: Median model time per frame, ms.
+        inference_ms_p99: 99th percentile model time per frame, ms.
+        total_ms_p50: Median frame → detections time (preprocess + model + decode), ms.
+        total_ms_p99: 99th percentile of the same.
+        dropped_frames: Frames the branch dropped because the detector was busy.
+        rate_limited: Frames skipped to respect the branch's max_fps.
+        sink_errors: Exceptions raised by sinks (logged, not fatal).
+        running: Whether the runner is still working.
+        last_error: Why it stopped, if a detector failed.
+    """
+
+    frames_processed: int
+    inference_ms_p50: float
+    inference_ms_p99: float
+    total_ms_p50: float
+    total_ms_p99: float
+    dropped_frames: int
+    rate_limited: int
+    sink_errors: int
+    running: bool
+    last_error: str | None
+
+
+def _pct(v: list[float], p: float) -> float:
+    if not v:
+        return 0.0
+    s = sorted(v)
+    return s[min(len(s) - 1, round(p * (len(s) - 1)))]
+
+
+class DetectorRunner:
+    """Attaches ``detector``'s branch to ``bus`` and runs it on every frame delivered.
+
+    Args:
+        bus: A started camera bus.
+        detector: Any :class:`~openral.detectors.Detector`.
+        sinks: Callables that receive each :class:`ObjectsMetadata` (e.g. :class:`JsonlSink`).
+        max_fps: Frames per second fed to the detector; default: the engine-aware default
+            (ONNX 5 Hz, zero-shot HF 2 Hz, VLM sidecar 0.5 Hz) or the manifest's ``max_fps``.
+        branch_name: Name of the tee branch (default ``det-<skill>``).
+    """
+
+    def __init__(
+        self,
+        bus: CameraBus,
+        detector: Detector,
+        sinks: Iterable[Sink] = (),
+        *,
+        max_fps: float | None = None,
+        branch_name: str | None = None,
+    ):
+        self.bus = bus
+        self.detector = detector
+        self.sinks = list(sinks)
+        self.max_fps = max_fps if max_fps is not None else detector.default_max_fps
+        self.branch_name = branch_name or f"det-{detector.manifest.name}"
+        self.branch: Branch | None = None
+        self._final_branch_stats: BranchStats | None = None
+        self._native: _native.NativeRunner | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._sink_errors = 0
+        self._error: str | None = None
+        self._infer_ms: list[float] = []
+        self._total_ms: list[float] = []
+        self._processed = 0
+        self._lock = threading.Lock()
+
+    def branch_spec(self) -> BranchSpec:
+        """The branch this detector needs: full-size RGB frames at ``max_fps``.
+
+        Frames arrive at source size, so the Rust preprocessing does the one resize (with the
+        same arithmetic the GPU kernel reproduces) and boxes come back in source pixels.
+        """
+        return BranchSpec(name=self.branch_name, format="RGB", max_fps=self.max_fps, queue_depth=1)
+
+    def start(self) -> DetectorRunner:
+        """Attaches the branch and starts detecting."""
+        if self.branch is not None:
+            return self
+        self._stop.clear()
+        self.branch = self.bus.attach(self.branch_spec())
+        # The Rust thread runs the native session itself; a subclass that overrides detect()
+        # gets its own detect() called instead, on a Python thread.
+        if (
+            isinstance(self.detector, OnnxCpuDetector)
+            and type(self.detector).detect is OnnxCpuDetector.detect
+        ):
+            self._native = _native.NativeRunner(self.branch._native, self.detector.native)
+            target = self._dispatch_native
+        else:
+            target = self._run_python
+        self._thread = threading.Thread(target=target, name=f"openral-{self.branch_name}",
+                                        daemon=True)
+        self._thread.start()
+        return self
+
+    def _emit(self, meta: ObjectsMetadata) -> None:
+        for sink in self.sinks:
+            try:
+                sink(meta)
+            except Exception as e:  # a sink's bug stays in the sink
+                with self._lock:
+                    self._sink_errors += 1
+                log.warning("sink %r raised: %r", sink, e)
+
+    def _dispatch_native(self) -> None:
+        native = self._native
+        assert native is not None
+        labels, model_id = self.detector.labels, self.detector.model_id
+        while not self._stop.is_set():
+            r = native.next(0.2)
+            if r is None:
+                if not native.running:
+                    self._error = native.last_error()
+                    self._detach_after_failure()
+                    return
+                continue
+            _seq, capture_ns, sensor_id, _w, _h, boxes, _timings = r
+            meta = metadata_from_boxes(
+                boxes, labels, stamp_ns=capture_ns, sensor_id=sensor_id, model_id=model_id
+            )
+            self._emit(meta)
+
+    def _run_python(self) -> None:
+        branch = self.branch
+        assert branch is not None
+        while not self._stop.is_set():
+            try:
+                frame = branch.pull(timeout=0.2)
+            except BranchNotAttached:
+                return
+            if frame is None:
+                continue
+            t0 = time.perf_counter()
+            try:
+                meta = self.detector.detect(frame.array, sensor_id=frame.sensor_id)
+            except Exception as e:
+                self._error = f"{type(e).__name__}: {e}"
+                log.error("detector %s failed, stopping it: %s", self.detector.model_id, e)
+                self._detach_after_failure()
+                return
+            ms = (time.perf_counter() - t0) * 1e3
+            with self._lock:
+                self._processed += 1
+                self._infer_ms.append(ms)
+                self._total_ms.append(ms)
+                del self._infer_ms[:-4096], self._total_ms[:-4096]
+            meta = meta.model_copy(update={"stamp_ns": frame.capture_ns})
+            self._emit(meta)
+
+    def _detach_after_failure(self) -> None:
+        b = self.branch
+        if b is not None and b.attached:
+            try:
+                self.bus.detach(b)
+            except BranchNotAttached:
+                pass
+
+    @property
+    def running(self) -> bool:
+        """Whether detection is going on."""
+        return self._thread is not None and self._thread.is_alive()
+
+    @property
+    def last_error(self) -> str | None:
+        """Why the detector stopped, if it failed."""
+        return self._error
+
+    def stats(self) -> RunnerStats:
+        """Frames processed, inference ms p50/p99, dropped frames, errors."""
+        b = self.branch.stats() if self.branch is not None else self._final_branch_stats
+        if self._native is not None:
+            n = self._native.stats()
+            processed, i50, i99, t50, t99 = (int(n["processed"]), n["infer_ms_p50"],
+                                             n["infer_ms_p99"], n["total_ms_p50"],
+                                             n["total_ms_p99"])
+        else:
+            with self._lock:
+                processed = self._processed
+                i50, i99 = _pct(self._infer_ms, 0.5), _pct(self._infer_ms, 0.99)
+                t50, t99 = _pct(self._total_ms, 0.5), _pct(self._total_ms, 0.99)
+        return RunnerStats(
+            frames_processed=processed,
+            inference_ms_p50=i50,
+            inference_ms_p99=i99,
+            total_ms_p50=t50,
+            total_ms_p99=t99,
+            dropped_frames=b.dropped if b else 0,
+            rate_limited=b.rate_limited if b else 0,
+            sink_errors=self._sink_errors,
+            running=self.running,
+            last_error=self._error,
+        )
+
+    def stop(self) -> None:
+        """Stops detecting, detaches the branch, closes sinks that have ``close()``."""
+        self._stop.set()
+        if self._native is not None:
+            self._native.stop()
+        if self._thread is not None:
+            self._thread.join(5.0)
+        if self.branch is not None:
+            self._final_branch_stats = self.branch.stats()
+            if self.branch.attached:
+                try:
+                    self.bus.detach(self.branch)
+                except BranchNotAttached:
+                    pass
+        for sink in self.sinks:
+            close = getattr(sink, "close", None)
+            if callable(close):
+                close()
+        self.branch = None
+
+    def __enter__(self) -> DetectorRunner:
+        return self.start()
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.stop()
+

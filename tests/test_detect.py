@@ -1,0 +1,247 @@
+"""The CPU detector tier: the bundled NanoDet on real photos, RT-DETR decoding end to end on a
+tiny RT-DETR the project built itself, Rust against independent numpy references, bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import reference_decoders as ref
+from helpers import REPO, wait_for
+from photos import LABELLED, PHOTO_FILES, iou, photo
+
+import openral
+from openral import _native
+from openral.bus import CameraBus, Source
+from openral.detectors import (
+    CallbackSink,
+    DetectorRunner,
+    DetectorTier,
+    JsonlSink,
+    OnnxCpuDetector,
+    build_manifest_detector,
+    detect_platform,
+)
+from openral.schemas import ObjectsMetadata, load_manifest
+from openral.skills import SkillRegistry
+
+FIXTURES = REPO / "tests" / "fixtures" / "detect"
+
+
+@pytest.fixture(scope="module")
+def nanodet() -> OnnxCpuDetector:
+    det = build_manifest_detector(SkillRegistry.default().get("nanodet-coco"))
+    assert isinstance(det, OnnxCpuDetector)
+    return det
+
+
+def best(meta: ObjectsMetadata, label: str) -> tuple[float, float, float, float] | None:
+    hits = [d for d in meta.detections if d.label == label]
+    return max(hits, key=lambda d: d.confidence).bbox.xyxy if hits else None
+
+
+@pytest.mark.parametrize("name", sorted(LABELLED))
+def test_nanodet_finds_the_labelled_object(nanodet: OnnxCpuDetector, name: str):
+    label, box = LABELLED[name]
+    meta = nanodet.detect(photo(name), sensor_id="cam7")
+    assert meta.sensor_id == "cam7" and meta.model_id == "nanodet-coco@1.0.0"
+    found = best(meta, label)
+    assert found is not None, f"no {label} in {name}: {meta.detections}"
+    assert iou(found, box) >= 0.5, (found, box)
+    assert all(0 <= d.bbox.x and d.bbox.x + d.bbox.width <= photo(name).shape[1] + 1e-3
+               for d in meta.detections)
+
+
+def test_nothing_above_threshold_on_rocket(nanodet: OnnxCpuDetector):
+    assert nanodet.detect(photo("rocket")).detections == []
+
+
+def test_tier_and_probe(nanodet: OnnxCpuDetector):
+    assert nanodet.tier is DetectorTier.CPU_ONNX
+    p = detect_platform()
+    assert p.onnxruntime and "CPUExecutionProvider" in p.ort_providers
+    assert p.elements["tee"] and p.gstreamer.startswith("GStreamer 1.")
+
+
+@pytest.mark.parametrize("name", sorted(LABELLED))
+def test_live_bus_and_runner_give_the_same_results_as_detect(nanodet: OnnxCpuDetector, name: str):
+    direct = nanodet.detect(photo(name))
+    got: list[ObjectsMetadata] = []
+    with CameraBus(Source.images([PHOTO_FILES[name]], fps=10), sensor_id="cam1") as bus:
+        runner = DetectorRunner(bus, nanodet, [CallbackSink(got.append)], max_fps=10)
+        with runner:
+            wait_for(lambda: len(got) >= 2, timeout=20, what="runner results")
+            s = runner.stats()
+        assert bus.policy.stats().gaps == 0
+    assert s.frames_processed >= 2 and s.inference_ms_p50 > 0 and s.last_error is None
+    live = got[-1]
+    assert live.sensor_id == "cam1" and live.stamp_ns > 1.6e18
+    assert [d.label for d in live.detections] == [d.label for d in direct.detections]
+    for a, b in zip(live.detections, direct.detections, strict=True):
+        assert iou(a.bbox.xyxy, b.bbox.xyxy) >= 0.9
+        assert abs(a.confidence - b.confidence) < 0.05
+
+
+def test_runner_jsonl_sink_and_branch_lifecycle(nanodet: OnnxCpuDetector, tmp_path: Path):
+    out = tmp_path / "det.jsonl"
+    with CameraBus(Source.images([PHOTO_FILES["astronaut"]], fps=30)) as bus:
+        runner = DetectorRunner(bus, nanodet, [JsonlSink(out)]).start()
+        assert [b.name for b in bus.branches()] == ["det-nanodet-coco"]
+        wait_for(lambda: out.exists() and len(out.read_text().splitlines()) >= 3, timeout=20,
+                 what="three JSON lines")
+        runner.stop()
+        assert bus.branches() == []
+        s = runner.stats()
+        assert s.rate_limited > 0  # 30 fps source, 5 Hz ONNX default
+    lines = [ObjectsMetadata.model_validate_json(x) for x in out.read_text().splitlines()]
+    assert all(m.detections and m.detections[0].label == "person" for m in lines)
+
+
+def test_rust_preprocessing_matches_numpy_reference():
+    rgb = photo("coffee")
+    for resize, order, fmt in [("stretch", "BGR", "RGB"), ("letterbox", "RGB", "RGB"),
+                               ("stretch", "RGB", "BGR")]:
+        frame = rgb if fmt == "RGB" else np.ascontiguousarray(rgb[:, :, ::-1])
+        args = dict(width=416, height=320, color_order=order, scale=1 / 255,
+                    mean=(0.485, 0.456, 0.406), std=(0.229, 0.224, 0.225), resize=resize,
+                    pad_value=114, input_format=fmt)
+        ours = _native.preprocess(frame, **args)
+        want, _ = ref.preprocess(frame, **args)
+        assert ours.shape == want.shape == (1, 3, 320, 416)
+        assert np.max(np.abs(ours - want)) <= 1e-5, (resize, order, fmt)
+
+
+def test_nanodet_decoder_matches_numpy_on_recorded_outputs():
+    z = np.load(FIXTURES / "nanodet_grace_hopper_outputs.npz")
+    outs = [z[k] for k in ("Identity:0", "Identity_1:0", "Identity_2:0",
+                           "Identity_3:0", "Identity_4:0", "Identity_5:0")]
+    fw, fh = (int(v) for v in z["frame_size"])
+    t = tuple(float(v) for v in z["transform"])
+    ours = _native.decode_nanodet(outs, 416, 416, fw, fh, t)
+    want = ref.decode_nanodet(outs, (416, 416), ref.Transform(*t), (fw, fh))
+    assert len(ours) == len(want) >= 2
+    for a, b in zip(ours, want, strict=True):
+        assert a[0] == b[0] and abs(a[1] - b[1]) < 1e-5
+        assert np.allclose(a[2:], b[2:], atol=1e-3)
+
+
+def test_rtdetr_decoder_matches_numpy_on_recorded_outputs():
+    z = np.load(FIXTURES / "rtdetr_tiny_outputs.npz")
+    exp = json.loads((FIXTURES / "rtdetr_tiny_expected.json").read_text())
+    thr = exp["score_threshold"]
+    w, h = exp["orig_target_sizes"]
+    ours = _native.decode_rtdetr(z["labels"], z["boxes"], z["scores"], thr, w, h)
+    want = ref.decode_rtdetr(z["labels"], z["boxes"], z["scores"], thr, (w, h))
+    assert len(ours) == len(want) == len(exp["detections"])
+    for a, b in zip(ours, want, strict=True):
+        assert a[0] == b[0] and np.allclose(a[1:], b[1:], atol=1e-3)
+
+
+def _rtdetr_tiny_skill(tmp_path: Path) -> Path:
+    """The rtdetr-coco-r18 skill with its weights pointed at the project's tiny RT-DETR."""
+    skill = tmp_path / "rtdetr-tiny"
+    shutil.copytree(REPO / "rskills" / "rtdetr-coco-r18", skill)
+    shutil.copy(FIXTURES / "rtdetr_tiny.onnx", skill / "rtdetr_r18vd_coco.onnx")
+    text = (skill / "rskill.yaml").read_text()
+    exp = json.loads((FIXTURES / "rtdetr_tiny_expected.json").read_text())
+    text = text.replace("score_threshold: 0.5", f"score_threshold: {exp['score_threshold']}")
+    (skill / "rskill.yaml").write_text(text)
+    return skill
+
+
+def test_rtdetr_end_to_end_on_the_tiny_model(tmp_path: Path):
+    m = load_manifest(_rtdetr_tiny_skill(tmp_path))
+    exp = json.loads((FIXTURES / "rtdetr_tiny_expected.json").read_text())
+    assert m.detector.score_threshold == pytest.approx(exp["score_threshold"])
+    det = build_manifest_detector(m)
+    meta = det.detect(photo("astronaut"))
+    got = [(d.class_id, d.confidence, *d.bbox.xyxy) for d in meta.detections]
+    assert len(got) == len(exp["detections"])
+    for a, b in zip(got, exp["detections"], strict=True):
+        assert a[0] == b[0] and abs(a[1] - b[1]) < 1e-3
+        assert np.allclose(a[2:], b[2:], atol=0.5), (a, b)
+
+
+def test_missing_rtdetr_weights_say_where_and_how():
+    m = SkillRegistry.default().get("rtdetr-coco-r18")
+    with pytest.raises(openral.DetectorError, match="rtdetr_r18vd_coco.onnx") as e:
+        build_manifest_detector(m)
+    assert e.value.code == "weights_missing" and "README" in str(e.value)
+
+
+def test_corrupt_onnx_is_a_detector_error(tmp_path: Path, nanodet: OnnxCpuDetector):
+    bad = tmp_path / "corrupt.onnx"
+    bad.write_bytes(b"\x08\x07garbage, not a protobuf" * 10)
+    with pytest.raises(openral.DetectorError, match="corrupt.onnx") as e:
+        OnnxCpuDetector(nanodet.manifest, weights=bad)
+    assert e.value.code == "model_load"
+
+
+def test_model_not_matching_its_declared_format(nanodet: OnnxCpuDetector):
+    with pytest.raises(openral.DetectorError) as e:
+        OnnxCpuDetector(nanodet.manifest, weights=FIXTURES / "rtdetr_tiny.onnx")
+    assert e.value.code == "model_mismatch"
+
+
+@pytest.mark.parametrize(
+    "frame",
+    [
+        np.zeros((64, 64, 3), np.float32),
+        np.zeros((64, 64), np.uint8),
+        np.zeros((64, 64, 4), np.uint8),
+        np.zeros((0, 64, 3), np.uint8),
+        np.zeros((64, 128, 3), np.uint8)[:, ::2],
+    ],
+)
+def test_bad_frames_are_detector_errors(nanodet: OnnxCpuDetector, frame: np.ndarray):
+    with pytest.raises(openral.DetectorError):
+        nanodet.detect(frame)
+    assert nanodet.detect(photo("coffee")).detections  # still usable
+
+
+def test_missing_onnxruntime_library_is_reported():
+    code = (
+        "import openral\n"
+        "from openral.detectors import build_manifest_detector\n"
+        "from openral.skills import SkillRegistry\n"
+        "try:\n"
+        "    build_manifest_detector(SkillRegistry.default().get('nanodet-coco'))\n"
+        "except openral.DetectorError as e:\n"
+        "    print('CODE', e.code); print('MSG', e)\n"
+    )
+    env = {"ORT_DYLIB_PATH": "/nonexistent/libonnxruntime.so", "PATH": "/usr/bin:/bin"}
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                       timeout=60)
+    assert "CODE runtime_missing" in r.stdout, r.stdout + r.stderr
+    assert "/nonexistent/libonnxruntime.so" in r.stdout and "pip install onnxruntime" in r.stdout
+
+
+class _FailsOnThirdFrame(OnnxCpuDetector):
+    """The real NanoDet, with a consumer bug that strikes on its third frame."""
+
+    calls = 0
+
+    def detect(self, frame_rgb, sensor_id="cam0"):  # type: ignore[no-untyped-def]
+        self.calls += 1
+        if self.calls == 3:
+            raise RuntimeError("consumer bug on frame 3")
+        return super().detect(frame_rgb, sensor_id)
+
+
+def test_a_failing_detector_stops_alone_and_the_bus_keeps_running(nanodet: OnnxCpuDetector):
+    det = _FailsOnThirdFrame(nanodet.manifest)
+    with CameraBus(Source.test_pattern(320, 240, 30)) as bus:
+        bus.policy.reset_stats()
+        runner = DetectorRunner(bus, det, max_fps=20).start()
+        wait_for(lambda: not runner.running, timeout=20, what="the runner to stop")
+        assert "consumer bug" in (runner.last_error or "")
+        assert bus.branches() == []
+        time.sleep(0.3)
+        s = bus.policy.stats()
+        assert s.gaps == 0 and s.received > 5 and bus.state == "playing"
