@@ -122,3 +122,89 @@ class NativeBus:
 
 def gstreamer_version() -> str: ...
 def has_element(name: str) -> bool: ...
+
+# --- inference (crates/detect) ---
+Detection = tuple[int, float, float, float, float, float]
+
+def init_onnxruntime(path: str | None = None) -> dict[str, Any]: ...
+def onnxruntime_info() -> dict[str, Any] | None: ...
+def preprocess(
+    frame: npt.NDArray[np.uint8],
+    width: int,
+    height: int,
+    color_order: str,
+    scale: float,
+    mean: tuple[float, float, float] | list[float],
+    std: tuple[float, float, float] | list[float],
+    resize: str,
+    pad_value: int,
+    input_format: str = "RGB",
+) -> npt.NDArray[np.float32]: ...
+def preprocess_transform(
+    frame_w: int, frame_h: int, width: int, height: int, resize: str
+) -> tuple[float, float, float, float]: ...
+def decode_nanodet(
+    outputs: list[npt.NDArray[np.float32]],
+    input_w: int,
+    input_h: int,
+    frame_w: int,
+    frame_h: int,
+    transform: tuple[float, float, float, float] | None = None,
+    num_classes: int = 80,
+    reg_max: int = 10,
+    strides: list[int] = ...,
+    score_threshold: float = 0.35,
+    nms_iou: float = 0.5,
+) -> list[Detection]: ...
+def decode_rtdetr(
+    labels: npt.NDArray[np.int64],
+    boxes: npt.NDArray[np.float32],
+    scores: npt.NDArray[np.float32],
+    score_threshold: float,
+    frame_w: int,
+    frame_h: int,
+    transform: tuple[float, float, float, float] | None = None,
+) -> list[Detection]: ...
+
+class OnnxDetector:
+    def __new__(
+        cls,
+        model_path: str,
+        engine: str,
+        input_w: int,
+        input_h: int,
+        color_order: str,
+        scale: float,
+        mean: list[float],
+        std: list[float],
+        resize: str,
+        pad_value: int,
+        num_classes: int,
+        score_threshold: float,
+        nms_iou: float,
+        intra_threads: int | None = None,
+    ) -> OnnxDetector: ...
+    def detect(
+        self, frame: npt.NDArray[np.uint8], input_format: str = "RGB"
+    ) -> tuple[list[Detection], dict[str, int]]: ...
+    def run_raw(self, input: npt.NDArray[np.float32]) -> list[tuple[str, npt.NDArray[Any]]]: ...
+    def describe(self) -> str: ...
+    @property
+    def engine(self) -> str: ...
+    @property
+    def input_size(self) -> tuple[int, int]: ...
+    @property
+    def model_path(self) -> str: ...
+
+FrameDetections = tuple[int, int, str, int, int, list[Detection], dict[str, int], Frame | None]
+
+class NativeRunner:
+    def __new__(
+        cls, branch: NativeBranch, detector: OnnxDetector, keep_frames: bool = False
+    ) -> NativeRunner: ...
+    def next(self, timeout: float) -> FrameDetections | None: ...
+    @property
+    def running(self) -> bool: ...
+    def last_error(self) -> str | None: ...
+    def stats(self) -> dict[str, float]: ...
+    def stop(self) -> None: ...

@@ -46,6 +46,8 @@ pub struct FrameDetections {
     pub timings: Timings,
     /// Pull-to-result time of this frame, µs (excludes waiting for the frame).
     pub total_us: u64,
+    /// The frame itself (still mapped, no copy), when the runner was asked to keep frames.
+    pub frame: Option<Arc<teebus::Frame>>,
 }
 
 /// Counters of a runner.
@@ -104,7 +106,7 @@ fn view_format(f: teebus::PixelFormat) -> Result<PixelFormat> {
 }
 
 /// Runs one frame: detections scaled from branch pixels back to source pixels.
-fn run_frame(detector: &mut OnnxDetector, frame: &teebus::Frame) -> Result<FrameDetections> {
+fn run_frame(detector: &mut OnnxDetector, frame: &Arc<teebus::Frame>, keep: bool) -> Result<FrameDetections> {
     let t0 = Instant::now();
     let view = ImageView::new(
         frame.data(),
@@ -141,6 +143,7 @@ fn run_frame(detector: &mut OnnxDetector, frame: &teebus::Frame) -> Result<Frame
         detections,
         timings: out.timings,
         total_us: t0.elapsed().as_micros() as u64,
+        frame: keep.then(|| frame.clone()),
     })
 }
 
@@ -151,8 +154,13 @@ pub struct DetectorRunner {
 }
 
 impl DetectorRunner {
-    /// Starts pulling `branch` and running `detector` on every frame it delivers.
-    pub fn spawn(branch: teebus::Branch, detector: Arc<Mutex<OnnxDetector>>) -> Result<DetectorRunner> {
+    /// Starts pulling `branch` and running `detector` on every frame it delivers; with
+    /// `keep_frames`, each result also holds its frame (for previews and annotation).
+    pub fn spawn(
+        branch: teebus::Branch,
+        detector: Arc<Mutex<OnnxDetector>>,
+        keep_frames: bool,
+    ) -> Result<DetectorRunner> {
         let shared = Arc::new(Shared::default());
         shared.running.store(true, Ordering::Release);
         let sh = shared.clone();
@@ -161,7 +169,7 @@ impl DetectorRunner {
             .spawn(move || {
                 while !sh.stop.load(Ordering::Acquire) {
                     let frame = match branch.pull(Duration::from_millis(100)) {
-                        Ok(Some(f)) => f,
+                        Ok(Some(f)) => Arc::new(f),
                         Ok(None) => continue,
                         Err(teebus::Error::BranchNotAttached(_)) => break,
                         Err(e) => {
@@ -169,7 +177,7 @@ impl DetectorRunner {
                             break;
                         }
                     };
-                    let result = run_frame(&mut lock(&detector), &frame);
+                    let result = run_frame(&mut lock(&detector), &frame, keep_frames);
                     match result {
                         Ok(r) => {
                             {

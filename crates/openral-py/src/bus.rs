@@ -7,6 +7,7 @@ use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 use std::ffi::{c_int, c_void};
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::Duration;
 use teebus::{BranchSpec, CameraPipeline, PipelineOptions, PixelFormat, Resize, SourceSpec};
 
@@ -91,7 +92,7 @@ fn source_from_dict(d: &Bound<'_, PyDict>) -> PyResult<SourceSpec> {
 /// A video frame; exposes its pixels through the buffer protocol (read-only, no copy).
 #[pyclass(module = "openral._native", frozen)]
 pub struct Frame {
-    inner: teebus::Frame,
+    inner: Arc<teebus::Frame>,
     shape: [ffi::Py_ssize_t; 3],
     strides: [ffi::Py_ssize_t; 3],
     ndim: c_int,
@@ -99,6 +100,11 @@ pub struct Frame {
 
 impl Frame {
     fn new(inner: teebus::Frame) -> Frame {
+        Frame::from_shared(Arc::new(inner))
+    }
+
+    /// Wraps a frame another owner (e.g. a detector runner's result) shares.
+    pub fn from_shared(inner: Arc<teebus::Frame>) -> Frame {
         let (shape, strides, ndim) = match inner.format.channels() {
             Some(c) => (
                 [inner.height as isize, inner.width as isize, c as isize],

@@ -526,7 +526,16 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
 /// One frame's detections from a [`NativeRunner`]: `(seq, capture_ns, sensor_id, frame_w,
 /// frame_h, [(class_id, score, x1, y1, x2, y2)], {"preprocess_us", "infer_us", "decode_us",
 /// "total_us"})`.
-type PyFrameDetections = (u64, u64, String, u32, u32, Vec<PyDetection>, HashMap<&'static str, u64>);
+type PyFrameDetections = (
+    u64,
+    u64,
+    String,
+    u32,
+    u32,
+    Vec<PyDetection>,
+    HashMap<&'static str, u64>,
+    Option<crate::bus::Frame>,
+);
 
 /// A detector on a bus branch, run on a Rust thread (`detect::DetectorRunner`).
 #[pyclass(frozen, name = "NativeRunner", module = "openral._native")]
@@ -537,8 +546,10 @@ pub struct NativeRunner {
 #[pymethods]
 impl NativeRunner {
     #[new]
-    fn new(branch: &crate::bus::NativeBranch, detector: &OnnxDetector) -> PyResult<Self> {
-        let runner = det::DetectorRunner::spawn(branch.inner.clone(), detector.inner.clone()).map_err(to_py)?;
+    #[pyo3(signature = (branch, detector, keep_frames=false))]
+    fn new(branch: &crate::bus::NativeBranch, detector: &OnnxDetector, keep_frames: bool) -> PyResult<Self> {
+        let runner = det::DetectorRunner::spawn(branch.inner.clone(), detector.inner.clone(), keep_frames)
+            .map_err(to_py)?;
         Ok(NativeRunner { inner: runner })
     }
 
@@ -557,7 +568,17 @@ impl NativeRunner {
             ("decode_us", r.timings.decode_us),
             ("total_us", r.total_us),
         ]);
-        Some((r.seq, r.capture_ns, r.sensor_id.to_string(), r.frame_width, r.frame_height, dets, timings))
+        let frame = r.frame.map(crate::bus::Frame::from_shared);
+        Some((
+            r.seq,
+            r.capture_ns,
+            r.sensor_id.to_string(),
+            r.frame_width,
+            r.frame_height,
+            dets,
+            timings,
+            frame,
+        ))
     }
 
     #[getter]

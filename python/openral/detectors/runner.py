@@ -19,13 +19,13 @@ from types import TracebackType
 from typing import IO, Protocol
 
 from openral import _native
-from openral.bus import Branch, BranchSpec, BranchStats, CameraBus
+from openral.bus import Branch, BranchSpec, BranchStats, CameraBus, Frame
 from openral.detectors.base import Detector, metadata_from_boxes
 from openral.detectors.onnx import OnnxCpuDetector
 from openral.errors import BranchNotAttached
 from openral.schemas import ObjectsMetadata
 
-__all__ = ["CallbackSink", "DetectorRunner", "JsonlSink", "RunnerStats", "Sink"]
+__all__ = ["CallbackSink", "DetectorRunner", "FrameSink", "JsonlSink", "RunnerStats", "Sink"]
 
 log = logging.getLogger("openral.detectors")
 
@@ -34,6 +34,12 @@ class Sink(Protocol):
     """Receives every ``ObjectsMetadata`` a runner produces."""
 
     def __call__(self, meta: ObjectsMetadata) -> object: ...
+
+
+class FrameSink(Protocol):
+    """Receives every result together with the frame it was computed on (no copy)."""
+
+    def __call__(self, meta: ObjectsMetadata, frame: Frame) -> object: ...
 
 
 class CallbackSink:
@@ -112,6 +118,8 @@ class DetectorRunner:
         max_fps: Frames per second fed to the detector; default: the engine-aware default
             (ONNX 5 Hz, zero-shot HF 2 Hz, VLM sidecar 0.5 Hz) or the manifest's ``max_fps``.
         branch_name: Name of the tee branch (default ``det-<skill>``).
+        frame_sinks: Callables that receive ``(meta, frame)``: the result and the very frame it
+            was computed on (e.g. an annotated preview).
     """
 
     def __init__(
@@ -122,10 +130,12 @@ class DetectorRunner:
         *,
         max_fps: float | None = None,
         branch_name: str | None = None,
+        frame_sinks: Iterable[FrameSink] = (),
     ):
         self.bus = bus
         self.detector = detector
         self.sinks = list(sinks)
+        self.frame_sinks = list(frame_sinks)
         self.max_fps = max_fps if max_fps is not None else detector.default_max_fps
         self.branch_name = branch_name or f"det-{detector.manifest.name}"
         self.branch: Branch | None = None
@@ -160,7 +170,9 @@ class DetectorRunner:
             isinstance(self.detector, OnnxCpuDetector)
             and type(self.detector).detect is OnnxCpuDetector.detect
         ):
-            self._native = _native.NativeRunner(self.branch._native, self.detector.native)
+            self._native = _native.NativeRunner(
+                self.branch._native, self.detector.native, bool(self.frame_sinks)
+            )
             target = self._dispatch_native
         else:
             target = self._run_python
@@ -169,14 +181,17 @@ class DetectorRunner:
         self._thread.start()
         return self
 
-    def _emit(self, meta: ObjectsMetadata) -> None:
-        for sink in self.sinks:
+    def _emit(self, meta: ObjectsMetadata, frame: Frame | None) -> None:
+        calls: list[Callable[[], object]] = [lambda s=s: s(meta) for s in self.sinks]
+        if frame is not None:
+            calls += [lambda s=s: s(meta, frame) for s in self.frame_sinks]
+        for call in calls:
             try:
-                sink(meta)
+                call()
             except Exception as e:  # a sink's bug stays in the sink
                 with self._lock:
                     self._sink_errors += 1
-                log.warning("sink %r raised: %r", sink, e)
+                log.warning("a sink raised: %r", e)
 
     def _dispatch_native(self) -> None:
         native = self._native
@@ -190,11 +205,11 @@ class DetectorRunner:
                     self._detach_after_failure()
                     return
                 continue
-            _seq, capture_ns, sensor_id, _w, _h, boxes, _timings = r
+            _seq, capture_ns, sensor_id, _w, _h, boxes, _timings, frame = r
             meta = metadata_from_boxes(
                 boxes, labels, stamp_ns=capture_ns, sensor_id=sensor_id, model_id=model_id
             )
-            self._emit(meta)
+            self._emit(meta, frame)
 
     def _run_python(self) -> None:
         branch = self.branch
@@ -221,7 +236,7 @@ class DetectorRunner:
                 self._total_ms.append(ms)
                 del self._infer_ms[:-4096], self._total_ms[:-4096]
             meta = meta.model_copy(update={"stamp_ns": frame.capture_ns})
-            self._emit(meta)
+            self._emit(meta, frame)
 
     def _detach_after_failure(self) -> None:
         b = self.branch

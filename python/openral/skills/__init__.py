@@ -30,6 +30,7 @@ from openral.skills.palette import (
     build_tool_palette,
 )
 from openral.skills.registry import RegistryChanges, SkillRegistry, default_skill_dirs
+from openral.skills.runner import SkillRunner, SkillState, SkillStatus
 
 __all__ = [
     "DETECTOR_QUERY_TOPIC",
@@ -40,6 +41,9 @@ __all__ = [
     "RegistryChanges",
     "SetDetectorQuery",
     "SkillRegistry",
+    "SkillRunner",
+    "SkillState",
+    "SkillStatus",
     "ToolCallError",
     "ToolPalette",
     "ToolSpec",

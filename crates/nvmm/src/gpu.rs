@@ -1,0 +1,566 @@
+//! The run-time GPU pieces: the device ([`Gpu`], CUDA's primary context), the loaded kernel
+//! ([`Preprocessor`]) and its output ([`DeviceTensor`]).
+//!
+//! Everything here compiles without CUDA and loads `libcuda.so.1` only when [`Gpu::open`] is
+//! called; where the driver is absent that returns [`Error::NoDriver`]. cudarc panics when a
+//! library or symbol is missing, so every driver call goes through [`guarded`], which turns a
+//! panic into an error.
+//!
+//! ```text
+//!  GpuSurface (foreign device memory)      Preprocessor (cubin for this GPU's sm_XY)
+//!        │  device pointer as a u64 ──────────► openral_preprocess<<<grid, 32x8>>>
+//!        ▼                                               │
+//!  DeviceTensor [1,3,H,W] fp32/fp16 (ours) ◄─────────────┘──► DLPack / raw pointer to the engine
+//! ```
+
+use std::ffi::{c_void, CString};
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::Arc;
+
+use cudarc::driver::{result, sys, CudaContext, DriverError};
+
+use crate::dlpack::DlPack;
+use crate::error::{Error, Result};
+use crate::kernel::{KernelArgs, BLOCK, KERNEL_NAME};
+use crate::nvrtc;
+use crate::params::{ContentBox, DType, PreprocessParams, Transform};
+use crate::surface::{GpuSurface, SurfaceFormat};
+
+/// Runs a cudarc call, mapping its error and any panic (a missing library or symbol) to
+/// [`Error::Cuda`] naming `what`.
+pub(crate) fn guarded<T>(
+    what: &str,
+    f: impl FnOnce() -> std::result::Result<T, DriverError>,
+) -> Result<T> {
+    match catch_unwind(AssertUnwindSafe(f)) {
+        Ok(Ok(v)) => Ok(v),
+        Ok(Err(e)) => Err(Error::Cuda(format!("{what}: {e}"))),
+        Err(panic) => Err(Error::Cuda(format!(
+            "{what}: the CUDA driver library is unusable ({})",
+            panic_message(&panic)
+        ))),
+    }
+}
+
+fn panic_message(panic: &Box<dyn std::any::Any + Send>) -> String {
+    if let Some(s) = panic.downcast_ref::<&str>() {
+        (*s).to_string()
+    } else if let Some(s) = panic.downcast_ref::<String>() {
+        s.clone()
+    } else {
+        "panic".into()
+    }
+}
+
+/// Whether a CUDA driver library (`libcuda.so.1`) can be loaded. Loads nothing for good.
+pub fn driver_present() -> bool {
+    // SAFETY: only dlopens and closes candidate names; catch_unwind for cudarc's own panics.
+    catch_unwind(|| unsafe { sys::is_culib_present() }).unwrap_or(false)
+}
+
+/// A CUDA device and its primary context (the one torch, cupy and ONNX Runtime use).
+#[derive(Clone, Debug)]
+pub struct Gpu {
+    ctx: Arc<CudaContext>,
+    ordinal: usize,
+    cc: (u32, u32),
+    name: String,
+}
+
+impl Gpu {
+    /// Opens device `ordinal`, retaining its primary context and making it current on this
+    /// thread.
+    ///
+    /// # Errors
+    /// [`Error::NoDriver`] where `libcuda.so.1` is absent or initialises no device;
+    /// [`Error::Cuda`] for an ordinal past the device count or another driver failure.
+    pub fn open(ordinal: usize) -> Result<Gpu> {
+        if !driver_present() {
+            return Err(Error::NoDriver(
+                "libcuda.so.1 is not on the loader path (no NVIDIA driver)".into(),
+            ));
+        }
+        guarded("cuInit", result::init).map_err(|e| Error::NoDriver(e.to_string()))?;
+        let count = guarded("cuDeviceGetCount", result::device::get_count)?;
+        if ordinal >= count.max(0) as usize {
+            return Err(if count <= 0 {
+                Error::NoDriver("the driver reports no CUDA device".into())
+            } else {
+                Error::Cuda(format!(
+                    "CUDA device {ordinal} does not exist ({count} present)"
+                ))
+            });
+        }
+        let ctx = guarded("cuDevicePrimaryCtxRetain", || CudaContext::new(ordinal))?;
+        let (major, minor) = guarded("cuDeviceGetAttribute", || ctx.compute_capability())?;
+        let name = guarded("cuDeviceGetName", || ctx.name()).unwrap_or_default();
+        Ok(Gpu {
+            ctx,
+            ordinal,
+            cc: (major as u32, minor as u32),
+            name,
+        })
+    }
+
+    /// Device ordinal.
+    pub fn ordinal(&self) -> usize {
+        self.ordinal
+    }
+
+    /// Compute capability (major, minor), e.g. (9, 0) for an H100.
+    pub fn compute_capability(&self) -> (u32, u32) {
+        self.cc
+    }
+
+    /// The device's name.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// The raw `CUcontext` (the primary context), e.g. to wrap for GStreamer's
+    /// `gst_cuda_context_new_wrapped`.
+    pub fn cu_context(&self) -> u64 {
+        self.ctx.cu_ctx() as u64
+    }
+
+    /// cudarc's handle on the context, for callers that use cudarc themselves.
+    pub fn cuda_context(&self) -> &Arc<CudaContext> {
+        &self.ctx
+    }
+
+    /// Makes the primary context current on the calling thread.
+    ///
+    /// # Errors
+    /// [`Error::Cuda`] if the driver refuses.
+    pub fn bind(&self) -> Result<()> {
+        guarded("cuCtxSetCurrent", || self.ctx.bind_to_thread())
+    }
+
+    /// Waits for all work on the device's context.
+    ///
+    /// # Errors
+    /// [`Error::Cuda`] with the first asynchronous error (e.g. a faulting kernel).
+    pub fn synchronize(&self) -> Result<()> {
+        self.bind()?;
+        guarded("cuCtxSynchronize", result::ctx::synchronize)
+    }
+}
+
+/// A CUDA stream handle to launch on (raw `CUstream`; not owned).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct Stream(u64);
+
+impl Stream {
+    /// The legacy default stream (synchronises with all blocking streams of the context).
+    pub const DEFAULT: Stream = Stream(0);
+    /// The per-thread default stream.
+    pub const PER_THREAD: Stream = Stream(2);
+
+    /// A stream from its raw handle, e.g. `torch.cuda.current_stream().cuda_stream`.
+    ///
+    /// # Safety
+    /// `handle` must be a live stream of the [`Gpu`]'s primary context for as long as it is
+    /// used.
+    pub unsafe fn from_raw(handle: u64) -> Stream {
+        Stream(handle)
+    }
+
+    /// The raw `CUstream`.
+    pub fn raw(self) -> u64 {
+        self.0
+    }
+
+    fn cu(self) -> sys::CUstream {
+        self.0 as sys::CUstream
+    }
+}
+
+/// A device allocation owned by this crate (freed on drop, in its context).
+#[derive(Debug)]
+pub(crate) struct DeviceBuffer {
+    ptr: u64,
+    bytes: usize,
+    device: usize,
+    // `None` only for host-side tests of the DLPack plumbing (nothing to free).
+    ctx: Option<Arc<CudaContext>>,
+}
+
+impl DeviceBuffer {
+    fn alloc(gpu: &Gpu, bytes: usize) -> Result<Self> {
+        gpu.bind()?;
+        // SAFETY: context bound; the allocation is freed once, in Drop.
+        let ptr = guarded("cuMemAlloc", || unsafe { result::malloc_sync(bytes) })?;
+        Ok(DeviceBuffer {
+            ptr,
+            bytes,
+            device: gpu.ordinal,
+            ctx: Some(gpu.ctx.clone()),
+        })
+    }
+
+    #[cfg(test)]
+    pub(crate) fn fake(ptr: u64, bytes: usize) -> Self {
+        DeviceBuffer {
+            ptr,
+            bytes,
+            device: 0,
+            ctx: None,
+        }
+    }
+
+    pub(crate) fn ptr(&self) -> u64 {
+        self.ptr
+    }
+
+    pub(crate) fn device(&self) -> usize {
+        self.device
+    }
+}
+
+impl Drop for DeviceBuffer {
+    fn drop(&mut self) {
+        if let Some(ctx) = &self.ctx {
+            // Errors here (a context already torn down at exit) have nowhere to go.
+            let _ = guarded("cuCtxSetCurrent", || ctx.bind_to_thread());
+            // SAFETY: allocated by `alloc`, freed exactly once.
+            let _ = guarded("cuMemFree", || unsafe { result::free_sync(self.ptr) });
+        }
+    }
+}
+
+/// A `[1, 3, H, W]` tensor in device memory, owned by this crate.
+#[derive(Clone, Debug)]
+pub struct DeviceTensor {
+    buffer: Arc<DeviceBuffer>,
+    shape: [i64; 4],
+    dtype: DType,
+}
+
+impl DeviceTensor {
+    /// Device pointer of element 0 (e.g. for an ONNX Runtime `TensorRefMut::from_raw`).
+    pub fn ptr(&self) -> u64 {
+        self.buffer.ptr
+    }
+
+    /// `[1, 3, H, W]`.
+    pub fn shape(&self) -> [i64; 4] {
+        self.shape
+    }
+
+    /// Element type.
+    pub fn dtype(&self) -> DType {
+        self.dtype
+    }
+
+    /// Size in bytes.
+    pub fn num_bytes(&self) -> usize {
+        self.buffer.bytes
+    }
+
+    /// CUDA device ordinal.
+    pub fn device(&self) -> usize {
+        self.buffer.device
+    }
+
+    /// A DLPack view that keeps the memory alive until its deleter runs. The data is the
+    /// preprocessor's output buffer: the next [`Preprocessor::run`] overwrites it, so consume
+    /// the tensor (on the same stream) before launching again.
+    pub fn to_dlpack(&self) -> DlPack {
+        DlPack::new(self.buffer.clone(), self.shape, self.dtype)
+    }
+
+    /// Copies the tensor to the host as raw bytes (waits for the device first).
+    ///
+    /// # Errors
+    /// [`Error::Cuda`] if the copy (or earlier asynchronous work) fails.
+    pub fn to_host_bytes(&self) -> Result<Vec<u8>> {
+        let Some(ctx) = &self.buffer.ctx else {
+            return Err(Error::Cuda("not a device allocation".into()));
+        };
+        guarded("cuCtxSetCurrent", || ctx.bind_to_thread())?;
+        guarded("cuCtxSynchronize", result::ctx::synchronize)?;
+        let mut out = vec![0u8; self.buffer.bytes];
+        // SAFETY: `out` is exactly the allocation's size; the context is bound.
+        guarded("cuMemcpyDtoH", || unsafe {
+            result::memcpy_dtoh_sync(&mut out, self.buffer.ptr)
+        })?;
+        Ok(out)
+    }
+
+    /// Copies an fp32 tensor to the host.
+    ///
+    /// # Errors
+    /// [`Error::Unsupported`] for an fp16 tensor; as [`DeviceTensor::to_host_bytes`].
+    pub fn to_host_f32(&self) -> Result<Vec<f32>> {
+        if self.dtype != DType::F32 {
+            return Err(Error::Unsupported("the tensor is fp16: use to_host_f16".into()));
+        }
+        let bytes = self.to_host_bytes()?;
+        Ok(bytes
+            .chunks_exact(4)
+            .map(|b| f32::from_ne_bytes([b[0], b[1], b[2], b[3]]))
+            .collect())
+    }
+
+    /// Copies an fp16 tensor to the host as IEEE half bit patterns.
+    ///
+    /// # Errors
+    /// [`Error::Unsupported`] for an fp32 tensor; as [`DeviceTensor::to_host_bytes`].
+    pub fn to_host_f16(&self) -> Result<Vec<u16>> {
+        if self.dtype != DType::F16 {
+            return Err(Error::Unsupported("the tensor is fp32: use to_host_f32".into()));
+        }
+        let bytes = self.to_host_bytes()?;
+        Ok(bytes
+            .chunks_exact(2)
+            .map(|b| u16::from_ne_bytes([b[0], b[1]]))
+            .collect())
+    }
+}
+
+/// The loaded kernel module (unloaded on drop, in its context).
+#[derive(Debug)]
+struct Module {
+    module: sys::CUmodule,
+    function: sys::CUfunction,
+    ctx: Arc<CudaContext>,
+}
+
+// SAFETY: CUDA module and function handles may be used from any thread of the process once
+// their context is current (which every use here ensures).
+unsafe impl Send for Module {}
+unsafe impl Sync for Module {}
+
+impl Drop for Module {
+    fn drop(&mut self) {
+        let _ = guarded("cuCtxSetCurrent", || self.ctx.bind_to_thread());
+        // SAFETY: loaded by `Preprocessor::new`, unloaded once.
+        let _ = guarded("cuModuleUnload", || unsafe {
+            result::module::unload(self.module)
+        });
+    }
+}
+
+/// How the kernel was built for this device.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum KernelBuild {
+    /// A cubin for the device's own architecture `sm_XY`.
+    Cubin((u32, u32)),
+    /// PTX for `compute_XY` (NVRTC does not target the device), JIT-compiled by the driver.
+    Ptx((u32, u32)),
+}
+
+/// The preprocessing kernel, loaded on one GPU, with its output tensor.
+#[derive(Debug)]
+pub struct Preprocessor {
+    gpu: Gpu,
+    params: PreprocessParams,
+    module: Module,
+    build: KernelBuild,
+    output: DeviceTensor,
+}
+
+impl Preprocessor {
+    /// Compiles the kernel for `gpu`'s architecture (once per process), loads it, and
+    /// allocates the `[1, 3, H, W]` output tensor.
+    ///
+    /// # Errors
+    /// [`Error::Unsupported`] for invalid parameters; [`Error::NvrtcMissing`] /
+    /// [`Error::Compile`] from NVRTC; [`Error::Cuda`] if loading or allocating fails.
+    pub fn new(gpu: &Gpu, params: PreprocessParams) -> Result<Self> {
+        params.validate()?;
+        let (image, build) = match nvrtc::cubin_target(gpu.cc)? {
+            Ok(arch) => (nvrtc::compile_cubin(arch)?, KernelBuild::Cubin(arch)),
+            Err(arch) => {
+                let mut ptx = nvrtc::compile_ptx(arch)?.into_bytes();
+                ptx.push(0);
+                (ptx, KernelBuild::Ptx(arch))
+            }
+        };
+        gpu.bind()?;
+        // SAFETY: a complete cubin/PTX image (NUL-terminated PTX); the context is bound.
+        let module = guarded("cuModuleLoadData", || unsafe {
+            result::module::load_data(image.as_ptr().cast::<c_void>())
+        })?;
+        let name = CString::new(KERNEL_NAME).map_err(|e| Error::Cuda(e.to_string()))?;
+        // SAFETY: a live module; on failure it is unloaded right away.
+        let function = match guarded("cuModuleGetFunction", || unsafe {
+            result::module::get_function(module, name)
+        }) {
+            Ok(f) => f,
+            Err(e) => {
+                // SAFETY: loaded just above and not used again.
+                let _ = guarded("cuModuleUnload", || unsafe { result::module::unload(module) });
+                return Err(e);
+            }
+        };
+        let module = Module {
+            module,
+            function,
+            ctx: gpu.ctx.clone(),
+        };
+        let buffer = DeviceBuffer::alloc(gpu, params.tensor_len() * params.dtype.size())?;
+        let output = DeviceTensor {
+            buffer: Arc::new(buffer),
+            shape: params.shape(),
+            dtype: params.dtype,
+        };
+        Ok(Preprocessor {
+            gpu: gpu.clone(),
+            params,
+            module,
+            build,
+            output,
+        })
+    }
+
+    /// The parameters.
+    pub fn params(&self) -> &PreprocessParams {
+        &self.params
+    }
+
+    /// How the kernel was built (cubin for `sm_XY`, or PTX).
+    pub fn build(&self) -> KernelBuild {
+        self.build
+    }
+
+    /// The output tensor (valid after a [`Preprocessor::run`] has completed on its stream).
+    pub fn output(&self) -> &DeviceTensor {
+        &self.output
+    }
+
+    /// The model-to-frame mapping for a `width x height` frame.
+    pub fn transform_for(&self, width: usize, height: usize) -> Transform {
+        ContentBox::new(width, height, &self.params).transform(width, height)
+    }
+
+    /// Launches the kernel on `stream`: reads `surface` in place and writes the output
+    /// tensor. Asynchronous: synchronise `stream` (or order the consumer after it) before
+    /// reading the tensor, and keep the surface's memory valid until then.
+    ///
+    /// # Errors
+    /// [`Error::BadSurface`] when the surface lies on another device or overruns its
+    /// allocation (checked where the driver knows the allocation); [`Error::Cuda`] if the
+    /// launch fails.
+    pub fn run(&mut self, surface: &GpuSurface, stream: Stream) -> Result<&DeviceTensor> {
+        if surface.gpu_id() as usize != self.gpu.ordinal {
+            return Err(Error::BadSurface(format!(
+                "the surface is on GPU {}, the preprocessor on GPU {}",
+                surface.gpu_id(),
+                self.gpu.ordinal
+            )));
+        }
+        self.gpu.bind()?;
+        for plane in 0..surface.format().num_planes() {
+            check_extent(surface, plane)?;
+        }
+        let planes = surface.format().num_planes();
+        let pitch: Vec<usize> = (0..planes).map(|i| surface.pitch(i)).collect();
+        let mut args = KernelArgs::new(
+            surface.width(),
+            surface.height(),
+            surface.format(),
+            &pitch,
+            &self.params,
+        )?;
+        args.src = surface.plane_ptr(0);
+        if surface.format() == SurfaceFormat::Nv12 {
+            args.src_uv = surface.plane_ptr(1);
+        }
+        args.dst = self.output.ptr();
+        let mut params = [(&mut args as *mut KernelArgs).cast::<c_void>()];
+        let function = self.module.function;
+        // SAFETY: a live function of a loaded module; one by-value argument whose layout
+        // matches the kernel's struct; the pointers were validated as far as the driver can
+        // tell, and the caller of the surface's unsafe constructor vouched for the rest.
+        guarded("cuLaunchKernel", || unsafe {
+            result::launch_kernel(
+                function,
+                args.grid(),
+                (BLOCK.0, BLOCK.1, 1),
+                0,
+                stream.cu(),
+                &mut params,
+            )
+        })?;
+        Ok(&self.output)
+    }
+}
+
+/// Checks that plane `plane` fits in the device allocation that contains its start, where the
+/// driver knows that allocation (not for mapped host memory).
+fn check_extent(surface: &GpuSurface, plane: usize) -> Result<()> {
+    let start = surface.plane_ptr(plane);
+    let (mut base, mut size) = (0 as sys::CUdeviceptr, 0usize);
+    // SAFETY: out-pointers; the driver only looks the address up.
+    let found = catch_unwind(AssertUnwindSafe(|| unsafe {
+        sys::cuMemGetAddressRange_v2(&mut base, &mut size, start)
+    }));
+    let Ok(sys::CUresult::CUDA_SUCCESS) = found else {
+        return Ok(());
+    };
+    let end = start.saturating_add(surface.plane_extent(plane) as u64);
+    if end > base.saturating_add(size as u64) {
+        return Err(Error::BadSurface(format!(
+            "plane {plane} spans {:#x}..{end:#x}, past its allocation {base:#x}..{:#x}",
+            start,
+            base + size as u64
+        )));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn open_without_a_driver_is_an_error_not_a_panic() {
+        match Gpu::open(0) {
+            Ok(gpu) => println!("GPU present: {} sm_{:?}", gpu.name(), gpu.compute_capability()),
+            Err(e) => {
+                println!("no GPU: {e}");
+                assert!(matches!(e, Error::NoDriver(_) | Error::Cuda(_)), "{e:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn dlpack_keeps_the_buffer_until_the_deleter() {
+        let buffer = Arc::new(DeviceBuffer::fake(0xdead_0000, 3 * 4 * 5 * 4));
+        let t = DeviceTensor {
+            buffer: buffer.clone(),
+            shape: [1, 3, 4, 5],
+            dtype: DType::F32,
+        };
+        let dl = t.to_dlpack();
+        assert_eq!(dl.shape(), &[1, 3, 4, 5]);
+        assert_eq!(dl.strides(), &[60, 20, 5, 1]);
+        let tensor = dl.tensor();
+        assert_eq!(tensor.data as u64, 0xdead_0000);
+        assert_eq!(tensor.device.device_type, crate::dlpack::KDL_CUDA);
+        assert_eq!((tensor.dtype.code, tensor.dtype.bits, tensor.dtype.lanes), (2, 32, 1));
+        drop(t);
+        assert_eq!(Arc::strong_count(&buffer), 2);
+        // Handed over, then released by the consumer through the deleter.
+        let raw = dl.into_raw();
+        assert_eq!(Arc::strong_count(&buffer), 2);
+        // SAFETY: `raw` came from `into_raw` and is released once.
+        unsafe {
+            let del = (*raw).deleter.expect("deleter");
+            del(raw);
+        }
+        assert_eq!(Arc::strong_count(&buffer), 1);
+        // A DlPack dropped without handing over releases too.
+        let t = DeviceTensor {
+            buffer: buffer.clone(),
+            shape: [1, 3, 2, 2],
+            dtype: DType::F16,
+        };
+        let dl = t.to_dlpack();
+        assert_eq!(dl.tensor().dtype.bits, 16);
+        drop(dl);
+        drop(t);
+        assert_eq!(Arc::strong_count(&buffer), 1);
+    }
+}

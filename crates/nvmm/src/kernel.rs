@@ -1,0 +1,123 @@
+//! The preprocessing kernel's source and its argument block.
+//!
+//! The host computes every per-frame constant once (content box, resize ratios, `1/std`, the
+//! normalised pad) into [`KernelArgs`]; the GPU kernel and the CPU reference both consume that
+//! block, so they cannot drift apart on the host-side arithmetic.
+
+use crate::error::Result;
+use crate::params::{ColorOrder, ContentBox, DType, PreprocessParams};
+use crate::surface::{check_geometry, SurfaceFormat};
+
+/// CUDA C source of the kernel (compiled at run time by NVRTC).
+pub const KERNEL_SOURCE: &str = include_str!("kernel.cu");
+
+/// Name of the kernel's `extern "C" __global__` entry point.
+pub const KERNEL_NAME: &str = "openral_preprocess";
+
+/// Thread block shape of a launch: one thread per output pixel.
+pub(crate) const BLOCK: (u32, u32) = (32, 8);
+
+/// The kernel's single by-value argument; mirrors `struct KernelArgs` in kernel.cu.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct KernelArgs {
+    pub src: u64,
+    pub src_uv: u64,
+    pub dst: u64,
+    pub in_w: i32,
+    pub in_h: i32,
+    pub pitch: i32,
+    pub pitch_uv: i32,
+    pub format: i32,
+    pub out_w: i32,
+    pub out_h: i32,
+    pub box_x: i32,
+    pub box_y: i32,
+    pub box_w: i32,
+    pub box_h: i32,
+    pub ratio_x: f32,
+    pub ratio_y: f32,
+    pub scale: f32,
+    pub mean: [f32; 3],
+    pub inv_std: [f32; 3],
+    pub pad: [f32; 3],
+    pub bgr: i32,
+    pub fp16: i32,
+}
+
+// SAFETY: plain old data with the same layout as the CUDA struct (checked by a test).
+unsafe impl cudarc::driver::DeviceRepr for KernelArgs {}
+
+impl KernelArgs {
+    /// The arguments for a `width x height` frame of `format` with the given plane pitches
+    /// under `params`; pointers are zero (set them before a launch).
+    pub fn new(
+        width: usize,
+        height: usize,
+        format: SurfaceFormat,
+        pitch: &[usize],
+        params: &PreprocessParams,
+    ) -> Result<Self> {
+        params.validate()?;
+        check_geometry(width, height, format, pitch)?;
+        let cb = ContentBox::new(width, height, params);
+        Ok(KernelArgs {
+            src: 0,
+            src_uv: 0,
+            dst: 0,
+            in_w: width as i32,
+            in_h: height as i32,
+            pitch: pitch[0] as i32,
+            pitch_uv: pitch.get(1).copied().unwrap_or(0) as i32,
+            format: format.kernel_code(),
+            out_w: params.width as i32,
+            out_h: params.height as i32,
+            box_x: cb.x as i32,
+            box_y: cb.y as i32,
+            box_w: cb.w as i32,
+            box_h: cb.h as i32,
+            // One f32 division each, as the CPU tier's tap tables.
+            ratio_x: width as f32 / cb.w as f32,
+            ratio_y: height as f32 / cb.h as f32,
+            scale: params.scale,
+            mean: params.mean,
+            inv_std: params.inv_std(),
+            pad: params.pad(),
+            bgr: i32::from(params.color_order == ColorOrder::Bgr),
+            fp16: i32::from(params.dtype == DType::F16),
+        })
+    }
+
+    /// Launch grid for the output size.
+    pub fn grid(&self) -> (u32, u32, u32) {
+        (
+            (self.out_w as u32).div_ceil(BLOCK.0),
+            (self.out_h as u32).div_ceil(BLOCK.1),
+            1,
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::mem::{offset_of, size_of};
+
+    #[test]
+    fn args_layout_matches_the_cuda_struct() {
+        // The C struct: 3 x u64, 11 x int, 3 x float, 3 x float[3], 2 x int = 124 -> 128.
+        assert_eq!(size_of::<KernelArgs>(), 128);
+        assert_eq!(offset_of!(KernelArgs, in_w), 24);
+        assert_eq!(offset_of!(KernelArgs, box_h), 64);
+        assert_eq!(offset_of!(KernelArgs, ratio_x), 68);
+        assert_eq!(offset_of!(KernelArgs, mean), 80);
+        assert_eq!(offset_of!(KernelArgs, pad), 104);
+        assert_eq!(offset_of!(KernelArgs, fp16), 120);
+    }
+
+    #[test]
+    fn source_names_the_entry_point() {
+        assert!(KERNEL_SOURCE.contains(&format!("extern \"C\" __global__ void {KERNEL_NAME}(")));
+        assert!(!KERNEL_SOURCE.contains("#include"));
+    }
+}

@@ -1,0 +1,77 @@
+//! # nvmm — the zero-copy GPU tier of openral
+//!
+//! Frames stay in GPU memory. A [`GpuSurface`] describes one where it lies — a GStreamer
+//! `memory:CUDAMemory` buffer mapped with `GST_MAP_CUDA`, or an NVMM `NvBufSurface`
+//! (DeepStream / Jetson) — and a [`Preprocessor`] turns it, in one kernel launch, into the
+//! model's normalised `[1, 3, H, W]` fp32 or fp16 tensor on the same device
+//! ([`DeviceTensor`]), which an engine consumes in place (raw device pointer, or DLPack for
+//! torch/cupy). No pixel crosses to the host.
+//!
+//! ```text
+//!  CUDAMemory / NvBufSurface ──► GpuSurface ──► Preprocessor::run ──► DeviceTensor ──► engine
+//!  (device ptr, pitch, format)    (borrowed)    (NVRTC cubin, sm_XY)   (ours; DLPack)
+//! ```
+//!
+//! * **Nothing CUDA at build time.** `libcuda.so.1` is loaded by [`Gpu::open`]
+//!   ([`Error::NoDriver`] where absent) and `libnvrtc.so.13` by [`nvrtc`] (PyPI's
+//!   `nvidia-cuda-nvrtc`, a CUDA toolkit, or `OPENRAL_NVRTC`). No nvcc, no CUDA headers.
+//! * **One context**: the device's primary context, shared with torch and ONNX Runtime.
+//! * **One kernel** ([`kernel::KERNEL_SOURCE`]): bilinear resize (stretch or letterbox) from
+//!   RGB, BGR, RGBA, BGRA, RGBx, BGRx or NV12 (BT.601 limited range), channel order,
+//!   `(v * scale - mean) / std`, HWC→CHW, fp32 or fp16 — compiled at run time for the device's
+//!   compute capability, cached per architecture.
+//! * **Checked everywhere**: [`reference`] does the same arithmetic on the CPU and agrees bit
+//!   for bit with the CPU tier's preprocessing (`detect::preprocess`) on packed frames; the
+//!   GPU tests compare the kernel against it where a GPU exists, and NVRTC compilation is
+//!   tested without one.
+//!
+//! ## Example
+//! ```no_run
+//! use nvmm::{Gpu, GpuSurface, PreprocessParams, Preprocessor, Stream, SurfaceFormat};
+//!
+//! # fn frame_from_the_pipeline() -> (u64, usize) { (0, 0) }
+//! let gpu = match Gpu::open(0) {
+//!     Ok(gpu) => gpu,
+//!     Err(nvmm::Error::NoDriver(why)) => return println!("CPU tier instead: {why}"),
+//!     Err(e) => panic!("{e}"),
+//! };
+//! let mut pre = Preprocessor::new(&gpu, PreprocessParams::rtdetr_640())?;
+//! let (device_ptr, pitch) = frame_from_the_pipeline();
+//! // SAFETY: the mapped frame stays valid until the stream has been synchronised.
+//! let surface =
+//!     unsafe { GpuSurface::packed(device_ptr, 1920, 1080, pitch, SurfaceFormat::Rgba, 0)? };
+//! let tensor = pre.run(&surface, Stream::DEFAULT)?;
+//! let dlpack = tensor.to_dlpack(); // hand to torch.from_dlpack via a capsule
+//! # drop(dlpack);
+//! # Ok::<(), nvmm::Error>(())
+//! ```
+//!
+//! The CPU reference runs anywhere:
+//! ```
+//! use nvmm::reference::{preprocess, HostFrame};
+//! use nvmm::{PreprocessParams, SurfaceFormat};
+//!
+//! let pixels = [255u8, 0, 0, 0, 0, 255]; // a 2x1 RGB frame: red, blue
+//! let frame = HostFrame::packed(&pixels, 2, 1, 6, SurfaceFormat::Rgb)?;
+//! let mut params = PreprocessParams::rtdetr_640();
+//! (params.width, params.height) = (2, 1);
+//! let t = preprocess(&frame, &params)?;
+//! assert_eq!(t, vec![1.0, 0.0, /* G */ 0.0, 0.0, /* B */ 0.0, 1.0]);
+//! # Ok::<(), nvmm::Error>(())
+//! ```
+
+pub mod dlpack;
+mod error;
+pub mod gpu;
+pub mod kernel;
+pub mod nvbufsurface;
+pub mod nvrtc;
+mod params;
+pub mod reference;
+mod surface;
+
+pub use dlpack::DlPack;
+pub use error::{Error, Result};
+pub use gpu::{driver_present, DeviceTensor, Gpu, KernelBuild, Preprocessor, Stream};
+pub use params::{ColorOrder, ContentBox, DType, PreprocessParams, ResizeMode, Transform};
+pub use surface::{GpuSurface, SurfaceFormat};
