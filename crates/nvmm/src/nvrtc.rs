@@ -95,8 +95,11 @@ enum Output {
 
 static LOADED: Mutex<Option<&'static Nvrtc>> = Mutex::new(None);
 
-fn cache() -> &'static Mutex<HashMap<((u32, u32), Output), Arc<Vec<u8>>>> {
-    static CACHE: OnceLock<Mutex<HashMap<((u32, u32), Output), Arc<Vec<u8>>>>> = OnceLock::new();
+/// Compiled images by (architecture, output kind).
+type Cache = Mutex<HashMap<((u32, u32), Output), Arc<Vec<u8>>>>;
+
+fn cache() -> &'static Cache {
+    static CACHE: OnceLock<Cache> = OnceLock::new();
     CACHE.get_or_init(|| Mutex::new(HashMap::new()))
 }
 

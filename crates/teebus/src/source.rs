@@ -376,9 +376,16 @@ pub(crate) fn decode_image(path: &Path, size: Option<(u32, u32)>) -> Result<Stil
         loop {
             if let Some(sample) = sink.try_pull_preroll(gst::ClockTime::from_mseconds(20)) {
                 let caps = sample.caps_owned().ok_or_else(|| fail("no caps".into()))?;
-                let buffer = sample
+                let mut buffer = sample
                     .buffer_owned()
                     .ok_or_else(|| fail("no buffer".into()))?;
+                // The decoder stamped it 0; the live appsrc must stamp each push with "now".
+                {
+                    let b = buffer.make_mut();
+                    b.set_pts(gst::ClockTime::NONE);
+                    b.set_dts(gst::ClockTime::NONE);
+                    b.set_duration(gst::ClockTime::NONE);
+                }
                 return Ok(StillImage { caps, buffer });
             }
             while let Some(msg) = bus.pop_filtered(&[gst::MessageType::Error]) {
@@ -447,7 +454,9 @@ impl ImagePusher {
                         appsrc.set_caps(Some(&img.caps));
                         current_caps = Some(img.caps.clone());
                     }
-                    match appsrc.push_buffer(img.buffer.clone()) {
+                    // A new buffer sharing the decoded memory: basesrc writes each push's
+                    // timestamp into the buffer, so it must not be the stored one.
+                    match appsrc.push_buffer(img.buffer.copy()) {
                         Ok(_) | Err(gst::FlowError::Flushing) => {}
                         Err(_) => return,
                     }

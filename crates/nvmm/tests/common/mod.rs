@@ -1,0 +1,323 @@
+//! Helpers shared by the integration tests and the `nvmm_selfcheck` example: fixtures, frame
+//! packing, NVRTC discovery, device buffers and comparisons.
+#![allow(dead_code, clippy::unwrap_used, clippy::expect_used)]
+
+use std::path::{Path, PathBuf};
+
+use nvmm::{ColorOrder, DType, PreprocessParams, ResizeMode, SurfaceFormat};
+
+/// `tests/fixtures/detect` of the repository: next to this crate when built here, else
+/// `$OPENRAL_FIXTURES` or `./tests/fixtures/detect` (the GPU machine runs from the repo root).
+pub fn fixtures() -> PathBuf {
+    let candidates = [
+        std::env::var_os("OPENRAL_FIXTURES").map(PathBuf::from),
+        Some(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/detect")),
+        Some(PathBuf::from("tests/fixtures/detect")),
+    ];
+    candidates
+        .into_iter()
+        .flatten()
+        .find(|p| p.join("photos.json").is_file())
+        .expect("tests/fixtures/detect with photos.json")
+}
+
+pub fn json(name: &str) -> serde_json::Value {
+    let text = std::fs::read_to_string(fixtures().join(name)).expect("fixture JSON");
+    serde_json::from_str(&text).expect("valid JSON")
+}
+
+/// A photo fixture: packed RGB bytes, width, height.
+pub fn photo(name: &str) -> (Vec<u8>, usize, usize) {
+    let index = json("photos.json");
+    let meta = &index[name];
+    let w = meta["width"].as_u64().unwrap() as usize;
+    let h = meta["height"].as_u64().unwrap() as usize;
+    let bytes = std::fs::read(fixtures().join(meta["file"].as_str().unwrap())).unwrap();
+    assert_eq!(bytes.len(), w * h * 3, "{name}: size");
+    (bytes, w, h)
+}
+
+pub const PHOTOS: [&str; 3] = ["astronaut", "coffee", "grace_hopper"];
+
+/// Deterministic pseudo-random bytes (xorshift64*).
+pub fn noise(n: usize, seed: u64) -> Vec<u8> {
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    (0..n)
+        .map(|_| {
+            s ^= s >> 12;
+            s ^= s << 25;
+            s ^= s >> 27;
+            (s.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 56) as u8
+        })
+        .collect()
+}
+
+/// A frame laid out in `format`, planes in one buffer: `(bytes, pitches, plane offsets)`.
+/// Packed formats get `extra` junk bytes at the end of each row (alpha/padding bytes are junk
+/// too); NV12 is encoded from the RGB pixels (BT.601 limited range).
+pub struct Packed {
+    pub bytes: Vec<u8>,
+    pub pitch: [usize; 2],
+    pub offset: [usize; 2],
+    pub format: SurfaceFormat,
+    pub width: usize,
+    pub height: usize,
+}
+
+impl Packed {
+    pub fn new(rgb: &[u8], width: usize, height: usize, format: SurfaceFormat, extra: usize) -> Self {
+        if format == SurfaceFormat::Nv12 {
+            let (y, uv) = nvmm::reference::rgb_to_nv12(rgb, width, height);
+            let (yp, uvp) = (width + extra, width.div_ceil(2) * 2 + extra);
+            let rows_uv = height.div_ceil(2);
+            let mut bytes = vec![0x5Au8; yp * height + uvp * rows_uv];
+            for r in 0..height {
+                bytes[r * yp..r * yp + width].copy_from_slice(&y[r * width..(r + 1) * width]);
+            }
+            let uvw = width.div_ceil(2) * 2;
+            let base = yp * height;
+            for r in 0..rows_uv {
+                bytes[base + r * uvp..base + r * uvp + uvw]
+                    .copy_from_slice(&uv[r * uvw..(r + 1) * uvw]);
+            }
+            return Packed {
+                bytes,
+                pitch: [yp, uvp],
+                offset: [0, base],
+                format,
+                width,
+                height,
+            };
+        }
+        let bpp = format.bytes_per_pixel();
+        let pitch = width * bpp + extra;
+        let mut bytes = noise(pitch * height, 7 + extra as u64);
+        for y in 0..height {
+            for x in 0..width {
+                let p = &rgb[(y * width + x) * 3..][..3];
+                let o = y * pitch + x * bpp;
+                let (a, b, c) = match format {
+                    SurfaceFormat::Bgr | SurfaceFormat::Bgra | SurfaceFormat::Bgrx => {
+                        (p[2], p[1], p[0])
+                    }
+                    _ => (p[0], p[1], p[2]),
+                };
+                bytes[o] = a;
+                bytes[o + 1] = b;
+                bytes[o + 2] = c;
+            }
+        }
+        Packed {
+            bytes,
+            pitch: [pitch, 0],
+            offset: [0, 0],
+            format,
+            width,
+            height,
+        }
+    }
+
+    pub fn host_frame(&self) -> nvmm::reference::HostFrame<'_> {
+        if self.format == SurfaceFormat::Nv12 {
+            nvmm::reference::HostFrame::nv12(
+                &self.bytes,
+                self.pitch[0],
+                &self.bytes[self.offset[1]..],
+                self.pitch[1],
+                self.width,
+                self.height,
+            )
+            .unwrap()
+        } else {
+            nvmm::reference::HostFrame::packed(
+                &self.bytes,
+                self.width,
+                self.height,
+                self.pitch[0],
+                self.format,
+            )
+            .unwrap()
+        }
+    }
+}
+
+/// The detect crate's name for a packed format.
+pub fn detect_format(f: SurfaceFormat) -> Option<detect::PixelFormat> {
+    Some(match f {
+        SurfaceFormat::Rgb => detect::PixelFormat::Rgb,
+        SurfaceFormat::Bgr => detect::PixelFormat::Bgr,
+        SurfaceFormat::Rgba => detect::PixelFormat::Rgba,
+        SurfaceFormat::Bgra => detect::PixelFormat::Bgra,
+        SurfaceFormat::Rgbx => detect::PixelFormat::Rgbx,
+        SurfaceFormat::Bgrx => detect::PixelFormat::Bgrx,
+        SurfaceFormat::Nv12 => return None,
+    })
+}
+
+/// The same model input, as the CPU tier spells it.
+pub fn detect_config(p: &PreprocessParams) -> detect::PreprocessConfig {
+    detect::PreprocessConfig {
+        width: p.width,
+        height: p.height,
+        color_order: match p.color_order {
+            ColorOrder::Rgb => detect::ColorOrder::Rgb,
+            ColorOrder::Bgr => detect::ColorOrder::Bgr,
+        },
+        scale: p.scale,
+        mean: p.mean,
+        std: p.std,
+        resize: match p.resize {
+            ResizeMode::Stretch => detect::ResizeMode::Stretch,
+            ResizeMode::Letterbox => detect::ResizeMode::Letterbox,
+        },
+        pad_value: p.pad_value,
+    }
+}
+
+/// Parameter sets that cover both channel orders, both resize modes, up- and downscaling,
+/// and normalisation with mean/std.
+pub fn param_sets() -> Vec<(&'static str, PreprocessParams)> {
+    let mut v = Vec::new();
+    v.push(("nanodet416-stretch", PreprocessParams::nanodet_416()));
+    let mut p = PreprocessParams::nanodet_416();
+    p.resize = ResizeMode::Letterbox;
+    p.pad_value = 114;
+    v.push(("nanodet416-letterbox", p));
+    v.push(("rtdetr640-stretch", PreprocessParams::rtdetr_640()));
+    let mut p = PreprocessParams::rtdetr_640();
+    p.resize = ResizeMode::Letterbox;
+    (p.width, p.height) = (320, 256);
+    v.push(("rgb320x256-letterbox", p));
+    v
+}
+
+pub fn with_dtype(p: &PreprocessParams, dtype: DType) -> PreprocessParams {
+    PreprocessParams {
+        dtype,
+        ..p.clone()
+    }
+}
+
+pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len(), "lengths");
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0f32, f32::max)
+}
+
+/// Largest distance in units in the last place between two fp16 tensors (bit patterns).
+pub fn max_ulp_f16(a: &[u16], b: &[u16]) -> u32 {
+    assert_eq!(a.len(), b.len(), "lengths");
+    let ordered = |h: u16| -> i32 {
+        if h & 0x8000 != 0 {
+            -i32::from(h & 0x7fff)
+        } else {
+            i32::from(h)
+        }
+    };
+    a.iter()
+        .zip(b)
+        .map(|(&x, &y)| (ordered(x) - ordered(y)).unsigned_abs())
+        .max()
+        .unwrap_or(0)
+}
+
+/// Makes NVRTC available to the tests: `OPENRAL_NVRTC`, the usual search, then a project
+/// virtualenv (`.venv*` at the repository root). `false` (after printing why) when absent.
+pub fn nvrtc_available(test: &str) -> bool {
+    match nvmm::nvrtc::info() {
+        Ok(_) => return true,
+        Err(nvmm::Error::NvrtcMissing { .. }) => {}
+        Err(e) => panic!("{test}: NVRTC failed to load: {e}"),
+    }
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..");
+    if let Ok(entries) = std::fs::read_dir(&root) {
+        for e in entries.flatten() {
+            let name = e.file_name();
+            if !name.to_string_lossy().starts_with(".venv") {
+                continue;
+            }
+            for lib in glob_site_packages(&e.path()) {
+                let dir = lib.join("nvidia/cu13/lib");
+                if dir.join("libnvrtc.so.13").is_file() && nvmm::nvrtc::load_from(&dir).is_ok() {
+                    return true;
+                }
+            }
+        }
+    }
+    eprintln!(
+        "SKIP {test}: NVRTC (libnvrtc.so.13) not found: pip install nvidia-cuda-nvrtc==13.0.88 \
+         or set OPENRAL_NVRTC"
+    );
+    false
+}
+
+fn glob_site_packages(venv: &Path) -> Vec<PathBuf> {
+    let Ok(entries) = std::fs::read_dir(venv.join("lib")) else {
+        return Vec::new();
+    };
+    entries
+        .flatten()
+        .map(|e| e.path().join("site-packages"))
+        .filter(|p| p.is_dir())
+        .collect()
+}
+
+/// A device allocation for tests (freed on drop).
+pub struct DevBuf {
+    pub ptr: u64,
+    pub bytes: usize,
+}
+
+impl DevBuf {
+    pub fn upload(gpu: &nvmm::Gpu, data: &[u8]) -> DevBuf {
+        gpu.bind().unwrap();
+        unsafe {
+            let ptr = cudarc::driver::result::malloc_sync(data.len().max(1)).unwrap();
+            cudarc::driver::result::memcpy_htod_sync(ptr, data).unwrap();
+            DevBuf {
+                ptr,
+                bytes: data.len(),
+            }
+        }
+    }
+}
+
+impl Drop for DevBuf {
+    fn drop(&mut self) {
+        unsafe {
+            let _ = cudarc::driver::result::free_sync(self.ptr);
+        }
+    }
+}
+
+/// The surface of a [`Packed`] frame uploaded to `buf`.
+pub fn surface_of(p: &Packed, buf: &DevBuf, gpu: u32) -> nvmm::GpuSurface {
+    let planes = p.format.num_planes();
+    let offsets: Vec<u64> = p.offset[..planes].iter().map(|&o| o as u64).collect();
+    // SAFETY: `buf` holds the whole frame and outlives the surface's use in the tests.
+    unsafe {
+        nvmm::GpuSurface::from_raw_parts(
+            buf.ptr,
+            p.width,
+            p.height,
+            p.format,
+            &p.pitch[..planes],
+            &offsets,
+            gpu,
+        )
+        .unwrap()
+    }
+}
+
+/// The GPU, or `None` after printing the skip reason.
+pub fn gpu_or_skip(test: &str) -> Option<nvmm::Gpu> {
+    match nvmm::Gpu::open(0) {
+        Ok(g) => Some(g),
+        Err(e) => {
+            println!("SKIP: no CUDA driver ({test}: {e})");
+            None
+        }
+    }
+}
