@@ -61,6 +61,7 @@ check-python: build
 	$(VENV)/bin/ruff check python tests bench tools
 	$(VENV)/bin/ruff format --check python tests bench tools
 	$(VENV)/bin/mypy
+	$(PY) -m mypy.stubtest openral._native --allowlist tools/stubtest-allowlist.txt --ignore-disjoint-bases
 	$(PY) -m pytest
 
 test: check-rust check-python

@@ -1,1 +1,4 @@
-"""openral benchmarks: programs that print a table and write JSON (baselines measured in the same run)."""
+"""openral benchmarks: programs that print a table and write JSON.
+
+Each measures its baseline in the same run and reports the ratio.
+"""

@@ -14,6 +14,7 @@ Run: ``make bench`` (or ``python -m bench.attach_detach [--cycles N]``).
 from __future__ import annotations
 
 import argparse
+import itertools
 import threading
 import time
 from typing import Any
@@ -130,7 +131,7 @@ class _PolicyClock:
     def max_gap_ms(self, start: float, end: float) -> float:
         with self.lock:
             ts = [t for t in self.times if start - 1 <= t <= end + 1]
-        return max((b - a for a, b in zip(ts, ts[1:], strict=False)), default=0.0) * 1e3
+        return max((b - a for a, b in itertools.pairwise(ts)), default=0.0) * 1e3
 
 
 def pygobject(cycles: int) -> dict[str, Any]:
@@ -212,28 +213,41 @@ def main() -> None:
         res["pygobject"] = res["rebuild"] = {"skipped": f"PyGObject unavailable: {GI_IMPORT_ERROR}"}
     o = res["ours"]
     rows = [
-        ["attach control plane p50/p99 ms", f"{o['attach_ms']['p50']:.3f} / {o['attach_ms']['p99']:.3f}"],
-        ["attach → first buffer p50/p99 ms",
-         f"{o['first_buffer_ms']['p50']:.3f} / {o['first_buffer_ms']['p99']:.3f}"],
+        [
+            "attach control plane p50/p99 ms",
+            f"{o['attach_ms']['p50']:.3f} / {o['attach_ms']['p99']:.3f}",
+        ],
+        [
+            "attach → first buffer p50/p99 ms",
+            f"{o['first_buffer_ms']['p50']:.3f} / {o['first_buffer_ms']['p99']:.3f}",
+        ],
         ["detach p50/p99 ms", f"{o['detach_ms']['p50']:.3f} / {o['detach_ms']['p99']:.3f}"],
         ["policy gaps over the churn", o["policy_gaps"]],
-        ["policy inter-arrival p99 churn ÷ quiet",
-         f"{o['interarrival_ratio']:.3f} ({o['policy_p99_interarrival_ms_churn']:.2f} / "
-         f"{o['policy_p99_interarrival_ms_quiet']:.2f} ms)"],
+        [
+            "policy inter-arrival p99 churn ÷ quiet",
+            f"{o['interarrival_ratio']:.3f} ({o['policy_p99_interarrival_ms_churn']:.2f} / "
+            f"{o['policy_p99_interarrival_ms_quiet']:.2f} ms)",
+        ],
         ["fan-out cost per branch per buffer µs", f"{res['fanout']['per_branch_us']:.3f}"],
     ]
     if "attach_ms" in res["pygobject"]:
         g = res["pygobject"]
         rows += [
-            ["PyGObject attach p50/p99 ms (ratio p99)",
-             f"{g['attach_ms']['p50']:.3f} / {g['attach_ms']['p99']:.3f} "
-             f"({g['attach_ms']['p99'] / o['attach_ms']['p99']:.2f}x ours)"],
-            ["PyGObject detach p50/p99 ms (ratio p99)",
-             f"{g['detach_ms']['p50']:.3f} / {g['detach_ms']['p99']:.3f} "
-             f"({g['detach_ms']['p99'] / o['detach_ms']['p99']:.2f}x ours)"],
-            ["rebuild-the-pipeline policy blackout p50/max ms",
-             f"{res['rebuild']['policy_blackout_ms']['p50']:.1f} / "
-             f"{res['rebuild']['policy_blackout_ms']['max']:.1f}"],
+            [
+                "PyGObject attach p50/p99 ms (ratio p99)",
+                f"{g['attach_ms']['p50']:.3f} / {g['attach_ms']['p99']:.3f} "
+                f"({g['attach_ms']['p99'] / o['attach_ms']['p99']:.2f}x ours)",
+            ],
+            [
+                "PyGObject detach p50/p99 ms (ratio p99)",
+                f"{g['detach_ms']['p50']:.3f} / {g['detach_ms']['p99']:.3f} "
+                f"({g['detach_ms']['p99'] / o['detach_ms']['p99']:.2f}x ours)",
+            ],
+            [
+                "rebuild-the-pipeline policy blackout p50/max ms",
+                f"{res['rebuild']['policy_blackout_ms']['p50']:.1f} / "
+                f"{res['rebuild']['policy_blackout_ms']['max']:.1f}",
+            ],
         ]
     else:
         rows.append(["baselines", res["pygobject"]["skipped"]])

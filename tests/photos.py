@@ -1,4 +1,4 @@
-"""Real test photos (they ship inside the scikit-image and matplotlib wheels) and hand-labelled boxes."""
+"""Real test photos (shipped inside the scikit-image and matplotlib wheels), hand-labelled boxes."""
 
 from __future__ import annotations
 
@@ -11,7 +11,9 @@ import skimage
 from PIL import Image
 
 SKIMAGE_DATA = Path(os.path.dirname(skimage.__file__)) / "data"
-GRACE_HOPPER = Path(os.path.dirname(matplotlib.__file__)) / "mpl-data" / "sample_data" / "grace_hopper.jpg"
+GRACE_HOPPER = (
+    Path(os.path.dirname(matplotlib.__file__)) / "mpl-data" / "sample_data" / "grace_hopper.jpg"
+)
 
 PHOTO_FILES: dict[str, Path] = {
     "astronaut": SKIMAGE_DATA / "astronaut.png",

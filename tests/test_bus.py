@@ -10,9 +10,8 @@ import numpy as np
 import pytest
 
 import openral
-from openral.bus import BranchSpec, CameraBus, Source, default_photos_dir
-
 from helpers import wait_for
+from openral.bus import BranchSpec, CameraBus, Source, default_photos_dir
 
 
 def det(name: str = "det", w: int = 64, h: int = 64, **kw: object) -> BranchSpec:
@@ -215,18 +214,30 @@ def test_appsrc_rejects_wrongly_shaped_frames(bad: object, needle: str):
 @pytest.mark.parametrize(
     ("make", "exc", "needle"),
     [
-        (lambda: CameraBus(Source.test_pattern(320, 240, 30, format="YUV9000")),
-         openral.SpecError, "YUV9000"),
+        (
+            lambda: CameraBus(Source.test_pattern(320, 240, 30, format="YUV9000")),
+            openral.SpecError,
+            "YUV9000",
+        ),
         (lambda: CameraBus(Source.test_pattern(0, 240, 30)), openral.SpecError, "0x240"),
         (lambda: CameraBus(Source.test_pattern(-5, 240, 30)), openral.SpecError, "-5"),
         (lambda: CameraBus(Source.test_pattern(320, 240, 0)), openral.SpecError, "frame rate"),
-        (lambda: CameraBus(Source.file("/nonexistent/clip.mp4")), openral.SourceError,
-         "/nonexistent/clip.mp4"),
-        (lambda: CameraBus(Source.images("/nonexistent/photos")), openral.SourceError,
-         "/nonexistent/photos"),
+        (
+            lambda: CameraBus(Source.file("/nonexistent/clip.mp4")),
+            openral.SourceError,
+            "/nonexistent/clip.mp4",
+        ),
+        (
+            lambda: CameraBus(Source.images("/nonexistent/photos")),
+            openral.SourceError,
+            "/nonexistent/photos",
+        ),
         (lambda: CameraBus(Source.uri("not a uri")), openral.SpecError, "not a uri"),
-        (lambda: CameraBus(Source.v4l2("/dev/video-missing")), openral.SourceError,
-         "/dev/video-missing"),
+        (
+            lambda: CameraBus(Source.v4l2("/dev/video-missing")),
+            openral.SourceError,
+            "/dev/video-missing",
+        ),
     ],
 )
 def test_bad_sources_are_typed_errors(make, exc, needle):

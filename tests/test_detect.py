@@ -12,11 +12,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import reference_decoders as ref
-from helpers import REPO, wait_for
-from photos import LABELLED, PHOTO_FILES, iou, photo
 
 import openral
+import reference_decoders as ref
+from helpers import REPO, wait_for
 from openral import _native
 from openral.bus import CameraBus, Source
 from openral.detectors import (
@@ -30,6 +29,7 @@ from openral.detectors import (
 )
 from openral.schemas import ObjectsMetadata, load_manifest
 from openral.skills import SkillRegistry
+from photos import LABELLED, PHOTO_FILES, iou, photo
 
 FIXTURES = REPO / "tests" / "fixtures" / "detect"
 
@@ -54,8 +54,10 @@ def test_nanodet_finds_the_labelled_object(nanodet: OnnxCpuDetector, name: str):
     found = best(meta, label)
     assert found is not None, f"no {label} in {name}: {meta.detections}"
     assert iou(found, box) >= 0.5, (found, box)
-    assert all(0 <= d.bbox.x and d.bbox.x + d.bbox.width <= photo(name).shape[1] + 1e-3
-               for d in meta.detections)
+    assert all(
+        d.bbox.x >= 0 and d.bbox.x + d.bbox.width <= photo(name).shape[1] + 1e-3
+        for d in meta.detections
+    )
 
 
 def test_nothing_above_threshold_on_rocket(nanodet: OnnxCpuDetector):
@@ -93,8 +95,11 @@ def test_runner_jsonl_sink_and_branch_lifecycle(nanodet: OnnxCpuDetector, tmp_pa
     with CameraBus(Source.images([PHOTO_FILES["astronaut"]], fps=30)) as bus:
         runner = DetectorRunner(bus, nanodet, [JsonlSink(out)]).start()
         assert [b.name for b in bus.branches()] == ["det-nanodet-coco"]
-        wait_for(lambda: out.exists() and len(out.read_text().splitlines()) >= 3, timeout=20,
-                 what="three JSON lines")
+        wait_for(
+            lambda: out.exists() and len(out.read_text().splitlines()) >= 3,
+            timeout=20,
+            what="three JSON lines",
+        )
         runner.stop()
         assert bus.branches() == []
         s = runner.stats()
@@ -105,12 +110,23 @@ def test_runner_jsonl_sink_and_branch_lifecycle(nanodet: OnnxCpuDetector, tmp_pa
 
 def test_rust_preprocessing_matches_numpy_reference():
     rgb = photo("coffee")
-    for resize, order, fmt in [("stretch", "BGR", "RGB"), ("letterbox", "RGB", "RGB"),
-                               ("stretch", "RGB", "BGR")]:
+    for resize, order, fmt in [
+        ("stretch", "BGR", "RGB"),
+        ("letterbox", "RGB", "RGB"),
+        ("stretch", "RGB", "BGR"),
+    ]:
         frame = rgb if fmt == "RGB" else np.ascontiguousarray(rgb[:, :, ::-1])
-        args = dict(width=416, height=320, color_order=order, scale=1 / 255,
-                    mean=(0.485, 0.456, 0.406), std=(0.229, 0.224, 0.225), resize=resize,
-                    pad_value=114, input_format=fmt)
+        args = dict(
+            width=416,
+            height=320,
+            color_order=order,
+            scale=1 / 255,
+            mean=(0.485, 0.456, 0.406),
+            std=(0.229, 0.224, 0.225),
+            resize=resize,
+            pad_value=114,
+            input_format=fmt,
+        )
         ours = _native.preprocess(frame, **args)
         want, _ = ref.preprocess(frame, **args)
         assert ours.shape == want.shape == (1, 3, 320, 416)
@@ -119,8 +135,17 @@ def test_rust_preprocessing_matches_numpy_reference():
 
 def test_nanodet_decoder_matches_numpy_on_recorded_outputs():
     z = np.load(FIXTURES / "nanodet_grace_hopper_outputs.npz")
-    outs = [z[k] for k in ("Identity:0", "Identity_1:0", "Identity_2:0",
-                           "Identity_3:0", "Identity_4:0", "Identity_5:0")]
+    outs = [
+        z[k]
+        for k in (
+            "Identity:0",
+            "Identity_1:0",
+            "Identity_2:0",
+            "Identity_3:0",
+            "Identity_4:0",
+            "Identity_5:0",
+        )
+    ]
     fw, fh = (int(v) for v in z["frame_size"])
     t = tuple(float(v) for v in z["transform"])
     ours = _native.decode_nanodet(outs, 416, 416, fw, fh, t)
@@ -216,8 +241,9 @@ def test_missing_onnxruntime_library_is_reported():
         "    print('CODE', e.code); print('MSG', e)\n"
     )
     env = {"ORT_DYLIB_PATH": "/nonexistent/libonnxruntime.so", "PATH": "/usr/bin:/bin"}
-    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                       timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60
+    )
     assert "CODE runtime_missing" in r.stdout, r.stdout + r.stderr
     assert "/nonexistent/libonnxruntime.so" in r.stdout and "pip install onnxruntime" in r.stdout
 

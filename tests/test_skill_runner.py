@@ -1,4 +1,4 @@
-"""The skill runner: the reasoner's ExecuteSkill attaches a detector branch, Cancel/deadline detach."""
+"""The skill runner: ExecuteSkill attaches a detector branch; Cancel and deadlines detach it."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import time
 from pathlib import Path
 
 import pytest
-from helpers import REPO, wait_for
 
 import openral
+from helpers import REPO, wait_for
 from openral.bus import CameraBus, Source, default_photos_dir
 from openral.detectors import CallbackSink, OnnxCpuDetector, build_manifest_detector
 from openral.schemas import AnyManifest, ObjectsMetadata
@@ -62,8 +62,9 @@ def test_execute_then_cancel_through_the_palette(bus: CameraBus, registry: Skill
 def test_deadline_detaches(bus: CameraBus, registry: SkillRegistry):
     palette = build_tool_palette(registry)
     with SkillRunner(bus, registry) as runner:
-        runner.handle(palette.parse_call("ExecuteSkill", {"skill": "nanodet-coco",
-                                                          "deadline_s": 0.5}))
+        runner.handle(
+            palette.parse_call("ExecuteSkill", {"skill": "nanodet-coco", "deadline_s": 0.5})
+        )
         assert bus.branches()
         wait_for(lambda: not bus.branches(), timeout=5, what="the deadline")
         st = runner.status()
@@ -122,8 +123,11 @@ def test_a_detector_that_raises_is_stopped_and_reported(bus: CameraBus, registry
 
     with SkillRunner(bus, registry, detector_factory=factory, max_fps=10) as runner:
         runner.activate("nanodet-coco")
-        wait_for(lambda: runner.status().state is SkillState.FAILED, timeout=20,
-                 what="the failure to be reported")
+        wait_for(
+            lambda: runner.status().state is SkillState.FAILED,
+            timeout=20,
+            what="the failure to be reported",
+        )
         st = runner.status()
         assert "bad tensor" in (st.last_error or "") and st.stop_reason == "detector failed"
         assert bus.branches() == [] and bus.state == "playing"

@@ -1,11 +1,12 @@
 # Type stubs for the native extension (crates/openral-py). Kept by hand; checked by stubtest.
-from typing import Any
+from typing import Any, final
 
 import numpy as np
 import numpy.typing as npt
 
 __version__: str
 
+@final
 class Frame:
     @property
     def seq(self) -> int: ...
@@ -32,6 +33,7 @@ class Frame:
     def __buffer__(self, flags: int, /) -> memoryview: ...
     def __release_buffer__(self, buffer: memoryview, /) -> None: ...
 
+@final
 class LegStats:
     @property
     def received(self) -> int: ...
@@ -48,6 +50,7 @@ class LegStats:
     @property
     def fps(self) -> float: ...
 
+@final
 class BranchStats:
     @property
     def received(self) -> int: ...
@@ -60,6 +63,7 @@ class BranchStats:
     @property
     def last_lag_us(self) -> int: ...
 
+@final
 class NativeBranch:
     @property
     def name(self) -> str: ...
@@ -71,16 +75,17 @@ class NativeBranch:
     def pull(self, timeout: float) -> Frame | None: ...
     def stats(self) -> BranchStats: ...
 
+@final
 class NativeBus:
-    def __init__(
-        self,
+    def __new__(
+        cls,
         source: dict[str, Any],
         sensor_id: str,
         policy_format: str,
         observability_fps: float | None,
         reconnect: bool | None,
         start_timeout_s: float,
-    ) -> None: ...
+    ) -> NativeBus: ...
     def start(self) -> None: ...
     def stop(self) -> None: ...
     def pause(self) -> None: ...
@@ -124,7 +129,7 @@ def gstreamer_version() -> str: ...
 def has_element(name: str) -> bool: ...
 
 # --- inference (crates/detect) ---
-Detection = tuple[int, float, float, float, float, float]
+_Detection = tuple[int, float, float, float, float, float]
 
 def init_onnxruntime(path: str | None = None) -> dict[str, Any]: ...
 def onnxruntime_info() -> dict[str, Any] | None: ...
@@ -155,7 +160,7 @@ def decode_nanodet(
     strides: list[int] = ...,
     score_threshold: float = 0.35,
     nms_iou: float = 0.5,
-) -> list[Detection]: ...
+) -> list[_Detection]: ...
 def decode_rtdetr(
     labels: npt.NDArray[np.int64],
     boxes: npt.NDArray[np.float32],
@@ -164,8 +169,9 @@ def decode_rtdetr(
     frame_w: int,
     frame_h: int,
     transform: tuple[float, float, float, float] | None = None,
-) -> list[Detection]: ...
+) -> list[_Detection]: ...
 
+@final
 class OnnxDetector:
     def __new__(
         cls,
@@ -186,7 +192,7 @@ class OnnxDetector:
     ) -> OnnxDetector: ...
     def detect(
         self, frame: npt.NDArray[np.uint8], input_format: str = "RGB"
-    ) -> tuple[list[Detection], dict[str, int]]: ...
+    ) -> tuple[list[_Detection], dict[str, int]]: ...
     def run_raw(self, input: npt.NDArray[np.float32]) -> list[tuple[str, npt.NDArray[Any]]]: ...
     def describe(self) -> str: ...
     @property
@@ -196,13 +202,14 @@ class OnnxDetector:
     @property
     def model_path(self) -> str: ...
 
-FrameDetections = tuple[int, int, str, int, int, list[Detection], dict[str, int], Frame | None]
+_FrameDetections = tuple[int, int, str, int, int, list[_Detection], dict[str, int], Frame | None]
 
+@final
 class NativeRunner:
     def __new__(
         cls, branch: NativeBranch, detector: OnnxDetector, keep_frames: bool = False
     ) -> NativeRunner: ...
-    def next(self, timeout: float) -> FrameDetections | None: ...
+    def next(self, timeout: float) -> _FrameDetections | None: ...
     @property
     def running(self) -> bool: ...
     def last_error(self) -> str | None: ...

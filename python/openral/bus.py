@@ -348,7 +348,11 @@ class Branch:
         return self._native.last_error()
 
     def pull(self, timeout: float = 1.0) -> Frame | None:
-        """The next frame, or ``None`` after ``timeout`` s; raises BranchNotAttached once detached."""
+        """The next frame, or ``None`` after ``timeout`` s.
+
+        Raises:
+            BranchNotAttached: once the branch is detached.
+        """
         return self._native.pull(timeout)
 
     def frames(self, timeout: float = 1.0) -> Iterator[Frame]:
@@ -524,4 +528,5 @@ class CameraBus:
         return self._native.tee_src_pads()
 
     def __repr__(self) -> str:
-        return f"CameraBus({self.source.describe()!r}, sensor_id={self.sensor_id!r}, state={self.state})"
+        src = self.source.describe()
+        return f"CameraBus({src!r}, sensor_id={self.sensor_id!r}, state={self.state})"

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 from openral import _native
 
-__all__ = ["CudaDevice", "Platform", "detect_platform", "GST_ELEMENTS"]
+__all__ = ["GST_ELEMENTS", "CudaDevice", "Platform", "detect_platform"]
 
 #: Elements the doctor reports, grouped by what they are for.
 GST_ELEMENTS: dict[str, tuple[str, ...]] = {
@@ -90,8 +90,12 @@ def _probe_cuda() -> tuple[str | None, list[CudaDevice], str | None]:
         mem = ctypes.c_size_t(0)
         lib.cuDeviceTotalMem_v2(ctypes.byref(mem), dev)
         devices.append(
-            CudaDevice(i, name.value.decode(errors="replace"), (major.value, minor.value),
-                       mem.value // (1 << 20))
+            CudaDevice(
+                i,
+                name.value.decode(errors="replace"),
+                (major.value, minor.value),
+                mem.value // (1 << 20),
+            )
         )
     return driver, devices, None
 

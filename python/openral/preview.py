@@ -24,8 +24,18 @@ __all__ = ["PreviewWriter", "annotate"]
 
 log = logging.getLogger("openral.preview")
 
-_COLOURS = [(230, 25, 75), (60, 180, 75), (255, 225, 25), (0, 130, 200), (245, 130, 48),
-            (145, 30, 180), (70, 240, 240), (240, 50, 230), (210, 245, 60), (250, 190, 212)]
+_COLOURS = [
+    (230, 25, 75),
+    (60, 180, 75),
+    (255, 225, 25),
+    (0, 130, 200),
+    (245, 130, 48),
+    (145, 30, 180),
+    (70, 240, 240),
+    (240, 50, 230),
+    (210, 245, 60),
+    (250, 190, 212),
+]
 
 
 def annotate(rgb: np.ndarray, meta: ObjectsMetadata) -> Image.Image:
@@ -53,8 +63,14 @@ class PreviewWriter:
         mp4_fps: Frame rate written into the MP4.
     """
 
-    def __init__(self, out_dir: Path, *, max_pngs: int = 200, mp4_size: tuple[int, int] = (960, 720),
-                 mp4_fps: int = 5):
+    def __init__(
+        self,
+        out_dir: Path,
+        *,
+        max_pngs: int = 200,
+        mp4_size: tuple[int, int] = (960, 720),
+        mp4_fps: int = 5,
+    ):
         self.dir = Path(out_dir) / "preview"
         self.dir.mkdir(parents=True, exist_ok=True)
         self.mp4 = Path(out_dir) / "preview.mp4"
@@ -72,14 +88,35 @@ class PreviewWriter:
             self.mp4_error = "gst-launch-1.0 not found (apt install gstreamer1.0-tools)"
             return
         w, h = mp4_size
-        args = [exe, "-q", "-e", "fdsrc", "fd=0", "!", "rawvideoparse", f"width={w}",
-                f"height={h}", "format=rgb", f"framerate={mp4_fps}/1", "!", "videoconvert", "!",
-                "x264enc", "speed-preset=ultrafast", "tune=zerolatency", "!", "mp4mux", "!",
-                "filesink", f"location={self.mp4}"]
+        args = [
+            exe,
+            "-q",
+            "-e",
+            "fdsrc",
+            "fd=0",
+            "!",
+            "rawvideoparse",
+            f"width={w}",
+            f"height={h}",
+            "format=rgb",
+            f"framerate={mp4_fps}/1",
+            "!",
+            "videoconvert",
+            "!",
+            "x264enc",
+            "speed-preset=ultrafast",
+            "tune=zerolatency",
+            "!",
+            "mp4mux",
+            "!",
+            "filesink",
+            f"location={self.mp4}",
+        ]
         try:
             self._log = (Path(out_dir) / "preview-encoder.log").open("wb")
-            self._proc = subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
-                                          stderr=self._log)
+            self._proc = subprocess.Popen(
+                args, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=self._log
+            )
             self._stdin = self._proc.stdin
         except OSError as e:
             self.mp4_error = f"cannot start the MP4 encoder: {e}"
@@ -95,7 +132,9 @@ class PreviewWriter:
     def __call__(self, meta: ObjectsMetadata, frame: Frame) -> None:
         rgb = frame.array
         im = annotate(rgb, meta)
-        key = hashlib.blake2b(np.ascontiguousarray(rgb[::8, ::8]).tobytes(), digest_size=16).digest()
+        key = hashlib.blake2b(
+            np.ascontiguousarray(rgb[::8, ::8]).tobytes(), digest_size=16
+        ).digest()
         with self._lock:
             if key not in self._seen and len(self.pngs) < self.max_pngs:
                 self._seen.add(key)

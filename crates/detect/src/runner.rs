@@ -106,7 +106,11 @@ fn view_format(f: teebus::PixelFormat) -> Result<PixelFormat> {
 }
 
 /// Runs one frame: detections scaled from branch pixels back to source pixels.
-fn run_frame(detector: &mut OnnxDetector, frame: &Arc<teebus::Frame>, keep: bool) -> Result<FrameDetections> {
+fn run_frame(
+    detector: &mut OnnxDetector,
+    frame: &Arc<teebus::Frame>,
+    keep: bool,
+) -> Result<FrameDetections> {
     let t0 = Instant::now();
     let view = ImageView::new(
         frame.data(),

@@ -29,23 +29,30 @@ fn dim(what: &str, v: Option<i64>) -> PyResult<Option<u32>> {
     match v {
         None => Ok(None),
         Some(v) if (0..=u32::MAX as i64).contains(&v) => Ok(Some(v as u32)),
-        Some(v) => Err(errors::bus(teebus::Error::Spec(format!("{what} {v} is invalid (must be >= 0)")))),
+        Some(v) => Err(errors::bus(teebus::Error::Spec(format!(
+            "{what} {v} is invalid (must be >= 0)"
+        )))),
     }
 }
 
 fn need_dim(what: &str, v: Option<i64>) -> PyResult<u32> {
-    dim(what, v)?.ok_or_else(|| errors::bus(teebus::Error::Spec(format!("source: '{what}' is required"))))
+    dim(what, v)?
+        .ok_or_else(|| errors::bus(teebus::Error::Spec(format!("source: '{what}' is required"))))
 }
 
 fn source_from_dict(d: &Bound<'_, PyDict>) -> PyResult<SourceSpec> {
-    fn get<'py, T: for<'a> FromPyObject<'a, 'py>>(d: &Bound<'py, PyDict>, k: &str) -> PyResult<Option<T>> {
+    fn get<'py, T: for<'a> FromPyObject<'a, 'py>>(
+        d: &Bound<'py, PyDict>,
+        k: &str,
+    ) -> PyResult<Option<T>> {
         match d.get_item(k)? {
             Some(v) if !v.is_none() => Ok(Some(v.extract::<T>().map_err(Into::into)?)),
             _ => Ok(None),
         }
     }
     fn need<'py, T: for<'a> FromPyObject<'a, 'py>>(d: &Bound<'py, PyDict>, k: &str) -> PyResult<T> {
-        get(d, k)?.ok_or_else(|| errors::bus(teebus::Error::Spec(format!("source: '{k}' is required"))))
+        get(d, k)?
+            .ok_or_else(|| errors::bus(teebus::Error::Spec(format!("source: '{k}' is required"))))
     }
     let kind: String = need(d, "kind")?;
     let spec = match kind.as_str() {
@@ -56,7 +63,11 @@ fn source_from_dict(d: &Bound<'_, PyDict>) -> PyResult<SourceSpec> {
             pattern: get(d, "pattern")?.unwrap_or_else(|| "smpte".to_string()),
             format: format(&get::<String>(d, "format")?.unwrap_or_else(|| "RGB".into()))?,
         },
-        "file" => SourceSpec::file(need::<PathBuf>(d, "path")?, get(d, "loop")?.unwrap_or(false)).map_err(errors::bus)?,
+        "file" => SourceSpec::file(
+            need::<PathBuf>(d, "path")?,
+            get(d, "loop")?.unwrap_or(false),
+        )
+        .map_err(errors::bus)?,
         "uri" => SourceSpec::Uri {
             uri: need(d, "uri")?,
             looping: get(d, "loop")?.unwrap_or(false),
@@ -68,7 +79,8 @@ fn source_from_dict(d: &Bound<'_, PyDict>) -> PyResult<SourceSpec> {
             fps: get(d, "fps")?,
         },
         "images" => SourceSpec::Images {
-            paths: SourceSpec::expand_images(&need::<Vec<PathBuf>>(d, "paths")?).map_err(errors::bus)?,
+            paths: SourceSpec::expand_images(&need::<Vec<PathBuf>>(d, "paths")?)
+                .map_err(errors::bus)?,
             fps: need(d, "fps")?,
             width: dim("width", get(d, "width")?)?,
             height: dim("height", get(d, "height")?)?,
@@ -180,16 +192,26 @@ impl Frame {
     fn __repr__(&self) -> String {
         format!(
             "Frame(seq={}, {}x{} {}, sensor_id={:?})",
-            self.inner.seq, self.inner.width, self.inner.height, self.inner.format, &*self.inner.sensor_id
+            self.inner.seq,
+            self.inner.width,
+            self.inner.height,
+            self.inner.format,
+            &*self.inner.sensor_id
         )
     }
 
-    unsafe fn __getbuffer__(slf: Bound<'_, Self>, view: *mut ffi::Py_buffer, flags: c_int) -> PyResult<()> {
+    unsafe fn __getbuffer__(
+        slf: Bound<'_, Self>,
+        view: *mut ffi::Py_buffer,
+        flags: c_int,
+    ) -> PyResult<()> {
         if view.is_null() {
             return Err(pyo3::exceptions::PyBufferError::new_err("view is null"));
         }
         if (flags & ffi::PyBUF_WRITABLE) == ffi::PyBUF_WRITABLE {
-            return Err(pyo3::exceptions::PyBufferError::new_err("frames are read-only"));
+            return Err(pyo3::exceptions::PyBufferError::new_err(
+                "frames are read-only",
+            ));
         }
         let this = slf.get();
         let data = this.inner.data();
@@ -359,7 +381,9 @@ impl NativeBus {
             start_timeout: timeout(start_timeout_s),
             ..PipelineOptions::default()
         };
-        let inner = py.detach(move || CameraPipeline::new(spec, opts)).map_err(errors::bus)?;
+        let inner = py
+            .detach(move || CameraPipeline::new(spec, opts))
+            .map_err(errors::bus)?;
         Ok(NativeBus { inner })
     }
 
@@ -438,7 +462,8 @@ impl NativeBus {
     }
 
     fn detach(&self, py: Python<'_>, branch: &NativeBranch) -> PyResult<()> {
-        py.detach(|| self.inner.detach(&branch.inner)).map_err(errors::bus)
+        py.detach(|| self.inner.detach(&branch.inner))
+            .map_err(errors::bus)
     }
 
     fn branches(&self) -> Vec<NativeBranch> {
@@ -451,7 +476,9 @@ impl NativeBus {
 
     fn policy_latest(&self, py: Python<'_>, timeout: f64) -> PyResult<Option<Frame>> {
         let t = self::timeout(timeout);
-        let f = py.detach(|| self.inner.policy().latest(t)).map_err(errors::bus)?;
+        let f = py
+            .detach(|| self.inner.policy().latest(t))
+            .map_err(errors::bus)?;
         Ok(f.map(Frame::new))
     }
     fn policy_stats(&self) -> LegStats {
@@ -462,7 +489,9 @@ impl NativeBus {
     }
     fn observability_latest(&self, py: Python<'_>, timeout: f64) -> PyResult<Option<Frame>> {
         let t = self::timeout(timeout);
-        let f = py.detach(|| self.inner.observability().latest(t)).map_err(errors::bus)?;
+        let f = py
+            .detach(|| self.inner.observability().latest(t))
+            .map_err(errors::bus)?;
         Ok(f.map(Frame::new))
     }
     fn observability_stats(&self) -> LegStats {
@@ -474,13 +503,29 @@ impl NativeBus {
 
     /// Pushes an HxWxC uint8 array (any object with the buffer protocol) into an appsrc source.
     #[pyo3(signature = (frame, capture_ns=None))]
-    fn push(&self, py: Python<'_>, frame: &Bound<'_, PyAny>, capture_ns: Option<u64>) -> PyResult<()> {
+    fn push(
+        &self,
+        py: Python<'_>,
+        frame: &Bound<'_, PyAny>,
+        capture_ns: Option<u64>,
+    ) -> PyResult<()> {
         let bad = |m: String| errors::bus(teebus::Error::Frame(m));
-        let buf = PyUntypedBuffer::get(frame)
-            .map_err(|_| bad(format!("expected a numpy uint8 array, got {}", frame.get_type().name().map(|n| n.to_string()).unwrap_or_default())))?;
+        let buf = PyUntypedBuffer::get(frame).map_err(|_| {
+            bad(format!(
+                "expected a numpy uint8 array, got {}",
+                frame
+                    .get_type()
+                    .name()
+                    .map(|n| n.to_string())
+                    .unwrap_or_default()
+            ))
+        })?;
         let fmt = buf.format().to_string_lossy().to_string();
         if buf.item_size() != 1 || !matches!(fmt.as_str(), "B" | "=B" | "<B" | ">B" | "|B") {
-            return Err(bad(format!("expected dtype uint8, got buffer format '{fmt}' with item size {}", buf.item_size())));
+            return Err(bad(format!(
+                "expected dtype uint8, got buffer format '{fmt}' with item size {}",
+                buf.item_size()
+            )));
         }
         let shape = buf.shape().to_vec();
         let strides = buf.strides().to_vec();
@@ -514,7 +559,11 @@ impl NativeBus {
     }
 
     /// The next bus event as a dict, or None after `timeout` seconds.
-    fn next_event<'py>(&self, py: Python<'py>, timeout: f64) -> PyResult<Option<Bound<'py, PyDict>>> {
+    fn next_event<'py>(
+        &self,
+        py: Python<'py>,
+        timeout: f64,
+    ) -> PyResult<Option<Bound<'py, PyDict>>> {
         let t = self::timeout(timeout);
         let Some(e) = py.detach(|| self.inner.next_event(t)) else {
             return Ok(None);

@@ -547,9 +547,14 @@ pub struct NativeRunner {
 impl NativeRunner {
     #[new]
     #[pyo3(signature = (branch, detector, keep_frames=false))]
-    fn new(branch: &crate::bus::NativeBranch, detector: &OnnxDetector, keep_frames: bool) -> PyResult<Self> {
-        let runner = det::DetectorRunner::spawn(branch.inner.clone(), detector.inner.clone(), keep_frames)
-            .map_err(to_py)?;
+    fn new(
+        branch: &crate::bus::NativeBranch,
+        detector: &OnnxDetector,
+        keep_frames: bool,
+    ) -> PyResult<Self> {
+        let runner =
+            det::DetectorRunner::spawn(branch.inner.clone(), detector.inner.clone(), keep_frames)
+                .map_err(to_py)?;
         Ok(NativeRunner { inner: runner })
     }
 

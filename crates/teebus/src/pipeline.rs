@@ -195,7 +195,10 @@ struct StamperState {
 
 /// CPU time the calling thread has used, in ns (`CLOCK_THREAD_CPUTIME_ID`).
 fn thread_cpu_ns() -> u64 {
-    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
     // SAFETY: clock_gettime only writes the timespec we pass.
     let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
     if rc != 0 {
@@ -315,7 +318,9 @@ impl Stamper {
                             // waits for every sink, and a branch nobody reads never gets there.
                             if let Some(p) = me.pipeline.upgrade() {
                                 let s = gst::Structure::new_empty(SOURCE_EOS_MESSAGE);
-                                let _ = p.post_message(gst::message::Application::builder(s).src(&p).build());
+                                let _ = p.post_message(
+                                    gst::message::Application::builder(s).src(&p).build(),
+                                );
                             }
                         }
                         _ => {}
@@ -1025,7 +1030,10 @@ impl Inner {
     fn source_ended(&self, origin: String) {
         {
             let mut st = lock(&self.status);
-            if matches!(st.state, BusState::Eos | BusState::Stopped | BusState::Error) {
+            if matches!(
+                st.state,
+                BusState::Eos | BusState::Stopped | BusState::Error
+            ) {
                 return;
             }
             st.state = BusState::Eos;
@@ -1078,30 +1086,32 @@ impl Inner {
                 self.push_event(EventKind::Warning, w.error().to_string(), origin, None);
             }
             gst::MessageView::Eos(_) => self.source_ended(origin),
-            gst::MessageView::Application(a) if a.structure().is_some_and(|s| s.name() == SOURCE_EOS_MESSAGE) => {
+            gst::MessageView::Application(a)
+                if a.structure()
+                    .is_some_and(|s| s.name() == SOURCE_EOS_MESSAGE) =>
+            {
                 self.source_ended(origin)
             }
-            gst::MessageView::Application(a) => {
+            gst::MessageView::Application(a)
                 if a.structure().is_some_and(|s| s.name() == RESTART_MESSAGE)
-                    && !self.stopping.is_set()
-                {
-                    if self.spec.loops() {
-                        self.push_event(
-                            EventKind::Looped,
-                            "playing again from the start".into(),
-                            origin,
-                            None,
-                        );
-                        self.schedule_restart(true);
-                    } else {
-                        self.push_event(
-                            EventKind::SourceLost,
-                            "the live source ended".into(),
-                            origin,
-                            None,
-                        );
-                        self.schedule_restart(false);
-                    }
+                    && !self.stopping.is_set() =>
+            {
+                if self.spec.loops() {
+                    self.push_event(
+                        EventKind::Looped,
+                        "playing again from the start".into(),
+                        origin,
+                        None,
+                    );
+                    self.schedule_restart(true);
+                } else {
+                    self.push_event(
+                        EventKind::SourceLost,
+                        "the live source ended".into(),
+                        origin,
+                        None,
+                    );
+                    self.schedule_restart(false);
                 }
             }
             _ => {}

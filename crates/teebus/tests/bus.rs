@@ -223,7 +223,7 @@ fn images_source_eos_then_detach() {
         p.set_state(gst::State::Null).expect("null");
     }
     let spec = SourceSpec::Images {
-        paths: SourceSpec::expand_images(&[dir.clone()]).expect("expand"),
+        paths: SourceSpec::expand_images(std::slice::from_ref(&dir)).expect("expand"),
         fps: 20.0,
         width: None,
         height: None,

@@ -27,9 +27,13 @@ def doctor() -> None:
             console.print(f"  GPU {d.index}: {d.name}, compute {cc}, {d.total_memory_mb} MiB")
     else:
         console.print(f"[bold]CUDA[/bold] [dim]{p.cuda_error}[/dim]")
-    console.print(f"[bold]GStreamer CUDA memory[/bold] {'yes' if p.gst_cuda else 'no'}; "
-                  f"[bold]DeepStream/NVMM[/bold] {'yes' if p.deepstream else 'no'}")
+    console.print(
+        f"[bold]GStreamer CUDA memory[/bold] {'yes' if p.gst_cuda else 'no'}; "
+        f"[bold]DeepStream/NVMM[/bold] {'yes' if p.deepstream else 'no'}"
+    )
     ort = p.onnxruntime or "not installed (pip install onnxruntime)"
-    console.print(f"[bold]ONNX Runtime[/bold] {ort}; providers: {', '.join(p.ort_providers) or '-'}")
+    console.print(
+        f"[bold]ONNX Runtime[/bold] {ort}; providers: {', '.join(p.ort_providers) or '-'}"
+    )
     for name, version in p.packages.items():
         console.print(f"[bold]{name}[/bold] {version or '[dim]not installed[/dim]'}")

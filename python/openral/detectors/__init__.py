@@ -42,7 +42,9 @@ __all__ = [
 ]
 
 
-def select_tier(manifest: DetectorManifest, platform: Platform | None = None) -> tuple[DetectorTier, str]:
+def select_tier(
+    manifest: DetectorManifest, platform: Platform | None = None
+) -> tuple[DetectorTier, str]:
     """The tier a manifest's detector gets on this host, and why."""
     engine = manifest.resolved_engine
     if engine == "zeroshot_hf":

@@ -23,7 +23,7 @@ __all__ = [
 RawDetection = tuple[int, float, float, float, float, float]
 
 
-class DetectorTier(str, enum.Enum):
+class DetectorTier(enum.StrEnum):
     """Where a detector runs (see DESIGN.md, "The first consumer kind")."""
 
     GPU_ZERO_COPY = "GPU_ZERO_COPY"

@@ -86,7 +86,7 @@ def _weights_path(manifest: DetectorManifest) -> Path:
 
 
 class OnnxCpuDetector(Detector):
-    """A NanoDet or RT-DETR ONNX model on ONNX Runtime's CPU provider, all per-frame work in Rust."""
+    """A NanoDet or RT-DETR ONNX model on ONNX Runtime's CPU provider; per-frame work in Rust."""
 
     tier = DetectorTier.CPU_ONNX
 

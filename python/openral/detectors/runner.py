@@ -9,6 +9,7 @@ A sink that raises is logged and counted, never fatal; a detector that raises st
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
@@ -176,22 +177,26 @@ class DetectorRunner:
             target = self._dispatch_native
         else:
             target = self._run_python
-        self._thread = threading.Thread(target=target, name=f"openral-{self.branch_name}",
-                                        daemon=True)
+        self._thread = threading.Thread(
+            target=target, name=f"openral-{self.branch_name}", daemon=True
+        )
         self._thread.start()
         return self
 
     def _emit(self, meta: ObjectsMetadata, frame: Frame | None) -> None:
-        calls: list[Callable[[], object]] = [lambda s=s: s(meta) for s in self.sinks]
+        for sink in self.sinks:
+            self._guard(sink, meta)
         if frame is not None:
-            calls += [lambda s=s: s(meta, frame) for s in self.frame_sinks]
-        for call in calls:
-            try:
-                call()
-            except Exception as e:  # a sink's bug stays in the sink
-                with self._lock:
-                    self._sink_errors += 1
-                log.warning("a sink raised: %r", e)
+            for fsink in self.frame_sinks:
+                self._guard(fsink, meta, frame)
+
+    def _guard(self, fn: Callable[..., object], *args: object) -> None:
+        try:
+            fn(*args)
+        except Exception as e:  # a sink's bug stays in the sink
+            with self._lock:
+                self._sink_errors += 1
+            log.warning("sink %r raised: %r", fn, e)
 
     def _dispatch_native(self) -> None:
         native = self._native
@@ -241,10 +246,8 @@ class DetectorRunner:
     def _detach_after_failure(self) -> None:
         b = self.branch
         if b is not None and b.attached:
-            try:
+            with contextlib.suppress(BranchNotAttached):
                 self.bus.detach(b)
-            except BranchNotAttached:
-                pass
 
     @property
     def running(self) -> bool:
@@ -261,9 +264,13 @@ class DetectorRunner:
         b = self.branch.stats() if self.branch is not None else self._final_branch_stats
         if self._native is not None:
             n = self._native.stats()
-            processed, i50, i99, t50, t99 = (int(n["processed"]), n["infer_ms_p50"],
-                                             n["infer_ms_p99"], n["total_ms_p50"],
-                                             n["total_ms_p99"])
+            processed, i50, i99, t50, t99 = (
+                int(n["processed"]),
+                n["infer_ms_p50"],
+                n["infer_ms_p99"],
+                n["total_ms_p50"],
+                n["total_ms_p99"],
+            )
         else:
             with self._lock:
                 processed = self._processed
@@ -292,10 +299,8 @@ class DetectorRunner:
         if self.branch is not None:
             self._final_branch_stats = self.branch.stats()
             if self.branch.attached:
-                try:
+                with contextlib.suppress(BranchNotAttached):
                     self.bus.detach(self.branch)
-                except BranchNotAttached:
-                    pass
         for sink in self.sinks:
             close = getattr(sink, "close", None)
             if callable(close):
@@ -312,4 +317,3 @@ class DetectorRunner:
         tb: TracebackType | None,
     ) -> None:
         self.stop()
-

@@ -36,7 +36,7 @@ __all__ = ["SkillRunner", "SkillState", "SkillStatus"]
 log = logging.getLogger("openral.skills")
 
 
-class SkillState(str, enum.Enum):
+class SkillState(enum.StrEnum):
     """Where the runner's skill is."""
 
     IDLE = "idle"
@@ -123,8 +123,7 @@ class SkillRunner:
             with self._lock:
                 if call.skill is not None and call.skill != self._skill:
                     raise SkillError(
-                        f"cannot cancel '{call.skill}': the active skill is "
-                        f"{self._skill or 'none'}"
+                        f"cannot cancel '{call.skill}': the active skill is {self._skill or 'none'}"
                     )
             return self.deactivate(call.reason or "cancelled")
         if isinstance(call, SetDetectorQuery):
@@ -151,7 +150,10 @@ class SkillRunner:
             try:
                 detector = self._detector(manifest)
                 runner = DetectorRunner(
-                    self.bus, detector, self.sinks, frame_sinks=self.frame_sinks,
+                    self.bus,
+                    detector,
+                    self.sinks,
+                    frame_sinks=self.frame_sinks,
                     max_fps=self.max_fps,
                 )
                 runner.start()
