@@ -66,8 +66,19 @@ check-python: build
 
 test: check-rust check-python
 
-bench: build
+BENCH_APT := libgirepository1.0-dev libcairo2-dev gir1.2-gstreamer-1.0 gir1.2-gst-plugins-base-1.0
+BENCH_STAMP := $(VENV)/.openral-bench
+
+$(BENCH_STAMP): pyproject.toml | $(DEPS_STAMP)
+	@missing=$$(for p in $(BENCH_APT); do dpkg-query -W -f='$${Status}\n' $$p 2>/dev/null | grep -q "install ok installed" || echo $$p; done); \
+	if [ -n "$$missing" ]; then $(SUDO) apt-get update -q && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -q --no-install-recommends $$missing; fi
+	$(PY) tools/pydeps.py bench > $(VENV)/requirements-bench.txt
+	$(PY) -m pip install -q -r $(VENV)/requirements-bench.txt
+	@touch $@
+
+bench: build $(BENCH_STAMP)
 	$(PY) -m bench.attach_detach
+	$(PY) -m bench.cpu_detector
 
 wheel: $(DEPS_STAMP)
 	$(VENV)/bin/maturin build --release -o dist
