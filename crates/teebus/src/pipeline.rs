@@ -541,6 +541,12 @@ impl CameraPipeline {
             let _ = self.stop();
             return Err(Error::Source(format!("{}: {why}", inner.spec.describe())));
         }
+        if let Some(bin) = inner.current_source_bin() {
+            if let Err(e) = inner.set_source_state(&bin, gst::State::Playing) {
+                let _ = self.stop();
+                return Err(e);
+            }
+        }
         let deadline = Instant::now() + inner.opts.start_timeout;
         loop {
             if inner.stamper.frames() > frames_before {
@@ -577,6 +583,9 @@ impl CameraPipeline {
 
     /// Pauses the pipeline (live sources stop producing).
     pub fn pause(&self) -> Result<()> {
+        if let Some(bin) = self.inner.current_source_bin() {
+            self.inner.set_source_state(&bin, gst::State::Paused)?;
+        }
         self.inner.pipeline.set_state(gst::State::Paused)?;
         lock(&self.inner.status).state = BusState::Paused;
         Ok(())
@@ -592,6 +601,9 @@ impl CameraPipeline {
                 p.stop();
             }
             src.restart_at = None;
+        }
+        if let Some(bin) = inner.current_source_bin() {
+            let _ = bin.set_state(gst::State::Null);
         }
         let res = inner.pipeline.set_state(gst::State::Null);
         inner.tees.detach_all();
@@ -880,13 +892,17 @@ impl Inner {
                     let s = gst::Structure::new_empty(RESTART_MESSAGE);
                     let _ = p.post_message(gst::message::Application::builder(s).src(&p).build());
                 }
-                gst::PadProbeReturn::Drop
+                // Consume the EOS (HANDLED): the tee must never see it, or every leg would end.
+                // (Returning DROP for an event makes GStreamer 1.22 unref a NULL pointer here.)
+                drop(info.take_event());
+                gst::PadProbeReturn::Handled
             });
         }
-        let running = matches!(
-            self.pipeline.current_state(),
-            gst::State::Playing | gst::State::Paused
-        );
+        // The source bin runs its own state: the pipeline (tee, legs, branches: all
+        // synchronous) never waits on a decoder's preroll, and rebuilding the source while it
+        // plays never makes the rest of the pipeline lose its state.
+        bin.set_locked_state(true);
+        let running = self.pipeline.current_state() == gst::State::Playing;
         if running {
             if let (Some(pad), Some(clock), Some(base)) = (
                 &built.offset_pad,
@@ -901,10 +917,33 @@ impl Inner {
         let mut st = lock(&self.source);
         st.built = Some(built);
         if running {
-            bin.sync_state_with_parent()?;
+            self.set_source_state(&bin, gst::State::Playing)?;
             self.start_pusher(&mut st)?;
         }
         Ok(())
+    }
+
+    /// Moves the (locked) source bin to `state` on the pipeline's clock and base time.
+    fn set_source_state(&self, bin: &gst::Bin, state: gst::State) -> Result<()> {
+        if state > gst::State::Ready {
+            if let Some(clock) = self.pipeline.clock() {
+                let _ = bin.set_clock(Some(&clock));
+            }
+            if let Some(base) = self.pipeline.base_time() {
+                bin.set_base_time(base);
+            }
+            bin.set_start_time(gst::ClockTime::NONE);
+        }
+        bin.set_state(state).map(|_| ()).map_err(|_| {
+            let why = self
+                .pop_error_text()
+                .unwrap_or_else(|| format!("the source refused state {state:?}"));
+            Error::Source(format!("{}: {why}", self.spec.describe()))
+        })
+    }
+
+    fn current_source_bin(&self) -> Option<gst::Bin> {
+        lock(&self.source).built.as_ref().map(|b| b.bin.clone())
     }
 
     fn start_pusher(&self, st: &mut SourceState) -> Result<()> {

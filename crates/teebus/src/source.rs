@@ -557,6 +557,10 @@ fn link_decoded_pads(decode: &gst::Element, bin: &gst::Bin, target: &gst::Elemen
 
 pub(crate) fn build_source(spec: &SourceSpec) -> Result<BuiltSource> {
     let bin = gst::Bin::with_name(SOURCE_BIN);
+    // The bin completes its children's asynchronous state changes itself: a source rebuilt
+    // while the pipeline plays must not make the whole pipeline re-preroll (which would pause
+    // the policy leg's sink until the new decoder is ready).
+    bin.set_property("async-handling", true);
     match spec {
         SourceSpec::TestPattern {
             width,
