@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import itertools
+import socket
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -310,3 +314,43 @@ def test_observability_leg_is_rate_limited(live60: CameraBus):
     s = live60.observability.stats()
     assert 8 <= s.received <= 20, s  # 10 fps default
     assert live60.observability.latest(timeout=1.0) is not None
+
+
+def test_images_source_capture_times_increase():
+    with CameraBus(Source.images(default_photos_dir(), fps=20)) as bus:
+        frames = [bus.policy.latest(timeout=1.0) for _ in range(4)]
+    stamps = [(f.seq, f.capture_ns) for f in frames if f is not None]
+    assert len(stamps) == 4
+    assert all(b[0] > a[0] and b[1] > a[1] for a, b in itertools.pairwise(stamps)), stamps
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_live_camera_that_drops_is_reconnected_with_backoff():
+    port = _free_port()
+    server = subprocess.Popen(
+        [sys.executable, str(Path(__file__).parent / "mjpeg_server.py"), str(port), "20", "30"]
+    )
+    try:
+        wait_for(lambda: _can_connect(port), what="the MJPEG server")
+        bus = CameraBus(Source.uri(f"http://127.0.0.1:{port}/cam.mjpg", live=True))
+        with bus:
+            # 30 frames per connection: the camera drops every 1.5 s; the bus reconnects.
+            wait_for(lambda: bus.source_frames > 75, timeout=30, what="frames after reconnects")
+            kinds = [e.kind for e in bus.events()]
+            assert "source_lost" in kinds and "reconnecting" in kinds and "reconnected" in kinds
+            assert bus.state == "playing"
+            s = bus.policy.stats()
+            assert s.gaps == 0 and s.received > 60
+    finally:
+        server.kill()
+        server.wait()
+
+
+def _can_connect(port: int) -> bool:
+    with socket.socket() as s:
+        return s.connect_ex(("127.0.0.1", port)) == 0

@@ -91,9 +91,14 @@ class Source:
         return cls("file", {"path": str(path), "loop": loop})
 
     @classmethod
-    def uri(cls, uri: str, loop: bool = False) -> Source:
-        """Any URI GStreamer can decode: ``rtsp://`` (live, reconnects), ``http://``, ``file://``."""
-        return cls("uri", {"uri": uri, "loop": loop})
+    def uri(cls, uri: str, loop: bool = False, live: bool | None = None) -> Source:
+        """Any URI GStreamer can decode: ``rtsp://`` (live, reconnects), ``http://``, ``file://``.
+
+        ``live`` says whether it is a camera (frames in real time, no clock sync, reconnect on
+        loss); by default it is inferred from the scheme (rtsp, udp, srt, ... are live), so pass
+        ``live=True`` for an HTTP (MJPEG) camera.
+        """
+        return cls("uri", {"uri": uri, "loop": loop, "live": live})
 
     @classmethod
     def rtsp(cls, uri: str) -> Source:

@@ -104,7 +104,12 @@ unsafe extern "C" fn deleter(managed: *mut DLManagedTensor) {
 
 impl DlPack {
     pub(crate) fn new(buffer: Arc<DeviceBuffer>, shape: [i64; 4], dtype: DType) -> Self {
-        let strides = [shape[1] * shape[2] * shape[3], shape[2] * shape[3], shape[3], 1];
+        let strides = [
+            shape[1] * shape[2] * shape[3],
+            shape[2] * shape[3],
+            shape[3],
+            1,
+        ];
         let holder = Box::new(Holder {
             managed: DLManagedTensor {
                 dl_tensor: DLTensor {

@@ -293,7 +293,9 @@ impl DeviceTensor {
     /// [`Error::Unsupported`] for an fp16 tensor; as [`DeviceTensor::to_host_bytes`].
     pub fn to_host_f32(&self) -> Result<Vec<f32>> {
         if self.dtype != DType::F32 {
-            return Err(Error::Unsupported("the tensor is fp16: use to_host_f16".into()));
+            return Err(Error::Unsupported(
+                "the tensor is fp16: use to_host_f16".into(),
+            ));
         }
         let bytes = self.to_host_bytes()?;
         Ok(bytes
@@ -308,7 +310,9 @@ impl DeviceTensor {
     /// [`Error::Unsupported`] for an fp32 tensor; as [`DeviceTensor::to_host_bytes`].
     pub fn to_host_f16(&self) -> Result<Vec<u16>> {
         if self.dtype != DType::F16 {
-            return Err(Error::Unsupported("the tensor is fp32: use to_host_f32".into()));
+            return Err(Error::Unsupported(
+                "the tensor is fp32: use to_host_f32".into(),
+            ));
         }
         let bytes = self.to_host_bytes()?;
         Ok(bytes
@@ -390,7 +394,9 @@ impl Preprocessor {
             Ok(f) => f,
             Err(e) => {
                 // SAFETY: loaded just above and not used again.
-                let _ = guarded("cuModuleUnload", || unsafe { result::module::unload(module) });
+                let _ = guarded("cuModuleUnload", || unsafe {
+                    result::module::unload(module)
+                });
                 return Err(e);
             }
         };
@@ -517,12 +523,27 @@ mod tests {
     #[test]
     fn open_without_a_driver_is_an_error_not_a_panic() {
         match Gpu::open(0) {
-            Ok(gpu) => println!("GPU present: {} sm_{:?}", gpu.name(), gpu.compute_capability()),
+            Ok(gpu) => println!(
+                "GPU present: {} sm_{:?}",
+                gpu.name(),
+                gpu.compute_capability()
+            ),
             Err(e) => {
                 println!("no GPU: {e}");
                 assert!(matches!(e, Error::NoDriver(_) | Error::Cuda(_)), "{e:?}");
             }
         }
+    }
+
+    #[test]
+    fn handles_cross_threads() {
+        fn send_sync<T: Send + Sync>() {}
+        fn send<T: Send>() {}
+        send_sync::<Gpu>();
+        send_sync::<Preprocessor>();
+        send_sync::<DeviceTensor>();
+        send_sync::<GpuSurface>();
+        send::<DlPack>();
     }
 
     #[test]
@@ -539,7 +560,10 @@ mod tests {
         let tensor = dl.tensor();
         assert_eq!(tensor.data as u64, 0xdead_0000);
         assert_eq!(tensor.device.device_type, crate::dlpack::KDL_CUDA);
-        assert_eq!((tensor.dtype.code, tensor.dtype.bits, tensor.dtype.lanes), (2, 32, 1));
+        assert_eq!(
+            (tensor.dtype.code, tensor.dtype.bits, tensor.dtype.lanes),
+            (2, 32, 1)
+        );
         drop(t);
         assert_eq!(Arc::strong_count(&buffer), 2);
         // Handed over, then released by the consumer through the deleter.

@@ -32,8 +32,11 @@
 //! # fn frame_from_the_pipeline() -> (u64, usize) { (0, 0) }
 //! let gpu = match Gpu::open(0) {
 //!     Ok(gpu) => gpu,
-//!     Err(nvmm::Error::NoDriver(why)) => return println!("CPU tier instead: {why}"),
-//!     Err(e) => panic!("{e}"),
+//!     Err(nvmm::Error::NoDriver(why)) => {
+//!         println!("CPU tier instead: {why}");
+//!         return Ok(());
+//!     }
+//!     Err(e) => return Err(e),
 //! };
 //! let mut pre = Preprocessor::new(&gpu, PreprocessParams::rtdetr_640())?;
 //! let (device_ptr, pitch) = frame_from_the_pipeline();

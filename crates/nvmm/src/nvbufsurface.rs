@@ -423,7 +423,10 @@ mod tests {
         let bytes = as_bytes(&s).to_vec();
         // SAFETY: `list` outlives the reads; no pixel is touched.
         let a = unsafe { GpuSurface::from_nvbufsurface_bytes(&bytes, 0) }.expect("entry 0");
-        assert_eq!((a.width(), a.height(), a.format()), (64, 48, SurfaceFormat::Rgba));
+        assert_eq!(
+            (a.width(), a.height(), a.format()),
+            (64, 48, SurfaceFormat::Rgba)
+        );
         assert_eq!((a.device_ptr(), a.pitch(0)), (0x7000_0000, 256));
         let b = unsafe { GpuSurface::from_nvbufsurface_bytes(&bytes, 1) }.expect("entry 1");
         assert_eq!(b.format(), SurfaceFormat::Nv12);
@@ -449,13 +452,22 @@ mod tests {
         assert!(matches!(read(&s, &mut list, 2), Err(Error::BadSurface(_))));
         let mut one = s;
         one.num_filled = 1;
-        assert!(matches!(read(&one, &mut list, 1), Err(Error::BadSurface(_))));
+        assert!(matches!(
+            read(&one, &mut list, 1),
+            Err(Error::BadSurface(_))
+        ));
         let mut jetson = s;
         jetson.mem_type = mem_type::SURFACE_ARRAY;
-        assert!(matches!(read(&jetson, &mut list, 0), Err(Error::Unsupported(_))));
+        assert!(matches!(
+            read(&jetson, &mut list, 0),
+            Err(Error::Unsupported(_))
+        ));
         let mut sys = s;
         sys.mem_type = mem_type::SYSTEM;
-        assert!(matches!(read(&sys, &mut list, 0), Err(Error::Unsupported(_))));
+        assert!(matches!(
+            read(&sys, &mut list, 0),
+            Err(Error::Unsupported(_))
+        ));
         let mut null = s;
         null.surface_list = std::ptr::null_mut();
         // SAFETY: a null list is rejected before any dereference.

@@ -176,7 +176,9 @@ impl PreprocessParams {
     /// The normalised letterbox fill of each plane: `(pad_value * scale - mean[c]) * inv_std[c]`.
     pub fn pad(&self) -> [f32; 3] {
         let inv_std = self.inv_std();
-        std::array::from_fn(|c| (f32::from(self.pad_value) * self.scale - self.mean[c]) * inv_std[c])
+        std::array::from_fn(|c| {
+            (f32::from(self.pad_value) * self.scale - self.mean[c]) * inv_std[c]
+        })
     }
 }
 

@@ -228,7 +228,13 @@ pub fn f32_to_f16_bits(v: f32) -> u16 {
     let man = x & 0x7f_ffff;
     if exp == 0xff {
         // Inf stays inf; NaN stays a (quiet) NaN.
-        return sign | 0x7c00 | if man != 0 { 0x200 | (man >> 13) as u16 } else { 0 };
+        return sign
+            | 0x7c00
+            | if man != 0 {
+                0x200 | (man >> 13) as u16
+            } else {
+                0
+            };
     }
     let e = exp - 127 + 15;
     if e >= 0x1f {
@@ -369,8 +375,8 @@ mod tests {
             (1.0, 0x3c00),
             (-2.0, 0xc000),
             (65504.0, 0x7bff),
-            (65520.0, 0x7c00),   // rounds up to inf
-            (1.0e9, 0x7c00),     // overflow
+            (65520.0, 0x7c00), // rounds up to inf
+            (1.0e9, 0x7c00),   // overflow
             (f32::INFINITY, 0x7c00),
             (5.960_464_5e-8, 0x0001), // smallest subnormal 2^-24
             (2.980_232_2e-8, 0x0000), // 2^-25: tie to even -> 0
@@ -394,7 +400,10 @@ mod tests {
         assert!(w.iter().all(|&c| (c - 255.0).abs() < 1e-3), "{w:?}");
         // Pure red in BT.601 limited range: Y=81, Cb=90, Cr=240.
         let r = nv12_to_rgb(81, 90, 240);
-        assert!((r[0] - 255.0).abs() < 1.0 && r[1] < 1.0 && r[2] < 1.0, "{r:?}");
+        assert!(
+            (r[0] - 255.0).abs() < 1.0 && r[1] < 1.0 && r[2] < 1.0,
+            "{r:?}"
+        );
     }
 
     #[test]

@@ -22,8 +22,20 @@ fn kernel_compiles_to_cubin_for_turing_orin_and_hopper() {
     );
     for arch in [(7, 5), (8, 7), (9, 0)] {
         let cubin = nvrtc::compile_cubin(arch).unwrap();
-        assert!(cubin.len() > 1000, "sm_{}{}: {} bytes", arch.0, arch.1, cubin.len());
-        assert_eq!(&cubin[..4], b"\x7fELF", "sm_{}{} is not an ELF image", arch.0, arch.1);
+        assert!(
+            cubin.len() > 1000,
+            "sm_{}{}: {} bytes",
+            arch.0,
+            arch.1,
+            cubin.len()
+        );
+        assert_eq!(
+            &cubin[..4],
+            b"\x7fELF",
+            "sm_{}{} is not an ELF image",
+            arch.0,
+            arch.1
+        );
         // ELF e_machine = EM_CUDA (190).
         assert_eq!(u16::from_le_bytes([cubin[18], cubin[19]]), 190);
         // The second call is the cached image.
@@ -38,10 +50,17 @@ fn kernel_compiles_to_ptx() {
         return;
     }
     let ptx = nvrtc::compile_ptx((7, 5)).unwrap();
-    assert!(ptx.contains(".target sm_75"), "{}", &ptx[..ptx.len().min(400)]);
+    assert!(
+        ptx.contains(".target sm_75"),
+        "{}",
+        &ptx[..ptx.len().min(400)]
+    );
     assert!(ptx.contains(".entry openral_preprocess"));
     // --fmad=false: no fused multiply-add in the arithmetic.
-    assert!(!ptx.contains("fma.rn.f32"), "the kernel must not contract multiply-adds");
+    assert!(
+        !ptx.contains("fma.rn.f32"),
+        "the kernel must not contract multiply-adds"
+    );
 }
 
 #[test]
@@ -49,8 +68,12 @@ fn a_compile_error_carries_the_log() {
     if !common::nvrtc_available("a_compile_error_carries_the_log") {
         return;
     }
-    let err = nvrtc::compile_source_cubin("extern \"C\" __global__ void k() { undefined_thing(); }", (9, 0), &[])
-        .unwrap_err();
+    let err = nvrtc::compile_source_cubin(
+        "extern \"C\" __global__ void k() { undefined_thing(); }",
+        (9, 0),
+        &[],
+    )
+    .unwrap_err();
     match err {
         nvmm::Error::Compile { arch, log } => {
             assert_eq!(arch, (9, 0));

@@ -7,7 +7,10 @@ fn missing_nvrtc_is_a_typed_error_listing_the_search() {
     std::env::set_var(nvmm::nvrtc::NVRTC_ENV, "/nonexistent/openral-nvrtc");
     match nvmm::nvrtc::info() {
         Err(nvmm::Error::NvrtcMissing { searched }) => {
-            assert_eq!(searched, vec![std::path::PathBuf::from("/nonexistent/openral-nvrtc")]);
+            assert_eq!(
+                searched,
+                vec![std::path::PathBuf::from("/nonexistent/openral-nvrtc")]
+            );
             let msg = nvmm::Error::NvrtcMissing { searched }.to_string();
             assert!(msg.contains("pip install nvidia-cuda-nvrtc"), "{msg}");
             assert!(msg.contains("OPENRAL_NVRTC"), "{msg}");
@@ -21,7 +24,12 @@ fn missing_nvrtc_is_a_typed_error_listing_the_search() {
     // The search list without the override names the wheel's folder and the CUDA toolkit.
     std::env::remove_var(nvmm::nvrtc::NVRTC_ENV);
     let paths = nvmm::nvrtc::search_paths();
-    assert!(paths.iter().any(|p| p.ends_with("targets/x86_64-linux/lib/libnvrtc.so.13")
-        || p.ends_with("lib64/libnvrtc.so.13")));
-    assert_eq!(paths.last().unwrap(), &std::path::PathBuf::from("libnvrtc.so.13"));
+    assert!(paths
+        .iter()
+        .any(|p| p.ends_with("targets/x86_64-linux/lib/libnvrtc.so.13")
+            || p.ends_with("lib64/libnvrtc.so.13")));
+    assert_eq!(
+        paths.last().unwrap(),
+        &std::path::PathBuf::from("libnvrtc.so.13")
+    );
 }

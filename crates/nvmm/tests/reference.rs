@@ -81,7 +81,14 @@ fn stretch_downscale_and_bgr_normalisation_by_hand() {
     params.mean = [10.0, 20.0, 30.0]; // model order: B, G, R
     params.std = [2.0, 4.0, 8.0];
     let t = preprocess(&p.host_frame(), &params).unwrap();
-    assert_eq!(t, vec![(80.0 - 10.0) / 2.0, (70.0 - 20.0) / 4.0, (60.0 - 30.0) / 8.0]);
+    assert_eq!(
+        t,
+        vec![
+            (80.0 - 10.0) / 2.0,
+            (70.0 - 20.0) / 4.0,
+            (60.0 - 30.0) / 8.0
+        ]
+    );
     let mut params = raw(1, 1, ResizeMode::Stretch);
     params.scale = 0.5;
     let t = preprocess(&p.host_frame(), &params).unwrap();
@@ -107,17 +114,30 @@ fn letterbox_by_hand() {
     params.scale = 2.0;
     params.mean = [4.0; 3];
     params.std = [2.0; 3];
-    let t = preprocess(&HostFrame::packed(&tiny_rgb(), 2, 2, 6, SurfaceFormat::Rgb).unwrap(), &params)
-        .unwrap();
+    let t = preprocess(
+        &HostFrame::packed(&tiny_rgb(), 2, 2, 6, SurfaceFormat::Rgb).unwrap(),
+        &params,
+    )
+    .unwrap();
     let [r, _, _] = planes(&t, 15);
     let pad = (7.0 * 2.0 - 4.0) / 2.0;
     let n = |v: f32| (v * 2.0 - 4.0) / 2.0;
     let expect = [
-        pad, pad, pad,
-        n(0.0), n(20.0), n(40.0),
-        n(40.0), n(60.0), n(80.0),
-        n(80.0), n(100.0), n(120.0),
-        pad, pad, pad,
+        pad,
+        pad,
+        pad,
+        n(0.0),
+        n(20.0),
+        n(40.0),
+        n(40.0),
+        n(60.0),
+        n(80.0),
+        n(80.0),
+        n(100.0),
+        n(120.0),
+        pad,
+        pad,
+        pad,
     ];
     for (i, (a, e)) in r.iter().zip(expect).enumerate() {
         assert!((a - e).abs() < 1e-5, "R[{i}] = {a}, expected {e}");
@@ -136,7 +156,10 @@ fn letterbox_rounding_follows_the_cpu_tier() {
     assert_eq!((cb.x, cb.y, cb.w, cb.h), (0, 91, 416, 234));
     let t = nvmm::ContentBox::new(1280, 720, &params).transform(1280, 720);
     let d = detect::Transform::for_frame(1280, 720, &detect_config(&params)).unwrap();
-    assert_eq!((t.scale_x, t.scale_y, t.pad_x, t.pad_y), (d.scale_x, d.scale_y, d.pad_x, d.pad_y));
+    assert_eq!(
+        (t.scale_x, t.scale_y, t.pad_x, t.pad_y),
+        (d.scale_x, d.scale_y, d.pad_x, d.pad_y)
+    );
 }
 
 #[test]
@@ -277,9 +300,16 @@ fn matches_the_numpy_reference() {
         assert!(worst < 1e-4, "{name}: worst sampled difference {worst}");
         let n = params.width * params.height;
         for (ch, m) in case["plane_means"].as_array().unwrap().iter().enumerate() {
-            let mean = out[ch * n..(ch + 1) * n].iter().map(|&v| f64::from(v)).sum::<f64>() / n as f64;
+            let mean = out[ch * n..(ch + 1) * n]
+                .iter()
+                .map(|&v| f64::from(v))
+                .sum::<f64>()
+                / n as f64;
             let m = m.as_f64().unwrap();
-            assert!((mean - m).abs() < 1e-4, "{name} plane {ch}: mean {mean} vs {m}");
+            assert!(
+                (mean - m).abs() < 1e-4,
+                "{name} plane {ch}: mean {mean} vs {m}"
+            );
         }
     }
 }

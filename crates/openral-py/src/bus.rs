@@ -71,6 +71,7 @@ fn source_from_dict(d: &Bound<'_, PyDict>) -> PyResult<SourceSpec> {
         "uri" => SourceSpec::Uri {
             uri: need(d, "uri")?,
             looping: get(d, "loop")?.unwrap_or(false),
+            live: get(d, "live")?,
         },
         "v4l2" => SourceSpec::V4l2 {
             device: need(d, "device")?,

@@ -49,6 +49,9 @@ pub enum SourceSpec {
         uri: String,
         /// Start again from the beginning at end of stream.
         looping: bool,
+        /// Whether the URI is a live camera (no clock sync, reconnect on loss); `None` infers
+        /// it from the scheme (rtsp, udp, srt, ... are live).
+        live: Option<bool>,
     },
     /// A V4L2 capture device.
     V4l2 {
@@ -130,6 +133,7 @@ impl SourceSpec {
         Ok(SourceSpec::Uri {
             uri: uri.to_string(),
             looping,
+            live: Some(false),
         })
     }
 
@@ -257,6 +261,9 @@ impl SourceSpec {
             | SourceSpec::V4l2 { .. }
             | SourceSpec::Images { .. }
             | SourceSpec::AppSrc { .. } => true,
+            SourceSpec::Uri {
+                live: Some(live), ..
+            } => *live,
             SourceSpec::Uri { uri, .. } => {
                 let scheme = uri.split(':').next().unwrap_or("").to_ascii_lowercase();
                 matches!(
@@ -594,6 +601,20 @@ pub(crate) fn build_source(spec: &SourceSpec) -> Result<BuiltSource> {
         SourceSpec::Uri { uri, .. } => {
             let decode = make("uridecodebin", None)?;
             decode.set_property("uri", uri);
+            let live = spec.is_live();
+            if let Some(dbin) = decode.downcast_ref::<gst::Bin>() {
+                dbin.connect_deep_element_added(move |_, _, element| {
+                    let factory = element.factory().map(|f| f.name().to_string());
+                    match factory.as_deref() {
+                        // Without this, multipartdemux (MJPEG over HTTP) announces its pads only at
+                        // end of stream, and decodebin holds every frame until then.
+                        Some("multipartdemux") => element.set_property("single-stream", true),
+                        // A live camera over HTTP: timestamp on arrival.
+                        Some("souphttpsrc") if live => element.set_property("is-live", true),
+                        _ => {}
+                    }
+                });
+            }
             let out = if spec.is_live() {
                 make("queue", None)?
             } else {

@@ -251,6 +251,7 @@ fn missing_file_and_bad_uri_are_source_errors() {
     let spec = SourceSpec::Uri {
         uri: "rtsp://127.0.0.1:9/none".into(),
         looping: false,
+        live: None,
     };
     let bus = CameraPipeline::new(
         spec,

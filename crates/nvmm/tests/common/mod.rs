@@ -65,7 +65,13 @@ pub struct Packed {
 }
 
 impl Packed {
-    pub fn new(rgb: &[u8], width: usize, height: usize, format: SurfaceFormat, extra: usize) -> Self {
+    pub fn new(
+        rgb: &[u8],
+        width: usize,
+        height: usize,
+        format: SurfaceFormat,
+        extra: usize,
+    ) -> Self {
         if format == SurfaceFormat::Nv12 {
             let (y, uv) = nvmm::reference::rgb_to_nv12(rgb, width, height);
             let (yp, uvp) = (width + extra, width.div_ceil(2) * 2 + extra);
@@ -192,10 +198,7 @@ pub fn param_sets() -> Vec<(&'static str, PreprocessParams)> {
 }
 
 pub fn with_dtype(p: &PreprocessParams, dtype: DType) -> PreprocessParams {
-    PreprocessParams {
-        dtype,
-        ..p.clone()
-    }
+    PreprocessParams { dtype, ..p.clone() }
 }
 
 pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {

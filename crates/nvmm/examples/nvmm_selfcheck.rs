@@ -1,0 +1,294 @@
+//! GPU self-check and kernel timing for the zero-copy tier, for a machine with a GPU and no
+//! Rust toolchain (build here, carry the binary).
+//!
+//! ```text
+//! nvmm_selfcheck [--bench-only] [--iters N] [--json PATH]
+//!   1. device + NVRTC           which GPU, which libnvrtc, cubin or PTX
+//!   2. correctness table        every photo x format x model input x fp32/fp16: kernel vs the
+//!                               CPU reference (fp32 max |err|, fp16 max ULP), and the
+//!                               reference vs detect's CPU preprocessing (packed formats)
+//!   3. timing                   1920x1080 -> 640x640 NCHW: CUDA events over N launches,
+//!                               L2-warm (one frame) and L2-cold (8 frames in rotation), against
+//!                               the memory-traffic floor; detect's CPU preprocessing as baseline
+//! ```
+//! Prints tables and writes JSON (`--json`, default `$OUT/nvmm_selfcheck.json` when `$OUT` is
+//! set). Exits non-zero if any check fails.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+#[path = "../tests/common/mod.rs"]
+mod common;
+
+use std::time::Instant;
+
+use common::{
+    detect_config, detect_format, max_abs_diff, max_ulp_f16, param_sets, surface_of, with_dtype,
+    DevBuf, Packed,
+};
+use cudarc::driver::{result, sys};
+use nvmm::reference::{preprocess, preprocess_f16};
+use nvmm::{DType, Gpu, PreprocessParams, Preprocessor, ResizeMode, Stream, SurfaceFormat};
+
+struct Args {
+    bench_only: bool,
+    iters: usize,
+    json: Option<std::path::PathBuf>,
+}
+
+fn args() -> Args {
+    let mut a = Args {
+        bench_only: false,
+        iters: 1000,
+        json: std::env::var_os("OUT").map(|o| std::path::Path::new(&o).join("nvmm_selfcheck.json")),
+    };
+    let mut it = std::env::args().skip(1);
+    while let Some(arg) = it.next() {
+        match arg.as_str() {
+            "--bench-only" => a.bench_only = true,
+            "--iters" => a.iters = it.next().and_then(|v| v.parse().ok()).expect("--iters N"),
+            "--json" => a.json = it.next().map(Into::into),
+            other => panic!("unknown argument {other}"),
+        }
+    }
+    a
+}
+
+fn main() {
+    let args = args();
+    let gpu = match Gpu::open(0) {
+        Ok(g) => g,
+        Err(e) => {
+            println!("SKIP: no CUDA driver ({e})");
+            return;
+        }
+    };
+    let nv = nvmm::nvrtc::info().expect("NVRTC");
+    println!(
+        "device: {} (sm_{}{}), NVRTC {}.{} from {}",
+        gpu.name(),
+        gpu.compute_capability().0,
+        gpu.compute_capability().1,
+        nv.version.0,
+        nv.version.1,
+        nv.path.display()
+    );
+    let mut json = serde_json::json!({
+        "device": gpu.name(),
+        "compute_capability": [gpu.compute_capability().0, gpu.compute_capability().1],
+        "nvrtc": {"path": nv.path, "version": [nv.version.0, nv.version.1]},
+    });
+    let mut failures = 0;
+    if !args.bench_only {
+        failures += correctness(&gpu, &mut json);
+    }
+    timing(&gpu, args.iters, &mut json);
+    if let Some(path) = &args.json {
+        std::fs::write(path, serde_json::to_string_pretty(&json).unwrap()).unwrap();
+        println!("wrote {}", path.display());
+    }
+    if failures > 0 {
+        println!("FAILED: {failures} checks");
+        std::process::exit(1);
+    }
+    println!("all checks passed");
+}
+
+fn correctness(gpu: &Gpu, json: &mut serde_json::Value) -> usize {
+    println!(
+        "\n{:<13} {:<6} {:<22} {:>12} {:>9} {:>14}",
+        "photo", "format", "model input", "fp32 max err", "fp16 ULP", "ref vs detect"
+    );
+    let mut rows = Vec::new();
+    let mut failures = 0;
+    let mut build = None;
+    for name in common::PHOTOS {
+        let (rgb, w, h) = common::photo(name);
+        for format in SurfaceFormat::ALL {
+            let p = Packed::new(&rgb, w, h, format, 48);
+            let buf = DevBuf::upload(gpu, &p.bytes);
+            let surface = surface_of(&p, &buf, gpu.ordinal() as u32);
+            for (pname, params) in param_sets() {
+                let mut pre = Preprocessor::new(gpu, with_dtype(&params, DType::F32)).unwrap();
+                build = Some(pre.build());
+                let got = pre
+                    .run(&surface, Stream::DEFAULT)
+                    .unwrap()
+                    .to_host_f32()
+                    .unwrap();
+                let want = preprocess(&p.host_frame(), &params).unwrap();
+                let err = max_abs_diff(&got, &want);
+                let mut pre16 = Preprocessor::new(gpu, with_dtype(&params, DType::F16)).unwrap();
+                let got16 = pre16
+                    .run(&surface, Stream::DEFAULT)
+                    .unwrap()
+                    .to_host_f16()
+                    .unwrap();
+                let ulp = max_ulp_f16(&got16, &preprocess_f16(&p.host_frame(), &params).unwrap());
+                let vs_detect = detect_format(format).map(|df| {
+                    let view = detect::ImageView::new(&p.bytes, w, h, p.pitch[0], df).unwrap();
+                    let mut theirs = vec![0f32; params.tensor_len()];
+                    detect::preprocess(&view, &detect_config(&params), &mut theirs).unwrap();
+                    max_abs_diff(&want, &theirs)
+                });
+                let ok = err <= 1e-5 && ulp <= 1 && vs_detect.is_none_or(|d| d <= 1e-5);
+                failures += usize::from(!ok);
+                println!(
+                    "{name:<13} {:<6} {pname:<22} {err:>12.3e} {ulp:>9} {:>14}{}",
+                    format.name(),
+                    vs_detect.map_or("n/a (NV12)".into(), |d| format!("{d:.3e}")),
+                    if ok { "" } else { "  FAIL" }
+                );
+                rows.push(serde_json::json!({
+                    "photo": name, "format": format.name(), "input": pname,
+                    "fp32_max_abs_err": err, "fp16_max_ulp": ulp, "reference_vs_detect": vs_detect, "ok": ok,
+                }));
+            }
+        }
+    }
+    println!("kernel build: {build:?}");
+    json["correctness"] = serde_json::Value::Array(rows);
+    json["kernel_build"] = serde_json::json!(format!("{build:?}"));
+    failures
+}
+
+/// Mean milliseconds per launch of `f` over `iters` launches, timed with CUDA events.
+fn time_launches(gpu: &Gpu, iters: usize, f: impl FnMut(usize)) -> f64 {
+    time_launches_host(gpu, iters, f).0
+}
+
+/// As [`time_launches`], plus the host's wall-clock milliseconds per submission (when it is
+/// close to the device time, the launches were host-bound and the device time is an upper
+/// bound of the kernel's).
+fn time_launches_host(gpu: &Gpu, iters: usize, mut f: impl FnMut(usize)) -> (f64, f64) {
+    gpu.bind().unwrap();
+    let flags = sys::CUevent_flags::CU_EVENT_DEFAULT;
+    let (start, stop) = (
+        result::event::create(flags).unwrap(),
+        result::event::create(flags).unwrap(),
+    );
+    for i in 0..iters.min(100) {
+        f(i);
+    }
+    unsafe {
+        result::event::record(start, std::ptr::null_mut()).unwrap();
+        let t = Instant::now();
+        for i in 0..iters {
+            f(i);
+        }
+        let host_ms = t.elapsed().as_secs_f64() * 1e3 / iters as f64;
+        result::event::record(stop, std::ptr::null_mut()).unwrap();
+        result::event::synchronize(stop).unwrap();
+        let ms = result::event::elapsed(start, stop).unwrap();
+        result::event::destroy(start).unwrap();
+        result::event::destroy(stop).unwrap();
+        (f64::from(ms) / iters as f64, host_ms)
+    }
+}
+
+fn timing(gpu: &Gpu, iters: usize, json: &mut serde_json::Value) {
+    let (w, h) = (1920usize, 1080usize);
+    let rgb = common::noise(w * h * 3, 42);
+    // Memory traffic of one launch: the whole RGBA frame read once (every cache line holds
+    // sampled pixels) plus the fp32 tensor written once.
+    let tensor_bytes = 3 * 640 * 640 * 4;
+    let frame_bytes = w * h * 4;
+    let traffic = (frame_bytes + tensor_bytes) as f64;
+    // Nominal DRAM bandwidth: H200 HBM3e 4.8 TB/s, H100 PCIe 2.0 TB/s, H100 SXM HBM3 3.35 TB/s.
+    let nominal_bw = match gpu.name() {
+        n if n.contains("H200") => 4.8e12,
+        n if n.contains("H100") && n.contains("PCIe") => 2.0e12,
+        _ => 3.35e12,
+    };
+    println!("\ntiming: {w}x{h} -> 640x640 NCHW, {iters} launches each (CUDA events)");
+
+    // Achievable bandwidth: a device-to-device copy of 64 MiB (beyond the 50 MB L2).
+    let copy_bytes = 64 << 20;
+    let a = DevBuf::upload(gpu, &vec![1u8; copy_bytes]);
+    let b = DevBuf::upload(gpu, &vec![0u8; copy_bytes]);
+    let copy_ms = time_launches(gpu, 50, |_| unsafe {
+        result::memcpy_dtod_async(b.ptr, a.ptr, copy_bytes, std::ptr::null_mut()).unwrap();
+    });
+    let measured_bw = 2.0 * copy_bytes as f64 / (copy_ms * 1e-3);
+    drop((a, b));
+    println!(
+        "memcpy DtoD 64 MiB: {:.1} us -> {:.2} TB/s achievable; floor for {:.1} MB of traffic: {:.2} us nominal ({:.2} TB/s), {:.2} us at the measured rate",
+        copy_ms * 1e3,
+        measured_bw / 1e12,
+        traffic / 1e6,
+        traffic / nominal_bw * 1e6,
+        nominal_bw / 1e12,
+        traffic / measured_bw * 1e6
+    );
+
+    let mut rows = Vec::new();
+    println!(
+        "{:<8} {:<10} {:<5} {:>12} {:>12} {:>10}",
+        "format", "resize", "dtype", "L2-warm us", "L2-cold us", "cold/floor"
+    );
+    for (format, resize, dtype) in [
+        (SurfaceFormat::Rgba, ResizeMode::Stretch, DType::F32),
+        (SurfaceFormat::Rgba, ResizeMode::Letterbox, DType::F32),
+        (SurfaceFormat::Rgba, ResizeMode::Stretch, DType::F16),
+        (SurfaceFormat::Bgrx, ResizeMode::Stretch, DType::F32),
+        (SurfaceFormat::Rgb, ResizeMode::Stretch, DType::F32),
+        (SurfaceFormat::Nv12, ResizeMode::Stretch, DType::F32),
+    ] {
+        let p = Packed::new(&rgb, w, h, format, 0);
+        // 8 copies of the frame (8 x 8.3 MB > 50 MB L2) so rotating through them reads DRAM.
+        let bufs: Vec<DevBuf> = (0..8).map(|_| DevBuf::upload(gpu, &p.bytes)).collect();
+        let surfaces: Vec<_> = bufs.iter().map(|b| surface_of(&p, b, 0)).collect();
+        let mut params = PreprocessParams::rtdetr_640();
+        params.resize = resize;
+        params.dtype = dtype;
+        let mut pre = Preprocessor::new(gpu, params).unwrap();
+        let warm = time_launches(gpu, iters, |_| {
+            pre.run(&surfaces[0], Stream::DEFAULT).unwrap();
+        });
+        let (cold, submit) = time_launches_host(gpu, iters, |i| {
+            pre.run(&surfaces[i % 8], Stream::DEFAULT).unwrap();
+        });
+        let floor_us = traffic / nominal_bw * 1e6;
+        println!(
+            "{:<8} {:<10} {:<5} {:>12.2} {:>12.2} {:>10.2} {:>10.2}",
+            format.name(),
+            format!("{resize:?}"),
+            format!("{dtype:?}"),
+            warm * 1e3,
+            cold * 1e3,
+            cold * 1e3 / floor_us,
+            submit * 1e3
+        );
+        rows.push(serde_json::json!({
+            "format": format.name(), "resize": format!("{resize:?}"), "dtype": format!("{dtype:?}"),
+            "l2_warm_us": warm * 1e3, "l2_cold_us": cold * 1e3, "host_submit_us": submit * 1e3,
+        }));
+    }
+
+    // Baseline: the CPU tier's preprocessing of the same frame (RGBA -> 640x640 fp32), which
+    // the zero-copy tier replaces (and which would still need the tensor uploaded).
+    let p = Packed::new(&rgb, w, h, SurfaceFormat::Rgba, 0);
+    let view =
+        detect::ImageView::new(&p.bytes, w, h, p.pitch[0], detect::PixelFormat::Rgba).unwrap();
+    let cfg = detect_config(&PreprocessParams::rtdetr_640());
+    let mut cpu = detect::Preprocessor::new(cfg).unwrap();
+    let mut out = vec![0f32; 3 * 640 * 640];
+    let mut times: Vec<f64> = (0..30)
+        .map(|_| {
+            let t = Instant::now();
+            cpu.run(&view, &mut out).unwrap();
+            t.elapsed().as_secs_f64() * 1e6
+        })
+        .collect();
+    times.sort_by(f64::total_cmp);
+    let cpu_us = times[times.len() / 2];
+    let gpu_us = rows[0]["l2_cold_us"].as_f64().unwrap();
+    println!(
+        "baseline: detect CPU preprocessing RGBA 1080p -> 640x640 fp32: {cpu_us:.0} us (median of 30, one core); GPU kernel {gpu_us:.2} us -> {:.0}x",
+        cpu_us / gpu_us
+    );
+    json["timing"] = serde_json::json!({
+        "frame": [w, h], "output": [640, 640], "iters": iters,
+        "traffic_bytes": traffic, "nominal_TBs": nominal_bw / 1e12, "floor_us_nominal": traffic / nominal_bw * 1e6,
+        "memcpy_dtod_TBs": measured_bw / 1e12, "floor_us_measured_bw": traffic / measured_bw * 1e6,
+        "kernels": rows, "cpu_detect_preprocess_us": cpu_us, "speedup_vs_cpu": cpu_us / gpu_us,
+    });
+}
