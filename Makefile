@@ -22,8 +22,10 @@ SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 DEPS_STAMP := $(VENV)/.openral-deps
 SYSTEM_STAMP := $(CARGO_TARGET_DIR)/.openral-system
 
-# Where the onnxruntime wheel keeps its shared library (the detect crate's tests load it).
+# Where the onnxruntime wheel keeps its shared library (the detect crate's tests load it), and
+# where the nvidia-cuda-nvrtc wheel keeps NVRTC (the nvmm crate compiles its kernel with it).
 ORT_LIB = $(shell $(PY) -c "import glob,os,onnxruntime as o; print(sorted(glob.glob(os.path.join(os.path.dirname(o.__file__),'capi','libonnxruntime.so*')))[-1])" 2>/dev/null)
+NVRTC_LIB = $(shell $(PY) -c "import glob,sysconfig; print((glob.glob(sysconfig.get_paths()['purelib']+'/nvidia/cu13/lib/libnvrtc.so.13') or [''])[0])" 2>/dev/null)
 
 .PHONY: all system venv build demo test check-rust check-python bench wheel clean
 
@@ -55,7 +57,7 @@ demo: build
 check-rust: build
 	cargo fmt --all --check
 	cargo clippy --workspace --all-targets --release -q -- -D warnings
-	ORT_DYLIB_PATH="$(ORT_LIB)" cargo test --release -q -p teebus -p detect -p nvmm
+	ORT_DYLIB_PATH="$(ORT_LIB)" OPENRAL_NVRTC="$(NVRTC_LIB)" cargo test --release -q -p teebus -p detect -p nvmm
 
 check-python: build
 	$(VENV)/bin/ruff check python tests bench tools
