@@ -62,8 +62,9 @@ class PythonBaseline:
 
     def preprocess(self, rgb: np.ndarray) -> np.ndarray:
         assert cv2 is not None
-        bgr = cv2.cvtColor(cv2.resize(rgb, (416, 416), interpolation=cv2.INTER_LINEAR),
-                           cv2.COLOR_RGB2BGR)
+        bgr = cv2.cvtColor(
+            cv2.resize(rgb, (416, 416), interpolation=cv2.INTER_LINEAR), cv2.COLOR_RGB2BGR
+        )
         x = (bgr.astype(np.float32) - MEAN) / STD
         return np.ascontiguousarray(x.transpose(2, 0, 1)[None])
 
@@ -88,8 +89,9 @@ class PythonBaseline:
             e = np.exp(r - r.max(2, keepdims=True))
             d = (e / e.sum(2, keepdims=True) * np.arange(11)).sum(2) * s
             c = self.centers[s][keep]
-            xyxy = np.stack([c[:, 0] - d[:, 0], c[:, 1] - d[:, 1], c[:, 0] + d[:, 2],
-                             c[:, 1] + d[:, 3]], 1) * np.array([w / 416, h / 416] * 2)
+            xyxy = np.stack(
+                [c[:, 0] - d[:, 0], c[:, 1] - d[:, 1], c[:, 0] + d[:, 2], c[:, 1] + d[:, 3]], 1
+            ) * np.array([w / 416, h / 416] * 2)
             boxes.append(xyxy)
             scores.append(best[keep])
             classes.append(cls[keep])
@@ -97,8 +99,12 @@ class PythonBaseline:
             return []
         bx, sc, cl = np.concatenate(boxes), np.concatenate(scores), np.concatenate(classes)
         idx = cv2.dnn.NMSBoxesBatched(
-            [[x1, y1, x2 - x1, y2 - y1] for x1, y1, x2, y2 in bx.tolist()], sc.tolist(),
-            cl.tolist(), self.thr, self.iou)
+            [[x1, y1, x2 - x1, y2 - y1] for x1, y1, x2, y2 in bx.tolist()],
+            sc.tolist(),
+            cl.tolist(),
+            self.thr,
+            self.iou,
+        )
         return [(int(cl[i]), float(sc[i]), *bx[i].tolist()) for i in np.array(idx).ravel()]
 
     def detect(self, rgb: np.ndarray) -> list[tuple[Any, ...]]:
@@ -146,8 +152,11 @@ def main() -> None:
     det = build_manifest_detector(SkillRegistry.default().get("nanodet-coco"))
     assert isinstance(det, OnnxCpuDetector)
     frames = frames_720p()
-    res: dict[str, Any] = {"model": "nanodet-g-416-coco.onnx", "frames": args.frames,
-                           "frame_size": "1280x720 RGB"}
+    res: dict[str, Any] = {
+        "model": "nanodet-g-416-coco.onnx",
+        "frames": args.frames,
+        "frame_size": "1280x720 RGB",
+    }
     # Warm up both.
     time_it(lambda f: det.native.detect(f, "RGB"), frames, 10)
     timings: list[dict[str, int]] = []
@@ -164,9 +173,13 @@ def main() -> None:
     total_native = [(t["preprocess_us"] + t["infer_us"] + t["decode_us"]) / 1e3 for t in timings]
     res["ours_infer_ms"] = summary(infer)
     res["ours_native_total_ms"] = summary(total_native)
-    res["overhead_vs_bare_run_pct"] = (res["ours_ms"]["p50"] / res["ours_infer_ms"]["p50"] - 1) * 100
+    res["overhead_vs_bare_run_pct"] = (
+        res["ours_ms"]["p50"] / res["ours_infer_ms"]["p50"] - 1
+    ) * 100
     if cv2 is None:
-        res["baseline"] = {"skipped": "opencv-python-headless not installed (make bench installs it)"}
+        res["baseline"] = {
+            "skipped": "opencv-python-headless not installed (make bench installs it)"
+        }
     else:
         base = PythonBaseline(str(det.weights))
         time_it(base.detect, frames, 10)
@@ -176,23 +189,29 @@ def main() -> None:
         res["throughput_ratio"] = res["baseline_ms"]["p50"] / res["ours_ms"]["p50"]
     res["policy_leg"] = policy_cost(det, args.window)
     rows = [
-        ["ours frame → ObjectsMetadata p50/p99 ms",
-         f"{res['ours_ms']['p50']:.2f} / {res['ours_ms']['p99']:.2f}"],
+        [
+            "ours frame → ObjectsMetadata p50/p99 ms",
+            f"{res['ours_ms']['p50']:.2f} / {res['ours_ms']['p99']:.2f}",
+        ],
         ["ours session.run inside p50 ms", f"{res['ours_infer_ms']['p50']:.2f}"],
         ["ours overhead beyond session.run (p50)", f"{res['overhead_vs_bare_run_pct']:.1f} %"],
     ]
     if "baseline_ms" in res:
         rows += [
-            ["Python baseline p50/p99 ms",
-             f"{res['baseline_ms']['p50']:.2f} / {res['baseline_ms']['p99']:.2f}"],
+            [
+                "Python baseline p50/p99 ms",
+                f"{res['baseline_ms']['p50']:.2f} / {res['baseline_ms']['p99']:.2f}",
+            ],
             ["bare session.run (Python API) p50 ms", f"{res['bare_run_ms']['p50']:.2f}"],
             ["throughput ours ÷ baseline (p50)", f"{res['throughput_ratio']:.2f}x"],
         ]
     pl = res["policy_leg"]
     rows += [
         ["policy leg gaps with detector", pl["gaps"]],
-        ["policy inter-arrival p99 with ÷ without",
-         f"{pl['ratio']:.3f} ({pl['with_detector_p99_ms']:.2f} / {pl['quiet_p99_ms']:.2f} ms)"],
+        [
+            "policy inter-arrival p99 with ÷ without",
+            f"{pl['ratio']:.3f} ({pl['with_detector_p99_ms']:.2f} / {pl['quiet_p99_ms']:.2f} ms)",
+        ],
     ]
     table("CPU detector — NanoDet-g 416 on 1280x720 photos", ["metric", "value"], rows)
     print(f"JSON: {write_json('cpu_detector', res)}")
