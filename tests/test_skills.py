@@ -35,7 +35,7 @@ from openral.skills import (
 )
 
 REPO = Path(__file__).resolve().parent.parent
-RSKILLS = REPO / "rskills"
+RSKILLS = REPO / "python" / "openral" / "rskills"  # rskills/ at the root links here
 CORPUS = Path(__file__).resolve().parent / "data" / "manifests"
 BUNDLED = ["locateanything-3b-nf4", "nanodet-coco", "omdet-turbo-indoor", "rtdetr-coco-r18"]
 COMMERCIAL = ["nanodet-coco", "omdet-turbo-indoor", "rtdetr-coco-r18"]
@@ -78,8 +78,9 @@ action: {action_space: ee_delta_6dof, dims: 7, chunk_size: 1, rate_hz: 5}
 # --------------------------------------------------------------------------------------------
 
 
-def test_default_skill_dirs_find_the_repository_rskills() -> None:
+def test_default_skill_dirs_find_the_bundled_rskills() -> None:
     assert default_skill_dirs() == [RSKILLS]
+    assert (REPO / "rskills").resolve() == RSKILLS
 
 
 def test_registry_lists_the_bundled_skills() -> None:

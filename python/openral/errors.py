@@ -19,6 +19,7 @@ __all__ = [
     "ManifestError",
     "ManifestProblem",
     "OpenralError",
+    "RosUnavailable",
     "SidecarError",
     "SkillError",
     "SkillNotFound",
@@ -53,6 +54,10 @@ class BranchNotAttached(BusError):
 
 class BranchExists(BusError):
     """A branch with this name is already attached to the bus."""
+
+
+class RosUnavailable(OpenralError, ImportError):
+    """ROS 2 (rclpy and its message packages) or ``openral_msgs`` cannot be imported here."""
 
 
 class GpuError(OpenralError):

@@ -538,13 +538,11 @@ impl CameraPipeline {
         let frames_before = inner.stamper.frames();
         if let Err(e) = inner.pipeline.set_state(gst::State::Playing) {
             let why = inner.pop_error_text().unwrap_or_else(|| e.to_string());
-            let _ = self.stop();
-            return Err(Error::Source(format!("{}: {why}", inner.spec.describe())));
+            return Err(self.fail_start(Error::Source(format!("{}: {why}", inner.spec.describe()))));
         }
         if let Some(bin) = inner.current_source_bin() {
             if let Err(e) = inner.set_source_state(&bin, gst::State::Playing) {
-                let _ = self.stop();
-                return Err(e);
+                return Err(self.fail_start(e));
             }
         }
         let deadline = Instant::now() + inner.opts.start_timeout;
@@ -560,9 +558,10 @@ impl CameraPipeline {
             if state == BusState::Error
                 || (state == BusState::Eos && inner.stamper.frames() == frames_before)
             {
-                let _ = self.stop();
                 let why = err.unwrap_or_else(|| "end of stream before the first frame".into());
-                return Err(Error::Source(format!("{}: {why}", inner.spec.describe())));
+                return Err(
+                    self.fail_start(Error::Source(format!("{}: {why}", inner.spec.describe())))
+                );
             }
             if let SourceSpec::AppSrc { .. } = inner.spec {
                 // Frames come from the application; there is nothing to wait for.
@@ -570,15 +569,25 @@ impl CameraPipeline {
                 return Ok(());
             }
             if Instant::now() > deadline {
-                let _ = self.stop();
-                return Err(Error::Source(format!(
+                return Err(self.fail_start(Error::Source(format!(
                     "{}: no frame within {:.1} s",
                     inner.spec.describe(),
                     inner.opts.start_timeout.as_secs_f64()
-                )));
+                ))));
             }
             std::thread::sleep(Duration::from_millis(2));
         }
+    }
+
+    /// Records why `start` failed (state `Error`, `last_error`), stops, and hands the error back.
+    fn fail_start(&self, e: Error) -> Error {
+        {
+            let mut st = lock(&self.inner.status);
+            st.state = BusState::Error;
+            st.last_error = Some(e.to_string());
+        }
+        let _ = self.stop();
+        e
     }
 
     /// Pauses the pipeline (live sources stop producing).

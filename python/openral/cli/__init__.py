@@ -11,6 +11,7 @@ import typer
 from openral.cli.doctor import doctor
 from openral.cli.run import run
 from openral.cli.skills import skills_app
+from openral.sidecar.cli import sidecar_app
 
 __all__ = ["app", "main"]
 
@@ -24,6 +25,7 @@ app = typer.Typer(
 app.command("run")(run)
 app.command("doctor")(doctor)
 app.add_typer(skills_app, name="skills")
+app.add_typer(sidecar_app, name="sidecar")
 
 
 def main() -> None:

@@ -16,6 +16,12 @@ from __future__ import annotations
 from pathlib import Path
 
 from openral.detectors.base import DEFAULT_MAX_FPS, Detector, DetectorTier, metadata_from_boxes
+from openral.detectors.locateanything import LocateAnythingDetector, SidecarStatus
+from openral.detectors.omdet import (
+    OmDetTurboDetector,
+    build_objects_metadata_from_results,
+    omdet_available,
+)
 from openral.detectors.onnx import OnnxCpuDetector, find_onnxruntime_library, load_onnxruntime
 from openral.detectors.runner import CallbackSink, DetectorRunner, JsonlSink, RunnerStats, Sink
 from openral.errors import DetectorError
@@ -29,15 +35,20 @@ __all__ = [
     "DetectorRunner",
     "DetectorTier",
     "JsonlSink",
+    "LocateAnythingDetector",
+    "OmDetTurboDetector",
     "OnnxCpuDetector",
     "Platform",
     "RunnerStats",
+    "SidecarStatus",
     "Sink",
     "build_manifest_detector",
+    "build_objects_metadata_from_results",
     "detect_platform",
     "find_onnxruntime_library",
     "load_onnxruntime",
     "metadata_from_boxes",
+    "omdet_available",
     "select_tier",
 ]
 
@@ -48,24 +59,37 @@ def select_tier(
     """The tier a manifest's detector gets on this host, and why."""
     engine = manifest.resolved_engine
     if engine == "zeroshot_hf":
-        return DetectorTier.ZEROSHOT_HF, "engine zeroshot_hf runs OmDet-Turbo in process"
+        where = "" if platform is None else (" on CUDA" if platform.has_cuda else " on the CPU")
+        return DetectorTier.ZEROSHOT_HF, f"engine zeroshot_hf runs OmDet-Turbo in process{where}"
     if engine == "vlm_sidecar":
-        return DetectorTier.VLM_SIDECAR, "engine vlm_sidecar runs in its own venv over ZMQ"
+        why = "engine vlm_sidecar runs in its own venv over ZMQ"
+        if platform is not None and not platform.has_cuda:
+            why += " (its NF4 model needs a CUDA GPU, which this host lacks)"
+        return DetectorTier.VLM_SIDECAR, why
     return DetectorTier.CPU_ONNX, "ONNX engine on ONNX Runtime's CPU provider"
 
 
 def build_manifest_detector(manifest: AnyManifest, *, weights: Path | None = None) -> Detector:
     """Builds the detector a manifest describes, on the tier the capability probe picks.
 
+    ``zeroshot_hf`` builds an :class:`OmDetTurboDetector` (loads the model now; needs the ``hf``
+    extra); ``vlm_sidecar`` a :class:`LocateAnythingDetector` (connects, or starts the sidecar,
+    on its first frame; needs the ``sidecar`` extra).
+
     Raises:
         DetectorError: the manifest is not a detector, its weights are missing (the message says
-            where it looked and how to provide them), or its engine can't run here.
+            where it looked and how to provide them), or its engine can't run here (code
+            ``extra_missing`` when an optional extra is not installed).
     """
     if not isinstance(manifest, DetectorManifest):
         raise DetectorError(f"{manifest.name}: kind '{manifest.kind}' is not a detector")
     tier, why = select_tier(manifest)
     if tier is DetectorTier.CPU_ONNX:
         return OnnxCpuDetector(manifest, weights=weights)
+    if tier is DetectorTier.ZEROSHOT_HF:
+        return OmDetTurboDetector(manifest, weights=weights)
+    if tier is DetectorTier.VLM_SIDECAR:
+        return LocateAnythingDetector(manifest, weights=weights)
     e = DetectorError(f"{manifest.name}: tier {tier.value} ({why}) is not available in this build")
     e.code = "tier_unavailable"
     raise e

@@ -23,12 +23,15 @@ from openral import _native
 from openral.bus import Branch, BranchSpec, BranchStats, CameraBus, Frame
 from openral.detectors.base import Detector, metadata_from_boxes
 from openral.detectors.onnx import OnnxCpuDetector
-from openral.errors import BranchNotAttached
+from openral.errors import BranchNotAttached, SidecarError
 from openral.schemas import ObjectsMetadata
 
 __all__ = ["CallbackSink", "DetectorRunner", "FrameSink", "JsonlSink", "RunnerStats", "Sink"]
 
 log = logging.getLogger("openral.detectors")
+
+#: Sidecar errors (timeouts, restarts) in a row a Python-engine runner tolerates before stopping.
+MAX_TRANSIENT_ERRORS = 3
 
 
 class Sink(Protocol):
@@ -219,6 +222,7 @@ class DetectorRunner:
     def _run_python(self) -> None:
         branch = self.branch
         assert branch is not None
+        transient = 0
         while not self._stop.is_set():
             try:
                 frame = branch.pull(timeout=0.2)
@@ -229,6 +233,18 @@ class DetectorRunner:
             t0 = time.perf_counter()
             try:
                 meta = self.detector.detect(frame.array, sensor_id=frame.sensor_id)
+                transient = 0
+            except SidecarError as e:
+                # A sidecar that timed out or restarted may answer the next frame: tolerate a
+                # few in a row, then give up like any other failure.
+                transient += 1
+                if transient <= MAX_TRANSIENT_ERRORS:
+                    log.warning("detector %s: %s (%d in a row)", self.detector.model_id, e,
+                                transient)
+                    continue
+                self._error = f"{type(e).__name__}: {e}"
+                self._detach_after_failure()
+                return
             except Exception as e:
                 self._error = f"{type(e).__name__}: {e}"
                 log.error("detector %s failed, stopping it: %s", self.detector.model_id, e)

@@ -1,0 +1,232 @@
+"""Benchmark: ROS 2 publish → receive latency between two processes on this host.
+
+What openral publishes, through its own bridge (``openral.ros.RosBridge``: the same QoS, the same
+conversion): ``openral_msgs/ObjectsMetadata`` with 10 detections (reliable) and 1280x720 rgb8
+``sensor_msgs/Image`` at 30 Hz (best effort). The subscriber is plain rclpy, a ROS user's node.
+The header stamp is the wall clock just before conversion and publishing; the subscriber takes
+the difference in its callback, after deserialisation into Python.
+
+Measured in the same run, each pair of processes started afresh (Fast DDS reads its profile once):
+- ``defaults``: Fast DDS defaults (``FASTDDS_DEFAULT_PROFILES_FILE`` unset on both sides,
+  openral's profile off) — the baseline;
+- ``openral``: the publisher with openral's shared-memory profile, the subscriber with Fast DDS
+  defaults (what a ROS user gets without configuring anything);
+- ``openral both``: the subscriber uses the shipped profile too.
+
+Run: ``make bench`` (or ``python -m bench.ros2 [--frames N] [--objects N]``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from bench.common import summary, table, write_json
+
+OBJECTS_TOPIC = "/openral/perception/objects"
+IMAGE_TOPIC = "/openral/camera/bench/image_raw"
+W, H, FPS = 1280, 720, 30.0
+OBJECTS_HZ = 200.0
+
+CONFIGS: list[tuple[str, bool, bool]] = [
+    # (name, openral profile on the publisher, shipped profile on the subscriber)
+    ("defaults", False, False),
+    ("openral", True, False),
+    ("openral both", True, True),
+]
+
+
+# -- the two roles, each in a process of its own ----------------------------------------------
+
+
+def _subscriber(kind: str, count: int, out: str) -> None:
+    import rclpy
+    from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+    from rclpy.signals import SignalHandlerOptions
+
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    node = rclpy.create_node("bench_sub")
+    lat_ms: list[float] = []
+    done: list[bool] = []
+    signal.signal(signal.SIGTERM, lambda *_: done.append(True))
+
+    def on_msg(m: Any) -> None:
+        now = time.time_ns()
+        sent = m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
+        lat_ms.append((now - sent) / 1e6)
+
+    if kind == "objects":
+        from openral_msgs.msg import ObjectsMetadata
+
+        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        node.create_subscription(ObjectsMetadata, OBJECTS_TOPIC, on_msg, qos)
+    else:
+        from sensor_msgs.msg import Image
+
+        node.create_subscription(Image, IMAGE_TOPIC, on_msg, qos_profile_sensor_data)
+    print("READY", flush=True)
+    deadline = time.monotonic() + 300
+    while len(lat_ms) < count and not done and time.monotonic() < deadline:
+        rclpy.spin_once(node, timeout_sec=0.05)
+    Path(out).write_text(json.dumps(lat_ms))
+    node.destroy_node()
+    rclpy.shutdown()
+
+
+def _publisher(kind: str, count: int, profile: bool) -> None:
+    import numpy as np
+    from sensor_msgs.msg import Image
+
+    from openral.ros import RosBridge, RosBridgeConfig, image_msg, image_qos
+    from openral.schemas import BBox, ObjectDetection2D, ObjectsMetadata
+
+    bridge = RosBridge(None, RosBridgeConfig(node_name="bench_pub", fastdds_profile=profile))
+    bridge.start()
+    node = bridge.node
+    pub = node.objects_pub
+    if kind == "images":
+        pub = node.create_publisher(Image, IMAGE_TOPIC, image_qos())
+    deadline = time.monotonic() + 20
+    while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    time.sleep(0.5)  # let discovery settle (locators, shared-memory ports)
+    dets = [
+        ObjectDetection2D(
+            label="cup", class_id=41, confidence=0.5, bbox=BBox(x=i, y=i, width=20, height=30)
+        )
+        for i in range(10)
+    ]
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 255, (H, W, 3), dtype=np.uint8) for _ in range(4)]
+    period = 1.0 / (OBJECTS_HZ if kind == "objects" else FPS)
+    t_next = time.perf_counter()
+    for i in range(count):
+        t_next += period
+        now_ns = time.time_ns()
+        if kind == "objects":
+            bridge.publish_objects(
+                ObjectsMetadata(
+                    stamp_ns=now_ns,
+                    frame_id="bench",
+                    sensor_id="bench",
+                    model_id="bench",
+                    detections=dets,
+                )
+            )
+        else:
+            pub.publish(image_msg(frames[i % 4], format="RGB", stamp_ns=now_ns, frame_id="bench"))
+        time.sleep(max(0.0, t_next - time.perf_counter()))
+    bridge.stop()
+
+
+# -- the driver -----------------------------------------------------------------------------
+
+
+def _env(domain: int, sub_profile: bool) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if k != "FASTDDS_DEFAULT_PROFILES_FILE"}
+    env.update(ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    if sub_profile:
+        from openral.ros.fastdds import SHIPPED_PROFILE
+
+        env["FASTDDS_DEFAULT_PROFILES_FILE"] = str(SHIPPED_PROFILE)
+    return env
+
+
+def measure(kind: str, count: int, pub_profile: bool, sub_profile: bool) -> dict[str, Any]:
+    """One subscriber and one publisher process on a fresh domain; latencies in ms."""
+    domain = random.randint(100, 200)
+    me = [sys.executable, "-m", "bench.ros2"]
+    with tempfile.TemporaryDirectory() as tmp:
+        out = str(Path(tmp) / "lat.json")
+        sub = subprocess.Popen(
+            [*me, "--role", "sub", "--kind", kind, "--count", str(count), "--out", out],
+            stdout=subprocess.PIPE,
+            text=True,
+            env=_env(domain, sub_profile),
+        )
+        try:
+            assert sub.stdout is not None
+            if sub.stdout.readline().strip() != "READY":
+                raise RuntimeError("the subscriber did not start")
+            pub_cmd = [*me, "--role", "pub", "--kind", kind, "--count", str(count)]
+            subprocess.run(
+                [*pub_cmd, *(["--profile"] if pub_profile else [])],
+                check=True,
+                env=_env(domain, False),
+                timeout=300,
+            )
+            time.sleep(1.0)  # the last messages in flight
+            sub.send_signal(signal.SIGTERM)
+            sub.wait(timeout=30)
+        finally:
+            if sub.poll() is None:
+                sub.kill()
+                sub.wait()
+            if sub.stdout is not None:
+                sub.stdout.close()
+        lat: list[float] = json.loads(Path(out).read_text()) if Path(out).exists() else []
+    res = summary(lat)
+    res["sent"] = count
+    res["loss_pct"] = 100.0 * (1 - len(lat) / count)
+    return res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--frames", type=int, default=300, help="720p images per configuration")
+    ap.add_argument("--objects", type=int, default=1000, help="ObjectsMetadata per configuration")
+    ap.add_argument("--role", choices=["sub", "pub"], help=argparse.SUPPRESS)
+    ap.add_argument("--kind", choices=["objects", "images"], help=argparse.SUPPRESS)
+    ap.add_argument("--count", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--out", help=argparse.SUPPRESS)
+    ap.add_argument("--profile", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.role == "sub":
+        _subscriber(args.kind, args.count, args.out)
+        return
+    if args.role == "pub":
+        _publisher(args.kind, args.count, args.profile)
+        return
+    try:
+        import openral.ros  # noqa: F401
+    except ImportError as e:
+        print(f"skipped: {e}")
+        write_json("ros2", {"skipped": str(e)})
+        return
+    results: dict[str, Any] = {}
+    rows = []
+    for name, pub_profile, sub_profile in CONFIGS:
+        for kind, n in (("objects", args.objects), ("images", args.frames)):
+            r = measure(kind, n, pub_profile, sub_profile)
+            results[f"{name} / {kind}"] = r
+            rows.append(
+                [name, kind, r["sent"], r["n"], r["loss_pct"], r["p50"], r["p99"], r["max"]]
+            )
+    base, ours = results["defaults / images"], results["openral / images"]
+    results["images_p50_default_over_ours"] = base["p50"] / ours["p50"]
+    results["targets"] = {"objects_p99_ms": 2.0, "images_p50_ms": 6.0}
+    table(
+        f"ROS 2 publish → receive, two processes on one host ({W}x{H} rgb8 at {FPS:g} Hz; "
+        f"ObjectsMetadata with 10 detections at {OBJECTS_HZ:g} Hz)",
+        ["config", "message", "sent", "received", "loss %", "p50 ms", "p99 ms", "max ms"],
+        rows,
+    )
+    print(
+        f"720p images, Fast DDS defaults → openral profile: loss {base['loss_pct']:.1f}% → "
+        f"{ours['loss_pct']:.1f}%, p50 {base['p50']:.2f} → {ours['p50']:.2f} ms "
+        f"(defaults ÷ ours {results['images_p50_default_over_ours']:.2f}x)"
+    )
+    print(f"JSON: {write_json('ros2', results)}")
+
+
+if __name__ == "__main__":
+    main()

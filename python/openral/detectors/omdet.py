@@ -1,0 +1,403 @@
+"""The ZEROSHOT_HF tier: OmDet-Turbo run in process over a fixed vocabulary (the ``hf`` extra).
+
+torch and transformers are imported when a detector is built, never by ``import
+openral.detectors``: the base install has neither. The vocabulary is the manifest's labels,
+fixed for the life of the detector (``SetDetectorQuery`` retargets the VLM sidecar, not this).
+
+The text side is done once, when the detector is built: the labels and the "Detect a, b, ..."
+task prompt are tokenized and embedded once, and every frame reuses those embeddings. They also
+fill the model's LRU caches, sized for the vocabulary (``config.cache_size`` defaults to 100; a
+266-class vocabulary would evict every entry before it is reused and re-encode all 266 labels
+on every frame). Each frame then costs the image processor and the vision side only.
+
+Weights come from a local folder (``weights=`` or a path ``weights_uri``) or from the Hugging
+Face cache for ``hf://org/repo`` (looked up without network; nothing is downloaded here).
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import json
+import logging
+import math
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from openral.detectors.base import Detector, DetectorTier
+from openral.errors import DetectorError
+from openral.schemas import BBox, DetectorManifest, HfRef, ObjectDetection2D, ObjectsMetadata
+
+__all__ = [
+    "HF_EXTRA_MODULES",
+    "OmDetTurboDetector",
+    "build_objects_metadata_from_results",
+    "find_omdet_weights",
+    "omdet_available",
+]
+
+log = logging.getLogger("openral.detectors")
+
+#: What the ``openral[hf]`` extra must make importable (timm too when the checkpoint's backbone
+#: is a timm model, as the Hub's OmDet-Turbo Swin-T is).
+HF_EXTRA_MODULES: tuple[str, ...] = ("torch", "transformers", "torchvision", "huggingface_hub")
+
+# Room in the embedding caches beyond the vocabulary (the task prompt shares the sizing).
+_CACHE_HEADROOM = 8
+
+
+def _error(code: str, message: str) -> DetectorError:
+    e = DetectorError(message)
+    e.code = code
+    return e
+
+
+def _as_list(values: Any) -> list[Any]:
+    """A tensor, array or sequence as a plain list (``tolist`` when the object has one)."""
+    tolist = getattr(values, "tolist", None)
+    if callable(tolist):
+        out = tolist()
+        return out if isinstance(out, list) else [out]
+    return list(values)
+
+
+def build_objects_metadata_from_results(
+    results: Mapping[str, Any],
+    labels: Sequence[str],
+    frame_w: int,
+    frame_h: int,
+    score_threshold: float,
+    *,
+    stamp_ns: int,
+    sensor_id: str,
+    model_id: str,
+    frame_id: str | None = None,
+    min_size: float = 1.0,
+) -> ObjectsMetadata:
+    """Turns one image's post-processed detections into :class:`ObjectsMetadata`.
+
+    ``results`` has the shape of one entry of transformers'
+    ``post_process_grounded_object_detection``: ``scores`` (N), ``labels`` (N class ids into
+    ``labels``) and ``boxes`` (N x 4, ``x1, y1, x2, y2`` in frame pixels), as tensors, arrays or
+    plain lists. Detections scoring below ``score_threshold``, with a non-finite value or an
+    unknown class id are dropped; boxes are reordered if inverted and clipped to the frame, and
+    those narrower or lower than ``min_size`` pixels after clipping are dropped. The rest are
+    sorted by score, best first.
+
+    Example:
+        >>> meta = build_objects_metadata_from_results(
+        ...     {"scores": [0.9, 0.2], "labels": [1, 0],
+        ...      "boxes": [[-5.0, 10.0, 50.0, 40.0], [0.0, 0.0, 9.0, 9.0]]},
+        ...     ["cup", "jar"], 64, 48, 0.3, stamp_ns=0, sensor_id="cam0", model_id="m@1")
+        >>> [(d.label, d.bbox.xyxy) for d in meta.detections]
+        [('jar', (0.0, 10.0, 50.0, 40.0))]
+    """
+    scores = _as_list(results.get("scores", []))
+    class_ids = _as_list(results.get("labels", []))
+    boxes = _as_list(results.get("boxes", []))
+    if not (len(scores) == len(class_ids) == len(boxes)):
+        raise _error(
+            "bad_output",
+            f"results hold {len(scores)} scores, {len(class_ids)} labels and {len(boxes)} boxes",
+        )
+    kept: list[tuple[float, ObjectDetection2D]] = []
+    for score, cid, box in zip(scores, class_ids, boxes, strict=True):
+        s, c = float(score), int(cid)
+        coords = [float(v) for v in box]
+        if len(coords) != 4 or not all(math.isfinite(v) for v in (s, *coords)):
+            continue
+        if s < score_threshold or not 0 <= c < len(labels):
+            continue
+        x1, x2 = sorted((coords[0], coords[2]))
+        y1, y2 = sorted((coords[1], coords[3]))
+        x1, x2 = min(max(x1, 0.0), float(frame_w)), min(max(x2, 0.0), float(frame_w))
+        y1, y2 = min(max(y1, 0.0), float(frame_h)), min(max(y2, 0.0), float(frame_h))
+        if x2 - x1 < min_size or y2 - y1 < min_size:
+            continue
+        det = ObjectDetection2D(
+            label=labels[c],
+            class_id=c,
+            confidence=min(1.0, max(0.0, s)),
+            bbox=BBox.from_xyxy(x1, y1, x2, y2),
+        )
+        kept.append((s, det))
+    kept.sort(key=lambda t: -t[0])
+    return ObjectsMetadata(
+        stamp_ns=stamp_ns,
+        frame_id=frame_id or sensor_id,
+        sensor_id=sensor_id,
+        model_id=model_id,
+        detections=[d for _, d in kept],
+    )
+
+
+def _is_checkpoint(folder: Path) -> bool:
+    if not (folder / "config.json").is_file():
+        return False
+    return any((folder / f).is_file() for f in ("model.safetensors", "pytorch_model.bin")) or any(
+        folder.glob("model-*.safetensors")
+    )
+
+
+def _how_to_provide(repo_id: str) -> str:
+    return (
+        f"Provide them with `huggingface-cli download {repo_id}` on a machine that reaches the "
+        "Hub (then copy its HF cache, or point $HF_HOME / $HF_HUB_CACHE at it), or save the model "
+        "and processor to a local folder and set weights_uri to it (or pass weights=)."
+    )
+
+
+def find_omdet_weights(manifest: DetectorManifest, weights: Path | str | None = None) -> Path:
+    """The local folder holding the model and processor files, found without network.
+
+    ``weights`` (a folder) wins; else the manifest's ``weights_uri``: a local folder, or
+    ``hf://org/repo[@revision][/subfolder]`` looked up in the Hugging Face cache
+    (``$HF_HUB_CACHE``, ``$HF_HOME/hub`` or ``~/.cache/huggingface/hub``).
+
+    Raises:
+        DetectorError: Code ``weights_missing``, saying where it looked and how to provide them.
+    """
+    if weights is not None:
+        folder = Path(weights)
+        if _is_checkpoint(folder):
+            return folder
+        raise _error(
+            "weights_missing",
+            f"{manifest.name}: no OmDet-Turbo checkpoint (config.json + model weights) in the "
+            f"local folder {folder}",
+        )
+    ref = manifest.resolve_weights()
+    if isinstance(ref, Path):
+        if _is_checkpoint(ref):
+            return ref
+        raise _error(
+            "weights_missing",
+            f"{manifest.name}: no OmDet-Turbo checkpoint (config.json + model weights) in the "
+            f"local folder {ref} (weights_uri '{manifest.weights_uri}' in "
+            f"{manifest.skill_dir / 'rskill.yaml'}). Save the model and processor there "
+            "(save_pretrained) or point weights_uri at such a folder.",
+        )
+    return _find_in_hf_cache(manifest, ref)
+
+
+def _find_in_hf_cache(manifest: DetectorManifest, ref: HfRef) -> Path:
+    if importlib.util.find_spec("huggingface_hub") is None:
+        raise _error(
+            "extra_missing",
+            f"{manifest.name}: looking up {ref} needs huggingface_hub (pip install 'openral[hf]')",
+        )
+    # Imported by name so the module stays typed as Any: huggingface_hub is an optional extra.
+    hub: Any = importlib.import_module("huggingface_hub")
+    constants: Any = importlib.import_module("huggingface_hub.constants")
+    cache_dir = Path(constants.HF_HUB_CACHE)
+    where = f"repo {ref.repo_id}" + (f" @ {ref.revision}" if ref.revision else "")
+    try:
+        snapshot = Path(
+            hub.snapshot_download(ref.repo_id, revision=ref.revision, local_files_only=True)
+        )
+    except Exception as e:  # LocalEntryNotFoundError and kin: not in the cache
+        raise _error(
+            "weights_missing",
+            f"{manifest.name}: weights {ref} are not in the Hugging Face cache ({where} in "
+            f"{cache_dir}; nothing is downloaded at run time: {type(e).__name__}). "
+            + _how_to_provide(ref.repo_id),
+        ) from None
+    folder = snapshot / ref.filename if ref.filename else snapshot
+    if not _is_checkpoint(folder):
+        raise _error(
+            "weights_missing",
+            f"{manifest.name}: the cached snapshot {folder} of {ref} lacks config.json or the "
+            f"model weights (incomplete download?). " + _how_to_provide(ref.repo_id),
+        )
+    return folder
+
+
+def _needs_timm(folder: Path) -> bool:
+    try:
+        cfg = json.loads((folder / "config.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    backbone = cfg.get("backbone_config") or {}
+    return bool(cfg.get("use_timm_backbone") or (backbone.get("model_type") == "timm_backbone"))
+
+
+def _missing_modules(folder: Path | None) -> list[str]:
+    wanted = list(HF_EXTRA_MODULES)
+    if folder is not None and _needs_timm(folder):
+        wanted.append("timm")
+    return [m for m in wanted if importlib.util.find_spec(m) is None]
+
+
+def omdet_available(
+    manifest: DetectorManifest, weights: Path | str | None = None
+) -> tuple[bool, str]:
+    """Whether an :class:`OmDetTurboDetector` can be built here, and why (not).
+
+    True when the ``hf`` extra is importable and the weights are present (local folder or HF
+    cache); nothing is imported from torch and nothing is downloaded.
+
+    Example:
+        >>> from openral.skills import SkillRegistry
+        >>> ok, why = omdet_available(SkillRegistry.default().get("omdet-turbo-indoor"))
+        >>> isinstance(ok, bool) and bool(why)
+        True
+    """
+    base = [m for m in HF_EXTRA_MODULES if importlib.util.find_spec(m) is None]
+    if base:
+        return False, (
+            f"the hf extra is not installed (missing {', '.join(base)}; pip install 'openral[hf]')"
+        )
+    try:
+        folder = find_omdet_weights(manifest, weights)
+    except DetectorError as e:
+        return False, str(e)
+    missing = _missing_modules(folder)
+    if missing:
+        return False, f"the checkpoint in {folder} needs {', '.join(missing)} (openral[hf])"
+    return True, f"OmDet-Turbo weights found in {folder}"
+
+
+class OmDetTurboDetector(Detector):
+    """OmDet-Turbo over the manifest's fixed vocabulary, in process with transformers.
+
+    Args:
+        manifest: An ``engine: zeroshot_hf`` detector manifest.
+        weights: A local checkpoint folder; default: the manifest's ``weights_uri``.
+        device: A torch device (``"cuda"``, ``"cpu"``); default CUDA when available.
+
+    Raises:
+        DetectorError: ``extra_missing`` without the ``hf`` extra, ``weights_missing`` without
+            weights (the message says where it looked), ``model_load`` if loading fails.
+    """
+
+    tier = DetectorTier.ZEROSHOT_HF
+
+    def __init__(
+        self,
+        manifest: DetectorManifest,
+        weights: Path | str | None = None,
+        device: str | None = None,
+    ):
+        super().__init__(manifest)
+        missing = _missing_modules(None)
+        if not missing:
+            self.weights = find_omdet_weights(manifest, weights)
+            missing = _missing_modules(self.weights)
+        if missing:
+            raise _error(
+                "extra_missing",
+                f"{manifest.name}: OmDet-Turbo needs {', '.join(missing)}: "
+                "pip install 'openral[hf]'",
+            )
+        import torch
+        from transformers import AutoModelForZeroShotObjectDetection, AutoProcessor
+
+        self._torch = torch
+        self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+        c = manifest.detector
+        self.score_threshold = float(c.score_threshold if c.score_threshold is not None else 0.0)
+        self.nms_iou = float(c.nms_iou) if c.nms_iou is not None else 1.0
+        vocab = self.labels
+        cache_size = len(vocab) + _CACHE_HEADROOM
+        try:
+            self.processor = AutoProcessor.from_pretrained(self.weights, local_files_only=True)
+            model = AutoModelForZeroShotObjectDetection.from_pretrained(
+                self.weights,
+                local_files_only=True,
+                cache_size=cache_size,
+            )
+        except Exception as e:
+            raise _error(
+                "model_load", f"{manifest.name}: cannot load OmDet-Turbo from {self.weights}: {e}"
+            ) from e
+        self.model = model.to(self.device).eval()
+        for name in ("language_cache_class", "language_cache_prompt"):
+            # from_pretrained's cache_size sizes them; make sure of it (the attribute is theirs).
+            cache = getattr(self.model, name, None)
+            if cache is not None and getattr(cache, "capacity", cache_size) < cache_size:
+                cache.capacity = cache_size
+        self.task = f"Detect {', '.join(vocab)}."
+        self._text_inputs = self._encode_text(vocab)
+
+    def _encode_text(self, vocab: list[str]) -> dict[str, Any]:
+        """Tokenizes and embeds the vocabulary and task once; every frame reuses the result.
+
+        The embeddings fill the model's (resized) LRU caches, and the model's
+        ``get_language_embedding`` is answered from them directly for these very inputs: the
+        cache lookup alone would hash 266 token tuples per frame (and, on CUDA, copy each back
+        to the host). Should a transformers version stop calling that method, the sized caches
+        still keep the text encoder idle.
+        """
+        torch = self._torch
+        dummy = np.zeros((32, 32, 3), np.uint8)
+        enc = self.processor(images=dummy, text=vocab, task=self.task, return_tensors="pt")
+        text = {
+            k: v.to(self.device)
+            for k, v in enc.items()
+            if k.startswith(("classes_", "tasks_")) and hasattr(v, "to")
+        }
+        model = self.model
+        compute = model.get_language_embedding
+        with torch.inference_mode():
+            embedded = compute(
+                text["classes_input_ids"],
+                text["classes_attention_mask"],
+                text["tasks_input_ids"],
+                text["tasks_attention_mask"],
+                text["classes_structure"],
+            )
+        ids = text["classes_input_ids"]
+
+        def language_embedding(classes_input_ids: Any, *args: Any, **kwargs: Any) -> Any:
+            if classes_input_ids is ids:
+                return embedded
+            return compute(classes_input_ids, *args, **kwargs)
+
+        model.get_language_embedding = language_embedding
+        return text
+
+    def detect(self, frame_rgb: np.ndarray[Any, Any], sensor_id: str = "cam0") -> ObjectsMetadata:
+        """Runs the model on an HxWx3 uint8 RGB frame; boxes in that frame's pixels."""
+        if frame_rgb.dtype != np.uint8 or frame_rgb.ndim != 3 or frame_rgb.shape[2] != 3:
+            raise _error(
+                "bad_frame",
+                f"expected an HxWx3 uint8 RGB frame, got {frame_rgb.dtype} {frame_rgb.shape}",
+            )
+        stamp = time.time_ns()
+        h, w = int(frame_rgb.shape[0]), int(frame_rgb.shape[1])
+        if not frame_rgb.flags.writeable:
+            # Bus frames are read-only views; torch.from_numpy wants memory it may write.
+            frame_rgb = frame_rgb.copy()
+        with self._torch.inference_mode():
+            pixels = self.processor.image_processor(images=frame_rgb, return_tensors="pt")
+            outputs = self.model(
+                pixel_values=pixels["pixel_values"].to(self.device), **self._text_inputs
+            )
+            results = self.processor.post_process_grounded_object_detection(
+                outputs,
+                threshold=self.score_threshold,
+                nms_threshold=self.nms_iou,
+                target_sizes=[(h, w)],
+            )
+        return build_objects_metadata_from_results(
+            results[0],
+            self.labels,
+            w,
+            h,
+            self.score_threshold,
+            stamp_ns=stamp,
+            sensor_id=sensor_id,
+            model_id=self.model_id,
+        )
+
+    def close(self) -> None:
+        """Drops the model (and frees the GPU memory it held)."""
+        model = self.__dict__.pop("model", None)
+        self._text_inputs = {}
+        if model is not None and self.device.startswith("cuda"):
+            del model
+            self._torch.cuda.empty_cache()

@@ -1,0 +1,653 @@
+"""``RosBridge``: a real rclpy node that carries a camera bus's results onto ROS 2.
+
+::
+
+    detector runner ──sink──► RosBridge ──► /openral/perception/objects          (ObjectsMetadata)
+    bus.observability ─thread─► (rate limit) ──► /openral/camera/<sensor>/image_raw (Image, rgb8)
+    /openral/perception/detector_query (String) ──► executor thread ──► on_query(text)
+
+The node lives in a private ``rclpy`` context (the process's default context stays the user's),
+initialised without signal handlers so that Ctrl-C reaches the program, which then calls
+:meth:`RosBridge.stop`: publishers are flushed (reliable data acknowledged) before the context
+shuts down. The Fast DDS profile that lets images travel through shared memory is applied before
+the context starts (:mod:`openral.ros.fastdds`). Topic names are relative, so a node namespace
+prefixes them; with the default namespace they are the absolute names above.
+
+Lock order: ``_pub_lock`` only; it is never held while waiting for a thread.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import re
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from types import TracebackType
+from typing import TYPE_CHECKING, Any, Literal
+
+import rclpy
+from openral_msgs.msg import ObjectsMetadata as RosObjects
+from rclpy.context import Context
+from rclpy.duration import Duration
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+)
+from rclpy.signals import SignalHandlerOptions
+from sensor_msgs.msg import Image
+from std_msgs.msg import String
+
+from openral.errors import OpenralError
+from openral.ros import fastdds
+from openral.ros.convert import IMAGE_ENCODINGS, image_msg, objects_to_ros
+from openral.schemas import ObjectsMetadata
+from openral.skills.palette import DETECTOR_QUERY_TOPIC
+
+if TYPE_CHECKING:
+    from openral.bus import CameraBus, Frame
+    from openral.skills import SkillRunner
+
+__all__ = [
+    "IMAGE_TOPIC",
+    "OBJECTS_QOS",
+    "OBJECTS_TOPIC",
+    "QUERY_QOS",
+    "QUERY_TOPIC",
+    "OpenralNode",
+    "RateLimiter",
+    "RosBridge",
+    "RosBridgeConfig",
+    "RosBridgeStats",
+    "image_qos",
+    "publish_detector_query",
+    "ros_name",
+    "start_ros",
+]
+
+log = logging.getLogger("openral.ros")
+
+OBJECTS_TOPIC = "openral/perception/objects"
+"""Where ``openral_msgs/ObjectsMetadata`` goes (relative: under the node's namespace)."""
+IMAGE_TOPIC = "openral/camera/{sensor_id}/image_raw"
+"""Where the observability leg goes as ``sensor_msgs/Image``; ``{sensor_id}`` is filled in."""
+QUERY_TOPIC = DETECTOR_QUERY_TOPIC.lstrip("/")
+"""The ``std_msgs/String`` topic that retargets the open-vocabulary detector."""
+
+OBJECTS_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=10,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+"""Detections: every one matters, none is large."""
+QUERY_QOS = OBJECTS_QOS
+"""Queries: reliable, like ``ros2 topic pub``'s default, so default-QoS peers match."""
+
+
+def image_qos(reliability: Literal["best_effort", "reliable"] = "best_effort") -> QoSProfile:
+    """Images: the newest few; best effort (ROS's sensor-data QoS) unless asked otherwise."""
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=2,
+        reliability=(
+            ReliabilityPolicy.BEST_EFFORT
+            if reliability == "best_effort"
+            else ReliabilityPolicy.RELIABLE
+        ),
+        durability=DurabilityPolicy.VOLATILE,
+    )
+
+
+_NOT_NAME = re.compile(r"[^A-Za-z0-9_]")
+
+
+def ros_name(text: str) -> str:
+    """``text`` as one ROS name token (letters, digits, ``_``; not starting with a digit).
+
+    Example:
+        >>> ros_name("front-cam.0")
+        'front_cam_0'
+    """
+    token = _NOT_NAME.sub("_", text) or "_"
+    return f"_{token}" if token[0].isdigit() else token
+
+
+class RateLimiter:
+    """Admits events at most ``fps`` times a second on average, by their own timestamps.
+
+    Events early by up to half a period are admitted and the schedule advances by whole
+    periods, so a 30 Hz stream limited to 30 Hz keeps every frame despite jitter, and a 30 Hz
+    stream limited to 10 Hz keeps every third.
+
+    Example:
+        >>> lim = RateLimiter(10.0)  # a 30 Hz stream from 0 s to 10 s inclusive:
+        >>> sum(lim.admit(i * 1_000_000_000 // 30) for i in range(301))
+        101
+    """
+
+    def __init__(self, fps: float):
+        if fps <= 0:
+            raise ValueError(f"fps {fps} must be > 0")
+        self.period_ns = round(1e9 / fps)
+        self._next_ns: int | None = None
+
+    def admit(self, t_ns: int) -> bool:
+        """Whether an event at ``t_ns`` passes."""
+        nxt = self._next_ns
+        if nxt is not None and t_ns < nxt - self.period_ns // 2:
+            if t_ns >= nxt - 2 * self.period_ns:
+                return False
+            nxt = None  # the clock went back (a source restarted): start over
+        self._next_ns = t_ns + self.period_ns if nxt is None else max(nxt + self.period_ns, t_ns)
+        return True
+
+
+@dataclass(frozen=True)
+class RosBridgeConfig:
+    """How the bridge appears on ROS 2.
+
+    Attributes:
+        node_name: The node's name.
+        namespace: The node's namespace (prefixes the relative topic names); ``""`` for none.
+        objects_topic: ``openral_msgs/ObjectsMetadata`` topic.
+        image_topic: ``sensor_msgs/Image`` topic; ``{sensor_id}`` is replaced by the sensor.
+        query_topic: ``std_msgs/String`` topic whose messages go to ``on_query``.
+        image_fps: Images published per second at most; ``None`` or ``0`` publishes none.
+        image_reliability: ``best_effort`` (sensor data) or ``reliable``.
+        frame_id: Header frame id of images and detections; ``None``: the sensor id (images) and
+            the message's own ``frame_id`` (detections).
+        domain_id: ROS domain; ``None`` follows ``ROS_DOMAIN_ID``.
+        fastdds_profile: ``True``: apply openral's shared-memory profile sized for the frames
+            (unless ``FASTDDS_DEFAULT_PROFILES_FILE`` is set); ``False``: Fast DDS defaults; a
+            path: that profile file.
+        flush_timeout_s: How long :meth:`RosBridge.stop` waits for reliable data to be
+            acknowledged.
+    """
+
+    node_name: str = "openral"
+    namespace: str = ""
+    objects_topic: str = OBJECTS_TOPIC
+    image_topic: str = IMAGE_TOPIC
+    query_topic: str = QUERY_TOPIC
+    image_fps: float | None = 10.0
+    image_reliability: Literal["best_effort", "reliable"] = "best_effort"
+    frame_id: str | None = None
+    domain_id: int | None = None
+    fastdds_profile: bool | str | Path = True
+    flush_timeout_s: float = 2.0
+
+
+@dataclass(frozen=True)
+class RosBridgeStats:
+    """What a bridge has done.
+
+    Attributes:
+        objects_published: ``ObjectsMetadata`` messages published.
+        objects_dropped: Results that arrived while the bridge was not running.
+        images_published: Images published.
+        images_throttled: Observability frames skipped to keep ``image_fps``.
+        image_errors: Frames that could not be converted or published.
+        queries_received: Messages received on the query topic.
+        query_errors: Of those, how many the callback raised on.
+        last_query: The last query text received.
+        objects_subscribers: Subscriptions matched to the objects topic now.
+        image_subscribers: Subscriptions matched to the image topic now.
+    """
+
+    objects_published: int = 0
+    objects_dropped: int = 0
+    images_published: int = 0
+    images_throttled: int = 0
+    image_errors: int = 0
+    queries_received: int = 0
+    query_errors: int = 0
+    last_query: str | None = None
+    objects_subscribers: int = 0
+    image_subscribers: int = 0
+
+
+@dataclass
+class _Counts:
+    objects_published: int = 0
+    objects_dropped: int = 0
+    images_published: int = 0
+    images_throttled: int = 0
+    image_errors: int = 0
+    queries_received: int = 0
+    query_errors: int = 0
+    last_query: str | None = None
+    image_stamps: list[int] = field(default_factory=list)
+
+
+class OpenralNode(Node):  # type: ignore[misc,unused-ignore]  # Any where rclpy is absent
+    """The rclpy node: the objects and image publishers and the query subscription.
+
+    Args:
+        config: Names, rates, QoS choices.
+        sensor_id: The camera, for the image topic.
+        on_query: Called with each query's text on the executor thread.
+        context: The rclpy context it lives in.
+        images: Whether to create the image publisher.
+    """
+
+    def __init__(
+        self,
+        config: RosBridgeConfig,
+        *,
+        sensor_id: str,
+        on_query: Callable[[String], None],
+        context: Context,
+        images: bool,
+    ):
+        super().__init__(config.node_name, namespace=config.namespace or None, context=context)
+        self.objects_pub = self.create_publisher(RosObjects, config.objects_topic, OBJECTS_QOS)
+        self.image_pub = (
+            self.create_publisher(
+                Image,
+                config.image_topic.format(sensor_id=ros_name(sensor_id)),
+                image_qos(config.image_reliability),
+            )
+            if images
+            else None
+        )
+        self.query_sub = self.create_subscription(String, config.query_topic, on_query, QUERY_QOS)
+        self._query_topic = config.query_topic
+        self._query_pub: Any = None
+
+    @property
+    def query_pub(self) -> Any:
+        """A publisher on the query topic (made on first use)."""
+        if self._query_pub is None:
+            self._query_pub = self.create_publisher(String, self._query_topic, QUERY_QOS)
+        return self._query_pub
+
+    def publishers_to_flush(self) -> list[Any]:
+        """Every publisher this node made."""
+        return [p for p in (self.objects_pub, self.image_pub, self._query_pub) if p is not None]
+
+
+class RosBridge:
+    """Publishes a camera bus's detections and images on ROS 2; hands queries to a callback.
+
+    The bridge is a sink: put it in a ``DetectorRunner``'s or ``SkillRunner``'s ``sinks``. It
+    has no ``close()`` on purpose — a runner closes its sinks when a skill stops, and the bridge
+    outlives skills; :meth:`stop` ends it.
+
+    Args:
+        bus: The camera bus whose observability leg is published (``None``: no images).
+        config: Names, rates and QoS (:class:`RosBridgeConfig`).
+        on_query: Receives the text of each message on the query topic (e.g.
+            ``SkillRunner.set_query``); what it raises is logged, never fatal.
+        sensor_id: The camera's id for the image topic (default: the bus's).
+
+    Example:
+        >>> bridge = RosBridge(None, RosBridgeConfig(node_name="doc_example")).start()
+        >>> bridge.topics["objects"]
+        '/openral/perception/objects'
+        >>> bridge.stop()
+    """
+
+    def __init__(
+        self,
+        bus: CameraBus | None,
+        config: RosBridgeConfig | None = None,
+        *,
+        on_query: Callable[[str], object] | None = None,
+        sensor_id: str | None = None,
+    ):
+        self.bus = bus
+        self.config = config or RosBridgeConfig()
+        self.on_query = on_query
+        self.sensor_id = sensor_id or (bus.sensor_id if bus is not None else "cam0")
+        self._counts = _Counts()
+        self._pub_lock = threading.Lock()
+        self._running = False
+        self._stop = threading.Event()
+        self._context: Context | None = None
+        self._node: OpenralNode | None = None
+        self._executor: SingleThreadedExecutor | None = None
+        self._spin_thread: threading.Thread | None = None
+        self._image_thread: threading.Thread | None = None
+        self._record_image_stamps = False
+
+    # -- lifecycle --------------------------------------------------------------------------
+
+    @property
+    def images_enabled(self) -> bool:
+        """Whether the observability leg is published."""
+        return self.bus is not None and bool(self.config.image_fps)
+
+    @property
+    def running(self) -> bool:
+        """Between :meth:`start` and :meth:`stop`."""
+        return self._running
+
+    @property
+    def node(self) -> OpenralNode:
+        """The rclpy node (while running)."""
+        if self._node is None:
+            raise OpenralError("the ROS bridge is not running")
+        return self._node
+
+    @property
+    def topics(self) -> dict[str, str]:
+        """Fully qualified topic names: ``objects``, ``query`` and (with images) ``image``."""
+        n = self.node
+        out = {"objects": n.objects_pub.topic_name, "query": n.query_sub.topic_name}
+        if n.image_pub is not None:
+            out["image"] = n.image_pub.topic_name
+        return out
+
+    def start(self, first_frame_timeout: float = 5.0) -> RosBridge:
+        """Starts the node, its executor thread and (with images) the image thread.
+
+        With images on, the first observability frame sizes the Fast DDS profile (it is
+        published too); without one within ``first_frame_timeout`` s the shipped profile is used.
+        """
+        if self._running:
+            return self
+        first: Frame | None = None
+        if self.images_enabled:
+            assert self.bus is not None
+            first = self.bus.observability.latest(timeout=first_frame_timeout)
+        self._apply_profile(first)
+        self._stop.clear()
+        ctx = Context()
+        rclpy.init(
+            context=ctx,
+            domain_id=self.config.domain_id,
+            signal_handler_options=SignalHandlerOptions.NO,
+        )
+        try:
+            node = OpenralNode(
+                self.config,
+                sensor_id=self.sensor_id,
+                on_query=self._handle_query,
+                context=ctx,
+                images=self.images_enabled,
+            )
+        except Exception:
+            ctx.try_shutdown()
+            raise
+        executor = SingleThreadedExecutor(context=ctx)
+        executor.add_node(node)
+        self._context, self._node, self._executor = ctx, node, executor
+        self._spin_thread = threading.Thread(
+            target=self._spin, name="openral-ros-spin", daemon=True
+        )
+        self._spin_thread.start()
+        with self._pub_lock:
+            self._running = True
+        if self.images_enabled:
+            self._image_thread = threading.Thread(
+                target=self._image_loop, args=(first,), name="openral-ros-images", daemon=True
+            )
+            self._image_thread.start()
+        log.info("ROS 2 bridge up: %s", self.topics)
+        return self
+
+    def _apply_profile(self, first: Frame | None) -> None:
+        choice = self.config.fastdds_profile
+        if choice is False:
+            return
+        if choice is True:
+            size = None if first is None else first.stride * first.height
+            fastdds.apply_fastdds_profile(size)
+        else:
+            fastdds.use_profile_file(Path(choice))
+
+    def stop(self, timeout: float | None = None) -> None:
+        """Stops publishing, waits (up to ``flush_timeout_s``) until subscribers acknowledged what
+        was published, then shuts the node and its context down. Idempotent."""
+        if not self._running and self._context is None:
+            return
+        self._stop.set()
+        if self._image_thread is not None:
+            self._image_thread.join(5.0)
+            self._image_thread = None
+        with self._pub_lock:
+            self._running = False
+        node, executor, ctx = self._node, self._executor, self._context
+        flush = self.config.flush_timeout_s if timeout is None else timeout
+        if node is not None:
+            for pub in node.publishers_to_flush():
+                try:
+                    if not pub.wait_for_all_acked(Duration(nanoseconds=int(flush * 1e9))):
+                        log.warning("ROS: %s not acknowledged within %.1f s", pub.topic_name, flush)
+                except Exception as e:  # a publisher already gone must not stop the shutdown
+                    log.warning("ROS: flushing %r failed: %r", pub, e)
+        if self._spin_thread is not None:
+            self._spin_thread.join(5.0)
+            self._spin_thread = None
+        if executor is not None:
+            executor.shutdown(timeout_sec=1.0)
+        if node is not None:
+            node.destroy_node()
+        if ctx is not None:
+            ctx.try_shutdown()
+        self._node = self._executor = self._context = None
+        log.info("ROS 2 bridge down: %s", self.stats())
+
+    def __enter__(self) -> RosBridge:
+        return self.start()
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.stop()
+
+    # -- publishing -------------------------------------------------------------------------
+
+    def __call__(self, meta: ObjectsMetadata) -> None:
+        """The sink: publishes ``meta`` (see :meth:`publish_objects`)."""
+        self.publish_objects(meta)
+
+    def publish_objects(self, meta: ObjectsMetadata) -> bool:
+        """Publishes one result; ``False`` (counted as dropped) when the bridge is not running."""
+        msg = objects_to_ros(meta, self.config.frame_id)
+        with self._pub_lock:
+            if not self._running or self._node is None:
+                self._counts.objects_dropped += 1
+                return False
+            self._node.objects_pub.publish(msg)
+            self._counts.objects_published += 1
+            return True
+
+    def publish_image(self, frame: Frame) -> bool:
+        """Publishes one frame as ``sensor_msgs/Image`` (not rate-limited)."""
+        node = self._node
+        if node is None or node.image_pub is None:
+            return False
+        pixels = frame.array
+        msg = image_msg(
+            pixels,
+            format=frame.format,
+            stamp_ns=frame.capture_ns,
+            frame_id=self.config.frame_id or frame.sensor_id,
+        )
+        node.image_pub.publish(msg)
+        self._counts.images_published += 1
+        if self._record_image_stamps:
+            self._counts.image_stamps.append(frame.capture_ns)
+        return True
+
+    def publish_detector_query(self, text: str) -> None:
+        """Publishes ``text`` on the query topic from this node (its own callback hears it too)."""
+        with self._pub_lock:
+            if not self._running or self._node is None:
+                raise OpenralError("the ROS bridge is not running")
+            self._node.query_pub.publish(String(data=text))
+
+    def record_image_stamps(self, on: bool = True) -> None:
+        """Starts (clearing) or stops recording the capture stamps of published images
+        (:meth:`image_stamps`; for loss measurements)."""
+        if on:
+            self._counts.image_stamps = []
+        self._record_image_stamps = on
+
+    def image_stamps(self) -> list[int]:
+        """Capture stamps of the images published while recording."""
+        return list(self._counts.image_stamps)
+
+    def stats(self) -> RosBridgeStats:
+        """Counters and current matches."""
+        c = self._counts
+        node = self._node
+        objects_subs = image_subs = 0
+        if node is not None:
+            with contextlib.suppress(Exception):
+                objects_subs = node.objects_pub.get_subscription_count()
+                if node.image_pub is not None:
+                    image_subs = node.image_pub.get_subscription_count()
+        return RosBridgeStats(
+            objects_published=c.objects_published,
+            objects_dropped=c.objects_dropped,
+            images_published=c.images_published,
+            images_throttled=c.images_throttled,
+            image_errors=c.image_errors,
+            queries_received=c.queries_received,
+            query_errors=c.query_errors,
+            last_query=c.last_query,
+            objects_subscribers=objects_subs,
+            image_subscribers=image_subs,
+        )
+
+    # -- threads ----------------------------------------------------------------------------
+
+    def _spin(self) -> None:
+        executor = self._executor
+        assert executor is not None
+        while not self._stop.is_set():
+            try:
+                executor.spin_once(timeout_sec=0.1)
+            except ExternalShutdownException:
+                return
+            except Exception as e:  # keep spinning: one bad callback must not end the node
+                log.warning("ROS executor: %r", e)
+
+    def _handle_query(self, msg: String) -> None:
+        text = str(msg.data)
+        self._counts.queries_received += 1
+        self._counts.last_query = text
+        if self.on_query is None:
+            return
+        try:
+            self.on_query(text)
+        except Exception as e:  # the callback's failure stays with the callback
+            self._counts.query_errors += 1
+            log.warning("detector query %r: %s: %s", text, type(e).__name__, e)
+
+    def _image_loop(self, first: Frame | None) -> None:
+        bus = self.bus
+        fps = self.config.image_fps
+        assert bus is not None and fps
+        limiter = RateLimiter(fps)
+        frame = first
+        while not self._stop.is_set():
+            if frame is None:
+                try:
+                    frame = bus.observability.latest(timeout=0.2)
+                except OpenralError as e:
+                    log.warning("ROS images: observability leg: %s", e)
+                    self._stop.wait(0.5)
+                    continue
+                if frame is None:
+                    continue
+            if frame.format not in IMAGE_ENCODINGS:
+                log.error(
+                    "ROS images: the observability leg's format %s has no sensor_msgs/Image "
+                    "encoding here (use policy_format='RGB'); not publishing images",
+                    frame.format,
+                )
+                return
+            if limiter.admit(frame.capture_ns):
+                try:
+                    self.publish_image(frame)
+                except Exception as e:  # a bad frame or a gone context: count it, go on
+                    self._counts.image_errors += 1
+                    log.warning("ROS images: %r", e)
+            else:
+                self._counts.images_throttled += 1
+            frame = None
+
+
+def start_ros(
+    bus: CameraBus,
+    runner: SkillRunner | None = None,
+    *,
+    sensor_id: str | None = None,
+    image_fps: float | None = 10.0,
+    config: RosBridgeConfig | None = None,
+) -> RosBridge:
+    """What ``openral run --ros`` does: a started bridge fed by ``runner``'s detectors.
+
+    The bridge joins ``runner.sinks`` (call this before activating a skill: a running skill
+    keeps the sinks it started with) and queries go to ``runner.set_query``. Stop it with
+    :meth:`RosBridge.stop` after the runner stopped and before the bus does, so the last
+    results are published and acknowledged.
+
+    Args:
+        bus: The started camera bus (its observability leg is published as images).
+        runner: The skill runner whose results are published, or ``None``.
+        sensor_id: The camera's id (default: the bus's).
+        image_fps: Images per second at most (``None`` or ``0``: none).
+        config: Everything else (``image_fps`` given here wins).
+    """
+    cfg = replace(config or RosBridgeConfig(), image_fps=image_fps)
+    on_query = runner.set_query if runner is not None else None
+    bridge = RosBridge(bus, cfg, on_query=on_query, sensor_id=sensor_id).start()
+    if runner is not None:
+        if runner.status().state == "running":
+            log.warning("ROS: a skill is already running; its results reach ROS from the next one")
+        runner.sinks.append(bridge)
+    return bridge
+
+
+def publish_detector_query(
+    text: str,
+    *,
+    topic: str = DETECTOR_QUERY_TOPIC,
+    domain_id: int | None = None,
+    wait_for_subscribers: float = 5.0,
+    min_subscribers: int = 1,
+) -> int:
+    """Publishes one query on the detector query topic from a short-lived node of its own.
+
+    This is the ``SetDetectorQuery`` path for a reasoner living in another process than the
+    perception bus. It waits up to ``wait_for_subscribers`` s for ``min_subscribers`` to match
+    (a message published before discovery would reach nobody), publishes, and waits for the
+    reliable delivery to be acknowledged.
+
+    Returns:
+        How many subscriptions were matched when it published (``0``: nobody heard it).
+    """
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        node = Node("openral_query", context=ctx)
+        try:
+            pub = node.create_publisher(String, topic, QUERY_QOS)
+            deadline = time.monotonic() + wait_for_subscribers
+            while pub.get_subscription_count() < min_subscribers and time.monotonic() < deadline:
+                time.sleep(0.01)
+            matched = int(pub.get_subscription_count())
+            pub.publish(String(data=text))
+            pub.wait_for_all_acked(Duration(nanoseconds=int(max(0.5, wait_for_subscribers) * 1e9)))
+            if matched == 0:
+                log.warning("detector query %r: no subscriber on %s", text, topic)
+            return matched
+        finally:
+            node.destroy_node()
+    finally:
+        ctx.try_shutdown()

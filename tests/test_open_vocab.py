@@ -1,0 +1,939 @@
+"""Open-vocabulary tiers: OmDet-Turbo in process (ZEROSHOT_HF) and the VLM sidecar (VLM_SIDECAR).
+
+OmDet-Turbo runs its real loading and inference code on a tiny checkpoint the project builds
+from a config (``tests/fixtures/make_omdet_fixture.py``); those tests need the ``hf`` extra
+(torch, transformers, torchvision) and skip without it. The sidecar tests start the real server
+process through the client's auto-spawn with the scripted backend (the one permitted seam: a
+process boundary); they need pyzmq and msgpack (the ``sidecar`` extra).
+"""
+
+from __future__ import annotations
+
+import doctest
+import importlib
+import importlib.util
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from helpers import REPO, wait_for
+from openral.detectors import (
+    CallbackSink,
+    DetectorRunner,
+    DetectorTier,
+    LocateAnythingDetector,
+    build_manifest_detector,
+    build_objects_metadata_from_results,
+    omdet_available,
+    select_tier,
+)
+from openral.errors import DetectorError, SidecarError
+from openral.schemas import DetectorManifest, ObjectsMetadata, load_manifest
+from openral.sidecar.grounding import (
+    build_objects_metadata,
+    match_label,
+    parse_grounding_answer,
+    parse_query,
+)
+from openral.skills import SkillRegistry
+from photos import photo
+
+FIXTURES = REPO / "tests" / "fixtures"
+RECORDED = FIXTURES / "omdet" / "coffee_results.json"
+HAS_HF = all(importlib.util.find_spec(m) for m in ("torch", "transformers", "torchvision"))
+HAS_SIDECAR = all(importlib.util.find_spec(m) for m in ("zmq", "msgpack"))
+
+needs_hf = pytest.mark.skipif(
+    not HAS_HF,
+    reason="needs the hf extra (torch, transformers, torchvision): pip install 'openral[hf]'",
+)
+needs_sidecar = pytest.mark.skipif(
+    not HAS_SIDECAR,
+    reason="needs the sidecar extra (pyzmq, msgpack): pip install 'openral[sidecar]'",
+)
+
+
+@pytest.fixture(scope="module")
+def registry() -> SkillRegistry:
+    return SkillRegistry.default()
+
+
+def _manifest(registry: SkillRegistry, name: str) -> DetectorManifest:
+    m = registry.get(name)
+    assert isinstance(m, DetectorManifest)
+    return m
+
+
+def _skill_copy(tmp: Path, name: str, **replace: str) -> DetectorManifest:
+    """A copy of a bundled skill with some of its YAML lines replaced."""
+    dst = tmp / name
+    shutil.copytree(REPO / "rskills" / name, dst)
+    y = (dst / "rskill.yaml").read_text()
+    for old, new in replace.items():
+        assert old in y
+        y = y.replace(old, new)
+    (dst / "rskill.yaml").write_text(y)
+    m = load_manifest(dst)
+    assert isinstance(m, DetectorManifest)
+    return m
+
+
+# ----------------------------------------------------------------------------------------------
+# Import hygiene and tier selection (base install)
+# ----------------------------------------------------------------------------------------------
+
+
+def test_importing_detectors_imports_no_heavy_extra():
+    code = (
+        "import sys, openral.detectors, openral.sidecar, openral.sidecar.grounding, "
+        "openral.detectors.omdet, openral.detectors.locateanything\n"
+        "heavy = ('torch', 'transformers', 'torchvision', 'timm', 'huggingface_hub', 'zmq', "
+        "'msgpack')\n"
+        "print(sorted(m for m in heavy if m in sys.modules))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60
+    )
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr
+
+
+def test_open_vocab_engines_get_their_tiers(registry: SkillRegistry):
+    assert select_tier(_manifest(registry, "omdet-turbo-indoor"))[0] is DetectorTier.ZEROSHOT_HF
+    tier = select_tier(_manifest(registry, "locateanything-3b-nf4"))[0]
+    assert tier is DetectorTier.VLM_SIDECAR
+
+
+def test_omdet_availability_says_why(registry: SkillRegistry, tmp_path: Path):
+    ok, why = omdet_available(_manifest(registry, "omdet-turbo-indoor"), tmp_path)
+    assert not ok
+    assert ("hf extra" in why) if not HAS_HF else (str(tmp_path) in why)
+
+
+@pytest.mark.skipif(HAS_HF, reason="checks the message given without the hf extra")
+def test_omdet_without_the_extra_is_a_typed_error(registry: SkillRegistry):
+    with pytest.raises(DetectorError, match="openral\\[hf\\]") as e:
+        build_manifest_detector(_manifest(registry, "omdet-turbo-indoor"))
+    assert e.value.code == "extra_missing"
+
+
+@pytest.mark.parametrize(
+    "module",
+    ["openral.detectors.omdet", "openral.sidecar.grounding", "openral.sidecar.provision"],
+)
+def test_docstring_examples_run(module: str):
+    result = doctest.testmod(importlib.import_module(module), optionflags=doctest.ELLIPSIS)
+    assert result.attempted > 0
+    assert result.failed == 0
+
+
+# ----------------------------------------------------------------------------------------------
+# OmDet-Turbo: result conversion (pure, no torch)
+# ----------------------------------------------------------------------------------------------
+
+
+def _convert(results: dict[str, Any], labels: list[str], w: int, h: int, thr: float) -> Any:
+    return build_objects_metadata_from_results(
+        results, labels, w, h, thr, stamp_ns=5, sensor_id="cam0", model_id="omdet@1"
+    )
+
+
+def test_conversion_of_recorded_outputs(registry: SkillRegistry):
+    rec = json.loads(RECORDED.read_text())
+    labels = _manifest(registry, "omdet-turbo-indoor").detector.resolved_labels
+    assert rec["num_labels"] == len(labels) == 266
+    res, w, h = rec["results"], rec["frame_w"], rec["frame_h"]
+    thr = 0.95
+    meta = _convert(res, labels, w, h, thr)
+    want = sorted((s for s in res["scores"] if s >= thr), reverse=True)
+    assert [d.confidence for d in meta.detections] == pytest.approx(want)
+    assert meta.model_id == "omdet@1" and meta.stamp_ns == 5 and meta.frame_id == "cam0"
+    by_score = {round(s, 6): (c, b) for s, c, b in zip(*res.values(), strict=True)}
+    for d in meta.detections:
+        cid, box = by_score[round(d.confidence, 6)]
+        assert d.class_id == cid and d.label == labels[cid]
+        assert d.bbox.xyxy == pytest.approx(tuple(box), abs=1e-3)
+    assert len(_convert(res, labels, w, h, 0.0).detections) == len(res["scores"])
+    assert _convert(res, labels, w, h, 1.0).detections == []
+
+
+def test_conversion_clips_reorders_and_drops():
+    labels = ["cup", "jar", "pan"]
+    res = {
+        "scores": [0.9, 0.8, 0.7, 0.6, 0.95, float("nan"), 0.5, 0.99],
+        "labels": [0, 1, 2, 0, 7, 1, 1, -1],
+        "boxes": [
+            [-10.0, -5.0, 50.0, 40.0],  # clipped to the frame
+            [90.0, 70.0, 30.0, 20.0],  # inverted: reordered
+            [99.5, 10.0, 130.0, 20.0],  # clipped to 0.5 px wide: degenerate
+            [10.0, 10.0, 10.0, 30.0],  # zero width
+            [0.0, 0.0, 10.0, 10.0],  # unknown class id
+            [0.0, 0.0, 10.0, 10.0],  # NaN score
+            [0.0, 0.0, float("inf"), 10.0],  # non-finite box
+            [0.0, 0.0, 10.0, 10.0],  # negative class id
+        ],
+    }
+    meta = _convert(res, labels, 100, 80, 0.3)
+    got = [(d.label, d.class_id, d.confidence, d.bbox.xyxy) for d in meta.detections]
+    assert got == [
+        ("cup", 0, 0.9, (0.0, 0.0, 50.0, 40.0)),
+        ("jar", 1, 0.8, (30.0, 20.0, 90.0, 70.0)),
+    ]
+    np_res = {k: np.asarray(v) for k, v in res.items()}
+    assert _convert(np_res, labels, 100, 80, 0.3) == meta
+    with pytest.raises(DetectorError) as e:
+        _convert({"scores": [0.5], "labels": [], "boxes": []}, labels, 10, 10, 0.0)
+    assert e.value.code == "bad_output"
+
+
+# ----------------------------------------------------------------------------------------------
+# OmDet-Turbo: the real model code on a tiny checkpoint (hf extra)
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="session")
+def omdet_tiny(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The tiny OmDet-Turbo checkpoint, saved locally with save_pretrained."""
+    sys.path.insert(0, str(FIXTURES))
+    try:
+        from make_omdet_fixture import build_tiny_omdet
+    finally:
+        sys.path.remove(str(FIXTURES))
+    return build_tiny_omdet(tmp_path_factory.mktemp("omdet") / "omdet-tiny")
+
+
+@pytest.fixture(scope="module")
+def omdet_manifest(tmp_path_factory: pytest.TempPathFactory, omdet_tiny: Path) -> DetectorManifest:
+    """omdet-turbo-indoor with weights_uri pointing at the tiny checkpoint's folder."""
+    return _skill_copy(
+        tmp_path_factory.mktemp("skills"),
+        "omdet-turbo-indoor",
+        **{"hf://omlab/omdet-turbo-swin-tiny-hf": str(omdet_tiny)},
+    )
+
+
+class _TextEncoderCalls:
+    """Counts forward calls of OmDet-Turbo's language backbone, in every model instance."""
+
+    def __init__(self) -> None:
+        import torch
+        from transformers.models.omdet_turbo import modeling_omdet_turbo as m
+
+        self.n = 0
+        self._cls = m.OmDetTurboLanguageBackbone
+        self._handle = torch.nn.modules.module.register_module_forward_hook(self._hook)
+
+    def _hook(self, module: Any, args: Any, out: Any) -> None:
+        if isinstance(module, self._cls):
+            self.n += 1
+
+    def close(self) -> None:
+        self._handle.remove()
+
+
+@pytest.fixture
+def text_calls() -> Iterator[_TextEncoderCalls]:
+    calls = _TextEncoderCalls()
+    yield calls
+    calls.close()
+
+
+@needs_hf
+def test_omdet_loads_from_a_local_folder_and_detects_on_a_photo(omdet_manifest: DetectorManifest):
+    ok, why = omdet_available(omdet_manifest)
+    assert ok, why
+    det = build_manifest_detector(omdet_manifest)
+    try:
+        assert det.tier is DetectorTier.ZEROSHOT_HF
+        assert det.device == "cpu" or det.device.startswith("cuda")
+        frame = photo("coffee")
+        h, w = frame.shape[:2]
+        meta = det.detect(frame, sensor_id="kitchen")
+        assert isinstance(meta, ObjectsMetadata)
+        assert meta.sensor_id == "kitchen" and meta.model_id == "omdet-turbo-indoor@1.0.0"
+        assert ObjectsMetadata.from_json_line(meta.to_json_line()) == meta
+        assert meta.detections, "the perturbed tiny model scores above 0.3 somewhere"
+        labels = omdet_manifest.detector.resolved_labels
+        thr = omdet_manifest.detector.score_threshold
+        assert thr is not None
+        confidences = [d.confidence for d in meta.detections]
+        assert confidences == sorted(confidences, reverse=True)
+        for d in meta.detections:
+            assert d.label == labels[d.class_id]
+            assert thr <= d.confidence <= 1.0
+            x1, y1, x2, y2 = d.bbox.xyxy
+            assert 0 <= x1 < x2 <= w and 0 <= y1 < y2 <= h
+        assert not hasattr(det, "set_query"), "the vocabulary is fixed"
+        # The recorded outputs were made by the same checkpoint through the plain transformers
+        # recipe (text encoded with the frame): converted, they are what the detector returns.
+        rec = json.loads(RECORDED.read_text())
+        want = _convert(rec["results"], labels, rec["frame_w"], rec["frame_h"], thr).detections
+        assert [d.class_id for d in meta.detections] == [d.class_id for d in want]
+        for got, exp in zip(meta.detections, want, strict=True):
+            assert got.confidence == pytest.approx(exp.confidence, abs=1e-4)
+            assert got.bbox.xyxy == pytest.approx(exp.bbox.xyxy, abs=0.05)
+        # Same frame, same answer.
+        assert det.detect(frame, sensor_id="kitchen").detections == meta.detections
+    finally:
+        det.close()
+
+
+@needs_hf
+def test_omdet_encodes_the_vocabulary_once(
+    omdet_manifest: DetectorManifest, omdet_tiny: Path, text_calls: _TextEncoderCalls
+):
+    from openral.detectors import OmDetTurboDetector
+
+    det = OmDetTurboDetector(omdet_manifest, weights=omdet_tiny)
+    try:
+        built = text_calls.n
+        assert built == 2, "one batch for the 266 class names, one for the task prompt"
+        assert det.model.language_cache_class.capacity >= 266
+        frames = [photo("coffee"), photo("astronaut"), photo("coffee")]
+        for f in frames * 2:
+            det.detect(f)
+        assert text_calls.n == built, "no text encoding per frame"
+    finally:
+        det.close()
+
+
+@needs_hf
+def test_the_models_default_cache_would_re_encode_every_frame(
+    omdet_tiny: Path, registry: SkillRegistry, text_calls: _TextEncoderCalls
+):
+    """Why the detector sizes the caches: 266 labels through a 100-entry LRU all miss."""
+    import torch
+    from transformers import AutoModelForZeroShotObjectDetection, AutoProcessor
+
+    labels = _manifest(registry, "omdet-turbo-indoor").detector.resolved_labels
+    processor = AutoProcessor.from_pretrained(omdet_tiny)
+    model = AutoModelForZeroShotObjectDetection.from_pretrained(omdet_tiny).eval()
+    assert model.config.cache_size == 100
+    inputs = processor(images=photo("coffee").copy(), text=labels, return_tensors="pt")
+    per_frame = []
+    with torch.inference_mode():
+        for _ in range(3):
+            before = text_calls.n
+            model(**inputs)
+            per_frame.append(text_calls.n - before)
+    # Class names and task prompt on the first frame; all 266 class names again every frame.
+    assert per_frame == [2, 1, 1]
+
+
+@needs_hf
+def test_omdet_missing_weights_say_where_and_how(
+    registry: SkillRegistry, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+):
+    from huggingface_hub import constants
+
+    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path / "hub"))
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    m = _manifest(registry, "omdet-turbo-indoor")
+    with pytest.raises(DetectorError) as e:
+        build_manifest_detector(m)
+    msg = str(e.value)
+    assert e.value.code == "weights_missing"
+    assert "omlab/omdet-turbo-swin-tiny-hf" in msg and str(tmp_path / "hub") in msg
+    assert "huggingface-cli download omlab/omdet-turbo-swin-tiny-hf" in msg
+    assert not omdet_available(m)[0]
+    with pytest.raises(DetectorError) as e:
+        build_manifest_detector(m, weights=tmp_path / "nowhere")
+    assert e.value.code == "weights_missing" and str(tmp_path / "nowhere") in str(e.value)
+
+
+@needs_hf
+def test_omdet_finds_weights_in_the_hf_cache_offline(
+    registry: SkillRegistry, omdet_tiny: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+):
+    """A Hub snapshot laid out as huggingface_hub caches it is found without network."""
+    from huggingface_hub import constants
+
+    from openral.detectors.omdet import find_omdet_weights
+
+    repo = tmp_path / "hub" / "models--omlab--omdet-turbo-swin-tiny-hf"
+    commit = "0123456789abcdef0123456789abcdef01234567"
+    shutil.copytree(omdet_tiny, repo / "snapshots" / commit)
+    (repo / "refs").mkdir()
+    (repo / "refs" / "main").write_text(commit)
+    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path / "hub"))
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    m = _manifest(registry, "omdet-turbo-indoor")
+    assert find_omdet_weights(m) == repo / "snapshots" / commit
+    assert omdet_available(m)[0]
+
+
+@needs_hf
+def test_omdet_runs_as_a_branch_on_the_bus(omdet_manifest: DetectorManifest):
+    from openral.bus import CameraBus, Source, default_photos_dir
+
+    det = build_manifest_detector(omdet_manifest)
+    got: list[ObjectsMetadata] = []
+    with CameraBus(Source.images(default_photos_dir(), fps=10), sensor_id="cam0") as bus:
+        runner = DetectorRunner(bus, det, [CallbackSink(got.append)], max_fps=5)
+        with runner:
+            wait_for(lambda: len(got) >= 3, timeout=60, what="three OmDet results")
+        st = runner.stats()
+    det.close()
+    assert st.last_error is None and st.frames_processed >= 3
+    assert all(m.model_id == "omdet-turbo-indoor@1.0.0" for m in got)
+
+
+# ----------------------------------------------------------------------------------------------
+# Grounding text (pure)
+# ----------------------------------------------------------------------------------------------
+
+GOOD = [
+    ("<ref>mug</ref><box><100><200><300><400></box>", [("mug", 100, 200, 300, 400)]),
+    (  # several boxes per ref, then another ref
+        "<ref>mug</ref><box><0><0><500><500></box><box><500><500><1000><1000></box>"
+        "<ref>jar</ref><box><10><20><30><40></box>",
+        [("mug", 0, 0, 500, 500), ("mug", 500, 500, 1000, 1000), ("jar", 10, 20, 30, 40)],
+    ),
+    (  # junk around and between, a repeated ref
+        "Sure! Here: <ref>mug</ref> <box><1><2><3><4></box>\n<|im_end|>"
+        "<ref>mug</ref><box><5><6><7><8></box> done.",
+        [("mug", 1, 2, 3, 4), ("mug", 5, 6, 7, 8)],
+    ),
+    (  # inverted and out of range: reordered, clipped
+        "<ref>pan</ref><box><900><800><-50><1200></box>",
+        [("pan", 0, 800, 900, 1000)],
+    ),
+    (  # eight numbers in one box: two boxes
+        "<ref>cup</ref><box><0><0><10><10><20><20><30><30></box>",
+        [("cup", 0, 0, 10, 10), ("cup", 20, 20, 30, 30)],
+    ),
+    ("<box><1><2><3><4></box>", [("", 1, 2, 3, 4)]),  # no ref
+    ("<ref>  light\n switch </ref><box><1><2><3><4></box>", [("light switch", 1, 2, 3, 4)]),
+    ("<ref>a<c>b</ref><box>< 1 >< 2 ><3.5><4></box>", [("a b", 1, 2, 3.5, 4)]),
+]
+
+BAD = [
+    "",
+    "no boxes here",
+    "<ref>mug</ref>",
+    "<ref>mug</ref><box>None</box>",
+    "<ref>mug</ref><box><1><2><3></box>",  # three numbers
+    "<ref>mug</ref><box><1><2><3><4>",  # unclosed
+    "<ref>mug</ref><box><5><5><5><9></box>",  # zero width
+    "<ref>mug</ref><box><1200><10><1500><20></box>",  # all off the image
+    "<ref>mug</ref><box><a><b><c><d></box>",
+    "<box><1><2><3><4><5></box>",
+    "\x00\xff<<<>>><box></box></box><ref></ref>",
+]
+
+
+@pytest.mark.parametrize(("text", "want"), GOOD)
+def test_grounding_parses_good_answers(text: str, want: list[tuple[Any, ...]]):
+    w, h = 640, 480
+    got = parse_grounding_answer(text, w, h)
+    scaled = [
+        (lab, x1 * w / 1e3, y1 * h / 1e3, x2 * w / 1e3, y2 * h / 1e3)
+        for lab, x1, y1, x2, y2 in want
+    ]
+    assert [g[0] for g in got] == [s[0] for s in scaled]
+    for g, s in zip(got, scaled, strict=True):
+        assert g[1:] == pytest.approx(s[1:])
+
+
+@pytest.mark.parametrize("text", BAD)
+def test_grounding_tolerates_bad_answers(text: str):
+    assert parse_grounding_answer(text, 640, 480) == []
+
+
+def test_grounding_is_bounded_and_total():
+    text = "<ref>x</ref>" + "<box><1><1><9><9></box>" * 5000
+    assert len(parse_grounding_answer(text, 100, 100)) == 1000
+    assert parse_grounding_answer("<box><1><1><9><9></box>", 0, 100) == []
+    rng = np.random.default_rng(7)
+    alphabet = [*"<>/refbox0123456789 -.", "<ref>", "</ref>", "<box>", "</box>"]
+    for _ in range(300):
+        junk = "".join(rng.choice(alphabet, size=int(rng.integers(0, 60))))
+        for _lab, x1, y1, x2, y2 in parse_grounding_answer(junk, 50, 40):
+            assert 0 <= x1 < x2 <= 50 and 0 <= y1 < y2 <= 40
+            assert all(math.isfinite(v) for v in (x1, y1, x2, y2))
+
+
+def test_grounding_metadata_has_unit_confidence_and_query_ids():
+    query = ["mug", "drawer handle", "light switch"]
+    boxes = [
+        ("Mugs", 1.0, 2.0, 3.0, 4.0),
+        ("light switch", 5.0, 6.0, 7.0, 8.0),
+        ("the drawer handles", 0.0, 0.0, 1.0, 1.0),
+        ("cat", 0.0, 0.0, 1.0, 1.0),  # not asked for: dropped
+        ("", 0.0, 0.0, 1.0, 1.0),  # no ref, several phrases: dropped
+    ]
+    meta = build_objects_metadata(boxes, query, stamp_ns=1, sensor_id="cam0", model_id="la@1")
+    assert [(d.label, d.class_id, d.confidence) for d in meta.detections] == [
+        ("mug", 0, 1.0),
+        ("light switch", 2, 1.0),
+        ("drawer handle", 1, 1.0),
+    ]
+    assert match_label("", ["mug"]) == 0 and match_label("glasses", ["glass"]) == 0
+    assert parse_query("mug,, drawer  handle ,mug ,") == ["mug", "drawer handle"]
+    assert parse_query(" , ") == []
+
+
+# ----------------------------------------------------------------------------------------------
+# Sidecar protocol (msgpack)
+# ----------------------------------------------------------------------------------------------
+
+
+@needs_sidecar
+def test_protocol_round_trips_and_is_bounded():
+    import msgpack
+
+    from openral.sidecar import protocol as p
+
+    req = p.DetectRequest(
+        id=3, image=b"\x01\x02\x03" * 4, encoding="rgb8", width=2, height=2, query=["mug"]
+    )
+    assert p.decode_request(p.encode(req)) == req
+    assert p.decode_request(p.encode(p.PingRequest())) == p.PingRequest()
+    for resp in (
+        p.PingResponse(backend="scripted", model="a.json", pid=7),
+        p.DetectResponse(id=3, text="<ref>mug</ref>", timings={"infer_ms": 2.5}),
+        p.ErrorResponse(code="model_error", message="boom"),
+    ):
+        assert p.decode_response(p.encode(resp)) == resp
+    with pytest.raises(p.ProtocolError) as e:
+        p.encode(req, max_bytes=10)
+    assert e.value.code == "message_too_large"
+    # The size check comes before unpacking: an oversize frame is refused unread.
+    with pytest.raises(p.ProtocolError) as e:
+        p.decode_request(b"\xc1" * 101, max_bytes=100)
+    assert e.value.code == "message_too_large"
+
+    def code(data: bytes) -> str:
+        with pytest.raises(p.ProtocolError) as e:
+            p.decode_request(data)
+        return e.value.code
+
+    assert code(b"\xc1garbage") == "malformed"
+    assert code(msgpack.packb([1, 2])) == "malformed"
+    assert code(msgpack.packb({"v": 99, "op": "ping"})) == "version_mismatch"
+    assert code(msgpack.packb({"v": 1, "op": "exec"})) == "unknown_op"
+    good = {"v": 1, "op": "detect", "id": 1, "image": b"\0" * 12, "encoding": "rgb8",
+            "width": 2, "height": 2, "query": ["mug"]}  # fmt: skip
+    assert p.decode_request(msgpack.packb(good, use_bin_type=True)).query == ["mug"]
+    for bad in (
+        {"image": b"\0" * 11},
+        {"encoding": "png"},
+        {"width": True},
+        {"width": 0},
+        {"query": []},
+        {"query": ["mug", 3]},
+        {"id": "1"},
+        {"image": "not bytes"},
+    ):
+        assert code(msgpack.packb({**good, **bad}, use_bin_type=True)) == "bad_request", bad
+    with pytest.raises(p.ProtocolError) as e:
+        p.decode_response(msgpack.packb({"v": 1, "ok": True, "op": "detect", "id": 1}))
+    assert e.value.code == "malformed"
+    src = "".join(
+        (REPO / "python" / "openral" / "sidecar" / f).read_text()
+        for f in ("protocol.py", "server.py")
+    )
+    assert "import pickle" not in src and "pickle." not in src
+
+
+@needs_sidecar
+def test_endpoints_are_private_or_loopback(tmp_path: Path):
+    from openral.sidecar import protocol as p
+
+    assert p.check_endpoint("tcp://127.0.0.1:5557") == "tcp://127.0.0.1:5557"
+    assert p.check_endpoint(f"ipc://{tmp_path}/s.sock")
+    for bad in (
+        "tcp://0.0.0.0:5557",
+        "tcp://*:5557",
+        "tcp://192.168.1.20:5557",
+        "tcp://localhost:5557",
+        "tcp://127.0.0.1:0",
+        "inproc://sidecar",
+        "ipc://relative/s.sock",
+        "ipc:///" + "x" * 200,
+    ):
+        with pytest.raises(p.ProtocolError) as e:
+            p.check_endpoint(bad)
+        assert e.value.code == "bad_endpoint", bad
+    folder = p.prepare_ipc_dir(f"ipc://{tmp_path}/private/s.sock")
+    assert folder.stat().st_mode & 0o777 == 0o700
+    open_dir = tmp_path / "open"
+    open_dir.mkdir(mode=0o755)
+    open_dir.chmod(0o755)
+    with pytest.raises(p.ProtocolError, match="0700"):
+        p.prepare_ipc_dir(f"ipc://{open_dir}/s.sock")
+
+
+# ----------------------------------------------------------------------------------------------
+# Sidecar: the real server process, started by the client, with the scripted backend
+# ----------------------------------------------------------------------------------------------
+
+MUG = "<ref>mug</ref><box><100><200><300><400></box>"
+JAR = "<ref>jar</ref><box><500><500><600><700></box>"
+
+
+def _script(tmp: Path, answers: list[Any], **opts: Any) -> Path:
+    path = tmp / "answers.json"
+    path.write_text(json.dumps({"answers": answers, **opts}))
+    return path
+
+
+@pytest.fixture
+def make_client(tmp_path: Path, registry: SkillRegistry) -> Iterator[Any]:
+    """Builds LocateAnythingDetector clients on a private ipc socket; closes them after."""
+    made: list[LocateAnythingDetector] = []
+
+    def make(answers: list[Any], **kw: Any) -> LocateAnythingDetector:
+        opts = kw.pop("script_opts", {})
+        script = _script(tmp_path, answers, **opts)
+        kw.setdefault("endpoint", f"ipc://{tmp_path}/sock/la.sock")
+        kw.setdefault("timeout_s", 10.0)
+        kw.setdefault("startup_timeout_s", 30.0)
+        kw.setdefault("restart_backoff_s", 0.05)
+        det = LocateAnythingDetector(
+            _manifest(registry, "locateanything-3b-nf4"), backend=f"scripted:{script}", **kw
+        )
+        made.append(det)
+        return det
+
+    yield make
+    for det in made:
+        det.close()
+
+
+FRAME = np.zeros((480, 640, 3), np.uint8)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # A zombie child still answers kill(0); look at its state.
+    stat = Path(f"/proc/{pid}/stat")
+    return not (stat.exists() and stat.read_text().split()[2] == "Z")
+
+
+@needs_sidecar
+def test_sidecar_round_trip_through_auto_spawn(make_client: Any):
+    det = make_client([MUG + JAR], script_opts={"startup_delay_s": 0.3})
+    assert det.status().pid is None, "nothing starts before the first frame"
+    frame = photo("coffee")  # 600x400: fits inside 640x480, sent as is
+    meta = det.detect(frame, sensor_id="kitchen")
+    st = det.status()
+    assert st.pid is not None and st.running and st.backend == "scripted"
+    assert [(d.label, d.class_id, d.confidence) for d in meta.detections] == [("mug", 0, 1.0)]
+    assert meta.detections[0].bbox.xyxy == pytest.approx((60.0, 80.0, 180.0, 160.0))
+    assert meta.sensor_id == "kitchen" and meta.model_id == "locateanything-3b-nf4@1.0.0"
+    assert st.unmatched_labels == 1, "jar is not in the default query"
+    det.set_query("bread, jar")
+    assert det.labels == ["bread", "jar"]
+    meta = det.detect(frame)
+    assert [(d.label, d.class_id) for d in meta.detections] == [("jar", 1)]
+    with pytest.raises(DetectorError) as e:
+        det.set_query(" ,, ")
+    assert e.value.code == "bad_query"
+    assert det.status().requests == 2 and det.status().restarts == 0
+    pid = st.pid
+    det.close()
+    wait_for(lambda: not _alive(pid), timeout=10, what="the sidecar to stop on close()")
+    with pytest.raises(SidecarError) as e2:
+        det.detect(frame)
+    assert e2.value.code == "closed"
+
+
+@needs_sidecar
+def test_sidecar_timeout_resets_the_socket(make_client: Any):
+    det = make_client([MUG, {"answer": MUG, "delay_s": 1.5}, MUG], timeout_s=0.4)
+    det.detect(FRAME)  # starts the server
+    t0 = time.monotonic()
+    with pytest.raises(SidecarError) as e:
+        det.detect(FRAME)  # answer 1 takes 1.5 s: past the timeout
+    assert e.value.code == "timeout"
+    assert 0.4 <= time.monotonic() - t0 < 2.5
+    time.sleep(2.0)  # the server finishes the hung request (its reply goes nowhere)
+    meta = det.detect(FRAME)  # a fresh REQ socket: no "cannot send" state error
+    assert [d.label for d in meta.detections] == ["mug"]
+    st = det.status()
+    assert st.timeouts == 1 and st.running and st.restarts == 0
+    assert st.last_error is not None and st.last_error.startswith("timeout")
+
+
+@needs_sidecar
+def test_sidecar_restarts_after_sigkill(make_client: Any):
+    det = make_client([MUG])
+    det.detect(FRAME)
+    first = det.status().pid
+    assert first is not None
+    os.kill(first, signal.SIGKILL)
+    wait_for(lambda: not det.status().running, timeout=5, what="the sidecar to die")
+    meta = det.detect(FRAME)
+    st = det.status()
+    assert [d.label for d in meta.detections] == ["mug"]
+    assert st.restarts == 1 and st.pid not in (None, first) and st.running
+
+
+@needs_sidecar
+def test_sidecar_crash_mid_request_is_retried_on_a_new_server(make_client: Any):
+    det = make_client([MUG, {"exit": 3}])
+    det.detect(FRAME)
+    meta = det.detect(FRAME)  # answer 1 kills the server; the retry gets answer 0 again
+    assert [d.label for d in meta.detections] == ["mug"]
+    assert det.status().restarts == 1
+
+
+@needs_sidecar
+def test_sidecar_gives_up_after_repeated_crashes(make_client: Any):
+    det = make_client([{"exit": 5}], max_restarts=2)
+    codes = []
+    for _ in range(4):
+        with pytest.raises(SidecarError) as e:
+            det.detect(FRAME)
+        codes.append(e.value.code)
+    assert codes == ["crashed"] * 4
+    assert det.status().restarts == 2 and "in a row" in str(e.value)
+
+
+@needs_sidecar
+def test_sidecar_malformed_and_junk_replies_are_safe(make_client: Any):
+    det = make_client([{"raw_reply": "this is not msgpack"}, "I see nothing <box>None</box>", MUG])
+    with pytest.raises(SidecarError) as e:
+        det.detect(FRAME)
+    assert e.value.code == "malformed"
+    assert det.detect(FRAME).detections == []  # junk grounding text: no boxes, no error
+    assert [d.label for d in det.detect(FRAME).detections] == ["mug"]
+    assert det.status().restarts == 0
+
+
+@needs_sidecar
+def test_sidecar_oversize_messages_are_refused(make_client: Any):
+    # The client refuses to send a request over its limit (raw 640x480 RGB is 921 600 bytes).
+    det = make_client([MUG], image_encoding="rgb8", max_message_bytes=200_000)
+    with pytest.raises(SidecarError) as e:
+        det.detect(FRAME)
+    assert e.value.code == "message_too_large"
+    assert det.status().pid is None, "nothing was sent"
+    # A reply over the server's limit becomes a typed error reply.
+    big = make_client([{"answer": MUG, "repeat": 10_000}, MUG], max_message_bytes=200_000)
+    with pytest.raises(SidecarError) as e:
+        big.detect(FRAME)
+    assert e.value.code == "response_too_large"
+    assert [d.label for d in big.detect(FRAME).detections] == ["mug"]
+
+
+@needs_sidecar
+def test_sidecar_server_drops_oversize_requests_unread(tmp_path: Path):
+    import msgpack
+    import zmq
+
+    from openral.sidecar import protocol as p
+    from openral.sidecar.provision import server_command, server_env
+
+    endpoint = f"ipc://{tmp_path}/sock/s.sock"
+    cmd = server_command(
+        python=sys.executable,
+        socket=endpoint,
+        backend=f"scripted:{_script(tmp_path, [MUG])}",
+        max_message_bytes=64 * 1024,
+    )
+    proc = subprocess.Popen(cmd, env=server_env(), stderr=subprocess.PIPE)
+    ctx = zmq.Context()
+    try:
+
+        def ask(data: bytes, timeout_ms: int) -> bytes | None:
+            s = ctx.socket(zmq.REQ)
+            s.setsockopt(zmq.LINGER, 0)
+            s.connect(endpoint)
+            s.send(data)
+            got = s.recv() if s.poll(timeout_ms) else None
+            s.close(0)
+            return got
+
+        assert ask(p.encode(p.PingRequest()), 10_000) is not None
+        assert ask(b"\x00" * (256 * 1024), 1000) is None, "libzmq drops the oversize peer"
+        reply = ask(msgpack.packb({"v": 2, "op": "ping"}), 5000)
+        assert reply is not None
+        err = p.decode_response(reply)
+        assert isinstance(err, p.ErrorResponse) and err.code == "version_mismatch"
+        assert isinstance(
+            p.decode_response(ask(p.encode(p.PingRequest()), 5000) or b""), p.PingResponse
+        )
+        # SIGTERM: a clean exit that removes the socket file.
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(10) == 0
+        assert not p.ipc_path(endpoint).exists()
+    finally:
+        ctx.term()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        assert proc.stderr is not None
+        proc.stderr.close()
+
+
+@needs_sidecar
+def test_sidecar_refuses_other_hosts_and_reports_start_failures(
+    tmp_path: Path, registry: SkillRegistry, make_client: Any
+):
+    from openral.sidecar.provision import server_command, server_env
+
+    cmd = server_command(
+        python=sys.executable,
+        socket="tcp://0.0.0.0:5557",
+        backend=f"scripted:{_script(tmp_path, [MUG])}",
+    )
+    out = subprocess.run(cmd, env=server_env(), capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "127.0.0.1" in out.stderr
+    m = _manifest(registry, "locateanything-3b-nf4")
+    with pytest.raises(SidecarError) as e:
+        LocateAnythingDetector(m, endpoint="tcp://10.0.0.5:5557")
+    assert e.value.code == "bad_endpoint"
+    # A server that cannot load: start_failed, with its log.
+    det = make_client([MUG])
+    (tmp_path / "answers.json").write_text("[]")
+    with pytest.raises(SidecarError) as e:
+        det.detect(FRAME)
+    assert e.value.code == "start_failed" and "no answers" in str(e.value)
+    # No sidecar venv: a clear pointer to `openral sidecar provision`.
+    det = LocateAnythingDetector(
+        m, endpoint=f"ipc://{tmp_path}/sock2/la.sock", python=tmp_path / "no" / "python"
+    )
+    with pytest.raises(SidecarError) as e:
+        det.detect(FRAME)
+    det.close()
+    assert e.value.code == "sidecar_missing" and "openral sidecar provision" in str(e.value)
+
+
+@needs_sidecar
+def test_sidecar_server_exits_when_its_parent_is_gone(tmp_path: Path):
+    from openral.sidecar.provision import server_command, server_env
+
+    parent = subprocess.Popen([sys.executable, "-c", "pass"])
+    parent.wait()
+    cmd = server_command(
+        python=sys.executable,
+        socket=f"ipc://{tmp_path}/sock/s.sock",
+        backend=f"scripted:{_script(tmp_path, [MUG])}",
+        parent_pid=parent.pid,
+    )
+    proc = subprocess.run(cmd, env=server_env(), capture_output=True, text=True, timeout=30)
+    assert proc.returncode == 0 and "is gone" in proc.stderr
+
+
+@needs_sidecar
+def test_set_query_through_the_skill_runner(tmp_path: Path, registry: SkillRegistry):
+    from openral.bus import CameraBus, Source, default_photos_dir
+    from openral.skills import SkillRunner, build_tool_palette
+    from openral.skills.palette import SetDetectorQuery
+
+    script = _script(tmp_path, [MUG + JAR])
+    made: list[LocateAnythingDetector] = []
+
+    def factory(m: Any) -> LocateAnythingDetector:
+        made.append(
+            LocateAnythingDetector(
+                m, endpoint=f"ipc://{tmp_path}/sock/la.sock", backend=f"scripted:{script}"
+            )
+        )
+        return made[-1]
+
+    got: list[ObjectsMetadata] = []
+    with (
+        CameraBus(Source.images(default_photos_dir(), fps=10), sensor_id="cam0") as bus,
+        SkillRunner(
+            bus,
+            registry,
+            [CallbackSink(got.append)],
+            allow_noncommercial=True,
+            detector_factory=factory,
+            max_fps=10,
+        ) as runner,
+    ):
+        palette = build_tool_palette(registry, allow_noncommercial=True)
+        runner.handle(palette.parse_call("ExecuteSkill", {"skill": "locateanything-3b-nf4"}))
+        wait_for(lambda: any(m.detections for m in got), timeout=30, what="mug results")
+        assert {d.label for m in got for d in m.detections} == {"mug"}
+        runner.handle(SetDetectorQuery(query="jar, bread"))
+        n = len(got)
+        wait_for(
+            lambda: any(d.label == "jar" for m in got[n:] for d in m.detections),
+            timeout=30,
+            what="jar results after SetDetectorQuery",
+        )
+        assert made[0].status().running
+    assert made and made[0].status().pid is None, "closing the runner stopped the sidecar"
+
+
+# ----------------------------------------------------------------------------------------------
+# Provisioning (commands only: provisioning downloads several GB)
+# ----------------------------------------------------------------------------------------------
+
+
+def test_provision_builds_the_pinned_venv_commands(tmp_path: Path):
+    from openral.sidecar import provision as prov
+
+    venv = tmp_path / "sc"
+    cmds = prov.provision_commands(venv, python="/usr/bin/python3", extra=["einops"])
+    assert cmds[0] == ["/usr/bin/python3", "-m", "venv", str(venv)]
+    py = str(venv / "bin" / "python")
+    assert cmds[1] == [py, "-m", "pip", "install", "--upgrade", "pip"]
+    assert cmds[2][:4] == [py, "-m", "pip", "install"]
+    assert "transformers==4.57.1" in cmds[2] and cmds[2][-1] == "einops"
+    for req in ("torch", "bitsandbytes", "accelerate", "pillow", "pyzmq", "msgpack"):
+        assert any(a.startswith(req) for a in cmds[2]), req
+    ran: list[tuple[list[str], dict[str, str]]] = []
+
+    def record(cmd: list[str], check: bool, env: dict[str, str]) -> None:
+        assert check
+        ran.append((cmd, env))
+
+    os.environ["PYTHONPATH"] = "/somewhere"
+    try:
+        assert prov.provision(venv, run=record) == venv / "bin" / "python"
+    finally:
+        del os.environ["PYTHONPATH"]
+    assert [c for c, _ in ran] == prov.provision_commands(venv)
+    assert all("PYTHONPATH" not in env for _, env in ran)
+
+    def fail(cmd: list[str], check: bool, env: dict[str, str]) -> None:
+        raise subprocess.CalledProcessError(1, cmd)
+
+    with pytest.raises(SidecarError) as e:
+        prov.provision(venv, run=fail)
+    assert e.value.code == "provision_failed"
+    env = prov.server_env({"PATH": "/bin", "PYTHONPATH": "x", "PYTHONHOME": "y", "HOME": "/h"})
+    assert env == {"PATH": "/bin", "HOME": "/h"}
+    assert prov.sidecar_python(venv) == venv / "bin" / "python"
+    assert (
+        prov.default_endpoint().startswith("ipc://") and str(os.getuid()) in prov.default_endpoint()
+    )
+    m = SkillRegistry.default().get("locateanything-3b-nf4")
+    assert isinstance(m, DetectorManifest)
+    assert prov.model_args(m) == ("nvidia/LocateAnything-3B", None)
+
+
+def test_sidecar_cli(tmp_path: Path):
+    from typer.testing import CliRunner
+
+    from openral.sidecar.cli import sidecar_app
+
+    runner = CliRunner()
+    out = runner.invoke(sidecar_app, ["provision", "--venv", str(tmp_path / "v"), "--dry-run"])
+    assert out.exit_code == 0, out.output
+    assert "-m venv" in out.output and "transformers==4.57.1" in out.output
+    assert not (tmp_path / "v").exists()
+    out = runner.invoke(
+        sidecar_app,
+        ["serve", "--python", str(tmp_path / "missing"), "--socket", "tcp://127.0.0.1:5999"],
+    )
+    assert out.exit_code == 1 and "openral sidecar provision" in out.output

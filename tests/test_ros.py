@@ -1,0 +1,488 @@
+"""ROS 2: openral_msgs and a real rclpy node, checked against a second, independent ROS process.
+
+Each test gets a random ``ROS_DOMAIN_ID`` and keeps discovery on this host. The peer
+(``tests/ros_helpers/ros_peer.py``) is plain rclpy: it subscribes and publishes like any ROS user,
+with Fast DDS defaults, and reports what it received as JSON.
+"""
+
+from __future__ import annotations
+
+import doctest
+import itertools
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+import xml.etree.ElementTree as ET
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from helpers import REPO, wait_for
+from openral.errors import OpenralError
+
+try:
+    import openral.ros as ros
+except OpenralError as e:  # RosUnavailable: the ros extra or openral_msgs is not installed
+    ros = None  # type: ignore[assignment]
+    WHY = str(e)
+else:
+    WHY = ""
+
+needs_ros = pytest.mark.skipif(ros is None, reason=WHY)
+PEER = REPO / "tests" / "ros_helpers" / "ros_peer.py"
+OBJECTS = "/openral/perception/objects"
+QUERY = "/openral/perception/detector_query"
+
+
+@pytest.fixture
+def domain(monkeypatch: pytest.MonkeyPatch) -> int:
+    """A random ROS domain for this test, discovery on this host only."""
+    d = random.randint(100, 200)
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(d))
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    return d
+
+
+def _peer_env() -> dict[str, str]:
+    """The peer's environment: this one without openral's Fast DDS profile (a plain ROS user)."""
+    return {k: v for k, v in os.environ.items() if k != "FASTDDS_DEFAULT_PROFILES_FILE"}
+
+
+class Peer:
+    """The second process, listening; :meth:`result` stops it and reads what it received."""
+
+    def __init__(self, out: Path, *args: str, duration: float = 40.0):
+        self.out = out
+        cmd = [sys.executable, str(PEER), "listen", "--out", str(out), "--duration", str(duration)]
+        self.proc = subprocess.Popen(
+            [*cmd, *args],
+            stdout=subprocess.PIPE,
+            text=True,
+            env=_peer_env(),
+        )
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline()
+        assert line.strip() == "READY", f"peer did not start: {line!r}"
+
+    def result(self) -> dict[str, list[dict[str, Any]]]:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        rc = self.proc.wait(timeout=20)
+        self._close()
+        assert rc == 0
+        data: dict[str, list[dict[str, Any]]] = json.loads(self.out.read_text())
+        return data
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        self._close()
+
+    def _close(self) -> None:
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
+
+
+@pytest.fixture
+def peer_factory(tmp_path: Path) -> Iterator[Any]:
+    peers: list[Peer] = []
+
+    def make(*args: str) -> Peer:
+        p = Peer(tmp_path / f"peer{len(peers)}.json", *args)
+        peers.append(p)
+        return p
+
+    yield make
+    for p in peers:
+        p.kill()
+
+
+# -- without the extra ------------------------------------------------------------------------
+
+
+def _cli_ros_wired() -> bool:
+    import importlib
+
+    run = importlib.import_module("openral.cli.run")  # the module, not the command it exports
+    return "start_ros" in Path(run.__file__ or "").read_text()
+
+
+# Runs Python with the named modules made unimportable, as on an install without the ros extra.
+_BLOCKED = "import sys\nfor m in {mods!r}: sys.modules[m] = None\n"
+
+
+def _python_without(
+    mods: list[str], code: str, timeout: float = 60
+) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "COLUMNS": "200", "NO_COLOR": "1"}
+    return subprocess.run(
+        [sys.executable, "-c", _BLOCKED.format(mods=mods) + code],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+        cwd=REPO,
+    )
+
+
+def test_import_without_rclpy_raises_a_typed_error_naming_the_fix():
+    r = _python_without(
+        ["rclpy"],
+        "from openral.errors import OpenralError\n"
+        "try:\n    import openral.ros\n"
+        "except OpenralError as e:\n    print(type(e).__name__, isinstance(e, ImportError), e)\n",
+    )
+    assert r.returncode == 0, r.stderr
+    out = " ".join(r.stdout.split())
+    assert out.startswith("RosUnavailable True")
+    assert "pip install 'openral[ros]'" in out and "make ros" in out
+
+
+def test_import_without_openral_msgs_points_at_make_ros():
+    r = _python_without(
+        ["openral_msgs", "openral_msgs.msg"],
+        "from openral.errors import OpenralError\n"
+        "try:\n    import openral.ros\n"
+        "except OpenralError as e:\n    print(type(e).__name__, e)\n",
+    )
+    assert r.returncode == 0, r.stderr
+    out = " ".join(r.stdout.split())
+    assert out.startswith("RosUnavailable") and "make ros" in out
+
+
+@pytest.mark.xfail(
+    not _cli_ros_wired(),
+    reason='the unwired cli/run.py prints its hint through rich markup, which eats "[ros]"',
+    strict=True,
+)
+def test_cli_ros_without_the_extra_fails_fast_with_the_fix(tmp_path: Path):
+    t0 = time.monotonic()
+    r = _python_without(
+        ["rclpy"],
+        "from openral.cli import main\nsys.argv = ['openral', 'run', '--ros', '--duration', '5',"
+        f" '--no-preview', '--out', {str(tmp_path)!r}]\nmain()\n",
+    )
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    out = " ".join((r.stdout + r.stderr).split())
+    assert "pip install 'openral[ros]'" in out and "make ros" in out
+    assert time.monotonic() - t0 < 30  # fails before any camera or detector starts
+
+
+# -- pure parts -----------------------------------------------------------------------------
+
+
+@needs_ros
+def test_rate_limiter_keeps_the_rate_through_jitter():
+    rng = np.random.default_rng(7)
+    period = 1_000_000_000 // 30
+    stamps = [int(i * period + rng.normal(0, period * 0.15)) for i in range(300)]
+    lim30 = ros.RateLimiter(30.0)
+    assert sum(lim30.admit(t) for t in stamps) == 300  # same rate: every frame, jitter or not
+    lim10 = ros.RateLimiter(10.0)
+    assert sum(lim10.admit(t) for t in stamps) in (99, 100, 101)
+    lim = ros.RateLimiter(10.0)
+    assert lim.admit(10 * 10**9) and not lim.admit(10 * 10**9 + 10**6)
+    assert lim.admit(10**6)  # the source restarted with an earlier clock: start over
+    with pytest.raises(ValueError):
+        ros.RateLimiter(0)
+
+
+@needs_ros
+def test_fastdds_profile_is_sized_from_the_frame():
+    from openral.ros import fastdds
+
+    root = ET.fromstring(fastdds.SHIPPED_PROFILE.read_text())
+    ns = {"d": "http://www.eprosima.com"}
+    seg = root.find(".//d:transport_descriptor[d:type='SHM']/d:segment_size", ns)
+    assert seg is not None and int(seg.text or 0) == fastdds.SHIPPED_SEGMENT_BYTES
+    assert fastdds.segment_bytes_for(1280 * 720 * 3) >= 12 * fastdds.MIB
+    big = fastdds.segment_bytes_for(1920 * 1080 * 4)
+    assert big >= 4 * 1920 * 1080 * 4 and big % fastdds.MIB == 0
+    gen = ET.fromstring(fastdds.profile_xml(big))
+    assert int(gen.find(".//d:segment_size", ns).text) == big  # type: ignore[union-attr]
+
+
+@needs_ros
+def test_fastdds_profile_applies_once_and_respects_the_users_choice(tmp_path: Path):
+    code = (
+        "import os\nfrom openral.ros import fastdds\n"
+        "print(fastdds.apply_fastdds_profile(3840 * 2160 * 3))\n"
+        "print(os.environ.get('FASTDDS_DEFAULT_PROFILES_FILE'))\n"
+    )
+    mine = tmp_path / "mine.xml"
+    mine.write_text("<dds/>")
+    env = {**os.environ, "FASTDDS_DEFAULT_PROFILES_FILE": str(mine)}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["None", str(mine)]
+    env.pop("FASTDDS_DEFAULT_PROFILES_FILE")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert r.returncode == 0, r.stderr
+    applied, in_env = r.stdout.split()
+    assert applied == in_env and applied.endswith("openral-fastdds-96mib.xml")
+    assert "<segment_size>100663296</segment_size>" in Path(applied).read_text()
+
+
+@needs_ros
+def test_messages_convert_both_ways():
+    from openral.schemas import BBox, ObjectDetection2D, ObjectsMetadata
+
+    meta = ObjectsMetadata(
+        stamp_ns=1_700_000_000_123_456_789,
+        frame_id="cam0_optical",
+        sensor_id="cam0",
+        model_id="nanodet-coco",
+        detections=[
+            ObjectDetection2D(
+                label="cup", class_id=41, confidence=0.5, bbox=BBox(x=1.5, y=2, width=30, height=4)
+            )
+        ],
+    )
+    msg = ros.objects_to_ros(meta)
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (1_700_000_000, 123_456_789)
+    assert msg.header.frame_id == "cam0_optical" and msg.detections[0].class_id == 41
+    assert ros.objects_from_ros(msg) == meta
+    assert ros.objects_to_ros(meta, "base_camera").header.frame_id == "base_camera"
+    px = np.arange(4 * 6 * 3, dtype=np.uint8).reshape(4, 6, 3)
+    img = ros.image_msg(px, format="RGB", stamp_ns=5, frame_id="cam0")
+    assert (img.width, img.height, img.step, img.encoding) == (6, 4, 18, "rgb8")
+    assert bytes(img.data) == px.tobytes() and img.header.stamp.nanosec == 5
+    gray = ros.image_msg(px[:, :, 0], format="GRAY8", stamp_ns=5, frame_id="cam0")
+    assert gray.encoding == "mono8" and gray.step == 6
+    with pytest.raises(ValueError, match="NV12"):
+        ros.image_msg(px, format="NV12", stamp_ns=5, frame_id="cam0")
+
+
+@needs_ros
+@pytest.mark.parametrize("module", ["openral.ros", "openral.ros.fastdds", "openral.ros.bridge"])
+def test_docstring_examples_run(module: str, domain: int):
+    import importlib
+
+    result = doctest.testmod(importlib.import_module(module), optionflags=doctest.ELLIPSIS)
+    assert result.failed == 0 and result.attempted > 0
+
+
+# -- real ROS 2 traffic ---------------------------------------------------------------------
+
+
+@needs_ros
+def test_detections_reach_a_second_process(domain: int, peer_factory: Any):
+    from openral.bus import CameraBus, Source
+    from openral.detectors import CallbackSink
+    from openral.schemas import ObjectsMetadata
+    from openral.skills import SkillRegistry, SkillRunner
+
+    peer = peer_factory("--objects", OBJECTS)
+    seen: list[ObjectsMetadata] = []
+    with CameraBus(Source.default(), sensor_id="cam0") as bus:
+        runner = SkillRunner(bus, SkillRegistry.default(), [CallbackSink(seen.append)])
+        bridge = ros.start_ros(bus, runner, image_fps=None)
+        try:
+            wait_for(lambda: bridge.stats().objects_subscribers >= 1, 10, "the peer to match")
+            runner.activate("nanodet-coco")
+            wait_for(
+                lambda: {"person", "cup"} <= {d.label for m in seen for d in m.detections},
+                timeout=20,
+                what="a person and a cup",
+            )
+        finally:
+            runner.close()  # the detector's last results reach the bridge...
+            bridge.stop()  # ...which publishes them and waits for the peer's acknowledgements
+    got = peer.result()["objects"]
+    st = bridge.stats()
+    assert st.objects_published == len(seen) and st.objects_dropped == 0
+    assert len(got) == len(seen)  # nothing lost, the last ones included
+    stamps = [g["stamp_ns"] for g in got]
+    assert stamps == [m.stamp_ns for m in seen]  # the frames' capture times, in order
+    assert all(b > a for a, b in itertools.pairwise(stamps))
+    assert {lab for g in got for lab in g["labels"]} >= {"person", "cup"}
+    assert {(g["sensor_id"], g["frame_id"]) for g in got} == {("cam0", "cam0")}
+    assert {g["model_id"] for g in got} == {m.model_id for m in seen}
+    assert seen[0].model_id.startswith("nanodet-coco")
+
+
+@needs_ros
+def test_images_arrive_at_the_configured_rate_without_loss(domain: int, peer_factory: Any):
+    from openral.bus import CameraBus, Source
+
+    image_topic = "/openral/camera/front_cam/image_raw"
+    peer = peer_factory("--images", image_topic)
+    fps, seconds = 30.0, 4.0
+    with CameraBus(
+        Source.test_pattern(1280, 720, 30), sensor_id="front-cam", observability_fps=None
+    ) as bus:
+        bridge = ros.start_ros(bus, None, image_fps=fps)
+        try:
+            assert bridge.topics["image"] == image_topic
+            wait_for(lambda: bridge.stats().image_subscribers >= 1, 10, "the peer to match")
+            time.sleep(0.3)  # past the first frames after matching
+            bridge.record_image_stamps()
+            time.sleep(seconds)
+            bridge.record_image_stamps(False)
+            published = bridge.image_stamps()
+            time.sleep(0.3)  # the last ones in flight
+        finally:
+            bridge.stop()
+    got = peer.result()["images"]
+    received = {g["stamp_ns"] for g in got}
+    lost = [s for s in published if s not in received]
+    rate = (len(published) - 1) / ((published[-1] - published[0]) / 1e9)
+    assert abs(rate - fps) < 0.1 * fps, f"published at {rate:.1f} Hz"
+    assert len(published) >= 0.9 * fps * seconds
+    assert len(lost) <= 0.01 * len(published), f"lost {len(lost)} of {len(published)}"
+    g = got[-1]
+    assert (g["width"], g["height"], g["encoding"], g["step"]) == (1280, 720, "rgb8", 3840)
+    assert g["bytes"] == 1280 * 720 * 3 and g["frame_id"] == "front-cam"
+
+
+@needs_ros
+def test_images_are_throttled_to_the_configured_rate(domain: int):
+    from openral.bus import CameraBus, Source
+
+    with CameraBus(Source.test_pattern(320, 240, 30), observability_fps=None) as bus:
+        bridge = ros.start_ros(bus, None, image_fps=10)
+        try:
+            time.sleep(0.3)
+            bridge.record_image_stamps()
+            time.sleep(2.0)
+            stamps = bridge.image_stamps()
+        finally:
+            bridge.stop()
+    rate = (len(stamps) - 1) / ((stamps[-1] - stamps[0]) / 1e9)
+    assert abs(rate - 10) < 1.0 and bridge.stats().images_throttled > 0
+
+
+@needs_ros
+def test_queries_from_another_process_reach_the_callback(domain: int):
+    got: list[str] = []
+
+    def on_query(text: str) -> None:
+        if text == "boom":
+            raise RuntimeError("a callback bug")
+        got.append(text)
+
+    with ros.RosBridge(None, on_query=on_query) as bridge:
+        assert bridge.topics["query"] == QUERY
+        r = subprocess.run(
+            [
+                sys.executable,
+                str(PEER),
+                "publish",
+                "--topic",
+                QUERY,
+                "boom",
+                "red mug, bread knife",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=30,
+            env=_peer_env(),
+        )
+        assert r.returncode == 0, r.stderr
+        wait_for(lambda: got == ["red mug, bread knife"], 10, "the query")
+        # The node survived the callback's exception; the helper's one-shot node reaches it too.
+        assert ros.publish_detector_query("bread knife") >= 1
+        wait_for(lambda: got[-1:] == ["bread knife"], 10, "the helper's query")
+        st = bridge.stats()
+        assert (st.queries_received, st.query_errors, st.last_query) == (3, 1, "bread knife")
+
+
+@needs_ros
+def test_a_query_for_a_closed_vocabulary_detector_is_logged_not_fatal(
+    domain: int, caplog: pytest.LogCaptureFixture
+):
+    from openral.bus import CameraBus, Source
+    from openral.skills import SkillRegistry, SkillRunner
+
+    with (
+        CameraBus(Source.default(fps=10)) as bus,
+        SkillRunner(bus, SkillRegistry.default()) as runner,
+    ):
+        bridge = ros.start_ros(bus, runner, image_fps=None)
+        try:
+            runner.activate("nanodet-coco")
+            bridge.publish_detector_query("a red mug")
+            wait_for(lambda: bridge.stats().query_errors == 1, 10, "the query to be refused")
+            assert "SetDetectorQuery needs an active open-vocabulary" in caplog.text
+            bridge.publish_detector_query("still alive")
+            wait_for(lambda: bridge.stats().queries_received == 2, 10, "the second query")
+            wait_for(lambda: bridge.stats().objects_published > 0, 20, "the detector's results")
+        finally:
+            runner.close()
+            bridge.stop()
+    assert bridge.stats().query_errors == 2
+
+
+@needs_ros
+def test_bridge_stops_cleanly_and_drops_late_results(domain: int):
+    from openral.schemas import ObjectsMetadata
+
+    meta = ObjectsMetadata(stamp_ns=1, frame_id="cam0", sensor_id="cam0", model_id="m")
+    bridge = ros.RosBridge(None, ros.RosBridgeConfig(node_name="stopper", namespace="robot1"))
+    bridge.start()
+    assert bridge.topics["objects"] == "/robot1/openral/perception/objects"
+    bridge(meta)
+    bridge.stop()
+    bridge.stop()  # idempotent
+    bridge(meta)  # a runner still holding the sink: dropped, not an error
+    st = bridge.stats()
+    assert (st.objects_published, st.objects_dropped) == (1, 1)
+    with pytest.raises(OpenralError):
+        bridge.publish_detector_query("late")
+
+
+@needs_ros
+def test_ctrl_c_stops_cleanly_without_losing_the_last_messages(domain: int, peer_factory: Any):
+    peer = peer_factory("--objects", OBJECTS)
+    script = REPO / "tests" / "ros_helpers" / "publish_until_interrupted.py"
+    proc = subprocess.Popen(
+        [sys.executable, str(script), "200"], stdout=subprocess.PIPE, text=True, env=_peer_env()
+    )
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline().strip() == "PUBLISHING"
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+    assert proc.returncode == 0, out
+    published = int(out.split("PUBLISHED")[-1])
+    got = peer.result()["objects"]
+    # Ctrl-C may land between a publish and its count: one more received than counted is fine.
+    assert published > 50 and published <= len(got) <= published + 1
+
+
+@needs_ros
+@pytest.mark.skipif(not _cli_ros_wired(), reason="`openral run --ros` is not wired to ROS yet")
+def test_cli_run_ros_publishes_to_a_second_process(domain: int, peer_factory: Any, tmp_path: Path):
+    peer = peer_factory("--objects", OBJECTS)
+    cli = [sys.executable, "-c", "from openral.cli import main; main()"]
+    r = subprocess.run(
+        [*cli, "run", "--ros", "--duration", "6", "--no-preview", "--out", str(tmp_path / "run")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**os.environ, "COLUMNS": "200"},
+        cwd=tmp_path,
+    )
+    assert r.returncode == 0, r.stdout + r.stderr
+    got = peer.result()["objects"]
+    lines = (tmp_path / "run" / "detections.jsonl").read_text().splitlines()
+    written = [json.loads(line)["stamp_ns"] for line in lines]
+    stamps = [g["stamp_ns"] for g in got]
+    # Results published before the peer matched reach nobody (volatile QoS); from then on
+    # every one arrives, in order, the last ones included.
+    assert 0 < len(stamps) <= len(written) and stamps == written[-len(stamps) :]
+    assert {lab for g in got for lab in g["labels"]} >= {"person", "cup"}
+    assert {g["sensor_id"] for g in got} == {"cam0"}
