@@ -43,19 +43,24 @@ def ours(cycles: int, window_s: float) -> dict[str, Any]:
         bus.policy.reset_stats()
         attach, first, detach = [], [], []
         spec = BranchSpec(name="det", format="RGB", width=640, height=640, queue_depth=2)
+        # Control plane: attach then detach, as the PyGObject baseline does (no frame pulled).
         for _ in range(cycles):
             t0 = time.perf_counter()
             b = bus.attach(spec)
             t1 = time.perf_counter()
-            f = b.pull(timeout=2.0)
-            t2 = time.perf_counter()
             bus.detach(b)
-            t3 = time.perf_counter()
+            t2 = time.perf_counter()
+            attach.append((t1 - t0) * 1e3)
+            detach.append((t2 - t1) * 1e3)
+        # Attach → first converted buffer in the consumer's hands.
+        for _ in range(max(50, cycles // 10)):
+            t0 = time.perf_counter()
+            b = bus.attach(spec)
+            f = b.pull(timeout=2.0)
+            first.append((time.perf_counter() - t0) * 1e3)
+            bus.detach(b)
             if f is None:
                 raise RuntimeError("a branch delivered no frame within 2 s")
-            attach.append((t1 - t0) * 1e3)
-            first.append((t2 - t0) * 1e3)
-            detach.append((t3 - t2) * 1e3)
         churn = bus.policy.stats()
     finally:
         bus.stop()

@@ -269,6 +269,32 @@ pub(crate) fn install_rate_limit(
     })
 }
 
+/// Links consecutive elements src → sink without link-time caps checks and without a
+/// reconfigure event: these are raw-video elements that negotiate when the first caps event
+/// arrives, and the checks (caps queries through every element) would be most of an attach's
+/// cost.
+pub(crate) fn link_raw(chain: &[gst::Element]) -> Result<()> {
+    for pair in chain.windows(2) {
+        let (Some(src), Some(sink)) = (pair[0].static_pad("src"), pair[1].static_pad("sink"))
+        else {
+            return Err(Error::Gst(format!(
+                "cannot link {} to {}",
+                pair[0].name(),
+                pair[1].name()
+            )));
+        };
+        src.link_full(&sink, gst::PadLinkCheck::NO_RECONFIGURE)
+            .map_err(|e| {
+                Error::Gst(format!(
+                    "cannot link {} to {}: {e:?}",
+                    pair[0].name(),
+                    pair[1].name()
+                ))
+            })?;
+    }
+    Ok(())
+}
+
 /// Builds `queue ! convert/scale ! capsfilter ! appsink` for a spec, inside `bin`.
 /// Returns (queue, appsink); the bin gets a ghost `sink` pad on the queue.
 pub(crate) fn build_leg(
@@ -319,7 +345,7 @@ pub(crate) fn build_leg(
         .build();
     chain.push(appsink.clone().upcast());
     bin.add_many(chain.iter())?;
-    gst::Element::link_many(chain.iter())?;
+    link_raw(&chain)?;
     let qsink = queue
         .static_pad("sink")
         .ok_or_else(|| Error::Gst("queue without sink pad".into()))?;
@@ -449,12 +475,14 @@ impl TeeManager {
         if let Ok(mut p) = branch.inner.teepad.lock() {
             *p = Some(teepad.clone());
         }
-        // Hold data back on the new pad until the branch is linked and playing.
+        // Hold data back on the new pad until the branch is linked and playing. The link sends
+        // no reconfigure event upstream: the branch converts whatever the tee carries, so the
+        // source must not renegotiate (and stall the policy leg) because a consumer arrived.
         let block = teepad.add_probe(gst::PadProbeType::BLOCK_DOWNSTREAM, |_, _| {
             gst::PadProbeReturn::Ok
         });
         let linked = teepad
-            .link(&sink)
+            .link_full(&sink, gst::PadLinkCheck::NO_RECONFIGURE)
             .map_err(|e| Error::Gst(format!("cannot link branch: {e:?}")))
             .and_then(|_| bin.sync_state_with_parent().map_err(Error::from));
         if let Some(id) = block {

@@ -239,8 +239,9 @@ class DetectorRunner:
                 # few in a row, then give up like any other failure.
                 transient += 1
                 if transient <= MAX_TRANSIENT_ERRORS:
-                    log.warning("detector %s: %s (%d in a row)", self.detector.model_id, e,
-                                transient)
+                    log.warning(
+                        "detector %s: %s (%d in a row)", self.detector.model_id, e, transient
+                    )
                     continue
                 self._error = f"{type(e).__name__}: {e}"
                 self._detach_after_failure()
