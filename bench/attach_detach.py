@@ -52,7 +52,10 @@ def ours(cycles: int, window_s: float) -> dict[str, Any]:
             t2 = time.perf_counter()
             attach.append((t1 - t0) * 1e3)
             detach.append((t2 - t1) * 1e3)
-        # Attach → first converted buffer in the consumer's hands.
+        churn = bus.policy.stats()
+        bus.policy.reset_stats()
+        # Attach → first converted buffer in the consumer's hands (each branch converts frames,
+        # so this loop also loads the CPU the policy leg shares).
         for _ in range(max(50, cycles // 10)):
             t0 = time.perf_counter()
             b = bus.attach(spec)
@@ -61,15 +64,17 @@ def ours(cycles: int, window_s: float) -> dict[str, Any]:
             bus.detach(b)
             if f is None:
                 raise RuntimeError("a branch delivered no frame within 2 s")
-        churn = bus.policy.stats()
+        busy = bus.policy.stats()
     finally:
         bus.stop()
     return {
         "attach_ms": summary(attach),
         "first_buffer_ms": summary(first),
         "detach_ms": summary(detach),
-        "policy_gaps": churn.gaps,
-        "policy_received": churn.received,
+        "policy_gaps": churn.gaps + busy.gaps,
+        "policy_received": churn.received + busy.received,
+        "policy_p99_interarrival_ms_converting": busy.p99_interarrival_ms,
+        "interarrival_ratio_converting": busy.p99_interarrival_ms / quiet.p99_interarrival_ms,
         "policy_p99_interarrival_ms_quiet": quiet.p99_interarrival_ms,
         "policy_p99_interarrival_ms_churn": churn.p99_interarrival_ms,
         "interarrival_ratio": churn.p99_interarrival_ms / quiet.p99_interarrival_ms,
@@ -232,6 +237,11 @@ def main() -> None:
             "policy inter-arrival p99 churn ÷ quiet",
             f"{o['interarrival_ratio']:.3f} ({o['policy_p99_interarrival_ms_churn']:.2f} / "
             f"{o['policy_p99_interarrival_ms_quiet']:.2f} ms)",
+        ],
+        [
+            "… while each new branch also converts frames",
+            f"{o['interarrival_ratio_converting']:.3f} "
+            f"({o['policy_p99_interarrival_ms_converting']:.2f} ms)",
         ],
         ["fan-out cost per branch per buffer µs", f"{res['fanout']['per_branch_us']:.3f}"],
     ]

@@ -74,6 +74,7 @@ def test_thousand_attach_detach_cycles_zero_gaps_no_leaks(live60: CameraBus):
         bus.detach(b)
     wait_for(lambda: bus.policy.stats().received >= 5, what="policy frames")
     policy_saw_every_frame(bus, seq0)
+    assert bus.settle(timeout=10)
     assert sorted(bus.element_names()) == base_elements
     assert bus.tee_src_pads() == base_pads == 2
 

@@ -524,6 +524,11 @@ class CameraBus:
             out.append(e)
         return out
 
+    def settle(self, timeout: float = 5.0) -> bool:
+        """Waits until detached branches are torn down (set to NULL and removed from the
+        pipeline); :meth:`detach` returns as soon as a branch is unlinked from the tee."""
+        return self._native.settle(timeout)
+
     def element_names(self) -> list[str]:
         """Names of the pipeline's top-level elements (for leak checks)."""
         return self._native.element_names()

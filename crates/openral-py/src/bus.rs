@@ -578,6 +578,12 @@ impl NativeBus {
         Ok(Some(d))
     }
 
+    /// Waits until detached branches are torn down; False if still pending after `timeout` s.
+    fn settle(&self, py: Python<'_>, timeout: f64) -> bool {
+        let t = self::timeout(timeout);
+        py.detach(|| self.inner.settle(t))
+    }
+
     /// Names of the pipeline's top-level elements (for leak checks).
     fn element_names<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyList>> {
         use gst::prelude::*;

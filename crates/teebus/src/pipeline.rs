@@ -536,15 +536,19 @@ impl CameraPipeline {
         }
         self.spawn_bus_thread()?;
         let frames_before = inner.stamper.frames();
+        let topology = inner.tees.topology();
         if let Err(e) = inner.pipeline.set_state(gst::State::Playing) {
+            drop(topology);
             let why = inner.pop_error_text().unwrap_or_else(|| e.to_string());
             return Err(self.fail_start(Error::Source(format!("{}: {why}", inner.spec.describe()))));
         }
         if let Some(bin) = inner.current_source_bin() {
             if let Err(e) = inner.set_source_state(&bin, gst::State::Playing) {
+                drop(topology);
                 return Err(self.fail_start(e));
             }
         }
+        drop(topology);
         let deadline = Instant::now() + inner.opts.start_timeout;
         loop {
             if inner.stamper.frames() > frames_before {
@@ -592,6 +596,7 @@ impl CameraPipeline {
 
     /// Pauses the pipeline (live sources stop producing).
     pub fn pause(&self) -> Result<()> {
+        let _topology = self.inner.tees.topology();
         if let Some(bin) = self.inner.current_source_bin() {
             self.inner.set_source_state(&bin, gst::State::Paused)?;
         }
@@ -611,11 +616,16 @@ impl CameraPipeline {
             }
             src.restart_at = None;
         }
-        if let Some(bin) = inner.current_source_bin() {
-            let _ = bin.set_state(gst::State::Null);
-        }
-        let res = inner.pipeline.set_state(gst::State::Null);
+        inner.tees.settle(Duration::from_secs(5));
+        let res = {
+            let _topology = inner.tees.topology();
+            if let Some(bin) = inner.current_source_bin() {
+                let _ = bin.set_state(gst::State::Null);
+            }
+            inner.pipeline.set_state(gst::State::Null)
+        };
         inner.tees.detach_all();
+        inner.tees.settle(Duration::from_secs(5));
         if let Some(t) = lock(&self.bus_thread).take() {
             let _ = t.join();
         }
@@ -661,6 +671,11 @@ impl CameraPipeline {
     /// The branches attached now.
     pub fn branches(&self) -> Vec<Branch> {
         self.inner.tees.branches()
+    }
+
+    /// Waits until detached branches are fully torn down (see [`TeeManager::settle`]).
+    pub fn settle(&self, timeout: Duration) -> bool {
+        self.inner.tees.settle(timeout)
     }
 
     /// The policy leg.
@@ -1022,6 +1037,7 @@ impl Inner {
             return;
         }
         lock(&self.source).restart_at = None;
+        let _topology = self.tees.topology();
         self.remove_source();
         match self.install_source() {
             Ok(()) => {

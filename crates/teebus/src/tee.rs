@@ -10,15 +10,17 @@
 //!
 //! Attach: build the branch bin, add it, request a tee src pad, block it with a pad probe, link,
 //! sync the bin's state with the pipeline, unblock. Detach: block the tee pad with an IDLE probe
-//! and unlink inside it, release the request pad, set the bin to NULL, remove it.
+//! and unlink inside it, release the request pad, then (on the reaper thread, since it waits
+//! for the branch's streaming thread) set the bin to NULL and remove it; `settle` waits for that.
 //!
 //! Isolation: the queue is leaky, so whatever the consumer does (never pulls, pulls slowly, dies),
 //! the tee's streaming thread never waits on a branch. The appsink does not drop: when the
 //! consumer is behind, the branch thread waits in the appsink and the queue leaks the oldest
 //! frames, so every drop is counted in one place.
 //!
-//! Lock order: `TeeManager::branches` is taken alone and never held across a GStreamer call that
-//! can wait on a streaming thread (detach takes the entry out of the map first).
+//! Lock order: `TeeManager::topology` → GStreamer's locks (state changes, adding and removing
+//! bins); `TeeManager::branches` is taken alone and never held across a GStreamer call that can
+//! wait on a streaming thread (detach takes the entry out of the map first).
 
 use crate::source::make;
 use crate::stats::{BranchCounters, BranchStats};
@@ -356,6 +358,98 @@ pub(crate) fn build_leg(
     Ok((queue, appsink))
 }
 
+/// Finishes detached branches off the caller's thread: setting a bin to NULL waits for its
+/// streaming thread, which may be in the middle of converting a frame (milliseconds at 1080p).
+/// By then the branch is already unlinked and its tee pad released, so nothing reaches it.
+struct Reaper {
+    topology: Arc<Mutex<()>>,
+    tx: Mutex<Option<mpsc::Sender<gst::Bin>>>,
+    pending: Arc<(Mutex<usize>, std::sync::Condvar)>,
+    thread: Mutex<Option<std::thread::JoinHandle<()>>>,
+}
+
+impl Reaper {
+    fn new(pipeline: &gst::Pipeline, topology: Arc<Mutex<()>>) -> Reaper {
+        let (tx, rx) = mpsc::channel::<gst::Bin>();
+        let topo = topology.clone();
+        let pending = Arc::new((Mutex::new(0usize), std::sync::Condvar::new()));
+        let p2 = pending.clone();
+        let weak = pipeline.downgrade();
+        let thread = std::thread::Builder::new()
+            .name("openral-reaper".into())
+            .spawn(move || {
+                for bin in rx {
+                    {
+                        let _t = topo.lock().unwrap_or_else(|p| p.into_inner());
+                        finish_bin(&bin, weak.upgrade().as_ref());
+                    }
+                    let (lock, cv) = &*p2;
+                    let mut n = lock.lock().unwrap_or_else(|p| p.into_inner());
+                    *n = n.saturating_sub(1);
+                    cv.notify_all();
+                }
+            })
+            .ok();
+        Reaper {
+            topology,
+            tx: Mutex::new(thread.as_ref().map(|_| tx)),
+            pending,
+            thread: Mutex::new(thread),
+        }
+    }
+
+    fn reap(&self, bin: gst::Bin, pipeline: &gst::Pipeline) {
+        let tx = self.tx.lock().ok().and_then(|t| t.clone());
+        if let Some(tx) = tx {
+            let (lock, _) = &*self.pending;
+            *lock.lock().unwrap_or_else(|p| p.into_inner()) += 1;
+            if let Err(mpsc::SendError(bin)) = tx.send(bin) {
+                *lock.lock().unwrap_or_else(|p| p.into_inner()) -= 1;
+                let _t = self.topology.lock().unwrap_or_else(|p| p.into_inner());
+                finish_bin(&bin, Some(pipeline));
+            }
+        } else {
+            let _t = self.topology.lock().unwrap_or_else(|p| p.into_inner());
+            finish_bin(&bin, Some(pipeline));
+        }
+    }
+
+    fn settle(&self, timeout: Duration) -> bool {
+        let (lock, cv) = &*self.pending;
+        let deadline = Instant::now() + timeout;
+        let mut n = lock.lock().unwrap_or_else(|p| p.into_inner());
+        while *n > 0 {
+            let now = Instant::now();
+            if now >= deadline {
+                return false;
+            }
+            n = match cv.wait_timeout(n, deadline - now) {
+                Ok((g, _)) => g,
+                Err(p) => p.into_inner().0,
+            };
+        }
+        true
+    }
+}
+
+impl Drop for Reaper {
+    fn drop(&mut self) {
+        if let Ok(mut tx) = self.tx.lock() {
+            tx.take();
+        }
+        if let Some(t) = self.thread.lock().ok().and_then(|mut t| t.take()) {
+            let _ = t.join();
+        }
+    }
+}
+
+fn finish_bin(bin: &gst::Bin, pipeline: Option<&gst::Pipeline>) {
+    let _ = bin.set_state(gst::State::Null);
+    if let (Some(p), Some(_)) = (pipeline, bin.parent()) {
+        let _ = p.remove(bin);
+    }
+}
+
 /// Attaches and detaches branches on the camera tee.
 pub struct TeeManager {
     pipeline: gst::Pipeline,
@@ -363,17 +457,35 @@ pub struct TeeManager {
     sensor_id: Arc<str>,
     branches: Mutex<HashMap<String, Branch>>,
     next_id: AtomicU64,
+    topology: Arc<Mutex<()>>,
+    reaper: Reaper,
 }
 
 impl TeeManager {
     pub(crate) fn new(pipeline: gst::Pipeline, tee: gst::Element, sensor_id: Arc<str>) -> Self {
+        let topology = Arc::new(Mutex::new(()));
         TeeManager {
+            reaper: Reaper::new(&pipeline, topology.clone()),
+            topology,
             pipeline,
             tee,
             sensor_id,
             branches: Mutex::new(HashMap::new()),
             next_id: AtomicU64::new(0),
         }
+    }
+
+    /// The topology lock: held around every state change of the pipeline or of a bin in it, and
+    /// around adding or removing bins, so that these never run concurrently (two of them at
+    /// once can deadlock on GStreamer's state locks). Never held on a streaming thread.
+    pub(crate) fn topology(&self) -> std::sync::MutexGuard<'_, ()> {
+        self.topology.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Waits until every detached branch has been set to NULL and removed from the pipeline;
+    /// false if some were still pending after `timeout`.
+    pub fn settle(&self, timeout: Duration) -> bool {
+        self.reaper.settle(timeout)
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, HashMap<String, Branch>> {
@@ -463,6 +575,7 @@ impl TeeManager {
     }
 
     fn link(&self, branch: &Branch) -> Result<()> {
+        let _topology = self.topology();
         let bin = &branch.inner.bin;
         self.pipeline.add(bin)?;
         let sink = bin
@@ -553,10 +666,7 @@ impl TeeManager {
             }
             self.tee.release_request_pad(&teepad);
         }
-        let _ = bin.set_state(gst::State::Null);
-        if bin.parent().is_some() {
-            let _ = self.pipeline.remove(bin);
-        }
+        self.reaper.reap(bin.clone(), &self.pipeline);
     }
 }
 

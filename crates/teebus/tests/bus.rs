@@ -108,6 +108,7 @@ fn thousand_cycles_zero_gaps_and_no_leaks() {
     let s = bus.policy().stats();
     assert_eq!(s.gaps, 0, "{s:?}");
     assert!(s.received > 10);
+    assert!(bus.settle(Duration::from_secs(5)));
     assert_eq!(branch_bins(&bus), 0);
     assert_eq!(tee_src_pads(&bus), base_pads);
 }
@@ -135,6 +136,7 @@ fn concurrent_attach_detach_from_four_threads() {
     }
     wait_policy_frames(&bus, 3);
     assert_eq!(bus.policy().stats().gaps, 0);
+    assert!(bus.settle(Duration::from_secs(5)));
     assert_eq!(branch_bins(&bus), 0);
     assert!(bus.branches().is_empty());
 }
