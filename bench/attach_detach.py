@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import statistics
 import threading
 import time
 from typing import Any
@@ -81,24 +82,34 @@ def ours(cycles: int, window_s: float) -> dict[str, Any]:
     }
 
 
-def fanout(seconds: float) -> dict[str, Any]:
-    """CPU µs of the source thread per frame with N idle branches; the slope is the fan-out cost."""
+def fanout(seconds: float, reps: int = 5, n: int = 32) -> dict[str, Any]:
+    """CPU µs of the source thread per frame with 0 and ``n`` idle branches, alternated ``reps``
+    times (medians): the difference over ``n`` is the tee's fan-out cost per branch per buffer."""
     bus = _bus(64, 64, 500, pattern="black")
-    points = []
+    with_none: list[float] = []
+    with_n: list[float] = []
     try:
-        branches = []
-        for n in (0, 8, 16, 32):
-            while len(branches) < n:
-                branches.append(bus.attach(BranchSpec(name=f"idle{len(branches)}", format="RGBA")))
-            time.sleep(0.5)
+        for _ in range(reps):
+            time.sleep(0.3)
             bus.source_cpu_per_frame_us(reset=True)
             time.sleep(seconds)
-            points.append((n, bus.source_cpu_per_frame_us()))
+            with_none.append(bus.source_cpu_per_frame_us())
+            branches = [bus.attach(BranchSpec(name=f"idle{i}", format="RGBA")) for i in range(n)]
+            time.sleep(0.3)
+            bus.source_cpu_per_frame_us(reset=True)
+            time.sleep(seconds)
+            with_n.append(bus.source_cpu_per_frame_us())
+            for b in branches:
+                bus.detach(b)
+            bus.settle()
     finally:
         bus.stop()
-    n0, c0 = points[0]
-    nn, cn = points[-1]
-    return {"points": points, "per_branch_us": (cn - c0) / (nn - n0)}
+    m0, mn = statistics.median(with_none), statistics.median(with_n)
+    return {
+        "cpu_us_per_frame_0": with_none,
+        f"cpu_us_per_frame_{n}": with_n,
+        "per_branch_us": (mn - m0) / n,
+    }
 
 
 GI_IMPORT_ERROR: str | None = None
@@ -215,7 +226,7 @@ def main() -> None:
     args = ap.parse_args()
     res: dict[str, Any] = {"source": f"{W}x{H} RGBA @{FPS} videotestsrc", "cycles": args.cycles}
     res["ours"] = ours(args.cycles, args.window)
-    res["fanout"] = fanout(2.0)
+    res["fanout"] = fanout(1.0)
     if GI_IMPORT_ERROR is None:
         res["pygobject"] = pygobject(args.cycles)
         res["rebuild"] = rebuild(20)

@@ -536,7 +536,7 @@ impl CameraPipeline {
         }
         self.spawn_bus_thread()?;
         let frames_before = inner.stamper.frames();
-        let topology = inner.tees.topology();
+        let topology = inner.tees.topology_exclusive();
         if let Err(e) = inner.pipeline.set_state(gst::State::Playing) {
             drop(topology);
             let why = inner.pop_error_text().unwrap_or_else(|| e.to_string());
@@ -596,7 +596,7 @@ impl CameraPipeline {
 
     /// Pauses the pipeline (live sources stop producing).
     pub fn pause(&self) -> Result<()> {
-        let _topology = self.inner.tees.topology();
+        let _topology = self.inner.tees.topology_exclusive();
         if let Some(bin) = self.inner.current_source_bin() {
             self.inner.set_source_state(&bin, gst::State::Paused)?;
         }
@@ -618,7 +618,7 @@ impl CameraPipeline {
         }
         inner.tees.settle(Duration::from_secs(5));
         let res = {
-            let _topology = inner.tees.topology();
+            let _topology = inner.tees.topology_exclusive();
             if let Some(bin) = inner.current_source_bin() {
                 let _ = bin.set_state(gst::State::Null);
             }

@@ -362,14 +362,14 @@ pub(crate) fn build_leg(
 /// streaming thread, which may be in the middle of converting a frame (milliseconds at 1080p).
 /// By then the branch is already unlinked and its tee pad released, so nothing reaches it.
 struct Reaper {
-    topology: Arc<Mutex<()>>,
+    topology: Arc<std::sync::RwLock<()>>,
     tx: Mutex<Option<mpsc::Sender<gst::Bin>>>,
     pending: Arc<(Mutex<usize>, std::sync::Condvar)>,
     thread: Mutex<Option<std::thread::JoinHandle<()>>>,
 }
 
 impl Reaper {
-    fn new(pipeline: &gst::Pipeline, topology: Arc<Mutex<()>>) -> Reaper {
+    fn new(pipeline: &gst::Pipeline, topology: Arc<std::sync::RwLock<()>>) -> Reaper {
         let (tx, rx) = mpsc::channel::<gst::Bin>();
         let topo = topology.clone();
         let pending = Arc::new((Mutex::new(0usize), std::sync::Condvar::new()));
@@ -380,7 +380,7 @@ impl Reaper {
             .spawn(move || {
                 for bin in rx {
                     {
-                        let _t = topo.lock().unwrap_or_else(|p| p.into_inner());
+                        let _t = topo.read().unwrap_or_else(|p| p.into_inner());
                         finish_bin(&bin, weak.upgrade().as_ref());
                     }
                     let (lock, cv) = &*p2;
@@ -405,11 +405,11 @@ impl Reaper {
             *lock.lock().unwrap_or_else(|p| p.into_inner()) += 1;
             if let Err(mpsc::SendError(bin)) = tx.send(bin) {
                 *lock.lock().unwrap_or_else(|p| p.into_inner()) -= 1;
-                let _t = self.topology.lock().unwrap_or_else(|p| p.into_inner());
+                let _t = self.topology.read().unwrap_or_else(|p| p.into_inner());
                 finish_bin(&bin, Some(pipeline));
             }
         } else {
-            let _t = self.topology.lock().unwrap_or_else(|p| p.into_inner());
+            let _t = self.topology.read().unwrap_or_else(|p| p.into_inner());
             finish_bin(&bin, Some(pipeline));
         }
     }
@@ -457,13 +457,13 @@ pub struct TeeManager {
     sensor_id: Arc<str>,
     branches: Mutex<HashMap<String, Branch>>,
     next_id: AtomicU64,
-    topology: Arc<Mutex<()>>,
+    topology: Arc<std::sync::RwLock<()>>,
     reaper: Reaper,
 }
 
 impl TeeManager {
     pub(crate) fn new(pipeline: gst::Pipeline, tee: gst::Element, sensor_id: Arc<str>) -> Self {
-        let topology = Arc::new(Mutex::new(()));
+        let topology = Arc::new(std::sync::RwLock::new(()));
         TeeManager {
             reaper: Reaper::new(&pipeline, topology.clone()),
             topology,
@@ -475,11 +475,18 @@ impl TeeManager {
         }
     }
 
-    /// The topology lock: held around every state change of the pipeline or of a bin in it, and
-    /// around adding or removing bins, so that these never run concurrently (two of them at
-    /// once can deadlock on GStreamer's state locks). Never held on a streaming thread.
-    pub(crate) fn topology(&self) -> std::sync::MutexGuard<'_, ()> {
-        self.topology.lock().unwrap_or_else(|p| p.into_inner())
+    /// The topology lock, shared: held while a bin of the pipeline is added, removed or changes
+    /// state (branches attaching, the reaper finishing one, the source being rebuilt). These may
+    /// run concurrently; what must not run beside them is a state change of the whole pipeline
+    /// (that can deadlock on GStreamer's state locks), which takes the lock exclusively.
+    /// Never held on a streaming thread.
+    pub(crate) fn topology(&self) -> std::sync::RwLockReadGuard<'_, ()> {
+        self.topology.read().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// The topology lock, exclusive: for state changes of the whole pipeline.
+    pub(crate) fn topology_exclusive(&self) -> std::sync::RwLockWriteGuard<'_, ()> {
+        self.topology.write().unwrap_or_else(|p| p.into_inner())
     }
 
     /// Waits until every detached branch has been set to NULL and removed from the pipeline;
