@@ -12,6 +12,7 @@ Run: ``make bench`` (or ``python -m bench.cpu_detector [--frames N]``).
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from typing import Any
 
@@ -159,23 +160,30 @@ def main() -> None:
     }
     # Warm up both.
     time_it(lambda f: det.native.detect(f, "RGB"), frames, 10)
-    timings: list[dict[str, int]] = []
+    walls: list[float] = []
+    overheads: list[float] = []
+    infer: list[float] = []
 
     def ours(f: np.ndarray) -> None:
         det.detect(f)
 
     def ours_native(f: np.ndarray) -> None:
-        timings.append(det.native.detect(f, "RGB")[1])
+        t0 = time.perf_counter()
+        _, t = det.native.detect(f, "RGB")
+        wall = (time.perf_counter() - t0) * 1e3
+        walls.append(wall)
+        infer.append(t["infer_us"] / 1e3)
+        overheads.append(wall - t["infer_us"] / 1e3)
 
     res["ours_ms"] = summary(time_it(ours, frames, args.frames))
     time_it(ours_native, frames, args.frames)
-    infer = [t["infer_us"] / 1e3 for t in timings]
-    total_native = [(t["preprocess_us"] + t["infer_us"] + t["decode_us"]) / 1e3 for t in timings]
+    res["ours_native_ms"] = summary(walls)
     res["ours_infer_ms"] = summary(infer)
-    res["ours_native_total_ms"] = summary(total_native)
+    res["ours_overhead_ms"] = summary(overheads)
+    # Everything around session.run in the same calls: preprocess, decode, binding.
     res["overhead_vs_bare_run_pct"] = (
-        res["ours_ms"]["p50"] / res["ours_infer_ms"]["p50"] - 1
-    ) * 100
+        res["ours_overhead_ms"]["p50"] / res["ours_infer_ms"]["p50"] * 100
+    )
     if cv2 is None:
         res["baseline"] = {
             "skipped": "opencv-python-headless not installed (make bench installs it)"
@@ -188,6 +196,10 @@ def main() -> None:
         res["bare_run_ms"] = summary(time_it(lambda x: base.run(x), xs, args.frames))  # type: ignore[arg-type]
         res["throughput_ratio"] = res["baseline_ms"]["p50"] / res["ours_ms"]["p50"]
     res["policy_leg"] = policy_cost(det, args.window)
+    # The same with ONNX Runtime on cores - 1 threads: one core left to the camera bus.
+    threads = max(1, (os.cpu_count() or 2) - 1)
+    spare = OnnxCpuDetector(det.manifest, intra_threads=threads)
+    res["policy_leg_spare_core"] = {"intra_threads": threads, **policy_cost(spare, args.window)}
     rows = [
         [
             "ours frame → ObjectsMetadata p50/p99 ms",
@@ -205,12 +217,16 @@ def main() -> None:
             ["bare session.run (Python API) p50 ms", f"{res['bare_run_ms']['p50']:.2f}"],
             ["throughput ours ÷ baseline (p50)", f"{res['throughput_ratio']:.2f}x"],
         ]
-    pl = res["policy_leg"]
+    pl, ps = res["policy_leg"], res["policy_leg_spare_core"]
     rows += [
         ["policy leg gaps with detector", pl["gaps"]],
         [
             "policy inter-arrival p99 with ÷ without",
             f"{pl['ratio']:.3f} ({pl['with_detector_p99_ms']:.2f} / {pl['quiet_p99_ms']:.2f} ms)",
+        ],
+        [
+            f"… with the detector on {ps['intra_threads']} thread(s) (gaps {ps['gaps']})",
+            f"{ps['ratio']:.3f} ({ps['runner_infer_ms_p50']:.1f} ms per inference)",
         ],
     ]
     table("CPU detector — NanoDet-g 416 on 1280x720 photos", ["metric", "value"], rows)

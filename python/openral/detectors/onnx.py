@@ -86,11 +86,24 @@ def _weights_path(manifest: DetectorManifest) -> Path:
 
 
 class OnnxCpuDetector(Detector):
-    """A NanoDet or RT-DETR ONNX model on ONNX Runtime's CPU provider; per-frame work in Rust."""
+    """A NanoDet or RT-DETR ONNX model on ONNX Runtime's CPU provider; per-frame work in Rust.
+
+    Args:
+        manifest: The skill manifest.
+        weights: Override of the manifest's model file.
+        intra_threads: ONNX Runtime's intra-op threads (default: its own choice, one per core).
+            On a small host, ``os.cpu_count() - 1`` leaves a core to the camera bus.
+    """
 
     tier = DetectorTier.CPU_ONNX
 
-    def __init__(self, manifest: DetectorManifest, weights: Path | None = None):
+    def __init__(
+        self,
+        manifest: DetectorManifest,
+        weights: Path | None = None,
+        *,
+        intra_threads: int | None = None,
+    ):
         super().__init__(manifest)
         pre = manifest.preprocessing
         if pre is None:
@@ -114,6 +127,7 @@ class OnnxCpuDetector(Detector):
             len(self.labels),
             float(c.score_threshold if c.score_threshold is not None else 0.0),
             float(nms),
+            intra_threads,
         )
 
     def detect(self, frame_rgb: np.ndarray[Any, Any], sensor_id: str = "cam0") -> ObjectsMetadata:
