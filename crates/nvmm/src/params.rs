@@ -5,45 +5,8 @@
 
 use crate::error::{Error, Result};
 
-/// The channel order of the model's three input planes.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum ColorOrder {
-    /// Plane 0 = red, 1 = green, 2 = blue.
-    Rgb,
-    /// Plane 0 = blue, 1 = green, 2 = red.
-    Bgr,
-}
-
-impl ColorOrder {
-    /// Parses `RGB` / `BGR` (case-insensitive).
-    pub fn parse(name: &str) -> Option<ColorOrder> {
-        match name.to_ascii_lowercase().as_str() {
-            "rgb" => Some(ColorOrder::Rgb),
-            "bgr" => Some(ColorOrder::Bgr),
-            _ => None,
-        }
-    }
-}
-
-/// How the frame is fitted into the model input.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum ResizeMode {
-    /// Scale each axis on its own to fill the input (aspect ratio not kept).
-    Stretch,
-    /// Scale uniformly to fit, centre, and fill the border with `pad_value`.
-    Letterbox,
-}
-
-impl ResizeMode {
-    /// Parses `stretch` / `letterbox` (case-insensitive).
-    pub fn parse(name: &str) -> Option<ResizeMode> {
-        match name.to_ascii_lowercase().as_str() {
-            "stretch" => Some(ResizeMode::Stretch),
-            "letterbox" => Some(ResizeMode::Letterbox),
-            _ => None,
-        }
-    }
-}
+// The same parameter types as the CPU tier (one manifest configures either tier).
+pub use detect::{ColorOrder, ResizeMode, Transform};
 
 /// Element type of the output tensor.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -179,34 +142,6 @@ impl PreprocessParams {
         std::array::from_fn(|c| {
             (f32::from(self.pad_value) * self.scale - self.mean[c]) * inv_std[c]
         })
-    }
-}
-
-/// Maps model-input coordinates back to frame pixels:
-/// `x_frame = (x_model - pad_x) / scale_x`, `y_frame = (y_model - pad_y) / scale_y`.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Transform {
-    /// Model pixels per frame pixel, horizontally.
-    pub scale_x: f32,
-    /// Model pixels per frame pixel, vertically.
-    pub scale_y: f32,
-    /// Left border of the content box in model pixels (letterbox), else 0.
-    pub pad_x: f32,
-    /// Top border of the content box in model pixels (letterbox), else 0.
-    pub pad_y: f32,
-}
-
-impl Transform {
-    /// Maps a model-input x coordinate to frame pixels.
-    #[inline]
-    pub fn x_to_frame(&self, x: f32) -> f32 {
-        (x - self.pad_x) / self.scale_x
-    }
-
-    /// Maps a model-input y coordinate to frame pixels.
-    #[inline]
-    pub fn y_to_frame(&self, y: f32) -> f32 {
-        (y - self.pad_y) / self.scale_y
     }
 }
 
