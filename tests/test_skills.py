@@ -539,3 +539,17 @@ def test_docstring_examples_run(module: ModuleType) -> None:
     result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
     assert result.attempted > 0
     assert result.failed == 0
+
+
+def test_doctor_reports_the_probe_and_each_skills_tier() -> None:
+    from typer.testing import CliRunner
+
+    from openral.cli import app
+
+    result = CliRunner().invoke(app, ["doctor"], terminal_width=200)
+    assert result.exit_code == 0, result.output
+    out = result.output
+    assert "GStreamer 1." in out and "ONNX Runtime" in out
+    assert "nanodet-coco" in out and "CPU_ONNX" in out
+    assert "omdet-turbo-indoor" in out and "ZEROSHOT_HF" in out
+    assert "locateanything-3b-nf4" in out and "VLM_SIDECAR" in out

@@ -5,7 +5,10 @@ from __future__ import annotations
 from rich.console import Console
 from rich.table import Table
 
+from openral.detectors import select_tier
 from openral.platform import GST_ELEMENTS, detect_platform
+from openral.schemas import DetectorManifest
+from openral.skills import SkillRegistry
 
 __all__ = ["doctor"]
 
@@ -37,3 +40,12 @@ def doctor() -> None:
     )
     for name, version in p.packages.items():
         console.print(f"[bold]{name}[/bold] {version or '[dim]not installed[/dim]'}")
+    skills = Table("skill", "engine", "tier", "why", title="Detector skills on this host")
+    registry = SkillRegistry.default()
+    for m in registry.list():
+        if isinstance(m, DetectorManifest):
+            tier, why = select_tier(m, p)
+            skills.add_row(m.name, str(m.resolved_engine), tier.value, why)
+    console.print(skills)
+    for err in registry.errors:
+        console.print(f"[red]invalid manifest[/red] {err}")

@@ -66,7 +66,14 @@ def select_tier(
         if platform is not None and not platform.has_cuda:
             why += " (its NF4 model needs a CUDA GPU, which this host lacks)"
         return DetectorTier.VLM_SIDECAR, why
-    return DetectorTier.CPU_ONNX, "ONNX engine on ONNX Runtime's CPU provider"
+    why = "ONNX engine on ONNX Runtime's CPU provider"
+    if platform is not None and platform.has_cuda:
+        # The zero-copy GPU tier (crates/nvmm) is not wired to the bus yet: say so rather than
+        # pretend, until it is.
+        why += " (a CUDA GPU is present; the zero-copy GPU tier is not available in this build)"
+    elif platform is not None:
+        why += " (no CUDA driver on this host)"
+    return DetectorTier.CPU_ONNX, why
 
 
 def build_manifest_detector(manifest: AnyManifest, *, weights: Path | None = None) -> Detector:
