@@ -553,3 +553,16 @@ def test_doctor_reports_the_probe_and_each_skills_tier() -> None:
     assert "nanodet-coco" in out and "CPU_ONNX" in out
     assert "omdet-turbo-indoor" in out and "ZEROSHOT_HF" in out
     assert "locateanything-3b-nf4" in out and "VLM_SIDECAR" in out
+
+
+def test_the_gpu_kernel_compiles_without_a_gpu() -> None:
+    import pytest
+
+    from openral.gpu import compile_kernel, nvrtc_info, wheel_nvrtc
+
+    if wheel_nvrtc() is None and not __import__("os").environ.get("OPENRAL_NVRTC"):
+        pytest.skip("NVRTC not installed (pip install nvidia-cuda-nvrtc==13.0.88)")
+    info = nvrtc_info()
+    assert info["version"][0] == 13 and 90 in info["archs"]
+    for arch in ((7, 5), (8, 7), (9, 0)):
+        assert compile_kernel(*arch) > 1000

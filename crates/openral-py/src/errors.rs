@@ -38,6 +38,11 @@ pub fn bus(e: teebus::Error) -> PyErr {
     Python::attach(|py| openral_error(py, class, e.to_string(), None))
 }
 
+/// Every GPU-tier error is a `GpuError`.
+pub fn gpu(e: nvmm::Error) -> PyErr {
+    Python::attach(|py| openral_error(py, "GpuError", e.to_string(), None))
+}
+
 /// Every inference error is a `DetectorError`, with the variant's stable `.code`.
 pub fn detect(e: detect::Error) -> PyErr {
     Python::attach(|py| openral_error(py, "DetectorError", e.to_string(), Some(e.code())))

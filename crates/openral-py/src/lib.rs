@@ -4,6 +4,7 @@
 mod bus;
 mod detect;
 mod errors;
+mod gpu;
 
 use pyo3::prelude::*;
 
@@ -17,6 +18,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(bus::gstreamer_version, m)?)?;
     m.add_function(wrap_pyfunction!(bus::has_element, m)?)?;
     detect::register(m)?;
+    gpu::register(m)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from openral.detectors import select_tier
+from openral.errors import GpuError
+from openral.gpu import nvrtc_info
 from openral.platform import GST_ELEMENTS, detect_platform
 from openral.schemas import DetectorManifest
 from openral.skills import SkillRegistry
@@ -30,6 +33,13 @@ def doctor() -> None:
             console.print(f"  GPU {d.index}: {d.name}, compute {cc}, {d.total_memory_mb} MiB")
     else:
         console.print(f"[bold]CUDA[/bold] [dim]{p.cuda_error}[/dim]")
+    try:
+        nv = nvrtc_info()
+        archs = ", ".join(f"sm_{a}" for a in nv["archs"])
+        nv_version = f"{nv['version'][0]}.{nv['version'][1]}"
+        console.print(f"[bold]NVRTC[/bold] {nv_version} at {nv['path']} (targets {archs})")
+    except GpuError as e:
+        console.print(f"[bold]NVRTC[/bold] [dim]{escape(str(e))}[/dim]")
     console.print(
         f"[bold]GStreamer CUDA memory[/bold] {'yes' if p.gst_cuda else 'no'}; "
         f"[bold]DeepStream/NVMM[/bold] {'yes' if p.deepstream else 'no'}"
