@@ -59,34 +59,30 @@ pub struct PreprocessParams {
 }
 
 impl PreprocessParams {
-    /// NanoDet-g COCO 416: BGR, ImageNet mean/std in 0..255 units, stretch, fp32.
-    pub fn nanodet_416() -> Self {
+    /// The kernel's parameters for a CPU-tier preprocessing config (the same manifest block
+    /// configures either tier) and an output element type.
+    pub fn from_config(c: &detect::PreprocessConfig, dtype: DType) -> Self {
         PreprocessParams {
-            width: 416,
-            height: 416,
-            color_order: ColorOrder::Bgr,
-            scale: 1.0,
-            mean: [103.53, 116.28, 123.675],
-            std: [57.375, 57.12, 58.395],
-            resize: ResizeMode::Stretch,
-            pad_value: 0,
-            dtype: DType::F32,
+            width: c.width,
+            height: c.height,
+            color_order: c.color_order,
+            scale: c.scale,
+            mean: c.mean,
+            std: c.std,
+            resize: c.resize,
+            pad_value: c.pad_value,
+            dtype,
         }
     }
 
-    /// The RT-DETR / D-FINE deploy input: RGB / 255 at 640x640, stretch, fp32.
+    /// NanoDet-g COCO 416, fp32 (see `detect::PreprocessConfig::nanodet_416`).
+    pub fn nanodet_416() -> Self {
+        Self::from_config(&detect::PreprocessConfig::nanodet_416(), DType::F32)
+    }
+
+    /// The RT-DETR / D-FINE deploy input, fp32 (see `detect::PreprocessConfig::rtdetr_640`).
     pub fn rtdetr_640() -> Self {
-        PreprocessParams {
-            width: 640,
-            height: 640,
-            color_order: ColorOrder::Rgb,
-            scale: 1.0 / 255.0,
-            mean: [0.0; 3],
-            std: [1.0; 3],
-            resize: ResizeMode::Stretch,
-            pad_value: 114,
-            dtype: DType::F32,
-        }
+        Self::from_config(&detect::PreprocessConfig::rtdetr_640(), DType::F32)
     }
 
     /// Number of elements of the `[1, 3, H, W]` output tensor.
