@@ -6,6 +6,11 @@ export OPENRAL_BENCH_OUT=$OUT/bench
 T0=$(date +%s); DEADLINE=${DEADLINE:-320}
 el() { echo "[t+$(( $(date +%s) - T0 ))s] $*"; }
 left() { local l=$(( DEADLINE - ($(date +%s) - T0) )); [ $l -gt $1 ] && echo $1 || echo $(( l > 5 ? l : 5 )); }
+# torchvision (the hf extra's image ops) where the machine lacks it: carried in .gpu/opt
+if ! python3 -c "import torchvision" 2>/dev/null && ls .gpu/opt/torchvision-*.whl >/dev/null 2>&1; then
+  python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site-opt .gpu/opt/torchvision-*.whl
+  export PYTHONPATH=$PYTHONPATH:/tmp/site-opt
+fi
 bash .gpu/probe.sh > $OUT/probe.txt 2>&1; grep -E "torch|ort|tf |pytest|upload|nv12|ncu:|nsys:" $OUT/probe.txt
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
 el "pytest tests/test_gpu.py"
@@ -20,4 +25,6 @@ el "nvmm"
  timeout $(left 40) ./nvmm_selfcheck --json $OUT/nvmm_selfcheck.json > $OUT/selfcheck.txt 2>&1; echo "selfcheck rc=$?"; grep -vE "^(astronaut|coffee|grace_hopper) " $OUT/selfcheck.txt | tail -20; echo "FAIL rows: $(grep -c FAIL $OUT/selfcheck.txt)")
 el "torch eager"
 timeout $(left 20) python3 bench/gpu/torch_eager.py --iters 500 > $OUT/torch_eager.json 2>&1; tail -2 $OUT/torch_eager.json
+el "open vocab (OmDet on cuda)"
+timeout $(left 90) python3 -m bench.open_vocab --device cuda --full-size --frames ${OV_FRAMES:-20} --sidecar-frames 50 > $OUT/open_vocab.txt 2>&1; echo "rc=$?"; tail -14 $OUT/open_vocab.txt
 el "done"

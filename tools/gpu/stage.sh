@@ -30,7 +30,11 @@ strip python/openral/_native.abi3.so
 python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
   --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 \
   -d .gpu/whl pydantic pydantic-core annotated-types typing-inspection typing_extensions rich \
-  markdown-it-py mdurl pygments typer click shellingham pytest pluggy iniconfig pillow
+  markdown-it-py mdurl pygments typer click shellingham pytest pluggy iniconfig pillow pyzmq
+# torchvision matching the machine's torch (installed there only if it lacks one)
+mkdir -p .gpu/opt
+python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
+  --platform manylinux_2_28_x86_64 -d .gpu/opt "torchvision==${TORCHVISION:-0.26.*}"
 .venv/bin/python - <<'PY'
 import shutil, sys
 sys.path.insert(0, "tests")
