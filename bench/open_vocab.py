@@ -252,11 +252,15 @@ def main() -> None:
     ap.add_argument("--model", default=None, help="an OmDet-Turbo checkpoint folder")
     ap.add_argument("--full-size", action="store_true", help="random weights, real dimensions")
     ap.add_argument("--device", default="cpu", help="torch device for OmDet (cpu, cuda)")
+    ap.add_argument("--parts", default="omdet,sidecar", help="which parts to run (comma separated)")
     args = ap.parse_args()
     out: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        if all(importlib.util.find_spec(x) for x in ("torch", "transformers", "torchvision")):
+        parts = {p.strip() for p in args.parts.split(",")}
+        if "omdet" not in parts:
+            out["omdet"] = {"skipped": "not asked for (--parts)"}
+        elif all(importlib.util.find_spec(x) for x in ("torch", "transformers", "torchvision")):
             out["omdet"] = o = bench_omdet(args, tmp)
             table(
                 f"OmDet-Turbo, {o['classes']} classes, {o['model']}, {o['device']} "
@@ -275,7 +279,9 @@ def main() -> None:
         else:
             out["omdet"] = {"skipped": "the hf extra (torch, transformers, torchvision) is missing"}
             print("OmDet part skipped: the hf extra is not installed")
-        if all(importlib.util.find_spec(x) for x in ("zmq", "msgpack")):
+        if "sidecar" not in parts:
+            out["sidecar"] = {"skipped": "not asked for (--parts)"}
+        elif all(importlib.util.find_spec(x) for x in ("zmq", "msgpack")):
             out["sidecar"] = s = bench_sidecar(args, tmp)
             fit = s["fit_and_jpeg_ms"]
             rows = [["bare scripted backend call (in process)", s["bare_ms"]["p50"],
