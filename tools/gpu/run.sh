@@ -27,4 +27,6 @@ el "torch eager"
 timeout $(left 20) python3 bench/gpu/torch_eager.py --iters 500 > $OUT/torch_eager.json 2>&1; tail -2 $OUT/torch_eager.json
 el "open vocab (OmDet on cuda)"
 timeout $(left 90) python3 -m bench.open_vocab --device cuda --full-size --frames ${OV_FRAMES:-20} --parts omdet > $OUT/open_vocab.txt 2>&1; echo "rc=$?"; tail -14 $OUT/open_vocab.txt
+el "nvdec probe"
+timeout $(left 50) bash .gpu/nvdec_probe.sh > $OUT/nvdec.txt 2>&1; tail -25 $OUT/nvdec.txt
 el "done"

@@ -15,7 +15,11 @@ cd "$(dirname "$0")/../.."
 mkdir -p .gpu/nvmm .gpu/teebus .gpu/whl .gpu/photos
 [ -d .gpu/debs ] || bash "$GST_DEBS_SCRIPT" .gpu/debs
 cp "$PRELUDE" .gpu/prelude.sh
-cp tools/gpu/run.sh tools/gpu/probe.sh .gpu/
+cp tools/gpu/run.sh tools/gpu/probe.sh tools/gpu/nvdec_probe.sh .gpu/
+# a small H.264 file for the NVDEC probe (120 frames of 1280x720)
+[ -f .gpu/probe720.mp4 ] || gst-launch-1.0 -q videotestsrc num-buffers=120 pattern=ball \
+  ! video/x-raw,format=I420,width=1280,height=720,framerate=30/1 ! openh264enc ! h264parse \
+  ! mp4mux ! filesink location=.gpu/probe720.mp4
 cargo build --release -p nvmm --example nvmm_selfcheck
 cp target/release/examples/nvmm_selfcheck .gpu/nvmm/
 for t in "nvmm gpu" "nvmm nvrtc" "teebus cuda"; do
