@@ -13,6 +13,7 @@ if ! python3 -c "import torchvision" 2>/dev/null && ls .gpu/opt/torchvision-*.wh
 fi
 bash .gpu/probe.sh > $OUT/probe.txt 2>&1; grep -E "torch|ort|tf |pytest|upload|nv12|ncu:|nsys:" $OUT/probe.txt
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
+COLUMNS=140 timeout 40 python3 -m openral doctor > $OUT/doctor.txt 2>&1; grep -E "^(CUDA|NVRTC|GStreamer CUDA|ONNX|torch)|nanodet|cuda  " $OUT/doctor.txt
 el "pytest tests/test_gpu.py"
 timeout $(left 140) python3 -m pytest tests/test_gpu.py -v -rs -s -p no:cacheprovider > $OUT/pytest-gpu.txt 2>&1; echo "rc=$?"; grep -E "PASSED|FAILED|ERROR|SKIPPED|Error:|assert |passed|failed|memcpy|copies" $OUT/pytest-gpu.txt | head -50
 el "bench end to end"
