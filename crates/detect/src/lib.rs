@@ -87,8 +87,8 @@ pub use decode::{
 };
 pub use error::{Error, Result};
 pub use preprocess::{
-    preprocess, ColorOrder, ImageView, PixelFormat, PreprocessConfig, Preprocessor, ResizeMode,
-    Transform,
+    preprocess, ColorOrder, ContentBox, ImageView, PixelFormat, PreprocessConfig, Preprocessor,
+    ResizeMode, Transform,
 };
 pub use runner::{DetectorRunner, FrameDetections, RunnerStats};
 pub use runtime::RuntimeInfo;

@@ -270,6 +270,19 @@ impl PreprocessConfig {
         3 * self.width * self.height
     }
 
+    /// `1 / std[c]`, computed once in f32 (both tiers normalise with these factors).
+    pub fn inv_std(&self) -> [f32; 3] {
+        self.std.map(|s| 1.0 / s)
+    }
+
+    /// The normalised letterbox fill of each plane: `(pad_value * scale - mean[c]) * inv_std[c]`.
+    pub fn pad(&self) -> [f32; 3] {
+        let inv_std = self.inv_std();
+        std::array::from_fn(|c| {
+            (f32::from(self.pad_value) * self.scale - self.mean[c]) * inv_std[c]
+        })
+    }
+
     /// Checks sizes and normalisation constants.
     ///
     /// # Errors
@@ -348,17 +361,27 @@ impl Transform {
     }
 }
 
-/// Where the resized frame lands inside the model input.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-struct ContentBox {
-    x: usize,
-    y: usize,
-    w: usize,
-    h: usize,
+/// Where the resized frame lands inside the model input, in model pixels.
+///
+/// Stretch: the whole `W x H` input. Letterbox: `s = min(W / w, H / h)` (f64),
+/// `cw = clamp(round(w * s), 1, W)`, `ch = clamp(round(h * s), 1, H)` (round half away from
+/// zero), `x = (W - cw) / 2`, `y = (H - ch) / 2` (integer division). The GPU tier's kernel
+/// places the frame by the same box.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct ContentBox {
+    /// Left edge.
+    pub x: usize,
+    /// Top edge.
+    pub y: usize,
+    /// Width.
+    pub w: usize,
+    /// Height.
+    pub h: usize,
 }
 
 impl ContentBox {
-    fn new(frame_w: usize, frame_h: usize, config: &PreprocessConfig) -> Self {
+    /// The box of a `frame_w x frame_h` frame (both non-zero) under `config`.
+    pub fn new(frame_w: usize, frame_h: usize, config: &PreprocessConfig) -> Self {
         let (out_w, out_h) = (config.width, config.height);
         match config.resize {
             ResizeMode::Stretch => ContentBox {
@@ -381,7 +404,8 @@ impl ContentBox {
         }
     }
 
-    fn transform(&self, frame_w: usize, frame_h: usize) -> Transform {
+    /// The model-to-frame mapping for a `frame_w x frame_h` frame placed in this box.
+    pub fn transform(&self, frame_w: usize, frame_h: usize) -> Transform {
         Transform {
             scale_x: self.w as f32 / frame_w as f32,
             scale_y: self.h as f32 / frame_h as f32,
@@ -451,10 +475,7 @@ impl Plan {
             ColorOrder::Rgb => rgb[0],
             ColorOrder::Bgr => rgb[2],
         };
-        let inv_std = config.std.map(|s| 1.0 / s);
-        let pad = std::array::from_fn(|c| {
-            (f32::from(config.pad_value) * config.scale - config.mean[c]) * inv_std[c]
-        });
+        let (inv_std, pad) = (config.inv_std(), config.pad());
         Plan {
             key: (image.width, image.height, image.format),
             content,

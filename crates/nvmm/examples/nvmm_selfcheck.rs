@@ -21,8 +21,7 @@ mod common;
 use std::time::Instant;
 
 use common::{
-    detect_config, detect_format, max_abs_diff, max_ulp_f16, param_sets, surface_of, with_dtype,
-    DevBuf, Packed,
+    detect_format, max_abs_diff, max_ulp_f16, param_sets, surface_of, with_dtype, DevBuf, Packed,
 };
 use cudarc::driver::{result, sys};
 use nvmm::reference::{preprocess, preprocess_f16};
@@ -126,7 +125,7 @@ fn correctness(gpu: &Gpu, json: &mut serde_json::Value) -> usize {
                 let vs_detect = detect_format(format).map(|df| {
                     let view = detect::ImageView::new(&p.bytes, w, h, p.pitch[0], df).unwrap();
                     let mut theirs = vec![0f32; params.tensor_len()];
-                    detect::preprocess(&view, &detect_config(&params), &mut theirs).unwrap();
+                    detect::preprocess(&view, &params.config, &mut theirs).unwrap();
                     max_abs_diff(&want, &theirs)
                 });
                 let ok = err <= 1e-5 && ulp <= 1 && vs_detect.is_none_or(|d| d <= 1e-5);
@@ -268,7 +267,7 @@ fn timing(gpu: &Gpu, iters: usize, json: &mut serde_json::Value) {
     let p = Packed::new(&rgb, w, h, SurfaceFormat::Rgba, 0);
     let view =
         detect::ImageView::new(&p.bytes, w, h, p.pitch[0], detect::PixelFormat::Rgba).unwrap();
-    let cfg = detect_config(&PreprocessParams::rtdetr_640());
+    let cfg = PreprocessParams::rtdetr_640().config;
     let mut cpu = detect::Preprocessor::new(cfg).unwrap();
     let mut out = vec![0f32; 3 * 640 * 640];
     let mut times: Vec<f64> = (0..30)

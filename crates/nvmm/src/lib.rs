@@ -78,5 +78,7 @@ pub use error::{Error, Result};
 pub use gpu::{
     devices, driver_present, DeviceInfo, DeviceTensor, Gpu, KernelBuild, Preprocessor, Stream,
 };
-pub use params::{ColorOrder, ContentBox, DType, PreprocessParams, ResizeMode, Transform};
+pub use params::{
+    ColorOrder, ContentBox, DType, PreprocessConfig, PreprocessParams, ResizeMode, Transform,
+};
 pub use surface::{GpuSurface, SurfaceFormat};

@@ -4,21 +4,23 @@
 
 mod common;
 
-use common::{detect_config, detect_format, max_abs_diff, param_sets, Packed};
+use common::{detect_format, max_abs_diff, param_sets, Packed};
 use nvmm::reference::{preprocess, preprocess_f16, HostFrame};
-use nvmm::{ColorOrder, DType, PreprocessParams, ResizeMode, SurfaceFormat};
+use nvmm::{ColorOrder, DType, PreprocessConfig, PreprocessParams, ResizeMode, SurfaceFormat};
 
 /// Raw values out: scale 1, mean 0, std 1, RGB planes.
 fn raw(width: usize, height: usize, resize: ResizeMode) -> PreprocessParams {
     PreprocessParams {
-        width,
-        height,
-        color_order: ColorOrder::Rgb,
-        scale: 1.0,
-        mean: [0.0; 3],
-        std: [1.0; 3],
-        resize,
-        pad_value: 0,
+        config: PreprocessConfig {
+            width,
+            height,
+            color_order: ColorOrder::Rgb,
+            scale: 1.0,
+            mean: [0.0; 3],
+            std: [1.0; 3],
+            resize,
+            pad_value: 0,
+        },
         dtype: DType::F32,
     }
 }
@@ -155,7 +157,7 @@ fn letterbox_rounding_follows_the_cpu_tier() {
     let cb = nvmm::ContentBox::new(1280, 720, &params);
     assert_eq!((cb.x, cb.y, cb.w, cb.h), (0, 91, 416, 234));
     let t = nvmm::ContentBox::new(1280, 720, &params).transform(1280, 720);
-    let d = detect::Transform::for_frame(1280, 720, &detect_config(&params)).unwrap();
+    let d = detect::Transform::for_frame(1280, 720, &params.config).unwrap();
     assert_eq!(
         (t.scale_x, t.scale_y, t.pad_x, t.pad_y),
         (d.scale_x, d.scale_y, d.pad_x, d.pad_y)
@@ -223,7 +225,7 @@ fn compare_with_detect(p: &Packed, params: &PreprocessParams, what: &str) -> f32
     )
     .unwrap();
     let mut theirs = vec![0f32; params.tensor_len()];
-    detect::preprocess(&view, &detect_config(params), &mut theirs).unwrap();
+    detect::preprocess(&view, &params.config, &mut theirs).unwrap();
     let d = max_abs_diff(&ours, &theirs);
     assert!(d <= 1e-5, "{what}: max |reference - detect| = {d}");
     d
@@ -278,14 +280,16 @@ fn matches_the_numpy_reference() {
             std::array::from_fn(|i| a[i].as_f64().unwrap() as f32)
         };
         let params = PreprocessParams {
-            width: c["width"].as_u64().unwrap() as usize,
-            height: c["height"].as_u64().unwrap() as usize,
-            color_order: ColorOrder::parse(c["color_order"].as_str().unwrap()).unwrap(),
-            scale: c["scale"].as_f64().unwrap() as f32,
-            mean: f3("mean"),
-            std: f3("std"),
-            resize: ResizeMode::parse(c["resize"].as_str().unwrap()).unwrap(),
-            pad_value: c["pad_value"].as_u64().unwrap() as u8,
+            config: PreprocessConfig {
+                width: c["width"].as_u64().unwrap() as usize,
+                height: c["height"].as_u64().unwrap() as usize,
+                color_order: ColorOrder::parse(c["color_order"].as_str().unwrap()).unwrap(),
+                scale: c["scale"].as_f64().unwrap() as f32,
+                mean: f3("mean"),
+                std: f3("std"),
+                resize: ResizeMode::parse(c["resize"].as_str().unwrap()).unwrap(),
+                pad_value: c["pad_value"].as_u64().unwrap() as u8,
+            },
             dtype: DType::F32,
         };
         let frame = HostFrame::packed(&rgb, w, h, w * 3, SurfaceFormat::Rgb).unwrap();

@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use nvmm::{ColorOrder, DType, PreprocessParams, ResizeMode, SurfaceFormat};
+use nvmm::{DType, PreprocessParams, ResizeMode, SurfaceFormat};
 
 /// `tests/fixtures/detect` of the repository: next to this crate when built here, else
 /// `$OPENRAL_FIXTURES` or `./tests/fixtures/detect` (the GPU machine runs from the repo root).
@@ -158,26 +158,6 @@ pub fn detect_format(f: SurfaceFormat) -> Option<detect::PixelFormat> {
         SurfaceFormat::Bgrx => detect::PixelFormat::Bgrx,
         SurfaceFormat::Nv12 => return None,
     })
-}
-
-/// The same model input, as the CPU tier spells it.
-pub fn detect_config(p: &PreprocessParams) -> detect::PreprocessConfig {
-    detect::PreprocessConfig {
-        width: p.width,
-        height: p.height,
-        color_order: match p.color_order {
-            ColorOrder::Rgb => detect::ColorOrder::Rgb,
-            ColorOrder::Bgr => detect::ColorOrder::Bgr,
-        },
-        scale: p.scale,
-        mean: p.mean,
-        std: p.std,
-        resize: match p.resize {
-            ResizeMode::Stretch => detect::ResizeMode::Stretch,
-            ResizeMode::Letterbox => detect::ResizeMode::Letterbox,
-        },
-        pad_value: p.pad_value,
-    }
 }
 
 /// Parameter sets that cover both channel orders, both resize modes, up- and downscaling,
