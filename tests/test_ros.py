@@ -443,20 +443,26 @@ def test_bridge_stops_cleanly_and_drops_late_results(domain: int):
 def test_ctrl_c_stops_cleanly_without_losing_the_last_messages(domain: int, peer_factory: Any):
     peer = peer_factory("--objects", OBJECTS)
     script = REPO / "tests" / "ros_helpers" / "publish_until_interrupted.py"
-    proc = subprocess.Popen(
-        [sys.executable, str(script), "200"], stdout=subprocess.PIPE, text=True, env=_peer_env()
-    )
-    try:
+    with subprocess.Popen(
+        [sys.executable, str(script), "200"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=_peer_env(),
+    ) as proc:
         assert proc.stdout is not None
         assert proc.stdout.readline().strip() == "PUBLISHING"
         time.sleep(1.0)
         proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=20)
-    finally:
-        if proc.poll() is None:
+        try:
+            out, err = proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGUSR1)  # faulthandler: every thread's stack to stderr
+            time.sleep(2.0)
             proc.kill()
-        proc.wait()
-    assert proc.returncode == 0, out
+            out, err = proc.communicate()
+            pytest.fail(f"the publisher did not stop after Ctrl-C; its stacks:\n{err}")
+    assert proc.returncode == 0, out + err
     published = int(out.split("PUBLISHED")[-1])
     got = peer.result()["objects"]
     # Ctrl-C may land between a publish and its count: one more received than counted is fine.

@@ -8,6 +8,8 @@ It waits for a subscriber before publishing and prints ``PUBLISHING`` when it st
 
 from __future__ import annotations
 
+import faulthandler
+import signal
 import sys
 import time
 
@@ -17,6 +19,7 @@ from openral.schemas import BBox, ObjectDetection2D, ObjectsMetadata
 
 def main() -> int:
     hz = float(sys.argv[1]) if len(sys.argv) > 1 else 50.0
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # the test dumps stacks on a hang
     bridge = RosBridge(None).start()
     try:
         while bridge.stats().objects_subscribers < 1:

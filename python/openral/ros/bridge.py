@@ -413,8 +413,14 @@ class RosBridge:
         if self._image_thread is not None:
             self._image_thread.join(5.0)
             self._image_thread = None
-        with self._pub_lock:
-            self._running = False
+        # A Ctrl-C that lands between a publisher's acquire and its ``with`` block leaves the
+        # lock taken for good; stopping must not hang on it (nothing publishes past this point).
+        locked = self._pub_lock.acquire(timeout=2.0)
+        self._running = False
+        if locked:
+            self._pub_lock.release()
+        else:
+            log.warning("ROS: a publisher was interrupted holding the bridge lock; stopping anyway")
         node, executor, ctx = self._node, self._executor, self._context
         flush = self.config.flush_timeout_s if timeout is None else timeout
         if node is not None:
