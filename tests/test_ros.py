@@ -41,10 +41,30 @@ OBJECTS = "/openral/perception/objects"
 QUERY = "/openral/perception/detector_query"
 
 
+_USED_DOMAINS: set[int] = set()
+
+
+def _fresh_domain() -> int:
+    """A ROS domain no earlier test of this session used and no Fast DDS shared-memory port of
+    another process occupies (``/dev/shm/fastdds_port<N>``, N in the domain's 250-port range):
+    a participant killed uncleanly leaves its port segments behind, and a later writer in the
+    same domain can block on them."""
+    shm = Path("/dev/shm")
+    busy = set()
+    for f in shm.glob("fastdds_port*") if shm.is_dir() else ():
+        digits = f.name.removeprefix("fastdds_port").split("_")[0]
+        if digits.isdigit():
+            busy.add((int(digits) - 7400) // 250)
+    free = [d for d in range(100, 201) if d not in _USED_DOMAINS and d not in busy]
+    d = random.choice(free or [d for d in range(100, 201) if d not in _USED_DOMAINS])
+    _USED_DOMAINS.add(d)
+    return d
+
+
 @pytest.fixture
 def domain(monkeypatch: pytest.MonkeyPatch) -> int:
-    """A random ROS domain for this test, discovery on this host only."""
-    d = random.randint(100, 200)
+    """A fresh ROS domain for this test (see :func:`_fresh_domain`), discovery on this host only."""
+    d = _fresh_domain()
     monkeypatch.setenv("ROS_DOMAIN_ID", str(d))
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     return d
@@ -81,9 +101,15 @@ class Peer:
         return data
 
     def kill(self) -> None:
+        """Stops the peer, cleanly where it can (a SIGKILLed participant leaves its Fast DDS
+        shared-memory segments behind)."""
         if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait()
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
         self._close()
 
     def _close(self) -> None:
