@@ -20,6 +20,9 @@ from openral.schemas import BBox, ObjectDetection2D, ObjectsMetadata
 def main() -> int:
     hz = float(sys.argv[1]) if len(sys.argv) > 1 else 50.0
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # the test dumps stacks on a hang
+    # A shell that starts a job in the background starts it with SIGINT ignored, and Python then
+    # installs no KeyboardInterrupt handler: this program is about Ctrl-C, so it takes it back.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     bridge = RosBridge(None).start()
     try:
         while bridge.stats().objects_subscribers < 1:
