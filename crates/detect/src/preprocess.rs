@@ -265,6 +265,21 @@ impl PreprocessConfig {
         }
     }
 
+    /// Pixel values as they are (scale 1, mean 0, std 1) in RGB planes: what the resize alone
+    /// does, for inspection and tests.
+    pub fn raw(width: usize, height: usize, resize: ResizeMode) -> Self {
+        PreprocessConfig {
+            width,
+            height,
+            color_order: ColorOrder::Rgb,
+            scale: 1.0,
+            mean: [0.0; 3],
+            std: [1.0; 3],
+            resize,
+            pad_value: 0,
+        }
+    }
+
     /// Number of f32 values of the output tensor (`3 * W * H`).
     pub fn tensor_len(&self) -> usize {
         3 * self.width * self.height

@@ -21,16 +21,7 @@ const ALL_FORMATS: [PixelFormat; 6] = [
 
 /// Raw values out: scale 1, mean 0, std 1, RGB planes.
 fn raw(width: usize, height: usize, resize: ResizeMode) -> PreprocessConfig {
-    PreprocessConfig {
-        width,
-        height,
-        color_order: ColorOrder::Rgb,
-        scale: 1.0,
-        mean: [0.0; 3],
-        std: [1.0; 3],
-        resize,
-        pad_value: 0,
-    }
+    PreprocessConfig::raw(width, height, resize)
 }
 
 /// Packs `rgb` (w x h x 3) into `format` with `extra` junk bytes at the end of each row.

@@ -10,19 +10,7 @@ use nvmm::{ColorOrder, DType, PreprocessConfig, PreprocessParams, ResizeMode, Su
 
 /// Raw values out: scale 1, mean 0, std 1, RGB planes.
 fn raw(width: usize, height: usize, resize: ResizeMode) -> PreprocessParams {
-    PreprocessParams {
-        config: PreprocessConfig {
-            width,
-            height,
-            color_order: ColorOrder::Rgb,
-            scale: 1.0,
-            mean: [0.0; 3],
-            std: [1.0; 3],
-            resize,
-            pad_value: 0,
-        },
-        dtype: DType::F32,
-    }
+    PreprocessParams::from_config(&PreprocessConfig::raw(width, height, resize), DType::F32)
 }
 
 /// The 2x2 test image: R = 40x + 80y, G = R + 10, B = R + 20 (linear, so bilinear
