@@ -3,31 +3,15 @@
 
 use std::path::PathBuf;
 
-/// `tests/fixtures/detect` of the repository.
-pub fn fixtures() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/detect")
-}
+#[path = "../../../../tests/fixtures/detect/fixtures.rs"]
+mod fixture_files;
+#[allow(unused_imports)] // each test binary uses some of them
+pub use fixture_files::{fixtures, json, photo};
 
 /// The bundled NanoDet model (copied into the repository under rskills/).
 pub fn nanodet_model() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("../../rskills/nanodet-coco/nanodet-g-416-coco.onnx")
-}
-
-pub fn json(name: &str) -> serde_json::Value {
-    let text = std::fs::read_to_string(fixtures().join(name)).expect("fixture JSON");
-    serde_json::from_str(&text).expect("valid JSON")
-}
-
-/// A photo fixture: packed RGB bytes, width, height.
-pub fn photo(name: &str) -> (Vec<u8>, usize, usize) {
-    let index = json("photos.json");
-    let meta = &index[name];
-    let w = meta["width"].as_u64().unwrap() as usize;
-    let h = meta["height"].as_u64().unwrap() as usize;
-    let bytes = std::fs::read(fixtures().join(meta["file"].as_str().unwrap())).unwrap();
-    assert_eq!(bytes.len(), w * h * 3, "{name}: size");
-    (bytes, w, h)
 }
 
 /// Loads ONNX Runtime from $ORT_DYLIB_PATH, or returns `None` after printing why the caller

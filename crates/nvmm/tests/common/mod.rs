@@ -6,36 +6,10 @@ use std::path::{Path, PathBuf};
 
 use nvmm::{DType, PreprocessParams, ResizeMode, SurfaceFormat};
 
-/// `tests/fixtures/detect` of the repository: next to this crate when built here, else
-/// `$OPENRAL_FIXTURES` or `./tests/fixtures/detect` (the GPU machine runs from the repo root).
-pub fn fixtures() -> PathBuf {
-    let candidates = [
-        std::env::var_os("OPENRAL_FIXTURES").map(PathBuf::from),
-        Some(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/detect")),
-        Some(PathBuf::from("tests/fixtures/detect")),
-    ];
-    candidates
-        .into_iter()
-        .flatten()
-        .find(|p| p.join("photos.json").is_file())
-        .expect("tests/fixtures/detect with photos.json")
-}
-
-pub fn json(name: &str) -> serde_json::Value {
-    let text = std::fs::read_to_string(fixtures().join(name)).expect("fixture JSON");
-    serde_json::from_str(&text).expect("valid JSON")
-}
-
-/// A photo fixture: packed RGB bytes, width, height.
-pub fn photo(name: &str) -> (Vec<u8>, usize, usize) {
-    let index = json("photos.json");
-    let meta = &index[name];
-    let w = meta["width"].as_u64().unwrap() as usize;
-    let h = meta["height"].as_u64().unwrap() as usize;
-    let bytes = std::fs::read(fixtures().join(meta["file"].as_str().unwrap())).unwrap();
-    assert_eq!(bytes.len(), w * h * 3, "{name}: size");
-    (bytes, w, h)
-}
+#[path = "../../../../tests/fixtures/detect/fixtures.rs"]
+mod fixture_files;
+#[allow(unused_imports)] // each test binary uses some of them
+pub use fixture_files::{fixtures, json, photo};
 
 pub const PHOTOS: [&str; 3] = ["astronaut", "coffee", "grace_hopper"];
 
