@@ -200,14 +200,7 @@ impl CudaFrame {
             .structure(0)
             .and_then(|s| s.get::<i32>("cuda-device-id").ok())
             .unwrap_or(0);
-        let crate::frame::SampleParts {
-            info,
-            format,
-            buffer,
-            id,
-            pts_ns,
-            capture_ns,
-        } = crate::frame::sample_parts(sample)?;
+        let p = crate::frame::sample_parts(sample)?;
         let mut vframe: Box<MaybeUninit<gst_video::ffi::GstVideoFrame>> =
             Box::new(MaybeUninit::zeroed());
         // SAFETY: gst_video_frame_map fills the frame and takes its own buffer reference
@@ -215,8 +208,8 @@ impl CudaFrame {
         let ok = unsafe {
             gst_video::ffi::gst_video_frame_map(
                 vframe.as_mut_ptr(),
-                info.to_glib_none().0 as *mut _,
-                buffer.as_ptr() as *mut gst::ffi::GstBuffer,
+                p.info.to_glib_none().0 as *mut _,
+                p.buffer.as_ptr() as *mut gst::ffi::GstBuffer,
                 gst::ffi::GST_MAP_READ | GST_MAP_CUDA,
             )
         };
@@ -228,16 +221,15 @@ impl CudaFrame {
         // SAFETY: mapped successfully above, so fully initialised.
         let vframe: Box<gst_video::ffi::GstVideoFrame> =
             unsafe { Box::from_raw(Box::into_raw(vframe).cast()) };
-        let planes = info.n_planes() as usize;
         Ok(CudaFrame {
             vframe,
-            planes,
-            seq: id.seq,
-            pts_ns,
-            capture_ns,
-            width: info.width(),
-            height: info.height(),
-            format,
+            planes: p.info.n_planes() as usize,
+            seq: p.id.seq,
+            pts_ns: p.pts_ns,
+            capture_ns: p.capture_ns,
+            width: p.info.width(),
+            height: p.info.height(),
+            format: p.format,
             device,
             sensor_id,
         })

@@ -95,32 +95,27 @@ pub(crate) fn sample_parts(sample: &gst::Sample) -> Result<SampleParts> {
 impl Frame {
     /// Wraps a sample pulled from an appsink.
     pub fn from_sample(sample: &gst::Sample, sensor_id: Arc<str>) -> Result<Frame> {
-        let SampleParts {
-            info,
-            format,
-            buffer,
-            id,
-            pts_ns,
-            capture_ns,
-        } = sample_parts(sample)?;
+        let p = sample_parts(sample)?;
+        let (info, id) = (&p.info, p.id);
         let (mut stride, mut offset) = (info.stride()[0] as usize, info.offset()[0]);
-        if let Some(vmeta) = buffer.meta::<gst_video::VideoMeta>() {
+        if let Some(vmeta) = p.buffer.meta::<gst_video::VideoMeta>() {
             stride = vmeta.stride()[0] as usize;
             offset = vmeta.offset()[0];
         }
-        let map = buffer
+        let map = p
+            .buffer
             .into_mapped_buffer_readable()
             .map_err(|_| Error::Gst("could not map buffer".into()))?;
         let frame = Frame {
             map,
             seq: id.seq,
-            pts_ns,
-            capture_ns,
+            pts_ns: p.pts_ns,
+            capture_ns: p.capture_ns,
             width: info.width(),
             height: info.height(),
             stride,
             offset,
-            format,
+            format: p.format,
             source_width: if id.source_width > 0 {
                 id.source_width
             } else {
@@ -133,7 +128,7 @@ impl Frame {
             },
             sensor_id,
         };
-        if let Some(c) = format.channels() {
+        if let Some(c) = frame.format.channels() {
             let need = frame.offset
                 + frame.stride * (frame.height as usize).saturating_sub(1)
                 + frame.width as usize * c;
@@ -143,7 +138,7 @@ impl Frame {
                     frame.map.len(),
                     frame.width,
                     frame.height,
-                    format,
+                    frame.format,
                     frame.stride
                 )));
             }
