@@ -45,18 +45,9 @@ _USED_DOMAINS: set[int] = set()
 
 
 def _fresh_domain() -> int:
-    """A ROS domain no earlier test of this session used and no Fast DDS shared-memory port of
-    another process occupies (``/dev/shm/fastdds_port<N>``, N in the domain's 250-port range):
-    a participant killed uncleanly leaves its port segments behind, and a later writer in the
-    same domain can block on them."""
-    shm = Path("/dev/shm")
-    busy = set()
-    for f in shm.glob("fastdds_port*") if shm.is_dir() else ():
-        digits = f.name.removeprefix("fastdds_port").split("_")[0]
-        if digits.isdigit():
-            busy.add((int(digits) - 7400) // 250)
-    free = [d for d in range(100, 201) if d not in _USED_DOMAINS and d not in busy]
-    d = random.choice(free or [d for d in range(100, 201) if d not in _USED_DOMAINS])
+    """A ROS domain no earlier test of this session used (a peer of an earlier test that is still
+    shutting down must not be discovered by this one)."""
+    d = random.choice([d for d in range(100, 201) if d not in _USED_DOMAINS])
     _USED_DOMAINS.add(d)
     return d
 
