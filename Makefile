@@ -1,7 +1,7 @@
 # openral — the single entry point: `make demo` (set up + main job) and `make test` (set up + every check).
 #
 #   make demo        apt packages, venv, build, then `openral run` on the embedded default
-#   make test        same set-up, then cargo fmt/clippy/test, ruff, mypy, pytest
+#   make test        same set-up, then cargo fmt/clippy/test, ruff, mypy, pytest; then test-hf
 #   make bench       same set-up, then the benchmarks (tables printed, JSON in bench/out/)
 #   make wheel       build the abi3 wheel into dist/
 #   VENV=path        use another virtual environment (default .venv)
@@ -71,7 +71,7 @@ check-python: build ros
 	$(PY) -m mypy.stubtest openral._native --allowlist tools/stubtest-allowlist.txt --ignore-disjoint-bases
 	$(PY) -m pytest
 
-test: check-rust check-python
+test: check-rust check-python test-hf
 
 BENCH_APT := libgirepository1.0-dev libcairo2-dev gir1.2-gstreamer-1.0 gir1.2-gst-plugins-base-1.0
 BENCH_STAMP := $(VENV)/.openral-bench
@@ -97,8 +97,9 @@ bench-gpu: build
 	$(PY) -m bench.gpu.end_to_end
 	$(PY) -m bench.open_vocab --device cuda --full-size
 
-# The OmDet-Turbo tests on torch (the hf extra, ~5 GB): `make test-hf` sets up $(HF_VENV) and
-# runs them there; the default `make test` skips them with the reason.
+# The OmDet-Turbo and torch-engine tests on torch (the hf extra, ~6 GB): `make test-hf` sets up
+# $(HF_VENV) and runs them there (the first venv skips them with the reason, as an ONNX-only
+# install would); `make test` ends with it.
 HF_VENV ?= .venv-hf
 test-hf:
 	$(MAKE) build VENV=$(HF_VENV)

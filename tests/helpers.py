@@ -8,9 +8,17 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
+
+
+def load_npz(path: Path) -> dict[str, np.ndarray]:
+    """The arrays of a recorded ``.npz`` fixture, with the file closed again (``np.load`` keeps it
+    open until the archive object is closed, which the suite's ``error`` warning filter catches)."""
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
 
 
 def wait_for(cond: Callable[[], bool], timeout: float = 10.0, what: str = "condition") -> None:

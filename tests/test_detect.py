@@ -15,7 +15,7 @@ import pytest
 
 import openral
 import reference_decoders as ref
-from helpers import REPO, wait_for
+from helpers import REPO, load_npz, wait_for
 from openral import _native
 from openral.bus import CameraBus, Source
 from openral.detectors import (
@@ -134,7 +134,7 @@ def test_rust_preprocessing_matches_numpy_reference():
 
 
 def test_nanodet_decoder_matches_numpy_on_recorded_outputs():
-    z = np.load(FIXTURES / "nanodet_grace_hopper_outputs.npz")
+    z = load_npz(FIXTURES / "nanodet_grace_hopper_outputs.npz")
     outs = [
         z[k]
         for k in (
@@ -157,7 +157,7 @@ def test_nanodet_decoder_matches_numpy_on_recorded_outputs():
 
 
 def test_rtdetr_decoder_matches_numpy_on_recorded_outputs():
-    z = np.load(FIXTURES / "rtdetr_tiny_outputs.npz")
+    z = load_npz(FIXTURES / "rtdetr_tiny_outputs.npz")
     exp = json.loads((FIXTURES / "rtdetr_tiny_expected.json").read_text())
     thr = exp["score_threshold"]
     w, h = exp["orig_target_sizes"]

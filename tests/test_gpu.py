@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from helpers import REPO, wait_for
+from helpers import REPO, load_npz, wait_for
 from openral import _native
 from openral.bus import BranchSpec, CameraBus, Source
 from openral.detectors import (
@@ -181,7 +181,7 @@ def test_device_decoder_equals_the_cpu_tier_decoder_on_recorded_outputs():
 
     from openral.detectors.gpu import decode_nanodet_torch
 
-    z = np.load(FIXTURES / "nanodet_grace_hopper_outputs.npz")
+    z = load_npz(FIXTURES / "nanodet_grace_hopper_outputs.npz")
     outs = [z[k] for k in NANODET_OUTPUTS]
     fw, fh = (int(v) for v in z["frame_size"])
     t = tuple(float(v) for v in z["transform"])
