@@ -49,7 +49,7 @@ $(DEPS_STAMP): pyproject.toml tools/pydeps.py | $(SYSTEM_STAMP)
 	@touch $@
 
 build: $(DEPS_STAMP)
-	VIRTUAL_ENV=$(abspath $(VENV)) $(VENV)/bin/maturin develop --release -q
+	VIRTUAL_ENV=$(abspath $(VENV)) $(VENV)/bin/maturin develop --release --strip -q
 
 demo: build
 	$(VENV)/bin/openral run --duration $(DEMO_SECONDS)
