@@ -217,6 +217,30 @@ def test_device_decoder_equals_the_cpu_tier_decoder_on_recorded_outputs():
     assert e.value.code == "model_mismatch"
 
 
+@needs_torch
+def test_plain_torch_nms_keeps_what_torchvision_keeps() -> None:
+    """The NMS used where torchvision is missing keeps the same boxes in the same order as
+    ``torchvision.ops.batched_nms``, on crowded boxes of several classes."""
+    import torch
+
+    from openral.detectors.gpu import greedy_nms_torch
+
+    tv = pytest.importorskip("torchvision.ops", reason="the reference is torchvision's NMS")
+    g = torch.Generator().manual_seed(7)
+    for n, thr in ((0, 0.5), (1, 0.5), (40, 0.3), (400, 0.5), (400, 0.7)):
+        centres = torch.rand(n, 2, generator=g) * 200  # crowded: many boxes overlap
+        sizes = torch.rand(n, 2, generator=g) * 60
+        boxes = torch.cat([centres - sizes / 2, centres + sizes / 2], 1)
+        if n:
+            boxes[0, 2:] = boxes[0, :2]  # a degenerate box (zero area) too
+        scores = torch.rand(n, generator=g)
+        classes = torch.randint(0, 4, (n,), generator=g)
+        want = tv.batched_nms(boxes, scores, classes, thr)
+        got = greedy_nms_torch(boxes, scores, classes, thr)
+        assert got.dtype == torch.long and got.tolist() == want.tolist(), (n, thr)
+        assert n < 400 or 0 < len(got) < n  # the crowded cases suppress some, not all
+
+
 # --- on a GPU ---------------------------------------------------------------------------------
 
 

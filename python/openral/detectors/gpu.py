@@ -36,6 +36,7 @@ __all__ = [
     "GpuZeroCopyDetector",
     "decode_nanodet_torch",
     "gpu_tier_unavailable",
+    "greedy_nms_torch",
     "ort_gpu_providers",
 ]
 
@@ -94,14 +95,20 @@ def gpu_tier_unavailable(engine: str = "nanodet_onnx") -> str | None:
 def _nms_keep(boxes: Any, scores: Any, classes: Any, iou: float) -> Any:
     """Greedy per-class NMS on the device (torchvision's when present); returns kept indices,
     highest score first."""
-    import torch
-
     try:
         from torchvision.ops import batched_nms
 
         return batched_nms(boxes, scores, classes, iou)
     except Exception:  # torchvision missing or built for another torch: same rule in torch
-        pass
+        return greedy_nms_torch(boxes, scores, classes, iou)
+
+
+def greedy_nms_torch(boxes: Any, scores: Any, classes: Any, iou: float) -> Any:
+    """``torchvision.ops.batched_nms`` in plain torch, for installs without torchvision: the IoU
+    matrix of the candidates is computed on their device, and only its N x N booleans (N = the
+    candidates above threshold, tens) reach the host for the greedy pass."""
+    import torch
+
     order = torch.sort(scores, descending=True, stable=True).indices
     b, c = boxes[order], classes[order]
     x1, y1, x2, y2 = b.unbind(1)
