@@ -228,7 +228,7 @@ def test_plain_torch_nms_keeps_what_torchvision_keeps() -> None:
     tv = pytest.importorskip("torchvision.ops", reason="the reference is torchvision's NMS")
     g = torch.Generator().manual_seed(7)
     for n, thr in ((0, 0.5), (1, 0.5), (40, 0.3), (400, 0.5), (400, 0.7)):
-        centres = torch.rand(n, 2, generator=g) * 200  # crowded: many boxes overlap
+        centres = torch.rand(n, 2, generator=g) * 200  # 400 boxes crowd; 40 barely touch
         sizes = torch.rand(n, 2, generator=g) * 60
         boxes = torch.cat([centres - sizes / 2, centres + sizes / 2], 1)
         if n:
