@@ -92,8 +92,11 @@ def test_live_bus_and_runner_give_the_same_results_as_detect(nanodet: OnnxCpuDet
 
 def test_runner_jsonl_sink_and_branch_lifecycle(nanodet: OnnxCpuDetector, tmp_path: Path):
     out = tmp_path / "det.jsonl"
-    with CameraBus(Source.images([PHOTO_FILES["astronaut"]], fps=30)) as bus:
-        runner = DetectorRunner(bus, nanodet, [JsonlSink(out)]).start()
+    with (
+        CameraBus(Source.images([PHOTO_FILES["astronaut"]], fps=30)) as bus,
+        JsonlSink(out) as sink,
+    ):
+        runner = DetectorRunner(bus, nanodet, [sink]).start()
         assert [b.name for b in bus.branches()] == ["det-nanodet-coco"]
         wait_for(
             lambda: out.exists() and len(out.read_text().splitlines()) >= 3,
@@ -228,6 +231,24 @@ def test_bad_frames_are_detector_errors(nanodet: OnnxCpuDetector, frame: np.ndar
     with pytest.raises(openral.DetectorError):
         nanodet.detect(frame)
     assert nanodet.detect(photo("coffee")).detections  # still usable
+
+
+def test_row_padded_frames_detect_like_packed_ones(nanodet: OnnxCpuDetector):
+    """The bus's frames of odd widths have padded rows (a strided view, not C-contiguous):
+    detecting on such a view gives what the packed copy gives."""
+    rgb = photo("coffee")
+    h, w, _ = rgb.shape
+    padded = np.zeros((h, w + 3, 3), np.uint8)
+    padded[:, :w] = rgb
+    view = padded[:, :w]
+    assert not view.flags.c_contiguous
+    want = nanodet.detect(rgb).detections
+    got = nanodet.detect(view).detections
+    assert want and [d.model_dump() for d in got] == [d.model_dump() for d in want]
+    one_row = rgb[:1]
+    assert nanodet.detect(one_row).detections is not None
+    with pytest.raises(openral.DetectorError, match="strides"):
+        nanodet.detect(rgb[::-1])  # negative row stride
 
 
 def test_missing_onnxruntime_library_is_reported():

@@ -2,18 +2,20 @@
 
 from __future__ import annotations
 
+import gc
 import json
 import shutil
 import time
+import weakref
 from pathlib import Path
 
 import pytest
 
 import openral
 from helpers import REPO, wait_for
-from openral.bus import CameraBus, Source, default_photos_dir
-from openral.detectors import CallbackSink, OnnxCpuDetector, build_manifest_detector
-from openral.schemas import AnyManifest, ObjectsMetadata
+from openral.bus import BranchSpec, CameraBus, Source, default_photos_dir
+from openral.detectors import CallbackSink, JsonlSink, OnnxCpuDetector, build_manifest_detector
+from openral.schemas import AnyManifest, DetectorManifest, ObjectsMetadata
 from openral.skills import (
     SkillRegistry,
     SkillRunner,
@@ -143,3 +145,259 @@ def test_missing_weights_fail_activation_with_the_reason(bus: CameraBus, tmp_pat
             runner.activate("rtdetr-coco-r18")
         assert runner.status().state is SkillState.FAILED
     assert bus.branches() == []
+
+
+# --------------------------------------------------------------------------------------------
+# What a planner switching skills relies on
+# --------------------------------------------------------------------------------------------
+
+
+def _lines(path: Path) -> list[ObjectsMetadata]:
+    return [ObjectsMetadata.model_validate_json(x) for x in path.read_text().splitlines()]
+
+
+def test_results_keep_flowing_across_cancel_and_switch(
+    bus: CameraBus, registry: SkillRegistry, tmp_path: Path
+):
+    """The same JsonlSink serves activate → cancel → activate → switch; it is never closed by the
+    runner and no sink error is counted."""
+    out = tmp_path / "detections.jsonl"
+    with JsonlSink(out) as jsonl, SkillRunner(bus, registry, [jsonl], max_fps=10) as runner:
+        counts = []
+        for step in ("nanodet-coco", "cancel", "nanodet-coco", "nanodet-twin"):
+            if step == "cancel":
+                runner.deactivate("cancelled")
+                assert not jsonl.closed
+                continue
+            before = len(out.read_text().splitlines()) if out.exists() else 0
+            runner.activate(step)
+            wait_for(
+                lambda b=before: len(out.read_text().splitlines()) >= b + 3,
+                timeout=20,
+                what=f"{step} to append results",
+            )
+            counts.append(len(out.read_text().splitlines()))
+        st = runner.deactivate()
+        assert st.runner is not None and st.runner.sink_errors == 0
+    assert counts == sorted(counts) and counts[0] >= 3
+    models = [m.model_id.split("@")[0] for m in _lines(out)]
+    assert models[0] == "nanodet-coco" and models[-1] == "nanodet-twin"
+    assert jsonl.closed  # by its owner, the with block
+
+
+def test_a_switch_reports_switch_and_the_new_activation(bus: CameraBus, registry: SkillRegistry):
+    with SkillRunner(bus, registry) as runner:
+        first = runner.activate("nanodet-coco")
+        second = runner.activate("nanodet-twin")
+        assert second.activation == first.activation + 1
+        assert second.state is SkillState.RUNNING and second.stop_reason is None
+        runner.activate("nanodet-coco")
+        # The twin's detector stays loaded (idle) for a quick return; nanodet-coco's is active.
+        loaded = {d.skill: d for d in runner.status().loaded}
+        assert loaded["nanodet-coco"].active and loaded["nanodet-coco"].release_at_ns is None
+        assert not loaded["nanodet-twin"].active
+        assert loaded["nanodet-twin"].release_at_ns is not None
+
+
+def test_goal_params_are_honoured(bus: CameraBus, registry: SkillRegistry):
+    got: list[ObjectsMetadata] = []
+    palette = build_tool_palette(registry)
+    with SkillRunner(bus, registry, [CallbackSink(got.append)]) as runner:
+        # Defaults first: the manifest's threshold, every label.
+        runner.activate("nanodet-coco", goal={"max_fps": 10})
+        wait_for(lambda: len(got) >= 8, timeout=20, what="default results")
+        runner.deactivate()
+        default = list(got)
+        default_labels = {d.label for m in default for d in m.detections}
+        assert len(default_labels) >= 2, default_labels
+        default_n = sum(len(m.detections) for m in default) / len(default)
+
+        # A lower threshold than the manifest's: more detections per frame, down to it.
+        got.clear()
+        runner.handle(
+            palette.parse_call(
+                "ExecuteSkill",
+                {
+                    "skill": "nanodet-coco",
+                    "goal_params_json": json.dumps({"max_fps": 10, "score_threshold": 0.1}),
+                },
+            )
+        )
+        assert runner.status().goal.score_threshold == 0.1
+        wait_for(lambda: len(got) >= 8, timeout=20, what="low-threshold results")
+        runner.deactivate()
+        low = list(got)
+        assert sum(len(m.detections) for m in low) / len(low) > default_n
+        assert min(d.confidence for m in low for d in m.detections) < 0.3
+        assert all(d.confidence >= 0.1 for m in low for d in m.detections)
+
+        # classes: only those labels are reported; the next activation is back to defaults.
+        keep = sorted(default_labels)[0]
+        got.clear()
+        runner.activate("nanodet-coco", goal={"max_fps": 10, "classes": [keep]})
+        wait_for(lambda: len(got) >= 8, timeout=20, what="filtered results")
+        runner.deactivate()
+        assert {d.label for m in got for d in m.detections} == {keep}
+        assert all(d.confidence >= 0.35 for m in got for d in m.detections)  # manifest's again
+
+        # max_fps: the branch is rate-limited in the bus, measured by the results' stamps.
+        got.clear()
+        runner.activate("nanodet-coco", goal={"max_fps": 2})
+        wait_for(lambda: len(got) >= 4, timeout=20, what="2 Hz results")
+        st = runner.deactivate()
+        stamps = [m.stamp_ns for m in got]
+        period = (stamps[-1] - stamps[0]) / (len(stamps) - 1) / 1e9
+        assert 0.4 < period < 0.7, period
+        assert st.runner is not None and st.runner.rate_limited > 0
+    assert bus.policy.stats().gaps == 0
+
+
+@pytest.mark.parametrize(
+    ("goal", "names"),
+    [
+        ({"fps": 2}, ["goal_params_json.fps", "unknown key", "max_fps"]),
+        ({"max_fps": "fast"}, ["goal_params_json.max_fps", "number", "str"]),
+        ({"max_fps": True}, ["goal_params_json.max_fps", "bool"]),
+        ({"max_fps": 0}, ["goal_params_json.max_fps", "outside"]),
+        ({"max_fps": 1e9}, ["goal_params_json.max_fps", "outside"]),
+        ({"score_threshold": 1.5}, ["goal_params_json.score_threshold", "0..1"]),
+        ({"classes": "person"}, ["goal_params_json.classes", "list"]),
+        ({"classes": []}, ["goal_params_json.classes", "non-empty"]),
+        ({"classes": ["person", "unicorn"]}, ["goal_params_json.classes", "'unicorn'"]),
+        ({"query": "red mug"}, ["goal_params_json.query", "fixed", "classes"]),
+    ],
+)
+def test_bad_goal_params_name_the_key(
+    bus: CameraBus, registry: SkillRegistry, goal: dict[str, object], names: list[str]
+):
+    palette = build_tool_palette(registry)
+    args = {"skill": "nanodet-coco", "goal_params_json": json.dumps(goal)}
+    with pytest.raises(openral.ToolCallError) as info:
+        palette.parse_call("ExecuteSkill", args)
+    for n in names:
+        assert n in str(info.value)
+    with SkillRunner(bus, registry) as runner:
+        with pytest.raises(openral.ToolCallError) as info2:
+            runner.activate("nanodet-coco", goal=goal)
+        assert str(info2.value) == str(info.value)
+        assert runner.status().state is SkillState.IDLE and bus.branches() == []
+
+
+@pytest.mark.parametrize("deadline", [-1.0, 0.0, float("nan"), float("inf"), 1e12])
+def test_bad_deadlines_are_refused(bus: CameraBus, registry: SkillRegistry, deadline: float):
+    palette = build_tool_palette(registry)
+    with pytest.raises(openral.ToolCallError, match="deadline_s"):
+        palette.parse_call("ExecuteSkill", {"skill": "nanodet-coco", "deadline_s": deadline})
+    with SkillRunner(bus, registry) as runner:
+        with pytest.raises(openral.ToolCallError, match="deadline_s"):
+            runner.activate("nanodet-coco", deadline_s=deadline)
+        assert bus.branches() == []
+
+
+def test_any_activation_failure_leaves_failed(bus: CameraBus, registry: SkillRegistry):
+    """A BusError (the branch name is taken) fails the activation like a DetectorError would:
+    state failed with the error, the previous skill stopped, nothing attached by the runner."""
+    with SkillRunner(bus, registry) as runner:
+        runner.activate("nanodet-twin")
+        squatter = bus.attach(BranchSpec(name="det-nanodet-coco", format="RGB"))
+        with pytest.raises(openral.SkillError, match="det-nanodet-coco") as info:
+            runner.activate("nanodet-coco")
+        assert isinstance(info.value.__cause__, openral.BranchExists)
+        st = runner.status()
+        assert st.state is SkillState.FAILED and st.skill == "nanodet-coco"
+        assert st.stop_reason == "activation failed"
+        assert "BranchExists" in (st.last_error or "")
+        assert [b.name for b in bus.branches()] == ["det-nanodet-coco"]
+        bus.detach(squatter)
+        assert runner.activate("nanodet-coco").state is SkillState.RUNNING
+
+
+class _Tracked(OnnxCpuDetector):
+    """The real NanoDet, remembering whether it was closed."""
+
+    closed = False
+
+    def close(self) -> None:
+        self.closed = True
+        super().close()
+
+
+def _tracked_factory(built: list[_Tracked]):  # type: ignore[no-untyped-def]
+    def factory(m: AnyManifest) -> _Tracked:
+        assert isinstance(m, DetectorManifest)
+        d = _Tracked(m)
+        built.append(d)
+        return d
+
+    return factory
+
+
+def test_a_changed_manifest_rebuilds_and_closes_the_old_detector(bus: CameraBus, tmp_path: Path):
+    shutil.copytree(REPO / "rskills" / "nanodet-coco", tmp_path / "nanodet-coco")
+    reg = SkillRegistry.from_dirs([tmp_path])
+    built: list[_Tracked] = []
+    with SkillRunner(bus, reg, detector_factory=_tracked_factory(built)) as runner:
+        runner.activate("nanodet-coco")
+        runner.deactivate()
+        runner.activate("nanodet-coco")  # unchanged: the same detector
+        assert len(built) == 1
+        runner.deactivate()
+        y = tmp_path / "nanodet-coco" / "rskill.yaml"
+        y.write_text(y.read_text().replace("score_threshold: 0.35", "score_threshold: 0.4"))
+        assert reg.refresh().changed == ("nanodet-coco",)
+        runner.activate("nanodet-coco")
+        assert len(built) == 2 and built[0].closed and not built[1].closed
+        assert built[1].native.score_threshold == pytest.approx(0.4)
+    assert built[1].closed
+
+
+def _processed(runner: SkillRunner) -> int:
+    r = runner.status().runner
+    return r.frames_processed if r is not None else 0
+
+
+def test_idle_detectors_are_released_and_rebuilt(bus: CameraBus, registry: SkillRegistry):
+    built: list[_Tracked] = []
+    with SkillRunner(
+        bus, registry, detector_factory=_tracked_factory(built), idle_release_s=0.5
+    ) as runner:
+        runner.activate("nanodet-coco")
+        ref = weakref.ref(built[0])
+        st = runner.deactivate()
+        (held,) = st.loaded
+        assert held.skill == "nanodet-coco" and not held.active and held.release_at_ns
+        wait_for(lambda: not runner.status().loaded, timeout=5, what="the idle release")
+        assert built[0].closed
+        built.clear()
+        gc.collect()
+        assert ref() is None, "the released detector is still referenced"
+        # Activating again rebuilds it and works.
+        assert runner.activate("nanodet-coco").state is SkillState.RUNNING
+        assert len(built) == 1
+        wait_for(lambda: _processed(runner) > 0, what="frames")
+        # Re-activating within the idle time keeps the same detector.
+        runner.deactivate()
+        runner.activate("nanodet-coco")
+        assert len(built) == 1 and not built[0].closed
+    with SkillRunner(
+        bus, registry, detector_factory=_tracked_factory(built), idle_release_s=0
+    ) as runner:
+        runner.activate("nanodet-coco")
+        assert not built[-1].closed
+        assert runner.deactivate().loaded == ()
+        assert built[-1].closed
+
+
+def test_idle_release_time_is_checked(bus: CameraBus, registry: SkillRegistry):
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(openral.SkillError, match="idle_release_s"):
+            SkillRunner(bus, registry, idle_release_s=bad)
+
+
+def test_status_is_json_ready(bus: CameraBus, registry: SkillRegistry):
+    with SkillRunner(bus, registry) as runner:
+        runner.activate("nanodet-coco", goal={"classes": ["person"]}, deadline_s=30)
+        d = runner.status().to_dict()
+        back = json.loads(json.dumps(d))
+        assert back["state"] == "running" and back["goal"] == {"classes": ["person"]}
+        assert back["loaded"][0]["skill"] == "nanodet-coco" and back["deadline_ns"] > 0

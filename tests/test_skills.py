@@ -18,6 +18,7 @@ import pytest
 from typer.testing import CliRunner
 
 import openral.skills
+import openral.skills.goal
 import openral.skills.palette
 import openral.skills.registry
 from openral import ManifestError, SkillError, SkillNotFound
@@ -532,7 +533,7 @@ def test_cli_without_arguments_shows_help() -> None:
 
 @pytest.mark.parametrize(
     "module",
-    [openral.skills, openral.skills.palette, openral.skills.registry],
+    [openral.skills, openral.skills.palette, openral.skills.registry, openral.skills.goal],
     ids=lambda m: m.__name__,
 )
 def test_docstring_examples_run(module: ModuleType) -> None:

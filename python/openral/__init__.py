@@ -22,6 +22,7 @@ from openral.errors import (
     SkillNotFound,
     SourceError,
     SpecError,
+    ToolCallError,
 )
 
 __version__ = "0.1.0"
@@ -42,5 +43,6 @@ __all__ = [
     "SkillNotFound",
     "SourceError",
     "SpecError",
+    "ToolCallError",
     "__version__",
 ]

@@ -25,6 +25,7 @@ __all__ = [
     "SkillNotFound",
     "SourceError",
     "SpecError",
+    "ToolCallError",
 ]
 
 
@@ -81,6 +82,20 @@ class SidecarError(DetectorError):
 
 class SkillError(OpenralError):
     """A skill could not be activated, cancelled or parsed from a tool call."""
+
+
+class ToolCallError(SkillError, ValueError):
+    """A reasoner's tool call does not fit the palette (unknown tool or skill, bad arguments).
+
+    Attributes:
+        tool: The tool name the call used.
+        problems: What is wrong, one entry per problem, each starting with the argument's name.
+    """
+
+    def __init__(self, tool: str, problems: list[str]) -> None:
+        self.tool = tool
+        self.problems = list(problems)
+        super().__init__(f"bad call to tool {tool!r}: " + "; ".join(self.problems))
 
 
 class SkillNotFound(SkillError, KeyError):

@@ -301,6 +301,24 @@ impl OnnxDetector {
         &self.config
     }
 
+    /// Changes the score a detection needs from the next frame on (a planner's goal may ask
+    /// for more or fewer detections than the manifest's default).
+    ///
+    /// # Errors
+    /// [`Error::BadConfig`] when `threshold` is not a number in 0..1; nothing changes then.
+    pub fn set_score_threshold(&mut self, threshold: f32) -> Result<()> {
+        if !(0.0..=1.0).contains(&threshold) {
+            return Err(Error::BadConfig {
+                reason: format!("score_threshold {threshold} is outside 0..1"),
+            });
+        }
+        self.config.score_threshold = threshold;
+        if let Layout::NanoDet { params, .. } = &mut self.layout {
+            params.score_threshold = threshold;
+        }
+        Ok(())
+    }
+
     /// The model's inputs and outputs, as text (names, element types, shapes).
     pub fn describe(&self) -> String {
         describe_model(&self.session)

@@ -333,3 +333,29 @@ fn rtdetr_raw_outputs_and_letterbox() {
         );
     }
 }
+
+#[test]
+fn score_threshold_changes_from_the_next_frame() {
+    if common::runtime("score_threshold_changes_from_the_next_frame").is_none() {
+        return;
+    }
+    let mut det = nanodet(ResizeMode::Stretch);
+    let (rgb, w, h) = common::photo("grace_hopper");
+    let view = ImageView::packed(&rgb, w, h, PixelFormat::Rgb).unwrap();
+    let default = det.detect(&view).unwrap().detections;
+    let low = det.config().score_threshold / 2.0;
+    det.set_score_threshold(low).unwrap();
+    let more = det.detect(&view).unwrap().detections;
+    assert!(more.len() > default.len(), "{more:?} vs {default:?}");
+    assert!(more.iter().all(|d| d.score > low), "{more:?}");
+    det.set_score_threshold(0.99).unwrap();
+    let top = det.detect(&view).unwrap().detections;
+    assert!(top.len() < default.len(), "{top:?}");
+    for bad in [1.5, -0.1, f32::NAN] {
+        assert!(matches!(
+            det.set_score_threshold(bad),
+            Err(Error::BadConfig { .. })
+        ));
+        assert_eq!(det.config().score_threshold, 0.99);
+    }
+}

@@ -48,7 +48,8 @@ fn describe_array(obj: &Bound<'_, PyAny>) -> String {
     }
 }
 
-/// Borrows an HxWxC uint8 C-contiguous array as a readonly numpy view.
+/// Borrows an HxWxC uint8 array whose pixels are packed within each row (rows may be padded,
+/// as the bus's frames of odd widths are) as a readonly numpy view.
 fn frame_array<'py>(frame: &Bound<'py, PyAny>) -> PyResult<PyReadonlyArray3<'py, u8>> {
     let arr = frame.cast::<PyArray3<u8>>().map_err(|_| {
         bad_argument(format!(
@@ -56,16 +57,12 @@ fn frame_array<'py>(frame: &Bound<'py, PyAny>) -> PyResult<PyReadonlyArray3<'py,
             describe_array(frame)
         ))
     })?;
-    if !arr.is_c_contiguous() {
-        return Err(bad_argument(
-            "frame must be C-contiguous (use numpy.ascontiguousarray)".into(),
-        ));
-    }
     arr.try_readonly()
         .map_err(|e| bad_argument(format!("frame cannot be borrowed: {e}")))
 }
 
-/// The `ImageView` of a borrowed frame in `input_format`.
+/// The `ImageView` of a borrowed frame in `input_format`: C-contiguous, or rows of packed
+/// pixels at a positive row stride of at least a row.
 fn image_view<'a>(
     arr: &'a PyReadonlyArray3<'_, u8>,
     input_format: &str,
@@ -90,10 +87,27 @@ fn image_view<'a>(
             format.bytes_per_pixel()
         )));
     }
-    let data = arr
-        .as_slice()
-        .map_err(|e| bad_argument(format!("frame is not contiguous: {e}")))?;
-    det::ImageView::packed(data, w, h, format).map_err(to_py)
+    if h == 0 || w == 0 {
+        return Err(bad_argument(format!(
+            "frame shape ({h}, {w}, {c}) is empty"
+        )));
+    }
+    let strides = arr.strides();
+    let row = usize::try_from(strides[0])
+        .ok()
+        .filter(|&r| r >= w * c || h == 1);
+    let (Some(row), 1, true) = (row, strides[2], strides[1] == c as isize) else {
+        return Err(bad_argument(format!(
+            "frame strides {strides:?} (bytes) are not rows of packed pixels; use \
+             numpy.ascontiguousarray"
+        )));
+    };
+    let len = row * (h - 1) + w * c;
+    // SAFETY: numpy guarantees the array's data spans (h-1)*row + w*c bytes from its first
+    // element for these (checked) non-negative strides, and the readonly borrow `arr` keeps it
+    // alive and unwritten for 'a.
+    let data = unsafe { std::slice::from_raw_parts(arr.data() as *const u8, len) };
+    det::ImageView::new(data, w, h, row.max(w * c), format).map_err(to_py)
 }
 
 #[allow(clippy::too_many_arguments)] // mirrors the Python signature
@@ -477,6 +491,18 @@ impl OnnxDetector {
                 Ok((r.name, array))
             })
             .collect()
+    }
+
+    /// The score a detection needs (0..1), from the next frame on; also on a detector a
+    /// `NativeRunner` is running.
+    #[getter]
+    fn score_threshold(&self) -> PyResult<f32> {
+        self.with(|d| Ok(d.config().score_threshold))
+    }
+
+    #[setter]
+    fn set_score_threshold(&self, py: Python<'_>, threshold: f32) -> PyResult<()> {
+        py.detach(|| self.with(|d| d.set_score_threshold(threshold)))
     }
 
     /// The model's inputs and outputs (names, element types, shapes), as text.

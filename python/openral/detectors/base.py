@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from openral.errors import DetectorError
 from openral.schemas import BBox, DetectorManifest, ObjectDetection2D, ObjectsMetadata
 
 __all__ = [
@@ -84,6 +85,25 @@ class Detector(abc.ABC):
 
     def __init__(self, manifest: DetectorManifest):
         self.manifest = manifest
+        self.score_threshold = self.default_score_threshold
+
+    @property
+    def default_score_threshold(self) -> float:
+        """The manifest's ``score_threshold`` (0 when it has none)."""
+        t = self.manifest.detector.score_threshold
+        return float(t) if t is not None else 0.0
+
+    def set_score_threshold(self, value: float) -> None:
+        """The confidence a detection needs, from the next frame on.
+
+        Raises:
+            DetectorError: ``value`` is not a number in 0..1 (code ``bad_argument``).
+        """
+        if not 0.0 <= value <= 1.0:  # also refuses NaN
+            e = DetectorError(f"{self.manifest.name}: score_threshold {value} is outside 0..1")
+            e.code = "bad_argument"
+            raise e
+        self.score_threshold = float(value)
 
     @property
     def model_id(self) -> str:

@@ -249,7 +249,6 @@ class GpuZeroCopyDetector(Detector):
         self.weights = weights or _weights_path(manifest)
         c = manifest.detector
         self.input_size = tuple(c.input_size)
-        self.score_threshold = float(c.score_threshold if c.score_threshold is not None else 0.0)
         self.nms_iou = float(c.nms_iou if c.nms_iou is not None else 1.0)
         self.device = device
         self.pre = _native.GpuPreprocessor(

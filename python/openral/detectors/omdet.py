@@ -299,7 +299,6 @@ class OmDetTurboDetector(Detector):
         self._torch = torch
         self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
         c = manifest.detector
-        self.score_threshold = float(c.score_threshold if c.score_threshold is not None else 0.0)
         self.nms_iou = float(c.nms_iou) if c.nms_iou is not None else 1.0
         vocab = self.labels
         cache_size = len(vocab) + _CACHE_HEADROOM

@@ -125,10 +125,16 @@ class OnnxCpuDetector(Detector):
             str(pre.resize),
             int(pre.pad_value),
             len(self.labels),
-            float(c.score_threshold if c.score_threshold is not None else 0.0),
+            self.score_threshold,
             float(nms),
             intra_threads,
         )
+
+    def set_score_threshold(self, value: float) -> None:
+        """The confidence a detection needs, from the next frame on (also on a running
+        ``NativeRunner``: the Rust decoder reads it)."""
+        super().set_score_threshold(value)
+        self.native.score_threshold = self.score_threshold
 
     def detect(self, frame_rgb: np.ndarray[Any, Any], sensor_id: str = "cam0") -> ObjectsMetadata:
         """Runs the model on an HxWx3 uint8 RGB frame (DetectorError on a wrong dtype/shape)."""

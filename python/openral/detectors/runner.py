@@ -3,8 +3,10 @@
 For the CPU ONNX tier, frames are pulled, preprocessed, inferred and decoded on a Rust thread
 (``detect::DetectorRunner``); Python only receives the detections and hands them to the sinks.
 Other tiers (Python engines) run on a Python thread that pulls the branch with the GIL released.
-A sink that raises is logged and counted, never fatal; a detector that raises stops the runner
-(its branch is detached) and is reported in :meth:`DetectorRunner.stats` — the bus keeps running.
+A sink that raises is counted and logged once (per sink, with the count when the runner stops),
+never fatal; a detector that raises stops the runner (its branch is detached) and is reported in
+:meth:`DetectorRunner.stats` — the bus keeps running. Sinks belong to whoever made them: the
+runner never closes one, so the same sinks serve one activation after another.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import contextlib
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -57,7 +60,7 @@ class CallbackSink:
 
 
 class JsonlSink:
-    """Appends each result as one JSON line to a file (flushed per line)."""
+    """Appends each result as one JSON line to a file (flushed per line); a context manager."""
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
@@ -70,10 +73,26 @@ class JsonlSink:
             self._fh.write(meta.to_json_line() + "\n")
             self._fh.flush()
 
+    @property
+    def closed(self) -> bool:
+        """Whether :meth:`close` was called."""
+        return self._fh.closed
+
     def close(self) -> None:
-        """Closes the file."""
+        """Closes the file (the sink's creator does, once no runner feeds it)."""
         with self._lock:
             self._fh.close()
+
+    def __enter__(self) -> JsonlSink:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
 
 
 @dataclass(frozen=True)
@@ -91,6 +110,8 @@ class RunnerStats:
         sink_errors: Exceptions raised by sinks (logged, not fatal).
         running: Whether the runner is still working.
         last_error: Why it stopped, if a detector failed.
+        results: Results handed to the sinks.
+        fps: Results per second over the last few (0 before two).
     """
 
     frames_processed: int
@@ -103,6 +124,8 @@ class RunnerStats:
     sink_errors: int
     running: bool
     last_error: str | None
+    results: int = 0
+    fps: float = 0.0
 
 
 def _pct(v: list[float], p: float) -> float:
@@ -124,6 +147,9 @@ class DetectorRunner:
         branch_name: Name of the tee branch (default ``det-<skill>``).
         frame_sinks: Callables that receive ``(meta, frame)``: the result and the very frame it
             was computed on (e.g. an annotated preview).
+        score_threshold: The confidence a detection needs; set on the detector when the runner
+            starts (so it may be lower than the manifest's) and enforced on its results.
+        classes: Report only detections with these labels.
     """
 
     def __init__(
@@ -135,11 +161,15 @@ class DetectorRunner:
         max_fps: float | None = None,
         branch_name: str | None = None,
         frame_sinks: Iterable[FrameSink] = (),
+        score_threshold: float | None = None,
+        classes: Iterable[str] | None = None,
     ):
         self.bus = bus
         self.detector = detector
         self.sinks = list(sinks)
         self.frame_sinks = list(frame_sinks)
+        self.score_threshold = score_threshold
+        self.classes = frozenset(classes) if classes is not None else None
         self.max_fps = max_fps if max_fps is not None else detector.default_max_fps
         self.branch_name = branch_name or f"det-{detector.manifest.name}"
         self.branch: Branch | None = None
@@ -148,6 +178,11 @@ class DetectorRunner:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._sink_errors = 0
+        # id(sink) -> (sink, errors): each failing sink is logged once, with its count at stop().
+        self._failing: dict[int, tuple[Callable[..., object], int]] = {}
+        self._latest: tuple[ObjectsMetadata, int] | None = None
+        self._result_times: deque[float] = deque(maxlen=16)
+        self._results = 0
         self._error: str | None = None
         self._infer_ms: list[float] = []
         self._total_ms: list[float] = []
@@ -181,6 +216,8 @@ class DetectorRunner:
         if self.branch is not None:
             return self
         self._stop.clear()
+        if self.score_threshold is not None:
+            self.detector.set_score_threshold(self.score_threshold)
         self.branch = self.bus.attach(self.branch_spec())
         # The Rust thread runs the native session itself; a subclass that overrides detect()
         # gets its own detect() called instead, on a Python thread.
@@ -209,7 +246,25 @@ class DetectorRunner:
         self._thread.start()
         return self
 
+    def _filter(self, meta: ObjectsMetadata) -> ObjectsMetadata:
+        classes, least = self.classes, self.score_threshold
+        if classes is None and least is None:
+            return meta
+        kept = [
+            d
+            for d in meta.detections
+            if (classes is None or d.label in classes) and (least is None or d.confidence >= least)
+        ]
+        if len(kept) == len(meta.detections):
+            return meta
+        return meta.model_copy(update={"detections": kept})
+
     def _emit(self, meta: ObjectsMetadata, frame: Frame | None) -> None:
+        meta = self._filter(meta)
+        with self._lock:
+            self._latest = (meta, time.monotonic_ns())
+            self._results += 1
+            self._result_times.append(time.monotonic())
         for sink in self.sinks:
             self._guard(sink, meta)
         if frame is not None:
@@ -222,7 +277,15 @@ class DetectorRunner:
         except Exception as e:  # a sink's bug stays in the sink
             with self._lock:
                 self._sink_errors += 1
-            log.warning("sink %r raised: %r", fn, e)
+                _, n = self._failing.get(id(fn), (fn, 0))
+                self._failing[id(fn)] = (fn, n + 1)
+            if n == 0:
+                log.warning("sink %r raised: %r (further errors of this sink are counted)", fn, e)
+
+    def latest(self) -> tuple[ObjectsMetadata, int] | None:
+        """The newest result and when it was handed to the sinks (``time.monotonic_ns()``)."""
+        with self._lock:
+            return self._latest
 
     def _dispatch_native(self) -> None:
         native = self._native
@@ -311,6 +374,9 @@ class DetectorRunner:
     def stats(self) -> RunnerStats:
         """Frames processed, inference ms p50/p99, dropped frames, errors."""
         b = self.branch.stats() if self.branch is not None else self._final_branch_stats
+        with self._lock:
+            results, times = self._results, list(self._result_times)
+        fps = (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 and self.running else 0.0
         if self._native is not None:
             n = self._native.stats()
             processed, i50, i99, t50, t99 = (
@@ -336,10 +402,13 @@ class DetectorRunner:
             sink_errors=self._sink_errors,
             running=self.running,
             last_error=self._error,
+            results=results,
+            fps=fps,
         )
 
     def stop(self) -> None:
-        """Stops detecting, detaches the branch, closes sinks that have ``close()``."""
+        """Stops detecting and detaches the branch (the sinks stay open: they are not the
+        runner's)."""
         self._stop.set()
         if self._native is not None:
             self._native.stop()
@@ -350,10 +419,10 @@ class DetectorRunner:
             if self.branch.attached:
                 with contextlib.suppress(BranchNotAttached):
                     self.bus.detach(self.branch)
-        for sink in self.sinks:
-            close = getattr(sink, "close", None)
-            if callable(close):
-                close()
+        with self._lock:
+            failing, self._failing = list(self._failing.values()), {}
+        for fn, n in failing:
+            log.warning("sink %r raised %d time(s) while %s ran", fn, n, self.branch_name)
         self.branch = None
 
     def __enter__(self) -> DetectorRunner:

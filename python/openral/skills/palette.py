@@ -7,10 +7,10 @@
 - ``ExecuteSkill``: activate a skill (for a detector: attach its tee branch and publish
   ``ObjectsMetadata``). ``skill`` is an enum of the palette's skills.
 - ``CancelSkill``: deactivate the active skill (for a detector: detach its branch).
-- ``SetDetectorQuery``: retarget the open-vocabulary detector through the
-  ``/openral/perception/detector_query`` channel. Offered only when a ``vlm_sidecar`` skill is in
-  the palette: that engine takes a free-text query at run time. ``zeroshot_hf`` (OmDet-Turbo)
-  is open-vocabulary too, but its vocabulary is fixed by its labels file and its text
+- ``SetDetectorQuery``: retarget the active open-vocabulary detector (ROS 2 peers do the same
+  through the ``/openral/perception/detector_query`` topic). Offered only when a ``vlm_sidecar``
+  skill is in the palette: that engine takes a free-text query at run time. ``zeroshot_hf``
+  (OmDet-Turbo) is open-vocabulary too, but its vocabulary is fixed by its labels file and its text
   embeddings are computed once, so a query tool would promise something it cannot do.
 
 The palette renders for any tool-calling API (:meth:`ToolPalette.to_openai`,
@@ -36,8 +36,15 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, field_validator
 
-from openral.errors import SkillError
+from openral.errors import ToolCallError
 from openral.schemas import AnyManifest, DetectorManifest
+from openral.skills.goal import (
+    GOAL_KEYS,
+    MAX_DEADLINE_S,
+    MAX_QUERY_CHARS,
+    goal_keys,
+    parse_goal,
+)
 from openral.skills.registry import SkillRegistry
 
 __all__ = [
@@ -51,26 +58,13 @@ __all__ = [
     "ToolPalette",
     "ToolSpec",
     "build_tool_palette",
+    "exclusion_reason",
 ]
 
 DETECTOR_QUERY_TOPIC = "/openral/perception/detector_query"
 """The std_msgs/String topic that ``SetDetectorQuery`` publishes to."""
 
 _SKILL_NAME = r"^[a-z0-9][a-z0-9-]*$"
-
-
-class ToolCallError(SkillError, ValueError):
-    """A reasoner's tool call does not fit the palette (unknown tool or skill, bad arguments).
-
-    Attributes:
-        tool: The tool name the call used.
-        problems: What is wrong, one entry per problem.
-    """
-
-    def __init__(self, tool: str, problems: list[str]) -> None:
-        self.tool = tool
-        self.problems = list(problems)
-        super().__init__(f"bad call to tool {tool!r}: " + "; ".join(self.problems))
 
 
 class _Call(BaseModel):
@@ -94,7 +88,7 @@ class ExecuteSkill(_Call):
     tool: Literal["ExecuteSkill"] = "ExecuteSkill"
     skill: Annotated[str, Field(pattern=_SKILL_NAME)]
     goal_params_json: str | None = None
-    deadline_s: Annotated[float, Field(gt=0)] | None = None
+    deadline_s: Annotated[float, Field(gt=0, le=MAX_DEADLINE_S, allow_inf_nan=False)] | None = None
 
     @field_validator("goal_params_json")
     @classmethod
@@ -140,7 +134,7 @@ class SetDetectorQuery(_Call):
     """
 
     tool: Literal["SetDetectorQuery"] = "SetDetectorQuery"
-    query: Annotated[str, Field(min_length=1)]
+    query: Annotated[str, Field(min_length=1, max_length=MAX_QUERY_CHARS)]
 
     @field_validator("query")
     @classmethod
@@ -314,6 +308,8 @@ class ToolPalette:
             and call.skill not in self._manifests
         ):
             raise ToolCallError(name, [f"skill: {self._not_offered(call.skill)}"])
+        if isinstance(call, ExecuteSkill):
+            parse_goal(self._manifests[call.skill], call.goal_params, name)
         return call
 
     def _not_offered(self, skill: str) -> str:
@@ -342,6 +338,11 @@ class ToolPalette:
             raise ToolCallError(name, ["argument names must be strings"])
         return dict(decoded)
 
+    def _goal_keys(self) -> list[str]:
+        """The goal keys any offered skill takes, in :data:`GOAL_KEYS` order."""
+        keys = {k for m in self._manifests.values() for k in goal_keys(m)}
+        return [k for k in GOAL_KEYS if k in keys]
+
     def _build_tools(self) -> list[ToolSpec]:
         if not self.skills:
             return []
@@ -363,13 +364,20 @@ class ToolPalette:
                         "type": "string",
                         "description": (
                             "Optional goal parameters as a JSON object encoded in a string, "
-                            'e.g. "{\\"max_fps\\": 2}". Omit for the skill\'s defaults.'
+                            'e.g. "{\\"max_fps\\": 2, \\"classes\\": [\\"cup\\"]}". Omit '
+                            "for the skill's defaults. Keys: "
+                            + "; ".join(f"{k}: {GOAL_KEYS[k]}" for k in self._goal_keys())
+                            + ". Unknown keys are refused."
                         ),
                     },
                     "deadline_s": {
                         "type": "number",
                         "exclusiveMinimum": 0,
-                        "description": "Optional: deactivate the skill after this many seconds.",
+                        "maximum": MAX_DEADLINE_S,
+                        "description": (
+                            "Optional: deactivate the skill after this many seconds "
+                            f"(at most {MAX_DEADLINE_S:g})."
+                        ),
                     },
                 },
                 ["skill"],
@@ -398,18 +406,21 @@ class ToolPalette:
                 ToolSpec(
                     name="SetDetectorQuery",
                     description=(
-                        "Tell the open-vocabulary detector ("
+                        "Replace what the active open-vocabulary detector ("
                         + ", ".join(self.query_skills)
-                        + ") what to look for from now on; it publishes the text on "
-                        f"{DETECTOR_QUERY_TOPIC}. Use short noun phrases separated by commas, "
-                        "e.g. 'red mug, bread knife, drawer handle'. It takes effect while that "
-                        "detector is active."
+                        + ") looks for, from its next frame on. Use short noun phrases "
+                        "separated by commas, e.g. 'red mug, bread knife, drawer handle'. The "
+                        "detector must be active (ExecuteSkill first, or give the query in its "
+                        "goal_params_json); otherwise the call fails and nothing changes. ROS 2 "
+                        "nodes do the same by publishing std_msgs/String on "
+                        f"{DETECTOR_QUERY_TOPIC}."
                     ),
                     parameters=_object_schema(
                         {
                             "query": {
                                 "type": "string",
                                 "minLength": 1,
+                                "maxLength": MAX_QUERY_CHARS,
                                 "description": "What to look for, in free text.",
                             }
                         },
@@ -420,7 +431,8 @@ class ToolPalette:
         return tools
 
 
-def _exclusion(m: AnyManifest, allow_noncommercial: bool) -> str | None:
+def exclusion_reason(m: AnyManifest, allow_noncommercial: bool = False) -> str | None:
+    """Why the palette leaves ``m`` out (``None``: offered): no ``role: s1``, or the licence."""
     if not isinstance(m, DetectorManifest) or m.role != "s1":
         return "not role s1"
     if not m.license.commercial_use and not allow_noncommercial:
@@ -445,7 +457,7 @@ def build_tool_palette(registry: SkillRegistry, allow_noncommercial: bool = Fals
     offered: list[AnyManifest] = []
     excluded: dict[str, str] = {}
     for m in registry.list():
-        reason = _exclusion(m, allow_noncommercial)
+        reason = exclusion_reason(m, allow_noncommercial)
         if reason is None:
             offered.append(m)
         else:

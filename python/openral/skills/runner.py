@@ -2,19 +2,33 @@
 
 ``ExecuteSkill`` on a detector skill builds its detector (on the tier the capability probe picks),
 attaches its tee branch and starts it; ``CancelSkill``, the call's deadline or :meth:`deactivate`
-detaches it. One skill is active at a time (activating another first stops the current one; the
-bus's TeeManager already holds many branches). A detector that fails is stopped and reported in
-:meth:`SkillRunner.status`; the bus is never touched.
+detaches it. One skill is active at a time (activating another first stops the current one with
+stop reason ``switch``; the bus's TeeManager already holds many branches). Every door calls the
+same runner: in-process :meth:`SkillRunner.handle`, the ROS 2 action (:mod:`openral.ros`) and the
+MCP server (:mod:`openral.mcp`).
+
+- Goal parameters (``max_fps``, ``score_threshold``, ``classes``, ``query``) are checked against
+  the skill (:mod:`openral.skills.goal`) and applied to that activation only.
+- A detector that fails, or an activation that fails for any reason, leaves the state ``failed``
+  with the error; the bus is never touched.
+- Sinks belong to whoever made them: the same sinks receive every activation's results and the
+  runner never closes them.
+- Idle cost is zero: a detector no skill uses is released (model, GPU memory, sidecar process)
+  ``idle_release_s`` after it stopped (0: at once); activating it again rebuilds it.
+  :attr:`SkillStatus.loaded` shows what is held and until when.
+
+Lock order: ``_lock`` (an RLock) only; idle-release timers take it on their own thread.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import logging
 import threading
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Any
 
@@ -26,14 +40,32 @@ from openral.detectors import (
     build_manifest_detector,
 )
 from openral.detectors.runner import FrameSink, Sink
-from openral.errors import DetectorError, SkillError
-from openral.schemas import AnyManifest, DetectorManifest
-from openral.skills.palette import AnyToolCall, CancelSkill, ExecuteSkill, SetDetectorQuery
+from openral.errors import SkillError
+from openral.schemas import AnyManifest, DetectorManifest, ObjectsMetadata
+from openral.skills.goal import SkillGoal, check_deadline, parse_goal
+from openral.skills.palette import (
+    AnyToolCall,
+    CancelSkill,
+    ExecuteSkill,
+    SetDetectorQuery,
+    ToolPalette,
+    build_tool_palette,
+    exclusion_reason,
+)
 from openral.skills.registry import SkillRegistry
 
-__all__ = ["SkillRunner", "SkillState", "SkillStatus"]
+__all__ = [
+    "DEFAULT_IDLE_RELEASE_S",
+    "LoadedDetector",
+    "SkillRunner",
+    "SkillState",
+    "SkillStatus",
+]
 
 log = logging.getLogger("openral.skills")
+
+DEFAULT_IDLE_RELEASE_S = 60.0
+"""How long a stopped skill's detector is kept for a quick re-activation before it is released."""
 
 
 class SkillState(enum.StrEnum):
@@ -46,6 +78,23 @@ class SkillState(enum.StrEnum):
 
 
 @dataclass(frozen=True)
+class LoadedDetector:
+    """A detector the runner holds.
+
+    Attributes:
+        skill: Its skill.
+        tier: Where it runs (``CPU_ONNX``, ...).
+        active: Whether the active skill uses it.
+        release_at_ns: When it will be released if still unused (Unix ns); ``None`` while active.
+    """
+
+    skill: str
+    tier: str
+    active: bool
+    release_at_ns: int | None = None
+
+
+@dataclass(frozen=True)
 class SkillStatus:
     """The runner's state as the reasoner (or a person) can query it.
 
@@ -55,9 +104,15 @@ class SkillStatus:
         branch: Its tee branch while running.
         started_ns: When it was activated (Unix ns).
         deadline_ns: When it will be deactivated, if a deadline was given (Unix ns).
-        stop_reason: Why it stopped (cancel, deadline, switch, failure).
+        stop_reason: Why it stopped: ``switch``, ``deadline``, ``detector failed``,
+            ``activation failed``, ``closed``, or the reason a cancel gave (``cancelled``).
         last_error: The error that stopped it, if it failed.
         runner: The detector runner's stats.
+        activation: Counts activations (1 for the first): a door tells its own activation from
+            a later one by it.
+        goal: The goal parameters the activation runs with.
+        loaded: The detectors held, active or idle.
+        idle_release_s: How long an idle detector is kept.
     """
 
     skill: str | None
@@ -68,6 +123,23 @@ class SkillStatus:
     stop_reason: str | None = None
     last_error: str | None = None
     runner: RunnerStats | None = None
+    activation: int = 0
+    goal: SkillGoal = field(default_factory=SkillGoal)
+    loaded: tuple[LoadedDetector, ...] = ()
+    idle_release_s: float = DEFAULT_IDLE_RELEASE_S
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: what the ROS and MCP doors return."""
+        d = dataclasses.asdict(self)
+        d["state"] = self.state.value
+        d["goal"] = self.goal.to_dict()
+        return d
+
+
+@dataclass
+class _Idle:
+    release_at_ns: int
+    timer: threading.Timer
 
 
 class SkillRunner:
@@ -76,11 +148,13 @@ class SkillRunner:
     Args:
         bus: A started camera bus.
         registry: Where skills are looked up by name.
-        sinks: Receive every ``ObjectsMetadata`` of the active detector.
+        sinks: Receive every ``ObjectsMetadata`` of the active detector (never closed here).
         frame_sinks: Receive ``(meta, frame)`` (annotated previews).
         allow_noncommercial: Permit skills whose weights forbid commercial use.
         detector_factory: Builds a detector from a manifest (the tier-picking default).
-        max_fps: Override of the detector's engine-aware rate.
+        max_fps: Override of the detector's engine-aware rate (a goal's ``max_fps`` wins).
+        idle_release_s: Seconds a stopped skill's detector is kept before it is released
+            (0: at once).
     """
 
     def __init__(
@@ -93,15 +167,20 @@ class SkillRunner:
         allow_noncommercial: bool = False,
         detector_factory: Callable[[AnyManifest], Detector] = build_manifest_detector,
         max_fps: float | None = None,
+        idle_release_s: float = DEFAULT_IDLE_RELEASE_S,
     ):
+        if not idle_release_s >= 0:  # also refuses NaN
+            raise SkillError(f"idle_release_s {idle_release_s} must be >= 0")
         self.bus = bus
         self.registry = registry
         self.sinks = list(sinks)
         self.frame_sinks = list(frame_sinks)
         self.allow_noncommercial = allow_noncommercial
         self.max_fps = max_fps
+        self.idle_release_s = float(idle_release_s)
         self._factory = detector_factory
         self._detectors: dict[str, Detector] = {}
+        self._idle: dict[str, _Idle] = {}
         self._lock = threading.RLock()
         self._runner: DetectorRunner | None = None
         self._skill: str | None = None
@@ -110,8 +189,16 @@ class SkillRunner:
         self._deadline_ns: int | None = None
         self._stop_reason: str | None = None
         self._error: str | None = None
+        self._goal = SkillGoal()
         self._timer: threading.Timer | None = None
-        self._generation = 0
+        self._activation = 0
+        self._last_stats: RunnerStats | None = None
+
+    @property
+    def palette(self) -> ToolPalette:
+        """The tools this runner offers a reasoner (the registry as it is now, same licence
+        guard)."""
+        return build_tool_palette(self.registry, self.allow_noncommercial)
 
     # -- the reasoner's verbs ---------------------------------------------------------------
 
@@ -133,43 +220,62 @@ class SkillRunner:
     def activate(
         self, name: str, *, deadline_s: float | None = None, goal: dict[str, Any] | None = None
     ) -> SkillStatus:
-        """Activates a skill: its branch appears on the bus and results flow to the sinks."""
+        """Activates a skill: its branch appears on the bus and results flow to the sinks.
+
+        Raises:
+            SkillNotFound: No such skill.
+            ToolCallError: A goal parameter or the deadline does not fit the skill.
+            SkillError: The skill is not offered (role, licence), or activation failed (the
+                status is then ``failed`` with the error; the previous skill, if any, stopped).
+        """
         manifest = self.registry.get(name)
-        if not isinstance(manifest, DetectorManifest):
-            raise SkillError(f"skill '{name}' is a {manifest.kind}; this runner runs detectors")
-        if manifest.role != "s1":
-            raise SkillError(f"skill '{name}' has no role s1: it is not offered to the reasoner")
-        if not manifest.license.commercial_use and not self.allow_noncommercial:
-            raise SkillError(
-                f"skill '{name}': weights licence {manifest.license.weights_license} forbids "
-                "commercial use (allow_noncommercial=True to run it anyway)"
-            )
+        why = exclusion_reason(manifest, self.allow_noncommercial)
+        if why is not None or not isinstance(manifest, DetectorManifest):
+            raise SkillError(f"skill '{name}' cannot be activated: {why or 'not a detector'}")
+        parsed = parse_goal(manifest, goal)
+        deadline = check_deadline(deadline_s)
         with self._lock:
             if self._runner is not None:
-                self._stop_locked(f"switched to {name}")
+                self._stop_locked("switch")
+            self._activation += 1
+            self._skill, self._goal = name, parsed
             try:
                 detector = self._detector(manifest)
+                if parsed.query is not None:
+                    self._set_query(detector, parsed.query)
                 runner = DetectorRunner(
                     self.bus,
                     detector,
                     self.sinks,
                     frame_sinks=self.frame_sinks,
-                    max_fps=self.max_fps,
+                    max_fps=parsed.max_fps or self.max_fps,
+                    score_threshold=(
+                        parsed.score_threshold
+                        if parsed.score_threshold is not None
+                        else detector.default_score_threshold
+                    ),
+                    classes=parsed.classes,
                 )
                 runner.start()
-            except DetectorError as e:
-                self._skill, self._state, self._error = name, SkillState.FAILED, str(e)
+            except Exception as e:  # any tier's error: GpuError, BusError, SidecarError, ...
+                self._state, self._error = SkillState.FAILED, f"{type(e).__name__}: {e}"
+                self._stop_reason, self._started_ns, self._deadline_ns = (
+                    "activation failed",
+                    None,
+                    None,
+                )
+                self._retire_locked(name)
+                log.warning("cannot activate %s: %s", name, self._error)
                 raise SkillError(f"cannot activate '{name}': {e}") from e
-            self._generation += 1
-            self._runner, self._skill, self._state = runner, name, SkillState.RUNNING
+            self._runner, self._state = runner, SkillState.RUNNING
             self._started_ns, self._error, self._stop_reason = time.time_ns(), None, None
             self._deadline_ns = None
-            if deadline_s is not None:
-                self._deadline_ns = self._started_ns + int(deadline_s * 1e9)
-                self._timer = threading.Timer(deadline_s, self._expire, args=(self._generation,))
+            if deadline is not None:
+                self._deadline_ns = self._started_ns + int(deadline * 1e9)
+                self._timer = threading.Timer(deadline, self._expire, args=(self._activation,))
                 self._timer.daemon = True
                 self._timer.start()
-            log.info("activated %s (goal %s)", name, goal or {})
+            log.info("activated %s (goal %s)", name, parsed.to_dict())
             return self.status()
 
     def deactivate(self, reason: str = "deactivated") -> SkillStatus:
@@ -183,19 +289,22 @@ class SkillRunner:
         """Retargets the active open-vocabulary detector."""
         with self._lock:
             det = self._runner.detector if self._runner is not None else None
-            setter = getattr(det, "set_query", None)
-            if det is None or not callable(setter):
-                raise SkillError(
-                    f"SetDetectorQuery needs an active open-vocabulary (vlm_sidecar) skill; "
-                    f"active: {self._skill or 'none'}"
-                )
-            setter(query)
+            self._set_query(det, query)
             return self.status()
+
+    def _set_query(self, det: Detector | None, query: str) -> None:
+        setter = getattr(det, "set_query", None)
+        if det is None or not callable(setter):
+            raise SkillError(
+                f"SetDetectorQuery needs an active open-vocabulary (vlm_sidecar) skill; "
+                f"active: {self._skill if self._runner is not None else 'none'}"
+            )
+        setter(query)
 
     # -- state ------------------------------------------------------------------------------
 
     def status(self) -> SkillStatus:
-        """What is running, since when, and how it is doing."""
+        """What is running, since when, how it is doing, and which detectors are held."""
         with self._lock:
             r = self._runner
             if r is not None and self._state is SkillState.RUNNING and not r.running:
@@ -205,6 +314,15 @@ class SkillRunner:
                 self._stop_reason = "detector failed" if r.last_error else "runner ended"
                 self._stop_locked(self._stop_reason, keep_state=True)
                 r = None
+            loaded = tuple(
+                LoadedDetector(
+                    skill=n,
+                    tier=d.tier.value,
+                    active=r is not None and n == self._skill,
+                    release_at_ns=self._idle[n].release_at_ns if n in self._idle else None,
+                )
+                for n, d in sorted(self._detectors.items())
+            )
             return SkillStatus(
                 skill=self._skill,
                 state=self._state,
@@ -214,21 +332,73 @@ class SkillRunner:
                 stop_reason=self._stop_reason,
                 last_error=self._error,
                 runner=self._last_stats if r is None else r.stats(),
+                activation=self._activation,
+                goal=self._goal,
+                loaded=loaded,
+                idle_release_s=self.idle_release_s,
             )
+
+    def latest(self) -> tuple[ObjectsMetadata, int] | None:
+        """The active skill's newest result and when it arrived (``time.monotonic_ns()``);
+        ``None`` when no skill runs or it has produced nothing yet."""
+        with self._lock:
+            r = self._runner
+        return r.latest() if r is not None else None
 
     @property
     def last_error(self) -> str | None:
         """The error that stopped the last skill, if any."""
         return self.status().last_error
 
-    _last_stats: RunnerStats | None = None
+    # -- detectors: built on activation, released when idle ----------------------------------
 
     def _detector(self, manifest: DetectorManifest) -> Detector:
+        idle = self._idle.pop(manifest.name, None)
+        if idle is not None:
+            idle.timer.cancel()
         det = self._detectors.get(manifest.name)
-        if det is None or det.manifest != manifest:
+        if det is not None and det.manifest != manifest:
+            # The registry was refreshed and the skill changed: the old one goes first.
+            log.info("%s changed on disk: releasing its old detector", manifest.name)
+            del self._detectors[manifest.name]
+            det.close()
+            det = None
+        if det is None:
             det = self._factory(manifest)
             self._detectors[manifest.name] = det
         return det
+
+    def _retire_locked(self, name: str) -> None:
+        """``name``'s detector is no longer used: release it now or after the idle time."""
+        if name not in self._detectors or name in self._idle:
+            return
+        if self.idle_release_s <= 0:
+            self._release_locked(name)
+            return
+        timer = threading.Timer(self.idle_release_s, self._release_idle, args=(name,))
+        timer.daemon = True
+        self._idle[name] = _Idle(time.time_ns() + int(self.idle_release_s * 1e9), timer)
+        timer.start()
+
+    def _release_idle(self, name: str) -> None:
+        with self._lock:
+            idle = self._idle.get(name)
+            # A re-activation cancelled this timer (it may already have fired and be waiting).
+            if idle is None or idle.timer is not threading.current_thread():
+                return
+            self._release_locked(name)
+
+    def _release_locked(self, name: str) -> None:
+        idle = self._idle.pop(name, None)
+        if idle is not None:
+            idle.timer.cancel()
+        det = self._detectors.pop(name, None)
+        if det is not None:
+            try:
+                det.close()
+            except Exception as e:  # releasing must not take the runner down
+                log.warning("closing %s's detector: %s: %s", name, type(e).__name__, e)
+            log.info("released %s's detector (idle)", name)
 
     def _stop_locked(self, reason: str, keep_state: bool = False) -> None:
         if self._timer is not None:
@@ -240,19 +410,21 @@ class SkillRunner:
             self._last_stats = runner.stats()
         if not keep_state:
             self._state, self._stop_reason = SkillState.STOPPED, reason
+        if self._skill is not None:
+            self._retire_locked(self._skill)
         log.info("stopped %s: %s", self._skill, reason)
 
-    def _expire(self, generation: int) -> None:
+    def _expire(self, activation: int) -> None:
         with self._lock:
-            if generation == self._generation and self._runner is not None:
+            if activation == self._activation and self._runner is not None:
                 self._stop_locked("deadline")
 
     def close(self) -> None:
         """Deactivates and releases every detector built."""
-        self.deactivate("closed")
-        for d in self._detectors.values():
-            d.close()
-        self._detectors.clear()
+        with self._lock:
+            self.deactivate("closed")
+            for name in list(self._detectors):
+                self._release_locked(name)
 
     def __enter__(self) -> SkillRunner:
         return self

@@ -1,0 +1,194 @@
+"""A skill's goal parameters: what a planner may ask of a detector when it activates one.
+
+``ExecuteSkill``'s ``goal_params_json`` (the same string through the in-process palette, the ROS 2
+action and the MCP server) is parsed here against the skill's manifest, so every door accepts and
+refuses exactly the same things:
+
+- ``max_fps`` (number > 0, at most :data:`MAX_GOAL_FPS`): frames per second fed to the detector;
+- ``score_threshold`` (number in 0..1): the confidence a detection needs (lower or higher than
+  the manifest's default);
+- ``classes`` (non-empty list of label names): report only these; a fixed-vocabulary detector
+  names its labels, so an unknown one is refused;
+- ``query`` (text): what a retargetable (``vlm_sidecar``) detector looks for, as
+  ``SetDetectorQuery`` would set it.
+
+Unknown keys and wrong types are a :class:`~openral.errors.ToolCallError` naming the key.
+
+Example:
+    >>> from openral.skills import SkillRegistry
+    >>> m = SkillRegistry.default().get("nanodet-coco")
+    >>> parse_goal(m, {"max_fps": 2, "classes": ["person", "cup"]})
+    SkillGoal(max_fps=2.0, score_threshold=None, classes=('person', 'cup'), query=None)
+    >>> parse_goal(m, {"fps": 2})
+    Traceback (most recent call last):
+    ...
+    openral.errors.ToolCallError: ...goal_params_json.fps: unknown key; nanodet-coco takes ...
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass
+from typing import Any
+
+from openral.errors import ToolCallError
+from openral.schemas import AnyManifest, DetectorManifest
+
+__all__ = [
+    "GOAL_KEYS",
+    "MAX_DEADLINE_S",
+    "MAX_GOAL_FPS",
+    "MAX_QUERY_CHARS",
+    "SkillGoal",
+    "check_deadline",
+    "goal_keys",
+    "parse_goal",
+]
+
+MAX_DEADLINE_S = 86_400.0
+"""The longest deadline a call may give (a day); beyond it, omit the deadline."""
+MAX_GOAL_FPS = 240.0
+"""The highest ``max_fps`` a goal may ask for."""
+MAX_QUERY_CHARS = 1_000
+"""The longest ``query`` a goal may carry."""
+
+GOAL_KEYS: dict[str, str] = {
+    "max_fps": "frames per second fed to the detector (number > 0)",
+    "score_threshold": "confidence a detection needs, 0..1",
+    "classes": "report only these labels (list of names)",
+    "query": "what to look for, comma-separated phrases (open-vocabulary skills)",
+}
+"""Every goal key, with what it does (the tool description lists them)."""
+
+
+@dataclass(frozen=True)
+class SkillGoal:
+    """A parsed goal; ``None`` keeps the skill's default.
+
+    Attributes:
+        max_fps: Frames per second fed to the detector.
+        score_threshold: The confidence a detection needs.
+        classes: Labels to report (others are dropped).
+        query: What a retargetable detector looks for.
+    """
+
+    max_fps: float | None = None
+    score_threshold: float | None = None
+    classes: tuple[str, ...] | None = None
+    query: str | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """The keys that were given, JSON-ready."""
+        return {
+            k: (list(v) if isinstance(v, tuple) else v)
+            for k, v in asdict(self).items()
+            if v is not None
+        }
+
+
+def goal_keys(manifest: AnyManifest) -> tuple[str, ...]:
+    """The goal keys ``manifest``'s skill takes."""
+    if not isinstance(manifest, DetectorManifest):
+        return ()
+    if manifest.is_retargetable:
+        return ("max_fps", "score_threshold", "query")
+    return ("max_fps", "score_threshold", "classes")
+
+
+def _number(key: str, value: Any, problems: list[str]) -> float | None:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        problems.append(f"goal_params_json.{key}: expected a number, got {type(value).__name__}")
+        return None
+    v = float(value)
+    if not math.isfinite(v):
+        problems.append(f"goal_params_json.{key}: {value} is not a finite number")
+        return None
+    return v
+
+
+def check_deadline(deadline_s: Any, tool: str = "ExecuteSkill") -> float | None:
+    """``deadline_s`` as a float, or ``None`` for none.
+
+    Raises:
+        ToolCallError: It is not a finite number in (0, :data:`MAX_DEADLINE_S`].
+    """
+    if deadline_s is None:
+        return None
+    problems: list[str] = []
+    v = _number("deadline_s", deadline_s, problems)
+    if v is not None and not 0.0 < v <= MAX_DEADLINE_S:
+        problems.append(f"deadline_s: {v:g} is outside (0, {MAX_DEADLINE_S:g}] seconds")
+    if problems:
+        raise ToolCallError(tool, [p.removeprefix("goal_params_json.") for p in problems])
+    return v
+
+
+def parse_goal(
+    manifest: AnyManifest, params: Mapping[str, Any] | None, tool: str = "ExecuteSkill"
+) -> SkillGoal:
+    """Checks ``params`` (``goal_params_json`` decoded) against what ``manifest``'s skill takes.
+
+    Raises:
+        ToolCallError: One problem per unknown key, wrong type or out-of-range value.
+    """
+    if not params:
+        return SkillGoal()
+    takes = goal_keys(manifest)
+    problems: list[str] = []
+    out: dict[str, Any] = {}
+    for key, value in params.items():
+        if key not in takes:
+            why = ""
+            if key == "query" and "classes" in takes:
+                why = f" ({manifest.name}'s vocabulary is fixed: use classes to pick labels)"
+            elif key == "classes" and "query" in takes:
+                why = f" ({manifest.name} is open-vocabulary: use query to say what to look for)"
+            problems.append(
+                f"goal_params_json.{key}: unknown key{why}; {manifest.name} takes "
+                + ", ".join(takes)
+            )
+            continue
+        if key == "max_fps":
+            v = _number(key, value, problems)
+            if v is not None and not 0.0 < v <= MAX_GOAL_FPS:
+                problems.append(f"goal_params_json.max_fps: {v:g} is outside (0, {MAX_GOAL_FPS:g}]")
+            else:
+                out[key] = v
+        elif key == "score_threshold":
+            v = _number(key, value, problems)
+            if v is not None and not 0.0 <= v <= 1.0:
+                problems.append(f"goal_params_json.score_threshold: {v:g} is outside 0..1")
+            else:
+                out[key] = v
+        elif key == "classes":
+            out[key] = _classes(manifest, value, problems)
+        elif key == "query":
+            if not isinstance(value, str) or not value.strip():
+                problems.append("goal_params_json.query: expected non-blank text")
+            elif len(value) > MAX_QUERY_CHARS:
+                problems.append(
+                    f"goal_params_json.query: {len(value)} characters, at most {MAX_QUERY_CHARS}"
+                )
+            else:
+                out[key] = value
+    if problems:
+        raise ToolCallError(tool, problems)
+    return SkillGoal(**{k: v for k, v in out.items() if v is not None})
+
+
+def _classes(manifest: AnyManifest, value: Any, problems: list[str]) -> tuple[str, ...] | None:
+    if not isinstance(value, list) or not value or not all(isinstance(v, str) for v in value):
+        problems.append("goal_params_json.classes: expected a non-empty list of label names")
+        return None
+    assert isinstance(manifest, DetectorManifest)
+    known = set(manifest.detector.resolved_labels)
+    unknown = [v for v in value if v not in known]
+    if unknown:
+        sample = ", ".join(sorted(known)[:12])
+        problems.append(
+            f"goal_params_json.classes: {', '.join(map(repr, unknown))} not among "
+            f"{manifest.name}'s {len(known)} labels (e.g. {sample})"
+        )
+        return None
+    return tuple(dict.fromkeys(value))
