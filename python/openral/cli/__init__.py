@@ -1,4 +1,4 @@
-"""openral command line: ``openral run | doctor | skills``.
+"""openral command line: ``openral run | mcp | doctor | skills | sidecar``.
 
 ``openral run`` is the main job: a camera bus on the embedded default source (real photos played
 as a live stream) with the default detector attached, shown live in the console.
@@ -9,6 +9,7 @@ from __future__ import annotations
 import typer
 
 from openral.cli.doctor import doctor
+from openral.cli.mcp import mcp
 from openral.cli.run import run
 from openral.cli.skills import skills_app
 from openral.sidecar.cli import sidecar_app
@@ -23,6 +24,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 app.command("run")(run)
+app.command("mcp")(mcp)
 app.command("doctor")(doctor)
 app.add_typer(skills_app, name="skills")
 app.add_typer(sidecar_app, name="sidecar")

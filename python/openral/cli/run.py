@@ -19,13 +19,15 @@ from rich.live import Live
 from rich.markup import escape
 from rich.table import Table
 
-from openral.bus import CameraBus, Source
+from openral.bus import CameraBus
+from openral.cli.common import CliError, cli_goal, explain, fail, open_bus, resolve_skill
 from openral.detectors import JsonlSink
 from openral.detectors.omdet import omdet_available
 from openral.errors import OpenralError, SkillNotFound
 from openral.preview import PreviewWriter
-from openral.schemas import DetectorManifest, ObjectsMetadata, load_manifest
+from openral.schemas import DetectorManifest, ObjectsMetadata
 from openral.skills import SkillRegistry, SkillRunner, SkillStatus
+from openral.skills.runner import DEFAULT_IDLE_RELEASE_S
 
 __all__ = ["choose_default_detector", "run"]
 
@@ -114,9 +116,38 @@ def run(
         typer.Option(help="default, test[:WxH@FPS], v4l2:DEV, images:DIR[@FPS], a URI or a file"),
     ] = "default",
     detector: Annotated[
-        str | None, typer.Option(help="A skill name or a path to a skill folder / rskill.yaml")
+        str | None,
+        typer.Option(
+            "--skill",
+            "--detector",
+            help="A detector skill (name, or a path to a skill folder / rskill.yaml)",
+        ),
     ] = None,
-    no_detector: Annotated[bool, typer.Option("--no-detector", help="Run the bus only")] = False,
+    no_detector: Annotated[
+        bool,
+        typer.Option(
+            "--no-detector", help="Start with no skill active (with --ros, a planner picks)"
+        ),
+    ] = False,
+    query: Annotated[
+        str | None, typer.Option(help="What an open-vocabulary skill looks for at first")
+    ] = None,
+    conf: Annotated[
+        float | None, typer.Option(help="Score threshold override (0..1) for the skill")
+    ] = None,
+    max_fps: Annotated[
+        float | None, typer.Option(help="Frames per second fed to the skill's detector")
+    ] = None,
+    allow_noncommercial: Annotated[
+        bool,
+        typer.Option(
+            "--allow-noncommercial", help="Allow skills whose weights forbid commercial use"
+        ),
+    ] = False,
+    idle_release_s: Annotated[
+        float,
+        typer.Option(help="Seconds a stopped skill's detector is kept loaded (0: release at once)"),
+    ] = DEFAULT_IDLE_RELEASE_S,
     duration: Annotated[float, typer.Option(help="Seconds to run (0: until Ctrl-C)")] = 0.0,
     out: Annotated[
         Path | None, typer.Option(help="Output folder (default runs/<timestamp>)")
@@ -149,31 +180,32 @@ def run(
         if detector is None:
             skill, why = choose_default_detector(registry)
             console.print(f"detector: [bold]{skill}[/bold] — {escape(why)}")
-        elif Path(detector).exists():
-            m = load_manifest(Path(detector))
-            registry = SkillRegistry.from_dirs([*registry.dirs, m.skill_dir.parent])
-            skill = m.name
         else:
-            skill = detector
+            registry, skill = resolve_skill(registry, detector)
     out_dir = out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
     out_dir.mkdir(parents=True, exist_ok=True)
     recent = _Recent()
     jsonl = JsonlSink(out_dir / "detections.jsonl")
     preview = None if no_preview or skill is None else PreviewWriter(out_dir)
     try:
-        if memory not in ("system", "cuda"):
-            console.print(f"[red]--memory {escape(memory)}:[/red] one of: system, cuda")
-            raise typer.Exit(2)
-        bus = CameraBus(
-            Source.parse(source),
-            sensor_id=sensor_id,
-            memory="cuda" if memory == "cuda" else "system",
+        bus = open_bus(source, sensor_id, memory)
+    except CliError as e:
+        jsonl.close()
+        raise typer.Exit(fail(console, e)) from None
+    try:
+        runner = SkillRunner(
+            bus,
+            registry,
+            [jsonl, recent],
+            frame_sinks=[preview] if preview else [],
+            allow_noncommercial=allow_noncommercial,
+            idle_release_s=idle_release_s,
         )
-        bus.start()
     except OpenralError as e:
-        console.print(f"[red]cannot start the camera:[/red] {e}")
-        raise typer.Exit(1) from None
-    runner = SkillRunner(bus, registry, [jsonl, recent], frame_sinks=[preview] if preview else [])
+        bus.stop()
+        jsonl.close()
+        console.print(f"[red]{escape(str(e))}[/red]")
+        raise typer.Exit(2) from None
     bridge = None
     t0 = time.monotonic()
     try:
@@ -183,19 +215,24 @@ def run(
             console.print("ROS 2: " + ", ".join(f"{k} {v}" for k, v in bridge.topics.items()))
         if skill is not None:
             try:
-                runner.activate(skill)
+                runner.activate(skill, goal=cli_goal(query, conf, max_fps))
             except OpenralError as e:
-                console.print(f"[red]cannot activate {skill}:[/red] {e}")
+                console.print(f"[red]cannot activate {skill}:[/red] {escape(explain(e))}")
                 raise typer.Exit(1) from None
+        elif query is not None or conf is not None or max_fps is not None:
+            console.print("[yellow]--query/--conf/--max-fps apply to a skill; none is active[/]")
+        reported = 0
         with Live(console=console, refresh_per_second=4, transient=False) as live:
             while duration <= 0 or time.monotonic() - t0 < duration:
                 for ev in bus.events():
                     console.print(f"[yellow]{ev.kind}[/yellow] {ev.message}")
-                st = runner.status() if skill else None
+                st = runner.status()
                 live.update(_view(bus, st, recent, time.monotonic() - t0))
-                if st is not None and st.last_error:
+                if st.last_error and st.activation != reported:
+                    reported = st.activation
                     console.print(f"[red]{st.skill} stopped:[/red] {st.last_error}")
-                    break
+                    if bridge is None:
+                        break  # nobody else can start another skill
                 time.sleep(0.25)
     except KeyboardInterrupt:
         pass
@@ -209,7 +246,7 @@ def run(
             preview.close()
     seen = ", ".join(f"{k} x{v}" for k, v in sorted(recent.labels.items(), key=lambda kv: -kv[1]))
     console.print(f"policy leg: {bus.policy.stats()}")
-    if skill is not None:
+    if recent.count or skill is not None:
         console.print(f"{recent.count} results; seen: {seen or 'nothing'}")
         console.print(f"detections: {out_dir / 'detections.jsonl'}")
     if preview is not None:

@@ -58,7 +58,9 @@ __all__ = [
     "ToolPalette",
     "ToolSpec",
     "build_tool_palette",
+    "decode_arguments",
     "exclusion_reason",
+    "validation_problems",
 ]
 
 DETECTOR_QUERY_TOPIC = "/openral/perception/detector_query"
@@ -285,23 +287,14 @@ class ToolPalette:
             if name == "SetDetectorQuery":
                 why = " (SetDetectorQuery needs a vlm_sidecar skill in the palette)"
             raise ToolCallError(name, [f"tool not offered{why}; this palette offers: {offered}"])
-        args = self._decode(name, arguments)
+        args = decode_arguments(name, arguments)
         if "tool" in args:
             raise ToolCallError(name, ["tool: unknown field 'tool'"])
         try:
             call = _CALL_ADAPTER.validate_python({"tool": name, **args})
         except ValidationError as exc:
-            problems = []
-            for err in exc.errors(include_url=False):
-                loc = ".".join(str(p) for p in err["loc"][1:]) or "arguments"
-                if err["type"] == "extra_forbidden":
-                    message = f"unknown field {err['loc'][-1]!r}"
-                elif err["type"] == "value_error" and "error" in err.get("ctx", {}):
-                    message = str(err["ctx"]["error"])
-                else:
-                    message = err["msg"]
-                problems.append(f"{loc}: {message}")
-            raise ToolCallError(name, problems) from exc
+            # The discriminated union puts the tool's name first in every error location.
+            raise ToolCallError(name, validation_problems(exc, skip=1)) from exc
         if (
             isinstance(call, ExecuteSkill | CancelSkill)
             and call.skill is not None
@@ -316,27 +309,6 @@ class ToolPalette:
         why = f" ({self.excluded[skill]})" if skill in self.excluded else ""
         offered = ", ".join(self.skills) or "none"
         return f"{skill!r} is not in the palette{why}; offered: {offered}"
-
-    @staticmethod
-    def _decode(name: str, arguments: Mapping[str, Any] | str | None) -> dict[str, Any]:
-        if arguments is None:
-            return {}
-        if isinstance(arguments, str):
-            if not arguments.strip():
-                return {}
-            try:
-                decoded = json.loads(arguments)
-            except json.JSONDecodeError as exc:
-                raise ToolCallError(name, [f"arguments are not valid JSON: {exc}"]) from None
-        else:
-            decoded = arguments
-        if not isinstance(decoded, Mapping):
-            raise ToolCallError(
-                name, [f"arguments must be a JSON object, got {type(decoded).__name__}"]
-            )
-        if not all(isinstance(k, str) for k in decoded):
-            raise ToolCallError(name, ["argument names must be strings"])
-        return dict(decoded)
 
     def _goal_keys(self) -> list[str]:
         """The goal keys any offered skill takes, in :data:`GOAL_KEYS` order."""
@@ -429,6 +401,48 @@ class ToolPalette:
                 )
             )
         return tools
+
+
+def decode_arguments(name: str, arguments: Mapping[str, Any] | str | None) -> dict[str, Any]:
+    """A tool call's arguments as a dict: a mapping, JSON text, or nothing (``None``, ``""``).
+
+    Raises:
+        ToolCallError: Not valid JSON, not an object, or names that are not strings.
+    """
+    if arguments is None:
+        return {}
+    if isinstance(arguments, str):
+        if not arguments.strip():
+            return {}
+        try:
+            decoded = json.loads(arguments)
+        except json.JSONDecodeError as exc:
+            raise ToolCallError(name, [f"arguments are not valid JSON: {exc}"]) from None
+    else:
+        decoded = arguments
+    if not isinstance(decoded, Mapping):
+        raise ToolCallError(
+            name, [f"arguments must be a JSON object, got {type(decoded).__name__}"]
+        )
+    if not all(isinstance(k, str) for k in decoded):
+        raise ToolCallError(name, ["argument names must be strings"])
+    return dict(decoded)
+
+
+def validation_problems(exc: ValidationError, skip: int = 0) -> list[str]:
+    """One ``"<argument>: <what is wrong>"`` line per pydantic error (``skip`` leading location
+    parts dropped)."""
+    problems = []
+    for err in exc.errors(include_url=False):
+        loc = ".".join(str(p) for p in err["loc"][skip:]) or "arguments"
+        if err["type"] == "extra_forbidden":
+            message = f"unknown field {err['loc'][-1]!r}"
+        elif err["type"] == "value_error" and "error" in err.get("ctx", {}):
+            message = str(err["ctx"]["error"])
+        else:
+            message = err["msg"]
+        problems.append(f"{loc}: {message}")
+    return problems
 
 
 def exclusion_reason(m: AnyManifest, allow_noncommercial: bool = False) -> str | None:

@@ -1,0 +1,317 @@
+"""The planner's tools for a planner in another process: one JSON answer per call, never a crash.
+
+:class:`PlannerTools` wraps one :class:`~openral.skills.SkillRunner` and is what the MCP server
+(:mod:`openral.mcp`) and the ROS 2 doors (:mod:`openral.ros`) call. It offers the palette's tools
+with the same JSON schemas (``ExecuteSkill``, ``CancelSkill``, ``SetDetectorQuery`` when an
+open-vocabulary skill is offered) and two read-only ones:
+
+- ``GetDetections``: the active skill's latest ``ObjectsMetadata`` as JSON, with its age in ms,
+  optionally filtered by ``min_confidence`` and ``label``: "what do you see?";
+- ``GetSkillStatus``: what runs, since when, how it is doing, which detectors are held.
+
+Every call returns a :class:`ToolResult` whose ``data`` is a JSON object a model can act on:
+``ok``, what happened, the runner's status, and on failure the error's type, message, problems
+(one per bad argument) and how to fix it.
+
+Example:
+    >>> from openral.bus import CameraBus, Source
+    >>> from openral.skills import SkillRegistry, SkillRunner
+    >>> with CameraBus(Source.test_pattern(width=320, height=240, fps=10)) as bus:
+    ...     with SkillRunner(bus, SkillRegistry.default()) as runner:
+    ...         tools = PlannerTools(runner)
+    ...         r = tools.call("ExecuteSkill", {"skill": "no-such-skill"})
+    >>> r.ok, r.data["error"]["type"]
+    (False, 'ToolCallError')
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Annotated, Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from openral.errors import OpenralError, SkillNotFound, ToolCallError
+from openral.schemas import DetectorManifest
+from openral.skills.goal import goal_keys
+from openral.skills.palette import (
+    CancelSkill,
+    ExecuteSkill,
+    SetDetectorQuery,
+    ToolSpec,
+    decode_arguments,
+    exclusion_reason,
+    validation_problems,
+)
+from openral.skills.runner import SkillRunner, SkillState
+
+__all__ = ["READ_TOOLS", "PlannerTools", "ToolResult"]
+
+
+class _Read(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+
+class GetDetections(_Read):
+    """Arguments of ``GetDetections``."""
+
+    min_confidence: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] | None = None
+    label: Annotated[str, Field(min_length=1, max_length=200)] | None = None
+
+
+class GetSkillStatus(_Read):
+    """``GetSkillStatus`` takes no arguments."""
+
+
+READ_TOOLS: dict[str, tuple[type[_Read], ToolSpec]] = {
+    "GetDetections": (
+        GetDetections,
+        ToolSpec(
+            name="GetDetections",
+            description=(
+                "What the active detector skill sees now: its latest detections (label, "
+                "confidence 0..1, box x/y/width/height in camera pixels), the frame's capture "
+                "time and the result's age in ms. Optional filters: min_confidence, label. "
+                "Fails with a hint when no skill is active."
+            ),
+            parameters={
+                "type": "object",
+                "properties": {
+                    "min_confidence": {
+                        "type": "number",
+                        "minimum": 0,
+                        "maximum": 1,
+                        "description": "Optional: only detections at least this confident.",
+                    },
+                    "label": {
+                        "type": "string",
+                        "minLength": 1,
+                        "maxLength": 200,
+                        "description": "Optional: only detections with this label.",
+                    },
+                },
+                "required": [],
+                "additionalProperties": False,
+            },
+        ),
+    ),
+    "GetSkillStatus": (
+        GetSkillStatus,
+        ToolSpec(
+            name="GetSkillStatus",
+            description=(
+                "The skill runner's state: the active or last skill, running/stopped/failed, "
+                "why it stopped, its last error, frames processed, results per second, the "
+                "goal it runs with, and which detectors are loaded."
+            ),
+            parameters={
+                "type": "object",
+                "properties": {},
+                "required": [],
+                "additionalProperties": False,
+            },
+        ),
+    ),
+}
+"""The read-only tools the doors add to the palette: name → (argument model, spec)."""
+
+
+@dataclass(frozen=True)
+class ToolResult:
+    """One tool call's answer.
+
+    Attributes:
+        ok: Whether the call did what it asked.
+        data: A JSON object: ``ok``, ``tool``, what happened, ``status``; on failure ``error``
+            with ``type``, ``message``, ``problems`` and ``fix``.
+    """
+
+    ok: bool
+    data: dict[str, Any]
+
+
+def _fix(e: Exception, tool: str, noncommercial_hint: str) -> str:
+    if "non-commercial licence" in str(e):
+        return (
+            "pick a skill whose licence allows commercial use, or restart this server with "
+            + noncommercial_hint
+        )
+    if isinstance(e, ToolCallError) and any(p.startswith("unknown tool") for p in e.problems):
+        return "call one of the tools offered (tools/list)"
+    if isinstance(e, ToolCallError):
+        return f"correct the arguments named in problems (see {tool}'s input schema) and retry"
+    if isinstance(e, SkillNotFound):
+        return "call ExecuteSkill with one of the skills its schema lists"
+    if "cannot activate" in str(e):
+        return "the skill could not start here (see message); try another skill"
+    return "read the message; the previous state is kept (see status)"
+
+
+class PlannerTools:
+    """The palette's tools plus ``GetDetections`` / ``GetSkillStatus`` over one runner.
+
+    Args:
+        runner: The skill runner every call acts on.
+        noncommercial_hint: How the licence guard is lifted where this door runs (e.g.
+            ``"--allow-noncommercial"``), for the ``fix`` of a refused skill.
+    """
+
+    def __init__(
+        self, runner: SkillRunner, *, noncommercial_hint: str = "allow_noncommercial=True"
+    ):
+        self.runner = runner
+        self.noncommercial_hint = noncommercial_hint
+
+    def specs(self) -> list[ToolSpec]:
+        """Every tool offered: the palette's (as the registry is now), then the read tools."""
+        return [*self.runner.palette.tools, *(spec for _, spec in READ_TOOLS.values())]
+
+    def call(self, name: str, arguments: Mapping[str, Any] | str | None = None) -> ToolResult:
+        """Carries out one call; bad calls and failures come back as ``ok: false``."""
+        try:
+            offered = [s.name for s in self.specs()]
+            if name not in offered:
+                raise ToolCallError(name, [f"unknown tool; offered: {', '.join(offered)}"])
+            if name in READ_TOOLS:
+                model, _ = READ_TOOLS[name]
+                args = decode_arguments(name, arguments)
+                try:
+                    parsed = model.model_validate(args)
+                except ValidationError as exc:
+                    raise ToolCallError(name, validation_problems(exc)) from exc
+                if isinstance(parsed, GetDetections):
+                    return self.detections(parsed.min_confidence, parsed.label)
+                return ToolResult(True, {"ok": True, "tool": name, "status": self.status()})
+            call = self.runner.palette.parse_call(name, arguments)
+            st = self.runner.handle(call)
+        except OpenralError as e:
+            return self._failed(name, e)
+        if isinstance(call, ExecuteSkill):
+            did = f"activated {call.skill}: its detections flow now"
+        elif isinstance(call, CancelSkill):
+            did = f"stopped {st.skill}" if st.stop_reason else "nothing was active"
+        else:
+            assert isinstance(call, SetDetectorQuery)
+            did = f"the detector now looks for: {call.query}"
+        return ToolResult(True, {"ok": True, "tool": name, "did": did, "status": self.status()})
+
+    def _failed(self, tool: str, e: OpenralError) -> ToolResult:
+        def here(text: str) -> str:  # the licence guard's switch as this door names it
+            return text.replace("allow_noncommercial=True", self.noncommercial_hint)
+
+        error = {
+            "type": type(e).__name__,
+            "message": here(str(e)),
+            "problems": [here(p) for p in getattr(e, "problems", [])],
+            "fix": _fix(e, tool, self.noncommercial_hint),
+        }
+        code = getattr(e, "code", None) or getattr(e.__cause__, "code", None)
+        if isinstance(code, str):
+            error["code"] = code
+        return ToolResult(
+            False, {"ok": False, "tool": tool, "error": error, "status": self.status()}
+        )
+
+    def detections(
+        self, min_confidence: float | None = None, label: str | None = None
+    ) -> ToolResult:
+        """``GetDetections``: the active skill's latest result, filtered."""
+        st = self.runner.status()
+        latest = self.runner.latest() if st.state is SkillState.RUNNING else None
+        if latest is None:
+            why = (
+                f"{st.skill} is running but has produced no result yet"
+                if st.state is SkillState.RUNNING
+                else "no skill is active"
+            )
+            fix = (
+                "retry in a moment"
+                if st.state is SkillState.RUNNING
+                else "call ExecuteSkill with a detector skill, then GetDetections"
+            )
+            return ToolResult(
+                False,
+                {
+                    "ok": False,
+                    "tool": "GetDetections",
+                    "error": {"type": "NoDetections", "message": why, "problems": [], "fix": fix},
+                    "status": self.status(),
+                },
+            )
+        meta, at_ns = latest
+        dets = [
+            d.model_dump(mode="json")
+            for d in meta.detections
+            if (min_confidence is None or d.confidence >= min_confidence)
+            and (label is None or d.label == label)
+        ]
+        return ToolResult(
+            True,
+            {
+                "ok": True,
+                "tool": "GetDetections",
+                "skill": st.skill,
+                "model_id": meta.model_id,
+                "sensor_id": meta.sensor_id,
+                "frame_id": meta.frame_id,
+                "stamp_ns": meta.stamp_ns,
+                "age_ms": round((time.monotonic_ns() - at_ns) / 1e6, 3),
+                "count": len(dets),
+                "detections": dets,
+            },
+        )
+
+    def status(self) -> dict[str, Any]:
+        """``GetSkillStatus`` / ``openral://status``: the runner's and the camera's state."""
+        bus = self.runner.bus
+        p = bus.policy.stats()
+        return {
+            **self.runner.status().to_dict(),
+            "camera": {
+                "source": bus.source.describe(),
+                "sensor_id": bus.sensor_id,
+                "state": bus.state,
+                "policy_received": p.received,
+                "policy_gaps": p.gaps,
+                "policy_fps": p.fps,
+                "branches": [b.name for b in bus.branches()],
+            },
+        }
+
+    def skills(self) -> dict[str, Any]:
+        """``openral://skills``: every registered skill, whether it is offered, and why not."""
+        from openral.detectors import select_tier
+
+        out = []
+        for m in self.runner.registry.list():
+            why = exclusion_reason(m, self.runner.allow_noncommercial)
+            entry: dict[str, Any] = {
+                "name": m.name,
+                "kind": m.kind,
+                "version": m.version,
+                "description": " ".join(m.description.split()),
+                "offered": why is None,
+                "license": m.license.model_dump(mode="json"),
+            }
+            if why is not None:
+                entry["excluded_because"] = why
+            if isinstance(m, DetectorManifest):
+                tier, tier_why = select_tier(m)
+                entry.update(
+                    engine=str(m.resolved_engine),
+                    tier=tier.value,
+                    tier_reason=tier_why,
+                    retargetable=m.is_retargetable,
+                    labels=len(m.detector.resolved_labels),
+                    goal_keys=list(goal_keys(m)),
+                )
+            out.append(entry)
+        return {
+            "skills": out,
+            "errors": [str(e) for e in self.runner.registry.errors],
+            "active": self.runner.status().skill
+            if self.runner.status().state is SkillState.RUNNING
+            else None,
+        }
