@@ -19,7 +19,7 @@ import pytest
 
 from helpers import REPO
 
-mcp = pytest.importorskip("mcp", reason="the mcp extra is not installed (pip install 'openral[mcp]')")
+mcp = pytest.importorskip("mcp", reason="no mcp extra (pip install 'openral[mcp]')")
 anyio = pytest.importorskip("anyio")
 
 from mcp import ClientSession, StdioServerParameters, stdio_client  # noqa: E402

@@ -509,3 +509,115 @@ def test_cli_run_ros_publishes_to_a_second_process(domain: int, peer_factory: An
     assert 0 < len(stamps) <= len(written) and stamps == written[-len(stamps) :]
     assert {lab for g in got for lab in g["labels"]} >= {"person", "cup"}
     assert {g["sensor_id"] for g in got} == {"cam0"}
+
+
+# -- the planner's doors: the ExecuteSkill action and the ListSkills service ------------------
+
+PLANNER = REPO / "tests" / "ros_helpers" / "planner_peer.py"
+
+
+@needs_ros
+def test_a_planner_in_another_process_drives_openral_run(domain: int, tmp_path: Path):
+    """`openral run --ros --no-detector` plays the photos with no skill; a plain rclpy planner
+    lists the skills, activates NanoDet through the action, gets feedback and objects, cancels
+    (nothing arrives after the result), preempts, and sends goals that cannot run."""
+    cli = [sys.executable, "-m", "openral", "run", "--ros", "--no-detector", "--no-preview"]
+    server = subprocess.Popen(
+        [*cli, "--duration", "120", "--out", str(tmp_path / "run")],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "COLUMNS": "200"},
+        cwd=tmp_path,
+    )
+    out = tmp_path / "planner.json"
+    try:
+        planner = subprocess.run(
+            [sys.executable, str(PLANNER), "scenario", "--out", str(out)],
+            capture_output=True,
+            text=True,
+            timeout=150,
+            env=_peer_env(),
+        )
+        assert planner.returncode == 0, planner.stdout + planner.stderr
+    finally:
+        server.send_signal(signal.SIGINT)
+        _, err = server.communicate(timeout=30)
+    assert server.returncode == 0, err
+    r = json.loads(out.read_text())
+
+    assert r["skills"]["names"] == ["nanodet-coco", "omdet-turbo-indoor", "rtdetr-coco-r18"]
+    assert [t["function"]["name"] for t in r["skills"]["tools"]] == ["ExecuteSkill", "CancelSkill"]
+    assert r["skills"]["active"] == ""
+
+    assert r["accepted"] and r["objects_before_cancel"] >= 3
+    assert r["listed_while_running"] == "nanodet-coco"
+    states = {f["state"] for f in r["feedback"]}
+    assert states == {"running"} and r["feedback"][-1]["frames"] >= 1
+    assert r["cancel_goals"] == 1
+    c = r["cancelled"]
+    assert (c["status"], c["state"], c["stop_reason"]) == ("canceled", "stopped", "cancelled")
+    assert c["frames"] >= 3 and c["last_error"] == ""
+    assert r["objects_after_result"] == 0
+    assert r["listed_after_cancel"] == ""
+
+    p = r["preempted"]
+    assert (p["status"], p["stop_reason"]) == ("aborted", "switch")
+    assert r["preempting"]["status"] == "canceled"
+
+    for key, why in (
+        ("unknown", "'yolo-world' is not in the palette"),
+        ("excluded", "non-commercial licence"),
+        ("bad_params", "goal_params_json.fps: unknown key"),
+    ):
+        g = r[key]
+        assert (g["status"], g["state"], g["stop_reason"]) == ("aborted", "rejected", "rejected")
+        assert why in g["last_error"], g
+        assert g["frames"] == 0
+
+    d = r["deadline"]
+    assert (d["status"], d["state"], d["stop_reason"]) == ("succeeded", "stopped", "deadline")
+
+    # Every activation's results went to the same JSON lines: the first, the preempted pair and
+    # the deadline goal (the sinks stayed open across every switch and cancel).
+    lines = (tmp_path / "run" / "detections.jsonl").read_text().splitlines()
+    assert len(lines) >= r["cancelled"]["frames"] + d["frames"]
+
+
+@needs_ros
+def test_the_action_in_process_with_any_number_of_planners(domain: int, tmp_path: Path):
+    """A SkillRunner behind RosBridge: two planner processes; the second one's goal preempts the
+    first one's; the in-process door sees the same runner."""
+    from openral.bus import CameraBus, Source, default_photos_dir
+    from openral.skills import SkillRegistry, SkillRunner
+
+    with (
+        CameraBus(Source.images(default_photos_dir(), fps=10)) as bus,
+        SkillRunner(bus, SkillRegistry.default()) as runner,
+    ):
+        bridge = ros.start_ros(bus, runner, image_fps=None)
+        try:
+            assert bridge.topics["execute"] == "/openral/skills/execute"
+            assert bridge.topics["list"] == "/openral/skills/list"
+            outs = [tmp_path / f"p{i}.json" for i in range(2)]
+            procs = [
+                subprocess.Popen(
+                    [sys.executable, str(PLANNER), "latency", "--n", "3", "--out", str(o)],
+                    stdout=subprocess.PIPE,
+                    stderr=subprocess.PIPE,
+                    text=True,
+                    env=_peer_env(),
+                )
+                for o in outs
+            ]
+            for proc in procs:
+                o, e = proc.communicate(timeout=150)
+                assert proc.returncode == 0, o + e
+            for o in outs:
+                lat = json.loads(o.read_text())
+                assert len(lat["activate_ms"]) == len(lat["cancel_ms"]) == 3
+        finally:
+            bridge.stop()
+        st = runner.status()
+        assert st.activation >= 6 and st.state.value in ("stopped", "idle")
+        assert bus.branches() == []

@@ -52,15 +52,12 @@ def cli_goal(query: str | None, conf: float | None, max_fps: float | None) -> di
 
 
 def explain(e: OpenralError) -> str:
-    """An error's message with goal keys named as the command-line flags that set them, and the
-    licence guard's hint as its flag."""
+    """An error's message with goal keys named as the command-line flags that set them."""
     text = str(e)
     if isinstance(e, ToolCallError) or isinstance(e.__cause__, ToolCallError):
         for key, flag in _FLAGS.items():
             text = text.replace(key, flag)
-    return text.replace("pass allow_noncommercial=True", "pass --allow-noncommercial").replace(
-        "allow_noncommercial=True to run it anyway", "--allow-noncommercial to run it anyway"
-    )
+    return text
 
 
 def open_bus(source: str, sensor_id: str, memory: str) -> CameraBus:

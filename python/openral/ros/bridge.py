@@ -33,7 +33,12 @@ import rclpy
 from openral_msgs.msg import ObjectsMetadata as RosObjects
 from rclpy.context import Context
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import (
+    Executor,
+    ExternalShutdownException,
+    MultiThreadedExecutor,
+    SingleThreadedExecutor,
+)
 from rclpy.node import Node
 from rclpy.qos import (
     DurabilityPolicy,
@@ -48,6 +53,7 @@ from std_msgs.msg import String
 from openral.errors import OpenralError
 from openral.ros import fastdds
 from openral.ros.convert import IMAGE_ENCODINGS, image_msg, objects_to_ros
+from openral.ros.doors import SkillDoors
 from openral.schemas import ObjectsMetadata
 from openral.skills.palette import DETECTOR_QUERY_TOPIC
 
@@ -287,6 +293,8 @@ class RosBridge:
         on_query: Receives the text of each message on the query topic (e.g.
             ``SkillRunner.set_query``); what it raises is logged, never fatal.
         sensor_id: The camera's id for the image topic (default: the bus's).
+        runner: A skill runner to serve through the ``ExecuteSkill`` action and the
+            ``ListSkills`` service (:class:`~openral.ros.doors.SkillDoors`); ``None``: neither.
 
     Example:
         >>> bridge = RosBridge(None, RosBridgeConfig(node_name="doc_example")).start()
@@ -302,10 +310,13 @@ class RosBridge:
         *,
         on_query: Callable[[str], object] | None = None,
         sensor_id: str | None = None,
+        runner: SkillRunner | None = None,
     ):
         self.bus = bus
         self.config = config or RosBridgeConfig()
         self.on_query = on_query
+        self.runner = runner
+        self.doors: SkillDoors | None = None
         self.sensor_id = sensor_id or (bus.sensor_id if bus is not None else "cam0")
         self._counts = _Counts()
         self._pub_lock = threading.Lock()
@@ -313,7 +324,7 @@ class RosBridge:
         self._stop = threading.Event()
         self._context: Context | None = None
         self._node: OpenralNode | None = None
-        self._executor: SingleThreadedExecutor | None = None
+        self._executor: Executor | None = None
         self._spin_thread: threading.Thread | None = None
         self._image_thread: threading.Thread | None = None
         self._record_image_stamps = False
@@ -339,11 +350,14 @@ class RosBridge:
 
     @property
     def topics(self) -> dict[str, str]:
-        """Fully qualified topic names: ``objects``, ``query`` and (with images) ``image``."""
+        """Fully qualified names: ``objects``, ``query``, (with images) ``image``, (with a
+        runner) ``execute`` (the action) and ``list`` (the service)."""
         n = self.node
         out = {"objects": n.objects_pub.topic_name, "query": n.query_sub.topic_name}
         if n.image_pub is not None:
             out["image"] = n.image_pub.topic_name
+        if self.doors is not None:
+            out.update(self.doors.names)
         return out
 
     def start(self, first_frame_timeout: float = 5.0) -> RosBridge:
@@ -377,7 +391,18 @@ class RosBridge:
         except Exception:
             ctx.try_shutdown()
             raise
-        executor = SingleThreadedExecutor(context=ctx)
+        executor: Executor
+        if self.runner is not None:
+            try:
+                self.doors = SkillDoors(node, self.runner)
+            except Exception:
+                node.destroy_node()
+                ctx.try_shutdown()
+                raise
+            # A goal waits for its skill on one thread while cancels and new goals arrive.
+            executor = MultiThreadedExecutor(num_threads=4, context=ctx)
+        else:
+            executor = SingleThreadedExecutor(context=ctx)
         executor.add_node(node)
         self._context, self._node, self._executor = ctx, node, executor
         self._spin_thread = threading.Thread(
@@ -409,6 +434,8 @@ class RosBridge:
         was published, then shuts the node and its context down. Idempotent."""
         if not self._running and self._context is None:
             return
+        if self.doors is not None:
+            self.doors.close()  # goals end and their results go out while the executor spins
         self._stop.set()
         if self._image_thread is not None:
             self._image_thread.join(5.0)
@@ -435,6 +462,9 @@ class RosBridge:
             self._spin_thread = None
         if executor is not None:
             executor.shutdown(timeout_sec=1.0)
+        if self.doors is not None:
+            self.doors.destroy()
+            self.doors = None
         if node is not None:
             node.destroy_node()
         if ctx is not None:
@@ -599,7 +629,8 @@ def start_ros(
     """What ``openral run --ros`` does: a started bridge fed by ``runner``'s detectors.
 
     The bridge joins ``runner.sinks`` (call this before activating a skill: a running skill
-    keeps the sinks it started with) and queries go to ``runner.set_query``. Stop it with
+    keeps the sinks it started with), queries go to ``runner.set_query``, and the runner is
+    served through the ``ExecuteSkill`` action and ``ListSkills`` service. Stop it with
     :meth:`RosBridge.stop` after the runner stopped and before the bus does, so the last
     results are published and acknowledged.
 
@@ -612,7 +643,8 @@ def start_ros(
     """
     cfg = replace(config or RosBridgeConfig(), image_fps=image_fps)
     on_query = runner.set_query if runner is not None else None
-    bridge = RosBridge(bus, cfg, on_query=on_query, sensor_id=sensor_id).start()
+    bridge = RosBridge(bus, cfg, on_query=on_query, sensor_id=sensor_id, runner=runner)
+    bridge.start()
     if runner is not None:
         if runner.status().state == "running":
             log.warning("ROS: a skill is already running; its results reach ROS from the next one")

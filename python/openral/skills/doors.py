@@ -198,13 +198,10 @@ class PlannerTools:
         return ToolResult(True, {"ok": True, "tool": name, "did": did, "status": self.status()})
 
     def _failed(self, tool: str, e: OpenralError) -> ToolResult:
-        def here(text: str) -> str:  # the licence guard's switch as this door names it
-            return text.replace("allow_noncommercial=True", self.noncommercial_hint)
-
         error = {
             "type": type(e).__name__,
-            "message": here(str(e)),
-            "problems": [here(p) for p in getattr(e, "problems", [])],
+            "message": str(e),
+            "problems": list(getattr(e, "problems", [])),
             "fix": _fix(e, tool, self.noncommercial_hint),
         }
         code = getattr(e, "code", None) or getattr(e.__cause__, "code", None)

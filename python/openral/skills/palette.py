@@ -451,7 +451,10 @@ def exclusion_reason(m: AnyManifest, allow_noncommercial: bool = False) -> str |
         return "not role s1"
     if not m.license.commercial_use and not allow_noncommercial:
         licence = m.license.weights_license or m.license.spdx
-        return f"non-commercial licence ({licence}); pass allow_noncommercial=True to offer it"
+        return (
+            f"non-commercial licence ({licence}); offered only where non-commercial skills are "
+            "allowed (allow_noncommercial=True, --allow-noncommercial on the command line)"
+        )
     return None
 
 

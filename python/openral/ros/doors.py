@@ -1,0 +1,242 @@
+"""The ROS 2 doors of the skill runner: the ``ExecuteSkill`` action and the ``ListSkills`` service.
+
+::
+
+    planner node ──goal──► /openral/skills/execute (openral_msgs/action/ExecuteSkill)
+                              accept → SkillRunner.activate (attach)   feedback ~5 Hz
+                              cancel → SkillRunner.deactivate (detach) → result, CANCELED
+                              deadline → the runner stops it           → result, SUCCEEDED
+                              a newer goal (any node, any door)        → result, ABORTED "switch"
+                              detector failure                          → result, ABORTED + error
+    planner node ──call──► /openral/skills/list (openral_msgs/srv/ListSkills)
+
+The same :class:`~openral.skills.SkillRunner` serves every door (in-process tool calls, MCP), so
+the one-active-skill rule holds across them: whichever activates last wins, and the goal it
+preempted ends. A goal that cannot run (unknown or licence-excluded skill, bad goal parameters or
+deadline) is accepted by the action server and ends at once ABORTED with state ``rejected`` and
+the reason in ``last_error`` — a rejected ROS goal could carry no reason.
+
+Cancelling deactivates the skill in the cancel callback itself, so the branch is detached before
+the cancel response leaves; the goal's execute callback then only reports. Callbacks run in a
+reentrant group on the bridge's multi-threaded executor: a goal waiting for its skill to end
+never blocks a cancel, a second goal or the service.
+
+Lock order: ``_lock`` only (goal bookkeeping); never held while calling the runner.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from openral_msgs.action import ExecuteSkill as ExecuteSkillAction
+from openral_msgs.srv import ListSkills
+from rclpy.action.server import ActionServer, CancelResponse, GoalResponse
+from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.node import Node
+
+from openral.errors import OpenralError
+from openral.skills import SkillRunner, SkillState
+
+__all__ = ["EXECUTE_ACTION", "LIST_SERVICE", "SkillDoors"]
+
+log = logging.getLogger("openral.ros")
+
+EXECUTE_ACTION = "openral/skills/execute"
+"""The ``openral_msgs/action/ExecuteSkill`` action (relative: under the node's namespace)."""
+LIST_SERVICE = "openral/skills/list"
+"""The ``openral_msgs/srv/ListSkills`` service."""
+
+
+@dataclass
+class _Goal:
+    """One accepted goal: its activation once it runs, and the event that wakes its loop."""
+
+    wake: threading.Event = field(default_factory=threading.Event)
+    activation: int | None = None
+    cancelled: bool = False
+
+
+# Goal handles are rclpy's ServerGoalHandle (generic in some distributions, not in others).
+def _key(handle: Any) -> bytes:
+    return bytes(handle.goal_id.uuid)
+
+
+class SkillDoors:
+    """Serves the action and the service on ``node`` over ``runner``.
+
+    Args:
+        node: The bridge's node (its executor must be multi-threaded).
+        runner: The skill runner every goal acts on.
+        feedback_hz: Feedback messages per second while a goal runs.
+        action_name: The action's name.
+        service_name: The service's name.
+    """
+
+    def __init__(
+        self,
+        node: Node,
+        runner: SkillRunner,
+        *,
+        feedback_hz: float = 5.0,
+        action_name: str = EXECUTE_ACTION,
+        service_name: str = LIST_SERVICE,
+    ):
+        if not feedback_hz > 0:
+            raise OpenralError(f"feedback_hz {feedback_hz} must be > 0")
+        self.runner = runner
+        self.period_s = 1.0 / feedback_hz
+        self._action_name = node.resolve_service_name(action_name)
+        self._lock = threading.Lock()
+        self._goals: dict[bytes, _Goal] = {}
+        self._closing = False
+        group = ReentrantCallbackGroup()
+        self.action = ActionServer(
+            node,
+            ExecuteSkillAction,
+            action_name,
+            execute_callback=self._execute,
+            goal_callback=lambda _request: GoalResponse.ACCEPT,
+            handle_accepted_callback=self._accepted,
+            cancel_callback=self._cancel,
+            callback_group=group,
+        )
+        self.service = node.create_service(
+            ListSkills, service_name, self._list, callback_group=group
+        )
+
+    @property
+    def names(self) -> dict[str, str]:
+        """Fully qualified names: ``execute`` (the action) and ``list`` (the service)."""
+        return {"execute": self._action_name, "list": self.service.service_name}
+
+    def close(self, timeout: float = 2.0) -> None:
+        """Ends every goal still running (ABORTED, stop reason ``ros bridge stopped``; the skill
+        itself keeps running in its runner) and waits up to ``timeout`` s for their results to
+        be sent. The executor must still spin."""
+        with self._lock:
+            self._closing = True
+            goals = list(self._goals.values())
+        for g in goals:
+            g.wake.set()
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self._lock:
+                if not self._goals:
+                    return
+            time.sleep(0.01)
+        log.warning("ROS: %d ExecuteSkill goal(s) did not end within %.1f s", len(goals), timeout)
+
+    def destroy(self) -> None:
+        """Removes the action server and the service from the node (after :meth:`close`)."""
+        self.action.destroy()
+        self.service.destroy()
+
+    # -- the service ------------------------------------------------------------------------
+
+    def _list(self, _request: Any, response: Any) -> Any:
+        palette = self.runner.palette
+        st = self.runner.status()
+        response.names = list(palette.skills)
+        response.tools_json = json.dumps(palette.to_openai())
+        response.active = st.skill if st.state is SkillState.RUNNING and st.skill else ""
+        return response
+
+    # -- the action -------------------------------------------------------------------------
+
+    def _accepted(self, handle: Any) -> None:
+        with self._lock:
+            self._goals[_key(handle)] = _Goal()
+        handle.execute()
+
+    def _cancel(self, handle: Any) -> CancelResponse:
+        with self._lock:
+            goal = self._goals.get(_key(handle))
+        if goal is None:
+            return CancelResponse.REJECT
+        goal.cancelled = True
+        st = self.runner.status()
+        if goal.activation is not None and st.activation == goal.activation:
+            # Detach now, before the cancel response leaves: the planner's "stop" is immediate.
+            self.runner.deactivate("cancelled")
+        goal.wake.set()
+        return CancelResponse.ACCEPT
+
+    def _execute(self, handle: Any) -> Any:
+        key = _key(handle)
+        with self._lock:
+            goal = self._goals.setdefault(key, _Goal())
+        try:
+            return self._run(handle, goal)
+        finally:
+            with self._lock:
+                self._goals.pop(key, None)
+
+    def _result(self, state: str, stop_reason: str | None, error: str | None, frames: int) -> Any:
+        return ExecuteSkillAction.Result(
+            state=state, stop_reason=stop_reason or "", last_error=error or "", frames=frames
+        )
+
+    def _run(self, handle: Any, goal: _Goal) -> Any:
+        req = handle.request
+        args: dict[str, Any] = {"skill": str(req.skill)}
+        if req.goal_params_json:
+            args["goal_params_json"] = str(req.goal_params_json)
+        if req.deadline_s != 0.0:
+            args["deadline_s"] = float(req.deadline_s)
+        try:
+            call = self.runner.palette.parse_call("ExecuteSkill", args)
+        except OpenralError as e:  # unknown or excluded skill, bad parameters or deadline
+            log.info("ExecuteSkill goal for %r rejected: %s", req.skill, e)
+            handle.abort()
+            return self._result("rejected", "rejected", str(e), 0)
+        if goal.cancelled:  # cancelled before it started: never attach
+            handle.canceled()
+            return self._result(SkillState.STOPPED.value, "cancelled", None, 0)
+        with self._lock:
+            others = [g for g in self._goals.values() if g is not goal]
+        try:
+            st = self.runner.handle(call)
+        except OpenralError as e:
+            handle.abort()
+            last = self.runner.status()
+            return self._result(last.state.value, last.stop_reason, str(e), 0)
+        goal.activation = st.activation
+        for g in others:  # they were preempted: let them report now, not at their next poll
+            g.wake.set()
+        while True:
+            st = self.runner.status()
+            frames = st.runner.frames_processed if st.runner is not None else 0
+            if self._closing:
+                handle.abort()
+                return self._result(st.state.value, "ros bridge stopped", None, frames)
+            if st.activation != goal.activation:
+                handle.abort()
+                return self._result(SkillState.STOPPED.value, "switch", None, frames)
+            if st.state is not SkillState.RUNNING:
+                if goal.cancelled and handle.is_cancel_requested:
+                    handle.canceled()
+                elif st.stop_reason == "deadline":
+                    handle.succeed()
+                else:
+                    handle.abort()
+                return self._result(st.state.value, st.stop_reason, st.last_error, frames)
+            if goal.cancelled and handle.is_cancel_requested:
+                # Cancelled while we were activating: the cancel callback saw no activation yet.
+                st = self.runner.deactivate("cancelled")
+                continue
+            latest = self.runner.latest()
+            handle.publish_feedback(
+                ExecuteSkillAction.Feedback(
+                    state=st.state.value,
+                    frames=frames,
+                    detections=len(latest[0].detections) if latest is not None else 0,
+                    fps=float(st.runner.fps) if st.runner is not None else 0.0,
+                )
+            )
+            goal.wake.wait(self.period_s)
+            goal.wake.clear()

@@ -1,0 +1,223 @@
+"""A planner in its own process: plain rclpy driving openral's ExecuteSkill action, no openral.
+
+    planner_peer.py scenario --out FILE
+    planner_peer.py latency --out FILE [--n N]
+
+``scenario`` is what the tests check: ListSkills; a goal for nanodet-coco with feedback and
+ObjectsMetadata on the objects topic, then a cancel (and whether objects still arrive after its
+result); a goal preempted by a second one; an unknown skill, a licence-excluded skill, bad goal
+parameters; a goal that ends at its deadline. ``latency`` repeats goal → first ObjectsMetadata
+and cancel → result for the benchmark. Both write JSON to FILE; the domain comes from
+``ROS_DOMAIN_ID``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import time
+from typing import Any
+
+import rclpy
+from action_msgs.msg import GoalStatus
+from openral_msgs.action import ExecuteSkill
+from openral_msgs.msg import ObjectsMetadata
+from openral_msgs.srv import ListSkills
+from rclpy.action import ActionClient
+from rclpy.executors import MultiThreadedExecutor
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+
+ACTION = "/openral/skills/execute"
+SERVICE = "/openral/skills/list"
+OBJECTS = "/openral/perception/objects"
+STATUS = {
+    GoalStatus.STATUS_SUCCEEDED: "succeeded",
+    GoalStatus.STATUS_CANCELED: "canceled",
+    GoalStatus.STATUS_ABORTED: "aborted",
+}
+
+
+def _wait(future: Any, timeout: float, what: str) -> Any:
+    deadline = time.monotonic() + timeout
+    while not future.done():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"{what}: no answer within {timeout} s")
+        time.sleep(0.001)
+    return future.result()
+
+
+class Planner:
+    """An rclpy node with the action client, the service client and an objects subscription."""
+
+    def __init__(self) -> None:
+        rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+        self.node = rclpy.create_node("openral_test_planner")
+        self.client = ActionClient(self.node, ExecuteSkill, ACTION)
+        self.lister = self.node.create_client(ListSkills, SERVICE)
+        self.lock = threading.Lock()
+        self.objects: list[tuple[int, int]] = []  # (receive time ns, detections)
+        self.first_object = threading.Event()
+        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        self.node.create_subscription(ObjectsMetadata, OBJECTS, self._on_objects, qos)
+        self.executor = MultiThreadedExecutor(num_threads=2)
+        self.executor.add_node(self.node)
+        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self.thread.start()
+
+    def _on_objects(self, m: Any) -> None:
+        with self.lock:
+            self.objects.append((time.monotonic_ns(), len(m.detections)))
+        self.first_object.set()
+
+    def wait_for_server(self, timeout: float = 60.0) -> None:
+        if not self.client.wait_for_server(timeout_sec=timeout):
+            raise TimeoutError(f"no action server on {ACTION}")
+        if not self.lister.wait_for_service(timeout_sec=timeout):
+            raise TimeoutError(f"no service on {SERVICE}")
+        # The objects subscription must be matched too, or the first messages reach nobody.
+        deadline = time.monotonic() + timeout
+        while self.node.count_publishers(OBJECTS) < 1:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"no publisher on {OBJECTS}")
+            time.sleep(0.01)
+
+    def list_skills(self) -> dict[str, Any]:
+        r = _wait(self.lister.call_async(ListSkills.Request()), 10, "ListSkills")
+        return {"names": list(r.names), "tools": json.loads(r.tools_json), "active": r.active}
+
+    def send(
+        self, skill: str, params: str = "", deadline_s: float = 0.0, feedback: list | None = None
+    ) -> Any:
+        goal = ExecuteSkill.Goal(skill=skill, goal_params_json=params, deadline_s=deadline_s)
+
+        def on_feedback(msg: Any) -> None:
+            if feedback is not None:
+                f = msg.feedback
+                feedback.append(
+                    {
+                        "state": f.state,
+                        "frames": int(f.frames),
+                        "detections": int(f.detections),
+                        "fps": float(f.fps),
+                    }
+                )
+
+        handle = _wait(self.client.send_goal_async(goal, feedback_callback=on_feedback), 20, "goal")
+        return handle
+
+    @staticmethod
+    def result(handle: Any, timeout: float = 30.0) -> dict[str, Any]:
+        r = _wait(handle.get_result_async(), timeout, "result")
+        res = r.result
+        return {
+            "status": STATUS.get(r.status, str(r.status)),
+            "state": res.state,
+            "stop_reason": res.stop_reason,
+            "last_error": res.last_error,
+            "frames": int(res.frames),
+            "at_ns": time.monotonic_ns(),
+        }
+
+    def objects_since(self, t_ns: int) -> int:
+        with self.lock:
+            return sum(1 for t, _ in self.objects if t > t_ns)
+
+    def close(self) -> None:
+        # Spinning must have ended before the clients and the node go, or rclpy's C++ side may
+        # abort the process at exit ("terminate called without an active exception").
+        self.executor.shutdown(timeout_sec=5)
+        self.thread.join(5)
+        self.client.destroy()
+        self.node.destroy_node()
+        rclpy.shutdown()
+
+
+def scenario(p: Planner) -> dict[str, Any]:
+    out: dict[str, Any] = {"skills": p.list_skills()}
+
+    # 1. Activate, see feedback and objects, cancel; nothing arrives after the result.
+    feedback: list[dict[str, Any]] = []
+    t0 = time.monotonic_ns()
+    h = p.send("nanodet-coco", feedback=feedback)
+    out["accepted"] = bool(h.accepted)
+    deadline = time.monotonic() + 30
+    while (p.objects_since(t0) < 3 or len(feedback) < 2) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    out["listed_while_running"] = p.list_skills()["active"]
+    out["objects_before_cancel"] = p.objects_since(t0)
+    out["feedback"] = list(feedback)
+    c0 = time.monotonic_ns()
+    cancel = _wait(h.cancel_goal_async(), 10, "cancel")
+    out["cancel_ms"] = (time.monotonic_ns() - c0) / 1e6
+    out["cancel_goals"] = len(cancel.goals_canceling)
+    out["cancelled"] = p.result(h)
+    time.sleep(1.5)
+    out["objects_after_result"] = p.objects_since(out["cancelled"]["at_ns"] + 500_000_000)
+    out["listed_after_cancel"] = p.list_skills()["active"]
+
+    # 2. A second goal preempts the first.
+    first_fb: list[dict[str, Any]] = []
+    a = p.send("nanodet-coco", feedback=first_fb)
+    deadline = time.monotonic() + 20
+    while not first_fb and time.monotonic() < deadline:
+        time.sleep(0.02)
+    b = p.send("nanodet-coco", params='{"max_fps": 2}')
+    out["preempted"] = p.result(a)
+    time.sleep(0.5)
+    _wait(b.cancel_goal_async(), 10, "cancel b")
+    out["preempting"] = p.result(b)
+
+    # 3. Goals that cannot run end at once, with the reason.
+    for key, skill, params in (
+        ("unknown", "yolo-world", ""),
+        ("excluded", "locateanything-3b-nf4", ""),
+        ("bad_params", "nanodet-coco", '{"fps": 2}'),
+    ):
+        out[key] = p.result(p.send(skill, params))
+
+    # 4. A deadline ends the goal as succeeded.
+    out["deadline"] = p.result(p.send("nanodet-coco", deadline_s=1.0))
+    return out
+
+
+def latency(p: Planner, n: int) -> dict[str, Any]:
+    activate_ms: list[float] = []
+    cancel_ms: list[float] = []
+    for _ in range(n):
+        p.first_object.clear()
+        t0 = time.monotonic_ns()
+        h = p.send("nanodet-coco")
+        if not p.first_object.wait(30):
+            raise TimeoutError("no ObjectsMetadata after the goal")
+        activate_ms.append((time.monotonic_ns() - t0) / 1e6)
+        c0 = time.monotonic_ns()
+        _wait(h.cancel_goal_async(), 10, "cancel")
+        p.result(h)
+        cancel_ms.append((time.monotonic_ns() - c0) / 1e6)
+        time.sleep(0.3)  # let messages in flight land before the next activation
+    return {"activate_ms": activate_ms, "cancel_ms": cancel_ms}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("cmd", choices=["scenario", "latency"])
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--n", type=int, default=20)
+    args = ap.parse_args()
+    p = Planner()
+    try:
+        p.wait_for_server()
+        print("READY", flush=True)
+        data = scenario(p) if args.cmd == "scenario" else latency(p, args.n)
+    finally:
+        p.close()
+    with open(args.out, "w", encoding="utf-8") as fh:
+        json.dump(data, fh)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
