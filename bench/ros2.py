@@ -7,7 +7,7 @@ The header stamp is the wall clock just before conversion and publishing; the su
 the difference in its callback, after deserialisation into Python.
 
 Measured in the same run, each pair of processes started afresh (Fast DDS reads its profile once):
-- ``defaults``: Fast DDS defaults (``FASTDDS_DEFAULT_PROFILES_FILE`` unset on both sides,
+- ``defaults``: Fast DDS defaults (the profile variables unset on both sides,
   openral's profile off) — the baseline;
 - ``openral``: the publisher with openral's shared-memory profile, the subscriber with Fast DDS
   defaults (what a ROS user gets without configuring anything);
@@ -132,12 +132,12 @@ def _publisher(kind: str, count: int, profile: bool) -> None:
 
 
 def _env(domain: int, sub_profile: bool) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if k != "FASTDDS_DEFAULT_PROFILES_FILE"}
+    from openral.ros.fastdds import PROFILE_VARS, SHIPPED_PROFILE
+
+    env = {k: v for k, v in os.environ.items() if k not in PROFILE_VARS}
     env.update(ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     if sub_profile:
-        from openral.ros.fastdds import SHIPPED_PROFILE
-
-        env["FASTDDS_DEFAULT_PROFILES_FILE"] = str(SHIPPED_PROFILE)
+        env.update(dict.fromkeys(PROFILE_VARS, str(SHIPPED_PROFILE)))
     return env
 
 

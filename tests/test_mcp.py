@@ -161,9 +161,10 @@ def _free_port() -> int:
 
 
 def test_streamable_http_on_loopback() -> None:
+    """`openral mcp --http` with a skill activated at start and non-commercial skills allowed."""
     port = _free_port()
     proc = subprocess.Popen(
-        [*SERVER, "--http", str(port), "--skill", "nanodet-coco"],
+        [*SERVER, "--http", str(port), "--skill", "nanodet-coco", "--allow-noncommercial"],
         cwd=REPO,
         stderr=subprocess.PIPE,
         text=True,
@@ -183,6 +184,11 @@ def test_streamable_http_on_loopback() -> None:
             url = f"http://127.0.0.1:{port}/mcp"
             async with streamable_http_client(url) as (r, w), ClientSession(r, w) as s:
                 await s.initialize()
+                # With non-commercial skills allowed, the open-vocabulary one brings its tool.
+                names = [t.name for t in (await s.list_tools()).tools]
+                assert "SetDetectorQuery" in names and "ExecuteSkill" in names
+                ok, data = await _call(s, "SetDetectorQuery", {"query": "red mug"})
+                assert not ok and "open-vocabulary" in data["error"]["message"]
                 ok, data = await _call(s, "GetSkillStatus", {})
                 assert ok and data["status"]["state"] == "running"
                 assert data["status"]["skill"] == "nanodet-coco"  # --skill activated it

@@ -830,23 +830,30 @@ def test_sidecar_server_exits_when_its_parent_is_gone(tmp_path: Path):
     assert proc.returncode == 0 and "is gone" in proc.stderr
 
 
+def _sidecar_factory(tmp: Path, answers: list[Any]) -> tuple[list[Any], Any]:
+    """A detector factory for SkillRunner: scripted-sidecar clients on a private socket, and the
+    list of those it made."""
+    script = _script(tmp, answers)
+    made: list[LocateAnythingDetector] = []
+
+    def factory(m: Any) -> LocateAnythingDetector:
+        made.append(
+            LocateAnythingDetector(
+                m, endpoint=f"ipc://{tmp}/sock/la.sock", backend=f"scripted:{script}"
+            )
+        )
+        return made[-1]
+
+    return made, factory
+
+
 @needs_sidecar
 def test_set_query_through_the_skill_runner(tmp_path: Path, registry: SkillRegistry):
     from openral.bus import CameraBus, Source, default_photos_dir
     from openral.skills import SkillRunner, build_tool_palette
     from openral.skills.palette import SetDetectorQuery
 
-    script = _script(tmp_path, [MUG + JAR])
-    made: list[LocateAnythingDetector] = []
-
-    def factory(m: Any) -> LocateAnythingDetector:
-        made.append(
-            LocateAnythingDetector(
-                m, endpoint=f"ipc://{tmp_path}/sock/la.sock", backend=f"scripted:{script}"
-            )
-        )
-        return made[-1]
-
+    made, factory = _sidecar_factory(tmp_path, [MUG + JAR])
     got: list[ObjectsMetadata] = []
     with (
         CameraBus(Source.images(default_photos_dir(), fps=10), sensor_id="cam0") as bus,
@@ -872,6 +879,41 @@ def test_set_query_through_the_skill_runner(tmp_path: Path, registry: SkillRegis
         )
         assert made[0].status().running
     assert made and made[0].status().pid is None, "closing the runner stopped the sidecar"
+
+
+@needs_sidecar
+def test_an_idle_sidecar_is_released_and_comes_back(tmp_path: Path, registry: SkillRegistry):
+    """The goal's query retargets the sidecar at activation; after cancel and the idle time the
+    sidecar process has exited; the next activation starts a new one."""
+    from openral.bus import CameraBus, Source, default_photos_dir
+    from openral.skills import SkillRunner
+
+    made, factory = _sidecar_factory(tmp_path, [MUG + JAR])
+    got: list[ObjectsMetadata] = []
+    with (
+        CameraBus(Source.images(default_photos_dir(), fps=10), sensor_id="cam0") as bus,
+        SkillRunner(
+            bus,
+            registry,
+            [CallbackSink(got.append)],
+            allow_noncommercial=True,
+            detector_factory=factory,
+            max_fps=10,
+            idle_release_s=0.5,
+        ) as runner,
+    ):
+        runner.activate("locateanything-3b-nf4", goal={"query": "jar"})
+        wait_for(lambda: any(m.detections for m in got), timeout=30, what="jar results")
+        assert {d.label for m in got for d in m.detections} == {"jar"}
+        pid = made[0].status().pid
+        assert pid is not None and _alive(pid)
+        runner.deactivate()
+        wait_for(lambda: not _alive(pid), timeout=15, what="the idle sidecar to exit")
+        assert runner.status().loaded == ()
+        got.clear()
+        runner.activate("locateanything-3b-nf4")
+        wait_for(lambda: any(m.detections for m in got), timeout=30, what="results again")
+        assert len(made) == 2 and made[1].status().pid not in (None, pid)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -63,7 +63,9 @@ def domain(monkeypatch: pytest.MonkeyPatch) -> int:
 
 def _peer_env() -> dict[str, str]:
     """The peer's environment: this one without openral's Fast DDS profile (a plain ROS user)."""
-    return {k: v for k, v in os.environ.items() if k != "FASTDDS_DEFAULT_PROFILES_FILE"}
+    from openral.ros.fastdds import PROFILE_VARS
+
+    return {k: v for k, v in os.environ.items() if k not in PROFILE_VARS}
 
 
 class Peer:
@@ -236,7 +238,7 @@ def test_fastdds_profile_applies_once_and_respects_the_users_choice(tmp_path: Pa
     )
     mine = tmp_path / "mine.xml"
     mine.write_text("<dds/>")
-    env = {**os.environ, "FASTDDS_DEFAULT_PROFILES_FILE": str(mine)}
+    env = {**_peer_env(), "FASTDDS_DEFAULT_PROFILES_FILE": str(mine)}
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     assert r.returncode == 0, r.stderr
     assert r.stdout.split() == ["None", str(mine)]

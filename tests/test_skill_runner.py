@@ -401,3 +401,57 @@ def test_status_is_json_ready(bus: CameraBus, registry: SkillRegistry):
         back = json.loads(json.dumps(d))
         assert back["state"] == "running" and back["goal"] == {"classes": ["person"]}
         assert back["loaded"][0]["skill"] == "nanodet-coco" and back["deadline_ns"] > 0
+
+
+# --------------------------------------------------------------------------------------------
+# openral run's skill options
+# --------------------------------------------------------------------------------------------
+
+
+def _cli(*args: str):  # type: ignore[no-untyped-def]
+    from typer.testing import CliRunner
+
+    from openral.cli import app
+
+    return CliRunner().invoke(app, list(args), terminal_width=200)
+
+
+@pytest.mark.parametrize(
+    ("args", "expect"),
+    [
+        (["--skill", "locateanything-3b-nf4"], "--allow-noncommercial"),
+        (["--skill", "nanodet-coco", "--conf", "2"], "--conf: 2 is outside 0..1"),
+        (["--skill", "nanodet-coco", "--max-fps", "0"], "--max-fps: 0 is outside"),
+        (["--skill", "nanodet-coco", "--query", "red mug"], "--query: unknown key"),
+        (["--skill", "no-such-skill"], "no-such-skill"),
+        (["--idle-release-s", "-1"], "idle_release_s"),
+    ],
+)
+def test_run_refuses_bad_skill_options_with_the_flag(
+    tmp_path: Path, args: list[str], expect: str
+) -> None:
+    r = _cli("run", "--source", "test:320x240@10", "--no-preview", "--out", str(tmp_path), *args)
+    assert r.exit_code != 0, r.output
+    assert expect in " ".join(r.output.split()), r.output
+
+
+def test_run_with_skill_options(tmp_path: Path) -> None:
+    r = _cli(
+        "run",
+        "--skill",
+        "nanodet-coco",
+        "--conf",
+        "0.6",
+        "--max-fps",
+        "2",
+        "--duration",
+        "4",
+        "--no-preview",
+        "--out",
+        str(tmp_path),
+    )
+    assert r.exit_code == 0, r.output
+    lines = _lines(tmp_path / "detections.jsonl")
+    assert 3 <= len(lines) <= 10, len(lines)  # 2 Hz over ~4 s
+    confidences = [d.confidence for m in lines for d in m.detections]
+    assert confidences and min(confidences) >= 0.6

@@ -13,11 +13,17 @@ name but do not ship" OFF)
 find_package(ament_cmake REQUIRED)
 find_package(rosidl_default_generators REQUIRED)
 find_package(std_msgs REQUIRED)
+# An action's generated goal/result/feedback services and its feedback message use these.
+find_package(action_msgs REQUIRED)
+find_package(builtin_interfaces REQUIRED)
+find_package(unique_identifier_msgs REQUIRED)
 
 rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/ObjectDetection2D.msg"
   "msg/ObjectsMetadata.msg"
-  DEPENDENCIES std_msgs
+  "srv/ListSkills.srv"
+  "action/ExecuteSkill.action"
+  DEPENDENCIES std_msgs action_msgs builtin_interfaces unique_identifier_msgs
 )
 
 if(OPENRAL_PYPI_ROS)

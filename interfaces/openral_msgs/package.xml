@@ -3,7 +3,7 @@
 <package format="3">
   <name>openral_msgs</name>
   <version>0.1.0</version>
-  <description>Messages of the openral perception bus: 2-D object detections and their per-frame envelope.</description>
+  <description>Interfaces of the openral perception bus: 2-D object detections and their per-frame envelope (messages), the skill palette (ListSkills service) and running a skill (ExecuteSkill action).</description>
   <maintainer email="maintainers@openral.dev">openral maintainers</maintainer>
   <license>Apache-2.0</license>
 
@@ -11,6 +11,9 @@
   <buildtool_depend>rosidl_default_generators</buildtool_depend>
 
   <depend>std_msgs</depend>
+  <depend>action_msgs</depend>
+  <depend>builtin_interfaces</depend>
+  <depend>unique_identifier_msgs</depend>
 
   <exec_depend>rosidl_default_runtime</exec_depend>
 

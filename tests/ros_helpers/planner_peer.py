@@ -184,21 +184,27 @@ def scenario(p: Planner) -> dict[str, Any]:
 
 
 def latency(p: Planner, n: int) -> dict[str, Any]:
-    activate_ms: list[float] = []
-    cancel_ms: list[float] = []
+    """Per cycle, wall-clock times (ns, this host's clock, which the server shares): goal sent,
+    first ObjectsMetadata received, cancel sent, result received."""
+    cycles: list[dict[str, int]] = []
     for _ in range(n):
         p.first_object.clear()
-        t0 = time.monotonic_ns()
+        c = {"goal_sent_ns": time.time_ns()}
         h = p.send("nanodet-coco")
         if not p.first_object.wait(30):
             raise TimeoutError("no ObjectsMetadata after the goal")
-        activate_ms.append((time.monotonic_ns() - t0) / 1e6)
-        c0 = time.monotonic_ns()
+        c["first_object_ns"] = time.time_ns()
+        c["cancel_sent_ns"] = time.time_ns()
         _wait(h.cancel_goal_async(), 10, "cancel")
         p.result(h)
-        cancel_ms.append((time.monotonic_ns() - c0) / 1e6)
+        c["result_ns"] = time.time_ns()
+        cycles.append(c)
         time.sleep(0.3)  # let messages in flight land before the next activation
-    return {"activate_ms": activate_ms, "cancel_ms": cancel_ms}
+    return {
+        "cycles": cycles,
+        "activate_ms": [(c["first_object_ns"] - c["goal_sent_ns"]) / 1e6 for c in cycles],
+        "cancel_ms": [(c["result_ns"] - c["cancel_sent_ns"]) / 1e6 for c in cycles],
+    }
 
 
 def main() -> int:

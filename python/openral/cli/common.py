@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
+import typer
 from rich.console import Console
 from rich.markup import escape
 
@@ -12,8 +13,57 @@ from openral.bus import CameraBus, Source
 from openral.errors import OpenralError, ToolCallError
 from openral.schemas import load_manifest
 from openral.skills import SkillRegistry
+from openral.skills.runner import DEFAULT_IDLE_RELEASE_S
 
-__all__ = ["CliError", "cli_goal", "explain", "fail", "open_bus", "resolve_skill"]
+__all__ = [
+    "DEFAULT_IDLE_RELEASE_S",
+    "AllowNoncommercialOpt",
+    "CliError",
+    "ConfOpt",
+    "IdleReleaseOpt",
+    "MaxFpsOpt",
+    "MemoryOpt",
+    "QueryOpt",
+    "SensorIdOpt",
+    "SkillOpt",
+    "SourceOpt",
+    "cli_goal",
+    "explain",
+    "fail",
+    "open_bus",
+    "resolve_skill",
+]
+
+# The options `openral run` and `openral mcp` share, defined once.
+SourceOpt = Annotated[
+    str,
+    typer.Option(help="default, test[:WxH@FPS], v4l2:DEV, images:DIR[@FPS], a URI or a file"),
+]
+SensorIdOpt = Annotated[str, typer.Option(help="Camera identifier")]
+MemoryOpt = Annotated[
+    str, typer.Option(help="What the camera tee carries: system, or cuda (GPU zero-copy tier)")
+]
+SkillOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--skill",
+        "--detector",
+        help="A detector skill (name, or a path to a skill folder / rskill.yaml)",
+    ),
+]
+QueryOpt = Annotated[
+    str | None, typer.Option(help="What an open-vocabulary skill looks for at first")
+]
+ConfOpt = Annotated[float | None, typer.Option(help="Score threshold (0..1) for the skill")]
+MaxFpsOpt = Annotated[float | None, typer.Option(help="Frames per second fed to the skill")]
+AllowNoncommercialOpt = Annotated[
+    bool,
+    typer.Option("--allow-noncommercial", help="Allow skills whose weights forbid commercial use"),
+]
+IdleReleaseOpt = Annotated[
+    float,
+    typer.Option(help="Seconds a stopped skill's detector is kept loaded (0: release at once)"),
+]
 
 # Goal keys as the command line names them.
 _FLAGS = {

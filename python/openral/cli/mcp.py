@@ -18,40 +18,41 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from openral.cli.common import CliError, cli_goal, explain, fail, open_bus, resolve_skill
+from openral.cli.common import (
+    DEFAULT_IDLE_RELEASE_S,
+    AllowNoncommercialOpt,
+    CliError,
+    ConfOpt,
+    IdleReleaseOpt,
+    MaxFpsOpt,
+    MemoryOpt,
+    QueryOpt,
+    SensorIdOpt,
+    SkillOpt,
+    SourceOpt,
+    cli_goal,
+    explain,
+    fail,
+    open_bus,
+    resolve_skill,
+)
 from openral.detectors import JsonlSink
 from openral.errors import OpenralError
 from openral.skills import SkillRegistry, SkillRunner
-from openral.skills.runner import DEFAULT_IDLE_RELEASE_S
 
 __all__ = ["mcp"]
 
 
 def mcp(
-    source: Annotated[
-        str,
-        typer.Option(help="default, test[:WxH@FPS], v4l2:DEV, images:DIR[@FPS], a URI or a file"),
-    ] = "default",
-    skill: Annotated[
-        str | None,
-        typer.Option("--skill", "--detector", help="A skill to activate at start (default: none)"),
-    ] = None,
-    query: Annotated[str | None, typer.Option(help="With --skill: its first query")] = None,
-    conf: Annotated[float | None, typer.Option(help="With --skill: score threshold")] = None,
-    max_fps: Annotated[float | None, typer.Option(help="With --skill: detector fps")] = None,
-    sensor_id: Annotated[str, typer.Option(help="Camera identifier")] = "cam0",
-    memory: Annotated[
-        str, typer.Option(help="What the camera tee carries: system, or cuda")
-    ] = "system",
-    allow_noncommercial: Annotated[
-        bool,
-        typer.Option(
-            "--allow-noncommercial", help="Offer skills whose weights forbid commercial use"
-        ),
-    ] = False,
-    idle_release_s: Annotated[
-        float, typer.Option(help="Seconds a stopped skill's detector is kept loaded")
-    ] = DEFAULT_IDLE_RELEASE_S,
+    source: SourceOpt = "default",
+    skill: SkillOpt = None,
+    query: QueryOpt = None,
+    conf: ConfOpt = None,
+    max_fps: MaxFpsOpt = None,
+    sensor_id: SensorIdOpt = "cam0",
+    memory: MemoryOpt = "system",
+    allow_noncommercial: AllowNoncommercialOpt = False,
+    idle_release_s: IdleReleaseOpt = DEFAULT_IDLE_RELEASE_S,
     jsonl: Annotated[
         Path | None, typer.Option(help="Also append every result to this JSON-lines file")
     ] = None,

@@ -20,14 +20,30 @@ from rich.markup import escape
 from rich.table import Table
 
 from openral.bus import CameraBus
-from openral.cli.common import CliError, cli_goal, explain, fail, open_bus, resolve_skill
+from openral.cli.common import (
+    DEFAULT_IDLE_RELEASE_S,
+    AllowNoncommercialOpt,
+    CliError,
+    ConfOpt,
+    IdleReleaseOpt,
+    MaxFpsOpt,
+    MemoryOpt,
+    QueryOpt,
+    SensorIdOpt,
+    SkillOpt,
+    SourceOpt,
+    cli_goal,
+    explain,
+    fail,
+    open_bus,
+    resolve_skill,
+)
 from openral.detectors import JsonlSink
 from openral.detectors.omdet import omdet_available
 from openral.errors import OpenralError, SkillNotFound
 from openral.preview import PreviewWriter
 from openral.schemas import DetectorManifest, ObjectsMetadata
 from openral.skills import SkillRegistry, SkillRunner, SkillStatus
-from openral.skills.runner import DEFAULT_IDLE_RELEASE_S
 
 __all__ = ["choose_default_detector", "run"]
 
@@ -111,59 +127,32 @@ def _view(bus: CameraBus, st: SkillStatus | None, recent: _Recent, elapsed: floa
 
 
 def run(
-    source: Annotated[
-        str,
-        typer.Option(help="default, test[:WxH@FPS], v4l2:DEV, images:DIR[@FPS], a URI or a file"),
-    ] = "default",
-    detector: Annotated[
-        str | None,
-        typer.Option(
-            "--skill",
-            "--detector",
-            help="A detector skill (name, or a path to a skill folder / rskill.yaml)",
-        ),
-    ] = None,
+    source: SourceOpt = "default",
+    detector: SkillOpt = None,
     no_detector: Annotated[
         bool,
         typer.Option(
             "--no-detector", help="Start with no skill active (with --ros, a planner picks)"
         ),
     ] = False,
-    query: Annotated[
-        str | None, typer.Option(help="What an open-vocabulary skill looks for at first")
-    ] = None,
-    conf: Annotated[
-        float | None, typer.Option(help="Score threshold override (0..1) for the skill")
-    ] = None,
-    max_fps: Annotated[
-        float | None, typer.Option(help="Frames per second fed to the skill's detector")
-    ] = None,
-    allow_noncommercial: Annotated[
-        bool,
-        typer.Option(
-            "--allow-noncommercial", help="Allow skills whose weights forbid commercial use"
-        ),
-    ] = False,
-    idle_release_s: Annotated[
-        float,
-        typer.Option(help="Seconds a stopped skill's detector is kept loaded (0: release at once)"),
-    ] = DEFAULT_IDLE_RELEASE_S,
+    query: QueryOpt = None,
+    conf: ConfOpt = None,
+    max_fps: MaxFpsOpt = None,
+    allow_noncommercial: AllowNoncommercialOpt = False,
+    idle_release_s: IdleReleaseOpt = DEFAULT_IDLE_RELEASE_S,
     duration: Annotated[float, typer.Option(help="Seconds to run (0: until Ctrl-C)")] = 0.0,
     out: Annotated[
         Path | None, typer.Option(help="Output folder (default runs/<timestamp>)")
     ] = None,
     no_preview: Annotated[bool, typer.Option("--no-preview", help="No PNG/MP4 preview")] = False,
-    sensor_id: Annotated[str, typer.Option(help="Camera identifier")] = "cam0",
+    sensor_id: SensorIdOpt = "cam0",
     ros: Annotated[
         bool, typer.Option("--ros", help="Publish on ROS 2 (needs openral[ros])")
     ] = False,
     ros_image_fps: Annotated[
         float, typer.Option(help="With --ros: camera images per second on ROS (0: none)")
     ] = 10.0,
-    memory: Annotated[
-        str,
-        typer.Option(help="What the camera tee carries: system, or cuda (GPU zero-copy tier)"),
-    ] = "system",
+    memory: MemoryOpt = "system",
 ) -> None:
     """Run the perception bus: a camera, the default detector, live results."""
     console = Console()

@@ -181,6 +181,7 @@ class DetectorRunner:
         # id(sink) -> (sink, errors): each failing sink is logged once, with its count at stop().
         self._failing: dict[int, tuple[Callable[..., object], int]] = {}
         self._latest: tuple[ObjectsMetadata, int] | None = None
+        self._first_result_ns: int | None = None
         self._result_times: deque[float] = deque(maxlen=16)
         self._results = 0
         self._error: str | None = None
@@ -263,6 +264,8 @@ class DetectorRunner:
         meta = self._filter(meta)
         with self._lock:
             self._latest = (meta, time.monotonic_ns())
+            if self._first_result_ns is None:
+                self._first_result_ns = time.time_ns()
             self._results += 1
             self._result_times.append(time.monotonic())
         for sink in self.sinks:
@@ -281,6 +284,12 @@ class DetectorRunner:
                 self._failing[id(fn)] = (fn, n + 1)
             if n == 0:
                 log.warning("sink %r raised: %r (further errors of this sink are counted)", fn, e)
+
+    @property
+    def first_result_ns(self) -> int | None:
+        """When the first result was handed to the sinks (Unix ns), if one was."""
+        with self._lock:
+            return self._first_result_ns
 
     def latest(self) -> tuple[ObjectsMetadata, int] | None:
         """The newest result and when it was handed to the sinks (``time.monotonic_ns()``)."""

@@ -1,7 +1,7 @@
 """ROS 2 for openral: ``openral_msgs`` on ``/openral/perception/objects``, the observability leg as
 ``sensor_msgs/Image``, and the detector query topic — through a real rclpy node.
 
-Needs the ``ros`` extra (ROS 2 Kilted wheels from PyPI: ``pip install 'openral[ros]'``) and the
+Needs the ``ros`` extra (ROS 2 Jazzy wheels from PyPI: ``pip install 'openral[ros]'``) and the
 ``openral_msgs`` interface package built into the same environment (``make ros``), or a ROS 2
 install with ``openral_msgs`` built by colcon (``interfaces/openral_msgs``) and sourced. Without
 them, importing this module raises :class:`RosUnavailable`; the rest of openral works as before.
@@ -45,7 +45,7 @@ __all__ = [
 ]
 
 INSTALL_HINT = (
-    "pip install 'openral[ros]' (ROS 2 Kilted wheels from PyPI), then `make ros` to build "
+    "pip install 'openral[ros]' (ROS 2 Jazzy wheels from PyPI), then `make ros` to build "
     "openral_msgs into that environment (or source a ROS 2 install with openral_msgs built)"
 )
 
@@ -69,7 +69,10 @@ def _check() -> None:
     except ImportError as e:
         raise RosUnavailable(f"ROS 2 is not available ({e}): {INSTALL_HINT}") from e
     try:
-        import openral_msgs.msg  # noqa: F401
+        # An openral_msgs built before its service and action were added has only .msg.
+        import openral_msgs.action
+        import openral_msgs.msg
+        import openral_msgs.srv  # noqa: F401
     except ImportError as e:
         raise RosUnavailable(
             f"ROS 2 is here but the openral_msgs interface package is not ({e}): run `make ros` "

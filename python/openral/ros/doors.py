@@ -59,6 +59,7 @@ class _Goal:
     wake: threading.Event = field(default_factory=threading.Event)
     activation: int | None = None
     cancelled: bool = False
+    outcome: Any = None  # the result to end with at once (the goal could not run)
 
 
 # Goal handles are rclpy's ServerGoalHandle (generic in some distributions, not in others).
@@ -149,9 +150,36 @@ class SkillDoors:
     # -- the action -------------------------------------------------------------------------
 
     def _accepted(self, handle: Any) -> None:
+        # The skill is activated here, on the goal's acceptance, not one executor hop later in
+        # the execute callback, which then only reports.
+        goal = _Goal()
         with self._lock:
-            self._goals[_key(handle)] = _Goal()
+            self._goals[_key(handle)] = goal
+            others = [g for g in self._goals.values() if g is not goal]
+        goal.outcome = self._activate(handle, goal)
+        for g in others:  # a running one was preempted: let it report now, not at its next poll
+            g.wake.set()
         handle.execute()
+
+    def _activate(self, handle: Any, goal: _Goal) -> Any:
+        """Activates the goal's skill; the result to end with at once if it cannot run."""
+        req = handle.request
+        args: dict[str, Any] = {"skill": str(req.skill)}
+        if req.goal_params_json:
+            args["goal_params_json"] = str(req.goal_params_json)
+        if req.deadline_s != 0.0:
+            args["deadline_s"] = float(req.deadline_s)
+        try:
+            call = self.runner.palette.parse_call("ExecuteSkill", args)
+        except OpenralError as e:  # unknown or excluded skill, bad parameters or deadline
+            log.info("ExecuteSkill goal for %r rejected: %s", req.skill, e)
+            return self._result("rejected", "rejected", str(e), 0)
+        try:
+            goal.activation = self.runner.handle(call).activation
+        except OpenralError as e:
+            last = self.runner.status()
+            return self._result(last.state.value, last.stop_reason, str(e), 0)
+        return None
 
     def _cancel(self, handle: Any) -> CancelResponse:
         with self._lock:
@@ -176,38 +204,26 @@ class SkillDoors:
             with self._lock:
                 self._goals.pop(key, None)
 
+    @staticmethod
+    def _cancel_requested(handle: Any, timeout: float = 1.0) -> bool:
+        """Whether the server has moved the goal to CANCELING: the cancel callback wakes the
+        goal before it returns, so the transition may still be on its way."""
+        deadline = time.monotonic() + timeout
+        while not handle.is_cancel_requested:
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.0005)
+        return True
+
     def _result(self, state: str, stop_reason: str | None, error: str | None, frames: int) -> Any:
         return ExecuteSkillAction.Result(
             state=state, stop_reason=stop_reason or "", last_error=error or "", frames=frames
         )
 
     def _run(self, handle: Any, goal: _Goal) -> Any:
-        req = handle.request
-        args: dict[str, Any] = {"skill": str(req.skill)}
-        if req.goal_params_json:
-            args["goal_params_json"] = str(req.goal_params_json)
-        if req.deadline_s != 0.0:
-            args["deadline_s"] = float(req.deadline_s)
-        try:
-            call = self.runner.palette.parse_call("ExecuteSkill", args)
-        except OpenralError as e:  # unknown or excluded skill, bad parameters or deadline
-            log.info("ExecuteSkill goal for %r rejected: %s", req.skill, e)
+        if goal.outcome is not None:
             handle.abort()
-            return self._result("rejected", "rejected", str(e), 0)
-        if goal.cancelled:  # cancelled before it started: never attach
-            handle.canceled()
-            return self._result(SkillState.STOPPED.value, "cancelled", None, 0)
-        with self._lock:
-            others = [g for g in self._goals.values() if g is not goal]
-        try:
-            st = self.runner.handle(call)
-        except OpenralError as e:
-            handle.abort()
-            last = self.runner.status()
-            return self._result(last.state.value, last.stop_reason, str(e), 0)
-        goal.activation = st.activation
-        for g in others:  # they were preempted: let them report now, not at their next poll
-            g.wake.set()
+            return goal.outcome
         while True:
             st = self.runner.status()
             frames = st.runner.frames_processed if st.runner is not None else 0
@@ -215,10 +231,15 @@ class SkillDoors:
                 handle.abort()
                 return self._result(st.state.value, "ros bridge stopped", None, frames)
             if st.activation != goal.activation:
+                mine = next(
+                    (a for a in self.runner.history() if a.activation == goal.activation), None
+                )
                 handle.abort()
-                return self._result(SkillState.STOPPED.value, "switch", None, frames)
+                return self._result(
+                    SkillState.STOPPED.value, "switch", None, mine.frames if mine else 0
+                )
             if st.state is not SkillState.RUNNING:
-                if goal.cancelled and handle.is_cancel_requested:
+                if goal.cancelled and self._cancel_requested(handle):
                     handle.canceled()
                 elif st.stop_reason == "deadline":
                     handle.succeed()

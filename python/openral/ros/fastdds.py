@@ -27,6 +27,7 @@ from pathlib import Path
 __all__ = [
     "MIB",
     "PROFILE_ENV",
+    "PROFILE_VARS",
     "SHIPPED_PROFILE",
     "SHIPPED_SEGMENT_BYTES",
     "apply_fastdds_profile",
@@ -39,8 +40,11 @@ log = logging.getLogger("openral.ros")
 
 MIB = 1024 * 1024
 PROFILE_ENV = "FASTDDS_DEFAULT_PROFILES_FILE"
-# Fast DDS 2.x read this name; a user who set it chose a profile too.
+# Fast DDS 2.x (ROS 2 Jazzy's 2.14) reads only this name, 3.x (Kilted's) the one above: openral
+# sets both, and a user who set either chose a profile.
 _LEGACY_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
+PROFILE_VARS = (PROFILE_ENV, _LEGACY_ENV)
+"""Every environment variable through which a Fast DDS version reads its profile file."""
 SHIPPED_PROFILE = Path(__file__).with_name("fastdds_profile.xml")
 SHIPPED_SEGMENT_BYTES = 16 * MIB
 # Frames a segment must hold at once: the one being written, ones subscribers still read, slack.
@@ -97,7 +101,7 @@ def apply_fastdds_profile(frame_bytes: int | None = None) -> Path | None:
                     _applied_segment // MIB,
                 )
             return _applied
-        for var in (PROFILE_ENV, _LEGACY_ENV):
+        for var in PROFILE_VARS:
             chosen = os.environ.get(var)
             if chosen:
                 log.info("Fast DDS profile from %s=%s (left as set)", var, chosen)
@@ -109,7 +113,7 @@ def apply_fastdds_profile(frame_bytes: int | None = None) -> Path | None:
             tmp = path.with_name(f"{path.name}.{os.getpid()}")
             tmp.write_text(profile_xml(segment), encoding="utf-8")
             tmp.replace(path)
-        os.environ[PROFILE_ENV] = str(path)
+        os.environ[PROFILE_ENV] = os.environ[_LEGACY_ENV] = str(path)
         _applied, _applied_segment = path, segment
         log.info("Fast DDS profile %s (%d MiB shared-memory segment)", path, segment // MIB)
         return path
@@ -127,6 +131,6 @@ def use_profile_file(path: Path) -> Path:
             if _applied != path:
                 log.warning("Fast DDS already has %s in this process, not %s", _applied, path)
             return _applied
-        os.environ[PROFILE_ENV] = str(path)
+        os.environ[PROFILE_ENV] = os.environ[_LEGACY_ENV] = str(path)
         _applied, _applied_segment = path, None
         return path

@@ -26,6 +26,7 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -104,7 +105,8 @@ READ_TOOLS: dict[str, tuple[type[_Read], ToolSpec]] = {
             description=(
                 "The skill runner's state: the active or last skill, running/stopped/failed, "
                 "why it stopped, its last error, frames processed, results per second, the "
-                "goal it runs with, and which detectors are loaded."
+                "goal it runs with, which detectors are loaded, and the last activations with "
+                "their timings."
             ),
             parameters={
                 "type": "object",
@@ -275,6 +277,7 @@ class PlannerTools:
                 "policy_fps": p.fps,
                 "branches": [b.name for b in bus.branches()],
             },
+            "history": [dataclasses.asdict(a) for a in self.runner.history()[-10:]],
         }
 
     def skills(self) -> dict[str, Any]:

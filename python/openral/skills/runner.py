@@ -27,6 +27,7 @@ import enum
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from types import TracebackType
@@ -56,6 +57,7 @@ from openral.skills.registry import SkillRegistry
 
 __all__ = [
     "DEFAULT_IDLE_RELEASE_S",
+    "Activation",
     "LoadedDetector",
     "SkillRunner",
     "SkillState",
@@ -137,6 +139,39 @@ class SkillStatus:
 
 
 @dataclass
+class Activation:
+    """One activation, from request to stop (times in Unix ns; ``None`` where not reached).
+
+    Attributes:
+        activation: Its number (:attr:`SkillStatus.activation`).
+        skill: The skill.
+        requested_ns: When :meth:`SkillRunner.activate` was called.
+        started_ns: When its branch was attached and running.
+        first_result_ns: When its first result reached the sinks.
+        stop_requested_ns: When stopping began (cancel, deadline, switch, failure).
+        stopped_ns: When it had stopped: branch detached, last result delivered.
+        stop_reason: Why it stopped.
+        error: The error, if it failed.
+        frames: Frames its detector processed (counted when it stopped).
+    """
+
+    activation: int
+    skill: str
+    requested_ns: int
+    started_ns: int | None = None
+    first_result_ns: int | None = None
+    stop_requested_ns: int | None = None
+    stopped_ns: int | None = None
+    stop_reason: str | None = None
+    error: str | None = None
+    frames: int = 0
+
+
+#: Activations :meth:`SkillRunner.history` remembers.
+HISTORY = 50
+
+
+@dataclass
 class _Idle:
     release_at_ns: int
     timer: threading.Timer
@@ -193,6 +228,7 @@ class SkillRunner:
         self._timer: threading.Timer | None = None
         self._activation = 0
         self._last_stats: RunnerStats | None = None
+        self._history: deque[Activation] = deque(maxlen=HISTORY)
 
     @property
     def palette(self) -> ToolPalette:
@@ -234,11 +270,14 @@ class SkillRunner:
             raise SkillError(f"skill '{name}' cannot be activated: {why or 'not a detector'}")
         parsed = parse_goal(manifest, goal)
         deadline = check_deadline(deadline_s)
+        requested = time.time_ns()
         with self._lock:
             if self._runner is not None:
                 self._stop_locked("switch")
             self._activation += 1
             self._skill, self._goal = name, parsed
+            record = Activation(self._activation, name, requested)
+            self._history.append(record)
             try:
                 detector = self._detector(manifest)
                 if parsed.query is not None:
@@ -265,10 +304,13 @@ class SkillRunner:
                     None,
                 )
                 self._retire_locked(name)
+                record.stop_reason, record.error = self._stop_reason, self._error
+                record.stopped_ns = time.time_ns()
                 log.warning("cannot activate %s: %s", name, self._error)
                 raise SkillError(f"cannot activate '{name}': {e}") from e
             self._runner, self._state = runner, SkillState.RUNNING
             self._started_ns, self._error, self._stop_reason = time.time_ns(), None, None
+            record.started_ns = self._started_ns
             self._deadline_ns = None
             if deadline is not None:
                 self._deadline_ns = self._started_ns + int(deadline * 1e9)
@@ -345,6 +387,15 @@ class SkillRunner:
             r = self._runner
         return r.latest() if r is not None else None
 
+    def history(self) -> list[Activation]:
+        """The last :data:`HISTORY` activations, oldest first (copies)."""
+        with self._lock:
+            out = [dataclasses.replace(a) for a in self._history]
+            r = self._runner
+        if out and r is not None and out[-1].first_result_ns is None:
+            out[-1].first_result_ns = r.first_result_ns
+        return out
+
     @property
     def last_error(self) -> str | None:
         """The error that stopped the last skill, if any."""
@@ -401,6 +452,7 @@ class SkillRunner:
             log.info("released %s's detector (idle)", name)
 
     def _stop_locked(self, reason: str, keep_state: bool = False) -> None:
+        began = time.time_ns()
         if self._timer is not None:
             self._timer.cancel()
             self._timer = None
@@ -410,6 +462,13 @@ class SkillRunner:
             self._last_stats = runner.stats()
         if not keep_state:
             self._state, self._stop_reason = SkillState.STOPPED, reason
+        if self._history and self._history[-1].activation == self._activation:
+            record = self._history[-1]
+            record.first_result_ns = runner.first_result_ns if runner is not None else None
+            record.stop_requested_ns, record.stopped_ns = began, time.time_ns()
+            record.stop_reason, record.error = reason, self._error
+            if runner is not None and self._last_stats is not None:
+                record.frames = self._last_stats.frames_processed
         if self._skill is not None:
             self._retire_locked(self._skill)
         log.info("stopped %s: %s", self._skill, reason)

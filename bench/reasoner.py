@@ -1,0 +1,216 @@
+"""Benchmark: activating and cancelling a detector skill through each of the planner's doors.
+
+The same skill (the bundled NanoDet, CPU tier) on a 640x480 30 fps test pattern, activated and
+cancelled ``--n`` times through:
+
+- ``in-process`` (the baseline): ``SkillRunner.handle(ExecuteSkill / CancelSkill)`` in this
+  process; activation ends at the first result reaching a sink, cancel when ``handle`` returns
+  (the branch is detached);
+- ``ROS 2 action``: a plain rclpy planner in another process (``tests/ros_helpers/
+  planner_peer.py latency``) sends an ``ExecuteSkill`` goal to this process's bridge;
+  activation ends at the first ``ObjectsMetadata`` it receives on the objects topic, cancel at
+  the goal's result (the branch is detached before the cancel response leaves);
+- ``MCP``: the official SDK client here, ``openral mcp`` (its own bus) in another process over
+  stdio; activation ends at the first ``GetDetections`` that returns a result (polled
+  back-to-back), cancel when the ``CancelSkill`` tool call returns.
+
+Activation is dominated by the detector (the next frame, then one inference) and cancel by the
+frame in progress (the runner returns once the last result is delivered), so the door's own cost
+is measured per cycle against the runner's record of the same activation (``SkillRunner.
+history()``; one host, one wall clock): request sent → runner called, plus runner's first result
+(or stop) → client told. Target: ≤ 5 ms at p99 over in-process.
+
+Run: ``make bench`` (or ``python -m bench.reasoner [--n N]``); needs the ros and mcp extras.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from bench.common import summary, table, write_json
+
+REPO = Path(__file__).resolve().parent.parent
+PLANNER = REPO / "tests" / "ros_helpers" / "planner_peer.py"
+SOURCE = "test:640x480@30"
+
+
+def _overheads(cycles: list[dict[str, int]], history: list[Any]) -> dict[str, list[float]]:
+    """Each cycle's client times against the runner's own record of the same activation (one
+    host, one wall clock): the door's share of activation and of cancel, ms."""
+    runs = [a for a in history if a.skill == "nanodet-coco"][-len(cycles) :]
+    assert len(runs) == len(cycles), (len(runs), len(cycles))
+    parts: dict[str, list[float]] = {
+        k: [] for k in ("activate_in_ms", "activate_out_ms", "cancel_in_ms", "cancel_out_ms")
+    }
+    for c, a in zip(cycles, runs, strict=True):
+        parts["activate_in_ms"].append((a.requested_ns - c["goal_sent_ns"]) / 1e6)
+        parts["activate_out_ms"].append((c["first_object_ns"] - a.first_result_ns) / 1e6)
+        parts["cancel_in_ms"].append((a.stop_requested_ns - c["cancel_sent_ns"]) / 1e6)
+        parts["cancel_out_ms"].append((c["result_ns"] - a.stopped_ns) / 1e6)
+    return parts | {
+        f"{m}_door_ms": [
+            i + o for i, o in zip(parts[f"{m}_in_ms"], parts[f"{m}_out_ms"], strict=True)
+        ]
+        for m in ("activate", "cancel")
+    }
+
+
+def _in_process(n: int) -> dict[str, Any]:
+    from openral.bus import CameraBus, Source
+    from openral.detectors import CallbackSink
+    from openral.skills import CancelSkill, ExecuteSkill, SkillRegistry, SkillRunner
+
+    first = threading.Event()
+    seen: list[int] = []
+
+    def sink(_m: Any) -> None:
+        if not first.is_set():
+            seen.append(time.time_ns())
+            first.set()
+
+    with (
+        CameraBus(Source.parse(SOURCE)) as bus,
+        SkillRunner(bus, SkillRegistry.default(), [CallbackSink(sink)]) as r,
+    ):
+        cycles = []
+        for _ in range(n):
+            first.clear()
+            c = {"goal_sent_ns": time.time_ns()}
+            r.handle(ExecuteSkill(skill="nanodet-coco"))
+            if not first.wait(30):
+                raise TimeoutError("no result in process")
+            c["first_object_ns"] = seen[-1]
+            c["cancel_sent_ns"] = time.time_ns()
+            r.handle(CancelSkill())
+            c["result_ns"] = time.time_ns()
+            cycles.append(c)
+            time.sleep(0.3)
+        history = r.history()
+    return _times(cycles) | _overheads(cycles, history)
+
+
+def _times(cycles: list[dict[str, int]]) -> dict[str, list[float]]:
+    return {
+        "activate_ms": [(c["first_object_ns"] - c["goal_sent_ns"]) / 1e6 for c in cycles],
+        "cancel_ms": [(c["result_ns"] - c["cancel_sent_ns"]) / 1e6 for c in cycles],
+    }
+
+
+def _ros(n: int) -> dict[str, Any]:
+    from openral.bus import CameraBus, Source
+    from openral.ros import start_ros
+    from openral.ros.fastdds import PROFILE_VARS
+    from openral.skills import SkillRegistry, SkillRunner
+
+    os.environ.setdefault("ROS_DOMAIN_ID", str(random.randint(100, 200)))
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    with (
+        CameraBus(Source.parse(SOURCE)) as bus,
+        SkillRunner(bus, SkillRegistry.default()) as runner,
+    ):
+        bridge = start_ros(bus, runner, image_fps=None)
+        try:
+            with tempfile.TemporaryDirectory() as tmp:
+                out = Path(tmp) / "latency.json"
+                env = {k: v for k, v in os.environ.items() if k not in PROFILE_VARS}
+                subprocess.run(
+                    [sys.executable, str(PLANNER), "latency", "--n", str(n), "--out", str(out)],
+                    check=True,
+                    timeout=60 + 5 * n,
+                    env=env,
+                    stdout=subprocess.DEVNULL,
+                )
+                cycles = json.loads(out.read_text())["cycles"]
+        finally:
+            bridge.stop()
+        history = runner.history()
+    return _times(cycles) | _overheads(cycles, history)
+
+
+def _mcp(n: int) -> dict[str, Any]:
+    import anyio
+    from mcp import ClientSession, StdioServerParameters, stdio_client
+
+    from openral.skills.runner import Activation
+
+    params = StdioServerParameters(
+        command=sys.executable, args=["-m", "openral", "mcp", "--source", SOURCE], cwd=str(REPO)
+    )
+    cycles: list[dict[str, int]] = []
+    history: list[Activation] = []
+
+    async def main() -> None:
+        async with stdio_client(params) as (rd, wr), ClientSession(rd, wr) as s:
+            await s.initialize()
+            for _ in range(n):
+                c = {"goal_sent_ns": time.time_ns()}
+                r = await s.call_tool("ExecuteSkill", {"skill": "nanodet-coco"})
+                assert not r.is_error, r
+                while (await s.call_tool("GetDetections", {})).is_error:
+                    if time.time_ns() - c["goal_sent_ns"] > 30e9:
+                        raise TimeoutError("no result over MCP")
+                c["first_object_ns"] = time.time_ns()
+                c["cancel_sent_ns"] = time.time_ns()
+                r = await s.call_tool("CancelSkill", {})
+                assert not r.is_error, r
+                c["result_ns"] = time.time_ns()
+                cycles.append(c)
+                st = await s.call_tool("GetSkillStatus", {})  # the server's record (not timed)
+                assert st.structured_content is not None
+                history.append(Activation(**st.structured_content["status"]["history"][-1]))
+                await anyio.sleep(0.3)
+
+    anyio.run(main)
+    return _times(cycles) | _overheads(cycles, history)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--n", type=int, default=30, help="activate/cancel cycles per door")
+    args = ap.parse_args()
+    doors: dict[str, dict[str, Any]] = {}
+    for name, fn in (("in-process", _in_process), ("ROS 2 action", _ros), ("MCP (stdio)", _mcp)):
+        data = fn(args.n)
+        doors[name] = {k: summary(v) for k, v in data.items()} | {"raw": data}
+    rows = []
+    for name, d in doors.items():
+        act, can = d["activate_ms"], d["cancel_ms"]
+        da, dc = d["activate_door_ms"], d["cancel_door_ms"]
+        row: list[Any] = [name, act["p50"], act["p99"], da["p50"], da["p99"]]
+        rows.append([*row, can["p50"], can["p99"], dc["p50"], dc["p99"]])
+    table(
+        f"planner doors, ms, n={args.n} each (NanoDet CPU on {SOURCE}); 'door' = the time "
+        "spent outside the runner: request → runner, runner's first result / stop → client",
+        [
+            "door",
+            "activate p50",
+            "p99",
+            "of it door p50",
+            "door p99",
+            "cancel p50",
+            "p99",
+            "of it door p50",
+            "door p99",
+        ],
+        rows,
+    )
+    path = write_json(
+        "reasoner",
+        {"source": SOURCE, "skill": "nanodet-coco", "n": args.n, "target_overhead_p99_ms": 5.0}
+        | {"doors": doors},
+    )
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
