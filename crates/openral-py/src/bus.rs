@@ -11,11 +11,31 @@ use std::sync::Arc;
 use std::time::Duration;
 use teebus::{BranchSpec, CameraPipeline, PipelineOptions, PixelFormat, Resize, SourceSpec};
 
-fn timeout(seconds: f64) -> Duration {
-    if seconds.is_finite() && seconds > 0.0 {
-        Duration::from_secs_f64(seconds.min(1e6))
-    } else {
-        Duration::ZERO
+/// A caller's timeout (SpecError naming it when negative or NaN).
+pub(crate) fn timeout(seconds: f64) -> PyResult<Duration> {
+    teebus::wait_time("timeout", seconds).map_err(errors::bus)
+}
+
+/// How long one wait lasts before Python gets a chance to run its signal handlers (Ctrl-C).
+const SIGNAL_SLICE: Duration = Duration::from_millis(100);
+
+/// Waits up to `total` for `f` to give something, in slices of [`SIGNAL_SLICE`] with the GIL
+/// released, checking for signals between slices: Ctrl-C interrupts a long `pull` or `latest`
+/// within about 100 ms (as `KeyboardInterrupt`).
+pub(crate) fn interruptible<T: Send>(
+    py: Python<'_>,
+    total: Duration,
+    mut f: impl FnMut(Duration) -> teebus::Result<Option<T>> + Send,
+) -> PyResult<Option<T>> {
+    let deadline = std::time::Instant::now() + total;
+    loop {
+        let left = deadline.saturating_duration_since(std::time::Instant::now());
+        let slice = left.min(SIGNAL_SLICE);
+        let got = py.detach(|| f(slice)).map_err(errors::bus)?;
+        if got.is_some() || left <= slice {
+            return Ok(got);
+        }
+        py.check_signals()?;
     }
 }
 
@@ -187,7 +207,7 @@ impl Frame {
     /// The pixels as a read-only numpy array (HxWxC uint8 for packed formats), without a copy.
     #[getter]
     fn array<'py>(slf: &Bound<'py, Self>) -> PyResult<Bound<'py, PyAny>> {
-        slf.py().import("numpy")?.getattr("asarray")?.call1((slf,))
+        crate::errors::guard(|| slf.py().import("numpy")?.getattr("asarray")?.call1((slf,)))
     }
 
     fn __repr__(&self) -> String {
@@ -339,20 +359,22 @@ impl NativeBranch {
     }
     /// The next frame, or None after `timeout` seconds. Releases the GIL while waiting.
     fn pull(&self, py: Python<'_>, timeout: f64) -> PyResult<Option<Frame>> {
-        let b = self.inner.clone();
-        let t = self::timeout(timeout);
-        let f = py.detach(move || b.pull(t)).map_err(errors::bus)?;
-        Ok(f.map(Frame::new))
+        crate::errors::guard(|| {
+            let b = &self.inner;
+            let f = interruptible(py, self::timeout(timeout)?, |t| b.pull(t))?;
+            Ok(f.map(Frame::new))
+        })
     }
     /// The next CUDA frame of a `memory="cuda"` branch, or None after `timeout` seconds.
     fn pull_cuda(&self, py: Python<'_>, timeout: f64) -> PyResult<Option<crate::gpu::CudaFrame>> {
-        let b = self.inner.clone();
-        let t = self::timeout(timeout);
-        let f = py.detach(move || b.pull_cuda(t)).map_err(errors::bus)?;
-        Ok(f.map(|f| crate::gpu::CudaFrame {
-            inner: Arc::new(f),
-            _gpu: self.gpu.clone(),
-        }))
+        crate::errors::guard(|| {
+            let b = &self.inner;
+            let f = interruptible(py, self::timeout(timeout)?, |t| b.pull_cuda(t))?;
+            Ok(f.map(|f| crate::gpu::CudaFrame {
+                inner: Arc::new(f),
+                _gpu: self.gpu.clone(),
+            }))
+        })
     }
     /// `"system"` or `"cuda"`.
     #[getter]
@@ -397,34 +419,37 @@ impl NativeBus {
         device_format: &str,
         cuda_device: Option<usize>,
     ) -> PyResult<Self> {
-        let spec = source_from_dict(source)?;
-        let memory = teebus::Memory::parse(memory).map_err(errors::bus)?;
-        let cuda_device = match (memory, cuda_device) {
-            (teebus::Memory::Cuda, None) => Some(0),
-            (_, d) => d,
-        };
-        let gpu = match cuda_device {
-            Some(d) => Some(py.detach(|| nvmm::Gpu::open(d)).map_err(errors::gpu)?),
-            None => None,
-        };
-        let opts = PipelineOptions {
-            sensor_id,
-            policy_format: format(policy_format)?,
-            observability_fps,
-            reconnect,
-            start_timeout: timeout(start_timeout_s),
-            memory,
-            device_format: format(device_format)?,
-            cuda: gpu.as_ref().map(|g| teebus::CudaShare {
-                context: g.cu_context(),
-                device: g.ordinal() as i32,
-            }),
-            ..PipelineOptions::default()
-        };
-        let inner = py
-            .detach(move || CameraPipeline::new(spec, opts))
-            .map_err(errors::bus)?;
-        Ok(NativeBus { inner, gpu })
+        crate::errors::guard(|| {
+            let spec = source_from_dict(source)?;
+            let memory = teebus::Memory::parse(memory).map_err(errors::bus)?;
+            let cuda_device = match (memory, cuda_device) {
+                (teebus::Memory::Cuda, None) => Some(0),
+                (_, d) => d,
+            };
+            let gpu = match cuda_device {
+                Some(d) => Some(py.detach(|| nvmm::Gpu::open(d)).map_err(errors::gpu)?),
+                None => None,
+            };
+            let opts = PipelineOptions {
+                sensor_id,
+                policy_format: format(policy_format)?,
+                observability_fps,
+                reconnect,
+                start_timeout: teebus::wait_time("start_timeout_s", start_timeout_s)
+                    .map_err(errors::bus)?,
+                memory,
+                device_format: format(device_format)?,
+                cuda: gpu.as_ref().map(|g| teebus::CudaShare {
+                    context: g.cu_context(),
+                    device: g.ordinal() as i32,
+                }),
+                ..PipelineOptions::default()
+            };
+            let inner = py
+                .detach(move || CameraPipeline::new(spec, opts))
+                .map_err(errors::bus)?;
+            Ok(NativeBus { inner, gpu })
+        })
     }
 
     /// `"system"` or `"cuda"`: what the tee carries.
@@ -440,13 +465,13 @@ impl NativeBus {
     }
 
     fn start(&self, py: Python<'_>) -> PyResult<()> {
-        py.detach(|| self.inner.start()).map_err(errors::bus)
+        crate::errors::guard(|| py.detach(|| self.inner.start()).map_err(errors::bus))
     }
     fn stop(&self, py: Python<'_>) -> PyResult<()> {
-        py.detach(|| self.inner.stop()).map_err(errors::bus)
+        crate::errors::guard(|| py.detach(|| self.inner.stop()).map_err(errors::bus))
     }
     fn pause(&self, py: Python<'_>) -> PyResult<()> {
-        py.detach(|| self.inner.pause()).map_err(errors::bus)
+        crate::errors::guard(|| py.detach(|| self.inner.pause()).map_err(errors::bus))
     }
     #[getter]
     fn state(&self) -> &'static str {
@@ -492,35 +517,39 @@ impl NativeBus {
         resize: &str,
         memory: &str,
     ) -> PyResult<NativeBranch> {
-        let width = dim("width", width)?;
-        let height = dim("height", height)?;
-        let queue_depth = dim("queue_depth", Some(queue_depth))?.unwrap_or(0);
-        let resize = match resize {
-            "stretch" => Resize::Stretch,
-            "letterbox" => Resize::Letterbox,
-            other => {
-                return Err(errors::bus(teebus::Error::Spec(format!(
-                    "resize '{other}' is invalid (stretch or letterbox)"
-                ))))
-            }
-        };
-        let mut spec = BranchSpec::new(name, self::format(format)?);
-        spec.width = width;
-        spec.height = height;
-        spec.max_fps = max_fps;
-        spec.queue_depth = queue_depth;
-        spec.resize = resize;
-        spec.memory = teebus::Memory::parse(memory).map_err(errors::bus)?;
-        let b = py.detach(|| self.inner.attach(spec)).map_err(errors::bus)?;
-        Ok(NativeBranch {
-            inner: b,
-            gpu: self.gpu.clone(),
+        crate::errors::guard(|| {
+            let width = dim("width", width)?;
+            let height = dim("height", height)?;
+            let queue_depth = dim("queue_depth", Some(queue_depth))?.unwrap_or(0);
+            let resize = match resize {
+                "stretch" => Resize::Stretch,
+                "letterbox" => Resize::Letterbox,
+                other => {
+                    return Err(errors::bus(teebus::Error::Spec(format!(
+                        "resize '{other}' is invalid (stretch or letterbox)"
+                    ))))
+                }
+            };
+            let mut spec = BranchSpec::new(name, self::format(format)?);
+            spec.width = width;
+            spec.height = height;
+            spec.max_fps = max_fps;
+            spec.queue_depth = queue_depth;
+            spec.resize = resize;
+            spec.memory = teebus::Memory::parse(memory).map_err(errors::bus)?;
+            let b = py.detach(|| self.inner.attach(spec)).map_err(errors::bus)?;
+            Ok(NativeBranch {
+                inner: b,
+                gpu: self.gpu.clone(),
+            })
         })
     }
 
     fn detach(&self, py: Python<'_>, branch: &NativeBranch) -> PyResult<()> {
-        py.detach(|| self.inner.detach(&branch.inner))
-            .map_err(errors::bus)
+        crate::errors::guard(|| {
+            py.detach(|| self.inner.detach(&branch.inner))
+                .map_err(errors::bus)
+        })
     }
 
     fn branches(&self) -> Vec<NativeBranch> {
@@ -535,11 +564,11 @@ impl NativeBus {
     }
 
     fn policy_latest(&self, py: Python<'_>, timeout: f64) -> PyResult<Option<Frame>> {
-        let t = self::timeout(timeout);
-        let f = py
-            .detach(|| self.inner.policy().latest(t))
-            .map_err(errors::bus)?;
-        Ok(f.map(Frame::new))
+        crate::errors::guard(|| {
+            let leg = self.inner.policy();
+            let f = interruptible(py, self::timeout(timeout)?, |t| leg.latest(t))?;
+            Ok(f.map(Frame::new))
+        })
     }
     fn policy_stats(&self) -> LegStats {
         self.inner.policy().stats().into()
@@ -548,11 +577,11 @@ impl NativeBus {
         self.inner.policy().reset_stats()
     }
     fn observability_latest(&self, py: Python<'_>, timeout: f64) -> PyResult<Option<Frame>> {
-        let t = self::timeout(timeout);
-        let f = py
-            .detach(|| self.inner.observability().latest(t))
-            .map_err(errors::bus)?;
-        Ok(f.map(Frame::new))
+        crate::errors::guard(|| {
+            let leg = self.inner.observability();
+            let f = interruptible(py, self::timeout(timeout)?, |t| leg.latest(t))?;
+            Ok(f.map(Frame::new))
+        })
     }
     fn observability_stats(&self) -> LegStats {
         self.inner.observability().stats().into()
@@ -567,55 +596,64 @@ impl NativeBus {
         &self,
         py: Python<'_>,
         frame: &Bound<'_, PyAny>,
-        capture_ns: Option<u64>,
+        capture_ns: Option<i128>,
     ) -> PyResult<()> {
-        let bad = |m: String| errors::bus(teebus::Error::Frame(m));
-        let buf = PyUntypedBuffer::get(frame).map_err(|_| {
-            bad(format!(
-                "expected a numpy uint8 array, got {}",
-                frame
-                    .get_type()
-                    .name()
-                    .map(|n| n.to_string())
-                    .unwrap_or_default()
-            ))
-        })?;
-        let fmt = buf.format().to_string_lossy().to_string();
-        if buf.item_size() != 1 || !matches!(fmt.as_str(), "B" | "=B" | "<B" | ">B" | "|B") {
-            return Err(bad(format!(
-                "expected dtype uint8, got buffer format '{fmt}' with item size {}",
-                buf.item_size()
-            )));
-        }
-        let shape = buf.shape().to_vec();
-        let strides = buf.strides().to_vec();
-        let (h, w, c) = match shape.as_slice() {
-            [h, w, c] => (*h, *w, *c),
-            [h, w] => (*h, *w, 1),
-            _ => return Err(bad(format!("expected an HxWxC array, got shape {shape:?}"))),
-        };
-        let row_ok = match strides.as_slice() {
-            [_, sw, sc] => *sc == 1 && *sw == c as isize,
-            [_, sw] => *sw == 1,
-            _ => false,
-        };
-        if !row_ok || strides[0] < (w * c) as isize || h == 0 {
-            return Err(bad(format!(
+        crate::errors::guard(|| {
+            let bad = |m: String| errors::bus(teebus::Error::Frame(m));
+            let capture_ns = capture_ns
+                .map(|t| {
+                    u64::try_from(t).map_err(|_| {
+                        bad(format!("capture_ns {t} is out of range (0..{})", u64::MAX))
+                    })
+                })
+                .transpose()?;
+            let buf = PyUntypedBuffer::get(frame).map_err(|_| {
+                bad(format!(
+                    "expected a numpy uint8 array, got {}",
+                    frame
+                        .get_type()
+                        .name()
+                        .map(|n| n.to_string())
+                        .unwrap_or_default()
+                ))
+            })?;
+            let fmt = buf.format().to_string_lossy().to_string();
+            if buf.item_size() != 1 || !matches!(fmt.as_str(), "B" | "=B" | "<B" | ">B" | "|B") {
+                return Err(bad(format!(
+                    "expected dtype uint8, got buffer format '{fmt}' with item size {}",
+                    buf.item_size()
+                )));
+            }
+            let shape = buf.shape().to_vec();
+            let strides = buf.strides().to_vec();
+            let (h, w, c) = match shape.as_slice() {
+                [h, w, c] => (*h, *w, *c),
+                [h, w] => (*h, *w, 1),
+                _ => return Err(bad(format!("expected an HxWxC array, got shape {shape:?}"))),
+            };
+            let row_ok = match strides.as_slice() {
+                [_, sw, sc] => *sc == 1 && *sw == c as isize,
+                [_, sw] => *sw == 1,
+                _ => false,
+            };
+            if !row_ok || strides[0] < (w * c) as isize || h == 0 {
+                return Err(bad(format!(
                 "expected C-contiguous rows (use numpy.ascontiguousarray), got strides {strides:?}"
             )));
-        }
-        let row_bytes = strides[0] as usize;
-        let len = row_bytes * (h - 1) + w * c;
-        // SAFETY: the buffer stays acquired (and its exporter alive) until `buf` drops below;
-        // we only read `len` bytes, which the shape and strides above guarantee exist.
-        let data = unsafe { std::slice::from_raw_parts(buf.buf_ptr() as *const u8, len) };
-        let r = py.detach(|| self.inner.push(data, h, w, c, row_bytes, capture_ns));
-        drop(buf);
-        r.map_err(errors::bus)
+            }
+            let row_bytes = strides[0] as usize;
+            let len = row_bytes * (h - 1) + w * c;
+            // SAFETY: the buffer stays acquired (and its exporter alive) until `buf` drops below;
+            // we only read `len` bytes, which the shape and strides above guarantee exist.
+            let data = unsafe { std::slice::from_raw_parts(buf.buf_ptr() as *const u8, len) };
+            let r = py.detach(|| self.inner.push(data, h, w, c, row_bytes, capture_ns));
+            drop(buf);
+            r.map_err(errors::bus)
+        })
     }
 
     fn end_of_stream(&self) -> PyResult<()> {
-        self.inner.end_of_stream().map_err(errors::bus)
+        crate::errors::guard(|| self.inner.end_of_stream().map_err(errors::bus))
     }
 
     /// The next bus event as a dict, or None after `timeout` seconds.
@@ -624,36 +662,46 @@ impl NativeBus {
         py: Python<'py>,
         timeout: f64,
     ) -> PyResult<Option<Bound<'py, PyDict>>> {
-        let t = self::timeout(timeout);
-        let Some(e) = py.detach(|| self.inner.next_event(t)) else {
-            return Ok(None);
-        };
-        let d = PyDict::new(py);
-        d.set_item("kind", e.kind.as_str())?;
-        d.set_item("message", e.message)?;
-        d.set_item("origin", e.origin)?;
-        d.set_item("branch", e.branch)?;
-        d.set_item("at_ns", e.at_ns)?;
-        Ok(Some(d))
+        crate::errors::guard(|| {
+            let inner = &self.inner;
+            let Some(e) = interruptible(py, self::timeout(timeout)?, |t| Ok(inner.next_event(t)))?
+            else {
+                return Ok(None);
+            };
+            let d = PyDict::new(py);
+            d.set_item("kind", e.kind.as_str())?;
+            d.set_item("message", e.message)?;
+            d.set_item("origin", e.origin)?;
+            d.set_item("branch", e.branch)?;
+            d.set_item("at_ns", e.at_ns)?;
+            Ok(Some(d))
+        })
     }
 
     /// Waits until detached branches are torn down; False if still pending after `timeout` s.
-    fn settle(&self, py: Python<'_>, timeout: f64) -> bool {
-        let t = self::timeout(timeout);
-        py.detach(|| self.inner.settle(t))
+    fn settle(&self, py: Python<'_>, timeout: f64) -> PyResult<bool> {
+        crate::errors::guard(|| {
+            let inner = &self.inner;
+            let settled = interruptible(py, self::timeout(timeout)?, |t| {
+                Ok(inner.settle(t).then_some(()))
+            })?;
+            Ok(settled.is_some())
+        })
     }
 
     /// Names of the pipeline's top-level elements (for leak checks).
     fn element_names<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyList>> {
-        use gst::prelude::*;
-        let names: Vec<String> = self
-            .inner
-            .gst_pipeline()
-            .children()
-            .iter()
-            .map(|e| e.name().to_string())
-            .collect();
-        PyList::new(py, names)
+        crate::errors::guard(|| {
+            use gst::prelude::*;
+            let names: Vec<String> = self
+                .inner
+                .gst_pipeline()
+                .children()
+                .iter()
+                .map(|e| e.name().to_string())
+                .collect();
+            PyList::new(py, names)
+        })
     }
 
     /// Number of src pads on the camera tee (the two legs plus one per branch).
@@ -666,8 +714,10 @@ impl NativeBus {
 /// The GStreamer version loaded.
 #[pyfunction]
 pub fn gstreamer_version() -> PyResult<String> {
-    teebus::init().map_err(errors::bus)?;
-    Ok(teebus::gstreamer_version())
+    crate::errors::guard(|| {
+        teebus::init().map_err(errors::bus)?;
+        Ok(teebus::gstreamer_version())
+    })
 }
 
 /// Whether a GStreamer element factory is installed.

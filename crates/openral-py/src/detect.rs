@@ -208,16 +208,18 @@ fn info_dict<'py>(py: Python<'py>, info: &det::RuntimeInfo) -> PyResult<Bound<'p
 #[pyfunction]
 #[pyo3(signature = (path=None))]
 fn init_onnxruntime(py: Python<'_>, path: Option<PathBuf>) -> PyResult<Bound<'_, PyDict>> {
-    let info = py
-        .detach(|| det::runtime::init(path.as_deref()))
-        .map_err(to_py)?;
-    info_dict(py, &info)
+    crate::errors::guard(|| {
+        let info = py
+            .detach(|| det::runtime::init(path.as_deref()))
+            .map_err(to_py)?;
+        info_dict(py, &info)
+    })
 }
 
 /// The loaded runtime's `{"path", "version", "providers"}`, or None before `init_onnxruntime`.
 #[pyfunction]
 fn onnxruntime_info(py: Python<'_>) -> PyResult<Option<Bound<'_, PyDict>>> {
-    det::runtime::info().map(|i| info_dict(py, i)).transpose()
+    crate::errors::guard(|| det::runtime::info().map(|i| info_dict(py, i)).transpose())
 }
 
 /// HxWxC uint8 frame → float32 `[1, 3, height, width]` model input (see `crates/detect`
@@ -238,31 +240,33 @@ fn preprocess<'py>(
     pad_value: u8,
     input_format: &str,
 ) -> PyResult<Bound<'py, PyArray4<f32>>> {
-    let cfg = preprocess_config(
-        width,
-        height,
-        color_order,
-        scale,
-        mean,
-        std,
-        resize,
-        pad_value,
-    )?;
-    cfg.validate().map_err(to_py)?;
-    let arr = frame_array(frame)?;
-    let view = image_view(&arr, input_format)?;
-    let out = PyArray4::<f32>::zeros(py, [1, 3, height, width], false);
-    {
-        let mut rw = out
-            .try_readwrite()
-            .map_err(|e| bad_argument(format!("output cannot be borrowed: {e}")))?;
-        let dst = rw
-            .as_slice_mut()
-            .map_err(|e| bad_argument(format!("output is not contiguous: {e}")))?;
-        py.detach(|| det::preprocess(&view, &cfg, dst))
-            .map_err(to_py)?;
-    }
-    Ok(out)
+    crate::errors::guard(|| {
+        let cfg = preprocess_config(
+            width,
+            height,
+            color_order,
+            scale,
+            mean,
+            std,
+            resize,
+            pad_value,
+        )?;
+        cfg.validate().map_err(to_py)?;
+        let arr = frame_array(frame)?;
+        let view = image_view(&arr, input_format)?;
+        let out = PyArray4::<f32>::zeros(py, [1, 3, height, width], false);
+        {
+            let mut rw = out
+                .try_readwrite()
+                .map_err(|e| bad_argument(format!("output cannot be borrowed: {e}")))?;
+            let dst = rw
+                .as_slice_mut()
+                .map_err(|e| bad_argument(format!("output is not contiguous: {e}")))?;
+            py.detach(|| det::preprocess(&view, &cfg, dst))
+                .map_err(to_py)?;
+        }
+        Ok(out)
+    })
 }
 
 /// The `(scale_x, scale_y, pad_x, pad_y)` that maps model-input pixels back to a
@@ -275,10 +279,12 @@ fn preprocess_transform(
     height: usize,
     resize: &str,
 ) -> PyResult<(f32, f32, f32, f32)> {
-    let cfg = preprocess_config(width, height, "RGB", 1.0, [0.0; 3], [1.0; 3], resize, 0)?;
-    det::Transform::for_frame(frame_w, frame_h, &cfg)
-        .map(transform_tuple)
-        .map_err(to_py)
+    crate::errors::guard(|| {
+        let cfg = preprocess_config(width, height, "RGB", 1.0, [0.0; 3], [1.0; 3], resize, 0)?;
+        det::Transform::for_frame(frame_w, frame_h, &cfg)
+            .map(transform_tuple)
+            .map_err(to_py)
+    })
 }
 
 /// NanoDet outputs (float32 arrays, any order: matched by shape) → detections in frame pixels.
@@ -299,36 +305,38 @@ fn decode_nanodet(
     score_threshold: f32,
     nms_iou: f32,
 ) -> PyResult<Vec<PyDetection>> {
-    let params = det::NanoDetParams {
-        input_width: input_w,
-        input_height: input_h,
-        strides,
-        num_classes,
-        reg_max,
-        score_threshold,
-        nms_iou,
-    };
-    let arrays = outputs
-        .iter()
-        .enumerate()
-        .map(|(i, o)| flat::<f32>(&format!("outputs[{i}]"), o))
-        .collect::<PyResult<Vec<_>>>()?;
-    let shapes: Vec<Vec<i64>> = arrays
-        .iter()
-        .map(|a| a.shape().iter().map(|&d| d as i64).collect())
-        .collect();
-    let mut tensors = Vec::with_capacity(arrays.len());
-    for (i, (a, s)) in arrays.iter().zip(&shapes).enumerate() {
-        tensors.push((s.as_slice(), slice_of(&format!("outputs[{i}]"), a)?));
-    }
-    let t = transform_from(transform);
-    let dets = py
-        .detach(|| {
-            let (scores, boxes) = det::match_nanodet_outputs(&tensors, &params)?;
-            det::decode_nanodet(&scores, &boxes, &params, &t, (frame_w, frame_h))
-        })
-        .map_err(to_py)?;
-    Ok(py_detections(&dets))
+    crate::errors::guard(|| {
+        let params = det::NanoDetParams {
+            input_width: input_w,
+            input_height: input_h,
+            strides,
+            num_classes,
+            reg_max,
+            score_threshold,
+            nms_iou,
+        };
+        let arrays = outputs
+            .iter()
+            .enumerate()
+            .map(|(i, o)| flat::<f32>(&format!("outputs[{i}]"), o))
+            .collect::<PyResult<Vec<_>>>()?;
+        let shapes: Vec<Vec<i64>> = arrays
+            .iter()
+            .map(|a| a.shape().iter().map(|&d| d as i64).collect())
+            .collect();
+        let mut tensors = Vec::with_capacity(arrays.len());
+        for (i, (a, s)) in arrays.iter().zip(&shapes).enumerate() {
+            tensors.push((s.as_slice(), slice_of(&format!("outputs[{i}]"), a)?));
+        }
+        let t = transform_from(transform);
+        let dets = py
+            .detach(|| {
+                let (scores, boxes) = det::match_nanodet_outputs(&tensors, &params)?;
+                det::decode_nanodet(&scores, &boxes, &params, &t, (frame_w, frame_h))
+            })
+            .map_err(to_py)?;
+        Ok(py_detections(&dets))
+    })
 }
 
 /// RT-DETR / D-FINE deploy outputs of one image (`labels` int64, `boxes` float32 xyxy in the
@@ -346,21 +354,23 @@ fn decode_rtdetr(
     frame_h: usize,
     transform: Option<(f32, f32, f32, f32)>,
 ) -> PyResult<Vec<PyDetection>> {
-    let (l, b, s) = (
-        flat::<i64>("labels", labels)?,
-        flat::<f32>("boxes", boxes)?,
-        flat::<f32>("scores", scores)?,
-    );
-    let dets = det::decode_rtdetr(
-        slice_of("labels", &l)?,
-        slice_of("boxes", &b)?,
-        slice_of("scores", &s)?,
-        score_threshold,
-        &transform_from(transform),
-        (frame_w, frame_h),
-    )
-    .map_err(to_py)?;
-    Ok(py_detections(&dets))
+    crate::errors::guard(|| {
+        let (l, b, s) = (
+            flat::<i64>("labels", labels)?,
+            flat::<f32>("boxes", boxes)?,
+            flat::<f32>("scores", scores)?,
+        );
+        let dets = det::decode_rtdetr(
+            slice_of("labels", &l)?,
+            slice_of("boxes", &b)?,
+            slice_of("scores", &s)?,
+            score_threshold,
+            &transform_from(transform),
+            (frame_w, frame_h),
+        )
+        .map_err(to_py)?;
+        Ok(py_detections(&dets))
+    })
 }
 
 /// An ONNX detector (NanoDet or RT-DETR deploy format) on ONNX Runtime's CPU provider.
@@ -407,41 +417,43 @@ impl OnnxDetector {
         nms_iou: f32,
         intra_threads: Option<usize>,
     ) -> PyResult<Self> {
-        let engine = parse(
-            "engine",
-            engine,
-            det::Engine::parse,
-            "nanodet_onnx or rtdetr_onnx",
-        )?;
-        let config = det::DetectorConfig {
-            engine,
-            preprocess: preprocess_config(
-                input_w,
-                input_h,
-                color_order,
-                scale,
-                mean,
-                std,
-                resize,
-                pad_value,
-            )?,
-            num_classes,
-            score_threshold,
-            nms_iou,
-            intra_threads,
-        };
-        let model_path_str = model_path.to_string_lossy().into_owned();
-        let inner = py
-            .detach(|| det::OnnxDetector::load(&model_path, config))
-            .map_err(to_py)?;
-        Ok(OnnxDetector {
-            inner: Arc::new(Mutex::new(inner)),
-            engine: match engine {
-                det::Engine::NanoDet => "nanodet_onnx",
-                det::Engine::RtDetr => "rtdetr_onnx",
-            },
-            input_size: (input_w, input_h),
-            model_path: model_path_str,
+        crate::errors::guard(|| {
+            let engine = parse(
+                "engine",
+                engine,
+                det::Engine::parse,
+                "nanodet_onnx or rtdetr_onnx",
+            )?;
+            let config = det::DetectorConfig {
+                engine,
+                preprocess: preprocess_config(
+                    input_w,
+                    input_h,
+                    color_order,
+                    scale,
+                    mean,
+                    std,
+                    resize,
+                    pad_value,
+                )?,
+                num_classes,
+                score_threshold,
+                nms_iou,
+                intra_threads,
+            };
+            let model_path_str = model_path.to_string_lossy().into_owned();
+            let inner = py
+                .detach(|| det::OnnxDetector::load(&model_path, config))
+                .map_err(to_py)?;
+            Ok(OnnxDetector {
+                inner: Arc::new(Mutex::new(inner)),
+                engine: match engine {
+                    det::Engine::NanoDet => "nanodet_onnx",
+                    det::Engine::RtDetr => "rtdetr_onnx",
+                },
+                input_size: (input_w, input_h),
+                model_path: model_path_str,
+            })
         })
     }
 
@@ -456,14 +468,16 @@ impl OnnxDetector {
         frame: &Bound<'py, PyAny>,
         input_format: &str,
     ) -> PyResult<(Vec<PyDetection>, Bound<'py, PyDict>)> {
-        let arr = frame_array(frame)?;
-        let view = image_view(&arr, input_format)?;
-        let out = py.detach(|| self.with(|d| d.detect(&view)))?;
-        let timings = PyDict::new(py);
-        timings.set_item("preprocess_us", out.timings.preprocess_us)?;
-        timings.set_item("infer_us", out.timings.infer_us)?;
-        timings.set_item("decode_us", out.timings.decode_us)?;
-        Ok((py_detections(&out.detections), timings))
+        crate::errors::guard(|| {
+            let arr = frame_array(frame)?;
+            let view = image_view(&arr, input_format)?;
+            let out = py.detach(|| self.with(|d| d.detect(&view)))?;
+            let timings = PyDict::new(py);
+            timings.set_item("preprocess_us", out.timings.preprocess_us)?;
+            timings.set_item("infer_us", out.timings.infer_us)?;
+            timings.set_item("decode_us", out.timings.decode_us)?;
+            Ok((py_detections(&out.detections), timings))
+        })
     }
 
     /// Runs the model on a preprocessed float32 `[1, 3, H, W]` input; returns
@@ -474,40 +488,42 @@ impl OnnxDetector {
         py: Python<'py>,
         input: &Bound<'py, PyAny>,
     ) -> PyResult<Vec<(String, Bound<'py, PyAny>)>> {
-        let arr = flat::<f32>("input", input)?;
-        let data = slice_of("input", &arr)?;
-        let raw = py.detach(|| self.with(|d| d.run_raw(data)))?;
-        raw.into_iter()
-            .map(|r| {
-                let dims: Vec<usize> = r.shape.iter().map(|&d| d.max(0) as usize).collect();
-                let array = match r.data {
-                    det::TensorData::F32(v) => {
-                        PyArray1::from_vec(py, v).reshape(IxDyn(&dims))?.into_any()
-                    }
-                    det::TensorData::I64(v) => {
-                        PyArray1::from_vec(py, v).reshape(IxDyn(&dims))?.into_any()
-                    }
-                };
-                Ok((r.name, array))
-            })
-            .collect()
+        crate::errors::guard(|| {
+            let arr = flat::<f32>("input", input)?;
+            let data = slice_of("input", &arr)?;
+            let raw = py.detach(|| self.with(|d| d.run_raw(data)))?;
+            raw.into_iter()
+                .map(|r| {
+                    let dims: Vec<usize> = r.shape.iter().map(|&d| d.max(0) as usize).collect();
+                    let array = match r.data {
+                        det::TensorData::F32(v) => {
+                            PyArray1::from_vec(py, v).reshape(IxDyn(&dims))?.into_any()
+                        }
+                        det::TensorData::I64(v) => {
+                            PyArray1::from_vec(py, v).reshape(IxDyn(&dims))?.into_any()
+                        }
+                    };
+                    Ok((r.name, array))
+                })
+                .collect()
+        })
     }
 
     /// The score a detection needs (0..1), from the next frame on; also on a detector a
     /// `NativeRunner` is running.
     #[getter]
     fn score_threshold(&self) -> PyResult<f32> {
-        self.with(|d| Ok(d.config().score_threshold))
+        crate::errors::guard(|| self.with(|d| Ok(d.config().score_threshold)))
     }
 
     #[setter]
     fn set_score_threshold(&self, py: Python<'_>, threshold: f32) -> PyResult<()> {
-        py.detach(|| self.with(|d| d.set_score_threshold(threshold)))
+        crate::errors::guard(|| py.detach(|| self.with(|d| d.set_score_threshold(threshold))))
     }
 
     /// The model's inputs and outputs (names, element types, shapes), as text.
     fn describe(&self) -> PyResult<String> {
-        self.with(|d| Ok(d.describe()))
+        crate::errors::guard(|| self.with(|d| Ok(d.describe())))
     }
 
     /// `nanodet_onnx` or `rtdetr_onnx`.
@@ -578,38 +594,53 @@ impl NativeRunner {
         detector: &OnnxDetector,
         keep_frames: bool,
     ) -> PyResult<Self> {
-        let runner =
-            det::DetectorRunner::spawn(branch.inner.clone(), detector.inner.clone(), keep_frames)
-                .map_err(to_py)?;
-        Ok(NativeRunner { inner: runner })
+        crate::errors::guard(|| {
+            let runner = det::DetectorRunner::spawn(
+                branch.inner.clone(),
+                detector.inner.clone(),
+                keep_frames,
+            )
+            .map_err(to_py)?;
+            Ok(NativeRunner { inner: runner })
+        })
     }
 
     /// The next frame's detections, or None after `timeout` s (GIL released while waiting).
-    fn next(&self, py: Python<'_>, timeout: f64) -> Option<PyFrameDetections> {
-        let t = std::time::Duration::from_secs_f64(timeout.clamp(0.0, 1e6));
-        let r = py.detach(|| self.inner.next(t))?;
-        let dets = r
-            .detections
-            .iter()
-            .map(|d| (d.class_id, d.score, d.x1, d.y1, d.x2, d.y2))
-            .collect();
-        let timings = HashMap::from([
-            ("preprocess_us", r.timings.preprocess_us),
-            ("infer_us", r.timings.infer_us),
-            ("decode_us", r.timings.decode_us),
-            ("total_us", r.total_us),
-        ]);
-        let frame = r.frame.map(crate::bus::Frame::from_shared);
-        Some((
-            r.seq,
-            r.capture_ns,
-            r.sensor_id.to_string(),
-            r.frame_width,
-            r.frame_height,
-            dets,
-            timings,
-            frame,
-        ))
+    fn next(&self, py: Python<'_>, timeout: f64) -> PyResult<Option<PyFrameDetections>> {
+        crate::errors::guard(|| {
+            let inner = &self.inner;
+            let got =
+                crate::bus::interruptible(
+                    py,
+                    crate::bus::timeout(timeout)?,
+                    |t| Ok(inner.next(t)),
+                )?;
+            let Some(r) = got else {
+                return Ok(None);
+            };
+            let dets = r
+                .detections
+                .iter()
+                .map(|d| (d.class_id, d.score, d.x1, d.y1, d.x2, d.y2))
+                .collect();
+            let timings = HashMap::from([
+                ("preprocess_us", r.timings.preprocess_us),
+                ("infer_us", r.timings.infer_us),
+                ("decode_us", r.timings.decode_us),
+                ("total_us", r.total_us),
+            ]);
+            let frame = r.frame.map(crate::bus::Frame::from_shared);
+            Ok(Some((
+                r.seq,
+                r.capture_ns,
+                r.sensor_id.to_string(),
+                r.frame_width,
+                r.frame_height,
+                dets,
+                timings,
+                frame,
+            )))
+        })
     }
 
     #[getter]
@@ -624,16 +655,18 @@ impl NativeRunner {
     /// `{"processed", "results_dropped", "errors", "infer_ms_p50", "infer_ms_p99",
     /// "total_ms_p50", "total_ms_p99"}`.
     fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let s = self.inner.stats();
-        let d = PyDict::new(py);
-        d.set_item("processed", s.processed)?;
-        d.set_item("results_dropped", s.results_dropped)?;
-        d.set_item("errors", s.errors)?;
-        d.set_item("infer_ms_p50", s.infer_ms_p50)?;
-        d.set_item("infer_ms_p99", s.infer_ms_p99)?;
-        d.set_item("total_ms_p50", s.total_ms_p50)?;
-        d.set_item("total_ms_p99", s.total_ms_p99)?;
-        Ok(d)
+        crate::errors::guard(|| {
+            let s = self.inner.stats();
+            let d = PyDict::new(py);
+            d.set_item("processed", s.processed)?;
+            d.set_item("results_dropped", s.results_dropped)?;
+            d.set_item("errors", s.errors)?;
+            d.set_item("infer_ms_p50", s.infer_ms_p50)?;
+            d.set_item("infer_ms_p99", s.infer_ms_p99)?;
+            d.set_item("total_ms_p50", s.total_ms_p50)?;
+            d.set_item("total_ms_p99", s.total_ms_p99)?;
+            Ok(d)
+        })
     }
 
     /// Stops the thread (GIL released while it finishes its frame).

@@ -24,6 +24,30 @@ pub fn openral_error(py: Python<'_>, class: &str, message: String, code: Option<
     err
 }
 
+/// Runs one binding entry point: a panic in it (ours or a library's) becomes
+/// `openral.OpenralError` with code `internal` and the panic's message, not PyO3's
+/// `PanicException` (a `BaseException` that `except Exception` and `except OpenralError` miss).
+pub fn guard<T>(f: impl FnOnce() -> PyResult<T>) -> PyResult<T> {
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)) {
+        Ok(result) => result,
+        Err(payload) => {
+            let what = payload
+                .downcast_ref::<&str>()
+                .map(|s| (*s).to_string())
+                .or_else(|| payload.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "a panic without a message".into());
+            Err(Python::attach(|py| {
+                openral_error(
+                    py,
+                    "OpenralError",
+                    format!("internal error (a bug in openral, please report it): {what}"),
+                    Some("internal"),
+                )
+            }))
+        }
+    }
+}
+
 /// The Python class of each camera-bus error.
 pub fn bus(e: teebus::Error) -> PyErr {
     use teebus::Error as E;

@@ -15,30 +15,34 @@ use pyo3::types::{PyCapsule, PyDict};
 #[pyfunction]
 #[pyo3(signature = (path=None))]
 pub fn nvrtc_info(py: Python<'_>, path: Option<std::path::PathBuf>) -> PyResult<Bound<'_, PyDict>> {
-    let info = py
-        .detach(|| match &path {
-            Some(p) => nvmm::nvrtc::load_from(p),
-            None => nvmm::nvrtc::info(),
-        })
-        .map_err(errors::gpu)?;
-    let d = PyDict::new(py);
-    d.set_item("path", info.path.to_string_lossy().to_string())?;
-    d.set_item(
-        "builtins",
-        info.builtins.map(|p| p.to_string_lossy().to_string()),
-    )?;
-    d.set_item("version", info.version)?;
-    d.set_item("archs", info.supported_archs)?;
-    Ok(d)
+    crate::errors::guard(|| {
+        let info = py
+            .detach(|| match &path {
+                Some(p) => nvmm::nvrtc::load_from(p),
+                None => nvmm::nvrtc::info(),
+            })
+            .map_err(errors::gpu)?;
+        let d = PyDict::new(py);
+        d.set_item("path", info.path.to_string_lossy().to_string())?;
+        d.set_item(
+            "builtins",
+            info.builtins.map(|p| p.to_string_lossy().to_string()),
+        )?;
+        d.set_item("version", info.version)?;
+        d.set_item("archs", info.supported_archs)?;
+        Ok(d)
+    })
 }
 
 /// Compiles the preprocessing kernel to a cubin for `sm_<major><minor>` (no GPU needed);
 /// returns its size in bytes.
 #[pyfunction]
 pub fn compile_kernel(py: Python<'_>, major: u32, minor: u32) -> PyResult<usize> {
-    py.detach(|| nvmm::nvrtc::compile_cubin((major, minor)))
-        .map(|c| c.len())
-        .map_err(errors::gpu)
+    crate::errors::guard(|| {
+        py.detach(|| nvmm::nvrtc::compile_cubin((major, minor)))
+            .map(|c| c.len())
+            .map_err(errors::gpu)
+    })
 }
 
 /// The CUDA device as the GPU tier opens it: `{"ordinal", "name", "compute_capability",
@@ -46,15 +50,17 @@ pub fn compile_kernel(py: Python<'_>, major: u32, minor: u32) -> PyResult<usize>
 #[pyfunction]
 #[pyo3(signature = (ordinal=0))]
 pub fn gpu_info(py: Python<'_>, ordinal: usize) -> PyResult<Bound<'_, PyDict>> {
-    let gpu = py
-        .detach(|| nvmm::Gpu::open(ordinal))
-        .map_err(errors::gpu)?;
-    let d = PyDict::new(py);
-    d.set_item("ordinal", gpu.ordinal())?;
-    d.set_item("name", gpu.name())?;
-    d.set_item("compute_capability", gpu.compute_capability())?;
-    d.set_item("context", gpu.cu_context())?;
-    Ok(d)
+    crate::errors::guard(|| {
+        let gpu = py
+            .detach(|| nvmm::Gpu::open(ordinal))
+            .map_err(errors::gpu)?;
+        let d = PyDict::new(py);
+        d.set_item("ordinal", gpu.ordinal())?;
+        d.set_item("name", gpu.name())?;
+        d.set_item("compute_capability", gpu.compute_capability())?;
+        d.set_item("context", gpu.cu_context())?;
+        Ok(d)
+    })
 }
 
 /// The driver's CUDA version and its devices: `("13.0", [(ordinal, name, (major, minor),
@@ -62,13 +68,15 @@ pub fn gpu_info(py: Python<'_>, ordinal: usize) -> PyResult<Bound<'_, PyDict>> {
 #[pyfunction]
 #[allow(clippy::type_complexity)]
 pub fn cuda_devices(py: Python<'_>) -> PyResult<(String, Vec<(usize, String, (u32, u32), usize)>)> {
-    let ((major, minor), devs) = py.detach(nvmm::devices).map_err(errors::gpu)?;
-    Ok((
-        format!("{major}.{minor}"),
-        devs.into_iter()
-            .map(|d| (d.ordinal, d.name, d.compute_capability, d.total_memory))
-            .collect(),
-    ))
+    crate::errors::guard(|| {
+        let ((major, minor), devs) = py.detach(nvmm::devices).map_err(errors::gpu)?;
+        Ok((
+            format!("{major}.{minor}"),
+            devs.into_iter()
+                .map(|d| (d.ordinal, d.name, d.compute_capability, d.total_memory))
+                .collect(),
+        ))
+    })
 }
 
 /// Whether the CUDA driver library can be loaded (loads nothing for good).
@@ -229,75 +237,79 @@ impl DeviceTensor {
         dl_device: Option<(i32, i32)>,
         copy: Option<bool>,
     ) -> PyResult<Bound<'py, PyAny>> {
-        let _ = max_version; // we export the v0.8 ABI (unversioned "dltensor"), which every consumer reads
-        if copy == Some(true) {
-            return Err(pyo3::exceptions::PyBufferError::new_err(
-                "DeviceTensor exports in place only (copy=True is not supported)",
-            ));
-        }
-        if let Some((kind, dev)) = dl_device {
-            if kind != nvmm::dlpack::KDL_CUDA || dev != self.inner.device() as i32 {
-                return Err(pyo3::exceptions::PyBufferError::new_err(format!(
-                    "the tensor lives on CUDA device {}, not ({kind}, {dev})",
-                    self.inner.device()
-                )));
+        crate::errors::guard(|| {
+            let _ = max_version; // we export the v0.8 ABI (unversioned "dltensor"), which every consumer reads
+            if copy == Some(true) {
+                return Err(pyo3::exceptions::PyBufferError::new_err(
+                    "DeviceTensor exports in place only (copy=True is not supported)",
+                ));
             }
-        }
-        // DLPack: None and 1 name the legacy default stream (our 0); -1 asks for no sync.
-        let same = match stream {
-            Some(-1) => true,
-            None | Some(1) => self.stream == 0,
-            Some(s) => s as u64 == self.stream,
-        };
-        if !same {
-            let s = self.stream;
-            py.detach(|| {
-                self.gpu.bind()?;
-                nvmm::gpu::synchronize_stream(s)
-            })
-            .map_err(errors::gpu)?;
-        }
-        let raw = self.inner.to_dlpack().into_raw();
-        // SAFETY: a fresh DLManagedTensor; the capsule's destructor releases it unless a
-        // consumer renames the capsule and takes ownership.
-        unsafe {
-            let cap = ffi::PyCapsule_New(
-                raw.cast::<c_void>(),
-                DLTENSOR.as_ptr(),
-                Some(dlpack_capsule_destructor),
-            );
-            if cap.is_null() {
-                if let Some(del) = (*raw).deleter {
-                    del(raw);
+            if let Some((kind, dev)) = dl_device {
+                if kind != nvmm::dlpack::KDL_CUDA || dev != self.inner.device() as i32 {
+                    return Err(pyo3::exceptions::PyBufferError::new_err(format!(
+                        "the tensor lives on CUDA device {}, not ({kind}, {dev})",
+                        self.inner.device()
+                    )));
                 }
-                return Err(PyErr::fetch(py));
             }
-            Ok(Bound::from_owned_ptr(py, cap)
-                .cast_into::<PyCapsule>()?
-                .into_any())
-        }
+            // DLPack: None and 1 name the legacy default stream (our 0); -1 asks for no sync.
+            let same = match stream {
+                Some(-1) => true,
+                None | Some(1) => self.stream == 0,
+                Some(s) => s as u64 == self.stream,
+            };
+            if !same {
+                let s = self.stream;
+                py.detach(|| {
+                    self.gpu.bind()?;
+                    nvmm::gpu::synchronize_stream(s)
+                })
+                .map_err(errors::gpu)?;
+            }
+            let raw = self.inner.to_dlpack().into_raw();
+            // SAFETY: a fresh DLManagedTensor; the capsule's destructor releases it unless a
+            // consumer renames the capsule and takes ownership.
+            unsafe {
+                let cap = ffi::PyCapsule_New(
+                    raw.cast::<c_void>(),
+                    DLTENSOR.as_ptr(),
+                    Some(dlpack_capsule_destructor),
+                );
+                if cap.is_null() {
+                    if let Some(del) = (*raw).deleter {
+                        del(raw);
+                    }
+                    return Err(PyErr::fetch(py));
+                }
+                Ok(Bound::from_owned_ptr(py, cap)
+                    .cast_into::<PyCapsule>()?
+                    .into_any())
+            }
+        })
     }
     /// Copies the tensor to the host as a numpy array (for checks and debugging: the GPU tier
     /// itself never does this).
     fn to_numpy<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
-        let shape = self.inner.shape().map(|d| d as usize);
-        match self.inner.dtype() {
-            nvmm::DType::F32 => {
-                let v = py
-                    .detach(|| self.inner.to_host_f32())
-                    .map_err(errors::gpu)?;
-                let a = numpy::PyArray1::from_vec(py, v);
-                Ok(a.reshape(shape)?.into_any())
+        crate::errors::guard(|| {
+            let shape = self.inner.shape().map(|d| d as usize);
+            match self.inner.dtype() {
+                nvmm::DType::F32 => {
+                    let v = py
+                        .detach(|| self.inner.to_host_f32())
+                        .map_err(errors::gpu)?;
+                    let a = numpy::PyArray1::from_vec(py, v);
+                    Ok(a.reshape(shape)?.into_any())
+                }
+                nvmm::DType::F16 => {
+                    let v = py
+                        .detach(|| self.inner.to_host_f16())
+                        .map_err(errors::gpu)?;
+                    let a = numpy::PyArray1::from_vec(py, v);
+                    let a = a.reshape(shape)?.into_any();
+                    a.call_method1("view", ("float16",))
+                }
             }
-            nvmm::DType::F16 => {
-                let v = py
-                    .detach(|| self.inner.to_host_f16())
-                    .map_err(errors::gpu)?;
-                let a = numpy::PyArray1::from_vec(py, v);
-                let a = a.reshape(shape)?.into_any();
-                a.call_method1("view", ("float16",))
-            }
-        }
+        })
     }
     /// Lets the source frame go (its memory may then be reused by the pipeline). Called by
     /// the GPU runner once the engine has finished reading the tensor.
@@ -355,36 +367,38 @@ impl GpuPreprocessor {
         dtype: &str,
         device: usize,
     ) -> PyResult<Self> {
-        let cfg = crate::detect::preprocess_config(
-            width,
-            height,
-            color_order,
-            scale,
-            mean,
-            std,
-            resize,
-            pad_value,
-        )?;
-        let dtype = match dtype {
-            "float32" | "fp32" => nvmm::DType::F32,
-            "float16" | "fp16" => nvmm::DType::F16,
-            other => {
-                return Err(errors::gpu(nvmm::Error::Unsupported(format!(
-                    "dtype '{other}' is invalid (float32 or float16)"
-                ))))
-            }
-        };
-        let params = nvmm::PreprocessParams::from_config(&cfg, dtype);
-        let (gpu, pre) = py
-            .detach(|| {
-                let gpu = nvmm::Gpu::open(device)?;
-                let pre = nvmm::Preprocessor::new(&gpu, params)?;
-                Ok::<_, nvmm::Error>((gpu, pre))
+        crate::errors::guard(|| {
+            let cfg = crate::detect::preprocess_config(
+                width,
+                height,
+                color_order,
+                scale,
+                mean,
+                std,
+                resize,
+                pad_value,
+            )?;
+            let dtype = match dtype {
+                "float32" | "fp32" => nvmm::DType::F32,
+                "float16" | "fp16" => nvmm::DType::F16,
+                other => {
+                    return Err(errors::gpu(nvmm::Error::Unsupported(format!(
+                        "dtype '{other}' is invalid (float32 or float16)"
+                    ))))
+                }
+            };
+            let params = nvmm::PreprocessParams::from_config(&cfg, dtype);
+            let (gpu, pre) = py
+                .detach(|| {
+                    let gpu = nvmm::Gpu::open(device)?;
+                    let pre = nvmm::Preprocessor::new(&gpu, params)?;
+                    Ok::<_, nvmm::Error>((gpu, pre))
+                })
+                .map_err(errors::gpu)?;
+            Ok(GpuPreprocessor {
+                inner: Mutex::new(pre),
+                gpu,
             })
-            .map_err(errors::gpu)?;
-        Ok(GpuPreprocessor {
-            inner: Mutex::new(pre),
-            gpu,
         })
     }
 
@@ -405,17 +419,21 @@ impl GpuPreprocessor {
     /// `"cubin sm_XY"` or `"ptx compute_XY"`.
     #[getter]
     fn build(&self) -> PyResult<String> {
-        let pre = self.lock()?;
-        Ok(match pre.build() {
-            nvmm::KernelBuild::Cubin((a, b)) => format!("cubin sm_{a}{b}"),
-            nvmm::KernelBuild::Ptx((a, b)) => format!("ptx compute_{a}{b}"),
+        crate::errors::guard(|| {
+            let pre = self.lock()?;
+            Ok(match pre.build() {
+                nvmm::KernelBuild::Cubin((a, b)) => format!("cubin sm_{a}{b}"),
+                nvmm::KernelBuild::Ptx((a, b)) => format!("ptx compute_{a}{b}"),
+            })
         })
     }
 
     /// Model-to-frame mapping `(scale_x, scale_y, pad_x, pad_y)` for a `width x height` frame.
     fn transform_for(&self, width: usize, height: usize) -> PyResult<(f32, f32, f32, f32)> {
-        let t = self.lock()?.transform_for(width, height);
-        Ok(crate::detect::transform_tuple(t))
+        crate::errors::guard(|| {
+            let t = self.lock()?.transform_for(width, height);
+            Ok(crate::detect::transform_tuple(t))
+        })
     }
 
     /// Launches the kernel on `frame` (in place, on `stream`; 0 = the legacy default stream,
@@ -424,37 +442,39 @@ impl GpuPreprocessor {
     /// tensor (on the same stream) first.
     #[pyo3(signature = (frame, stream=0))]
     fn run(&self, py: Python<'_>, frame: Py<CudaFrame>, stream: u64) -> PyResult<DeviceTensor> {
-        let f = frame.get().inner.clone();
-        let fmt = surface_format(f.format.as_str())?;
-        let tensor = py
-            .detach(|| {
-                let data: Vec<u64> = (0..f.n_planes()).map(|i| f.plane_ptr(i)).collect();
-                let stride: Vec<i32> = (0..f.n_planes()).map(|i| f.pitch(i) as i32).collect();
-                // SAFETY: the frame stays mapped while the returned tensor holds it.
-                let surface = unsafe {
-                    nvmm::GpuSurface::from_video_frame_planes(
-                        &data,
-                        &stride,
-                        f.width as usize,
-                        f.height as usize,
-                        fmt,
-                        f.device.max(0) as u32,
-                    )
-                }?;
-                let mut pre = self
-                    .inner
-                    .lock()
-                    .map_err(|_| nvmm::Error::Cuda("preprocessor lock poisoned".into()))?;
-                // SAFETY: a stream handle from the caller, in the primary context.
-                let s = unsafe { nvmm::Stream::from_raw(stream) };
-                pre.run(&surface, s).cloned()
+        crate::errors::guard(|| {
+            let f = frame.get().inner.clone();
+            let fmt = surface_format(f.format.as_str())?;
+            let tensor = py
+                .detach(|| {
+                    let data: Vec<u64> = (0..f.n_planes()).map(|i| f.plane_ptr(i)).collect();
+                    let stride: Vec<i32> = (0..f.n_planes()).map(|i| f.pitch(i) as i32).collect();
+                    // SAFETY: the frame stays mapped while the returned tensor holds it.
+                    let surface = unsafe {
+                        nvmm::GpuSurface::from_video_frame_planes(
+                            &data,
+                            &stride,
+                            f.width as usize,
+                            f.height as usize,
+                            fmt,
+                            f.device.max(0) as u32,
+                        )
+                    }?;
+                    let mut pre = self
+                        .inner
+                        .lock()
+                        .map_err(|_| nvmm::Error::Cuda("preprocessor lock poisoned".into()))?;
+                    // SAFETY: a stream handle from the caller, in the primary context.
+                    let s = unsafe { nvmm::Stream::from_raw(stream) };
+                    pre.run(&surface, s).cloned()
+                })
+                .map_err(errors::gpu)?;
+            Ok(DeviceTensor {
+                inner: tensor,
+                gpu: self.gpu.clone(),
+                stream,
+                frame: Mutex::new(Some(frame)),
             })
-            .map_err(errors::gpu)?;
-        Ok(DeviceTensor {
-            inner: tensor,
-            gpu: self.gpu.clone(),
-            stream,
-            frame: Mutex::new(Some(frame)),
         })
     }
 
@@ -468,34 +488,36 @@ impl GpuPreprocessor {
         input_format: &str,
         stream: u64,
     ) -> PyResult<DeviceTensor> {
-        let fmt = surface_format(input_format)?;
-        let shape = frame.shape().to_vec();
-        let bytes = frame
-            .as_slice()
-            .map_err(|e| errors::detector_bad_argument(format!("frame is not contiguous: {e}")))?;
-        if shape[2] != fmt.bytes_per_pixel() {
-            return Err(errors::detector_bad_argument(format!(
-                "a {input_format} frame has {} channels, this one {}",
-                fmt.bytes_per_pixel(),
-                shape[2]
-            )));
-        }
-        let tensor = py
-            .detach(|| {
-                let mut pre = self
-                    .inner
-                    .lock()
-                    .map_err(|_| nvmm::Error::Cuda("preprocessor lock poisoned".into()))?;
-                // SAFETY: a stream handle from the caller, in the primary context.
-                let s = unsafe { nvmm::Stream::from_raw(stream) };
-                pre.run_host(bytes, shape[1], shape[0], fmt, s).cloned()
+        crate::errors::guard(|| {
+            let fmt = surface_format(input_format)?;
+            let shape = frame.shape().to_vec();
+            let bytes = frame.as_slice().map_err(|e| {
+                errors::detector_bad_argument(format!("frame is not contiguous: {e}"))
+            })?;
+            if shape[2] != fmt.bytes_per_pixel() {
+                return Err(errors::detector_bad_argument(format!(
+                    "a {input_format} frame has {} channels, this one {}",
+                    fmt.bytes_per_pixel(),
+                    shape[2]
+                )));
+            }
+            let tensor = py
+                .detach(|| {
+                    let mut pre = self
+                        .inner
+                        .lock()
+                        .map_err(|_| nvmm::Error::Cuda("preprocessor lock poisoned".into()))?;
+                    // SAFETY: a stream handle from the caller, in the primary context.
+                    let s = unsafe { nvmm::Stream::from_raw(stream) };
+                    pre.run_host(bytes, shape[1], shape[0], fmt, s).cloned()
+                })
+                .map_err(errors::gpu)?;
+            Ok(DeviceTensor {
+                inner: tensor,
+                gpu: self.gpu.clone(),
+                stream,
+                frame: Mutex::new(None),
             })
-            .map_err(errors::gpu)?;
-        Ok(DeviceTensor {
-            inner: tensor,
-            gpu: self.gpu.clone(),
-            stream,
-            frame: Mutex::new(None),
         })
     }
 }

@@ -8,6 +8,13 @@ mod gpu;
 
 use pyo3::prelude::*;
 
+/// Panics with `message` inside the binding boundary's guard: what any entry point's panic
+/// becomes (`OpenralError`, code `internal`) is checked with it.
+#[pyfunction]
+fn _panic(message: &str) -> PyResult<()> {
+    errors::guard(|| panic!("{message}"))
+}
+
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<bus::NativeBus>()?;
@@ -17,6 +24,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<bus::BranchStats>()?;
     m.add_function(wrap_pyfunction!(bus::gstreamer_version, m)?)?;
     m.add_function(wrap_pyfunction!(bus::has_element, m)?)?;
+    m.add_function(wrap_pyfunction!(_panic, m)?)?;
     detect::register(m)?;
     gpu::register(m)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;

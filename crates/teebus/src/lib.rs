@@ -75,3 +75,47 @@ pub fn gstreamer_version() -> String {
 pub fn has_element(factory: &str) -> bool {
     init().is_ok() && gst::ElementFactory::find(factory).is_some()
 }
+
+/// The longest wait a caller may ask for; longer ones (an infinite timeout included) are capped.
+pub const MAX_WAIT: std::time::Duration = std::time::Duration::from_secs(1_000_000);
+
+/// A caller's timeout in seconds as a wait: 0 polls, `inf` waits [`MAX_WAIT`].
+///
+/// # Errors
+/// [`Error::Spec`] naming `what` when `seconds` is negative or NaN.
+pub fn wait_time(what: &str, seconds: f64) -> Result<std::time::Duration> {
+    if seconds.is_nan() || seconds < 0.0 {
+        return Err(Error::Spec(format!(
+            "{what} {seconds} is invalid (seconds >= 0)"
+        )));
+    }
+    Ok(std::time::Duration::from_secs_f64(
+        seconds.min(MAX_WAIT.as_secs_f64()),
+    ))
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wait_time_refuses_negative_and_nan_and_caps_infinity() {
+        assert_eq!(
+            wait_time("timeout", 0.0).unwrap(),
+            std::time::Duration::ZERO
+        );
+        assert_eq!(
+            wait_time("timeout", 1.5).unwrap(),
+            std::time::Duration::from_millis(1500)
+        );
+        assert_eq!(wait_time("timeout", f64::INFINITY).unwrap(), MAX_WAIT);
+        for bad in [-1.0, f64::NAN, f64::NEG_INFINITY] {
+            let e = wait_time("timeout", bad).unwrap_err();
+            assert!(
+                matches!(&e, Error::Spec(m) if m.contains("timeout")),
+                "{e:?}"
+            );
+        }
+    }
+}

@@ -895,6 +895,14 @@ impl CameraPipeline {
         else {
             return Err(Error::State("push() needs an appsrc source".into()));
         };
+        if capture_ns == Some(u64::MAX) {
+            // GStreamer's "no time" value: not a capture time a frame can carry.
+            return Err(Error::Frame(format!(
+                "capture_ns {} is out of range (0..{})",
+                u64::MAX,
+                u64::MAX
+            )));
+        }
         let c = format.channels().unwrap_or(0);
         if (height, width, channels) != (*h as usize, *w as usize, c) {
             return Err(Error::Frame(format!(

@@ -1,0 +1,243 @@
+"""Hostile input at the binding boundary: every entry point of ``openral._native``, generated.
+
+The entry points are found by introspection (module functions, class constructors and methods,
+with their text signatures), never listed by hand; hypothesis generates their arguments from a
+pool of hostile values (NaN, infinities, huge and negative ints, odd strings, arrays of any
+shape, dtype and stride). Every call must return or raise an ``Exception`` — never PyO3's
+``PanicException`` (a ``BaseException``) and never an ``OpenralError`` with code ``internal``,
+which is what the boundary's guard turns a panic into: either would be a bug to fix at its
+source. Waits stay short: a parameter named ``timeout`` gets small values (plus NaN and
+negatives), since a long wait is a legitimate request, not a fault.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+import openral
+from openral import _native
+from openral.detectors import load_onnxruntime
+
+hypothesis = pytest.importorskip("hypothesis", reason="hypothesis is not installed (dev extra)")
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+NANODET = REPO / "python" / "openral" / "rskills" / "nanodet-coco" / "nanodet-g-416-coco.onnx"
+
+_ints = st.one_of(
+    st.sampled_from([0, 1, -1, 2, 3, 4, 416, 2**31, 2**32 - 1, 2**32, 2**63, 2**64 - 1, 2**64]),
+    st.integers(-(2**70), 2**70),
+)
+_floats = st.one_of(
+    st.sampled_from([math.nan, math.inf, -math.inf, 0.0, -0.0, 1e-300, 1e308, 0.5, 1.0]),
+    st.floats(allow_nan=True, allow_infinity=True),
+)
+_texts = st.one_of(
+    st.sampled_from(["", "RGB", "BGRx", "NV12", "stretch", "letterbox", "nanodet_onnx", "\0"]),
+    st.text(max_size=40),
+    st.just("x" * 10_000),
+)
+
+
+@st.composite
+def _arrays(draw: Any) -> np.ndarray:
+    dtype = draw(st.sampled_from([np.uint8, np.float32, np.int64, np.bool_, np.float64]))
+    shape = tuple(draw(st.lists(st.integers(0, 7), min_size=0, max_size=4)))
+    a = np.zeros(shape, dtype)
+    if a.ndim >= 2 and draw(st.booleans()):
+        a = a[:, ::2]  # a strided view
+    return a
+
+
+_values = st.one_of(
+    st.none(),
+    st.booleans(),
+    _ints,
+    _floats,
+    _texts,
+    st.binary(max_size=64),
+    st.lists(st.one_of(_ints, _floats), max_size=5),
+    st.dictionaries(_texts, st.one_of(_ints, _floats, _texts), max_size=4),
+    _arrays(),
+)
+_timeouts = st.sampled_from([0.0, 0.001, 0.01, -1.0, math.nan, -math.inf])
+
+
+def _params(fn: Any) -> list[str]:
+    sig = getattr(fn, "__text_signature__", None) or "()"
+    names = []
+    for part in sig.strip("()").split(","):
+        name = part.strip().split("=")[0].strip()
+        if name and not name.startswith(("$", "*", "/")):
+            names.append(name)
+    return names
+
+
+def _call(fn: Callable[..., Any], args: list[Any]) -> None:
+    try:
+        fn(*args)
+    except openral.OpenralError as e:
+        assert getattr(e, "code", None) != "internal", f"{fn!r}{tuple(args)!r}: {e}"
+    except Exception:
+        pass  # a typed refusal: TypeError/ValueError from argument conversion, or ours
+    except BaseException as e:  # PanicException is one
+        pytest.fail(f"{fn!r} with {args!r} raised {type(e).__name__}: {e}")
+
+
+def _arguments(fn: Any) -> st.SearchStrategy[list[Any]]:
+    names = _params(fn)
+    per = [_timeouts if "timeout" in n else _values for n in names]
+    # Sometimes one argument too few or too many: the arity check must hold too (with short
+    # values only where a wait could be asked for).
+    anything = _timeouts if any("timeout" in n for n in names) else _values
+    return st.one_of(st.tuples(*per).map(list), st.lists(anything, max_size=len(per) + 1))
+
+
+# -- the instances whose methods are called ----------------------------------------------------
+
+
+def _instances() -> Iterator[tuple[str, Any]]:
+    load_onnxruntime()
+    bus = _native.NativeBus(
+        {"kind": "appsrc", "width": 64, "height": 48, "fps": 30.0, "format": "RGB"},
+        "cam0",
+        "RGB",
+        5.0,
+        False,
+        5.0,
+    )
+    bus.start()
+    yield "NativeBus", bus
+    branch = bus.attach("hostile", "RGB", None, None, None, 2, "stretch")
+    yield "NativeBranch", branch
+    bus.push(np.zeros((48, 64, 3), np.uint8))
+    frame = branch.pull(5.0)
+    assert frame is not None
+    yield "Frame", frame
+    yield "LegStats", bus.policy_stats()
+    yield "BranchStats", branch.stats()
+    det = _native.OnnxDetector(
+        str(NANODET), "nanodet_onnx", 416, 416, "BGR", 1.0, [103.53, 116.28, 123.675],
+        [57.375, 57.12, 58.395], "stretch", 0, 80, 0.35, 0.6,
+    )  # fmt: skip
+    yield "OnnxDetector", det
+    yield "NativeRunner", _native.NativeRunner(branch, det, False)
+
+
+@pytest.fixture(scope="module")
+def instances() -> Iterator[dict[str, Any]]:
+    made = dict(_instances())
+    yield made
+    made["NativeRunner"].stop()
+    made["NativeBus"].stop()
+
+
+def _entry_points() -> list[tuple[str, str]]:
+    out = [
+        ("", name)
+        for name in dir(_native)
+        if callable(getattr(_native, name))
+        and not isinstance(getattr(_native, name), type)
+        and not name.startswith("_")
+    ]
+    for cname in dir(_native):
+        cls = getattr(_native, cname)
+        if isinstance(cls, type):
+            out.append((cname, "__new__"))
+            for m in dir(cls):
+                attr = inspect.getattr_static(cls, m)
+                if not m.startswith("_") and callable(getattr(cls, m)):
+                    out.append((cname, m))
+                elif inspect.isdatadescriptor(attr) and not m.startswith("_"):
+                    out.append((cname, f"get:{m}"))
+    return out
+
+
+ENTRY_POINTS = _entry_points()
+
+
+def test_entry_points_are_found() -> None:
+    names = {f"{c}.{m}" if c else m for c, m in ENTRY_POINTS}
+    for expected in ("NativeBus.push", "NativeBranch.pull", "OnnxDetector.detect", "preprocess"):
+        assert expected in names
+    assert len(ENTRY_POINTS) > 60
+
+
+@pytest.mark.parametrize(("cls", "method"), ENTRY_POINTS, ids=lambda v: v or "module")
+def test_no_entry_point_panics_on_hostile_arguments(
+    cls: str, method: str, instances: dict[str, Any]
+) -> None:
+    if cls == "":
+        fn: Any = getattr(_native, method)
+        target = fn
+    elif method == "__new__":
+        fn = getattr(_native, cls)
+        target = fn
+    else:
+        inst = instances.get(cls)
+        if inst is None:
+            pytest.skip(f"no {cls} instance here (it needs a GPU)")
+        if method.startswith("get:"):
+            name = method.removeprefix("get:")
+            _call(lambda: getattr(inst, name), [])
+            return
+        fn = getattr(inst, method)
+        target = getattr(getattr(_native, cls), method)
+
+    @settings(
+        max_examples=40,
+        deadline=None,
+        derandomize=True,
+        suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+    )
+    @given(args=_arguments(target))
+    def run(args: list[Any]) -> None:
+        _call(fn, args)
+
+    run()
+
+
+def test_a_panic_becomes_an_internal_openral_error() -> None:
+    with pytest.raises(openral.OpenralError, match="internal error.*boom") as info:
+        _native._panic("boom")
+    assert info.value.code == "internal"
+
+
+# -- the panics found, each fixed where the value enters ---------------------------------------
+
+
+def test_a_capture_time_out_of_range_is_a_frame_error() -> None:
+    from openral.bus import CameraBus, Source
+
+    with CameraBus(Source.appsrc(64, 48, 30, "RGB")) as bus:
+        frame = np.zeros((48, 64, 3), np.uint8)
+        for bad in (2**64 - 1, -1, 2**64):  # "no time" in GStreamer; negative; too big
+            with pytest.raises(openral.FrameError, match="capture_ns"):
+                bus.push(frame, capture_ns=bad)
+        bus.push(frame, capture_ns=2**64 - 2)  # the last valid one
+
+
+@pytest.mark.parametrize("bad", [math.nan, -1.0, -math.inf])
+def test_bad_timeouts_are_spec_errors_everywhere(bad: float) -> None:
+    from openral.bus import BranchSpec, CameraBus, Source
+
+    with CameraBus(Source.test_pattern(64, 48, 30)) as bus:
+        branch = bus.attach(BranchSpec(name="t", format="RGB"))
+        calls: list[Callable[[], object]] = [
+            lambda: bus.policy.latest(timeout=bad),
+            lambda: bus.observability.latest(timeout=bad),
+            lambda: branch.pull(timeout=bad),
+            lambda: bus.settle(timeout=bad),
+        ]
+        for call in calls:
+            with pytest.raises(openral.SpecError, match="timeout"):
+                call()
+        assert bus.policy.latest(timeout=math.inf) is not None  # infinity: wait (capped)
