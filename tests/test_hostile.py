@@ -13,6 +13,7 @@ negatives), since a long wait is a legitimate request, not a fault.
 from __future__ import annotations
 
 import inspect
+import json
 import math
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -43,7 +44,7 @@ _floats = st.one_of(
 _texts = st.one_of(
     st.sampled_from(["", "RGB", "BGRx", "NV12", "stretch", "letterbox", "nanodet_onnx", "\0"]),
     st.text(max_size=40),
-    st.just("x" * 10_000),
+    st.just("x" * 2_000),
 )
 
 
@@ -241,3 +242,132 @@ def test_bad_timeouts_are_spec_errors_everywhere(bad: float) -> None:
             with pytest.raises(openral.SpecError, match="timeout"):
                 call()
         assert bus.policy.latest(timeout=math.inf) is not None  # infinity: wait (capped)
+
+
+# -- the public API: every outcome is a result or an OpenralError ------------------------------
+
+_json = st.recursive(
+    st.none() | st.booleans() | _ints | _floats | _texts,
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(_texts, inner, max_size=4),
+    max_leaves=12,
+)
+_tool_names = st.sampled_from(
+    ["ExecuteSkill", "CancelSkill", "SetDetectorQuery", "GetDetections", "GetSkillStatus", ""]
+) | st.text(max_size=20)
+_skills = st.sampled_from(["nanodet-coco", "locateanything-3b-nf4", "omdet-turbo-indoor"])
+
+
+@st.composite
+def _tool_arguments(draw: Any) -> Any:
+    """Arbitrary JSON, or an object shaped like a real call with hostile values in it."""
+    if draw(st.booleans()):
+        return draw(_json)
+    args: dict[str, Any] = {}
+    for key, values in (
+        ("skill", _skills | _texts),
+        ("deadline_s", _floats | _ints | _texts),
+        ("goal_params_json", _json.map(lambda v: json.dumps(v, allow_nan=True)) | _texts),
+        ("reason", _texts),
+        ("query", _texts),
+        ("min_confidence", _floats),
+        ("label", _texts),
+    ):
+        if draw(st.booleans()):
+            args[key] = draw(values)
+    return json.dumps(args, allow_nan=True) if draw(st.booleans()) else args
+
+
+@settings(max_examples=400, deadline=None, derandomize=True)
+@given(name=_tool_names, arguments=_tool_arguments())
+def test_any_tool_call_parses_or_is_a_tool_call_error(name: str, arguments: Any) -> None:
+    from openral.skills import SkillRegistry, ToolCallError, build_tool_palette
+
+    palette = build_tool_palette(SkillRegistry.default(), allow_noncommercial=True)
+    try:
+        call = palette.parse_call(name, arguments)
+    except ToolCallError as e:
+        assert e.problems and str(e)
+    else:
+        assert call.tool == name
+
+
+@pytest.fixture(scope="module")
+def planner_tools() -> Iterator[Any]:
+    from openral.bus import CameraBus, Source
+    from openral.skills import SkillRegistry, SkillRunner
+    from openral.skills.doors import PlannerTools
+
+    with (
+        CameraBus(Source.test_pattern(160, 120, 30)) as bus,
+        SkillRunner(bus, SkillRegistry.default(), idle_release_s=30) as runner,
+    ):
+        yield PlannerTools(runner)
+
+
+@settings(max_examples=60, deadline=None, derandomize=True)
+@given(name=_tool_names, arguments=_tool_arguments())
+def test_every_door_call_answers_json(planner_tools: Any, name: str, arguments: Any) -> None:
+    """What the MCP server and ROS doors run: never an exception, always a JSON object."""
+    r = planner_tools.call(name, arguments)
+    data = json.loads(json.dumps(r.data))
+    assert data["ok"] is r.ok and data["tool"] == name
+    if not r.ok:
+        assert data["error"]["message"] and data["error"]["fix"]
+
+
+_formats = st.sampled_from(["RGB", "BGR", "RGBA", "BGRx", "GRAY8", "NV12", "I420"]) | _texts
+
+
+@settings(max_examples=150, deadline=None, derandomize=True)
+@given(
+    name=st.sampled_from(["b", "det-x", "a.b_c"]) | _texts,
+    fmt=_formats,
+    width=st.none() | _ints,
+    height=st.none() | _ints,
+    max_fps=st.none() | _floats,
+    depth=_ints,
+    resize=st.sampled_from(["stretch", "letterbox"]) | _texts,
+    memory=st.sampled_from(["system"]) | _texts,
+)
+def test_any_branch_spec_attaches_or_is_a_spec_error(
+    hostile_bus: Any,
+    name: str,
+    fmt: str,
+    width: Any,
+    height: Any,
+    max_fps: Any,
+    depth: Any,
+    resize: Any,
+    memory: Any,
+) -> None:
+    from openral.bus import BranchSpec
+
+    spec = BranchSpec(name, fmt, width, height, max_fps, depth, resize, memory)
+    try:
+        b = hostile_bus.attach(spec)
+    except openral.OpenralError as e:
+        assert getattr(e, "code", None) != "internal", e
+    else:
+        hostile_bus.detach(b)
+    assert hostile_bus.state == "playing"
+
+
+@pytest.fixture(scope="module")
+def hostile_bus() -> Iterator[Any]:
+    from openral.bus import CameraBus, Source
+
+    with CameraBus(Source.test_pattern(64, 48, 30)) as bus:
+        yield bus
+
+
+@settings(max_examples=150, deadline=None, derandomize=True)
+@given(frame=_arrays(), capture_ns=st.none() | _ints)
+def test_any_pushed_frame_is_taken_or_is_a_frame_error(frame: np.ndarray, capture_ns: Any) -> None:
+    from openral.bus import CameraBus, Source
+
+    with CameraBus(Source.appsrc(4, 3, 30, "RGB")) as bus:
+        try:
+            bus.push(frame, capture_ns=capture_ns)
+        except openral.OpenralError as e:
+            assert getattr(e, "code", None) != "internal", e
+        bus.push(np.zeros((3, 4, 3), np.uint8))  # still usable

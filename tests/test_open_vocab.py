@@ -12,6 +12,7 @@ from __future__ import annotations
 import doctest
 import importlib
 import importlib.util
+import io
 import json
 import math
 import os
@@ -129,7 +130,13 @@ def test_omdet_without_the_extra_is_a_typed_error(registry: SkillRegistry):
 
 @pytest.mark.parametrize(
     "module",
-    ["openral.detectors.omdet", "openral.sidecar.grounding", "openral.sidecar.provision"],
+    [
+        "openral.detectors.omdet",
+        "openral.sidecar.grounding",
+        "openral.sidecar.protocol",
+        "openral.sidecar.provision",
+        "openral.sidecar.server",
+    ],
 )
 def test_docstring_examples_run(module: str):
     result = doctest.testmod(importlib.import_module(module), optionflags=doctest.ELLIPSIS)
@@ -536,6 +543,13 @@ def test_protocol_round_trips_and_is_bounded():
         {"image": "not bytes"},
     ):
         assert code(msgpack.packb({**good, **bad}, use_bin_type=True)) == "bad_request", bad
+    # Only the integer 1 is version 1 (True and 1.0 compare equal to it).
+    for v in (True, 1.0):
+        assert code(msgpack.packb({"v": v, "op": "ping"})) == "version_mismatch", v
+    # The declared size is bounded before any image is looked at: per side and in pixels.
+    jpeg = {**good, "encoding": "jpeg", "image": b"\xff\xd8"}
+    for w, h in ((p.MAX_IMAGE_SIDE + 1, 1), (5000, 5000), (2**40, 2**40)):
+        assert code(msgpack.packb({**jpeg, "width": w, "height": h})) == "image_too_large", (w, h)
     with pytest.raises(p.ProtocolError) as e:
         p.decode_response(msgpack.packb({"v": 1, "ok": True, "op": "detect", "id": 1}))
     assert e.value.code == "malformed"
@@ -572,6 +586,96 @@ def test_endpoints_are_private_or_loopback(tmp_path: Path):
     open_dir.chmod(0o755)
     with pytest.raises(p.ProtocolError, match="0700"):
         p.prepare_ipc_dir(f"ipc://{open_dir}/s.sock")
+    # The socket file is looked at, never followed: only this user's socket is one.
+    private = tmp_path / "private"
+    assert p.check_ipc_socket(f"ipc://{private}/s.sock") is False
+    for name, make in _NOT_SOCKETS.items():
+        make(private / name)
+        with pytest.raises(p.ProtocolError) as e:
+            p.check_ipc_socket(f"ipc://{private}/{name}")
+        assert e.value.code == "not_a_socket" and "not a socket" in str(e.value), name
+    link = tmp_path / "linked"
+    link.symlink_to(private, target_is_directory=True)
+    with pytest.raises(p.ProtocolError, match="not a folder"):
+        p.check_ipc_dir(f"ipc://{link}/s.sock")
+
+
+def _make_file(path: Path) -> None:
+    path.write_text("precious")
+
+
+def _make_symlink(path: Path) -> None:
+    target = path.parent.parent / f"{path.name}.target"
+    target.write_text("precious")
+    path.symlink_to(target)
+
+
+def _make_folder(path: Path) -> None:
+    path.mkdir()
+
+
+#: Things that may sit at an ipc socket's path and are not sockets.
+_NOT_SOCKETS = {
+    "file.sock": _make_file,
+    "link.sock": _make_symlink,
+    "fifo.sock": lambda path: os.mkfifo(path),
+    "folder.sock": _make_folder,
+}
+
+
+def _jpeg(w: int, h: int) -> bytes:
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.new("RGB", (w, h), (200, 30, 30)).save(buf, "JPEG")
+    return buf.getvalue()
+
+
+def _with_jpeg_size(jpeg: bytes, w: int, h: int) -> bytes:
+    """The JPEG with the size in its frame header (SOF0) replaced: what a bomb looks like."""
+    at = jpeg.index(b"\xff\xc0") + 5  # marker, length (2), precision (1): height, width
+    return jpeg[:at] + h.to_bytes(2, "big") + w.to_bytes(2, "big") + jpeg[at + 4 :]
+
+
+def test_images_are_decoded_only_as_declared_and_bounded_before_decoding():
+    import io
+
+    from PIL import Image
+
+    from openral.sidecar import protocol as p
+
+    def req(image: bytes, w: int, h: int, encoding: str = "jpeg") -> p.DetectRequest:
+        return p.DetectRequest(
+            id=1, image=image, encoding=encoding, width=w, height=h, query=["mug"]
+        )
+
+    def code(r: p.DetectRequest) -> str:
+        with pytest.raises(p.ProtocolError) as e:
+            p.decode_image(r)
+        return e.value.code
+
+    img = p.decode_image(req(_jpeg(64, 48), 64, 48))
+    assert img.size == (64, 48) and img.mode == "RGB"
+    raw = p.decode_image(req(bytes(range(6)) * 2, 2, 2, "rgb8"))
+    assert raw.size == (2, 2) and raw.getpixel((1, 0)) == (3, 4, 5)
+    # Another format declared as JPEG is not tried: Pillow opens it with the JPEG plug-in only.
+    png = io.BytesIO()
+    Image.new("RGB", (64, 48)).save(png, "PNG")
+    assert code(req(png.getvalue(), 64, 48)) == "bad_image"
+    assert code(req(b"not an image at all", 64, 48)) == "bad_image"
+    # The header's size must be the declared one.
+    assert code(req(_jpeg(64, 48), 48, 64)) == "bad_image"
+    # A bomb: a few hundred bytes whose header claims 5000x5000 (25 MP, under Pillow's own
+    # limit) or 60000x60000. Refused from the header: decoding would fail on the missing scan
+    # data (bad_image) instead.
+    small = _jpeg(8, 8)
+    for w, h in ((5000, 5000), (60000, 60000)):
+        assert code(req(_with_jpeg_size(small, w, h), 4096, 4096)) == "image_too_large", (w, h)
+    assert code(req(_jpeg(8, 8), 4097, 4096)) == "image_too_large"
+    # Truncated scan data of the declared size: an error, not a crash or a half image.
+    assert code(req(_jpeg(64, 48)[:-200], 64, 48)) == "bad_image"
 
 
 # ----------------------------------------------------------------------------------------------
@@ -781,6 +885,249 @@ def test_sidecar_server_drops_oversize_requests_unread(tmp_path: Path):
         proc.stderr.close()
 
 
+class _Server:
+    """A server process started by hand (not by a client) with the scripted backend."""
+
+    def __init__(self, tmp: Path, endpoint: str, answers: list[Any], **opts: Any):
+        from openral.sidecar.provision import server_command, server_env
+
+        self.endpoint = endpoint
+        script = tmp / f"answers-{len(list(tmp.glob('answers-*')))}.json"
+        script.write_text(json.dumps({"answers": answers, **opts}))
+        cmd = server_command(python=sys.executable, socket=endpoint, backend=f"scripted:{script}")
+        self.proc = subprocess.Popen(
+            cmd, env=server_env(), stderr=subprocess.PIPE, text=True, errors="replace"
+        )
+
+    def stderr(self, timeout: float = 30) -> tuple[int, str]:
+        """Its exit status and log, once it has exited."""
+        _, err = self.proc.communicate(timeout=timeout)
+        return self.proc.returncode, err
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.communicate(timeout=10)
+
+
+def _ask(endpoint: str, frames: list[bytes], timeout_ms: int = 10_000) -> bytes | None:
+    """One request (as these frames) on a fresh REQ socket; the reply, or ``None``."""
+    import zmq
+
+    ctx = zmq.Context()
+    s = ctx.socket(zmq.REQ)
+    s.setsockopt(zmq.LINGER, 0)
+    try:
+        s.connect(endpoint)
+        s.send_multipart(frames)
+        reply: bytes | None = s.recv() if s.poll(timeout_ms) else None
+        return reply
+    finally:
+        s.close(0)
+        ctx.term()
+
+
+def _reply_code(endpoint: str, frames: list[bytes]) -> str:
+    from openral.sidecar import protocol as p
+
+    reply = _ask(endpoint, frames)
+    assert reply is not None, f"no reply to {frames!r:.80}"
+    resp = p.decode_response(reply)
+    if isinstance(resp, p.ErrorResponse):
+        return resp.code
+    return resp.op
+
+
+@needs_sidecar
+def test_sidecar_server_survives_hostile_requests(tmp_path: Path):
+    """Garbage, multipart frames, wrong msgpack types, bad images and oversize frames against
+    the real server: each gets an error reply (or, oversize, a dropped peer), and it lives on."""
+    import socket
+
+    import msgpack
+
+    from openral.sidecar import protocol as p
+
+    endpoint = f"ipc://{tmp_path}/sock/s.sock"
+    server = _Server(tmp_path, endpoint, [MUG], decode_images=True)
+    try:
+        assert _reply_code(endpoint, [p.encode(p.PingRequest())]) == "ping"
+        good = {"v": 1, "op": "detect", "id": 1, "image": _jpeg(64, 48), "encoding": "jpeg",
+                "width": 64, "height": 48, "query": ["mug"]}  # fmt: skip
+
+        def pack(obj: Any) -> bytes:
+            return bytes(msgpack.packb(obj, use_bin_type=True))
+
+        assert _reply_code(endpoint, [pack(good)]) == "detect"
+        deep = b"\x91" * 100_000 + b"\x00"  # [[[...[0]...]]]: 100 000 one-element arrays
+
+        def bomb(w: int, h: int) -> bytes:
+            return _with_jpeg_size(_jpeg(8, 8), w, h)
+
+        cases: list[tuple[list[bytes], str]] = [
+            ([b"\xc1 definitely not msgpack"], "malformed"),
+            ([b""], "malformed"),
+            ([pack(good), pack(good)], "malformed"),  # multipart: two frames
+            ([b"", b"", b""], "malformed"),
+            ([pack([1, 2, 3])], "malformed"),
+            ([pack({1: "int keys"})], "malformed"),
+            ([deep], "malformed"),
+            ([pack({"v": True, "op": "ping"})], "version_mismatch"),
+            ([pack({"v": 1, "op": ["ping"]})], "unknown_op"),
+            ([pack({**good, "query": "mug"})], "bad_request"),
+            ([pack({**good, "query": [{"a": 1}]})], "bad_request"),
+            ([pack({**good, "image": ["not", "bytes"]})], "bad_request"),
+            ([pack({**good, "width": 2**63})], "image_too_large"),
+            ([pack({**good, "id": 2**64 - 1})], "detect"),
+            ([pack({**good, "image": _jpeg(48, 64)})], "bad_image"),
+            ([pack({**good, "image": b"GIF89a not a jpeg"})], "bad_image"),
+            # Declared 64x48, the header says 5000x5000 or 60000x60000: a bomb, refused unread.
+            ([pack({**good, "image": bomb(5000, 5000)})], "image_too_large"),
+            ([pack({**good, "image": bomb(60000, 60000)})], "image_too_large"),
+        ]
+        for frames, want in cases:
+            assert _reply_code(endpoint, frames) == want, frames[0][:40]
+            assert server.proc.poll() is None, f"the server died on {frames[0][:40]!r}"
+        # Oversize: libzmq drops the peer unread; the server is not disturbed.
+        assert _ask(endpoint, [b"\0" * (p.DEFAULT_MAX_MESSAGE_BYTES + 1)], 1000) is None
+        # Not even ZMTP: raw bytes on the socket file.
+        raw = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        raw.connect(str(p.ipc_path(endpoint)))
+        raw.sendall(b"GET / HTTP/1.1\r\n\r\n" + os.urandom(4096))
+        raw.close()
+        assert _reply_code(endpoint, [p.encode(p.PingRequest())]) == "ping"
+        assert server.proc.poll() is None
+    finally:
+        server.stop()
+
+
+@needs_sidecar
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("name", sorted(_NOT_SOCKETS))
+def test_sidecar_server_never_deletes_what_is_not_its_socket(tmp_path: Path, name: str):
+    folder = tmp_path / "sock"
+    folder.mkdir(mode=0o700)
+    path = folder / name
+    _NOT_SOCKETS[name](path)
+    before = os.lstat(path)
+    server = _Server(tmp_path, f"ipc://{path}", [MUG])
+    code, err = server.stderr()
+    assert code == 2 and "not a socket" in err, err
+    after = os.lstat(path)
+    assert (after.st_ino, after.st_mode) == (before.st_ino, before.st_mode), "it was replaced"
+    if path.is_file():
+        assert path.read_text() == "precious"
+
+
+@needs_sidecar
+def test_sidecar_server_clears_only_a_stale_socket(tmp_path: Path):
+    """A socket nobody listens on (a crashed server's) is replaced; a live server's is not."""
+    import socket
+
+    from openral.sidecar import protocol as p
+
+    folder = tmp_path / "sock"
+    folder.mkdir(mode=0o700)
+    endpoint = f"ipc://{folder}/s.sock"
+    stale = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    stale.bind(str(p.ipc_path(endpoint)))
+    stale.close()  # the file stays, nobody listens
+    first = _Server(tmp_path, endpoint, [MUG])
+    try:
+        reply = p.decode_response(_ask(endpoint, [p.encode(p.PingRequest())]) or b"")
+        assert isinstance(reply, p.PingResponse) and reply.pid == first.proc.pid
+        second = _Server(tmp_path, endpoint, [MUG])
+        code, err = second.stderr()
+        assert code == 2 and "another server is listening" in err, err
+        reply = p.decode_response(_ask(endpoint, [p.encode(p.PingRequest())]) or b"")
+        assert isinstance(reply, p.PingResponse) and reply.pid == first.proc.pid
+    finally:
+        first.stop()
+
+
+@needs_sidecar
+def test_client_checks_the_ipc_folder_before_connecting(tmp_path: Path, registry: SkillRegistry):
+    """Before it connects to a server it did not start, the client checks that the socket's
+    folder is its own alone and the path holds its socket."""
+    m = _manifest(registry, "locateanything-3b-nf4")
+    folder = tmp_path / "sock"
+    folder.mkdir(mode=0o700)
+    endpoint = f"ipc://{folder}/la.sock"
+    server = _Server(tmp_path, endpoint, [MUG])
+    try:
+        wait_for(lambda: (folder / "la.sock").exists(), timeout=30, what="the server's socket")
+        det = LocateAnythingDetector(m, endpoint=endpoint, spawn=False, timeout_s=10)
+        try:
+            assert [d.label for d in det.detect(FRAME).detections] == ["mug"]
+        finally:
+            det.close()
+        folder.chmod(0o755)  # now anyone could have put their socket here
+        det = LocateAnythingDetector(m, endpoint=endpoint, spawn=False, timeout_s=10)
+        try:
+            with pytest.raises(SidecarError) as e:
+                det.detect(FRAME)
+            assert e.value.code == "bad_endpoint" and "0700" in str(e.value)
+            assert det.status().requests == 0
+        finally:
+            det.close()
+    finally:
+        folder.chmod(0o700)
+        server.stop()
+    (folder / "la.sock").unlink(missing_ok=True)
+    (folder / "la.sock").write_text("not a socket")
+    det = LocateAnythingDetector(m, endpoint=endpoint, spawn=False, timeout_s=10)
+    try:
+        with pytest.raises(SidecarError) as e:
+            det.detect(FRAME)
+        assert e.value.code == "not_a_socket"
+    finally:
+        det.close()
+    assert (folder / "la.sock").read_text() == "not a socket"
+
+
+@needs_sidecar
+def test_remote_code_runs_only_from_a_pinned_commit(tmp_path: Path, registry: SkillRegistry):
+    from openral.sidecar import protocol as p
+    from openral.sidecar import provision as prov
+    from openral.sidecar import server
+
+    m = _manifest(registry, "locateanything-3b-nf4")
+    assert m.sidecar is not None and m.sidecar.trust_remote_code
+    assert prov.model_args(m) == (prov.DEFAULT_MODEL, prov.DEFAULT_REVISION)
+    assert p.is_commit_hash(prov.DEFAULT_REVISION)
+    det = LocateAnythingDetector(m, endpoint=f"ipc://{tmp_path}/s/la.sock")
+    assert (det.model_ref, det.revision, det.trust_remote_code) == (
+        prov.DEFAULT_MODEL,
+        prov.DEFAULT_REVISION,
+        True,
+    )
+    det.close()
+    # The server refuses remote code from a branch, a tag or the default branch...
+    for revision in (None, "main", "v1.0", prov.DEFAULT_REVISION[:12]):
+        with pytest.raises(p.ProtocolError) as e:
+            server.make_backend("locateanything", prov.DEFAULT_MODEL, "nf4", revision, None, True)
+        assert e.value.code == "unpinned_revision", revision
+    # ...but not from a commit, a local folder, or without remote code.
+    server.make_backend("locateanything", "org/m", "nf4", prov.DEFAULT_REVISION, None, True)
+    server.make_backend("locateanything", str(tmp_path), "nf4", None, None, True)
+    server.make_backend("locateanything", "org/m", "nf4", "main", None, False)
+    # The real server process says so and exits before loading anything.
+    cmd = prov.server_command(
+        python=sys.executable,
+        socket=f"ipc://{tmp_path}/s2/la.sock",
+        model="nvidia/LocateAnything-3B",
+        revision="main",
+        trust_remote_code=True,
+    )
+    out = subprocess.run(cmd, env=prov.server_env(), capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "40-hex commit" in out.stderr, out.stderr
+    # A manifest built without the loader's checks still cannot start it unpinned.
+    unpinned = m.model_copy(update={"weights_uri": "hf://nvidia/LocateAnything-3B@main"})
+    with pytest.raises(SidecarError) as e2:
+        prov.model_args(unpinned)
+    assert e2.value.code == "unpinned_revision"
+
+
 @needs_sidecar
 def test_sidecar_refuses_other_hosts_and_reports_start_failures(
     tmp_path: Path, registry: SkillRegistry, make_client: Any
@@ -921,61 +1268,184 @@ def test_an_idle_sidecar_is_released_and_comes_back(tmp_path: Path, registry: Sk
 # ----------------------------------------------------------------------------------------------
 
 
-def test_provision_builds_the_pinned_venv_commands(tmp_path: Path):
+def test_provision_installs_the_hash_locked_requirements(tmp_path: Path):
     from openral.sidecar import provision as prov
 
     venv = tmp_path / "sc"
     cmds = prov.provision_commands(venv, python="/usr/bin/python3", extra=["einops"])
     assert cmds[0] == ["/usr/bin/python3", "-m", "venv", str(venv)]
     py = str(venv / "bin" / "python")
-    assert cmds[1] == [py, "-m", "pip", "install", "--upgrade", "pip"]
-    assert cmds[2][:4] == [py, "-m", "pip", "install"]
-    assert "transformers==4.57.1" in cmds[2] and cmds[2][-1] == "einops"
-    for req in ("torch", "bitsandbytes", "accelerate", "pillow", "pyzmq", "msgpack"):
-        assert any(a.startswith(req) for a in cmds[2]), req
+    locked = cmds[1]
+    assert locked[:4] == [py, "-m", "pip", "install"]
+    # Everything from the lock, every file checked against its hash, no sdist build scripts,
+    # and no package named loose on the command line (that would be installed unhashed).
+    assert "--require-hashes" in locked and locked[-2:] == ["--requirement", str(prov.LOCK_FILE)]
+    assert locked[locked.index("--only-binary") + 1] == ":all:"
+    assert not any("==" in a for a in locked)
+    # An extra requirement is a step of its own after the locked install, never mixed in.
+    assert cmds[2][:4] == [py, "-m", "pip", "install"] and cmds[2][-1] == "einops"
+    assert "--require-hashes" not in cmds[2] and len(cmds) == 3
+    assert len(prov.provision_commands(venv)) == 2, "no pip self-upgrade from PyPI, unhashed"
+
+
+def test_the_lock_file_pins_and_hashes_every_requirement():
+    from openral.sidecar import provision as prov
+
+    pins = prov.lock_pins()  # raises bad_lock for any entry without == and a hash
+    for req in prov.SIDECAR_REQUIREMENTS:
+        name, _, version = req.partition("==")
+        name = name.split(">")[0].split("<")[0]
+        assert name in pins, req
+        if version:
+            assert pins[name] == version, req
+    for dep in ("torch", "triton", "nvidia-cudnn-cu12", "tokenizers", "huggingface-hub"):
+        assert dep in pins, f"{dep} (a dependency) is locked too"
+    # requirements.in, SIDECAR_REQUIREMENTS and the lock's own header agree, and the header is
+    # the command that regenerates it.
+    lines = prov.REQUIREMENTS_IN.read_text().splitlines()
+    assert [x for x in lines if x and not x.startswith("#")] == list(prov.SIDECAR_REQUIREMENTS)
+    assert prov.LOCK_COMMAND in prov.LOCK_FILE.read_text()
+    assert prov.LOCK_COMMAND in prov.REQUIREMENTS_IN.read_text()
+
+
+def test_a_lock_without_hashes_is_refused(tmp_path: Path):
+    from openral.sidecar import provision as prov
+
+    bad = tmp_path / "bad.lock"
+    bad.write_text("torch==2.9.1 \\\n    --hash=sha256:00\ntransformers==4.57.1\n")
+    with pytest.raises(SidecarError) as e:
+        prov.provision_steps(tmp_path / "v", lock=bad)
+    assert e.value.code == "bad_lock" and "transformers" in str(e.value)
+    with pytest.raises(SidecarError) as e:
+        prov.provision_steps(tmp_path / "v", lock=tmp_path / "missing.lock")
+    assert e.value.code == "lock_missing"
+
+
+class _RecordedProgress:
+    def __init__(self) -> None:
+        self.events: list[tuple[str, str]] = []
+
+    def begin(self, step: Any, index: int, count: int) -> None:
+        self.events.append(("begin", f"{index}/{count} {step.title}"))
+
+    def output(self, step: Any, line: str) -> None:
+        self.events.append(("output", line))
+
+    def end(self, step: Any) -> None:
+        self.events.append(("end", step.title))
+
+
+PIP_OUTPUT = [
+    "Ignoring colorama: markers 'sys_platform == \"win32\"' don't match your environment",
+    "Collecting accelerate==1.11.0 (from -r requirements.lock (line 3))",
+    "  Downloading accelerate-1.11.0-py3-none-any.whl (375 kB)",
+    "Collecting torch==2.9.1 (from -r requirements.lock (line 90))",
+    "Installing collected packages: accelerate, torch",
+]
+
+
+def test_provision_runs_the_steps_with_progress(tmp_path: Path):
+    from openral.sidecar import provision as prov
+
+    venv = tmp_path / "sc"
     ran: list[tuple[list[str], dict[str, str]]] = []
 
-    def record(cmd: list[str], check: bool, env: dict[str, str]) -> None:
-        assert check
-        ran.append((cmd, env))
+    def run(cmd: Any, env: Any, on_line: Any) -> int:
+        ran.append((list(cmd), dict(env)))
+        for line in PIP_OUTPUT if "pip" in cmd else []:
+            on_line(line)
+        return 0
 
+    progress = _RecordedProgress()
     os.environ["PYTHONPATH"] = "/somewhere"
     try:
-        assert prov.provision(venv, run=record) == venv / "bin" / "python"
+        assert prov.provision(venv, run=run, progress=progress) == venv / "bin" / "python"
     finally:
         del os.environ["PYTHONPATH"]
     assert [c for c, _ in ran] == prov.provision_commands(venv)
     assert all("PYTHONPATH" not in env for _, env in ran)
+    assert progress.events[0] == ("begin", "0/2 create the venv")
+    assert ("output", PIP_OUTPUT[1]) in progress.events and progress.events[-1][0] == "end"
+    assert [prov.pip_event(x) for x in PIP_OUTPUT] == [
+        ("skip", "colorama"),
+        ("collect", "accelerate==1.11.0"),
+        ("download", "accelerate-1.11.0-py3-none-any.whl (375 kB)"),
+        ("collect", "torch==2.9.1"),
+        ("install", "accelerate, torch"),
+    ]
 
-    def fail(cmd: list[str], check: bool, env: dict[str, str]) -> None:
-        raise subprocess.CalledProcessError(1, cmd)
+    # The rich display: one bar per step, advanced per package collected.
+    from rich.console import Console
+    from rich.progress import Progress
+
+    from openral.sidecar.cli import _RichProgress
+
+    with Progress(console=Console(file=io.StringIO())) as bar:
+        prov.provision(venv, run=run, progress=_RichProgress(bar))
+        tasks = bar.tasks
+    assert len(tasks) == 2 and all(t.finished for t in tasks)
+    assert tasks[1].total == len(prov.lock_pins()) - 1, "the skipped entry left the total"
+
+    def fail(cmd: Any, env: Any, on_line: Any) -> int:
+        on_line("ERROR: THESE PACKAGES DO NOT MATCH THE HASHES FROM THE REQUIREMENTS FILE.")
+        return 1 if "pip" in cmd else 0
 
     with pytest.raises(SidecarError) as e:
         prov.provision(venv, run=fail)
+    assert e.value.code == "provision_failed" and "DO NOT MATCH THE HASHES" in str(e.value)
+
+    def cannot(cmd: Any, env: Any, on_line: Any) -> int:
+        raise FileNotFoundError(cmd[0])
+
+    with pytest.raises(SidecarError) as e:
+        prov.provision(venv, run=cannot)
     assert e.value.code == "provision_failed"
+
+
+def test_provision_helpers(tmp_path: Path):
+    from openral.sidecar import provision as prov
+
     env = prov.server_env({"PATH": "/bin", "PYTHONPATH": "x", "PYTHONHOME": "y", "HOME": "/h"})
     assert env == {"PATH": "/bin", "HOME": "/h"}
+    venv = tmp_path / "sc"
     assert prov.sidecar_python(venv) == venv / "bin" / "python"
     assert (
         prov.default_endpoint().startswith("ipc://") and str(os.getuid()) in prov.default_endpoint()
     )
-    m = SkillRegistry.default().get("locateanything-3b-nf4")
-    assert isinstance(m, DetectorManifest)
-    assert prov.model_args(m) == ("nvidia/LocateAnything-3B", None)
+    lines: list[str] = []
+    code = prov.run_streaming([sys.executable, "-c", "print('a'); print('b')"], {}, lines.append)
+    assert code == 0 and lines == ["a", "b"]
+    assert prov.run_streaming([sys.executable, "-c", "raise SystemExit(3)"], {}, print) == 3
 
 
-def test_sidecar_cli(tmp_path: Path):
+def test_sidecar_cli(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
     from typer.testing import CliRunner
 
+    from openral.sidecar import provision as prov
     from openral.sidecar.cli import sidecar_app
 
     runner = CliRunner()
-    out = runner.invoke(sidecar_app, ["provision", "--venv", str(tmp_path / "v"), "--dry-run"])
+    out = runner.invoke(
+        sidecar_app, ["provision", "--venv", str(tmp_path / "v"), "--with", "einops", "--dry-run"]
+    )
     assert out.exit_code == 0, out.output
-    assert "-m venv" in out.output and "transformers==4.57.1" in out.output
+    assert "-m venv" in out.output and "--require-hashes" in out.output
+    assert str(prov.LOCK_FILE) in out.output and "not hash-checked" in out.output
     assert not (tmp_path / "v").exists()
+    out = runner.invoke(sidecar_app, ["provision", "--lock", str(tmp_path / "no.lock")])
+    assert out.exit_code == 1 and "cannot read the sidecar lock file" in out.output
     out = runner.invoke(
         sidecar_app,
         ["serve", "--python", str(tmp_path / "missing"), "--socket", "tcp://127.0.0.1:5999"],
     )
     assert out.exit_code == 1 and "openral sidecar provision" in out.output
+    # serve's defaults run the bundled skill's pinned commit, trusting its code.
+    started: list[list[str]] = []
+    monkeypatch.setattr(prov, "exec_server", lambda cmd: started.append(list(cmd)))
+    out = runner.invoke(sidecar_app, ["serve", "--socket", "tcp://127.0.0.1:5999"])
+    assert out.exit_code == 0, out.output
+    cmd = started[-1]
+    assert cmd[cmd.index("--revision") + 1] == prov.DEFAULT_REVISION
+    assert "--trust-remote-code" in cmd
+    out = runner.invoke(sidecar_app, ["serve", "--model", "org/other", "--no-trust-remote-code"])
+    assert "--revision" not in started[-1] and "--trust-remote-code" not in started[-1]

@@ -9,7 +9,9 @@ from __future__ import annotations
 import doctest
 import hashlib
 import json
+import os
 import shutil
+import stat
 from pathlib import Path
 from types import ModuleType
 
@@ -18,10 +20,11 @@ import yaml
 from pydantic import ValidationError
 
 import openral.schemas
+import openral.schemas.files
 import openral.schemas.loader
 import openral.schemas.manifest
 import openral.schemas.messages
-from openral import ManifestError
+from openral import ManifestError, SpecError
 from openral.schemas import (
     DETECTOR_ENGINES,
     MANIFEST_FILENAME,
@@ -39,6 +42,9 @@ from openral.schemas import (
     parse_weights_uri,
     resolve_engine,
 )
+from openral.schemas.files import MAX_LABELS_FILE_BYTES, MAX_MANIFEST_BYTES
+from openral.schemas.loader import MAX_YAML_NODES
+from openral.schemas.manifest import BRANCH_NAME_MAX, DETECTOR_BRANCH_PREFIX
 
 REPO = Path(__file__).resolve().parent.parent
 RSKILLS = REPO / "rskills"
@@ -175,6 +181,9 @@ def test_locateanything_is_noncommercial_and_scoreless() -> None:
     assert m.detector.resolved_labels == m.detector.default_query
     assert m.sidecar is not None and m.sidecar.quantization == "nf4"
     assert m.is_retargetable
+    # Its code runs in the sidecar, so the Hub ref is one commit, not a branch.
+    assert m.sidecar.trust_remote_code and ref.is_pinned and ref.revision is not None
+    assert len(ref.revision) == 40 and set(ref.revision) <= set("0123456789abcdef")
 
 
 # --------------------------------------------------------------------------------------------
@@ -229,6 +238,7 @@ INVALID: dict[str, Expected] = {
     "bad-schema-version": [("schema_version", "unsupported_schema_version")],
     "unknown-kind": [("kind", "unknown_kind")],
     "bad-name-slug": [("name", "bad_value")],
+    "name-too-long-for-branch": [("name", "bad_value")],
     "bad-version": [("version", "bad_value")],
     "bad-runtime": [("runtime", "bad_value")],
     "bad-output-format": [("detector.output_format", "bad_value")],
@@ -268,6 +278,11 @@ INVALID: dict[str, Expected] = {
     "bad-uri-file-remote-host": [("weights_uri", "bad_uri")],
     "bad-uri-empty": [("weights_uri", "bad_uri")],
     "bad-uri-onnx-hf-repo-without-file": [("weights_uri", "bad_uri")],
+    "bad-uri-weights-outside-folder": [("weights_uri", "bad_uri")],
+    # remote code only from a pinned commit
+    "sidecar-remote-code-unpinned": [("weights_uri", "unpinned_revision")],
+    "sidecar-remote-code-branch": [("weights_uri", "unpinned_revision")],
+    "sidecar-remote-code-short-commit": [("weights_uri", "unpinned_revision")],
     # labels
     "labels-file-missing": [("detector.labels", "labels_file_missing")],
     "labels-file-outside-folder": [("detector.labels", "bad_value")],
@@ -373,6 +388,207 @@ def test_labels_file_fixed_after_the_fact(tmp_path: Path) -> None:
     m = load_manifest(tmp_path / "skill")
     assert isinstance(m, DetectorManifest)
     assert m.detector.resolved_labels == ["cup", "person"]
+
+
+# --------------------------------------------------------------------------------------------
+# Files a third-party skill names: regular files inside the folder, within their caps
+# --------------------------------------------------------------------------------------------
+
+
+def _labelled_skill(tmp_path: Path) -> Path:
+    """A valid skill whose labels file (``missing.names``) is for the test to create."""
+    folder = tmp_path / "skill"
+    shutil.copytree(CORPUS / "labels-file-missing", folder)
+    return folder
+
+
+def _problem(folder: Path) -> tuple[str, str, str]:
+    with pytest.raises(ManifestError) as info:
+        load_manifest(folder)
+    err = info.value
+    assert err.path == str(folder / MANIFEST_FILENAME), "the error names the file"
+    assert len(err.errors) == 1, err
+    return err.errors[0].loc, err.errors[0].code, err.errors[0].message
+
+
+@pytest.mark.timeout(20)
+def test_labels_file_must_be_a_regular_file_inside_the_folder(tmp_path: Path) -> None:
+    folder = _labelled_skill(tmp_path)
+    labels = folder / "missing.names"
+    outside = tmp_path / "outside.names"
+    outside.write_text("cup\nperson\n")
+
+    labels.symlink_to(outside)  # a valid file, but not the skill's
+    loc, code, message = _problem(folder)
+    assert (loc, code) == ("detector.labels", "outside_skill_dir")
+    assert str(outside) in message
+    labels.unlink()
+    labels.symlink_to("/dev/zero")  # never ends: refused before reading
+    assert _problem(folder)[:2] == ("detector.labels", "outside_skill_dir")
+    labels.unlink()
+
+    os.mkfifo(labels)  # would block the loader forever
+    loc, code, message = _problem(folder)
+    assert (loc, code) == ("detector.labels", "not_a_regular_file") and "FIFO" in message
+    labels.unlink()
+    labels.mkdir()
+    assert _problem(folder)[1] == "not_a_regular_file"
+    labels.rmdir()
+
+    with labels.open("wb") as f:  # sparse: no disk used
+        f.truncate(MAX_LABELS_FILE_BYTES + 1)
+    loc, code, message = _problem(folder)
+    assert (loc, code) == ("detector.labels", "file_too_large")
+    assert str(MAX_LABELS_FILE_BYTES) in message
+    labels.unlink()
+
+    # A symlink to another file in the skill folder is fine.
+    (folder / "real.names").write_text("cup\nperson\n")
+    labels.symlink_to("real.names")
+    m = load_manifest(folder)
+    assert isinstance(m, DetectorManifest)
+    assert m.detector.resolved_labels == ["cup", "person"]
+    assert m.detector.labels_file == labels
+
+
+def test_a_device_in_the_skill_folder_is_refused(tmp_path: Path) -> None:
+    folder = _labelled_skill(tmp_path)
+    try:
+        os.mknod(folder / "missing.names", stat.S_IFCHR | 0o600, os.makedev(1, 5))  # /dev/zero
+    except PermissionError:
+        pytest.skip("making a device node needs root")
+    loc, code, message = _problem(folder)
+    assert (loc, code) == ("detector.labels", "not_a_regular_file")
+    assert "character device" in message
+
+
+@pytest.mark.timeout(20)
+def test_weights_paths_are_checked_at_load_and_at_use(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    folder = _labelled_skill(tmp_path)
+    (folder / "missing.names").write_text("cup\nperson\n")
+    weights = folder / "model.onnx"
+    # Absent weights load (the detector says how to get them).
+    m = load_manifest(folder)
+    assert isinstance(m, DetectorManifest) and m.resolve_weights() == weights
+
+    elsewhere = tmp_path / "elsewhere.onnx"
+    elsewhere.write_bytes(b"onnx")
+    weights.symlink_to(elsewhere)  # a relative weights path must stay in the folder
+    loc, code, message = _problem(folder)
+    assert (loc, code) == ("weights_uri", "outside_skill_dir") and str(elsewhere) in message
+    weights.unlink()
+    os.mkfifo(weights)
+    assert _problem(folder)[:2] == ("weights_uri", "not_a_regular_file")
+    weights.unlink()
+
+    weights.write_bytes(b"onnx")
+    m = load_manifest(folder)
+    assert isinstance(m, DetectorManifest) and m.resolve_weights() == weights
+    # Swapped after loading: resolve_weights checks again when the detector asks for it.
+    weights.unlink()
+    os.mkfifo(weights)
+    with pytest.raises(ManifestError) as info:
+        m.resolve_weights()
+    assert [(p.loc, p.code) for p in info.value.errors] == [("weights_uri", "not_a_regular_file")]
+    assert info.value.path == str(folder / MANIFEST_FILENAME)
+    weights.unlink()
+
+    # A model folder is fine; a file over the cap is not.
+    weights.mkdir()
+    assert isinstance(load_manifest(folder), DetectorManifest)
+    weights.rmdir()
+    weights.write_bytes(b"0123456789a")
+    monkeypatch.setattr(openral.schemas.files, "MAX_WEIGHTS_FILE_BYTES", 10)
+    assert _problem(folder)[:2] == ("weights_uri", "file_too_large")
+    monkeypatch.undo()
+
+    # An absolute path is the manifest's explicit choice: anywhere, but still a regular file.
+    text = (folder / MANIFEST_FILENAME).read_text()
+    (folder / MANIFEST_FILENAME).write_text(
+        text.replace("weights_uri: model.onnx", f"weights_uri: {elsewhere}")
+    )
+    m = load_manifest(folder)
+    assert isinstance(m, DetectorManifest) and m.resolve_weights() == elsewhere
+    elsewhere.unlink()
+    os.mkfifo(elsewhere)
+    assert _problem(folder)[:2] == ("weights_uri", "not_a_regular_file")
+    (folder / MANIFEST_FILENAME).write_text(
+        text.replace("weights_uri: model.onnx", "weights_uri: file:///dev/zero")
+    )
+    assert _problem(folder)[:2] == ("weights_uri", "not_a_regular_file")
+
+
+@pytest.mark.timeout(20)
+def test_the_manifest_file_itself_is_checked(tmp_path: Path) -> None:
+    folder = _labelled_skill(tmp_path)
+    (folder / "missing.names").write_text("cup\n")
+    manifest = folder / MANIFEST_FILENAME
+    text = manifest.read_text()
+    manifest.unlink()
+    os.mkfifo(manifest)
+    assert _problem(folder)[:2] == ("", "not_a_regular_file")
+    manifest.unlink()
+    manifest.write_text(text + "#" * (MAX_MANIFEST_BYTES + 1))
+    assert _problem(folder)[:2] == ("", "file_too_large")
+    # A symlinked manifest is read through (the folder is what the user chose to load).
+    real = tmp_path / "real.yaml"
+    real.write_text(text)
+    manifest.unlink()
+    manifest.symlink_to(real)
+    assert isinstance(load_manifest(folder), DetectorManifest)
+
+
+@pytest.mark.timeout(20)
+def test_yaml_aliases_cannot_blow_up(tmp_path: Path) -> None:
+    folder = _labelled_skill(tmp_path)
+    (folder / "missing.names").write_text("cup\n")
+    manifest = folder / MANIFEST_FILENAME
+    text = manifest.read_text()
+    # Nine levels of ten aliases each: 10**9 values in 600 bytes, as the description (whose
+    # wrong-type error would print them all).
+    lol = ["a0: &a0 [x, x, x, x, x, x, x, x, x, x]"]
+    for i in range(1, 10):
+        lol.append(f"a{i}: &a{i} [" + ", ".join([f"*a{i - 1}"] * 10) + "]")
+    described = text.replace("description: An ONNX detector", "description: *a9\n#")
+    assert described != text
+    manifest.write_text("colour:\n" + "\n".join("  " + x for x in lol) + "\n" + described)
+    loc, code, message = _problem(folder)
+    assert (loc, code) == ("", "yaml_too_complex") and str(MAX_YAML_NODES) in message
+    manifest.write_text(text + "colour: &c [*c]\n")  # a list that contains itself
+    assert _problem(folder)[:2] == ("", "yaml_too_complex")
+    # An ordinary alias is fine.
+    manifest.write_text(
+        text.replace("mean: [0.0, 0.0, 0.0]", "mean: &ones [1.0, 1.0, 1.0]").replace(
+            "std: [1.0, 1.0, 1.0]", "std: *ones"
+        )
+    )
+    m = load_manifest(folder)
+    assert isinstance(m, DetectorManifest) and m.preprocessing is not None
+    assert m.preprocessing.mean == m.preprocessing.std == [1.0, 1.0, 1.0]
+
+
+def test_a_manifest_name_makes_a_valid_branch_name(tmp_path: Path) -> None:
+    """The longest name allowed gives a branch the bus attaches; one more character is refused
+    when the manifest loads, with the field and the file named."""
+    from openral.bus import BranchSpec, CameraBus, Source, default_photos_dir
+
+    longest = "a" * (BRANCH_NAME_MAX - len(DETECTOR_BRANCH_PREFIX))
+    folder = _labelled_skill(tmp_path)
+    (folder / "missing.names").write_text("cup\n")
+    manifest = folder / MANIFEST_FILENAME
+    text = manifest.read_text()
+    manifest.write_text(text.replace("name: corpus-detector", f"name: {longest}"))
+    m = load_manifest(folder)
+    with CameraBus(Source.images(default_photos_dir(), fps=5), sensor_id="cam0") as bus:
+        branch = bus.attach(BranchSpec(name=f"{DETECTOR_BRANCH_PREFIX}{m.name}"))
+        bus.detach(branch)
+        with pytest.raises(SpecError, match="branch name"):
+            bus.attach(BranchSpec(name=f"{DETECTOR_BRANCH_PREFIX}{m.name}a"))
+    manifest.write_text(text.replace("name: corpus-detector", f"name: {longest}a"))
+    loc, code, message = _problem(folder)
+    assert (loc, code) == ("name", "bad_value") and "branch" in message
 
 
 # --------------------------------------------------------------------------------------------

@@ -43,19 +43,42 @@ fn format(name: &str) -> PyResult<PixelFormat> {
     PixelFormat::parse(name).map_err(errors::bus)
 }
 
+/// A Python int of any size: one beyond `i64` keeps its text (for the SpecError naming it)
+/// instead of failing the conversion with an OverflowError.
+pub(crate) struct AnyInt(Result<i64, String>);
+
+impl<'a, 'py> FromPyObject<'a, 'py> for AnyInt {
+    type Error = PyErr;
+
+    fn extract(obj: Borrowed<'a, 'py, PyAny>) -> PyResult<Self> {
+        match obj.extract::<i64>() {
+            Ok(v) => Ok(AnyInt(Ok(v))),
+            Err(e) if e.is_instance_of::<pyo3::exceptions::PyOverflowError>(obj.py()) => {
+                Ok(AnyInt(Err(obj.str()?.to_string())))
+            }
+            Err(e) => Err(e),
+        }
+    }
+}
+
 /// A size or count from Python: negative or huge values are a SpecError naming the field, not an
 /// OverflowError from the conversion.
-fn dim(what: &str, v: Option<i64>) -> PyResult<Option<u32>> {
-    match v {
+fn dim(what: &str, v: Option<AnyInt>) -> PyResult<Option<u32>> {
+    match v.map(|v| v.0) {
         None => Ok(None),
-        Some(v) if (0..=u32::MAX as i64).contains(&v) => Ok(Some(v as u32)),
-        Some(v) => Err(errors::bus(teebus::Error::Spec(format!(
-            "{what} {v} is invalid (must be >= 0)"
+        Some(Ok(v)) if (0..=i64::from(u32::MAX)).contains(&v) => Ok(Some(v as u32)),
+        Some(Ok(v)) => Err(errors::bus(teebus::Error::Spec(format!(
+            "{what} {v} is invalid (must be 0..={})",
+            u32::MAX
+        )))),
+        Some(Err(text)) => Err(errors::bus(teebus::Error::Spec(format!(
+            "{what} {text} is invalid (must be 0..={})",
+            u32::MAX
         )))),
     }
 }
 
-fn need_dim(what: &str, v: Option<i64>) -> PyResult<u32> {
+fn need_dim(what: &str, v: Option<AnyInt>) -> PyResult<u32> {
     dim(what, v)?
         .ok_or_else(|| errors::bus(teebus::Error::Spec(format!("source: '{what}' is required"))))
 }
@@ -510,10 +533,10 @@ impl NativeBus {
         py: Python<'_>,
         name: String,
         format: &str,
-        width: Option<i64>,
-        height: Option<i64>,
+        width: Option<AnyInt>,
+        height: Option<AnyInt>,
         max_fps: Option<f64>,
-        queue_depth: i64,
+        queue_depth: AnyInt,
         resize: &str,
         memory: &str,
     ) -> PyResult<NativeBranch> {

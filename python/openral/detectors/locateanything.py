@@ -4,9 +4,11 @@
          ▲                                                                           │
          └── parse_grounding_answer(text) ◄── raw grounding text + timings ◄─────────┘
 
-Nothing happens until the first :meth:`LocateAnythingDetector.detect`: then the client pings
-the endpoint and, when no server answers, starts one (the sidecar venv's python running
-``server.py``, told to exit if this process dies) and polls it until it has loaded the model.
+Nothing happens until the first :meth:`LocateAnythingDetector.detect`: then the client checks
+an ``ipc://`` endpoint (the socket's folder is this user's alone, mode 0700, and the file at the
+path is this user's socket), pings it and, when no server answers, starts one (the sidecar
+venv's python running ``server.py``, told to exit if this process dies) and polls it until it
+has loaded the model.
 A request that takes longer than the timeout raises ``SidecarError`` (code ``timeout``) and the
 REQ socket is reset, so the next frame starts clean. A server that dies is restarted with
 exponential backoff and counted (:meth:`~LocateAnythingDetector.status`); a request it died on
@@ -205,6 +207,8 @@ class LocateAnythingDetector(Detector):
         else:
             self.model_ref, self.revision = provision.model_args(manifest)
         self.quantization = sc.quantization if sc and sc.quantization else "nf4"
+        # The manifest refuses remote code from an unpinned Hub ref; a local folder is ours.
+        self.trust_remote_code = bool(sc and sc.trust_remote_code)
         self.device = device
         if python is not None:
             self.python = Path(python)
@@ -452,13 +456,11 @@ class LocateAnythingDetector(Detector):
             return
         if self._sock is not None:
             return
+        socket_file = self._check_ipc()
         self._open_socket()
         if server is not None:
             return
-        ipc_missing = self.endpoint.startswith("ipc://") and not (
-            protocol.ipc_path(self.endpoint).exists()
-        )
-        if not ipc_missing and self._ping(0.5) is not None:
+        if socket_file and self._ping(0.5) is not None:
             log.info("%s: using the sidecar already at %s", self.model_id, self.endpoint)
             return
         if not self.spawn:
@@ -472,6 +474,26 @@ class LocateAnythingDetector(Detector):
                 "not starting it again",
             )
         self._start()
+
+    def _check_ipc(self) -> bool:
+        """Checks an ``ipc://`` endpoint before connecting; whether its socket file exists.
+
+        Whoever can write to the socket's folder can put their own server there, which would
+        receive our frames and answer with boxes of its choosing: the folder must be ours alone
+        (mode 0700), the file at the path a socket of ours. Checked on every (re)connect, not
+        only when this client starts the server. A ``tcp://127.0.0.1`` endpoint cannot be
+        checked like this (any local user may listen on a port): ipc is the default.
+
+        Raises:
+            SidecarError: ``bad_endpoint`` (the folder) or ``not_a_socket`` (the file).
+        """
+        if not self.endpoint.startswith("ipc://"):
+            return True
+        try:
+            protocol.check_ipc_dir(self.endpoint)
+            return protocol.check_ipc_socket(self.endpoint)
+        except protocol.ProtocolError as e:
+            raise self._fail(e.code, f"{self.model_id}: {e}") from None
 
     def _restart(self, dead: _Server) -> None:
         code = dead.proc.returncode
@@ -528,6 +550,7 @@ class LocateAnythingDetector(Detector):
             device=self.device,
             max_message_bytes=self.max_message_bytes,
             parent_pid=os.getpid(),
+            trust_remote_code=self.trust_remote_code,
         )
         log_file = log_path.open("ab")
         try:

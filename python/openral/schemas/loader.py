@@ -5,10 +5,18 @@ fields fail validation — :func:`load_manifest` raises :class:`openral.Manifest
 file, with one :class:`openral.ManifestProblem` per problem: its dotted field path
 (``detector.labels``, ``preprocessing.std[1]``) and a stable snake_case code.
 
-Codes: ``file_not_found``, ``unreadable``, ``yaml_syntax``, ``duplicate_key``, ``empty_file``,
-``not_a_mapping``, ``missing``, ``extra_forbidden``, ``forbidden_for_kind``, ``unknown_kind``,
+Codes: ``file_not_found``, ``unreadable``, ``not_a_regular_file``, ``file_too_large``,
+``yaml_syntax``, ``yaml_too_complex``, ``duplicate_key``, ``empty_file``, ``not_a_mapping``,
+``missing``, ``extra_forbidden``, ``forbidden_for_kind``, ``unknown_kind``,
 ``unsupported_schema_version``, ``wrong_type``, ``out_of_range``, ``bad_length``, ``bad_value``,
-``bad_uri``, ``labels_file_missing``, ``labels_empty``, ``duplicate_label``, ``incompatible``.
+``bad_uri``, ``unpinned_revision``, ``outside_skill_dir``, ``labels_file_missing``,
+``labels_empty``, ``duplicate_label``, ``incompatible``.
+
+The manifest file itself comes from the skill's author, who may be anyone: it must be a regular
+file (a FIFO would block the loader, a device never end) of at most
+:data:`~.files.MAX_MANIFEST_BYTES`, and its YAML may expand to at most :data:`MAX_YAML_NODES`
+nodes once aliases are followed (a "billion laughs" document is a few hundred bytes that
+aliases blow up into billions of values for validation to walk).
 """
 
 from __future__ import annotations
@@ -23,10 +31,12 @@ from pydantic import ValidationError
 from pydantic_core import ErrorDetails
 
 from openral.errors import ManifestError, ManifestProblem
+from openral.schemas.files import MAX_MANIFEST_BYTES, FileProblem, read_regular_file
 from openral.schemas.manifest import MANIFEST_ADAPTER, MANIFEST_KINDS, AnyManifest
 
 __all__ = [
     "MANIFEST_FILENAME",
+    "MAX_YAML_NODES",
     "load_manifest",
     "manifest_file",
     "manifest_json_schema",
@@ -36,6 +46,9 @@ __all__ = [
 
 MANIFEST_FILENAME = "rskill.yaml"
 """The manifest's file name inside a skill folder."""
+
+MAX_YAML_NODES = 20_000
+"""Bound on a manifest's YAML nodes, aliases expanded (a bundled manifest has about 100)."""
 
 # pydantic error types → our stable codes. Our own validators already raise with our codes.
 _CODES: dict[str, str] = {
@@ -67,6 +80,11 @@ _OUR_CODES = frozenset(
         "bad_length",
         "bad_value",
         "bad_uri",
+        "unpinned_revision",
+        "outside_skill_dir",
+        "not_a_regular_file",
+        "file_too_large",
+        "unreadable",
         "labels_file_missing",
         "labels_empty",
         "duplicate_label",
@@ -216,13 +234,11 @@ def load_manifest(path: str | os.PathLike[str]) -> AnyManifest:
     file = manifest_file(path).absolute()
     where = str(file)
     try:
-        raw = file.read_bytes()
-    except FileNotFoundError:
-        raise ManifestError(
-            where, [ManifestProblem("", "file_not_found", "no such file")]
-        ) from None
-    except OSError as exc:
-        raise ManifestError(where, [ManifestProblem("", "unreadable", str(exc))]) from None
+        raw = read_regular_file(file, MAX_MANIFEST_BYTES, "the manifest")
+    except FileProblem as exc:
+        code = "file_not_found" if exc.code == "missing" else exc.code
+        message = "no such file" if exc.code == "missing" else str(exc)
+        raise ManifestError(where, [ManifestProblem("", code, message)]) from None
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
@@ -230,7 +246,9 @@ def load_manifest(path: str | os.PathLike[str]) -> AnyManifest:
             where, [ManifestProblem("", "unreadable", f"not UTF-8 text: {exc}")]
         ) from None
     try:
-        data = yaml.load(text, Loader=_ManifestYamlLoader)  # a SafeLoader subclass
+        data = _load_yaml(text)
+    except _TooComplex as exc:
+        raise ManifestError(where, [ManifestProblem("", "yaml_too_complex", str(exc))]) from None
     except yaml.YAMLError as exc:
         code = "yaml_syntax"
         if isinstance(exc, yaml.constructor.ConstructorError) and "duplicate key" in str(
@@ -239,6 +257,66 @@ def load_manifest(path: str | os.PathLike[str]) -> AnyManifest:
             code = "duplicate_key"
         raise ManifestError(where, [ManifestProblem("", code, _yaml_message(exc))]) from None
     return parse_manifest(data, skill_dir=file.parent, source=where)
+
+
+class _TooComplex(Exception):
+    """The document expands to more than :data:`MAX_YAML_NODES` nodes, or into itself."""
+
+
+def _load_yaml(text: str) -> Any:
+    """The document, composed and checked for size before anything is constructed."""
+    loader = _ManifestYamlLoader(text)  # a SafeLoader subclass
+    try:
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        _check_expanded_size(node)
+        return loader.construct_document(node)
+    finally:
+        loader.dispose()
+
+
+def _check_expanded_size(root: yaml.Node) -> None:
+    """Counts nodes as validation will see them, every alias expanded, without expanding them.
+
+    An alias is the same node object as its anchor, so a node's expanded size is computed once
+    (post-order, memoised by identity): linear in the document, however large the expansion.
+
+    Raises:
+        _TooComplex: Over :data:`MAX_YAML_NODES`, or a node that contains itself.
+    """
+    sizes: dict[int, int] = {}
+    on_path: set[int] = set()
+    stack: list[tuple[yaml.Node, bool]] = [(root, False)]
+    while stack:
+        node, children_done = stack.pop()
+        key = id(node)
+        if children_done:
+            on_path.discard(key)
+            total = 1 + sum(sizes[id(child)] for child in _children(node))
+            if total > MAX_YAML_NODES:
+                raise _TooComplex(
+                    f"the YAML expands to more than {MAX_YAML_NODES} values once its aliases "
+                    "are followed"
+                )
+            sizes[key] = total
+            continue
+        if key in sizes:
+            continue
+        if key in on_path:
+            raise _TooComplex("an alias refers to a node that contains it (a recursive value)")
+        on_path.add(key)
+        stack.append((node, True))
+        stack.extend((child, False) for child in _children(node) if id(child) not in sizes)
+    return None
+
+
+def _children(node: yaml.Node) -> list[yaml.Node]:
+    if isinstance(node, yaml.SequenceNode):
+        return list(node.value)
+    if isinstance(node, yaml.MappingNode):
+        return [n for pair in node.value for n in pair]
+    return []
 
 
 def _yaml_message(exc: yaml.YAMLError) -> str:

@@ -17,6 +17,16 @@ them into :class:`openral.ManifestError`.
 Relative paths in a manifest (weights, labels file) resolve against the skill folder, which the
 loader passes in the validation context (``{"skill_dir": Path}``) and which each manifest keeps
 as :attr:`~_ManifestBase.skill_dir` (not a field: it is neither read from YAML nor serialised).
+
+A skill folder may come from a third party, so the files it names are checked (see
+:mod:`.files`): a labels file must be a regular file that stays inside the skill folder once
+symlinks are resolved, within :data:`~.files.MAX_LABELS_FILE_BYTES`; a relative weights path
+must likewise resolve inside the folder and be a regular file (or a model folder), while an
+absolute weights path is the manifest's explicit choice of a place on this machine and may be
+anywhere, but is still refused when it is a FIFO, a device or oversized. The ``name`` must make
+a valid tee branch name (:data:`DETECTOR_BRANCH_PREFIX` + name, by ``BranchSpec``'s rule), and
+``sidecar.trust_remote_code`` needs a ``weights_uri`` pinned to a commit
+(``hf://org/repo@<40-hex commit>``, see :attr:`HfRef.is_pinned`).
 """
 
 from __future__ import annotations
@@ -47,7 +57,18 @@ from pydantic import (
 from pydantic.functional_validators import ModelWrapValidatorHandler
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
+from openral.errors import ManifestError, ManifestProblem
+from openral.schemas.files import (
+    MAX_LABELS_FILE_BYTES,
+    FileProblem,
+    check_weights_path,
+    read_regular_file,
+    resolve_inside,
+)
+
 __all__ = [
+    "BRANCH_NAME_MAX",
+    "DETECTOR_BRANCH_PREFIX",
     "DETECTOR_ENGINES",
     "DETECTOR_RUNTIMES",
     "MANIFEST_ADAPTER",
@@ -109,6 +130,21 @@ _ONNX_FORMAT_ENGINE: dict[OutputFormat, DetectorEngine] = {
 _ONNX_ENGINES: frozenset[DetectorEngine] = frozenset({"nanodet_onnx", "rtdetr_onnx"})
 
 _SLUG = re.compile(r"^[a-z0-9][a-z0-9-]*$")
+# A full git commit id: the only Hub revision that cannot be re-pointed at other code. The
+# sidecar server (openral.sidecar.protocol.is_commit_hash) applies the same rule on its side.
+_COMMIT = re.compile(r"^[0-9a-f]{40}$")
+
+#: A detector's tee branch is called ``det-<name>`` (``DetectorRunner``'s default).
+DETECTOR_BRANCH_PREFIX = "det-"
+
+#: The longest branch name ``BranchSpec`` accepts (``crates/teebus/src/tee.rs``,
+#: ``BranchSpec::validate``: 1-64 characters of ``A-Z a-z 0-9 _ - .``).
+BRANCH_NAME_MAX = 64
+
+# BranchSpec::validate's rule, mirrored so that a skill whose branch could never attach is
+# refused when its manifest loads instead of when it is activated.
+_BRANCH_NAME = re.compile(rf"^[A-Za-z0-9_.-]{{1,{BRANCH_NAME_MAX}}}$")
+_NAME_MAX = BRANCH_NAME_MAX - len(DETECTOR_BRANCH_PREFIX)
 _SEMVER = re.compile(r"^\d+\.\d+(\.\d+)?([-+][0-9A-Za-z.+-]+)?$")
 _SCHEME = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]*):")
 _HF_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
@@ -191,6 +227,18 @@ class HfRef:
     def repo_id(self) -> str:
         """``"org/repo"``, as the Hub client expects it."""
         return f"{self.org}/{self.repo}"
+
+    @property
+    def is_pinned(self) -> bool:
+        """Whether the revision is a full 40-hex commit id (branches and tags can move).
+
+        Example:
+            >>> HfRef("org", "m", "c32291ca5e996f5a7a485845b4f57a233936bba0").is_pinned
+            True
+            >>> HfRef("org", "m", "main").is_pinned, HfRef("org", "m").is_pinned
+            (False, False)
+        """
+        return self.revision is not None and _COMMIT.match(self.revision) is not None
 
     def __str__(self) -> str:
         rev = f"@{self.revision}" if self.revision else ""
@@ -381,11 +429,20 @@ class _ManifestBase(_Model):
     @field_validator("name")
     @classmethod
     def _check_name(cls, value: str) -> str:
-        if len(value) > 64 or not _SLUG.match(value):
+        if not _SLUG.match(value):
             raise _error(
                 "bad_value",
                 f"name {value!r} must be a slug: lowercase letters, digits and '-', starting "
-                "with a letter or digit, at most 64 characters",
+                f"with a letter or digit, at most {_NAME_MAX} characters",
+            )
+        branch = DETECTOR_BRANCH_PREFIX + value
+        if not _BRANCH_NAME.match(branch):
+            raise _error(
+                "bad_value",
+                f"name {value[:16]!r}... is {len(value)} characters: its tee branch "
+                f"{DETECTOR_BRANCH_PREFIX}<name> must be a valid branch name (1-"
+                f"{BRANCH_NAME_MAX} characters of A-Z a-z 0-9 _ - .), so a name has at most "
+                f"{_NAME_MAX}",
             )
         return value
 
@@ -442,9 +499,53 @@ class _ManifestBase(_Model):
         return []
 
 
-def _check_weights_uri(value: str) -> str:
-    parse_weights_uri(value)
+def _local_weights(uri: str, skill_dir: Path) -> tuple[Path, bool] | None:
+    """The local path a ``weights_uri`` names and whether it was written relative, or ``None``
+    for a Hub reference."""
+    ref = parse_weights_uri(uri, skill_dir)
+    if isinstance(ref, HfRef):
+        return None
+    # file: URIs are absolute by construction (parse_weights_uri refuses relative ones).
+    return ref, _SCHEME.match(uri) is None and not Path(uri).is_absolute()
+
+
+def _check_weights_uri(value: str, info: ValidationInfo) -> str:
+    folder = _context_dir(info) or Path.cwd()
+    local = _local_weights(value, folder)
+    if local is not None:
+        path, relative = local
+        if relative and ".." in Path(value).parts:
+            raise _error(
+                "bad_uri",
+                f"{value!r}: a relative weights path must stay inside the skill folder (no "
+                "'..'); write an absolute path for weights kept elsewhere",
+            )
+        try:
+            check_weights_path(path, folder, relative=relative)
+        except FileProblem as e:
+            raise _error(e.code, str(e)) from None
     return value
+
+
+def _resolve_local_weights(manifest: VlaManifest | DetectorManifest) -> Path | HfRef:
+    """``resolve_weights`` for both kinds: the path checked again now, when it is used.
+
+    Raises:
+        openral.ManifestError: The weights path escapes the skill folder, is a FIFO or device,
+            or is over the size cap.
+    """
+    local = _local_weights(manifest.weights_uri, manifest.skill_dir)
+    if local is None:
+        return parse_weights_uri(manifest.weights_uri)
+    path, relative = local
+    try:
+        check_weights_path(path, manifest.skill_dir, relative=relative)
+    except FileProblem as e:
+        raise ManifestError(
+            str(manifest.skill_dir / "rskill.yaml"),
+            [ManifestProblem("weights_uri", e.code, str(e))],
+        ) from None
+    return path
 
 
 # --------------------------------------------------------------------------------------------
@@ -469,8 +570,12 @@ class VlaManifest(_ManifestBase):
     _validate_uri = field_validator("weights_uri")(_check_weights_uri)
 
     def resolve_weights(self) -> Path | HfRef:
-        """The weights as a local path (resolved against :attr:`skill_dir`) or a Hub reference."""
-        return parse_weights_uri(self.weights_uri, self.skill_dir)
+        """The weights as a local path (resolved against :attr:`skill_dir`) or a Hub reference.
+
+        Raises:
+            openral.ManifestError: A local path that is unsafe now (see :mod:`.files`).
+        """
+        return _resolve_local_weights(self)
 
     def _cross_check(self) -> list[InitErrorDetails]:
         return self._require_weights_license()
@@ -507,13 +612,22 @@ class RosActionManifest(_ManifestBase):
 # --------------------------------------------------------------------------------------------
 
 
-def _read_labels_file(path: Path) -> list[str]:
-    """One label per line; blank lines and lines starting with ``#`` are skipped."""
+def _read_labels_file(path: Path, skill_dir: Path | None) -> list[str]:
+    """One label per line; blank lines and lines starting with ``#`` are skipped.
+
+    The file must be a regular file inside the skill folder (symlinks resolved) of at most
+    :data:`~.files.MAX_LABELS_FILE_BYTES`.
+    """
+    what = "labels file"
     try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise _error("labels_file_missing", f"labels file {str(path)!r} does not exist") from None
-    except (OSError, UnicodeDecodeError) as exc:
+        resolve_inside(path, skill_dir if skill_dir is not None else Path.cwd(), what)
+        raw = read_regular_file(path, MAX_LABELS_FILE_BYTES, what)
+    except FileProblem as e:
+        code = "labels_file_missing" if e.code in {"missing", "unreadable"} else e.code
+        raise _error(code, str(e)) from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
         raise _error(
             "labels_file_missing", f"labels file {str(path)!r} is unreadable: {exc}"
         ) from None
@@ -593,7 +707,7 @@ class DetectorContract(_Model):
     @classmethod
     def _check_labels(cls, value: list[str] | str | None, info: ValidationInfo) -> Any:
         if isinstance(value, str):
-            _read_labels_file(_labels_path(value, _context_dir(info)))
+            _read_labels_file(_labels_path(value, _context_dir(info)), _context_dir(info))
         elif value is not None:
             _check_unique(value, "labels")
         return value
@@ -610,7 +724,7 @@ class DetectorContract(_Model):
         if isinstance(self.labels, str):
             path = _labels_path(self.labels, _context_dir(info))
             self._labels_file = path
-            self._resolved_labels = _read_labels_file(path)
+            self._resolved_labels = _read_labels_file(path, _context_dir(info))
         elif self.labels is not None:
             self._resolved_labels = list(self.labels)
         elif self.default_query is not None:
@@ -681,11 +795,16 @@ class SidecarConfig(_Model):
         endpoint: ZMQ endpoint of the sidecar (``tcp://127.0.0.1:5557``); ``None`` = client default.
         quantization: Weight quantization the sidecar loads the model with.
         timeout_s: How long one request may take before the client gives up.
+        trust_remote_code: Whether the sidecar runs the Python code in the model's repository
+            (LocateAnything needs it). Only from a ``weights_uri`` pinned to a commit
+            (``hf://org/repo@<40-hex commit>``) or a local folder: a branch or tag could be
+            re-pointed at other code.
     """
 
     endpoint: Annotated[str, StringConstraints(pattern=r"^(tcp|ipc|inproc)://.+$")] | None = None
     quantization: Literal["nf4", "int8", "fp16", "bf16", "fp32"] | None = None
     timeout_s: PositiveFloat | None = None
+    trust_remote_code: bool = False
 
 
 def resolve_engine(
@@ -817,8 +936,15 @@ class DetectorManifest(_ManifestBase):
         return self.resolved_engine == "vlm_sidecar"
 
     def resolve_weights(self) -> Path | HfRef:
-        """The weights as a local path (resolved against :attr:`skill_dir`) or a Hub reference."""
-        return parse_weights_uri(self.weights_uri, self.skill_dir)
+        """The weights as a local path (resolved against :attr:`skill_dir`) or a Hub reference.
+
+        A local path is checked again here, when it is about to be used (the folder may have
+        changed since the manifest loaded).
+
+        Raises:
+            openral.ManifestError: A local path that is unsafe now (see :mod:`.files`).
+        """
+        return _resolve_local_weights(self)
 
     def _cross_check(self) -> list[InitErrorDetails]:
         problems = self._require_weights_license()
@@ -885,8 +1011,20 @@ class DetectorManifest(_ManifestBase):
                 "missing",
                 "score_threshold is required when the model emits scores",
             )
+        sidecar = self.sidecar
+        if engine == "vlm_sidecar" and sidecar is not None and sidecar.trust_remote_code:
+            ref = parse_weights_uri(self.weights_uri)
+            if isinstance(ref, HfRef) and not ref.is_pinned:
+                add(
+                    ("weights_uri",),
+                    "unpinned_revision",
+                    f"sidecar.trust_remote_code runs the Python code of {ref.repo_id}: pin it to "
+                    f"a commit, hf://{ref.repo_id}@<40-hex commit> ("
+                    f"{ref.revision or 'the default branch'} can move to other code)",
+                    self.weights_uri,
+                )
         if onnx:
-            ref = self.resolve_weights()
+            ref = parse_weights_uri(self.weights_uri, self.skill_dir)
             if isinstance(ref, HfRef) and ref.filename is None:
                 add(
                     ("weights_uri",),

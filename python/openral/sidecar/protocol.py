@@ -19,6 +19,17 @@ Replies::
      "timings": {"decode_ms": 1.2, "infer_ms": 2345.0, "total_ms": 2346.9}}
     {"v": 1, "ok": false, "error": {"code": "bad_request", "message": "..."}}
 
+Nothing from the peer is trusted. A request that is not exactly one frame, not one msgpack map of
+this version, or whose fields have the wrong types gets an error reply (never an exception in the
+server). An image is decoded only as its declared ``encoding`` (:func:`decode_image`): its
+declared size is bounded (:data:`MAX_IMAGE_SIDE`, :data:`MAX_IMAGE_PIXELS`) when the request is
+parsed, and a JPEG's own header must state that size before a single pixel is decoded, so a small
+frame cannot inflate into gigabytes (a decompression bomb).
+
+An ``ipc://`` socket lives in a folder only its owner can enter (:func:`check_ipc_dir`), and the
+socket file itself must be a socket of this user (:func:`check_ipc_socket`): the client checks
+both before it connects to a server it did not start, the server before it binds.
+
 This module needs only the standard library and ``msgpack`` (imported on first use, so the
 main package imports it without the ``sidecar`` extra): the sidecar server imports it in its
 own venv, where the rest of openral is not installed.
@@ -26,8 +37,11 @@ own venv, where the rest of openral is not installed.
 
 from __future__ import annotations
 
+import errno
+import io
 import os
 import re
+import socket
 import stat
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -37,6 +51,8 @@ from typing import Any, Literal
 __all__ = [
     "DEFAULT_MAX_MESSAGE_BYTES",
     "ENCODINGS",
+    "MAX_IMAGE_PIXELS",
+    "MAX_IMAGE_SIDE",
     "PROTOCOL_VERSION",
     "DetectRequest",
     "DetectResponse",
@@ -48,10 +64,15 @@ __all__ = [
     "Request",
     "Response",
     "check_endpoint",
+    "check_ipc_dir",
+    "check_ipc_socket",
+    "decode_image",
     "decode_request",
     "decode_response",
     "encode",
     "ipc_path",
+    "ipc_socket_listening",
+    "is_commit_hash",
     "prepare_ipc_dir",
 ]
 
@@ -67,14 +88,22 @@ ENCODINGS: tuple[str, ...] = ("jpeg", "rgb8")
 #: The ``encoding`` of a detect request's image.
 Encoding = Literal["jpeg", "rgb8"]
 
+#: Bound on a detect request's declared width and height, each.
+MAX_IMAGE_SIDE = 8192
+
+#: Bound on a detect request's declared pixel count (16.7 MP: 48 MiB once decoded to RGB). The
+#: client sends frames fitted to the model's input size, far below this.
+MAX_IMAGE_PIXELS = 4096 * 4096
+
 
 class ProtocolError(Exception):
     """A frame that is not a valid protocol message, or an error reply.
 
     Attributes:
         code: A stable snake_case code: ``message_too_large``, ``malformed``,
-            ``version_mismatch``, ``bad_request``, ``unknown_op``, ``model_error``,
-            ``response_too_large``, ...
+            ``version_mismatch``, ``bad_request``, ``unknown_op``, ``image_too_large``,
+            ``bad_image``, ``model_error``, ``response_too_large``, ``internal``,
+            ``bad_endpoint``, ``not_a_socket``, ``endpoint_in_use``, ...
     """
 
     def __init__(self, code: str, message: str):
@@ -196,7 +225,8 @@ def _unpack(data: bytes, max_bytes: int) -> Mapping[str, Any]:
     if not isinstance(obj, dict):
         raise ProtocolError("malformed", f"expected a map, got {type(obj).__name__}")
     v = obj.get("v")
-    if v != PROTOCOL_VERSION:
+    # 1.0 and True compare equal to 1: only the integer itself is this version.
+    if type(v) is not int or v != PROTOCOL_VERSION:
         raise ProtocolError(
             "version_mismatch", f"peer speaks protocol {v!r}; this side speaks {PROTOCOL_VERSION}"
         )
@@ -236,8 +266,18 @@ def decode_request(data: bytes, max_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> R
     if encoding not in ENCODINGS:
         raise ProtocolError("bad_request", f"encoding {encoding!r} is not one of {ENCODINGS}")
     width, height = _get(obj, "width", int), _get(obj, "height", int)
-    if not (0 < width <= 16384 and 0 < height <= 16384):
+    if width <= 0 or height <= 0:
         raise ProtocolError("bad_request", f"image size {width}x{height} is out of range")
+    if width > MAX_IMAGE_SIDE or height > MAX_IMAGE_SIDE:
+        raise ProtocolError(
+            "image_too_large",
+            f"image size {width}x{height} is out of range (each side 1..{MAX_IMAGE_SIDE})",
+        )
+    if width * height > MAX_IMAGE_PIXELS:
+        raise ProtocolError(
+            "image_too_large",
+            f"image of {width}x{height} = {width * height} pixels exceeds {MAX_IMAGE_PIXELS}",
+        )
     image = _get(obj, "image", bytes)
     if encoding == "rgb8" and len(image) != width * height * 3:
         raise ProtocolError(
@@ -255,6 +295,55 @@ def decode_request(data: bytes, max_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> R
         height=height,
         query=list(query),
     )
+
+
+def decode_image(req: DetectRequest, max_pixels: int = MAX_IMAGE_PIXELS) -> Any:
+    """The request's image as an RGB ``PIL.Image``, decoded only as its declared encoding.
+
+    ``rgb8`` bytes are wrapped as they are (:func:`decode_request` checked their length). A
+    ``jpeg`` is opened by the JPEG plug-in alone (no other format is tried), and its header's size
+    must equal the declared size, within ``max_pixels``, before anything is decoded: the header
+    is all ``Image.open`` reads, so a decompression bomb is refused unread.
+
+    Raises:
+        ProtocolError: ``image_too_large`` for a size over the bounds, ``bad_image`` for bytes
+            that are not a JPEG of the declared size (or fail to decode).
+    """
+    import warnings
+
+    from PIL import Image
+
+    if req.width * req.height > max_pixels:
+        raise ProtocolError(
+            "image_too_large",
+            f"image of {req.width}x{req.height} exceeds {max_pixels} pixels",
+        )
+    if req.encoding == "rgb8":
+        return Image.frombytes("RGB", (req.width, req.height), req.image)
+    try:
+        # Pillow warns (or raises) for huge headers on its own; ours is the tighter bound, so
+        # its warning is only ever a second opinion: treat it as the refusal it would lead to.
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            img = Image.open(io.BytesIO(req.image), formats=["JPEG"])
+    except (Image.DecompressionBombError, Image.DecompressionBombWarning) as e:
+        raise ProtocolError("image_too_large", f"the JPEG header is a bomb: {e}") from None
+    except (OSError, ValueError) as e:
+        raise ProtocolError("bad_image", f"not a JPEG image: {type(e).__name__}: {e}") from None
+    w, h = img.size
+    if w * h > max_pixels or w > MAX_IMAGE_SIDE or h > MAX_IMAGE_SIDE:
+        raise ProtocolError(
+            "image_too_large", f"the JPEG header says {w}x{h}: over {max_pixels} pixels"
+        )
+    if (w, h) != (req.width, req.height):
+        raise ProtocolError(
+            "bad_image",
+            f"the JPEG header says {w}x{h}, the request declared {req.width}x{req.height}",
+        )
+    try:
+        return img.convert("RGB")
+    except (OSError, ValueError) as e:  # truncated or corrupt scan data
+        raise ProtocolError("bad_image", f"the JPEG does not decode: {e}") from None
 
 
 def decode_response(data: bytes, max_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> Response:
@@ -296,6 +385,25 @@ def decode_response(data: bytes, max_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> 
         raise ProtocolError("bad_request", f"unknown op {op!r} in a reply")
     except ProtocolError as e:
         raise ProtocolError("malformed", f"bad reply: {e}") from None
+
+
+# --------------------------------------------------------------------------------------------
+# Remote code: only from a pinned commit
+# --------------------------------------------------------------------------------------------
+
+# A Hub revision that cannot move: a full git commit id (branches and tags can be re-pointed).
+# openral.schemas.manifest.HfRef.is_pinned applies the same rule on the client's side.
+_COMMIT = re.compile(r"^[0-9a-f]{40}$")
+
+
+def is_commit_hash(revision: str | None) -> bool:
+    """Whether ``revision`` is a full 40-hex git commit id (a pinned Hub revision).
+
+    Example:
+        >>> is_commit_hash("c32291ca5e996f5a7a485845b4f57a233936bba0"), is_commit_hash("main")
+        (True, False)
+    """
+    return revision is not None and _COMMIT.match(revision) is not None
 
 
 # --------------------------------------------------------------------------------------------
@@ -341,18 +449,28 @@ def ipc_path(endpoint: str) -> Path:
     return Path(endpoint[len("ipc://") :])
 
 
-def prepare_ipc_dir(endpoint: str) -> Path:
-    """Creates the folder of an ``ipc://`` socket with mode 0700, or checks an existing one.
+def check_ipc_dir(endpoint: str) -> Path | None:
+    """Checks the folder of an ``ipc://`` socket, if it exists; returns it (``None`` if absent).
 
-    Only its owner may reach a socket in it. An existing folder must be owned by this user and
-    closed to group and others.
+    Only its owner may reach a socket in it: the folder must be a real folder (not a symlink)
+    owned by this user and closed to group and others. A folder someone else made or opened
+    could hold their socket, answering as our sidecar (and seeing our camera frames).
 
     Raises:
-        ProtocolError: ``bad_endpoint`` when the folder is someone else's or open to others.
+        ProtocolError: ``bad_endpoint`` when the folder is not ours alone.
     """
     folder = ipc_path(check_endpoint(endpoint)).parent
-    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
-    st = folder.stat()
+    try:
+        st = folder.lstat()
+    except FileNotFoundError:
+        return None
+    except OSError as e:
+        raise ProtocolError("bad_endpoint", f"{folder} (the ipc socket's folder): {e}") from None
+    if not stat.S_ISDIR(st.st_mode):
+        raise ProtocolError(
+            "bad_endpoint",
+            f"{folder} (the ipc socket's folder) is not a folder ({_file_type(st.st_mode)})",
+        )
     if st.st_uid != os.getuid() or stat.S_IMODE(st.st_mode) & 0o077:
         raise ProtocolError(
             "bad_endpoint",
@@ -360,3 +478,86 @@ def prepare_ipc_dir(endpoint: str) -> Path:
             f"0700; it has uid {st.st_uid}, mode {stat.S_IMODE(st.st_mode):04o}",
         )
     return folder
+
+
+def prepare_ipc_dir(endpoint: str) -> Path:
+    """Creates the folder of an ``ipc://`` socket with mode 0700, or checks an existing one.
+
+    Raises:
+        ProtocolError: ``bad_endpoint`` when the folder is someone else's or open to others
+            (see :func:`check_ipc_dir`).
+    """
+    folder = ipc_path(check_endpoint(endpoint)).parent
+    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+    checked = check_ipc_dir(endpoint)
+    if checked is None:  # removed again between mkdir and the check
+        raise ProtocolError("bad_endpoint", f"{folder} vanished while it was being prepared")
+    return checked
+
+
+def check_ipc_socket(endpoint: str) -> bool:
+    """Whether the socket file of an ``ipc://`` endpoint exists; it must be this user's socket.
+
+    The file is looked at, never followed (``lstat``): a symlink, regular file, FIFO or
+    anything else at the path is refused, as is a socket of another user.
+
+    Raises:
+        ProtocolError: ``not_a_socket`` for anything but a socket of this user.
+    """
+    path = ipc_path(check_endpoint(endpoint))
+    try:
+        st = path.lstat()
+    except FileNotFoundError:
+        return False
+    except OSError as e:
+        raise ProtocolError("not_a_socket", f"{path}: {e}") from None
+    if not stat.S_ISSOCK(st.st_mode):
+        raise ProtocolError(
+            "not_a_socket",
+            f"{path} (the sidecar's ipc socket path) is a {_file_type(st.st_mode)}, not a "
+            "socket; remove it or choose another socket path",
+        )
+    if st.st_uid != os.getuid():
+        raise ProtocolError(
+            "not_a_socket",
+            f"{path} (the sidecar's ipc socket) belongs to uid {st.st_uid}, not {os.getuid()}",
+        )
+    return True
+
+
+def ipc_socket_listening(endpoint: str, timeout_s: float = 0.5) -> bool:
+    """Whether a process accepts connections on the (existing) ``ipc://`` socket file.
+
+    A socket file nobody listens on is left by a server that crashed: connecting to it is
+    refused at once.
+
+    Raises:
+        ProtocolError: ``not_a_socket`` when the path is not this user's socket.
+    """
+    if not check_ipc_socket(endpoint):
+        return False
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    probe.settimeout(timeout_s)
+    try:
+        probe.connect(str(ipc_path(endpoint)))
+    except OSError as e:
+        # Anything but a refusal (a full backlog, a timeout) means someone is there.
+        return e.errno not in (errno.ECONNREFUSED, errno.ENOENT)
+    finally:
+        probe.close()
+    return True
+
+
+def _file_type(mode: int) -> str:
+    for test, name in (
+        (stat.S_ISLNK, "symlink"),
+        (stat.S_ISREG, "regular file"),
+        (stat.S_ISDIR, "folder"),
+        (stat.S_ISFIFO, "FIFO"),
+        (stat.S_ISCHR, "character device"),
+        (stat.S_ISBLK, "block device"),
+        (stat.S_ISSOCK, "socket"),
+    ):
+        if test(mode):
+            return name
+    return "special file"

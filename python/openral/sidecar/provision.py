@@ -3,8 +3,16 @@
 The grounding model pins its own stack (transformers 4.57 for its remote code, bitsandbytes for
 NF4), which must not meet the main venv's, so it gets a venv of its own, created from PyPI::
 
-    openral sidecar provision [--venv PATH]      # python -m venv PATH; pip install the pins
+    openral sidecar provision [--venv PATH]      # python -m venv PATH; pip install the lock
     openral sidecar serve [--socket ...]         # exec PATH/bin/python server.py ...
+
+What is installed is exactly :data:`LOCK_FILE` (``requirements.lock`` beside this file): every
+package of the resolved tree, pinned, with the sha256 of each of its wheels, installed with
+``pip install --require-hashes --only-binary :all:`` (a file whose hash differs is refused; no
+sdist runs a build script). It is resolved for every platform from ``requirements.in`` (the
+same pins as :data:`SIDECAR_REQUIREMENTS`; a test keeps the three in step). To regenerate it
+after changing a pin, run :data:`LOCK_COMMAND` from the repository root (``pip install uv``
+first; it needs PyPI).
 
 The server runs from this checkout's ``server.py`` file under the sidecar venv's python, with
 ``PYTHONPATH`` and ``PYTHONHOME`` dropped from its environment (so nothing of the main venv
@@ -15,12 +23,15 @@ them.
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 import tempfile
+from collections import deque
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import NoReturn, Protocol
 
 from openral.errors import SidecarError
 from openral.schemas import DetectorManifest, HfRef
@@ -28,13 +39,24 @@ from openral.sidecar.protocol import DEFAULT_MAX_MESSAGE_BYTES
 
 __all__ = [
     "DEFAULT_MODEL",
+    "DEFAULT_REVISION",
+    "LOCK_COMMAND",
+    "LOCK_FILE",
+    "REQUIREMENTS_IN",
     "SIDECAR_REQUIREMENTS",
+    "ProvisionProgress",
+    "ProvisionStep",
+    "Runner",
     "default_endpoint",
     "default_venv",
     "exec_server",
+    "lock_pins",
     "model_args",
+    "pip_event",
     "provision",
     "provision_commands",
+    "provision_steps",
+    "run_streaming",
     "server_command",
     "server_env",
     "server_script",
@@ -43,9 +65,15 @@ __all__ = [
 
 DEFAULT_MODEL = "nvidia/LocateAnything-3B"
 
-#: The sidecar venv's requirements. The model's remote code is written against transformers
-#: 4.57 (its model card's pin); torch / torchvision / bitsandbytes / accelerate are the releases
-#: of that time that support it, with NF4 on CUDA 12.x.
+#: The commit of :data:`DEFAULT_MODEL` whose code and weights the bundled skill runs (the
+#: ``@<commit>`` of its ``weights_uri``). A full commit id: the model's Python code runs in the
+#: sidecar (``trust_remote_code``), and a branch could be re-pointed at other code.
+DEFAULT_REVISION = "c32291ca5e996f5a7a485845b4f57a233936bba0"
+
+#: The sidecar venv's direct requirements. The model's remote code is written against
+#: transformers 4.57 (its model card's pin); torch / torchvision / bitsandbytes / accelerate
+#: are the releases of that time that support it, with NF4 on CUDA 12.x. What gets installed is
+#: the locked tree, :data:`LOCK_FILE`.
 SIDECAR_REQUIREMENTS: tuple[str, ...] = (
     "transformers==4.57.1",
     "torch==2.9.1",
@@ -57,8 +85,29 @@ SIDECAR_REQUIREMENTS: tuple[str, ...] = (
     "msgpack>=1.0,<2",
 )
 
+_HERE = Path(__file__).resolve().parent
+
+#: :data:`SIDECAR_REQUIREMENTS`, one a line: the input of :data:`LOCK_COMMAND`.
+REQUIREMENTS_IN = _HERE / "requirements.in"
+
+#: The hash-locked requirements the sidecar venv is installed from.
+LOCK_FILE = _HERE / "requirements.lock"
+
+#: Regenerates :data:`LOCK_FILE` (run from the repository root, with ``uv`` installed). The
+#: resolution is universal (markers for every platform) from Python 3.11 on, and every file's
+#: hash is written, so one lock serves every machine the sidecar may run on.
+LOCK_COMMAND = (
+    "uv pip compile python/openral/sidecar/requirements.in --universal --python-version 3.11 "
+    "--generate-hashes --output-file python/openral/sidecar/requirements.lock"
+)
+
 # Environment variables that would let the main venv's packages leak into the sidecar's.
 _DROPPED_ENV = ("PYTHONPATH", "PYTHONHOME")
+
+# pip's options for an install nothing can change: every file must match the lock's hash, and
+# wheels only (an sdist would run its build script, with build requirements nobody hashed).
+_LOCKED_PIP = ("--require-hashes", "--only-binary", ":all:", "--no-input")
+_PIP_QUIET = ("--disable-pip-version-check", "--progress-bar", "off")
 
 
 def _error(code: str, message: str) -> SidecarError:
@@ -95,49 +144,242 @@ def default_endpoint() -> str:
     return f"ipc://{base / f'openral-sidecar-{os.getuid()}' / 'locateanything.sock'}"
 
 
+@dataclass(frozen=True)
+class ProvisionStep:
+    """One command of provisioning.
+
+    Attributes:
+        title: What it does, in words.
+        cmd: The command line.
+        packages: How many packages it installs (for a progress bar; 0 when it installs none).
+    """
+
+    title: str
+    cmd: list[str]
+    packages: int = 0
+
+
+class ProvisionProgress(Protocol):
+    """What a progress display is told while :func:`provision` runs."""
+
+    def begin(self, step: ProvisionStep, index: int, count: int) -> None:
+        """Step ``index`` (0-based) of ``count`` starts."""
+        ...
+
+    def output(self, step: ProvisionStep, line: str) -> None:
+        """The step printed a line (see :func:`pip_event` to read pip's)."""
+        ...
+
+    def end(self, step: ProvisionStep) -> None:
+        """The step succeeded."""
+        ...
+
+
+#: Runs a command with an environment, handing each line of its output (stdout and stderr
+#: together) to the callback; returns its exit status.
+Runner = Callable[[Sequence[str], Mapping[str, str], Callable[[str], None]], int]
+
+
+_PIN = re.compile(r"^([A-Za-z0-9][A-Za-z0-9._-]*)==([^\s;\\]+)")
+
+
+def lock_pins(lock: Path | None = None) -> dict[str, str]:
+    """The packages a lock file pins: normalised name → version.
+
+    Raises:
+        SidecarError: Code ``lock_missing`` when the file cannot be read, ``bad_lock`` when a
+            requirement in it is not pinned with ``==`` and at least one ``--hash``.
+
+    Example:
+        >>> pins = lock_pins()
+        >>> pins["transformers"], "torch" in pins
+        ('4.57.1', True)
+    """
+    lock = lock or LOCK_FILE
+    try:
+        text = lock.read_text(encoding="utf-8")
+    except OSError as e:
+        raise _error("lock_missing", f"cannot read the sidecar lock file {lock}: {e}") from None
+    pins: dict[str, str] = {}
+    # A requirement continues over lines ending in a backslash (its --hash options).
+    for entry in re.sub(r"\\\n", " ", text).splitlines():
+        entry = entry.split(" #", 1)[0].strip()
+        if not entry or entry.startswith("#"):
+            continue
+        m = _PIN.match(entry)
+        if m is None or "--hash=sha256:" not in entry:
+            raise _error("bad_lock", f"{lock}: {entry[:80]!r} is not pinned with hashes")
+        pins[_normalise(m.group(1))] = m.group(2)
+    return pins
+
+
+def _normalise(name: str) -> str:
+    return re.sub(r"[-_.]+", "-", name).lower()
+
+
+def provision_steps(
+    venv: Path | None = None,
+    *,
+    python: str | None = None,
+    lock: Path | None = None,
+    extra: Sequence[str] = (),
+) -> list[ProvisionStep]:
+    """The steps that create the sidecar venv and install the lock into it.
+
+    Args:
+        venv: Where the venv goes (default :func:`default_venv`).
+        python: The interpreter that creates it (default this one; 3.11 or newer).
+        lock: A hash-locked requirements file (default :data:`LOCK_FILE`).
+        extra: Requirements installed after the lock, by name: not hash-checked, so only
+            what the user asks for by name.
+
+    Raises:
+        SidecarError: ``lock_missing`` / ``bad_lock`` (see :func:`lock_pins`).
+    """
+    venv = venv or default_venv()
+    lock = lock or LOCK_FILE
+    py = str(sidecar_python(venv))
+    pip = [py, "-m", "pip", "install", *_PIP_QUIET]
+    steps = [
+        ProvisionStep("create the venv", [python or sys.executable, "-m", "venv", str(venv)]),
+        ProvisionStep(
+            f"install the locked requirements ({lock.name})",
+            [*pip, *_LOCKED_PIP, "--requirement", str(lock)],
+            packages=len(lock_pins(lock)),
+        ),
+    ]
+    if extra:
+        steps.append(
+            ProvisionStep(
+                "install the extra requirements (not hash-checked)",
+                [*pip, *extra],
+                packages=len(extra),
+            )
+        )
+    return steps
+
+
 def provision_commands(
     venv: Path | None = None,
     *,
     python: str | None = None,
+    lock: Path | None = None,
     extra: Sequence[str] = (),
 ) -> list[list[str]]:
-    """The commands that create the sidecar venv and install its pinned requirements.
+    """The command lines of :func:`provision_steps`.
 
     Example:
         >>> cmds = provision_commands(Path("/opt/sc"), python="/usr/bin/python3")
         >>> cmds[0]
         ['/usr/bin/python3', '-m', 'venv', '/opt/sc']
-        >>> cmds[-1][:4], "transformers==4.57.1" in cmds[-1]
-        (['/opt/sc/bin/python', '-m', 'pip', 'install'], True)
+        >>> cmds[1][:4], "--require-hashes" in cmds[1], cmds[1][-1] == str(LOCK_FILE)
+        (['/opt/sc/bin/python', '-m', 'pip', 'install'], True, True)
     """
-    venv = venv or default_venv()
-    py = str(sidecar_python(venv))
-    return [
-        [python or sys.executable, "-m", "venv", str(venv)],
-        [py, "-m", "pip", "install", "--upgrade", "pip"],
-        [py, "-m", "pip", "install", *SIDECAR_REQUIREMENTS, *extra],
-    ]
+    return [s.cmd for s in provision_steps(venv, python=python, lock=lock, extra=extra)]
+
+
+def pip_event(line: str) -> tuple[str, str] | None:
+    """What a line of pip's output says, for a progress display: ``(kind, what)`` or ``None``.
+
+    ``kind`` is ``collect`` (a package is resolved: one step of the bar), ``skip`` (a lock
+    entry for another platform or Python: one step fewer to expect), ``download`` (``what``
+    names the file and its size) or ``install`` (the last, long phase).
+
+    Example:
+        >>> pip_event("Collecting torch==2.9.1 (from -r requirements.lock (line 5))")
+        ('collect', 'torch==2.9.1')
+        >>> pip_event("Ignoring colorama: markers 'sys_platform == \\"win32\\"' don't match")
+        ('skip', 'colorama')
+        >>> pip_event("  Downloading torch-2.9.1-cp311-cp311-manylinux_2_28_x86_64.whl (899.7 MB)")
+        ('download', 'torch-2.9.1-cp311-cp311-manylinux_2_28_x86_64.whl (899.7 MB)')
+        >>> pip_event("Requirement already satisfied: pip") is None
+        True
+    """
+    text = line.strip()
+    if text.startswith("Collecting "):
+        return "collect", text.split()[1]
+    if text.startswith("Ignoring ") and ": markers " in text:
+        return "skip", text[len("Ignoring ") :].partition(":")[0]
+    if text.startswith("Downloading "):
+        return "download", text[len("Downloading ") :]
+    if text.startswith("Installing collected packages"):
+        return "install", text.partition(":")[2].strip()
+    return None
+
+
+def run_streaming(
+    cmd: Sequence[str], env: Mapping[str, str], on_line: Callable[[str], None]
+) -> int:
+    """Runs ``cmd``, handing each output line to ``on_line``; returns its exit status.
+
+    Raises:
+        OSError: When the command cannot be started.
+    """
+    with subprocess.Popen(
+        list(cmd),
+        env=dict(env),
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        errors="replace",
+        bufsize=1,
+    ) as proc:
+        for line in proc.stdout or ():
+            on_line(line.rstrip("\n"))
+        return proc.wait()
 
 
 def provision(
     venv: Path | None = None,
     *,
+    lock: Path | None = None,
     extra: Sequence[str] = (),
-    run: Callable[..., Any] = subprocess.run,
+    run: Runner = run_streaming,
+    progress: ProvisionProgress | None = None,
 ) -> Path:
-    """Creates the sidecar venv (from PyPI; downloads several GB) and returns its python.
+    """Creates the sidecar venv from the lock (from PyPI; downloads several GB); returns its python.
+
+    Args:
+        venv: Where the venv goes (default :func:`default_venv`).
+        lock: A hash-locked requirements file (default :data:`LOCK_FILE`).
+        extra: Requirements installed after the lock (not hash-checked).
+        run: Runs one command (see :data:`Runner`).
+        progress: Told of each step and each line it prints.
 
     Raises:
-        SidecarError: Code ``provision_failed`` if a step fails.
+        SidecarError: Code ``provision_failed`` if a step fails (with its last output lines),
+            ``lock_missing`` / ``bad_lock`` for an unusable lock file.
     """
     venv = venv or default_venv()
-    for cmd in provision_commands(venv, extra=extra):
+    steps = provision_steps(venv, lock=lock, extra=extra)
+    env = server_env()
+    for index, step in enumerate(steps):
+        if progress is not None:
+            progress.begin(step, index, len(steps))
+        # The last lines the step printed, for the error message should it fail.
+        tail: deque[str] = deque(maxlen=20)
+
+        def on_line(line: str, step: ProvisionStep = step, tail: deque[str] = tail) -> None:
+            tail.append(line)
+            if progress is not None:
+                progress.output(step, line)
+
         try:
-            run(cmd, check=True, env=server_env())
-        except (subprocess.CalledProcessError, OSError) as e:
+            status = run(step.cmd, env, on_line)
+        except OSError as e:
             raise _error(
-                "provision_failed", f"creating the sidecar venv {venv} failed at {cmd!r}: {e}"
+                "provision_failed", f"creating the sidecar venv {venv}: cannot {step.title}: {e}"
             ) from e
+        if status != 0:
+            output = "\n".join(tail)
+            raise _error(
+                "provision_failed",
+                f"creating the sidecar venv {venv}: {step.title} failed (exit {status}): "
+                f"{' '.join(step.cmd)}\n{output}",
+            )
+        if progress is not None:
+            progress.end(step)
     return sidecar_python(venv)
 
 
@@ -146,7 +388,9 @@ def model_args(manifest: DetectorManifest) -> tuple[str, str | None]:
 
     Raises:
         SidecarError: Code ``bad_weights`` for ``hf://org/repo/<file>`` (the sidecar loads a
-            whole repository).
+            whole repository); ``unpinned_revision`` when the manifest trusts remote code from
+            a Hub ref that is not a commit id (the manifest loader refuses that already; this
+            covers a manifest built without it).
     """
     ref = manifest.resolve_weights()
     if isinstance(ref, HfRef):
@@ -154,7 +398,14 @@ def model_args(manifest: DetectorManifest) -> tuple[str, str | None]:
             raise _error(
                 "bad_weights",
                 f"{manifest.name}: the sidecar loads a whole repository; write "
-                f"hf://{ref.repo_id} without a file path",
+                f"hf://{ref.repo_id}@<commit> without a file path",
+            )
+        trusted = manifest.sidecar is not None and manifest.sidecar.trust_remote_code
+        if trusted and not ref.is_pinned:
+            raise _error(
+                "unpinned_revision",
+                f"{manifest.name}: sidecar.trust_remote_code runs {ref.repo_id}'s code: pin "
+                f"weights_uri to a commit (hf://{ref.repo_id}@<40-hex commit>)",
             )
         return ref.repo_id, ref.revision
     return str(ref), None
@@ -171,8 +422,11 @@ def server_command(
     device: str | None = None,
     max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
     parent_pid: int | None = None,
+    trust_remote_code: bool = False,
 ) -> list[str]:
     """The server's command line.
+
+    The server itself refuses ``trust_remote_code`` for a Hub repository without a commit id.
 
     Example:
         >>> server_command(python="/sc/bin/python", socket="tcp://127.0.0.1:5557",
@@ -189,6 +443,8 @@ def server_command(
         cmd += ["--device", device]
     if parent_pid is not None:
         cmd += ["--parent-pid", str(parent_pid)]
+    if trust_remote_code:
+        cmd.append("--trust-remote-code")
     return cmd
 
 

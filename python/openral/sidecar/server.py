@@ -11,12 +11,27 @@ sidecar venv's python (``openral sidecar serve`` does it), it needs only the sta
 pyzmq and msgpack besides the model's own stack::
 
     python server.py --socket ipc:///run/user/1000/openral-sidecar/locateanything.sock \\
-        --model nvidia/LocateAnything-3B --quantization nf4
+        --model nvidia/LocateAnything-3B --revision <40-hex commit> --trust-remote-code
     python server.py --socket tcp://127.0.0.1:5557 --backend scripted:answers.jsonl
+
+It trusts no peer and no file it did not make:
+
+- at an ``ipc://`` path it removes only a socket file of its own user that nobody listens on
+  (left by a crash); a live server's socket, or a regular file, symlink, FIFO or anything else
+  there, makes it refuse to start (exit code 2) and the file is left alone;
+- a request that is not exactly one frame holding one valid message gets an error reply, and
+  whatever a request makes the backend raise becomes an error reply too: the loop never dies of
+  a request;
+- images are decoded only as their declared encoding, their size bounded before decoding
+  (:func:`.protocol.decode_image`);
+- the model's own Python code (``trust_remote_code``) runs only from a local folder or a Hub
+  repository pinned to a full commit id (``--revision <40-hex>``); a branch or tag is refused.
 
 ``--backend scripted:<file>`` replaces the model with given answers (the tests' backend), read
 from a JSON list, a JSON object ``{"answers": [...], "startup_delay_s": 0.5, "cycle": true}``
-or JSON lines. Each answer is a grounding string or an object with ``answer`` and optionally
+or JSON lines (the object may also say ``"decode_images": true``: each request's image is then
+decoded as the real backend decodes it, and a bad one gets its error reply). Each answer is a
+grounding string or an object with ``answer`` and optionally
 ``delay_s`` (seconds before replying), ``repeat`` (the answer that many times), ``raw_reply``
 (these bytes, UTF-8, sent instead of a protocol frame) or ``exit`` (the process exits with that
 code without replying, as a crash would).
@@ -26,11 +41,11 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import io
 import json
 import logging
 import os
 import signal
+import stat
 import sys
 import time
 from dataclasses import dataclass
@@ -53,6 +68,8 @@ __all__ = [
     "LocateAnythingBackend",
     "RawReply",
     "ScriptedBackend",
+    "check_remote_code",
+    "claim_ipc_path",
     "main",
     "make_backend",
     "serve",
@@ -117,6 +134,7 @@ class ScriptedBackend:
         ]
         self.cycle = bool(config.get("cycle", True))
         self.startup_delay_s = float(config.get("startup_delay_s", 0.0))
+        self.decode_images = bool(config.get("decode_images", False))
         self.calls = 0
 
     def load(self) -> None:
@@ -124,8 +142,14 @@ class ScriptedBackend:
         _sleep(self.startup_delay_s)
 
     def detect(self, req: protocol.DetectRequest) -> tuple[str, dict[str, float]] | RawReply:
-        """The next scripted answer (the last one again when the script is done, unless cycling)."""
+        """The next scripted answer (the last one again when the script is done, unless cycling).
+
+        Raises:
+            protocol.ProtocolError: ``bad_image`` / ``image_too_large`` when decoding images.
+        """
         t0 = time.perf_counter()
+        if self.decode_images:
+            protocol.decode_image(req)
         i = self.calls % len(self.answers) if self.cycle else min(self.calls, len(self.answers) - 1)
         self.calls += 1
         entry = self.answers[i]
@@ -149,10 +173,16 @@ class LocateAnythingBackend:
         model: A Hub repo id (resolved through the HF cache; ``HF_HUB_OFFLINE=1`` keeps it off
             the network) or a local folder.
         quantization: ``nf4`` (default), ``int8``, ``bf16``, ``fp16`` or ``fp32``.
-        revision: A Hub revision.
+        revision: A Hub revision: a full 40-hex commit id when ``trust_remote_code`` is set
+            and ``model`` is a repo id.
         device: A torch device; default ``cuda``.
         max_new_tokens: Bound on the answer's length.
         generation_mode: The remote code's decoding mode (``hybrid``, ``fast``, ``slow``).
+        trust_remote_code: Run the Python code the model ships (LocateAnything needs it).
+
+    Raises:
+        protocol.ProtocolError: ``unpinned_revision`` when remote code would run from a Hub
+            branch, tag or the default branch, all of which can change under us.
     """
 
     name = "locateanything"
@@ -169,13 +199,16 @@ class LocateAnythingBackend:
         device: str | None = None,
         max_new_tokens: int = 1024,
         generation_mode: str = "hybrid",
+        trust_remote_code: bool = False,
     ):
+        check_remote_code(model, revision, trust_remote_code)
         self.model = model
         self.quantization = quantization
         self.revision = revision
         self.device = device or "cuda"
         self.max_new_tokens = max_new_tokens
         self.generation_mode = generation_mode
+        self.trust_remote_code = trust_remote_code
         self._net: Any = None
 
     def load(self) -> None:
@@ -202,7 +235,13 @@ class LocateAnythingBackend:
             quant = BitsAndBytesConfig(
                 load_in_8bit=True, llm_int8_skip_modules=list(self.SKIP_QUANTIZATION)
             )
-        common: dict[str, Any] = {"revision": self.revision, "trust_remote_code": True}
+        # code_revision: remote code kept in another repository would otherwise come from that
+        # repository's default branch; pinned to the same commit, it fails to load instead.
+        common: dict[str, Any] = {
+            "revision": self.revision,
+            "code_revision": self.revision,
+            "trust_remote_code": self.trust_remote_code,
+        }
         self.tokenizer = AutoTokenizer.from_pretrained(self.model, **common)
         self.processor = AutoProcessor.from_pretrained(self.model, **common)
         self._net = AutoModel.from_pretrained(
@@ -217,15 +256,15 @@ class LocateAnythingBackend:
         self._dtype = dtype
 
     def detect(self, req: protocol.DetectRequest) -> tuple[str, dict[str, float]] | RawReply:
-        """Runs the model on one request; returns its raw answer."""
-        from PIL import Image
+        """Runs the model on one request; returns its raw answer.
 
+        Raises:
+            protocol.ProtocolError: ``bad_image`` / ``image_too_large`` (see
+                :func:`.protocol.decode_image`).
+        """
         torch = self._torch
         t0 = time.perf_counter()
-        if req.encoding == "jpeg":
-            image = Image.open(io.BytesIO(req.image)).convert("RGB")
-        else:
-            image = Image.frombytes("RGB", (req.width, req.height), req.image)
+        image = protocol.decode_image(req)
         t1 = time.perf_counter()
         prompt = LOCATE_PROMPT.format(phrases="</c>".join(req.query))
         messages = [
@@ -258,43 +297,128 @@ class LocateAnythingBackend:
         return str(answer), {"decode_ms": (t1 - t0) * 1e3, "infer_ms": (t2 - t1) * 1e3}
 
 
+def check_remote_code(model: str, revision: str | None, trust_remote_code: bool) -> None:
+    """Refuses remote code from a Hub repository that is not pinned to a commit.
+
+    A local folder's code is the user's own; a Hub branch or tag can be re-pointed to new code
+    at any time, so only a full 40-hex commit id makes what runs the code that was reviewed.
+
+    Raises:
+        protocol.ProtocolError: ``unpinned_revision``.
+
+    Example:
+        >>> check_remote_code("org/model", "c32291ca5e996f5a7a485845b4f57a233936bba0", True)
+        >>> try:
+        ...     check_remote_code("org/model", "main", trust_remote_code=True)
+        ... except protocol.ProtocolError as e:
+        ...     print(e.code)
+        unpinned_revision
+    """
+    if not trust_remote_code or Path(model).is_dir() or protocol.is_commit_hash(revision):
+        return
+    raise protocol.ProtocolError(
+        "unpinned_revision",
+        f"trust_remote_code runs {model}'s own Python code: pin it to a full 40-hex commit id "
+        f"(--revision <commit>; weights_uri hf://{model}@<commit>), not "
+        f"{revision or 'the default branch'!s}",
+    )
+
+
 def make_backend(
-    spec: str, model: str, quantization: str, revision: str | None, device: str | None
+    spec: str,
+    model: str,
+    quantization: str,
+    revision: str | None,
+    device: str | None,
+    trust_remote_code: bool = False,
 ) -> ScriptedBackend | LocateAnythingBackend:
-    """``locateanything`` or ``scripted:<file>`` as a backend (not yet loaded)."""
+    """``locateanything`` or ``scripted:<file>`` as a backend (not yet loaded).
+
+    Raises:
+        ValueError: For an unknown backend or a script without answers.
+        protocol.ProtocolError: ``unpinned_revision`` (see :func:`check_remote_code`).
+    """
     if spec.startswith("scripted:"):
         return ScriptedBackend(Path(spec[len("scripted:") :]))
     if spec == "locateanything":
-        return LocateAnythingBackend(model, quantization, revision, device)
+        return LocateAnythingBackend(
+            model, quantization, revision, device, trust_remote_code=trust_remote_code
+        )
     raise ValueError(f"unknown backend {spec!r} (locateanything, scripted:<file>)")
 
 
 def _handle(data: bytes, backend: Backend, max_bytes: int) -> bytes:
-    resp: protocol.Response
+    """The reply frame for one request frame; never raises (the loop must outlive any request)."""
     try:
-        req = protocol.decode_request(data, max_bytes)
-    except protocol.ProtocolError as e:
-        resp = protocol.ErrorResponse(e.code, str(e))
-    else:
-        if isinstance(req, protocol.DetectRequest):
-            t0 = time.perf_counter()
-            try:
-                result = backend.detect(req)
-            except Exception as e:  # the model's failure is the client's error reply
-                log.exception("detect failed")
-                resp = protocol.ErrorResponse("model_error", f"{type(e).__name__}: {e}")
-            else:
-                if isinstance(result, RawReply):
-                    return result.data
-                text, timings = result
-                timings = {**timings, "total_ms": (time.perf_counter() - t0) * 1e3}
-                resp = protocol.DetectResponse(id=req.id, text=text, timings=timings)
-        else:
-            resp = protocol.PingResponse(backend=backend.name, model=backend.model, pid=os.getpid())
+        resp = _respond(data, backend, max_bytes)
+    except Exception as e:  # a bug reached by some input: an error reply, not a dead server
+        log.exception("request failed")
+        resp = protocol.ErrorResponse("internal", f"{type(e).__name__}: {e}")
+    if isinstance(resp, RawReply):
+        return resp.data
     try:
         return protocol.encode(resp, max_bytes)
     except protocol.ProtocolError as e:
         return protocol.encode(protocol.ErrorResponse("response_too_large", str(e)), max_bytes)
+
+
+def _respond(data: bytes, backend: Backend, max_bytes: int) -> protocol.Response | RawReply:
+    try:
+        req = protocol.decode_request(data, max_bytes)
+    except protocol.ProtocolError as e:
+        return protocol.ErrorResponse(e.code, str(e))
+    if not isinstance(req, protocol.DetectRequest):
+        return protocol.PingResponse(backend=backend.name, model=backend.model, pid=os.getpid())
+    t0 = time.perf_counter()
+    try:
+        result = backend.detect(req)
+    except protocol.ProtocolError as e:  # the request's own fault (a bad image)
+        return protocol.ErrorResponse(e.code, str(e))
+    except Exception as e:  # the model's failure is the client's error reply
+        log.exception("detect failed")
+        return protocol.ErrorResponse("model_error", f"{type(e).__name__}: {e}")
+    if isinstance(result, RawReply):
+        return result
+    text, timings = result
+    timings = {**timings, "total_ms": (time.perf_counter() - t0) * 1e3}
+    return protocol.DetectResponse(id=req.id, text=text, timings=timings)
+
+
+def _recv_request(sock: Any) -> bytes | None:
+    """One request frame, or ``None`` for a multipart message (all of whose frames are read).
+
+    A REP socket must read every frame of a request before it may reply; replying after the
+    first frame of several fails with EFSM and would end the server.
+    """
+    import zmq
+
+    data: bytes = sock.recv()
+    parts = 1
+    while sock.getsockopt(zmq.RCVMORE):
+        sock.recv(copy=False)  # dropped, never joined: each frame is bounded by MAXMSGSIZE
+        parts += 1
+    return data if parts == 1 else None
+
+
+def claim_ipc_path(endpoint: str) -> None:
+    """Makes the ``ipc://`` socket's folder private and clears a stale socket file from it.
+
+    Only a socket of this user that nobody listens on is removed. Anything else at the path
+    stays where it is and the server refuses to start: it is not ours to delete.
+
+    Raises:
+        protocol.ProtocolError: ``bad_endpoint`` (the folder), ``not_a_socket`` (a file of
+            another type or user at the path) or ``endpoint_in_use`` (a live server).
+    """
+    protocol.prepare_ipc_dir(endpoint)
+    path = protocol.ipc_path(endpoint)
+    if protocol.ipc_socket_listening(endpoint):
+        raise protocol.ProtocolError(
+            "endpoint_in_use", f"{path}: another server is listening on this socket"
+        )
+    with contextlib.suppress(FileNotFoundError):
+        if stat.S_ISSOCK(path.lstat().st_mode):  # checked again: never unlink a non-socket
+            path.unlink()
 
 
 def _parent_gone(pid: int | None) -> bool:
@@ -318,23 +442,34 @@ def serve(
     max_bytes: int = protocol.DEFAULT_MAX_MESSAGE_BYTES,
     parent_pid: int | None = None,
 ) -> int:
-    """Binds ``endpoint`` and answers requests until told to stop; returns the exit code."""
+    """Binds ``endpoint`` and answers requests until told to stop; returns the exit code.
+
+    Raises:
+        protocol.ProtocolError: When the endpoint may not be used (see :func:`claim_ipc_path`).
+    """
     import zmq
 
     protocol.check_endpoint(endpoint)
-    if endpoint.startswith("ipc://"):
-        protocol.prepare_ipc_dir(endpoint)
-        # A socket file left by a crashed server would make bind fail.
-        with contextlib.suppress(FileNotFoundError):
-            protocol.ipc_path(endpoint).unlink()
+    ipc = endpoint.startswith("ipc://")
+    if ipc:
+        claim_ipc_path(endpoint)
     ctx = zmq.Context()
     sock = ctx.socket(zmq.REP)
     sock.setsockopt(zmq.MAXMSGSIZE, max_bytes)
     sock.setsockopt(zmq.LINGER, 0)
+    # A ZAP domain makes libzmq refuse peers speaking ZMTP 1.0/2.0 at the handshake (with no
+    # ZAP handler, ZMTP 3 peers are let in as before). A 1.0 "peer" is what any stray bytes on
+    # the socket look like, and one that hangs up in the middle of a multipart message makes
+    # REP misroute the next reply (a lost reply for an honest client).
+    sock.setsockopt(zmq.ZAP_DOMAIN, b"openral-sidecar")
+    ours: tuple[int, int] | None = None  # the socket file we made: (device, inode)
     try:
         sock.bind(endpoint)
-        if endpoint.startswith("ipc://"):
-            os.chmod(protocol.ipc_path(endpoint), 0o600)
+        if ipc:
+            path = protocol.ipc_path(endpoint)
+            os.chmod(path, 0o600)  # in our 0700 folder: nobody can have swapped it
+            st = path.lstat()
+            ours = (st.st_dev, st.st_ino)
         log.info("%s backend (%s) listening on %s", backend.name, backend.model, endpoint)
         poller = zmq.Poller()
         poller.register(sock, zmq.POLLIN)
@@ -344,16 +479,34 @@ def serve(
                 break
             if not poller.poll(100):
                 continue
-            data = sock.recv()
-            sock.send(_handle(data, backend, max_bytes))
+            data = _recv_request(sock)
+            if data is None:
+                log.warning("refused a multipart request")
+                reply = protocol.encode(
+                    protocol.ErrorResponse("malformed", "a request is exactly one frame"),
+                    max_bytes,
+                )
+            else:
+                reply = _handle(data, backend, max_bytes)
+            sock.send(reply)
     finally:
         sock.close(0)
         ctx.term()
-        if endpoint.startswith("ipc://"):
-            with contextlib.suppress(FileNotFoundError):
-                protocol.ipc_path(endpoint).unlink()
+        if ours is not None:
+            _remove_own_socket(protocol.ipc_path(endpoint), ours)
     log.info("stopped")
     return 0
+
+
+def _remove_own_socket(path: Path, ours: tuple[int, int]) -> None:
+    """Removes the socket file this server bound, and nothing that has replaced it since."""
+    try:
+        st = path.lstat()
+    except FileNotFoundError:
+        return  # libzmq removed it on close
+    if stat.S_ISSOCK(st.st_mode) and (st.st_dev, st.st_ino) == ours:
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()
 
 
 def _on_signal(signum: int, _frame: object) -> None:
@@ -366,7 +519,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--socket", required=True, help="ipc:///abs/path or tcp://127.0.0.1:PORT")
     p.add_argument("--backend", default="locateanything", help="locateanything | scripted:<file>")
     p.add_argument("--model", default="nvidia/LocateAnything-3B", help="Hub repo id or folder")
-    p.add_argument("--revision", default=None)
+    p.add_argument("--revision", default=None, help="Hub revision (a 40-hex commit id)")
+    p.add_argument(
+        "--trust-remote-code",
+        action="store_true",
+        help="run the model's own code (only from a local folder or a pinned --revision)",
+    )
     p.add_argument("--quantization", default="nf4")
     p.add_argument("--device", default=None)
     p.add_argument("--max-message-bytes", type=int, default=protocol.DEFAULT_MAX_MESSAGE_BYTES)
@@ -379,8 +537,16 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, _on_signal)
     try:
         protocol.check_endpoint(args.socket)
+        if args.socket.startswith("ipc://"):
+            # Before the model loads (minutes): a path we may not use fails at once.
+            claim_ipc_path(args.socket)
         backend = make_backend(
-            args.backend, args.model, args.quantization, args.revision, args.device
+            args.backend,
+            args.model,
+            args.quantization,
+            args.revision,
+            args.device,
+            trust_remote_code=args.trust_remote_code,
         )
     except (protocol.ProtocolError, ValueError, OSError) as e:
         log.error("cannot start: %s", e)
@@ -392,7 +558,13 @@ def main(argv: list[str] | None = None) -> int:
         return 3
     if _Stop.requested:
         return 0
-    return serve(args.socket, backend, max_bytes=args.max_message_bytes, parent_pid=args.parent_pid)
+    try:
+        return serve(
+            args.socket, backend, max_bytes=args.max_message_bytes, parent_pid=args.parent_pid
+        )
+    except protocol.ProtocolError as e:  # the socket path was taken while the model loaded
+        log.error("cannot start: %s", e)
+        return 2
 
 
 if __name__ == "__main__":

@@ -27,6 +27,7 @@ Example:
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
@@ -39,11 +40,16 @@ __all__ = [
     "GOAL_KEYS",
     "MAX_DEADLINE_S",
     "MAX_GOAL_FPS",
+    "MAX_JSON_CHARS",
+    "MAX_JSON_DEPTH",
     "MAX_QUERY_CHARS",
+    "MAX_QUERY_PHRASES",
     "SkillGoal",
+    "bounded_json",
     "check_deadline",
     "goal_keys",
     "parse_goal",
+    "query_problem",
 ]
 
 MAX_DEADLINE_S = 86_400.0
@@ -51,7 +57,13 @@ MAX_DEADLINE_S = 86_400.0
 MAX_GOAL_FPS = 240.0
 """The highest ``max_fps`` a goal may ask for."""
 MAX_QUERY_CHARS = 1_000
-"""The longest ``query`` a goal may carry."""
+"""The longest ``query`` a goal (or ``SetDetectorQuery``) may carry."""
+MAX_QUERY_PHRASES = 32
+"""The most comma-separated phrases a query may name."""
+MAX_JSON_CHARS = 64 * 1024
+"""The longest JSON text a tool call's arguments (or its ``goal_params_json``) may be."""
+MAX_JSON_DEPTH = 16
+"""The deepest nesting of arrays and objects a tool call's JSON may have."""
 
 GOAL_KEYS: dict[str, str] = {
     "max_fps": "frames per second fed to the detector (number > 0)",
@@ -85,6 +97,51 @@ class SkillGoal:
             for k, v in asdict(self).items()
             if v is not None
         }
+
+
+def bounded_json(text: str, what: str) -> Any:
+    """``json.loads(text)`` for text from a model or a peer: at most :data:`MAX_JSON_CHARS`
+    characters and :data:`MAX_JSON_DEPTH` levels (checked before decoding, in one pass, so a
+    hostile text can neither exhaust the recursion limit nor the memory).
+
+    Raises:
+        ValueError: Too long, too deep, or not valid JSON (the message names ``what``).
+    """
+    if len(text) > MAX_JSON_CHARS:
+        raise ValueError(f"{what} is {len(text)} characters, at most {MAX_JSON_CHARS}")
+    depth = deepest = 0
+    in_string = escaped = False
+    for ch in text:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif ch == "\\":
+                escaped = True
+            elif ch == '"':
+                in_string = False
+        elif ch == '"':
+            in_string = True
+        elif ch in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+            if deepest > MAX_JSON_DEPTH:
+                raise ValueError(f"{what} nests deeper than {MAX_JSON_DEPTH} levels")
+        elif ch in "]}":
+            depth -= 1
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{what} is not valid JSON: {exc}") from None
+
+
+def query_problem(text: str) -> str | None:
+    """What is wrong with a query's size (``None``: nothing): too long or too many phrases."""
+    if len(text) > MAX_QUERY_CHARS:
+        return f"{len(text)} characters, at most {MAX_QUERY_CHARS}"
+    phrases = text.count(",") + 1
+    if phrases > MAX_QUERY_PHRASES:
+        return f"{phrases} phrases, at most {MAX_QUERY_PHRASES}"
+    return None
 
 
 def goal_keys(manifest: AnyManifest) -> tuple[str, ...]:
@@ -166,10 +223,8 @@ def parse_goal(
         elif key == "query":
             if not isinstance(value, str) or not value.strip():
                 problems.append("goal_params_json.query: expected non-blank text")
-            elif len(value) > MAX_QUERY_CHARS:
-                problems.append(
-                    f"goal_params_json.query: {len(value)} characters, at most {MAX_QUERY_CHARS}"
-                )
+            elif (too_big := query_problem(value)) is not None:
+                problems.append(f"goal_params_json.query: {too_big}")
             else:
                 out[key] = value
     if problems:

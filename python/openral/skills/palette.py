@@ -42,8 +42,10 @@ from openral.skills.goal import (
     GOAL_KEYS,
     MAX_DEADLINE_S,
     MAX_QUERY_CHARS,
+    bounded_json,
     goal_keys,
     parse_goal,
+    query_problem,
 )
 from openral.skills.registry import SkillRegistry
 
@@ -96,10 +98,7 @@ class ExecuteSkill(_Call):
     @classmethod
     def _check_goal_params(cls, value: str | None) -> str | None:
         if value is not None:
-            try:
-                parsed = json.loads(value)
-            except json.JSONDecodeError as exc:
-                raise ValueError(f"goal_params_json is not valid JSON: {exc}") from None
+            parsed = bounded_json(value, "goal_params_json")
             if not isinstance(parsed, dict):
                 raise ValueError(
                     f"goal_params_json must be a JSON object, got {type(parsed).__name__}"
@@ -111,7 +110,7 @@ class ExecuteSkill(_Call):
         """``goal_params_json`` decoded (empty when not given)."""
         if self.goal_params_json is None:
             return {}
-        parsed: dict[str, Any] = json.loads(self.goal_params_json)
+        parsed: dict[str, Any] = bounded_json(self.goal_params_json, "goal_params_json")
         return parsed
 
 
@@ -125,7 +124,7 @@ class CancelSkill(_Call):
 
     tool: Literal["CancelSkill"] = "CancelSkill"
     skill: Annotated[str, Field(pattern=_SKILL_NAME)] | None = None
-    reason: str | None = None
+    reason: Annotated[str, Field(max_length=500)] | None = None
 
 
 class SetDetectorQuery(_Call):
@@ -143,6 +142,8 @@ class SetDetectorQuery(_Call):
     def _check_query(cls, value: str) -> str:
         if not value.strip():
             raise ValueError("query must not be blank")
+        if (why := query_problem(value)) is not None:
+            raise ValueError(f"query: {why}")
         return value
 
 
@@ -367,7 +368,11 @@ class ToolPalette:
                         **skill_enum,
                         "description": "Optional: the skill expected to be active.",
                     },
-                    "reason": {"type": "string", "description": "Optional: why, for the logs."},
+                    "reason": {
+                        "type": "string",
+                        "maxLength": 500,
+                        "description": "Optional: why, for the logs.",
+                    },
                 },
                 [],
             ),
@@ -415,9 +420,9 @@ def decode_arguments(name: str, arguments: Mapping[str, Any] | str | None) -> di
         if not arguments.strip():
             return {}
         try:
-            decoded = json.loads(arguments)
-        except json.JSONDecodeError as exc:
-            raise ToolCallError(name, [f"arguments are not valid JSON: {exc}"]) from None
+            decoded = bounded_json(arguments, "arguments")
+        except ValueError as exc:
+            raise ToolCallError(name, [str(exc)]) from None
     else:
         decoded = arguments
     if not isinstance(decoded, Mapping):
@@ -426,6 +431,11 @@ def decode_arguments(name: str, arguments: Mapping[str, Any] | str | None) -> di
         )
     if not all(isinstance(k, str) for k in decoded):
         raise ToolCallError(name, ["argument names must be strings"])
+    if not isinstance(arguments, str):  # a mapping from an SDK: the same bounds as text
+        try:
+            bounded_json(json.dumps(decoded, default=repr), "arguments")
+        except (ValueError, RecursionError) as exc:
+            raise ToolCallError(name, [str(exc)]) from None
     return dict(decoded)
 
 

@@ -12,7 +12,12 @@ description: >-
   research use only.
 role: s1
 runtime: pytorch
-weights_uri: hf://nvidia/LocateAnything-3B
+# Pinned to one commit of the Hub repository: the sidecar runs the model's own Python code
+# (sidecar.trust_remote_code), and a branch could be moved to other code. A commit is the full
+# 40-hex id of the snapshot (the folder name under
+# ~/.cache/huggingface/hub/models--nvidia--LocateAnything-3B/snapshots/). To move to a newer
+# one, review its code, then: huggingface-cli download nvidia/LocateAnything-3B --revision <id>
+weights_uri: hf://nvidia/LocateAnything-3B@c32291ca5e996f5a7a485845b4f57a233936bba0
 license:
   spdx: Apache-2.0
   weights_license: LicenseRef-NVIDIA-Non-Commercial
@@ -31,4 +36,5 @@ detector:
 sidecar:
   quantization: nf4
   timeout_s: 30
+  trust_remote_code: true
 latency_budget_ms: 3000
