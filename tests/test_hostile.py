@@ -15,6 +15,7 @@ from __future__ import annotations
 import inspect
 import json
 import math
+import re
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -371,3 +372,33 @@ def test_any_pushed_frame_is_taken_or_is_a_frame_error(frame: np.ndarray, captur
         except openral.OpenralError as e:
             assert getattr(e, "code", None) != "internal", e
         bus.push(np.zeros((3, 4, 3), np.uint8))  # still usable
+
+
+@settings(max_examples=300, deadline=None, derandomize=True)
+@given(
+    text=st.text(alphabet=st.sampled_from(list("<>/refbox0123456789 ,.-\n")), max_size=400)
+    | st.text(max_size=200)
+)
+def test_any_grounding_answer_parses_without_raising(text: str) -> None:
+    from openral.sidecar.grounding import _tokens, parse_grounding_answer
+
+    boxes = parse_grounding_answer(text, 640, 480)
+    for _label, x1, y1, x2, y2 in boxes:
+        assert 0 <= x1 < x2 <= 640 and 0 <= y1 < y2 <= 480
+    # The linear scanner finds exactly what the regex it replaces finds.
+    regex = re.compile(r"<ref>(?P<ref>.*?)</ref>|<box>(?P<box>.*?)</box>", re.DOTALL)
+    want = [
+        ("ref", m.group("ref")) if m.group("ref") is not None else ("box", m.group("box"))
+        for m in regex.finditer(text)
+    ]
+    assert list(_tokens(text)) == want
+
+
+@pytest.mark.parametrize("unit", ["<ref>", "<box><1>", "<ref><", "<<<<", "<box><ref>"])
+def test_the_grounding_parser_is_linear_on_pathological_answers(unit: str) -> None:
+    """A megabyte of unclosed tags: the old regex took hours (quadratic); the whole cap now
+    parses well within the test's timeout."""
+    from openral.sidecar.grounding import parse_grounding_answer
+
+    text = unit * ((1 << 20) // len(unit))
+    assert parse_grounding_answer(text, 640, 480) == []

@@ -567,3 +567,15 @@ def test_the_gpu_kernel_compiles_without_a_gpu() -> None:
     assert info["version"][0] == 13 and 90 in info["archs"]
     for arch in ((7, 5), (8, 7), (9, 0)):
         assert compile_kernel(*arch) > 1000
+
+
+def test_a_fifo_manifest_neither_hangs_the_scan_nor_loads(tmp_path: Path) -> None:
+    import os
+
+    shutil.copytree(RSKILLS / "nanodet-coco", tmp_path / "nanodet-coco")
+    (tmp_path / "trap").mkdir()
+    os.mkfifo(tmp_path / "trap" / MANIFEST_FILENAME)  # a reader would block forever
+    reg = SkillRegistry.from_dirs([tmp_path])
+    assert reg.names() == ["nanodet-coco"]
+    assert any("trap" in e.path for e in reg.errors)
+    assert reg.refresh().added == ()

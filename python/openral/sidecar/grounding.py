@@ -7,13 +7,14 @@ LocateAnything (like other grounding VLMs) answers in text::
 each box being ``x1, y1, x2, y2`` normalised to 0..1000 of the image it was shown. The parser
 here tolerates what a generative model does wrong (junk between tags, repeated refs, several
 boxes per ref or per ``<box>``, coordinates out of range or inverted, unclosed tags) and never
-raises on model output. The model emits no scores: every detection carries confidence 1.0.
+raises on model output, in time linear in the answer's length (at most 1 MiB is read). The
+model emits no scores: every detection carries confidence 1.0.
 """
 
 from __future__ import annotations
 
 import re
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 from openral.schemas import BBox, ObjectDetection2D, ObjectsMetadata
 
@@ -37,15 +38,38 @@ GroundedBox = tuple[str, float, float, float, float]
 _MAX_TEXT = 1 << 20
 _MAX_BOXES = 1000
 
-_TOKEN = re.compile(r"<ref>(?P<ref>.*?)</ref>|<box>(?P<box>.*?)</box>", re.DOTALL)
+_MAX_LABEL = 200
 _NUMBER = re.compile(r"<\s*(-?\d+(?:\.\d+)?)\s*>")
-_TAG = re.compile(r"<[^>]*>")
+# No '<' inside a tag: each '<' is scanned up to the next one at most (linear, unlike <[^>]*>).
+_TAG = re.compile(r"<[^<>]*>")
 _SPACE = re.compile(r"\s+")
 _ARTICLE = re.compile(r"^(a|an|the)\s+")
 
 
 def _clean_label(raw: str) -> str:
-    return _SPACE.sub(" ", _TAG.sub(" ", raw)).strip()
+    return _SPACE.sub(" ", _TAG.sub(" ", raw[: 4 * _MAX_LABEL])).strip()[:_MAX_LABEL]
+
+
+def _tokens(text: str) -> Iterator[tuple[str, str]]:
+    """``("ref", label text)`` and ``("box", numbers text)`` in order, as the non-greedy
+    ``<ref>(.*?)</ref>|<box>(.*?)</box>`` would find them, in linear time: a regex engine
+    retries an unclosed tag from every later position (quadratic on ``<ref><ref><ref>...``),
+    while this scan stops looking for a closing tag of a kind once none is left."""
+    i, n = 0, len(text)
+    closed = {"ref": True, "box": True}  # whether a closing tag of that kind may still come
+    while i < n:
+        starts = [(text.find(f"<{kind}>", i), kind) for kind in ("ref", "box") if closed[kind]]
+        starts = [(at, kind) for at, kind in starts if at >= 0]
+        if not starts:
+            return
+        at, kind = min(starts)
+        end = text.find(f"</{kind}>", at + 5)
+        if end < 0:
+            closed[kind] = False  # no later tag of this kind can close either
+            i = at + 1
+            continue
+        yield kind, text[at + 5 : end]
+        i = end + 6
 
 
 def _to_pixels(
@@ -77,12 +101,11 @@ def parse_grounding_answer(text: str, width: int, height: int) -> list[GroundedB
         return []
     out: list[GroundedBox] = []
     label = ""
-    for m in _TOKEN.finditer(text[:_MAX_TEXT]):
-        ref = m.group("ref")
-        if ref is not None:
-            label = _clean_label(ref)
+    for kind, inner in _tokens(text[:_MAX_TEXT]):
+        if kind == "ref":
+            label = _clean_label(inner)
             continue
-        numbers = [float(n) for n in _NUMBER.findall(m.group("box") or "")]
+        numbers = [float(n) for n in _NUMBER.findall(inner)]
         if not numbers or len(numbers) % 4:
             continue
         for i in range(0, len(numbers), 4):

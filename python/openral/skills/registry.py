@@ -26,6 +26,12 @@ from pathlib import Path
 import openral
 from openral.errors import ManifestError, ManifestProblem, SkillNotFound
 from openral.schemas import MANIFEST_FILENAME, AnyManifest, DetectorManifest, load_manifest
+from openral.schemas.files import (
+    MAX_LABELS_FILE_BYTES,
+    MAX_MANIFEST_BYTES,
+    FileProblem,
+    read_regular_file,
+)
 
 __all__ = ["RegistryChanges", "SkillRegistry", "default_skill_dirs"]
 
@@ -74,14 +80,18 @@ class _Entry:
 
 
 def _digest(manifest: Path, extra: Path | None) -> str | None:
-    """Content hash of the manifest (and the labels file it names); ``None`` if unreadable."""
+    """Content hash of the manifest (and the labels file it names); ``None`` if unreadable.
+
+    Read with the loader's own checks (regular files, size caps): a FIFO or a device in a skill
+    folder must not hang or flood the scan before the loader gets to refuse it.
+    """
     h = hashlib.sha256()
     try:
-        h.update(manifest.read_bytes())
+        h.update(read_regular_file(manifest, MAX_MANIFEST_BYTES, "manifest"))
         if extra is not None:
             h.update(b"\0")
-            h.update(extra.read_bytes())
-    except OSError:
+            h.update(read_regular_file(extra, MAX_LABELS_FILE_BYTES, "labels file"))
+    except FileProblem:
         return None
     return h.hexdigest()
 
