@@ -9,6 +9,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -355,3 +356,39 @@ def test_live_camera_that_drops_is_reconnected_with_backoff():
 def _can_connect(port: int) -> bool:
     with socket.socket() as s:
         return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+def _cpu_seconds_over(seconds: float) -> float:
+    """CPU time this whole process (every thread) uses over ``seconds`` of wall time."""
+    c0 = time.process_time()
+    time.sleep(seconds)
+    return time.process_time() - c0
+
+
+@pytest.mark.parametrize("engine", ["native", "python"])
+def test_after_eos_consumers_sleep_instead_of_spinning(video_file: Path, engine: str):
+    """End of stream is a state: pull and latest wait out their timeouts, so the detector's
+    thread (Rust or Python), the branch and the legs cost next to nothing once the file ends
+    (before, every pull returned at once and each consumer loop took a whole core)."""
+    from openral.detectors import DetectorRunner, OnnxCpuDetector, build_manifest_detector
+    from openral.skills import SkillRegistry
+
+    det = build_manifest_detector(SkillRegistry.default().get("nanodet-coco"))
+    assert isinstance(det, OnnxCpuDetector)
+
+    class PythonEngine(OnnxCpuDetector):
+        """The real model, run on the runner's Python-thread path (a detect() of its own)."""
+
+        def detect(self, frame_rgb: np.ndarray, sensor_id: str = "cam0") -> Any:
+            return super().detect(frame_rgb, sensor_id)
+
+    if engine == "python":
+        det = PythonEngine(det.manifest)
+    with CameraBus(Source.file(video_file)) as bus:
+        runner = DetectorRunner(bus, det, max_fps=30).start()
+        wait_for(lambda: bus.state == "eos", timeout=20, what="end of stream")
+        time.sleep(0.5)  # the last frames through the detector
+        assert runner.running
+        idle = _cpu_seconds_over(2.0)
+        runner.stop()
+    assert idle < 0.2, f"{idle:.2f} CPU-seconds in 2 s after EOS"

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from openral.errors import (
     BranchExists,
+    BranchFailed,
     BranchNotAttached,
     BusError,
     DetectorError,
@@ -29,6 +30,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "BranchExists",
+    "BranchFailed",
     "BranchNotAttached",
     "BusError",
     "DetectorError",

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 __all__ = [
     "BranchExists",
+    "BranchFailed",
     "BranchNotAttached",
     "BusError",
     "DetectorError",
@@ -55,6 +56,11 @@ class BranchNotAttached(BusError):
 
 class BranchExists(BusError):
     """A branch with this name is already attached to the bus."""
+
+
+class BranchFailed(BusError):
+    """An element of the branch failed: the branch delivers nothing more (detach it; the bus
+    and its other branches go on)."""
 
 
 class RosUnavailable(OpenralError, ImportError):

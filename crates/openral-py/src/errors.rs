@@ -57,6 +57,7 @@ pub fn bus(e: teebus::Error) -> PyErr {
         E::Frame(_) => "FrameError",
         E::BranchNotAttached(_) => "BranchNotAttached",
         E::BranchExists(_) => "BranchExists",
+        E::BranchFailed { .. } => "BranchFailed",
         E::Cuda(_) => "GpuError",
         E::Init(_) | E::MissingElement(_) | E::State(_) | E::Gst(_) => "BusError",
     };

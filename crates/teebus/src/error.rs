@@ -21,6 +21,14 @@ pub enum Error {
     /// A branch with this name is already attached.
     #[error("a branch named '{0}' is already attached")]
     BranchExists(String),
+    /// An element of the branch failed; the branch delivers nothing more (detach it).
+    #[error("branch '{name}' failed: {reason}")]
+    BranchFailed {
+        /// The branch.
+        name: String,
+        /// The element's error.
+        reason: String,
+    },
     /// A GStreamer element the operation needs is not installed.
     #[error(
         "GStreamer element '{0}' is not available (install the GStreamer plugin that provides it)"

@@ -186,8 +186,7 @@ pub struct Leg {
 impl Leg {
     /// The newest frame not yet returned, waiting up to `timeout`; `None` if none came.
     pub fn latest(&self, timeout: Duration) -> Result<Option<Frame>> {
-        let timeout = gst::ClockTime::from_nseconds(timeout.as_nanos() as u64);
-        match self.appsink.try_pull_sample(timeout) {
+        match pull_waiting(&self.appsink, timeout) {
             Some(s) => Frame::from_sample(&s, self.sensor_id.clone()).map(Some),
             None => Ok(None),
         }
@@ -201,6 +200,29 @@ impl Leg {
     /// Starts a new measurement window.
     pub fn reset_stats(&self) {
         self.counter.reset();
+    }
+}
+
+/// How often a wait at end of stream looks whether frames flow again (a looping file or a
+/// rebuilt source clears the end of stream).
+const EOS_POLL: Duration = Duration::from_millis(20);
+
+/// The next sample of `appsink`, waiting up to `timeout`, also at end of stream: GStreamer's
+/// `try_pull_sample` returns at once there, which turns every consumer's `pull(timeout)` loop
+/// into a busy loop. A wait of zero still polls.
+pub(crate) fn pull_waiting(appsink: &gst_app::AppSink, timeout: Duration) -> Option<gst::Sample> {
+    let deadline = std::time::Instant::now() + timeout;
+    loop {
+        let left = deadline.saturating_duration_since(std::time::Instant::now());
+        let wait =
+            gst::ClockTime::from_nseconds(u64::try_from(left.as_nanos()).unwrap_or(u64::MAX));
+        if let Some(sample) = appsink.try_pull_sample(wait) {
+            return Some(sample);
+        }
+        if left.is_zero() || !appsink.is_eos() {
+            return None; // timed out (or a poll)
+        }
+        std::thread::sleep(left.min(EOS_POLL));
     }
 }
 

@@ -276,17 +276,27 @@ impl Branch {
     }
 
     fn pull_sample(&self, timeout: Duration) -> Result<Option<gst::Sample>> {
+        self.usable()?;
+        let sample = crate::pipeline::pull_waiting(&self.inner.appsink, timeout);
+        if sample.is_none() {
+            self.usable()?;
+        }
+        Ok(sample)
+    }
+
+    /// `Err` when the branch was detached or one of its elements failed: a consumer learns it
+    /// from the pull, instead of getting `None` forever.
+    fn usable(&self) -> Result<()> {
         if !self.is_attached() {
             return Err(Error::BranchNotAttached(self.inner.spec.name.clone()));
         }
-        let timeout = gst::ClockTime::from_nseconds(timeout.as_nanos() as u64);
-        let Some(sample) = self.inner.appsink.try_pull_sample(timeout) else {
-            if !self.is_attached() {
-                return Err(Error::BranchNotAttached(self.inner.spec.name.clone()));
-            }
-            return Ok(None);
-        };
-        Ok(Some(sample))
+        if let Some(reason) = self.last_error() {
+            return Err(Error::BranchFailed {
+                name: self.inner.spec.name.clone(),
+                reason,
+            });
+        }
+        Ok(())
     }
 
     fn delivered(&self, age_us: u64) {

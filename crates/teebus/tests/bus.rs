@@ -241,8 +241,81 @@ fn images_source_eos_then_detach() {
     assert_eq!(bus.source_frames(), 2);
     let ev: Vec<_> = std::iter::from_fn(|| bus.next_event(Duration::from_millis(10))).collect();
     assert!(ev.iter().any(|e| e.kind == EventKind::Eos), "{ev:?}");
+    // After EOS a pull waits out its timeout (a consumer loop sleeps, it does not spin) and
+    // the policy leg's latest too; first what was queued before the end.
+    while b.pull(Duration::from_millis(10)).expect("drain").is_some() {}
+    while bus.policy().latest(Duration::from_millis(10)).expect("drain").is_some() {}
+    for wait in [Duration::from_millis(150), Duration::from_millis(300)] {
+        let t0 = Instant::now();
+        assert!(b.pull(wait).expect("pull at EOS").is_none());
+        assert!(
+            t0.elapsed() >= wait,
+            "pull returned after {:?}",
+            t0.elapsed()
+        );
+        let t0 = Instant::now();
+        assert!(bus.policy().latest(wait).expect("latest at EOS").is_none());
+        assert!(
+            t0.elapsed() >= wait,
+            "latest returned after {:?}",
+            t0.elapsed()
+        );
+    }
+    assert!(b.pull(Duration::ZERO).expect("poll").is_none()); // a poll stays a poll
     bus.detach(&b).expect("detach at EOS");
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_failed_branch_says_so_on_pull_and_the_bus_goes_on() {
+    use gst::prelude::*;
+    let bus = started(pattern(320, 240, 30.0));
+    let b = bus.attach(det("broken", 64, 48)).expect("attach");
+    let other = bus.attach(det("fine", 64, 48)).expect("attach");
+    assert!(b.pull(Duration::from_secs(5)).expect("pull").is_some());
+    // One of the branch's elements fails, as a converter or encoder can.
+    let bin = bus
+        .gst_pipeline()
+        .children()
+        .into_iter()
+        .find(|e| e.name().starts_with(BRANCH_PREFIX) && e.name().contains("broken"))
+        .expect("the branch's bin");
+    let element = bin
+        .downcast_ref::<gst::Bin>()
+        .expect("a bin")
+        .children()
+        .into_iter()
+        .next()
+        .expect("an element");
+    element.post_error_message(gst::error_msg!(
+        gst::CoreError::Failed,
+        ["injected failure"]
+    ));
+    let deadline = Instant::now() + Duration::from_secs(5);
+    let err = loop {
+        match b.pull(Duration::from_millis(50)) {
+            Err(e) => break e,
+            Ok(_) => assert!(Instant::now() < deadline, "the failure never reached pull"),
+        }
+    };
+    assert!(
+        matches!(&err, Error::BranchFailed { name, reason } if name == "broken" && reason.contains("injected")),
+        "{err:?}"
+    );
+    assert!(b.last_error().is_some_and(|e| e.contains("injected")));
+    let ev: Vec<_> = std::iter::from_fn(|| bus.next_event(Duration::from_millis(10))).collect();
+    assert!(
+        ev.iter()
+            .any(|e| e.kind == EventKind::BranchError && e.branch.as_deref() == Some("broken")),
+        "{ev:?}"
+    );
+    // The bus and the other branch go on.
+    wait_policy_frames(&bus, 10);
+    assert!(other.pull(Duration::from_secs(2)).expect("other").is_some());
+    assert_eq!(bus.policy().stats().gaps, 0);
+    assert_eq!(bus.state(), BusState::Playing);
+    bus.detach(&b).expect("a failed branch detaches");
+    bus.detach(&other).expect("detach");
 }
 
 #[test]

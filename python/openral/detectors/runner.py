@@ -26,7 +26,7 @@ from openral import _native
 from openral.bus import Branch, BranchSpec, BranchStats, CameraBus, CudaFrame, Frame
 from openral.detectors.base import Detector, DetectorTier, metadata_from_boxes
 from openral.detectors.onnx import OnnxCpuDetector
-from openral.errors import BranchNotAttached, SidecarError
+from openral.errors import BranchNotAttached, OpenralError, SidecarError
 from openral.schemas import ObjectsMetadata
 
 __all__ = ["CallbackSink", "DetectorRunner", "FrameSink", "JsonlSink", "RunnerStats", "Sink"]
@@ -325,6 +325,11 @@ class DetectorRunner:
             try:
                 frame = branch.pull_cuda(timeout=0.2) if cuda else branch.pull(timeout=0.2)
             except BranchNotAttached:
+                return
+            except OpenralError as e:  # the branch failed (BranchFailed): report it, stop
+                self._error = f"{type(e).__name__}: {e}"
+                log.error("detector %s: %s", self.detector.model_id, e)
+                self._detach_after_failure()
                 return
             if frame is None:
                 continue
