@@ -392,3 +392,15 @@ def test_after_eos_consumers_sleep_instead_of_spinning(video_file: Path, engine:
         idle = _cpu_seconds_over(2.0)
         runner.stop()
     assert idle < 0.2, f"{idle:.2f} CPU-seconds in 2 s after EOS"
+
+
+def test_a_branch_queue_has_a_byte_budget():
+    """A 1024-deep queue of 4K frames would hold 24 GiB: refused with the numbers."""
+    with CameraBus(Source.test_pattern(3840, 2160, 2)) as bus:
+        assert bus.policy.latest(timeout=10) is not None
+        numbers = r"3840x2160 RGB frames \(23.7 MiB each\).*256 MiB; use queue_depth <= 10"
+        with pytest.raises(openral.SpecError, match=numbers):
+            bus.attach(BranchSpec(name="deep", format="RGB", width=64, height=64, queue_depth=1024))
+        b = bus.attach(BranchSpec(name="ok", format="RGB", width=64, height=64, queue_depth=8))
+        assert b.pull(timeout=10) is not None
+        bus.detach(b)

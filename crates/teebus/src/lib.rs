@@ -46,7 +46,7 @@ pub use pipeline::{
 };
 pub use source::{SourceSpec, SOURCE_BIN};
 pub use stats::{BranchStats, LegStats};
-pub use tee::{Branch, BranchSpec, Memory, Resize, TeeManager, BRANCH_PREFIX};
+pub use tee::{Branch, BranchSpec, Memory, Resize, TeeManager, BRANCH_PREFIX, BRANCH_QUEUE_BYTES};
 
 use std::sync::LazyLock;
 

@@ -77,6 +77,14 @@ impl Memory {
     }
 }
 
+/// The most bytes one branch's queue may hold. Its frames are the tee's (source-sized, before the
+/// branch converts them), so a deep queue of 4K frames could otherwise hold gigabytes: such a
+/// spec is refused at attach with the numbers, and at run time the queue drops its oldest frame
+/// before it holds more.
+pub const BRANCH_QUEUE_BYTES: u64 = 256 * 1024 * 1024;
+
+const MIB: f64 = 1024.0 * 1024.0;
+
 /// What a consumer wants from the camera.
 #[derive(Clone, Debug, PartialEq)]
 pub struct BranchSpec {
@@ -404,7 +412,7 @@ pub(crate) fn build_leg(
     let queue = make("queue", None)?;
     queue.set_property_from_str("leaky", "downstream");
     queue.set_property("max-size-buffers", queue_depth);
-    queue.set_property("max-size-bytes", 0u32);
+    queue.set_property("max-size-bytes", BRANCH_QUEUE_BYTES as u32);
     queue.set_property("max-size-time", 0u64);
     queue.set_property("silent", true);
     let mut chain: Vec<gst::Element> = vec![queue.clone()];
@@ -651,9 +659,32 @@ impl TeeManager {
             .cloned()
     }
 
+    /// Bytes of one frame as the tee carries it, once its caps are negotiated.
+    fn tee_frame_bytes(&self) -> Option<(u64, String)> {
+        let caps = self.tee.static_pad("sink")?.current_caps()?;
+        let info = gst_video::VideoInfo::from_caps(&caps).ok()?;
+        let what = format!("{}x{} {}", info.width(), info.height(), info.format());
+        Some((info.size() as u64, what))
+    }
+
     /// Attaches a branch while the pipeline runs (or before it starts).
     pub fn attach(&self, spec: BranchSpec) -> Result<Branch> {
         spec.validate()?;
+        if let Some((frame, what)) = self.tee_frame_bytes() {
+            let need = frame.saturating_mul(u64::from(spec.queue_depth));
+            if need > BRANCH_QUEUE_BYTES {
+                return Err(Error::Spec(format!(
+                    "branch '{}': queue_depth {} of {what} frames ({:.1} MiB each) would hold \
+                     {:.1} MiB, over the branch budget of {} MiB; use queue_depth <= {}",
+                    spec.name,
+                    spec.queue_depth,
+                    frame as f64 / MIB,
+                    need as f64 / MIB,
+                    BRANCH_QUEUE_BYTES >> 20,
+                    (BRANCH_QUEUE_BYTES / frame.max(1)).max(1)
+                )));
+            }
+        }
         let id = self.next_id.fetch_add(1, Ordering::AcqRel);
         let bin = gst::Bin::with_name(&format!("{BRANCH_PREFIX}{}_{id}", spec.name));
         let size = spec.width.zip(spec.height);

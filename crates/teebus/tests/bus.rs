@@ -244,7 +244,12 @@ fn images_source_eos_then_detach() {
     // After EOS a pull waits out its timeout (a consumer loop sleeps, it does not spin) and
     // the policy leg's latest too; first what was queued before the end.
     while b.pull(Duration::from_millis(10)).expect("drain").is_some() {}
-    while bus.policy().latest(Duration::from_millis(10)).expect("drain").is_some() {}
+    while bus
+        .policy()
+        .latest(Duration::from_millis(10))
+        .expect("drain")
+        .is_some()
+    {}
     for wait in [Duration::from_millis(150), Duration::from_millis(300)] {
         let t0 = Instant::now();
         assert!(b.pull(wait).expect("pull at EOS").is_none());
@@ -341,4 +346,23 @@ fn missing_file_and_bad_uri_are_source_errors() {
         matches!(&err, Error::Source(m) if m.contains("rtsp://127.0.0.1:9/none")),
         "{err}"
     );
+}
+
+#[test]
+fn a_queue_that_would_hold_gigabytes_is_refused_with_the_numbers() {
+    // 4K RGBA: 33 MB a frame. 1024 of them would be 34 GB.
+    let bus = started(pattern(3840, 2160, 2.0));
+    wait_policy_frames(&bus, 1);
+    let mut deep = det("deep", 64, 64);
+    deep.queue_depth = 1024;
+    let err = bus.attach(deep).unwrap_err();
+    assert!(
+        matches!(&err, Error::Spec(m) if m.contains("3840x2160") && m.contains("queue_depth <= 8")),
+        "{err:?}"
+    );
+    let mut fits = det("fits", 64, 64);
+    fits.queue_depth = 8;
+    let b = bus.attach(fits).expect("8 x 33 MB fits the budget");
+    assert!(b.pull(Duration::from_secs(5)).expect("pull").is_some());
+    bus.detach(&b).expect("detach");
 }
