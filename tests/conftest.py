@@ -19,3 +19,19 @@ def video_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
         f"filesink location={path}"
     )
     return path
+
+
+@pytest.fixture(scope="session")
+def h264_files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """What camera and NVR recordings often are: H.264 4:4:4 in MP4, H.264 in MPEG-TS."""
+    d = tmp_path_factory.mktemp("h264")
+    out = {"444.mp4": d / "h444.mp4", "ts": d / "h264.ts"}
+    gst_launch(
+        "videotestsrc num-buffers=20 ! video/x-raw,format=Y444,width=320,height=240,"
+        f"framerate=30/1 ! x264enc ! h264parse ! mp4mux ! filesink location={out['444.mp4']}"
+    )
+    gst_launch(
+        "videotestsrc num-buffers=20 ! video/x-raw,format=I420,width=320,height=240,"
+        f"framerate=30/1 ! x264enc ! h264parse ! mpegtsmux ! filesink location={out['ts']}"
+    )
+    return out

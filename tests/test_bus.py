@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import os
 import socket
 import subprocess
 import sys
@@ -404,3 +405,34 @@ def test_a_branch_queue_has_a_byte_budget():
         b = bus.attach(BranchSpec(name="ok", format="RGB", width=64, height=64, queue_depth=8))
         assert b.pull(timeout=10) is not None
         bus.detach(b)
+
+
+@pytest.mark.parametrize("kind", ["444.mp4", "ts"])
+def test_the_h264_files_people_have_play(h264_files: dict[str, Path], kind: str):
+    with CameraBus(Source.file(h264_files[kind])) as bus:
+        f = bus.policy.latest(timeout=10)
+        assert f is not None and (f.width, f.height) == (320, 240)
+
+
+def test_a_missing_decoder_is_a_source_error_naming_caps_element_and_package(
+    h264_files: dict[str, Path],
+):
+    """With every H.264 decoder ranked out (as on a host without gstreamer1.0-libav),
+    GStreamer's bare "not-linked" becomes an error a user can act on."""
+    code = (
+        "import sys\nfrom openral.bus import CameraBus, Source\n"
+        "try:\n    CameraBus(Source.file(sys.argv[1])).start()\n"
+        "except Exception as e:\n    print(type(e).__name__, e)\n"
+    )
+    ranks = "avdec_h264:NONE,openh264dec:NONE,nvh264dec:NONE,vah264dec:NONE,vaapih264dec:NONE"
+    r = subprocess.run(
+        [sys.executable, "-c", code, str(h264_files["444.mp4"])],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**os.environ, "GST_PLUGIN_FEATURE_RANK": ranks},
+    )
+    out = r.stdout
+    assert out.startswith("SourceError"), out + r.stderr
+    for part in ("video/x-h264", "high-4:4:4", "avdec_h264", "gstreamer1.0-libav"):
+        assert part in out, out

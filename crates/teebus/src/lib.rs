@@ -31,6 +31,7 @@ mod error;
 mod format;
 mod frame;
 pub mod meta;
+mod missing;
 mod pipeline;
 mod source;
 mod stats;
@@ -40,6 +41,7 @@ pub use cuda::{CudaFrame, CudaShare};
 pub use error::{Error, Result};
 pub use format::PixelFormat;
 pub use frame::Frame;
+pub use missing::MissingPlugin;
 pub use pipeline::{
     BusEvent, BusState, CameraPipeline, EventKind, Leg, PipelineOptions, OBSERVE_SINK, POLICY_SINK,
     TEE_NAME, UPLOAD_BIN,

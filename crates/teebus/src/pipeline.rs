@@ -390,6 +390,8 @@ struct Status {
     state: BusState,
     last_error: Option<String>,
     started: bool,
+    /// Video decoders decodebin found missing (their words end a source error).
+    missing: Vec<crate::MissingPlugin>,
 }
 
 struct Inner {
@@ -646,6 +648,7 @@ impl CameraPipeline {
                 state: BusState::Created,
                 last_error: None,
                 started: false,
+                missing: Vec::new(),
             }),
             events: Mutex::new(VecDeque::new()),
             events_cv: Condvar::new(),
@@ -671,6 +674,7 @@ impl CameraPipeline {
         {
             let mut st = lock(&inner.status);
             st.last_error = None;
+            st.missing.clear();
             st.state = BusState::Playing;
         }
         {
@@ -1239,6 +1243,21 @@ impl Inner {
         })
     }
 
+    /// A source error's text, led by what decoder is missing when one is (decodebin's own error
+    /// says only "not-linked" or "missing a plug-in").
+    fn with_missing_plugins(&self, text: String) -> String {
+        let st = lock(&self.status);
+        if st.missing.is_empty() {
+            return text;
+        }
+        let why: Vec<String> = st
+            .missing
+            .iter()
+            .map(crate::MissingPlugin::explain)
+            .collect();
+        format!("{} (GStreamer: {text})", why.join("; "))
+    }
+
     fn fatal(&self, message: String, origin: String) {
         {
             let mut st = lock(&self.status);
@@ -1293,6 +1312,7 @@ impl Inner {
                     );
                     return;
                 }
+                let text = self.with_missing_plugins(text);
                 if self.is_source_object(obj) {
                     let started = lock(&self.status).started;
                     if started && self.reconnects() && !self.stopping.is_set() {
@@ -1302,6 +1322,19 @@ impl Inner {
                     }
                 }
                 self.fatal(text, origin);
+            }
+            gst::MessageView::Element(_) => {
+                let Some(missing) = crate::MissingPlugin::from_message(msg) else {
+                    return;
+                };
+                if !missing.is_visual() {
+                    return; // an audio track nobody decodes stops nothing
+                }
+                self.push_event(EventKind::Warning, missing.explain(), origin, None);
+                let mut st = lock(&self.status);
+                if !st.missing.contains(&missing) && st.missing.len() < 8 {
+                    st.missing.push(missing);
+                }
             }
             gst::MessageView::Warning(w) => {
                 self.push_event(EventKind::Warning, w.error().to_string(), origin, None);
