@@ -355,7 +355,7 @@ fn a_queue_that_would_hold_gigabytes_is_refused_with_the_numbers() {
     wait_policy_frames(&bus, 1);
     let mut deep = det("deep", 64, 64);
     deep.queue_depth = 1024;
-    let err = bus.attach(deep).unwrap_err();
+    let err = bus.attach(deep).expect_err("a 34 GB queue");
     assert!(
         matches!(&err, Error::Spec(m) if m.contains("3840x2160") && m.contains("queue_depth <= 8")),
         "{err:?}"
