@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -436,3 +437,27 @@ def test_a_missing_decoder_is_a_source_error_naming_caps_element_and_package(
     assert out.startswith("SourceError"), out + r.stderr
     for part in ("video/x-h264", "high-4:4:4", "avdec_h264", "gstreamer1.0-libav"):
         assert part in out, out
+
+
+@pytest.mark.parametrize("call", ["start", "pull", "latest"])
+def test_ctrl_c_interrupts_a_blocking_call(call: str):
+    """start (waiting for a first frame that never comes), pull and latest (60 s timeouts)
+    wake for Ctrl-C: KeyboardInterrupt comes out instead of the call running its course."""
+    helper = Path(__file__).parent / "ros_helpers" / "interrupt_helper.py"
+    with socket.socket() as server:  # accepts, never answers: an HTTP camera that hangs
+        server.bind(("127.0.0.1", 0))
+        server.listen(4)
+        url = f"http://127.0.0.1:{server.getsockname()[1]}/stream.mjpg"
+        with subprocess.Popen(
+            [sys.executable, str(helper), call, url],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        ) as proc:
+            assert proc.stdout is not None
+            assert proc.stdout.readline().strip() == "BLOCKING"
+            time.sleep(1.0)  # well inside the blocking call
+            proc.send_signal(signal.SIGINT)
+            out, err = proc.communicate(timeout=30)  # the call itself would block 60 s
+    assert "INTERRUPTED" in out, out + err
+    assert proc.returncode == 0, err

@@ -425,6 +425,17 @@ pub struct NativeBus {
     gpu: Option<nvmm::Gpu>,
 }
 
+impl Drop for NativeBus {
+    /// A bus dropped without `stop()` is stopped here, with the GIL released while it waits for
+    /// GStreamer's threads (which may need it to finish a Python-side pull).
+    fn drop(&mut self) {
+        let inner = &self.inner;
+        Python::attach(|py| {
+            let _ = py.detach(|| inner.stop());
+        });
+    }
+}
+
 #[pymethods]
 impl NativeBus {
     #[new]
@@ -487,8 +498,27 @@ impl NativeBus {
         self.gpu.as_ref().map(|g| g.ordinal())
     }
 
+    /// Starts and waits for the first frame; Ctrl-C interrupts the wait (KeyboardInterrupt).
     fn start(&self, py: Python<'_>) -> PyResult<()> {
-        crate::errors::guard(|| py.detach(|| self.inner.start()).map_err(errors::bus))
+        crate::errors::guard(|| {
+            let signal: std::sync::Mutex<Option<PyErr>> = std::sync::Mutex::new(None);
+            let interrupted = || {
+                // Python runs signal handlers only with the GIL, on the main thread: take it
+                // for a moment every few milliseconds of the wait.
+                Python::attach(|py| match py.check_signals() {
+                    Ok(()) => false,
+                    Err(e) => {
+                        *signal.lock().unwrap_or_else(|p| p.into_inner()) = Some(e);
+                        true
+                    }
+                })
+            };
+            let started = py.detach(|| self.inner.start_until(interrupted));
+            if let Some(e) = signal.into_inner().unwrap_or_else(|p| p.into_inner()) {
+                return Err(e);
+            }
+            started.map_err(errors::bus)
+        })
     }
     fn stop(&self, py: Python<'_>) -> PyResult<()> {
         crate::errors::guard(|| py.detach(|| self.inner.stop()).map_err(errors::bus))

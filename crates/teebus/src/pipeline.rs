@@ -24,7 +24,7 @@ use crate::stats::{ArrivalCounter, LegStats};
 use crate::tee::{
     build_leg, install_rate_limit, Branch, BranchSpec, LegMemory, Memory, Resize, TeeManager,
 };
-use crate::{Error, Frame, PixelFormat, Result, SourceSpec};
+use crate::{Error, Frame, PixelFormat, Result, SourceSpec, CAT};
 use gst::prelude::*;
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -202,6 +202,9 @@ impl Leg {
         self.counter.reset();
     }
 }
+
+/// How long stopping waits for detached branches to be torn down before it goes on.
+const TEARDOWN_WAIT: Duration = Duration::from_secs(5);
 
 /// How often a wait at end of stream looks whether frames flow again (a looping file or a
 /// rebuilt source clears the end of stream).
@@ -663,6 +666,13 @@ impl CameraPipeline {
 
     /// Starts the pipeline and waits for the first source frame (or the source's failure).
     pub fn start(&self) -> Result<()> {
+        self.start_until(|| false)
+    }
+
+    /// [`CameraPipeline::start`] that gives up when `interrupted()` turns true while it waits
+    /// for the first frame (a Ctrl-C in a binding): the bus is stopped and
+    /// [`Error::State`] says so.
+    pub fn start_until(&self, interrupted: impl Fn() -> bool) -> Result<()> {
         let inner = &self.inner;
         {
             let st = lock(&inner.status);
@@ -731,6 +741,12 @@ impl CameraPipeline {
                     inner.opts.start_timeout.as_secs_f64()
                 ))));
             }
+            if interrupted() {
+                return Err(self.fail_start(Error::State(format!(
+                    "{}: start interrupted while waiting for the first frame",
+                    inner.spec.describe()
+                ))));
+            }
             std::thread::sleep(Duration::from_millis(2));
         }
     }
@@ -768,7 +784,13 @@ impl CameraPipeline {
             }
             src.restart_at = None;
         }
-        inner.tees.settle(Duration::from_secs(5));
+        if !inner.tees.settle(TEARDOWN_WAIT) {
+            gst::warning!(
+                CAT,
+                "stop: detached branches still tearing down after {:?}; going on",
+                TEARDOWN_WAIT
+            );
+        }
         let res = {
             let _topology = inner.tees.topology_exclusive();
             if let Some(bin) = inner.current_source_bin() {
@@ -777,7 +799,14 @@ impl CameraPipeline {
             inner.pipeline.set_state(gst::State::Null)
         };
         inner.tees.detach_all();
-        inner.tees.settle(Duration::from_secs(5));
+        if !inner.tees.settle(TEARDOWN_WAIT) {
+            gst::warning!(
+                CAT,
+                "stop: {} branch bin(s) not torn down after {:?} (a consumer holding frames?)",
+                inner.tees.pending(),
+                TEARDOWN_WAIT
+            );
+        }
         if let Some(t) = lock(&self.bus_thread).take() {
             let _ = t.join();
         }

@@ -637,6 +637,12 @@ impl TeeManager {
         self.reaper.settle(timeout)
     }
 
+    /// Detached branch bins not torn down yet.
+    pub fn pending(&self) -> usize {
+        let (lock, _) = &*self.reaper.pending;
+        *lock.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
     fn lock(&self) -> std::sync::MutexGuard<'_, HashMap<String, Branch>> {
         // A panic while holding this lock cannot leave the map half-updated: keep using it.
         self.branches.lock().unwrap_or_else(|p| p.into_inner())
