@@ -105,7 +105,8 @@ def test_isolation_unread_slow_and_raising_consumers(live60: CameraBus):
     assert s.received >= frames_made - 3, (s, frames_made)
     assert unread.stats().dropped > 50 and unread.stats().delivered == 0
     assert slow.stats().dropped > 50 and slow.stats().delivered >= 5
-    assert consumer.calls > 10 and len(consumer.errors) == consumer.calls
+    assert consumer.calls > 10 and consumer.error_count == consumer.calls
+    assert len(consumer.errors) == min(consumer.calls, consumer.KEEP_ERRORS)
     assert consumer.running
     consumer.stop()
     for b in (unread, slow, raising):

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -285,15 +286,22 @@ class Leg:
 
 
 class Consumer:
-    """A Python thread that pulls a branch and calls a function on every frame.
+    """A Python thread that pulls a branch and calls a function on every frame; a context
+    manager that stops it.
 
-    An exception in the function is logged and counted; it never reaches the bus.
+    An exception in the function is counted (:attr:`error_count`), the last few kept
+    (:attr:`errors`) and the first logged; it never reaches the bus, and a function that fails
+    on every frame costs neither memory nor a log line per frame.
     """
+
+    #: How many of the latest exceptions :attr:`errors` keeps.
+    KEEP_ERRORS = 16
 
     def __init__(self, branch: Branch, fn: Callable[[Frame], object], stop_on_error: bool):
         self.branch = branch
         self.calls = 0
-        self.errors: list[BaseException] = []
+        self.error_count = 0
+        self.errors: deque[BaseException] = deque(maxlen=self.KEEP_ERRORS)
         self._fn = fn
         self._stop_on_error = stop_on_error
         self._stop = threading.Event()
@@ -314,10 +322,20 @@ class Consumer:
             try:
                 self._fn(frame)
             except Exception as e:  # the consumer's bug stays in the consumer
-                self.errors.append(e)
-                log.warning("consumer of branch %s raised: %r", self.branch.name, e)
+                # Kept without its traceback: that would hold this frame (and its buffer pool,
+                # with the pool's file descriptors) until a garbage collection.
+                self.errors.append(e.with_traceback(None))
+                self.error_count += 1
+                if self.error_count == 1:
+                    log.warning(
+                        "consumer of branch %s raised: %r (further errors are counted)",
+                        self.branch.name,
+                        e,
+                    )
                 if self._stop_on_error:
                     return
+            finally:
+                del frame  # the buffer goes back to its pool now, not at the next pull
 
     @property
     def running(self) -> bool:
@@ -328,6 +346,19 @@ class Consumer:
         """Stops pulling and waits for the thread."""
         self._stop.set()
         self._thread.join(timeout)
+        if self.error_count > 1:
+            log.warning("consumer of branch %s raised %d times", self.branch.name, self.error_count)
+
+    def __enter__(self) -> Consumer:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.stop()
 
 
 class Branch:
