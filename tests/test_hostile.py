@@ -402,3 +402,53 @@ def test_the_grounding_parser_is_linear_on_pathological_answers(unit: str) -> No
 
     text = unit * ((1 << 20) // len(unit))
     assert parse_grounding_answer(text, 640, 480) == []
+
+
+_BUNDLED = sorted((REPO / "python" / "openral" / "rskills").glob("*/rskill.yaml"))
+_hostile_yaml_values = st.sampled_from(
+    ["", "~", "null", "[]", "{}", "-1", "1e999", ".nan", "'x'", "[1, [2, [3]]]", "*alias", "&a x"]
+) | _texts.map(json.dumps)
+
+
+@st.composite
+def _mutated_manifest(draw: Any) -> str:
+    """A bundled rskill.yaml with a few lines deleted, duplicated, re-indented or given a
+    hostile value."""
+    lines = draw(st.sampled_from(_BUNDLED)).read_text().splitlines()
+    for _ in range(draw(st.integers(1, 4))):
+        if not lines:
+            break
+        i = draw(st.integers(0, len(lines) - 1))
+        op = draw(st.sampled_from(["delete", "duplicate", "indent", "value", "insert"]))
+        if op == "delete":
+            del lines[i]
+        elif op == "duplicate":
+            lines.insert(i, lines[i])
+        elif op == "indent":
+            lines[i] = " " * draw(st.integers(0, 6)) + lines[i].lstrip()
+        elif op == "value" and ":" in lines[i]:
+            key = lines[i].split(":", 1)[0]
+            lines[i] = f"{key}: {draw(_hostile_yaml_values)}"
+        else:
+            lines.insert(i, draw(_texts))
+    return "\n".join(lines) + "\n"
+
+
+@settings(max_examples=300, deadline=None, derandomize=True)
+@given(text=_mutated_manifest())
+def test_a_mutated_manifest_loads_or_is_a_manifest_error(text: str) -> None:
+    import tempfile
+
+    from openral.schemas import load_manifest
+
+    with tempfile.TemporaryDirectory() as tmp:
+        skill = Path(tmp) / "mutant"
+        skill.mkdir()
+        (skill / "rskill.yaml").write_text(text)
+        (skill / "coco80.names").write_text("person\ncup\n")
+        try:
+            load_manifest(skill)
+        except openral.ManifestError as e:
+            assert e.errors and str(skill) in str(e)
+            for problem in e.errors:
+                assert problem.code and problem.message
