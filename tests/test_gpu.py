@@ -272,6 +272,44 @@ def test_kernel_equals_the_cpu_tier_preprocessing_on_photos(name: str, resize: s
     )
 
 
+@needs_kernel
+def test_a_held_tensor_is_never_overwritten_by_later_runs():
+    """Each run writes a buffer no returned tensor still holds: a tensor kept from frame 1 keeps
+    frame 1's values while frame 2 and 3 are preprocessed; with every buffer held, a run is
+    refused instead of allocating without end."""
+    args = (64, 64, "RGB", 1 / 255, [0.0, 0.0, 0.0], [1.0, 1.0, 1.0], "stretch", 0)
+    pre = _native.GpuPreprocessor(*args)
+    frames = [photo(n) for n in ("coffee", "astronaut", "rocket")]
+    held = [pre.run_host(f, "RGB") for f in frames]
+    assert len({t.ptr for t in held}) == 3
+    for t, f in zip(held, frames, strict=True):
+        assert float(np.abs(t.to_numpy() - _native.preprocess(f, *args)).max()) <= 1e-5
+    more = [pre.run_host(frames[0], "RGB") for _ in range(5)]  # 8 buffers held now
+    with pytest.raises(GpuError, match="still referenced"):
+        pre.run_host(frames[0], "RGB")
+    ptrs = {t.ptr for t in held + more}
+    del held, more
+    assert pre.run_host(frames[0], "RGB").ptr in ptrs  # a released buffer serves again
+
+
+@needs_kernel
+def test_a_raw_stream_handle_is_refused_a_stream_object_taken():
+    args = (64, 64, "RGB", 1 / 255, [0.0, 0.0, 0.0], [1.0, 1.0, 1.0], "stretch", 0)
+    pre = _native.GpuPreprocessor(*args)
+    img = photo("coffee")
+    for bad in (0xDEAD_BEEF, -1, 2**70):
+        with pytest.raises(GpuError, match="raw stream handle"):
+            pre.run_host(img, "RGB", bad)
+    with pytest.raises(GpuError, match="not a CUDA stream"):
+        pre.run_host(img, "RGB", "stream")
+    assert pre.run_host(img, "RGB", 0).stream == 0
+    assert pre.run_host(img, "RGB", None).stream == 0
+    torch = pytest.importorskip("torch", reason="torch: a stream object to pass")
+    s = torch.cuda.Stream()
+    t = pre.run_host(img, "RGB", s)
+    assert t.stream == s.cuda_stream
+
+
 @needs_gpu
 def test_dlpack_hands_torch_the_same_device_memory(gpu_nanodet: Any):
     import torch

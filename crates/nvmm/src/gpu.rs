@@ -332,9 +332,8 @@ impl DeviceTensor {
         self.buffer.device
     }
 
-    /// A DLPack view that keeps the memory alive until its deleter runs. The data is the
-    /// preprocessor's output buffer: the next [`Preprocessor::run`] overwrites it, so consume
-    /// the tensor (on the same stream) before launching again.
+    /// A DLPack view that keeps the memory alive until its deleter runs. While it (or this
+    /// tensor) is held, no later [`Preprocessor::run`] writes this memory.
     pub fn to_dlpack(&self) -> DlPack {
         DlPack::new(self.buffer.clone(), self.shape, self.dtype)
     }
@@ -424,6 +423,37 @@ pub enum KernelBuild {
     Ptx((u32, u32)),
 }
 
+/// The most output buffers one preprocessor keeps: tensors it returned that are still held
+/// (by Python, a DLPack consumer) are never overwritten, so a run while all of them are held
+/// is refused instead of allocating without end.
+pub const MAX_OUTPUTS: usize = 8;
+
+/// Makes `current` a buffer nobody else holds: itself when no returned tensor references it,
+/// else a free spare, else a new one from `make` (at most `max` in all); the held one joins
+/// the spares.
+fn rotate_free<T>(
+    current: &mut Arc<T>,
+    spares: &mut Vec<Arc<T>>,
+    max: usize,
+    make: impl FnOnce() -> Result<T>,
+) -> Result<()> {
+    if Arc::strong_count(current) == 1 {
+        return Ok(());
+    }
+    let free = match spares.iter().position(|b| Arc::strong_count(b) == 1) {
+        Some(i) => spares.swap_remove(i),
+        None if spares.len() + 1 < max => Arc::new(make()?),
+        None => {
+            return Err(Error::Unsupported(format!(
+                "all {max} output tensors of this preprocessor are still referenced: release \
+                 one (drop the tensor or its DLPack capsule) before preprocessing again"
+            )))
+        }
+    };
+    spares.push(std::mem::replace(current, free));
+    Ok(())
+}
+
 /// The preprocessing kernel, loaded on one GPU, with its output tensor.
 #[derive(Debug)]
 pub struct Preprocessor {
@@ -431,7 +461,10 @@ pub struct Preprocessor {
     params: PreprocessParams,
     module: Module,
     build: KernelBuild,
+    /// What the next run writes: a buffer no tensor returned earlier still holds.
     output: DeviceTensor,
+    /// Output buffers of earlier runs (held by their tensors, or free again).
+    spares: Vec<Arc<DeviceBuffer>>,
     /// Device copy of the last host frame given to [`Preprocessor::run_host`].
     staging: Option<DeviceBuffer>,
 }
@@ -489,6 +522,7 @@ impl Preprocessor {
             module,
             build,
             output,
+            spares: Vec::new(),
             staging: None,
         })
     }
@@ -607,6 +641,13 @@ impl Preprocessor {
         if surface.format() == SurfaceFormat::Nv12 {
             args.src_uv = surface.plane_ptr(1);
         }
+        let (gpu, bytes) = (&self.gpu, self.output.buffer.bytes);
+        rotate_free(
+            &mut self.output.buffer,
+            &mut self.spares,
+            MAX_OUTPUTS,
+            || DeviceBuffer::alloc(gpu, bytes),
+        )?;
         args.dst = self.output.ptr();
         let mut params = [(&mut args as *mut KernelArgs).cast::<c_void>()];
         let function = self.module.function;
@@ -667,6 +708,38 @@ mod tests {
                 assert!(matches!(e, Error::NoDriver(_) | Error::Cuda(_)), "{e:?}");
             }
         }
+    }
+
+    #[test]
+    #[allow(clippy::unwrap_used)]
+    fn outputs_still_held_are_never_reused() {
+        let mut current = Arc::new(0u32);
+        let mut spares = Vec::new();
+        let mut made = 0;
+        let mut make = || -> Result<u32> {
+            made += 1;
+            Ok(made)
+        };
+        // Nobody holds the output: it is reused.
+        rotate_free(&mut current, &mut spares, 3, &mut make).unwrap();
+        assert_eq!((*current, spares.len()), (0, 0));
+        // A returned tensor holds it: the next run writes a new buffer.
+        let held0 = current.clone();
+        rotate_free(&mut current, &mut spares, 3, &mut make).unwrap();
+        assert_eq!((*current, spares.len()), (1, 1));
+        let held1 = current.clone();
+        rotate_free(&mut current, &mut spares, 3, &mut make).unwrap();
+        assert_eq!(*current, 2);
+        // All three held: refused, nothing overwritten.
+        let held2 = current.clone();
+        let err = rotate_free(&mut current, &mut spares, 3, &mut make).unwrap_err();
+        assert!(matches!(&err, Error::Unsupported(m) if m.contains("still referenced")));
+        assert_eq!((*held0, *held1, *held2), (0, 1, 2));
+        // One released: its buffer comes back.
+        drop(held0);
+        rotate_free(&mut current, &mut spares, 3, &mut make).unwrap();
+        assert_eq!(*current, 0);
+        assert_eq!(made, 2);
     }
 
     #[test]

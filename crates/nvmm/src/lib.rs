@@ -77,6 +77,7 @@ pub use dlpack::DlPack;
 pub use error::{Error, Result};
 pub use gpu::{
     devices, driver_present, DeviceInfo, DeviceTensor, Gpu, KernelBuild, Preprocessor, Stream,
+    MAX_OUTPUTS,
 };
 pub use params::{
     ColorOrder, ContentBox, DType, PreprocessConfig, PreprocessParams, ResizeMode, Transform,

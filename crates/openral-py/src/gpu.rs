@@ -436,13 +436,19 @@ impl GpuPreprocessor {
         })
     }
 
-    /// Launches the kernel on `frame` (in place, on `stream`; 0 = the legacy default stream,
-    /// e.g. `torch.cuda.current_stream().cuda_stream` otherwise) and returns the output tensor,
-    /// which keeps the frame mapped. The output buffer is reused by the next run: consume the
-    /// tensor (on the same stream) first.
-    #[pyo3(signature = (frame, stream=0))]
-    fn run(&self, py: Python<'_>, frame: Py<CudaFrame>, stream: u64) -> PyResult<DeviceTensor> {
+    /// Launches the kernel on `frame` (in place, on `stream`: a stream object such as
+    /// `torch.cuda.current_stream()`, or 0/None for the legacy default stream) and returns
+    /// the output tensor, which keeps the frame mapped. While the tensor is held, later runs
+    /// write other buffers (at most `nvmm::MAX_OUTPUTS` in all).
+    #[pyo3(signature = (frame, stream=None))]
+    fn run(
+        &self,
+        py: Python<'_>,
+        frame: Py<CudaFrame>,
+        stream: Option<&Bound<'_, PyAny>>,
+    ) -> PyResult<DeviceTensor> {
         crate::errors::guard(|| {
+            let stream = stream_arg(stream)?;
             let f = frame.get().inner.clone();
             let fmt = surface_format(f.format.as_str())?;
             let tensor = py
@@ -480,15 +486,16 @@ impl GpuPreprocessor {
 
     /// Runs the kernel on a host frame uploaded first (tests and the copy-path baseline):
     /// `frame` is HxWxC uint8 (RGB/BGR/RGBA/BGRA/RGBx/BGRx by `input_format`).
-    #[pyo3(signature = (frame, input_format="RGB", stream=0))]
+    #[pyo3(signature = (frame, input_format="RGB", stream=None))]
     fn run_host(
         &self,
         py: Python<'_>,
         frame: numpy::PyReadonlyArray3<'_, u8>,
         input_format: &str,
-        stream: u64,
+        stream: Option<&Bound<'_, PyAny>>,
     ) -> PyResult<DeviceTensor> {
         crate::errors::guard(|| {
+            let stream = stream_arg(stream)?;
             let fmt = surface_format(input_format)?;
             let shape = frame.shape().to_vec();
             let bytes = frame.as_slice().map_err(|e| {
@@ -520,6 +527,42 @@ impl GpuPreprocessor {
             })
         })
     }
+}
+
+/// A CUDA stream from Python: `None` or `0` (the legacy default stream), `1` / `2` (the legacy
+/// and per-thread default streams), or a stream object — torch's (`.cuda_stream`), CuPy's
+/// (`.ptr`), or one speaking the `__cuda_stream__` protocol. Any other raw integer is refused:
+/// a made-up handle given to the driver is undefined behaviour, not an error.
+pub(crate) fn stream_arg(obj: Option<&Bound<'_, PyAny>>) -> PyResult<u64> {
+    let bad = |why: String| errors::gpu(nvmm::Error::Unsupported(why));
+    let Some(obj) = obj.filter(|o| !o.is_none()) else {
+        return Ok(0);
+    };
+    if let Ok(raw) = obj.extract::<i128>() {
+        return match raw {
+            0..=2 => Ok(raw as u64),
+            _ => Err(bad(format!(
+                "stream {raw:#x}: a raw stream handle is not accepted (it cannot be checked); \
+                 pass the stream object (torch.cuda.Stream, cupy.cuda.Stream, or one with \
+                 __cuda_stream__), or 0 for the default stream"
+            ))),
+        };
+    }
+    let handle = if obj.hasattr("__cuda_stream__")? {
+        let (_version, handle): (i64, u64) = obj.call_method0("__cuda_stream__")?.extract()?;
+        handle
+    } else if obj.hasattr("cuda_stream")? {
+        obj.getattr("cuda_stream")?.extract::<u64>()?
+    } else if obj.hasattr("ptr")? {
+        obj.getattr("ptr")?.extract::<u64>()?
+    } else {
+        let ty = obj.get_type().name()?.to_string();
+        return Err(bad(format!(
+            "stream: a {ty} is not a CUDA stream (torch.cuda.Stream, cupy.cuda.Stream, an \
+             object with __cuda_stream__, or 0)"
+        )));
+    };
+    Ok(handle)
 }
 
 impl GpuPreprocessor {

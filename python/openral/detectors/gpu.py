@@ -311,11 +311,13 @@ class GpuZeroCopyDetector(Detector):
             "operators on the device tensor through DLPack"
         )
 
-    def _stream(self) -> int:
+    def _stream(self) -> Any:
+        """The stream the engine runs on: torch's current one (the object, which the native
+        layer reads the handle from), else 0, the default stream."""
         if self._graph is not None:
             import torch
 
-            return int(torch.cuda.current_stream(self.device).cuda_stream)
+            return torch.cuda.current_stream(self.device)
         return 0
 
     def _infer(self, tensor: _native.DeviceTensor) -> list[Any]:
