@@ -623,3 +623,75 @@ def test_the_action_in_process_with_any_number_of_planners(domain: int, tmp_path
         st = runner.status()
         assert st.activation >= 6 and st.state.value in ("stopped", "idle")
         assert bus.branches() == []
+
+
+# -- Fast DDS shared memory: who can read the frames, and what killed processes leave --------
+
+
+@needs_ros
+def test_stale_segments_are_removed_and_live_ones_kept(tmp_path: Path):
+    import fcntl
+
+    from openral.ros import fastdds
+
+    for name in ("fastrtps_dead", "fastdds_port7011", "fastrtps_live", "other"):
+        (tmp_path / name).write_bytes(b"x" * 64)
+        (tmp_path / f"{name}_el").write_bytes(b"")
+    (tmp_path / "sem.fastdds_port7011_mutex").write_bytes(b"")
+    live = os.open(tmp_path / "fastrtps_live_el", os.O_RDWR)
+    try:
+        fcntl.flock(live, fcntl.LOCK_EX)  # what a live participant holds
+        removed = fastdds.clean_stale_segments(tmp_path)
+    finally:
+        os.close(live)
+    assert sorted(removed) == sorted(
+        [
+            "fastrtps_dead",
+            "fastrtps_dead_el",
+            "fastdds_port7011",
+            "fastdds_port7011_el",
+            "sem.fastdds_port7011_mutex",
+        ]
+    )
+    left = sorted(p.name for p in tmp_path.iterdir())
+    assert left == ["fastrtps_live", "fastrtps_live_el", "other", "other_el"]
+
+
+@needs_ros
+def test_the_bridges_segments_are_readable_by_its_user_only(domain: int, peer_factory: Any):
+    """Fast DDS makes them 0644; after start the ones this process owns are 0600, and a peer of
+    the same user still gets every message."""
+    import stat
+
+    from openral.bus import CameraBus, Source
+
+    peer = peer_factory("--objects", OBJECTS)
+    with CameraBus(Source.test_pattern(320, 240, 10)) as bus:
+        bridge = ros.start_ros(bus, None, image_fps=5)
+        try:
+            from openral.schemas import ObjectsMetadata
+
+            wait_for(lambda: bridge.stats().objects_subscribers >= 1, 10, "the peer to match")
+
+            def world_readable() -> list[Path]:
+                mapped = {
+                    Path(line.split()[-1])
+                    for line in Path("/proc/self/maps").read_text().splitlines()
+                    if "/dev/shm/fast" in line
+                }
+                assert mapped, "no shared-memory segment mapped"
+                return [
+                    p
+                    for p in mapped
+                    if p.exists()
+                    and p.stat().st_uid == os.getuid()
+                    and stat.S_IMODE(p.stat().st_mode) & 0o077
+                ]
+
+            wait_for(lambda: not world_readable(), 10, "every segment of ours to be 0600")
+            meta = ObjectsMetadata(stamp_ns=1, frame_id="cam0", sensor_id="cam0", model_id="m")
+            for _ in range(5):
+                bridge.publish_objects(meta)
+        finally:
+            bridge.stop()
+    assert len(peer.result()["objects"]) == 5

@@ -87,6 +87,9 @@ IMAGE_TOPIC = "openral/camera/{sensor_id}/image_raw"
 QUERY_TOPIC = DETECTOR_QUERY_TOPIC.lstrip("/")
 """The ``std_msgs/String`` topic that retargets the open-vocabulary detector."""
 
+SHM_RESTRICT_PERIOD_S = 2.0
+"""How often the bridge makes newly mapped shared-memory segments of its user private."""
+
 OBJECTS_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
     depth=10,
@@ -176,6 +179,10 @@ class RosBridgeConfig:
             path: that profile file.
         flush_timeout_s: How long :meth:`RosBridge.stop` waits for reliable data to be
             acknowledged.
+        shm_private: Make the Fast DDS shared-memory segments this process owns readable by
+            its user only (Fast DDS makes them world-readable; see :mod:`openral.ros.fastdds`).
+        clean_stale_shm: Remove this user's shared-memory segments that no live participant
+            holds (left by killed processes) before starting.
     """
 
     node_name: str = "openral"
@@ -189,6 +196,8 @@ class RosBridgeConfig:
     domain_id: int | None = None
     fastdds_profile: bool | str | Path = True
     flush_timeout_s: float = 2.0
+    shm_private: bool = True
+    clean_stale_shm: bool = True
 
 
 @dataclass(frozen=True)
@@ -373,6 +382,8 @@ class RosBridge:
             assert self.bus is not None
             first = self.bus.observability.latest(timeout=first_frame_timeout)
         self._apply_profile(first)
+        if self.config.clean_stale_shm:
+            fastdds.clean_stale_segments()
         self._stop.clear()
         ctx = Context()
         rclpy.init(
@@ -404,6 +415,8 @@ class RosBridge:
         else:
             executor = SingleThreadedExecutor(context=ctx)
         executor.add_node(node)
+        if self.config.shm_private:
+            fastdds.restrict_own_segments()  # made when the participant was created
         self._context, self._node, self._executor = ctx, node, executor
         self._spin_thread = threading.Thread(
             target=self._spin, name="openral-ros-spin", daemon=True
@@ -564,6 +577,7 @@ class RosBridge:
     def _spin(self) -> None:
         executor = self._executor
         assert executor is not None
+        next_restrict = time.monotonic() + SHM_RESTRICT_PERIOD_S
         while not self._stop.is_set():
             try:
                 executor.spin_once(timeout_sec=0.1)
@@ -571,6 +585,10 @@ class RosBridge:
                 return
             except Exception as e:  # keep spinning: one bad callback must not end the node
                 log.warning("ROS executor: %r", e)
+            if self.config.shm_private and time.monotonic() >= next_restrict:
+                # Segments appear as peers are discovered (theirs, mapped here to read them).
+                fastdds.restrict_own_segments()
+                next_restrict = time.monotonic() + SHM_RESTRICT_PERIOD_S
 
     def _handle_query(self, msg: String) -> None:
         text = str(msg.data)

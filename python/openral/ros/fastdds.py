@@ -9,6 +9,17 @@ every frame; with a segment holding a few frames, 720p30 arrives whole in a few 
 (``fastdds_profile.xml``, 16 MiB) or, for frames that need more, at a generated one; a profile the
 user chose (the variable already set) is left alone.
 
+Who can read the frames. Fast DDS creates its shared-memory segments in ``/dev/shm`` with mode
+0644 whatever the umask (checked: a umask of 077 changes only the lock files), so any local user
+could map a segment and read the camera frames in it. :func:`restrict_own_segments` makes the
+segments of its user that this process maps 0600 after the bridge starts (processes of the
+same user, the usual ROS set-up, are unaffected; another user's node then gets nothing through
+shared memory; the bridge repeats this every few seconds, for segments of peers discovered later);
+``RosBridgeConfig(shm_private=False)`` leaves them as Fast DDS made them. And a
+participant killed with SIGKILL leaves its segments behind: :func:`clean_stale_segments`
+removes this user's segments no live participant holds (each holds a ``flock`` on its
+``*_el`` file), as ``fastdds shm clean`` does, before the bridge starts.
+
 Example:
     >>> segment_bytes_for(1280 * 720 * 3) == SHIPPED_SEGMENT_BYTES
     True
@@ -18,8 +29,11 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import logging
 import os
+import stat
 import tempfile
 import threading
 from pathlib import Path
@@ -31,7 +45,9 @@ __all__ = [
     "SHIPPED_PROFILE",
     "SHIPPED_SEGMENT_BYTES",
     "apply_fastdds_profile",
+    "clean_stale_segments",
     "profile_xml",
+    "restrict_own_segments",
     "segment_bytes_for",
     "use_profile_file",
 ]
@@ -134,3 +150,79 @@ def use_profile_file(path: Path) -> Path:
         os.environ[PROFILE_ENV] = os.environ[_LEGACY_ENV] = str(path)
         _applied, _applied_segment = path, None
         return path
+
+
+SHM_DIR = Path("/dev/shm")
+# Fast DDS 2.x names its files fastrtps_*, 3.x fastdds_*.
+_SEGMENT_PREFIXES = ("fastrtps_", "fastdds_")
+
+
+def _ours(path: Path) -> bool:
+    try:
+        st = path.lstat()
+    except OSError:
+        return False
+    return stat.S_ISREG(st.st_mode) and st.st_uid == os.getuid()
+
+
+def clean_stale_segments(shm_dir: Path = SHM_DIR) -> list[str]:
+    """Removes this user's Fast DDS segments that no live participant holds.
+
+    A participant keeps an exclusive ``flock`` on each segment's ``<name>_el`` file while it
+    uses the segment; one killed without cleaning up leaves both files (and a port's
+    ``sem.<name>_mutex``). Only regular files of this user are touched.
+
+    Returns:
+        The names removed.
+    """
+    removed: list[str] = []
+    for el in sorted(shm_dir.glob("*_el")):
+        name = el.name.removesuffix("_el")
+        if not name.startswith(_SEGMENT_PREFIXES) or not _ours(el):
+            continue
+        try:
+            fd = os.open(el, os.O_RDWR | os.O_NOFOLLOW | os.O_CLOEXEC)
+        except OSError:
+            continue
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                continue  # held: a live participant uses it
+            for victim in (shm_dir / name, shm_dir / f"sem.{name}_mutex", el):
+                if _ours(victim):
+                    with contextlib.suppress(OSError):
+                        victim.unlink()
+                        removed.append(victim.name)
+        finally:
+            os.close(fd)
+    if removed:
+        log.info("Fast DDS: removed %d stale shared-memory file(s)", len(removed))
+    return removed
+
+
+def restrict_own_segments(shm_dir: Path = SHM_DIR) -> list[str]:
+    """Makes the Fast DDS segments this process has mapped that belong to its user readable by
+    that user only (0600): the camera frames in them are then out of other local users' reach
+    (the user's own other processes, peers of this one, keep their access).
+
+    Returns:
+        The names changed.
+    """
+    changed: list[str] = []
+    try:
+        maps = Path("/proc/self/maps").read_text()
+    except OSError:
+        return changed
+    seen: set[str] = set()
+    for line in maps.splitlines():
+        path = line.split(maxsplit=5)[-1] if line.count(" ") >= 5 else ""
+        p = Path(path)
+        if p.parent != shm_dir or not p.name.startswith(_SEGMENT_PREFIXES) or path in seen:
+            continue
+        seen.add(path)
+        if _ours(p) and stat.S_IMODE(p.stat().st_mode) & 0o077:
+            with contextlib.suppress(OSError):
+                p.chmod(0o600)
+                changed.append(p.name)
+    return changed
