@@ -452,3 +452,18 @@ def test_a_mutated_manifest_loads_or_is_a_manifest_error(text: str) -> None:
             assert e.errors and str(skill) in str(e)
             for problem in e.errors:
                 assert problem.code and problem.message
+
+
+@pytest.mark.parametrize("pattern", ["nonsense", "ball\0x", "", "smpte;rm"])
+def test_an_unknown_test_pattern_is_a_spec_error_naming_the_known_ones(pattern: str) -> None:
+    from openral.bus import CameraBus, Source
+
+    with pytest.raises(openral.SpecError, match="test pattern .* is unknown.*smpte"):
+        CameraBus(Source.test_pattern(64, 48, 30, pattern=pattern)).start()  # it panicked
+
+
+def test_a_huge_model_input_is_a_detector_error() -> None:
+    frame = np.zeros((4, 4, 3), np.uint8)
+    norm = ([0.0, 0.0, 0.0], [1.0, 1.0, 1.0])
+    with pytest.raises(openral.DetectorError, match="too large"):  # numpy's allocation panicked
+        _native.preprocess(frame, 10**6, 10**6, "RGB", 1.0, *norm, "stretch", 0)

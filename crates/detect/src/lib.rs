@@ -88,7 +88,7 @@ pub use decode::{
 pub use error::{Error, Result};
 pub use preprocess::{
     preprocess, ColorOrder, ContentBox, ImageView, PixelFormat, PreprocessConfig, Preprocessor,
-    ResizeMode, Transform,
+    ResizeMode, Transform, MAX_INPUT_SIDE,
 };
 pub use runner::{DetectorRunner, FrameDetections, RunnerStats};
 pub use runtime::RuntimeInfo;

@@ -215,6 +215,10 @@ impl<'a> ImageView<'a> {
     }
 }
 
+/// The largest model input side a preprocessing config may ask for: detectors take 320 to 1280,
+/// and beyond this the fp32 tensor alone passes 200 MB, a mistake rather than a model.
+pub const MAX_INPUT_SIDE: usize = 4096;
+
 /// What the model wants its input to look like.
 #[derive(Clone, Debug, PartialEq)]
 pub struct PreprocessConfig {
@@ -307,6 +311,12 @@ impl PreprocessConfig {
         if self.width == 0 || self.height == 0 {
             return bad(format!(
                 "model input size {}x{} is empty",
+                self.width, self.height
+            ));
+        }
+        if self.width > MAX_INPUT_SIDE || self.height > MAX_INPUT_SIDE {
+            return bad(format!(
+                "model input size {}x{} is too large (each side at most {MAX_INPUT_SIDE})",
                 self.width, self.height
             ));
         }

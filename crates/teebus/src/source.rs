@@ -99,6 +99,36 @@ fn check_size(what: &str, width: u32, height: u32) -> Result<()> {
     Ok(())
 }
 
+/// A `videotestsrc` pattern must be one of its enum's nicks: GStreamer's own string setter
+/// panics on an unknown one.
+fn check_pattern(pattern: &str) -> Result<()> {
+    let unknown = |known: &str| {
+        Error::Spec(format!(
+            "test pattern '{pattern}' is unknown (one of: {known})"
+        ))
+    };
+    if pattern.is_empty()
+        || !pattern
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+    {
+        return Err(unknown("smpte, snow, black, white, ball, ..."));
+    }
+    let src = make("videotestsrc", None)?;
+    let Some(class) = src
+        .find_property("pattern")
+        .and_then(|p| p.downcast::<gst::glib::ParamSpecEnum>().ok())
+        .map(|p| p.enum_class())
+    else {
+        return Err(Error::Gst("videotestsrc has no pattern enum".into()));
+    };
+    if class.value_by_nick(pattern).is_some() {
+        return Ok(());
+    }
+    let known: Vec<&str> = class.values().iter().map(|v| v.nick()).collect();
+    Err(unknown(&known.join(", ")))
+}
+
 fn check_fps(what: &str, fps: f64) -> Result<()> {
     if !fps.is_finite() || fps <= 0.0 || fps > 1000.0 {
         return Err(Error::Spec(format!(
@@ -177,10 +207,15 @@ impl SourceSpec {
     pub fn validate(&self) -> Result<()> {
         match self {
             SourceSpec::TestPattern {
-                width, height, fps, ..
+                width,
+                height,
+                fps,
+                pattern,
+                ..
             } => {
                 check_size("test pattern", *width, *height)?;
-                check_fps("test pattern", *fps)
+                check_fps("test pattern", *fps)?;
+                check_pattern(pattern)
             }
             SourceSpec::Uri { uri, .. } => {
                 if !uri_is_valid(uri) {
