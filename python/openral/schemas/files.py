@@ -22,6 +22,8 @@ import os
 import stat
 from pathlib import Path
 
+from openral.sidecar.protocol import file_type
+
 __all__ = [
     "MAX_LABELS_FILE_BYTES",
     "MAX_MANIFEST_BYTES",
@@ -60,22 +62,6 @@ class FileProblem(Exception):
     def __init__(self, code: str, message: str):
         super().__init__(message)
         self.code = code
-
-
-def file_type(mode: int) -> str:
-    """What a ``st_mode`` is, in words (``FIFO``, ``character device``, ...)."""
-    for test, name in (
-        (stat.S_ISREG, "regular file"),
-        (stat.S_ISDIR, "folder"),
-        (stat.S_ISLNK, "symlink"),
-        (stat.S_ISFIFO, "FIFO"),
-        (stat.S_ISCHR, "character device"),
-        (stat.S_ISBLK, "block device"),
-        (stat.S_ISSOCK, "socket"),
-    ):
-        if test(mode):
-            return name
-    return "special file"
 
 
 def resolve_inside(path: Path, folder: Path, what: str) -> Path:

@@ -65,6 +65,7 @@ __all__ = [
     "Response",
     "check_endpoint",
     "check_ipc_dir",
+    "file_type",
     "check_ipc_socket",
     "decode_image",
     "decode_request",
@@ -469,7 +470,7 @@ def check_ipc_dir(endpoint: str) -> Path | None:
     if not stat.S_ISDIR(st.st_mode):
         raise ProtocolError(
             "bad_endpoint",
-            f"{folder} (the ipc socket's folder) is not a folder ({_file_type(st.st_mode)})",
+            f"{folder} (the ipc socket's folder) is not a folder ({file_type(st.st_mode)})",
         )
     if st.st_uid != os.getuid() or stat.S_IMODE(st.st_mode) & 0o077:
         raise ProtocolError(
@@ -514,7 +515,7 @@ def check_ipc_socket(endpoint: str) -> bool:
     if not stat.S_ISSOCK(st.st_mode):
         raise ProtocolError(
             "not_a_socket",
-            f"{path} (the sidecar's ipc socket path) is a {_file_type(st.st_mode)}, not a "
+            f"{path} (the sidecar's ipc socket path) is a {file_type(st.st_mode)}, not a "
             "socket; remove it or choose another socket path",
         )
     if st.st_uid != os.getuid():
@@ -548,7 +549,8 @@ def ipc_socket_listening(endpoint: str, timeout_s: float = 0.5) -> bool:
     return True
 
 
-def _file_type(mode: int) -> str:
+def file_type(mode: int) -> str:
+    """What a ``st_mode`` is, in words (``FIFO``, ``character device``, ...)."""
     for test, name in (
         (stat.S_ISLNK, "symlink"),
         (stat.S_ISREG, "regular file"),
