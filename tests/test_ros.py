@@ -38,7 +38,19 @@ else:
 needs_ros = pytest.mark.skipif(ros is None, reason=WHY)
 PEER = REPO / "tests" / "ros_helpers" / "ros_peer.py"
 OBJECTS = "/openral/perception/objects"
+DETECTIONS = "/openral/perception/detections"
 QUERY = "/openral/perception/detector_query"
+
+
+def _ros_distro() -> str:
+    """The ROS 2 distribution of the installed rclpy wheel (each has its own major version)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        major = version("ros-rclpy").split(".")[0]
+    except PackageNotFoundError:
+        return "none"
+    return {"7": "jazzy", "9": "kilted"}.get(major, f"rclpy {major}")
 
 
 _USED_DOMAINS: set[int] = set()
@@ -299,13 +311,19 @@ def test_detections_reach_a_second_process(domain: int, peer_factory: Any):
     from openral.schemas import ObjectsMetadata
     from openral.skills import SkillRegistry, SkillRunner
 
-    peer = peer_factory("--objects", OBJECTS)
+    peer = peer_factory("--objects", OBJECTS, "--detections", DETECTIONS)
     seen: list[ObjectsMetadata] = []
     with CameraBus(Source.default(), sensor_id="cam0") as bus:
         runner = SkillRunner(bus, SkillRegistry.default(), [CallbackSink(seen.append)])
         bridge = ros.start_ros(bus, runner, image_fps=None)
         try:
+            assert bridge.topics["detections"] == DETECTIONS
             wait_for(lambda: bridge.stats().objects_subscribers >= 1, 10, "the peer to match")
+            wait_for(
+                lambda: bridge.node.detections_pub.get_subscription_count() >= 1,
+                10,
+                "the peer's vision_msgs subscription to match",
+            )
             runner.activate("nanodet-coco")
             wait_for(
                 lambda: {"person", "cup"} <= {d.label for m in seen for d in m.detections},
@@ -315,7 +333,8 @@ def test_detections_reach_a_second_process(domain: int, peer_factory: Any):
         finally:
             runner.close()  # the detector's last results reach the bridge...
             bridge.stop()  # ...which publishes them and waits for the peer's acknowledgements
-    got = peer.result()["objects"]
+    data = peer.result()
+    got = data["objects"]
     st = bridge.stats()
     assert st.objects_published == len(seen) and st.objects_dropped == 0
     assert len(got) == len(seen)  # nothing lost, the last ones included
@@ -326,6 +345,39 @@ def test_detections_reach_a_second_process(domain: int, peer_factory: Any):
     assert {(g["sensor_id"], g["frame_id"]) for g in got} == {("cam0", "cam0")}
     assert {g["model_id"] for g in got} == {m.model_id for m in seen}
     assert seen[0].model_id.startswith("nanodet-coco")
+    # The same results as vision_msgs/Detection2DArray: same header, label as class_id, the
+    # confidence as score, the box as centre and size in pixels.
+    std = data["detections"]
+    assert [d["stamp_ns"] for d in std] == stamps
+    assert {d["frame_id"] for d in std} == {"cam0"}
+    for m, d in zip(seen, std, strict=True):
+        assert len(d["detections"]) == len(m.detections)
+        for want, have in zip(m.detections, d["detections"], strict=True):
+            b = want.bbox
+            assert have["class_id"] == want.label and have["stamp_ns"] == m.stamp_ns
+            assert have["score"] == pytest.approx(want.confidence)
+            assert have["center"] == pytest.approx([b.x + b.width / 2, b.y + b.height / 2])
+            assert have["size"] == pytest.approx([b.width, b.height]) and have["theta"] == 0
+
+
+@needs_ros
+def test_our_vision_msgs_have_upstreams_type_hashes():
+    """interfaces/vision_msgs defines the same types as upstream vision_msgs 4.1.1: the type
+    hashes rosidl computed for them here equal upstream's (recorded from its definitions under
+    the same distribution), so a node built against upstream talks to ours."""
+    import vision_msgs
+
+    recorded = json.loads((REPO / "tests/data/vision_msgs_upstream_hashes.json").read_text())
+    if _ros_distro() != recorded["distro"]:
+        pytest.skip(f"upstream hashes recorded under {recorded['distro']}, not {_ros_distro()}")
+    # The type descriptions rosidl generated beside the package: <prefix>/share/vision_msgs/msg.
+    prefix = Path(vision_msgs.__file__).resolve().parents[4]
+    share = prefix / "share" / "vision_msgs" / "msg"
+    ours = {}
+    for f in sorted(share.glob("*.json")):
+        first = json.loads(f.read_text())["type_hashes"][0]
+        ours[first["type_name"]] = first["hash_string"]
+    assert ours == recorded["hashes"]
 
 
 @needs_ros

@@ -1,6 +1,7 @@
 """A second, independent ROS 2 process for the tests: plain rclpy, no openral.
 
-    ros_peer.py listen --out FILE [--objects TOPIC] [--images TOPIC] [--duration S] [--count N]
+    ros_peer.py listen --out FILE [--objects TOPIC] [--detections TOPIC] [--images TOPIC]
+                       [--duration S] [--count N]
     ros_peer.py publish --topic TOPIC TEXT [TEXT ...]
 
 ``listen`` subscribes like any ROS user would (objects: reliable, depth 10; images: the sensor
@@ -35,6 +36,7 @@ def listen(args: argparse.Namespace) -> int:
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node("openral_test_peer")
     objects: list[dict[str, Any]] = []
+    detections: list[dict[str, Any]] = []
     images: list[dict[str, Any]] = []
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
@@ -53,6 +55,25 @@ def listen(args: argparse.Namespace) -> int:
         )
         if args.count and len(objects) >= args.count:
             done.set()
+
+    def on_detections(m: Any) -> None:
+        detections.append(
+            {
+                "stamp_ns": _ns(m.header.stamp),
+                "frame_id": m.header.frame_id,
+                "detections": [
+                    {
+                        "stamp_ns": _ns(d.header.stamp),
+                        "class_id": d.results[0].hypothesis.class_id if d.results else None,
+                        "score": d.results[0].hypothesis.score if d.results else None,
+                        "center": [d.bbox.center.position.x, d.bbox.center.position.y],
+                        "theta": d.bbox.center.theta,
+                        "size": [d.bbox.size_x, d.bbox.size_y],
+                    }
+                    for d in m.detections
+                ],
+            }
+        )
 
     def on_image(m: Any) -> None:
         images.append(
@@ -73,6 +94,11 @@ def listen(args: argparse.Namespace) -> int:
 
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         node.create_subscription(ObjectsMetadata, args.objects, on_objects, qos)
+    if args.detections:
+        from vision_msgs.msg import Detection2DArray
+
+        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        node.create_subscription(Detection2DArray, args.detections, on_detections, qos)
     if args.images:
         from sensor_msgs.msg import Image
 
@@ -82,7 +108,7 @@ def listen(args: argparse.Namespace) -> int:
     while not done.is_set() and time.monotonic() < deadline:
         rclpy.spin_once(node, timeout_sec=0.05)
     with open(args.out, "w", encoding="utf-8") as fh:
-        json.dump({"objects": objects, "images": images}, fh)
+        json.dump({"objects": objects, "detections": detections, "images": images}, fh)
     node.destroy_node()
     rclpy.shutdown()
     return 0
@@ -112,6 +138,7 @@ def main() -> int:
     li = sub.add_parser("listen")
     li.add_argument("--out", required=True)
     li.add_argument("--objects")
+    li.add_argument("--detections")
     li.add_argument("--images")
     li.add_argument("--duration", type=float, default=30.0)
     li.add_argument("--count", type=int, default=0)

@@ -23,6 +23,7 @@ import warnings
 from openral.errors import RosUnavailable
 
 __all__ = [
+    "DETECTIONS_TOPIC",
     "IMAGE_TOPIC",
     "OBJECTS_QOS",
     "OBJECTS_TOPIC",
@@ -69,20 +70,24 @@ def _check() -> None:
     except ImportError as e:
         raise RosUnavailable(f"ROS 2 is not available ({e}): {INSTALL_HINT}") from e
     try:
-        # An openral_msgs built before its service and action were added has only .msg.
+        # An openral_msgs built before its service and action were added has only .msg; an
+        # older `make ros` built no vision_msgs.
         import openral_msgs.action
         import openral_msgs.msg
         import openral_msgs.srv  # noqa: F401
+        import vision_msgs.msg  # noqa: F401
     except ImportError as e:
         raise RosUnavailable(
-            f"ROS 2 is here but the openral_msgs interface package is not ({e}): run `make ros` "
-            "(tools/build_ros_msgs.sh VENV) to build it into this environment"
+            f"ROS 2 is here but the interface packages (openral_msgs, vision_msgs) are not "
+            f"({e}): run `make ros` (tools/build_ros_msgs.sh VENV) to build them into this "
+            "environment"
         ) from e
 
 
 _check()
 
 from openral.ros.bridge import (  # noqa: E402  (after the check, for its message)
+    DETECTIONS_TOPIC,
     IMAGE_TOPIC,
     OBJECTS_QOS,
     OBJECTS_TOPIC,

@@ -49,10 +49,11 @@ from rclpy.qos import (
 from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
+from vision_msgs.msg import Detection2DArray
 
 from openral.errors import OpenralError
 from openral.ros import fastdds
-from openral.ros.convert import IMAGE_ENCODINGS, image_msg, objects_to_ros
+from openral.ros.convert import IMAGE_ENCODINGS, detections_to_ros, image_msg, objects_to_ros
 from openral.ros.doors import SkillDoors
 from openral.schemas import ObjectsMetadata
 from openral.skills.palette import DETECTOR_QUERY_TOPIC
@@ -62,6 +63,7 @@ if TYPE_CHECKING:
     from openral.skills import SkillRunner
 
 __all__ = [
+    "DETECTIONS_TOPIC",
     "IMAGE_TOPIC",
     "OBJECTS_QOS",
     "OBJECTS_TOPIC",
@@ -82,6 +84,8 @@ log = logging.getLogger("openral.ros")
 
 OBJECTS_TOPIC = "openral/perception/objects"
 """Where ``openral_msgs/ObjectsMetadata`` goes (relative: under the node's namespace)."""
+DETECTIONS_TOPIC = "openral/perception/detections"
+"""Where the same results go as ``vision_msgs/Detection2DArray`` (RViz, Foxglove, trackers)."""
 IMAGE_TOPIC = "openral/camera/{sensor_id}/image_raw"
 """Where the observability leg goes as ``sensor_msgs/Image``; ``{sensor_id}`` is filled in."""
 QUERY_TOPIC = DETECTOR_QUERY_TOPIC.lstrip("/")
@@ -167,6 +171,8 @@ class RosBridgeConfig:
         node_name: The node's name.
         namespace: The node's namespace (prefixes the relative topic names); ``""`` for none.
         objects_topic: ``openral_msgs/ObjectsMetadata`` topic.
+        detections_topic: ``vision_msgs/Detection2DArray`` topic (the same results, header and
+            boxes); ``""`` publishes none.
         image_topic: ``sensor_msgs/Image`` topic; ``{sensor_id}`` is replaced by the sensor.
         query_topic: ``std_msgs/String`` topic whose messages go to ``on_query``.
         image_fps: Images published per second at most; ``None`` or ``0`` publishes none.
@@ -188,6 +194,7 @@ class RosBridgeConfig:
     node_name: str = "openral"
     namespace: str = ""
     objects_topic: str = OBJECTS_TOPIC
+    detections_topic: str = DETECTIONS_TOPIC
     image_topic: str = IMAGE_TOPIC
     query_topic: str = QUERY_TOPIC
     image_fps: float | None = 10.0
@@ -264,6 +271,11 @@ class OpenralNode(Node):  # type: ignore[misc,unused-ignore]  # Any where rclpy 
     ):
         super().__init__(config.node_name, namespace=config.namespace or None, context=context)
         self.objects_pub = self.create_publisher(RosObjects, config.objects_topic, OBJECTS_QOS)
+        self.detections_pub = (
+            self.create_publisher(Detection2DArray, config.detections_topic, OBJECTS_QOS)
+            if config.detections_topic
+            else None
+        )
         self.image_pub = (
             self.create_publisher(
                 Image,
@@ -286,7 +298,8 @@ class OpenralNode(Node):  # type: ignore[misc,unused-ignore]  # Any where rclpy 
 
     def publishers_to_flush(self) -> list[Any]:
         """Every publisher this node made."""
-        return [p for p in (self.objects_pub, self.image_pub, self._query_pub) if p is not None]
+        pubs = (self.objects_pub, self.detections_pub, self.image_pub, self._query_pub)
+        return [p for p in pubs if p is not None]
 
 
 class RosBridge:
@@ -363,6 +376,8 @@ class RosBridge:
         runner) ``execute`` (the action) and ``list`` (the service)."""
         n = self.node
         out = {"objects": n.objects_pub.topic_name, "query": n.query_sub.topic_name}
+        if n.detections_pub is not None:
+            out["detections"] = n.detections_pub.topic_name
         if n.image_pub is not None:
             out["image"] = n.image_pub.topic_name
         if self.doors is not None:
@@ -505,11 +520,14 @@ class RosBridge:
     def publish_objects(self, meta: ObjectsMetadata) -> bool:
         """Publishes one result; ``False`` (counted as dropped) when the bridge is not running."""
         msg = objects_to_ros(meta, self.config.frame_id)
+        standard = detections_to_ros(meta, self.config.frame_id)
         with self._pub_lock:
             if not self._running or self._node is None:
                 self._counts.objects_dropped += 1
                 return False
             self._node.objects_pub.publish(msg)
+            if self._node.detections_pub is not None:
+                self._node.detections_pub.publish(standard)
             self._counts.objects_published += 1
             return True
 

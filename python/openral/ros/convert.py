@@ -16,11 +16,21 @@ from openral_msgs.msg import ObjectDetection2D as RosDetection
 from openral_msgs.msg import ObjectsMetadata as RosObjects
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
+from vision_msgs.msg import (
+    BoundingBox2D,
+    Detection2D,
+    Detection2DArray,
+    ObjectHypothesis,
+    ObjectHypothesisWithPose,
+    Point2D,
+    Pose2D,
+)
 
 from openral.schemas import BBox, ObjectDetection2D, ObjectsMetadata
 
 __all__ = [
     "IMAGE_ENCODINGS",
+    "detections_to_ros",
     "image_msg",
     "objects_from_ros",
     "objects_to_ros",
@@ -65,6 +75,34 @@ def objects_to_ros(meta: ObjectsMetadata, frame_id: str | None = None) -> Any:
             y=d.bbox.y,
             width=d.bbox.width,
             height=d.bbox.height,
+        )
+        for d in meta.detections
+    ]
+    return msg
+
+
+def detections_to_ros(meta: ObjectsMetadata, frame_id: str | None = None) -> Any:
+    """``ObjectsMetadata`` → ``vision_msgs/Detection2DArray``, the header the same as
+    :func:`objects_to_ros` gives: one hypothesis per detection (``class_id`` = the label,
+    ``score`` = the confidence), the box as centre and size in pixels (no rotation)."""
+    header = Header(stamp=stamp_to_ros(meta.stamp_ns), frame_id=frame_id or meta.frame_id)
+    msg = Detection2DArray(header=header)
+    msg.detections = [
+        Detection2D(
+            header=header,
+            results=[
+                ObjectHypothesisWithPose(
+                    hypothesis=ObjectHypothesis(class_id=d.label, score=float(d.confidence))
+                )
+            ],
+            bbox=BoundingBox2D(
+                center=Pose2D(
+                    position=Point2D(x=d.bbox.x + d.bbox.width / 2, y=d.bbox.y + d.bbox.height / 2),
+                    theta=0.0,
+                ),
+                size_x=d.bbox.width,
+                size_y=d.bbox.height,
+            ),
         )
         for d in meta.detections
     ]

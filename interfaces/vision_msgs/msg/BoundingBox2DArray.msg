@@ -1,0 +1,3 @@
+# Boxes found in one image.
+std_msgs/Header header
+vision_msgs/BoundingBox2D[] boxes

@@ -1,0 +1,3 @@
+# Boxes found in one scene.
+std_msgs/Header header
+vision_msgs/BoundingBox3D[] boxes

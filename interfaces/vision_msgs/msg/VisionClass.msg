@@ -1,0 +1,3 @@
+# A class a detector knows: its number and its name.
+uint16 class_id
+string class_name
