@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 from helpers import REPO, wait_for
-from openral.errors import OpenralError
+from openral.errors import CalibrationError, OpenralError
 
 try:
     import openral.ros as ros
@@ -385,7 +385,8 @@ def test_images_arrive_at_the_configured_rate_without_loss(domain: int, peer_fac
     from openral.bus import CameraBus, Source
 
     image_topic = "/openral/camera/front_cam/image_raw"
-    peer = peer_factory("--images", image_topic)
+    info_topic = "/openral/camera/front_cam/camera_info"
+    peer = peer_factory("--images", image_topic, "--camera-info", info_topic)
     fps, seconds = 30.0, 4.0
     with CameraBus(
         Source.test_pattern(1280, 720, 30), sensor_id="front-cam", observability_fps=None
@@ -393,6 +394,7 @@ def test_images_arrive_at_the_configured_rate_without_loss(domain: int, peer_fac
         bridge = ros.start_ros(bus, None, image_fps=fps)
         try:
             assert bridge.topics["image"] == image_topic
+            assert bridge.topics["camera_info"] == info_topic
             wait_for(lambda: bridge.stats().image_subscribers >= 1, 10, "the peer to match")
             time.sleep(0.3)  # past the first frames after matching
             bridge.record_image_stamps()
@@ -402,7 +404,8 @@ def test_images_arrive_at_the_configured_rate_without_loss(domain: int, peer_fac
             time.sleep(0.3)  # the last ones in flight
         finally:
             bridge.stop()
-    got = peer.result()["images"]
+    data = peer.result()
+    got = data["images"]
     received = {g["stamp_ns"] for g in got}
     lost = [s for s in published if s not in received]
     rate = (len(published) - 1) / ((published[-1] - published[0]) / 1e9)
@@ -412,6 +415,13 @@ def test_images_arrive_at_the_configured_rate_without_loss(domain: int, peer_fac
     g = got[-1]
     assert (g["width"], g["height"], g["encoding"], g["step"]) == (1280, 720, "rgb8", 3840)
     assert g["bytes"] == 1280 * 720 * 3 and g["frame_id"] == "front-cam"
+    # A CameraInfo with every image, the same header; uncalibrated: zeros, no model.
+    infos = {i["stamp_ns"]: i for i in data["infos"]}
+    with_info = [s for s in received if s in infos]
+    assert len(with_info) >= 0.99 * len(received)
+    i = infos[g["stamp_ns"]]
+    assert (i["width"], i["height"], i["frame_id"]) == (1280, 720, "front-cam")
+    assert i["distortion_model"] == "" and set(i["k"]) == {0.0} and i["d"] == []
 
 
 @needs_ros
@@ -747,3 +757,69 @@ def test_the_bridges_segments_are_readable_by_its_user_only(domain: int, peer_fa
         finally:
             bridge.stop()
     assert len(peer.result()["objects"]) == 5
+
+
+# -- CameraInfo from a calibration file --------------------------------------------------------
+
+CALIBRATION = """\
+image_width: 640
+image_height: 480
+camera_name: front
+camera_matrix:
+  rows: 3
+  cols: 3
+  data: [525.0, 0.0, 319.5, 0.0, 525.0, 239.5, 0.0, 0.0, 1.0]
+distortion_model: plumb_bob
+distortion_coefficients:
+  rows: 1
+  cols: 5
+  data: [0.1, -0.2, 0.001, 0.002, 0.0]
+rectification_matrix:
+  rows: 3
+  cols: 3
+  data: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+projection_matrix:
+  rows: 3
+  cols: 4
+  data: [525.0, 0.0, 319.5, 0.0, 0.0, 525.0, 239.5, 0.0, 0.0, 0.0, 1.0, 0.0]
+"""
+
+
+@needs_ros
+def test_camera_info_from_a_calibration_file(tmp_path: Path):
+    from openral.ros.camera_info import camera_info_msg, load_calibration
+
+    path = tmp_path / "front.yaml"
+    path.write_text(CALIBRATION)
+    cal = load_calibration(path)
+    msg = camera_info_msg(cal, width=640, height=480, stamp_ns=1_500_000_001, frame_id="front")
+    assert (msg.width, msg.height, msg.distortion_model) == (640, 480, "plumb_bob")
+    assert list(msg.k) == [525.0, 0.0, 319.5, 0.0, 525.0, 239.5, 0.0, 0.0, 1.0]
+    assert list(msg.d) == [0.1, -0.2, 0.001, 0.002, 0.0]
+    assert list(msg.p)[2] == 319.5 and list(msg.r)[4] == 1.0
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (1, 500_000_001)
+    with pytest.raises(CalibrationError, match="640x480 images, these are 1280x720"):
+        camera_info_msg(cal, width=1280, height=720, stamp_ns=1, frame_id="front")
+    for broken, what in (
+        (CALIBRATION.replace("image_width: 640\n", ""), "image_width"),
+        (CALIBRATION.replace("  data: [0.1, -0.2, 0.001, 0.002, 0.0]", "  data: [1]"), "1x5"),
+        (
+            CALIBRATION.replace("cols: 4", "cols: 3").replace(
+                "[525.0, 0.0, 319.5, 0.0, 0.0, 525.0, 239.5, 0.0, 0.0, 0.0, 1.0, 0.0]",
+                "[525.0, 0.0, 319.5, 0.0, 525.0, 239.5, 0.0, 0.0, 1.0]",
+            ),
+            "projection_matrix must be 3x4",
+        ),
+        ("{unclosed", "not YAML"),
+    ):
+        path.write_text(broken)
+        with pytest.raises(CalibrationError, match=what) as info:
+            load_calibration(path)
+        assert str(path) in str(info.value)
+    with pytest.raises(CalibrationError, match="cannot read"):
+        load_calibration(tmp_path / "missing.yaml")
+    path.write_text(CALIBRATION)
+    ros.RosBridge(None, ros.RosBridgeConfig(calibration=path))  # reads it now
+    path.write_text("{unclosed")
+    with pytest.raises(CalibrationError):  # at construction, not in the image loop
+        ros.RosBridge(None, ros.RosBridgeConfig(calibration=path))

@@ -14,6 +14,7 @@ __all__ = [
     "BranchFailed",
     "BranchNotAttached",
     "BusError",
+    "CalibrationError",
     "DetectorError",
     "FrameError",
     "GpuError",
@@ -61,6 +62,10 @@ class BranchExists(BusError):
 class BranchFailed(BusError):
     """An element of the branch failed: the branch delivers nothing more (detach it; the bus
     and its other branches go on)."""
+
+
+class CalibrationError(OpenralError, ValueError):
+    """A camera calibration file is unreadable or invalid, or does not fit the images."""
 
 
 class RosUnavailable(OpenralError, ImportError):

@@ -1,7 +1,7 @@
 """A second, independent ROS 2 process for the tests: plain rclpy, no openral.
 
     ros_peer.py listen --out FILE [--objects TOPIC] [--detections TOPIC] [--images TOPIC]
-                       [--duration S] [--count N]
+                       [--camera-info TOPIC] [--duration S] [--count N]
     ros_peer.py publish --topic TOPIC TEXT [TEXT ...]
 
 ``listen`` subscribes like any ROS user would (objects: reliable, depth 10; images: the sensor
@@ -38,6 +38,7 @@ def listen(args: argparse.Namespace) -> int:
     objects: list[dict[str, Any]] = []
     detections: list[dict[str, Any]] = []
     images: list[dict[str, Any]] = []
+    infos: list[dict[str, Any]] = []
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
 
@@ -99,6 +100,24 @@ def listen(args: argparse.Namespace) -> int:
 
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         node.create_subscription(Detection2DArray, args.detections, on_detections, qos)
+    if args.camera_info:
+        from sensor_msgs.msg import CameraInfo
+
+        def on_info(m: Any) -> None:
+            infos.append(
+                {
+                    "stamp_ns": _ns(m.header.stamp),
+                    "frame_id": m.header.frame_id,
+                    "width": m.width,
+                    "height": m.height,
+                    "distortion_model": m.distortion_model,
+                    "d": list(m.d),
+                    "k": list(m.k),
+                    "p": list(m.p),
+                }
+            )
+
+        node.create_subscription(CameraInfo, args.camera_info, on_info, qos_profile_sensor_data)
     if args.images:
         from sensor_msgs.msg import Image
 
@@ -108,7 +127,9 @@ def listen(args: argparse.Namespace) -> int:
     while not done.is_set() and time.monotonic() < deadline:
         rclpy.spin_once(node, timeout_sec=0.05)
     with open(args.out, "w", encoding="utf-8") as fh:
-        json.dump({"objects": objects, "detections": detections, "images": images}, fh)
+        json.dump(
+            {"objects": objects, "detections": detections, "images": images, "infos": infos}, fh
+        )
     node.destroy_node()
     rclpy.shutdown()
     return 0
@@ -139,6 +160,7 @@ def main() -> int:
     li.add_argument("--out", required=True)
     li.add_argument("--objects")
     li.add_argument("--detections")
+    li.add_argument("--camera-info")
     li.add_argument("--images")
     li.add_argument("--duration", type=float, default=30.0)
     li.add_argument("--count", type=int, default=0)

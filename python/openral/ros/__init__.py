@@ -13,7 +13,7 @@ Example:
     ...     bridge = start_ros(bus, None, image_fps=5)
     ...     sorted(bridge.topics)
     ...     bridge.stop()
-    ['image', 'objects', 'query']
+    ['camera_info', 'detections', 'image', 'objects', 'query']
 """
 
 from __future__ import annotations

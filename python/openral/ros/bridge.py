@@ -47,12 +47,13 @@ from rclpy.qos import (
     ReliabilityPolicy,
 )
 from rclpy.signals import SignalHandlerOptions
-from sensor_msgs.msg import Image
+from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import String
 from vision_msgs.msg import Detection2DArray
 
 from openral.errors import OpenralError
 from openral.ros import fastdds
+from openral.ros.camera_info import camera_info_msg, load_calibration
 from openral.ros.convert import IMAGE_ENCODINGS, detections_to_ros, image_msg, objects_to_ros
 from openral.ros.doors import SkillDoors
 from openral.schemas import ObjectsMetadata
@@ -87,6 +88,8 @@ OBJECTS_TOPIC = "openral/perception/objects"
 DETECTIONS_TOPIC = "openral/perception/detections"
 """Where the same results go as ``vision_msgs/Detection2DArray`` (RViz, Foxglove, trackers)."""
 IMAGE_TOPIC = "openral/camera/{sensor_id}/image_raw"
+CAMERA_INFO_TOPIC = "openral/camera/{sensor_id}/camera_info"
+"""Where a ``sensor_msgs/CameraInfo`` goes with every image (same header)."""
 """Where the observability leg goes as ``sensor_msgs/Image``; ``{sensor_id}`` is filled in."""
 QUERY_TOPIC = DETECTOR_QUERY_TOPIC.lstrip("/")
 """The ``std_msgs/String`` topic that retargets the open-vocabulary detector."""
@@ -174,6 +177,9 @@ class RosBridgeConfig:
         detections_topic: ``vision_msgs/Detection2DArray`` topic (the same results, header and
             boxes); ``""`` publishes none.
         image_topic: ``sensor_msgs/Image`` topic; ``{sensor_id}`` is replaced by the sensor.
+        camera_info_topic: ``sensor_msgs/CameraInfo`` topic, published with every image.
+        calibration: A ``camera_calibration`` YAML file (:mod:`openral.ros.camera_info`);
+            ``None``: an uncalibrated CameraInfo (zeros, ``distortion_model`` empty).
         query_topic: ``std_msgs/String`` topic whose messages go to ``on_query``.
         image_fps: Images published per second at most; ``None`` or ``0`` publishes none.
         image_reliability: ``best_effort`` (sensor data) or ``reliable``.
@@ -196,6 +202,8 @@ class RosBridgeConfig:
     objects_topic: str = OBJECTS_TOPIC
     detections_topic: str = DETECTIONS_TOPIC
     image_topic: str = IMAGE_TOPIC
+    camera_info_topic: str = CAMERA_INFO_TOPIC
+    calibration: str | Path | None = None
     query_topic: str = QUERY_TOPIC
     image_fps: float | None = 10.0
     image_reliability: Literal["best_effort", "reliable"] = "best_effort"
@@ -285,6 +293,15 @@ class OpenralNode(Node):  # type: ignore[misc,unused-ignore]  # Any where rclpy 
             if images
             else None
         )
+        self.camera_info_pub = (
+            self.create_publisher(
+                CameraInfo,
+                config.camera_info_topic.format(sensor_id=ros_name(sensor_id)),
+                image_qos(config.image_reliability),
+            )
+            if images
+            else None
+        )
         self.query_sub = self.create_subscription(String, config.query_topic, on_query, QUERY_QOS)
         self._query_topic = config.query_topic
         self._query_pub: Any = None
@@ -298,7 +315,13 @@ class OpenralNode(Node):  # type: ignore[misc,unused-ignore]  # Any where rclpy 
 
     def publishers_to_flush(self) -> list[Any]:
         """Every publisher this node made."""
-        pubs = (self.objects_pub, self.detections_pub, self.image_pub, self._query_pub)
+        pubs = (
+            self.objects_pub,
+            self.detections_pub,
+            self.image_pub,
+            self.camera_info_pub,
+            self._query_pub,
+        )
         return [p for p in pubs if p is not None]
 
 
@@ -340,6 +363,10 @@ class RosBridge:
         self.runner = runner
         self.doors: SkillDoors | None = None
         self.sensor_id = sensor_id or (bus.sensor_id if bus is not None else "cam0")
+        # Read now: a bad calibration file is an error at construction, not a silent image loop.
+        self._calibration = (
+            load_calibration(self.config.calibration) if self.config.calibration else None
+        )
         self._counts = _Counts()
         self._pub_lock = threading.Lock()
         self._running = False
@@ -380,6 +407,8 @@ class RosBridge:
             out["detections"] = n.detections_pub.topic_name
         if n.image_pub is not None:
             out["image"] = n.image_pub.topic_name
+        if n.camera_info_pub is not None:
+            out["camera_info"] = n.camera_info_pub.topic_name
         if self.doors is not None:
             out.update(self.doors.names)
         return out
@@ -537,13 +566,18 @@ class RosBridge:
         if node is None or node.image_pub is None:
             return False
         pixels = frame.array
-        msg = image_msg(
-            pixels,
-            format=frame.format,
+        frame_id = self.config.frame_id or frame.sensor_id
+        msg = image_msg(pixels, format=frame.format, stamp_ns=frame.capture_ns, frame_id=frame_id)
+        info = camera_info_msg(
+            self._calibration,
+            width=frame.width,
+            height=frame.height,
             stamp_ns=frame.capture_ns,
-            frame_id=self.config.frame_id or frame.sensor_id,
+            frame_id=frame_id,
         )
         node.image_pub.publish(msg)
+        if node.camera_info_pub is not None:
+            node.camera_info_pub.publish(info)
         self._counts.images_published += 1
         if self._record_image_stamps:
             self._counts.image_stamps.append(frame.capture_ns)
