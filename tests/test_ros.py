@@ -823,3 +823,29 @@ def test_camera_info_from_a_calibration_file(tmp_path: Path):
     path.write_text("{unclosed")
     with pytest.raises(CalibrationError):  # at construction, not in the image loop
         ros.RosBridge(None, ros.RosBridgeConfig(calibration=path))
+
+
+@needs_ros
+def test_cli_run_ros_takes_a_calibration_file(domain: int, tmp_path: Path):
+    cli = [sys.executable, "-m", "openral", "run", "--ros", "--no-preview", "--duration", "2"]
+    bad = subprocess.run(
+        [*cli, "--camera-info", str(tmp_path / "missing.yaml"), "--out", str(tmp_path / "a")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**os.environ, "COLUMNS": "200"},
+    )
+    assert bad.returncode == 2, bad.stdout + bad.stderr
+    assert "cannot read the calibration file" in bad.stdout
+    good = tmp_path / "cam.yaml"
+    good.write_text(CALIBRATION.replace("640", "1280").replace("480", "720"))
+    source = ["--source", "test:1280x720@10", "--no-detector"]
+    ok = subprocess.run(
+        [*cli, *source, "--camera-info", str(good), "--out", str(tmp_path / "b")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**os.environ, "COLUMNS": "200"},
+    )
+    assert ok.returncode == 0, ok.stdout + ok.stderr
+    assert "camera_info /openral/camera/cam0/camera_info" in " ".join(ok.stdout.split())

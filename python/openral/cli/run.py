@@ -152,6 +152,10 @@ def run(
     ros_image_fps: Annotated[
         float, typer.Option(help="With --ros: camera images per second on ROS (0: none)")
     ] = 10.0,
+    camera_info: Annotated[
+        Path | None,
+        typer.Option(help="With --ros: a camera_calibration YAML for CameraInfo (default: none)"),
+    ] = None,
     memory: MemoryOpt = "system",
 ) -> None:
     """Run the perception bus: a camera, the default detector, live results."""
@@ -200,7 +204,19 @@ def run(
     try:
         if ros:
             # Before activating: a running skill keeps the sinks it started with.
-            bridge = start_ros(bus, runner, sensor_id=sensor_id, image_fps=ros_image_fps or None)
+            from openral.ros import RosBridgeConfig
+
+            try:
+                bridge = start_ros(
+                    bus,
+                    runner,
+                    sensor_id=sensor_id,
+                    image_fps=ros_image_fps or None,
+                    config=RosBridgeConfig(calibration=camera_info),
+                )
+            except OpenralError as e:  # a bad --camera-info file, ...
+                console.print(f"[red]--ros:[/red] {escape(str(e))}")
+                raise typer.Exit(2) from None
             console.print("ROS 2: " + ", ".join(f"{k} {v}" for k, v in bridge.topics.items()))
         if skill is not None:
             try:
