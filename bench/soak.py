@@ -28,7 +28,7 @@ from typing import Any
 
 from bench.common import table, write_json
 
-FORMATS = ["RGB", "BGR", "RGBA", "GRAY8", "NV12", "I420"]
+FORMATS = ["RGB", "BGR", "RGBA", "GRAY8", "NV12", "I420", "JPEG"]
 SIZES = [None, (320, 240), (640, 640), (1280, 720), (96, 96)]
 BEHAVIOURS = ["stalled", "slow", "raising", "reader"]
 

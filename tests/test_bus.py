@@ -462,3 +462,27 @@ def test_ctrl_c_interrupts_a_blocking_call(call: str):
             out, err = proc.communicate(timeout=30)  # the call itself would block 60 s
     assert "INTERRUPTED" in out, out + err
     assert proc.returncode == 0, err
+
+
+def test_a_jpeg_branch_gives_compressed_frames_that_decode_to_their_size():
+    import io
+
+    from PIL import Image
+
+    with CameraBus(Source.images(default_photos_dir(), fps=10)) as bus:
+        sizes = {}
+        for q in (30, 90):
+            b = bus.attach(
+                BranchSpec(name=f"jpeg{q}", format="JPEG", width=640, height=480, jpeg_quality=q)
+            )
+            f = b.pull(timeout=10)
+            assert f is not None and f.format == "JPEG" and (f.width, f.height) == (640, 480)
+            data = f.array
+            assert data.ndim == 1 and data.dtype == np.uint8
+            with Image.open(io.BytesIO(data.tobytes())) as im:
+                assert im.format == "JPEG" and im.size == (640, 480)
+            sizes[q] = len(data)
+            bus.detach(b)
+        assert sizes[30] < sizes[90] < 640 * 480 * 3 // 4
+        with pytest.raises(openral.SpecError, match="jpeg_quality"):
+            bus.attach(BranchSpec(name="bad", format="JPEG", jpeg_quality=101))

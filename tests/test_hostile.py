@@ -316,7 +316,7 @@ def test_every_door_call_answers_json(planner_tools: Any, name: str, arguments: 
         assert data["error"]["message"] and data["error"]["fix"]
 
 
-_formats = st.sampled_from(["RGB", "BGR", "RGBA", "BGRx", "GRAY8", "NV12", "I420"]) | _texts
+_formats = st.sampled_from(["RGB", "BGR", "RGBA", "BGRx", "GRAY8", "NV12", "I420", "JPEG"]) | _texts
 
 
 @settings(max_examples=150, deadline=None, derandomize=True)

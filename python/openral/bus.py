@@ -210,7 +210,8 @@ class BranchSpec:
     Attributes:
         name: Unique on the bus (letters, digits, ``_ - .``).
         format: Pixel format delivered (``RGB``, ``BGR``, ``RGBA``, ``BGRA``, ``RGBx``, ``BGRx``,
-            ``GRAY8``, ``NV12``, ``I420``).
+            ``GRAY8``, ``NV12``, ``I420``), or ``JPEG``: each frame compressed in the branch
+            (``jpegenc``), its ``array`` the JPEG's bytes.
         width: Delivered width (with ``height``); ``None`` keeps the source size.
         height: Delivered height.
         max_fps: At most this many frames per second; ``None`` for every frame.
@@ -221,6 +222,7 @@ class BranchSpec:
             ``cuda`` branch shares the bus's device frame (its ``device_format``, source size;
             the GPU resizes); on a system-memory bus it uploads once in its own branch (needs
             ``cuda_device``).
+        jpeg_quality: JPEG quality (1..100) of a ``JPEG`` branch; ``None``: the bus's default.
     """
 
     name: str
@@ -231,6 +233,7 @@ class BranchSpec:
     queue_depth: int = 2
     resize: Literal["stretch", "letterbox"] = "stretch"
     memory: Literal["system", "cuda"] = "system"
+    jpeg_quality: int | None = None
 
 
 @dataclass(frozen=True)
@@ -559,6 +562,7 @@ class CameraBus:
             spec.queue_depth,
             spec.resize,
             spec.memory,
+            spec.jpeg_quality,
         )
         b = Branch(native, spec)
         with self._lock:

@@ -556,7 +556,7 @@ impl NativeBus {
         self.inner.last_error()
     }
 
-    #[pyo3(signature = (name, format, width, height, max_fps, queue_depth, resize, memory="system"))]
+    #[pyo3(signature = (name, format, width, height, max_fps, queue_depth, resize, memory="system", jpeg_quality=None))]
     #[allow(clippy::too_many_arguments)]
     fn attach(
         &self,
@@ -569,6 +569,7 @@ impl NativeBus {
         queue_depth: AnyInt,
         resize: &str,
         memory: &str,
+        jpeg_quality: Option<AnyInt>,
     ) -> PyResult<NativeBranch> {
         crate::errors::guard(|| {
             let width = dim("width", width)?;
@@ -590,6 +591,14 @@ impl NativeBus {
             spec.queue_depth = queue_depth;
             spec.resize = resize;
             spec.memory = teebus::Memory::parse(memory).map_err(errors::bus)?;
+            if let Some(q) = dim("jpeg_quality", jpeg_quality)? {
+                spec.jpeg_quality = u8::try_from(q).map_err(|_| {
+                    errors::bus(teebus::Error::Spec(format!(
+                        "branch '{}': jpeg_quality {q} is invalid (1..=100)",
+                        spec.name
+                    )))
+                })?;
+            }
             let b = py.detach(|| self.inner.attach(spec)).map_err(errors::bus)?;
             Ok(NativeBranch {
                 inner: b,

@@ -201,6 +201,11 @@ impl CudaFrame {
             .and_then(|s| s.get::<i32>("cuda-device-id").ok())
             .unwrap_or(0);
         let p = crate::frame::sample_parts(sample)?;
+        let Some(info) = p.info.as_ref() else {
+            return Err(Error::Cuda(
+                "an encoded (JPEG) sample is not a CUDA frame".into(),
+            ));
+        };
         let mut vframe: Box<MaybeUninit<gst_video::ffi::GstVideoFrame>> =
             Box::new(MaybeUninit::zeroed());
         // SAFETY: gst_video_frame_map fills the frame and takes its own buffer reference
@@ -208,7 +213,7 @@ impl CudaFrame {
         let ok = unsafe {
             gst_video::ffi::gst_video_frame_map(
                 vframe.as_mut_ptr(),
-                p.info.to_glib_none().0 as *mut _,
+                info.to_glib_none().0 as *mut _,
                 p.buffer.as_ptr() as *mut gst::ffi::GstBuffer,
                 gst::ffi::GST_MAP_READ | GST_MAP_CUDA,
             )
@@ -223,12 +228,12 @@ impl CudaFrame {
             unsafe { Box::from_raw(Box::into_raw(vframe).cast()) };
         Ok(CudaFrame {
             vframe,
-            planes: p.info.n_planes() as usize,
+            planes: info.n_planes() as usize,
             seq: p.id.seq,
             pts_ns: p.pts_ns,
             capture_ns: p.capture_ns,
-            width: p.info.width(),
-            height: p.info.height(),
+            width: info.width(),
+            height: info.height(),
             format: p.format,
             device,
             sensor_id,

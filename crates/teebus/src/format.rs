@@ -24,11 +24,14 @@ pub enum PixelFormat {
     Nv12,
     /// Planar Y, U, V (4:2:0).
     I420,
+    /// JPEG-compressed frames (a branch encodes them with `jpegenc`): one buffer of bytes per
+    /// frame, for images that leave the process (compressed topics, MJPEG, recordings).
+    Jpeg,
 }
 
 impl PixelFormat {
     /// All formats, in the order error messages list them.
-    pub const ALL: [PixelFormat; 9] = [
+    pub const ALL: [PixelFormat; 10] = [
         PixelFormat::Rgb,
         PixelFormat::Bgr,
         PixelFormat::Rgba,
@@ -38,6 +41,7 @@ impl PixelFormat {
         PixelFormat::Gray8,
         PixelFormat::Nv12,
         PixelFormat::I420,
+        PixelFormat::Jpeg,
     ];
 
     /// Parses a format name (`"RGB"`, `"bgrx"`, `"NV12"`, ...; case-insensitive).
@@ -66,6 +70,7 @@ impl PixelFormat {
             PixelFormat::Gray8 => "GRAY8",
             PixelFormat::Nv12 => "NV12",
             PixelFormat::I420 => "I420",
+            PixelFormat::Jpeg => "JPEG",
         }
     }
 
@@ -77,7 +82,7 @@ impl PixelFormat {
                 Some(4)
             }
             PixelFormat::Gray8 => Some(1),
-            PixelFormat::Nv12 | PixelFormat::I420 => None,
+            PixelFormat::Nv12 | PixelFormat::I420 | PixelFormat::Jpeg => None,
         }
     }
 
@@ -93,7 +98,13 @@ impl PixelFormat {
             PixelFormat::Gray8 => VideoFormat::Gray8,
             PixelFormat::Nv12 => VideoFormat::Nv12,
             PixelFormat::I420 => VideoFormat::I420,
+            PixelFormat::Jpeg => VideoFormat::Encoded,
         }
+    }
+
+    /// Whether frames of this format are compressed bytes rather than pixels.
+    pub fn is_encoded(self) -> bool {
+        self == PixelFormat::Jpeg
     }
 
     /// The bus format for a GStreamer video format, if the bus speaks it.

@@ -50,7 +50,10 @@ impl std::fmt::Debug for Frame {
 /// What every delivered sample carries: its video info and bus format, the buffer, and the
 /// identity (sequence number, capture time, source size) the tee's stamping probe gave it.
 pub(crate) struct SampleParts {
-    pub info: gst_video::VideoInfo,
+    /// Raw video's layout; `None` for encoded frames (JPEG), which are one run of bytes.
+    pub info: Option<gst_video::VideoInfo>,
+    pub width: u32,
+    pub height: u32,
     pub format: PixelFormat,
     pub buffer: gst::Buffer,
     pub id: FrameIdentity,
@@ -64,14 +67,32 @@ pub(crate) fn sample_parts(sample: &gst::Sample) -> Result<SampleParts> {
     let caps = sample
         .caps()
         .ok_or_else(|| Error::Gst("sample without caps".into()))?;
-    let info = gst_video::VideoInfo::from_caps(caps)
-        .map_err(|e| Error::Gst(format!("sample caps are not raw video: {e}")))?;
-    let format = PixelFormat::from_video_format(info.format()).ok_or_else(|| {
-        Error::Spec(format!(
-            "frame format {:?} is not a bus format",
-            info.format()
-        ))
-    })?;
+    let structure = caps
+        .structure(0)
+        .ok_or_else(|| Error::Gst("sample caps are empty".into()))?;
+    let (info, format, width, height) = if structure.name() == "image/jpeg" {
+        let dim = |f: &str| {
+            structure
+                .get::<i32>(f)
+                .ok()
+                .and_then(|v| u32::try_from(v).ok())
+        };
+        let (Some(w), Some(h)) = (dim("width"), dim("height")) else {
+            return Err(Error::Gst(format!("JPEG caps without a size: {caps}")));
+        };
+        (None, PixelFormat::Jpeg, w, h)
+    } else {
+        let info = gst_video::VideoInfo::from_caps(caps)
+            .map_err(|e| Error::Gst(format!("sample caps are not raw video: {e}")))?;
+        let format = PixelFormat::from_video_format(info.format()).ok_or_else(|| {
+            Error::Spec(format!(
+                "frame format {:?} is not a bus format",
+                info.format()
+            ))
+        })?;
+        let (w, h) = (info.width(), info.height());
+        (Some(info), format, w, h)
+    };
     let buffer = sample
         .buffer_owned()
         .ok_or_else(|| Error::Gst("sample without buffer".into()))?;
@@ -84,6 +105,8 @@ pub(crate) fn sample_parts(sample: &gst::Sample) -> Result<SampleParts> {
     };
     Ok(SampleParts {
         info,
+        width,
+        height,
         format,
         buffer,
         id,
@@ -96,8 +119,11 @@ impl Frame {
     /// Wraps a sample pulled from an appsink.
     pub fn from_sample(sample: &gst::Sample, sensor_id: Arc<str>) -> Result<Frame> {
         let p = sample_parts(sample)?;
-        let (info, id) = (&p.info, p.id);
-        let (mut stride, mut offset) = (info.stride()[0] as usize, info.offset()[0]);
+        let id = p.id;
+        let (mut stride, mut offset) = match &p.info {
+            Some(info) => (info.stride()[0] as usize, info.offset()[0]),
+            None => (p.buffer.size(), 0), // encoded: one run of bytes
+        };
         if let Some(vmeta) = p.buffer.meta::<gst_video::VideoMeta>() {
             stride = vmeta.stride()[0] as usize;
             offset = vmeta.offset()[0];
@@ -111,20 +137,20 @@ impl Frame {
             seq: id.seq,
             pts_ns: p.pts_ns,
             capture_ns: p.capture_ns,
-            width: info.width(),
-            height: info.height(),
+            width: p.width,
+            height: p.height,
             stride,
             offset,
             format: p.format,
             source_width: if id.source_width > 0 {
                 id.source_width
             } else {
-                info.width()
+                p.width
             },
             source_height: if id.source_height > 0 {
                 id.source_height
             } else {
-                info.height()
+                p.height
             },
             sensor_id,
         };

@@ -436,7 +436,16 @@ fn build_permanent_leg(
         bus: bus_memory,
         out: Memory::System,
     };
-    let (queue, appsink) = build_leg(&bin, format, None, Resize::Stretch, 8, true, memory)?;
+    let (queue, appsink) = build_leg(
+        &bin,
+        format,
+        crate::tee::DEFAULT_JPEG_QUALITY,
+        None,
+        Resize::Stretch,
+        8,
+        true,
+        memory,
+    )?;
     appsink.set_property("name", name);
     if fps.is_some() {
         if let Some(qsrc) = queue.static_pad("src") {

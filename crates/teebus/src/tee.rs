@@ -104,7 +104,12 @@ pub struct BranchSpec {
     pub resize: Resize,
     /// Where frames live.
     pub memory: Memory,
+    /// JPEG quality (1..=100) of a [`PixelFormat::Jpeg`] branch.
+    pub jpeg_quality: u8,
 }
+
+/// The JPEG quality a branch encodes at unless its spec says otherwise.
+pub const DEFAULT_JPEG_QUALITY: u8 = 85;
 
 impl BranchSpec {
     /// A system-memory branch of the given name and format at the source's size.
@@ -118,6 +123,7 @@ impl BranchSpec {
             queue_depth: 2,
             resize: Resize::Stretch,
             memory: Memory::System,
+            jpeg_quality: DEFAULT_JPEG_QUALITY,
         }
     }
 
@@ -158,6 +164,12 @@ impl BranchSpec {
                     self.name
                 )));
             }
+        }
+        if !(1..=100).contains(&self.jpeg_quality) {
+            return Err(Error::Spec(format!(
+                "branch '{}': jpeg_quality {} is invalid (1..=100)",
+                self.name, self.jpeg_quality
+            )));
         }
         if self.queue_depth == 0 || self.queue_depth > 1024 {
             return Err(Error::Spec(format!(
@@ -400,9 +412,11 @@ pub(crate) struct LegMemory {
 /// ! appsink` for a spec, inside `bin` (a CUDA branch on a CUDA bus is `queue ! capsfilter !
 /// appsink`: the device frame as the tee carries it).
 /// Returns (queue, appsink); the bin gets a ghost `sink` pad on the queue.
+#[allow(clippy::too_many_arguments)] // one per aspect of a leg; the two callers name each
 pub(crate) fn build_leg(
     bin: &gst::Bin,
     format: PixelFormat,
+    jpeg_quality: u8,
     size: Option<(u32, u32)>,
     resize: Resize,
     queue_depth: u32,
@@ -436,7 +450,13 @@ pub(crate) fn build_leg(
         }
     }
     let filter = make("capsfilter", None)?;
-    let mut caps = gst::Caps::builder("video/x-raw").field("format", format.as_str());
+    // A JPEG branch converts to I420 (what jpegenc takes without converting again) and encodes.
+    let raw = if format.is_encoded() {
+        PixelFormat::I420
+    } else {
+        format
+    };
+    let mut caps = gst::Caps::builder("video/x-raw").field("format", raw.as_str());
     if let Some((w, h)) = size {
         caps = caps
             .field("width", w as i32)
@@ -457,6 +477,11 @@ pub(crate) fn build_leg(
     } else {
         filter.set_property("caps", &caps);
         chain.push(filter);
+    }
+    if format == PixelFormat::Jpeg {
+        let enc = make("jpegenc", None)?;
+        enc.set_property("quality", i32::from(jpeg_quality));
+        chain.push(enc);
     }
     let appsink = gst_app::AppSink::builder()
         .sync(false)
@@ -712,6 +737,7 @@ impl TeeManager {
         let (queue, appsink) = build_leg(
             &bin,
             spec.format,
+            spec.jpeg_quality,
             size,
             spec.resize,
             spec.queue_depth,

@@ -366,3 +366,27 @@ fn a_queue_that_would_hold_gigabytes_is_refused_with_the_numbers() {
     assert!(b.pull(Duration::from_secs(5)).expect("pull").is_some());
     bus.detach(&b).expect("detach");
 }
+
+#[test]
+fn a_jpeg_branch_delivers_compressed_frames() {
+    let bus = started(pattern(640, 480, 30.0));
+    let mut spec = BranchSpec::new("jpeg", PixelFormat::Jpeg);
+    spec.width = Some(320);
+    spec.height = Some(240);
+    spec.jpeg_quality = 70;
+    let b = bus.attach(spec).expect("attach");
+    let f = b
+        .pull(Duration::from_secs(5))
+        .expect("pull")
+        .expect("a frame");
+    assert_eq!((f.format, f.width, f.height), (PixelFormat::Jpeg, 320, 240));
+    let data = f.data();
+    assert_eq!(&data[..2], &[0xFF, 0xD8], "JPEG start of image");
+    assert_eq!(&data[data.len() - 2..], &[0xFF, 0xD9], "JPEG end of image");
+    assert!(data.len() < 320 * 240 * 3 / 4, "{} bytes", data.len());
+    assert!(f.seq > 0 || f.capture_ns > 0);
+    bus.detach(&b).expect("detach");
+    let mut bad = BranchSpec::new("bad", PixelFormat::Jpeg);
+    bad.jpeg_quality = 0;
+    assert!(matches!(bus.attach(bad), Err(Error::Spec(m)) if m.contains("jpeg_quality")));
+}
