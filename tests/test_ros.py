@@ -211,22 +211,6 @@ def test_cli_ros_without_the_extra_fails_fast_with_the_fix(tmp_path: Path):
 
 
 @needs_ros
-def test_rate_limiter_keeps_the_rate_through_jitter():
-    rng = np.random.default_rng(7)
-    period = 1_000_000_000 // 30
-    stamps = [int(i * period + rng.normal(0, period * 0.15)) for i in range(300)]
-    lim30 = ros.RateLimiter(30.0)
-    assert sum(lim30.admit(t) for t in stamps) == 300  # same rate: every frame, jitter or not
-    lim10 = ros.RateLimiter(10.0)
-    assert sum(lim10.admit(t) for t in stamps) in (99, 100, 101)
-    lim = ros.RateLimiter(10.0)
-    assert lim.admit(10 * 10**9) and not lim.admit(10 * 10**9 + 10**6)
-    assert lim.admit(10**6)  # the source restarted with an earlier clock: start over
-    with pytest.raises(ValueError):
-        ros.RateLimiter(0)
-
-
-@needs_ros
 def test_fastdds_profile_is_sized_from_the_frame():
     from openral.ros import fastdds
 
@@ -425,20 +409,40 @@ def test_images_arrive_at_the_configured_rate_without_loss(domain: int, peer_fac
 
 
 @needs_ros
-def test_images_are_throttled_to_the_configured_rate(domain: int):
+def test_image_branches_exist_only_while_someone_subscribes(domain: int, peer_factory: Any):
+    """No subscriber, no branch: the compressed topic's JPEG branch is attached when a peer
+    subscribes, rate-limited in the bus, and detached when it leaves; the raw topic, which
+    nobody subscribes, never gets one; the policy leg loses nothing through it all."""
     from openral.bus import CameraBus, Source
 
-    with CameraBus(Source.test_pattern(320, 240, 30), observability_fps=None) as bus:
+    topic = "/openral/camera/cam0/image_raw/compressed"
+    with CameraBus(Source.test_pattern(640, 480, 30)) as bus:
         bridge = ros.start_ros(bus, None, image_fps=10)
         try:
-            time.sleep(0.3)
-            bridge.record_image_stamps()
+            assert bridge.topics["compressed"] == topic
+            time.sleep(1.0)
+            assert bridge.image_branches() == {} and bus.branches() == []
+            bus.policy.reset_stats()
+            peer = peer_factory("--compressed", topic)
+            wait_for(lambda: "compressed" in bridge.image_branches(), 5, "the JPEG branch")
+            assert [b.name for b in bus.branches()] == ["ros-compressed-cam0"]
             time.sleep(2.0)
-            stamps = bridge.image_stamps()
+            got = peer.result()["compressed"]  # the peer leaves
+            wait_for(lambda: bus.branches() == [], 5, "the branch to be detached")
+            assert bridge.image_branches() == {}
+            gaps = bus.policy.stats().gaps
         finally:
             bridge.stop()
+    assert gaps == 0
+    assert len(got) >= 10, len(got)
+    stamps = [g["stamp_ns"] for g in got]
     rate = (len(stamps) - 1) / ((stamps[-1] - stamps[0]) / 1e9)
-    assert abs(rate - 10) < 1.0 and bridge.stats().images_throttled > 0
+    assert abs(rate - 10) < 1.5, f"{rate:.1f} Hz"  # the branch's max_fps, not 30
+    assert {g["format"] for g in got} == {"jpeg"} and {tuple(g["size"]) for g in got} == {
+        (640, 480)
+    }
+    assert max(g["bytes"] for g in got) < 640 * 480 * 3 // 10  # under a tenth of raw rgb8
+    assert bridge.stats().images_throttled > 0
 
 
 @needs_ros

@@ -1,7 +1,7 @@
 """A second, independent ROS 2 process for the tests: plain rclpy, no openral.
 
     ros_peer.py listen --out FILE [--objects TOPIC] [--detections TOPIC] [--images TOPIC]
-                       [--camera-info TOPIC] [--duration S] [--count N]
+                       [--camera-info TOPIC] [--compressed TOPIC] [--duration S] [--count N]
     ros_peer.py publish --topic TOPIC TEXT [TEXT ...]
 
 ``listen`` subscribes like any ROS user would (objects: reliable, depth 10; images: the sensor
@@ -39,6 +39,7 @@ def listen(args: argparse.Namespace) -> int:
     detections: list[dict[str, Any]] = []
     images: list[dict[str, Any]] = []
     infos: list[dict[str, Any]] = []
+    compressed: list[dict[str, Any]] = []
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
 
@@ -118,6 +119,29 @@ def listen(args: argparse.Namespace) -> int:
             )
 
         node.create_subscription(CameraInfo, args.camera_info, on_info, qos_profile_sensor_data)
+    if args.compressed:
+        import io
+
+        from PIL import Image as PILImage
+        from sensor_msgs.msg import CompressedImage
+
+        def on_compressed(m: Any) -> None:
+            data = bytes(m.data)
+            with PILImage.open(io.BytesIO(data)) as im:
+                size = list(im.size)
+            compressed.append(
+                {
+                    "stamp_ns": _ns(m.header.stamp),
+                    "frame_id": m.header.frame_id,
+                    "format": m.format,
+                    "bytes": len(data),
+                    "size": size,
+                }
+            )
+
+        node.create_subscription(
+            CompressedImage, args.compressed, on_compressed, qos_profile_sensor_data
+        )
     if args.images:
         from sensor_msgs.msg import Image
 
@@ -128,7 +152,14 @@ def listen(args: argparse.Namespace) -> int:
         rclpy.spin_once(node, timeout_sec=0.05)
     with open(args.out, "w", encoding="utf-8") as fh:
         json.dump(
-            {"objects": objects, "detections": detections, "images": images, "infos": infos}, fh
+            {
+                "objects": objects,
+                "detections": detections,
+                "images": images,
+                "infos": infos,
+                "compressed": compressed,
+            },
+            fh,
         )
     node.destroy_node()
     rclpy.shutdown()
@@ -161,6 +192,7 @@ def main() -> int:
     li.add_argument("--objects")
     li.add_argument("--detections")
     li.add_argument("--camera-info")
+    li.add_argument("--compressed")
     li.add_argument("--images")
     li.add_argument("--duration", type=float, default=30.0)
     li.add_argument("--count", type=int, default=0)

@@ -337,38 +337,75 @@ impl Branch {
     }
 }
 
-/// Drops buffers so that at most `max_fps` pass; counts what leaves the queue.
+/// Admits events at most `fps` times a second on average, by their own timestamps: an event
+/// early by up to half a period is admitted and the schedule advances by whole periods, so a
+/// 30 Hz stream limited to 30 Hz keeps every frame despite jitter, and one limited to 10 Hz keeps
+/// every third. A timestamp that goes back (a source restarted) starts the schedule over.
+#[derive(Debug)]
+pub(crate) struct RateSchedule {
+    period_ns: u64,
+    next_ns: Option<u64>,
+}
+
+impl RateSchedule {
+    pub(crate) fn new(fps: f64) -> RateSchedule {
+        RateSchedule {
+            period_ns: (1e9 / fps).round().max(1.0) as u64,
+            next_ns: None,
+        }
+    }
+
+    /// Whether an event at `t_ns` passes.
+    pub(crate) fn admit(&mut self, t_ns: u64) -> bool {
+        let p = self.period_ns;
+        let mut next = self.next_ns;
+        if let Some(n) = next {
+            if t_ns.saturating_add(p / 2) < n {
+                if t_ns.saturating_add(2 * p) >= n {
+                    return false;
+                }
+                next = None; // the clock went back
+            }
+        }
+        self.next_ns = Some(match next {
+            None => t_ns.saturating_add(p),
+            Some(n) => n.saturating_add(p).max(t_ns),
+        });
+        true
+    }
+}
+
+/// Limits a pad to `max_fps` by the buffers' timestamps (PTS; the wall clock where a buffer has
+/// none), counting what it drops.
 pub(crate) fn install_rate_limit(
     pad: &gst::Pad,
     max_fps: Option<f64>,
     counters: Option<Arc<BranchCounters>>,
 ) -> Option<gst::PadProbeId> {
-    let interval = max_fps.map(|f| Duration::from_secs_f64(1.0 / f));
-    // A little slack so that a source slightly faster than the limit doesn't halve the rate.
-    let slack = interval.map(|i| (i / 20).min(Duration::from_millis(4)));
-    let last: Mutex<Option<Instant>> = Mutex::new(None);
-    pad.add_probe(gst::PadProbeType::BUFFER, move |_, _| {
+    let schedule = max_fps.map(|f| Mutex::new(RateSchedule::new(f)));
+    let epoch = Instant::now();
+    pad.add_probe(gst::PadProbeType::BUFFER, move |_, info| {
         if let Some(c) = &counters {
             c.dequeued.fetch_add(1, Ordering::AcqRel);
         }
-        let (Some(interval), Some(slack)) = (interval, slack) else {
+        let Some(schedule) = &schedule else {
             return gst::PadProbeReturn::Ok;
         };
-        let now = Instant::now();
-        let Ok(mut last) = last.lock() else {
+        let t_ns = info
+            .buffer()
+            .and_then(|b| b.pts())
+            .map(|t| t.nseconds())
+            .unwrap_or_else(|| epoch.elapsed().as_nanos() as u64);
+        let Ok(mut schedule) = schedule.lock() else {
             return gst::PadProbeReturn::Ok;
         };
-        match *last {
-            Some(t) if now.duration_since(t) + slack < interval => {
-                if let Some(c) = &counters {
-                    c.rate_limited.fetch_add(1, Ordering::AcqRel);
-                }
-                gst::PadProbeReturn::Drop
+        if schedule.admit(t_ns) {
+            gst::PadProbeReturn::Ok
+        } else {
+            if let Some(c) = &counters {
+                c.rate_limited.fetch_add(1, Ordering::AcqRel);
             }
-            _ => {
-                *last = Some(now);
-                gst::PadProbeReturn::Ok
-            }
+            gst::PadProbeReturn::Drop
         }
     })
 }
@@ -895,6 +932,26 @@ impl TeeManager {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn the_rate_schedule_keeps_the_rate_through_jitter() {
+        // A 30 Hz stream with ±15 % jitter (deterministic), over 10 s.
+        let period = 1_000_000_000u64 / 30;
+        let jitter = |i: u64| (i * 7919 % 11) as i64 - 5; // -5..=5 → ±15 % of a period / 5
+        let stamps: Vec<u64> = (0..301u64)
+            .map(|i| ((i * period) as i64 + jitter(i) * (period as i64) * 3 / 100) as u64)
+            .collect();
+        let mut same = RateSchedule::new(30.0);
+        assert_eq!(stamps.iter().filter(|&&t| same.admit(t)).count(), 301);
+        let mut third = RateSchedule::new(10.0);
+        let kept = stamps.iter().filter(|&&t| third.admit(t)).count();
+        assert!((100..=102).contains(&kept), "{kept}");
+        // The clock going back (a restarted source) starts over instead of dropping for ever.
+        let mut s = RateSchedule::new(10.0);
+        assert!(s.admit(50_000_000_000));
+        assert!(s.admit(1_000));
+        assert!(!s.admit(2_000));
+    }
+
     use super::*;
 
     #[test]

@@ -13,7 +13,7 @@ Example:
     ...     bridge = start_ros(bus, None, image_fps=5)
     ...     sorted(bridge.topics)
     ...     bridge.stop()
-    ['camera_info', 'detections', 'image', 'objects', 'query']
+    ['camera_info', 'compressed', 'detections', 'image', 'objects', 'query']
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ import warnings
 from openral.errors import RosUnavailable
 
 __all__ = [
+    "COMPRESSED_TOPIC",
     "DETECTIONS_TOPIC",
     "IMAGE_TOPIC",
     "OBJECTS_QOS",
@@ -30,7 +31,6 @@ __all__ = [
     "QUERY_QOS",
     "QUERY_TOPIC",
     "OpenralNode",
-    "RateLimiter",
     "RosBridge",
     "RosBridgeConfig",
     "RosBridgeStats",
@@ -87,6 +87,7 @@ def _check() -> None:
 _check()
 
 from openral.ros.bridge import (  # noqa: E402  (after the check, for its message)
+    COMPRESSED_TOPIC,
     DETECTIONS_TOPIC,
     IMAGE_TOPIC,
     OBJECTS_QOS,
@@ -94,7 +95,6 @@ from openral.ros.bridge import (  # noqa: E402  (after the check, for its messag
     QUERY_QOS,
     QUERY_TOPIC,
     OpenralNode,
-    RateLimiter,
     RosBridge,
     RosBridgeConfig,
     RosBridgeStats,

@@ -2,9 +2,17 @@
 
 ::
 
-    detector runner ──sink──► RosBridge ──► /openral/perception/objects          (ObjectsMetadata)
-    bus.observability ─thread─► (rate limit) ──► /openral/camera/<sensor>/image_raw (Image, rgb8)
+    detector runner ──sink──► RosBridge ──► /openral/perception/objects     (ObjectsMetadata)
+                                        └─► /openral/perception/detections  (Detection2DArray)
+    tee ─► branch RGB,  max_fps ─► /openral/camera/<sensor>/image_raw            (Image, rgb8)
+    tee ─► branch JPEG, max_fps ─► /openral/camera/<sensor>/image_raw/compressed (CompressedImage)
+                                 + /openral/camera/<sensor>/camera_info          (CameraInfo)
     /openral/perception/detector_query (String) ──► executor thread ──► on_query(text)
+
+The image branches exist only while someone subscribes: each topic's thread watches its
+publisher's matched subscriptions, attaches its branch (rate-limited in the bus, sized by
+``image_size``) when the first one appears and detaches it when the last one leaves. No
+subscriber, no branch, no copy.
 
 The node lives in a private ``rclpy`` context (the process's default context stays the user's),
 initialised without signal handlers so that Ctrl-C reaches the program, which then calls
@@ -47,14 +55,15 @@ from rclpy.qos import (
     ReliabilityPolicy,
 )
 from rclpy.signals import SignalHandlerOptions
-from sensor_msgs.msg import CameraInfo, Image
-from std_msgs.msg import String
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+from std_msgs.msg import Header, String
 from vision_msgs.msg import Detection2DArray
 
+from openral.bus import Branch, BranchSpec
 from openral.errors import OpenralError
 from openral.ros import fastdds
 from openral.ros.camera_info import camera_info_msg, load_calibration
-from openral.ros.convert import IMAGE_ENCODINGS, detections_to_ros, image_msg, objects_to_ros
+from openral.ros.convert import detections_to_ros, image_msg, objects_to_ros, stamp_to_ros
 from openral.ros.doors import SkillDoors
 from openral.schemas import ObjectsMetadata
 from openral.skills.palette import DETECTOR_QUERY_TOPIC
@@ -71,7 +80,6 @@ __all__ = [
     "QUERY_QOS",
     "QUERY_TOPIC",
     "OpenralNode",
-    "RateLimiter",
     "RosBridge",
     "RosBridgeConfig",
     "RosBridgeStats",
@@ -88,11 +96,16 @@ OBJECTS_TOPIC = "openral/perception/objects"
 DETECTIONS_TOPIC = "openral/perception/detections"
 """Where the same results go as ``vision_msgs/Detection2DArray`` (RViz, Foxglove, trackers)."""
 IMAGE_TOPIC = "openral/camera/{sensor_id}/image_raw"
+COMPRESSED_TOPIC = "openral/camera/{sensor_id}/image_raw/compressed"
+"""Where JPEG images go as ``sensor_msgs/CompressedImage`` (format ``jpeg``)."""
 CAMERA_INFO_TOPIC = "openral/camera/{sensor_id}/camera_info"
 """Where a ``sensor_msgs/CameraInfo`` goes with every image (same header)."""
 """Where the observability leg goes as ``sensor_msgs/Image``; ``{sensor_id}`` is filled in."""
 QUERY_TOPIC = DETECTOR_QUERY_TOPIC.lstrip("/")
 """The ``std_msgs/String`` topic that retargets the open-vocabulary detector."""
+
+IMAGE_POLL_S = 0.1
+"""How often an image topic's thread looks at its subscriptions (and waits for a frame)."""
 
 SHM_RESTRICT_PERIOD_S = 2.0
 """How often the bridge makes newly mapped shared-memory segments of its user private."""
@@ -136,36 +149,6 @@ def ros_name(text: str) -> str:
     return f"_{token}" if token[0].isdigit() else token
 
 
-class RateLimiter:
-    """Admits events at most ``fps`` times a second on average, by their own timestamps.
-
-    Events early by up to half a period are admitted and the schedule advances by whole
-    periods, so a 30 Hz stream limited to 30 Hz keeps every frame despite jitter, and a 30 Hz
-    stream limited to 10 Hz keeps every third.
-
-    Example:
-        >>> lim = RateLimiter(10.0)  # a 30 Hz stream from 0 s to 10 s inclusive:
-        >>> sum(lim.admit(i * 1_000_000_000 // 30) for i in range(301))
-        101
-    """
-
-    def __init__(self, fps: float):
-        if fps <= 0:
-            raise ValueError(f"fps {fps} must be > 0")
-        self.period_ns = round(1e9 / fps)
-        self._next_ns: int | None = None
-
-    def admit(self, t_ns: int) -> bool:
-        """Whether an event at ``t_ns`` passes."""
-        nxt = self._next_ns
-        if nxt is not None and t_ns < nxt - self.period_ns // 2:
-            if t_ns >= nxt - 2 * self.period_ns:
-                return False
-            nxt = None  # the clock went back (a source restarted): start over
-        self._next_ns = t_ns + self.period_ns if nxt is None else max(nxt + self.period_ns, t_ns)
-        return True
-
-
 @dataclass(frozen=True)
 class RosBridgeConfig:
     """How the bridge appears on ROS 2.
@@ -181,7 +164,11 @@ class RosBridgeConfig:
         calibration: A ``camera_calibration`` YAML file (:mod:`openral.ros.camera_info`);
             ``None``: an uncalibrated CameraInfo (zeros, ``distortion_model`` empty).
         query_topic: ``std_msgs/String`` topic whose messages go to ``on_query``.
-        image_fps: Images published per second at most; ``None`` or ``0`` publishes none.
+        image_fps: Images published per second at most (each image branch's ``max_fps``);
+            ``None`` or ``0`` publishes none.
+        image_size: ``(width, height)`` the image branches scale to; ``None``: the source's.
+        jpeg_quality: Quality (1..100) of the compressed images.
+        compressed_topic: ``sensor_msgs/CompressedImage`` topic; ``{sensor_id}`` is replaced.
         image_reliability: ``best_effort`` (sensor data) or ``reliable``.
         frame_id: Header frame id of images and detections; ``None``: the sensor id (images) and
             the message's own ``frame_id`` (detections).
@@ -206,6 +193,9 @@ class RosBridgeConfig:
     calibration: str | Path | None = None
     query_topic: str = QUERY_TOPIC
     image_fps: float | None = 10.0
+    image_size: tuple[int, int] | None = None
+    jpeg_quality: int = 85
+    compressed_topic: str = COMPRESSED_TOPIC
     image_reliability: Literal["best_effort", "reliable"] = "best_effort"
     frame_id: str | None = None
     domain_id: int | None = None
@@ -293,6 +283,15 @@ class OpenralNode(Node):  # type: ignore[misc,unused-ignore]  # Any where rclpy 
             if images
             else None
         )
+        self.compressed_pub = (
+            self.create_publisher(
+                CompressedImage,
+                config.compressed_topic.format(sensor_id=ros_name(sensor_id)),
+                image_qos(config.image_reliability),
+            )
+            if images
+            else None
+        )
         self.camera_info_pub = (
             self.create_publisher(
                 CameraInfo,
@@ -319,6 +318,7 @@ class OpenralNode(Node):  # type: ignore[misc,unused-ignore]  # Any where rclpy 
             self.objects_pub,
             self.detections_pub,
             self.image_pub,
+            self.compressed_pub,
             self.camera_info_pub,
             self._query_pub,
         )
@@ -375,14 +375,17 @@ class RosBridge:
         self._node: OpenralNode | None = None
         self._executor: Executor | None = None
         self._spin_thread: threading.Thread | None = None
-        self._image_thread: threading.Thread | None = None
+        self._image_threads: list[threading.Thread] = []
         self._record_image_stamps = False
+        # The image branches attached now, by kind ("raw", "compressed").
+        self._image_branches: dict[str, Branch] = {}
 
     # -- lifecycle --------------------------------------------------------------------------
 
     @property
     def images_enabled(self) -> bool:
-        """Whether the observability leg is published."""
+        """Whether camera images are offered on ROS (each topic's branch exists only while it
+        has subscribers)."""
         return self.bus is not None and bool(self.config.image_fps)
 
     @property
@@ -407,6 +410,8 @@ class RosBridge:
             out["detections"] = n.detections_pub.topic_name
         if n.image_pub is not None:
             out["image"] = n.image_pub.topic_name
+        if n.compressed_pub is not None:
+            out["compressed"] = n.compressed_pub.topic_name
         if n.camera_info_pub is not None:
             out["camera_info"] = n.camera_info_pub.topic_name
         if self.doors is not None:
@@ -469,10 +474,14 @@ class RosBridge:
         with self._pub_lock:
             self._running = True
         if self.images_enabled:
-            self._image_thread = threading.Thread(
-                target=self._image_loop, args=(first,), name="openral-ros-images", daemon=True
-            )
-            self._image_thread.start()
+            self._image_threads = [
+                threading.Thread(
+                    target=self._image_loop, args=(kind,), name=f"openral-ros-{kind}", daemon=True
+                )
+                for kind in ("raw", "compressed")
+            ]
+            for t in self._image_threads:
+                t.start()
         log.info("ROS 2 bridge up: %s", self.topics)
         return self
 
@@ -494,9 +503,9 @@ class RosBridge:
         if self.doors is not None:
             self.doors.close()  # goals end and their results go out while the executor spins
         self._stop.set()
-        if self._image_thread is not None:
-            self._image_thread.join(5.0)
-            self._image_thread = None
+        for t in self._image_threads:
+            t.join(5.0)
+        self._image_threads = []
         # A Ctrl-C that lands between a publisher's acquire and its ``with`` block leaves the
         # lock taken for good; stopping must not hang on it (nothing publishes past this point).
         locked = self._pub_lock.acquire(timeout=2.0)
@@ -561,13 +570,25 @@ class RosBridge:
             return True
 
     def publish_image(self, frame: Frame) -> bool:
-        """Publishes one frame as ``sensor_msgs/Image`` (not rate-limited)."""
+        """Publishes one frame — ``sensor_msgs/Image`` for pixels, ``CompressedImage`` for a
+        JPEG frame — with its CameraInfo (not rate-limited: the branch is)."""
         node = self._node
-        if node is None or node.image_pub is None:
+        if node is None:
             return False
-        pixels = frame.array
+        pub = node.compressed_pub if frame.format == "JPEG" else node.image_pub
+        if pub is None:
+            return False
         frame_id = self.config.frame_id or frame.sensor_id
-        msg = image_msg(pixels, format=frame.format, stamp_ns=frame.capture_ns, frame_id=frame_id)
+        if frame.format == "JPEG":
+            msg: Any = CompressedImage(
+                header=Header(stamp=stamp_to_ros(frame.capture_ns), frame_id=frame_id),
+                format="jpeg",
+                data=frame.array.tobytes(),
+            )
+        else:
+            msg = image_msg(
+                frame.array, format=frame.format, stamp_ns=frame.capture_ns, frame_id=frame_id
+            )
         info = camera_info_msg(
             self._calibration,
             width=frame.width,
@@ -575,13 +596,20 @@ class RosBridge:
             stamp_ns=frame.capture_ns,
             frame_id=frame_id,
         )
-        node.image_pub.publish(msg)
-        if node.camera_info_pub is not None:
+        pub.publish(msg)
+        # One CameraInfo per image: from the raw branch, or the compressed one when it is alone.
+        if node.camera_info_pub is not None and (
+            frame.format != "JPEG" or "raw" not in self._image_branches
+        ):
             node.camera_info_pub.publish(info)
         self._counts.images_published += 1
         if self._record_image_stamps:
             self._counts.image_stamps.append(frame.capture_ns)
         return True
+
+    def image_branches(self) -> dict[str, str]:
+        """The image branches attached now: kind (``raw``, ``compressed``) → branch name."""
+        return {k: b.name for k, b in dict(self._image_branches).items()}
 
     def publish_detector_query(self, text: str) -> None:
         """Publishes ``text`` on the query topic from this node (its own callback hears it too)."""
@@ -654,38 +682,71 @@ class RosBridge:
             self._counts.query_errors += 1
             log.warning("detector query %r: %s: %s", text, type(e).__name__, e)
 
-    def _image_loop(self, first: Frame | None) -> None:
-        bus = self.bus
-        fps = self.config.image_fps
-        assert bus is not None and fps
-        limiter = RateLimiter(fps)
-        frame = first
-        while not self._stop.is_set():
-            if frame is None:
+    def _image_loop(self, kind: str) -> None:
+        """Keeps one image topic's branch attached exactly while the topic has subscribers, and
+        publishes what it delivers."""
+        bus, node = self.bus, self._node
+        assert bus is not None and node is not None
+        pub = node.image_pub if kind == "raw" else node.compressed_pub
+        assert pub is not None
+        size = self.config.image_size
+        spec = BranchSpec(
+            name=f"ros-{kind}-{ros_name(self.sensor_id)}",
+            format="RGB" if kind == "raw" else "JPEG",
+            width=size[0] if size else None,
+            height=size[1] if size else None,
+            max_fps=self.config.image_fps,
+            queue_depth=1,
+            jpeg_quality=self.config.jpeg_quality if kind == "compressed" else None,
+        )
+        branch: Branch | None = None
+        try:
+            while not self._stop.is_set():
+                wanted = pub.get_subscription_count() > 0
+                if wanted and branch is None:
+                    try:
+                        branch = bus.attach(spec)
+                    except OpenralError as e:
+                        self._counts.image_errors += 1
+                        log.warning("ROS images: cannot attach %s: %s", spec.name, e)
+                        self._stop.wait(1.0)
+                        continue
+                    self._image_branches[kind] = branch
+                    log.info("ROS images: %s has subscribers; branch %s attached", pub.topic_name,
+                             spec.name)  # fmt: skip
+                elif not wanted and branch is not None:
+                    self._detach_image(kind, branch)
+                    branch = None
+                if branch is None:
+                    self._stop.wait(IMAGE_POLL_S)
+                    continue
                 try:
-                    frame = bus.observability.latest(timeout=0.2)
-                except OpenralError as e:
-                    log.warning("ROS images: observability leg: %s", e)
-                    self._stop.wait(0.5)
+                    frame = branch.pull(timeout=IMAGE_POLL_S)
+                except OpenralError as e:  # detached under us, or the branch failed
+                    self._counts.image_errors += 1
+                    log.warning("ROS images: %s: %s", spec.name, e)
+                    self._detach_image(kind, branch)
+                    branch = None
                     continue
                 if frame is None:
                     continue
-            if frame.format not in IMAGE_ENCODINGS:
-                log.error(
-                    "ROS images: the observability leg's format %s has no sensor_msgs/Image "
-                    "encoding here (use policy_format='RGB'); not publishing images",
-                    frame.format,
-                )
-                return
-            if limiter.admit(frame.capture_ns):
                 try:
                     self.publish_image(frame)
                 except Exception as e:  # a bad frame or a gone context: count it, go on
                     self._counts.image_errors += 1
                     log.warning("ROS images: %r", e)
-            else:
-                self._counts.images_throttled += 1
-            frame = None
+        finally:
+            if branch is not None:
+                self._detach_image(kind, branch)
+
+    def _detach_image(self, kind: str, branch: Branch) -> None:
+        stats = branch.stats()
+        self._counts.images_throttled += stats.rate_limited
+        self._image_branches.pop(kind, None)
+        if self.bus is not None and branch.attached:
+            with contextlib.suppress(OpenralError):
+                self.bus.detach(branch)
+        log.info("ROS images: no subscriber left; branch %s detached", branch.name)
 
 
 def start_ros(
