@@ -853,3 +853,33 @@ def test_cli_run_ros_takes_a_calibration_file(domain: int, tmp_path: Path):
     )
     assert ok.returncode == 0, ok.stdout + ok.stderr
     assert "camera_info /openral/camera/cam0/camera_info" in " ".join(ok.stdout.split())
+
+
+@needs_ros
+def test_diagnostics_report_a_stalled_consumer_as_warn(domain: int, peer_factory: Any):
+    """/diagnostics at 1 Hz: the legs, each branch, the skill; a branch whose consumer takes
+    nothing while frames arrive turns WARN."""
+    from openral.bus import BranchSpec, CameraBus, Source
+    from openral.skills import SkillRegistry, SkillRunner
+
+    peer = peer_factory("--diagnostics")
+    with (
+        CameraBus(Source.test_pattern(320, 240, 30), sensor_id="cam0") as bus,
+        SkillRunner(bus, SkillRegistry.default()) as runner,
+    ):
+        bridge = ros.start_ros(bus, runner, image_fps=None)
+        try:
+            bus.attach(BranchSpec(name="never-read", format="RGB"))
+            time.sleep(6.0)  # the stall window plus a few reports
+        finally:
+            bridge.stop()
+    reports = peer.result()["diagnostics"]
+    assert len(reports) >= 3, len(reports)
+    last = {st["name"]: st for st in reports[-1]}
+    branch = last["openral: branch never-read"]
+    assert branch["level"] == 1 and "stalled" in branch["message"], branch
+    assert int(branch["values"]["received"]) > 30 and branch["values"]["delivered"] == "0"
+    assert last["openral: leg policy"]["level"] == 0
+    assert last["openral: camera cam0"]["level"] == 0
+    assert last["openral: skill"]["values"]["state"] == "idle"
+    assert reports[0][0]["name"] == "openral: camera cam0"

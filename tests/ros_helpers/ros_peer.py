@@ -1,7 +1,8 @@
 """A second, independent ROS 2 process for the tests: plain rclpy, no openral.
 
     ros_peer.py listen --out FILE [--objects TOPIC] [--detections TOPIC] [--images TOPIC]
-                       [--camera-info TOPIC] [--compressed TOPIC] [--duration S] [--count N]
+                       [--camera-info TOPIC] [--compressed TOPIC] [--diagnostics]
+                       [--duration S] [--count N]
     ros_peer.py publish --topic TOPIC TEXT [TEXT ...]
 
 ``listen`` subscribes like any ROS user would (objects: reliable, depth 10; images: the sensor
@@ -40,6 +41,7 @@ def listen(args: argparse.Namespace) -> int:
     images: list[dict[str, Any]] = []
     infos: list[dict[str, Any]] = []
     compressed: list[dict[str, Any]] = []
+    diagnostics: list[list[dict[str, Any]]] = []
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
 
@@ -119,6 +121,25 @@ def listen(args: argparse.Namespace) -> int:
             )
 
         node.create_subscription(CameraInfo, args.camera_info, on_info, qos_profile_sensor_data)
+    if args.diagnostics:
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        def on_diagnostics(m: Any) -> None:
+            diagnostics.append(
+                [
+                    {
+                        "name": st.name,
+                        "level": int.from_bytes(st.level, "little")
+                        if isinstance(st.level, bytes)
+                        else int(st.level),
+                        "message": st.message,
+                        "values": {kv.key: kv.value for kv in st.values},
+                    }
+                    for st in m.status
+                ]
+            )
+
+        node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, 10)
     if args.compressed:
         import io
 
@@ -158,6 +179,7 @@ def listen(args: argparse.Namespace) -> int:
                 "images": images,
                 "infos": infos,
                 "compressed": compressed,
+                "diagnostics": diagnostics,
             },
             fh,
         )
@@ -193,6 +215,7 @@ def main() -> int:
     li.add_argument("--detections")
     li.add_argument("--camera-info")
     li.add_argument("--compressed")
+    li.add_argument("--diagnostics", action="store_true")
     li.add_argument("--images")
     li.add_argument("--duration", type=float, default=30.0)
     li.add_argument("--count", type=int, default=0)

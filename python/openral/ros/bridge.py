@@ -38,6 +38,7 @@ from types import TracebackType
 from typing import TYPE_CHECKING, Any, Literal
 
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
 from openral_msgs.msg import ObjectsMetadata as RosObjects
 from rclpy.context import Context
 from rclpy.duration import Duration
@@ -64,6 +65,7 @@ from openral.errors import OpenralError
 from openral.ros import fastdds
 from openral.ros.camera_info import camera_info_msg, load_calibration
 from openral.ros.convert import detections_to_ros, image_msg, objects_to_ros, stamp_to_ros
+from openral.ros.diagnostics import Diagnostics
 from openral.ros.doors import SkillDoors
 from openral.schemas import ObjectsMetadata
 from openral.skills.palette import DETECTOR_QUERY_TOPIC
@@ -103,6 +105,9 @@ CAMERA_INFO_TOPIC = "openral/camera/{sensor_id}/camera_info"
 """Where the observability leg goes as ``sensor_msgs/Image``; ``{sensor_id}`` is filled in."""
 QUERY_TOPIC = DETECTOR_QUERY_TOPIC.lstrip("/")
 """The ``std_msgs/String`` topic that retargets the open-vocabulary detector."""
+
+DIAGNOSTICS_TOPIC = "/diagnostics"
+"""Where ``diagnostic_msgs/DiagnosticArray`` goes (absolute: the ROS convention)."""
 
 IMAGE_POLL_S = 0.1
 """How often an image topic's thread looks at its subscriptions (and waits for a frame)."""
@@ -182,6 +187,7 @@ class RosBridgeConfig:
             its user only (Fast DDS makes them world-readable; see :mod:`openral.ros.fastdds`).
         clean_stale_shm: Remove this user's shared-memory segments that no live participant
             holds (left by killed processes) before starting.
+        diagnostics: Publish ``/diagnostics`` once a second (:mod:`openral.ros.diagnostics`).
     """
 
     node_name: str = "openral"
@@ -203,6 +209,7 @@ class RosBridgeConfig:
     flush_timeout_s: float = 2.0
     shm_private: bool = True
     clean_stale_shm: bool = True
+    diagnostics: bool = True
 
 
 @dataclass(frozen=True)
@@ -464,6 +471,10 @@ class RosBridge:
         else:
             executor = SingleThreadedExecutor(context=ctx)
         executor.add_node(node)
+        if self.config.diagnostics and self.bus is not None:
+            diag = Diagnostics(self.bus, self.runner, self.sensor_id)
+            pub = node.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
+            node.create_timer(1.0, lambda: pub.publish(diag.report()))
         if self.config.shm_private:
             fastdds.restrict_own_segments()  # made when the participant was created
         self._context, self._node, self._executor = ctx, node, executor

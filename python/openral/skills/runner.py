@@ -396,6 +396,19 @@ class SkillRunner:
             out[-1].first_result_ns = r.first_result_ns
         return out
 
+    def sidecar_status(self) -> dict[str, Any] | None:
+        """The active VLM sidecar skill's client status (pid, running, requests, timeouts,
+        restarts, ...), or ``None`` when the active skill has no sidecar."""
+        with self._lock:
+            det = self._runner.detector if self._runner is not None else None
+        status = getattr(det, "status", None)
+        if det is None or det.tier.value != "VLM_SIDECAR" or not callable(status):
+            return None
+        got = status()
+        if not dataclasses.is_dataclass(got) or isinstance(got, type):
+            return None
+        return dataclasses.asdict(got)
+
     @property
     def last_error(self) -> str | None:
         """The error that stopped the last skill, if any."""
