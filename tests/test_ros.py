@@ -883,3 +883,40 @@ def test_diagnostics_report_a_stalled_consumer_as_warn(domain: int, peer_factory
     assert last["openral: camera cam0"]["level"] == 0
     assert last["openral: skill"]["values"]["state"] == "idle"
     assert reports[0][0]["name"] == "openral: camera cam0"
+
+
+@needs_ros
+def test_cli_run_ros_serves_standard_messages_to_a_plain_ros_node(
+    domain: int, peer_factory: Any, tmp_path: Path
+):
+    """`openral run --ros` on the default photos: a plain rclpy node gets Detection2DArray,
+    CameraInfo and compressed images, each JPEG the size its CameraInfo says."""
+    peer = peer_factory(
+        "--detections",
+        DETECTIONS,
+        "--camera-info",
+        "/openral/camera/cam0/camera_info",
+        "--compressed",
+        "/openral/camera/cam0/image_raw/compressed",
+    )
+    cli = [sys.executable, "-m", "openral", "run", "--ros", "--no-preview", "--duration", "8"]
+    r = subprocess.run(
+        [*cli, "--out", str(tmp_path / "run")],
+        capture_output=True,
+        text=True,
+        timeout=90,
+        env={**os.environ, "COLUMNS": "200"},
+        cwd=tmp_path,
+    )
+    assert r.returncode == 0, r.stdout + r.stderr
+    data = peer.result()
+    assert data["detections"] and any(d["detections"] for d in data["detections"])
+    labels = {x["class_id"] for d in data["detections"] for x in d["detections"]}
+    assert labels >= {"person"}, labels
+    assert len(data["compressed"]) >= 5
+    infos = {i["stamp_ns"]: i for i in data["infos"]}
+    matched = [c for c in data["compressed"] if c["stamp_ns"] in infos]
+    assert len(matched) >= 0.9 * len(data["compressed"])
+    for c in matched:
+        info = infos[c["stamp_ns"]]
+        assert c["size"] == [info["width"], info["height"]], (c, info)
