@@ -920,3 +920,70 @@ def test_cli_run_ros_serves_standard_messages_to_a_plain_ros_node(
     for c in matched:
         info = infos[c["stamp_ns"]]
         assert c["size"] == [info["width"], info["height"]], (c, info)
+
+
+@needs_ros
+def test_ros_args_move_the_topics_and_set_the_rate(domain: int, peer_factory: Any, tmp_path: Path):
+    """`openral run --ros --ros-args -r __ns:=/robot1 -p image_fps:=2.0`, as any ROS node."""
+    peer = peer_factory("--compressed", "/robot1/openral/camera/cam0/image_raw/compressed")
+    cli = [sys.executable, "-m", "openral", "run", "--ros", "--no-preview", "--no-detector"]
+    ros_args = ["--ros-args", "-r", "__ns:=/robot1", "-p", "image_fps:=2.0"]
+    run_args = ["--source", "test:320x240@30", "--duration", "6", "--out", str(tmp_path / "r")]
+    r = subprocess.run(
+        [*cli, *run_args, *ros_args],
+        capture_output=True,
+        text=True,
+        timeout=90,
+        env={**os.environ, "COLUMNS": "200"},
+    )
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "objects /robot1/openral/perception/objects" in " ".join(r.stdout.split())
+    got = peer.result()["compressed"]
+    assert len(got) >= 4, len(got)
+    stamps = [g["stamp_ns"] for g in got]
+    rate = (len(stamps) - 1) / ((stamps[-1] - stamps[0]) / 1e9)
+    assert abs(rate - 2.0) < 0.5, f"{rate:.2f} Hz"
+    bad = subprocess.run(
+        [*cli, "--duration", "1", "--out", str(tmp_path / "b"), "--ros-args", "-p", "image_fps"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**os.environ, "COLUMNS": "200"},
+    )
+    assert bad.returncode != 0 and "ROS arguments" in bad.stdout + bad.stderr
+
+
+@needs_ros
+def test_parameters_change_the_images_while_running(domain: int, peer_factory: Any):
+    from rclpy.parameter import Parameter
+
+    from openral.bus import CameraBus, Source
+
+    topic = "/openral/camera/cam0/image_raw/compressed"
+    peer = peer_factory("--compressed", topic)
+    with CameraBus(Source.test_pattern(640, 480, 30)) as bus:
+        bridge = ros.start_ros(bus, None, image_fps=10)
+        try:
+            node = bridge.node
+            assert node.get_parameter("sensor_id").value == "cam0"
+            desc = node.describe_parameters(["image_fps"])[0]
+            assert "Images per second" in desc.description
+            wait_for(lambda: "compressed" in bridge.image_branches(), 5, "the JPEG branch")
+            time.sleep(1.5)
+            t_switch = time.time_ns()
+            results = node.set_parameters(
+                [Parameter("image_fps", value=3.0), Parameter("jpeg_quality", value=20)]
+            )
+            assert all(r.successful for r in results)
+            assert not node.set_parameters([Parameter("jpeg_quality", value=500)])[0].successful
+            assert not node.set_parameters([Parameter("sensor_id", value="x")])[0].successful
+            time.sleep(2.5)
+        finally:
+            bridge.stop()
+    got = peer.result()["compressed"]
+    before = [g for g in got if g["stamp_ns"] < t_switch]
+    after = [g for g in got if g["stamp_ns"] > t_switch + 500_000_000]
+    assert len(before) >= 8 and len(after) >= 4, (len(before), len(after))
+    rate = (len(after) - 1) / ((after[-1]["stamp_ns"] - after[0]["stamp_ns"]) / 1e9)
+    assert abs(rate - 3.0) < 1.0, f"{rate:.2f} Hz after the change"
+    assert max(g["bytes"] for g in after) < min(g["bytes"] for g in before)  # quality 85 → 20

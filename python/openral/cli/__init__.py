@@ -23,7 +23,9 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-app.command("run")(run)
+# `openral run --ros ... --ros-args -r __ns:=/robot1 -p image_fps:=2.0`: what follows
+# --ros-args goes to the ROS node, as on any ROS command line.
+app.command("run", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})(run)
 app.command("mcp")(mcp)
 app.command("doctor")(doctor)
 app.add_typer(skills_app, name="skills")

@@ -127,6 +127,7 @@ def _view(bus: CameraBus, st: SkillStatus | None, recent: _Recent, elapsed: floa
 
 
 def run(
+    ctx: typer.Context,
     source: SourceOpt = "default",
     detector: SkillOpt = None,
     no_detector: Annotated[
@@ -158,8 +159,20 @@ def run(
     ] = None,
     memory: MemoryOpt = "system",
 ) -> None:
-    """Run the perception bus: a camera, the default detector, live results."""
+    """Run the perception bus: a camera, the default detector, live results.
+
+    With --ros, arguments after --ros-args go to the ROS node (remapping, -p, --params-file).
+    """
     console = Console()
+    ros_args: tuple[str, ...] = ()
+    if ctx.args:
+        if ctx.args[0] != "--ros-args" or not ros:
+            console.print(
+                f"[red]unexpected arguments {escape(' '.join(ctx.args))}[/red] (ROS arguments "
+                "come after --ros and --ros-args)"
+            )
+            raise typer.Exit(2)
+        ros_args = tuple(ctx.args[1:])
     if ros:
         # Before any camera or detector starts: fail fast when ROS 2 or openral_msgs is missing.
         try:
@@ -212,7 +225,7 @@ def run(
                     runner,
                     sensor_id=sensor_id,
                     image_fps=ros_image_fps or None,
-                    config=RosBridgeConfig(calibration=camera_info),
+                    config=RosBridgeConfig(calibration=camera_info, ros_args=ros_args),
                 )
             except OpenralError as e:  # a bad --camera-info file, ...
                 console.print(f"[red]--ros:[/red] {escape(str(e))}")

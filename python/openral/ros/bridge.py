@@ -40,6 +40,12 @@ from typing import TYPE_CHECKING, Any, Literal
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from openral_msgs.msg import ObjectsMetadata as RosObjects
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    SetParametersResult,
+)
 from rclpy.context import Context
 from rclpy.duration import Duration
 from rclpy.executors import (
@@ -105,6 +111,12 @@ CAMERA_INFO_TOPIC = "openral/camera/{sensor_id}/camera_info"
 """Where the observability leg goes as ``sensor_msgs/Image``; ``{sensor_id}`` is filled in."""
 QUERY_TOPIC = DETECTOR_QUERY_TOPIC.lstrip("/")
 """The ``std_msgs/String`` topic that retargets the open-vocabulary detector."""
+
+_P_SENSOR = "The camera's id (the image topics' <sensor> part); set at start."
+_P_FPS = "Images per second at most on the image topics (0: none); takes effect at once."
+_P_JPEG = "JPEG quality (1..100) of image_raw/compressed; takes effect at once."
+_P_RELIABILITY = "QoS reliability of the image topics: best_effort or reliable; set at start."
+_P_DETECTIONS = "The vision_msgs/Detection2DArray topic ('' for none); set at start."
 
 DIAGNOSTICS_TOPIC = "/diagnostics"
 """Where ``diagnostic_msgs/DiagnosticArray`` goes (absolute: the ROS convention)."""
@@ -188,6 +200,11 @@ class RosBridgeConfig:
         clean_stale_shm: Remove this user's shared-memory segments that no live participant
             holds (left by killed processes) before starting.
         diagnostics: Publish ``/diagnostics`` once a second (:mod:`openral.ros.diagnostics`).
+        ros_args: ROS arguments for the node's context, as after ``--ros-args`` on a ROS
+            command line: remappings (``-r __ns:=/robot1``), parameters (``-p image_fps:=2.0``),
+            ``--params-file``. The node's parameters (``image_fps``, ``jpeg_quality``,
+            ``sensor_id``, ``image_reliability``, ``detections_topic``) carry descriptions;
+            ``image_fps`` and ``jpeg_quality`` may change while it runs.
     """
 
     node_name: str = "openral"
@@ -210,6 +227,7 @@ class RosBridgeConfig:
     shm_private: bool = True
     clean_stale_shm: bool = True
     diagnostics: bool = True
+    ros_args: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -275,6 +293,46 @@ class OpenralNode(Node):  # type: ignore[misc,unused-ignore]  # Any where rclpy 
         images: bool,
     ):
         super().__init__(config.node_name, namespace=config.namespace or None, context=context)
+        # Parameters first: a -p override (--ros-args) decides the QoS the publishers get.
+        self.declare_parameter(
+            "sensor_id", sensor_id, ParameterDescriptor(description=_P_SENSOR, read_only=True)
+        )
+        self.declare_parameter(
+            "image_fps",
+            float(config.image_fps or 0.0),
+            ParameterDescriptor(
+                description=_P_FPS,
+                floating_point_range=[FloatingPointRange(from_value=0.0, to_value=240.0)],
+            ),
+        )
+        self.declare_parameter(
+            "jpeg_quality",
+            int(config.jpeg_quality),
+            ParameterDescriptor(
+                description=_P_JPEG,
+                integer_range=[IntegerRange(from_value=1, to_value=100, step=1)],
+            ),
+        )
+        self.declare_parameter(
+            "image_reliability",
+            config.image_reliability,
+            ParameterDescriptor(description=_P_RELIABILITY, read_only=True),
+        )
+        self.declare_parameter(
+            "detections_topic",
+            config.detections_topic,
+            ParameterDescriptor(description=_P_DETECTIONS, read_only=True),
+        )
+        reliability = self.get_parameter("image_reliability").value
+        if reliability not in ("best_effort", "reliable"):
+            raise OpenralError(
+                f"parameter image_reliability {reliability!r}: best_effort or reliable"
+            )
+        config = replace(
+            config,
+            image_reliability=reliability,
+            detections_topic=str(self.get_parameter("detections_topic").value),
+        )
         self.objects_pub = self.create_publisher(RosObjects, config.objects_topic, OBJECTS_QOS)
         self.detections_pub = (
             self.create_publisher(Detection2DArray, config.detections_topic, OBJECTS_QOS)
@@ -386,6 +444,9 @@ class RosBridge:
         self._record_image_stamps = False
         # The image branches attached now, by kind ("raw", "compressed").
         self._image_branches: dict[str, Branch] = {}
+        # The image settings in effect (the node's parameters; they may change at run time).
+        self._image_fps = float(self.config.image_fps or 0.0)
+        self._jpeg_quality = int(self.config.jpeg_quality)
 
     # -- lifecycle --------------------------------------------------------------------------
 
@@ -442,11 +503,16 @@ class RosBridge:
             fastdds.clean_stale_segments()
         self._stop.clear()
         ctx = Context()
-        rclpy.init(
-            context=ctx,
-            domain_id=self.config.domain_id,
-            signal_handler_options=SignalHandlerOptions.NO,
-        )
+        args = ["openral", "--ros-args", *self.config.ros_args] if self.config.ros_args else None
+        try:
+            rclpy.init(
+                args=args,
+                context=ctx,
+                domain_id=self.config.domain_id,
+                signal_handler_options=SignalHandlerOptions.NO,
+            )
+        except Exception as e:  # rcl's parse error (RCLError) names the bad argument
+            raise OpenralError(f"ROS arguments {list(self.config.ros_args)}: {e}") from e
         try:
             node = OpenralNode(
                 self.config,
@@ -471,6 +537,9 @@ class RosBridge:
         else:
             executor = SingleThreadedExecutor(context=ctx)
         executor.add_node(node)
+        self._image_fps = float(node.get_parameter("image_fps").value)
+        self._jpeg_quality = int(node.get_parameter("jpeg_quality").value)
+        node.add_on_set_parameters_callback(self._on_parameters)
         if self.config.diagnostics and self.bus is not None:
             diag = Diagnostics(self.bus, self.runner, self.sensor_id)
             pub = node.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
@@ -693,6 +762,28 @@ class RosBridge:
             self._counts.query_errors += 1
             log.warning("detector query %r: %s: %s", text, type(e).__name__, e)
 
+    def _on_parameters(self, params: list[Any]) -> Any:
+        """Applies ``image_fps`` and ``jpeg_quality`` at once (the image threads rebuild their
+        branch); the node's descriptors have checked the ranges."""
+        for p in params:
+            if p.name == "image_fps":
+                self._image_fps = float(p.value)
+            elif p.name == "jpeg_quality":
+                self._jpeg_quality = int(p.value)
+        return SetParametersResult(successful=True)
+
+    def _image_spec(self, kind: str) -> BranchSpec:
+        size = self.config.image_size
+        return BranchSpec(
+            name=f"ros-{kind}-{ros_name(self.sensor_id)}",
+            format="RGB" if kind == "raw" else "JPEG",
+            width=size[0] if size else None,
+            height=size[1] if size else None,
+            max_fps=self._image_fps or None,
+            queue_depth=1,
+            jpeg_quality=self._jpeg_quality if kind == "compressed" else None,
+        )
+
     def _image_loop(self, kind: str) -> None:
         """Keeps one image topic's branch attached exactly while the topic has subscribers, and
         publishes what it delivers."""
@@ -700,20 +791,16 @@ class RosBridge:
         assert bus is not None and node is not None
         pub = node.image_pub if kind == "raw" else node.compressed_pub
         assert pub is not None
-        size = self.config.image_size
-        spec = BranchSpec(
-            name=f"ros-{kind}-{ros_name(self.sensor_id)}",
-            format="RGB" if kind == "raw" else "JPEG",
-            width=size[0] if size else None,
-            height=size[1] if size else None,
-            max_fps=self.config.image_fps,
-            queue_depth=1,
-            jpeg_quality=self.config.jpeg_quality if kind == "compressed" else None,
-        )
+        spec = self._image_spec(kind)
         branch: Branch | None = None
         try:
             while not self._stop.is_set():
-                wanted = pub.get_subscription_count() > 0
+                wanted = self._image_fps > 0 and pub.get_subscription_count() > 0
+                if branch is not None and self._image_spec(kind) != spec:
+                    # image_fps or jpeg_quality changed: a branch with the new settings.
+                    self._detach_image(kind, branch)
+                    branch = None
+                spec = self._image_spec(kind)
                 if wanted and branch is None:
                     try:
                         branch = bus.attach(spec)
