@@ -13,6 +13,13 @@ Measured in the same run, each pair of processes started afresh (Fast DDS reads 
   defaults (what a ROS user gets without configuring anything);
 - ``openral both``: the subscriber uses the shipped profile too.
 
+And what the bridge itself publishes from the bus (its on-demand image branches, 1280x720 at
+30 Hz, openral's profile on both sides): ``image_raw`` (an RGB branch → ``sensor_msgs/Image``)
+against ``image_raw/compressed`` (a JPEG branch → ``CompressedImage``), publish → receive, the
+bytes per frame, and the publisher process's CPU per published image (the same bus and
+test pattern behind both, so the difference is the branch's conversion or encoding and the
+message).
+
 Run: ``make bench`` (or ``python -m bench.ros2 [--frames N] [--objects N]``).
 """
 
@@ -34,6 +41,7 @@ from bench.common import summary, table, write_json
 
 OBJECTS_TOPIC = "/openral/perception/objects"
 IMAGE_TOPIC = "/openral/camera/bench/image_raw"
+BUS_TOPIC = "/openral/camera/bench/image_raw"  # the bridge's own (sensor "bench")
 W, H, FPS = 1280, 720, 30.0
 OBJECTS_HZ = 200.0
 
@@ -56,6 +64,7 @@ def _subscriber(kind: str, count: int, out: str) -> None:
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node("bench_sub")
     lat_ms: list[float] = []
+    received: dict[int, tuple[int, int]] = {}  # stamp → (receive ns, bytes), bus kinds
     done: list[bool] = []
     signal.signal(signal.SIGTERM, lambda *_: done.append(True))
 
@@ -63,23 +72,61 @@ def _subscriber(kind: str, count: int, out: str) -> None:
         now = time.time_ns()
         sent = m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
         lat_ms.append((now - sent) / 1e6)
+        if kind.startswith("bus-"):
+            received[sent] = (now, len(m.data))
 
     if kind == "objects":
         from openral_msgs.msg import ObjectsMetadata
 
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         node.create_subscription(ObjectsMetadata, OBJECTS_TOPIC, on_msg, qos)
+    elif kind == "bus-jpeg":
+        from sensor_msgs.msg import CompressedImage
+
+        node.create_subscription(
+            CompressedImage, BUS_TOPIC + "/compressed", on_msg, qos_profile_sensor_data
+        )
     else:
         from sensor_msgs.msg import Image
 
-        node.create_subscription(Image, IMAGE_TOPIC, on_msg, qos_profile_sensor_data)
+        topic = BUS_TOPIC if kind == "bus-raw" else IMAGE_TOPIC
+        node.create_subscription(Image, topic, on_msg, qos_profile_sensor_data)
     print("READY", flush=True)
     deadline = time.monotonic() + 300
     while len(lat_ms) < count and not done and time.monotonic() < deadline:
         rclpy.spin_once(node, timeout_sec=0.05)
-    Path(out).write_text(json.dumps(lat_ms))
+    Path(out).write_text(json.dumps({"lat": lat_ms, "received": list(received.items())}))
     node.destroy_node()
     rclpy.shutdown()
+
+
+def _bus_publisher(kind: str, count: int, out: str) -> None:
+    """The bridge on a live bus: its on-demand image branch publishes once the subscriber
+    matches; writes {stamp: publish ns} and the CPU used per image."""
+    from openral.bus import CameraBus, Source
+    from openral.ros import RosBridge, RosBridgeConfig
+
+    published: dict[int, int] = {}
+
+    class Timed(RosBridge):
+        def publish_image(self, frame: Any) -> bool:
+            published[frame.capture_ns] = time.time_ns()
+            return super().publish_image(frame)
+
+    with CameraBus(Source.test_pattern(W, H, FPS), sensor_id="bench") as bus:
+        bridge = Timed(
+            bus, RosBridgeConfig(node_name="bench_pub", image_fps=FPS, diagnostics=False)
+        )
+        bridge.start()
+        deadline = time.monotonic() + 60
+        while not published and time.monotonic() < deadline:
+            time.sleep(0.01)
+        c0, n0 = time.process_time(), len(published)
+        while len(published) < count + n0 and time.monotonic() < deadline + 60:
+            time.sleep(0.05)
+        cpu_ms = (time.process_time() - c0) * 1e3 / max(1, len(published) - n0)
+        bridge.stop()
+    Path(out).write_text(json.dumps({"published": list(published.items()), "cpu_ms": cpu_ms}))
 
 
 def _publisher(kind: str, count: int, profile: bool) -> None:
@@ -158,8 +205,9 @@ def measure(kind: str, count: int, pub_profile: bool, sub_profile: bool) -> dict
             if sub.stdout.readline().strip() != "READY":
                 raise RuntimeError("the subscriber did not start")
             pub_cmd = [*me, "--role", "pub", "--kind", kind, "--count", str(count)]
+            pub_out = str(Path(tmp) / "pub.json")
             subprocess.run(
-                [*pub_cmd, *(["--profile"] if pub_profile else [])],
+                [*pub_cmd, *(["--profile"] if pub_profile else []), "--out", pub_out],
                 check=True,
                 env=_env(domain, False),
                 timeout=300,
@@ -173,7 +221,20 @@ def measure(kind: str, count: int, pub_profile: bool, sub_profile: bool) -> dict
                 sub.wait()
             if sub.stdout is not None:
                 sub.stdout.close()
-        lat: list[float] = json.loads(Path(out).read_text()) if Path(out).exists() else []
+        got = json.loads(Path(out).read_text()) if Path(out).exists() else {}
+        pub = json.loads(Path(pub_out).read_text()) if Path(pub_out).exists() else {}
+    lat: list[float] = got.get("lat", [])
+    if kind.startswith("bus-"):
+        # Publish → receive, joined by the images' stamps; bytes per frame; CPU per image.
+        sent = dict((int(k), v) for k, v in pub.get("published", []))
+        recv = dict((int(k), v) for k, v in got.get("received", []))
+        lat = [(recv[s][0] - t) / 1e6 for s, t in sent.items() if s in recv]
+        res = summary(lat)
+        res["sent"] = len(sent)
+        res["loss_pct"] = 100.0 * (1 - len(lat) / max(1, len(sent)))
+        res["bytes_p50"] = sorted(b for _, b in recv.values())[len(recv) // 2] if recv else 0
+        res["cpu_ms_per_image"] = pub.get("cpu_ms", float("nan"))
+        return res
     res = summary(lat)
     res["sent"] = count
     res["loss_pct"] = 100.0 * (1 - len(lat) / count)
@@ -185,7 +246,9 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=300, help="720p images per configuration")
     ap.add_argument("--objects", type=int, default=1000, help="ObjectsMetadata per configuration")
     ap.add_argument("--role", choices=["sub", "pub"], help=argparse.SUPPRESS)
-    ap.add_argument("--kind", choices=["objects", "images"], help=argparse.SUPPRESS)
+    ap.add_argument(
+        "--kind", choices=["objects", "images", "bus-raw", "bus-jpeg"], help=argparse.SUPPRESS
+    )
     ap.add_argument("--count", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--out", help=argparse.SUPPRESS)
     ap.add_argument("--profile", action="store_true", help=argparse.SUPPRESS)
@@ -194,7 +257,10 @@ def main() -> None:
         _subscriber(args.kind, args.count, args.out)
         return
     if args.role == "pub":
-        _publisher(args.kind, args.count, args.profile)
+        if args.kind.startswith("bus-"):
+            _bus_publisher(args.kind, args.count, args.out)
+        else:
+            _publisher(args.kind, args.count, args.profile)
         return
     try:
         import openral.ros  # noqa: F401
@@ -225,6 +291,23 @@ def main() -> None:
         f"{ours['loss_pct']:.1f}%, p50 {base['p50']:.2f} → {ours['p50']:.2f} ms "
         f"(defaults ÷ ours {results['images_p50_default_over_ours']:.2f}x)"
     )
+    bus_rows = []
+    for kind in ("bus-raw", "bus-jpeg"):
+        r = measure(kind, args.frames, True, True)
+        results[kind] = r
+        row: list[Any] = [kind.removeprefix("bus-"), r["sent"], r["n"], r["loss_pct"]]
+        bus_rows.append([*row, r["p50"], r["p99"], r["bytes_p50"], r["cpu_ms_per_image"]])
+    raw, jpeg = results["bus-raw"], results["bus-jpeg"]
+    results["jpeg_bytes_over_raw"] = jpeg["bytes_p50"] / raw["bytes_p50"] if raw["bytes_p50"] else 0
+    results["targets"]["compressed_p50_ms"] = 6.0
+    results["targets"]["compressed_bytes_over_raw"] = 0.10
+    table(
+        f"the bridge's image topics from the bus ({W}x{H} at {FPS:g} Hz, on-demand branches, "
+        "openral's profile both sides): publish → receive",
+        ["topic", "sent", "received", "loss %", "p50 ms", "p99 ms", "bytes p50", "CPU ms/image"],
+        bus_rows,
+    )
+    print(f"compressed ÷ raw bytes: {results['jpeg_bytes_over_raw']:.3f}")
     print(f"JSON: {write_json('ros2', results)}")
 
 
