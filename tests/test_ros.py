@@ -43,14 +43,10 @@ QUERY = "/openral/perception/detector_query"
 
 
 def _ros_distro() -> str:
-    """The ROS 2 distribution of the installed rclpy wheel (each has its own major version)."""
-    from importlib.metadata import PackageNotFoundError, version
+    """The ROS 2 distribution of the installed rclpy wheel."""
+    from openral.platform import detect_platform
 
-    try:
-        major = version("ros-rclpy").split(".")[0]
-    except PackageNotFoundError:
-        return "none"
-    return {"7": "jazzy", "9": "kilted"}.get(major, f"rclpy {major}")
+    return detect_platform().ros_distro or "none"
 
 
 _USED_DOMAINS: set[int] = set()

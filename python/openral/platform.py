@@ -64,6 +64,28 @@ class Platform:
         """DeepStream / NVMM elements are registered."""
         return self.elements.get("nvvideoconvert", False)
 
+    @property
+    def ros_distro(self) -> str | None:
+        """The ROS 2 distribution of the installed rclpy wheel (``jazzy``, ``kilted``)."""
+        return ros_distro_of(self.packages.get("rclpy"))
+
+
+#: rclpy's major version → its ROS 2 distribution (each distribution has its own).
+_RCLPY_DISTROS = {"7": "jazzy", "9": "kilted"}
+
+
+def ros_distro_of(rclpy_version: str | None) -> str | None:
+    """The ROS 2 distribution an rclpy version belongs to; ``None`` without rclpy.
+
+    Example:
+        >>> ros_distro_of("7.1.6"), ros_distro_of("9.1.2"), ros_distro_of(None)
+        ('jazzy', 'kilted', None)
+    """
+    if not rclpy_version:
+        return None
+    major = rclpy_version.split(".")[0]
+    return _RCLPY_DISTROS.get(major, f"rclpy {rclpy_version}")
+
 
 def _probe_cuda() -> tuple[str | None, list[CudaDevice], str | None]:
     """The driver as the GPU tier loads it (``crates/nvmm``), so both agree on what is there."""
@@ -98,6 +120,8 @@ def detect_platform() -> Platform:
             ("torch", "torch"),
             ("transformers", "transformers"),
             ("rclpy", "ros-rclpy"),
+            ("openral_msgs", "openral_msgs"),
+            ("vision_msgs", "vision_msgs"),
             ("pyzmq", "pyzmq"),
             ("nvidia-cuda-nvrtc", "nvidia-cuda-nvrtc"),
         )

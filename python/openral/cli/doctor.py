@@ -49,6 +49,8 @@ def doctor() -> None:
         f"[bold]ONNX Runtime[/bold] {ort}; providers: {', '.join(p.ort_providers) or '-'}"
     )
     for name, version in p.packages.items():
+        if name == "rclpy" and version:
+            version += f" (ROS 2 {p.ros_distro})"
         console.print(f"[bold]{name}[/bold] {version or '[dim]not installed[/dim]'}")
     skills = Table("skill", "engine", "tier", "why", title="Detector skills on this host")
     registry = SkillRegistry.default()
