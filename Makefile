@@ -45,7 +45,7 @@ venv: $(DEPS_STAMP)
 $(DEPS_STAMP): pyproject.toml tools/pydeps.py | $(SYSTEM_STAMP)
 	@[ -x $(PY) ] || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip "maturin>=1.9.4,<2"
-	$(PY) tools/pydeps.py dev sidecar mcp > $(VENV)/requirements.txt
+	$(PY) tools/pydeps.py dev sidecar mcp record > $(VENV)/requirements.txt
 	$(PY) -m pip install -q -r $(VENV)/requirements.txt
 	@touch $@
 

@@ -787,7 +787,8 @@ projection_matrix:
 
 @needs_ros
 def test_camera_info_from_a_calibration_file(tmp_path: Path):
-    from openral.ros.camera_info import camera_info_msg, load_calibration
+    from openral.calibration import load_calibration
+    from openral.ros.convert import camera_info_msg
 
     path = tmp_path / "front.yaml"
     path.write_text(CALIBRATION)

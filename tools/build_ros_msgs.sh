@@ -140,7 +140,7 @@ fi
 
 KEY=$( { cat "$0" "$IFACES"/cmake/*.cmake;
          for pkg in "${PACKAGES[@]}"; do
-           find "$IFACES/$pkg" -type f \( -name '*.msg' -o -name '*.srv' -o -name '*.action' \
+           find -L "$IFACES/$pkg" -type f \( -name '*.msg' -o -name '*.srv' -o -name '*.action' \
              -o -name package.xml -o -name CMakeLists.txt \) | sort | xargs cat
          done;
          echo "$DISTRO"; echo "$RUNTIME"; "$PY" -c 'import sys; print(sys.version)'; } |

@@ -21,6 +21,7 @@ __all__ = [
     "ManifestError",
     "ManifestProblem",
     "OpenralError",
+    "RecordingError",
     "RosUnavailable",
     "SidecarError",
     "SkillError",
@@ -66,6 +67,11 @@ class BranchFailed(BusError):
 
 class CalibrationError(OpenralError, ValueError):
     """A camera calibration file is unreadable or invalid, or does not fit the images."""
+
+
+class RecordingError(OpenralError):
+    """An MCAP recording cannot be written or read (the ``record`` extra is missing, the file
+    cannot be created, or it is not an MCAP file with images)."""
 
 
 class RosUnavailable(OpenralError, ImportError):

@@ -11,7 +11,7 @@ from __future__ import annotations
 import time
 from collections import deque
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal, cast
 
 import typer
 from rich.console import Console, Group
@@ -20,6 +20,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from openral.bus import CameraBus
+from openral.calibration import load_calibration
 from openral.cli.common import (
     DEFAULT_IDLE_RELEASE_S,
     AllowNoncommercialOpt,
@@ -38,7 +39,7 @@ from openral.cli.common import (
     open_bus,
     resolve_skill,
 )
-from openral.detectors import JsonlSink
+from openral.detectors import JsonlSink, Sink
 from openral.detectors.omdet import omdet_available
 from openral.errors import OpenralError, SkillNotFound
 from openral.preview import PreviewWriter
@@ -155,9 +156,25 @@ def run(
     ] = 10.0,
     camera_info: Annotated[
         Path | None,
-        typer.Option(help="With --ros: a camera_calibration YAML for CameraInfo (default: none)"),
+        typer.Option(
+            help="With --ros or --record: a camera_calibration YAML for CameraInfo (default: "
+            "uncalibrated)"
+        ),
     ] = None,
     memory: MemoryOpt = "system",
+    record: Annotated[
+        Path | None,
+        typer.Option(
+            help="Record images, CameraInfo, detections and bus events to this MCAP file "
+            "(needs openral[record])"
+        ),
+    ] = None,
+    record_images: Annotated[
+        str, typer.Option(help="With --record: jpeg, raw (exact pixels, large) or none")
+    ] = "jpeg",
+    record_fps: Annotated[
+        float, typer.Option(help="With --record: images per second at most (0: every frame)")
+    ] = 10.0,
 ) -> None:
     """Run the perception bus: a camera, the default detector, live results.
 
@@ -198,16 +215,38 @@ def run(
     except CliError as e:
         jsonl.close()
         raise typer.Exit(fail(console, e)) from None
+    recorder = None
+    if record is not None:
+        from openral.record import McapRecorder
+
+        try:
+            recorder = McapRecorder(
+                bus,
+                record,
+                images=cast(Literal["jpeg", "raw", "none"], record_images),  # checked there
+                image_fps=record_fps or None,
+                calibration=load_calibration(camera_info) if camera_info else None,
+            )
+        except OpenralError as e:
+            bus.stop()
+            jsonl.close()
+            console.print(f"[red]--record:[/red] {escape(str(e))}")
+            raise typer.Exit(2) from None
+    sinks: list[Sink] = [jsonl, recent]
+    if recorder is not None:
+        sinks.append(recorder)
     try:
         runner = SkillRunner(
             bus,
             registry,
-            [jsonl, recent],
+            sinks,
             frame_sinks=[preview] if preview else [],
             allow_noncommercial=allow_noncommercial,
             idle_release_s=idle_release_s,
         )
     except OpenralError as e:
+        if recorder is not None:
+            recorder.close()
         bus.stop()
         jsonl.close()
         console.print(f"[red]{escape(str(e))}[/red]")
@@ -244,6 +283,8 @@ def run(
             while duration <= 0 or time.monotonic() - t0 < duration:
                 for ev in bus.events():
                     console.print(f"[yellow]{ev.kind}[/yellow] {ev.message}")
+                    if recorder is not None:
+                        recorder.event(ev)
                 st = runner.status()
                 live.update(_view(bus, st, recent, time.monotonic() - t0))
                 if st.last_error and st.activation != reported:
@@ -258,6 +299,10 @@ def run(
         runner.close()  # the detector's last results reach the sinks...
         if bridge is not None:
             bridge.stop()  # ...and ROS subscribers acknowledge them before the node goes
+        if recorder is not None:
+            for ev in bus.events():
+                recorder.event(ev)
+            recorder.close()  # ...and the recording gets them, then its index
         bus.stop()
         jsonl.close()
         if preview is not None:
@@ -267,6 +312,16 @@ def run(
     if recent.count or skill is not None:
         console.print(f"{recent.count} results; seen: {seen or 'nothing'}")
         console.print(f"detections: {out_dir / 'detections.jsonl'}")
+    if recorder is not None:
+        rs = recorder.stats()
+        n = sum(rs.messages.values())
+        lost = sum(rs.dropped.values())
+        console.print(
+            f"recording: {rs.path} ({n} messages, {rs.bytes_written / 1e6:.1f} MB"
+            + (f", {lost} dropped" if lost else "")
+            + (f"; {rs.last_error}" if rs.last_error else "")
+            + ")"
+        )
     if preview is not None:
         console.print(
             f"preview: {len(preview.pngs)} PNG in {preview.dir}"

@@ -87,11 +87,7 @@ def _check() -> None:
 _check()
 
 from openral.ros.bridge import (  # noqa: E402  (after the check, for its message)
-    COMPRESSED_TOPIC,
-    DETECTIONS_TOPIC,
-    IMAGE_TOPIC,
     OBJECTS_QOS,
-    OBJECTS_TOPIC,
     QUERY_QOS,
     QUERY_TOPIC,
     OpenralNode,
@@ -100,8 +96,14 @@ from openral.ros.bridge import (  # noqa: E402  (after the check, for its messag
     RosBridgeStats,
     image_qos,
     publish_detector_query,
-    ros_name,
     start_ros,
 )
 from openral.ros.convert import image_msg, objects_from_ros, objects_to_ros  # noqa: E402
 from openral.ros.fastdds import apply_fastdds_profile  # noqa: E402
+from openral.rosmsg import (  # noqa: E402
+    COMPRESSED_TOPIC,
+    DETECTIONS_TOPIC,
+    IMAGE_TOPIC,
+    OBJECTS_TOPIC,
+    ros_name,
+)

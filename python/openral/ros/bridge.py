@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import re
 import threading
 import time
 from collections.abc import Callable
@@ -63,16 +62,31 @@ from rclpy.qos import (
 )
 from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
-from std_msgs.msg import Header, String
+from std_msgs.msg import String
 from vision_msgs.msg import Detection2DArray
 
+from openral import rosmsg
 from openral.bus import Branch, BranchSpec
+from openral.calibration import load_calibration
 from openral.errors import OpenralError
 from openral.ros import fastdds
-from openral.ros.camera_info import camera_info_msg, load_calibration
-from openral.ros.convert import detections_to_ros, image_msg, objects_to_ros, stamp_to_ros
+from openral.ros.convert import (
+    camera_info_msg,
+    detections_to_ros,
+    image_msg,
+    objects_to_ros,
+    ros_message,
+)
 from openral.ros.diagnostics import Diagnostics
 from openral.ros.doors import SkillDoors
+from openral.rosmsg import (
+    CAMERA_INFO_TOPIC,
+    COMPRESSED_TOPIC,
+    DETECTIONS_TOPIC,
+    IMAGE_TOPIC,
+    OBJECTS_TOPIC,
+    ros_name,
+)
 from openral.schemas import ObjectsMetadata
 from openral.skills.palette import DETECTOR_QUERY_TOPIC
 
@@ -81,10 +95,7 @@ if TYPE_CHECKING:
     from openral.skills import SkillRunner
 
 __all__ = [
-    "DETECTIONS_TOPIC",
-    "IMAGE_TOPIC",
     "OBJECTS_QOS",
-    "OBJECTS_TOPIC",
     "QUERY_QOS",
     "QUERY_TOPIC",
     "OpenralNode",
@@ -93,22 +104,11 @@ __all__ = [
     "RosBridgeStats",
     "image_qos",
     "publish_detector_query",
-    "ros_name",
     "start_ros",
 ]
 
 log = logging.getLogger("openral.ros")
 
-OBJECTS_TOPIC = "openral/perception/objects"
-"""Where ``openral_msgs/ObjectsMetadata`` goes (relative: under the node's namespace)."""
-DETECTIONS_TOPIC = "openral/perception/detections"
-"""Where the same results go as ``vision_msgs/Detection2DArray`` (RViz, Foxglove, trackers)."""
-IMAGE_TOPIC = "openral/camera/{sensor_id}/image_raw"
-COMPRESSED_TOPIC = "openral/camera/{sensor_id}/image_raw/compressed"
-"""Where JPEG images go as ``sensor_msgs/CompressedImage`` (format ``jpeg``)."""
-CAMERA_INFO_TOPIC = "openral/camera/{sensor_id}/camera_info"
-"""Where a ``sensor_msgs/CameraInfo`` goes with every image (same header)."""
-"""Where the observability leg goes as ``sensor_msgs/Image``; ``{sensor_id}`` is filled in."""
 QUERY_TOPIC = DETECTOR_QUERY_TOPIC.lstrip("/")
 """The ``std_msgs/String`` topic that retargets the open-vocabulary detector."""
 
@@ -152,20 +152,6 @@ def image_qos(reliability: Literal["best_effort", "reliable"] = "best_effort") -
     )
 
 
-_NOT_NAME = re.compile(r"[^A-Za-z0-9_]")
-
-
-def ros_name(text: str) -> str:
-    """``text`` as one ROS name token (letters, digits, ``_``; not starting with a digit).
-
-    Example:
-        >>> ros_name("front-cam.0")
-        'front_cam_0'
-    """
-    token = _NOT_NAME.sub("_", text) or "_"
-    return f"_{token}" if token[0].isdigit() else token
-
-
 @dataclass(frozen=True)
 class RosBridgeConfig:
     """How the bridge appears on ROS 2.
@@ -178,7 +164,7 @@ class RosBridgeConfig:
             boxes); ``""`` publishes none.
         image_topic: ``sensor_msgs/Image`` topic; ``{sensor_id}`` is replaced by the sensor.
         camera_info_topic: ``sensor_msgs/CameraInfo`` topic, published with every image.
-        calibration: A ``camera_calibration`` YAML file (:mod:`openral.ros.camera_info`);
+        calibration: A ``camera_calibration`` YAML file (:mod:`openral.calibration`);
             ``None``: an uncalibrated CameraInfo (zeros, ``distortion_model`` empty).
         query_topic: ``std_msgs/String`` topic whose messages go to ``on_query``.
         image_fps: Images published per second at most (each image branch's ``max_fps``);
@@ -660,10 +646,11 @@ class RosBridge:
             return False
         frame_id = self.config.frame_id or frame.sensor_id
         if frame.format == "JPEG":
-            msg: Any = CompressedImage(
-                header=Header(stamp=stamp_to_ros(frame.capture_ns), frame_id=frame_id),
-                format="jpeg",
-                data=frame.array.tobytes(),
+            msg: Any = rosmsg.compressed_image(
+                frame.array.tobytes(),
+                stamp_ns=frame.capture_ns,
+                frame_id=frame_id,
+                make=ros_message,
             )
         else:
             msg = image_msg(

@@ -1,4 +1,5 @@
-"""``sensor_msgs/CameraInfo`` for the camera's images: from a calibration file, or "uncalibrated".
+"""A camera's calibration, as ``sensor_msgs/CameraInfo`` carries it: from a calibration file, or
+"uncalibrated" (no ROS needed: :func:`openral.rosmsg.camera_info` makes the message).
 
 The calibration file is the YAML that ROS's ``camera_calibration`` writes (and
 ``camera_info_manager`` reads)::
@@ -26,17 +27,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
-from sensor_msgs.msg import CameraInfo
-from std_msgs.msg import Header
 
 from openral.errors import CalibrationError
-from openral.ros.convert import stamp_to_ros
 
-__all__ = ["CameraCalibration", "camera_info_msg", "load_calibration", "uncalibrated"]
+__all__ = ["CameraCalibration", "load_calibration", "uncalibrated"]
 
 #: Bound on a calibration file (a real one is under 1 KiB).
 MAX_CALIBRATION_BYTES = 64 * 1024
@@ -143,34 +141,4 @@ def load_calibration(path: str | Path) -> CameraCalibration:
         k=tuple(c.camera_matrix.data),
         r=tuple(c.rectification_matrix.data),
         p=tuple(c.projection_matrix.data),
-    )
-
-
-def camera_info_msg(
-    calibration: CameraCalibration | None,
-    *,
-    width: int,
-    height: int,
-    stamp_ns: int,
-    frame_id: str,
-) -> Any:
-    """The CameraInfo for one image (the image's header; ``None``: uncalibrated).
-
-    Raises:
-        CalibrationError: The calibration was made at another image size.
-    """
-    cal = calibration or uncalibrated(width, height)
-    if (cal.width, cal.height) != (width, height):
-        raise CalibrationError(
-            f"the calibration is for {cal.width}x{cal.height} images, these are {width}x{height}"
-        )
-    return CameraInfo(
-        header=Header(stamp=stamp_to_ros(stamp_ns), frame_id=frame_id),
-        width=width,
-        height=height,
-        distortion_model=cal.distortion_model,
-        d=list(cal.d),
-        k=list(cal.k),
-        r=list(cal.r),
-        p=list(cal.p),
     )

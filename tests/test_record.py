@@ -1,0 +1,417 @@
+"""Recording to MCAP: what a real bus and detector recorded, read back with the mcap library's own
+reader and ROS 2 decoder (not our writer code), a recording cut by SIGKILL, the message forms
+against rclpy's, and the bad cases (no disk space, bad arguments, the extra missing)."""
+
+from __future__ import annotations
+
+import doctest
+import io
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from PIL import Image
+
+import openral.calibration
+import openral.record
+import openral.rosmsg
+from helpers import REPO, wait_for
+from openral import rosmsg
+from openral.bus import BranchSpec, CameraBus, Source, default_photos_dir
+from openral.detectors import CallbackSink
+from openral.errors import OpenralError, RecordingError
+from openral.record import McapRecorder, recording_topics
+from openral.schemas import BBox, ObjectDetection2D, ObjectsMetadata
+from openral.skills import SkillRegistry, SkillRunner
+
+mcap_reader = pytest.importorskip("mcap.reader", reason="the record extra is not installed")
+from mcap.stream_reader import StreamReader  # noqa: E402
+from mcap_ros2.decoder import DecoderFactory  # noqa: E402
+
+RECORD_S = 10.0
+TOPICS = recording_topics("cam0")
+
+
+@dataclass
+class Recorded:
+    jpeg: Path
+    raw: Path
+    live: list[ObjectsMetadata]
+    jpeg_stats: openral.record.RecordingStats
+    raw_stats: openral.record.RecordingStats
+    sizes: dict[int, tuple[int, int]]  # capture_ns → (width, height) of the frame
+    pixels: dict[int, np.ndarray]  # capture_ns → the bus's RGB frame (the first ones)
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Recorded]:
+    """10 s of the default photos at 5 fps with nanodet-coco, recorded twice at once: JPEG and
+    raw images (every frame), with the detector's results."""
+    out = tmp_path_factory.mktemp("rec")
+    live: list[ObjectsMetadata] = []
+    sizes: dict[int, tuple[int, int]] = {}
+    pixels: dict[int, np.ndarray] = {}
+    with CameraBus(Source.images(default_photos_dir(), fps=5, loop=True), sensor_id="cam0") as bus:
+        jpeg = McapRecorder(bus, out / "jpeg.mcap", image_fps=None, jpeg_quality=90)
+        raw = McapRecorder(bus, out / "raw.mcap", images="raw", image_fps=None)
+        probe = bus.attach(BranchSpec(name="probe", format="RGB", queue_depth=64))
+        runner = SkillRunner(bus, SkillRegistry.default(), [CallbackSink(live.append), jpeg, raw])
+        runner.activate("nanodet-coco")
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < RECORD_S:
+            f = probe.pull(0.2)
+            if f is not None:
+                sizes[f.capture_ns] = (f.width, f.height)
+                if len(pixels) < 12:
+                    pixels[f.capture_ns] = f.array.copy()
+        runner.close()
+        bus.detach(probe)
+        jpeg.close()
+        raw.close()
+    yield Recorded(
+        out / "jpeg.mcap", out / "raw.mcap", live, jpeg.stats(), raw.stats(), sizes, pixels
+    )
+
+
+def _read(path: Path) -> list[tuple[str, str, Any, int]]:
+    """(topic, schema name, decoded message, log time) of every message, with mcap's reader."""
+    with path.open("rb") as f:
+        reader = mcap_reader.make_reader(f, decoder_factories=[DecoderFactory()])
+        return [
+            (ch.topic, schema.name, msg, m.log_time)
+            for schema, ch, m, msg in reader.iter_decoded_messages(log_time_order=False)
+        ]
+
+
+def test_recording_reads_back_with_the_mcap_reader(recorded: Recorded):
+    msgs = _read(recorded.jpeg)
+    counts = Counter(t for t, _, _, _ in msgs)
+    assert dict(counts) == recorded.jpeg_stats.messages
+    assert recorded.jpeg_stats.dropped == {} and recorded.jpeg_stats.last_error is None
+    # 10 s of 5 fps: every frame was recorded, each with its CameraInfo.
+    images = counts[TOPICS["compressed"]]
+    assert images >= 0.8 * RECORD_S * 5, counts
+    assert counts[TOPICS["camera_info"]] == images
+    types = {t: s for t, s, _, _ in msgs}
+    assert types == {
+        TOPICS["compressed"]: "sensor_msgs/msg/CompressedImage",
+        TOPICS["camera_info"]: "sensor_msgs/msg/CameraInfo",
+        TOPICS["objects"]: "openral_msgs/msg/ObjectsMetadata",
+        TOPICS["detections"]: "vision_msgs/msg/Detection2DArray",
+    }
+    # The summary's statistics (the writer's index) agree with the messages read.
+    with recorded.jpeg.open("rb") as f:
+        summary = mcap_reader.make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None
+    by_topic = {
+        summary.channels[i].topic: n for i, n in summary.statistics.channel_message_counts.items()
+    }
+    assert by_topic == dict(counts)
+    assert {s.encoding for s in summary.schemas.values()} == {"ros2msg"}
+    assert {c.message_encoding for c in summary.channels.values()} == {"cdr"}
+    # Each image is a JPEG of its frame's size; each CameraInfo says that size.
+    infos = {
+        rosmsg.stamp_of(m.header.stamp): (m.width, m.height)
+        for t, _, m, _ in msgs
+        if t == TOPICS["camera_info"]
+    }
+    for t, _, m, _ in msgs:
+        if t != TOPICS["compressed"]:
+            continue
+        stamp = rosmsg.stamp_of(m.header.stamp)
+        im = Image.open(io.BytesIO(bytes(m.data)))
+        assert im.format == "JPEG" and m.format == "jpeg" and m.header.frame_id == "cam0"
+        assert im.size == infos[stamp]
+        if stamp in recorded.sizes:
+            assert im.size == recorded.sizes[stamp]
+
+
+def test_recorded_detections_are_the_detectors(recorded: Recorded):
+    msgs = _read(recorded.jpeg)
+    objects = [rosmsg.objects_from(m) for t, _, m, _ in msgs if t == TOPICS["objects"]]
+    arrays = [m for t, _, m, _ in msgs if t == TOPICS["detections"]]
+    assert len(objects) == len(recorded.live) == len(arrays) > 0
+    assert any(o.detections for o in objects)
+    for got, want, arr in zip(objects, recorded.live, arrays, strict=True):
+        assert got.stamp_ns == want.stamp_ns and got.model_id == want.model_id
+        assert [d.label for d in got.detections] == [d.label for d in want.detections]
+        for g, w in zip(got.detections, want.detections, strict=True):
+            assert g.bbox.x == pytest.approx(w.bbox.x, abs=1e-3)
+            assert g.bbox.height == pytest.approx(w.bbox.height, abs=1e-3)
+            assert g.confidence == pytest.approx(w.confidence, abs=1e-6)
+        assert rosmsg.stamp_of(arr.header.stamp) == want.stamp_ns
+        assert [d.results[0].hypothesis.class_id for d in arr.detections] == [
+            d.label for d in want.detections
+        ]
+        for d, w in zip(arr.detections, want.detections, strict=True):
+            assert d.bbox.center.position.x == pytest.approx(w.bbox.x + w.bbox.width / 2)
+            assert d.bbox.size_y == pytest.approx(w.bbox.height)
+    # The raw recording got the same results.
+    raw_objects = [rosmsg.objects_from(m) for t, _, m, _ in _read(recorded.raw) if "objects" in t]
+    assert [o.stamp_ns for o in raw_objects] == [o.stamp_ns for o in objects]
+
+
+def test_raw_recording_has_the_exact_pixels(recorded: Recorded):
+    msgs = _read(recorded.raw)
+    images = [m for t, _, m, _ in msgs if t == TOPICS["raw"]]
+    assert len(images) >= 0.8 * RECORD_S * 5
+    assert recorded.raw_stats.dropped == {}
+    compared = 0
+    for m in images:
+        assert (m.encoding, m.is_bigendian, m.step) == ("rgb8", 0, m.width * 3)
+        want = recorded.pixels.get(rosmsg.stamp_of(m.header.stamp))
+        if want is not None:
+            px = np.frombuffer(bytes(m.data), np.uint8).reshape(m.height, m.width, 3)
+            assert np.array_equal(px, want)  # what the bus carried, pixel for pixel
+            compared += 1
+    assert compared >= 10
+
+
+def test_bus_events_are_recorded_as_log_messages(tmp_path: Path):
+    path = tmp_path / "events.mcap"
+    with (
+        CameraBus(Source.appsrc(64, 48, fps=30)) as bus,
+        McapRecorder(bus, path, images="none") as rec,
+    ):
+        bus.push(np.zeros((48, 64, 3), np.uint8))
+        bus.end_of_stream()
+        ev = bus.next_event(timeout=5.0)
+        assert ev is not None and ev.kind == "eos"
+        rec.event(ev)
+    logs = [m for t, s, m, _ in _read(path) if s == "rcl_interfaces/msg/Log"]
+    assert len(logs) == 1 and logs[0].msg.startswith("eos: ")
+    assert logs[0].level == rosmsg.LOG_LEVELS["info"]
+    assert rosmsg.stamp_of(logs[0].stamp) == ev.at_ns
+
+
+def _stream_messages(path: Path) -> tuple[Counter[str], str | None]:
+    """Messages per topic of a possibly truncated file, read front to back with mcap's stream
+    reader; and why it stopped early, if it did."""
+    from mcap.records import Channel, Message
+
+    channels: dict[int, str] = {}
+    counts: Counter[str] = Counter()
+    try:
+        with path.open("rb") as f:
+            for rec in StreamReader(f, skip_magic=False, emit_chunks=False).records:
+                if isinstance(rec, Channel):
+                    channels[rec.id] = rec.topic
+                elif isinstance(rec, Message):
+                    counts[channels[rec.channel_id]] += 1
+    except Exception as e:  # the cut: a truncated record or a missing footer
+        return counts, repr(e)
+    return counts, None
+
+
+def test_sigkill_leaves_a_recording_readable_to_its_last_chunk(tmp_path: Path):
+    path = tmp_path / "killed.mcap"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "openral",
+            "run",
+            "--no-preview",
+            "--out",
+            str(tmp_path / "run"),
+            "--record",
+            str(path),
+            "--source",
+            f"images:{default_photos_dir()}@5",
+        ],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        # Several flush intervals (1 s) of images and detections reach the file...
+        wait_for(
+            lambda: _stream_messages(path)[0][TOPICS["objects"]] >= 5,
+            timeout=60,
+            what="results in the recording",
+        )
+        time.sleep(1.5)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    counts, cut = _stream_messages(path)
+    assert cut is not None  # no summary or footer: the run was killed, not stopped
+    assert counts[TOPICS["compressed"]] >= 5 and counts[TOPICS["objects"]] >= 5
+    # A chunk may close between an image and its CameraInfo.
+    assert 0 <= counts[TOPICS["compressed"]] - counts[TOPICS["camera_info"]] <= 1
+
+
+def test_a_full_disk_stops_the_recording_not_the_bus(tmp_path: Path):
+    with CameraBus(Source.test_pattern(320, 240, 30)) as bus:
+        rec = McapRecorder(bus, "/dev/full", image_fps=30, flush_interval_s=0.2)
+        wait_for(lambda: rec.stats().last_error is not None, timeout=10, what="the write error")
+        rec(ObjectsMetadata(stamp_ns=1, frame_id="f", sensor_id="cam0", model_id="m"))
+        rec.close()
+        st = rec.stats()
+        assert "No space left" in (st.last_error or "") or "ENOSPC" in (st.last_error or "")
+        assert sum(st.dropped.values()) > 0
+        assert bus.state == "playing" and bus.policy.latest(timeout=2.0) is not None
+        assert bus.branches() == []
+
+
+def test_bad_arguments_are_refused_clearly(tmp_path: Path):
+    with CameraBus(Source.test_pattern(64, 48, 30)) as bus:
+        with pytest.raises(RecordingError, match="images='png'"):
+            McapRecorder(bus, tmp_path / "x.mcap", images="png")  # type: ignore[arg-type]
+        blocker = tmp_path / "file"
+        blocker.write_text("")
+        with pytest.raises(RecordingError, match=r"file/x\.mcap: cannot create"):
+            McapRecorder(bus, blocker / "x.mcap")
+        with pytest.raises(OpenralError, match="image_fps|rate|fps"):
+            McapRecorder(bus, tmp_path / "y.mcap", image_fps=-1)
+        assert bus.branches() == []
+
+
+def test_without_the_record_extra_the_error_names_it(tmp_path: Path):
+    code = (
+        "import sys; sys.modules['mcap'] = None\n"
+        "from openral.bus import CameraBus, Source\n"
+        "from openral.record import McapRecorder\n"
+        "from openral.errors import RecordingError\n"
+        "with CameraBus(Source.test_pattern(64, 48, 30)) as bus:\n"
+        "    try:\n"
+        f"        McapRecorder(bus, {str(tmp_path / 'x.mcap')!r})\n"
+        "    except RecordingError as e:\n"
+        "        print(e)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True
+    )
+    assert "openral[record]" in out.stdout
+
+
+@pytest.mark.parametrize(
+    "type_name",
+    [
+        rosmsg.HEADER,
+        rosmsg.OBJECTS_METADATA,
+        rosmsg.DETECTION2D_ARRAY,
+        rosmsg.COMPRESSED_IMAGE,
+        rosmsg.IMAGE,
+        rosmsg.CAMERA_INFO,
+        rosmsg.LOG,
+    ],
+)
+def test_every_definition_parses_with_its_dependencies(type_name: str):
+    from mcap_ros2._dynamic import generate_dynamic, serialize_dynamic
+
+    text = rosmsg.definition(type_name)
+    assert type_name in serialize_dynamic(type_name, text)
+    assert type_name in generate_dynamic(type_name, text)
+    with pytest.raises(KeyError, match="ships no definition"):
+        rosmsg.definition("nav_msgs/msg/Odometry")
+
+
+@pytest.mark.parametrize("module", [openral.rosmsg, openral.calibration, openral.record])
+def test_docstring_examples_run(module: Any):
+    result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
+    assert result.attempted > 0 and result.failed == 0
+
+
+# -- against ROS 2 itself (the ros extra) -------------------------------------------------------
+
+try:
+    import openral.ros
+
+    ROS_WHY = ""
+except OpenralError as e:
+    ROS_WHY = str(e)
+needs_ros = pytest.mark.skipif(bool(ROS_WHY), reason=ROS_WHY)
+
+
+@needs_ros
+def test_shipped_definitions_are_the_installed_ros_ones():
+    def share(pkg: str) -> Path:  # a sourced ROS install, or the wheels' prefix (the venv)
+        if os.environ.get("AMENT_PREFIX_PATH"):
+            from ament_index_python.packages import get_package_share_directory
+
+            return Path(get_package_share_directory(pkg))
+        return Path(sys.prefix) / "share" / pkg
+
+    root = Path(openral.rosmsg.__file__).parent / "data" / "ros_msgs"
+    files = sorted(root.glob("*/msg/*.msg"))
+    assert len(files) >= 20
+    for f in files:
+        pkg = f.parent.parent.name
+        installed = share(pkg) / "msg" / f.name
+        assert installed.read_bytes() == f.read_bytes(), f"{pkg}/{f.name} differs from {installed}"
+
+
+def _samples() -> list[tuple[str, Any]]:
+    meta = ObjectsMetadata(
+        stamp_ns=1_700_000_000_123_456_789,
+        frame_id="cam0_optical",
+        sensor_id="cam0",
+        model_id="nanodet-coco",
+        detections=[
+            ObjectDetection2D(
+                label="cup", class_id=41, confidence=0.75, bbox=BBox(x=1, y=2, width=3, height=4)
+            ),
+            ObjectDetection2D(
+                label="person", class_id=0, confidence=0.5, bbox=BBox(x=5, y=6, width=7, height=8)
+            ),
+        ],
+    )
+    cal = openral.calibration.CameraCalibration(
+        width=64, height=48, distortion_model="plumb_bob", d=(0.1, -0.2, 0.0, 0.0, 0.0)
+    )
+    pixels = np.arange(48 * 64 * 3, dtype=np.uint8).reshape(48, 64, 3)
+    return [
+        (rosmsg.OBJECTS_METADATA, lambda make: rosmsg.objects(meta, None, make)),
+        (rosmsg.DETECTION2D_ARRAY, lambda make: rosmsg.detections(meta, "other", make)),
+        (
+            rosmsg.COMPRESSED_IMAGE,
+            lambda make: rosmsg.compressed_image(
+                b"\xff\xd8jpeg", stamp_ns=5, frame_id="c", make=make
+            ),
+        ),
+        (
+            rosmsg.IMAGE,
+            lambda make: rosmsg.image(pixels, format="RGB", stamp_ns=7, frame_id="c", make=make),
+        ),
+        (
+            rosmsg.CAMERA_INFO,
+            lambda make: rosmsg.camera_info(
+                cal, width=64, height=48, stamp_ns=9, frame_id="c", make=make
+            ),
+        ),
+        (
+            rosmsg.LOG,
+            lambda make: rosmsg.log(stamp_ns=11, level="warn", name="src", msg="hi", make=make),
+        ),
+    ]
+
+
+@needs_ros
+@pytest.mark.parametrize("type_name,build", _samples(), ids=[t for t, _ in _samples()])
+def test_what_a_recording_encodes_is_what_rclpy_reads(type_name: str, build: Any):
+    """The dict form, serialized from our shipped definition, deserializes with rclpy into the
+    same message the bridge builds with rclpy's classes — and serializes to the same bytes."""
+    from mcap_ros2._dynamic import generate_dynamic, serialize_dynamic
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    from openral.ros.convert import _ros_class, ros_message
+
+    encode = serialize_dynamic(type_name, rosmsg.definition(type_name))[type_name]
+    ours = encode(build(rosmsg.fields))
+    want = build(ros_message)
+    assert deserialize_message(ours, _ros_class(type_name)) == want
+    # And the other way: what rclpy serializes reads back, through our definition, as ours.
+    decode = generate_dynamic(type_name, rosmsg.definition(type_name))[type_name]
+    assert encode(decode(serialize_message(want))) == ours
