@@ -603,10 +603,17 @@ def test_a_planner_in_another_process_drives_openral_run(domain: int, tmp_path: 
             timeout=150,
             env=_peer_env(),
         )
-        assert planner.returncode == 0, planner.stdout + planner.stderr
     finally:
         server.send_signal(signal.SIGINT)
-        _, err = server.communicate(timeout=30)
+        try:
+            _, err = server.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            server.send_signal(signal.SIGUSR1)  # every thread's stack to stderr
+            time.sleep(1.0)
+            server.kill()  # not left to a later test
+            _, err = server.communicate(timeout=10)
+            err = f"openral run did not stop within 30 s of SIGINT\n{err}"
+    assert planner.returncode == 0, planner.stdout + planner.stderr + err
     assert server.returncode == 0, err
     r = json.loads(out.read_text())
 

@@ -2,9 +2,15 @@
 
 ``openral run`` is the main job: a camera bus on the embedded default source (real photos played
 as a live stream) with the default detector attached, shown live in the console.
+
+``kill -USR1 <pid>`` makes any openral command print every thread's Python stack to stderr and
+go on (for a process that seems stuck).
 """
 
 from __future__ import annotations
+
+import faulthandler
+import signal
 
 import typer
 
@@ -34,4 +40,5 @@ app.add_typer(sidecar_app, name="sidecar")
 
 def main() -> None:
     """Entry point of the ``openral`` script."""
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     app()
