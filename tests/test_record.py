@@ -176,6 +176,206 @@ def test_raw_recording_has_the_exact_pixels(recorded: Recorded):
     assert compared >= 10
 
 
+def _replay_detections(
+    path: Path, rate: float, **kw: Any
+) -> tuple[list[ObjectsMetadata], CameraBus]:
+    """nanodet-coco on a bus replaying ``path`` to its end."""
+    got: list[ObjectsMetadata] = []
+    with (
+        CameraBus(Source.mcap(path, rate=rate, **kw), sensor_id="cam0") as bus,
+        SkillRunner(bus, SkillRegistry.default(), [CallbackSink(got.append)]) as runner,
+    ):
+        runner.activate("nanodet-coco")
+        wait_for(lambda: bus.state == "eos", timeout=60, what="the end of the recording")
+        time.sleep(0.5)  # the last frame's result
+    return got, bus
+
+
+def _matched(
+    a: list[ObjectsMetadata], b: list[ObjectsMetadata]
+) -> list[tuple[ObjectsMetadata, ObjectsMetadata]]:
+    by_stamp = {m.stamp_ns: m for m in b}
+    return [(m, by_stamp[m.stamp_ns]) for m in a if m.stamp_ns in by_stamp]
+
+
+def test_replaying_the_raw_recording_gives_the_live_detections(recorded: Recorded):
+    """The replayed frames keep their recorded capture times, so each result pairs with the live
+    run's on the same frame: same labels, boxes within 1 px."""
+    got, _ = _replay_detections(recorded.raw, rate=2.0)
+    pairs = _matched(got, recorded.live)
+    assert len(pairs) >= 10, (len(got), len(recorded.live))
+    for replayed, live in pairs:
+        assert [d.label for d in replayed.detections] == [d.label for d in live.detections]
+        for r, w in zip(replayed.detections, live.detections, strict=True):
+            for k in ("x", "y", "width", "height"):
+                assert abs(getattr(r.bbox, k) - getattr(w.bbox, k)) <= 1.0, (r, w)
+
+
+def test_replaying_the_jpeg_recording_sees_the_same_scenes(recorded: Recorded):
+    """JPEG is lossy: the detector sees the decoded pictures, not the camera's pixels. The
+    confident objects are the same, their boxes close."""
+    got, _ = _replay_detections(recorded.jpeg, rate=2.0)
+    pairs = _matched(got, recorded.live)
+    assert len(pairs) >= 10
+    worst = 0.0
+    for replayed, live in pairs:
+        strong = [d for d in live.detections if d.confidence >= 0.5]
+        for w in strong:
+            same = [r for r in replayed.detections if r.label == w.label]
+            assert same, (w, replayed.detections)
+            err = min(
+                max(abs(getattr(r.bbox, k) - getattr(w.bbox, k)) for k in ("x", "y", "width"))
+                for r in same
+            )
+            worst = max(worst, err)
+    assert worst <= 8.0, worst
+
+
+def test_replay_timing_order_and_stamps(recorded: Recorded, tmp_path: Path):
+    with CameraBus(Source.mcap(recorded.jpeg, rate=4.0)) as bus:
+        assert bus.replay_topic == TOPICS["compressed"]
+        branch = bus.attach(BranchSpec(name="all", format="RGB", queue_depth=256))
+        t0 = time.monotonic()
+        frames = [(f.capture_ns, f.width, f.height) for f in branch.frames(timeout=3.0)]
+        took = time.monotonic() - t0 - 3.0
+    stamps = [f[0] for f in frames]
+    recorded_stamps = sorted(recorded.sizes)
+    assert stamps == sorted(stamps) and set(stamps) <= set(recorded_stamps) | {
+        rosmsg.stamp_of(m.header.stamp)
+        for t, _, m, _ in _read(recorded.jpeg)
+        if t == TOPICS["compressed"]
+    }
+    assert len(frames) >= 0.9 * recorded.jpeg_stats.messages[TOPICS["compressed"]]
+    for stamp, w, h in frames:
+        if stamp in recorded.sizes:
+            assert (w, h) == recorded.sizes[stamp]
+    # Four times as fast as recorded (with room for a loaded machine).
+    span_s = (stamps[-1] - stamps[0]) / 1e9
+    assert took < 0.6 * span_s, (took, span_s)
+    # Stamped on replay instead: capture times are now.
+    with CameraBus(Source.mcap(recorded.jpeg, rate=4.0, recorded_stamps=False)) as bus:
+        f = bus.policy.latest(timeout=5.0)
+        assert f is not None and abs(f.capture_ns - time.time_ns()) < 5e9
+
+
+def test_a_killed_recording_replays_up_to_its_cut(tmp_path: Path, recorded: Recorded):
+    data = recorded.jpeg.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    readable, why = _stream_messages(cut)
+    assert why is not None
+    with CameraBus(Source.mcap(cut, rate=8.0)) as bus:
+        branch = bus.attach(BranchSpec(name="all", format="GRAY8", queue_depth=256))
+        n = sum(1 for _ in branch.frames(timeout=3.0))
+        assert bus.state == "eos"
+    assert n > 0 and abs(n - readable[TOPICS["compressed"]]) <= 2
+
+
+def test_replay_errors_say_what_is_wrong(recorded: Recorded, tmp_path: Path):
+    from openral.errors import SourceError, SpecError
+
+    with pytest.raises(SourceError, match="recording not found"):
+        CameraBus(Source.mcap(tmp_path / "none.mcap"))
+    text = tmp_path / "notes.mcap"
+    text.write_text("not a recording")
+    with pytest.raises(SourceError, match="not an MCAP file"):
+        CameraBus(Source.mcap(text))
+    with pytest.raises(SourceError, match=r"no topic /nope; its topics: .*compressed"):
+        CameraBus(Source.mcap(recorded.jpeg, topic="/nope"))
+    with pytest.raises(SourceError, match="carries openral_msgs/msg/ObjectsMetadata, not"):
+        CameraBus(Source.mcap(recorded.jpeg, topic=TOPICS["objects"]))
+    with pytest.raises(SpecError, match="rate"):
+        CameraBus(Source.mcap(recorded.jpeg, rate=0))
+    events = tmp_path / "events_only.mcap"
+    with CameraBus(Source.appsrc(64, 48)) as bus, McapRecorder(bus, events, images="none") as r:
+        r(ObjectsMetadata(stamp_ns=1, frame_id="f", sensor_id="cam0", model_id="m"))
+    with pytest.raises(SourceError, match="no image topic; its topics: /openral/perception"):
+        CameraBus(Source.mcap(events))
+    assert Source.parse(f"{recorded.jpeg}#/x").params["topic"] == "/x"
+    assert Source.parse(str(recorded.jpeg)).kind == "mcap"
+
+
+def test_malformed_messages_are_skipped_not_fatal(tmp_path: Path):
+    """Broken image messages in a recording are skipped like dropped frames; the good one plays
+    and the bus reaches the end of the recording."""
+    from mcap.writer import Writer
+    from mcap_ros2._dynamic import serialize_dynamic
+
+    def encoder(name: str) -> Any:
+        return serialize_dynamic(name, rosmsg.definition(name))[name]
+
+    good_jpeg = io.BytesIO()
+    Image.new("RGB", (32, 24), (200, 10, 10)).save(good_jpeg, "JPEG")
+    raw = encoder(rosmsg.IMAGE)
+    comp = encoder(rosmsg.COMPRESSED_IMAGE)
+    hdr = {"stamp": {"sec": 0, "nanosec": 0}, "frame_id": "c"}  # paced by log time
+    bad = [
+        b"",
+        b"\x00\x01\x00\x00",  # a header and nothing else
+        b"\x07\x07\x00\x00" + b"\x00" * 64,  # not CDR
+        comp({"header": hdr, "format": "jpeg", "data": b"\xff"})[:-1] + b"\xff\xff\xff\x7f",
+        raw(
+            {"header": hdr, "height": 10, "width": 10, "encoding": "rgb8", "step": 30, "data": b""}
+        ),
+        raw(
+            {
+                "header": hdr,
+                "height": 2,
+                "width": 2,
+                "encoding": "yuv422",
+                "step": 4,
+                "data": b"x" * 8,
+            }
+        ),
+        comp({"header": hdr, "format": "tiff", "data": b"II*"}),
+    ]
+    path = tmp_path / "broken.mcap"
+    with path.open("wb") as fh:
+        w = Writer(fh)
+        w.start(profile="ros2")
+        sid = w.register_schema(
+            rosmsg.COMPRESSED_IMAGE, "ros2msg", rosmsg.definition(rosmsg.COMPRESSED_IMAGE).encode()
+        )
+        ch = w.register_channel("/cam/compressed", "cdr", sid)
+        first = comp({"header": hdr, "format": "jpeg", "data": good_jpeg.getvalue()})
+        t = 1_000_000_000
+        for i, data in enumerate([first, *bad, first]):
+            w.add_message(ch, t + i * 300_000_000, data, t + i * 300_000_000)
+        w.finish()
+    with CameraBus(Source.mcap(path)) as bus:
+        branch = bus.attach(BranchSpec(name="all", format="RGB", queue_depth=16))
+        frames = list(branch.frames(timeout=2.0))
+        wait_for(lambda: bus.state == "eos", timeout=10, what="the end of the recording")
+    # The first good message was played before the branch attached, or not: the last one was.
+    assert 1 <= len(frames) <= 2 and {(f.width, f.height) for f in frames} == {(32, 24)}
+
+
+def test_openral_run_replays_a_recording(recorded: Recorded, tmp_path: Path):
+    out = tmp_path / "run"
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "openral",
+            "run",
+            "--source",
+            str(recorded.raw),
+            "--duration",
+            "6",
+            "--no-preview",
+            "--out",
+            str(out),
+        ],
+        cwd=REPO,
+        check=True,
+        capture_output=True,
+        timeout=120,
+    )
+    lines = (out / "detections.jsonl").read_text().splitlines()
+    stamps = {ObjectsMetadata.from_json_line(line).stamp_ns for line in lines}
+    assert len(stamps) >= 5 and stamps <= {m.stamp_ns for m in recorded.live} | set(recorded.sizes)
+
+
 def test_bus_events_are_recorded_as_log_messages(tmp_path: Path):
     path = tmp_path / "events.mcap"
     with (

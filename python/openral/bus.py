@@ -148,6 +148,32 @@ class Source:
         )
 
     @classmethod
+    def mcap(
+        cls,
+        path: PathLike,
+        topic: str | None = None,
+        loop: bool = False,
+        rate: float = 1.0,
+        *,
+        recorded_stamps: bool = True,
+    ) -> Source:
+        """A recording played back as a live camera: the images of one MCAP topic
+        (``sensor_msgs/CompressedImage`` JPEG/PNG or ``sensor_msgs/Image``; ``None``: the first
+        image topic), paced by their header stamps divided by ``rate``. Frames keep their
+        recorded capture time unless ``recorded_stamps`` is false. What ``openral run --record``
+        and ``ros2 bag record`` (MCAP storage) write."""
+        return cls(
+            "mcap",
+            {
+                "path": str(path),
+                "topic": topic,
+                "loop": loop,
+                "rate": float(rate),
+                "recorded_stamps": recorded_stamps,
+            },
+        )
+
+    @classmethod
     def appsrc(cls, width: int, height: int, fps: float = 30, format: str = "RGB") -> Source:
         """Frames pushed from Python with :meth:`CameraBus.push` (simulation, replay)."""
         return cls(
@@ -162,7 +188,8 @@ class Source:
     @classmethod
     def parse(cls, text: str) -> Source:
         """Parses a command-line source: ``default``, ``test[:WxH@FPS]``, ``v4l2:/dev/video0``,
-        ``images:DIR[@FPS]``, a URI, a file, or a folder of images."""
+        ``images:DIR[@FPS]``, a URI, an ``.mcap`` recording (``FILE.mcap[#TOPIC]``), a file, or
+        a folder of images."""
         if text in ("", "default"):
             return cls.default()
         if text.startswith("test"):
@@ -180,6 +207,9 @@ class Source:
             return cls.images(where, fps=float(fps or 10))
         if "://" in text:
             return cls.uri(text)
+        path, _, topic = text.partition("#")
+        if path.lower().endswith(".mcap"):
+            return cls.mcap(path, topic=topic or None)
         if Path(text).is_dir():
             return cls.images(text)
         return cls.file(text)
@@ -197,6 +227,8 @@ class Source:
             return str(p["uri"])
         if self.kind == "v4l2":
             return f"v4l2 {p['device']}"
+        if self.kind == "mcap":
+            return f"recording {p['path']} {p['topic'] or '(first image topic)'} x{p['rate']:g}"
         return f"appsrc {p['width']}x{p['height']} {p['format']}"
 
     def _native_dict(self) -> dict[str, Any]:
@@ -516,6 +548,12 @@ class CameraBus:
     def source_frames(self) -> int:
         """Buffers the source has produced (the next sequence number)."""
         return self._native.source_frames
+
+    @property
+    def replay_topic(self) -> str | None:
+        """The topic a :meth:`Source.mcap` source plays (the one it found, when none was
+        named); ``None`` for other sources."""
+        return self._native.replay_topic
 
     def source_cpu_per_frame_us(self, reset: bool = False) -> float:
         """Mean CPU µs the source's streaming thread spends per frame (producing it plus the tee's

@@ -130,17 +130,22 @@ fn source_from_dict(d: &Bound<'_, PyDict>) -> PyResult<SourceSpec> {
             height: dim("height", get(d, "height")?)?,
             looping: get(d, "loop")?.unwrap_or(true),
         },
+        "mcap" => SourceSpec::Mcap {
+            path: need(d, "path")?,
+            topic: get(d, "topic")?,
+            looping: need(d, "loop")?,
+            rate: need(d, "rate")?,
+            recorded_stamps: need(d, "recorded_stamps")?,
+        },
         "appsrc" => SourceSpec::AppSrc {
             width: need_dim("width", get(d, "width")?)?,
             height: need_dim("height", get(d, "height")?)?,
             fps: need(d, "fps")?,
             format: format(&get::<String>(d, "format")?.unwrap_or_else(|| "RGB".into()))?,
         },
-        other => {
-            return Err(errors::bus(teebus::Error::Spec(format!(
-                "unknown source kind '{other}' (test_pattern, file, uri, v4l2, images, appsrc)"
-            ))))
-        }
+        other => return Err(errors::bus(teebus::Error::Spec(format!(
+            "unknown source kind '{other}' (test_pattern, file, uri, v4l2, images, mcap, appsrc)"
+        )))),
     };
     Ok(spec)
 }
@@ -541,6 +546,10 @@ impl NativeBus {
     #[getter]
     fn is_live(&self) -> bool {
         self.inner.source().is_live()
+    }
+    #[getter]
+    fn replay_topic(&self) -> Option<String> {
+        self.inner.replay_topic()
     }
     /// Mean CPU µs the source's streaming thread spends per frame (produce + tee fan-out).
     fn source_cpu_per_frame_us(&self) -> f64 {

@@ -107,6 +107,26 @@ impl PixelFormat {
         self == PixelFormat::Jpeg
     }
 
+    /// The `sensor_msgs/Image` encoding that carries this format as it is (`rgb8`, `mono8`,
+    /// ...); `None` where ROS has none (padded, planar and encoded formats).
+    pub fn ros_encoding(self) -> Option<&'static str> {
+        match self {
+            PixelFormat::Rgb => Some("rgb8"),
+            PixelFormat::Bgr => Some("bgr8"),
+            PixelFormat::Rgba => Some("rgba8"),
+            PixelFormat::Bgra => Some("bgra8"),
+            PixelFormat::Gray8 => Some("mono8"),
+            _ => None,
+        }
+    }
+
+    /// The bus format of a `sensor_msgs/Image` encoding (see [`PixelFormat::ros_encoding`]).
+    pub fn from_ros_encoding(encoding: &str) -> Option<Self> {
+        Self::ALL
+            .into_iter()
+            .find(|p| p.ros_encoding() == Some(encoding))
+    }
+
     /// The bus format for a GStreamer video format, if the bus speaks it.
     pub fn from_video_format(f: VideoFormat) -> Option<Self> {
         Self::ALL.into_iter().find(|p| p.video_format() == f)

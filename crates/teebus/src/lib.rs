@@ -33,6 +33,7 @@ mod frame;
 pub mod meta;
 mod missing;
 mod pipeline;
+pub mod replay;
 mod source;
 mod stats;
 mod tee;

@@ -17,6 +17,7 @@
 
 use crate::cuda::CudaShare;
 use crate::meta::{add_capture_time, add_seq, has_capture_time, seq_reference, unix_now_ns};
+use crate::replay::{McapPusher, Recording};
 use crate::source::{
     build_source, decode_image, make, BuiltSource, ImagePusher, StillImage, StopFlag,
 };
@@ -384,6 +385,8 @@ struct SourceState {
     built: Option<BuiltSource>,
     images: Option<Arc<Vec<StillImage>>>,
     pusher: Option<ImagePusher>,
+    recording: Option<Recording>,
+    replay: Option<McapPusher>,
     restart_at: Option<Instant>,
     attempts: u32,
     frames_at_restart: Option<u64>,
@@ -594,6 +597,10 @@ impl CameraPipeline {
             }
             _ => None,
         };
+        let recording = match &spec {
+            SourceSpec::Mcap { path, topic, .. } => Some(Recording::open(path, topic.as_deref())?),
+            _ => None,
+        };
         let sensor_id: Arc<str> = Arc::from(opts.sensor_id.as_str());
         let pipeline = gst::Pipeline::with_name(&format!("openral_{}", opts.sensor_id));
         let cuda_ready = share_cuda_context(&pipeline, &opts)?;
@@ -654,6 +661,7 @@ impl CameraPipeline {
             stamper,
             source: Mutex::new(SourceState {
                 images,
+                recording,
                 ..SourceState::default()
             }),
             status: Mutex::new(Status {
@@ -782,6 +790,15 @@ impl CameraPipeline {
         Ok(())
     }
 
+    /// The topic an MCAP source replays (the one found when none was named); `None` for other
+    /// sources.
+    pub fn replay_topic(&self) -> Option<String> {
+        lock(&self.inner.source)
+            .recording
+            .as_ref()
+            .map(|r| r.topic().to_string())
+    }
+
     /// Stops the pipeline and detaches every branch. Idempotent.
     pub fn stop(&self) -> Result<()> {
         let inner = &self.inner;
@@ -789,6 +806,9 @@ impl CameraPipeline {
         {
             let mut src = lock(&inner.source);
             if let Some(mut p) = src.pusher.take() {
+                p.stop();
+            }
+            if let Some(mut p) = src.replay.take() {
                 p.stop();
             }
             src.restart_at = None;
@@ -1078,7 +1098,7 @@ impl Inner {
         self.opts.reconnect.unwrap_or_else(|| self.spec.is_live())
             && !matches!(
                 self.spec,
-                SourceSpec::AppSrc { .. } | SourceSpec::Images { .. }
+                SourceSpec::AppSrc { .. } | SourceSpec::Images { .. } | SourceSpec::Mcap { .. }
             )
     }
 
@@ -1180,6 +1200,31 @@ impl Inner {
         ) {
             st.pusher = Some(ImagePusher::start(appsrc, images, *fps, *looping)?);
         }
+        if st.replay.is_some() {
+            return Ok(());
+        }
+        if let (
+            SourceSpec::Mcap {
+                looping,
+                rate,
+                recorded_stamps,
+                ..
+            },
+            Some(rec),
+            Some(appsrc),
+        ) = (
+            &self.spec,
+            st.recording.clone(),
+            st.built.as_ref().and_then(|b| b.appsrc.clone()),
+        ) {
+            st.replay = Some(McapPusher::start(
+                appsrc,
+                rec,
+                *rate,
+                *looping,
+                *recorded_stamps,
+            )?);
+        }
         Ok(())
     }
 
@@ -1187,6 +1232,9 @@ impl Inner {
         let old = {
             let mut st = lock(&self.source);
             if let Some(mut p) = st.pusher.take() {
+                p.stop();
+            }
+            if let Some(mut p) = st.replay.take() {
                 p.stop();
             }
             st.built.take()

@@ -9,6 +9,7 @@
 //!                              └(other pads)► fakesink
 //! v4l2         : v4l2src ! [capsfilter] ! decodebin ─► queue ─────────────────────► ghost src
 //! images, app  : appsrc is-live do-timestamp ────────────────────────────────────► ghost src
+//! mcap replay  : appsrc is-live do-timestamp ! decodebin ─► queue ─────────────────► ghost src
 //! ```
 //!
 //! A bin can be torn down and rebuilt while the rest of the pipeline plays: that is how live
@@ -76,6 +77,21 @@ pub enum SourceSpec {
         height: Option<u32>,
         /// Start again after the last image (otherwise end of stream).
         looping: bool,
+    },
+    /// The images of one topic of an MCAP recording, played with their recorded timing
+    /// (see [`crate::replay`]).
+    Mcap {
+        /// The recording.
+        path: PathBuf,
+        /// The image topic; `None`: the first `sensor_msgs` image topic in the file.
+        topic: Option<String>,
+        /// Start again after the last image (otherwise end of stream).
+        looping: bool,
+        /// Playback speed: 2.0 plays twice as fast as recorded.
+        rate: f64,
+        /// Frames keep their recorded capture time (the header stamp); `false`: stamped when
+        /// replayed.
+        recorded_stamps: bool,
     },
     /// Frames pushed by the application (`CameraPipeline::push`).
     AppSrc {
@@ -271,6 +287,20 @@ impl SourceSpec {
                 }
                 Ok(())
             }
+            SourceSpec::Mcap { path, rate, .. } => {
+                if !rate.is_finite() || *rate <= 0.0 || *rate > 100.0 {
+                    return Err(Error::Spec(format!(
+                        "mcap: rate {rate} is invalid (must be > 0 and <= 100)"
+                    )));
+                }
+                if !path.is_file() {
+                    return Err(Error::Source(format!(
+                        "recording not found: {}",
+                        path.display()
+                    )));
+                }
+                Ok(())
+            }
             SourceSpec::AppSrc {
                 width,
                 height,
@@ -295,6 +325,7 @@ impl SourceSpec {
             SourceSpec::TestPattern { .. }
             | SourceSpec::V4l2 { .. }
             | SourceSpec::Images { .. }
+            | SourceSpec::Mcap { .. }
             | SourceSpec::AppSrc { .. } => true,
             SourceSpec::Uri {
                 live: Some(live), ..
@@ -330,6 +361,13 @@ impl SourceSpec {
             SourceSpec::Uri { uri, .. } => uri.clone(),
             SourceSpec::V4l2 { device, .. } => format!("v4l2 {device}"),
             SourceSpec::Images { paths, fps, .. } => format!("{} image(s) @{fps}", paths.len()),
+            SourceSpec::Mcap {
+                path, topic, rate, ..
+            } => format!(
+                "mcap {} {}x{rate}",
+                path.display(),
+                topic.as_deref().unwrap_or("(first image topic)")
+            ),
             SourceSpec::AppSrc {
                 width,
                 height,
@@ -700,6 +738,28 @@ pub(crate) fn build_source(spec: &SourceSpec) -> Result<BuiltSource> {
             Ok(BuiltSource {
                 bin,
                 appsrc: None,
+                offset_pad: None,
+            })
+        }
+        SourceSpec::Mcap { .. } => {
+            // Caps are set per message by the replay thread (JPEG, PNG or raw, any size).
+            let appsrc = gst_app::AppSrc::builder()
+                .is_live(true)
+                .format(gst::Format::Time)
+                .do_timestamp(true)
+                .block(false)
+                .max_buffers(4)
+                .leaky_type(gst_app::AppLeakyType::Downstream)
+                .build();
+            let decode = make("decodebin", None)?;
+            let out = make("queue", None)?;
+            bin.add_many([appsrc.upcast_ref(), &decode, &out])?;
+            appsrc.link(&decode)?;
+            link_decoded_pads(&decode, &bin, &out)?;
+            ghost(&bin, &out)?;
+            Ok(BuiltSource {
+                bin,
+                appsrc: Some(appsrc),
                 offset_pad: None,
             })
         }
