@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from openral import _native
 from openral.calibration import CameraCalibration, uncalibrated
 from openral.errors import CalibrationError
 from openral.schemas import BBox, ObjectDetection2D, ObjectsMetadata
@@ -108,11 +109,7 @@ CAMERA_INFO_TOPIC = "openral/camera/{sensor_id}/camera_info"
 
 #: Bus pixel formats that ``sensor_msgs/Image`` carries as they are, and their ROS encodings.
 IMAGE_ENCODINGS: dict[str, tuple[str, int]] = {
-    "RGB": ("rgb8", 3),
-    "BGR": ("bgr8", 3),
-    "RGBA": ("rgba8", 4),
-    "BGRA": ("bgra8", 4),
-    "GRAY8": ("mono8", 1),
+    fmt: (encoding, channels) for fmt, encoding, channels in _native.ros_image_encodings()
 }
 
 #: ``rcl_interfaces/Log`` levels by name (the message's constants).

@@ -782,6 +782,16 @@ impl NativeBus {
     }
 }
 
+/// Bus pixel formats that `sensor_msgs/Image` carries as they are: format → (ROS encoding,
+/// bytes per pixel).
+#[pyfunction]
+pub fn ros_image_encodings() -> Vec<(&'static str, &'static str, usize)> {
+    teebus::PixelFormat::ALL
+        .into_iter()
+        .filter_map(|f| Some((f.as_str(), f.ros_encoding()?, f.channels()?)))
+        .collect()
+}
+
 /// The GStreamer version loaded.
 #[pyfunction]
 pub fn gstreamer_version() -> PyResult<String> {
