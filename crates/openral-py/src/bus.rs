@@ -143,9 +143,11 @@ fn source_from_dict(d: &Bound<'_, PyDict>) -> PyResult<SourceSpec> {
             fps: need(d, "fps")?,
             format: format(&get::<String>(d, "format")?.unwrap_or_else(|| "RGB".into()))?,
         },
-        other => return Err(errors::bus(teebus::Error::Spec(format!(
+        other => {
+            return Err(errors::bus(teebus::Error::Spec(format!(
             "unknown source kind '{other}' (test_pattern, file, uri, v4l2, images, mcap, appsrc)"
-        )))),
+        ))))
+        }
     };
     Ok(spec)
 }
