@@ -92,6 +92,7 @@ bench: build $(BENCH_STAMP) ros
 	$(PY) -m bench.ros2
 	$(PY) -m bench.open_vocab
 	$(PY) -m bench.reasoner
+	$(PY) -m bench.live
 
 # The GPU benchmarks (a host with an NVIDIA GPU, GStreamer's nvcodec plugin and torch with CUDA;
 # results in bench/RESULTS.md). The kernel's own check and timing: nvmm_selfcheck.
