@@ -15,6 +15,7 @@ from __future__ import annotations
 import inspect
 import json
 import math
+import os
 import re
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -132,14 +133,23 @@ def _instances() -> Iterator[tuple[str, Any]]:
     )  # fmt: skip
     yield "OnnxDetector", det
     yield "NativeRunner", _native.NativeRunner(branch, det, False)
+    yield "NativeVideoWriter", _native.NativeVideoWriter("hostile.mp4", 64, 48, "RGB", 1000)
 
 
 @pytest.fixture(scope="module")
-def instances() -> Iterator[dict[str, Any]]:
-    made = dict(_instances())
-    yield made
-    made["NativeRunner"].stop()
-    made["NativeBus"].stop()
+def instances(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    # Constructors that write files (the video writer) get hostile paths: keep them in a
+    # scratch folder, not the repository.
+    cwd = Path.cwd()
+    os.chdir(tmp_path_factory.mktemp("hostile"))
+    try:
+        made = dict(_instances())
+        yield made
+        made["NativeRunner"].stop()
+        made["NativeBus"].stop()
+        made["NativeVideoWriter"].finish()
+    finally:
+        os.chdir(cwd)
 
 
 def _entry_points() -> list[tuple[str, str]]:

@@ -179,13 +179,14 @@ def test_raw_recording_has_the_exact_pixels(recorded: Recorded):
 def _replay_detections(
     path: Path, rate: float, **kw: Any
 ) -> tuple[list[ObjectsMetadata], CameraBus]:
-    """nanodet-coco on a bus replaying ``path`` to its end."""
+    """nanodet-coco on a bus replaying ``path`` to its end, from its first frame."""
     got: list[ObjectsMetadata] = []
     with (
-        CameraBus(Source.mcap(path, rate=rate, **kw), sensor_id="cam0") as bus,
+        CameraBus(Source.mcap(path, rate=rate, start_paused=True, **kw), sensor_id="cam0") as bus,
         SkillRunner(bus, SkillRegistry.default(), [CallbackSink(got.append)]) as runner,
     ):
         runner.activate("nanodet-coco")
+        bus.resume_replay()
         wait_for(lambda: bus.state == "eos", timeout=60, what="the end of the recording")
         time.sleep(0.5)  # the last frame's result
     return got, bus
@@ -271,6 +272,36 @@ def test_a_killed_recording_replays_up_to_its_cut(tmp_path: Path, recorded: Reco
     assert n > 0 and abs(n - readable[TOPICS["compressed"]]) <= 2
 
 
+def test_a_replay_waits_pauses_and_resumes(recorded: Recorded):
+    """``start_paused`` holds before the first frame (the bus starts without one); a pause holds
+    the replay while the bus keeps playing; every frame is played once, in order."""
+    from openral.errors import BusError
+
+    total = recorded.jpeg_stats.messages[TOPICS["compressed"]]
+    with CameraBus(Source.mcap(recorded.jpeg, rate=4.0, start_paused=True)) as bus:
+        assert bus.replay_paused and bus.source_frames == 0
+        branch = bus.attach(BranchSpec(name="all", format="GRAY8", queue_depth=256))
+        time.sleep(0.5)
+        assert bus.source_frames == 0
+        bus.resume_replay()
+        assert not bus.replay_paused
+        wait_for(lambda: bus.source_frames >= 3, timeout=10, what="three replayed frames")
+        bus.pause_replay()
+        time.sleep(0.1)  # a frame already due may still go
+        held = bus.source_frames
+        time.sleep(1.0)  # four recorded seconds at rate 4
+        assert bus.source_frames == held < total and bus.state == "playing"
+        bus.resume_replay()
+        wait_for(lambda: bus.state == "eos", timeout=30, what="the end of the recording")
+        stamps = [f.capture_ns for f in branch.frames(timeout=0.5)]
+    assert len(stamps) == total and stamps == sorted(stamps)
+    assert stamps[0] == min(recorded.sizes)
+    with CameraBus(Source.appsrc(64, 48)) as bus:
+        assert not bus.replay_paused
+        with pytest.raises(BusError, match="not a replay"):
+            bus.pause_replay()
+
+
 def test_replay_errors_say_what_is_wrong(recorded: Recorded, tmp_path: Path):
     from openral.errors import SourceError, SpecError
 
@@ -342,12 +373,13 @@ def test_malformed_messages_are_skipped_not_fatal(tmp_path: Path):
         for i, data in enumerate([first, *bad, first]):
             w.add_message(ch, t + i * 300_000_000, data, t + i * 300_000_000)
         w.finish()
-    with CameraBus(Source.mcap(path)) as bus:
+    with CameraBus(Source.mcap(path, start_paused=True)) as bus:
         branch = bus.attach(BranchSpec(name="all", format="RGB", queue_depth=16))
-        frames = list(branch.frames(timeout=2.0))
+        bus.resume_replay()
         wait_for(lambda: bus.state == "eos", timeout=10, what="the end of the recording")
-    # The first good message was played before the branch attached, or not: the last one was.
-    assert 1 <= len(frames) <= 2 and {(f.width, f.height) for f in frames} == {(32, 24)}
+        frames = list(branch.frames(timeout=0.5))
+    # Both good messages, nothing of the broken ones.
+    assert [(f.width, f.height) for f in frames] == [(32, 24), (32, 24)]
 
 
 def test_openral_run_replays_a_recording(recorded: Recorded, tmp_path: Path):
@@ -374,6 +406,8 @@ def test_openral_run_replays_a_recording(recorded: Recorded, tmp_path: Path):
     lines = (out / "detections.jsonl").read_text().splitlines()
     stamps = {ObjectsMetadata.from_json_line(line).stamp_ns for line in lines}
     assert len(stamps) >= 5 and stamps <= {m.stamp_ns for m in recorded.live} | set(recorded.sizes)
+    # The recording waited for the detector: its first frame was seen.
+    assert min(recorded.sizes) in stamps
 
 
 def test_bus_events_are_recorded_as_log_messages(tmp_path: Path):

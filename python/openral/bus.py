@@ -156,12 +156,17 @@ class Source:
         rate: float = 1.0,
         *,
         recorded_stamps: bool = True,
+        start_paused: bool = False,
     ) -> Source:
         """A recording played back as a live camera: the images of one MCAP topic
         (``sensor_msgs/CompressedImage`` JPEG/PNG or ``sensor_msgs/Image``; ``None``: the first
         image topic), paced by their header stamps divided by ``rate``. Frames keep their
         recorded capture time unless ``recorded_stamps`` is false. What ``openral run --record``
-        and ``ros2 bag record`` (MCAP storage) write."""
+        and ``ros2 bag record`` (MCAP storage) write.
+
+        ``start_paused`` holds the replay before its first frame (``ros2 bag play
+        --start-paused``) until :meth:`CameraBus.resume_replay`: consumers attached meanwhile
+        (a detector that takes seconds to load) see every frame."""
         return cls(
             "mcap",
             {
@@ -170,6 +175,7 @@ class Source:
                 "loop": loop,
                 "rate": float(rate),
                 "recorded_stamps": recorded_stamps,
+                "start_paused": start_paused,
             },
         )
 
@@ -554,6 +560,21 @@ class CameraBus:
         """The topic a :meth:`Source.mcap` source plays (the one it found, when none was
         named); ``None`` for other sources."""
         return self._native.replay_topic
+
+    @property
+    def replay_paused(self) -> bool:
+        """Whether a :meth:`Source.mcap` replay is held (``False`` for other sources)."""
+        return self._native.replay_paused
+
+    def pause_replay(self) -> None:
+        """Holds a :meth:`Source.mcap` replay before its next frame; the bus stays playing (the
+        policy leg keeps the last frame). Raises BusError for other sources."""
+        self._native.set_replay_paused(True)
+
+    def resume_replay(self) -> None:
+        """Lets a held replay play on, its recorded timing starting again from the frame it
+        held. Raises BusError for other sources."""
+        self._native.set_replay_paused(False)
 
     def source_cpu_per_frame_us(self, reset: bool = False) -> float:
         """Mean CPU µs the source's streaming thread spends per frame (producing it plus the tee's

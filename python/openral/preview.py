@@ -1,23 +1,25 @@
 """Annotated previews of what a detector sees: a PNG per distinct frame and an MP4 of all of them.
 
 Used by ``openral run`` as a frame sink of the detector runner: it gets each result together with
-the very frame it was computed on (no copy until it draws).
+the very frame it was computed on (no copy until it draws). The MP4 is encoded by GStreamer in
+this process (``teebus::VideoWriter``: x264, fragmented MP4 with a fragment every second), each
+frame at its capture time, so it plays with the camera's real timing and a killed run leaves a
+file that plays up to its last fragment.
 """
 
 from __future__ import annotations
 
 import hashlib
 import logging
-import shutil
-import subprocess
 import threading
 from pathlib import Path
-from typing import IO
 
 import numpy as np
 from PIL import Image, ImageDraw
 
+from openral import _native
 from openral.bus import Frame
+from openral.errors import OpenralError
 from openral.schemas import ObjectsMetadata
 
 __all__ = ["PreviewWriter", "annotate"]
@@ -60,7 +62,7 @@ class PreviewWriter:
         out_dir: The run's output folder.
         max_pngs: Stop writing PNGs after this many (a live camera makes endless distinct frames).
         mp4_size: Canvas of the MP4 (frames are letterboxed into it).
-        mp4_fps: Frame rate written into the MP4.
+        fragment_s: The MP4 gets a fragment (playable on its own) this often.
     """
 
     def __init__(
@@ -69,7 +71,7 @@ class PreviewWriter:
         *,
         max_pngs: int = 200,
         mp4_size: tuple[int, int] = (960, 720),
-        mp4_fps: int = 5,
+        fragment_s: float = 1.0,
     ):
         self.dir = Path(out_dir) / "preview"
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -78,56 +80,26 @@ class PreviewWriter:
         self.size = mp4_size
         self.pngs: list[Path] = []
         self.frames_written = 0
+        self.frames_dropped = 0
         self.mp4_error: str | None = None
         self._seen: set[bytes] = set()
         self._lock = threading.Lock()
-        self._proc: subprocess.Popen[bytes] | None = None
-        self._stdin: IO[bytes] | None = None
-        exe = shutil.which("gst-launch-1.0")
-        if exe is None:
-            self.mp4_error = "gst-launch-1.0 not found (apt install gstreamer1.0-tools)"
-            return
+        self._video: _native.NativeVideoWriter | None = None
         w, h = mp4_size
-        args = [
-            exe,
-            "-q",
-            "-e",
-            "fdsrc",
-            "fd=0",
-            "!",
-            "rawvideoparse",
-            f"width={w}",
-            f"height={h}",
-            "format=rgb",
-            f"framerate={mp4_fps}/1",
-            "!",
-            "videoconvert",
-            "!",
-            "x264enc",
-            "speed-preset=ultrafast",
-            "tune=zerolatency",
-            "!",
-            "mp4mux",
-            "!",
-            "filesink",
-            f"location={self.mp4}",
-        ]
         try:
-            self._log = (Path(out_dir) / "preview-encoder.log").open("wb")
-            self._proc = subprocess.Popen(
-                args, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=self._log
+            self._video = _native.NativeVideoWriter(
+                str(self.mp4), w, h, "RGB", round(fragment_s * 1000)
             )
-            self._stdin = self._proc.stdin
-        except OSError as e:
-            self.mp4_error = f"cannot start the MP4 encoder: {e}"
+        except OpenralError as e:  # no x264enc or mp4mux, an unwritable folder
+            self.mp4_error = f"cannot write the MP4: {e}"
 
-    def _canvas(self, im: Image.Image) -> bytes:
+    def _canvas(self, im: Image.Image) -> np.ndarray:
         w, h = self.size
         s = min(w / im.width, h / im.height)
         rw, rh = max(1, round(im.width * s)), max(1, round(im.height * s))
         canvas = Image.new("RGB", (w, h))
         canvas.paste(im.resize((rw, rh), Image.Resampling.BILINEAR), ((w - rw) // 2, (h - rh) // 2))
-        return canvas.tobytes()
+        return np.asarray(canvas)
 
     def __call__(self, meta: ObjectsMetadata, frame: Frame) -> None:
         rgb = frame.array
@@ -141,30 +113,24 @@ class PreviewWriter:
                 path = self.dir / f"{len(self.pngs):03d}.png"
                 im.save(path)
                 self.pngs.append(path)
-            if self._stdin is not None:
+            if self._video is not None:
                 try:
-                    self._stdin.write(self._canvas(im))
-                    self.frames_written += 1
-                except (BrokenPipeError, OSError) as e:
-                    self.mp4_error = f"MP4 encoder stopped: {e}"
-                    self._stdin = None
+                    if self._video.write(self._canvas(im), meta.stamp_ns):
+                        self.frames_written += 1
+                except OpenralError as e:
+                    self.mp4_error = f"MP4 writing stopped: {e}"
+                    log.warning("preview: %s", self.mp4_error)
+                    self._video = None
 
     def close(self) -> None:
-        """Finishes the MP4 (EOS to the encoder) and waits for it."""
+        """Finishes the MP4 (its last fragment and index). Idempotent."""
         with self._lock:
-            stdin, self._stdin = self._stdin, None
-        if stdin is not None:
-            stdin.close()
-        if self._proc is not None:
+            video, self._video = self._video, None
+        if video is not None:
             try:
-                self._proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                self._proc.kill()
-                self._proc.wait()
-            self._log.close()
-            if self._proc.returncode != 0 and self.mp4_error is None:
-                err = Path(self._log.name).read_text(errors="replace").strip()
-                self.mp4_error = f"MP4 encoder failed ({self._proc.returncode}): {err}"
-            if self.frames_written == 0 and self.mp4.exists():
-                self.mp4.unlink()
-            self._proc = None
+                video.finish()
+            except OpenralError as e:
+                self.mp4_error = f"MP4 not finished: {e}"
+            self.frames_dropped = video.dropped
+        if video is not None and self.frames_written == 0:
+            self.mp4.unlink(missing_ok=True)  # the writer's own empty file

@@ -7,7 +7,7 @@ use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 use std::ffi::{c_int, c_void};
 use std::path::PathBuf;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use teebus::{BranchSpec, CameraPipeline, PipelineOptions, PixelFormat, Resize, SourceSpec};
 
@@ -136,6 +136,7 @@ fn source_from_dict(d: &Bound<'_, PyDict>) -> PyResult<SourceSpec> {
             looping: need(d, "loop")?,
             rate: need(d, "rate")?,
             recorded_stamps: need(d, "recorded_stamps")?,
+            start_paused: get(d, "start_paused")?.unwrap_or(false),
         },
         "appsrc" => SourceSpec::AppSrc {
             width: need_dim("width", get(d, "width")?)?,
@@ -150,6 +151,144 @@ fn source_from_dict(d: &Bound<'_, PyDict>) -> PyResult<SourceSpec> {
         }
     };
     Ok(spec)
+}
+
+/// A numpy-like uint8 frame (`HxW` or `HxWxC`, C-contiguous rows) borrowed through the buffer
+/// protocol: what `push` and the video writer take.
+struct PackedRows {
+    buf: PyUntypedBuffer,
+    height: usize,
+    width: usize,
+    channels: usize,
+    row_bytes: usize,
+    len: usize,
+}
+
+impl PackedRows {
+    fn get(frame: &Bound<'_, PyAny>) -> PyResult<PackedRows> {
+        let bad = |m: String| errors::bus(teebus::Error::Frame(m));
+        let buf = PyUntypedBuffer::get(frame).map_err(|_| {
+            bad(format!(
+                "expected a numpy uint8 array, got {}",
+                frame
+                    .get_type()
+                    .name()
+                    .map(|n| n.to_string())
+                    .unwrap_or_default()
+            ))
+        })?;
+        let fmt = buf.format().to_string_lossy().to_string();
+        if buf.item_size() != 1 || !matches!(fmt.as_str(), "B" | "=B" | "<B" | ">B" | "|B") {
+            return Err(bad(format!(
+                "expected dtype uint8, got buffer format '{fmt}' with item size {}",
+                buf.item_size()
+            )));
+        }
+        let shape = buf.shape().to_vec();
+        let strides = buf.strides().to_vec();
+        let (h, w, c) = match shape.as_slice() {
+            [h, w, c] => (*h, *w, *c),
+            [h, w] => (*h, *w, 1),
+            _ => return Err(bad(format!("expected an HxWxC array, got shape {shape:?}"))),
+        };
+        let row_ok = match strides.as_slice() {
+            [_, sw, sc] => *sc == 1 && *sw == c as isize,
+            [_, sw] => *sw == 1,
+            _ => false,
+        };
+        if !row_ok || strides[0] < (w * c) as isize || h == 0 {
+            return Err(bad(format!(
+                "expected C-contiguous rows (use numpy.ascontiguousarray), got strides {strides:?}"
+            )));
+        }
+        let row_bytes = strides[0] as usize;
+        let len = row_bytes * (h - 1) + w * c;
+        Ok(PackedRows {
+            buf,
+            height: h,
+            width: w,
+            channels: c,
+            row_bytes,
+            len,
+        })
+    }
+
+    fn data(&self) -> &[u8] {
+        // SAFETY: the buffer stays acquired (and its exporter alive) while `self` lives; `len`
+        // bytes exist, as the shape and strides checked in `get` guarantee.
+        unsafe { std::slice::from_raw_parts(self.buf.buf_ptr() as *const u8, self.len) }
+    }
+}
+
+/// An MP4 written from frames with their capture times (`teebus::VideoWriter`).
+#[pyclass(module = "openral._native")]
+pub struct NativeVideoWriter {
+    inner: Mutex<teebus::VideoWriter>,
+}
+
+#[pymethods]
+impl NativeVideoWriter {
+    #[new]
+    fn new(
+        py: Python<'_>,
+        path: PathBuf,
+        width: u32,
+        height: u32,
+        format: &str,
+        fragment_ms: u32,
+    ) -> PyResult<Self> {
+        crate::errors::guard(|| {
+            let format = teebus::PixelFormat::parse(format).map_err(errors::bus)?;
+            let w = py
+                .detach(|| teebus::VideoWriter::create(&path, width, height, format, fragment_ms))
+                .map_err(errors::bus)?;
+            Ok(NativeVideoWriter {
+                inner: Mutex::new(w),
+            })
+        })
+    }
+
+    /// Writes an HxWxC uint8 frame; False when its capture time is not after the last one's.
+    fn write(&self, py: Python<'_>, frame: &Bound<'_, PyAny>, capture_ns: u64) -> PyResult<bool> {
+        crate::errors::guard(|| {
+            let rows = PackedRows::get(frame)?;
+            let data = rows.data();
+            let dims = (rows.height, rows.width, rows.channels);
+            let row_bytes = rows.row_bytes;
+            let r = py.detach(|| {
+                self.inner
+                    .lock()
+                    .map_err(|_| teebus::Error::State("the video writer is poisoned".into()))?
+                    .write(data, dims, row_bytes, capture_ns)
+            });
+            drop(rows);
+            r.map_err(errors::bus)
+        })
+    }
+
+    /// Ends the file (waits for the muxer, at most 10 s). Idempotent.
+    fn finish(&self, py: Python<'_>) -> PyResult<()> {
+        crate::errors::guard(|| {
+            py.detach(|| {
+                self.inner
+                    .lock()
+                    .map_err(|_| teebus::Error::State("the video writer is poisoned".into()))?
+                    .finish()
+            })
+            .map_err(errors::bus)
+        })
+    }
+
+    #[getter]
+    fn frames(&self) -> u64 {
+        self.inner.lock().map(|w| w.frames()).unwrap_or(0)
+    }
+
+    /// Frames dropped before the encoder because it fell a second behind.
+    #[getter]
+    fn dropped(&self) -> u64 {
+        self.inner.lock().map(|w| w.dropped()).unwrap_or(0)
+    }
 }
 
 /// A video frame; exposes its pixels through the buffer protocol (read-only, no copy).
@@ -553,6 +692,13 @@ impl NativeBus {
     fn replay_topic(&self) -> Option<String> {
         self.inner.replay_topic()
     }
+    #[getter]
+    fn replay_paused(&self) -> bool {
+        self.inner.replay_paused()
+    }
+    fn set_replay_paused(&self, paused: bool) -> PyResult<()> {
+        self.inner.set_replay_paused(paused).map_err(errors::bus)
+    }
     /// Mean CPU µs the source's streaming thread spends per frame (produce + tee fan-out).
     fn source_cpu_per_frame_us(&self) -> f64 {
         self.inner.source_cpu_per_frame_us()
@@ -680,47 +826,11 @@ impl NativeBus {
                     })
                 })
                 .transpose()?;
-            let buf = PyUntypedBuffer::get(frame).map_err(|_| {
-                bad(format!(
-                    "expected a numpy uint8 array, got {}",
-                    frame
-                        .get_type()
-                        .name()
-                        .map(|n| n.to_string())
-                        .unwrap_or_default()
-                ))
-            })?;
-            let fmt = buf.format().to_string_lossy().to_string();
-            if buf.item_size() != 1 || !matches!(fmt.as_str(), "B" | "=B" | "<B" | ">B" | "|B") {
-                return Err(bad(format!(
-                    "expected dtype uint8, got buffer format '{fmt}' with item size {}",
-                    buf.item_size()
-                )));
-            }
-            let shape = buf.shape().to_vec();
-            let strides = buf.strides().to_vec();
-            let (h, w, c) = match shape.as_slice() {
-                [h, w, c] => (*h, *w, *c),
-                [h, w] => (*h, *w, 1),
-                _ => return Err(bad(format!("expected an HxWxC array, got shape {shape:?}"))),
-            };
-            let row_ok = match strides.as_slice() {
-                [_, sw, sc] => *sc == 1 && *sw == c as isize,
-                [_, sw] => *sw == 1,
-                _ => false,
-            };
-            if !row_ok || strides[0] < (w * c) as isize || h == 0 {
-                return Err(bad(format!(
-                "expected C-contiguous rows (use numpy.ascontiguousarray), got strides {strides:?}"
-            )));
-            }
-            let row_bytes = strides[0] as usize;
-            let len = row_bytes * (h - 1) + w * c;
-            // SAFETY: the buffer stays acquired (and its exporter alive) until `buf` drops below;
-            // we only read `len` bytes, which the shape and strides above guarantee exist.
-            let data = unsafe { std::slice::from_raw_parts(buf.buf_ptr() as *const u8, len) };
+            let rows = PackedRows::get(frame)?;
+            let (h, w, c, row_bytes) = (rows.height, rows.width, rows.channels, rows.row_bytes);
+            let data = rows.data();
             let r = py.detach(|| self.inner.push(data, h, w, c, row_bytes, capture_ns));
-            drop(buf);
+            drop(rows);
             r.map_err(errors::bus)
         })
     }

@@ -22,6 +22,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<bus::Frame>()?;
     m.add_class::<bus::LegStats>()?;
     m.add_class::<bus::BranchStats>()?;
+    m.add_class::<bus::NativeVideoWriter>()?;
     m.add_function(wrap_pyfunction!(bus::gstreamer_version, m)?)?;
     m.add_function(wrap_pyfunction!(bus::has_element, m)?)?;
     m.add_function(wrap_pyfunction!(bus::ros_image_encodings, m)?)?;

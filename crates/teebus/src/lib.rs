@@ -37,6 +37,7 @@ pub mod replay;
 mod source;
 mod stats;
 mod tee;
+mod video;
 
 pub use cuda::{CudaFrame, CudaShare};
 pub use error::{Error, Result};
@@ -50,6 +51,7 @@ pub use pipeline::{
 pub use source::{SourceSpec, SOURCE_BIN};
 pub use stats::{BranchStats, LegStats};
 pub use tee::{Branch, BranchSpec, Memory, Resize, TeeManager, BRANCH_PREFIX, BRANCH_QUEUE_BYTES};
+pub use video::VideoWriter;
 
 use std::sync::LazyLock;
 

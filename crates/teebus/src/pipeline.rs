@@ -25,6 +25,7 @@ use crate::stats::{ArrivalCounter, LegStats};
 use crate::tee::{
     build_leg, install_rate_limit, Branch, BranchSpec, LegMemory, Memory, Resize, TeeManager,
 };
+use crate::video::packed_buffer;
 use crate::{Error, Frame, PixelFormat, Result, SourceSpec, CAT};
 use gst::prelude::*;
 use std::collections::VecDeque;
@@ -387,6 +388,8 @@ struct SourceState {
     pusher: Option<ImagePusher>,
     recording: Option<Recording>,
     replay: Option<McapPusher>,
+    /// The replay holds before its next frame (kept across source restarts).
+    replay_paused: bool,
     restart_at: Option<Instant>,
     attempts: u32,
     frames_at_restart: Option<u64>,
@@ -601,6 +604,13 @@ impl CameraPipeline {
             SourceSpec::Mcap { path, topic, .. } => Some(Recording::open(path, topic.as_deref())?),
             _ => None,
         };
+        let replay_paused = matches!(
+            spec,
+            SourceSpec::Mcap {
+                start_paused: true,
+                ..
+            }
+        );
         let sensor_id: Arc<str> = Arc::from(opts.sensor_id.as_str());
         let pipeline = gst::Pipeline::with_name(&format!("openral_{}", opts.sensor_id));
         let cuda_ready = share_cuda_context(&pipeline, &opts)?;
@@ -662,6 +672,7 @@ impl CameraPipeline {
             source: Mutex::new(SourceState {
                 images,
                 recording,
+                replay_paused,
                 ..SourceState::default()
             }),
             status: Mutex::new(Status {
@@ -746,8 +757,9 @@ impl CameraPipeline {
                     self.fail_start(Error::Source(format!("{}: {why}", inner.spec.describe())))
                 );
             }
-            if let SourceSpec::AppSrc { .. } = inner.spec {
-                // Frames come from the application; there is nothing to wait for.
+            if matches!(inner.spec, SourceSpec::AppSrc { .. }) || self.replay_paused() {
+                // Frames come from the application, or when the replay is let go: there is
+                // nothing to wait for.
                 lock(&inner.status).started = true;
                 return Ok(());
             }
@@ -797,6 +809,31 @@ impl CameraPipeline {
             .recording
             .as_ref()
             .map(|r| r.topic().to_string())
+    }
+
+    /// Holds an MCAP replay before its next frame (`true`) or lets it play on (`false`); after
+    /// a pause the recording's timing starts again from the frame it held. [`Error::State`]
+    /// for other sources.
+    pub fn set_replay_paused(&self, paused: bool) -> Result<()> {
+        let mut src = lock(&self.inner.source);
+        if src.recording.is_none() {
+            return Err(Error::State(format!(
+                "{} is not a replay: only MCAP sources pause",
+                self.inner.spec.describe()
+            )));
+        }
+        src.replay_paused = paused;
+        if let Some(p) = &src.replay {
+            p.set_held(paused);
+        }
+        Ok(())
+    }
+
+    /// Whether an MCAP replay is held ([`CameraPipeline::set_replay_paused`]); `false` for
+    /// other sources.
+    pub fn replay_paused(&self) -> bool {
+        let src = lock(&self.inner.source);
+        src.recording.is_some() && src.replay_paused
     }
 
     /// Stops the pipeline and detaches every branch. Idempotent.
@@ -994,32 +1031,9 @@ impl CameraPipeline {
                 h, w
             )));
         }
-        if row_bytes < width * channels || data.len() < row_bytes * (height - 1) + width * channels
-        {
-            return Err(Error::Frame(format!(
-                "frame data of {} bytes is too small for {height} rows of {row_bytes} bytes",
-                data.len()
-            )));
-        }
-        let info = gst_video::VideoInfo::builder(format.video_format(), *w, *h)
-            .build()
-            .map_err(|e| Error::Gst(e.to_string()))?;
-        let mut buffer =
-            gst::Buffer::with_size(info.size()).map_err(|e| Error::Gst(e.to_string()))?;
-        {
-            let b = buffer
-                .get_mut()
-                .ok_or_else(|| Error::Gst("new buffer not writable".into()))?;
-            {
-                let mut map = b.map_writable().map_err(|e| Error::Gst(e.to_string()))?;
-                let dst_stride = info.stride()[0] as usize;
-                let row = width * channels;
-                for y in 0..height {
-                    map[y * dst_stride..y * dst_stride + row]
-                        .copy_from_slice(&data[y * row_bytes..y * row_bytes + row]);
-                }
-            }
-            if let Some(c) = capture_ns {
+        let mut buffer = packed_buffer(*format, *w, *h, data, row_bytes)?;
+        if let Some(c) = capture_ns {
+            if let Some(b) = buffer.get_mut() {
                 add_capture_time(b, c);
             }
         }
@@ -1223,6 +1237,7 @@ impl Inner {
                 *rate,
                 *looping,
                 *recorded_stamps,
+                st.replay_paused,
             )?);
         }
         Ok(())

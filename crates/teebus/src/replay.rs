@@ -294,30 +294,44 @@ impl Recording {
     }
 }
 
+/// What the replay thread is told: stop, or hold (paused) before the next frame.
+#[derive(Default)]
+struct Control {
+    stopped: bool,
+    held: bool,
+}
+
+type Shared = Arc<(Mutex<Control>, Condvar)>;
+
 /// Plays a recording's images into an appsrc with their recorded timing, on its own thread.
 pub(crate) struct McapPusher {
-    stop: Arc<(Mutex<bool>, Condvar)>,
+    control: Shared,
     thread: Option<JoinHandle<()>>,
 }
 
-/// Waits until `until` or a stop; false when stopped.
-fn sleep_until(stop: &(Mutex<bool>, Condvar), until: Instant) -> bool {
-    let (lock, cv) = stop;
-    let Ok(mut stopped) = lock.lock() else {
-        return false;
-    };
+/// Waits until the frame due at `due` (`None`: at once) may play, holding while paused; the
+/// instant it plays at (now, after a pause: the recording's clock starts again), or `None` when
+/// stopped.
+fn wait_due(control: &(Mutex<Control>, Condvar), due: Option<Instant>) -> Option<Instant> {
+    let (lock, cv) = control;
+    let mut c = lock.lock().ok()?;
+    let mut was_held = false;
     loop {
-        if *stopped {
-            return false;
+        if c.stopped {
+            return None;
+        }
+        if c.held {
+            was_held = true;
+            c = cv.wait(c).ok()?;
+            continue;
         }
         let now = Instant::now();
-        if now >= until {
-            return true;
+        match due {
+            _ if was_held => return Some(now),
+            None => return Some(now),
+            Some(d) if now >= d => return Some(d),
+            Some(d) => c = cv.wait_timeout(c, d - now).ok()?.0,
         }
-        let Ok((g, _)) = cv.wait_timeout(stopped, until - now) else {
-            return false;
-        };
-        stopped = g;
     }
 }
 
@@ -364,9 +378,16 @@ impl McapPusher {
         rate: f64,
         looping: bool,
         recorded_stamps: bool,
+        held: bool,
     ) -> Result<McapPusher> {
-        let stop = Arc::new((Mutex::new(false), Condvar::new()));
-        let stop2 = stop.clone();
+        let control: Shared = Arc::new((
+            Mutex::new(Control {
+                stopped: false,
+                held,
+            }),
+            Condvar::new(),
+        ));
+        let control2 = control.clone();
         let thread = std::thread::Builder::new()
             .name("openral-replay".into())
             .spawn(move || {
@@ -398,19 +419,15 @@ impl McapPusher {
                         } else {
                             m.log_time
                         };
-                        let due = match prev {
-                            None => Instant::now(),
-                            Some((pt, pw)) => {
-                                let gap = Duration::from_nanos(t.saturating_sub(pt))
-                                    .div_f64(rate)
-                                    .min(MAX_GAP);
-                                pw + gap
-                            }
-                        };
-                        if !sleep_until(&stop2, due) {
+                        let due = prev.map(|(pt, pw)| {
+                            pw + Duration::from_nanos(t.saturating_sub(pt))
+                                .div_f64(rate)
+                                .min(MAX_GAP)
+                        });
+                        let Some(played) = wait_due(&control2, due) else {
                             return;
-                        }
-                        prev = Some((t, due));
+                        };
+                        prev = Some((t, played));
                         if caps.as_ref() != Some(&msg.kind) {
                             appsrc.set_caps(Some(&msg.kind.caps()));
                             caps = Some(msg.kind.clone());
@@ -437,15 +454,24 @@ impl McapPusher {
             })
             .map_err(|e| Error::Gst(format!("cannot start the replay thread: {e}")))?;
         Ok(McapPusher {
-            stop,
+            control,
             thread: Some(thread),
         })
     }
 
+    /// Holds the replay before its next frame (`true`) or lets it go on (`false`).
+    pub(crate) fn set_held(&self, held: bool) {
+        let (lock, cv) = &*self.control;
+        if let Ok(mut c) = lock.lock() {
+            c.held = held;
+        }
+        cv.notify_all();
+    }
+
     pub(crate) fn stop(&mut self) {
-        let (lock, cv) = &*self.stop;
-        if let Ok(mut s) = lock.lock() {
-            *s = true;
+        let (lock, cv) = &*self.control;
+        if let Ok(mut c) = lock.lock() {
+            c.stopped = true;
         }
         cv.notify_all();
         if let Some(t) = self.thread.take() {

@@ -92,6 +92,10 @@ pub enum SourceSpec {
         /// Frames keep their recorded capture time (the header stamp); `false`: stamped when
         /// replayed.
         recorded_stamps: bool,
+        /// Hold before the first frame until [`crate::CameraPipeline::set_replay_paused`]
+        /// lets it go (`ros2 bag play --start-paused`): consumers attached meanwhile see every
+        /// frame.
+        start_paused: bool,
     },
     /// Frames pushed by the application (`CameraPipeline::push`).
     AppSrc {

@@ -14,7 +14,8 @@
 //! for the branch's streaming thread) set the bin to NULL and remove it; `settle` waits for that.
 //!
 //! Isolation: the queue is leaky, so whatever the consumer does (never pulls, pulls slowly, dies),
-//! the tee's streaming thread never waits on a branch. The appsink does not drop: when the
+//! the tee's streaming thread never waits on a branch; the queue answers serialized queries
+//! (a renegotiation's ALLOCATION, DRAIN) itself rather than queueing them behind unread frames. The appsink does not drop: when the
 //! consumer is behind, the branch thread waits in the appsink and the queue leaks the oldest
 //! frames, so every drop is counted in one place.
 //!
@@ -534,11 +535,28 @@ pub(crate) fn build_leg(
     let qsink = queue
         .static_pad("sink")
         .ok_or_else(|| Error::Gst("queue without sink pad".into()))?;
+    answer_serialized_queries(&qsink);
     let ghost = gst::GhostPad::builder_with_target(&qsink)?
         .name("sink")
         .build();
     bin.add_pad(&ghost)?;
     Ok((queue, appsink))
+}
+
+/// A leg's queue answers the serialized queries that reach it (ALLOCATION when a decoder or
+/// source renegotiates, DRAIN) itself: queued behind frames that a consumer has not pulled,
+/// they would hold the tee's streaming thread, and every other leg with it, until that
+/// consumer reads. The answer proposes no pool and no metas (the leg's converter allocates its
+/// own frames), which every upstream element accepts.
+fn answer_serialized_queries(queue_sink: &gst::Pad) {
+    queue_sink.add_probe(gst::PadProbeType::QUERY_DOWNSTREAM, |_, info| {
+        match info.query().map(|q| q.view()) {
+            Some(gst::QueryView::Allocation(_)) | Some(gst::QueryView::Drain(_)) => {
+                gst::PadProbeReturn::Handled
+            }
+            _ => gst::PadProbeReturn::Ok,
+        }
+    });
 }
 
 /// Finishes detached branches off the caller's thread: setting a bin to NULL waits for its

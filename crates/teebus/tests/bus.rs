@@ -390,3 +390,105 @@ fn a_jpeg_branch_delivers_compressed_frames() {
     bad.jpeg_quality = 0;
     assert!(matches!(bus.attach(bad), Err(Error::Spec(m)) if m.contains("jpeg_quality")));
 }
+
+fn encode_one(desc: &str, path: &std::path::Path) -> Vec<u8> {
+    use gst::prelude::*;
+    teebus::init().expect("init");
+    let p = gst::parse::launch(&format!("{desc} ! filesink location={}", path.display()))
+        .expect("launch");
+    p.set_state(gst::State::Playing).expect("play");
+    let bus = p.bus().expect("bus");
+    let _ = bus.timed_pop_filtered(
+        gst::ClockTime::from_seconds(5),
+        &[gst::MessageType::Eos, gst::MessageType::Error],
+    );
+    p.set_state(gst::State::Null).expect("null");
+    std::fs::read(path).expect("encoded")
+}
+
+/// A `sensor_msgs/msg/CompressedImage` in CDR.
+fn compressed_image(stamp_ns: u64, jpeg: &[u8]) -> Vec<u8> {
+    fn align(m: &mut Vec<u8>) {
+        while !(m.len() - 4).is_multiple_of(4) {
+            m.push(0);
+        }
+    }
+    fn string(m: &mut Vec<u8>, s: &str) {
+        align(m);
+        m.extend_from_slice(&(s.len() as u32 + 1).to_le_bytes());
+        m.extend_from_slice(s.as_bytes());
+        m.push(0);
+    }
+    let mut m = vec![0, 1, 0, 0];
+    m.extend_from_slice(&((stamp_ns / 1_000_000_000) as i32).to_le_bytes());
+    m.extend_from_slice(&((stamp_ns % 1_000_000_000) as u32).to_le_bytes());
+    string(&mut m, "cam");
+    string(&mut m, "jpeg");
+    align(&mut m);
+    m.extend_from_slice(&(jpeg.len() as u32).to_le_bytes());
+    m.extend_from_slice(jpeg);
+    m
+}
+
+/// A replayed recording whose picture size changes renegotiates its JPEG decoder, and the
+/// decoder's allocation query goes down every leg. A branch whose consumer never pulls would
+/// hold that query behind its full queue, and the source with it, unless the branch answers it
+/// at its door: the policy leg must not wait for a consumer that never reads.
+#[test]
+fn a_size_change_does_not_wait_for_a_branch_nobody_reads() {
+    let dir = std::env::temp_dir().join(format!("teebus-sizes-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let jpegs: Vec<Vec<u8>> = [(96, 64), (64, 48), (80, 60)]
+        .iter()
+        .enumerate()
+        .map(|(i, (w, h))| {
+            encode_one(
+                &format!("videotestsrc num-buffers=1 ! video/x-raw,width={w},height={h} ! jpegenc"),
+                &dir.join(format!("{i}.jpg")),
+            )
+        })
+        .collect();
+    let path = dir.join("sizes.mcap");
+    {
+        let file = std::io::BufWriter::new(std::fs::File::create(&path).expect("create"));
+        let mut w = mcap::Writer::new(file).expect("writer");
+        let schema = w
+            .add_schema("sensor_msgs/msg/CompressedImage", "ros2msg", b"")
+            .expect("schema");
+        let channel = w
+            .add_channel(schema, "/cam/compressed", "cdr", &Default::default())
+            .expect("channel");
+        for i in 0..90u64 {
+            let t = 1_000_000_000 + i * 20_000_000;
+            let header = mcap::records::MessageHeader {
+                channel_id: channel,
+                sequence: i as u32,
+                log_time: t,
+                publish_time: t,
+            };
+            let data = compressed_image(t, &jpegs[i as usize % 3]);
+            w.write_to_known_channel(&header, &data).expect("message");
+        }
+        w.finish().expect("finish");
+    }
+    let bus = started(SourceSpec::Mcap {
+        path: path.clone(),
+        topic: None,
+        looping: true,
+        rate: 1.0,
+        recorded_stamps: false,
+        start_paused: false,
+    });
+    // Native size (no scaling): the branch sees every size change.
+    let mut spec = BranchSpec::new("never_read", PixelFormat::Rgb);
+    spec.queue_depth = 2;
+    let idle = bus.attach(spec).expect("attach");
+    // Ten rounds of three sizes, each change a renegotiation.
+    wait_policy_frames(&bus, 30);
+    let s = bus.policy().stats();
+    assert_eq!(s.gaps, 0, "{s:?}");
+    let is = idle.stats();
+    assert!(is.delivered == 0 && is.received >= 2, "{is:?}");
+    bus.stop().expect("stop");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -110,8 +111,10 @@ def explain(e: OpenralError) -> str:
     return text
 
 
-def open_bus(source: str, sensor_id: str, memory: str) -> CameraBus:
+def open_bus(source: str, sensor_id: str, memory: str, hold_replay: bool = False) -> CameraBus:
     """A started camera bus from the ``--source``, ``--sensor-id`` and ``--memory`` options.
+    ``hold_replay``: a recording waits before its first frame for
+    :meth:`CameraBus.resume_replay` (once the detector is attached).
 
     Raises:
         CliError: A bad option, or the camera does not start (exit code 1).
@@ -119,8 +122,11 @@ def open_bus(source: str, sensor_id: str, memory: str) -> CameraBus:
     if memory not in ("system", "cuda"):
         raise CliError(f"--memory {memory}: one of: system, cuda")
     try:
+        src = Source.parse(source)
+        if hold_replay and src.kind == "mcap":
+            src = dataclasses.replace(src, params={**src.params, "start_paused": True})
         bus = CameraBus(
-            Source.parse(source),
+            src,
             sensor_id=sensor_id,
             memory="cuda" if memory == "cuda" else "system",
         )

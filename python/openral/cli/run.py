@@ -211,7 +211,7 @@ def run(
     jsonl = JsonlSink(out_dir / "detections.jsonl")
     preview = None if no_preview or skill is None else PreviewWriter(out_dir)
     try:
-        bus = open_bus(source, sensor_id, memory)
+        bus = open_bus(source, sensor_id, memory, hold_replay=True)
     except CliError as e:
         jsonl.close()
         raise typer.Exit(fail(console, e)) from None
@@ -278,6 +278,8 @@ def run(
                 raise typer.Exit(1) from None
         elif query is not None or conf is not None or max_fps is not None:
             console.print("[yellow]--query/--conf/--max-fps apply to a skill; none is active[/]")
+        if bus.replay_paused:
+            bus.resume_replay()  # a recording plays once its detector is attached: every frame
         reported = 0
         with Live(console=console, refresh_per_second=4, transient=False) as live:
             while duration <= 0 or time.monotonic() - t0 < duration:
@@ -326,8 +328,10 @@ def run(
         console.print(
             f"preview: {len(preview.pngs)} PNG in {preview.dir}"
             + (
-                f", MP4 {preview.mp4}"
-                if preview.mp4.exists()
+                f", MP4 {preview.mp4} ({preview.frames_written} frames"
+                + (f", {preview.frames_dropped} dropped" if preview.frames_dropped else "")
+                + ")"
+                if preview.mp4_error is None and preview.frames_written
                 else f" (no MP4: {preview.mp4_error})"
             )
         )
