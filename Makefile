@@ -19,9 +19,12 @@ APT_PACKAGES := pkg-config libgstreamer1.0-dev libgstreamer-plugins-base1.0-dev 
   libgstreamer-plugins-bad1.0-dev gstreamer1.0-plugins-base gstreamer1.0-plugins-good \
   gstreamer1.0-plugins-bad gstreamer1.0-plugins-ugly gstreamer1.0-libav gstreamer1.0-tools \
   cmake ninja-build g++
+# What only the tests need: a headless browser for the dashboard's page.
+TEST_APT := chromium
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 DEPS_STAMP := $(VENV)/.openral-deps
 SYSTEM_STAMP := $(CARGO_TARGET_DIR)/.openral-system
+TEST_STAMP := $(CARGO_TARGET_DIR)/.openral-test-system
 
 # Where the onnxruntime wheel keeps its shared library (the detect crate's tests load it), and
 # where the nvidia-cuda-nvrtc wheel keeps NVRTC (the nvmm crate compiles its kernel with it).
@@ -41,11 +44,16 @@ $(SYSTEM_STAMP): Makefile
 	fi
 	@mkdir -p $(dir $@) && touch $@
 
+$(TEST_STAMP): Makefile
+	@missing=$$(for p in $(TEST_APT); do dpkg-query -W -f='$${Status}\n' $$p 2>/dev/null | grep -q "install ok installed" || echo $$p; done); \
+	if [ -n "$$missing" ]; then $(SUDO) apt-get update -q && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -q --no-install-recommends $$missing; fi
+	@mkdir -p $(dir $@) && touch $@
+
 venv: $(DEPS_STAMP)
 $(DEPS_STAMP): pyproject.toml tools/pydeps.py | $(SYSTEM_STAMP)
 	@[ -x $(PY) ] || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip "maturin>=1.9.4,<2"
-	$(PY) tools/pydeps.py dev sidecar mcp record > $(VENV)/requirements.txt
+	$(PY) tools/pydeps.py dev sidecar mcp record serve > $(VENV)/requirements.txt
 	$(PY) -m pip install -q -r $(VENV)/requirements.txt
 	@touch $@
 
@@ -67,7 +75,7 @@ ROS_DISTRO ?= jazzy
 ros: build
 	ROS_DISTRO=$(ROS_DISTRO) tools/build_ros_msgs.sh $(VENV)
 
-check-python: build ros
+check-python: build ros $(TEST_STAMP)
 	$(VENV)/bin/ruff check python tests bench tools
 	$(VENV)/bin/ruff format --check python tests bench tools
 	$(VENV)/bin/mypy

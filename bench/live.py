@@ -2,20 +2,23 @@
 recording on, against the same bus with nothing attached, measured in the same run.
 
 Phases of ``--seconds`` each on one bus (the bundled photos scaled to 1920x1080, played at
-30 fps — real picture content, so the JPEGs have realistic sizes): quiet, recording (every
-frame as JPEG to MCAP, with CameraInfo, on this machine's disk), quiet again. Printed and written
-to ``bench/out/live.json``: policy-leg gaps and p99 inter-arrival, source-thread CPU per frame,
-process CPU, and what the recorder wrote and dropped; ratios are recording ÷ the first quiet
-phase. Targets (issue 15): ratio ≤ 1.05, 0 gaps, 0 dropped messages. The dashboard's viewers
-are not measured yet (the dashboard is not built). Not a test: ``python -m bench.live
-[--seconds S] [--out DIR]``.
+30 fps — real picture content, so the JPEGs have realistic sizes): quiet, 1 and 4 dashboard
+viewers (the dashboard served in this process, each viewer an HTTP client reading
+``/video.mjpg`` on its own thread), recording (every frame as JPEG to MCAP, with CameraInfo, on
+this machine's disk), quiet again. Printed and written to ``bench/out/live.json``: policy-leg
+gaps and p99 inter-arrival, source-thread CPU per frame, process CPU, the pictures each viewer
+got, and what the recorder wrote and dropped; ratios are each phase ÷ the first quiet phase.
+Targets (issue 15): ratio ≤ 1.05, 0 gaps, 0 dropped messages. Not a test: ``python -m
+bench.live [--seconds S] [--out DIR]``.
 """
 
 from __future__ import annotations
 
 import argparse
 import tempfile
+import threading
 import time
+import urllib.request
 from pathlib import Path
 from typing import Any
 
@@ -40,12 +43,40 @@ def _phase(bus: Any, seconds: float) -> dict[str, Any]:
     }
 
 
+def _viewers(url: str, n: int, seconds: float, bus: Any) -> tuple[dict[str, Any], list[float]]:
+    """``n`` clients read the live video for a phase; (the phase, pictures/s per viewer)."""
+    stop = threading.Event()
+    counts = [0] * n
+
+    def view(i: int) -> None:
+        with urllib.request.urlopen(url + "video.mjpg", timeout=10) as r:
+            while not stop.is_set():
+                chunk = r.read1(1 << 16)
+                if not chunk:
+                    return
+                counts[i] += chunk.count(b"--openralframe")
+
+    threads = [threading.Thread(target=view, args=(i,), daemon=True) for i in range(n)]
+    for t in threads:
+        t.start()
+    time.sleep(1.5)  # the branch attached, its first pictures out
+    c0 = list(counts)
+    phase = _phase(bus, seconds)
+    rates = [(c - b) / seconds for c, b in zip(counts, c0, strict=True)]
+    stop.set()
+    for t in threads:
+        t.join(5)
+    time.sleep(1.0)  # the last viewer gone: the branch detaches
+    return phase, rates
+
+
 def main() -> int:
     from openral.bus import CameraBus, Source, default_photos_dir
+    from openral.dashboard import Dashboard
     from openral.record import McapRecorder
 
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--seconds", type=float, default=20.0, help="length of each phase")
+    ap.add_argument("--seconds", type=float, default=15.0, help="length of each phase")
     ap.add_argument("--out", type=Path, default=None, help="where the recording goes (temp dir)")
     args = ap.parse_args()
     out = args.out or Path(tempfile.mkdtemp(prefix="openral-live-"))
@@ -54,6 +85,10 @@ def main() -> int:
         bus.policy.latest(timeout=5)
         time.sleep(1.0)
         quiet = _phase(bus, args.seconds)
+        with Dashboard(bus, port=0) as dash:
+            view1, rates1 = _viewers(dash.url, 1, args.seconds, bus)
+            view4, rates4 = _viewers(dash.url, 4, args.seconds, bus)
+            left = dash.video_branch
         t0 = time.monotonic()
         rec = McapRecorder(bus, out / "live.mcap", image_fps=None)
         time.sleep(1.0)  # the branch's first frames
@@ -65,8 +100,16 @@ def main() -> int:
     images = rs.messages.get(rec.image_topic, 0)
     ratio_p99 = recording["policy_p99_ms"] / quiet["policy_p99_ms"]
     ratio_cpu = recording["source_cpu_us_per_frame"] / quiet["source_cpu_us_per_frame"]
+    phases = {"1 viewer": view1, "4 viewers": view4, "recording": recording}
+    ratios = {
+        name: {
+            "policy_p99": ph["policy_p99_ms"] / quiet["policy_p99_ms"],
+            "source_cpu": ph["source_cpu_us_per_frame"] / quiet["source_cpu_us_per_frame"],
+        }
+        for name, ph in phases.items()
+    }
     rows = [
-        [k, quiet[k], recording[k], quiet2[k]]
+        [k, quiet[k], view1[k], view4[k], recording[k], quiet2[k]]
         for k in (
             "policy_received",
             "policy_gaps",
@@ -78,9 +121,26 @@ def main() -> int:
         )
     ]
     table(
-        "1080p30 bus: quiet / recording JPEG to MCAP / quiet",
-        ["", "quiet", "recording", "quiet again"],
+        "1080p30 bus: quiet / dashboard viewers / recording JPEG to MCAP / quiet",
+        ["", "quiet", "1 viewer", "4 viewers", "recording", "quiet again"],
         rows,
+    )
+    table(
+        "against the quiet bus, same run",
+        ["phase", "policy p99 ÷ quiet", "source CPU ÷ quiet", "gaps", "target"],
+        [
+            [n, r["policy_p99"], r["source_cpu"], phases[n]["policy_gaps"], "≤ 1.05, 0 gaps"]
+            for n, r in ratios.items()
+        ],
+    )
+    table(
+        "dashboard",
+        ["", "value"],
+        [
+            ["pictures/s, 1 viewer", rates1[0]],
+            ["pictures/s per viewer, 4 viewers", ", ".join(f"{r:.1f}" for r in rates4)],
+            ["video branch after the last viewer left", left or "none"],
+        ],
     )
     table(
         "recording",
@@ -102,6 +162,10 @@ def main() -> int:
             "seconds": args.seconds,
             "source": "bundled photos scaled to 1920x1080 @30 fps",
             "quiet": quiet,
+            "viewers_1": view1,
+            "viewers_4": view4,
+            "viewer_pictures_per_s": {"1": rates1, "4": rates4},
+            "ratios": ratios,
             "recording": recording,
             "quiet_again": quiet2,
             "ratio_policy_p99": ratio_p99,

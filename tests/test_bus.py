@@ -486,3 +486,57 @@ def test_a_jpeg_branch_gives_compressed_frames_that_decode_to_their_size():
         assert sizes[30] < sizes[90] < 640 * 480 * 3 // 4
         with pytest.raises(openral.SpecError, match="jpeg_quality"):
             bus.attach(BranchSpec(name="bad", format="JPEG", jpeg_quality=101))
+
+
+# -- branches that exist only while wanted (openral.ondemand) -----------------------------------
+
+
+def test_on_demand_branch_follows_wanted_replaces_on_a_new_spec_and_counts_errors():
+    import doctest
+
+    import openral.ondemand
+    from openral.ondemand import OnDemandBranch
+
+    r = doctest.testmod(openral.ondemand, optionflags=doctest.ELLIPSIS)
+    assert r.attempted > 0 and r.failed == 0
+    wanted = threading.Event()
+    fps = [5.0]
+    got: list[Any] = []
+
+    def deliver(frame: Any) -> None:
+        got.append(frame)
+        if len(got) == 3:
+            raise ValueError("a bad frame")  # counted, not fatal
+
+    detached: list[str] = []
+    with CameraBus(Source.test_pattern(width=64, height=48, fps=30)) as bus:
+        tap = OnDemandBranch(
+            bus,
+            lambda: BranchSpec(name="tap", format="GRAY8", max_fps=fps[0]),
+            wanted=wanted.is_set,
+            deliver=deliver,
+            on_detach=lambda b: detached.append(b.name),
+        ).start()
+        time.sleep(0.5)
+        assert tap.branch is None and not got  # nobody wants it: no branch
+        wanted.set()
+        tap.wake()
+        assert tap.wait_attached(True, timeout=5)
+        wait_for(lambda: len(got) >= 5, timeout=10, what="five frames")
+        assert tap.errors == 1 and tap.delivered == len(got) - 1
+        first = tap.branch
+        fps[0] = 10.0  # a new rate: a new branch
+        wait_for(lambda: tap.branch is not None and tap.branch is not first, 5, "a new branch")
+        assert detached == ["tap"] and tap.attaches == 2
+        wanted.clear()
+        assert tap.wait_attached(False, timeout=5)
+        assert [b.name for b in bus.branches()] == []
+        # A name the bus refuses (taken): counted, retried, and attached once it is free.
+        squatter = bus.attach(BranchSpec(name="tap", format="GRAY8"))
+        errors = tap.errors
+        wanted.set()
+        wait_for(lambda: tap.errors > errors, timeout=5, what="a refused attach")
+        bus.detach(squatter)
+        assert tap.wait_attached(True, timeout=5)
+        tap.stop()
+        assert tap.branch is None and [b.name for b in bus.branches()] == []

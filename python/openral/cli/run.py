@@ -175,6 +175,14 @@ def run(
     record_fps: Annotated[
         float, typer.Option(help="With --record: images per second at most (0: every frame)")
     ] = 10.0,
+    serve: Annotated[
+        str | None,
+        typer.Option(
+            metavar="[HOST:]PORT",
+            help="Serve the live dashboard (video, boxes, legs, Execute/Cancel, /metrics) on "
+            "this address; HOST defaults to 127.0.0.1 (needs openral[serve])",
+        ),
+    ] = None,
 ) -> None:
     """Run the perception bus: a camera, the default detector, live results.
 
@@ -196,6 +204,21 @@ def run(
             from openral.ros import start_ros
         except OpenralError as e:  # RosUnavailable; its message names the fix
             console.print(f"[red]--ros:[/red] {escape(str(e))}")
+            raise typer.Exit(2) from None
+    dashboard = None
+    if serve is not None:
+        try:
+            from openral.dashboard import Dashboard, parse_address
+        except ImportError as e:
+            console.print(
+                f"[red]--serve:[/red] the dashboard needs the serve extra ({e.name} is missing): "
+                "pip install 'openral[serve]'"
+            )
+            raise typer.Exit(2) from None
+        try:
+            host, port = parse_address(serve)
+        except OpenralError as e:
+            console.print(f"[red]{escape(str(e))}[/red]")
             raise typer.Exit(2) from None
     registry = SkillRegistry.default()
     skill: str | None = None
@@ -235,6 +258,9 @@ def run(
     sinks: list[Sink] = [jsonl, recent]
     if recorder is not None:
         sinks.append(recorder)
+    if serve is not None:
+        dashboard = Dashboard(bus, host=host, port=port)
+        sinks.append(dashboard)
     try:
         runner = SkillRunner(
             bus,
@@ -254,6 +280,13 @@ def run(
     bridge = None
     t0 = time.monotonic()
     try:
+        if dashboard is not None:
+            try:
+                dashboard.start(runner)
+            except OpenralError as e:
+                console.print(f"[red]--serve:[/red] {escape(str(e))}")
+                raise typer.Exit(2) from None
+            console.print(f"dashboard: {dashboard.url}")
         if ros:
             # Before activating: a running skill keeps the sinks it started with.
             from openral.ros import RosBridgeConfig
@@ -299,6 +332,8 @@ def run(
         pass
     finally:
         runner.close()  # the detector's last results reach the sinks...
+        if dashboard is not None:
+            dashboard.stop()
         if bridge is not None:
             bridge.stop()  # ...and ROS subscribers acknowledge them before the node goes
         if recorder is not None:

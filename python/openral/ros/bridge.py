@@ -69,6 +69,7 @@ from openral import rosmsg
 from openral.bus import Branch, BranchSpec
 from openral.calibration import load_calibration
 from openral.errors import OpenralError
+from openral.ondemand import OnDemandBranch
 from openral.ros import fastdds
 from openral.ros.convert import (
     camera_info_msg,
@@ -426,10 +427,9 @@ class RosBridge:
         self._node: OpenralNode | None = None
         self._executor: Executor | None = None
         self._spin_thread: threading.Thread | None = None
-        self._image_threads: list[threading.Thread] = []
+        # One on-demand branch per image topic, by kind ("raw", "compressed").
+        self._image_taps: dict[str, OnDemandBranch] = {}
         self._record_image_stamps = False
-        # The image branches attached now, by kind ("raw", "compressed").
-        self._image_branches: dict[str, Branch] = {}
         # The image settings in effect (the node's parameters; they may change at run time).
         self._image_fps = float(self.config.image_fps or 0.0)
         self._jpeg_quality = int(self.config.jpeg_quality)
@@ -540,14 +540,12 @@ class RosBridge:
         with self._pub_lock:
             self._running = True
         if self.images_enabled:
-            self._image_threads = [
-                threading.Thread(
-                    target=self._image_loop, args=(kind,), name=f"openral-ros-{kind}", daemon=True
-                )
-                for kind in ("raw", "compressed")
-            ]
-            for t in self._image_threads:
-                t.start()
+            assert self.bus is not None
+            self._image_taps = {
+                kind: self._image_tap(self.bus, kind) for kind in ("raw", "compressed")
+            }
+            for tap in self._image_taps.values():
+                tap.start()
         log.info("ROS 2 bridge up: %s", self.topics)
         return self
 
@@ -569,9 +567,10 @@ class RosBridge:
         if self.doors is not None:
             self.doors.close()  # goals end and their results go out while the executor spins
         self._stop.set()
-        for t in self._image_threads:
-            t.join(5.0)
-        self._image_threads = []
+        for tap in self._image_taps.values():
+            tap.stop(5.0)
+            self._counts.image_errors += tap.errors
+        self._image_taps = {}
         # A Ctrl-C that lands between a publisher's acquire and its ``with`` block leaves the
         # lock taken for good; stopping must not hang on it (nothing publishes past this point).
         locked = self._pub_lock.acquire(timeout=2.0)
@@ -666,7 +665,7 @@ class RosBridge:
         pub.publish(msg)
         # One CameraInfo per image: from the raw branch, or the compressed one when it is alone.
         if node.camera_info_pub is not None and (
-            frame.format != "JPEG" or "raw" not in self._image_branches
+            frame.format != "JPEG" or "raw" not in self.image_branches()
         ):
             node.camera_info_pub.publish(info)
         self._counts.images_published += 1
@@ -676,7 +675,9 @@ class RosBridge:
 
     def image_branches(self) -> dict[str, str]:
         """The image branches attached now: kind (``raw``, ``compressed``) → branch name."""
-        return {k: b.name for k, b in dict(self._image_branches).items()}
+        return {
+            k: b.name for k, tap in dict(self._image_taps).items() if (b := tap.branch) is not None
+        }
 
     def publish_detector_query(self, text: str) -> None:
         """Publishes ``text`` on the query topic from this node (its own callback hears it too)."""
@@ -711,7 +712,7 @@ class RosBridge:
             objects_dropped=c.objects_dropped,
             images_published=c.images_published,
             images_throttled=c.images_throttled,
-            image_errors=c.image_errors,
+            image_errors=c.image_errors + sum(t.errors for t in dict(self._image_taps).values()),
             queries_received=c.queries_received,
             query_errors=c.query_errors,
             last_query=c.last_query,
@@ -771,67 +772,25 @@ class RosBridge:
             jpeg_quality=self._jpeg_quality if kind == "compressed" else None,
         )
 
-    def _image_loop(self, kind: str) -> None:
-        """Keeps one image topic's branch attached exactly while the topic has subscribers, and
-        publishes what it delivers."""
-        bus, node = self.bus, self._node
-        assert bus is not None and node is not None
+    def _image_tap(self, bus: CameraBus, kind: str) -> OnDemandBranch:
+        """One image topic's branch, attached exactly while the topic has subscribers (and
+        ``image_fps`` is not 0)."""
+        node = self._node
+        assert node is not None
         pub = node.image_pub if kind == "raw" else node.compressed_pub
         assert pub is not None
-        spec = self._image_spec(kind)
-        branch: Branch | None = None
-        try:
-            while not self._stop.is_set():
-                wanted = self._image_fps > 0 and pub.get_subscription_count() > 0
-                if branch is not None and self._image_spec(kind) != spec:
-                    # image_fps or jpeg_quality changed: a branch with the new settings.
-                    self._detach_image(kind, branch)
-                    branch = None
-                spec = self._image_spec(kind)
-                if wanted and branch is None:
-                    try:
-                        branch = bus.attach(spec)
-                    except OpenralError as e:
-                        self._counts.image_errors += 1
-                        log.warning("ROS images: cannot attach %s: %s", spec.name, e)
-                        self._stop.wait(1.0)
-                        continue
-                    self._image_branches[kind] = branch
-                    log.info("ROS images: %s has subscribers; branch %s attached", pub.topic_name,
-                             spec.name)  # fmt: skip
-                elif not wanted and branch is not None:
-                    self._detach_image(kind, branch)
-                    branch = None
-                if branch is None:
-                    self._stop.wait(IMAGE_POLL_S)
-                    continue
-                try:
-                    frame = branch.pull(timeout=IMAGE_POLL_S)
-                except OpenralError as e:  # detached under us, or the branch failed
-                    self._counts.image_errors += 1
-                    log.warning("ROS images: %s: %s", spec.name, e)
-                    self._detach_image(kind, branch)
-                    branch = None
-                    continue
-                if frame is None:
-                    continue
-                try:
-                    self.publish_image(frame)
-                except Exception as e:  # a bad frame or a gone context: count it, go on
-                    self._counts.image_errors += 1
-                    log.warning("ROS images: %r", e)
-        finally:
-            if branch is not None:
-                self._detach_image(kind, branch)
 
-    def _detach_image(self, kind: str, branch: Branch) -> None:
-        stats = branch.stats()
-        self._counts.images_throttled += stats.rate_limited
-        self._image_branches.pop(kind, None)
-        if self.bus is not None and branch.attached:
-            with contextlib.suppress(OpenralError):
-                self.bus.detach(branch)
-        log.info("ROS images: no subscriber left; branch %s detached", branch.name)
+        def on_detach(branch: Branch) -> None:
+            self._counts.images_throttled += branch.stats().rate_limited
+
+        return OnDemandBranch(
+            bus,
+            lambda: self._image_spec(kind),
+            wanted=lambda: self._image_fps > 0 and pub.get_subscription_count() > 0,
+            deliver=self.publish_image,
+            on_detach=on_detach,
+            poll_s=IMAGE_POLL_S,
+        )
 
 
 def start_ros(

@@ -1,0 +1,531 @@
+"""The dashboard's server: starlette routes on uvicorn, on a thread of the process with the bus.
+
+See :mod:`openral.dashboard` for what it serves.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import ipaddress
+import json
+import logging
+import socket
+import threading
+import time
+from collections.abc import AsyncIterator, Iterator
+from importlib import resources
+from typing import Any
+
+import uvicorn
+from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Histogram, generate_latest
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
+from prometheus_client.registry import Collector
+from sse_starlette import EventSourceResponse
+from starlette.applications import Starlette
+from starlette.concurrency import run_in_threadpool
+from starlette.middleware import Middleware
+from starlette.middleware.trustedhost import TrustedHostMiddleware
+from starlette.requests import Request
+from starlette.responses import JSONResponse, Response, StreamingResponse
+from starlette.routing import Mount, Route
+from starlette.staticfiles import StaticFiles
+
+from openral.bus import BranchSpec, CameraBus, Frame
+from openral.errors import OpenralError, SpecError
+from openral.ondemand import OnDemandBranch
+from openral.schemas import ObjectsMetadata
+from openral.skills.doors import PlannerTools
+from openral.skills.runner import SkillRunner, SkillState
+
+__all__ = ["DEFAULT_ADDRESS", "Dashboard", "parse_address"]
+
+log = logging.getLogger("openral.dashboard")
+
+#: Where ``--serve`` listens when given no address: loopback only.
+DEFAULT_ADDRESS = ("127.0.0.1", 8080)
+#: The multipart boundary of ``/video.mjpg``.
+BOUNDARY = "openralframe"
+#: Results a slow ``/events`` client may fall behind before it loses the oldest.
+EVENTS_DEPTH = 64
+#: Seconds between two ``status`` events.
+STATUS_PERIOD_S = 1.0
+#: Seconds the skills list of ``status`` is reused.
+SKILLS_TTL_S = 10.0
+#: Capture → result latency buckets (seconds) of ``openral_detection_latency_seconds``.
+LATENCY_BUCKETS = (0.01, 0.025, 0.05, 0.075, 0.1, 0.15, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
+
+
+def parse_address(text: str) -> tuple[str, int]:
+    """``PORT``, ``HOST:PORT`` or ``[IPv6]:PORT`` → (host, port); the host defaults to loopback.
+
+    Raises:
+        SpecError: Not an address.
+    """
+    host, sep, port = text.rpartition(":")
+    if not sep:
+        host, port = DEFAULT_ADDRESS[0], text
+    host = host.strip("[]") or DEFAULT_ADDRESS[0]
+    try:
+        n = int(port)
+    except ValueError:
+        raise SpecError(
+            f"--serve {text!r}: expected [HOST:]PORT, e.g. 8080 or 0.0.0.0:8080"
+        ) from None
+    if not 0 <= n <= 65535:
+        raise SpecError(f"--serve {text!r}: port {n} is outside 0..65535")
+    return host, n
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+class _Fanout:
+    """Hands items from any thread to every subscriber's queue on the server's event loop; a
+    full queue loses its oldest item (a slow subscriber skips, nobody waits)."""
+
+    def __init__(self, depth: int):
+        self.depth = depth
+        self._subs: set[asyncio.Queue[Any]] = set()
+        self._loop: asyncio.AbstractEventLoop | None = None
+
+    def bind(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._loop = loop
+
+    def __len__(self) -> int:
+        return len(self._subs)
+
+    def subscribe(self) -> asyncio.Queue[Any]:
+        q: asyncio.Queue[Any] = asyncio.Queue(self.depth)
+        self._subs.add(q)
+        return q
+
+    def unsubscribe(self, q: asyncio.Queue[Any]) -> None:
+        self._subs.discard(q)
+
+    def publish(self, item: Any) -> None:
+        loop = self._loop
+        if loop is None or not self._subs:
+            return
+        with contextlib.suppress(RuntimeError):  # the loop has closed: the server is gone
+            loop.call_soon_threadsafe(self._put, item)
+
+    def _put(self, item: Any) -> None:
+        for q in self._subs:
+            if q.full():
+                q.get_nowait()
+            q.put_nowait(item)
+
+
+class _Collector(Collector):
+    """The bus's, branches' and skill's numbers, read when ``/metrics`` is scraped."""
+
+    def __init__(self, dash: Dashboard):
+        self.dash = dash
+
+    def collect(self) -> Iterator[Metric]:
+        dash, bus = self.dash, self.dash.bus
+        sensor = bus.sensor_id
+        src = CounterMetricFamily(
+            "openral_source_frames", "Frames the camera source produced.", labels=["sensor"]
+        )
+        src.add_metric([sensor], bus.source_frames)
+        yield src
+        frames = CounterMetricFamily(
+            "openral_leg_frames", "Frames a permanent leg received.", labels=["sensor", "leg"]
+        )
+        gaps = CounterMetricFamily(
+            "openral_leg_gaps", "Frames a permanent leg missed.", labels=["sensor", "leg"]
+        )
+        fps = GaugeMetricFamily("openral_leg_fps", "A leg's frame rate.", labels=["sensor", "leg"])
+        p99 = GaugeMetricFamily(
+            "openral_leg_interarrival_p99_seconds",
+            "99th percentile of a leg's frame inter-arrival time.",
+            labels=["sensor", "leg"],
+        )
+        for leg in (bus.policy, bus.observability):
+            ls = leg.stats()
+            frames.add_metric([sensor, leg.name], ls.received)
+            gaps.add_metric([sensor, leg.name], ls.gaps)
+            fps.add_metric([sensor, leg.name], ls.fps)
+            p99.add_metric([sensor, leg.name], ls.p99_interarrival_ms / 1e3)
+        yield from (frames, gaps, fps, p99)
+        per_branch = {
+            k: CounterMetricFamily(f"openral_branch_{k}", what, labels=["sensor", "branch"])
+            for k, what in (
+                ("received", "Frames that reached a branch's queue."),
+                ("dropped", "Frames a branch's leaky queue dropped (its consumer was behind)."),
+                ("rate_limited", "Frames a branch skipped to keep its max_fps."),
+                ("delivered", "Frames a branch's consumer took."),
+            )
+        }
+        for b in bus.branches():
+            bs = b.stats()
+            for k, fam in per_branch.items():
+                fam.add_metric([sensor, b.name], getattr(bs, k))
+        yield from per_branch.values()
+        viewers = GaugeMetricFamily(
+            "openral_dashboard_viewers", "Browsers watching the live video.", labels=["sensor"]
+        )
+        viewers.add_metric([sensor], len(dash._video))
+        yield viewers
+        results = CounterMetricFamily(
+            "openral_detector_results", "Results the dashboard received.", labels=["sensor"]
+        )
+        results.add_metric([sensor], dash.results)
+        yield results
+        if dash.runner is None:
+            return
+        st = dash.runner.status()
+        state = GaugeMetricFamily(
+            "openral_skill_state", "1 for the skill runner's state.", labels=["skill", "state"]
+        )
+        for one in SkillState:
+            state.add_metric([st.skill or "", one.value], 1.0 if st.state is one else 0.0)
+        yield state
+        if st.runner is not None:
+            inf = GaugeMetricFamily(
+                "openral_detector_inference_seconds",
+                "Model time per frame of the active detector.",
+                labels=["skill", "quantile"],
+            )
+            inf.add_metric([st.skill or "", "0.5"], st.runner.inference_ms_p50 / 1e3)
+            inf.add_metric([st.skill or "", "0.99"], st.runner.inference_ms_p99 / 1e3)
+            yield inf
+
+
+class Dashboard:
+    """The live dashboard of one camera bus (and its skill runner).
+
+    Also the result sink that feeds it: pass it among a :class:`SkillRunner`'s sinks, then
+    :meth:`start` it with that runner.
+
+    Args:
+        bus: The camera bus.
+        host: Address to listen on (loopback unless named; ``0.0.0.0`` for every interface).
+        port: Port (0: any free one, see :attr:`url`).
+        video_fps: The live video's rate.
+        video_size: Its picture (the camera's letterboxed into it; ``None``: the camera's size).
+        jpeg_quality: Its JPEG quality (``None``: the bus's default).
+    """
+
+    def __init__(
+        self,
+        bus: CameraBus,
+        *,
+        host: str = DEFAULT_ADDRESS[0],
+        port: int = DEFAULT_ADDRESS[1],
+        video_fps: float = 15.0,
+        video_size: tuple[int, int] | None = (960, 540),
+        jpeg_quality: int | None = None,
+    ):
+        self.bus = bus
+        self.host, self.port = host, port
+        self.runner: SkillRunner | None = None
+        self.tools: PlannerTools | None = None
+        self.video_fps, self.video_size, self.jpeg_quality = video_fps, video_size, jpeg_quality
+        self.results = 0
+        self._skills_cache: tuple[float, list[dict[str, Any]]] | None = None
+        self._video = _Fanout(1)  # the newest picture only
+        self._objects = _Fanout(EVENTS_DEPTH)
+        self._closing = threading.Event()
+        self._server: uvicorn.Server | None = None
+        self._thread: threading.Thread | None = None
+        self._registry = CollectorRegistry()
+        self._latency = Histogram(
+            "openral_detection_latency_seconds",
+            "Capture → result time of the active detector's results.",
+            ["sensor"],
+            buckets=LATENCY_BUCKETS,
+            registry=self._registry,
+        ).labels(bus.sensor_id)
+        self._registry.register(_Collector(self))
+        self._tap = OnDemandBranch(
+            bus, self._video_spec, wanted=lambda: len(self._video) > 0, deliver=self._on_picture
+        )
+
+    # -- the sink ---------------------------------------------------------------------------
+
+    def __call__(self, meta: ObjectsMetadata) -> None:
+        """Takes one result (a runner's sink)."""
+        self.results += 1
+        age = (time.time_ns() - meta.stamp_ns) / 1e9
+        if 0 <= age < 3600:  # a replay's recorded stamps are not now
+            self._latency.observe(age)
+        self._objects.publish(meta.to_json_line())
+
+    # -- lifecycle --------------------------------------------------------------------------
+
+    @property
+    def url(self) -> str:
+        """Where the page is (with the port actually bound)."""
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"http://{host}:{self.port}/"
+
+    @property
+    def viewers(self) -> int:
+        """Browsers watching the live video now."""
+        return len(self._video)
+
+    @property
+    def video_branch(self) -> str | None:
+        """The live video's branch while someone watches."""
+        b = self._tap.branch
+        return b.name if b is not None else None
+
+    def start(self, runner: SkillRunner | None = None) -> Dashboard:
+        """Binds the address and serves on a thread; with ``runner``, the buttons and the skill
+        status act on it.
+
+        Raises:
+            OpenralError: The address cannot be bound (in use, not an address of this host).
+        """
+        if self._thread is not None:
+            return self
+        self.runner = runner
+        self.tools = PlannerTools(runner) if runner is not None else None
+        family = socket.AF_INET6 if ":" in self.host else socket.AF_INET
+        sock = socket.socket(family, socket.SOCK_STREAM)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            sock.bind((self.host, self.port))
+            sock.listen(64)
+        except OSError as e:
+            sock.close()
+            raise OpenralError(f"cannot serve the dashboard on {self.host}:{self.port}: {e}") from e
+        self.port = sock.getsockname()[1]
+        config = uvicorn.Config(
+            self._app(),
+            log_level="warning",
+            access_log=False,
+            lifespan="off",
+            timeout_graceful_shutdown=2,
+        )
+        self._server = server = uvicorn.Server(config)
+        self._closing.clear()
+        self._tap.start()
+        self._thread = threading.Thread(
+            target=server.run, kwargs={"sockets": [sock]}, name="openral-dashboard", daemon=True
+        )
+        self._thread.start()
+        deadline = time.monotonic() + 10
+        while not server.started:
+            if not self._thread.is_alive() or time.monotonic() > deadline:
+                self.stop()
+                raise OpenralError(f"the dashboard did not start on {self.url}")
+            time.sleep(0.01)
+        if not _is_loopback(self.host):
+            log.warning(
+                "dashboard on %s: anyone who reaches this address can start and stop skills",
+                self.url,
+            )
+        log.info("dashboard at %s", self.url)
+        return self
+
+    def stop(self) -> None:
+        """Ends every stream, stops the server and detaches the video branch. Idempotent."""
+        self._closing.set()
+        if self._server is not None:
+            self._server.should_exit = True
+        if self._thread is not None:
+            self._thread.join(10)
+            self._thread = None
+        self._server = None
+        self._tap.stop()
+
+    def __enter__(self) -> Dashboard:
+        return self.start(self.runner)
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # -- what the routes serve ----------------------------------------------------------------
+
+    def status(self) -> dict[str, Any]:
+        """``/api/status``: the camera, its legs and branches, the skill, the skills offered."""
+        bus = self.bus
+        legs = []
+        for leg in (bus.policy, bus.observability):
+            s = leg.stats()
+            legs.append(
+                {
+                    "name": leg.name,
+                    "received": s.received,
+                    "gaps": s.gaps,
+                    "fps": round(s.fps, 2),
+                    "p99_ms": round(s.p99_interarrival_ms, 2),
+                    "max_ms": round(s.max_interarrival_ms, 2),
+                }
+            )
+        branches = []
+        for b in bus.branches():
+            st = b.stats()
+            branches.append(
+                {
+                    "name": b.name,
+                    "received": st.received,
+                    "dropped": st.dropped,
+                    "rate_limited": st.rate_limited,
+                    "delivered": st.delivered,
+                }
+            )
+        out: dict[str, Any] = {
+            "sensor_id": bus.sensor_id,
+            "source": bus.source.describe(),
+            "state": bus.state,
+            "source_frames": bus.source_frames,
+            "legs": legs,
+            "branches": branches,
+            "viewers": self.viewers,
+            "results": self.results,
+        }
+        if self.tools is not None:
+            out["skill"] = self.tools.status()
+            out["skills"] = self._skills()
+        return out
+
+    def _skills(self) -> list[dict[str, Any]]:
+        """The registry's skills, for the page's list (asked again every ``SKILLS_TTL_S``: the
+        tier checks behind it are not free)."""
+        now = time.monotonic()
+        cached = self._skills_cache
+        if cached is not None and now - cached[0] < SKILLS_TTL_S:
+            return cached[1]
+        assert self.tools is not None
+        keys = ("name", "kind", "offered", "description", "excluded_because")
+        skills = [{k: s[k] for k in keys if k in s} for s in self.tools.skills()["skills"]]
+        self._skills_cache = (now, skills)
+        return skills
+
+    def _video_spec(self) -> BranchSpec:
+        return BranchSpec(
+            name=f"dashboard-{self.bus.sensor_id}",
+            format="JPEG",
+            width=self.video_size[0] if self.video_size else None,
+            height=self.video_size[1] if self.video_size else None,
+            resize="letterbox",
+            max_fps=self.video_fps,
+            queue_depth=1,
+            jpeg_quality=self.jpeg_quality,
+        )
+
+    def _on_picture(self, frame: Frame) -> None:
+        self._video.publish(
+            (
+                frame.array.tobytes(),
+                f"X-Capture-Ns: {frame.capture_ns}\r\nX-Seq: {frame.seq}\r\n"
+                f"X-Source-Size: {frame.source_width}x{frame.source_height}\r\n",
+            )
+        )
+
+    def _app(self) -> Starlette:
+        static = resources.files("openral.dashboard") / "static"
+        middleware = []
+        if _is_loopback(self.host):
+            # A page elsewhere that renames itself to 127.0.0.1 (DNS rebinding) gets nothing.
+            middleware.append(
+                Middleware(
+                    TrustedHostMiddleware,
+                    allowed_hosts=["127.0.0.1", "localhost", "[::1]", "::1"],
+                )
+            )
+        app = Starlette(
+            routes=[
+                Route("/", self._index),
+                Route("/video.mjpg", self._mjpeg),
+                Route("/events", self._events),
+                Route("/api/status", self._status),
+                Route("/api/tools/{name}", self._tool, methods=["POST"]),
+                Route("/metrics", self._metrics),
+                Mount("/static", StaticFiles(directory=str(static)), name="static"),
+            ],
+            middleware=middleware,
+        )
+        return app
+
+    async def _index(self, request: Request) -> Response:
+        page = (resources.files("openral.dashboard") / "static" / "index.html").read_text()
+        self._bind_loop()
+        return Response(page, media_type="text/html", headers={"Cache-Control": "no-store"})
+
+    def _bind_loop(self) -> None:
+        loop = asyncio.get_running_loop()
+        self._video.bind(loop)
+        self._objects.bind(loop)
+
+    async def _mjpeg(self, request: Request) -> Response:
+        self._bind_loop()
+        q = self._video.subscribe()
+        self._tap.wake()  # the first viewer: attach now, not at the next poll
+
+        async def parts() -> AsyncIterator[bytes]:
+            try:
+                while not self._closing.is_set():
+                    try:
+                        jpeg, stamps = await asyncio.wait_for(q.get(), 0.5)
+                    except TimeoutError:
+                        continue
+                    head = (
+                        f"--{BOUNDARY}\r\nContent-Type: image/jpeg\r\n"
+                        f"Content-Length: {len(jpeg)}\r\n{stamps}\r\n"
+                    )
+                    yield head.encode() + jpeg + b"\r\n"
+            finally:
+                self._video.unsubscribe(q)
+
+        return StreamingResponse(
+            parts(),
+            media_type=f"multipart/x-mixed-replace; boundary={BOUNDARY}",
+            headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"},
+        )
+
+    async def _events(self, request: Request) -> Response:
+        self._bind_loop()
+        q = self._objects.subscribe()
+        loop = asyncio.get_running_loop()
+
+        async def events() -> AsyncIterator[dict[str, str]]:
+            try:
+                yield {"event": "status", "data": json.dumps(await run_in_threadpool(self.status))}
+                next_status = loop.time() + STATUS_PERIOD_S
+                while not self._closing.is_set():
+                    try:
+                        line = await asyncio.wait_for(q.get(), max(0.0, next_status - loop.time()))
+                        yield {"event": "objects", "data": line}
+                    except TimeoutError:
+                        status = await run_in_threadpool(self.status)
+                        yield {"event": "status", "data": json.dumps(status)}
+                        next_status = loop.time() + STATUS_PERIOD_S
+            finally:
+                self._objects.unsubscribe(q)
+
+        return EventSourceResponse(events(), ping=15)
+
+    def _status(self, request: Request) -> Response:
+        return JSONResponse(self.status())
+
+    async def _tool(self, request: Request) -> Response:
+        name = request.path_params["name"]
+        if self.tools is None:
+            return JSONResponse({"ok": False, "error": "no skill runner behind this bus"}, 503)
+        # JSON only: a form on another site cannot send it without asking first (CORS).
+        if request.headers.get("content-type", "").split(";")[0].strip() != "application/json":
+            return JSONResponse(
+                {"ok": False, "error": "send the arguments as application/json"}, 415
+            )
+        body = await request.body()
+        try:
+            args = json.loads(body) if body.strip() else None
+        except json.JSONDecodeError as e:
+            return JSONResponse({"ok": False, "error": f"the body is not JSON: {e}"}, 400)
+        result = await run_in_threadpool(self.tools.call, name, args)
+        return JSONResponse(result.data, 200 if result.ok else 422)
+
+    def _metrics(self, request: Request) -> Response:
+        return Response(generate_latest(self._registry), media_type=CONTENT_TYPE_LATEST)

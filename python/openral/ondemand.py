@@ -1,0 +1,195 @@
+"""A tee branch that exists only while someone wants what it delivers.
+
+The ROS image topics (a branch while the topic has subscribers) and the dashboard's live video (a
+JPEG branch while a browser watches) are the same thing: one thread polls ``wanted()``, attaches
+the branch (built by ``spec()``, rate-limited and sized in the bus) when it turns true, hands
+every frame to ``deliver`` and detaches when it turns false. Nobody watching: no branch, no
+conversion, no copy. A spec that changes while attached (a new rate or quality) replaces the
+branch.
+
+Example:
+    >>> from openral.bus import BranchSpec, CameraBus, Source
+    >>> got = []
+    >>> viewers = [1]
+    >>> with CameraBus(Source.test_pattern(width=64, height=48, fps=30)) as bus:
+    ...     tap = OnDemandBranch(bus, lambda: BranchSpec(name="view", format="JPEG"),
+    ...                          wanted=lambda: bool(viewers), deliver=got.append).start()
+    ...     _ = tap.wait_attached(True, timeout=5)
+    ...     viewers.clear()
+    ...     detached = tap.wait_attached(False, timeout=5)
+    ...     tap.stop()
+    >>> detached, [b.name for b in bus.branches()]
+    (True, [])
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import threading
+import time
+from collections.abc import Callable
+
+from openral.bus import Branch, BranchSpec, CameraBus, Frame
+from openral.errors import OpenralError
+
+__all__ = ["OnDemandBranch"]
+
+log = logging.getLogger("openral.ondemand")
+
+#: How often ``wanted()`` is asked while nothing is attached (and the pull timeout otherwise).
+POLL_S = 0.1
+#: How long after a refused attach before trying again.
+RETRY_S = 1.0
+
+
+class OnDemandBranch:
+    """Keeps one branch attached exactly while ``wanted()`` is true, on its own thread.
+
+    Args:
+        bus: The camera bus.
+        spec: The branch wanted now (asked on every poll; a different answer replaces the
+            attached branch).
+        wanted: Whether anyone wants the frames now (matched subscribers, connected viewers).
+        deliver: Called with each frame on the branch's thread; what it raises is counted in
+            :attr:`errors` and logged, never fatal.
+        on_detach: Called with each branch after it was detached (its final stats).
+        poll_s: How often ``wanted()`` is asked.
+    """
+
+    def __init__(
+        self,
+        bus: CameraBus,
+        spec: Callable[[], BranchSpec],
+        *,
+        wanted: Callable[[], bool],
+        deliver: Callable[[Frame], object],
+        on_detach: Callable[[Branch], object] | None = None,
+        poll_s: float = POLL_S,
+    ):
+        self.bus = bus
+        self._spec, self._wanted, self._deliver = spec, wanted, deliver
+        self._on_detach = on_detach
+        self._poll_s = poll_s
+        self._stop = threading.Event()
+        self._wake = threading.Event()
+        self._changed = threading.Condition()
+        self._branch: Branch | None = None
+        self._thread: threading.Thread | None = None
+        #: Frames ``deliver`` raised on, and attaches or pulls the bus refused.
+        self.errors = 0
+        #: Frames delivered.
+        self.delivered = 0
+        #: Times a branch was attached.
+        self.attaches = 0
+
+    @property
+    def branch(self) -> Branch | None:
+        """The branch attached now, if any."""
+        return self._branch
+
+    def start(self) -> OnDemandBranch:
+        """Starts the thread (idempotent)."""
+        if self._thread is None:
+            self._stop.clear()
+            self._thread = threading.Thread(
+                target=self._loop, name=f"openral-ondemand-{self._spec().name}", daemon=True
+            )
+            self._thread.start()
+        return self
+
+    def wake(self) -> None:
+        """Asks ``wanted()`` now instead of at the next poll (a viewer just connected)."""
+        self._wake.set()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stops the thread and detaches the branch. Idempotent."""
+        self._stop.set()
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+
+    def wait_attached(self, attached: bool, timeout: float) -> bool:
+        """Waits until a branch is (``True``) or is not (``False``) attached; whether it came."""
+        deadline = time.monotonic() + timeout
+        with self._changed:
+            while (self._branch is not None) != attached:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._changed.wait(left)
+        return True
+
+    def _set(self, branch: Branch | None) -> None:
+        with self._changed:
+            self._branch = branch
+            self._changed.notify_all()
+
+    def _detach(self, branch: Branch) -> None:
+        if branch.attached:
+            with contextlib.suppress(OpenralError):
+                self.bus.detach(branch)
+        self._set(None)
+        if self._on_detach is not None:
+            try:
+                self._on_detach(branch)
+            except Exception as e:
+                log.warning("%s: on_detach: %r", branch.name, e)
+        log.info("%s: nobody wants it; detached", branch.name)
+
+    def _idle(self, seconds: float) -> None:
+        self._wake.wait(seconds)
+        self._wake.clear()
+
+    def _loop(self) -> None:
+        branch: Branch | None = None
+        spec = self._spec()
+        try:
+            while not self._stop.is_set():
+                try:
+                    wanted = self._wanted()
+                    now = self._spec()
+                except Exception as e:  # a gone ROS context, a closed server
+                    log.warning("%s: %r", spec.name, e)
+                    wanted, now = False, spec
+                if branch is not None and now != spec:
+                    self._detach(branch)  # new settings: a new branch
+                    branch = None
+                spec = now
+                if wanted and branch is None:
+                    try:
+                        branch = self.bus.attach(spec)
+                    except OpenralError as e:
+                        self.errors += 1
+                        log.warning("cannot attach %s: %s", spec.name, e)
+                        self._idle(RETRY_S)
+                        continue
+                    self.attaches += 1
+                    self._set(branch)
+                    log.info("%s: wanted; attached", spec.name)
+                elif not wanted and branch is not None:
+                    self._detach(branch)
+                    branch = None
+                if branch is None:
+                    self._idle(self._poll_s)
+                    continue
+                try:
+                    frame = branch.pull(timeout=self._poll_s)
+                except OpenralError as e:  # detached under us, or the branch failed
+                    self.errors += 1
+                    log.warning("%s: %s", spec.name, e)
+                    self._detach(branch)
+                    branch = None
+                    continue
+                if frame is None:
+                    continue
+                try:
+                    self._deliver(frame)
+                    self.delivered += 1
+                except Exception as e:  # a bad frame, a gone publisher: count it, go on
+                    self.errors += 1
+                    log.warning("%s: delivering a frame: %r", spec.name, e)
+        finally:
+            if branch is not None:
+                self._detach(branch)
