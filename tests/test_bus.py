@@ -540,3 +540,22 @@ def test_on_demand_branch_follows_wanted_replaces_on_a_new_spec_and_counts_error
         assert tap.wait_attached(True, timeout=5)
         tap.stop()
         assert tap.branch is None and [b.name for b in bus.branches()] == []
+
+
+def test_the_everyday_api_is_at_the_top_and_import_stays_light():
+    code = (
+        "import sys, openral\n"
+        "assert 'openral.bus' not in sys.modules and 'openral.skills' not in sys.modules\n"
+        "missing = [n for n in openral.__all__ if getattr(openral, n, None) is None]\n"
+        "assert not missing, missing\n"
+        "from openral import CameraBus, SkillRunner, Source\n"
+        "from openral.bus import CameraBus as C\n"
+        "assert CameraBus is C and 'openral.bus' in sys.modules\n"
+        "try:\n"
+        "    openral.NoSuchThing\n"
+        "except AttributeError as e:\n"
+        "    assert 'NoSuchThing' in str(e)\n"
+        "else:\n"
+        "    raise AssertionError('no error')\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)

@@ -559,7 +559,7 @@ def test_doctor_reports_the_probe_and_each_skills_tier() -> None:
 def test_the_gpu_kernel_compiles_without_a_gpu() -> None:
     import pytest
 
-    from openral.gpu import compile_kernel, nvrtc_info, wheel_nvrtc
+    from openral.nvrtc import compile_kernel, nvrtc_info, wheel_nvrtc
 
     if wheel_nvrtc() is None and not __import__("os").environ.get("OPENRAL_NVRTC"):
         pytest.skip("NVRTC not installed (pip install nvidia-cuda-nvrtc==13.0.88)")

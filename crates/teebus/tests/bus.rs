@@ -208,21 +208,10 @@ fn images_source_eos_then_detach() {
     std::fs::create_dir_all(&dir).expect("dir");
     // Make two PNGs with GStreamer itself.
     for (i, pat) in ["smpte", "ball"].iter().enumerate() {
-        let path = dir.join(format!("{i}.png"));
-        let desc = format!(
-            "videotestsrc num-buffers=1 pattern={pat} ! video/x-raw,width=96,height=64 ! pngenc ! filesink location={}",
-            path.display()
+        encode_one(
+            &format!("videotestsrc num-buffers=1 pattern={pat} ! video/x-raw,width=96,height=64 ! pngenc"),
+            &dir.join(format!("{i}.png")),
         );
-        teebus::init().expect("init");
-        use gst::prelude::*;
-        let p = gst::parse::launch(&desc).expect("launch");
-        p.set_state(gst::State::Playing).expect("play");
-        let bus = p.bus().expect("bus");
-        let _ = bus.timed_pop_filtered(
-            gst::ClockTime::from_seconds(5),
-            &[gst::MessageType::Eos, gst::MessageType::Error],
-        );
-        p.set_state(gst::State::Null).expect("null");
     }
     let spec = SourceSpec::Images {
         paths: SourceSpec::expand_images(std::slice::from_ref(&dir)).expect("expand"),
@@ -391,6 +380,7 @@ fn a_jpeg_branch_delivers_compressed_frames() {
     assert!(matches!(bus.attach(bad), Err(Error::Spec(m)) if m.contains("jpeg_quality")));
 }
 
+/// Runs `desc ! filesink location=path` to its end; the file's bytes.
 fn encode_one(desc: &str, path: &std::path::Path) -> Vec<u8> {
     use gst::prelude::*;
     teebus::init().expect("init");

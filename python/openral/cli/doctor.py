@@ -8,7 +8,7 @@ from rich.table import Table
 
 from openral.detectors import select_tier
 from openral.errors import GpuError
-from openral.gpu import nvrtc_info
+from openral.nvrtc import nvrtc_info
 from openral.platform import GST_ELEMENTS, detect_platform
 from openral.schemas import DetectorManifest
 from openral.skills import SkillRegistry

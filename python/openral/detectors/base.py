@@ -25,7 +25,9 @@ RawDetection = tuple[int, float, float, float, float, float]
 
 
 class DetectorTier(enum.StrEnum):
-    """Where a detector runs (see DESIGN.md, "The first consumer kind")."""
+    """Where a detector runs: zero-copy on the GPU (device frames into model tensors in place),
+    ONNX Runtime on the CPU, an open-vocabulary model in the process (OmDet-Turbo), or a VLM
+    grounding sidecar over ZMQ (:func:`openral.detectors.select_tier` picks one)."""
 
     GPU_ZERO_COPY = "GPU_ZERO_COPY"
     CPU_ONNX = "CPU_ONNX"

@@ -1,10 +1,6 @@
-"""Open-vocabulary tiers: OmDet-Turbo in process (ZEROSHOT_HF) and the VLM sidecar (VLM_SIDECAR).
-
-OmDet-Turbo runs its real loading and inference code on a tiny checkpoint the project builds
-from a config (``tests/fixtures/make_omdet_fixture.py``); those tests need the ``hf`` extra
-(torch, transformers, torchvision) and skip without it. The sidecar tests start the real server
-process through the client's auto-spawn with the scripted backend (the one permitted seam: a
-process boundary); they need pyzmq and msgpack (the ``sidecar`` extra).
+"""The VLM grounding sidecar (VLM_SIDECAR): its protocol, and the real server process started by
+the client's auto-spawn with the scripted backend (the one permitted seam: a process boundary);
+they need pyzmq and msgpack (the ``sidecar`` extra). Provisioning is checked as commands only.
 """
 
 from __future__ import annotations
@@ -14,9 +10,7 @@ import importlib
 import importlib.util
 import io
 import json
-import math
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -29,465 +23,23 @@ import numpy as np
 import pytest
 
 from helpers import REPO, wait_for
+from open_vocab_helpers import (
+    manifest_of,
+    needs_sidecar,
+)
 from openral.detectors import (
     CallbackSink,
-    DetectorRunner,
-    DetectorTier,
     LocateAnythingDetector,
-    build_manifest_detector,
-    build_objects_metadata_from_results,
-    omdet_available,
-    select_tier,
 )
 from openral.errors import DetectorError, SidecarError
-from openral.schemas import DetectorManifest, ObjectsMetadata, load_manifest
-from openral.sidecar.grounding import (
-    build_objects_metadata,
-    match_label,
-    parse_grounding_answer,
-    parse_query,
-)
+from openral.schemas import ObjectsMetadata
 from openral.skills import SkillRegistry
 from photos import photo
-
-FIXTURES = REPO / "tests" / "fixtures"
-RECORDED = FIXTURES / "omdet" / "coffee_results.json"
-HAS_HF = all(importlib.util.find_spec(m) for m in ("torch", "transformers", "torchvision"))
-HAS_SIDECAR = all(importlib.util.find_spec(m) for m in ("zmq", "msgpack"))
-
-needs_hf = pytest.mark.skipif(
-    not HAS_HF,
-    reason="needs the hf extra (torch, transformers, torchvision): pip install 'openral[hf]'",
-)
-needs_sidecar = pytest.mark.skipif(
-    not HAS_SIDECAR,
-    reason="needs the sidecar extra (pyzmq, msgpack): pip install 'openral[sidecar]'",
-)
 
 
 @pytest.fixture(scope="module")
 def registry() -> SkillRegistry:
     return SkillRegistry.default()
-
-
-def _manifest(registry: SkillRegistry, name: str) -> DetectorManifest:
-    m = registry.get(name)
-    assert isinstance(m, DetectorManifest)
-    return m
-
-
-def _skill_copy(tmp: Path, name: str, **replace: str) -> DetectorManifest:
-    """A copy of a bundled skill with some of its YAML lines replaced."""
-    dst = tmp / name
-    shutil.copytree(REPO / "rskills" / name, dst)
-    y = (dst / "rskill.yaml").read_text()
-    for old, new in replace.items():
-        assert old in y
-        y = y.replace(old, new)
-    (dst / "rskill.yaml").write_text(y)
-    m = load_manifest(dst)
-    assert isinstance(m, DetectorManifest)
-    return m
-
-
-# ----------------------------------------------------------------------------------------------
-# Import hygiene and tier selection (base install)
-# ----------------------------------------------------------------------------------------------
-
-
-def test_importing_detectors_imports_no_heavy_extra():
-    code = (
-        "import sys, openral.detectors, openral.sidecar, openral.sidecar.grounding, "
-        "openral.detectors.omdet, openral.detectors.locateanything\n"
-        "heavy = ('torch', 'transformers', 'torchvision', 'timm', 'huggingface_hub', 'zmq', "
-        "'msgpack')\n"
-        "print(sorted(m for m in heavy if m in sys.modules))"
-    )
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60
-    )
-    assert out.stdout.strip() == "[]", out.stdout + out.stderr
-
-
-def test_open_vocab_engines_get_their_tiers(registry: SkillRegistry):
-    assert select_tier(_manifest(registry, "omdet-turbo-indoor"))[0] is DetectorTier.ZEROSHOT_HF
-    tier = select_tier(_manifest(registry, "locateanything-3b-nf4"))[0]
-    assert tier is DetectorTier.VLM_SIDECAR
-
-
-def test_omdet_availability_says_why(registry: SkillRegistry, tmp_path: Path):
-    ok, why = omdet_available(_manifest(registry, "omdet-turbo-indoor"), tmp_path)
-    assert not ok
-    assert ("hf extra" in why) if not HAS_HF else (str(tmp_path) in why)
-
-
-@pytest.mark.skipif(HAS_HF, reason="checks the message given without the hf extra")
-def test_omdet_without_the_extra_is_a_typed_error(registry: SkillRegistry):
-    with pytest.raises(DetectorError, match="openral\\[hf\\]") as e:
-        build_manifest_detector(_manifest(registry, "omdet-turbo-indoor"))
-    assert e.value.code == "extra_missing"
-
-
-@pytest.mark.parametrize(
-    "module",
-    [
-        "openral.detectors.omdet",
-        "openral.sidecar.grounding",
-        "openral.sidecar.protocol",
-        "openral.sidecar.provision",
-        "openral.sidecar.server",
-    ],
-)
-def test_docstring_examples_run(module: str):
-    result = doctest.testmod(importlib.import_module(module), optionflags=doctest.ELLIPSIS)
-    assert result.attempted > 0
-    assert result.failed == 0
-
-
-# ----------------------------------------------------------------------------------------------
-# OmDet-Turbo: result conversion (pure, no torch)
-# ----------------------------------------------------------------------------------------------
-
-
-def _convert(results: dict[str, Any], labels: list[str], w: int, h: int, thr: float) -> Any:
-    return build_objects_metadata_from_results(
-        results, labels, w, h, thr, stamp_ns=5, sensor_id="cam0", model_id="omdet@1"
-    )
-
-
-def test_conversion_of_recorded_outputs(registry: SkillRegistry):
-    rec = json.loads(RECORDED.read_text())
-    labels = _manifest(registry, "omdet-turbo-indoor").detector.resolved_labels
-    assert rec["num_labels"] == len(labels) == 266
-    res, w, h = rec["results"], rec["frame_w"], rec["frame_h"]
-    thr = 0.95
-    meta = _convert(res, labels, w, h, thr)
-    want = sorted((s for s in res["scores"] if s >= thr), reverse=True)
-    assert [d.confidence for d in meta.detections] == pytest.approx(want)
-    assert meta.model_id == "omdet@1" and meta.stamp_ns == 5 and meta.frame_id == "cam0"
-    by_score = {round(s, 6): (c, b) for s, c, b in zip(*res.values(), strict=True)}
-    for d in meta.detections:
-        cid, box = by_score[round(d.confidence, 6)]
-        assert d.class_id == cid and d.label == labels[cid]
-        assert d.bbox.xyxy == pytest.approx(tuple(box), abs=1e-3)
-    assert len(_convert(res, labels, w, h, 0.0).detections) == len(res["scores"])
-    assert _convert(res, labels, w, h, 1.0).detections == []
-
-
-def test_conversion_clips_reorders_and_drops():
-    labels = ["cup", "jar", "pan"]
-    res = {
-        "scores": [0.9, 0.8, 0.7, 0.6, 0.95, float("nan"), 0.5, 0.99],
-        "labels": [0, 1, 2, 0, 7, 1, 1, -1],
-        "boxes": [
-            [-10.0, -5.0, 50.0, 40.0],  # clipped to the frame
-            [90.0, 70.0, 30.0, 20.0],  # inverted: reordered
-            [99.5, 10.0, 130.0, 20.0],  # clipped to 0.5 px wide: degenerate
-            [10.0, 10.0, 10.0, 30.0],  # zero width
-            [0.0, 0.0, 10.0, 10.0],  # unknown class id
-            [0.0, 0.0, 10.0, 10.0],  # NaN score
-            [0.0, 0.0, float("inf"), 10.0],  # non-finite box
-            [0.0, 0.0, 10.0, 10.0],  # negative class id
-        ],
-    }
-    meta = _convert(res, labels, 100, 80, 0.3)
-    got = [(d.label, d.class_id, d.confidence, d.bbox.xyxy) for d in meta.detections]
-    assert got == [
-        ("cup", 0, 0.9, (0.0, 0.0, 50.0, 40.0)),
-        ("jar", 1, 0.8, (30.0, 20.0, 90.0, 70.0)),
-    ]
-    np_res = {k: np.asarray(v) for k, v in res.items()}
-    assert _convert(np_res, labels, 100, 80, 0.3) == meta
-    with pytest.raises(DetectorError) as e:
-        _convert({"scores": [0.5], "labels": [], "boxes": []}, labels, 10, 10, 0.0)
-    assert e.value.code == "bad_output"
-
-
-# ----------------------------------------------------------------------------------------------
-# OmDet-Turbo: the real model code on a tiny checkpoint (hf extra)
-# ----------------------------------------------------------------------------------------------
-
-
-@pytest.fixture(scope="session")
-def omdet_tiny(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The tiny OmDet-Turbo checkpoint, saved locally with save_pretrained."""
-    sys.path.insert(0, str(FIXTURES))
-    try:
-        from make_omdet_fixture import build_tiny_omdet
-    finally:
-        sys.path.remove(str(FIXTURES))
-    return build_tiny_omdet(tmp_path_factory.mktemp("omdet") / "omdet-tiny")
-
-
-@pytest.fixture(scope="module")
-def omdet_manifest(tmp_path_factory: pytest.TempPathFactory, omdet_tiny: Path) -> DetectorManifest:
-    """omdet-turbo-indoor with weights_uri pointing at the tiny checkpoint's folder."""
-    return _skill_copy(
-        tmp_path_factory.mktemp("skills"),
-        "omdet-turbo-indoor",
-        **{"hf://omlab/omdet-turbo-swin-tiny-hf": str(omdet_tiny)},
-    )
-
-
-class _TextEncoderCalls:
-    """Counts forward calls of OmDet-Turbo's language backbone, in every model instance."""
-
-    def __init__(self) -> None:
-        import torch
-        from transformers.models.omdet_turbo import modeling_omdet_turbo as m
-
-        self.n = 0
-        self._cls = m.OmDetTurboLanguageBackbone
-        self._handle = torch.nn.modules.module.register_module_forward_hook(self._hook)
-
-    def _hook(self, module: Any, args: Any, out: Any) -> None:
-        if isinstance(module, self._cls):
-            self.n += 1
-
-    def close(self) -> None:
-        self._handle.remove()
-
-
-@pytest.fixture
-def text_calls() -> Iterator[_TextEncoderCalls]:
-    calls = _TextEncoderCalls()
-    yield calls
-    calls.close()
-
-
-@needs_hf
-def test_omdet_loads_from_a_local_folder_and_detects_on_a_photo(omdet_manifest: DetectorManifest):
-    ok, why = omdet_available(omdet_manifest)
-    assert ok, why
-    det = build_manifest_detector(omdet_manifest)
-    try:
-        assert det.tier is DetectorTier.ZEROSHOT_HF
-        assert det.device == "cpu" or det.device.startswith("cuda")
-        frame = photo("coffee")
-        h, w = frame.shape[:2]
-        meta = det.detect(frame, sensor_id="kitchen")
-        assert isinstance(meta, ObjectsMetadata)
-        assert meta.sensor_id == "kitchen" and meta.model_id == "omdet-turbo-indoor@1.0.0"
-        assert ObjectsMetadata.from_json_line(meta.to_json_line()) == meta
-        assert meta.detections, "the perturbed tiny model scores above 0.3 somewhere"
-        labels = omdet_manifest.detector.resolved_labels
-        thr = omdet_manifest.detector.score_threshold
-        assert thr is not None
-        confidences = [d.confidence for d in meta.detections]
-        assert confidences == sorted(confidences, reverse=True)
-        for d in meta.detections:
-            assert d.label == labels[d.class_id]
-            assert thr <= d.confidence <= 1.0
-            x1, y1, x2, y2 = d.bbox.xyxy
-            assert 0 <= x1 < x2 <= w and 0 <= y1 < y2 <= h
-        assert not hasattr(det, "set_query"), "the vocabulary is fixed"
-        # The recorded outputs were made by the same checkpoint through the plain transformers
-        # recipe (text encoded with the frame): converted, they are what the detector returns.
-        rec = json.loads(RECORDED.read_text())
-        want = _convert(rec["results"], labels, rec["frame_w"], rec["frame_h"], thr).detections
-        assert [d.class_id for d in meta.detections] == [d.class_id for d in want]
-        for got, exp in zip(meta.detections, want, strict=True):
-            assert got.confidence == pytest.approx(exp.confidence, abs=1e-4)
-            assert got.bbox.xyxy == pytest.approx(exp.bbox.xyxy, abs=0.05)
-        # Same frame, same answer.
-        assert det.detect(frame, sensor_id="kitchen").detections == meta.detections
-    finally:
-        det.close()
-
-
-@needs_hf
-def test_omdet_encodes_the_vocabulary_once(
-    omdet_manifest: DetectorManifest, omdet_tiny: Path, text_calls: _TextEncoderCalls
-):
-    from openral.detectors import OmDetTurboDetector
-
-    det = OmDetTurboDetector(omdet_manifest, weights=omdet_tiny)
-    try:
-        built = text_calls.n
-        assert built == 2, "one batch for the 266 class names, one for the task prompt"
-        assert det.model.language_cache_class.capacity >= 266
-        frames = [photo("coffee"), photo("astronaut"), photo("coffee")]
-        for f in frames * 2:
-            det.detect(f)
-        assert text_calls.n == built, "no text encoding per frame"
-    finally:
-        det.close()
-
-
-@needs_hf
-def test_the_models_default_cache_would_re_encode_every_frame(
-    omdet_tiny: Path, registry: SkillRegistry, text_calls: _TextEncoderCalls
-):
-    """Why the detector sizes the caches: 266 labels through a 100-entry LRU all miss."""
-    import torch
-    from transformers import AutoModelForZeroShotObjectDetection, AutoProcessor
-
-    labels = _manifest(registry, "omdet-turbo-indoor").detector.resolved_labels
-    processor = AutoProcessor.from_pretrained(omdet_tiny)
-    model = AutoModelForZeroShotObjectDetection.from_pretrained(omdet_tiny).eval()
-    assert model.config.cache_size == 100
-    inputs = processor(images=photo("coffee").copy(), text=labels, return_tensors="pt")
-    per_frame = []
-    with torch.inference_mode():
-        for _ in range(3):
-            before = text_calls.n
-            model(**inputs)
-            per_frame.append(text_calls.n - before)
-    # Class names and task prompt on the first frame; all 266 class names again every frame.
-    assert per_frame == [2, 1, 1]
-
-
-@needs_hf
-def test_omdet_missing_weights_say_where_and_how(
-    registry: SkillRegistry, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-):
-    from huggingface_hub import constants
-
-    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path / "hub"))
-    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-    m = _manifest(registry, "omdet-turbo-indoor")
-    with pytest.raises(DetectorError) as e:
-        build_manifest_detector(m)
-    msg = str(e.value)
-    assert e.value.code == "weights_missing"
-    assert "omlab/omdet-turbo-swin-tiny-hf" in msg and str(tmp_path / "hub") in msg
-    assert "huggingface-cli download omlab/omdet-turbo-swin-tiny-hf" in msg
-    assert not omdet_available(m)[0]
-    with pytest.raises(DetectorError) as e:
-        build_manifest_detector(m, weights=tmp_path / "nowhere")
-    assert e.value.code == "weights_missing" and str(tmp_path / "nowhere") in str(e.value)
-
-
-@needs_hf
-def test_omdet_finds_weights_in_the_hf_cache_offline(
-    registry: SkillRegistry, omdet_tiny: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-):
-    """A Hub snapshot laid out as huggingface_hub caches it is found without network."""
-    from huggingface_hub import constants
-
-    from openral.detectors.omdet import find_omdet_weights
-
-    repo = tmp_path / "hub" / "models--omlab--omdet-turbo-swin-tiny-hf"
-    commit = "0123456789abcdef0123456789abcdef01234567"
-    shutil.copytree(omdet_tiny, repo / "snapshots" / commit)
-    (repo / "refs").mkdir()
-    (repo / "refs" / "main").write_text(commit)
-    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path / "hub"))
-    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-    m = _manifest(registry, "omdet-turbo-indoor")
-    assert find_omdet_weights(m) == repo / "snapshots" / commit
-    assert omdet_available(m)[0]
-
-
-@needs_hf
-def test_omdet_runs_as_a_branch_on_the_bus(omdet_manifest: DetectorManifest):
-    from openral.bus import CameraBus, Source, default_photos_dir
-
-    det = build_manifest_detector(omdet_manifest)
-    got: list[ObjectsMetadata] = []
-    with CameraBus(Source.images(default_photos_dir(), fps=10), sensor_id="cam0") as bus:
-        runner = DetectorRunner(bus, det, [CallbackSink(got.append)], max_fps=5)
-        with runner:
-            wait_for(lambda: len(got) >= 3, timeout=60, what="three OmDet results")
-        st = runner.stats()
-    det.close()
-    assert st.last_error is None and st.frames_processed >= 3
-    assert all(m.model_id == "omdet-turbo-indoor@1.0.0" for m in got)
-
-
-# ----------------------------------------------------------------------------------------------
-# Grounding text (pure)
-# ----------------------------------------------------------------------------------------------
-
-GOOD = [
-    ("<ref>mug</ref><box><100><200><300><400></box>", [("mug", 100, 200, 300, 400)]),
-    (  # several boxes per ref, then another ref
-        "<ref>mug</ref><box><0><0><500><500></box><box><500><500><1000><1000></box>"
-        "<ref>jar</ref><box><10><20><30><40></box>",
-        [("mug", 0, 0, 500, 500), ("mug", 500, 500, 1000, 1000), ("jar", 10, 20, 30, 40)],
-    ),
-    (  # junk around and between, a repeated ref
-        "Sure! Here: <ref>mug</ref> <box><1><2><3><4></box>\n<|im_end|>"
-        "<ref>mug</ref><box><5><6><7><8></box> done.",
-        [("mug", 1, 2, 3, 4), ("mug", 5, 6, 7, 8)],
-    ),
-    (  # inverted and out of range: reordered, clipped
-        "<ref>pan</ref><box><900><800><-50><1200></box>",
-        [("pan", 0, 800, 900, 1000)],
-    ),
-    (  # eight numbers in one box: two boxes
-        "<ref>cup</ref><box><0><0><10><10><20><20><30><30></box>",
-        [("cup", 0, 0, 10, 10), ("cup", 20, 20, 30, 30)],
-    ),
-    ("<box><1><2><3><4></box>", [("", 1, 2, 3, 4)]),  # no ref
-    ("<ref>  light\n switch </ref><box><1><2><3><4></box>", [("light switch", 1, 2, 3, 4)]),
-    ("<ref>a<c>b</ref><box>< 1 >< 2 ><3.5><4></box>", [("a b", 1, 2, 3.5, 4)]),
-]
-
-BAD = [
-    "",
-    "no boxes here",
-    "<ref>mug</ref>",
-    "<ref>mug</ref><box>None</box>",
-    "<ref>mug</ref><box><1><2><3></box>",  # three numbers
-    "<ref>mug</ref><box><1><2><3><4>",  # unclosed
-    "<ref>mug</ref><box><5><5><5><9></box>",  # zero width
-    "<ref>mug</ref><box><1200><10><1500><20></box>",  # all off the image
-    "<ref>mug</ref><box><a><b><c><d></box>",
-    "<box><1><2><3><4><5></box>",
-    "\x00\xff<<<>>><box></box></box><ref></ref>",
-]
-
-
-@pytest.mark.parametrize(("text", "want"), GOOD)
-def test_grounding_parses_good_answers(text: str, want: list[tuple[Any, ...]]):
-    w, h = 640, 480
-    got = parse_grounding_answer(text, w, h)
-    scaled = [
-        (lab, x1 * w / 1e3, y1 * h / 1e3, x2 * w / 1e3, y2 * h / 1e3)
-        for lab, x1, y1, x2, y2 in want
-    ]
-    assert [g[0] for g in got] == [s[0] for s in scaled]
-    for g, s in zip(got, scaled, strict=True):
-        assert g[1:] == pytest.approx(s[1:])
-
-
-@pytest.mark.parametrize("text", BAD)
-def test_grounding_tolerates_bad_answers(text: str):
-    assert parse_grounding_answer(text, 640, 480) == []
-
-
-def test_grounding_is_bounded_and_total():
-    text = "<ref>x</ref>" + "<box><1><1><9><9></box>" * 5000
-    assert len(parse_grounding_answer(text, 100, 100)) == 1000
-    assert parse_grounding_answer("<box><1><1><9><9></box>", 0, 100) == []
-    rng = np.random.default_rng(7)
-    alphabet = [*"<>/refbox0123456789 -.", "<ref>", "</ref>", "<box>", "</box>"]
-    for _ in range(300):
-        junk = "".join(rng.choice(alphabet, size=int(rng.integers(0, 60))))
-        for _lab, x1, y1, x2, y2 in parse_grounding_answer(junk, 50, 40):
-            assert 0 <= x1 < x2 <= 50 and 0 <= y1 < y2 <= 40
-            assert all(math.isfinite(v) for v in (x1, y1, x2, y2))
-
-
-def test_grounding_metadata_has_unit_confidence_and_query_ids():
-    query = ["mug", "drawer handle", "light switch"]
-    boxes = [
-        ("Mugs", 1.0, 2.0, 3.0, 4.0),
-        ("light switch", 5.0, 6.0, 7.0, 8.0),
-        ("the drawer handles", 0.0, 0.0, 1.0, 1.0),
-        ("cat", 0.0, 0.0, 1.0, 1.0),  # not asked for: dropped
-        ("", 0.0, 0.0, 1.0, 1.0),  # no ref, several phrases: dropped
-    ]
-    meta = build_objects_metadata(boxes, query, stamp_ns=1, sensor_id="cam0", model_id="la@1")
-    assert [(d.label, d.class_id, d.confidence) for d in meta.detections] == [
-        ("mug", 0, 1.0),
-        ("light switch", 2, 1.0),
-        ("drawer handle", 1, 1.0),
-    ]
-    assert match_label("", ["mug"]) == 0 and match_label("glasses", ["glass"]) == 0
-    assert parse_query("mug,, drawer  handle ,mug ,") == ["mug", "drawer handle"]
-    assert parse_query(" , ") == []
 
 
 # ----------------------------------------------------------------------------------------------
@@ -705,7 +257,7 @@ def make_client(tmp_path: Path, registry: SkillRegistry) -> Iterator[Any]:
         kw.setdefault("startup_timeout_s", 30.0)
         kw.setdefault("restart_backoff_s", 0.05)
         det = LocateAnythingDetector(
-            _manifest(registry, "locateanything-3b-nf4"), backend=f"scripted:{script}", **kw
+            manifest_of(registry, "locateanything-3b-nf4"), backend=f"scripted:{script}", **kw
         )
         made.append(det)
         return det
@@ -1049,7 +601,7 @@ def test_sidecar_server_clears_only_a_stale_socket(tmp_path: Path):
 def test_client_checks_the_ipc_folder_before_connecting(tmp_path: Path, registry: SkillRegistry):
     """Before it connects to a server it did not start, the client checks that the socket's
     folder is its own alone and the path holds its socket."""
-    m = _manifest(registry, "locateanything-3b-nf4")
+    m = manifest_of(registry, "locateanything-3b-nf4")
     folder = tmp_path / "sock"
     folder.mkdir(mode=0o700)
     endpoint = f"ipc://{folder}/la.sock"
@@ -1091,7 +643,7 @@ def test_remote_code_runs_only_from_a_pinned_commit(tmp_path: Path, registry: Sk
     from openral.sidecar import provision as prov
     from openral.sidecar import server
 
-    m = _manifest(registry, "locateanything-3b-nf4")
+    m = manifest_of(registry, "locateanything-3b-nf4")
     assert m.sidecar is not None and m.sidecar.trust_remote_code
     assert prov.model_args(m) == (prov.DEFAULT_MODEL, prov.DEFAULT_REVISION)
     assert p.is_commit_hash(prov.DEFAULT_REVISION)
@@ -1141,7 +693,7 @@ def test_sidecar_refuses_other_hosts_and_reports_start_failures(
     )
     out = subprocess.run(cmd, env=server_env(), capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "127.0.0.1" in out.stderr
-    m = _manifest(registry, "locateanything-3b-nf4")
+    m = manifest_of(registry, "locateanything-3b-nf4")
     with pytest.raises(SidecarError) as e:
         LocateAnythingDetector(m, endpoint="tcp://10.0.0.5:5557")
     assert e.value.code == "bad_endpoint"
@@ -1449,3 +1001,18 @@ def test_sidecar_cli(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
     assert "--trust-remote-code" in cmd
     out = runner.invoke(sidecar_app, ["serve", "--model", "org/other", "--no-trust-remote-code"])
     assert "--revision" not in started[-1] and "--trust-remote-code" not in started[-1]
+
+
+@pytest.mark.parametrize(
+    "module",
+    [
+        "openral.sidecar.grounding",
+        "openral.sidecar.protocol",
+        "openral.sidecar.provision",
+        "openral.sidecar.server",
+    ],
+)
+def test_docstring_examples_run(module: str):
+    result = doctest.testmod(importlib.import_module(module), optionflags=doctest.ELLIPSIS)
+    assert result.attempted > 0
+    assert result.failed == 0

@@ -1,4 +1,5 @@
-"""The GPU tier's host-side pieces that need no GPU: finding NVRTC and compiling the kernel.
+"""NVRTC for the GPU tier, found and used without a GPU: where the compiler library is, and
+compiling the preprocessing kernel with it (the GPU tier itself is :mod:`openral.detectors.gpu`).
 
 NVRTC (a compiler library) comes from the ``nvidia-cuda-nvrtc`` wheel or a CUDA install; it
 compiles the preprocessing kernel for any architecture without a GPU present.
