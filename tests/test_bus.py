@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -559,3 +560,49 @@ def test_the_everyday_api_is_at_the_top_and_import_stays_light():
         "    raise AssertionError('no error')\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+def test_errors_carry_a_code_from_python_and_from_rust():
+    from openral.errors import DetectorError, OpenralError, SidecarError, SpecError
+
+    e = DetectorError("no weights", code="weights_missing")
+    assert (str(e), e.code, e.args) == ("no weights", "weights_missing", ("no weights",))
+    assert OpenralError("plain").code is None and isinstance(SidecarError("x"), OpenralError)
+    with pytest.raises(SpecError) as info:
+        CameraBus(Source.test_pattern(width=0, height=48))
+    assert info.value.code == "invalid_spec"
+
+
+def test_every_core_error_variant_has_its_class_and_a_distinct_code():
+    from openral import _native
+    from openral import errors as E
+
+    gpu = ("NoDriver", "NvrtcMissing", "Compile", "Cuda", "BadSurface", "Unsupported")
+    detect = ("RuntimeMissing", "RuntimeTooOld", "RuntimeLoad", "RuntimeConflict", "ModelLoad",
+              "ModelMismatch", "BadFrame", "BadConfig", "BadOutput", "Inference")  # fmt: skip
+    want = {
+        ("teebus", "Init"): E.BusError,
+        ("teebus", "Spec"): E.SpecError,
+        ("teebus", "Source"): E.SourceError,
+        ("teebus", "Frame"): E.FrameError,
+        ("teebus", "BranchNotAttached"): E.BranchNotAttached,
+        ("teebus", "BranchExists"): E.BranchExists,
+        ("teebus", "BranchFailed"): E.BranchFailed,
+        ("teebus", "MissingElement"): E.BusError,
+        ("teebus", "State"): E.BusError,
+        ("teebus", "Cuda"): E.GpuError,
+        ("teebus", "Gst"): E.BusError,
+        **{("nvmm", v): E.GpuError for v in gpu},
+        **{("detect", v): E.DetectorError for v in detect},
+    }
+    samples = _native._core_error_samples()
+    assert {(c, v) for c, v, _ in samples} == set(want)
+    codes: dict[str, set[str]] = {}
+    for crate, variant, exc in samples:
+        assert type(exc) is want[(crate, variant)], (crate, variant, type(exc))
+        assert isinstance(exc.code, str) and re.fullmatch(r"[a-z][a-z0-9_]*", exc.code)
+        codes.setdefault(crate, set()).add(exc.code)
+        if variant == "MissingElement":
+            assert "gstreamer1.0-plugins-ugly" in str(exc), exc  # the package that has it
+    for crate, found in codes.items():  # one code per variant within a crate
+        assert len(found) == sum(1 for c, _ in want if c == crate), (crate, found)

@@ -114,3 +114,31 @@ def test_an_mp4_that_cannot_be_written_is_reported_and_the_pngs_still_come(tmp_p
     text = " ".join(r.stdout.split())
     assert "no MP4:" in text and "preview.mp4" in text, text
     assert list((out / "preview").glob("*.png"))
+
+
+def test_sigint_and_sigterm_stop_a_run_cleanly_even_when_sigint_was_ignored(tmp_path: Path):
+    """A launcher (or a shell's background job) may start us with SIGINT ignored; a
+    supervisor's SIGINT or SIGTERM must still stop the run with its results and preview done."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        out = tmp_path / sig.name
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "openral", "run", "--source", "test:320x240@15",
+             "--duration", "120", "--out", str(out)],
+            cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
+        )  # fmt: skip
+        try:
+            results = out / "detections.jsonl"
+            wait_for(
+                lambda r=results: r.exists() and len(r.read_text().splitlines()) >= 3,
+                timeout=60,
+                what="three results",
+            )
+            proc.send_signal(sig)
+            assert proc.wait(30) == 0, sig
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(10)
+        frames, _, state = _decoded(out / "preview.mp4")
+        assert state == "eos" and frames >= 3

@@ -33,7 +33,21 @@ __all__ = [
 
 
 class OpenralError(Exception):
-    """Root of every error raised by openral."""
+    """Root of every error raised by openral.
+
+    Args:
+        *args: The message (as for any exception).
+        code: A stable, machine-readable reason (``weights_missing``, ``timeout``, ...) that
+            callers and the planner's doors branch on; ``None`` when the class says it all.
+            Errors from the Rust core carry theirs too.
+    """
+
+    code: str | None = None
+
+    def __init__(self, *args: object, code: str | None = None):
+        super().__init__(*args)
+        if code is not None:
+            self.code = code
 
 
 class BusError(OpenralError):

@@ -37,5 +37,19 @@ pub enum Error {
     Unsupported(String),
 }
 
+impl Error {
+    /// A stable, machine-readable name of the variant (the Python exception's `.code`).
+    pub fn code(&self) -> &'static str {
+        match self {
+            Error::NoDriver(_) => "no_driver",
+            Error::NvrtcMissing { .. } => "nvrtc_missing",
+            Error::Compile { .. } => "compile_failed",
+            Error::Cuda(_) => "cuda",
+            Error::BadSurface(_) => "bad_surface",
+            Error::Unsupported(_) => "unsupported",
+        }
+    }
+}
+
 /// `Result` with [`enum@Error`].
 pub type Result<T> = std::result::Result<T, Error>;

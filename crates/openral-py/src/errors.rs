@@ -1,21 +1,62 @@
 //! Maps every core error variant onto the Python exception hierarchy in `openral.errors`.
 //!
-//! The classes are defined in Python (so they can carry attributes like `ManifestError.errors`)
-//! and looked up here by name; this file is the only place that decides which is which.
+//! The classes are defined in Python (so they can carry attributes like `ManifestError.errors`);
+//! this file is the only place that decides which is which. Each class is looked up once and
+//! kept ([`Class`]), and every exception gets the variant's stable `.code` from its core crate
+//! (`teebus::Error::code`, `nvmm::Error::code`, `detect::Error::code`).
 
 use pyo3::exceptions::PyRuntimeError;
 use pyo3::prelude::*;
-use pyo3::types::PyType;
+use pyo3::sync::PyOnceLock;
+use pyo3::types::{PyList, PyType};
 
-/// Builds an instance of `openral.errors.<class>` with `message` (and a stable `.code`).
-pub fn openral_error(py: Python<'_>, class: &str, message: String, code: Option<&str>) -> PyErr {
-    let cls = py
-        .import("openral.errors")
-        .and_then(|m| m.getattr(class))
-        .and_then(|c| c.cast_into::<PyType>().map_err(PyErr::from));
-    let err = match cls {
-        Ok(cls) => PyErr::from_type(cls, message),
-        Err(_) => return PyRuntimeError::new_err(format!("{class}: {message}")),
+/// The `openral.errors` classes the core's errors become.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Class {
+    Openral,
+    Bus,
+    Source,
+    Spec,
+    Frame,
+    BranchNotAttached,
+    BranchExists,
+    BranchFailed,
+    Gpu,
+    Detector,
+}
+
+const CLASSES: usize = 10;
+static CELLS: [PyOnceLock<Py<PyType>>; CLASSES] = [const { PyOnceLock::new() }; CLASSES];
+
+impl Class {
+    fn name(self) -> &'static str {
+        match self {
+            Class::Openral => "OpenralError",
+            Class::Bus => "BusError",
+            Class::Source => "SourceError",
+            Class::Spec => "SpecError",
+            Class::Frame => "FrameError",
+            Class::BranchNotAttached => "BranchNotAttached",
+            Class::BranchExists => "BranchExists",
+            Class::BranchFailed => "BranchFailed",
+            Class::Gpu => "GpuError",
+            Class::Detector => "DetectorError",
+        }
+    }
+
+    fn get<'py>(self, py: Python<'py>) -> PyResult<&'py Bound<'py, PyType>> {
+        CELLS[self as usize].import(py, "openral.errors", self.name())
+    }
+}
+
+/// Builds an instance of `openral.errors.<class>` with `message` and `.code`.
+pub fn openral_error(py: Python<'_>, class: Class, message: String, code: Option<&str>) -> PyErr {
+    let err = match class.get(py) {
+        Ok(cls) => PyErr::from_type(cls.clone(), message),
+        // Only if openral.errors cannot be imported at all (a broken install).
+        Err(e) => {
+            return PyRuntimeError::new_err(format!("{}: {message} ({e})", class.name()));
+        }
     };
     if let Some(code) = code {
         // Best effort: the message already says everything.
@@ -39,7 +80,7 @@ pub fn guard<T>(f: impl FnOnce() -> PyResult<T>) -> PyResult<T> {
             Err(Python::attach(|py| {
                 openral_error(
                     py,
-                    "OpenralError",
+                    Class::Openral,
                     format!("internal error (a bug in openral, please report it): {what}"),
                     Some("internal"),
                 )
@@ -48,33 +89,147 @@ pub fn guard<T>(f: impl FnOnce() -> PyResult<T>) -> PyResult<T> {
     }
 }
 
-/// The Python class of each camera-bus error.
-pub fn bus(e: teebus::Error) -> PyErr {
+/// The Python class of a camera-bus error.
+fn bus_class(e: &teebus::Error) -> Class {
     use teebus::Error as E;
-    let class = match &e {
-        E::Spec(_) => "SpecError",
-        E::Source(_) => "SourceError",
-        E::Frame(_) => "FrameError",
-        E::BranchNotAttached(_) => "BranchNotAttached",
-        E::BranchExists(_) => "BranchExists",
-        E::BranchFailed { .. } => "BranchFailed",
-        E::Cuda(_) => "GpuError",
-        E::Init(_) | E::MissingElement(_) | E::State(_) | E::Gst(_) => "BusError",
-    };
-    Python::attach(|py| openral_error(py, class, e.to_string(), None))
+    match e {
+        E::Spec(_) => Class::Spec,
+        E::Source(_) => Class::Source,
+        E::Frame(_) => Class::Frame,
+        E::BranchNotAttached(_) => Class::BranchNotAttached,
+        E::BranchExists(_) => Class::BranchExists,
+        E::BranchFailed { .. } => Class::BranchFailed,
+        E::Cuda(_) => Class::Gpu,
+        E::Init(_) | E::MissingElement(_) | E::State(_) | E::Gst(_) => Class::Bus,
+    }
 }
 
-/// Every GPU-tier error is a `GpuError`.
+/// A camera-bus error as its Python exception.
+pub fn bus(e: teebus::Error) -> PyErr {
+    Python::attach(|py| openral_error(py, bus_class(&e), e.to_string(), Some(e.code())))
+}
+
+/// Every GPU-tier error is a `GpuError`, with the variant's `.code`.
 pub fn gpu(e: nvmm::Error) -> PyErr {
-    Python::attach(|py| openral_error(py, "GpuError", e.to_string(), None))
+    Python::attach(|py| openral_error(py, Class::Gpu, e.to_string(), Some(e.code())))
 }
 
 /// Every inference error is a `DetectorError`, with the variant's stable `.code`.
 pub fn detect(e: detect::Error) -> PyErr {
-    Python::attach(|py| openral_error(py, "DetectorError", e.to_string(), Some(e.code())))
+    Python::attach(|py| openral_error(py, Class::Detector, e.to_string(), Some(e.code())))
 }
 
 /// A `DetectorError` for bad arguments (`.code = "bad_argument"`).
 pub fn detector_bad_argument(message: String) -> PyErr {
-    Python::attach(|py| openral_error(py, "DetectorError", message, Some("bad_argument")))
+    Python::attach(|py| openral_error(py, Class::Detector, message, Some("bad_argument")))
+}
+
+/// One error of every core variant, as the exception a caller would get: `(crate, variant,
+/// exception)` triples, for the test that checks every variant's class and code.
+#[pyfunction]
+pub fn _core_error_samples(py: Python<'_>) -> PyResult<Bound<'_, PyList>> {
+    use std::path::PathBuf;
+    let s = || "sample".to_string();
+    let bus_errors = [
+        ("Init", teebus::Error::Init(s())),
+        ("Spec", teebus::Error::Spec(s())),
+        ("Source", teebus::Error::Source(s())),
+        ("Frame", teebus::Error::Frame(s())),
+        ("BranchNotAttached", teebus::Error::BranchNotAttached(s())),
+        ("BranchExists", teebus::Error::BranchExists(s())),
+        (
+            "BranchFailed",
+            teebus::Error::BranchFailed {
+                name: s(),
+                reason: s(),
+            },
+        ),
+        (
+            "MissingElement",
+            teebus::Error::MissingElement("x264enc".into()),
+        ),
+        ("State", teebus::Error::State(s())),
+        ("Cuda", teebus::Error::Cuda(s())),
+        ("Gst", teebus::Error::Gst(s())),
+    ];
+    let gpu_errors = [
+        ("NoDriver", nvmm::Error::NoDriver(s())),
+        (
+            "NvrtcMissing",
+            nvmm::Error::NvrtcMissing {
+                searched: vec![PathBuf::from("/x")],
+            },
+        ),
+        (
+            "Compile",
+            nvmm::Error::Compile {
+                arch: (9, 0),
+                log: s(),
+            },
+        ),
+        ("Cuda", nvmm::Error::Cuda(s())),
+        ("BadSurface", nvmm::Error::BadSurface(s())),
+        ("Unsupported", nvmm::Error::Unsupported(s())),
+    ];
+    let out = PyList::empty(py);
+    for (name, e) in bus_errors {
+        out.append(("teebus", name, bus(e).into_value(py)))?;
+    }
+    for (name, e) in gpu_errors {
+        out.append(("nvmm", name, gpu(e).into_value(py)))?;
+    }
+    let p = || PathBuf::from("/x");
+    let detect_errors = [
+        (
+            "RuntimeMissing",
+            detect::Error::RuntimeMissing {
+                tried: s(),
+                reason: s(),
+            },
+        ),
+        (
+            "RuntimeTooOld",
+            detect::Error::RuntimeTooOld {
+                path: p(),
+                found: s(),
+                minimum: s(),
+            },
+        ),
+        (
+            "RuntimeLoad",
+            detect::Error::RuntimeLoad {
+                path: p(),
+                reason: s(),
+            },
+        ),
+        (
+            "RuntimeConflict",
+            detect::Error::RuntimeConflict {
+                loaded: p(),
+                requested: p(),
+            },
+        ),
+        (
+            "ModelLoad",
+            detect::Error::ModelLoad {
+                path: p(),
+                reason: s(),
+            },
+        ),
+        (
+            "ModelMismatch",
+            detect::Error::ModelMismatch {
+                expected: s(),
+                found: s(),
+            },
+        ),
+        ("BadFrame", detect::Error::BadFrame { reason: s() }),
+        ("BadConfig", detect::Error::BadConfig { reason: s() }),
+        ("BadOutput", detect::Error::BadOutput { reason: s() }),
+        ("Inference", detect::Error::Inference(s())),
+    ];
+    for (name, e) in detect_errors {
+        out.append(("detect", name, detect(e).into_value(py)))?;
+    }
+    Ok(out)
 }

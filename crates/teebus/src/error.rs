@@ -30,9 +30,7 @@ pub enum Error {
         reason: String,
     },
     /// A GStreamer element the operation needs is not installed.
-    #[error(
-        "GStreamer element '{0}' is not available (install the GStreamer plugin that provides it)"
-    )]
+    #[error("GStreamer element '{0}' is not available ({hint})", hint = crate::missing::install_hint(.0))]
     MissingElement(String),
     /// The operation is not valid in the bus's current state.
     #[error("{0}")]
@@ -44,6 +42,25 @@ pub enum Error {
     /// A GStreamer call failed.
     #[error("GStreamer: {0}")]
     Gst(String),
+}
+
+impl Error {
+    /// A stable, machine-readable name of the variant (the Python exception's `.code`).
+    pub fn code(&self) -> &'static str {
+        match self {
+            Error::Init(_) => "gstreamer_init",
+            Error::Spec(_) => "invalid_spec",
+            Error::Source(_) => "source_failed",
+            Error::Frame(_) => "bad_frame",
+            Error::BranchNotAttached(_) => "branch_not_attached",
+            Error::BranchExists(_) => "branch_exists",
+            Error::BranchFailed { .. } => "branch_failed",
+            Error::MissingElement(_) => "missing_element",
+            Error::State(_) => "bad_state",
+            Error::Cuda(_) => "cuda_unavailable",
+            Error::Gst(_) => "gstreamer",
+        }
+    }
 }
 
 /// `Result` with the camera bus [`Error`].

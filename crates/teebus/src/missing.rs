@@ -38,6 +38,48 @@ const DECODERS: &[(&str, &str, &str)] = &[
     ("image/png", "pngdec", "gstreamer1.0-plugins-good"),
 ];
 
+/// The elements openral makes → the Debian package that provides each.
+const ELEMENTS: &[(&str, &str)] = &[
+    ("tee", "libgstreamer1.0-0"),
+    ("queue", "libgstreamer1.0-0"),
+    ("capsfilter", "libgstreamer1.0-0"),
+    ("filesrc", "libgstreamer1.0-0"),
+    ("filesink", "libgstreamer1.0-0"),
+    ("identity", "libgstreamer1.0-0"),
+    ("appsrc", "gstreamer1.0-plugins-base"),
+    ("appsink", "gstreamer1.0-plugins-base"),
+    ("videoconvert", "gstreamer1.0-plugins-base"),
+    ("videoscale", "gstreamer1.0-plugins-base"),
+    ("videoconvertscale", "gstreamer1.0-plugins-base"),
+    ("videorate", "gstreamer1.0-plugins-base"),
+    ("videotestsrc", "gstreamer1.0-plugins-base"),
+    ("decodebin", "gstreamer1.0-plugins-base"),
+    ("uridecodebin", "gstreamer1.0-plugins-base"),
+    ("uridecodebin3", "gstreamer1.0-plugins-base"),
+    ("jpegenc", "gstreamer1.0-plugins-good"),
+    ("jpegdec", "gstreamer1.0-plugins-good"),
+    ("pngenc", "gstreamer1.0-plugins-good"),
+    ("pngdec", "gstreamer1.0-plugins-good"),
+    ("qtdemux", "gstreamer1.0-plugins-good"),
+    ("mp4mux", "gstreamer1.0-plugins-good"),
+    ("v4l2src", "gstreamer1.0-plugins-good"),
+    ("rtspsrc", "gstreamer1.0-plugins-good"),
+    ("h264parse", "gstreamer1.0-plugins-bad"),
+    ("cudaupload", "gstreamer1.0-plugins-bad"),
+    ("cudadownload", "gstreamer1.0-plugins-bad"),
+    ("cudaconvertscale", "gstreamer1.0-plugins-bad"),
+    ("nvh264dec", "gstreamer1.0-plugins-bad"),
+    ("x264enc", "gstreamer1.0-plugins-ugly"),
+];
+
+/// What to install for a missing element: the Debian package when known.
+pub(crate) fn install_hint(element: &str) -> String {
+    match ELEMENTS.iter().find(|(e, _)| *e == element) {
+        Some((_, package)) => format!("install the Debian package {package}"),
+        None => "install the GStreamer plugin that provides it".to_string(),
+    }
+}
+
 impl MissingPlugin {
     /// Reads a `missing-plugin` element message; `None` for any other message.
     pub fn from_message(msg: &gst::Message) -> Option<MissingPlugin> {
@@ -108,6 +150,15 @@ mod tests {
             .field("name", name)
             .build();
         gst::message::Element::new(s)
+    }
+
+    #[test]
+    fn a_missing_element_names_its_package() {
+        let e = crate::Error::MissingElement("x264enc".into());
+        assert_eq!(e.code(), "missing_element");
+        assert!(e.to_string().contains("gstreamer1.0-plugins-ugly"), "{e}");
+        let e = crate::Error::MissingElement("nosuchelement".into());
+        assert!(e.to_string().contains("the GStreamer plugin"), "{e}");
     }
 
     #[test]

@@ -4,7 +4,11 @@
 as a live stream) with the default detector attached, shown live in the console.
 
 ``kill -USR1 <pid>`` makes any openral command print every thread's Python stack to stderr and
-go on (for a process that seems stuck).
+go on (for a process that seems stuck). SIGINT always stops a command cleanly, even when the
+process was started with it ignored (a background job of a shell, some launchers): Python leaves
+an inherited "ignore" in place, and a supervisor's SIGINT would then do nothing. SIGTERM
+(systemd, a launcher escalating) stops the same way, so ``openral run`` finishes its results,
+recording and preview instead of being cut (``openral mcp`` handles both itself).
 """
 
 from __future__ import annotations
@@ -41,4 +45,6 @@ app.add_typer(sidecar_app, name="sidecar")
 def main() -> None:
     """Entry point of the ``openral`` script."""
     faulthandler.register(signal.SIGUSR1, all_threads=True)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
     app()

@@ -109,6 +109,7 @@ def build_manifest_detector(manifest: AnyManifest, *, weights: Path | None = Non
         return OmDetTurboDetector(manifest, weights=weights)
     if tier is DetectorTier.VLM_SIDECAR:
         return LocateAnythingDetector(manifest, weights=weights)
-    e = DetectorError(f"{manifest.name}: tier {tier.value} ({why}) is not available in this build")
-    e.code = "tier_unavailable"
-    raise e
+    raise DetectorError(
+        f"{manifest.name}: tier {tier.value} ({why}) is not available in this build",
+        code="tier_unavailable",
+    )

@@ -102,9 +102,10 @@ class Detector(abc.ABC):
             DetectorError: ``value`` is not a number in 0..1 (code ``bad_argument``).
         """
         if not 0.0 <= value <= 1.0:  # also refuses NaN
-            e = DetectorError(f"{self.manifest.name}: score_threshold {value} is outside 0..1")
-            e.code = "bad_argument"
-            raise e
+            raise DetectorError(
+                f"{self.manifest.name}: score_threshold {value} is outside 0..1",
+                code="bad_argument",
+            )
         self.score_threshold = float(value)
 
     @property

@@ -43,12 +43,6 @@ __all__ = [
 Engine = Literal["auto", "torch", "onnxruntime"]
 
 
-def _error(message: str, code: str) -> DetectorError:
-    e = DetectorError(message)
-    e.code = code
-    return e
-
-
 def ort_gpu_providers() -> list[str]:
     """The CUDA/TensorRT execution providers the installed ``onnxruntime`` package offers."""
     try:
@@ -162,10 +156,10 @@ def decode_nanodet_torch(
         if key is not None:
             levels.setdefault(s, {})[key] = t[0]
     if any(len(levels.get(s, {})) != 2 for s in strides):
-        raise _error(
+        raise DetectorError(
             f"NanoDet outputs do not match: expected [1, n, {num_classes}] and [1, n, {4 * bins}] "
             f"for n in {list(points.values())}, got {[tuple(t.shape) for t in outputs]}",
-            "model_mismatch",
+            code="model_mismatch",
         )
     all_boxes, all_scores, all_cls = [], [], []
     for s in strides:
@@ -238,10 +232,10 @@ class GpuZeroCopyDetector(Detector):
     ):
         super().__init__(manifest)
         if manifest.resolved_engine != "nanodet_onnx":
-            raise _error(
+            raise DetectorError(
                 f"{manifest.name}: the GPU tier post-processes NanoDet only "
                 f"(engine {manifest.resolved_engine}); use the CPU tier",
-                "tier_unavailable",
+                code="tier_unavailable",
             )
         pre = manifest.preprocessing
         if pre is None:
@@ -275,10 +269,10 @@ class GpuZeroCopyDetector(Detector):
     # --- engines -------------------------------------------------------------------------
     def _init_ort(self, providers: list[str]) -> None:
         if not providers:
-            raise _error(
+            raise DetectorError(
                 "onnxruntime here has no CUDA or TensorRT execution provider "
                 "(install onnxruntime-gpu), so it cannot read the device tensor",
-                "engine_unavailable",
+                code="engine_unavailable",
             )
         import onnxruntime as ort
 
@@ -286,10 +280,10 @@ class GpuZeroCopyDetector(Detector):
         sess = ort.InferenceSession(str(self.weights), providers=[*opts, "CPUExecutionProvider"])
         active = sess.get_providers()
         if active[0] not in providers:
-            raise _error(
+            raise DetectorError(
                 f"ONNX Runtime made the session on {active} instead of {providers}: refusing to "
                 "run the GPU tier on the CPU",
-                "engine_unavailable",
+                code="engine_unavailable",
             )
         self._ort = sess
         self.engine_name = f"onnxruntime {active[0]}"
@@ -379,9 +373,9 @@ class GpuZeroCopyDetector(Detector):
         bus path is :meth:`detect_cuda`)."""
         stamp = time.time_ns()
         if frame_rgb.dtype != np.uint8 or frame_rgb.ndim != 3 or frame_rgb.shape[2] != 3:
-            raise _error(
+            raise DetectorError(
                 f"expected an HxWx3 uint8 RGB frame, got {frame_rgb.dtype} {frame_rgb.shape}",
-                "bad_argument",
+                code="bad_argument",
             )
         h, w = frame_rgb.shape[:2]
         tensor = self.pre.run_host(np.ascontiguousarray(frame_rgb), "RGB", self._stream())

@@ -53,12 +53,6 @@ _SIDECAR_MODULES = ("zmq", "msgpack")
 _POLL_S = 0.05
 
 
-def _error(code: str, message: str) -> SidecarError:
-    e = SidecarError(message)
-    e.code = code
-    return e
-
-
 @dataclass(frozen=True)
 class SidecarStatus:
     """How the client and its sidecar are doing.
@@ -183,10 +177,10 @@ class LocateAnythingDetector(Detector):
         super().__init__(manifest)
         missing = [m for m in _SIDECAR_MODULES if importlib.util.find_spec(m) is None]
         if missing:
-            raise _error(
-                "extra_missing",
+            raise SidecarError(
                 f"{manifest.name}: the sidecar client needs {', '.join(missing)}: "
                 "pip install 'openral[sidecar]'",
+                code="extra_missing",
             )
         sc = manifest.sidecar
         self.endpoint: str = (
@@ -197,9 +191,11 @@ class LocateAnythingDetector(Detector):
         try:
             protocol.check_endpoint(self.endpoint)
         except protocol.ProtocolError as e:
-            raise _error(e.code, f"{manifest.name}: {e}") from None
+            raise SidecarError(f"{manifest.name}: {e}", code=e.code) from None
         if image_encoding not in protocol.ENCODINGS:
-            raise _error("bad_argument", f"image_encoding must be one of {protocol.ENCODINGS}")
+            raise SidecarError(
+                f"image_encoding must be one of {protocol.ENCODINGS}", code="bad_argument"
+            )
         self.image_encoding: protocol.Encoding = "rgb8" if image_encoding == "rgb8" else "jpeg"
         self.backend = backend
         if weights is not None:
@@ -264,9 +260,9 @@ class LocateAnythingDetector(Detector):
         """
         phrases = parse_query(text)
         if not phrases:
-            e = DetectorError(f"{self.manifest.name}: query {text!r} names nothing to look for")
-            e.code = "bad_query"
-            raise e
+            raise DetectorError(
+                f"{self.manifest.name}: query {text!r} names nothing to look for", code="bad_query"
+            )
         with self._lock:
             self._query = phrases
         log.info("%s: query is now %s", self.model_id, phrases)
@@ -282,13 +278,12 @@ class LocateAnythingDetector(Detector):
                 the server's own error code (``model_error``, ...).
         """
         if frame_rgb.dtype != np.uint8 or frame_rgb.ndim != 3 or frame_rgb.shape[2] != 3:
-            e = DetectorError(
-                f"expected an HxWx3 uint8 RGB frame, got {frame_rgb.dtype} {frame_rgb.shape}"
+            raise DetectorError(
+                f"expected an HxWx3 uint8 RGB frame, got {frame_rgb.dtype} {frame_rgb.shape}",
+                code="bad_frame",
             )
-            e.code = "bad_frame"
-            raise e
         if self._closed:
-            raise _error("closed", f"{self.model_id}: the detector is closed")
+            raise SidecarError(f"{self.model_id}: the detector is closed", code="closed")
         stamp = time.time_ns()
         query = self.query
         h, w = int(frame_rgb.shape[0]), int(frame_rgb.shape[1])
@@ -339,7 +334,7 @@ class LocateAnythingDetector(Detector):
     def _fail(self, code: str, message: str) -> SidecarError:
         with self._lock:
             self._last_error = f"{code}: {message}"
-        return _error(code, message)
+        return SidecarError(message, code=code)
 
     def _request(self, data: bytes) -> protocol.Response:
         with self._io:
@@ -508,7 +503,7 @@ class LocateAnythingDetector(Detector):
                     f"giving up. Its log ({dead.log_path}):\n{dead.log_tail()}"
                 )
                 self._last_error = f"crashed: {msg}"
-                raise _error("crashed", msg)
+                raise SidecarError(msg, code="crashed")
             self._consecutive_restarts += 1
             self._restarts += 1
         delay = min(self.max_backoff_s, self.restart_backoff_s * 2**n)

@@ -50,12 +50,6 @@ HF_EXTRA_MODULES: tuple[str, ...] = ("torch", "transformers", "torchvision", "hu
 _CACHE_HEADROOM = 8
 
 
-def _error(code: str, message: str) -> DetectorError:
-    e = DetectorError(message)
-    e.code = code
-    return e
-
-
 def _as_list(values: Any) -> list[Any]:
     """A tensor, array or sequence as a plain list (``tolist`` when the object has one)."""
     tolist = getattr(values, "tolist", None)
@@ -100,9 +94,9 @@ def build_objects_metadata_from_results(
     class_ids = _as_list(results.get("labels", []))
     boxes = _as_list(results.get("boxes", []))
     if not (len(scores) == len(class_ids) == len(boxes)):
-        raise _error(
-            "bad_output",
+        raise DetectorError(
             f"results hold {len(scores)} scores, {len(class_ids)} labels and {len(boxes)} boxes",
+            code="bad_output",
         )
     kept: list[tuple[float, ObjectDetection2D]] = []
     for score, cid, box in zip(scores, class_ids, boxes, strict=True):
@@ -165,30 +159,30 @@ def find_omdet_weights(manifest: DetectorManifest, weights: Path | str | None = 
         folder = Path(weights)
         if _is_checkpoint(folder):
             return folder
-        raise _error(
-            "weights_missing",
+        raise DetectorError(
             f"{manifest.name}: no OmDet-Turbo checkpoint (config.json + model weights) in the "
             f"local folder {folder}",
+            code="weights_missing",
         )
     ref = manifest.resolve_weights()
     if isinstance(ref, Path):
         if _is_checkpoint(ref):
             return ref
-        raise _error(
-            "weights_missing",
+        raise DetectorError(
             f"{manifest.name}: no OmDet-Turbo checkpoint (config.json + model weights) in the "
             f"local folder {ref} (weights_uri '{manifest.weights_uri}' in "
             f"{manifest.skill_dir / 'rskill.yaml'}). Save the model and processor there "
             "(save_pretrained) or point weights_uri at such a folder.",
+            code="weights_missing",
         )
     return _find_in_hf_cache(manifest, ref)
 
 
 def _find_in_hf_cache(manifest: DetectorManifest, ref: HfRef) -> Path:
     if importlib.util.find_spec("huggingface_hub") is None:
-        raise _error(
-            "extra_missing",
+        raise DetectorError(
             f"{manifest.name}: looking up {ref} needs huggingface_hub (pip install 'openral[hf]')",
+            code="extra_missing",
         )
     # Imported by name so the module stays typed as Any: huggingface_hub is an optional extra.
     hub: Any = importlib.import_module("huggingface_hub")
@@ -200,18 +194,18 @@ def _find_in_hf_cache(manifest: DetectorManifest, ref: HfRef) -> Path:
             hub.snapshot_download(ref.repo_id, revision=ref.revision, local_files_only=True)
         )
     except Exception as e:  # LocalEntryNotFoundError and kin: not in the cache
-        raise _error(
-            "weights_missing",
+        raise DetectorError(
             f"{manifest.name}: weights {ref} are not in the Hugging Face cache ({where} in "
             f"{cache_dir}; nothing is downloaded at run time: {type(e).__name__}). "
             + _how_to_provide(ref.repo_id),
+            code="weights_missing",
         ) from None
     folder = snapshot / ref.filename if ref.filename else snapshot
     if not _is_checkpoint(folder):
-        raise _error(
-            "weights_missing",
+        raise DetectorError(
             f"{manifest.name}: the cached snapshot {folder} of {ref} lacks config.json or the "
             f"model weights (incomplete download?). " + _how_to_provide(ref.repo_id),
+            code="weights_missing",
         )
     return folder
 
@@ -288,10 +282,10 @@ class OmDetTurboDetector(Detector):
             self.weights = find_omdet_weights(manifest, weights)
             missing = _missing_modules(self.weights)
         if missing:
-            raise _error(
-                "extra_missing",
+            raise DetectorError(
                 f"{manifest.name}: OmDet-Turbo needs {', '.join(missing)}: "
                 "pip install 'openral[hf]'",
+                code="extra_missing",
             )
         import torch
         from transformers import AutoModelForZeroShotObjectDetection, AutoProcessor
@@ -310,8 +304,9 @@ class OmDetTurboDetector(Detector):
                 cache_size=cache_size,
             )
         except Exception as e:
-            raise _error(
-                "model_load", f"{manifest.name}: cannot load OmDet-Turbo from {self.weights}: {e}"
+            raise DetectorError(
+                f"{manifest.name}: cannot load OmDet-Turbo from {self.weights}: {e}",
+                code="model_load",
             ) from e
         self.model = model.to(self.device).eval()
         for name in ("language_cache_class", "language_cache_prompt"):
@@ -362,9 +357,9 @@ class OmDetTurboDetector(Detector):
     def detect(self, frame_rgb: np.ndarray[Any, Any], sensor_id: str = "cam0") -> ObjectsMetadata:
         """Runs the model on an HxWx3 uint8 RGB frame; boxes in that frame's pixels."""
         if frame_rgb.dtype != np.uint8 or frame_rgb.ndim != 3 or frame_rgb.shape[2] != 3:
-            raise _error(
-                "bad_frame",
+            raise DetectorError(
                 f"expected an HxWx3 uint8 RGB frame, got {frame_rgb.dtype} {frame_rgb.shape}",
+                code="bad_frame",
             )
         stamp = time.time_ns()
         h, w = int(frame_rgb.shape[0]), int(frame_rgb.shape[1])

@@ -49,12 +49,11 @@ def find_onnxruntime_library() -> Path:
 
 
 def _missing(why: str) -> DetectorError:
-    e = DetectorError(
+    return DetectorError(
         f"ONNX Runtime not found: {why}. Install it with `pip install onnxruntime` "
-        "(or onnxruntime-gpu), or point $ORT_DYLIB_PATH at libonnxruntime.so."
+        "(or onnxruntime-gpu), or point $ORT_DYLIB_PATH at libonnxruntime.so.",
+        code="runtime_missing",
     )
-    e.code = "runtime_missing"
-    return e
 
 
 def load_onnxruntime() -> dict[str, Any]:
@@ -68,20 +67,18 @@ def load_onnxruntime() -> dict[str, Any]:
 def _weights_path(manifest: DetectorManifest) -> Path:
     w = manifest.resolve_weights()
     if isinstance(w, HfRef):
-        e = DetectorError(
+        raise DetectorError(
             f"{manifest.name}: weights {manifest.weights_uri} are on the Hugging Face hub; the "
-            "ONNX tier needs a local file — download it and set weights_uri to its path"
+            "ONNX tier needs a local file — download it and set weights_uri to its path",
+            code="weights_missing",
         )
-        e.code = "weights_missing"
-        raise e
     if not w.is_file():
-        e = DetectorError(
+        raise DetectorError(
             f"{manifest.name}: model file not found: {w} (weights_uri '{manifest.weights_uri}' in "
             f"{manifest.skill_dir / 'rskill.yaml'}). See {manifest.skill_dir / 'README.md'} for "
-            "how to obtain it, then place it there or point weights_uri at it."
+            "how to obtain it, then place it there or point weights_uri at it.",
+            code="weights_missing",
         )
-        e.code = "weights_missing"
-        raise e
     return w
 
 

@@ -36,12 +36,6 @@ def torch_onnx_available() -> str | None:
     return None
 
 
-def _error(message: str, code: str) -> DetectorError:
-    e = DetectorError(message)
-    e.code = code
-    return e
-
-
 # ONNX TensorProto data types -> torch dtype names.
 _ONNX_DTYPES = {
     1: "float32",
@@ -100,7 +94,9 @@ def _ops() -> dict[str, Callable[..., Any]]:
         dil = a.get("dilations", [1, 1])
         pads = a.get("pads", [0] * (2 * (w.dim() - 2)))
         if a.get("auto_pad", "NOTSET") not in ("NOTSET", "VALID"):
-            raise _error(f"Conv auto_pad={a['auto_pad']} is not supported", "unsupported_op")
+            raise DetectorError(
+                f"Conv auto_pad={a['auto_pad']} is not supported", code="unsupported_op"
+            )
         half = len(pads) // 2
         if list(pads[:half]) == list(pads[half:]):
             padding = list(pads[:half])
@@ -125,7 +121,7 @@ def _ops() -> dict[str, Callable[..., Any]]:
             return F.pad(x, pairs, mode="constant", value=v)
         if mode in ("reflect", "edge"):
             return F.pad(x, pairs, mode="reflect" if mode == "reflect" else "replicate")
-        raise _error(f"Pad mode={mode} is not supported", "unsupported_op")
+        raise DetectorError(f"Pad mode={mode} is not supported", code="unsupported_op")
 
     def maxpool(x: Any, **a: Any) -> Any:
         k = a["kernel_shape"]
@@ -151,12 +147,12 @@ def _ops() -> dict[str, Callable[..., Any]]:
             size = [math.floor(d * f) for d, f in zip(x.shape[2:], sc[2:], strict=True)]
         if mode == "linear":
             if ctm not in ("half_pixel", "pytorch_half_pixel", "align_corners"):
-                raise _error(f"Resize {ctm} is not supported", "unsupported_op")
+                raise DetectorError(f"Resize {ctm} is not supported", code="unsupported_op")
             m = "bilinear" if x.dim() == 4 else "linear"
             return F.interpolate(x, size=size, mode=m, align_corners=ctm == "align_corners")
         if mode == "nearest":
             return F.interpolate(x, size=size, mode="nearest")
-        raise _error(f"Resize mode={mode} is not supported", "unsupported_op")
+        raise DetectorError(f"Resize mode={mode} is not supported", code="unsupported_op")
 
     def split(x: Any, sizes: Any = None, **a: Any) -> Any:
         axis = int(a.get("axis", 0))
@@ -177,7 +173,9 @@ def _ops() -> dict[str, Callable[..., Any]]:
     def cast(x: Any, **a: Any) -> Any:
         name = _ONNX_DTYPES.get(int(a["to"]))
         if name is None:
-            raise _error(f"Cast to ONNX type {a['to']} is not supported", "unsupported_op")
+            raise DetectorError(
+                f"Cast to ONNX type {a['to']} is not supported", code="unsupported_op"
+            )
         return x.to(getattr(torch, name))
 
     def expand(x: Any, shape: Any) -> Any:
@@ -185,7 +183,9 @@ def _ops() -> dict[str, Callable[..., Any]]:
 
     def scatter_nd(data: Any, indices: Any, updates: Any, **a: Any) -> Any:
         if a.get("reduction", "none") != "none":
-            raise _error("ScatterND with a reduction is not supported", "unsupported_op")
+            raise DetectorError(
+                "ScatterND with a reduction is not supported", code="unsupported_op"
+            )
         out = data.clone()
         idx = indices.long()
         k = idx.shape[-1]
@@ -211,7 +211,9 @@ def _ops() -> dict[str, Callable[..., Any]]:
         index: list[Any] = [slice(None)] * x.dim()
         for s, e, d, p in zip(st, en, ax, sp, strict=True):
             if p <= 0:
-                raise _error("Slice with a non-positive step is not supported", "unsupported_op")
+                raise DetectorError(
+                    "Slice with a non-positive step is not supported", code="unsupported_op"
+                )
             n = x.shape[d]
             index[d] = slice(max(-n, min(s, n)), max(-n, min(e, n)), p)
         return x[tuple(index)]
@@ -252,7 +254,7 @@ def _ops() -> dict[str, Callable[..., Any]]:
         for k in ("value_floats", "value_ints"):
             if k in a:
                 return torch.tensor(list(a[k]))
-        raise _error("Constant without a supported value", "unsupported_op")
+        raise DetectorError("Constant without a supported value", code="unsupported_op")
 
     def div(a: Any, b: Any) -> Any:
         if a.is_floating_point():
@@ -358,9 +360,9 @@ class TorchOnnxGraph:
     def __init__(self, path: str | Path, device: str = "cuda:0"):
         why = torch_onnx_available()
         if why is not None:
-            raise _error(
+            raise DetectorError(
                 f"the torch engine needs torch and onnx ({why}); install openral[hf]",
-                "extra_missing",
+                code="extra_missing",
             )
         import onnx
         import torch
@@ -371,16 +373,18 @@ class TorchOnnxGraph:
         try:
             model = onnx.load(str(self.path))
         except Exception as e:
-            raise _error(f"{self.path}: not a loadable ONNX model ({e})", "model_invalid") from e
+            raise DetectorError(
+                f"{self.path}: not a loadable ONNX model ({e})", code="model_invalid"
+            ) from e
         g = model.graph
         ops = _ops()
         unsupported = sorted({n.op_type for n in g.node if n.op_type not in ops})
         if unsupported:
             first = next(n for n in g.node if n.op_type in unsupported)
-            raise _error(
+            raise DetectorError(
                 f"{self.path.name}: the torch engine cannot run {', '.join(unsupported)} "
                 f"(first at node '{first.name}'); run it with ONNX Runtime's CUDA provider",
-                "unsupported_op",
+                code="unsupported_op",
             )
         consts: dict[str, Any] = {
             i.name: torch.from_numpy(numpy_helper.to_array(i).copy()) for i in g.initializer
@@ -388,10 +392,10 @@ class TorchOnnxGraph:
         init_names = set(consts)
         self.input_names = [i.name for i in g.input if i.name not in init_names]
         if len(self.input_names) != 1:
-            raise _error(
+            raise DetectorError(
                 f"{self.path.name}: the torch engine runs single-input graphs "
                 f"(inputs: {self.input_names})",
-                "model_mismatch",
+                code="model_mismatch",
             )
         self.output_names = [o.name for o in g.output]
         plan: list[tuple[Callable[..., Any], list[str], list[str], dict[str, Any], str]] = []
@@ -405,9 +409,9 @@ class TorchOnnxGraph:
                     except DetectorError:
                         raise
                     except Exception as e:
-                        raise _error(
+                        raise DetectorError(
                             f"{self.path.name}: folding {n.op_type} node '{n.name}' failed: {e}",
-                            "model_invalid",
+                            code="model_invalid",
                         ) from e
                     for name, v in zip(outs, res if isinstance(res, list) else [res], strict=False):
                         consts[name] = v
@@ -449,7 +453,9 @@ class TorchOnnxGraph:
                 except DetectorError:
                     raise
                 except Exception as e:
-                    raise _error(f"{self.path.name}: {what} failed: {e}", "inference_failed") from e
+                    raise DetectorError(
+                        f"{self.path.name}: {what} failed: {e}", code="inference_failed"
+                    ) from e
                 for name, v in zip(outs, res if isinstance(res, list) else [res], strict=False):
                     env[name] = v
         return [env[o] for o in self.output_names]

@@ -110,12 +110,6 @@ _LOCKED_PIP = ("--require-hashes", "--only-binary", ":all:", "--no-input")
 _PIP_QUIET = ("--disable-pip-version-check", "--progress-bar", "off")
 
 
-def _error(code: str, message: str) -> SidecarError:
-    e = SidecarError(message)
-    e.code = code
-    return e
-
-
 def default_venv() -> Path:
     """``$OPENRAL_SIDECAR_VENV``, else ``$XDG_DATA_HOME/openral/sidecar-venv``
     (``~/.local/share/openral/sidecar-venv``)."""
@@ -199,7 +193,9 @@ def lock_pins(lock: Path | None = None) -> dict[str, str]:
     try:
         text = lock.read_text(encoding="utf-8")
     except OSError as e:
-        raise _error("lock_missing", f"cannot read the sidecar lock file {lock}: {e}") from None
+        raise SidecarError(
+            f"cannot read the sidecar lock file {lock}: {e}", code="lock_missing"
+        ) from None
     pins: dict[str, str] = {}
     # A requirement continues over lines ending in a backslash (its --hash options).
     for entry in re.sub(r"\\\n", " ", text).splitlines():
@@ -208,7 +204,7 @@ def lock_pins(lock: Path | None = None) -> dict[str, str]:
             continue
         m = _PIN.match(entry)
         if m is None or "--hash=sha256:" not in entry:
-            raise _error("bad_lock", f"{lock}: {entry[:80]!r} is not pinned with hashes")
+            raise SidecarError(f"{lock}: {entry[:80]!r} is not pinned with hashes", code="bad_lock")
         pins[_normalise(m.group(1))] = m.group(2)
     return pins
 
@@ -368,15 +364,16 @@ def provision(
         try:
             status = run(step.cmd, env, on_line)
         except OSError as e:
-            raise _error(
-                "provision_failed", f"creating the sidecar venv {venv}: cannot {step.title}: {e}"
+            raise SidecarError(
+                f"creating the sidecar venv {venv}: cannot {step.title}: {e}",
+                code="provision_failed",
             ) from e
         if status != 0:
             output = "\n".join(tail)
-            raise _error(
-                "provision_failed",
+            raise SidecarError(
                 f"creating the sidecar venv {venv}: {step.title} failed (exit {status}): "
                 f"{' '.join(step.cmd)}\n{output}",
+                code="provision_failed",
             )
         if progress is not None:
             progress.end(step)
@@ -395,17 +392,17 @@ def model_args(manifest: DetectorManifest) -> tuple[str, str | None]:
     ref = manifest.resolve_weights()
     if isinstance(ref, HfRef):
         if ref.filename is not None:
-            raise _error(
-                "bad_weights",
+            raise SidecarError(
                 f"{manifest.name}: the sidecar loads a whole repository; write "
                 f"hf://{ref.repo_id}@<commit> without a file path",
+                code="bad_weights",
             )
         trusted = manifest.sidecar is not None and manifest.sidecar.trust_remote_code
         if trusted and not ref.is_pinned:
-            raise _error(
-                "unpinned_revision",
+            raise SidecarError(
                 f"{manifest.name}: sidecar.trust_remote_code runs {ref.repo_id}'s code: pin "
                 f"weights_uri to a commit (hf://{ref.repo_id}@<40-hex commit>)",
+                code="unpinned_revision",
             )
         return ref.repo_id, ref.revision
     return str(ref), None
@@ -470,9 +467,9 @@ def exec_server(cmd: Sequence[str]) -> NoReturn:
     """
     python = Path(cmd[0])
     if not python.is_file():
-        raise _error(
-            "sidecar_missing",
+        raise SidecarError(
             f"no sidecar python at {python}: run `openral sidecar provision` first "
             "(or pass --python for a scripted backend)",
+            code="sidecar_missing",
         )
     os.execve(python, list(cmd), server_env())
