@@ -21,12 +21,12 @@ from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import TracebackType
 from typing import Any, Literal
 
 from openral import _native
 from openral._native import BranchStats, CudaFrame, Frame, LegStats
 from openral.errors import BranchNotAttached, SpecError
+from openral.lifecycle import Started, Stops
 
 __all__ = [
     "Branch",
@@ -326,7 +326,7 @@ class Leg:
             self._native.observability_reset_stats()
 
 
-class Consumer:
+class Consumer(Stops):
     """A Python thread that pulls a branch and calls a function on every frame; a context
     manager that stops it.
 
@@ -389,17 +389,6 @@ class Consumer:
         self._thread.join(timeout)
         if self.error_count > 1:
             log.warning("consumer of branch %s raised %d times", self.branch.name, self.error_count)
-
-    def __enter__(self) -> Consumer:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.stop()
 
 
 class Branch:
@@ -471,7 +460,7 @@ class Branch:
         return f"Branch({self.name!r}, attached={self.attached})"
 
 
-class CameraBus:
+class CameraBus(Started):
     """One camera's pipeline: a source, a tee, the policy and observability legs, and branches.
 
     Args:
@@ -598,17 +587,6 @@ class CameraBus:
     def pause(self) -> None:
         """Pauses the pipeline."""
         self._native.pause()
-
-    def __enter__(self) -> CameraBus:
-        return self.start()
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.stop()
 
     def attach(self, spec: BranchSpec) -> Branch:
         """Attaches a branch while the pipeline plays."""

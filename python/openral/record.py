@@ -47,13 +47,13 @@ from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import TracebackType
 from typing import IO, TYPE_CHECKING, Any, Literal
 
 from openral import __version__, rosmsg
 from openral.bus import BranchSpec, BusEvent, CameraBus
 from openral.calibration import CameraCalibration
 from openral.errors import OpenralError, RecordingError
+from openral.lifecycle import Closes
 from openral.schemas import ObjectsMetadata
 
 if TYPE_CHECKING:
@@ -117,7 +117,7 @@ class _Closed:
     """The writer queue's end marker."""
 
 
-class McapRecorder:
+class McapRecorder(Closes):
     """Records a bus (images, CameraInfo), detector results and bus events to an MCAP file.
 
     Args:
@@ -387,14 +387,3 @@ class McapRecorder:
             with contextlib.suppress(OpenralError):  # the bus stopped first
                 self.bus.detach(self._branch)
         self._finish()
-
-    def __enter__(self) -> McapRecorder:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()

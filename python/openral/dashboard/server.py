@@ -33,6 +33,7 @@ from starlette.staticfiles import StaticFiles
 
 from openral.bus import BranchSpec, CameraBus, Frame
 from openral.errors import OpenralError, SpecError
+from openral.lifecycle import Started
 from openral.ondemand import OnDemandBranch
 from openral.schemas import ObjectsMetadata
 from openral.skills.doors import PlannerTools
@@ -200,7 +201,7 @@ class _Collector(Collector):
             yield inf
 
 
-class Dashboard:
+class Dashboard(Started):
     """The live dashboard of one camera bus (and its skill runner).
 
     Also the result sink that feeds it: pass it among a :class:`SkillRunner`'s sinks, then
@@ -280,16 +281,17 @@ class Dashboard:
         return b.name if b is not None else None
 
     def start(self, runner: SkillRunner | None = None) -> Dashboard:
-        """Binds the address and serves on a thread; with ``runner``, the buttons and the skill
-        status act on it.
+        """Binds the address and serves on a thread; with ``runner`` (or the one set before), the
+        buttons and the skill status act on it.
 
         Raises:
             OpenralError: The address cannot be bound (in use, not an address of this host).
         """
         if self._thread is not None:
             return self
-        self.runner = runner
-        self.tools = PlannerTools(runner) if runner is not None else None
+        if runner is not None:
+            self.runner = runner
+        self.tools = PlannerTools(self.runner) if self.runner is not None else None
         family = socket.AF_INET6 if ":" in self.host else socket.AF_INET
         sock = socket.socket(family, socket.SOCK_STREAM)
         try:
@@ -338,12 +340,6 @@ class Dashboard:
             self._thread = None
         self._server = None
         self._tap.stop()
-
-    def __enter__(self) -> Dashboard:
-        return self.start(self.runner)
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
 
     # -- what the routes serve ----------------------------------------------------------------
 

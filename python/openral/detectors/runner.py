@@ -19,7 +19,6 @@ from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from types import TracebackType
 from typing import IO, Protocol
 
 from openral import _native
@@ -27,6 +26,7 @@ from openral.bus import Branch, BranchSpec, BranchStats, CameraBus, CudaFrame, F
 from openral.detectors.base import Detector, DetectorTier, metadata_from_boxes
 from openral.detectors.onnx import OnnxCpuDetector
 from openral.errors import BranchNotAttached, OpenralError, SidecarError
+from openral.lifecycle import Closes, Started
 from openral.schemas import ObjectsMetadata
 
 __all__ = ["CallbackSink", "DetectorRunner", "FrameSink", "JsonlSink", "RunnerStats", "Sink"]
@@ -59,7 +59,7 @@ class CallbackSink:
         return self.fn(meta)
 
 
-class JsonlSink:
+class JsonlSink(Closes):
     """Appends each result as one JSON line to a file (flushed per line); a context manager."""
 
     def __init__(self, path: str | Path):
@@ -82,17 +82,6 @@ class JsonlSink:
         """Closes the file (the sink's creator does, once no runner feeds it)."""
         with self._lock:
             self._fh.close()
-
-    def __enter__(self) -> JsonlSink:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
 
 @dataclass(frozen=True)
@@ -135,7 +124,7 @@ def _pct(v: list[float], p: float) -> float:
     return s[min(len(s) - 1, round(p * (len(s) - 1)))]
 
 
-class DetectorRunner:
+class DetectorRunner(Started):
     """Attaches ``detector``'s branch to ``bus`` and runs it on every frame delivered.
 
     Args:
@@ -438,14 +427,3 @@ class DetectorRunner:
         for fn, n in failing:
             log.warning("sink %r raised %d time(s) while %s ran", fn, n, self.branch_name)
         self.branch = None
-
-    def __enter__(self) -> DetectorRunner:
-        return self.start()
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.stop()

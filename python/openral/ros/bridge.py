@@ -33,7 +33,6 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from types import TracebackType
 from typing import TYPE_CHECKING, Any, Literal
 
 import rclpy
@@ -69,6 +68,7 @@ from openral import rosmsg
 from openral.bus import Branch, BranchSpec
 from openral.calibration import load_calibration
 from openral.errors import OpenralError
+from openral.lifecycle import Started
 from openral.ondemand import OnDemandBranch
 from openral.ros import fastdds
 from openral.ros.convert import (
@@ -377,7 +377,7 @@ class OpenralNode(Node):  # type: ignore[misc,unused-ignore]  # Any where rclpy 
         return [p for p in pubs if p is not None]
 
 
-class RosBridge:
+class RosBridge(Started):
     """Publishes a camera bus's detections and images on ROS 2; hands queries to a callback.
 
     The bridge is a sink: put it in a ``DetectorRunner``'s or ``SkillRunner``'s ``sinks``. It
@@ -602,17 +602,6 @@ class RosBridge:
             ctx.try_shutdown()
         self._node = self._executor = self._context = None
         log.info("ROS 2 bridge down: %s", self.stats())
-
-    def __enter__(self) -> RosBridge:
-        return self.start()
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.stop()
 
     # -- publishing -------------------------------------------------------------------------
 

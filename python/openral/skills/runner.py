@@ -30,7 +30,6 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from types import TracebackType
 from typing import Any
 
 from openral.bus import CameraBus
@@ -42,6 +41,7 @@ from openral.detectors import (
 )
 from openral.detectors.runner import FrameSink, Sink
 from openral.errors import SkillError
+from openral.lifecycle import Closes
 from openral.schemas import AnyManifest, DetectorManifest, ObjectsMetadata
 from openral.skills.goal import SkillGoal, check_deadline, parse_goal
 from openral.skills.palette import (
@@ -177,7 +177,7 @@ class _Idle:
     timer: threading.Timer
 
 
-class SkillRunner:
+class SkillRunner(Closes):
     """Runs the skills the reasoner activates, on one camera bus.
 
     Args:
@@ -497,14 +497,3 @@ class SkillRunner:
             self.deactivate("closed")
             for name in list(self._detectors):
                 self._release_locked(name)
-
-    def __enter__(self) -> SkillRunner:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
