@@ -1,19 +1,15 @@
-"""The VLM_SIDECAR tier's client: LocateAnything-3B in its own process, over ZMQ + msgpack.
+"""The VLM_SIDECAR tier's detector: LocateAnything-3B in its own process, over ZMQ + msgpack.
 
     detect(frame) ─ fit to input_size, JPEG ─ REQ ══ ipc:// or tcp://127.0.0.1 ══ REP (server.py)
          ▲                                                                           │
          └── parse_grounding_answer(text) ◄── raw grounding text + timings ◄─────────┘
 
-Nothing happens until the first :meth:`LocateAnythingDetector.detect`: then the client checks
-an ``ipc://`` endpoint (the socket's folder is this user's alone, mode 0700, and the file at the
-path is this user's socket), pings it and, when no server answers, starts one (the sidecar
-venv's python running ``server.py``, told to exit if this process dies) and polls it until it
-has loaded the model.
-A request that takes longer than the timeout raises ``SidecarError`` (code ``timeout``) and the
-REQ socket is reset, so the next frame starts clean. A server that dies is restarted with
-exponential backoff and counted (:meth:`~LocateAnythingDetector.status`); a request it died on
-is sent once more to the new server. :meth:`~LocateAnythingDetector.close` stops a server the
-client started (so does interpreter exit).
+Nothing happens until the first :meth:`LocateAnythingDetector.detect`. The connection and the
+server process (checking the endpoint, starting, restarting, timeouts) are
+:class:`openral.sidecar.client.SidecarClient`'s; this module owns the query, the image sent and
+the answer's parsing. :meth:`~LocateAnythingDetector.status` reports both;
+:meth:`~LocateAnythingDetector.close` stops a server the client started (so does interpreter
+exit).
 
 The model emits no scores: every detection has confidence 1.0. ``set_query`` replaces what it
 looks for (the manifest's ``default_query`` at start); class id = position in the query.
@@ -21,21 +17,15 @@ looks for (the manifest's ``default_query`` at start); class id = position in th
 
 from __future__ import annotations
 
-import contextlib
 import importlib.util
 import io
 import logging
-import os
-import signal
-import subprocess
 import sys
-import tempfile
 import threading
 import time
-import weakref
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 
@@ -43,6 +33,7 @@ from openral.detectors.base import Detector, DetectorTier
 from openral.errors import DetectorError, SidecarError
 from openral.schemas import DetectorManifest, ObjectsMetadata
 from openral.sidecar import protocol, provision
+from openral.sidecar.client import SidecarClient
 from openral.sidecar.grounding import build_objects_metadata, parse_grounding_answer, parse_query
 
 __all__ = ["LocateAnythingDetector", "SidecarStatus"]
@@ -50,7 +41,6 @@ __all__ = ["LocateAnythingDetector", "SidecarStatus"]
 log = logging.getLogger("openral.detectors")
 
 _SIDECAR_MODULES = ("zmq", "msgpack")
-_POLL_S = 0.05
 
 
 @dataclass(frozen=True)
@@ -86,45 +76,6 @@ class SidecarStatus:
     last_error: str | None
     log_path: str | None
     query: list[str]
-
-
-class _Crashed(Exception):
-    """The owned server process died while a request was out."""
-
-
-class _TimedOut(Exception):
-    """No reply within the timeout (the socket has been reset)."""
-
-
-class _Server:
-    """A server process this client started, stopped by :meth:`stop` or by a finalizer."""
-
-    def __init__(self, proc: subprocess.Popen[bytes], log_file: IO[bytes], log_path: Path):
-        self.proc = proc
-        self.log_file = log_file
-        self.log_path = log_path
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def stop(self, grace_s: float = 5.0) -> None:
-        if self.proc.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(grace_s)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5.0)
-        with contextlib.suppress(OSError):
-            self.log_file.close()
-
-    def log_tail(self, n: int = 20) -> str:
-        try:
-            lines = self.log_path.read_text(encoding="utf-8", errors="replace").splitlines()
-        except OSError:
-            return ""
-        return "\n".join(lines[-n:])
 
 
 class LocateAnythingDetector(Detector):
@@ -221,22 +172,33 @@ class LocateAnythingDetector(Detector):
         self.max_backoff_s = max_backoff_s
         self.restart_after_timeouts = restart_after_timeouts
         self.log_dir = log_dir
+        self._client = SidecarClient(
+            name=self.model_id,
+            endpoint=self.endpoint,
+            python=self.python,
+            backend=self.backend,
+            model_ref=self.model_ref,
+            revision=self.revision,
+            quantization=self.quantization,
+            trust_remote_code=self.trust_remote_code,
+            device=self.device,
+            spawn=self.spawn,
+            timeout_s=self.timeout_s,
+            startup_timeout_s=self.startup_timeout_s,
+            max_message_bytes=self.max_message_bytes,
+            max_restarts=self.max_restarts,
+            restart_backoff_s=self.restart_backoff_s,
+            max_backoff_s=self.max_backoff_s,
+            restart_after_timeouts=self.restart_after_timeouts,
+            log_dir=self.log_dir,
+        )
         default_query = manifest.detector.default_query or manifest.detector.resolved_labels
         self._query: list[str] = list(default_query)
-        # Lock order: _io, then _lock. _io serialises socket and process use; _lock guards the
-        # query and the counters, so status() and set_query() never wait for a request.
-        self._io = threading.Lock()
+        # _lock guards the query and the counters (never held while a request is out), so
+        # status() and set_query() never wait for one.
         self._lock = threading.Lock()
-        self._ctx: Any = None
-        self._sock: Any = None
-        self._server: _Server | None = None
-        self._finalizer: weakref.finalize[Any, Any] | None = None
-        self._ctx_finalizer: weakref.finalize[Any, Any] | None = None
-        self._ping_info: protocol.PingResponse | None = None
         self._next_id = 0
-        self._requests = self._timeouts = self._restarts = self._unmatched = 0
-        self._consecutive_restarts = self._consecutive_timeouts = 0
-        self._last_error: str | None = None
+        self._unmatched = 0
         self._closed = False
 
     # -- query ------------------------------------------------------------------------------
@@ -297,19 +259,20 @@ class LocateAnythingDetector(Detector):
         try:
             data = protocol.encode(req, self.max_message_bytes)
         except protocol.ProtocolError as e:
-            raise self._fail(e.code, f"{self.model_id}: {e}") from None
-        resp = self._request(data)
+            raise self._client.fail(e.code, f"{self.model_id}: {e}") from None
+        resp = self._client.request(data)
         if not isinstance(resp, protocol.DetectResponse) or resp.id != req_id:
-            raise self._fail("malformed", f"{self.model_id}: the reply does not answer request")
+            raise self._client.fail(
+                "malformed", f"{self.model_id}: the reply does not answer request"
+            )
         # Coordinates are normalised to the image sent, so they map onto the frame directly.
         boxes = parse_grounding_answer(resp.text, w, h)
         meta = build_objects_metadata(
             boxes, query, stamp_ns=stamp, sensor_id=sensor_id, model_id=self.model_id
         )
+        self._client.answered()
         with self._lock:
-            self._requests += 1
             self._unmatched += len(boxes) - len(meta.detections)
-            self._consecutive_restarts = self._consecutive_timeouts = 0
         return meta
 
     def _prepare_image(self, frame: np.ndarray[Any, Any]) -> tuple[bytes, int, int]:
@@ -331,308 +294,31 @@ class LocateAnythingDetector(Detector):
         img.save(buf, "JPEG", quality=90)
         return buf.getvalue(), img.width, img.height
 
-    def _fail(self, code: str, message: str) -> SidecarError:
-        with self._lock:
-            self._last_error = f"{code}: {message}"
-        return SidecarError(message, code=code)
-
-    def _request(self, data: bytes) -> protocol.Response:
-        with self._io:
-            for attempt in range(2):
-                self._ensure_server()
-                try:
-                    raw = self._roundtrip(data, self.timeout_s)
-                except _TimedOut:
-                    self._on_timeout()
-                    raise self._fail(
-                        "timeout",
-                        f"{self.model_id}: no reply from the sidecar at {self.endpoint} within "
-                        f"{self.timeout_s:g} s (the socket was reset)",
-                    ) from None
-                except _Crashed:
-                    if attempt == 0 and self.spawn:
-                        log.warning(
-                            "%s: the sidecar died during a request; retrying", self.model_id
-                        )
-                        continue
-                    raise self._fail(
-                        "crashed", f"{self.model_id}: the sidecar died during the request"
-                    ) from None
-                break
-        try:
-            resp = protocol.decode_response(raw, self.max_message_bytes)
-        except protocol.ProtocolError as e:
-            raise self._fail(e.code, f"{self.model_id}: bad reply from the sidecar: {e}") from None
-        if isinstance(resp, protocol.ErrorResponse):
-            raise self._fail(resp.code, f"{self.model_id}: the sidecar failed: {resp.message}")
-        return resp
-
-    # -- connection and process -------------------------------------------------------------
-
-    def _open_socket(self) -> None:
-        import zmq
-
-        if self._ctx is None:
-            self._ctx = zmq.Context()
-            # Closes the sockets and the context of a detector dropped without close().
-            self._ctx_finalizer = weakref.finalize(self, self._ctx.destroy, 0)
-        sock = self._ctx.socket(zmq.REQ)
-        sock.setsockopt(zmq.LINGER, 0)
-        sock.setsockopt(zmq.MAXMSGSIZE, self.max_message_bytes)
-        sock.connect(self.endpoint)
-        self._sock = sock
-
-    def _reset_socket(self) -> None:
-        """Drops the REQ socket (a REQ that sent without receiving can send no more)."""
-        if self._sock is not None:
-            self._sock.close(0)
-            self._sock = None
-
-    def _roundtrip(self, data: bytes, timeout_s: float) -> bytes:
-        import zmq
-
-        if self._sock is None:
-            self._open_socket()
-        sock = self._sock
-        sock.send(data)
-        deadline = time.monotonic() + timeout_s
-        while True:
-            if sock.poll(int(_POLL_S * 1000), zmq.POLLIN):
-                reply: bytes = sock.recv()
-                return reply
-            if self._server is not None and not self._server.alive():
-                self._reset_socket()
-                raise _Crashed()
-            if time.monotonic() >= deadline:
-                self._reset_socket()
-                raise _TimedOut()
-
-    def _on_timeout(self) -> None:
-        with self._lock:
-            self._timeouts += 1
-            self._consecutive_timeouts += 1
-            hung = self._consecutive_timeouts >= self.restart_after_timeouts
-        if hung and self._server is not None:
-            log.warning(
-                "%s: %d timeouts in a row; killing the sidecar (pid %s) to restart it",
-                self.model_id,
-                self._consecutive_timeouts,
-                self._server.proc.pid,
-            )
-            self._server.proc.kill()
-            self._server.proc.wait(5.0)
-
-    def _ping(self, timeout_s: float) -> protocol.PingResponse | None:
-        try:
-            raw = self._roundtrip(protocol.encode(protocol.PingRequest()), timeout_s)
-        except _TimedOut:
-            return None
-        try:
-            resp = protocol.decode_response(raw, self.max_message_bytes)
-        except protocol.ProtocolError as e:
-            raise self._fail(e.code, f"{self.model_id}: bad ping reply: {e}") from None
-        if not isinstance(resp, protocol.PingResponse):
-            raise self._fail("malformed", f"{self.model_id}: the ping reply is not a ping reply")
-        self._ping_info = resp
-        return resp
-
-    def _ensure_server(self) -> None:
-        """Makes sure a server answers at the endpoint: connect, start or restart one."""
-        try:
-            self._connect_or_start()
-        except BaseException:
-            self._reset_socket()
-            raise
-
-    def _connect_or_start(self) -> None:
-        server = self._server
-        if server is not None and not server.alive():
-            self._restart(server)
-            return
-        if self._sock is not None:
-            return
-        socket_file = self._check_ipc()
-        self._open_socket()
-        if server is not None:
-            return
-        if socket_file and self._ping(0.5) is not None:
-            log.info("%s: using the sidecar already at %s", self.model_id, self.endpoint)
-            return
-        if not self.spawn:
-            raise self._fail("unreachable", f"{self.model_id}: no sidecar at {self.endpoint}")
-        with self._lock:
-            gave_up = self._consecutive_restarts >= self.max_restarts
-        if gave_up:
-            raise self._fail(
-                "crashed",
-                f"{self.model_id}: the sidecar died {self._consecutive_restarts} times in a row; "
-                "not starting it again",
-            )
-        self._start()
-
-    def _check_ipc(self) -> bool:
-        """Checks an ``ipc://`` endpoint before connecting; whether its socket file exists.
-
-        Whoever can write to the socket's folder can put their own server there, which would
-        receive our frames and answer with boxes of its choosing: the folder must be ours alone
-        (mode 0700), the file at the path a socket of ours. Checked on every (re)connect, not
-        only when this client starts the server. A ``tcp://127.0.0.1`` endpoint cannot be
-        checked like this (any local user may listen on a port): ipc is the default.
-
-        Raises:
-            SidecarError: ``bad_endpoint`` (the folder) or ``not_a_socket`` (the file).
-        """
-        if not self.endpoint.startswith("ipc://"):
-            return True
-        try:
-            protocol.check_ipc_dir(self.endpoint)
-            return protocol.check_ipc_socket(self.endpoint)
-        except protocol.ProtocolError as e:
-            raise self._fail(e.code, f"{self.model_id}: {e}") from None
-
-    def _restart(self, dead: _Server) -> None:
-        code = dead.proc.returncode
-        dead.stop()
-        self._server = None
-        self._reset_socket()
-        with self._lock:
-            n = self._consecutive_restarts
-            if n >= self.max_restarts:
-                msg = (
-                    f"{self.model_id}: the sidecar died (exit {code}) {n + 1} times in a row; "
-                    f"giving up. Its log ({dead.log_path}):\n{dead.log_tail()}"
-                )
-                self._last_error = f"crashed: {msg}"
-                raise SidecarError(msg, code="crashed")
-            self._consecutive_restarts += 1
-            self._restarts += 1
-        delay = min(self.max_backoff_s, self.restart_backoff_s * 2**n)
-        log.warning(
-            "%s: the sidecar (pid %s) exited with %s; restarting it in %.1f s (restart #%d)",
-            self.model_id,
-            dead.proc.pid,
-            code,
-            delay,
-            self._restarts,
-        )
-        time.sleep(delay)
-        self._start()
-
-    def _start(self) -> None:
-        if not self.python.is_file():
-            raise self._fail(
-                "sidecar_missing",
-                f"{self.model_id}: no sidecar python at {self.python}: run `openral sidecar "
-                "provision` (creates the sidecar venv) or pass python=",
-            )
-        if self.endpoint.startswith("ipc://"):
-            try:
-                folder = protocol.prepare_ipc_dir(self.endpoint)
-            except protocol.ProtocolError as e:
-                raise self._fail(e.code, f"{self.model_id}: {e}") from None
-        else:
-            folder = Path(tempfile.gettempdir())
-        log_dir = self.log_dir or folder
-        log_dir.mkdir(parents=True, exist_ok=True)
-        log_path = log_dir / f"sidecar-{os.getpid()}-{time.strftime('%Y%m%d-%H%M%S')}.log"
-        cmd = provision.server_command(
-            python=self.python,
-            socket=self.endpoint,
-            backend=self.backend,
-            model=self.model_ref,
-            revision=self.revision,
-            quantization=self.quantization,
-            device=self.device,
-            max_message_bytes=self.max_message_bytes,
-            parent_pid=os.getpid(),
-            trust_remote_code=self.trust_remote_code,
-        )
-        log_file = log_path.open("ab")
-        try:
-            proc = subprocess.Popen(
-                cmd,
-                stdin=subprocess.DEVNULL,
-                stdout=log_file,
-                stderr=subprocess.STDOUT,
-                env=provision.server_env(),
-                start_new_session=True,  # a Ctrl-C meant for us reaches it through close()
-            )
-        except OSError as e:
-            log_file.close()
-            raise self._fail("start_failed", f"{self.model_id}: cannot start {cmd!r}: {e}") from e
-        server = _Server(proc, log_file, log_path)
-        self._server = server
-        if self._finalizer is not None:
-            self._finalizer.detach()
-        self._finalizer = weakref.finalize(self, server.stop)
-        log.info("%s: started the sidecar (pid %d): %s", self.model_id, proc.pid, " ".join(cmd))
-        self._wait_ready(server)
-
-    def _wait_ready(self, server: _Server) -> None:
-        """Polls the new server until it answers a ping (it loads the model first)."""
-        self._reset_socket()
-        self._open_socket()
-        try:
-            ping = self._ping(self.startup_timeout_s)
-        except _Crashed:
-            ping = None
-        if ping is None:
-            alive = server.alive()
-            server.stop()
-            self._server = None
-            self._reset_socket()
-            why = (
-                f"exited with {server.proc.returncode}"
-                if not alive
-                else f"did not answer within {self.startup_timeout_s:g} s"
-            )
-            raise self._fail(
-                "start_failed",
-                f"{self.model_id}: the sidecar {why}. Its log ({server.log_path}):\n"
-                f"{server.log_tail()}",
-            )
-        log.info(
-            "%s: sidecar ready (pid %d, %s backend, %s)",
-            self.model_id,
-            ping.pid,
-            ping.backend,
-            ping.model,
-        )
-
     # -- state ------------------------------------------------------------------------------
 
     def status(self) -> SidecarStatus:
         """Connection, process, counters (restarts, timeouts) and the current query."""
-        server, ping = self._server, self._ping_info
+        c = self._client
+        ping, log_path = c.ping, c.server_log
         with self._lock:
-            return SidecarStatus(
-                endpoint=self.endpoint,
-                connected=self._sock is not None,
-                pid=server.proc.pid if server is not None else None,
-                running=server.alive() if server is not None else False,
-                backend=ping.backend if ping else None,
-                model=ping.model if ping else None,
-                requests=self._requests,
-                timeouts=self._timeouts,
-                restarts=self._restarts,
-                unmatched_labels=self._unmatched,
-                last_error=self._last_error,
-                log_path=str(server.log_path) if server is not None else None,
-                query=list(self._query),
-            )
+            unmatched, query = self._unmatched, list(self._query)
+        return SidecarStatus(
+            endpoint=self.endpoint,
+            connected=c.connected,
+            pid=c.server_pid,
+            running=c.server_running,
+            backend=ping.backend if ping else None,
+            model=ping.model if ping else None,
+            requests=c.requests,
+            timeouts=c.timeouts,
+            restarts=c.restarts,
+            unmatched_labels=unmatched,
+            last_error=c.last_error,
+            log_path=str(log_path) if log_path is not None else None,
+            query=query,
+        )
 
     def close(self) -> None:
         """Stops the server this client started and closes the connection."""
         self._closed = True
-        with self._io:
-            server, self._server = self._server, None
-            if self._finalizer is not None:
-                self._finalizer.detach()
-                self._finalizer = None
-            if server is not None:
-                server.stop()
-            self._reset_socket()
-            if self._ctx_finalizer is not None:
-                self._ctx_finalizer()  # destroys the context
-                self._ctx_finalizer = None
-            self._ctx = None
+        self._client.close()
