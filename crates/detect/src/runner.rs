@@ -79,14 +79,11 @@ struct Shared {
     running: AtomicBool,
 }
 
+/// The `p` quantile of `v` (µs samples) in ms; 0 for no samples.
 fn percentile(v: &VecDeque<u64>, p: f64) -> f64 {
-    if v.is_empty() {
-        return 0.0;
-    }
     let mut s: Vec<u64> = v.iter().copied().collect();
     s.sort_unstable();
-    let i = ((s.len() - 1) as f64 * p).round() as usize;
-    s[i.min(s.len() - 1)] as f64 / 1e3
+    teebus::percentile(&s, p).map_or(0.0, |us| us as f64 / 1e3)
 }
 
 fn view_format(f: teebus::PixelFormat) -> Result<PixelFormat> {

@@ -49,7 +49,7 @@ pub use pipeline::{
     TEE_NAME, UPLOAD_BIN,
 };
 pub use source::{SourceSpec, SOURCE_BIN};
-pub use stats::{BranchStats, LegStats};
+pub use stats::{percentile, BranchStats, LegStats};
 pub use tee::{Branch, BranchSpec, Memory, Resize, TeeManager, BRANCH_PREFIX, BRANCH_QUEUE_BYTES};
 pub use video::VideoWriter;
 
