@@ -74,6 +74,8 @@ pub struct VideoWriter {
     encoded: Arc<AtomicU64>,
     /// The last frame and its length, repeated at its end by `finish` (see there).
     last: Option<(gst::Buffer, u64)>,
+    /// Frames `finish` pushed itself (the repeat), which reach the encoder too.
+    repeated: u64,
     finished: bool,
 }
 
@@ -182,6 +184,7 @@ impl VideoWriter {
             frames: 0,
             encoded,
             last: None,
+            repeated: 0,
             finished: false,
         })
     }
@@ -199,8 +202,7 @@ impl VideoWriter {
         } else {
             self.appsrc.current_level_buffers()
         };
-        self.frames
-            .saturating_sub(self.encoded.load(Ordering::Relaxed) + queued)
+        (self.frames + self.repeated).saturating_sub(self.encoded.load(Ordering::Relaxed) + queued)
     }
 
     /// The file being written.
@@ -268,7 +270,9 @@ impl VideoWriter {
             if let Some(b) = again.get_mut() {
                 b.set_pts(gst::ClockTime::from_nseconds(pts + interval));
             }
-            let _ = self.appsrc.push_buffer(again);
+            if self.appsrc.push_buffer(again).is_ok() {
+                self.repeated = 1;
+            }
         }
         let _ = self.appsrc.end_of_stream();
         let result = match self.pipeline.bus() {

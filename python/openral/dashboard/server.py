@@ -259,7 +259,8 @@ class Dashboard(Started):
         age = (time.time_ns() - meta.stamp_ns) / 1e9
         if 0 <= age < 3600:  # a replay's recorded stamps are not now
             self._latency.observe(age)
-        self._objects.publish(meta.to_json_line())
+        if len(self._objects):  # serialized only when someone listens
+            self._objects.publish(meta.to_json_line())
 
     # -- lifecycle --------------------------------------------------------------------------
 

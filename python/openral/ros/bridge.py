@@ -654,7 +654,9 @@ class RosBridge(Started):
         pub.publish(msg)
         # One CameraInfo per image: from the raw branch, or the compressed one when it is alone.
         if node.camera_info_pub is not None and (
-            frame.format != "JPEG" or "raw" not in self.image_branches()
+            frame.format != "JPEG"
+            or (raw := self._image_taps.get("raw")) is None
+            or raw.branch is None
         ):
             node.camera_info_pub.publish(info)
         self._counts.images_published += 1
