@@ -12,8 +12,7 @@
 use std::time::Instant;
 
 use detect::{
-    DetectorConfig, ImageView, OnnxDetector, PixelFormat, PreprocessConfig, Preprocessor,
-    ResizeMode,
+    DetectorConfig, ImageView, OnnxDetector, PixelFormat, PreprocessConfig, Preprocessor, Resize,
 };
 
 /// (median, minimum) wall time of `f` in µs.
@@ -41,10 +40,10 @@ fn main() {
         (1920, 1080, PixelFormat::Rgb),
         (640, 480, PixelFormat::Rgb),
     ] {
-        for resize in [ResizeMode::Stretch, ResizeMode::Letterbox] {
+        for resize in [Resize::Stretch, Resize::Letterbox] {
             let mut cfg = PreprocessConfig::nanodet_416();
             cfg.resize = resize;
-            let data = frame(w, h, format.bytes_per_pixel());
+            let data = frame(w, h, format.channels().unwrap());
             let view = ImageView::packed(&data, w, h, format).unwrap();
             let mut pre = Preprocessor::new(cfg.clone()).unwrap();
             let mut out = vec![0.0; cfg.tensor_len()];

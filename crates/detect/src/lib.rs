@@ -23,7 +23,7 @@
 //! ## Preprocess and decode (no runtime needed)
 //! ```
 //! use detect::{
-//!     decode_rtdetr, preprocess, ImageView, PixelFormat, PreprocessConfig, ResizeMode,
+//!     decode_rtdetr, preprocess, ImageView, PixelFormat, PreprocessConfig, Resize,
 //!     Transform,
 //! };
 //!
@@ -32,7 +32,7 @@
 //! let pixels = [255u8; 4 * 2 * 3];
 //! let frame = ImageView::packed(&pixels, 4, 2, PixelFormat::Rgb)?;
 //! let mut cfg = PreprocessConfig::rtdetr_640();
-//! (cfg.width, cfg.height, cfg.resize, cfg.pad_value) = (8, 8, ResizeMode::Letterbox, 0);
+//! (cfg.width, cfg.height, cfg.resize, cfg.pad_value) = (8, 8, Resize::Letterbox, 0);
 //! let mut tensor = vec![0.0f32; cfg.tensor_len()];
 //! let t = preprocess(&frame, &cfg, &mut tensor)?;
 //! assert_eq!((t.scale_x, t.pad_y), (2.0, 2.0)); // content rows 2..6
@@ -88,7 +88,7 @@ pub use decode::{
 pub use error::{Error, Result};
 pub use preprocess::{
     preprocess, ColorOrder, ContentBox, ImageView, PixelFormat, PreprocessConfig, Preprocessor,
-    ResizeMode, Transform, MAX_INPUT_SIDE,
+    Resize, Transform, MAX_INPUT_SIDE,
 };
 pub use runner::{DetectorRunner, FrameDetections, RunnerStats};
 pub use runtime::RuntimeInfo;

@@ -35,53 +35,19 @@
 //! `x_frame = (x_model - pad_x) / scale_x`, with `scale_x = cw / w` and `pad_x = px`.
 
 use crate::error::{Error, Result};
+pub use teebus::{PixelFormat, Resize};
 
-/// Byte layout of one pixel of an input frame.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum PixelFormat {
-    /// 3 bytes: R, G, B.
-    Rgb,
-    /// 3 bytes: B, G, R.
-    Bgr,
-    /// 4 bytes: R, G, B, A (alpha ignored).
-    Rgba,
-    /// 4 bytes: B, G, R, A (alpha ignored).
-    Bgra,
-    /// 4 bytes: R, G, B, padding.
-    Rgbx,
-    /// 4 bytes: B, G, R, padding.
-    Bgrx,
-}
-
-impl PixelFormat {
-    /// Bytes per pixel (3 or 4).
-    pub fn bytes_per_pixel(self) -> usize {
-        match self {
-            PixelFormat::Rgb | PixelFormat::Bgr => 3,
-            _ => 4,
-        }
-    }
-
-    /// Byte offsets of R, G and B inside one pixel.
-    fn rgb_offsets(self) -> [usize; 3] {
-        match self {
-            PixelFormat::Rgb | PixelFormat::Rgba | PixelFormat::Rgbx => [0, 1, 2],
-            PixelFormat::Bgr | PixelFormat::Bgra | PixelFormat::Bgrx => [2, 1, 0],
-        }
-    }
-
-    /// Parses GStreamer-style names (`RGB`, `BGR`, `RGBA`, `BGRA`, `RGBx`, `BGRx`),
-    /// case-insensitively.
-    pub fn parse(name: &str) -> Option<PixelFormat> {
-        Some(match name.to_ascii_lowercase().as_str() {
-            "rgb" => PixelFormat::Rgb,
-            "bgr" => PixelFormat::Bgr,
-            "rgba" => PixelFormat::Rgba,
-            "bgra" => PixelFormat::Bgra,
-            "rgbx" => PixelFormat::Rgbx,
-            "bgrx" => PixelFormat::Bgrx,
-            _ => return None,
-        })
+/// Bytes per pixel and the byte offsets of R, G, B of a format CPU preprocessing reads (the
+/// packed 8-bit colour formats; [`PixelFormat::rgb_offsets`]).
+///
+/// # Errors
+/// [`Error::BadFrame`] for the bus's other formats (luminance, planar, encoded).
+fn packed_layout(format: PixelFormat) -> Result<(usize, [usize; 3])> {
+    match (format.channels(), format.rgb_offsets()) {
+        (Some(bpp), Some(rgb)) => Ok((bpp, rgb)),
+        _ => Err(Error::BadFrame {
+            reason: format!("the CPU detector reads packed RGB/BGR frames, not {format}"),
+        }),
     }
 }
 
@@ -100,26 +66,6 @@ impl ColorOrder {
         match name.to_ascii_lowercase().as_str() {
             "rgb" => Some(ColorOrder::Rgb),
             "bgr" => Some(ColorOrder::Bgr),
-            _ => None,
-        }
-    }
-}
-
-/// How the frame is fitted into the model's input.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum ResizeMode {
-    /// Scale each axis independently to fill the input (aspect ratio not kept).
-    Stretch,
-    /// Scale uniformly to fit, centre, and fill the rest with `pad_value`.
-    Letterbox,
-}
-
-impl ResizeMode {
-    /// Parses `stretch` / `letterbox` (case-insensitive).
-    pub fn parse(name: &str) -> Option<ResizeMode> {
-        match name.to_ascii_lowercase().as_str() {
-            "stretch" => Some(ResizeMode::Stretch),
-            "letterbox" => Some(ResizeMode::Letterbox),
             _ => None,
         }
     }
@@ -174,26 +120,22 @@ impl<'a> ImageView<'a> {
         height: usize,
         format: PixelFormat,
     ) -> Result<Self> {
-        Self::new(
-            data,
-            width,
-            height,
-            width * format.bytes_per_pixel(),
-            format,
-        )
+        let (bpp, _) = packed_layout(format)?;
+        Self::new(data, width, height, width * bpp, format)
     }
 
     /// Checks the view's fields against each other (the fields are public, so
     /// [`preprocess`] checks again).
     ///
     /// # Errors
-    /// [`Error::BadFrame`] naming the inconsistency.
+    /// [`Error::BadFrame`] naming the inconsistency, or a format that is not packed RGB/BGR.
     pub fn validate(&self) -> Result<()> {
         let bad = |reason: String| Err(Error::BadFrame { reason });
+        let (bpp, _) = packed_layout(self.format)?;
         if self.width == 0 || self.height == 0 {
             return bad(format!("empty frame {}x{}", self.width, self.height));
         }
-        let row = self.width * self.format.bytes_per_pixel();
+        let row = self.width * bpp;
         if self.stride < row {
             return bad(format!(
                 "stride {} is shorter than a row of {} {:?} pixels ({row} bytes)",
@@ -235,7 +177,7 @@ pub struct PreprocessConfig {
     /// Per-plane standard deviation, in the model's channel order, in scaled units.
     pub std: [f32; 3],
     /// Stretch or letterbox.
-    pub resize: ResizeMode,
+    pub resize: Resize,
     /// Fill value (0..255, before normalisation) of the letterbox border.
     pub pad_value: u8,
 }
@@ -250,7 +192,7 @@ impl PreprocessConfig {
             scale: 1.0,
             mean: [103.53, 116.28, 123.675],
             std: [57.375, 57.12, 58.395],
-            resize: ResizeMode::Stretch,
+            resize: Resize::Stretch,
             pad_value: 0,
         }
     }
@@ -264,14 +206,14 @@ impl PreprocessConfig {
             scale: 1.0 / 255.0,
             mean: [0.0; 3],
             std: [1.0; 3],
-            resize: ResizeMode::Stretch,
+            resize: Resize::Stretch,
             pad_value: 114,
         }
     }
 
     /// Pixel values as they are (scale 1, mean 0, std 1) in RGB planes: what the resize alone
     /// does, for inspection and tests.
-    pub fn raw(width: usize, height: usize, resize: ResizeMode) -> Self {
+    pub fn raw(width: usize, height: usize, resize: Resize) -> Self {
         PreprocessConfig {
             width,
             height,
@@ -409,13 +351,13 @@ impl ContentBox {
     pub fn new(frame_w: usize, frame_h: usize, config: &PreprocessConfig) -> Self {
         let (out_w, out_h) = (config.width, config.height);
         match config.resize {
-            ResizeMode::Stretch => ContentBox {
+            Resize::Stretch => ContentBox {
                 x: 0,
                 y: 0,
                 w: out_w,
                 h: out_h,
             },
-            ResizeMode::Letterbox => {
+            Resize::Letterbox => {
                 let s = (out_w as f64 / frame_w as f64).min(out_h as f64 / frame_h as f64);
                 let w = ((frame_w as f64 * s).round() as usize).clamp(1, out_w);
                 let h = ((frame_h as f64 * s).round() as usize).clamp(1, out_h);
@@ -469,6 +411,8 @@ fn taps(in_n: usize, out_n: usize) -> Vec<Tap> {
 #[derive(Clone, Debug)]
 struct Plan {
     key: (usize, usize, PixelFormat),
+    /// Bytes per pixel of the format.
+    bpp: usize,
     content: ContentBox,
     transform: Transform,
     /// Per content column: offset of the left source pixel in the blended row, and the
@@ -487,22 +431,22 @@ struct Plan {
 }
 
 impl Plan {
-    fn new(image: &ImageView<'_>, config: &PreprocessConfig) -> Self {
-        let bpp = image.format.bytes_per_pixel();
+    fn new(image: &ImageView<'_>, config: &PreprocessConfig) -> Result<Self> {
+        let (bpp, rgb) = packed_layout(image.format)?;
         let content = ContentBox::new(image.width, image.height, config);
         let xs = taps(image.width, content.w)
             .into_iter()
             .map(|t| (t.i0 * bpp, t.f))
             .collect();
         let ys = taps(image.height, content.h);
-        let rgb = image.format.rgb_offsets();
         let plane0 = match config.color_order {
             ColorOrder::Rgb => rgb[0],
             ColorOrder::Bgr => rgb[2],
         };
         let (inv_std, pad) = (config.inv_std(), config.pad());
-        Plan {
+        Ok(Plan {
             key: (image.width, image.height, image.format),
+            bpp,
             content,
             transform: content.transform(image.width, image.height),
             xs,
@@ -512,7 +456,7 @@ impl Plan {
             mean: config.mean,
             inv_std,
             pad,
-        }
+        })
     }
 }
 
@@ -569,14 +513,13 @@ impl Preprocessor {
         let plan = match &mut self.plan {
             Some(plan) if plan.key == key => plan,
             slot => {
-                let plan = Plan::new(image, cfg);
+                let plan = Plan::new(image, cfg)?;
                 // One spare pixel past the end: see `Plan::xs`.
-                self.row
-                    .resize((image.width + 1) * image.format.bytes_per_pixel(), 0.0);
+                self.row.resize((image.width + 1) * plan.bpp, 0.0);
                 slot.insert(plan)
             }
         };
-        match image.format.bytes_per_pixel() {
+        match plan.bpp {
             3 => dispatch::<3>(image, plan, cfg, &mut self.row, out),
             _ => dispatch::<4>(image, plan, cfg, &mut self.row, out),
         }
@@ -723,76 +666,4 @@ fn resize_normalize<const BPP: usize>(
 
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn taps_identity_and_halving() {
-        // Same size: every output pixel sits exactly on its source pixel.
-        for (d, t) in taps(4, 4).iter().enumerate() {
-            assert_eq!((t.i0, t.f), (d, 0.0));
-        }
-        // 4 -> 2: centres at 0.5 and 2.5.
-        let t = taps(4, 2);
-        assert_eq!((t[0].i0, t[0].i1, t[0].f), (0, 1, 0.5));
-        assert_eq!((t[1].i0, t[1].i1, t[1].f), (2, 3, 0.5));
-        // 2 -> 4: clamped at both edges.
-        let t = taps(2, 4);
-        assert_eq!((t[0].i0, t[0].f), (0, 0.0));
-        assert_eq!((t[1].i0, t[1].f), (0, 0.25));
-        assert_eq!((t[2].i0, t[2].f), (0, 0.75));
-        assert_eq!((t[3].i0, t[3].i1, t[3].f), (1, 1, 0.0));
-    }
-
-    #[test]
-    fn avx2_and_baseline_paths_are_bit_identical() {
-        let (w, h) = (53, 31);
-        let data: Vec<u8> = (0..w * h * 4).map(|i| (i * 7919 % 253) as u8).collect();
-        for (format, resize) in [
-            (PixelFormat::Rgb, ResizeMode::Stretch),
-            (PixelFormat::Bgrx, ResizeMode::Letterbox),
-        ] {
-            let bpp = format.bytes_per_pixel();
-            let view = ImageView::packed(&data[..w * h * bpp], w, h, format).unwrap();
-            let mut cfg = PreprocessConfig::nanodet_416();
-            (cfg.width, cfg.height, cfg.resize) = (40, 24, resize);
-            let plan = Plan::new(&view, &cfg);
-            let mut row = vec![0.0; (w + 1) * bpp];
-            let (mut a, mut b) = (vec![0.0; cfg.tensor_len()], vec![1.0; cfg.tensor_len()]);
-            if bpp == 3 {
-                dispatch::<3>(&view, &plan, &cfg, &mut row, &mut a);
-                resize_normalize::<3>(&view, &plan, &cfg, &mut row, &mut b);
-            } else {
-                dispatch::<4>(&view, &plan, &cfg, &mut row, &mut a);
-                resize_normalize::<4>(&view, &plan, &cfg, &mut row, &mut b);
-            }
-            assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()));
-        }
-    }
-
-    #[test]
-    fn letterbox_content_box() {
-        let mut cfg = PreprocessConfig::nanodet_416();
-        cfg.resize = ResizeMode::Letterbox;
-        let cb = ContentBox::new(1280, 720, &cfg);
-        assert_eq!(
-            cb,
-            ContentBox {
-                x: 0,
-                y: 91,
-                w: 416,
-                h: 234
-            }
-        );
-        let cb = ContentBox::new(100, 400, &cfg);
-        assert_eq!(
-            cb,
-            ContentBox {
-                x: 156,
-                y: 0,
-                w: 104,
-                h: 416
-            }
-        );
-    }
-}
+mod tests;

@@ -11,7 +11,7 @@
 //! calls are serialised. A detector that fails stops the runner with its error kept for inspection; the bus (and every
 //! other consumer) is untouched.
 
-use crate::preprocess::{ImageView, PixelFormat};
+use crate::preprocess::ImageView;
 use crate::session::{OnnxDetector, Timings};
 use crate::{Detection, Error, Result};
 use std::collections::VecDeque;
@@ -86,22 +86,6 @@ fn percentile(v: &VecDeque<u64>, p: f64) -> f64 {
     teebus::percentile(&s, p).map_or(0.0, |us| us as f64 / 1e3)
 }
 
-fn view_format(f: teebus::PixelFormat) -> Result<PixelFormat> {
-    Ok(match f {
-        teebus::PixelFormat::Rgb => PixelFormat::Rgb,
-        teebus::PixelFormat::Bgr => PixelFormat::Bgr,
-        teebus::PixelFormat::Rgba => PixelFormat::Rgba,
-        teebus::PixelFormat::Bgra => PixelFormat::Bgra,
-        teebus::PixelFormat::Rgbx => PixelFormat::Rgbx,
-        teebus::PixelFormat::Bgrx => PixelFormat::Bgrx,
-        other => {
-            return Err(Error::BadFrame {
-                reason: format!("the CPU detector reads packed RGB/BGR frames, not {other}"),
-            })
-        }
-    })
-}
-
 /// Runs one frame: detections scaled from branch pixels back to source pixels.
 fn run_frame(
     detector: &mut OnnxDetector,
@@ -114,7 +98,7 @@ fn run_frame(
         frame.width as usize,
         frame.height as usize,
         frame.stride,
-        view_format(frame.format)?,
+        frame.format,
     )?;
     let out = detector.detect(&view)?;
     let (sx, sy) = (

@@ -20,7 +20,7 @@ use crate::decode::{
     NanoDetLevels, NanoDetParams,
 };
 use crate::error::{Error, Result};
-use crate::preprocess::{ImageView, PreprocessConfig, Preprocessor, ResizeMode, Transform};
+use crate::preprocess::{ImageView, PreprocessConfig, Preprocessor, Resize, Transform};
 use crate::runtime;
 
 /// Which output format (and decoder) a model has.
@@ -349,8 +349,8 @@ impl OnnxDetector {
                 // Stretch: ask for boxes in frame pixels directly, as the deploy format intends.
                 // Letterbox: boxes in model-input pixels, mapped back through the transform.
                 let (sizes, to_frame) = match self.config.preprocess.resize {
-                    ResizeMode::Stretch => ([image.width, image.height], Transform::identity()),
-                    ResizeMode::Letterbox => ([w, h], transform),
+                    Resize::Stretch => ([image.width, image.height], Transform::identity()),
+                    Resize::Letterbox => ([w, h], transform),
                 };
                 let outputs = run_session(&mut self.session, &self.input, w, h, Some(sizes))?;
                 let t2 = Instant::now();

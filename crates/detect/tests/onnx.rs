@@ -8,7 +8,7 @@ mod common;
 use std::path::{Path, PathBuf};
 
 use detect::{
-    DetectorConfig, Engine, Error, ImageView, OnnxDetector, PixelFormat, ResizeMode, TensorData,
+    DetectorConfig, Engine, Error, ImageView, OnnxDetector, PixelFormat, Resize, TensorData,
 };
 
 fn coco_names() -> Vec<String> {
@@ -32,7 +32,7 @@ fn iou(a: [f32; 4], b: [f32; 4]) -> f32 {
     inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter)
 }
 
-fn nanodet(resize: ResizeMode) -> OnnxDetector {
+fn nanodet(resize: Resize) -> OnnxDetector {
     let mut cfg = DetectorConfig::nanodet_coco_416();
     cfg.preprocess.resize = resize;
     OnnxDetector::load(common::nanodet_model(), cfg).unwrap()
@@ -73,10 +73,10 @@ fn nanodet_finds_the_labelled_objects() {
     if common::runtime("nanodet_finds_the_labelled_objects").is_none() {
         return;
     }
-    for resize in [ResizeMode::Stretch, ResizeMode::Letterbox] {
+    for resize in [Resize::Stretch, Resize::Letterbox] {
         let mut det = nanodet(resize);
         for &(photo, label, truth, letterbox_ok) in LABELS {
-            if resize == ResizeMode::Letterbox && !letterbox_ok {
+            if resize == Resize::Letterbox && !letterbox_ok {
                 continue;
             }
             let (rgb, w, h) = common::photo(photo);
@@ -103,8 +103,8 @@ fn nanodet_matches_the_numpy_reference_pipeline() {
         return;
     }
     let expected = common::json("nanodet_expected.json");
-    let mut stretch = nanodet(ResizeMode::Stretch);
-    let mut letterbox = nanodet(ResizeMode::Letterbox);
+    let mut stretch = nanodet(Resize::Stretch);
+    let mut letterbox = nanodet(Resize::Letterbox);
     for (case, e) in expected["cases"].as_object().unwrap() {
         let (rgb, w, h) = common::photo(e["photo"].as_str().unwrap());
         let det = match e["resize"].as_str().unwrap() {
@@ -149,7 +149,7 @@ fn detector_is_reusable_and_send() {
     if common::runtime("detector_is_reusable_and_send").is_none() {
         return;
     }
-    let mut det = nanodet(ResizeMode::Stretch);
+    let mut det = nanodet(Resize::Stretch);
     let (rgb, w, h) = common::photo("astronaut");
     let view = ImageView::packed(&rgb, w, h, PixelFormat::Rgb).unwrap();
     let first = det.detect(&view).unwrap();
@@ -172,7 +172,7 @@ fn run_raw_returns_the_six_nanodet_outputs() {
     if common::runtime("run_raw_returns_the_six_nanodet_outputs").is_none() {
         return;
     }
-    let mut det = nanodet(ResizeMode::Stretch);
+    let mut det = nanodet(Resize::Stretch);
     assert_eq!(det.input_name(), "input_1:0");
     let raw = det.run_raw(&vec![0.0; 3 * 416 * 416]).unwrap();
     let mut shapes: Vec<Vec<i64>> = raw.iter().map(|r| r.shape.clone()).collect();
@@ -318,7 +318,7 @@ fn rtdetr_raw_outputs_and_letterbox() {
     }
     // Letterbox: boxes come back in model pixels and are mapped into the frame.
     let mut lb = cfg;
-    lb.preprocess.resize = ResizeMode::Letterbox;
+    lb.preprocess.resize = Resize::Letterbox;
     lb.score_threshold = 0.0;
     let mut det = OnnxDetector::load(&model, lb).unwrap();
     let (rgb, w, h) = common::photo("coffee");
@@ -339,7 +339,7 @@ fn score_threshold_changes_from_the_next_frame() {
     if common::runtime("score_threshold_changes_from_the_next_frame").is_none() {
         return;
     }
-    let mut det = nanodet(ResizeMode::Stretch);
+    let mut det = nanodet(Resize::Stretch);
     let (rgb, w, h) = common::photo("grace_hopper");
     let view = ImageView::packed(&rgb, w, h, PixelFormat::Rgb).unwrap();
     let default = det.detect(&view).unwrap().detections;

@@ -6,8 +6,8 @@ mod common;
 
 use common::assert_close;
 use detect::{
-    preprocess, ColorOrder, Error, ImageView, PixelFormat, PreprocessConfig, Preprocessor,
-    ResizeMode, Transform,
+    preprocess, ColorOrder, Error, ImageView, PixelFormat, PreprocessConfig, Preprocessor, Resize,
+    Transform,
 };
 
 const ALL_FORMATS: [PixelFormat; 6] = [
@@ -20,13 +20,13 @@ const ALL_FORMATS: [PixelFormat; 6] = [
 ];
 
 /// Raw values out: scale 1, mean 0, std 1, RGB planes.
-fn raw(width: usize, height: usize, resize: ResizeMode) -> PreprocessConfig {
+fn raw(width: usize, height: usize, resize: Resize) -> PreprocessConfig {
     PreprocessConfig::raw(width, height, resize)
 }
 
 /// Packs `rgb` (w x h x 3) into `format` with `extra` junk bytes at the end of each row.
 fn pack(rgb: &[[u8; 3]], w: usize, format: PixelFormat, extra: usize) -> (Vec<u8>, usize) {
-    let bpp = format.bytes_per_pixel();
+    let bpp = format.channels().unwrap();
     let stride = w * bpp + extra;
     let h = rgb.len() / w;
     let mut data = vec![0xAB; stride * h];
@@ -41,6 +41,7 @@ fn pack(rgb: &[[u8; 3]], w: usize, format: PixelFormat, extra: usize) -> (Vec<u8
             PixelFormat::Bgra => &[b, g, r, 0x22],
             PixelFormat::Rgbx => &[r, g, b, 0x33],
             PixelFormat::Bgrx => &[b, g, r, 0x44],
+            other => panic!("{other} is not a packed colour format"),
         };
         data[o..o + bpp].copy_from_slice(bytes);
     }
@@ -85,7 +86,7 @@ fn same_size_is_a_copy_in_every_format_and_stride() {
     let rgb: Vec<[u8; 3]> = (0..w * h)
         .map(|i| [(10 * i) as u8, (100 + i) as u8, (200 + i) as u8])
         .collect();
-    let cfg = raw(w, h, ResizeMode::Stretch);
+    let cfg = raw(w, h, Resize::Stretch);
     for format in ALL_FORMATS {
         for extra in [0, 1, 5] {
             let (data, stride) = pack(&rgb, w, format, extra);
@@ -106,7 +107,7 @@ fn same_size_is_a_copy_in_every_format_and_stride() {
 fn downscale_averages_neighbours() {
     // 4 -> 2: sample centres at 0.5 and 2.5.
     let rgb = gray_row(&[0, 10, 20, 30]);
-    let cfg = raw(2, 1, ResizeMode::Stretch);
+    let cfg = raw(2, 1, Resize::Stretch);
     let (out, t) = run(&rgb, 4, 1, &cfg);
     assert_rows(&plane(&out, &cfg, 0), &[&[5.0, 25.0]]);
     assert_eq!((t.scale_x, t.scale_y), (0.5, 1.0));
@@ -116,7 +117,7 @@ fn downscale_averages_neighbours() {
 fn upscale_interpolates_and_clamps_edges() {
     // 2 -> 4: centres at -0.25 (clamped to 0), 0.25, 0.75, 1.25 (clamped to 1).
     let rgb = gray_row(&[0, 100]);
-    let cfg = raw(4, 1, ResizeMode::Stretch);
+    let cfg = raw(4, 1, Resize::Stretch);
     let (out, _) = run(&rgb, 2, 1, &cfg);
     assert_rows(&plane(&out, &cfg, 0), &[&[0.0, 25.0, 75.0, 100.0]]);
     // Green is v / 2 = [0, 50], blue 255 - v = [255, 155].
@@ -128,7 +129,7 @@ fn upscale_interpolates_and_clamps_edges() {
 fn two_by_two_to_three_by_three() {
     // Centres at -1/6 (-> 0), 1/2, 7/6 (-> 1) on both axes.
     let rgb = gray_row(&[0, 60, 120, 180]);
-    let cfg = raw(3, 3, ResizeMode::Stretch);
+    let cfg = raw(3, 3, Resize::Stretch);
     let (out, _) = run(&rgb, 2, 2, &cfg);
     assert_rows(
         &plane(&out, &cfg, 0),
@@ -143,7 +144,7 @@ fn two_by_two_to_three_by_three() {
 #[test]
 fn letterbox_wide_frame_pads_top_and_bottom() {
     let rgb = gray_row(&[1, 2, 3, 4, 5, 6, 7, 8]);
-    let mut cfg = raw(4, 4, ResizeMode::Letterbox);
+    let mut cfg = raw(4, 4, Resize::Letterbox);
     cfg.pad_value = 7;
     let (out, t) = run(&rgb, 4, 2, &cfg);
     assert_eq!(
@@ -169,7 +170,7 @@ fn letterbox_wide_frame_pads_top_and_bottom() {
 #[test]
 fn letterbox_tall_frame_pads_left_and_right() {
     let rgb = gray_row(&[1, 2, 3, 4, 5, 6, 7, 8]);
-    let mut cfg = raw(4, 4, ResizeMode::Letterbox);
+    let mut cfg = raw(4, 4, Resize::Letterbox);
     cfg.pad_value = 9;
     let (out, t) = run(&rgb, 2, 4, &cfg);
     assert_eq!((t.pad_x, t.pad_y, t.scale_x), (1.0, 0.0, 1.0));
@@ -189,7 +190,7 @@ fn letterbox_downscale_maps_back_to_frame() {
     // 8x4 into 4x4: s = 0.5, content 4x2 at rows 1..3; each sample averages a 2x2 block.
     let values: Vec<u8> = (0..32).map(|i| i * 4).collect();
     let rgb = gray_row(&values);
-    let cfg = raw(4, 4, ResizeMode::Letterbox);
+    let cfg = raw(4, 4, Resize::Letterbox);
     let (out, t) = run(&rgb, 8, 4, &cfg);
     let block = |bx: usize, by: usize| {
         let v = |x: usize, y: usize| f32::from(values[y * 8 + x]);
@@ -217,7 +218,7 @@ fn normalisation_and_channel_order() {
         scale: 2.0,
         mean: [1.0, 2.0, 3.0],
         std: [2.0, 4.0, 8.0],
-        resize: ResizeMode::Letterbox,
+        resize: Resize::Letterbox,
         pad_value: 5,
     };
     let (out, t) = run(&rgb, 1, 1, &cfg);
@@ -245,7 +246,7 @@ fn every_format_and_stride_gives_identical_tensors() {
             [v as u8, (v >> 8) as u8, (v >> 16) as u8]
         })
         .collect();
-    for resize in [ResizeMode::Stretch, ResizeMode::Letterbox] {
+    for resize in [Resize::Stretch, Resize::Letterbox] {
         for order in [ColorOrder::Rgb, ColorOrder::Bgr] {
             let mut cfg = PreprocessConfig::nanodet_416();
             (
@@ -271,7 +272,7 @@ fn every_format_and_stride_gives_identical_tensors() {
 
 #[test]
 fn preprocessor_reuses_and_rebuilds_its_plan() {
-    let cfg = raw(5, 4, ResizeMode::Letterbox);
+    let cfg = raw(5, 4, Resize::Letterbox);
     let mut pre = Preprocessor::new(cfg.clone()).unwrap();
     let mut out = vec![0.0; cfg.tensor_len()];
     for (w, h) in [(7, 3), (7, 3), (3, 9), (7, 3)] {
@@ -295,7 +296,7 @@ fn inconsistent_frames_and_configs_are_typed_errors() {
     // A view with public fields edited after construction is checked again.
     let mut view = ImageView::packed(&data, 4, 2, PixelFormat::Rgb).unwrap();
     view.height = 5;
-    let cfg = raw(2, 2, ResizeMode::Stretch);
+    let cfg = raw(2, 2, Resize::Stretch);
     let mut out = vec![0.0; cfg.tensor_len()];
     assert!(matches!(
         preprocess(&view, &cfg, &mut out),
@@ -344,10 +345,7 @@ fn config_from_json(c: &serde_json::Value) -> PreprocessConfig {
         scale: f("scale"),
         mean: arr("mean"),
         std: arr("std"),
-        resize: match c["resize"].as_str().unwrap() {
-            "letterbox" => ResizeMode::Letterbox,
-            _ => ResizeMode::Stretch,
-        },
+        resize: Resize::parse(c["resize"].as_str().unwrap()).unwrap(),
         pad_value: c["pad_value"].as_u64().unwrap() as u8,
     }
 }
@@ -392,5 +390,23 @@ fn matches_the_numpy_reference_on_real_photos() {
                 "{name} plane {c} mean {mean} vs {m}"
             );
         }
+    }
+}
+
+#[test]
+fn formats_that_are_not_packed_colour_are_refused_by_name() {
+    let data = vec![0u8; 64];
+    for format in PixelFormat::ALL {
+        let r = ImageView::new(&data, 4, 4, 4, format);
+        if ALL_FORMATS.contains(&format) {
+            continue;
+        }
+        match r {
+            Err(Error::BadFrame { reason }) => {
+                assert!(reason.contains(format.as_str()), "{reason}")
+            }
+            other => panic!("{format}: expected BadFrame, got {other:?}"),
+        }
+        assert!(ImageView::packed(&data, 4, 4, format).is_err(), "{format}");
     }
 }

@@ -25,7 +25,7 @@ use common::{
 };
 use cudarc::driver::{result, sys};
 use nvmm::reference::{preprocess, preprocess_f16};
-use nvmm::{DType, Gpu, PreprocessParams, Preprocessor, ResizeMode, Stream, SurfaceFormat};
+use nvmm::{DType, Gpu, PixelFormat, PreprocessParams, Preprocessor, Resize, Stream};
 
 struct Args {
     bench_only: bool,
@@ -101,7 +101,7 @@ fn correctness(gpu: &Gpu, json: &mut serde_json::Value) -> usize {
     let mut build = None;
     for name in common::PHOTOS {
         let (rgb, w, h) = common::photo(name);
-        for format in SurfaceFormat::ALL {
+        for format in nvmm::KERNEL_FORMATS {
             let p = Packed::new(&rgb, w, h, format, 48);
             let buf = DevBuf::upload(gpu, &p.bytes);
             let surface = surface_of(&p, &buf, gpu.ordinal() as u32);
@@ -132,12 +132,12 @@ fn correctness(gpu: &Gpu, json: &mut serde_json::Value) -> usize {
                 failures += usize::from(!ok);
                 println!(
                     "{name:<13} {:<6} {pname:<22} {err:>12.3e} {ulp:>9} {:>14}{}",
-                    format.name(),
+                    format.as_str(),
                     vs_detect.map_or("n/a (NV12)".into(), |d| format!("{d:.3e}")),
                     if ok { "" } else { "  FAIL" }
                 );
                 rows.push(serde_json::json!({
-                    "photo": name, "format": format.name(), "input": pname,
+                    "photo": name, "format": format.as_str(), "input": pname,
                     "fp32_max_abs_err": err, "fp16_max_ulp": ulp, "reference_vs_detect": vs_detect, "ok": ok,
                 }));
             }
@@ -224,12 +224,12 @@ fn timing(gpu: &Gpu, iters: usize, json: &mut serde_json::Value) {
         "format", "resize", "dtype", "L2-warm us", "L2-cold us", "cold/floor"
     );
     for (format, resize, dtype) in [
-        (SurfaceFormat::Rgba, ResizeMode::Stretch, DType::F32),
-        (SurfaceFormat::Rgba, ResizeMode::Letterbox, DType::F32),
-        (SurfaceFormat::Rgba, ResizeMode::Stretch, DType::F16),
-        (SurfaceFormat::Bgrx, ResizeMode::Stretch, DType::F32),
-        (SurfaceFormat::Rgb, ResizeMode::Stretch, DType::F32),
-        (SurfaceFormat::Nv12, ResizeMode::Stretch, DType::F32),
+        (PixelFormat::Rgba, Resize::Stretch, DType::F32),
+        (PixelFormat::Rgba, Resize::Letterbox, DType::F32),
+        (PixelFormat::Rgba, Resize::Stretch, DType::F16),
+        (PixelFormat::Bgrx, Resize::Stretch, DType::F32),
+        (PixelFormat::Rgb, Resize::Stretch, DType::F32),
+        (PixelFormat::Nv12, Resize::Stretch, DType::F32),
     ] {
         let p = Packed::new(&rgb, w, h, format, 0);
         // 8 copies of the frame (8 x 8.3 MB > 50 MB L2) so rotating through them reads DRAM.
@@ -248,7 +248,7 @@ fn timing(gpu: &Gpu, iters: usize, json: &mut serde_json::Value) {
         let floor_us = traffic / nominal_bw * 1e6;
         println!(
             "{:<8} {:<10} {:<5} {:>12.2} {:>12.2} {:>10.2} {:>10.2}",
-            format.name(),
+            format.as_str(),
             format!("{resize:?}"),
             format!("{dtype:?}"),
             warm * 1e3,
@@ -257,14 +257,14 @@ fn timing(gpu: &Gpu, iters: usize, json: &mut serde_json::Value) {
             submit * 1e3
         );
         rows.push(serde_json::json!({
-            "format": format.name(), "resize": format!("{resize:?}"), "dtype": format!("{dtype:?}"),
+            "format": format.as_str(), "resize": format!("{resize:?}"), "dtype": format!("{dtype:?}"),
             "l2_warm_us": warm * 1e3, "l2_cold_us": cold * 1e3, "host_submit_us": submit * 1e3,
         }));
     }
 
     // Baseline: the CPU tier's preprocessing of the same frame (RGBA -> 640x640 fp32), which
     // the zero-copy tier replaces (and which would still need the tensor uploaded).
-    let p = Packed::new(&rgb, w, h, SurfaceFormat::Rgba, 0);
+    let p = Packed::new(&rgb, w, h, PixelFormat::Rgba, 0);
     let view =
         detect::ImageView::new(&p.bytes, w, h, p.pitch[0], detect::PixelFormat::Rgba).unwrap();
     let cfg = PreprocessParams::rtdetr_640().config;

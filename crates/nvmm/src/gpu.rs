@@ -24,7 +24,8 @@ use crate::error::{Error, Result};
 use crate::kernel::{KernelArgs, BLOCK, KERNEL_NAME};
 use crate::nvrtc;
 use crate::params::{ContentBox, DType, PreprocessParams, Transform};
-use crate::surface::{GpuSurface, SurfaceFormat};
+use crate::surface::{bytes_per_pixel, GpuSurface};
+use teebus::PixelFormat;
 
 /// Runs a cudarc call, mapping its error and any panic (a missing library or symbol) to
 /// [`Error::Cuda`] naming `what`.
@@ -558,20 +559,20 @@ impl Preprocessor {
         bytes: &[u8],
         width: usize,
         height: usize,
-        format: SurfaceFormat,
+        format: PixelFormat,
         stream: Stream,
     ) -> Result<&DeviceTensor> {
-        if format == SurfaceFormat::Nv12 {
+        if format == PixelFormat::Nv12 {
             return Err(Error::Unsupported(
                 "run_host takes packed frames (not NV12)".into(),
             ));
         }
-        let pitch = width * format.bytes_per_pixel();
+        let pitch = width * bytes_per_pixel(format)?;
         if bytes.len() != pitch * height || bytes.is_empty() {
             return Err(Error::BadSurface(format!(
                 "{} bytes for a {width}x{height} {} frame (want {})",
                 bytes.len(),
-                format.name(),
+                format.as_str(),
                 pitch * height
             )));
         }
@@ -625,10 +626,10 @@ impl Preprocessor {
             )));
         }
         self.gpu.bind()?;
-        for plane in 0..surface.format().num_planes() {
+        for plane in 0..surface.format().planes() {
             check_extent(surface, plane)?;
         }
-        let planes = surface.format().num_planes();
+        let planes = surface.format().planes();
         let pitch: Vec<usize> = (0..planes).map(|i| surface.pitch(i)).collect();
         let mut args = KernelArgs::new(
             surface.width(),
@@ -638,7 +639,7 @@ impl Preprocessor {
             &self.params,
         )?;
         args.src = surface.plane_ptr(0);
-        if surface.format() == SurfaceFormat::Nv12 {
+        if surface.format() == PixelFormat::Nv12 {
             args.src_uv = surface.plane_ptr(1);
         }
         let (gpu, bytes) = (&self.gpu, self.output.buffer.bytes);

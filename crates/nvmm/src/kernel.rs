@@ -6,7 +6,8 @@
 
 use crate::error::Result;
 use crate::params::{ColorOrder, ContentBox, DType, PreprocessParams};
-use crate::surface::{check_geometry, SurfaceFormat};
+use crate::surface::{check_geometry, kernel_code};
+use teebus::PixelFormat;
 
 /// CUDA C source of the kernel (compiled at run time by NVRTC).
 pub const KERNEL_SOURCE: &str = include_str!("kernel.cu");
@@ -54,7 +55,7 @@ impl KernelArgs {
     pub fn new(
         width: usize,
         height: usize,
-        format: SurfaceFormat,
+        format: PixelFormat,
         pitch: &[usize],
         params: &PreprocessParams,
     ) -> Result<Self> {
@@ -69,7 +70,7 @@ impl KernelArgs {
             in_h: height as i32,
             pitch: pitch[0] as i32,
             pitch_uv: pitch.get(1).copied().unwrap_or(0) as i32,
-            format: format.kernel_code(),
+            format: kernel_code(format)?,
             out_w: params.width as i32,
             out_h: params.height as i32,
             box_x: cb.x as i32,

@@ -27,7 +27,7 @@
 //!
 //! ## Example
 //! ```no_run
-//! use nvmm::{Gpu, GpuSurface, PreprocessParams, Preprocessor, Stream, SurfaceFormat};
+//! use nvmm::{Gpu, GpuSurface, PreprocessParams, Preprocessor, Stream, PixelFormat};
 //!
 //! # fn frame_from_the_pipeline() -> (u64, usize) { (0, 0) }
 //! let gpu = match Gpu::open(0) {
@@ -42,7 +42,7 @@
 //! let (device_ptr, pitch) = frame_from_the_pipeline();
 //! // SAFETY: the mapped frame stays valid until the stream has been synchronised.
 //! let surface =
-//!     unsafe { GpuSurface::packed(device_ptr, 1920, 1080, pitch, SurfaceFormat::Rgba, 0)? };
+//!     unsafe { GpuSurface::packed(device_ptr, 1920, 1080, pitch, PixelFormat::Rgba, 0)? };
 //! let tensor = pre.run(&surface, Stream::DEFAULT)?;
 //! let dlpack = tensor.to_dlpack(); // hand to torch.from_dlpack via a capsule
 //! # drop(dlpack);
@@ -52,10 +52,10 @@
 //! The CPU reference runs anywhere:
 //! ```
 //! use nvmm::reference::{preprocess, HostFrame};
-//! use nvmm::{PreprocessParams, SurfaceFormat};
+//! use nvmm::{PreprocessParams, PixelFormat};
 //!
 //! let pixels = [255u8, 0, 0, 0, 0, 255]; // a 2x1 RGB frame: red, blue
-//! let frame = HostFrame::packed(&pixels, 2, 1, 6, SurfaceFormat::Rgb)?;
+//! let frame = HostFrame::packed(&pixels, 2, 1, 6, PixelFormat::Rgb)?;
 //! let mut params = PreprocessParams::rtdetr_640();
 //! (params.width, params.height) = (2, 1);
 //! let t = preprocess(&frame, &params)?;
@@ -79,7 +79,6 @@ pub use gpu::{
     devices, driver_present, DeviceInfo, DeviceTensor, Gpu, KernelBuild, Preprocessor, Stream,
     MAX_OUTPUTS,
 };
-pub use params::{
-    ColorOrder, ContentBox, DType, PreprocessConfig, PreprocessParams, ResizeMode, Transform,
-};
-pub use surface::{GpuSurface, SurfaceFormat};
+pub use params::{ColorOrder, ContentBox, DType, PreprocessConfig, PreprocessParams, Transform};
+pub use surface::{bytes_per_pixel, GpuSurface, KERNEL_FORMATS};
+pub use teebus::{PixelFormat, Resize};

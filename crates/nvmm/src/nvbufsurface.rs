@@ -20,7 +20,8 @@
 use std::ffi::c_void;
 
 use crate::error::{Error, Result};
-use crate::surface::{GpuSurface, SurfaceFormat};
+use crate::surface::{plane_size, GpuSurface};
+use teebus::PixelFormat;
 
 /// Planes per buffer in the header's fixed arrays.
 pub const NVBUF_MAX_PLANES: usize = 4;
@@ -207,16 +208,16 @@ impl NvBufSurface {
     }
 }
 
-/// The [`SurfaceFormat`] of an `NvBufSurfaceColorFormat`, if the kernel reads it.
-pub fn surface_format(color_format: u32) -> Option<SurfaceFormat> {
+/// The [`PixelFormat`] of an `NvBufSurfaceColorFormat`, if the kernel reads it.
+pub fn surface_format(color_format: u32) -> Option<PixelFormat> {
     Some(match color_format {
-        color_format::NV12 => SurfaceFormat::Nv12,
-        color_format::RGBA => SurfaceFormat::Rgba,
-        color_format::BGRA => SurfaceFormat::Bgra,
-        color_format::RGBX => SurfaceFormat::Rgbx,
-        color_format::BGRX => SurfaceFormat::Bgrx,
-        color_format::RGB => SurfaceFormat::Rgb,
-        color_format::BGR => SurfaceFormat::Bgr,
+        color_format::NV12 => PixelFormat::Nv12,
+        color_format::RGBA => PixelFormat::Rgba,
+        color_format::BGRA => PixelFormat::Bgra,
+        color_format::RGBX => PixelFormat::Rgbx,
+        color_format::BGRX => PixelFormat::Bgrx,
+        color_format::RGB => PixelFormat::Rgb,
+        color_format::BGR => PixelFormat::Bgr,
         _ => return None,
     })
 }
@@ -279,11 +280,11 @@ impl GpuSurface {
             ))
         })?;
         let pp = &params.plane_params;
-        let planes = format.num_planes();
+        let planes = format.planes();
         if (pp.num_planes as usize) < planes {
             return Err(Error::BadSurface(format!(
                 "{} needs {planes} planes, planeParams.num_planes is {}",
-                format.name(),
+                format.as_str(),
                 pp.num_planes
             )));
         }
@@ -293,7 +294,7 @@ impl GpuSurface {
         if params.data_size != 0 {
             for i in 0..planes {
                 let (row, rows) =
-                    format.plane_size(i, params.width as usize, params.height as usize);
+                    plane_size(format, i, params.width as usize, params.height as usize);
                 let end = offset[i] as usize + pitch[i] * rows.saturating_sub(1) + row;
                 if end > params.data_size as usize {
                     return Err(Error::BadSurface(format!(
@@ -372,9 +373,9 @@ mod tests {
 
     #[test]
     fn colour_formats() {
-        assert_eq!(surface_format(19), Some(SurfaceFormat::Rgba));
-        assert_eq!(surface_format(24), Some(SurfaceFormat::Bgrx));
-        assert_eq!(surface_format(6), Some(SurfaceFormat::Nv12));
+        assert_eq!(surface_format(19), Some(PixelFormat::Rgba));
+        assert_eq!(surface_format(24), Some(PixelFormat::Bgrx));
+        assert_eq!(surface_format(6), Some(PixelFormat::Nv12));
         assert_eq!(surface_format(color_format::NV12_ER), None);
         assert_eq!(surface_format(color_format::INVALID), None);
     }
@@ -425,11 +426,11 @@ mod tests {
         let a = unsafe { GpuSurface::from_nvbufsurface_bytes(&bytes, 0) }.expect("entry 0");
         assert_eq!(
             (a.width(), a.height(), a.format()),
-            (64, 48, SurfaceFormat::Rgba)
+            (64, 48, PixelFormat::Rgba)
         );
         assert_eq!((a.device_ptr(), a.pitch(0)), (0x7000_0000, 256));
         let b = unsafe { GpuSurface::from_nvbufsurface_bytes(&bytes, 1) }.expect("entry 1");
-        assert_eq!(b.format(), SurfaceFormat::Nv12);
+        assert_eq!(b.format(), PixelFormat::Nv12);
         assert_eq!(b.plane_ptr(1), 0x7100_0000 + 128 * 48);
         assert_eq!(b.pitch(1), 128);
         // Misaligned bytes read the same.

@@ -6,7 +6,7 @@
 use crate::error::{Error, Result};
 
 // The same parameter types as the CPU tier (one manifest configures either tier).
-pub use detect::{ColorOrder, ContentBox, PreprocessConfig, ResizeMode, Transform};
+pub use detect::{ColorOrder, ContentBox, PreprocessConfig, Transform};
 
 /// Element type of the output tensor.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]

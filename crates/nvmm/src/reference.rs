@@ -31,7 +31,8 @@
 use crate::error::{Error, Result};
 use crate::kernel::KernelArgs;
 use crate::params::{DType, PreprocessParams};
-use crate::surface::{check_geometry, SurfaceFormat};
+use crate::surface::{check_geometry, plane_size};
+use teebus::PixelFormat;
 
 /// BT.601 limited-range YCbCr -> RGB coefficients (see the module docs).
 pub mod bt601 {
@@ -54,7 +55,7 @@ pub struct HostFrame<'a> {
     pitch: [usize; 2],
     width: usize,
     height: usize,
-    format: SurfaceFormat,
+    format: PixelFormat,
 }
 
 impl<'a> HostFrame<'a> {
@@ -68,9 +69,9 @@ impl<'a> HostFrame<'a> {
         width: usize,
         height: usize,
         pitch: usize,
-        format: SurfaceFormat,
+        format: PixelFormat,
     ) -> Result<Self> {
-        if format == SurfaceFormat::Nv12 {
+        if format == PixelFormat::Nv12 {
             return Err(Error::Unsupported(
                 "NV12 has two planes: use HostFrame::nv12".into(),
             ));
@@ -95,7 +96,7 @@ impl<'a> HostFrame<'a> {
             [y_pitch, uv_pitch],
             width,
             height,
-            SurfaceFormat::Nv12,
+            PixelFormat::Nv12,
         )
     }
 
@@ -104,17 +105,17 @@ impl<'a> HostFrame<'a> {
         pitch: [usize; 2],
         width: usize,
         height: usize,
-        format: SurfaceFormat,
+        format: PixelFormat,
     ) -> Result<Self> {
-        check_geometry(width, height, format, &pitch[..format.num_planes()])?;
-        for (i, plane) in planes.iter().enumerate().take(format.num_planes()) {
-            let (row, rows) = format.plane_size(i, width, height);
+        check_geometry(width, height, format, &pitch[..format.planes()])?;
+        for (i, plane) in planes.iter().enumerate().take(format.planes()) {
+            let (row, rows) = plane_size(format, i, width, height);
             let needed = pitch[i] * (rows - 1) + row;
             if plane.len() < needed {
                 return Err(Error::BadSurface(format!(
                     "plane {i} holds {} bytes, a {width}x{height} {} frame with pitch {} needs {needed}",
                     plane.len(),
-                    format.name(),
+                    format.as_str(),
                     pitch[i]
                 )));
             }
@@ -139,7 +140,7 @@ impl<'a> HostFrame<'a> {
     }
 
     /// Pixel format.
-    pub fn format(&self) -> SurfaceFormat {
+    pub fn format(&self) -> PixelFormat {
         self.format
     }
 
@@ -151,16 +152,17 @@ impl<'a> HostFrame<'a> {
     /// RGB of pixel `(x, y)` as floats in `[0, 255]` (NV12 converted as the kernel does).
     #[inline]
     pub fn rgb(&self, x: usize, y: usize) -> [f32; 3] {
-        if self.format == SurfaceFormat::Nv12 {
+        if self.format == PixelFormat::Nv12 {
             let yv = self.planes[0][y * self.pitch[0] + x];
             let o = (y / 2) * self.pitch[1] + (x / 2) * 2;
             return nv12_to_rgb(yv, self.planes[1][o], self.planes[1][o + 1]);
         }
-        let bpp = self.format.bytes_per_pixel();
+        // Packed (checked at construction): bytes per pixel are its channels.
+        let bpp = self.format.channels().unwrap_or(4);
         let p = &self.planes[0][y * self.pitch[0] + x * bpp..][..3];
         let (b0, b1, b2) = (f32::from(p[0]), f32::from(p[1]), f32::from(p[2]));
         match self.format {
-            SurfaceFormat::Bgr | SurfaceFormat::Bgra | SurfaceFormat::Bgrx => [b2, b1, b0],
+            PixelFormat::Bgr | PixelFormat::Bgra | PixelFormat::Bgrx => [b2, b1, b0],
             _ => [b0, b1, b2],
         }
     }
@@ -334,7 +336,7 @@ pub fn preprocess(frame: &HostFrame<'_>, params: &PreprocessParams) -> Result<Ve
         frame.width,
         frame.height,
         frame.format,
-        &frame.pitch[..frame.format.num_planes()],
+        &frame.pitch[..frame.format.planes()],
         params,
     )?;
     let mut out = vec![0f32; params.tensor_len()];
@@ -355,7 +357,7 @@ pub fn preprocess_f16(frame: &HostFrame<'_>, params: &PreprocessParams) -> Resul
         frame.width,
         frame.height,
         frame.format,
-        &frame.pitch[..frame.format.num_planes()],
+        &frame.pitch[..frame.format.planes()],
         &params,
     )?;
     let mut out = vec![0u16; params.tensor_len()];
@@ -409,9 +411,9 @@ mod tests {
     #[test]
     fn frame_bounds_are_checked() {
         let data = [0u8; 11];
-        assert!(HostFrame::packed(&data, 2, 2, 6, SurfaceFormat::Rgb).is_err());
+        assert!(HostFrame::packed(&data, 2, 2, 6, PixelFormat::Rgb).is_err());
         let data = [0u8; 12];
-        assert!(HostFrame::packed(&data, 2, 2, 6, SurfaceFormat::Rgb).is_ok());
+        assert!(HostFrame::packed(&data, 2, 2, 6, PixelFormat::Rgb).is_ok());
         assert!(HostFrame::nv12(&data[..4], 2, &data[..1], 2, 2, 2).is_err());
         assert!(HostFrame::nv12(&data[..4], 2, &data[..2], 2, 2, 2).is_ok());
     }

@@ -9,105 +9,60 @@
 //! check here can prove.
 
 use crate::error::{Error, Result};
+use teebus::PixelFormat;
 
-/// Pixel layouts the preprocessing kernel reads.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum SurfaceFormat {
-    /// 3 bytes: R, G, B.
-    Rgb,
-    /// 3 bytes: B, G, R.
-    Bgr,
-    /// 4 bytes: R, G, B, A (alpha ignored).
-    Rgba,
-    /// 4 bytes: B, G, R, A (alpha ignored).
-    Bgra,
-    /// 4 bytes: R, G, B, padding.
-    Rgbx,
-    /// 4 bytes: B, G, R, padding.
-    Bgrx,
-    /// 8-bit Y plane, then an interleaved U/V plane at half resolution (4:2:0), BT.601
-    /// limited range.
-    Nv12,
+/// The formats the preprocessing kernel reads: the six packed 8-bit colour formats and NV12
+/// (8-bit Y plane, then an interleaved U/V plane at half resolution, BT.601 limited range).
+/// The bus's other formats are refused with [`Error::Unsupported`].
+pub const KERNEL_FORMATS: [PixelFormat; 7] = [
+    PixelFormat::Rgb,
+    PixelFormat::Bgr,
+    PixelFormat::Rgba,
+    PixelFormat::Bgra,
+    PixelFormat::Rgbx,
+    PixelFormat::Bgrx,
+    PixelFormat::Nv12,
+];
+
+/// The kernel's code for a format (`FMT_*` in kernel.cu).
+///
+/// # Errors
+/// [`Error::Unsupported`] for a format the kernel does not read (GRAY8, I420, JPEG).
+pub(crate) fn kernel_code(format: PixelFormat) -> Result<i32> {
+    Ok(match format {
+        PixelFormat::Rgb => 0,
+        PixelFormat::Bgr => 1,
+        PixelFormat::Rgba => 2,
+        PixelFormat::Bgra => 3,
+        PixelFormat::Rgbx => 4,
+        PixelFormat::Bgrx => 5,
+        PixelFormat::Nv12 => 6,
+        other => {
+            return Err(Error::Unsupported(format!(
+                "the preprocessing kernel reads packed RGB/BGR frames and NV12, not {other}"
+            )))
+        }
+    })
 }
 
-impl SurfaceFormat {
-    /// Every format, for tests and tables.
-    pub const ALL: [SurfaceFormat; 7] = [
-        SurfaceFormat::Rgb,
-        SurfaceFormat::Bgr,
-        SurfaceFormat::Rgba,
-        SurfaceFormat::Bgra,
-        SurfaceFormat::Rgbx,
-        SurfaceFormat::Bgrx,
-        SurfaceFormat::Nv12,
-    ];
+/// Bytes per pixel of plane 0 of a format the kernel reads (3, 4, or 1 for NV12's luma).
+///
+/// # Errors
+/// As [`kernel_code`].
+pub fn bytes_per_pixel(format: PixelFormat) -> Result<usize> {
+    kernel_code(format)?;
+    Ok(plane_size(format, 0, 1, 1).0)
+}
 
-    /// Parses GStreamer's names (`RGB`, `BGR`, `RGBA`, `BGRA`, `RGBx`, `BGRx`, `NV12`),
-    /// case-insensitively.
-    pub fn parse(name: &str) -> Option<SurfaceFormat> {
-        Some(match name.to_ascii_lowercase().as_str() {
-            "rgb" => SurfaceFormat::Rgb,
-            "bgr" => SurfaceFormat::Bgr,
-            "rgba" => SurfaceFormat::Rgba,
-            "bgra" => SurfaceFormat::Bgra,
-            "rgbx" => SurfaceFormat::Rgbx,
-            "bgrx" => SurfaceFormat::Bgrx,
-            "nv12" => SurfaceFormat::Nv12,
-            _ => return None,
-        })
-    }
-
-    /// GStreamer's name of the format.
-    pub fn name(self) -> &'static str {
-        match self {
-            SurfaceFormat::Rgb => "RGB",
-            SurfaceFormat::Bgr => "BGR",
-            SurfaceFormat::Rgba => "RGBA",
-            SurfaceFormat::Bgra => "BGRA",
-            SurfaceFormat::Rgbx => "RGBx",
-            SurfaceFormat::Bgrx => "BGRx",
-            SurfaceFormat::Nv12 => "NV12",
-        }
-    }
-
-    /// Number of planes (1, or 2 for NV12).
-    pub fn num_planes(self) -> usize {
-        match self {
-            SurfaceFormat::Nv12 => 2,
-            _ => 1,
-        }
-    }
-
-    /// Bytes per pixel of plane 0 (3, 4, or 1 for NV12's luma).
-    pub fn bytes_per_pixel(self) -> usize {
-        match self {
-            SurfaceFormat::Rgb | SurfaceFormat::Bgr => 3,
-            SurfaceFormat::Nv12 => 1,
-            _ => 4,
-        }
-    }
-
-    /// `(bytes per row, rows)` that plane `plane` of a `width x height` frame occupies.
-    pub fn plane_size(self, plane: usize, width: usize, height: usize) -> (usize, usize) {
-        match (self, plane) {
-            // Chroma of odd sizes covers the last column/row too.
-            (SurfaceFormat::Nv12, 1) => (width.div_ceil(2) * 2, height.div_ceil(2)),
-            _ => (width * self.bytes_per_pixel(), height),
-        }
-    }
-
-    /// The kernel's code for the format (`FMT_*` in kernel.cu).
-    pub(crate) fn kernel_code(self) -> i32 {
-        match self {
-            SurfaceFormat::Rgb => 0,
-            SurfaceFormat::Bgr => 1,
-            SurfaceFormat::Rgba => 2,
-            SurfaceFormat::Bgra => 3,
-            SurfaceFormat::Rgbx => 4,
-            SurfaceFormat::Bgrx => 5,
-            SurfaceFormat::Nv12 => 6,
-        }
-    }
+/// `(bytes per row, rows)` of plane `plane` of a kernel format whose planes were checked
+/// ([`check_geometry`]): [`PixelFormat::plane_size`], 0 for a plane it lacks.
+pub(crate) fn plane_size(
+    format: PixelFormat,
+    plane: usize,
+    width: usize,
+    height: usize,
+) -> (usize, usize) {
+    format.plane_size(plane, width, height).unwrap_or((0, 0))
 }
 
 /// Checks a frame's geometry: non-empty, within the kernel's 32-bit coordinates, and every
@@ -115,9 +70,10 @@ impl SurfaceFormat {
 pub(crate) fn check_geometry(
     width: usize,
     height: usize,
-    format: SurfaceFormat,
+    format: PixelFormat,
     pitch: &[usize],
 ) -> Result<()> {
+    kernel_code(format)?;
     if width == 0 || height == 0 {
         return Err(Error::BadSurface(format!("empty frame {width}x{height}")));
     }
@@ -126,20 +82,20 @@ pub(crate) fn check_geometry(
             "frame {width}x{height} is too large"
         )));
     }
-    if pitch.len() < format.num_planes() {
+    if pitch.len() < format.planes() {
         return Err(Error::BadSurface(format!(
             "{} needs {} plane pitches, got {}",
-            format.name(),
-            format.num_planes(),
+            format.as_str(),
+            format.planes(),
             pitch.len()
         )));
     }
-    for (plane, &p) in pitch.iter().enumerate().take(format.num_planes()) {
-        let (row, _) = format.plane_size(plane, width, height);
+    for (plane, &p) in pitch.iter().enumerate().take(format.planes()) {
+        let (row, _) = plane_size(format, plane, width, height);
         if p < row {
             return Err(Error::BadSurface(format!(
                 "plane {plane} pitch {p} is shorter than a row of {width} {} pixels ({row} bytes)",
-                format.name()
+                format.as_str()
             )));
         }
         if p > i32::MAX as usize {
@@ -157,7 +113,7 @@ pub struct GpuSurface {
     device_ptr: u64,
     width: u32,
     height: u32,
-    format: SurfaceFormat,
+    format: PixelFormat,
     pitch: [u32; 4],
     plane_offset: [u64; 4],
     gpu_id: u32,
@@ -179,17 +135,17 @@ impl GpuSurface {
         device_ptr: u64,
         width: usize,
         height: usize,
-        format: SurfaceFormat,
+        format: PixelFormat,
         pitch: &[usize],
         plane_offset: &[u64],
         gpu_id: u32,
     ) -> Result<Self> {
         check_geometry(width, height, format, pitch)?;
-        let planes = format.num_planes();
+        let planes = format.planes();
         if plane_offset.len() < planes {
             return Err(Error::BadSurface(format!(
                 "{} needs {planes} plane offsets, got {}",
-                format.name(),
+                format.as_str(),
                 plane_offset.len()
             )));
         }
@@ -227,10 +183,10 @@ impl GpuSurface {
         width: usize,
         height: usize,
         pitch: usize,
-        format: SurfaceFormat,
+        format: PixelFormat,
         gpu_id: u32,
     ) -> Result<Self> {
-        if format == SurfaceFormat::Nv12 {
+        if format == PixelFormat::Nv12 {
             return Err(Error::Unsupported(
                 "NV12 has two planes: use GpuSurface::nv12".into(),
             ));
@@ -258,7 +214,7 @@ impl GpuSurface {
             y_ptr,
             width,
             height,
-            SurfaceFormat::Nv12,
+            PixelFormat::Nv12,
             &[y_pitch, uv_pitch],
             &[0, uv_ptr.wrapping_sub(y_ptr)],
             gpu_id,
@@ -278,14 +234,15 @@ impl GpuSurface {
         stride: &[i32],
         width: usize,
         height: usize,
-        format: SurfaceFormat,
+        format: PixelFormat,
         gpu_id: u32,
     ) -> Result<Self> {
-        let planes = format.num_planes();
+        kernel_code(format)?;
+        let planes = format.planes();
         if data.len() < planes || stride.len() < planes {
             return Err(Error::BadSurface(format!(
                 "{} needs {planes} planes, the frame has {} pointers and {} strides",
-                format.name(),
+                format.as_str(),
                 data.len(),
                 stride.len()
             )));
@@ -306,6 +263,42 @@ impl GpuSurface {
             &pitch[..planes],
             &offset[..planes],
             gpu_id,
+        )
+    }
+
+    /// The surface of a bus frame in CUDA memory (a `memory:CUDAMemory` branch's
+    /// [`teebus::CudaFrame`], mapped with `GST_MAP_CUDA`): its planes, pitches, size, format and
+    /// device.
+    ///
+    /// # Safety
+    /// `frame` must stay alive (it holds the mapping) while the surface is in use.
+    ///
+    /// # Errors
+    /// As [`GpuSurface::from_video_frame_planes`]; [`Error::Unsupported`] for a format the
+    /// kernel does not read.
+    pub unsafe fn from_cuda_frame(frame: &teebus::CudaFrame) -> Result<Self> {
+        let planes = frame.n_planes();
+        let data: Vec<u64> = (0..planes).map(|i| frame.plane_ptr(i)).collect();
+        let stride = (0..planes)
+            .map(|i| {
+                i32::try_from(frame.pitch(i)).map_err(|_| {
+                    Error::BadSurface(format!("plane {i} pitch {} is too large", frame.pitch(i)))
+                })
+            })
+            .collect::<Result<Vec<i32>>>()?;
+        let device = u32::try_from(frame.device).map_err(|_| {
+            Error::BadSurface(format!(
+                "frame device {} is not a CUDA ordinal",
+                frame.device
+            ))
+        })?;
+        GpuSurface::from_video_frame_planes(
+            &data,
+            &stride,
+            frame.width as usize,
+            frame.height as usize,
+            frame.format,
+            device,
         )
     }
 
@@ -332,10 +325,13 @@ impl GpuSurface {
 
     /// Bytes that plane `plane` spans from its start: `pitch * (rows - 1) + row bytes`.
     pub fn plane_extent(&self, plane: usize) -> usize {
-        let (row, rows) = self
-            .format
-            .plane_size(plane, self.width as usize, self.height as usize);
-        self.pitch(plane) * (rows - 1) + row
+        let (row, rows) = plane_size(
+            self.format,
+            plane,
+            self.width as usize,
+            self.height as usize,
+        );
+        (self.pitch(plane) * rows.saturating_sub(1)) + row
     }
 
     /// Width in pixels.
@@ -349,7 +345,7 @@ impl GpuSurface {
     }
 
     /// Pixel format.
-    pub fn format(&self) -> SurfaceFormat {
+    pub fn format(&self) -> PixelFormat {
         self.format
     }
 
@@ -360,6 +356,7 @@ impl GpuSurface {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
 
@@ -379,22 +376,35 @@ mod tests {
 
     #[test]
     fn rejects_short_pitch_and_null() {
-        let r = unsafe { GpuSurface::packed(0x1000, 10, 2, 39, SurfaceFormat::Rgba, 0) };
+        let r = unsafe { GpuSurface::packed(0x1000, 10, 2, 39, PixelFormat::Rgba, 0) };
         assert!(matches!(r, Err(Error::BadSurface(_))));
-        let r = unsafe { GpuSurface::packed(0, 10, 2, 40, SurfaceFormat::Rgba, 0) };
+        let r = unsafe { GpuSurface::packed(0, 10, 2, 40, PixelFormat::Rgba, 0) };
         assert!(matches!(r, Err(Error::BadSurface(_))));
-        let r = unsafe { GpuSurface::packed(0x1000, 10, 2, 40, SurfaceFormat::Nv12, 0) };
+        let r = unsafe { GpuSurface::packed(0x1000, 10, 2, 40, PixelFormat::Nv12, 0) };
         assert!(matches!(r, Err(Error::Unsupported(_))));
         let r = unsafe {
-            GpuSurface::from_video_frame_planes(&[0x1000], &[-40], 10, 2, SurfaceFormat::Rgba, 0)
+            GpuSurface::from_video_frame_planes(&[0x1000], &[-40], 10, 2, PixelFormat::Rgba, 0)
         };
         assert!(matches!(r, Err(Error::BadSurface(_))));
     }
 
     #[test]
-    fn parse_round_trips() {
-        for f in SurfaceFormat::ALL {
-            assert_eq!(SurfaceFormat::parse(f.name()), Some(f));
+    fn formats_the_kernel_cannot_read_are_refused() {
+        for f in PixelFormat::ALL {
+            let r =
+                unsafe { GpuSurface::from_video_frame_planes(&[0x1000; 3], &[64; 3], 8, 8, f, 0) };
+            if KERNEL_FORMATS.contains(&f) {
+                assert!(r.is_ok(), "{f}: {r:?}");
+                assert_eq!(
+                    kernel_code(f).ok(),
+                    Some(KERNEL_FORMATS.iter().position(|k| *k == f).unwrap() as i32)
+                );
+            } else {
+                assert!(
+                    matches!(r, Err(Error::Unsupported(ref m)) if m.contains(f.as_str())),
+                    "{f}: {r:?}"
+                );
+            }
         }
     }
 }

@@ -10,7 +10,7 @@ use common::{
 };
 use nvmm::nvbufsurface::{color_format, mem_type, NvBufSurface, NvBufSurfaceParams};
 use nvmm::reference::{preprocess, preprocess_f16};
-use nvmm::{DType, GpuSurface, PreprocessParams, Preprocessor, Stream, SurfaceFormat};
+use nvmm::{DType, GpuSurface, PixelFormat, PreprocessParams, Preprocessor, Stream};
 
 /// Runs the kernel on `p` (uploaded) and checks it against the reference; returns the worst
 /// fp32 error and the worst fp16 ULP distance.
@@ -46,7 +46,7 @@ fn kernel_matches_the_reference_on_a_photo_every_format_and_mode() {
     };
     let (rgb, w, h) = common::photo("grace_hopper");
     let (mut worst, mut worst_ulp) = (0.0f32, 0u32);
-    for format in SurfaceFormat::ALL {
+    for format in nvmm::KERNEL_FORMATS {
         let p = Packed::new(&rgb, w, h, format, 64);
         for (name, params) in param_sets() {
             let (e, u) = check(
@@ -69,10 +69,10 @@ fn kernel_matches_the_reference_on_odd_sizes() {
     };
     for (w, h) in [(1, 1), (3, 5), (37, 23), (1921, 1081)] {
         let rgb = common::noise(w * h * 3, (w + h) as u64);
-        for format in SurfaceFormat::ALL {
+        for format in nvmm::KERNEL_FORMATS {
             let p = Packed::new(&rgb, w, h, format, 1);
             let mut params = PreprocessParams::nanodet_416();
-            params.resize = nvmm::ResizeMode::Letterbox;
+            params.resize = nvmm::Resize::Letterbox;
             params.pad_value = 114;
             check(&gpu, &p, &params, &format!("noise {w}x{h} {format:?}"));
         }
@@ -85,8 +85,8 @@ fn nvbufsurface_over_device_memory_maps_and_preprocesses() {
         return;
     };
     let (rgb, w, h) = common::photo("coffee");
-    let rgba = Packed::new(&rgb, w, h, SurfaceFormat::Rgba, 256 - (w * 4) % 256);
-    let nv12 = Packed::new(&rgb, w, h, SurfaceFormat::Nv12, 32);
+    let rgba = Packed::new(&rgb, w, h, PixelFormat::Rgba, 256 - (w * 4) % 256);
+    let nv12 = Packed::new(&rgb, w, h, PixelFormat::Nv12, 32);
     // One contiguous batch allocation, as DeepStream makes with isContiguous.
     let mut batch = rgba.bytes.clone();
     let nv12_at = batch.len();
@@ -99,14 +99,14 @@ fn nvbufsurface_over_device_memory_maps_and_preprocesses() {
         entry.height = p.height as u32;
         entry.pitch = p.pitch[0] as u32;
         entry.color_format = match p.format {
-            SurfaceFormat::Rgba => color_format::RGBA,
+            PixelFormat::Rgba => color_format::RGBA,
             _ => color_format::NV12,
         };
         entry.data_size = p.bytes.len() as u32;
         entry.data_ptr = (buf.ptr + at as u64) as *mut std::ffi::c_void;
         let pp = &mut entry.plane_params;
-        pp.num_planes = p.format.num_planes() as u32;
-        for i in 0..p.format.num_planes() {
+        pp.num_planes = p.format.planes() as u32;
+        for i in 0..p.format.planes() {
             pp.width[i] = p.width as u32;
             pp.height[i] = p.height as u32;
             pp.pitch[i] = p.pitch[i] as u32;
@@ -149,7 +149,7 @@ fn dlpack_outlives_the_preprocessor() {
         return;
     };
     let (rgb, w, h) = common::photo("astronaut");
-    let p = Packed::new(&rgb, w, h, SurfaceFormat::Bgrx, 0);
+    let p = Packed::new(&rgb, w, h, PixelFormat::Bgrx, 0);
     let buf = DevBuf::upload(&gpu, &p.bytes);
     let params = PreprocessParams::nanodet_416();
     let mut pre = Preprocessor::new(&gpu, params.clone()).unwrap();
@@ -179,17 +179,17 @@ fn surfaces_that_do_not_fit_are_refused() {
     let buf = DevBuf::upload(&gpu, &vec![0u8; 64 * 4 * 32]);
     let mut pre = Preprocessor::new(&gpu, PreprocessParams::rtdetr_640()).unwrap();
     // 33 rows of 256 bytes do not fit an allocation of 32 rows.
-    let s = unsafe { GpuSurface::packed(buf.ptr, 64, 33, 256, SurfaceFormat::Rgba, 0) }.unwrap();
+    let s = unsafe { GpuSurface::packed(buf.ptr, 64, 33, 256, PixelFormat::Rgba, 0) }.unwrap();
     assert!(matches!(
         pre.run(&s, Stream::DEFAULT),
         Err(nvmm::Error::BadSurface(_))
     ));
-    let s = unsafe { GpuSurface::packed(buf.ptr, 64, 32, 256, SurfaceFormat::Rgba, 7) }.unwrap();
+    let s = unsafe { GpuSurface::packed(buf.ptr, 64, 32, 256, PixelFormat::Rgba, 7) }.unwrap();
     assert!(matches!(
         pre.run(&s, Stream::DEFAULT),
         Err(nvmm::Error::BadSurface(_))
     ));
-    let s = unsafe { GpuSurface::packed(buf.ptr, 64, 32, 256, SurfaceFormat::Rgba, 0) }.unwrap();
+    let s = unsafe { GpuSurface::packed(buf.ptr, 64, 32, 256, PixelFormat::Rgba, 0) }.unwrap();
     assert!(pre.run(&s, Stream::DEFAULT).is_ok());
     gpu.synchronize().unwrap();
 }

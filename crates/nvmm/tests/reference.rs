@@ -6,10 +6,10 @@ mod common;
 
 use common::{detect_format, max_abs_diff, param_sets, Packed};
 use nvmm::reference::{preprocess, preprocess_f16, HostFrame};
-use nvmm::{ColorOrder, DType, PreprocessConfig, PreprocessParams, ResizeMode, SurfaceFormat};
+use nvmm::{ColorOrder, DType, PixelFormat, PreprocessConfig, PreprocessParams, Resize};
 
 /// Raw values out: scale 1, mean 0, std 1, RGB planes.
-fn raw(width: usize, height: usize, resize: ResizeMode) -> PreprocessParams {
+fn raw(width: usize, height: usize, resize: Resize) -> PreprocessParams {
     PreprocessParams::from_config(&PreprocessConfig::raw(width, height, resize), DType::F32)
 }
 
@@ -30,13 +30,13 @@ fn planes(t: &[f32], n: usize) -> [&[f32]; 3] {
     [&t[..n], &t[n..2 * n], &t[2 * n..]]
 }
 
-const PACKED: [SurfaceFormat; 6] = [
-    SurfaceFormat::Rgb,
-    SurfaceFormat::Bgr,
-    SurfaceFormat::Rgba,
-    SurfaceFormat::Bgra,
-    SurfaceFormat::Rgbx,
-    SurfaceFormat::Bgrx,
+const PACKED: [PixelFormat; 6] = [
+    PixelFormat::Rgb,
+    PixelFormat::Bgr,
+    PixelFormat::Rgba,
+    PixelFormat::Bgra,
+    PixelFormat::Rgbx,
+    PixelFormat::Bgrx,
 ];
 
 #[test]
@@ -52,7 +52,7 @@ fn stretch_upscale_by_hand_every_packed_format() {
     for format in PACKED {
         for extra in [0, 5] {
             let p = Packed::new(&tiny_rgb(), 2, 2, format, extra);
-            let t = preprocess(&p.host_frame(), &raw(4, 4, ResizeMode::Stretch)).unwrap();
+            let t = preprocess(&p.host_frame(), &raw(4, 4, Resize::Stretch)).unwrap();
             let [r, g, b] = planes(&t, 16);
             assert_eq!(r, red, "{format:?} R");
             let plus = |k: f32| red.map(|v| v + k);
@@ -65,8 +65,8 @@ fn stretch_upscale_by_hand_every_packed_format() {
 #[test]
 fn stretch_downscale_and_bgr_normalisation_by_hand() {
     // 2x2 -> 1x1: sx = 0.5 * 2 - 0.5 = 0.5 -> the mean of the four pixels: R 60, G 70, B 80.
-    let p = Packed::new(&tiny_rgb(), 2, 2, SurfaceFormat::Rgba, 0);
-    let mut params = raw(1, 1, ResizeMode::Stretch);
+    let p = Packed::new(&tiny_rgb(), 2, 2, PixelFormat::Rgba, 0);
+    let mut params = raw(1, 1, Resize::Stretch);
     params.color_order = ColorOrder::Bgr;
     params.mean = [10.0, 20.0, 30.0]; // model order: B, G, R
     params.std = [2.0, 4.0, 8.0];
@@ -79,7 +79,7 @@ fn stretch_downscale_and_bgr_normalisation_by_hand() {
             (60.0 - 30.0) / 8.0
         ]
     );
-    let mut params = raw(1, 1, ResizeMode::Stretch);
+    let mut params = raw(1, 1, Resize::Stretch);
     params.scale = 0.5;
     let t = preprocess(&p.host_frame(), &params).unwrap();
     assert_eq!(t, vec![30.0, 35.0, 40.0]);
@@ -88,8 +88,8 @@ fn stretch_downscale_and_bgr_normalisation_by_hand() {
 #[test]
 fn letterbox_by_hand() {
     // 2x2 into 4x2: s = min(4/2, 2/2) = 1 -> a 2x2 box at x = 1, pad columns 0 and 3.
-    let p = Packed::new(&tiny_rgb(), 2, 2, SurfaceFormat::Bgrx, 3);
-    let mut params = raw(4, 2, ResizeMode::Letterbox);
+    let p = Packed::new(&tiny_rgb(), 2, 2, PixelFormat::Bgrx, 3);
+    let mut params = raw(4, 2, Resize::Letterbox);
     params.pad_value = 114;
     let t = preprocess(&p.host_frame(), &params).unwrap();
     let [r, g, b] = planes(&t, 8);
@@ -99,13 +99,13 @@ fn letterbox_by_hand() {
 
     // 2x2 into 3x5: s = min(1.5, 2.5) = 1.5 -> round(3) x round(3) box, y = (5 - 3) / 2 = 1.
     // In the box: sx = (j + 0.5) * 2/3 - 0.5 = -1/6, 1/2, 7/6 -> 0, 0.5, 1.
-    let mut params = raw(3, 5, ResizeMode::Letterbox);
+    let mut params = raw(3, 5, Resize::Letterbox);
     params.pad_value = 7;
     params.scale = 2.0;
     params.mean = [4.0; 3];
     params.std = [2.0; 3];
     let t = preprocess(
-        &HostFrame::packed(&tiny_rgb(), 2, 2, 6, SurfaceFormat::Rgb).unwrap(),
+        &HostFrame::packed(&tiny_rgb(), 2, 2, 6, PixelFormat::Rgb).unwrap(),
         &params,
     )
     .unwrap();
@@ -139,7 +139,7 @@ fn letterbox_rounding_follows_the_cpu_tier() {
     // 1280x720 into 416x416: 416 x round(234.0) at y = 91 (as detect's own unit test).
     let params = {
         let mut p = PreprocessParams::nanodet_416();
-        p.resize = ResizeMode::Letterbox;
+        p.resize = Resize::Letterbox;
         p
     };
     let cb = nvmm::ContentBox::new(1280, 720, &params);
@@ -158,7 +158,7 @@ fn nv12_by_hand() {
     let y = [16u8, 32, 64, 128];
     let uv = [128u8, 128];
     let frame = HostFrame::nv12(&y, 2, &uv, 2, 2, 2).unwrap();
-    let t = preprocess(&frame, &raw(4, 4, ResizeMode::Stretch)).unwrap();
+    let t = preprocess(&frame, &raw(4, 4, Resize::Stretch)).unwrap();
     let g = |v: f32| 1.164383f32 * (v - 16.0);
     let (a, b, c, d) = (g(16.0), g(32.0), g(64.0), g(128.0));
     let lerp = |p: f32, q: f32, f: f32| p + (q - p) * f;
@@ -174,7 +174,7 @@ fn nv12_by_hand() {
     // One red pixel, Y=81 Cb=90 Cr=240: R = 1.164383*65 + 1.596027*112 = 254.43992;
     // G and B come out slightly negative and clamp to 0.
     let frame = HostFrame::nv12(&[81], 1, &[90, 240], 2, 1, 1).unwrap();
-    let t = preprocess(&frame, &raw(2, 1, ResizeMode::Letterbox)).unwrap();
+    let t = preprocess(&frame, &raw(2, 1, Resize::Letterbox)).unwrap();
     // 1x1 into 2x1: s = min(2, 1) = 1 -> a 1x1 box at x = 0 (pad 0 at x = 1).
     assert!((t[0] - 254.439_92).abs() < 1e-3, "{}", t[0]);
     assert_eq!(&t[1..], &[0.0, 0.0, 0.0, 0.0, 0.0]);
@@ -192,7 +192,7 @@ fn nv12_odd_sizes_use_the_last_chroma_pair() {
 
 #[test]
 fn fp16_is_the_rounded_fp32() {
-    let p = Packed::new(&common::noise(17 * 9 * 3, 3), 17, 9, SurfaceFormat::Rgb, 2);
+    let p = Packed::new(&common::noise(17 * 9 * 3, 3), 17, 9, PixelFormat::Rgb, 2);
     let params = PreprocessParams::nanodet_416();
     let f32s = preprocess(&p.host_frame(), &params).unwrap();
     let f16s = preprocess_f16(&p.host_frame(), &params).unwrap();
@@ -241,10 +241,10 @@ fn matches_detect_on_real_photos() {
     for (i, name) in common::PHOTOS.iter().enumerate() {
         let (rgb, w, h) = common::photo(name);
         // Every format on one photo, RGB and BGRx on the others (keeps the debug run short).
-        let formats: &[SurfaceFormat] = if i == 0 {
+        let formats: &[PixelFormat] = if i == 0 {
             &PACKED
         } else {
-            &[SurfaceFormat::Rgb, SurfaceFormat::Bgrx]
+            &[PixelFormat::Rgb, PixelFormat::Bgrx]
         };
         for &format in formats {
             let p = Packed::new(&rgb, w, h, format, 0);
@@ -275,12 +275,12 @@ fn matches_the_numpy_reference() {
                 scale: c["scale"].as_f64().unwrap() as f32,
                 mean: f3("mean"),
                 std: f3("std"),
-                resize: ResizeMode::parse(c["resize"].as_str().unwrap()).unwrap(),
+                resize: Resize::parse(c["resize"].as_str().unwrap()).unwrap(),
                 pad_value: c["pad_value"].as_u64().unwrap() as u8,
             },
             dtype: DType::F32,
         };
-        let frame = HostFrame::packed(&rgb, w, h, w * 3, SurfaceFormat::Rgb).unwrap();
+        let frame = HostFrame::packed(&rgb, w, h, w * 3, PixelFormat::Rgb).unwrap();
         let out = preprocess(&frame, &params).unwrap();
         let idx = case["indices"].as_array().unwrap();
         let vals = case["values"].as_array().unwrap();

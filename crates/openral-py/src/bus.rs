@@ -732,15 +732,7 @@ impl NativeBus {
             let width = dim("width", width)?;
             let height = dim("height", height)?;
             let queue_depth = dim("queue_depth", Some(queue_depth))?.unwrap_or(0);
-            let resize = match resize {
-                "stretch" => Resize::Stretch,
-                "letterbox" => Resize::Letterbox,
-                other => {
-                    return Err(errors::bus(teebus::Error::Spec(format!(
-                        "resize '{other}' is invalid (stretch or letterbox)"
-                    ))))
-                }
-            };
+            let resize = Resize::parse(resize).map_err(errors::bus)?;
             let mut spec = BranchSpec::new(name, self::format(format)?);
             spec.width = width;
             spec.height = height;

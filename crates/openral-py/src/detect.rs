@@ -70,7 +70,11 @@ fn image_view<'a>(
     let format = parse(
         "input_format",
         input_format,
-        det::PixelFormat::parse,
+        |name| {
+            det::PixelFormat::parse(name)
+                .ok()
+                .filter(|f| f.rgb_offsets().is_some())
+        },
         "RGB, BGR, RGBA, BGRA, RGBx or BGRx",
     )?;
     let (h, w, c) = match arr.shape() {
@@ -81,10 +85,10 @@ fn image_view<'a>(
             )))
         }
     };
-    if c != format.bytes_per_pixel() {
+    let channels = format.channels().unwrap_or(0);
+    if c != channels {
         return Err(bad_argument(format!(
-            "input_format {input_format} needs {} channels, the frame has {c}",
-            format.bytes_per_pixel()
+            "input_format {input_format} needs {channels} channels, the frame has {c}"
         )));
     }
     if h == 0 || w == 0 {
@@ -136,7 +140,7 @@ pub(crate) fn preprocess_config(
         resize: parse(
             "resize",
             resize,
-            det::ResizeMode::parse,
+            |name| det::Resize::parse(name).ok(),
             "stretch or letterbox",
         )?,
         pad_value,

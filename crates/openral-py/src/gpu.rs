@@ -341,12 +341,16 @@ pub struct GpuPreprocessor {
     gpu: nvmm::Gpu,
 }
 
-fn surface_format(name: &str) -> PyResult<nvmm::SurfaceFormat> {
-    nvmm::SurfaceFormat::parse(name).ok_or_else(|| {
-        errors::gpu(nvmm::Error::Unsupported(format!(
-            "the kernel cannot read {name} frames"
-        )))
-    })
+/// A host frame's format by name, one the kernel reads.
+fn surface_format(name: &str) -> PyResult<nvmm::PixelFormat> {
+    nvmm::PixelFormat::parse(name)
+        .ok()
+        .filter(|f| nvmm::KERNEL_FORMATS.contains(f))
+        .ok_or_else(|| {
+            errors::gpu(nvmm::Error::Unsupported(format!(
+                "the kernel cannot read {name} frames"
+            )))
+        })
 }
 
 #[pymethods]
@@ -450,22 +454,10 @@ impl GpuPreprocessor {
         crate::errors::guard(|| {
             let stream = stream_arg(stream)?;
             let f = frame.get().inner.clone();
-            let fmt = surface_format(f.format.as_str())?;
             let tensor = py
                 .detach(|| {
-                    let data: Vec<u64> = (0..f.n_planes()).map(|i| f.plane_ptr(i)).collect();
-                    let stride: Vec<i32> = (0..f.n_planes()).map(|i| f.pitch(i) as i32).collect();
                     // SAFETY: the frame stays mapped while the returned tensor holds it.
-                    let surface = unsafe {
-                        nvmm::GpuSurface::from_video_frame_planes(
-                            &data,
-                            &stride,
-                            f.width as usize,
-                            f.height as usize,
-                            fmt,
-                            f.device.max(0) as u32,
-                        )
-                    }?;
+                    let surface = unsafe { nvmm::GpuSurface::from_cuda_frame(&f) }?;
                     let mut pre = self
                         .inner
                         .lock()
@@ -501,10 +493,10 @@ impl GpuPreprocessor {
             let bytes = frame.as_slice().map_err(|e| {
                 errors::detector_bad_argument(format!("frame is not contiguous: {e}"))
             })?;
-            if shape[2] != fmt.bytes_per_pixel() {
+            let channels = nvmm::bytes_per_pixel(fmt).map_err(errors::gpu)?;
+            if shape[2] != channels {
                 return Err(errors::detector_bad_argument(format!(
-                    "a {input_format} frame has {} channels, this one {}",
-                    fmt.bytes_per_pixel(),
+                    "a {input_format} frame has {channels} channels, this one {}",
                     shape[2]
                 )));
             }

@@ -1,4 +1,10 @@
-//! Pixel formats the bus speaks, and their mapping onto GStreamer's video formats.
+//! The shape of frames: the pixel formats the bus speaks (and their mapping onto GStreamer's video
+//! formats, ROS encodings and plane layouts) and the resize modes that fit a frame into a size.
+//!
+//! These are the one definition for every crate: `detect` (CPU preprocessing reads the packed RGB
+//! family) and `nvmm` (the GPU kernel reads those and NV12) take [`PixelFormat`] and refuse the
+//! formats they cannot read with their own typed error; [`Resize`] is the branch's and the
+//! preprocessing's resize mode alike.
 
 use crate::{Error, Result};
 use gst_video::VideoFormat;
@@ -102,6 +108,43 @@ impl PixelFormat {
         }
     }
 
+    /// Byte offsets of R, G and B inside one pixel of a packed 8-bit colour format (the six
+    /// formats CPU preprocessing reads); `None` for luminance, planar and encoded formats.
+    pub fn rgb_offsets(self) -> Option<[usize; 3]> {
+        match self {
+            PixelFormat::Rgb | PixelFormat::Rgba | PixelFormat::Rgbx => Some([0, 1, 2]),
+            PixelFormat::Bgr | PixelFormat::Bgra | PixelFormat::Bgrx => Some([2, 1, 0]),
+            PixelFormat::Gray8 | PixelFormat::Nv12 | PixelFormat::I420 | PixelFormat::Jpeg => None,
+        }
+    }
+
+    /// Number of planes of a raw frame (1 for packed formats and JPEG bytes, 2 for NV12, 3 for
+    /// I420).
+    pub fn planes(self) -> usize {
+        match self {
+            PixelFormat::Nv12 => 2,
+            PixelFormat::I420 => 3,
+            _ => 1,
+        }
+    }
+
+    /// `(bytes per row, rows)` that plane `plane` of a `width x height` frame occupies at the
+    /// least (chroma of odd sizes covers the last column and row too); `None` for a plane the
+    /// format does not have and for encoded formats.
+    pub fn plane_size(self, plane: usize, width: usize, height: usize) -> Option<(usize, usize)> {
+        if plane >= self.planes() {
+            return None;
+        }
+        let (half_w, half_h) = (width.div_ceil(2), height.div_ceil(2));
+        match (self, plane) {
+            (PixelFormat::Jpeg, _) => None,
+            (PixelFormat::Nv12 | PixelFormat::I420, 0) => Some((width, height)),
+            (PixelFormat::Nv12, _) => Some((half_w * 2, half_h)),
+            (PixelFormat::I420, _) => Some((half_w, half_h)),
+            (packed, _) => Some((width * packed.channels()?, height)),
+        }
+    }
+
     /// Whether frames of this format are compressed bytes rather than pixels.
     pub fn is_encoded(self) -> bool {
         self == PixelFormat::Jpeg
@@ -139,6 +182,47 @@ impl std::fmt::Display for PixelFormat {
     }
 }
 
+/// How a frame is fitted into a requested size (a branch's `width` x `height`, a model's input).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
+pub enum Resize {
+    /// Scale each axis independently to the requested size (aspect ratio not kept).
+    #[default]
+    Stretch,
+    /// Keep the aspect ratio, centre, and fill the rest (black on a branch, the model's pad
+    /// value in preprocessing).
+    Letterbox,
+}
+
+impl Resize {
+    /// `"stretch"` or `"letterbox"`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Resize::Stretch => "stretch",
+            Resize::Letterbox => "letterbox",
+        }
+    }
+
+    /// Parses `stretch` / `letterbox` (case-insensitive).
+    ///
+    /// # Errors
+    /// [`Error::Spec`] naming the value and the two that are allowed.
+    pub fn parse(name: &str) -> Result<Self> {
+        match name.to_ascii_lowercase().as_str() {
+            "stretch" => Ok(Resize::Stretch),
+            "letterbox" => Ok(Resize::Letterbox),
+            _ => Err(Error::Spec(format!(
+                "resize '{name}' is invalid (stretch or letterbox)"
+            ))),
+        }
+    }
+}
+
+impl std::fmt::Display for Resize {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -150,6 +234,32 @@ mod tests {
             assert_eq!(PixelFormat::parse(&f.as_str().to_lowercase()).ok(), Some(f));
             assert_eq!(PixelFormat::from_video_format(f.video_format()), Some(f));
         }
+    }
+
+    #[test]
+    fn layouts_agree_with_channels_and_planes() {
+        for f in PixelFormat::ALL {
+            assert_eq!(
+                f.rgb_offsets().is_some(),
+                f.channels().is_some_and(|c| c >= 3)
+            );
+            assert_eq!(f.plane_size(f.planes(), 4, 4), None);
+        }
+        assert_eq!(PixelFormat::Bgrx.plane_size(0, 5, 3), Some((20, 3)));
+        assert_eq!(PixelFormat::Nv12.plane_size(1, 5, 3), Some((6, 2)));
+        assert_eq!(PixelFormat::I420.plane_size(2, 5, 3), Some((3, 2)));
+        assert_eq!(PixelFormat::Jpeg.plane_size(0, 5, 3), None);
+    }
+
+    #[test]
+    fn resize_parses_and_refuses_with_the_choices() {
+        for r in [Resize::Stretch, Resize::Letterbox] {
+            assert_eq!(Resize::parse(&r.as_str().to_uppercase()).ok(), Some(r));
+        }
+        let Err(Error::Spec(msg)) = Resize::parse("crop") else {
+            panic!("expected a spec error");
+        };
+        assert!(msg.contains("'crop'") && msg.contains("letterbox"), "{msg}");
     }
 
     #[test]

@@ -41,7 +41,7 @@ mod video;
 
 pub use cuda::{CudaFrame, CudaShare};
 pub use error::{Error, Result};
-pub use format::PixelFormat;
+pub use format::{PixelFormat, Resize};
 pub use frame::Frame;
 pub use missing::MissingPlugin;
 pub use pipeline::{
@@ -50,7 +50,7 @@ pub use pipeline::{
 };
 pub use source::{SourceSpec, SOURCE_BIN};
 pub use stats::{percentile, BranchStats, LegStats};
-pub use tee::{Branch, BranchSpec, Memory, Resize, TeeManager, BRANCH_PREFIX, BRANCH_QUEUE_BYTES};
+pub use tee::{Branch, BranchSpec, Memory, TeeManager, BRANCH_PREFIX, BRANCH_QUEUE_BYTES};
 pub use video::VideoWriter;
 
 use std::sync::LazyLock;

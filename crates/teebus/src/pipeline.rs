@@ -23,10 +23,10 @@ use crate::source::{
 };
 use crate::stats::{ArrivalCounter, LegStats};
 use crate::tee::{
-    build_leg, install_rate_limit, Branch, BranchSpec, LegMemory, Memory, Resize, TeeManager,
+    build_leg, install_rate_limit, Branch, BranchSpec, LegMemory, Memory, TeeManager,
 };
 use crate::video::packed_buffer;
-use crate::{Error, Frame, PixelFormat, Result, SourceSpec, CAT};
+use crate::{Error, Frame, PixelFormat, Resize, Result, SourceSpec, CAT};
 use gst::prelude::*;
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicU64, Ordering};

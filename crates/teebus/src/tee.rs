@@ -25,7 +25,7 @@
 
 use crate::source::make;
 use crate::stats::{BranchCounters, BranchStats};
-use crate::{Error, Frame, PixelFormat, Result};
+use crate::{Error, Frame, PixelFormat, Resize, Result};
 use gst::prelude::*;
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -34,16 +34,6 @@ use std::time::{Duration, Instant};
 
 /// Prefix of every branch bin's name.
 pub const BRANCH_PREFIX: &str = "openral_branch_";
-
-/// How a branch fits the source frame into its requested size.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub enum Resize {
-    /// Scale each axis independently to the requested size.
-    #[default]
-    Stretch,
-    /// Keep the aspect ratio and pad with black borders.
-    Letterbox,
-}
 
 /// Where a branch's frames live.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]

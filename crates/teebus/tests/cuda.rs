@@ -175,25 +175,21 @@ fn check_bus(device_format: PixelFormat, on_cuda_bus: bool) {
     let cpu_branch = bus.attach(cspec).unwrap();
     let params = nvmm::PreprocessParams::rtdetr_640();
     let mut pre = nvmm::Preprocessor::new(&gpu, params.clone()).unwrap();
-    let fmt = nvmm::SurfaceFormat::parse(device_format.as_str()).unwrap();
+    let fmt = device_format;
     let mut worst = 0f32;
     for _ in 0..5 {
         let (g, c) = same_frame(&gpu_branch, &cpu_branch);
         assert_eq!((g.width, g.height), (1920, 1080));
         assert!(g.plane_ptr(0) != 0 && g.pitch(0) >= 1920);
-        let data: Vec<u64> = (0..g.n_planes()).map(|i| g.plane_ptr(i)).collect();
-        let stride: Vec<i32> = (0..g.n_planes()).map(|i| g.pitch(i) as i32).collect();
         // SAFETY: `g` keeps the buffer mapped until after the tensor is copied out below.
-        let surface = unsafe {
-            nvmm::GpuSurface::from_video_frame_planes(&data, &stride, 1920, 1080, fmt, 0).unwrap()
-        };
+        let surface = unsafe { nvmm::GpuSurface::from_cuda_frame(&g).unwrap() };
         let got = pre
             .run(&surface, nvmm::Stream::DEFAULT)
             .unwrap()
             .to_host_f32()
             .unwrap();
         let host = c.data();
-        let frame = if fmt == nvmm::SurfaceFormat::Nv12 {
+        let frame = if fmt == teebus::PixelFormat::Nv12 {
             let y_len = c.stride * 1080;
             nvmm::reference::HostFrame::nv12(
                 &host[..y_len],

@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use nvmm::{DType, PreprocessParams, ResizeMode, SurfaceFormat};
+use nvmm::{DType, PixelFormat, PreprocessParams, Resize};
 
 #[path = "../../../../tests/fixtures/detect/fixtures.rs"]
 mod fixture_files;
@@ -33,20 +33,14 @@ pub struct Packed {
     pub bytes: Vec<u8>,
     pub pitch: [usize; 2],
     pub offset: [usize; 2],
-    pub format: SurfaceFormat,
+    pub format: PixelFormat,
     pub width: usize,
     pub height: usize,
 }
 
 impl Packed {
-    pub fn new(
-        rgb: &[u8],
-        width: usize,
-        height: usize,
-        format: SurfaceFormat,
-        extra: usize,
-    ) -> Self {
-        if format == SurfaceFormat::Nv12 {
+    pub fn new(rgb: &[u8], width: usize, height: usize, format: PixelFormat, extra: usize) -> Self {
+        if format == PixelFormat::Nv12 {
             let (y, uv) = nvmm::reference::rgb_to_nv12(rgb, width, height);
             let (yp, uvp) = (width + extra, width.div_ceil(2) * 2 + extra);
             let rows_uv = height.div_ceil(2);
@@ -69,7 +63,7 @@ impl Packed {
                 height,
             };
         }
-        let bpp = format.bytes_per_pixel();
+        let bpp = nvmm::bytes_per_pixel(format).unwrap();
         let pitch = width * bpp + extra;
         let mut bytes = noise(pitch * height, 7 + extra as u64);
         for y in 0..height {
@@ -77,9 +71,7 @@ impl Packed {
                 let p = &rgb[(y * width + x) * 3..][..3];
                 let o = y * pitch + x * bpp;
                 let (a, b, c) = match format {
-                    SurfaceFormat::Bgr | SurfaceFormat::Bgra | SurfaceFormat::Bgrx => {
-                        (p[2], p[1], p[0])
-                    }
+                    PixelFormat::Bgr | PixelFormat::Bgra | PixelFormat::Bgrx => (p[2], p[1], p[0]),
                     _ => (p[0], p[1], p[2]),
                 };
                 bytes[o] = a;
@@ -98,7 +90,7 @@ impl Packed {
     }
 
     pub fn host_frame(&self) -> nvmm::reference::HostFrame<'_> {
-        if self.format == SurfaceFormat::Nv12 {
+        if self.format == PixelFormat::Nv12 {
             nvmm::reference::HostFrame::nv12(
                 &self.bytes,
                 self.pitch[0],
@@ -121,17 +113,9 @@ impl Packed {
     }
 }
 
-/// The detect crate's name for a packed format.
-pub fn detect_format(f: SurfaceFormat) -> Option<detect::PixelFormat> {
-    Some(match f {
-        SurfaceFormat::Rgb => detect::PixelFormat::Rgb,
-        SurfaceFormat::Bgr => detect::PixelFormat::Bgr,
-        SurfaceFormat::Rgba => detect::PixelFormat::Rgba,
-        SurfaceFormat::Bgra => detect::PixelFormat::Bgra,
-        SurfaceFormat::Rgbx => detect::PixelFormat::Rgbx,
-        SurfaceFormat::Bgrx => detect::PixelFormat::Bgrx,
-        SurfaceFormat::Nv12 => return None,
-    })
+/// The format as the CPU tier reads it: packed ones only (one type for both tiers).
+pub fn detect_format(f: PixelFormat) -> Option<PixelFormat> {
+    f.rgb_offsets().map(|_| f)
 }
 
 /// Parameter sets that cover both channel orders, both resize modes, up- and downscaling,
@@ -140,12 +124,12 @@ pub fn param_sets() -> Vec<(&'static str, PreprocessParams)> {
     let mut v = Vec::new();
     v.push(("nanodet416-stretch", PreprocessParams::nanodet_416()));
     let mut p = PreprocessParams::nanodet_416();
-    p.resize = ResizeMode::Letterbox;
+    p.resize = Resize::Letterbox;
     p.pad_value = 114;
     v.push(("nanodet416-letterbox", p));
     v.push(("rtdetr640-stretch", PreprocessParams::rtdetr_640()));
     let mut p = PreprocessParams::rtdetr_640();
-    p.resize = ResizeMode::Letterbox;
+    p.resize = Resize::Letterbox;
     (p.width, p.height) = (320, 256);
     v.push(("rgb320x256-letterbox", p));
     v
@@ -251,7 +235,7 @@ impl Drop for DevBuf {
 
 /// The surface of a [`Packed`] frame uploaded to `buf`.
 pub fn surface_of(p: &Packed, buf: &DevBuf, gpu: u32) -> nvmm::GpuSurface {
-    let planes = p.format.num_planes();
+    let planes = p.format.planes();
     let offsets: Vec<u64> = p.offset[..planes].iter().map(|&o| o as u64).collect();
     // SAFETY: `buf` holds the whole frame and outlives the surface's use in the tests.
     unsafe {
