@@ -125,14 +125,21 @@ def _instances() -> Iterator[tuple[str, Any]]:
     frame = branch.pull(5.0)
     assert frame is not None
     yield "Frame", frame
-    yield "LegStats", bus.policy_stats()
+    yield "NativeLeg", bus.policy
+    yield "LegStats", bus.policy.stats()
     yield "BranchStats", branch.stats()
     det = _native.OnnxDetector(
         str(NANODET), "nanodet_onnx", 416, 416, "BGR", 1.0, [103.53, 116.28, 123.675],
         [57.375, 57.12, 58.395], "stretch", 0, 80, 0.35, 0.6,
     )  # fmt: skip
     yield "OnnxDetector", det
-    yield "NativeRunner", _native.NativeRunner(branch, det, False)
+    runner = _native.NativeRunner(branch, det, False)
+    yield "NativeRunner", runner
+    bus.push(np.zeros((48, 64, 3), np.uint8))
+    result = runner.next(10.0)
+    assert result is not None, runner.last_error()
+    yield "FrameDetections", result
+    yield "NativeRunnerStats", runner.stats()
     yield "NativeVideoWriter", _native.NativeVideoWriter("hostile.mp4", 64, 48, "RGB", 1000)
 
 

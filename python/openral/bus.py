@@ -297,33 +297,25 @@ class BusEvent:
 class Leg:
     """A permanent leg of the bus (policy or observability): latest-frame delivery."""
 
-    def __init__(self, native: _native.NativeBus, which: Literal["policy", "observability"]):
+    def __init__(self, native: _native.NativeLeg):
         self._native = native
-        self._which = which
 
     @property
     def name(self) -> str:
         """``policy`` or ``observability``."""
-        return self._which
+        return self._native.name
 
     def latest(self, timeout: float = 1.0) -> Frame | None:
         """The newest frame not yet returned, waiting up to ``timeout`` s (GIL released)."""
-        if self._which == "policy":
-            return self._native.policy_latest(timeout)
-        return self._native.observability_latest(timeout)
+        return self._native.latest(timeout)
 
     def stats(self) -> LegStats:
         """What reached the leg's sink pad, counted in Rust (independent of reads)."""
-        if self._which == "policy":
-            return self._native.policy_stats()
-        return self._native.observability_stats()
+        return self._native.stats()
 
     def reset_stats(self) -> None:
         """Starts a new measurement window."""
-        if self._which == "policy":
-            self._native.policy_reset_stats()
-        else:
-            self._native.observability_reset_stats()
+        self._native.reset_stats()
 
 
 class Consumer(Stops):
@@ -511,8 +503,8 @@ class CameraBus(Started):
         )
         self._branches: dict[str, Branch] = {}
         self._lock = threading.Lock()
-        self.policy = Leg(self._native, "policy")
-        self.observability = Leg(self._native, "observability")
+        self.policy = Leg(self._native.policy)
+        self.observability = Leg(self._native.observability)
 
     @property
     def sensor_id(self) -> str:

@@ -50,22 +50,24 @@ pub struct FrameDetections {
     pub frame: Option<Arc<teebus::Frame>>,
 }
 
-/// Counters of a runner.
+/// Counters of a runner. The names and meanings are those of Python's
+/// `openral.detectors.RunnerStats` (which adds the branch's counters and the sinks').
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct RunnerStats {
     /// Frames run through the detector.
-    pub processed: u64,
+    pub frames_processed: u64,
     /// Results dropped because nobody took them in time.
     pub results_dropped: u64,
     /// Detector failures (the first one stops the runner).
     pub errors: u64,
-    /// Median `Session::run` time, ms.
-    pub infer_ms_p50: f64,
-    /// 99th percentile `Session::run` time, ms.
-    pub infer_ms_p99: f64,
-    /// Median frame → detections time (preprocess + infer + decode), ms.
+    /// Median model time (`Session::run`) per frame, ms.
+    pub inference_ms_p50: f64,
+    /// 99th percentile model time per frame, ms.
+    pub inference_ms_p99: f64,
+    /// Median frame → detections time (preprocess + model + decode), ms, measured from the
+    /// frame's pull to its result.
     pub total_ms_p50: f64,
-    /// 99th percentile frame → detections time, ms.
+    /// 99th percentile of the same.
     pub total_ms_p99: f64,
 }
 
@@ -168,7 +170,7 @@ impl DetectorRunner {
                             {
                                 let mut st = lock(&sh.stats);
                                 let (stats, infer, total) = &mut *st;
-                                stats.processed += 1;
+                                stats.frames_processed += 1;
                                 for (q, v) in [(infer, r.timings.infer_us), (total, r.total_us)] {
                                     if q.len() >= TIMING_WINDOW {
                                         q.pop_front();
@@ -236,8 +238,8 @@ impl DetectorRunner {
         let st = lock(&self.shared.stats);
         let (stats, infer, total) = &*st;
         RunnerStats {
-            infer_ms_p50: percentile(infer, 0.5),
-            infer_ms_p99: percentile(infer, 0.99),
+            inference_ms_p50: percentile(infer, 0.5),
+            inference_ms_p99: percentile(infer, 0.99),
             total_ms_p50: percentile(total, 0.5),
             total_ms_p99: percentile(total, 0.99),
             ..stats.clone()

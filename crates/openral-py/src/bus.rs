@@ -562,6 +562,60 @@ impl NativeBranch {
     }
 }
 
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum LegName {
+    Policy,
+    Observability,
+}
+
+/// One of a bus's two permanent legs (`teebus::Leg`); it keeps its bus alive.
+#[pyclass(module = "openral._native", frozen)]
+pub struct NativeLeg {
+    bus: Py<NativeBus>,
+    which: LegName,
+}
+
+impl NativeLeg {
+    fn leg(&self) -> &teebus::Leg {
+        let bus = &self.bus.get().inner;
+        match self.which {
+            LegName::Policy => bus.policy(),
+            LegName::Observability => bus.observability(),
+        }
+    }
+}
+
+#[pymethods]
+impl NativeLeg {
+    /// `"policy"` or `"observability"`.
+    #[getter]
+    fn name(&self) -> &'static str {
+        match self.which {
+            LegName::Policy => "policy",
+            LegName::Observability => "observability",
+        }
+    }
+
+    /// The newest frame not yet returned, waiting up to `timeout` s (GIL released).
+    fn latest(&self, py: Python<'_>, timeout: f64) -> PyResult<Option<Frame>> {
+        crate::errors::guard(|| {
+            let leg = self.leg();
+            let f = interruptible(py, self::timeout(timeout)?, |t| leg.latest(t))?;
+            Ok(f.map(Frame::new))
+        })
+    }
+
+    /// What reached the leg's sink pad, counted in Rust.
+    fn stats(&self) -> LegStats {
+        self.leg().stats().into()
+    }
+
+    /// Starts a new measurement window.
+    fn reset_stats(&self) {
+        self.leg().reset_stats()
+    }
+}
+
 /// One camera pipeline.
 #[pyclass(module = "openral._native", frozen)]
 pub struct NativeBus {
@@ -774,31 +828,22 @@ impl NativeBus {
             .collect()
     }
 
-    fn policy_latest(&self, py: Python<'_>, timeout: f64) -> PyResult<Option<Frame>> {
-        crate::errors::guard(|| {
-            let leg = self.inner.policy();
-            let f = interruptible(py, self::timeout(timeout)?, |t| leg.latest(t))?;
-            Ok(f.map(Frame::new))
-        })
+    /// The policy leg (every frame, latest-frame delivery).
+    #[getter]
+    fn policy(slf: &Bound<'_, Self>) -> NativeLeg {
+        NativeLeg {
+            bus: slf.clone().unbind(),
+            which: LegName::Policy,
+        }
     }
-    fn policy_stats(&self) -> LegStats {
-        self.inner.policy().stats().into()
-    }
-    fn policy_reset_stats(&self) {
-        self.inner.policy().reset_stats()
-    }
-    fn observability_latest(&self, py: Python<'_>, timeout: f64) -> PyResult<Option<Frame>> {
-        crate::errors::guard(|| {
-            let leg = self.inner.observability();
-            let f = interruptible(py, self::timeout(timeout)?, |t| leg.latest(t))?;
-            Ok(f.map(Frame::new))
-        })
-    }
-    fn observability_stats(&self) -> LegStats {
-        self.inner.observability().stats().into()
-    }
-    fn observability_reset_stats(&self) {
-        self.inner.observability().reset_stats()
+
+    /// The observability leg (rate-limited, latest-frame delivery).
+    #[getter]
+    fn observability(slf: &Bound<'_, Self>) -> NativeLeg {
+        NativeLeg {
+            bus: slf.clone().unbind(),
+            which: LegName::Observability,
+        }
     }
 
     /// Pushes an HxWxC uint8 array (any object with the buffer protocol) into an appsrc source.

@@ -9,7 +9,6 @@
 //! Frames are borrowed, not copied, while the GIL is released: the caller must not mutate a
 //! frame array from another thread during the call.
 
-use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
@@ -559,6 +558,8 @@ impl OnnxDetector {
 /// Adds this module's functions and classes to `openral._native`.
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<NativeRunner>()?;
+    m.add_class::<FrameDetections>()?;
+    m.add_class::<NativeRunnerStats>()?;
     m.add_function(wrap_pyfunction!(init_onnxruntime, m)?)?;
     m.add_function(wrap_pyfunction!(onnxruntime_info, m)?)?;
     m.add_function(wrap_pyfunction!(preprocess, m)?)?;
@@ -569,19 +570,62 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     Ok(())
 }
 
-/// One frame's detections from a [`NativeRunner`]: `(seq, capture_ns, sensor_id, frame_w,
-/// frame_h, [(class_id, score, x1, y1, x2, y2)], {"preprocess_us", "infer_us", "decode_us",
-/// "total_us"})`.
-type PyFrameDetections = (
-    u64,
-    u64,
-    String,
-    u32,
-    u32,
-    Vec<PyDetection>,
-    HashMap<&'static str, u64>,
-    Option<crate::bus::Frame>,
-);
+/// One frame's detections from a [`NativeRunner`] (`detect::FrameDetections`), in source-frame
+/// pixels.
+#[pyclass(frozen, get_all, name = "FrameDetections", module = "openral._native")]
+pub struct FrameDetections {
+    /// Sequence number of the source frame.
+    seq: u64,
+    /// Capture time of the frame, ns since the Unix epoch.
+    capture_ns: u64,
+    /// The sensor it came from.
+    sensor_id: String,
+    /// Width of the source frame the boxes refer to.
+    frame_width: u32,
+    /// Height of the source frame the boxes refer to.
+    frame_height: u32,
+    /// `[(class_id, score, x1, y1, x2, y2)]`, best first.
+    detections: Vec<PyDetection>,
+    /// Stage times of this frame, µs.
+    preprocess_us: u64,
+    inference_us: u64,
+    decode_us: u64,
+    /// Pull-to-result time, µs.
+    total_us: u64,
+    /// The frame itself, when the runner keeps frames.
+    frame: Option<Py<crate::bus::Frame>>,
+}
+
+#[pymethods]
+impl FrameDetections {
+    fn __repr__(&self) -> String {
+        format!(
+            "FrameDetections(seq={}, {} detections, {}x{}, total_us={})",
+            self.seq,
+            self.detections.len(),
+            self.frame_width,
+            self.frame_height,
+            self.total_us
+        )
+    }
+}
+
+/// A runner's counters (`detect::RunnerStats`, same names).
+#[pyclass(
+    frozen,
+    get_all,
+    name = "NativeRunnerStats",
+    module = "openral._native"
+)]
+pub struct NativeRunnerStats {
+    frames_processed: u64,
+    results_dropped: u64,
+    errors: u64,
+    inference_ms_p50: f64,
+    inference_ms_p99: f64,
+    total_ms_p50: f64,
+    total_ms_p99: f64,
+}
 
 /// A detector on a bus branch, run on a Rust thread (`detect::DetectorRunner`).
 #[pyclass(frozen, name = "NativeRunner", module = "openral._native")]
@@ -610,7 +654,7 @@ impl NativeRunner {
     }
 
     /// The next frame's detections, or None after `timeout` s (GIL released while waiting).
-    fn next(&self, py: Python<'_>, timeout: f64) -> PyResult<Option<PyFrameDetections>> {
+    fn next(&self, py: Python<'_>, timeout: f64) -> PyResult<Option<FrameDetections>> {
         crate::errors::guard(|| {
             let inner = &self.inner;
             let got =
@@ -622,28 +666,23 @@ impl NativeRunner {
             let Some(r) = got else {
                 return Ok(None);
             };
-            let dets = r
-                .detections
-                .iter()
-                .map(|d| (d.class_id, d.score, d.x1, d.y1, d.x2, d.y2))
-                .collect();
-            let timings = HashMap::from([
-                ("preprocess_us", r.timings.preprocess_us),
-                ("infer_us", r.timings.infer_us),
-                ("decode_us", r.timings.decode_us),
-                ("total_us", r.total_us),
-            ]);
-            let frame = r.frame.map(crate::bus::Frame::from_shared);
-            Ok(Some((
-                r.seq,
-                r.capture_ns,
-                r.sensor_id.to_string(),
-                r.frame_width,
-                r.frame_height,
-                dets,
-                timings,
+            let frame = match r.frame {
+                Some(f) => Some(Py::new(py, crate::bus::Frame::from_shared(f))?),
+                None => None,
+            };
+            Ok(Some(FrameDetections {
+                seq: r.seq,
+                capture_ns: r.capture_ns,
+                sensor_id: r.sensor_id.to_string(),
+                frame_width: r.frame_width,
+                frame_height: r.frame_height,
+                detections: py_detections(&r.detections),
+                preprocess_us: r.timings.preprocess_us,
+                inference_us: r.timings.infer_us,
+                decode_us: r.timings.decode_us,
+                total_us: r.total_us,
                 frame,
-            )))
+            }))
         })
     }
 
@@ -656,21 +695,17 @@ impl NativeRunner {
         self.inner.last_error()
     }
 
-    /// `{"processed", "results_dropped", "errors", "infer_ms_p50", "infer_ms_p99",
-    /// "total_ms_p50", "total_ms_p99"}`.
-    fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        crate::errors::guard(|| {
-            let s = self.inner.stats();
-            let d = PyDict::new(py);
-            d.set_item("processed", s.processed)?;
-            d.set_item("results_dropped", s.results_dropped)?;
-            d.set_item("errors", s.errors)?;
-            d.set_item("infer_ms_p50", s.infer_ms_p50)?;
-            d.set_item("infer_ms_p99", s.infer_ms_p99)?;
-            d.set_item("total_ms_p50", s.total_ms_p50)?;
-            d.set_item("total_ms_p99", s.total_ms_p99)?;
-            Ok(d)
-        })
+    fn stats(&self) -> NativeRunnerStats {
+        let s = self.inner.stats();
+        NativeRunnerStats {
+            frames_processed: s.frames_processed,
+            results_dropped: s.results_dropped,
+            errors: s.errors,
+            inference_ms_p50: s.inference_ms_p50,
+            inference_ms_p99: s.inference_ms_p99,
+            total_ms_p50: s.total_ms_p50,
+            total_ms_p99: s.total_ms_p99,
+        }
     }
 
     /// Stops the thread (GIL released while it finishes its frame).

@@ -18,6 +18,7 @@ fn _panic(message: &str) -> PyResult<()> {
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<bus::NativeBus>()?;
+    m.add_class::<bus::NativeLeg>()?;
     m.add_class::<bus::NativeBranch>()?;
     m.add_class::<bus::Frame>()?;
     m.add_class::<bus::LegStats>()?;

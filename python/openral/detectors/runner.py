@@ -297,11 +297,14 @@ class DetectorRunner(Started):
                     self._detach_after_failure()
                     return
                 continue
-            _seq, capture_ns, sensor_id, _w, _h, boxes, _timings, frame = r
             meta = metadata_from_boxes(
-                boxes, labels, stamp_ns=capture_ns, sensor_id=sensor_id, model_id=model_id
+                r.detections,
+                labels,
+                stamp_ns=r.capture_ns,
+                sensor_id=r.sensor_id,
+                model_id=model_id,
             )
-            self._emit(meta, frame)
+            self._emit(meta, r.frame)
 
     def _run_python(self) -> None:
         branch = self.branch
@@ -383,11 +386,11 @@ class DetectorRunner(Started):
         if self._native is not None:
             n = self._native.stats()
             processed, i50, i99, t50, t99 = (
-                int(n["processed"]),
-                n["infer_ms_p50"],
-                n["infer_ms_p99"],
-                n["total_ms_p50"],
-                n["total_ms_p99"],
+                n.frames_processed,
+                n.inference_ms_p50,
+                n.inference_ms_p99,
+                n.total_ms_p50,
+                n.total_ms_p99,
             )
         else:
             with self._lock:
