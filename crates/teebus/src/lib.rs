@@ -25,32 +25,102 @@
 //! bus.stop()?;
 //! # Ok::<(), teebus::Error>(())
 //! ```
+//!
+//! # Modules
+//!
+//! | module | what it holds |
+//! |---|---|
+//! | `pipeline` | [`CameraPipeline`]: building the pipeline (source, tee, permanent legs) and its public methods; [`PipelineOptions`] |
+//! | `supervise` | the source's supervision: installing and removing the source bin, restart scheduling and backoff, reconnect, missing plugins, fatal and ended states |
+//! | `busloop` | the `openral-bus` thread and how it attributes each bus message |
+//! | `events` | [`EventKind`], [`BusEvent`], [`BusState`] and the bounded event log |
+//! | `stamper` | the tee sink probe giving each buffer its sequence number and capture time; source CPU per frame |
+//! | `leg` | [`Leg`] and the one leg builder shared by the permanent legs and branches (queue, rate limit, conversion, appsink) |
+//! | `tee` | [`TeeManager`] (attach and detach on the live tee) and the reaper thread that finishes detached branches |
+//! | `branch` | [`BranchSpec`], [`Memory`], [`Resize`], and the [`Branch`] handle consumers pull from |
+//! | `upload` | the shared CUDA context and a CUDA bus's upload bin |
+//! | `source` | [`SourceSpec`] and the source bin each one becomes |
+//! | `images` | still images: decoding them once, pushing them at a rate |
+//! | [`replay`] | MCAP recordings played as a source |
+//! | [`cuda`], `format`, `frame`, [`meta`], `stats`, `video`, `missing`, `error` | CUDA frames, pixel formats, frames, buffer metas, counters, the MP4 writer, missing plugins, [`Error`] |
+//! | `element` | the one element factory (`make`, [`Error::MissingElement`]) and `PadProbe`, a probe id kept beside its pad |
+//! | [`sync`] | the poison-tolerant [`sync::lock`] every lock of the crate goes through |
+//!
+//! Every probe the crate keeps on a pad is a `PadProbe` stored in the struct that owns the pad's
+//! element (a leg, a branch, the built source, the pipeline) and removed at its teardown; the
+//! two that are not return `Remove` themselves (a detach's IDLE probe) or last one call (an
+//! attach's block). Closures given to GStreamer (probes, signals, the bus thread) hold weak
+//! references to the crate's shared state, never strong ones.
+//!
+//! # Lock order
+//!
+//! Every `Mutex` and `RwLock` of the crate, outermost first. A lock may be taken while holding
+//! one above it in this list, never one below it the other way round; locks marked *leaf* are
+//! held alone, briefly, and never across a call that waits on a streaming thread.
+//!
+//! 1. `CameraPipeline::bus_thread` — `stop` joins the bus thread while holding it, so it comes
+//!    before everything the bus thread takes.
+//! 2. `TeeManager::topology` (`RwLock`) — shared while a bin is added, removed or changes state
+//!    (attach, the reaper, a source rebuild); exclusive for state changes of the whole pipeline.
+//!    GStreamer's own locks (state changes, adding and removing bins) are taken inside it.
+//!    Never taken on a streaming thread.
+//! 3. `Inner::source` — the source bin and its threads; held across the source bin's state
+//!    changes and while starting or stopping the images / replay threads, so it may take
+//!    `ImagePusher`'s stop flag and the replay's `Control` (both leaves, their threads' own).
+//! 4. `Inner::status` — *leaf*.
+//! 5. the event log (`EventLog::events`, with its condvar) — *leaf*.
+//! 6. `TeeManager::branches` — *leaf*: detach takes the branch out of the map before any
+//!    GStreamer call.
+//! 7. a branch's `BranchInner::pads` (tee pad and probes) — *leaf*, taken inside `topology` at
+//!    attach; and `BranchInner::error` — *leaf*.
+//! 8. the reaper's `tx`, `pending` (with its condvar) and `thread` — *leaves*; its thread
+//!    takes `topology` shared, then `pending` after letting it go.
+//! 9. on streaming threads: `Stamper::state`, then `Stamper::cpu` inside it; a leg's rate
+//!    limit schedule and `ArrivalCounter::state` — *leaves*, taken in probes, never held across
+//!    anything that waits.
+//!
+//! Never hold one of these while waiting on a GStreamer lock that a streaming thread may hold
+//! while it waits for us (the rule of gst-plugins-rs): the only GStreamer calls made under one
+//! are those listed above.
 
+mod branch;
+mod busloop;
 pub mod cuda;
+mod element;
 mod error;
+mod events;
 mod format;
 mod frame;
+mod images;
+mod leg;
 pub mod meta;
 mod missing;
 mod pipeline;
 pub mod replay;
 mod source;
+mod stamper;
 mod stats;
+mod supervise;
+pub mod sync;
 mod tee;
+mod upload;
 mod video;
 
+pub use branch::{Branch, BranchSpec, Memory, Resize, BRANCH_QUEUE_BYTES};
 pub use cuda::{CudaFrame, CudaShare};
+pub use element::has_element;
 pub use error::{Error, Result};
+pub use events::{BusEvent, BusState, EventKind};
 pub use format::PixelFormat;
 pub use frame::Frame;
+pub use leg::Leg;
 pub use missing::MissingPlugin;
 pub use pipeline::{
-    BusEvent, BusState, CameraPipeline, EventKind, Leg, PipelineOptions, OBSERVE_SINK, POLICY_SINK,
-    TEE_NAME, UPLOAD_BIN,
+    CameraPipeline, PipelineOptions, OBSERVE_SINK, POLICY_SINK, TEE_NAME, UPLOAD_BIN,
 };
 pub use source::{SourceSpec, SOURCE_BIN};
 pub use stats::{percentile, BranchStats, LegStats};
-pub use tee::{Branch, BranchSpec, Memory, Resize, TeeManager, BRANCH_PREFIX, BRANCH_QUEUE_BYTES};
+pub use tee::{TeeManager, BRANCH_PREFIX};
 pub use video::VideoWriter;
 
 use std::sync::LazyLock;
@@ -74,11 +144,6 @@ pub fn init() -> Result<()> {
 /// The GStreamer version string of the loaded library.
 pub fn gstreamer_version() -> String {
     gst::version_string().to_string()
-}
-
-/// Whether a GStreamer element factory is installed.
-pub fn has_element(factory: &str) -> bool {
-    init().is_ok() && gst::ElementFactory::find(factory).is_some()
 }
 
 /// The longest wait a caller may ask for; longer ones (an infinite timeout included) are capped.

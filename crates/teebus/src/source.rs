@@ -15,13 +15,10 @@
 //! A bin can be torn down and rebuilt while the rest of the pipeline plays: that is how live
 //! sources reconnect and how files loop.
 
+use crate::element::{make, PadProbe};
 use crate::{Error, PixelFormat, Result};
 use gst::prelude::*;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Condvar, Mutex};
-use std::thread::JoinHandle;
-use std::time::{Duration, Instant};
 
 /// Name of the source bin inside the camera pipeline.
 pub const SOURCE_BIN: &str = "openral_src";
@@ -393,189 +390,8 @@ fn uri_is_valid(uri: &str) -> bool {
         && !rest.is_empty()
 }
 
-pub(crate) fn make(factory: &str, name: Option<&str>) -> Result<gst::Element> {
-    let mut b = gst::ElementFactory::make(factory);
-    if let Some(n) = name {
-        b = b.name(n);
-    }
-    b.build()
-        .map_err(|_| Error::MissingElement(factory.to_string()))
-}
-
 fn fraction(fps: f64) -> gst::Fraction {
     gst::Fraction::approximate_f64(fps).unwrap_or_else(|| gst::Fraction::new(30, 1))
-}
-
-/// A decoded still image, ready to be pushed again and again without copying.
-#[derive(Clone)]
-pub(crate) struct StillImage {
-    caps: gst::Caps,
-    buffer: gst::Buffer,
-}
-
-/// Decodes one image file with GStreamer into a packed RGB buffer (scaled if asked).
-pub(crate) fn decode_image(path: &Path, size: Option<(u32, u32)>) -> Result<StillImage> {
-    let fail =
-        |why: String| Error::Source(format!("cannot decode image {}: {why}", path.display()));
-    let pipeline = gst::Pipeline::new();
-    let src = make("filesrc", None)?;
-    src.set_property("location", path.to_string_lossy().as_ref());
-    let decode = make("decodebin", None)?;
-    let convert = make("videoconvert", None)?;
-    let scale = make("videoscale", None)?;
-    let filter = make("capsfilter", None)?;
-    let mut caps = gst::Caps::builder("video/x-raw").field("format", "RGB");
-    if let Some((w, h)) = size {
-        caps = caps
-            .field("width", w as i32)
-            .field("height", h as i32)
-            .field("pixel-aspect-ratio", gst::Fraction::new(1, 1));
-        scale.set_property("add-borders", false);
-    }
-    filter.set_property("caps", caps.build());
-    let sink = gst_app::AppSink::builder()
-        .sync(false)
-        .max_buffers(1)
-        .build();
-    pipeline.add_many([&src, &decode, &convert, &scale, &filter, sink.upcast_ref()])?;
-    src.link(&decode)?;
-    gst::Element::link_many([&convert, &scale, &filter, sink.upcast_ref()])?;
-    let convert_sink = convert
-        .static_pad("sink")
-        .ok_or_else(|| fail("no sink pad".into()))?;
-    let weak = convert_sink.downgrade();
-    decode.connect_pad_added(move |_, pad| {
-        if let Some(sinkpad) = weak.upgrade() {
-            if !sinkpad.is_linked() {
-                let _ = pad.link(&sinkpad);
-            }
-        }
-    });
-    let result = (|| {
-        pipeline
-            .set_state(gst::State::Paused)
-            .map_err(|_| fail("the decoder refused the file".into()))?;
-        let bus = pipeline.bus().ok_or_else(|| fail("no bus".into()))?;
-        let deadline = Instant::now() + Duration::from_secs(10);
-        loop {
-            if let Some(sample) = sink.try_pull_preroll(gst::ClockTime::from_mseconds(20)) {
-                let caps = sample.caps_owned().ok_or_else(|| fail("no caps".into()))?;
-                let mut buffer = sample
-                    .buffer_owned()
-                    .ok_or_else(|| fail("no buffer".into()))?;
-                // The decoder stamped it 0; the live appsrc must stamp each push with "now".
-                {
-                    let b = buffer.make_mut();
-                    b.set_pts(gst::ClockTime::NONE);
-                    b.set_dts(gst::ClockTime::NONE);
-                    b.set_duration(gst::ClockTime::NONE);
-                }
-                return Ok(StillImage { caps, buffer });
-            }
-            while let Some(msg) = bus.pop_filtered(&[gst::MessageType::Error]) {
-                if let gst::MessageView::Error(e) = msg.view() {
-                    return Err(fail(e.error().to_string()));
-                }
-            }
-            if Instant::now() > deadline {
-                return Err(fail("timed out".into()));
-            }
-        }
-    })();
-    let _ = pipeline.set_state(gst::State::Null);
-    result
-}
-
-/// Plays decoded still images into an appsrc at a fixed rate, on its own thread.
-pub(crate) struct ImagePusher {
-    stop: Arc<(Mutex<bool>, Condvar)>,
-    thread: Option<JoinHandle<()>>,
-}
-
-impl ImagePusher {
-    pub(crate) fn start(
-        appsrc: gst_app::AppSrc,
-        images: Arc<Vec<StillImage>>,
-        fps: f64,
-        looping: bool,
-    ) -> Result<ImagePusher> {
-        let stop = Arc::new((Mutex::new(false), Condvar::new()));
-        let stop2 = stop.clone();
-        let period = Duration::from_secs_f64(1.0 / fps);
-        let thread = std::thread::Builder::new()
-            .name("openral-images".into())
-            .spawn(move || {
-                let mut next = Instant::now();
-                let mut current_caps: Option<gst::Caps> = None;
-                let mut i = 0usize;
-                loop {
-                    {
-                        let (lock, cv) = &*stop2;
-                        let Ok(mut stopped) = lock.lock() else { return };
-                        loop {
-                            if *stopped {
-                                return;
-                            }
-                            let now = Instant::now();
-                            if now >= next {
-                                break;
-                            }
-                            let Ok((g, _)) = cv.wait_timeout(stopped, next - now) else {
-                                return;
-                            };
-                            stopped = g;
-                        }
-                    }
-                    if i >= images.len() {
-                        if !looping {
-                            let _ = appsrc.end_of_stream();
-                            return;
-                        }
-                        i = 0;
-                    }
-                    let img = &images[i];
-                    if current_caps.as_ref() != Some(&img.caps) {
-                        appsrc.set_caps(Some(&img.caps));
-                        current_caps = Some(img.caps.clone());
-                    }
-                    // A new buffer sharing the decoded memory: basesrc writes each push's
-                    // timestamp into the buffer, so it must not be the stored one.
-                    match appsrc.push_buffer(img.buffer.copy()) {
-                        Ok(_) | Err(gst::FlowError::Flushing) => {}
-                        Err(_) => return,
-                    }
-                    i += 1;
-                    next += period;
-                    // After a stall (e.g. PAUSED) don't burst to catch up.
-                    let now = Instant::now();
-                    if now > next + period * 4 {
-                        next = now;
-                    }
-                }
-            })
-            .map_err(|e| Error::Gst(format!("cannot start image thread: {e}")))?;
-        Ok(ImagePusher {
-            stop,
-            thread: Some(thread),
-        })
-    }
-
-    pub(crate) fn stop(&mut self) {
-        let (lock, cv) = &*self.stop;
-        if let Ok(mut s) = lock.lock() {
-            *s = true;
-        }
-        cv.notify_all();
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
-    }
-}
-
-impl Drop for ImagePusher {
-    fn drop(&mut self) {
-        self.stop();
-    }
 }
 
 /// A built source bin and the handles the pipeline needs to drive it.
@@ -585,6 +401,9 @@ pub(crate) struct BuiltSource {
     pub appsrc: Option<gst_app::AppSrc>,
     /// The sink pad an offset is applied to when a non-live source restarts mid-run.
     pub offset_pad: Option<gst::Pad>,
+    /// The probe on the bin's `src` pad that turns its EOS into a restart (looping and
+    /// reconnecting sources); removed with the bin.
+    pub eos_probe: Option<PadProbe>,
 }
 
 fn ghost(bin: &gst::Bin, target: &gst::Element) -> Result<()> {
@@ -622,13 +441,11 @@ fn link_decoded_pads(decode: &gst::Element, bin: &gst::Bin, target: &gst::Elemen
         let Some(bin) = weak_bin.upgrade() else {
             return;
         };
-        let Ok(fake) = gst::ElementFactory::make("fakesink")
-            .property("sync", false)
-            .property("async", false)
-            .build()
-        else {
+        let Ok(fake) = make("fakesink", None) else {
             return;
         };
+        fake.set_property("sync", false);
+        fake.set_property("async", false);
         if bin.add(&fake).is_ok() {
             let _ = fake.sync_state_with_parent();
             if let Some(fsink) = fake.static_pad("sink") {
@@ -673,6 +490,7 @@ pub(crate) fn build_source(spec: &SourceSpec) -> Result<BuiltSource> {
                 bin,
                 appsrc: None,
                 offset_pad: None,
+                eos_probe: None,
             })
         }
         SourceSpec::Uri { uri, .. } => {
@@ -704,6 +522,7 @@ pub(crate) fn build_source(spec: &SourceSpec) -> Result<BuiltSource> {
                 bin,
                 appsrc: None,
                 offset_pad: out.static_pad("sink"),
+                eos_probe: None,
             })
         }
         SourceSpec::V4l2 {
@@ -743,6 +562,7 @@ pub(crate) fn build_source(spec: &SourceSpec) -> Result<BuiltSource> {
                 bin,
                 appsrc: None,
                 offset_pad: None,
+                eos_probe: None,
             })
         }
         SourceSpec::Mcap { .. } => {
@@ -765,6 +585,7 @@ pub(crate) fn build_source(spec: &SourceSpec) -> Result<BuiltSource> {
                 bin,
                 appsrc: Some(appsrc),
                 offset_pad: None,
+                eos_probe: None,
             })
         }
         SourceSpec::Images { .. } | SourceSpec::AppSrc { .. } => {
@@ -801,23 +622,8 @@ pub(crate) fn build_source(spec: &SourceSpec) -> Result<BuiltSource> {
                 bin,
                 appsrc: Some(appsrc),
                 offset_pad: None,
+                eos_probe: None,
             })
         }
-    }
-}
-
-/// Shared stop flag for helper threads that must notice a pipeline shutting down.
-#[derive(Default)]
-pub(crate) struct StopFlag(AtomicBool);
-
-impl StopFlag {
-    pub(crate) fn set(&self) {
-        self.0.store(true, Ordering::Release);
-    }
-    pub(crate) fn clear(&self) {
-        self.0.store(false, Ordering::Release);
-    }
-    pub(crate) fn is_set(&self) -> bool {
-        self.0.load(Ordering::Acquire)
     }
 }

@@ -9,6 +9,7 @@
 //! `fragment_ms`), so a run that is killed leaves a file that plays up to its last fragment.
 //! Frames keep their real timing: a camera that delivered at uneven intervals plays back the same.
 
+use crate::element::PadProbe;
 use crate::{Error, PixelFormat, Result};
 use gst::prelude::*;
 use std::path::{Path, PathBuf};
@@ -72,6 +73,8 @@ pub struct VideoWriter {
     frames: u64,
     /// Frames that reached the encoder.
     encoded: Arc<AtomicU64>,
+    /// The probe counting them, on the appsrc's pad (removed with the writer).
+    _encoded_probe: Option<PadProbe>,
     /// The last frame and its length, repeated at its end by `finish` (see there).
     last: Option<(gst::Buffer, u64)>,
     /// Frames `finish` pushed itself (the repeat), which reach the encoder too.
@@ -106,7 +109,7 @@ impl VideoWriter {
                 "video writer: fragment of {fragment_ms} ms is invalid (100..=60000)"
             )));
         }
-        let make = |f: &str| crate::source::make(f, None);
+        let make = |f: &str| crate::element::make(f, None);
         let pipeline = gst::Pipeline::with_name("openral_video_writer");
         let appsrc = gst_app::AppSrc::builder()
             .format(gst::Format::Time)
@@ -125,13 +128,15 @@ impl VideoWriter {
             .leaky_type(gst_app::AppLeakyType::Downstream)
             .build();
         let encoded = Arc::new(AtomicU64::new(0));
-        if let Some(pad) = appsrc.static_pad("src") {
-            let n = encoded.clone();
-            pad.add_probe(gst::PadProbeType::BUFFER, move |_, _| {
-                n.fetch_add(1, Ordering::Relaxed);
+        let encoded_probe = appsrc.static_pad("src").and_then(|pad| {
+            let n = Arc::downgrade(&encoded);
+            PadProbe::add(&pad, gst::PadProbeType::BUFFER, move |_, _| {
+                if let Some(n) = n.upgrade() {
+                    n.fetch_add(1, Ordering::Relaxed);
+                }
                 gst::PadProbeReturn::Ok
-            });
-        }
+            })
+        });
         let convert = make("videoconvert")?;
         // 4:2:0, what every player and browser decodes (from RGB x264 would pick 4:4:4).
         let i420 = make("capsfilter")?;
@@ -183,6 +188,7 @@ impl VideoWriter {
             last_pts: None,
             frames: 0,
             encoded,
+            _encoded_probe: encoded_probe,
             last: None,
             repeated: 0,
             finished: false,

@@ -1,0 +1,442 @@
+//! Legs: what every consumer of the tee gets, permanent (policy, observability) or a branch.
+//!
+//! ```text
+//! tee src pad ─► queue leaky=downstream ─► (rate limit probe) ─► [cudadownload] ─► convert/scale
+//!               (answers ALLOCATION/DRAIN)  ─► capsfilter ─► [cudaupload ! capsfilter] ─► [jpegenc]
+//!                                           ─► appsink
+//! ```
+//!
+//! One builder, [`build_leg`], makes both kinds; they differ only in what they count (a
+//! permanent leg its arrivals and sequence gaps at the appsink, a branch what its queue
+//! received, let through and dropped) and in how they are linked to the tee (a permanent leg
+//! once, before the pipeline starts; a branch live, see [`crate::TeeManager`]).
+
+use crate::branch::{Memory, Resize, BRANCH_QUEUE_BYTES, DEFAULT_JPEG_QUALITY};
+use crate::element::{make, PadProbe};
+use crate::stats::{ArrivalCounter, BranchCounters, LegStats};
+use crate::sync::lock;
+use crate::{Error, Frame, PixelFormat, Result};
+use gst::prelude::*;
+use std::sync::atomic::Ordering;
+use std::sync::{Arc, Mutex, Weak};
+use std::time::{Duration, Instant};
+
+/// A permanent leg of the pipeline (policy or observability): latest-frame delivery.
+pub struct Leg {
+    appsink: gst_app::AppSink,
+    counter: Arc<ArrivalCounter>,
+    sensor_id: Arc<str>,
+    /// The leg's probes (queue, rate limit, arrival counter), removed with the pipeline.
+    _probes: Vec<PadProbe>,
+}
+
+impl Leg {
+    /// The newest frame not yet returned, waiting up to `timeout`; `None` if none came.
+    pub fn latest(&self, timeout: Duration) -> Result<Option<Frame>> {
+        match pull_waiting(&self.appsink, timeout) {
+            Some(s) => Frame::from_sample(&s, self.sensor_id.clone()).map(Some),
+            None => Ok(None),
+        }
+    }
+
+    /// What reached the leg's sink pad, counted in Rust.
+    pub fn stats(&self) -> LegStats {
+        self.counter.snapshot()
+    }
+
+    /// Starts a new measurement window.
+    pub fn reset_stats(&self) {
+        self.counter.reset();
+    }
+}
+
+/// How often a wait at end of stream looks whether frames flow again (a looping file or a
+/// rebuilt source clears the end of stream).
+const EOS_POLL: Duration = Duration::from_millis(20);
+
+/// The next sample of `appsink`, waiting up to `timeout`, also at end of stream: GStreamer's
+/// `try_pull_sample` returns at once there, which turns every consumer's `pull(timeout)` loop
+/// into a busy loop. A wait of zero still polls.
+pub(crate) fn pull_waiting(appsink: &gst_app::AppSink, timeout: Duration) -> Option<gst::Sample> {
+    let deadline = std::time::Instant::now() + timeout;
+    loop {
+        let left = deadline.saturating_duration_since(std::time::Instant::now());
+        let wait =
+            gst::ClockTime::from_nseconds(u64::try_from(left.as_nanos()).unwrap_or(u64::MAX));
+        if let Some(sample) = appsink.try_pull_sample(wait) {
+            return Some(sample);
+        }
+        if left.is_zero() || !appsink.is_eos() {
+            return None; // timed out (or a poll)
+        }
+        std::thread::sleep(left.min(EOS_POLL));
+    }
+}
+/// Admits events at most `fps` times a second on average, by their own timestamps: an event
+/// early by up to half a period is admitted and the schedule advances by whole periods, so a
+/// 30 Hz stream limited to 30 Hz keeps every frame despite jitter, and one limited to 10 Hz keeps
+/// every third. A timestamp that goes back (a source restarted) starts the schedule over.
+#[derive(Debug)]
+pub(crate) struct RateSchedule {
+    period_ns: u64,
+    next_ns: Option<u64>,
+}
+
+impl RateSchedule {
+    pub(crate) fn new(fps: f64) -> RateSchedule {
+        RateSchedule {
+            period_ns: (1e9 / fps).round().max(1.0) as u64,
+            next_ns: None,
+        }
+    }
+
+    /// Whether an event at `t_ns` passes.
+    pub(crate) fn admit(&mut self, t_ns: u64) -> bool {
+        let p = self.period_ns;
+        let mut next = self.next_ns;
+        if let Some(n) = next {
+            if t_ns.saturating_add(p / 2) < n {
+                if t_ns.saturating_add(2 * p) >= n {
+                    return false;
+                }
+                next = None; // the clock went back
+            }
+        }
+        self.next_ns = Some(match next {
+            None => t_ns.saturating_add(p),
+            Some(n) => n.saturating_add(p).max(t_ns),
+        });
+        true
+    }
+}
+
+/// Limits a pad to `max_fps` by the buffers' timestamps (PTS; the wall clock where a buffer has
+/// none), counting what it lets through and drops in a branch's `counters` (held weakly).
+fn install_rate_limit(
+    pad: &gst::Pad,
+    max_fps: Option<f64>,
+    counters: Option<Weak<BranchCounters>>,
+) -> Option<PadProbe> {
+    let schedule = max_fps.map(|f| Mutex::new(RateSchedule::new(f)));
+    let epoch = Instant::now();
+    PadProbe::add(pad, gst::PadProbeType::BUFFER, move |_, info| {
+        let counters = counters.as_ref().and_then(Weak::upgrade);
+        if let Some(c) = &counters {
+            c.dequeued.fetch_add(1, Ordering::AcqRel);
+        }
+        let Some(schedule) = &schedule else {
+            return gst::PadProbeReturn::Ok;
+        };
+        let t_ns = info
+            .buffer()
+            .and_then(|b| b.pts())
+            .map(|t| t.nseconds())
+            .unwrap_or_else(|| epoch.elapsed().as_nanos() as u64);
+        if lock(schedule).admit(t_ns) {
+            gst::PadProbeReturn::Ok
+        } else {
+            if let Some(c) = &counters {
+                c.rate_limited.fetch_add(1, Ordering::AcqRel);
+            }
+            gst::PadProbeReturn::Drop
+        }
+    })
+}
+
+/// Links consecutive elements src → sink without link-time caps checks and without a
+/// reconfigure event: these are raw-video elements that negotiate when the first caps event
+/// arrives, and the checks (caps queries through every element) would be most of an attach's
+/// cost.
+fn link_raw(chain: &[gst::Element]) -> Result<()> {
+    for pair in chain.windows(2) {
+        let (Some(src), Some(sink)) = (pair[0].static_pad("src"), pair[1].static_pad("sink"))
+        else {
+            return Err(Error::Gst(format!(
+                "cannot link {} to {}",
+                pair[0].name(),
+                pair[1].name()
+            )));
+        };
+        src.link_full(&sink, gst::PadLinkCheck::NO_RECONFIGURE)
+            .map_err(|e| {
+                Error::Gst(format!(
+                    "cannot link {} to {}: {e:?}",
+                    pair[0].name(),
+                    pair[1].name()
+                ))
+            })?;
+    }
+    Ok(())
+}
+
+/// What memory a leg's input carries and what it delivers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) struct LegMemory {
+    /// What the tee carries.
+    pub bus: Memory,
+    /// What the appsink delivers.
+    pub out: Memory,
+}
+
+/// What one leg is: what it delivers, how deep its queue is, what it counts.
+pub(crate) struct LegSpec {
+    /// Pixel format delivered.
+    pub format: PixelFormat,
+    /// JPEG quality of a [`PixelFormat::Jpeg`] leg.
+    pub jpeg_quality: u8,
+    /// Delivered size; `None` keeps the source's.
+    pub size: Option<(u32, u32)>,
+    /// How to fit the frame into `size`.
+    pub resize: Resize,
+    /// Frames the leaky queue holds.
+    pub queue_depth: u32,
+    /// The appsink drops its old frame for a new one (latest-frame legs).
+    pub appsink_drops: bool,
+    /// What comes in and what goes out.
+    pub memory: LegMemory,
+    /// Deliver at most this many frames per second; `None` for every frame.
+    pub max_fps: Option<f64>,
+    /// A branch's counters (received at the queue, let through, rate-limited).
+    pub counters: Option<Weak<BranchCounters>>,
+    /// A permanent leg's arrival counter (sequence gaps and inter-arrival at the appsink).
+    pub arrivals: Option<Weak<ArrivalCounter>>,
+}
+
+/// A leg built inside its bin, not linked to the tee yet.
+pub(crate) struct BuiltLeg {
+    pub queue: gst::Element,
+    pub appsink: gst_app::AppSink,
+    /// Every probe the leg put on its pads; its owner keeps them and drops them at teardown.
+    pub probes: Vec<PadProbe>,
+}
+
+/// Builds `queue ! [cudadownload] ! convert/scale ! capsfilter ! [cudaupload ! capsfilter]
+/// ! appsink` for a spec, inside `bin` (a CUDA branch on a CUDA bus is `queue ! capsfilter !
+/// appsink`: the device frame as the tee carries it), with the spec's rate limit and counters.
+/// The bin gets a ghost `sink` pad on the queue.
+pub(crate) fn build_leg(bin: &gst::Bin, spec: &LegSpec) -> Result<BuiltLeg> {
+    let LegSpec {
+        format,
+        jpeg_quality,
+        size,
+        resize,
+        queue_depth,
+        appsink_drops,
+        memory,
+        ..
+    } = *spec;
+    let queue = make("queue", None)?;
+    queue.set_property_from_str("leaky", "downstream");
+    queue.set_property("max-size-buffers", queue_depth);
+    queue.set_property("max-size-bytes", BRANCH_QUEUE_BYTES as u32);
+    queue.set_property("max-size-time", 0u64);
+    queue.set_property("silent", true);
+    let mut chain: Vec<gst::Element> = vec![queue.clone()];
+    let shares_device_frame = memory.bus == Memory::Cuda && memory.out == Memory::Cuda;
+    if memory.bus == Memory::Cuda && memory.out == Memory::System {
+        chain.push(make("cudadownload", None)?);
+    }
+    if !shares_device_frame {
+        if let Ok(cs) = make("videoconvertscale", None) {
+            chain.push(cs);
+        } else {
+            chain.push(make("videoconvert", None)?);
+            if size.is_some() {
+                chain.push(make("videoscale", None)?);
+            }
+        }
+        if let Some(scaler) = chain.last() {
+            if scaler.find_property("add-borders").is_some() {
+                scaler.set_property("add-borders", resize == Resize::Letterbox);
+            }
+        }
+    }
+    let filter = make("capsfilter", None)?;
+    // A JPEG branch converts to I420 (what jpegenc takes without converting again) and encodes.
+    let raw = if format.is_encoded() {
+        PixelFormat::I420
+    } else {
+        format
+    };
+    let mut caps = gst::Caps::builder("video/x-raw").field("format", raw.as_str());
+    if let Some((w, h)) = size {
+        caps = caps
+            .field("width", w as i32)
+            .field("height", h as i32)
+            .field("pixel-aspect-ratio", gst::Fraction::new(1, 1));
+    }
+    let caps = caps.build();
+    if shares_device_frame {
+        filter.set_property("caps", crate::cuda::with_cuda_feature(&caps));
+        chain.push(filter);
+    } else if memory.out == Memory::Cuda {
+        filter.set_property("caps", &caps);
+        chain.push(filter);
+        chain.push(make("cudaupload", None)?);
+        let device = make("capsfilter", None)?;
+        device.set_property("caps", crate::cuda::with_cuda_feature(&caps));
+        chain.push(device);
+    } else {
+        filter.set_property("caps", &caps);
+        chain.push(filter);
+    }
+    if format == PixelFormat::Jpeg {
+        let enc = make("jpegenc", None)?;
+        enc.set_property("quality", i32::from(jpeg_quality));
+        chain.push(enc);
+    }
+    let appsink = gst_app::AppSink::builder()
+        .sync(false)
+        .async_(false)
+        .max_buffers(1)
+        .drop(appsink_drops)
+        .wait_on_eos(false)
+        .enable_last_sample(false)
+        .build();
+    chain.push(appsink.clone().upcast());
+    bin.add_many(chain.iter())?;
+    link_raw(&chain)?;
+    let qsink = queue
+        .static_pad("sink")
+        .ok_or_else(|| Error::Gst("queue without sink pad".into()))?;
+    let qsrc = queue
+        .static_pad("src")
+        .ok_or_else(|| Error::Gst("queue without src pad".into()))?;
+    let mut probes: Vec<PadProbe> = Vec::new();
+    probes.extend(answer_serialized_queries(&qsink));
+    if let Some(c) = spec.counters.clone() {
+        probes.extend(PadProbe::add(
+            &qsink,
+            gst::PadProbeType::BUFFER,
+            move |_, _| {
+                if let Some(c) = c.upgrade() {
+                    c.received.fetch_add(1, Ordering::AcqRel);
+                }
+                gst::PadProbeReturn::Ok
+            },
+        ));
+    }
+    if spec.max_fps.is_some() || spec.counters.is_some() {
+        probes.extend(install_rate_limit(
+            &qsrc,
+            spec.max_fps,
+            spec.counters.clone(),
+        ));
+    }
+    if let Some(c) = spec.arrivals.clone() {
+        let sinkpad = appsink
+            .static_pad("sink")
+            .ok_or_else(|| Error::Gst("appsink without sink pad".into()))?;
+        probes.extend(PadProbe::add(
+            &sinkpad,
+            gst::PadProbeType::BUFFER,
+            move |_, info| {
+                if let (Some(c), Some(buffer)) = (c.upgrade(), info.buffer()) {
+                    c.record(crate::meta::read_identity(buffer).map(|id| id.seq));
+                }
+                gst::PadProbeReturn::Ok
+            },
+        ));
+    }
+    let ghost = gst::GhostPad::builder_with_target(&qsink)?
+        .name("sink")
+        .build();
+    bin.add_pad(&ghost)?;
+    Ok(BuiltLeg {
+        queue,
+        appsink,
+        probes,
+    })
+}
+
+/// A leg's queue answers the serialized queries that reach it (ALLOCATION when a decoder or
+/// source renegotiates, DRAIN) itself: queued behind frames that a consumer has not pulled,
+/// they would hold the tee's streaming thread, and every other leg with it, until that
+/// consumer reads. The answer proposes no pool and no metas (the leg's converter allocates its
+/// own frames), which every upstream element accepts.
+fn answer_serialized_queries(queue_sink: &gst::Pad) -> Option<PadProbe> {
+    PadProbe::add(
+        queue_sink,
+        gst::PadProbeType::QUERY_DOWNSTREAM,
+        |_, info| match info.query().map(|q| q.view()) {
+            Some(gst::QueryView::Allocation(_)) | Some(gst::QueryView::Drain(_)) => {
+                gst::PadProbeReturn::Handled
+            }
+            _ => gst::PadProbeReturn::Ok,
+        },
+    )
+}
+
+/// Builds a permanent leg `name` (its appsink's name) and links it to a new src pad of `tee`.
+pub(crate) fn build_permanent_leg(
+    pipeline: &gst::Pipeline,
+    tee: &gst::Element,
+    name: &str,
+    format: PixelFormat,
+    fps: Option<f64>,
+    sensor_id: Arc<str>,
+    bus_memory: Memory,
+) -> Result<Leg> {
+    let bin = gst::Bin::with_name(&format!("{name}_leg"));
+    let counter = Arc::new(ArrivalCounter::default());
+    let built = build_leg(
+        &bin,
+        &LegSpec {
+            format,
+            jpeg_quality: DEFAULT_JPEG_QUALITY,
+            size: None,
+            resize: Resize::Stretch,
+            queue_depth: 8,
+            appsink_drops: true,
+            memory: LegMemory {
+                bus: bus_memory,
+                out: Memory::System,
+            },
+            max_fps: fps,
+            counters: None,
+            arrivals: Some(Arc::downgrade(&counter)),
+        },
+    )?;
+    built.appsink.set_property("name", name);
+    pipeline.add(&bin)?;
+    let teepad = tee
+        .request_pad_simple("src_%u")
+        .ok_or_else(|| Error::Gst("the tee refused a src pad".into()))?;
+    let sink = bin
+        .static_pad("sink")
+        .ok_or_else(|| Error::Gst("leg without sink pad".into()))?;
+    teepad
+        .link(&sink)
+        .map_err(|e| Error::Gst(format!("cannot link leg {name}: {e:?}")))?;
+    Ok(Leg {
+        appsink: built.appsink,
+        counter,
+        sensor_id,
+        _probes: built.probes,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::RateSchedule;
+
+    #[test]
+    fn the_rate_schedule_keeps_the_rate_through_jitter() {
+        // A 30 Hz stream with ±15 % jitter (deterministic), over 10 s.
+        let period = 1_000_000_000u64 / 30;
+        let jitter = |i: u64| (i * 7919 % 11) as i64 - 5; // -5..=5 → ±15 % of a period / 5
+        let stamps: Vec<u64> = (0..301u64)
+            .map(|i| ((i * period) as i64 + jitter(i) * (period as i64) * 3 / 100) as u64)
+            .collect();
+        let mut same = RateSchedule::new(30.0);
+        assert_eq!(stamps.iter().filter(|&&t| same.admit(t)).count(), 301);
+        let mut third = RateSchedule::new(10.0);
+        let kept = stamps.iter().filter(|&&t| third.admit(t)).count();
+        assert!((100..=102).contains(&kept), "{kept}");
+        // The clock going back (a restarted source) starts over instead of dropping for ever.
+        let mut s = RateSchedule::new(10.0);
+        assert!(s.admit(50_000_000_000));
+        assert!(s.admit(1_000));
+        assert!(!s.admit(2_000));
+    }
+}
