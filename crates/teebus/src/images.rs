@@ -7,6 +7,7 @@
 //! ```
 
 use crate::element::make;
+use crate::sync::{lock, wait_timeout};
 use crate::{Error, Result};
 use gst::prelude::*;
 use std::path::Path;
@@ -118,8 +119,8 @@ impl ImagePusher {
                 let mut i = 0usize;
                 loop {
                     {
-                        let (lock, cv) = &*stop2;
-                        let Ok(mut stopped) = lock.lock() else { return };
+                        let (flag, cv) = &*stop2;
+                        let mut stopped = lock(flag);
                         loop {
                             if *stopped {
                                 return;
@@ -128,10 +129,7 @@ impl ImagePusher {
                             if now >= next {
                                 break;
                             }
-                            let Ok((g, _)) = cv.wait_timeout(stopped, next - now) else {
-                                return;
-                            };
-                            stopped = g;
+                            stopped = wait_timeout(cv, stopped, next - now);
                         }
                     }
                     if i >= images.len() {
@@ -169,10 +167,8 @@ impl ImagePusher {
     }
 
     pub(crate) fn stop(&mut self) {
-        let (lock, cv) = &*self.stop;
-        if let Ok(mut s) = lock.lock() {
-            *s = true;
-        }
+        let (flag, cv) = &*self.stop;
+        *lock(flag) = true;
         cv.notify_all();
         if let Some(t) = self.thread.take() {
             let _ = t.join();

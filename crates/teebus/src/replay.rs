@@ -12,6 +12,7 @@
 //! readable chunk.
 
 use crate::meta::add_capture_time;
+use crate::sync::{lock, wait, wait_timeout};
 use crate::{Error, PixelFormat, Result};
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -313,8 +314,8 @@ pub(crate) struct McapPusher {
 /// instant it plays at (now, after a pause: the recording's clock starts again), or `None` when
 /// stopped.
 fn wait_due(control: &(Mutex<Control>, Condvar), due: Option<Instant>) -> Option<Instant> {
-    let (lock, cv) = control;
-    let mut c = lock.lock().ok()?;
+    let (state, cv) = control;
+    let mut c = lock(state);
     let mut was_held = false;
     loop {
         if c.stopped {
@@ -322,7 +323,7 @@ fn wait_due(control: &(Mutex<Control>, Condvar), due: Option<Instant>) -> Option
         }
         if c.held {
             was_held = true;
-            c = cv.wait(c).ok()?;
+            c = wait(cv, c);
             continue;
         }
         let now = Instant::now();
@@ -330,7 +331,7 @@ fn wait_due(control: &(Mutex<Control>, Condvar), due: Option<Instant>) -> Option
             _ if was_held => return Some(now),
             None => return Some(now),
             Some(d) if now >= d => return Some(d),
-            Some(d) => c = cv.wait_timeout(c, d - now).ok()?.0,
+            Some(d) => c = wait_timeout(cv, c, d - now),
         }
     }
 }
@@ -461,18 +462,14 @@ impl McapPusher {
 
     /// Holds the replay before its next frame (`true`) or lets it go on (`false`).
     pub(crate) fn set_held(&self, held: bool) {
-        let (lock, cv) = &*self.control;
-        if let Ok(mut c) = lock.lock() {
-            c.held = held;
-        }
+        let (state, cv) = &*self.control;
+        lock(state).held = held;
         cv.notify_all();
     }
 
     pub(crate) fn stop(&mut self) {
-        let (lock, cv) = &*self.control;
-        if let Ok(mut c) = lock.lock() {
-            c.stopped = true;
-        }
+        let (state, cv) = &*self.control;
+        lock(state).stopped = true;
         cv.notify_all();
         if let Some(t) = self.thread.take() {
             let _ = t.join();

@@ -1,5 +1,6 @@
 //! Counters kept in Rust, at the pads, independent of how fast any consumer reads.
 
+use crate::sync::lock;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
 use std::time::Instant;
@@ -55,9 +56,7 @@ impl ArrivalCounter {
     /// Records one buffer with the given sequence number (if it carries one).
     pub fn record(&self, seq: Option<u64>) {
         let now = Instant::now();
-        let Ok(mut s) = self.state.lock() else {
-            return;
-        };
+        let mut s = lock(&self.state);
         s.received += 1;
         if let Some(seq) = seq {
             if let Some(last) = s.last_seq {
@@ -83,16 +82,14 @@ impl ArrivalCounter {
 
     /// Forgets everything (a new measurement window).
     pub fn reset(&self) {
-        if let Ok(mut s) = self.state.lock() {
-            *s = ArrivalState::default();
-        }
+        *lock(&self.state) = ArrivalState::default();
     }
 
     /// A snapshot with percentiles computed over the kept window.
     pub fn snapshot(&self) -> LegStats {
-        let (mut ring, received, gaps, last_seq, max_ns) = match self.state.lock() {
-            Ok(s) => (s.ring.clone(), s.received, s.gaps, s.last_seq, s.max_ns),
-            Err(_) => return LegStats::default(),
+        let (mut ring, received, gaps, last_seq, max_ns) = {
+            let s = lock(&self.state);
+            (s.ring.clone(), s.received, s.gaps, s.last_seq, s.max_ns)
         };
         ring.sort_unstable();
         let pct = |p: f64| percentile(&ring, p).map_or(0.0, |ns| ns as f64 / 1e6);

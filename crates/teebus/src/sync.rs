@@ -43,6 +43,11 @@ pub(crate) fn wait_timeout<'a, T>(
     }
 }
 
+/// `cv.wait(guard)` that keeps the guard of a poisoned lock (see [`lock`]).
+pub(crate) fn wait<'a, T>(cv: &Condvar, guard: MutexGuard<'a, T>) -> MutexGuard<'a, T> {
+    cv.wait(guard).unwrap_or_else(|p| p.into_inner())
+}
+
 /// Shared stop flag for helper threads that must notice a pipeline shutting down.
 #[derive(Default)]
 pub(crate) struct StopFlag(AtomicBool);
