@@ -24,6 +24,7 @@ pub(crate) fn bus_loop(weak: Weak<Inner>, bus: gst::Bus) {
 }
 
 impl Inner {
+    /// Acts on one message of the pipeline's bus (on the bus thread).
     pub(crate) fn handle(&self, msg: &gst::Message) {
         let origin_obj = msg.src();
         let origin = origin_obj
