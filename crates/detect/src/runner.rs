@@ -16,16 +16,13 @@ use crate::session::{OnnxDetector, Timings};
 use crate::{Detection, Error, Result};
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
+use teebus::sync::lock;
 
 const RESULT_QUEUE: usize = 64;
 const TIMING_WINDOW: usize = 4096;
-
-fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(|p| p.into_inner())
-}
 
 /// The detections of one frame, in source-frame pixels.
 #[derive(Clone, Debug)]

@@ -22,7 +22,9 @@
 use std::collections::HashMap;
 use std::ffi::{c_char, c_int, c_void, CStr, CString};
 use std::path::{Path, PathBuf};
+// A panic while holding these locks leaves consistent data (a map or an Option).
 use std::sync::{Arc, Mutex, OnceLock};
+use teebus::sync::lock;
 
 use libloading::os::unix::{Library, RTLD_GLOBAL, RTLD_NOW};
 
@@ -101,11 +103,6 @@ type Cache = Mutex<HashMap<((u32, u32), Output), Arc<Vec<u8>>>>;
 fn cache() -> &'static Cache {
     static CACHE: OnceLock<Cache> = OnceLock::new();
     CACHE.get_or_init(|| Mutex::new(HashMap::new()))
-}
-
-fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
-    // A panic while holding these locks leaves consistent data (a map or an Option).
-    m.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
 }
 
 /// Loads NVRTC from `path` (the library file or its folder) for the rest of the process,

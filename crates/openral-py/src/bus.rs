@@ -708,7 +708,7 @@ impl NativeBus {
                 Python::attach(|py| match py.check_signals() {
                     Ok(()) => false,
                     Err(e) => {
-                        *signal.lock().unwrap_or_else(|p| p.into_inner()) = Some(e);
+                        *teebus::sync::lock(&signal) = Some(e);
                         true
                     }
                 })
