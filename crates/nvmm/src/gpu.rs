@@ -1,5 +1,5 @@
 //! The run-time GPU pieces: the device ([`Gpu`], CUDA's primary context), the loaded kernel
-//! ([`Preprocessor`]) and its output ([`DeviceTensor`]).
+//! ([`Preprocessor`]); its output, [`DeviceTensor`], is in [`crate::tensor`].
 //!
 //! Everything here compiles without CUDA and loads `libcuda.so.1` only when [`Gpu::open`] is
 //! called; where the driver is absent that returns [`Error::NoDriver`]. cudarc panics when a
@@ -19,12 +19,13 @@ use std::sync::Arc;
 
 use cudarc::driver::{result, sys, CudaContext, DriverError};
 
-use crate::dlpack::DlPack;
 use crate::error::{Error, Result};
 use crate::kernel::{KernelArgs, BLOCK, KERNEL_NAME};
 use crate::nvrtc;
-use crate::params::{ContentBox, DType, PreprocessParams, Transform};
+use crate::params::{ContentBox, PreprocessParams, Transform};
 use crate::surface::{bytes_per_pixel, GpuSurface};
+use crate::tensor::DeviceBuffer;
+pub use crate::tensor::DeviceTensor;
 use teebus::PixelFormat;
 
 /// Runs a cudarc call, mapping its error and any panic (a missing library or symbol) to
@@ -120,8 +121,8 @@ pub fn devices() -> Result<((u32, u32), Vec<DeviceInfo>)> {
 /// A CUDA device and its primary context (the one torch, cupy and ONNX Runtime use).
 #[derive(Clone, Debug)]
 pub struct Gpu {
-    ctx: Arc<CudaContext>,
-    ordinal: usize,
+    pub(crate) ctx: Arc<CudaContext>,
+    pub(crate) ordinal: usize,
     cc: (u32, u32),
     name: String,
 }
@@ -243,152 +244,6 @@ impl Stream {
 
     fn cu(self) -> sys::CUstream {
         self.0 as sys::CUstream
-    }
-}
-
-/// A device allocation owned by this crate (freed on drop, in its context).
-#[derive(Debug)]
-pub(crate) struct DeviceBuffer {
-    ptr: u64,
-    bytes: usize,
-    device: usize,
-    // `None` only for host-side tests of the DLPack plumbing (nothing to free).
-    ctx: Option<Arc<CudaContext>>,
-}
-
-impl DeviceBuffer {
-    fn alloc(gpu: &Gpu, bytes: usize) -> Result<Self> {
-        gpu.bind()?;
-        // SAFETY: context bound; the allocation is freed once, in Drop.
-        let ptr = guarded("cuMemAlloc", || unsafe { result::malloc_sync(bytes) })?;
-        Ok(DeviceBuffer {
-            ptr,
-            bytes,
-            device: gpu.ordinal,
-            ctx: Some(gpu.ctx.clone()),
-        })
-    }
-
-    #[cfg(test)]
-    pub(crate) fn fake(ptr: u64, bytes: usize) -> Self {
-        DeviceBuffer {
-            ptr,
-            bytes,
-            device: 0,
-            ctx: None,
-        }
-    }
-
-    pub(crate) fn ptr(&self) -> u64 {
-        self.ptr
-    }
-
-    pub(crate) fn device(&self) -> usize {
-        self.device
-    }
-}
-
-impl Drop for DeviceBuffer {
-    fn drop(&mut self) {
-        if let Some(ctx) = &self.ctx {
-            // Errors here (a context already torn down at exit) have nowhere to go.
-            let _ = guarded("cuCtxSetCurrent", || ctx.bind_to_thread());
-            // SAFETY: allocated by `alloc`, freed exactly once.
-            let _ = guarded("cuMemFree", || unsafe { result::free_sync(self.ptr) });
-        }
-    }
-}
-
-/// A `[1, 3, H, W]` tensor in device memory, owned by this crate.
-#[derive(Clone, Debug)]
-pub struct DeviceTensor {
-    buffer: Arc<DeviceBuffer>,
-    shape: [i64; 4],
-    dtype: DType,
-}
-
-impl DeviceTensor {
-    /// Device pointer of element 0 (e.g. for an ONNX Runtime `TensorRefMut::from_raw`).
-    pub fn ptr(&self) -> u64 {
-        self.buffer.ptr
-    }
-
-    /// `[1, 3, H, W]`.
-    pub fn shape(&self) -> [i64; 4] {
-        self.shape
-    }
-
-    /// Element type.
-    pub fn dtype(&self) -> DType {
-        self.dtype
-    }
-
-    /// Size in bytes.
-    pub fn num_bytes(&self) -> usize {
-        self.buffer.bytes
-    }
-
-    /// CUDA device ordinal.
-    pub fn device(&self) -> usize {
-        self.buffer.device
-    }
-
-    /// A DLPack view that keeps the memory alive until its deleter runs. While it (or this
-    /// tensor) is held, no later [`Preprocessor::run`] writes this memory.
-    pub fn to_dlpack(&self) -> DlPack {
-        DlPack::new(self.buffer.clone(), self.shape, self.dtype)
-    }
-
-    /// Copies the tensor to the host as raw bytes (waits for the device first).
-    ///
-    /// # Errors
-    /// [`Error::Cuda`] if the copy (or earlier asynchronous work) fails.
-    pub fn to_host_bytes(&self) -> Result<Vec<u8>> {
-        let Some(ctx) = &self.buffer.ctx else {
-            return Err(Error::Cuda("not a device allocation".into()));
-        };
-        guarded("cuCtxSetCurrent", || ctx.bind_to_thread())?;
-        guarded("cuCtxSynchronize", result::ctx::synchronize)?;
-        let mut out = vec![0u8; self.buffer.bytes];
-        // SAFETY: `out` is exactly the allocation's size; the context is bound.
-        guarded("cuMemcpyDtoH", || unsafe {
-            result::memcpy_dtoh_sync(&mut out, self.buffer.ptr)
-        })?;
-        Ok(out)
-    }
-
-    /// Copies an fp32 tensor to the host.
-    ///
-    /// # Errors
-    /// [`Error::Unsupported`] for an fp16 tensor; as [`DeviceTensor::to_host_bytes`].
-    pub fn to_host_f32(&self) -> Result<Vec<f32>> {
-        if self.dtype != DType::F32 {
-            return Err(Error::Unsupported(
-                "the tensor is fp16: use to_host_f16".into(),
-            ));
-        }
-        let bytes = self.to_host_bytes()?;
-        Ok(bytes
-            .chunks_exact(4)
-            .map(|b| f32::from_ne_bytes([b[0], b[1], b[2], b[3]]))
-            .collect())
-    }
-
-    /// Copies an fp16 tensor to the host as IEEE half bit patterns.
-    ///
-    /// # Errors
-    /// [`Error::Unsupported`] for an fp32 tensor; as [`DeviceTensor::to_host_bytes`].
-    pub fn to_host_f16(&self) -> Result<Vec<u16>> {
-        if self.dtype != DType::F16 {
-            return Err(Error::Unsupported(
-                "the tensor is fp32: use to_host_f32".into(),
-            ));
-        }
-        let bytes = self.to_host_bytes()?;
-        Ok(bytes
-            .chunks_exact(2)
-            .map(|b| u16::from_ne_bytes([b[0], b[1]]))
-            .collect())
     }
 }
 
@@ -751,48 +606,6 @@ mod tests {
         send_sync::<Preprocessor>();
         send_sync::<DeviceTensor>();
         send_sync::<GpuSurface>();
-        send::<DlPack>();
-    }
-
-    #[test]
-    fn dlpack_keeps_the_buffer_until_the_deleter() {
-        let buffer = Arc::new(DeviceBuffer::fake(0xdead_0000, 3 * 4 * 5 * 4));
-        let t = DeviceTensor {
-            buffer: buffer.clone(),
-            shape: [1, 3, 4, 5],
-            dtype: DType::F32,
-        };
-        let dl = t.to_dlpack();
-        assert_eq!(dl.shape(), &[1, 3, 4, 5]);
-        assert_eq!(dl.strides(), &[60, 20, 5, 1]);
-        let tensor = dl.tensor();
-        assert_eq!(tensor.data as u64, 0xdead_0000);
-        assert_eq!(tensor.device.device_type, crate::dlpack::KDL_CUDA);
-        assert_eq!(
-            (tensor.dtype.code, tensor.dtype.bits, tensor.dtype.lanes),
-            (2, 32, 1)
-        );
-        drop(t);
-        assert_eq!(Arc::strong_count(&buffer), 2);
-        // Handed over, then released by the consumer through the deleter.
-        let raw = dl.into_raw();
-        assert_eq!(Arc::strong_count(&buffer), 2);
-        // SAFETY: `raw` came from `into_raw` and is released once.
-        unsafe {
-            let del = (*raw).deleter.expect("deleter");
-            del(raw);
-        }
-        assert_eq!(Arc::strong_count(&buffer), 1);
-        // A DlPack dropped without handing over releases too.
-        let t = DeviceTensor {
-            buffer: buffer.clone(),
-            shape: [1, 3, 2, 2],
-            dtype: DType::F16,
-        };
-        let dl = t.to_dlpack();
-        assert_eq!(dl.tensor().dtype.bits, 16);
-        drop(dl);
-        drop(t);
-        assert_eq!(Arc::strong_count(&buffer), 1);
+        send::<crate::dlpack::DlPack>();
     }
 }

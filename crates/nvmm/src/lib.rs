@@ -72,6 +72,7 @@ pub mod nvrtc;
 mod params;
 pub mod reference;
 mod surface;
+pub mod tensor;
 
 pub use dlpack::DlPack;
 pub use error::{Error, Result};

@@ -2,9 +2,12 @@
 //! behaviour lives in `teebus`, `detect` and friends, and the public Python API in `openral.*`.
 
 mod bus;
+mod convert;
 mod detect;
 mod errors;
+mod frame;
 mod gpu;
+mod runner;
 
 use pyo3::prelude::*;
 
@@ -20,10 +23,10 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<bus::NativeBus>()?;
     m.add_class::<bus::NativeLeg>()?;
     m.add_class::<bus::NativeBranch>()?;
-    m.add_class::<bus::Frame>()?;
+    m.add_class::<frame::Frame>()?;
     m.add_class::<bus::LegStats>()?;
     m.add_class::<bus::BranchStats>()?;
-    m.add_class::<bus::NativeVideoWriter>()?;
+    m.add_class::<frame::NativeVideoWriter>()?;
     m.add_function(wrap_pyfunction!(bus::gstreamer_version, m)?)?;
     m.add_function(wrap_pyfunction!(bus::has_element, m)?)?;
     m.add_function(wrap_pyfunction!(bus::ros_image_encodings, m)?)?;
@@ -31,6 +34,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(errors::_core_error_samples, m)?)?;
     detect::register(m)?;
     gpu::register(m)?;
+    runner::register(m)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }
