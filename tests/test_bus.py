@@ -381,10 +381,10 @@ def test_after_eos_consumers_sleep_instead_of_spinning(video_file: Path, engine:
     assert isinstance(det, OnnxCpuDetector)
 
     class PythonEngine(OnnxCpuDetector):
-        """The real model, run on the runner's Python-thread path (a detect() of its own)."""
+        """The real model, run on the runner's Python-thread path (a _detect() of its own)."""
 
-        def detect(self, frame_rgb: np.ndarray, sensor_id: str = "cam0") -> Any:
-            return super().detect(frame_rgb, sensor_id)
+        def _detect(self, pixels: np.ndarray, **frame: Any) -> Any:
+            return super()._detect(pixels, **frame)
 
     if engine == "python":
         det = PythonEngine(det.manifest)

@@ -8,6 +8,7 @@ import shutil
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -274,11 +275,11 @@ class _FailsOnThirdFrame(OnnxCpuDetector):
 
     calls = 0
 
-    def detect(self, frame_rgb, sensor_id="cam0"):  # type: ignore[no-untyped-def]
+    def _detect(self, pixels, **frame):  # type: ignore[no-untyped-def]
         self.calls += 1
         if self.calls == 3:
             raise RuntimeError("consumer bug on frame 3")
-        return super().detect(frame_rgb, sensor_id)
+        return super()._detect(pixels, **frame)
 
 
 def test_a_failing_detector_stops_alone_and_the_bus_keeps_running(nanodet: OnnxCpuDetector):
@@ -292,3 +293,113 @@ def test_a_failing_detector_stops_alone_and_the_bus_keeps_running(nanodet: OnnxC
         time.sleep(0.3)
         s = bus.policy.stats()
         assert s.gaps == 0 and s.received > 5 and bus.state == "playing"
+
+
+# ----------------------------------------------------------------------------------------------
+# The detector contract: the frame's identity goes in, the result is stamped with it
+# ----------------------------------------------------------------------------------------------
+
+
+class _PythonPath(OnnxCpuDetector):
+    """The real NanoDet, run on the runner's Python-thread path (a _detect() of its own)."""
+
+    def _detect(self, pixels, **frame):  # type: ignore[no-untyped-def]
+        return super()._detect(pixels, **frame)
+
+
+def test_detect_stamps_the_result_with_the_frame_it_was_given(nanodet: OnnxCpuDetector):
+    img = photo("astronaut")
+    meta = nanodet.detect(img, "cam3", stamp_ns=42)  # sensor_id positional, as before
+    assert (meta.stamp_ns, meta.sensor_id, meta.frame_id) == (42, "cam3", "cam3")
+    assert meta.detections == nanodet.detect(img).detections
+    before = time.time_ns()
+    unstamped = nanodet.detect(img)  # a frame of unknown time: the base reads the clock
+    assert before <= unstamped.stamp_ns <= time.time_ns()
+    with pytest.raises(openral.DetectorError) as e:
+        nanodet.detect(img, stamp_ns=-1)
+    assert e.value.code == "bad_argument"
+    with pytest.raises(openral.DetectorError, match="source-size frames") as e:
+        nanodet.detect(img, source_size=(img.shape[1] * 2, img.shape[0] * 2))
+    assert e.value.code == "bad_argument"
+    assert nanodet.detect(img, source_size=(img.shape[1], img.shape[0])).detections
+
+
+# Capture times a second apart (the branch's rate limit sees them), far from the clock's.
+STEP = 1_000_000_007
+PUSHES = 300
+
+
+def _push_until(bus: CameraBus, img: np.ndarray, done: Callable[[], bool], what: str) -> None:
+    """Pushes ``img`` with capture times i * STEP until ``done()`` (at most PUSHES frames)."""
+    for i in range(1, PUSHES + 1):
+        bus.push(img, capture_ns=i * STEP)
+        time.sleep(0.02)
+        if done():
+            return
+    wait_for(done, timeout=5, what=what)
+
+
+@pytest.mark.parametrize("path", ["native", "python"])
+def test_runner_results_carry_each_frames_capture_time(nanodet: OnnxCpuDetector, path: str):
+    """Frames pushed with capture times far from the clock: every result carries its own
+    frame's time and sensor, on the Rust thread and through the Python path alike."""
+    det = nanodet if path == "native" else _PythonPath(nanodet.manifest)
+    img = photo("astronaut")
+    h, w = img.shape[:2]
+    pairs: list[tuple[ObjectsMetadata, int, str]] = []
+    with (
+        CameraBus(Source.appsrc(w, h, fps=30), sensor_id="wrist") as bus,
+        DetectorRunner(
+            bus, det, frame_sinks=[lambda m, f: pairs.append((m, f.capture_ns, f.sensor_id))]
+        ) as runner,
+    ):
+        assert (runner._native is not None) is (path == "native")
+        _push_until(bus, img, lambda: len(pairs) >= 3, "three results")
+    stamps = [m.stamp_ns for m, _, _ in pairs]
+    assert stamps == [cap for _, cap, _ in pairs]
+    assert all(0 < t <= PUSHES * STEP and t % STEP == 0 for t in stamps)
+    assert {(m.sensor_id, sid) for m, _, sid in pairs} == {("wrist", "wrist")}
+    assert all(m.detections and m.detections[0].label == "person" for m, _, _ in pairs)
+
+
+def test_a_subclass_overriding_the_old_detect_still_runs_with_a_warning(
+    nanodet: OnnxCpuDetector,
+):
+    with pytest.warns(DeprecationWarning, match="override _detect"):
+
+        class Legacy(OnnxCpuDetector):
+            def detect(self, frame_rgb, sensor_id="cam0"):  # type: ignore[no-untyped-def]
+                return super().detect(frame_rgb, sensor_id)
+
+    det = Legacy(nanodet.manifest)
+    img = photo("astronaut")
+    assert det.detect(img, "cam2", stamp_ns=7).stamp_ns == 7
+    got: list[tuple[int, int]] = []
+    with (
+        CameraBus(Source.appsrc(img.shape[1], img.shape[0], fps=30)) as bus,
+        DetectorRunner(bus, det, frame_sinks=[lambda m, f: got.append((m.stamp_ns, f.capture_ns))]),
+    ):
+        _push_until(bus, img, lambda: bool(got), "a result")
+    assert got[0][0] == got[0][1] and got[0][0] % STEP == 0
+
+
+def test_one_builder_takes_class_ids_and_labels():
+    from openral.detectors import metadata_from_boxes
+
+    labels = ["cup", "drawer handle"]
+    rows = [
+        (np.int64(1), np.float32(0.5), 1.0, 2.0, 3.0, 4.0),  # native ints and floats
+        ("the drawer handles", 1.0, 0.0, 0.0, 5.0, 5.0),  # an open-vocabulary label
+        (0, 1.5, 9.0, 9.0, 1.0, 1.0),  # inverted corners; score above 1 clamped
+        (2, 0.9, 0.0, 0.0, 1.0, 1.0),  # a class id the labels don't name: dropped
+        ("cat", 0.9, 0.0, 0.0, 1.0, 1.0),  # a label the query doesn't name: dropped
+        (0, 0.7, 0.0, 0.0, 0.0, 1.0),  # no area: dropped
+    ]
+    meta = metadata_from_boxes(rows, labels, stamp_ns=3, sensor_id="cam0", model_id="m@1")
+    got = [(d.label, d.class_id, d.confidence, d.bbox.xyxy) for d in meta.detections]
+    assert got == [
+        ("cup", 0, 1.0, (1.0, 1.0, 9.0, 9.0)),
+        ("drawer handle", 1, 1.0, (0.0, 0.0, 5.0, 5.0)),
+        ("drawer handle", 1, 0.5, (1.0, 2.0, 3.0, 4.0)),
+    ]
+    assert meta.stamp_ns == 3 and meta.frame_id == "cam0"

@@ -8,8 +8,8 @@ from typing import Any
 import numpy as np
 import pytest
 
+from openral.detectors import metadata_from_boxes
 from openral.sidecar.grounding import (
-    build_objects_metadata,
     match_label,
     parse_grounding_answer,
     parse_query,
@@ -106,7 +106,8 @@ def test_grounding_metadata_has_unit_confidence_and_query_ids():
         ("cat", 0.0, 0.0, 1.0, 1.0),  # not asked for: dropped
         ("", 0.0, 0.0, 1.0, 1.0),  # no ref, several phrases: dropped
     ]
-    meta = build_objects_metadata(boxes, query, stamp_ns=1, sensor_id="cam0", model_id="la@1")
+    rows = [(label, 1.0, *xyxy) for label, *xyxy in boxes]  # what the sidecar detector builds
+    meta = metadata_from_boxes(rows, query, stamp_ns=1, sensor_id="cam0", model_id="la@1")
     assert [(d.label, d.class_id, d.confidence) for d in meta.detections] == [
         ("mug", 0, 1.0),
         ("light switch", 2, 1.0),

@@ -308,6 +308,103 @@ def test_sidecar_round_trip_through_auto_spawn(make_client: Any):
     assert e2.value.code == "closed"
 
 
+@pytest.mark.parametrize(("src", "size"), [((1280, 720), (640, 480)), ((333, 500), (640, 480))])
+def test_letterbox_rect_is_where_the_bus_puts_the_picture(
+    src: tuple[int, int], size: tuple[int, int]
+):
+    """A grey source frame through a real letterbox branch: the picture (non-black) lies
+    exactly where letterbox_rect says, the borders (black) everywhere else — one case with
+    borders above and below, one with an odd border split left and right."""
+    from openral.bus import BranchSpec, CameraBus, Source
+    from openral.detectors.locateanything import letterbox_rect
+
+    (sw, sh), (dw, dh) = src, size
+    with CameraBus(Source.appsrc(sw, sh, fps=30)) as bus:
+        b = bus.attach(
+            BranchSpec(name="vlm", format="RGB", width=dw, height=dh, resize="letterbox")
+        )
+        f = None
+        for _ in range(50):
+            bus.push(np.full((sh, sw, 3), 128, np.uint8))
+            f = b.pull(timeout=0.2)
+            if f is not None:
+                break
+        assert f is not None and f.array.shape == (dh, dw, 3)
+        assert (f.source_width, f.source_height) == src
+        picture = f.array.max(axis=2) > 64
+    x, y, w, h = letterbox_rect(src, size)
+    want = np.zeros((dh, dw), bool)
+    want[y : y + h, x : x + w] = True
+    assert (picture == want).all(), (np.argwhere(picture).min(0), np.argwhere(picture).max(0))
+
+
+@needs_sidecar
+def test_the_vlm_branch_is_letterboxed_by_the_bus_and_boxes_come_back_in_source_pixels(
+    tmp_path: Path, registry: SkillRegistry
+):
+    """Through the runner the sidecar gets frames the bus letterboxed to input_size (640x480)
+    from a 1280x720 source; the answer, normalised to that image, comes back in source pixels,
+    stamped with the frame's capture time."""
+    from openral.bus import CameraBus, Source
+    from openral.detectors import DetectorRunner
+
+    # The picture sits at y 60..420 of the 640x480 image, at half scale: the source rectangle
+    # (320, 180)-(960, 540) is (160, 150)-(480, 330) there, i.e. 250..750 x 312.5..687.5 of 1000.
+    answer = "<ref>mug</ref><box><250><312.5><750><687.5></box>"
+    _, factory = _sidecar_factory(tmp_path, [{"answer": answer, "repeat": 100}])
+    det = factory(manifest_of(registry, "locateanything-3b-nf4"))
+    assert det.frame_size == (640, 480)
+    step = 1_000_000_007  # capture times a second apart, far from the clock's
+    seen: list[tuple[ObjectsMetadata, int, tuple[int, ...], tuple[int, int]]] = []
+
+    def sink(meta: ObjectsMetadata, frame: Any) -> None:
+        src = (frame.source_width, frame.source_height)
+        seen.append((meta, frame.capture_ns, frame.array.shape, src))
+
+    try:
+        with (
+            CameraBus(Source.appsrc(1280, 720, fps=30), sensor_id="head") as bus,
+            DetectorRunner(bus, det, frame_sinks=[sink], max_fps=10) as runner,
+        ):
+            spec = runner.branch.spec if runner.branch else None
+            assert spec is not None and (spec.width, spec.height) == (640, 480)
+            assert spec.resize == "letterbox"
+            img = np.full((720, 1280, 3), 90, np.uint8)
+            for i in range(1, 200):
+                bus.push(img, capture_ns=i * step)
+                time.sleep(0.05)
+                if len(seen) >= 2:
+                    break
+            wait_for(lambda: len(seen) >= 2, timeout=30, what="two sidecar results")
+            assert runner.last_error is None
+    finally:
+        det.close()
+    for meta, capture_ns, shape, src in seen:
+        assert shape == (480, 640, 3) and src == (1280, 720)
+        assert meta.stamp_ns == capture_ns and capture_ns % step == 0
+        assert meta.sensor_id == "head"
+        assert [(d.label, d.class_id) for d in meta.detections] == [("mug", 0)]
+        assert meta.detections[0].bbox.xyxy == pytest.approx((320.0, 180.0, 960.0, 540.0))
+
+
+def test_unletterboxed_boxes_stay_inside_the_source_frame():
+    """A box reaching into the borders is clipped to the source frame by the builder."""
+    from openral.detectors import metadata_from_boxes
+    from openral.detectors.locateanything import unletterbox
+
+    box = unletterbox((0.0, 0.0, 640.0, 240.0), (640, 480), (1280, 720))
+    assert box == (0.0, -120.0, 1280.0, 360.0)
+    meta = metadata_from_boxes(
+        [("mug", 1.0, *box)],
+        ["mug"],
+        stamp_ns=1,
+        sensor_id="cam0",
+        model_id="la@1",
+        frame_size=(1280, 720),
+    )
+    assert meta.detections[0].bbox.xyxy == (0.0, 0.0, 1280.0, 360.0)
+
+
 @needs_sidecar
 def test_sidecar_timeout_resets_the_socket(make_client: Any):
     det = make_client([MUG, {"answer": MUG, "delay_s": 1.5}, MUG], timeout_s=0.4)

@@ -18,11 +18,7 @@ from pathlib import Path
 from openral.detectors.base import DEFAULT_MAX_FPS, Detector, DetectorTier, metadata_from_boxes
 from openral.detectors.gpu import GpuZeroCopyDetector, gpu_tier_unavailable, ort_gpu_providers
 from openral.detectors.locateanything import LocateAnythingDetector, SidecarStatus
-from openral.detectors.omdet import (
-    OmDetTurboDetector,
-    build_objects_metadata_from_results,
-    omdet_available,
-)
+from openral.detectors.omdet import OmDetTurboDetector, boxes_from_results, omdet_available
 from openral.detectors.onnx import OnnxCpuDetector, find_onnxruntime_library, load_onnxruntime
 from openral.detectors.runner import CallbackSink, DetectorRunner, JsonlSink, RunnerStats, Sink
 from openral.errors import DetectorError
@@ -44,8 +40,8 @@ __all__ = [
     "RunnerStats",
     "SidecarStatus",
     "Sink",
+    "boxes_from_results",
     "build_manifest_detector",
-    "build_objects_metadata_from_results",
     "detect_platform",
     "find_onnxruntime_library",
     "gpu_tier_unavailable",

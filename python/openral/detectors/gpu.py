@@ -368,20 +368,26 @@ class GpuZeroCopyDetector(Detector):
             model_id=self.model_id,
         )
 
-    def detect(self, frame_rgb: np.ndarray[Any, Any], sensor_id: str = "cam0") -> ObjectsMetadata:
+    def _detect(
+        self,
+        pixels: np.ndarray[Any, Any],
+        *,
+        sensor_id: str,
+        stamp_ns: int,
+        source_size: tuple[int, int] | None,
+    ) -> ObjectsMetadata:
         """Detects objects in a host HxWx3 uint8 RGB frame (uploaded once; for checks — the
         bus path is :meth:`detect_cuda`)."""
-        stamp = time.time_ns()
-        if frame_rgb.dtype != np.uint8 or frame_rgb.ndim != 3 or frame_rgb.shape[2] != 3:
+        if pixels.dtype != np.uint8 or pixels.ndim != 3 or pixels.shape[2] != 3:
             raise DetectorError(
-                f"expected an HxWx3 uint8 RGB frame, got {frame_rgb.dtype} {frame_rgb.shape}",
+                f"expected an HxWx3 uint8 RGB frame, got {pixels.dtype} {pixels.shape}",
                 code="bad_argument",
             )
-        h, w = frame_rgb.shape[:2]
-        tensor = self.pre.run_host(np.ascontiguousarray(frame_rgb), "RGB", self._stream())
+        h, w = pixels.shape[:2]
+        tensor = self.pre.run_host(np.ascontiguousarray(pixels), "RGB", self._stream())
         boxes = self._run(tensor, w, h)
         return metadata_from_boxes(
-            boxes, self.labels, stamp_ns=stamp, sensor_id=sensor_id, model_id=self.model_id
+            boxes, self.labels, stamp_ns=stamp_ns, sensor_id=sensor_id, model_id=self.model_id
         )
 
     def __repr__(self) -> str:

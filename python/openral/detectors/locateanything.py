@@ -1,8 +1,13 @@
 """The VLM_SIDECAR tier's detector: LocateAnything-3B in its own process, over ZMQ + msgpack.
 
-    detect(frame) ─ fit to input_size, JPEG ─ REQ ══ ipc:// or tcp://127.0.0.1 ══ REP (server.py)
-         ▲                                                                           │
-         └── parse_grounding_answer(text) ◄── raw grounding text + timings ◄─────────┘
+    bus branch (letterboxed to input_size) ─ detect(frame) ─ JPEG ─ REQ ══ ipc:// or tcp ══ REP
+                                                                                             │
+    boxes in source pixels ◄─ unletterbox ◄─ parse_grounding_answer ◄─ grounding text ◄──────┘
+
+The bus scales the frames (the runner's branch asks for :attr:`~LocateAnythingDetector.frame_size`
+letterboxed), so full frames are not resized in Python; a frame passed directly is fitted inside
+``input_size`` here. Answers are normalised to the image sent and mapped back to the source
+frame's pixels (:func:`unletterbox`, GStreamer's own border placement).
 
 Nothing happens until the first :meth:`LocateAnythingDetector.detect`. The connection and the
 server process (checking the endpoint, starting, restarting, timeouts) are
@@ -22,25 +27,61 @@ import io
 import logging
 import sys
 import threading
-import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from openral.detectors.base import Detector, DetectorTier
+from openral.detectors.base import Detector, DetectorTier, metadata_from_boxes
 from openral.errors import DetectorError, SidecarError
 from openral.schemas import DetectorManifest, ObjectsMetadata
 from openral.sidecar import protocol, provision
 from openral.sidecar.client import SidecarClient
-from openral.sidecar.grounding import build_objects_metadata, parse_grounding_answer, parse_query
+from openral.sidecar.grounding import parse_grounding_answer, parse_query
 
-__all__ = ["LocateAnythingDetector", "SidecarStatus"]
+__all__ = ["LocateAnythingDetector", "SidecarStatus", "letterbox_rect", "unletterbox"]
 
 log = logging.getLogger("openral.detectors")
 
 _SIDECAR_MODULES = ("zmq", "msgpack")
+
+
+def letterbox_rect(source: tuple[int, int], size: tuple[int, int]) -> tuple[int, int, int, int]:
+    """Where a ``source`` (w, h) frame lands when the bus letterboxes it to ``size`` (w, h):
+    ``(x, y, width, height)`` of the picture inside the borders.
+
+    This is GStreamer's own placement (``videoconvertscale`` / ``videoscale`` with
+    ``add-borders``, square pixels): the fitted side is rounded down and the border split in
+    two, the odd pixel going after the picture.
+
+    Example:
+        >>> letterbox_rect((1280, 720), (640, 480)), letterbox_rect((333, 500), (640, 480))
+        ((0, 60, 640, 360), (160, 0, 319, 480))
+    """
+    (sw, sh), (dw, dh) = source, size
+    fit_h = dw * sh // sw
+    if fit_h <= dh:
+        return 0, (dh - fit_h) // 2, dw, fit_h
+    fit_w = dh * sw // sh
+    return (dw - fit_w) // 2, 0, fit_w, dh
+
+
+def unletterbox(
+    box: Sequence[float], size: tuple[int, int], source: tuple[int, int]
+) -> tuple[float, float, float, float]:
+    """An ``x1, y1, x2, y2`` box in a letterboxed ``size`` frame, in ``source`` pixels (not
+    clipped: a box reaching into the borders reaches outside the source).
+
+    Example:
+        >>> unletterbox((160.0, 150.0, 480.0, 330.0), (640, 480), (1280, 720))
+        (320.0, 180.0, 960.0, 540.0)
+    """
+    x, y, w, h = letterbox_rect(source, size)
+    sx, sy = source[0] / w, source[1] / h
+    x1, y1, x2, y2 = box
+    return ((x1 - x) * sx, (y1 - y) * sy, (x2 - x) * sx, (y2 - y) * sy)
 
 
 @dataclass(frozen=True)
@@ -231,25 +272,41 @@ class LocateAnythingDetector(Detector):
 
     # -- detection --------------------------------------------------------------------------
 
-    def detect(self, frame_rgb: np.ndarray[Any, Any], sensor_id: str = "cam0") -> ObjectsMetadata:
-        """Grounds the current query in an HxWx3 uint8 RGB frame (boxes in its pixels).
+    @property
+    def frame_size(self) -> tuple[int, int]:
+        """The manifest's ``input_size``: the bus letterboxes frames to it in the branch, so
+        full frames are never resized here (boxes still come back in source pixels)."""
+        w, h = self.manifest.detector.input_size
+        return int(w), int(h)
+
+    def _detect(
+        self,
+        pixels: np.ndarray[Any, Any],
+        *,
+        sensor_id: str,
+        stamp_ns: int,
+        source_size: tuple[int, int] | None,
+    ) -> ObjectsMetadata:
+        """Grounds the current query in an HxWx3 uint8 RGB frame (boxes in source pixels).
+
+        A frame the bus letterboxed (``source_size`` given) is sent as it is; any other is
+        fitted inside ``input_size`` here first.
 
         Raises:
             SidecarError: ``timeout``, ``crashed``, ``start_failed``, ``sidecar_missing``,
                 ``unreachable``, ``message_too_large``, ``malformed``, ``version_mismatch`` or
                 the server's own error code (``model_error``, ...).
         """
-        if frame_rgb.dtype != np.uint8 or frame_rgb.ndim != 3 or frame_rgb.shape[2] != 3:
+        if pixels.dtype != np.uint8 or pixels.ndim != 3 or pixels.shape[2] != 3:
             raise DetectorError(
-                f"expected an HxWx3 uint8 RGB frame, got {frame_rgb.dtype} {frame_rgb.shape}",
+                f"expected an HxWx3 uint8 RGB frame, got {pixels.dtype} {pixels.shape}",
                 code="bad_frame",
             )
         if self._closed:
             raise SidecarError(f"{self.model_id}: the detector is closed", code="closed")
-        stamp = time.time_ns()
         query = self.query
-        h, w = int(frame_rgb.shape[0]), int(frame_rgb.shape[1])
-        image, sw, sh = self._prepare_image(frame_rgb)
+        h, w = int(pixels.shape[0]), int(pixels.shape[1])
+        image, sw, sh = self._prepare_image(pixels)
         with self._lock:
             self._next_id += 1
             req_id = self._next_id
@@ -265,14 +322,23 @@ class LocateAnythingDetector(Detector):
             raise self._client.fail(
                 "malformed", f"{self.model_id}: the reply does not answer request"
             )
-        # Coordinates are normalised to the image sent, so they map onto the frame directly.
-        boxes = parse_grounding_answer(resp.text, w, h)
-        meta = build_objects_metadata(
-            boxes, query, stamp_ns=stamp, sensor_id=sensor_id, model_id=self.model_id
+        # Coordinates are normalised to the image sent, which has the frame's aspect: they map
+        # onto the frame directly; a letterboxed frame's are then mapped back to the source.
+        parsed = parse_grounding_answer(resp.text, w, h)
+        if source_size is not None:
+            parsed = [(label, *unletterbox(box, (w, h), source_size)) for label, *box in parsed]
+        # The model emits no scores: every detection has confidence 1.0, none is invented.
+        meta = metadata_from_boxes(
+            [(label, 1.0, *box) for label, *box in parsed],
+            query,
+            stamp_ns=stamp_ns,
+            sensor_id=sensor_id,
+            model_id=self.model_id,
+            frame_size=source_size,
         )
         self._client.answered()
         with self._lock:
-            self._unmatched += len(boxes) - len(meta.detections)
+            self._unmatched += len(parsed) - len(meta.detections)
         return meta
 
     def _prepare_image(self, frame: np.ndarray[Any, Any]) -> tuple[bytes, int, int]:

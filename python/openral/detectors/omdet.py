@@ -20,22 +20,21 @@ import importlib
 import importlib.util
 import json
 import logging
-import math
-import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from openral.detectors.base import Detector, DetectorTier
+from openral.detectors.base import Box, Detector, DetectorTier, metadata_from_boxes
 from openral.errors import DetectorError
-from openral.schemas import BBox, DetectorManifest, HfRef, ObjectDetection2D, ObjectsMetadata
+from openral.schemas import DetectorManifest, HfRef, ObjectsMetadata
 
 __all__ = [
     "HF_EXTRA_MODULES",
+    "OMDET_MIN_BOX_PX",
     "OmDetTurboDetector",
-    "build_objects_metadata_from_results",
+    "boxes_from_results",
     "find_omdet_weights",
     "omdet_available",
 ]
@@ -45,6 +44,9 @@ log = logging.getLogger("openral.detectors")
 #: What the ``openral[hf]`` extra must make importable (timm too when the checkpoint's backbone
 #: is a timm model, as the Hub's OmDet-Turbo Swin-T is).
 HF_EXTRA_MODULES: tuple[str, ...] = ("torch", "transformers", "torchvision", "huggingface_hub")
+
+#: Boxes narrower or lower than this (pixels, after clipping to the frame) are dropped.
+OMDET_MIN_BOX_PX = 1.0
 
 # Room in the embedding caches beyond the vocabulary (the task prompt shares the sizing).
 _CACHE_HEADROOM = 8
@@ -59,36 +61,21 @@ def _as_list(values: Any) -> list[Any]:
     return list(values)
 
 
-def build_objects_metadata_from_results(
-    results: Mapping[str, Any],
-    labels: Sequence[str],
-    frame_w: int,
-    frame_h: int,
-    score_threshold: float,
-    *,
-    stamp_ns: int,
-    sensor_id: str,
-    model_id: str,
-    frame_id: str | None = None,
-    min_size: float = 1.0,
-) -> ObjectsMetadata:
-    """Turns one image's post-processed detections into :class:`ObjectsMetadata`.
+def boxes_from_results(results: Mapping[str, Any]) -> list[Box]:
+    """One image's post-processed detections as :data:`~openral.detectors.base.Box` rows.
 
     ``results`` has the shape of one entry of transformers'
-    ``post_process_grounded_object_detection``: ``scores`` (N), ``labels`` (N class ids into
-    ``labels``) and ``boxes`` (N x 4, ``x1, y1, x2, y2`` in frame pixels), as tensors, arrays or
-    plain lists. Detections scoring below ``score_threshold``, with a non-finite value or an
-    unknown class id are dropped; boxes are reordered if inverted and clipped to the frame, and
-    those narrower or lower than ``min_size`` pixels after clipping are dropped. The rest are
-    sorted by score, best first.
+    ``post_process_grounded_object_detection``: ``scores`` (N), ``labels`` (N class ids into the
+    vocabulary) and ``boxes`` (N x 4, ``x1, y1, x2, y2`` in frame pixels), as tensors, arrays or
+    plain lists. :func:`~openral.detectors.base.metadata_from_boxes` turns the rows into
+    :class:`ObjectsMetadata` (thresholding, clipping to the frame, best first).
+
+    Raises:
+        DetectorError: Code ``bad_output`` when the three lengths disagree.
 
     Example:
-        >>> meta = build_objects_metadata_from_results(
-        ...     {"scores": [0.9, 0.2], "labels": [1, 0],
-        ...      "boxes": [[-5.0, 10.0, 50.0, 40.0], [0.0, 0.0, 9.0, 9.0]]},
-        ...     ["cup", "jar"], 64, 48, 0.3, stamp_ns=0, sensor_id="cam0", model_id="m@1")
-        >>> [(d.label, d.bbox.xyxy) for d in meta.detections]
-        [('jar', (0.0, 10.0, 50.0, 40.0))]
+        >>> boxes_from_results({"scores": [0.9], "labels": [1], "boxes": [[-5, 10, 50, 40]]})
+        [(1, 0.9, -5.0, 10.0, 50.0, 40.0)]
     """
     scores = _as_list(results.get("scores", []))
     class_ids = _as_list(results.get("labels", []))
@@ -98,35 +85,13 @@ def build_objects_metadata_from_results(
             f"results hold {len(scores)} scores, {len(class_ids)} labels and {len(boxes)} boxes",
             code="bad_output",
         )
-    kept: list[tuple[float, ObjectDetection2D]] = []
+    rows: list[Box] = []
     for score, cid, box in zip(scores, class_ids, boxes, strict=True):
-        s, c = float(score), int(cid)
         coords = [float(v) for v in box]
-        if len(coords) != 4 or not all(math.isfinite(v) for v in (s, *coords)):
+        if len(coords) != 4:
             continue
-        if s < score_threshold or not 0 <= c < len(labels):
-            continue
-        x1, x2 = sorted((coords[0], coords[2]))
-        y1, y2 = sorted((coords[1], coords[3]))
-        x1, x2 = min(max(x1, 0.0), float(frame_w)), min(max(x2, 0.0), float(frame_w))
-        y1, y2 = min(max(y1, 0.0), float(frame_h)), min(max(y2, 0.0), float(frame_h))
-        if x2 - x1 < min_size or y2 - y1 < min_size:
-            continue
-        det = ObjectDetection2D(
-            label=labels[c],
-            class_id=c,
-            confidence=min(1.0, max(0.0, s)),
-            bbox=BBox.from_xyxy(x1, y1, x2, y2),
-        )
-        kept.append((s, det))
-    kept.sort(key=lambda t: -t[0])
-    return ObjectsMetadata(
-        stamp_ns=stamp_ns,
-        frame_id=frame_id or sensor_id,
-        sensor_id=sensor_id,
-        model_id=model_id,
-        detections=[d for _, d in kept],
-    )
+        rows.append((int(cid), float(score), *coords))  # type: ignore[arg-type]
+    return rows
 
 
 def _is_checkpoint(folder: Path) -> bool:
@@ -354,22 +319,28 @@ class OmDetTurboDetector(Detector):
         model.get_language_embedding = language_embedding
         return text
 
-    def detect(self, frame_rgb: np.ndarray[Any, Any], sensor_id: str = "cam0") -> ObjectsMetadata:
+    def _detect(
+        self,
+        pixels: np.ndarray[Any, Any],
+        *,
+        sensor_id: str,
+        stamp_ns: int,
+        source_size: tuple[int, int] | None,
+    ) -> ObjectsMetadata:
         """Runs the model on an HxWx3 uint8 RGB frame; boxes in that frame's pixels."""
-        if frame_rgb.dtype != np.uint8 or frame_rgb.ndim != 3 or frame_rgb.shape[2] != 3:
+        if pixels.dtype != np.uint8 or pixels.ndim != 3 or pixels.shape[2] != 3:
             raise DetectorError(
-                f"expected an HxWx3 uint8 RGB frame, got {frame_rgb.dtype} {frame_rgb.shape}",
+                f"expected an HxWx3 uint8 RGB frame, got {pixels.dtype} {pixels.shape}",
                 code="bad_frame",
             )
-        stamp = time.time_ns()
-        h, w = int(frame_rgb.shape[0]), int(frame_rgb.shape[1])
-        if not frame_rgb.flags.writeable:
+        h, w = int(pixels.shape[0]), int(pixels.shape[1])
+        if not pixels.flags.writeable:
             # Bus frames are read-only views; torch.from_numpy wants memory it may write.
-            frame_rgb = frame_rgb.copy()
+            pixels = pixels.copy()
         with self._torch.inference_mode():
-            pixels = self.processor.image_processor(images=frame_rgb, return_tensors="pt")
+            inputs = self.processor.image_processor(images=pixels, return_tensors="pt")
             outputs = self.model(
-                pixel_values=pixels["pixel_values"].to(self.device), **self._text_inputs
+                pixel_values=inputs["pixel_values"].to(self.device), **self._text_inputs
             )
             results = self.processor.post_process_grounded_object_detection(
                 outputs,
@@ -377,15 +348,15 @@ class OmDetTurboDetector(Detector):
                 nms_threshold=self.nms_iou,
                 target_sizes=[(h, w)],
             )
-        return build_objects_metadata_from_results(
-            results[0],
+        return metadata_from_boxes(
+            boxes_from_results(results[0]),
             self.labels,
-            w,
-            h,
-            self.score_threshold,
-            stamp_ns=stamp,
+            stamp_ns=stamp_ns,
             sensor_id=sensor_id,
             model_id=self.model_id,
+            score_threshold=self.score_threshold,
+            frame_size=(w, h),
+            min_size=OMDET_MIN_BOX_PX,
         )
 
     def close(self) -> None:

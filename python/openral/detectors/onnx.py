@@ -9,7 +9,6 @@ from __future__ import annotations
 import glob
 import importlib.util
 import os
-import time
 from pathlib import Path
 from typing import Any
 
@@ -133,10 +132,16 @@ class OnnxCpuDetector(Detector):
         super().set_score_threshold(value)
         self.native.score_threshold = self.score_threshold
 
-    def detect(self, frame_rgb: np.ndarray[Any, Any], sensor_id: str = "cam0") -> ObjectsMetadata:
+    def _detect(
+        self,
+        pixels: np.ndarray[Any, Any],
+        *,
+        sensor_id: str,
+        stamp_ns: int,
+        source_size: tuple[int, int] | None,
+    ) -> ObjectsMetadata:
         """Runs the model on an HxWx3 uint8 RGB frame (DetectorError on a wrong dtype/shape)."""
-        stamp = time.time_ns()
-        boxes, _timings = self.native.detect(frame_rgb, "RGB")
+        boxes, _timings = self.native.detect(pixels, "RGB")
         return metadata_from_boxes(
-            boxes, self.labels, stamp_ns=stamp, sensor_id=sensor_id, model_id=self.model_id
+            boxes, self.labels, stamp_ns=stamp_ns, sensor_id=sensor_id, model_id=self.model_id
         )

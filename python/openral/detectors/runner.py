@@ -180,10 +180,13 @@ class DetectorRunner(Started):
         self._lock = threading.Lock()
 
     def branch_spec(self) -> BranchSpec:
-        """The branch this detector needs: full-size RGB frames at ``max_fps``.
+        """The branch this detector needs: RGB frames at ``max_fps``, full-size or scaled.
 
         Frames arrive at source size, so the Rust preprocessing does the one resize (with the
-        same arithmetic the GPU kernel reproduces) and boxes come back in source pixels.
+        same arithmetic the GPU kernel reproduces) and boxes come back in source pixels. A
+        detector with a :attr:`~openral.detectors.Detector.frame_size` (the VLM sidecar) gets
+        its frames letterboxed to that size in the branch instead of resized in Python; it maps
+        its boxes back to the source frame.
         """
         if self._cuda_frames():
             return BranchSpec(
@@ -192,6 +195,17 @@ class DetectorRunner(Started):
                 max_fps=self.max_fps,
                 queue_depth=1,
                 memory="cuda",
+            )
+        size = self.detector.frame_size
+        if size is not None:
+            return BranchSpec(
+                name=self.branch_name,
+                format="RGB",
+                width=size[0],
+                height=size[1],
+                resize="letterbox",
+                max_fps=self.max_fps,
+                queue_depth=1,
             )
         return BranchSpec(name=self.branch_name, format="RGB", max_fps=self.max_fps, queue_depth=1)
 
@@ -210,10 +224,12 @@ class DetectorRunner(Started):
             self.detector.set_score_threshold(self.score_threshold)
         self.branch = self.bus.attach(self.branch_spec())
         # The Rust thread runs the native session itself; a subclass that overrides detect()
-        # gets its own detect() called instead, on a Python thread.
+        # or _detect() gets its own called instead, on a Python thread.
+        kind = type(self.detector)
         if (
             isinstance(self.detector, OnnxCpuDetector)
-            and type(self.detector).detect is OnnxCpuDetector.detect
+            and kind.detect is Detector.detect
+            and kind._detect is OnnxCpuDetector._detect
         ):
             self._native = _native.NativeRunner(
                 self.branch._native, self.detector.native, bool(self.frame_sinks)
@@ -309,6 +325,7 @@ class DetectorRunner(Started):
         transient = 0
         cuda = branch.spec.memory == "cuda"
         detect_cuda = getattr(self.detector, "detect_cuda", None)
+        scaled = branch.spec.width is not None
         while not self._stop.is_set():
             frame: Frame | CudaFrame | None
             try:
@@ -328,7 +345,13 @@ class DetectorRunner(Started):
                     assert detect_cuda is not None
                     meta = detect_cuda(frame)
                 else:
-                    meta = self.detector.detect(frame.array, sensor_id=frame.sensor_id)
+                    # The frame's identity goes in; the result comes back stamped with it.
+                    meta = self.detector.detect(
+                        frame.array,
+                        frame.sensor_id,
+                        stamp_ns=frame.capture_ns,
+                        source_size=((frame.source_width, frame.source_height) if scaled else None),
+                    )
                 transient = 0
             except SidecarError as e:
                 # A sidecar that timed out or restarted may answer the next frame: tolerate a
@@ -353,7 +376,6 @@ class DetectorRunner(Started):
                 self._infer_ms.append(ms)
                 self._total_ms.append(ms)
                 del self._infer_ms[:-4096], self._total_ms[:-4096]
-            meta = meta.model_copy(update={"stamp_ns": frame.capture_ns})
             # Frame sinks take host frames; a CUDA frame stays on the device.
             self._emit(meta, frame if isinstance(frame, Frame) else None)
             del frame

@@ -16,12 +16,9 @@ from __future__ import annotations
 import re
 from collections.abc import Iterator, Sequence
 
-from openral.schemas import BBox, ObjectDetection2D, ObjectsMetadata
-
 __all__ = [
     "COORD_SCALE",
     "GroundedBox",
-    "build_objects_metadata",
     "match_label",
     "parse_grounding_answer",
     "parse_query",
@@ -146,42 +143,6 @@ def match_label(label: str, query: Sequence[str]) -> int | None:
         if want & _forms(phrase):
             return i
     return None
-
-
-def build_objects_metadata(
-    boxes: Sequence[GroundedBox],
-    query: Sequence[str],
-    *,
-    stamp_ns: int,
-    sensor_id: str,
-    model_id: str,
-    frame_id: str | None = None,
-) -> ObjectsMetadata:
-    """Parsed boxes as :class:`ObjectsMetadata`: class id = position of the label in ``query``.
-
-    Boxes whose label names no phrase of the query are dropped (see :func:`match_label`). Every
-    detection has confidence 1.0: the model emits no scores, and none are invented.
-    """
-    dets = []
-    for label, x1, y1, x2, y2 in boxes:
-        cid = match_label(label, query)
-        if cid is None:
-            continue
-        dets.append(
-            ObjectDetection2D(
-                label=query[cid],
-                class_id=cid,
-                confidence=1.0,
-                bbox=BBox.from_xyxy(x1, y1, x2, y2),
-            )
-        )
-    return ObjectsMetadata(
-        stamp_ns=stamp_ns,
-        frame_id=frame_id or sensor_id,
-        sensor_id=sensor_id,
-        model_id=model_id,
-        detections=dets,
-    )
 
 
 def parse_query(text: str) -> list[str]:
