@@ -351,7 +351,7 @@ def test_the_vlm_branch_is_letterboxed_by_the_bus_and_boxes_come_back_in_source_
     # The picture sits at y 60..420 of the 640x480 image, at half scale: the source rectangle
     # (320, 180)-(960, 540) is (160, 150)-(480, 330) there, i.e. 250..750 x 312.5..687.5 of 1000.
     answer = "<ref>mug</ref><box><250><312.5><750><687.5></box>"
-    _, factory = _sidecar_factory(tmp_path, [{"answer": answer, "repeat": 100}])
+    _, factory = _sidecar_factory(tmp_path, [answer])
     det = factory(manifest_of(registry, "locateanything-3b-nf4"))
     assert det.frame_size == (640, 480)
     step = 1_000_000_007  # capture times a second apart, far from the clock's
