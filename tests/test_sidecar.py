@@ -387,6 +387,43 @@ def test_the_vlm_branch_is_letterboxed_by_the_bus_and_boxes_come_back_in_source_
         assert meta.detections[0].bbox.xyxy == pytest.approx((320.0, 180.0, 960.0, 540.0))
 
 
+def test_the_preview_draws_source_boxes_where_they_are_in_a_letterboxed_frame(tmp_path: Path):
+    """A frame sink gets the branch's letterboxed frame with boxes in source pixels: the
+    annotated preview moves them into the frame before drawing."""
+    from PIL import Image
+
+    from openral.bus import BranchSpec, CameraBus, Source
+    from openral.preview import PreviewWriter
+    from openral.schemas import BBox, ObjectDetection2D
+
+    with CameraBus(Source.appsrc(1280, 720, fps=30)) as bus:
+        b = bus.attach(
+            BranchSpec(name="vlm", format="RGB", width=640, height=480, resize="letterbox")
+        )
+        f = None
+        for _ in range(50):
+            bus.push(np.full((720, 1280, 3), 90, np.uint8))
+            f = b.pull(timeout=0.2)
+            if f is not None:
+                break
+        assert f is not None
+        mug = ObjectDetection2D(
+            label="mug", class_id=0, confidence=1.0, bbox=BBox.from_xyxy(320, 180, 960, 540)
+        )
+        meta = ObjectsMetadata(
+            stamp_ns=f.capture_ns, frame_id="cam0", sensor_id="cam0", model_id="la@1",
+            detections=[mug],
+        )  # fmt: skip
+        preview = PreviewWriter(tmp_path)
+        preview(meta, f)
+        preview.close()
+    png = np.asarray(Image.open(preview.pngs[0]))
+    assert png.shape == (480, 640, 3)
+    outline = png[240, 160]  # the box's left edge at half scale, 60 px below the border
+    assert tuple(outline) != (90, 90, 90) and tuple(png[240, 320]) == (90, 90, 90)
+    assert (png[240, 161] == outline).all() and tuple(png[240, 150]) == (90, 90, 90)
+
+
 def test_unletterboxed_boxes_stay_inside_the_source_frame():
     """A box reaching into the borders is clipped to the source frame by the builder."""
     from openral.detectors import metadata_from_boxes

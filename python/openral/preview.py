@@ -19,8 +19,9 @@ from PIL import Image, ImageDraw
 
 from openral import _native
 from openral.bus import Frame
+from openral.detectors.locateanything import letterbox_rect
 from openral.errors import OpenralError
-from openral.schemas import ObjectsMetadata
+from openral.schemas import BBox, ObjectsMetadata
 
 __all__ = ["PreviewWriter", "annotate"]
 
@@ -53,6 +54,28 @@ def annotate(rgb: np.ndarray, meta: ObjectsMetadata) -> Image.Image:
         d.rectangle([x1, max(0, y1 - 14), x1 + tw + 6, max(14, y1)], fill=c)
         d.text((x1 + 3, max(0, y1 - 13)), text, fill=(0, 0, 0))
     return im
+
+
+def _into_letterbox(
+    meta: ObjectsMetadata, source: tuple[int, int], size: tuple[int, int]
+) -> ObjectsMetadata:
+    """``meta`` with its source-pixel boxes moved into a frame letterboxed to ``size``."""
+    x, y, w, h = letterbox_rect(source, size)
+    sx, sy = w / source[0], h / source[1]
+    dets = [
+        d.model_copy(
+            update={
+                "bbox": BBox(
+                    x=x + d.bbox.x * sx,
+                    y=y + d.bbox.y * sy,
+                    width=d.bbox.width * sx,
+                    height=d.bbox.height * sy,
+                )
+            }
+        )
+        for d in meta.detections
+    ]
+    return meta.model_copy(update={"detections": dets})
 
 
 class PreviewWriter:
@@ -103,6 +126,10 @@ class PreviewWriter:
 
     def __call__(self, meta: ObjectsMetadata, frame: Frame) -> None:
         rgb = frame.array
+        source = (frame.source_width, frame.source_height)
+        if (frame.width, frame.height) != source:
+            # A branch the bus letterboxed (the VLM sidecar's): boxes are in source pixels.
+            meta = _into_letterbox(meta, source, (frame.width, frame.height))
         im = annotate(rgb, meta)
         key = hashlib.blake2b(
             np.ascontiguousarray(rgb[::8, ::8]).tobytes(), digest_size=16
