@@ -21,12 +21,14 @@ from openral import _native
 from openral.bus import CameraBus, Source
 from openral.detectors import (
     CallbackSink,
+    Detector,
     DetectorRunner,
     DetectorTier,
     JsonlSink,
     OnnxCpuDetector,
     build_manifest_detector,
     detect_platform,
+    metadata_from_boxes,
 )
 from openral.schemas import ObjectsMetadata, load_manifest
 from openral.skills import SkillRegistry
@@ -381,11 +383,26 @@ def test_a_subclass_overriding_the_old_detect_still_runs_with_a_warning(
     ):
         _push_until(bus, img, lambda: bool(got), "a result")
     assert got[0][0] == got[0][1] and got[0][0] % STEP == 0
+    # A detector written against the old interface alone (its detect() is the whole detector).
+    with pytest.warns(DeprecationWarning):
+
+        class OldStyle(Detector):
+            tier = DetectorTier.CPU_ONNX
+
+            def detect(self, frame_rgb, sensor_id="cam0"):  # type: ignore[no-untyped-def]
+                boxes, _ = nanodet.native.detect(frame_rgb, "RGB")
+                return metadata_from_boxes(
+                    boxes, self.labels, stamp_ns=time.time_ns(), sensor_id=sensor_id,
+                    model_id=self.model_id,
+                )  # fmt: skip
+
+    old = OldStyle(nanodet.manifest)
+    meta = old.detect(img, "cam4", stamp_ns=9)
+    assert (meta.stamp_ns, meta.sensor_id) == (9, "cam4")
+    assert meta.detections == nanodet.detect(img).detections
 
 
 def test_one_builder_takes_class_ids_and_labels():
-    from openral.detectors import metadata_from_boxes
-
     labels = ["cup", "drawer handle"]
     rows = [
         (np.int64(1), np.float32(0.5), 1.0, 2.0, 3.0, 4.0),  # native ints and floats
