@@ -408,7 +408,7 @@ def test_one_builder_takes_class_ids_and_labels():
         (np.int64(1), np.float32(0.5), 1.0, 2.0, 3.0, 4.0),  # native ints and floats
         ("the drawer handles", 1.0, 0.0, 0.0, 5.0, 5.0),  # an open-vocabulary label
         (0, 1.5, 9.0, 9.0, 1.0, 1.0),  # inverted corners; score above 1 clamped
-        (2, 0.9, 0.0, 0.0, 1.0, 1.0),  # a class id the labels don't name: dropped
+        (2, 0.8, 0.0, 0.0, 1.0, 1.0),  # a class id the labels don't name: class_2
         ("cat", 0.9, 0.0, 0.0, 1.0, 1.0),  # a label the query doesn't name: dropped
         (0, 0.7, 0.0, 0.0, 0.0, 1.0),  # no area: dropped
     ]
@@ -417,6 +417,12 @@ def test_one_builder_takes_class_ids_and_labels():
     assert got == [
         ("cup", 0, 1.0, (1.0, 1.0, 9.0, 9.0)),
         ("drawer handle", 1, 1.0, (0.0, 0.0, 5.0, 5.0)),
+        ("class_2", 2, 0.8, (0.0, 0.0, 1.0, 1.0)),
         ("drawer handle", 1, 0.5, (1.0, 2.0, 3.0, 4.0)),
     ]
     assert meta.stamp_ns == 3 and meta.frame_id == "cam0"
+    # An open-vocabulary model's index beyond its queries names nothing.
+    dropped = metadata_from_boxes(
+        rows, labels, stamp_ns=3, sensor_id="cam0", model_id="m@1", drop_unknown=True
+    )
+    assert "class_2" not in [d.label for d in dropped.detections]

@@ -118,6 +118,7 @@ def _convert(results: dict[str, Any], labels: list[str], w: int, h: int, thr: fl
         score_threshold=thr,
         frame_size=(w, h),
         min_size=OMDET_MIN_BOX_PX,
+        drop_unknown=True,
     )
 
 

@@ -54,12 +54,17 @@ DEFAULT_MAX_FPS: dict[str, float] = {
 }
 
 
-def _class_of(key: object, labels: Sequence[str]) -> int | None:
-    """The class id a box's ``class`` names in ``labels``, or ``None``."""
+def _class_of(key: object, labels: Sequence[str], drop_unknown: bool) -> tuple[int, str] | None:
+    """The class id and label a box's ``class`` names in ``labels``; a class id beyond them is
+    ``class_<id>`` (kept: a model may know more classes than its manifest names) unless
+    ``drop_unknown``; a label that matches nothing is ``None``."""
     if isinstance(key, str):
-        return match_label(key, labels)
+        cid = match_label(key, labels)
+        return None if cid is None else (cid, labels[cid])
     cid = int(key)  # type: ignore[call-overload]  # numpy and torch integers too
-    return cid if 0 <= cid < len(labels) else None
+    if 0 <= cid < len(labels):
+        return cid, labels[cid]
+    return None if drop_unknown or cid < 0 else (cid, f"class_{cid}")
 
 
 def metadata_from_boxes(
@@ -73,6 +78,7 @@ def metadata_from_boxes(
     score_threshold: float = 0.0,
     frame_size: tuple[int, int] | None = None,
     min_size: float = 0.0,
+    drop_unknown: bool = False,
 ) -> ObjectsMetadata:
     """Turns ``(class, score, x1, y1, x2, y2)`` boxes (:data:`Box`) into :class:`ObjectsMetadata`.
 
@@ -80,27 +86,30 @@ def metadata_from_boxes(
     grounding sidecar's). ``class`` is a class id into ``labels`` (a closed vocabulary), or a
     label, matched against ``labels`` as an open-vocabulary query is
     (:func:`openral.sidecar.grounding.match_label`); either way the detection carries the
-    label's position and its name in ``labels``. A box is dropped when its class names nothing
-    in ``labels``, a value is not finite, or its score is below ``score_threshold``. Corners are
-    reordered when inverted and, given ``frame_size`` ``(width, height)``, clipped to the frame;
-    boxes with no area, or narrower or lower than ``min_size`` pixels, are dropped. Confidence
-    is the score clamped to 0..1; the detections are sorted by it, best first (stable).
+    label's position and its name in ``labels``. A class id beyond ``labels`` is named
+    ``class_<id>`` (a model may know more classes than its manifest lists) unless
+    ``drop_unknown`` (an open-vocabulary model's index into its queries). A box is dropped when
+    its label matches nothing in ``labels``, a value is not finite, or its score is below
+    ``score_threshold``. Corners are reordered when inverted and, given ``frame_size`` ``(width,
+    height)``, clipped to the frame; boxes with no area, or narrower or lower than ``min_size``
+    pixels, are dropped. Confidence is the score clamped to 0..1; the detections are sorted by
+    it, best first (stable).
 
     Example:
         >>> meta = metadata_from_boxes(
         ...     [(1, 0.9, -5.0, 10.0, 50.0, 40.0), ("Cups", 0.95, 0, 0, 8, 8),
-        ...      (7, 0.99, 0, 0, 9, 9)],
+        ...      (7, 0.99, 0, 0, 9, 9), ("plate", 0.99, 0, 0, 9, 9)],
         ...     ["cup", "jar"], stamp_ns=0, sensor_id="cam0", model_id="m@1", frame_size=(64, 48))
-        >>> [(d.label, d.class_id, d.bbox.xyxy) for d in meta.detections]
-        [('cup', 0, (0.0, 0.0, 8.0, 8.0)), ('jar', 1, (0.0, 10.0, 50.0, 40.0))]
+        >>> [(d.label, d.class_id, d.bbox.xyxy[2]) for d in meta.detections]
+        [('class_7', 7, 9.0), ('cup', 0, 8.0), ('jar', 1, 50.0)]
     """
     kept: list[tuple[float, ObjectDetection2D]] = []
     for box in boxes:
         key, score, *corners = box
-        cid = _class_of(key, labels)
+        named = _class_of(key, labels, drop_unknown)
         s = float(score)
         coords = [float(v) for v in corners]
-        if cid is None or len(coords) != 4 or not all(math.isfinite(v) for v in (s, *coords)):
+        if named is None or len(coords) != 4 or not all(math.isfinite(v) for v in (s, *coords)):
             continue
         if s < score_threshold:
             continue
@@ -113,8 +122,9 @@ def metadata_from_boxes(
         w, h = x2 - x1, y2 - y1
         if w <= 0.0 or h <= 0.0 or w < min_size or h < min_size:
             continue
+        cid, label = named
         det = ObjectDetection2D(
-            label=labels[cid],
+            label=label,
             class_id=cid,
             confidence=min(1.0, max(0.0, s)),
             bbox=BBox.from_xyxy(x1, y1, x2, y2),

@@ -357,6 +357,7 @@ class OmDetTurboDetector(Detector):
             score_threshold=self.score_threshold,
             frame_size=(w, h),
             min_size=OMDET_MIN_BOX_PX,
+            drop_unknown=True,  # an index beyond the queries names nothing
         )
 
     def close(self) -> None:

@@ -90,9 +90,13 @@ class RunnerStats:
 
     Attributes:
         frames_processed: Frames run through the detector.
-        inference_ms_p50: Median model time per frame, ms.
-        inference_ms_p99: 99th percentile model time per frame, ms.
-        total_ms_p50: Median frame → detections time (preprocess + model + decode), ms.
+        inference_ms_p50: Median detector time per frame, ms: the model's ``Session::run`` on the
+            native ONNX path (Rust's ``RunnerStats``, same names), the whole ``detect`` call
+            for a Python-tier detector.
+        inference_ms_p99: 99th percentile of the same.
+        total_ms_p50: Median frame → result time, ms, measured from the pulled frame: to the
+            result leaving the Rust runner (preprocess + model + decode) on the native path, to
+            the result handed to every sink on the Python path.
         total_ms_p99: 99th percentile of the same.
         dropped_frames: Frames the branch dropped because the detector was busy.
         rate_limited: Frames skipped to respect the branch's max_fps.
@@ -373,14 +377,17 @@ class DetectorRunner(Started):
                 log.error("detector %s failed, stopping it: %s", self.detector.model_id, e)
                 self._detach_after_failure()
                 return
-            ms = (time.perf_counter() - t0) * 1e3
-            with self._lock:
-                self._processed += 1
-                self._infer_ms.append(ms)
-                self._total_ms.append(ms)
-                del self._infer_ms[:-4096], self._total_ms[:-4096]
+            infer_ms = (time.perf_counter() - t0) * 1e3
             # Frame sinks take host frames; a CUDA frame stays on the device.
             self._emit(meta, frame if isinstance(frame, Frame) else None)
+            # "total": from the pulled frame to its result handed to every sink, measured
+            # (the native runner's pull-to-result likewise), not a copy of the detector's time.
+            total_ms = (time.perf_counter() - t0) * 1e3
+            with self._lock:
+                self._processed += 1
+                self._infer_ms.append(infer_ms)
+                self._total_ms.append(total_ms)
+                del self._infer_ms[:-4096], self._total_ms[:-4096]
             del frame
 
     def _detach_after_failure(self) -> None:
