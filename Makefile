@@ -5,11 +5,18 @@
 #   make bench       same set-up, then the benchmarks (tables printed, JSON in bench/out/)
 #   make wheel       build the abi3 wheel into dist/
 #   VENV=path        use another virtual environment (default .venv)
+#   RUNTIME=gpu      ONNX Runtime with CUDA/TensorRT (the gpu extra) instead of the CPU build
+#                    (RUNTIME=cpu, the default); RUNTIME="gpu tensorrt" adds TensorRT 10
 
 VENV ?= .venv
 PYTHON ?= python3
 PY := $(VENV)/bin/python
 DEMO_SECONDS ?= 20
+# Which ONNX Runtime the venv gets: the cpu or the gpu extra (alternatives: one onnxruntime folder),
+# optionally with tensorrt.
+RUNTIME ?= cpu
+RUNTIME_PKG := $(if $(filter gpu,$(RUNTIME)),onnxruntime-gpu,onnxruntime)
+OTHER_RUNTIME_PKG := $(if $(filter gpu,$(RUNTIME)),onnxruntime,onnxruntime-gpu)
 # Cargo artifacts are kept between runs so a second `make test` rebuilds little.
 export CARGO_TARGET_DIR ?= $(CURDIR)/target
 export CARGO_BUILD_JOBS ?= 2
@@ -22,7 +29,7 @@ APT_PACKAGES := pkg-config libgstreamer1.0-dev libgstreamer-plugins-base1.0-dev 
 # What only the tests need: a headless browser for the dashboard's page.
 TEST_APT := chromium
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
-DEPS_STAMP := $(VENV)/.openral-deps
+DEPS_STAMP := $(VENV)/.openral-deps-$(subst $(eval) ,-,$(strip $(RUNTIME)))
 SYSTEM_STAMP := $(CARGO_TARGET_DIR)/.openral-system
 TEST_STAMP := $(CARGO_TARGET_DIR)/.openral-test-system
 
@@ -53,7 +60,12 @@ venv: $(DEPS_STAMP)
 $(DEPS_STAMP): pyproject.toml tools/pydeps.py | $(SYSTEM_STAMP)
 	@[ -x $(PY) ] || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip "maturin>=1.9.4,<2"
-	$(PY) tools/pydeps.py dev sidecar mcp record serve > $(VENV)/requirements.txt
+	$(PY) tools/pydeps.py $(RUNTIME) dev sidecar mcp record serve > $(VENV)/requirements.txt
+	@# The other runtime's wheel would share (and break) the onnxruntime folder: remove it first.
+	@if $(PY) -m pip show -q $(OTHER_RUNTIME_PKG) 2>/dev/null; then \
+	  echo "replacing $(OTHER_RUNTIME_PKG) with $(RUNTIME_PKG)"; \
+	  $(PY) -m pip uninstall -q -y $(OTHER_RUNTIME_PKG) && $(PY) -m pip install -q --force-reinstall --no-deps $(RUNTIME_PKG); \
+	fi
 	$(PY) -m pip install -q -r $(VENV)/requirements.txt
 	@touch $@
 
@@ -118,7 +130,7 @@ test-hf:
 	$(MAKE) build VENV=$(HF_VENV)
 	$(HF_VENV)/bin/python tools/pydeps.py hf > $(HF_VENV)/requirements-hf.txt
 	$(HF_VENV)/bin/python -m pip install -q -r $(HF_VENV)/requirements-hf.txt
-	$(HF_VENV)/bin/python -m pytest tests/test_omdet.py tests/test_grounding.py tests/test_sidecar.py tests/test_gpu.py
+	$(HF_VENV)/bin/python -m pytest tests/test_omdet.py tests/test_grounding.py tests/test_sidecar.py tests/test_gpu.py tests/test_torch_engine.py
 
 wheel: $(DEPS_STAMP)
 	$(VENV)/bin/maturin build --release -o dist

@@ -2,18 +2,102 @@
 
 from __future__ import annotations
 
+import importlib.metadata
+from dataclasses import dataclass, field
+
 from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
 from openral.detectors import select_tier
-from openral.errors import GpuError
+from openral.detectors.onnx import find_onnxruntime_library, load_onnxruntime
+from openral.errors import DetectorError, GpuError
 from openral.nvrtc import nvrtc_info
 from openral.platform import GST_ELEMENTS, detect_platform
 from openral.schemas import DetectorManifest
 from openral.skills import SkillRegistry
 
-__all__ = ["doctor"]
+__all__ = ["RuntimeReport", "doctor", "onnxruntime_report"]
+
+#: The distributions that install the ``onnxruntime`` folder (the extra that brings each).
+_ORT_DISTRIBUTIONS = {"onnxruntime": "cpu", "onnxruntime-gpu": "gpu"}
+
+
+@dataclass
+class RuntimeReport:
+    """Which ONNX Runtime this environment has, as ``openral doctor`` prints it.
+
+    Attributes:
+        packages: Installed distributions that provide the ``onnxruntime`` folder, with versions
+            (more than one is a broken install: they overwrite each other's files).
+        library: The ``libonnxruntime.so`` the CPU tier loads (``$ORT_DYLIB_PATH`` wins).
+        version: The version that library reports once loaded.
+        providers: The execution providers of the Python ``onnxruntime`` module.
+        native_providers: The providers the loaded library reports to the Rust side.
+        problem: Why no runtime can be loaded, with the install hint; ``None`` when one can.
+    """
+
+    packages: dict[str, str] = field(default_factory=dict)
+    library: str | None = None
+    version: str | None = None
+    providers: list[str] = field(default_factory=list)
+    native_providers: list[str] = field(default_factory=list)
+    problem: str | None = None
+
+
+def _ort_distributions() -> dict[str, str]:
+    found: dict[str, str] = {}
+    for dist in importlib.metadata.packages_distributions().get("onnxruntime", []):
+        name = dist.lower()
+        try:
+            found[name] = importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:  # a stale .dist-info without files
+            continue
+    return found
+
+
+def onnxruntime_report() -> RuntimeReport:
+    """Probes the installed ONNX Runtime: the package, the library the CPU tier loads (it is
+    loaded here, as the CPU tier would), its version and its providers."""
+    r = RuntimeReport(packages=_ort_distributions())
+    try:
+        r.library = str(find_onnxruntime_library())
+        info = load_onnxruntime()
+    except DetectorError as e:
+        r.problem = str(e)
+        return r
+    r.version = str(info.get("version"))
+    r.native_providers = [str(p) for p in info.get("providers", [])]
+    try:
+        import onnxruntime
+
+        r.providers = list(onnxruntime.get_available_providers())
+    except Exception as e:  # the library loads from $ORT_DYLIB_PATH, the module may be absent
+        r.problem = f"the onnxruntime Python module does not import ({type(e).__name__}: {e})"
+    return r
+
+
+def _print_runtime(console: Console, r: RuntimeReport) -> None:
+    pkgs = ", ".join(
+        f"{n} {v} (openral[{_ORT_DISTRIBUTIONS.get(n, '?')}])" for n, v in r.packages.items()
+    )
+    console.print(f"[bold]ONNX Runtime package[/bold] {escape(pkgs) or '[dim]none[/dim]'}")
+    if len(r.packages) > 1:
+        console.print(
+            "  [red]both runtimes are installed[/red]: they share one onnxruntime folder and "
+            "overwrite each other; `pip uninstall -y onnxruntime onnxruntime-gpu`, then install "
+            "one extra"
+        )
+    if r.library is not None:
+        console.print(
+            f"[bold]ONNX Runtime library[/bold] {escape(r.library)} (version {r.version})"
+        )
+    if r.providers:
+        console.print(f"[bold]ONNX Runtime providers[/bold] {', '.join(r.providers)}")
+    if r.native_providers and r.native_providers != r.providers:
+        console.print(f"  as the loaded library reports them: {', '.join(r.native_providers)}")
+    if r.problem is not None:
+        console.print(f"[bold]ONNX Runtime[/bold] [yellow]{escape(r.problem)}[/yellow]")
 
 
 def doctor() -> None:
@@ -44,10 +128,7 @@ def doctor() -> None:
         f"[bold]GStreamer CUDA memory[/bold] {'yes' if p.gst_cuda else 'no'}; "
         f"[bold]DeepStream/NVMM[/bold] {'yes' if p.deepstream else 'no'}"
     )
-    ort = p.onnxruntime or "not installed (pip install onnxruntime)"
-    console.print(
-        f"[bold]ONNX Runtime[/bold] {ort}; providers: {', '.join(p.ort_providers) or '-'}"
-    )
+    _print_runtime(console, onnxruntime_report())
     for name, version in p.packages.items():
         if name == "rclpy" and version:
             version += f" (ROS 2 {p.ros_distro})"

@@ -50,8 +50,9 @@ def find_onnxruntime_library() -> Path:
 
 def _missing(why: str) -> DetectorError:
     return DetectorError(
-        f"ONNX Runtime not found: {why}. Install it with `pip install onnxruntime` "
-        "(or onnxruntime-gpu), or point $ORT_DYLIB_PATH at libonnxruntime.so.",
+        f"ONNX Runtime not found: {why}. Install one runtime: `pip install 'openral[cpu]'` "
+        "(that is, `pip install onnxruntime`) or, on an NVIDIA GPU, `pip install 'openral[gpu]'` "
+        "(onnxruntime-gpu; never both), or point $ORT_DYLIB_PATH at libonnxruntime.so.",
         code="runtime_missing",
     )
 
