@@ -1,15 +1,24 @@
 """Runs an ONNX detector graph with torch operators, on the GPU, fed in place by DLPack.
 
 The GPU tier's engine where ONNX Runtime has no CUDA or TensorRT provider (the PyPI
-``onnxruntime`` wheel is CPU-only): the graph is read with ``onnx``, every node whose inputs are
-all constant is evaluated once at load (weight casts, splits, shape arithmetic), and the rest
-runs as torch operators on the device tensor the preprocessing kernel wrote. No frame byte
-crosses to the host.
+``onnxruntime`` wheel is CPU-only). The graph is read with ``onnx`` and checked before anything
+runs: its default-domain opset must lie in :data:`OPSETS`, every operator must be one of
+:data:`SUPPORTED_OPS` and every attribute one that operator's implementation reads (an unknown
+operator, domain, opset or attribute, or an attribute value outside what is implemented, is a
+:class:`DetectorError` naming it: ``unsupported_op``, ``unsupported_attribute``,
+``unsupported_opset``). Each operator follows the ONNX specification of the opset the model
+imports (``Softmax`` before 13 flattens to 2-D, ``Split`` by ``num_outputs`` rounds up, ``Resize``
+honours every coordinate transformation and ``nearest_mode``, ...); the test suite checks each
+against ONNX Runtime on ONNX's own node test cases (``tests/test_torch_engine.py``).
 
-Only the operators detector graphs use are implemented (the NanoDet-g export needs Conv, Pad,
-LeakyRelu, MaxPool, Concat, Add, Resize, Split, Sigmoid, Reshape, Transpose, Cast, Expand,
-ScatterND); any other raises :class:`DetectorError` with code ``unsupported_op`` naming it, so
-a model the engine can't run is refused at load, never half-run.
+The graph is specialised to the input shapes it is built for: every value that does not depend
+on the pixels (weights, their casts, and all shape arithmetic: ``Shape``, ``Range``,
+``ConstantOfShape``, ...) is computed once at load, and every shape-like operand (a ``Reshape``
+target, ``Resize`` sizes, ``Slice`` bounds, ``TopK``'s k) becomes a Python value. What is left per
+frame is device work only, with no host read-back, so it can be captured: on a CUDA device the
+frame's work is recorded once into a CUDA graph and replayed (``capture="cuda_graph"``, the
+default there), or traced by ``torch.compile`` (``capture="compile"``); ``capture="none"`` runs the
+operators eagerly (the CPU device's default, for checks).
 
 ``torch`` and ``onnx`` are imported lazily (the ``hf`` extra, or a host that has them).
 """
@@ -17,13 +26,19 @@ a model the engine can't run is refused at load, never half-run.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from openral.errors import DetectorError
 
-__all__ = ["SUPPORTED_OPS", "TorchOnnxGraph", "torch_onnx_available"]
+__all__ = ["OPSETS", "SUPPORTED_OPS", "Capture", "TorchOnnxGraph", "torch_onnx_available"]
+
+#: The default-domain (``ai.onnx``) opsets the engine implements, inclusive.
+OPSETS: tuple[int, int] = (11, 25)
+
+Capture = Literal["auto", "none", "cuda_graph", "compile"]
 
 
 def torch_onnx_available() -> str | None:
@@ -51,18 +66,33 @@ _ONNX_DTYPES = {
 }
 
 
-def _attrs(node: Any) -> dict[str, Any]:
-    from onnx import helper
-
-    out = {}
-    for a in node.attribute:
-        v = helper.get_attribute_value(a)
-        out[a.name] = v.decode() if isinstance(v, bytes) else v
-    return out
+def _unsupported_attr(op: str, name: str, value: Any, why: str = "") -> DetectorError:
+    more = f" ({why})" if why else ""
+    return DetectorError(
+        f"{op} with {name}={value!r} is not implemented by the torch engine{more}",
+        code="unsupported_attribute",
+    )
 
 
-def _ints(t: Any) -> list[int]:
-    return [int(v) for v in t.flatten().tolist()]
+@dataclass(frozen=True)
+class _Op:
+    """One operator: its function, the attributes it reads and the input positions it reads as
+    host values (shapes, sizes, bounds; they must be known at load)."""
+
+    fn: Callable[..., Any]
+    attrs: frozenset[str] = frozenset()
+    host: frozenset[int] = frozenset()
+    #: A function of the static inputs alone: evaluated at load whatever the graph.
+    static: bool = False
+
+
+@dataclass
+class _Ctx:
+    """What an operator may need beyond its inputs and attributes."""
+
+    opset: int
+    n_outputs: int
+    op: str
 
 
 def _pad_pairs(pads: Sequence[int], ndim: int) -> list[int]:
@@ -71,293 +101,969 @@ def _pad_pairs(pads: Sequence[int], ndim: int) -> list[int]:
     out: list[int] = []
     for d in reversed(range(ndim)):
         out += [begins[d], ends[d]]
-    # Trailing all-zero pairs for leading dims can be dropped.
-    while len(out) > 2 and out[-1] == 0 and out[-2] == 0:
-        out = out[:-2]
     return out
 
 
-def _broadcast_shape(a: Sequence[int], b: Sequence[int]) -> list[int]:
-    n = max(len(a), len(b))
-    a = [1] * (n - len(a)) + list(a)
-    b = [1] * (n - len(b)) + list(b)
-    return [max(x, y) if 1 in (x, y) else x for x, y in zip(a, b, strict=True)]
+def _axis(a: int, rank: int) -> int:
+    return a + rank if a < 0 else a
 
 
-def _ops() -> dict[str, Callable[..., Any]]:
+def _auto_pads(
+    mode: str, size: Sequence[int], k: Sequence[int], s: Sequence[int], d: Sequence[int]
+) -> list[int]:
+    """``auto_pad`` SAME_UPPER / SAME_LOWER / VALID as explicit ``[begins..., ends...]``."""
+    n = len(k)
+    if mode == "VALID":
+        return [0] * (2 * n)
+    begins, ends = [], []
+    for i in range(n):
+        out = -(-size[i] // s[i])
+        total = max(0, (out - 1) * s[i] + (k[i] - 1) * d[i] + 1 - size[i])
+        small, big = total // 2, total - total // 2
+        b, e = (small, big) if mode == "SAME_UPPER" else (big, small)
+        begins.append(b)
+        ends.append(e)
+    return begins + ends
+
+
+def _ops() -> dict[str, _Op]:
     import torch
     import torch.nn.functional as F
 
-    def conv(x: Any, w: Any, b: Any = None, **a: Any) -> Any:
-        groups = int(a.get("group", 1))
-        strides = a.get("strides", [1, 1])
-        dil = a.get("dilations", [1, 1])
-        pads = a.get("pads", [0] * (2 * (w.dim() - 2)))
-        if a.get("auto_pad", "NOTSET") not in ("NOTSET", "VALID"):
-            raise DetectorError(
-                f"Conv auto_pad={a['auto_pad']} is not supported", code="unsupported_op"
-            )
-        half = len(pads) // 2
-        if list(pads[:half]) == list(pads[half:]):
-            padding = list(pads[:half])
-        else:
-            x = F.pad(x, _pad_pairs([0, 0, *pads[:half], 0, 0, *pads[half:]], x.dim()))
-            padding = [0] * half
-        fn = F.conv2d if w.dim() == 4 else F.conv1d
-        return fn(x, w, b, stride=strides, padding=padding, dilation=dil, groups=groups)
+    def fl(v: Any) -> float:
+        return float(v[0]) if isinstance(v, list) else float(v)
 
-    def pad(x: Any, pads: Any, value: Any = None, axes: Any = None, **a: Any) -> Any:
-        mode = a.get("mode", "constant")
-        p = _ints(pads)
-        if axes is not None:
+    def binary(f: Callable[[Any, Any], Any]) -> _Op:
+        return _Op(lambda c, a, b: f(a, b))
+
+    def unary(f: Callable[[Any], Any]) -> _Op:
+        return _Op(lambda c, x: f(x))
+
+    def div(c: _Ctx, a: Any, b: Any) -> Any:
+        if a.is_floating_point():
+            return a / b
+        return torch.div(a, b, rounding_mode="trunc")  # C integer division, as ONNX Runtime
+
+    def mod(c: _Ctx, a: Any, b: Any, fmod: int = 0) -> Any:
+        if a.is_floating_point() and not fmod:
+            raise _unsupported_attr("Mod", "fmod", fmod, "floating inputs need fmod=1")
+        return torch.fmod(a, b) if fmod else torch.remainder(a, b)
+
+    def pow_(c: _Ctx, a: Any, b: Any) -> Any:
+        return torch.pow(a, b).to(a.dtype)  # the result has the base's type
+
+    def variadic(f: Callable[[Any, Any], Any]) -> _Op:
+        def run(c: _Ctx, *xs: Any) -> Any:
+            out = xs[0]
+            for x in xs[1:]:
+                out = f(out, x)
+            return out
+
+        return _Op(run)
+
+    def conv(
+        c: _Ctx,
+        x: Any,
+        w: Any,
+        b: Any = None,
+        auto_pad: str = "NOTSET",
+        dilations: Any = None,
+        group: int = 1,
+        kernel_shape: Any = None,
+        pads: Any = None,
+        strides: Any = None,
+    ) -> Any:
+        n = w.dim() - 2
+        if n not in (1, 2, 3):
+            raise _unsupported_attr("Conv", "kernel rank", n)
+        k = list(kernel_shape or w.shape[2:])
+        s = list(strides or [1] * n)
+        d = list(dilations or [1] * n)
+        if auto_pad != "NOTSET":
+            pads = _auto_pads(auto_pad, x.shape[2:], k, s, d)
+        pads = list(pads or [0] * (2 * n))
+        if pads[:n] == pads[n:]:
+            padding = pads[:n]
+        else:
+            x = F.pad(x, _pad_pairs([0, 0, *pads[:n], 0, 0, *pads[n:]], x.dim()))
+            padding = [0] * n
+        fn = (F.conv1d, F.conv2d, F.conv3d)[n - 1]
+        return fn(x, w, b, stride=s, padding=padding, dilation=d, groups=group)
+
+    def _pool_pads(
+        op: str, x: Any, k: list[int], s: list[int], d: list[int], auto_pad: str, pads: Any
+    ) -> list[int]:
+        n = len(k)
+        if auto_pad != "NOTSET":
+            return _auto_pads(auto_pad, x.shape[2:], k, s, d)
+        return list(pads or [0] * (2 * n))
+
+    def maxpool(
+        c: _Ctx,
+        x: Any,
+        auto_pad: str = "NOTSET",
+        ceil_mode: int = 0,
+        dilations: Any = None,
+        kernel_shape: Any = None,
+        pads: Any = None,
+        storage_order: int = 0,
+        strides: Any = None,
+    ) -> Any:
+        if c.n_outputs > 1:
+            raise _unsupported_attr("MaxPool", "outputs", "Indices")
+        k = list(kernel_shape)
+        n = len(k)
+        s, d = list(strides or [1] * n), list(dilations or [1] * n)
+        p = _pool_pads("MaxPool", x, k, s, d, auto_pad, pads)
+        fn = (F.max_pool1d, F.max_pool2d, F.max_pool3d)[n - 1]
+        if p[:n] != p[n:] or any(p[i] * 2 > k[i] for i in range(n)):
+            x = F.pad(x, _pad_pairs([0, 0, *p[:n], 0, 0, *p[n:]], x.dim()), value=-math.inf)
+            p = [0] * (2 * n)
+        return fn(x, k, s, padding=p[:n], dilation=d, ceil_mode=bool(ceil_mode))
+
+    def avgpool(
+        c: _Ctx,
+        x: Any,
+        auto_pad: str = "NOTSET",
+        ceil_mode: int = 0,
+        count_include_pad: int = 0,
+        dilations: Any = None,
+        kernel_shape: Any = None,
+        pads: Any = None,
+        strides: Any = None,
+    ) -> Any:
+        k = list(kernel_shape)
+        n = len(k)
+        s, d = list(strides or [1] * n), list(dilations or [1] * n)
+        if any(v != 1 for v in d):
+            raise _unsupported_attr("AveragePool", "dilations", d)
+        p = _pool_pads("AveragePool", x, k, s, d, auto_pad, pads)
+        if p[:n] != p[n:] or any(p[i] * 2 > k[i] for i in range(n)):
+            raise _unsupported_attr("AveragePool", "pads", p, "asymmetric or wider than k/2")
+        if ceil_mode and n != 2:
+            raise _unsupported_attr("AveragePool", "ceil_mode", ceil_mode, "only 2-D")
+        fn = (F.avg_pool1d, F.avg_pool2d, F.avg_pool3d)[n - 1]
+        return fn(
+            x,
+            k,
+            s,
+            padding=p[:n],
+            ceil_mode=bool(ceil_mode),
+            count_include_pad=bool(count_include_pad),
+        )
+
+    def pad(
+        c: _Ctx,
+        x: Any,
+        pads: Any = None,
+        value: Any = None,
+        axes: Any = None,
+        mode: str = "constant",
+        **a: Any,
+    ) -> Any:
+        p = list(pads if pads is not None else a["pads"])
+        if axes:
             full = [0] * (2 * x.dim())
-            ax = [int(v) % x.dim() for v in _ints(axes)]
-            for i, d in enumerate(ax):
-                full[d], full[x.dim() + d] = p[i], p[len(ax) + i]
+            ax = [_axis(v, x.dim()) for v in axes]
+            for i, dim in enumerate(ax):
+                full[dim], full[x.dim() + dim] = p[i], p[len(ax) + i]
             p = full
         pairs = _pad_pairs(p, x.dim())
         if mode == "constant":
-            v = 0.0 if value is None or value.numel() == 0 else float(value.flatten()[0])
+            v = a.get("value", 0.0) if value is None else (fl(value) if value else 0.0)
             return F.pad(x, pairs, mode="constant", value=v)
-        if mode in ("reflect", "edge"):
-            return F.pad(x, pairs, mode="reflect" if mode == "reflect" else "replicate")
-        raise DetectorError(f"Pad mode={mode} is not supported", code="unsupported_op")
+        torch_mode = {"reflect": "reflect", "edge": "replicate", "wrap": "circular"}.get(mode)
+        if torch_mode is None:
+            raise _unsupported_attr("Pad", "mode", mode)
+        # torch pads the last 1-3 dimensions in these modes: drop the leading dimensions'
+        # all-zero pairs (the pairs list runs from the last dimension backwards).
+        while len(pairs) > 2 and pairs[-1] == 0 and pairs[-2] == 0:
+            pairs = pairs[:-2]
+        if len(pairs) // 2 >= x.dim() or len(pairs) > 6:
+            raise _unsupported_attr("Pad", "pads", p, f"mode {mode} on the batch dimensions")
+        return F.pad(x, pairs, mode=torch_mode)
 
-    def maxpool(x: Any, **a: Any) -> Any:
-        k = a["kernel_shape"]
-        s = a.get("strides", [1] * len(k))
-        pads = a.get("pads", [0] * (2 * len(k)))
-        half = len(pads) // 2
-        if list(pads[:half]) != list(pads[half:]):
-            x = F.pad(
-                x, _pad_pairs([0, 0, *pads[:half], 0, 0, *pads[half:]], x.dim()), value=-math.inf
-            )
-            pads = [0] * (2 * half)
-        return F.max_pool2d(
-            x, k, s, padding=list(pads[:half]), ceil_mode=bool(a.get("ceil_mode", 0))
+    def resize(
+        c: _Ctx,
+        x: Any,
+        roi: Any = None,
+        scales: Any = None,
+        sizes: Any = None,
+        antialias: int = 0,
+        axes: Any = None,
+        coordinate_transformation_mode: str = "half_pixel",
+        cubic_coeff_a: float = -0.75,
+        exclude_outside: int = 0,
+        extrapolation_value: float = 0.0,
+        keep_aspect_ratio_policy: str = "stretch",
+        mode: str = "nearest",
+        nearest_mode: str = "round_prefer_floor",
+    ) -> Any:
+        ctm = coordinate_transformation_mode
+        if mode not in ("nearest", "linear"):
+            raise _unsupported_attr("Resize", "mode", mode)
+        if antialias:
+            raise _unsupported_attr("Resize", "antialias", antialias)
+        if axes is not None:
+            raise _unsupported_attr("Resize", "axes", list(axes))
+        if keep_aspect_ratio_policy != "stretch":
+            raise _unsupported_attr("Resize", "keep_aspect_ratio_policy", keep_aspect_ratio_policy)
+        if exclude_outside:
+            raise _unsupported_attr("Resize", "exclude_outside", exclude_outside)
+        known = (
+            "half_pixel",
+            "half_pixel_symmetric",
+            "pytorch_half_pixel",
+            "align_corners",
+            "asymmetric",
+            "tf_half_pixel_for_nn",
         )
-
-    def resize(x: Any, roi: Any = None, scales: Any = None, sizes: Any = None, **a: Any) -> Any:
-        mode = a.get("mode", "nearest")
-        ctm = a.get("coordinate_transformation_mode", "half_pixel")
-        if sizes is not None and sizes.numel() > 0:
-            size = _ints(sizes)[2:]
+        if ctm not in known:
+            raise _unsupported_attr("Resize", "coordinate_transformation_mode", ctm)
+        if mode == "nearest" and ctm == "half_pixel_symmetric":
+            # Not checked against ONNX Runtime to agree (its rounding of the offset differs in
+            # the node cases): refused rather than guessed.
+            raise _unsupported_attr(
+                "Resize", "coordinate_transformation_mode", ctm, "with mode nearest"
+            )
+        if nearest_mode not in ("round_prefer_floor", "round_prefer_ceil", "floor", "ceil"):
+            raise _unsupported_attr("Resize", "nearest_mode", nearest_mode)
+        if mode == "linear" and not x.is_floating_point():
+            raise _unsupported_attr("Resize", "mode", mode, "linear on integer tensors")
+        rank = x.dim()
+        if sizes:
+            out = [int(v) for v in sizes]
+            sc = [o / i for o, i in zip(out, x.shape, strict=True)]
         else:
-            sc = [float(v) for v in scales.flatten().tolist()]
-            size = [math.floor(d * f) for d, f in zip(x.shape[2:], sc[2:], strict=True)]
-        if mode == "linear":
-            if ctm not in ("half_pixel", "pytorch_half_pixel", "align_corners"):
-                raise DetectorError(f"Resize {ctm} is not supported", code="unsupported_op")
-            m = "bilinear" if x.dim() == 4 else "linear"
-            return F.interpolate(x, size=size, mode=m, align_corners=ctm == "align_corners")
-        if mode == "nearest":
-            return F.interpolate(x, size=size, mode="nearest")
-        raise DetectorError(f"Resize mode={mode} is not supported", code="unsupported_op")
+            sc = [float(v) for v in scales]
+            out = [math.floor(i * f) for i, f in zip(x.shape, sc, strict=True)]
+        if len(out) != rank:
+            raise DetectorError(
+                f"Resize: {len(out)} sizes for a rank-{rank} input", code="model_invalid"
+            )
+        y = x
+        for ax in range(rank):
+            n_in, n_out, f = int(x.shape[ax]), out[ax], sc[ax]
+            if n_in == n_out and f == 1.0 and ctm != "tf_half_pixel_for_nn":
+                continue  # every mode maps index i to i
+            # Ties in nearest rounding depend on the arithmetic, so it is ONNX Runtime's: with
+            # given sizes the exact ratio in/out (float64), with given scales a float32 division.
+            ratio = n_in / n_out
 
-    def split(x: Any, sizes: Any = None, **a: Any) -> Any:
-        axis = int(a.get("axis", 0))
-        if sizes is None:
-            sizes = a.get("split")
-            if sizes is None:
-                n = int(a["num_outputs"])
-                return list(torch.tensor_split(x, n, dim=axis))
-            return list(torch.split(x, [int(v) for v in sizes], dim=axis))
-        return list(torch.split(x, _ints(sizes), dim=axis))
+            def unscale(t: Any, f: float = f, ratio: float = ratio) -> Any:
+                return t * ratio if sizes else t / f
 
-    def reshape(x: Any, shape: Any, **a: Any) -> Any:
-        s = _ints(shape)
-        if not a.get("allowzero", 0):
+            i = torch.arange(
+                n_out, device=x.device, dtype=torch.float64 if sizes else torch.float32
+            )
+            if ctm == "half_pixel":
+                src = unscale(i + 0.5) - 0.5
+            elif ctm == "half_pixel_symmetric":
+                adj = n_out / (f * n_in)
+                src = (n_in / 2) * (1 - adj) + unscale(i + 0.5) - 0.5
+            elif ctm == "pytorch_half_pixel":
+                src = unscale(i + 0.5) - 0.5 if n_out > 1 else torch.zeros_like(i)
+            elif ctm == "align_corners":
+                src = i * ((n_in - 1) / (n_out - 1)) if n_out > 1 else torch.zeros_like(i)
+            elif ctm == "asymmetric":
+                src = unscale(i)
+            else:  # tf_half_pixel_for_nn
+                src = unscale(i + 0.5)
+            shape = [1] * rank
+            shape[ax] = n_out
+            if mode == "nearest":
+                frac = src - torch.floor(src)
+                if nearest_mode == "floor":
+                    idx = torch.floor(src)
+                elif nearest_mode == "ceil":
+                    idx = torch.ceil(src)
+                elif nearest_mode == "round_prefer_floor":
+                    idx = torch.where(frac == 0.5, torch.floor(src), torch.round(src))
+                else:
+                    idx = torch.where(frac == 0.5, torch.ceil(src), torch.round(src))
+                idx = idx.clamp(0, n_in - 1).long()
+                y = y.index_select(ax, idx)
+            else:
+                lo = torch.floor(src)
+                w = (src - lo).to(y.dtype).reshape(shape)
+                i0 = lo.long().clamp(0, n_in - 1)
+                i1 = (lo.long() + 1).clamp(0, n_in - 1)
+                y = y.index_select(ax, i0) * (1 - w) + y.index_select(ax, i1) * w
+        return y
+
+    def split(
+        c: _Ctx,
+        x: Any,
+        sizes: Any = None,
+        axis: int = 0,
+        num_outputs: Any = None,
+        split: Any = None,
+    ) -> Any:
+        dim = _axis(axis, x.dim())
+        n = int(x.shape[dim])
+        parts = sizes if sizes else split
+        if parts:
+            return list(torch.split(x, [int(v) for v in parts], dim=dim))
+        if num_outputs is not None:  # opset 18: equal chunks, the last one smaller
+            chunk = -(-n // int(num_outputs))
+            return list(torch.split(x, chunk, dim=dim))
+        if n % c.n_outputs:
+            raise DetectorError(
+                f"Split: {n} does not split into {c.n_outputs} equal parts", code="model_invalid"
+            )
+        return list(torch.split(x, n // c.n_outputs, dim=dim))
+
+    def reshape(c: _Ctx, x: Any, shape: Any, allowzero: int = 0) -> Any:
+        s = list(shape)
+        if not allowzero:
             s = [x.shape[i] if v == 0 else v for i, v in enumerate(s)]
         return x.reshape(s)
 
-    def cast(x: Any, **a: Any) -> Any:
-        name = _ONNX_DTYPES.get(int(a["to"]))
+    def flatten(c: _Ctx, x: Any, axis: int = 1) -> Any:
+        ax = _axis(axis, x.dim())
+        return x.reshape(int(math.prod(x.shape[:ax])), int(math.prod(x.shape[ax:])))
+
+    def transpose(c: _Ctx, x: Any, perm: Any = None) -> Any:
+        return x.permute(*(list(perm) if perm else list(reversed(range(x.dim())))))
+
+    def cast(c: _Ctx, x: Any, to: int, saturate: int = 1) -> Any:
+        name = _ONNX_DTYPES.get(int(to))
         if name is None:
-            raise DetectorError(
-                f"Cast to ONNX type {a['to']} is not supported", code="unsupported_op"
-            )
+            raise _unsupported_attr("Cast", "to", to, "ONNX type")
         return x.to(getattr(torch, name))
 
-    def expand(x: Any, shape: Any) -> Any:
-        return x.expand(_broadcast_shape(list(x.shape), _ints(shape)))
+    def cast_like(c: _Ctx, x: Any, like: Any, saturate: int = 1) -> Any:
+        return x.to(like.dtype)
 
-    def scatter_nd(data: Any, indices: Any, updates: Any, **a: Any) -> Any:
-        if a.get("reduction", "none") != "none":
-            raise DetectorError(
-                "ScatterND with a reduction is not supported", code="unsupported_op"
-            )
-        out = data.clone()
-        idx = indices.long()
-        k = idx.shape[-1]
-        flat_idx = idx.reshape(-1, k)
+    def expand(c: _Ctx, x: Any, shape: Any) -> Any:
+        s = list(shape)
+        n = max(len(s), x.dim())
+        xs = [1] * (n - x.dim()) + list(x.shape)
+        s = [1] * (n - len(s)) + s
+        return x.reshape(xs).expand([max(a, b) for a, b in zip(xs, s, strict=True)])
+
+    def tile(c: _Ctx, x: Any, repeats: Any) -> Any:
+        return x.repeat(*[int(v) for v in repeats])
+
+    def scatter_nd(c: _Ctx, data: Any, indices: Any, updates: Any, reduction: str = "none") -> Any:
+        if reduction not in ("none", "add"):
+            raise _unsupported_attr("ScatterND", "reduction", reduction)
+        k = indices.shape[-1]
+        flat_idx = indices.long().reshape(-1, k)
+        flat_idx = torch.stack(
+            [
+                torch.where(flat_idx[:, i] < 0, flat_idx[:, i] + data.shape[i], flat_idx[:, i])
+                for i in range(k)
+            ],
+            1,
+        )
         flat_upd = updates.reshape(flat_idx.shape[0], *data.shape[k:])
-        out[tuple(flat_idx[:, i] for i in range(k))] = flat_upd
+        out = data.clone()
+        out.index_put_(
+            tuple(flat_idx[:, i] for i in range(k)), flat_upd, accumulate=reduction == "add"
+        )
         return out
 
-    def gemm(a_: Any, b: Any, c: Any = None, **a: Any) -> Any:
-        if a.get("transA", 0):
-            a_ = a_.t()
-        if a.get("transB", 0):
-            b = b.t()
-        y = float(a.get("alpha", 1.0)) * (a_ @ b)
-        if c is not None:
-            y = y + float(a.get("beta", 1.0)) * c
+    def gemm(
+        c: _Ctx,
+        a_: Any,
+        b: Any,
+        cc: Any = None,
+        alpha: float = 1.0,
+        beta: float = 1.0,
+        transA: int = 0,
+        transB: int = 0,
+    ) -> Any:
+        y = (a_.t() if transA else a_) @ (b.t() if transB else b)
+        if alpha != 1.0:
+            y = alpha * y
+        if cc is not None:
+            y = y + (beta * cc if beta != 1.0 else cc)
         return y
 
-    def slice_(x: Any, starts: Any, ends: Any, axes: Any = None, steps: Any = None) -> Any:
-        st, en = _ints(starts), _ints(ends)
-        ax = _ints(axes) if axes is not None else list(range(len(st)))
-        sp = _ints(steps) if steps is not None else [1] * len(st)
-        index: list[Any] = [slice(None)] * x.dim()
+    def slice_(
+        c: _Ctx,
+        x: Any,
+        starts: Any = None,
+        ends: Any = None,
+        axes: Any = None,
+        steps: Any = None,
+        **a: Any,
+    ) -> Any:
+        if c.opset < 10:
+            starts, ends, axes = a["starts"], a["ends"], a.get("axes")
+        st, en = list(starts), list(ends)
+        ax = [_axis(v, x.dim()) for v in axes] if axes else list(range(len(st)))
+        sp = list(steps) if steps else [1] * len(st)
         for s, e, d, p in zip(st, en, ax, sp, strict=True):
-            if p <= 0:
-                raise DetectorError(
-                    "Slice with a non-positive step is not supported", code="unsupported_op"
-                )
-            n = x.shape[d]
-            index[d] = slice(max(-n, min(s, n)), max(-n, min(e, n)), p)
-        return x[tuple(index)]
+            n = int(x.shape[d])
+            s = s + n if s < 0 else s
+            e = e + n if e < 0 else e
+            if p > 0:
+                s, e = min(max(s, 0), n), min(max(e, 0), n)
+                x = x.narrow(d, s, max(e - s, 0))[(slice(None),) * d + (slice(None, None, p),)]
+            elif p < 0:  # walk backwards: slice the flipped axis forwards
+                s, e = min(max(s, 0), n - 1), min(max(e, -1), n - 1)
+                fs, fe = n - 1 - s, n - 1 - e
+                x = x.flip(d).narrow(d, fs, max(fe - fs, 0))
+                x = x[(slice(None),) * d + (slice(None, None, -p),)]
+            else:
+                raise DetectorError("Slice with step 0", code="model_invalid")
+        return x
 
-    def batchnorm(x: Any, scale: Any, bias: Any, mean: Any, var: Any, **a: Any) -> Any:
-        return F.batch_norm(x, mean, var, scale, bias, False, 0.0, float(a.get("epsilon", 1e-5)))
+    def batchnorm(
+        c: _Ctx,
+        x: Any,
+        scale: Any,
+        bias: Any,
+        mean: Any,
+        var: Any,
+        epsilon: float = 1e-5,
+        momentum: float = 0.9,
+        training_mode: int = 0,
+        spatial: int = 1,
+    ) -> Any:
+        if training_mode or c.n_outputs > 1:
+            raise _unsupported_attr("BatchNormalization", "training_mode", training_mode)
+        return F.batch_norm(x, mean, var, scale, bias, False, 0.0, float(epsilon))
 
-    def unsqueeze(x: Any, axes: Any = None, **a: Any) -> Any:
-        ax = _ints(axes) if axes is not None else list(a["axes"])
-        for d in sorted(v % (x.dim() + len(ax)) for v in ax):
+    def layernorm(
+        c: _Ctx,
+        x: Any,
+        scale: Any,
+        bias: Any = None,
+        axis: int = -1,
+        epsilon: float = 1e-5,
+        stash_type: int = 1,
+    ) -> Any:
+        ax = _axis(axis, x.dim())
+        dims = tuple(range(ax, x.dim()))
+        xf = x.float() if x.dtype in (torch.float16, torch.bfloat16) else x
+        mean = xf.mean(dim=dims, keepdim=True)
+        var = ((xf - mean) ** 2).mean(dim=dims, keepdim=True)
+        inv = 1 / torch.sqrt(var + epsilon)
+        y = ((xf - mean) * inv).to(x.dtype) * scale
+        y = y if bias is None else y + bias
+        # The optional outputs: Mean and InvStdDev, in the stash type (float), rank kept.
+        return [y, mean, inv][: max(c.n_outputs, 1)] if c.n_outputs > 1 else y
+
+    def unsqueeze(c: _Ctx, x: Any, axes_in: Any = None, axes: Any = None) -> Any:
+        ax = list(axes_in if axes_in is not None else axes)
+        rank = x.dim() + len(ax)
+        for d in sorted(_axis(v, rank) for v in ax):
             x = x.unsqueeze(d)
         return x
 
-    def squeeze(x: Any, axes: Any = None, **a: Any) -> Any:
-        ax = _ints(axes) if axes is not None else a.get("axes")
-        if ax is None:
-            return x.squeeze()
-        for d in sorted((v % x.dim() for v in ax), reverse=True):
+    def squeeze(c: _Ctx, x: Any, axes_in: Any = None, axes: Any = None) -> Any:
+        ax = axes_in if axes_in is not None else axes
+        if not ax:
+            return x.reshape([d for d in x.shape if d != 1])
+        for d in sorted((_axis(v, x.dim()) for v in ax), reverse=True):
             x = x.squeeze(d)
         return x
 
-    def softmax(x: Any, **a: Any) -> Any:
-        return torch.softmax(x, dim=int(a.get("axis", -1)))
+    def softmax_like(f: Callable[..., Any]) -> Callable[..., Any]:
+        def run(c: _Ctx, x: Any, axis: int | None = None) -> Any:
+            if c.opset >= 13:
+                return f(x, dim=-1 if axis is None else axis)
+            # Before opset 13: the input is coerced to 2-D at `axis` (default 1) and normalised
+            # over the second dimension.
+            ax = _axis(1 if axis is None else axis, x.dim())
+            shape = x.shape
+            flat = x.reshape(int(math.prod(shape[:ax])), int(math.prod(shape[ax:])))
+            return f(flat, dim=1).reshape(shape)
 
-    def clip(x: Any, lo: Any = None, hi: Any = None, **a: Any) -> Any:
-        lo_v = float(lo) if lo is not None and lo.numel() else a.get("min")
-        hi_v = float(hi) if hi is not None and hi.numel() else a.get("max")
+        return run
+
+    def clip(c: _Ctx, x: Any, lo: Any = None, hi: Any = None, **a: Any) -> Any:
+        lo_v = lo[0] if lo else a.get("min")
+        hi_v = hi[0] if hi else a.get("max")
+        if lo_v is None and hi_v is None:
+            return x
         return torch.clamp(x, lo_v, hi_v)
 
-    def constant(**a: Any) -> Any:
+    def constant(c: _Ctx, **a: Any) -> Any:
         from onnx import numpy_helper
 
         if "value" in a:
             return torch.from_numpy(numpy_helper.to_array(a["value"]).copy())
-        for k in ("value_float", "value_int"):
-            if k in a:
-                return torch.tensor(a[k])
-        for k in ("value_floats", "value_ints"):
-            if k in a:
-                return torch.tensor(list(a[k]))
-        raise DetectorError("Constant without a supported value", code="unsupported_op")
+        if "value_float" in a:
+            return torch.tensor(a["value_float"], dtype=torch.float32)
+        if "value_int" in a:
+            return torch.tensor(a["value_int"], dtype=torch.int64)
+        if "value_floats" in a:
+            return torch.tensor(list(a["value_floats"]), dtype=torch.float32)
+        if "value_ints" in a:
+            return torch.tensor(list(a["value_ints"]), dtype=torch.int64)
+        name = next(iter(a), "none")
+        raise _unsupported_attr("Constant", name, "...")
 
-    def div(a: Any, b: Any) -> Any:
-        if a.is_floating_point():
-            return a / b
-        return torch.div(a, b, rounding_mode="trunc")
+    def constant_of_shape(c: _Ctx, shape: Any, value: Any = None) -> Any:
+        from onnx import numpy_helper
 
-    def flatten(x: Any, **a: Any) -> Any:
-        axis = int(a.get("axis", 1)) % max(x.dim(), 1)
-        return x.reshape(int(math.prod(x.shape[:axis])), -1)
+        if value is None:
+            return torch.zeros([int(v) for v in shape], dtype=torch.float32)
+        v = torch.from_numpy(numpy_helper.to_array(value).copy()).reshape(())
+        return torch.full([int(v) for v in shape], v.item(), dtype=v.dtype)
 
-    def transpose(x: Any, **a: Any) -> Any:
-        perm = a.get("perm") or list(reversed(range(x.dim())))
-        return x.permute(*perm)
+    def range_(c: _Ctx, start: Any, limit: Any, delta: Any) -> Any:
+        s, lim, d = start.reshape(()), limit.reshape(()), delta.reshape(())
+        n = max(math.ceil((lim.item() - s.item()) / d.item()), 0)
+        return s + d * torch.arange(n, dtype=s.dtype)
 
-    def gather(x: Any, i: Any, **a: Any) -> Any:
-        axis = int(a.get("axis", 0)) % x.dim()
-        picked = torch.index_select(x, axis, i.long().flatten() % x.shape[axis])
-        return picked.reshape(*x.shape[:axis], *i.shape, *x.shape[axis + 1 :])
+    def shape(c: _Ctx, x: Any, start: int = 0, end: int | None = None) -> Any:
+        return torch.tensor(list(x.shape)[slice(start, end)], dtype=torch.int64)
 
+    def size(c: _Ctx, x: Any) -> Any:
+        return torch.tensor(int(math.prod(x.shape)), dtype=torch.int64)
+
+    def gather(c: _Ctx, x: Any, i: Any, axis: int = 0) -> Any:
+        ax = _axis(axis, x.dim())
+        i = i.long()
+        i = torch.where(i < 0, i + x.shape[ax], i)
+        picked = torch.index_select(x, ax, i.flatten())
+        return picked.reshape([*x.shape[:ax], *i.shape, *x.shape[ax + 1 :]])
+
+    def gather_elements(c: _Ctx, x: Any, i: Any, axis: int = 0) -> Any:
+        ax = _axis(axis, x.dim())
+        i = i.long()
+        return torch.gather(x, ax, torch.where(i < 0, i + x.shape[ax], i))
+
+    def where(c: _Ctx, cond: Any, a: Any, b: Any) -> Any:
+        return torch.where(cond, a, b)
+
+    def topk(c: _Ctx, x: Any, k: Any, axis: int = -1, largest: int = 1, sorted: int = 1) -> Any:
+        ax = _axis(axis, x.dim())
+        # A stable sort: of equal values the lower index comes first, as the spec says.
+        v, i = torch.sort(x, dim=ax, descending=bool(largest), stable=True)
+        kk = int(k[0])
+        return [v.narrow(ax, 0, kk), i.narrow(ax, 0, kk)]
+
+    def reduce(name: str, f: Callable[..., Any], attr_axes_until: int) -> _Op:
+        def run(
+            c: _Ctx,
+            x: Any,
+            axes_in: Any = None,
+            axes: Any = None,
+            keepdims: int = 1,
+            noop_with_empty_axes: int = 0,
+        ) -> Any:
+            ax = axes_in if c.opset >= attr_axes_until else axes
+            if not ax:
+                if noop_with_empty_axes:
+                    return x
+                ax = list(range(x.dim()))
+            dims = sorted(_axis(v, x.dim()) for v in ax)
+            return f(x, dims, bool(keepdims))
+
+        return _Op(run, frozenset({"axes", "keepdims", "noop_with_empty_axes"}), frozenset({1}))
+
+    def _extreme(f: Callable[..., Any], largest: bool) -> Callable[..., Any]:
+        def run(x: Any, dims: list[int], keep: bool) -> Any:
+            if any(x.shape[d] == 0 for d in dims):
+                # The empty set's identity: -inf for a max, +inf for a min (the type's bounds
+                # for integers), as the spec defines it.
+                shape = [1 if d in dims else n for d, n in enumerate(x.shape)]
+                if not keep:
+                    shape = [n for d, n in enumerate(shape) if d not in dims]
+                v: Any
+                if x.is_floating_point():
+                    v = -math.inf if largest else math.inf
+                elif x.dtype == torch.bool:
+                    v = not largest
+                else:
+                    info = torch.iinfo(x.dtype)
+                    v = info.min if largest else info.max
+                return torch.full(shape, v, dtype=x.dtype, device=x.device)
+            return f(x, dim=dims, keepdim=keep)
+
+        return run
+
+    _amax, _amin = _extreme(torch.amax, True), _extreme(torch.amin, False)
+
+    def argx(largest: bool) -> _Op:
+        def run(
+            c: _Ctx, x: Any, axis: int = 0, keepdims: int = 1, select_last_index: int = 0
+        ) -> Any:
+            ax = _axis(axis, x.dim())
+            f = torch.argmax if largest else torch.argmin
+            if select_last_index:
+                i = x.shape[ax] - 1 - f(x.flip(ax), dim=ax, keepdim=bool(keepdims))
+            else:
+                i = f(x, dim=ax, keepdim=bool(keepdims))
+            return i
+
+        return _Op(run, frozenset({"axis", "keepdims", "select_last_index"}))
+
+    def einsum(c: _Ctx, *xs: Any, equation: str) -> Any:
+        return torch.einsum(equation.replace(" ", ""), *xs)
+
+    def grid_sample(
+        c: _Ctx,
+        x: Any,
+        grid: Any,
+        align_corners: int = 0,
+        mode: str = "bilinear",
+        padding_mode: str = "zeros",
+    ) -> Any:
+        m = {"bilinear": "bilinear", "linear": "bilinear", "nearest": "nearest"}.get(mode)
+        if m is None:
+            raise _unsupported_attr("GridSample", "mode", mode)
+        if padding_mode not in ("zeros", "border", "reflection"):
+            raise _unsupported_attr("GridSample", "padding_mode", padding_mode)
+        if x.dim() != 4:
+            raise _unsupported_attr("GridSample", "rank", x.dim(), "4-D only")
+        return F.grid_sample(
+            x, grid, mode=m, padding_mode=padding_mode, align_corners=bool(align_corners)
+        )
+
+    def dropout(c: _Ctx, x: Any, ratio: Any = None, training: Any = None, seed: int = 0) -> Any:
+        if c.n_outputs > 1 or (training and training[0]):
+            raise _unsupported_attr("Dropout", "training_mode", True)
+        return x
+
+    def leaky(c: _Ctx, x: Any, alpha: float = 0.01) -> Any:
+        return F.leaky_relu(x, alpha)
+
+    def elu(c: _Ctx, x: Any, alpha: float = 1.0) -> Any:
+        return F.elu(x, alpha)
+
+    def hard_sigmoid(c: _Ctx, x: Any, alpha: float = 0.2, beta: float = 0.5) -> Any:
+        return torch.clamp(alpha * x + beta, 0, 1)
+
+    def gelu(c: _Ctx, x: Any, approximate: str = "none") -> Any:
+        if approximate not in ("none", "tanh"):
+            raise _unsupported_attr("Gelu", "approximate", approximate)
+        return F.gelu(x, approximate=approximate)
+
+    def concat(c: _Ctx, *xs: Any, axis: int) -> Any:
+        return torch.cat(xs, dim=axis)
+
+    def global_pool(f: Callable[..., Any]) -> _Op:
+        return _Op(lambda c, x: f(x, dim=tuple(range(2, x.dim())), keepdim=True))
+
+    A = frozenset
     return {
-        "Add": lambda a, b: a + b,
-        "Sub": lambda a, b: a - b,
-        "Mul": lambda a, b: a * b,
-        "Div": div,
-        "Pow": lambda a, b: torch.pow(a, b),
-        "Sqrt": torch.sqrt,
-        "Exp": torch.exp,
-        "Relu": torch.relu,
-        "Sigmoid": torch.sigmoid,
-        "Tanh": torch.tanh,
-        "LeakyRelu": lambda x, **a: F.leaky_relu(x, float(a.get("alpha", 0.01))),
-        "HardSigmoid": lambda x, **a: torch.clamp(
-            float(a.get("alpha", 0.2)) * x + float(a.get("beta", 0.5)), 0, 1
+        "Add": binary(torch.add),
+        "Sub": binary(torch.sub),
+        "Mul": binary(torch.mul),
+        "Div": _Op(div),
+        "Mod": _Op(mod, A({"fmod"})),
+        "Pow": _Op(pow_),
+        "Equal": binary(torch.eq),
+        "Greater": binary(torch.gt),
+        "Less": binary(torch.lt),
+        "GreaterOrEqual": binary(torch.ge),
+        "LessOrEqual": binary(torch.le),
+        "And": binary(torch.logical_and),
+        "Or": binary(torch.logical_or),
+        "Xor": binary(torch.logical_xor),
+        "Not": unary(torch.logical_not),
+        "Where": _Op(where),
+        "Max": variadic(torch.maximum),
+        "Min": variadic(torch.minimum),
+        "Sum": variadic(torch.add),
+        "Sqrt": unary(torch.sqrt),
+        "Exp": unary(torch.exp),
+        "Log": unary(torch.log),
+        "Sin": unary(torch.sin),
+        "Cos": unary(torch.cos),
+        "Erf": unary(torch.erf),
+        "Neg": unary(torch.neg),
+        "Abs": unary(torch.abs),
+        "Reciprocal": unary(torch.reciprocal),
+        "Floor": unary(torch.floor),
+        "Ceil": unary(torch.ceil),
+        "Round": unary(torch.round),  # half to even, as the spec
+        "Sign": unary(torch.sign),
+        "Relu": unary(torch.relu),
+        "Sigmoid": unary(torch.sigmoid),
+        "Tanh": unary(torch.tanh),
+        "Softplus": unary(F.softplus),
+        "LeakyRelu": _Op(leaky, A({"alpha"})),
+        "Elu": _Op(elu, A({"alpha"})),
+        "HardSigmoid": _Op(hard_sigmoid, A({"alpha", "beta"})),
+        "HardSwish": unary(F.hardswish),
+        "Gelu": _Op(gelu, A({"approximate"})),
+        "Conv": _Op(conv, A({"auto_pad", "dilations", "group", "kernel_shape", "pads", "strides"})),
+        "MaxPool": _Op(
+            maxpool,
+            A(
+                {
+                    "auto_pad",
+                    "ceil_mode",
+                    "dilations",
+                    "kernel_shape",
+                    "pads",
+                    "storage_order",
+                    "strides",
+                }
+            ),
         ),
-        "HardSwish": F.hardswish,
-        "Conv": conv,
-        "Pad": pad,
-        "MaxPool": maxpool,
-        "GlobalAveragePool": lambda x: x.mean(dim=tuple(range(2, x.dim())), keepdim=True),
-        "BatchNormalization": batchnorm,
-        "Concat": lambda *xs, **a: torch.cat(xs, dim=int(a["axis"])),
-        "Resize": resize,
-        "Split": split,
-        "Reshape": reshape,
-        "Flatten": flatten,
-        "Transpose": transpose,
-        "Cast": cast,
-        "Expand": expand,
-        "ScatterND": scatter_nd,
-        "Identity": lambda x: x,
-        "Shape": lambda x, **a: torch.tensor(list(x.shape), dtype=torch.int64),
-        "Gather": gather,
-        "Unsqueeze": unsqueeze,
-        "Squeeze": squeeze,
-        "Slice": slice_,
-        "Softmax": softmax,
-        "Clip": clip,
-        "MatMul": torch.matmul,
-        "Gemm": gemm,
-        "Constant": constant,
+        "AveragePool": _Op(
+            avgpool,
+            A(
+                {
+                    "auto_pad",
+                    "ceil_mode",
+                    "count_include_pad",
+                    "dilations",
+                    "kernel_shape",
+                    "pads",
+                    "strides",
+                }
+            ),
+        ),
+        "GlobalAveragePool": global_pool(torch.mean),
+        "GlobalMaxPool": global_pool(torch.amax),
+        "Pad": _Op(pad, A({"mode", "pads", "value"}), A({1, 2, 3})),
+        "BatchNormalization": _Op(
+            batchnorm, A({"epsilon", "momentum", "training_mode", "spatial"})
+        ),
+        "LayerNormalization": _Op(layernorm, A({"axis", "epsilon", "stash_type"})),
+        "Concat": _Op(concat, A({"axis"})),
+        "Resize": _Op(
+            resize,
+            A(
+                {
+                    "antialias",
+                    "axes",
+                    "coordinate_transformation_mode",
+                    "cubic_coeff_a",
+                    "exclude_outside",
+                    "extrapolation_value",
+                    "keep_aspect_ratio_policy",
+                    "mode",
+                    "nearest_mode",
+                }
+            ),
+            A({1, 2, 3}),
+        ),
+        "Split": _Op(split, A({"axis", "num_outputs", "split"}), A({1})),
+        "Reshape": _Op(reshape, A({"allowzero"}), A({1})),
+        "Flatten": _Op(flatten, A({"axis"})),
+        "Transpose": _Op(transpose, A({"perm"})),
+        "Cast": _Op(cast, A({"to", "saturate"})),
+        "CastLike": _Op(cast_like, A({"saturate"})),
+        "Expand": _Op(expand, host=A({1})),
+        "Tile": _Op(tile, host=A({1})),
+        "ScatterND": _Op(scatter_nd, A({"reduction"})),
+        "Identity": unary(lambda x: x),
+        "Dropout": _Op(dropout, A({"seed"}), A({1, 2})),
+        "Shape": _Op(shape, A({"start", "end"}), static=True),
+        "Size": _Op(size, static=True),
+        "Gather": _Op(gather, A({"axis"})),
+        "GatherElements": _Op(gather_elements, A({"axis"})),
+        "Unsqueeze": _Op(unsqueeze, A({"axes"}), A({1})),
+        "Squeeze": _Op(squeeze, A({"axes"}), A({1})),
+        "Slice": _Op(slice_, A({"starts", "ends", "axes"}), A({1, 2, 3, 4})),
+        "Softmax": _Op(softmax_like(torch.softmax), A({"axis"})),
+        "LogSoftmax": _Op(softmax_like(torch.log_softmax), A({"axis"})),
+        "Clip": _Op(clip, A({"min", "max"}), A({1, 2})),
+        "MatMul": binary(torch.matmul),
+        "Gemm": _Op(gemm, A({"alpha", "beta", "transA", "transB"})),
+        "Einsum": _Op(einsum, A({"equation"})),
+        "Constant": _Op(
+            constant, A({"value", "value_float", "value_floats", "value_int", "value_ints"})
+        ),
+        "ConstantOfShape": _Op(constant_of_shape, A({"value"})),
+        "Range": _Op(range_),
+        "TopK": _Op(topk, A({"axis", "largest", "sorted"}), A({1})),
+        "ReduceSum": reduce("ReduceSum", lambda x, d, k: torch.sum(x, dim=d, keepdim=k), 13),
+        "ReduceMean": reduce("ReduceMean", lambda x, d, k: torch.mean(x, dim=d, keepdim=k), 18),
+        "ReduceMax": reduce("ReduceMax", _amax, 18),
+        "ReduceMin": reduce("ReduceMin", _amin, 18),
+        "ArgMax": argx(True),
+        "ArgMin": argx(False),
+        "GridSample": _Op(grid_sample, A({"align_corners", "mode", "padding_mode"})),
     }
 
 
-#: Inputs (by position) that operators read as host values (shapes, pads, sizes, axes):
-#: constants there stay on the CPU, so no per-frame device->host read-back is needed.
-_HOST_INPUTS: dict[str, frozenset[int]] = {
-    "Pad": frozenset({1, 2, 3}),
-    "Reshape": frozenset({1}),
-    "Resize": frozenset({1, 2, 3}),
-    "Split": frozenset({1}),
-    "Slice": frozenset({1, 2, 3, 4}),
-    "Expand": frozenset({1}),
-    "Unsqueeze": frozenset({1}),
-    "Squeeze": frozenset({1}),
-    "Clip": frozenset({1, 2}),
-}
-
-#: Operators the torch engine implements.
+#: Operators the torch engine implements (default domain, opsets :data:`OPSETS`).
 SUPPORTED_OPS: frozenset[str] = frozenset(
     [
-        "Add", "Sub", "Mul", "Div", "Pow", "Sqrt", "Exp", "Relu", "Sigmoid", "Tanh", "LeakyRelu",
-        "HardSigmoid", "HardSwish", "Conv", "Pad", "MaxPool", "GlobalAveragePool",
-        "BatchNormalization", "Concat", "Resize", "Split", "Reshape", "Flatten", "Transpose",
-        "Cast", "Expand", "ScatterND", "Identity", "Shape", "Gather", "Unsqueeze", "Squeeze",
-        "Slice", "Softmax", "Clip", "MatMul", "Gemm", "Constant",
+        "Add",
+        "Sub",
+        "Mul",
+        "Div",
+        "Mod",
+        "Pow",
+        "Equal",
+        "Greater",
+        "Less",
+        "GreaterOrEqual",
+        "LessOrEqual",
+        "And",
+        "Or",
+        "Xor",
+        "Not",
+        "Where",
+        "Max",
+        "Min",
+        "Sum",
+        "Sqrt",
+        "Exp",
+        "Log",
+        "Sin",
+        "Cos",
+        "Erf",
+        "Neg",
+        "Abs",
+        "Reciprocal",
+        "Floor",
+        "Ceil",
+        "Round",
+        "Sign",
+        "Relu",
+        "Sigmoid",
+        "Tanh",
+        "Softplus",
+        "LeakyRelu",
+        "Elu",
+        "HardSigmoid",
+        "HardSwish",
+        "Gelu",
+        "Conv",
+        "MaxPool",
+        "AveragePool",
+        "GlobalAveragePool",
+        "GlobalMaxPool",
+        "Pad",
+        "BatchNormalization",
+        "LayerNormalization",
+        "Concat",
+        "Resize",
+        "Split",
+        "Reshape",
+        "Flatten",
+        "Transpose",
+        "Cast",
+        "CastLike",
+        "Expand",
+        "Tile",
+        "ScatterND",
+        "Identity",
+        "Dropout",
+        "Shape",
+        "Size",
+        "Gather",
+        "GatherElements",
+        "Unsqueeze",
+        "Squeeze",
+        "Slice",
+        "Softmax",
+        "LogSoftmax",
+        "Clip",
+        "MatMul",
+        "Gemm",
+        "Einsum",
+        "Constant",
+        "ConstantOfShape",
+        "Range",
+        "TopK",
+        "ReduceSum",
+        "ReduceMean",
+        "ReduceMax",
+        "ReduceMin",
+        "ArgMax",
+        "ArgMin",
+        "GridSample",
     ]
-)  # fmt: skip
+)
+
+#: Operators whose every input is read on the host: they must be computable at load.
+_STATIC_ONLY = frozenset({"Range", "ConstantOfShape"})
+
+#: Host-read inputs by opset where an operator moved an attribute to an input (the inputs are
+#: host values only from that opset on).
+_HOST_FROM: dict[tuple[str, int], int] = {
+    ("Split", 1): 13,
+    ("Unsqueeze", 1): 13,
+    ("Squeeze", 1): 13,
+    ("ReduceSum", 1): 13,
+    ("ReduceMean", 1): 18,
+    ("ReduceMax", 1): 18,
+    ("ReduceMin", 1): 18,
+}
+
+#: Input slot names where a positional input and an attribute share a name in ONNX history.
+_INPUT_KW: dict[str, dict[int, str]] = {
+    "Unsqueeze": {1: "axes_in"},
+    "Squeeze": {1: "axes_in"},
+    "ReduceSum": {1: "axes_in"},
+    "ReduceMean": {1: "axes_in"},
+    "ReduceMax": {1: "axes_in"},
+    "ReduceMin": {1: "axes_in"},
+    "Gemm": {2: "cc"},
+    "Clip": {1: "lo", 2: "hi"},
+}
+
+
+def _attrs(node: Any) -> dict[str, Any]:
+    from onnx import AttributeProto, helper
+
+    out = {}
+    for a in node.attribute:
+        if a.type == AttributeProto.TENSOR:
+            out[a.name] = a.t  # kept as a TensorProto (Constant, ConstantOfShape)
+            continue
+        v = helper.get_attribute_value(a)
+        if isinstance(v, bytes):
+            v = v.decode()
+        elif isinstance(v, list | tuple):
+            v = [x.decode() if isinstance(x, bytes) else x for x in v]
+        out[a.name] = v
+    return out
+
+
+def _host_value(t: Any) -> list[Any]:
+    """A static tensor read as a flat Python list (ints stay ints)."""
+    return [v for v in t.flatten().tolist()]
+
+
+@dataclass
+class _Step:
+    op: _Op
+    ctx: _Ctx
+    ins: list[str]
+    outs: list[str]
+    attrs: dict[str, Any]
+    what: str
+    #: Input position -> the host value, resolved at load.
+    host: dict[int, Any] = field(default_factory=dict)
 
 
 class TorchOnnxGraph:
-    """An ONNX graph as torch operators on one device.
+    """An ONNX graph as torch operators on one device, specialised to fixed input shapes.
 
     Args:
-        path: The ``.onnx`` file.
+        path: The ``.onnx`` file (or an ``onnx.ModelProto``).
         device: A torch device (``"cuda:0"``, ``"cpu"``).
+        input_shapes: The shape each graph input gets (default: the model's, with symbolic
+            dimensions as 1). The graph is specialised to them: calling with other shapes is
+            refused.
+        constants: Graph inputs bound to fixed values (arrays), computed with at load like
+            weights (e.g. a ``Reshape`` target a test model takes as an input).
+        capture: How the per-frame work runs: ``cuda_graph`` (recorded once, replayed; CUDA
+            devices), ``compile`` (``torch.compile``), ``none`` (the operators one by one), or
+            ``auto`` (``cuda_graph`` on CUDA, ``none`` on the CPU).
 
     Raises:
-        DetectorError: ``model_invalid`` when the file doesn't parse, ``unsupported_op`` naming
-            the first operator (and node) the engine can't run, ``extra_missing`` without torch
-            or onnx.
+        DetectorError: ``model_invalid`` when the file doesn't parse; ``unsupported_op``,
+            ``unsupported_attribute`` or ``unsupported_opset`` naming what the engine does not
+            implement (and the first node using it); ``dynamic_shape`` when a shape-like operand
+            depends on the pixels; ``extra_missing`` without torch or onnx.
     """
 
-    def __init__(self, path: str | Path, device: str = "cuda:0"):
+    def __init__(
+        self,
+        path: str | Path | Any,
+        device: str = "cuda:0",
+        *,
+        input_shapes: Mapping[str, Sequence[int]] | None = None,
+        constants: Mapping[str, Any] | None = None,
+        capture: Capture = "auto",
+    ):
         why = torch_onnx_available()
         if why is not None:
             raise DetectorError(
@@ -368,17 +1074,21 @@ class TorchOnnxGraph:
         import torch
         from onnx import numpy_helper
 
-        self.path = Path(path)
         self.device = torch.device(device)
         try:
-            model = onnx.load(str(self.path))
+            if isinstance(path, str | Path):
+                self.path = Path(path)
+                model = onnx.load(str(self.path))
+            else:  # an onnx.ModelProto in memory
+                model = path
+                self.path = Path(f"{model.graph.name or 'model'}.onnx")
         except Exception as e:
             raise DetectorError(
                 f"{self.path}: not a loadable ONNX model ({e})", code="model_invalid"
             ) from e
         g = model.graph
         ops = _ops()
-        unsupported = sorted({n.op_type for n in g.node if n.op_type not in ops})
+        unsupported = sorted({n.op_type for n in g.node if n.op_type not in ops or n.domain})
         if unsupported:
             first = next(n for n in g.node if n.op_type in unsupported)
             raise DetectorError(
@@ -386,82 +1096,258 @@ class TorchOnnxGraph:
                 f"(first at node '{first.name}'); run it with ONNX Runtime's CUDA provider",
                 code="unsupported_op",
             )
+        opset = next((o.version for o in model.opset_import if o.domain in ("", "ai.onnx")), 0)
+        if not OPSETS[0] <= opset <= OPSETS[1]:
+            raise DetectorError(
+                f"{self.path.name}: opset {opset} of the default domain; the torch engine "
+                f"implements opsets {OPSETS[0]} to {OPSETS[1]}",
+                code="unsupported_opset",
+            )
+        self.opset = opset
+        for n in g.node:
+            extra = sorted(a.name for a in n.attribute if a.name not in ops[n.op_type].attrs)
+            if extra:
+                raise DetectorError(
+                    f"{self.path.name}: {n.op_type} node '{n.name}' has attribute "
+                    f"{', '.join(extra)}, which the torch engine does not implement",
+                    code="unsupported_attribute",
+                )
         consts: dict[str, Any] = {
             i.name: torch.from_numpy(numpy_helper.to_array(i).copy()) for i in g.initializer
         }
-        init_names = set(consts)
-        self.input_names = [i.name for i in g.input if i.name not in init_names]
-        if len(self.input_names) != 1:
-            raise DetectorError(
-                f"{self.path.name}: the torch engine runs single-input graphs "
-                f"(inputs: {self.input_names})",
-                code="model_mismatch",
-            )
+        bound = {k: torch.as_tensor(v) for k, v in (constants or {}).items()}
+        consts.update(bound)
+        graph_inputs = [i for i in g.input if i.name not in consts]
+        self.input_names = [i.name for i in graph_inputs]
         self.output_names = [o.name for o in g.output]
-        plan: list[tuple[Callable[..., Any], list[str], list[str], dict[str, Any], str]] = []
-        with torch.no_grad():
-            for n in g.node:
-                fn, a = ops[n.op_type], _attrs(n)
-                ins, outs = list(n.input), list(n.output)
-                if all(x == "" or x in consts for x in ins):
-                    try:
-                        res = fn(*[consts[x] if x else None for x in ins], **a)
-                    except DetectorError:
-                        raise
-                    except Exception as e:
-                        raise DetectorError(
-                            f"{self.path.name}: folding {n.op_type} node '{n.name}' failed: {e}",
-                            code="model_invalid",
-                        ) from e
-                    for name, v in zip(outs, res if isinstance(res, list) else [res], strict=False):
-                        consts[name] = v
-                else:
-                    plan.append((fn, ins, outs, a, f"{n.op_type} '{n.name}'"))
-        # Constants read as host values stay on the CPU; data constants go to the device once.
-        host: set[str] = set()
-        on_device: set[str] = set()
-        for n in g.node:
-            hidx = _HOST_INPUTS.get(n.op_type, frozenset())
-            for k, x in enumerate(n.input):
-                if x in consts and any(x == p[1][k] for p in plan if k < len(p[1])):
-                    (host if k in hidx else on_device).add(x)
-        on_device |= {o for o in self.output_names if o in consts}
-        self._consts = {k: consts[k].to(self.device) for k in on_device}
-        self._host = {k: consts[k] for k in host}
-        self._plan = [
-            (fn, ins, outs, a, what, _HOST_INPUTS.get(what.split(" ", 1)[0], frozenset()))
-            for fn, ins, outs, a, what in plan
-        ]
+        shapes = dict(input_shapes or {})
+        self.input_shapes: dict[str, tuple[int, ...]] = {}
+        self.input_dtypes: dict[str, Any] = {}
+        for i in [*graph_inputs, *g.output]:
+            et = i.type.tensor_type.elem_type if i.type.HasField("tensor_type") else -1
+            if et not in _ONNX_DTYPES:
+                raise DetectorError(
+                    f"{self.path.name}: '{i.name}' is not a tensor of a type the torch engine "
+                    f"implements (ONNX type {et}; it runs {sorted(_ONNX_DTYPES.values())})",
+                    code="unsupported_type",
+                )
+        for i in graph_inputs:
+            tt = i.type.tensor_type
+            declared = [d.dim_value if d.HasField("dim_value") else 1 for d in tt.shape.dim]
+            self.input_shapes[i.name] = tuple(int(v) for v in shapes.get(i.name, declared))
+            self.input_dtypes[i.name] = getattr(torch, _ONNX_DTYPES.get(tt.elem_type, "float32"))
+        self._specialise(g, ops, consts)
         self.nodes = len(g.node)
-        self.folded = len(g.node) - len(plan)
+        self.folded = len(g.node) - len(self._plan)
+        self.capture: str = "none"
+        self._captured: Any = None
+        mode = capture
+        if mode == "auto":
+            mode = "cuda_graph" if self.device.type == "cuda" else "none"
+        if mode == "cuda_graph":
+            self._capture_cuda_graph()
+        elif mode == "compile":
+            self._compiled = torch.compile(self._run_traced, fullgraph=True, dynamic=False)
+            self.capture = "compile"
+        elif mode != "none":
+            raise DetectorError(
+                f"capture {mode!r} is not one of auto, none, cuda_graph, compile",
+                code="bad_argument",
+            )
 
-    def __call__(self, x: Any) -> list[Any]:
-        """Runs the graph on ``x`` (a tensor on this graph's device); returns its outputs."""
+    # --- load ----------------------------------------------------------------------------
+    def _specialise(self, g: Any, ops: dict[str, _Op], consts: dict[str, Any]) -> None:
+        """Evaluates every node that does not depend on the pixels (on ``meta`` tensors for the
+        pixels' shapes), and keeps the rest as the per-frame plan with its host operands."""
         import torch
 
-        env: dict[str, Any] = dict(self._consts)
-        env[self.input_names[0]] = x
-        host = self._host
+        static: dict[str, Any] = dict(consts)
+        meta: dict[str, Any] = {
+            n: torch.empty(s, dtype=self.input_dtypes[n], device="meta")
+            for n, s in self.input_shapes.items()
+        }
+        plan: list[_Step] = []
         with torch.no_grad():
-            for fn, ins, outs, a, what, hidx in self._plan:
-                args = [
-                    None if not i else host[i] if k in hidx and i in host else env[i]
-                    for k, i in enumerate(ins)
-                ]
-                try:
-                    res = fn(*args, **a)
-                except DetectorError:
-                    raise
-                except Exception as e:
+            for n in g.node:
+                op = ops[n.op_type]
+                ins, outs = list(n.input), list(n.output)
+                ctx = _Ctx(self.opset, len([o for o in outs if o]), n.op_type)
+                what = f"{n.op_type} node '{n.name}'"
+                attrs = _attrs(n)
+                is_static = all(x == "" or x in static for x in ins) or (
+                    op.static and all(x == "" or x in static or x in meta for x in ins)
+                )
+                host_pos = {k for k in op.host if _HOST_FROM.get((n.op_type, k), 0) <= self.opset}
+                if is_static:
+                    args = [None if not x else static.get(x, meta.get(x)) for x in ins]
+                    hosts = {
+                        k: _host_value(args[k])
+                        for k in host_pos
+                        if k < len(args) and args[k] is not None
+                    }
+                    res = self._call(op, ctx, args, hosts, attrs, what, "model_invalid")
+                    for name, v in zip(outs, res if isinstance(res, list) else [res], strict=False):
+                        if name:
+                            static[name] = v
+                    continue
+                if n.op_type in _STATIC_ONLY:
                     raise DetectorError(
-                        f"{self.path.name}: {what} failed: {e}", code="inference_failed"
-                    ) from e
+                        f"{self.path.name}: {what} computes a shape from the pixels: the torch "
+                        "engine runs graphs whose shapes are fixed at load",
+                        code="dynamic_shape",
+                    )
+                hosts = {}
+                for k in host_pos:
+                    if k < len(ins) and ins[k]:
+                        if ins[k] not in static:
+                            raise DetectorError(
+                                f"{self.path.name}: {what} reads input {k} ('{ins[k]}') as a "
+                                "shape, and it depends on the pixels: the torch engine runs "
+                                "graphs whose shapes are fixed at load",
+                                code="dynamic_shape",
+                            )
+                        hosts[k] = _host_value(static[ins[k]])
+                step = _Step(op, ctx, ins, outs, attrs, what, hosts)
+                args = [
+                    None if not x or k in hosts else meta[x] if x in meta else static[x].to("meta")
+                    for k, x in enumerate(ins)
+                ]
+                res = self._call(op, ctx, args, hosts, attrs, what, "model_invalid")
                 for name, v in zip(outs, res if isinstance(res, list) else [res], strict=False):
+                    if name:
+                        meta[name] = v if v.device.type == "meta" else v.to("meta")
+                plan.append(step)
+        # Static values the plan reads as tensors go to the device once; graph outputs that
+        # are static are returned as they are.
+        need = {x for s in plan for k, x in enumerate(s.ins) if x and k not in s.host}
+        need |= {o for o in self.output_names if o in static}
+        self._consts = {k: static[k].to(self.device) for k in need if k in static}
+        self._plan = plan
+        self._out_shapes = {o: tuple(meta[o].shape) for o in self.output_names if o in meta}
+
+    @staticmethod
+    def _call(
+        op: _Op,
+        ctx: _Ctx,
+        args: list[Any],
+        hosts: dict[int, Any],
+        attrs: dict[str, Any],
+        what: str,
+        code: str,
+    ) -> Any:
+        kw = dict(attrs)
+        names = _INPUT_KW.get(ctx.op, {})
+        pos: list[Any] = []
+        for k, a in enumerate(args):
+            v = hosts.get(k, a)
+            if k in names:
+                kw[names[k]] = v
+            else:
+                pos.append(v)
+        try:
+            return op.fn(ctx, *pos, **kw)
+        except DetectorError as e:
+            raise DetectorError(f"{what}: {e}", code=e.code) from e
+        except Exception as e:
+            raise DetectorError(f"{what} failed: {type(e).__name__}: {e}", code=code) from e
+
+    # --- per frame -------------------------------------------------------------------------
+    def _run(self, *xs: Any) -> list[Any]:
+        env: dict[str, Any] = dict(self._consts)
+        env.update(zip(self.input_names, xs, strict=True))
+        for s in self._plan:
+            args = [None if not i or k in s.host else env[i] for k, i in enumerate(s.ins)]
+            res = self._call(s.op, s.ctx, args, s.host, s.attrs, s.what, "inference_failed")
+            for name, v in zip(s.outs, res if isinstance(res, list) else [res], strict=False):
+                if name:
                     env[name] = v
         return [env[o] for o in self.output_names]
 
+    def _run_traced(self, *xs: Any) -> list[Any]:
+        """:meth:`_run` without the per-node error wrapping, for ``torch.compile`` to trace (the
+        same operators; errors were surfaced at load, when the plan ran on meta tensors)."""
+        env: dict[str, Any] = dict(self._consts)
+        env.update(zip(self.input_names, xs, strict=True))
+        for s in self._plan:
+            kw = dict(s.attrs)
+            names = _INPUT_KW.get(s.ctx.op, {})
+            pos: list[Any] = []
+            for k, i in enumerate(s.ins):
+                v = s.host[k] if k in s.host else (env[i] if i else None)
+                if k in names:
+                    kw[names[k]] = v
+                else:
+                    pos.append(v)
+            res = s.op.fn(s.ctx, *pos, **kw)
+            for name, v in zip(s.outs, res if isinstance(res, list) else [res], strict=False):
+                if name:
+                    env[name] = v
+        return [env[o] for o in self.output_names]
+
+    def _capture_cuda_graph(self) -> None:
+        import torch
+
+        if self.device.type != "cuda":
+            raise DetectorError("capture cuda_graph needs a CUDA device", code="bad_argument")
+        self._static_in = [
+            torch.zeros(self.input_shapes[n], dtype=self.input_dtypes[n], device=self.device)
+            for n in self.input_names
+        ]
+        side = torch.cuda.Stream(self.device)
+        side.wait_stream(torch.cuda.current_stream(self.device))
+        with torch.no_grad(), torch.cuda.stream(side):
+            for _ in range(2):  # warm up: cuDNN picks its algorithms outside the capture
+                self._run(*self._static_in)
+        torch.cuda.current_stream(self.device).wait_stream(side)
+        graph = torch.cuda.CUDAGraph()
+        with torch.no_grad(), torch.cuda.graph(graph):
+            self._static_out = self._run(*self._static_in)
+        self._captured = graph
+        self.capture = "cuda_graph"
+
+    def _check(self, xs: Sequence[Any]) -> None:
+        if len(xs) != len(self.input_names):
+            raise DetectorError(
+                f"{self.path.name}: {len(xs)} inputs given, the graph takes "
+                f"{len(self.input_names)} ({', '.join(self.input_names)})",
+                code="bad_argument",
+            )
+        for n, x in zip(self.input_names, xs, strict=True):
+            if tuple(x.shape) != self.input_shapes[n]:
+                raise DetectorError(
+                    f"{self.path.name}: input '{n}' has shape {tuple(x.shape)}; this graph is "
+                    f"specialised to {self.input_shapes[n]}",
+                    code="bad_argument",
+                )
+
+    def __call__(self, *xs: Any) -> list[Any]:
+        """Runs the graph on ``xs`` (tensors on this graph's device, in the order of
+        :attr:`input_names`); returns its outputs. With ``cuda_graph`` capture the outputs are
+        the graph's own buffers: valid until the next call (copy what must outlive it)."""
+        import torch
+
+        self._check(xs)
+        if self._captured is not None:
+            for dst, src in zip(self._static_in, xs, strict=True):
+                dst.copy_(src, non_blocking=True)
+            self._captured.replay()
+            return list(self._static_out)
+        with torch.no_grad():
+            if self.capture == "compile":
+                return list(self._compiled(*xs))
+            return self._run(*xs)
+
+    def eager(self, *xs: Any) -> list[Any]:
+        """The operators one by one, whatever the capture (for checks and the benchmark)."""
+        import torch
+
+        self._check(xs)
+        with torch.no_grad():
+            return self._run(*xs)
+
     def __repr__(self) -> str:
         return (
-            f"TorchOnnxGraph({self.path.name}, {self.device}, {len(self._plan)} ops "
-            f"({self.folded} folded at load))"
+            f"TorchOnnxGraph({self.path.name}, {self.device}, opset {self.opset}, "
+            f"{len(self._plan)} ops per frame ({self.folded} evaluated at load), "
+            f"capture {self.capture})"
         )

@@ -1,0 +1,400 @@
+"""The torch engine (``openral.detectors.torch_onnx``) against ONNX Runtime.
+
+* every ONNX node test case (``onnx.backend.test.case.node``, shipped inside the ``onnx`` wheel)
+  whose operators the engine claims, at the opsets it claims, runs to ONNX Runtime's outputs or
+  is refused with a typed error naming what is not implemented;
+* the opset-dependent rules the node cases (generated at the newest opsets) don't reach:
+  ``Softmax`` before 13, ``Split`` by ``num_outputs``, ``Resize``'s coordinate modes;
+* the bundled NanoDet and the seeded RT-DETR fixture run to ONNX Runtime's numbers;
+* the captured run (``torch.compile`` here; CUDA graphs on the GPU machine) equals the eager one.
+
+Needs torch and onnx (``make test-hf``); skips with the reason without them.
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any
+
+import numpy as np
+import pytest
+
+from helpers import REPO
+from openral.errors import DetectorError
+
+torch = pytest.importorskip("torch", reason="the torch engine needs torch (the hf extra)")
+onnx = pytest.importorskip("onnx", reason="the torch engine needs onnx (the hf extra)")
+ort = pytest.importorskip("onnxruntime", reason="ONNX Runtime is the reference")
+
+from onnx import TensorProto, helper  # noqa: E402
+
+from openral.detectors import torch_onnx as T  # noqa: E402
+
+NANODET = REPO / "python" / "openral" / "rskills" / "nanodet-coco" / "nanodet-g-416-coco.onnx"
+RTDETR = REPO / "tests" / "fixtures" / "detect" / "rtdetr_tiny.onnx"
+REFUSALS = {"unsupported_op", "unsupported_attribute", "unsupported_type", "dynamic_shape"}
+
+
+def _tensor(a: np.ndarray) -> Any:
+    a = np.array(a)
+    if a.dtype.name == "bfloat16":  # numpy has no bfloat16: ml_dtypes' bits, viewed
+        return torch.from_numpy(a.view(np.uint16)).view(torch.bfloat16)
+    return torch.from_numpy(a)
+
+
+def _numpy(t: Any) -> np.ndarray:
+    return (t.float() if t.dtype == torch.bfloat16 else t).numpy()
+
+
+def _host_inputs(model: Any, feeds: dict[str, np.ndarray], opset: int) -> set[str]:
+    """The graph inputs an operator reads as a shape (bound as constants: the engine runs
+    graphs whose shapes are fixed at load)."""
+    ops = T._ops()
+    host = set()
+    for n in model.graph.node:
+        op = ops[n.op_type]
+        for k, x in enumerate(n.input):
+            if x in feeds and (
+                n.op_type in T._STATIC_ONLY
+                or (k in op.host and T._HOST_FROM.get((n.op_type, k), 0) <= opset)
+            ):
+                host.add(x)
+    return host
+
+
+def _compare(name: str, want: list[np.ndarray], got: list[Any], atol: float) -> str | None:
+    for a, b in zip(want, got, strict=True):
+        b = _numpy(b)
+        a = a.astype(np.float32) if a.dtype.name == "bfloat16" else a
+        if a.shape != b.shape:
+            return f"shape {a.shape} != {b.shape}"
+        if a.dtype.kind in "fc":
+            if not np.allclose(a.astype(np.float64), b, rtol=1e-3, atol=atol, equal_nan=True):
+                return f"max abs error {np.nanmax(np.abs(a.astype(np.float64) - b))}"
+        elif a.dtype != b.dtype or not np.array_equal(a, b):
+            return f"{a.dtype} {a.ravel()[:8]} != {b.dtype} {b.ravel()[:8]}"
+    return None
+
+
+def test_every_claimed_operator_matches_onnxruntime_on_the_onnx_node_test_cases() -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the case generators' own numpy warnings
+        from onnx.backend.test.case import node
+
+        cases = node.collect_testcases(None)
+    ort.set_default_logger_severity(3)
+    passed: dict[str, int] = {}
+    refused: list[tuple[str, str]] = []
+    failed: list[tuple[str, str]] = []
+    for case in cases:
+        m = case.model
+        opset = next((o.version for o in m.opset_import if o.domain in ("", "ai.onnx")), 0)
+        if not all(n.op_type in T.SUPPORTED_OPS and not n.domain for n in m.graph.node):
+            continue
+        if not T.OPSETS[0] <= opset <= T.OPSETS[1]:
+            continue
+        ins, outs = case.data_sets[0]
+        if not all(isinstance(v, np.ndarray) for v in [*ins, *outs]):
+            continue  # sequences and optionals: the engine runs tensors only
+        inits = {i.name for i in m.graph.initializer}
+        feeds = dict(zip([i.name for i in m.graph.input if i.name not in inits], ins, strict=True))
+        try:
+            sess = ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"])
+            want, bf16_ref = sess.run(None, feeds), False
+        except Exception:  # a case ONNX Runtime does not run (bfloat16 CPU kernels): ONNX's own
+            want, bf16_ref = list(outs), True
+        host = _host_inputs(m, feeds, opset)
+        try:
+            g = T.TorchOnnxGraph(
+                m,
+                "cpu",
+                input_shapes={k: v.shape for k, v in feeds.items() if k not in host},
+                constants={k: feeds[k] for k in host},
+            )
+            got = g(*[_tensor(feeds[k]) for k in g.input_names])
+        except DetectorError as e:
+            if e.code in REFUSALS:
+                refused.append((case.name, e.code))
+            else:
+                failed.append((case.name, f"{e.code}: {e}"))
+            continue
+        atol = 1e-2 if bf16_ref and "bf16" in case.name else 1e-4  # one bfloat16 step near 1
+        why = _compare(case.name, want, got, atol)
+        if why is None:
+            for n in m.graph.node:
+                passed[n.op_type] = passed.get(n.op_type, 0) + 1
+        else:
+            failed.append((case.name, why))
+    print(
+        f"node cases: {sum(1 for _ in passed)} operators passed in "
+        f"{len(cases)} cases collected; refused with a typed error: {len(refused)}; "
+        f"failed: {len(failed)}"
+    )
+    assert failed == [], failed
+    # Every claimed operator is exercised by at least one case, except those whose ONNX cases
+    # lie outside the claimed opsets: they are checked below on models built here.
+    untested = sorted(T.SUPPORTED_OPS - set(passed))
+    assert set(untested) <= {"Einsum", "Xor"}, untested
+
+
+def _run_both(model: Any, feeds: dict[str, np.ndarray]) -> tuple[list[np.ndarray], list[Any]]:
+    sess = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    g = T.TorchOnnxGraph(model, "cpu")
+    return sess.run(None, feeds), g(*[torch.from_numpy(feeds[k]) for k in g.input_names])
+
+
+def _model(
+    nodes: list[Any],
+    inputs: list[Any],
+    outputs: list[Any],
+    opset: int,
+    inits: list[Any] | None = None,
+) -> Any:
+    graph = helper.make_graph(nodes, "g", inputs, outputs, initializer=inits or [])
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", opset)])
+
+
+def _info(name: str, shape: list[int], t: int = TensorProto.FLOAT) -> Any:
+    return helper.make_tensor_value_info(name, t, shape)
+
+
+@pytest.mark.parametrize("opset", [11, 12, 13, 21])
+@pytest.mark.parametrize("axis", [None, 0, 1, 2, -1])
+@pytest.mark.parametrize("op", ["Softmax", "LogSoftmax"])
+def test_softmax_follows_its_opset(op: str, axis: int | None, opset: int) -> None:
+    attrs = {} if axis is None else {"axis": axis}
+    m = _model(
+        [helper.make_node(op, ["x"], ["y"], **attrs)],
+        [_info("x", [2, 3, 4])],
+        [_info("y", [2, 3, 4])],
+        opset,
+    )
+    x = np.random.default_rng(1).standard_normal((2, 3, 4)).astype(np.float32)
+    want, got = _run_both(m, {"x": x})
+    assert _compare(op, want, got, 1e-5) is None
+
+
+@pytest.mark.parametrize(("n", "size"), [(3, 7), (4, 8), (2, 5), (3, 9)])
+def test_split_by_num_outputs_rounds_up(n: int, size: int) -> None:
+    outs = [f"y{i}" for i in range(n)]
+    node = helper.make_node("Split", ["x"], outs, axis=1, num_outputs=n)
+    m = _model([node], [_info("x", [2, size])], [_info(o, [2, None]) for o in outs], 18)  # type: ignore[list-item]
+    x = np.arange(2 * size, dtype=np.float32).reshape(2, size)
+    try:
+        want = ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"]).run(
+            None, {"x": x}
+        )
+    except Exception as e:  # ONNX Runtime refuses a split it can't make: so must we
+        with pytest.raises(DetectorError):
+            T.TorchOnnxGraph(m, "cpu")
+        print(f"{n} outputs of {size}: ONNX Runtime refuses ({type(e).__name__})")
+        return
+    got = T.TorchOnnxGraph(m, "cpu")(torch.from_numpy(x))
+    assert [w.shape for w in want] == [tuple(g.shape) for g in got]
+    assert _compare("Split", want, got, 0) is None
+
+
+@pytest.mark.parametrize("mode", ["nearest", "linear"])
+@pytest.mark.parametrize(
+    "ctm",
+    ["half_pixel", "pytorch_half_pixel", "align_corners", "asymmetric", "half_pixel_symmetric"],
+)
+@pytest.mark.parametrize(
+    "nearest_mode", ["round_prefer_floor", "round_prefer_ceil", "floor", "ceil"]
+)
+@pytest.mark.parametrize("how", ["scales", "sizes"])
+def test_resize_honours_its_coordinate_and_rounding_modes(
+    mode: str, ctm: str, nearest_mode: str, how: str
+) -> None:
+    if mode == "linear" and nearest_mode != "round_prefer_floor":
+        pytest.skip("nearest_mode only applies to mode nearest")
+    opset = 19 if ctm == "half_pixel_symmetric" else 13
+    refused = mode == "nearest" and ctm == "half_pixel_symmetric"
+    x = np.random.default_rng(2).standard_normal((1, 2, 5, 7)).astype(np.float32)
+    scales = np.array([1, 1, 1.7, 0.6], np.float32)
+    sizes = np.array([1, 2, 9, 4], np.int64)
+    inits = [helper.make_tensor("roi", TensorProto.FLOAT, [0], [])]
+    if how == "scales":
+        inits.append(helper.make_tensor("s", TensorProto.FLOAT, [4], scales.tolist()))
+        ins = ["x", "roi", "s"]
+    else:
+        inits.append(helper.make_tensor("z", TensorProto.INT64, [4], sizes.tolist()))
+        ins = ["x", "roi", "", "z"]
+    node = helper.make_node(
+        "Resize",
+        ins,
+        ["y"],
+        mode=mode,
+        nearest_mode=nearest_mode,
+        coordinate_transformation_mode=ctm,
+    )
+    m = _model([node], [_info("x", [1, 2, 5, 7])], [_info("y", [1, 2, None, None])], opset, inits)  # type: ignore[list-item]
+    if refused:  # implemented for linear only: refused, not guessed
+        with pytest.raises(DetectorError, match="half_pixel_symmetric") as e:
+            T.TorchOnnxGraph(m, "cpu")
+        assert e.value.code == "unsupported_attribute"
+        return
+    want, got = _run_both(m, {"x": x})
+    assert _compare("Resize", want, got, 1e-5) is None
+
+
+def test_the_bundled_nanodet_runs_to_onnxruntime_numbers() -> None:
+    x = np.random.default_rng(0).standard_normal((1, 3, 416, 416)).astype(np.float32)
+    sess = ort.InferenceSession(str(NANODET), providers=["CPUExecutionProvider"])
+    want = sess.run(None, {sess.get_inputs()[0].name: x})
+    g = T.TorchOnnxGraph(NANODET, "cpu")
+    got = g(torch.from_numpy(x))
+    err = max(float(np.abs(a - b.numpy()).max()) for a, b in zip(want, got, strict=True))
+    print(f"{g}: max abs error against ONNX Runtime {err:.3g}")
+    assert err < 1e-4
+
+
+def test_the_rtdetr_fixture_runs_to_onnxruntime_numbers() -> None:
+    from photos import photo
+
+    img = photo("astronaut")
+    import PIL.Image
+
+    rgb = np.asarray(PIL.Image.fromarray(img).resize((640, 640), PIL.Image.BILINEAR))
+    x = (rgb.astype(np.float32) / 255).transpose(2, 0, 1)[None].copy()
+    sizes = np.array([[img.shape[1], img.shape[0]]], np.int64)
+    sess = ort.InferenceSession(str(RTDETR), providers=["CPUExecutionProvider"])
+    want = dict(
+        zip(
+            [o.name for o in sess.get_outputs()],
+            sess.run(None, {"images": x, "orig_target_sizes": sizes}),
+            strict=True,
+        )
+    )
+    g = T.TorchOnnxGraph(RTDETR, "cpu")
+    assert g.input_names == ["images", "orig_target_sizes"]
+    got = dict(zip(g.output_names, g(torch.from_numpy(x), torch.from_numpy(sizes)), strict=True))
+    errs = {k: float(np.abs(want[k].astype(np.float64) - got[k].numpy()).max()) for k in want}
+    print(f"{g}: max abs error against ONNX Runtime {errs}")
+    assert np.array_equal(want["labels"], got["labels"].numpy())
+    assert errs["scores"] < 1e-4 and errs["boxes"] < 1e-2  # boxes in pixels of a 512x512 photo
+
+
+def test_a_graph_with_an_unimplemented_op_attribute_or_opset_is_refused_by_name(tmp_path) -> None:
+    nms = helper.make_node("NonMaxSuppression", ["x", "s"], ["y"], name="nms0")
+    m = _model(
+        [nms],
+        [_info("x", [1, 4, 4]), _info("s", [1, 1, 4])],
+        [_info("y", [1, 3], TensorProto.INT64)],
+        17,
+    )
+    with pytest.raises(DetectorError, match="NonMaxSuppression.*nms0") as e:
+        T.TorchOnnxGraph(m, "cpu")
+    assert e.value.code == "unsupported_op"
+    odd = helper.make_node("Relu", ["x"], ["y"], name="r0", flavour=1)
+    with pytest.raises(DetectorError, match="Relu node 'r0' has attribute flavour") as e:
+        T.TorchOnnxGraph(_model([odd], [_info("x", [2])], [_info("y", [2])], 17), "cpu")
+    assert e.value.code == "unsupported_attribute"
+    cubic = helper.make_node("Resize", ["x", "", "s"], ["y"], name="up", mode="cubic")
+    s = helper.make_tensor("s", TensorProto.FLOAT, [4], [1, 1, 2, 2])
+    with pytest.raises(DetectorError, match="Resize node 'up'.*mode='cubic'") as e:
+        T.TorchOnnxGraph(
+            _model([cubic], [_info("x", [1, 1, 2, 2])], [_info("y", [1, 1, 4, 4])], 13, [s]), "cpu"
+        )
+    assert e.value.code == "unsupported_attribute"
+    relu = helper.make_node("Relu", ["x"], ["y"])
+    for opset in (T.OPSETS[0] - 1, T.OPSETS[1] + 1):
+        with pytest.raises(DetectorError, match=f"opset {opset}") as e:
+            T.TorchOnnxGraph(_model([relu], [_info("x", [2])], [_info("y", [2])], opset), "cpu")
+        assert e.value.code == "unsupported_opset"
+    custom = helper.make_node("Relu", ["x"], ["y"], domain="com.example")
+    with pytest.raises(DetectorError) as e:
+        T.TorchOnnxGraph(_model([custom], [_info("x", [2])], [_info("y", [2])], 17), "cpu")
+    assert e.value.code == "unsupported_op"
+
+
+def test_a_shape_that_depends_on_the_pixels_is_refused() -> None:
+    # Reshape's target computed from the data (a Cast of the input): not fixed at load.
+    nodes = [
+        helper.make_node("Cast", ["s"], ["si"], to=TensorProto.INT64),
+        helper.make_node("Reshape", ["x", "si"], ["y"], name="rs"),
+    ]
+    m = _model(nodes, [_info("x", [2, 3]), _info("s", [2])], [_info("y", [3, 2])], 17)
+    with pytest.raises(DetectorError, match="Reshape node 'rs' reads input 1") as e:
+        T.TorchOnnxGraph(m, "cpu")
+    assert e.value.code == "dynamic_shape"
+    g = T.TorchOnnxGraph(m, "cpu", constants={"s": np.array([3, 2], np.float32)})
+    x = np.arange(6, dtype=np.float32).reshape(2, 3)
+    assert g(torch.from_numpy(x))[0].numpy().tolist() == x.reshape(3, 2).tolist()
+    with pytest.raises(DetectorError, match="specialised to") as e:
+        g(torch.zeros(3, 3))
+    assert e.value.code == "bad_argument"
+
+
+def test_the_captured_run_equals_the_eager_one() -> None:
+    """``torch.compile`` traces the whole plan as one graph (``fullgraph``: no Python loop over
+    nodes left per frame) and gives the eager operators' numbers; on a CUDA device the default
+    capture is a CUDA graph (tests/test_gpu.py)."""
+    rng = np.random.default_rng(3)
+    w = helper.make_tensor(
+        "w", TensorProto.FLOAT, [4, 3, 3, 3], rng.standard_normal(108).astype(np.float32).tolist()
+    )
+    s = helper.make_tensor("s", TensorProto.FLOAT, [4], [1, 1, 2, 2])
+    nodes = [
+        helper.make_node("Conv", ["x", "w"], ["c"], pads=[1, 1, 1, 1]),
+        helper.make_node("LeakyRelu", ["c"], ["r"], alpha=0.1),
+        helper.make_node("Resize", ["r", "", "s"], ["u"], mode="linear"),
+        helper.make_node("Split", ["u"], ["a", "b"], axis=1, num_outputs=2),
+        helper.make_node("Softmax", ["a"], ["y0"], axis=1),
+        helper.make_node("Sigmoid", ["b"], ["y1"]),
+    ]
+    m = _model(
+        nodes,
+        [_info("x", [1, 3, 8, 8])],
+        [_info("y0", [1, 2, 16, 16]), _info("y1", [1, 2, 16, 16])],
+        18,
+        [w, s],
+    )
+    g = T.TorchOnnxGraph(m, "cpu", capture="compile")
+    assert g.capture == "compile"
+    x = torch.from_numpy(rng.standard_normal((1, 3, 8, 8)).astype(np.float32))
+    eager = g.eager(x)
+    for _ in range(2):
+        got = g(x)
+        assert max(float((a - b).abs().max()) for a, b in zip(got, eager, strict=True)) < 1e-5
+    want = ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"]).run(
+        None, {"x": x.numpy()}
+    )
+    assert _compare("captured", want, got, 1e-5) is None
+
+
+@pytest.mark.parametrize(
+    ("equation", "shapes"),
+    [
+        ("i,j->ij", [[3], [4]]),
+        ("bij,bjk->bik", [[2, 3, 4], [2, 4, 5]]),
+        ("ij->ji", [[3, 4]]),
+        ("...ii->...i", [[2, 3, 3]]),
+    ],
+)
+def test_einsum_matches_onnxruntime(equation: str, shapes: list[list[int]]) -> None:
+    names = [f"x{i}" for i in range(len(shapes))]
+    node = helper.make_node("Einsum", names, ["y"], equation=equation)
+    m = _model(
+        [node], [_info(n, s) for n, s in zip(names, shapes, strict=True)], [_info("y", None)], 17
+    )  # type: ignore[arg-type]
+    rng = np.random.default_rng(4)
+    feeds = {
+        n: rng.standard_normal(s).astype(np.float32) for n, s in zip(names, shapes, strict=True)
+    }
+    want, got = _run_both(m, feeds)
+    assert _compare(equation, want, got, 1e-5) is None
+
+
+def test_xor_matches_onnxruntime() -> None:
+    node = helper.make_node("Xor", ["a", "b"], ["y"])
+    m = _model(
+        [node],
+        [_info("a", [2, 3], TensorProto.BOOL), _info("b", [3], TensorProto.BOOL)],
+        [_info("y", [2, 3], TensorProto.BOOL)],
+        17,
+    )
+    rng = np.random.default_rng(5)
+    feeds = {"a": rng.random((2, 3)) > 0.5, "b": rng.random(3) > 0.5}
+    want, got = _run_both(m, feeds)
+    assert _compare("Xor", want, got, 0) is None
