@@ -35,8 +35,8 @@ from openral.detectors import (
     gpu_tier_unavailable,
     select_tier,
 )
-from openral.errors import DetectorError, GpuError
-from openral.schemas import ObjectsMetadata
+from openral.errors import DetectorError, GpuError, ManifestError
+from openral.schemas import ObjectsMetadata, parse_manifest
 from openral.skills import SkillRegistry
 from photos import LABELLED, PHOTO_FILES, iou, photo
 
@@ -113,7 +113,8 @@ def test_the_tier_probe_says_why_the_gpu_tier_is_not_chosen():
     assert tier is DetectorTier.CPU_ONNX
     assert "no CUDA driver" in why
     assert "driver" in (gpu_tier_unavailable("nanodet_onnx") or "")
-    assert "NanoDet" in (gpu_tier_unavailable("rtdetr_onnx") or "")
+    assert "driver" in (gpu_tier_unavailable("rtdetr_onnx") or "")  # RT-DETR has a GPU path
+    assert "NanoDet and RT-DETR" in (gpu_tier_unavailable("zeroshot_hf") or "")
 
 
 def test_cuda_branch_formats_are_checked():
@@ -124,7 +125,145 @@ def test_cuda_branch_formats_are_checked():
             bus.attach(BranchSpec(name="gpu", format="RGBA", memory="vram"))  # type: ignore[arg-type]
 
 
+def _tensorrt_present() -> bool:
+    try:
+        import onnxruntime as ort
+    except ImportError:
+        return False
+    return "TensorrtExecutionProvider" in ort.get_available_providers()
+
+
+def _manifest_as(name: str, **update: Any) -> Any:
+    m = SkillRegistry.default().get(name)
+    data = json.loads(m.model_dump_json())
+    data.update(update)
+    return parse_manifest(data, skill_dir=m.skill_dir)
+
+
+def test_the_iobinding_path_runs_with_the_cpu_provider_on_buffers_allocated_once():
+    """The GPU tier's ONNX Runtime path (OrtIoBinding: input bound by pointer, outputs bound to
+    buffers allocated once) on the CPU provider, with the same binding calls as on CUDA."""
+    import onnxruntime as ort
+
+    from openral.detectors.gpu import OrtIoBinding
+
+    for path, feeds in (
+        (NANODET, None),
+        (FIXTURES / "rtdetr_tiny.onnx", {"orig_target_sizes": np.array([[512, 384]], np.int64)}),
+    ):
+        sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        eng = OrtIoBinding(sess, "cpu", 0)
+        first: list[int] = []
+        ptrs: list[int] = []
+        rng = np.random.default_rng(0)
+        shape = [d if isinstance(d, int) else 1 for d in sess.get_inputs()[0].shape]
+        for _ in range(3):  # frames: the same buffers (allocated by the first), each its numbers
+            x = rng.random(shape, dtype=np.float32)
+            eng.bind_input(eng.input_names[0], x.ctypes.data, x.shape, np.float32)
+            extra = dict(feeds or {})
+            for name, v in extra.items():
+                eng.bind_input(name, v.ctypes.data, v.shape, v.dtype.type)
+            got = eng.run()
+            if not first:
+                first, ptrs = [id(b) for b in got], [b.ctypes.data for b in got]
+            want = sess.run(None, {eng.input_names[0]: x, **extra})
+            assert [id(b) for b in got] == first and [b.ctypes.data for b in got] == ptrs
+            for a, b in zip(want, got, strict=True):
+                assert a.shape == b.shape and np.array_equal(a, b), path.name
+
+
+def test_runtime_tensorrt_without_tensorrt_is_refused_with_the_install_hint():
+    if _tensorrt_present():
+        pytest.skip("this ONNX Runtime has the TensorRT provider")
+    from openral.detectors import build_manifest_detector
+    from openral.detectors.gpu import TENSORRT_HINT
+
+    m = _manifest_as("nanodet-coco", runtime="tensorrt", fp16=True)
+    assert m.runtime == "tensorrt" and m.fp16
+    with pytest.raises(DetectorError, match="TensorrtExecutionProvider") as e:
+        build_manifest_detector(m)  # never the CPU tier in its place
+    assert e.value.code == "engine_unavailable" and TENSORRT_HINT in str(e.value)
+    from openral.detectors import GpuZeroCopyDetector
+
+    with pytest.raises(DetectorError, match="openral\\[gpu,tensorrt\\]") as e:
+        GpuZeroCopyDetector(m)  # refused before any GPU work: no device needed to say so
+    assert e.value.code == "engine_unavailable"
+
+
+def test_fp16_is_a_tensorrt_setting():
+    with pytest.raises(ManifestError, match="fp16") as e:
+        _manifest_as("nanodet-coco", fp16=True)  # runtime onnx
+    assert "tensorrt" in str(e.value)
+    assert _manifest_as("nanodet-coco", runtime="tensorrt", fp16=True).fp16
+    assert not _manifest_as("nanodet-coco").fp16
+
+
+def test_the_tensorrt_engine_cache_is_keyed_by_model_gpu_and_version(tmp_path, monkeypatch):
+    from openral.detectors.gpu import tensorrt_cache_dir
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    monkeypatch.delenv("OPENRAL_CACHE_DIR", raising=False)
+    a = tensorrt_cache_dir(NANODET, "NVIDIA H100 80GB HBM3", "10.16.1.11")
+    assert a.is_relative_to(tmp_path / "openral" / "tensorrt")
+    assert a == tensorrt_cache_dir(NANODET, "NVIDIA H100 80GB HBM3", "10.16.1.11")
+    assert a != tensorrt_cache_dir(NANODET, "NVIDIA H200", "10.16.1.11")
+    assert a != tensorrt_cache_dir(NANODET, "NVIDIA H100 80GB HBM3", "10.17.0.1")
+    other = tmp_path / "other.onnx"
+    other.write_bytes(NANODET.read_bytes() + b"\0")  # same name, other bytes
+    assert (
+        a.parent.parent.name.split("-")[-1]
+        != tensorrt_cache_dir(
+            other, "NVIDIA H100 80GB HBM3", "10.16.1.11"
+        ).parent.parent.name.split("-")[-1]
+    )
+    monkeypatch.setenv("OPENRAL_CACHE_DIR", str(tmp_path / "mine"))
+    assert tensorrt_cache_dir(NANODET, "x", "1").is_relative_to(tmp_path / "mine")
+
+
 # --- with torch and onnx (CPU device) -------------------------------------------------------
+
+
+@needs_torch
+def test_device_rtdetr_decoder_equals_the_cpu_tier_decoder_on_recorded_outputs():
+    import torch
+
+    from openral.detectors.gpu import decode_rtdetr_torch
+
+    z = load_npz(FIXTURES / "rtdetr_tiny_outputs.npz")
+    expected = json.loads((FIXTURES / "rtdetr_tiny_expected.json").read_text())
+    thr = float(expected["score_threshold"])
+    fw, fh = (int(v) for v in z["orig_target_sizes"][0])
+    for transform in (None, (0.8, 0.8, 0.0, 64.0)):
+        want = _native.decode_rtdetr(
+            z["labels"][0], z["boxes"][0], z["scores"][0], thr, fw, fh, transform
+        )
+        got = decode_rtdetr_torch(
+            torch.from_numpy(z["labels"]),
+            torch.from_numpy(z["boxes"]),
+            torch.from_numpy(z["scores"]),
+            score_threshold=thr,
+            frame_size=(fw, fh),
+            transform=transform,
+        )
+        assert len(got) == len(want) >= 3, transform
+        for a, b in zip(got, want, strict=True):
+            assert a[0] == b[0] and abs(a[1] - b[1]) < 1e-6
+            assert np.allclose(a[2:], b[2:], atol=1e-3)
+    # The recorded run's own detections (the CPU tier's, in the fixture) are the same.
+    got = decode_rtdetr_torch(
+        torch.from_numpy(z["labels"]),
+        torch.from_numpy(z["boxes"]),
+        torch.from_numpy(z["scores"]),
+        score_threshold=thr,
+        frame_size=(fw, fh),
+    )
+    assert [d[0] for d in got] == [d[0] for d in expected["detections"]]
+    with pytest.raises(DetectorError) as e:
+        decode_rtdetr_torch(
+            torch.zeros(1, 5, dtype=torch.int64), torch.zeros(1, 4, 4), torch.zeros(1, 5),
+            score_threshold=0.5, frame_size=(10, 10),
+        )  # fmt: skip
+    assert e.value.code == "model_mismatch"
 
 
 @needs_torch

@@ -16,7 +16,12 @@ from __future__ import annotations
 from pathlib import Path
 
 from openral.detectors.base import DEFAULT_MAX_FPS, Detector, DetectorTier, metadata_from_boxes
-from openral.detectors.gpu import GpuZeroCopyDetector, gpu_tier_unavailable, ort_gpu_providers
+from openral.detectors.gpu import (
+    GpuZeroCopyDetector,
+    gpu_tier_unavailable,
+    ort_gpu_providers,
+    require_tensorrt,
+)
 from openral.detectors.locateanything import LocateAnythingDetector, SidecarStatus
 from openral.detectors.omdet import (
     OmDetTurboDetector,
@@ -96,10 +101,13 @@ def build_manifest_detector(manifest: AnyManifest, *, weights: Path | None = Non
     Raises:
         DetectorError: the manifest is not a detector, its weights are missing (the message says
             where it looked and how to provide them), or its engine can't run here (code
-            ``extra_missing`` when an optional extra is not installed).
+            ``extra_missing`` when an optional extra is not installed; ``engine_unavailable``
+            for ``runtime: tensorrt`` where ONNX Runtime has no TensorRT provider).
     """
     if not isinstance(manifest, DetectorManifest):
         raise DetectorError(f"{manifest.name}: kind '{manifest.kind}' is not a detector")
+    if manifest.runtime == "tensorrt":
+        require_tensorrt()  # runs on TensorRT or is refused: never silently on the CPU tier
     tier, why = select_tier(manifest)
     if tier is DetectorTier.GPU_ZERO_COPY:
         return GpuZeroCopyDetector(manifest, weights=weights)

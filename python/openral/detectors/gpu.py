@@ -5,13 +5,19 @@ in place); :class:`GpuZeroCopyDetector` runs the preprocessing kernel (``crates/
 into a device tensor and hands that tensor, without a copy, to the engine:
 
 * ONNX Runtime with the CUDA or TensorRT execution provider where the installed ONNX Runtime
-  has one (IoBinding on the tensor's device pointer; the active providers are checked after the
-  session is made — ONNX Runtime would otherwise fall back to the CPU silently), else
+  has one (:class:`OrtIoBinding`: the input bound to the tensor's device pointer, the outputs to
+  buffers allocated once and reused, the session on our CUDA stream through
+  ``user_compute_stream`` with no device-wide sync per run; the active providers are checked
+  after the session is made — ONNX Runtime would otherwise fall back to the CPU silently).
+  Manifest ``runtime: tensorrt`` selects the TensorRT provider (fp16 when the manifest sets
+  ``fp16: true``), its engine cached in the user cache folder keyed by model hash, GPU and
+  TensorRT version (:func:`tensorrt_cache_dir`); without TensorRT such a skill is refused, or
 * torch, through DLPack (``torch.from_dlpack``), running the ONNX graph as torch operators
-  (:class:`~openral.detectors.torch_onnx.TorchOnnxGraph`).
+  (:class:`~openral.detectors.torch_onnx.TorchOnnxGraph`, captured once as a CUDA graph).
 
-Post-processing (NanoDet's DFL decoding, thresholding, per-class NMS) runs on the device; only
-the final detections are copied to the host.
+Post-processing runs on the device: NanoDet's DFL decoding, thresholding and per-class NMS, or
+RT-DETR's deploy outputs (``images`` + ``orig_target_sizes`` in, ``labels``/``boxes``/``scores``
+out) thresholded and mapped to the frame; only the final detections are copied to the host.
 
 Every choice is reported: :attr:`GpuZeroCopyDetector.engine_name` and
 :attr:`GpuZeroCopyDetector.why` say which engine runs and why; nothing falls back silently.
@@ -19,7 +25,12 @@ Every choice is reported: :attr:`GpuZeroCopyDetector.engine_name` and
 
 from __future__ import annotations
 
+import hashlib
+import importlib.metadata
+import logging
 import math
+import os
+import re
 import time
 from pathlib import Path
 from typing import Any, Literal
@@ -33,12 +44,26 @@ from openral.errors import DetectorError, GpuError
 from openral.schemas import DetectorManifest, ObjectsMetadata
 
 __all__ = [
+    "TENSORRT_HINT",
     "GpuZeroCopyDetector",
+    "OrtIoBinding",
     "decode_nanodet_torch",
+    "decode_rtdetr_torch",
     "gpu_tier_unavailable",
     "greedy_nms_torch",
     "ort_gpu_providers",
+    "require_tensorrt",
+    "tensorrt_cache_dir",
 ]
+
+log = logging.getLogger(__name__)
+
+#: How to get ONNX Runtime's TensorRT provider (the gpu and tensorrt extras).
+TENSORRT_HINT = (
+    "pip install 'openral[gpu,tensorrt]' (onnxruntime-gpu with TensorRT 10; not together with "
+    "the cpu extra's onnxruntime)"
+)
+_GPU_ENGINES = ("nanodet_onnx", "rtdetr_onnx")
 
 Engine = Literal["auto", "torch", "onnxruntime"]
 
@@ -58,8 +83,8 @@ def ort_gpu_providers() -> list[str]:
 
 def gpu_tier_unavailable(engine: str = "nanodet_onnx") -> str | None:
     """``None`` when the zero-copy tier can run ``engine`` here, else why not (one line)."""
-    if engine not in ("nanodet_onnx",):
-        return f"engine {engine} has no GPU post-processing yet (NanoDet has)"
+    if engine not in _GPU_ENGINES:
+        return f"engine {engine} has no GPU post-processing (NanoDet and RT-DETR have)"
     if not _native.cuda_driver_present():
         return "no CUDA driver (libcuda.so.1) on this host"
     try:
@@ -84,6 +109,210 @@ def gpu_tier_unavailable(engine: str = "nanodet_onnx") -> str | None:
     if not torch.cuda.is_available():
         return "no GPU engine: ONNX Runtime here is CPU-only and torch has no CUDA"
     return None
+
+
+def require_tensorrt() -> None:
+    """Raises DetectorError (code ``engine_unavailable``, with the install hint) unless the
+    installed ONNX Runtime offers the TensorRT execution provider. A ``runtime: tensorrt`` skill
+    runs there or nowhere: never silently on another provider or the CPU tier."""
+    try:
+        import onnxruntime as ort
+
+        available = list(ort.get_available_providers())
+        where = f"onnxruntime {ort.__version__} offers {', '.join(available)}"
+    except Exception as e:
+        available, where = [], f"onnxruntime does not import ({type(e).__name__}: {e})"
+    if "TensorrtExecutionProvider" not in available:
+        raise DetectorError(
+            f"runtime tensorrt needs ONNX Runtime's TensorrtExecutionProvider; {where}. "
+            f"Install it: {TENSORRT_HINT}",
+            code="engine_unavailable",
+        )
+
+
+def _tensorrt_version() -> str:
+    for dist in ("tensorrt-cu13-libs", "tensorrt-cu12-libs", "tensorrt-libs", "tensorrt"):
+        try:
+            return importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:
+            continue
+    return "unknown"
+
+
+def _cache_root() -> Path:
+    """``$OPENRAL_CACHE_DIR``, else ``$XDG_CACHE_HOME/openral``, else ``~/.cache/openral``."""
+    env = os.environ.get("OPENRAL_CACHE_DIR")
+    if env:
+        return Path(env)
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    return (Path(xdg) if xdg else Path.home() / ".cache") / "openral"
+
+
+def tensorrt_cache_dir(weights: Path, gpu_name: str, trt_version: str | None = None) -> Path:
+    """Where the TensorRT engine of ``weights`` built for ``gpu_name`` lives: the user cache
+    folder, keyed by the model's SHA-256, the GPU and the TensorRT version (a change of any of
+    the three builds a new engine instead of loading a stale one)."""
+    digest = hashlib.sha256(Path(weights).read_bytes()).hexdigest()[:16]
+    gpu = re.sub(r"[^A-Za-z0-9._-]+", "-", gpu_name).strip("-") or "gpu"
+    trt = re.sub(r"[^A-Za-z0-9._-]+", "-", trt_version or _tensorrt_version())
+    return _cache_root() / "tensorrt" / f"{Path(weights).stem}-{digest}" / gpu / f"trt-{trt}"
+
+
+_NP_DTYPES = {
+    "tensor(float)": np.float32,
+    "tensor(float16)": np.float16,
+    "tensor(int64)": np.int64,
+    "tensor(int32)": np.int32,
+    "tensor(bool)": np.bool_,
+}
+
+
+class OrtIoBinding:
+    """An ONNX Runtime session run through IoBinding on buffers that are never reallocated.
+
+    Inputs are bound by pointer to memory the caller owns (the preprocessing kernel's device
+    tensor); outputs are bound to buffers this object allocates once, at the shapes the session
+    declares (symbolic dimensions as 1), and that every run writes again. On a CUDA device the
+    buffers are torch tensors and the session's stream is ``stream`` (the provider option
+    ``user_compute_stream``, set by the caller), and runs do not synchronize the device
+    (``disable_synchronize_execution_providers``): what follows on the same stream is ordered
+    after the run. On ``device_type="cpu"`` the buffers are numpy arrays and the calls are the
+    same (so the binding code runs in tests on any host).
+
+    Args:
+        session: An ``onnxruntime.InferenceSession``.
+        device_type: ``"cuda"`` or ``"cpu"``.
+        device_id: The CUDA device ordinal (0 on the CPU).
+    """
+
+    def __init__(self, session: Any, device_type: str = "cuda", device_id: int = 0):
+        import onnxruntime as ort
+
+        self.session = session
+        self.device_type = device_type
+        self.device_id = device_id
+        self.binding = session.io_binding()
+        self.run_options = ort.RunOptions()
+        # Our stream orders what comes next; a device-wide sync per frame would stall the bus.
+        self.run_options.add_run_config_entry("disable_synchronize_execution_providers", "1")
+        self.input_names = [i.name for i in session.get_inputs()]
+        self.output_names = [o.name for o in session.get_outputs()]
+        self.outputs: list[Any] = []
+        self._dtypes: list[Any] = []
+        for o in session.get_outputs():
+            dtype = _NP_DTYPES.get(o.type)
+            if dtype is None:
+                raise DetectorError(
+                    f"output {o.name} has type {o.type}, which the GPU tier does not bind",
+                    code="model_mismatch",
+                )
+            self._dtypes.append(dtype)
+        shapes = [o.shape for o in session.get_outputs()]
+        if all(isinstance(d, int) and d > 0 for s in shapes for d in s):
+            self._allocate([list(s) for s in shapes])
+        else:  # symbolic dimensions: the first run's shapes decide, then the buffers are fixed
+            for name in self.output_names:
+                self.binding.bind_output(name, device_type, device_id)
+
+    def _allocate(self, shapes: list[list[int]]) -> None:
+        for name, dtype, shape in zip(self.output_names, self._dtypes, shapes, strict=True):
+            if self.device_type == "cpu":
+                buf: Any = np.empty(shape, dtype)
+                ptr = buf.ctypes.data
+            else:
+                import torch
+
+                dev = f"cuda:{self.device_id}"
+                buf = torch.empty(shape, dtype=_torch_dtype(dtype), device=dev)
+                ptr = buf.data_ptr()
+            self.binding.bind_output(name, self.device_type, self.device_id, dtype, shape, ptr)
+            self.outputs.append(buf)
+
+    def bind_input(
+        self, name: str, ptr: int, shape: list[int] | tuple[int, ...], dtype: Any
+    ) -> None:
+        """Binds input ``name`` to ``ptr`` (memory the caller keeps alive until the run ends)."""
+        self.binding.bind_input(name, self.device_type, self.device_id, dtype, list(shape), ptr)
+
+    def run(self) -> list[Any]:
+        """Runs the session on the bound inputs; returns the output buffers (the same objects
+        every run: valid until the next run)."""
+        self.session.run_with_iobinding(self.binding, self.run_options)
+        if not self.outputs:  # the first run of a graph with symbolic output shapes
+            shapes = [list(v.shape()) for v in self.binding.get_outputs()]
+            self._allocate(shapes)
+            self.session.run_with_iobinding(self.binding, self.run_options)
+        return self.outputs
+
+
+def _torch_dtype(dtype: Any) -> Any:
+    import torch
+
+    return {
+        np.float32: torch.float32,
+        np.float16: torch.float16,
+        np.int64: torch.int64,
+        np.int32: torch.int32,
+        np.bool_: torch.bool,
+    }[dtype]
+
+
+def decode_rtdetr_torch(
+    labels: Any,
+    boxes: Any,
+    scores: Any,
+    *,
+    score_threshold: float,
+    frame_size: tuple[int, int],
+    transform: tuple[float, float, float, float] | None = None,
+) -> list[RawDetection]:
+    """RT-DETR / D-FINE deploy outputs of one image (``labels [1, Q]``, ``boxes [1, Q, 4]`` xyxy
+    in the pixels of the ``orig_target_sizes`` fed, ``scores [1, Q]``) → detections in frame
+    pixels, the CPU tier's rules (``crates/detect`` ``decode_rtdetr``): strict threshold,
+    negative labels dropped, ``transform`` (scale x, scale y, pad x, pad y) maps to the frame
+    when the sizes fed were the model input's (letterbox; ``None`` = identity), clipped to the
+    frame, empty boxes dropped, sorted by score (stable). Everything but the final list stays on
+    the device."""
+    import torch
+
+    lab, box, sc = labels.reshape(-1), boxes.reshape(-1, 4).float(), scores.reshape(-1).float()
+    if not (lab.shape[0] == sc.shape[0] == box.shape[0]):
+        raise DetectorError(
+            f"RT-DETR outputs disagree: {lab.shape[0]} labels, {sc.shape[0]} scores, "
+            f"{box.shape[0]} boxes",
+            code="model_mismatch",
+        )
+    keep = (sc > score_threshold) & (lab >= 0)
+    lab, box, sc = lab[keep], box[keep], sc[keep]
+    if transform is not None:
+        sx, sy, px, py = transform
+        box = torch.stack(
+            [
+                (box[:, 0] - px) / sx,
+                (box[:, 1] - py) / sy,
+                (box[:, 2] - px) / sx,
+                (box[:, 3] - py) / sy,
+            ],
+            1,
+        )
+    fw, fh = frame_size
+    box = torch.stack(
+        [
+            box[:, 0].clamp(0, fw),
+            box[:, 1].clamp(0, fh),
+            box[:, 2].clamp(0, fw),
+            box[:, 3].clamp(0, fh),
+        ],
+        1,
+    )
+    ok = (box[:, 2] > box[:, 0]) & (box[:, 3] > box[:, 1])
+    lab, box, sc = lab[ok], box[ok], sc[ok]
+    order = torch.sort(sc, descending=True, stable=True).indices
+    out = torch.cat([lab[order, None].float(), sc[order, None], box[order]], 1).cpu()
+    return [
+        (int(r[0]), float(r[1]), float(r[2]), float(r[3]), float(r[4]), float(r[5]))
+        for r in out.tolist()
+    ]
 
 
 def _nms_keep(boxes: Any, scores: Any, classes: Any, iou: float) -> Any:
@@ -206,10 +435,11 @@ def decode_nanodet_torch(
 
 
 class GpuZeroCopyDetector(Detector):
-    """A NanoDet ONNX model on the GPU, fed by CUDA frames without a host copy.
+    """A NanoDet or RT-DETR ONNX model on the GPU, fed by CUDA frames without a host copy.
 
     Args:
-        manifest: The skill manifest (engine ``nanodet_onnx``).
+        manifest: The skill manifest (engine ``nanodet_onnx`` or ``rtdetr_onnx``; runtime
+            ``tensorrt`` selects ONNX Runtime's TensorRT provider).
         weights: Override of the manifest's model file.
         device: CUDA device ordinal.
         engine: ``auto`` (ONNX Runtime's CUDA/TensorRT provider when installed, else torch),
@@ -217,7 +447,9 @@ class GpuZeroCopyDetector(Detector):
 
     Raises:
         GpuError: no GPU, driver or NVRTC.
-        DetectorError: the model can't run on the chosen engine (code says why).
+        DetectorError: the model can't run on the chosen engine (code says why;
+            ``engine_unavailable`` with the install hint for ``runtime: tensorrt`` without
+            TensorRT).
     """
 
     tier = DetectorTier.GPU_ZERO_COPY
@@ -231,12 +463,21 @@ class GpuZeroCopyDetector(Detector):
         engine: Engine = "auto",
     ):
         super().__init__(manifest)
-        if manifest.resolved_engine != "nanodet_onnx":
+        if manifest.resolved_engine not in _GPU_ENGINES:
             raise DetectorError(
-                f"{manifest.name}: the GPU tier post-processes NanoDet only "
+                f"{manifest.name}: the GPU tier post-processes NanoDet and RT-DETR only "
                 f"(engine {manifest.resolved_engine}); use the CPU tier",
                 code="tier_unavailable",
             )
+        tensorrt = manifest.runtime == "tensorrt"
+        if tensorrt:
+            if engine == "torch":
+                raise DetectorError(
+                    f"{manifest.name}: runtime tensorrt runs on ONNX Runtime's TensorRT "
+                    "provider, not the torch engine",
+                    code="engine_unavailable",
+                )
+            require_tensorrt()  # before any GPU work: the refusal needs no device
         pre = manifest.preprocessing
         if pre is None:
             raise DetectorError(f"{manifest.name}: ONNX engines need a preprocessing block")
@@ -245,6 +486,8 @@ class GpuZeroCopyDetector(Detector):
         self.input_size = tuple(c.input_size)
         self.nms_iou = float(c.nms_iou if c.nms_iou is not None else 1.0)
         self.device = device
+        self.rtdetr = manifest.resolved_engine == "rtdetr_onnx"
+        self.letterbox = str(pre.resize) == "letterbox"
         self.pre = _native.GpuPreprocessor(
             self.input_size[0],
             self.input_size[1],
@@ -257,39 +500,81 @@ class GpuZeroCopyDetector(Detector):
             "float32",
             device,
         )
+        import torch
+
+        # One stream for the kernel, the engine and the decoding: ordered without a device sync.
+        self.stream = torch.cuda.Stream(device)
+        self._sizes: dict[tuple[int, int], Any] = {}
         providers = ort_gpu_providers()
-        self._ort: Any = None
+        self._ort: OrtIoBinding | None = None
         self._graph: Any = None
-        if engine == "onnxruntime" or (engine == "auto" and providers):
-            self._init_ort(providers)
+        if tensorrt:
+            self._init_ort(["TensorrtExecutionProvider"], fp16=bool(manifest.fp16))
+        elif engine == "onnxruntime" or (engine == "auto" and providers):
+            self._init_ort([p for p in providers if p == "CUDAExecutionProvider"] or providers)
         else:
             self._init_torch()
         self.timings: dict[str, float] = {}
 
     # --- engines -------------------------------------------------------------------------
-    def _init_ort(self, providers: list[str]) -> None:
+    def _init_ort(self, providers: list[str], *, fp16: bool = False) -> None:
         if not providers:
             raise DetectorError(
                 "onnxruntime here has no CUDA or TensorRT execution provider "
-                "(install onnxruntime-gpu), so it cannot read the device tensor",
+                "(install onnxruntime-gpu: pip install 'openral[gpu]'), so it cannot read the "
+                "device tensor",
                 code="engine_unavailable",
             )
         import onnxruntime as ort
 
-        opts = [(p, {"device_id": self.device}) for p in providers]
+        stream = str(self.stream.cuda_stream)
+        cuda = {"device_id": self.device, "user_compute_stream": stream}
+        opts: list[Any] = []
+        cache: Path | None = None
+        built_before = False
+        if "TensorrtExecutionProvider" in providers:
+            gpu = str(_native.gpu_info(self.device).get("name", f"cuda{self.device}"))
+            cache = tensorrt_cache_dir(self.weights, gpu)
+            cache.mkdir(parents=True, exist_ok=True)
+            built_before = any(cache.glob("*.engine"))
+            opts.append(
+                (
+                    "TensorrtExecutionProvider",
+                    {
+                        **cuda,
+                        "trt_fp16_enable": fp16,
+                        "trt_engine_cache_enable": True,
+                        "trt_engine_cache_path": str(cache),
+                        "trt_timing_cache_enable": True,
+                        "trt_timing_cache_path": str(cache),
+                    },
+                )
+            )
+            if not built_before:
+                log.info("building the TensorRT engine of %s into %s", self.weights.name, cache)
+        opts.append(("CUDAExecutionProvider", cuda))
+        t0 = time.perf_counter()
         sess = ort.InferenceSession(str(self.weights), providers=[*opts, "CPUExecutionProvider"])
+        took = time.perf_counter() - t0
         active = sess.get_providers()
-        if active[0] not in providers:
+        if active[0] != providers[0]:
             raise DetectorError(
-                f"ONNX Runtime made the session on {active} instead of {providers}: refusing to "
-                "run the GPU tier on the CPU",
+                f"ONNX Runtime made the session on {active} instead of {providers[0]}: refusing "
+                "to run the GPU tier on another provider"
+                + (f" ({TENSORRT_HINT})" if cache is not None else ""),
                 code="engine_unavailable",
             )
-        self._ort = sess
+        self._ort = OrtIoBinding(sess, "cuda", self.device)
         self.engine_name = f"onnxruntime {active[0]}"
         self.why = (
             f"ONNX Runtime {ort.__version__} with {active[0]} (IoBinding on the device tensor)"
         )
+        if cache is not None:
+            what = "reused the cached" if built_before else "built the"
+            msg = f"{what} TensorRT engine ({'fp16' if fp16 else 'fp32'}) in {took:.1f} s, {cache}"
+            log.info("%s: %s", self.weights.name, msg)
+            self.why += f"; {msg}"
+            self.engine_cache = cache
 
     def _init_torch(self) -> None:
         import torch
@@ -298,45 +583,68 @@ class GpuZeroCopyDetector(Detector):
 
         if not torch.cuda.is_available():
             raise GpuError("torch has no CUDA here: the torch engine of the GPU tier needs it")
-        self._graph = TorchOnnxGraph(self.weights, f"cuda:{self.device}")
-        self.engine_name = f"torch {torch.__version__} (CUDA)"
+        w, h = (int(v) for v in self.input_size)
+        shapes = {"images": (1, 3, h, w), "orig_target_sizes": (1, 2)} if self.rtdetr else None
+        with torch.cuda.stream(self.stream):
+            self._graph = TorchOnnxGraph(self.weights, f"cuda:{self.device}", input_shapes=shapes)
+        self.engine_name = f"torch {torch.__version__} (CUDA, {self._graph.capture})"
         self.why = (
             "ONNX Runtime here has no CUDA/TensorRT provider; the ONNX graph runs as torch "
-            "operators on the device tensor through DLPack"
+            f"operators on the device tensor through DLPack, captured as a {self._graph.capture}"
         )
 
     def _stream(self) -> Any:
-        """The stream the engine runs on: torch's current one (the object, which the native
-        layer reads the handle from), else 0, the default stream."""
-        if self._graph is not None:
-            import torch
+        """The stream the kernel, the engine and the decoding run on (ours, a torch stream
+        object, which the native layer reads the handle from)."""
+        return self.stream
 
-            return torch.cuda.current_stream(self.device)
-        return 0
-
-    def _infer(self, tensor: _native.DeviceTensor) -> list[Any]:
+    def _target_sizes(self, width: int, height: int) -> Any:
+        """RT-DETR's ``orig_target_sizes`` on the device, one small tensor per frame size
+        (made once): the frame's (w, h) for stretch, the model input's for letterbox."""
         import torch
 
-        if self._graph is not None:
-            return list(self._graph(torch.from_dlpack(tensor)))
-        sess = self._ort
-        binding = sess.io_binding()
-        inp = sess.get_inputs()[0]
-        binding.bind_input(
-            inp.name,
-            "cuda",
-            self.device,
-            np.float16 if tensor.dtype == "float16" else np.float32,
-            list(tensor.shape),
-            tensor.ptr,
+        key = (
+            (int(self.input_size[0]), int(self.input_size[1]))
+            if self.letterbox
+            else (width, height)
         )
-        for o in sess.get_outputs():
-            binding.bind_output(o.name, "cuda", self.device)
-        sess.run_with_iobinding(binding)
-        return [torch.from_dlpack(v) for v in binding.get_outputs()]
+        t = self._sizes.get(key)
+        if t is None:
+            t = torch.tensor([list(key)], dtype=torch.int64, device=f"cuda:{self.device}")
+            self._sizes[key] = t
+        return t
 
-    # --- detection -----------------------------------------------------------------------
+    def _infer(self, tensor: _native.DeviceTensor, width: int = 0, height: int = 0) -> list[Any]:
+        import torch
+
+        sizes = self._target_sizes(width, height) if self.rtdetr else None
+        if self._graph is not None:
+            x = torch.from_dlpack(tensor)
+            return list(self._graph(x, sizes) if sizes is not None else self._graph(x))
+        eng = self._ort
+        assert eng is not None
+        eng.bind_input(
+            eng.input_names[0],
+            tensor.ptr,
+            list(tensor.shape),
+            np.float16 if tensor.dtype == "float16" else np.float32,
+        )
+        if sizes is not None:
+            eng.bind_input("orig_target_sizes", sizes.data_ptr(), [1, 2], np.int64)
+        return list(eng.run())
+
     def _decode(self, outputs: list[Any], width: int, height: int) -> list[RawDetection]:
+        if self.rtdetr:
+            names = self._ort.output_names if self._ort is not None else self._graph.output_names
+            out = dict(zip(names, outputs, strict=True))
+            return decode_rtdetr_torch(
+                out["labels"],
+                out["boxes"],
+                out["scores"],
+                score_threshold=self.score_threshold,
+                frame_size=(width, height),
+                transform=self.pre.transform_for(width, height) if self.letterbox else None,
+            )
         return decode_nanodet_torch(
             outputs,
             input_size=(int(self.input_size[0]), int(self.input_size[1])),
@@ -348,9 +656,12 @@ class GpuZeroCopyDetector(Detector):
         )
 
     def _run(self, tensor: _native.DeviceTensor, width: int, height: int) -> list[RawDetection]:
+        import torch
+
         t0 = time.perf_counter()
-        outs = self._infer(tensor)
-        boxes = self._decode(outs, width, height)  # copies the detections: waits for the GPU
+        with torch.cuda.stream(self.stream):
+            outs = self._infer(tensor, width, height)
+            boxes = self._decode(outs, width, height)  # copies the detections: waits on our stream
         tensor.release_frame()
         self.timings = {"total_us": (time.perf_counter() - t0) * 1e6}
         return boxes

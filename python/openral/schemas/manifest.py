@@ -899,6 +899,8 @@ class DetectorManifest(_ManifestBase):
         latency_budget_ms: Per-frame inference time the skill is expected to meet.
         max_fps: Cap on frames fed to the detector (overrides the engine default).
         sidecar: Sidecar settings; only for engine ``vlm_sidecar``.
+        fp16: Whether the engine may run the model in half precision (TensorRT builds an fp16
+            engine); only for ``runtime: tensorrt``.
     """
 
     _FORBIDDEN: ClassVar[Mapping[str, str]] = {
@@ -917,6 +919,7 @@ class DetectorManifest(_ManifestBase):
     latency_budget_ms: PositiveFloat
     max_fps: PositiveFloat | None = None
     sidecar: SidecarConfig | None = None
+    fp16: bool = False
 
     _validate_uri = field_validator("weights_uri")(_check_weights_uri)
 
@@ -1010,6 +1013,14 @@ class DetectorManifest(_ManifestBase):
                 ("detector", "score_threshold"),
                 "missing",
                 "score_threshold is required when the model emits scores",
+            )
+        if self.fp16 and self.runtime != "tensorrt":
+            add(
+                ("fp16",),
+                "incompatible",
+                f"fp16 selects TensorRT's half-precision engine; runtime is {self.runtime}, "
+                "not tensorrt",
+                True,
             )
         sidecar = self.sidecar
         if engine == "vlm_sidecar" and sidecar is not None and sidecar.trust_remote_code:
