@@ -119,6 +119,7 @@ bench: build $(BENCH_STAMP) ros
 bench-gpu: build
 	OPENRAL_NVRTC="$(NVRTC_LIB)" OPENRAL_FIXTURES=tests/fixtures/detect cargo run --release -p nvmm --example nvmm_selfcheck
 	$(PY) bench/gpu/torch_eager.py
+	$(PY) -m bench.gpu.engines
 	$(PY) -m bench.gpu.end_to_end
 	$(PY) -m bench.open_vocab --device cuda --full-size
 

@@ -1,0 +1,149 @@
+"""Per-frame latency of each GPU-tier engine, NanoDet and RT-DETR (640x640 where the model allows).
+
+Engines: torch eager (``TorchOnnxGraph.eager``), torch captured (a CUDA graph on CUDA,
+``torch.compile`` with ``--compile`` on the CPU), ONNX Runtime CUDA and ONNX Runtime TensorRT
+(IoBinding on buffers allocated once, as the GPU tier runs them). The baseline, measured in the
+same run, is ONNX Runtime's plain ``session.run`` on the CPU provider; each row's ratio is
+baseline / row. Rows an engine can't run here are printed with the reason, never faked.
+
+Run: ``python -m bench.gpu.engines [--iters N] [--device cuda|cpu] [--rtdetr path.onnx]``
+(the RT-DETR default is the tiny seeded fixture, exported at 640x640).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench.common import machine, summary, table, write_json
+
+REPO = Path(__file__).resolve().parents[2]
+NANODET = REPO / "python" / "openral" / "rskills" / "nanodet-coco" / "nanodet-g-416-coco.onnx"
+RTDETR = REPO / "tests" / "fixtures" / "detect" / "rtdetr_tiny.onnx"
+
+
+def _feeds(sess: Any) -> dict[str, np.ndarray]:
+    """640x640 where the model's input size is free; a fixed-size model (the bundled NanoDet-g
+    is exported at 416x416) runs at its own size."""
+    first = sess.get_inputs()[0]
+    shape = [d if isinstance(d, int) else (1 if i == 0 else 640) for i, d in enumerate(first.shape)]
+    x = np.random.default_rng(0).random(shape, dtype=np.float32)
+    feeds = {first.name: x}
+    if len(sess.get_inputs()) > 1:
+        feeds["orig_target_sizes"] = np.array([[shape[3], shape[2]]], np.int64)
+    return feeds
+
+
+def _time(fn: Any, iters: int, sync: Any = None) -> list[float]:
+    for _ in range(3):
+        fn()
+    out = []
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        fn()
+        if sync is not None:
+            sync()
+        out.append((time.perf_counter() - t0) * 1e3)
+    return out
+
+
+def _ort_iobinding(path: Path, feeds: dict[str, np.ndarray], provider: str, device: str) -> Any:
+    import onnxruntime as ort
+    import torch
+
+    from openral.detectors.gpu import OrtIoBinding
+
+    if provider not in ort.get_available_providers():
+        raise RuntimeError(f"{provider} not in this onnxruntime ({ort.get_available_providers()})")
+    stream = torch.cuda.Stream()
+    opts = {"device_id": 0, "user_compute_stream": str(stream.cuda_stream)}
+    sess = ort.InferenceSession(str(path), providers=[(provider, opts), "CPUExecutionProvider"])
+    if sess.get_providers()[0] != provider:
+        raise RuntimeError(f"ONNX Runtime fell back to {sess.get_providers()}")
+    eng = OrtIoBinding(sess, "cuda", 0)
+    bufs = {k: torch.from_numpy(v).to(device) for k, v in feeds.items()}
+    for k, t in bufs.items():
+        eng.bind_input(k, t.data_ptr(), list(t.shape), feeds[k].dtype.type)
+    return eng.run, stream.synchronize
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--iters", type=int, default=200)
+    ap.add_argument("--device", default=None, help="cuda or cpu (default: cuda where present)")
+    ap.add_argument("--rtdetr", type=Path, default=RTDETR)
+    ap.add_argument("--compile", action="store_true", help="torch.compile the CPU captured row")
+    args = ap.parse_args()
+    import onnxruntime as ort
+
+    try:
+        import torch
+    except ImportError:
+        torch = None  # type: ignore[assignment]
+    cuda = torch is not None and torch.cuda.is_available()
+    device = args.device or ("cuda" if cuda else "cpu")
+    res: dict[str, Any] = {"machine": machine(), "device": device, "iters": args.iters, "rows": []}
+    rows = []
+    for model, path in (("nanodet", NANODET), ("rtdetr", args.rtdetr)):
+        sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        feeds = _feeds(sess)
+        model = f"{model} {feeds[sess.get_inputs()[0].name].shape[3]}px"
+        base = summary(_time(lambda s=sess, f=feeds: s.run(None, f), args.iters))
+        rows.append([model, "ORT CPU session.run (baseline)", f"{base['p50']:.2f}", "1.00", ""])
+        res["rows"].append({"model": model, "engine": "ort_cpu", **base})
+        cases: list[tuple[str, Any]] = []
+        if torch is None:
+            cases.append(("torch eager", "torch is not installed"))
+        else:
+            from openral.detectors.torch_onnx import TorchOnnxGraph
+
+            dev = "cuda:0" if device == "cuda" else "cpu"
+            shapes = {k: v.shape for k, v in feeds.items()}
+            ins = [torch.from_numpy(v).to(dev) for v in feeds.values()]
+            sync = torch.cuda.synchronize if device == "cuda" else None
+            g = TorchOnnxGraph(path, dev, input_shapes=shapes, capture="none")
+            cases.append(("torch eager", (lambda g=g, i=ins: g.eager(*i), sync)))
+            if device == "cuda":
+                gc = TorchOnnxGraph(path, dev, input_shapes=shapes, capture="cuda_graph")
+                cases.append(("torch captured (CUDA graph)", (lambda g=gc, i=ins: g(*i), sync)))
+            elif args.compile:
+                gc = TorchOnnxGraph(path, dev, input_shapes=shapes, capture="compile")
+                cases.append(("torch captured (torch.compile)", (lambda g=gc, i=ins: g(*i), sync)))
+            else:
+                cases.append(
+                    ("torch captured", "CUDA graphs need a GPU (--compile: torch.compile)")
+                )
+        for provider, label in (
+            ("CUDAExecutionProvider", "ORT CUDA (IoBinding)"),
+            ("TensorrtExecutionProvider", "ORT TensorRT (IoBinding)"),
+        ):
+            if device != "cuda":
+                cases.append((label, "needs a CUDA device"))
+                continue
+            try:
+                cases.append((label, _ort_iobinding(path, feeds, provider, "cuda:0")))
+            except Exception as e:
+                cases.append((label, f"{type(e).__name__}: {e}"))
+        for label, case in cases:
+            if isinstance(case, str):
+                rows.append([model, label, "-", "-", f"skipped: {case}"])
+                res["rows"].append({"model": model, "engine": label, "skipped": case})
+                continue
+            fn, sync = case
+            s = summary(_time(fn, args.iters, sync))
+            rows.append([model, label, f"{s['p50']:.2f}", f"{base['p50'] / s['p50']:.2f}", ""])
+            res["rows"].append({"model": model, "engine": label, **s})
+    table(
+        f"GPU-tier engines, {args.iters} frames, device {device}",
+        ["model", "engine", "p50 ms", "x baseline", "note"],
+        rows,
+    )
+    print(f"JSON: {write_json('gpu_engines', res)}")
+
+
+if __name__ == "__main__":
+    main()
