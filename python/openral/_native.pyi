@@ -80,6 +80,8 @@ class BranchStats:
 class NativeBranch:
     @property
     def name(self) -> str: ...
+    def spec(self) -> dict[str, Any]: ...
+    def same(self, other: NativeBranch) -> bool: ...
     @property
     def attached(self) -> bool: ...
     @property
@@ -90,6 +92,9 @@ class NativeBranch:
     @property
     def memory(self) -> str: ...
     def stats(self) -> BranchStats: ...
+
+def defaults() -> dict[str, dict[str, Any]]: ...
+def describe_source(source: dict[str, Any]) -> str: ...
 
 @final
 class NativeLeg:
@@ -278,11 +283,11 @@ def decode_nanodet(
     frame_w: int,
     frame_h: int,
     transform: tuple[float, float, float, float] | None = None,
-    num_classes: int = 80,
-    reg_max: int = 10,
-    strides: list[int] = ...,
-    score_threshold: float = 0.35,
-    nms_iou: float = 0.5,
+    num_classes: int | None = None,
+    reg_max: int | None = None,
+    strides: list[int] | None = None,
+    score_threshold: float | None = None,
+    nms_iou: float | None = None,
 ) -> list[_Detection]: ...
 def decode_rtdetr(
     labels: npt.NDArray[np.int64],

@@ -53,6 +53,12 @@ def default_photos_dir() -> Path:
     return Path(__file__).parent / "data" / "photos"
 
 
+#: The defaults of branch, bus and source specs, defined in Rust (``teebus``) and read here for
+#: the signatures below.
+_DEFAULTS: dict[str, dict[str, Any]] = _native.defaults()
+_BRANCH, _BUS, _SOURCE = _DEFAULTS["branch"], _DEFAULTS["bus"], _DEFAULTS["source"]
+
+
 @dataclass(frozen=True)
 class Source:
     """Where a bus reads frames from. Build one with the class methods.
@@ -68,12 +74,12 @@ class Source:
     @classmethod
     def test_pattern(
         cls,
-        width: int = 1280,
-        height: int = 720,
-        fps: float = 30,
+        width: int = _SOURCE["test_pattern_width"],
+        height: int = _SOURCE["test_pattern_height"],
+        fps: float = _SOURCE["fps"],
         *,
-        pattern: str = "smpte",
-        format: str = "RGB",
+        pattern: str = _SOURCE["pattern"],
+        format: str = _SOURCE["format"],
     ) -> Source:
         """GStreamer's live test pattern (``videotestsrc is-live=true``)."""
         return cls(
@@ -110,7 +116,7 @@ class Source:
     @classmethod
     def v4l2(
         cls,
-        device: str = "/dev/video0",
+        device: str = _SOURCE["v4l2_device"],
         *,
         width: int | None = None,
         height: int | None = None,
@@ -131,11 +137,11 @@ class Source:
     def images(
         cls,
         paths_or_dir: PathLike | Sequence[PathLike],
-        fps: float = 10,
+        fps: float = _SOURCE["images_fps"],
         *,
         width: int | None = None,
         height: int | None = None,
-        loop: bool = True,
+        loop: bool = _SOURCE["images_loop"],
     ) -> Source:
         """Still images (a folder, or a list of files and folders) played as a live stream."""
         if isinstance(paths_or_dir, str | Path):
@@ -153,9 +159,9 @@ class Source:
         path: PathLike,
         topic: str | None = None,
         loop: bool = False,
-        rate: float = 1.0,
+        rate: float = _SOURCE["mcap_rate"],
         *,
-        recorded_stamps: bool = True,
+        recorded_stamps: bool = _SOURCE["mcap_recorded_stamps"],
         start_paused: bool = False,
     ) -> Source:
         """A recording played back as a live camera: the images of one MCAP topic
@@ -180,14 +186,20 @@ class Source:
         )
 
     @classmethod
-    def appsrc(cls, width: int, height: int, fps: float = 30, format: str = "RGB") -> Source:
+    def appsrc(
+        cls,
+        width: int,
+        height: int,
+        fps: float = _SOURCE["fps"],
+        format: str = _SOURCE["format"],
+    ) -> Source:
         """Frames pushed from Python with :meth:`CameraBus.push` (simulation, replay)."""
         return cls(
             "appsrc", {"width": width, "height": height, "fps": float(fps), "format": format}
         )
 
     @classmethod
-    def default(cls, fps: float = 2) -> Source:
+    def default(cls, fps: float = _SOURCE["default_fps"]) -> Source:
         """The embedded default: bundled real photos played as a live camera."""
         return cls.images(default_photos_dir(), fps=fps)
 
@@ -199,18 +211,20 @@ class Source:
         if text in ("", "default"):
             return cls.default()
         if text.startswith("test"):
-            spec = text.partition(":")[2] or "1280x720@30"
+            spec = text.partition(":")[2]
+            if not spec:
+                return cls.test_pattern()
             size, _, fps = spec.partition("@")
             w, _, h = size.partition("x")
             try:
-                return cls.test_pattern(int(w), int(h), float(fps or 30))
+                return cls.test_pattern(int(w), int(h), float(fps or _SOURCE["fps"]))
             except ValueError:
                 raise SpecError(f"source '{text}': expected test:WIDTHxHEIGHT@FPS") from None
         if text.startswith("v4l2:"):
             return cls.v4l2(text.removeprefix("v4l2:"))
         if text.startswith("images:"):
             where, _, fps = text.removeprefix("images:").partition("@")
-            return cls.images(where, fps=float(fps or 10))
+            return cls.images(where, fps=float(fps or _SOURCE["images_fps"]))
         if "://" in text:
             return cls.uri(text)
         path, _, topic = text.partition("#")
@@ -221,21 +235,8 @@ class Source:
         return cls.file(text)
 
     def describe(self) -> str:
-        """A short human description."""
-        p = self.params
-        if self.kind == "test_pattern":
-            return f"test pattern {p['width']}x{p['height']}@{p['fps']:g}"
-        if self.kind == "images":
-            return f"images {', '.join(p['paths'])} @{p['fps']:g} fps"
-        if self.kind == "file":
-            return f"file {p['path']}"
-        if self.kind == "uri":
-            return str(p["uri"])
-        if self.kind == "v4l2":
-            return f"v4l2 {p['device']}"
-        if self.kind == "mcap":
-            return f"recording {p['path']} {p['topic'] or '(first image topic)'} x{p['rate']:g}"
-        return f"appsrc {p['width']}x{p['height']} {p['format']}"
+        """A short human description (the bus's own, from Rust)."""
+        return _native.describe_source(self._native_dict())
 
     def _native_dict(self) -> dict[str, Any]:
         return {"kind": self.kind, **self.params}
@@ -264,13 +265,13 @@ class BranchSpec:
     """
 
     name: str
-    format: str = "RGB"
-    width: int | None = None
-    height: int | None = None
-    max_fps: float | None = None
-    queue_depth: int = 2
-    resize: Literal["stretch", "letterbox"] = "stretch"
-    memory: Literal["system", "cuda"] = "system"
+    format: str = _BRANCH["format"]
+    width: int | None = _BRANCH["width"]
+    height: int | None = _BRANCH["height"]
+    max_fps: float | None = _BRANCH["max_fps"]
+    queue_depth: int = _BRANCH["queue_depth"]
+    resize: Literal["stretch", "letterbox"] = _BRANCH["resize"]
+    memory: Literal["system", "cuda"] = _BRANCH["memory"]
     jpeg_quality: int | None = None
 
 
@@ -390,6 +391,13 @@ class Branch:
         self._native = native
         self.spec = spec
 
+    def __eq__(self, other: object) -> bool:
+        # Handles of one attachment are equal (the bus hands out new ones from branches()).
+        return isinstance(other, Branch) and self._native.same(other._native)
+
+    def __hash__(self) -> int:
+        return hash(self.name)
+
     @property
     def name(self) -> str:
         """The branch's name."""
@@ -478,14 +486,14 @@ class CameraBus(Started):
     def __init__(
         self,
         source: Source,
-        sensor_id: str = "cam0",
+        sensor_id: str = _BUS["sensor_id"],
         *,
-        policy_format: str = "RGB",
-        observability_fps: float | None = 10.0,
-        reconnect: bool | None = None,
-        start_timeout: float = 10.0,
-        memory: Literal["system", "cuda"] = "system",
-        device_format: str = "RGBA",
+        policy_format: str = _BUS["policy_format"],
+        observability_fps: float | None = _BUS["observability_fps"],
+        reconnect: bool | None = _BUS["reconnect"],
+        start_timeout: float = _BUS["start_timeout"],
+        memory: Literal["system", "cuda"] = _BUS["memory"],
+        device_format: str = _BUS["device_format"],
         cuda_device: int | None = None,
     ):
         self.source = source
@@ -501,8 +509,6 @@ class CameraBus(Started):
             device_format,
             cuda_device,
         )
-        self._branches: dict[str, Branch] = {}
-        self._lock = threading.Lock()
         self.policy = Leg(self._native.policy)
         self.observability = Leg(self._native.observability)
 
@@ -573,8 +579,6 @@ class CameraBus(Started):
     def stop(self) -> None:
         """Stops the pipeline and detaches every branch. Idempotent."""
         self._native.stop()
-        with self._lock:
-            self._branches.clear()
 
     def pause(self) -> None:
         """Pauses the pipeline."""
@@ -593,23 +597,16 @@ class CameraBus(Started):
             spec.memory,
             spec.jpeg_quality,
         )
-        b = Branch(native, spec)
-        with self._lock:
-            self._branches[b.name] = b
-        return b
+        return Branch(native, spec)
 
     def detach(self, branch: Branch) -> None:
         """Detaches a branch; detaching it again raises :class:`openral.BranchNotAttached`."""
         self._native.detach(branch._native)
-        with self._lock:
-            if self._branches.get(branch.name) is branch:
-                del self._branches[branch.name]
 
     def branches(self) -> list[Branch]:
         """The branches attached now."""
-        live = {b.name for b in self._native.branches()}
-        with self._lock:
-            return [b for n, b in sorted(self._branches.items()) if n in live]
+        natives = sorted(self._native.branches(), key=lambda n: n.name)
+        return [Branch(n, BranchSpec(**n.spec())) for n in natives]
 
     def push(self, frame: Any, capture_ns: int | None = None) -> None:
         """Pushes an HxWxC uint8 array into an ``appsrc`` source (FrameError if it doesn't fit)."""

@@ -14,12 +14,14 @@ fi
 bash .gpu/probe.sh > $OUT/probe.txt 2>&1; grep -E "torch|ort|tf |pytest|upload|nv12|ncu:|nsys:" $OUT/probe.txt
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
 COLUMNS=140 timeout 40 python3 -m openral doctor > $OUT/doctor.txt 2>&1; grep -E "^(CUDA|NVRTC|GStreamer CUDA|ONNX|torch)|nanodet|cuda  " $OUT/doctor.txt
-el "pytest tests/test_gpu.py"
-timeout $(left 120) python3 -m pytest tests/test_gpu.py -v -rs -s -p no:cacheprovider > $OUT/pytest-gpu.txt 2>&1; echo "rc=$?"; grep -E "PASSED|FAILED|ERROR|SKIPPED|Error:|assert |passed|failed|memcpy|copies" $OUT/pytest-gpu.txt | head -50
+el "pytest tests/test_gpu.py tests/test_torch_engine.py"
+timeout $(left 150) python3 -m pytest tests/test_gpu.py tests/test_torch_engine.py -v -rs -s -p no:cacheprovider > $OUT/pytest-gpu.txt 2>&1; echo "rc=$?"; grep -E "PASSED|FAILED|ERROR|SKIPPED|Error:|assert |passed|failed|memcpy|copies" $OUT/pytest-gpu.txt | head -50
 el "nvmm"
 (cd .gpu/nvmm && export OPENRAL_FIXTURES=$(cd ../../tests/fixtures/detect && pwd) && \
  timeout $(left 30) ./gpu --test-threads=1 > $OUT/test-gpu.txt 2>&1; echo "gpu tests rc=$?"; tail -3 $OUT/test-gpu.txt; \
  timeout $(left 40) ./nvmm_selfcheck --json $OUT/nvmm_selfcheck.json > $OUT/selfcheck.txt 2>&1; echo "selfcheck rc=$?"; grep -vE "^(astronaut|coffee|grace_hopper) " $OUT/selfcheck.txt | tail -20; echo "FAIL rows: $(grep -c FAIL $OUT/selfcheck.txt)")
+el "bench engines (torch eager / captured, ORT where it has CUDA)"
+timeout $(left 90) python3 -m bench.gpu.engines > $OUT/engines.txt 2>&1; echo "rc=$?"; tail -14 $OUT/engines.txt
 el "bench end to end"
 timeout $(left 100) python3 -m bench.gpu.end_to_end --frames ${E2E_FRAMES:-3000} --copy-frames ${COPY_FRAMES:-600} > $OUT/end_to_end.txt 2>&1; echo "rc=$?"; tail -16 $OUT/end_to_end.txt
 el "teebus cuda tests"

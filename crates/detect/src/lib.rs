@@ -15,10 +15,15 @@
 //! | module | what |
 //! | --- | --- |
 //! | [`runtime`] | load libonnxruntime once ([`runtime::init`]), version + provider report |
-//! | [`preprocess`] | [`ImageView`] → normalised NCHW fp32 (stretch or letterbox, bilinear) |
+//! | [`mod@preprocess`] | [`ImageView`] → normalised NCHW fp32 (stretch or letterbox, bilinear) |
 //! | [`decode`] | [`decode_nanodet`] (DFL + per-class NMS), [`decode_rtdetr`] (deploy format) |
 //! | [`session`] | [`OnnxDetector`]: load, validate, `detect`, `run_raw` |
 //! | [`runner`] | [`DetectorRunner`]: a detector on a camera-bus branch, on its own thread |
+//!
+//! Frames are described by the bus's own types: [`PixelFormat`] and [`Resize`] are
+//! `teebus`'s (re-exported); preprocessing reads the packed 8-bit colour formats and refuses
+//! the others with [`Error::BadFrame`]. [`RunnerStats`] has the field names of Python's
+//! `openral.detectors.RunnerStats`.
 //!
 //! ## Preprocess and decode (no runtime needed)
 //! ```

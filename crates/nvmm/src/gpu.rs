@@ -183,6 +183,29 @@ impl Gpu {
         self.ctx.cu_ctx() as u64
     }
 
+    /// What a camera bus needs to share this GPU's primary context with GStreamer's CUDA
+    /// elements (`PipelineOptions::cuda`).
+    pub fn cuda_share(&self) -> teebus::CudaShare {
+        teebus::CudaShare {
+            context: self.cu_context(),
+            device: self.ordinal as i32,
+        }
+    }
+
+    /// The GPU a camera bus of `memory` shares its context with: `device`, or device 0 for a
+    /// CUDA bus that names none; `None` for a system-memory bus that names none. The bus keeps
+    /// the returned `Gpu` (its primary context retained) while it and its CUDA frames live.
+    ///
+    /// # Errors
+    /// As [`Gpu::open`].
+    pub fn for_bus(memory: teebus::Memory, device: Option<usize>) -> Result<Option<Gpu>> {
+        let device = match (memory, device) {
+            (teebus::Memory::Cuda, None) => Some(0),
+            (_, d) => d,
+        };
+        device.map(Gpu::open).transpose()
+    }
+
     /// cudarc's handle on the context, for callers that use cudarc themselves.
     pub fn cuda_context(&self) -> &Arc<CudaContext> {
         &self.ctx

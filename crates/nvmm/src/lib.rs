@@ -15,12 +15,20 @@
 //! * **Nothing CUDA at build time.** `libcuda.so.1` is loaded by [`Gpu::open`]
 //!   ([`Error::NoDriver`] where absent) and `libnvrtc.so.13` by [`nvrtc`] (PyPI's
 //!   `nvidia-cuda-nvrtc`, a CUDA toolkit, or `OPENRAL_NVRTC`). No nvcc, no CUDA headers.
-//! * **One context**: the device's primary context, shared with torch and ONNX Runtime.
+//! * **One context**: the device's primary context, shared with torch and ONNX Runtime;
+//!   [`Gpu::for_bus`] picks the one a camera bus shares (device 0 for a CUDA bus by default)
+//!   and [`Gpu::cuda_share`] hands it to `teebus`.
+//! * **The bus's types**: [`PixelFormat`] and [`Resize`] are `teebus`'s; the kernel reads
+//!   [`KERNEL_FORMATS`] and refuses the rest with [`Error::Unsupported`];
+//!   [`GpuSurface::from_cuda_frame`] describes a bus frame in CUDA memory.
+//! * **Modules**: [`gpu`] (the device, streams, the [`Preprocessor`]), [`tensor`] (device memory
+//!   we own, [`DeviceTensor`]: a tensor handed out stays valid while held, the next run writes
+//!   another buffer), [`dlpack`], [`kernel`], [`nvrtc`], [`nvbufsurface`], [`mod@reference`].
 //! * **One kernel** ([`kernel::KERNEL_SOURCE`]): bilinear resize (stretch or letterbox) from
 //!   RGB, BGR, RGBA, BGRA, RGBx, BGRx or NV12 (BT.601 limited range), channel order,
 //!   `(v * scale - mean) / std`, HWC→CHW, fp32 or fp16 — compiled at run time for the device's
 //!   compute capability, cached per architecture.
-//! * **Checked everywhere**: [`reference`] does the same arithmetic on the CPU and agrees bit
+//! * **Checked everywhere**: [`mod@reference`] does the same arithmetic on the CPU and agrees bit
 //!   for bit with the CPU tier's preprocessing (`detect::preprocess`) on packed frames; the
 //!   GPU tests compare the kernel against it where a GPU exists, and NVRTC compilation is
 //!   tested without one.
@@ -65,6 +73,7 @@
 
 pub mod dlpack;
 mod error;
+mod frame;
 pub mod gpu;
 pub mod kernel;
 pub mod nvbufsurface;
@@ -76,6 +85,7 @@ pub mod tensor;
 
 pub use dlpack::DlPack;
 pub use error::{Error, Result};
+pub use frame::DeviceFrame;
 pub use gpu::{
     devices, driver_present, DeviceInfo, DeviceTensor, Gpu, KernelBuild, Preprocessor, Stream,
     MAX_OUTPUTS,

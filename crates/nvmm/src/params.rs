@@ -18,6 +18,20 @@ pub enum DType {
 }
 
 impl DType {
+    /// Parses `float32`/`fp32` or `float16`/`fp16`.
+    ///
+    /// # Errors
+    /// [`Error::Unsupported`] naming the value and the choices.
+    pub fn parse(name: &str) -> Result<DType> {
+        match name {
+            "float32" | "fp32" => Ok(DType::F32),
+            "float16" | "fp16" => Ok(DType::F16),
+            other => Err(Error::Unsupported(format!(
+                "dtype '{other}' is invalid (float32 or float16)"
+            ))),
+        }
+    }
+
     /// Bytes per element.
     pub fn size(self) -> usize {
         match self {

@@ -48,7 +48,7 @@ pub(crate) fn kernel_code(format: PixelFormat) -> Result<i32> {
 /// Bytes per pixel of plane 0 of a format the kernel reads (3, 4, or 1 for NV12's luma).
 ///
 /// # Errors
-/// As [`kernel_code`].
+/// [`Error::Unsupported`] for a format the kernel does not read.
 pub fn bytes_per_pixel(format: PixelFormat) -> Result<usize> {
     kernel_code(format)?;
     Ok(plane_size(format, 0, 1, 1).0)

@@ -3,7 +3,6 @@
 use crate::errors;
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
-use std::sync::Arc;
 use teebus::{BranchSpec, CameraPipeline, PipelineOptions, Resize};
 
 use crate::convert::{dim, format, interruptible, source_from_dict, timeout, AnyInt};
@@ -79,6 +78,25 @@ impl NativeBranch {
     fn name(&self) -> &str {
         self.inner.name()
     }
+    /// The spec it was attached with, as the keyword arguments of Python's `BranchSpec`.
+    fn spec<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let s = self.inner.spec();
+        let d = PyDict::new(py);
+        d.set_item("name", &s.name)?;
+        d.set_item("format", s.format.as_str())?;
+        d.set_item("width", s.width)?;
+        d.set_item("height", s.height)?;
+        d.set_item("max_fps", s.max_fps)?;
+        d.set_item("queue_depth", s.queue_depth)?;
+        d.set_item("resize", s.resize.as_str())?;
+        d.set_item("memory", s.memory.as_str())?;
+        d.set_item("jpeg_quality", s.jpeg_quality)?;
+        Ok(d)
+    }
+    /// Whether `other` is a handle of this same attachment.
+    fn same(&self, other: &NativeBranch) -> bool {
+        self.inner.same(&other.inner)
+    }
     #[getter]
     fn attached(&self) -> bool {
         self.inner.is_attached()
@@ -104,8 +122,7 @@ impl NativeBranch {
             let b = &self.inner;
             let f = interruptible(py, self::timeout(timeout)?, |t| b.pull_cuda(t))?;
             Ok(f.map(|f| crate::gpu::CudaFrame {
-                inner: Arc::new(f),
-                _gpu: self.gpu.clone(),
+                frame: nvmm::DeviceFrame::new(f, self.gpu.clone()),
             }))
         })
     }
@@ -220,14 +237,9 @@ impl NativeBus {
         crate::errors::guard(|| {
             let spec = source_from_dict(source)?;
             let memory = teebus::Memory::parse(memory).map_err(errors::bus)?;
-            let cuda_device = match (memory, cuda_device) {
-                (teebus::Memory::Cuda, None) => Some(0),
-                (_, d) => d,
-            };
-            let gpu = match cuda_device {
-                Some(d) => Some(py.detach(|| nvmm::Gpu::open(d)).map_err(errors::gpu)?),
-                None => None,
-            };
+            let gpu = py
+                .detach(|| nvmm::Gpu::for_bus(memory, cuda_device))
+                .map_err(errors::gpu)?;
             let opts = PipelineOptions {
                 sensor_id,
                 policy_format: format(policy_format)?,
@@ -237,10 +249,7 @@ impl NativeBus {
                     .map_err(errors::bus)?,
                 memory,
                 device_format: format(device_format)?,
-                cuda: gpu.as_ref().map(|g| teebus::CudaShare {
-                    context: g.cu_context(),
-                    device: g.ordinal() as i32,
-                }),
+                cuda: gpu.as_ref().map(nvmm::Gpu::cuda_share),
                 ..PipelineOptions::default()
             };
             let inner = py

@@ -100,17 +100,15 @@ pub(crate) fn source_from_dict(d: &Bound<'_, PyDict>) -> PyResult<SourceSpec> {
             width: need_dim("width", get(d, "width")?)?,
             height: need_dim("height", get(d, "height")?)?,
             fps: need(d, "fps")?,
-            pattern: get(d, "pattern")?.unwrap_or_else(|| "smpte".to_string()),
-            format: format(&get::<String>(d, "format")?.unwrap_or_else(|| "RGB".into()))?,
+            pattern: need(d, "pattern")?,
+            format: format(&need::<String>(d, "format")?)?,
         },
-        "file" => SourceSpec::file(
-            need::<PathBuf>(d, "path")?,
-            get(d, "loop")?.unwrap_or(false),
-        )
-        .map_err(errors::bus)?,
+        "file" => {
+            SourceSpec::file(need::<PathBuf>(d, "path")?, need(d, "loop")?).map_err(errors::bus)?
+        }
         "uri" => SourceSpec::Uri {
             uri: need(d, "uri")?,
-            looping: get(d, "loop")?.unwrap_or(false),
+            looping: need(d, "loop")?,
             live: get(d, "live")?,
         },
         "v4l2" => SourceSpec::V4l2 {
@@ -125,7 +123,7 @@ pub(crate) fn source_from_dict(d: &Bound<'_, PyDict>) -> PyResult<SourceSpec> {
             fps: need(d, "fps")?,
             width: dim("width", get(d, "width")?)?,
             height: dim("height", get(d, "height")?)?,
-            looping: get(d, "loop")?.unwrap_or(true),
+            looping: need(d, "loop")?,
         },
         "mcap" => SourceSpec::Mcap {
             path: need(d, "path")?,
@@ -133,13 +131,13 @@ pub(crate) fn source_from_dict(d: &Bound<'_, PyDict>) -> PyResult<SourceSpec> {
             looping: need(d, "loop")?,
             rate: need(d, "rate")?,
             recorded_stamps: need(d, "recorded_stamps")?,
-            start_paused: get(d, "start_paused")?.unwrap_or(false),
+            start_paused: need(d, "start_paused")?,
         },
         "appsrc" => SourceSpec::AppSrc {
             width: need_dim("width", get(d, "width")?)?,
             height: need_dim("height", get(d, "height")?)?,
             fps: need(d, "fps")?,
-            format: format(&get::<String>(d, "format")?.unwrap_or_else(|| "RGB".into()))?,
+            format: format(&need::<String>(d, "format")?)?,
         },
         other => {
             return Err(errors::bus(teebus::Error::Spec(format!(
@@ -148,4 +146,54 @@ pub(crate) fn source_from_dict(d: &Bound<'_, PyDict>) -> PyResult<SourceSpec> {
         }
     };
     Ok(spec)
+}
+
+/// The defaults of the specs Python builds (`teebus::defaults`, `BranchSpec::new`,
+/// `PipelineOptions::default`), for the Python API's signatures: `{"branch": {...}, "bus":
+/// {...}, "source": {...}}`.
+#[pyfunction]
+pub fn defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
+    use teebus::defaults::{source as src, BRANCH_FORMAT};
+    let b = teebus::BranchSpec::new("", BRANCH_FORMAT);
+    let branch = PyDict::new(py);
+    branch.set_item("format", b.format.as_str())?;
+    branch.set_item("width", b.width)?;
+    branch.set_item("height", b.height)?;
+    branch.set_item("max_fps", b.max_fps)?;
+    branch.set_item("queue_depth", b.queue_depth)?;
+    branch.set_item("resize", b.resize.as_str())?;
+    branch.set_item("memory", b.memory.as_str())?;
+    branch.set_item("jpeg_quality", b.jpeg_quality)?;
+    let o = teebus::PipelineOptions::default();
+    let bus = PyDict::new(py);
+    bus.set_item("sensor_id", o.sensor_id)?;
+    bus.set_item("policy_format", o.policy_format.as_str())?;
+    bus.set_item("observability_fps", o.observability_fps)?;
+    bus.set_item("reconnect", o.reconnect)?;
+    bus.set_item("start_timeout", o.start_timeout.as_secs_f64())?;
+    bus.set_item("memory", o.memory.as_str())?;
+    bus.set_item("device_format", o.device_format.as_str())?;
+    let source = PyDict::new(py);
+    source.set_item("test_pattern_width", src::TEST_PATTERN_SIZE.0)?;
+    source.set_item("test_pattern_height", src::TEST_PATTERN_SIZE.1)?;
+    source.set_item("fps", src::FPS)?;
+    source.set_item("pattern", src::TEST_PATTERN)?;
+    source.set_item("format", src::FORMAT.as_str())?;
+    source.set_item("v4l2_device", src::V4L2_DEVICE)?;
+    source.set_item("images_fps", src::IMAGES_FPS)?;
+    source.set_item("images_loop", src::IMAGES_LOOP)?;
+    source.set_item("default_fps", src::DEFAULT_SOURCE_FPS)?;
+    source.set_item("mcap_rate", src::MCAP_RATE)?;
+    source.set_item("mcap_recorded_stamps", src::MCAP_RECORDED_STAMPS)?;
+    let all = PyDict::new(py);
+    all.set_item("branch", branch)?;
+    all.set_item("bus", bus)?;
+    all.set_item("source", source)?;
+    Ok(all)
+}
+
+/// The description of a source dict (`SourceSpec::describe`), checked as a bus would check it.
+#[pyfunction]
+pub fn describe_source(source: &Bound<'_, PyDict>) -> PyResult<String> {
+    crate::errors::guard(|| Ok(source_from_dict(source)?.describe()))
 }

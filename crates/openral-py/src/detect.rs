@@ -291,8 +291,9 @@ fn preprocess_transform(
 }
 
 /// NanoDet outputs (float32 arrays, any order: matched by shape) → detections in frame pixels.
+/// Head parameters not given are `detect::NanoDetParams::coco_416`'s.
 #[pyfunction]
-#[pyo3(signature = (outputs, input_w, input_h, frame_w, frame_h, transform=None, num_classes=80, reg_max=10, strides=vec![8, 16, 32], score_threshold=0.35, nms_iou=0.5))]
+#[pyo3(signature = (outputs, input_w, input_h, frame_w, frame_h, transform=None, num_classes=None, reg_max=None, strides=None, score_threshold=None, nms_iou=None))]
 #[allow(clippy::too_many_arguments)] // mirrors the Python signature
 fn decode_nanodet(
     py: Python<'_>,
@@ -302,21 +303,22 @@ fn decode_nanodet(
     frame_w: usize,
     frame_h: usize,
     transform: Option<(f32, f32, f32, f32)>,
-    num_classes: usize,
-    reg_max: usize,
-    strides: Vec<usize>,
-    score_threshold: f32,
-    nms_iou: f32,
+    num_classes: Option<usize>,
+    reg_max: Option<usize>,
+    strides: Option<Vec<usize>>,
+    score_threshold: Option<f32>,
+    nms_iou: Option<f32>,
 ) -> PyResult<Vec<PyDetection>> {
     crate::errors::guard(|| {
+        let d = det::NanoDetParams::coco_416();
         let params = det::NanoDetParams {
             input_width: input_w,
             input_height: input_h,
-            strides,
-            num_classes,
-            reg_max,
-            score_threshold,
-            nms_iou,
+            strides: strides.unwrap_or(d.strides),
+            num_classes: num_classes.unwrap_or(d.num_classes),
+            reg_max: reg_max.unwrap_or(d.reg_max),
+            score_threshold: score_threshold.unwrap_or(d.score_threshold),
+            nms_iou: nms_iou.unwrap_or(d.nms_iou),
         };
         let arrays = outputs
             .iter()

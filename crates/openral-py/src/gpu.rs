@@ -2,7 +2,7 @@
 //! kernel and its device tensor (DLPack). Conversion of `nvmm` / `teebus` types only.
 
 use std::ffi::{c_void, CStr};
-use std::sync::{Arc, Mutex};
+use std::sync::Mutex;
 
 use crate::errors;
 use numpy::{PyArrayMethods, PyUntypedArrayMethods};
@@ -89,9 +89,13 @@ pub fn cuda_driver_present() -> bool {
 /// from it) lives. `planes` gives each plane's device pointer and pitch.
 #[pyclass(module = "openral._native", frozen)]
 pub struct CudaFrame {
-    pub(crate) inner: Arc<teebus::CudaFrame>,
-    /// Keeps the device's primary context retained while the frame's memory is mapped.
-    pub(crate) _gpu: Option<nvmm::Gpu>,
+    pub(crate) frame: nvmm::DeviceFrame,
+}
+
+impl CudaFrame {
+    fn inner(&self) -> &teebus::CudaFrame {
+        self.frame.frame()
+    }
 }
 
 #[pymethods]
@@ -99,56 +103,56 @@ impl CudaFrame {
     /// Per-source sequence number.
     #[getter]
     fn seq(&self) -> u64 {
-        self.inner.seq
+        self.inner().seq
     }
     /// Presentation timestamp in ns, if any.
     #[getter]
     fn pts_ns(&self) -> Option<u64> {
-        self.inner.pts_ns
+        self.inner().pts_ns
     }
     /// Capture time, ns since the Unix epoch.
     #[getter]
     fn capture_ns(&self) -> u64 {
-        self.inner.capture_ns
+        self.inner().capture_ns
     }
     #[getter]
     fn width(&self) -> u32 {
-        self.inner.width
+        self.inner().width
     }
     #[getter]
     fn height(&self) -> u32 {
-        self.inner.height
+        self.inner().height
     }
     /// Pixel format name.
     #[getter]
     fn format(&self) -> &'static str {
-        self.inner.format.as_str()
+        self.inner().format.as_str()
     }
     /// CUDA device ordinal.
     #[getter]
     fn device(&self) -> i32 {
-        self.inner.device
+        self.inner().device
     }
     #[getter]
     fn sensor_id(&self) -> &str {
-        &self.inner.sensor_id
+        &self.inner().sensor_id
     }
     /// `[(device_ptr, pitch), ...]`, one per plane.
     #[getter]
     fn planes(&self) -> Vec<(u64, usize)> {
-        (0..self.inner.n_planes())
-            .map(|i| (self.inner.plane_ptr(i), self.inner.pitch(i)))
+        (0..self.inner().n_planes())
+            .map(|i| (self.inner().plane_ptr(i), self.inner().pitch(i)))
             .collect()
     }
     fn __repr__(&self) -> String {
         format!(
             "CudaFrame(seq={}, {}x{} {}, device={}, planes={})",
-            self.inner.seq,
-            self.inner.width,
-            self.inner.height,
-            self.inner.format.as_str(),
-            self.inner.device,
-            self.inner.n_planes()
+            self.inner().seq,
+            self.inner().width,
+            self.inner().height,
+            self.inner().format.as_str(),
+            self.inner().device,
+            self.inner().n_planes()
         )
     }
 }
@@ -382,15 +386,7 @@ impl GpuPreprocessor {
                 resize,
                 pad_value,
             )?;
-            let dtype = match dtype {
-                "float32" | "fp32" => nvmm::DType::F32,
-                "float16" | "fp16" => nvmm::DType::F16,
-                other => {
-                    return Err(errors::gpu(nvmm::Error::Unsupported(format!(
-                        "dtype '{other}' is invalid (float32 or float16)"
-                    ))))
-                }
-            };
+            let dtype = nvmm::DType::parse(dtype).map_err(errors::gpu)?;
             let params = nvmm::PreprocessParams::from_config(&cfg, dtype);
             let (gpu, pre) = py
                 .detach(|| {
@@ -453,11 +449,11 @@ impl GpuPreprocessor {
     ) -> PyResult<DeviceTensor> {
         crate::errors::guard(|| {
             let stream = stream_arg(stream)?;
-            let f = frame.get().inner.clone();
+            let f = frame.get().frame.clone();
             let tensor = py
                 .detach(|| {
                     // SAFETY: the frame stays mapped while the returned tensor holds it.
-                    let surface = unsafe { nvmm::GpuSurface::from_cuda_frame(&f) }?;
+                    let surface = unsafe { f.surface() }?;
                     let mut pre = self
                         .inner
                         .lock()

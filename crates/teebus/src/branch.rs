@@ -210,6 +210,11 @@ impl Branch {
         &self.inner.spec
     }
 
+    /// Whether `other` is a handle of this same attachment (not merely of the same name).
+    pub fn same(&self, other: &Branch) -> bool {
+        Arc::ptr_eq(&self.inner, &other.inner)
+    }
+
     /// Whether it is still attached.
     pub fn is_attached(&self) -> bool {
         self.inner.attached.load(Ordering::Acquire)
@@ -301,10 +306,6 @@ impl Branch {
     /// Whether the branch has seen end of stream.
     pub fn is_eos(&self) -> bool {
         self.inner.appsink.is_eos()
-    }
-
-    pub(crate) fn same(&self, other: &Branch) -> bool {
-        Arc::ptr_eq(&self.inner, &other.inner)
     }
 }
 

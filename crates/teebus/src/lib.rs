@@ -86,6 +86,7 @@
 mod branch;
 mod busloop;
 pub mod cuda;
+pub mod defaults;
 mod element;
 mod error;
 mod events;

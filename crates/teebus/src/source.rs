@@ -361,7 +361,10 @@ impl SourceSpec {
             } => format!("test pattern {pattern} {width}x{height}@{fps} {format}"),
             SourceSpec::Uri { uri, .. } => uri.clone(),
             SourceSpec::V4l2 { device, .. } => format!("v4l2 {device}"),
-            SourceSpec::Images { paths, fps, .. } => format!("{} image(s) @{fps}", paths.len()),
+            SourceSpec::Images { paths, fps, .. } => match paths.first().and_then(|p| p.parent()) {
+                Some(dir) => format!("{} image(s) in {} @{fps} fps", paths.len(), dir.display()),
+                None => format!("{} image(s) @{fps} fps", paths.len()),
+            },
             SourceSpec::Mcap {
                 path, topic, rate, ..
             } => format!(
