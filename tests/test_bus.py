@@ -19,6 +19,7 @@ import pytest
 
 import openral
 from helpers import wait_for
+from openral import _native
 from openral.bus import BranchSpec, CameraBus, Source, default_photos_dir
 
 
@@ -59,10 +60,35 @@ def test_contract_of_the_issue_example():
         st = b.stats()
         assert st.received >= 1 and st.delivered == 1 and st.dropped >= 0
         assert [x.name for x in bus.branches()] == ["det"]
+        # The bus's own list (no registry in Python): the same attachment, the same spec.
+        (listed,) = bus.branches()
+        assert listed == b and listed.spec == b.spec and hash(listed) == hash(b)
         bus.detach(b)
         with pytest.raises(openral.BranchNotAttached):
             bus.detach(b)
         assert bus.branches() == []
+
+
+def test_a_spec_comes_back_as_the_bus_holds_it(live60: CameraBus):
+    """Names canonical, Rust's defaults filled in (one definition: teebus's); a second
+    attachment of the same name is another branch, not equal to the first."""
+    b = live60.attach(BranchSpec("spec-rt", format="bgrx", jpeg_quality=None))
+    try:
+        assert b.spec == BranchSpec("spec-rt", format="BGRx")
+        assert (
+            b.spec.queue_depth
+            == BranchSpec("x").queue_depth
+            == _native.defaults()["branch"]["queue_depth"]
+        )
+        assert live60.branches()[0].spec == b.spec
+        assert "test pattern" in live60.source_description
+    finally:
+        live60.detach(b)
+    again = live60.attach(BranchSpec("spec-rt"))
+    try:
+        assert again != b and again == live60.branches()[0]
+    finally:
+        live60.detach(again)
 
 
 def test_thousand_attach_detach_cycles_zero_gaps_no_leaks(live60: CameraBus):
@@ -574,7 +600,6 @@ def test_errors_carry_a_code_from_python_and_from_rust():
 
 
 def test_every_core_error_variant_has_its_class_and_a_distinct_code():
-    from openral import _native
     from openral import errors as E
 
     gpu = ("NoDriver", "NvrtcMissing", "Compile", "Cuda", "BadSurface", "Unsupported")

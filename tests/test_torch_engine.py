@@ -14,6 +14,7 @@ Needs torch and onnx (``make test-hf``); skips with the reason without them.
 from __future__ import annotations
 
 import warnings
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -330,6 +331,14 @@ def test_the_captured_run_equals_the_eager_one() -> None:
     """``torch.compile`` traces the whole plan as one graph (``fullgraph``: no Python loop over
     nodes left per frame) and gives the eager operators' numbers; on a CUDA device the default
     capture is a CUDA graph (tests/test_gpu.py)."""
+    import shutil
+    import sysconfig
+
+    # Inductor compiles C++ against the interpreter's headers on the CPU.
+    if not (Path(sysconfig.get_paths()["include"]) / "Python.h").exists() or not shutil.which(
+        "g++"
+    ):
+        pytest.skip("torch.compile on the CPU needs Python.h and g++ (python3-dev, g++)")
     rng = np.random.default_rng(3)
     w = helper.make_tensor(
         "w", TensorProto.FLOAT, [4, 3, 3, 3], rng.standard_normal(108).astype(np.float32).tolist()

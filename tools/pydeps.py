@@ -26,6 +26,8 @@ if unknown:
     )
 if len([e for e in wanted if e in RUNTIMES]) > 1:
     sys.exit("pydeps: the cpu and gpu extras are alternatives (one onnxruntime folder); name one")
+if "tensorrt" in wanted and "gpu" not in wanted:
+    sys.exit("pydeps: the tensorrt extra is the GPU runtime's TensorRT provider; name gpu with it")
 reqs = list(project["dependencies"])
 for extra in wanted:
     reqs += extras[extra]

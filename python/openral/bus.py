@@ -29,6 +29,7 @@ from openral.errors import BranchNotAttached, SpecError
 from openral.lifecycle import Started, Stops
 
 __all__ = [
+    "DEFAULT_JPEG_QUALITY",
     "Branch",
     "BranchSpec",
     "BranchStats",
@@ -57,6 +58,8 @@ def default_photos_dir() -> Path:
 #: the signatures below.
 _DEFAULTS: dict[str, dict[str, Any]] = _native.defaults()
 _BRANCH, _BUS, _SOURCE = _DEFAULTS["branch"], _DEFAULTS["bus"], _DEFAULTS["source"]
+#: The quality a JPEG branch encodes at unless its spec says otherwise (teebus's).
+DEFAULT_JPEG_QUALITY: int = _BRANCH["jpeg_quality"]
 
 
 @dataclass(frozen=True)
@@ -235,7 +238,12 @@ class Source:
         return cls.file(text)
 
     def describe(self) -> str:
-        """A short human description (the bus's own, from Rust)."""
+        """A short human description, the bus's own (from Rust); a bus describes its source
+        with :attr:`CameraBus.source_description`.
+
+        Raises:
+            SpecError: the source is not one a bus would take (e.g. a file that is not there).
+        """
         return _native.describe_source(self._native_dict())
 
     def _native_dict(self) -> dict[str, Any]:
@@ -261,7 +269,8 @@ class BranchSpec:
             ``cuda`` branch shares the bus's device frame (its ``device_format``, source size;
             the GPU resizes); on a system-memory bus it uploads once in its own branch (needs
             ``cuda_device``).
-        jpeg_quality: JPEG quality (1..100) of a ``JPEG`` branch; ``None``: the bus's default.
+        jpeg_quality: JPEG quality (1..100) of a ``JPEG`` branch (:data:`DEFAULT_JPEG_QUALITY`
+            unless given; ``None`` means the same).
     """
 
     name: str
@@ -272,7 +281,7 @@ class BranchSpec:
     queue_depth: int = _BRANCH["queue_depth"]
     resize: Literal["stretch", "letterbox"] = _BRANCH["resize"]
     memory: Literal["system", "cuda"] = _BRANCH["memory"]
-    jpeg_quality: int | None = None
+    jpeg_quality: int | None = DEFAULT_JPEG_QUALITY
 
 
 @dataclass(frozen=True)
@@ -518,6 +527,12 @@ class CameraBus(Started):
         return self._native.sensor_id
 
     @property
+    def source_description(self) -> str:
+        """A short human description of the source, from the spec the bus holds (no file is
+        read again)."""
+        return self._native.describe_source()
+
+    @property
     def memory(self) -> str:
         """What the tee carries: ``system`` or ``cuda``."""
         return self._native.memory
@@ -597,7 +612,8 @@ class CameraBus(Started):
             spec.memory,
             spec.jpeg_quality,
         )
-        return Branch(native, spec)
+        # The spec as the bus holds it (names canonical, defaults filled), as branches() says.
+        return Branch(native, BranchSpec(**native.spec()))
 
     def detach(self, branch: Branch) -> None:
         """Detaches a branch; detaching it again raises :class:`openral.BranchNotAttached`."""
@@ -642,5 +658,5 @@ class CameraBus(Started):
         return self._native.tee_src_pads()
 
     def __repr__(self) -> str:
-        src = self.source.describe()
+        src = self.source_description
         return f"CameraBus({src!r}, sensor_id={self.sensor_id!r}, state={self.state})"

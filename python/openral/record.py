@@ -183,7 +183,7 @@ class McapRecorder(Closes):
             {
                 "version": __version__,
                 "sensor_id": bus.sensor_id,
-                "source": bus.source.describe(),
+                "source": bus.source_description,
                 "images": images,
                 "started_ns": str(time.time_ns()),
             },

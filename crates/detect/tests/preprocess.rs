@@ -10,14 +10,7 @@ use detect::{
     Transform,
 };
 
-const ALL_FORMATS: [PixelFormat; 6] = [
-    PixelFormat::Rgb,
-    PixelFormat::Bgr,
-    PixelFormat::Rgba,
-    PixelFormat::Bgra,
-    PixelFormat::Rgbx,
-    PixelFormat::Bgrx,
-];
+const ALL_FORMATS: [PixelFormat; 6] = PixelFormat::PACKED_COLOR;
 
 /// Raw values out: scale 1, mean 0, std 1, RGB planes.
 fn raw(width: usize, height: usize, resize: Resize) -> PreprocessConfig {

@@ -31,7 +31,7 @@
 use crate::error::{Error, Result};
 use crate::kernel::KernelArgs;
 use crate::params::{DType, PreprocessParams};
-use crate::surface::{check_geometry, plane_size};
+use crate::surface::{check_geometry, kernel_code, plane_size};
 use teebus::PixelFormat;
 
 /// BT.601 limited-range YCbCr -> RGB coefficients (see the module docs).
@@ -107,6 +107,8 @@ impl<'a> HostFrame<'a> {
         height: usize,
         format: PixelFormat,
     ) -> Result<Self> {
+        // Refuses the formats the kernel does not read (I420's three planes) before slicing.
+        kernel_code(format)?;
         check_geometry(width, height, format, &pitch[..format.planes()])?;
         for (i, plane) in planes.iter().enumerate().take(format.planes()) {
             let (row, rows) = plane_size(format, i, width, height);
@@ -414,6 +416,10 @@ mod tests {
         assert!(HostFrame::packed(&data, 2, 2, 6, PixelFormat::Rgb).is_err());
         let data = [0u8; 12];
         assert!(HostFrame::packed(&data, 2, 2, 6, PixelFormat::Rgb).is_ok());
+        for f in [PixelFormat::I420, PixelFormat::Gray8, PixelFormat::Jpeg] {
+            let r = HostFrame::packed(&data, 2, 2, 6, f);
+            assert!(matches!(r, Err(Error::Unsupported(_))), "{f}: {r:?}");
+        }
         assert!(HostFrame::nv12(&data[..4], 2, &data[..1], 2, 2, 2).is_err());
         assert!(HostFrame::nv12(&data[..4], 2, &data[..2], 2, 2, 2).is_ok());
     }

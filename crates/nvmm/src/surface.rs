@@ -11,18 +11,14 @@
 use crate::error::{Error, Result};
 use teebus::PixelFormat;
 
-/// The formats the preprocessing kernel reads: the six packed 8-bit colour formats and NV12
-/// (8-bit Y plane, then an interleaved U/V plane at half resolution, BT.601 limited range).
-/// The bus's other formats are refused with [`Error::Unsupported`].
-pub const KERNEL_FORMATS: [PixelFormat; 7] = [
-    PixelFormat::Rgb,
-    PixelFormat::Bgr,
-    PixelFormat::Rgba,
-    PixelFormat::Bgra,
-    PixelFormat::Rgbx,
-    PixelFormat::Bgrx,
-    PixelFormat::Nv12,
-];
+/// The formats the preprocessing kernel reads: the six packed 8-bit colour formats
+/// ([`PixelFormat::PACKED_COLOR`]) and NV12 (8-bit Y plane, then an interleaved U/V plane at half
+/// resolution, BT.601 limited range). The bus's other formats are refused with
+/// [`Error::Unsupported`].
+pub const KERNEL_FORMATS: [PixelFormat; 7] = {
+    let p = PixelFormat::PACKED_COLOR;
+    [p[0], p[1], p[2], p[3], p[4], p[5], PixelFormat::Nv12]
+};
 
 /// The kernel's code for a format (`FMT_*` in kernel.cu).
 ///

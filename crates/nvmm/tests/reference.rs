@@ -30,14 +30,7 @@ fn planes(t: &[f32], n: usize) -> [&[f32]; 3] {
     [&t[..n], &t[n..2 * n], &t[2 * n..]]
 }
 
-const PACKED: [PixelFormat; 6] = [
-    PixelFormat::Rgb,
-    PixelFormat::Bgr,
-    PixelFormat::Rgba,
-    PixelFormat::Bgra,
-    PixelFormat::Rgbx,
-    PixelFormat::Bgrx,
-];
+const PACKED: [PixelFormat; 6] = PixelFormat::PACKED_COLOR;
 
 #[test]
 fn stretch_upscale_by_hand_every_packed_format() {

@@ -80,18 +80,7 @@ impl NativeBranch {
     }
     /// The spec it was attached with, as the keyword arguments of Python's `BranchSpec`.
     fn spec<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let s = self.inner.spec();
-        let d = PyDict::new(py);
-        d.set_item("name", &s.name)?;
-        d.set_item("format", s.format.as_str())?;
-        d.set_item("width", s.width)?;
-        d.set_item("height", s.height)?;
-        d.set_item("max_fps", s.max_fps)?;
-        d.set_item("queue_depth", s.queue_depth)?;
-        d.set_item("resize", s.resize.as_str())?;
-        d.set_item("memory", s.memory.as_str())?;
-        d.set_item("jpeg_quality", s.jpeg_quality)?;
-        Ok(d)
+        crate::convert::branch_spec_dict(py, self.inner.spec())
     }
     /// Whether `other` is a handle of this same attachment.
     fn same(&self, other: &NativeBranch) -> bool {

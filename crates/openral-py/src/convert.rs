@@ -154,16 +154,8 @@ pub(crate) fn source_from_dict(d: &Bound<'_, PyDict>) -> PyResult<SourceSpec> {
 #[pyfunction]
 pub fn defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
     use teebus::defaults::{source as src, BRANCH_FORMAT};
-    let b = teebus::BranchSpec::new("", BRANCH_FORMAT);
-    let branch = PyDict::new(py);
-    branch.set_item("format", b.format.as_str())?;
-    branch.set_item("width", b.width)?;
-    branch.set_item("height", b.height)?;
-    branch.set_item("max_fps", b.max_fps)?;
-    branch.set_item("queue_depth", b.queue_depth)?;
-    branch.set_item("resize", b.resize.as_str())?;
-    branch.set_item("memory", b.memory.as_str())?;
-    branch.set_item("jpeg_quality", b.jpeg_quality)?;
+    let branch = branch_spec_dict(py, &teebus::BranchSpec::new("", BRANCH_FORMAT))?;
+    branch.del_item("name")?;
     let o = teebus::PipelineOptions::default();
     let bus = PyDict::new(py);
     bus.set_item("sensor_id", o.sensor_id)?;
@@ -190,6 +182,24 @@ pub fn defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
     all.set_item("bus", bus)?;
     all.set_item("source", source)?;
     Ok(all)
+}
+
+/// A branch spec as the keyword arguments of Python's `BranchSpec`.
+pub(crate) fn branch_spec_dict<'py>(
+    py: Python<'py>,
+    s: &teebus::BranchSpec,
+) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    d.set_item("name", &s.name)?;
+    d.set_item("format", s.format.as_str())?;
+    d.set_item("width", s.width)?;
+    d.set_item("height", s.height)?;
+    d.set_item("max_fps", s.max_fps)?;
+    d.set_item("queue_depth", s.queue_depth)?;
+    d.set_item("resize", s.resize.as_str())?;
+    d.set_item("memory", s.memory.as_str())?;
+    d.set_item("jpeg_quality", s.jpeg_quality)?;
+    Ok(d)
 }
 
 /// The description of a source dict (`SourceSpec::describe`), checked as a bus would check it.

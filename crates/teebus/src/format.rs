@@ -50,6 +50,17 @@ impl PixelFormat {
         PixelFormat::Jpeg,
     ];
 
+    /// The packed 8-bit colour formats (those with [`PixelFormat::rgb_offsets`]): what CPU
+    /// preprocessing reads.
+    pub const PACKED_COLOR: [PixelFormat; 6] = [
+        PixelFormat::Rgb,
+        PixelFormat::Bgr,
+        PixelFormat::Rgba,
+        PixelFormat::Bgra,
+        PixelFormat::Rgbx,
+        PixelFormat::Bgrx,
+    ];
+
     /// Parses a format name (`"RGB"`, `"bgrx"`, `"NV12"`, ...; case-insensitive).
     pub fn parse(name: &str) -> Result<Self> {
         Self::ALL

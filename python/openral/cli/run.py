@@ -96,7 +96,7 @@ class _Recent:
 
 def _view(bus: CameraBus, st: SkillStatus | None, recent: _Recent, elapsed: float) -> Group:
     legs = Table(
-        title=f"{bus.source.describe()} · {elapsed:5.1f} s · bus {bus.state}", expand=False
+        title=f"{bus.source_description} · {elapsed:5.1f} s · bus {bus.state}", expand=False
     )
     for col in ("leg", "received", "gaps", "fps", "p99 inter-arrival ms"):
         legs.add_column(col, justify="left" if col == "leg" else "right")

@@ -374,7 +374,7 @@ class Dashboard(Started):
             )
         out: dict[str, Any] = {
             "sensor_id": bus.sensor_id,
-            "source": bus.source.describe(),
+            "source": bus.source_description,
             "state": bus.state,
             "source_frames": bus.source_frames,
             "legs": legs,

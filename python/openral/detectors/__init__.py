@@ -17,6 +17,7 @@ from pathlib import Path
 
 from openral.detectors.base import DEFAULT_MAX_FPS, Detector, DetectorTier, metadata_from_boxes
 from openral.detectors.gpu import (
+    TENSORRT_HINT,
     GpuZeroCopyDetector,
     gpu_tier_unavailable,
     ort_gpu_providers,
@@ -105,6 +106,14 @@ def build_manifest_detector(manifest: AnyManifest, *, weights: Path | None = Non
     if manifest.runtime == "tensorrt":
         require_tensorrt()  # runs on TensorRT or is refused: never silently on the CPU tier
     tier, why = select_tier(manifest)
+    if manifest.runtime == "tensorrt" and tier is not DetectorTier.GPU_ZERO_COPY:
+        # The provider is listed (onnxruntime-gpu lists what it was built with) but the GPU
+        # tier can't run here: refused, not run on another tier.
+        raise DetectorError(
+            f"{manifest.name}: runtime tensorrt runs on the GPU tier, which is unavailable here "
+            f"({why}); the CPU tier would ignore it. Install: {TENSORRT_HINT}",
+            code="engine_unavailable",
+        )
     if tier is DetectorTier.GPU_ZERO_COPY:
         return GpuZeroCopyDetector(manifest, weights=weights)
     if tier is DetectorTier.CPU_ONNX:

@@ -65,7 +65,7 @@ from std_msgs.msg import String
 from vision_msgs.msg import Detection2DArray
 
 from openral import rosmsg
-from openral.bus import Branch, BranchSpec
+from openral.bus import DEFAULT_JPEG_QUALITY, Branch, BranchSpec
 from openral.calibration import load_calibration
 from openral.errors import OpenralError
 from openral.lifecycle import Started
@@ -204,7 +204,7 @@ class RosBridgeConfig:
     query_topic: str = QUERY_TOPIC
     image_fps: float | None = 10.0
     image_size: tuple[int, int] | None = None
-    jpeg_quality: int = 85
+    jpeg_quality: int = DEFAULT_JPEG_QUALITY
     compressed_topic: str = COMPRESSED_TOPIC
     image_reliability: Literal["best_effort", "reliable"] = "best_effort"
     frame_id: str | None = None

@@ -95,7 +95,7 @@ class Diagnostics:
         state = bus.state
         level = ERROR if state == "error" else OK
         message = (bus.last_error or state) if level == ERROR else state
-        values = {"source": bus.source.describe(), "state": state, "frames": bus.source_frames}
+        values = {"source": bus.source_description, "state": state, "frames": bus.source_frames}
         return _status(level, f"openral: camera {self.sensor_id}", message, self.sensor_id, values)
 
     def _legs(self) -> list[Any]:

@@ -269,7 +269,7 @@ class PlannerTools:
         return {
             **self.runner.status().to_dict(),
             "camera": {
-                "source": bus.source.describe(),
+                "source": bus.source_description,
                 "sensor_id": bus.sensor_id,
                 "state": bus.state,
                 "policy_received": p.received,
