@@ -409,8 +409,8 @@ def test_after_eos_consumers_sleep_instead_of_spinning(video_file: Path, engine:
     class PythonEngine(OnnxCpuDetector):
         """The real model, run on the runner's Python-thread path (a _detect() of its own)."""
 
-        def _detect(self, pixels: np.ndarray, **frame: Any) -> Any:
-            return super()._detect(pixels, **frame)
+        def _detect(self, pixels: np.ndarray, frame: Any) -> Any:
+            return super()._detect(pixels, frame)
 
     if engine == "python":
         det = PythonEngine(det.manifest)

@@ -277,11 +277,11 @@ class _FailsOnThirdFrame(OnnxCpuDetector):
 
     calls = 0
 
-    def _detect(self, pixels, **frame):  # type: ignore[no-untyped-def]
+    def _detect(self, pixels, frame):  # type: ignore[no-untyped-def]
         self.calls += 1
         if self.calls == 3:
             raise RuntimeError("consumer bug on frame 3")
-        return super()._detect(pixels, **frame)
+        return super()._detect(pixels, frame)
 
 
 def test_a_failing_detector_stops_alone_and_the_bus_keeps_running(nanodet: OnnxCpuDetector):
@@ -305,8 +305,8 @@ def test_a_failing_detector_stops_alone_and_the_bus_keeps_running(nanodet: OnnxC
 class _PythonPath(OnnxCpuDetector):
     """The real NanoDet, run on the runner's Python-thread path (a _detect() of its own)."""
 
-    def _detect(self, pixels, **frame):  # type: ignore[no-untyped-def]
-        return super()._detect(pixels, **frame)
+    def _detect(self, pixels, frame):  # type: ignore[no-untyped-def]
+        return super()._detect(pixels, frame)
 
 
 def test_detect_stamps_the_result_with_the_frame_it_was_given(nanodet: OnnxCpuDetector):

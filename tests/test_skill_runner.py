@@ -110,11 +110,11 @@ class _Breaks(OnnxCpuDetector):
 
     n = 0
 
-    def _detect(self, pixels, **frame):  # type: ignore[no-untyped-def]
+    def _detect(self, pixels, frame):  # type: ignore[no-untyped-def]
         self.n += 1
         if self.n == 2:
             raise ValueError("bad tensor")
-        return super()._detect(pixels, **frame)
+        return super()._detect(pixels, frame)
 
 
 def test_a_detector_that_raises_is_stopped_and_reported(bus: CameraBus, registry: SkillRegistry):

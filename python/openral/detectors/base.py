@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import abc
+import dataclasses
 import enum
 import inspect
 import math
@@ -22,6 +23,7 @@ __all__ = [
     "Box",
     "Detector",
     "DetectorTier",
+    "FrameId",
     "RawDetection",
     "metadata_from_boxes",
 ]
@@ -140,6 +142,24 @@ def metadata_from_boxes(
     )
 
 
+@dataclasses.dataclass(frozen=True)
+class FrameId:
+    """The identity of the frame a tier's :meth:`Detector._detect` is given; its result carries
+    ``sensor_id`` and ``stamp_ns`` as they are.
+
+    Attributes:
+        sensor_id: The camera it came from (the result's ``sensor_id`` and ``frame_id``).
+        stamp_ns: Its capture time, ns since the Unix epoch (the result's ``stamp_ns``).
+        source_size: ``(width, height)`` of the source frame when the pixels are that frame
+            letterboxed by the bus to the detector's :attr:`Detector.frame_size`; ``None``
+            when they are the source frame itself.
+    """
+
+    sensor_id: str
+    stamp_ns: int
+    source_size: tuple[int, int] | None = None
+
+
 def _restamped(meta: ObjectsMetadata, stamp_ns: int | None) -> ObjectsMetadata:
     if stamp_ns is None or meta.stamp_ns == stamp_ns:
         return meta
@@ -175,7 +195,7 @@ class Detector(abc.ABC):
         # capture time (one copy per frame, which overriding _detect avoids).
         warnings.warn(
             f"{cls.__qualname__} overrides detect(frame, sensor_id); override "
-            "_detect(pixels, *, sensor_id, stamp_ns, source_size) instead (detect() now takes "
+            "_detect(pixels, frame: FrameId) instead (detect() now takes "
             "the frame's stamp_ns)",
             DeprecationWarning,
             stacklevel=2,
@@ -196,14 +216,9 @@ class Detector(abc.ABC):
         if getattr(getattr(cls, "_detect", None), "__isabstractmethod__", False):
             # A direct subclass whose detect() is the whole detector: it is the tier's _detect.
             def _detect(
-                self: Detector,
-                pixels: np.ndarray[Any, Any],
-                *,
-                sensor_id: str,
-                stamp_ns: int,
-                source_size: tuple[int, int] | None,
+                self: Detector, pixels: np.ndarray[Any, Any], frame: FrameId
             ) -> ObjectsMetadata:
-                return _restamped(legacy(self, pixels, sensor_id), stamp_ns)
+                return _restamped(legacy(self, pixels, frame.sensor_id), frame.stamp_ns)
 
             cls._detect = _detect  # type: ignore[method-assign]
 
@@ -293,21 +308,14 @@ class Detector(abc.ABC):
                     code="bad_argument",
                 )
             source_size = None
-        return self._detect(pixels, sensor_id=sensor_id, stamp_ns=stamp_ns, source_size=source_size)
+        return self._detect(pixels, FrameId(sensor_id, stamp_ns, source_size))
 
     @abc.abstractmethod
-    def _detect(
-        self,
-        pixels: np.ndarray[Any, Any],
-        *,
-        sensor_id: str,
-        stamp_ns: int,
-        source_size: tuple[int, int] | None,
-    ) -> ObjectsMetadata:
-        """The tier's detection: its result carries ``sensor_id`` and ``stamp_ns`` as given.
+    def _detect(self, pixels: np.ndarray[Any, Any], frame: FrameId) -> ObjectsMetadata:
+        """The tier's detection: its result carries ``frame.sensor_id`` and ``frame.stamp_ns``.
 
-        ``source_size`` is ``None`` unless the detector has a :attr:`frame_size` and ``pixels``
-        is a source frame of that size letterboxed to it (see :meth:`detect`).
+        ``frame.source_size`` is ``None`` unless the detector has a :attr:`frame_size` and
+        ``pixels`` is a source frame of that size letterboxed to it (see :meth:`detect`).
         """
 
     def close(self) -> None:  # noqa: B027 (optional hook)

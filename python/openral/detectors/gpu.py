@@ -38,7 +38,13 @@ from typing import Any, Literal
 import numpy as np
 
 from openral import _native
-from openral.detectors.base import Detector, DetectorTier, RawDetection, metadata_from_boxes
+from openral.detectors.base import (
+    Detector,
+    DetectorTier,
+    FrameId,
+    RawDetection,
+    metadata_from_boxes,
+)
 from openral.detectors.onnx import _weights_path
 from openral.errors import DetectorError, GpuError
 from openral.schemas import DetectorManifest, ObjectsMetadata
@@ -679,16 +685,10 @@ class GpuZeroCopyDetector(Detector):
             model_id=self.model_id,
         )
 
-    def _detect(
-        self,
-        pixels: np.ndarray[Any, Any],
-        *,
-        sensor_id: str,
-        stamp_ns: int,
-        source_size: tuple[int, int] | None,
-    ) -> ObjectsMetadata:
+    def _detect(self, pixels: np.ndarray[Any, Any], frame: FrameId) -> ObjectsMetadata:
         """Detects objects in a host HxWx3 uint8 RGB frame (uploaded once; for checks — the
         bus path is :meth:`detect_cuda`)."""
+        sensor_id, stamp_ns = frame.sensor_id, frame.stamp_ns
         if pixels.dtype != np.uint8 or pixels.ndim != 3 or pixels.shape[2] != 3:
             raise DetectorError(
                 f"expected an HxWx3 uint8 RGB frame, got {pixels.dtype} {pixels.shape}",

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from openral.detectors.base import Detector, DetectorTier, metadata_from_boxes
+from openral.detectors.base import Detector, DetectorTier, FrameId, metadata_from_boxes
 from openral.errors import DetectorError, SidecarError
 from openral.schemas import DetectorManifest, ObjectsMetadata
 from openral.sidecar import protocol, provision
@@ -279,14 +279,7 @@ class LocateAnythingDetector(Detector):
         w, h = self.manifest.detector.input_size
         return int(w), int(h)
 
-    def _detect(
-        self,
-        pixels: np.ndarray[Any, Any],
-        *,
-        sensor_id: str,
-        stamp_ns: int,
-        source_size: tuple[int, int] | None,
-    ) -> ObjectsMetadata:
+    def _detect(self, pixels: np.ndarray[Any, Any], frame: FrameId) -> ObjectsMetadata:
         """Grounds the current query in an HxWx3 uint8 RGB frame (boxes in source pixels).
 
         A frame the bus letterboxed (``source_size`` given) is sent as it is; any other is
@@ -297,6 +290,7 @@ class LocateAnythingDetector(Detector):
                 ``unreachable``, ``message_too_large``, ``malformed``, ``version_mismatch`` or
                 the server's own error code (``model_error``, ...).
         """
+        sensor_id, stamp_ns, source_size = frame.sensor_id, frame.stamp_ns, frame.source_size
         if pixels.dtype != np.uint8 or pixels.ndim != 3 or pixels.shape[2] != 3:
             raise DetectorError(
                 f"expected an HxWx3 uint8 RGB frame, got {pixels.dtype} {pixels.shape}",

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from openral.detectors.base import Box, Detector, DetectorTier, metadata_from_boxes
+from openral.detectors.base import Box, Detector, DetectorTier, FrameId, metadata_from_boxes
 from openral.errors import DetectorError
 from openral.schemas import DetectorManifest, HfRef, ObjectsMetadata
 
@@ -319,15 +319,9 @@ class OmDetTurboDetector(Detector):
         model.get_language_embedding = language_embedding
         return text
 
-    def _detect(
-        self,
-        pixels: np.ndarray[Any, Any],
-        *,
-        sensor_id: str,
-        stamp_ns: int,
-        source_size: tuple[int, int] | None,
-    ) -> ObjectsMetadata:
+    def _detect(self, pixels: np.ndarray[Any, Any], frame: FrameId) -> ObjectsMetadata:
         """Runs the model on an HxWx3 uint8 RGB frame; boxes in that frame's pixels."""
+        sensor_id, stamp_ns = frame.sensor_id, frame.stamp_ns
         if pixels.dtype != np.uint8 or pixels.ndim != 3 or pixels.shape[2] != 3:
             raise DetectorError(
                 f"expected an HxWx3 uint8 RGB frame, got {pixels.dtype} {pixels.shape}",

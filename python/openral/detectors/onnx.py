@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from openral import _native
-from openral.detectors.base import Detector, DetectorTier, metadata_from_boxes
+from openral.detectors.base import Detector, DetectorTier, FrameId, metadata_from_boxes
 from openral.errors import DetectorError
 from openral.schemas import DetectorManifest, HfRef, ObjectsMetadata
 
@@ -133,15 +133,9 @@ class OnnxCpuDetector(Detector):
         super().set_score_threshold(value)
         self.native.score_threshold = self.score_threshold
 
-    def _detect(
-        self,
-        pixels: np.ndarray[Any, Any],
-        *,
-        sensor_id: str,
-        stamp_ns: int,
-        source_size: tuple[int, int] | None,
-    ) -> ObjectsMetadata:
+    def _detect(self, pixels: np.ndarray[Any, Any], frame: FrameId) -> ObjectsMetadata:
         """Runs the model on an HxWx3 uint8 RGB frame (DetectorError on a wrong dtype/shape)."""
+        sensor_id, stamp_ns = frame.sensor_id, frame.stamp_ns
         boxes, _timings = self.native.detect(pixels, "RGB")
         return metadata_from_boxes(
             boxes, self.labels, stamp_ns=stamp_ns, sensor_id=sensor_id, model_id=self.model_id
