@@ -253,30 +253,20 @@ def test_device_rtdetr_decoder_equals_the_cpu_tier_decoder_on_recorded_outputs()
     expected = json.loads((FIXTURES / "rtdetr_tiny_expected.json").read_text())
     thr = float(expected["score_threshold"])
     fw, fh = (int(v) for v in z["orig_target_sizes"][0])
+    outputs = [torch.from_numpy(z[k]) for k in ("labels", "boxes", "scores")]
     for transform in (None, (0.8, 0.8, 0.0, 64.0)):
         want = _native.decode_rtdetr(
             z["labels"][0], z["boxes"][0], z["scores"][0], thr, fw, fh, transform
         )
         got = decode_rtdetr_torch(
-            torch.from_numpy(z["labels"]),
-            torch.from_numpy(z["boxes"]),
-            torch.from_numpy(z["scores"]),
-            score_threshold=thr,
-            frame_size=(fw, fh),
-            transform=transform,
+            *outputs, score_threshold=thr, frame_size=(fw, fh), transform=transform
         )
         assert len(got) == len(want) >= 3, transform
         for a, b in zip(got, want, strict=True):
             assert a[0] == b[0] and abs(a[1] - b[1]) < 1e-6
             assert np.allclose(a[2:], b[2:], atol=1e-3)
     # The recorded run's own detections (the CPU tier's, in the fixture) are the same.
-    got = decode_rtdetr_torch(
-        torch.from_numpy(z["labels"]),
-        torch.from_numpy(z["boxes"]),
-        torch.from_numpy(z["scores"]),
-        score_threshold=thr,
-        frame_size=(fw, fh),
-    )
+    got = decode_rtdetr_torch(*outputs, score_threshold=thr, frame_size=(fw, fh))
     assert [d[0] for d in got] == [d[0] for d in expected["detections"]]
     with pytest.raises(DetectorError) as e:
         decode_rtdetr_torch(

@@ -36,20 +36,6 @@ pub enum PixelFormat {
 }
 
 impl PixelFormat {
-    /// All formats, in the order error messages list them.
-    pub const ALL: [PixelFormat; 10] = [
-        PixelFormat::Rgb,
-        PixelFormat::Bgr,
-        PixelFormat::Rgba,
-        PixelFormat::Bgra,
-        PixelFormat::Rgbx,
-        PixelFormat::Bgrx,
-        PixelFormat::Gray8,
-        PixelFormat::Nv12,
-        PixelFormat::I420,
-        PixelFormat::Jpeg,
-    ];
-
     /// The packed 8-bit colour formats (those with [`PixelFormat::rgb_offsets`]): what CPU
     /// preprocessing reads.
     pub const PACKED_COLOR: [PixelFormat; 6] = [
@@ -60,6 +46,23 @@ impl PixelFormat {
         PixelFormat::Rgbx,
         PixelFormat::Bgrx,
     ];
+
+    /// All formats, in the order error messages list them.
+    pub const ALL: [PixelFormat; 10] = {
+        let p = PixelFormat::PACKED_COLOR;
+        [
+            p[0],
+            p[1],
+            p[2],
+            p[3],
+            p[4],
+            p[5],
+            PixelFormat::Gray8,
+            PixelFormat::Nv12,
+            PixelFormat::I420,
+            PixelFormat::Jpeg,
+        ]
+    };
 
     /// Parses a format name (`"RGB"`, `"bgrx"`, `"NV12"`, ...; case-insensitive).
     pub fn parse(name: &str) -> Result<Self> {
