@@ -20,7 +20,10 @@ RT-DETR's deploy outputs (``images`` + ``orig_target_sizes`` in, ``labels``/``bo
 out) thresholded and mapped to the frame; only the final detections are copied to the host.
 
 Every choice is reported: :attr:`GpuZeroCopyDetector.engine_name` and
-:attr:`GpuZeroCopyDetector.why` say which engine runs and why; nothing falls back silently.
+:attr:`GpuZeroCopyDetector.why` say which engine runs and why; a session whose first provider
+is not the one asked for is refused. Within a session ONNX Runtime may still place single nodes
+the GPU providers do not take (shape arithmetic, mostly) on its CPU provider, as it does on every
+CUDA session; TensorRT's unsupported subgraphs run on the CUDA provider.
 """
 
 from __future__ import annotations
