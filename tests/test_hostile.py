@@ -116,10 +116,13 @@ def _instances() -> Iterator[tuple[str, Any]]:
         5.0,
         False,
         5.0,
+        "system",
+        "RGBA",
+        None,
     )
     bus.start()
     yield "NativeBus", bus
-    branch = bus.attach("hostile", "RGB", None, None, None, 2, "stretch")
+    branch = bus.attach("hostile", "RGB", None, None, None, 2, "stretch", "system", None)
     yield "NativeBranch", branch
     bus.push(np.zeros((48, 64, 3), np.uint8))
     frame = branch.pull(5.0)

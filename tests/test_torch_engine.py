@@ -195,20 +195,21 @@ def test_split_by_num_outputs_rounds_up(n: int, size: int) -> None:
     assert _compare("Split", want, got, 0) is None
 
 
-@pytest.mark.parametrize("mode", ["nearest", "linear"])
+# nearest_mode only applies to mode nearest: linear runs once per coordinate mode.
+_RESIZE_MODES = [
+    ("nearest", n) for n in ("round_prefer_floor", "round_prefer_ceil", "floor", "ceil")
+] + [("linear", "round_prefer_floor")]
+
+
+@pytest.mark.parametrize(("mode", "nearest_mode"), _RESIZE_MODES)
 @pytest.mark.parametrize(
     "ctm",
     ["half_pixel", "pytorch_half_pixel", "align_corners", "asymmetric", "half_pixel_symmetric"],
-)
-@pytest.mark.parametrize(
-    "nearest_mode", ["round_prefer_floor", "round_prefer_ceil", "floor", "ceil"]
 )
 @pytest.mark.parametrize("how", ["scales", "sizes"])
 def test_resize_honours_its_coordinate_and_rounding_modes(
     mode: str, ctm: str, nearest_mode: str, how: str
 ) -> None:
-    if mode == "linear" and nearest_mode != "round_prefer_floor":
-        pytest.skip("nearest_mode only applies to mode nearest")
     opset = 19 if ctm == "half_pixel_symmetric" else 13
     refused = mode == "nearest" and ctm == "half_pixel_symmetric"
     x = np.random.default_rng(2).standard_normal((1, 2, 5, 7)).astype(np.float32)

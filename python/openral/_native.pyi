@@ -114,9 +114,9 @@ class NativeBus:
         observability_fps: float | None,
         reconnect: bool | None,
         start_timeout_s: float,
-        memory: str = "system",
-        device_format: str = "RGBA",
-        cuda_device: int | None = None,
+        memory: str,
+        device_format: str,
+        cuda_device: int | None,
     ) -> NativeBus: ...
     @property
     def memory(self) -> str: ...
@@ -151,8 +151,8 @@ class NativeBus:
         max_fps: float | None,
         queue_depth: int,
         resize: str,
-        memory: str = "system",
-        jpeg_quality: int | None = None,
+        memory: str,
+        jpeg_quality: int | None,
     ) -> NativeBranch: ...
     def detach(self, branch: NativeBranch) -> None: ...
     def branches(self) -> list[NativeBranch]: ...

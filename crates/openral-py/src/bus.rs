@@ -209,7 +209,7 @@ impl Drop for NativeBus {
 #[pymethods]
 impl NativeBus {
     #[new]
-    #[pyo3(signature = (source, sensor_id, policy_format, observability_fps, reconnect, start_timeout_s, memory="system", device_format="RGBA", cuda_device=None))]
+    #[pyo3(signature = (source, sensor_id, policy_format, observability_fps, reconnect, start_timeout_s, memory, device_format, cuda_device))]
     #[allow(clippy::too_many_arguments)] // mirrors the Python signature
     fn new(
         py: Python<'_>,
@@ -329,7 +329,7 @@ impl NativeBus {
         self.inner.last_error()
     }
 
-    #[pyo3(signature = (name, format, width, height, max_fps, queue_depth, resize, memory="system", jpeg_quality=None))]
+    #[pyo3(signature = (name, format, width, height, max_fps, queue_depth, resize, memory, jpeg_quality))]
     #[allow(clippy::too_many_arguments)]
     fn attach(
         &self,
