@@ -486,4 +486,4 @@ def test_a_huge_model_input_is_a_detector_error() -> None:
     frame = np.zeros((4, 4, 3), np.uint8)
     norm = ([0.0, 0.0, 0.0], [1.0, 1.0, 1.0])
     with pytest.raises(openral.DetectorError, match="too large"):  # numpy's allocation panicked
-        _native.preprocess(frame, 10**6, 10**6, "RGB", 1.0, *norm, "stretch", 0)
+        _native.preprocess(frame, 10**6, 10**6, "RGB", 1.0, *norm, "stretch", 0, "RGB")

@@ -76,6 +76,7 @@ def _run(bus: CameraBus, det: GpuZeroCopyDetector, frames: int, zero_copy: bool)
                     [float(v) for v in pre.std],
                     str(pre.resize),
                     int(pre.pad_value),
+                    "RGB",
                 )
                 xt = torch.from_numpy(x).to(f"cuda:{det.device}", non_blocking=False)
                 outs = det._graph(xt)

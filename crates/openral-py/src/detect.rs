@@ -228,7 +228,7 @@ fn onnxruntime_info(py: Python<'_>) -> PyResult<Option<Bound<'_, PyDict>>> {
 /// HxWxC uint8 frame → float32 `[1, 3, height, width]` model input (see `crates/detect`
 /// `preprocess.rs` for the exact arithmetic).
 #[pyfunction]
-#[pyo3(signature = (frame, width, height, color_order, scale, mean, std, resize, pad_value, input_format="RGB"))]
+#[pyo3(signature = (frame, width, height, color_order, scale, mean, std, resize, pad_value, input_format))]
 #[allow(clippy::too_many_arguments)] // mirrors the Python signature
 fn preprocess<'py>(
     py: Python<'py>,
@@ -466,7 +466,7 @@ impl OnnxDetector {
     ///
     /// Returns `(detections, timings)`: `[(class_id, score, x1, y1, x2, y2), ...]` in frame
     /// pixels, highest score first, and `{"preprocess_us", "infer_us", "decode_us"}`.
-    #[pyo3(signature = (frame, input_format="RGB"))]
+    #[pyo3(signature = (frame, input_format))]
     fn detect<'py>(
         &self,
         py: Python<'py>,

@@ -48,7 +48,7 @@ pub fn compile_kernel(py: Python<'_>, major: u32, minor: u32) -> PyResult<usize>
 /// The CUDA device as the GPU tier opens it: `{"ordinal", "name", "compute_capability",
 /// "context"}` (the primary context's raw handle); raises GpuError where there is none.
 #[pyfunction]
-#[pyo3(signature = (ordinal=0))]
+#[pyo3(signature = (ordinal))]
 pub fn gpu_info(py: Python<'_>, ordinal: usize) -> PyResult<Bound<'_, PyDict>> {
     crate::errors::guard(|| {
         let gpu = py
@@ -360,7 +360,7 @@ fn surface_format(name: &str) -> PyResult<nvmm::PixelFormat> {
 #[pymethods]
 impl GpuPreprocessor {
     #[new]
-    #[pyo3(signature = (width, height, color_order, scale, mean, std, resize, pad_value, dtype="float32", device=0))]
+    #[pyo3(signature = (width, height, color_order, scale, mean, std, resize, pad_value, dtype, device))]
     #[allow(clippy::too_many_arguments)] // mirrors the manifest's preprocessing block
     fn new(
         py: Python<'_>,
@@ -474,7 +474,7 @@ impl GpuPreprocessor {
 
     /// Runs the kernel on a host frame uploaded first (tests and the copy-path baseline):
     /// `frame` is HxWxC uint8 (RGB/BGR/RGBA/BGRA/RGBx/BGRx by `input_format`).
-    #[pyo3(signature = (frame, input_format="RGB", stream=None))]
+    #[pyo3(signature = (frame, input_format, stream=None))]
     fn run_host(
         &self,
         py: Python<'_>,

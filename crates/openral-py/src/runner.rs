@@ -72,7 +72,7 @@ pub struct NativeRunner {
 #[pymethods]
 impl NativeRunner {
     #[new]
-    #[pyo3(signature = (branch, detector, keep_frames=false))]
+    #[pyo3(signature = (branch, detector, keep_frames))]
     fn new(
         branch: &crate::bus::NativeBranch,
         detector: &OnnxDetector,
