@@ -497,18 +497,7 @@ class GpuZeroCopyDetector(Detector):
         self.device = device
         self.rtdetr = manifest.resolved_engine == "rtdetr_onnx"
         self.letterbox = str(pre.resize) == "letterbox"
-        self.pre = _native.GpuPreprocessor(
-            self.input_size[0],
-            self.input_size[1],
-            str(pre.color_order),
-            float(pre.scale),
-            [float(v) for v in pre.mean],
-            [float(v) for v in pre.std],
-            str(pre.resize),
-            int(pre.pad_value),
-            "float32",
-            device,
-        )
+        self.pre = _native.GpuPreprocessor(*pre.native_args(self.input_size), "float32", device)
         import torch
 
         # One stream for the kernel, the engine and the decoding: ordered without a device sync.

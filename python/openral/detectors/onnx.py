@@ -108,19 +108,11 @@ class OnnxCpuDetector(Detector):
         self.runtime = load_onnxruntime()
         self.weights = weights or _weights_path(manifest)
         c = manifest.detector
-        w, h = c.input_size
         nms = c.nms_iou if c.nms_iou is not None else 1.0
         self.native = _native.OnnxDetector(
             str(self.weights),
             self.engine,
-            w,
-            h,
-            str(pre.color_order),
-            float(pre.scale),
-            [float(v) for v in pre.mean],
-            [float(v) for v in pre.std],
-            str(pre.resize),
-            int(pre.pad_value),
+            *pre.native_args(c.input_size),
             len(self.labels),
             self.score_threshold,
             float(nms),

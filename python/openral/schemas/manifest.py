@@ -32,7 +32,7 @@ a valid tee branch name (:data:`DETECTOR_BRANCH_PREFIX` + name, by ``BranchSpec`
 from __future__ import annotations
 
 import re
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path, PurePosixPath
@@ -786,6 +786,24 @@ class Preprocessing(_Model):
                     "bad_value", f"scale {value!r} is not a number or a fraction like 1/255"
                 ) from None
         return value
+
+    def native_args(
+        self, input_size: Sequence[int]
+    ) -> tuple[int, int, str, float, list[float], list[float], str, int]:
+        """``(width, height, color_order, scale, mean, std, resize, pad_value)``: the block as
+        every native preprocessor takes it (``OnnxDetector``, ``GpuPreprocessor``,
+        ``preprocess``), for a model input of ``input_size`` ``(width, height)``."""
+        w, h = (int(v) for v in input_size)
+        return (
+            w,
+            h,
+            str(self.color_order),
+            float(self.scale),
+            [float(v) for v in self.mean],
+            [float(v) for v in self.std],
+            str(self.resize),
+            int(self.pad_value),
+        )
 
 
 class SidecarConfig(_Model):
