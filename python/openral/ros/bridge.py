@@ -326,33 +326,17 @@ class OpenralNode(Node):  # type: ignore[misc,unused-ignore]  # Any where rclpy 
             if config.detections_topic
             else None
         )
-        self.image_pub = (
-            self.create_publisher(
-                Image,
-                config.image_topic.format(sensor_id=ros_name(sensor_id)),
-                image_qos(config.image_reliability),
-            )
-            if images
-            else None
-        )
-        self.compressed_pub = (
-            self.create_publisher(
-                CompressedImage,
-                config.compressed_topic.format(sensor_id=ros_name(sensor_id)),
-                image_qos(config.image_reliability),
-            )
-            if images
-            else None
-        )
-        self.camera_info_pub = (
-            self.create_publisher(
-                CameraInfo,
-                config.camera_info_topic.format(sensor_id=ros_name(sensor_id)),
-                image_qos(config.image_reliability),
-            )
-            if images
-            else None
-        )
+
+        def camera_pub(msg_type: Any, topic: str) -> Any:
+            # The camera's image topics: named per sensor, the images' QoS; none without images.
+            if not images:
+                return None
+            name = topic.format(sensor_id=ros_name(sensor_id))
+            return self.create_publisher(msg_type, name, image_qos(config.image_reliability))
+
+        self.image_pub = camera_pub(Image, config.image_topic)
+        self.compressed_pub = camera_pub(CompressedImage, config.compressed_topic)
+        self.camera_info_pub = camera_pub(CameraInfo, config.camera_info_topic)
         self.query_sub = self.create_subscription(String, config.query_topic, on_query, QUERY_QOS)
         self._query_topic = config.query_topic
         self._query_pub: Any = None
