@@ -192,24 +192,19 @@ def test_runtime_tensorrt_without_tensorrt_is_refused_with_the_install_hint():
     assert e.value.code == "engine_unavailable"
 
 
-def test_runtime_tensorrt_with_the_provider_listed_but_no_gpu_tier_is_refused(monkeypatch):
-    """onnxruntime-gpu lists the providers it was built with, GPU or not: on a host where the
-    GPU tier can't run, a tensorrt skill is refused, never built on the CPU tier."""
+def test_runtime_tensorrt_where_the_gpu_tier_cannot_run_is_refused_naming_why():
+    """onnxruntime-gpu lists the providers it was built with, GPU or not: the refusal also
+    checks the GPU tier itself, and says why it can't run here."""
     from openral.detectors import build_manifest_detector
     from openral.detectors.gpu import TENSORRT_HINT, gpu_tier_unavailable
 
     why = gpu_tier_unavailable()
     if why is None:
         pytest.skip("the GPU tier runs here")
-    import onnxruntime as ort
-
-    # The one stand-in: ONNX Runtime's provider list as onnxruntime-gpu reports it.
-    listed = [*ort.get_available_providers(), "TensorrtExecutionProvider"]
-    monkeypatch.setattr(ort, "get_available_providers", lambda: listed)
-    m = _manifest_as("nanodet-coco", runtime="tensorrt")
     with pytest.raises(DetectorError, match="GPU tier") as e:
-        build_manifest_detector(m)
+        build_manifest_detector(_manifest_as("nanodet-coco", runtime="tensorrt"))
     assert e.value.code == "engine_unavailable" and TENSORRT_HINT in str(e.value)
+    assert why in str(e.value)
 
 
 def test_fp16_is_a_tensorrt_setting():

@@ -33,9 +33,7 @@ from openral.detectors import (
     CallbackSink,
     DetectorRunner,
     DetectorTier,
-    boxes_from_results,
     build_manifest_detector,
-    metadata_from_boxes,
     omdet_available,
     select_tier,
 )
@@ -106,19 +104,11 @@ def test_docstring_examples_run(module: str):
 
 
 def _convert(results: dict[str, Any], labels: list[str], w: int, h: int, thr: float) -> Any:
-    """What OmDetTurboDetector does with transformers' post-processed results."""
-    from openral.detectors.omdet import OMDET_MIN_BOX_PX
+    """OmDetTurboDetector's own conversion of transformers' post-processed results."""
+    from openral.detectors.omdet import metadata_from_results
 
-    return metadata_from_boxes(
-        boxes_from_results(results),
-        labels,
-        stamp_ns=5,
-        sensor_id="cam0",
-        model_id="omdet@1",
-        score_threshold=thr,
-        frame_size=(w, h),
-        min_size=OMDET_MIN_BOX_PX,
-        drop_unknown=True,
+    return metadata_from_results(
+        results, labels, (w, h), thr, stamp_ns=5, sensor_id="cam0", model_id="omdet@1"
     )
 
 

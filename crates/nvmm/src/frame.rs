@@ -2,17 +2,15 @@
 //! memory lives in. GStreamer maps the buffer in that context; holding the [`Gpu`] keeps the
 //! context retained while the mapping lives, whoever drops the bus or the branch first.
 
-use std::sync::Arc;
-
 use crate::error::Result;
 use crate::gpu::Gpu;
 use crate::surface::GpuSurface;
 
 /// A `memory:CUDAMemory` frame of a bus branch ([`teebus::CudaFrame`], mapped with
 /// `GST_MAP_CUDA`) and the GPU it belongs to.
-#[derive(Clone, Debug)]
+#[derive(Debug)]
 pub struct DeviceFrame {
-    frame: Arc<teebus::CudaFrame>,
+    frame: teebus::CudaFrame,
     /// Keeps the device's primary context retained while the frame's memory is mapped.
     _gpu: Option<Gpu>,
 }
@@ -22,7 +20,7 @@ impl DeviceFrame {
     /// has no GPU of ours, e.g. GStreamer's own context).
     pub fn new(frame: teebus::CudaFrame, gpu: Option<Gpu>) -> Self {
         DeviceFrame {
-            frame: Arc::new(frame),
+            frame,
             _gpu: gpu,
         }
     }
@@ -35,7 +33,7 @@ impl DeviceFrame {
     /// The frame as a surface the preprocessing kernel reads.
     ///
     /// # Safety
-    /// The surface borrows the frame's memory: keep this `DeviceFrame` (or a clone) alive while
+    /// The surface borrows the frame's memory: keep this `DeviceFrame` alive while
     /// the surface is in use.
     ///
     /// # Errors

@@ -273,27 +273,28 @@ impl GpuSurface {
     /// As [`GpuSurface::from_video_frame_planes`]; [`Error::Unsupported`] for a format the
     /// kernel does not read.
     pub unsafe fn from_cuda_frame(frame: &teebus::CudaFrame) -> Result<Self> {
-        let planes = frame.n_planes();
-        let data: Vec<u64> = (0..planes).map(|i| frame.plane_ptr(i)).collect();
-        let stride = (0..planes)
-            .map(|i| {
-                i32::try_from(frame.pitch(i)).map_err(|_| {
-                    Error::BadSurface(format!("plane {i} pitch {} is too large", frame.pitch(i)))
-                })
-            })
-            .collect::<Result<Vec<i32>>>()?;
+        // Per frame: the planes on the stack (a kernel format has at most two);
+        // `from_raw_parts` checks the format, the plane count, the pitches and the pointers.
+        let planes = frame.n_planes().min(2);
+        let mut pitch = [0usize; 2];
+        let mut offset = [0u64; 2];
+        for i in 0..planes {
+            pitch[i] = frame.pitch(i);
+            offset[i] = frame.plane_ptr(i).wrapping_sub(frame.plane_ptr(0));
+        }
         let device = u32::try_from(frame.device).map_err(|_| {
             Error::BadSurface(format!(
                 "frame device {} is not a CUDA ordinal",
                 frame.device
             ))
         })?;
-        GpuSurface::from_video_frame_planes(
-            &data,
-            &stride,
+        GpuSurface::from_raw_parts(
+            frame.plane_ptr(0),
             frame.width as usize,
             frame.height as usize,
             frame.format,
+            &pitch[..planes],
+            &offset[..planes],
             device,
         )
     }

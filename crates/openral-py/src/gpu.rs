@@ -449,7 +449,7 @@ impl GpuPreprocessor {
     ) -> PyResult<DeviceTensor> {
         crate::errors::guard(|| {
             let stream = stream_arg(stream)?;
-            let f = frame.get().frame.clone();
+            let f = &frame.get().frame;
             let tensor = py
                 .detach(|| {
                     // SAFETY: the frame stays mapped while the returned tensor holds it.

@@ -146,11 +146,7 @@ impl BranchSpec {
                 "branch '{}': format {} cannot be carried in CUDA memory here (one of: {})",
                 self.name,
                 self.format,
-                crate::cuda::DEVICE_FORMATS
-                    .iter()
-                    .map(|f| f.as_str())
-                    .collect::<Vec<_>>()
-                    .join(", ")
+                crate::cuda::device_format_names()
             )));
         }
         if self.resize == Resize::Letterbox && self.width.is_none() {

@@ -121,6 +121,11 @@ pub const DEVICE_FORMATS: [PixelFormat; 5] = [
     PixelFormat::Nv12,
 ];
 
+/// [`DEVICE_FORMATS`] as error messages list them (`RGBA, BGRA, ...`).
+pub(crate) fn device_format_names() -> String {
+    DEVICE_FORMATS.map(PixelFormat::as_str).join(", ")
+}
+
 /// `caps` with the CUDA memory feature on every structure.
 pub fn with_cuda_feature(caps: &gst::Caps) -> gst::Caps {
     let mut caps = caps.clone();

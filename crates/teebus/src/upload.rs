@@ -19,8 +19,9 @@ pub(crate) fn share_cuda_context(pipeline: &gst::Pipeline, opts: &PipelineOption
     if opts.memory == Memory::Cuda {
         if !crate::cuda::DEVICE_FORMATS.contains(&opts.device_format) {
             return Err(Error::Spec(format!(
-                "device_format {} cannot be carried in CUDA memory (one of: RGBA, BGRA, RGBx, BGRx, NV12)",
-                opts.device_format
+                "device_format {} cannot be carried in CUDA memory (one of: {})",
+                opts.device_format,
+                crate::cuda::device_format_names()
             )));
         }
         if opts.cuda.is_none() {

@@ -41,13 +41,6 @@ fn gpu_or_skip() -> Option<nvmm::Gpu> {
     }
 }
 
-fn share(gpu: &nvmm::Gpu) -> CudaShare {
-    CudaShare {
-        context: gpu.cu_context(),
-        device: gpu.ordinal() as i32,
-    }
-}
-
 #[test]
 fn a_cuda_bus_without_a_context_is_a_cuda_error() {
     let opts = PipelineOptions {
@@ -161,7 +154,7 @@ fn check_bus(device_format: PixelFormat, on_cuda_bus: bool) {
             Memory::System
         },
         device_format,
-        cuda: Some(share(&gpu)),
+        cuda: Some(gpu.cuda_share()),
         observability_fps: None,
         ..PipelineOptions::default()
     };
@@ -175,7 +168,6 @@ fn check_bus(device_format: PixelFormat, on_cuda_bus: bool) {
     let cpu_branch = bus.attach(cspec).unwrap();
     let params = nvmm::PreprocessParams::rtdetr_640();
     let mut pre = nvmm::Preprocessor::new(&gpu, params.clone()).unwrap();
-    let fmt = device_format;
     let mut worst = 0f32;
     for _ in 0..5 {
         let (g, c) = same_frame(&gpu_branch, &cpu_branch);
@@ -189,7 +181,7 @@ fn check_bus(device_format: PixelFormat, on_cuda_bus: bool) {
             .to_host_f32()
             .unwrap();
         let host = c.data();
-        let frame = if fmt == teebus::PixelFormat::Nv12 {
+        let frame = if device_format == teebus::PixelFormat::Nv12 {
             let y_len = c.stride * 1080;
             nvmm::reference::HostFrame::nv12(
                 &host[..y_len],
@@ -201,7 +193,7 @@ fn check_bus(device_format: PixelFormat, on_cuda_bus: bool) {
             )
             .unwrap()
         } else {
-            nvmm::reference::HostFrame::packed(host, 1920, 1080, c.stride, fmt).unwrap()
+            nvmm::reference::HostFrame::packed(host, 1920, 1080, c.stride, device_format).unwrap()
         };
         let want = nvmm::reference::preprocess(&frame, &params).unwrap();
         let err = got
@@ -246,7 +238,7 @@ fn gpu_branches_attach_and_detach_under_load_without_policy_gaps() {
     let Some(gpu) = gpu_or_skip() else { return };
     let opts = PipelineOptions {
         memory: Memory::Cuda,
-        cuda: Some(share(&gpu)),
+        cuda: Some(gpu.cuda_share()),
         ..PipelineOptions::default()
     };
     let bus = CameraPipeline::new(pattern(1280, 720, 60.0), opts).unwrap();

@@ -17,7 +17,6 @@ from pathlib import Path
 
 from openral.detectors.base import DEFAULT_MAX_FPS, Detector, DetectorTier, metadata_from_boxes
 from openral.detectors.gpu import (
-    TENSORRT_HINT,
     GpuZeroCopyDetector,
     gpu_tier_unavailable,
     ort_gpu_providers,
@@ -104,16 +103,9 @@ def build_manifest_detector(manifest: AnyManifest, *, weights: Path | None = Non
     if not isinstance(manifest, DetectorManifest):
         raise DetectorError(f"{manifest.name}: kind '{manifest.kind}' is not a detector")
     if manifest.runtime == "tensorrt":
-        require_tensorrt()  # runs on TensorRT or is refused: never silently on the CPU tier
+        # Runs on TensorRT in the GPU tier or is refused: never silently on the CPU tier.
+        require_tensorrt(gpu_tier_unavailable(manifest.resolved_engine))
     tier, why = select_tier(manifest)
-    if manifest.runtime == "tensorrt" and tier is not DetectorTier.GPU_ZERO_COPY:
-        # The provider is listed (onnxruntime-gpu lists what it was built with) but the GPU
-        # tier can't run here: refused, not run on another tier.
-        raise DetectorError(
-            f"{manifest.name}: runtime tensorrt runs on the GPU tier, which is unavailable here "
-            f"({why}); the CPU tier would ignore it. Install: {TENSORRT_HINT}",
-            code="engine_unavailable",
-        )
     if tier is DetectorTier.GPU_ZERO_COPY:
         return GpuZeroCopyDetector(manifest, weights=weights)
     if tier is DetectorTier.CPU_ONNX:

@@ -39,7 +39,7 @@ from openral.errors import DetectorError, SidecarError
 from openral.schemas import DetectorManifest, ObjectsMetadata
 from openral.sidecar import protocol, provision
 from openral.sidecar.client import SidecarClient
-from openral.sidecar.grounding import parse_grounding_answer, parse_query
+from openral.sidecar.grounding import match_label, parse_grounding_answer, parse_query
 
 __all__ = ["LocateAnythingDetector", "SidecarStatus", "letterbox_rect", "unletterbox"]
 
@@ -332,7 +332,8 @@ class LocateAnythingDetector(Detector):
         )
         self._client.answered()
         with self._lock:
-            self._unmatched += len(parsed) - len(meta.detections)
+            # Only boxes whose label named no phrase (not those clipped away or without area).
+            self._unmatched += sum(match_label(label, query) is None for label, *_ in parsed)
         return meta
 
     def _prepare_image(self, frame: np.ndarray[Any, Any]) -> tuple[bytes, int, int]:

@@ -20,7 +20,7 @@ import importlib
 import importlib.util
 import json
 import logging
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +36,7 @@ __all__ = [
     "OmDetTurboDetector",
     "boxes_from_results",
     "find_omdet_weights",
+    "metadata_from_results",
     "omdet_available",
 ]
 
@@ -220,6 +221,33 @@ def omdet_available(
     return True, f"OmDet-Turbo weights found in {folder}"
 
 
+def metadata_from_results(
+    results: Mapping[str, Any],
+    labels: Sequence[str],
+    frame_size: tuple[int, int],
+    score_threshold: float,
+    *,
+    stamp_ns: int,
+    sensor_id: str,
+    model_id: str,
+) -> ObjectsMetadata:
+    """One image's post-processed transformers results as :class:`ObjectsMetadata`: what
+    :meth:`OmDetTurboDetector._detect` returns (thresholded, clipped to ``frame_size``
+    ``(width, height)``, boxes under :data:`OMDET_MIN_BOX_PX` and indices beyond the queries
+    dropped)."""
+    return metadata_from_boxes(
+        boxes_from_results(results),
+        labels,
+        stamp_ns=stamp_ns,
+        sensor_id=sensor_id,
+        model_id=model_id,
+        score_threshold=score_threshold,
+        frame_size=frame_size,
+        min_size=OMDET_MIN_BOX_PX,
+        drop_unknown=True,  # an index beyond the queries names nothing
+    )
+
+
 class OmDetTurboDetector(Detector):
     """OmDet-Turbo over the manifest's fixed vocabulary, in process with transformers.
 
@@ -342,16 +370,14 @@ class OmDetTurboDetector(Detector):
                 nms_threshold=self.nms_iou,
                 target_sizes=[(h, w)],
             )
-        return metadata_from_boxes(
-            boxes_from_results(results[0]),
+        return metadata_from_results(
+            results[0],
             self.labels,
+            (w, h),
+            self.score_threshold,
             stamp_ns=stamp_ns,
             sensor_id=sensor_id,
             model_id=self.model_id,
-            score_threshold=self.score_threshold,
-            frame_size=(w, h),
-            min_size=OMDET_MIN_BOX_PX,
-            drop_unknown=True,  # an index beyond the queries names nothing
         )
 
     def close(self) -> None:
