@@ -77,6 +77,11 @@ def _compare(name: str, want: list[np.ndarray], got: list[Any], atol: float) -> 
     return None
 
 
+def test_the_claimed_operators_are_the_implemented_ones() -> None:
+    """SUPPORTED_OPS (importable without torch) names exactly the operators the engine has."""
+    assert set(T._ops()) == T.SUPPORTED_OPS
+
+
 def test_every_claimed_operator_matches_onnxruntime_on_the_onnx_node_test_cases() -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the case generators' own numpy warnings
