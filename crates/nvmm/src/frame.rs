@@ -19,10 +19,7 @@ impl DeviceFrame {
     /// A frame pulled from a branch of a bus that shares `gpu`'s context (`None` where the bus
     /// has no GPU of ours, e.g. GStreamer's own context).
     pub fn new(frame: teebus::CudaFrame, gpu: Option<Gpu>) -> Self {
-        DeviceFrame {
-            frame,
-            _gpu: gpu,
-        }
+        DeviceFrame { frame, _gpu: gpu }
     }
 
     /// The mapped frame: planes, pitches, size, format, capture time.
