@@ -260,16 +260,39 @@ def test_replay_timing_order_and_stamps(recorded: Recorded, tmp_path: Path):
 
 
 def test_a_killed_recording_replays_up_to_its_cut(tmp_path: Path, recorded: Recorded):
+    """A recording cut mid-chunk replays every frame of its whole chunks and, from the cut chunk,
+    at most what that chunk held (the replay decompresses a chunk as a stream, so the frames
+    before the cut may play): the first ``n`` recorded frames in order, none lost or invented."""
+    image = TOPICS["compressed"]
     data = recorded.jpeg.read_bytes()
+    size = len(data) * 2 // 3
     cut = tmp_path / "cut.mcap"
-    cut.write_bytes(data[: len(data) * 2 // 3])
-    readable, why = _stream_messages(cut)
-    assert why is not None
-    with CameraBus(Source.mcap(cut, rate=8.0)) as bus:
+    cut.write_bytes(data[:size])
+    whole_chunks, why = _stream_messages(cut)
+    assert why is not None and whole_chunks[image] > 0
+    with recorded.jpeg.open("rb") as f:
+        summary = mcap_reader.make_reader(f).get_summary()
+    assert summary is not None
+    # The chunk the cut falls in, if it falls in one (not between a chunk and its indexes).
+    end = next(
+        (
+            c.chunk_start_offset + c.chunk_length
+            for c in summary.chunk_indexes
+            if c.chunk_start_offset < size < c.chunk_start_offset + c.chunk_length
+        ),
+        size,
+    )
+    with_cut_chunk, _ = _stream_messages_of(data[:end])
+    with CameraBus(Source.mcap(cut, rate=8.0, start_paused=True)) as bus:
         branch = bus.attach(BranchSpec(name="all", format="GRAY8", queue_depth=256))
-        n = sum(1 for _ in branch.frames(timeout=3.0))
+        bus.resume_replay()  # the branch sees the first frame too
+        stamps = [f.capture_ns for f in branch.frames(timeout=3.0)]
         assert bus.state == "eos"
-    assert n > 0 and abs(n - readable[TOPICS["compressed"]]) <= 2
+    assert whole_chunks[image] <= len(stamps) <= with_cut_chunk[image]
+    in_file_order = [
+        rosmsg.stamp_of(m.header.stamp) for t, _, m, _ in _read(recorded.jpeg) if t == image
+    ]
+    assert stamps == in_file_order[: len(stamps)]
 
 
 def test_a_replay_waits_pauses_and_resumes(recorded: Recorded):
@@ -429,18 +452,25 @@ def test_bus_events_are_recorded_as_log_messages(tmp_path: Path):
 
 def _stream_messages(path: Path) -> tuple[Counter[str], str | None]:
     """Messages per topic of a possibly truncated file, read front to back with mcap's stream
-    reader; and why it stopped early, if it did."""
+    reader; and why it stopped early, if it did (not yet written, too)."""
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError as e:
+        return Counter(), repr(e)
+    return _stream_messages_of(data)
+
+
+def _stream_messages_of(data: bytes) -> tuple[Counter[str], str | None]:
     from mcap.records import Channel, Message
 
     channels: dict[int, str] = {}
     counts: Counter[str] = Counter()
     try:
-        with path.open("rb") as f:
-            for rec in StreamReader(f, skip_magic=False, emit_chunks=False).records:
-                if isinstance(rec, Channel):
-                    channels[rec.id] = rec.topic
-                elif isinstance(rec, Message):
-                    counts[channels[rec.channel_id]] += 1
+        for rec in StreamReader(io.BytesIO(data), skip_magic=False, emit_chunks=False).records:
+            if isinstance(rec, Channel):
+                channels[rec.id] = rec.topic
+            elif isinstance(rec, Message):
+                counts[channels[rec.channel_id]] += 1
     except Exception as e:  # the cut: a truncated record or a missing footer
         return counts, repr(e)
     return counts, None
