@@ -36,3 +36,30 @@ def gst_launch(description: str) -> None:
     if exe is None:
         pytest.skip("gst-launch-1.0 is not installed (apt install gstreamer1.0-tools)")
     subprocess.run([exe, "-q", *description.split()], check=True, timeout=60)
+
+
+def modules_with_examples(prefix: str = "openral") -> list[str]:
+    """Every module of the package under ``prefix`` whose source holds a docstring example
+    (``>>>``), found from the files, not imported: a new module's examples cannot be left out."""
+    package = REPO / "python" / "openral"
+    names = []
+    for path in sorted(package.rglob("*.py")):
+        if path.name == "__main__.py" or ">>>" not in path.read_text(encoding="utf-8"):
+            continue
+        parts = ["openral", *path.relative_to(package).with_suffix("").parts]
+        if parts[-1] == "__init__":
+            parts.pop()
+        name = ".".join(parts)
+        if name == prefix or name.startswith(prefix + "."):
+            names.append(name)
+    return names
+
+
+def run_examples(module: str) -> None:
+    """Runs ``module``'s docstring examples; fails on any that fails or if it has none."""
+    import doctest
+    import importlib
+
+    result = doctest.testmod(importlib.import_module(module), optionflags=doctest.ELLIPSIS)
+    assert result.attempted > 0, f"{module} has no examples"
+    assert result.failed == 0, f"{result.failed} of {module}'s examples failed"

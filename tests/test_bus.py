@@ -519,13 +519,8 @@ def test_a_jpeg_branch_gives_compressed_frames_that_decode_to_their_size():
 
 
 def test_on_demand_branch_follows_wanted_replaces_on_a_new_spec_and_counts_errors():
-    import doctest
-
-    import openral.ondemand
     from openral.ondemand import OnDemandBranch
 
-    r = doctest.testmod(openral.ondemand, optionflags=doctest.ELLIPSIS)
-    assert r.attempted > 0 and r.failed == 0
     wanted = threading.Event()
     fps = [5.0]
     got: list[Any] = []

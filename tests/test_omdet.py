@@ -6,9 +6,6 @@ torchvision) and skip without it.
 
 from __future__ import annotations
 
-import doctest
-import importlib
-import importlib.util
 import json
 import shutil
 import subprocess
@@ -84,18 +81,6 @@ def test_omdet_without_the_extra_is_a_typed_error(registry: SkillRegistry):
     with pytest.raises(DetectorError, match="openral\\[hf\\]") as e:
         build_manifest_detector(manifest_of(registry, "omdet-turbo-indoor"))
     assert e.value.code == "extra_missing"
-
-
-@pytest.mark.parametrize(
-    "module",
-    [
-        "openral.detectors.omdet",
-    ],
-)
-def test_docstring_examples_run(module: str):
-    result = doctest.testmod(importlib.import_module(module), optionflags=doctest.ELLIPSIS)
-    assert result.attempted > 0
-    assert result.failed == 0
 
 
 # ----------------------------------------------------------------------------------------------

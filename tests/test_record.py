@@ -4,7 +4,6 @@ against rclpy's, and the bad cases (no disk space, bad arguments, the extra miss
 
 from __future__ import annotations
 
-import doctest
 import io
 import os
 import signal
@@ -580,12 +579,6 @@ def test_every_definition_parses_with_its_dependencies(type_name: str):
     assert type_name in generate_dynamic(type_name, text)
     with pytest.raises(KeyError, match="ships no definition"):
         rosmsg.definition("nav_msgs/msg/Odometry")
-
-
-@pytest.mark.parametrize("module", [openral.rosmsg, openral.calibration, openral.record])
-def test_docstring_examples_run(module: Any):
-    result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
-    assert result.attempted > 0 and result.failed == 0
 
 
 # -- against ROS 2 itself (the ros extra) -------------------------------------------------------

@@ -7,7 +7,6 @@ with Fast DDS defaults, and reports what it received as JSON.
 
 from __future__ import annotations
 
-import doctest
 import itertools
 import json
 import os
@@ -24,7 +23,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from helpers import REPO, wait_for
+from helpers import REPO, modules_with_examples, run_examples, wait_for
 from openral.errors import CalibrationError, OpenralError
 
 try:
@@ -273,12 +272,9 @@ def test_messages_convert_both_ways():
 
 
 @needs_ros
-@pytest.mark.parametrize("module", ["openral.ros", "openral.ros.fastdds", "openral.ros.bridge"])
+@pytest.mark.parametrize("module", modules_with_examples("openral.ros"))
 def test_docstring_examples_run(module: str, domain: int):
-    import importlib
-
-    result = doctest.testmod(importlib.import_module(module), optionflags=doctest.ELLIPSIS)
-    assert result.failed == 0 and result.attempted > 0
+    run_examples(module)
 
 
 # -- real ROS 2 traffic ---------------------------------------------------------------------

@@ -6,14 +6,12 @@ on an otherwise valid manifest, so the expected problems below are exact, not a 
 
 from __future__ import annotations
 
-import doctest
 import hashlib
 import json
 import os
 import shutil
 import stat
 from pathlib import Path
-from types import ModuleType
 
 import pytest
 import yaml
@@ -803,19 +801,3 @@ def test_messages_forbid_unknown_fields() -> None:
         ObjectsMetadata.model_validate(
             {"stamp_ns": 0, "frame_id": "f", "sensor_id": "s", "model_id": "m", "extra": 1}
         )
-
-
-@pytest.mark.parametrize(
-    "module",
-    [
-        openral.schemas,
-        openral.schemas.loader,
-        openral.schemas.manifest,
-        openral.schemas.messages,
-    ],
-    ids=lambda m: m.__name__,
-)
-def test_docstring_examples_run(module: ModuleType) -> None:
-    result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
-    assert result.attempted > 0
-    assert result.failed == 0

@@ -5,9 +5,6 @@ they need pyzmq and msgpack (the ``sidecar`` extra). Provisioning is checked as 
 
 from __future__ import annotations
 
-import doctest
-import importlib
-import importlib.util
 import io
 import json
 import os
@@ -315,8 +312,7 @@ def test_letterbox_rect_is_where_the_bus_puts_the_picture(
     """A grey source frame through a real letterbox branch: the picture (non-black) lies
     exactly where letterbox_rect says, the borders (black) everywhere else — one case with
     borders above and below, one with an odd border split left and right."""
-    from openral.bus import BranchSpec, CameraBus, Source
-    from openral.detectors.locateanything import letterbox_rect
+    from openral.bus import BranchSpec, CameraBus, Source, letterbox_rect
 
     (sw, sh), (dw, dh) = src, size
     with CameraBus(Source.appsrc(sw, sh, fps=30)) as bus:
@@ -426,8 +422,8 @@ def test_the_preview_draws_source_boxes_where_they_are_in_a_letterboxed_frame(tm
 
 def test_unletterboxed_boxes_stay_inside_the_source_frame():
     """A box reaching into the borders is clipped to the source frame by the builder."""
+    from openral.bus import unletterbox
     from openral.detectors import metadata_from_boxes
-    from openral.detectors.locateanything import unletterbox
 
     box = unletterbox((0.0, 0.0, 640.0, 240.0), (640, 480), (1280, 720))
     assert box == (0.0, -120.0, 1280.0, 360.0)
@@ -1135,18 +1131,3 @@ def test_sidecar_cli(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
     assert "--trust-remote-code" in cmd
     out = runner.invoke(sidecar_app, ["serve", "--model", "org/other", "--no-trust-remote-code"])
     assert "--revision" not in started[-1] and "--trust-remote-code" not in started[-1]
-
-
-@pytest.mark.parametrize(
-    "module",
-    [
-        "openral.sidecar.grounding",
-        "openral.sidecar.protocol",
-        "openral.sidecar.provision",
-        "openral.sidecar.server",
-    ],
-)
-def test_docstring_examples_run(module: str):
-    result = doctest.testmod(importlib.import_module(module), optionflags=doctest.ELLIPSIS)
-    assert result.attempted > 0
-    assert result.failed == 0

@@ -7,20 +7,14 @@ small structural checker below) and round-tripped through ``parse_call``.
 
 from __future__ import annotations
 
-import doctest
 import json
 import shutil
 from pathlib import Path
-from types import ModuleType
 from typing import Any
 
 import pytest
 from typer.testing import CliRunner
 
-import openral.skills
-import openral.skills.goal
-import openral.skills.palette
-import openral.skills.registry
 from openral import ManifestError, SkillError, SkillNotFound
 from openral.cli.skills import skills_app
 from openral.schemas import MANIFEST_FILENAME, DetectorManifest
@@ -529,17 +523,6 @@ def test_cli_list_mentions_invalid_manifests() -> None:
 def test_cli_without_arguments_shows_help() -> None:
     result = runner.invoke(skills_app, [], env=WIDE)
     assert "validate" in result.output and "list" in result.output
-
-
-@pytest.mark.parametrize(
-    "module",
-    [openral.skills, openral.skills.palette, openral.skills.registry, openral.skills.goal],
-    ids=lambda m: m.__name__,
-)
-def test_docstring_examples_run(module: ModuleType) -> None:
-    result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
-    assert result.attempted > 0
-    assert result.failed == 0
 
 
 def test_doctor_reports_the_probe_and_each_skills_tier() -> None:

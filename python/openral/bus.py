@@ -42,6 +42,8 @@ __all__ = [
     "LegStats",
     "Source",
     "default_photos_dir",
+    "letterbox_rect",
+    "unletterbox",
 ]
 
 log = logging.getLogger("openral.bus")
@@ -660,3 +662,42 @@ class CameraBus(Started):
     def __repr__(self) -> str:
         src = self.source_description
         return f"CameraBus({src!r}, sensor_id={self.sensor_id!r}, state={self.state})"
+
+
+# -- where a letterboxed branch puts the picture ----------------------------------------------
+
+
+def letterbox_rect(source: tuple[int, int], size: tuple[int, int]) -> tuple[int, int, int, int]:
+    """Where a ``source`` (w, h) frame lands when the bus letterboxes it to ``size`` (w, h):
+    ``(x, y, width, height)`` of the picture inside the borders.
+
+    This is GStreamer's own placement (``videoconvertscale`` / ``videoscale`` with
+    ``add-borders``, square pixels): the fitted side is rounded down and the border split in
+    two, the odd pixel going after the picture.
+
+    Example:
+        >>> letterbox_rect((1280, 720), (640, 480)), letterbox_rect((333, 500), (640, 480))
+        ((0, 60, 640, 360), (160, 0, 319, 480))
+    """
+    (sw, sh), (dw, dh) = source, size
+    fit_h = dw * sh // sw
+    if fit_h <= dh:
+        return 0, (dh - fit_h) // 2, dw, fit_h
+    fit_w = dh * sw // sh
+    return (dw - fit_w) // 2, 0, fit_w, dh
+
+
+def unletterbox(
+    box: Sequence[float], size: tuple[int, int], source: tuple[int, int]
+) -> tuple[float, float, float, float]:
+    """An ``x1, y1, x2, y2`` box in a letterboxed ``size`` frame, in ``source`` pixels (not
+    clipped: a box reaching into the borders reaches outside the source).
+
+    Example:
+        >>> unletterbox((160.0, 150.0, 480.0, 330.0), (640, 480), (1280, 720))
+        (320.0, 180.0, 960.0, 540.0)
+    """
+    x, y, w, h = letterbox_rect(source, size)
+    sx, sy = source[0] / w, source[1] / h
+    x1, y1, x2, y2 = box
+    return ((x1 - x) * sx, (y1 - y) * sy, (x2 - x) * sx, (y2 - y) * sy)

@@ -18,8 +18,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from openral import _native
-from openral.bus import Frame
-from openral.detectors.locateanything import letterbox_rect
+from openral.bus import Frame, letterbox_rect
 from openral.errors import OpenralError
 from openral.schemas import BBox, ObjectsMetadata
 

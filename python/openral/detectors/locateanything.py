@@ -7,7 +7,7 @@
 The bus scales the frames (the runner's branch asks for :attr:`~LocateAnythingDetector.frame_size`
 letterboxed), so full frames are not resized in Python; a frame passed directly is fitted inside
 ``input_size`` here. Answers are normalised to the image sent and mapped back to the source
-frame's pixels (:func:`unletterbox`, GStreamer's own border placement).
+frame's pixels (:func:`openral.bus.unletterbox`, GStreamer's own border placement).
 
 Nothing happens until the first :meth:`LocateAnythingDetector.detect`. The connection and the
 server process (checking the endpoint, starting, restarting, timeouts) are
@@ -27,13 +27,13 @@ import io
 import logging
 import sys
 import threading
-from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from openral.bus import unletterbox
 from openral.detectors.base import Detector, DetectorTier, FrameId, metadata_from_boxes
 from openral.errors import DetectorError, SidecarError
 from openral.schemas import DetectorManifest, ObjectsMetadata
@@ -41,47 +41,11 @@ from openral.sidecar import protocol, provision
 from openral.sidecar.client import SidecarClient
 from openral.sidecar.grounding import match_label, parse_grounding_answer, parse_query
 
-__all__ = ["LocateAnythingDetector", "SidecarStatus", "letterbox_rect", "unletterbox"]
+__all__ = ["LocateAnythingDetector", "SidecarStatus"]
 
 log = logging.getLogger("openral.detectors")
 
 _SIDECAR_MODULES = ("zmq", "msgpack")
-
-
-def letterbox_rect(source: tuple[int, int], size: tuple[int, int]) -> tuple[int, int, int, int]:
-    """Where a ``source`` (w, h) frame lands when the bus letterboxes it to ``size`` (w, h):
-    ``(x, y, width, height)`` of the picture inside the borders.
-
-    This is GStreamer's own placement (``videoconvertscale`` / ``videoscale`` with
-    ``add-borders``, square pixels): the fitted side is rounded down and the border split in
-    two, the odd pixel going after the picture.
-
-    Example:
-        >>> letterbox_rect((1280, 720), (640, 480)), letterbox_rect((333, 500), (640, 480))
-        ((0, 60, 640, 360), (160, 0, 319, 480))
-    """
-    (sw, sh), (dw, dh) = source, size
-    fit_h = dw * sh // sw
-    if fit_h <= dh:
-        return 0, (dh - fit_h) // 2, dw, fit_h
-    fit_w = dh * sw // sh
-    return (dw - fit_w) // 2, 0, fit_w, dh
-
-
-def unletterbox(
-    box: Sequence[float], size: tuple[int, int], source: tuple[int, int]
-) -> tuple[float, float, float, float]:
-    """An ``x1, y1, x2, y2`` box in a letterboxed ``size`` frame, in ``source`` pixels (not
-    clipped: a box reaching into the borders reaches outside the source).
-
-    Example:
-        >>> unletterbox((160.0, 150.0, 480.0, 330.0), (640, 480), (1280, 720))
-        (320.0, 180.0, 960.0, 540.0)
-    """
-    x, y, w, h = letterbox_rect(source, size)
-    sx, sy = source[0] / w, source[1] / h
-    x1, y1, x2, y2 = box
-    return ((x1 - x) * sx, (y1 - y) * sy, (x2 - x) * sx, (y2 - y) * sy)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,24 @@
+"""Every docstring example in the package runs. The modules are found from the files
+(:func:`helpers.modules_with_examples`), so a new module's examples cannot be left out; the ROS
+modules' run in test_ros.py, each in a ROS domain of its own."""
+
+from __future__ import annotations
+
+import pytest
+
+from helpers import modules_with_examples, run_examples
+
+ROS = "openral.ros"
+
+
+def test_examples_are_found():
+    found = modules_with_examples()
+    assert {"openral.bus", "openral.schemas.manifest", "openral.detectors.base"} <= set(found)
+    assert modules_with_examples(ROS) and set(modules_with_examples(ROS)) < set(found)
+
+
+@pytest.mark.parametrize(
+    "module", [m for m in modules_with_examples() if m not in modules_with_examples(ROS)]
+)
+def test_docstring_examples_run(module: str):
+    run_examples(module)
