@@ -10,6 +10,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -122,7 +123,7 @@ def test_rust_preprocessing_matches_numpy_reference():
         ("stretch", "RGB", "BGR"),
     ]:
         frame = rgb if fmt == "RGB" else np.ascontiguousarray(rgb[:, :, ::-1])
-        args = dict(
+        args: dict[str, Any] = dict(
             width=416,
             height=320,
             color_order=order,
@@ -131,12 +132,58 @@ def test_rust_preprocessing_matches_numpy_reference():
             std=(0.229, 0.224, 0.225),
             resize=resize,
             pad_value=114,
-            input_format=fmt,
         )
-        ours = _native.preprocess(frame, **args)
-        want, _ = ref.preprocess(frame, **args)
+        ours = _native.preprocess(frame, _native.Preprocess(**args), fmt)
+        want, _ = ref.preprocess(frame, **args, input_format=fmt)
         assert ours.shape == want.shape == (1, 3, 320, 416)
         assert np.max(np.abs(ours - want)) <= 1e-5, (resize, order, fmt)
+
+
+def test_a_manifests_preprocessing_becomes_one_checked_native_value(nanodet: OnnxCpuDetector):
+    """``Preprocessing.native`` is the block as the Rust core holds it: read back field by field,
+    equal to itself made again, mapping frames like the reference, and refused when invalid,
+    naming the field."""
+    pre = nanodet.manifest.preprocessing
+    assert pre is not None
+    config = pre.native((416, 320))
+    assert (config.width, config.height, config.color_order, config.resize) == (
+        416,
+        320,
+        str(pre.color_order).upper(),
+        str(pre.resize),
+    )
+    assert config.mean == pytest.approx(list(pre.mean)) and config.pad_value == pre.pad_value
+    assert config == pre.native((416, 320)) and config != pre.native((320, 320))
+    assert "width=416" in repr(config) and "resize=" in repr(config)
+    want = ref.preprocess(
+        photo("coffee"),
+        width=416,
+        height=320,
+        color_order=config.color_order,
+        scale=config.scale,
+        mean=config.mean,
+        std=config.std,
+        resize=config.resize,
+        pad_value=config.pad_value,
+        input_format="RGB",
+    )[1]
+    t = config.transform_for(*photo("coffee").shape[1::-1])
+    assert t == pytest.approx((want.scale_x, want.scale_y, want.pad_x, want.pad_y))
+    fields = dict(
+        width=64, height=64, color_order="RGB", scale=1.0, mean=[0.0] * 3, std=[1.0] * 3,
+        resize="stretch", pad_value=0,
+    )  # fmt: skip
+    for bad, match in [
+        (dict(color_order="YUV"), 'color_order "YUV".*RGB or BGR'),
+        (dict(resize="crop"), 'resize "crop".*stretch or letterbox'),
+        (dict(std=[1.0, 0.0, 1.0]), "std .* non-zero"),
+        (dict(width=0), "empty"),
+        (dict(scale=float("nan")), "scale"),
+    ]:
+        with pytest.raises(openral.DetectorError, match=match):
+            _native.Preprocess(**{**fields, **bad})
+    with pytest.raises(TypeError):
+        _native.Preprocess(64, 64, "RGB", 1.0, [0.0] * 3, [1.0] * 3, "stretch", 0)  # type: ignore[misc]
 
 
 def test_nanodet_decoder_matches_numpy_on_recorded_outputs():

@@ -81,6 +81,22 @@ needs_kernel = pytest.mark.skipif(_KERNEL_WHY is not None, reason=f"no GPU: {_KE
 no_driver = pytest.mark.skipif(_native.cuda_driver_present(), reason="this host has a CUDA driver")
 
 
+def _preprocess(
+    width: int, height: int, color_order: str, scale: float, resize: str, pad_value: int
+) -> _native.Preprocess:
+    """A preprocessing block with no mean and unit std."""
+    return _native.Preprocess(
+        width=width,
+        height=height,
+        color_order=color_order,
+        scale=scale,
+        mean=[0.0, 0.0, 0.0],
+        std=[1.0, 1.0, 1.0],
+        resize=resize,
+        pad_value=pad_value,
+    )
+
+
 def _nanodet_manifest() -> Any:
     return SkillRegistry.default().get("nanodet-coco")
 
@@ -96,7 +112,7 @@ def test_cuda_requests_without_a_driver_are_gpu_errors_and_the_bus_keeps_working
         CameraBus(Source.test_pattern(width=320, height=240, fps=30), memory="cuda")
     with pytest.raises(GpuError, match="driver"):
         _native.GpuPreprocessor(
-            416, 416, "RGB", 1 / 255, [0, 0, 0], [1, 1, 1], "letterbox", 114, "float32", 0
+            _preprocess(416, 416, "RGB", 1 / 255, "letterbox", 114), "float32", 0
         )
     with CameraBus(Source.test_pattern(width=320, height=240, fps=30)) as bus:
         assert bus.memory == "system" and bus.cuda_device is None
@@ -407,14 +423,17 @@ def cpu_nanodet() -> OnnxCpuDetector:
 @pytest.mark.parametrize("name", sorted(PHOTO_FILES))
 def test_kernel_equals_the_cpu_tier_preprocessing_on_photos(name: str, resize: str):
     img = photo(name)
-    args = (416, 416, "BGR", 1.0, [103.53, 116.28, 123.675], [57.375, 57.12, 58.395], resize, 0)
-    pre = _native.GpuPreprocessor(*args, "float32", 0)
+    config = _native.Preprocess(
+        width=416, height=416, color_order="BGR", scale=1.0, mean=[103.53, 116.28, 123.675],
+        std=[57.375, 57.12, 58.395], resize=resize, pad_value=0,
+    )  # fmt: skip
+    pre = _native.GpuPreprocessor(config, "float32", 0)
     got = pre.run_host(img, "RGB").to_numpy()
-    want = _native.preprocess(img, *args, "RGB")
+    want = _native.preprocess(img, config, "RGB")
     assert got.shape == want.shape == (1, 3, 416, 416)
     assert float(np.abs(got - want).max()) <= 1e-5
-    assert pre.transform_for(img.shape[1], img.shape[0]) == _native.preprocess_transform(
-        img.shape[1], img.shape[0], 416, 416, resize
+    assert pre.transform_for(img.shape[1], img.shape[0]) == config.transform_for(
+        img.shape[1], img.shape[0]
     )
 
 
@@ -423,13 +442,13 @@ def test_a_held_tensor_is_never_overwritten_by_later_runs():
     """Each run writes a buffer no returned tensor still holds: a tensor kept from frame 1 keeps
     frame 1's values while frame 2 and 3 are preprocessed; with every buffer held, a run is
     refused instead of allocating without end."""
-    args = (64, 64, "RGB", 1 / 255, [0.0, 0.0, 0.0], [1.0, 1.0, 1.0], "stretch", 0)
-    pre = _native.GpuPreprocessor(*args, "float32", 0)
+    config = _preprocess(64, 64, "RGB", 1 / 255, "stretch", 0)
+    pre = _native.GpuPreprocessor(config, "float32", 0)
     frames = [photo(n) for n in ("coffee", "astronaut", "rocket")]
     held = [pre.run_host(f, "RGB") for f in frames]
     assert len({t.ptr for t in held}) == 3
     for t, f in zip(held, frames, strict=True):
-        assert float(np.abs(t.to_numpy() - _native.preprocess(f, *args, "RGB")).max()) <= 1e-5
+        assert float(np.abs(t.to_numpy() - _native.preprocess(f, config, "RGB")).max()) <= 1e-5
     more = [pre.run_host(frames[0], "RGB") for _ in range(5)]  # 8 buffers held now
     with pytest.raises(GpuError, match="still referenced"):
         pre.run_host(frames[0], "RGB")
@@ -440,8 +459,8 @@ def test_a_held_tensor_is_never_overwritten_by_later_runs():
 
 @needs_kernel
 def test_a_raw_stream_handle_is_refused_a_stream_object_taken():
-    args = (64, 64, "RGB", 1 / 255, [0.0, 0.0, 0.0], [1.0, 1.0, 1.0], "stretch", 0)
-    pre = _native.GpuPreprocessor(*args, "float32", 0)
+    config = _preprocess(64, 64, "RGB", 1 / 255, "stretch", 0)
+    pre = _native.GpuPreprocessor(config, "float32", 0)
     img = photo("coffee")
     for bad in (0xDEAD_BEEF, -1, 2**70):
         with pytest.raises(GpuError, match="raw stream handle"):

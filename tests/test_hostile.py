@@ -131,10 +131,12 @@ def _instances() -> Iterator[tuple[str, Any]]:
     yield "NativeLeg", bus.policy
     yield "LegStats", bus.policy.stats()
     yield "BranchStats", branch.stats()
-    det = _native.OnnxDetector(
-        str(NANODET), "nanodet_onnx", 416, 416, "BGR", 1.0, [103.53, 116.28, 123.675],
-        [57.375, 57.12, 58.395], "stretch", 0, 80, 0.35, 0.6,
+    config = _native.Preprocess(
+        width=416, height=416, color_order="BGR", scale=1.0, mean=[103.53, 116.28, 123.675],
+        std=[57.375, 57.12, 58.395], resize="stretch", pad_value=0,
     )  # fmt: skip
+    yield "Preprocess", config
+    det = _native.OnnxDetector(str(NANODET), "nanodet_onnx", config, 80, 0.35, 0.6)
     yield "OnnxDetector", det
     runner = _native.NativeRunner(branch, det, False)
     yield "NativeRunner", runner
@@ -484,6 +486,9 @@ def test_an_unknown_test_pattern_is_a_spec_error_naming_the_known_ones(pattern: 
 
 def test_a_huge_model_input_is_a_detector_error() -> None:
     frame = np.zeros((4, 4, 3), np.uint8)
-    norm = ([0.0, 0.0, 0.0], [1.0, 1.0, 1.0])
     with pytest.raises(openral.DetectorError, match="too large"):  # numpy's allocation panicked
-        _native.preprocess(frame, 10**6, 10**6, "RGB", 1.0, *norm, "stretch", 0, "RGB")
+        config = _native.Preprocess(
+            width=10**6, height=10**6, color_order="RGB", scale=1.0, mean=[0.0, 0.0, 0.0],
+            std=[1.0, 1.0, 1.0], resize="stretch", pad_value=0,
+        )  # fmt: skip
+        _native.preprocess(frame, config, "RGB")

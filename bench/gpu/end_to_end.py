@@ -66,7 +66,7 @@ def _run(bus: CameraBus, det: GpuZeroCopyDetector, frames: int, zero_copy: bool)
                 if hf is None:
                     raise RuntimeError("copy branch delivered nothing for 5 s")
                 t0 = time.perf_counter()
-                x = _native.preprocess(hf.array, *pre.native_args((w, h)), "RGB")
+                x = _native.preprocess(hf.array, pre.native((w, h)), "RGB")
                 xt = torch.from_numpy(x).to(f"cuda:{det.device}", non_blocking=False)
                 outs = det._graph(xt)
                 boxes = det._decode(outs, hf.width, hf.height)

@@ -229,19 +229,7 @@ class DeviceTensor:
 
 @final
 class GpuPreprocessor:
-    def __new__(
-        cls,
-        width: int,
-        height: int,
-        color_order: str,
-        scale: float,
-        mean: Sequence[float],
-        std: Sequence[float],
-        resize: str,
-        pad_value: int,
-        dtype: str,
-        device: int,
-    ) -> GpuPreprocessor: ...
+    def __new__(cls, config: Preprocess, dtype: str, device: int) -> GpuPreprocessor: ...
     @property
     def device_name(self) -> str: ...
     @property
@@ -261,21 +249,43 @@ _Detection = tuple[int, float, float, float, float, float]
 
 def init_onnxruntime(path: str | None = None) -> dict[str, Any]: ...
 def onnxruntime_info() -> dict[str, Any] | None: ...
+
+@final
+class Preprocess:
+    def __new__(
+        cls,
+        *,
+        width: int,
+        height: int,
+        color_order: str,
+        scale: float,
+        mean: Sequence[float],
+        std: Sequence[float],
+        resize: str,
+        pad_value: int,
+    ) -> Preprocess: ...
+    @property
+    def width(self) -> int: ...
+    @property
+    def height(self) -> int: ...
+    @property
+    def color_order(self) -> str: ...
+    @property
+    def scale(self) -> float: ...
+    @property
+    def mean(self) -> list[float]: ...
+    @property
+    def std(self) -> list[float]: ...
+    @property
+    def resize(self) -> str: ...
+    @property
+    def pad_value(self) -> int: ...
+    def transform_for(self, frame_w: int, frame_h: int) -> tuple[float, float, float, float]: ...
+    def __eq__(self, value: object, /) -> bool: ...
+
 def preprocess(
-    frame: npt.NDArray[np.uint8],
-    width: int,
-    height: int,
-    color_order: str,
-    scale: float,
-    mean: tuple[float, float, float] | list[float],
-    std: tuple[float, float, float] | list[float],
-    resize: str,
-    pad_value: int,
-    input_format: str,
+    frame: npt.NDArray[np.uint8], config: Preprocess, input_format: str
 ) -> npt.NDArray[np.float32]: ...
-def preprocess_transform(
-    frame_w: int, frame_h: int, width: int, height: int, resize: str
-) -> tuple[float, float, float, float]: ...
 def decode_nanodet(
     outputs: list[npt.NDArray[np.float32]],
     input_w: int,
@@ -305,14 +315,7 @@ class OnnxDetector:
         cls,
         model_path: str,
         engine: str,
-        input_w: int,
-        input_h: int,
-        color_order: str,
-        scale: float,
-        mean: list[float],
-        std: list[float],
-        resize: str,
-        pad_value: int,
+        config: Preprocess,
         num_classes: int,
         score_threshold: float,
         nms_iou: float,

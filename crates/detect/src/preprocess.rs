@@ -69,6 +69,14 @@ impl ColorOrder {
             _ => None,
         }
     }
+
+    /// `"RGB"` / `"BGR"` (what [`ColorOrder::parse`] reads back).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ColorOrder::Rgb => "RGB",
+            ColorOrder::Bgr => "BGR",
+        }
+    }
 }
 
 /// A borrowed, packed 8-bit frame.

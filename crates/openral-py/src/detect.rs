@@ -3,8 +3,8 @@
 //! (sampling, decoding, validation) lives in the `detect` crate.
 //!
 //! Registered into `openral._native` by [`register`]:
-//! `init_onnxruntime`, `onnxruntime_info`, `preprocess`, `preprocess_transform`,
-//! `decode_nanodet`, `decode_rtdetr`, and the class `OnnxDetector`.
+//! `init_onnxruntime`, `onnxruntime_info`, `preprocess`, `decode_nanodet`, `decode_rtdetr`,
+//! and the classes `Preprocess` and `OnnxDetector`.
 //!
 //! Frames are borrowed, not copied, while the GIL is released: the caller must not mutate a
 //! frame array from another thread during the call.
@@ -113,37 +113,121 @@ fn image_view<'a>(
     det::ImageView::new(data, w, h, row.max(w * c), format).map_err(to_py)
 }
 
-#[allow(clippy::too_many_arguments)] // mirrors the Python signature
-pub(crate) fn preprocess_config(
-    width: usize,
-    height: usize,
-    color_order: &str,
-    scale: f32,
-    mean: [f32; 3],
-    std: [f32; 3],
-    resize: &str,
-    pad_value: u8,
-) -> PyResult<det::PreprocessConfig> {
-    Ok(det::PreprocessConfig {
-        width,
-        height,
-        color_order: parse(
-            "color_order",
-            color_order,
-            det::ColorOrder::parse,
-            "RGB or BGR",
-        )?,
-        scale,
-        mean,
-        std,
-        resize: parse(
-            "resize",
-            resize,
-            |name| det::Resize::parse(name).ok(),
-            "stretch or letterbox",
-        )?,
-        pad_value,
-    })
+/// A manifest's preprocessing block for one model input size: what every native preprocessor
+/// takes (`preprocess`, `OnnxDetector`, `GpuPreprocessor`). Checked when made; immutable.
+#[pyclass(frozen, eq, module = "openral._native")]
+#[derive(Clone, PartialEq)]
+pub(crate) struct Preprocess {
+    pub(crate) inner: det::PreprocessConfig,
+}
+
+#[pymethods]
+impl Preprocess {
+    #[new]
+    #[pyo3(signature = (*, width, height, color_order, scale, mean, std, resize, pad_value))]
+    #[allow(clippy::too_many_arguments)] // the block's fields, by keyword
+    fn new(
+        width: usize,
+        height: usize,
+        color_order: &str,
+        scale: f32,
+        mean: [f32; 3],
+        std: [f32; 3],
+        resize: &str,
+        pad_value: u8,
+    ) -> PyResult<Self> {
+        crate::errors::guard(|| {
+            let inner = det::PreprocessConfig {
+                width,
+                height,
+                color_order: parse(
+                    "color_order",
+                    color_order,
+                    det::ColorOrder::parse,
+                    "RGB or BGR",
+                )?,
+                scale,
+                mean,
+                std,
+                resize: parse(
+                    "resize",
+                    resize,
+                    |name| det::Resize::parse(name).ok(),
+                    "stretch or letterbox",
+                )?,
+                pad_value,
+            };
+            inner.validate().map_err(to_py)?;
+            Ok(Preprocess { inner })
+        })
+    }
+
+    /// Model input width.
+    #[getter]
+    fn width(&self) -> usize {
+        self.inner.width
+    }
+    /// Model input height.
+    #[getter]
+    fn height(&self) -> usize {
+        self.inner.height
+    }
+    /// `"RGB"` or `"BGR"`: the order of the model's input planes.
+    #[getter]
+    fn color_order(&self) -> &'static str {
+        self.inner.color_order.as_str()
+    }
+    /// Multiplier applied to 0..255 values before `mean`/`std`.
+    #[getter]
+    fn scale(&self) -> f32 {
+        self.inner.scale
+    }
+    /// Per-plane mean, in the model's channel order, in scaled units.
+    #[getter]
+    fn mean(&self) -> [f32; 3] {
+        self.inner.mean
+    }
+    /// Per-plane standard deviation, in the model's channel order, in scaled units.
+    #[getter]
+    fn std(&self) -> [f32; 3] {
+        self.inner.std
+    }
+    /// `"stretch"` or `"letterbox"`.
+    #[getter]
+    fn resize(&self) -> &'static str {
+        self.inner.resize.as_str()
+    }
+    /// Fill value (0..255, before normalisation) of the letterbox border.
+    #[getter]
+    fn pad_value(&self) -> u8 {
+        self.inner.pad_value
+    }
+
+    /// The `(scale_x, scale_y, pad_x, pad_y)` that maps model-input pixels back to a
+    /// `frame_w x frame_h` frame (`x_frame = (x - pad_x) / scale_x`).
+    fn transform_for(&self, frame_w: usize, frame_h: usize) -> PyResult<(f32, f32, f32, f32)> {
+        crate::errors::guard(|| {
+            det::Transform::for_frame(frame_w, frame_h, &self.inner)
+                .map(transform_tuple)
+                .map_err(to_py)
+        })
+    }
+
+    fn __repr__(&self) -> String {
+        let c = &self.inner;
+        format!(
+            "Preprocess(width={}, height={}, color_order={:?}, scale={}, mean={:?}, std={:?}, \
+             resize={:?}, pad_value={})",
+            c.width,
+            c.height,
+            c.color_order.as_str(),
+            c.scale,
+            c.mean,
+            c.std,
+            c.resize.as_str(),
+            c.pad_value
+        )
+    }
 }
 
 pub(crate) fn transform_tuple(t: det::Transform) -> (f32, f32, f32, f32) {
@@ -225,39 +309,21 @@ fn onnxruntime_info(py: Python<'_>) -> PyResult<Option<Bound<'_, PyDict>>> {
     crate::errors::guard(|| det::runtime::info().map(|i| info_dict(py, i)).transpose())
 }
 
-/// HxWxC uint8 frame → float32 `[1, 3, height, width]` model input (see `crates/detect`
-/// `preprocess.rs` for the exact arithmetic).
+/// HxWxC uint8 frame → float32 `[1, 3, height, width]` model input under `config` (see
+/// `crates/detect` `preprocess.rs` for the exact arithmetic).
 #[pyfunction]
-#[pyo3(signature = (frame, width, height, color_order, scale, mean, std, resize, pad_value, input_format))]
-#[allow(clippy::too_many_arguments)] // mirrors the Python signature
+#[pyo3(signature = (frame, config, input_format))]
 fn preprocess<'py>(
     py: Python<'py>,
     frame: &Bound<'py, PyAny>,
-    width: usize,
-    height: usize,
-    color_order: &str,
-    scale: f32,
-    mean: [f32; 3],
-    std: [f32; 3],
-    resize: &str,
-    pad_value: u8,
+    config: &Preprocess,
     input_format: &str,
 ) -> PyResult<Bound<'py, PyArray4<f32>>> {
     crate::errors::guard(|| {
-        let cfg = preprocess_config(
-            width,
-            height,
-            color_order,
-            scale,
-            mean,
-            std,
-            resize,
-            pad_value,
-        )?;
-        cfg.validate().map_err(to_py)?;
+        let cfg = &config.inner;
         let arr = frame_array(frame)?;
         let view = image_view(&arr, input_format)?;
-        let out = PyArray4::<f32>::zeros(py, [1, 3, height, width], false);
+        let out = PyArray4::<f32>::zeros(py, [1, 3, cfg.height, cfg.width], false);
         {
             let mut rw = out
                 .try_readwrite()
@@ -265,28 +331,10 @@ fn preprocess<'py>(
             let dst = rw
                 .as_slice_mut()
                 .map_err(|e| bad_argument(format!("output is not contiguous: {e}")))?;
-            py.detach(|| det::preprocess(&view, &cfg, dst))
+            py.detach(|| det::preprocess(&view, cfg, dst))
                 .map_err(to_py)?;
         }
         Ok(out)
-    })
-}
-
-/// The `(scale_x, scale_y, pad_x, pad_y)` that maps model-input pixels back to a
-/// `frame_w x frame_h` frame under `resize` (`x_frame = (x - pad_x) / scale_x`).
-#[pyfunction]
-fn preprocess_transform(
-    frame_w: usize,
-    frame_h: usize,
-    width: usize,
-    height: usize,
-    resize: &str,
-) -> PyResult<(f32, f32, f32, f32)> {
-    crate::errors::guard(|| {
-        let cfg = preprocess_config(width, height, "RGB", 1.0, [0.0; 3], [1.0; 3], resize, 0)?;
-        det::Transform::for_frame(frame_w, frame_h, &cfg)
-            .map(transform_tuple)
-            .map_err(to_py)
     })
 }
 
@@ -403,20 +451,13 @@ impl OnnxDetector {
     /// `rtdetr` / `rtdetr_onnx` / `dfine`). Loads ONNX Runtime from `$ORT_DYLIB_PATH` if
     /// `init_onnxruntime` has not run.
     #[new]
-    #[pyo3(signature = (model_path, engine, input_w, input_h, color_order, scale, mean, std, resize, pad_value, num_classes, score_threshold, nms_iou, intra_threads=None))]
+    #[pyo3(signature = (model_path, engine, config, num_classes, score_threshold, nms_iou, intra_threads=None))]
     #[allow(clippy::too_many_arguments)] // mirrors the Python signature
     fn new(
         py: Python<'_>,
         model_path: PathBuf,
         engine: &str,
-        input_w: usize,
-        input_h: usize,
-        color_order: &str,
-        scale: f32,
-        mean: [f32; 3],
-        std: [f32; 3],
-        resize: &str,
-        pad_value: u8,
+        config: &Preprocess,
         num_classes: usize,
         score_threshold: f32,
         nms_iou: f32,
@@ -429,18 +470,10 @@ impl OnnxDetector {
                 det::Engine::parse,
                 "nanodet_onnx or rtdetr_onnx",
             )?;
+            let input_size = (config.inner.width, config.inner.height);
             let config = det::DetectorConfig {
                 engine,
-                preprocess: preprocess_config(
-                    input_w,
-                    input_h,
-                    color_order,
-                    scale,
-                    mean,
-                    std,
-                    resize,
-                    pad_value,
-                )?,
+                preprocess: config.inner.clone(),
                 num_classes,
                 score_threshold,
                 nms_iou,
@@ -456,7 +489,7 @@ impl OnnxDetector {
                     det::Engine::NanoDet => "nanodet_onnx",
                     det::Engine::RtDetr => "rtdetr_onnx",
                 },
-                input_size: (input_w, input_h),
+                input_size,
                 model_path: model_path_str,
             })
         })
@@ -562,7 +595,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(init_onnxruntime, m)?)?;
     m.add_function(wrap_pyfunction!(onnxruntime_info, m)?)?;
     m.add_function(wrap_pyfunction!(preprocess, m)?)?;
-    m.add_function(wrap_pyfunction!(preprocess_transform, m)?)?;
+    m.add_class::<Preprocess>()?;
     m.add_function(wrap_pyfunction!(decode_nanodet, m)?)?;
     m.add_function(wrap_pyfunction!(decode_rtdetr, m)?)?;
     m.add_class::<OnnxDetector>()?;

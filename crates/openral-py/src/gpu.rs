@@ -360,34 +360,17 @@ fn surface_format(name: &str) -> PyResult<nvmm::PixelFormat> {
 #[pymethods]
 impl GpuPreprocessor {
     #[new]
-    #[pyo3(signature = (width, height, color_order, scale, mean, std, resize, pad_value, dtype, device))]
-    #[allow(clippy::too_many_arguments)] // mirrors the manifest's preprocessing block
+    #[pyo3(signature = (config, dtype, device))]
     fn new(
         py: Python<'_>,
-        width: usize,
-        height: usize,
-        color_order: &str,
-        scale: f32,
-        mean: [f32; 3],
-        std: [f32; 3],
-        resize: &str,
-        pad_value: u8,
+        config: &crate::detect::Preprocess,
         dtype: &str,
         device: usize,
     ) -> PyResult<Self> {
         crate::errors::guard(|| {
-            let cfg = crate::detect::preprocess_config(
-                width,
-                height,
-                color_order,
-                scale,
-                mean,
-                std,
-                resize,
-                pad_value,
-            )?;
+            let cfg = &config.inner;
             let dtype = nvmm::DType::parse(dtype).map_err(errors::gpu)?;
-            let params = nvmm::PreprocessParams::from_config(&cfg, dtype);
+            let params = nvmm::PreprocessParams::from_config(cfg, dtype);
             let (gpu, pre) = py
                 .detach(|| {
                     let gpu = nvmm::Gpu::open(device)?;

@@ -504,7 +504,7 @@ class GpuZeroCopyDetector(Detector):
         self.device = device
         self.rtdetr = manifest.resolved_engine == "rtdetr_onnx"
         self.letterbox = str(pre.resize) == "letterbox"
-        self.pre = _native.GpuPreprocessor(*pre.native_args(self.input_size), "float32", device)
+        self.pre = _native.GpuPreprocessor(pre.native(self.input_size), "float32", device)
         import torch
 
         # One stream for the kernel, the engine and the decoding: ordered without a device sync.

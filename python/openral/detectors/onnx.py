@@ -112,7 +112,7 @@ class OnnxCpuDetector(Detector):
         self.native = _native.OnnxDetector(
             str(self.weights),
             self.engine,
-            *pre.native_args(c.input_size),
+            pre.native(c.input_size),
             len(self.labels),
             self.score_threshold,
             float(nms),

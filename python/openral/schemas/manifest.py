@@ -36,7 +36,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path, PurePosixPath
-from typing import Annotated, Any, ClassVar, Literal, Self, get_args
+from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Literal, Self, get_args
 from urllib.parse import unquote
 
 from pydantic import (
@@ -65,6 +65,9 @@ from openral.schemas.files import (
     read_regular_file,
     resolve_inside,
 )
+
+if TYPE_CHECKING:
+    from openral import _native
 
 __all__ = [
     "BRANCH_NAME_MAX",
@@ -787,22 +790,22 @@ class Preprocessing(_Model):
                 ) from None
         return value
 
-    def native_args(
-        self, input_size: Sequence[int]
-    ) -> tuple[int, int, str, float, list[float], list[float], str, int]:
-        """``(width, height, color_order, scale, mean, std, resize, pad_value)``: the block as
-        every native preprocessor takes it (``OnnxDetector``, ``GpuPreprocessor``,
-        ``preprocess``), for a model input of ``input_size`` ``(width, height)``."""
+    def native(self, input_size: Sequence[int]) -> _native.Preprocess:
+        """The block for a model input of ``input_size`` ``(width, height)``, as every native
+        preprocessor takes it (``OnnxDetector``, ``GpuPreprocessor``, ``preprocess``): a
+        :class:`openral._native.Preprocess`, checked by the Rust core."""
+        from openral import _native
+
         w, h = (int(v) for v in input_size)
-        return (
-            w,
-            h,
-            str(self.color_order),
-            float(self.scale),
-            [float(v) for v in self.mean],
-            [float(v) for v in self.std],
-            str(self.resize),
-            int(self.pad_value),
+        return _native.Preprocess(
+            width=w,
+            height=h,
+            color_order=str(self.color_order),
+            scale=float(self.scale),
+            mean=[float(v) for v in self.mean],
+            std=[float(v) for v in self.std],
+            resize=str(self.resize),
+            pad_value=int(self.pad_value),
         )
 
 
