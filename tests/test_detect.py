@@ -182,6 +182,9 @@ def test_a_manifests_preprocessing_becomes_one_checked_native_value(nanodet: Onn
     ]:
         with pytest.raises(openral.DetectorError, match=match):
             _native.Preprocess(**{**fields, **bad})
+    for fmt in ("NV12", "GRAY8", "YUY2"):
+        with pytest.raises(openral.DetectorError, match=f'input_format "{fmt}".*RGB, BGR, .*BGRx'):
+            _native.preprocess(photo("coffee"), _native.Preprocess(**fields), fmt)
     with pytest.raises(TypeError):
         _native.Preprocess(64, 64, "RGB", 1.0, [0.0] * 3, [1.0] * 3, "stretch", 0)  # type: ignore[misc]
 

@@ -66,16 +66,19 @@ fn image_view<'a>(
     arr: &'a PyReadonlyArray3<'_, u8>,
     input_format: &str,
 ) -> PyResult<det::ImageView<'a>> {
-    let format = parse(
-        "input_format",
-        input_format,
-        |name| {
-            det::PixelFormat::parse(name)
-                .ok()
-                .filter(|f| f.rgb_offsets().is_some())
-        },
-        "RGB, BGR, RGBA, BGRA, RGBx or BGRx",
-    )?;
+    let format = det::PixelFormat::parse(input_format)
+        .ok()
+        .filter(|f| det::PixelFormat::PACKED_COLOR.contains(f))
+        .ok_or_else(|| {
+            let packed: Vec<&str> = det::PixelFormat::PACKED_COLOR
+                .iter()
+                .map(|f| f.as_str())
+                .collect();
+            bad_argument(format!(
+                "unknown input_format {input_format:?}; expected one of {}",
+                packed.join(", ")
+            ))
+        })?;
     let (h, w, c) = match arr.shape() {
         &[h, w, c] => (h, w, c),
         other => {
