@@ -43,6 +43,15 @@ impl Engine {
             _ => None,
         }
     }
+
+    /// The manifest's name of the engine (`nanodet_onnx`, `rtdetr_onnx`): what
+    /// [`Engine::parse`] reads back.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Engine::NanoDet => "nanodet_onnx",
+            Engine::RtDetr => "rtdetr_onnx",
+        }
+    }
 }
 
 /// How to build and run a detector.

@@ -403,3 +403,13 @@ fn formats_that_are_not_packed_colour_are_refused_by_name() {
         assert!(ImageView::packed(&data, 4, 4, format).is_err(), "{format}");
     }
 }
+
+#[test]
+fn names_read_back_through_parse() {
+    for order in [ColorOrder::Rgb, ColorOrder::Bgr] {
+        assert_eq!(ColorOrder::parse(order.as_str()), Some(order));
+    }
+    for engine in [detect::Engine::NanoDet, detect::Engine::RtDetr] {
+        assert_eq!(detect::Engine::parse(engine.as_str()), Some(engine));
+    }
+}

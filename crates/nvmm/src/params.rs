@@ -32,6 +32,14 @@ impl DType {
         }
     }
 
+    /// `float32` / `float16` (what [`DType::parse`] reads back; torch's and numpy's names).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            DType::F32 => "float32",
+            DType::F16 => "float16",
+        }
+    }
+
     /// Bytes per element.
     pub fn size(self) -> usize {
         match self {
@@ -129,6 +137,13 @@ fn bad_config_reason(e: detect::Error) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn dtype_names_read_back_through_parse() {
+        for d in [DType::F32, DType::F16] {
+            assert_eq!(DType::parse(d.as_str()).ok(), Some(d));
+        }
+    }
 
     #[test]
     fn validate_rejects_bad_constants() {

@@ -488,10 +488,7 @@ impl OnnxDetector {
                 .map_err(to_py)?;
             Ok(OnnxDetector {
                 inner: Arc::new(Mutex::new(inner)),
-                engine: match engine {
-                    det::Engine::NanoDet => "nanodet_onnx",
-                    det::Engine::RtDetr => "rtdetr_onnx",
-                },
+                engine: engine.as_str(),
                 input_size,
                 model_path: model_path_str,
             })

@@ -188,13 +188,6 @@ pub struct DeviceTensor {
     frame: Mutex<Option<Py<CudaFrame>>>,
 }
 
-fn dtype_name(d: nvmm::DType) -> &'static str {
-    match d {
-        nvmm::DType::F32 => "float32",
-        nvmm::DType::F16 => "float16",
-    }
-}
-
 #[pymethods]
 impl DeviceTensor {
     /// Device pointer of element 0.
@@ -211,7 +204,7 @@ impl DeviceTensor {
     /// `"float32"` or `"float16"`.
     #[getter]
     fn dtype(&self) -> &'static str {
-        dtype_name(self.inner.dtype())
+        self.inner.dtype().as_str()
     }
     #[getter]
     fn nbytes(&self) -> usize {
@@ -330,7 +323,7 @@ impl DeviceTensor {
             s[1],
             s[2],
             s[3],
-            dtype_name(self.inner.dtype()),
+            self.inner.dtype().as_str(),
             self.inner.device(),
             self.inner.ptr()
         )
