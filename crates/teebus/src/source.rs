@@ -409,15 +409,29 @@ pub(crate) struct BuiltSource {
     pub eos_probe: Option<PadProbe>,
 }
 
-fn ghost(bin: &gst::Bin, target: &gst::Element) -> Result<()> {
-    let pad = target
-        .static_pad("src")
-        .ok_or_else(|| Error::Gst("source element without src pad".into()))?;
-    let ghost = gst::GhostPad::builder_with_target(&pad)?
-        .name("src")
-        .build();
-    bin.add_pad(&ghost)?;
-    Ok(())
+impl BuiltSource {
+    /// `bin`, its `src` pad a ghost of `target`'s; no EOS probe yet (the supervisor adds one
+    /// where the source loops or reconnects).
+    fn ghosted(
+        bin: gst::Bin,
+        target: &gst::Element,
+        appsrc: Option<gst_app::AppSrc>,
+        offset_pad: Option<gst::Pad>,
+    ) -> Result<BuiltSource> {
+        let pad = target
+            .static_pad("src")
+            .ok_or_else(|| Error::Gst("source element without src pad".into()))?;
+        let ghost = gst::GhostPad::builder_with_target(&pad)?
+            .name("src")
+            .build();
+        bin.add_pad(&ghost)?;
+        Ok(BuiltSource {
+            bin,
+            appsrc,
+            offset_pad,
+            eos_probe: None,
+        })
+    }
 }
 
 /// Links the first raw video pad a decodebin exposes to `target`; other pads go to fakesinks so
@@ -488,13 +502,7 @@ pub(crate) fn build_source(spec: &SourceSpec) -> Result<BuiltSource> {
             );
             bin.add_many([&src, &filter])?;
             src.link(&filter)?;
-            ghost(&bin, &filter)?;
-            Ok(BuiltSource {
-                bin,
-                appsrc: None,
-                offset_pad: None,
-                eos_probe: None,
-            })
+            BuiltSource::ghosted(bin, &filter, None, None)
         }
         SourceSpec::Uri { uri, .. } => {
             let decode = make("uridecodebin", None)?;
@@ -520,13 +528,7 @@ pub(crate) fn build_source(spec: &SourceSpec) -> Result<BuiltSource> {
             };
             bin.add_many([&decode, &out])?;
             link_decoded_pads(&decode, &bin, &out)?;
-            ghost(&bin, &out)?;
-            Ok(BuiltSource {
-                bin,
-                appsrc: None,
-                offset_pad: out.static_pad("sink"),
-                eos_probe: None,
-            })
+            BuiltSource::ghosted(bin, &out, None, out.static_pad("sink"))
         }
         SourceSpec::V4l2 {
             device,
@@ -560,13 +562,7 @@ pub(crate) fn build_source(spec: &SourceSpec) -> Result<BuiltSource> {
             bin.add_many([&src, &filter, &decode, &out])?;
             gst::Element::link_many([&src, &filter, &decode])?;
             link_decoded_pads(&decode, &bin, &out)?;
-            ghost(&bin, &out)?;
-            Ok(BuiltSource {
-                bin,
-                appsrc: None,
-                offset_pad: None,
-                eos_probe: None,
-            })
+            BuiltSource::ghosted(bin, &out, None, None)
         }
         SourceSpec::Mcap { .. } => {
             // Caps are set per message by the replay thread (JPEG, PNG or raw, any size).
@@ -583,13 +579,7 @@ pub(crate) fn build_source(spec: &SourceSpec) -> Result<BuiltSource> {
             bin.add_many([appsrc.upcast_ref(), &decode, &out])?;
             appsrc.link(&decode)?;
             link_decoded_pads(&decode, &bin, &out)?;
-            ghost(&bin, &out)?;
-            Ok(BuiltSource {
-                bin,
-                appsrc: Some(appsrc),
-                offset_pad: None,
-                eos_probe: None,
-            })
+            BuiltSource::ghosted(bin, &out, Some(appsrc), None)
         }
         SourceSpec::Images { .. } | SourceSpec::AppSrc { .. } => {
             let caps = match spec {
@@ -620,13 +610,8 @@ pub(crate) fn build_source(spec: &SourceSpec) -> Result<BuiltSource> {
             }
             let appsrc = b.build();
             bin.add(&appsrc)?;
-            ghost(&bin, appsrc.upcast_ref())?;
-            Ok(BuiltSource {
-                bin,
-                appsrc: Some(appsrc),
-                offset_pad: None,
-                eos_probe: None,
-            })
+            let out = appsrc.clone().upcast::<gst::Element>();
+            BuiltSource::ghosted(bin, &out, Some(appsrc), None)
         }
     }
 }
