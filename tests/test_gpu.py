@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -188,6 +189,23 @@ def test_the_iobinding_path_runs_with_the_cpu_provider_on_buffers_allocated_once
             assert [id(b) for b in got] == first and [b.ctypes.data for b in got] == ptrs
             for a, b in zip(want, got, strict=True):
                 assert a.shape == b.shape and np.array_equal(a, b), path.name
+
+
+def test_a_device_session_that_falls_back_to_the_cpu_is_refused():
+    """``ort_device_session`` (the GPU tier's and the engine bench's one session builder) on an
+    ONNX Runtime without CUDA: ONNX Runtime falls back to its CPU provider, which is refused,
+    naming what it made and what was asked for."""
+    from openral.detectors.gpu import ort_device_session, ort_gpu_providers
+
+    if ort_gpu_providers():
+        pytest.skip(f"this ONNX Runtime has {ort_gpu_providers()}")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # ONNX Runtime's own warning about the missing provider
+        with pytest.raises(
+            DetectorError, match=r"on \['CPUExecutionProvider'\] instead of CUDA"
+        ) as e:
+            ort_device_session(NANODET, ["CUDAExecutionProvider"], device=0, stream=0)
+    assert e.value.code == "engine_unavailable"
 
 
 def test_runtime_tensorrt_without_tensorrt_is_refused_with_the_install_hint():

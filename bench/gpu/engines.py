@@ -52,23 +52,19 @@ def _time(fn: Any, iters: int, sync: Any = None) -> list[float]:
 
 
 def _ort_iobinding(path: Path, feeds: dict[str, np.ndarray], provider: str, device: str) -> Any:
-    import onnxruntime as ort
+    """The GPU tier's own session (:func:`ort_device_session`: its provider options, TensorRT
+    engine cache and refusal of a fallback) bound to device copies of ``feeds``."""
     import torch
 
-    from openral.detectors.gpu import OrtIoBinding
+    from openral.detectors.gpu import OrtIoBinding, ort_device_session
 
-    if provider not in ort.get_available_providers():
-        raise RuntimeError(f"{provider} not in this onnxruntime ({ort.get_available_providers()})")
     stream = torch.cuda.Stream()
-    opts = {"device_id": 0, "user_compute_stream": str(stream.cuda_stream)}
-    sess = ort.InferenceSession(str(path), providers=[(provider, opts), "CPUExecutionProvider"])
-    if sess.get_providers()[0] != provider:
-        raise RuntimeError(f"ONNX Runtime fell back to {sess.get_providers()}")
-    eng = OrtIoBinding(sess, "cuda", 0)
+    made = ort_device_session(path, [provider], device=0, stream=stream.cuda_stream)
+    eng = OrtIoBinding(made.session, "cuda", 0)
     bufs = {k: torch.from_numpy(v).to(device) for k, v in feeds.items()}
     for k, t in bufs.items():
         eng.bind_input(k, t.data_ptr(), list(t.shape), feeds[k].dtype.type)
-    return eng.run, stream.synchronize
+    return (lambda e=eng, b=bufs: e.run()), stream.synchronize  # b: the inputs stay alive
 
 
 def main() -> None:

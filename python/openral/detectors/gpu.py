@@ -35,6 +35,8 @@ import math
 import os
 import re
 import time
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -55,11 +57,13 @@ from openral.schemas import DetectorManifest, ObjectsMetadata
 __all__ = [
     "TENSORRT_HINT",
     "GpuZeroCopyDetector",
+    "OrtDeviceSession",
     "OrtIoBinding",
     "decode_nanodet_torch",
     "decode_rtdetr_torch",
     "gpu_tier_unavailable",
     "greedy_nms_torch",
+    "ort_device_session",
     "ort_gpu_providers",
     "require_tensorrt",
     "tensorrt_cache_dir",
@@ -181,6 +185,74 @@ _NP_DTYPES = {
     "tensor(int32)": np.int32,
     "tensor(bool)": np.bool_,
 }
+
+
+@dataclass(frozen=True)
+class OrtDeviceSession:
+    """An ONNX Runtime session made on the GPU (:func:`ort_device_session`).
+
+    Attributes:
+        session: The ``onnxruntime.InferenceSession``.
+        version: ONNX Runtime's version.
+        engine_cache: The TensorRT engine cache folder, where TensorRT runs it.
+        built_before: Whether that cache held an engine already (no build this time).
+        build_s: How long making the session took (a TensorRT engine build included).
+    """
+
+    session: Any
+    version: str
+    engine_cache: Path | None
+    built_before: bool
+    build_s: float
+
+
+def ort_device_session(
+    weights: Path, providers: Sequence[str], *, device: int, stream: int, fp16: bool = False
+) -> OrtDeviceSession:
+    """The session the GPU tier runs ``weights`` in, on the first of ``providers`` (TensorRT
+    with its engine and timing cache in :func:`tensorrt_cache_dir`, else CUDA), on CUDA device
+    ``device`` with ``stream`` (a raw ``cudaStream_t``) as its compute stream; the CPU provider
+    takes what the GPU ones do not. Refused (``DetectorError``, code ``engine_unavailable``)
+    where ONNX Runtime puts the session on another provider than asked for."""
+    import onnxruntime as ort
+
+    cuda = {"device_id": device, "user_compute_stream": str(stream)}
+    opts: list[Any] = []
+    cache: Path | None = None
+    built_before = False
+    if "TensorrtExecutionProvider" in providers:
+        gpu = str(_native.gpu_info(device).get("name", f"cuda{device}"))
+        cache = tensorrt_cache_dir(weights, gpu)
+        cache.mkdir(parents=True, exist_ok=True)
+        built_before = any(cache.glob("*.engine"))
+        opts.append(
+            (
+                "TensorrtExecutionProvider",
+                {
+                    **cuda,
+                    "trt_fp16_enable": fp16,
+                    "trt_engine_cache_enable": True,
+                    "trt_engine_cache_path": str(cache),
+                    "trt_timing_cache_enable": True,
+                    "trt_timing_cache_path": str(cache),
+                },
+            )
+        )
+        if not built_before:
+            log.info("building the TensorRT engine of %s into %s", weights.name, cache)
+    opts.append(("CUDAExecutionProvider", cuda))
+    t0 = time.perf_counter()
+    sess = ort.InferenceSession(str(weights), providers=[*opts, "CPUExecutionProvider"])
+    took = time.perf_counter() - t0
+    active = sess.get_providers()
+    if active[0] != providers[0]:
+        raise DetectorError(
+            f"ONNX Runtime made the session on {active} instead of {providers[0]}: refusing "
+            "to run the GPU tier on another provider"
+            + (f" ({TENSORRT_HINT})" if cache is not None else ""),
+            code="engine_unavailable",
+        )
+    return OrtDeviceSession(sess, str(ort.__version__), cache, built_before, took)
 
 
 class OrtIoBinding:
@@ -530,56 +602,22 @@ class GpuZeroCopyDetector(Detector):
                 "device tensor",
                 code="engine_unavailable",
             )
-        import onnxruntime as ort
-
-        stream = str(self.stream.cuda_stream)
-        cuda = {"device_id": self.device, "user_compute_stream": stream}
-        opts: list[Any] = []
-        cache: Path | None = None
-        built_before = False
-        if "TensorrtExecutionProvider" in providers:
-            gpu = str(_native.gpu_info(self.device).get("name", f"cuda{self.device}"))
-            cache = tensorrt_cache_dir(self.weights, gpu)
-            cache.mkdir(parents=True, exist_ok=True)
-            built_before = any(cache.glob("*.engine"))
-            opts.append(
-                (
-                    "TensorrtExecutionProvider",
-                    {
-                        **cuda,
-                        "trt_fp16_enable": fp16,
-                        "trt_engine_cache_enable": True,
-                        "trt_engine_cache_path": str(cache),
-                        "trt_timing_cache_enable": True,
-                        "trt_timing_cache_path": str(cache),
-                    },
-                )
-            )
-            if not built_before:
-                log.info("building the TensorRT engine of %s into %s", self.weights.name, cache)
-        opts.append(("CUDAExecutionProvider", cuda))
-        t0 = time.perf_counter()
-        sess = ort.InferenceSession(str(self.weights), providers=[*opts, "CPUExecutionProvider"])
-        took = time.perf_counter() - t0
-        active = sess.get_providers()
-        if active[0] != providers[0]:
-            raise DetectorError(
-                f"ONNX Runtime made the session on {active} instead of {providers[0]}: refusing "
-                "to run the GPU tier on another provider"
-                + (f" ({TENSORRT_HINT})" if cache is not None else ""),
-                code="engine_unavailable",
-            )
-        self._ort = OrtIoBinding(sess, "cuda", self.device)
-        self.engine_name = f"onnxruntime {active[0]}"
-        self.why = (
-            f"ONNX Runtime {ort.__version__} with {active[0]} (IoBinding on the device tensor)"
+        made = ort_device_session(
+            self.weights, providers, device=self.device, stream=self.stream.cuda_stream, fp16=fp16
         )
-        if cache is not None:
-            what = "reused the cached" if built_before else "built the"
-            msg = f"{what} TensorRT engine ({'fp16' if fp16 else 'fp32'}) in {took:.1f} s, {cache}"
+        active = made.session.get_providers()
+        self._ort = OrtIoBinding(made.session, "cuda", self.device)
+        self.engine_name = f"onnxruntime {active[0]}"
+        self.why = f"ONNX Runtime {made.version} with {active[0]} (IoBinding on the device tensor)"
+        if made.engine_cache is not None:
+            what = "reused the cached" if made.built_before else "built the"
+            msg = (
+                f"{what} TensorRT engine ({'fp16' if fp16 else 'fp32'}) in {made.build_s:.1f} s, "
+                f"{made.engine_cache}"
+            )
             log.info("%s: %s", self.weights.name, msg)
             self.why += f"; {msg}"
-            self.engine_cache = cache
+            self.engine_cache = made.engine_cache
 
     def _init_torch(self) -> None:
         import torch
