@@ -4,11 +4,15 @@ modules' run in test_ros.py, each in a ROS domain of its own."""
 
 from __future__ import annotations
 
+import importlib.util
+
 import pytest
 
 from helpers import modules_with_examples, run_examples
 
 ROS = "openral.ros"
+# Modules whose examples need an extra (the module imports without it): module → (import, extra).
+NEEDS = {"openral.record": ("mcap", "record")}
 
 
 def test_examples_are_found():
@@ -21,4 +25,6 @@ def test_examples_are_found():
     "module", [m for m in modules_with_examples() if m not in modules_with_examples(ROS)]
 )
 def test_docstring_examples_run(module: str):
+    if module in NEEDS and importlib.util.find_spec(NEEDS[module][0]) is None:
+        pytest.skip(f"{module}'s examples need the {NEEDS[module][1]} extra")
     run_examples(module)

@@ -74,34 +74,65 @@ _values = st.one_of(
 _timeouts = st.sampled_from([0.0, 0.001, 0.01, -1.0, math.nan, -math.inf])
 
 
-def _params(fn: Any) -> list[str]:
+def _params(fn: Any) -> list[tuple[str, bool]]:
+    """``(name, keyword-only)`` of each parameter in ``fn``'s text signature."""
     sig = getattr(fn, "__text_signature__", None) or "()"
     names = []
+    keyword_only = False
     for part in sig.strip("()").split(","):
         name = part.strip().split("=")[0].strip()
-        if name and not name.startswith(("$", "*", "/")):
-            names.append(name)
+        if name.startswith("*") and not name.startswith("**"):
+            keyword_only = True  # after `*` or `*args`
+        elif name and not name.startswith(("$", "*", "/")):
+            names.append((name, keyword_only))
     return names
 
 
-def _call(fn: Callable[..., Any], args: list[Any]) -> None:
+def _call(fn: Callable[..., Any], args: list[Any], kwargs: dict[str, Any] | None = None) -> None:
     try:
-        fn(*args)
+        fn(*args, **(kwargs or {}))
     except openral.OpenralError as e:
-        assert getattr(e, "code", None) != "internal", f"{fn!r}{tuple(args)!r}: {e}"
+        assert getattr(e, "code", None) != "internal", f"{fn!r}{tuple(args)!r}{kwargs!r}: {e}"
     except Exception:
         pass  # a typed refusal: TypeError/ValueError from argument conversion, or ours
     except BaseException as e:  # PanicException is one
-        pytest.fail(f"{fn!r} with {args!r} raised {type(e).__name__}: {e}")
+        pytest.fail(f"{fn!r} with {args!r} {kwargs!r} raised {type(e).__name__}: {e}")
 
 
-def _arguments(fn: Any) -> st.SearchStrategy[list[Any]]:
-    names = _params(fn)
-    per = [_timeouts if "timeout" in n else _values for n in names]
+def _preprocess(width: int, height: int, resize: str) -> Any:
+    return _native.Preprocess(
+        width=width, height=height, color_order="BGR", scale=1.0, mean=[103.53, 116.28, 123.675],
+        std=[57.375, 57.12, 58.395], resize=resize, pad_value=0,
+    )  # fmt: skip
+
+
+# A preprocessing parameter gets a real one as often as a hostile value: the bodies behind the
+# argument conversion must see hostile frames and sizes too.
+_configs = st.one_of(
+    st.sampled_from([_preprocess(416, 416, "stretch"), _preprocess(1, 4096, "letterbox")]),
+    _values,
+)
+
+
+def _strategy(name: str) -> st.SearchStrategy[Any]:
+    if "timeout" in name:
+        return _timeouts
+    return _configs if name == "config" else _values
+
+
+def _arguments(fn: Any) -> st.SearchStrategy[tuple[list[Any], dict[str, Any]]]:
+    params = _params(fn)
+    positional = [_strategy(n) for n, kw in params if not kw]
+    keywords = {n: _strategy(n) for n, kw in params if kw}
     # Sometimes one argument too few or too many: the arity check must hold too (with short
     # values only where a wait could be asked for).
-    anything = _timeouts if any("timeout" in n for n in names) else _values
-    return st.one_of(st.tuples(*per).map(list), st.lists(anything, max_size=len(per) + 1))
+    anything = _timeouts if any("timeout" in n for n, _ in params) else _values
+    return st.tuples(
+        st.one_of(
+            st.tuples(*positional).map(list), st.lists(anything, max_size=len(positional) + 1)
+        ),
+        st.fixed_dictionaries(keywords),
+    )
 
 
 # -- the instances whose methods are called ----------------------------------------------------
@@ -193,6 +224,10 @@ def test_entry_points_are_found() -> None:
     for expected in ("NativeBus.push", "NativeBranch.pull", "OnnxDetector.detect", "preprocess"):
         assert expected in names
     assert len(ENTRY_POINTS) > 60
+    # Keyword-only parameters are passed by keyword, and a config parameter gets real ones.
+    names = ["width", "height", "color_order", "scale", "mean", "std", "resize", "pad_value"]
+    assert _params(_native.Preprocess) == [(n, True) for n in names]
+    assert ("config", False) in _params(_native.preprocess)
 
 
 @pytest.mark.parametrize(("cls", "method"), ENTRY_POINTS, ids=lambda v: v or "module")
@@ -222,9 +257,9 @@ def test_no_entry_point_panics_on_hostile_arguments(
         derandomize=True,
         suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
     )
-    @given(args=_arguments(target))
-    def run(args: list[Any]) -> None:
-        _call(fn, args)
+    @given(call=_arguments(target))
+    def run(call: tuple[list[Any], dict[str, Any]]) -> None:
+        _call(fn, *call)
 
     run()
 
@@ -485,10 +520,8 @@ def test_an_unknown_test_pattern_is_a_spec_error_naming_the_known_ones(pattern: 
 
 
 def test_a_huge_model_input_is_a_detector_error() -> None:
-    frame = np.zeros((4, 4, 3), np.uint8)
-    with pytest.raises(openral.DetectorError, match="too large"):  # numpy's allocation panicked
-        config = _native.Preprocess(
-            width=10**6, height=10**6, color_order="RGB", scale=1.0, mean=[0.0, 0.0, 0.0],
-            std=[1.0, 1.0, 1.0], resize="stretch", pad_value=0,
-        )  # fmt: skip
-        _native.preprocess(frame, config, "RGB")
+    """Refused when the preprocessing is made (numpy's allocation of its output once panicked)."""
+    with pytest.raises(openral.DetectorError, match="too large"):
+        _preprocess(10**6, 10**6, "stretch")
+    with pytest.raises(openral.DetectorError, match="too large"):
+        _preprocess(4097, 16, "stretch")

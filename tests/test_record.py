@@ -282,7 +282,7 @@ def test_a_killed_recording_replays_up_to_its_cut(tmp_path: Path, recorded: Reco
         size,
     )
     with_cut_chunk, _ = _stream_messages_of(data[:end])
-    with CameraBus(Source.mcap(cut, rate=8.0, start_paused=True)) as bus:
+    with CameraBus(Source.mcap(cut, rate=4.0, start_paused=True)) as bus:
         branch = bus.attach(BranchSpec(name="all", format="GRAY8", queue_depth=256))
         bus.resume_replay()  # the branch sees the first frame too
         stamps = [f.capture_ns for f in branch.frames(timeout=3.0)]

@@ -35,9 +35,9 @@ from openral.skills import SkillRegistry
 def _run(bus: CameraBus, det: GpuZeroCopyDetector, frames: int, zero_copy: bool) -> dict[str, Any]:
     import torch
 
-    pre = det.manifest.preprocessing
-    assert pre is not None
-    w, h = det.input_size
+    block = det.manifest.preprocessing
+    assert block is not None
+    pre = block.native(det.input_size)  # made once, as the CPU tier does
     spec = (
         BranchSpec(name="zc", format="RGBA", memory="cuda", queue_depth=1)
         if zero_copy
@@ -66,7 +66,7 @@ def _run(bus: CameraBus, det: GpuZeroCopyDetector, frames: int, zero_copy: bool)
                 if hf is None:
                     raise RuntimeError("copy branch delivered nothing for 5 s")
                 t0 = time.perf_counter()
-                x = _native.preprocess(hf.array, pre.native((w, h)), "RGB")
+                x = _native.preprocess(hf.array, pre, "RGB")
                 xt = torch.from_numpy(x).to(f"cuda:{det.device}", non_blocking=False)
                 outs = det._graph(xt)
                 boxes = det._decode(outs, hf.width, hf.height)

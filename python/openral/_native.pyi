@@ -1,6 +1,6 @@
 # Type stubs for the native extension (crates/openral-py). Kept by hand; checked by stubtest.
 from collections.abc import Sequence
-from typing import Any, final
+from typing import Any, ClassVar, final
 
 import numpy as np
 import numpy.typing as npt
@@ -280,8 +280,9 @@ class Preprocess:
     def resize(self) -> str: ...
     @property
     def pad_value(self) -> int: ...
-    def transform_for(self, frame_w: int, frame_h: int) -> tuple[float, float, float, float]: ...
+    def transform_for(self, width: int, height: int) -> tuple[float, float, float, float]: ...
     def __eq__(self, value: object, /) -> bool: ...
+    __hash__: ClassVar[None]  # type: ignore[assignment]
 
 def preprocess(
     frame: npt.NDArray[np.uint8], config: Preprocess, input_format: str

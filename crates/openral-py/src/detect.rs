@@ -207,10 +207,11 @@ impl Preprocess {
     }
 
     /// The `(scale_x, scale_y, pad_x, pad_y)` that maps model-input pixels back to a
-    /// `frame_w x frame_h` frame (`x_frame = (x - pad_x) / scale_x`).
-    fn transform_for(&self, frame_w: usize, frame_h: usize) -> PyResult<(f32, f32, f32, f32)> {
+    /// `width x height` frame (`x_frame = (x - pad_x) / scale_x`), as
+    /// `GpuPreprocessor.transform_for`.
+    fn transform_for(&self, width: usize, height: usize) -> PyResult<(f32, f32, f32, f32)> {
         crate::errors::guard(|| {
-            det::Transform::for_frame(frame_w, frame_h, &self.inner)
+            det::Transform::for_frame(width, height, &self.inner)
                 .map(transform_tuple)
                 .map_err(to_py)
         })

@@ -400,7 +400,7 @@ fn fraction(fps: f64) -> gst::Fraction {
 /// A built source bin and the handles the pipeline needs to drive it.
 pub(crate) struct BuiltSource {
     pub bin: gst::Bin,
-    /// The appsrc of `Images` / `AppSrc` sources.
+    /// The appsrc of `Images`, `Mcap` and `AppSrc` sources.
     pub appsrc: Option<gst_app::AppSrc>,
     /// The sink pad an offset is applied to when a non-live source restarts mid-run.
     pub offset_pad: Option<gst::Pad>,

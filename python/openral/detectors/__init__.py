@@ -5,7 +5,7 @@ Example:
     >>> from openral.detectors import DetectorTier, build_manifest_detector
     >>> from openral.skills import SkillRegistry
     >>> det = build_manifest_detector(SkillRegistry.default().get("nanodet-coco"))
-    >>> det.tier is DetectorTier.CPU_ONNX
+    >>> det.tier in (DetectorTier.CPU_ONNX, DetectorTier.GPU_ZERO_COPY)  # the GPU one with CUDA
     True
     >>> det.detect(np.zeros((240, 320, 3), np.uint8)).detections
     []

@@ -793,7 +793,8 @@ class Preprocessing(_Model):
     def native(self, input_size: Sequence[int]) -> _native.Preprocess:
         """The block for a model input of ``input_size`` ``(width, height)``, as every native
         preprocessor takes it (``OnnxDetector``, ``GpuPreprocessor``, ``preprocess``): a
-        :class:`openral._native.Preprocess`, checked by the Rust core."""
+        :class:`openral._native.Preprocess`, checked by the Rust core (``DetectorError``
+        naming the field it refuses)."""
         from openral import _native
 
         w, h = (int(v) for v in input_size)
