@@ -16,6 +16,8 @@ nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
 COLUMNS=140 timeout 40 python3 -m openral doctor > $OUT/doctor.txt 2>&1; grep -E "^(CUDA|NVRTC|GStreamer CUDA|ONNX|torch)|nanodet|cuda  " $OUT/doctor.txt
 el "pytest tests/test_gpu.py tests/test_torch_engine.py"
 timeout $(left 150) python3 -m pytest tests/test_gpu.py tests/test_torch_engine.py -v -rs -s -p no:cacheprovider > $OUT/pytest-gpu.txt 2>&1; echo "rc=$?"; grep -E "PASSED|FAILED|ERROR|SKIPPED|Error:|assert |passed|failed|memcpy|copies" $OUT/pytest-gpu.txt | head -50
+el "the detectors' docstring examples (the tier they pick depends on the host)"
+timeout $(left 30) python3 -m pytest tests/test_docs.py -k detectors -q -rs -p no:cacheprovider > $OUT/pytest-docs.txt 2>&1; echo "rc=$?"; tail -3 $OUT/pytest-docs.txt
 el "nvmm"
 (cd .gpu/nvmm && export OPENRAL_FIXTURES=$(cd ../../tests/fixtures/detect && pwd) && \
  timeout $(left 30) ./gpu --test-threads=1 > $OUT/test-gpu.txt 2>&1; echo "gpu tests rc=$?"; tail -3 $OUT/test-gpu.txt; \
