@@ -304,6 +304,11 @@ def test_a_graph_with_an_unimplemented_op_attribute_or_opset_is_refused_by_name(
             _model([cubic], [_info("x", [1, 1, 2, 2])], [_info("y", [1, 1, 4, 4])], 13, [s]), "cpu"
         )
     assert e.value.code == "unsupported_attribute"
+    # Slice's starts/ends/axes were attributes before opset 10: in 11+ they are inputs only.
+    old = helper.make_node("Slice", ["x"], ["y"], name="s0", starts=[0], ends=[1])
+    with pytest.raises(DetectorError, match="Slice node 's0' has attribute (starts|ends)") as e:
+        T.TorchOnnxGraph(_model([old], [_info("x", [2])], [_info("y", [1])], 11), "cpu")
+    assert e.value.code == "unsupported_attribute"
     relu = helper.make_node("Relu", ["x"], ["y"])
     for opset in (T.OPSETS[0] - 1, T.OPSETS[1] + 1):
         with pytest.raises(DetectorError, match=f"opset {opset}") as e:

@@ -488,10 +488,7 @@ def _ops() -> dict[str, _Op]:
         ends: Any = None,
         axes: Any = None,
         steps: Any = None,
-        **a: Any,
     ) -> Any:
-        if c.opset < 10:
-            starts, ends, axes = a["starts"], a["ends"], a.get("axes")
         st, en = list(starts), list(ends)
         ax = [_axis(v, x.dim()) for v in axes] if axes else list(range(len(st)))
         sp = list(steps) if steps else [1] * len(st)
@@ -856,7 +853,7 @@ def _ops() -> dict[str, _Op]:
         "GatherElements": _Op(gather_elements, A({"axis"})),
         "Unsqueeze": _Op(unsqueeze, A({"axes"}), A({1})),
         "Squeeze": _Op(squeeze, A({"axes"}), A({1})),
-        "Slice": _Op(slice_, A({"starts", "ends", "axes"}), A({1, 2, 3, 4})),
+        "Slice": _Op(slice_, host=A({1, 2, 3, 4})),  # inputs since opset 10
         "Softmax": _Op(softmax_like(torch.softmax), A({"axis"})),
         "LogSoftmax": _Op(softmax_like(torch.log_softmax), A({"axis"})),
         "Clip": _Op(clip, A({"min", "max"}), A({1, 2})),
@@ -1226,7 +1223,25 @@ class TorchOnnxGraph:
         self._out_shapes = {o: tuple(meta[o].shape) for o in self.output_names if o in meta}
 
     @staticmethod
+    def _bind(
+        op_type: str, args: list[Any], hosts: dict[int, Any], attrs: dict[str, Any]
+    ) -> tuple[list[Any], dict[str, Any]]:
+        """A node's positional and keyword arguments: its inputs (host-read ones from
+        ``hosts``) and its attributes."""
+        kw = dict(attrs)
+        names = _INPUT_KW.get(op_type, {})
+        pos: list[Any] = []
+        for k, a in enumerate(args):
+            v = hosts.get(k, a)
+            if k in names:
+                kw[names[k]] = v
+            else:
+                pos.append(v)
+        return pos, kw
+
+    @classmethod
     def _call(
+        cls,
         op: _Op,
         ctx: _Ctx,
         args: list[Any],
@@ -1235,15 +1250,7 @@ class TorchOnnxGraph:
         what: str,
         code: str,
     ) -> Any:
-        kw = dict(attrs)
-        names = _INPUT_KW.get(ctx.op, {})
-        pos: list[Any] = []
-        for k, a in enumerate(args):
-            v = hosts.get(k, a)
-            if k in names:
-                kw[names[k]] = v
-            else:
-                pos.append(v)
+        pos, kw = cls._bind(ctx.op, args, hosts, attrs)
         try:
             return op.fn(ctx, *pos, **kw)
         except DetectorError as e:
@@ -1252,37 +1259,27 @@ class TorchOnnxGraph:
             raise DetectorError(f"{what} failed: {type(e).__name__}: {e}", code=code) from e
 
     # --- per frame -------------------------------------------------------------------------
-    def _run(self, *xs: Any) -> list[Any]:
+    def _run(self, *xs: Any, wrap_errors: bool = True) -> list[Any]:
+        """The plan, step by step; ``wrap_errors=False`` leaves out the per-node error wrapping
+        (for ``torch.compile`` to trace: errors were surfaced at load, when the plan ran on meta
+        tensors)."""
         env: dict[str, Any] = dict(self._consts)
         env.update(zip(self.input_names, xs, strict=True))
         for s in self._plan:
             args = [None if not i or k in s.host else env[i] for k, i in enumerate(s.ins)]
-            res = self._call(s.op, s.ctx, args, s.host, s.attrs, s.what, "inference_failed")
+            if wrap_errors:
+                res = self._call(s.op, s.ctx, args, s.host, s.attrs, s.what, "inference_failed")
+            else:
+                pos, kw = self._bind(s.ctx.op, args, s.host, s.attrs)
+                res = s.op.fn(s.ctx, *pos, **kw)
             for name, v in zip(s.outs, res if isinstance(res, list) else [res], strict=False):
                 if name:
                     env[name] = v
         return [env[o] for o in self.output_names]
 
     def _run_traced(self, *xs: Any) -> list[Any]:
-        """:meth:`_run` without the per-node error wrapping, for ``torch.compile`` to trace (the
-        same operators; errors were surfaced at load, when the plan ran on meta tensors)."""
-        env: dict[str, Any] = dict(self._consts)
-        env.update(zip(self.input_names, xs, strict=True))
-        for s in self._plan:
-            kw = dict(s.attrs)
-            names = _INPUT_KW.get(s.ctx.op, {})
-            pos: list[Any] = []
-            for k, i in enumerate(s.ins):
-                v = s.host[k] if k in s.host else (env[i] if i else None)
-                if k in names:
-                    kw[names[k]] = v
-                else:
-                    pos.append(v)
-            res = s.op.fn(s.ctx, *pos, **kw)
-            for name, v in zip(s.outs, res if isinstance(res, list) else [res], strict=False):
-                if name:
-                    env[name] = v
-        return [env[o] for o in self.output_names]
+        """:meth:`_run` as ``torch.compile`` traces it (no per-node error wrapping)."""
+        return self._run(*xs, wrap_errors=False)
 
     def _capture_cuda_graph(self) -> None:
         import torch
