@@ -273,10 +273,11 @@ impl GpuSurface {
             )));
         }
         let format = surface_format(params.color_format).ok_or_else(|| {
+            let kernel: Vec<&str> = crate::KERNEL_FORMATS.iter().map(|f| f.as_str()).collect();
             Error::Unsupported(format!(
-                "NvBufSurface colour format {} (the kernel reads RGBA, BGRA, RGBx, BGRx, RGB, \
-                 BGR and NV12)",
-                params.color_format
+                "NvBufSurface colour format {} (the kernel reads {})",
+                params.color_format,
+                kernel.join(", ")
             ))
         })?;
         let pp = &params.plane_params;
@@ -463,6 +464,13 @@ mod tests {
             read(&jetson, &mut list, 0),
             Err(Error::Unsupported(_))
         ));
+        let mut odd = list.clone();
+        odd[0].color_format = color_format::NV12_ER;
+        let r = read(&s, &mut odd, 0);
+        assert!(
+            matches!(&r, Err(Error::Unsupported(m)) if m.contains("RGB, BGR, RGBA, BGRA, RGBx, BGRx, NV12")),
+            "{r:?}"
+        );
         let mut sys = s;
         sys.mem_type = mem_type::SYSTEM;
         assert!(matches!(

@@ -311,8 +311,14 @@ impl SourceSpec {
                 check_size("appsrc", *width, *height)?;
                 check_fps("appsrc", *fps)?;
                 if format.channels().is_none() {
+                    let packed: Vec<&str> = PixelFormat::ALL
+                        .iter()
+                        .filter(|f| f.channels().is_some())
+                        .map(|f| f.as_str())
+                        .collect();
                     return Err(Error::Spec(format!(
-                        "appsrc: format {format} is planar; push a packed format (RGB, BGR, RGBA, BGRA, RGBx, BGRx, GRAY8)"
+                        "appsrc: format {format} is planar; push a packed format ({})",
+                        packed.join(", ")
                     )));
                 }
                 Ok(())
