@@ -7,6 +7,7 @@ import subprocess
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -28,6 +29,28 @@ def wait_for(cond: Callable[[], bool], timeout: float = 10.0, what: str = "condi
         if time.monotonic() > deadline:
             pytest.fail(f"timed out after {timeout} s waiting for {what}")
         time.sleep(0.01)
+
+
+def sample_objects() -> Any:
+    """One ``ObjectsMetadata`` for the message tests (JSON, ROS, MCAP): two detections, one box
+    at a negative x and of zero height, a stamp whose nanoseconds do not round to a second;
+    every number exact in float32 (the ROS forms carry float32, and round trips compare)."""
+    from openral.schemas import BBox, ObjectDetection2D, ObjectsMetadata
+
+    return ObjectsMetadata(
+        stamp_ns=1_700_000_000_123_456_789,
+        frame_id="cam0_optical",
+        sensor_id="cam0",
+        model_id="nanodet-coco",
+        detections=[
+            ObjectDetection2D(
+                label="cup", class_id=41, confidence=0.625, bbox=BBox.from_xyxy(10, 20, 110, 70)
+            ),
+            ObjectDetection2D(
+                label="person", class_id=0, confidence=1.0, bbox=BBox(x=-3, y=0, width=5, height=0)
+            ),
+        ],
+    )
 
 
 def gst_launch(description: str) -> None:

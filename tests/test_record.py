@@ -23,13 +23,13 @@ from PIL import Image
 import openral.calibration
 import openral.record
 import openral.rosmsg
-from helpers import REPO, wait_for
+from helpers import REPO, sample_objects, wait_for
 from openral import rosmsg
 from openral.bus import BranchSpec, CameraBus, Source, default_photos_dir
 from openral.detectors import CallbackSink
 from openral.errors import OpenralError, RecordingError
 from openral.record import McapRecorder, recording_topics
-from openral.schemas import BBox, ObjectDetection2D, ObjectsMetadata
+from openral.schemas import ObjectsMetadata
 from openral.skills import SkillRegistry, SkillRunner
 
 mcap_reader = pytest.importorskip("mcap.reader", reason="the record extra is not installed")
@@ -611,20 +611,7 @@ def test_shipped_definitions_are_the_installed_ros_ones():
 
 
 def _samples() -> list[tuple[str, Any]]:
-    meta = ObjectsMetadata(
-        stamp_ns=1_700_000_000_123_456_789,
-        frame_id="cam0_optical",
-        sensor_id="cam0",
-        model_id="nanodet-coco",
-        detections=[
-            ObjectDetection2D(
-                label="cup", class_id=41, confidence=0.75, bbox=BBox(x=1, y=2, width=3, height=4)
-            ),
-            ObjectDetection2D(
-                label="person", class_id=0, confidence=0.5, bbox=BBox(x=5, y=6, width=7, height=8)
-            ),
-        ],
-    )
+    meta = sample_objects()
     cal = openral.calibration.CameraCalibration(
         width=64, height=48, distortion_model="plumb_bob", d=(0.1, -0.2, 0.0, 0.0, 0.0)
     )

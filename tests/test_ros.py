@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from helpers import REPO, modules_with_examples, run_examples, wait_for
+from helpers import REPO, modules_with_examples, run_examples, sample_objects, wait_for
 from openral.errors import CalibrationError, OpenralError
 
 try:
@@ -243,19 +243,7 @@ def test_fastdds_profile_applies_once_and_respects_the_users_choice(tmp_path: Pa
 
 @needs_ros
 def test_messages_convert_both_ways():
-    from openral.schemas import BBox, ObjectDetection2D, ObjectsMetadata
-
-    meta = ObjectsMetadata(
-        stamp_ns=1_700_000_000_123_456_789,
-        frame_id="cam0_optical",
-        sensor_id="cam0",
-        model_id="nanodet-coco",
-        detections=[
-            ObjectDetection2D(
-                label="cup", class_id=41, confidence=0.5, bbox=BBox(x=1.5, y=2, width=30, height=4)
-            )
-        ],
-    )
+    meta = sample_objects()
     msg = ros.objects_to_ros(meta)
     assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (1_700_000_000, 123_456_789)
     assert msg.header.frame_id == "cam0_optical" and msg.detections[0].class_id == 41

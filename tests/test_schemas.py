@@ -22,6 +22,7 @@ import openral.schemas.files
 import openral.schemas.loader
 import openral.schemas.manifest
 import openral.schemas.messages
+from helpers import sample_objects
 from openral import ManifestError, SpecError
 from openral.schemas import (
     DETECTOR_ENGINES,
@@ -738,25 +739,8 @@ def test_hf_ref_round_trips_as_text() -> None:
 # --------------------------------------------------------------------------------------------
 
 
-def _metadata() -> ObjectsMetadata:
-    return ObjectsMetadata(
-        stamp_ns=1_700_000_000_123_456_789,
-        frame_id="cam0_optical",
-        sensor_id="cam0",
-        model_id="nanodet-coco",
-        detections=[
-            ObjectDetection2D(
-                label="cup", class_id=41, confidence=0.53, bbox=BBox.from_xyxy(10, 20, 110, 70)
-            ),
-            ObjectDetection2D(
-                label="person", class_id=0, confidence=1.0, bbox=BBox(x=-3, y=0, width=5, height=0)
-            ),
-        ],
-    )
-
-
 def test_objects_metadata_json_line_round_trip() -> None:
-    msg = _metadata()
+    msg = sample_objects()
     line = msg.to_json_line()
     assert "\n" not in line
     assert json.loads(line)["detections"][0]["bbox"] == {
