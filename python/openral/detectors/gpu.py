@@ -372,6 +372,20 @@ def decode_rtdetr_torch(
         )
     keep = (sc > score_threshold) & (lab >= 0)
     lab, box, sc = lab[keep], box[keep], sc[keep]
+    box, ok = _boxes_in_frame(box, transform, frame_size)
+    lab, box, sc = lab[ok], box[ok], sc[ok]
+    order = torch.sort(sc, descending=True, stable=True).indices
+    return _raw_detections(lab[order], sc[order], box[order])
+
+
+def _boxes_in_frame(
+    box: Any, transform: tuple[float, float, float, float] | None, frame_size: tuple[int, int]
+) -> tuple[Any, Any]:
+    """``[n, 4]`` xyxy device boxes in model-input pixels → frame pixels (``transform`` = (scale
+    x, scale y, pad x, pad y), ``None`` = identity), clipped to the frame; and which of them
+    have an area (both decoders drop the rest)."""
+    import torch
+
     if transform is not None:
         sx, sy, px, py = transform
         box = torch.stack(
@@ -393,10 +407,15 @@ def decode_rtdetr_torch(
         ],
         1,
     )
-    ok = (box[:, 2] > box[:, 0]) & (box[:, 3] > box[:, 1])
-    lab, box, sc = lab[ok], box[ok], sc[ok]
-    order = torch.sort(sc, descending=True, stable=True).indices
-    out = torch.cat([lab[order, None].float(), sc[order, None], box[order]], 1).cpu()
+    return box, (box[:, 2] > box[:, 0]) & (box[:, 3] > box[:, 1])
+
+
+def _raw_detections(classes: Any, scores: Any, boxes: Any) -> list[RawDetection]:
+    """Device class ids, scores and boxes → ``(class, score, x1, y1, x2, y2)`` rows on the host
+    (one copy), in the order given."""
+    import torch
+
+    out = torch.cat([classes[:, None].float(), scores[:, None], boxes], 1).cpu()
     return [
         (int(r[0]), float(r[1]), float(r[2]), float(r[3]), float(r[4]), float(r[5]))
         for r in out.tolist()
@@ -498,28 +517,13 @@ def decode_nanodet_torch(
     if not all_boxes:
         return []
     boxes, scores, classes = torch.cat(all_boxes), torch.cat(all_scores), torch.cat(all_cls)
-    sx, sy, px, py = transform
-    fw, fh = frame_size
-    boxes = torch.stack(
-        [
-            ((boxes[:, 0] - px) / sx).clamp(0, fw),
-            ((boxes[:, 1] - py) / sy).clamp(0, fh),
-            ((boxes[:, 2] - px) / sx).clamp(0, fw),
-            ((boxes[:, 3] - py) / sy).clamp(0, fh),
-        ],
-        1,
-    )
-    ok = (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])
+    boxes, ok = _boxes_in_frame(boxes, transform, frame_size)
     boxes, scores, classes = boxes[ok], scores[ok], classes[ok]
     if boxes.shape[0] == 0:
         return []
     keep = _nms_keep(boxes, scores, classes, nms_iou)
     keep = keep[torch.sort(scores[keep], descending=True, stable=True).indices]
-    out = torch.cat([classes[keep, None].float(), scores[keep, None], boxes[keep]], 1).cpu()
-    return [
-        (int(r[0]), float(r[1]), float(r[2]), float(r[3]), float(r[4]), float(r[5]))
-        for r in out.tolist()
-    ]
+    return _raw_detections(classes[keep], scores[keep], boxes[keep])
 
 
 class GpuZeroCopyDetector(Detector):
