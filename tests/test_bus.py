@@ -259,7 +259,7 @@ def test_appsrc_rejects_wrongly_shaped_frames(bad: object, needle: str):
         (
             lambda: CameraBus(Source.appsrc(64, 48, format="NV12")),
             openral.SpecError,
-            r"NV12 is planar; push a packed format \(RGB, BGR, RGBA, BGRA, RGBx, BGRx, GRAY8\)",
+            r"NV12 is not a packed format .*; push one of RGB, BGR, RGBA, BGRA, RGBx, BGRx, GRAY8",
         ),
         (lambda: CameraBus(Source.test_pattern(-5, 240, 30)), openral.SpecError, "-5"),
         (lambda: CameraBus(Source.test_pattern(320, 240, 0)), openral.SpecError, "frame rate"),

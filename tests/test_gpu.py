@@ -206,6 +206,11 @@ def test_a_device_session_that_falls_back_to_the_cpu_is_refused():
         ) as e:
             ort_device_session(NANODET, ["CUDAExecutionProvider"], device=0, stream=0)
     assert e.value.code == "engine_unavailable"
+    # No GPU provider first: refused before any session is made, with the install hint.
+    for providers in ([], ["CPUExecutionProvider"], ["CPUExecutionProvider", "CUDA"]):
+        with pytest.raises(DetectorError, match=r"no CUDA or TensorRT.*openral\[gpu\]") as e:
+            ort_device_session(NANODET, providers, device=0, stream=0)
+        assert e.value.code == "engine_unavailable"
 
 
 def test_runtime_tensorrt_without_tensorrt_is_refused_with_the_install_hint():

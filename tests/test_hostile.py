@@ -124,8 +124,8 @@ def _arguments(fn: Any) -> st.SearchStrategy[tuple[list[Any], dict[str, Any]]]:
     params = _params(fn)
     positional = [_strategy(n) for n, kw in params if not kw]
     keywords = {n: _strategy(n) for n, kw in params if kw}
-    # Sometimes one argument too few or too many: the arity check must hold too (with short
-    # values only where a wait could be asked for).
+    # Sometimes one positional argument too few or too many: the arity check must hold too (with
+    # short values only where a wait could be asked for). Keyword-only ones are always all given.
     anything = _timeouts if any("timeout" in n for n, _ in params) else _values
     return st.tuples(
         st.one_of(

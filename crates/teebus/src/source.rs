@@ -317,7 +317,7 @@ impl SourceSpec {
                         .map(|f| f.as_str())
                         .collect();
                     return Err(Error::Spec(format!(
-                        "appsrc: format {format} is planar; push a packed format ({})",
+                        "appsrc: format {format} is not a packed format (planar or encoded); push one of {}",
                         packed.join(", ")
                     )));
                 }

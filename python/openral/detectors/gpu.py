@@ -212,17 +212,27 @@ def ort_device_session(
     """The session the GPU tier runs ``weights`` in, on the first of ``providers`` (TensorRT
     with its engine and timing cache in :func:`tensorrt_cache_dir`, else CUDA), on CUDA device
     ``device`` with ``stream`` (a raw ``cudaStream_t``) as its compute stream; the CPU provider
-    takes what the GPU ones do not. Refused (``DetectorError``, code ``engine_unavailable``)
-    where ONNX Runtime puts the session on another provider than asked for."""
+    takes what the GPU ones do not. The TensorRT engines of each precision have a folder of their
+    own. Refused (``DetectorError``, code ``engine_unavailable``) when ``providers`` names no
+    GPU provider first, or where ONNX Runtime puts the session on another provider than asked
+    for."""
     import onnxruntime as ort
 
+    gpu_providers = ("TensorrtExecutionProvider", "CUDAExecutionProvider")
+    if not providers or providers[0] not in gpu_providers:
+        raise DetectorError(
+            f"onnxruntime here has no CUDA or TensorRT execution provider to put the session on "
+            f"(asked for {list(providers)}; install onnxruntime-gpu: pip install "
+            "'openral[gpu]'), so it cannot read the device tensor",
+            code="engine_unavailable",
+        )
     cuda = {"device_id": device, "user_compute_stream": str(stream)}
     opts: list[Any] = []
     cache: Path | None = None
     built_before = False
-    if "TensorrtExecutionProvider" in providers:
+    if providers[0] == "TensorrtExecutionProvider":
         gpu = str(_native.gpu_info(device).get("name", f"cuda{device}"))
-        cache = tensorrt_cache_dir(weights, gpu)
+        cache = tensorrt_cache_dir(weights, gpu) / ("fp16" if fp16 else "fp32")
         cache.mkdir(parents=True, exist_ok=True)
         built_before = any(cache.glob("*.engine"))
         opts.append(
@@ -555,6 +565,7 @@ class GpuZeroCopyDetector(Detector):
         engine: Engine = "auto",
     ):
         super().__init__(manifest)
+        self.engine_cache: Path | None = None  # the TensorRT engine folder, where TensorRT runs
         if manifest.resolved_engine not in _GPU_ENGINES:
             raise DetectorError(
                 f"{manifest.name}: the GPU tier post-processes NanoDet and RT-DETR only "
@@ -599,13 +610,6 @@ class GpuZeroCopyDetector(Detector):
 
     # --- engines -------------------------------------------------------------------------
     def _init_ort(self, providers: list[str], *, fp16: bool = False) -> None:
-        if not providers:
-            raise DetectorError(
-                "onnxruntime here has no CUDA or TensorRT execution provider "
-                "(install onnxruntime-gpu: pip install 'openral[gpu]'), so it cannot read the "
-                "device tensor",
-                code="engine_unavailable",
-            )
         made = ort_device_session(
             self.weights, providers, device=self.device, stream=self.stream.cuda_stream, fp16=fp16
         )
