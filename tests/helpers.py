@@ -7,10 +7,11 @@ import subprocess
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
+
+from openral.schemas import BBox, ObjectDetection2D, ObjectsMetadata
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -31,12 +32,10 @@ def wait_for(cond: Callable[[], bool], timeout: float = 10.0, what: str = "condi
         time.sleep(0.01)
 
 
-def sample_objects() -> Any:
+def sample_objects() -> ObjectsMetadata:
     """One ``ObjectsMetadata`` for the message tests (JSON, ROS, MCAP): two detections, one box
     at a negative x and of zero height, a stamp whose nanoseconds do not round to a second;
     every number exact in float32 (the ROS forms carry float32, and round trips compare)."""
-    from openral.schemas import BBox, ObjectDetection2D, ObjectsMetadata
-
     return ObjectsMetadata(
         stamp_ns=1_700_000_000_123_456_789,
         frame_id="cam0_optical",

@@ -21,9 +21,10 @@ def test_examples_are_found():
     assert modules_with_examples(ROS) and set(modules_with_examples(ROS)) < set(found)
 
 
-@pytest.mark.parametrize(
-    "module", [m for m in modules_with_examples() if m not in modules_with_examples(ROS)]
-)
+_ROS_MODULES = set(modules_with_examples(ROS))
+
+
+@pytest.mark.parametrize("module", [m for m in modules_with_examples() if m not in _ROS_MODULES])
 def test_docstring_examples_run(module: str):
     if module in NEEDS and importlib.util.find_spec(NEEDS[module][0]) is None:
         pytest.skip(f"{module}'s examples need the {NEEDS[module][1]} extra")

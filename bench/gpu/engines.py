@@ -54,13 +54,12 @@ def _time(fn: Any, iters: int, sync: Any = None) -> list[float]:
 def _ort_iobinding(path: Path, feeds: dict[str, np.ndarray], provider: str, device: str) -> Any:
     """The GPU tier's own session (:func:`ort_device_session`: its provider options, TensorRT
     engine cache and refusal of a fallback) bound to device copies of ``feeds``."""
-    import onnxruntime as ort
     import torch
 
-    from openral.detectors.gpu import OrtIoBinding, ort_device_session
+    from openral.detectors.gpu import OrtIoBinding, ort_device_session, ort_gpu_providers
 
-    if provider not in ort.get_available_providers():
-        raise RuntimeError(f"{provider} not in this onnxruntime ({ort.get_available_providers()})")
+    if provider not in ort_gpu_providers():
+        raise RuntimeError(f"{provider} not in this onnxruntime (GPU: {ort_gpu_providers()})")
     stream = torch.cuda.Stream()
     made = ort_device_session(path, [provider], device=0, stream=stream.cuda_stream)
     eng = OrtIoBinding(made.session, "cuda", 0)

@@ -55,6 +55,7 @@ from openral.errors import DetectorError, GpuError
 from openral.schemas import DetectorManifest, ObjectsMetadata
 
 __all__ = [
+    "GPU_PROVIDERS",
     "TENSORRT_HINT",
     "GpuZeroCopyDetector",
     "OrtDeviceSession",
@@ -81,17 +82,17 @@ _GPU_ENGINES = ("nanodet_onnx", "rtdetr_onnx")
 Engine = Literal["auto", "torch", "onnxruntime"]
 
 
+#: The ONNX Runtime execution providers that read the device tensor, preferred first.
+GPU_PROVIDERS = ("TensorrtExecutionProvider", "CUDAExecutionProvider")
+
+
 def ort_gpu_providers() -> list[str]:
     """The CUDA/TensorRT execution providers the installed ``onnxruntime`` package offers."""
     try:
         import onnxruntime as ort
     except Exception:
         return []
-    return [
-        p
-        for p in ort.get_available_providers()
-        if p in ("TensorrtExecutionProvider", "CUDAExecutionProvider")
-    ]
+    return [p for p in ort.get_available_providers() if p in GPU_PROVIDERS]
 
 
 def gpu_tier_unavailable(engine: str = "nanodet_onnx") -> str | None:
@@ -218,8 +219,7 @@ def ort_device_session(
     for."""
     import onnxruntime as ort
 
-    gpu_providers = ("TensorrtExecutionProvider", "CUDAExecutionProvider")
-    if not providers or providers[0] not in gpu_providers:
+    if not providers or providers[0] not in GPU_PROVIDERS:
         raise DetectorError(
             f"onnxruntime here has no CUDA or TensorRT execution provider to put the session on "
             f"(asked for {list(providers)}; install onnxruntime-gpu: pip install "
