@@ -5,7 +5,8 @@
 #               the detectors' docstring examples), the nvmm kernel tests and self-check, the
 #               teebus CUDA-bus tests. SLOW=0 leaves out the tests marked slow; PROBE=0 the
 #               environment probe; OPENRAL_GPU_CYCLES / OPENRAL_GPU_SKILL_CYCLES shorten the
-#               release-cycle tests (20 / 50) where device time is short.
+#               release-cycle tests (20 / 50) where device time is short. TESTS replaces the
+#               list of GPU test files; PYTEST_S caps pytest's seconds (420).
 #   PART=bench  the GPU benchmarks: engines, end to end (both ingests, stage by stage), torch
 #               eager preprocessing, and the NV12 bus probe (tools/gpu/nv12_probe.sh).
 #
@@ -51,7 +52,7 @@ if [ "$PART" = suite ]; then
   [ "${PROBE:-1}" = 1 ] && bash .gpu/probe.sh > $L/probe.txt 2>&1
   mark=(); [ "$SLOW" = 0 ] && mark=(-m "not slow")
   el "pytest: the GPU test files (RUNTIME=$RUNTIME, SLOW=$SLOW)"
-  timeout $(left 420) python3 -m pytest tests/test_gpu_live.py tests/test_gpu.py tests/test_torch_engine.py \
+  timeout $(left ${PYTEST_S:-420}) python3 -m pytest ${TESTS:-tests/test_gpu_live.py tests/test_gpu.py tests/test_torch_engine.py} \
     "${mark[@]}" -v -rs -s -p no:cacheprovider --junitxml=$L/pytest-gpu.xml > $L/pytest-gpu.txt 2>&1; echo "rc=$?"
   grep -E "FAILED|ERROR|Error:|assert |worst IoU|grew|killed by|^[0-9]+ (passed|failed)|passed|failed" $L/pytest-gpu.txt | grep -v PASSED | tail -25
   el "the detectors' docstring examples (the tier they pick depends on the host)"
