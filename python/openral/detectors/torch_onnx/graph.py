@@ -1,0 +1,461 @@
+"""The torch engine's graph: an ONNX model read, checked against what the engine implements,
+specialised to fixed input shapes (everything that does not depend on the pixels evaluated at
+load) and run per frame, eagerly, as a recorded CUDA graph or through ``torch.compile``."""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from openral.detectors.torch_onnx.spec import (
+    _HOST_FROM,
+    _INPUT_KW,
+    _ONNX_DTYPES,
+    _STATIC_ONLY,
+    OPSETS,
+    Capture,
+    _Ctx,
+    _Op,
+    torch_onnx_available,
+)
+from openral.errors import DetectorError
+
+
+def _ops() -> dict[str, _Op]:
+    """Every operator the engine implements, by ONNX name (imports torch)."""
+    from openral.detectors.torch_onnx import ops_math, ops_nn, ops_reduce, ops_tensor
+
+    return {**ops_math.OPS, **ops_nn.OPS, **ops_tensor.OPS, **ops_reduce.OPS}
+
+
+def _attrs(node: Any) -> dict[str, Any]:
+    from onnx import AttributeProto, helper
+
+    out = {}
+    for a in node.attribute:
+        if a.type == AttributeProto.TENSOR:
+            out[a.name] = a.t  # kept as a TensorProto (Constant, ConstantOfShape)
+            continue
+        v = helper.get_attribute_value(a)
+        if isinstance(v, bytes):
+            v = v.decode()
+        elif isinstance(v, list | tuple):
+            v = [x.decode() if isinstance(x, bytes) else x for x in v]
+        out[a.name] = v
+    return out
+
+
+def _host_value(t: Any) -> list[Any]:
+    """A static tensor read as a flat Python list (ints stay ints)."""
+    return [v for v in t.flatten().tolist()]
+
+
+@dataclass
+class _Step:
+    op: _Op
+    ctx: _Ctx
+    ins: list[str]
+    outs: list[str]
+    attrs: dict[str, Any]
+    what: str
+    #: Input position -> the host value, resolved at load.
+    host: dict[int, Any] = field(default_factory=dict)
+
+
+@contextlib.contextmanager
+def full_fp32() -> Iterator[None]:
+    """Convolutions and matrix products in full fp32 for the block (no TF32, which cuDNN allows
+    by default on Ampere and later): the engine's numbers then stay the CPU tier's, as ONNX
+    Runtime's CUDA provider runs with ``use_tf32=0``. A CUDA graph recorded inside keeps the
+    kernels chosen here."""
+    import torch
+
+    cudnn = torch.backends.cudnn
+    matmul = torch.backends.cuda.matmul.allow_tf32
+    try:
+        torch.backends.cuda.matmul.allow_tf32 = False
+        with cudnn.flags(
+            enabled=cudnn.enabled,
+            benchmark=cudnn.benchmark,
+            deterministic=cudnn.deterministic,
+            allow_tf32=False,
+        ):
+            yield
+    finally:
+        torch.backends.cuda.matmul.allow_tf32 = matmul
+
+
+class TorchOnnxGraph:
+    """An ONNX graph as torch operators on one device, specialised to fixed input shapes.
+
+    Args:
+        path: The ``.onnx`` file (or an ``onnx.ModelProto``).
+        device: A torch device (``"cuda:0"``, ``"cpu"``).
+        input_shapes: The shape each graph input gets (default: the model's, with symbolic
+            dimensions as 1). The graph is specialised to them: calling with other shapes is
+            refused.
+        constants: Graph inputs bound to fixed values (arrays), computed with at load like
+            weights (e.g. a ``Reshape`` target a test model takes as an input).
+        capture: How the per-frame work runs: ``cuda_graph`` (recorded once, replayed; CUDA
+            devices), ``compile`` (``torch.compile``), ``none`` (the operators one by one), or
+            ``auto`` (``cuda_graph`` on CUDA, ``none`` on the CPU).
+        fp16: Run the operators torch's autocast runs in half precision (convolutions, matrix
+            products) in fp16, the rest in fp32; outputs may then be fp16. CUDA devices only.
+            Otherwise every operator runs in full fp32 (no TF32).
+
+    Raises:
+        DetectorError: ``model_invalid`` when the file doesn't parse; ``unsupported_op``,
+            ``unsupported_attribute`` or ``unsupported_opset`` naming what the engine does not
+            implement (and the first node using it); ``dynamic_shape`` when a shape-like operand
+            depends on the pixels; ``extra_missing`` without torch or onnx.
+    """
+
+    def __init__(
+        self,
+        path: str | Path | Any,
+        device: str = "cuda:0",
+        *,
+        input_shapes: Mapping[str, Sequence[int]] | None = None,
+        constants: Mapping[str, Any] | None = None,
+        capture: Capture = "auto",
+        fp16: bool = False,
+    ):
+        why = torch_onnx_available()
+        if why is not None:
+            raise DetectorError(
+                f"the torch engine needs torch and onnx ({why}); install openral[hf]",
+                code="extra_missing",
+            )
+        import torch
+        from onnx import numpy_helper
+
+        self.device = torch.device(device)
+        if fp16 and self.device.type != "cuda":
+            raise DetectorError("fp16 needs a CUDA device", code="bad_argument")
+        self.fp16 = fp16
+        model = self._load(path)
+        g = model.graph
+        ops = _ops()
+        self.opset = self._check_supported(model, ops)
+        consts: dict[str, Any] = {
+            i.name: torch.from_numpy(numpy_helper.to_array(i).copy()) for i in g.initializer
+        }
+        consts.update({k: torch.as_tensor(v) for k, v in (constants or {}).items()})
+        self._read_io(g, consts, dict(input_shapes or {}))
+        self._specialise(g, ops, consts)
+        self.nodes = len(g.node)
+        self.folded = len(g.node) - len(self._plan)
+        self.capture: str = "none"
+        self._captured: Any = None
+        self._set_capture(capture)
+
+    # --- load ----------------------------------------------------------------------------
+    def _load(self, path: str | Path | Any) -> Any:
+        """The model from a file (or an ``onnx.ModelProto`` given as it is)."""
+        import onnx
+
+        try:
+            if isinstance(path, str | Path):
+                self.path = Path(path)
+                return onnx.load(str(self.path))
+            self.path = Path(f"{path.graph.name or 'model'}.onnx")
+            return path
+        except Exception as e:
+            self.path = Path(str(path))
+            raise DetectorError(
+                f"{self.path}: not a loadable ONNX model ({e})", code="model_invalid"
+            ) from e
+
+    def _check_supported(self, model: Any, ops: dict[str, _Op]) -> int:
+        """The model's default-domain opset, once every operator, the opset and every
+        attribute are known to be implemented."""
+        g = model.graph
+        unsupported = sorted({n.op_type for n in g.node if n.op_type not in ops or n.domain})
+        if unsupported:
+            first = next(n for n in g.node if n.op_type in unsupported)
+            raise DetectorError(
+                f"{self.path.name}: the torch engine cannot run {', '.join(unsupported)} "
+                f"(first at node '{first.name}'); run it with ONNX Runtime's CUDA provider",
+                code="unsupported_op",
+            )
+        opset = next((o.version for o in model.opset_import if o.domain in ("", "ai.onnx")), 0)
+        if not OPSETS[0] <= opset <= OPSETS[1]:
+            raise DetectorError(
+                f"{self.path.name}: opset {opset} of the default domain; the torch engine "
+                f"implements opsets {OPSETS[0]} to {OPSETS[1]}",
+                code="unsupported_opset",
+            )
+        for n in g.node:
+            extra = sorted(a.name for a in n.attribute if a.name not in ops[n.op_type].attrs)
+            if extra:
+                raise DetectorError(
+                    f"{self.path.name}: {n.op_type} node '{n.name}' has attribute "
+                    f"{', '.join(extra)}, which the torch engine does not implement",
+                    code="unsupported_attribute",
+                )
+        return int(opset)
+
+    def _read_io(self, g: Any, consts: dict[str, Any], shapes: dict[str, Sequence[int]]) -> None:
+        """The graph's inputs (those not bound to constants) and outputs, their shapes (given,
+        else declared with symbolic dimensions as 1) and types."""
+        import torch
+
+        graph_inputs = [i for i in g.input if i.name not in consts]
+        self.input_names = [i.name for i in graph_inputs]
+        self.output_names = [o.name for o in g.output]
+        self.input_shapes: dict[str, tuple[int, ...]] = {}
+        self.input_dtypes: dict[str, Any] = {}
+        for i in [*graph_inputs, *g.output]:
+            et = i.type.tensor_type.elem_type if i.type.HasField("tensor_type") else -1
+            if et not in _ONNX_DTYPES:
+                raise DetectorError(
+                    f"{self.path.name}: '{i.name}' is not a tensor of a type the torch engine "
+                    f"implements (ONNX type {et}; it runs {sorted(_ONNX_DTYPES.values())})",
+                    code="unsupported_type",
+                )
+        for i in graph_inputs:
+            tt = i.type.tensor_type
+            declared = [d.dim_value if d.HasField("dim_value") else 1 for d in tt.shape.dim]
+            self.input_shapes[i.name] = tuple(int(v) for v in shapes.get(i.name, declared))
+            self.input_dtypes[i.name] = getattr(torch, _ONNX_DTYPES.get(tt.elem_type, "float32"))
+
+    def _set_capture(self, capture: Capture) -> None:
+        import torch
+
+        mode = capture
+        if mode == "auto":
+            mode = "cuda_graph" if self.device.type == "cuda" else "none"
+        if mode == "cuda_graph":
+            self._capture_cuda_graph()
+        elif mode == "compile":
+            self._compiled = torch.compile(self._run_traced, fullgraph=True, dynamic=False)
+            self.capture = "compile"
+        elif mode != "none":
+            raise DetectorError(
+                f"capture {mode!r} is not one of auto, none, cuda_graph, compile",
+                code="bad_argument",
+            )
+
+    def _specialise(self, g: Any, ops: dict[str, _Op], consts: dict[str, Any]) -> None:
+        """Evaluates every node that does not depend on the pixels (on ``meta`` tensors for the
+        pixels' shapes), and keeps the rest as the per-frame plan with its host operands."""
+        import torch
+
+        static: dict[str, Any] = dict(consts)
+        meta: dict[str, Any] = {
+            n: torch.empty(s, dtype=self.input_dtypes[n], device="meta")
+            for n, s in self.input_shapes.items()
+        }
+        plan: list[_Step] = []
+        with torch.no_grad():
+            for n in g.node:
+                op = ops[n.op_type]
+                ins, outs = list(n.input), list(n.output)
+                ctx = _Ctx(self.opset, len([o for o in outs if o]), n.op_type)
+                what = f"{n.op_type} node '{n.name}'"
+                attrs = _attrs(n)
+                is_static = all(x == "" or x in static for x in ins) or (
+                    op.static and all(x == "" or x in static or x in meta for x in ins)
+                )
+                host_pos = {k for k in op.host if _HOST_FROM.get((n.op_type, k), 0) <= self.opset}
+                if is_static:
+                    args = [None if not x else static.get(x, meta.get(x)) for x in ins]
+                    hosts = {
+                        k: _host_value(args[k])
+                        for k in host_pos
+                        if k < len(args) and args[k] is not None
+                    }
+                    res = self._call(op, ctx, args, hosts, attrs, what, "model_invalid")
+                    for name, v in zip(outs, res if isinstance(res, list) else [res], strict=False):
+                        if name:
+                            static[name] = v
+                    continue
+                if n.op_type in _STATIC_ONLY:
+                    raise DetectorError(
+                        f"{self.path.name}: {what} computes a shape from the pixels: the torch "
+                        "engine runs graphs whose shapes are fixed at load",
+                        code="dynamic_shape",
+                    )
+                hosts = {}
+                for k in host_pos:
+                    if k < len(ins) and ins[k]:
+                        if ins[k] not in static:
+                            raise DetectorError(
+                                f"{self.path.name}: {what} reads input {k} ('{ins[k]}') as a "
+                                "shape, and it depends on the pixels: the torch engine runs "
+                                "graphs whose shapes are fixed at load",
+                                code="dynamic_shape",
+                            )
+                        hosts[k] = _host_value(static[ins[k]])
+                step = _Step(op, ctx, ins, outs, attrs, what, hosts)
+                args = [
+                    None if not x or k in hosts else meta[x] if x in meta else static[x].to("meta")
+                    for k, x in enumerate(ins)
+                ]
+                res = self._call(op, ctx, args, hosts, attrs, what, "model_invalid")
+                for name, v in zip(outs, res if isinstance(res, list) else [res], strict=False):
+                    if name:
+                        meta[name] = v if v.device.type == "meta" else v.to("meta")
+                plan.append(step)
+        # Static values the plan reads as tensors go to the device once; graph outputs that
+        # are static are returned as they are.
+        need = {x for s in plan for k, x in enumerate(s.ins) if x and k not in s.host}
+        need |= {o for o in self.output_names if o in static}
+        self._consts = {k: static[k].to(self.device) for k in need if k in static}
+        self._plan = plan
+        self._out_shapes = {o: tuple(meta[o].shape) for o in self.output_names if o in meta}
+
+    @staticmethod
+    def _bind(
+        op_type: str, args: list[Any], hosts: dict[int, Any], attrs: dict[str, Any]
+    ) -> tuple[list[Any], dict[str, Any]]:
+        """A node's positional and keyword arguments: its inputs (host-read ones from
+        ``hosts``) and its attributes."""
+        kw = dict(attrs)
+        names = _INPUT_KW.get(op_type, {})
+        pos: list[Any] = []
+        for k, a in enumerate(args):
+            v = hosts.get(k, a)
+            if k in names:
+                kw[names[k]] = v
+            else:
+                pos.append(v)
+        return pos, kw
+
+    @classmethod
+    def _call(
+        cls,
+        op: _Op,
+        ctx: _Ctx,
+        args: list[Any],
+        hosts: dict[int, Any],
+        attrs: dict[str, Any],
+        what: str,
+        code: str,
+    ) -> Any:
+        pos, kw = cls._bind(ctx.op, args, hosts, attrs)
+        try:
+            return op.fn(ctx, *pos, **kw)
+        except DetectorError as e:
+            raise DetectorError(f"{what}: {e}", code=e.code) from e
+        except Exception as e:
+            raise DetectorError(f"{what} failed: {type(e).__name__}: {e}", code=code) from e
+
+    # --- per frame -------------------------------------------------------------------------
+    def _run(self, *xs: Any, wrap_errors: bool = True) -> list[Any]:
+        """The plan, step by step; ``wrap_errors=False`` leaves out the per-node error wrapping
+        (for ``torch.compile`` to trace: errors were surfaced at load, when the plan ran on meta
+        tensors)."""
+        env: dict[str, Any] = dict(self._consts)
+        env.update(zip(self.input_names, xs, strict=True))
+        for s in self._plan:
+            args = [None if not i or k in s.host else env[i] for k, i in enumerate(s.ins)]
+            if wrap_errors:
+                res = self._call(s.op, s.ctx, args, s.host, s.attrs, s.what, "inference_failed")
+            else:
+                pos, kw = self._bind(s.ctx.op, args, s.host, s.attrs)
+                res = s.op.fn(s.ctx, *pos, **kw)
+            for name, v in zip(s.outs, res if isinstance(res, list) else [res], strict=False):
+                if name:
+                    env[name] = v
+        return [env[o] for o in self.output_names]
+
+    def _run_traced(self, *xs: Any) -> list[Any]:
+        """:meth:`_run` as ``torch.compile`` traces it (no per-node error wrapping)."""
+        return self._run(*xs, wrap_errors=False)
+
+    @contextlib.contextmanager
+    def _math(self) -> Iterator[None]:
+        """The precision the operators run in: full fp32, or autocast to fp16 (``fp16``)."""
+        import torch
+
+        if not self.fp16:
+            with full_fp32():
+                yield
+            return
+        with full_fp32(), torch.autocast("cuda", dtype=torch.float16):
+            yield
+
+    def _capture_cuda_graph(self) -> None:
+        import torch
+
+        if self.device.type != "cuda":
+            raise DetectorError("capture cuda_graph needs a CUDA device", code="bad_argument")
+        self._static_in = [
+            torch.zeros(self.input_shapes[n], dtype=self.input_dtypes[n], device=self.device)
+            for n in self.input_names
+        ]
+        side = torch.cuda.Stream(self.device)
+        side.wait_stream(torch.cuda.current_stream(self.device))
+        with torch.no_grad(), self._math(), torch.cuda.stream(side):
+            for _ in range(2):  # warm up: cuDNN picks its algorithms outside the capture
+                self._run(*self._static_in)
+        torch.cuda.current_stream(self.device).wait_stream(side)
+        graph = torch.cuda.CUDAGraph()
+        # thread_local: the camera bus's streaming threads keep using CUDA while this thread
+        # records (a global-mode capture is invalidated by their uploads).
+        with (
+            torch.no_grad(),
+            self._math(),
+            torch.cuda.graph(graph, capture_error_mode="thread_local"),
+        ):
+            self._static_out = self._run(*self._static_in)
+        self._captured = graph
+        self.capture = "cuda_graph"
+
+    def _check(self, xs: Sequence[Any]) -> None:
+        if len(xs) != len(self.input_names):
+            raise DetectorError(
+                f"{self.path.name}: {len(xs)} inputs given, the graph takes "
+                f"{len(self.input_names)} ({', '.join(self.input_names)})",
+                code="bad_argument",
+            )
+        for n, x in zip(self.input_names, xs, strict=True):
+            if tuple(x.shape) != self.input_shapes[n]:
+                raise DetectorError(
+                    f"{self.path.name}: input '{n}' has shape {tuple(x.shape)}; this graph is "
+                    f"specialised to {self.input_shapes[n]}",
+                    code="bad_argument",
+                )
+
+    def __call__(self, *xs: Any) -> list[Any]:
+        """Runs the graph on ``xs`` (tensors on this graph's device, in the order of
+        :attr:`input_names`); returns its outputs. With ``cuda_graph`` capture the outputs are
+        the graph's own buffers: valid until the next call (copy what must outlive it)."""
+        import torch
+
+        self._check(xs)
+        if self._captured is not None:
+            for dst, src in zip(self._static_in, xs, strict=True):
+                dst.copy_(src, non_blocking=True)
+            self._captured.replay()
+            return list(self._static_out)
+        with torch.no_grad(), self._math():
+            if self.capture == "compile":
+                try:
+                    return list(self._compiled(*xs))
+                except Exception as e:  # torch.compile compiles on the first call
+                    raise DetectorError(
+                        f"{self.path.name}: torch.compile (torch {torch.__version__}) failed: "
+                        f"{type(e).__name__}: {str(e)[:500]}",
+                        code="compile_failed",
+                    ) from e
+            return self._run(*xs)
+
+    def eager(self, *xs: Any) -> list[Any]:
+        """The operators one by one, whatever the capture (for checks and the benchmark)."""
+        import torch
+
+        self._check(xs)
+        with torch.no_grad(), self._math():
+            return self._run(*xs)
+
+    def __repr__(self) -> str:
+        return (
+            f"TorchOnnxGraph({self.path.name}, {self.device}, opset {self.opset}, "
+            f"{len(self._plan)} ops per frame ({self.folded} evaluated at load), "
+            f"capture {self.capture})"
+        )
