@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from bench.common import Report, arg_parser, ratio, shown, summary
-from openral.bus import CameraBus, Source
+from openral.bus import CameraBus, Frame, Source
 from openral.detectors import DetectorRunner, OnnxCpuDetector, build_manifest_detector
 from openral.skills import SkillRegistry
 
@@ -170,7 +170,7 @@ def main() -> int:
     infer: list[float] = []
 
     def ours(f: np.ndarray) -> None:
-        det.detect(f)
+        det.detect(Frame(f))
 
     def ours_native(f: np.ndarray) -> None:
         t0 = time.perf_counter()

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from bench.common import Report, arg_parser, summary
+from openral.bus import Frame
 from openral.schemas import DetectorManifest, load_manifest
 from openral.skills import SkillRegistry
 
@@ -244,8 +245,8 @@ def bench_sidecar(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
             server_script=SCRIPT,
         )
         try:
-            ms = _time(det.detect, frames, n)
-            assert det.detect(frames[0]).detections, "the scripted answer parses"
+            ms = _time(lambda f, d=det: d.detect(Frame(f)), frames, n)
+            assert det.detect(Frame(frames[0])).detections, "the scripted answer parses"
             if name == "ipc_jpeg":
                 res["fit_and_jpeg_ms"] = summary(_time(det._prepare_image, frames, n))
         finally:

@@ -433,10 +433,10 @@ def test_after_eos_consumers_sleep_instead_of_spinning(video_file: Path, engine:
     assert isinstance(det, OnnxCpuDetector)
 
     class PythonEngine(OnnxCpuDetector):
-        """The real model, run on the runner's Python-thread path (a _detect() of its own)."""
+        """The real model, run on the runner's Python-thread path (its own detect())."""
 
-        def _detect(self, pixels: np.ndarray, frame: Any) -> Any:
-            return super()._detect(pixels, frame)
+        def detect(self, frame: Any) -> Any:
+            return super().detect(frame)
 
     if engine == "python":
         det = PythonEngine(det.manifest)

@@ -19,10 +19,9 @@ import openral
 import reference_decoders as ref
 from helpers import REPO, load_npz, wait_for
 from openral import _native
-from openral.bus import CameraBus, Source
+from openral.bus import CameraBus, Frame, Source
 from openral.detectors import (
     CallbackSink,
-    Detector,
     DetectorRunner,
     DetectorTier,
     JsonlSink,
@@ -53,7 +52,7 @@ def best(meta: ObjectsMetadata, label: str) -> tuple[float, float, float, float]
 @pytest.mark.parametrize("name", sorted(LABELLED))
 def test_nanodet_finds_the_labelled_object(nanodet: OnnxCpuDetector, name: str):
     label, box = LABELLED[name]
-    meta = nanodet.detect(photo(name), sensor_id="cam7")
+    meta = nanodet.detect(Frame(photo(name), sensor_id="cam7"))
     assert meta.sensor_id == "cam7" and meta.model_id == "nanodet-coco@1.0.0"
     found = best(meta, label)
     assert found is not None, f"no {label} in {name}: {meta.detections}"
@@ -65,7 +64,7 @@ def test_nanodet_finds_the_labelled_object(nanodet: OnnxCpuDetector, name: str):
 
 
 def test_nothing_above_threshold_on_rocket(nanodet: OnnxCpuDetector):
-    assert nanodet.detect(photo("rocket")).detections == []
+    assert nanodet.detect(Frame(photo("rocket"))).detections == []
 
 
 def test_tier_and_probe(nanodet: OnnxCpuDetector):
@@ -77,7 +76,7 @@ def test_tier_and_probe(nanodet: OnnxCpuDetector):
 
 @pytest.mark.parametrize("name", sorted(LABELLED))
 def test_live_bus_and_runner_give_the_same_results_as_detect(nanodet: OnnxCpuDetector, name: str):
-    direct = nanodet.detect(photo(name))
+    direct = nanodet.detect(Frame(photo(name)))
     got: list[ObjectsMetadata] = []
     with CameraBus(Source.images([PHOTO_FILES[name]], fps=10), sensor_id="cam1") as bus:
         runner = DetectorRunner(bus, nanodet, [CallbackSink(got.append)], max_fps=10)
@@ -241,7 +240,7 @@ def test_rtdetr_end_to_end_on_the_tiny_model(tmp_path: Path):
     exp = json.loads((FIXTURES / "rtdetr_tiny_expected.json").read_text())
     assert m.detector.score_threshold == pytest.approx(exp["score_threshold"])
     det = build_manifest_detector(m)
-    meta = det.detect(photo("astronaut"))
+    meta = det.detect(Frame(photo("astronaut")))
     got = [(d.class_id, d.confidence, *d.bbox.xyxy) for d in meta.detections]
     assert len(got) == len(exp["detections"])
     for a, b in zip(got, exp["detections"], strict=True):
@@ -280,10 +279,11 @@ def test_model_not_matching_its_declared_format(nanodet: OnnxCpuDetector):
         np.zeros((64, 128, 3), np.uint8)[:, ::2],
     ],
 )
-def test_bad_frames_are_detector_errors(nanodet: OnnxCpuDetector, frame: np.ndarray):
-    with pytest.raises(openral.DetectorError):
-        nanodet.detect(frame)
-    assert nanodet.detect(photo("coffee")).detections  # still usable
+def test_bad_frames_are_typed_errors(nanodet: OnnxCpuDetector, frame: np.ndarray):
+    with pytest.raises(openral.OpenralError) as e:
+        nanodet.detect(Frame(frame))  # the frame refuses it: a bad_frame FrameError
+    assert e.value.code == "bad_frame"
+    assert nanodet.detect(Frame(photo("coffee"))).detections  # still usable
 
 
 def test_row_padded_frames_detect_like_packed_ones(nanodet: OnnxCpuDetector):
@@ -295,13 +295,14 @@ def test_row_padded_frames_detect_like_packed_ones(nanodet: OnnxCpuDetector):
     padded[:, :w] = rgb
     view = padded[:, :w]
     assert not view.flags.c_contiguous
-    want = nanodet.detect(rgb).detections
-    got = nanodet.detect(view).detections
+    want = nanodet.detect(Frame(rgb)).detections
+    got = nanodet.detect(Frame(view)).detections
     assert want and [d.model_dump() for d in got] == [d.model_dump() for d in want]
     one_row = rgb[:1]
-    assert nanodet.detect(one_row).detections is not None
-    with pytest.raises(openral.DetectorError, match="strides"):
-        nanodet.detect(rgb[::-1])  # negative row stride
+    assert nanodet.detect(Frame(one_row)).detections is not None
+    with pytest.raises(openral.OpenralError, match="strides") as e:
+        Frame(rgb[::-1])  # negative row stride
+    assert e.value.code == "bad_frame"
 
 
 def test_missing_onnxruntime_library_is_reported():
@@ -327,11 +328,11 @@ class _FailsOnThirdFrame(OnnxCpuDetector):
 
     calls = 0
 
-    def _detect(self, pixels, frame):  # type: ignore[no-untyped-def]
+    def detect(self, frame):  # type: ignore[no-untyped-def]
         self.calls += 1
         if self.calls == 3:
             raise RuntimeError("consumer bug on frame 3")
-        return super()._detect(pixels, frame)
+        return super().detect(frame)
 
 
 def test_a_failing_detector_stops_alone_and_the_bus_keeps_running(nanodet: OnnxCpuDetector):
@@ -352,28 +353,21 @@ def test_a_failing_detector_stops_alone_and_the_bus_keeps_running(nanodet: OnnxC
 # ----------------------------------------------------------------------------------------------
 
 
-class _PythonPath(OnnxCpuDetector):
-    """The real NanoDet, run on the runner's Python-thread path (a _detect() of its own)."""
-
-    def _detect(self, pixels, frame):  # type: ignore[no-untyped-def]
-        return super()._detect(pixels, frame)
-
-
 def test_detect_stamps_the_result_with_the_frame_it_was_given(nanodet: OnnxCpuDetector):
     img = photo("astronaut")
-    meta = nanodet.detect(img, "cam3", stamp_ns=42)  # sensor_id positional, as before
+    meta = nanodet.detect(Frame(img, sensor_id="cam3", capture_ns=42))
     assert (meta.stamp_ns, meta.sensor_id, meta.frame_id) == (42, "cam3", "cam3")
-    assert meta.detections == nanodet.detect(img).detections
+    assert meta.detections == nanodet.detect(Frame(img)).detections
     before = time.time_ns()
-    unstamped = nanodet.detect(img)  # a frame of unknown time: the base reads the clock
+    unstamped = nanodet.detect(Frame(img))  # a frame of unknown time: stamped when it is made
     assert before <= unstamped.stamp_ns <= time.time_ns()
-    with pytest.raises(openral.DetectorError) as e:
-        nanodet.detect(img, stamp_ns=-1)
-    assert e.value.code == "bad_argument"
+    with pytest.raises(openral.OpenralError) as e:
+        Frame(img, capture_ns=-1)
+    assert e.value.code == "bad_frame"
     with pytest.raises(openral.DetectorError, match="source-size frames") as e:
-        nanodet.detect(img, source_size=(img.shape[1] * 2, img.shape[0] * 2))
+        nanodet.detect(Frame(img, source_size=(img.shape[1] * 2, img.shape[0] * 2)))
     assert e.value.code == "bad_argument"
-    assert nanodet.detect(img, source_size=(img.shape[1], img.shape[0])).detections
+    assert nanodet.detect(Frame(img, source_size=(img.shape[1], img.shape[0]))).detections
 
 
 # Capture times a second apart (the branch's rate limit sees them), far from the clock's.
@@ -391,11 +385,10 @@ def _push_until(bus: CameraBus, img: np.ndarray, done: Callable[[], bool], what:
     wait_for(done, timeout=5, what=what)
 
 
-@pytest.mark.parametrize("path", ["native", "python"])
-def test_runner_results_carry_each_frames_capture_time(nanodet: OnnxCpuDetector, path: str):
+def test_runner_results_carry_each_frames_capture_time(nanodet: OnnxCpuDetector):
     """Frames pushed with capture times far from the clock: every result carries its own
-    frame's time and sensor, on the Rust thread and through the Python path alike."""
-    det = nanodet if path == "native" else _PythonPath(nanodet.manifest)
+    frame's time and sensor."""
+    det = nanodet
     img = photo("astronaut")
     h, w = img.shape[:2]
     pairs: list[tuple[ObjectsMetadata, int, str]] = []
@@ -405,51 +398,13 @@ def test_runner_results_carry_each_frames_capture_time(nanodet: OnnxCpuDetector,
             bus, det, frame_sinks=[lambda m, f: pairs.append((m, f.capture_ns, f.sensor_id))]
         ) as runner,
     ):
-        assert (runner._native is not None) is (path == "native")
+        assert runner.running
         _push_until(bus, img, lambda: len(pairs) >= 3, "three results")
     stamps = [m.stamp_ns for m, _, _ in pairs]
     assert stamps == [cap for _, cap, _ in pairs]
     assert all(0 < t <= PUSHES * STEP and t % STEP == 0 for t in stamps)
     assert {(m.sensor_id, sid) for m, _, sid in pairs} == {("wrist", "wrist")}
     assert all(m.detections and m.detections[0].label == "person" for m, _, _ in pairs)
-
-
-def test_a_subclass_overriding_the_old_detect_still_runs_with_a_warning(
-    nanodet: OnnxCpuDetector,
-):
-    with pytest.warns(DeprecationWarning, match="override _detect"):
-
-        class Legacy(OnnxCpuDetector):
-            def detect(self, frame_rgb, sensor_id="cam0"):  # type: ignore[no-untyped-def]
-                return super().detect(frame_rgb, sensor_id)
-
-    det = Legacy(nanodet.manifest)
-    img = photo("astronaut")
-    assert det.detect(img, "cam2", stamp_ns=7).stamp_ns == 7
-    got: list[tuple[int, int]] = []
-    with (
-        CameraBus(Source.appsrc(img.shape[1], img.shape[0], fps=30)) as bus,
-        DetectorRunner(bus, det, frame_sinks=[lambda m, f: got.append((m.stamp_ns, f.capture_ns))]),
-    ):
-        _push_until(bus, img, lambda: bool(got), "a result")
-    assert got[0][0] == got[0][1] and got[0][0] % STEP == 0
-    # A detector written against the old interface alone (its detect() is the whole detector).
-    with pytest.warns(DeprecationWarning):
-
-        class OldStyle(Detector):
-            tier = DetectorTier.CPU_ONNX
-
-            def detect(self, frame_rgb, sensor_id="cam0"):  # type: ignore[no-untyped-def]
-                boxes, _ = nanodet.native.detect(frame_rgb, "RGB")
-                return metadata_from_boxes(
-                    boxes, self.labels, stamp_ns=time.time_ns(), sensor_id=sensor_id,
-                    model_id=self.model_id,
-                )  # fmt: skip
-
-    old = OldStyle(nanodet.manifest)
-    meta = old.detect(img, "cam4", stamp_ns=9)
-    assert (meta.stamp_ns, meta.sensor_id) == (9, "cam4")
-    assert meta.detections == nanodet.detect(img).detections
 
 
 def test_one_builder_takes_class_ids_and_labels():

@@ -26,7 +26,7 @@ import pytest
 
 from helpers import REPO, load_npz, onnx_model, wait_for
 from openral import _native
-from openral.bus import BranchSpec, CameraBus, Source
+from openral.bus import BranchSpec, CameraBus, Frame, Source
 from openral.detectors import (
     CallbackSink,
     DetectorRunner,
@@ -524,8 +524,8 @@ def test_nanodet_on_the_gpu_tier_gives_the_cpu_tier_detections(
     torch.backends.cudnn.allow_tf32 = False
     torch.backends.cuda.matmul.allow_tf32 = False
     img = photo(name)
-    cpu = cpu_nanodet.detect(img)
-    gpu = gpu_nanodet.detect(img)
+    cpu = cpu_nanodet.detect(Frame(img))
+    gpu = gpu_nanodet.detect(Frame(img))
     assert gpu_nanodet.tier is DetectorTier.GPU_ZERO_COPY
     assert [d.label for d in gpu.detections] == [d.label for d in cpu.detections], name
     for a, b in zip(gpu.detections, cpu.detections, strict=True):
@@ -546,7 +546,7 @@ def _run_live(bus: CameraBus, det: Any, n: int) -> tuple[list[ObjectsMetadata], 
 @needs_gpu
 def test_live_cuda_bus_runs_the_gpu_tier_end_to_end(gpu_nanodet: Any, cpu_nanodet: OnnxCpuDetector):
     name = "grace_hopper"
-    direct = cpu_nanodet.detect(photo(name))
+    direct = cpu_nanodet.detect(Frame(photo(name)))
     with CameraBus(
         Source.images([PHOTO_FILES[name]], fps=30), sensor_id="cam0", memory="cuda"
     ) as bus:
@@ -582,13 +582,13 @@ def test_no_frame_bytes_cross_between_host_and_device(gpu_nanodet: Any, tmp_path
         for _ in range(5):  # warm up (kernel load, cudnn autotune)
             f = branch.pull_cuda(timeout=5)
             assert f is not None
-            gpu_nanodet.detect_cuda(f)
+            gpu_nanodet.detect(f)
         n = 30
         with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
             for _ in range(n):
                 f = branch.pull_cuda(timeout=5)
                 assert f is not None
-                gpu_nanodet.detect_cuda(f)
+                gpu_nanodet.detect(f)
             torch.cuda.synchronize()
         bus.detach(branch)
     trace = tmp_path / "trace.json"

@@ -23,7 +23,7 @@ import pytest
 
 from gpu_cycles import rss_mib
 from helpers import REPO
-from openral.bus import BranchSpec, CameraBus, Source
+from openral.bus import BranchSpec, CameraBus, Frame, Source
 from openral.detectors import OnnxCpuDetector
 from openral.detectors.gpu import gpu_tier_unavailable, ort_gpu_providers
 from openral.skills import SkillRegistry
@@ -220,7 +220,7 @@ def test_the_gpu_tier_equals_the_cpu_tier_on_the_same_live_frames(engine: str, d
                 if f is None or f.seq not in waiting:
                     continue
                 h = waiting.pop(f.seq)
-                a, b, c = _matched(gpu.detect_cuda(f), cpu.detect(h.array))
+                a, b, c = _matched(gpu.detect(f), cpu.detect(Frame(h.array)))
                 ious += a
                 dconf += b
                 alone += [(name, *x) for x in c]
@@ -253,7 +253,7 @@ def test_fp16_on_the_torch_engine_gives_the_fp32_detections():
     ious: list[float] = []
     for name in sorted(PHOTO_FILES):
         img = photo(name)
-        a, _, alone = _matched(half.detect(img), full.detect(img))
+        a, _, alone = _matched(half.detect(Frame(img)), full.detect(Frame(img)))
         ious += a
         assert all(abs(conf - thr) < 0.02 for _, _, conf in alone), (name, alone)
     full.close()

@@ -175,13 +175,6 @@ def _instances() -> Iterator[tuple[str, Any]]:
     yield "Preprocess", config
     det = _native.OnnxDetector(str(NANODET), "nanodet_onnx", config, 80, 0.35, 0.6)
     yield "OnnxDetector", det
-    runner = _native.NativeRunner(branch, det, False)
-    yield "NativeRunner", runner
-    bus.push(np.zeros((48, 64, 3), np.uint8))
-    result = runner.next(10.0)
-    assert result is not None, runner.last_error()
-    yield "FrameDetections", result
-    yield "NativeRunnerStats", runner.stats()
     yield "NativeVideoWriter", _native.NativeVideoWriter("hostile.mp4", 64, 48, "RGB", 1000)
     yield "NativeRateSchedule", _native.NativeRateSchedule(10.0, 3)
 
@@ -195,7 +188,6 @@ def instances(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, An
     try:
         made = dict(_instances())
         yield made
-        made["NativeRunner"].stop()
         made["NativeBus"].stop()
         made["NativeVideoWriter"].finish()
     finally:

@@ -26,6 +26,7 @@ from open_vocab_helpers import (
     needs_hf,
     skill_copy,
 )
+from openral.bus import Frame
 from openral.detectors import (
     CallbackSink,
     DetectorRunner,
@@ -207,7 +208,7 @@ def test_omdet_loads_from_a_local_folder_and_detects_on_a_photo(omdet_manifest: 
         assert det.device == "cpu" or det.device.startswith("cuda")
         frame = photo("coffee")
         h, w = frame.shape[:2]
-        meta = det.detect(frame, sensor_id="kitchen")
+        meta = det.detect(Frame(frame, sensor_id="kitchen"))
         assert isinstance(meta, ObjectsMetadata)
         assert meta.sensor_id == "kitchen" and meta.model_id == "omdet-turbo-indoor@1.0.0"
         assert ObjectsMetadata.from_json_line(meta.to_json_line()) == meta
@@ -232,7 +233,7 @@ def test_omdet_loads_from_a_local_folder_and_detects_on_a_photo(omdet_manifest: 
             assert got.confidence == pytest.approx(exp.confidence, abs=1e-4)
             assert got.bbox.xyxy == pytest.approx(exp.bbox.xyxy, abs=0.05)
         # Same frame, same answer.
-        assert det.detect(frame, sensor_id="kitchen").detections == meta.detections
+        assert det.detect(Frame(frame, sensor_id="kitchen")).detections == meta.detections
     finally:
         det.close()
 
@@ -250,7 +251,7 @@ def test_omdet_encodes_the_vocabulary_once(
         assert det.model.language_cache_class.capacity >= 266
         frames = [photo("coffee"), photo("astronaut"), photo("coffee")]
         for f in frames * 2:
-            det.detect(f)
+            det.detect(Frame(f))
         assert text_calls.n == built, "no text encoding per frame"
     finally:
         det.close()

@@ -26,6 +26,7 @@ from open_vocab_helpers import (
     manifest_of,
     needs_sidecar,
 )
+from openral.bus import Frame
 from openral.detectors import (
     CallbackSink,
     LocateAnythingDetector,
@@ -287,7 +288,7 @@ def test_sidecar_round_trip_through_auto_spawn(make_client: Any):
     det = make_client([MUG + JAR], script_opts={"startup_delay_s": 0.3})
     assert det.status().pid is None, "nothing starts before the first frame"
     frame = photo("coffee")  # 600x400: fits inside 640x480, sent as is
-    meta = det.detect(frame, sensor_id="kitchen")
+    meta = det.detect(Frame(frame, sensor_id="kitchen"))
     st = det.status()
     assert st.pid is not None and st.running and st.backend == "scripted"
     assert [(d.label, d.class_id, d.confidence) for d in meta.detections] == [("mug", 0, 1.0)]
@@ -296,7 +297,7 @@ def test_sidecar_round_trip_through_auto_spawn(make_client: Any):
     assert st.unmatched_labels == 1, "jar is not in the default query"
     det.set_query("bread, jar")
     assert det.labels == ["bread", "jar"]
-    meta = det.detect(frame)
+    meta = det.detect(Frame(frame))
     assert [(d.label, d.class_id) for d in meta.detections] == [("jar", 1)]
     with pytest.raises(DetectorError) as e:
         det.set_query(" ,, ")
@@ -306,7 +307,7 @@ def test_sidecar_round_trip_through_auto_spawn(make_client: Any):
     det.close()
     wait_for(lambda: not _alive(pid), timeout=10, what="the sidecar to stop on close()")
     with pytest.raises(SidecarError) as e2:
-        det.detect(frame)
+        det.detect(Frame(frame))
     assert e2.value.code == "closed"
 
 
@@ -446,14 +447,14 @@ def test_unletterboxed_boxes_stay_inside_the_source_frame():
 @needs_sidecar
 def test_sidecar_timeout_resets_the_socket(make_client: Any):
     det = make_client([MUG, {"answer": MUG, "delay_s": 1.5}, MUG], timeout_s=0.4)
-    det.detect(FRAME)  # starts the server
+    det.detect(Frame(FRAME))  # starts the server
     t0 = time.monotonic()
     with pytest.raises(SidecarError) as e:
-        det.detect(FRAME)  # answer 1 takes 1.5 s: past the timeout
+        det.detect(Frame(FRAME))  # answer 1 takes 1.5 s: past the timeout
     assert e.value.code == "timeout"
     assert 0.4 <= time.monotonic() - t0 < 2.5
     time.sleep(2.0)  # the server finishes the hung request (its reply goes nowhere)
-    meta = det.detect(FRAME)  # a fresh REQ socket: no "cannot send" state error
+    meta = det.detect(Frame(FRAME))  # a fresh REQ socket: no "cannot send" state error
     assert [d.label for d in meta.detections] == ["mug"]
     st = det.status()
     assert st.timeouts == 1 and st.running and st.restarts == 0
@@ -463,12 +464,12 @@ def test_sidecar_timeout_resets_the_socket(make_client: Any):
 @needs_sidecar
 def test_sidecar_restarts_after_sigkill(make_client: Any):
     det = make_client([MUG])
-    det.detect(FRAME)
+    det.detect(Frame(FRAME))
     first = det.status().pid
     assert first is not None
     os.kill(first, signal.SIGKILL)
     wait_for(lambda: not det.status().running, timeout=5, what="the sidecar to die")
-    meta = det.detect(FRAME)
+    meta = det.detect(Frame(FRAME))
     st = det.status()
     assert [d.label for d in meta.detections] == ["mug"]
     assert st.restarts == 1 and st.pid not in (None, first) and st.running
@@ -477,8 +478,8 @@ def test_sidecar_restarts_after_sigkill(make_client: Any):
 @needs_sidecar
 def test_sidecar_crash_mid_request_is_retried_on_a_new_server(make_client: Any):
     det = make_client([MUG, {"exit": 3}])
-    det.detect(FRAME)
-    meta = det.detect(FRAME)  # answer 1 kills the server; the retry gets answer 0 again
+    det.detect(Frame(FRAME))
+    meta = det.detect(Frame(FRAME))  # answer 1 kills the server; the retry gets answer 0 again
     assert [d.label for d in meta.detections] == ["mug"]
     assert det.status().restarts == 1
 
@@ -489,7 +490,7 @@ def test_sidecar_gives_up_after_repeated_crashes(make_client: Any):
     codes = []
     for _ in range(4):
         with pytest.raises(SidecarError) as e:
-            det.detect(FRAME)
+            det.detect(Frame(FRAME))
         codes.append(e.value.code)
     assert codes == ["crashed"] * 4
     assert det.status().restarts == 2 and "in a row" in str(e.value)
@@ -499,10 +500,10 @@ def test_sidecar_gives_up_after_repeated_crashes(make_client: Any):
 def test_sidecar_malformed_and_junk_replies_are_safe(make_client: Any):
     det = make_client([{"raw_reply": "this is not msgpack"}, "I see nothing <box>None</box>", MUG])
     with pytest.raises(SidecarError) as e:
-        det.detect(FRAME)
+        det.detect(Frame(FRAME))
     assert e.value.code == "malformed"
-    assert det.detect(FRAME).detections == []  # junk grounding text: no boxes, no error
-    assert [d.label for d in det.detect(FRAME).detections] == ["mug"]
+    assert det.detect(Frame(FRAME)).detections == []  # junk grounding text: no boxes, no error
+    assert [d.label for d in det.detect(Frame(FRAME)).detections] == ["mug"]
     assert det.status().restarts == 0
 
 
@@ -511,15 +512,15 @@ def test_sidecar_oversize_messages_are_refused(make_client: Any):
     # The client refuses to send a request over its limit (raw 640x480 RGB is 921 600 bytes).
     det = make_client([MUG], image_encoding="rgb8", max_message_bytes=200_000)
     with pytest.raises(SidecarError) as e:
-        det.detect(FRAME)
+        det.detect(Frame(FRAME))
     assert e.value.code == "message_too_large"
     assert det.status().pid is None, "nothing was sent"
     # A reply over the server's limit becomes a typed error reply.
     big = make_client([{"answer": MUG, "repeat": 10_000}, MUG], max_message_bytes=200_000)
     with pytest.raises(SidecarError) as e:
-        big.detect(FRAME)
+        big.detect(Frame(FRAME))
     assert e.value.code == "response_too_large"
-    assert [d.label for d in big.detect(FRAME).detections] == ["mug"]
+    assert [d.label for d in big.detect(Frame(FRAME)).detections] == ["mug"]
 
 
 @needs_sidecar
@@ -751,14 +752,14 @@ def test_client_checks_the_ipc_folder_before_connecting(tmp_path: Path, registry
         wait_for(lambda: (folder / "la.sock").exists(), timeout=30, what="the server's socket")
         det = LocateAnythingDetector(m, endpoint=endpoint, spawn=False, timeout_s=10)
         try:
-            assert [d.label for d in det.detect(FRAME).detections] == ["mug"]
+            assert [d.label for d in det.detect(Frame(FRAME)).detections] == ["mug"]
         finally:
             det.close()
         folder.chmod(0o755)  # now anyone could have put their socket here
         det = LocateAnythingDetector(m, endpoint=endpoint, spawn=False, timeout_s=10)
         try:
             with pytest.raises(SidecarError) as e:
-                det.detect(FRAME)
+                det.detect(Frame(FRAME))
             assert e.value.code == "bad_endpoint" and "0700" in str(e.value)
             assert det.status().requests == 0
         finally:
@@ -771,7 +772,7 @@ def test_client_checks_the_ipc_folder_before_connecting(tmp_path: Path, registry
     det = LocateAnythingDetector(m, endpoint=endpoint, spawn=False, timeout_s=10)
     try:
         with pytest.raises(SidecarError) as e:
-            det.detect(FRAME)
+            det.detect(Frame(FRAME))
         assert e.value.code == "not_a_socket"
     finally:
         det.close()
@@ -843,14 +844,14 @@ def test_sidecar_refuses_other_hosts_and_reports_start_failures(
     det = make_client([MUG])
     (tmp_path / "answers.json").write_text("[]")
     with pytest.raises(SidecarError) as e:
-        det.detect(FRAME)
+        det.detect(Frame(FRAME))
     assert e.value.code == "start_failed" and "no answers" in str(e.value)
     # No sidecar venv: a clear pointer to `openral sidecar provision`.
     det = LocateAnythingDetector(
         m, endpoint=f"ipc://{tmp_path}/sock2/la.sock", python=tmp_path / "no" / "python"
     )
     with pytest.raises(SidecarError) as e:
-        det.detect(FRAME)
+        det.detect(Frame(FRAME))
     det.close()
     assert e.value.code == "sidecar_missing" and "openral sidecar provision" in str(e.value)
 

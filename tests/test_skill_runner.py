@@ -170,11 +170,11 @@ class _Breaks(OnnxCpuDetector):
         super().__init__(manifest)
         self.closed = threading.Event()
 
-    def _detect(self, pixels, frame):  # type: ignore[no-untyped-def]
+    def detect(self, frame):  # type: ignore[no-untyped-def]
         self.n += 1
         if self.n == 2:
             raise ValueError("bad tensor")
-        return super()._detect(pixels, frame)
+        return super().detect(frame)
 
     def close(self) -> None:
         self.closed.set()
@@ -240,10 +240,10 @@ def test_a_failed_detector_reports_itself_without_anyone_asking(
 
 
 class _PythonLoop(OnnxCpuDetector):
-    """The real NanoDet on the runner's Python-thread path (a _detect() of its own)."""
+    """The real NanoDet on the runner's Python-thread path (its own detect())."""
 
-    def _detect(self, pixels, frame):  # type: ignore[no-untyped-def]
-        return super()._detect(pixels, frame)
+    def detect(self, frame):  # type: ignore[no-untyped-def]
+        return super().detect(frame)
 
 
 @pytest.mark.parametrize("engine", ["native", "python"])
@@ -296,12 +296,12 @@ class _Stuck(OnnxCpuDetector):
         super().__init__(manifest)
         self.entered, self.release = threading.Event(), threading.Event()
 
-    def _detect(self, pixels, frame):  # type: ignore[no-untyped-def]
+    def detect(self, frame):  # type: ignore[no-untyped-def]
         self.n += 1
         if self.n == 2:
             self.entered.set()
             self.release.wait(60)
-        return super()._detect(pixels, frame)
+        return super().detect(frame)
 
 
 def test_a_detector_thread_that_outlives_stop_is_logged_counted_and_silenced(

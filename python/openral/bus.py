@@ -15,8 +15,10 @@ adds the Python conveniences (context manager, consumer threads, typed events).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
+import time
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -25,7 +27,7 @@ from typing import Any, Literal
 
 from openral import _native
 from openral._native import BranchStats, CudaFrame, Feed, Frame, LegStats
-from openral.errors import BranchNotAttached
+from openral.errors import BranchNotAttached, OpenralError
 from openral.lifecycle import Started, Stops, join_thread
 
 __all__ = [
@@ -36,6 +38,7 @@ __all__ = [
     "BusEvent",
     "CameraBus",
     "Consumer",
+    "ConsumerEnd",
     "CudaFrame",
     "Feed",
     "Frame",
@@ -44,6 +47,7 @@ __all__ = [
     "Source",
     "default_photos_dir",
     "letterbox_rect",
+    "percentile_ms",
     "unletterbox",
 ]
 
@@ -119,70 +123,194 @@ class Leg:
         self._native.reset_stats()
 
 
-class Consumer(Stops):
-    """A Python thread that pulls a branch and calls a function on every frame; a context
-    manager that stops it.
+def percentile_ms(samples: Sequence[float], p: float) -> float:
+    """openral's one percentile (``openral_base::percentile``, through the binding); 0.0 for no
+    samples."""
+    got = _native.percentile(list(samples), p)
+    return 0.0 if got is None else got
 
-    An exception in the function is counted (:attr:`error_count`), the last few kept
-    (:attr:`errors`) and the first logged; it never reaches the bus, and a function that fails
-    on every frame costs neither memory nor a log line per frame.
+
+@dataclass(frozen=True)
+class ConsumerEnd:
+    """Why a consumer's loop ended.
+
+    Attributes:
+        reason: ``stopped`` (:meth:`Consumer.stop`, or its ``keep`` said no), ``detached`` (by
+            someone else), ``camera_lost`` (the branch reached the end of the stream, or the
+            bus ended, failed or was stopped under it), ``branch_failed`` or ``failed`` (the
+            function raised past its budget).
+        error: In words, for the last three.
+        code: The error's code (:data:`openral.errors.CODES`), for the last three.
+    """
+
+    reason: Literal["stopped", "detached", "camera_lost", "branch_failed", "failed"]
+    error: str | None = None
+    code: str | None = None
+
+
+class Consumer(Stops):
+    """The one loop that reads a branch: pull (host or CUDA frames, as the branch carries),
+    end of stream and camera loss, an error budget, per-frame times, stop.
+
+    The function is called on every frame. An exception in it is counted (:attr:`error_count`),
+    the last few kept (:attr:`errors`) and the first logged; it never reaches the bus, and a
+    function that fails on every frame costs neither memory nor a log line per frame. With
+    ``stop_on_error``, the loop ends at the first exception, except that up to ``budget``
+    exceptions of the ``tolerate`` types in a row are only counted (a sidecar that timed out may
+    answer the next frame). Frames come at the branch's own rate (its ``max_fps``, in the bus).
+
+    Args:
+        branch: The branch it reads.
+        fn: Called with each frame.
+        stop_on_error: End at the function's first exception (past the budget).
+        bus: The branch's bus: a loop that ends by itself (its camera lost, a failure)
+            detaches the branch from it, and ``bus.lost`` tells a camera that is gone.
+        tolerate: Exception types forgiven ``budget`` times in a row.
+        budget: How many of them in a row.
+        error_code: The code of a failure whose exception carries none.
+        on_end: Called with the consumer, on its thread, when the loop ends by itself (not by
+            :meth:`stop`); what it raises is logged.
+        name: For the thread (``openral-<name>``) and the log (default
+            ``consumer-<branch>``).
+        start: Start the loop on a thread of its own now; without, the owner calls :meth:`run`
+            on its own thread.
     """
 
     #: How many of the latest exceptions :attr:`errors` keeps.
     KEEP_ERRORS = 16
+    #: How many per-frame times :meth:`frame_ms` keeps.
+    KEEP_TIMES = 4096
 
-    def __init__(self, branch: Branch, fn: Callable[[Frame], object], stop_on_error: bool):
+    def __init__(
+        self,
+        branch: Branch,
+        fn: Callable[[Frame | CudaFrame], object],
+        stop_on_error: bool = False,
+        *,
+        bus: CameraBus | None = None,
+        tolerate: tuple[type[BaseException], ...] = (),
+        budget: int = 0,
+        error_code: str = "consumer_error",
+        on_end: Callable[[Consumer], object] | None = None,
+        name: str | None = None,
+        start: bool = True,
+    ):
         self.branch = branch
         self.calls = 0
         self.error_count = 0
         self.errors: deque[BaseException] = deque(maxlen=self.KEEP_ERRORS)
-        self._fn = fn
-        self._stop_on_error = stop_on_error
+        #: Why the loop ended, once it has.
+        self.ended: ConsumerEnd | None = None
+        self.name = name or f"consumer-{branch.name}"
+        self._fn, self._stop_on_error, self._bus = fn, stop_on_error, bus
+        self._tolerate, self._budget, self._error_code = tolerate, budget, error_code
+        self._on_end = on_end
         self._stop = threading.Event()
-        self._thread = threading.Thread(
-            target=self._run, name=f"openral-consumer-{branch.name}", daemon=True
-        )
-        self._thread.start()
+        self._times: deque[float] = deque(maxlen=self.KEEP_TIMES)
+        self._times_lock = threading.Lock()
+        self._thread = threading.Thread(target=self.run, name=f"openral-{self.name}", daemon=True)
+        if start:
+            self._thread.start()
 
-    def _run(self) -> None:
-        while not self._stop.is_set():
+    def _gone(self) -> str | None:
+        """Why no frame will come again, if none will (a reconnecting camera is not gone)."""
+        if self.branch.eos:
+            return "the camera's stream ended"
+        return self._bus.lost if self._bus is not None else None
+
+    def _pull(self, cuda: bool) -> Frame | CudaFrame | ConsumerEnd | None:
+        try:
+            return self.branch.pull_cuda(timeout=0.2) if cuda else self.branch.pull(timeout=0.2)
+        except BranchNotAttached:  # detached by someone else, or by the bus stopping under it
+            why = self._gone()
+            if why is None:
+                return ConsumerEnd("detached")
+            return ConsumerEnd("camera_lost", f"camera lost: {why}", "camera_lost")
+        except OpenralError as e:  # the branch failed (BranchFailed)
+            return ConsumerEnd("branch_failed", f"{type(e).__name__}: {e}", e.code)
+
+    def _call(self, frame: Frame | CudaFrame, in_a_row: int) -> int | ConsumerEnd:
+        """Calls the function; the exceptions in a row after it, or the end it makes."""
+        t0 = time.perf_counter()
+        try:
+            self._fn(frame)
+        except Exception as e:  # the consumer's bug stays in the consumer
+            # Kept without its traceback: that would hold this frame (and its buffer pool,
+            # with the pool's file descriptors) until a garbage collection.
+            self.errors.append(e.with_traceback(None))
+            self.error_count += 1
+            in_a_row += 1
+            forgiven = isinstance(e, self._tolerate) and in_a_row <= self._budget
+            if self.error_count == 1 or forgiven:
+                log.warning("consumer %s raised: %r (%d in a row)", self.name, e, in_a_row)
+            if self._stop_on_error and not forgiven:
+                code = e.code if isinstance(e, OpenralError) else self._error_code
+                return ConsumerEnd("failed", f"{type(e).__name__}: {e}", code)
+            return in_a_row
+        with self._times_lock:
+            self._times.append((time.perf_counter() - t0) * 1e3)
+        return 0
+
+    def run(self, keep: Callable[[], bool] | None = None) -> ConsumerEnd:
+        """The loop, on the calling thread, until it ends (or ``keep()`` says no before a
+        pull); :attr:`ended` says why, and ``on_end`` hears of an end it did not ask for."""
+        cuda, in_a_row = self.branch.spec.memory == "cuda", 0
+        end: ConsumerEnd | None = None
+        while end is None:
+            if self._stop.is_set() or (keep is not None and not keep()):
+                end = ConsumerEnd("stopped")
+                break
+            got = self._pull(cuda)
+            if isinstance(got, ConsumerEnd):
+                end = got
+            elif got is None:
+                why = self._gone()
+                if why is not None:
+                    end = ConsumerEnd("camera_lost", f"camera lost: {why}", "camera_lost")
+            else:
+                self.calls += 1
+                step = self._call(got, in_a_row)
+                del got  # the buffer goes back to its pool now, not at the next pull
+                end, in_a_row = (step, 0) if isinstance(step, ConsumerEnd) else (None, step)
+        return self._finish(end)
+
+    def _finish(self, end: ConsumerEnd) -> ConsumerEnd:
+        if self._stop.is_set():
+            end = ConsumerEnd("stopped")  # a deliberate stop is no failure
+        self.ended = end
+        if end.reason == "stopped":
+            return end
+        if end.error is not None:
+            log.error("consumer %s: %s", self.name, end.error)
+        if self._bus is not None and self.branch.attached:
+            with contextlib.suppress(BranchNotAttached):
+                self._bus.detach(self.branch)
+        if self._on_end is not None:
             try:
-                frame = self.branch.pull(timeout=0.2)
-            except BranchNotAttached:
-                return
-            if frame is None:
-                continue
-            self.calls += 1
-            try:
-                self._fn(frame)
-            except Exception as e:  # the consumer's bug stays in the consumer
-                # Kept without its traceback: that would hold this frame (and its buffer pool,
-                # with the pool's file descriptors) until a garbage collection.
-                self.errors.append(e.with_traceback(None))
-                self.error_count += 1
-                if self.error_count == 1:
-                    log.warning(
-                        "consumer of branch %s raised: %r (further errors are counted)",
-                        self.branch.name,
-                        e,
-                    )
-                if self._stop_on_error:
-                    return
-            finally:
-                del frame  # the buffer goes back to its pool now, not at the next pull
+                self._on_end(self)
+            except Exception as e:  # the owner's bug must not hide the end being reported
+                log.error("consumer %s: on_end raised: %r", self.name, e)
+        return end
+
+    def frame_ms(self, p: float) -> float:
+        """The ``p`` quantile of the function's time per frame, ms (0.0 before a frame)."""
+        with self._times_lock:
+            times = list(self._times)
+        return percentile_ms(times, p)
 
     @property
     def running(self) -> bool:
-        """Whether the thread is still pulling."""
+        """Whether its thread is still pulling."""
         return self._thread.is_alive()
 
     def stop(self, timeout: float = 2.0) -> None:
         """Stops pulling and waits up to ``timeout`` s for the thread (one still running then,
         in a function that blocks, is logged; :attr:`running` stays true until it ends)."""
         self._stop.set()
-        join_thread(self._thread, timeout, f"consumer of branch {self.branch.name}")
+        if self._thread.ident is not None and self._thread is not threading.current_thread():
+            join_thread(self._thread, timeout, f"consumer of branch {self.branch.name}")
         if self.error_count > 1:
-            log.warning("consumer of branch %s raised %d times", self.branch.name, self.error_count)
+            log.warning("consumer of branch %s raised %d times", self.name, self.error_count)
 
 
 class Branch:
@@ -249,8 +377,8 @@ class Branch:
                 return
             yield f
 
-    def consume(self, fn: Callable[[Frame], object], *, stop_on_error: bool = False) -> Consumer:
-        """Calls ``fn(frame)`` on every frame from a thread of its own."""
+    def consume(self, fn: Callable[[Any], object], *, stop_on_error: bool = False) -> Consumer:
+        """Calls ``fn(frame)`` on every frame from a thread of its own (:class:`Consumer`)."""
         return Consumer(self, fn, stop_on_error)
 
     def stats(self) -> BranchStats:

@@ -18,14 +18,13 @@
 //! | [`mod@preprocess`] | [`ImageView`] → normalised NCHW fp32 (stretch or letterbox, bilinear) |
 //! | [`decode`] | [`decode_nanodet`] (DFL + per-class NMS), [`decode_rtdetr`] (deploy format) |
 //! | [`session`] | [`OnnxDetector`]: load, validate, `detect`, `run_raw` |
-//! | `runner` | `DetectorRunner`: a detector on a camera-bus branch, on its own thread (the `bus` feature) |
 //!
 //! Frames are described by the bus's own types: [`PixelFormat`] and [`Resize`] are
 //! openral-base's (re-exported; the bus re-exports the same), so this crate builds without
-//! GStreamer; only the `bus` feature (the runner on a `teebus::Branch`) brings the bus in.
-//! Preprocessing reads the packed 8-bit colour formats and refuses the others with
-//! [`Error::BadFrame`]. The runner's `RunnerStats` has the field names of Python's
-//! `openral.detectors.RunnerStats`.
+//! GStreamer. Preprocessing reads the packed 8-bit colour formats and refuses the others with
+//! [`Error::BadFrame`]. Frames reach a detector through Python's one consumer loop
+//! (`openral.detectors.DetectorRunner`), which calls [`OnnxDetector::detect`] with the GIL
+//! released.
 //!
 //! ## Preprocess and decode (no runtime needed)
 //! ```
@@ -85,8 +84,6 @@
 pub mod decode;
 mod error;
 pub mod preprocess;
-#[cfg(feature = "bus")]
-pub mod runner;
 pub mod runtime;
 pub mod session;
 
@@ -98,8 +95,6 @@ pub use preprocess::{
     preprocess, ColorOrder, ContentBox, ImageView, PixelFormat, PreprocessConfig, Preprocessor,
     Resize, Transform, MAX_INPUT_SIDE,
 };
-#[cfg(feature = "bus")]
-pub use runner::{DetectorRunner, FrameDetections, RunnerStats};
 pub use runtime::RuntimeInfo;
 pub use session::{
     DetectOutput, DetectorConfig, Engine, OnnxDetector, RawOutput, TensorData, Timings,

@@ -158,11 +158,7 @@ pub struct Frame {
 
 impl Frame {
     pub(crate) fn new(inner: teebus::Frame) -> Frame {
-        Frame::from_shared(Arc::new(inner))
-    }
-
-    /// Wraps a frame another owner (e.g. a detector runner's result) shares.
-    pub fn from_shared(inner: Arc<teebus::Frame>) -> Frame {
+        let inner = Arc::new(inner);
         let (shape, strides, ndim) = match inner.format.channels() {
             Some(c) => (
                 [inner.height as isize, inner.width as isize, c as isize],
@@ -182,6 +178,63 @@ impl Frame {
 
 #[pymethods]
 impl Frame {
+    /// A frame made from an HxWxC uint8 array (C-contiguous rows), for pixels that did not come
+    /// through a bus: a still, a simulator's render, a test image. The pixels are copied once;
+    /// `capture_ns` defaults to now (a frame of unknown time) and `source_size` to the frame's.
+    #[new]
+    #[pyo3(signature = (pixels, *, format = "RGB", sensor_id = "cam0", seq = 0, capture_ns = None, source_size = None))]
+    fn py_new(
+        py: Python<'_>,
+        pixels: &Bound<'_, PyAny>,
+        format: &str,
+        sensor_id: &str,
+        seq: u64,
+        capture_ns: Option<i64>,
+        source_size: Option<(u32, u32)>,
+    ) -> PyResult<Frame> {
+        crate::errors::guard(|| {
+            let format = crate::convert::format(format)?;
+            let rows = PackedRows::get(pixels)?;
+            if format.channels() != Some(rows.channels) {
+                return Err(errors::bus(teebus::Error::Frame(format!(
+                    "{format} takes {} channel(s), the array has {}",
+                    format.channels().unwrap_or(0),
+                    rows.channels
+                ))));
+            }
+            let dim = |v: usize| {
+                u32::try_from(v)
+                    .map_err(|_| errors::bus(teebus::Error::Frame(format!("{v} pixels"))))
+            };
+            let (w, h) = (dim(rows.width)?, dim(rows.height)?);
+            let (sw, sh) = source_size.unwrap_or((w, h));
+            let capture_ns = match capture_ns.map(u64::try_from) {
+                None => 0,
+                Some(Ok(t)) => t,
+                Some(Err(_)) => {
+                    return Err(errors::bus(teebus::Error::Frame(format!(
+                        "capture_ns must be >= 0, got {}",
+                        capture_ns.unwrap_or(0)
+                    ))))
+                }
+            };
+            let id = teebus::meta::FrameIdentity {
+                seq,
+                capture_ns,
+                source_width: sw,
+                source_height: sh,
+            };
+            let data = rows.data().to_vec();
+            let stride = rows.row_bytes;
+            let frame = py
+                .detach(|| {
+                    teebus::Frame::from_pixels(data, w, h, stride, format, id, sensor_id.into())
+                })
+                .map_err(errors::bus)?;
+            Ok(Frame::new(frame))
+        })
+    }
+
     /// Per-source sequence number.
     #[getter]
     fn seq(&self) -> u64 {

@@ -7,7 +7,6 @@ mod detect;
 mod errors;
 mod frame;
 mod gpu;
-mod runner;
 mod spec;
 
 use pyo3::prelude::*;
@@ -48,7 +47,6 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     }
     detect::register(m)?;
     gpu::register(m)?;
-    runner::register(m)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }

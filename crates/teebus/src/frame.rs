@@ -184,6 +184,58 @@ impl Frame {
         Ok(frame)
     }
 
+    /// A frame made from packed pixels that did not come through a bus (a still, a simulator's
+    /// render, a test's array): `pixels` holds `height` rows of `stride` bytes (the last row may
+    /// end after its `width` pixels), with the identity the caller gives it. One copy, into the
+    /// frame's own buffer; a bus frame needs none.
+    pub fn from_pixels(
+        pixels: Vec<u8>,
+        width: u32,
+        height: u32,
+        stride: usize,
+        format: PixelFormat,
+        id: FrameIdentity,
+        sensor_id: Arc<str>,
+    ) -> Result<Frame> {
+        let Some(c) = format.channels() else {
+            return Err(Error::Frame(format!(
+                "a frame made from pixels takes a packed format, not {format}"
+            )));
+        };
+        let row = width as usize * c;
+        let need = stride * (height as usize).saturating_sub(1) + row;
+        if width == 0 || height == 0 || stride < row || pixels.len() < need {
+            return Err(Error::Frame(format!(
+                "{} bytes with stride {stride} do not hold {width}x{height} {format}",
+                pixels.len()
+            )));
+        }
+        crate::init()?;
+        let map = gst::Buffer::from_mut_slice(pixels)
+            .into_mapped_buffer_readable()
+            .map_err(|_| Error::Gst("could not map buffer".into()))?;
+        let source = |v: u32, own: u32| if v > 0 { v } else { own };
+        Ok(Frame {
+            map,
+            seq: id.seq,
+            pts_ns: None,
+            capture_ns: if id.capture_ns > 0 {
+                id.capture_ns
+            } else {
+                unix_now_ns()
+            },
+            width,
+            height,
+            stride,
+            offset: 0,
+            format,
+            planes: [(0, stride), (0, 0), (0, 0)],
+            source_width: source(id.source_width, width),
+            source_height: source(id.source_height, height),
+            sensor_id,
+        })
+    }
+
     /// The pixels: for packed formats, plane 0 from its first byte to the end of its last row;
     /// for planar formats, the whole buffer.
     pub fn data(&self) -> &[u8] {
@@ -211,5 +263,44 @@ impl Frame {
     /// Age of the frame now (capture → now), in µs.
     pub fn age_us(&self) -> u64 {
         unix_now_ns().saturating_sub(self.capture_ns) / 1000
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn from_pixels_keeps_the_rows_and_the_identity() {
+        let id = FrameIdentity {
+            seq: 7,
+            capture_ns: 42,
+            source_width: 8,
+            source_height: 0,
+        };
+        let px: Vec<u8> = (0..2 * 4 * 3 + 2).map(|v| v as u8).collect();
+        let f = Frame::from_pixels(px, 2, 2, 4 * 3 + 2, PixelFormat::Rgb, id, "cam1".into())
+            .expect("a 2x2 RGB frame with padded rows");
+        assert_eq!((f.seq, f.capture_ns, f.stride), (7, 42, 14));
+        assert_eq!((f.source_width, f.source_height), (8, 2));
+        assert_eq!(f.data().len(), 14 + 6);
+        assert_eq!(&f.data()[14..17], &[14, 15, 16]);
+        let unstamped = FrameIdentity::default();
+        let now = Frame::from_pixels(vec![0; 3], 1, 1, 3, PixelFormat::Rgb, unstamped, "c".into());
+        assert!(now.expect("one pixel").capture_ns > 0);
+    }
+
+    #[test]
+    fn from_pixels_refuses_what_does_not_fit() {
+        let id = FrameIdentity::default();
+        for (len, w, h, stride, fmt) in [
+            (5, 2, 1, 6, PixelFormat::Rgb),
+            (6, 2, 1, 5, PixelFormat::Rgb),
+            (0, 0, 0, 0, PixelFormat::Rgb),
+            (6, 2, 2, 2, PixelFormat::Nv12),
+        ] {
+            let got = Frame::from_pixels(vec![0; len], w, h, stride, fmt, id, "c".into());
+            assert!(matches!(got, Err(Error::Frame(_))), "{len} {w}x{h} {fmt}");
+        }
     }
 }

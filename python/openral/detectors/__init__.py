@@ -7,7 +7,8 @@ Example:
     >>> det = build_manifest_detector(SkillRegistry.default().get("nanodet-coco"))
     >>> det.tier in (DetectorTier.CPU_ONNX, DetectorTier.GPU_ZERO_COPY)  # the GPU one with CUDA
     True
-    >>> det.detect(np.zeros((240, 320, 3), np.uint8)).detections
+    >>> from openral.bus import Frame
+    >>> det.detect(Frame(np.zeros((240, 320, 3), np.uint8), sensor_id="cam0")).detections
     []
 """
 

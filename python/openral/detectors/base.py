@@ -3,17 +3,14 @@
 from __future__ import annotations
 
 import abc
-import dataclasses
 import enum
-import inspect
 import math
-import time
-import warnings
-from collections.abc import Iterable, Sequence
-from typing import Any
+from collections.abc import Collection, Iterable, Sequence
+from typing import Any, Literal
 
 import numpy as np
 
+from openral._native import CudaFrame, Frame
 from openral.errors import DetectorError
 from openral.schemas import BBox, DetectorManifest, ObjectDetection2D, ObjectsMetadata
 from openral.sidecar.grounding import match_label
@@ -23,7 +20,6 @@ __all__ = [
     "Box",
     "Detector",
     "DetectorTier",
-    "FrameId",
     "RawDetection",
     "metadata_from_boxes",
 ]
@@ -81,21 +77,22 @@ def metadata_from_boxes(
     frame_size: tuple[int, int] | None = None,
     min_size: float = 0.0,
     drop_unknown: bool = False,
+    classes: Collection[str] | None = None,
 ) -> ObjectsMetadata:
     """Turns ``(class, score, x1, y1, x2, y2)`` boxes (:data:`Box`) into :class:`ObjectsMetadata`.
 
-    The one conversion every tier uses (native ONNX and GPU results, OmDet-Turbo's, the
-    grounding sidecar's). ``class`` is a class id into ``labels`` (a closed vocabulary), or a
-    label, matched against ``labels`` as an open-vocabulary query is
-    (:func:`openral.sidecar.grounding.match_label`); either way the detection carries the
-    label's position and its name in ``labels``. A class id beyond ``labels`` is named
-    ``class_<id>`` (a model may know more classes than its manifest lists) unless
-    ``drop_unknown`` (an open-vocabulary model's index into its queries). A box is dropped when
-    its label matches nothing in ``labels``, a value is not finite, or its score is below
+    The one conversion every tier uses (native ONNX and GPU results, OmDet-Turbo's, the grounding
+    sidecar's). ``class`` is a class id into ``labels`` (a closed vocabulary), or a label, matched
+    against ``labels`` as an open-vocabulary query is
+    (:func:`openral.sidecar.grounding.match_label`); either way the detection carries the label's
+    position and its name in ``labels``. A class id beyond ``labels`` is named ``class_<id>`` (a
+    model may know more classes than its manifest lists) unless ``drop_unknown`` (an open-vocabulary
+    model's index into its queries). A box is dropped when its label matches nothing in ``labels``
+    (or, given ``classes``, is not one of them), a value is not finite, or its score is below
     ``score_threshold``. Corners are reordered when inverted and, given ``frame_size`` ``(width,
     height)``, clipped to the frame; boxes with no area, or narrower or lower than ``min_size``
-    pixels, are dropped. Confidence is the score clamped to 0..1; the detections are sorted by
-    it, best first (stable).
+    pixels, are dropped. Confidence is the score clamped to 0..1; the detections are sorted by it,
+    best first (stable).
 
     Example:
         >>> meta = metadata_from_boxes(
@@ -112,6 +109,8 @@ def metadata_from_boxes(
         s = float(score)
         coords = [float(v) for v in corners]
         if named is None or len(coords) != 4 or not all(math.isfinite(v) for v in (s, *coords)):
+            continue
+        if classes is not None and named[1] not in classes:
             continue
         if s < score_threshold:
             continue
@@ -142,85 +141,32 @@ def metadata_from_boxes(
     )
 
 
-@dataclasses.dataclass(frozen=True)
-class FrameId:
-    """The identity of the frame a tier's :meth:`Detector._detect` is given; its result carries
-    ``sensor_id`` and ``stamp_ns`` as they are.
-
-    Attributes:
-        sensor_id: The camera it came from (the result's ``sensor_id`` and ``frame_id``).
-        stamp_ns: Its capture time, ns since the Unix epoch (the result's ``stamp_ns``).
-        source_size: ``(width, height)`` of the source frame when the pixels are that frame
-            letterboxed by the bus to the detector's :attr:`Detector.frame_size`; ``None``
-            when they are the source frame itself.
-    """
-
-    sensor_id: str
-    stamp_ns: int
-    source_size: tuple[int, int] | None = None
-
-
-def _restamped(meta: ObjectsMetadata, stamp_ns: int | None) -> ObjectsMetadata:
-    if stamp_ns is None or meta.stamp_ns == stamp_ns:
-        return meta
-    return meta.model_copy(update={"stamp_ns": stamp_ns})
-
-
 class Detector(abc.ABC):
-    """A detector built from a manifest: ``detect(pixels, sensor_id, stamp_ns=...)`` gives
-    the frame's :class:`ObjectsMetadata`.
+    """A detector built from a manifest: ``detect(frame)`` gives the frame's
+    :class:`ObjectsMetadata`.
 
-    :meth:`detect` is the one entry point; a tier implements :meth:`_detect`, which receives the
-    frame's identity (its sensor and capture time) and stamps its result with it, so no tier
-    reads the clock and no caller restamps a result.
+    A frame is the bus's :class:`~openral.bus.Frame` (host pixels) or
+    :class:`~openral.bus.CudaFrame` (device memory), and carries its own identity: sensor,
+    sequence number, capture time, source size. Every tier implements :meth:`detect` and stamps
+    its result with that identity, so no tier reads the clock and no caller restamps a result.
+    A frame that did not come from a bus (a still, a test image) is made with
+    ``Frame(array, sensor_id=..., capture_ns=...)``.
 
     Attributes:
         manifest: The skill manifest it was built from.
         tier: Where it runs.
+        memory: What its branch carries: ``system`` frames, or ``cuda`` for a tier that reads
+            device memory (the runner asks the bus for a CUDA branch where it has a context).
     """
 
     tier: DetectorTier
+    memory: Literal["system", "cuda"] = "system"
 
     def __init__(self, manifest: DetectorManifest):
         self.manifest = manifest
         self.score_threshold = self.default_score_threshold
-
-    def __init_subclass__(cls, **kwargs: Any) -> None:
-        super().__init_subclass__(**kwargs)
-        legacy = cls.__dict__.get("detect")
-        if legacy is None or "stamp_ns" in inspect.signature(legacy).parameters:
-            return
-        # Deprecated: a subclass overriding detect(frame, sensor_id) from before the frame's
-        # identity was passed in. It keeps working: its results are restamped with the frame's
-        # capture time (one copy per frame, which overriding _detect avoids).
-        warnings.warn(
-            f"{cls.__qualname__} overrides detect(frame, sensor_id); override "
-            "_detect(pixels, frame: FrameId) instead (detect() now takes "
-            "the frame's stamp_ns)",
-            DeprecationWarning,
-            stacklevel=2,
-        )
-
-        def detect(
-            self: Detector,
-            pixels: np.ndarray[Any, Any],
-            sensor_id: str = "cam0",
-            *,
-            stamp_ns: int | None = None,
-            source_size: tuple[int, int] | None = None,
-        ) -> ObjectsMetadata:
-            return _restamped(legacy(self, pixels, sensor_id), stamp_ns)
-
-        detect.__doc__ = legacy.__doc__
-        cls.detect = detect  # type: ignore[method-assign]
-        if getattr(getattr(cls, "_detect", None), "__isabstractmethod__", False):
-            # A direct subclass whose detect() is the whole detector: it is the tier's _detect.
-            def _detect(
-                self: Detector, pixels: np.ndarray[Any, Any], frame: FrameId
-            ) -> ObjectsMetadata:
-                return _restamped(legacy(self, pixels, frame.sensor_id), frame.stamp_ns)
-
-            cls._detect = _detect  # type: ignore[method-assign]
+        #: The labels reported (``None``: all), set by :meth:`set_classes`.
+        self.classes: frozenset[str] | None = None
 
     @property
     def default_score_threshold(self) -> float:
@@ -240,6 +186,15 @@ class Detector(abc.ABC):
                 code="bad_argument",
             )
         self.score_threshold = float(value)
+
+    def set_classes(self, classes: Iterable[str] | None) -> None:
+        """Reports only detections with these labels from the next frame on (``None``: all).
+
+        The detector's results are filtered once, where they are made: the score where the
+        scores are (the decoder, the model's post-processing), the labels in
+        :meth:`metadata`; the runner filters nothing again.
+        """
+        self.classes = frozenset(classes) if classes is not None else None
 
     @property
     def model_id(self) -> str:
@@ -269,54 +224,67 @@ class Detector(abc.ABC):
         that size), or ``None`` for source-size frames (the default: the tier resizes itself)."""
         return None
 
-    def detect(
-        self,
-        pixels: np.ndarray[Any, Any],
-        sensor_id: str = "cam0",
-        *,
-        stamp_ns: int | None = None,
-        source_size: tuple[int, int] | None = None,
-    ) -> ObjectsMetadata:
-        """Detects objects in an HxWx3 uint8 RGB frame; boxes are in the source frame's pixels.
+    @abc.abstractmethod
+    def detect(self, frame: Frame | CudaFrame) -> ObjectsMetadata:
+        """Detects objects in a frame; boxes are in the source frame's pixels, the result
+        carries the frame's ``sensor_id`` and ``capture_ns``.
 
-        Args:
-            pixels: The frame.
-            sensor_id: The camera it came from (the result's ``sensor_id`` and ``frame_id``).
-            stamp_ns: Its capture time (the result's ``stamp_ns``); only when none is given is
-                the clock read, here, for a frame of unknown time.
-            source_size: ``(width, height)`` of the source frame when ``pixels`` is that frame
-                letterboxed by the bus to :attr:`frame_size`; boxes then come back in the
-                source's pixels. Only a detector with a ``frame_size`` takes scaled frames.
+        A frame whose size is not its source's is one the bus letterboxed to :attr:`frame_size`;
+        only a detector with a ``frame_size`` takes those.
 
         Raises:
-            DetectorError: ``bad_argument`` for a negative ``stamp_ns``, or a ``source_size``
-                given to a detector that takes source-size frames only; ``bad_frame`` (or the
-                tier's own codes) for pixels it cannot use.
+            DetectorError: ``bad_frame`` (or the tier's own codes) for a frame it cannot use,
+                ``bad_argument`` for a scaled frame given to a detector of source-size frames.
         """
-        if stamp_ns is None:
-            stamp_ns = time.time_ns()
-        elif stamp_ns < 0:
+
+    def pixels(self, frame: Frame | CudaFrame) -> np.ndarray[Any, Any]:
+        """A host frame's HxWx3 RGB pixels (no copy), for the tiers that read RGB arrays.
+
+        Raises:
+            DetectorError: ``bad_frame`` for a CUDA frame or one in another pixel format.
+        """
+        if not isinstance(frame, Frame) or frame.format != "RGB":
+            what = "a CUDA frame" if isinstance(frame, CudaFrame) else f"a {frame.format} frame"
             raise DetectorError(
-                f"{self.model_id}: stamp_ns must be >= 0, got {stamp_ns}", code="bad_argument"
+                f"{self.model_id}: takes RGB host frames, got {what}", code="bad_frame"
             )
-        if source_size is not None and self.frame_size is None:
-            shape: tuple[int, ...] = tuple(getattr(pixels, "shape", ()))
-            if len(shape) < 2 or (int(shape[1]), int(shape[0])) != tuple(source_size):
-                raise DetectorError(
-                    f"{self.model_id}: takes source-size frames only, got {shape} pixels of a "
-                    f"{source_size[0]}x{source_size[1]} source",
-                    code="bad_argument",
-                )
-            source_size = None
-        return self._detect(pixels, FrameId(sensor_id, stamp_ns, source_size))
+        return frame.array
 
-    @abc.abstractmethod
-    def _detect(self, pixels: np.ndarray[Any, Any], frame: FrameId) -> ObjectsMetadata:
-        """The tier's detection: its result carries ``frame.sensor_id`` and ``frame.stamp_ns``.
+    def source_size(self, frame: Frame | CudaFrame) -> tuple[int, int] | None:
+        """``(width, height)`` of the source when ``frame`` is it letterboxed to
+        :attr:`frame_size`, ``None`` when it is the source frame itself.
 
-        ``frame.source_size`` is ``None`` unless the detector has a :attr:`frame_size` and
-        ``pixels`` is a source frame of that size letterboxed to it (see :meth:`detect`).
+        Raises:
+            DetectorError: ``bad_argument``: a scaled frame, and this detector takes source-size
+                frames only.
         """
+        size = (frame.width, frame.height)
+        source = (frame.source_width, frame.source_height) if isinstance(frame, Frame) else size
+        if source == size:
+            return None
+        if self.frame_size is None:
+            raise DetectorError(
+                f"{self.model_id}: takes source-size frames only, got {size[0]}x{size[1]} "
+                f"pixels of a {source[0]}x{source[1]} source",
+                code="bad_argument",
+            )
+        return source
+
+    def metadata(
+        self, boxes: Iterable[Sequence[Any]], frame: Frame | CudaFrame, **options: Any
+    ) -> ObjectsMetadata:
+        """:func:`metadata_from_boxes` for ``frame``'s boxes: stamped with its identity, named
+        with this detector's labels and model id, only its :attr:`classes` kept (``options``
+        are the function's others; ``labels`` among them for an open vocabulary)."""
+        options.setdefault("labels", self.labels)
+        return metadata_from_boxes(
+            boxes,
+            stamp_ns=frame.capture_ns,
+            sensor_id=frame.sensor_id,
+            model_id=self.model_id,
+            classes=self.classes,
+            **options,
+        )
 
     def close(self) -> None:  # noqa: B027 (optional hook)
         """Releases what the detector holds (models, sessions, processes)."""

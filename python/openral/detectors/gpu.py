@@ -44,13 +44,8 @@ from typing import Any, Literal
 import numpy as np
 
 from openral import _native
-from openral.detectors.base import (
-    Detector,
-    DetectorTier,
-    FrameId,
-    RawDetection,
-    metadata_from_boxes,
-)
+from openral._native import CudaFrame, Frame
+from openral.detectors.base import Detector, DetectorTier, RawDetection
 from openral.detectors.onnx import _weights_path
 from openral.errors import DetectorError, GpuError
 from openral.schemas import DetectorManifest, ObjectsMetadata
@@ -721,6 +716,7 @@ class GpuZeroCopyDetector(Detector):
     """
 
     tier = DetectorTier.GPU_ZERO_COPY
+    memory = "cuda"
 
     def __init__(
         self,
@@ -946,7 +942,7 @@ class GpuZeroCopyDetector(Detector):
     def _stage_timings(self, t0_ns: int) -> None:
         """:attr:`timings` of the frame just detected: each stage's device time (CUDA events,
         ms: ``kernel_ms``, ``engine_ms``, ``decode_ms``, the last with the detections' copy to
-        the host) and host time since :meth:`detect_cuda` was called (``*_host_ms``)."""
+        the host) and host time since :meth:`detect` was called (``*_host_ms``)."""
         marks, self._marks = self._marks, []
         if not self.profile or len(marks) != 4:
             return
@@ -957,43 +953,27 @@ class GpuZeroCopyDetector(Detector):
         t["total_host_ms"] = (time.perf_counter_ns() - t0_ns) / 1e6
         self.timings = t
 
-    def detect_cuda(self, frame: _native.CudaFrame) -> ObjectsMetadata:
-        """Detects objects in a CUDA frame (from a ``memory="cuda"`` branch); no frame byte
-        leaves the device. Boxes are in the frame's pixels. With :attr:`profile` on,
+    def detect(self, frame: Frame | CudaFrame) -> ObjectsMetadata:
+        """Detects objects in a frame; boxes are in the frame's pixels. A CUDA frame (from a
+        ``memory="cuda"`` branch) stays on the device: no frame byte crosses to the host; a host
+        frame (a system bus, a still) is uploaded once. With :attr:`profile` on,
         :attr:`timings` holds the frame's stages afterwards."""
         self._check_open()
         t0 = time.perf_counter_ns()
         if self.profile:
             self._marks = []
             self._mark("start")
-        tensor = self.pre.run(frame, self._stream())
+        if isinstance(frame, CudaFrame):
+            tensor = self.pre.run(frame, self._stream())
+        else:
+            self.source_size(frame)  # refuses a scaled frame: boxes are in the frame's pixels
+            # A padded row stride (odd widths) is packed first, as the host path always did.
+            pixels = np.ascontiguousarray(frame.array)
+            tensor = self.pre.run_host(pixels, frame.format, self._stream())
         boxes = self._run(tensor, frame.width, frame.height)
-        meta = metadata_from_boxes(
-            boxes,
-            self.labels,
-            stamp_ns=frame.capture_ns,
-            sensor_id=frame.sensor_id,
-            model_id=self.model_id,
-        )
+        meta = self.metadata(boxes, frame)
         self._stage_timings(t0)
         return meta
-
-    def _detect(self, pixels: np.ndarray[Any, Any], frame: FrameId) -> ObjectsMetadata:
-        """Detects objects in a host HxWx3 uint8 RGB frame (uploaded once; for checks — the
-        bus path is :meth:`detect_cuda`)."""
-        self._check_open()
-        sensor_id, stamp_ns = frame.sensor_id, frame.stamp_ns
-        if pixels.dtype != np.uint8 or pixels.ndim != 3 or pixels.shape[2] != 3:
-            raise DetectorError(
-                f"expected an HxWx3 uint8 RGB frame, got {pixels.dtype} {pixels.shape}",
-                code="bad_argument",
-            )
-        h, w = pixels.shape[:2]
-        tensor = self.pre.run_host(np.ascontiguousarray(pixels), "RGB", self._stream())
-        boxes = self._run(tensor, w, h)
-        return metadata_from_boxes(
-            boxes, self.labels, stamp_ns=stamp_ns, sensor_id=sensor_id, model_id=self.model_id
-        )
 
     def _check_open(self) -> None:
         if self._closed:

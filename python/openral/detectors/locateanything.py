@@ -32,8 +32,9 @@ from typing import Any
 
 import numpy as np
 
+from openral._native import CudaFrame, Frame
 from openral.bus import unletterbox
-from openral.detectors.base import Detector, DetectorTier, FrameId, metadata_from_boxes
+from openral.detectors.base import Detector, DetectorTier
 from openral.errors import DetectorError, SidecarError
 from openral.schemas import DetectorManifest, ObjectsMetadata
 from openral.sidecar import protocol, provision
@@ -242,10 +243,10 @@ class LocateAnythingDetector(Detector):
         w, h = self.manifest.detector.input_size
         return int(w), int(h)
 
-    def _detect(self, pixels: np.ndarray[Any, Any], frame: FrameId) -> ObjectsMetadata:
-        """Grounds the current query in an HxWx3 uint8 RGB frame (boxes in source pixels).
+    def detect(self, frame: Frame | CudaFrame) -> ObjectsMetadata:
+        """Grounds the current query in an RGB host frame (boxes in source pixels).
 
-        A frame the bus letterboxed (``source_size`` given) is sent as it is; any other is
+        A frame the bus letterboxed to :attr:`frame_size` is sent as it is; any other is
         fitted inside ``input_size`` here first.
 
         Raises:
@@ -253,12 +254,8 @@ class LocateAnythingDetector(Detector):
                 ``unreachable``, ``message_too_large``, ``malformed``, ``version_mismatch`` or
                 the server's own error code (``model_error``, ...).
         """
-        sensor_id, stamp_ns, source_size = frame.sensor_id, frame.stamp_ns, frame.source_size
-        if pixels.dtype != np.uint8 or pixels.ndim != 3 or pixels.shape[2] != 3:
-            raise DetectorError(
-                f"expected an HxWx3 uint8 RGB frame, got {pixels.dtype} {pixels.shape}",
-                code="bad_frame",
-            )
+        pixels = self.pixels(frame)
+        source_size = self.source_size(frame)
         if self._closed:
             raise SidecarError(f"{self.model_id}: the detector is closed", code="closed")
         query = self.query
@@ -285,12 +282,10 @@ class LocateAnythingDetector(Detector):
         if source_size is not None:
             parsed = [(label, *unletterbox(box, (w, h), source_size)) for label, *box in parsed]
         # The model emits no scores: every detection has confidence 1.0, none is invented.
-        meta = metadata_from_boxes(
+        meta = self.metadata(
             [(label, 1.0, *box) for label, *box in parsed],
-            query,
-            stamp_ns=stamp_ns,
-            sensor_id=sensor_id,
-            model_id=self.model_id,
+            frame,
+            labels=query,
             frame_size=source_size,
         )
         self._client.answered()

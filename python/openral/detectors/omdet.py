@@ -26,7 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from openral.detectors.base import Box, Detector, DetectorTier, FrameId, metadata_from_boxes
+from openral._native import CudaFrame, Frame
+from openral.detectors.base import Box, Detector, DetectorTier, metadata_from_boxes
 from openral.errors import DetectorError
 from openral.schemas import DetectorManifest, HfRef, ObjectsMetadata
 
@@ -232,7 +233,7 @@ def metadata_from_results(
     model_id: str,
 ) -> ObjectsMetadata:
     """One image's post-processed transformers results as :class:`ObjectsMetadata`: what
-    :meth:`OmDetTurboDetector._detect` returns (thresholded, clipped to ``frame_size``
+    :meth:`OmDetTurboDetector.detect` returns (thresholded, clipped to ``frame_size``
     ``(width, height)``, boxes under :data:`OMDET_MIN_BOX_PX` and indices beyond the queries
     dropped)."""
     return metadata_from_boxes(
@@ -347,14 +348,10 @@ class OmDetTurboDetector(Detector):
         model.get_language_embedding = language_embedding
         return text
 
-    def _detect(self, pixels: np.ndarray[Any, Any], frame: FrameId) -> ObjectsMetadata:
-        """Runs the model on an HxWx3 uint8 RGB frame; boxes in that frame's pixels."""
-        sensor_id, stamp_ns = frame.sensor_id, frame.stamp_ns
-        if pixels.dtype != np.uint8 or pixels.ndim != 3 or pixels.shape[2] != 3:
-            raise DetectorError(
-                f"expected an HxWx3 uint8 RGB frame, got {pixels.dtype} {pixels.shape}",
-                code="bad_frame",
-            )
+    def detect(self, frame: Frame | CudaFrame) -> ObjectsMetadata:
+        """Runs the model on an RGB host frame; boxes in that frame's pixels."""
+        pixels = self.pixels(frame)
+        self.source_size(frame)  # refuses a scaled frame: boxes are in the frame's pixels
         h, w = int(pixels.shape[0]), int(pixels.shape[1])
         if not pixels.flags.writeable:
             # Bus frames are read-only views; torch.from_numpy wants memory it may write.
@@ -370,14 +367,13 @@ class OmDetTurboDetector(Detector):
                 nms_threshold=self.nms_iou,
                 target_sizes=[(h, w)],
             )
-        return metadata_from_results(
-            results[0],
-            self.labels,
-            (w, h),
-            self.score_threshold,
-            stamp_ns=stamp_ns,
-            sensor_id=sensor_id,
-            model_id=self.model_id,
+        # Thresholded once, by the post-processing above.
+        return self.metadata(
+            boxes_from_results(results[0]),
+            frame,
+            frame_size=(w, h),
+            min_size=OMDET_MIN_BOX_PX,
+            drop_unknown=True,  # an index beyond the queries names nothing
         )
 
     def close(self) -> None:

@@ -12,10 +12,9 @@ import os
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from openral import _native
-from openral.detectors.base import Detector, DetectorTier, FrameId, metadata_from_boxes
+from openral._native import CudaFrame, Frame
+from openral.detectors.base import Detector, DetectorTier
 from openral.errors import DetectorError
 from openral.schemas import DetectorManifest, HfRef, ObjectsMetadata
 
@@ -120,15 +119,18 @@ class OnnxCpuDetector(Detector):
         )
 
     def set_score_threshold(self, value: float) -> None:
-        """The confidence a detection needs, from the next frame on (also on a running
-        ``NativeRunner``: the Rust decoder reads it)."""
+        """The confidence a detection needs, from the next frame on (the Rust decoder, where
+        the scores are made, applies it)."""
         super().set_score_threshold(value)
         self.native.score_threshold = self.score_threshold
 
-    def _detect(self, pixels: np.ndarray[Any, Any], frame: FrameId) -> ObjectsMetadata:
-        """Runs the model on an HxWx3 uint8 RGB frame (DetectorError on a wrong dtype/shape)."""
-        sensor_id, stamp_ns = frame.sensor_id, frame.stamp_ns
-        boxes, _timings = self.native.detect(pixels, "RGB")
-        return metadata_from_boxes(
-            boxes, self.labels, stamp_ns=stamp_ns, sensor_id=sensor_id, model_id=self.model_id
-        )
+    def detect(self, frame: Frame | CudaFrame) -> ObjectsMetadata:
+        """Runs the model on a host frame of a packed colour format (RGB, BGR, RGBA, ...;
+        DetectorError ``bad_frame`` for any other); the GIL is released while it runs."""
+        if not isinstance(frame, Frame):
+            raise DetectorError(
+                f"{self.model_id}: takes host frames, got {frame!r}", code="bad_frame"
+            )
+        self.source_size(frame)  # refuses a scaled frame: boxes are in the frame's pixels
+        boxes, _timings = self.native.detect(frame.array, frame.format)
+        return self.metadata(boxes, frame)

@@ -1,13 +1,15 @@
 """``DetectorRunner``: a detector attached to a camera bus as a tee branch, feeding sinks.
 
-For the CPU ONNX tier, frames are pulled, preprocessed, inferred and decoded on a Rust thread
-(``detect::DetectorRunner``); Python only receives the detections and hands them to the sinks.
-Other tiers (Python engines) run on a Python thread that pulls the branch with the GIL released.
-A sink that raises is counted and logged once (per sink, with the count when the runner stops),
-never fatal; a detector that raises stops the runner (its branch is detached) and is reported in
-:meth:`DetectorRunner.stats` and, from the detector's own thread, to ``on_exit`` (the skill runner
-learns of it at once, nobody polls) — the bus keeps running. A detector thread that does not end
-within :meth:`DetectorRunner.stop`'s wait (a detector stuck in a call) is logged and shown in
+Every tier runs the same way: the bus's one consumer loop (:class:`openral.bus.Consumer`) pulls the
+branch with the GIL released and calls ``detector.detect(frame)``; the frame carries its own
+identity (sensor, sequence, capture time, source size), so the result is stamped with it. (The CPU
+tier's model, preprocessing and decoding run in Rust with the GIL released as well; a separate Rust
+runner for it bought nothing measurable: bench/RESULTS.md, issue 24.) A sink that raises is counted
+and logged once (per sink, with the count when the runner stops), never fatal; a detector that
+raises stops the runner (its branch is detached) and is reported in :meth:`DetectorRunner.stats`
+and, from the detector's own thread, to ``on_exit`` (the skill runner learns of it at once, nobody
+polls) — the bus keeps running. A detector thread that does not end within
+:meth:`DetectorRunner.stop`'s wait (a detector stuck in a call) is logged and shown in
 :attr:`RunnerStats.lingering`; its branch is detached all the same and what it computes later
 reaches no sink. Sinks belong to whoever made them: the runner never closes one, so the same sinks
 serve one activation after another.
@@ -25,12 +27,19 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Protocol
 
-from openral import _native
-from openral.bus import Branch, BranchSpec, BranchStats, CameraBus, CudaFrame, Frame
-from openral.detectors.base import Detector, DetectorTier, metadata_from_boxes
-from openral.detectors.onnx import OnnxCpuDetector
-from openral.errors import BranchNotAttached, OpenralError, SidecarError
-from openral.lifecycle import Closes, Started, join_thread
+from openral.bus import (
+    Branch,
+    BranchSpec,
+    BranchStats,
+    CameraBus,
+    Consumer,
+    CudaFrame,
+    Frame,
+    percentile_ms,
+)
+from openral.detectors.base import Detector
+from openral.errors import BranchNotAttached, SidecarError
+from openral.lifecycle import Closes, Started
 from openral.schemas import ObjectsMetadata
 
 __all__ = ["CallbackSink", "DetectorRunner", "FrameSink", "JsonlSink", "RunnerStats", "Sink"]
@@ -96,13 +105,10 @@ class RunnerStats:
 
     Attributes:
         frames_processed: Frames run through the detector.
-        inference_ms_p50: Median detector time per frame, ms: the model's ``Session::run`` on the
-            native ONNX path (Rust's ``RunnerStats``, same names), the whole ``detect`` call
-            for a Python-tier detector.
+        inference_ms_p50: Median detector time per frame, ms: the whole ``detect`` call.
         inference_ms_p99: 99th percentile of the same.
-        total_ms_p50: Median frame → result time, ms, measured from the pulled frame: to the
-            result leaving the Rust runner (preprocess + model + decode) on the native path, to
-            the result handed to every sink on the Python path.
+        total_ms_p50: Median frame → result time, ms, measured from the pulled frame to the
+            result handed to every sink.
         total_ms_p99: 99th percentile of the same.
         dropped_frames: Frames the branch dropped because the detector was busy.
         rate_limited: Frames skipped to respect the branch's max_fps.
@@ -128,12 +134,6 @@ class RunnerStats:
     results: int = 0
     fps: float = 0.0
     lingering: bool = False
-
-
-def _pct(v: list[float], p: float) -> float:
-    """openral's one percentile (teebus's rule, through the binding); 0.0 for no samples."""
-    got = _native.percentile(v, p)
-    return 0.0 if got is None else got
 
 
 class DetectorRunner(Started):
@@ -180,9 +180,7 @@ class DetectorRunner(Started):
         self.branch_name = branch_name or f"det-{detector.manifest.name}"
         self.branch: Branch | None = None
         self._final_branch_stats: BranchStats | None = None
-        self._native: _native.NativeRunner | None = None
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
+        self._consumer: Consumer | None = None
         self._on_exit = on_exit
         # Set when stop() gave up waiting for the thread: what it still computes is dropped.
         self._abandoned = False
@@ -193,10 +191,7 @@ class DetectorRunner(Started):
         self._first_result_ns: int | None = None
         self._result_times: deque[float] = deque(maxlen=16)
         self._results = 0
-        self._error: str | None = None
-        self._error_code: str | None = None
-        self._infer_ms: list[float] = []
-        self._total_ms: list[float] = []
+        self._infer_ms: deque[float] = deque(maxlen=Consumer.KEEP_TIMES)
         self._processed = 0
         self._lock = threading.Lock()
 
@@ -233,63 +228,49 @@ class DetectorRunner(Started):
     def _cuda_frames(self) -> bool:
         """Whether the detector takes CUDA frames and the bus can give them (a CUDA bus, or a
         bus that shares a CUDA context, where the branch uploads once)."""
-        wants = getattr(self.detector, "tier", None) is DetectorTier.GPU_ZERO_COPY
+        wants = self.detector.memory == "cuda"
         return wants and (self.bus.memory == "cuda" or self.bus.cuda_device is not None)
 
     def start(self) -> DetectorRunner:
         """Attaches the branch and starts detecting."""
         if self.branch is not None:
             return self
-        self._stop.clear()
+        self.detector.set_classes(self.classes)
         if self.score_threshold is not None:
             self.detector.set_score_threshold(self.score_threshold)
-        self.branch = self.bus.attach(self.branch_spec())
-        # The Rust thread runs the native session itself; a subclass that overrides detect()
-        # or _detect() gets its own called instead, on a Python thread.
-        kind = type(self.detector)
-        if (
-            isinstance(self.detector, OnnxCpuDetector)
-            and kind.detect is Detector.detect
-            and kind._detect is OnnxCpuDetector._detect
-        ):
-            self._native = _native.NativeRunner(
-                self.branch._native, self.detector.native, bool(self.frame_sinks)
+        if self.detector.memory == "cuda" and not self._cuda_frames():
+            log.warning(
+                "detector %s runs on the GPU but the bus carries no CUDA context: frames are "
+                "uploaded per frame (open the bus with memory='cuda' for zero copy)",
+                self.detector.model_id,
             )
-            target = self._dispatch_native
-        else:
-            if (
-                getattr(self.detector, "tier", None) is DetectorTier.GPU_ZERO_COPY
-                and not self._cuda_frames()
-            ):
-                log.warning(
-                    "detector %s runs on the GPU but the bus carries no CUDA context: frames are "
-                    "uploaded per frame (open the bus with memory='cuda' for zero copy)",
-                    self.detector.model_id,
-                )
-            target = self._run_python
-        self._thread = threading.Thread(
-            target=target, name=f"openral-{self.branch_name}", daemon=True
+        self.branch = self.bus.attach(self.branch_spec())
+        self._consumer = Consumer(
+            self.branch,
+            self._on_frame,
+            stop_on_error=True,
+            bus=self.bus,
+            tolerate=(SidecarError,),
+            budget=MAX_TRANSIENT_ERRORS,
+            error_code="detector_error",
+            on_end=self._ended,
+            name=self.branch_name,
         )
-        self._thread.start()
         return self
 
-    def _filter(self, meta: ObjectsMetadata) -> ObjectsMetadata:
-        classes, least = self.classes, self.score_threshold
-        if classes is None and least is None:
-            return meta
-        kept = [
-            d
-            for d in meta.detections
-            if (classes is None or d.label in classes) and (least is None or d.confidence >= least)
-        ]
-        if len(kept) == len(meta.detections):
-            return meta
-        return meta.model_copy(update={"detections": kept})
+    def _on_frame(self, frame: Frame | CudaFrame) -> None:
+        t0 = time.perf_counter()
+        meta = self.detector.detect(frame)  # stamped with the frame's own identity
+        infer_ms = (time.perf_counter() - t0) * 1e3
+        # Frame sinks take host frames; a CUDA frame stays on the device.
+        self._emit(meta, frame if isinstance(frame, Frame) else None)
+        with self._lock:
+            self._infer_ms.append(infer_ms)
+            self._processed += 1
 
     def _emit(self, meta: ObjectsMetadata, frame: Frame | None) -> None:
         if self._abandoned:  # stop() has returned: this activation delivers nothing more
             return
-        meta = self._filter(meta)
         with self._lock:
             self._latest = (meta, time.monotonic_ns())
             if self._first_result_ns is None:
@@ -324,140 +305,9 @@ class DetectorRunner(Started):
         with self._lock:
             return self._latest
 
-    def _dispatch_native(self) -> None:
-        native = self._native
-        assert native is not None
-        labels, model_id = self.detector.labels, self.detector.model_id
-        while not self._stop.is_set():
-            r = native.next(0.2)
-            if r is None:
-                if not native.running:
-                    self._error = native.last_error()
-                    self._error_code = native.last_error_code()
-                    why = self._camera_gone() if self._error is None else None
-                    if why is not None:
-                        self._camera_lost(why)  # its branch went with the bus
-                        return
-                    self._detach_after_failure()
-                    self._ended()
-                    return
-                if (why := self._camera_gone()) is not None:
-                    native.stop()
-                    self._camera_lost(why)
-                    return
-                continue
-            meta = metadata_from_boxes(
-                r.detections,
-                labels,
-                stamp_ns=r.capture_ns,
-                sensor_id=r.sensor_id,
-                model_id=model_id,
-            )
-            self._emit(meta, r.frame)
-
-    def _run_python(self) -> None:
-        branch = self.branch
-        assert branch is not None
-        transient = 0
-        cuda = branch.spec.memory == "cuda"
-        detect_cuda = getattr(self.detector, "detect_cuda", None)
-        scaled = branch.spec.width is not None
-        while not self._stop.is_set():
-            frame: Frame | CudaFrame | None
-            try:
-                frame = branch.pull_cuda(timeout=0.2) if cuda else branch.pull(timeout=0.2)
-            except BranchNotAttached:  # detached by someone else (or by stop())
-                if (why := self._camera_gone()) is not None:
-                    self._camera_lost(why)  # detached by the bus stopping under it
-                    return
-                self._ended()
-                return
-            except OpenralError as e:  # the branch failed (BranchFailed): report it, stop
-                self._error, self._error_code = f"{type(e).__name__}: {e}", e.code
-                log.error("detector %s: %s", self.detector.model_id, e)
-                self._detach_after_failure()
-                self._ended()
-                return
-            if frame is None:
-                if (why := self._camera_gone()) is not None:
-                    self._camera_lost(why)
-                    return
-                continue
-            t0 = time.perf_counter()
-            try:
-                if isinstance(frame, CudaFrame):
-                    assert detect_cuda is not None
-                    meta = detect_cuda(frame)
-                else:
-                    # The frame's identity goes in; the result comes back stamped with it.
-                    meta = self.detector.detect(
-                        frame.array,
-                        frame.sensor_id,
-                        stamp_ns=frame.capture_ns,
-                        source_size=((frame.source_width, frame.source_height) if scaled else None),
-                    )
-                transient = 0
-            except SidecarError as e:
-                # A sidecar that timed out or restarted may answer the next frame: tolerate a
-                # few in a row, then give up like any other failure.
-                transient += 1
-                if transient <= MAX_TRANSIENT_ERRORS:
-                    log.warning(
-                        "detector %s: %s (%d in a row)", self.detector.model_id, e, transient
-                    )
-                    continue
-                self._error, self._error_code = f"{type(e).__name__}: {e}", e.code
-                self._detach_after_failure()
-                self._ended()
-                return
-            except Exception as e:
-                self._error = f"{type(e).__name__}: {e}"
-                # A detector's own error keeps its code; any other exception is its failure.
-                self._error_code = e.code if isinstance(e, OpenralError) else "detector_error"
-                log.error("detector %s failed, stopping it: %s", self.detector.model_id, e)
-                self._detach_after_failure()
-                self._ended()
-                return
-            infer_ms = (time.perf_counter() - t0) * 1e3
-            # Frame sinks take host frames; a CUDA frame stays on the device.
-            self._emit(meta, frame if isinstance(frame, Frame) else None)
-            # "total": from the pulled frame to its result handed to every sink, measured
-            # (the native runner's pull-to-result likewise), not a copy of the detector's time.
-            total_ms = (time.perf_counter() - t0) * 1e3
-            with self._lock:
-                self._processed += 1
-                self._infer_ms.append(infer_ms)
-                self._total_ms.append(total_ms)
-                del self._infer_ms[:-4096], self._total_ms[:-4096]
-            del frame
-
-    def _camera_gone(self) -> str | None:
-        """Why no frame will come again, if none will: the branch reached the end of the stream
-        or the bus ended, failed or was stopped (a reconnecting camera is not gone)."""
-        b = self.branch
-        if b is not None and b.eos:
-            return "the camera's stream ended"
-        return self.bus.lost
-
-    def _camera_lost(self, why: str) -> None:
-        """Ends the thread because its camera is gone: a failure with code ``camera_lost``
-        (unless stop() is ending it anyway: a deliberate stop is no failure)."""
-        if self._stop.is_set():
-            return
-        self._error, self._error_code = f"camera lost: {why}", "camera_lost"
-        log.error("detector %s: camera lost: %s", self.detector.model_id, why)
-        self._detach_after_failure()
-        self._ended()
-
-    def _detach_after_failure(self) -> None:
-        b = self.branch
-        if b is not None and b.attached:
-            with contextlib.suppress(BranchNotAttached):
-                self.bus.detach(b)
-
-    def _ended(self) -> None:
-        """The thread ends by itself: tells ``on_exit`` (unless stop() is what ended it)."""
-        if self._on_exit is None or self._stop.is_set():
+    def _ended(self, consumer: Consumer) -> None:
+        """The loop ended by itself (its branch is detached): tells ``on_exit``."""
+        if self._on_exit is None:
             return
         try:
             self._on_exit(self)
@@ -467,19 +317,19 @@ class DetectorRunner(Started):
     @property
     def running(self) -> bool:
         """Whether detection is going on."""
-        return self._thread is not None and self._thread.is_alive()
+        return self._consumer is not None and self._consumer.running
 
     @property
     def last_error(self) -> str | None:
         """Why the detector stopped, if it failed."""
-        return self._error
+        end = self._consumer.ended if self._consumer is not None else None
+        return end.error if end is not None else None
 
     @property
     def last_error_code(self) -> str | None:
         """The code of :attr:`last_error` (:data:`openral.errors.CODES`), if it failed."""
-        if self._error is not None and self._error_code is None:
-            return "detector_error"
-        return self._error_code
+        end = self._consumer.ended if self._consumer is not None else None
+        return end.code if end is not None else None
 
     @property
     def lingering(self) -> bool:
@@ -491,32 +341,20 @@ class DetectorRunner(Started):
         b = self.branch.stats() if self.branch is not None else self._final_branch_stats
         with self._lock:
             results, times = self._results, list(self._result_times)
+            infer, len_processed = list(self._infer_ms), self._processed
         fps = (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 and self.running else 0.0
-        if self._native is not None:
-            n = self._native.stats()
-            processed, i50, i99, t50, t99 = (
-                n.frames_processed,
-                n.inference_ms_p50,
-                n.inference_ms_p99,
-                n.total_ms_p50,
-                n.total_ms_p99,
-            )
-        else:
-            with self._lock:
-                processed = self._processed
-                i50, i99 = _pct(self._infer_ms, 0.5), _pct(self._infer_ms, 0.99)
-                t50, t99 = _pct(self._total_ms, 0.5), _pct(self._total_ms, 0.99)
+        c = self._consumer
         return RunnerStats(
-            frames_processed=processed,
-            inference_ms_p50=i50,
-            inference_ms_p99=i99,
-            total_ms_p50=t50,
-            total_ms_p99=t99,
+            frames_processed=len_processed,
+            inference_ms_p50=percentile_ms(infer, 0.5),
+            inference_ms_p99=percentile_ms(infer, 0.99),
+            total_ms_p50=c.frame_ms(0.5) if c is not None else 0.0,
+            total_ms_p99=c.frame_ms(0.99) if c is not None else 0.0,
             dropped_frames=b.dropped if b else 0,
             rate_limited=b.rate_limited if b else 0,
             sink_errors=self._sink_errors,
             running=self.running,
-            last_error=self._error,
+            last_error=self.last_error,
             results=results,
             fps=fps,
             lingering=self.lingering,
@@ -530,13 +368,10 @@ class DetectorRunner(Started):
         one still running then (a detector stuck in a call) is logged and reported in
         :attr:`lingering`, and the branch is detached under it: the bus gets its branch back and
         nothing the thread computes later reaches a sink."""
-        self._stop.set()
-        if self._native is not None:
-            self._native.stop()
-        if self._thread is not None and self._thread is not threading.current_thread():
-            wait = STOP_TIMEOUT_S if timeout is None else timeout
-            if not join_thread(self._thread, wait, f"detector {self.detector.model_id}"):
-                self._abandoned = True
+        c = self._consumer
+        if c is not None:
+            c.stop(STOP_TIMEOUT_S if timeout is None else timeout)
+            self._abandoned = c.running
         if self.branch is not None:
             self._final_branch_stats = self.branch.stats()
             if self.branch.attached:
