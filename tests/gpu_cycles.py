@@ -79,7 +79,7 @@ def detector_cycles(engine: str, cycles: int, frames: int, fps: int) -> None:
                 f = branch.pull_cuda(timeout=5)
                 if f is None:
                     raise RuntimeError(f"cycle {c}: no CUDA frame for 5 s after {n} frames")
-                boxes += len(det.detect_cuda(f).detections)
+                boxes += len(det.detect(f).detections)
                 del f
                 n += 1
             bus.detach(branch)

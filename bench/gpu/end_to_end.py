@@ -100,7 +100,7 @@ def _measure(
 
 def _zero_copy(bus: CameraBus, det: GpuZeroCopyDetector, frames: int) -> dict[str, Any]:
     def work(f: Any) -> dict[str, float]:
-        det.detect_cuda(f)
+        det.detect(f)
         t = det.timings
         stages = {k: t[f"{k}_ms"] for k in ("kernel", "engine", "decode")}
         return {**stages, "message": t["total_host_ms"] - t["decode_host_ms"]}
