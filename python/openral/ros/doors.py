@@ -3,8 +3,8 @@
 ::
 
     planner node ──goal──► /openral/skills/execute (openral_msgs/action/ExecuteSkill)
-                              accept → SkillRunner.activate (attach)   feedback ~5 Hz
-                              cancel → SkillRunner.deactivate (detach) → result, CANCELED
+                              accept → PlannerTools.activate (attach)  feedback: progress events
+                              cancel → ActivationHandle.cancel (detach) → result, CANCELED
                               deadline → the runner stops it           → result, SUCCEEDED
                               a newer goal (any node, any door)        → result, ABORTED "switch"
                               detector failure                          → result, ABORTED + error
@@ -19,10 +19,12 @@ with state ``failed``, stop reason ``rejected``, the reason in ``last_error`` an
 ``error_code`` (``unknown_skill``, ``licence_refused``, ``invalid_goal``, ...) — a rejected ROS
 goal could carry neither. Every result that ends in an error carries its code.
 
-Cancelling deactivates the skill in the cancel callback itself, so the branch is detached before
-the cancel response leaves; the goal's execute callback then only reports. Every change of the
-runner's state (a failed detector, a deadline, another door's goal) wakes the goals at once
-(:meth:`SkillRunner.add_listener`); between changes they wake for feedback. Callbacks run in a
+A goal is activated through :class:`~openral.skills.doors.PlannerTools` like every other door
+(parsed and checked once) and follows its activation's events
+(:class:`~openral.skills.activation.ActivationHandle`): ``started`` and ``progress`` become
+feedback, ``ended`` (a cancel, a deadline, a failed detector, a lost camera, another door's goal)
+the result, at once; nothing polls the runner. Cancelling ends the activation in the cancel
+callback itself, so the branch is detached before the cancel response leaves. Callbacks run in a
 reentrant group on the bridge's multi-threaded executor: a goal waiting for its skill to end
 never blocks a cancel, a second goal or the service.
 
@@ -35,6 +37,7 @@ import json
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -46,6 +49,8 @@ from rclpy.node import Node
 
 from openral.errors import OpenralError, error_code
 from openral.skills import SkillRunner, SkillState
+from openral.skills.activation import ActivationEvent, ActivationHandle, EventKind
+from openral.skills.doors import PlannerTools
 
 __all__ = ["EXECUTE_ACTION", "LIST_SERVICE", "SkillDoors"]
 
@@ -57,12 +62,18 @@ LIST_SERVICE = "openral/skills/list"
 """The ``openral_msgs/srv/ListSkills`` service."""
 
 
+def _nothing() -> None:
+    pass
+
+
 @dataclass
 class _Goal:
-    """One accepted goal: its activation once it runs, and the event that wakes its loop."""
+    """One accepted goal: its activation once it runs, and the event that wakes its loop (set
+    by each of the activation's events)."""
 
     wake: threading.Event = field(default_factory=threading.Event)
-    activation: int | None = None
+    activation: ActivationHandle | None = None
+    unsubscribe: Callable[[], None] = _nothing
     cancelled: bool = False
     outcome: Any = None  # the result to end with at once (the goal could not run)
 
@@ -95,6 +106,7 @@ class SkillDoors:
         if not feedback_hz > 0:
             raise OpenralError(f"feedback_hz {feedback_hz} must be > 0", code="bad_argument")
         self.runner = runner
+        self.tools = PlannerTools(runner)
         self.period_s = 1.0 / feedback_hz
         self._action_name = node.resolve_service_name(action_name)
         self._lock = threading.Lock()
@@ -114,7 +126,6 @@ class SkillDoors:
         self.service = node.create_service(
             ListSkills, service_name, self._list, callback_group=group
         )
-        self._unlisten = runner.add_listener(self._wake_all)
 
     @property
     def names(self) -> dict[str, str]:
@@ -140,17 +151,8 @@ class SkillDoors:
 
     def destroy(self) -> None:
         """Removes the action server and the service from the node (after :meth:`close`)."""
-        self._unlisten()
         self.action.destroy()
         self.service.destroy()
-
-    def _wake_all(self, _status: Any) -> None:
-        # Called with the runner's lock held: only sets events (our lock is never held while
-        # calling the runner, so taking it here cannot deadlock).
-        with self._lock:
-            goals = list(self._goals.values())
-        for g in goals:
-            g.wake.set()
 
     # -- the service ------------------------------------------------------------------------
 
@@ -166,37 +168,34 @@ class SkillDoors:
 
     def _accepted(self, handle: Any) -> None:
         # The skill is activated here, on the goal's acceptance, not one executor hop later in
-        # the execute callback, which then only reports.
+        # the execute callback, which then only reports its activation's events.
         goal = _Goal()
         with self._lock:
             self._goals[_key(handle)] = goal
-            others = [g for g in self._goals.values() if g is not goal]
         goal.outcome = self._activate(handle, goal)
-        for g in others:  # a running one was preempted: let it report now, not at its next poll
-            g.wake.set()
         handle.execute()
 
     def _activate(self, handle: Any, goal: _Goal) -> Any:
-        """Activates the goal's skill; the result to end with at once if it cannot run."""
+        """Activates the goal's skill (through the planner's tools, parsed and checked once);
+        the result to end with at once if it cannot run."""
         req = handle.request
         args: dict[str, Any] = {"skill": str(req.skill)}
         if req.goal_params_json:
             args["goal_params_json"] = str(req.goal_params_json)
         if req.deadline_s != 0.0:
             args["deadline_s"] = float(req.deadline_s)
+        before = self.runner.current
         try:
-            call = self.runner.palette.parse_call("ExecuteSkill", args)
-        except OpenralError as e:  # unknown or excluded skill, bad parameters or deadline
-            log.info("ExecuteSkill goal for %r rejected: %s", req.skill, e)
-            return self._result(SkillState.FAILED.value, "rejected", str(e), 0, e.code)
-        before = self.runner.status().activation
-        try:
-            goal.activation = self.runner.handle(call).activation
-        except OpenralError as e:
-            last = self.runner.status()
-            if last.activation == before:  # refused before it started (the camera is lost, ...)
+            act = self.tools.activate(args)
+        except OpenralError as e:  # refused, or its activation failed
+            failed = self.runner.current
+            ended = failed.ended if failed is not None and failed is not before else None
+            if ended is None:  # refused before it started (unknown skill, camera lost, busy...)
+                log.info("ExecuteSkill goal for %r rejected: %s", req.skill, e)
                 return self._result(SkillState.FAILED.value, "rejected", str(e), 0, e.code)
-            return self._result(last.state.value, last.stop_reason, str(e), 0, error_code(e))
+            return self._result(ended.state.value, ended.reason, str(e), 0, error_code(e))
+        goal.activation = act
+        goal.unsubscribe = act.subscribe(lambda _event: goal.wake.set())
         return None
 
     def _cancel(self, handle: Any) -> CancelResponse:
@@ -205,10 +204,10 @@ class SkillDoors:
         if goal is None:
             return CancelResponse.REJECT
         goal.cancelled = True
-        st = self.runner.status()
-        if goal.activation is not None and st.activation == goal.activation:
-            # Detach now, before the cancel response leaves: the planner's "stop" is immediate.
-            self.runner.deactivate("cancelled")
+        if goal.activation is not None:
+            # Detach now, before the cancel response leaves: the planner's "stop" is immediate
+            # (a no-op when another goal superseded it meanwhile).
+            goal.activation.cancel("cancelled")
         goal.wake.set()
         return CancelResponse.ACCEPT
 
@@ -219,6 +218,7 @@ class SkillDoors:
         try:
             return self._run(handle, goal)
         finally:
+            goal.unsubscribe()
             with self._lock:
                 self._goals.pop(key, None)
 
@@ -250,45 +250,51 @@ class SkillDoors:
         )
 
     def _run(self, handle: Any, goal: _Goal) -> Any:
-        if goal.outcome is not None:
+        """Reports the goal's activation from its events: feedback for ``started`` and each
+        ``progress``, the result from ``ended``."""
+        act = goal.activation
+        if goal.outcome is not None or act is None:
             handle.abort()
-            return goal.outcome
+            return goal.outcome or self._result(SkillState.FAILED.value, "rejected", None, 0)
+        seq, frames, last_feedback = 0, 0, -self.period_s
         while True:
-            st = self.runner.status()
-            frames = st.runner.frames_processed if st.runner is not None else 0
             if self._closing:
                 handle.abort()
-                return self._result(st.state.value, "ros bridge stopped", None, frames)
-            if st.activation != goal.activation:
-                mine = next(
-                    (a for a in self.runner.history() if a.activation == goal.activation), None
-                )
-                handle.abort()
-                return self._result(
-                    SkillState.STOPPED.value, "switch", None, mine.frames if mine else 0
-                )
-            if st.state is not SkillState.RUNNING:
-                if goal.cancelled and self._cancel_requested(handle):
-                    handle.canceled()
-                elif st.stop_reason == "deadline":
-                    handle.succeed()
-                else:
-                    handle.abort()
-                return self._result(
-                    st.state.value, st.stop_reason, st.last_error, frames, st.error_code
-                )
-            if goal.cancelled and handle.is_cancel_requested:
-                # Cancelled while we were activating: the cancel callback saw no activation yet.
-                st = self.runner.deactivate("cancelled")
+                return self._result(act.state.value, "ros bridge stopped", None, frames)
+            event = act.next_event(seq, timeout=0)
+            if event is None:
+                if goal.cancelled and handle.is_cancel_requested and act.ended is None:
+                    act.cancel("cancelled")  # cancelled while it was starting
+                    continue
+                goal.wake.wait()  # set by the activation's next event, a cancel, close()
+                goal.wake.clear()
                 continue
-            latest = self.runner.latest()
-            handle.publish_feedback(
-                ExecuteSkillAction.Feedback(
-                    state=st.state.value,
-                    frames=frames,
-                    detections=len(latest[0].detections) if latest is not None else 0,
-                    fps=float(st.runner.fps) if st.runner is not None else 0.0,
+            seq = event.seq
+            if event.kind is EventKind.ENDED:
+                return self._end(handle, goal, event)
+            frames = event.frames
+            now = time.monotonic()
+            if event.kind is EventKind.STARTED or now - last_feedback >= self.period_s:
+                last_feedback = now
+                handle.publish_feedback(
+                    ExecuteSkillAction.Feedback(
+                        state=event.state.value,
+                        frames=frames,
+                        detections=event.detections or 0,
+                        fps=float(event.fps or 0.0),
+                    )
                 )
-            )
-            goal.wake.wait(self.period_s)
-            goal.wake.clear()
+
+    def _end(self, handle: Any, goal: _Goal, ended: ActivationEvent) -> Any:
+        if ended.reason == "switch":  # a newer goal (any door) superseded it
+            handle.abort()
+            return self._result(SkillState.STOPPED.value, "switch", None, ended.frames)
+        if goal.cancelled and self._cancel_requested(handle):
+            handle.canceled()
+        elif ended.reason == "deadline":
+            handle.succeed()
+        else:
+            handle.abort()
+        return self._result(
+            ended.state.value, ended.reason, ended.error, ended.frames, ended.error_code
+        )

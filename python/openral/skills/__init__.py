@@ -17,6 +17,8 @@ Example:
 
 from __future__ import annotations
 
+from openral.skills.activation import ActivationEvent, ActivationHandle, EventKind
+from openral.skills.goal import ActivationRequest
 from openral.skills.palette import (
     DETECTOR_QUERY_TOPIC,
     AnyToolCall,
@@ -34,8 +36,12 @@ from openral.skills.runner import SkillRunner, SkillState, SkillStatus
 
 __all__ = [
     "DETECTOR_QUERY_TOPIC",
+    "ActivationEvent",
+    "ActivationHandle",
+    "ActivationRequest",
     "AnyToolCall",
     "CancelSkill",
+    "EventKind",
     "ExecuteSkill",
     "ReasonerToolCall",
     "RegistryChanges",

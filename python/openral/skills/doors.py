@@ -37,11 +37,10 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from openral.errors import OpenralError, SkillError, ToolCallError, error_code, fix_for
 from openral.schemas import DetectorManifest
-from openral.skills.goal import goal_keys
+from openral.skills.activation import ActivationHandle
+from openral.skills.goal import ActivationRequest, goal_keys
 from openral.skills.palette import (
     CancelSkill,
-    ExecuteSkill,
-    SetDetectorQuery,
     ToolSpec,
     decode_arguments,
     exclusion,
@@ -173,35 +172,69 @@ class PlannerTools:
         return [*self.runner.palette.tools, *(spec for _, spec in READ_TOOLS.values())]
 
     def call(self, name: str, arguments: Mapping[str, Any] | str | None = None) -> ToolResult:
-        """Carries out one call; bad calls and failures come back as ``ok: false``."""
+        """Carries out one call; bad calls and failures come back as ``ok: false``.
+
+        The palette is built once per call and the call parsed and checked once (tool, skill,
+        goal, deadline); the checked request goes to :meth:`SkillRunner.start` as it is.
+        """
         try:
-            offered = [s.name for s in self.specs()]
-            if name not in offered:
+            if name in READ_TOOLS:
+                return self._read(name, arguments)
+            palette = self.runner.palette
+            if name not in palette.tool_names:
+                offered = [*palette.tool_names, *READ_TOOLS]
                 raise ToolCallError(
                     name, [f"unknown tool; offered: {', '.join(offered)}"], code="unknown_tool"
                 )
-            if name in READ_TOOLS:
-                model, _ = READ_TOOLS[name]
-                args = decode_arguments(name, arguments)
-                try:
-                    parsed = model.model_validate(args)
-                except ValidationError as exc:
-                    raise ToolCallError(name, validation_problems(exc)) from exc
-                if isinstance(parsed, GetDetections):
-                    return self.detections(parsed.min_confidence, parsed.label)
-                return ToolResult(True, {"ok": True, "tool": name, "status": self.status()})
-            call = self.runner.palette.parse_call(name, arguments)
-            st = self.runner.handle(call)
+            call = palette.check_call(name, arguments)
+            if isinstance(call, ActivationRequest):
+                activation = self.runner.start(call)
+                data = {
+                    "did": f"activated {call.skill}: its detections flow now",
+                    "activation": activation.to_dict(),
+                }
+            elif isinstance(call, CancelSkill):
+                data = self._cancel(call)
+            else:
+                self.runner.handle(call)
+                data = {"did": f"the detector now looks for: {call.query}"}
         except OpenralError as e:
             return self._failed(name, e)
-        if isinstance(call, ExecuteSkill):
-            did = f"activated {call.skill}: its detections flow now"
-        elif isinstance(call, CancelSkill):
-            did = f"stopped {st.skill}" if st.stop_reason else "nothing was active"
-        else:
-            assert isinstance(call, SetDetectorQuery)
-            did = f"the detector now looks for: {call.query}"
-        return ToolResult(True, {"ok": True, "tool": name, "did": did, "status": self.status()})
+        return ToolResult(True, {"ok": True, "tool": name, **data, "status": self.status()})
+
+    def activate(self, arguments: Mapping[str, Any] | str | None) -> ActivationHandle:
+        """``ExecuteSkill`` for a door that follows the activation itself (the ROS 2 action):
+        parsed and checked once, then started.
+
+        Raises:
+            OpenralError: The call was refused (``unknown_skill``, ``invalid_goal``, ...) or
+                the activation failed (see :meth:`SkillRunner.activate`).
+        """
+        call = self.runner.palette.check_call("ExecuteSkill", arguments)
+        if not isinstance(call, ActivationRequest):  # check_call("ExecuteSkill") gives one
+            raise ToolCallError("ExecuteSkill", ["not an activation"], code="internal")
+        return self.runner.start(call)
+
+    def _cancel(self, call: CancelSkill) -> dict[str, Any]:
+        """``CancelSkill``: what it did, and the ``ended`` event of the activation it ended."""
+        current = self.runner.current
+        running = current is not None and current.ended is None
+        self.runner.handle(call)
+        ended = current.ended if current is not None and running else None
+        if current is None or ended is None:
+            return {"did": "nothing was active"}
+        return {"did": f"stopped {current.skill}", "ended": ended.to_dict()}
+
+    def _read(self, name: str, arguments: Mapping[str, Any] | str | None) -> ToolResult:
+        model, _ = READ_TOOLS[name]
+        args = decode_arguments(name, arguments)
+        try:
+            parsed = model.model_validate(args)
+        except ValidationError as exc:
+            raise ToolCallError(name, validation_problems(exc)) from exc
+        if isinstance(parsed, GetDetections):
+            return self.detections(parsed.min_confidence, parsed.label)
+        return ToolResult(True, {"ok": True, "tool": name, "status": self.status()})
 
     def _failed(self, tool: str, e: OpenralError) -> ToolResult:
         error = error_answer(e, allow=self.noncommercial_hint)

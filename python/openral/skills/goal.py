@@ -44,6 +44,7 @@ __all__ = [
     "MAX_JSON_DEPTH",
     "MAX_QUERY_CHARS",
     "MAX_QUERY_PHRASES",
+    "ActivationRequest",
     "SkillGoal",
     "bounded_json",
     "check_deadline",
@@ -98,6 +99,28 @@ class SkillGoal:
             for k, v in asdict(self).items()
             if v is not None
         }
+
+
+@dataclass(frozen=True)
+class ActivationRequest:
+    """An ``ExecuteSkill`` call parsed and checked once (by :meth:`ToolPalette.check_call`):
+    the offered skill's manifest, its goal and deadline, handed on to
+    :meth:`SkillRunner.start` so nothing is parsed, looked up or checked again.
+
+    Attributes:
+        manifest: The skill's manifest (an offered detector).
+        goal: Its parsed goal parameters.
+        deadline_s: Seconds until it is deactivated, if given.
+    """
+
+    manifest: DetectorManifest
+    goal: SkillGoal = SkillGoal()
+    deadline_s: float | None = None
+
+    @property
+    def skill(self) -> str:
+        """The skill's name."""
+        return self.manifest.name
 
 
 def check_json(

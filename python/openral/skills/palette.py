@@ -42,6 +42,7 @@ from openral.skills.goal import (
     GOAL_KEYS,
     MAX_DEADLINE_S,
     MAX_QUERY_CHARS,
+    ActivationRequest,
     bounded_json,
     goal_keys,
     parse_goal,
@@ -285,6 +286,13 @@ class ToolPalette:
             ToolCallError: The tool is not offered, the arguments are not a JSON object, do not
                 validate (missing, extra or mistyped fields), or name a skill not in the palette.
         """
+        call = self._parse(name, arguments)
+        if isinstance(call, ExecuteSkill):
+            parse_goal(self._manifests[call.skill], call.goal_params, name)
+        return call
+
+    def _parse(self, name: str, arguments: Mapping[str, Any] | str | None) -> ReasonerToolCall:
+        """The call validated against the palette's tools and skills (its goal not yet)."""
         if name not in self.tool_names:
             offered = ", ".join(self.tool_names) or "none"
             why = ""
@@ -311,9 +319,28 @@ class ToolPalette:
         ):
             code, why = self._not_offered(call.skill)
             raise ToolCallError(name, [f"skill: {why}"], code=code)
-        if isinstance(call, ExecuteSkill):
-            parse_goal(self._manifests[call.skill], call.goal_params, name)
         return call
+
+    def check_call(
+        self, name: str, arguments: Mapping[str, Any] | str | None = None
+    ) -> ActivationRequest | CancelSkill | SetDetectorQuery:
+        """:meth:`parse_call`, with an ``ExecuteSkill`` turned into the
+        :class:`~openral.skills.goal.ActivationRequest` :meth:`SkillRunner.start` takes: parsed,
+        looked up and checked here once, and not again.
+
+        Raises:
+            ToolCallError: As :meth:`parse_call`.
+        """
+        call = self._parse(name, arguments)
+        if not isinstance(call, ExecuteSkill):
+            return call
+        manifest = self._manifests[call.skill]
+        if not isinstance(manifest, DetectorManifest):  # exclusion() keeps these out
+            raise ToolCallError(
+                name, [f"skill: {call.skill} is not a detector"], code="skill_not_offered"
+            )
+        goal = parse_goal(manifest, call.goal_params, name)
+        return ActivationRequest(manifest, goal, call.deadline_s)
 
     def _not_offered(self, skill: str) -> tuple[str, str]:
         """Why ``skill`` cannot be called: its code (``unknown_skill``, or the exclusion's) and

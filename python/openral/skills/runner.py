@@ -13,6 +13,11 @@ MCP server (:mod:`openral.mcp`).
   with the error; the bus is never touched. The detector's own thread reports its failure: the
   state changes, the activation ends (:meth:`history`), listeners hear it and the idle release
   starts at once, whether or not anyone asks for the status (:meth:`status` only reads).
+- :meth:`activate` (and :meth:`start`, for a call the palette already checked,
+  :meth:`ToolPalette.check_call`) returns the activation as an event stream
+  (:class:`~openral.skills.activation.ActivationHandle`): ``started``, ``progress`` (the
+  detector's results, at most 5 Hz), ``ended`` with its reason and error code. Every door
+  consumes it; :meth:`watch` hears every activation's events.
 - Listeners (:meth:`add_listener`) get the status after every change of state, from whichever
   thread made it: a tool call, a deadline, a failed detector.
 - Sinks belong to whoever made them: the same sinks receive every activation's results and the
@@ -21,22 +26,23 @@ MCP server (:mod:`openral.mcp`).
   ``idle_release_s`` after it stopped (0: at once); activating it again rebuilds it.
   :attr:`SkillStatus.loaded` shows what is held and until when.
 
-Lock order: ``_lock`` (an RLock) only; idle-release timers and the report of a detector that
-ended by itself take it on their own threads (never the detector's thread: stopping a detector
-waits for that thread while holding ``_lock``). Listeners run with it held.
+Lock order: ``_lock`` (an RLock), then an activation handle's lock; idle-release timers and the
+report of a detector that ended by itself take ``_lock`` on their own threads (never the
+detector's thread: stopping a detector waits for that thread while holding ``_lock``; the
+detector's thread takes only its handle's lock, for ``progress``). Listeners run with ``_lock``
+held, watchers with the handle's.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import enum
 import logging
 import threading
 import time
 import weakref
 from collections import deque
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 from openral.bus import CameraBus
@@ -50,7 +56,14 @@ from openral.detectors.runner import FrameSink, Sink
 from openral.errors import OpenralError, SkillError, error_code
 from openral.lifecycle import Closes
 from openral.schemas import AnyManifest, DetectorManifest, ObjectsMetadata
-from openral.skills.goal import SkillGoal, check_deadline, parse_goal
+from openral.skills.activation import (
+    PROGRESS_PERIOD_S,
+    ActivationEvent,
+    ActivationHandle,
+    EventKind,
+    SkillState,
+)
+from openral.skills.goal import ActivationRequest, SkillGoal, check_deadline, parse_goal
 from openral.skills.palette import (
     AnyToolCall,
     CancelSkill,
@@ -61,10 +74,20 @@ from openral.skills.palette import (
     exclusion,
 )
 from openral.skills.registry import SkillRegistry
+from openral.skills.status import (
+    DEFAULT_IDLE_RELEASE_S,
+    HISTORY,
+    Activation,
+    LoadedDetector,
+    SkillStatus,
+)
 
 __all__ = [
     "DEFAULT_IDLE_RELEASE_S",
     "Activation",
+    "ActivationEvent",
+    "ActivationHandle",
+    "ActivationRequest",
     "LoadedDetector",
     "SkillRunner",
     "SkillState",
@@ -72,119 +95,6 @@ __all__ = [
 ]
 
 log = logging.getLogger("openral.skills")
-
-DEFAULT_IDLE_RELEASE_S = 60.0
-"""How long a stopped skill's detector is kept for a quick re-activation before it is released."""
-
-
-class SkillState(enum.StrEnum):
-    """Where the runner's skill is."""
-
-    IDLE = "idle"
-    RUNNING = "running"
-    STOPPED = "stopped"
-    FAILED = "failed"
-
-
-@dataclass(frozen=True)
-class LoadedDetector:
-    """A detector the runner holds.
-
-    Attributes:
-        skill: Its skill.
-        tier: Where it runs (``CPU_ONNX``, ...).
-        active: Whether the active skill uses it.
-        release_at_ns: When it will be released if still unused (Unix ns); ``None`` while active.
-    """
-
-    skill: str
-    tier: str
-    active: bool
-    release_at_ns: int | None = None
-
-
-@dataclass(frozen=True)
-class SkillStatus:
-    """The runner's state as the reasoner (or a person) can query it.
-
-    Attributes:
-        skill: The active (or last) skill's name.
-        state: ``idle``, ``running``, ``stopped`` or ``failed``.
-        branch: Its tee branch while running.
-        started_ns: When it was activated (Unix ns).
-        deadline_ns: When it will be deactivated, if a deadline was given (Unix ns).
-        stop_reason: Why it stopped: ``switch``, ``deadline``, ``detector failed``,
-            ``runner ended`` (its branch went away without an error), ``camera lost`` (its
-            camera's stream ended or the bus failed: code ``camera_lost``), ``activation failed``,
-            ``closed``, or the reason a cancel gave (``cancelled``).
-        last_error: The error that stopped it, if it failed.
-        error_code: That error's code (:data:`openral.errors.CODES`), if it failed.
-        runner: The detector runner's stats.
-        activation: Counts activations (1 for the first): a door tells its own activation from
-            a later one by it.
-        goal: The goal parameters the activation runs with.
-        loaded: The detectors held, active or idle.
-        idle_release_s: How long an idle detector is kept.
-        lingering_threads: Detector threads that did not end within their stop's wait and still
-            run (each was logged; what they compute reaches no sink).
-    """
-
-    skill: str | None
-    state: SkillState
-    branch: str | None = None
-    started_ns: int | None = None
-    deadline_ns: int | None = None
-    stop_reason: str | None = None
-    last_error: str | None = None
-    error_code: str | None = None
-    runner: RunnerStats | None = None
-    activation: int = 0
-    goal: SkillGoal = field(default_factory=SkillGoal)
-    loaded: tuple[LoadedDetector, ...] = ()
-    idle_release_s: float = DEFAULT_IDLE_RELEASE_S
-    lingering_threads: int = 0
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-ready: what the ROS and MCP doors return."""
-        d = dataclasses.asdict(self)
-        d["state"] = self.state.value
-        d["goal"] = self.goal.to_dict()
-        return d
-
-
-@dataclass
-class Activation:
-    """One activation, from request to stop (times in Unix ns; ``None`` where not reached).
-
-    Attributes:
-        activation: Its number (:attr:`SkillStatus.activation`).
-        skill: The skill.
-        requested_ns: When :meth:`SkillRunner.activate` was called.
-        started_ns: When its branch was attached and running.
-        first_result_ns: When its first result reached the sinks.
-        stop_requested_ns: When stopping began (cancel, deadline, switch, failure).
-        stopped_ns: When it had stopped: branch detached, last result delivered.
-        stop_reason: Why it stopped.
-        error: The error, if it failed.
-        error_code: Its code, if it failed.
-        frames: Frames its detector processed (counted when it stopped).
-    """
-
-    activation: int
-    skill: str
-    requested_ns: int
-    started_ns: int | None = None
-    first_result_ns: int | None = None
-    stop_requested_ns: int | None = None
-    stopped_ns: int | None = None
-    stop_reason: str | None = None
-    error: str | None = None
-    error_code: str | None = None
-    frames: int = 0
-
-
-#: Activations :meth:`SkillRunner.history` remembers.
-HISTORY = 50
 
 
 @dataclass
@@ -252,6 +162,8 @@ class SkillRunner(Closes):
         self._last_stats: RunnerStats | None = None
         self._history: deque[Activation] = deque(maxlen=HISTORY)
         self._listeners: list[Callable[[SkillStatus], object]] = []
+        self._watchers: list[Callable[[ActivationEvent], object]] = []
+        self._current: ActivationHandle | None = None
         # Detector runners whose thread outlived stop(): counted while they still run.
         self._lingering: list[DetectorRunner] = []
 
@@ -263,10 +175,16 @@ class SkillRunner(Closes):
 
     # -- the reasoner's verbs ---------------------------------------------------------------
 
-    def handle(self, call: AnyToolCall) -> SkillStatus:
-        """Carries out one parsed tool call (see :meth:`ToolPalette.parse_call`)."""
+    def handle(self, call: AnyToolCall | ActivationRequest) -> SkillStatus:
+        """Carries out one parsed tool call (see :meth:`ToolPalette.parse_call`, or an
+        :class:`ActivationRequest` from :meth:`ToolPalette.check_call`); the status after it
+        (:meth:`activate` and :meth:`start` return the activation itself)."""
+        if isinstance(call, ActivationRequest):
+            self.start(call)
+            return self.status()
         if isinstance(call, ExecuteSkill):
-            return self.activate(call.skill, deadline_s=call.deadline_s, goal=call.goal_params)
+            self.activate(call.skill, deadline_s=call.deadline_s, goal=call.goal_params)
+            return self.status()
         if isinstance(call, CancelSkill):
             with self._lock:
                 if call.skill is not None and call.skill != self._skill:
@@ -282,8 +200,11 @@ class SkillRunner(Closes):
 
     def activate(
         self, name: str, *, deadline_s: float | None = None, goal: dict[str, Any] | None = None
-    ) -> SkillStatus:
+    ) -> ActivationHandle:
         """Activates a skill: its branch appears on the bus and results flow to the sinks.
+
+        Returns:
+            The activation (:class:`ActivationHandle`): its events, started, progress, ended.
 
         Raises:
             SkillNotFound: No such skill (code ``unknown_skill``).
@@ -303,8 +224,19 @@ class SkillRunner(Closes):
                 f"skill '{name}' cannot be activated: {why}",
                 code=out.code if out is not None else "skill_not_offered",
             )
-        parsed = parse_goal(manifest, goal)
-        deadline = check_deadline(deadline_s)
+        request = ActivationRequest(
+            manifest, parse_goal(manifest, goal), check_deadline(deadline_s)
+        )
+        return self.start(request)
+
+    def start(self, request: ActivationRequest) -> ActivationHandle:
+        """Activates an already checked request (from this runner's :attr:`palette`,
+        :meth:`ToolPalette.check_call`): nothing is parsed or looked up again.
+
+        Raises:
+            SkillError: As :meth:`activate` (``camera_lost``, ``busy``, activation failed).
+        """
+        name = request.skill
         if (lost := self.bus.lost) is not None:
             raise SkillError(
                 f"cannot activate '{name}': the camera delivers no frames ({lost})",
@@ -318,18 +250,13 @@ class SkillRunner(Closes):
             )
         try:
             self._starting_skill = name
-            return self._activate(name, manifest, parsed, deadline)
+            return self._activate(request)
         finally:
             self._starting_skill = None
             self._starting.release()
 
-    def _activate(
-        self,
-        name: str,
-        manifest: DetectorManifest,
-        parsed: SkillGoal,
-        deadline: float | None,
-    ) -> SkillStatus:
+    def _activate(self, request: ActivationRequest) -> ActivationHandle:
+        name, parsed, deadline = request.skill, request.goal, request.deadline_s
         requested = time.time_ns()
         with self._lock:
             if self._runner is not None:
@@ -338,14 +265,18 @@ class SkillRunner(Closes):
             self._skill, self._goal = name, parsed
             record = Activation(self._activation, name, requested)
             self._history.append(record)
+            handle = ActivationHandle(self._activation, name, _cancel_of(self))
+            handle.subscribe(self._forward)
+            self._current = handle
             try:
-                detector = self._detector(manifest)
+                detector = self._detector(request.manifest)
                 if parsed.query is not None:
                     self._set_query(detector, parsed.query)
+                progress = _Progress(handle)
                 runner = DetectorRunner(
                     self.bus,
                     detector,
-                    self.sinks,
+                    [*self.sinks, progress],
                     frame_sinks=self.frame_sinks,
                     max_fps=parsed.max_fps or self.max_fps,
                     score_threshold=(
@@ -356,6 +287,7 @@ class SkillRunner(Closes):
                     classes=parsed.classes,
                     on_exit=_report_exit(self, self._activation),
                 )
+                progress.runner = runner
                 runner.start()
             except Exception as e:  # any tier's error: GpuError, BusError, SidecarError, ...
                 self._state, self._error = SkillState.FAILED, f"{type(e).__name__}: {e}"
@@ -372,6 +304,7 @@ class SkillRunner(Closes):
                 record.error_code = code
                 record.stopped_ns = time.time_ns()
                 log.warning("cannot activate %s: %s", name, self._error)
+                self._end_locked(record)
                 self._notify_locked()
                 raise SkillError(f"cannot activate '{name}': {e}", code=code) from e
             self._runner, self._state = runner, SkillState.RUNNING
@@ -385,7 +318,9 @@ class SkillRunner(Closes):
                 self._timer.daemon = True
                 self._timer.start()
             log.info("activated %s (goal %s)", name, parsed.to_dict())
-            return self._notify_locked()
+            handle._emit(EventKind.STARTED, SkillState.RUNNING)
+            self._notify_locked()
+            return handle
 
     def deactivate(self, reason: str = "deactivated") -> SkillStatus:
         """Stops the active skill and detaches its branch (no-op when idle)."""
@@ -462,6 +397,37 @@ class SkillRunner(Closes):
                     self._listeners.remove(fn)
 
         return remove
+
+    @property
+    def current(self) -> ActivationHandle | None:
+        """The newest activation (running or ended), ``None`` before the first."""
+        with self._lock:
+            return self._current
+
+    def watch(self, fn: Callable[[ActivationEvent], object]) -> Callable[[], None]:
+        """Calls ``fn`` with every event of every activation from now on (started, progress,
+        ended), in each activation's order, on the thread that made it, with that handle's lock
+        held (see :meth:`ActivationHandle.subscribe`): ``fn`` must return quickly.
+
+        Returns:
+            A function that removes it.
+        """
+        with self._lock:
+            self._watchers.append(fn)
+
+        def remove() -> None:
+            with self._lock:
+                if fn in self._watchers:
+                    self._watchers.remove(fn)
+
+        return remove
+
+    def _forward(self, event: ActivationEvent) -> None:
+        for fn in list(self._watchers):  # a copy: a watcher may remove itself
+            try:
+                fn(event)
+            except Exception as e:  # a watcher's bug stays with the watcher
+                log.warning("activation watcher %r raised: %r", fn, e)
 
     def _notify_locked(self) -> SkillStatus:
         st = self.status()
@@ -578,9 +544,30 @@ class SkillRunner(Closes):
             record.error_code = self._error_code
             if runner is not None and self._last_stats is not None:
                 record.frames = self._last_stats.frames_processed
+            self._end_locked(record)
         if self._skill is not None:
             self._retire_locked(self._skill)
         log.info("stopped %s: %s", self._skill, reason)
+
+    def _end_locked(self, record: Activation) -> None:
+        """The activation of ``record`` ended: its handle says so (reason, error, code)."""
+        h = self._current
+        if h is not None and h.id == record.activation:
+            h._emit(
+                EventKind.ENDED,
+                self._state,
+                frames=record.frames,
+                reason=record.stop_reason,
+                error=record.error,
+                error_code=record.error_code,
+            )
+
+    def _cancel_activation(self, activation: int, reason: str) -> None:
+        """:meth:`ActivationHandle.cancel`: stops ``activation`` if it is still the active one."""
+        with self._lock:
+            if activation == self._activation and self._runner is not None:
+                self._stop_locked(reason)
+                self._notify_locked()
 
     def _expire(self, activation: int) -> None:
         with self._lock:
@@ -611,6 +598,42 @@ class SkillRunner(Closes):
             self.deactivate("closed")
             for name in list(self._detectors):
                 self._release_locked(name)
+
+
+class _Progress:
+    """The last sink of an activation's detector: its ``progress`` events, the first result at
+    once, then at most one each :data:`PROGRESS_PERIOD_S` (on the detector's thread)."""
+
+    def __init__(self, handle: ActivationHandle):
+        self.handle = handle
+        self.runner: DetectorRunner | None = None
+        self._next = 0.0
+
+    def __call__(self, meta: ObjectsMetadata) -> None:
+        now = time.monotonic()
+        if now < self._next or self.runner is None:
+            return
+        self._next = now + PROGRESS_PERIOD_S
+        st = self.runner.stats()
+        self.handle._emit(
+            EventKind.PROGRESS,
+            SkillState.RUNNING,
+            frames=st.frames_processed,
+            detections=len(meta.detections),
+            fps=st.fps,
+            result=meta,
+        )
+
+
+def _cancel_of(owner: SkillRunner) -> Callable[[int, str], None]:
+    """A handle's way back to its runner, held weakly."""
+    ref = weakref.ref(owner)
+
+    def cancel(activation: int, reason: str) -> None:
+        if (me := ref()) is not None:
+            me._cancel_activation(activation, reason)
+
+    return cancel
 
 
 def _report_exit(owner: SkillRunner, activation: int) -> Callable[[DetectorRunner], None]:
