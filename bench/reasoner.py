@@ -11,8 +11,9 @@ cancelled ``--n`` times through:
   activation ends at the first ``ObjectsMetadata`` it receives on the objects topic, cancel at
   the goal's result (the branch is detached before the cancel response leaves);
 - ``MCP``: the official SDK client here, ``openral mcp`` (its own bus) in another process over
-  stdio; activation ends at the first ``GetDetections`` that returns a result (polled
-  back-to-back), cancel when the ``CancelSkill`` tool call returns.
+  stdio; activation ends when ``GetDetections`` with ``wait_s`` returns the first result (it
+  waits on the activation's events in the server, no polling), cancel when the ``CancelSkill``
+  tool call returns.
 
 Activation is dominated by the detector (the next frame, then one inference) and cancel by the
 frame in progress (the runner returns once the last result is delivered), so the door's own cost
@@ -144,7 +145,10 @@ def _mcp(n: int) -> dict[str, Any]:
     from openral.skills.runner import Activation
 
     params = StdioServerParameters(
-        command=sys.executable, args=["-m", "openral", "mcp", "--source", SOURCE], cwd=str(REPO)
+        command=sys.executable,
+        args=["-m", "openral", "mcp", "--source", SOURCE],
+        cwd=str(REPO),
+        env=dict(os.environ),  # the SDK passes only a few variables: the same package here
     )
     cycles: list[dict[str, int]] = []
     history: list[Activation] = []
@@ -156,7 +160,7 @@ def _mcp(n: int) -> dict[str, Any]:
                 c = {"goal_sent_ns": time.time_ns()}
                 r = await s.call_tool("ExecuteSkill", {"skill": "nanodet-coco"})
                 assert not r.is_error, r
-                while (await s.call_tool("GetDetections", {})).is_error:
+                while (await s.call_tool("GetDetections", {"wait_s": 30})).is_error:
                     if time.time_ns() - c["goal_sent_ns"] > 30e9:
                         raise TimeoutError("no result over MCP")
                 c["first_object_ns"] = time.time_ns()

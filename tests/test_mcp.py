@@ -38,7 +38,10 @@ SERVER = [sys.executable, "-m", "openral", "mcp", "--source", "default"]
 
 
 def _stdio(*args: str) -> StdioServerParameters:
-    return StdioServerParameters(command=SERVER[0], args=[*SERVER[1:], *args], cwd=str(REPO))
+    # The SDK passes only a few variables by default: the server must import this same package.
+    return StdioServerParameters(
+        command=SERVER[0], args=[*SERVER[1:], *args], cwd=str(REPO), env=dict(os.environ)
+    )
 
 
 def _run(params: StdioServerParameters, body: Callable[[ClientSession], Awaitable[None]]) -> None:
@@ -75,6 +78,16 @@ def test_tools_detect_cancel_and_bad_calls_over_stdio() -> None:
         ok, data = await _call(s, "ExecuteSkill", {"skill": "nanodet-coco", "deadline_s": 120})
         assert ok and data["status"]["state"] == "running", data
         assert data["status"]["branch"] == "det-nanodet-coco"
+        act = data["activation"]  # the activation's own stream: started
+        assert (act["skill"], act["state"], act["last_event"]["kind"]) == (
+            "nanodet-coco",
+            "running",
+            "started",
+        )
+        assert act["id"] == data["status"]["activation"]
+        # A first result, waited for on the activation's events (no polling by the client).
+        ok, first = await _call(s, "GetDetections", {"wait_s": 30})
+        assert ok and first["skill"] == "nanodet-coco", first
 
         # "What do you see?" until the astronaut photo comes round: a person, with a real box.
         person = None
@@ -93,9 +106,19 @@ def test_tools_detect_cancel_and_bad_calls_over_stdio() -> None:
 
         ok, data = await _call(s, "CancelSkill", {"reason": "seen enough"})
         assert ok and data["status"]["state"] == "stopped"
+        ended = data["ended"]  # the activation's ended event
+        assert (ended["kind"], ended["reason"], ended["error_code"]) == (
+            "ended",
+            "seen enough",
+            None,
+        )
+        assert ended["activation"] == act["id"] and ended["frames"] >= 1
+        assert data["did"] == "stopped nanodet-coco"
         assert data["status"]["stop_reason"] == "seen enough"
         assert data["status"]["camera"]["branches"] == []
-        ok, data = await _call(s, "GetDetections", {})
+        ok, data = await _call(s, "CancelSkill", {})
+        assert ok and data["did"] == "nothing was active" and "ended" not in data
+        ok, data = await _call(s, "GetDetections", {"wait_s": 5})  # nothing to wait for
         assert not ok and "no skill is active" in data["error"]["message"]
         assert data["error"]["code"] == "no_active_skill" and "ExecuteSkill" in data["error"]["fix"]
 
@@ -143,6 +166,7 @@ def test_tools_detect_cancel_and_bad_calls_over_stdio() -> None:
             ("SetDetectorQuery", {"query": "red mug"}, "unknown tool", "unknown_tool"),
             ("GetDetections", {"min_confidence": 2}, "min_confidence", "invalid_arguments"),
             ("GetDetections", {"label": ""}, "label", "invalid_arguments"),
+            ("GetDetections", {"wait_s": 31}, "wait_s", "invalid_arguments"),
         ]  # fmt: skip
         for tool, args, expect, code in bad:
             ok, data = await _call(s, tool, args)

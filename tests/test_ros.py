@@ -626,6 +626,9 @@ def test_a_planner_in_another_process_drives_openral_run(domain: int, tmp_path: 
     assert r["listed_while_running"] == "nanodet-coco"
     states = {f["state"] for f in r["feedback"]}
     assert states == {"running"} and r["feedback"][-1]["frames"] >= 1
+    # Feedback follows the activation's events: started (nothing processed yet), then progress.
+    frames = [f["frames"] for f in r["feedback"]]
+    assert frames[0] == 0 and frames == sorted(frames)
     assert r["cancel_goals"] == 1
     c = r["cancelled"]
     assert (c["status"], c["state"], c["stop_reason"]) == ("canceled", "stopped", "cancelled")

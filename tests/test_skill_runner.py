@@ -21,6 +21,9 @@ from openral.detectors import CallbackSink, JsonlSink, OnnxCpuDetector, build_ma
 from openral.lifecycle import lingering_threads
 from openral.schemas import AnyManifest, DetectorManifest, ObjectsMetadata
 from openral.skills import (
+    ActivationEvent,
+    CancelSkill,
+    EventKind,
     SkillRegistry,
     SkillRunner,
     SkillState,
@@ -218,9 +221,18 @@ def test_a_failed_detector_reports_itself_without_anyone_asking(
         idle_release_s=idle_release_s,
     ) as runner:
         runner.add_listener(heard)
-        runner.activate("nanodet-coco")
+        act = runner.activate("nanodet-coco")
         assert heard.reached[SkillState.FAILED].wait(20), heard.statuses
         assert [s.state for s in heard.statuses] == [SkillState.RUNNING, SkillState.FAILED]
+        ended = act.wait(20)
+        assert ended is not None and ended.kind is EventKind.ENDED, ended
+        assert (ended.state, ended.reason, ended.error_code) == (
+            SkillState.FAILED,
+            "detector failed",
+            "detector_error",
+        )
+        assert "bad tensor" in (ended.error or "") and act.state is SkillState.FAILED
+        assert next(e.kind for e in act.events()) is EventKind.STARTED
         st = heard.statuses[-1]
         assert "bad tensor" in (st.last_error or "") and st.stop_reason == "detector failed"
         assert st.error_code == "detector_error"  # a foreign exception in a detector: its failure
@@ -274,7 +286,7 @@ def test_a_running_skill_whose_camera_ends_fails_with_camera_lost(
             bus, registry, max_fps=10, idle_release_s=0, detector_factory=factory
         ) as runner:
             runner.add_listener(heard)
-            runner.activate("nanodet-coco")
+            act = runner.activate("nanodet-coco")
             wait_for(lambda: runner.status().runner.frames_processed >= 1, what="a result")
             stop.set()
             pusher.join(5)
@@ -285,6 +297,14 @@ def test_a_running_skill_whose_camera_ends_fails_with_camera_lost(
             assert "camera lost" in (st.last_error or "")
             (record,) = runner.history()
             assert record.error_code == "camera_lost" and record.frames >= 1
+            ended = act.wait(30)  # the same end, as the activation's last event
+            assert ended is not None and ended.kind is EventKind.ENDED
+            assert (ended.state, ended.reason, ended.error_code) == (
+                SkillState.FAILED,
+                "camera lost",
+                "camera_lost",
+            )
+            assert ended.frames == record.frames
 
 
 class _Stuck(OnnxCpuDetector):
@@ -665,3 +685,105 @@ def test_run_with_skill_options(tmp_path: Path) -> None:
     assert 3 <= len(lines) <= 10, len(lines)  # 2 Hz over ~4 s
     confidences = [d.confidence for m in lines for d in m.detections]
     assert confidences and min(confidences) >= 0.6
+
+
+# -- activations as event streams ---------------------------------------------------------------
+
+
+def test_an_activation_streams_started_progress_then_ended(bus: CameraBus, registry: SkillRegistry):
+    """activate → started, progress (results, at most 5 Hz), ended(deadline): in order, to an
+    iterator, a callback and a late subscriber alike."""
+    with SkillRunner(bus, registry) as runner:
+        heard: list[ActivationEvent] = []
+        watched: list[ActivationEvent] = []
+        runner.watch(watched.append)
+        act = runner.activate("nanodet-coco", deadline_s=2.0)
+        assert act.state is SkillState.RUNNING and act.skill == "nanodet-coco"
+        assert runner.current is act and act.id == runner.status().activation
+        act.subscribe(heard.append)
+        iterated = list(act.events())  # blocks until ended
+        ended = act.wait(0)
+        assert ended is not None and ended is iterated[-1] and ended is heard[-1]
+        assert (ended.kind, ended.state, ended.reason) == (
+            EventKind.ENDED,
+            SkillState.STOPPED,
+            "deadline",
+        )
+        assert ended.error is None and ended.error_code is None and ended.frames >= 1
+        for events in (iterated, heard):
+            kinds = [e.kind for e in events]
+            assert kinds[0] is EventKind.STARTED and kinds[-1] is EventKind.ENDED
+            assert EventKind.PROGRESS in kinds and kinds.count(EventKind.STARTED) == 1
+            seqs = [e.seq for e in events]
+            assert seqs == sorted(set(seqs))
+        assert [e.seq for e in heard] == [e.seq for e in watched]  # the runner's watch: the same
+        progress = [e for e in heard if e.kind is EventKind.PROGRESS]
+        assert all(
+            p.result is not None and p.detections == len(p.result.detections) for p in progress
+        )
+        assert [p.frames for p in progress] == sorted(p.frames for p in progress)
+        late: list[ActivationEvent] = []
+        act.subscribe(late.append)  # after the end: what is kept, in order
+        assert [e.kind for e in late] == [EventKind.STARTED, EventKind.PROGRESS, EventKind.ENDED]
+        assert late[1] is progress[-1] and late[2] is ended
+        assert act.next_event(ended.seq, timeout=0.01) is None
+        assert act.to_dict()["last_event"]["reason"] == "deadline"
+
+
+def test_cancel_ends_the_activation_with_its_reason(bus: CameraBus, registry: SkillRegistry):
+    with SkillRunner(bus, registry) as runner:
+        act = runner.activate("nanodet-coco")
+        ended = act.cancel("done looking")
+        assert bus.branches() == []  # detached when cancel returns
+        assert ended is not None and (ended.state, ended.reason) == (
+            SkillState.STOPPED,
+            "done looking",
+        )
+        assert act.cancel() is ended  # a second cancel changes nothing
+        again = runner.activate("nanodet-coco")
+        runner.handle(CancelSkill())
+        e = again.wait(0)
+        assert (
+            e is not None
+            and e.reason == "cancelled"
+            and runner.status().state is SkillState.STOPPED
+        )
+
+
+def test_a_superseded_activation_ends_with_switch(bus: CameraBus, registry: SkillRegistry):
+    """One active skill: activating another ends the first (reason switch) before the second
+    starts; cancelling the first afterwards leaves the second running."""
+    with SkillRunner(bus, registry) as runner:
+        order: list[tuple[int, EventKind]] = []
+        runner.watch(lambda e: order.append((e.activation, e.kind)))
+        first = runner.activate("nanodet-coco")
+        second = runner.activate("nanodet-twin")
+        ended = first.wait(0)
+        assert ended is not None and (ended.state, ended.reason) == (SkillState.STOPPED, "switch")
+        assert second.state is SkillState.RUNNING and second.id == first.id + 1
+        first.cancel()
+        assert second.state is SkillState.RUNNING and runner.status().skill == "nanodet-twin"
+        assert [x for x in order if x[1] is not EventKind.PROGRESS] == [
+            (first.id, EventKind.STARTED),
+            (first.id, EventKind.ENDED),
+            (second.id, EventKind.STARTED),
+        ]
+
+
+def test_an_activation_that_fails_to_start_ends_without_starting(bus: CameraBus, tmp_path: Path):
+    """Its weights are missing: activate raises, and the watchers hear one ended event, failed
+    with the cause's code."""
+    shutil.copytree(REPO / "rskills" / "rtdetr-coco-r18", tmp_path / "rtdetr-coco-r18")
+    with SkillRunner(bus, SkillRegistry.from_dirs([tmp_path])) as runner:
+        heard: list[ActivationEvent] = []
+        runner.watch(heard.append)
+        with pytest.raises(openral.SkillError) as info:
+            runner.activate("rtdetr-coco-r18")
+        (ended,) = heard
+        assert (ended.kind, ended.state, ended.reason) == (
+            EventKind.ENDED,
+            SkillState.FAILED,
+            "activation failed",
+        )
+        assert ended.error_code == info.value.code
+        assert runner.current is not None and runner.current.ended is ended

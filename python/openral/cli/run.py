@@ -47,7 +47,13 @@ from openral.detectors.omdet import omdet_available
 from openral.errors import OpenralError, SkillNotFound
 from openral.preview import PreviewWriter
 from openral.schemas import DetectorManifest, ObjectsMetadata
-from openral.skills import SkillRegistry, SkillRunner, SkillStatus
+from openral.skills import (
+    ActivationEvent,
+    EventKind,
+    SkillRegistry,
+    SkillRunner,
+    SkillStatus,
+)
 
 __all__ = ["choose_default_detector", "run"]
 
@@ -312,6 +318,9 @@ def run(
             except OpenralError as e:  # a bad --camera-info file, ...
                 raise CliError(f"--ros: {e}", code=e.code) from None
             console.print("ROS 2: " + ", ".join(f"{k} {v}" for k, v in bridge.topics.items()))
+        # Activations that end with an error (this one, or one a planner started), as they end.
+        failed: deque[ActivationEvent] = deque(maxlen=16)
+        runner.watch(lambda e: failed.append(e) if e.kind is EventKind.ENDED and e.error else None)
         if skill is not None:
             try:
                 runner.activate(skill, goal=cli_goal(query, conf, max_fps))
@@ -321,18 +330,16 @@ def run(
             console.print("[yellow]--query/--conf/--max-fps apply to a skill; none is active[/]")
         if bus.replay_paused:
             bus.resume_replay()  # a recording plays once its detector is attached: every frame
-        reported = 0
         with Live(console=console, refresh_per_second=4, transient=False) as live:
             while duration <= 0 or time.monotonic() - t0 < duration:
                 for ev in bus.events():
                     console.print(f"[yellow]{ev.kind}[/yellow] {ev.message}")
                     if recorder is not None:
                         recorder.event(ev)
-                st = runner.status()
-                live.update(_view(bus, st, recent, time.monotonic() - t0))
-                if st.last_error and st.activation != reported:
-                    reported = st.activation
-                    console.print(f"[red]{st.skill} stopped:[/red] {st.last_error}")
+                live.update(_view(bus, runner.status(), recent, time.monotonic() - t0))
+                if failed:
+                    ended = failed.popleft()
+                    console.print(f"[red]{ended.skill} stopped:[/red] {ended.error}")
                     if bridge is None:
                         break  # nobody else can start another skill
                 time.sleep(0.25)

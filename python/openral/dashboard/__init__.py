@@ -5,6 +5,7 @@
     tee ─► branch JPEG, max_fps (only while a browser watches) ─► /video.mjpg  (multipart JPEG,
                                                                    X-Capture-Ns per part)
     detector runner ──sink──► /events   (server-sent events: objects, status once a second)
+    SkillRunner.watch ──────► /events   (activation: started / ended at once, then status)
     PlannerTools (ExecuteSkill, CancelSkill, ...) ◄── POST /api/tools/<name>
     /api/status (JSON), /metrics (Prometheus text), /  (the page; no asset from elsewhere)
 

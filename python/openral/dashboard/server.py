@@ -11,7 +11,7 @@ import json
 import logging
 import threading
 import time
-from collections.abc import AsyncIterator, Iterator
+from collections.abc import AsyncIterator, Callable, Iterator
 from importlib import resources
 from typing import Any
 
@@ -46,6 +46,7 @@ from openral.httpdoor import (
 from openral.lifecycle import Started, join_thread
 from openral.ondemand import OnDemandBranch
 from openral.schemas import ObjectsMetadata
+from openral.skills.activation import ActivationEvent, EventKind
 from openral.skills.doors import PlannerTools
 from openral.skills.goal import bounded_json
 from openral.skills.runner import SkillRunner, SkillState
@@ -58,7 +59,7 @@ log = logging.getLogger("openral.dashboard")
 BOUNDARY = "openralframe"
 #: Results a slow ``/events`` client may fall behind before it loses the oldest.
 EVENTS_DEPTH = 64
-#: Seconds between two ``status`` events.
+#: Seconds between two ``status`` events (an activation that starts or ends sends one at once).
 STATUS_PERIOD_S = 1.0
 #: Seconds the skills list of ``status`` is reused.
 SKILLS_TTL_S = 10.0
@@ -224,6 +225,7 @@ class Dashboard(Started):
         self._video = _Fanout(1)  # the newest picture only
         self._objects = _Fanout(EVENTS_DEPTH)
         self._closing = threading.Event()
+        self._unwatch: Callable[[], None] | None = None
         self._server: uvicorn.Server | None = None
         self._thread: threading.Thread | None = None
         self._lingering = 0  # server threads that outlived stop()'s wait
@@ -249,7 +251,7 @@ class Dashboard(Started):
         if 0 <= age < 3600:  # a replay's recorded stamps are not now
             self._latency.observe(age)
         if len(self._objects):  # serialized only when someone listens
-            self._objects.publish(meta.to_json_line())
+            self._objects.publish(("objects", meta.to_json_line()))
 
     # -- lifecycle --------------------------------------------------------------------------
 
@@ -296,6 +298,8 @@ class Dashboard(Started):
         if runner is not None:
             self.runner = runner
         self.tools = PlannerTools(self.runner) if self.runner is not None else None
+        if self.runner is not None and self._unwatch is None:
+            self._unwatch = self.runner.watch(self._on_activation)
         sock = listen(self.host, self.port, "the dashboard")
         self.port = sock.getsockname()[1]
         config = uvicorn.Config(
@@ -324,6 +328,9 @@ class Dashboard(Started):
     def stop(self) -> None:
         """Ends every stream, stops the server and detaches the video branch. Idempotent."""
         self._closing.set()
+        if self._unwatch is not None:
+            self._unwatch()
+            self._unwatch = None
         if self._server is not None:
             self._server.should_exit = True
         if self._thread is not None:
@@ -403,6 +410,12 @@ class Dashboard(Started):
             queue_depth=1,
             jpeg_quality=self.jpeg_quality,
         )
+
+    def _on_activation(self, event: ActivationEvent) -> None:
+        """A watcher of the runner: an activation started or ended reaches ``/events`` at once
+        (``activation``, then a fresh ``status``); its progress travels as ``objects``."""
+        if event.kind is not EventKind.PROGRESS and len(self._objects):
+            self._objects.publish(("activation", json.dumps(event.to_dict())))
 
     def _on_picture(self, frame: Frame) -> None:
         self._video.publish(
@@ -488,8 +501,12 @@ class Dashboard(Started):
                 next_status = loop.time() + STATUS_PERIOD_S
                 while not self._closing.is_set():
                     try:
-                        line = await asyncio.wait_for(q.get(), max(0.0, next_status - loop.time()))
-                        yield {"event": "objects", "data": line}
+                        kind, line = await asyncio.wait_for(
+                            q.get(), max(0.0, next_status - loop.time())
+                        )
+                        yield {"event": kind, "data": line}
+                        if kind == "activation":  # the skill's state changed: say so now
+                            next_status = loop.time()
                     except TimeoutError:
                         status = await run_in_threadpool(self.status)
                         yield {"event": "status", "data": json.dumps(status)}

@@ -6,7 +6,9 @@ with the same JSON schemas (``ExecuteSkill``, ``CancelSkill``, ``SetDetectorQuer
 open-vocabulary skill is offered) and two read-only ones:
 
 - ``GetDetections``: the active skill's latest ``ObjectsMetadata`` as JSON, with its age in ms,
-  optionally filtered by ``min_confidence`` and ``label``: "what do you see?";
+  optionally filtered by ``min_confidence`` and ``label``: "what do you see?"; with ``wait_s``,
+  a skill that has produced nothing yet is waited for (its activation's first ``progress`` or
+  ``ended`` event), up to that long;
 - ``GetSkillStatus``: what runs, since when, how it is doing, which detectors are held.
 
 Every call returns a :class:`ToolResult` whose ``data`` is a JSON object a model can act on:
@@ -37,7 +39,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from openral.errors import OpenralError, SkillError, ToolCallError, error_code, fix_for
 from openral.schemas import DetectorManifest
-from openral.skills.activation import ActivationHandle
+from openral.skills.activation import ActivationHandle, EventKind
 from openral.skills.goal import ActivationRequest, goal_keys
 from openral.skills.palette import (
     CancelSkill,
@@ -48,7 +50,10 @@ from openral.skills.palette import (
 )
 from openral.skills.runner import SkillRunner, SkillState
 
-__all__ = ["READ_TOOLS", "PlannerTools", "ToolResult", "error_answer"]
+__all__ = ["MAX_WAIT_S", "READ_TOOLS", "PlannerTools", "ToolResult", "error_answer"]
+
+MAX_WAIT_S = 30.0
+"""The longest ``GetDetections`` may wait for a first result."""
 
 
 class _Read(BaseModel):
@@ -60,6 +65,7 @@ class GetDetections(_Read):
 
     min_confidence: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] | None = None
     label: Annotated[str, Field(min_length=1, max_length=200)] | None = None
+    wait_s: Annotated[float, Field(ge=0.0, le=MAX_WAIT_S, allow_inf_nan=False)] | None = None
 
 
 class GetSkillStatus(_Read):
@@ -74,7 +80,8 @@ READ_TOOLS: dict[str, tuple[type[_Read], ToolSpec]] = {
             description=(
                 "What the active detector skill sees now: its latest detections (label, "
                 "confidence 0..1, box x/y/width/height in camera pixels), the frame's capture "
-                "time and the result's age in ms. Optional filters: min_confidence, label. "
+                "time and the result's age in ms. Optional filters: min_confidence, label; "
+                "wait_s: wait up to that long for a skill that has no result yet. "
                 "Fails with a hint when no skill is active."
             ),
             parameters={
@@ -91,6 +98,13 @@ READ_TOOLS: dict[str, tuple[type[_Read], ToolSpec]] = {
                         "minLength": 1,
                         "maxLength": 200,
                         "description": "Optional: only detections with this label.",
+                    },
+                    "wait_s": {
+                        "type": "number",
+                        "minimum": 0,
+                        "maximum": MAX_WAIT_S,
+                        "description": "Optional: wait up to this many seconds for the "
+                        "running skill's first result.",
                     },
                 },
                 "required": [],
@@ -233,7 +247,7 @@ class PlannerTools:
         except ValidationError as exc:
             raise ToolCallError(name, validation_problems(exc)) from exc
         if isinstance(parsed, GetDetections):
-            return self.detections(parsed.min_confidence, parsed.label)
+            return self.detections(parsed.min_confidence, parsed.label, parsed.wait_s)
         return ToolResult(True, {"ok": True, "tool": name, "status": self.status()})
 
     def _failed(self, tool: str, e: OpenralError) -> ToolResult:
@@ -243,9 +257,15 @@ class PlannerTools:
         )
 
     def detections(
-        self, min_confidence: float | None = None, label: str | None = None
+        self,
+        min_confidence: float | None = None,
+        label: str | None = None,
+        wait_s: float | None = None,
     ) -> ToolResult:
-        """``GetDetections``: the active skill's latest result, filtered."""
+        """``GetDetections``: the active skill's latest result, filtered (waiting up to
+        ``wait_s`` for a running skill's first one)."""
+        if wait_s:
+            self._first_result(wait_s)
         st = self.runner.status()
         latest = self.runner.latest() if st.state is SkillState.RUNNING else None
         if latest is None:
@@ -279,6 +299,18 @@ class PlannerTools:
                 "detections": dets,
             },
         )
+
+    def _first_result(self, timeout: float) -> None:
+        """Waits for the current activation's first result (a ``progress`` event) or its end."""
+        act = self.runner.current
+        if act is None or act.ended is not None or self.runner.latest() is not None:
+            return
+        deadline = time.monotonic() + timeout
+        seq = 0
+        while (e := act.next_event(seq, max(0.0, deadline - time.monotonic()))) is not None:
+            if e.kind is not EventKind.STARTED:
+                return
+            seq = e.seq
 
     def status(self) -> dict[str, Any]:
         """``GetSkillStatus`` / ``openral://status``: the runner's and the camera's state."""
