@@ -6,7 +6,9 @@ with the same JSON schemas (``ExecuteSkill``, ``CancelSkill``, ``SetDetectorQuer
 open-vocabulary skill is offered) and two read-only ones:
 
 - ``GetDetections``: the active skill's latest ``ObjectsMetadata`` as JSON, with its age in ms,
-  optionally filtered by ``min_confidence`` and ``label``: "what do you see?";
+  optionally filtered by ``min_confidence`` and ``label``: "what do you see?"; with ``wait_s``,
+  a skill that has produced nothing yet is waited for (its activation's first ``progress`` or
+  ``ended`` event), up to that long;
 - ``GetSkillStatus``: what runs, since when, how it is doing, which detectors are held.
 
 Every call returns a :class:`ToolResult` whose ``data`` is a JSON object a model can act on:
@@ -37,11 +39,10 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from openral.errors import OpenralError, SkillError, ToolCallError, error_code, fix_for
 from openral.schemas import DetectorManifest
-from openral.skills.goal import goal_keys
+from openral.skills.activation import ActivationHandle, EventKind
+from openral.skills.goal import ActivationRequest, goal_keys
 from openral.skills.palette import (
     CancelSkill,
-    ExecuteSkill,
-    SetDetectorQuery,
     ToolSpec,
     decode_arguments,
     exclusion,
@@ -49,7 +50,10 @@ from openral.skills.palette import (
 )
 from openral.skills.runner import SkillRunner, SkillState
 
-__all__ = ["READ_TOOLS", "PlannerTools", "ToolResult", "error_answer"]
+__all__ = ["MAX_WAIT_S", "READ_TOOLS", "PlannerTools", "ToolResult", "error_answer"]
+
+MAX_WAIT_S = 30.0
+"""The longest ``GetDetections`` may wait for a first result."""
 
 
 class _Read(BaseModel):
@@ -61,6 +65,7 @@ class GetDetections(_Read):
 
     min_confidence: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] | None = None
     label: Annotated[str, Field(min_length=1, max_length=200)] | None = None
+    wait_s: Annotated[float, Field(ge=0.0, le=MAX_WAIT_S, allow_inf_nan=False)] | None = None
 
 
 class GetSkillStatus(_Read):
@@ -75,7 +80,8 @@ READ_TOOLS: dict[str, tuple[type[_Read], ToolSpec]] = {
             description=(
                 "What the active detector skill sees now: its latest detections (label, "
                 "confidence 0..1, box x/y/width/height in camera pixels), the frame's capture "
-                "time and the result's age in ms. Optional filters: min_confidence, label. "
+                "time and the result's age in ms. Optional filters: min_confidence, label; "
+                "wait_s: wait up to that long for a skill that has no result yet. "
                 "Fails with a hint when no skill is active."
             ),
             parameters={
@@ -92,6 +98,13 @@ READ_TOOLS: dict[str, tuple[type[_Read], ToolSpec]] = {
                         "minLength": 1,
                         "maxLength": 200,
                         "description": "Optional: only detections with this label.",
+                    },
+                    "wait_s": {
+                        "type": "number",
+                        "minimum": 0,
+                        "maximum": MAX_WAIT_S,
+                        "description": "Optional: wait up to this many seconds for the "
+                        "running skill's first result.",
                     },
                 },
                 "required": [],
@@ -173,35 +186,69 @@ class PlannerTools:
         return [*self.runner.palette.tools, *(spec for _, spec in READ_TOOLS.values())]
 
     def call(self, name: str, arguments: Mapping[str, Any] | str | None = None) -> ToolResult:
-        """Carries out one call; bad calls and failures come back as ``ok: false``."""
+        """Carries out one call; bad calls and failures come back as ``ok: false``.
+
+        The palette is built once per call and the call parsed and checked once (tool, skill,
+        goal, deadline); the checked request goes to :meth:`SkillRunner.start` as it is.
+        """
         try:
-            offered = [s.name for s in self.specs()]
-            if name not in offered:
+            if name in READ_TOOLS:
+                return self._read(name, arguments)
+            palette = self.runner.palette
+            if name not in palette.tool_names:
+                offered = [*palette.tool_names, *READ_TOOLS]
                 raise ToolCallError(
                     name, [f"unknown tool; offered: {', '.join(offered)}"], code="unknown_tool"
                 )
-            if name in READ_TOOLS:
-                model, _ = READ_TOOLS[name]
-                args = decode_arguments(name, arguments)
-                try:
-                    parsed = model.model_validate(args)
-                except ValidationError as exc:
-                    raise ToolCallError(name, validation_problems(exc)) from exc
-                if isinstance(parsed, GetDetections):
-                    return self.detections(parsed.min_confidence, parsed.label)
-                return ToolResult(True, {"ok": True, "tool": name, "status": self.status()})
-            call = self.runner.palette.parse_call(name, arguments)
-            st = self.runner.handle(call)
+            call = palette.check_call(name, arguments)
+            if isinstance(call, ActivationRequest):
+                activation = self.runner.start(call)
+                data = {
+                    "did": f"activated {call.skill}: its detections flow now",
+                    "activation": activation.to_dict(),
+                }
+            elif isinstance(call, CancelSkill):
+                data = self._cancel(call)
+            else:
+                self.runner.handle(call)
+                data = {"did": f"the detector now looks for: {call.query}"}
         except OpenralError as e:
             return self._failed(name, e)
-        if isinstance(call, ExecuteSkill):
-            did = f"activated {call.skill}: its detections flow now"
-        elif isinstance(call, CancelSkill):
-            did = f"stopped {st.skill}" if st.stop_reason else "nothing was active"
-        else:
-            assert isinstance(call, SetDetectorQuery)
-            did = f"the detector now looks for: {call.query}"
-        return ToolResult(True, {"ok": True, "tool": name, "did": did, "status": self.status()})
+        return ToolResult(True, {"ok": True, "tool": name, **data, "status": self.status()})
+
+    def activate(self, arguments: Mapping[str, Any] | str | None) -> ActivationHandle:
+        """``ExecuteSkill`` for a door that follows the activation itself (the ROS 2 action):
+        parsed and checked once, then started.
+
+        Raises:
+            OpenralError: The call was refused (``unknown_skill``, ``invalid_goal``, ...) or
+                the activation failed (see :meth:`SkillRunner.activate`).
+        """
+        call = self.runner.palette.check_call("ExecuteSkill", arguments)
+        if not isinstance(call, ActivationRequest):  # check_call("ExecuteSkill") gives one
+            raise ToolCallError("ExecuteSkill", ["not an activation"], code="internal")
+        return self.runner.start(call)
+
+    def _cancel(self, call: CancelSkill) -> dict[str, Any]:
+        """``CancelSkill``: what it did, and the ``ended`` event of the activation it ended."""
+        current = self.runner.current
+        running = current is not None and current.ended is None
+        self.runner.handle(call)
+        ended = current.ended if current is not None and running else None
+        if current is None or ended is None:
+            return {"did": "nothing was active"}
+        return {"did": f"stopped {current.skill}", "ended": ended.to_dict()}
+
+    def _read(self, name: str, arguments: Mapping[str, Any] | str | None) -> ToolResult:
+        model, _ = READ_TOOLS[name]
+        args = decode_arguments(name, arguments)
+        try:
+            parsed = model.model_validate(args)
+        except ValidationError as exc:
+            raise ToolCallError(name, validation_problems(exc)) from exc
+        if isinstance(parsed, GetDetections):
+            return self.detections(parsed.min_confidence, parsed.label, parsed.wait_s)
+        return ToolResult(True, {"ok": True, "tool": name, "status": self.status()})
 
     def _failed(self, tool: str, e: OpenralError) -> ToolResult:
         error = error_answer(e, allow=self.noncommercial_hint)
@@ -210,9 +257,15 @@ class PlannerTools:
         )
 
     def detections(
-        self, min_confidence: float | None = None, label: str | None = None
+        self,
+        min_confidence: float | None = None,
+        label: str | None = None,
+        wait_s: float | None = None,
     ) -> ToolResult:
-        """``GetDetections``: the active skill's latest result, filtered."""
+        """``GetDetections``: the active skill's latest result, filtered (waiting up to
+        ``wait_s`` for a running skill's first one)."""
+        if wait_s:
+            self._first_result(wait_s)
         st = self.runner.status()
         latest = self.runner.latest() if st.state is SkillState.RUNNING else None
         if latest is None:
@@ -246,6 +299,18 @@ class PlannerTools:
                 "detections": dets,
             },
         )
+
+    def _first_result(self, timeout: float) -> None:
+        """Waits for the current activation's first result (a ``progress`` event) or its end."""
+        act = self.runner.current
+        if act is None or act.ended is not None or self.runner.latest() is not None:
+            return
+        deadline = time.monotonic() + timeout
+        seq = 0
+        while (e := act.next_event(seq, max(0.0, deadline - time.monotonic()))) is not None:
+            if e.kind is not EventKind.STARTED:
+                return
+            seq = e.seq
 
     def status(self) -> dict[str, Any]:
         """``GetSkillStatus`` / ``openral://status``: the runner's and the camera's state."""
