@@ -420,26 +420,16 @@ def _cpu_seconds_over(seconds: float) -> float:
     return time.process_time() - c0
 
 
-@pytest.mark.parametrize("engine", ["native", "python"])
-def test_after_eos_consumers_sleep_instead_of_spinning(video_file: Path, engine: str):
+def test_after_eos_consumers_sleep_instead_of_spinning(video_file: Path):
     """End of stream is a state: pull and latest wait out their timeouts, so the branch and the
     legs cost next to nothing once the file ends (before, every pull returned at once and each
-    consumer loop took a whole core), and the detector's thread (Rust or Python) notices that
-    no frame will come and ends, reporting camera_lost."""
+    consumer loop took a whole core), and the detector's thread (the one consumer loop) notices
+    that no frame will come and ends, reporting camera_lost."""
     from openral.detectors import DetectorRunner, OnnxCpuDetector, build_manifest_detector
     from openral.skills import SkillRegistry
 
     det = build_manifest_detector(SkillRegistry.default().get("nanodet-coco"))
     assert isinstance(det, OnnxCpuDetector)
-
-    class PythonEngine(OnnxCpuDetector):
-        """The real model, run on the runner's Python-thread path (its own detect())."""
-
-        def detect(self, frame: Any) -> Any:
-            return super().detect(frame)
-
-    if engine == "python":
-        det = PythonEngine(det.manifest)
     with CameraBus(Source.file(video_file)) as bus:
         runner = DetectorRunner(bus, det, max_fps=30).start()
         wait_for(lambda: bus.state == "eos", timeout=20, what="end of stream")

@@ -90,11 +90,14 @@ def test_omdet_without_the_extra_is_a_typed_error(registry: SkillRegistry):
 
 
 def _convert(results: dict[str, Any], labels: list[str], w: int, h: int, thr: float) -> Any:
-    """OmDetTurboDetector's own conversion of transformers' post-processed results."""
+    """OmDetTurboDetector's own conversion of transformers' post-processed results, after the
+    one score filter the post-processing applies (its ``threshold=``: scores above it)."""
     from openral.detectors.omdet import metadata_from_results
 
+    keep = np.asarray(results["scores"], np.float64) > thr
+    kept = {k: np.asarray(v)[keep] for k, v in results.items()}
     return metadata_from_results(
-        results, labels, (w, h), thr, stamp_ns=5, sensor_id="cam0", model_id="omdet@1"
+        kept, labels, (w, h), stamp_ns=5, sensor_id="cam0", model_id="omdet@1"
     )
 
 
@@ -105,7 +108,7 @@ def test_conversion_of_recorded_outputs(registry: SkillRegistry):
     res, w, h = rec["results"], rec["frame_w"], rec["frame_h"]
     thr = 0.95
     meta = _convert(res, labels, w, h, thr)
-    want = sorted((s for s in res["scores"] if s >= thr), reverse=True)
+    want = sorted((s for s in res["scores"] if s > thr), reverse=True)
     assert [d.confidence for d in meta.detections] == pytest.approx(want)
     assert meta.model_id == "omdet@1" and meta.stamp_ns == 5 and meta.frame_id == "cam0"
     by_score = {round(s, 6): (c, b) for s, c, b in zip(*res.values(), strict=True)}
@@ -141,8 +144,17 @@ def test_conversion_clips_reorders_and_drops():
     ]
     np_res = {k: np.asarray(v) for k, v in res.items()}
     assert _convert(np_res, labels, 100, 80, 0.3) == meta
+    from openral.detectors.omdet import metadata_from_results
+
     with pytest.raises(DetectorError) as e:
-        _convert({"scores": [0.5], "labels": [], "boxes": []}, labels, 10, 10, 0.0)
+        metadata_from_results(
+            {"scores": [0.5], "labels": [], "boxes": []},
+            labels,
+            (10, 10),
+            stamp_ns=5,
+            sensor_id="cam0",
+            model_id="omdet@1",
+        )
     assert e.value.code == "bad_output"
 
 

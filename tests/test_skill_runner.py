@@ -251,20 +251,12 @@ def test_a_failed_detector_reports_itself_without_anyone_asking(
     assert bus.policy.stats().gaps == 0
 
 
-class _PythonLoop(OnnxCpuDetector):
-    """The real NanoDet on the runner's Python-thread path (its own detect())."""
-
-    def detect(self, frame):  # type: ignore[no-untyped-def]
-        return super().detect(frame)
-
-
-@pytest.mark.parametrize("engine", ["native", "python"])
 @pytest.mark.parametrize("end", ["end_of_stream", "stop"])
 def test_a_running_skill_whose_camera_ends_fails_with_camera_lost(
-    registry: SkillRegistry, end: str, engine: str
+    registry: SkillRegistry, end: str
 ):
     """The camera's stream ends (or the bus stops) under a running skill: its detector's thread
-    (the native runner's or the Python loop) notices, and the activation fails with code
+    (the one consumer loop) notices, and the activation fails with code
     camera_lost, reported to the listeners without anyone asking, instead of running on with no
     frames."""
     import numpy as np
@@ -281,10 +273,7 @@ def test_a_running_skill_whose_camera_ends_fails_with_camera_lost(
 
         pusher = threading.Thread(target=feed, daemon=True)
         pusher.start()
-        factory = _PythonLoop if engine == "python" else build_manifest_detector
-        with SkillRunner(
-            bus, registry, max_fps=10, idle_release_s=0, detector_factory=factory
-        ) as runner:
+        with SkillRunner(bus, registry, max_fps=10, idle_release_s=0) as runner:
             runner.add_listener(heard)
             act = runner.activate("nanodet-coco")
             wait_for(lambda: runner.status().runner.frames_processed >= 1, what="a result")

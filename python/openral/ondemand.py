@@ -3,7 +3,8 @@
 The ROS image topics (a branch while the topic has subscribers) and the dashboard's live video (a
 JPEG branch while a browser watches) are the same thing: one thread polls ``wanted()``, attaches
 the branch (built by ``spec()``, rate-limited and sized in the bus) when it turns true, hands
-every frame to ``deliver`` and detaches when it turns false. Nobody watching: no branch, no
+every frame to ``deliver`` through the bus's one consumer loop (:class:`openral.bus.Consumer`,
+run on this thread) and detaches when it turns false. Nobody watching: no branch, no
 conversion, no copy. A spec that changes while attached (a new rate or quality) replaces the
 branch. A ``wanted()`` or ``spec()`` that raises is a fault, not an answer: it is counted in
 :attr:`OnDemandBranch.errors`, kept in :attr:`OnDemandBranch.last_error` and logged (the branch
@@ -32,7 +33,7 @@ import threading
 import time
 from collections.abc import Callable
 
-from openral.bus import Branch, BranchSpec, CameraBus, Frame
+from openral.bus import Branch, BranchSpec, CameraBus, Consumer, CudaFrame, Frame
 from openral.errors import OpenralError
 from openral.lifecycle import join_thread
 
@@ -40,7 +41,8 @@ __all__ = ["OnDemandBranch"]
 
 log = logging.getLogger("openral.ondemand")
 
-#: How often ``wanted()`` is asked while nothing is attached (and the pull timeout otherwise).
+#: How often ``wanted()`` is asked while nothing is attached (while a branch is, it is asked
+#: before every pull of the consumer loop).
 POLL_S = 0.1
 #: How long after a refused attach (or a ``wanted()`` that raised) before trying again.
 RETRY_S = 1.0
@@ -143,11 +145,11 @@ class OnDemandBranch:
             self._branch = branch
             self._changed.notify_all()
 
-    def _fault(self, what: str, e: BaseException) -> None:
+    def _fault(self, what: str, e: BaseException | str) -> None:
         """Counts an error; logs it unless it repeats the last one (a poll that fails every
         time costs one log line, not ten a second)."""
         self.errors += 1
-        text = f"{what}: {type(e).__name__}: {e}"
+        text = f"{what}: {e if isinstance(e, str) else f'{type(e).__name__}: {e}'}"
         if text != self.last_error:
             log.warning("%s", text)
         self.last_error = text
@@ -168,55 +170,72 @@ class OnDemandBranch:
         self._wake.wait(seconds)
         self._wake.clear()
 
+    def _deliver_one(self, frame: Frame | CudaFrame) -> None:
+        self._deliver(frame)  # type: ignore[arg-type]  # the branch's spec says which
+        self.delivered += 1
+
     def _loop(self, stop: threading.Event) -> None:
-        branch: Branch | None = None
         spec = self._spec()
+        while not stop.is_set():
+            try:
+                wanted = self._wanted()
+                spec = self._spec()
+            except Exception as e:  # a fault of its owner (a ROS context gone under us...)
+                self._fault(f"{spec.name}: asking whether it is wanted", e)
+                self._idle(RETRY_S)
+                continue
+            if not wanted:
+                self._idle(self._poll_s)
+                continue
+            try:
+                branch = self.bus.attach(spec)
+            except OpenralError as e:
+                self._fault(f"cannot attach {spec.name}", e)
+                self._idle(RETRY_S)
+                continue
+            if not self._serve(stop, branch, spec):
+                self._idle(RETRY_S)
+
+    def _serve(self, stop: threading.Event, branch: Branch, spec: BranchSpec) -> bool:
+        """Runs the one consumer loop on ``branch`` (on this thread) while it is wanted as it
+        is, then detaches it; whether it ended without a fault."""
+        self.attaches += 1
+        self._set(branch)
+        log.info("%s: wanted; attached", spec.name)
+        consumer = Consumer(
+            branch, self._deliver_one, bus=self.bus, name=f"ondemand-{spec.name}", start=False
+        )
+        counted, faulted = 0, False
+
+        def keep() -> bool:
+            nonlocal counted, faulted
+            counted = self._count_delivery_errors(consumer, counted, spec)
+            if stop.is_set():
+                return False
+            try:
+                return self._wanted() and self._spec() == spec  # a new spec: a new branch
+            except Exception as e:
+                self._fault(f"{spec.name}: asking whether it is wanted", e)
+                faulted = True
+                return False
+
         try:
-            while not stop.is_set():
-                try:
-                    wanted = self._wanted()
-                    now = self._spec()
-                except Exception as e:  # a fault of its owner (a ROS context gone under us...)
-                    self._fault(f"{spec.name}: asking whether it is wanted", e)
-                    if branch is not None:
-                        self._detach(branch)
-                        branch = None
-                    self._idle(RETRY_S)
-                    continue
-                if branch is not None and now != spec:
-                    self._detach(branch)  # new settings: a new branch
-                    branch = None
-                spec = now
-                if wanted and branch is None:
-                    try:
-                        branch = self.bus.attach(spec)
-                    except OpenralError as e:
-                        self._fault(f"cannot attach {spec.name}", e)
-                        self._idle(RETRY_S)
-                        continue
-                    self.attaches += 1
-                    self._set(branch)
-                    log.info("%s: wanted; attached", spec.name)
-                elif not wanted and branch is not None:
-                    self._detach(branch)
-                    branch = None
-                if branch is None:
-                    self._idle(self._poll_s)
-                    continue
-                try:
-                    frame = branch.pull(timeout=self._poll_s)
-                except OpenralError as e:  # detached under us, or the branch failed
-                    self._fault(spec.name, e)
-                    self._detach(branch)
-                    branch = None
-                    continue
-                if frame is None:
-                    continue
-                try:
-                    self._deliver(frame)
-                    self.delivered += 1
-                except Exception as e:  # a bad frame, a gone publisher: count it, go on
-                    self._fault(f"{spec.name}: delivering a frame", e)
+            end = consumer.run(keep=keep)
         finally:
-            if branch is not None:
-                self._detach(branch)
+            self._count_delivery_errors(consumer, counted, spec)
+            self._detach(branch)
+        if end.reason != "stopped":  # detached under us, the camera lost, the branch failed
+            self._fault(spec.name, end.error or f"the branch was {end.reason}")
+            return end.reason == "detached"
+        return not faulted
+
+    def _count_delivery_errors(self, consumer: Consumer, counted: int, spec: BranchSpec) -> int:
+        """Adds the frames ``deliver`` raised on since ``counted`` to :attr:`errors` (the loop
+        logged the first); returns the new count."""
+        now = consumer.error_count
+        if now > counted:
+            self.errors += now - counted
+            if consumer.errors:
+                e = consumer.errors[-1]
+                self.last_error = f"{spec.name}: delivering a frame: {type(e).__name__}: {e}"
+        return now

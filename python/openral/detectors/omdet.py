@@ -222,30 +222,33 @@ def omdet_available(
     return True, f"OmDet-Turbo weights found in {folder}"
 
 
+#: How OmDet-Turbo's post-processed boxes become detections (beyond the frame's identity):
+#: tiny boxes dropped, and an index beyond the queries names nothing.
+_CONVERSION: dict[str, Any] = {"min_size": OMDET_MIN_BOX_PX, "drop_unknown": True}
+
+
 def metadata_from_results(
     results: Mapping[str, Any],
     labels: Sequence[str],
     frame_size: tuple[int, int],
-    score_threshold: float,
     *,
     stamp_ns: int,
     sensor_id: str,
     model_id: str,
 ) -> ObjectsMetadata:
     """One image's post-processed transformers results as :class:`ObjectsMetadata`: what
-    :meth:`OmDetTurboDetector.detect` returns (thresholded, clipped to ``frame_size``
-    ``(width, height)``, boxes under :data:`OMDET_MIN_BOX_PX` and indices beyond the queries
-    dropped)."""
+    :meth:`OmDetTurboDetector.detect` returns (clipped to ``frame_size`` ``(width, height)``,
+    boxes under :data:`OMDET_MIN_BOX_PX` and indices beyond the queries dropped). The score
+    threshold is not applied again: the post-processing applied it where the scores were made
+    (its ``threshold=``)."""
     return metadata_from_boxes(
         boxes_from_results(results),
         labels,
         stamp_ns=stamp_ns,
         sensor_id=sensor_id,
         model_id=model_id,
-        score_threshold=score_threshold,
         frame_size=frame_size,
-        min_size=OMDET_MIN_BOX_PX,
-        drop_unknown=True,  # an index beyond the queries names nothing
+        **_CONVERSION,
     )
 
 
@@ -369,11 +372,7 @@ class OmDetTurboDetector(Detector):
             )
         # Thresholded once, by the post-processing above.
         return self.metadata(
-            boxes_from_results(results[0]),
-            frame,
-            frame_size=(w, h),
-            min_size=OMDET_MIN_BOX_PX,
-            drop_unknown=True,  # an index beyond the queries names nothing
+            boxes_from_results(results[0]), frame, frame_size=(w, h), **_CONVERSION
         )
 
     def close(self) -> None:
