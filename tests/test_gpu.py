@@ -403,12 +403,12 @@ def test_device_decoder_equals_the_cpu_tier_decoder_on_recorded_outputs():
 
 
 @needs_torch
-def test_plain_torch_nms_keeps_what_torchvision_keeps() -> None:
-    """The NMS used where torchvision is missing keeps the same boxes in the same order as
-    ``torchvision.ops.batched_nms``, on crowded boxes of several classes."""
+def test_the_shared_nms_keeps_what_torchvision_keeps() -> None:
+    """The per-class NMS both tiers' decoders end with (the CPU decoder's, which the device
+    decoders hand their candidates to) keeps the same boxes in the same order as
+    ``torchvision.ops.batched_nms``, on crowded boxes of several classes; a degenerate box
+    (zero area) is dropped before NMS, as every decoder drops empty boxes."""
     import torch
-
-    from openral.detectors.gpu import greedy_nms_torch
 
     tv = pytest.importorskip("torchvision.ops", reason="the reference is torchvision's NMS")
     g = torch.Generator().manual_seed(7)
@@ -420,9 +420,14 @@ def test_plain_torch_nms_keeps_what_torchvision_keeps() -> None:
             boxes[0, 2:] = boxes[0, :2]  # a degenerate box (zero area) too
         scores = torch.rand(n, generator=g)
         classes = torch.randint(0, 4, (n,), generator=g)
-        want = tv.batched_nms(boxes, scores, classes, thr)
-        got = greedy_nms_torch(boxes, scores, classes, thr)
-        assert got.dtype == torch.long and got.tolist() == want.tolist(), (n, thr)
+        want = [i for i in tv.batched_nms(boxes, scores, classes, thr).tolist() if i != 0]
+        rows = torch.cat([classes[:, None].float(), scores[:, None], boxes], 1).numpy()
+        # Shifted into a frame that holds every box whole: nothing is clipped.
+        got = _native.finish_candidates(rows, -1.0, 1000, 1000, (1.0, 1.0, -100.0, -100.0), thr)
+        assert [(d[0], d[1]) for d in got] == [(int(classes[i]), float(scores[i])) for i in want], (
+            n,
+            thr,
+        )
         assert n < 400 or 0 < len(got) < n  # the crowded cases suppress some, not all
 
 

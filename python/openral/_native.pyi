@@ -418,6 +418,24 @@ def decode_nanodet(
     score_threshold: float | None = None,
     nms_iou: float | None = None,
 ) -> list[_Detection]: ...
+def nanodet_levels(
+    shapes: list[list[int]],
+    input_w: int,
+    input_h: int,
+    num_classes: int | None = None,
+    reg_max: int | None = None,
+    strides: list[int] | None = None,
+    score_threshold: float | None = None,
+    nms_iou: float | None = None,
+) -> tuple[list[tuple[int, int, int, int, int]], int, float, float]: ...
+def finish_candidates(
+    candidates: npt.NDArray[np.float32],
+    score_threshold: float,
+    frame_w: int,
+    frame_h: int,
+    transform: tuple[float, float, float, float] | None = None,
+    nms_iou: float | None = None,
+) -> list[_Detection]: ...
 def decode_rtdetr(
     labels: npt.NDArray[np.int64],
     boxes: npt.NDArray[np.float32],

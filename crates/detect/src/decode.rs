@@ -88,6 +88,35 @@ pub fn nms_per_class(mut dets: Vec<Detection>, iou_threshold: f32) -> Vec<Detect
     kept
 }
 
+/// The step every decoder ends with, on candidates in model pixels (`(class, score, x1, y1,
+/// x2, y2)`; a device engine's decoder hands its candidates here too): a candidate is kept
+/// when `score > score_threshold` and its class is not negative, mapped to the frame through
+/// `transform`, clipped to `frame` (w, h) and dropped when empty; then per-class NMS with
+/// `nms_iou` ([`nms_per_class`]) or, without, sorted by score (stable).
+pub fn finish_candidates(
+    candidates: impl IntoIterator<Item = (i64, f32, [f32; 4])>,
+    score_threshold: f32,
+    transform: &Transform,
+    frame: (usize, usize),
+    nms_iou: Option<f32>,
+) -> Vec<Detection> {
+    let mut dets: Vec<Detection> = candidates
+        .into_iter()
+        .filter(|&(_, score, _)| score > score_threshold)
+        .filter_map(|(class, score, b)| {
+            let class_id = u32::try_from(class).ok()?;
+            to_frame(class_id, score, b, transform, frame)
+        })
+        .collect();
+    match nms_iou {
+        Some(iou) => nms_per_class(dets, iou),
+        None => {
+            sort_by_score(&mut dets);
+            dets
+        }
+    }
+}
+
 /// Shape parameters and thresholds of a NanoDet head.
 #[derive(Clone, Debug, PartialEq)]
 pub struct NanoDetParams {
@@ -150,23 +179,41 @@ impl NanoDetParams {
 pub type NanoDetLevels<'a> = (Vec<&'a [f32]>, Vec<&'a [f32]>);
 
 /// Sorts a NanoDet model's outputs into per-stride scores and boxes by SHAPE (output names and
-/// order carry no meaning): `[1, n, num_classes]` is a score output and
-/// `[1, n, 4 * (reg_max + 1)]` a box output of the stride whose grid has `n` points. Outputs
-/// of any other shape are ignored.
+/// order carry no meaning): see [`match_nanodet_shapes`].
 ///
 /// # Errors
-/// [`Error::ModelMismatch`] when a stride lacks its score or box output (or has two), naming
-/// the shapes expected and found.
+/// [`Error::ModelMismatch`] as [`match_nanodet_shapes`].
 pub fn match_nanodet_outputs<'a>(
     outputs: &[(&[i64], &'a [f32])],
     params: &NanoDetParams,
 ) -> Result<NanoDetLevels<'a>> {
+    let shapes: Vec<&[i64]> = outputs.iter().map(|&(s, _)| s).collect();
+    let levels = match_nanodet_shapes(&shapes, params)?;
+    Ok(levels
+        .iter()
+        .map(|&(sc, bx)| (outputs[sc].1, outputs[bx].1))
+        .unzip())
+}
+
+/// Which outputs of a NanoDet model are each stride's scores and boxes, as `(score index, box
+/// index)` in stride order, told by SHAPE alone: `[1, n, num_classes]` is a score output and
+/// `[1, n, 4 * (reg_max + 1)]` a box output of the stride whose grid has `n` points. Outputs
+/// of any other shape are ignored. One rule for every engine (a device engine's decoder asks
+/// it with its tensors' shapes).
+///
+/// # Errors
+/// [`Error::ModelMismatch`] when a stride lacks its score or box output (or has two), naming
+/// the shapes expected and found.
+pub fn match_nanodet_shapes(
+    shapes: &[&[i64]],
+    params: &NanoDetParams,
+) -> Result<Vec<(usize, usize)>> {
     let points = params.points();
     let box_cols = params.box_columns();
-    let mut scores: Vec<Option<&[f32]>> = vec![None; points.len()];
-    let mut boxes: Vec<Option<&[f32]>> = vec![None; points.len()];
+    let mut scores: Vec<Option<usize>> = vec![None; points.len()];
+    let mut boxes: Vec<Option<usize>> = vec![None; points.len()];
     let mut duplicate = false;
-    for &(shape, data) in outputs {
+    for (i, &shape) in shapes.iter().enumerate() {
         let [1, n, cols] = *shape else {
             continue;
         };
@@ -180,18 +227,15 @@ pub fn match_nanodet_outputs<'a>(
         } else {
             continue;
         };
-        duplicate |= slot.replace(data).is_some();
+        duplicate |= slot.replace(i).is_some();
     }
     let scores: Option<Vec<_>> = scores.into_iter().collect();
     let boxes: Option<Vec<_>> = boxes.into_iter().collect();
     match (scores, boxes, duplicate) {
-        (Some(s), Some(b), false) => Ok((s, b)),
+        (Some(s), Some(b), false) => Ok(s.into_iter().zip(b).collect()),
         _ => Err(Error::ModelMismatch {
             expected: nanodet_expected(params),
-            found: format!(
-                "outputs of shapes {:?}",
-                outputs.iter().map(|(s, _)| s).collect::<Vec<_>>()
-            ),
+            found: format!("outputs of shapes {shapes:?}"),
         }),
     }
 }
@@ -287,12 +331,16 @@ pub fn decode_nanodet(
                 dist[side] = dfl_expectation(logits, &mut probs) * stride as f32;
             }
             let model_box = [cx - dist[0], cy - dist[1], cx + dist[2], cy + dist[3]];
-            if let Some(d) = to_frame(best as u32, best_score, model_box, transform, frame) {
-                candidates.push(d);
-            }
+            candidates.push((best as i64, best_score, model_box));
         }
     }
-    Ok(nms_per_class(candidates, params.nms_iou))
+    Ok(finish_candidates(
+        candidates,
+        params.score_threshold,
+        transform,
+        frame,
+        Some(params.nms_iou),
+    ))
 }
 
 /// Softmax over `logits` (numerically stable), then the expectation of the bin index.
@@ -337,16 +385,16 @@ pub fn decode_rtdetr(
             ),
         });
     }
-    let mut dets: Vec<Detection> = labels
+    let candidates = labels
         .iter()
         .zip(scores)
         .zip(boxes.chunks_exact(4))
-        .filter(|((_, &s), _)| s > score_threshold)
-        .filter_map(|((&label, &s), b)| {
-            let class_id = u32::try_from(label).ok()?;
-            to_frame(class_id, s, [b[0], b[1], b[2], b[3]], transform, frame)
-        })
-        .collect();
-    sort_by_score(&mut dets);
-    Ok(dets)
+        .map(|((&label, &s), b)| (label, s, [b[0], b[1], b[2], b[3]]));
+    Ok(finish_candidates(
+        candidates,
+        score_threshold,
+        transform,
+        frame,
+        None,
+    ))
 }

@@ -88,7 +88,8 @@ pub mod runtime;
 pub mod session;
 
 pub use decode::{
-    decode_nanodet, decode_rtdetr, match_nanodet_outputs, nms_per_class, Detection, NanoDetParams,
+    decode_nanodet, decode_rtdetr, finish_candidates, match_nanodet_outputs, match_nanodet_shapes,
+    nms_per_class, Detection, NanoDetParams,
 };
 pub use error::{Error, Result};
 pub use preprocess::{

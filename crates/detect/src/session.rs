@@ -269,9 +269,15 @@ impl OnnxDetector {
         let threads = config.intra_threads;
         let built = catch_unwind(AssertUnwindSafe(
             || -> std::result::Result<Session, String> {
+                // No spinning: ONNX Runtime's pool otherwise busy-waits on every core after each
+                // run, starving the camera's and the policy's threads on a small robot computer.
                 let mut builder = Session::builder()
                     .map_err(ort_err)?
                     .with_optimization_level(GraphOptimizationLevel::Level3)
+                    .map_err(ort_err)?
+                    .with_intra_op_spinning(false)
+                    .map_err(ort_err)?
+                    .with_inter_op_spinning(false)
                     .map_err(ort_err)?;
                 if let Some(n) = threads {
                     builder = builder.with_intra_threads(n).map_err(ort_err)?;

@@ -338,3 +338,50 @@ fn outputs_are_matched_by_shape_not_order() {
         Err(Error::ModelMismatch { .. })
     ));
 }
+
+#[test]
+fn the_shapes_alone_say_which_output_is_which() {
+    let p = tiny_params();
+    let n: Vec<i64> = p.points().iter().map(|&n| n as i64).collect();
+    let shapes: Vec<&[i64]> = vec![
+        &[1, 1, 44],
+        &[1, 16, 3],
+        &[1, 7],
+        &[1, 4, 44],
+        &[1, 4, 3],
+        &[1, 16, 44],
+        &[1, 1, 3],
+    ];
+    assert_eq!(n, vec![16, 4, 1]);
+    let levels = detect::match_nanodet_shapes(&shapes, &p).unwrap();
+    assert_eq!(levels, vec![(1, 5), (4, 3), (6, 0)]);
+    assert!(matches!(
+        detect::match_nanodet_shapes(&shapes[..3], &p),
+        Err(Error::ModelMismatch { .. })
+    ));
+}
+
+#[test]
+fn finishing_candidates_is_the_decoders_last_step() {
+    let t = Transform {
+        scale_x: 2.0,
+        scale_y: 2.0,
+        pad_x: 0.0,
+        pad_y: 0.0,
+    };
+    let cands = vec![
+        (0, 0.9, [0.0, 0.0, 10.0, 10.0]),
+        (0, 0.8, [1.0, 1.0, 10.0, 10.0]), // overlaps the first: suppressed with NMS
+        (1, 0.5, [0.0, 0.0, 10.0, 10.0]), // another class: kept
+        (-1, 0.99, [0.0, 0.0, 4.0, 4.0]), // a negative class: dropped
+        (2, 0.3, [0.0, 0.0, 4.0, 4.0]),   // at the threshold: dropped (strict)
+        (2, 0.7, [30.0, 30.0, 40.0, 40.0]), // outside the 10x10 frame once mapped: empty
+    ];
+    let with = detect::finish_candidates(cands.clone(), 0.3, &t, (10, 10), Some(0.5));
+    let got: Vec<(u32, f32)> = with.iter().map(|d| (d.class_id, d.score)).collect();
+    assert_eq!(got, vec![(0, 0.9), (1, 0.5)]);
+    assert_close(with[0].x2, 5.0, 1e-6, "mapped to the frame");
+    let without = detect::finish_candidates(cands, 0.3, &t, (10, 10), None);
+    let got: Vec<(u32, f32)> = without.iter().map(|d| (d.class_id, d.score)).collect();
+    assert_eq!(got, vec![(0, 0.9), (0, 0.8), (1, 0.5)]);
+}

@@ -10,7 +10,7 @@
 //! frame array from another thread during the call.
 
 use std::path::PathBuf;
-use std::sync::{Arc, Mutex};
+use std::sync::Mutex;
 
 use ::detect as det;
 use numpy::{
@@ -342,6 +342,118 @@ fn preprocess<'py>(
     })
 }
 
+/// A NanoDet head as the Python signatures give it: what is not given is
+/// `detect::NanoDetParams::coco_416`'s.
+struct NanoDetArgs {
+    input_w: usize,
+    input_h: usize,
+    num_classes: Option<usize>,
+    reg_max: Option<usize>,
+    strides: Option<Vec<usize>>,
+    score_threshold: Option<f32>,
+    nms_iou: Option<f32>,
+}
+
+impl NanoDetArgs {
+    fn params(self) -> det::NanoDetParams {
+        let d = det::NanoDetParams::coco_416();
+        det::NanoDetParams {
+            input_width: self.input_w,
+            input_height: self.input_h,
+            strides: self.strides.unwrap_or(d.strides),
+            num_classes: self.num_classes.unwrap_or(d.num_classes),
+            reg_max: self.reg_max.unwrap_or(d.reg_max),
+            score_threshold: self.score_threshold.unwrap_or(d.score_threshold),
+            nms_iou: self.nms_iou.unwrap_or(d.nms_iou),
+        }
+    }
+}
+
+/// A NanoDet head's levels for a device decoder, told by the shapes of the model's outputs
+/// (any order) as the CPU decoder tells them: `(levels, reg_max, score_threshold, nms_iou)`,
+/// `levels` being `[(stride, cols, rows, score_index, box_index), ...]` in stride order; what
+/// is not given is `detect::NanoDetParams::coco_416`'s.
+#[pyfunction]
+#[pyo3(signature = (shapes, input_w, input_h, num_classes=None, reg_max=None, strides=None, score_threshold=None, nms_iou=None))]
+#[allow(clippy::too_many_arguments)] // mirrors the Python signature
+#[allow(clippy::type_complexity)] // a plain tuple is what Python reads
+fn nanodet_levels(
+    shapes: Vec<Vec<i64>>,
+    input_w: usize,
+    input_h: usize,
+    num_classes: Option<usize>,
+    reg_max: Option<usize>,
+    strides: Option<Vec<usize>>,
+    score_threshold: Option<f32>,
+    nms_iou: Option<f32>,
+) -> PyResult<(Vec<(usize, usize, usize, usize, usize)>, usize, f32, f32)> {
+    crate::errors::guard(|| {
+        let params = NanoDetArgs {
+            input_w,
+            input_h,
+            num_classes,
+            reg_max,
+            strides,
+            score_threshold,
+            nms_iou,
+        }
+        .params();
+        let refs: Vec<&[i64]> = shapes.iter().map(Vec::as_slice).collect();
+        let matched = det::match_nanodet_shapes(&refs, &params).map_err(to_py)?;
+        let levels = params
+            .strides
+            .iter()
+            .zip(matched)
+            .map(|(&s, (sc, bx))| {
+                let (cols, rows) = params.grid(s);
+                (s, cols, rows, sc, bx)
+            })
+            .collect();
+        Ok((
+            levels,
+            params.reg_max,
+            params.score_threshold,
+            params.nms_iou,
+        ))
+    })
+}
+
+/// Candidates in model pixels (float32 `[n, 6]`: class, score, x1, y1, x2, y2; a device
+/// decoder's, copied to the host) → detections in frame pixels, the step every decoder ends
+/// with (`detect::finish_candidates`): score above `score_threshold`, class not negative,
+/// mapped through `transform` (default identity), clipped, empty boxes dropped, per-class NMS
+/// with `nms_iou` or, without, sorted by score.
+#[pyfunction]
+#[pyo3(signature = (candidates, score_threshold, frame_w, frame_h, transform=None, nms_iou=None))]
+fn finish_candidates(
+    py: Python<'_>,
+    candidates: &Bound<'_, PyAny>,
+    score_threshold: f32,
+    frame_w: usize,
+    frame_h: usize,
+    transform: Option<(f32, f32, f32, f32)>,
+    nms_iou: Option<f32>,
+) -> PyResult<Vec<PyDetection>> {
+    crate::errors::guard(|| {
+        let arr = flat::<f32>("candidates", candidates)?;
+        let rows = slice_of("candidates", &arr)?;
+        if rows.len() % 6 != 0 {
+            return Err(bad_argument(format!(
+                "candidates must be [n, 6] (class, score, x1, y1, x2, y2), got {} values",
+                rows.len()
+            )));
+        }
+        let t = transform_from(transform);
+        let dets = py.detach(|| {
+            let cands = rows
+                .chunks_exact(6)
+                .map(|r| (r[0] as i64, r[1], [r[2], r[3], r[4], r[5]]));
+            det::finish_candidates(cands, score_threshold, &t, (frame_w, frame_h), nms_iou)
+        });
+        Ok(py_detections(&dets))
+    })
+}
+
 /// NanoDet outputs (float32 arrays, any order: matched by shape) → detections in frame pixels.
 /// Head parameters not given are `detect::NanoDetParams::coco_416`'s.
 #[pyfunction]
@@ -362,16 +474,16 @@ fn decode_nanodet(
     nms_iou: Option<f32>,
 ) -> PyResult<Vec<PyDetection>> {
     crate::errors::guard(|| {
-        let d = det::NanoDetParams::coco_416();
-        let params = det::NanoDetParams {
-            input_width: input_w,
-            input_height: input_h,
-            strides: strides.unwrap_or(d.strides),
-            num_classes: num_classes.unwrap_or(d.num_classes),
-            reg_max: reg_max.unwrap_or(d.reg_max),
-            score_threshold: score_threshold.unwrap_or(d.score_threshold),
-            nms_iou: nms_iou.unwrap_or(d.nms_iou),
-        };
+        let params = NanoDetArgs {
+            input_w,
+            input_h,
+            num_classes,
+            reg_max,
+            strides,
+            score_threshold,
+            nms_iou,
+        }
+        .params();
         let arrays = outputs
             .iter()
             .enumerate()
@@ -433,8 +545,9 @@ fn decode_rtdetr(
 /// An ONNX detector (NanoDet or RT-DETR deploy format) on ONNX Runtime's CPU provider.
 #[pyclass(frozen, name = "OnnxDetector", module = "openral._native")]
 pub struct OnnxDetector {
-    // One session must not run concurrently; the lock is taken with the GIL released.
-    pub(crate) inner: Arc<Mutex<det::OnnxDetector>>,
+    // The class is frozen (shared between Python threads) and a session runs with `&mut`:
+    // the lock serialises calls, taken with the GIL released.
+    inner: Mutex<det::OnnxDetector>,
     engine: &'static str,
     input_size: (usize, usize),
     model_path: String,
@@ -488,7 +601,7 @@ impl OnnxDetector {
                 .detach(|| det::OnnxDetector::load(&model_path, config))
                 .map_err(to_py)?;
             Ok(OnnxDetector {
-                inner: Arc::new(Mutex::new(inner)),
+                inner: Mutex::new(inner),
                 engine: engine.as_str(),
                 input_size,
                 model_path: model_path_str,
@@ -548,8 +661,7 @@ impl OnnxDetector {
         })
     }
 
-    /// The score a detection needs (0..1), from the next frame on; also on a detector a
-    /// `NativeRunner` is running.
+    /// The score a detection needs (0..1), from the next frame on.
     #[getter]
     fn score_threshold(&self) -> PyResult<f32> {
         crate::errors::guard(|| self.with(|d| Ok(d.config().score_threshold)))
@@ -598,6 +710,8 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(preprocess, m)?)?;
     m.add_class::<Preprocess>()?;
     m.add_function(wrap_pyfunction!(decode_nanodet, m)?)?;
+    m.add_function(wrap_pyfunction!(nanodet_levels, m)?)?;
+    m.add_function(wrap_pyfunction!(finish_candidates, m)?)?;
     m.add_function(wrap_pyfunction!(decode_rtdetr, m)?)?;
     m.add_class::<OnnxDetector>()?;
     Ok(())

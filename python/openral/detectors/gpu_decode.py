@@ -1,0 +1,137 @@
+"""The GPU tier's decoding: in torch only what must run on the device, the rest the CPU tier's.
+
+The CPU tier's decoders (``crates/detect``'s ``decode``) hold the rules; the GPU tier shares
+them through the binding and keeps on the device only the work over the whole model output:
+
+* NanoDet: which output is which stride's scores and boxes, and the head's parameters and
+  thresholds not given, are the CPU decoder's (``_native.nanodet_levels``: its match by shape and
+  its defaults). On the device: each anchor's best class, the strict score threshold, and the
+  DFL expectation of the candidates' boxes in model pixels. The candidates (tens of rows) are
+  copied to the host once, where the CPU decoder's last step (``_native.finish_candidates``)
+  maps them to the frame, clips them, drops empty boxes, runs per-class NMS and sorts them.
+* RT-DETR / D-FINE: the deploy outputs are already a few hundred rows; they are copied to the
+  host once and finished by the same step (no NMS), as the CPU decoder does.
+
+Both return ``(class, score, x1, y1, x2, y2)`` rows in frame pixels, highest score first, which
+:meth:`~openral.detectors.base.Detector.metadata` turns into the message as for every tier.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+from openral import _native
+from openral.detectors.base import RawDetection
+from openral.errors import DetectorError
+
+__all__ = ["decode_nanodet_torch", "decode_rtdetr_torch"]
+
+
+def decode_rtdetr_torch(
+    labels: Any,
+    boxes: Any,
+    scores: Any,
+    *,
+    score_threshold: float,
+    frame_size: tuple[int, int],
+    transform: tuple[float, float, float, float] | None = None,
+) -> list[RawDetection]:
+    """RT-DETR / D-FINE deploy outputs of one image (device tensors ``labels [1, Q]``, ``boxes
+    [1, Q, 4]`` xyxy in the pixels of the ``orig_target_sizes`` fed, ``scores [1, Q]``) →
+    detections in frame pixels, by the CPU tier's rules (strict threshold, negative labels
+    dropped, ``transform`` (scale x, scale y, pad x, pad y) to the frame when the sizes fed were
+    the model input's (letterbox; ``None`` = identity), clipped, empty boxes dropped, sorted by
+    score, stable). One copy of the ``Q x 6`` rows to the host.
+
+    Raises:
+        DetectorError: code ``model_mismatch`` when the three outputs disagree in length.
+    """
+    import torch
+
+    lab, box, sc = labels.reshape(-1), boxes.reshape(-1, 4), scores.reshape(-1)
+    if not (lab.shape[0] == sc.shape[0] == box.shape[0]):
+        raise DetectorError(
+            f"RT-DETR outputs disagree: {lab.shape[0]} labels, {sc.shape[0]} scores, "
+            f"{box.shape[0]} boxes",
+            code="model_mismatch",
+        )
+    rows = torch.cat([lab[:, None].float(), sc[:, None].float(), box.float()], 1)
+    fw, fh = frame_size
+    return _native.finish_candidates(rows.cpu().numpy(), score_threshold, fw, fh, transform, None)
+
+
+_ANCHORS: dict[tuple[Any, ...], Any] = {}
+
+
+def _nanodet_anchors(levels: Sequence[tuple[int, int, int, int, int]], device: Any) -> Any:
+    """The centre (x, y) and stride of every NanoDet anchor, all levels in stride order, as one
+    ``[n, 3]`` float tensor on ``device`` (made once per head and device). Point ``k`` of a
+    level sits at column ``k % cols``, row ``k // cols`` (the CPU decoder's layout)."""
+    import torch
+
+    key = (tuple((s, c, r) for s, c, r, _, _ in levels), str(device))
+    if key not in _ANCHORS:
+        rows = []
+        for stride, cols, grid_rows, _, _ in levels:
+            i = torch.arange(cols * grid_rows, device=device)
+            cx = ((i % cols).float() + 0.5) * stride
+            cy = (torch.div(i, cols, rounding_mode="floor").float() + 0.5) * stride
+            rows.append(torch.stack([cx, cy, torch.full_like(cx, float(stride))], 1))
+        _ANCHORS[key] = torch.cat(rows)
+    return _ANCHORS[key]
+
+
+def decode_nanodet_torch(
+    outputs: list[Any],
+    *,
+    input_size: tuple[int, int],
+    num_classes: int,
+    transform: tuple[float, float, float, float],
+    frame_size: tuple[int, int],
+    strides: Sequence[int] | None = None,
+    reg_max: int | None = None,
+    score_threshold: float | None = None,
+    nms_iou: float | None = None,
+) -> list[RawDetection]:
+    """NanoDet's outputs (device tensors ``[1, n, C]`` scores and ``[1, n, 4*(reg_max+1)]``
+    boxes per stride, any order) → detections in frame pixels, by the CPU tier's decoder:
+    its match of outputs to strides, its defaults for what is not given (strides, ``reg_max``,
+    thresholds: ``NanoDetParams::coco_416``), its last step on the candidates.
+
+    One pass over every level's anchors at once on the device: the candidates above the
+    threshold are found with one device-to-host wait, their boxes decoded together, and only
+    their rows are copied to the host.
+
+    Raises:
+        DetectorError: code ``model_mismatch`` when the outputs do not fit the head.
+    """
+    import torch
+
+    iw, ih = input_size
+    levels, reg_max, thr, iou = _native.nanodet_levels(
+        [[int(d) for d in t.shape] for t in outputs],
+        int(iw),
+        int(ih),
+        num_classes,
+        reg_max,
+        None if strides is None else [int(s) for s in strides],
+        score_threshold,
+        nms_iou,
+    )
+    bins = reg_max + 1
+    sc = torch.cat([outputs[s][0] for _, _, _, s, _ in levels]).float()
+    bx = torch.cat([outputs[b][0] for _, _, _, _, b in levels])
+    best, cls = sc.max(dim=1)
+    idx = torch.nonzero(best > thr).flatten()  # the one wait for the candidates
+    if idx.numel() == 0:
+        return []
+    a = _nanodet_anchors(levels, bx.device)[idx]
+    prob = torch.softmax(bx[idx].float().reshape(-1, 4, bins), dim=-1)
+    dist = (prob * torch.arange(bins, device=bx.device, dtype=prob.dtype)).sum(-1) * a[:, 2:3]
+    boxes = torch.stack(
+        [a[:, 0] - dist[:, 0], a[:, 1] - dist[:, 1], a[:, 0] + dist[:, 2], a[:, 1] + dist[:, 3]], 1
+    )
+    rows = torch.cat([cls[idx, None].float(), best[idx, None], boxes], 1)
+    fw, fh = frame_size
+    return _native.finish_candidates(rows.cpu().numpy(), thr, fw, fh, transform, iou)
