@@ -14,6 +14,10 @@ publisher's matched subscriptions, attaches its branch (rate-limited in the bus,
 ``image_size``) when the first one appears and detaches it when the last one leaves. No
 subscriber, no branch, no copy.
 
+Its parts: :mod:`openral.ros.config` (topics, QoS, :class:`RosBridgeConfig`, the stats type),
+:mod:`openral.ros.node` (the rclpy node, and the one-off query publisher); this module runs them
+(lifecycle, image topics, publishing, stats). Every name stays importable from here.
+
 The node lives in a private ``rclpy`` context (the process's default context stays the user's),
 initialised without signal handlers so that Ctrl-C reaches the program, which then calls
 :meth:`RosBridge.stop`: publishers are flushed (reliable data acknowledged) before the context
@@ -32,17 +36,11 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from openral_msgs.msg import ObjectsMetadata as RosObjects
-from rcl_interfaces.msg import (
-    FloatingPointRange,
-    IntegerRange,
-    ParameterDescriptor,
-    SetParametersResult,
-)
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.context import Context
 from rclpy.duration import Duration
 from rclpy.executors import (
@@ -51,25 +49,24 @@ from rclpy.executors import (
     MultiThreadedExecutor,
     SingleThreadedExecutor,
 )
-from rclpy.node import Node
-from rclpy.qos import (
-    DurabilityPolicy,
-    HistoryPolicy,
-    QoSProfile,
-    ReliabilityPolicy,
-)
 from rclpy.signals import SignalHandlerOptions
-from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import String
-from vision_msgs.msg import Detection2DArray
 
 from openral import rosmsg
-from openral.bus import DEFAULT_JPEG_QUALITY, Branch, BranchSpec
+from openral.bus import Branch, BranchSpec
 from openral.calibration import load_calibration
 from openral.errors import OpenralError
 from openral.lifecycle import Started, join_thread
 from openral.ondemand import OnDemandBranch
 from openral.ros import fastdds
+from openral.ros.config import (
+    OBJECTS_QOS,
+    QUERY_QOS,
+    QUERY_TOPIC,
+    RosBridgeConfig,
+    RosBridgeStats,
+    image_qos,
+)
 from openral.ros.convert import (
     camera_info_msg,
     detections_to_ros,
@@ -79,16 +76,9 @@ from openral.ros.convert import (
 )
 from openral.ros.diagnostics import Diagnostics
 from openral.ros.doors import SkillDoors
-from openral.rosmsg import (
-    CAMERA_INFO_TOPIC,
-    COMPRESSED_TOPIC,
-    DETECTIONS_TOPIC,
-    IMAGE_TOPIC,
-    OBJECTS_TOPIC,
-    ros_name,
-)
+from openral.ros.node import OpenralNode, publish_detector_query
+from openral.rosmsg import ros_name
 from openral.schemas import ObjectsMetadata
-from openral.skills.palette import DETECTOR_QUERY_TOPIC
 
 if TYPE_CHECKING:
     from openral.bus import CameraBus, Frame
@@ -109,15 +99,6 @@ __all__ = [
 
 log = logging.getLogger("openral.ros")
 
-QUERY_TOPIC = DETECTOR_QUERY_TOPIC.lstrip("/")
-"""The ``std_msgs/String`` topic that retargets the open-vocabulary detector."""
-
-_P_SENSOR = "The camera's id (the image topics' <sensor> part); set at start."
-_P_FPS = "Images per second at most on the image topics (0: none); takes effect at once."
-_P_JPEG = "JPEG quality (1..100) of image_raw/compressed; takes effect at once."
-_P_RELIABILITY = "QoS reliability of the image topics: best_effort or reliable; set at start."
-_P_DETECTIONS = "The vision_msgs/Detection2DArray topic ('' for none); set at start."
-
 DIAGNOSTICS_TOPIC = "/diagnostics"
 """Where ``diagnostic_msgs/DiagnosticArray`` goes (absolute: the ROS convention)."""
 
@@ -130,126 +111,6 @@ SHM_RESTRICT_PERIOD_S = 2.0
 IMAGE_STAMPS_KEPT = 100_000
 """How many published images' stamps :meth:`RosBridge.record_image_stamps` records at most
 (about 55 minutes at 30 Hz); then recording stops, with a warning."""
-
-OBJECTS_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST,
-    depth=10,
-    reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.VOLATILE,
-)
-"""Detections: every one matters, none is large."""
-QUERY_QOS = OBJECTS_QOS
-"""Queries: reliable, like ``ros2 topic pub``'s default, so default-QoS peers match."""
-
-
-def image_qos(reliability: Literal["best_effort", "reliable"] = "best_effort") -> QoSProfile:
-    """Images: the newest few; best effort (ROS's sensor-data QoS) unless asked otherwise."""
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST,
-        depth=2,
-        reliability=(
-            ReliabilityPolicy.BEST_EFFORT
-            if reliability == "best_effort"
-            else ReliabilityPolicy.RELIABLE
-        ),
-        durability=DurabilityPolicy.VOLATILE,
-    )
-
-
-@dataclass(frozen=True)
-class RosBridgeConfig:
-    """How the bridge appears on ROS 2.
-
-    Attributes:
-        node_name: The node's name.
-        namespace: The node's namespace (prefixes the relative topic names); ``""`` for none.
-        objects_topic: ``openral_msgs/ObjectsMetadata`` topic.
-        detections_topic: ``vision_msgs/Detection2DArray`` topic (the same results, header and
-            boxes); ``""`` publishes none.
-        image_topic: ``sensor_msgs/Image`` topic; ``{sensor_id}`` is replaced by the sensor.
-        camera_info_topic: ``sensor_msgs/CameraInfo`` topic, published with every image.
-        calibration: A ``camera_calibration`` YAML file (:mod:`openral.calibration`);
-            ``None``: an uncalibrated CameraInfo (zeros, ``distortion_model`` empty).
-        query_topic: ``std_msgs/String`` topic whose messages go to ``on_query``.
-        image_fps: Images published per second at most (each image branch's ``max_fps``);
-            ``None`` or ``0`` publishes none.
-        image_size: ``(width, height)`` the image branches scale to; ``None``: the source's.
-        jpeg_quality: Quality (1..100) of the compressed images.
-        compressed_topic: ``sensor_msgs/CompressedImage`` topic; ``{sensor_id}`` is replaced.
-        image_reliability: ``best_effort`` (sensor data) or ``reliable``.
-        frame_id: Header frame id of images and detections; ``None``: the sensor id (images) and
-            the message's own ``frame_id`` (detections).
-        domain_id: ROS domain; ``None`` follows ``ROS_DOMAIN_ID``.
-        fastdds_profile: ``True``: apply openral's shared-memory profile sized for the frames
-            (unless ``FASTDDS_DEFAULT_PROFILES_FILE`` is set); ``False``: Fast DDS defaults; a
-            path: that profile file.
-        flush_timeout_s: How long :meth:`RosBridge.stop` waits for reliable data to be
-            acknowledged.
-        shm_private: Make the Fast DDS shared-memory segments this process owns readable by
-            its user only (Fast DDS makes them world-readable; see :mod:`openral.ros.fastdds`).
-        clean_stale_shm: Remove this user's shared-memory segments that no live participant
-            holds (left by killed processes) before starting.
-        diagnostics: Publish ``/diagnostics`` once a second (:mod:`openral.ros.diagnostics`).
-        ros_args: ROS arguments for the node's context, as after ``--ros-args`` on a ROS
-            command line: remappings (``-r __ns:=/robot1``), parameters (``-p image_fps:=2.0``),
-            ``--params-file``. The node's parameters (``image_fps``, ``jpeg_quality``,
-            ``sensor_id``, ``image_reliability``, ``detections_topic``) carry descriptions;
-            ``image_fps`` and ``jpeg_quality`` may change while it runs.
-    """
-
-    node_name: str = "openral"
-    namespace: str = ""
-    objects_topic: str = OBJECTS_TOPIC
-    detections_topic: str = DETECTIONS_TOPIC
-    image_topic: str = IMAGE_TOPIC
-    camera_info_topic: str = CAMERA_INFO_TOPIC
-    calibration: str | Path | None = None
-    query_topic: str = QUERY_TOPIC
-    image_fps: float | None = 10.0
-    image_size: tuple[int, int] | None = None
-    jpeg_quality: int = DEFAULT_JPEG_QUALITY
-    compressed_topic: str = COMPRESSED_TOPIC
-    image_reliability: Literal["best_effort", "reliable"] = "best_effort"
-    frame_id: str | None = None
-    domain_id: int | None = None
-    fastdds_profile: bool | str | Path = True
-    flush_timeout_s: float = 2.0
-    shm_private: bool = True
-    clean_stale_shm: bool = True
-    diagnostics: bool = True
-    ros_args: tuple[str, ...] = ()
-
-
-@dataclass(frozen=True)
-class RosBridgeStats:
-    """What a bridge has done.
-
-    Attributes:
-        objects_published: ``ObjectsMetadata`` messages published.
-        objects_dropped: Results that arrived while the bridge was not running.
-        images_published: Images published.
-        images_throttled: Observability frames skipped to keep ``image_fps``.
-        image_errors: Frames that could not be converted or published.
-        queries_received: Messages received on the query topic.
-        query_errors: Of those, how many the callback raised on.
-        last_query: The last query text received.
-        objects_subscribers: Subscriptions matched to the objects topic now.
-        image_subscribers: Subscriptions matched to the image topic now.
-        lingering_threads: The bridge's threads (executor, image topics) that did not end
-            within :meth:`RosBridge.stop`'s wait (each was logged).
-    """
-
-    objects_published: int = 0
-    objects_dropped: int = 0
-    images_published: int = 0
-    images_throttled: int = 0
-    image_errors: int = 0
-    queries_received: int = 0
-    query_errors: int = 0
-    last_query: str | None = None
-    objects_subscribers: int = 0
-    image_subscribers: int = 0
-    lingering_threads: int = 0
 
 
 @dataclass
@@ -264,109 +125,6 @@ class _Counts:
     last_query: str | None = None
     image_stamps: list[int] = field(default_factory=list)
     lingering_threads: int = 0
-
-
-class OpenralNode(Node):  # type: ignore[misc,unused-ignore]  # Any where rclpy is absent
-    """The rclpy node: the objects and image publishers and the query subscription.
-
-    Args:
-        config: Names, rates, QoS choices.
-        sensor_id: The camera, for the image topic.
-        on_query: Called with each query's text on the executor thread.
-        context: The rclpy context it lives in.
-        images: Whether to create the image publisher.
-    """
-
-    def __init__(
-        self,
-        config: RosBridgeConfig,
-        *,
-        sensor_id: str,
-        on_query: Callable[[String], None],
-        context: Context,
-        images: bool,
-    ):
-        super().__init__(config.node_name, namespace=config.namespace or None, context=context)
-        # Parameters first: a -p override (--ros-args) decides the QoS the publishers get.
-        self.declare_parameter(
-            "sensor_id", sensor_id, ParameterDescriptor(description=_P_SENSOR, read_only=True)
-        )
-        self.declare_parameter(
-            "image_fps",
-            float(config.image_fps or 0.0),
-            ParameterDescriptor(
-                description=_P_FPS,
-                floating_point_range=[FloatingPointRange(from_value=0.0, to_value=240.0)],
-            ),
-        )
-        self.declare_parameter(
-            "jpeg_quality",
-            int(config.jpeg_quality),
-            ParameterDescriptor(
-                description=_P_JPEG,
-                integer_range=[IntegerRange(from_value=1, to_value=100, step=1)],
-            ),
-        )
-        self.declare_parameter(
-            "image_reliability",
-            config.image_reliability,
-            ParameterDescriptor(description=_P_RELIABILITY, read_only=True),
-        )
-        self.declare_parameter(
-            "detections_topic",
-            config.detections_topic,
-            ParameterDescriptor(description=_P_DETECTIONS, read_only=True),
-        )
-        reliability = self.get_parameter("image_reliability").value
-        if reliability not in ("best_effort", "reliable"):
-            raise OpenralError(
-                f"parameter image_reliability {reliability!r}: best_effort or reliable",
-                code="bad_argument",
-            )
-        config = replace(
-            config,
-            image_reliability=reliability,
-            detections_topic=str(self.get_parameter("detections_topic").value),
-        )
-        self.objects_pub = self.create_publisher(RosObjects, config.objects_topic, OBJECTS_QOS)
-        self.detections_pub = (
-            self.create_publisher(Detection2DArray, config.detections_topic, OBJECTS_QOS)
-            if config.detections_topic
-            else None
-        )
-
-        def camera_pub(msg_type: Any, topic: str) -> Any:
-            # The camera's image topics: named per sensor, the images' QoS; none without images.
-            if not images:
-                return None
-            name = topic.format(sensor_id=ros_name(sensor_id))
-            return self.create_publisher(msg_type, name, image_qos(config.image_reliability))
-
-        self.image_pub = camera_pub(Image, config.image_topic)
-        self.compressed_pub = camera_pub(CompressedImage, config.compressed_topic)
-        self.camera_info_pub = camera_pub(CameraInfo, config.camera_info_topic)
-        self.query_sub = self.create_subscription(String, config.query_topic, on_query, QUERY_QOS)
-        self._query_topic = config.query_topic
-        self._query_pub: Any = None
-
-    @property
-    def query_pub(self) -> Any:
-        """A publisher on the query topic (made on first use)."""
-        if self._query_pub is None:
-            self._query_pub = self.create_publisher(String, self._query_topic, QUERY_QOS)
-        return self._query_pub
-
-    def publishers_to_flush(self) -> list[Any]:
-        """Every publisher this node made."""
-        pubs = (
-            self.objects_pub,
-            self.detections_pub,
-            self.image_pub,
-            self.compressed_pub,
-            self.camera_info_pub,
-            self._query_pub,
-        )
-        return [p for p in pubs if p is not None]
 
 
 class RosBridge(Started):
@@ -823,42 +581,3 @@ def start_ros(
             log.warning("ROS: a skill is already running; its results reach ROS from the next one")
         runner.sinks.append(bridge)
     return bridge
-
-
-def publish_detector_query(
-    text: str,
-    *,
-    topic: str = DETECTOR_QUERY_TOPIC,
-    domain_id: int | None = None,
-    wait_for_subscribers: float = 5.0,
-    min_subscribers: int = 1,
-) -> int:
-    """Publishes one query on the detector query topic from a short-lived node of its own.
-
-    This is the ``SetDetectorQuery`` path for a reasoner living in another process than the
-    perception bus. It waits up to ``wait_for_subscribers`` s for ``min_subscribers`` to match
-    (a message published before discovery would reach nobody), publishes, and waits for the
-    reliable delivery to be acknowledged.
-
-    Returns:
-        How many subscriptions were matched when it published (``0``: nobody heard it).
-    """
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
-    try:
-        node = Node("openral_query", context=ctx)
-        try:
-            pub = node.create_publisher(String, topic, QUERY_QOS)
-            deadline = time.monotonic() + wait_for_subscribers
-            while pub.get_subscription_count() < min_subscribers and time.monotonic() < deadline:
-                time.sleep(0.01)
-            matched = int(pub.get_subscription_count())
-            pub.publish(String(data=text))
-            pub.wait_for_all_acked(Duration(nanoseconds=int(max(0.5, wait_for_subscribers) * 1e9)))
-            if matched == 0:
-                log.warning("detector query %r: no subscriber on %s", text, topic)
-            return matched
-        finally:
-            node.destroy_node()
-    finally:
-        ctx.try_shutdown()
