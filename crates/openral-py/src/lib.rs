@@ -3,6 +3,7 @@
 
 mod bus;
 mod convert;
+mod decode;
 mod detect;
 mod errors;
 mod frame;
@@ -46,6 +47,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
         m.add_function(wrap_pyfunction!(errors::_core_error_samples, m)?)?;
     }
     detect::register(m)?;
+    decode::register(m)?;
     gpu::register(m)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())

@@ -131,8 +131,7 @@ def ort_device_session(
     CUDA provider (a ``DetectorError``, code ``engine_unavailable``, with its words). Matrix
     products and convolutions run in full fp32 (no TF32), so the GPU tier's numbers stay the
     CPU tier's. Refused (``DetectorError``, code ``engine_unavailable``) when ``providers``
-    names no GPU provider first, or where ONNX Runtime puts the session on another provider
-    than asked for."""
+    names no GPU provider first, or ONNX Runtime puts the session on another one."""
     import onnxruntime as ort
 
     if not providers or providers[0] not in GPU_PROVIDERS:
