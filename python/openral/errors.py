@@ -37,9 +37,11 @@ __all__ = [
     "GpuError",
     "ManifestError",
     "ManifestProblem",
+    "ObservationIncomplete",
     "OpenralError",
     "RecordingError",
     "RequestRefused",
+    "RobotConfigError",
     "RosUnavailable",
     "SidecarError",
     "SkillError",
@@ -210,10 +212,49 @@ class ManifestProblem:
     loc: str
     code: str
     message: str
+    #: The line of the file it is on (1-based), where the loader knows it.
+    line: int | None = None
 
     def __str__(self) -> str:
         where = self.loc or "<file>"
+        if self.line is not None:
+            where = f"{where} (line {self.line})"
         return f"{where}: {self.message} [{self.code}]"
+
+
+class RobotConfigError(OpenralError, ValueError):
+    """A robot file (its cameras) could not be read or failed validation.
+
+    The message names the file; :attr:`errors` lists every problem found, each with its key
+    path, its line and its own code, as :class:`ManifestError` does for a manifest.
+    """
+
+    code = "invalid_robot_file"
+
+    def __init__(self, path: str, errors: list[ManifestProblem]) -> None:
+        self.path = path
+        self.errors = list(errors)
+        lines = "\n".join(f"  - {e}" for e in self.errors)
+        missing = bool(self.errors) and all(e.code == "file_not_found" for e in self.errors)
+        super().__init__(
+            f"invalid robot file {path}: {len(self.errors)} problem(s)\n{lines}",
+            code="file_not_found" if missing else None,
+        )
+
+
+class ObservationIncomplete(BusError):
+    """An observation with ``on_missing="fail"`` lacked a camera after its timeout.
+
+    Attributes:
+        missing: Camera → why it is left out.
+    """
+
+    code = "observation_incomplete"
+
+    def __init__(self, missing: dict[str, str]) -> None:
+        self.missing = dict(missing)
+        why = "; ".join(f"{k}: {v}" for k, v in self.missing.items())
+        super().__init__(f"observation incomplete: {why}")
 
 
 class ManifestError(OpenralError, ValueError):
@@ -632,6 +673,21 @@ _ROWS: tuple[tuple[str, str, Exit, str, str], ...] = (
         "use memory system, or a host with an NVIDIA driver and GStreamer's CUDA elements",
     ),
     ("gstreamer", "bus", _E.FAILED, "A GStreamer call failed.", "read the message"),
+    # -- a robot's cameras (openral.robot, openral.observe) ----------------------------------
+    (
+        "invalid_robot_file",
+        "robot",
+        _E.CONFIG,
+        "A robot file failed to load; its errors list each problem with its key and line.",
+        "fix the keys named (openral doctor --config FILE checks the file and each camera)",
+    ),
+    (
+        "observation_incomplete",
+        "robot",
+        _E.TEMPORARY,
+        "An observation asked to fail when a camera is missing found one missing or stale.",
+        "look at the cameras named (Robot.status()); or observe with on_missing='omit'",
+    ),
     # -- GPU (nvmm::Error) ------------------------------------------------------------------
     ("gpu_error", "gpu", _E.FAILED, "A GPU operation failed.", "read the message"),
     (

@@ -7,6 +7,7 @@ mod detect;
 mod errors;
 mod frame;
 mod gpu;
+mod observe;
 mod runner;
 mod spec;
 
@@ -49,6 +50,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     detect::register(m)?;
     gpu::register(m)?;
     runner::register(m)?;
+    observe::register(m)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }

@@ -166,6 +166,11 @@ impl Branch {
         &self.inner.spec
     }
 
+    /// The sensor id its frames carry (its bus's).
+    pub fn sensor_id(&self) -> Arc<str> {
+        self.inner.sensor_id.clone()
+    }
+
     /// Whether `other` is a handle of this same attachment (not merely of the same name).
     pub fn same(&self, other: &Branch) -> bool {
         Arc::ptr_eq(&self.inner, &other.inner)
@@ -251,7 +256,7 @@ impl Branch {
         Ok(())
     }
 
-    fn delivered(&self, age_us: u64) {
+    pub(crate) fn delivered(&self, age_us: u64) {
         self.inner.counters.delivered.fetch_add(1, Ordering::AcqRel);
         self.inner
             .counters

@@ -45,6 +45,7 @@
 //! | `images` | still images: decoding them once, pushing them at a rate |
 //! | [`replay`] | MCAP recordings played as a source |
 //! | [`cuda`], `format`, `frame`, [`meta`], `stats`, `video`, `missing`, `error` | CUDA frames, pixel formats, frames, buffer metas, counters, the MP4 writer, missing plugins, [`Error`] |
+//! | `observe` | [`Observer`]: each camera's recent frames in a [`FrameRing`] (samples shared, not copied) and observations across cameras matched by capture time ([`match_times`]) |
 //! | `element` | the one element factory (`make`, [`Error::MissingElement`]) and `PadProbe`, a probe id kept beside its pad |
 //! | [`sync`] | the poison-tolerant [`sync::lock`] every lock of the crate goes through |
 //!
@@ -99,6 +100,7 @@ mod images;
 mod leg;
 pub mod meta;
 mod missing;
+mod observe;
 mod pinned;
 mod pipeline;
 mod rate;
@@ -127,6 +129,10 @@ pub use format::{
 pub use frame::Frame;
 pub use leg::Leg;
 pub use missing::MissingPlugin;
+pub use observe::{
+    match_times, Absence, FrameRing, Observation, ObserveOptions, Observer, Recent,
+    DEFAULT_RING_DEPTH,
+};
 pub use openral_base::percentile;
 pub use pinned::pinned_blocks;
 pub use pipeline::{

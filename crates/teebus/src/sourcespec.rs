@@ -130,7 +130,7 @@ impl SourceSpec {
     }
 
     /// A command-line source: `default` (or empty: the photos in `photos`), `test[:WxH@FPS]`,
-    /// `v4l2:/dev/video0`, `images:DIR[@FPS]`, a URI, an `.mcap` recording
+    /// `v4l2:/dev/video0` (or `/dev/videoN` itself), `images:DIR[@FPS]`, a URI, an `.mcap` recording
     /// (`FILE.mcap[#TOPIC]`), a folder of images, or a file.
     ///
     /// # Errors
@@ -158,6 +158,10 @@ impl SourceSpec {
         }
         if let Some(device) = text.strip_prefix("v4l2:") {
             return Ok(SourceSpec::v4l2(Some(device), None, None, None));
+        }
+        if text.starts_with("/dev/video") {
+            // A V4L2 device node named as a path is the device, not a file to decode.
+            return Ok(SourceSpec::v4l2(Some(text), None, None, None));
         }
         if let Some(rest) = text.strip_prefix("images:") {
             let (dir, fps) = rest.split_once('@').unwrap_or((rest, ""));
@@ -223,6 +227,10 @@ mod tests {
             assert!(m.contains(bad) && m.contains("WIDTHxHEIGHT"), "{m}");
         }
         assert_eq!(p("v4l2:/dev/video3").unwrap().kind(), "v4l2");
+        assert_eq!(
+            p("/dev/video2").unwrap(),
+            SourceSpec::v4l2(Some("/dev/video2"), None, None, None)
+        );
         assert_eq!(
             p("rtsp://cam/1").unwrap(),
             SourceSpec::uri("rtsp://cam/1", false, None)

@@ -21,7 +21,9 @@ aliases blow up into billions of values for validation to walk).
 
 from __future__ import annotations
 
+import dataclasses
 import os
+import re
 from collections.abc import Hashable, Mapping
 from pathlib import Path
 from typing import Any
@@ -37,11 +39,14 @@ from openral.schemas.manifest import MANIFEST_ADAPTER, MANIFEST_KINDS, AnyManife
 __all__ = [
     "MANIFEST_FILENAME",
     "MAX_YAML_NODES",
+    "YamlFileProblem",
     "load_manifest",
     "manifest_file",
     "manifest_json_schema",
     "parse_manifest",
     "problems_from_validation",
+    "read_yaml",
+    "with_lines",
 ]
 
 MANIFEST_FILENAME = "rskill.yaml"
@@ -234,44 +239,101 @@ def load_manifest(path: str | os.PathLike[str]) -> AnyManifest:
     file = manifest_file(path).absolute()
     where = str(file)
     try:
-        raw = read_regular_file(file, MAX_MANIFEST_BYTES, "the manifest")
+        data, node = read_yaml(file, MAX_MANIFEST_BYTES, "the manifest")
+    except YamlFileProblem as exc:
+        raise ManifestError(where, [exc.problem]) from None
+    try:
+        return parse_manifest(data, skill_dir=file.parent, source=where)
+    except ManifestError as exc:
+        raise ManifestError(where, with_lines(exc.errors, node)) from None
+
+
+class YamlFileProblem(Exception):
+    """A YAML file could not be read as a document: :attr:`problem` says why (its code is one
+    of ``file_not_found``, ``unreadable``, ``not_a_regular_file``, ``file_too_large``,
+    ``yaml_syntax``, ``yaml_too_complex``, ``duplicate_key``)."""
+
+    def __init__(self, problem: ManifestProblem):
+        super().__init__(str(problem))
+        self.problem = problem
+
+
+def read_yaml(file: Path, max_bytes: int, what: str) -> tuple[Any, yaml.Node | None]:
+    """A YAML file's document and its node tree (for :func:`with_lines`), read as
+    :func:`load_manifest` reads a manifest: a regular file of at most ``max_bytes``, UTF-8,
+    duplicate keys refused, at most :data:`MAX_YAML_NODES` nodes.
+
+    Raises:
+        YamlFileProblem: Naming what is wrong (``what``: "the manifest", "the robot file").
+    """
+    try:
+        raw = read_regular_file(file, max_bytes, what)
     except FileProblem as exc:
         code = "file_not_found" if exc.code == "missing" else exc.code
         message = "no such file" if exc.code == "missing" else str(exc)
-        raise ManifestError(where, [ManifestProblem("", code, message)]) from None
+        raise YamlFileProblem(ManifestProblem("", code, message)) from None
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
-        raise ManifestError(
-            where, [ManifestProblem("", "unreadable", f"not UTF-8 text: {exc}")]
-        ) from None
+        raise YamlFileProblem(ManifestProblem("", "unreadable", f"not UTF-8 text: {exc}")) from None
     try:
-        data = _load_yaml(text)
+        return _load_yaml(text)
     except _TooComplex as exc:
-        raise ManifestError(where, [ManifestProblem("", "yaml_too_complex", str(exc))]) from None
+        raise YamlFileProblem(ManifestProblem("", "yaml_too_complex", str(exc))) from None
     except yaml.YAMLError as exc:
         code = "yaml_syntax"
         if isinstance(exc, yaml.constructor.ConstructorError) and "duplicate key" in str(
             exc.problem
         ):
             code = "duplicate_key"
-        raise ManifestError(where, [ManifestProblem("", code, _yaml_message(exc))]) from None
-    return parse_manifest(data, skill_dir=file.parent, source=where)
+        raise YamlFileProblem(ManifestProblem("", code, _yaml_message(exc))) from None
+
+
+def _line_of(node: yaml.Node, loc: str) -> int | None:
+    """The 1-based line of the value at the dotted path ``loc`` (``cameras[1].source``), or of
+    the deepest mapping or list on the way to it (for a key that is missing)."""
+    line = node.start_mark.line + 1
+    for part in re.findall(r"[^.\[\]]+|\[\d+\]", loc):
+        if isinstance(node, yaml.SequenceNode) and part.startswith("["):
+            i = int(part[1:-1])
+            if i >= len(node.value):
+                return line
+            node = node.value[i]
+        elif isinstance(node, yaml.MappingNode):
+            found = next((v for k, v in node.value if getattr(k, "value", None) == part), None)
+            if found is None:
+                return line
+            node = found
+        else:
+            return line
+        line = node.start_mark.line + 1
+    return line
+
+
+def with_lines(problems: list[ManifestProblem], node: yaml.Node | None) -> list[ManifestProblem]:
+    """``problems`` with the line of each one's key path in the document ``node``."""
+    if node is None:
+        return problems
+    return [
+        p if p.line is not None or not p.loc else dataclasses.replace(p, line=_line_of(node, p.loc))
+        for p in problems
+    ]
 
 
 class _TooComplex(Exception):
     """The document expands to more than :data:`MAX_YAML_NODES` nodes, or into itself."""
 
 
-def _load_yaml(text: str) -> Any:
-    """The document, composed and checked for size before anything is constructed."""
+def _load_yaml(text: str) -> tuple[Any, yaml.Node | None]:
+    """The document and its node tree, composed and checked for size before anything is
+    constructed."""
     loader = _ManifestYamlLoader(text)  # a SafeLoader subclass
     try:
         node = loader.get_single_node()
         if node is None:
-            return None
+            return None, None
         _check_expanded_size(node)
-        return loader.construct_document(node)
+        return loader.construct_document(node), node
     finally:
         loader.dispose()
 
