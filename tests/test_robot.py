@@ -268,3 +268,54 @@ def test_sixteen_buses_with_slow_detectors_keep_every_policy_frame():
             c.stop()
         for b in buses:
             b.stop()
+
+
+# -- the command line -------------------------------------------------------------------------
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "openral", *args], capture_output=True, text=True, timeout=120
+    )
+
+
+def test_run_takes_a_robot_file_and_repeated_sources(tmp_path: Path):
+    r = _cli(
+        "run", "--source", "a=test:160x120@10", "--source", "b=test:160x120@10",
+        "--duration", "3", "--no-preview", "--out", str(tmp_path / "two"),
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert "default camera a" in r.stdout and "gaps" in r.stdout
+    lines = (tmp_path / "two" / "detections.jsonl").read_text().splitlines()
+    assert lines and all('"sensor_id":"a"' in x.replace(" ", "") for x in lines)
+    r = _cli("run", "--config", str(REPO / "robots" / "two-cameras.yaml"), "--no-detector",
+             "--duration", "2", "--out", str(tmp_path / "file"))  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert "default camera head" in r.stdout and "wrist" in r.stdout
+
+
+def test_run_and_doctor_refuse_a_bad_robot_file_naming_key_and_line(tmp_path: Path):
+    bad = tmp_path / "robot.yaml"
+    bad.write_text("cameras:\n  - sensor_id: head\n    source: test:1\n")
+    for args in (
+        ["run", "--config", str(bad), "--out", str(tmp_path)],
+        ["doctor", "--config", str(bad)],
+    ):
+        r = _cli(*args)
+        assert r.returncode == 78, (args, r.stdout, r.stderr)
+        assert "[invalid_robot_file]" in r.stderr
+        assert "cameras[0].source: " in r.stdout + r.stderr and "(line 3)" in r.stdout + r.stderr
+    r = _cli("run", "--source", "test", "--source", "test", "--out", str(tmp_path))
+    assert r.returncode == 78 and "name each camera" in r.stderr
+
+
+def test_doctor_starts_each_camera_of_the_robot_file(tmp_path: Path):
+    f = tmp_path / "robot.yaml"
+    f.write_text(
+        "cameras:\n"
+        "  - {sensor_id: ok, source: 'test:64x48@30'}\n"
+        f"  - {{sensor_id: gone, source: 'http://127.0.0.1:{_free_port()}/x.mjpg'}}\n"
+    )
+    r = _cli("doctor", "--config", str(f))
+    assert r.returncode != 0 and "camera gone does not start" in r.stderr, r.stderr
+    assert "64x48" in r.stdout and "starts" in r.stdout

@@ -217,9 +217,8 @@ class ManifestProblem:
 
     def __str__(self) -> str:
         where = self.loc or "<file>"
-        if self.line is not None:
-            where = f"{where} (line {self.line})"
-        return f"{where}: {self.message} [{self.code}]"
+        line = "" if self.line is None else f" (line {self.line})"
+        return f"{where}: {self.message} [{self.code}]{line}"
 
 
 class RobotConfigError(OpenralError, ValueError):

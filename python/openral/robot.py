@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from typing import Any, Self
 
 from openral import _native
-from openral.bus import CameraBus
+from openral.bus import BusEvent, CameraBus
 from openral.errors import OpenralError
 from openral.lifecycle import Started, join_thread
 from openral.observe import DEFAULT_RING_DEPTH, Observation, Observer, OnMissing, observation_spec
@@ -59,12 +59,14 @@ class RobotEvent:
             not start), ``camera_restarted`` (a fresh bus delivers frames again).
         message: In words.
         at_ns: When, ns since the Unix epoch.
+        bus_event: The bus's own event, for one the bus reported.
     """
 
     camera: str
     kind: str
     message: str
     at_ns: int
+    bus_event: BusEvent | None = None
 
 
 @dataclass(frozen=True)
@@ -255,8 +257,11 @@ class Robot(Started):
         with self._lock:
             cam.bus = bus
 
-    def _event(self, camera: str, kind: str, message: str) -> None:
-        self._events.append(RobotEvent(camera, kind, message, time.time_ns()))
+    def _event(
+        self, camera: str, kind: str, message: str, bus_event: BusEvent | None = None
+    ) -> None:
+        at = time.time_ns() if bus_event is None else bus_event.at_ns
+        self._events.append(RobotEvent(camera, kind, message, at, bus_event))
 
     def _failed(self, cam: _Camera, why: str) -> None:
         name = cam.config.sensor_id
@@ -284,7 +289,7 @@ class Robot(Started):
         bus = cam.bus
         if bus is not None:
             for ev in bus.events():
-                self._event(name, ev.kind, ev.message)
+                self._event(name, ev.kind, ev.message, ev)
             lost = bus.lost
             if lost is None:
                 return

@@ -245,16 +245,6 @@ pub fn match_times(
     let Some(newest) = fresh.iter().filter_map(|&c| times[c].last()).max().copied() else {
         return (out, None);
     };
-    let nearest = |c: usize, p: u64| -> (usize, u64) {
-        let mut best = (0, u64::MAX);
-        for (i, &t) in times[c].iter().enumerate() {
-            let d = t.abs_diff(p);
-            if d <= best.1 {
-                best = (i, d); // ties go to the newer frame
-            }
-        }
-        best
-    };
     // (cameras kept, skew, reference, choice per fresh camera)
     let mut best: Option<(usize, u64, u64, Vec<Option<usize>>)> = None;
     for &pc in &fresh {
@@ -262,44 +252,13 @@ pub fn match_times(
         if newest - p > max_skew_ns {
             continue;
         }
-        let mut pick: Vec<Option<(usize, u64)>> = fresh
-            .iter()
-            .map(|&c| Some(nearest(c, p)).filter(|&(_, d)| d <= max_skew_ns))
-            .collect();
-        loop {
-            let chosen = fresh
-                .iter()
-                .zip(&pick)
-                .filter_map(|(&c, k)| k.map(|(i, _)| times[c][i]));
-            let (lo, hi) = chosen.fold((u64::MAX, 0), |(lo, hi), t| (lo.min(t), hi.max(t)));
-            if hi.saturating_sub(lo) <= max_skew_ns {
-                break;
-            }
-            // Leave out the frame farthest from the reference (never the reference's own).
-            if let Some(far) = (0..pick.len()).max_by_key(|&k| pick[k].map_or(0, |(_, d)| d)) {
-                pick[far] = None;
-            }
-        }
+        let (pick, skew) = set_around(times, &fresh, p, max_skew_ns);
         let kept = pick.iter().flatten().count();
-        let times_kept = fresh
-            .iter()
-            .zip(&pick)
-            .filter_map(|(&c, k)| k.map(|(i, _)| times[c][i]));
-        let (lo, hi) = times_kept.fold((u64::MAX, 0), |(lo, hi), t| (lo.min(t), hi.max(t)));
-        let skew = hi.saturating_sub(lo);
-        let better = match &best {
-            None => true,
-            Some((k, s, r, _)) => {
-                (kept, std::cmp::Reverse(skew), p) > (*k, std::cmp::Reverse(*s), *r)
-            }
-        };
+        let better = best.as_ref().is_none_or(|(k, s, r, _)| {
+            (kept, std::cmp::Reverse(skew), p) > (*k, std::cmp::Reverse(*s), *r)
+        });
         if better {
-            best = Some((
-                kept,
-                skew,
-                p,
-                pick.iter().map(|k| k.map(|(i, _)| i)).collect(),
-            ));
+            best = Some((kept, skew, p, pick));
         }
     }
     let Some((_, _, reference, choice)) = best else {
@@ -309,11 +268,55 @@ pub fn match_times(
         out[c] = match k {
             Some(i) => Ok(i),
             None => Err(Absence::Unmatched {
-                off_ns: nearest(c, reference).1,
+                off_ns: nearest(times[c], reference).1,
             }),
         };
     }
     (out, Some(reference))
+}
+
+/// The index of the frame in `times` nearest to `p`, and how far it is (ties: the newer).
+fn nearest(times: &[u64], p: u64) -> (usize, u64) {
+    let mut best = (0, u64::MAX);
+    for (i, &t) in times.iter().enumerate() {
+        let d = t.abs_diff(p);
+        if d <= best.1 {
+            best = (i, d);
+        }
+    }
+    best
+}
+
+/// The set around reference `p`: each of the `fresh` cameras' frame nearest to it, those
+/// farther than `max_skew_ns` left out, then the farthest left out until the set's skew is at
+/// most `max_skew_ns`. Returns the choice per fresh camera and the set's skew.
+fn set_around(
+    times: &[&[u64]],
+    fresh: &[usize],
+    p: u64,
+    max_skew_ns: u64,
+) -> (Vec<Option<usize>>, u64) {
+    let mut pick: Vec<Option<(usize, u64)>> = fresh
+        .iter()
+        .map(|&c| Some(nearest(times[c], p)).filter(|&(_, d)| d <= max_skew_ns))
+        .collect();
+    let span = |pick: &[Option<(usize, u64)>]| {
+        let chosen = fresh
+            .iter()
+            .zip(pick)
+            .filter_map(|(&c, k)| k.map(|(i, _)| times[c][i]));
+        let (lo, hi) = chosen.fold((u64::MAX, 0), |(lo, hi), t| (lo.min(t), hi.max(t)));
+        hi.saturating_sub(lo)
+    };
+    let mut skew = span(&pick);
+    while skew > max_skew_ns {
+        // Leave out the frame farthest from the reference (never the reference's own).
+        if let Some(far) = (0..pick.len()).max_by_key(|&k| pick[k].map_or(0, |(_, d)| d)) {
+            pick[far] = None;
+        }
+        skew = span(&pick);
+    }
+    (pick.iter().map(|k| k.map(|(i, _)| i)).collect(), skew)
 }
 
 /// What an observation asks for.

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import importlib.metadata
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated
 
+import typer
 from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
@@ -129,7 +132,12 @@ def nvdec_report(p: Platform) -> str:
     return f"{', '.join(p.cuda_decoders)} ({'; '.join([said, *on_cpu])})"
 
 
-def doctor() -> None:
+def doctor(
+    config: Annotated[
+        Path | None,
+        typer.Option("--config", help="Also check this robot file and start each of its cameras"),
+    ] = None,
+) -> None:
     """Report GStreamer, its elements, the CUDA driver, ONNX Runtime and optional packages."""
     console = Console()
     p = detect_platform()
@@ -172,3 +180,7 @@ def doctor() -> None:
     console.print(skills)
     for err in registry.errors:
         console.print(f"[red]invalid manifest[/red] {err}")
+    if config is not None:
+        from openral.cli.robotcheck import check_robot
+
+        check_robot(console, config)

@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import time
 from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Literal, cast
+from typing import Annotated, Any, Literal, cast
 
 import typer
 from rich.console import Console, Group
@@ -32,24 +34,24 @@ from openral.cli.common import (
     QueryOpt,
     SensorIdOpt,
     SkillOpt,
-    SourceOpt,
     TokenOpt,
     ToolBurstOpt,
     ToolRateOpt,
     cli_goal,
     door_options,
     explain,
-    open_bus,
     resolve_skill,
 )
 from openral.detectors import JsonlSink, Sink
 from openral.detectors.omdet import omdet_available
-from openral.errors import OpenralError, SkillNotFound
+from openral.errors import OpenralError, RobotConfigError, SkillNotFound
 from openral.preview import PreviewWriter
+from openral.robot import Robot
 from openral.schemas import DetectorManifest, ObjectsMetadata
+from openral.schemas.robot import RobotConfig, load_robot
 from openral.skills import SkillRegistry, SkillRunner, SkillStatus
 
-__all__ = ["choose_default_detector", "run"]
+__all__ = ["choose_default_detector", "robot_from_options", "run"]
 
 DEFAULT_DETECTOR = "nanodet-coco"
 OPEN_VOCAB_DEFAULT = "omdet-turbo-indoor"
@@ -130,9 +132,24 @@ def _view(bus: CameraBus, st: SkillStatus | None, recent: _Recent, elapsed: floa
     return Group(*parts)
 
 
+SourcesOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--source",
+        help="A camera: default, test[:WxH@FPS], v4l2:DEV, images:DIR[@FPS], a URI or a file; "
+        "repeat as NAME=SOURCE for several cameras (the first is the default)",
+    ),
+]
+ConfigOpt = Annotated[
+    Path | None,
+    typer.Option("--config", help="A robot file (YAML) listing the cameras; see robots/"),
+]
+
+
 def run(
     ctx: typer.Context,
-    source: SourceOpt = "default",
+    source: SourcesOpt = None,
+    config: ConfigOpt = None,
     detector: SkillOpt = None,
     no_detector: Annotated[
         bool,
@@ -191,174 +208,327 @@ def run(
     tool_rate: ToolRateOpt = None,
     tool_burst: ToolBurstOpt = None,
 ) -> None:
-    """Run the perception bus: a camera, the default detector, live results.
+    """Run the perception bus: the robot's cameras, the default detector, live results.
+
+    One camera (the default, --source), several (--source NAME=SOURCE...) or --config FILE.
 
     With --ros, arguments after --ros-args go to the ROS node (remapping, -p, --params-file).
     """
-    console = Console()
+    given = locals()
+    o = _Options(**{k: v for k, v in given.items() if k in _Options.__dataclass_fields__})
+    o.ros_args = _ros_args(ctx, ros)
+    s = _set_up(o)
+    try:
+        _loop(s, o)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        _tear_down(s)
+    _summary(s)
+
+
+@dataclass
+class _Options:
+    """What ``openral run`` was asked for."""
+
+    source: list[str] | None
+    config: Path | None
+    detector: str | None
+    no_detector: bool
+    query: str | None
+    conf: float | None
+    max_fps: float | None
+    allow_noncommercial: bool
+    idle_release_s: float
+    duration: float
+    out: Path | None
+    no_preview: bool
+    sensor_id: str
+    ros: bool
+    ros_image_fps: float
+    camera_info: Path | None
+    memory: str
+    record: Path | None
+    record_images: str
+    record_fps: float
+    serve: str | None
+    token: str | None
+    tool_rate: float | None
+    tool_burst: int | None
     ros_args: tuple[str, ...] = ()
-    if ctx.args:
-        if ctx.args[0] != "--ros-args" or not ros:
-            raise CliError(
-                f"unexpected arguments {' '.join(ctx.args)} (ROS arguments come after --ros and "
-                "--ros-args)"
-            )
-        ros_args = tuple(ctx.args[1:])
-    if ros:
+
+
+@dataclass
+class _Session:
+    """What ``openral run`` set up, for its loop and its teardown."""
+
+    console: Console
+    robot: Robot
+    bus: CameraBus
+    out_dir: Path
+    recent: _Recent
+    jsonl: JsonlSink
+    skill: str | None = None
+    preview: PreviewWriter | None = None
+    recorder: Any = None
+    dashboard: Any = None
+    door: Any = None
+    runner: SkillRunner | None = None
+    bridge: Any = None
+    closers: list[Callable[[], object]] = field(default_factory=list)
+
+
+def _ros_args(ctx: typer.Context, ros: bool) -> tuple[str, ...]:
+    if not ctx.args:
+        return ()
+    if ctx.args[0] != "--ros-args" or not ros:
+        raise CliError(
+            f"unexpected arguments {' '.join(ctx.args)} (ROS arguments come after --ros and "
+            "--ros-args)"
+        )
+    return tuple(ctx.args[1:])
+
+
+def robot_from_options(
+    config: Path | None, sources: list[str], sensor_id: str, memory: str
+) -> RobotConfig:
+    """The robot ``openral run`` runs: the robot file, the ``--source`` options, or the
+    embedded default camera.
+
+    Raises:
+        CliError: Both given, a bad ``--memory``, or a robot file or source that is refused.
+    """
+    if memory not in ("system", "cuda"):
+        raise CliError(f"--memory {memory}: one of: system, cuda")
+    if config is not None and sources:
+        raise CliError("--config and --source: give one (the robot file lists its sources)")
+    try:
+        if config is not None:
+            return load_robot(config)
+        return RobotConfig.from_options(sources or ["default"], sensor_id, memory)
+    except RobotConfigError as e:
+        raise CliError(f"{e}", code=e.code) from None
+    except OpenralError as e:  # a --source that does not parse
+        raise CliError(f"cannot start the camera: {e}", code=e.code) from None
+
+
+def _start_robot(cfg: RobotConfig) -> tuple[Robot, CameraBus]:
+    robot = Robot(cfg, hold_replay=True)
+    try:
+        robot.start()
+    except OpenralError as e:
+        raise CliError(f"cannot start the camera: {e}", code=e.code) from None
+    return robot, robot.bus()
+
+
+def _set_up(o: _Options) -> _Session:
+    """Checks the options, starts the robot and everything around the default camera's skill
+    runner; on a failure, stops what it started."""
+    console = Console()
+    if o.ros:
         # Before any camera or detector starts: fail fast when ROS 2 or openral_msgs is missing.
         try:
-            from openral.ros import start_ros
+            import openral.ros
         except OpenralError as e:  # RosUnavailable; its message names the fix
             raise CliError(f"--ros: {e}", code=e.code) from None
-    dashboard = None
-    if serve is not None:
+    door = None
+    if o.serve is not None:
         try:
-            from openral.dashboard import Dashboard
+            import openral.dashboard  # noqa: F401
         except ImportError as e:
             raise CliError(
                 f"--serve: the dashboard needs the serve extra ({e.name} is missing): "
                 "pip install 'openral[serve]'",
                 code="extra_missing",
             ) from None
-        door = door_options(serve, "--serve", token, tool_rate, tool_burst)
-    registry = SkillRegistry.default()
-    skill: str | None = None
-    if not no_detector:
-        if detector is None:
-            skill, why = choose_default_detector(registry)
-            console.print(f"detector: [bold]{skill}[/bold] — {escape(why)}")
-        else:
-            registry, skill = resolve_skill(registry, detector)
-    out_dir = out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
+        door = door_options(o.serve, "--serve", o.token, o.tool_rate, o.tool_burst)
+    registry, skill = _choose_skill(o, console)
+    cfg = robot_from_options(o.config, o.source or [], o.sensor_id, o.memory)
+    out_dir = o.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise CliError(f"--out {out_dir}: {e}", code="cannot_write") from None
-    recent = _Recent()
     jsonl = JsonlSink(out_dir / "detections.jsonl")
-    preview = None if no_preview or skill is None else PreviewWriter(out_dir)
     try:
-        bus = open_bus(source, sensor_id, memory, hold_replay=True)
+        robot, bus = _start_robot(cfg)
     except CliError:
         jsonl.close()
         raise
-    recorder = None
-    if record is not None:
+    s = _Session(console, robot, bus, out_dir, _Recent(), jsonl, skill=skill, door=door)
+    s.closers = [jsonl.close, robot.stop]
+    try:
+        _set_up_sinks(s, o, registry)
+    except BaseException:
+        _tear_down(s)
+        raise
+    return s
+
+
+def _choose_skill(o: _Options, console: Console) -> tuple[SkillRegistry, str | None]:
+    registry = SkillRegistry.default()
+    if o.no_detector:
+        return registry, None
+    if o.detector is None:
+        skill, why = choose_default_detector(registry)
+        console.print(f"detector: [bold]{skill}[/bold] — {escape(why)}")
+        return registry, skill
+    return resolve_skill(registry, o.detector)
+
+
+def _set_up_sinks(s: _Session, o: _Options, registry: SkillRegistry) -> None:
+    """The recorder, the dashboard and the skill runner on the default camera."""
+    bus = s.bus
+    s.preview = None if o.no_preview or s.skill is None else PreviewWriter(s.out_dir)
+    if s.preview is not None:
+        s.closers.insert(0, s.preview.close)
+    if o.record is not None:
         from openral.record import McapRecorder
 
         try:
-            recorder = McapRecorder(
+            s.recorder = McapRecorder(
                 bus,
-                record,
-                images=cast(Literal["jpeg", "raw", "none"], record_images),  # checked there
-                image_fps=record_fps or None,
-                calibration=load_calibration(camera_info) if camera_info else None,
+                o.record,
+                images=cast(Literal["jpeg", "raw", "none"], o.record_images),  # checked there
+                image_fps=o.record_fps or None,
+                calibration=load_calibration(o.camera_info) if o.camera_info else None,
             )
         except OpenralError as e:
-            bus.stop()
-            jsonl.close()
             raise CliError(f"--record: {e}", code=e.code) from None
-    sinks: list[Sink] = [jsonl, recent]
-    if recorder is not None:
-        sinks.append(recorder)
-    if serve is not None:
-        dashboard = Dashboard(
-            bus,
-            host=door.host,
-            port=door.port,
-            token=door.token,
-            tool_rate=door.tool_rate,
-            tool_burst=door.tool_burst,
-        )
-        sinks.append(dashboard)
-    try:
-        runner = SkillRunner(
-            bus,
-            registry,
-            sinks,
-            frame_sinks=[preview] if preview else [],
-            allow_noncommercial=allow_noncommercial,
-            idle_release_s=idle_release_s,
-        )
-    except OpenralError:
-        if recorder is not None:
-            recorder.close()
-        bus.stop()
-        jsonl.close()
-        raise
-    bridge = None
-    t0 = time.monotonic()
-    try:
-        if dashboard is not None:
-            try:
-                dashboard.start(runner)
-            except OpenralError as e:
-                raise CliError(f"--serve: {e}", code=e.code) from None
-            console.print(f"dashboard: {dashboard.page_url}", soft_wrap=True)
-            if door.token_line() is not None:
-                console.print(door.token_line(), soft_wrap=True, highlight=False)
-        if ros:
-            # Before activating: a running skill keeps the sinks it started with.
-            from openral.ros import RosBridgeConfig
+        s.closers.insert(0, s.recorder.close)
+    sinks: list[Sink] = [s.jsonl, s.recent]
+    if s.recorder is not None:
+        sinks.append(s.recorder)
+    if o.serve is not None:
+        from openral.dashboard import Dashboard
 
-            try:
-                bridge = start_ros(
-                    bus,
-                    runner,
-                    sensor_id=sensor_id,
-                    image_fps=ros_image_fps or None,
-                    config=RosBridgeConfig(calibration=camera_info, ros_args=ros_args),
-                )
-            except OpenralError as e:  # a bad --camera-info file, ...
-                raise CliError(f"--ros: {e}", code=e.code) from None
-            console.print("ROS 2: " + ", ".join(f"{k} {v}" for k, v in bridge.topics.items()))
-        if skill is not None:
-            try:
-                runner.activate(skill, goal=cli_goal(query, conf, max_fps))
-            except OpenralError as e:
-                raise CliError(f"cannot activate {skill}: {explain(e)}", code=e.code) from None
-        elif query is not None or conf is not None or max_fps is not None:
-            console.print("[yellow]--query/--conf/--max-fps apply to a skill; none is active[/]")
-        if bus.replay_paused:
-            bus.resume_replay()  # a recording plays once its detector is attached: every frame
-        reported = 0
-        with Live(console=console, refresh_per_second=4, transient=False) as live:
-            while duration <= 0 or time.monotonic() - t0 < duration:
-                for ev in bus.events():
-                    console.print(f"[yellow]{ev.kind}[/yellow] {ev.message}")
-                    if recorder is not None:
-                        recorder.event(ev)
-                st = runner.status()
-                live.update(_view(bus, st, recent, time.monotonic() - t0))
-                if st.last_error and st.activation != reported:
-                    reported = st.activation
-                    console.print(f"[red]{st.skill} stopped:[/red] {st.last_error}")
-                    if bridge is None:
-                        break  # nobody else can start another skill
-                time.sleep(0.25)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        runner.close()  # the detector's last results reach the sinks...
-        if dashboard is not None:
-            dashboard.stop()
-        if bridge is not None:
-            bridge.stop()  # ...and ROS subscribers acknowledge them before the node goes
-        if recorder is not None:
-            for ev in bus.events():
-                recorder.event(ev)
-            recorder.close()  # ...and the recording gets them, then its index
-        bus.stop()
-        jsonl.close()
-        if preview is not None:
-            preview.close()
+        d = s.door
+        s.dashboard = Dashboard(
+            bus,
+            host=d.host,
+            port=d.port,
+            token=d.token,
+            tool_rate=d.tool_rate,
+            tool_burst=d.tool_burst,
+        )
+        sinks.append(s.dashboard)
+    s.runner = SkillRunner(
+        bus,
+        registry,
+        sinks,
+        frame_sinks=[s.preview] if s.preview else [],
+        allow_noncommercial=o.allow_noncommercial,
+        idle_release_s=o.idle_release_s,
+    )
+
+
+def _start_doors(s: _Session, o: _Options) -> None:
+    """The dashboard and the ROS bridge, then the first skill."""
+    assert s.runner is not None
+    if s.dashboard is not None:
+        try:
+            s.dashboard.start(s.runner)
+        except OpenralError as e:
+            raise CliError(f"--serve: {e}", code=e.code) from None
+        s.console.print(f"dashboard: {s.dashboard.page_url}", soft_wrap=True)
+        if s.door.token_line() is not None:
+            s.console.print(s.door.token_line(), soft_wrap=True, highlight=False)
+    if o.ros:
+        # Before activating: a running skill keeps the sinks it started with.
+        from openral.ros import RosBridgeConfig, start_ros
+
+        try:
+            s.bridge = start_ros(
+                s.bus,
+                s.runner,
+                sensor_id=s.bus.sensor_id,
+                image_fps=o.ros_image_fps or None,
+                config=RosBridgeConfig(calibration=o.camera_info, ros_args=o.ros_args),
+            )
+        except OpenralError as e:  # a bad --camera-info file, ...
+            raise CliError(f"--ros: {e}", code=e.code) from None
+        s.console.print("ROS 2: " + ", ".join(f"{k} {v}" for k, v in s.bridge.topics.items()))
+    if s.skill is not None:
+        try:
+            s.runner.activate(s.skill, goal=cli_goal(o.query, o.conf, o.max_fps))
+        except OpenralError as e:
+            raise CliError(f"cannot activate {s.skill}: {explain(e)}", code=e.code) from None
+    elif o.query is not None or o.conf is not None or o.max_fps is not None:
+        s.console.print("[yellow]--query/--conf/--max-fps apply to a skill; none is active[/]")
+    if s.bus.replay_paused:
+        s.bus.resume_replay()  # a recording plays once its detector is attached: every frame
+
+
+def _print_events(s: _Session) -> None:
+    several = len(s.robot.cameras) > 1
+    for ev in s.robot.events():
+        who = f"{ev.camera}: " if several else ""
+        s.console.print(f"[yellow]{ev.kind}[/yellow] {who}{ev.message}")
+        if s.recorder is not None and ev.bus_event is not None and ev.camera == s.robot.default:
+            s.recorder.event(ev.bus_event)
+
+
+def _loop(s: _Session, o: _Options) -> None:
+    """Shows the cameras and the skill until the duration is over, Ctrl-C, or the skill stops
+    with nobody else to start another."""
+    assert s.runner is not None
+    _start_doors(s, o)
+    t0 = time.monotonic()
+    reported = 0
+    with Live(console=s.console, refresh_per_second=4, transient=False) as live:
+        while o.duration <= 0 or time.monotonic() - t0 < o.duration:
+            _print_events(s)
+            st = s.runner.status()
+            view = _view(s.bus, st, s.recent, time.monotonic() - t0)
+            if len(s.robot.cameras) > 1:
+                view = Group(_cameras_view(s.robot), view)
+            live.update(view)
+            if st.last_error and st.activation != reported:
+                reported = st.activation
+                s.console.print(f"[red]{st.skill} stopped:[/red] {st.last_error}")
+                if s.bridge is None:
+                    break  # nobody else can start another skill
+            time.sleep(0.25)
+
+
+def _cameras_view(robot: Robot) -> Table:
+    t = Table(title=f"robot · default camera {robot.default}", expand=False)
+    for col in ("camera", "state", "source", "policy frames", "gaps", "fps", "restarts"):
+        t.add_column(col, justify="left" if col in ("camera", "state", "source") else "right")
+    for name, st in robot.status().items():
+        try:
+            p = robot.bus(name).policy.stats()
+            legs = (str(p.received), str(p.gaps), f"{p.fps:.1f}")
+        except OpenralError:
+            legs = ("-", "-", "-")
+        t.add_row(name, st.state, escape(st.source), *legs, str(st.restarts))
+    return t
+
+
+def _tear_down(s: _Session) -> None:
+    """Stops everything in order: the detector's last results reach the sinks, ROS
+    subscribers acknowledge them, the recording gets them, then the cameras stop."""
+    if s.runner is not None:
+        s.runner.close()
+    if s.dashboard is not None:
+        s.dashboard.stop()
+    if s.bridge is not None:
+        s.bridge.stop()
+    if s.recorder is not None:
+        _print_events(s)
+    for close in s.closers:
+        close()
+
+
+def _summary(s: _Session) -> None:
+    console, recent = s.console, s.recent
     seen = ", ".join(f"{k} x{v}" for k, v in sorted(recent.labels.items(), key=lambda kv: -kv[1]))
-    console.print(f"policy leg: {bus.policy.stats()}")
-    if recent.count or skill is not None:
+    console.print(f"policy leg: {s.bus.policy.stats()}")
+    if recent.count or s.skill is not None:
         console.print(f"{recent.count} results; seen: {seen or 'nothing'}")
-        console.print(f"detections: {out_dir / 'detections.jsonl'}")
-    if recorder is not None:
-        rs = recorder.stats()
+        console.print(f"detections: {s.out_dir / 'detections.jsonl'}")
+    if s.recorder is not None:
+        rs = s.recorder.stats()
         n = sum(rs.messages.values())
         lost = sum(rs.dropped.values())
         console.print(
@@ -367,6 +537,7 @@ def run(
             + (f"; {rs.last_error}" if rs.last_error else "")
             + ")"
         )
+    preview = s.preview
     if preview is not None:
         console.print(
             f"preview: {len(preview.pngs)} PNG in {preview.dir}"

@@ -172,12 +172,13 @@ class RobotConfig(BaseModel):
         """The robot of repeated ``--source [NAME=]SOURCE`` options (the first is the default).
 
         Raises:
-            RobotConfigError: Two unnamed sources, a repeated name, or a source that does not
-                parse, each named by its option.
+            SourceError, SpecError: A source that does not parse (its own error and code).
+            RobotConfigError: Two unnamed sources, or a repeated name.
         """
         cams = []
         for i, text in enumerate(sources):
             name, src = parse_camera_option(text)
+            _native.Source.parse(src)  # its own error, as a single --source gives
             if name is None and len(sources) > 1:
                 raise RobotConfigError(
                     "--source",
