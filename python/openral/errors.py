@@ -39,9 +39,11 @@ __all__ = [
     "GpuError",
     "ManifestError",
     "ManifestProblem",
+    "ObservationIncomplete",
     "OpenralError",
     "RecordingError",
     "RequestRefused",
+    "RobotConfigError",
     "RosUnavailable",
     "SidecarError",
     "SkillError",
@@ -212,10 +214,48 @@ class ManifestProblem:
     loc: str
     code: str
     message: str
+    #: The line of the file it is on (1-based), where the loader knows it.
+    line: int | None = None
 
     def __str__(self) -> str:
         where = self.loc or "<file>"
-        return f"{where}: {self.message} [{self.code}]"
+        line = "" if self.line is None else f" (line {self.line})"
+        return f"{where}: {self.message} [{self.code}]{line}"
+
+
+class RobotConfigError(OpenralError, ValueError):
+    """A robot file (its cameras) could not be read or failed validation.
+
+    The message names the file; :attr:`errors` lists every problem found, each with its key
+    path, its line and its own code, as :class:`ManifestError` does for a manifest.
+    """
+
+    code = "invalid_robot_file"
+
+    def __init__(self, path: str, errors: list[ManifestProblem]) -> None:
+        self.path = path
+        self.errors = list(errors)
+        lines = "\n".join(f"  - {e}" for e in self.errors)
+        missing = bool(self.errors) and all(e.code == "file_not_found" for e in self.errors)
+        super().__init__(
+            f"invalid robot file {path}: {len(self.errors)} problem(s)\n{lines}",
+            code="file_not_found" if missing else None,
+        )
+
+
+class ObservationIncomplete(BusError):
+    """An observation with ``on_missing="fail"`` lacked a camera after its timeout.
+
+    Attributes:
+        missing: Camera → why it is left out.
+    """
+
+    code = "observation_incomplete"
+
+    def __init__(self, missing: dict[str, str]) -> None:
+        self.missing = dict(missing)
+        why = "; ".join(f"{k}: {v}" for k, v in self.missing.items())
+        super().__init__(f"observation incomplete: {why}")
 
 
 class ManifestError(OpenralError, ValueError):
