@@ -16,6 +16,7 @@
 #                    against .gpu/ort.sha256 and installed into /tmp/site-ort.
 #
 #     PART=suite RUNTIME=machine bash .gpu/run.sh
+#     PART="suite bench" ...      both parts in one call, the bench with what DEADLINE leaves
 #
 # What comes back: $OUT/logs-<part>-<runtime>.tgz (every log) and the benchmarks' JSON under
 # $OUT/bench, at most 8 files; the lines that matter are printed. DEADLINE (s) caps the part.
@@ -48,7 +49,7 @@ git_rev=$(cat .gpu/commit 2>/dev/null || echo unknown)
 python3 -c "import torch, onnxruntime as o; print('commit $git_rev; torch', torch.__version__, '; onnxruntime', o.__version__, o.get_available_providers())"
 COLUMNS=140 timeout 40 python3 -m openral doctor > $L/doctor.txt 2>&1; grep -E "^(CUDA|NVRTC|GStreamer CUDA|ONNX|torch)|nanodet|rtdetr" $L/doctor.txt | head -8
 
-if [ "$PART" = suite ]; then
+if [[ " $PART " == *" suite "* ]]; then
   [ "${PROBE:-1}" = 1 ] && bash .gpu/probe.sh > $L/probe.txt 2>&1
   mark=(); [ "$SLOW" = 0 ] && mark=(-m "not slow")
   el "pytest: the GPU test files (RUNTIME=$RUNTIME, SLOW=$SLOW)"
@@ -66,14 +67,7 @@ if [ "$PART" = suite ]; then
   OPENRAL_H264=$PWD/.gpu/h264_720p.mp4 timeout $(left 60) .gpu/teebus/cuda --nocapture --test-threads=1 > $L/teebus-cuda.txt 2>&1; echo "rc=$?"; grep -E "^test |SKIP|panicked|test result" $L/teebus-cuda.txt | tail -12
 fi
 
-if [ "$PART" = bench ]; then
-  el "bench engines"
-  timeout $(left 120) python3 -m bench.gpu.engines --iters 300 > $L/engines.txt 2>&1; echo "rc=$?"
-  python3 - <<'PY'
-import json, os
-for r in json.load(open(os.environ["OPENRAL_BENCH_OUT"] + "/gpu_engines.json"))["rows"]:
-    print(f"  {r['model']:14} {r['engine']:36} " + (f"p50 {r['p50']:.3f} ms p99 {r['p99']:.3f}" if "p50" in r else f"skipped: {r['skipped'][:90]}"))
-PY
+if [[ " $PART " == *" bench "* ]]; then
   el "bench end to end"
   timeout $(left 240) python3 -m bench.gpu.end_to_end --frames ${E2E_FRAMES:-600} --copy-frames ${COPY_FRAMES:-300} > $L/end_to_end.txt 2>&1; echo "rc=$?"
   grep -E "→|skipped|Error" $L/end_to_end.txt | tail -8
@@ -89,10 +83,17 @@ for r in d["runs"]:
     st = " ".join(f"{k} {v['p50']:.3f}/{v['p99']:.3f}" for k, v in r["stages_ms"].items())
     print(f"  {r['ingest']:6} {r['path']:9} {r['engine'][:40]:40} {st} gaps {r['policy']['gaps']}")
 PY
+  el "bench engines"
+  timeout $(left 120) python3 -m bench.gpu.engines --iters 300 > $L/engines.txt 2>&1; echo "rc=$?"
+  python3 - <<'PY'
+import json, os
+for r in json.load(open(os.environ["OPENRAL_BENCH_OUT"] + "/gpu_engines.json"))["rows"]:
+    print(f"  {r['model']:14} {r['engine']:36} " + (f"p50 {r['p50']:.3f} ms p99 {r['p99']:.3f}" if "p50" in r else f"skipped: {r['skipped'][:90]}"))
+PY
   el "torch eager preprocessing"
   timeout $(left 30) python3 bench/gpu/torch_eager.py --iters 500 > $OUT/bench/torch_eager.json 2> $L/torch_eager.err; tail -c 300 $OUT/bench/torch_eager.json; echo
   el "NV12 bus probe (decoder, feed, CPU cores of 1/8/32 NVDEC-fed CUDA buses)"
   timeout $(left 100) bash .gpu/nv12_probe.sh .gpu/h264_1080p30.mp4 > $L/nv12_probe.txt 2>&1; echo "rc=$?"; tail -24 $L/nv12_probe.txt
 fi
 el "done"
-tar czf $OUT/logs-$PART-$RUNTIME.tgz -C $OUT logs && rm -rf $L
+tar czf $OUT/logs-${PART// /+}-$RUNTIME.tgz -C $OUT logs && rm -rf $L
