@@ -66,7 +66,9 @@ def _raised_codes() -> dict[str, set[str]]:
                     values.append(node.args[0])
             elif isinstance(node, ast.Assign | ast.AnnAssign) and node.value is not None:
                 targets = node.targets if isinstance(node, ast.Assign) else [node.target]
-                named = any(isinstance(t, ast.Name) and t.id == "code" for t in targets)
+                named = any(
+                    isinstance(t, ast.Name) and t.id in ("code", "missing_code") for t in targets
+                )
                 if named and not problems_here:
                     values.append(node.value)
             for v in values:

@@ -223,26 +223,6 @@ class ManifestProblem:
         return f"{where}: {self.message} [{self.code}]{line}"
 
 
-class RobotConfigError(OpenralError, ValueError):
-    """A robot file (its cameras) could not be read or failed validation.
-
-    The message names the file; :attr:`errors` lists every problem found, each with its key
-    path, its line and its own code, as :class:`ManifestError` does for a manifest.
-    """
-
-    code = "invalid_robot_file"
-
-    def __init__(self, path: str, errors: list[ManifestProblem]) -> None:
-        self.path = path
-        self.errors = list(errors)
-        lines = "\n".join(f"  - {e}" for e in self.errors)
-        missing = bool(self.errors) and all(e.code == "file_not_found" for e in self.errors)
-        super().__init__(
-            f"invalid robot file {path}: {len(self.errors)} problem(s)\n{lines}",
-            code="file_not_found" if missing else None,
-        )
-
-
 class ObservationIncomplete(BusError):
     """An observation with ``on_missing="fail"`` lacked a camera after its timeout.
 
@@ -258,7 +238,29 @@ class ObservationIncomplete(BusError):
         super().__init__(f"observation incomplete: {why}")
 
 
-class ManifestError(OpenralError, ValueError):
+class _FileProblems(OpenralError, ValueError):
+    """A YAML file of ours (a manifest, a robot file) that could not be read or failed
+    validation: the message names the file, :attr:`errors` lists every problem found, each with
+    its key path, its line and its own code."""
+
+    code = "bad_request"
+    #: What the file is, in the message ("manifest", "robot file").
+    what = "file"
+    #: The code when the only problem is that there is no file.
+    missing_code = "file_not_found"
+
+    def __init__(self, path: str, errors: list[ManifestProblem]) -> None:
+        self.path = path
+        self.errors = list(errors)
+        lines = "\n".join(f"  - {e}" for e in self.errors)
+        missing = bool(self.errors) and all(e.code == "file_not_found" for e in self.errors)
+        super().__init__(
+            f"invalid {self.what} {path}: {len(self.errors)} problem(s)\n{lines}",
+            code=self.missing_code if missing else None,
+        )
+
+
+class ManifestError(_FileProblems):
     """A manifest could not be read or failed validation.
 
     The message names the file; :attr:`errors` lists every problem found, each with its own
@@ -267,16 +269,19 @@ class ManifestError(OpenralError, ValueError):
     """
 
     code = "invalid_manifest"
+    what = "manifest"
+    missing_code = "manifest_not_found"
 
-    def __init__(self, path: str, errors: list[ManifestProblem]) -> None:
-        self.path = path
-        self.errors = list(errors)
-        lines = "\n".join(f"  - {e}" for e in self.errors)
-        missing = bool(self.errors) and all(e.code == "file_not_found" for e in self.errors)
-        super().__init__(
-            f"invalid manifest {path}: {len(self.errors)} problem(s)\n{lines}",
-            code="manifest_not_found" if missing else None,
-        )
+
+class RobotConfigError(_FileProblems):
+    """A robot file (its cameras) could not be read or failed validation.
+
+    The message names the file; :attr:`errors` lists every problem found, each with its key
+    path, its line and its own code, as :class:`ManifestError` does for a manifest.
+    """
+
+    code = "invalid_robot_file"
+    what = "robot file"
 
 
 # -- the codes -------------------------------------------------------------------------------
