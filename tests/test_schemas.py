@@ -24,6 +24,13 @@ import openral.schemas.manifest
 import openral.schemas.messages
 from helpers import sample_objects
 from openral import ManifestError, SpecError
+from openral.engines import (
+    DETECTOR_RUNTIMES,
+    ENGINES,
+    EngineSpec,
+    engine_spec,
+    tiers_for,
+)
 from openral.schemas import (
     DETECTOR_ENGINES,
     MANIFEST_FILENAME,
@@ -785,3 +792,48 @@ def test_messages_forbid_unknown_fields() -> None:
         ObjectsMetadata.model_validate(
             {"stamp_ns": 0, "frame_id": "f", "sensor_id": "s", "model_id": "m", "extra": 1}
         )
+
+
+# --------------------------------------------------------------------------------------------
+# The engine table
+# --------------------------------------------------------------------------------------------
+
+
+def test_the_schema_lists_the_engine_tables_engines_and_formats() -> None:
+    contract = manifest_json_schema()["$defs"]["DetectorContract"]["properties"]
+    engine_enum = next(s["enum"] for s in contract["engine"]["anyOf"] if "enum" in s)
+    assert engine_enum == [e.name for e in ENGINES]
+    assert contract["output_format"]["enum"] == [e.output_format for e in ENGINES]
+
+
+def test_the_native_entries_are_the_rust_cores_engine_table() -> None:
+    from openral import _native
+
+    assert [(e.name, e.output_format) for e in ENGINES if e.native] == _native.onnx_engines()
+
+
+def test_every_engine_names_real_tiers_runtimes_and_a_rate() -> None:
+    from openral.detectors import DEFAULT_MAX_FPS, DetectorTier
+
+    for e in ENGINES:
+        assert e.tiers and all(DetectorTier(t) for t in e.tiers), e.name
+        assert set(e.runtimes) <= set(DETECTOR_RUNTIMES), e.name
+        assert DEFAULT_MAX_FPS[e.name] == e.default_max_fps > 0
+        # A tier of its own needs the words of its tier reason; the GPU/CPU pair has its own.
+        assert bool(e.runs) == (DetectorTier.GPU_ZERO_COPY not in e.tiers), e.name
+    assert len({e.output_format for e in ENGINES}) == len(ENGINES)
+
+
+@pytest.mark.parametrize("engine", [e for e in ENGINES if e.implied], ids=lambda e: e.name)
+def test_each_implied_engine_follows_from_its_runtime_and_format(engine: EngineSpec) -> None:
+    for runtime in engine.runtimes:
+        assert resolve_engine(runtime, engine.output_format) == engine.name
+
+
+def test_the_tiers_a_runtime_allows() -> None:
+    nanodet, omdet = engine_spec("nanodet_onnx"), engine_spec("zeroshot_hf")
+    assert tiers_for(nanodet, "onnx") == ("GPU_ZERO_COPY", "CPU_ONNX")
+    assert tiers_for(nanodet, "tensorrt") == ("GPU_ZERO_COPY",)  # never the CPU tier
+    assert tiers_for(omdet, "pytorch") == ("ZEROSHOT_HF",)
+    with pytest.raises(KeyError):
+        engine_spec("yolo_onnx")

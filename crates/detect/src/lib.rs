@@ -16,6 +16,7 @@
 //! | --- | --- |
 //! | [`runtime`] | load libonnxruntime once ([`runtime::init`]), version + provider report |
 //! | [`mod@preprocess`] | [`ImageView`] → normalised NCHW fp32 (stretch or letterbox, bilinear) |
+//! | [`engine`] | the engine table: [`Engine`], [`ENGINES`] (names, output format, defaults) |
 //! | [`decode`] | [`decode_nanodet`] (DFL + per-class NMS), [`decode_rtdetr`] (deploy format) |
 //! | [`session`] | [`OnnxDetector`]: load, validate, `detect`, `run_raw` |
 //!
@@ -82,6 +83,7 @@
 //! a bad runtime library.
 
 pub mod decode;
+pub mod engine;
 mod error;
 pub mod preprocess;
 pub mod runtime;
@@ -90,12 +92,11 @@ pub mod session;
 pub use decode::{
     decode_nanodet, decode_rtdetr, match_nanodet_outputs, nms_per_class, Detection, NanoDetParams,
 };
+pub use engine::{Engine, EngineInfo, ENGINES};
 pub use error::{Error, Result};
 pub use preprocess::{
     preprocess, ColorOrder, ContentBox, ImageView, PixelFormat, PreprocessConfig, Preprocessor,
     Resize, Transform, MAX_INPUT_SIDE,
 };
 pub use runtime::RuntimeInfo;
-pub use session::{
-    DetectOutput, DetectorConfig, Engine, OnnxDetector, RawOutput, TensorData, Timings,
-};
+pub use session::{DetectOutput, DetectorConfig, OnnxDetector, RawOutput, TensorData, Timings};

@@ -19,40 +19,10 @@ use crate::decode::{
     decode_nanodet, decode_rtdetr, match_nanodet_outputs, nanodet_expected, Detection,
     NanoDetLevels, NanoDetParams,
 };
+use crate::engine::Engine;
 use crate::error::{Error, Result};
 use crate::preprocess::{ImageView, PreprocessConfig, Preprocessor, Resize, Transform};
 use crate::runtime;
-
-/// Which output format (and decoder) a model has.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum Engine {
-    /// NanoDet: one image input, per-stride sigmoid scores + DFL box regression, NMS.
-    NanoDet,
-    /// RT-DETR / D-FINE deploy format: `images` + `orig_target_sizes` in,
-    /// `labels`/`boxes`/`scores` out, no NMS.
-    RtDetr,
-}
-
-impl Engine {
-    /// Parses `nanodet` / `nanodet_onnx` and `rtdetr` / `rtdetr_onnx` / `dfine`
-    /// (case-insensitive; the manifest's `engine` names are accepted as is).
-    pub fn parse(name: &str) -> Option<Engine> {
-        match name.to_ascii_lowercase().as_str() {
-            "nanodet" | "nanodet_onnx" => Some(Engine::NanoDet),
-            "rtdetr" | "rtdetr_onnx" | "rt-detr" | "dfine" | "d-fine" => Some(Engine::RtDetr),
-            _ => None,
-        }
-    }
-
-    /// The manifest's name of the engine (`nanodet_onnx`, `rtdetr_onnx`): what
-    /// [`Engine::parse`] reads back.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Engine::NanoDet => "nanodet_onnx",
-            Engine::RtDetr => "rtdetr_onnx",
-        }
-    }
-}
 
 /// How to build and run a detector.
 #[derive(Clone, Debug, PartialEq)]
@@ -77,7 +47,7 @@ impl DetectorConfig {
         let p = NanoDetParams::coco_416();
         DetectorConfig {
             engine: Engine::NanoDet,
-            preprocess: PreprocessConfig::nanodet_416(),
+            preprocess: Engine::NanoDet.default_preprocess(),
             num_classes: p.num_classes,
             score_threshold: p.score_threshold,
             nms_iou: p.nms_iou,
@@ -89,7 +59,7 @@ impl DetectorConfig {
     pub fn rtdetr_640(num_classes: usize) -> Self {
         DetectorConfig {
             engine: Engine::RtDetr,
-            preprocess: PreprocessConfig::rtdetr_640(),
+            preprocess: Engine::RtDetr.default_preprocess(),
             num_classes,
             score_threshold: 0.5,
             nms_iou: 0.5,

@@ -4,6 +4,7 @@
 //!
 //! Registered into `openral._native` by [`register`]:
 //! `init_onnxruntime`, `onnxruntime_info`, `preprocess`, `decode_nanodet`, `decode_rtdetr`,
+//! `onnx_engines`,
 //! and the classes `Preprocess` and `OnnxDetector`.
 //!
 //! Frames are borrowed, not copied, while the GIL is released: the caller must not mutate a
@@ -430,6 +431,16 @@ fn decode_rtdetr(
     })
 }
 
+/// The engines the Rust core runs and decodes, as `(name, output_format)` pairs: its engine
+/// table (`detect::ENGINES`), which Python's `openral.engines` lists as its native entries.
+#[pyfunction]
+fn onnx_engines() -> Vec<(&'static str, &'static str)> {
+    det::ENGINES
+        .iter()
+        .map(|e| (e.name, e.output_format))
+        .collect()
+}
+
 /// An ONNX detector (NanoDet or RT-DETR deploy format) on ONNX Runtime's CPU provider.
 #[pyclass(frozen, name = "OnnxDetector", module = "openral._native")]
 pub struct OnnxDetector {
@@ -472,7 +483,7 @@ impl OnnxDetector {
                 "engine",
                 engine,
                 det::Engine::parse,
-                "nanodet_onnx or rtdetr_onnx",
+                &det::Engine::expected(),
             )?;
             let input_size = (config.inner.width, config.inner.height);
             let config = det::DetectorConfig {
@@ -600,5 +611,6 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(decode_nanodet, m)?)?;
     m.add_function(wrap_pyfunction!(decode_rtdetr, m)?)?;
     m.add_class::<OnnxDetector>()?;
+    m.add_function(wrap_pyfunction!(onnx_engines, m)?)?;
     Ok(())
 }

@@ -18,6 +18,7 @@ from rich.console import Console
 from rich.table import Table
 
 from openral.cli.report import ReportingGroup
+from openral.engines import tiers_for
 from openral.errors import CODES, ManifestError, ManifestProblem
 from openral.schemas import (
     MANIFEST_FILENAME,
@@ -62,14 +63,8 @@ def _tier(m: AnyManifest) -> str:
     """Whether the detector tier is picked at run time from the machine's capabilities."""
     if not isinstance(m, DetectorManifest):
         return "-"
-    engine = m.resolved_engine
-    if engine == "zeroshot_hf":
-        return "no (ZEROSHOT_HF)"
-    if engine == "vlm_sidecar":
-        return "no (VLM_SIDECAR)"
-    if m.runtime == "tensorrt":
-        return "no (GPU_ZERO_COPY)"
-    return "yes (GPU_ZERO_COPY / CPU_ONNX)"
+    tiers = tiers_for(m.engine_spec, m.runtime)
+    return f"{'yes' if len(tiers) > 1 else 'no'} ({' / '.join(tiers)})"
 
 
 @skills_app.command("list")

@@ -14,6 +14,7 @@ Example:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 from openral.detectors.base import DEFAULT_MAX_FPS, Detector, DetectorTier, metadata_from_boxes
@@ -61,19 +62,17 @@ __all__ = [
 def select_tier(
     manifest: DetectorManifest, platform: Platform | None = None
 ) -> tuple[DetectorTier, str]:
-    """The tier a manifest's detector gets on this host, and why."""
-    engine = manifest.resolved_engine
-    if engine == "zeroshot_hf":
-        where = "" if platform is None else (" on CUDA" if platform.has_cuda else " on the CPU")
-        return DetectorTier.ZEROSHOT_HF, f"engine zeroshot_hf runs OmDet-Turbo in process{where}"
-    if engine == "vlm_sidecar":
-        why = "engine vlm_sidecar runs in its own venv over ZMQ"
-        if platform is not None and not platform.has_cuda:
-            why += " (its NF4 model needs a CUDA GPU, which this host lacks)"
-        return DetectorTier.VLM_SIDECAR, why
+    """The tier a manifest's detector gets on this host, and why: the first of its engine's
+    tiers (the engine table, :mod:`openral.engines`) that can run here."""
+    spec = manifest.engine_spec
+    if DetectorTier.GPU_ZERO_COPY not in spec.tiers:
+        where = ""
+        if platform is not None:
+            where = spec.on_cuda if platform.has_cuda else spec.on_cpu
+        return DetectorTier(spec.tiers[0]), f"engine {spec.name} {spec.runs}{where}"
     why = "ONNX engine on ONNX Runtime's CPU provider"
     if platform is None or platform.has_cuda:
-        why_not = gpu_tier_unavailable(str(engine))
+        why_not = gpu_tier_unavailable(spec.name)
         if why_not is None:
             eng, reason = auto_engine()
             return (
@@ -87,12 +86,22 @@ def select_tier(
     return DetectorTier.CPU_ONNX, why
 
 
+#: The detector class of each tier.
+_TIER_DETECTORS: dict[DetectorTier, Callable[..., Detector]] = {
+    DetectorTier.GPU_ZERO_COPY: GpuZeroCopyDetector,
+    DetectorTier.CPU_ONNX: OnnxCpuDetector,
+    DetectorTier.ZEROSHOT_HF: OmDetTurboDetector,
+    DetectorTier.VLM_SIDECAR: LocateAnythingDetector,
+}
+
+
 def build_manifest_detector(manifest: AnyManifest, *, weights: Path | None = None) -> Detector:
     """Builds the detector a manifest describes, on the tier the capability probe picks.
 
-    ``zeroshot_hf`` builds an :class:`OmDetTurboDetector` (loads the model now; needs the ``hf``
-    extra); ``vlm_sidecar`` a :class:`LocateAnythingDetector` (connects, or starts the sidecar,
-    on its first frame; needs the ``sidecar`` extra).
+    Each tier has its detector class: ``zeroshot_hf``'s tier builds an
+    :class:`OmDetTurboDetector` (loads the model now; needs the ``hf`` extra), ``vlm_sidecar``'s a
+    :class:`LocateAnythingDetector` (connects, or starts the sidecar, on its first frame; needs
+    the ``sidecar`` extra).
 
     Raises:
         DetectorError: the manifest is not a detector, its weights are missing (the message says
@@ -106,14 +115,9 @@ def build_manifest_detector(manifest: AnyManifest, *, weights: Path | None = Non
         # Runs on TensorRT in the GPU tier or is refused: never silently on the CPU tier.
         require_tensorrt(gpu_tier_unavailable(manifest.resolved_engine))
     tier, why = select_tier(manifest)
-    if tier is DetectorTier.GPU_ZERO_COPY:
-        return GpuZeroCopyDetector(manifest, weights=weights)
-    if tier is DetectorTier.CPU_ONNX:
-        return OnnxCpuDetector(manifest, weights=weights)
-    if tier is DetectorTier.ZEROSHOT_HF:
-        return OmDetTurboDetector(manifest, weights=weights)
-    if tier is DetectorTier.VLM_SIDECAR:
-        return LocateAnythingDetector(manifest, weights=weights)
+    build = _TIER_DETECTORS.get(tier)
+    if build is not None:
+        return build(manifest, weights=weights)
     raise DetectorError(
         f"{manifest.name}: tier {tier.value} ({why}) is not available in this build",
         code="tier_unavailable",

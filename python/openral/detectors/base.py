@@ -11,6 +11,7 @@ from typing import Any, Literal
 import numpy as np
 
 from openral._native import CudaFrame, Frame
+from openral.engines import ENGINES
 from openral.errors import DetectorError
 from openral.schemas import BBox, DetectorManifest, ObjectDetection2D, ObjectsMetadata
 from openral.sidecar.grounding import match_label
@@ -43,13 +44,9 @@ class DetectorTier(enum.StrEnum):
     VLM_SIDECAR = "VLM_SIDECAR"
 
 
-#: Engine-aware default rates for the detector's branch (and its publishing), frames per second.
-DEFAULT_MAX_FPS: dict[str, float] = {
-    "nanodet_onnx": 5.0,
-    "rtdetr_onnx": 5.0,
-    "zeroshot_hf": 2.0,
-    "vlm_sidecar": 0.5,
-}
+#: Engine-aware default rates for the detector's branch (and its publishing), frames per second,
+#: from the engine table.
+DEFAULT_MAX_FPS: dict[str, float] = {e.name: e.default_max_fps for e in ENGINES}
 
 
 def _class_of(key: object, labels: Sequence[str], drop_unknown: bool) -> tuple[int, str] | None:

@@ -47,6 +47,7 @@ from openral import _native
 from openral._native import CudaFrame, Frame
 from openral.detectors.base import Detector, DetectorTier, RawDetection
 from openral.detectors.onnx import _weights_path
+from openral.engines import ENGINES
 from openral.errors import DetectorError, GpuError
 from openral.schemas import DetectorManifest, ObjectsMetadata
 
@@ -75,7 +76,7 @@ TENSORRT_HINT = (
     "pip install 'openral[gpu,tensorrt]' (onnxruntime-gpu with TensorRT 10; not together with "
     "the cpu extra's onnxruntime)"
 )
-_GPU_ENGINES = ("nanodet_onnx", "rtdetr_onnx")
+_GPU_ENGINES = tuple(e.name for e in ENGINES if "GPU_ZERO_COPY" in e.tiers)
 
 Engine = Literal["auto", "torch", "onnxruntime"]
 
@@ -96,7 +97,8 @@ def ort_gpu_providers() -> list[str]:
 def gpu_tier_unavailable(engine: str = "nanodet_onnx") -> str | None:
     """``None`` when the zero-copy tier can run ``engine`` here, else why not (one line)."""
     if engine not in _GPU_ENGINES:
-        return f"engine {engine} has no GPU post-processing (NanoDet and RT-DETR have)"
+        have = " and ".join(e.title for e in ENGINES if e.name in _GPU_ENGINES)
+        return f"engine {engine} has no GPU post-processing ({have} have)"
     if not _native.cuda_driver_present():
         return "no CUDA driver (libcuda.so.1) on this host"
     try:

@@ -36,6 +36,7 @@ from typing import Annotated, Any, Literal, NamedTuple
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, field_validator
 
+from openral.engines import names_where
 from openral.errors import RequestRefused, ToolCallError
 from openral.schemas import AnyManifest, DetectorManifest
 from openral.skills.goal import (
@@ -297,7 +298,8 @@ class ToolPalette:
             offered = ", ".join(self.tool_names) or "none"
             why = ""
             if name == "SetDetectorQuery":
-                why = " (SetDetectorQuery needs a vlm_sidecar skill in the palette)"
+                query_engines = names_where(lambda e: e.retargetable)
+                why = f" (SetDetectorQuery needs a {query_engines} skill in the palette)"
             raise ToolCallError(
                 name,
                 [f"tool not offered{why}; this palette offers: {offered}"],
@@ -358,18 +360,26 @@ class ToolPalette:
         return [k for k in GOAL_KEYS if k in keys]
 
     def _build_tools(self) -> list[ToolSpec]:
+        """ExecuteSkill and CancelSkill when any skill is offered, SetDetectorQuery when a
+        retargetable one is."""
         if not self.skills:
             return []
-        manifests = list(self._manifests.values())
         skill_enum = {"type": "string", "enum": list(self.skills)}
-        execute = ToolSpec(
+        tools = [self._execute_tool(skill_enum), _cancel_tool(skill_enum)]
+        if self.query_skills:
+            tools.append(_query_tool(self.query_skills))
+        return tools
+
+    def _execute_tool(self, skill_enum: dict[str, Any]) -> ToolSpec:
+        """ExecuteSkill: the offered skills with their descriptions and the goal keys they take."""
+        return ToolSpec(
             name="ExecuteSkill",
             description=(
                 "Activate one rSkill. Activating a detector attaches it to the camera and "
                 "starts publishing the objects it sees (ObjectsMetadata on "
                 "/openral/perception/objects); detectors never move the robot. One skill is "
                 "active at a time: activating another replaces it. Available skills:\n"
-                + "\n".join(_skill_line(m) for m in manifests)
+                + "\n".join(_skill_line(m) for m in self._manifests.values())
             ),
             parameters=_object_schema(
                 {
@@ -397,56 +407,59 @@ class ToolPalette:
                 ["skill"],
             ),
         )
-        cancel = ToolSpec(
-            name="CancelSkill",
-            description=(
-                "Deactivate the active rSkill (a detector stops and detaches from the camera). "
-                "Give skill to cancel only if that skill is the active one."
-            ),
-            parameters=_object_schema(
-                {
-                    "skill": {
-                        **skill_enum,
-                        "description": "Optional: the skill expected to be active.",
-                    },
-                    "reason": {
-                        "type": "string",
-                        "maxLength": 500,
-                        "description": "Optional: why, for the logs.",
-                    },
+
+
+def _cancel_tool(skill_enum: dict[str, Any]) -> ToolSpec:
+    """CancelSkill: deactivate the active skill (optionally named)."""
+    return ToolSpec(
+        name="CancelSkill",
+        description=(
+            "Deactivate the active rSkill (a detector stops and detaches from the camera). "
+            "Give skill to cancel only if that skill is the active one."
+        ),
+        parameters=_object_schema(
+            {
+                "skill": {
+                    **skill_enum,
+                    "description": "Optional: the skill expected to be active.",
                 },
-                [],
-            ),
-        )
-        tools = [execute, cancel]
-        if self.query_skills:
-            tools.append(
-                ToolSpec(
-                    name="SetDetectorQuery",
-                    description=(
-                        "Replace what the active open-vocabulary detector ("
-                        + ", ".join(self.query_skills)
-                        + ") looks for, from its next frame on. Use short noun phrases "
-                        "separated by commas, e.g. 'red mug, bread knife, drawer handle'. The "
-                        "detector must be active (ExecuteSkill first, or give the query in its "
-                        "goal_params_json); otherwise the call fails and nothing changes. ROS 2 "
-                        "nodes do the same by publishing std_msgs/String on "
-                        f"{DETECTOR_QUERY_TOPIC}."
-                    ),
-                    parameters=_object_schema(
-                        {
-                            "query": {
-                                "type": "string",
-                                "minLength": 1,
-                                "maxLength": MAX_QUERY_CHARS,
-                                "description": "What to look for, in free text.",
-                            }
-                        },
-                        ["query"],
-                    ),
-                )
-            )
-        return tools
+                "reason": {
+                    "type": "string",
+                    "maxLength": 500,
+                    "description": "Optional: why, for the logs.",
+                },
+            },
+            [],
+        ),
+    )
+
+
+def _query_tool(query_skills: tuple[str, ...]) -> ToolSpec:
+    """SetDetectorQuery: retarget the active one of ``query_skills``."""
+    return ToolSpec(
+        name="SetDetectorQuery",
+        description=(
+            "Replace what the active open-vocabulary detector ("
+            + ", ".join(query_skills)
+            + ") looks for, from its next frame on. Use short noun phrases "
+            "separated by commas, e.g. 'red mug, bread knife, drawer handle'. The "
+            "detector must be active (ExecuteSkill first, or give the query in its "
+            "goal_params_json); otherwise the call fails and nothing changes. ROS 2 "
+            "nodes do the same by publishing std_msgs/String on "
+            f"{DETECTOR_QUERY_TOPIC}."
+        ),
+        parameters=_object_schema(
+            {
+                "query": {
+                    "type": "string",
+                    "minLength": 1,
+                    "maxLength": MAX_QUERY_CHARS,
+                    "description": "What to look for, in free text.",
+                }
+            },
+            ["query"],
+        ),
+    )
 
 
 def decode_arguments(name: str, arguments: Mapping[str, Any] | str | None) -> dict[str, Any]:

@@ -460,7 +460,7 @@ class SkillRunner(Closes):
         with self._lock:
             det = self._runner.detector if self._runner is not None else None
         status = getattr(det, "status", None)
-        if det is None or det.tier.value != "VLM_SIDECAR" or not callable(status):
+        if det is None or not det.manifest.engine_spec.sidecar or not callable(status):
             return None
         got = status()
         if not dataclasses.is_dataclass(got) or isinstance(got, type):
