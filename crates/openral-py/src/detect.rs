@@ -3,8 +3,8 @@
 //! (sampling, decoding, validation) lives in the `detect` crate.
 //!
 //! Registered into `openral._native` by [`register`]:
-//! `init_onnxruntime`, `onnxruntime_info`, `preprocess`, and the classes `Preprocess` and
-//! `OnnxDetector` (the decoders' functions are in `decode.rs`).
+//! `init_onnxruntime`, `onnxruntime_info`, `preprocess`, `onnx_engines`, and the classes
+//! `Preprocess` and `OnnxDetector` (the decoders' functions are in `decode.rs`).
 //!
 //! Frames are borrowed, not copied, while the GIL is released: the caller must not mutate a
 //! frame array from another thread during the call.
@@ -342,6 +342,16 @@ fn preprocess<'py>(
     })
 }
 
+/// The engines the Rust core runs and decodes, as `(name, output_format)` pairs: its engine
+/// table (`detect::ENGINES`), which Python's `openral.engines` lists as its native entries.
+#[pyfunction]
+fn onnx_engines() -> Vec<(&'static str, &'static str)> {
+    det::ENGINES
+        .iter()
+        .map(|e| (e.name, e.output_format))
+        .collect()
+}
+
 /// An ONNX detector (NanoDet or RT-DETR deploy format) on ONNX Runtime's CPU provider.
 #[pyclass(frozen, name = "OnnxDetector", module = "openral._native")]
 pub struct OnnxDetector {
@@ -385,7 +395,7 @@ impl OnnxDetector {
                 "engine",
                 engine,
                 det::Engine::parse,
-                "nanodet_onnx or rtdetr_onnx",
+                &det::Engine::expected(),
             )?;
             let input_size = (config.inner.width, config.inner.height);
             let config = det::DetectorConfig {
@@ -510,5 +520,6 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(preprocess, m)?)?;
     m.add_class::<Preprocess>()?;
     m.add_class::<OnnxDetector>()?;
+    m.add_function(wrap_pyfunction!(onnx_engines, m)?)?;
     Ok(())
 }

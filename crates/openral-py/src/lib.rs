@@ -8,6 +8,7 @@ mod detect;
 mod errors;
 mod frame;
 mod gpu;
+mod observe;
 mod spec;
 
 use pyo3::prelude::*;
@@ -49,6 +50,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     detect::register(m)?;
     decode::register(m)?;
     gpu::register(m)?;
+    observe::register(m)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }

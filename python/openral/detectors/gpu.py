@@ -50,6 +50,7 @@ from openral.detectors.gpu_session import (
     tensorrt_cache_dir,
 )
 from openral.detectors.onnx import _weights_path
+from openral.engines import ENGINES
 from openral.errors import DetectorError, GpuError
 from openral.schemas import DetectorManifest, ObjectsMetadata
 
@@ -72,7 +73,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-_GPU_ENGINES = ("nanodet_onnx", "rtdetr_onnx")
+_GPU_ENGINES = tuple(e.name for e in ENGINES if "GPU_ZERO_COPY" in e.tiers)
 
 Engine = Literal["auto", "torch", "onnxruntime"]
 
@@ -80,7 +81,8 @@ Engine = Literal["auto", "torch", "onnxruntime"]
 def gpu_tier_unavailable(engine: str = "nanodet_onnx") -> str | None:
     """``None`` when the zero-copy tier can run ``engine`` here, else why not (one line)."""
     if engine not in _GPU_ENGINES:
-        return f"engine {engine} has no GPU post-processing (NanoDet and RT-DETR have)"
+        have = " and ".join(e.title for e in ENGINES if e.name in _GPU_ENGINES)
+        return f"engine {engine} has no GPU post-processing ({have} have)"
     if not _native.cuda_driver_present():
         return "no CUDA driver (libcuda.so.1) on this host"
     try:
