@@ -477,7 +477,7 @@ def test_a_cuda_bus_prefers_nvdec_decoders_and_nv12_by_default():
     """The defaults come from Rust: a CUDA bus carries NV12 (NVDEC's format). Where NVDEC's
     decoders are registered a CUDA bus picks them over the CPU ones; here, without a driver,
     the CPU decoder is what a CUDA bus falls back to."""
-    assert _native.defaults()["bus"]["device_format"] == "NV12"
+    assert _native.BusOptions().device_format == "NV12"
     assert CameraBus.__init__.__kwdefaults__["device_format"] == "NV12"
     nvdec = _native.cuda_decoders()
     h264 = "video/x-h264, stream-format=avc, alignment=au, profile=high"

@@ -258,8 +258,35 @@ class NativeObserver:
         wait: bool,
     ) -> Observation: ...
 
-def defaults() -> dict[str, dict[str, Any]]: ...
 def percentile(values: Sequence[float], q: float) -> float | None: ...
+
+@final
+class BusOptions:
+    def __new__(
+        cls,
+        *,
+        sensor_id: str | None = None,
+        policy_format: str | None = None,
+        observability_fps: float | None = ...,
+        reconnect: bool | None = None,
+        start_timeout: float | None = None,
+        memory: str | None = None,
+        device_format: str | None = None,
+    ) -> BusOptions: ...
+    @property
+    def sensor_id(self) -> str: ...
+    @property
+    def policy_format(self) -> str: ...
+    @property
+    def observability_fps(self) -> float | None: ...
+    @property
+    def reconnect(self) -> bool | None: ...
+    @property
+    def start_timeout(self) -> float: ...
+    @property
+    def memory(self) -> Literal["system", "cuda"]: ...
+    @property
+    def device_format(self) -> str: ...
 
 @final
 class NativeLeg:
@@ -271,18 +298,7 @@ class NativeLeg:
 
 @final
 class NativeBus:
-    def __new__(
-        cls,
-        source: Source,
-        sensor_id: str,
-        policy_format: str,
-        observability_fps: float | None,
-        reconnect: bool | None,
-        start_timeout_s: float,
-        memory: str,
-        device_format: str,
-        cuda_device: int | None,
-    ) -> NativeBus: ...
+    def __new__(cls, source: Source, options: BusOptions, cuda_device: int | None) -> NativeBus: ...
     @property
     def memory(self) -> str: ...
     @property

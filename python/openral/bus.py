@@ -63,7 +63,8 @@ def default_photos_dir() -> Path:
 
 #: The defaults of a bus's options, defined in Rust (``teebus::PipelineOptions::default``) and
 #: read here for :class:`CameraBus`'s signature.
-_BUS: dict[str, Any] = _native.defaults()["bus"]
+#: The bus options' defaults (teebus's), for the signatures below.
+_BUS = _native.BusOptions()
 #: The quality a JPEG branch encodes at unless its spec says otherwise (teebus's).
 DEFAULT_JPEG_QUALITY: int = _native.DEFAULT_JPEG_QUALITY
 
@@ -419,29 +420,28 @@ class CameraBus(Started):
     def __init__(
         self,
         source: Source,
-        sensor_id: str = _BUS["sensor_id"],
+        sensor_id: str = _BUS.sensor_id,
         *,
-        policy_format: str = _BUS["policy_format"],
-        observability_fps: float | None = _BUS["observability_fps"],
-        reconnect: bool | None = _BUS["reconnect"],
-        start_timeout: float = _BUS["start_timeout"],
-        memory: Literal["system", "cuda"] = _BUS["memory"],
-        device_format: str = _BUS["device_format"],
+        policy_format: str = _BUS.policy_format,
+        observability_fps: float | None = _BUS.observability_fps,
+        reconnect: bool | None = _BUS.reconnect,
+        start_timeout: float = _BUS.start_timeout,
+        memory: Literal["system", "cuda"] = _BUS.memory,
+        device_format: str = _BUS.device_format,
         cuda_device: int | None = None,
     ):
         self.source = source
         self.device_format = device_format
-        self._native = _native.NativeBus(
-            source,
-            sensor_id,
-            policy_format,
-            observability_fps,
-            reconnect,
-            start_timeout,
-            memory,
-            device_format,
-            cuda_device,
+        options = _native.BusOptions(
+            sensor_id=sensor_id,
+            policy_format=policy_format,
+            observability_fps=observability_fps,
+            reconnect=reconnect,
+            start_timeout=start_timeout,
+            memory=memory,
+            device_format=device_format,
         )
+        self._native = _native.NativeBus(source, options, cuda_device)
         self.policy = Leg(self._native.policy)
         self.observability = Leg(self._native.observability)
 

@@ -26,7 +26,7 @@ import time
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Self
+from typing import Self
 
 from openral import _native
 from openral.bus import BusEvent, CameraBus
@@ -39,7 +39,7 @@ __all__ = ["CameraStatus", "Robot", "RobotEvent"]
 
 log = logging.getLogger("openral.robot")
 
-_BUS: dict[str, Any] = _native.defaults()["bus"]
+_BUS = _native.BusOptions()
 #: How often the robot's thread looks at its cameras, s.
 WATCH_INTERVAL_S = 0.05
 #: First and longest wait before a failed camera is started again, s.
@@ -117,7 +117,7 @@ class Robot(Started):
         self,
         config: RobotConfig,
         *,
-        start_timeout: float = _BUS["start_timeout"],
+        start_timeout: float = _BUS.start_timeout,
         hold_replay: bool = False,
         ring_depth: int = DEFAULT_RING_DEPTH,
     ):

@@ -3,9 +3,9 @@
 use crate::errors;
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
-use teebus::{CameraPipeline, PipelineOptions};
+use teebus::CameraPipeline;
 
-use crate::convert::{dim, format, interruptible, timeout, AnyInt};
+use crate::convert::{dim, interruptible, timeout, AnyInt};
 use crate::frame::{Frame, PackedRows};
 
 /// Counters of a permanent leg.
@@ -248,38 +248,20 @@ impl Drop for NativeBus {
 #[pymethods]
 impl NativeBus {
     #[new]
-    #[pyo3(signature = (source, sensor_id, policy_format, observability_fps, reconnect, start_timeout_s, memory, device_format, cuda_device))]
-    #[allow(clippy::too_many_arguments)] // mirrors the Python signature
+    #[pyo3(signature = (source, options, cuda_device))]
     fn new(
         py: Python<'_>,
         source: &crate::spec::Source,
-        sensor_id: String,
-        policy_format: &str,
-        observability_fps: Option<f64>,
-        reconnect: Option<bool>,
-        start_timeout_s: f64,
-        memory: &str,
-        device_format: &str,
+        options: &crate::spec::BusOptions,
         cuda_device: Option<usize>,
     ) -> PyResult<Self> {
         crate::errors::guard(|| {
             let spec = source.inner.clone();
-            let memory = teebus::Memory::parse(memory).map_err(errors::bus)?;
+            let mut opts = options.pipeline();
             let gpu = py
-                .detach(|| nvmm::Gpu::for_bus(memory, cuda_device))
+                .detach(|| nvmm::Gpu::for_bus(opts.memory, cuda_device))
                 .map_err(errors::gpu)?;
-            let opts = PipelineOptions {
-                sensor_id,
-                policy_format: format(policy_format)?,
-                observability_fps,
-                reconnect,
-                start_timeout: teebus::wait_time("start_timeout_s", start_timeout_s)
-                    .map_err(errors::bus)?,
-                memory,
-                device_format: format(device_format)?,
-                cuda: gpu.as_ref().map(nvmm::Gpu::cuda_share),
-                ..PipelineOptions::default()
-            };
+            opts.cuda = gpu.as_ref().map(nvmm::Gpu::cuda_share);
             let inner = py
                 .detach(move || CameraPipeline::new(spec, opts))
                 .map_err(errors::bus)?;

@@ -3,7 +3,6 @@
 
 use crate::errors;
 use pyo3::prelude::*;
-use pyo3::types::PyDict;
 use std::time::Duration;
 use teebus::PixelFormat;
 
@@ -72,24 +71,6 @@ pub(crate) fn dim(what: &str, v: Option<AnyInt>) -> PyResult<Option<u32>> {
             u32::MAX
         )))),
     }
-}
-
-/// The defaults of a bus's options (`PipelineOptions::default`), for the Python API's
-/// signature: `{"bus": {...}}` (a branch spec is `BranchSpec` itself, a source `Source`).
-#[pyfunction]
-pub fn defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
-    let o = teebus::PipelineOptions::default();
-    let bus = PyDict::new(py);
-    bus.set_item("sensor_id", o.sensor_id)?;
-    bus.set_item("policy_format", o.policy_format.as_str())?;
-    bus.set_item("observability_fps", o.observability_fps)?;
-    bus.set_item("reconnect", o.reconnect)?;
-    bus.set_item("start_timeout", o.start_timeout.as_secs_f64())?;
-    bus.set_item("memory", o.memory.as_str())?;
-    bus.set_item("device_format", o.device_format.as_str())?;
-    let all = PyDict::new(py);
-    all.set_item("bus", bus)?;
-    Ok(all)
 }
 
 /// The `q`-th quantile (0..=1) of `values` by openral's one rule (`teebus::percentile`, openral-base's:

@@ -28,6 +28,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<bus::NativeBranch>()?;
     m.add_class::<spec::BranchSpec>()?;
     m.add_class::<spec::Source>()?;
+    m.add_class::<spec::BusOptions>()?;
     m.add("DEFAULT_JPEG_QUALITY", spec::DEFAULT_JPEG_QUALITY)?;
     m.add_class::<frame::Frame>()?;
     m.add_class::<bus::LegStats>()?;
@@ -36,7 +37,6 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<frame::NativeVideoWriter>()?;
     m.add_class::<bus::NativeRateSchedule>()?;
     m.add_function(wrap_pyfunction!(bus::gstreamer_version, m)?)?;
-    m.add_function(wrap_pyfunction!(convert::defaults, m)?)?;
     m.add_function(wrap_pyfunction!(convert::percentile, m)?)?;
     m.add_function(wrap_pyfunction!(bus::has_element, m)?)?;
     m.add_function(wrap_pyfunction!(bus::cuda_decoders, m)?)?;

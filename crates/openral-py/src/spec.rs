@@ -511,3 +511,120 @@ fn default_photos_dir(py: Python<'_>) -> PyResult<PathBuf> {
         .call0()?
         .extract()
 }
+
+/// How a bus runs: the settings of `teebus::PipelineOptions` a caller chooses, each defaulting
+/// to teebus's (`PipelineOptions::default`). `CameraBus` builds one from its keyword arguments
+/// and reads its own defaults from `BusOptions()`.
+///
+/// Attributes:
+///     sensor_id: The camera's identifier, carried by every frame.
+///     policy_format: Pixel format of the policy and observability legs.
+///     observability_fps: Rate of the observability leg (``None``: every frame).
+///     reconnect: Rebuild a failed source with backoff (``None``: for live sources).
+///     start_timeout: Seconds ``start`` waits for the first frame.
+///     memory: What the tee carries: ``system`` or ``cuda``.
+///     device_format: A CUDA bus's device pixel format (``NV12``, ``RGBA``, ...).
+#[pyclass(module = "openral._native", name = "BusOptions", frozen, eq)]
+#[derive(Clone, Debug, PartialEq)]
+pub struct BusOptions {
+    sensor_id: String,
+    policy_format: teebus::PixelFormat,
+    observability_fps: Option<f64>,
+    reconnect: Option<bool>,
+    start_timeout: std::time::Duration,
+    memory: Memory,
+    device_format: teebus::PixelFormat,
+}
+
+impl BusOptions {
+    /// teebus's options with these settings (the rest at their defaults).
+    pub(crate) fn pipeline(&self) -> teebus::PipelineOptions {
+        teebus::PipelineOptions {
+            sensor_id: self.sensor_id.clone(),
+            policy_format: self.policy_format,
+            observability_fps: self.observability_fps,
+            reconnect: self.reconnect,
+            start_timeout: self.start_timeout,
+            memory: self.memory,
+            device_format: self.device_format,
+            ..teebus::PipelineOptions::default()
+        }
+    }
+}
+
+#[pymethods]
+impl BusOptions {
+    #[new]
+    #[pyo3(signature = (
+        *, sensor_id = None, policy_format = None,
+        observability_fps = teebus::PipelineOptions::default().observability_fps,
+        reconnect = None, start_timeout = None, memory = None, device_format = None,
+    ))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        sensor_id: Option<String>,
+        policy_format: Option<&str>,
+        observability_fps: Option<f64>,
+        reconnect: Option<bool>,
+        start_timeout: Option<f64>,
+        memory: Option<&str>,
+        device_format: Option<&str>,
+    ) -> PyResult<BusOptions> {
+        let d = teebus::PipelineOptions::default();
+        Ok(BusOptions {
+            sensor_id: sensor_id.unwrap_or(d.sensor_id),
+            policy_format: policy_format.map_or(Ok(d.policy_format), format)?,
+            observability_fps,
+            reconnect,
+            start_timeout: match start_timeout {
+                Some(s) => teebus::wait_time("start_timeout", s).map_err(errors::bus)?,
+                None => d.start_timeout,
+            },
+            memory: memory.map_or(Ok(d.memory), |m| Memory::parse(m).map_err(errors::bus))?,
+            device_format: device_format.map_or(Ok(d.device_format), format)?,
+        })
+    }
+
+    #[getter]
+    fn sensor_id(&self) -> &str {
+        &self.sensor_id
+    }
+    #[getter]
+    fn policy_format(&self) -> &'static str {
+        self.policy_format.as_str()
+    }
+    #[getter]
+    fn observability_fps(&self) -> Option<f64> {
+        self.observability_fps
+    }
+    #[getter]
+    fn reconnect(&self) -> Option<bool> {
+        self.reconnect
+    }
+    #[getter]
+    fn start_timeout(&self) -> f64 {
+        self.start_timeout.as_secs_f64()
+    }
+    #[getter]
+    fn memory(&self) -> &'static str {
+        self.memory.as_str()
+    }
+    #[getter]
+    fn device_format(&self) -> &'static str {
+        self.device_format.as_str()
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "BusOptions(sensor_id={:?}, policy_format={:?}, observability_fps={}, reconnect={}, \
+             start_timeout={}, memory={:?}, device_format={:?})",
+            self.sensor_id,
+            self.policy_format.as_str(),
+            self.observability_fps.map_or("None".into(), |f| f.to_string()),
+            self.reconnect.map_or("None", |r| if r { "True" } else { "False" }),
+            self.start_timeout.as_secs_f64(),
+            self.memory.as_str(),
+            self.device_format.as_str(),
+        )
+    }
+}

@@ -55,7 +55,7 @@ __all__ = [
 MAX_ROBOT_FILE_BYTES = 256 * 1024
 #: The most cameras one robot file may list.
 MAX_CAMERAS = 32
-_BUS: dict[str, Any] = _native.defaults()["bus"]
+_BUS = _native.BusOptions()
 _SENSOR_ID = r"^[A-Za-z0-9_.-]{1,64}$"
 
 
@@ -66,7 +66,7 @@ class CameraConfig(BaseModel):
 
     sensor_id: Annotated[str, Field(pattern=_SENSOR_ID)]
     source: Annotated[str, Field(min_length=1)]
-    memory: Literal["system", "cuda"] = _BUS["memory"]
+    memory: Literal["system", "cuda"] = _BUS.memory
     width: Annotated[int, Field(ge=1, le=16384)] | None = None
     height: Annotated[int, Field(ge=1, le=16384)] | None = None
     fps: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
@@ -157,7 +157,7 @@ class RobotConfig(BaseModel):
 
     @classmethod
     def single(
-        cls, source: str = "default", sensor_id: str = _BUS["sensor_id"], memory: str = "system"
+        cls, source: str = "default", sensor_id: str = _BUS.sensor_id, memory: str = "system"
     ) -> RobotConfig:
         """A robot of one camera (what ``openral run`` runs without ``--config``)."""
         return parse_robot(
@@ -167,7 +167,7 @@ class RobotConfig(BaseModel):
 
     @classmethod
     def from_options(
-        cls, sources: list[str], sensor_id: str = _BUS["sensor_id"], memory: str = "system"
+        cls, sources: list[str], sensor_id: str = _BUS.sensor_id, memory: str = "system"
     ) -> RobotConfig:
         """The robot of repeated ``--source [NAME=]SOURCE`` options (the first is the default).
 
