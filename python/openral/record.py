@@ -117,6 +117,20 @@ class _Closed:
     """The writer queue's end marker."""
 
 
+@dataclass
+class _Camera:
+    """One recorded camera: its bus, topics, frame id, calibration and image branch."""
+
+    bus: CameraBus
+    topics: dict[str, str]
+    image_topic: str
+    frame_id: str
+    calibration: CameraCalibration | None
+    branch: Branch | None = None
+    consumer: Consumer | None = None
+    info_error_logged: bool = False
+
+
 class McapRecorder(Closes):
     """Records a bus (images, CameraInfo), detector results and bus events to an MCAP file.
 
@@ -133,8 +147,10 @@ class McapRecorder(Closes):
         queue_bytes: What the writer queue may hold before messages are dropped.
 
     Detector results reach it as a sink (``recorder(meta)``), bus events through
-    :meth:`event`. It starts at once; :meth:`close` (or leaving the ``with`` block) detaches
-    its branch and finishes the file.
+    :meth:`event`; :meth:`add_camera` records another camera's images into the same file
+    (its own topics, ``/openral/camera/<sensor>/...``; every camera's results share the objects
+    topics, each message naming its sensor). It starts at once; :meth:`close` (or leaving the
+    ``with`` block) detaches its branches and finishes the file.
 
     Raises:
         RecordingError: The ``record`` extra is missing, or the file cannot be created.
@@ -166,8 +182,8 @@ class McapRecorder(Closes):
         self.images = images
         self.topics = recording_topics(bus.sensor_id)
         self.image_topic = self.topics["compressed" if images == "jpeg" else "raw"]
-        self._frame_id = frame_id or bus.sensor_id
-        self._calibration = calibration
+        self._image_fps, self._jpeg_quality = image_fps, jpeg_quality
+        self._cameras: list[_Camera] = []
         self._flush_interval_s = float(flush_interval_s)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -201,26 +217,51 @@ class McapRecorder(Closes):
         self._last_error: str | None = None
         self._failed = False
         self._closed = False
-        self._info_error_logged = False
         self._thread = threading.Thread(target=self._write_loop, name="openral-mcap", daemon=True)
         self._thread.start()
-        self._branch: Branch | None = None
-        self._consumer: Consumer | None = None
-        if images != "none":
-            try:
-                self._branch = bus.attach(
-                    BranchSpec(
-                        name=f"record-{id(self):x}",
-                        format="JPEG" if images == "jpeg" else "RGB",
-                        max_fps=image_fps,
-                        jpeg_quality=jpeg_quality,
-                        queue_depth=4,
-                    )
+        try:
+            self.add_camera(bus, calibration=calibration, frame_id=frame_id)
+        except OpenralError:
+            self._finish()
+            raise
+
+    def add_camera(
+        self,
+        bus: CameraBus,
+        *,
+        calibration: CameraCalibration | None = None,
+        frame_id: str | None = None,
+    ) -> dict[str, str]:
+        """Records ``bus``'s images (and CameraInfo) too, on its own topics, with the same image
+        settings; returns its topics (:func:`recording_topics`).
+
+        Raises:
+            RecordingError: A camera of that sensor id is recorded already (``bad_argument``).
+            BusError: Its branch cannot be attached.
+        """
+        if any(c.bus.sensor_id == bus.sensor_id for c in self._cameras):
+            raise RecordingError(f"camera {bus.sensor_id} is recorded already", code="bad_argument")
+        topics = recording_topics(bus.sensor_id)
+        cam = _Camera(
+            bus,
+            topics,
+            topics["compressed" if self.images == "jpeg" else "raw"],
+            frame_id or bus.sensor_id,
+            calibration,
+        )
+        if self.images != "none":
+            cam.branch = bus.attach(
+                BranchSpec(
+                    name=f"record-{id(self):x}",
+                    format="JPEG" if self.images == "jpeg" else "RGB",
+                    max_fps=self._image_fps,
+                    jpeg_quality=self._jpeg_quality,
+                    queue_depth=4,
                 )
-            except OpenralError:
-                self._finish()
-                raise
-            self._consumer = self._branch.consume(self._on_frame)
+            )
+            cam.consumer = cam.branch.consume(lambda frame: self._on_frame(cam, frame))
+        self._cameras.append(cam)
+        return dict(topics)
 
     # -- producers (any thread; never block) ---------------------------------------------------
 
@@ -234,36 +275,36 @@ class McapRecorder(Closes):
             self._queued_bytes += nbytes
         self._queue.put((topic, type_name, msg, time.time_ns(), nbytes))
 
-    def _on_frame(self, frame: Frame) -> None:
+    def _on_frame(self, cam: _Camera, frame: Frame) -> None:
         if self.images == "jpeg":
             data = bytes(frame)
-            msg = rosmsg.compressed_image(data, stamp_ns=frame.capture_ns, frame_id=self._frame_id)
+            msg = rosmsg.compressed_image(data, stamp_ns=frame.capture_ns, frame_id=cam.frame_id)
         else:
             msg = rosmsg.image(
-                frame.array, format=frame.format, stamp_ns=frame.capture_ns, frame_id=self._frame_id
+                frame.array, format=frame.format, stamp_ns=frame.capture_ns, frame_id=cam.frame_id
             )
             data = msg["data"]
         self._put(
-            self.image_topic,
+            cam.image_topic,
             rosmsg.COMPRESSED_IMAGE if self.images == "jpeg" else rosmsg.IMAGE,
             msg,
             len(data),
         )
         try:
             info = rosmsg.camera_info(
-                self._calibration,
+                cam.calibration,
                 width=frame.width,
                 height=frame.height,
                 stamp_ns=frame.capture_ns,
-                frame_id=self._frame_id,
+                frame_id=cam.frame_id,
             )
         except OpenralError as e:  # a calibration for another image size
-            if not self._info_error_logged:
-                self._info_error_logged = True
-                self._last_error = f"CameraInfo not recorded: {e}"
+            if not cam.info_error_logged:
+                cam.info_error_logged = True
+                self._last_error = f"CameraInfo of {cam.bus.sensor_id} not recorded: {e}"
                 log.warning("recording %s: %s", self.path, self._last_error)
             return
-        self._put(self.topics["camera_info"], rosmsg.CAMERA_INFO, info, 512)
+        self._put(cam.topics["camera_info"], rosmsg.CAMERA_INFO, info, 512)
 
     def __call__(self, meta: ObjectsMetadata) -> None:
         """Records one detector result (a runner sink): ObjectsMetadata and Detection2DArray."""
@@ -345,9 +386,10 @@ class McapRecorder(Closes):
         except OSError:
             size = 0
         dropped_frames = 0
-        if self._branch is not None:
-            with contextlib.suppress(OpenralError):
-                dropped_frames = self._branch.stats().dropped
+        for cam in list(self._cameras):
+            if cam.branch is not None:
+                with contextlib.suppress(OpenralError):  # its bus stopped (a failed camera)
+                    dropped_frames += cam.branch.stats().dropped
         with self._lock:
             return RecordingStats(
                 path=self.path,
@@ -379,9 +421,10 @@ class McapRecorder(Closes):
     def close(self) -> None:
         """Detaches the image branch, writes what is queued and finishes the file (its summary
         and index). Idempotent."""
-        if self._consumer is not None:
-            self._consumer.stop()
-        if self._branch is not None and self._branch.attached:
-            with contextlib.suppress(OpenralError):  # the bus stopped first
-                self.bus.detach(self._branch)
+        for cam in self._cameras:
+            if cam.consumer is not None:
+                cam.consumer.stop()
+            if cam.branch is not None and cam.branch.attached:
+                with contextlib.suppress(OpenralError):  # the bus stopped first
+                    cam.bus.detach(cam.branch)
         self._finish()

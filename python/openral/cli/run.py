@@ -53,6 +53,7 @@ from openral.skills import (
     ActivationEvent,
     EventKind,
     SkillRegistry,
+    SkillRouter,
     SkillRunner,
     SkillStatus,
 )
@@ -280,7 +281,9 @@ class _Session:
     dashboard: Any = None
     door: Any = None
     runner: SkillRunner | None = None
+    router: SkillRouter | None = None
     bridge: Any = None
+    bridges: dict[str, Any] = field(default_factory=dict)
     closers: list[Callable[[], object]] = field(default_factory=list)
     #: Activations that ended with an error, oldest first (the skill runner's events).
     failed: deque[ActivationEvent] = field(default_factory=lambda: deque(maxlen=16))
@@ -384,27 +387,57 @@ def _choose_skill(o: _Options, console: Console) -> tuple[SkillRegistry, str | N
     return resolve_skill(registry, o.detector)
 
 
+def _calibration_file(s: _Session, o: _Options, camera: str) -> Path | None:
+    """A camera's calibration: the robot file's, else ``--camera-info`` for the default one."""
+    c = s.robot.config.camera(camera)
+    if c.calibration is not None:
+        return c.calibration
+    return o.camera_info if camera == s.robot.default else None
+
+
+def _set_up_recorder(s: _Session, o: _Options) -> None:
+    """One MCAP file for every running camera (each camera's images on its own topics)."""
+    from openral.record import McapRecorder
+
+    assert o.record is not None
+
+    def calibration(cam: str) -> Any:
+        path = _calibration_file(s, o, cam)
+        return load_calibration(path) if path is not None else None
+
+    try:
+        s.recorder = McapRecorder(
+            s.bus,
+            o.record,
+            images=cast(Literal["jpeg", "raw", "none"], o.record_images),  # checked there
+            image_fps=o.record_fps or None,
+            calibration=calibration(s.robot.default),
+            frame_id=s.robot.config.camera(s.robot.default).frame,
+        )
+        for cam in s.robot.cameras:
+            if cam != s.robot.default and s.robot.status()[cam].state != "failed":
+                s.recorder.add_camera(
+                    s.robot.bus(cam),
+                    calibration=calibration(cam),
+                    frame_id=s.robot.config.camera(cam).frame,
+                )
+    except OpenralError as e:
+        if s.recorder is not None:
+            s.recorder.close()
+        raise CliError(f"--record: {e}", code=e.code) from None
+    s.closers.insert(0, s.recorder.close)
+
+
 def _set_up_sinks(s: _Session, o: _Options, registry: SkillRegistry) -> None:
-    """The recorder, the dashboard and the skill runner on the default camera."""
+    """The recorder, the dashboard and a skill runner per camera (the CLI's skill, preview,
+    console table and dashboard video on the default camera)."""
     bus = s.bus
     s.preview = None if o.no_preview or s.skill is None else PreviewWriter(s.out_dir)
     if s.preview is not None:
         s.closers.insert(0, s.preview.close)
     if o.record is not None:
-        from openral.record import McapRecorder
-
-        try:
-            s.recorder = McapRecorder(
-                bus,
-                o.record,
-                images=cast(Literal["jpeg", "raw", "none"], o.record_images),  # checked there
-                image_fps=o.record_fps or None,
-                calibration=load_calibration(o.camera_info) if o.camera_info else None,
-            )
-        except OpenralError as e:
-            raise CliError(f"--record: {e}", code=e.code) from None
-        s.closers.insert(0, s.recorder.close)
-    sinks: list[Sink] = [s.jsonl, s.recent]
+        _set_up_recorder(s, o)
+    sinks: list[Sink] = [s.jsonl]
     if s.recorder is not None:
         sinks.append(s.recorder)
     if o.serve is not None:
@@ -419,45 +452,36 @@ def _set_up_sinks(s: _Session, o: _Options, registry: SkillRegistry) -> None:
             tool_rate=d.tool_rate,
             tool_burst=d.tool_burst,
         )
-        sinks.append(s.dashboard)
-    s.runner = SkillRunner(
-        bus,
+    s.router = SkillRouter(
+        s.robot,
         registry,
         sinks,
-        frame_sinks=[s.preview] if s.preview else [],
         allow_noncommercial=o.allow_noncommercial,
         idle_release_s=o.idle_release_s,
     )
+    s.runner = s.router.runner()
+    s.router.add_sink(s.recent, s.robot.default)
+    if s.dashboard is not None:
+        s.router.add_sink(s.dashboard, s.robot.default)  # its boxes go on its video
+    if s.preview is not None:
+        s.runner.frame_sinks.append(s.preview)
 
 
 def _start_doors(s: _Session, o: _Options) -> None:
     """The dashboard and the ROS bridge, then the first skill."""
-    assert s.runner is not None
+    assert s.runner is not None and s.router is not None
     if s.dashboard is not None:
         try:
-            s.dashboard.start(s.runner)
+            s.dashboard.start(s.router)
         except OpenralError as e:
             raise CliError(f"--serve: {e}", code=e.code) from None
         s.console.print(f"dashboard: {s.dashboard.page_url}", soft_wrap=True)
         if s.door.token_line() is not None:
             s.console.print(s.door.token_line(), soft_wrap=True, highlight=False)
     if o.ros:
-        # Before activating: a running skill keeps the sinks it started with.
-        from openral.ros import RosBridgeConfig, start_ros
-
-        try:
-            s.bridge = start_ros(
-                s.bus,
-                s.runner,
-                sensor_id=s.bus.sensor_id,
-                image_fps=o.ros_image_fps or None,
-                config=RosBridgeConfig(calibration=o.camera_info, ros_args=o.ros_args),
-            )
-        except OpenralError as e:  # a bad --camera-info file, ...
-            raise CliError(f"--ros: {e}", code=e.code) from None
-        s.console.print("ROS 2: " + ", ".join(f"{k} {v}" for k, v in s.bridge.topics.items()))
+        _start_ros(s, o)
     # Activations that end with an error (this one, or one a planner started), as they end.
-    s.runner.watch(lambda e: s.failed.append(e) if e.kind is EventKind.ENDED and e.error else None)
+    s.router.watch(lambda e: s.failed.append(e) if e.kind is EventKind.ENDED and e.error else None)
     if s.skill is not None:
         try:
             s.runner.activate(s.skill, goal=cli_goal(o.query, o.conf, o.max_fps))
@@ -465,8 +489,36 @@ def _start_doors(s: _Session, o: _Options) -> None:
             raise CliError(f"cannot activate {s.skill}: {explain(e)}", code=e.code) from None
     elif o.query is not None or o.conf is not None or o.max_fps is not None:
         s.console.print("[yellow]--query/--conf/--max-fps apply to a skill; none is active[/]")
-    if s.bus.replay_paused:
-        s.bus.resume_replay()  # a recording plays once its detector is attached: every frame
+    for cam in s.robot.cameras:
+        if s.robot.status()[cam].state == "failed":
+            continue
+        bus = s.robot.bus(cam)
+        if bus.replay_paused:
+            bus.resume_replay()  # a recording plays once its detector is attached: every frame
+
+
+def _start_ros(s: _Session, o: _Options) -> None:
+    """A ROS bridge per camera (before activating: a running skill keeps its sinks)."""
+    from openral.ros import RosBridgeConfig
+    from openral.ros.cameras import start_ros_cameras
+
+    assert s.router is not None
+    cfg = s.robot.config
+    try:
+        s.bridges = start_ros_cameras(
+            s.router,
+            image_fps=o.ros_image_fps or None,
+            config=RosBridgeConfig(ros_args=o.ros_args),
+            frame_ids={c.sensor_id: c.frame for c in cfg.cameras if c.frame_id is not None},
+            calibrations={c: _calibration_file(s, o, c) for c in s.robot.cameras},
+        )
+    except OpenralError as e:  # a bad --camera-info file, ...
+        raise CliError(f"--ros: {e}", code=e.code) from None
+    s.bridge = s.bridges[s.robot.default]
+    several = len(s.bridges) > 1
+    for cam, bridge in s.bridges.items():
+        who = f" ({cam})" if several else ""
+        s.console.print(f"ROS 2{who}: " + ", ".join(f"{k} {v}" for k, v in bridge.topics.items()))
 
 
 def _print_events(s: _Session) -> None:
@@ -474,7 +526,7 @@ def _print_events(s: _Session) -> None:
     for ev in s.robot.events():
         who = f"{ev.camera}: " if several else ""
         s.console.print(f"[yellow]{ev.kind}[/yellow] {who}{ev.message}")
-        if s.recorder is not None and ev.bus_event is not None and ev.camera == s.robot.default:
+        if s.recorder is not None and ev.bus_event is not None:
             s.recorder.event(ev.bus_event)
 
 
@@ -493,7 +545,8 @@ def _loop(s: _Session, o: _Options) -> None:
             live.update(view)
             if s.failed:
                 ended = s.failed.popleft()
-                s.console.print(f"[red]{ended.skill} stopped:[/red] {ended.error}")
+                where = f" on {ended.camera}" if len(s.robot.cameras) > 1 else ""
+                s.console.print(f"[red]{ended.skill}{where} stopped:[/red] {ended.error}")
                 if s.bridge is None:
                     break  # nobody else can start another skill
             time.sleep(0.25)
@@ -516,12 +569,12 @@ def _cameras_view(robot: Robot) -> Table:
 def _tear_down(s: _Session) -> None:
     """Stops everything in order: the detector's last results reach the sinks, ROS
     subscribers acknowledge them, the recording gets them, then the cameras stop."""
-    if s.runner is not None:
-        s.runner.close()
+    if s.router is not None:
+        s.router.close()
     if s.dashboard is not None:
         s.dashboard.stop()
-    if s.bridge is not None:
-        s.bridge.stop()
+    for bridge in s.bridges.values():
+        bridge.stop()
     if s.recorder is not None:
         _print_events(s)
     for close in s.closers:

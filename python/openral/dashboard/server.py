@@ -49,6 +49,7 @@ from openral.schemas import ObjectsMetadata
 from openral.skills.activation import ActivationEvent, EventKind
 from openral.skills.doors import PlannerTools
 from openral.skills.goal import bounded_json
+from openral.skills.router import SkillRouter
 from openral.skills.runner import SkillRunner, SkillState
 
 __all__ = ["DEFAULT_ADDRESS", "Dashboard", "parse_address"]  # the last two from openral.httpdoor
@@ -163,7 +164,7 @@ class _Collector(Collector):
         yield results
         if dash.runner is None:
             return
-        st = dash.runner.status()
+        st = dash.runner.status()  # a router's: its default camera's
         state = GaugeMetricFamily(
             "openral_skill_state", "1 for the skill runner's state.", labels=["skill", "state"]
         )
@@ -217,7 +218,7 @@ class Dashboard(Started):
         self.host, self.port = host, port
         self.token = token
         self._rate = ToolRateLimit(tool_rate, tool_burst)
-        self.runner: SkillRunner | None = None
+        self.runner: SkillRunner | SkillRouter | None = None
         self.tools: PlannerTools | None = None
         self.video_fps, self.video_size, self.jpeg_quality = video_fps, video_size, jpeg_quality
         self.results = 0
@@ -283,9 +284,11 @@ class Dashboard(Started):
         b = self._tap.branch
         return b.name if b is not None else None
 
-    def start(self, runner: SkillRunner | None = None) -> Dashboard:
+    def start(self, runner: SkillRunner | SkillRouter | None = None) -> Dashboard:
         """Binds the address and serves on a thread; with ``runner`` (or the one set before), the
-        buttons and the skill status act on it.
+        buttons and the skill status act on it. A :class:`SkillRouter` adds every camera's
+        skill to ``/api/status`` (``cameras``) and takes tool calls naming a ``camera``; the
+        video is this dashboard's bus.
 
         Raises:
             OpenralError: No token on an address other than loopback (``token_required``), a
@@ -384,6 +387,18 @@ class Dashboard(Started):
         if self.tools is not None:
             out["skill"] = self.tools.status()
             out["skills"] = self._skills()
+            out["cameras"] = [
+                {
+                    "sensor_id": cam,
+                    "state": st["camera"]["state"],
+                    "source": st["camera"].get("source"),
+                    "skill": st["skill"],
+                    "skill_state": st["state"],
+                    "activation": st["activation"],
+                    "error_code": st["error_code"],
+                }
+                for cam, st in out["skill"]["cameras"].items()
+            ]
         return out
 
     def _skills(self) -> list[dict[str, Any]]:

@@ -78,7 +78,7 @@ from openral.ros.convert import (
     ros_message,
 )
 from openral.ros.diagnostics import Diagnostics
-from openral.ros.doors import SkillDoors
+from openral.ros.doors import EXECUTE_ACTION, LIST_SERVICE, SkillDoors
 from openral.rosmsg import (
     CAMERA_INFO_TOPIC,
     COMPRESSED_TOPIC,
@@ -195,6 +195,8 @@ class RosBridgeConfig:
             ``--params-file``. The node's parameters (``image_fps``, ``jpeg_quality``,
             ``sensor_id``, ``image_reliability``, ``detections_topic``) carry descriptions;
             ``image_fps`` and ``jpeg_quality`` may change while it runs.
+        execute_action: The ``ExecuteSkill`` action's name (with a runner).
+        list_service: The ``ListSkills`` service's name (with a runner).
     """
 
     node_name: str = "openral"
@@ -218,6 +220,8 @@ class RosBridgeConfig:
     clean_stale_shm: bool = True
     diagnostics: bool = True
     ros_args: tuple[str, ...] = ()
+    execute_action: str = EXECUTE_ACTION
+    list_service: str = LIST_SERVICE
 
 
 @dataclass(frozen=True)
@@ -507,7 +511,12 @@ class RosBridge(Started):
         executor: Executor
         if self.runner is not None:
             try:
-                self.doors = SkillDoors(node, self.runner)
+                self.doors = SkillDoors(
+                    node,
+                    self.runner,
+                    action_name=self.config.execute_action,
+                    service_name=self.config.list_service,
+                )
             except Exception:
                 node.destroy_node()
                 ctx.try_shutdown()

@@ -45,6 +45,7 @@ from openral.schemas.loader import YamlFileProblem, problems_from_validation, re
 __all__ = [
     "MAX_CAMERAS",
     "MAX_ROBOT_FILE_BYTES",
+    "SENSOR_ID_PATTERN",
     "CameraConfig",
     "RobotConfig",
     "load_robot",
@@ -56,7 +57,9 @@ MAX_ROBOT_FILE_BYTES = 256 * 1024
 #: The most cameras one robot file may list.
 MAX_CAMERAS = 32
 _BUS: dict[str, Any] = _native.defaults()["bus"]
-_SENSOR_ID = r"^[A-Za-z0-9_.-]{1,64}$"
+SENSOR_ID_PATTERN = r"^[A-Za-z0-9_.-]{1,64}$"
+"""What a camera's ``sensor_id`` may be (also what a tool call's ``camera`` argument may be)."""
+_SENSOR_ID = SENSOR_ID_PATTERN
 
 
 class CameraConfig(BaseModel):

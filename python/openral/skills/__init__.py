@@ -32,6 +32,7 @@ from openral.skills.palette import (
     build_tool_palette,
 )
 from openral.skills.registry import RegistryChanges, SkillRegistry, default_skill_dirs
+from openral.skills.router import SkillRouter
 from openral.skills.runner import SkillRunner, SkillState, SkillStatus
 
 __all__ = [
@@ -47,6 +48,7 @@ __all__ = [
     "RegistryChanges",
     "SetDetectorQuery",
     "SkillRegistry",
+    "SkillRouter",
     "SkillRunner",
     "SkillState",
     "SkillStatus",

@@ -91,6 +91,7 @@ class ActivationEvent:
             ``activation failed``, ``closed``.
         error: The error that ended it, if it failed.
         error_code: That error's code (:data:`openral.errors.CODES`), if it failed.
+        camera: The camera (sensor id) the activation runs on, where known.
     """
 
     kind: EventKind
@@ -106,6 +107,7 @@ class ActivationEvent:
     reason: str | None = None
     error: str | None = None
     error_code: str | None = None
+    camera: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready (the result left out: it is the detections doors already serve)."""
@@ -126,13 +128,20 @@ class ActivationHandle:
         activation: Its number.
         skill: Its skill.
         cancel: Stops this activation (if it is still the active one) with a reason.
+        camera: The camera (sensor id) it runs on, where known.
     """
 
     def __init__(
-        self, activation: int, skill: str, cancel: Callable[[int, str], object] | None = None
+        self,
+        activation: int,
+        skill: str,
+        cancel: Callable[[int, str], object] | None = None,
+        *,
+        camera: str | None = None,
     ):
         self.id = activation
         self.skill = skill
+        self.camera = camera
         self._cancel = cancel
         self._cond = threading.Condition(threading.RLock())
         self._seq = 0
@@ -143,7 +152,8 @@ class ActivationHandle:
         self._callbacks: list[Callback] = []
 
     def __repr__(self) -> str:
-        return f"ActivationHandle({self.id}, {self.skill!r}, {self.state.value})"
+        where = f", camera={self.camera!r}" if self.camera is not None else ""
+        return f"ActivationHandle({self.id}, {self.skill!r}{where}, {self.state.value})"
 
     # -- reading ----------------------------------------------------------------------------
 
@@ -256,6 +266,7 @@ class ActivationHandle:
         return {
             "id": self.id,
             "skill": self.skill,
+            "camera": self.camera,
             "state": self.state.value,
             "last_event": last.to_dict() if last is not None else None,
         }
@@ -282,7 +293,14 @@ class ActivationHandle:
     ) -> ActivationEvent:
         self._seq += 1
         event = ActivationEvent(
-            kind, self.id, self.skill, self._seq, time.time_ns(), state, **fields
+            kind,
+            self.id,
+            self.skill,
+            self._seq,
+            time.time_ns(),
+            state,
+            **fields,
+            camera=self.camera,
         )
         if kind is EventKind.STARTED:
             self._started = event

@@ -39,6 +39,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from openral.errors import OpenralError, SkillError, ToolCallError, error_code, fix_for
 from openral.schemas import DetectorManifest
+from openral.schemas.robot import SENSOR_ID_PATTERN
 from openral.skills.activation import ActivationHandle, EventKind
 from openral.skills.goal import ActivationRequest, goal_keys
 from openral.skills.palette import (
@@ -48,7 +49,8 @@ from openral.skills.palette import (
     exclusion,
     validation_problems,
 )
-from openral.skills.runner import SkillRunner, SkillState
+from openral.skills.router import SkillRouter
+from openral.skills.runner import SkillRunner, SkillState, SkillStatus
 
 __all__ = ["MAX_WAIT_S", "READ_TOOLS", "PlannerTools", "ToolResult", "error_answer"]
 
@@ -66,6 +68,7 @@ class GetDetections(_Read):
     min_confidence: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] | None = None
     label: Annotated[str, Field(min_length=1, max_length=200)] | None = None
     wait_s: Annotated[float, Field(ge=0.0, le=MAX_WAIT_S, allow_inf_nan=False)] | None = None
+    camera: Annotated[str, Field(pattern=SENSOR_ID_PATTERN)] | None = None
 
 
 class GetSkillStatus(_Read):
@@ -105,6 +108,11 @@ READ_TOOLS: dict[str, tuple[type[_Read], ToolSpec]] = {
                         "maximum": MAX_WAIT_S,
                         "description": "Optional: wait up to this many seconds for the "
                         "running skill's first result.",
+                    },
+                    "camera": {
+                        "type": "string",
+                        "description": "Optional: the camera whose skill to ask; default: the "
+                        "default camera.",
                     },
                 },
                 "required": [],
@@ -167,23 +175,37 @@ def error_answer(e: BaseException, *, allow: str = "allow_noncommercial=True") -
 
 
 class PlannerTools:
-    """The palette's tools plus ``GetDetections`` / ``GetSkillStatus`` over one runner.
+    """The palette's tools plus ``GetDetections`` / ``GetSkillStatus`` over a robot's cameras.
 
     Args:
-        runner: The skill runner every call acts on.
+        runner: A :class:`~openral.skills.router.SkillRouter` (one runner per camera; calls
+            name their ``camera``, the default camera unless they do) or one camera's
+            :class:`~openral.skills.SkillRunner`.
         noncommercial_hint: How the licence guard is lifted where this door runs (e.g.
             ``"--allow-noncommercial"``), for the ``fix`` of a refused skill.
     """
 
     def __init__(
-        self, runner: SkillRunner, *, noncommercial_hint: str = "allow_noncommercial=True"
+        self,
+        runner: SkillRunner | SkillRouter,
+        *,
+        noncommercial_hint: str = "allow_noncommercial=True",
     ):
-        self.runner = runner
+        self.router = runner if isinstance(runner, SkillRouter) else SkillRouter.of(runner)
         self.noncommercial_hint = noncommercial_hint
 
+    @property
+    def runner(self) -> SkillRunner:
+        """The default camera's runner."""
+        return self.router.runner()
+
     def specs(self) -> list[ToolSpec]:
-        """Every tool offered: the palette's (as the registry is now), then the read tools."""
-        return [*self.runner.palette.tools, *(spec for _, spec in READ_TOOLS.values())]
+        """Every tool offered: the palette's (as the registry is now), then the read tools
+        (``GetDetections``'s ``camera`` an enum of the cameras)."""
+        reads = [spec for _, spec in READ_TOOLS.values()]
+        get = reads[0].to_dict()
+        get["parameters"]["properties"]["camera"]["enum"] = self.router.cameras
+        return [*self.router.palette.tools, ToolSpec(**get), *reads[1:]]
 
     def call(self, name: str, arguments: Mapping[str, Any] | str | None = None) -> ToolResult:
         """Carries out one call; bad calls and failures come back as ``ok: false``.
@@ -194,7 +216,7 @@ class PlannerTools:
         try:
             if name in READ_TOOLS:
                 return self._read(name, arguments)
-            palette = self.runner.palette
+            palette = self.router.palette
             if name not in palette.tool_names:
                 offered = [*palette.tool_names, *READ_TOOLS]
                 raise ToolCallError(
@@ -202,16 +224,17 @@ class PlannerTools:
                 )
             call = palette.check_call(name, arguments)
             if isinstance(call, ActivationRequest):
-                activation = self.runner.start(call)
+                activation = self.router.start(call)
                 data = {
-                    "did": f"activated {call.skill}: its detections flow now",
+                    "did": f"activated {call.skill} on camera {activation.camera}: its "
+                    "detections flow now",
                     "activation": activation.to_dict(),
                 }
             elif isinstance(call, CancelSkill):
                 data = self._cancel(call)
             else:
-                self.runner.handle(call)
-                data = {"did": f"the detector now looks for: {call.query}"}
+                cams = self.router.set_query(call.query)
+                data = {"did": f"the detector now looks for: {call.query}", "cameras": cams}
         except OpenralError as e:
             return self._failed(name, e)
         return ToolResult(True, {"ok": True, "tool": name, **data, "status": self.status()})
@@ -224,20 +247,25 @@ class PlannerTools:
             OpenralError: The call was refused (``unknown_skill``, ``invalid_goal``, ...) or
                 the activation failed (see :meth:`SkillRunner.activate`).
         """
-        call = self.runner.palette.check_call("ExecuteSkill", arguments)
+        call = self.router.palette.check_call("ExecuteSkill", arguments)
         if not isinstance(call, ActivationRequest):  # check_call("ExecuteSkill") gives one
             raise ToolCallError("ExecuteSkill", ["not an activation"], code="internal")
-        return self.runner.start(call)
+        return self.router.start(call)
 
     def _cancel(self, call: CancelSkill) -> dict[str, Any]:
-        """``CancelSkill``: what it did, and the ``ended`` event of the activation it ended."""
-        current = self.runner.current
-        running = current is not None and current.ended is None
-        self.runner.handle(call)
-        ended = current.ended if current is not None and running else None
-        if current is None or ended is None:
+        """``CancelSkill`` (on its camera, or every camera): what it did, and the ``ended``
+        event of each activation it ended (``ended``: the first, as with one camera)."""
+        ended = self.router.cancel(call.camera, skill=call.skill, reason=call.reason or "cancelled")
+        if not ended:
             return {"did": "nothing was active"}
-        return {"did": f"stopped {current.skill}", "ended": ended.to_dict()}
+        stopped = ", ".join(f"{e.skill} on {e.camera}" for e in ended)
+        if len(self.router.cameras) == 1:
+            stopped = ended[0].skill
+        return {
+            "did": f"stopped {stopped}",
+            "ended": ended[0].to_dict(),
+            "ended_all": [e.to_dict() for e in ended],
+        }
 
     def _read(self, name: str, arguments: Mapping[str, Any] | str | None) -> ToolResult:
         model, _ = READ_TOOLS[name]
@@ -247,7 +275,9 @@ class PlannerTools:
         except ValidationError as exc:
             raise ToolCallError(name, validation_problems(exc)) from exc
         if isinstance(parsed, GetDetections):
-            return self.detections(parsed.min_confidence, parsed.label, parsed.wait_s)
+            return self.detections(
+                parsed.min_confidence, parsed.label, parsed.wait_s, camera=parsed.camera
+            )
         return ToolResult(True, {"ok": True, "tool": name, "status": self.status()})
 
     def _failed(self, tool: str, e: OpenralError) -> ToolResult:
@@ -261,13 +291,19 @@ class PlannerTools:
         min_confidence: float | None = None,
         label: str | None = None,
         wait_s: float | None = None,
+        *,
+        camera: str | None = None,
     ) -> ToolResult:
-        """``GetDetections``: the active skill's latest result, filtered (waiting up to
-        ``wait_s`` for a running skill's first one)."""
+        """``GetDetections``: ``camera``'s (default: the default camera's) active skill's
+        latest result, filtered (waiting up to ``wait_s`` for a running skill's first one)."""
+        try:
+            cam = self.router.camera(camera)
+        except OpenralError as refused:
+            return self._failed("GetDetections", refused)
         if wait_s:
-            self._first_result(wait_s)
-        st = self.runner.status()
-        latest = self.runner.latest() if st.state is SkillState.RUNNING else None
+            self._first_result(wait_s, cam)
+        st = self.router.status(cam)
+        latest = self.router.latest(cam) if st.state is SkillState.RUNNING else None
         if latest is None:
             running = st.state is SkillState.RUNNING
             why = (
@@ -275,6 +311,8 @@ class PlannerTools:
                 if running
                 else "no skill is active"
             )
+            if len(self.router.cameras) > 1:
+                why += f" on camera {cam}"
             e = SkillError(why, code="no_result_yet" if running else "no_active_skill")
             return self._failed("GetDetections", e)
         meta, at_ns = latest
@@ -290,6 +328,7 @@ class PlannerTools:
                 "ok": True,
                 "tool": "GetDetections",
                 "skill": st.skill,
+                "camera": cam,
                 "model_id": meta.model_id,
                 "sensor_id": meta.sensor_id,
                 "frame_id": meta.frame_id,
@@ -300,10 +339,11 @@ class PlannerTools:
             },
         )
 
-    def _first_result(self, timeout: float) -> None:
-        """Waits for the current activation's first result (a ``progress`` event) or its end."""
-        act = self.runner.current
-        if act is None or act.ended is not None or self.runner.latest() is not None:
+    def _first_result(self, timeout: float, camera: str) -> None:
+        """Waits for ``camera``'s current activation's first result (a ``progress`` event) or
+        its end."""
+        act = self.router.current(camera)
+        if act is None or act.ended is not None or self.router.latest(camera) is not None:
             return
         deadline = time.monotonic() + timeout
         seq = 0
@@ -313,12 +353,24 @@ class PlannerTools:
             seq = e.seq
 
     def status(self) -> dict[str, Any]:
-        """``GetSkillStatus`` / ``openral://status``: the runner's and the camera's state."""
-        bus = self.runner.bus
-        p = bus.policy.stats()
+        """``GetSkillStatus`` / ``openral://status``: the default camera's runner and camera at
+        the top (as with one camera), every camera's under ``cameras``."""
+        cameras = {cam: self.camera_status(cam) for cam in self.router.cameras}
         return {
-            **self.runner.status().to_dict(),
-            "camera": {
+            **cameras[self.router.default],
+            "default_camera": self.router.default,
+            "cameras": cameras,
+        }
+
+    def camera_status(self, camera: str) -> dict[str, Any]:
+        """One camera's runner status, its bus's state and its last activations."""
+        try:
+            bus = self.router.bus(camera)
+        except OpenralError as e:  # the robot is restarting it
+            state: dict[str, Any] = {"sensor_id": camera, "state": "failed", "last_error": str(e)}
+        else:
+            p = bus.policy.stats()
+            state = {
                 "source": bus.source_description,
                 "sensor_id": bus.sensor_id,
                 "state": bus.state,
@@ -326,8 +378,11 @@ class PlannerTools:
                 "policy_gaps": p.gaps,
                 "policy_fps": p.fps,
                 "branches": [b.name for b in bus.branches()],
-            },
-            "history": [dataclasses.asdict(a) for a in self.runner.history()[-10:]],
+            }
+        return {
+            **self.router.status(camera).to_dict(),
+            "camera": state,
+            "history": [dataclasses.asdict(a) for a in self.router.history(camera)[-10:]],
         }
 
     def skills(self) -> dict[str, Any]:
@@ -335,8 +390,8 @@ class PlannerTools:
         from openral.detectors import select_tier
 
         out = []
-        for m in self.runner.registry.list():
-            excluded = exclusion(m, self.runner.allow_noncommercial)
+        for m in self.router.registry.list():
+            excluded = exclusion(m, self.router.allow_noncommercial)
             why = excluded.reason if excluded is not None else None
             entry: dict[str, Any] = {
                 "name": m.name,
@@ -361,8 +416,12 @@ class PlannerTools:
             out.append(entry)
         return {
             "skills": out,
-            "errors": [str(e) for e in self.runner.registry.errors],
-            "active": self.runner.status().skill
-            if self.runner.status().state is SkillState.RUNNING
-            else None,
+            "errors": [str(e) for e in self.router.registry.errors],
+            "active": _active(self.router.status()),
+            "active_by_camera": {c: _active(st) for c, st in self.router.statuses().items()},
         }
+
+
+def _active(st: SkillStatus) -> str | None:
+    """The skill a status says runs, if one does."""
+    return st.skill if st.state is SkillState.RUNNING else None

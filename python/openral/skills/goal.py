@@ -111,11 +111,13 @@ class ActivationRequest:
         manifest: The skill's manifest (an offered detector).
         goal: Its parsed goal parameters.
         deadline_s: Seconds until it is deactivated, if given.
+        camera: The camera (sensor id) it runs on; ``None``: the default camera.
     """
 
     manifest: DetectorManifest
     goal: SkillGoal = SkillGoal()
     deadline_s: float | None = None
+    camera: str | None = None
 
     @property
     def skill(self) -> str:

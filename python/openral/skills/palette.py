@@ -23,14 +23,16 @@ Example:
     >>> [t.name for t in palette.tools]
     ['ExecuteSkill', 'CancelSkill']
     >>> palette.parse_call("ExecuteSkill", '{"skill": "nanodet-coco", "deadline_s": 30}')
-    ExecuteSkill(tool='ExecuteSkill', skill='nanodet-coco', goal_params_json=None, deadline_s=30.0)
+    ... # doctest: +NORMALIZE_WHITESPACE
+    ExecuteSkill(tool='ExecuteSkill', skill='nanodet-coco', goal_params_json=None,
+                 deadline_s=30.0, camera=None)
 """
 
 from __future__ import annotations
 
 import copy
 import json
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Annotated, Any, Literal, NamedTuple
 
@@ -38,6 +40,7 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError,
 
 from openral.errors import RequestRefused, ToolCallError
 from openral.schemas import AnyManifest, DetectorManifest
+from openral.schemas.robot import SENSOR_ID_PATTERN
 from openral.skills.goal import (
     GOAL_KEYS,
     MAX_DEADLINE_S,
@@ -89,12 +92,14 @@ class ExecuteSkill(_Call):
         goal_params_json: Optional goal parameters, a JSON object in a string (a string keeps the
             tool schema closed, which strict tool-calling modes require).
         deadline_s: Optional: deactivate the skill after this many seconds.
+        camera: Optional: the camera (sensor id) to run it on; default: the default camera.
     """
 
     tool: Literal["ExecuteSkill"] = "ExecuteSkill"
     skill: Annotated[str, Field(pattern=_SKILL_NAME)]
     goal_params_json: str | None = None
     deadline_s: Annotated[float, Field(gt=0, le=MAX_DEADLINE_S, allow_inf_nan=False)] | None = None
+    camera: Annotated[str, Field(pattern=SENSOR_ID_PATTERN)] | None = None
 
     @field_validator("goal_params_json")
     @classmethod
@@ -122,11 +127,13 @@ class CancelSkill(_Call):
     Attributes:
         skill: Optional: cancel only if this skill is the active one.
         reason: Optional: why, for the logs.
+        camera: Optional: cancel on this camera only; ``None``: on every camera.
     """
 
     tool: Literal["CancelSkill"] = "CancelSkill"
     skill: Annotated[str, Field(pattern=_SKILL_NAME)] | None = None
     reason: Annotated[str, Field(max_length=500)] | None = None
+    camera: Annotated[str, Field(pattern=SENSOR_ID_PATTERN)] | None = None
 
 
 class SetDetectorQuery(_Call):
@@ -203,6 +210,8 @@ class ToolPalette:
         query_skills: Names of the retargetable (``vlm_sidecar``) skills among them.
         excluded: Skill name → why it is not in the palette.
         allow_noncommercial: Whether the licence guard let non-commercial skills in.
+        cameras: The robot's cameras (sensor ids) a call may name; empty: not known here.
+        default_camera: The camera a call that names none runs on.
     """
 
     def __init__(
@@ -211,6 +220,8 @@ class ToolPalette:
         *,
         excluded: Mapping[str, Exclusion] | None = None,
         allow_noncommercial: bool = False,
+        cameras: Sequence[str] = (),
+        default_camera: str | None = None,
     ) -> None:
         """Offer tools for ``manifests`` (already filtered; use :func:`build_tool_palette`).
 
@@ -218,7 +229,11 @@ class ToolPalette:
             manifests: The skills to offer.
             excluded: Skills left out and why, as :func:`exclusion` gives it.
             allow_noncommercial: Recorded for display.
+            cameras: The cameras a call may name (the ``camera`` argument's enum).
+            default_camera: The camera a call that names none runs on (the first unless given).
         """
+        self.cameras: tuple[str, ...] = tuple(cameras)
+        self.default_camera = default_camera or (self.cameras[0] if self.cameras else None)
         self._manifests = {m.name: m for m in sorted(manifests, key=lambda m: m.name)}
         self.skills: tuple[str, ...] = tuple(self._manifests)
         self.query_skills: tuple[str, ...] = tuple(
@@ -319,6 +334,13 @@ class ToolPalette:
         ):
             code, why = self._not_offered(call.skill)
             raise ToolCallError(name, [f"skill: {why}"], code=code)
+        camera = getattr(call, "camera", None)
+        if camera is not None and self.cameras and camera not in self.cameras:
+            raise ToolCallError(
+                name,
+                [f"camera: {camera!r} is not a camera here; cameras: {', '.join(self.cameras)}"],
+                code="unknown_camera",
+            )
         return call
 
     def check_call(
@@ -340,7 +362,7 @@ class ToolPalette:
                 name, [f"skill: {call.skill} is not a detector"], code="skill_not_offered"
             )
         goal = parse_goal(manifest, call.goal_params, name)
-        return ActivationRequest(manifest, goal, call.deadline_s)
+        return ActivationRequest(manifest, goal, call.deadline_s, call.camera)
 
     def _not_offered(self, skill: str) -> tuple[str, str]:
         """Why ``skill`` cannot be called: its code (``unknown_skill``, or the exclusion's) and
@@ -356,6 +378,15 @@ class ToolPalette:
         """The goal keys any offered skill takes, in :data:`GOAL_KEYS` order."""
         keys = {k for m in self._manifests.values() for k in goal_keys(m)}
         return [k for k in GOAL_KEYS if k in keys]
+
+    def _camera_property(self, what: str) -> dict[str, Any]:
+        """The ``camera`` argument's schema: an enum of the robot's cameras where known."""
+        prop: dict[str, Any] = {"type": "string"}
+        if self.cameras:
+            prop["enum"] = list(self.cameras)
+        default = f"; default: {self.default_camera}" if self.default_camera else ""
+        prop["description"] = f"Optional: {what}{default}."
+        return prop
 
     def _build_tools(self) -> list[ToolSpec]:
         if not self.skills:
@@ -393,6 +424,10 @@ class ToolPalette:
                             f"(at most {MAX_DEADLINE_S:g})."
                         ),
                     },
+                    "camera": self._camera_property(
+                        "the camera to run it on (one skill runs per camera: this replaces "
+                        "that camera's skill only)"
+                    ),
                 },
                 ["skill"],
             ),
@@ -414,6 +449,9 @@ class ToolPalette:
                         "maxLength": 500,
                         "description": "Optional: why, for the logs.",
                     },
+                    "camera": self._camera_property(
+                        "cancel on this camera only; omitted: on every camera"
+                    ),
                 },
                 [],
             ),
@@ -542,7 +580,13 @@ def exclusion(m: AnyManifest, allow_noncommercial: bool = False) -> Exclusion | 
     return None
 
 
-def build_tool_palette(registry: SkillRegistry, allow_noncommercial: bool = False) -> ToolPalette:
+def build_tool_palette(
+    registry: SkillRegistry,
+    allow_noncommercial: bool = False,
+    *,
+    cameras: Sequence[str] = (),
+    default_camera: str | None = None,
+) -> ToolPalette:
     """Build the reasoner's palette from the registry.
 
     A skill is offered when its manifest says ``role: s1`` (only detectors have a role today) and
@@ -551,6 +595,8 @@ def build_tool_palette(registry: SkillRegistry, allow_noncommercial: bool = Fals
     Args:
         registry: Where the skills come from (its current state; refresh it first if needed).
         allow_noncommercial: Offer skills whose licence forbids commercial use (research setups).
+        cameras: The robot's cameras a call may name (``camera``: an enum of these).
+        default_camera: The camera a call that names none runs on.
 
     Returns:
         The palette; :attr:`ToolPalette.excluded` says why each other skill is left out.
@@ -563,4 +609,10 @@ def build_tool_palette(registry: SkillRegistry, allow_noncommercial: bool = Fals
             offered.append(m)
         else:
             excluded[m.name] = out
-    return ToolPalette(offered, excluded=excluded, allow_noncommercial=allow_noncommercial)
+    return ToolPalette(
+        offered,
+        excluded=excluded,
+        allow_noncommercial=allow_noncommercial,
+        cameras=cameras,
+        default_camera=default_camera,
+    )

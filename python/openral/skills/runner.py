@@ -171,7 +171,27 @@ class SkillRunner(Closes):
     def palette(self) -> ToolPalette:
         """The tools this runner offers a reasoner (the registry as it is now, same licence
         guard)."""
-        return build_tool_palette(self.registry, self.allow_noncommercial)
+        return build_tool_palette(self.registry, self.allow_noncommercial, cameras=[self.camera])
+
+    @property
+    def camera(self) -> str:
+        """The camera (sensor id) this runner's skills run on: its bus's."""
+        return self.bus.sensor_id
+
+    def rebind(self, bus: CameraBus) -> None:
+        """Runs the next activations on ``bus``: the camera's bus was replaced (the robot
+        restarted it). A skill still running on the old bus ends ``failed`` with code
+        ``camera_lost`` (its frames are gone); the next activation uses ``bus``."""
+        with self._lock:
+            if bus is self.bus:
+                return
+            old, self.bus = self.bus, bus
+            if self._runner is not None:
+                self._state, self._stop_reason = SkillState.FAILED, "camera lost"
+                self._error = f"camera {old.sensor_id}: its bus was replaced after a failure"
+                self._error_code = "camera_lost"
+                self._stop_locked("camera lost", keep_state=True)
+                self._notify_locked()
 
     # -- the reasoner's verbs ---------------------------------------------------------------
 
@@ -237,6 +257,12 @@ class SkillRunner(Closes):
             SkillError: As :meth:`activate` (``camera_lost``, ``busy``, activation failed).
         """
         name = request.skill
+        if request.camera is not None and request.camera != self.camera:
+            raise SkillError(
+                f"cannot activate '{name}' on camera {request.camera!r}: this runner's camera "
+                f"is {self.camera!r}",
+                code="unknown_camera",
+            )
         if (lost := self.bus.lost) is not None:
             raise SkillError(
                 f"cannot activate '{name}': the camera delivers no frames ({lost})",
@@ -263,9 +289,9 @@ class SkillRunner(Closes):
                 self._stop_locked("switch")
             self._activation += 1
             self._skill, self._goal = name, parsed
-            record = Activation(self._activation, name, requested)
+            record = Activation(self._activation, name, requested, camera=self.camera)
             self._history.append(record)
-            handle = ActivationHandle(self._activation, name, _cancel_of(self))
+            handle = ActivationHandle(self._activation, name, _cancel_of(self), camera=self.camera)
             handle.subscribe(self._forward)
             self._current = handle
             try:
@@ -378,6 +404,7 @@ class SkillRunner(Closes):
                 loaded=loaded,
                 idle_release_s=self.idle_release_s,
                 lingering_threads=sum(1 for x in self._lingering if x.lingering),
+                camera=self.camera,
             )
 
     def add_listener(self, fn: Callable[[SkillStatus], object]) -> Callable[[], None]:

@@ -60,6 +60,7 @@ class SkillStatus:
         idle_release_s: How long an idle detector is kept.
         lingering_threads: Detector threads that did not end within their stop's wait and still
             run (each was logged; what they compute reaches no sink).
+        camera: The camera (sensor id) this runner's skills run on.
     """
 
     skill: str | None
@@ -76,6 +77,7 @@ class SkillStatus:
     loaded: tuple[LoadedDetector, ...] = ()
     idle_release_s: float = DEFAULT_IDLE_RELEASE_S
     lingering_threads: int = 0
+    camera: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready: what the ROS and MCP doors return."""
@@ -101,6 +103,7 @@ class Activation:
         error: The error, if it failed.
         error_code: Its code, if it failed.
         frames: Frames its detector processed (counted when it stopped).
+        camera: The camera it ran on.
     """
 
     activation: int
@@ -114,6 +117,7 @@ class Activation:
     error: str | None = None
     error_code: str | None = None
     frames: int = 0
+    camera: str | None = None
 
 
 #: Activations :meth:`SkillRunner.history` remembers.
