@@ -566,3 +566,28 @@ def test_a_door_off_loopback_refuses_to_start_without_a_strong_token():
         with pytest.raises(OpenralError) as info:
             serve_http(setup, 0, host="0.0.0.0")
         assert info.value.code == "token_required" and not called  # refused before anything
+
+
+def test_status_lists_every_camera_and_a_call_picks_its_camera(tmp_path: Path):
+    """``openral run --serve`` with two cameras: /api/status lists both, each with its skill;
+    ExecuteSkill naming the second camera runs there while the first camera's skill runs on."""
+    sources = ["--source", "head=test:320x240@15", "--source", "wrist=test:320x240@15"]
+    for served, _ in _serve(tmp_path, "127.0.0.1:0", *sources, "--max-fps", "5"):
+        wait_for(
+            lambda s=served: s.status()["skill"]["state"] == "running", 60, "the skill on head"
+        )
+        cams = {c["sensor_id"]: c for c in served.status()["cameras"]}
+        assert set(cams) == {"head", "wrist"}
+        assert cams["head"]["skill_state"] == "running" and cams["wrist"]["skill"] is None
+        args = b'{"skill": "nanodet-coco", "camera": "wrist"}'
+        code, out = served.post("/api/tools/ExecuteSkill", args, "application/json")
+        assert code == 200 and out["activation"]["camera"] == "wrist", out
+        cams = {c["sensor_id"]: c for c in served.status()["cameras"]}
+        assert cams["wrist"]["skill_state"] == "running"
+        assert cams["head"]["skill_state"] == "running"
+        assert cams["head"]["activation"] == 1  # not switched by wrist's activation
+        code, out = served.post(
+            "/api/tools/ExecuteSkill", b'{"skill": "nanodet-coco", "camera": "tail"}',
+            "application/json",
+        )  # fmt: skip
+        assert code == 422 and out["error"]["code"] == "unknown_camera", out

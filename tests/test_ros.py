@@ -1053,3 +1053,56 @@ def test_parameters_change_the_images_while_running(domain: int, peer_factory: A
     rate = (len(after) - 1) / ((after[-1]["stamp_ns"] - after[0]["stamp_ns"]) / 1e9)
     assert abs(rate - 3.0) < 1.0, f"{rate:.2f} Hz after the change"
     assert max(g["bytes"] for g in after) < min(g["bytes"] for g in before)  # quality 85 → 20
+
+
+@needs_ros
+def test_every_camera_has_its_topics_and_its_frame_in_the_detections(
+    domain: int, peer_factory: Any
+):
+    """Two cameras, a bridge each: a second process sees each camera's images on its own topics
+    and every camera's detections on the shared objects topic, each with its camera's sensor_id
+    and frame_id (the robot file's)."""
+    from openral.robot import Robot
+    from openral.ros.cameras import start_ros_cameras
+    from openral.schemas.robot import RobotConfig
+    from openral.skills import SkillRegistry, SkillRouter
+
+    frames = {"head": "head_optical", "wrist": "wrist_optical"}
+    peer = peer_factory(
+        "--objects", OBJECTS,
+        "--images", "/openral/camera/head/image_raw",
+        "--compressed", "/openral/camera/wrist/image_raw/compressed",
+        "--camera-info", "/openral/camera/wrist/camera_info",
+    )  # fmt: skip
+    cfg = RobotConfig.from_options(["head=test:160x120@15", "wrist=test:160x120@15"])
+    with Robot(cfg) as robot:
+        router = SkillRouter(robot, SkillRegistry.default())
+        bridges = start_ros_cameras(router, image_fps=5, frame_ids=frames)
+        try:
+            assert bridges["head"].topics["execute"] == "/openral/skills/execute"
+            assert bridges["wrist"].topics["execute"] == "/openral/cameras/wrist/skills/execute"
+            assert bridges["wrist"].topics["image"] == "/openral/camera/wrist/image_raw"
+            for b in bridges.values():
+                wait_for(lambda b=b: b.stats().objects_subscribers >= 1, 10, "the peer to match")
+            for cam in frames:
+                router.activate("nanodet-coco", camera=cam, goal={"max_fps": 5})
+            wait_for(
+                lambda: (
+                    all(b.stats().objects_published >= 3 for b in bridges.values())
+                    and all(b.stats().images_published >= 3 for b in bridges.values())
+                ),
+                30,
+                "results and images of both cameras",
+            )
+        finally:
+            router.close()
+            for b in bridges.values():
+                b.stop()
+    data = peer.result()
+    assert {(g["sensor_id"], g["frame_id"]) for g in data["objects"]} == {
+        ("head", "head_optical"),
+        ("wrist", "wrist_optical"),
+    }
+    assert data["images"] and {i["frame_id"] for i in data["images"]} == {"head_optical"}
+    assert data["compressed"] and {i["frame_id"] for i in data["compressed"]} == {"wrist_optical"}
+    assert data["infos"] and {i["frame_id"] for i in data["infos"]} == {"wrist_optical"}
