@@ -66,6 +66,7 @@ def test_a_skill_on_each_camera_at_once_and_each_cameras_rule_is_its_own(two):
         got = tools.call("GetDetections", {"camera": cam, "wait_s": 10})
         assert got.ok, got.data
         assert got.data["camera"] == cam and got.data["sensor_id"] == cam
+        assert got.data["frame_id"] == cam  # no frame_id in the robot file: the sensor id
     status = tools.status()
     assert set(status["cameras"]) == {"head", "wrist"} and status["default_camera"] == "head"
     assert status["cameras"]["wrist"]["camera"]["sensor_id"] == "wrist"

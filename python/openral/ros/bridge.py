@@ -511,12 +511,7 @@ class RosBridge(Started):
         executor: Executor
         if self.runner is not None:
             try:
-                self.doors = SkillDoors(
-                    node,
-                    self.runner,
-                    action_name=self.config.execute_action,
-                    service_name=self.config.list_service,
-                )
+                self.doors = self._make_doors(node)
             except Exception:
                 node.destroy_node()
                 ctx.try_shutdown()
@@ -551,6 +546,14 @@ class RosBridge(Started):
                 tap.start()
         log.info("ROS 2 bridge up: %s", self.topics)
         return self
+
+    def _make_doors(self, node: OpenralNode) -> SkillDoors:
+        """The ``ExecuteSkill`` action and ``ListSkills`` service over the runner."""
+        assert self.runner is not None
+        c = self.config
+        return SkillDoors(
+            node, self.runner, action_name=c.execute_action, service_name=c.list_service
+        )
 
     def _apply_profile(self, first: Frame | None) -> None:
         choice = self.config.fastdds_profile

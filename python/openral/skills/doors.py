@@ -203,9 +203,11 @@ class PlannerTools:
         """Every tool offered: the palette's (as the registry is now), then the read tools
         (``GetDetections``'s ``camera`` an enum of the cameras)."""
         reads = [spec for _, spec in READ_TOOLS.values()]
-        get = reads[0].to_dict()
-        get["parameters"]["properties"]["camera"]["enum"] = self.router.cameras
-        return [*self.router.palette.tools, ToolSpec(**get), *reads[1:]]
+        if self.router.lists_cameras:
+            get = reads[0].to_dict()
+            get["parameters"]["properties"]["camera"]["enum"] = self.router.cameras
+            reads[0] = ToolSpec(**get)
+        return [*self.router.palette.tools, *reads]
 
     def call(self, name: str, arguments: Mapping[str, Any] | str | None = None) -> ToolResult:
         """Carries out one call; bad calls and failures come back as ``ok: false``.
@@ -331,7 +333,7 @@ class PlannerTools:
                 "camera": cam,
                 "model_id": meta.model_id,
                 "sensor_id": meta.sensor_id,
-                "frame_id": meta.frame_id,
+                "frame_id": self.router.frame_id(cam) or meta.frame_id,
                 "stamp_ns": meta.stamp_ns,
                 "age_ms": round((time.monotonic_ns() - at_ns) / 1e6, 3),
                 "count": len(dets),

@@ -124,6 +124,9 @@ class SkillRouter(Closes):
         self._lock = threading.Lock()
         self._runners: dict[str, SkillRunner] = {}
         self._owned = True
+        #: Whether the palette's ``camera`` arguments enumerate the cameras (a router made by
+        #: :meth:`of` offers the single runner's palette, unchanged).
+        self.lists_cameras = True
         for cam in self._cameras:
             with contextlib.suppress(SkillError):  # not running now: made when it is back
                 self._runner_for(cam)
@@ -135,6 +138,7 @@ class SkillRouter(Closes):
         router.allow_noncommercial = runner.allow_noncommercial
         router._runners = {runner.camera: runner}
         router._owned = False
+        router.lists_cameras = False
         return router
 
     # -- cameras ----------------------------------------------------------------------------
@@ -157,6 +161,13 @@ class SkillRouter(Closes):
                 f"no camera {camera!r}; cameras: {', '.join(self._cameras)}", code="unknown_camera"
             )
         return camera
+
+    def frame_id(self, camera: str | None = None) -> str | None:
+        """The robot file's ``frame_id`` of ``camera``, if it names one."""
+        cam = self.camera(camera)
+        if isinstance(self._source, Mapping):
+            return None
+        return self._source.config.camera(cam).frame_id
 
     def bus(self, camera: str | None = None) -> CameraBus:
         """The running bus of ``camera`` (default: the default camera).
@@ -220,6 +231,8 @@ class SkillRouter(Closes):
     @property
     def palette(self) -> ToolPalette:
         """The tools offered: the registry's skills, ``camera`` an enum of the cameras."""
+        if not self.lists_cameras:
+            return self.runner().palette
         return build_tool_palette(
             self.registry,
             self.allow_noncommercial,

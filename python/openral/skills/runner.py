@@ -2,10 +2,11 @@
 
 ``ExecuteSkill`` on a detector skill builds its detector (on the tier the capability probe picks),
 attaches its tee branch and starts it; ``CancelSkill``, the call's deadline or :meth:`deactivate`
-detaches it. One skill is active at a time (activating another first stops the current one with
-stop reason ``switch``; the bus's TeeManager already holds many branches). Every door calls the
-same runner: in-process :meth:`SkillRunner.handle`, the ROS 2 action (:mod:`openral.ros`) and the
-MCP server (:mod:`openral.mcp`).
+detaches it. One skill is active at a time on the runner's camera (activating another first
+stops the current one with stop reason ``switch``; the bus's TeeManager already holds many
+branches); a robot's cameras have a runner each behind :class:`~openral.skills.SkillRouter`.
+Every door calls the same runners: in-process :meth:`SkillRunner.handle`, the ROS 2 action
+(:mod:`openral.ros`) and the MCP server (:mod:`openral.mcp`).
 
 - Goal parameters (``max_fps``, ``score_threshold``, ``classes``, ``query``) are checked against
   the skill (:mod:`openral.skills.goal`) and applied to that activation only.
@@ -171,7 +172,7 @@ class SkillRunner(Closes):
     def palette(self) -> ToolPalette:
         """The tools this runner offers a reasoner (the registry as it is now, same licence
         guard)."""
-        return build_tool_palette(self.registry, self.allow_noncommercial, cameras=[self.camera])
+        return build_tool_palette(self.registry, self.allow_noncommercial)
 
     @property
     def camera(self) -> str:
