@@ -15,6 +15,7 @@ from rclpy.qos import (
 )
 
 from openral.bus import DEFAULT_JPEG_QUALITY
+from openral.ros.doors import EXECUTE_ACTION, LIST_SERVICE
 from openral.rosmsg import (
     CAMERA_INFO_TOPIC,
     COMPRESSED_TOPIC,
@@ -100,6 +101,8 @@ class RosBridgeConfig:
             ``--params-file``. The node's parameters (``image_fps``, ``jpeg_quality``,
             ``sensor_id``, ``image_reliability``, ``detections_topic``) carry descriptions;
             ``image_fps`` and ``jpeg_quality`` may change while it runs.
+        execute_action: The ``ExecuteSkill`` action's name (with a runner).
+        list_service: The ``ListSkills`` service's name (with a runner).
     """
 
     node_name: str = "openral"
@@ -123,6 +126,8 @@ class RosBridgeConfig:
     clean_stale_shm: bool = True
     diagnostics: bool = True
     ros_args: tuple[str, ...] = ()
+    execute_action: str = EXECUTE_ACTION
+    list_service: str = LIST_SERVICE
 
 
 @dataclass(frozen=True)
