@@ -6,6 +6,7 @@ from __future__ import annotations
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -231,7 +232,10 @@ def test_an_observed_frame_is_the_kept_buffer_not_a_copy():
 
 
 def _slow_detector(frame: object) -> None:
-    """Detector-like work on every frame, far slower than the camera's frame period here."""
+    """Detector-like work on every frame (CPU-bound numpy, as a detector's), and at least
+    0.1 s a frame whatever the host's speed: slower than the cameras' 33 ms frame period, so
+    every branch must drop."""
+    t0 = time.perf_counter()
     a = np.asarray(frame.array, dtype=np.float32)  # type: ignore[attr-defined]
     for _ in range(20):
         a = np.sqrt(a * a + 1.0)
@@ -239,6 +243,7 @@ def _slow_detector(frame: object) -> None:
     for _ in range(6):
         m = m @ m
         m /= m.max()
+    time.sleep(max(0.0, 0.1 - (time.perf_counter() - t0)))
 
 
 @pytest.mark.slow
