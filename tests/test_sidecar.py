@@ -1195,3 +1195,73 @@ def test_sidecar_cli(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
     assert "--trust-remote-code" in cmd
     out = runner.invoke(sidecar_app, ["serve", "--model", "org/other", "--no-trust-remote-code"])
     assert "--revision" not in started[-1] and "--trust-remote-code" not in started[-1]
+
+
+@needs_sidecar
+def test_set_detector_query_retargets_one_camera_or_every_one(
+    tmp_path: Path, registry: SkillRegistry
+):
+    """Two cameras run the open-vocabulary skill (a sidecar each): SetDetectorQuery naming a
+    camera retargets that camera's only; without one, every camera running it."""
+    from openral.bus import CameraBus, Source, default_photos_dir
+    from openral.errors import OpenralError
+    from openral.skills import SkillRouter
+    from openral.skills.doors import PlannerTools
+    from openral.skills.palette import SetDetectorQuery
+
+    script = _script(tmp_path, [MUG + JAR])
+    made: list[LocateAnythingDetector] = []
+
+    def factory(m: Any) -> LocateAnythingDetector:
+        made.append(
+            LocateAnythingDetector(
+                m,
+                endpoint=f"ipc://{tmp_path}/sock/la{len(made)}.sock",
+                backend=f"scripted:{script}",
+                python=sys.executable,
+                server_script=SCRIPTED_SIDECAR,
+            )
+        )
+        return made[-1]
+
+    got: dict[str, list[ObjectsMetadata]] = {"head": [], "wrist": []}
+    photos = Source.images(default_photos_dir(), fps=10)
+    with (
+        CameraBus(photos, sensor_id="head") as head,
+        CameraBus(photos, sensor_id="wrist") as wrist,
+        SkillRouter(
+            {"head": head, "wrist": wrist},
+            registry,
+            [CallbackSink(lambda m: got[m.sensor_id].append(m))],
+            allow_noncommercial=True,
+            detector_factory=factory,
+            max_fps=10,
+        ) as router,
+    ):
+        for cam in ("head", "wrist"):
+            router.activate("locateanything-3b-nf4", camera=cam)
+
+        def labels_after(cam: str, n: int) -> set[str]:
+            return {d.label for m in got[cam][n:] for d in m.detections}
+
+        for cam in ("head", "wrist"):
+            wait_for(lambda c=cam: "mug" in labels_after(c, 0), timeout=30, what=f"{cam} mugs")
+        router.handle(SetDetectorQuery(query="jar", camera="wrist"))
+        n_head, n_wrist = len(got["head"]), len(got["wrist"])
+        wait_for(lambda: "jar" in labels_after("wrist", n_wrist), timeout=30, what="wrist jars")
+        wait_for(lambda: len(got["head"]) > n_head + 3, timeout=30, what="head results")
+        assert labels_after("head", n_head) == {"mug"}, "the head camera was not retargeted"
+
+        tools = PlannerTools(router)
+        result = tools.call("SetDetectorQuery", {"query": "jar"})
+        assert result.ok and result.data["cameras"] == ["head", "wrist"], result.data
+        n_head = len(got["head"])
+        wait_for(lambda: "jar" in labels_after("head", n_head), timeout=30, what="head jars")
+
+        refused = tools.call("SetDetectorQuery", {"query": "jar", "camera": "nope"})
+        assert not refused.ok and refused.data["error"]["code"] == "unknown_camera"
+        router.cancel("head")
+        with pytest.raises(OpenralError) as e:
+            router.handle(SetDetectorQuery(query="mug", camera="head"))
+        assert e.value.code == "query_unsupported"
+    assert len(made) == 2

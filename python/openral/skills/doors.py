@@ -235,8 +235,11 @@ class PlannerTools:
             elif isinstance(call, CancelSkill):
                 data = self._cancel(call)
             else:
-                cams = self.router.set_query(call.query)
-                data = {"did": f"the detector now looks for: {call.query}", "cameras": cams}
+                cams = self.router.set_query(call.query, call.camera)
+                data = {
+                    "did": f"the detector on {', '.join(cams)} now looks for: {call.query}",
+                    "cameras": cams,
+                }
         except OpenralError as e:
             return self._failed(name, e)
         return ToolResult(True, {"ok": True, "tool": name, **data, "status": self.status()})

@@ -142,10 +142,13 @@ class SetDetectorQuery(_Call):
 
     Attributes:
         query: What to look for, in free text (e.g. ``"red mug, bread knife"``).
+        camera: Optional: retarget the skill of this camera only; ``None``: of every camera
+            running an open-vocabulary skill.
     """
 
     tool: Literal["SetDetectorQuery"] = "SetDetectorQuery"
     query: Annotated[str, Field(min_length=1, max_length=MAX_QUERY_CHARS)]
+    camera: Annotated[str, Field(pattern=SENSOR_ID_PATTERN)] | None = None
 
     @field_validator("query")
     @classmethod
@@ -398,8 +401,39 @@ class ToolPalette:
         skill_enum = {"type": "string", "enum": list(self.skills)}
         tools = [self._execute_tool(skill_enum), self._cancel_tool(skill_enum)]
         if self.query_skills:
-            tools.append(_query_tool(self.query_skills))
+            tools.append(self._query_tool())
         return tools
+
+    def _query_tool(self) -> ToolSpec:
+        """SetDetectorQuery: retarget the active one of the retargetable skills."""
+        return ToolSpec(
+            name="SetDetectorQuery",
+            description=(
+                "Replace what the active open-vocabulary detector ("
+                + ", ".join(self.query_skills)
+                + ") looks for, from its next frame on. Use short noun phrases "
+                "separated by commas, e.g. 'red mug, bread knife, drawer handle'. The "
+                "detector must be active (ExecuteSkill first, or give the query in its "
+                "goal_params_json); otherwise the call fails and nothing changes. ROS 2 "
+                "nodes do the same by publishing std_msgs/String on "
+                f"{DETECTOR_QUERY_TOPIC}."
+            ),
+            parameters=_object_schema(
+                {
+                    "query": {
+                        "type": "string",
+                        "minLength": 1,
+                        "maxLength": MAX_QUERY_CHARS,
+                        "description": "What to look for, in free text.",
+                    },
+                    "camera": self._camera_property(
+                        "retarget this camera's skill only; omitted: every camera running an "
+                        "open-vocabulary skill"
+                    ),
+                },
+                ["query"],
+            ),
+        )
 
     def _execute_tool(self, skill_enum: dict[str, Any]) -> ToolSpec:
         """ExecuteSkill: the offered skills with their descriptions and the goal keys they take."""
@@ -470,34 +504,6 @@ class ToolPalette:
                 [],
             ),
         )
-
-
-def _query_tool(query_skills: tuple[str, ...]) -> ToolSpec:
-    """SetDetectorQuery: retarget the active one of ``query_skills``."""
-    return ToolSpec(
-        name="SetDetectorQuery",
-        description=(
-            "Replace what the active open-vocabulary detector ("
-            + ", ".join(query_skills)
-            + ") looks for, from its next frame on. Use short noun phrases "
-            "separated by commas, e.g. 'red mug, bread knife, drawer handle'. The "
-            "detector must be active (ExecuteSkill first, or give the query in its "
-            "goal_params_json); otherwise the call fails and nothing changes. ROS 2 "
-            "nodes do the same by publishing std_msgs/String on "
-            f"{DETECTOR_QUERY_TOPIC}."
-        ),
-        parameters=_object_schema(
-            {
-                "query": {
-                    "type": "string",
-                    "minLength": 1,
-                    "maxLength": MAX_QUERY_CHARS,
-                    "description": "What to look for, in free text.",
-                }
-            },
-            ["query"],
-        ),
-    )
 
 
 def decode_arguments(name: str, arguments: Mapping[str, Any] | str | None) -> dict[str, Any]:

@@ -332,7 +332,7 @@ class SkillRouter(Closes):
         elif isinstance(call, CancelSkill):
             self.cancel(call.camera, skill=call.skill, reason=call.reason or "cancelled")
         elif isinstance(call, SetDetectorQuery):
-            self.set_query(call.query)
+            self.set_query(call.query, call.camera)
         else:
             raise SkillError(f"unknown tool call {call!r}", code="unknown_tool")
         return self.statuses()
