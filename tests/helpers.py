@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import shutil
+import socket
 import subprocess
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -147,3 +149,25 @@ def native_hook(name: str) -> Callable[..., Any]:
         )
     assert callable(fn)
     return fn  # type: ignore[no-any-return]
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def can_connect(port: int) -> bool:
+    with socket.socket() as s:
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+def mjpeg_server(port: int) -> subprocess.Popen[bytes]:
+    """A camera in another process (``tests/mjpeg_server.py``, 30 fps) on ``port``; kill it to
+    make the camera fail, start another on the same port to bring it back."""
+    server = subprocess.Popen(
+        [sys.executable, str(Path(__file__).parent / "mjpeg_server.py"), str(port), "30", "100000"]
+    )
+    wait_for(lambda: can_connect(port), what="the MJPEG server")
+    return server

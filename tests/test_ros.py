@@ -1106,3 +1106,52 @@ def test_every_camera_has_its_topics_and_its_frame_in_the_detections(
     assert data["images"] and {i["frame_id"] for i in data["images"]} == {"head_optical"}
     assert data["compressed"] and {i["frame_id"] for i in data["compressed"]} == {"wrist_optical"}
     assert data["infos"] and {i["frame_id"] for i in data["infos"]} == {"wrist_optical"}
+
+
+@needs_ros
+def test_a_restarted_cameras_image_topics_go_on_from_its_new_bus(domain: int, peer_factory: Any):
+    """Two cameras, one an MJPEG server in another process that is killed and started again:
+    once the robot has restarted it, its image topic (a subscriber in a second process all the
+    while) is fed from its new bus; the other camera's never stops."""
+    from helpers import free_port, mjpeg_server
+    from openral.robot import Robot
+    from openral.ros.cameras import start_ros_cameras
+    from openral.schemas.robot import RobotConfig
+    from openral.skills import SkillRegistry, SkillRouter
+
+    port = free_port()
+    server = mjpeg_server(port)
+    peer = peer_factory(
+        "--compressed", "/openral/camera/c/image_raw/compressed",
+        "--images", "/openral/camera/a/image_raw",
+    )  # fmt: skip
+    cfg = RobotConfig.from_options(["a=test:160x120@15", f"c=http://127.0.0.1:{port}/cam.mjpg"])
+    try:
+        with Robot(cfg) as robot:
+            router = SkillRouter(robot, SkillRegistry.default())
+            bridges = start_ros_cameras(router, image_fps=10)
+            try:
+                a, c = bridges["a"], bridges["c"]
+                wait_for(lambda: c.stats().images_published >= 3, 20, "c's first images")
+                old_bus = robot.bus("c")
+                server.kill()
+                server.wait()
+                wait_for(lambda: robot.status()["c"].state == "failed", 20, "c to fail")
+                n_a, n_c = a.stats().images_published, c.stats().images_published
+                server = mjpeg_server(port)
+                wait_for(lambda: robot.status()["c"].restarts >= 1, 30, "c restarted")
+                wait_for(lambda: c.stats().images_published > n_c + 3, 30, "c's new images")
+                new_bus = robot.bus("c")
+                assert new_bus is not old_bus
+                branch = c.image_branches()["compressed"]
+                assert branch in [b.name for b in new_bus.branches()]
+                assert a.stats().images_published > n_a + 3
+            finally:
+                router.close()
+                for b in bridges.values():
+                    b.stop()
+    finally:
+        server.kill()
+        server.wait()
+    data = peer.result()
+    assert len(data["compressed"]) > 6 and data["images"]

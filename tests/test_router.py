@@ -3,15 +3,13 @@ a camera in another process that is killed mid-run)."""
 
 from __future__ import annotations
 
-import socket
-import subprocess
-import sys
+import functools
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
-from helpers import wait_for
+from helpers import free_port, mjpeg_server, wait_for
 from openral.bus import CameraBus, Source
 from openral.detectors import CallbackSink
 from openral.errors import SkillError, ToolCallError
@@ -136,32 +134,13 @@ def test_a_single_runner_keeps_its_one_camera_api():
 # -- a camera that fails ------------------------------------------------------------------
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _can_connect(port: int) -> bool:
-    with socket.socket() as s:
-        return s.connect_ex(("127.0.0.1", port)) == 0
-
-
-def _mjpeg_server(port: int) -> subprocess.Popen[bytes]:
-    server = subprocess.Popen(
-        [sys.executable, str(Path(__file__).parent / "mjpeg_server.py"), str(port), "30", "100000"]
-    )
-    wait_for(lambda: _can_connect(port), what="the MJPEG server")
-    return server
-
-
 def test_a_camera_killed_mid_run_leaves_the_others_skill_running_and_comes_back():
     """Two cameras, one an MJPEG server in another process that is killed while both run a
     skill: the other camera's activation never ends and keeps producing; the dead camera's ends
     failed with camera_lost; once the robot has restarted it, an activation on it runs on its new
     bus."""
-    port = _free_port()
-    server = _mjpeg_server(port)
+    port = free_port()
+    server = mjpeg_server(port)
     seen: list[ObjectsMetadata] = []
     cfg = RobotConfig.from_options(["a=test:320x240@15", f"c=http://127.0.0.1:{port}/cam.mjpg"])
     try:
@@ -179,7 +158,7 @@ def test_a_camera_killed_mid_run_leaves_the_others_skill_running_and_comes_back(
             n = sum(m.sensor_id == "a" for m in seen)
             wait_for(lambda: sum(m.sensor_id == "a" for m in seen) > n + 2, 20, "a goes on")
             assert a.ended is None and router.status("a").state is SkillState.RUNNING
-            server = _mjpeg_server(port)
+            server = mjpeg_server(port)
             wait_for(lambda: robot.status()["c"].restarts >= 1, 30, "c restarted")
             again = router.activate(SKILL, camera="c", goal={"max_fps": 5})
             assert router.runner("c").bus is robot.bus("c") is not old_bus
@@ -242,3 +221,45 @@ def test_one_mcap_holds_every_cameras_topics_and_replays_into_as_many_buses(tmp_
     finally:
         for b in buses:
             b.stop()
+
+
+def test_a_restarted_camera_is_recorded_again_from_its_new_bus(tmp_path: Path):
+    """A recording of two cameras, one an MJPEG server in another process that is killed and
+    started again: once the robot has restarted that camera, its images go into the same file
+    from its new bus (the recorder follows the robot's bus); the other camera's never stop."""
+    pytest.importorskip("mcap", reason="the record extra is not installed")
+    from openral.record import McapRecorder, recording_topics
+
+    port = free_port()
+    server = mjpeg_server(port)
+    cfg = RobotConfig.from_options(["a=test:160x120@15", f"c=http://127.0.0.1:{port}/cam.mjpg"])
+    path = tmp_path / "restart.mcap"
+    topic = {cam: recording_topics(cam)["compressed"] for cam in ("a", "c")}
+    try:
+        with Robot(cfg) as robot:
+            rec = McapRecorder(
+                robot.bus("a"), path, image_fps=None, follow=functools.partial(robot.bus, "a")
+            )
+            rec.add_camera(robot.bus("c"), follow=functools.partial(robot.bus, "c"))
+
+            def count(cam: str) -> int:
+                return rec.stats().messages.get(topic[cam], 0)
+
+            wait_for(lambda: count("c") >= 5, 20, "c's first images")
+            old_bus = robot.bus("c")
+            server.kill()
+            server.wait()
+            wait_for(lambda: robot.status()["c"].state == "failed", 20, "c to fail")
+            n_a, n_c = count("a"), count("c")
+            server = mjpeg_server(port)
+            wait_for(lambda: robot.status()["c"].restarts >= 1, 30, "c restarted")
+            wait_for(lambda: count("c") > n_c + 5, 30, "c's images from its new bus")
+            new_bus = robot.bus("c")
+            assert new_bus is not old_bus
+            assert any(b.name.startswith("record-") for b in new_bus.branches())
+            assert count("a") > n_a + 5
+            rec.close()
+            assert not any(b.name.startswith("record-") for b in new_bus.branches())
+    finally:
+        server.kill()
+        server.wait()

@@ -10,6 +10,11 @@ branch. A ``wanted()`` or ``spec()`` that raises is a fault, not an answer: it i
 :attr:`OnDemandBranch.errors`, kept in :attr:`OnDemandBranch.last_error` and logged (the branch
 is detached meanwhile and asked again after :data:`RETRY_S`).
 
+A camera the robot restarts gets a fresh bus: given a function that returns the camera's bus
+now instead of a bus (``lambda: robot.bus("wrist")``), the branch follows it. The old bus's
+branch ends with its camera; after :data:`RETRY_S` the function is asked again and the branch
+is attached to whatever bus it returns (while it raises, the camera has none: a fault, retried).
+
 Example:
     >>> from openral.bus import BranchSpec, CameraBus, Source
     >>> got = []
@@ -32,12 +37,17 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from typing import TypeAlias
 
 from openral.bus import Branch, BranchSpec, CameraBus, Consumer, CudaFrame, Frame
 from openral.errors import OpenralError
 from openral.lifecycle import join_thread
 
-__all__ = ["OnDemandBranch"]
+__all__ = ["BusSource", "OnDemandBranch"]
+
+#: A bus, or a function returning a camera's bus now (its current one after a restart; raising
+#: :class:`~openral.errors.OpenralError` while it has none).
+BusSource: TypeAlias = CameraBus | Callable[[], CameraBus]
 
 log = logging.getLogger("openral.ondemand")
 
@@ -52,7 +62,8 @@ class OnDemandBranch:
     """Keeps one branch attached exactly while ``wanted()`` is true, on its own thread.
 
     Args:
-        bus: The camera bus.
+        bus: The camera bus, or a function returning it now (:data:`BusSource`: asked before
+            every attach, so the branch follows a camera the robot restarted).
         spec: The branch wanted now (asked on every poll; a different answer replaces the
             attached branch).
         wanted: Whether anyone wants the frames now (matched subscribers, connected viewers).
@@ -65,7 +76,7 @@ class OnDemandBranch:
 
     def __init__(
         self,
-        bus: CameraBus,
+        bus: BusSource,
         spec: Callable[[], BranchSpec],
         *,
         wanted: Callable[[], bool],
@@ -73,7 +84,8 @@ class OnDemandBranch:
         on_detach: Callable[[Branch], object] | None = None,
         poll_s: float = POLL_S,
     ):
-        self.bus = bus
+        self._bus_source = bus
+        self._bus = bus if isinstance(bus, CameraBus) else None  # the bus of the last attach
         self._spec, self._wanted, self._deliver = spec, wanted, deliver
         self._on_detach = on_detach
         self._poll_s = poll_s
@@ -93,6 +105,16 @@ class OnDemandBranch:
         self.delivered = 0
         #: Times a branch was attached.
         self.attaches = 0
+
+    @property
+    def bus(self) -> CameraBus | None:
+        """The bus it attached to last (the bus given, before any attach)."""
+        return self._bus
+
+    def _current_bus(self) -> CameraBus:
+        source = self._bus_source
+        self._bus = bus = source if isinstance(source, CameraBus) else source()
+        return bus
 
     @property
     def branch(self) -> Branch | None:
@@ -154,10 +176,10 @@ class OnDemandBranch:
             log.warning("%s", text)
         self.last_error = text
 
-    def _detach(self, branch: Branch) -> None:
+    def _detach(self, bus: CameraBus, branch: Branch) -> None:
         if branch.attached:
             with contextlib.suppress(OpenralError):
-                self.bus.detach(branch)
+                bus.detach(branch)
         self._set(None)
         if self._on_detach is not None:
             try:
@@ -188,22 +210,25 @@ class OnDemandBranch:
                 self._idle(self._poll_s)
                 continue
             try:
-                branch = self.bus.attach(spec)
+                bus = self._current_bus()
+                branch = bus.attach(spec)
             except OpenralError as e:
                 self._fault(f"cannot attach {spec.name}", e)
                 self._idle(RETRY_S)
                 continue
-            if not self._serve(stop, branch, spec):
+            if not self._serve(stop, bus, branch, spec):
                 self._idle(RETRY_S)
 
-    def _serve(self, stop: threading.Event, branch: Branch, spec: BranchSpec) -> bool:
+    def _serve(
+        self, stop: threading.Event, bus: CameraBus, branch: Branch, spec: BranchSpec
+    ) -> bool:
         """Runs the one consumer loop on ``branch`` (on this thread) while it is wanted as it
         is, then detaches it; whether it ended without a fault."""
         self.attaches += 1
         self._set(branch)
         log.info("%s: wanted; attached", spec.name)
         consumer = Consumer(
-            branch, self._deliver_one, bus=self.bus, name=f"ondemand-{spec.name}", start=False
+            branch, self._deliver_one, bus=bus, name=f"ondemand-{spec.name}", start=False
         )
         counted, faulted = 0, False
 
@@ -223,7 +248,7 @@ class OnDemandBranch:
             end = consumer.run(keep=keep)
         finally:
             self._count_delivery_errors(consumer, counted, spec)
-            self._detach(branch)
+            self._detach(bus, branch)
         if end.reason != "stopped":  # detached under us, the camera lost, the branch failed
             self._fault(spec.name, end.error or f"the branch was {end.reason}")
             return end.reason == "detached"

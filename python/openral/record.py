@@ -45,6 +45,7 @@ import queue
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any, Literal
@@ -52,13 +53,14 @@ from typing import IO, TYPE_CHECKING, Any, Literal
 from openral import __version__, rosmsg
 from openral.bus import BranchSpec, BusEvent, CameraBus
 from openral.calibration import CameraCalibration
-from openral.errors import OpenralError, RecordingError
+from openral.errors import BusError, OpenralError, RecordingError
 from openral.lifecycle import Closes
+from openral.ondemand import BusSource, OnDemandBranch
 from openral.schemas import ObjectsMetadata
 
 if TYPE_CHECKING:
     from openral._native import Frame
-    from openral.bus import Branch, Consumer
+    from openral.bus import Branch
 
 __all__ = ["INSTALL_HINT", "McapRecorder", "RecordingStats", "recording_topics"]
 
@@ -68,6 +70,9 @@ INSTALL_HINT = "pip install 'openral[record]' (the mcap library)"
 
 #: What the writer queue may hold before new messages are dropped (and counted).
 DEFAULT_QUEUE_BYTES = 256 * 1024 * 1024
+#: Seconds a camera's image branch may take to attach before :meth:`McapRecorder.add_camera`
+#: gives up.
+ATTACH_TIMEOUT_S = 10.0
 
 _EVENT_LEVELS = {
     "error": "error",
@@ -119,16 +124,19 @@ class _Closed:
 
 @dataclass
 class _Camera:
-    """One recorded camera: its bus, topics, frame id, calibration and image branch."""
+    """One recorded camera: its sensor id, topics, frame id, calibration and image branch."""
 
-    bus: CameraBus
+    sensor_id: str
     topics: dict[str, str]
     image_topic: str
     frame_id: str
     calibration: CameraCalibration | None
-    branch: Branch | None = None
-    consumer: Consumer | None = None
+    tap: OnDemandBranch | None = None
+    dropped: int = 0  # frames the leaky queues of its detached branches dropped
     info_error_logged: bool = False
+
+    def on_detach(self, branch: Branch) -> None:
+        self.dropped += branch.stats().dropped
 
 
 class McapRecorder(Closes):
@@ -145,6 +153,8 @@ class McapRecorder(Closes):
         frame_id: Header frame id of images; ``None``: the sensor id.
         flush_interval_s: The chunk being filled is written out at least this often.
         queue_bytes: What the writer queue may hold before messages are dropped.
+        follow: A function returning the camera's bus now (``lambda: robot.bus("head")``):
+            the image branch follows a camera the robot restarted (default: ``bus`` only).
 
     Detector results reach it as a sink (``recorder(meta)``), bus events through
     :meth:`event`; :meth:`add_camera` records another camera's images into the same file
@@ -168,6 +178,7 @@ class McapRecorder(Closes):
         frame_id: str | None = None,
         flush_interval_s: float = 1.0,
         queue_bytes: int = DEFAULT_QUEUE_BYTES,
+        follow: Callable[[], CameraBus] | None = None,
     ):
         try:
             from mcap.writer import CompressionType, Writer
@@ -220,7 +231,7 @@ class McapRecorder(Closes):
         self._thread = threading.Thread(target=self._write_loop, name="openral-mcap", daemon=True)
         self._thread.start()
         try:
-            self.add_camera(bus, calibration=calibration, frame_id=frame_id)
+            self.add_camera(bus, calibration=calibration, frame_id=frame_id, follow=follow)
         except OpenralError:
             self._finish()
             raise
@@ -231,35 +242,45 @@ class McapRecorder(Closes):
         *,
         calibration: CameraCalibration | None = None,
         frame_id: str | None = None,
+        follow: Callable[[], CameraBus] | None = None,
     ) -> dict[str, str]:
         """Records ``bus``'s images (and CameraInfo) too, on its own topics, with the same image
-        settings; returns its topics (:func:`recording_topics`).
+        settings; returns its topics (:func:`recording_topics`). With ``follow`` (a function
+        returning the camera's bus now), its images go on from the new bus after the robot
+        restarts the camera.
 
         Raises:
             RecordingError: A camera of that sensor id is recorded already (``bad_argument``).
             BusError: Its branch cannot be attached.
         """
-        if any(c.bus.sensor_id == bus.sensor_id for c in self._cameras):
-            raise RecordingError(f"camera {bus.sensor_id} is recorded already", code="bad_argument")
-        topics = recording_topics(bus.sensor_id)
+        sensor = bus.sensor_id
+        if any(c.sensor_id == sensor for c in self._cameras):
+            raise RecordingError(f"camera {sensor} is recorded already", code="bad_argument")
+        topics = recording_topics(sensor)
         cam = _Camera(
-            bus,
+            sensor,
             topics,
             topics["compressed" if self.images == "jpeg" else "raw"],
-            frame_id or bus.sensor_id,
+            frame_id or sensor,
             calibration,
         )
         if self.images != "none":
-            cam.branch = bus.attach(
-                BranchSpec(
-                    name=f"record-{id(self):x}",
-                    format="JPEG" if self.images == "jpeg" else "RGB",
-                    max_fps=self._image_fps,
-                    jpeg_quality=self._jpeg_quality,
-                    queue_depth=4,
-                )
+            spec = BranchSpec(
+                name=f"record-{id(self):x}",
+                format="JPEG" if self.images == "jpeg" else "RGB",
+                max_fps=self._image_fps,
+                jpeg_quality=self._jpeg_quality,
+                queue_depth=4,
             )
-            cam.consumer = cam.branch.consume(lambda frame: self._on_frame(cam, frame))
+            source: BusSource = follow if follow is not None else bus
+            cam.tap = OnDemandBranch(
+                source,
+                lambda: spec,
+                wanted=lambda: True,  # always, on whichever bus the camera has now
+                deliver=lambda frame: self._on_frame(cam, frame),
+                on_detach=cam.on_detach,
+            ).start()
+            _wait_attached(cam.tap, sensor)
         self._cameras.append(cam)
         return dict(topics)
 
@@ -301,7 +322,7 @@ class McapRecorder(Closes):
         except OpenralError as e:  # a calibration for another image size
             if not cam.info_error_logged:
                 cam.info_error_logged = True
-                self._last_error = f"CameraInfo of {cam.bus.sensor_id} not recorded: {e}"
+                self._last_error = f"CameraInfo of {cam.sensor_id} not recorded: {e}"
                 log.warning("recording %s: %s", self.path, self._last_error)
             return
         self._put(cam.topics["camera_info"], rosmsg.CAMERA_INFO, info, 512)
@@ -387,9 +408,11 @@ class McapRecorder(Closes):
             size = 0
         dropped_frames = 0
         for cam in list(self._cameras):
-            if cam.branch is not None:
+            dropped_frames += cam.dropped
+            branch = cam.tap.branch if cam.tap is not None else None
+            if branch is not None:
                 with contextlib.suppress(OpenralError):  # its bus stopped (a failed camera)
-                    dropped_frames += cam.branch.stats().dropped
+                    dropped_frames += branch.stats().dropped
         with self._lock:
             return RecordingStats(
                 path=self.path,
@@ -419,12 +442,23 @@ class McapRecorder(Closes):
                 self._fail(f"closing the recording failed: {e!r}")
 
     def close(self) -> None:
-        """Detaches the image branch, writes what is queued and finishes the file (its summary
+        """Detaches the image branches, writes what is queued and finishes the file (its summary
         and index). Idempotent."""
         for cam in self._cameras:
-            if cam.consumer is not None:
-                cam.consumer.stop()
-            if cam.branch is not None and cam.branch.attached:
-                with contextlib.suppress(OpenralError):  # the bus stopped first
-                    cam.bus.detach(cam.branch)
+            if cam.tap is not None:
+                cam.tap.stop()  # detaches its branch (a bus stopped first has none to detach)
         self._finish()
+
+
+def _wait_attached(tap: OnDemandBranch, sensor: str) -> None:
+    """Waits for ``tap``'s first branch; stops it and raises if the bus refused it.
+
+    Raises:
+        BusError: The branch was refused, or did not attach within :data:`ATTACH_TIMEOUT_S`.
+    """
+    deadline = time.monotonic() + ATTACH_TIMEOUT_S
+    while not tap.wait_attached(True, 0.02):
+        if tap.errors or time.monotonic() > deadline:
+            tap.stop()
+            why = tap.last_error or f"not attached within {ATTACH_TIMEOUT_S:g} s"
+            raise BusError(f"camera {sensor}: cannot record its images: {why}")

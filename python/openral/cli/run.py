@@ -8,6 +8,7 @@ reasoner's ``ExecuteSkill`` takes), a live console table of what it sees, an ann
 
 from __future__ import annotations
 
+import functools
 import time
 from collections import deque
 from collections.abc import Callable
@@ -413,6 +414,7 @@ def _set_up_recorder(s: _Session, o: _Options) -> None:
             image_fps=o.record_fps or None,
             calibration=calibration(s.robot.default),
             frame_id=s.robot.config.camera(s.robot.default).frame,
+            follow=functools.partial(s.robot.bus, s.robot.default),  # a restart: its new bus
         )
         for cam in s.robot.cameras:
             if cam != s.robot.default and s.robot.status()[cam].state != "failed":
@@ -420,6 +422,7 @@ def _set_up_recorder(s: _Session, o: _Options) -> None:
                     s.robot.bus(cam),
                     calibration=calibration(cam),
                     frame_id=s.robot.config.camera(cam).frame,
+                    follow=functools.partial(s.robot.bus, cam),
                 )
     except OpenralError as e:
         if s.recorder is not None:

@@ -57,7 +57,7 @@ from openral.bus import Branch, BranchSpec
 from openral.calibration import load_calibration
 from openral.errors import OpenralError
 from openral.lifecycle import Started, join_thread
-from openral.ondemand import OnDemandBranch
+from openral.ondemand import BusSource, OnDemandBranch
 from openral.ros import fastdds
 from openral.ros.config import (
     OBJECTS_QOS,
@@ -142,6 +142,8 @@ class RosBridge(Started):
         sensor_id: The camera's id for the image topic (default: the bus's).
         runner: A skill runner to serve through the ``ExecuteSkill`` action and the
             ``ListSkills`` service (:class:`~openral.ros.doors.SkillDoors`); ``None``: neither.
+        image_bus: Where the image topics' branches attach (default: ``bus``): a function
+            returning the camera's bus now makes them follow a camera the robot restarted.
 
     Example:
         >>> bridge = RosBridge(None, RosBridgeConfig(node_name="doc_example")).start()
@@ -158,8 +160,10 @@ class RosBridge(Started):
         on_query: Callable[[str], object] | None = None,
         sensor_id: str | None = None,
         runner: SkillRunner | None = None,
+        image_bus: BusSource | None = None,
     ):
         self.bus = bus
+        self._image_bus = image_bus
         self.config = config or RosBridgeConfig()
         self.on_query = on_query
         self.runner = runner
@@ -292,9 +296,10 @@ class RosBridge(Started):
         with self._pub_lock:
             self._running = True
         if self.images_enabled:
-            assert self.bus is not None
+            source = self._image_bus or self.bus
+            assert source is not None
             self._image_taps = {
-                kind: self._image_tap(self.bus, kind) for kind in ("raw", "compressed")
+                kind: self._image_tap(source, kind) for kind in ("raw", "compressed")
             }
             for tap in self._image_taps.values():
                 tap.start()
@@ -536,7 +541,7 @@ class RosBridge(Started):
             jpeg_quality=self._jpeg_quality if kind == "compressed" else None,
         )
 
-    def _image_tap(self, bus: CameraBus, kind: str) -> OnDemandBranch:
+    def _image_tap(self, bus: BusSource, kind: str) -> OnDemandBranch:
         """One image topic's branch, attached exactly while the topic has subscribers (and
         ``image_fps`` is not 0)."""
         node = self._node
@@ -564,6 +569,7 @@ def start_ros(
     sensor_id: str | None = None,
     image_fps: float | None = 10.0,
     config: RosBridgeConfig | None = None,
+    image_bus: BusSource | None = None,
 ) -> RosBridge:
     """What ``openral run --ros`` does: a started bridge fed by ``runner``'s detectors.
 
@@ -579,10 +585,13 @@ def start_ros(
         sensor_id: The camera's id (default: the bus's).
         image_fps: Images per second at most (``None`` or ``0``: none).
         config: Everything else (``image_fps`` given here wins).
+        image_bus: Where the image topics attach (see :class:`RosBridge`; default: ``bus``).
     """
     cfg = replace(config or RosBridgeConfig(), image_fps=image_fps)
     on_query = runner.set_query if runner is not None else None
-    bridge = RosBridge(bus, cfg, on_query=on_query, sensor_id=sensor_id, runner=runner)
+    bridge = RosBridge(
+        bus, cfg, on_query=on_query, sensor_id=sensor_id, runner=runner, image_bus=image_bus
+    )
     bridge.start()
     if runner is not None:
         if runner.status().state == "running":

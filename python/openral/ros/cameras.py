@@ -16,10 +16,13 @@ Each camera's bridge is the single-camera bridge, fed by that camera's skill run
 (:meth:`SkillRouter.runner`) and stamping its results and images with the camera's ``frame_id``
 (the robot file's, else its sensor id); the ``ExecuteSkill`` action of a camera activates on that
 camera. The default camera keeps the single-camera names, so a one-camera robot looks as before.
+A camera the robot restarts keeps its topics: its image branches attach to the new bus (the
+router's :meth:`SkillRouter.bus`), and its skill runner is rebound by the router.
 """
 
 from __future__ import annotations
 
+import functools
 import logging
 from collections.abc import Mapping
 from dataclasses import replace
@@ -114,7 +117,14 @@ def start_ros_cameras(
                 calibration=(calibrations or {}).get(cam),
             )
             runner = router.runner(cam)
-            bridges[cam] = start_ros(bus, runner, sensor_id=cam, image_fps=image_fps, config=cfg)
+            bridges[cam] = start_ros(
+                bus,
+                runner,
+                sensor_id=cam,
+                image_fps=image_fps,
+                config=cfg,
+                image_bus=functools.partial(router.bus, cam),  # follows a restart
+            )
     except BaseException:
         for b in bridges.values():
             b.stop()
