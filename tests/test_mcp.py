@@ -195,6 +195,77 @@ def test_tools_detect_cancel_and_bad_calls_over_stdio() -> None:
     _run(_stdio(), body)
 
 
+def test_a_robot_file_serves_every_camera_over_stdio(tmp_path: Any) -> None:
+    """`openral mcp --config` with two cameras in a second process: the tools' camera argument
+    lists both, a skill runs on the camera a call names and its detections carry that camera's
+    sensor_id and frame_id, each camera is a resource, and a camera the robot lacks is refused."""
+    robot = tmp_path / "robot.yaml"
+    robot.write_text(
+        'schema_version: "0.1"\nname: two\ndefault_camera: head\ncameras:\n'
+        "  - {sensor_id: head, source: 'test:320x240@10'}\n"
+        "  - {sensor_id: wrist, source: default, frame_id: wrist_optical}\n"
+    )
+    params = StdioServerParameters(
+        command=SERVER[0],
+        args=[*SERVER[1:4], "--config", str(robot)],
+        cwd=str(REPO),
+        env=dict(os.environ),
+    )
+
+    async def body(s: ClientSession) -> None:
+        tools = {t.name: t for t in (await s.list_tools()).tools}
+        for name in ("ExecuteSkill", "CancelSkill", "GetDetections"):
+            camera = tools[name].input_schema["properties"]["camera"]
+            assert camera["enum"] == ["head", "wrist"], (name, camera)
+        resources = {str(r.uri) for r in (await s.list_resources()).resources}
+        assert resources == {
+            "openral://skills",
+            "openral://status",
+            "openral://cameras/head",
+            "openral://cameras/wrist",
+        }
+
+        ok, data = await _call(s, "ExecuteSkill", {"skill": "nanodet-coco", "camera": "wrist"})
+        assert ok and data["activation"]["camera"] == "wrist", data
+        cams = data["status"]["cameras"]
+        assert (cams["wrist"]["state"], cams["head"]["state"]) == ("running", "idle")
+        ok, seen = await _call(s, "GetDetections", {"camera": "wrist", "wait_s": 30})
+        assert ok and (seen["camera"], seen["sensor_id"]) == ("wrist", "wrist"), seen
+        assert seen["frame_id"] == "wrist_optical"
+        ok, none = await _call(s, "GetDetections", {})  # the default camera: head, idle
+        assert not ok and none["error"]["code"] == "no_active_skill"
+        assert "camera head" in none["error"]["message"]
+
+        wrist = json.loads((await s.read_resource("openral://cameras/wrist")).contents[0].text)
+        assert wrist["state"] == "running" and wrist["camera"]["sensor_id"] == "wrist"
+        assert "det-nanodet-coco" in wrist["camera"]["branches"]
+        head = json.loads((await s.read_resource("openral://cameras/head")).contents[0].text)
+        assert head["state"] == "idle" and head["camera"]["sensor_id"] == "head"
+
+        ok, bad = await _call(s, "ExecuteSkill", {"skill": "nanodet-coco", "camera": "tail"})
+        assert not ok and bad["error"]["code"] == "unknown_camera"
+        with pytest.raises(mcp.MCPError, match="unknown resource"):
+            await s.read_resource("openral://cameras/tail")
+        ok, data = await _call(s, "CancelSkill", {"camera": "wrist"})
+        assert ok and data["ended"]["camera"] == "wrist"
+        assert data["status"]["cameras"]["wrist"]["state"] == "stopped"
+
+    _run(params, body)
+
+
+def test_config_and_a_source_are_refused_together(tmp_path: Any) -> None:
+    proc = subprocess.run(
+        [*SERVER[:4], "--source", "test", "--config", str(REPO / "robots" / "two-cameras.yaml")],
+        input="",
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=REPO,
+    )
+    assert proc.returncode != 0 and "--config and --source" in proc.stderr
+    assert "Traceback" not in proc.stderr and proc.stdout == ""
+
+
 def test_a_bad_source_ends_the_server_with_the_reason(tmp_path: Any) -> None:
     proc = subprocess.run(
         [*SERVER[:4], "--source", str(tmp_path / "missing.mp4")],

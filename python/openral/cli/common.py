@@ -10,8 +10,9 @@ import typer
 
 from openral.bus import CameraBus, Source
 from openral.cli.report import CliError, explain
-from openral.errors import OpenralError
+from openral.errors import OpenralError, RobotConfigError
 from openral.schemas import load_manifest
+from openral.schemas.robot import RobotConfig, load_robot
 from openral.skills import SkillRegistry
 from openral.skills.runner import DEFAULT_IDLE_RELEASE_S
 
@@ -20,6 +21,7 @@ __all__ = [
     "AllowNoncommercialOpt",
     "CliError",
     "ConfOpt",
+    "ConfigOpt",
     "DoorOptions",
     "IdleReleaseOpt",
     "MaxFpsOpt",
@@ -36,12 +38,17 @@ __all__ = [
     "explain",
     "open_bus",
     "resolve_skill",
+    "robot_from_options",
 ]
 
 # The options `openral run` and `openral mcp` share, defined once.
 SourceOpt = Annotated[
     str,
     typer.Option(help="default, test[:WxH@FPS], v4l2:DEV, images:DIR[@FPS], a URI or a file"),
+]
+ConfigOpt = Annotated[
+    Path | None,
+    typer.Option("--config", help="A robot file (YAML) listing the cameras; see robots/"),
 ]
 SensorIdOpt = Annotated[str, typer.Option(help="Camera identifier")]
 MemoryOpt = Annotated[
@@ -194,3 +201,26 @@ def open_bus(source: str, sensor_id: str, memory: str, hold_replay: bool = False
     except OpenralError as e:
         raise CliError(f"cannot start the camera: {e}", code=e.code) from None
     return bus
+
+
+def robot_from_options(
+    config: Path | None, sources: list[str], sensor_id: str, memory: str
+) -> RobotConfig:
+    """The robot ``openral run`` (and ``openral mcp --config``) runs: the robot file, the
+    ``--source`` options, or the embedded default camera.
+
+    Raises:
+        CliError: Both given, a bad ``--memory``, or a robot file or source that is refused.
+    """
+    if memory not in ("system", "cuda"):
+        raise CliError(f"--memory {memory}: one of: system, cuda")
+    if config is not None and sources:
+        raise CliError("--config and --source: give one (the robot file lists its sources)")
+    try:
+        if config is not None:
+            return load_robot(config)
+        return RobotConfig.from_options(sources or ["default"], sensor_id, memory)
+    except RobotConfigError as e:
+        raise CliError(f"{e}", code=e.code) from None
+    except OpenralError as e:  # a --source that does not parse
+        raise CliError(f"cannot start the camera: {e}", code=e.code) from None

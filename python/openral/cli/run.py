@@ -28,6 +28,7 @@ from openral.cli.common import (
     DEFAULT_IDLE_RELEASE_S,
     AllowNoncommercialOpt,
     CliError,
+    ConfigOpt,
     ConfOpt,
     IdleReleaseOpt,
     MaxFpsOpt,
@@ -42,14 +43,15 @@ from openral.cli.common import (
     door_options,
     explain,
     resolve_skill,
+    robot_from_options,
 )
 from openral.detectors import JsonlSink, Sink
 from openral.detectors.omdet import omdet_available
-from openral.errors import OpenralError, RobotConfigError, SkillNotFound
+from openral.errors import OpenralError, SkillNotFound
 from openral.preview import PreviewWriter
 from openral.robot import Robot
 from openral.schemas import DetectorManifest, ObjectsMetadata
-from openral.schemas.robot import RobotConfig, load_robot
+from openral.schemas.robot import RobotConfig
 from openral.skills import (
     ActivationEvent,
     EventKind,
@@ -147,10 +149,6 @@ SourcesOpt = Annotated[
         help="A camera: default, test[:WxH@FPS], v4l2:DEV, images:DIR[@FPS], a URI or a file; "
         "repeat as NAME=SOURCE for several cameras (the first is the default)",
     ),
-]
-ConfigOpt = Annotated[
-    Path | None,
-    typer.Option("--config", help="A robot file (YAML) listing the cameras; see robots/"),
 ]
 
 
@@ -299,29 +297,6 @@ def _ros_args(ctx: typer.Context, ros: bool) -> tuple[str, ...]:
             "--ros-args)"
         )
     return tuple(ctx.args[1:])
-
-
-def robot_from_options(
-    config: Path | None, sources: list[str], sensor_id: str, memory: str
-) -> RobotConfig:
-    """The robot ``openral run`` runs: the robot file, the ``--source`` options, or the
-    embedded default camera.
-
-    Raises:
-        CliError: Both given, a bad ``--memory``, or a robot file or source that is refused.
-    """
-    if memory not in ("system", "cuda"):
-        raise CliError(f"--memory {memory}: one of: system, cuda")
-    if config is not None and sources:
-        raise CliError("--config and --source: give one (the robot file lists its sources)")
-    try:
-        if config is not None:
-            return load_robot(config)
-        return RobotConfig.from_options(sources or ["default"], sensor_id, memory)
-    except RobotConfigError as e:
-        raise CliError(f"{e}", code=e.code) from None
-    except OpenralError as e:  # a --source that does not parse
-        raise CliError(f"cannot start the camera: {e}", code=e.code) from None
 
 
 def _start_robot(cfg: RobotConfig) -> tuple[Robot, CameraBus]:

@@ -5,7 +5,9 @@
     MCP client ──stdio / streamable HTTP──► Server (low-level, mcp 2.x)
         tools/list       → the palette's tools + GetDetections, GetSkillStatus (same schemas)
         tools/call       → worker thread → PlannerTools.call → structured JSON (isError on failure)
-        resources/read   → openral://skills, openral://status
+        resources/read   → openral://skills, openral://status,
+                           openral://cameras/<sensor_id> (each camera of a robot: its skill,
+                           its bus, its last activations)
 
 Tool handlers run the blocking runner calls on a worker thread, so the event loop keeps serving
 (a second call, a cancel) while a detector loads. A bad call is a tool result with ``isError``
@@ -24,6 +26,7 @@ builds the bus inside it.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import signal
@@ -52,7 +55,7 @@ from openral.httpdoor import (
 from openral.lifecycle import join_thread
 from openral.skills.doors import PlannerTools, error_answer
 
-__all__ = ["RESOURCES", "build_server", "serve_http", "serve_stdio"]
+__all__ = ["CAMERA_RESOURCE", "RESOURCES", "build_server", "serve_http", "serve_stdio"]
 
 log = logging.getLogger("openral.mcp")
 
@@ -60,7 +63,10 @@ RESOURCES: dict[str, tuple[str, str]] = {
     "openral://skills": ("skills", "Every registered skill: offered or why not, tier, goal keys."),
     "openral://status": ("status", "The skill runner's and the camera's state, as GetSkillStatus."),
 }
-"""URI → (name, description) of the resources served."""
+"""URI → (name, description) of the resources every server has."""
+
+#: The URI of one camera's resource (a server over a robot's cameras has one per camera).
+CAMERA_RESOURCE = "openral://cameras/{camera}"
 
 
 def _json_result(data: dict[str, Any], ok: bool) -> types.CallToolResult:
@@ -111,11 +117,29 @@ def build_server(
     def input_schema(tool: str) -> dict[str, Any] | None:
         return next((s.parameters for s in tools.specs() if s.name == tool), None)
 
+    def resources() -> dict[str, tuple[str, str]]:
+        out = dict(RESOURCES)
+        if tools.router.lists_cameras:  # a robot's cameras, not one runner's
+            for cam in tools.router.cameras:
+                out[CAMERA_RESOURCE.format(camera=cam)] = (
+                    f"camera {cam}",
+                    f"Camera {cam}: its skill, its bus and its last activations.",
+                )
+        return out
+
+    def reader(uri: str) -> Callable[[], dict[str, Any]]:
+        if uri == "openral://skills":
+            return tools.skills
+        if uri == "openral://status":
+            return tools.status
+        cam = uri.removeprefix(CAMERA_RESOURCE.format(camera=""))
+        return functools.partial(tools.camera_status, cam)
+
     async def list_resources(ctx: Any, params: Any) -> types.ListResourcesResult:
         return types.ListResourcesResult(
             resources=[
                 types.Resource(uri=uri, name=n, description=d, mime_type="application/json")
-                for uri, (n, d) in RESOURCES.items()
+                for uri, (n, d) in resources().items()
             ]
         )
 
@@ -123,14 +147,14 @@ def build_server(
         ctx: Any, params: types.ReadResourceRequestParams
     ) -> types.ReadResourceResult:
         uri = str(params.uri)
-        if uri not in RESOURCES:
+        known = resources()
+        if uri not in known:
             raise MCPError(
                 code=types.INVALID_PARAMS,
-                message=f"unknown resource {uri}; this server has {', '.join(RESOURCES)}",
+                message=f"unknown resource {uri}; this server has {', '.join(known)}",
                 data={"uri": uri},
             )
-        read = tools.skills if uri == "openral://skills" else tools.status
-        text = json.dumps(await anyio.to_thread.run_sync(read))
+        text = json.dumps(await anyio.to_thread.run_sync(reader(uri)))
         return types.ReadResourceResult(
             contents=[types.TextResourceContents(uri=uri, mime_type="application/json", text=text)]
         )
