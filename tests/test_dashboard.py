@@ -57,7 +57,8 @@ class Served:
             with urllib.request.urlopen(req, timeout=30) as r:
                 return r.status, r.read()
         except urllib.error.HTTPError as e:
-            return e.code, e.read()
+            with e:  # its connection closes with it
+                return e.code, e.read()
 
     def status(self) -> dict[str, Any]:
         code, body = self.get("/api/status")
@@ -591,3 +592,64 @@ def test_status_lists_every_camera_and_a_call_picks_its_camera(tmp_path: Path):
             "application/json",
         )  # fmt: skip
         assert code == 422 and out["error"]["code"] == "unknown_camera", out
+
+
+@pytest.mark.skipif(chromium_path() is None, reason="no chromium (apt install chromium)")
+def test_the_page_shows_each_camera_with_its_own_boxes_and_buttons(tmp_path: Path):
+    """``openral run --serve`` with two cameras, a skill on each: the page has a camera
+    selector; the camera chosen is the one whose video branch exists, whose results are drawn
+    (sensor_id) and whose skill the buttons cancel; an unknown camera's video is a typed 404."""
+    sources = ["--source", "head=test:320x240@15", "--source", "wrist=default"]
+    for served, _ in _serve(tmp_path / "run", "127.0.0.1:0", *sources, "--max-fps", "5"):
+        args = b'{"skill": "nanodet-coco", "camera": "wrist"}'
+        code, out = served.post("/api/tools/ExecuteSkill", args, "application/json")
+        assert code == 200, out
+        assert served.status()["video_cameras"] == ["head", "wrist"]
+        code, body = served.get("/video.mjpg?camera=tail")
+        assert code == 404 and json.loads(body)["error"]["code"] == "unknown_camera", body
+        browser = Chromium(tmp_path / "profile")
+        try:
+            tab = browser.new_tab(served.url)
+            tab.wait_js(
+                "[...document.getElementById('cameras').options].map((o) => o.value).join()"
+                " === 'head,wrist' && !document.getElementById('cameras').hidden",
+                30,
+                "the camera selector",
+            )
+            drawn = "document.getElementById('objects').dataset.camera"
+            tab.wait_js(f"{drawn} === 'head'", 30, "head's results on head's video")
+            assert "dashboard-head" in served.branches()
+            tab.js(
+                "const s = document.getElementById('cameras'); s.value = 'wrist';"
+                "s.dispatchEvent(new Event('change'))"
+            )
+            tab.wait_js(
+                "document.querySelector('#objects tbody').textContent.includes('person')",
+                60,
+                "a person in the wrist camera's photos",
+            )
+            assert tab.js(drawn) == "wrist"
+
+            def videos(served: Served = served) -> set[str]:  # every bus's video branches
+                cams = served.status()["skill"]["cameras"]
+                return {b for c in cams.values() for b in c["camera"]["branches"] if "dash" in b}
+
+            wait_for(lambda: videos() == {"dashboard-wrist"}, 20, "the video moved to wrist")
+            tab.wait_js(
+                "document.getElementById('frameinfo').textContent.includes('(this picture)')",
+                30,
+                "a wrist picture with its own result",
+            )
+            tab.wait_js("document.getElementById('skills').options.length > 0", 20, "skills")
+            tab.js("document.getElementById('cancel').click()")
+            tab.wait_js(
+                "document.getElementById('message').textContent.includes('stopped nanodet-coco')",
+                20,
+                "the cancel's answer",
+            )
+            cams = {c["sensor_id"]: c for c in served.status()["cameras"]}
+            assert cams["wrist"]["skill_state"] == "stopped"
+            assert cams["head"]["skill_state"] == "running"  # the button cancelled wrist only
+            browser.close_tab(tab)
+        finally:
+            browser.close()

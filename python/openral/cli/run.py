@@ -407,8 +407,8 @@ def _set_up_recorder(s: _Session, o: _Options) -> None:
 
 
 def _set_up_sinks(s: _Session, o: _Options, registry: SkillRegistry) -> None:
-    """The recorder, the dashboard and a skill runner per camera (the CLI's skill, preview,
-    console table and dashboard video on the default camera)."""
+    """The recorder, the dashboard and a skill runner per camera (the CLI's skill, preview and
+    console table on the default camera; the dashboard shows every camera)."""
     bus = s.bus
     s.preview = None if o.no_preview or s.skill is None else PreviewWriter(s.out_dir)
     if s.preview is not None:
@@ -440,7 +440,7 @@ def _set_up_sinks(s: _Session, o: _Options, registry: SkillRegistry) -> None:
     s.runner = s.router.runner()
     s.router.add_sink(s.recent, s.robot.default)
     if s.dashboard is not None:
-        s.router.add_sink(s.dashboard, s.robot.default)  # its boxes go on its video
+        s.router.add_sink(s.dashboard)  # every camera's boxes, each drawn on its own video
     if s.preview is not None:
         s.runner.frame_sinks.append(s.preview)
 

@@ -10,7 +10,11 @@
     /api/status (JSON), /metrics (Prometheus text), /  (the page; no asset from elsewhere)
 
 The page draws the boxes over the video itself, pairing each picture with the result of the same
-capture time (or the latest one before it). Several browsers may watch at once: each gets the
+capture time (or the latest one before it). A robot of several cameras (a
+:class:`~openral.skills.SkillRouter`) gets a camera selector: each camera's video is
+``/video.mjpg?camera=<id>`` (a branch of that camera's bus while someone watches it, on its new
+bus after a restart), the boxes drawn on it are its results (their ``sensor_id``), and the
+buttons act on it. Several browsers may watch at once: each gets the
 newest picture and skips what it could not take in time; a slow viewer never holds the bus, the
 detector or another viewer. Served by uvicorn (starlette) on its own thread, on 127.0.0.1 unless
 another address is named.

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import json
 import logging
 import threading
@@ -44,7 +45,7 @@ from openral.httpdoor import (
     refusal,
 )
 from openral.lifecycle import Started, join_thread
-from openral.ondemand import OnDemandBranch
+from openral.ondemand import BusSource, OnDemandBranch
 from openral.schemas import ObjectsMetadata
 from openral.skills.activation import ActivationEvent, EventKind
 from openral.skills.doors import PlannerTools
@@ -155,7 +156,8 @@ class _Collector(Collector):
         viewers = GaugeMetricFamily(
             "openral_dashboard_viewers", "Browsers watching the live video.", labels=["sensor"]
         )
-        viewers.add_metric([sensor], len(dash._video))
+        for cam, fan in dash._videos.items():
+            viewers.add_metric([cam], len(fan))
         yield viewers
         results = CounterMetricFamily(
             "openral_detector_results", "Results the dashboard received.", labels=["sensor"]
@@ -183,10 +185,14 @@ class _Collector(Collector):
 
 
 class Dashboard(Started):
-    """The live dashboard of one camera bus (and its skill runner).
+    """The live dashboard of a camera bus and its skill runner, or of a robot's cameras and
+    their :class:`SkillRouter`.
 
-    Also the result sink that feeds it: pass it among a :class:`SkillRunner`'s sinks, then
-    :meth:`start` it with that runner.
+    Also the result sink that feeds it: pass it among a :class:`SkillRunner`'s sinks (a
+    router's: every camera's), then :meth:`start` it with that runner or router. With a router,
+    the page has a camera selector: each camera's video (``/video.mjpg?camera=<id>``, a branch of
+    that camera's bus while someone watches it, following a camera the robot restarted) with its
+    own results drawn on it, and the buttons act on that camera.
 
     Args:
         bus: The camera bus.
@@ -223,7 +229,9 @@ class Dashboard(Started):
         self.video_fps, self.video_size, self.jpeg_quality = video_fps, video_size, jpeg_quality
         self.results = 0
         self._skills_cache: tuple[float, list[dict[str, Any]]] | None = None
-        self._video = _Fanout(1)  # the newest picture only
+        # Per camera: its viewers (each gets the newest picture only) and its video branch.
+        self._videos: dict[str, _Fanout] = {}
+        self._taps: dict[str, OnDemandBranch] = {}
         self._objects = _Fanout(EVENTS_DEPTH)
         self._closing = threading.Event()
         self._unwatch: Callable[[], None] | None = None
@@ -237,10 +245,18 @@ class Dashboard(Started):
             ["sensor"],
             buckets=LATENCY_BUCKETS,
             registry=self._registry,
-        ).labels(bus.sensor_id)
+        )
         self._registry.register(_Collector(self))
-        self._tap = OnDemandBranch(
-            bus, self._video_spec, wanted=lambda: len(self._video) > 0, deliver=self._on_picture
+        self._add_video(bus.sensor_id, bus)
+
+    def _add_video(self, camera: str, bus: BusSource) -> None:
+        """The live video of ``camera`` (replacing one it had: the tap must not be running)."""
+        fan = self._videos.setdefault(camera, _Fanout(1))
+        self._taps[camera] = OnDemandBranch(
+            bus,
+            functools.partial(self._video_spec, camera),
+            wanted=lambda: len(fan) > 0,
+            deliver=functools.partial(self._on_picture, fan),
         )
 
     # -- the sink ---------------------------------------------------------------------------
@@ -250,7 +266,7 @@ class Dashboard(Started):
         self.results += 1
         age = (time.time_ns() - meta.stamp_ns) / 1e9
         if 0 <= age < 3600:  # a replay's recorded stamps are not now
-            self._latency.observe(age)
+            self._latency.labels(meta.sensor_id).observe(age)
         if len(self._objects):  # serialized only when someone listens
             self._objects.publish(("objects", meta.to_json_line()))
 
@@ -269,26 +285,31 @@ class Dashboard(Started):
 
     @property
     def viewers(self) -> int:
-        """Browsers watching the live video now."""
-        return len(self._video)
+        """Browsers watching a live video now (any camera's)."""
+        return sum(len(fan) for fan in self._videos.values())
+
+    @property
+    def cameras(self) -> list[str]:
+        """The cameras whose video it serves (the first: this dashboard's bus's)."""
+        return list(self._taps)
 
     @property
     def lingering_threads(self) -> int:
         """Its threads (the server's, the live video's) that did not end within
         :meth:`stop`'s wait (each was logged)."""
-        return self._lingering + self._tap.lingering
+        return self._lingering + sum(t.lingering for t in self._taps.values())
 
     @property
     def video_branch(self) -> str | None:
-        """The live video's branch while someone watches."""
-        b = self._tap.branch
+        """The live video's branch of this dashboard's bus while someone watches it."""
+        b = self._taps[self.bus.sensor_id].branch
         return b.name if b is not None else None
 
     def start(self, runner: SkillRunner | SkillRouter | None = None) -> Dashboard:
         """Binds the address and serves on a thread; with ``runner`` (or the one set before), the
         buttons and the skill status act on it. A :class:`SkillRouter` adds every camera's
-        skill to ``/api/status`` (``cameras``) and takes tool calls naming a ``camera``; the
-        video is this dashboard's bus.
+        skill to ``/api/status`` (``cameras``), takes tool calls naming a ``camera`` and serves
+        every camera's video (this dashboard's bus is the one the page shows first).
 
         Raises:
             OpenralError: No token on an address other than loopback (``token_required``), a
@@ -303,6 +324,10 @@ class Dashboard(Started):
         self.tools = PlannerTools(self.runner) if self.runner is not None else None
         if self.runner is not None and self._unwatch is None:
             self._unwatch = self.runner.watch(self._on_activation)
+        router = self.runner
+        if isinstance(router, SkillRouter) and router.lists_cameras:
+            for cam in router.cameras:  # each follows its camera's bus (a restart: the new one)
+                self._add_video(cam, functools.partial(router.bus, cam))
         sock = listen(self.host, self.port, "the dashboard")
         self.port = sock.getsockname()[1]
         config = uvicorn.Config(
@@ -314,7 +339,8 @@ class Dashboard(Started):
         )
         self._server = server = uvicorn.Server(config)
         self._closing.clear()
-        self._tap.start()
+        for tap in self._taps.values():
+            tap.start()
         self._thread = threading.Thread(
             target=server.run, kwargs={"sockets": [sock]}, name="openral-dashboard", daemon=True
         )
@@ -341,7 +367,8 @@ class Dashboard(Started):
                 self._lingering += 1
             self._thread = None
         self._server = None
-        self._tap.stop()
+        for tap in self._taps.values():
+            tap.stop()
 
     # -- what the routes serve ----------------------------------------------------------------
 
@@ -381,6 +408,7 @@ class Dashboard(Started):
             "legs": legs,
             "branches": branches,
             "viewers": self.viewers,
+            "video_cameras": self.cameras,
             "results": self.results,
             "lingering_threads": self.lingering_threads,
         }
@@ -414,9 +442,9 @@ class Dashboard(Started):
         self._skills_cache = (now, skills)
         return skills
 
-    def _video_spec(self) -> BranchSpec:
+    def _video_spec(self, camera: str) -> BranchSpec:
         return BranchSpec(
-            name=f"dashboard-{self.bus.sensor_id}",
+            name=f"dashboard-{camera}",
             format="JPEG",
             width=self.video_size[0] if self.video_size else None,
             height=self.video_size[1] if self.video_size else None,
@@ -432,8 +460,8 @@ class Dashboard(Started):
         if event.kind is not EventKind.PROGRESS and len(self._objects):
             self._objects.publish(("activation", json.dumps(event.to_dict())))
 
-    def _on_picture(self, frame: Frame) -> None:
-        self._video.publish(
+    def _on_picture(self, fan: _Fanout, frame: Frame) -> None:
+        fan.publish(
             (
                 frame.array.tobytes(),
                 f"X-Capture-Ns: {frame.capture_ns}\r\nX-Seq: {frame.seq}\r\n"
@@ -476,13 +504,24 @@ class Dashboard(Started):
 
     def _bind_loop(self) -> None:
         loop = asyncio.get_running_loop()
-        self._video.bind(loop)
+        for fan in self._videos.values():
+            fan.bind(loop)
         self._objects.bind(loop)
 
     async def _mjpeg(self, request: Request) -> Response:
+        """``/video.mjpg[?camera=<id>]``: a camera's live video (default: this dashboard's
+        bus's); 404 with code ``unknown_camera`` for a camera it does not serve."""
+        camera = request.query_params.get("camera") or self.bus.sensor_id
+        fan, tap = self._videos.get(camera), self._taps.get(camera)
+        if fan is None or tap is None:
+            e = RequestRefused(
+                f"no camera {camera!r} here; cameras: {', '.join(self._taps)}",
+                code="unknown_camera",
+            )
+            return refusal(404, e)
         self._bind_loop()
-        q = self._video.subscribe()
-        self._tap.wake()  # the first viewer: attach now, not at the next poll
+        q = fan.subscribe()
+        tap.wake()  # the first viewer: attach now, not at the next poll
 
         async def parts() -> AsyncIterator[bytes]:
             try:
@@ -497,7 +536,7 @@ class Dashboard(Started):
                     )
                     yield head.encode() + jpeg + b"\r\n"
             finally:
-                self._video.unsubscribe(q)
+                fan.unsubscribe(q)
 
         return StreamingResponse(
             parts(),

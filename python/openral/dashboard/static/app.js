@@ -1,6 +1,8 @@
 // The openral dashboard: the live video (multipart JPEG read with fetch, so each picture's
 // X-Capture-Ns header is known), the results of the same capture time drawn over it, and the
 // tables and buttons fed by /events and /api/tools. No library, nothing loaded from elsewhere.
+// A robot of several cameras gets a camera selector: the video, the boxes (results whose
+// sensor_id is that camera's), the skill line and the buttons are the chosen camera's.
 //
 // A picture usually arrives before its result (the detector takes its time), so while a skill
 // runs each picture waits, at most HOLD_MS, for the result of its own capture time — or for a
@@ -26,6 +28,16 @@ let shown = null;  // {bitmap, captureNs, srcW, srcH}
 const pending = [];  // pictures waiting for their result, oldest first
 let lastStatus = null;
 let holdMs = 0;  // 0: no skill running, nothing to wait for
+let chosen = null;  // the camera shown (null until the first status: the server's first)
+let videoAbort = null;  // ends the video of the camera shown before
+
+function camera() {
+  return chosen || (lastStatus && lastStatus.sensor_id);
+}
+
+function several() {
+  return !!lastStatus && (lastStatus.video_cameras || []).length > 1;
+}
 
 function resultFor(captureNs) {
   let best = null;
@@ -68,6 +80,7 @@ function draw() {
   $("frameinfo").textContent = `picture ${captureNs} · ` +
     (r ? `${n} object${n === 1 ? "" : "s"} from ${r.model_id}` +
       (exact ? " (this picture)" : " (latest before it)") : "no result for it");
+  $("objects").dataset.camera = r ? r.sensor_id : "";
   fill("objects", (r ? r.detections : []).map((d) => [d.label, +d.confidence.toFixed(2),
     [d.bbox.x, d.bbox.y, d.bbox.width, d.bbox.height].map((v) => Math.round(v)).join(", ")]));
 }
@@ -106,8 +119,11 @@ const CRLF2 = new TextEncoder().encode("\r\n\r\n");
 
 async function video() {
   for (;;) {
+    videoAbort = new AbortController();
+    const cam = chosen;
+    const url = cam ? `/video.mjpg?camera=${encodeURIComponent(cam)}` : "/video.mjpg";
     try {
-      const res = await fetch("/video.mjpg", { cache: "no-store", headers: AUTH });
+      const res = await fetch(url, { cache: "no-store", headers: AUTH, signal: videoAbort.signal });
       const reader = res.body.getReader();
       let buf = new Uint8Array(0);
       for (;;) {
@@ -139,9 +155,9 @@ async function video() {
         }
       }
     } catch (e) {
-      $("frameinfo").textContent = `video: ${e}`;
+      if (cam === chosen) $("frameinfo").textContent = `video: ${e}`;
     }
-    await new Promise((r) => setTimeout(r, 1000));
+    if (cam === chosen) await new Promise((r) => setTimeout(r, 1000));  // else: switched
   }
 }
 
@@ -167,6 +183,7 @@ function fill(tableId, rows) {
 
 function onObjects(raw) {
   const meta = JSON.parse(raw);
+  if (!lastStatus || meta.sensor_id !== camera()) return;  // another camera's
   // Nanoseconds since 1970 do not fit a double: the stamp is read from the text, exactly.
   meta.stamp = BigInt(/"stamp_ns"\s*:\s*(\d+)/.exec(raw)[1]);
   results.push(meta);
@@ -181,14 +198,47 @@ function onObjects(raw) {
 
 let skillsKnown = "";
 
+// Shows another camera: its video from now on, none of the other camera's pictures or boxes.
+function choose(cam) {
+  if (cam === camera()) return;
+  chosen = cam;
+  results.length = 0;
+  while (pending.length) pending.shift().bitmap.close();
+  if (shown) shown.bitmap.close();
+  shown = null;
+  $("frameinfo").textContent = "no picture yet";
+  fill("objects", []);
+  if (videoAbort) videoAbort.abort();
+  if (lastStatus) onStatus(lastStatus);
+}
+
+function cameraSelector(st) {
+  const sel = $("cameras");
+  const cams = st.video_cameras || [st.sensor_id];
+  sel.hidden = cams.length < 2;
+  if ([...sel.options].map((o) => o.value).join(",") !== cams.join(",")) {
+    sel.replaceChildren(...cams.map((c) => {
+      const o = document.createElement("option");
+      o.value = o.textContent = c;
+      return o;
+    }));
+  }
+  sel.value = camera();
+}
+
 function onStatus(st) {
   lastStatus = st;
-  $("camera").textContent = `${st.sensor_id} · ${st.source} · ${st.state} · ` +
-    `${st.viewers} viewer${st.viewers === 1 ? "" : "s"}`;
+  cameraSelector(st);
+  const cam = (st.cameras || []).find((c) => c.sensor_id === camera());
+  $("camera").textContent = cam && several()
+    ? `${cam.sensor_id} · ${cam.source} · ${cam.state} · ${st.viewers} viewer` +
+      `${st.viewers === 1 ? "" : "s"} (every camera)`
+    : `${st.sensor_id} · ${st.source} · ${st.state} · ` +
+      `${st.viewers} viewer${st.viewers === 1 ? "" : "s"}`;
   fill("legs", st.legs.map((l) => [l.name, l.received, l.gaps, l.fps, l.p99_ms]));
   fill("branches", st.branches.map((b) => [b.name, b.received, b.dropped, b.rate_limited,
     b.delivered]));
-  const sk = st.skill;
+  const sk = st.skill && several() ? (st.skill.cameras || {})[camera()] : st.skill;
   if (sk) {
     const r = sk.runner;
     $("skill").textContent = `${sk.skill || "none"} · ${sk.state}` +
@@ -241,13 +291,19 @@ async function tool(name, args) {
   return out;
 }
 
+// With several cameras, the buttons act on the camera shown (one camera: as before, no camera).
+function onCamera(args) {
+  return several() ? { ...args, camera: camera() } : args;
+}
+
+$("cameras").addEventListener("change", () => choose($("cameras").value));
 $("execute").addEventListener("click", () => {
-  const args = { skill: $("skills").value };
+  const args = onCamera({ skill: $("skills").value });
   const goal = $("goal").value.trim();
   if (goal) args.goal_params_json = goal;
   tool("ExecuteSkill", args);
 });
-$("cancel").addEventListener("click", () => tool("CancelSkill", { reason: "dashboard" }));
+$("cancel").addEventListener("click", () => tool("CancelSkill", onCamera({ reason: "dashboard" })));
 
 events();
 video();
