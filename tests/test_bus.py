@@ -656,6 +656,52 @@ def test_on_demand_branch_reports_a_failing_wanted_and_a_thread_that_outlives_st
         wait_for(lambda: "openral-ondemand-tap" not in lingering_threads(), 10, "the thread")
 
 
+def test_on_demand_branch_follows_the_bus_a_function_returns():
+    """Given a function returning the camera's bus now, the branch follows it: the first bus
+    stops (its branch ends with it), the function raises while there is none (a fault, retried),
+    then returns a new bus, and the branch is attached there and delivers its frames."""
+    from openral.errors import BusError
+    from openral.ondemand import OnDemandBranch
+
+    buses: list[CameraBus | None] = [CameraBus(Source.test_pattern(64, 48, 30)).start()]
+
+    def current() -> CameraBus:
+        bus = buses[-1]
+        if bus is None:
+            raise BusError("the camera is restarting")
+        return bus
+
+    got: list[int] = []
+    tap = OnDemandBranch(
+        current,
+        lambda: BranchSpec(name="tap", format="GRAY8"),
+        wanted=lambda: True,
+        deliver=lambda f: got.append(f.seq),
+    ).start()
+    try:
+        first = buses[0]
+        assert first is not None and tap.wait_attached(True, timeout=5)
+        assert tap.bus is first and [b.name for b in first.branches()] == ["tap"]
+        wait_for(lambda: len(got) >= 3, 10, "frames from the first bus")
+        buses.append(None)
+        first.stop()
+        wait_for(lambda: tap.last_error is not None and "restarting" in tap.last_error, 10,
+                 "the function's fault")  # fmt: skip
+        second = CameraBus(Source.test_pattern(64, 48, 30)).start()
+        buses.append(second)
+        n = len(got)
+        wait_for(lambda: len(got) > n + 3, 10, "frames from the second bus")
+        assert tap.bus is second and [b.name for b in second.branches()] == ["tap"]
+        tap.stop()
+        assert second.branches() == []
+        second.stop()
+    finally:
+        tap.stop()
+        for b in buses:
+            if b is not None:
+                b.stop()
+
+
 def test_the_everyday_api_is_at_the_top_and_import_stays_light():
     code = (
         "import sys, openral\n"

@@ -12,6 +12,7 @@ import json
 import logging
 import threading
 import time
+from collections import Counter
 from collections.abc import AsyncIterator, Callable, Iterator
 from importlib import resources
 from typing import Any
@@ -162,7 +163,8 @@ class _Collector(Collector):
         results = CounterMetricFamily(
             "openral_detector_results", "Results the dashboard received.", labels=["sensor"]
         )
-        results.add_metric([sensor], dash.results)
+        for cam, n in sorted(dash.results_by_camera.items()):
+            results.add_metric([cam], n)
         yield results
         if dash.runner is None:
             return
@@ -228,6 +230,8 @@ class Dashboard(Started):
         self.tools: PlannerTools | None = None
         self.video_fps, self.video_size, self.jpeg_quality = video_fps, video_size, jpeg_quality
         self.results = 0
+        #: Results received, by their camera (``sensor_id``).
+        self.results_by_camera: Counter[str] = Counter({bus.sensor_id: 0})
         self._skills_cache: tuple[float, list[dict[str, Any]]] | None = None
         # Per camera: its viewers (each gets the newest picture only) and its video branch.
         self._videos: dict[str, _Fanout] = {}
@@ -264,6 +268,7 @@ class Dashboard(Started):
     def __call__(self, meta: ObjectsMetadata) -> None:
         """Takes one result (a runner's sink)."""
         self.results += 1
+        self.results_by_camera[meta.sensor_id] += 1
         age = (time.time_ns() - meta.stamp_ns) / 1e9
         if 0 <= age < 3600:  # a replay's recorded stamps are not now
             self._latency.labels(meta.sensor_id).observe(age)
