@@ -1112,7 +1112,8 @@ def test_every_camera_has_its_topics_and_its_frame_in_the_detections(
 def test_a_restarted_cameras_image_topics_go_on_from_its_new_bus(domain: int, peer_factory: Any):
     """Two cameras, one an MJPEG server in another process that is killed and started again:
     once the robot has restarted it, its image topic (a subscriber in a second process all the
-    while) is fed from its new bus; the other camera's never stops."""
+    while) is fed from its new bus, and /diagnostics says it was not running, then reports its
+    new bus; the other camera's images never stop."""
     from helpers import free_port, mjpeg_server
     from openral.robot import Robot
     from openral.ros.cameras import start_ros_cameras
@@ -1123,7 +1124,7 @@ def test_a_restarted_cameras_image_topics_go_on_from_its_new_bus(domain: int, pe
     server = mjpeg_server(port)
     peer = peer_factory(
         "--compressed", "/openral/camera/c/image_raw/compressed",
-        "--images", "/openral/camera/a/image_raw",
+        "--images", "/openral/camera/a/image_raw", "--diagnostics",
     )  # fmt: skip
     cfg = RobotConfig.from_options(["a=test:160x120@15", f"c=http://127.0.0.1:{port}/cam.mjpg"])
     try:
@@ -1146,6 +1147,7 @@ def test_a_restarted_cameras_image_topics_go_on_from_its_new_bus(domain: int, pe
                 branch = c.image_branches()["compressed"]
                 assert branch in [b.name for b in new_bus.branches()]
                 assert a.stats().images_published > n_a + 3
+                time.sleep(2.5)  # two more diagnostics reports of the new bus
             finally:
                 router.close()
                 for b in bridges.values():
@@ -1155,3 +1157,12 @@ def test_a_restarted_cameras_image_topics_go_on_from_its_new_bus(domain: int, pe
         server.wait()
     data = peer.result()
     assert len(data["compressed"]) > 6 and data["images"]
+    c_states = [
+        (st["level"], st["message"])
+        for report in data["diagnostics"]
+        for st in report
+        if st["name"] == "openral: camera c"
+    ]
+    failed = [i for i, (level, msg) in enumerate(c_states) if level == 2 and "not running" in msg]
+    assert failed, c_states
+    assert c_states[-1] == (0, "playing"), c_states[failed[-1] :]

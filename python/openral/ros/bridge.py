@@ -142,8 +142,9 @@ class RosBridge(Started):
         sensor_id: The camera's id for the image topic (default: the bus's).
         runner: A skill runner to serve through the ``ExecuteSkill`` action and the
             ``ListSkills`` service (:class:`~openral.ros.doors.SkillDoors`); ``None``: neither.
-        image_bus: Where the image topics' branches attach (default: ``bus``): a function
-            returning the camera's bus now makes them follow a camera the robot restarted.
+        current_bus: The bus the image topics' branches attach to and ``/diagnostics`` reports
+            (default: ``bus``): a function returning the camera's bus now makes them follow a
+            camera the robot restarted.
 
     Example:
         >>> bridge = RosBridge(None, RosBridgeConfig(node_name="doc_example")).start()
@@ -160,10 +161,10 @@ class RosBridge(Started):
         on_query: Callable[[str], object] | None = None,
         sensor_id: str | None = None,
         runner: SkillRunner | None = None,
-        image_bus: BusSource | None = None,
+        current_bus: BusSource | None = None,
     ):
         self.bus = bus
-        self._image_bus = image_bus
+        self._current_bus = current_bus
         self.config = config or RosBridgeConfig()
         self.on_query = on_query
         self.runner = runner
@@ -283,7 +284,7 @@ class RosBridge(Started):
         self._jpeg_quality = int(node.get_parameter("jpeg_quality").value)
         node.add_on_set_parameters_callback(self._on_parameters)
         if self.config.diagnostics and self.bus is not None:
-            diag = Diagnostics(self.bus, self.runner, self.sensor_id)
+            diag = Diagnostics(self._current_bus or self.bus, self.runner, self.sensor_id)
             pub = node.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
             node.create_timer(1.0, lambda: pub.publish(diag.report()))
         if self.config.shm_private:
@@ -296,7 +297,7 @@ class RosBridge(Started):
         with self._pub_lock:
             self._running = True
         if self.images_enabled:
-            source = self._image_bus or self.bus
+            source = self._current_bus or self.bus
             assert source is not None
             self._image_taps = {
                 kind: self._image_tap(source, kind) for kind in ("raw", "compressed")
@@ -569,7 +570,7 @@ def start_ros(
     sensor_id: str | None = None,
     image_fps: float | None = 10.0,
     config: RosBridgeConfig | None = None,
-    image_bus: BusSource | None = None,
+    current_bus: BusSource | None = None,
 ) -> RosBridge:
     """What ``openral run --ros`` does: a started bridge fed by ``runner``'s detectors.
 
@@ -585,12 +586,13 @@ def start_ros(
         sensor_id: The camera's id (default: the bus's).
         image_fps: Images per second at most (``None`` or ``0``: none).
         config: Everything else (``image_fps`` given here wins).
-        image_bus: Where the image topics attach (see :class:`RosBridge`; default: ``bus``).
+        current_bus: What the images and diagnostics follow (see :class:`RosBridge`; default:
+            ``bus``).
     """
     cfg = replace(config or RosBridgeConfig(), image_fps=image_fps)
     on_query = runner.set_query if runner is not None else None
     bridge = RosBridge(
-        bus, cfg, on_query=on_query, sensor_id=sensor_id, runner=runner, image_bus=image_bus
+        bus, cfg, on_query=on_query, sensor_id=sensor_id, runner=runner, current_bus=current_bus
     )
     bridge.start()
     if runner is not None:

@@ -17,7 +17,8 @@ Each camera's bridge is the single-camera bridge, fed by that camera's skill run
 (the robot file's, else its sensor id); the ``ExecuteSkill`` action of a camera activates on that
 camera. The default camera keeps the single-camera names, so a one-camera robot looks as before.
 A camera the robot restarts keeps its topics: its image branches attach to the new bus (the
-router's :meth:`SkillRouter.bus`), and its skill runner is rebound by the router.
+router's :meth:`SkillRouter.bus`), its ``/diagnostics`` report it (ERROR while it has none), and
+its skill runner is rebound by the router.
 """
 
 from __future__ import annotations
@@ -123,7 +124,7 @@ def start_ros_cameras(
                 sensor_id=cam,
                 image_fps=image_fps,
                 config=cfg,
-                image_bus=functools.partial(router.bus, cam),  # follows a restart
+                current_bus=functools.partial(router.bus, cam),  # follows a restart
             )
     except BaseException:
         for b in bridges.values():

@@ -3,7 +3,8 @@
 Once a second the bridge publishes a ``diagnostic_msgs/DiagnosticArray`` with one status per
 thing that can go wrong:
 
-- ``openral: camera <sensor>`` — the source and its state; ERROR when the source failed;
+- ``openral: camera <sensor>`` — the source and its state; ERROR when the source failed (or,
+  for a camera the robot restarts, while it has no running bus: the bridge reports its new bus);
 - ``openral: leg policy`` / ``leg observability`` — received, gaps, fps, p99 inter-arrival;
   WARN when gaps appeared since the last report;
 - ``openral: branch <name>`` — received, delivered, dropped, rate-limited, lag; WARN when
@@ -24,10 +25,12 @@ from typing import TYPE_CHECKING, Any
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from std_msgs.msg import Header
 
+from openral.bus import CameraBus
+from openral.errors import OpenralError
 from openral.ros.convert import stamp_to_ros
 
 if TYPE_CHECKING:
-    from openral.bus import CameraBus
+    from openral.ondemand import BusSource
     from openral.skills import SkillRunner
 
 __all__ = ["STALL_S", "Diagnostics"]
@@ -68,13 +71,14 @@ class Diagnostics:
     """Builds the bus's DiagnosticArray, one report after another.
 
     Args:
-        bus: The camera bus.
+        bus: The camera bus, or a function returning the camera's bus now (a camera the robot
+            restarted is reported from its new bus; while it has none, the camera is ERROR).
         runner: The skill runner whose skill is reported, if any.
         sensor_id: The camera's id (the statuses' ``hardware_id``).
     """
 
-    def __init__(self, bus: CameraBus, runner: SkillRunner | None, sensor_id: str):
-        self.bus = bus
+    def __init__(self, bus: BusSource, runner: SkillRunner | None, sensor_id: str):
+        self._source = bus
         self.runner = runner
         self.sensor_id = sensor_id
         self._gaps: dict[str, int] = {}
@@ -85,22 +89,28 @@ class Diagnostics:
     def report(self) -> Any:
         """The ``DiagnosticArray`` for now."""
         now = time.monotonic()
-        statuses = [self._camera(), *self._legs(), *self._branches(now)]
+        source = self._source
+        try:
+            bus = source if isinstance(source, CameraBus) else source()
+        except OpenralError as e:  # no running bus now: the robot is restarting the camera
+            name, sid = f"openral: camera {self.sensor_id}", self.sensor_id
+            statuses = [_status(ERROR, name, f"not running: {e}", sid, {"state": "failed"})]
+        else:
+            statuses = [self._camera(bus), *self._legs(bus), *self._branches(bus, now)]
         if self.runner is not None:
             statuses.append(self._skill(now))
         return DiagnosticArray(header=Header(stamp=stamp_to_ros(time.time_ns())), status=statuses)
 
-    def _camera(self) -> Any:
-        bus = self.bus
+    def _camera(self, bus: CameraBus) -> Any:
         state = bus.state
         level = ERROR if state == "error" else OK
         message = (bus.last_error or state) if level == ERROR else state
         values = {"source": bus.source_description, "state": state, "frames": bus.source_frames}
         return _status(level, f"openral: camera {self.sensor_id}", message, self.sensor_id, values)
 
-    def _legs(self) -> list[Any]:
+    def _legs(self, bus: CameraBus) -> list[Any]:
         out = []
-        for leg in (self.bus.policy, self.bus.observability):
+        for leg in (bus.policy, bus.observability):
             s = leg.stats()
             new_gaps = s.gaps - self._gaps.get(leg.name, 0)
             self._gaps[leg.name] = s.gaps
@@ -117,10 +127,10 @@ class Diagnostics:
             out.append(_status(level, f"openral: leg {leg.name}", message, self.sensor_id, values))
         return out
 
-    def _branches(self, now: float) -> list[Any]:
+    def _branches(self, bus: CameraBus, now: float) -> list[Any]:
         out = []
         names = set()
-        for b in self.bus.branches():
+        for b in bus.branches():
             names.add(b.name)
             s = b.stats()
             delivered = self._delivered.setdefault(b.name, _Seen(s.delivered, now))
