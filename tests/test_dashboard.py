@@ -631,10 +631,15 @@ def test_the_page_shows_each_camera_with_its_own_boxes_and_buttons(tmp_path: Pat
             assert tab.js(drawn) == "wrist"
 
             def videos(served: Served = served) -> set[str]:  # every bus's video branches
-                cams = served.status()["skill"]["cameras"]
-                return {b for c in cams.values() for b in c["camera"]["branches"] if "dash" in b}
+                cams = served.status()["cameras"]
+                return {b["name"] for c in cams for b in c["branches"] if "dash" in b["name"]}
 
             wait_for(lambda: videos() == {"dashboard-wrist"}, 20, "the video moved to wrist")
+            tab.wait_js(  # the tables are the chosen camera's too
+                "document.querySelector('#branches tbody').textContent.includes('dashboard-wrist')",
+                20,
+                "wrist's branches in the table",
+            )
             tab.wait_js(
                 "document.getElementById('frameinfo').textContent.includes('(this picture)')",
                 30,

@@ -378,40 +378,15 @@ class Dashboard(Started):
     # -- what the routes serve ----------------------------------------------------------------
 
     def status(self) -> dict[str, Any]:
-        """``/api/status``: the camera, its legs and branches, the skill, the skills offered."""
+        """``/api/status``: the camera, its legs and branches, the skill, the skills offered;
+        with a router, every camera's too (``cameras``: each one's skill, legs and branches)."""
         bus = self.bus
-        legs = []
-        for leg in (bus.policy, bus.observability):
-            s = leg.stats()
-            legs.append(
-                {
-                    "name": leg.name,
-                    "received": s.received,
-                    "gaps": s.gaps,
-                    "fps": round(s.fps, 2),
-                    "p99_ms": round(s.p99_interarrival_ms, 2),
-                    "max_ms": round(s.max_interarrival_ms, 2),
-                }
-            )
-        branches = []
-        for b in bus.branches():
-            st = b.stats()
-            branches.append(
-                {
-                    "name": b.name,
-                    "received": st.received,
-                    "dropped": st.dropped,
-                    "rate_limited": st.rate_limited,
-                    "delivered": st.delivered,
-                }
-            )
         out: dict[str, Any] = {
             "sensor_id": bus.sensor_id,
             "source": bus.source_description,
             "state": bus.state,
             "source_frames": bus.source_frames,
-            "legs": legs,
-            "branches": branches,
+            **_legs_and_branches(bus),
             "viewers": self.viewers,
             "video_cameras": self.cameras,
             "results": self.results,
@@ -429,10 +404,19 @@ class Dashboard(Started):
                     "skill_state": st["state"],
                     "activation": st["activation"],
                     "error_code": st["error_code"],
+                    **self._camera_legs(cam),
                 }
                 for cam, st in out["skill"]["cameras"].items()
             ]
         return out
+
+    def _camera_legs(self, camera: str) -> dict[str, Any]:
+        """``camera``'s legs and branches, from its bus now (none while it has no bus)."""
+        try:
+            bus = self.tools.router.bus(camera) if self.tools is not None else self.bus
+            return _legs_and_branches(bus)
+        except OpenralError:  # no running bus now (the robot restarts it), or it just stopped
+            return {"legs": [], "branches": []}
 
     def _skills(self) -> list[dict[str, Any]]:
         """The registry's skills, for the page's list (asked again every ``SKILLS_TTL_S``: the
@@ -606,3 +590,33 @@ class Dashboard(Started):
 
     def _metrics(self, request: Request) -> Response:
         return Response(generate_latest(self._registry), media_type=CONTENT_TYPE_LATEST)
+
+
+def _legs_and_branches(bus: CameraBus) -> dict[str, list[dict[str, Any]]]:
+    """A bus's permanent legs and its branches, with their counters."""
+    legs = []
+    for leg in (bus.policy, bus.observability):
+        s = leg.stats()
+        legs.append(
+            {
+                "name": leg.name,
+                "received": s.received,
+                "gaps": s.gaps,
+                "fps": round(s.fps, 2),
+                "p99_ms": round(s.p99_interarrival_ms, 2),
+                "max_ms": round(s.max_interarrival_ms, 2),
+            }
+        )
+    branches = []
+    for b in bus.branches():
+        st = b.stats()
+        branches.append(
+            {
+                "name": b.name,
+                "received": st.received,
+                "dropped": st.dropped,
+                "rate_limited": st.rate_limited,
+                "delivered": st.delivered,
+            }
+        )
+    return {"legs": legs, "branches": branches}

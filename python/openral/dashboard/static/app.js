@@ -235,8 +235,9 @@ function onStatus(st) {
       `${st.viewers === 1 ? "" : "s"} (every camera)`
     : `${st.sensor_id} · ${st.source} · ${st.state} · ` +
       `${st.viewers} viewer${st.viewers === 1 ? "" : "s"}`;
-  fill("legs", st.legs.map((l) => [l.name, l.received, l.gaps, l.fps, l.p99_ms]));
-  fill("branches", st.branches.map((b) => [b.name, b.received, b.dropped, b.rate_limited,
+  const view = cam && several() ? cam : st;  // the legs and branches of the camera shown
+  fill("legs", view.legs.map((l) => [l.name, l.received, l.gaps, l.fps, l.p99_ms]));
+  fill("branches", view.branches.map((b) => [b.name, b.received, b.dropped, b.rate_limited,
     b.delivered]));
   const sk = st.skill && several() ? (st.skill.cameras || {})[camera()] : st.skill;
   if (sk) {
