@@ -77,6 +77,29 @@ def _json_result(data: dict[str, Any], ok: bool) -> types.CallToolResult:
     )
 
 
+def _resources(tools: PlannerTools) -> dict[str, tuple[str, str]]:
+    """URI → (name, description) of the resources of ``tools``: :data:`RESOURCES`, and one per
+    camera of a robot."""
+    out = dict(RESOURCES)
+    if tools.router.lists_cameras:  # a robot's cameras, not one runner's
+        for cam in tools.router.cameras:
+            out[CAMERA_RESOURCE.format(camera=cam)] = (
+                f"camera {cam}",
+                f"Camera {cam}: its skill, its bus and its last activations.",
+            )
+    return out
+
+
+def _reader(tools: PlannerTools, uri: str) -> Callable[[], dict[str, Any]]:
+    """What reads the resource ``uri`` (one of :func:`_resources`)."""
+    if uri == "openral://skills":
+        return tools.skills
+    if uri == "openral://status":
+        return tools.status
+    cam = uri.removeprefix(CAMERA_RESOURCE.format(camera=""))
+    return functools.partial(tools.camera_status, cam)
+
+
 def build_server(
     tools: PlannerTools, *, name: str = "openral", rate: ToolRateLimit | None = None
 ) -> Server[Any]:
@@ -117,29 +140,11 @@ def build_server(
     def input_schema(tool: str) -> dict[str, Any] | None:
         return next((s.parameters for s in tools.specs() if s.name == tool), None)
 
-    def resources() -> dict[str, tuple[str, str]]:
-        out = dict(RESOURCES)
-        if tools.router.lists_cameras:  # a robot's cameras, not one runner's
-            for cam in tools.router.cameras:
-                out[CAMERA_RESOURCE.format(camera=cam)] = (
-                    f"camera {cam}",
-                    f"Camera {cam}: its skill, its bus and its last activations.",
-                )
-        return out
-
-    def reader(uri: str) -> Callable[[], dict[str, Any]]:
-        if uri == "openral://skills":
-            return tools.skills
-        if uri == "openral://status":
-            return tools.status
-        cam = uri.removeprefix(CAMERA_RESOURCE.format(camera=""))
-        return functools.partial(tools.camera_status, cam)
-
     async def list_resources(ctx: Any, params: Any) -> types.ListResourcesResult:
         return types.ListResourcesResult(
             resources=[
                 types.Resource(uri=uri, name=n, description=d, mime_type="application/json")
-                for uri, (n, d) in resources().items()
+                for uri, (n, d) in _resources(tools).items()
             ]
         )
 
@@ -147,14 +152,14 @@ def build_server(
         ctx: Any, params: types.ReadResourceRequestParams
     ) -> types.ReadResourceResult:
         uri = str(params.uri)
-        known = resources()
+        known = _resources(tools)
         if uri not in known:
             raise MCPError(
                 code=types.INVALID_PARAMS,
                 message=f"unknown resource {uri}; this server has {', '.join(known)}",
                 data={"uri": uri},
             )
-        text = json.dumps(await anyio.to_thread.run_sync(reader(uri)))
+        text = json.dumps(await anyio.to_thread.run_sync(_reader(tools, uri)))
         return types.ReadResourceResult(
             contents=[types.TextResourceContents(uri=uri, mime_type="application/json", text=text)]
         )
