@@ -144,17 +144,17 @@ def _instances() -> Iterator[tuple[str, Any]]:
     load_onnxruntime()
     source = _native.Source.appsrc(64, 48, 30.0, "RGB")
     yield "Source", source
-    bus = _native.NativeBus(
-        source,
-        "cam0",
-        "RGB",
-        5.0,
-        False,
-        5.0,
-        "system",
-        "RGBA",
-        None,
+    options = _native.BusOptions(
+        sensor_id="cam0",
+        policy_format="RGB",
+        observability_fps=5.0,
+        reconnect=False,
+        start_timeout=5.0,
+        memory="system",
+        device_format="RGBA",
     )
+    yield "BusOptions", options
+    bus = _native.NativeBus(source, options, None)
     bus.start()
     yield "NativeBus", bus
     spec = _native.BranchSpec("hostile", "RGB")
@@ -177,6 +177,9 @@ def _instances() -> Iterator[tuple[str, Any]]:
     yield "OnnxDetector", det
     yield "NativeVideoWriter", _native.NativeVideoWriter("hostile.mp4", 64, 48, "RGB", 1000)
     yield "NativeRateSchedule", _native.NativeRateSchedule(10.0, 3)
+    observer = _native.NativeObserver(["cam0"], 4)
+    yield "NativeObserver", observer
+    yield "Observation", observer.observe(["cam0"], 0.1, 1.0, 0.0, False)
 
 
 @pytest.fixture(scope="module")
