@@ -11,9 +11,10 @@
 
 A call that names no camera goes to the default camera; one that names a camera the robot does
 not have is refused with code ``unknown_camera``; ``CancelSkill`` without a camera cancels on
-every camera. Each camera's runner is the single-camera runner unchanged, so the one-active-skill
-rule, the events, the idle release and the history hold per camera, and what one camera's skill
-does (fails, is switched, loses its camera) never touches another's.
+every camera, ``SetDetectorQuery`` without one retargets every camera running an
+open-vocabulary skill. Each camera's runner is the single-camera runner unchanged, so the
+one-active-skill rule, the events, the idle release and the history hold per camera, and what
+one camera's skill does (fails, is switched, loses its camera) never touches another's.
 
 Cameras come from a :class:`~openral.robot.Robot` (which restarts a failed camera with a fresh
 bus) or from a mapping of sensor id to bus. Before every call on a camera the router looks up its
