@@ -185,23 +185,9 @@ fn time_launches_host(gpu: &Gpu, iters: usize, mut f: impl FnMut(usize)) -> (f64
     }
 }
 
-fn timing(gpu: &Gpu, iters: usize, json: &mut serde_json::Value) -> usize {
-    let (w, h) = (1920usize, 1080usize);
-    let rgb = common::noise(w * h * 3, 42);
-    // Memory traffic of one launch: the whole RGBA frame read once (every cache line holds
-    // sampled pixels) plus the fp32 tensor written once.
-    let tensor_bytes = 3 * 640 * 640 * 4;
-    let frame_bytes = w * h * 4;
-    let traffic = (frame_bytes + tensor_bytes) as f64;
-    // Nominal DRAM bandwidth: H200 HBM3e 4.8 TB/s, H100 PCIe 2.0 TB/s, H100 SXM HBM3 3.35 TB/s.
-    let nominal_bw = match gpu.name() {
-        n if n.contains("H200") => 4.8e12,
-        n if n.contains("H100") && n.contains("PCIe") => 2.0e12,
-        _ => 3.35e12,
-    };
-    println!("\ntiming: {w}x{h} -> 640x640 NCHW, {iters} launches each (CUDA events)");
-
-    // Achievable bandwidth: a device-to-device copy of 64 MiB (beyond the 50 MB L2).
+/// Achievable bandwidth, bytes/s: a device-to-device copy of 64 MiB (beyond the 50 MB L2);
+/// printed beside the floor `traffic` bytes would take at it and at `nominal_bw`.
+fn copy_bandwidth(gpu: &Gpu, traffic: f64, nominal_bw: f64) -> f64 {
     let copy_bytes = 64 << 20;
     let a = DevBuf::upload(gpu, &vec![1u8; copy_bytes]);
     let b = DevBuf::upload(gpu, &vec![0u8; copy_bytes]);
@@ -219,7 +205,18 @@ fn timing(gpu: &Gpu, iters: usize, json: &mut serde_json::Value) -> usize {
         nominal_bw / 1e12,
         traffic / measured_bw * 1e6
     );
+    measured_bw
+}
 
+/// One row per kernel configuration: L2-warm and L2-cold times against the floor at
+/// `measured_bw` and a copy of as many bytes (and, for two of them, every launch shape).
+fn kernel_rows(
+    gpu: &Gpu,
+    iters: usize,
+    rgb: &[u8],
+    (w, h): (usize, usize),
+    measured_bw: f64,
+) -> Vec<serde_json::Value> {
     // What a copy moving the same bytes costs at this size, L2-cold (8 sources in rotation):
     // the floor a kernel of this size can reach, launch and ramp-up included.
     let same_bytes = |traffic: f64| -> f64 {
@@ -232,18 +229,6 @@ fn timing(gpu: &Gpu, iters: usize, json: &mut serde_json::Value) -> usize {
     };
 
     let mut rows = Vec::new();
-    println!(
-        "{:<8} {:<10} {:<5} {:>10} {:>10} {:>10} {:>12} {:>11} {:>10}",
-        "format",
-        "resize",
-        "dtype",
-        "MB moved",
-        "L2-warm us",
-        "L2-cold us",
-        "floor us",
-        "cold/floor",
-        "copy us"
-    );
     for (format, resize, dtype) in [
         (PixelFormat::Rgba, Resize::Stretch, DType::F32),
         (PixelFormat::Rgba, Resize::Letterbox, DType::F32),
@@ -252,7 +237,7 @@ fn timing(gpu: &Gpu, iters: usize, json: &mut serde_json::Value) -> usize {
         (PixelFormat::Rgb, Resize::Stretch, DType::F32),
         (PixelFormat::Nv12, Resize::Stretch, DType::F32),
     ] {
-        let p = Packed::new(&rgb, w, h, format, 0);
+        let p = Packed::new(rgb, w, h, format, 0);
         // 8 copies of the frame (8 x 8.3 MB > 50 MB L2) so rotating through them reads DRAM.
         let bufs: Vec<DevBuf> = (0..8).map(|_| DevBuf::upload(gpu, &p.bytes)).collect();
         let surfaces: Vec<_> = bufs.iter().map(|b| surface_of(&p, b, 0)).collect();
@@ -296,10 +281,13 @@ fn timing(gpu: &Gpu, iters: usize, json: &mut serde_json::Value) -> usize {
         }
         rows.push(row);
     }
+    rows
+}
 
-    // Baseline: the CPU tier's preprocessing of the same frame (RGBA -> 640x640 fp32), which
-    // the zero-copy tier replaces (and which would still need the tensor uploaded).
-    let p = Packed::new(&rgb, w, h, PixelFormat::Rgba, 0);
+/// Baseline: the CPU tier's preprocessing of the same frame (RGBA -> 640x640 fp32), which
+/// the zero-copy tier replaces (and which would still need the tensor uploaded); median us.
+fn cpu_baseline_us(rgb: &[u8], w: usize, h: usize) -> f64 {
+    let p = Packed::new(rgb, w, h, PixelFormat::Rgba, 0);
     let view =
         detect::ImageView::new(&p.bytes, w, h, p.pitch[0], detect::PixelFormat::Rgba).unwrap();
     let cfg = PreprocessParams::rtdetr_640().config;
@@ -313,7 +301,40 @@ fn timing(gpu: &Gpu, iters: usize, json: &mut serde_json::Value) -> usize {
         })
         .collect();
     times.sort_by(f64::total_cmp);
-    let cpu_us = teebus::percentile(&times, 0.5).unwrap_or(f64::NAN);
+    teebus::percentile(&times, 0.5).unwrap_or(f64::NAN)
+}
+
+fn timing(gpu: &Gpu, iters: usize, json: &mut serde_json::Value) -> usize {
+    let (w, h) = (1920usize, 1080usize);
+    let rgb = common::noise(w * h * 3, 42);
+    // Memory traffic of one launch: the whole RGBA frame read once (every cache line holds
+    // sampled pixels) plus the fp32 tensor written once.
+    let tensor_bytes = 3 * 640 * 640 * 4;
+    let frame_bytes = w * h * 4;
+    let traffic = (frame_bytes + tensor_bytes) as f64;
+    // Nominal DRAM bandwidth: H200 HBM3e 4.8 TB/s, H100 PCIe 2.0 TB/s, H100 SXM HBM3 3.35 TB/s.
+    let nominal_bw = match gpu.name() {
+        n if n.contains("H200") => 4.8e12,
+        n if n.contains("H100") && n.contains("PCIe") => 2.0e12,
+        _ => 3.35e12,
+    };
+    println!("\ntiming: {w}x{h} -> 640x640 NCHW, {iters} launches each (CUDA events)");
+
+    let measured_bw = copy_bandwidth(gpu, traffic, nominal_bw);
+    println!(
+        "{:<8} {:<10} {:<5} {:>10} {:>10} {:>10} {:>12} {:>11} {:>10}",
+        "format",
+        "resize",
+        "dtype",
+        "MB moved",
+        "L2-warm us",
+        "L2-cold us",
+        "floor us",
+        "cold/floor",
+        "copy us"
+    );
+    let rows = kernel_rows(gpu, iters, &rgb, (w, h), measured_bw);
+    let cpu_us = cpu_baseline_us(&rgb, w, h);
     let gpu_us = rows[0]["l2_cold_us"].as_f64().unwrap();
     println!(
         "baseline: detect CPU preprocessing RGBA 1080p -> 640x640 fp32: {cpu_us:.0} us (median of 30, one core); GPU kernel {gpu_us:.2} us -> {:.0}x",

@@ -130,110 +130,129 @@ pub fn detector_bad_argument(message: String) -> PyErr {
 #[cfg(feature = "test-hooks")]
 #[pyfunction]
 pub fn _core_error_samples(py: Python<'_>) -> PyResult<Bound<'_, pyo3::types::PyList>> {
-    use pyo3::types::PyList;
-    use std::path::PathBuf;
-    let s = || "sample".to_string();
-    let bus_errors = [
-        ("Init", teebus::Error::Init(s())),
-        ("Spec", teebus::Error::Spec(s())),
-        ("Source", teebus::Error::Source(s())),
-        ("SourceNotFound", teebus::Error::SourceNotFound(s())),
-        ("Frame", teebus::Error::Frame(s())),
-        ("BranchNotAttached", teebus::Error::BranchNotAttached(s())),
-        ("BranchExists", teebus::Error::BranchExists(s())),
-        (
-            "BranchFailed",
-            teebus::Error::BranchFailed {
-                name: s(),
-                reason: s(),
-            },
-        ),
-        (
-            "MissingElement",
-            teebus::Error::MissingElement("x264enc".into()),
-        ),
-        ("State", teebus::Error::State(s())),
-        ("Cuda", teebus::Error::Cuda(s())),
-        ("Gst", teebus::Error::Gst(s())),
-    ];
-    let gpu_errors = [
-        ("NoDriver", nvmm::Error::NoDriver(s())),
-        (
-            "NvrtcMissing",
-            nvmm::Error::NvrtcMissing {
-                searched: vec![PathBuf::from("/x")],
-            },
-        ),
-        (
-            "Compile",
-            nvmm::Error::Compile {
-                arch: (9, 0),
-                log: s(),
-            },
-        ),
-        ("Cuda", nvmm::Error::Cuda(s())),
-        ("BadSurface", nvmm::Error::BadSurface(s())),
-        ("Unsupported", nvmm::Error::Unsupported(s())),
-    ];
-    let out = PyList::empty(py);
-    for (name, e) in bus_errors {
+    let out = pyo3::types::PyList::empty(py);
+    for (name, e) in samples::bus() {
         out.append(("teebus", name, bus(e).into_value(py)))?;
     }
-    for (name, e) in gpu_errors {
+    for (name, e) in samples::gpu() {
         out.append(("nvmm", name, gpu(e).into_value(py)))?;
     }
-    let p = || PathBuf::from("/x");
-    let detect_errors = [
-        (
-            "RuntimeMissing",
-            detect::Error::RuntimeMissing {
-                tried: s(),
-                reason: s(),
-            },
-        ),
-        (
-            "RuntimeTooOld",
-            detect::Error::RuntimeTooOld {
-                path: p(),
-                found: s(),
-                minimum: s(),
-            },
-        ),
-        (
-            "RuntimeLoad",
-            detect::Error::RuntimeLoad {
-                path: p(),
-                reason: s(),
-            },
-        ),
-        (
-            "RuntimeConflict",
-            detect::Error::RuntimeConflict {
-                loaded: p(),
-                requested: p(),
-            },
-        ),
-        (
-            "ModelLoad",
-            detect::Error::ModelLoad {
-                path: p(),
-                reason: s(),
-            },
-        ),
-        (
-            "ModelMismatch",
-            detect::Error::ModelMismatch {
-                expected: s(),
-                found: s(),
-            },
-        ),
-        ("BadFrame", detect::Error::BadFrame { reason: s() }),
-        ("BadConfig", detect::Error::BadConfig { reason: s() }),
-        ("BadOutput", detect::Error::BadOutput { reason: s() }),
-        ("Inference", detect::Error::Inference(s())),
-    ];
-    for (name, e) in detect_errors {
+    for (name, e) in samples::detect() {
         out.append(("detect", name, detect(e).into_value(py)))?;
     }
     Ok(out)
+}
+
+/// One value of every variant of each core crate's error, named.
+#[cfg(feature = "test-hooks")]
+mod samples {
+    use std::path::PathBuf;
+
+    fn s() -> String {
+        "sample".to_string()
+    }
+
+    fn p() -> PathBuf {
+        PathBuf::from("/x")
+    }
+
+    pub(super) fn bus() -> Vec<(&'static str, teebus::Error)> {
+        vec![
+            ("Init", teebus::Error::Init(s())),
+            ("Spec", teebus::Error::Spec(s())),
+            ("Source", teebus::Error::Source(s())),
+            ("SourceNotFound", teebus::Error::SourceNotFound(s())),
+            ("Frame", teebus::Error::Frame(s())),
+            ("BranchNotAttached", teebus::Error::BranchNotAttached(s())),
+            ("BranchExists", teebus::Error::BranchExists(s())),
+            (
+                "BranchFailed",
+                teebus::Error::BranchFailed {
+                    name: s(),
+                    reason: s(),
+                },
+            ),
+            (
+                "MissingElement",
+                teebus::Error::MissingElement("x264enc".into()),
+            ),
+            ("State", teebus::Error::State(s())),
+            ("Cuda", teebus::Error::Cuda(s())),
+            ("Gst", teebus::Error::Gst(s())),
+        ]
+    }
+
+    pub(super) fn gpu() -> Vec<(&'static str, nvmm::Error)> {
+        vec![
+            ("NoDriver", nvmm::Error::NoDriver(s())),
+            (
+                "NvrtcMissing",
+                nvmm::Error::NvrtcMissing {
+                    searched: vec![PathBuf::from("/x")],
+                },
+            ),
+            (
+                "Compile",
+                nvmm::Error::Compile {
+                    arch: (9, 0),
+                    log: s(),
+                },
+            ),
+            ("Cuda", nvmm::Error::Cuda(s())),
+            ("BadSurface", nvmm::Error::BadSurface(s())),
+            ("Unsupported", nvmm::Error::Unsupported(s())),
+        ]
+    }
+
+    pub(super) fn detect() -> Vec<(&'static str, detect::Error)> {
+        vec![
+            (
+                "RuntimeMissing",
+                detect::Error::RuntimeMissing {
+                    tried: s(),
+                    reason: s(),
+                },
+            ),
+            (
+                "RuntimeTooOld",
+                detect::Error::RuntimeTooOld {
+                    path: p(),
+                    found: s(),
+                    minimum: s(),
+                },
+            ),
+            (
+                "RuntimeLoad",
+                detect::Error::RuntimeLoad {
+                    path: p(),
+                    reason: s(),
+                },
+            ),
+            (
+                "RuntimeConflict",
+                detect::Error::RuntimeConflict {
+                    loaded: p(),
+                    requested: p(),
+                },
+            ),
+            (
+                "ModelLoad",
+                detect::Error::ModelLoad {
+                    path: p(),
+                    reason: s(),
+                },
+            ),
+            (
+                "ModelMismatch",
+                detect::Error::ModelMismatch {
+                    expected: s(),
+                    found: s(),
+                },
+            ),
+            ("BadFrame", detect::Error::BadFrame { reason: s() }),
+            ("BadConfig", detect::Error::BadConfig { reason: s() }),
+            ("BadOutput", detect::Error::BadOutput { reason: s() }),
+            ("Inference", detect::Error::Inference(s())),
+        ]
+    }
 }

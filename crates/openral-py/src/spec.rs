@@ -620,8 +620,10 @@ impl BusOptions {
              start_timeout={}, memory={:?}, device_format={:?})",
             self.sensor_id,
             self.policy_format.as_str(),
-            self.observability_fps.map_or("None".into(), |f| f.to_string()),
-            self.reconnect.map_or("None", |r| if r { "True" } else { "False" }),
+            self.observability_fps
+                .map_or("None".into(), |f| f.to_string()),
+            self.reconnect
+                .map_or("None", |r| if r { "True" } else { "False" }),
             self.start_timeout.as_secs_f64(),
             self.memory.as_str(),
             self.device_format.as_str(),

@@ -31,42 +31,7 @@ impl Inner {
             .map(|o| o.path_string().to_string())
             .unwrap_or_default();
         match msg.view() {
-            gst::MessageView::Error(e) => {
-                let text = match e.debug() {
-                    Some(d) => format!("{} ({d})", e.error()),
-                    None => e.error().to_string(),
-                };
-                let Some(obj) = origin_obj else {
-                    self.fatal(text, origin);
-                    return;
-                };
-                if obj != self.pipeline.upcast_ref::<gst::Object>()
-                    && !obj.has_as_ancestor(&self.pipeline)
-                {
-                    // From a source bin or branch that was already removed.
-                    return;
-                }
-                if let Some(branch) = self.tees.branch_of(obj) {
-                    branch.set_error(text.clone());
-                    self.push_event(
-                        EventKind::BranchError,
-                        text,
-                        origin,
-                        Some(branch.name().to_string()),
-                    );
-                    return;
-                }
-                let text = self.with_missing_plugins(text);
-                if self.is_source_object(obj) {
-                    let started = lock(&self.status).started;
-                    if started && self.reconnects() && !self.stopping.is_set() {
-                        self.push_event(EventKind::SourceLost, text, origin, None);
-                        self.schedule_restart(false);
-                        return;
-                    }
-                }
-                self.fatal(text, origin);
-            }
+            gst::MessageView::Error(e) => self.source_or_branch_error(e, origin_obj, origin),
             gst::MessageView::Element(_) => {
                 let Some(missing) = crate::MissingPlugin::from_message(msg) else {
                     return;
@@ -94,25 +59,73 @@ impl Inner {
                 if a.structure().is_some_and(|s| s.name() == RESTART_MESSAGE)
                     && !self.stopping.is_set() =>
             {
-                if self.spec.loops() {
-                    self.push_event(
-                        EventKind::Looped,
-                        "playing again from the start".into(),
-                        origin,
-                        None,
-                    );
-                    self.schedule_restart(true);
-                } else {
-                    self.push_event(
-                        EventKind::SourceLost,
-                        "the live source ended".into(),
-                        origin,
-                        None,
-                    );
-                    self.schedule_restart(false);
-                }
+                self.restart_asked(origin)
             }
             _ => {}
+        }
+    }
+    /// An error message: a branch's goes to that branch; a started live source's has it
+    /// rebuilt; any other stops the bus.
+    fn source_or_branch_error(
+        &self,
+        e: &gst::message::Error,
+        origin_obj: Option<&gst::Object>,
+        origin: String,
+    ) {
+        let text = match e.debug() {
+            Some(d) => format!("{} ({d})", e.error()),
+            None => e.error().to_string(),
+        };
+        let Some(obj) = origin_obj else {
+            self.fatal(text, origin);
+            return;
+        };
+        if obj != self.pipeline.upcast_ref::<gst::Object>() && !obj.has_as_ancestor(&self.pipeline)
+        {
+            // From a source bin or branch that was already removed.
+            return;
+        }
+        if let Some(branch) = self.tees.branch_of(obj) {
+            branch.set_error(text.clone());
+            self.push_event(
+                EventKind::BranchError,
+                text,
+                origin,
+                Some(branch.name().to_string()),
+            );
+            return;
+        }
+        let text = self.with_missing_plugins(text);
+        if self.is_source_object(obj) {
+            let started = lock(&self.status).started;
+            if started && self.reconnects() && !self.stopping.is_set() {
+                self.push_event(EventKind::SourceLost, text, origin, None);
+                self.schedule_restart(false);
+                return;
+            }
+        }
+        self.fatal(text, origin);
+    }
+
+    /// The source's EOS probe asked for a restart: from the start where it loops, as a
+    /// reconnect where it is live.
+    fn restart_asked(&self, origin: String) {
+        if self.spec.loops() {
+            self.push_event(
+                EventKind::Looped,
+                "playing again from the start".into(),
+                origin,
+                None,
+            );
+            self.schedule_restart(true);
+        } else {
+            self.push_event(
+                EventKind::SourceLost,
+                "the live source ended".into(),
+                origin,
+                None,
+            );
+            self.schedule_restart(false);
         }
     }
 }

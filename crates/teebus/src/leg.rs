@@ -191,13 +191,60 @@ pub(crate) fn build_leg(bin: &gst::Bin, spec: &LegSpec) -> Result<BuiltLeg> {
         memory,
         ..
     } = *spec;
+    let queue = leaky_queue(queue_depth)?;
+    let mut chain: Vec<gst::Element> = vec![queue.clone()];
+    push_conversion(&mut chain, memory, format, size, resize)?;
+    if format == PixelFormat::Jpeg {
+        let enc = make("jpegenc", None)?;
+        enc.set_property("quality", i32::from(jpeg_quality));
+        chain.push(enc);
+    }
+    let appsink = gst_app::AppSink::builder()
+        .sync(false)
+        .async_(false)
+        .max_buffers(1)
+        .drop(appsink_drops)
+        .wait_on_eos(false)
+        .enable_last_sample(false)
+        .build();
+    chain.push(appsink.clone().upcast());
+    bin.add_many(chain.iter())?;
+    link_raw(&chain)?;
+    let qsink = queue
+        .static_pad("sink")
+        .ok_or_else(|| Error::Gst("queue without sink pad".into()))?;
+    let probes = leg_probes(spec, &queue, &appsink)?;
+    let ghost = gst::GhostPad::builder_with_target(&qsink)?
+        .name("sink")
+        .build();
+    bin.add_pad(&ghost)?;
+    Ok(BuiltLeg {
+        queue,
+        appsink,
+        probes,
+    })
+}
+
+/// The leg's `queue leaky=downstream`, holding `depth` frames.
+fn leaky_queue(depth: u32) -> Result<gst::Element> {
     let queue = make("queue", None)?;
     queue.set_property_from_str("leaky", "downstream");
-    queue.set_property("max-size-buffers", queue_depth);
+    queue.set_property("max-size-buffers", depth);
     queue.set_property("max-size-bytes", BRANCH_QUEUE_BYTES as u32);
     queue.set_property("max-size-time", 0u64);
     queue.set_property("silent", true);
-    let mut chain: Vec<gst::Element> = vec![queue.clone()];
+    Ok(queue)
+}
+
+/// Appends `[cudadownload] ! convert/scale ! capsfilter ! [cudaupload ! capsfilter]` to
+/// `chain` (only the capsfilter where the leg shares the tee's device frame).
+fn push_conversion(
+    chain: &mut Vec<gst::Element>,
+    memory: LegMemory,
+    format: PixelFormat,
+    size: Option<(u32, u32)>,
+    resize: Resize,
+) -> Result<()> {
     let shares_device_frame = memory.bus == Memory::Cuda && memory.out == Memory::Cuda;
     if memory.bus == Memory::Cuda && memory.out == Memory::System {
         chain.push(make("cudadownload", None)?);
@@ -246,22 +293,17 @@ pub(crate) fn build_leg(bin: &gst::Bin, spec: &LegSpec) -> Result<BuiltLeg> {
         filter.set_property("caps", &caps);
         chain.push(filter);
     }
-    if format == PixelFormat::Jpeg {
-        let enc = make("jpegenc", None)?;
-        enc.set_property("quality", i32::from(jpeg_quality));
-        chain.push(enc);
-    }
-    let appsink = gst_app::AppSink::builder()
-        .sync(false)
-        .async_(false)
-        .max_buffers(1)
-        .drop(appsink_drops)
-        .wait_on_eos(false)
-        .enable_last_sample(false)
-        .build();
-    chain.push(appsink.clone().upcast());
-    bin.add_many(chain.iter())?;
-    link_raw(&chain)?;
+    Ok(())
+}
+
+/// The probes of a leg: its queue answers serialized queries; a branch counts what its queue
+/// receives and what the rate limit lets through; a permanent leg counts arrivals at its
+/// appsink.
+fn leg_probes(
+    spec: &LegSpec,
+    queue: &gst::Element,
+    appsink: &gst_app::AppSink,
+) -> Result<Vec<PadProbe>> {
     let qsink = queue
         .static_pad("sink")
         .ok_or_else(|| Error::Gst("queue without sink pad".into()))?;
@@ -304,15 +346,7 @@ pub(crate) fn build_leg(bin: &gst::Bin, spec: &LegSpec) -> Result<BuiltLeg> {
             },
         ));
     }
-    let ghost = gst::GhostPad::builder_with_target(&qsink)?
-        .name("sink")
-        .build();
-    bin.add_pad(&ghost)?;
-    Ok(BuiltLeg {
-        queue,
-        appsink,
-        probes,
-    })
+    Ok(probes)
 }
 
 /// A leg's queue answers the serialized queries that reach it (ALLOCATION when a decoder or

@@ -106,6 +106,7 @@ mod pipeline;
 mod rate;
 pub mod replay;
 mod source;
+mod sourcecheck;
 mod sourcespec;
 mod stamper;
 mod state;
@@ -139,7 +140,8 @@ pub use pipeline::{
     CameraPipeline, PipelineOptions, OBSERVE_SINK, POLICY_SINK, TEE_NAME, UPLOAD_BIN,
 };
 pub use rate::RateSchedule;
-pub use source::{cuda_decoders, decoder_for, SourceSpec, SOURCE_BIN};
+pub use source::{cuda_decoders, decoder_for, SOURCE_BIN};
+pub use sourcespec::SourceSpec;
 pub use stats::{BranchStats, LegStats};
 pub use tee::{TeeManager, BRANCH_PREFIX};
 pub use upload::Feed;

@@ -48,43 +48,84 @@ pub struct CameraPipeline {
     bus_thread: Mutex<Option<JoinHandle<()>>>,
 }
 
+/// The options' own checks (the source's are `SourceSpec::validate`).
+fn check_options(opts: &PipelineOptions) -> Result<()> {
+    if opts.sensor_id.is_empty() {
+        return Err(Error::Spec("sensor_id must not be empty".into()));
+    }
+    if let Some(f) = opts.observability_fps {
+        if !f.is_finite() || f <= 0.0 {
+            return Err(Error::Spec(format!("observability_fps {f} must be > 0")));
+        }
+    }
+    Ok(())
+}
+
+/// The still images of an `Images` source, decoded once; `None` for other sources.
+fn decode_stills(
+    spec: &SourceSpec,
+    opts: &PipelineOptions,
+) -> Result<Option<Arc<Vec<StillImage>>>> {
+    let SourceSpec::Images {
+        paths,
+        width,
+        height,
+        ..
+    } = spec
+    else {
+        return Ok(None);
+    };
+    let size = width.zip(*height);
+    // On a CUDA bus each image is decoded into the device format once, so that
+    // nothing is converted per frame before the upload.
+    let format = match opts.memory {
+        Memory::Cuda if crate::cuda::DEVICE_FORMATS.contains(&opts.device_format) => {
+            opts.device_format
+        }
+        _ => PixelFormat::Rgb,
+    };
+    let decoded: Result<Vec<StillImage>> = paths
+        .iter()
+        .map(|p| decode_image(p, size, format))
+        .collect();
+    Ok(Some(Arc::new(decoded?)))
+}
+
+/// The policy leg (every frame) and the observability leg (at most `observability_fps`).
+fn permanent_legs(
+    pipeline: &gst::Pipeline,
+    tee: &gst::Element,
+    opts: &PipelineOptions,
+    sensor_id: &Arc<str>,
+) -> Result<(Leg, Leg)> {
+    let policy = build_permanent_leg(
+        pipeline,
+        tee,
+        POLICY_SINK,
+        opts.policy_format,
+        None,
+        sensor_id.clone(),
+        opts.memory,
+    )?;
+    let observability = build_permanent_leg(
+        pipeline,
+        tee,
+        OBSERVE_SINK,
+        opts.policy_format,
+        opts.observability_fps,
+        sensor_id.clone(),
+        opts.memory,
+    )?;
+    Ok((policy, observability))
+}
+
 impl CameraPipeline {
     /// Builds (but does not start) the pipeline for a source.
     pub fn new(spec: SourceSpec, opts: PipelineOptions) -> Result<CameraPipeline> {
         crate::init()?;
         spec.validate()?;
-        if opts.sensor_id.is_empty() {
-            return Err(Error::Spec("sensor_id must not be empty".into()));
-        }
-        if let Some(f) = opts.observability_fps {
-            if !f.is_finite() || f <= 0.0 {
-                return Err(Error::Spec(format!("observability_fps {f} must be > 0")));
-            }
-        }
-        let images = match &spec {
-            SourceSpec::Images {
-                paths,
-                width,
-                height,
-                ..
-            } => {
-                let size = width.zip(*height);
-                // On a CUDA bus each image is decoded into the device format once, so that
-                // nothing is converted per frame before the upload.
-                let format = match opts.memory {
-                    Memory::Cuda if crate::cuda::DEVICE_FORMATS.contains(&opts.device_format) => {
-                        opts.device_format
-                    }
-                    _ => PixelFormat::Rgb,
-                };
-                let decoded: Result<Vec<StillImage>> = paths
-                    .iter()
-                    .map(|p| decode_image(p, size, format))
-                    .collect();
-                Some(Arc::new(decoded?))
-            }
-            _ => None,
-        };
+        check_options(&opts)?;
+        let images = decode_stills(&spec, &opts)?;
         let recording = match &spec {
             SourceSpec::Mcap { path, topic, .. } => Some(Recording::open(path, topic.as_deref())?),
             _ => None,
@@ -109,24 +150,7 @@ impl CameraPipeline {
             Memory::System => (tee_sink.clone(), None),
             Memory::Cuda => build_upload(&pipeline, &tee_sink, opts.device_format, opts.cuda)?,
         };
-        let policy = build_permanent_leg(
-            &pipeline,
-            &tee,
-            POLICY_SINK,
-            opts.policy_format,
-            None,
-            sensor_id.clone(),
-            opts.memory,
-        )?;
-        let observability = build_permanent_leg(
-            &pipeline,
-            &tee,
-            OBSERVE_SINK,
-            opts.policy_format,
-            opts.observability_fps,
-            sensor_id.clone(),
-            opts.memory,
-        )?;
+        let (policy, observability) = permanent_legs(&pipeline, &tee, &opts, &sensor_id)?;
         let stamper = Stamper::new(&pipeline, spec.is_live());
         let stamp_probe = stamper.install(&tee_sink);
         let tees = TeeManager::new(

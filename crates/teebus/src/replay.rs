@@ -373,6 +373,68 @@ fn image_buffer(msg: &ImageMessage, data: Vec<u8>) -> Option<gst::Buffer> {
     Some(buffer)
 }
 
+/// Plays the recording's topic once, each frame when it is due; `None` when the thread is to
+/// end (stopped, the appsrc gone, the file unreadable), `Some` at the end of the pass.
+fn play_once(
+    rec: &Recording,
+    appsrc: &gst_app::AppSrc,
+    control: &(Mutex<Control>, Condvar),
+    rate: f64,
+    recorded_stamps: bool,
+    caps: &mut Option<ImageKind>,
+) -> Option<()> {
+    let messages = stream(&rec.map).ok()?;
+    // (recording time, wall time) of the previous frame played.
+    let mut prev: Option<(u64, Instant)> = None;
+    for m in messages {
+        let Ok(m) = m else {
+            gst::warning!(
+                crate::CAT,
+                "recording {} is cut short; replayed up to there",
+                rec.path.display()
+            );
+            break;
+        };
+        if m.channel.topic != rec.topic {
+            continue;
+        }
+        let data = m.data.into_owned();
+        let Ok(msg) = decode_image(&rec.schema, &data) else {
+            continue; // one bad message: skip it, as a camera drops a frame
+        };
+        let t = if msg.stamp_ns > 0 {
+            msg.stamp_ns
+        } else {
+            m.log_time
+        };
+        let due = prev.map(|(pt, pw)| {
+            pw + Duration::from_nanos(t.saturating_sub(pt))
+                .div_f64(rate)
+                .min(MAX_GAP)
+        });
+        let played = wait_due(control, due)?;
+        prev = Some((t, played));
+        if caps.as_ref() != Some(&msg.kind) {
+            appsrc.set_caps(Some(&msg.kind.caps()));
+            *caps = Some(msg.kind.clone());
+        }
+        let stamp = msg.stamp_ns;
+        let Some(mut buffer) = image_buffer(&msg, data) else {
+            continue;
+        };
+        if recorded_stamps && stamp > 0 {
+            if let Some(b) = buffer.get_mut() {
+                add_capture_time(b, stamp);
+            }
+        }
+        match appsrc.push_buffer(buffer) {
+            Ok(_) | Err(gst::FlowError::Flushing) => {}
+            Err(_) => return None,
+        }
+    }
+    Some(())
+}
+
 impl McapPusher {
     pub(crate) fn start(
         appsrc: gst_app::AppSrc,
@@ -394,60 +456,10 @@ impl McapPusher {
             .name("openral-replay".into())
             .spawn(move || {
                 let mut caps: Option<ImageKind> = None;
-                loop {
-                    let Ok(messages) = stream(&rec.map) else {
-                        return;
-                    };
-                    // (recording time, wall time) of the previous frame played.
-                    let mut prev: Option<(u64, Instant)> = None;
-                    for m in messages {
-                        let Ok(m) = m else {
-                            gst::warning!(
-                                crate::CAT,
-                                "recording {} is cut short; replayed up to there",
-                                rec.path.display()
-                            );
-                            break;
-                        };
-                        if m.channel.topic != rec.topic {
-                            continue;
-                        }
-                        let data = m.data.into_owned();
-                        let Ok(msg) = decode_image(&rec.schema, &data) else {
-                            continue; // one bad message: skip it, as a camera drops a frame
-                        };
-                        let t = if msg.stamp_ns > 0 {
-                            msg.stamp_ns
-                        } else {
-                            m.log_time
-                        };
-                        let due = prev.map(|(pt, pw)| {
-                            pw + Duration::from_nanos(t.saturating_sub(pt))
-                                .div_f64(rate)
-                                .min(MAX_GAP)
-                        });
-                        let Some(played) = wait_due(&control2, due) else {
-                            return;
-                        };
-                        prev = Some((t, played));
-                        if caps.as_ref() != Some(&msg.kind) {
-                            appsrc.set_caps(Some(&msg.kind.caps()));
-                            caps = Some(msg.kind.clone());
-                        }
-                        let stamp = msg.stamp_ns;
-                        let Some(mut buffer) = image_buffer(&msg, data) else {
-                            continue;
-                        };
-                        if recorded_stamps && stamp > 0 {
-                            if let Some(b) = buffer.get_mut() {
-                                add_capture_time(b, stamp);
-                            }
-                        }
-                        match appsrc.push_buffer(buffer) {
-                            Ok(_) | Err(gst::FlowError::Flushing) => {}
-                            Err(_) => return,
-                        }
-                    }
+                let pass = |caps: &mut Option<ImageKind>| {
+                    play_once(&rec, &appsrc, &control2, rate, recorded_stamps, caps)
+                };
+                while pass(&mut caps).is_some() {
                     if !looping {
                         let _ = appsrc.end_of_stream();
                         return;

@@ -26,401 +26,12 @@
 //! sources reconnect and how files loop.
 
 use crate::element::{make, PadProbe};
-use crate::{Error, PixelFormat, Result};
+use crate::{Error, PixelFormat, Result, SourceSpec};
 use gst::prelude::*;
-use std::path::{Path, PathBuf};
 use std::str::FromStr;
 
 /// Name of the source bin inside the camera pipeline.
 pub const SOURCE_BIN: &str = "openral_src";
-
-const IMAGE_EXTENSIONS: [&str; 7] = ["png", "jpg", "jpeg", "bmp", "ppm", "pnm", "webp"];
-
-/// Where the bus reads frames from.
-#[derive(Clone, Debug, PartialEq)]
-pub enum SourceSpec {
-    /// GStreamer's live test pattern.
-    TestPattern {
-        /// Frame width.
-        width: u32,
-        /// Frame height.
-        height: u32,
-        /// Frames per second.
-        fps: f64,
-        /// `videotestsrc` pattern name (`smpte`, `ball`, `black`, ...).
-        pattern: String,
-        /// Pixel format produced (on a CUDA bus: the bus's device format instead, drawn as it
-        /// is uploaded).
-        format: PixelFormat,
-    },
-    /// A media file or URI, decoded with `uridecodebin`.
-    Uri {
-        /// The URI (`file:///...`, `rtsp://...`, `http://...`).
-        uri: String,
-        /// Start again from the beginning at end of stream.
-        looping: bool,
-        /// Whether the URI is a live camera (no clock sync, reconnect on loss); `None` infers
-        /// it from the scheme (rtsp, udp, srt, ... are live).
-        live: Option<bool>,
-    },
-    /// A V4L2 capture device.
-    V4l2 {
-        /// Device node, e.g. `/dev/video0`.
-        device: String,
-        /// Requested width, if any.
-        width: Option<u32>,
-        /// Requested height, if any.
-        height: Option<u32>,
-        /// Requested frame rate, if any.
-        fps: Option<f64>,
-    },
-    /// Still images played as a live stream.
-    Images {
-        /// Image files, in play order.
-        paths: Vec<PathBuf>,
-        /// Frames per second.
-        fps: f64,
-        /// Scale every image to this width (and height); `None` keeps each image's size.
-        width: Option<u32>,
-        /// See `width`.
-        height: Option<u32>,
-        /// Start again after the last image (otherwise end of stream).
-        looping: bool,
-    },
-    /// The images of one topic of an MCAP recording, played with their recorded timing
-    /// (see [`crate::replay`]).
-    Mcap {
-        /// The recording.
-        path: PathBuf,
-        /// The image topic; `None`: the first `sensor_msgs` image topic in the file.
-        topic: Option<String>,
-        /// Start again after the last image (otherwise end of stream).
-        looping: bool,
-        /// Playback speed: 2.0 plays twice as fast as recorded.
-        rate: f64,
-        /// Frames keep their recorded capture time (the header stamp); `false`: stamped when
-        /// replayed.
-        recorded_stamps: bool,
-        /// Hold before the first frame until [`crate::CameraPipeline::set_replay_paused`]
-        /// lets it go (`ros2 bag play --start-paused`): consumers attached meanwhile see every
-        /// frame.
-        start_paused: bool,
-    },
-    /// Frames pushed by the application (`CameraPipeline::push`).
-    AppSrc {
-        /// Frame width.
-        width: u32,
-        /// Frame height.
-        height: u32,
-        /// Nominal frames per second.
-        fps: f64,
-        /// Pixel format of pushed frames.
-        format: PixelFormat,
-    },
-}
-
-fn check_size(what: &str, width: u32, height: u32) -> Result<()> {
-    if width == 0 || height == 0 || width > 16384 || height > 16384 {
-        return Err(Error::Spec(format!(
-            "{what}: size {width}x{height} is invalid (each side must be 1..=16384)"
-        )));
-    }
-    Ok(())
-}
-
-/// A `videotestsrc` pattern must be one of its enum's nicks: GStreamer's own string setter
-/// panics on an unknown one.
-fn check_pattern(pattern: &str) -> Result<()> {
-    let unknown = |known: &str| {
-        Error::Spec(format!(
-            "test pattern '{pattern}' is unknown (one of: {known})"
-        ))
-    };
-    if pattern.is_empty()
-        || !pattern
-            .chars()
-            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
-    {
-        return Err(unknown("smpte, snow, black, white, ball, ..."));
-    }
-    let src = make("videotestsrc", None)?;
-    let Some(class) = src
-        .find_property("pattern")
-        .and_then(|p| p.downcast::<gst::glib::ParamSpecEnum>().ok())
-        .map(|p| p.enum_class())
-    else {
-        return Err(Error::Gst("videotestsrc has no pattern enum".into()));
-    };
-    if class.value_by_nick(pattern).is_some() {
-        return Ok(());
-    }
-    let known: Vec<&str> = class.values().iter().map(|v| v.nick()).collect();
-    Err(unknown(&known.join(", ")))
-}
-
-fn check_fps(what: &str, fps: f64) -> Result<()> {
-    if !fps.is_finite() || fps <= 0.0 || fps > 1000.0 {
-        return Err(Error::Spec(format!(
-            "{what}: frame rate {fps} is invalid (must be > 0 and <= 1000)"
-        )));
-    }
-    Ok(())
-}
-
-fn check_optional_size(what: &str, width: Option<u32>, height: Option<u32>) -> Result<()> {
-    match (width, height) {
-        (None, None) => Ok(()),
-        (Some(w), Some(h)) => check_size(what, w, h),
-        _ => Err(Error::Spec(format!(
-            "{what}: give both width and height, or neither"
-        ))),
-    }
-}
-
-impl SourceSpec {
-    /// A file path: checked to exist, turned into a `file://` URI.
-    pub fn file(path: impl AsRef<Path>, looping: bool) -> Result<SourceSpec> {
-        let path = path.as_ref();
-        if !path.is_file() {
-            return Err(Error::SourceNotFound(format!(
-                "file not found: {}",
-                path.display()
-            )));
-        }
-        let abs = path
-            .canonicalize()
-            .map_err(|e| Error::Source(format!("{}: {e}", path.display())))?;
-        let uri = gst::glib::filename_to_uri(&abs, None)
-            .map_err(|e| Error::Source(format!("{}: {e}", abs.display())))?;
-        Ok(SourceSpec::Uri {
-            uri: uri.to_string(),
-            looping,
-            live: Some(false),
-        })
-    }
-
-    /// Expands a list of files and folders into the image files they name, sorted per folder.
-    pub fn expand_images(inputs: &[PathBuf]) -> Result<Vec<PathBuf>> {
-        let mut out = Vec::new();
-        for p in inputs {
-            if p.is_dir() {
-                let mut found: Vec<PathBuf> = std::fs::read_dir(p)
-                    .map_err(|e| Error::Source(format!("{}: {e}", p.display())))?
-                    .filter_map(|e| e.ok().map(|e| e.path()))
-                    .filter(|f| {
-                        f.is_file()
-                            && f.extension().and_then(|x| x.to_str()).is_some_and(|x| {
-                                IMAGE_EXTENSIONS.contains(&x.to_lowercase().as_str())
-                            })
-                    })
-                    .collect();
-                found.sort();
-                if found.is_empty() {
-                    return Err(Error::Source(format!(
-                        "no images ({}) in folder {}",
-                        IMAGE_EXTENSIONS.join(", "),
-                        p.display()
-                    )));
-                }
-                out.extend(found);
-            } else if p.is_file() {
-                out.push(p.clone());
-            } else {
-                return Err(Error::SourceNotFound(format!(
-                    "image not found: {}",
-                    p.display()
-                )));
-            }
-        }
-        if out.is_empty() {
-            return Err(Error::Spec("images: no image paths given".into()));
-        }
-        Ok(out)
-    }
-
-    /// Checks sizes, rates and paths; called when a pipeline is built.
-    pub fn validate(&self) -> Result<()> {
-        match self {
-            SourceSpec::TestPattern {
-                width,
-                height,
-                fps,
-                pattern,
-                ..
-            } => {
-                check_size("test pattern", *width, *height)?;
-                check_fps("test pattern", *fps)?;
-                check_pattern(pattern)
-            }
-            SourceSpec::Uri { uri, .. } => {
-                if !uri_is_valid(uri) {
-                    return Err(Error::Spec(format!("'{uri}' is not a valid URI")));
-                }
-                if let Some(rest) = uri.strip_prefix("file://") {
-                    if let Ok((path, _)) = gst::glib::filename_from_uri(uri) {
-                        if !path.is_file() {
-                            return Err(Error::SourceNotFound(format!(
-                                "file not found: {}",
-                                path.display()
-                            )));
-                        }
-                    } else {
-                        return Err(Error::Spec(format!(
-                            "'file://{rest}' is not a valid file URI"
-                        )));
-                    }
-                }
-                Ok(())
-            }
-            SourceSpec::V4l2 {
-                device,
-                width,
-                height,
-                fps,
-            } => {
-                if !Path::new(device).exists() {
-                    return Err(Error::SourceNotFound(format!(
-                        "V4L2 device not found: {device}"
-                    )));
-                }
-                check_optional_size("v4l2", *width, *height)?;
-                if let Some(f) = fps {
-                    check_fps("v4l2", *f)?;
-                }
-                Ok(())
-            }
-            SourceSpec::Images {
-                paths,
-                fps,
-                width,
-                height,
-                ..
-            } => {
-                check_fps("images", *fps)?;
-                check_optional_size("images", *width, *height)?;
-                if paths.is_empty() {
-                    return Err(Error::Spec("images: no image paths given".into()));
-                }
-                for p in paths {
-                    if !p.is_file() {
-                        return Err(Error::SourceNotFound(format!(
-                            "image not found: {}",
-                            p.display()
-                        )));
-                    }
-                }
-                Ok(())
-            }
-            SourceSpec::Mcap { path, rate, .. } => {
-                if !rate.is_finite() || *rate <= 0.0 || *rate > 100.0 {
-                    return Err(Error::Spec(format!(
-                        "mcap: rate {rate} is invalid (must be > 0 and <= 100)"
-                    )));
-                }
-                if !path.is_file() {
-                    return Err(Error::SourceNotFound(format!(
-                        "recording not found: {}",
-                        path.display()
-                    )));
-                }
-                Ok(())
-            }
-            SourceSpec::AppSrc {
-                width,
-                height,
-                fps,
-                format,
-            } => {
-                check_size("appsrc", *width, *height)?;
-                check_fps("appsrc", *fps)?;
-                if format.channels().is_none() {
-                    let packed: Vec<&str> = PixelFormat::ALL
-                        .iter()
-                        .filter(|f| f.channels().is_some())
-                        .map(|f| f.as_str())
-                        .collect();
-                    return Err(Error::Spec(format!(
-                        "appsrc: format {format} is not a packed format (planar or encoded); push one of {}",
-                        packed.join(", ")
-                    )));
-                }
-                Ok(())
-            }
-        }
-    }
-
-    /// Whether the source produces frames in real time on its own (and so should reconnect).
-    pub fn is_live(&self) -> bool {
-        match self {
-            SourceSpec::TestPattern { .. }
-            | SourceSpec::V4l2 { .. }
-            | SourceSpec::Images { .. }
-            | SourceSpec::Mcap { .. }
-            | SourceSpec::AppSrc { .. } => true,
-            SourceSpec::Uri {
-                live: Some(live), ..
-            } => *live,
-            SourceSpec::Uri { uri, .. } => {
-                let scheme = uri.split(':').next().unwrap_or("").to_ascii_lowercase();
-                matches!(
-                    scheme.as_str(),
-                    "rtsp" | "rtsps" | "rtspt" | "udp" | "rtp" | "srt" | "v4l2"
-                )
-            }
-        }
-    }
-
-    /// Whether end of stream restarts the source.
-    pub fn loops(&self) -> bool {
-        matches!(
-            self,
-            SourceSpec::Uri { looping: true, .. } | SourceSpec::Images { looping: true, .. }
-        )
-    }
-
-    /// A short description for logs and events.
-    pub fn describe(&self) -> String {
-        match self {
-            SourceSpec::TestPattern {
-                width,
-                height,
-                fps,
-                pattern,
-                format,
-            } => format!("test pattern {pattern} {width}x{height}@{fps} {format}"),
-            SourceSpec::Uri { uri, .. } => uri.clone(),
-            SourceSpec::V4l2 { device, .. } => format!("v4l2 {device}"),
-            SourceSpec::Images { paths, fps, .. } => match paths.first().and_then(|p| p.parent()) {
-                Some(dir) => format!("{} image(s) in {} @{fps} fps", paths.len(), dir.display()),
-                None => format!("{} image(s) @{fps} fps", paths.len()),
-            },
-            SourceSpec::Mcap {
-                path, topic, rate, ..
-            } => format!(
-                "mcap {} {}x{rate}",
-                path.display(),
-                topic.as_deref().unwrap_or("(first image topic)")
-            ),
-            SourceSpec::AppSrc {
-                width,
-                height,
-                format,
-                ..
-            } => format!("appsrc {width}x{height} {format}"),
-        }
-    }
-}
-
-/// RFC 3986 scheme followed by `://` (what GStreamer's URI handlers accept).
-fn uri_is_valid(uri: &str) -> bool {
-    let Some((scheme, rest)) = uri.split_once("://") else {
-        return false;
-    };
-    let mut chars = scheme.chars();
-    chars.next().is_some_and(|c| c.is_ascii_alphabetic())
-        && chars.all(|c| c.is_ascii_alphanumeric() || "+-.".contains(c))
-        && !rest.is_empty()
-}
 
 fn fraction(fps: f64) -> gst::Fraction {
     gst::Fraction::approximate_f64(fps).unwrap_or_else(|| gst::Fraction::new(30, 1))
@@ -605,48 +216,13 @@ pub(crate) fn build_source(
             src.set_property("is-live", true);
             src.set_property_from_str("pattern", pattern);
             let filter = make("capsfilter", None)?;
-            filter.set_property(
-                "caps",
-                gst::Caps::builder("video/x-raw")
-                    .field("format", device_format.unwrap_or(*format).as_str())
-                    .field("width", *width as i32)
-                    .field("height", *height as i32)
-                    .field("framerate", fraction(*fps))
-                    .build(),
-            );
+            let format = device_format.unwrap_or(*format);
+            filter.set_property("caps", raw_caps(format, *width, *height, *fps));
             bin.add_many([&src, &filter])?;
             src.link(&filter)?;
             BuiltSource::ghosted(bin, &filter, None, None)
         }
-        SourceSpec::Uri { uri, .. } => {
-            let decode = make("uridecodebin", None)?;
-            decode.set_property("uri", uri);
-            if device_format.is_some_and(crate::cuda::takes_decoded_cuda) {
-                prefer_cuda_decoders(&decode);
-            }
-            let live = spec.is_live();
-            if let Some(dbin) = decode.downcast_ref::<gst::Bin>() {
-                dbin.connect_deep_element_added(move |_, _, element| {
-                    let factory = element.factory().map(|f| f.name().to_string());
-                    match factory.as_deref() {
-                        // Without this, multipartdemux (MJPEG over HTTP) announces its pads only at
-                        // end of stream, and decodebin holds every frame until then.
-                        Some("multipartdemux") => element.set_property("single-stream", true),
-                        // A live camera over HTTP: timestamp on arrival.
-                        Some("souphttpsrc") if live => element.set_property("is-live", true),
-                        _ => {}
-                    }
-                });
-            }
-            let out = if spec.is_live() {
-                make("queue", None)?
-            } else {
-                make("clocksync", None)?
-            };
-            bin.add_many([&decode, &out])?;
-            link_decoded_pads(&decode, &bin, &out)?;
-            BuiltSource::ghosted(bin, &out, None, out.static_pad("sink"))
-        }
+        SourceSpec::Uri { uri, .. } => build_uri(bin, uri, spec.is_live(), device_format),
         SourceSpec::V4l2 {
             device,
             width,
@@ -656,28 +232,8 @@ pub(crate) fn build_source(
             let src = make("v4l2src", None)?;
             src.set_property("device", device);
             let filter = make("capsfilter", None)?;
-            let mut jpeg = gst::Structure::new_empty("image/jpeg");
-            let mut raw = gst::Structure::new_empty("video/x-raw");
-            for s in [&mut raw, &mut jpeg] {
-                if let (Some(w), Some(h)) = (width, height) {
-                    s.set("width", *w as i32);
-                    s.set("height", *h as i32);
-                }
-                if let Some(f) = fps {
-                    s.set("framerate", fraction(*f));
-                }
-            }
-            filter.set_property(
-                "caps",
-                gst::Caps::builder_full()
-                    .structure(raw)
-                    .structure(jpeg)
-                    .build(),
-            );
-            let decode = make("decodebin", None)?;
-            if device_format.is_some_and(crate::cuda::takes_decoded_cuda) {
-                prefer_cuda_decoders(&decode);
-            }
+            filter.set_property("caps", v4l2_caps(*width, *height, *fps));
+            let decode = decoder("decodebin", device_format)?;
             let out = make("queue", None)?;
             bin.add_many([&src, &filter, &decode, &out])?;
             gst::Element::link_many([&src, &filter, &decode])?;
@@ -686,57 +242,114 @@ pub(crate) fn build_source(
         }
         SourceSpec::Mcap { .. } => {
             // Caps are set per message by the replay thread (JPEG, PNG or raw, any size).
-            let appsrc = gst_app::AppSrc::builder()
-                .is_live(true)
-                .format(gst::Format::Time)
-                .do_timestamp(true)
-                .block(false)
-                .max_buffers(4)
-                .leaky_type(gst_app::AppLeakyType::Downstream)
-                .build();
-            let decode = make("decodebin", None)?;
-            if device_format.is_some_and(crate::cuda::takes_decoded_cuda) {
-                prefer_cuda_decoders(&decode);
-            }
+            let appsrc = live_appsrc().build();
+            let decode = decoder("decodebin", device_format)?;
             let out = make("queue", None)?;
             bin.add_many([appsrc.upcast_ref(), &decode, &out])?;
             appsrc.link(&decode)?;
             link_decoded_pads(&decode, &bin, &out)?;
             BuiltSource::ghosted(bin, &out, Some(appsrc), None)
         }
-        SourceSpec::Images { .. } | SourceSpec::AppSrc { .. } => {
-            let caps = match spec {
-                SourceSpec::AppSrc {
-                    width,
-                    height,
-                    fps,
-                    format,
-                } => Some(
-                    gst::Caps::builder("video/x-raw")
-                        .field("format", format.as_str())
-                        .field("width", *width as i32)
-                        .field("height", *height as i32)
-                        .field("framerate", fraction(*fps))
-                        .build(),
-                ),
-                _ => None,
-            };
-            let mut b = gst_app::AppSrc::builder()
-                .is_live(true)
-                .format(gst::Format::Time)
-                .do_timestamp(true)
-                .block(false)
-                .max_buffers(4)
-                .leaky_type(gst_app::AppLeakyType::Downstream);
-            if let Some(c) = &caps {
-                b = b.caps(c);
-            }
-            let appsrc = b.build();
-            bin.add(&appsrc)?;
-            let out = appsrc.clone().upcast::<gst::Element>();
-            BuiltSource::ghosted(bin, &out, Some(appsrc), None)
+        SourceSpec::Images { .. } => build_appsrc(bin, None),
+        SourceSpec::AppSrc {
+            width,
+            height,
+            fps,
+            format,
+        } => build_appsrc(bin, Some(raw_caps(*format, *width, *height, *fps))),
+    }
+}
+
+/// `video/x-raw` of one format, size and rate.
+fn raw_caps(format: PixelFormat, width: u32, height: u32, fps: f64) -> gst::Caps {
+    gst::Caps::builder("video/x-raw")
+        .field("format", format.as_str())
+        .field("width", width as i32)
+        .field("height", height as i32)
+        .field("framerate", fraction(fps))
+        .build()
+}
+
+/// What a V4L2 device may give: raw video or JPEG, of the requested size and rate if any.
+fn v4l2_caps(width: Option<u32>, height: Option<u32>, fps: Option<f64>) -> gst::Caps {
+    let mut jpeg = gst::Structure::new_empty("image/jpeg");
+    let mut raw = gst::Structure::new_empty("video/x-raw");
+    for s in [&mut raw, &mut jpeg] {
+        if let (Some(w), Some(h)) = (width, height) {
+            s.set("width", w as i32);
+            s.set("height", h as i32);
+        }
+        if let Some(f) = fps {
+            s.set("framerate", fraction(f));
         }
     }
+    gst::Caps::builder_full()
+        .structure(raw)
+        .structure(jpeg)
+        .build()
+}
+
+/// A `decodebin` or `uridecodebin` (`factory`), trying CUDA decoders first where the bus's
+/// device format takes decoded CUDA memory.
+fn decoder(factory: &str, device_format: Option<PixelFormat>) -> Result<gst::Element> {
+    let decode = make(factory, None)?;
+    if device_format.is_some_and(crate::cuda::takes_decoded_cuda) {
+        prefer_cuda_decoders(&decode);
+    }
+    Ok(decode)
+}
+
+/// The live, timestamping, leaky appsrc that `Images`, `Mcap` and `AppSrc` sources push into.
+fn live_appsrc<'a>() -> gst_app::app_src::AppSrcBuilder<'a> {
+    gst_app::AppSrc::builder()
+        .is_live(true)
+        .format(gst::Format::Time)
+        .do_timestamp(true)
+        .block(false)
+        .max_buffers(4)
+        .leaky_type(gst_app::AppLeakyType::Downstream)
+}
+
+fn build_uri(
+    bin: gst::Bin,
+    uri: &str,
+    live: bool,
+    device_format: Option<PixelFormat>,
+) -> Result<BuiltSource> {
+    let decode = decoder("uridecodebin", device_format)?;
+    decode.set_property("uri", uri);
+    if let Some(dbin) = decode.downcast_ref::<gst::Bin>() {
+        dbin.connect_deep_element_added(move |_, _, element| {
+            let factory = element.factory().map(|f| f.name().to_string());
+            match factory.as_deref() {
+                // Without this, multipartdemux (MJPEG over HTTP) announces its pads only at
+                // end of stream, and decodebin holds every frame until then.
+                Some("multipartdemux") => element.set_property("single-stream", true),
+                // A live camera over HTTP: timestamp on arrival.
+                Some("souphttpsrc") if live => element.set_property("is-live", true),
+                _ => {}
+            }
+        });
+    }
+    let out = if live {
+        make("queue", None)?
+    } else {
+        make("clocksync", None)?
+    };
+    bin.add_many([&decode, &out])?;
+    link_decoded_pads(&decode, &bin, &out)?;
+    BuiltSource::ghosted(bin, &out, None, out.static_pad("sink"))
+}
+
+fn build_appsrc(bin: gst::Bin, caps: Option<gst::Caps>) -> Result<BuiltSource> {
+    let mut b = live_appsrc();
+    if let Some(c) = &caps {
+        b = b.caps(c);
+    }
+    let appsrc = b.build();
+    bin.add(&appsrc)?;
+    let out = appsrc.clone().upcast::<gst::Element>();
+    BuiltSource::ghosted(bin, &out, Some(appsrc), None)
 }
 
 #[cfg(test)]

@@ -1,10 +1,219 @@
-//! Building a [`SourceSpec`]: one constructor per kind, each filling what it is not given from
-//! [`crate::defaults::source`] (the Python API's `Source.*` methods are these, converted), and
-//! [`SourceSpec::parse`], the command line's source syntax.
+//! [`SourceSpec`], where the bus reads frames from; building one: one constructor per kind, each
+//! filling what it is not given from [`crate::defaults::source`] (the Python API's `Source.*`
+//! methods are these, converted), and [`SourceSpec::parse`], the command line's source syntax.
+//! Its checks are in `sourcecheck.rs`, the bins built from it in `source.rs`.
 
 use crate::defaults::source as d;
-use crate::{Error, PixelFormat, Result, SourceSpec};
+use crate::{Error, PixelFormat, Result};
 use std::path::{Path, PathBuf};
+
+const IMAGE_EXTENSIONS: [&str; 7] = ["png", "jpg", "jpeg", "bmp", "ppm", "pnm", "webp"];
+
+/// Where the bus reads frames from.
+#[derive(Clone, Debug, PartialEq)]
+pub enum SourceSpec {
+    /// GStreamer's live test pattern.
+    TestPattern {
+        /// Frame width.
+        width: u32,
+        /// Frame height.
+        height: u32,
+        /// Frames per second.
+        fps: f64,
+        /// `videotestsrc` pattern name (`smpte`, `ball`, `black`, ...).
+        pattern: String,
+        /// Pixel format produced (on a CUDA bus: the bus's device format instead, drawn as it
+        /// is uploaded).
+        format: PixelFormat,
+    },
+    /// A media file or URI, decoded with `uridecodebin`.
+    Uri {
+        /// The URI (`file:///...`, `rtsp://...`, `http://...`).
+        uri: String,
+        /// Start again from the beginning at end of stream.
+        looping: bool,
+        /// Whether the URI is a live camera (no clock sync, reconnect on loss); `None` infers
+        /// it from the scheme (rtsp, udp, srt, ... are live).
+        live: Option<bool>,
+    },
+    /// A V4L2 capture device.
+    V4l2 {
+        /// Device node, e.g. `/dev/video0`.
+        device: String,
+        /// Requested width, if any.
+        width: Option<u32>,
+        /// Requested height, if any.
+        height: Option<u32>,
+        /// Requested frame rate, if any.
+        fps: Option<f64>,
+    },
+    /// Still images played as a live stream.
+    Images {
+        /// Image files, in play order.
+        paths: Vec<PathBuf>,
+        /// Frames per second.
+        fps: f64,
+        /// Scale every image to this width (and height); `None` keeps each image's size.
+        width: Option<u32>,
+        /// See `width`.
+        height: Option<u32>,
+        /// Start again after the last image (otherwise end of stream).
+        looping: bool,
+    },
+    /// The images of one topic of an MCAP recording, played with their recorded timing
+    /// (see [`crate::replay`]).
+    Mcap {
+        /// The recording.
+        path: PathBuf,
+        /// The image topic; `None`: the first `sensor_msgs` image topic in the file.
+        topic: Option<String>,
+        /// Start again after the last image (otherwise end of stream).
+        looping: bool,
+        /// Playback speed: 2.0 plays twice as fast as recorded.
+        rate: f64,
+        /// Frames keep their recorded capture time (the header stamp); `false`: stamped when
+        /// replayed.
+        recorded_stamps: bool,
+        /// Hold before the first frame until [`crate::CameraPipeline::set_replay_paused`]
+        /// lets it go (`ros2 bag play --start-paused`): consumers attached meanwhile see every
+        /// frame.
+        start_paused: bool,
+    },
+    /// Frames pushed by the application (`CameraPipeline::push`).
+    AppSrc {
+        /// Frame width.
+        width: u32,
+        /// Frame height.
+        height: u32,
+        /// Nominal frames per second.
+        fps: f64,
+        /// Pixel format of pushed frames.
+        format: PixelFormat,
+    },
+}
+
+impl SourceSpec {
+    /// A file path: checked to exist, turned into a `file://` URI.
+    pub fn file(path: impl AsRef<Path>, looping: bool) -> Result<SourceSpec> {
+        let path = path.as_ref();
+        if !path.is_file() {
+            return Err(Error::SourceNotFound(format!(
+                "file not found: {}",
+                path.display()
+            )));
+        }
+        let abs = path
+            .canonicalize()
+            .map_err(|e| Error::Source(format!("{}: {e}", path.display())))?;
+        let uri = gst::glib::filename_to_uri(&abs, None)
+            .map_err(|e| Error::Source(format!("{}: {e}", abs.display())))?;
+        Ok(SourceSpec::Uri {
+            uri: uri.to_string(),
+            looping,
+            live: Some(false),
+        })
+    }
+
+    /// Expands a list of files and folders into the image files they name, sorted per folder.
+    pub fn expand_images(inputs: &[PathBuf]) -> Result<Vec<PathBuf>> {
+        let mut out = Vec::new();
+        for p in inputs {
+            if p.is_dir() {
+                let mut found: Vec<PathBuf> = std::fs::read_dir(p)
+                    .map_err(|e| Error::Source(format!("{}: {e}", p.display())))?
+                    .filter_map(|e| e.ok().map(|e| e.path()))
+                    .filter(|f| {
+                        f.is_file()
+                            && f.extension().and_then(|x| x.to_str()).is_some_and(|x| {
+                                IMAGE_EXTENSIONS.contains(&x.to_lowercase().as_str())
+                            })
+                    })
+                    .collect();
+                found.sort();
+                if found.is_empty() {
+                    return Err(Error::Source(format!(
+                        "no images ({}) in folder {}",
+                        IMAGE_EXTENSIONS.join(", "),
+                        p.display()
+                    )));
+                }
+                out.extend(found);
+            } else if p.is_file() {
+                out.push(p.clone());
+            } else {
+                return Err(Error::SourceNotFound(format!(
+                    "image not found: {}",
+                    p.display()
+                )));
+            }
+        }
+        if out.is_empty() {
+            return Err(Error::Spec("images: no image paths given".into()));
+        }
+        Ok(out)
+    }
+
+    /// Whether the source produces frames in real time on its own (and so should reconnect).
+    pub fn is_live(&self) -> bool {
+        match self {
+            SourceSpec::TestPattern { .. }
+            | SourceSpec::V4l2 { .. }
+            | SourceSpec::Images { .. }
+            | SourceSpec::Mcap { .. }
+            | SourceSpec::AppSrc { .. } => true,
+            SourceSpec::Uri {
+                live: Some(live), ..
+            } => *live,
+            SourceSpec::Uri { uri, .. } => {
+                let scheme = uri.split(':').next().unwrap_or("").to_ascii_lowercase();
+                matches!(
+                    scheme.as_str(),
+                    "rtsp" | "rtsps" | "rtspt" | "udp" | "rtp" | "srt" | "v4l2"
+                )
+            }
+        }
+    }
+
+    /// Whether end of stream restarts the source.
+    pub fn loops(&self) -> bool {
+        matches!(
+            self,
+            SourceSpec::Uri { looping: true, .. } | SourceSpec::Images { looping: true, .. }
+        )
+    }
+
+    /// A short description for logs and events.
+    pub fn describe(&self) -> String {
+        match self {
+            SourceSpec::TestPattern {
+                width,
+                height,
+                fps,
+                pattern,
+                format,
+            } => format!("test pattern {pattern} {width}x{height}@{fps} {format}"),
+            SourceSpec::Uri { uri, .. } => uri.clone(),
+            SourceSpec::V4l2 { device, .. } => format!("v4l2 {device}"),
+            SourceSpec::Images { paths, fps, .. } => match paths.first().and_then(|p| p.parent()) {
+                Some(dir) => format!("{} image(s) in {} @{fps} fps", paths.len(), dir.display()),
+                None => format!("{} image(s) @{fps} fps", paths.len()),
+            },
+            SourceSpec::Mcap {
+                path, topic, rate, ..
+            } => format!(
+                "mcap {} {}x{rate}",
+                path.display(),
+                topic.as_deref().unwrap_or("(first image topic)")
+            ),
+            SourceSpec::AppSrc {
+                width,
+                height,
+                format,
+                ..
+            } => format!("appsrc {width}x{height} {format}"),
+        }
+    }
+}
 
 impl SourceSpec {
     /// GStreamer's live test pattern.

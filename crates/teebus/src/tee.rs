@@ -241,39 +241,11 @@ impl TeeManager {
     /// Attaches a branch while the pipeline runs (or before it starts).
     pub fn attach(&self, spec: BranchSpec) -> Result<Branch> {
         spec.validate()?;
-        if let Some((frame, what)) = self.tee_frame_bytes() {
-            let need = frame.saturating_mul(u64::from(spec.queue_depth));
-            if need > BRANCH_QUEUE_BYTES {
-                return Err(Error::Spec(format!(
-                    "branch '{}': queue_depth {} of {what} frames ({:.1} MiB each) would hold \
-                     {:.1} MiB, over the branch budget of {} MiB; use queue_depth <= {}",
-                    spec.name,
-                    spec.queue_depth,
-                    frame as f64 / MIB,
-                    need as f64 / MIB,
-                    BRANCH_QUEUE_BYTES >> 20,
-                    (BRANCH_QUEUE_BYTES / frame.max(1)).max(1)
-                )));
-            }
-        }
+        self.check_budget(&spec)?;
         let id = self.next_id.fetch_add(1, Ordering::AcqRel);
         let bin = gst::Bin::with_name(&format!("{BRANCH_PREFIX}{}_{id}", spec.name));
         let size = spec.width.zip(spec.height);
-        if spec.memory == Memory::Cuda
-            && self.memory == Memory::Cuda
-            && (spec.format != self.device_format || size.is_some())
-        {
-            return Err(Error::Spec(format!(
-                "branch '{}': a CUDA branch on a CUDA bus shares the device frame as the bus carries it ({}, the source size); ask for format {} with no size and resize on the GPU (nvmm)",
-                spec.name, self.device_format, self.device_format
-            )));
-        }
-        if spec.memory == Memory::Cuda && !self.cuda_ready {
-            return Err(Error::Cuda(format!(
-                "branch '{}' asks for CUDA memory, but the bus was opened without a CUDA device",
-                spec.name
-            )));
-        }
+        self.check_memory(&spec, size)?;
         let counters = Arc::new(BranchCounters::default());
         let leg = build_leg(
             &bin,
@@ -329,6 +301,46 @@ impl TeeManager {
             branch.name()
         );
         Ok(branch)
+    }
+
+    /// A branch's queue of `queue_depth` frames the tee carries must fit the branch budget.
+    fn check_budget(&self, spec: &BranchSpec) -> Result<()> {
+        if let Some((frame, what)) = self.tee_frame_bytes() {
+            let need = frame.saturating_mul(u64::from(spec.queue_depth));
+            if need > BRANCH_QUEUE_BYTES {
+                return Err(Error::Spec(format!(
+                    "branch '{}': queue_depth {} of {what} frames ({:.1} MiB each) would hold \
+                     {:.1} MiB, over the branch budget of {} MiB; use queue_depth <= {}",
+                    spec.name,
+                    spec.queue_depth,
+                    frame as f64 / MIB,
+                    need as f64 / MIB,
+                    BRANCH_QUEUE_BYTES >> 20,
+                    (BRANCH_QUEUE_BYTES / frame.max(1)).max(1)
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    /// A CUDA branch needs a CUDA device, and on a CUDA bus takes the device frame as it is.
+    fn check_memory(&self, spec: &BranchSpec, size: Option<(u32, u32)>) -> Result<()> {
+        if spec.memory == Memory::Cuda
+            && self.memory == Memory::Cuda
+            && (spec.format != self.device_format || size.is_some())
+        {
+            return Err(Error::Spec(format!(
+                "branch '{}': a CUDA branch on a CUDA bus shares the device frame as the bus carries it ({}, the source size); ask for format {} with no size and resize on the GPU (nvmm)",
+                spec.name, self.device_format, self.device_format
+            )));
+        }
+        if spec.memory == Memory::Cuda && !self.cuda_ready {
+            return Err(Error::Cuda(format!(
+                "branch '{}' asks for CUDA memory, but the bus was opened without a CUDA device",
+                spec.name
+            )));
+        }
+        Ok(())
     }
 
     fn link(&self, branch: &Branch) -> Result<()> {

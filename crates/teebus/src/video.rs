@@ -83,6 +83,53 @@ pub struct VideoWriter {
     finished: bool,
 }
 
+/// A writer's own checks: a packed format, an even size of at most 8192, a sane fragment.
+fn check_writer(width: u32, height: u32, format: PixelFormat, fragment_ms: u32) -> Result<()> {
+    if format.channels().is_none() {
+        return Err(Error::Spec(format!(
+            "video writer: {format} is not a packed format (RGB, BGR, RGBA, BGRA, GRAY8, ...)"
+        )));
+    }
+    if width == 0 || height == 0 || width > 8192 || height > 8192 || width % 2 + height % 2 > 0 {
+        return Err(Error::Spec(format!(
+            "video writer: size {width}x{height} is invalid (even sides, at most 8192)"
+        )));
+    }
+    if !(100..=60_000).contains(&fragment_ms) {
+        return Err(Error::Spec(format!(
+            "video writer: fragment of {fragment_ms} ms is invalid (100..=60000)"
+        )));
+    }
+    Ok(())
+}
+
+/// `videoconvert ! I420 ! x264enc ! h264parse ! mp4mux ! filesink` writing `path`.
+fn encoder_chain(path: &Path, fragment_ms: u32) -> Result<[gst::Element; 6]> {
+    let make = |f: &str| crate::element::make(f, None);
+    let convert = make("videoconvert")?;
+    // 4:2:0, what every player and browser decodes (from RGB x264 would pick 4:4:4).
+    let i420 = make("capsfilter")?;
+    i420.set_property(
+        "caps",
+        gst::Caps::builder("video/x-raw")
+            .field("format", "I420")
+            .build(),
+    );
+    let encode = make("x264enc")?;
+    encode.set_property_from_str("speed-preset", "ultrafast");
+    encode.set_property_from_str("tune", "zerolatency");
+    // A keyframe at least every fragment's worth of frames at 30 fps: each fragment decodes
+    // on its own.
+    encode.set_property("key-int-max", (fragment_ms / 33).max(1));
+    let parse = make("h264parse")?;
+    let mux = make("mp4mux")?;
+    mux.set_property("fragment-duration", fragment_ms);
+    let sink = make("filesink")?;
+    sink.set_property("location", path.to_string_lossy().as_ref());
+    sink.set_property("async", false);
+    Ok([convert, i420, encode, parse, mux, sink])
+}
+
 impl VideoWriter {
     /// Starts writing `path` (replaced if it exists) for frames of `width`×`height` in `format`
     /// (a packed format), a fragment every `fragment_ms`.
@@ -94,23 +141,7 @@ impl VideoWriter {
         fragment_ms: u32,
     ) -> Result<VideoWriter> {
         crate::init()?;
-        if format.channels().is_none() {
-            return Err(Error::Spec(format!(
-                "video writer: {format} is not a packed format (RGB, BGR, RGBA, BGRA, GRAY8, ...)"
-            )));
-        }
-        if width == 0 || height == 0 || width > 8192 || height > 8192 || width % 2 + height % 2 > 0
-        {
-            return Err(Error::Spec(format!(
-                "video writer: size {width}x{height} is invalid (even sides, at most 8192)"
-            )));
-        }
-        if !(100..=60_000).contains(&fragment_ms) {
-            return Err(Error::Spec(format!(
-                "video writer: fragment of {fragment_ms} ms is invalid (100..=60000)"
-            )));
-        }
-        let make = |f: &str| crate::element::make(f, None);
+        check_writer(width, height, format, fragment_ms)?;
         let pipeline = gst::Pipeline::with_name("openral_video_writer");
         let appsrc = gst_app::AppSrc::builder()
             .format(gst::Format::Time)
@@ -138,27 +169,7 @@ impl VideoWriter {
                 gst::PadProbeReturn::Ok
             })
         });
-        let convert = make("videoconvert")?;
-        // 4:2:0, what every player and browser decodes (from RGB x264 would pick 4:4:4).
-        let i420 = make("capsfilter")?;
-        i420.set_property(
-            "caps",
-            gst::Caps::builder("video/x-raw")
-                .field("format", "I420")
-                .build(),
-        );
-        let encode = make("x264enc")?;
-        encode.set_property_from_str("speed-preset", "ultrafast");
-        encode.set_property_from_str("tune", "zerolatency");
-        // A keyframe at least every fragment's worth of frames at 30 fps: each fragment decodes
-        // on its own.
-        encode.set_property("key-int-max", (fragment_ms / 33).max(1));
-        let parse = make("h264parse")?;
-        let mux = make("mp4mux")?;
-        mux.set_property("fragment-duration", fragment_ms);
-        let sink = make("filesink")?;
-        sink.set_property("location", path.to_string_lossy().as_ref());
-        sink.set_property("async", false);
+        let [convert, i420, encode, parse, mux, sink] = encoder_chain(path, fragment_ms)?;
         let chain = [
             appsrc.upcast_ref(),
             &convert,
