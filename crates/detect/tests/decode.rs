@@ -68,6 +68,27 @@ fn slices(v: &[Vec<f32>]) -> Vec<&[f32]> {
     v.iter().map(Vec::as_slice).collect()
 }
 
+/// A model-to-frame transform: scales, then pads.
+fn transform(scale_x: f32, scale_y: f32, pad_x: f32, pad_y: f32) -> Transform {
+    Transform {
+        scale_x,
+        scale_y,
+        pad_x,
+        pad_y,
+    }
+}
+
+/// `decode_nanodet` of whole outputs, which must succeed.
+fn nanodet(
+    s: &[Vec<f32>],
+    b: &[Vec<f32>],
+    p: &NanoDetParams,
+    t: &Transform,
+    frame: (usize, usize),
+) -> Vec<Detection> {
+    decode_nanodet(&slices(s), &slices(b), p, t, frame).unwrap()
+}
+
 #[test]
 fn a_known_box_decodes_to_the_right_pixels() {
     let p = tiny_params();
@@ -75,13 +96,8 @@ fn a_known_box_decodes_to_the_right_pixels() {
     // Stride 8, point 5 = col 1, row 1: centre (12, 12). Distances 1, 1, 2, 1.5 bins x 8 px.
     put(&mut s, &mut b, &p, (0, 5), (2, 0.9), [1.0, 1.0, 2.0, 1.5]);
     // Model box (4, 4, 28, 24). The frame is 64x32 stretched to 32x32: x scales by 2.
-    let t = Transform {
-        scale_x: 0.5,
-        scale_y: 1.0,
-        pad_x: 0.0,
-        pad_y: 0.0,
-    };
-    let dets = decode_nanodet(&slices(&s), &slices(&b), &p, &t, (64, 32)).unwrap();
+    let t = transform(0.5, 1.0, 0.0, 0.0);
+    let dets = nanodet(&s, &b, &p, &t, (64, 32));
     assert_eq!(dets.len(), 1);
     let d = dets[0];
     assert_eq!((d.class_id, d.score), (2, 0.9));
@@ -103,13 +119,8 @@ fn points_map_row_major_per_stride_and_through_letterbox() {
     put(&mut s, &mut b, &p, (1, 1), (0, 0.8), [0.5, 0.5, 0.5, 0.5]);
     put(&mut s, &mut b, &p, (2, 0), (1, 0.7), [0.0, 0.0, 0.0, 0.0]);
     // The second box is empty (all distances 0): dropped. Letterbox: content starts at y = 4.
-    let t = Transform {
-        scale_x: 0.5,
-        scale_y: 0.5,
-        pad_x: 0.0,
-        pad_y: 4.0,
-    };
-    let dets = decode_nanodet(&slices(&s), &slices(&b), &p, &t, (64, 48)).unwrap();
+    let t = transform(0.5, 0.5, 0.0, 4.0);
+    let dets = nanodet(&s, &b, &p, &t, (64, 48));
     assert_eq!(dets.len(), 1);
     let d = dets[0];
     // Model box (16, 0, 32, 16) -> frame ((16)/0.5, (0-4)/0.5 clipped to 0, 64, 24).
@@ -128,27 +139,13 @@ fn nms_removes_a_duplicate_and_keeps_other_classes() {
     put(&mut s, &mut b, &p, (0, 5), (1, 0.9), [1.0, 1.0, 1.0, 1.0]);
     put(&mut s, &mut b, &p, (0, 6), (1, 0.6), [2.0, 1.0, 0.0, 1.5]);
     put(&mut s, &mut b, &p, (0, 9), (2, 0.5), [1.0, 2.0, 1.0, 0.0]);
-    let dets = decode_nanodet(
-        &slices(&s),
-        &slices(&b),
-        &p,
-        &Transform::identity(),
-        (32, 32),
-    )
-    .unwrap();
+    let dets = nanodet(&s, &b, &p, &Transform::identity(), (32, 32));
     let classes: Vec<(u32, f32)> = dets.iter().map(|d| (d.class_id, d.score)).collect();
     assert_eq!(classes, vec![(1, 0.9), (2, 0.5)]);
     // An IoU threshold above 0.8 keeps the duplicate.
     let mut loose = p.clone();
     loose.nms_iou = 0.99;
-    let dets = decode_nanodet(
-        &slices(&s),
-        &slices(&b),
-        &loose,
-        &Transform::identity(),
-        (32, 32),
-    )
-    .unwrap();
+    let dets = nanodet(&s, &b, &loose, &Transform::identity(), (32, 32));
     assert_eq!(dets.len(), 3);
 }
 
@@ -159,14 +156,7 @@ fn threshold_is_strict_and_argmax_picks_the_class() {
     put(&mut s, &mut b, &p, (0, 0), (0, 0.35), [1.0; 4]); // == threshold: dropped
     put(&mut s, &mut b, &p, (0, 15), (1, 0.4), [1.0; 4]);
     s[0][15 * 3 + 2] = 0.6; // a better class at the same point
-    let dets = decode_nanodet(
-        &slices(&s),
-        &slices(&b),
-        &p,
-        &Transform::identity(),
-        (32, 32),
-    )
-    .unwrap();
+    let dets = nanodet(&s, &b, &p, &Transform::identity(), (32, 32));
     assert_eq!(dets.len(), 1);
     assert_eq!((dets[0].class_id, dets[0].score), (2, 0.6));
 }
@@ -245,12 +235,7 @@ fn rtdetr_filters_clips_and_sorts() {
 #[test]
 fn rtdetr_boxes_in_model_pixels_map_through_the_transform() {
     // orig_target_sizes was the 640x640 model input; the 1280x720 frame was letterboxed.
-    let t = Transform {
-        scale_x: 0.5,
-        scale_y: 0.5,
-        pad_x: 0.0,
-        pad_y: 140.0,
-    };
+    let t = transform(0.5, 0.5, 0.0, 140.0);
     let dets = decode_rtdetr(
         &[0],
         &[100.0, 140.0, 200.0, 240.0],
@@ -363,12 +348,7 @@ fn the_shapes_alone_say_which_output_is_which() {
 
 #[test]
 fn finishing_candidates_is_the_decoders_last_step() {
-    let t = Transform {
-        scale_x: 2.0,
-        scale_y: 2.0,
-        pad_x: 0.0,
-        pad_y: 0.0,
-    };
+    let t = transform(2.0, 2.0, 0.0, 0.0);
     let cands = vec![
         (0, 0.9, [0.0, 0.0, 10.0, 10.0]),
         (0, 0.8, [1.0, 1.0, 10.0, 10.0]), // overlaps the first: suppressed with NMS

@@ -32,6 +32,37 @@ fn iou(a: [f32; 4], b: [f32; 4]) -> f32 {
     inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter)
 }
 
+/// Each detection against the fixture's `[class, score, x1, y1, x2, y2]` rows, the score
+/// within `score_tol` and each side within `box_tol` pixels.
+#[track_caller]
+fn assert_detections(
+    what: &str,
+    got: &[detect::Detection],
+    want: &[serde_json::Value],
+    score_tol: f64,
+    box_tol: f64,
+) {
+    for (g, w) in got.iter().zip(want) {
+        let w: Vec<f64> = w
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        assert_eq!(f64::from(g.class_id), w[0], "{what}: class {g:?} vs {w:?}");
+        assert!(
+            (f64::from(g.score) - w[1]).abs() < score_tol,
+            "{what}: score {g:?} vs {w:?}"
+        );
+        for (a, b) in [g.x1, g.y1, g.x2, g.y2].iter().zip(&w[2..]) {
+            assert!(
+                (f64::from(*a) - b).abs() < box_tol,
+                "{what}: box {g:?} vs {w:?}"
+            );
+        }
+    }
+}
+
 fn nanodet(resize: Resize) -> OnnxDetector {
     let mut cfg = DetectorConfig::nanodet_coco_416();
     cfg.preprocess.resize = resize;
@@ -125,22 +156,7 @@ fn nanodet_matches_the_numpy_reference_pipeline() {
         let got = det.detect(&view).unwrap().detections;
         let want = e["detections"].as_array().unwrap();
         assert_eq!(got.len(), want.len(), "{case}: {got:?} vs {want:?}");
-        for (g, w) in got.iter().zip(want) {
-            let w: Vec<f64> = w
-                .as_array()
-                .unwrap()
-                .iter()
-                .map(|v| v.as_f64().unwrap())
-                .collect();
-            assert_eq!(f64::from(g.class_id), w[0], "{case} class");
-            assert!(
-                (f64::from(g.score) - w[1]).abs() < 2e-3,
-                "{case} score {g:?} vs {w:?}"
-            );
-            for (a, b) in [g.x1, g.y1, g.x2, g.y2].iter().zip(&w[2..]) {
-                assert!((f64::from(*a) - b).abs() < 1.0, "{case} box {g:?} vs {w:?}");
-            }
-        }
+        assert_detections(&case.to_string(), &got, want, 2e-3, 1.0);
     }
 }
 
@@ -281,19 +297,7 @@ fn rtdetr_fixture_matches_torch() {
         "fixture has no detection above its threshold"
     );
     assert_eq!(got.len(), want.len(), "{got:?}\nvs {want:?}");
-    for (g, w) in got.iter().zip(want) {
-        let w: Vec<f64> = w
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|v| v.as_f64().unwrap())
-            .collect();
-        assert_eq!(f64::from(g.class_id), w[0], "{g:?} vs {w:?}");
-        assert!((f64::from(g.score) - w[1]).abs() < 1e-3, "{g:?} vs {w:?}");
-        for (a, b) in [g.x1, g.y1, g.x2, g.y2].iter().zip(&w[2..]) {
-            assert!((f64::from(*a) - b).abs() < 0.5, "{g:?} vs {w:?}");
-        }
-    }
+    assert_detections("rtdetr", &got, want, 1e-3, 0.5);
 }
 
 #[test]

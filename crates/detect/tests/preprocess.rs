@@ -363,26 +363,8 @@ fn matches_the_numpy_reference_on_real_photos() {
         for (a, b) in [t.scale_x, t.scale_y, t.pad_x, t.pad_y].iter().zip(&tj) {
             assert_close(*a, *b, 1e-6, &format!("{name} transform"));
         }
-        let idx = case["indices"].as_array().unwrap();
-        let vals = case["values"].as_array().unwrap();
-        let mut worst = 0.0f32;
-        for (i, v) in idx.iter().zip(vals) {
-            let (i, v) = (i.as_u64().unwrap() as usize, v.as_f64().unwrap() as f32);
-            worst = worst.max((out[i] - v).abs());
-        }
-        assert!(worst < 1e-4, "{name}: worst sampled difference {worst}");
-        let n = cfg.width * cfg.height;
-        for (c, m) in case["plane_means"].as_array().unwrap().iter().enumerate() {
-            let mean = out[c * n..(c + 1) * n]
-                .iter()
-                .map(|&v| f64::from(v))
-                .sum::<f64>()
-                / n as f64;
-            assert!(
-                (mean - m.as_f64().unwrap()).abs() < 1e-5,
-                "{name} plane {c} mean {mean} vs {m}"
-            );
-        }
+        let plane = cfg.width * cfg.height;
+        common::assert_matches_case(name, &out, case, plane, 1e-5);
     }
 }
 

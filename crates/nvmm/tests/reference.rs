@@ -275,26 +275,7 @@ fn matches_the_numpy_reference() {
         };
         let frame = HostFrame::packed(&rgb, w, h, w * 3, PixelFormat::Rgb).unwrap();
         let out = preprocess(&frame, &params).unwrap();
-        let idx = case["indices"].as_array().unwrap();
-        let vals = case["values"].as_array().unwrap();
-        let mut worst = 0.0f32;
-        for (i, v) in idx.iter().zip(vals) {
-            let (i, v) = (i.as_u64().unwrap() as usize, v.as_f64().unwrap() as f32);
-            worst = worst.max((out[i] - v).abs());
-        }
-        assert!(worst < 1e-4, "{name}: worst sampled difference {worst}");
-        let n = params.width * params.height;
-        for (ch, m) in case["plane_means"].as_array().unwrap().iter().enumerate() {
-            let mean = out[ch * n..(ch + 1) * n]
-                .iter()
-                .map(|&v| f64::from(v))
-                .sum::<f64>()
-                / n as f64;
-            let m = m.as_f64().unwrap();
-            assert!(
-                (mean - m).abs() < 1e-4,
-                "{name} plane {ch}: mean {mean} vs {m}"
-            );
-        }
+        let plane = params.width * params.height;
+        common::assert_matches_case(name, &out, case, plane, 1e-4);
     }
 }

@@ -66,16 +66,33 @@ fn gpu_or_skip() -> Option<nvmm::Gpu> {
     }
 }
 
-#[test]
-fn a_cuda_bus_without_a_context_is_a_cuda_error() {
+/// A context handle no CUDA call is ever made with: the bus must refuse before using it.
+const FAKE_SHARE: CudaShare = CudaShare {
+    context: 0x1000,
+    device: 0,
+};
+
+/// The error of building a CUDA bus over a test pattern with `cuda` and `device_format`;
+/// a bus that builds fails the test ("a CUDA bus was built {how}").
+#[track_caller]
+fn refused_cuda_bus(cuda: Option<CudaShare>, device_format: PixelFormat, how: &str) -> Error {
     let opts = PipelineOptions {
         memory: Memory::Cuda,
+        device_format,
+        cuda,
         ..PipelineOptions::default()
     };
     match CameraPipeline::new(pattern(320, 240, 30.0), opts) {
-        Err(Error::Cuda(m)) => assert!(m.contains("context"), "{m}"),
-        Err(e) => panic!("expected a CUDA error, got {e:?}"),
-        Ok(_) => panic!("a CUDA bus was built without a context"),
+        Err(e) => e,
+        Ok(_) => panic!("a CUDA bus was built {how}"),
+    }
+}
+
+#[test]
+fn a_cuda_bus_without_a_context_is_a_cuda_error() {
+    match refused_cuda_bus(None, teebus::defaults::DEVICE_FORMAT, "without a context") {
+        Error::Cuda(m) => assert!(m.contains("context"), "{m}"),
+        e => panic!("expected a CUDA error, got {e:?}"),
     }
 }
 
@@ -85,36 +102,26 @@ fn a_cuda_bus_where_gstreamer_has_no_cuda_is_a_cuda_error() {
         skip("this host has GStreamer CUDA elements");
         return;
     }
-    let opts = PipelineOptions {
-        memory: Memory::Cuda,
-        cuda: Some(CudaShare {
-            context: 0x1000,
-            device: 0,
-        }),
-        ..PipelineOptions::default()
-    };
-    match CameraPipeline::new(pattern(320, 240, 30.0), opts) {
-        Err(Error::Cuda(m)) => assert!(m.contains("cudaupload"), "{m}"),
-        Err(e) => panic!("expected a CUDA error, got {e:?}"),
-        Ok(_) => panic!("a CUDA bus was built without GStreamer CUDA elements"),
+    let share = Some(FAKE_SHARE);
+    match refused_cuda_bus(
+        share,
+        teebus::defaults::DEVICE_FORMAT,
+        "without GStreamer CUDA elements",
+    ) {
+        Error::Cuda(m) => assert!(m.contains("cudaupload"), "{m}"),
+        e => panic!("expected a CUDA error, got {e:?}"),
     }
 }
 
 #[test]
 fn device_formats_are_checked() {
-    let opts = PipelineOptions {
-        memory: Memory::Cuda,
-        device_format: PixelFormat::Rgb,
-        cuda: Some(CudaShare {
-            context: 0x1000,
-            device: 0,
-        }),
-        ..PipelineOptions::default()
-    };
-    match CameraPipeline::new(pattern(320, 240, 30.0), opts) {
-        Err(Error::Spec(m)) => assert!(m.contains("device_format"), "{m}"),
-        Err(e) => panic!("expected a spec error, got {e:?}"),
-        Ok(_) => panic!("RGB was accepted as a device format"),
+    match refused_cuda_bus(
+        Some(FAKE_SHARE),
+        PixelFormat::Rgb,
+        "with RGB as device format",
+    ) {
+        Error::Spec(m) => assert!(m.contains("device_format"), "{m}"),
+        e => panic!("expected a spec error, got {e:?}"),
     }
     let err = cuda_branch("det", PixelFormat::Rgb).validate().unwrap_err();
     assert!(

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 #[path = "../../../../tests/fixtures/detect/fixtures.rs"]
 mod fixture_files;
 #[allow(unused_imports)] // each test binary uses some of them
-pub use fixture_files::{fixtures, json, photo, skip};
+pub use fixture_files::{assert_matches_case, fixtures, json, photo, skip};
 
 /// The bundled NanoDet model (copied into the repository under rskills/).
 pub fn nanodet_model() -> PathBuf {

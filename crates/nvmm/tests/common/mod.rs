@@ -9,7 +9,7 @@ use nvmm::{DType, PixelFormat, PreprocessParams, Resize};
 #[path = "../../../../tests/fixtures/detect/fixtures.rs"]
 mod fixture_files;
 #[allow(unused_imports)] // each test binary uses some of them
-pub use fixture_files::{fixtures, json, photo, skip};
+pub use fixture_files::{assert_matches_case, fixtures, json, photo, skip};
 
 pub const PHOTOS: [&str; 3] = ["astronaut", "coffee", "grace_hopper"];
 
