@@ -352,20 +352,25 @@ fn emulate(frame: &HostFrame<'_>, a: &KernelArgs, mut out: impl FnMut(usize, f32
     }
 }
 
-/// The `[1, 3, H, W]` fp32 tensor the kernel computes for `frame` (`params.dtype` ignored: see
-/// [`preprocess_f16`] for the half-precision output).
-///
-/// # Errors
-/// [`Error::Unsupported`] for invalid parameters.
-pub fn preprocess(frame: &HostFrame<'_>, params: &PreprocessParams) -> Result<Vec<f32>> {
-    let args = KernelArgs::new(
+/// The kernel's arguments for `frame` under `params`.
+fn frame_args(frame: &HostFrame<'_>, params: &PreprocessParams) -> Result<KernelArgs> {
+    KernelArgs::new(
         frame.width,
         frame.height,
         frame.format,
         &frame.pitch[..frame.format.planes()],
         frame.yuv,
         params,
-    )?;
+    )
+}
+
+/// The `[1, 3, H, W]` fp32 tensor the kernel computes for `frame` (`params.dtype` ignored: see
+/// [`preprocess_f16`] for the half-precision output).
+///
+/// # Errors
+/// [`Error::Unsupported`] for invalid parameters.
+pub fn preprocess(frame: &HostFrame<'_>, params: &PreprocessParams) -> Result<Vec<f32>> {
+    let args = frame_args(frame, params)?;
     let mut out = vec![0f32; params.tensor_len()];
     emulate(frame, &args, |i, v| out[i] = v);
     Ok(out)
@@ -380,14 +385,7 @@ pub fn preprocess_f16(frame: &HostFrame<'_>, params: &PreprocessParams) -> Resul
         dtype: DType::F16,
         ..params.clone()
     };
-    let args = KernelArgs::new(
-        frame.width,
-        frame.height,
-        frame.format,
-        &frame.pitch[..frame.format.planes()],
-        frame.yuv,
-        &params,
-    )?;
+    let args = frame_args(frame, &params)?;
     let mut out = vec![0u16; params.tensor_len()];
     emulate(frame, &args, |i, v| out[i] = f32_to_f16_bits(v));
     Ok(out)

@@ -177,6 +177,17 @@ fn same_frame(
     (g, c)
 }
 
+/// The nvmm kernel's tensor of a device frame, copied to the host.
+fn kernel_tensor(pre: &mut nvmm::Preprocessor, g: &teebus::CudaFrame) -> Vec<f32> {
+    // SAFETY: `g` is borrowed for the whole call, so its buffer stays mapped until the tensor
+    // is copied out.
+    let surface = unsafe { nvmm::GpuSurface::from_cuda_frame(g).unwrap() };
+    pre.run(&surface, nvmm::Stream::DEFAULT)
+        .unwrap()
+        .to_host_f32()
+        .unwrap()
+}
+
 fn check_bus(device_format: PixelFormat, on_cuda_bus: bool) {
     let _serial = serial();
     let Some(gpu) = gpu_or_skip() else { return };
@@ -206,13 +217,7 @@ fn check_bus(device_format: PixelFormat, on_cuda_bus: bool) {
         let (g, c) = same_frame(&gpu_branch, &cpu_branch);
         assert_eq!((g.width, g.height), (1920, 1080));
         assert!(g.plane_ptr(0) != 0 && g.pitch(0) >= 1920);
-        // SAFETY: `g` keeps the buffer mapped until after the tensor is copied out below.
-        let surface = unsafe { nvmm::GpuSurface::from_cuda_frame(&g).unwrap() };
-        let got = pre
-            .run(&surface, nvmm::Stream::DEFAULT)
-            .unwrap()
-            .to_host_f32()
-            .unwrap();
+        let got = kernel_tensor(&mut pre, &g);
         let frame = if device_format == teebus::PixelFormat::Nv12 {
             let ((y, y_pitch), (uv, uv_pitch)) = (c.plane(0).unwrap(), c.plane(1).unwrap());
             nvmm::reference::HostFrame::nv12(y, y_pitch, uv, uv_pitch, 1920, 1080)
@@ -398,13 +403,7 @@ fn pull_nv12(gpu: &nvmm::Gpu, bus: &CameraPipeline, n: usize) -> teebus::Colorim
     let (g, c) = same_frame(&gpu_branch, &cpu_branch);
     let params = nvmm::PreprocessParams::rtdetr_640();
     let mut pre = nvmm::Preprocessor::new(gpu, params.clone()).unwrap();
-    // SAFETY: `g` keeps the decoder's buffer mapped until the tensor is copied out.
-    let surface = unsafe { nvmm::GpuSurface::from_cuda_frame(&g).unwrap() };
-    let got = pre
-        .run(&surface, nvmm::Stream::DEFAULT)
-        .unwrap()
-        .to_host_f32()
-        .unwrap();
+    let got = kernel_tensor(&mut pre, &g);
     let ((y, yp), (uv, uvp)) = (c.plane(0).unwrap(), c.plane(1).unwrap());
     let host = nvmm::reference::HostFrame::nv12(y, yp, uv, uvp, 1280, 720)
         .unwrap()
