@@ -13,8 +13,9 @@ from __future__ import annotations
 import logging
 import sys
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
@@ -42,6 +43,9 @@ from openral.cli.report import explain
 from openral.detectors import JsonlSink
 from openral.errors import OpenralError
 from openral.skills import SkillRegistry, SkillRunner
+
+if TYPE_CHECKING:
+    from openral.skills.doors import PlannerTools
 
 __all__ = ["mcp"]
 
@@ -74,7 +78,6 @@ def mcp(
     """Serve the skill runner to an LLM agent over the Model Context Protocol."""
     try:
         from openral.mcp import serve_http, serve_stdio
-        from openral.skills.doors import PlannerTools
     except ImportError as e:
         raise CliError(
             f"openral mcp needs the mcp extra: pip install 'openral[mcp]' ({e})",
@@ -93,40 +96,18 @@ def mcp(
     except OSError as e:
         raise CliError(f"--jsonl {jsonl}: {e}", code="cannot_write") from None
 
-    def setup_tools() -> tuple[PlannerTools, Callable[[], None]]:
-        try:
-            bus = open_bus(source, sensor_id, memory)
-        except OpenralError:
-            if sink is not None:
-                sink.close()
-            raise
-        try:
-            runner = SkillRunner(
-                bus,
-                registry,
-                [sink] if sink is not None else [],
-                allow_noncommercial=allow_noncommercial,
-                idle_release_s=idle_release_s,
-            )
-            if skill is not None:
-                try:
-                    runner.activate(skill, goal=cli_goal(query, conf, max_fps))
-                except OpenralError as e:
-                    runner.close()
-                    raise CliError(f"cannot activate {skill}: {explain(e)}", code=e.code) from None
-        except OpenralError:
-            bus.stop()
-            if sink is not None:
-                sink.close()
-            raise
-
-        def teardown() -> None:
-            runner.close()
-            bus.stop()
-            if sink is not None:
-                sink.close()
-
-        return PlannerTools(runner, noncommercial_hint="--allow-noncommercial"), teardown
+    setup_tools = partial(
+        _open_tools,
+        source=source,
+        sensor_id=sensor_id,
+        memory=memory,
+        registry=registry,
+        sink=sink,
+        skill=skill,
+        goal=(query, conf, max_fps),
+        allow_noncommercial=allow_noncommercial,
+        idle_release_s=idle_release_s,
+    )
 
     def listening(url: str) -> None:
         print(f"MCP over streamable HTTP at {url}", file=sys.stderr, flush=True)
@@ -145,3 +126,55 @@ def mcp(
             tool_burst=door.tool_burst,
             on_listening=listening,
         )
+
+
+def _open_tools(
+    *,
+    source: str,
+    sensor_id: str,
+    memory: str,
+    registry: SkillRegistry,
+    sink: JsonlSink | None,
+    skill: str | None,
+    goal: tuple[str | None, float | None, float | None],
+    allow_noncommercial: bool,
+    idle_release_s: float,
+) -> tuple[PlannerTools, Callable[[], None]]:
+    """The server's tools over a new bus and runner (``skill`` active with the ``--query``,
+    ``--conf``, ``--max-fps`` goal), and their teardown; what was opened is closed again if a
+    step fails."""
+    from openral.skills.doors import PlannerTools
+
+    try:
+        bus = open_bus(source, sensor_id, memory)
+    except OpenralError:
+        if sink is not None:
+            sink.close()
+        raise
+    try:
+        runner = SkillRunner(
+            bus,
+            registry,
+            [sink] if sink is not None else [],
+            allow_noncommercial=allow_noncommercial,
+            idle_release_s=idle_release_s,
+        )
+        if skill is not None:
+            try:
+                runner.activate(skill, goal=cli_goal(*goal))
+            except OpenralError as e:
+                runner.close()
+                raise CliError(f"cannot activate {skill}: {explain(e)}", code=e.code) from None
+    except OpenralError:
+        bus.stop()
+        if sink is not None:
+            sink.close()
+        raise
+
+    def teardown() -> None:
+        runner.close()
+        bus.stop()
+        if sink is not None:
+            sink.close()
+
+    return PlannerTools(runner, noncommercial_hint="--allow-noncommercial"), teardown

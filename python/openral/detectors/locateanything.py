@@ -83,6 +83,31 @@ class SidecarStatus:
     query: list[str]
 
 
+def _checked_endpoint(manifest: DetectorManifest, endpoint: str | None, image_encoding: str) -> str:
+    """The sidecar's endpoint (the argument, the manifest's, or the default), once the client's
+    extra is installed, the endpoint valid and the image encoding known; a typed error if not."""
+    missing = [m for m in _SIDECAR_MODULES if importlib.util.find_spec(m) is None]
+    if missing:
+        raise SidecarError(
+            f"{manifest.name}: the sidecar client needs {', '.join(missing)}: "
+            "pip install 'openral[sidecar]'",
+            code="extra_missing",
+        )
+    sc = manifest.sidecar
+    endpoint = (
+        endpoint or (sc.endpoint if sc and sc.endpoint else None) or provision.default_endpoint()
+    )
+    try:
+        protocol.check_endpoint(endpoint)
+    except protocol.ProtocolError as e:
+        raise SidecarError(f"{manifest.name}: {e}", code=e.code) from None
+    if image_encoding not in protocol.ENCODINGS:
+        raise SidecarError(
+            f"image_encoding must be one of {protocol.ENCODINGS}", code="bad_argument"
+        )
+    return endpoint
+
+
 class LocateAnythingDetector(Detector):
     """The ``vlm_sidecar`` detector: frames go to the sidecar, grounding text comes back.
 
@@ -134,27 +159,8 @@ class LocateAnythingDetector(Detector):
         log_dir: Path | None = None,
     ):
         super().__init__(manifest)
-        missing = [m for m in _SIDECAR_MODULES if importlib.util.find_spec(m) is None]
-        if missing:
-            raise SidecarError(
-                f"{manifest.name}: the sidecar client needs {', '.join(missing)}: "
-                "pip install 'openral[sidecar]'",
-                code="extra_missing",
-            )
+        self.endpoint: str = _checked_endpoint(manifest, endpoint, image_encoding)
         sc = manifest.sidecar
-        self.endpoint: str = (
-            endpoint
-            or (sc.endpoint if sc and sc.endpoint else None)
-            or provision.default_endpoint()
-        )
-        try:
-            protocol.check_endpoint(self.endpoint)
-        except protocol.ProtocolError as e:
-            raise SidecarError(f"{manifest.name}: {e}", code=e.code) from None
-        if image_encoding not in protocol.ENCODINGS:
-            raise SidecarError(
-                f"image_encoding must be one of {protocol.ENCODINGS}", code="bad_argument"
-            )
         self.image_encoding: protocol.Encoding = "rgb8" if image_encoding == "rgb8" else "jpeg"
         self.backend = backend
         if weights is not None:
