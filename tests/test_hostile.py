@@ -144,17 +144,17 @@ def _instances() -> Iterator[tuple[str, Any]]:
     load_onnxruntime()
     source = _native.Source.appsrc(64, 48, 30.0, "RGB")
     yield "Source", source
-    bus = _native.NativeBus(
-        source,
-        "cam0",
-        "RGB",
-        5.0,
-        False,
-        5.0,
-        "system",
-        "RGBA",
-        None,
+    options = _native.BusOptions(
+        sensor_id="cam0",
+        policy_format="RGB",
+        observability_fps=5.0,
+        reconnect=False,
+        start_timeout=5.0,
+        memory="system",
+        device_format="RGBA",
     )
+    yield "BusOptions", options
+    bus = _native.NativeBus(source, options, None)
     bus.start()
     yield "NativeBus", bus
     spec = _native.BranchSpec("hostile", "RGB")
