@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import shutil
+import socket
 import subprocess
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -147,3 +149,37 @@ def native_hook(name: str) -> Callable[..., Any]:
         )
     assert callable(fn)
     return fn  # type: ignore[no-any-return]
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listened on a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def can_connect(port: int) -> bool:
+    """Whether something accepts connections on 127.0.0.1:``port``."""
+    with socket.socket() as s:
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+def mjpeg_server(port: int, fps: int = 30, frames: int = 100000) -> subprocess.Popen[bytes]:
+    """A camera in another process (``mjpeg_server.py``) serving ``frames`` frames a connection
+    at ``fps`` on ``port``, once it accepts connections (killed again if it never does)."""
+    server = subprocess.Popen(
+        [
+            sys.executable,
+            str(Path(__file__).parent / "mjpeg_server.py"),
+            str(port),
+            str(fps),
+            str(frames),
+        ]
+    )
+    try:
+        wait_for(lambda: can_connect(port), what="the MJPEG server")
+    except BaseException:
+        server.kill()
+        server.wait()
+        raise
+    return server

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 import openral
-from helpers import native_hook, wait_for
+from helpers import can_connect, free_port, native_hook, wait_for
 from openral import _native
 from openral.bus import BranchSpec, CameraBus, Source, default_photos_dir
 
@@ -381,19 +381,13 @@ def test_images_source_capture_times_increase():
     assert all(b[0] > a[0] and b[1] > a[1] for a, b in itertools.pairwise(stamps)), stamps
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def test_live_camera_that_drops_is_reconnected_with_backoff():
-    port = _free_port()
+    port = free_port()
     server = subprocess.Popen(
         [sys.executable, str(Path(__file__).parent / "mjpeg_server.py"), str(port), "20", "30"]
     )
     try:
-        wait_for(lambda: _can_connect(port), what="the MJPEG server")
+        wait_for(lambda: can_connect(port), what="the MJPEG server")
         bus = CameraBus(Source.uri(f"http://127.0.0.1:{port}/cam.mjpg", live=True))
         with bus:
             # 30 frames per connection: the camera drops every 1.5 s; the bus reconnects.
@@ -406,11 +400,6 @@ def test_live_camera_that_drops_is_reconnected_with_backoff():
     finally:
         server.kill()
         server.wait()
-
-
-def _can_connect(port: int) -> bool:
-    with socket.socket() as s:
-        return s.connect_ex(("127.0.0.1", port)) == 0
 
 
 def _cpu_seconds_over(seconds: float) -> float:

@@ -21,7 +21,7 @@ from typing import Any
 
 import pytest
 
-from helpers import REPO
+from helpers import REPO, free_port
 
 mcp = pytest.importorskip("mcp", reason="no mcp extra (pip install 'openral[mcp]')")
 anyio = pytest.importorskip("anyio")
@@ -210,15 +210,9 @@ def test_a_bad_source_ends_the_server_with_the_reason(tmp_path: Any) -> None:
     assert proc.stdout == ""  # nothing but protocol on stdout
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def test_streamable_http_on_loopback() -> None:
     """`openral mcp --http` with a skill activated at start and non-commercial skills allowed."""
-    port = _free_port()
+    port = free_port()
     proc = subprocess.Popen(
         [*SERVER, "--http", str(port), "--skill", "nanodet-coco", "--allow-noncommercial"],
         cwd=REPO,

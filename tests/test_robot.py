@@ -3,7 +3,6 @@ and many buses in one process."""
 
 from __future__ import annotations
 
-import socket
 import subprocess
 import sys
 import time
@@ -12,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from helpers import REPO, wait_for
+from helpers import REPO, free_port, mjpeg_server, wait_for
 from openral.bus import BranchSpec, CameraBus, Source
 from openral.errors import ObservationIncomplete, RobotConfigError, SpecError
 from openral.observe import Observer, observation_spec
@@ -107,31 +106,12 @@ def test_repeated_source_options_make_a_robot():
 # -- observations -----------------------------------------------------------------------------
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _can_connect(port: int) -> bool:
-    with socket.socket() as s:
-        return s.connect_ex(("127.0.0.1", port)) == 0
-
-
-def _mjpeg_server(port: int) -> subprocess.Popen[bytes]:
-    server = subprocess.Popen(
-        [sys.executable, str(Path(__file__).parent / "mjpeg_server.py"), str(port), "30", "100000"]
-    )
-    wait_for(lambda: _can_connect(port), what="the MJPEG server")
-    return server
-
-
 def test_observations_go_on_when_one_of_three_cameras_dies_and_it_comes_back():
     """Three real pipelines, one a camera in another process that is killed mid-run: every
     observation keeps the two others; the dead one is marked as soon as the others' frames are
     more than max_skew past its last; the robot reports it, restarts it, and it is back."""
-    port = _free_port()
-    server = _mjpeg_server(port)
+    port = free_port()
+    server = mjpeg_server(port)
     url = f"http://127.0.0.1:{port}/cam.mjpg"
     cfg = RobotConfig.from_options(["a=test:160x120@30", "b=test:160x120@30", f"c={url}"])
     skew_ms = 100.0
@@ -170,7 +150,7 @@ def test_observations_go_on_when_one_of_three_cameras_dies_and_it_comes_back():
                 what="the robot to report camera c",
             )
             assert robot.status()["a"].state == "playing"
-            server = _mjpeg_server(port)
+            server = mjpeg_server(port)
             wait_for(lambda: robot.status()["c"].restarts >= 1, timeout=30, what="c restarted")
             back = robot.observe(max_skew_ms=skew_ms, max_age_ms=1000, timeout=5, on_missing="wait")
             assert back.complete, back.missing
@@ -319,7 +299,7 @@ def test_doctor_starts_each_camera_of_the_robot_file(tmp_path: Path):
     f.write_text(
         "cameras:\n"
         "  - {sensor_id: ok, source: 'test:64x48@30'}\n"
-        f"  - {{sensor_id: gone, source: 'http://127.0.0.1:{_free_port()}/x.mjpg'}}\n"
+        f"  - {{sensor_id: gone, source: 'http://127.0.0.1:{free_port()}/x.mjpg'}}\n"
     )
     r = _cli("doctor", "--config", str(f))
     assert r.returncode != 0 and "camera gone does not start" in r.stderr, r.stderr

@@ -3,15 +3,12 @@ a camera in another process that is killed mid-run)."""
 
 from __future__ import annotations
 
-import socket
-import subprocess
-import sys
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
-from helpers import wait_for
+from helpers import free_port, mjpeg_server, wait_for
 from openral.bus import CameraBus, Source
 from openral.detectors import CallbackSink
 from openral.errors import SkillError, ToolCallError
@@ -136,32 +133,13 @@ def test_a_single_runner_keeps_its_one_camera_api():
 # -- a camera that fails ------------------------------------------------------------------
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _can_connect(port: int) -> bool:
-    with socket.socket() as s:
-        return s.connect_ex(("127.0.0.1", port)) == 0
-
-
-def _mjpeg_server(port: int) -> subprocess.Popen[bytes]:
-    server = subprocess.Popen(
-        [sys.executable, str(Path(__file__).parent / "mjpeg_server.py"), str(port), "30", "100000"]
-    )
-    wait_for(lambda: _can_connect(port), what="the MJPEG server")
-    return server
-
-
 def test_a_camera_killed_mid_run_leaves_the_others_skill_running_and_comes_back():
     """Two cameras, one an MJPEG server in another process that is killed while both run a
     skill: the other camera's activation never ends and keeps producing; the dead camera's ends
     failed with camera_lost; once the robot has restarted it, an activation on it runs on its new
     bus."""
-    port = _free_port()
-    server = _mjpeg_server(port)
+    port = free_port()
+    server = mjpeg_server(port)
     seen: list[ObjectsMetadata] = []
     cfg = RobotConfig.from_options(["a=test:320x240@15", f"c=http://127.0.0.1:{port}/cam.mjpg"])
     try:
@@ -179,7 +157,7 @@ def test_a_camera_killed_mid_run_leaves_the_others_skill_running_and_comes_back(
             n = sum(m.sensor_id == "a" for m in seen)
             wait_for(lambda: sum(m.sensor_id == "a" for m in seen) > n + 2, 20, "a goes on")
             assert a.ended is None and router.status("a").state is SkillState.RUNNING
-            server = _mjpeg_server(port)
+            server = mjpeg_server(port)
             wait_for(lambda: robot.status()["c"].restarts >= 1, 30, "c restarted")
             again = router.activate(SKILL, camera="c", goal={"max_fps": 5})
             assert router.runner("c").bus is robot.bus("c") is not old_bus
