@@ -173,8 +173,9 @@ class Consumer(Stops):
             :meth:`stop`); what it raises is logged.
         name: For the thread (``openral-<name>``) and the log (default
             ``consumer-<branch>``).
-        start: Start the loop on a thread of its own now; without, the owner calls :meth:`run`
-            on its own thread.
+        start: Start the loop on a thread of its own now (a background thread: it runs
+            ``background_nice()`` steps nicer than the camera's threads); without, the owner
+            calls :meth:`run` on its own thread.
     """
 
     #: How many of the latest exceptions :attr:`errors` keeps.
@@ -209,7 +210,9 @@ class Consumer(Stops):
         self._stop = threading.Event()
         self._times: deque[float] = deque(maxlen=self.KEEP_TIMES)
         self._times_lock = threading.Lock()
-        self._thread = threading.Thread(target=self.run, name=f"openral-{self.name}", daemon=True)
+        self._thread = threading.Thread(
+            target=self._run_in_background, name=f"openral-{self.name}", daemon=True
+        )
         if start:
             self._thread.start()
 
@@ -251,6 +254,13 @@ class Consumer(Stops):
         with self._times_lock:
             self._times.append((time.perf_counter() - t0) * 1e3)
         return 0
+
+    def _run_in_background(self) -> None:
+        # Its own thread is a background thread (see openral_base::priority in the Rust core):
+        # the camera's source, tee and policy threads win the CPU over this loop on a busy
+        # computer. A loop run on its owner's thread leaves that thread's priority alone.
+        _native.lower_thread_priority()
+        self.run()
 
     def run(self, keep: Callable[[], bool] | None = None) -> ConsumerEnd:
         """The loop, on the calling thread, until it ends (or ``keep()`` says no before a

@@ -4,7 +4,8 @@
 //! ```text
 //!   teebus (GStreamer) ──┐
 //!   detect (ONNX Runtime)┼──► openral-base: format (PixelFormat, Resize, Colorimetry),
-//!   nvmm (CUDA) ─────────┘                  sync (poison-tolerant locks), percentile
+//!   nvmm (CUDA) ─────────┘                  sync (poison-tolerant locks), percentile,
+//!                                           priority (background threads' niceness)
 //! ```
 //!
 //! `teebus` re-exports all of it (`teebus::PixelFormat` is this crate's), adds the mapping onto
@@ -17,6 +18,7 @@
 //! ```
 
 pub mod format;
+pub mod priority;
 pub mod sync;
 
 pub use format::{Colorimetry, PixelFormat, Resize, YuvMatrix};

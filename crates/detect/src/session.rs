@@ -161,6 +161,24 @@ const RTDETR_LABELS: &str = "labels";
 const RTDETR_BOXES: &str = "boxes";
 const RTDETR_SCORES: &str = "scores";
 
+/// ONNX Runtime's intra-op pool on background threads ([`openral_base::priority`]): on a
+/// small computer the camera's source, tee and policy threads win the CPU over inference.
+struct BackgroundThreads;
+
+impl ort::environment::ThreadManager for BackgroundThreads {
+    type Thread = std::thread::JoinHandle<()>;
+
+    fn create(&self, work: impl FnOnce() + Send + 'static) -> ort::Result<Self::Thread> {
+        openral_base::priority::spawn_background("openral-ort", work)
+            .map_err(|e| ort::Error::new(format!("cannot start an ONNX Runtime thread: {e}")))
+    }
+
+    fn join(thread: Self::Thread) -> ort::Result<()> {
+        let _ = thread.join();
+        Ok(())
+    }
+}
+
 /// A loaded detector model. `Send`: it may move to (and run on) another thread; `detect`
 /// takes `&mut self` because one ONNX Runtime session must not run concurrently.
 #[derive(Debug)]
@@ -251,6 +269,11 @@ impl OnnxDetector {
                     .map_err(ort_err)?;
                 if let Some(n) = threads {
                     builder = builder.with_intra_threads(n).map_err(ort_err)?;
+                }
+                if openral_base::priority::background_nice() > 0 {
+                    builder = builder
+                        .with_thread_manager(BackgroundThreads)
+                        .map_err(ort_err)?;
                 }
                 builder.commit_from_file(&path).map_err(ort_err)
             },

@@ -80,3 +80,22 @@ pub fn percentile(mut values: Vec<f64>, q: f64) -> Option<f64> {
     values.sort_by(f64::total_cmp);
     teebus::percentile(&values, q)
 }
+
+/// How many niceness steps openral's background threads (tee branches, ONNX Runtime's pool,
+/// the loops that read a branch) run below the camera's threads; with `steps`, sets it for
+/// threads made from now on (0: off). See `openral_base::priority`.
+#[pyfunction]
+#[pyo3(signature = (steps=None))]
+pub fn background_nice(steps: Option<i32>) -> PyResult<i32> {
+    if let Some(n) = steps {
+        teebus::priority::set_background_nice(n).map_err(crate::errors::bus)?;
+    }
+    Ok(teebus::priority::background_nice())
+}
+
+/// Makes the calling thread a background thread (`openral_base::priority`); its niceness now,
+/// or `None` where nothing changed.
+#[pyfunction]
+pub fn lower_thread_priority() -> Option<i32> {
+    teebus::priority::lower_current_thread()
+}

@@ -1,12 +1,31 @@
 //! The bus loop: the `openral-bus` thread reads the pipeline's bus and attributes each message
 //! (an error to a branch, the source or the rest; a missing decoder; the source's end; a
-//! restart its EOS probe asked for), then runs the restart that is due.
+//! restart its EOS probe asked for), then runs the restart that is due. Before that, on the
+//! posting thread, the sync handler answers CUDA `need-context` queries and puts branch
+//! streaming tasks on background threads ([`crate::taskpool`]).
 
 use crate::events::{EventKind, RESTART_MESSAGE, SOURCE_EOS_MESSAGE};
 use crate::state::Inner;
 use crate::sync::lock;
 use gst::prelude::*;
 use std::sync::Weak;
+
+/// The pipeline's one sync handler (GStreamer keeps one per bus): runs on the thread that
+/// posts, so it only answers `need-context` with `cuda` (a CUDA bus's context) and places
+/// branch tasks; everything else passes to [`bus_loop`].
+pub(crate) fn install_sync_handler(pipeline: &gst::Pipeline, cuda: Option<gst::Context>) {
+    let Some(bus) = pipeline.bus() else { return };
+    let pool = crate::taskpool::BranchTaskPool::default();
+    bus.set_sync_handler(move |_, msg| {
+        if let Some(context) = &cuda {
+            if crate::cuda::answer_need_context(msg, context) {
+                return gst::BusSyncReply::Drop;
+            }
+        }
+        crate::taskpool::place_task(msg, &pool);
+        gst::BusSyncReply::Pass
+    });
+}
 
 /// The bus thread's body: ends when the pipeline is gone or stopping.
 pub(crate) fn bus_loop(weak: Weak<Inner>, bus: gst::Bus) {

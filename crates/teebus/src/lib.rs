@@ -111,7 +111,9 @@ mod stamper;
 mod state;
 mod stats;
 mod supervise;
+mod taskpool;
 /// Poison-tolerant locking (openral-base's, one copy for every crate).
+pub use openral_base::priority;
 pub use openral_base::sync;
 mod tee;
 mod upload;

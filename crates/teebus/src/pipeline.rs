@@ -98,7 +98,9 @@ impl CameraPipeline {
         );
         let sensor_id: Arc<str> = Arc::from(opts.sensor_id.as_str());
         let pipeline = gst::Pipeline::with_name(&format!("openral_{}", opts.sensor_id));
-        let cuda_ready = share_cuda_context(&pipeline, &opts)?;
+        let cuda_context = share_cuda_context(&pipeline, &opts)?;
+        let cuda_ready = cuda_context.is_some();
+        crate::busloop::install_sync_handler(&pipeline, cuda_context);
         let tee = make("tee", Some(TEE_NAME))?;
         tee.set_property("allow-not-linked", true);
         pipeline.add(&tee)?;

@@ -44,10 +44,13 @@ use crate::state::{PipelineOptions, UPLOAD_BIN};
 use crate::{Error, PixelFormat, Result};
 use gst::prelude::*;
 
-/// Sets the shared CUDA context on the pipeline (and answers later `need-context` queries with
-/// it) where the options give one; checks that a CUDA bus can be built. Returns whether CUDA
-/// elements have a context.
-pub(crate) fn share_cuda_context(pipeline: &gst::Pipeline, opts: &PipelineOptions) -> Result<bool> {
+/// Sets the shared CUDA context on the pipeline where the options give one (the bus's sync
+/// handler answers later `need-context` queries with it, see [`crate::busloop`]); checks that a
+/// CUDA bus can be built. Returns the context CUDA elements get, if any.
+pub(crate) fn share_cuda_context(
+    pipeline: &gst::Pipeline,
+    opts: &PipelineOptions,
+) -> Result<Option<gst::Context>> {
     if opts.memory == Memory::Cuda {
         if !crate::cuda::DEVICE_FORMATS.contains(&opts.device_format) {
             return Err(Error::Spec(format!(
@@ -63,7 +66,7 @@ pub(crate) fn share_cuda_context(pipeline: &gst::Pipeline, opts: &PipelineOption
         }
     }
     let Some(share) = opts.cuda else {
-        return Ok(false);
+        return Ok(None);
     };
     if !crate::cuda::cuda_elements_available() {
         return Err(Error::Cuda(
@@ -74,16 +77,7 @@ pub(crate) fn share_cuda_context(pipeline: &gst::Pipeline, opts: &PipelineOption
     }
     let context = crate::cuda::wrapped_context(share)?;
     crate::cuda::share_context(pipeline, &context);
-    if let Some(bus) = pipeline.bus() {
-        bus.set_sync_handler(move |_, msg| {
-            if crate::cuda::answer_need_context(msg, &context) {
-                gst::BusSyncReply::Drop
-            } else {
-                gst::BusSyncReply::Pass
-            }
-        });
-    }
-    Ok(true)
+    Ok(Some(context))
 }
 
 /// The caps of the feed's two capsfilters for a device format: what may reach `cudaupload`

@@ -1,0 +1,184 @@
+"""Benchmark: many cameras on one small computer (issue 25, item 5, the CPU part).
+
+N live 1280x720@30 test-pattern cameras, each on its own bus (one :class:`~openral.robot.Robot`),
+with the bundled NanoDet skill activated on every camera through the skill router at its
+manifest rate (the engine's 5 Hz). In the same run, on the same buses:
+
+- baseline: the same cameras without detectors;
+- detectors with the background threads at normal priority (``background_nice(0)``: branch,
+  ONNX Runtime and consumer threads compete evenly with the source, tee and policy threads);
+- detectors with openral's default priorities (branch threads, found through GStreamer's
+  stream-status messages, ONNX Runtime's intra-op threads and the consumer threads run at a
+  higher niceness than the camera's own threads).
+
+Per stream: policy-leg inter-arrival p50/p99, sequence gaps, results (``ObjectsMetadata``) per
+second, detections per second, capture → ``ObjectsMetadata`` p99. Target per N: every stream 0
+policy gaps and the worst stream's policy inter-arrival p99 with detectors ÷ without ≤ 1.1.
+
+Run: ``make bench`` (or ``python -m bench.many_cameras [--cameras 1,2,4] [--seconds S]``).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import defaultdict
+from typing import Any
+
+from bench.common import Report, arg_parser, ratio, summary
+from openral import _native
+from openral.robot import Robot
+from openral.schemas import ObjectsMetadata
+from openral.schemas.robot import RobotConfig
+from openral.skills import SkillRegistry, SkillRouter
+
+SKILL = "nanodet-coco"
+SOURCE = "test:1280x720@30"
+TARGET_RATIO = 1.1
+
+
+class Results:
+    """Every camera's results: count, detections, and capture → result latency."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.reset()
+
+    def reset(self) -> None:
+        with self._lock:
+            self.metas: dict[str, int] = defaultdict(int)
+            self.dets: dict[str, int] = defaultdict(int)
+            self.latency_ms: dict[str, list[float]] = defaultdict(list)
+
+    def __call__(self, meta: ObjectsMetadata) -> None:
+        now = time.time_ns()
+        with self._lock:
+            self.metas[meta.sensor_id] += 1
+            self.dets[meta.sensor_id] += len(meta.detections)
+            self.latency_ms[meta.sensor_id].append((now - meta.stamp_ns) / 1e6)
+
+
+def _window(robot: Robot, seconds: float) -> dict[str, dict[str, Any]]:
+    for cam in robot.cameras:
+        robot.bus(cam).policy.reset_stats()
+    time.sleep(seconds)
+    out = {}
+    for cam in robot.cameras:
+        s = robot.bus(cam).policy.stats()
+        out[cam] = {"p50_ms": s.p50_interarrival_ms, "p99_ms": s.p99_interarrival_ms,
+                    "gaps": s.gaps, "fps": s.fps}  # fmt: skip
+    return out
+
+
+def _with_detectors(
+    robot: Robot, router: SkillRouter, results: Results, seconds: float
+) -> dict[str, dict[str, Any]]:
+    """Activates the skill on every camera, measures one window, cancels it."""
+    for cam in robot.cameras:
+        router.activate(SKILL, camera=cam)
+    time.sleep(2.0)  # the sessions load and the first results come
+    results.reset()
+    t0 = time.monotonic()
+    legs = _window(robot, seconds)
+    took = time.monotonic() - t0
+    with results._lock:
+        metas, dets = dict(results.metas), dict(results.dets)
+        lat = {c: list(v) for c, v in results.latency_ms.items()}
+    router.cancel()
+    for cam, leg in legs.items():
+        leg["results_per_s"] = metas.get(cam, 0) / took
+        leg["detections_per_s"] = dets.get(cam, 0) / took
+        leg["capture_to_result_ms"] = summary(lat.get(cam, []))
+    time.sleep(1.0)  # the branches go
+    return legs
+
+
+def run_n(n: int, seconds: float, registry: SkillRegistry) -> dict[str, Any]:
+    """Baseline, detectors at normal priority, detectors at openral's priorities, on N cameras."""
+    cfg = RobotConfig.from_options([f"cam{i}={SOURCE}" for i in range(n)])
+    default_nice = _native.background_nice()
+    results = Results()
+    out: dict[str, Any] = {"cameras": n}
+    with Robot(cfg) as robot, SkillRouter(robot, registry, [results]) as router:
+        time.sleep(1.5)
+        out["without"] = _window(robot, seconds)
+        try:
+            _native.background_nice(0)
+            out["detectors_even"] = _with_detectors(robot, router, results, seconds)
+        finally:
+            _native.background_nice(default_nice)
+        out["detectors"] = _with_detectors(robot, router, results, seconds)
+    base = out["without"]
+    for key in ("detectors_even", "detectors"):
+        legs = out[key]
+        # The worst stream's own ratio (each stream against itself without detectors).
+        ratios = [ratio(s["p99_ms"], base[cam]["p99_ms"]) for cam, s in legs.items()]
+        out[f"{key}_ratio"] = None if None in ratios else max(r for r in ratios if r)
+        out[f"{key}_sustained"] = sum(1 for s in legs.values() if s["gaps"] == 0)
+    out["background_nice"] = default_nice
+    return out
+
+
+def _rows(res: dict[str, Any]) -> list[list[Any]]:
+    rows = []
+    labels = {"without": "no detectors", "detectors_even": "detectors, even priority",
+              "detectors": "detectors, openral priorities"}  # fmt: skip
+    for key, label in labels.items():
+        for cam, s in res[key].items():
+            lat = s.get("capture_to_result_ms", {})
+            rows.append(
+                [
+                    f"{res['cameras']} cams · {label} · {cam}",
+                    s["p50_ms"],
+                    s["p99_ms"],
+                    s["gaps"],
+                    s.get("results_per_s"),
+                    s.get("detections_per_s"),
+                    lat.get("p99"),
+                ]
+            )
+    return rows
+
+
+def main() -> int:
+    ap = arg_parser(__doc__)
+    ap.add_argument("--cameras", default="1,2,4", help="comma-separated camera counts")
+    ap.add_argument("--seconds", type=float, default=8.0, help="seconds per measured window")
+    args = ap.parse_args()
+    rep = Report.of("many_cameras", args)
+    rep.baseline("the same cameras without detectors")
+    registry = SkillRegistry.default()
+    data: dict[str, Any] = {"source": SOURCE, "skill": SKILL, "runs": []}
+    for n in (int(x) for x in args.cameras.split(",")):
+        res = run_n(n, args.seconds, registry)
+        data["runs"].append(res)
+        rep.table(
+            f"{n} camera(s) at 1280x720@30, {SKILL} on each at its manifest rate",
+            ["stream", "policy p50 ms", "policy p99 ms", "gaps", "results/s", "detections/s",
+             "capture→result p99 ms"],
+            _rows(res),
+        )  # fmt: skip
+    summary_rows = []
+    for res in data["runs"]:
+        n = res["cameras"]
+        for key, label in (("detectors_even", "even priority"), ("detectors", "openral")):
+            summary_rows.append(
+                [f"{n} cams · {label}", f"{res[f'{key}_sustained']}/{n}", res[f"{key}_ratio"]]
+            )
+        rep.target(f"{n} cams: streams with 0 policy gaps", res["detectors_sustained"], n, ">=")
+        rep.target(
+            f"{n} cams: worst policy p99 with ÷ without detectors",
+            res["detectors_ratio"],
+            TARGET_RATIO,
+            "<=",
+        )
+    rep.table(
+        "streams sustained (0 policy gaps) and worst policy p99 with ÷ without detectors",
+        ["run", "sustained", "p99 ratio"],
+        summary_rows,
+    )
+    return rep.finish(data)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

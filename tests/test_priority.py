@@ -1,0 +1,115 @@
+"""Background threads: on a real bus, a tee branch's streaming thread (placed through
+GStreamer's stream-status message), ONNX Runtime's intra-op threads and a consumer's loop run
+``background_nice()`` steps nicer than the process, while the source's and the permanent legs'
+threads keep the process's priority; with the setting at 0 nothing is lowered. Niceness is
+read from the kernel (``getpriority`` per thread id), no timing is asserted."""
+
+from __future__ import annotations
+
+import os
+import sys
+import threading
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+from helpers import wait_for
+from openral import _native
+from openral.bus import BranchSpec, CameraBus, Consumer, Frame, Source
+from openral.detectors import OnnxCpuDetector
+from openral.errors import SpecError
+from openral.skills import SkillRegistry
+
+pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="per-thread niceness is Linux's")
+
+
+def nice_of(tid: int) -> int:
+    return os.getpriority(os.PRIO_PROCESS, tid)
+
+
+def threads() -> dict[int, int]:
+    """This process's threads: id → niceness (threads that end meanwhile are left out)."""
+    out = {}
+    for name in os.listdir("/proc/self/task"):
+        try:
+            out[int(name)] = nice_of(int(name))
+        except (ProcessLookupError, OSError):
+            continue
+    return out
+
+
+@pytest.fixture
+def base() -> Iterator[int]:
+    """The process's niceness; restores openral's setting after the test."""
+    before = _native.background_nice()
+    yield nice_of(threading.get_native_id())
+    _native.background_nice(before)
+
+
+def expected(base: int) -> int:
+    return min(19, base + _native.background_nice())
+
+
+def test_default_is_rust_and_bad_settings_are_typed(base: int):
+    assert _native.background_nice() == 10  # openral_base::priority::BACKGROUND_NICE
+    with pytest.raises(SpecError) as e:
+        _native.background_nice(40)
+    assert e.value.code == "invalid_spec"
+    with pytest.raises(SpecError):
+        _native.background_nice(-1)
+    assert _native.background_nice() == 10
+
+
+def test_a_branch_thread_is_nicer_than_the_camera_threads(base: int):
+    with CameraBus(Source.test_pattern(160, 120, 30)) as bus:
+        wait_for(lambda: bus.policy.stats().received > 2, what="policy frames")
+        camera = threads()
+        branch = bus.attach(BranchSpec(name="det", format="RGB", width=64, height=64))
+        wait_for(lambda: branch.stats().delivered + branch.stats().received > 0, what="frames")
+        new = {t: n for t, n in threads().items() if t not in camera}
+        assert new, "the branch started a streaming thread"
+        assert set(new.values()) == {expected(base)}
+        # The source's and the legs' threads (and the test's) keep the process's priority.
+        still = {t: n for t, n in threads().items() if t in camera}
+        assert set(still.values()) == {base}
+        bus.detach(branch)
+
+
+def test_off_leaves_branch_threads_alone(base: int):
+    _native.background_nice(0)
+    assert _native.lower_thread_priority() is None
+    with CameraBus(Source.test_pattern(160, 120, 30)) as bus:
+        wait_for(lambda: bus.policy.stats().received > 2, what="policy frames")
+        camera = set(threads())
+        branch = bus.attach(BranchSpec(name="det", format="RGB", width=64, height=64))
+        wait_for(lambda: branch.stats().received > 0, what="frames")
+        assert set(threads().values()) == {base}
+        assert set(threads()) - camera, "the branch started a streaming thread"
+        bus.detach(branch)
+
+
+def test_a_consumer_loop_runs_nicer(base: int):
+    seen: list[int] = []
+    with CameraBus(Source.test_pattern(160, 120, 30)) as bus:
+        branch = bus.attach(BranchSpec(name="det", format="RGB", width=64, height=64))
+        consumer = Consumer(branch, lambda f: seen.append(nice_of(threading.get_native_id())))
+        wait_for(lambda: len(seen) > 2, what="consumed frames")
+        consumer.stop()
+        bus.detach(branch)
+    assert set(seen) == {expected(base)}
+    assert nice_of(threading.get_native_id()) == base
+
+
+def test_onnx_runtime_pool_threads_run_nicer(base: int):
+    manifest = SkillRegistry.default().get("nanodet-coco")
+    # The first load starts ONNX Runtime's own idle helper thread, once a process: not ours.
+    OnnxCpuDetector(manifest, intra_threads=1)
+    before = set(threads())
+    det = OnnxCpuDetector(manifest, intra_threads=2)  # the caller and one pool thread
+    det.detect(Frame(np.zeros((120, 160, 3), np.uint8)))
+    pool = {t: n for t, n in threads().items() if t not in before}
+    assert pool, "ONNX Runtime made its intra-op thread"
+    assert set(pool.values()) == {expected(base)}
+    assert nice_of(threading.get_native_id()) == base
+    del det
