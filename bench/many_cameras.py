@@ -11,21 +11,28 @@ manifest rate (the engine's 5 Hz). In the same run, on the same buses:
   stream-status messages, ONNX Runtime's intra-op threads and the consumer threads run at a
   higher niceness than the camera's own threads).
 
-Per stream: policy-leg inter-arrival p50/p99, sequence gaps, results (``ObjectsMetadata``) per
-second, detections per second, capture → ``ObjectsMetadata`` p99. Target per N: every stream 0
-policy gaps and the worst stream's policy inter-arrival p99 with detectors ÷ without ≤ 1.1.
+The three phases run ``--rounds`` times on the same buses (a shared machine's load drifts):
+each round's ratios are against its own baseline; the verdict takes the median round.
 
-Run: ``make bench`` (or ``python -m bench.many_cameras [--cameras 1,2,4] [--seconds S]``).
+Per stream: policy-leg inter-arrival p50/p99, sequence gaps, results (``ObjectsMetadata``) per
+second, detections per second (the SMPTE test pattern holds no COCO object, so 0 is expected:
+the detector's cost is the point, not its findings), capture → ``ObjectsMetadata`` p99. Targets
+per N: every stream 0 policy gaps in every round, and the worst stream's policy inter-arrival
+p99 with detectors ÷ without ≤ 1.1 (median round).
+
+Run: ``make bench`` (or ``python -m bench.many_cameras [--cameras 1,2,4] [--seconds S]
+[--rounds R]``).
 """
 
 from __future__ import annotations
 
+import statistics
 import threading
 import time
 from collections import defaultdict
 from typing import Any
 
-from bench.common import Report, arg_parser, ratio, summary
+from bench.common import Report, arg_parser, ratio, shown, summary
 from openral import _native
 from openral.robot import Robot
 from openral.schemas import ObjectsMetadata
@@ -93,21 +100,16 @@ def _with_detectors(
     return legs
 
 
-def run_n(n: int, seconds: float, registry: SkillRegistry) -> dict[str, Any]:
-    """Baseline, detectors at normal priority, detectors at openral's priorities, on N cameras."""
-    cfg = RobotConfig.from_options([f"cam{i}={SOURCE}" for i in range(n)])
+def _phases(robot: Robot, router: SkillRouter, results: Results, seconds: float) -> dict[str, Any]:
+    """One round: baseline, detectors at even priority, detectors at openral's priorities."""
     default_nice = _native.background_nice()
-    results = Results()
-    out: dict[str, Any] = {"cameras": n}
-    with Robot(cfg) as robot, SkillRouter(robot, registry, [results]) as router:
-        time.sleep(1.5)
-        out["without"] = _window(robot, seconds)
-        try:
-            _native.background_nice(0)
-            out["detectors_even"] = _with_detectors(robot, router, results, seconds)
-        finally:
-            _native.background_nice(default_nice)
-        out["detectors"] = _with_detectors(robot, router, results, seconds)
+    out: dict[str, Any] = {"without": _window(robot, seconds)}
+    try:
+        _native.background_nice(0)
+        out["detectors_even"] = _with_detectors(robot, router, results, seconds)
+    finally:
+        _native.background_nice(default_nice)
+    out["detectors"] = _with_detectors(robot, router, results, seconds)
     base = out["without"]
     for key in ("detectors_even", "detectors"):
         legs = out[key]
@@ -115,7 +117,24 @@ def run_n(n: int, seconds: float, registry: SkillRegistry) -> dict[str, Any]:
         ratios = [ratio(s["p99_ms"], base[cam]["p99_ms"]) for cam, s in legs.items()]
         out[f"{key}_ratio"] = None if None in ratios else max(r for r in ratios if r)
         out[f"{key}_sustained"] = sum(1 for s in legs.values() if s["gaps"] == 0)
-    out["background_nice"] = default_nice
+    return out
+
+
+def run_n(n: int, seconds: float, rounds: int, registry: SkillRegistry) -> dict[str, Any]:
+    """``rounds`` rounds of :func:`_phases` on N cameras (a shared machine's load drifts: each
+    round's ratios are against its own baseline, and the median round is the verdict's)."""
+    cfg = RobotConfig.from_options([f"cam{i}={SOURCE}" for i in range(n)])
+    results = Results()
+    with Robot(cfg) as robot, SkillRouter(robot, registry, [results]) as router:
+        time.sleep(1.5)
+        got = [_phases(robot, router, results, seconds) for _ in range(rounds)]
+    out: dict[str, Any] = {"cameras": n, "background_nice": _native.background_nice()}
+    for key in ("detectors_even", "detectors"):
+        ratios = [r[f"{key}_ratio"] for r in got]
+        out[f"{key}_ratios"] = ratios
+        out[f"{key}_ratio"] = None if None in ratios else statistics.median(ratios)
+        out[f"{key}_sustained"] = min(r[f"{key}_sustained"] for r in got)
+    out["rounds"] = got
     return out
 
 
@@ -123,20 +142,21 @@ def _rows(res: dict[str, Any]) -> list[list[Any]]:
     rows = []
     labels = {"without": "no detectors", "detectors_even": "detectors, even priority",
               "detectors": "detectors, openral priorities"}  # fmt: skip
-    for key, label in labels.items():
-        for cam, s in res[key].items():
-            lat = s.get("capture_to_result_ms", {})
-            rows.append(
-                [
-                    f"{res['cameras']} cams · {label} · {cam}",
-                    s["p50_ms"],
-                    s["p99_ms"],
-                    s["gaps"],
-                    s.get("results_per_s"),
-                    s.get("detections_per_s"),
-                    lat.get("p99"),
-                ]
-            )
+    for i, rnd in enumerate(res["rounds"]):
+        for key, label in labels.items():
+            for cam, s in rnd[key].items():
+                lat = s.get("capture_to_result_ms", {})
+                rows.append(
+                    [
+                        f"round {i + 1} · {label} · {cam}",
+                        s["p50_ms"],
+                        s["p99_ms"],
+                        s["gaps"],
+                        s.get("results_per_s"),
+                        s.get("detections_per_s"),
+                        lat.get("p99"),
+                    ]
+                )
     return rows
 
 
@@ -144,13 +164,14 @@ def main() -> int:
     ap = arg_parser(__doc__)
     ap.add_argument("--cameras", default="1,2,4", help="comma-separated camera counts")
     ap.add_argument("--seconds", type=float, default=8.0, help="seconds per measured window")
+    ap.add_argument("--rounds", type=int, default=2, help="rounds of the three phases per N")
     args = ap.parse_args()
     rep = Report.of("many_cameras", args)
     rep.baseline("the same cameras without detectors")
     registry = SkillRegistry.default()
     data: dict[str, Any] = {"source": SOURCE, "skill": SKILL, "runs": []}
     for n in (int(x) for x in args.cameras.split(",")):
-        res = run_n(n, args.seconds, registry)
+        res = run_n(n, args.seconds, args.rounds, registry)
         data["runs"].append(res)
         rep.table(
             f"{n} camera(s) at 1280x720@30, {SKILL} on each at its manifest rate",
@@ -162,19 +183,25 @@ def main() -> int:
     for res in data["runs"]:
         n = res["cameras"]
         for key, label in (("detectors_even", "even priority"), ("detectors", "openral")):
+            each = ", ".join(shown(r, ".3f") for r in res[f"{key}_ratios"])
             summary_rows.append(
-                [f"{n} cams · {label}", f"{res[f'{key}_sustained']}/{n}", res[f"{key}_ratio"]]
+                [
+                    f"{n} cams · {label}",
+                    f"{res[f'{key}_sustained']}/{n}",
+                    res[f"{key}_ratio"],
+                    each,
+                ]
             )
         rep.target(f"{n} cams: streams with 0 policy gaps", res["detectors_sustained"], n, ">=")
         rep.target(
-            f"{n} cams: worst policy p99 with ÷ without detectors",
+            f"{n} cams: worst stream policy p99 with ÷ without detectors (median round)",
             res["detectors_ratio"],
             TARGET_RATIO,
             "<=",
         )
     rep.table(
-        "streams sustained (0 policy gaps) and worst policy p99 with ÷ without detectors",
-        ["run", "sustained", "p99 ratio"],
+        "streams sustained (0 policy gaps), the worst stream's policy p99 with ÷ without detectors",
+        ["run", "sustained (every round)", "p99 ratio (median round)", "each round"],
         summary_rows,
     )
     return rep.finish(data)
