@@ -17,6 +17,7 @@ import json
 import math
 import os
 import re
+import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -236,6 +237,20 @@ def test_entry_points_are_found() -> None:
 def test_no_entry_point_panics_on_hostile_arguments(
     cls: str, method: str, instances: dict[str, Any]
 ) -> None:
+    nice = _native.background_nice()
+    try:
+        if (cls, method) == ("", "lower_thread_priority"):
+            # It lowers the calling thread for good: not the thread the other tests run on.
+            t = threading.Thread(target=_hostile_calls, args=(cls, method, instances))
+            t.start()
+            t.join()
+        else:
+            _hostile_calls(cls, method, instances)
+    finally:
+        _native.background_nice(nice)  # a process-wide setting a hostile call may have changed
+
+
+def _hostile_calls(cls: str, method: str, instances: dict[str, Any]) -> None:
     if cls == "":
         fn: Any = getattr(_native, method)
         target = fn

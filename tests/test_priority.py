@@ -81,11 +81,11 @@ def test_off_leaves_branch_threads_alone(base: int):
     assert _native.lower_thread_priority() is None
     with CameraBus(Source.test_pattern(160, 120, 30)) as bus:
         wait_for(lambda: bus.policy.stats().received > 2, what="policy frames")
-        camera = set(threads())
         branch = bus.attach(BranchSpec(name="det", format="RGB", width=64, height=64))
         wait_for(lambda: branch.stats().received > 0, what="frames")
+        # Every thread of the process, the branch's included (a new one, or one GStreamer's
+        # own pool reuses when the setting is off), keeps the process's priority.
         assert set(threads().values()) == {base}
-        assert set(threads()) - camera, "the branch started a streaming thread"
         bus.detach(branch)
 
 

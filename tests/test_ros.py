@@ -1139,6 +1139,7 @@ def test_a_restarted_cameras_image_topics_go_on_from_its_new_bus(domain: int, pe
                 server.wait()
                 wait_for(lambda: robot.status()["c"].state == "failed", 20, "c to fail")
                 n_a, n_c = a.stats().images_published, c.stats().images_published
+                time.sleep(2.5)  # the camera stays down for more than two 1 s /diagnostics reports
                 server = mjpeg_server(port)
                 wait_for(lambda: robot.status()["c"].restarts >= 1, 30, "c restarted")
                 wait_for(lambda: c.stats().images_published > n_c + 3, 30, "c's new images")
