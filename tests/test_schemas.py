@@ -57,7 +57,8 @@ RSKILLS = REPO / "rskills"
 CORPUS = Path(__file__).resolve().parent / "data" / "manifests"
 BUNDLED = ["locateanything-3b-nf4", "nanodet-coco", "omdet-turbo-indoor", "rtdetr-coco-r18"]
 
-NANODET_ONNX_SHA256 = "ac7934934c791b16a4b9e4f7952ae87e24cc85bf840969ab9637054f53a0c82e"
+# The conversion re-exported with a dynamic batch dimension (tools/models/dynamic_batch.py).
+NANODET_ONNX_SHA256 = "2e07de2d0ae800b0e0c3d7902725830bd28e4eb5cfac5a7eab1e177ca1b38f2c"
 COCO80_SHA256 = "bd17f1ee35d5f3c862a4894605855abbb9dda4b0621fdb0ac4c2c8c7bb7e730a"
 
 
