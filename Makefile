@@ -152,7 +152,7 @@ hf-venv:
 	$(HF_VENV)/bin/python -m pip install -q -r $(HF_VENV)/requirements-hf.txt
 
 test-hf: hf-venv
-	$(HF_VENV)/bin/python -m pytest tests/test_omdet.py tests/test_grounding.py tests/test_sidecar.py tests/test_gpu.py tests/test_gpu_live.py tests/test_torch_engine.py tests/test_docs.py
+	$(HF_VENV)/bin/python -m pytest tests/test_omdet.py tests/test_grounding.py tests/test_sidecar.py tests/test_gpu.py tests/test_gpu_live.py tests/test_torch_engine.py tests/test_batch.py tests/test_docs.py
 
 # The release wheel, checked to import and to carry no test hooks.
 DIST ?= dist

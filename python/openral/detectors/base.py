@@ -234,6 +234,19 @@ class Detector(abc.ABC):
                 ``bad_argument`` for a scaled frame given to a detector of source-size frames.
         """
 
+    #: The most frames :meth:`detect_batch` runs in one inference (1: one at a time).
+    max_batch: int = 1
+
+    def detect_batch(self, frames: Sequence[Frame | CudaFrame]) -> list[ObjectsMetadata]:
+        """:meth:`detect` on several frames (of one camera or several), results in their
+        order. A tier whose engine takes a batch runs up to :attr:`max_batch` of them in one
+        inference; the others detect them one by one.
+
+        Raises:
+            DetectorError: as :meth:`detect`, for the first frame it cannot use.
+        """
+        return [self.detect(f) for f in frames]
+
     def pixels(self, frame: Frame | CudaFrame) -> np.ndarray[Any, Any]:
         """A host frame's HxWx3 RGB pixels (no copy), for the tiers that read RGB arrays.
 

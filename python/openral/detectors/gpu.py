@@ -40,7 +40,12 @@ import numpy as np
 from openral import _native
 from openral._native import CudaFrame, Frame
 from openral.detectors.base import Detector, DetectorTier, RawDetection
-from openral.detectors.gpu_decode import decode_nanodet_torch, decode_rtdetr_torch
+from openral.detectors.gpu_decode import (
+    decode_nanodet_torch,
+    decode_nanodet_torch_batch,
+    decode_rtdetr_torch,
+    decode_rtdetr_torch_batch,
+)
 from openral.detectors.gpu_session import (
     GPU_PROVIDERS,
     TENSORRT_HINT,
@@ -123,6 +128,19 @@ def _torch_cuda_missing() -> str | None:
 #: How many times the GPU tier records ONNX Runtime's CUDA graph before running without it.
 ORT_GRAPH_TRIES = 3
 
+#: The largest ``max_batch`` of the GPU tier (one recorded CUDA graph per power of two below).
+MAX_BATCH = 64
+
+
+def batch_sizes(max_batch: int) -> list[int]:
+    """The batch sizes the GPU tier records a graph for: 1, 2, 4, ... below ``max_batch``, and
+    ``max_batch`` itself (a batch of ``n`` frames runs on the first size ≥ ``n``)."""
+    sizes, b = [], 1
+    while b < max_batch:
+        sizes.append(b)
+        b *= 2
+    return [*sizes, max_batch]
+
 
 def auto_engine(
     order: Sequence[Literal["torch", "onnxruntime"]],
@@ -191,6 +209,10 @@ class GpuZeroCopyDetector(Detector):
         fp16: Convolutions and matrix products in half precision (the torch engine, through
             autocast; ``auto`` then means torch). ONNX Runtime's CUDA provider runs the model as
             exported; its TensorRT provider takes the manifest's ``fp16`` instead.
+        max_batch: The most frames :meth:`detect_batch` runs in one inference (frames of
+            several cameras; the model must take a batch: NanoDet-g and the RT-DETR deploy
+            format do). Above 1 the torch engine runs, one CUDA graph for each batch size of
+            1, 2, 4, ... up to ``max_batch``, recorded at load; a batch is padded to the next.
 
     Raises:
         GpuError: no GPU, driver or NVRTC.
@@ -210,8 +232,15 @@ class GpuZeroCopyDetector(Detector):
         device: int = 0,
         engine: Engine = "auto",
         fp16: bool = False,
+        max_batch: int = 1,
     ):
         super().__init__(manifest)
+        if not 1 <= int(max_batch) <= MAX_BATCH:
+            raise DetectorError(
+                f"{manifest.name}: max_batch {max_batch} is not within 1..{MAX_BATCH}",
+                code="bad_argument",
+            )
+        self.max_batch = int(max_batch)
         self._closed = False
         self.fp16 = False
         self.why = ""  # which engine runs and why (set with the engine)
@@ -224,7 +253,7 @@ class GpuZeroCopyDetector(Detector):
             )
         tensorrt = manifest.runtime == "tensorrt"
         if tensorrt:
-            if engine == "torch":
+            if engine == "torch" or self.max_batch > 1:
                 raise DetectorError(
                     f"{manifest.name}: runtime tensorrt runs on ONNX Runtime's TensorRT "
                     "provider, not the torch engine",
@@ -246,22 +275,27 @@ class GpuZeroCopyDetector(Detector):
 
         # One stream for the kernel, the engine and the decoding: ordered without a device sync.
         self.stream = torch.cuda.Stream(device)
-        self._sizes: dict[tuple[int, int], Any] = {}
+        self._sizes: dict[tuple[Any, ...], Any] = {}  # RT-DETR's orig_target_sizes, made once
         self._ort: OrtIoBinding | None = None
         self._graph: Any = None
+        self._graphs: dict[int, Any] = {}  # batch size -> its torch graph (bucket 1 = _graph)
+        self._batch_in: dict[int, Any] = {}  # batch size -> the kernel's slots for it
         if tensorrt:
             self._init_ort(["TensorrtExecutionProvider"], fp16=bool(manifest.fp16))
         else:
-            if fp16 and engine == "onnxruntime":
-                raise DetectorError(
-                    f"{manifest.name}: fp16 runs on the torch engine; ONNX Runtime's CUDA "
-                    "provider runs the model as exported (fp32)",
-                    code="engine_unavailable",
-                )
+            for wanted, what in ((fp16, "fp16"), (self.max_batch > 1, "a batch")):
+                if wanted and engine == "onnxruntime":
+                    raise DetectorError(
+                        f"{manifest.name}: {what} runs on the torch engine; ONNX Runtime's CUDA "
+                        "provider runs the model as exported (fp32, one fixed shape)",
+                        code="engine_unavailable",
+                    )
             if engine != "auto":
                 chosen, reason = engine, "asked for"
             elif fp16:
                 chosen, reason = "torch", "fp16 asked for (the torch engine's)"
+            elif self.max_batch > 1:
+                chosen, reason = "torch", f"max_batch {self.max_batch} (the torch engine's)"
             else:
                 chosen, reason = auto_engine(manifest.engine_spec.gpu_engines)
             self.fp16 = fp16
@@ -378,15 +412,30 @@ class GpuZeroCopyDetector(Detector):
             raise GpuError("torch has no CUDA here: the torch engine of the GPU tier needs it")
         w, h = (int(v) for v in self.input_size)
         shapes = {"images": (1, 3, h, w), "orig_target_sizes": (1, 2)} if self.rtdetr else None
+        dev = f"cuda:{self.device}"
         with torch.cuda.stream(self.stream):
-            self._graph = TorchOnnxGraph(
-                self.weights, f"cuda:{self.device}", input_shapes=shapes, fp16=self.fp16
-            )
+            self._graph = TorchOnnxGraph(self.weights, dev, input_shapes=shapes, fp16=self.fp16)
+            self._graphs[1] = self._graph
+            for b in batch_sizes(self.max_batch)[1:]:
+                per = {n: (b, *s[1:]) for n, s in self._graph.input_shapes.items()}
+                try:
+                    self._graphs[b] = TorchOnnxGraph(
+                        self.weights, dev, input_shapes=per, fp16=self.fp16
+                    )
+                except DetectorError as e:
+                    raise DetectorError(
+                        f"{self.weights.name}: does not take a batch of {b} ({e}); export it "
+                        "with a dynamic first dimension (tools/models/dynamic_batch.py)",
+                        code="model_mismatch",
+                    ) from e
+                self._batch_in[b] = torch.empty((b, 3, h, w), dtype=torch.float32, device=dev)
         half = ", fp16" if self.fp16 else ""
-        self.engine_name = f"torch {torch.__version__} (CUDA, {self._graph.capture}{half})"
+        batches = f", batches {list(self._graphs)}" if self.max_batch > 1 else ""
+        self.engine_name = f"torch {torch.__version__} (CUDA, {self._graph.capture}{half}{batches})"
         self.why = (
             "the ONNX graph runs as torch operators on the device tensor through DLPack, "
             f"captured as a {self._graph.capture}"
+            + (f" for each batch size of {list(self._graphs)}" if self.max_batch > 1 else "")
         )
 
     def _stream(self) -> Any:
@@ -424,23 +473,33 @@ class GpuZeroCopyDetector(Detector):
         return list(eng.run())
 
     def _decode(self, outputs: list[Any], width: int, height: int) -> list[RawDetection]:
+        return self._decode_batch(outputs, [(width, height)])[0]
+
+    def _decode_batch(
+        self, outputs: list[Any], sizes: Sequence[tuple[int, int]]
+    ) -> list[list[RawDetection]]:
+        """The detections of the first ``len(sizes)`` images of the engine's outputs (each
+        image's frame ``(width, height)``), with one device-to-host wait for all of them."""
         if self.rtdetr:
             names = self._ort.output_names if self._ort is not None else self._graph.output_names
             out = dict(zip(names, outputs, strict=True))
-            return decode_rtdetr_torch(
+            return decode_rtdetr_torch_batch(
                 out["labels"],
                 out["boxes"],
                 out["scores"],
+                count=len(sizes),
                 score_threshold=self.score_threshold,
-                frame_size=(width, height),
-                transform=self.pre.transform_for(width, height) if self.letterbox else None,
-            )
-        return decode_nanodet_torch(
+                frame_sizes=sizes,
+                transforms=[self.pre.transform_for(w, h) if self.letterbox else None
+                            for w, h in sizes],
+            )  # fmt: skip
+        return decode_nanodet_torch_batch(
             outputs,
+            count=len(sizes),
             input_size=(int(self.input_size[0]), int(self.input_size[1])),
             num_classes=len(self.labels),
-            transform=self.pre.transform_for(width, height),
-            frame_size=(width, height),
+            transforms=[self.pre.transform_for(w, h) for w, h in sizes],
+            frame_sizes=sizes,
             score_threshold=self.score_threshold,
             nms_iou=self.nms_iou,
         )
@@ -503,6 +562,64 @@ class GpuZeroCopyDetector(Detector):
         self._stage_timings(t0)
         return meta
 
+    def detect_batch(self, frames: Sequence[Frame | CudaFrame]) -> list[ObjectsMetadata]:
+        """:meth:`detect` on several frames (of one camera or several), up to
+        :attr:`max_batch` in one inference: each frame through the kernel into its slot of the
+        batch, the batch size's recorded graph, one wait for every frame's detections. CUDA
+        frames stay on the device (held by the caller's list until the detections are back);
+        host frames are uploaded one by one. Results in the frames' order."""
+        self._check_open()
+        if self.max_batch == 1 or len(frames) <= 1:
+            return [self.detect(f) for f in frames]
+        out: list[ObjectsMetadata] = []
+        for at in range(0, len(frames), self.max_batch):
+            chunk = frames[at : at + self.max_batch]
+            sizes = [(f.width, f.height) for f in chunk]
+            boxes = self._run_batch(chunk, sizes)
+            out += [self.metadata(b, f) for b, f in zip(boxes, chunk, strict=True)]
+        return out
+
+    def _run_batch(
+        self, frames: Sequence[Frame | CudaFrame], sizes: list[tuple[int, int]]
+    ) -> list[list[RawDetection]]:
+        import torch
+
+        b = next(k for k in self._graphs if k >= len(frames))
+        x = self._batch_in[b]
+        with torch.cuda.stream(self.stream):
+            for i, f in enumerate(frames):
+                if isinstance(f, CudaFrame):
+                    t = self.pre.run(f, self._stream())
+                else:
+                    self.source_size(f)  # refuses a scaled frame
+                    t = self.pre.run_host(np.ascontiguousarray(f.array), f.format, self._stream())
+                view = torch.from_dlpack(t)
+                x[i].copy_(view[0])  # ordered on our stream before the kernel's next write
+                del view, t  # the kernel's buffer is free again; the caller holds the frame
+            if self.rtdetr:
+                outs = list(self._graphs[b](x, self._batch_sizes_tensor(b, sizes)))
+            else:
+                outs = list(self._graphs[b](x))
+            return self._decode_batch(outs, sizes)
+
+    def _batch_sizes_tensor(self, b: int, sizes: list[tuple[int, int]]) -> Any:
+        """RT-DETR's ``orig_target_sizes`` for a batch of ``b`` (the frames', padded with the
+        last), made once per set of sizes."""
+        import torch
+
+        if self.letterbox:
+            sizes = [(int(self.input_size[0]), int(self.input_size[1]))] * len(sizes)
+        padded = [*sizes, *[sizes[-1]] * (b - len(sizes))]
+        key = ("batch", *padded)
+        t = self._sizes.get(key)
+        if t is None:
+            if len(self._sizes) > 256:  # many camera sizes and orders: start over
+                self._sizes.clear()
+            rows = [list(k) for k in padded]
+            t = torch.tensor(rows, dtype=torch.int64, device=f"cuda:{self.device}")
+            self._sizes[key] = t
+        return t
+
     def _check_open(self) -> None:
         if self._closed:
             raise DetectorError(f"{self.model_id}: the detector was closed", code="closed")
@@ -522,6 +639,8 @@ class GpuZeroCopyDetector(Detector):
             self._ort.close()
         self._ort = None
         self._graph = None
+        self._graphs.clear()
+        self._batch_in.clear()
         self._sizes.clear()
         self.pre = None  # type: ignore[assignment]
         torch.cuda.synchronize(self.device)

@@ -21,11 +21,18 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
+
 from openral import _native
 from openral.detectors.base import RawDetection
 from openral.errors import DetectorError
 
-__all__ = ["decode_nanodet_torch", "decode_rtdetr_torch"]
+__all__ = [
+    "decode_nanodet_torch",
+    "decode_nanodet_torch_batch",
+    "decode_rtdetr_torch",
+    "decode_rtdetr_torch_batch",
+]
 
 
 def decode_rtdetr_torch(
@@ -47,18 +54,49 @@ def decode_rtdetr_torch(
     Raises:
         DetectorError: code ``model_mismatch`` when the three outputs disagree in length.
     """
+    return decode_rtdetr_torch_batch(
+        labels.reshape(1, -1),
+        boxes.reshape(1, -1, 4),
+        scores.reshape(1, -1),
+        count=1,
+        score_threshold=score_threshold,
+        frame_sizes=[frame_size],
+        transforms=[transform],
+    )[0]
+
+
+def decode_rtdetr_torch_batch(
+    labels: Any,
+    boxes: Any,
+    scores: Any,
+    *,
+    count: int,
+    score_threshold: float,
+    frame_sizes: Sequence[tuple[int, int]],
+    transforms: Sequence[tuple[float, float, float, float] | None],
+) -> list[list[RawDetection]]:
+    """:func:`decode_rtdetr_torch` on the first ``count`` images of a batch (``labels [B, Q]``,
+    ``boxes [B, Q, 4]``, ``scores [B, Q]``; each image with its frame size and transform): one
+    copy of the ``count x Q x 6`` rows to the host for all of them.
+
+    Raises:
+        DetectorError: code ``model_mismatch`` when the three outputs disagree in shape.
+    """
     import torch
 
-    lab, box, sc = labels.reshape(-1), boxes.reshape(-1, 4), scores.reshape(-1)
-    if not (lab.shape[0] == sc.shape[0] == box.shape[0]):
+    lab, box, sc = labels[:count], boxes[:count], scores[:count]
+    if not (lab.shape == sc.shape and tuple(box.shape) == (*lab.shape, 4)):
         raise DetectorError(
-            f"RT-DETR outputs disagree: {lab.shape[0]} labels, {sc.shape[0]} scores, "
-            f"{box.shape[0]} boxes",
+            f"RT-DETR outputs disagree: labels {tuple(lab.shape)}, scores {tuple(sc.shape)}, "
+            f"boxes {tuple(box.shape)}",
             code="model_mismatch",
         )
-    rows = torch.cat([lab[:, None].float(), sc[:, None].float(), box.float()], 1)
-    fw, fh = frame_size
-    return _native.finish_candidates(rows.cpu().numpy(), score_threshold, fw, fh, transform, None)
+    rows = torch.cat([lab[..., None].float(), sc[..., None].float(), box.float()], -1)
+    host = rows.cpu().numpy()
+    return [
+        _native.finish_candidates(host[k], score_threshold, fw, fh, tr, None)
+        for k, ((fw, fh), tr) in enumerate(zip(frame_sizes, transforms, strict=True))
+    ]
 
 
 _ANCHORS: dict[tuple[Any, ...], Any] = {}
@@ -106,11 +144,45 @@ def decode_nanodet_torch(
     Raises:
         DetectorError: code ``model_mismatch`` when the outputs do not fit the head.
     """
+    return decode_nanodet_torch_batch(
+        outputs,
+        count=1,
+        input_size=input_size,
+        num_classes=num_classes,
+        transforms=[transform],
+        frame_sizes=[frame_size],
+        strides=strides,
+        reg_max=reg_max,
+        score_threshold=score_threshold,
+        nms_iou=nms_iou,
+    )[0]
+
+
+def decode_nanodet_torch_batch(
+    outputs: list[Any],
+    *,
+    count: int,
+    input_size: tuple[int, int],
+    num_classes: int,
+    transforms: Sequence[tuple[float, float, float, float]],
+    frame_sizes: Sequence[tuple[int, int]],
+    strides: Sequence[int] | None = None,
+    reg_max: int | None = None,
+    score_threshold: float | None = None,
+    nms_iou: float | None = None,
+) -> list[list[RawDetection]]:
+    """:func:`decode_nanodet_torch` on the first ``count`` images of a batch (outputs ``[B, n,
+    C]``; each image with its frame size and transform): every image's candidates found with
+    one device-to-host wait and copied to the host together, then finished image by image.
+
+    Raises:
+        DetectorError: code ``model_mismatch`` when the outputs do not fit the head.
+    """
     import torch
 
     iw, ih = input_size
     levels, reg_max, thr, iou = _native.nanodet_levels(
-        [[int(d) for d in t.shape] for t in outputs],
+        [[1, *(int(d) for d in t.shape[1:])] for t in outputs],  # matched per image
         int(iw),
         int(ih),
         num_classes,
@@ -120,18 +192,25 @@ def decode_nanodet_torch(
         nms_iou,
     )
     bins = reg_max + 1
-    sc = torch.cat([outputs[s][0] for _, _, _, s, _ in levels]).float()
-    bx = torch.cat([outputs[b][0] for _, _, _, _, b in levels])
-    best, cls = sc.max(dim=1)
-    idx = torch.nonzero(best > thr).flatten()  # the one wait for the candidates
+    sc = torch.cat([outputs[s][:count] for _, _, _, s, _ in levels], 1).float()
+    bx = torch.cat([outputs[b][:count] for _, _, _, _, b in levels], 1)
+    best, cls = sc.max(dim=2)
+    img, idx = torch.nonzero(best > thr, as_tuple=True)  # the one wait for the candidates
+    found: list[list[RawDetection]] = [[] for _ in range(count)]
     if idx.numel() == 0:
-        return []
+        return found
     a = _nanodet_anchors(levels, bx.device)[idx]
-    prob = torch.softmax(bx[idx].float().reshape(-1, 4, bins), dim=-1)
+    prob = torch.softmax(bx[img, idx].float().reshape(-1, 4, bins), dim=-1)
     dist = (prob * torch.arange(bins, device=bx.device, dtype=prob.dtype)).sum(-1) * a[:, 2:3]
     boxes = torch.stack(
         [a[:, 0] - dist[:, 0], a[:, 1] - dist[:, 1], a[:, 0] + dist[:, 2], a[:, 1] + dist[:, 3]], 1
     )
-    rows = torch.cat([cls[idx, None].float(), best[idx, None], boxes], 1)
-    fw, fh = frame_size
-    return _native.finish_candidates(rows.cpu().numpy(), thr, fw, fh, transform, iou)
+    rows = torch.cat([cls[img, idx, None].float(), best[img, idx, None], boxes, img[:, None]], 1)
+    host = rows.cpu().numpy()  # grouped by image: nonzero walks the batch in order
+    ends = np.searchsorted(host[:, 6], np.arange(count) + 0.5)
+    starts = np.concatenate([[0], ends[:-1]])
+    for k, ((fw, fh), tr) in enumerate(zip(frame_sizes, transforms, strict=True)):
+        if ends[k] > starts[k]:
+            cand = np.ascontiguousarray(host[starts[k] : ends[k], :6])
+            found[k] = _native.finish_candidates(cand, thr, fw, fh, tr, iou)
+    return found
