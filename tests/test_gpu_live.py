@@ -261,3 +261,58 @@ def test_fp16_on_the_torch_engine_gives_the_fp32_detections():
     full.close()
     half.close()
     assert ious and min(ious) >= 0.95, min(ious, default=None)
+
+
+@needs_gpu
+@pytest.mark.parametrize("device_format", ["NV12", "RGBA"])
+def test_a_batch_of_frames_from_three_cameras_gives_each_frame_its_own_detections(
+    device_format: str,
+):
+    """Three CUDA buses (three photos, two sizes) and one detector with ``max_batch=4``: 60
+    times, the newest frame of each camera in one ``detect_batch`` (a batch of 3 on the graph
+    of 4) gives every frame the detections ``detect`` gives it alone (the same boxes, IoU >=
+    0.99, confidences within 1e-3), stamped with its own camera and capture time."""
+    from openral.detectors.gpu import GpuZeroCopyDetector
+
+    manifest = SkillRegistry.default().get("nanodet-coco")
+    det = GpuZeroCopyDetector(manifest, max_batch=4)
+    assert det.max_batch == 4 and "batches [1, 2, 4]" in det.engine_name, det.engine_name
+    small = {"width": 640, "height": 480}
+    cams = [("grace_hopper", {}), ("astronaut", {}), ("grace_hopper", small)]
+    buses = [
+        CameraBus(
+            Source.images([PHOTO_FILES[n]], fps=30, **size),
+            memory="cuda", device_format=device_format, sensor_id=f"cam{i}",
+        )
+        for i, (n, size) in enumerate(cams)
+    ]  # fmt: skip
+    ious: list[float] = []
+    dconf: list[float] = []
+    rounds = 0
+    try:
+        branches = []
+        for b in buses:
+            b.start()
+            branches.append(b.attach(BranchSpec(name="gpu", format=b.device_format, memory="cuda")))
+        while rounds < 60:
+            frames = [br.pull_cuda(timeout=5) for br in branches]
+            assert all(f is not None for f in frames)
+            batch = det.detect_batch(frames)
+            for f, got in zip(frames, batch, strict=True):
+                alone = det.detect(f)
+                assert got.sensor_id == f.sensor_id and got.stamp_ns == f.capture_ns
+                a, b, c = _matched(got, alone)
+                assert c == [], (f.sensor_id, c)
+                ious += a
+                dconf += b
+            rounds += 1
+        for b in buses:
+            assert b.policy.stats().gaps == 0
+    finally:
+        for b in buses:
+            b.close()
+        det.close()
+    assert ious, "no detections to compare"
+    print(f"{device_format}: {rounds} batches of 3, {len(ious)} box pairs, worst IoU "
+          f"{min(ious):.4f}, largest confidence difference {max(dconf):.5f}")  # fmt: skip
+    assert min(ious) >= 0.99 and max(dconf) <= 1e-3

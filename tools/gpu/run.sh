@@ -10,7 +10,8 @@
 #   PART=bench  the GPU benchmarks: end to end (both ingests, stage by stage), engines, torch
 #               eager preprocessing, and the NV12 bus probe (tools/gpu/nv12_probe.sh); BENCHES
 #               picks which and in what order (default "end_to_end engines torch_eager
-#               nv12_probe").
+#               nv12_probe"; "streams": N NVDEC buses under one batched detector, the models
+#               in STREAM_MODELS, each given STREAM_S seconds).
 #
 #   RUNTIME=machine  the machine's own onnxruntime (a CPU build there);
 #   RUNTIME=gpu      onnxruntime-gpu, joined from the pieces in /tmp/chunks that earlier calls on
@@ -104,6 +105,15 @@ b_torch_eager() {
 b_nv12_probe() {
   el "NV12 bus probe (decoder, feed, CPU cores of 1/8/32 NVDEC-fed CUDA buses)"
   timeout $(left 100) bash .gpu/nv12_probe.sh .gpu/h264_1080p30.mp4 > $L/nv12_probe.txt 2>&1; echo "rc=$?"; grep -v XDG_RUNTIME $L/nv12_probe.txt | tail -12
+}
+b_streams() {
+  # STREAM_MODELS: which models' curves (nanodet, rtdetr-r50), each within its share of the time
+  for m in ${STREAM_MODELS:-nanodet rtdetr-r50}; do
+    el "bench streams: $m (N NVDEC 1080p30 buses, one batched detector)"
+    b=$(left ${STREAM_S:-240})
+    timeout $b python3 -m bench.gpu.streams --model $m --h264 .gpu/h264_1080p30.mp4 --budget $((b - 20)) ${STREAM_ARGS:-} > $L/streams-$m.txt 2>&1; echo "rc=$?"
+    grep -E "^(torch|onnx)|→|Error|skipped" $L/streams-$m.txt | cut -c1-400 | tail -24
+  done
 }
 if [[ " $PART " == *" bench "* ]]; then
   for b in ${BENCHES:-end_to_end engines torch_eager nv12_probe}; do "b_$b"; done

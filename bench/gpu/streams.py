@@ -1,0 +1,223 @@
+"""Many streams on one GPU: N NVDEC-decoded 1080p30 H.264 files on N CUDA buses in one process,
+one GPU-tier detector serving them all (issue 25, item 5).
+
+Each bus is ``Source.file(h264, loop=True)`` on ``memory="cuda"`` with an NV12 policy leg (the
+decoder's frames stay on the device: ~0.04 core a stream) and one CUDA branch (the decoder's
+NV12, newest frame only). One thread serves every branch: each round it takes the newest frame
+of every camera that has a new one and runs them through ``detect_batch`` — up to
+``--max-batch`` frames in one inference (one CUDA graph per batch size), so the engine runs
+once per round instead of once per frame.
+
+For each N of the scaling curve, over ``--seconds`` after a warm-up: detections per second of
+each stream, per-stream p99 capture → ObjectsMetadata (capture stamp to the message, host
+clock), the policy legs' rate and sequence gaps, the process's CPU cores. A stream count is
+*sustained* when every stream is detected at ≥ 95 % of 30 fps, every policy leg has 0 gaps and
+every stream's p99 is ≤ 100 ms. The curve stops two counts after the first one not sustained.
+
+Baseline, in the same run: the same detector one frame at a time (``max_batch=1``, the GPU
+tier's default), its own curve; the ratio is batched ÷ one-at-a-time streams sustained.
+Targets (issue 25, H100, without TensorRT): ≥ 100 NanoDet-g streams, ≥ 50 RT-DETR-R50 streams.
+
+Run on the GPU machine: ``python -m bench.gpu.streams --h264 .gpu/h264_1080p30.mp4
+[--model nanodet|rtdetr-r50] [--streams 1,2,4,...] [--max-batch 64] [--fp32]`` (RT-DETR-R50:
+seeded random weights, built there by :mod:`bench.gpu.rtdetr_r50`, same compute as the real one).
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+from bench.common import Report, arg_parser, percentile, ratio
+
+REPO = Path(__file__).resolve().parents[2]
+H264 = REPO / ".gpu" / "h264_1080p30.mp4"
+RATE = 30.0  # the files' frame rate
+SUSTAINED_SHARE = 0.95
+P99_LIMIT_MS = 100.0
+TARGETS = {"nanodet": 100, "rtdetr-r50": 50}
+TICK = os.sysconf("SC_CLK_TCK")
+
+
+def _cpu_s() -> float:
+    fields = Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / TICK
+
+
+def _detector(model: str, max_batch: int, fp16: bool) -> Any:
+    from openral.detectors.gpu import GpuZeroCopyDetector
+    from openral.schemas import DetectorManifest
+    from openral.skills import SkillRegistry
+
+    name = "nanodet-coco" if model == "nanodet" else "rtdetr-coco-r18"
+    manifest = SkillRegistry.default().get(name)
+    assert isinstance(manifest, DetectorManifest)
+    weights = None
+    if model == "rtdetr-r50":  # the R18 skill's manifest (640, deploy format), R50 weights
+        from bench.gpu.rtdetr_r50 import build
+
+        weights = build(Path(os.environ.get("OPENRAL_RTDETR_R50", "/tmp/rtdetr_r50.onnx")))
+    return GpuZeroCopyDetector(manifest, weights=weights, max_batch=max_batch, fp16=fp16,
+                               engine="torch")  # fmt: skip
+
+
+def _run(n: int, h264: Path, det: Any, seconds: float) -> dict[str, Any]:
+    """N buses on the file, one detector serving them for ``seconds``: per-stream figures."""
+    from openral.bus import BranchSpec, CameraBus, Source
+
+    buses = [CameraBus(Source.file(h264, loop=True), memory="cuda", sensor_id=f"c{i}",
+                       policy_format="NV12") for i in range(n)]  # fmt: skip
+    with ThreadPoolExecutor(max_workers=min(n, 16)) as pool:
+        list(pool.map(lambda b: b.start(), buses))
+    try:
+        branches = [
+            b.attach(BranchSpec(name="det", format=b.device_format, memory="cuda", queue_depth=1))
+            for b in buses
+        ]
+        lat: list[list[float]] = [[] for _ in range(n)]
+        batches: list[int] = []
+        warm_until = time.monotonic() + 2.0
+        before: list[Any] = []
+        c0 = w0 = 0.0
+        end = warm_until + seconds
+        measuring = False
+        while True:
+            now = time.monotonic()
+            if not measuring and now >= warm_until:
+                measuring, before, c0, w0 = True, [b.policy.stats() for b in buses], _cpu_s(), now
+                lat = [[] for _ in range(n)]
+                batches = []
+            if now >= end:
+                break
+            frames, who = [], []
+            for i, br in enumerate(branches):
+                f = br.pull_cuda(timeout=0)
+                if f is not None:
+                    frames.append(f)
+                    who.append(i)
+            if not frames:
+                time.sleep(0.0005)
+                continue
+            metas = det.detect_batch(frames)
+            done = time.time_ns()
+            for i, f in zip(who, frames, strict=True):
+                lat[i].append((done - f.capture_ns) / 1e6)
+            batches.append(len(frames))
+            del frames, metas
+        c1, w1 = _cpu_s(), time.monotonic()
+        after = [b.policy.stats() for b in buses]
+        decoders = sorted({tuple(b.feed().decoders) for b in buses})
+    finally:
+        with ThreadPoolExecutor(max_workers=min(n, 16)) as pool:
+            list(pool.map(lambda b: b.close(), buses))
+    span = w1 - w0
+    rates = [len(v) / span for v in lat]
+    p99 = [percentile(v, 99) if v else float("inf") for v in lat]
+    fps = [(a.received - b.received) / span for a, b in zip(after, before, strict=True)]
+    gaps = sum(a.gaps - b.gaps for a, b in zip(after, before, strict=True))
+    sustained = min(rates) >= SUSTAINED_SHARE * RATE and gaps == 0 and max(p99) <= P99_LIMIT_MS
+    return {
+        "streams": n,
+        "sustained": sustained,
+        "detections_per_s": round(sum(rates), 1),
+        "stream_rate_min": round(min(rates), 2),
+        "stream_rate_median": round(statistics.median(rates), 2),
+        "p50_ms": round(percentile([x for v in lat for x in v], 50), 2),
+        "p99_ms_worst_stream": round(max(p99), 2),
+        "batch_mean": round(statistics.fmean(batches), 2) if batches else 0.0,
+        "policy_fps_min": round(min(fps), 2),
+        "policy_gaps": gaps,
+        "cores": round((c1 - c0) / span, 2),
+        "decoders": [list(d) for d in decoders],
+    }
+
+
+def _curve(
+    label: str, counts: list[int], h264: Path, det: Any, seconds: float, deadline: float
+) -> list[dict[str, Any]]:
+    rows: list[dict[str, Any]] = []
+    failed = 0
+    for n in counts:
+        if time.monotonic() + seconds + 4 + n * 0.05 > deadline:
+            print(f"{label}: {n} streams skipped, out of time", flush=True)
+            rows.append({"streams": n, "skipped": "out of time"})
+            break
+        try:
+            r = _run(n, h264, det, seconds)
+        except Exception as e:  # one count failing must not hide the others
+            r = {"streams": n, "sustained": False, "error": f"{type(e).__name__}: {e}"}
+        r["detector"] = label
+        rows.append(r)
+        print(f"{label}: {r}", flush=True)
+        failed += not r.get("sustained", False)
+        if failed >= 2:
+            break
+    return rows
+
+
+def main() -> int:
+    ap = arg_parser(__doc__)
+    ap.add_argument("--h264", type=Path, default=H264)
+    ap.add_argument("--model", choices=sorted(TARGETS), default="nanodet")
+    ap.add_argument("--streams", default="1,2,4,8,16,32,48,64,100,128")
+    ap.add_argument("--baseline-streams", default="1,2,4,8,16,32")
+    ap.add_argument("--max-batch", type=int, default=64)
+    ap.add_argument("--seconds", type=float, default=6.0)
+    ap.add_argument("--fp32", action="store_true", help="full precision (default: fp16)")
+    ap.add_argument("--budget", type=float, default=400.0, help="seconds for the whole run")
+    args = ap.parse_args()
+    deadline = time.monotonic() + args.budget
+    rep = Report.of(f"gpu_streams_{args.model}", args)
+    import torch
+
+    if not args.h264.is_file():
+        print(f"no H.264 file at {args.h264}: make it with tools/gpu/make_h264.sh")
+        return 2
+    fp16 = not args.fp32
+    counts = [int(c) for c in args.streams.split(",")]
+    det = _detector(args.model, args.max_batch, fp16)
+    batched = _curve(det.engine_name, counts, args.h264, det, args.seconds, deadline)
+    det.close()
+    one = _detector(args.model, 1, fp16)
+    base_counts = [int(c) for c in args.baseline_streams.split(",")]
+    base = rep.baseline("one frame at a time (max_batch 1)")
+    single = _curve(one.engine_name, base_counts, args.h264, one, args.seconds, deadline)
+    one.close()
+    device = torch.cuda.get_device_name()
+    cols = ["detector", "streams", "sustained", "detections/s", "stream rate min/median",
+            "p50 ms", "p99 ms (worst stream)", "batch mean", "policy fps min", "policy gaps",
+            "cores"]  # fmt: skip
+    rows = []
+    for r in batched + single:
+        if "skipped" in r or "error" in r:
+            rows.append([r.get("detector", "-"), r["streams"], r.get("skipped") or r["error"],
+                         *(["-"] * (len(cols) - 3))])  # fmt: skip
+            continue
+        rows.append([r["detector"], r["streams"], "yes" if r["sustained"] else "no",
+                     r["detections_per_s"], f"{r['stream_rate_min']}/{r['stream_rate_median']}",
+                     r["p50_ms"], r["p99_ms_worst_stream"], r["batch_mean"], r["policy_fps_min"],
+                     r["policy_gaps"], r["cores"]])  # fmt: skip
+    rep.table(
+        f"{args.model}: N NVDEC 1080p30 streams on N CUDA buses, one detector ({device})",
+        cols,
+        rows,
+    )
+
+    def best(rs: list[dict[str, Any]]) -> int | None:
+        ok = [r["streams"] for r in rs if r.get("sustained")]
+        return max(ok) if ok else (0 if rs else None)
+
+    most, most_one = best(batched), best(single) if base else None
+    rep.target(f"{args.model} streams sustained (batched)", most, TARGETS[args.model], ">=")
+    rep.target("batched ÷ one at a time, streams sustained", ratio(most, most_one), 1.0, ">=", "x")
+    data = {"device": device, "model": args.model, "fp16": fp16, "max_batch": args.max_batch,
+            "batched": batched, "one_at_a_time": single}  # fmt: skip
+    return rep.finish(data)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
