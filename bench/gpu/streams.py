@@ -154,7 +154,7 @@ def _curve(
         rows.append(r)
         print(f"{label}: {r}", flush=True)
         failed += not r.get("sustained", False)
-        if failed >= 2:
+        if failed >= 2:  # two counts past the first unsustained one
             break
     return rows
 
