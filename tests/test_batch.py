@@ -188,3 +188,22 @@ def test_the_shipped_nanodet_is_what_the_tool_makes() -> None:
     again, patched = _tool().make_dynamic(model)
     assert patched == [] and again.SerializeToString() == before
     assert Path(NANODET).stat().st_size > 7_000_000
+
+
+def test_the_cpu_tier_detects_a_batch_frame_by_frame_in_order() -> None:
+    """The CPU tier takes the same call: ``detect_batch`` on frames of three cameras gives each
+    the detections ``detect`` gives it, stamped with its own camera and capture time."""
+    from openral.bus import Frame
+    from openral.detectors import OnnxCpuDetector
+
+    det = OnnxCpuDetector(SkillRegistry.default().get("nanodet-coco"))
+    assert det.max_batch == 1
+    frames = [
+        Frame(photo(n), sensor_id=f"cam{i}", capture_ns=1000 + i) for i, n in enumerate(NAMES)
+    ]
+    batch = det.detect_batch(frames)
+    assert [m.sensor_id for m in batch] == ["cam0", "cam1", "cam2"]
+    assert [m.stamp_ns for m in batch] == [1000, 1001, 1002]
+    for f, m in zip(frames, batch, strict=True):
+        assert m.detections == det.detect(f).detections
+    assert any(m.detections for m in batch)

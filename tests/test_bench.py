@@ -25,7 +25,7 @@ from helpers import REPO, run_examples
 BENCHES = sorted(
     ".".join(p.relative_to(REPO).with_suffix("").parts)
     for p in [*(REPO / "bench").glob("*.py"), *(REPO / "bench" / "gpu").glob("*.py")]
-    if p.stem not in ("__init__", "common", "torch_eager")
+    if p.stem not in ("__init__", "common", "torch_eager", "rtdetr_r50")  # the last: a model maker
 )
 
 
