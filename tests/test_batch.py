@@ -207,3 +207,23 @@ def test_the_cpu_tier_detects_a_batch_frame_by_frame_in_order() -> None:
     for f, m in zip(frames, batch, strict=True):
         assert m.detections == det.detect(f).detections
     assert any(m.detections for m in batch)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "code", "words"),
+    [
+        ({"max_batch": 0}, "bad_argument", "not within 1..64"),
+        ({"max_batch": 65}, "bad_argument", "not within 1..64"),
+        ({"max_batch": 4, "engine": "onnxruntime"}, "engine_unavailable", "a batch runs on"),
+    ],
+)
+def test_a_batch_the_gpu_tier_cannot_run_is_refused_before_any_gpu_work(
+    kwargs: dict[str, object], code: str, words: str
+) -> None:
+    """Refused with its code on any host (these run before the device is touched)."""
+    from openral.detectors.gpu import GpuZeroCopyDetector
+    from openral.errors import DetectorError
+
+    with pytest.raises(DetectorError, match=words) as e:
+        GpuZeroCopyDetector(SkillRegistry.default().get("nanodet-coco"), **kwargs)  # type: ignore[arg-type]
+    assert e.value.code == code

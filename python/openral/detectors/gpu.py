@@ -196,6 +196,31 @@ def require_tensorrt(gpu_tier_missing: str | None = None) -> None:
         )
 
 
+def _choose_engine(
+    manifest: DetectorManifest, engine: Engine, fp16: bool, max_batch: int
+) -> tuple[Literal["torch", "onnxruntime"], str]:
+    """The engine the GPU tier runs (not TensorRT) and why, before any GPU work.
+
+    Raises:
+        DetectorError: ``engine_unavailable`` for fp16 or a batch asked of ONNX Runtime, or
+            when no engine of ``auto`` can run here.
+    """
+    for wanted, what in ((fp16, "fp16"), (max_batch > 1, "a batch")):
+        if wanted and engine == "onnxruntime":
+            raise DetectorError(
+                f"{manifest.name}: {what} runs on the torch engine; ONNX Runtime's CUDA "
+                "provider runs the model as exported (fp32, one fixed shape)",
+                code="engine_unavailable",
+            )
+    if engine != "auto":
+        return engine, "asked for"
+    if fp16:
+        return "torch", "fp16 asked for (the torch engine's)"
+    if max_batch > 1:
+        return "torch", f"max_batch {max_batch} (the torch engine's)"
+    return auto_engine(manifest.engine_spec.gpu_engines)
+
+
 class GpuZeroCopyDetector(Detector):
     """A NanoDet or RT-DETR ONNX model on the GPU, fed by CUDA frames without a host copy.
 
@@ -252,14 +277,17 @@ class GpuZeroCopyDetector(Detector):
                 code="tier_unavailable",
             )
         tensorrt = manifest.runtime == "tensorrt"
+        choice = None
         if tensorrt:
             if engine == "torch" or self.max_batch > 1:
                 raise DetectorError(
                     f"{manifest.name}: runtime tensorrt runs on ONNX Runtime's TensorRT "
-                    "provider, not the torch engine",
+                    "provider, one frame at a time: not the torch engine, not batches",
                     code="engine_unavailable",
                 )
             require_tensorrt()  # before any GPU work: the refusal needs no device
+        else:
+            choice = _choose_engine(manifest, engine, fp16, self.max_batch)
         pre = manifest.preprocessing
         if pre is None:
             raise DetectorError(f"{manifest.name}: ONNX engines need a preprocessing block")
@@ -283,21 +311,8 @@ class GpuZeroCopyDetector(Detector):
         if tensorrt:
             self._init_ort(["TensorrtExecutionProvider"], fp16=bool(manifest.fp16))
         else:
-            for wanted, what in ((fp16, "fp16"), (self.max_batch > 1, "a batch")):
-                if wanted and engine == "onnxruntime":
-                    raise DetectorError(
-                        f"{manifest.name}: {what} runs on the torch engine; ONNX Runtime's CUDA "
-                        "provider runs the model as exported (fp32, one fixed shape)",
-                        code="engine_unavailable",
-                    )
-            if engine != "auto":
-                chosen, reason = engine, "asked for"
-            elif fp16:
-                chosen, reason = "torch", "fp16 asked for (the torch engine's)"
-            elif self.max_batch > 1:
-                chosen, reason = "torch", f"max_batch {self.max_batch} (the torch engine's)"
-            else:
-                chosen, reason = auto_engine(manifest.engine_spec.gpu_engines)
+            assert choice is not None
+            chosen, reason = choice
             self.fp16 = fp16
             if chosen == "onnxruntime":
                 providers = ort_gpu_providers()
