@@ -307,7 +307,6 @@ class GpuZeroCopyDetector(Detector):
         self._ort: OrtIoBinding | None = None
         self._graph: Any = None
         self._graphs: dict[int, Any] = {}  # batch size -> its torch graph (bucket 1 = _graph)
-        self._batch_in: dict[int, Any] = {}  # batch size -> the kernel's slots for it
         if tensorrt:
             self._init_ort(["TensorrtExecutionProvider"], fp16=bool(manifest.fp16))
         else:
@@ -443,7 +442,6 @@ class GpuZeroCopyDetector(Detector):
                         "with a dynamic first dimension (tools/models/dynamic_batch.py)",
                         code="model_mismatch",
                     ) from e
-                self._batch_in[b] = torch.empty((b, 3, h, w), dtype=torch.float32, device=dev)
         half = ", fp16" if self.fp16 else ""
         batches = f", batches {list(self._graphs)}" if self.max_batch > 1 else ""
         self.engine_name = f"torch {torch.__version__} (CUDA, {self._graph.capture}{half}{batches})"
@@ -459,20 +457,8 @@ class GpuZeroCopyDetector(Detector):
         return self.stream
 
     def _target_sizes(self, width: int, height: int) -> Any:
-        """RT-DETR's ``orig_target_sizes`` on the device, one small tensor per frame size
-        (made once): the frame's (w, h) for stretch, the model input's for letterbox."""
-        import torch
-
-        key = (
-            (int(self.input_size[0]), int(self.input_size[1]))
-            if self.letterbox
-            else (width, height)
-        )
-        t = self._sizes.get(key)
-        if t is None:
-            t = torch.tensor([list(key)], dtype=torch.int64, device=f"cuda:{self.device}")
-            self._sizes[key] = t
-        return t
+        """RT-DETR's ``orig_target_sizes`` of one frame (see :meth:`_batch_target_sizes`)."""
+        return self._batch_target_sizes(1, [(width, height)])
 
     def _infer(self, x: Any, width: int = 0, height: int = 0) -> list[Any]:
         """The engine on the model input ``x`` (a torch tensor on our device: the kernel's
@@ -600,7 +586,8 @@ class GpuZeroCopyDetector(Detector):
         import torch
 
         b = next(k for k in self._graphs if k >= len(frames))
-        x = self._batch_in[b]
+        graph = self._graphs[b]
+        x = graph.static_inputs[0]  # the kernel's frames land in the recorded graph's input
         with torch.cuda.stream(self.stream):
             for i, f in enumerate(frames):
                 if isinstance(f, CudaFrame):
@@ -612,27 +599,27 @@ class GpuZeroCopyDetector(Detector):
                 x[i].copy_(view[0])  # ordered on our stream before the kernel's next write
                 del view, t  # the kernel's buffer is free again; the caller holds the frame
             if self.rtdetr:
-                outs = list(self._graphs[b](x, self._batch_sizes_tensor(b, sizes)))
+                outs = list(graph(x, self._batch_target_sizes(b, sizes)))
             else:
-                outs = list(self._graphs[b](x))
+                outs = list(graph(x))
             return self._decode_batch(outs, sizes)
 
-    def _batch_sizes_tensor(self, b: int, sizes: list[tuple[int, int]]) -> Any:
-        """RT-DETR's ``orig_target_sizes`` for a batch of ``b`` (the frames', padded with the
-        last), made once per set of sizes."""
+    def _batch_target_sizes(self, b: int, sizes: list[tuple[int, int]]) -> Any:
+        """RT-DETR's ``orig_target_sizes`` on the device for a batch of ``b``: each frame's (w,
+        h) for stretch, the model input's for letterbox, padded with the last; one small tensor
+        per set of sizes, made once."""
         import torch
 
         if self.letterbox:
             sizes = [(int(self.input_size[0]), int(self.input_size[1]))] * len(sizes)
-        padded = [*sizes, *[sizes[-1]] * (b - len(sizes))]
-        key = ("batch", *padded)
-        t = self._sizes.get(key)
+        padded = tuple([*sizes, *[sizes[-1]] * (b - len(sizes))])
+        t = self._sizes.get(padded)
         if t is None:
             if len(self._sizes) > 256:  # many camera sizes and orders: start over
                 self._sizes.clear()
             rows = [list(k) for k in padded]
             t = torch.tensor(rows, dtype=torch.int64, device=f"cuda:{self.device}")
-            self._sizes[key] = t
+            self._sizes[padded] = t
         return t
 
     def _check_open(self) -> None:
@@ -655,7 +642,6 @@ class GpuZeroCopyDetector(Detector):
         self._ort = None
         self._graph = None
         self._graphs.clear()
-        self._batch_in.clear()
         self._sizes.clear()
         self.pre = None  # type: ignore[assignment]
         torch.cuda.synchronize(self.device)

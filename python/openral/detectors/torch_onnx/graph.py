@@ -421,6 +421,13 @@ class TorchOnnxGraph:
                     code="bad_argument",
                 )
 
+    @property
+    def static_inputs(self) -> list[Any] | None:
+        """With ``cuda_graph`` capture, the recorded graph's input buffers (in the order of
+        :attr:`input_names`), else ``None``. A caller may write its inputs there and call the
+        graph with these very tensors, which spares the copy into them."""
+        return self._static_in if self._captured is not None else None
+
     def __call__(self, *xs: Any) -> list[Any]:
         """Runs the graph on ``xs`` (tensors on this graph's device, in the order of
         :attr:`input_names`); returns its outputs. With ``cuda_graph`` capture the outputs are
@@ -430,7 +437,8 @@ class TorchOnnxGraph:
         self._check(xs)
         if self._captured is not None:
             for dst, src in zip(self._static_in, xs, strict=True):
-                dst.copy_(src, non_blocking=True)
+                if src is not dst:  # a caller that wrote into static_inputs has nothing to copy
+                    dst.copy_(src, non_blocking=True)
             self._captured.replay()
             return list(self._static_out)
         with torch.no_grad(), self._math():
