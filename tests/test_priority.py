@@ -18,7 +18,7 @@ from helpers import wait_for
 from openral import _native
 from openral.bus import BranchSpec, CameraBus, Consumer, Frame, Source
 from openral.detectors import OnnxCpuDetector
-from openral.errors import SpecError
+from openral.errors import DetectorError, SpecError
 from openral.skills import SkillRegistry
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="per-thread niceness is Linux's")
@@ -127,3 +127,26 @@ def test_onnx_runtime_pool_threads_run_nicer(base: int):
     assert set(pool.values()) == {expected(base)}
     assert nice_of(threading.get_native_id()) == base
     del det
+
+
+@pytest.mark.parametrize("value", ["ten", "-1", "40", ""])
+def test_an_invalid_niceness_in_the_environment_is_refused_by_a_bus_and_a_detector(
+    value: str, monkeypatch: pytest.MonkeyPatch
+):
+    monkeypatch.setenv("OPENRAL_BACKGROUND_NICE", value)
+    with pytest.raises(SpecError, match="OPENRAL_BACKGROUND_NICE") as e:
+        CameraBus(Source.test_pattern(160, 120, 30))
+    assert e.value.code == "invalid_spec"
+    with pytest.raises(DetectorError, match="OPENRAL_BACKGROUND_NICE") as d:
+        OnnxCpuDetector(SkillRegistry.default().get("nanodet-coco"), intra_threads=1)
+    assert d.value.code == "bad_config"
+
+
+@pytest.mark.parametrize("value", ["fast", "-5", "10000001"])
+def test_an_invalid_spin_in_the_environment_is_refused_by_a_detector(
+    value: str, monkeypatch: pytest.MonkeyPatch
+):
+    monkeypatch.setenv("OPENRAL_ORT_SPIN_US", value)
+    with pytest.raises(DetectorError, match="OPENRAL_ORT_SPIN_US") as d:
+        OnnxCpuDetector(SkillRegistry.default().get("nanodet-coco"), intra_threads=1)
+    assert d.value.code == "bad_config"

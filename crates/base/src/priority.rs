@@ -34,13 +34,38 @@ pub fn background_nice() -> i32 {
     if now != UNSET {
         return now;
     }
-    let from_env = std::env::var(BACKGROUND_NICE_ENV)
-        .ok()
-        .and_then(|s| s.trim().parse::<i32>().ok())
-        .filter(|n| (0..=MAX_BACKGROUND_NICE).contains(n))
-        .unwrap_or(BACKGROUND_NICE);
+    // An invalid value is refused where a pipeline or a session is made (check_env); a thread
+    // that reads the setting before any of them keeps the default.
+    let from_env =
+        nice_from(std::env::var(BACKGROUND_NICE_ENV).ok().as_deref()).unwrap_or(BACKGROUND_NICE);
     let _ = SETTING.compare_exchange(UNSET, from_env, Ordering::AcqRel, Ordering::Acquire);
     SETTING.load(Ordering::Acquire)
+}
+
+/// Checks [`BACKGROUND_NICE_ENV`] (unset is fine), so that a pipeline or a detector made with
+/// an invalid value says so instead of running with the default.
+///
+/// # Errors
+/// The variable is set to something other than a whole number in `0..=`[`MAX_BACKGROUND_NICE`].
+pub fn check_env() -> Result<(), crate::FormatError> {
+    nice_from(std::env::var(BACKGROUND_NICE_ENV).ok().as_deref()).map(|_| ())
+}
+
+fn nice_from(value: Option<&str>) -> Result<i32, crate::FormatError> {
+    let Some(v) = value else {
+        return Ok(BACKGROUND_NICE);
+    };
+    v.trim()
+        .parse::<i32>()
+        .ok()
+        .filter(|n| (0..=MAX_BACKGROUND_NICE).contains(n))
+        .ok_or_else(|| {
+            crate::FormatError(format!(
+                "{BACKGROUND_NICE_ENV}={v:?} is invalid: a whole number of niceness steps in \
+                 0..={MAX_BACKGROUND_NICE} (0 turns background priorities off); unset it for \
+                 the default {BACKGROUND_NICE}"
+            ))
+        })
 }
 
 /// Sets how much nicer background threads made from now on run (0: not at all); threads
@@ -140,5 +165,19 @@ mod tests {
         assert!(set_background_nice(40).is_err());
         assert!(set_background_nice(-1).is_err());
         assert_eq!(background_nice(), 5);
+    }
+
+    #[test]
+    fn an_invalid_setting_in_the_environment_is_refused_with_its_name() {
+        assert_eq!(nice_from(None).unwrap(), BACKGROUND_NICE);
+        assert_eq!(nice_from(Some(" 0 ")).unwrap(), 0);
+        assert_eq!(nice_from(Some("39")).unwrap(), 39);
+        for bad in ["", "ten", "-1", "40", "1.5"] {
+            let e = nice_from(Some(bad)).unwrap_err().0;
+            assert!(
+                e.contains(BACKGROUND_NICE_ENV) && e.contains("0..=39"),
+                "{bad}: {e}"
+            );
+        }
     }
 }

@@ -167,22 +167,36 @@ enum Layout {
 pub const INTRA_OP_SPIN_US: u32 = 50;
 
 /// The environment variable read when a session is made: the spin in µs (`0`: none), up to
-/// [`MAX_INTRA_OP_SPIN_US`]; anything else keeps [`INTRA_OP_SPIN_US`].
+/// [`MAX_INTRA_OP_SPIN_US`]; anything else is refused when the session is made.
 pub const INTRA_OP_SPIN_ENV: &str = "OPENRAL_ORT_SPIN_US";
 
 /// The longest spin [`INTRA_OP_SPIN_ENV`] may ask for (10 s).
 pub const MAX_INTRA_OP_SPIN_US: u32 = 10_000_000;
 
 /// The spin a session made now gets: [`INTRA_OP_SPIN_ENV`]'s, else [`INTRA_OP_SPIN_US`].
-pub fn intra_op_spin_us() -> u32 {
+///
+/// # Errors
+/// [`Error::BadConfig`] naming the variable: it is set to something other than a whole number
+/// of µs in `0..=`[`MAX_INTRA_OP_SPIN_US`].
+pub fn intra_op_spin_us() -> Result<u32> {
     spin_from(std::env::var(INTRA_OP_SPIN_ENV).ok().as_deref())
 }
 
-fn spin_from(value: Option<&str>) -> u32 {
-    value
-        .and_then(|v| v.trim().parse::<u32>().ok())
+fn spin_from(value: Option<&str>) -> Result<u32> {
+    let Some(v) = value else {
+        return Ok(INTRA_OP_SPIN_US);
+    };
+    v.trim()
+        .parse::<u32>()
+        .ok()
         .filter(|us| *us <= MAX_INTRA_OP_SPIN_US)
-        .unwrap_or(INTRA_OP_SPIN_US)
+        .ok_or_else(|| Error::BadConfig {
+            reason: format!(
+                "{INTRA_OP_SPIN_ENV}={v:?} is invalid: a whole number of µs in \
+                 0..={MAX_INTRA_OP_SPIN_US} (0: no spin); unset it for the default \
+                 {INTRA_OP_SPIN_US}"
+            ),
+        })
 }
 
 const RTDETR_IMAGES: &str = "images";
@@ -285,13 +299,14 @@ impl OnnxDetector {
             return Err(model_err("no such file".into()));
         }
         let threads = config.intra_threads;
+        let spin = intra_op_spin_us()?;
+        openral_base::priority::check_env().map_err(|e| Error::BadConfig { reason: e.0 })?;
         let built = catch_unwind(AssertUnwindSafe(
             || -> std::result::Result<Session, String> {
                 // A short spin (INTRA_OP_SPIN_US): ONNX Runtime's default spin busy-waits on
                 // every core after each run, starving the camera's and the policy's threads on a
                 // small robot computer; no spin at all puts each worker to sleep between the
                 // model's operators and wakes it again, slowing every inference.
-                let spin = intra_op_spin_us();
                 let mut builder = Session::builder()
                     .map_err(ort_err)?
                     .with_optimization_level(GraphOptimizationLevel::Level3)
@@ -663,12 +678,14 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_spin_is_the_environments_within_bounds_else_the_default() {
-        assert_eq!(spin_from(None), INTRA_OP_SPIN_US);
-        assert_eq!(spin_from(Some("0")), 0);
-        assert_eq!(spin_from(Some(" 1000000 ")), 1_000_000);
-        assert_eq!(spin_from(Some("10000001")), INTRA_OP_SPIN_US);
-        assert_eq!(spin_from(Some("-5")), INTRA_OP_SPIN_US);
-        assert_eq!(spin_from(Some("fast")), INTRA_OP_SPIN_US);
+    fn the_spin_is_the_environments_within_bounds_and_anything_else_is_refused() {
+        assert_eq!(spin_from(None).unwrap(), INTRA_OP_SPIN_US);
+        assert_eq!(spin_from(Some("0")).unwrap(), 0);
+        assert_eq!(spin_from(Some(" 1000000 ")).unwrap(), 1_000_000);
+        for bad in ["10000001", "-5", "fast", ""] {
+            let e = spin_from(Some(bad)).unwrap_err();
+            assert_eq!(e.code(), "bad_config");
+            assert!(e.to_string().contains(INTRA_OP_SPIN_ENV), "{bad}: {e}");
+        }
     }
 }

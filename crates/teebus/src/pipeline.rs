@@ -50,6 +50,7 @@ pub struct CameraPipeline {
 
 /// The options' own checks (the source's are `SourceSpec::validate`).
 fn check_options(opts: &PipelineOptions) -> Result<()> {
+    openral_base::priority::check_env()?;
     if opts.sensor_id.is_empty() {
         return Err(Error::Spec("sensor_id must not be empty".into()));
     }

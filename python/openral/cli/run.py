@@ -498,12 +498,11 @@ def _start_ros(s: _Session, o: _Options) -> None:
         "image_fps": o.ros_image_fps or None,
         "config": RosBridgeConfig(ros_args=o.ros_args),
     }
+    # The per-camera arguments, once: for the bridges started now and for a late camera's.
+    calibrations = {c: _calibration_file(s, o, c) for c in s.robot.cameras}
     try:
         s.bridges = start_ros_cameras(
-            s.router,
-            frame_ids=frame_ids,
-            calibrations={c: _calibration_file(s, o, c) for c in s.robot.cameras},
-            **kwargs,
+            s.router, frame_ids=frame_ids, calibrations=calibrations, **kwargs
         )
     except OpenralError as e:  # a bad --camera-info file, ...
         raise CliError(f"--ros: {e}", code=e.code) from None
@@ -515,7 +514,7 @@ def _start_ros(s: _Session, o: _Options) -> None:
             router,
             cam,
             frame_id=frame_ids.get(cam),
-            calibration=_calibration_file(s, o, cam),
+            calibration=calibrations.get(cam),
             **kwargs,
         )
 
