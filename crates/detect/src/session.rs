@@ -674,6 +674,7 @@ fn validate_rtdetr(session: &Session, config: &DetectorConfig) -> Result<Layout>
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
 
