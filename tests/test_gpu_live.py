@@ -316,3 +316,43 @@ def test_a_batch_of_frames_from_three_cameras_gives_each_frame_its_own_detection
     print(f"{device_format}: {rounds} batches of 3, {len(ious)} box pairs, worst IoU "
           f"{min(ious):.4f}, largest confidence difference {max(dconf):.5f}")  # fmt: skip
     assert min(ious) >= 0.99 and max(dconf) <= 1e-3
+
+
+@needs_gpu
+def test_three_cuda_cameras_running_one_skill_share_one_batched_gpu_engine():
+    """A robot of three CUDA cameras (60 fps test patterns) and the router's default: the
+    nanodet skill on each camera builds one GPU engine with ``max_batch`` 3, every camera gets
+    results stamped with its own sensor, the policy legs lose no frame, and the engine is
+    released with the last camera's skill."""
+    from openral.detectors import CallbackSink, GpuZeroCopyDetector
+    from openral.robot import Robot
+    from openral.schemas import ObjectsMetadata
+    from openral.schemas.robot import RobotConfig
+    from openral.skills import SkillRouter
+
+    seen: list[ObjectsMetadata] = []
+    cams = ["head", "left", "right"]
+    cfg = RobotConfig.from_options([f"{c}=test:1280x720@60" for c in cams], memory="cuda")
+    with Robot(cfg) as robot:
+        router = SkillRouter(robot, SkillRegistry.default(), [CallbackSink(seen.append)],
+                             idle_release_s=0)  # fmt: skip
+        with router:
+            assert router.share is not None
+            for c in cams:
+                router.activate("nanodet-coco", camera=c, goal={"max_fps": 60})
+            engine = router.share.engines["nanodet-coco"]
+            assert isinstance(engine.detector, GpuZeroCopyDetector)
+            assert engine.detector.max_batch == 3 and engine.users == 3
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline and (
+                {m.sensor_id for m in seen} != set(cams) or engine.stats()["frames"] < 300
+            ):
+                time.sleep(0.2)
+            stats = engine.stats()
+            print(f"shared GPU engine over 3 cameras: {stats}, {engine.detector.engine_name}")
+            assert {m.sensor_id for m in seen} == set(cams)
+            assert stats["frames"] >= 300 and stats["retried"] == 0
+            router.cancel()
+            assert engine.closed and router.share.engines == {}
+        for c in cams:
+            assert robot.bus(c).policy.stats().gaps == 0, c

@@ -14,6 +14,7 @@ Example:
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from pathlib import Path
 
@@ -28,9 +29,12 @@ from openral.detectors.locateanything import LocateAnythingDetector, SidecarStat
 from openral.detectors.omdet import OmDetTurboDetector, boxes_from_results, omdet_available
 from openral.detectors.onnx import OnnxCpuDetector, find_onnxruntime_library, load_onnxruntime
 from openral.detectors.runner import CallbackSink, DetectorRunner, JsonlSink, RunnerStats, Sink
+from openral.detectors.shared import EngineShare, SharedDetector, SharedEngine
 from openral.errors import DetectorError
 from openral.platform import Platform, detect_platform
 from openral.schemas import AnyManifest, DetectorManifest
+
+log = logging.getLogger(__name__)
 
 __all__ = [
     "DEFAULT_MAX_FPS",
@@ -38,6 +42,7 @@ __all__ = [
     "Detector",
     "DetectorRunner",
     "DetectorTier",
+    "EngineShare",
     "GpuZeroCopyDetector",
     "JsonlSink",
     "LocateAnythingDetector",
@@ -45,6 +50,8 @@ __all__ = [
     "OnnxCpuDetector",
     "Platform",
     "RunnerStats",
+    "SharedDetector",
+    "SharedEngine",
     "SidecarStatus",
     "Sink",
     "boxes_from_results",
@@ -95,13 +102,19 @@ _TIER_DETECTORS: dict[DetectorTier, Callable[..., Detector]] = {
 }
 
 
-def build_manifest_detector(manifest: AnyManifest, *, weights: Path | None = None) -> Detector:
+def build_manifest_detector(
+    manifest: AnyManifest, *, weights: Path | None = None, max_batch: int = 1
+) -> Detector:
     """Builds the detector a manifest describes, on the tier the capability probe picks.
 
     Each tier has its detector class: ``zeroshot_hf``'s tier builds an
     :class:`OmDetTurboDetector` (loads the model now; needs the ``hf`` extra), ``vlm_sidecar``'s a
     :class:`LocateAnythingDetector` (connects, or starts the sidecar, on its first frame; needs
     the ``sidecar`` extra).
+
+    ``max_batch`` (frames of several cameras in one inference) is the GPU tier's: there the
+    torch engine runs batches (:class:`GpuZeroCopyDetector`); where it cannot, the detector runs
+    one frame at a time (logged). The other tiers detect one frame at a time.
 
     Raises:
         DetectorError: the manifest is not a detector, its weights are missing (the message says
@@ -116,6 +129,14 @@ def build_manifest_detector(manifest: AnyManifest, *, weights: Path | None = Non
         require_tensorrt(gpu_tier_unavailable(manifest.resolved_engine))
     tier, why = select_tier(manifest)
     build = _TIER_DETECTORS.get(tier)
+    if build is not None and tier is DetectorTier.GPU_ZERO_COPY and max_batch > 1:
+        try:
+            return build(manifest, weights=weights, max_batch=max_batch)
+        except DetectorError as e:
+            if e.code not in ("engine_unavailable", "extra_missing"):
+                raise
+            log.warning("%s: no batch of %d on the GPU tier (%s): one frame at a time",
+                        manifest.name, max_batch, e)  # fmt: skip
     if build is not None:
         return build(manifest, weights=weights)
     raise DetectorError(

@@ -46,7 +46,7 @@ from collections.abc import Callable, Iterable, Mapping
 from typing import TYPE_CHECKING, Any
 
 from openral.bus import CameraBus
-from openral.detectors import Detector, build_manifest_detector
+from openral.detectors import Detector, EngineShare, build_manifest_detector
 from openral.detectors.runner import FrameSink, Sink
 from openral.errors import OpenralError, SkillError
 from openral.lifecycle import Closes
@@ -81,6 +81,10 @@ class SkillRouter(Closes):
         sinks: Receive every camera's results (each ``ObjectsMetadata`` names its sensor).
         frame_sinks: Receive ``(meta, frame)`` of every camera.
         default: The default camera (a mapping's; a robot's is its robot file's).
+        share_engines: Cameras running the same skill share one engine
+            (:class:`~openral.detectors.EngineShare`: one loaded model; on the GPU tier their
+            frames batched into one inference, up to one frame of each camera). ``False``: each
+            camera's skill builds its own detector.
         **runner_options: The runners' other options (``allow_noncommercial``,
             ``detector_factory``, ``max_fps``, ``idle_release_s``), the same for every camera.
     """
@@ -97,6 +101,7 @@ class SkillRouter(Closes):
         detector_factory: Callable[[AnyManifest], Detector] = build_manifest_detector,
         max_fps: float | None = None,
         idle_release_s: float = DEFAULT_IDLE_RELEASE_S,
+        share_engines: bool = True,
     ):
         self.registry = registry
         self.allow_noncommercial = allow_noncommercial
@@ -111,9 +116,16 @@ class SkillRouter(Closes):
             raise SkillError(
                 f"default camera {self.default!r} is not a camera here", code="bad_argument"
             )
+        #: The engines the cameras' skills share (``None``: one camera, or not shared).
+        self.share: EngineShare | None = None
+        if share_engines and len(self._cameras) > 1:
+            self.share = EngineShare(
+                None if detector_factory is build_manifest_detector else detector_factory,
+                max_batch=len(self._cameras),
+            )
         self._options: dict[str, Any] = {
             "allow_noncommercial": allow_noncommercial,
-            "detector_factory": detector_factory,
+            "detector_factory": self.share if self.share is not None else detector_factory,
             "max_fps": max_fps,
             "idle_release_s": idle_release_s,
         }
