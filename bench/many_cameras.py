@@ -9,7 +9,10 @@ manifest rate (the engine's 5 Hz). In the same run, on the same buses:
   ONNX Runtime and consumer threads compete evenly with the source, tee and policy threads);
 - detectors with openral's default priorities (branch threads, found through GStreamer's
   stream-status messages, ONNX Runtime's intra-op threads and the consumer threads run at a
-  higher niceness than the camera's own threads).
+  higher niceness than the camera's own threads), the cameras sharing one engine (the
+  router's default: one ONNX Runtime session and its one thread pool for every camera);
+- the same with one engine per camera (``share_engines=False``: a session and a thread pool
+  each), from two cameras on.
 
 The three phases run ``--rounds`` times on the same buses (a shared machine's load drifts):
 each round's ratios are against its own baseline; the verdict takes the median round.
@@ -100,9 +103,21 @@ def _with_detectors(
     return legs
 
 
-def _phases(robot: Robot, router: SkillRouter, results: Results, seconds: float) -> dict[str, Any]:
-    """One round: baseline, detectors at even priority, detectors at openral's priorities."""
+#: The phases with detectors: key → label.
+PHASES = {
+    "detectors_even": "detectors, even priority",
+    "detectors": "detectors, openral priorities",
+    "detectors_own": "detectors, an engine per camera",
+}
+
+
+def _phases(
+    robot: Robot, routers: dict[str, SkillRouter], results: Results, seconds: float
+) -> dict[str, Any]:
+    """One round: baseline, detectors at even priority, detectors at openral's priorities
+    (sharing one engine), and, given an ``own`` router, with an engine per camera."""
     default_nice = _native.background_nice()
+    router = routers["shared"]
     out: dict[str, Any] = {"without": _window(robot, seconds)}
     try:
         _native.background_nice(0)
@@ -110,8 +125,10 @@ def _phases(robot: Robot, router: SkillRouter, results: Results, seconds: float)
     finally:
         _native.background_nice(default_nice)
     out["detectors"] = _with_detectors(robot, router, results, seconds)
+    if "own" in routers:
+        out["detectors_own"] = _with_detectors(robot, routers["own"], results, seconds)
     base = out["without"]
-    for key in ("detectors_even", "detectors"):
+    for key in (k for k in PHASES if k in out):
         legs = out[key]
         # The worst stream's own ratio (each stream against itself without detectors).
         ratios = [ratio(s["p99_ms"], base[cam]["p99_ms"]) for cam, s in legs.items()]
@@ -125,11 +142,16 @@ def run_n(n: int, seconds: float, rounds: int, registry: SkillRegistry) -> dict[
     round's ratios are against its own baseline, and the median round is the verdict's)."""
     cfg = RobotConfig.from_options([f"cam{i}={SOURCE}" for i in range(n)])
     results = Results()
-    with Robot(cfg) as robot, SkillRouter(robot, registry, [results]) as router:
+    with (
+        Robot(cfg) as robot,
+        SkillRouter(robot, registry, [results]) as shared,
+        SkillRouter(robot, registry, [results], share_engines=False) as own,
+    ):
         time.sleep(1.5)
-        got = [_phases(robot, router, results, seconds) for _ in range(rounds)]
+        routers = {"shared": shared, "own": own} if n > 1 else {"shared": shared}
+        got = [_phases(robot, routers, results, seconds) for _ in range(rounds)]
     out: dict[str, Any] = {"cameras": n, "background_nice": _native.background_nice()}
-    for key in ("detectors_even", "detectors"):
+    for key in (k for k in PHASES if k in got[0]):
         ratios = [r[f"{key}_ratio"] for r in got]
         out[f"{key}_ratios"] = ratios
         out[f"{key}_ratio"] = None if None in ratios else statistics.median(ratios)
@@ -140,10 +162,9 @@ def run_n(n: int, seconds: float, rounds: int, registry: SkillRegistry) -> dict[
 
 def _rows(res: dict[str, Any]) -> list[list[Any]]:
     rows = []
-    labels = {"without": "no detectors", "detectors_even": "detectors, even priority",
-              "detectors": "detectors, openral priorities"}  # fmt: skip
+    labels = {"without": "no detectors", **PHASES}
     for i, rnd in enumerate(res["rounds"]):
-        for key, label in labels.items():
+        for key, label in ((k, v) for k, v in labels.items() if k in rnd):
             for cam, s in rnd[key].items():
                 lat = s.get("capture_to_result_ms", {})
                 rows.append(
@@ -182,7 +203,9 @@ def main() -> int:
     summary_rows = []
     for res in data["runs"]:
         n = res["cameras"]
-        for key, label in (("detectors_even", "even priority"), ("detectors", "openral")):
+        for key, label in PHASES.items():
+            if f"{key}_ratios" not in res:
+                continue
             each = ", ".join(shown(r, ".3f") for r in res[f"{key}_ratios"])
             summary_rows.append(
                 [

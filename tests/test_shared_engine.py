@@ -214,7 +214,9 @@ def test_a_robots_cameras_running_one_skill_share_one_engine(three):
         assert len(built) == 1, "one engine for the three cameras"
         engine = router.share.engines[SKILL]
         assert engine.users == 3
-        assert all(s.loaded[0].tier == "CPU_ONNX" for s in router.statuses().values())
+        assert {(s.loaded[0].tier, s.loaded[0].cameras) for s in router.statuses().values()} == {
+            ("CPU_ONNX", 3)
+        }
         router.cancel(camera="left")
         assert engine.users == 2  # released at once (idle_release_s=0); the others run on
         n = len(seen)

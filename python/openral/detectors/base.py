@@ -296,6 +296,12 @@ class Detector(abc.ABC):
             **options,
         )
 
+    @property
+    def users(self) -> int:
+        """How many cameras' skills use this detector's engine (1: it is its own; a
+        :class:`~openral.detectors.SharedDetector` counts its engine's handles)."""
+        return 1
+
     def close(self) -> None:  # noqa: B027 (optional hook)
         """Releases what the detector holds (models, sessions, processes)."""
 

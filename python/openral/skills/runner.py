@@ -387,6 +387,7 @@ class SkillRunner(Closes):
                     tier=d.tier.value,
                     active=r is not None and n == self._skill,
                     release_at_ns=self._idle[n].release_at_ns if n in self._idle else None,
+                    cameras=d.users,
                 )
                 for n, d in sorted(self._detectors.items())
             )

@@ -28,12 +28,14 @@ class LoadedDetector:
         tier: Where it runs (``CPU_ONNX``, ...).
         active: Whether the active skill uses it.
         release_at_ns: When it will be released if still unused (Unix ns); ``None`` while active.
+        cameras: How many cameras' skills share its engine now (1: its own).
     """
 
     skill: str
     tier: str
     active: bool
     release_at_ns: int | None = None
+    cameras: int = 1
 
 
 @dataclass(frozen=True)
