@@ -74,9 +74,21 @@ def test_the_torch_engine_and_the_batched_nanodet_decoder_equal_their_one_image_
     man = SkillRegistry.default().get("nanodet-coco")
     pre = man.preprocessing.native(tuple(man.detector.input_size))
     x, sizes = _nanodet_inputs()
-    one = T.TorchOnnxGraph(NANODET, "cpu")
+    weights: dict[str, object] = {}
+    one = T.TorchOnnxGraph(NANODET, "cpu", weights=weights)
     # A batch of 4 slots holding 3 images: the last slot is padding, as the GPU tier pads.
-    four = T.TorchOnnxGraph(NANODET, "cpu", input_shapes={one.input_names[0]: (4, 3, 416, 416)})
+    four = T.TorchOnnxGraph(
+        NANODET, "cpu", input_shapes={one.input_names[0]: (4, 3, 416, 416)}, weights=weights
+    )
+    # One copy of each weight for both sizes: the second graph reads the first's tensors.
+    import onnx
+
+    inits = {i.name for i in onnx.load(str(NANODET)).graph.initializer}
+    shared = [k for k, v in four._consts.items() if weights.get(k) is v]
+    assert set(shared) == {k for k in four._consts if k in inits} and len(shared) >= 30
+    assert all(one._consts[k] is four._consts[k] for k in shared)
+    alone = T.TorchOnnxGraph(NANODET, "cpu")
+    assert not any(alone._consts[k] is one._consts[k] for k in shared)
     padded = torch.from_numpy(np.concatenate([x, x[:1]]))
     outs = list(four(padded))
     transforms = [pre.transform_for(w, h) for w, h in sizes]

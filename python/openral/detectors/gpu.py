@@ -427,14 +427,17 @@ class GpuZeroCopyDetector(Detector):
         w, h = (int(v) for v in self.input_size)
         shapes = {"images": (1, 3, h, w), "orig_target_sizes": (1, 2)} if self.rtdetr else None
         dev = f"cuda:{self.device}"
+        weights: dict[str, Any] = {}  # one device copy of the weights for every batch size
         with torch.cuda.stream(self.stream):
-            self._graph = TorchOnnxGraph(self.weights, dev, input_shapes=shapes, fp16=self.fp16)
+            self._graph = TorchOnnxGraph(
+                self.weights, dev, input_shapes=shapes, fp16=self.fp16, weights=weights
+            )
             self._graphs[1] = self._graph
             for b in batch_sizes(self.max_batch)[1:]:
                 per = {n: (b, *s[1:]) for n, s in self._graph.input_shapes.items()}
                 try:
                     self._graphs[b] = TorchOnnxGraph(
-                        self.weights, dev, input_shapes=per, fp16=self.fp16
+                        self.weights, dev, input_shapes=per, fp16=self.fp16, weights=weights
                     )
                 except DetectorError as e:
                     raise DetectorError(

@@ -105,6 +105,10 @@ class TorchOnnxGraph:
         fp16: Run the operators torch's autocast runs in half precision (convolutions, matrix
             products) in fp16, the rest in fp32; outputs may then be fp16. CUDA devices only.
             Otherwise every operator runs in full fp32 (no TF32).
+        weights: The device copies of the model's weights (initializers) to reuse, filled by
+            the first graph given it: graphs of one model at several input shapes (batch sizes)
+            given the same dict hold one copy of each weight on the device. The graphs only
+            read them.
 
     Raises:
         DetectorError: ``model_invalid`` when the file doesn't parse; ``unsupported_op``,
@@ -122,6 +126,7 @@ class TorchOnnxGraph:
         constants: Mapping[str, Any] | None = None,
         capture: Capture = "auto",
         fp16: bool = False,
+        weights: dict[str, Any] | None = None,
     ):
         why = torch_onnx_available()
         if why is not None:
@@ -145,7 +150,7 @@ class TorchOnnxGraph:
         }
         consts.update({k: torch.as_tensor(v) for k, v in (constants or {}).items()})
         self._read_io(g, consts, dict(input_shapes or {}))
-        self._specialise(g, ops, consts)
+        self._specialise(g, ops, consts, {} if weights is None else weights)
         self.nodes = len(g.node)
         self.folded = len(g.node) - len(self._plan)
         self.capture: str = "none"
@@ -239,9 +244,12 @@ class TorchOnnxGraph:
                 code="bad_argument",
             )
 
-    def _specialise(self, g: Any, ops: dict[str, _Op], consts: dict[str, Any]) -> None:
+    def _specialise(
+        self, g: Any, ops: dict[str, _Op], consts: dict[str, Any], weights: dict[str, Any]
+    ) -> None:
         """Evaluates every node that does not depend on the pixels (on ``meta`` tensors for the
-        pixels' shapes), and keeps the rest as the per-frame plan with its host operands."""
+        pixels' shapes), and keeps the rest as the per-frame plan with its host operands; the
+        weights it reads go to the device once for every graph given ``weights``."""
         import torch
 
         static: dict[str, Any] = dict(consts)
@@ -304,7 +312,16 @@ class TorchOnnxGraph:
         # are static are returned as they are.
         need = {x for s in plan for k, x in enumerate(s.ins) if x and k not in s.host}
         need |= {o for o in self.output_names if o in static}
-        self._consts = {k: static[k].to(self.device) for k in need if k in static}
+
+        def on_device(k: str) -> Any:
+            if static[k] is not consts.get(k):  # computed at load for these shapes
+                return static[k].to(self.device)
+            w = weights.get(k)
+            if w is None or w.shape != static[k].shape or w.dtype != static[k].dtype:
+                w = weights[k] = static[k].to(self.device)
+            return w
+
+        self._consts = {k: on_device(k) for k in need if k in static}
         self._plan = plan
         self._out_shapes = {o: tuple(meta[o].shape) for o in self.output_names if o in meta}
 
