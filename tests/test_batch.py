@@ -21,6 +21,8 @@ import numpy as np
 import pytest
 
 from helpers import REPO, onnx_model
+from openral.errors import DetectorError
+from openral.schemas import ObjectsMetadata
 from openral.skills import SkillRegistry
 from photos import PHOTO_FILES, photo
 
@@ -202,14 +204,24 @@ def test_the_shipped_nanodet_is_what_the_tool_makes() -> None:
     assert Path(NANODET).stat().st_size > 7_000_000
 
 
-def test_the_cpu_tier_detects_a_batch_frame_by_frame_in_order() -> None:
-    """The CPU tier takes the same call: ``detect_batch`` on frames of three cameras gives each
-    the detections ``detect`` gives it, stamped with its own camera and capture time."""
+def _same(a: ObjectsMetadata, b: ObjectsMetadata) -> None:
+    """The same detections to within a batched inference's float noise."""
+    assert [d.label for d in a.detections] == [d.label for d in b.detections]
+    for x, y in zip(a.detections, b.detections, strict=True):
+        assert abs(x.confidence - y.confidence) <= 1e-4
+        np.testing.assert_allclose(x.bbox.xyxy, y.bbox.xyxy, atol=0.05)
+
+
+@pytest.mark.parametrize("max_batch", [1, 2, 4])
+def test_the_cpu_tier_detects_a_batch_of_cameras_frames_in_order(max_batch: int) -> None:
+    """The CPU tier takes the same call: ``detect_batch`` on frames of three cameras (two
+    sizes) gives each the detections ``detect`` gives it, stamped with its own camera and
+    capture time; with ``max_batch`` above 1 up to that many run in one ONNX Runtime call."""
     from openral.bus import Frame
     from openral.detectors import OnnxCpuDetector
 
-    det = OnnxCpuDetector(SkillRegistry.default().get("nanodet-coco"))
-    assert det.max_batch == 1
+    det = OnnxCpuDetector(SkillRegistry.default().get("nanodet-coco"), max_batch=max_batch)
+    assert det.max_batch == max_batch and det.native.takes_batch
     frames = [
         Frame(photo(n), sensor_id=f"cam{i}", capture_ns=1000 + i) for i, n in enumerate(NAMES)
     ]
@@ -217,8 +229,31 @@ def test_the_cpu_tier_detects_a_batch_frame_by_frame_in_order() -> None:
     assert [m.sensor_id for m in batch] == ["cam0", "cam1", "cam2"]
     assert [m.stamp_ns for m in batch] == [1000, 1001, 1002]
     for f, m in zip(frames, batch, strict=True):
-        assert m.detections == det.detect(f).detections
+        _same(m, det.detect(f))
     assert any(m.detections for m in batch)
+    with pytest.raises(DetectorError) as e:  # one frame it cannot use: said for the batch
+        det.detect_batch([frames[0], Frame(photo(NAMES[0]), source_size=(1280, 720))])
+    assert e.value.code == "bad_argument"
+
+
+def test_a_cpu_batch_is_refused_out_of_range_or_for_a_fixed_batch_model(tmp_path: Path) -> None:
+    from openral.detectors import OnnxCpuDetector
+
+    manifest = SkillRegistry.default().get("nanodet-coco")
+    for n in (0, 65):
+        with pytest.raises(DetectorError, match="not within 1..64") as e:
+            OnnxCpuDetector(manifest, max_batch=n)
+        assert e.value.code == "bad_argument"
+    onnx = pytest.importorskip("onnx")
+    model = onnx.load(str(NANODET))
+    for v in [*model.graph.input, *model.graph.output]:
+        v.type.tensor_type.shape.dim[0].dim_value = 1  # one fixed batch, as first exported
+    fixed = tmp_path / "fixed.onnx"
+    onnx.save(model, str(fixed))
+    assert not OnnxCpuDetector(manifest, fixed).native.takes_batch
+    with pytest.raises(DetectorError, match="fixed batch") as e:
+        OnnxCpuDetector(manifest, fixed, max_batch=2)
+    assert e.value.code == "model_mismatch"
 
 
 @pytest.mark.parametrize(

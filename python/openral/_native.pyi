@@ -141,6 +141,7 @@ class BranchSpec:
     def __getnewargs__(self) -> tuple[Any, ...]: ...
 
 DEFAULT_JPEG_QUALITY: int
+MAX_BATCH: int
 
 @final
 class Source:
@@ -519,6 +520,11 @@ class OnnxDetector:
     def detect(
         self, frame: npt.NDArray[np.uint8], input_format: str
     ) -> tuple[list[_Detection], dict[str, int]]: ...
+    @property
+    def takes_batch(self) -> bool: ...
+    def detect_batch(
+        self, frames: list[tuple[npt.NDArray[np.uint8], str]]
+    ) -> list[tuple[list[_Detection], dict[str, int]]]: ...
     def run_raw(self, input: npt.NDArray[np.float32]) -> list[tuple[str, npt.NDArray[Any]]]: ...
     def describe(self) -> str: ...
     @property

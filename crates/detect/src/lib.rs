@@ -100,4 +100,6 @@ pub use preprocess::{
     Resize, Transform, MAX_INPUT_SIDE,
 };
 pub use runtime::RuntimeInfo;
-pub use session::{DetectOutput, DetectorConfig, OnnxDetector, RawOutput, TensorData, Timings};
+pub use session::{
+    DetectOutput, DetectorConfig, OnnxDetector, RawOutput, TensorData, Timings, MAX_BATCH,
+};

@@ -17,7 +17,7 @@ use ort::value::{Outlet, TensorElementType, TensorRef, ValueType};
 
 use crate::decode::{
     decode_nanodet, decode_rtdetr, match_nanodet_outputs, nanodet_expected, Detection,
-    NanoDetLevels, NanoDetParams,
+    NanoDetParams,
 };
 use crate::engine::Engine;
 use crate::error::{Error, Result};
@@ -232,9 +232,12 @@ pub struct OnnxDetector {
     config: DetectorConfig,
     layout: Layout,
     pre: Preprocessor,
-    // The input tensor's storage, written in place every frame.
+    // The input tensor's storage, written in place every frame (a batch's: every frame's).
     input: Vec<f32>,
 }
+
+/// The most frames [`OnnxDetector::detect_batch`] takes in one inference.
+pub const MAX_BATCH: usize = 64;
 
 fn describe_outlets(outlets: &[Outlet]) -> String {
     outlets
@@ -391,51 +394,116 @@ impl OnnxDetector {
     /// [`Error::BadFrame`]; [`Error::Inference`] when ONNX Runtime fails;
     /// [`Error::ModelMismatch`] when the outputs produced do not have the expected shapes.
     pub fn detect(&mut self, image: &ImageView<'_>) -> Result<DetectOutput> {
+        let mut one = self.detect_batch(std::slice::from_ref(image))?;
+        Ok(one.swap_remove(0))
+    }
+
+    /// Whether the model takes a batch of frames (its image input's first dimension is
+    /// dynamic), so that [`detect_batch`](Self::detect_batch) runs them in one inference.
+    pub fn takes_batch(&self) -> bool {
+        let image = self.input_name();
+        self.session
+            .inputs()
+            .iter()
+            .find(|o| o.name() == image)
+            .and_then(tensor_of)
+            .is_some_and(|(_, shape)| shape.first().is_some_and(|&n| n < 0))
+    }
+
+    /// Detects objects in several frames (of one camera or several; any sizes and formats)
+    /// with one inference, results in their order. Each result's timings are the batch's.
+    ///
+    /// # Errors
+    /// [`Error::BadConfig`] for no frames, more than [`MAX_BATCH`], or several frames and a
+    /// model of one fixed batch ([`takes_batch`](Self::takes_batch)); otherwise as
+    /// [`detect`](Self::detect), for the first frame it cannot use.
+    pub fn detect_batch(&mut self, images: &[ImageView<'_>]) -> Result<Vec<DetectOutput>> {
+        let n = images.len();
+        if n == 0 || n > MAX_BATCH || (n > 1 && !self.takes_batch()) {
+            return Err(Error::BadConfig {
+                reason: format!(
+                    "a batch of {n} frames: a batch holds 1..={MAX_BATCH}, and more than one \
+                     needs a model with a dynamic batch dimension (tools/models/dynamic_batch.py)"
+                ),
+            });
+        }
         let t0 = Instant::now();
-        let transform = self.pre.run(image, &mut self.input)?;
+        let len = self.config.preprocess.tensor_len();
+        self.input.resize(n * len, 0.0);
+        let mut transforms = Vec::with_capacity(n);
+        for (image, slot) in images.iter().zip(self.input.chunks_exact_mut(len)) {
+            transforms.push(self.pre.run(image, slot)?);
+        }
         let t1 = Instant::now();
-        let frame = (image.width, image.height);
         let (w, h) = (self.config.preprocess.width, self.config.preprocess.height);
         let (detections, t2) = match &self.layout {
             Layout::NanoDet { params, .. } => {
-                let outputs = run_session(&mut self.session, &self.input, w, h, None)?;
+                let outputs = run_session(&mut self.session, &self.input, n, w, h, None)?;
                 let t2 = Instant::now();
-                let (scores, boxes) = nanodet_outputs(&outputs, params)?;
-                (
-                    decode_nanodet(&scores, &boxes, params, &transform, frame)?,
-                    t2,
-                )
+                let tensors = float_outputs(&outputs, params)?;
+                let mut all = Vec::with_capacity(n);
+                for (i, (image, transform)) in images.iter().zip(&transforms).enumerate() {
+                    let one = image_of(&tensors, i, n);
+                    let refs: Vec<(&[i64], &[f32])> = one
+                        .iter()
+                        .map(|(shape, data)| (&shape[..], *data))
+                        .collect();
+                    let (scores, boxes) = match_nanodet_outputs(&refs, params)?;
+                    let frame = (image.width, image.height);
+                    all.push(decode_nanodet(&scores, &boxes, params, transform, frame)?);
+                }
+                (all, t2)
             }
             Layout::RtDetr => {
                 // Stretch: ask for boxes in frame pixels directly, as the deploy format intends.
                 // Letterbox: boxes in model-input pixels, mapped back through the transform.
-                let (sizes, to_frame) = match self.config.preprocess.resize {
-                    Resize::Stretch => ([image.width, image.height], Transform::identity()),
-                    Resize::Letterbox => ([w, h], transform),
-                };
-                let outputs = run_session(&mut self.session, &self.input, w, h, Some(sizes))?;
+                let letterbox = self.config.preprocess.resize == Resize::Letterbox;
+                let sizes: Vec<[usize; 2]> = images
+                    .iter()
+                    .map(|i| {
+                        if letterbox {
+                            [w, h]
+                        } else {
+                            [i.width, i.height]
+                        }
+                    })
+                    .collect();
+                let outputs = run_session(&mut self.session, &self.input, n, w, h, Some(&sizes))?;
                 let t2 = Instant::now();
                 let (labels, boxes, scores) = rtdetr_outputs(&outputs)?;
-                let dets = decode_rtdetr(
-                    labels,
-                    boxes,
-                    scores,
-                    self.config.score_threshold,
-                    &to_frame,
-                    frame,
-                )?;
-                (dets, t2)
+                let (queries, mut all) = (labels.len() / n, Vec::with_capacity(n));
+                for (i, (image, transform)) in images.iter().zip(&transforms).enumerate() {
+                    let to_frame = if letterbox {
+                        *transform
+                    } else {
+                        Transform::identity()
+                    };
+                    let q = i * queries..(i + 1) * queries;
+                    all.push(decode_rtdetr(
+                        labels.get(q.clone()).unwrap_or_default(),
+                        boxes.get(q.start * 4..q.end * 4).unwrap_or_default(),
+                        scores.get(q).unwrap_or_default(),
+                        self.config.score_threshold,
+                        &to_frame,
+                        (image.width, image.height),
+                    )?);
+                }
+                (all, t2)
             }
         };
         let t3 = Instant::now();
-        Ok(DetectOutput {
-            detections,
-            timings: Timings {
-                preprocess_us: micros(t1 - t0),
-                infer_us: micros(t2 - t1),
-                decode_us: micros(t3 - t2),
-            },
-        })
+        let timings = Timings {
+            preprocess_us: micros(t1 - t0),
+            infer_us: micros(t2 - t1),
+            decode_us: micros(t3 - t2),
+        };
+        Ok(detections
+            .into_iter()
+            .map(|detections| DetectOutput {
+                detections,
+                timings,
+            })
+            .collect())
     }
 
     /// Runs the model on an already preprocessed `[1, 3, H, W]` input and returns every output
@@ -457,9 +525,16 @@ impl OnnxDetector {
         }
         let sizes = match self.layout {
             Layout::NanoDet { .. } => None,
-            Layout::RtDetr => Some([w, h]),
+            Layout::RtDetr => Some([[w, h]]),
         };
-        let outputs = run_session(&mut self.session, input, w, h, sizes)?;
+        let outputs = run_session(
+            &mut self.session,
+            input,
+            1,
+            w,
+            h,
+            sizes.as_ref().map(|s| &s[..]),
+        )?;
         let mut raw = Vec::with_capacity(outputs.len());
         for (name, value) in &outputs {
             let data = if let Ok((shape, data)) = value.try_extract_tensor::<f32>() {
@@ -494,29 +569,31 @@ fn micros(d: std::time::Duration) -> u64 {
     u64::try_from(d.as_micros()).unwrap_or(u64::MAX)
 }
 
-/// Runs the session on `input` viewed as `[1, 3, h, w]` (no copy), plus
-/// `orig_target_sizes = [[w, h]]` for RT-DETR.
+/// Runs the session on `input` viewed as `[n, 3, h, w]` (no copy), plus
+/// `orig_target_sizes = [[w, h], ...]` (one pair a frame) for RT-DETR.
 fn run_session<'s>(
     session: &'s mut Session,
     input: &[f32],
+    n: usize,
     w: usize,
     h: usize,
-    sizes: Option<[usize; 2]>,
+    sizes: Option<&[[usize; 2]]>,
 ) -> Result<SessionOutputs<'s>> {
     let inference = |e: ort::Error| Error::Inference(e.to_string());
     let run = catch_unwind(AssertUnwindSafe(move || -> Result<SessionOutputs<'s>> {
         // Moving the borrow in makes this closure FnOnce, so the outputs may borrow it for 's.
         let session = session;
-        let image = TensorRef::from_array_view(([1usize, 3, h, w], input)).map_err(inference)?;
+        let image = TensorRef::from_array_view(([n, 3, h, w], input)).map_err(inference)?;
         match sizes {
             None => session.run(ort::inputs![image]).map_err(inference),
-            Some([sw, sh]) => {
-                let wh = [
-                    i64::try_from(sw).unwrap_or(i64::MAX),
-                    i64::try_from(sh).unwrap_or(i64::MAX),
-                ];
+            Some(sizes) => {
+                let wh: Vec<i64> = sizes
+                    .iter()
+                    .flatten()
+                    .map(|&v| i64::try_from(v).unwrap_or(i64::MAX))
+                    .collect();
                 let sizes =
-                    TensorRef::from_array_view(([1usize, 2], &wh[..])).map_err(inference)?;
+                    TensorRef::from_array_view(([n, 2usize], &wh[..])).map_err(inference)?;
                 session
                     .run(ort::inputs![RTDETR_IMAGES => image, RTDETR_SIZES => sizes])
                     .map_err(inference)
@@ -526,18 +603,38 @@ fn run_session<'s>(
     run.unwrap_or_else(|_| Err(Error::Inference("ONNX Runtime panicked".into())))
 }
 
-/// Collects the produced float32 outputs and sorts them into strides by shape.
-fn nanodet_outputs<'o>(
+/// Image `i` of `n`'s part of batched outputs: each tensor's `i`-th slice along the first
+/// dimension, its shape with that dimension 1 (how the decoders take one image).
+fn image_of<'o>(
+    tensors: &[(Vec<i64>, &'o [f32])],
+    i: usize,
+    n: usize,
+) -> Vec<(Vec<i64>, &'o [f32])> {
+    tensors
+        .iter()
+        .map(|(shape, data)| {
+            let per = data.len() / n.max(1);
+            let mut one = shape.clone();
+            if let Some(first) = one.first_mut() {
+                *first = 1;
+            }
+            (one, data.get(i * per..(i + 1) * per).unwrap_or_default())
+        })
+        .collect()
+}
+
+/// The produced float32 outputs with their shapes.
+fn float_outputs<'o>(
     outputs: &'o SessionOutputs<'_>,
     params: &NanoDetParams,
-) -> Result<NanoDetLevels<'o>> {
+) -> Result<Vec<(Vec<i64>, &'o [f32])>> {
     let mut tensors = Vec::with_capacity(outputs.len());
     for name in outputs.keys() {
         let Some(value) = outputs.get(name) else {
             continue;
         };
         match value.try_extract_tensor::<f32>() {
-            Ok((shape, data)) => tensors.push((&shape[..], data)),
+            Ok((shape, data)) => tensors.push((shape.to_vec(), data)),
             Err(_) => {
                 return Err(Error::ModelMismatch {
                     expected: nanodet_expected(params),
@@ -546,7 +643,7 @@ fn nanodet_outputs<'o>(
             }
         }
     }
-    match_nanodet_outputs(&tensors, params)
+    Ok(tensors)
 }
 
 fn rtdetr_outputs<'o>(

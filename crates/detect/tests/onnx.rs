@@ -363,3 +363,61 @@ fn score_threshold_changes_from_the_next_frame() {
         assert_eq!(det.config().score_threshold, 0.99);
     }
 }
+
+/// Every detection of `a` equals `b`'s to within float noise of a batched run.
+fn assert_same(what: &str, a: &[detect::Detection], b: &[detect::Detection]) {
+    assert_eq!(a.len(), b.len(), "{what}: {a:?}\nvs {b:?}");
+    for (x, y) in a.iter().zip(b) {
+        assert_eq!(x.class_id, y.class_id, "{what}");
+        assert!((x.score - y.score).abs() <= 1e-4, "{what}: {x:?} vs {y:?}");
+        let iou = iou([x.x1, x.y1, x.x2, x.y2], [y.x1, y.y1, y.x2, y.y2]);
+        assert!(iou >= 0.999, "{what}: {x:?} vs {y:?}");
+    }
+}
+
+#[test]
+fn a_batch_of_frames_of_several_sizes_gives_each_its_own_detections() {
+    if common::runtime("a_batch_of_frames_of_several_sizes_gives_each_its_own_detections").is_none()
+    {
+        return;
+    }
+    let photos: Vec<_> = ["grace_hopper", "astronaut", "coffee"]
+        .iter()
+        .map(|p| common::photo(p))
+        .collect();
+    let views: Vec<ImageView<'_>> = photos
+        .iter()
+        .map(|(rgb, w, h)| ImageView::packed(rgb, *w, *h, PixelFormat::Rgb).unwrap())
+        .collect();
+    let (rtdetr, e) = rtdetr_fixture();
+    for resize in [Resize::Stretch, Resize::Letterbox] {
+        let mut rt = rtdetr_config(&e);
+        rt.preprocess.resize = resize;
+        let detectors = [
+            ("nanodet", nanodet(resize)),
+            ("rtdetr", OnnxDetector::load(&rtdetr, rt).unwrap()),
+        ];
+        for (name, mut det) in detectors {
+            assert!(det.takes_batch(), "{name}");
+            let batch = det.detect_batch(&views).unwrap();
+            assert_eq!(batch.len(), views.len());
+            let mut found = 0;
+            for (k, (view, got)) in views.iter().zip(&batch).enumerate() {
+                let alone = det.detect(view).unwrap();
+                assert_same(
+                    &format!("{name} {resize:?} frame {k}"),
+                    &got.detections,
+                    &alone.detections,
+                );
+                found += alone.detections.len();
+            }
+            assert!(found > 0, "{name} {resize:?}: nothing to compare");
+        }
+    }
+    let mut det = nanodet(Resize::Stretch);
+    for n in [0, detect::MAX_BATCH + 1] {
+        let many = vec![views[0]; n];
+        let err = det.detect_batch(&many).unwrap_err();
+        assert!(matches!(err, Error::BadConfig { .. }), "{n}: {err}");
+    }
+}

@@ -352,6 +352,15 @@ fn onnx_engines() -> Vec<(&'static str, &'static str)> {
         .collect()
 }
 
+/// `{"preprocess_us", "infer_us", "decode_us"}` of a detection.
+fn timings_dict<'py>(py: Python<'py>, t: &det::Timings) -> PyResult<Bound<'py, PyDict>> {
+    let timings = PyDict::new(py);
+    timings.set_item("preprocess_us", t.preprocess_us)?;
+    timings.set_item("infer_us", t.infer_us)?;
+    timings.set_item("decode_us", t.decode_us)?;
+    Ok(timings)
+}
+
 /// An ONNX detector (NanoDet or RT-DETR deploy format) on ONNX Runtime's CPU provider.
 #[pyclass(frozen, name = "OnnxDetector", module = "openral._native")]
 pub struct OnnxDetector {
@@ -434,11 +443,46 @@ impl OnnxDetector {
             let arr = frame_array(frame)?;
             let view = image_view(&arr, input_format)?;
             let out = py.detach(|| self.with(|d| d.detect(&view)))?;
-            let timings = PyDict::new(py);
-            timings.set_item("preprocess_us", out.timings.preprocess_us)?;
-            timings.set_item("infer_us", out.timings.infer_us)?;
-            timings.set_item("decode_us", out.timings.decode_us)?;
-            Ok((py_detections(&out.detections), timings))
+            Ok((
+                py_detections(&out.detections),
+                timings_dict(py, &out.timings)?,
+            ))
+        })
+    }
+
+    /// Whether the model takes a batch of frames (a dynamic first dimension).
+    #[getter]
+    fn takes_batch(&self) -> PyResult<bool> {
+        self.with(|d| Ok(d.takes_batch()))
+    }
+
+    /// Detects objects in several `(frame, input_format)` pairs with one inference (GIL
+    /// released); one `(detections, timings)` a frame, in their order (the timings are the
+    /// batch's).
+    fn detect_batch<'py>(
+        &self,
+        py: Python<'py>,
+        frames: Vec<(Bound<'py, PyAny>, String)>,
+    ) -> PyResult<Vec<(Vec<PyDetection>, Bound<'py, PyDict>)>> {
+        crate::errors::guard(|| {
+            let arrays = frames
+                .iter()
+                .map(|(f, _)| frame_array(f))
+                .collect::<PyResult<Vec<_>>>()?;
+            let views = arrays
+                .iter()
+                .zip(&frames)
+                .map(|(a, (_, fmt))| image_view(a, fmt))
+                .collect::<PyResult<Vec<_>>>()?;
+            let outs = py.detach(|| self.with(|d| d.detect_batch(&views)))?;
+            outs.iter()
+                .map(|out| {
+                    Ok((
+                        py_detections(&out.detections),
+                        timings_dict(py, &out.timings)?,
+                    ))
+                })
+                .collect()
         })
     }
 

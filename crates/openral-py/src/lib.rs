@@ -38,6 +38,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<spec::Source>()?;
     m.add_class::<spec::BusOptions>()?;
     m.add("DEFAULT_JPEG_QUALITY", spec::DEFAULT_JPEG_QUALITY)?;
+    m.add("MAX_BATCH", ::detect::MAX_BATCH)?;
     m.add_class::<frame::Frame>()?;
     m.add_class::<bus::LegStats>()?;
     m.add_class::<bus::BranchStats>()?;

@@ -29,7 +29,7 @@ from openral.detectors.locateanything import LocateAnythingDetector, SidecarStat
 from openral.detectors.omdet import OmDetTurboDetector, boxes_from_results, omdet_available
 from openral.detectors.onnx import OnnxCpuDetector, find_onnxruntime_library, load_onnxruntime
 from openral.detectors.runner import CallbackSink, DetectorRunner, JsonlSink, RunnerStats, Sink
-from openral.detectors.shared import EngineShare, SharedDetector, SharedEngine
+from openral.detectors.shared import SHARED_TIERS, EngineShare, SharedDetector, SharedEngine
 from openral.errors import DetectorError
 from openral.platform import Platform, detect_platform
 from openral.schemas import AnyManifest, DetectorManifest
@@ -112,9 +112,10 @@ def build_manifest_detector(
     :class:`LocateAnythingDetector` (connects, or starts the sidecar, on its first frame; needs
     the ``sidecar`` extra).
 
-    ``max_batch`` (frames of several cameras in one inference) is the GPU tier's: there the
-    torch engine runs batches (:class:`GpuZeroCopyDetector`); where it cannot, the detector runs
-    one frame at a time (logged). The other tiers detect one frame at a time.
+    ``max_batch`` (frames of several cameras in one inference) is the GPU and the CPU tier's
+    (the GPU tier's torch engine; ONNX Runtime on the CPU, for a model that takes a batch);
+    where the engine cannot, the detector runs one frame at a time (logged). The other tiers
+    detect one frame at a time.
 
     Raises:
         DetectorError: the manifest is not a detector, its weights are missing (the message says
@@ -129,14 +130,14 @@ def build_manifest_detector(
         require_tensorrt(gpu_tier_unavailable(manifest.resolved_engine))
     tier, why = select_tier(manifest)
     build = _TIER_DETECTORS.get(tier)
-    if build is not None and tier is DetectorTier.GPU_ZERO_COPY and max_batch > 1:
+    if build is not None and tier in SHARED_TIERS and max_batch > 1:
         try:
             return build(manifest, weights=weights, max_batch=max_batch)
         except DetectorError as e:
-            if e.code not in ("engine_unavailable", "extra_missing"):
+            if e.code not in ("engine_unavailable", "extra_missing", "model_mismatch"):
                 raise
-            log.warning("%s: no batch of %d on the GPU tier (%s): one frame at a time",
-                        manifest.name, max_batch, e)  # fmt: skip
+            log.warning("%s: no batch of %d on tier %s (%s): one frame at a time",
+                        manifest.name, max_batch, tier.value, e)  # fmt: skip
     if build is not None:
         return build(manifest, weights=weights)
     raise DetectorError(

@@ -128,8 +128,9 @@ def _torch_cuda_missing() -> str | None:
 #: How many times the GPU tier records ONNX Runtime's CUDA graph before running without it.
 ORT_GRAPH_TRIES = 3
 
-#: The largest ``max_batch`` of the GPU tier (one recorded CUDA graph per power of two below).
-MAX_BATCH = 64
+#: The largest ``max_batch`` of every tier (the Rust core's; the GPU tier records one CUDA graph
+#: per power of two below it).
+MAX_BATCH: int = _native.MAX_BATCH
 
 
 def batch_sizes(max_batch: int) -> list[int]:

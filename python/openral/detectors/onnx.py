@@ -9,6 +9,7 @@ from __future__ import annotations
 import glob
 import importlib.util
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -89,6 +90,14 @@ class OnnxCpuDetector(Detector):
         weights: Override of the manifest's model file.
         intra_threads: ONNX Runtime's intra-op threads (default: its own choice, one per core).
             On a small host, ``os.cpu_count() - 1`` leaves a core to the camera bus.
+        max_batch: The most frames :meth:`detect_batch` runs in one inference (frames of
+            several cameras; 1..``MAX_BATCH``). Above 1 the model must take a batch (a dynamic
+            first dimension: the bundled NanoDet-g and the RT-DETR deploy format do).
+
+    Raises:
+        DetectorError: ``weights_missing``, ``runtime_missing``; ``bad_argument`` for a
+            ``max_batch`` out of range; ``model_mismatch`` for a batch and a model of one
+            fixed batch.
     """
 
     tier = DetectorTier.CPU_ONNX
@@ -99,8 +108,15 @@ class OnnxCpuDetector(Detector):
         weights: Path | None = None,
         *,
         intra_threads: int | None = None,
+        max_batch: int = 1,
     ):
         super().__init__(manifest)
+        if not 1 <= int(max_batch) <= _native.MAX_BATCH:
+            raise DetectorError(
+                f"{manifest.name}: max_batch {max_batch} is not within 1..{_native.MAX_BATCH}",
+                code="bad_argument",
+            )
+        self.max_batch = int(max_batch)
         pre = manifest.preprocessing
         if pre is None:
             raise DetectorError(f"{manifest.name}: ONNX engines need a preprocessing block")
@@ -117,6 +133,12 @@ class OnnxCpuDetector(Detector):
             float(nms),
             intra_threads,
         )
+        if self.max_batch > 1 and not self.native.takes_batch:
+            raise DetectorError(
+                f"{self.weights.name}: has one fixed batch, and max_batch is {self.max_batch}; "
+                "export it with a dynamic first dimension (tools/models/dynamic_batch.py)",
+                code="model_mismatch",
+            )
 
     def set_score_threshold(self, value: float) -> None:
         """The confidence a detection needs, from the next frame on (the Rust decoder, where
@@ -134,3 +156,21 @@ class OnnxCpuDetector(Detector):
         self.source_size(frame)  # refuses a scaled frame: boxes are in the frame's pixels
         boxes, _timings = self.native.detect(frame.array, frame.format)
         return self.metadata(boxes, frame)
+
+    def detect_batch(self, frames: Sequence[Frame | CudaFrame]) -> list[ObjectsMetadata]:
+        """:meth:`detect` on several host frames, up to :attr:`max_batch` of them in one
+        inference (the GIL released while it runs)."""
+        host: list[Frame] = []
+        for frame in frames:
+            if not isinstance(frame, Frame):
+                raise DetectorError(
+                    f"{self.model_id}: takes host frames, got {frame!r}", code="bad_frame"
+                )
+            self.source_size(frame)
+            host.append(frame)
+        out: list[ObjectsMetadata] = []
+        for i in range(0, len(host), self.max_batch):
+            part = host[i : i + self.max_batch]
+            runs = self.native.detect_batch([(f.array, f.format) for f in part])
+            out += [self.metadata(boxes, f) for (boxes, _), f in zip(runs, part, strict=True)]
+        return out

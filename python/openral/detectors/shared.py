@@ -51,7 +51,8 @@ __all__ = ["EngineShare", "SharedDetector", "SharedEngine"]
 
 log = logging.getLogger(__name__)
 
-#: The tiers whose engine is shared between cameras: closed vocabularies, no per-camera query.
+#: The tiers whose engine is shared between cameras and takes a batch of their frames: closed
+#: vocabularies, no per-camera query.
 SHARED_TIERS = frozenset({DetectorTier.GPU_ZERO_COPY, DetectorTier.CPU_ONNX})
 
 #: A request's settings: (score threshold, classes). Frames of one batch share them.
