@@ -310,7 +310,7 @@ def test_a_batch_of_frames_from_three_cameras_gives_each_frame_its_own_detection
             assert b.policy.stats().gaps == 0
     finally:
         for b in buses:
-            b.close()
+            b.stop()
         det.close()
     assert ious, "no detections to compare"
     print(f"{device_format}: {rounds} batches of 3, {len(ious)} box pairs, worst IoU "

@@ -113,7 +113,7 @@ def _run(n: int, h264: Path, det: Any, seconds: float) -> dict[str, Any]:
         decoders = sorted({tuple(b.feed().decoders) for b in buses})
     finally:
         with ThreadPoolExecutor(max_workers=min(n, 16)) as pool:
-            list(pool.map(lambda b: b.close(), buses))
+            list(pool.map(lambda b: b.stop(), buses))
     span = w1 - w0
     rates = [len(v) / span for v in lat]
     p99 = [percentile(v, 99) if v else float("inf") for v in lat]

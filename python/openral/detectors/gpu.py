@@ -428,18 +428,23 @@ class GpuZeroCopyDetector(Detector):
         w, h = (int(v) for v in self.input_size)
         shapes = {"images": (1, 3, h, w), "orig_target_sizes": (1, 2)} if self.rtdetr else None
         dev = f"cuda:{self.device}"
-        weights: dict[str, Any] = {}  # one device copy of the weights for every batch size
+        # One device copy of the weights and one graph memory pool for every batch size (they
+        # run one at a time, on self.stream).
+        weights: dict[str, Any] = {}
+        pool = torch.cuda.graph_pool_handle()
         with torch.cuda.stream(self.stream):
             self._graph = TorchOnnxGraph(
-                self.weights, dev, input_shapes=shapes, fp16=self.fp16, weights=weights
-            )
+                self.weights, dev, input_shapes=shapes, fp16=self.fp16, weights=weights,
+                graph_pool=pool,
+            )  # fmt: skip
             self._graphs[1] = self._graph
             for b in batch_sizes(self.max_batch)[1:]:
                 per = {n: (b, *s[1:]) for n, s in self._graph.input_shapes.items()}
                 try:
                     self._graphs[b] = TorchOnnxGraph(
-                        self.weights, dev, input_shapes=per, fp16=self.fp16, weights=weights
-                    )
+                        self.weights, dev, input_shapes=per, fp16=self.fp16, weights=weights,
+                        graph_pool=pool,
+                    )  # fmt: skip
                 except DetectorError as e:
                     raise DetectorError(
                         f"{self.weights.name}: does not take a batch of {b} ({e}); export it "

@@ -63,6 +63,27 @@ class _Step:
     what: str
     #: Input position -> the host value, resolved at load.
     host: dict[int, Any] = field(default_factory=dict)
+    #: The values no later step reads (and no output is): dropped once this step ran, so that
+    #: a run holds its live values only (the CUDA graph's memory is its peak, not its sum).
+    last: list[str] = field(default_factory=list)
+
+
+def _mark_last_uses(plan: list[_Step], keep: set[str]) -> None:
+    """Sets each step's :attr:`_Step.last`: the values (not in ``keep``) read last by it, or
+    made by it and never read."""
+    last: dict[str, int] = {}
+    for i, s in enumerate(plan):
+        for name in s.outs:
+            if name:
+                last[name] = i
+        for k, name in enumerate(s.ins):
+            if name and k not in s.host:
+                last[name] = i
+    for s in plan:
+        s.last = []
+    for name, i in last.items():
+        if name not in keep:
+            plan[i].last.append(name)
 
 
 @contextlib.contextmanager
@@ -109,6 +130,9 @@ class TorchOnnxGraph:
             the first graph given it: graphs of one model at several input shapes (batch sizes)
             given the same dict hold one copy of each weight on the device. The graphs only
             read them.
+        graph_pool: A CUDA graph memory pool (``torch.cuda.graph_pool_handle()``) to record
+            into, shared by graphs that never run at the same time (one model's batch sizes on
+            one stream): their working memory is then the largest one's, not their sum.
 
     Raises:
         DetectorError: ``model_invalid`` when the file doesn't parse; ``unsupported_op``,
@@ -127,6 +151,7 @@ class TorchOnnxGraph:
         capture: Capture = "auto",
         fp16: bool = False,
         weights: dict[str, Any] | None = None,
+        graph_pool: Any = None,
     ):
         why = torch_onnx_available()
         if why is not None:
@@ -155,6 +180,7 @@ class TorchOnnxGraph:
         self.folded = len(g.node) - len(self._plan)
         self.capture: str = "none"
         self._captured: Any = None
+        self._pool = graph_pool
         self._set_capture(capture)
 
     # --- load ----------------------------------------------------------------------------
@@ -323,6 +349,7 @@ class TorchOnnxGraph:
 
         self._consts = {k: on_device(k) for k in need if k in static}
         self._plan = plan
+        _mark_last_uses(plan, keep={*self.output_names, *self._consts})
         self._out_shapes = {o: tuple(meta[o].shape) for o in self.output_names if o in meta}
 
     @staticmethod
@@ -378,6 +405,9 @@ class TorchOnnxGraph:
             for name, v in zip(s.outs, res if isinstance(res, list) else [res], strict=False):
                 if name:
                     env[name] = v
+            del args, res
+            for name in s.last:
+                env.pop(name, None)
         return [env[o] for o in self.output_names]
 
     def _run_traced(self, *xs: Any) -> list[Any]:
@@ -417,7 +447,7 @@ class TorchOnnxGraph:
         with (
             torch.no_grad(),
             self._math(),
-            torch.cuda.graph(graph, capture_error_mode="thread_local"),
+            torch.cuda.graph(graph, pool=self._pool, capture_error_mode="thread_local"),
         ):
             self._static_out = self._run(*self._static_in)
         self._captured = graph
