@@ -61,8 +61,17 @@ def _detector(model: str, max_batch: int, fp16: bool) -> Any:
         from bench.gpu.rtdetr_r50 import build
 
         weights = build(Path(os.environ.get("OPENRAL_RTDETR_R50", "/tmp/rtdetr_r50.onnx")))
-    return GpuZeroCopyDetector(manifest, weights=weights, max_batch=max_batch, fp16=fp16,
-                               engine="torch")  # fmt: skip
+    from openral.errors import DetectorError
+
+    while True:  # the largest batch that fits the device, halving from max_batch
+        try:
+            return GpuZeroCopyDetector(manifest, weights=weights, max_batch=max_batch,
+                                       fp16=fp16, engine="torch")  # fmt: skip
+        except DetectorError as e:
+            if e.code != "gpu_out_of_memory" or max_batch <= 1:
+                raise
+            print(f"{model}: {e}; trying max_batch {max_batch // 2}", flush=True)
+            max_batch //= 2
 
 
 def _run(n: int, h264: Path, det: Any, seconds: float) -> dict[str, Any]:
@@ -180,6 +189,7 @@ def main() -> int:
     fp16 = not args.fp32
     counts = [int(c) for c in args.streams.split(",")]
     det = _detector(args.model, args.max_batch, fp16)
+    max_batch = det.max_batch  # the largest that fit
     batched = _curve(det.engine_name, counts, args.h264, det, args.seconds, deadline)
     det.close()
     one = _detector(args.model, 1, fp16)
@@ -214,7 +224,7 @@ def main() -> int:
     most, most_one = best(batched), best(single) if base else None
     rep.target(f"{args.model} streams sustained (batched)", most, TARGETS[args.model], ">=")
     rep.target("batched ÷ one at a time, streams sustained", ratio(most, most_one), 1.0, ">=", "x")
-    data = {"device": device, "model": args.model, "fp16": fp16, "max_batch": args.max_batch,
+    data = {"device": device, "model": args.model, "fp16": fp16, "max_batch": max_batch,
             "batched": batched, "one_at_a_time": single}  # fmt: skip
     return rep.finish(data)
 

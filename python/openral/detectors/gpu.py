@@ -446,6 +446,13 @@ class GpuZeroCopyDetector(Detector):
                         graph_pool=pool,
                     )  # fmt: skip
                 except DetectorError as e:
+                    if isinstance(e.__cause__, torch.OutOfMemoryError):
+                        raise DetectorError(
+                            f"{self.weights.name}: a batch of {b} does not fit in the GPU's "
+                            f"free memory (batches {list(self._graphs)} did); ask for a "
+                            f"max_batch below {b}",
+                            code="gpu_out_of_memory",
+                        ) from e
                     raise DetectorError(
                         f"{self.weights.name}: does not take a batch of {b} ({e}); export it "
                         "with a dynamic first dimension (tools/models/dynamic_batch.py)",
