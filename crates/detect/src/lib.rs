@@ -86,6 +86,7 @@ pub mod decode;
 pub mod engine;
 mod error;
 pub mod preprocess;
+mod run;
 pub mod runtime;
 pub mod session;
 

@@ -12,16 +12,17 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use ort::session::builder::GraphOptimizationLevel;
-use ort::session::{Session, SessionOutputs};
-use ort::value::{Outlet, TensorElementType, TensorRef, ValueType};
+use ort::session::Session;
+use ort::value::{Outlet, TensorElementType, ValueType};
 
-use crate::decode::{
-    decode_nanodet, decode_rtdetr, match_nanodet_outputs, nanodet_expected, Detection,
-    NanoDetParams,
-};
+use crate::decode::{nanodet_expected, Detection, NanoDetParams};
 use crate::engine::Engine;
 use crate::error::{Error, Result};
 use crate::preprocess::{ImageView, PreprocessConfig, Preprocessor, Resize, Transform};
+use crate::run::{
+    micros, nanodet_batch, rtdetr_batch, run_session, RTDETR_BOXES, RTDETR_IMAGES, RTDETR_LABELS,
+    RTDETR_SCORES, RTDETR_SIZES,
+};
 use crate::runtime;
 
 /// How to build and run a detector.
@@ -198,12 +199,6 @@ fn spin_from(value: Option<&str>) -> Result<u32> {
             ),
         })
 }
-
-const RTDETR_IMAGES: &str = "images";
-const RTDETR_SIZES: &str = "orig_target_sizes";
-const RTDETR_LABELS: &str = "labels";
-const RTDETR_BOXES: &str = "boxes";
-const RTDETR_SCORES: &str = "scores";
 
 /// ONNX Runtime's intra-op pool on background threads ([`openral_base::priority`]): on a
 /// small computer the camera's source, tee and policy threads win the CPU over inference.
@@ -440,19 +435,7 @@ impl OnnxDetector {
             Layout::NanoDet { params, .. } => {
                 let outputs = run_session(&mut self.session, &self.input, n, w, h, None)?;
                 let t2 = Instant::now();
-                let tensors = float_outputs(&outputs, params)?;
-                let mut all = Vec::with_capacity(n);
-                for (i, (image, transform)) in images.iter().zip(&transforms).enumerate() {
-                    let one = image_of(&tensors, i, n);
-                    let refs: Vec<(&[i64], &[f32])> = one
-                        .iter()
-                        .map(|(shape, data)| (&shape[..], *data))
-                        .collect();
-                    let (scores, boxes) = match_nanodet_outputs(&refs, params)?;
-                    let frame = (image.width, image.height);
-                    all.push(decode_nanodet(&scores, &boxes, params, transform, frame)?);
-                }
-                (all, t2)
+                (nanodet_batch(&outputs, params, images, &transforms)?, t2)
             }
             Layout::RtDetr => {
                 // Stretch: ask for boxes in frame pixels directly, as the deploy format intends.
@@ -470,25 +453,14 @@ impl OnnxDetector {
                     .collect();
                 let outputs = run_session(&mut self.session, &self.input, n, w, h, Some(&sizes))?;
                 let t2 = Instant::now();
-                let (labels, boxes, scores) = rtdetr_outputs(&outputs)?;
-                let (queries, mut all) = (labels.len() / n, Vec::with_capacity(n));
-                for (i, (image, transform)) in images.iter().zip(&transforms).enumerate() {
-                    let to_frame = if letterbox {
-                        *transform
-                    } else {
-                        Transform::identity()
-                    };
-                    let q = i * queries..(i + 1) * queries;
-                    all.push(decode_rtdetr(
-                        labels.get(q.clone()).unwrap_or_default(),
-                        boxes.get(q.start * 4..q.end * 4).unwrap_or_default(),
-                        scores.get(q).unwrap_or_default(),
-                        self.config.score_threshold,
-                        &to_frame,
-                        (image.width, image.height),
-                    )?);
-                }
-                (all, t2)
+                // Letterboxed boxes are in model-input pixels: each mapped back through its
+                // frame's transform; stretched ones are in frame pixels already.
+                let to_frame: Vec<Transform> = transforms
+                    .iter()
+                    .map(|t| if letterbox { *t } else { Transform::identity() })
+                    .collect();
+                let threshold = self.config.score_threshold;
+                (rtdetr_batch(&outputs, images, &to_frame, threshold)?, t2)
             }
         };
         let t3 = Instant::now();
@@ -563,112 +535,6 @@ impl OnnxDetector {
             Layout::RtDetr => RTDETR_IMAGES,
         }
     }
-}
-
-fn micros(d: std::time::Duration) -> u64 {
-    u64::try_from(d.as_micros()).unwrap_or(u64::MAX)
-}
-
-/// Runs the session on `input` viewed as `[n, 3, h, w]` (no copy), plus
-/// `orig_target_sizes = [[w, h], ...]` (one pair a frame) for RT-DETR.
-fn run_session<'s>(
-    session: &'s mut Session,
-    input: &[f32],
-    n: usize,
-    w: usize,
-    h: usize,
-    sizes: Option<&[[usize; 2]]>,
-) -> Result<SessionOutputs<'s>> {
-    let inference = |e: ort::Error| Error::Inference(e.to_string());
-    let run = catch_unwind(AssertUnwindSafe(move || -> Result<SessionOutputs<'s>> {
-        // Moving the borrow in makes this closure FnOnce, so the outputs may borrow it for 's.
-        let session = session;
-        let image = TensorRef::from_array_view(([n, 3, h, w], input)).map_err(inference)?;
-        match sizes {
-            None => session.run(ort::inputs![image]).map_err(inference),
-            Some(sizes) => {
-                let wh: Vec<i64> = sizes
-                    .iter()
-                    .flatten()
-                    .map(|&v| i64::try_from(v).unwrap_or(i64::MAX))
-                    .collect();
-                let sizes =
-                    TensorRef::from_array_view(([n, 2usize], &wh[..])).map_err(inference)?;
-                session
-                    .run(ort::inputs![RTDETR_IMAGES => image, RTDETR_SIZES => sizes])
-                    .map_err(inference)
-            }
-        }
-    }));
-    run.unwrap_or_else(|_| Err(Error::Inference("ONNX Runtime panicked".into())))
-}
-
-/// Image `i` of `n`'s part of batched outputs: each tensor's `i`-th slice along the first
-/// dimension, its shape with that dimension 1 (how the decoders take one image).
-fn image_of<'o>(
-    tensors: &[(Vec<i64>, &'o [f32])],
-    i: usize,
-    n: usize,
-) -> Vec<(Vec<i64>, &'o [f32])> {
-    tensors
-        .iter()
-        .map(|(shape, data)| {
-            let per = data.len() / n.max(1);
-            let mut one = shape.clone();
-            if let Some(first) = one.first_mut() {
-                *first = 1;
-            }
-            (one, data.get(i * per..(i + 1) * per).unwrap_or_default())
-        })
-        .collect()
-}
-
-/// The produced float32 outputs with their shapes.
-fn float_outputs<'o>(
-    outputs: &'o SessionOutputs<'_>,
-    params: &NanoDetParams,
-) -> Result<Vec<(Vec<i64>, &'o [f32])>> {
-    let mut tensors = Vec::with_capacity(outputs.len());
-    for name in outputs.keys() {
-        let Some(value) = outputs.get(name) else {
-            continue;
-        };
-        match value.try_extract_tensor::<f32>() {
-            Ok((shape, data)) => tensors.push((shape.to_vec(), data)),
-            Err(_) => {
-                return Err(Error::ModelMismatch {
-                    expected: nanodet_expected(params),
-                    found: format!("output {name} of type {:?}", value.dtype()),
-                })
-            }
-        }
-    }
-    Ok(tensors)
-}
-
-fn rtdetr_outputs<'o>(
-    outputs: &'o SessionOutputs<'_>,
-) -> Result<(&'o [i64], &'o [f32], &'o [f32])> {
-    let get = |name: &str| {
-        outputs.get(name).ok_or_else(|| Error::ModelMismatch {
-            expected: format!("an output named {name}"),
-            found: format!("outputs {:?}", outputs.keys().collect::<Vec<_>>()),
-        })
-    };
-    let mismatch = |name: &str, ty: &str, e: ort::Error| Error::ModelMismatch {
-        expected: format!("{name} as {ty}"),
-        found: e.to_string(),
-    };
-    let (_, labels) = get(RTDETR_LABELS)?
-        .try_extract_tensor::<i64>()
-        .map_err(|e| mismatch(RTDETR_LABELS, "int64", e))?;
-    let (_, boxes) = get(RTDETR_BOXES)?
-        .try_extract_tensor::<f32>()
-        .map_err(|e| mismatch(RTDETR_BOXES, "float32", e))?;
-    let (_, scores) = get(RTDETR_SCORES)?
-        .try_extract_tensor::<f32>()
-        .map_err(|e| mismatch(RTDETR_SCORES, "float32", e))?;
-    Ok((labels, boxes, scores))
 }
 
 fn check_image_input(o: &Outlet, cfg: &PreprocessConfig) -> bool {

@@ -339,18 +339,23 @@ class TorchOnnxGraph:
         need = {x for s in plan for k, x in enumerate(s.ins) if x and k not in s.host}
         need |= {o for o in self.output_names if o in static}
 
-        def on_device(k: str) -> Any:
-            if static[k] is not consts.get(k):  # computed at load for these shapes
-                return static[k].to(self.device)
-            w = weights.get(k)
-            if w is None or w.shape != static[k].shape or w.dtype != static[k].dtype:
-                w = weights[k] = static[k].to(self.device)
-            return w
-
-        self._consts = {k: on_device(k) for k in need if k in static}
+        self._consts = {
+            k: self._on_device(static[k], consts.get(k), weights, k) for k in need if k in static
+        }
         self._plan = plan
         _mark_last_uses(plan, keep={*self.output_names, *self._consts})
         self._out_shapes = {o: tuple(meta[o].shape) for o in self.output_names if o in meta}
+
+    def _on_device(self, value: Any, weight: Any, weights: dict[str, Any], name: str) -> Any:
+        """A static value on the device: a weight (``value`` is the model's ``weight``) once
+        for every graph sharing ``weights``, a value computed at load for these shapes each
+        time."""
+        if value is not weight:
+            return value.to(self.device)
+        w = weights.get(name)
+        if w is None or w.shape != value.shape or w.dtype != value.dtype:
+            w = weights[name] = value.to(self.device)
+        return w
 
     @staticmethod
     def _bind(
