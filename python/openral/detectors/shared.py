@@ -37,6 +37,7 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 from collections.abc import Callable, Sequence
@@ -295,8 +296,9 @@ class EngineShare:
         """
         with self._lock:  # one build at a time: a second camera waits for the first's engine
             engine = self._engines.get(manifest.name)
-            if engine is not None and not engine.closed and engine.detector.manifest == manifest:
-                return engine.handle()
+            if engine is not None and engine.detector.manifest == manifest:
+                with contextlib.suppress(RuntimeError):  # its last handle went meanwhile
+                    return engine.handle()
             det = self._build(manifest)
             if det.tier not in SHARED_TIERS:
                 return det
