@@ -125,7 +125,7 @@ def _run(n: int, h264: Path, det: Any, seconds: float) -> dict[str, Any]:
             list(pool.map(lambda b: b.stop(), buses))
     span = w1 - w0
     rates = [len(v) / span for v in lat]
-    p99 = [percentile(v, 99) if v else float("inf") for v in lat]
+    p99 = [percentile(v, 0.99) if v else float("inf") for v in lat]
     fps = [(a.received - b.received) / span for a, b in zip(after, before, strict=True)]
     gaps = sum(a.gaps - b.gaps for a, b in zip(after, before, strict=True))
     sustained = min(rates) >= SUSTAINED_SHARE * RATE and gaps == 0 and max(p99) <= P99_LIMIT_MS
@@ -135,7 +135,7 @@ def _run(n: int, h264: Path, det: Any, seconds: float) -> dict[str, Any]:
         "detections_per_s": round(sum(rates), 1),
         "stream_rate_min": round(min(rates), 2),
         "stream_rate_median": round(statistics.median(rates), 2),
-        "p50_ms": round(percentile([x for v in lat for x in v], 50), 2),
+        "p50_ms": round(percentile([x for v in lat for x in v], 0.5), 2),
         "p99_ms_worst_stream": round(max(p99), 2),
         "batch_mean": round(statistics.fmean(batches), 2) if batches else 0.0,
         "policy_fps_min": round(min(fps), 2),
