@@ -1,10 +1,10 @@
 """One engine for several cameras (openral.detectors.shared): real pipelines, the real ONNX
 Runtime detector shared by cameras' skills, real photos from several threads at once.
 
-``Batching`` below is a Detector of the test's own whose ``detect_batch`` runs the real CPU
-detector on each frame and records the batch it was given: the CPU tier detects one frame at a
-time, so it is how the batching of several cameras' frames is observed without a GPU (the GPU
-tier's batches are tested on the GPU machine, tests/test_gpu_live.py)."""
+``Recorded`` below is the real CPU detector (ONNX Runtime, batches in one call) that also
+notes the batches it was given and whether it was closed, so the batching of several cameras'
+frames is observed without a GPU (the GPU tier's batches are tested on the GPU machine,
+tests/test_gpu_live.py)."""
 
 from __future__ import annotations
 
@@ -19,7 +19,6 @@ from openral.bus import CudaFrame, Frame
 from openral.detectors import (
     CallbackSink,
     Detector,
-    DetectorTier,
     EngineShare,
     OnnxCpuDetector,
     SharedDetector,
@@ -35,40 +34,32 @@ from photos import photo as load_photo
 SKILL = "nanodet-coco"
 
 
-def _boxes(m: ObjectsMetadata) -> list[tuple[str, float, tuple[float, ...]]]:
-    return [(d.label, round(d.confidence, 4), tuple(round(v, 1) for v in d.bbox.xyxy))
-            for d in m.detections]  # fmt: skip
-
-
-class Batching(Detector):
-    """The real CPU detector, given batches of up to ``max_batch`` (recorded)."""
+class Recorded(OnnxCpuDetector):
+    """The real CPU detector with ``max_batch``, noting each batch's size and its release."""
 
     def __init__(self, manifest: AnyManifest, max_batch: int = 4):
-        self.inner = OnnxCpuDetector(manifest, intra_threads=1)
-        super().__init__(self.inner.manifest)
-        self.tier = DetectorTier.CPU_ONNX
-        self.max_batch = max_batch
+        super().__init__(manifest, intra_threads=1, max_batch=max_batch)
         self.batches: list[int] = []
         self.closed = False
-
-    def set_score_threshold(self, value: float) -> None:
-        super().set_score_threshold(value)
-        self.inner.set_score_threshold(value)
-
-    def set_classes(self, classes) -> None:  # type: ignore[no-untyped-def]
-        super().set_classes(classes)
-        self.inner.set_classes(classes)
-
-    def detect(self, frame: Frame | CudaFrame) -> ObjectsMetadata:
-        return self.inner.detect(frame)
 
     def detect_batch(self, frames: Sequence[Frame | CudaFrame]) -> list[ObjectsMetadata]:
         assert len(frames) <= self.max_batch
         self.batches.append(len(frames))
-        return [self.inner.detect(f) for f in frames]
+        return super().detect_batch(frames)
 
     def close(self) -> None:
         self.closed = True
+        super().close()
+
+
+def _same(a: ObjectsMetadata, b: ObjectsMetadata) -> bool:
+    """The same detections to within a batched inference's float noise."""
+    return len(a.detections) == len(b.detections) and all(
+        x.label == y.label
+        and abs(x.confidence - y.confidence) <= 1e-4
+        and max(abs(p - q) for p, q in zip(x.bbox.xyxy, y.bbox.xyxy, strict=True)) <= 0.05
+        for x, y in zip(a.detections, b.detections, strict=True)
+    )
 
 
 @pytest.fixture(scope="module")
@@ -87,9 +78,9 @@ def _frame(pixels: np.ndarray, sensor: str, stamp: int = 0) -> Frame:
 
 def test_cameras_threads_at_once_each_get_their_own_frames_result(manifest, photos):
     alone = OnnxCpuDetector(manifest, intra_threads=1)
-    expected = [_boxes(alone.detect(_frame(p, "x"))) for p in photos]
-    assert all(expected), "the photos have detections"
-    share = EngineShare(factory=lambda m: Batching(m, max_batch=4), max_batch=4)
+    expected = [alone.detect(_frame(p, "x")) for p in photos]
+    assert all(m.detections for m in expected), "the photos have detections"
+    share = EngineShare(factory=lambda m: Recorded(m, max_batch=4), max_batch=4)
     handles = [share(manifest) for _ in range(4)]
     engine = share.engines[SKILL]
     assert all(isinstance(h, SharedDetector) for h in handles) and engine.users == 4
@@ -118,9 +109,9 @@ def test_cameras_threads_at_once_each_get_their_own_frames_result(manifest, phot
         assert len(results) == 12
         for round_, (k, meta) in enumerate(results):
             assert meta.sensor_id == f"cam{i}" and meta.stamp_ns == round_ + 1
-            assert _boxes(meta) == expected[k]
+            assert _same(meta, expected[k]), (meta, expected[k])
     det = engine.detector
-    assert isinstance(det, Batching)
+    assert isinstance(det, Recorded)
     assert max(det.batches) >= 2, f"frames of several cameras ran in one batch: {det.batches}"
     stats = engine.stats()
     assert stats["frames"] == 48 and stats["largest_batch"] == max(det.batches) <= 4
@@ -131,7 +122,7 @@ def test_cameras_threads_at_once_each_get_their_own_frames_result(manifest, phot
 
 
 def test_each_handle_keeps_its_own_threshold_and_classes(manifest, photos):
-    share = EngineShare(factory=lambda m: Batching(m, max_batch=2), max_batch=2)
+    share = EngineShare(factory=lambda m: Recorded(m, max_batch=2), max_batch=2)
     strict, ties = share(manifest), share(manifest)
     strict.set_score_threshold(0.6)
     ties.set_classes(["tie"])
@@ -155,19 +146,22 @@ def test_each_handle_keeps_its_own_threshold_and_classes(manifest, photos):
     assert out["ties"].detections
     assert out["ties"].detections == [d for d in every.detections if d.label == "tie"]
     det = share.engines[SKILL].detector
-    assert isinstance(det, Batching) and max(det.batches) == 1, "unlike settings: not one batch"
+    assert isinstance(det, Recorded) and max(det.batches) == 1, "unlike settings: not one batch"
     with pytest.raises(DetectorError) as e:
         strict.set_score_threshold(1.5)
     assert e.value.code == "bad_argument" and strict.score_threshold == 0.6
     strict.close()
     strict.close()  # twice is once
+    with pytest.raises(DetectorError) as closed:
+        strict.detect(_frame(photos[2], "strict"))
+    assert closed.value.code == "closed"
     assert share.engines[SKILL].users == 1 and not det.closed
     ties.close()
     assert det.closed
 
 
 def test_a_bad_frame_fails_its_own_camera_only(manifest, photos):
-    engine = SharedEngine(Batching(manifest, max_batch=4))
+    engine = SharedEngine(Recorded(manifest, max_batch=4))
     good, bad = engine.handle(), engine.handle()
     # A scaled frame, and this detector takes source-size frames only: refused.
     scaled = Frame(np.zeros((120, 160, 3), np.uint8), sensor_id="bad", source_size=(1280, 720))

@@ -46,6 +46,7 @@ from typing import Any
 
 from openral._native import CudaFrame, Frame
 from openral.detectors.base import Detector, DetectorTier
+from openral.errors import DetectorError
 from openral.schemas import AnyManifest, ObjectsMetadata
 
 __all__ = ["EngineShare", "SharedDetector", "SharedEngine"]
@@ -243,12 +244,11 @@ class SharedDetector(Detector):
         return (self.score_threshold, self.classes)
 
     def detect(self, frame: Frame | CudaFrame) -> ObjectsMetadata:
-        (out,) = self._engine.detect([frame], self._settings())
-        if isinstance(out, Exception):
-            raise out
-        return out  # type: ignore[no-any-return]
+        return self.detect_batch([frame])[0]
 
     def detect_batch(self, frames: Sequence[Frame | CudaFrame]) -> list[ObjectsMetadata]:
+        if self._closed:
+            raise DetectorError(f"{self.model_id}: this handle was closed", code="closed")
         outs = self._engine.detect(frames, self._settings())
         for out in outs:
             if isinstance(out, Exception):
