@@ -479,6 +479,22 @@ def test_a_cuda_bus_prefers_nvdec_decoders_and_nv12_by_default():
     assert _native.decoder_for("not caps ((", True) is None
 
 
+def test_a_device_policy_leg_is_refused_on_a_system_bus_and_host_legs_refuse_device_reads():
+    """``policy_memory="cuda"`` (the tee's device frame for a GPU policy) needs a CUDA bus; a
+    host leg read as a device one says which read to use. The default comes from Rust."""
+    assert _native.BusOptions().policy_memory == "system"
+    assert CameraBus.__init__.__kwdefaults__["policy_memory"] == "system"
+    with pytest.raises(openral.SpecError, match="policy_memory 'cuda' needs a CUDA bus"):
+        CameraBus(Source.test_pattern(160, 120, 30), policy_memory="cuda")
+    with pytest.raises(openral.SpecError, match="memory 'sideways'"):
+        CameraBus(Source.test_pattern(160, 120, 30), policy_memory="sideways")  # type: ignore[arg-type]
+    with CameraBus(Source.test_pattern(160, 120, 30)) as bus:
+        assert bus.policy.memory == "system" and bus.observability.memory == "system"
+        with pytest.raises(openral.SpecError, match="delivers system memory: read it with latest"):
+            bus.policy.latest_cuda(timeout=0.1)
+        assert bus.policy.latest(timeout=10) is not None
+
+
 def test_a_missing_decoder_is_a_source_error_naming_caps_element_and_package(
     h264_files: dict[str, Path],
 ):

@@ -74,19 +74,27 @@ def _detector(model: str, max_batch: int, fp16: bool) -> Any:
             max_batch //= 2
 
 
-def _run(n: int, h264: Path, det: Any, seconds: float) -> dict[str, Any]:
-    """N buses on the file, one detector serving them for ``seconds``: per-stream figures."""
+def _run(n: int, h264: Path, det: Any, seconds: float, policy_memory: str) -> dict[str, Any]:
+    """N buses on the file, one detector serving them for ``seconds`` (``None``: the buses
+    alone, no branch): per-stream figures."""
     from openral.bus import BranchSpec, CameraBus, Source
 
     buses = [CameraBus(Source.file(h264, loop=True), memory="cuda", sensor_id=f"c{i}",
-                       policy_format="NV12") for i in range(n)]  # fmt: skip
+                       policy_format="NV12", policy_memory=policy_memory)  # type: ignore[arg-type]
+             for i in range(n)]  # fmt: skip
     with ThreadPoolExecutor(max_workers=min(n, 16)) as pool:
         list(pool.map(lambda b: b.start(), buses))
     try:
-        branches = [
-            b.attach(BranchSpec(name="det", format=b.device_format, memory="cuda", queue_depth=1))
-            for b in buses
-        ]
+        branches = (
+            []
+            if det is None
+            else [
+                b.attach(
+                    BranchSpec(name="det", format=b.device_format, memory="cuda", queue_depth=1)
+                )
+                for b in buses
+            ]
+        )
         lat: list[list[float]] = [[] for _ in range(n)]
         batches: list[int] = []
         warm_until = time.monotonic() + 2.0
@@ -109,7 +117,7 @@ def _run(n: int, h264: Path, det: Any, seconds: float) -> dict[str, Any]:
                     frames.append(f)
                     who.append(i)
             if not frames:
-                time.sleep(0.0005)
+                time.sleep(0.0005 if branches else 0.05)
                 continue
             metas = det.detect_batch(frames)
             done = time.time_ns()
@@ -124,12 +132,17 @@ def _run(n: int, h264: Path, det: Any, seconds: float) -> dict[str, Any]:
         with ThreadPoolExecutor(max_workers=min(n, 16)) as pool:
             list(pool.map(lambda b: b.stop(), buses))
     span = w1 - w0
-    rates = [len(v) / span for v in lat]
-    p99 = [percentile(v, 0.99) if v else float("inf") for v in lat]
     fps = [(a.received - b.received) / span for a, b in zip(after, before, strict=True)]
     gaps = sum(a.gaps - b.gaps for a, b in zip(after, before, strict=True))
+    if det is None:  # the buses alone: every policy leg at the files' rate, no gap
+        rates, p99 = fps, [0.0] * n
+        lat = [[0.0] for _ in range(n)]
+    else:
+        rates = [len(v) / span for v in lat]
+        p99 = [percentile(v, 0.99) if v else float("inf") for v in lat]
     sustained = min(rates) >= SUSTAINED_SHARE * RATE and gaps == 0 and max(p99) <= P99_LIMIT_MS
     return {
+        "policy_memory": policy_memory,
         "streams": n,
         "sustained": sustained,
         "detections_per_s": round(sum(rates), 1),
@@ -146,7 +159,13 @@ def _run(n: int, h264: Path, det: Any, seconds: float) -> dict[str, Any]:
 
 
 def _curve(
-    label: str, counts: list[int], h264: Path, det: Any, seconds: float, deadline: float
+    label: str,
+    counts: list[int],
+    h264: Path,
+    det: Any,
+    seconds: float,
+    deadline: float,
+    policy_memory: str,
 ) -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = []
     failed = 0
@@ -156,7 +175,7 @@ def _curve(
             rows.append({"streams": n, "skipped": "out of time"})
             break
         try:
-            r = _run(n, h264, det, seconds)
+            r = _run(n, h264, det, seconds, policy_memory)
         except Exception as e:  # one count failing must not hide the others
             r = {"streams": n, "sustained": False, "error": f"{type(e).__name__}: {e}"}
         r["detector"] = label
@@ -168,6 +187,46 @@ def _curve(
     return rows
 
 
+COLUMNS = ["detector", "streams", "sustained", "detections/s", "stream rate min/median",
+           "p50 ms", "p99 ms (worst stream)", "batch mean", "policy fps min", "policy gaps",
+           "cores"]  # fmt: skip
+
+
+def _rows(results: list[dict[str, Any]]) -> list[list[Any]]:
+    rows: list[list[Any]] = []
+    for r in results:
+        if "skipped" in r or "error" in r:
+            rows.append([r.get("detector", "-"), r["streams"], r.get("skipped") or r["error"],
+                         *(["-"] * (len(COLUMNS) - 3))])  # fmt: skip
+            continue
+        rows.append([r["detector"], r["streams"], "yes" if r["sustained"] else "no",
+                     r["detections_per_s"], f"{r['stream_rate_min']}/{r['stream_rate_median']}",
+                     r["p50_ms"], r["p99_ms_worst_stream"], r["batch_mean"], r["policy_fps_min"],
+                     r["policy_gaps"], r["cores"]])  # fmt: skip
+    return rows
+
+
+def _buses_only(rep: Report, args: Any, counts: list[int], deadline: float, device: str) -> int:
+    """The curve of N buses with no branch and no detector, once with the policy legs in
+    system memory (each frame downloaded by GStreamer's ``cudadownload``) and once in CUDA
+    memory (nothing downloaded): where many NVDEC buses break down, and why."""
+    curves = {}
+    for pm in ("system", "cuda"):
+        curves[pm] = _curve(f"buses, policy {pm}", counts, args.h264, None, args.seconds,
+                            deadline, pm)  # fmt: skip
+    rep.table(f"N NVDEC 1080p30 buses alone, no detector ({device}); 'detections/s' = policy "
+              "frames/s", COLUMNS, _rows(curves["system"] + curves["cuda"]))  # fmt: skip
+
+    def best(rs: list[dict[str, Any]]) -> int:
+        return max([r["streams"] for r in rs if r.get("sustained")], default=0)
+
+    rep.baseline("the same buses, policy legs in system memory (cudadownload)")
+    cuda, system = best(curves["cuda"]), best(curves["system"])
+    rep.target("buses sustained, policy legs in CUDA memory", cuda, 100, ">=")
+    rep.target("CUDA ÷ system policy legs, buses sustained", ratio(cuda, system), 1.0, ">=", "x")
+    return rep.finish({"device": device, "buses_only": curves})
+
+
 def main() -> int:
     ap = arg_parser(__doc__)
     ap.add_argument("--h264", type=Path, default=H264)
@@ -177,10 +236,22 @@ def main() -> int:
     ap.add_argument("--max-batch", type=int, default=64)
     ap.add_argument("--seconds", type=float, default=6.0)
     ap.add_argument("--fp32", action="store_true", help="full precision (default: fp16)")
+    ap.add_argument(
+        "--policy-memory",
+        choices=["cuda", "system"],
+        default="cuda",
+        help="what each bus's policy leg delivers: cuda (the decoder's frame, nothing "
+        "downloaded: a GPU policy) or system (downloaded by cudadownload)",
+    )
+    ap.add_argument(
+        "--buses-only",
+        action="store_true",
+        help="no detector: the curve of N buses alone, once with each policy memory",
+    )
     ap.add_argument("--budget", type=float, default=400.0, help="seconds for the whole run")
     args = ap.parse_args()
     deadline = time.monotonic() + args.budget
-    rep = Report.of(f"gpu_streams_{args.model}", args)
+    rep = Report.of(f"gpu_streams_{'buses' if args.buses_only else args.model}", args)
     import torch
 
     if not args.h264.is_file():
@@ -188,31 +259,24 @@ def main() -> int:
         return 2
     fp16 = not args.fp32
     counts = [int(c) for c in args.streams.split(",")]
+    device = torch.cuda.get_device_name()
+    if args.buses_only:
+        return _buses_only(rep, args, counts, deadline, device)
     det = _detector(args.model, args.max_batch, fp16)
     max_batch = det.max_batch  # the largest that fit
-    batched = _curve(det.engine_name, counts, args.h264, det, args.seconds, deadline)
+    pm = args.policy_memory
+    batched = _curve(det.engine_name, counts, args.h264, det, args.seconds, deadline, pm)
     det.close()
     one = _detector(args.model, 1, fp16)
     base_counts = [int(c) for c in args.baseline_streams.split(",")]
     base = rep.baseline("one frame at a time (max_batch 1)")
-    single = _curve(one.engine_name, base_counts, args.h264, one, args.seconds, deadline)
+    single = _curve(one.engine_name, base_counts, args.h264, one, args.seconds, deadline, pm)
     one.close()
-    device = torch.cuda.get_device_name()
-    cols = ["detector", "streams", "sustained", "detections/s", "stream rate min/median",
-            "p50 ms", "p99 ms (worst stream)", "batch mean", "policy fps min", "policy gaps",
-            "cores"]  # fmt: skip
-    rows = []
-    for r in batched + single:
-        if "skipped" in r or "error" in r:
-            rows.append([r.get("detector", "-"), r["streams"], r.get("skipped") or r["error"],
-                         *(["-"] * (len(cols) - 3))])  # fmt: skip
-            continue
-        rows.append([r["detector"], r["streams"], "yes" if r["sustained"] else "no",
-                     r["detections_per_s"], f"{r['stream_rate_min']}/{r['stream_rate_median']}",
-                     r["p50_ms"], r["p99_ms_worst_stream"], r["batch_mean"], r["policy_fps_min"],
-                     r["policy_gaps"], r["cores"]])  # fmt: skip
+    rows = _rows(batched + single)
+    cols = COLUMNS
     rep.table(
-        f"{args.model}: N NVDEC 1080p30 streams on N CUDA buses, one detector ({device})",
+        f"{args.model}: N NVDEC 1080p30 streams on N CUDA buses, one detector, policy legs "
+        f"in {pm} memory ({device})",
         cols,
         rows,
     )
@@ -225,7 +289,7 @@ def main() -> int:
     rep.target(f"{args.model} streams sustained (batched)", most, TARGETS[args.model], ">=")
     rep.target("batched ÷ one at a time, streams sustained", ratio(most, most_one), 1.0, ">=", "x")
     data = {"device": device, "model": args.model, "fp16": fp16, "max_batch": max_batch,
-            "batched": batched, "one_at_a_time": single}  # fmt: skip
+            "policy_memory": pm, "batched": batched, "one_at_a_time": single}  # fmt: skip
     return rep.finish(data)
 
 

@@ -111,9 +111,28 @@ class Leg:
         """``policy`` or ``observability``."""
         return self._native.name
 
+    @property
+    def memory(self) -> str:
+        """What the leg delivers: ``system`` (:meth:`latest`) or ``cuda`` (:meth:`latest_cuda`,
+        a CUDA bus's policy leg made with ``policy_memory="cuda"``)."""
+        return self._native.memory
+
     def latest(self, timeout: float = 1.0) -> Frame | None:
-        """The newest frame not yet returned, waiting up to ``timeout`` s (GIL released)."""
+        """The newest frame not yet returned, waiting up to ``timeout`` s (GIL released).
+
+        Raises:
+            SpecError: the leg delivers CUDA memory (use :meth:`latest_cuda`).
+        """
         return self._native.latest(timeout)
+
+    def latest_cuda(self, timeout: float = 1.0) -> CudaFrame | None:
+        """The newest device frame not yet returned (mapped while the object lives), waiting
+        up to ``timeout`` s, of a policy leg made with ``policy_memory="cuda"``.
+
+        Raises:
+            SpecError: the leg delivers system memory (use :meth:`latest`).
+        """
+        return self._native.latest_cuda(timeout)
 
     def stats(self) -> LegStats:
         """What reached the leg's sink pad, counted in Rust (independent of reads)."""
@@ -407,6 +426,11 @@ class CameraBus(Started):
         source: Where frames come from (:class:`Source`).
         sensor_id: The camera's identifier, carried by every frame.
         policy_format: Pixel format of the policy and observability legs.
+        policy_memory: What the policy leg delivers: ``system`` (host frames in
+            ``policy_format``, downloaded and converted on a CUDA bus) or, on a CUDA bus,
+            ``cuda``: the tee's device frame as it is (``device_format``), nothing downloaded,
+            read with ``policy.latest_cuda()`` — for policies that run on the GPU. The
+            observability leg stays in system memory.
         observability_fps: Rate of the observability leg (``None``: every frame).
         reconnect: Rebuild a failed source with backoff (default: for live sources).
         start_timeout: Seconds :meth:`start` waits for the first frame.
@@ -433,6 +457,7 @@ class CameraBus(Started):
         sensor_id: str = _BUS.sensor_id,
         *,
         policy_format: str = _BUS.policy_format,
+        policy_memory: Literal["system", "cuda"] = _BUS.policy_memory,
         observability_fps: float | None = _BUS.observability_fps,
         reconnect: bool | None = _BUS.reconnect,
         start_timeout: float = _BUS.start_timeout,
@@ -445,6 +470,7 @@ class CameraBus(Started):
         options = _native.BusOptions(
             sensor_id=sensor_id,
             policy_format=policy_format,
+            policy_memory=policy_memory,
             observability_fps=observability_fps,
             reconnect=reconnect,
             start_timeout=start_timeout,

@@ -214,6 +214,25 @@ impl NativeLeg {
         })
     }
 
+    /// The newest device frame of a CUDA policy leg (`policy_memory="cuda"`), waiting up to
+    /// `timeout` s (GIL released).
+    fn latest_cuda(&self, py: Python<'_>, timeout: f64) -> PyResult<Option<crate::gpu::CudaFrame>> {
+        crate::errors::guard(|| {
+            let leg = self.leg();
+            let f = interruptible(py, self::timeout(timeout)?, |t| leg.latest_cuda(t))?;
+            let gpu = self.bus.get().gpu.clone();
+            Ok(f.map(|f| crate::gpu::CudaFrame {
+                frame: nvmm::DeviceFrame::new(f, gpu),
+            }))
+        })
+    }
+
+    /// `"system"` or `"cuda"`: what the leg delivers.
+    #[getter]
+    fn memory(&self) -> &'static str {
+        self.leg().memory().as_str()
+    }
+
     /// What reached the leg's sink pad, counted in Rust.
     fn stats(&self) -> LegStats {
         self.leg().stats().into()

@@ -519,6 +519,9 @@ fn default_photos_dir(py: Python<'_>) -> PyResult<PathBuf> {
 /// Attributes:
 ///     sensor_id: The camera's identifier, carried by every frame.
 ///     policy_format: Pixel format of the policy and observability legs.
+///     policy_memory: What the policy leg delivers: ``system`` (host frames in
+///         ``policy_format``) or, on a CUDA bus, ``cuda`` (the device frame as the tee carries
+///         it, read with ``latest_cuda``).
 ///     observability_fps: Rate of the observability leg (``None``: every frame).
 ///     reconnect: Rebuild a failed source with backoff (``None``: for live sources).
 ///     start_timeout: Seconds ``start`` waits for the first frame.
@@ -529,6 +532,7 @@ fn default_photos_dir(py: Python<'_>) -> PyResult<PathBuf> {
 pub struct BusOptions {
     sensor_id: String,
     policy_format: teebus::PixelFormat,
+    policy_memory: Memory,
     observability_fps: Option<f64>,
     reconnect: Option<bool>,
     start_timeout: std::time::Duration,
@@ -542,6 +546,7 @@ impl BusOptions {
         teebus::PipelineOptions {
             sensor_id: self.sensor_id.clone(),
             policy_format: self.policy_format,
+            policy_memory: self.policy_memory,
             observability_fps: self.observability_fps,
             reconnect: self.reconnect,
             start_timeout: self.start_timeout,
@@ -556,7 +561,7 @@ impl BusOptions {
 impl BusOptions {
     #[new]
     #[pyo3(signature = (
-        *, sensor_id = None, policy_format = None,
+        *, sensor_id = None, policy_format = None, policy_memory = None,
         observability_fps = teebus::PipelineOptions::default().observability_fps,
         reconnect = None, start_timeout = None, memory = None, device_format = None,
     ))]
@@ -564,6 +569,7 @@ impl BusOptions {
     fn new(
         sensor_id: Option<String>,
         policy_format: Option<&str>,
+        policy_memory: Option<&str>,
         observability_fps: Option<f64>,
         reconnect: Option<bool>,
         start_timeout: Option<f64>,
@@ -574,6 +580,9 @@ impl BusOptions {
         Ok(BusOptions {
             sensor_id: sensor_id.unwrap_or(d.sensor_id),
             policy_format: policy_format.map_or(Ok(d.policy_format), format)?,
+            policy_memory: policy_memory.map_or(Ok(d.policy_memory), |m| {
+                Memory::parse(m).map_err(errors::bus)
+            })?,
             observability_fps,
             reconnect,
             start_timeout: match start_timeout {
@@ -592,6 +601,10 @@ impl BusOptions {
     #[getter]
     fn policy_format(&self) -> &'static str {
         self.policy_format.as_str()
+    }
+    #[getter]
+    fn policy_memory(&self) -> &'static str {
+        self.policy_memory.as_str()
     }
     #[getter]
     fn observability_fps(&self) -> Option<f64> {
@@ -616,10 +629,12 @@ impl BusOptions {
 
     fn __repr__(&self) -> String {
         format!(
-            "BusOptions(sensor_id={:?}, policy_format={:?}, observability_fps={}, reconnect={}, \
-             start_timeout={}, memory={:?}, device_format={:?})",
+            "BusOptions(sensor_id={:?}, policy_format={:?}, policy_memory={:?}, \
+             observability_fps={}, reconnect={}, start_timeout={}, memory={:?}, \
+             device_format={:?})",
             self.sensor_id,
             self.policy_format.as_str(),
+            self.policy_memory.as_str(),
             self.observability_fps
                 .map_or("None".into(), |f| f.to_string()),
             self.reconnect

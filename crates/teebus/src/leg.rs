@@ -29,6 +29,9 @@ pub struct Leg {
     appsink: gst_app::AppSink,
     counter: Arc<ArrivalCounter>,
     sensor_id: Arc<str>,
+    /// What the leg delivers: host frames ([`Leg::latest`]) or device frames
+    /// ([`Leg::latest_cuda`]).
+    memory: Memory,
     /// The leg's probes (queue, rate limit, arrival counter), removed with the pipeline.
     _probes: Vec<PadProbe>,
 }
@@ -36,10 +39,40 @@ pub struct Leg {
 impl Leg {
     /// The newest frame not yet returned, waiting up to `timeout`; `None` if none came.
     pub fn latest(&self, timeout: Duration) -> Result<Option<Frame>> {
+        self.delivers(Memory::System)?;
         match pull_waiting(&self.appsink, timeout) {
             Some(s) => Frame::from_sample(&s, self.sensor_id.clone()).map(Some),
             None => Ok(None),
         }
+    }
+
+    /// The newest device frame not yet returned, waiting up to `timeout`, of a leg that
+    /// delivers CUDA memory (a policy leg with `policy_memory` cuda); `None` if none came.
+    pub fn latest_cuda(&self, timeout: Duration) -> Result<Option<crate::CudaFrame>> {
+        self.delivers(Memory::Cuda)?;
+        match pull_waiting(&self.appsink, timeout) {
+            Some(s) => crate::CudaFrame::from_sample(&s, self.sensor_id.clone()).map(Some),
+            None => Ok(None),
+        }
+    }
+
+    /// What the leg delivers.
+    pub fn memory(&self) -> Memory {
+        self.memory
+    }
+
+    fn delivers(&self, wanted: Memory) -> Result<()> {
+        if self.memory == wanted {
+            return Ok(());
+        }
+        let (has, read) = match self.memory {
+            Memory::Cuda => ("CUDA memory", "latest_cuda"),
+            Memory::System => ("system memory", "latest"),
+        };
+        Err(Error::Spec(format!(
+            "the {} leg delivers {has}: read it with {read}",
+            self.appsink.name()
+        )))
     }
 
     /// What reached the leg's sink pad, counted in Rust.
@@ -375,7 +408,7 @@ pub(crate) fn build_permanent_leg(
     format: PixelFormat,
     fps: Option<f64>,
     sensor_id: Arc<str>,
-    bus_memory: Memory,
+    memory: LegMemory,
 ) -> Result<Leg> {
     let bin = gst::Bin::with_name(&format!("{name}_leg"));
     let counter = Arc::new(ArrivalCounter::default());
@@ -386,12 +419,10 @@ pub(crate) fn build_permanent_leg(
             jpeg_quality: DEFAULT_JPEG_QUALITY,
             size: None,
             resize: Resize::Stretch,
-            queue_depth: 8,
+            // A device leg holds decoder frames: only a few, so a decoder's pool never waits.
+            queue_depth: if memory.out == Memory::Cuda { 2 } else { 8 },
             appsink_drops: true,
-            memory: LegMemory {
-                bus: bus_memory,
-                out: Memory::System,
-            },
+            memory,
             max_fps: fps,
             counters: None,
             arrivals: Some(Arc::downgrade(&counter)),
@@ -412,6 +443,7 @@ pub(crate) fn build_permanent_leg(
         appsink: built.appsink,
         counter,
         sensor_id,
+        memory: memory.out,
         _probes: built.probes,
     })
 }

@@ -23,7 +23,7 @@ use crate::element::make;
 use crate::events::{BusEvent, BusState, EventLog};
 use crate::format::Memory;
 use crate::images::{decode_image, StillImage};
-use crate::leg::{build_permanent_leg, Leg};
+use crate::leg::{build_permanent_leg, Leg, LegMemory};
 use crate::meta::add_capture_time;
 use crate::replay::Recording;
 use crate::stamper::Stamper;
@@ -53,6 +53,13 @@ fn check_options(opts: &PipelineOptions) -> Result<()> {
     openral_base::priority::check_env()?;
     if opts.sensor_id.is_empty() {
         return Err(Error::Spec("sensor_id must not be empty".into()));
+    }
+    if opts.policy_memory == Memory::Cuda && opts.memory != Memory::Cuda {
+        return Err(Error::Spec(
+            "policy_memory 'cuda' needs a CUDA bus (memory 'cuda'): a system-memory bus has no \
+             device frame to hand the policy"
+                .into(),
+        ));
     }
     if let Some(f) = opts.observability_fps {
         if !f.is_finite() || f <= 0.0 {
@@ -99,14 +106,22 @@ fn permanent_legs(
     opts: &PipelineOptions,
     sensor_id: &Arc<str>,
 ) -> Result<(Leg, Leg)> {
+    // A device policy leg takes the tee's frame as it is: the device format, no conversion.
+    let policy_format = match opts.policy_memory {
+        Memory::Cuda => opts.device_format,
+        Memory::System => opts.policy_format,
+    };
     let policy = build_permanent_leg(
         pipeline,
         tee,
         POLICY_SINK,
-        opts.policy_format,
+        policy_format,
         None,
         sensor_id.clone(),
-        opts.memory,
+        LegMemory {
+            bus: opts.memory,
+            out: opts.policy_memory,
+        },
     )?;
     let observability = build_permanent_leg(
         pipeline,
@@ -115,7 +130,10 @@ fn permanent_legs(
         opts.policy_format,
         opts.observability_fps,
         sensor_id.clone(),
-        opts.memory,
+        LegMemory {
+            bus: opts.memory,
+            out: Memory::System,
+        },
     )?;
     Ok((policy, observability))
 }

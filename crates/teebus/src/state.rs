@@ -36,8 +36,13 @@ pub const OBSERVE_SINK: &str = "openral_observe";
 pub struct PipelineOptions {
     /// Identifier of the camera, carried by every frame (`frame_id` downstream).
     pub sensor_id: String,
-    /// Pixel format of the policy leg's frames.
+    /// Pixel format of the policy leg's frames (and the observability leg's).
     pub policy_format: PixelFormat,
+    /// What the policy leg delivers: [`Memory::System`] (frames on the host, downloaded and
+    /// converted to `policy_format`) or, on a CUDA bus only, [`Memory::Cuda`]: the tee's device
+    /// frame as it is (`device_format`), nothing downloaded, pulled with
+    /// [`crate::Leg::latest_cuda`]. The observability leg stays in system memory.
+    pub policy_memory: Memory,
     /// Frame rate of the observability leg; `None` for every frame.
     pub observability_fps: Option<f64>,
     /// Rebuild the source after a failure; `None` = only for live sources.
@@ -66,6 +71,7 @@ impl Default for PipelineOptions {
         PipelineOptions {
             sensor_id: "cam0".into(),
             policy_format: PixelFormat::Rgb,
+            policy_memory: Memory::System,
             observability_fps: Some(10.0),
             reconnect: None,
             start_timeout: Duration::from_secs(10),

@@ -203,6 +203,32 @@ fn duplicate_name_is_an_error_and_bad_specs_are_rejected() {
 }
 
 #[test]
+fn a_device_policy_leg_needs_a_cuda_bus_and_a_host_leg_refuses_device_reads() {
+    let opts = PipelineOptions {
+        policy_memory: teebus::Memory::Cuda,
+        ..PipelineOptions::default()
+    };
+    match CameraPipeline::new(pattern(160, 120, 30.0), opts) {
+        Err(Error::Spec(m)) => {
+            assert!(m.contains("policy_memory") && m.contains("CUDA bus"), "{m}")
+        }
+        Err(e) => panic!("expected a spec error, got {e:?}"),
+        Ok(_) => panic!("a device policy leg was built on a system-memory bus"),
+    }
+    let bus = started(pattern(160, 120, 30.0));
+    assert_eq!(bus.policy().memory(), teebus::Memory::System);
+    match bus.policy().latest_cuda(Duration::from_millis(10)) {
+        Err(Error::Spec(m)) => assert!(m.contains("system memory") && m.contains("latest"), "{m}"),
+        other => panic!("a device read of a host leg: {other:?}"),
+    }
+    assert!(bus
+        .policy()
+        .latest(Duration::from_secs(5))
+        .expect("latest")
+        .is_some());
+}
+
+#[test]
 fn images_source_eos_then_detach() {
     let dir = std::env::temp_dir().join(format!("teebus-imgs-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("dir");

@@ -317,6 +317,51 @@ fn gpu_branches_attach_and_detach_under_load_without_policy_gaps() {
     bus.stop().unwrap();
 }
 
+#[test]
+fn a_cuda_policy_leg_delivers_the_tee_frame_in_device_memory() {
+    let _serial = serial();
+    let Some(gpu) = gpu_or_skip() else { return };
+    let opts = PipelineOptions {
+        memory: Memory::Cuda,
+        policy_memory: Memory::Cuda,
+        device_format: PixelFormat::Rgba,
+        cuda: Some(gpu.cuda_share()),
+        ..PipelineOptions::default()
+    };
+    let bus = CameraPipeline::new(pattern(640, 480, 60.0), opts).unwrap();
+    bus.start().unwrap();
+    let leg = bus.policy();
+    assert_eq!(leg.memory(), Memory::Cuda);
+    let mut last = None;
+    for _ in 0..30 {
+        let f = leg
+            .latest_cuda(Duration::from_secs(5))
+            .unwrap()
+            .expect("a device frame");
+        assert_eq!((f.format, f.width, f.height), (PixelFormat::Rgba, 640, 480));
+        assert!(f.plane_ptr(0) != 0 && f.pitch(0) >= 640 * 4);
+        assert!(last.is_none_or(|s| f.seq > s), "sequence went back");
+        last = Some(f.seq);
+    }
+    match leg.latest(Duration::from_millis(100)) {
+        Err(Error::Spec(m)) => assert!(m.contains("latest_cuda"), "{m}"),
+        other => panic!("a host read of a device leg: {other:?}"),
+    }
+    // The observability leg stays on the host, in the policy format.
+    let o = bus
+        .observability()
+        .latest(Duration::from_secs(5))
+        .unwrap()
+        .expect("a host frame");
+    assert_eq!(o.format, PixelFormat::Rgb);
+    std::thread::sleep(Duration::from_millis(200));
+    let stats = leg.stats();
+    println!("device policy leg: {stats:?}");
+    assert!(stats.received > 30, "{stats:?}");
+    assert_eq!(stats.gaps, 0, "{stats:?}");
+    bus.stop().unwrap();
+}
+
 /// An H.264 MP4 of 1280x720 at 30 fps (3 s), made once per test process: `OPENRAL_H264` if
 /// set, else encoded here with `x264enc` or `openh264enc`; `None` (after printing SKIP) where
 /// neither is installed.
