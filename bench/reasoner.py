@@ -7,9 +7,12 @@ cancelled ``--n`` times through:
   process; activation ends at the first result reaching a sink, cancel when ``handle`` returns
   (the branch is detached);
 - ``ROS 2 action``: a plain rclpy planner in another process (``tests/ros_helpers/
-  planner_peer.py latency``) sends an ``ExecuteSkill`` goal to this process's bridge;
-  activation ends at the first ``ObjectsMetadata`` it receives on the objects topic, cancel at
-  the goal's result (the branch is detached before the cancel response leaves);
+  planner_peer.py latency``, its node on rclpy's ``SingleThreadedExecutor``) sends an
+  ``ExecuteSkill`` goal to this process's bridge; activation ends at the first
+  ``ObjectsMetadata`` it receives on the objects topic, cancel at the goal's result (the branch
+  is detached before the cancel response leaves); and the same planner on rclpy's
+  ``MultiThreadedExecutor`` (``--executor multi``), a row apart and not a target: what that
+  executor alone adds on the planner's side;
 - ``MCP``: the official SDK client here, ``openral mcp`` (its own bus) in another process over
   stdio; activation ends when ``GetDetections`` with ``wait_s`` returns the first result (it
   waits on the activation's events in the server, no polling), cancel when the ``CancelSkill``
@@ -35,6 +38,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +46,8 @@ from bench.common import Report, arg_parser, summary
 
 REPO = Path(__file__).resolve().parent.parent
 PLANNER = REPO / "tests" / "ros_helpers" / "planner_peer.py"
+#: The diagnostic row: the planner peer on rclpy's MultiThreadedExecutor (not a target).
+ROS_MULTI = "ROS 2 action, planner on MultiThreadedExecutor"
 SOURCE = "test:640x480@30"
 
 
@@ -107,7 +113,7 @@ def _times(cycles: list[dict[str, int]]) -> dict[str, list[float]]:
     }
 
 
-def _ros(n: int) -> dict[str, Any]:
+def _ros(n: int, executor: str = "single") -> dict[str, Any]:
     from openral.bus import CameraBus, Source
     from openral.ros import start_ros
     from openral.ros.fastdds import PROFILE_VARS
@@ -125,7 +131,17 @@ def _ros(n: int) -> dict[str, Any]:
                 out = Path(tmp) / "latency.json"
                 env = {k: v for k, v in os.environ.items() if k not in PROFILE_VARS}
                 subprocess.run(
-                    [sys.executable, str(PLANNER), "latency", "--n", str(n), "--out", str(out)],
+                    [
+                        sys.executable,
+                        str(PLANNER),
+                        "latency",
+                        "--n",
+                        str(n),
+                        "--out",
+                        str(out),
+                        "--executor",
+                        executor,
+                    ],
                     check=True,
                     timeout=60 + 5 * n,
                     env=env,
@@ -185,7 +201,13 @@ def main() -> int:
     rep = Report.of("reasoner", args)
     rep.baseline("in process (SkillRunner.handle)")
     doors: dict[str, dict[str, Any]] = {}
-    for name, fn in (("in-process", _in_process), ("ROS 2 action", _ros), ("MCP (stdio)", _mcp)):
+    doors_run: tuple[tuple[str, Callable[[int], dict[str, Any]]], ...] = (
+        ("in-process", _in_process),
+        ("ROS 2 action", _ros),
+        (ROS_MULTI, lambda n: _ros(n, "multi")),
+        ("MCP (stdio)", _mcp),
+    )
+    for name, fn in doors_run:
         data = fn(args.n)
         doors[name] = {k: summary(v) for k, v in data.items()} | {"raw": data}
     rows = []

@@ -1,7 +1,7 @@
 """A planner in its own process: plain rclpy driving openral's ExecuteSkill action, no openral.
 
     planner_peer.py scenario --out FILE
-    planner_peer.py latency --out FILE [--n N]
+    planner_peer.py latency --out FILE [--n N] [--executor single|multi]
     planner_peer.py hold --out FILE
 
 ``scenario`` is what the tests check: ListSkills; a goal for nanodet-coco with feedback and
@@ -12,6 +12,11 @@ and cancel → result for the benchmark. ``hold`` sends one nanodet-coco goal, p
 once its feedback counts a processed frame, and waits for its result (a line ``cancel`` on stdin
 cancels it first): one of several planners, for a test to order. Each writes JSON to FILE; the
 domain comes from ``ROS_DOMAIN_ID``.
+
+The node spins on rclpy's ``SingleThreadedExecutor`` (its callbacks never block: the main
+thread waits on futures). ``--executor multi`` spins it on rclpy's ``MultiThreadedExecutor``
+instead, as many planners do: on a loaded two-core host that alone delays every delivery to the
+planner by up to 500 ms (measured by bench/reasoner.py), which the benchmark reports apart.
 """
 
 from __future__ import annotations
@@ -29,7 +34,7 @@ from openral_msgs.action import ExecuteSkill
 from openral_msgs.msg import ObjectsMetadata
 from openral_msgs.srv import ListSkills
 from rclpy.action import ActionClient
-from rclpy.executors import MultiThreadedExecutor
+from rclpy.executors import Executor, MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
@@ -55,7 +60,7 @@ def _wait(future: Any, timeout: float, what: str) -> Any:
 class Planner:
     """An rclpy node with the action client, the service client and an objects subscription."""
 
-    def __init__(self) -> None:
+    def __init__(self, executor: str = "single") -> None:
         rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node("openral_test_planner")
         self.client = ActionClient(self.node, ExecuteSkill, ACTION)
@@ -65,7 +70,11 @@ class Planner:
         self.first_object = threading.Event()
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self.node.create_subscription(ObjectsMetadata, OBJECTS, self._on_objects, qos)
-        self.executor = MultiThreadedExecutor(num_threads=2)
+        self.executor: Executor = (
+            MultiThreadedExecutor(num_threads=2)
+            if executor == "multi"
+            else SingleThreadedExecutor()
+        )
         self.executor.add_node(self.node)
         self.thread = threading.Thread(target=self.executor.spin, daemon=True)
         self.thread.start()
@@ -251,8 +260,9 @@ def main() -> int:
     ap.add_argument("cmd", choices=["scenario", "latency", "hold"])
     ap.add_argument("--out", required=True)
     ap.add_argument("--n", type=int, default=20)
+    ap.add_argument("--executor", choices=["single", "multi"], default="single")
     args = ap.parse_args()
-    p = Planner()
+    p = Planner(args.executor)
     try:
         p.wait_for_server()
         print("READY", flush=True)
