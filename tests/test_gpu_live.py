@@ -356,3 +356,65 @@ def test_three_cuda_cameras_running_one_skill_share_one_batched_gpu_engine():
             assert engine.closed and router.share.engines == {}
         for c in cams:
             assert robot.bus(c).policy.stats().gaps == 0, c
+
+
+def _h264_1080p() -> str | None:
+    """A 1080p30 H.264 file for the many-bus test: ``OPENRAL_H264_1080P``, or the one
+    tools/gpu/make_h264.sh puts in ``.gpu/``."""
+    path = os.environ.get("OPENRAL_H264_1080P") or str(REPO / ".gpu" / "h264_1080p30.mp4")
+    return path if os.path.isfile(path) else None
+
+
+@needs_gpu
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("policy_memory", ["cuda", "system"])
+def test_many_nvdec_buses_under_a_detector_that_cannot_keep_up_lose_no_policy_frame(
+    policy_memory: str,
+):
+    """24 CUDA buses, each an NVDEC-decoded 1080p30 H.264 file, and one GPU detector serving
+    all of them that cannot keep up (a batch of every camera's newest frame, then 200 ms
+    elsewhere: a few results a second per camera): over 6 s every bus's policy leg gets every
+    frame (0 sequence gaps, >= 28.5 fps), with the policy legs on the device and on the host."""
+    from openral.detectors.gpu import GpuZeroCopyDetector
+
+    h264 = _h264_1080p()
+    if h264 is None:
+        pytest.skip("no 1080p H.264 file (OPENRAL_H264_1080P; tools/gpu/make_h264.sh makes one)")
+    n = 24
+    det = GpuZeroCopyDetector(SkillRegistry.default().get("nanodet-coco"), max_batch=32)
+    buses = [
+        CameraBus(Source.file(h264, loop=True), memory="cuda", sensor_id=f"cam{i}",
+                  policy_format="NV12", policy_memory=policy_memory)  # type: ignore[arg-type]
+        for i in range(n)
+    ]  # fmt: skip
+    results = 0
+    try:
+        for b in buses:
+            b.start()
+        branches = [
+            b.attach(BranchSpec(name="det", format=b.device_format, memory="cuda", queue_depth=1))
+            for b in buses
+        ]
+        time.sleep(2.0)  # every decoder running
+        before = [b.policy.stats() for b in buses]
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 6.0:
+            frames = [f for br in branches if (f := br.pull_cuda(timeout=0)) is not None]
+            if frames:
+                results += len(det.detect_batch(frames))
+            del frames
+            time.sleep(0.2)
+        span = time.monotonic() - t0
+        after = [b.policy.stats() for b in buses]
+    finally:
+        for b in buses:
+            b.stop()
+        det.close()
+    gaps = [a.gaps - b.gaps for a, b in zip(after, before, strict=True)]
+    fps = [(a.received - b.received) / span for a, b in zip(after, before, strict=True)]
+    print(f"{n} NVDEC buses, policy in {policy_memory} memory: {results} results "
+          f"({results / span / n:.1f}/s a camera), policy fps {min(fps):.1f}..{max(fps):.1f}, "
+          f"gaps {sum(gaps)}")  # fmt: skip
+    assert results > 0
+    assert sum(gaps) == 0, gaps
+    assert min(fps) >= 28.5, fps
