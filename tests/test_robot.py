@@ -16,7 +16,7 @@ from openral.bus import BranchSpec, CameraBus, Source
 from openral.errors import ObservationIncomplete, RobotConfigError, SpecError
 from openral.observe import Observer, observation_spec
 from openral.robot import Robot
-from openral.schemas.robot import RobotConfig, load_robot, parse_camera_option
+from openral.schemas.robot import CameraConfig, RobotConfig, load_robot, parse_camera_option
 
 # -- the robot file ---------------------------------------------------------------------------
 
@@ -95,6 +95,22 @@ def test_a_camera_s_policy_format_is_its_policy_leg_s(tmp_path: Path):
     assert got == [("cameras[0].policy_format", 4, "bad_value")]
     with pytest.raises(RobotConfigError, match="unknown pixel format 'XYZ'.*NV12"):
         load_robot(tmp_path / "robot.yaml")
+
+
+def test_a_device_policy_leg_is_for_cuda_cameras_only(tmp_path: Path):
+    """``policy_memory: cuda`` (a GPU policy reads the device frame) on a system-memory camera
+    is refused with its key and line; the default is the host (from Rust)."""
+    assert CameraConfig.model_fields["policy_memory"].default == "system"
+    got = _problems(
+        tmp_path, "cameras:\n  - sensor_id: a\n    source: test\n    policy_memory: cuda\n"
+    )
+    assert got == [("cameras[0]", 2, "bad_value")], got
+    with pytest.raises(RobotConfigError, match="policy_memory cuda needs memory cuda"):
+        load_robot(tmp_path / "robot.yaml")
+    got = _problems(
+        tmp_path, "cameras:\n  - sensor_id: a\n    source: test\n    policy_memory: gpu\n"
+    )
+    assert got == [("cameras[0].policy_memory", 4, "bad_value")], got
 
 
 def test_names_sizes_and_defaults_are_checked_across_cameras(tmp_path: Path):

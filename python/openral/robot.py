@@ -246,6 +246,7 @@ class Robot(Started):
             sensor_id=c.sensor_id,
             memory=c.memory,
             policy_format=c.policy_format,
+            policy_memory=c.policy_memory,
             start_timeout=self.start_timeout,
         )
         bus.start()

@@ -24,7 +24,9 @@ many observations a second; ``calibration`` a ROS ``camera_calibration`` file (r
 robot file); ``frame_id`` the camera's coordinate frame (its ``sensor_id`` unless given);
 ``policy_format`` the pixel format of its policy and observability legs (``RGB`` unless given:
 a policy that reads ``NV12`` spares an NVDEC-fed CUDA camera the host conversion, about 0.45 of
-a core per 1080p30 stream).
+a core per 1080p30 stream); ``policy_memory`` what its policy leg delivers (``system`` unless
+given; ``cuda``, for a CUDA camera only, hands a GPU policy the device frame with nothing
+downloaded).
 
 Example:
     >>> robot = RobotConfig.single("test:64x48@30")
@@ -79,6 +81,7 @@ class CameraConfig(BaseModel):
     calibration: Path | None = None
     frame_id: Annotated[str, Field(min_length=1)] | None = None
     policy_format: Annotated[str, Field(min_length=1)] = _BUS.policy_format
+    policy_memory: Literal["system", "cuda"] = _BUS.policy_memory
 
     @field_validator("policy_format")
     @classmethod
@@ -119,6 +122,8 @@ class CameraConfig(BaseModel):
                 "width and height are for system-memory cameras: a CUDA camera's observations "
                 "are its device frames at the source's size"
             )
+        if self.policy_memory == "cuda" and self.memory != "cuda":
+            raise ValueError("policy_memory cuda needs memory cuda (a CUDA camera)")
         return self
 
     @property
