@@ -207,8 +207,16 @@ def main() -> int:
         (ROS_MULTI, lambda n: _ros(n, "multi")),
         ("MCP (stdio)", _mcp),
     )
+    failed: dict[str, str] = {}
     for name, fn in doors_run:
-        data = fn(args.n)
+        try:
+            data = fn(args.n)
+        except Exception as e:  # the diagnostic row must not cost the doors' figures
+            if name != ROS_MULTI:
+                raise
+            failed[name] = f"{type(e).__name__}: {e}"
+            print(f"{name}: {failed[name]}", flush=True)
+            continue
         doors[name] = {k: summary(v) for k, v in data.items()} | {"raw": data}
     rows = []
     for name, d in doors.items():
@@ -237,7 +245,9 @@ def main() -> int:
         for m in ("activate", "cancel"):
             over = doors[name][f"{m}_door_ms"]["p99"] - base[f"{m}_door_ms"]["p99"]
             rep.target(f"{name}: {m} door p99 over in-process", over, 5.0, "<=", " ms")
-    return rep.finish({"source": SOURCE, "skill": "nanodet-coco", "n": args.n, "doors": doors})
+    return rep.finish(
+        {"source": SOURCE, "skill": "nanodet-coco", "n": args.n, "doors": doors, "failed": failed}
+    )
 
 
 if __name__ == "__main__":

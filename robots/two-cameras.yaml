@@ -12,6 +12,7 @@ cameras:
     source: test:640x480@30    # what `openral run --source` takes
     memory: system             # what its tee carries: system, or cuda
     # policy_format: NV12      # its policy leg's frames (RGB unless given)
+    # policy_memory: cuda      # with memory cuda: the policy leg hands over the device frame
     frame_id: head_camera_optical
   - sensor_id: wrist
     source: test:320x240@30

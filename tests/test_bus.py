@@ -486,11 +486,13 @@ def test_a_device_policy_leg_is_refused_on_a_system_bus_and_host_legs_refuse_dev
     assert CameraBus.__init__.__kwdefaults__["policy_memory"] == "system"
     with pytest.raises(openral.SpecError, match="policy_memory 'cuda' needs a CUDA bus"):
         CameraBus(Source.test_pattern(160, 120, 30), policy_memory="cuda")
-    with pytest.raises(openral.SpecError, match="memory 'sideways'"):
+    with pytest.raises(openral.SpecError, match="policy_memory: memory 'sideways' is invalid"):
         CameraBus(Source.test_pattern(160, 120, 30), policy_memory="sideways")  # type: ignore[arg-type]
     with CameraBus(Source.test_pattern(160, 120, 30)) as bus:
         assert bus.policy.memory == "system" and bus.observability.memory == "system"
-        with pytest.raises(openral.SpecError, match="delivers system memory: read it with latest"):
+        with pytest.raises(
+            openral.SpecError, match="the policy leg delivers system memory: read it with latest$"
+        ):
             bus.policy.latest_cuda(timeout=0.1)
         assert bus.policy.latest(timeout=10) is not None
 

@@ -16,7 +16,7 @@ import os
 import subprocess
 import sys
 import time
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import pytest
@@ -26,6 +26,7 @@ from helpers import REPO
 from openral.bus import BranchSpec, CameraBus, Frame, Source
 from openral.detectors import OnnxCpuDetector
 from openral.detectors.gpu import gpu_tier_unavailable, ort_gpu_providers
+from openral.errors import SpecError
 from openral.skills import SkillRegistry
 from photos import PHOTO_FILES, iou, photo
 
@@ -369,7 +370,7 @@ def _h264_1080p() -> str | None:
 @pytest.mark.timeout(300)
 @pytest.mark.parametrize("policy_memory", ["cuda", "system"])
 def test_many_nvdec_buses_under_a_detector_that_cannot_keep_up_lose_no_policy_frame(
-    policy_memory: str,
+    policy_memory: Literal["cuda", "system"],
 ):
     """24 CUDA buses, each an NVDEC-decoded 1080p30 H.264 file, and one GPU detector serving
     all of them that cannot keep up (a batch of every camera's newest frame, then 200 ms
@@ -384,7 +385,7 @@ def test_many_nvdec_buses_under_a_detector_that_cannot_keep_up_lose_no_policy_fr
     det = GpuZeroCopyDetector(SkillRegistry.default().get("nanodet-coco"), max_batch=32)
     buses = [
         CameraBus(Source.file(h264, loop=True), memory="cuda", sensor_id=f"cam{i}",
-                  policy_format="NV12", policy_memory=policy_memory)  # type: ignore[arg-type]
+                  policy_format="NV12", policy_memory=policy_memory)
         for i in range(n)
     ]  # fmt: skip
     results = 0
@@ -396,6 +397,14 @@ def test_many_nvdec_buses_under_a_detector_that_cannot_keep_up_lose_no_policy_fr
             for b in buses
         ]
         time.sleep(2.0)  # every decoder running
+        leg = buses[0].policy
+        assert leg.memory == policy_memory
+        if policy_memory == "cuda":  # the device frame as the tee carries it, host reads refused
+            f = leg.latest_cuda(timeout=5)
+            assert f is not None and (f.format, f.width, f.height) == ("NV12", 1920, 1080)
+            with pytest.raises(SpecError, match="delivers CUDA memory: read it with latest_cuda"):
+                leg.latest(timeout=0.1)
+            del f
         before = [b.policy.stats() for b in buses]
         t0 = time.monotonic()
         while time.monotonic() - t0 < 6.0:

@@ -18,9 +18,15 @@ Baseline, in the same run: the same detector one frame at a time (``max_batch=1`
 tier's default), its own curve; the ratio is batched ÷ one-at-a-time streams sustained.
 Targets (issue 25, H100, without TensorRT): ≥ 100 NanoDet-g streams, ≥ 50 RT-DETR-R50 streams.
 
+Each bus's policy leg stays on the device (``--policy-memory cuda``, the default since the
+fourth GPU session: a GPU policy reads the decoder's frame; ``system`` downloads every frame
+through GStreamer's ``cudadownload``, as the runs before did). ``--buses-only`` measures the
+buses with no detector and no branch, once with each policy memory (CUDA first).
+
 Run on the GPU machine: ``python -m bench.gpu.streams --h264 .gpu/h264_1080p30.mp4
-[--model nanodet|rtdetr-r50] [--streams 1,2,4,...] [--max-batch 64] [--fp32]`` (RT-DETR-R50:
-seeded random weights, built there by :mod:`bench.gpu.rtdetr_r50`, same compute as the real one).
+[--model nanodet|rtdetr-r50] [--streams 1,2,4,...] [--max-batch 64] [--fp32]
+[--policy-memory cuda|system] [--buses-only]`` (RT-DETR-R50: seeded random weights, built there
+by :mod:`bench.gpu.rtdetr_r50`, same compute as the real one).
 """
 
 from __future__ import annotations
@@ -30,7 +36,7 @@ import statistics
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from bench.common import Report, arg_parser, percentile, ratio
 
@@ -74,13 +80,18 @@ def _detector(model: str, max_batch: int, fp16: bool) -> Any:
             max_batch //= 2
 
 
-def _run(n: int, h264: Path, det: Any, seconds: float, policy_memory: str) -> dict[str, Any]:
+PolicyMemory = Literal["cuda", "system"]
+
+
+def _run(
+    n: int, h264: Path, det: Any, seconds: float, policy_memory: PolicyMemory
+) -> dict[str, Any]:
     """N buses on the file, one detector serving them for ``seconds`` (``None``: the buses
     alone, no branch): per-stream figures."""
     from openral.bus import BranchSpec, CameraBus, Source
 
     buses = [CameraBus(Source.file(h264, loop=True), memory="cuda", sensor_id=f"c{i}",
-                       policy_format="NV12", policy_memory=policy_memory)  # type: ignore[arg-type]
+                       policy_format="NV12", policy_memory=policy_memory)
              for i in range(n)]  # fmt: skip
     with ThreadPoolExecutor(max_workers=min(n, 16)) as pool:
         list(pool.map(lambda b: b.start(), buses))
@@ -148,9 +159,10 @@ def _run(n: int, h264: Path, det: Any, seconds: float, policy_memory: str) -> di
         "detections_per_s": round(sum(rates), 1),
         "stream_rate_min": round(min(rates), 2),
         "stream_rate_median": round(statistics.median(rates), 2),
-        "p50_ms": round(percentile([x for v in lat for x in v], 0.5), 2),
-        "p99_ms_worst_stream": round(max(p99), 2),
-        "batch_mean": round(statistics.fmean(batches), 2) if batches else 0.0,
+        # None (printed "-") where nothing was detected: the buses alone.
+        "p50_ms": None if det is None else round(percentile([x for v in lat for x in v], 0.5), 2),
+        "p99_ms_worst_stream": None if det is None else round(max(p99), 2),
+        "batch_mean": round(statistics.fmean(batches), 2) if batches else None,
         "policy_fps_min": round(min(fps), 2),
         "policy_gaps": gaps,
         "cores": round((c1 - c0) / span, 2),
@@ -165,7 +177,7 @@ def _curve(
     det: Any,
     seconds: float,
     deadline: float,
-    policy_memory: str,
+    policy_memory: PolicyMemory,
 ) -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = []
     failed = 0
@@ -210,12 +222,13 @@ def _buses_only(rep: Report, args: Any, counts: list[int], deadline: float, devi
     """The curve of N buses with no branch and no detector, once with the policy legs in
     system memory (each frame downloaded by GStreamer's ``cudadownload``) and once in CUDA
     memory (nothing downloaded): where many NVDEC buses break down, and why."""
-    curves = {}
-    for pm in ("system", "cuda"):
+    curves: dict[str, list[dict[str, Any]]] = {}
+    pms: tuple[PolicyMemory, ...] = ("cuda", "system")  # the target's curve first
+    for pm in pms:
         curves[pm] = _curve(f"buses, policy {pm}", counts, args.h264, None, args.seconds,
                             deadline, pm)  # fmt: skip
     rep.table(f"N NVDEC 1080p30 buses alone, no detector ({device}); 'detections/s' = policy "
-              "frames/s", COLUMNS, _rows(curves["system"] + curves["cuda"]))  # fmt: skip
+              "frames/s", COLUMNS, _rows(curves["cuda"] + curves["system"]))  # fmt: skip
 
     def best(rs: list[dict[str, Any]]) -> int:
         return max([r["streams"] for r in rs if r.get("sustained")], default=0)

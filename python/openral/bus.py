@@ -112,7 +112,7 @@ class Leg:
         return self._native.name
 
     @property
-    def memory(self) -> str:
+    def memory(self) -> Literal["system", "cuda"]:
         """What the leg delivers: ``system`` (:meth:`latest`) or ``cuda`` (:meth:`latest_cuda`,
         a CUDA bus's policy leg made with ``policy_memory="cuda"``)."""
         return self._native.memory
@@ -425,7 +425,8 @@ class CameraBus(Started):
     Args:
         source: Where frames come from (:class:`Source`).
         sensor_id: The camera's identifier, carried by every frame.
-        policy_format: Pixel format of the policy and observability legs.
+        policy_format: Pixel format of the policy and observability legs (with
+            ``policy_memory="cuda"``, of the observability leg only).
         policy_memory: What the policy leg delivers: ``system`` (host frames in
             ``policy_format``, downloaded and converted on a CUDA bus) or, on a CUDA bus,
             ``cuda``: the tee's device frame as it is (``device_format``), nothing downloaded,

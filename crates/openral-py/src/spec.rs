@@ -518,7 +518,8 @@ fn default_photos_dir(py: Python<'_>) -> PyResult<PathBuf> {
 ///
 /// Attributes:
 ///     sensor_id: The camera's identifier, carried by every frame.
-///     policy_format: Pixel format of the policy and observability legs.
+///     policy_format: Pixel format of the policy and observability legs (with
+///         ``policy_memory`` cuda, of the observability leg only).
 ///     policy_memory: What the policy leg delivers: ``system`` (host frames in
 ///         ``policy_format``) or, on a CUDA bus, ``cuda`` (the device frame as the tee carries
 ///         it, read with ``latest_cuda``).
@@ -581,7 +582,12 @@ impl BusOptions {
             sensor_id: sensor_id.unwrap_or(d.sensor_id),
             policy_format: policy_format.map_or(Ok(d.policy_format), format)?,
             policy_memory: policy_memory.map_or(Ok(d.policy_memory), |m| {
-                Memory::parse(m).map_err(errors::bus)
+                Memory::parse(m).map_err(|e| match e {
+                    teebus::Error::Spec(why) => {
+                        errors::bus(teebus::Error::Spec(format!("policy_memory: {why}")))
+                    }
+                    e => errors::bus(e),
+                })
             })?,
             observability_fps,
             reconnect,

@@ -32,6 +32,8 @@ pub struct Leg {
     /// What the leg delivers: host frames ([`Leg::latest`]) or device frames
     /// ([`Leg::latest_cuda`]).
     memory: Memory,
+    /// `policy` or `observability`, as errors name it.
+    name: &'static str,
     /// The leg's probes (queue, rate limit, arrival counter), removed with the pipeline.
     _probes: Vec<PadProbe>,
 }
@@ -71,7 +73,7 @@ impl Leg {
         };
         Err(Error::Spec(format!(
             "the {} leg delivers {has}: read it with {read}",
-            self.appsink.name()
+            self.name
         )))
     }
 
@@ -199,6 +201,9 @@ pub(crate) struct LegSpec {
     pub counters: Option<Weak<BranchCounters>>,
     /// A permanent leg's arrival counter (sequence gaps and inter-arrival at the appsink).
     pub arrivals: Option<Weak<ArrivalCounter>>,
+    /// The appsink's name (a permanent leg's: [`crate::POLICY_SINK`], [`crate::OBSERVE_SINK`]);
+    /// `None` lets GStreamer number it.
+    pub sink_name: Option<&'static str>,
 }
 
 /// A leg built inside its bin, not linked to the tee yet.
@@ -232,7 +237,11 @@ pub(crate) fn build_leg(bin: &gst::Bin, spec: &LegSpec) -> Result<BuiltLeg> {
         enc.set_property("quality", i32::from(jpeg_quality));
         chain.push(enc);
     }
-    let appsink = gst_app::AppSink::builder()
+    let mut builder = gst_app::AppSink::builder();
+    if let Some(n) = spec.sink_name {
+        builder = builder.name(n);
+    }
+    let appsink = builder
         .sync(false)
         .async_(false)
         .max_buffers(1)
@@ -404,7 +413,7 @@ fn answer_serialized_queries(queue_sink: &gst::Pad) -> Option<PadProbe> {
 pub(crate) fn build_permanent_leg(
     pipeline: &gst::Pipeline,
     tee: &gst::Element,
-    name: &str,
+    name: &'static str,
     format: PixelFormat,
     fps: Option<f64>,
     sensor_id: Arc<str>,
@@ -419,16 +428,17 @@ pub(crate) fn build_permanent_leg(
             jpeg_quality: DEFAULT_JPEG_QUALITY,
             size: None,
             resize: Resize::Stretch,
-            // A device leg holds decoder frames: only a few, so a decoder's pool never waits.
+            // A device leg's frames are the decoder's own buffers: its queue holds only a few.
+            // (A host leg on a CUDA bus queues device frames too, before its download.)
             queue_depth: if memory.out == Memory::Cuda { 2 } else { 8 },
             appsink_drops: true,
             memory,
             max_fps: fps,
             counters: None,
             arrivals: Some(Arc::downgrade(&counter)),
+            sink_name: Some(name),
         },
     )?;
-    built.appsink.set_property("name", name);
     pipeline.add(&bin)?;
     let teepad = tee
         .request_pad_simple("src_%u")
@@ -444,6 +454,11 @@ pub(crate) fn build_permanent_leg(
         counter,
         sensor_id,
         memory: memory.out,
+        name: match name {
+            crate::state::POLICY_SINK => "policy",
+            crate::state::OBSERVE_SINK => "observability",
+            _ => "permanent",
+        },
         _probes: built.probes,
     })
 }

@@ -36,7 +36,9 @@ pub const OBSERVE_SINK: &str = "openral_observe";
 pub struct PipelineOptions {
     /// Identifier of the camera, carried by every frame (`frame_id` downstream).
     pub sensor_id: String,
-    /// Pixel format of the policy leg's frames (and the observability leg's).
+    /// Pixel format of the policy leg's frames (and the observability leg's); with
+    /// `policy_memory` cuda, the observability leg's only (the policy leg then delivers the
+    /// tee's `device_format`).
     pub policy_format: PixelFormat,
     /// What the policy leg delivers: [`Memory::System`] (frames on the host, downloaded and
     /// converted to `policy_format`) or, on a CUDA bus only, [`Memory::Cuda`]: the tee's device

@@ -263,6 +263,7 @@ impl TeeManager {
                 max_fps: spec.max_fps,
                 counters: Some(Arc::downgrade(&counters)),
                 arrivals: None,
+                sink_name: None,
             },
         )?;
         let branch = Branch {

@@ -217,8 +217,19 @@ fn a_device_policy_leg_needs_a_cuda_bus_and_a_host_leg_refuses_device_reads() {
     }
     let bus = started(pattern(160, 120, 30.0));
     assert_eq!(bus.policy().memory(), teebus::Memory::System);
+    {
+        use gst::prelude::*;
+        let p = bus.gst_pipeline();
+        for sink in [teebus::POLICY_SINK, teebus::OBSERVE_SINK] {
+            assert!(p.by_name(sink).is_some(), "no element named {sink}");
+        }
+    }
     match bus.policy().latest_cuda(Duration::from_millis(10)) {
-        Err(Error::Spec(m)) => assert!(m.contains("system memory") && m.contains("latest"), "{m}"),
+        Err(Error::Spec(m)) => assert!(
+            m.contains("the policy leg delivers system memory")
+                && m.ends_with("read it with latest"),
+            "{m}"
+        ),
         other => panic!("a device read of a host leg: {other:?}"),
     }
     assert!(bus

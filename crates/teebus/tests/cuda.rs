@@ -344,7 +344,10 @@ fn a_cuda_policy_leg_delivers_the_tee_frame_in_device_memory() {
         last = Some(f.seq);
     }
     match leg.latest(Duration::from_millis(100)) {
-        Err(Error::Spec(m)) => assert!(m.contains("latest_cuda"), "{m}"),
+        Err(Error::Spec(m)) => assert!(
+            m.contains("the policy leg delivers CUDA memory") && m.ends_with("latest_cuda"),
+            "{m}"
+        ),
         other => panic!("a host read of a device leg: {other:?}"),
     }
     // The observability leg stays on the host, in the policy format.
