@@ -149,9 +149,7 @@ impl NativeBranch {
         crate::errors::guard(|| {
             let b = &self.inner;
             let f = interruptible(py, self::timeout(timeout)?, |t| b.pull_cuda(t))?;
-            Ok(f.map(|f| crate::gpu::CudaFrame {
-                frame: nvmm::DeviceFrame::new(f, self.gpu.clone()),
-            }))
+            Ok(f.map(|f| crate::gpu::CudaFrame::new(f, self.gpu.clone())))
         })
     }
     /// `"system"` or `"cuda"`.
@@ -220,10 +218,7 @@ impl NativeLeg {
         crate::errors::guard(|| {
             let leg = self.leg();
             let f = interruptible(py, self::timeout(timeout)?, |t| leg.latest_cuda(t))?;
-            let gpu = self.bus.get().gpu.clone();
-            Ok(f.map(|f| crate::gpu::CudaFrame {
-                frame: nvmm::DeviceFrame::new(f, gpu),
-            }))
+            Ok(f.map(|f| crate::gpu::CudaFrame::new(f, self.bus.get().gpu.clone())))
         })
     }
 

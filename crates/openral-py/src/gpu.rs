@@ -93,6 +93,13 @@ pub struct CudaFrame {
 }
 
 impl CudaFrame {
+    /// A bus's device frame, keeping `gpu` (the bus's primary context) retained while it lives.
+    pub(crate) fn new(frame: teebus::CudaFrame, gpu: Option<nvmm::Gpu>) -> CudaFrame {
+        CudaFrame {
+            frame: nvmm::DeviceFrame::new(frame, gpu),
+        }
+    }
+
     fn inner(&self) -> &teebus::CudaFrame {
         self.frame.frame()
     }

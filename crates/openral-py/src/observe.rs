@@ -159,10 +159,7 @@ impl NativeObserver {
                         })?) {
                             let f = teebus::CudaFrame::from_sample(&recent.sample, sensor)
                                 .map_err(errors::bus)?;
-                            let f = crate::gpu::CudaFrame {
-                                frame: nvmm::DeviceFrame::new(f, gpu),
-                            };
-                            Py::new(py, f)?.into_any()
+                            Py::new(py, crate::gpu::CudaFrame::new(f, gpu))?.into_any()
                         } else {
                             let f = teebus::Frame::from_sample(&recent.sample, sensor)
                                 .map_err(errors::bus)?;

@@ -41,26 +41,32 @@ pub struct Leg {
 impl Leg {
     /// The newest frame not yet returned, waiting up to `timeout`; `None` if none came.
     pub fn latest(&self, timeout: Duration) -> Result<Option<Frame>> {
-        self.delivers(Memory::System)?;
-        match pull_waiting(&self.appsink, timeout) {
-            Some(s) => Frame::from_sample(&s, self.sensor_id.clone()).map(Some),
-            None => Ok(None),
-        }
+        self.newest(Memory::System, timeout, Frame::from_sample)
     }
 
     /// The newest device frame not yet returned, waiting up to `timeout`, of a leg that
     /// delivers CUDA memory (a policy leg with `policy_memory` cuda); `None` if none came.
     pub fn latest_cuda(&self, timeout: Duration) -> Result<Option<crate::CudaFrame>> {
-        self.delivers(Memory::Cuda)?;
-        match pull_waiting(&self.appsink, timeout) {
-            Some(s) => crate::CudaFrame::from_sample(&s, self.sensor_id.clone()).map(Some),
-            None => Ok(None),
-        }
+        self.newest(Memory::Cuda, timeout, crate::CudaFrame::from_sample)
     }
 
     /// What the leg delivers.
     pub fn memory(&self) -> Memory {
         self.memory
+    }
+
+    /// The newest sample, made into a frame by `make`, once the leg is known to deliver
+    /// `wanted` memory.
+    fn newest<F>(
+        &self,
+        wanted: Memory,
+        timeout: Duration,
+        make: impl Fn(&gst::Sample, Arc<str>) -> Result<F>,
+    ) -> Result<Option<F>> {
+        self.delivers(wanted)?;
+        pull_waiting(&self.appsink, timeout)
+            .map(|s| make(&s, self.sensor_id.clone()))
+            .transpose()
     }
 
     fn delivers(&self, wanted: Memory) -> Result<()> {

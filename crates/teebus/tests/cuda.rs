@@ -66,6 +66,15 @@ fn gpu_or_skip() -> Option<nvmm::Gpu> {
     }
 }
 
+/// A CUDA bus's options in `gpu`'s primary context, the rest at their defaults.
+fn cuda_opts(gpu: &nvmm::Gpu) -> PipelineOptions {
+    PipelineOptions {
+        memory: Memory::Cuda,
+        cuda: Some(gpu.cuda_share()),
+        ..PipelineOptions::default()
+    }
+}
+
 /// A context handle no CUDA call is ever made with: the bus must refuse before using it.
 const FAKE_SHARE: CudaShare = CudaShare {
     context: 0x1000,
@@ -293,11 +302,7 @@ fn gpu_branch_on_a_system_memory_bus_uploads_in_its_branch() {
 fn gpu_branches_attach_and_detach_under_load_without_policy_gaps() {
     let _serial = serial();
     let Some(gpu) = gpu_or_skip() else { return };
-    let opts = PipelineOptions {
-        memory: Memory::Cuda,
-        cuda: Some(gpu.cuda_share()),
-        ..PipelineOptions::default()
-    };
+    let opts = cuda_opts(&gpu);
     let format = opts.device_format;
     let bus = CameraPipeline::new(pattern(1280, 720, 60.0), opts).unwrap();
     bus.start().unwrap();
@@ -322,11 +327,9 @@ fn a_cuda_policy_leg_delivers_the_tee_frame_in_device_memory() {
     let _serial = serial();
     let Some(gpu) = gpu_or_skip() else { return };
     let opts = PipelineOptions {
-        memory: Memory::Cuda,
         policy_memory: Memory::Cuda,
         device_format: PixelFormat::Rgba,
-        cuda: Some(gpu.cuda_share()),
-        ..PipelineOptions::default()
+        ..cuda_opts(&gpu)
     };
     let bus = CameraPipeline::new(pattern(640, 480, 60.0), opts).unwrap();
     bus.start().unwrap();
@@ -410,11 +413,7 @@ fn h264_file(test: &str) -> Option<PathBuf> {
 }
 
 fn file_bus(gpu: &nvmm::Gpu, file: &std::path::Path) -> CameraPipeline {
-    let opts = PipelineOptions {
-        memory: Memory::Cuda,
-        cuda: Some(gpu.cuda_share()),
-        ..PipelineOptions::default()
-    };
+    let opts = cuda_opts(gpu);
     assert_eq!(opts.device_format, PixelFormat::Nv12, "NV12 is the default");
     let bus = CameraPipeline::new(SourceSpec::file(file, true).unwrap(), opts).unwrap();
     bus.start().unwrap();
