@@ -41,6 +41,7 @@ from openral import _native
 from openral._native import CudaFrame, Frame
 from openral.detectors.base import Detector, DetectorTier, RawDetection
 from openral.detectors.gpu_decode import (
+    HostStaging,
     decode_nanodet_torch,
     decode_nanodet_torch_batch,
     decode_rtdetr_torch,
@@ -305,6 +306,7 @@ class GpuZeroCopyDetector(Detector):
         # One stream for the kernel, the engine and the decoding: ordered without a device sync.
         self.stream = torch.cuda.Stream(device)
         self._sizes: dict[tuple[Any, ...], Any] = {}  # RT-DETR's orig_target_sizes, made once
+        self._staging: HostStaging = {}  # page-locked host rows the decoders copy into
         self._ort: OrtIoBinding | None = None
         self._graph: Any = None
         self._graphs: dict[int, Any] = {}  # batch size -> its torch graph (bucket 1 = _graph)
@@ -509,6 +511,7 @@ class GpuZeroCopyDetector(Detector):
                 frame_sizes=sizes,
                 transforms=[self.pre.transform_for(w, h) if self.letterbox else None
                             for w, h in sizes],
+                staging=self._staging,
             )  # fmt: skip
         return decode_nanodet_torch_batch(
             outputs,
@@ -519,6 +522,7 @@ class GpuZeroCopyDetector(Detector):
             frame_sizes=sizes,
             score_threshold=self.score_threshold,
             nms_iou=self.nms_iou,
+            staging=self._staging,
         )
 
     def _mark(self, stage: str) -> None:
@@ -659,6 +663,7 @@ class GpuZeroCopyDetector(Detector):
         self._graph = None
         self._graphs.clear()
         self._sizes.clear()
+        self._staging.clear()
         self.pre = None  # type: ignore[assignment]
         torch.cuda.synchronize(self.device)
         torch.cuda.empty_cache()

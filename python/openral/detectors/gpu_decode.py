@@ -6,11 +6,17 @@ them through the binding and keeps on the device only the work over the whole mo
 * NanoDet: which output is which stride's scores and boxes, and the head's parameters and
   thresholds not given, are the CPU decoder's (``_native.nanodet_levels``: its match by shape and
   its defaults). On the device: each anchor's best class, the strict score threshold, and the
-  DFL expectation of the candidates' boxes in model pixels. The candidates (tens of rows) are
-  copied to the host once, where the CPU decoder's last step (``_native.finish_candidates``)
-  maps them to the frame, clips them, drops empty boxes, runs per-class NMS and sorts them.
+  DFL expectation of every anchor's box in model pixels (a few thousand rows of fixed shape: no
+  device-to-host wait to learn how many pass). The rows are copied to the host once, into
+  page-locked memory the caller keeps (``staging``), where the strict score threshold picks the
+  candidates and the CPU decoder's last step (``_native.finish_candidates``) maps them to the
+  frame, clips them, drops empty boxes, runs per-class NMS and sorts them.
 * RT-DETR / D-FINE: the deploy outputs are already a few hundred rows; they are copied to the
-  host once and finished by the same step (no NMS), as the CPU decoder does.
+  host once the same way and finished by the same step (no NMS), as the CPU decoder does.
+
+One wait per frame (or batch), on the caller's stream, and no pageable copy: a pageable
+device-to-host copy goes through the driver's staging buffer, which the camera buses' uploads
+from system memory also use.
 
 Both return ``(class, score, x1, y1, x2, y2)`` rows in frame pixels, highest score first, which
 :meth:`~openral.detectors.base.Detector.metadata` turns into the message as for every tier.
@@ -28,11 +34,36 @@ from openral.detectors.base import RawDetection
 from openral.errors import DetectorError
 
 __all__ = [
+    "HostStaging",
     "decode_nanodet_torch",
     "decode_nanodet_torch_batch",
     "decode_rtdetr_torch",
     "decode_rtdetr_torch_batch",
 ]
+
+
+#: Page-locked host buffers, one per (shape, dtype), that a detector keeps for its copies.
+HostStaging = dict[tuple[Any, ...], Any]
+
+
+def _to_host(rows: Any, staging: HostStaging | None) -> np.ndarray:
+    """``rows`` (a torch tensor) on the host, with one wait on the current stream: into a
+    page-locked buffer of ``staging`` (made once per shape) when the tensor is on a CUDA device
+    and ``staging`` is given, else a plain copy. The result is the caller's until its next call
+    with the same ``staging``."""
+    if rows.device.type != "cuda" or staging is None:
+        return np.asarray(rows.cpu().numpy())
+    import torch
+
+    key = (tuple(rows.shape), rows.dtype, str(rows.device))
+    buf = staging.get(key)
+    if buf is None:
+        if len(staging) > 64:  # many batch sizes and models over time: start over
+            staging.clear()
+        buf = staging[key] = torch.empty(rows.shape, dtype=rows.dtype, pin_memory=True)
+    buf.copy_(rows, non_blocking=True)
+    torch.cuda.current_stream(rows.device).synchronize()
+    return np.asarray(buf.numpy())
 
 
 def decode_rtdetr_torch(
@@ -74,10 +105,12 @@ def decode_rtdetr_torch_batch(
     score_threshold: float,
     frame_sizes: Sequence[tuple[int, int]],
     transforms: Sequence[tuple[float, float, float, float] | None],
+    staging: HostStaging | None = None,
 ) -> list[list[RawDetection]]:
     """:func:`decode_rtdetr_torch` on the first ``count`` images of a batch (``labels [B, Q]``,
     ``boxes [B, Q, 4]``, ``scores [B, Q]``; each image with its frame size and transform): one
-    copy of the ``count x Q x 6`` rows to the host for all of them.
+    copy of the ``count x Q x 6`` rows to the host for all of them (into ``staging``'s
+    page-locked memory when given).
 
     Raises:
         DetectorError: code ``model_mismatch`` when the three outputs disagree in shape.
@@ -92,7 +125,7 @@ def decode_rtdetr_torch_batch(
             code="model_mismatch",
         )
     rows = torch.cat([lab[..., None].float(), sc[..., None].float(), box.float()], -1)
-    host = rows.cpu().numpy()
+    host = _to_host(rows, staging)
     return [
         _native.finish_candidates(host[k], score_threshold, fw, fh, tr, None)
         for k, ((fw, fh), tr) in enumerate(zip(frame_sizes, transforms, strict=True))
@@ -170,10 +203,12 @@ def decode_nanodet_torch_batch(
     reg_max: int | None = None,
     score_threshold: float | None = None,
     nms_iou: float | None = None,
+    staging: HostStaging | None = None,
 ) -> list[list[RawDetection]]:
     """:func:`decode_nanodet_torch` on the first ``count`` images of a batch (outputs ``[B, n,
-    C]``; each image with its frame size and transform): every image's candidates found with
-    one device-to-host wait and copied to the host together, then finished image by image.
+    C]``; each image with its frame size and transform): every anchor's best class, score and
+    box of every image copied to the host together with one wait (into ``staging``'s
+    page-locked memory when given), then thresholded and finished image by image.
 
     Raises:
         DetectorError: code ``model_mismatch`` when the outputs do not fit the head.
@@ -194,23 +229,20 @@ def decode_nanodet_torch_batch(
     bins = reg_max + 1
     sc = torch.cat([outputs[s][:count] for _, _, _, s, _ in levels], 1).float()
     bx = torch.cat([outputs[b][:count] for _, _, _, _, b in levels], 1)
-    best, cls = sc.max(dim=2)
-    img, idx = torch.nonzero(best > thr, as_tuple=True)  # the one wait for the candidates
-    found: list[list[RawDetection]] = [[] for _ in range(count)]
-    if idx.numel() == 0:
-        return found
-    a = _nanodet_anchors(levels, bx.device)[idx]
-    prob = torch.softmax(bx[img, idx].float().reshape(-1, 4, bins), dim=-1)
+    best, cls = sc.max(dim=2)  # [count, n]
+    a = _nanodet_anchors(levels, bx.device)
+    prob = torch.softmax(bx.float().reshape(count, -1, 4, bins), dim=-1)
     dist = (prob * torch.arange(bins, device=bx.device, dtype=prob.dtype)).sum(-1) * a[:, 2:3]
+    ax, ay = a[:, 0], a[:, 1]
     boxes = torch.stack(
-        [a[:, 0] - dist[:, 0], a[:, 1] - dist[:, 1], a[:, 0] + dist[:, 2], a[:, 1] + dist[:, 3]], 1
+        [ax - dist[..., 0], ay - dist[..., 1], ax + dist[..., 2], ay + dist[..., 3]], -1
     )
-    rows = torch.cat([cls[img, idx, None].float(), best[img, idx, None], boxes, img[:, None]], 1)
-    host = rows.cpu().numpy()  # grouped by image: nonzero walks the batch in order
-    ends = np.searchsorted(host[:, 6], np.arange(count) + 0.5)
-    starts = np.concatenate([[0], ends[:-1]])
+    rows = torch.cat([cls[..., None].float(), best[..., None], boxes], -1)  # [count, n, 6]
+    host = _to_host(rows, staging)  # the one wait, every anchor in the CPU decoder's order
+    found: list[list[RawDetection]] = [[] for _ in range(count)]
     for k, ((fw, fh), tr) in enumerate(zip(frame_sizes, transforms, strict=True)):
-        if ends[k] > starts[k]:
-            cand = np.ascontiguousarray(host[starts[k] : ends[k], :6])
+        keep = host[k, :, 1] > thr  # the CPU decoder's strict threshold, on the same floats
+        if keep.any():
+            cand = np.ascontiguousarray(host[k][keep])
             found[k] = _native.finish_candidates(cand, thr, fw, fh, tr, iou)
     return found
