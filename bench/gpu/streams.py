@@ -32,6 +32,7 @@ by :mod:`bench.gpu.rtdetr_r50`, same compute as the real one).
 from __future__ import annotations
 
 import os
+import resource
 import statistics
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -139,6 +140,7 @@ def _run(
         c1, w1 = _cpu_s(), time.monotonic()
         after = [b.policy.stats() for b in buses]
         decoders = sorted({tuple(b.feed().decoders) for b in buses})
+        fds = len(os.listdir("/proc/self/fd"))  # with every bus running
     finally:
         with ThreadPoolExecutor(max_workers=min(n, 16)) as pool:
             list(pool.map(lambda b: b.stop(), buses))
@@ -167,6 +169,10 @@ def _run(
         "policy_gaps": gaps,
         "cores": round((c1 - c0) / span, 2),
         "decoders": [list(d) for d in decoders],
+        # File descriptors open with the buses running, against the soft limit (the first bus
+        # raises it to the hard one; a decoder that cannot open falls back to the CPU).
+        "open_files": fds,
+        "open_files_limit": resource.getrlimit(resource.RLIMIT_NOFILE)[0],
     }
 
 

@@ -98,6 +98,7 @@ mod format;
 mod frame;
 mod images;
 mod leg;
+mod limits;
 pub mod meta;
 mod missing;
 mod observe;
@@ -137,6 +138,7 @@ pub use format::{
 };
 pub use frame::Frame;
 pub use leg::Leg;
+pub use limits::{raise_open_files, OpenFiles};
 pub use missing::MissingPlugin;
 pub use observe::{
     match_times, Absence, FrameRing, Observation, ObserveOptions, Observer, Recent,
@@ -165,12 +167,25 @@ pub(crate) static CAT: LazyLock<gst::DebugCategory> = LazyLock::new(|| {
     )
 });
 
-/// Initialises GStreamer once per process (safe to call any number of times).
+/// Initialises GStreamer once per process (safe to call any number of times), and raises the
+/// process's open-file limit to its hard limit ([`raise_open_files`]): dozens of buses need more
+/// file descriptors than the usual soft limit of 1024.
 pub fn init() -> Result<()> {
     static INIT: std::sync::OnceLock<std::result::Result<(), String>> = std::sync::OnceLock::new();
-    INIT.get_or_init(|| gst::init().map_err(|e| e.to_string()))
-        .clone()
-        .map_err(Error::Init)
+    INIT.get_or_init(|| {
+        gst::init().map_err(|e| e.to_string())?;
+        if let Some(l) = raise_open_files().filter(|l| l.after != l.before) {
+            gst::info!(
+                CAT,
+                "open-file limit raised from {} to {}",
+                l.before,
+                l.after
+            );
+        }
+        Ok(())
+    })
+    .clone()
+    .map_err(Error::Init)
 }
 
 /// The GStreamer version string of the loaded library.
