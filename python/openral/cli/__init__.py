@@ -20,25 +20,16 @@ from __future__ import annotations
 import faulthandler
 import signal
 
-import typer
-
 from openral.cli.doctor import doctor
 from openral.cli.mcp import mcp
-from openral.cli.report import ReportingGroup
+from openral.cli.report import command_group
 from openral.cli.run import run
 from openral.cli.sidecar import sidecar_app
 from openral.cli.skills import skills_app
 
 __all__ = ["app", "main"]
 
-app = typer.Typer(
-    name="openral",
-    help="openral: the robot perception bus.",
-    no_args_is_help=True,
-    add_completion=False,
-    pretty_exceptions_enable=False,
-    cls=ReportingGroup,
-)
+app = command_group("openral", "openral: the robot perception bus.", pretty_exceptions_enable=False)
 # `openral run --ros ... --ros-args -r __ns:=/robot1 -p image_fps:=2.0`: what follows
 # --ros-args goes to the ROS node, as on any ROS command line.
 app.command("run", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})(run)

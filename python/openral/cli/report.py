@@ -19,7 +19,7 @@ from typer.exceptions import TyperException
 
 from openral.errors import CODES, Exit, OpenralError, ToolCallError, error_code, fix_for
 
-__all__ = ["DEBUG_ENV", "CliError", "ReportingGroup", "explain", "report"]
+__all__ = ["DEBUG_ENV", "CliError", "ReportingGroup", "command_group", "explain", "report"]
 
 DEBUG_ENV = "OPENRAL_DEBUG"
 """Set to 1 to see the traceback of an unexpected error (a bug) instead of its one line."""
@@ -72,3 +72,16 @@ class ReportingGroup(TyperGroup):
                 raise
             name = " ".join(x for x in (ctx.command_path, ctx.invoked_subcommand) if x)
             raise typer.Exit(report(e, name)) from None
+
+
+def command_group(name: str, help: str, **options: Any) -> typer.Typer:
+    """An ``openral`` command group: help when called bare, no shell completion, and every
+    error ended by :class:`ReportingGroup`; ``options`` go to :class:`typer.Typer` as well."""
+    return typer.Typer(
+        name=name,
+        help=help,
+        no_args_is_help=True,
+        add_completion=False,
+        cls=ReportingGroup,
+        **options,
+    )

@@ -22,18 +22,14 @@ from rich.progress import (
     TimeElapsedColumn,
 )
 
-from openral.cli.report import ReportingGroup
+from openral.cli.report import command_group
 from openral.sidecar import provision as prov
 from openral.sidecar.protocol import DEFAULT_MAX_MESSAGE_BYTES
 
 __all__ = ["sidecar_app"]
 
-sidecar_app = typer.Typer(
-    name="sidecar",
-    help="The VLM sidecar: LocateAnything-3B in its own venv, reached over ZMQ.",
-    no_args_is_help=True,
-    add_completion=False,
-    cls=ReportingGroup,
+sidecar_app = command_group(
+    "sidecar", "The VLM sidecar: LocateAnything-3B in its own venv, reached over ZMQ."
 )
 
 

@@ -17,7 +17,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from openral.cli.report import ReportingGroup
+from openral.cli.report import command_group
 from openral.engines import tiers_for
 from openral.errors import CODES, ManifestError, ManifestProblem
 from openral.schemas import (
@@ -31,13 +31,7 @@ from openral.skills.registry import SkillRegistry, default_skill_dirs
 
 __all__ = ["skills_app"]
 
-skills_app = typer.Typer(
-    name="skills",
-    help="List and validate rSkill manifests.",
-    no_args_is_help=True,
-    add_completion=False,
-    cls=ReportingGroup,
-)
+skills_app = command_group("skills", "List and validate rSkill manifests.")
 
 
 def _console() -> Console:

@@ -462,12 +462,9 @@ def check_ipc_dir(endpoint: str) -> Path | None:
         ProtocolError: ``bad_endpoint`` when the folder is not ours alone.
     """
     folder = ipc_path(check_endpoint(endpoint)).parent
-    try:
-        st = folder.lstat()
-    except FileNotFoundError:
+    st = _lstat(folder, "bad_endpoint", f"{folder} (the ipc socket's folder)")
+    if st is None:
         return None
-    except OSError as e:
-        raise ProtocolError("bad_endpoint", f"{folder} (the ipc socket's folder): {e}") from None
     if not stat.S_ISDIR(st.st_mode):
         raise ProtocolError(
             "bad_endpoint",
@@ -507,12 +504,9 @@ def check_ipc_socket(endpoint: str) -> bool:
         ProtocolError: ``not_a_socket`` for anything but a socket of this user.
     """
     path = ipc_path(check_endpoint(endpoint))
-    try:
-        st = path.lstat()
-    except FileNotFoundError:
+    st = _lstat(path, "not_a_socket", str(path))
+    if st is None:
         return False
-    except OSError as e:
-        raise ProtocolError("not_a_socket", f"{path}: {e}") from None
     if not stat.S_ISSOCK(st.st_mode):
         raise ProtocolError(
             "not_a_socket",
@@ -548,6 +542,20 @@ def ipc_socket_listening(endpoint: str, timeout_s: float = 0.5) -> bool:
     finally:
         probe.close()
     return True
+
+
+def _lstat(path: Path, code: str, what: str) -> os.stat_result | None:
+    """``path``'s own status, never followed; ``None`` when nothing is there.
+
+    Raises:
+        ProtocolError: ``code`` when it cannot be looked at (``what``: the path, in words).
+    """
+    try:
+        return path.lstat()
+    except FileNotFoundError:
+        return None
+    except OSError as e:
+        raise ProtocolError(code, f"{what}: {e}") from None
 
 
 def file_type(mode: int) -> str:

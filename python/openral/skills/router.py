@@ -43,7 +43,7 @@ from __future__ import annotations
 import contextlib
 import threading
 from collections.abc import Callable, Iterable, Mapping
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from openral.bus import CameraBus
 from openral.detectors import Detector, EngineShare, build_manifest_detector
@@ -69,6 +69,8 @@ if TYPE_CHECKING:
     from openral.robot import Robot
 
 __all__ = ["SkillRouter"]
+
+_F = TypeVar("_F", bound=Callable[..., object])
 
 
 class SkillRouter(Closes):
@@ -406,31 +408,26 @@ class SkillRouter(Closes):
         Returns:
             A function that removes it.
         """
-        with self._lock:
-            self._watchers.append(fn)
-            runners = list(self._runners.values())
-        removers = [r.watch(fn) for r in runners]
-
-        def remove() -> None:
-            with self._lock:
-                if fn in self._watchers:
-                    self._watchers.remove(fn)
-            for r in removers:
-                r()
-
-        return remove
+        return self._on_every_runner(self._watchers, fn, lambda r: r.watch(fn))
 
     def add_listener(self, fn: Callable[[SkillStatus], object]) -> Callable[[], None]:
         """:meth:`SkillRunner.add_listener` on every camera's runner (also one made later)."""
+        return self._on_every_runner(self._listeners, fn, lambda r: r.add_listener(fn))
+
+    def _on_every_runner(
+        self, fns: list[_F], fn: _F, add: Callable[[SkillRunner], Callable[[], None]]
+    ) -> Callable[[], None]:
+        """Adds ``fn`` to every runner now (``add``) and to ``fns``, which runners made later
+        get; returns what removes it from all of them."""
         with self._lock:
-            self._listeners.append(fn)
+            fns.append(fn)
             runners = list(self._runners.values())
-        removers = [r.add_listener(fn) for r in runners]
+        removers = [add(r) for r in runners]
 
         def remove() -> None:
             with self._lock:
-                if fn in self._listeners:
-                    self._listeners.remove(fn)
+                if fn in fns:
+                    fns.remove(fn)
             for r in removers:
                 r()
 
