@@ -39,6 +39,8 @@ from rich.measure import Measurement
 from rich.table import Table
 
 from openral import _native
+from openral.detectors import OnnxCpuDetector, build_manifest_detector
+from openral.skills import SkillRegistry
 
 # Read when each file is written (not at import), so a caller may move it: OPENRAL_BENCH_OUT.
 DEFAULT_OUT = Path(__file__).parent / "out"
@@ -134,6 +136,13 @@ def table(title: str, columns: list[str], rows: list[list[Any]]) -> None:
         console = Console(width=max(console.width, wide))
     print(title, flush=True)
     console.print(t)
+
+
+def cpu_nanodet() -> OnnxCpuDetector:
+    """The bundled NanoDet skill's detector on the CPU tier, the one the CPU benches measure."""
+    det = build_manifest_detector(SkillRegistry.default().get("nanodet-coco"))
+    assert isinstance(det, OnnxCpuDetector)
+    return det
 
 
 def arg_parser(description: str | None = None) -> argparse.ArgumentParser:

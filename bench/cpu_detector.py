@@ -22,10 +22,9 @@ from typing import Any
 
 import numpy as np
 
-from bench.common import Report, arg_parser, ratio, shown, summary
+from bench.common import Report, arg_parser, cpu_nanodet, ratio, shown, summary
 from openral.bus import CameraBus, Frame, Source
-from openral.detectors import DetectorRunner, OnnxCpuDetector, build_manifest_detector
-from openral.skills import SkillRegistry
+from openral.detectors import DetectorRunner, OnnxCpuDetector
 
 try:
     import cv2
@@ -155,8 +154,7 @@ def main() -> int:
     ap.add_argument("--window", type=float, default=5.0)
     args = ap.parse_args()
     rep = Report.of("cpu_detector", args)
-    det = build_manifest_detector(SkillRegistry.default().get("nanodet-coco"))
-    assert isinstance(det, OnnxCpuDetector)
+    det = cpu_nanodet()
     frames = frames_720p()
     res: dict[str, Any] = {
         "model": "nanodet-g-416-coco.onnx",

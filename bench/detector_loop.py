@@ -23,13 +23,12 @@ import threading
 import time
 from typing import Any
 
-from bench.common import Report, arg_parser, ratio, shown, summary
+from bench.common import Report, arg_parser, cpu_nanodet, ratio, shown, summary
 from openral import _native
 from openral.bus import BranchSpec, CameraBus, Source
-from openral.detectors import DetectorRunner, OnnxCpuDetector, build_manifest_detector
+from openral.detectors import DetectorRunner, OnnxCpuDetector
 from openral.detectors.base import metadata_from_boxes
 from openral.schemas import ObjectsMetadata
-from openral.skills import SkillRegistry
 
 
 class _Latency:
@@ -112,8 +111,7 @@ def main() -> int:
     ap.add_argument("--fps", type=float, default=30.0)
     args = ap.parse_args()
     rep = Report.of("detector_loop", args)
-    det = build_manifest_detector(SkillRegistry.default().get("nanodet-coco"))
-    assert isinstance(det, OnnxCpuDetector)
+    det = cpu_nanodet()
     missing = None
     if not hasattr(_native, "NativeRunner"):
         missing = "this extension has no Rust runner (removed in issue 24)"

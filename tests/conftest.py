@@ -1,4 +1,4 @@
-"""Shared fixtures: real media files made with GStreamer itself."""
+"""Shared fixtures: real media files made with GStreamer itself, and the bundled skills."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 from helpers import gst_launch
+from openral.skills import SkillRegistry
 
 
 @pytest.fixture(scope="session")
@@ -35,3 +36,9 @@ def h264_files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
         f"framerate=30/1 ! x264enc ! h264parse ! mpegtsmux ! filesink location={out['ts']}"
     )
     return out
+
+
+@pytest.fixture(scope="module")
+def registry() -> SkillRegistry:
+    """The bundled skills (a module of tests shares one registry)."""
+    return SkillRegistry.default()

@@ -14,13 +14,6 @@ from openral.sidecar.grounding import (
     parse_grounding_answer,
     parse_query,
 )
-from openral.skills import SkillRegistry
-
-
-@pytest.fixture(scope="module")
-def registry() -> SkillRegistry:
-    return SkillRegistry.default()
-
 
 # ----------------------------------------------------------------------------------------------
 # Grounding text (pure)

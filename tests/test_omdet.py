@@ -40,12 +40,6 @@ from openral.schemas import DetectorManifest, ObjectsMetadata
 from openral.skills import SkillRegistry
 from photos import photo
 
-
-@pytest.fixture(scope="module")
-def registry() -> SkillRegistry:
-    return SkillRegistry.default()
-
-
 # ----------------------------------------------------------------------------------------------
 # Import hygiene and tier selection (base install)
 # ----------------------------------------------------------------------------------------------

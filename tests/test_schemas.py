@@ -409,6 +409,15 @@ def _labelled_skill(tmp_path: Path) -> Path:
     return folder
 
 
+def _valid_skill(tmp_path: Path) -> tuple[Path, Path, str]:
+    """A valid skill with its labels file: its folder, its manifest file and that file's text
+    (for the test to edit)."""
+    folder = _labelled_skill(tmp_path)
+    (folder / "missing.names").write_text("cup\n")
+    manifest = folder / MANIFEST_FILENAME
+    return folder, manifest, manifest.read_text()
+
+
 def _problem(folder: Path) -> tuple[str, str, str]:
     with pytest.raises(ManifestError) as info:
         load_manifest(folder)
@@ -529,10 +538,7 @@ def test_weights_paths_are_checked_at_load_and_at_use(
 
 @pytest.mark.timeout(20)
 def test_the_manifest_file_itself_is_checked(tmp_path: Path) -> None:
-    folder = _labelled_skill(tmp_path)
-    (folder / "missing.names").write_text("cup\n")
-    manifest = folder / MANIFEST_FILENAME
-    text = manifest.read_text()
+    folder, manifest, text = _valid_skill(tmp_path)
     manifest.unlink()
     os.mkfifo(manifest)
     assert _problem(folder)[:2] == ("", "not_a_regular_file")
@@ -549,10 +555,7 @@ def test_the_manifest_file_itself_is_checked(tmp_path: Path) -> None:
 
 @pytest.mark.timeout(20)
 def test_yaml_aliases_cannot_blow_up(tmp_path: Path) -> None:
-    folder = _labelled_skill(tmp_path)
-    (folder / "missing.names").write_text("cup\n")
-    manifest = folder / MANIFEST_FILENAME
-    text = manifest.read_text()
+    folder, manifest, text = _valid_skill(tmp_path)
     # Nine levels of ten aliases each: 10**9 values in 600 bytes, as the description (whose
     # wrong-type error would print them all).
     lol = ["a0: &a0 [x, x, x, x, x, x, x, x, x, x]"]
@@ -582,10 +585,7 @@ def test_a_manifest_name_makes_a_valid_branch_name(tmp_path: Path) -> None:
     from openral.bus import BranchSpec, CameraBus, Source, default_photos_dir
 
     longest = "a" * (BRANCH_NAME_MAX - len(DETECTOR_BRANCH_PREFIX))
-    folder = _labelled_skill(tmp_path)
-    (folder / "missing.names").write_text("cup\n")
-    manifest = folder / MANIFEST_FILENAME
-    text = manifest.read_text()
+    folder, manifest, text = _valid_skill(tmp_path)
     manifest.write_text(text.replace("name: corpus-detector", f"name: {longest}"))
     m = load_manifest(folder)
     with CameraBus(Source.images(default_photos_dir(), fps=5), sensor_id="cam0") as bus:

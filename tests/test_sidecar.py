@@ -37,12 +37,6 @@ from openral.skills import SkillRegistry
 from photos import photo
 from scripted_sidecar import SCRIPT as SCRIPTED_SIDECAR
 
-
-@pytest.fixture(scope="module")
-def registry() -> SkillRegistry:
-    return SkillRegistry.default()
-
-
 # ----------------------------------------------------------------------------------------------
 # Sidecar protocol (msgpack)
 # ----------------------------------------------------------------------------------------------
@@ -917,17 +911,21 @@ def test_sidecar_server_exits_when_its_parent_is_gone(tmp_path: Path):
     assert proc.returncode == 0 and "is gone" in proc.stderr
 
 
-def _sidecar_factory(tmp: Path, answers: list[Any]) -> tuple[list[Any], Any]:
-    """A detector factory for SkillRunner: scripted-sidecar clients on a private socket, and the
-    list of those it made."""
+def _sidecar_factory(
+    tmp: Path, answers: list[Any], *, socket_each: bool = False
+) -> tuple[list[Any], Any]:
+    """A detector factory for SkillRunner: scripted-sidecar clients on a private socket (one
+    socket each with ``socket_each``, for sidecars alive at once), and the list of those it
+    made."""
     script = _script(tmp, answers)
     made: list[LocateAnythingDetector] = []
 
     def factory(m: Any) -> LocateAnythingDetector:
+        n = len(made) if socket_each else ""
         made.append(
             LocateAnythingDetector(
                 m,
-                endpoint=f"ipc://{tmp}/sock/la.sock",
+                endpoint=f"ipc://{tmp}/sock/la{n}.sock",
                 backend=f"scripted:{script}",
                 python=sys.executable,
                 server_script=SCRIPTED_SIDECAR,
@@ -1209,21 +1207,7 @@ def test_set_detector_query_retargets_one_camera_or_every_one(
     from openral.skills.doors import PlannerTools
     from openral.skills.palette import SetDetectorQuery
 
-    script = _script(tmp_path, [MUG + JAR])
-    made: list[LocateAnythingDetector] = []
-
-    def factory(m: Any) -> LocateAnythingDetector:
-        made.append(
-            LocateAnythingDetector(
-                m,
-                endpoint=f"ipc://{tmp_path}/sock/la{len(made)}.sock",
-                backend=f"scripted:{script}",
-                python=sys.executable,
-                server_script=SCRIPTED_SIDECAR,
-            )
-        )
-        return made[-1]
-
+    made, factory = _sidecar_factory(tmp_path, [MUG + JAR], socket_each=True)
     got: dict[str, list[ObjectsMetadata]] = {"head": [], "wrist": []}
     photos = Source.images(default_photos_dir(), fps=10)
     with (
