@@ -7,6 +7,7 @@ checked as commands only.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import os
@@ -936,13 +937,16 @@ def _sidecar_factory(
     return made, factory
 
 
-@needs_sidecar
-def test_set_query_through_the_skill_runner(tmp_path: Path, registry: SkillRegistry):
+@contextlib.contextmanager
+def _sidecar_runner(
+    tmp: Path, registry: SkillRegistry, **options: Any
+) -> Iterator[tuple[Any, list[Any], list[ObjectsMetadata]]]:
+    """A SkillRunner on a photo camera whose detectors are scripted sidecars (each answer: a mug
+    and a jar): the runner, the detectors it made and the results."""
     from openral.bus import CameraBus, Source, default_photos_dir
-    from openral.skills import SkillRunner, build_tool_palette
-    from openral.skills.palette import SetDetectorQuery
+    from openral.skills import SkillRunner
 
-    made, factory = _sidecar_factory(tmp_path, [MUG + JAR])
+    made, factory = _sidecar_factory(tmp, [MUG + JAR])
     got: list[ObjectsMetadata] = []
     with (
         CameraBus(Source.images(default_photos_dir(), fps=10), sensor_id="cam0") as bus,
@@ -953,8 +957,18 @@ def test_set_query_through_the_skill_runner(tmp_path: Path, registry: SkillRegis
             allow_noncommercial=True,
             detector_factory=factory,
             max_fps=10,
+            **options,
         ) as runner,
     ):
+        yield runner, made, got
+
+
+@needs_sidecar
+def test_set_query_through_the_skill_runner(tmp_path: Path, registry: SkillRegistry):
+    from openral.skills import build_tool_palette
+    from openral.skills.palette import SetDetectorQuery
+
+    with _sidecar_runner(tmp_path, registry) as (runner, made, got):
         palette = build_tool_palette(registry, allow_noncommercial=True)
         runner.handle(palette.parse_call("ExecuteSkill", {"skill": "locateanything-3b-nf4"}))
         wait_for(lambda: any(m.detections for m in got), timeout=30, what="mug results")
@@ -974,23 +988,7 @@ def test_set_query_through_the_skill_runner(tmp_path: Path, registry: SkillRegis
 def test_an_idle_sidecar_is_released_and_comes_back(tmp_path: Path, registry: SkillRegistry):
     """The goal's query retargets the sidecar at activation; after cancel and the idle time the
     sidecar process has exited; the next activation starts a new one."""
-    from openral.bus import CameraBus, Source, default_photos_dir
-    from openral.skills import SkillRunner
-
-    made, factory = _sidecar_factory(tmp_path, [MUG + JAR])
-    got: list[ObjectsMetadata] = []
-    with (
-        CameraBus(Source.images(default_photos_dir(), fps=10), sensor_id="cam0") as bus,
-        SkillRunner(
-            bus,
-            registry,
-            [CallbackSink(got.append)],
-            allow_noncommercial=True,
-            detector_factory=factory,
-            max_fps=10,
-            idle_release_s=0.5,
-        ) as runner,
-    ):
+    with _sidecar_runner(tmp_path, registry, idle_release_s=0.5) as (runner, made, got):
         runner.activate("locateanything-3b-nf4", goal={"query": "jar"})
         wait_for(lambda: any(m.detections for m in got), timeout=30, what="jar results")
         assert {d.label for m in got for d in m.detections} == {"jar"}
