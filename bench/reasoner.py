@@ -9,8 +9,11 @@ cancelled ``--n`` times through:
 - ``ROS 2 action``: a plain rclpy planner in another process (``tests/ros_helpers/
   planner_peer.py latency``, its node on rclpy's ``SingleThreadedExecutor``) sends an
   ``ExecuteSkill`` goal to this process's bridge; activation ends at the first
-  ``ObjectsMetadata`` it receives on the objects topic, cancel at the goal's result (the branch
-  is detached before the cancel response leaves); and the same planner on rclpy's
+  ``ObjectsMetadata`` it receives on the objects topic, cancel when ``cancel_goal_async``
+  returns (the bridge detaches the branch before the cancel response leaves, so this is the
+  in-process ``handle``'s return); the goal's result (asked for when the goal was accepted, as
+  rclpy's action clients do) follows and is reported apart (``result after cancel``, not a
+  target); and the same planner on rclpy's
   ``MultiThreadedExecutor`` (``--executor multi``), a row apart and not a target: what that
   executor alone adds on the planner's side;
 - ``MCP``: the official SDK client here, ``openral mcp`` (its own bus) in another process over
@@ -63,7 +66,7 @@ def _overheads(cycles: list[dict[str, int]], history: list[Any]) -> dict[str, li
         parts["activate_in_ms"].append((a.requested_ns - c["goal_sent_ns"]) / 1e6)
         parts["activate_out_ms"].append((c["first_object_ns"] - a.first_result_ns) / 1e6)
         parts["cancel_in_ms"].append((a.stop_requested_ns - c["cancel_sent_ns"]) / 1e6)
-        parts["cancel_out_ms"].append((c["result_ns"] - a.stopped_ns) / 1e6)
+        parts["cancel_out_ms"].append((c["cancelled_ns"] - a.stopped_ns) / 1e6)
     return parts | {
         f"{m}_door_ms": [
             i + o for i, o in zip(parts[f"{m}_in_ms"], parts[f"{m}_out_ms"], strict=True)
@@ -99,7 +102,7 @@ def _in_process(n: int) -> dict[str, Any]:
             c["first_object_ns"] = seen[-1]
             c["cancel_sent_ns"] = time.time_ns()
             r.handle(CancelSkill())
-            c["result_ns"] = time.time_ns()
+            c["cancelled_ns"] = c["result_ns"] = time.time_ns()
             cycles.append(c)
             time.sleep(0.3)
         history = r.history()
@@ -109,7 +112,9 @@ def _in_process(n: int) -> dict[str, Any]:
 def _times(cycles: list[dict[str, int]]) -> dict[str, list[float]]:
     return {
         "activate_ms": [(c["first_object_ns"] - c["goal_sent_ns"]) / 1e6 for c in cycles],
-        "cancel_ms": [(c["result_ns"] - c["cancel_sent_ns"]) / 1e6 for c in cycles],
+        "cancel_ms": [(c["cancelled_ns"] - c["cancel_sent_ns"]) / 1e6 for c in cycles],
+        # The goal's end known after the cancel returned (the ROS action's result; 0 elsewhere).
+        "result_after_cancel_ms": [(c["result_ns"] - c["cancelled_ns"]) / 1e6 for c in cycles],
     }
 
 
@@ -147,11 +152,12 @@ def _ros(n: int, executor: str = "single") -> dict[str, Any]:
                     env=env,
                     stdout=subprocess.DEVNULL,
                 )
-                cycles = json.loads(out.read_text())["cycles"]
+                got = json.loads(out.read_text())
         finally:
             bridge.stop()
         history = runner.history()
-    return _times(cycles) | _overheads(cycles, history)
+    cycles = got["cycles"]
+    return _times(cycles) | _overheads(cycles, history) | {"ping_ms": got["ping_ms"]}
 
 
 def _mcp(n: int) -> dict[str, Any]:
@@ -183,7 +189,7 @@ def _mcp(n: int) -> dict[str, Any]:
                 c["cancel_sent_ns"] = time.time_ns()
                 r = await s.call_tool("CancelSkill", {})
                 assert not r.is_error, r
-                c["result_ns"] = time.time_ns()
+                c["cancelled_ns"] = c["result_ns"] = time.time_ns()
                 cycles.append(c)
                 st = await s.call_tool("GetSkillStatus", {})  # the server's record (not timed)
                 assert st.structured_content is not None
@@ -239,6 +245,18 @@ def main() -> int:
             "door p99",
         ],
         rows,
+    )
+    pings = [
+        [n, *(d[k][q] for k in ("ping_ms", "result_after_cancel_ms") for q in ("p50", "p99"))]
+        for n, d in doors.items()
+        if "ping_ms" in d
+    ]
+    rep.table(
+        "ROS 2: rclpy's floor, a round trip to the bridge node's parameter service (GetParameters: "
+        "its own executor, no openral code) between the same cycles, ms (a door is a one-way hop "
+        "in and one out: about one round trip); and the goal's result after the cancel returned",
+        ["planner", "round trip p50", "p99", "result after cancel p50", "p99"],
+        pings,
     )
     base = doors["in-process"]
     for name in ("ROS 2 action", "MCP (stdio)"):

@@ -33,6 +33,7 @@ from action_msgs.msg import GoalStatus
 from openral_msgs.action import ExecuteSkill
 from openral_msgs.msg import ObjectsMetadata
 from openral_msgs.srv import ListSkills
+from rcl_interfaces.srv import GetParameters
 from rclpy.action import ActionClient
 from rclpy.executors import Executor, MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -40,6 +41,7 @@ from rclpy.signals import SignalHandlerOptions
 
 ACTION = "/openral/skills/execute"
 SERVICE = "/openral/skills/list"
+BRIDGE_PARAMS = "/openral/get_parameters"
 OBJECTS = "/openral/perception/objects"
 STATUS = {
     GoalStatus.STATUS_SUCCEEDED: "succeeded",
@@ -65,9 +67,13 @@ class Planner:
         self.node = rclpy.create_node("openral_test_planner")
         self.client = ActionClient(self.node, ExecuteSkill, ACTION)
         self.lister = self.node.create_client(ListSkills, SERVICE)
+        # Every rclpy node serves its parameters: a round trip to the bridge's node through its
+        # own executor with no openral code on the way (the floor the doors are measured on).
+        self.params = self.node.create_client(GetParameters, BRIDGE_PARAMS)
         self.lock = threading.Lock()
         self.objects: list[tuple[int, int]] = []  # (receive time ns, detections)
         self.first_object = threading.Event()
+        self.results: dict[bytes, Any] = {}  # goal id -> its result's future
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self.node.create_subscription(ObjectsMetadata, OBJECTS, self._on_objects, qos)
         self.executor: Executor = (
@@ -89,12 +95,20 @@ class Planner:
             raise TimeoutError(f"no action server on {ACTION}")
         if not self.lister.wait_for_service(timeout_sec=timeout):
             raise TimeoutError(f"no service on {SERVICE}")
+        if not self.params.wait_for_service(timeout_sec=timeout):
+            raise TimeoutError(f"no service on {BRIDGE_PARAMS}")
         # The objects subscription must be matched too, or the first messages reach nobody.
         deadline = time.monotonic() + timeout
         while self.node.count_publishers(OBJECTS) < 1:
             if time.monotonic() > deadline:
                 raise TimeoutError(f"no publisher on {OBJECTS}")
             time.sleep(0.01)
+
+    def ping(self) -> float:
+        """One round trip to the bridge node's parameter service, ms."""
+        t0 = time.perf_counter_ns()
+        _wait(self.params.call_async(GetParameters.Request(names=["image_fps"])), 10, "ping")
+        return (time.perf_counter_ns() - t0) / 1e6
 
     def list_skills(self) -> dict[str, Any]:
         r = _wait(self.lister.call_async(ListSkills.Request()), 10, "ListSkills")
@@ -118,11 +132,15 @@ class Planner:
                 )
 
         handle = _wait(self.client.send_goal_async(goal, feedback_callback=on_feedback), 20, "goal")
+        if handle.accepted:
+            # Asked for at once, as rclpy's action clients do (and as the tutorials show): the
+            # server answers the moment the goal ends, not a request's round trip later.
+            self.results[bytes(handle.goal_id.uuid)] = handle.get_result_async()
         return handle
 
-    @staticmethod
-    def result(handle: Any, timeout: float = 30.0) -> dict[str, Any]:
-        return _result(_wait(handle.get_result_async(), timeout, "result"))
+    def result(self, handle: Any, timeout: float = 30.0) -> dict[str, Any]:
+        future = self.results.pop(bytes(handle.goal_id.uuid), None) or handle.get_result_async()
+        return _result(_wait(future, timeout, "result"))
 
     def objects_since(self, t_ns: int) -> int:
         with self.lock:
@@ -202,8 +220,10 @@ def scenario(p: Planner) -> dict[str, Any]:
 
 def latency(p: Planner, n: int) -> dict[str, Any]:
     """Per cycle, wall-clock times (ns, this host's clock, which the server shares): goal sent,
-    first ObjectsMetadata received, cancel sent, result received."""
+    first ObjectsMetadata received, cancel sent, cancel answered, result received; and between
+    cycles, round trips to the bridge node's parameter service."""
     cycles: list[dict[str, int]] = []
+    pings: list[float] = []
     for _ in range(n):
         p.first_object.clear()
         c = {"goal_sent_ns": time.time_ns()}
@@ -212,15 +232,20 @@ def latency(p: Planner, n: int) -> dict[str, Any]:
             raise TimeoutError("no ObjectsMetadata after the goal")
         c["first_object_ns"] = time.time_ns()
         c["cancel_sent_ns"] = time.time_ns()
-        _wait(h.cancel_goal_async(), 10, "cancel")
+        _wait(h.cancel_goal_async(), 10, "cancel")  # answered once the branch is detached
+        c["cancelled_ns"] = time.time_ns()
         p.result(h)
         c["result_ns"] = time.time_ns()
         cycles.append(c)
-        time.sleep(0.3)  # let messages in flight land before the next activation
+        time.sleep(0.1)  # let messages in flight land before the next activation
+        for _ in range(3):
+            pings.append(p.ping())
+            time.sleep(0.05)
     return {
         "cycles": cycles,
+        "ping_ms": pings,
         "activate_ms": [(c["first_object_ns"] - c["goal_sent_ns"]) / 1e6 for c in cycles],
-        "cancel_ms": [(c["result_ns"] - c["cancel_sent_ns"]) / 1e6 for c in cycles],
+        "cancel_ms": [(c["cancelled_ns"] - c["cancel_sent_ns"]) / 1e6 for c in cycles],
     }
 
 
@@ -242,7 +267,7 @@ def hold(p: Planner, timeout: float = 120.0) -> dict[str, Any]:
             cancel.set()
 
     threading.Thread(target=read_stdin, daemon=True).start()
-    result = h.get_result_async()
+    result = p.results.pop(bytes(h.goal_id.uuid))
     cancelled = False
     deadline = time.monotonic() + timeout
     while not result.done():

@@ -55,7 +55,7 @@ from openral.detectors import (
 )
 from openral.detectors.runner import FrameSink, Sink
 from openral.errors import OpenralError, SkillError, error_code
-from openral.lifecycle import Closes
+from openral.lifecycle import Closes, Scheduled, Scheduler
 from openral.schemas import AnyManifest, DetectorManifest, ObjectsMetadata
 from openral.skills.activation import (
     PROGRESS_PERIOD_S,
@@ -101,7 +101,7 @@ log = logging.getLogger("openral.skills")
 @dataclass
 class _Idle:
     release_at_ns: int
-    timer: threading.Timer
+    timer: Scheduled
 
 
 class SkillRunner(Closes):
@@ -158,7 +158,9 @@ class SkillRunner(Closes):
         self._error: str | None = None
         self._error_code: str | None = None
         self._goal = SkillGoal()
-        self._timer: threading.Timer | None = None
+        self._timer: Scheduled | None = None
+        # Deadlines and idle releases: one thread for the runner's life, none started per stop.
+        self._scheduler = Scheduler("openral-skill-timers")
         self._activation = 0
         self._last_stats: RunnerStats | None = None
         self._history: deque[Activation] = deque(maxlen=HISTORY)
@@ -341,9 +343,7 @@ class SkillRunner(Closes):
             self._deadline_ns = None
             if deadline is not None:
                 self._deadline_ns = self._started_ns + int(deadline * 1e9)
-                self._timer = threading.Timer(deadline, self._expire, args=(self._activation,))
-                self._timer.daemon = True
-                self._timer.start()
+                self._timer = self._scheduler.schedule(deadline, self._expire, self._activation)
             log.info("activated %s (goal %s)", name, parsed.to_dict())
             handle._emit(EventKind.STARTED, SkillState.RUNNING)
             self._notify_locked()
@@ -526,16 +526,14 @@ class SkillRunner(Closes):
         if self.idle_release_s <= 0:
             self._release_locked(name)
             return
-        timer = threading.Timer(self.idle_release_s, self._release_idle, args=(name,))
-        timer.daemon = True
+        timer = self._scheduler.schedule(self.idle_release_s, self._release_idle, name)
         self._idle[name] = _Idle(time.time_ns() + int(self.idle_release_s * 1e9), timer)
-        timer.start()
 
     def _release_idle(self, name: str) -> None:
         with self._lock:
             idle = self._idle.get(name)
             # A re-activation cancelled this timer (it may already have fired and be waiting).
-            if idle is None or idle.timer is not threading.current_thread():
+            if idle is None or idle.timer is not self._scheduler.running:
                 return
             self._release_locked(name)
 
@@ -627,6 +625,7 @@ class SkillRunner(Closes):
             self.deactivate("closed")
             for name in list(self._detectors):
                 self._release_locked(name)
+        self._scheduler.close()  # outside the lock: a call in progress may be waiting for it
 
 
 class _Progress:
