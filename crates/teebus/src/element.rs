@@ -15,6 +15,27 @@ pub(crate) fn make(factory: &str, name: Option<&str>) -> Result<gst::Element> {
         .map_err(|_| Error::MissingElement(factory.to_string()))
 }
 
+/// `element`'s always-present pad `name`; [`Error::Gst`] "`what` without `name` pad" when it
+/// has none (a pipeline built wrong, not a runtime condition).
+pub(crate) fn static_pad(
+    element: &impl IsA<gst::Element>,
+    name: &str,
+    what: &str,
+) -> Result<gst::Pad> {
+    element
+        .static_pad(name)
+        .ok_or_else(|| Error::Gst(format!("{what} without {name} pad")))
+}
+
+/// Adds to `bin` a ghost pad `name` of `target` (how a bin shows its inner chain's ends).
+pub(crate) fn add_ghost_pad(bin: &gst::Bin, name: &str, target: &gst::Pad) -> Result<()> {
+    let ghost = gst::GhostPad::builder_with_target(target)?
+        .name(name)
+        .build();
+    bin.add_pad(&ghost)?;
+    Ok(())
+}
+
 /// Whether a GStreamer element factory is installed.
 pub fn has_element(factory: &str) -> bool {
     crate::init().is_ok() && gst::ElementFactory::find(factory).is_some()

@@ -109,6 +109,19 @@ impl Memory {
     }
 }
 
+/// Raw video caps of `format`, of `size` with square pixels where given (what a scaled leg or a
+/// decoded still asks its `videoscale` for).
+pub(crate) fn raw_caps_sized(format: PixelFormat, size: Option<(u32, u32)>) -> gst::Caps {
+    let mut caps = gst::Caps::builder("video/x-raw").field("format", format.as_str());
+    if let Some((w, h)) = size {
+        caps = caps
+            .field("width", w as i32)
+            .field("height", h as i32)
+            .field("pixel-aspect-ratio", gst::Fraction::new(1, 1));
+    }
+    caps.build()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

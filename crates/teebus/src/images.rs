@@ -8,6 +8,7 @@
 //! ```
 
 use crate::element::make;
+use crate::format::raw_caps_sized;
 use crate::sync::{lock, wait_timeout};
 use crate::{Error, PixelFormat, Result};
 use gst::prelude::*;
@@ -38,15 +39,10 @@ pub(crate) fn decode_image(
     let convert = make("videoconvert", None)?;
     let scale = make("videoscale", None)?;
     let filter = make("capsfilter", None)?;
-    let mut caps = gst::Caps::builder("video/x-raw").field("format", format.as_str());
-    if let Some((w, h)) = size {
-        caps = caps
-            .field("width", w as i32)
-            .field("height", h as i32)
-            .field("pixel-aspect-ratio", gst::Fraction::new(1, 1));
+    if size.is_some() {
         scale.set_property("add-borders", false);
     }
-    filter.set_property("caps", caps.build());
+    filter.set_property("caps", raw_caps_sized(format, size));
     let sink = gst_app::AppSink::builder()
         .sync(false)
         .max_buffers(1)

@@ -12,8 +12,8 @@
 //! once, before the pipeline starts; a branch live, see [`crate::TeeManager`]).
 
 use crate::defaults::{BRANCH_QUEUE_BYTES, DEFAULT_JPEG_QUALITY};
-use crate::element::{make, PadProbe};
-use crate::format::Memory;
+use crate::element::{add_ghost_pad, make, static_pad, PadProbe};
+use crate::format::{raw_caps_sized, Memory};
 use crate::rate::RateSchedule;
 use crate::stats::{ArrivalCounter, BranchCounters, LegStats};
 use crate::sync::lock;
@@ -258,14 +258,9 @@ pub(crate) fn build_leg(bin: &gst::Bin, spec: &LegSpec) -> Result<BuiltLeg> {
     chain.push(appsink.clone().upcast());
     bin.add_many(chain.iter())?;
     link_raw(&chain)?;
-    let qsink = queue
-        .static_pad("sink")
-        .ok_or_else(|| Error::Gst("queue without sink pad".into()))?;
+    let qsink = static_pad(&queue, "sink", "queue")?;
     let probes = leg_probes(spec, &queue, &appsink)?;
-    let ghost = gst::GhostPad::builder_with_target(&qsink)?
-        .name("sink")
-        .build();
-    bin.add_pad(&ghost)?;
+    add_ghost_pad(bin, "sink", &qsink)?;
     Ok(BuiltLeg {
         queue,
         appsink,
@@ -319,14 +314,7 @@ fn push_conversion(
     } else {
         format
     };
-    let mut caps = gst::Caps::builder("video/x-raw").field("format", raw.as_str());
-    if let Some((w, h)) = size {
-        caps = caps
-            .field("width", w as i32)
-            .field("height", h as i32)
-            .field("pixel-aspect-ratio", gst::Fraction::new(1, 1));
-    }
-    let caps = caps.build();
+    let caps = raw_caps_sized(raw, size);
     if shares_device_frame {
         filter.set_property("caps", crate::cuda::with_cuda_feature(&caps));
         chain.push(filter);
@@ -352,12 +340,8 @@ fn leg_probes(
     queue: &gst::Element,
     appsink: &gst_app::AppSink,
 ) -> Result<Vec<PadProbe>> {
-    let qsink = queue
-        .static_pad("sink")
-        .ok_or_else(|| Error::Gst("queue without sink pad".into()))?;
-    let qsrc = queue
-        .static_pad("src")
-        .ok_or_else(|| Error::Gst("queue without src pad".into()))?;
+    let qsink = static_pad(queue, "sink", "queue")?;
+    let qsrc = static_pad(queue, "src", "queue")?;
     let mut probes: Vec<PadProbe> = Vec::new();
     probes.extend(answer_serialized_queries(&qsink));
     if let Some(c) = spec.counters.clone() {
@@ -380,9 +364,7 @@ fn leg_probes(
         ));
     }
     if let Some(c) = spec.arrivals.clone() {
-        let sinkpad = appsink
-            .static_pad("sink")
-            .ok_or_else(|| Error::Gst("appsink without sink pad".into()))?;
+        let sinkpad = static_pad(appsink, "sink", "appsink")?;
         probes.extend(PadProbe::add(
             &sinkpad,
             gst::PadProbeType::BUFFER,
@@ -449,9 +431,7 @@ pub(crate) fn build_permanent_leg(
     let teepad = tee
         .request_pad_simple("src_%u")
         .ok_or_else(|| Error::Gst("the tee refused a src pad".into()))?;
-    let sink = bin
-        .static_pad("sink")
-        .ok_or_else(|| Error::Gst("leg without sink pad".into()))?;
+    let sink = static_pad(&bin, "sink", "leg")?;
     teepad
         .link(&sink)
         .map_err(|e| Error::Gst(format!("cannot link leg {name}: {e:?}")))?;

@@ -19,7 +19,7 @@
 
 use crate::branch::{Branch, BranchSpec};
 use crate::busloop::bus_loop;
-use crate::element::make;
+use crate::element::{make, static_pad};
 use crate::events::{BusEvent, BusState, EventLog};
 use crate::format::Memory;
 use crate::images::{decode_image, StillImage};
@@ -164,9 +164,7 @@ impl CameraPipeline {
         let tee = make("tee", Some(TEE_NAME))?;
         tee.set_property("allow-not-linked", true);
         pipeline.add(&tee)?;
-        let tee_sink = tee
-            .static_pad("sink")
-            .ok_or_else(|| Error::Gst("tee without sink pad".into()))?;
+        let tee_sink = static_pad(&tee, "sink", "tee")?;
         let (head, pinned_probe) = match opts.memory {
             Memory::System => (tee_sink.clone(), None),
             Memory::Cuda => build_upload(&pipeline, &tee_sink, opts.device_format, opts.cuda)?,

@@ -25,8 +25,8 @@
 //! A bin can be torn down and rebuilt while the rest of the pipeline plays: that is how live
 //! sources reconnect and how files loop.
 
-use crate::element::{make, PadProbe};
-use crate::{Error, PixelFormat, Result, SourceSpec};
+use crate::element::{add_ghost_pad, make, static_pad, PadProbe};
+use crate::{PixelFormat, Result, SourceSpec};
 use gst::prelude::*;
 use std::str::FromStr;
 
@@ -58,13 +58,8 @@ impl BuiltSource {
         appsrc: Option<gst_app::AppSrc>,
         offset_pad: Option<gst::Pad>,
     ) -> Result<BuiltSource> {
-        let pad = target
-            .static_pad("src")
-            .ok_or_else(|| Error::Gst("source element without src pad".into()))?;
-        let ghost = gst::GhostPad::builder_with_target(&pad)?
-            .name("src")
-            .build();
-        bin.add_pad(&ghost)?;
+        let pad = static_pad(target, "src", "source element")?;
+        add_ghost_pad(&bin, "src", &pad)?;
         Ok(BuiltSource {
             bin,
             appsrc,
@@ -77,9 +72,7 @@ impl BuiltSource {
 /// Links the first raw video pad a decodebin exposes to `target`; other pads go to fakesinks so
 /// that unlinked audio or subtitle streams cannot stop the demuxer.
 fn link_decoded_pads(decode: &gst::Element, bin: &gst::Bin, target: &gst::Element) -> Result<()> {
-    let sink = target
-        .static_pad("sink")
-        .ok_or_else(|| Error::Gst("target without sink pad".into()))?;
+    let sink = static_pad(target, "sink", "target")?;
     let weak_sink = sink.downgrade();
     let weak_bin = bin.downgrade();
     decode.connect_pad_added(move |_, pad| {

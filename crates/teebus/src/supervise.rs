@@ -3,7 +3,7 @@
 //! bus's fatal and ended states. Runs on the caller's thread (start) and the bus thread; never
 //! on a streaming thread.
 
-use crate::element::PadProbe;
+use crate::element::{static_pad, PadProbe};
 use crate::events::{BusState, EventKind, RESTART_MESSAGE};
 use crate::images::ImagePusher;
 use crate::replay::McapPusher;
@@ -56,9 +56,7 @@ impl Inner {
         let mut built = build_source(&self.spec, self.device_format())?;
         let bin = built.bin.clone();
         self.pipeline.add(&bin)?;
-        let src = bin
-            .static_pad("src")
-            .ok_or_else(|| Error::Gst("source bin without src pad".into()))?;
+        let src = static_pad(&bin, "src", "source bin")?;
         src.link(&self.head)
             .map_err(|e| Error::Gst(format!("cannot link source: {e:?}")))?;
         let restart_on_eos =

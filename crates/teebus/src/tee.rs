@@ -24,7 +24,7 @@
 
 use crate::branch::{Branch, BranchInner, BranchPads, BranchSpec};
 use crate::defaults::BRANCH_QUEUE_BYTES;
-use crate::element::PadProbe;
+use crate::element::{static_pad, PadProbe};
 use crate::format::Memory;
 use crate::leg::{build_leg, LegMemory, LegSpec};
 use crate::stats::BranchCounters;
@@ -348,9 +348,7 @@ impl TeeManager {
         let _topology = self.topology();
         let bin = &branch.inner.bin;
         self.pipeline.add(bin)?;
-        let sink = bin
-            .static_pad("sink")
-            .ok_or_else(|| Error::Gst("branch bin without sink pad".into()))?;
+        let sink = static_pad(bin, "sink", "branch bin")?;
         let teepad = self
             .tee
             .request_pad_simple("src_%u")

@@ -38,7 +38,7 @@
 //!   their `need-context` with it too.
 
 use crate::cuda::{decodes_video_to_cuda, takes_decoded_cuda, with_cuda_feature, CudaShare};
-use crate::element::{make, PadProbe};
+use crate::element::{add_ghost_pad, make, static_pad, PadProbe};
 use crate::format::Memory;
 use crate::state::{PipelineOptions, UPLOAD_BIN};
 use crate::{Error, PixelFormat, Result};
@@ -138,30 +138,15 @@ pub(crate) fn build_upload(
     let (Some(first), Some(last)) = (chain.first(), chain.last()) else {
         return Err(Error::Gst("empty upload chain".into()));
     };
-    let sink = first
-        .static_pad("sink")
-        .ok_or_else(|| Error::Gst("upload chain without sink pad".into()))?;
-    let src = last
-        .static_pad("src")
-        .ok_or_else(|| Error::Gst("capsfilter without src pad".into()))?;
-    bin.add_pad(
-        &gst::GhostPad::builder_with_target(&sink)?
-            .name("sink")
-            .build(),
-    )?;
-    bin.add_pad(
-        &gst::GhostPad::builder_with_target(&src)?
-            .name("src")
-            .build(),
-    )?;
+    let sink = static_pad(first, "sink", "upload chain")?;
+    let src = static_pad(last, "src", "capsfilter")?;
+    add_ghost_pad(&bin, "sink", &sink)?;
+    add_ghost_pad(&bin, "src", &src)?;
     pipeline.add(&bin)?;
-    bin.static_pad("src")
-        .ok_or_else(|| Error::Gst("upload bin without src pad".into()))?
+    static_pad(&bin, "src", "upload bin")?
         .link(tee_sink)
         .map_err(|e| Error::Gst(format!("cannot link the CUDA upload to the tee: {e:?}")))?;
-    let sink = bin
-        .static_pad("sink")
-        .ok_or_else(|| Error::Gst("upload bin without sink pad".into()))?;
+    let sink = static_pad(&bin, "sink", "upload bin")?;
     Ok((sink, pinned))
 }
 
