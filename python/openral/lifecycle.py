@@ -161,22 +161,6 @@ class Scheduler:
                 self._running = None
 
 
-class Started:
-    """``with x:`` starts ``x`` and stops it at the end."""
-
-    def start(self) -> Self:  # pragma: no cover - every user defines it
-        raise NotImplementedError
-
-    def stop(self) -> None:  # pragma: no cover
-        raise NotImplementedError
-
-    def __enter__(self) -> Self:
-        return self.start()
-
-    def __exit__(self, *exc: Any) -> None:
-        self.stop()
-
-
 class Stops:
     """``with x:`` gives ``x`` and stops it at the end."""
 
@@ -188,6 +172,16 @@ class Stops:
 
     def __exit__(self, *exc: Any) -> None:
         self.stop()
+
+
+class Started(Stops):
+    """``with x:`` starts ``x`` and stops it at the end (:class:`Stops` that also starts)."""
+
+    def start(self) -> Self:  # pragma: no cover - every user defines it
+        raise NotImplementedError
+
+    def __enter__(self) -> Self:
+        return self.start()
 
 
 class Closes:
