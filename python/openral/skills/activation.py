@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-import logging
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -43,10 +42,9 @@ from dataclasses import dataclass
 from typing import Any
 
 from openral.schemas import ObjectsMetadata
+from openral.skills.callbacks import call_each, remover
 
 __all__ = ["PROGRESS_PERIOD_S", "ActivationEvent", "ActivationHandle", "EventKind", "SkillState"]
-
-log = logging.getLogger("openral.skills")
 
 PROGRESS_PERIOD_S = 0.2
 """The shortest time between two ``progress`` events of one activation (the first result is
@@ -117,6 +115,7 @@ class ActivationEvent:
 
 
 Callback = Callable[[ActivationEvent], object]
+_SUBSCRIBER = "activation subscriber"  # how a failing callback is named in the log
 
 
 class ActivationHandle:
@@ -239,15 +238,9 @@ class ActivationHandle:
         with self._cond:
             for e in (self._started, self._progress, self._ended):
                 if e is not None:
-                    _call(fn, e)
+                    call_each((fn,), e, _SUBSCRIBER)
             self._callbacks.append(fn)
-
-        def remove() -> None:
-            with self._cond:
-                if fn in self._callbacks:
-                    self._callbacks.remove(fn)
-
-        return remove
+        return remover(self._cond, self._callbacks, fn)
 
     def cancel(self, reason: str = "cancelled") -> ActivationEvent | None:
         """Stops this activation if it is still the active one (its branch is detached when
@@ -309,13 +302,5 @@ class ActivationHandle:
         else:
             self._ended = event
         self._cond.notify_all()
-        for fn in list(self._callbacks):
-            _call(fn, event)
+        call_each(self._callbacks, event, _SUBSCRIBER)
         return event
-
-
-def _call(fn: Callback, event: ActivationEvent) -> None:
-    try:
-        fn(event)
-    except Exception as e:  # a subscriber's bug stays with the subscriber
-        log.warning("activation subscriber %r raised: %r", fn, e)

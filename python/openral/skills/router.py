@@ -52,6 +52,7 @@ from openral.errors import OpenralError, SkillError
 from openral.lifecycle import Closes
 from openral.schemas import AnyManifest, ObjectsMetadata
 from openral.skills.activation import ActivationEvent, ActivationHandle, SkillState
+from openral.skills.callbacks import remover
 from openral.skills.goal import ActivationRequest
 from openral.skills.palette import (
     AnyToolCall,
@@ -422,12 +423,9 @@ class SkillRouter(Closes):
         with self._lock:
             fns.append(fn)
             runners = list(self._runners.values())
-        removers = [add(r) for r in runners]
+        removers = [remover(self._lock, fns, fn), *(add(r) for r in runners)]
 
         def remove() -> None:
-            with self._lock:
-                if fn in fns:
-                    fns.remove(fn)
             for r in removers:
                 r()
 

@@ -64,6 +64,7 @@ from openral.skills.activation import (
     EventKind,
     SkillState,
 )
+from openral.skills.callbacks import call_each, remover
 from openral.skills.goal import ActivationRequest, SkillGoal, check_deadline, parse_goal
 from openral.skills.palette import (
     AnyToolCall,
@@ -419,13 +420,7 @@ class SkillRunner(Closes):
         """
         with self._lock:
             self._listeners.append(fn)
-
-        def remove() -> None:
-            with self._lock:
-                if fn in self._listeners:
-                    self._listeners.remove(fn)
-
-        return remove
+        return remover(self._lock, self._listeners, fn)
 
     @property
     def current(self) -> ActivationHandle | None:
@@ -443,28 +438,14 @@ class SkillRunner(Closes):
         """
         with self._lock:
             self._watchers.append(fn)
-
-        def remove() -> None:
-            with self._lock:
-                if fn in self._watchers:
-                    self._watchers.remove(fn)
-
-        return remove
+        return remover(self._lock, self._watchers, fn)
 
     def _forward(self, event: ActivationEvent) -> None:
-        for fn in list(self._watchers):  # a copy: a watcher may remove itself
-            try:
-                fn(event)
-            except Exception as e:  # a watcher's bug stays with the watcher
-                log.warning("activation watcher %r raised: %r", fn, e)
+        call_each(self._watchers, event, "activation watcher")
 
     def _notify_locked(self) -> SkillStatus:
         st = self.status()
-        for fn in list(self._listeners):
-            try:
-                fn(st)
-            except Exception as e:  # a listener's bug stays with the listener
-                log.warning("skill listener %r raised: %r", fn, e)
+        call_each(self._listeners, st, "skill listener")
         return st
 
     def latest(self) -> tuple[ObjectsMetadata, int] | None:
