@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import socket
 import subprocess
@@ -69,6 +70,21 @@ def sample_objects() -> ObjectsMetadata:
                 label="person", class_id=0, confidence=1.0, bbox=BBox(x=-3, y=0, width=5, height=0)
             ),
         ],
+    )
+
+
+def openral_cli(
+    *args: str, timeout: float, cwd: Path | None = None
+) -> subprocess.CompletedProcess[str]:
+    """``python -m openral ARGS`` to its end, its output captured as text, on a console 200
+    columns wide (so rich wraps no line a test reads)."""
+    return subprocess.run(
+        [sys.executable, "-m", "openral", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env={**os.environ, "COLUMNS": "200"},
+        cwd=cwd,
     )
 
 

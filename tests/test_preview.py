@@ -4,7 +4,6 @@ embedded photos and a test pattern; the MP4s are read back by a real bus."""
 
 from __future__ import annotations
 
-import os
 import re
 import signal
 import subprocess
@@ -14,20 +13,9 @@ from pathlib import Path
 
 from PIL import Image
 
-from helpers import REPO, wait_for
+from helpers import REPO, openral_cli, wait_for
 from openral.bus import BranchSpec, CameraBus, Source, default_photos_dir
 from openral.schemas import ObjectsMetadata
-
-
-def _run(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "openral", "run", *args],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env={**os.environ, "COLUMNS": "200"},
-    )
 
 
 def _size(path: Path) -> tuple[int, int]:
@@ -48,7 +36,7 @@ def _decoded(mp4: Path) -> tuple[int, set[tuple[int, int]], str]:
 
 def test_a_run_writes_annotated_pngs_and_an_mp4_of_every_result(tmp_path: Path):
     out = tmp_path / "run"
-    r = _run("--duration", "8", "--out", str(out))
+    r = openral_cli("run", "--duration", "8", "--out", str(out), timeout=120, cwd=REPO)
     assert r.returncode == 0, r.stdout + r.stderr
     results = (out / "detections.jsonl").read_text().splitlines()
     assert results
@@ -109,7 +97,7 @@ def test_a_killed_run_leaves_an_mp4_that_plays(tmp_path: Path):
 def test_an_mp4_that_cannot_be_written_is_reported_and_the_pngs_still_come(tmp_path: Path):
     out = tmp_path / "run"
     (out / "preview.mp4").mkdir(parents=True)  # a folder where the file should go
-    r = _run("--duration", "4", "--out", str(out))
+    r = openral_cli("run", "--duration", "4", "--out", str(out), timeout=120, cwd=REPO)
     assert r.returncode == 0, r.stdout + r.stderr
     text = " ".join(r.stdout.split())
     assert "no MP4:" in text and "preview.mp4" in text, text

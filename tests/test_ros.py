@@ -23,7 +23,14 @@ from typing import Any
 import numpy as np
 import pytest
 
-from helpers import REPO, modules_with_examples, run_examples, sample_objects, wait_for
+from helpers import (
+    REPO,
+    modules_with_examples,
+    openral_cli,
+    run_examples,
+    sample_objects,
+    wait_for,
+)
 from openral.errors import CalibrationError, OpenralError
 
 try:
@@ -555,15 +562,8 @@ def test_ctrl_c_stops_cleanly_without_losing_the_last_messages(domain: int, peer
 @needs_ros
 def test_cli_run_ros_publishes_to_a_second_process(domain: int, peer_factory: Any, tmp_path: Path):
     peer = peer_factory("--objects", OBJECTS)
-    cli = [sys.executable, "-c", "from openral.cli import main; main()"]
-    r = subprocess.run(
-        [*cli, "run", "--ros", "--duration", "6", "--no-preview", "--out", str(tmp_path / "run")],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        env={**os.environ, "COLUMNS": "200"},
-        cwd=tmp_path,
-    )
+    args = ["run", "--ros", "--duration", "6", "--no-preview", "--out", str(tmp_path / "run")]
+    r = openral_cli(*args, timeout=60, cwd=tmp_path)
     assert r.returncode == 0, r.stdout + r.stderr
     got = peer.result()["objects"]
     lines = (tmp_path / "run" / "detections.jsonl").read_text().splitlines()
@@ -896,26 +896,17 @@ def test_camera_info_from_a_calibration_file(tmp_path: Path):
 
 @needs_ros
 def test_cli_run_ros_takes_a_calibration_file(domain: int, tmp_path: Path):
-    cli = [sys.executable, "-m", "openral", "run", "--ros", "--no-preview", "--duration", "2"]
-    bad = subprocess.run(
-        [*cli, "--camera-info", str(tmp_path / "missing.yaml"), "--out", str(tmp_path / "a")],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        env={**os.environ, "COLUMNS": "200"},
-    )
+    cli = ["run", "--ros", "--no-preview", "--duration", "2"]
+    missing = ["--camera-info", str(tmp_path / "missing.yaml"), "--out", str(tmp_path / "a")]
+    bad = openral_cli(*cli, *missing, timeout=60)
     assert bad.returncode == 66, bad.stdout + bad.stderr  # file_not_found (docs/errors.md)
     assert "cannot read the calibration file" in bad.stderr and "[file_not_found]" in bad.stderr
     assert "Traceback" not in bad.stdout + bad.stderr
     good = tmp_path / "cam.yaml"
     good.write_text(CALIBRATION.replace("640", "1280").replace("480", "720"))
     source = ["--source", "test:1280x720@10", "--no-detector"]
-    ok = subprocess.run(
-        [*cli, *source, "--camera-info", str(good), "--out", str(tmp_path / "b")],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        env={**os.environ, "COLUMNS": "200"},
+    ok = openral_cli(
+        *cli, *source, "--camera-info", str(good), "--out", str(tmp_path / "b"), timeout=60
     )
     assert ok.returncode == 0, ok.stdout + ok.stderr
     assert "camera_info /openral/camera/cam0/camera_info" in " ".join(ok.stdout.split())
@@ -965,15 +956,8 @@ def test_cli_run_ros_serves_standard_messages_to_a_plain_ros_node(
         "--compressed",
         "/openral/camera/cam0/image_raw/compressed",
     )
-    cli = [sys.executable, "-m", "openral", "run", "--ros", "--no-preview", "--duration", "8"]
-    r = subprocess.run(
-        [*cli, "--out", str(tmp_path / "run")],
-        capture_output=True,
-        text=True,
-        timeout=90,
-        env={**os.environ, "COLUMNS": "200"},
-        cwd=tmp_path,
-    )
+    args = ["run", "--ros", "--no-preview", "--duration", "8", "--out", str(tmp_path / "run")]
+    r = openral_cli(*args, timeout=90, cwd=tmp_path)
     assert r.returncode == 0, r.stdout + r.stderr
     data = peer.result()
     assert data["detections"] and any(d["detections"] for d in data["detections"])
@@ -992,16 +976,10 @@ def test_cli_run_ros_serves_standard_messages_to_a_plain_ros_node(
 def test_ros_args_move_the_topics_and_set_the_rate(domain: int, peer_factory: Any, tmp_path: Path):
     """`openral run --ros --ros-args -r __ns:=/robot1 -p image_fps:=2.0`, as any ROS node."""
     peer = peer_factory("--compressed", "/robot1/openral/camera/cam0/image_raw/compressed")
-    cli = [sys.executable, "-m", "openral", "run", "--ros", "--no-preview", "--no-detector"]
+    cli = ["run", "--ros", "--no-preview", "--no-detector"]
     ros_args = ["--ros-args", "-r", "__ns:=/robot1", "-p", "image_fps:=2.0"]
     run_args = ["--source", "test:320x240@30", "--duration", "6", "--out", str(tmp_path / "r")]
-    r = subprocess.run(
-        [*cli, *run_args, *ros_args],
-        capture_output=True,
-        text=True,
-        timeout=90,
-        env={**os.environ, "COLUMNS": "200"},
-    )
+    r = openral_cli(*cli, *run_args, *ros_args, timeout=90)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "objects /robot1/openral/perception/objects" in " ".join(r.stdout.split())
     got = peer.result()["compressed"]
@@ -1009,13 +987,8 @@ def test_ros_args_move_the_topics_and_set_the_rate(domain: int, peer_factory: An
     stamps = [g["stamp_ns"] for g in got]
     rate = (len(stamps) - 1) / ((stamps[-1] - stamps[0]) / 1e9)
     assert abs(rate - 2.0) < 0.5, f"{rate:.2f} Hz"
-    bad = subprocess.run(
-        [*cli, "--duration", "1", "--out", str(tmp_path / "b"), "--ros-args", "-p", "image_fps"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        env={**os.environ, "COLUMNS": "200"},
-    )
+    bad_args = ["--duration", "1", "--out", str(tmp_path / "b"), "--ros-args", "-p", "image_fps"]
+    bad = openral_cli(*cli, *bad_args, timeout=60)
     assert bad.returncode != 0 and "ROS arguments" in bad.stdout + bad.stderr
 
 
