@@ -11,10 +11,15 @@ manifest rate (the engine's 5 Hz). In the same run, on the same buses:
   stream-status messages, ONNX Runtime's intra-op threads and the consumer threads run at a
   higher niceness than the camera's own threads), the cameras sharing one engine (the
   router's default: one ONNX Runtime session and its one thread pool for every camera);
+- the same with ``background_idle(True)``: the native background work (branch workers, ONNX
+  Runtime's pool, the CPU tier's inference) on Linux's ``SCHED_IDLE`` (off by default);
 - the same with one engine per camera (``share_engines=False``: a session and a thread pool
   each), from two cameras on.
 
-The three phases run ``--rounds`` times on the same buses (a shared machine's load drifts):
+Every activation builds its engines (the routers' ``idle_release_s=0``), so their threads take
+the priorities of the phase they serve.
+
+The phases run ``--rounds`` times on the same buses (a shared machine's load drifts):
 each round's ratios are against its own baseline; the verdict takes the median round.
 
 Per stream: policy-leg inter-arrival p50/p99, sequence gaps, results (``ObjectsMetadata``) per
@@ -107,6 +112,7 @@ def _with_detectors(
 PHASES = {
     "detectors_even": "detectors, even priority",
     "detectors": "detectors, openral priorities",
+    "detectors_idle": "detectors, openral priorities with SCHED_IDLE",
     "detectors_own": "detectors, an engine per camera",
 }
 
@@ -116,7 +122,7 @@ def _phases(
 ) -> dict[str, Any]:
     """One round: baseline, detectors at even priority, detectors at openral's priorities
     (sharing one engine), and, given an ``own`` router, with an engine per camera."""
-    default_nice = _native.background_nice()
+    default_nice, default_idle = _native.background_nice(), _native.background_idle()
     router = routers["shared"]
     out: dict[str, Any] = {"without": _window(robot, seconds)}
     try:
@@ -124,7 +130,13 @@ def _phases(
         out["detectors_even"] = _with_detectors(robot, router, results, seconds)
     finally:
         _native.background_nice(default_nice)
-    out["detectors"] = _with_detectors(robot, router, results, seconds)
+    try:
+        _native.background_idle(False)
+        out["detectors"] = _with_detectors(robot, router, results, seconds)
+        _native.background_idle(True)
+        out["detectors_idle"] = _with_detectors(robot, router, results, seconds)
+    finally:
+        _native.background_idle(default_idle)
     if "own" in routers:
         out["detectors_own"] = _with_detectors(robot, routers["own"], results, seconds)
     base = out["without"]
@@ -144,8 +156,10 @@ def run_n(n: int, seconds: float, rounds: int, registry: SkillRegistry) -> dict[
     results = Results()
     with (
         Robot(cfg) as robot,
-        SkillRouter(robot, registry, [results]) as shared,
-        SkillRouter(robot, registry, [results], share_engines=False) as own,
+        # Every activation builds its engines (idle_release_s=0): their threads then take the
+        # priorities of the phase they serve, not those of the phase that built them.
+        SkillRouter(robot, registry, [results], idle_release_s=0) as shared,
+        SkillRouter(robot, registry, [results], share_engines=False, idle_release_s=0) as own,
     ):
         time.sleep(1.5)
         routers = {"shared": shared, "own": own} if n > 1 else {"shared": shared}
@@ -185,7 +199,7 @@ def main() -> int:
     ap = arg_parser(__doc__)
     ap.add_argument("--cameras", default="1,2,4", help="comma-separated camera counts")
     ap.add_argument("--seconds", type=float, default=8.0, help="seconds per measured window")
-    ap.add_argument("--rounds", type=int, default=2, help="rounds of the three phases per N")
+    ap.add_argument("--rounds", type=int, default=2, help="rounds of the phases per N")
     args = ap.parse_args()
     rep = Report.of("many_cameras", args)
     rep.baseline("the same cameras without detectors")

@@ -54,9 +54,10 @@ def no_idle_workers(base: int) -> None:
 @pytest.fixture
 def base() -> Iterator[int]:
     """The process's niceness; restores openral's setting after the test."""
-    before = _native.background_nice()
+    before, idle = _native.background_nice(), _native.background_idle()
     yield nice_of(threading.get_native_id())
     _native.background_nice(before)
+    _native.background_idle(idle)
 
 
 def expected(base: int) -> int:
@@ -129,15 +130,19 @@ def test_onnx_runtime_pool_threads_run_nicer(base: int):
     del det
 
 
-@pytest.mark.parametrize("value", ["ten", "-1", "40", ""])
-def test_an_invalid_niceness_in_the_environment_is_refused_by_a_bus_and_a_detector(
-    value: str, monkeypatch: pytest.MonkeyPatch
+@pytest.mark.parametrize(
+    ("name", "value"),
+    [("OPENRAL_BACKGROUND_NICE", v) for v in ("ten", "-1", "40", "")]
+    + [("OPENRAL_BACKGROUND_IDLE", v) for v in ("yes", "2", "")],
+)
+def test_an_invalid_priority_setting_in_the_environment_is_refused_by_a_bus_and_a_detector(
+    name: str, value: str, monkeypatch: pytest.MonkeyPatch
 ):
-    monkeypatch.setenv("OPENRAL_BACKGROUND_NICE", value)
-    with pytest.raises(SpecError, match="OPENRAL_BACKGROUND_NICE") as e:
+    monkeypatch.setenv(name, value)
+    with pytest.raises(SpecError, match=name) as e:
         CameraBus(Source.test_pattern(160, 120, 30))
     assert e.value.code == "invalid_spec"
-    with pytest.raises(DetectorError, match="OPENRAL_BACKGROUND_NICE") as d:
+    with pytest.raises(DetectorError, match=name) as d:
         OnnxCpuDetector(SkillRegistry.default().get("nanodet-coco"), intra_threads=1)
     assert d.value.code == "bad_config"
 
@@ -150,3 +155,55 @@ def test_an_invalid_spin_in_the_environment_is_refused_by_a_detector(
     with pytest.raises(DetectorError, match="OPENRAL_ORT_SPIN_US") as d:
         OnnxCpuDetector(SkillRegistry.default().get("nanodet-coco"), intra_threads=1)
     assert d.value.code == "bad_config"
+
+
+def policies() -> dict[int, int]:
+    """This process's threads: id → scheduling policy."""
+    out = {}
+    for name in os.listdir("/proc/self/task"):
+        try:
+            out[int(name)] = os.sched_getscheduler(int(name))
+        except (ProcessLookupError, OSError):
+            continue
+    return out
+
+
+def test_idle_puts_branch_and_onnx_runtime_threads_on_sched_idle(base: int):
+    """With ``background_idle(True)`` the native background threads (a branch's worker, ONNX
+    Runtime's pool) take SCHED_IDLE; a consumer's loop, which takes the GIL, stays on niceness
+    alone; the camera's threads keep their policy."""
+    manifest = SkillRegistry.default().get("nanodet-coco")
+    OnnxCpuDetector(manifest, intra_threads=1)  # ONNX Runtime's own helper, once a process
+    _native.background_idle(False)
+    seen: list[tuple[int, int, int]] = []
+    with CameraBus(Source.test_pattern(160, 120, 30)) as bus:
+        wait_for(lambda: bus.policy.stats().received > 2, what="policy frames")
+        # A branch before the change leaves an idle worker made under the old setting.
+        first = bus.attach(BranchSpec(name="det", format="RGB", width=64, height=64))
+        wait_for(lambda: first.stats().received > 0, what="frames")
+        bus.detach(first)
+        camera = policies()
+        assert _native.background_idle(True) is True
+        det = OnnxCpuDetector(manifest, intra_threads=2)
+        branch = bus.attach(BranchSpec(name="det", format="RGB", width=64, height=64))
+
+        def look(_frame: Frame) -> None:
+            tid = threading.get_native_id()
+            seen.append((tid, os.sched_getscheduler(tid), nice_of(tid)))
+
+        consumer = Consumer(branch, look)
+        wait_for(lambda: len(seen) > 2, what="consumed frames")
+        det.detect(Frame(np.zeros((120, 160, 3), np.uint8)))
+        new = {t: p for t, p in policies().items() if t not in camera}
+        consumer.stop()
+        bus.detach(branch)
+        loops = {tid for tid, _, _ in seen}
+        native = {t: p for t, p in new.items() if t not in loops}
+        # The branch's worker (a new one: the idle one was made before the change) and ONNX
+        # Runtime's pool thread.
+        assert len(native) >= 2 and set(native.values()) == {os.SCHED_IDLE}, new
+        assert {(p, n) for _, p, n in seen} == {(os.SCHED_OTHER, expected(base))}, "the loop"
+        still = {t: p for t, p in policies().items() if t in camera}
+        assert os.SCHED_IDLE not in still.values(), "the camera's threads keep their policy"
+        del det
+    assert os.sched_getscheduler(threading.get_native_id()) == os.SCHED_OTHER

@@ -413,6 +413,12 @@ impl OnnxDetector {
     /// model of one fixed batch ([`takes_batch`](Self::takes_batch)); otherwise as
     /// [`detect`](Self::detect), for the first frame it cannot use.
     pub fn detect_batch(&mut self, images: &[ImageView<'_>]) -> Result<Vec<DetectOutput>> {
+        // Preprocessing, inference and decoding are background work: ONNX Runtime's caller
+        // share of an inference included (openral_base::priority::run_background).
+        openral_base::priority::run_background(|| self.detect_batch_here(images))
+    }
+
+    fn detect_batch_here(&mut self, images: &[ImageView<'_>]) -> Result<Vec<DetectOutput>> {
         let n = images.len();
         if n == 0 || n > MAX_BATCH || (n > 1 && !self.takes_batch()) {
             return Err(Error::BadConfig {

@@ -93,6 +93,17 @@ pub fn background_nice(steps: Option<i32>) -> PyResult<i32> {
     Ok(teebus::priority::background_nice())
 }
 
+/// Whether openral's background threads also take Linux's `SCHED_IDLE` policy; with `on`, sets
+/// it for threads made from now on. See `openral_base::priority::background_idle`.
+#[pyfunction]
+#[pyo3(signature = (on=None))]
+pub fn background_idle(on: Option<bool>) -> bool {
+    if let Some(on) = on {
+        teebus::priority::set_background_idle(on);
+    }
+    teebus::priority::background_idle()
+}
+
 /// Makes the calling thread a background thread (`openral_base::priority`); its niceness now,
 /// or `None` where nothing changed.
 #[pyfunction]

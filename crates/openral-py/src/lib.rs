@@ -48,6 +48,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(bus::gstreamer_version, m)?)?;
     m.add_function(wrap_pyfunction!(convert::percentile, m)?)?;
     m.add_function(wrap_pyfunction!(convert::background_nice, m)?)?;
+    m.add_function(wrap_pyfunction!(convert::background_idle, m)?)?;
     m.add_function(wrap_pyfunction!(convert::lower_thread_priority, m)?)?;
     m.add_function(wrap_pyfunction!(bus::has_element, m)?)?;
     m.add_function(wrap_pyfunction!(bus::cuda_decoders, m)?)?;

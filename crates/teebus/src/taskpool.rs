@@ -150,9 +150,15 @@ pub(crate) mod workers {
         fn work(&self, id: u64, first: Job) {
             let (tx, rx) = channel::<Job>();
             let mut job = first;
+            let made = openral_base::priority::generation();
             while let Some((f, done)) = job.take() {
                 // A task that panics must still release whoever joins it.
                 let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f));
+                if openral_base::priority::generation() != made {
+                    // Made under other priorities: the next branch gets a new worker.
+                    done.finish();
+                    return;
+                }
                 // Idle again before the joiner is let go, so a task pushed right after the
                 // join finds this worker.
                 openral_base::sync::lock(&self.idle).push((id, tx.clone()));
