@@ -58,7 +58,12 @@ pub fn background_idle() -> bool {
     // An invalid value is refused where a pipeline or a session is made (check_env).
     let from_env =
         idle_from(std::env::var(BACKGROUND_IDLE_ENV).ok().as_deref()).unwrap_or(BACKGROUND_IDLE);
-    let _ = IDLE.compare_exchange(UNSET, i32::from(from_env), Ordering::AcqRel, Ordering::Acquire);
+    let _ = IDLE.compare_exchange(
+        UNSET,
+        i32::from(from_env),
+        Ordering::AcqRel,
+        Ordering::Acquire,
+    );
     IDLE.load(Ordering::Acquire) == 1
 }
 
@@ -311,7 +316,10 @@ mod tests {
         let got = spawn_background("t", move || assert_ne!(policy(), libc::SCHED_IDLE))
             .unwrap()
             .join();
-        assert!(got.is_ok(), "off again: threads made after keep the normal policy");
+        assert!(
+            got.is_ok(),
+            "off again: threads made after keep the normal policy"
+        );
     }
 
     #[cfg(target_os = "linux")]
@@ -324,7 +332,11 @@ mod tests {
             let me = std::thread::current().id();
             set_background_idle(true);
             let (p, other) = run_background(|| (policy(), std::thread::current().id() != me));
-            assert_eq!((p, other), (libc::SCHED_IDLE, true), "a SCHED_IDLE thread of its own");
+            assert_eq!(
+                (p, other),
+                (libc::SCHED_IDLE, true),
+                "a SCHED_IDLE thread of its own"
+            );
             assert_ne!(policy(), libc::SCHED_IDLE, "the caller keeps its policy");
             let mut borrowed = vec![1, 2];
             run_background(|| borrowed.push(3)); // it may borrow the caller's data
@@ -332,7 +344,11 @@ mod tests {
             let panicked = std::panic::catch_unwind(|| run_background(|| panic!("in the work")));
             assert!(panicked.is_err(), "a panic reaches the caller");
             set_background_idle(false);
-            assert_eq!(run_background(|| std::thread::current().id()), me, "off: inline");
+            assert_eq!(
+                run_background(|| std::thread::current().id()),
+                me,
+                "off: inline"
+            );
         })
         .join();
         assert!(got.is_ok());
