@@ -24,6 +24,11 @@ use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex, Weak};
 use std::time::{Duration, Instant};
 
+/// Name of the policy leg's appsink.
+pub const POLICY_SINK: &str = "openral_policy";
+/// Name of the observability leg's appsink.
+pub const OBSERVE_SINK: &str = "openral_observe";
+
 /// A permanent leg of the pipeline (policy or observability): latest-frame delivery.
 pub struct Leg {
     appsink: gst_app::AppSink,
@@ -441,8 +446,8 @@ pub(crate) fn build_permanent_leg(
         sensor_id,
         memory: memory.out,
         name: match name {
-            crate::state::POLICY_SINK => "policy",
-            crate::state::OBSERVE_SINK => "observability",
+            POLICY_SINK => "policy",
+            OBSERVE_SINK => "observability",
             _ => "permanent",
         },
         _probes: built.probes,

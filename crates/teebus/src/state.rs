@@ -26,10 +26,6 @@ use std::time::{Duration, Instant};
 pub const TEE_NAME: &str = "openral_cam_tee";
 /// Name of a CUDA bus's upload bin (source → device memory, before the tee).
 pub const UPLOAD_BIN: &str = "openral_upload";
-/// Name of the policy leg's appsink.
-pub const POLICY_SINK: &str = "openral_policy";
-/// Name of the observability leg's appsink.
-pub const OBSERVE_SINK: &str = "openral_observe";
 
 /// Options of a camera pipeline.
 #[derive(Clone, Debug)]
