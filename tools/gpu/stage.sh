@@ -58,3 +58,11 @@ for p in PHOTO_FILES.values():
     shutil.copy(p, ".gpu/photos/" + p.name)
 PY
 du -sh .gpu python/openral/_native.abi3.so
+# A device call carries the tracked tree, .gpu and the extension: at most 64 MiB in all. Where
+# that is exceeded, leave out (move aside) what the call's part does not read: PART=bench
+# (end_to_end, engines, streams) needs neither .gpu/nvmm, .gpu/teebus, .gpu/photos,
+# .gpu/h264_720p.mp4 nor, where the machine has torchvision, .gpu/opt (about 16 MiB).
+total=$(( $(git ls-files -z | xargs -0 stat -c %s 2>/dev/null | awk '{s+=$1} END {print s}') \
+          + $(du -sb .gpu | cut -f1) + $(stat -c %s python/openral/_native.abi3.so) ))
+echo "carry with the tracked tree: $(( total / 1048576 )) MiB (limit 64)"
+[ "$total" -lt $(( 64 * 1048576 )) ] || echo "over the limit: move aside what the part does not read (see above)"
