@@ -44,8 +44,9 @@ pub fn generation() -> u64 {
 /// [`BACKGROUND_IDLE_ENV`] or [`set_background_idle`] says otherwise.
 pub const BACKGROUND_IDLE: bool = false;
 
-/// Whether the background threads that run only native code (tee branches' workers, ONNX
-/// Runtime's pool: [`spawn_background`]) also take Linux's `SCHED_IDLE` policy, while
+/// Whether the background work that runs only native code (tee branches' workers and ONNX
+/// Runtime's pool, [`spawn_background`]; the CPU tier's inference, [`run_background`]) also
+/// takes Linux's `SCHED_IDLE` policy, while
 /// [`background_nice`] is above 0: a camera thread that wakes then takes the core from them at
 /// once, where niceness only shrinks their share. Threads that take Python's GIL (the loops that
 /// read a branch, [`lower_current_thread`]) stay on niceness alone: a starved `SCHED_IDLE`
