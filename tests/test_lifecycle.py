@@ -9,6 +9,7 @@ import time
 
 import pytest
 
+from helpers import wait_for
 from openral.lifecycle import Scheduler
 
 
@@ -35,10 +36,9 @@ def test_scheduler_calls_in_time_order_skips_cancelled_and_survives_a_failure(
         # The thread that ran them is one thread: a call knows it is the one running.
         seen: list[object] = []
         call = s.schedule(0.0, lambda: seen.append(s.running))
-        deadline = time.monotonic() + 2
-        while not seen and time.monotonic() < deadline:
-            time.sleep(0.005)
-        assert seen == [call] and s.running is None
+        # Once the call returned, nothing is running (waited for: the thread resets it after).
+        wait_for(lambda: bool(seen) and s.running is None, timeout=2, what="the call made")
+        assert seen == [call]
     finally:
         s.close()
     late = s.schedule(0.0, got.append, "after close")

@@ -33,7 +33,8 @@ static SETTING: AtomicI32 = AtomicI32::new(UNSET);
 static IDLE: AtomicI32 = AtomicI32::new(UNSET);
 static GENERATION: AtomicU64 = AtomicU64::new(0);
 
-/// Counts the changes of the settings ([`set_background_nice`], [`set_background_idle`]): a
+/// Counts the changes of the settings ([`set_background_nice`], [`set_background_idle`]; setting
+/// the value a setting has is no change): a
 /// thread kept for reuse that was made under another count ends instead of serving again, so
 /// the next work gets a thread with the settings of now.
 pub fn generation() -> u64 {
@@ -70,8 +71,11 @@ pub fn background_idle() -> bool {
 
 /// Sets [`background_idle`] for background threads made from now on.
 pub fn set_background_idle(on: bool) {
+    let before = background_idle();
     IDLE.store(i32::from(on), Ordering::Release);
-    GENERATION.fetch_add(1, Ordering::AcqRel);
+    if before != on {
+        GENERATION.fetch_add(1, Ordering::AcqRel);
+    }
 }
 
 /// The setting now: [`BACKGROUND_NICE`], the environment's, or the last [`set_background_nice`].
@@ -140,8 +144,11 @@ pub fn set_background_nice(steps: i32) -> Result<(), crate::FormatError> {
             "background niceness {steps} is invalid (0..={MAX_BACKGROUND_NICE}; 0 turns it off)"
         )));
     }
+    let before = background_nice();
     SETTING.store(steps, Ordering::Release);
-    GENERATION.fetch_add(1, Ordering::AcqRel);
+    if before != steps {
+        GENERATION.fetch_add(1, Ordering::AcqRel);
+    }
     Ok(())
 }
 
