@@ -191,6 +191,29 @@ def test_the_iobinding_path_runs_with_the_cpu_provider_on_buffers_allocated_once
                 assert a.shape == b.shape and np.array_equal(a, b), path.name
 
 
+def test_fixed_inputs_bind_outputs_of_a_dynamic_batch_before_the_first_run():
+    """With ``fixed_inputs`` (what a CUDA-graph session needs), the outputs of the bundled
+    NanoDet, whose batch ``N`` is symbolic, are bound at construction with ``N`` taken from the
+    input (1), not on a first run: a recorded graph replays into the buffers it recorded with,
+    and outputs bound after it stayed zero on the H200 (ONNX Runtime 1.32, CUDA graph)."""
+    import onnxruntime as ort
+
+    from openral.detectors.gpu import OrtIoBinding
+
+    sess = ort.InferenceSession(str(NANODET), providers=["CPUExecutionProvider"])
+    assert all(o.shape[0] == sess.get_inputs()[0].shape[0] for o in sess.get_outputs())
+    assert isinstance(sess.get_inputs()[0].shape[0], str)  # the case: a symbolic batch
+    eng = OrtIoBinding(sess, "cpu", 0, fixed_inputs=True)
+    assert [list(b.shape) for b in eng.outputs] == [[1, *o.shape[1:]] for o in sess.get_outputs()]
+    bound = [b.ctypes.data for b in eng.outputs]
+    x = np.random.default_rng(1).random((1, 3, 416, 416), dtype=np.float32)
+    eng.feed(eng.input_names[0], x)
+    got = eng.run()
+    assert [b.ctypes.data for b in got] == bound
+    for a, b in zip(sess.run(None, {eng.input_names[0]: x}), got, strict=True):
+        assert np.array_equal(a, b)
+
+
 def test_a_device_session_that_falls_back_to_the_cpu_is_refused():
     """``ort_device_session`` (the GPU tier's and the engine bench's one session builder) on an
     ONNX Runtime without CUDA: ONNX Runtime falls back to its CPU provider, which is refused,
@@ -620,8 +643,11 @@ def test_no_frame_bytes_cross_between_host_and_device(gpu_nanodet: Any, tmp_path
     # concatenation) move no byte across the bus between host and device: CUPTI names those
     # "Memcpy DtoD"; what crosses is HtoD / DtoH (and "Pageable"/"Pinned" variants of them).
     crossing = [e for e in mine if "DtoD" not in e.get("name", "")]
+    # The detections come back as every anchor's best class, score and box (NanoDet-g 416:
+    # 3549 rows of 6 floats, 85 KB, one copy a frame): far below the model input (2 MB).
+    limit = 416 * 416 * 3 * 4 // 8
     big = [(e["name"], int(e["args"].get("bytes", 0))) for e in crossing
-           if int(e["args"].get("bytes", 0)) >= 64 * 1024]  # fmt: skip
+           if int(e["args"].get("bytes", 0)) >= limit]  # fmt: skip
     print(
         f"on the detector's streams {sorted(map(str, streams))}: {len(mine)} copies, "
         f"{len(crossing)} between host and device: {sorted({e['name'] for e in crossing})}"

@@ -197,15 +197,18 @@ def ort_device_session(
 class OrtIoBinding:
     """An ONNX Runtime session run through IoBinding on buffers that are never reallocated.
 
-    Outputs are bound to buffers this object allocates once, at the shapes the session declares
-    (symbolic dimensions as 1), and that every run writes again. Inputs are either bound by
-    pointer to memory the caller owns (:meth:`bind_input`, or :meth:`feed` with a tensor), or,
-    with ``fixed_inputs``, allocated here once too and bound for good, :meth:`feed` copying each
-    frame's values into them on the stream: what a session recorded as a CUDA graph needs, since
-    its replay reads the addresses it recorded. On a CUDA device the buffers are torch tensors
-    and the session's stream is the caller's (the provider option ``user_compute_stream``); on
-    ``device_type="cpu"`` they are numpy arrays and the calls are the same (so the binding code
-    runs in tests on any host).
+    Outputs are bound to buffers this object allocates once and that every run writes again: at
+    the shapes the session declares, where the inputs fix them (with ``fixed_inputs``, a symbolic
+    dimension an input shares, such as a dynamic batch ``N``, is the input's 1), else at the
+    first run's shapes. A CUDA-graph session needs them bound before its first run (the replay
+    writes where the recording did), so one whose outputs the inputs do not fix is refused.
+    Inputs are either bound by pointer to memory the caller owns (:meth:`bind_input`, or
+    :meth:`feed` with a tensor), or, with ``fixed_inputs``, allocated here once too and bound for
+    good, :meth:`feed` copying each frame's values into them on the stream: what a session recorded
+    as a CUDA graph needs, since its replay reads the addresses it recorded. On a CUDA device the
+    buffers are torch tensors and the session's stream is the caller's (the provider option
+    ``user_compute_stream``); on ``device_type="cpu"`` they are numpy arrays and the calls are the
+    same (so the binding code runs in tests on any host).
 
     Every run ends with ONNX Runtime's own end-of-run step (no
     ``disable_synchronize_execution_providers``): that step is where the CUDA provider hands the
@@ -223,6 +226,10 @@ class OrtIoBinding:
         device_type: ``"cuda"`` or ``"cpu"``.
         device_id: The CUDA device ordinal (0 on the CPU).
         fixed_inputs: Allocate and bind the inputs once; :meth:`feed` copies into them.
+
+    Raises:
+        DetectorError: code ``engine_unavailable`` for a CUDA-graph session whose outputs the
+            inputs do not fix (see above); ``model_mismatch`` for a type it does not bind.
     """
 
     def __init__(
@@ -249,15 +256,30 @@ class OrtIoBinding:
         self.inputs: dict[str, Any] = {}
         self._fed: dict[str, Any] = {}
         self._dtypes = [self._dtype(o) for o in session.get_outputs()]
+        # What the inputs fix of the outputs' symbolic dimensions ("N" of a dynamic batch): the
+        # inputs allocated here have their symbolic dimensions as 1.
+        known: dict[str, int] = {}
         if fixed_inputs:
             for i in session.get_inputs():
                 shape = [d if isinstance(d, int) and d > 0 else 1 for d in i.shape]
+                known |= {d: 1 for d in i.shape if isinstance(d, str) and d}
                 buf, ptr = self._alloc(self._dtype(i), shape)
                 self.binding.bind_input(i.name, device_type, device_id, self._dtype(i), shape, ptr)
                 self.inputs[i.name] = buf
-        shapes = [o.shape for o in session.get_outputs()]
-        if all(isinstance(d, int) and d > 0 for s in shapes for d in s):
-            self._allocate([list(s) for s in shapes])
+        shapes = [[d if isinstance(d, int) and d > 0 else known.get(d) for d in o.shape]
+                  for o in session.get_outputs()]  # fmt: skip
+        unresolved = [n for n, s in zip(self.output_names, shapes, strict=True) if None in s]
+        if not unresolved:
+            self._allocate(shapes)  # type: ignore[arg-type]
+        elif self.graph:
+            # A replay writes where the recording wrote: outputs that ONNX Runtime allocated on
+            # a first run and we bound anew afterwards would stay zero (seen on the H200 with the
+            # bundled NanoDet's dynamic batch before its "N" was taken from the input).
+            raise DetectorError(
+                f"outputs {unresolved} have dimensions the inputs do not fix, so their buffers "
+                "cannot be bound before ONNX Runtime records its CUDA graph",
+                code="engine_unavailable",
+            )
         else:  # symbolic dimensions: the first run's shapes decide, then the buffers are fixed
             for name in self.output_names:
                 self.binding.bind_output(name, device_type, device_id)
