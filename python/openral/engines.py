@@ -116,32 +116,33 @@ class EngineSpec:
         return self.vocabulary == "query"
 
 
+def _native_engine(
+    name: str,
+    title: str,
+    output_format: str,
+    gpu_engines: tuple[Literal["torch", "onnxruntime"], ...],
+) -> EngineSpec:
+    """An engine the Rust core runs and decodes: an ONNX graph on ONNX Runtime or TensorRT,
+    implied by its output format, GPU tier first, at 5 frames per second by default."""
+    return EngineSpec(
+        name=name,
+        title=title,
+        runtimes=("onnx", "tensorrt"),
+        output_format=output_format,
+        implied=True,
+        tiers=("GPU_ZERO_COPY", "CPU_ONNX"),
+        default_max_fps=5.0,
+        native=True,
+        gpu_engines=gpu_engines,
+    )
+
+
 ENGINES: tuple[EngineSpec, ...] = (
-    EngineSpec(
-        name="nanodet_onnx",
-        title="NanoDet",
-        runtimes=("onnx", "tensorrt"),
-        output_format="nanodet_dfl",
-        implied=True,
-        tiers=("GPU_ZERO_COPY", "CPU_ONNX"),
-        default_max_fps=5.0,
-        native=True,
-        # H200, 2026-12-24: ONNX Runtime's CUDA graph 1.33 ms p50, torch's CUDA graph 1.63 ms
-        gpu_engines=("onnxruntime", "torch"),
-    ),
-    EngineSpec(
-        name="rtdetr_onnx",
-        title="RT-DETR",
-        runtimes=("onnx", "tensorrt"),
-        output_format="rtdetr_deploy",
-        implied=True,
-        tiers=("GPU_ZERO_COPY", "CPU_ONNX"),
-        default_max_fps=5.0,
-        native=True,
-        # H200, 2026-12-24, the seeded RT-DETR fixture at 640: torch's CUDA graph 1.88 ms p50;
-        # ONNX Runtime 4.86 ms (its CUDA graph cannot record the model)
-        gpu_engines=("torch", "onnxruntime"),
-    ),
+    # H200, 2026-12-24: ONNX Runtime's CUDA graph 1.33 ms p50, torch's CUDA graph 1.63 ms
+    _native_engine("nanodet_onnx", "NanoDet", "nanodet_dfl", ("onnxruntime", "torch")),
+    # H200, 2026-12-24, the seeded RT-DETR fixture at 640: torch's CUDA graph 1.88 ms p50;
+    # ONNX Runtime 4.86 ms (its CUDA graph cannot record the model)
+    _native_engine("rtdetr_onnx", "RT-DETR", "rtdetr_deploy", ("torch", "onnxruntime")),
     EngineSpec(
         name="zeroshot_hf",
         title="OmDet-Turbo",
