@@ -86,20 +86,18 @@ def _check() -> None:
 
 _check()
 
-from openral.ros.bridge import (  # noqa: E402  (after the check, for its message)
+from openral.ros.bridge import RosBridge, start_ros  # noqa: E402  (after the check, for its message)
+from openral.ros.config import (  # noqa: E402
     OBJECTS_QOS,
     QUERY_QOS,
     QUERY_TOPIC,
-    OpenralNode,
-    RosBridge,
     RosBridgeConfig,
     RosBridgeStats,
     image_qos,
-    publish_detector_query,
-    start_ros,
 )
 from openral.ros.convert import image_msg, objects_from_ros, objects_to_ros  # noqa: E402
 from openral.ros.fastdds import apply_fastdds_profile  # noqa: E402
+from openral.ros.node import OpenralNode, publish_detector_query  # noqa: E402
 from openral.rosmsg import (  # noqa: E402
     COMPRESSED_TOPIC,
     DETECTIONS_TOPIC,

@@ -16,7 +16,7 @@ subscriber, no branch, no copy.
 
 Its parts: :mod:`openral.ros.config` (topics, QoS, :class:`RosBridgeConfig`, the stats type),
 :mod:`openral.ros.node` (the rclpy node, and the one-off query publisher); this module runs them
-(lifecycle, image topics, publishing, stats). Every name stays importable from here.
+(lifecycle, image topics, publishing, stats). :mod:`openral.ros` exports the names of all three.
 
 The node lives in a private ``rclpy`` context (the process's default context stays the user's),
 initialised without signal handlers so that Ctrl-C reaches the program, which then calls
@@ -59,14 +59,7 @@ from openral.errors import OpenralError
 from openral.lifecycle import Started, join_thread
 from openral.ondemand import BusSource, OnDemandBranch
 from openral.ros import fastdds
-from openral.ros.config import (
-    OBJECTS_QOS,
-    QUERY_QOS,
-    QUERY_TOPIC,
-    RosBridgeConfig,
-    RosBridgeStats,
-    image_qos,
-)
+from openral.ros.config import RosBridgeConfig, RosBridgeStats
 from openral.ros.convert import (
     camera_info_msg,
     detections_to_ros,
@@ -76,7 +69,7 @@ from openral.ros.convert import (
 )
 from openral.ros.diagnostics import Diagnostics
 from openral.ros.doors import SkillDoors
-from openral.ros.node import OpenralNode, publish_detector_query
+from openral.ros.node import OpenralNode
 from openral.rosmsg import ros_name
 from openral.schemas import ObjectsMetadata
 
@@ -84,18 +77,7 @@ if TYPE_CHECKING:
     from openral.bus import CameraBus, Frame
     from openral.skills import SkillRunner
 
-__all__ = [
-    "OBJECTS_QOS",
-    "QUERY_QOS",
-    "QUERY_TOPIC",
-    "OpenralNode",
-    "RosBridge",
-    "RosBridgeConfig",
-    "RosBridgeStats",
-    "image_qos",
-    "publish_detector_query",
-    "start_ros",
-]
+__all__ = ["RosBridge", "start_ros"]
 
 log = logging.getLogger("openral.ros")
 

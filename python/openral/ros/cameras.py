@@ -30,7 +30,8 @@ from dataclasses import replace
 from pathlib import Path
 
 from openral.errors import SkillError
-from openral.ros.bridge import RosBridge, RosBridgeConfig, start_ros
+from openral.ros.bridge import RosBridge, start_ros
+from openral.ros.config import RosBridgeConfig
 from openral.rosmsg import ros_name
 from openral.skills.router import SkillRouter
 
