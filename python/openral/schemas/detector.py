@@ -42,12 +42,10 @@ from openral.schemas.fields import (
     HfRef,
     NonEmptyStr,
     StrictModel,
-    check_weights_uri,
     context_dir,
     custom_error,
     error_detail,
     parse_weights_uri,
-    resolve_local_weights,
 )
 from openral.schemas.files import (
     MAX_LABELS_FILE_BYTES,
@@ -55,7 +53,7 @@ from openral.schemas.files import (
     read_regular_file,
     resolve_inside,
 )
-from openral.schemas.skill import ManifestBase
+from openral.schemas.skill import WeightsManifest
 
 if TYPE_CHECKING:
     from openral import _native
@@ -391,7 +389,7 @@ def _engine_problem(
 _Problem = tuple[tuple[str, ...], str, str, Any]
 
 
-class DetectorManifest(ManifestBase):
+class DetectorManifest(WeightsManifest):
     """An object detector: its step publishes ``ObjectsMetadata`` and returns no action.
 
     Attributes:
@@ -421,15 +419,12 @@ class DetectorManifest(ManifestBase):
     kind: Literal["detector"]
     role: Literal["s1"] | None = None
     runtime: DetectorRuntime
-    weights_uri: str
     detector: DetectorContract
     preprocessing: Preprocessing | None = None
     latency_budget_ms: PositiveFloat
     max_fps: PositiveFloat | None = None
     sidecar: SidecarConfig | None = None
     fp16: bool = False
-
-    _validate_uri = field_validator("weights_uri")(check_weights_uri)
 
     @property
     def resolved_engine(self) -> DetectorEngine:
@@ -451,19 +446,8 @@ class DetectorManifest(ManifestBase):
         """Whether ``SetDetectorQuery`` can change what it looks for (``vlm_sidecar`` only)."""
         return self.engine_spec.retargetable
 
-    def resolve_weights(self) -> Path | HfRef:
-        """The weights as a local path (resolved against :attr:`skill_dir`) or a Hub reference.
-
-        A local path is checked again here, when it is about to be used (the folder may have
-        changed since the manifest loaded).
-
-        Raises:
-            openral.ManifestError: A local path that is unsafe now (see :mod:`.files`).
-        """
-        return resolve_local_weights(self.weights_uri, self.skill_dir)
-
     def _cross_check(self) -> list[InitErrorDetails]:
-        problems = self._require_weights_license()
+        problems = super()._cross_check()  # the weights licence
         contract = self.detector
         engine_problem = _engine_problem(self.runtime, contract.output_format, contract.engine)
         if engine_problem is not None:

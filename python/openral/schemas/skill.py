@@ -3,8 +3,9 @@
 :class:`ManifestBase` holds the fields every ``rskill.yaml`` has (schema version, kind, name,
 version, description, licence, hardware) and the hooks for kind-specific rules: ``_FORBIDDEN``
 fields reported as ``forbidden_for_kind``, and ``_cross_check`` for rules spanning several fields.
-:class:`VlaManifest` is a policy with an :class:`ActionContract`; :class:`RosActionManifest` an
-action server elsewhere. The detector kind is :mod:`.detector`.
+:class:`WeightsManifest` adds what a kind with weights has (their URI and its checks, the
+licence rule). :class:`VlaManifest` is a policy with an :class:`ActionContract`;
+:class:`RosActionManifest` an action server elsewhere. The detector kind is :mod:`.detector`.
 """
 
 from __future__ import annotations
@@ -50,6 +51,7 @@ __all__ = [
     "ManifestBase",
     "RosActionManifest",
     "VlaManifest",
+    "WeightsManifest",
 ]
 
 SCHEMA_VERSION = "0.1"
@@ -189,7 +191,32 @@ class ManifestBase(StrictModel):
         """Rules spanning several fields; runs only when every field is valid on its own."""
         return []
 
-    def _require_weights_license(self) -> list[InitErrorDetails]:
+
+class WeightsManifest(ManifestBase):
+    """The base of every kind that carries model weights (``vla``, ``detector``): their URI,
+    checked when the manifest loads and again when it is used, and their licence.
+
+    Attributes:
+        weights_uri: Where the weights are (see :func:`parse_weights_uri`).
+    """
+
+    weights_uri: str
+
+    _validate_uri = field_validator("weights_uri")(check_weights_uri)
+
+    def resolve_weights(self) -> Path | HfRef:
+        """The weights as a local path (resolved against :attr:`skill_dir`) or a Hub reference.
+
+        A local path is checked again here, when it is about to be used (the folder may have
+        changed since the manifest loaded).
+
+        Raises:
+            openral.ManifestError: A local path that is unsafe now (see :mod:`.files`).
+        """
+        return resolve_local_weights(self.weights_uri, self.skill_dir)
+
+    def _cross_check(self) -> list[InitErrorDetails]:
+        """The weights need their licence named."""
         if self.license.weights_license is None:
             return [
                 error_detail(
@@ -208,32 +235,17 @@ class ManifestBase(StrictModel):
 # --------------------------------------------------------------------------------------------
 
 
-class VlaManifest(ManifestBase):
+class VlaManifest(WeightsManifest):
     """A vision-language-action policy.
 
     Attributes:
         model_family: The policy family (e.g. ``openvla``, ``pi0``); picks the loader.
-        weights_uri: Where the weights are (see :func:`parse_weights_uri`).
         action: What the policy emits.
     """
 
     kind: Literal["vla"]
     model_family: Annotated[str, StringConstraints(pattern=r"^[a-z0-9][a-z0-9_.-]*$")]
-    weights_uri: str
     action: ActionContract
-
-    _validate_uri = field_validator("weights_uri")(check_weights_uri)
-
-    def resolve_weights(self) -> Path | HfRef:
-        """The weights as a local path (resolved against :attr:`skill_dir`) or a Hub reference.
-
-        Raises:
-            openral.ManifestError: A local path that is unsafe now (see :mod:`.files`).
-        """
-        return resolve_local_weights(self.weights_uri, self.skill_dir)
-
-    def _cross_check(self) -> list[InitErrorDetails]:
-        return self._require_weights_license()
 
 
 # --------------------------------------------------------------------------------------------
