@@ -543,6 +543,31 @@ def test_dlpack_hands_torch_the_same_device_memory(gpu_nanodet: Any):
 
 
 @needs_gpu
+def test_onnx_runtime_with_its_cuda_graph_when_asked_gives_the_cpu_tier_detections(
+    cpu_nanodet: OnnxCpuDetector,
+):
+    """ONNX Runtime's CUDA graph (opt-in, ``ort_cuda_graph``; built with no bus streaming)
+    replays into the outputs the detector reads: before they were bound ahead of the recording,
+    every output of the replay read 0 and the GPU tier found nothing (H200, 2026-12-24)."""
+    from openral.detectors import GpuZeroCopyDetector
+    from openral.detectors.gpu import ort_gpu_providers
+
+    if "CUDAExecutionProvider" not in ort_gpu_providers():
+        pytest.skip("this ONNX Runtime has no CUDA provider (install openral[gpu])")
+    det = GpuZeroCopyDetector(_nanodet_manifest(), engine="onnxruntime", ort_cuda_graph=True)
+    try:
+        assert det.engine_name.endswith("(CUDA graph)"), det.why
+        for name in sorted(LABELLED):
+            img = photo(name)
+            cpu, gpu = cpu_nanodet.detect(Frame(img)), det.detect(Frame(img))
+            assert [d.label for d in gpu.detections] == [d.label for d in cpu.detections], name
+            for a, b in zip(gpu.detections, cpu.detections, strict=True):
+                assert iou(a.bbox.xyxy, b.bbox.xyxy) >= 0.98
+    finally:
+        det.close()
+
+
+@needs_gpu
 @pytest.mark.parametrize("name", [*sorted(LABELLED), "rocket"])
 def test_nanodet_on_the_gpu_tier_gives_the_cpu_tier_detections(
     gpu_nanodet: Any, cpu_nanodet: OnnxCpuDetector, name: str

@@ -172,7 +172,12 @@ def main() -> int:
     skipped: dict[str, str] = {}
     for name in _engines():
         try:
-            dets[name] = GpuZeroCopyDetector(manifest, engine=name)  # type: ignore[arg-type]
+            # ONNX Runtime with its CUDA graph (opt-in: recorded here before any bus streams).
+            dets[name] = GpuZeroCopyDetector(
+                manifest,  # type: ignore[arg-type]
+                engine=name,  # type: ignore[arg-type]
+                ort_cuda_graph=name == "onnxruntime",
+            )
         except Exception as e:
             skipped[name] = f"{type(e).__name__}: {e}"
     if "torch" in dets:

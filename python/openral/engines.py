@@ -85,8 +85,9 @@ class EngineSpec:
         on_cuda: Added to :attr:`runs` on a host with a CUDA driver.
         on_cpu: Added to :attr:`runs` on a host without one.
         gpu_engines: For an engine with the GPU tier, what runs its graph there, fastest first
-            as measured (``python -m bench.gpu.engines``, bench/RESULTS.md): ``engine="auto"``
-            takes the first one that runs on the host.
+            as measured (``python -m bench.gpu.engines``, bench/RESULTS.md) in the way the GPU
+            tier runs them by default (ONNX Runtime without its CUDA graph, which is opt-in):
+            ``engine="auto"`` takes the first one that runs on the host.
     """
 
     name: str
@@ -138,8 +139,10 @@ def _native_engine(
 
 
 ENGINES: tuple[EngineSpec, ...] = (
-    # H200, 2026-12-24: ONNX Runtime's CUDA graph 1.33 ms p50, torch's CUDA graph 1.63 ms
-    _native_engine("nanodet_onnx", "NanoDet", "nanodet_dfl", ("onnxruntime", "torch")),
+    # H100, 2026-12-24: torch's CUDA graph 1.58 ms p50, ONNX Runtime 1.92 ms. ONNX Runtime's own
+    # CUDA graph (1.38 ms) is opt-in (GpuZeroCopyDetector's ort_cuda_graph): it records in CUDA's
+    # global capture mode, which stopped a CUDA camera bus streaming in the same process.
+    _native_engine("nanodet_onnx", "NanoDet", "nanodet_dfl", ("torch", "onnxruntime")),
     # H200, 2026-12-24, the seeded RT-DETR fixture at 640: torch's CUDA graph 1.88 ms p50;
     # ONNX Runtime 4.86 ms (its CUDA graph cannot record the model)
     _native_engine("rtdetr_onnx", "RT-DETR", "rtdetr_deploy", ("torch", "onnxruntime")),

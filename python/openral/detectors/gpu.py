@@ -8,7 +8,8 @@ into a device tensor and hands that tensor, without a copy, to the engine:
   has one (:class:`OrtIoBinding`: the input bound to the tensor's device pointer, the outputs to
   buffers allocated once and reused, the session on our CUDA stream through
   ``user_compute_stream`` with no device-wide sync per run; the active providers are checked
-  after the session is made — ONNX Runtime would otherwise fall back to the CPU silently).
+  after the session is made — ONNX Runtime would otherwise fall back to the CPU silently;
+  its own CUDA graph only when asked for, ``ort_cuda_graph``, see there).
   Manifest ``runtime: tensorrt`` selects the TensorRT provider (fp16 when the manifest sets
   ``fp16: true``), its engine cached in the user cache folder keyed by model hash, GPU and
   TensorRT version (:func:`tensorrt_cache_dir`); without TensorRT such a skill is refused, or
@@ -240,6 +241,12 @@ class GpuZeroCopyDetector(Detector):
             several cameras; the model must take a batch: NanoDet-g and the RT-DETR deploy
             format do). Above 1 the torch engine runs, one CUDA graph for each batch size of
             1, 2, 4, ... up to ``max_batch``, recorded at load; a batch is padded to the next.
+        ort_cuda_graph: On ONNX Runtime's CUDA provider, record the run as a CUDA graph
+            (``enable_cuda_graph``; faster per frame). Off by default: ONNX Runtime records in
+            CUDA's *global* capture mode, in which every other thread's CUDA call fails while
+            it records — a CUDA camera bus streaming in the same process had its upload fail
+            and stopped (H100, 2026-12-24). Ask for it only where no CUDA bus streams while
+            the detector is built. (The torch engine records in thread-local mode.)
 
     Raises:
         GpuError: no GPU, driver or NVRTC.
@@ -260,8 +267,10 @@ class GpuZeroCopyDetector(Detector):
         engine: Engine = "auto",
         fp16: bool = False,
         max_batch: int = 1,
+        ort_cuda_graph: bool = False,
     ):
         super().__init__(manifest)
+        self.ort_cuda_graph = bool(ort_cuda_graph)
         if not 1 <= int(max_batch) <= MAX_BATCH:
             raise DetectorError(
                 f"{manifest.name}: max_batch {max_batch} is not within 1..{MAX_BATCH}",
@@ -331,7 +340,12 @@ class GpuZeroCopyDetector(Detector):
     def _init_ort(self, providers: list[str], *, fp16: bool = False) -> None:
         graph_refused: str | None = None
         made = None
-        if providers and providers[0] == "CUDAExecutionProvider":
+        if providers and providers[0] == "CUDAExecutionProvider" and not self.ort_cuda_graph:
+            graph_refused = (
+                "no CUDA graph unless asked for (ort_cuda_graph): ONNX Runtime records in CUDA's "
+                "global capture mode, which fails a running camera bus's CUDA calls"
+            )
+        elif providers and providers[0] == "CUDAExecutionProvider":
             try:
                 made = self._ort_graph_session(providers)
             except DetectorError as e:
