@@ -21,6 +21,9 @@ cancelled ``--n`` times through:
   waits on the activation's events in the server, no polling), cancel when the ``CancelSkill``
   tool call returns.
 
+Between the cycles each door's floor is measured the same way, a round trip with no openral code
+in it: rclpy's (the bridge node's parameter service) and the MCP SDK's (its ``ping`` request).
+
 Activation is dominated by the detector (the next frame, then one inference) and cancel by the
 frame in progress (the runner returns once the last result is delivered), so the door's own cost
 is measured per cycle against the runner's record of the same activation (``SkillRunner.
@@ -174,6 +177,7 @@ def _mcp(n: int) -> dict[str, Any]:
     )
     cycles: list[dict[str, int]] = []
     history: list[Activation] = []
+    pings: list[float] = []
 
     async def main() -> None:
         async with stdio_client(params) as (rd, wr), ClientSession(rd, wr) as s:
@@ -194,10 +198,14 @@ def _mcp(n: int) -> dict[str, Any]:
                 st = await s.call_tool("GetSkillStatus", {})  # the server's record (not timed)
                 assert st.structured_content is not None
                 history.append(Activation(**st.structured_content["status"]["history"][-1]))
+                # The SDK's own floor: a ping request and its answer (no openral code).
+                t0 = time.perf_counter_ns()
+                await s.send_ping()
+                pings.append((time.perf_counter_ns() - t0) / 1e6)
                 await anyio.sleep(0.3)
 
     anyio.run(main)
-    return _times(cycles) | _overheads(cycles, history)
+    return _times(cycles) | _overheads(cycles, history) | {"ping_ms": pings}
 
 
 def main() -> int:
@@ -252,10 +260,11 @@ def main() -> int:
         if "ping_ms" in d
     ]
     rep.table(
-        "ROS 2: rclpy's floor, a round trip to the bridge node's parameter service (GetParameters: "
-        "its own executor, no openral code) between the same cycles, ms (a door is a one-way hop "
-        "in and one out: about one round trip); and the goal's result after the cancel returned",
-        ["planner", "round trip p50", "p99", "result after cancel p50", "p99"],
+        "Each door's floor between the same cycles, ms: ROS 2, a round trip to the bridge node's "
+        "parameter service (GetParameters: rclpy's own executor, no openral code); MCP, the SDK's "
+        "ping request (no openral code). A door is a one-way hop in and one out: about one round "
+        "trip. And the goal's result after the cancel returned (the ROS action's; 0 for MCP)",
+        ["door", "round trip p50", "p99", "result after cancel p50", "p99"],
         pings,
     )
     base = doors["in-process"]
