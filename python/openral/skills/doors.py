@@ -29,7 +29,6 @@ Example:
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -387,7 +386,7 @@ class PlannerTools:
         return {
             **self.router.status(camera).to_dict(),
             "camera": state,
-            "history": [dataclasses.asdict(a) for a in self.router.history(camera)[-10:]],
+            "history": [a.to_dict() for a in self.router.history(camera)[-10:]],
         }
 
     def skills(self) -> dict[str, Any]:

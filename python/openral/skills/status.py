@@ -121,6 +121,11 @@ class Activation:
     frames: int = 0
     camera: str | None = None
 
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready (every field is a plain value): a copy of its fields, without
+        :func:`dataclasses.asdict`'s deep copy (40x slower; every door answer carries ten)."""
+        return dict(vars(self))
+
 
 #: Activations :meth:`SkillRunner.history` remembers.
 HISTORY = 50
