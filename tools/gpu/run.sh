@@ -6,7 +6,8 @@
 #               teebus CUDA-bus tests. SLOW=0 leaves out the tests marked slow; PROBE=0 the
 #               environment probe; OPENRAL_GPU_CYCLES / OPENRAL_GPU_SKILL_CYCLES shorten the
 #               release-cycle tests (20 / 50) where device time is short. TESTS replaces the
-#               list of GPU test files; PYTEST_S caps pytest's seconds (420).
+#               list of GPU test files, K selects tests in them (pytest -k); PYTEST_S caps
+#               pytest's seconds (420).
 #   PART=bench  the GPU benchmarks: end to end (both ingests, stage by stage), engines, torch
 #               eager preprocessing, and the NV12 bus probe (tools/gpu/nv12_probe.sh); BENCHES
 #               picks which and in what order (default "end_to_end engines torch_eager
@@ -58,7 +59,7 @@ if [[ " $PART " == *" suite "* ]]; then
   mark=(); [ "$SLOW" = 0 ] && mark=(-m "not slow")
   el "pytest: the GPU test files (RUNTIME=$RUNTIME, SLOW=$SLOW)"
   timeout $(left ${PYTEST_S:-420}) python3 -m pytest ${TESTS:-tests/test_gpu_live.py tests/test_gpu.py tests/test_torch_engine.py} \
-    "${mark[@]}" -v -rs -s -p no:cacheprovider --junitxml=$L/pytest-gpu.xml > $L/pytest-gpu.txt 2>&1; echo "rc=$?"
+    "${mark[@]}" ${K:+-k "$K"} -v -rs -s -p no:cacheprovider --junitxml=$L/pytest-gpu.xml > $L/pytest-gpu.txt 2>&1; echo "rc=$?"
   grep -E "FAILED|ERROR|Error:|assert |worst IoU|grew|killed by|^[0-9]+ (passed|failed)|passed|failed" $L/pytest-gpu.txt | grep -v PASSED | tail -25
   el "the detectors' docstring examples (the tier they pick depends on the host)"
   timeout $(left 40) python3 -m pytest tests/test_docs.py -k detectors -q -rs -p no:cacheprovider > $L/pytest-docs.txt 2>&1; echo "rc=$?"; tail -2 $L/pytest-docs.txt
