@@ -9,7 +9,7 @@ from __future__ import annotations
 import os
 import sys
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import numpy as np
 import pytest
@@ -28,12 +28,13 @@ def nice_of(tid: int) -> int:
     return os.getpriority(os.PRIO_PROCESS, tid)
 
 
-def threads() -> dict[int, int]:
-    """This process's threads: id → niceness (threads that end meanwhile are left out)."""
+def threads(read: Callable[[int], int] = nice_of) -> dict[int, int]:
+    """This process's threads: id → ``read(id)``, niceness by default (threads that end
+    meanwhile are left out)."""
     out = {}
     for name in os.listdir("/proc/self/task"):
         try:
-            out[int(name)] = nice_of(int(name))
+            out[int(name)] = read(int(name))
         except (ProcessLookupError, OSError):
             continue
     return out
@@ -159,13 +160,7 @@ def test_an_invalid_spin_in_the_environment_is_refused_by_a_detector(
 
 def policies() -> dict[int, int]:
     """This process's threads: id → scheduling policy."""
-    out = {}
-    for name in os.listdir("/proc/self/task"):
-        try:
-            out[int(name)] = os.sched_getscheduler(int(name))
-        except (ProcessLookupError, OSError):
-            continue
-    return out
+    return threads(os.sched_getscheduler)
 
 
 def test_idle_puts_branch_and_onnx_runtime_threads_on_sched_idle(base: int):

@@ -270,7 +270,7 @@ class OrtIoBinding:
                   for o in session.get_outputs()]  # fmt: skip
         unresolved = [n for n, s in zip(self.output_names, shapes, strict=True) if None in s]
         if not unresolved:
-            self._allocate(shapes)  # type: ignore[arg-type]
+            self._allocate([[int(d) for d in s if d is not None] for s in shapes])
         elif self.graph:
             # A replay writes where the recording wrote: outputs that ONNX Runtime allocated on
             # a first run and we bound anew afterwards would stay zero (seen on the H200 with the
