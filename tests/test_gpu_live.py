@@ -122,6 +122,58 @@ def test_fifty_activations_through_the_skill_runner_release_the_gpu_detector_eac
 
 
 @needs_gpu
+@pytest.mark.timeout(120)
+def test_a_cuda_bus_recovers_when_another_thread_records_a_cuda_graph_in_global_mode():
+    """While a thread records a CUDA graph in CUDA's global capture mode (ONNX Runtime's CUDA
+    graph does), every other thread's unsafe CUDA call fails: the bus's upload and its policy
+    leg's download among them. The bus must report that and rebuild its source, and its policy
+    leg deliver again; before, it stopped for good on the first failed frame."""
+    import torch
+
+    source = Source.images([photo("grace_hopper")], fps=30, width=1920, height=1080)
+    with CameraBus(source, memory="cuda", observability_fps=None) as bus:
+        assert bus.policy.latest(timeout=10) is not None
+        x = torch.zeros(1 << 20, device="cuda")
+        side = torch.cuda.Stream()
+        graph = torch.cuda.CUDAGraph()
+        invalidated = None
+        with torch.cuda.stream(side):
+            graph.capture_begin(capture_error_mode="global")
+            try:
+                end = time.monotonic() + 1.0  # ≈ 30 of the bus's frames during the recording
+                while time.monotonic() < end:
+                    x.add_(1.0)
+                    time.sleep(0.005)
+            finally:
+                try:
+                    graph.capture_end()
+                except RuntimeError as e:  # the bus's own calls invalidated the recording
+                    invalidated = str(e)
+        torch.cuda.synchronize()
+        received = bus.policy.stats().received
+        events: list[tuple[str, str]] = []
+
+        def settled() -> bool:
+            events.extend((e.kind, e.message[:200]) for e in bus.events())
+            kinds = [k for k, _ in events]
+            back = (
+                "source_lost" not in kinds or "reconnected" in kinds[kinds.index("source_lost") :]
+            )
+            return back and bus.policy.stats().received >= received + 30
+
+        deadline = time.monotonic() + 30
+        while not settled() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        print(json.dumps({"invalidated": invalidated, "events": events}))
+        assert bus.state == "playing", (bus.last_error, events)
+        assert bus.policy.stats().received >= received + 30, ("no frames after the recording",
+                                                               events)  # fmt: skip
+        kinds = [k for k, _ in events]
+        if "source_lost" in kinds:  # the bus noticed: it says so and says it is back
+            assert "reconnected" in kinds[kinds.index("source_lost") :], events
+
+
+@needs_gpu
 @pytest.mark.skipif(
     _GPU_WHY is None and "CUDAExecutionProvider" not in ort_gpu_providers(),
     reason="the installed ONNX Runtime has no CUDA provider (onnxruntime-gpu)",

@@ -84,19 +84,53 @@ def _detector(model: str, max_batch: int, fp16: bool) -> Any:
 PolicyMemory = Literal["cuda", "system"]
 
 
+def _started(buses: list[Any], t0: float, timeout: float) -> dict[str, Any]:
+    """Waits up to ``timeout`` s for every bus's first policy frame: how long each took after
+    the first ``start()``, and for the buses that delivered nothing, what they say (state, last
+    error, decoders, events) — where many buses break down at start-up, not in the stream."""
+    first: list[float | None] = [None] * len(buses)
+    end = t0 + timeout
+    while time.monotonic() < end and any(f is None for f in first):
+        for i, b in enumerate(buses):
+            if first[i] is None and b.policy.stats().received > 0:
+                first[i] = time.monotonic() - t0
+        time.sleep(0.02)
+    times = sorted(f for f in first if f is not None)
+    silent = [i for i, f in enumerate(first) if f is None]
+    return {
+        "buses": len(buses),
+        "delivered": len(times),
+        "first_frame_s": None if not times else {
+            "min": round(times[0], 2), "median": round(statistics.median(times), 2),
+            "max": round(times[-1], 2)},
+        "silent": [{"bus": buses[i].sensor_id, "state": buses[i].state,
+                    "error": buses[i].last_error, "decoders": buses[i].feed().decoders,
+                    "events": [f"{e.kind}: {e.message[:160]}" for e in buses[i].events()][:4]}
+                   for i in silent[:8]],
+    }  # fmt: skip
+
+
 def _run(
-    n: int, h264: Path, det: Any, seconds: float, policy_memory: PolicyMemory
+    n: int,
+    h264: Path,
+    det: Any,
+    seconds: float,
+    policy_memory: PolicyMemory,
+    start_timeout: float = 20.0,
 ) -> dict[str, Any]:
     """N buses on the file, one detector serving them for ``seconds`` (``None``: the buses
-    alone, no branch): per-stream figures."""
+    alone, no branch) after every bus delivered its first frame (or ``start_timeout`` s
+    passed): per-stream figures."""
     from openral.bus import BranchSpec, CameraBus, Source
 
     buses = [CameraBus(Source.file(h264, loop=True), memory="cuda", sensor_id=f"c{i}",
                        policy_format="NV12", policy_memory=policy_memory)
              for i in range(n)]  # fmt: skip
+    t_start = time.monotonic()
     with ThreadPoolExecutor(max_workers=min(n, 16)) as pool:
         list(pool.map(lambda b: b.start(), buses))
     try:
+        started = _started(buses, t_start, start_timeout)
         branches = (
             []
             if det is None
@@ -157,6 +191,7 @@ def _run(
     return {
         "policy_memory": policy_memory,
         "streams": n,
+        "start": started,
         "sustained": sustained,
         "detections_per_s": round(sum(rates), 1),
         "stream_rate_min": round(min(rates), 2),
@@ -184,16 +219,17 @@ def _curve(
     seconds: float,
     deadline: float,
     policy_memory: PolicyMemory,
+    start_timeout: float = 20.0,
 ) -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = []
     failed = 0
     for n in counts:
-        if time.monotonic() + seconds + 4 + n * 0.05 > deadline:
+        if time.monotonic() + seconds + 4 + n * 0.05 + min(start_timeout, 10) > deadline:
             print(f"{label}: {n} streams skipped, out of time", flush=True)
             rows.append({"streams": n, "skipped": "out of time"})
             break
         try:
-            r = _run(n, h264, det, seconds, policy_memory)
+            r = _run(n, h264, det, seconds, policy_memory, start_timeout)
         except Exception as e:  # one count failing must not hide the others
             r = {"streams": n, "sustained": False, "error": f"{type(e).__name__}: {e}"}
         r["detector"] = label
@@ -232,7 +268,7 @@ def _buses_only(rep: Report, args: Any, counts: list[int], deadline: float, devi
     pms: tuple[PolicyMemory, ...] = ("cuda", "system")  # the target's curve first
     for pm in pms:
         curves[pm] = _curve(f"buses, policy {pm}", counts, args.h264, None, args.seconds,
-                            deadline, pm)  # fmt: skip
+                            deadline, pm, args.start_timeout)  # fmt: skip
     rep.table(f"N NVDEC 1080p30 buses alone, no detector ({device}); 'detections/s' = policy "
               "frames/s", COLUMNS, _rows(curves["cuda"] + curves["system"]))  # fmt: skip
 
@@ -268,6 +304,12 @@ def main() -> int:
         help="no detector: the curve of N buses alone, once with each policy memory",
     )
     ap.add_argument("--budget", type=float, default=400.0, help="seconds for the whole run")
+    ap.add_argument(
+        "--start-timeout",
+        type=float,
+        default=20.0,
+        help="seconds to wait for every bus's first frame before the warm-up",
+    )
     args = ap.parse_args()
     deadline = time.monotonic() + args.budget
     rep = Report.of(f"gpu_streams_{'buses' if args.buses_only else args.model}", args)
@@ -284,12 +326,14 @@ def main() -> int:
     det = _detector(args.model, args.max_batch, fp16)
     max_batch = det.max_batch  # the largest that fit
     pm = args.policy_memory
-    batched = _curve(det.engine_name, counts, args.h264, det, args.seconds, deadline, pm)
+    batched = _curve(det.engine_name, counts, args.h264, det, args.seconds, deadline, pm,
+                     args.start_timeout)  # fmt: skip
     det.close()
     one = _detector(args.model, 1, fp16)
     base_counts = [int(c) for c in args.baseline_streams.split(",")]
     base = rep.baseline("one frame at a time (max_batch 1)")
-    single = _curve(one.engine_name, base_counts, args.h264, one, args.seconds, deadline, pm)
+    single = _curve(one.engine_name, base_counts, args.h264, one, args.seconds, deadline, pm,
+                    args.start_timeout)  # fmt: skip
     one.close()
     rows = _rows(batched + single)
     cols = COLUMNS

@@ -83,8 +83,8 @@ impl Inner {
             _ => {}
         }
     }
-    /// An error message: a branch's goes to that branch; a started live source's has it
-    /// rebuilt; any other stops the bus.
+    /// An error message: a branch's goes to that branch; a started live source's (or its CUDA
+    /// feed's) has it rebuilt; any other stops the bus.
     fn source_or_branch_error(
         &self,
         e: &gst::message::Error,
@@ -115,9 +115,19 @@ impl Inner {
             return;
         }
         let text = self.with_missing_plugins(text);
-        if self.is_source_object(obj) {
+        let feed = self.is_feed_object(obj);
+        if feed || self.is_source_object(obj) {
             let started = lock(&self.status).started;
-            if started && self.reconnects() && !self.stopping.is_set() {
+            let cuda = self.recovers_device_errors();
+            if started && (self.reconnects() || cuda) && !self.stopping.is_set() {
+                if cuda {
+                    lock(&self.source).cycle_feed = true;
+                }
+                let text = if feed {
+                    format!("the CUDA feed failed: {text}")
+                } else {
+                    text
+                };
                 self.push_event(EventKind::SourceLost, text, origin, None);
                 self.schedule_restart(false);
                 return;

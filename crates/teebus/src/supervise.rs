@@ -40,6 +40,16 @@ impl Inner {
             )
     }
 
+    /// Whether a started bus rebuilds its source after an error whatever the source is: on a
+    /// CUDA bus every frame passes device calls (the upload, the policy leg's download) that
+    /// fail with the device, not the camera, e.g. while another thread of the process records
+    /// a CUDA graph in CUDA's global capture mode (ONNX Runtime does); the element that fails
+    /// returns an error to the source's streaming thread, so the error names the source. Not
+    /// for an app source: its frames come from the caller.
+    pub(crate) fn recovers_device_errors(&self) -> bool {
+        self.opts.memory == crate::Memory::Cuda && !matches!(self.spec, SourceSpec::AppSrc { .. })
+    }
+
     /// The text of the first error message waiting on the bus, if any.
     pub(crate) fn pop_error_text(&self) -> Option<String> {
         let bus = self.pipeline.bus()?;
@@ -231,9 +241,16 @@ impl Inner {
         if !due || self.stopping.is_set() {
             return;
         }
-        lock(&self.source).restart_at = None;
+        let cycle_feed = {
+            let mut st = lock(&self.source);
+            st.restart_at = None;
+            std::mem::take(&mut st.cycle_feed)
+        };
         let _topology = self.tees.topology();
         self.remove_source();
+        if cycle_feed {
+            self.cycle_feed();
+        }
         match self.install_source() {
             Ok(()) => {
                 lock(&self.source).frames_at_restart = Some(self.stamper.frames());
@@ -272,6 +289,27 @@ impl Inner {
     }
 
     /// Whether `obj` is the source bin or inside it.
+    /// The CUDA feed (upload bin), if the bus has one.
+    fn feed_bin(&self) -> Option<gst::Element> {
+        self.pipeline.by_name(crate::state::UPLOAD_BIN)
+    }
+
+    /// Whether `obj` is the CUDA feed or inside it.
+    pub(crate) fn is_feed_object(&self, obj: &gst::Object) -> bool {
+        self.feed_bin()
+            .is_some_and(|bin| obj == bin.upcast_ref::<gst::Object>() || obj.has_as_ancestor(&bin))
+    }
+
+    /// Takes the CUDA feed through NULL and back to the pipeline's state while no source feeds
+    /// it (between removing the failed source and installing the next): its pools and
+    /// negotiation start afresh.
+    fn cycle_feed(&self) {
+        if let Some(bin) = self.feed_bin() {
+            let _ = bin.set_state(gst::State::Null);
+            let _ = bin.sync_state_with_parent();
+        }
+    }
+
     pub(crate) fn is_source_object(&self, obj: &gst::Object) -> bool {
         let st = lock(&self.source);
         st.built.as_ref().is_some_and(|b| {
