@@ -130,7 +130,7 @@ def test_a_cuda_bus_recovers_when_another_thread_records_a_cuda_graph_in_global_
     leg deliver again; before, it stopped for good on the first failed frame."""
     import torch
 
-    source = Source.images([photo("grace_hopper")], fps=30, width=1920, height=1080)
+    source = Source.images([PHOTO_FILES["grace_hopper"]], fps=30, width=1920, height=1080)
     with CameraBus(source, memory="cuda", observability_fps=None) as bus:
         assert bus.policy.latest(timeout=10) is not None
         x = torch.zeros(1 << 20, device="cuda")
@@ -138,17 +138,17 @@ def test_a_cuda_bus_recovers_when_another_thread_records_a_cuda_graph_in_global_
         graph = torch.cuda.CUDAGraph()
         invalidated = None
         with torch.cuda.stream(side):
-            graph.capture_begin(capture_error_mode="global")
             try:
-                end = time.monotonic() + 1.0  # ≈ 30 of the bus's frames during the recording
-                while time.monotonic() < end:
-                    x.add_(1.0)
-                    time.sleep(0.005)
-            finally:
+                graph.capture_begin(capture_error_mode="global")
                 try:
+                    end = time.monotonic() + 1.0  # ≈ 30 of the bus's frames while it records
+                    while time.monotonic() < end:
+                        x.add_(1.0)
+                        time.sleep(0.005)
+                finally:
                     graph.capture_end()
-                except RuntimeError as e:  # the bus's own calls invalidated the recording
-                    invalidated = str(e)
+            except Exception as e:  # the bus's own calls invalidated the recording
+                invalidated = f"{type(e).__name__}: {str(e)[:120]}"
         torch.cuda.synchronize()
         received = bus.policy.stats().received
         events: list[tuple[str, str]] = []
