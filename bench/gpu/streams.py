@@ -34,6 +34,8 @@ from __future__ import annotations
 import os
 import resource
 import statistics
+import subprocess
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -82,6 +84,41 @@ def _detector(model: str, max_batch: int, fp16: bool) -> Any:
 
 
 PolicyMemory = Literal["cuda", "system"]
+
+
+class _DecoderLoad:
+    """The device's decoder (NVDEC) and compute utilisation, sampled once a second by
+    ``nvidia-smi`` while the window runs (``None`` where there is no ``nvidia-smi``): whether
+    a stream count the buses cannot hold is the decoders' limit."""
+
+    def __init__(self) -> None:
+        self.samples: list[tuple[float, float]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        query = ["nvidia-smi", "--query-gpu=utilization.decoder,utilization.gpu",
+                 "--format=csv,noheader,nounits", "-i", "0"]  # fmt: skip
+        while not self._stop.wait(1.0):
+            try:
+                out = subprocess.run(query, capture_output=True, text=True, timeout=5).stdout
+                dec, gpu = (float(v) for v in out.strip().split(","))
+            except (OSError, ValueError, subprocess.SubprocessError):
+                return
+            self.samples.append((dec, gpu))
+
+    def start(self) -> _DecoderLoad:
+        self._thread.start()
+        return self
+
+    def stop(self) -> dict[str, float] | None:
+        self._stop.set()
+        self._thread.join(timeout=6)
+        if not self.samples:
+            return None
+        dec, gpu = [d for d, _ in self.samples], [g for _, g in self.samples]
+        return {"decoder_mean": round(statistics.fmean(dec), 1), "decoder_max": max(dec),
+                "gpu_mean": round(statistics.fmean(gpu), 1), "samples": len(dec)}  # fmt: skip
 
 
 def _started(buses: list[Any], t0: float, timeout: float) -> dict[str, Any]:
@@ -146,12 +183,14 @@ def _run(
         warm_until = time.monotonic() + 2.0
         before: list[Any] = []
         c0 = w0 = 0.0
+        load: _DecoderLoad | None = None
         end = warm_until + seconds
         measuring = False
         while True:
             now = time.monotonic()
             if not measuring and now >= warm_until:
                 measuring, before, c0, w0 = True, [b.policy.stats() for b in buses], _cpu_s(), now
+                load = _DecoderLoad().start()
                 lat = [[] for _ in range(n)]
                 batches = []
             if now >= end:
@@ -172,6 +211,7 @@ def _run(
             batches.append(len(frames))
             del frames, metas
         c1, w1 = _cpu_s(), time.monotonic()
+        utilisation = load.stop() if load is not None else None
         after = [b.policy.stats() for b in buses]
         decoders = sorted({tuple(b.feed().decoders) for b in buses})
         fds = len(os.listdir("/proc/self/fd"))  # with every bus running
@@ -203,6 +243,9 @@ def _run(
         "policy_fps_min": round(min(fps), 2),
         "policy_gaps": gaps,
         "cores": round((c1 - c0) / span, 2),
+        # Every policy leg's frames together: what the decoders delivered.
+        "policy_frames_per_s": round(sum(fps), 1),
+        "device_utilisation_pct": utilisation,
         "decoders": [list(d) for d in decoders],
         # File descriptors open with the buses running, against the soft limit (the first bus
         # raises it to the hard one; a decoder that cannot open falls back to the CPU).
