@@ -433,7 +433,9 @@ class CameraBus(Started):
             read with ``policy.latest_cuda()`` — for policies that run on the GPU. The
             observability leg stays in system memory.
         observability_fps: Rate of the observability leg (``None``: every frame).
-        reconnect: Rebuild a failed source with backoff (default: for live sources).
+        reconnect: Rebuild a failed source with backoff (default: for live sources, and on
+            a CUDA bus for every source but an app source once it streamed: device calls
+            there fail with the device, not the camera). ``False``: a failure ends the bus.
         start_timeout: Seconds :meth:`start` waits for the first frame.
         memory: What the tee carries: ``system``, or ``cuda`` for device memory: decoded
             files and cameras (NVDEC) keep the decoder's frames on the GPU, raw sources upload

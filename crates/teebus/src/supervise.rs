@@ -45,9 +45,11 @@ impl Inner {
     /// fail with the device, not the camera, e.g. while another thread of the process records
     /// a CUDA graph in CUDA's global capture mode (ONNX Runtime does); the element that fails
     /// returns an error to the source's streaming thread, so the error names the source. Not
-    /// for an app source: its frames come from the caller.
+    /// for an app source (its frames come from the caller), nor where the options say no.
     pub(crate) fn recovers_device_errors(&self) -> bool {
-        self.opts.memory == crate::Memory::Cuda && !matches!(self.spec, SourceSpec::AppSrc { .. })
+        self.opts.memory == crate::Memory::Cuda
+            && self.opts.reconnect != Some(false)
+            && !matches!(self.spec, SourceSpec::AppSrc { .. })
     }
 
     /// The text of the first error message waiting on the bus, if any.
