@@ -354,6 +354,30 @@ def test_torch_engine_runs_nanodet_to_onnxruntime_numbers():
         assert float(np.abs(a - b.numpy()).max()) < 1e-4
 
 
+@needs_gpu
+def test_fp16_weights_cast_at_load_give_the_numbers_of_autocast_casting_them_per_run():
+    """The fp16 graph holds its convolutions' weights in fp16 (cast once at load) and gives
+    what the fp32 graph's plan gives under autocast, which casts them on every run."""
+    import torch
+
+    from openral.detectors.torch_onnx import TorchOnnxGraph, full_fp32
+
+    half = TorchOnnxGraph(NANODET, "cuda:0", fp16=True, capture="none")
+    full = TorchOnnxGraph(NANODET, "cuda:0", capture="none")
+    convs = [s.ins[1] for s in half._plan if s.ctx.op == "Conv"]
+    assert convs and all(half._consts[w].dtype == torch.float16 for w in convs)
+    assert all(full._consts[w].dtype == torch.float32 for w in convs)
+    gen = torch.Generator(device="cuda").manual_seed(0)
+    x = torch.randn(1, 3, 416, 416, device="cuda", generator=gen)
+    with torch.no_grad():
+        got = half(x)
+        with full_fp32(), torch.autocast("cuda", dtype=torch.float16):
+            want = full._run(x)
+    for a, b in zip(got, want, strict=True):
+        assert a.dtype == b.dtype and a.shape == b.shape
+        torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-3)
+
+
 @needs_torch
 def test_torch_engine_refuses_a_graph_it_cannot_run(tmp_path):
     import onnx

@@ -27,7 +27,7 @@ torch = pytest.importorskip("torch", reason="the torch engine needs torch (the h
 onnx = pytest.importorskip("onnx", reason="the torch engine needs onnx (the hf extra)")
 ort = pytest.importorskip("onnxruntime", reason="ONNX Runtime is the reference")
 
-from onnx import TensorProto, helper  # noqa: E402
+from onnx import TensorProto, helper, numpy_helper  # noqa: E402
 
 from openral.detectors import torch_onnx as T  # noqa: E402
 
@@ -502,3 +502,35 @@ def test_xor_matches_onnxruntime() -> None:
     feeds = {"a": rng.random((2, 3)) > 0.5, "b": rng.random(3) > 0.5}
     want, got = _run_both(m, feeds)
     assert _compare("Xor", want, got, 0) is None
+
+
+def test_fp16_casts_at_load_the_values_autocast_casts_on_every_run() -> None:
+    """What an fp16 graph casts once at load (autocast would cast it on every run, inside a
+    CUDA graph a recorded kernel each): a Conv's weight and bias, a Gemm's weight; not a value
+    an fp32 operator reads too (the Add's, also a MatMul's operand here), nor Gemm's bias."""
+    rng = np.random.default_rng(3)
+
+    def init(name: str, shape: tuple[int, ...]) -> Any:
+        return numpy_helper.from_array(rng.standard_normal(shape).astype(np.float32), name)
+
+    shape = numpy_helper.from_array(np.array([8, 4], np.int64), "shape")
+    square = numpy_helper.from_array(np.array([4, 4], np.int64), "square")
+    nodes = [
+        helper.make_node("Conv", ["x", "wc", "bc"], ["c"]),
+        helper.make_node("Reshape", ["c", "shape"], ["r"]),
+        helper.make_node("MatMul", ["r", "m"], ["mm"]),
+        helper.make_node("Reshape", ["x", "square"], ["x2"]),
+        helper.make_node("Add", ["x2", "m"], ["a"]),
+        helper.make_node("Gemm", ["r", "g", "gc"], ["gm"]),
+    ]
+    inits = [init("wc", (2, 1, 1, 1)), init("bc", (2,)), init("m", (4, 4)), init("g", (4, 4)),
+             init("gc", (4,)), shape, square]  # fmt: skip
+    outs = [_info("mm", [8, 4]), _info("a", [4, 4]), _info("gm", [8, 4])]
+    m = _model(nodes, [_info("x", [1, 1, 4, 4])], outs, 17, inits)
+    g = T.TorchOnnxGraph(m, "cpu")
+    assert T.autocast_weights(g._plan, g._consts, g.output_names) == {"wc", "bc", "g"}
+    # The bundled NanoDet: every convolution's weight.
+    nano = T.TorchOnnxGraph(NANODET, "cpu")
+    picked = T.autocast_weights(nano._plan, nano._consts, nano.output_names)
+    convs = [s.ins[1] for s in nano._plan if s.ctx.op == "Conv"]
+    assert convs and set(convs) <= picked, set(convs) - picked

@@ -13,8 +13,10 @@ against ONNX Runtime on ONNX's own node test cases (``tests/test_torch_engine.py
 
 The graph is specialised to the input shapes it is built for: every value that does not depend
 on the pixels (weights, their casts, and all shape arithmetic: ``Shape``, ``Range``,
-``ConstantOfShape``, ...) is computed once at load, and every shape-like operand (a ``Reshape``
-target, ``Resize`` sizes, ``Slice`` bounds, ``TopK``'s k) becomes a Python value. What is left per
+``ConstantOfShape``, ...) is computed once at load (in fp16, the weights autocast would cast
+on every run too: :func:`~openral.detectors.torch_onnx.graph.autocast_weights`), and every
+shape-like operand (a ``Reshape`` target, ``Resize`` sizes, ``Slice`` bounds, ``TopK``'s k)
+becomes a Python value. What is left per
 frame is device work only, with no host read-back, so it can be captured: on a CUDA device the
 frame's work is recorded once into a CUDA graph and replayed (``capture="cuda_graph"``, the
 default there), or traced by ``torch.compile`` (``capture="compile"``); ``capture="none"`` runs the
@@ -28,7 +30,7 @@ run), and the operators by family: :mod:`.ops_math`, :mod:`.ops_nn`, :mod:`.ops_
 :mod:`.ops_reduce`.
 """
 
-from openral.detectors.torch_onnx.graph import TorchOnnxGraph, _ops, full_fp32
+from openral.detectors.torch_onnx.graph import TorchOnnxGraph, _ops, autocast_weights, full_fp32
 from openral.detectors.torch_onnx.spec import (
     _HOST_FROM,
     _STATIC_ONLY,
@@ -43,6 +45,7 @@ __all__ = [
     "SUPPORTED_OPS",
     "Capture",
     "TorchOnnxGraph",
+    "autocast_weights",
     "full_fp32",
     "torch_onnx_available",
 ]

@@ -68,6 +68,25 @@ class _Step:
     last: list[str] = field(default_factory=list)
 
 
+#: The operators autocast runs in fp16, by ONNX name, and the inputs it casts there (Gemm's
+#: bias is added after the product, in the product's precision, so it is not one of them).
+_AUTOCAST_FP16: dict[str, tuple[int, ...]] = {"Conv": (1, 2), "MatMul": (0, 1), "Gemm": (0, 1)}
+
+
+def autocast_weights(plan: list[_Step], consts: dict[str, Any], outputs: Sequence[str]) -> set[str]:
+    """The static fp32 values autocast casts to fp16 on every run (inside a CUDA graph, a
+    recorded cast kernel each): those read only where :data:`_AUTOCAST_FP16` says autocast
+    casts. A value that any other operator, or the graph's output, reads keeps its precision."""
+    cast: set[str] = set()
+    keep = set(outputs)
+    for s in plan:
+        where = _AUTOCAST_FP16.get(s.ctx.op, ())
+        for k, x in enumerate(s.ins):
+            if x and x in consts and k not in s.host:
+                (cast if k in where else keep).add(x)
+    return {x for x in cast - keep if str(consts[x].dtype) == "torch.float32"}
+
+
 def _mark_last_uses(plan: list[_Step], keep: set[str]) -> None:
     """Sets each step's :attr:`_Step.last`: the values (not in ``keep``) read last by it, or
     made by it and never read."""
@@ -342,6 +361,9 @@ class TorchOnnxGraph:
         self._consts = {
             k: self._on_device(static[k], consts.get(k), weights, k) for k in need if k in static
         }
+        if self.fp16:  # cast once here what autocast would cast on every run: same values
+            for name in autocast_weights(plan, self._consts, self.output_names):
+                self._consts[name] = self._half(self._consts[name], weights, name)
         self._plan = plan
         _mark_last_uses(plan, keep={*self.output_names, *self._consts})
         self._out_shapes = {o: tuple(meta[o].shape) for o in self.output_names if o in meta}
@@ -356,6 +378,21 @@ class TorchOnnxGraph:
         if w is None or w.shape != value.shape or w.dtype != value.dtype:
             w = weights[name] = value.to(self.device)
         return w
+
+    @staticmethod
+    def _half(value: Any, weights: dict[str, Any], name: str) -> Any:
+        """``value`` in fp16: once for every graph sharing ``weights`` where ``value`` is their
+        shared weight, else for this graph."""
+        import torch
+
+        shared = weights.get(name) is value
+        if not shared:
+            return value.to(torch.float16)
+        key = f"{name}@fp16"
+        h = weights.get(key)
+        if h is None or h.shape != value.shape:
+            h = weights[key] = value.to(torch.float16)
+        return h
 
     @staticmethod
     def _bind(
