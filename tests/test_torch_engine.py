@@ -534,3 +534,44 @@ def test_fp16_casts_at_load_the_values_autocast_casts_on_every_run() -> None:
     picked = T.autocast_weights(nano._plan, nano._consts, nano.output_names)
     convs = [s.ins[1] for s in nano._plan if s.ctx.op == "Conv"]
     assert convs and set(convs) <= picked, set(convs) - picked
+
+
+@pytest.mark.parametrize(
+    ("pads", "value", "readers", "folded"),
+    [
+        ([0, 0, 1, 1, 0, 0, 1, 1], 0.0, 1, True),  # TensorFlow's pad before a convolution
+        ([0, 0, 0, 0, 0, 0, 1, 1], 0.0, 1, True),  # asymmetric: the convolution pads so too
+        ([0, 0, 1, 1, 0, 0, 1, 1], 0.5, 1, False),  # another fill value
+        ([0, 1, 1, 1, 0, 0, 1, 1], 0.0, 1, False),  # pads a channel
+        ([0, 0, 1, 1, 0, 0, 1, 1], 0.0, 2, False),  # read by two convolutions
+    ],
+)
+def test_a_zero_pad_before_a_convolution_is_the_convolutions_own_padding(
+    pads: list[int], value: float, readers: int, folded: bool
+) -> None:
+    """A constant-zero Pad of the spatial dimensions read only by a Conv goes into that
+    convolution's padding (one kernel and one padded copy fewer per run); anything else stays a
+    Pad. Numbers as ONNX Runtime's either way."""
+    rng = np.random.default_rng(11)
+    c, h, w = 2 + pads[1] + pads[5], 9 + pads[2] + pads[6], 8 + pads[3] + pads[7]
+    inits = [
+        numpy_helper.from_array(np.array(pads, np.int64), "pads"),
+        numpy_helper.from_array(np.array(value, np.float32), "value"),
+        numpy_helper.from_array(rng.standard_normal((3, c, 3, 3)).astype(np.float32), "w"),
+        numpy_helper.from_array(rng.standard_normal(3).astype(np.float32), "b"),
+    ]
+    nodes = [
+        helper.make_node("Pad", ["x", "pads", "value"], ["p"]),
+        helper.make_node("Conv", ["p", "w", "b"], ["y0"], strides=[2, 2], pads=[1, 0, 1, 0]),
+    ]
+    outs = [_info("y0", [1, 3, (h - 1) // 2 + 1, (w - 3) // 2 + 1])]
+    if readers == 2:
+        nodes.append(helper.make_node("Conv", ["p", "w"], ["y1"]))
+        outs.append(_info("y1", [1, 3, h - 2, w - 2]))
+    m = _model(nodes, [_info("x", [1, 2, 9, 8])], outs, 18, inits)
+    x = rng.standard_normal((1, 2, 9, 8)).astype(np.float32)
+    want, got = _run_both(m, {"x": x})
+    for i, (a, b) in enumerate(zip(want, got, strict=True)):
+        assert _compare(f"Pad+Conv {i}", [a], [b], 1e-5) is None
+    g = T.TorchOnnxGraph(m, "cpu")
+    assert ("Pad" not in [s.ctx.op for s in g._plan]) is folded

@@ -5,6 +5,7 @@ load) and run per frame, eagerly, as a recorded CUDA graph or through ``torch.co
 from __future__ import annotations
 
 import contextlib
+from collections import Counter
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +20,7 @@ from openral.detectors.torch_onnx.spec import (
     Capture,
     _Ctx,
     _Op,
+    fl,
     torch_onnx_available,
 )
 from openral.errors import DetectorError
@@ -85,6 +87,48 @@ def autocast_weights(plan: list[_Step], consts: dict[str, Any], outputs: Sequenc
             if x and x in consts and k not in s.host:
                 (cast if k in where else keep).add(x)
     return {x for x in cast - keep if str(consts[x].dtype) == "torch.float32"}
+
+
+def _zero_spatial_pads(s: _Step) -> list[int] | None:
+    """A constant-zero ``Pad`` step's padding of the spatial dimensions (ONNX ``pads`` order:
+    every begin, then every end), or ``None`` where it pads anything else, crops, pads with a
+    value other than 0 or names its axes."""
+    if s.attrs.get("mode", "constant") != "constant" or s.host.get(3) or len(s.ins) > 3:
+        return None
+    p = s.host.get(1, s.attrs.get("pads"))
+    if len(s.ins) > 2 and s.ins[2] and 2 not in s.host:
+        return None  # a fill value computed per run
+    value = s.host.get(2, s.attrs.get("value"))
+    if p is None or len(p) % 2 or (value and fl(value) != 0.0):
+        return None
+    r = len(p) // 2
+    if r < 3 or any(v < 0 for v in p) or p[0] or p[1] or p[r] or p[r + 1]:
+        return None
+    return [int(v) for v in (*p[2:r], *p[r + 2 :])]
+
+
+def _fold_pads(plan: list[_Step], outputs: set[str]) -> list[_Step]:
+    """A zero ``Pad`` of the spatial dimensions whose only reader is a ``Conv`` (as its data)
+    goes into that convolution's own padding: one kernel and one padded copy of the activation
+    fewer per run, the same numbers. (TensorFlow's exports pad before their convolutions: the
+    bundled NanoDet has 28 such pairs.)"""
+    readers = Counter(x for s in plan for x in s.ins if x)
+    convs = {s.ins[0]: s for s in plan if s.ctx.op == "Conv" and s.ins}
+    dropped: set[int] = set()
+    for s in plan:
+        conv = convs.get(s.outs[0]) if s.ctx.op == "Pad" and s.outs else None
+        if conv is None or readers[s.outs[0]] != 1 or s.outs[0] in outputs:
+            continue
+        pads = _zero_spatial_pads(s)
+        if pads is None or conv.attrs.get("auto_pad", "NOTSET") != "NOTSET":
+            continue
+        own = list(conv.attrs.get("pads") or [0] * len(pads))
+        if len(own) != len(pads):
+            continue
+        conv.attrs["pads"] = [a + b for a, b in zip(own, pads, strict=True)]
+        conv.ins = [s.ins[0], *conv.ins[1:]]
+        dropped.add(id(s))
+    return [s for s in plan if id(s) not in dropped]
 
 
 def _mark_last_uses(plan: list[_Step], keep: set[str]) -> None:
@@ -353,6 +397,7 @@ class TorchOnnxGraph:
                     if name:
                         meta[name] = v if v.device.type == "meta" else v.to("meta")
                 plan.append(step)
+        plan = _fold_pads(plan, set(self.output_names))
         # Static values the plan reads as tensors go to the device once; graph outputs that
         # are static are returned as they are.
         need = {x for s in plan for k, x in enumerate(s.ins) if x and k not in s.host}
