@@ -575,3 +575,18 @@ def test_a_zero_pad_before_a_convolution_is_the_convolutions_own_padding(
         assert _compare(f"Pad+Conv {i}", [a], [b], 1e-5) is None
     g = T.TorchOnnxGraph(m, "cpu")
     assert ("Pad" not in [s.ctx.op for s in g._plan]) is folded
+
+
+def test_the_load_time_rewrites_and_channels_last_keep_the_numbers() -> None:
+    """The bundled NanoDet as exported, node by node (``optimize=False``: its 28 pads before a
+    convolution kept), with the rewrites (the default), and in channels-last memory: the same
+    outputs."""
+    x = torch.from_numpy(np.random.default_rng(2).standard_normal((1, 3, 416, 416)).astype("f4"))
+    plain = T.TorchOnnxGraph(NANODET, "cpu", optimize=False)
+    fast = T.TorchOnnxGraph(NANODET, "cpu")
+    nhwc = T.TorchOnnxGraph(NANODET, "cpu", channels_last=True)
+    assert len(plain._plan) - len(fast._plan) == 28
+    want = plain(x)
+    for g in (fast, nhwc):
+        got = g(x)
+        assert _compare("rewritten", [w.numpy() for w in want], got, 1e-4) is None

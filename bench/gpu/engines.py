@@ -1,11 +1,12 @@
 """Per-frame latency of each GPU-tier engine, NanoDet and RT-DETR (640x640 where the model allows).
 
-Engines: torch eager (``TorchOnnxGraph.eager``), torch captured (a CUDA graph on CUDA, in fp32
-and in fp16 through autocast; ``torch.compile`` with ``--compile`` on the CPU), ONNX Runtime CUDA
-with and without its CUDA graph, and ONNX Runtime TensorRT (IoBinding on inputs and outputs
-bound once, as the GPU tier runs them). The baseline, measured in the
-same run, is ONNX Runtime's plain ``session.run`` on the CPU provider; each row's ratio is
-baseline / row. Rows an engine can't run here are printed with the reason, never faked.
+Engines: torch eager (``TorchOnnxGraph.eager``), torch captured (a CUDA graph on CUDA, in fp32 and
+in fp16 through autocast, each also as exported — ``optimize=False``, the load-time rewrites left
+out — and fp16 in channels-last memory; ``torch.compile`` with ``--compile`` on the CPU), ONNX
+Runtime CUDA with and without its CUDA graph, and ONNX Runtime TensorRT (IoBinding on inputs and
+outputs bound once, as the GPU tier runs them). The baseline, measured in the same run, is ONNX
+Runtime's plain ``session.run`` on the CPU provider; each row's ratio is baseline / row. Rows an
+engine can't run here are printed with the reason, never faked.
 Target (issue 22), per model: ONNX Runtime's CUDA graph p50 within 10 % of the torch engine's
 CUDA graph (not measured where either cannot run).
 
@@ -120,11 +121,21 @@ def main() -> int:
             g = TorchOnnxGraph(path, dev, input_shapes=shapes, capture="none")
             cases.append(("torch eager", (lambda g=g, i=ins: g.eager(*i), sync)))
             if device == "cuda":
-                gc = TorchOnnxGraph(path, dev, input_shapes=shapes, capture="cuda_graph")
-                cases.append(("torch captured (CUDA graph)", (lambda g=gc, i=ins: g(*i), sync)))
-                gh = TorchOnnxGraph(path, dev, input_shapes=shapes, capture="cuda_graph", fp16=True)
-                half = (lambda g=gh, i=ins: g(*i), sync)
-                cases.append(("torch captured fp16 (CUDA graph)", half))
+                # Each captured row, and beside it the graph as exported (no load-time
+                # rewrites: pads before convolutions, fp16 weights cast per run) and in
+                # channels-last memory: what each change buys, measured in the same run.
+                variants: list[tuple[str, dict[str, Any]]] = [
+                    ("torch captured (CUDA graph)", {}),
+                    ("torch captured (CUDA graph), as exported", {"optimize": False}),
+                    ("torch captured fp16 (CUDA graph)", {"fp16": True}),
+                    ("torch captured fp16 (CUDA graph), as exported",
+                     {"fp16": True, "optimize": False}),
+                    ("torch captured fp16 (CUDA graph), channels-last",
+                     {"fp16": True, "channels_last": True}),
+                ]  # fmt: skip
+                for label, kw in variants:
+                    gc = TorchOnnxGraph(path, dev, input_shapes=shapes, capture="cuda_graph", **kw)
+                    cases.append((label, (lambda g=gc, i=ins: g(*i), sync)))
             elif args.compile:
                 gc = TorchOnnxGraph(path, dev, input_shapes=shapes, capture="compile")
                 cases.append(("torch captured (torch.compile)", (lambda g=gc, i=ins: g(*i), sync)))

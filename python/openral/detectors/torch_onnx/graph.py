@@ -196,6 +196,12 @@ class TorchOnnxGraph:
         graph_pool: A CUDA graph memory pool (``torch.cuda.graph_pool_handle()``) to record
             into, shared by graphs that never run at the same time (one model's batch sizes on
             one stream): their working memory is then the largest one's, not their sum.
+        optimize: The load-time rewrites that keep the numbers: a zero ``Pad`` into the
+            ``Conv`` that reads it, and in fp16 the weights autocast would cast on every run
+            cast once. ``False``: the graph node by node as exported (a benchmark's baseline).
+        channels_last: Convolution weights and 4-D inputs in channels-last memory (NHWC), the
+            layout tensor cores read without transposing; the same numbers up to the
+            kernels' rounding. Off by default (``bench.gpu.engines`` times it).
 
     Raises:
         DetectorError: ``model_invalid`` when the file doesn't parse; ``unsupported_op``,
@@ -215,6 +221,8 @@ class TorchOnnxGraph:
         fp16: bool = False,
         weights: dict[str, Any] | None = None,
         graph_pool: Any = None,
+        optimize: bool = True,
+        channels_last: bool = False,
     ):
         why = torch_onnx_available()
         if why is not None:
@@ -229,6 +237,8 @@ class TorchOnnxGraph:
         if fp16 and self.device.type != "cuda":
             raise DetectorError("fp16 needs a CUDA device", code="bad_argument")
         self.fp16 = fp16
+        self.optimize = optimize
+        self.channels_last = channels_last
         model = self._load(path)
         g = model.graph
         ops = _ops()
@@ -397,21 +407,38 @@ class TorchOnnxGraph:
                     if name:
                         meta[name] = v if v.device.type == "meta" else v.to("meta")
                 plan.append(step)
-        plan = _fold_pads(plan, set(self.output_names))
-        # Static values the plan reads as tensors go to the device once; graph outputs that
-        # are static are returned as they are.
+        self._place(plan, static, consts, weights)
+        self._out_shapes = {o: tuple(meta[o].shape) for o in self.output_names if o in meta}
+
+    def _place(
+        self,
+        plan: list[_Step],
+        static: dict[str, Any],
+        consts: dict[str, Any],
+        weights: dict[str, Any],
+    ) -> None:
+        """The per-frame plan, rewritten where it keeps the numbers (:attr:`optimize`), and the
+        static values it reads as tensors on the device once (graph outputs that are static are
+        returned as they are), in fp16 or channels-last memory where asked."""
+        import torch
+
+        if self.optimize:
+            plan = _fold_pads(plan, set(self.output_names))
         need = {x for s in plan for k, x in enumerate(s.ins) if x and k not in s.host}
         need |= {o for o in self.output_names if o in static}
-
         self._consts = {
             k: self._on_device(static[k], consts.get(k), weights, k) for k in need if k in static
         }
-        if self.fp16:  # cast once here what autocast would cast on every run: same values
+        if self.fp16 and self.optimize:  # cast once what autocast would cast every run
             for name in autocast_weights(plan, self._consts, self.output_names):
                 self._consts[name] = self._half(self._consts[name], weights, name)
+        if self.channels_last:
+            for name in {st.ins[1] for st in plan if st.ctx.op == "Conv" and len(st.ins) > 1}:
+                w = self._consts.get(name)
+                if w is not None and w.dim() == 4:
+                    self._consts[name] = w.contiguous(memory_format=torch.channels_last)
         self._plan = plan
         _mark_last_uses(plan, keep={*self.output_names, *self._consts})
-        self._out_shapes = {o: tuple(meta[o].shape) for o in self.output_names if o in meta}
 
     def _on_device(self, value: Any, weight: Any, weights: dict[str, Any], name: str) -> Any:
         """A static value on the device: a weight (``value`` is the model's ``weight``) once
@@ -423,6 +450,15 @@ class TorchOnnxGraph:
         if w is None or w.shape != value.shape or w.dtype != value.dtype:
             w = weights[name] = value.to(self.device)
         return w
+
+    def _layout(self, x: Any) -> Any:
+        """A 4-D input in the graph's memory layout (channels-last where asked; a no-op for a
+        tensor already so, as the recorded graph's inputs are)."""
+        if not self.channels_last or x.dim() != 4:
+            return x
+        import torch
+
+        return x.contiguous(memory_format=torch.channels_last)
 
     @staticmethod
     def _half(value: Any, weights: dict[str, Any], name: str) -> Any:
@@ -481,7 +517,7 @@ class TorchOnnxGraph:
         (for ``torch.compile`` to trace: errors were surfaced at load, when the plan ran on meta
         tensors)."""
         env: dict[str, Any] = dict(self._consts)
-        env.update(zip(self.input_names, xs, strict=True))
+        env.update(zip(self.input_names, map(self._layout, xs), strict=True))
         for s in self._plan:
             args = [None if not i or k in s.host else env[i] for k, i in enumerate(s.ins)]
             if wrap_errors:
@@ -519,7 +555,9 @@ class TorchOnnxGraph:
         if self.device.type != "cuda":
             raise DetectorError("capture cuda_graph needs a CUDA device", code="bad_argument")
         self._static_in = [
-            torch.zeros(self.input_shapes[n], dtype=self.input_dtypes[n], device=self.device)
+            self._layout(
+                torch.zeros(self.input_shapes[n], dtype=self.input_dtypes[n], device=self.device)
+            )
             for n in self.input_names
         ]
         side = torch.cuda.Stream(self.device)
