@@ -59,7 +59,7 @@ if [[ " $PART " == *" suite "* ]]; then
   mark=(); [ "$SLOW" = 0 ] && mark=(-m "not slow")
   el "pytest: the GPU test files (RUNTIME=$RUNTIME, SLOW=$SLOW)"
   timeout $(left ${PYTEST_S:-420}) python3 -m pytest ${TESTS:-tests/test_gpu_live.py tests/test_gpu.py tests/test_torch_engine.py} \
-    "${mark[@]}" ${K:+-k "$K"} -v -rs -s -p no:cacheprovider --junitxml=$L/pytest-gpu.xml > $L/pytest-gpu.txt 2>&1; echo "rc=$?"
+    "${mark[@]}" ${K:+-k "$K"} -v -rfs -s -p no:cacheprovider --junitxml=$L/pytest-gpu.xml > $L/pytest-gpu.txt 2>&1; echo "rc=$?"
   grep -E "FAILED|ERROR|Error:|assert |worst IoU|grew|killed by|^[0-9]+ (passed|failed)|passed|failed" $L/pytest-gpu.txt | grep -v PASSED | tail -25
   el "the detectors' docstring examples (the tier they pick depends on the host)"
   timeout $(left 40) python3 -m pytest tests/test_docs.py -k detectors -q -rs -p no:cacheprovider > $L/pytest-docs.txt 2>&1; echo "rc=$?"; tail -2 $L/pytest-docs.txt
