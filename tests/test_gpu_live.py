@@ -302,18 +302,23 @@ def test_fp16_on_the_torch_engine_gives_the_fp32_detections():
 
     manifest = SkillRegistry.default().get("nanodet-coco")
     full = GpuZeroCopyDetector(manifest, engine="torch")
-    half = GpuZeroCopyDetector(manifest, fp16=True)
+    half = GpuZeroCopyDetector(manifest, engine="torch", fp16=True)
     assert half.fp16 and "fp16" in half.engine_name
     thr = full.score_threshold
-    ious: list[float] = []
+    ious: list[tuple[str, float, Any, Any]] = []
     for name in sorted(PHOTO_FILES):
         img = photo(name)
-        a, _, alone = _matched(half.detect(Frame(img)), full.detect(Frame(img)))
-        ious += a
+        h, f = half.detect(Frame(img)), full.detect(Frame(img))
+        a, _, alone = _matched(h, f)
+        boxes = [(d.label, round(d.confidence, 3), [round(v, 1) for v in d.bbox.xyxy])
+                 for d in (*h.detections, *f.detections)]  # fmt: skip
+        ious += [(name, x, boxes, alone) for x in a]
         assert all(abs(conf - thr) < 0.02 for _, _, conf in alone), (name, alone)
     full.close()
     half.close()
-    assert ious and min(ious) >= 0.95, min(ious, default=None)
+    assert ious, "no boxes matched"
+    low = [r for r in ious if r[1] < 0.95]  # the photo, the IoU, fp16's then fp32's boxes
+    assert not low, low
 
 
 @needs_gpu
