@@ -567,6 +567,20 @@ def test_dlpack_hands_torch_the_same_device_memory(gpu_nanodet: Any):
 
 
 @needs_gpu
+def test_asking_for_onnx_runtimes_cuda_graph_where_torch_runs_is_said():
+    """``ort_cuda_graph`` is ONNX Runtime's: a detector that runs the torch engine says in its
+    ``why`` that the option does not apply, instead of taking it silently."""
+    from openral.detectors import GpuZeroCopyDetector
+
+    det = GpuZeroCopyDetector(_nanodet_manifest(), engine="torch", ort_cuda_graph=True)
+    try:
+        assert det.engine_name.startswith("torch"), det.why
+        assert "ort_cuda_graph was asked for: it applies to ONNX Runtime only" in det.why
+    finally:
+        det.close()
+
+
+@needs_gpu
 def test_onnx_runtime_with_its_cuda_graph_when_asked_gives_the_cpu_tier_detections(
     cpu_nanodet: OnnxCpuDetector,
 ):

@@ -330,6 +330,8 @@ class GpuZeroCopyDetector(Detector):
                 self._init_ort([p for p in providers if p == "CUDAExecutionProvider"] or providers)
             else:
                 self._init_torch()
+                if self.ort_cuda_graph:  # asked for, and not what runs: say so
+                    self.why += "; ort_cuda_graph was asked for: it applies to ONNX Runtime only"
             self.why = f"{reason}: {self.why}"
         #: Record each frame's stages (CUDA events, host clock) into :attr:`timings`.
         self.profile = False
