@@ -567,6 +567,27 @@ def test_dlpack_hands_torch_the_same_device_memory(gpu_nanodet: Any):
 
 
 @needs_gpu
+def test_the_torch_engine_in_channels_last_memory_gives_the_cpu_tier_detections(
+    cpu_nanodet: OnnxCpuDetector,
+):
+    """``channels_last``: the same detections as the CPU tier on the labelled photos, and the
+    engine says it runs so."""
+    from openral.detectors import GpuZeroCopyDetector
+
+    det = GpuZeroCopyDetector(_nanodet_manifest(), engine="torch", channels_last=True)
+    try:
+        assert "channels-last" in det.engine_name, det.engine_name
+        for name in sorted(LABELLED):
+            img = photo(name)
+            cpu, gpu = cpu_nanodet.detect(Frame(img)), det.detect(Frame(img))
+            assert [d.label for d in gpu.detections] == [d.label for d in cpu.detections], name
+            for a, b in zip(gpu.detections, cpu.detections, strict=True):
+                assert iou(a.bbox.xyxy, b.bbox.xyxy) >= 0.98
+    finally:
+        det.close()
+
+
+@needs_gpu
 def test_asking_for_onnx_runtimes_cuda_graph_where_torch_runs_is_said():
     """``ort_cuda_graph`` is ONNX Runtime's: a detector that runs the torch engine says in its
     ``why`` that the option does not apply, instead of taking it silently."""

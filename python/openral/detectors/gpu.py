@@ -247,6 +247,8 @@ class GpuZeroCopyDetector(Detector):
             it records — a CUDA camera bus streaming in the same process had its upload fail
             and stopped (H100, 2026-12-24). Ask for it only where no CUDA bus streams while
             the detector is built. (The torch engine records in thread-local mode.)
+        channels_last: The torch engine's convolutions in channels-last memory (NHWC; off
+            until measured faster: ``bench.gpu.engines``, ``bench.gpu.streams``).
 
     Raises:
         GpuError: no GPU, driver or NVRTC.
@@ -268,9 +270,11 @@ class GpuZeroCopyDetector(Detector):
         fp16: bool = False,
         max_batch: int = 1,
         ort_cuda_graph: bool = False,
+        channels_last: bool = False,
     ):
         super().__init__(manifest)
         self.ort_cuda_graph = bool(ort_cuda_graph)
+        self.channels_last = bool(channels_last)
         if not 1 <= int(max_batch) <= MAX_BATCH:
             raise DetectorError(
                 f"{manifest.name}: max_batch {max_batch} is not within 1..{MAX_BATCH}",
@@ -319,26 +323,32 @@ class GpuZeroCopyDetector(Detector):
         self._ort: OrtIoBinding | None = None
         self._graph: Any = None
         self._graphs: dict[int, Any] = {}  # batch size -> its torch graph (bucket 1 = _graph)
-        if tensorrt:
-            self._init_ort(["TensorrtExecutionProvider"], fp16=bool(manifest.fp16))
-        else:
-            assert choice is not None
-            chosen, reason = choice
-            self.fp16 = fp16
-            if chosen == "onnxruntime":
-                providers = ort_gpu_providers()
-                self._init_ort([p for p in providers if p == "CUDAExecutionProvider"] or providers)
-            else:
-                self._init_torch()
-                if self.ort_cuda_graph:  # asked for, and not what runs: say so
-                    self.why += "; ort_cuda_graph was asked for: it applies to ONNX Runtime only"
-            self.why = f"{reason}: {self.why}"
+        self._start_engine(choice, fp16, bool(manifest.fp16))
         #: Record each frame's stages (CUDA events, host clock) into :attr:`timings`.
         self.profile = False
         self.timings: dict[str, float] = {}
         self._marks: list[tuple[str, Any, int]] = []
 
     # --- engines -------------------------------------------------------------------------
+    def _start_engine(self, choice: tuple[str, str] | None, fp16: bool, trt_fp16: bool) -> None:
+        """Builds the engine chosen (``None``: ONNX Runtime's TensorRT provider) and says in
+        :attr:`why` why, and which options asked for do not apply to it."""
+        if choice is None:
+            self._init_ort(["TensorrtExecutionProvider"], fp16=trt_fp16)
+            return
+        chosen, reason = choice
+        self.fp16 = fp16
+        if chosen == "onnxruntime":
+            providers = ort_gpu_providers()
+            self._init_ort([p for p in providers if p == "CUDAExecutionProvider"] or providers)
+        else:
+            self._init_torch()
+        if self.ort_cuda_graph and chosen != "onnxruntime":
+            self.why += "; ort_cuda_graph was asked for: it applies to ONNX Runtime only"
+        if self.channels_last and chosen == "onnxruntime":
+            self.why += "; channels_last was asked for: it applies to the torch engine only"
+        self.why = f"{reason}: {self.why}"
+
     def _init_ort(self, providers: list[str], *, fp16: bool = False) -> None:
         graph_refused: str | None = None
         made = None
@@ -453,7 +463,7 @@ class GpuZeroCopyDetector(Detector):
         with torch.cuda.stream(self.stream):
             self._graph = TorchOnnxGraph(
                 self.weights, dev, input_shapes=shapes, fp16=self.fp16, weights=weights,
-                graph_pool=pool,
+                graph_pool=pool, channels_last=self.channels_last,
             )  # fmt: skip
             self._graphs[1] = self._graph
             for b in batch_sizes(self.max_batch)[1:]:
@@ -461,7 +471,7 @@ class GpuZeroCopyDetector(Detector):
                 try:
                     self._graphs[b] = TorchOnnxGraph(
                         self.weights, dev, input_shapes=per, fp16=self.fp16, weights=weights,
-                        graph_pool=pool,
+                        graph_pool=pool, channels_last=self.channels_last,
                     )  # fmt: skip
                 except DetectorError as e:
                     if isinstance(e.__cause__, torch.OutOfMemoryError):
@@ -476,7 +486,7 @@ class GpuZeroCopyDetector(Detector):
                         "with a dynamic first dimension (tools/models/dynamic_batch.py)",
                         code="model_mismatch",
                     ) from e
-        half = ", fp16" if self.fp16 else ""
+        half = (", fp16" if self.fp16 else "") + (", channels-last" if self.channels_last else "")
         batches = f", batches {list(self._graphs)}" if self.max_batch > 1 else ""
         self.engine_name = f"torch {torch.__version__} (CUDA, {self._graph.capture}{half}{batches})"
         self.why = (
