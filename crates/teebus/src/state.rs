@@ -119,7 +119,7 @@ pub(crate) struct SourceState {
     pub restart_at: Option<Instant>,
     pub attempts: u32,
     pub frames_at_restart: Option<u64>,
-    /// The restart is for a failed CUDA feed (the upload bin): cycle it through NULL too.
+    /// The restart follows an error on a CUDA bus: its upload bin goes through NULL too.
     pub cycle_feed: bool,
 }
 

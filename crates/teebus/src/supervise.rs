@@ -290,7 +290,6 @@ impl Inner {
         }
     }
 
-    /// Whether `obj` is the source bin or inside it.
     /// The CUDA feed (upload bin), if the bus has one.
     fn feed_bin(&self) -> Option<gst::Element> {
         self.pipeline.by_name(crate::state::UPLOAD_BIN)
@@ -312,6 +311,7 @@ impl Inner {
         }
     }
 
+    /// Whether `obj` is the source bin or inside it.
     pub(crate) fn is_source_object(&self, obj: &gst::Object) -> bool {
         let st = lock(&self.source);
         st.built.as_ref().is_some_and(|b| {
