@@ -566,6 +566,16 @@ def test_dlpack_hands_torch_the_same_device_memory(gpu_nanodet: Any):
     assert np.array_equal(x.cpu().numpy(), host)
 
 
+def _gives_the_cpu_tier_detections(det: Any, cpu_nanodet: OnnxCpuDetector) -> None:
+    """The detector's labels on every labelled photo are the CPU tier's, each box IoU >= 0.98."""
+    for name in sorted(LABELLED):
+        img = photo(name)
+        cpu, gpu = cpu_nanodet.detect(Frame(img)), det.detect(Frame(img))
+        assert [d.label for d in gpu.detections] == [d.label for d in cpu.detections], name
+        for a, b in zip(gpu.detections, cpu.detections, strict=True):
+            assert iou(a.bbox.xyxy, b.bbox.xyxy) >= 0.98
+
+
 @needs_gpu
 def test_the_torch_engine_in_channels_last_memory_gives_the_cpu_tier_detections(
     cpu_nanodet: OnnxCpuDetector,
@@ -577,12 +587,7 @@ def test_the_torch_engine_in_channels_last_memory_gives_the_cpu_tier_detections(
     det = GpuZeroCopyDetector(_nanodet_manifest(), engine="torch", channels_last=True)
     try:
         assert "channels-last" in det.engine_name, det.engine_name
-        for name in sorted(LABELLED):
-            img = photo(name)
-            cpu, gpu = cpu_nanodet.detect(Frame(img)), det.detect(Frame(img))
-            assert [d.label for d in gpu.detections] == [d.label for d in cpu.detections], name
-            for a, b in zip(gpu.detections, cpu.detections, strict=True):
-                assert iou(a.bbox.xyxy, b.bbox.xyxy) >= 0.98
+        _gives_the_cpu_tier_detections(det, cpu_nanodet)
     finally:
         det.close()
 
@@ -616,12 +621,7 @@ def test_onnx_runtime_with_its_cuda_graph_when_asked_gives_the_cpu_tier_detectio
     det = GpuZeroCopyDetector(_nanodet_manifest(), engine="onnxruntime", ort_cuda_graph=True)
     try:
         assert det.engine_name.endswith("(CUDA graph)"), det.why
-        for name in sorted(LABELLED):
-            img = photo(name)
-            cpu, gpu = cpu_nanodet.detect(Frame(img)), det.detect(Frame(img))
-            assert [d.label for d in gpu.detections] == [d.label for d in cpu.detections], name
-            for a, b in zip(gpu.detections, cpu.detections, strict=True):
-                assert iou(a.bbox.xyxy, b.bbox.xyxy) >= 0.98
+        _gives_the_cpu_tier_detections(det, cpu_nanodet)
     finally:
         det.close()
 

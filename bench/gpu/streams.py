@@ -48,6 +48,7 @@ H264 = REPO / ".gpu" / "h264_1080p30.mp4"
 RATE = 30.0  # the files' frame rate
 SUSTAINED_SHARE = 0.95
 P99_LIMIT_MS = 100.0
+START_TIMEOUT_S = 20.0  # for every bus's first frame, before the warm-up
 TARGETS = {"nanodet": 100, "rtdetr-r50": 50}
 TICK = os.sysconf("SC_CLK_TCK")
 
@@ -154,7 +155,7 @@ def _run(
     det: Any,
     seconds: float,
     policy_memory: PolicyMemory,
-    start_timeout: float = 20.0,
+    start_timeout: float = START_TIMEOUT_S,
 ) -> dict[str, Any]:
     """N buses on the file, one detector serving them for ``seconds`` (``None``: the buses
     alone, no branch) after every bus delivered its first frame (or ``start_timeout`` s
@@ -263,7 +264,7 @@ def _curve(
     seconds: float,
     deadline: float,
     policy_memory: PolicyMemory,
-    start_timeout: float = 20.0,
+    start_timeout: float = START_TIMEOUT_S,
 ) -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = []
     failed = 0
@@ -354,7 +355,7 @@ def main() -> int:
     ap.add_argument(
         "--start-timeout",
         type=float,
-        default=20.0,
+        default=START_TIMEOUT_S,
         help="seconds to wait for every bus's first frame before the warm-up",
     )
     args = ap.parse_args()
