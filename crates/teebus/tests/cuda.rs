@@ -368,6 +368,111 @@ fn a_cuda_policy_leg_delivers_the_tee_frame_in_device_memory() {
     bus.stop().unwrap();
 }
 
+/// A device error inside the CUDA feed (what a CUDA call refused while another thread records a
+/// CUDA graph in global capture mode looks like to the bus: an error message from an element
+/// of `openral_upload`) is posted into a streaming CUDA bus: the bus reports the source lost,
+/// rebuilds its source, takes the feed through NULL, says it reconnected, and its CUDA branch
+/// and device policy leg deliver frames again — the state stays `Playing`, never `Error`.
+#[test]
+fn a_device_error_in_the_cuda_feed_is_recovered_from() {
+    let _serial = serial();
+    let Some(gpu) = gpu_or_skip() else { return };
+    recovers_from_a_feed_error(&gpu, pattern(1280, 720, 60.0), PixelFormat::Rgba);
+}
+
+/// The same on an NVDEC-fed NV12 bus (the feed passes the decoder's CUDA frames through).
+#[test]
+fn a_device_error_in_the_feed_of_an_nvdec_bus_is_recovered_from() {
+    let _serial = serial();
+    let Some(gpu) = gpu_or_skip() else { return };
+    let Some(file) = h264_file("a_device_error_in_the_feed_of_an_nvdec_bus_is_recovered_from")
+    else {
+        return;
+    };
+    let spec = SourceSpec::file(&file, true).unwrap();
+    recovers_from_a_feed_error(&gpu, spec, PixelFormat::Nv12);
+}
+
+fn recovers_from_a_feed_error(gpu: &nvmm::Gpu, spec: SourceSpec, format: PixelFormat) {
+    use gst::prelude::*;
+    let opts = PipelineOptions {
+        device_format: format,
+        policy_memory: Memory::Cuda,
+        backoff_initial: Duration::from_millis(50),
+        ..cuda_opts(gpu)
+    };
+    let bus = CameraPipeline::new(spec, opts).unwrap();
+    bus.start().unwrap();
+    let branch = bus.attach(cuda_branch("gpu", format)).unwrap();
+    let mut last = 0;
+    for _ in 0..10 {
+        let f = branch
+            .pull_cuda(Duration::from_secs(5))
+            .unwrap()
+            .expect("a CUDA frame");
+        last = f.seq;
+    }
+    let feed = bus
+        .gst_pipeline()
+        .by_name(teebus::UPLOAD_BIN)
+        .expect("a CUDA bus has its feed bin")
+        .downcast::<gst::Bin>()
+        .expect("the feed is a bin");
+    let upload = feed
+        .iterate_recurse()
+        .into_iter()
+        .flatten()
+        .find(|e| e.factory().is_some_and(|f| f.name() == "cudaupload"))
+        .expect("the feed uploads with cudaupload");
+    upload.post_error_message(gst::error_msg!(
+        gst::ResourceError::Failed,
+        ["injected: CUDA call failed (operation not permitted when stream is capturing)"]
+    ));
+    let deadline = Instant::now() + Duration::from_secs(15);
+    let mut events = Vec::new();
+    while !events
+        .iter()
+        .any(|e: &teebus::BusEvent| e.kind == teebus::EventKind::Reconnected)
+    {
+        assert!(
+            Instant::now() < deadline,
+            "no reconnect in 15 s: {events:?}"
+        );
+        events.extend(bus.next_event(Duration::from_millis(100)));
+    }
+    println!(
+        "events: {:?}",
+        events
+            .iter()
+            .map(|e| (e.kind.as_str(), e.message.as_str()))
+            .collect::<Vec<_>>()
+    );
+    assert!(
+        events
+            .iter()
+            .any(|e| e.kind == teebus::EventKind::SourceLost
+                && e.message.starts_with("the CUDA feed failed")
+                && e.message.contains("injected")),
+        "{events:?}"
+    );
+    assert_eq!(bus.state(), teebus::BusState::Playing);
+    for _ in 0..10 {
+        let f = branch
+            .pull_cuda(Duration::from_secs(5))
+            .unwrap()
+            .expect("a CUDA frame after the recovery");
+        assert!(f.seq > last, "sequence went back: {} after {last}", f.seq);
+        assert!(f.plane_ptr(0) != 0);
+        last = f.seq;
+    }
+    let policy = bus.policy().latest_cuda(Duration::from_secs(5)).unwrap();
+    assert!(
+        policy.is_some_and(|f| f.seq >= last.saturating_sub(2)),
+        "the policy leg stopped"
+    );
+    bus.stop().unwrap();
+}
+
 /// An H.264 MP4 of 1280x720 at 30 fps (3 s), made once per test process: `OPENRAL_H264` if
 /// set, else encoded here with `x264enc` or `openh264enc`; `None` (after printing SKIP) where
 /// neither is installed.
