@@ -356,17 +356,26 @@ def test_torch_engine_runs_nanodet_to_onnxruntime_numbers():
 
 @needs_gpu
 def test_fp16_weights_cast_at_load_give_the_numbers_of_autocast_casting_them_per_run():
-    """The fp16 graph holds its convolutions' weights in fp16 (cast once at load) and gives
-    what the fp32 graph's plan gives under autocast, which casts them on every run."""
+    """The fp16 graph holds its convolutions' weights in fp16 (cast once at load) and its three
+    heads' in fp32 (they run in fp32), and gives what the fp32 graph's plan gives under
+    autocast, which casts the weights on every run, with the same heads in fp32: fp32
+    outputs (the heads make them)."""
     import torch
 
-    from openral.detectors.torch_onnx import TorchOnnxGraph, full_fp32
+    from openral.detectors.torch_onnx import TorchOnnxGraph, full_fp32, heads
 
     half = TorchOnnxGraph(NANODET, "cuda:0", fp16=True, capture="none")
     full = TorchOnnxGraph(NANODET, "cuda:0", capture="none")
+    found = heads(half._plan, half.output_names)
+    kept = {half._plan[i].ins[1] for i in found}
+    assert len(kept) == 3 and all(half._plan[i].fp32 for i in found)
     convs = [s.ins[1] for s in half._plan if s.ctx.op == "Conv"]
-    assert convs and all(half._consts[w].dtype == torch.float16 for w in convs)
+    want_dtype = {w: torch.float32 if w in kept else torch.float16 for w in convs}
+    assert convs and {w: half._consts[w].dtype for w in convs} == want_dtype
     assert all(full._consts[w].dtype == torch.float32 for w in convs)
+    for i in heads(full._plan, full.output_names):
+        full._plan[i].fp32 = True
+    full.fp16 = True  # its plan, weights in fp32, run under autocast below
     gen = torch.Generator(device="cuda").manual_seed(0)
     x = torch.randn(1, 3, 416, 416, device="cuda", generator=gen)
     with torch.no_grad():
@@ -374,7 +383,7 @@ def test_fp16_weights_cast_at_load_give_the_numbers_of_autocast_casting_them_per
         with full_fp32(), torch.autocast("cuda", dtype=torch.float16):
             want = full._run(x)
     for a, b in zip(got, want, strict=True):
-        assert a.dtype == b.dtype and a.shape == b.shape
+        assert a.dtype == b.dtype == torch.float32 and a.shape == b.shape
         torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-3)
 
 

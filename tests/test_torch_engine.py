@@ -534,6 +534,23 @@ def test_fp16_casts_at_load_the_values_autocast_casts_on_every_run() -> None:
     picked = T.autocast_weights(nano._plan, nano._consts, nano.output_names)
     convs = [s.ins[1] for s in nano._plan if s.ctx.op == "Conv"]
     assert convs and set(convs) <= picked, set(convs) - picked
+    # The heads (the products before the outputs) run in fp32 in an fp16 graph: their weights
+    # are not cast, and here they are the MatMul and the Gemm, not the Conv that feeds them.
+    assert {g._plan[i].outs[0] for i in T.heads(g._plan, g.output_names)} == {"mm", "gm"}
+    for i in T.heads(g._plan, g.output_names):
+        g._plan[i].fp32 = True
+    assert T.autocast_weights(g._plan, g._consts, g.output_names) == {"wc", "bc"}
+
+
+def test_the_bundled_nanodets_heads_are_its_three_last_convolutions() -> None:
+    """NanoDet's outputs are its three heads' convolutions, split into scores (through a
+    sigmoid) and box distributions, reshaped and transposed: those three convolutions are the
+    heads fp16 keeps in fp32, and no other step."""
+    nano = T.TorchOnnxGraph(NANODET, "cpu")
+    found = T.heads(nano._plan, nano.output_names)
+    assert {nano._plan[i].ctx.op for i in found} == {"Conv"} and len(found) == 3, found
+    split_inputs = {s.ins[0] for s in nano._plan if s.ctx.op == "Split"}
+    assert {nano._plan[i].outs[0] for i in found} == split_inputs
 
 
 @pytest.mark.parametrize(

@@ -30,7 +30,13 @@ run), and the operators by family: :mod:`.ops_math`, :mod:`.ops_nn`, :mod:`.ops_
 :mod:`.ops_reduce`.
 """
 
-from openral.detectors.torch_onnx.graph import TorchOnnxGraph, _ops, autocast_weights, full_fp32
+from openral.detectors.torch_onnx.graph import (
+    TorchOnnxGraph,
+    _ops,
+    autocast_weights,
+    full_fp32,
+    heads,
+)
 from openral.detectors.torch_onnx.spec import (
     _HOST_FROM,
     _STATIC_ONLY,
@@ -47,6 +53,7 @@ __all__ = [
     "TorchOnnxGraph",
     "autocast_weights",
     "full_fp32",
+    "heads",
     "torch_onnx_available",
 ]
 # Read by the tests: the operator table and the host-read rules.

@@ -68,6 +68,8 @@ class _Step:
     #: The values no later step reads (and no output is): dropped once this step ran, so that
     #: a run holds its live values only (the CUDA graph's memory is its peak, not its sum).
     last: list[str] = field(default_factory=list)
+    #: In fp16, run this step in fp32 all the same (one of the model's heads: :func:`heads`).
+    fp32: bool = False
 
 
 #: The operators autocast runs in fp16, by ONNX name, and the inputs it casts there (Gemm's
@@ -75,14 +77,62 @@ class _Step:
 _AUTOCAST_FP16: dict[str, tuple[int, ...]] = {"Conv": (1, 2), "MatMul": (0, 1), "Gemm": (0, 1)}
 
 
+#: The operators that carry a head's result to the graph's outputs without computing features:
+#: they move, split, join or squash values element by element (a head's sigmoid or softmax, the
+#: boxes' offset added to their anchors).
+_HEAD_PATH = frozenset(
+    [
+        "Reshape",
+        "Transpose",
+        "Split",
+        "Concat",
+        "Flatten",
+        "Squeeze",
+        "Unsqueeze",
+        "Identity",
+        "Cast",
+        "Slice",
+        "Sigmoid",
+        "Softmax",
+        "Add",
+        "Sub",
+        "Mul",
+    ]
+)
+
+
+def heads(plan: list[_Step], outputs: Sequence[str]) -> set[int]:
+    """The positions in ``plan`` of the model's heads: the products (:data:`_AUTOCAST_FP16`)
+    whose results reach the graph's outputs through :data:`_HEAD_PATH` operators only. In fp16
+    they run in fp32: their rounding would move the scores and box edges the decoder reads
+    straight, where a feature's rounding is averaged out by the layers after it (mixed
+    precision's usual exception for the last layer; a few small products, the time unchanged)."""
+    made = {o: i for i, s in enumerate(plan) for o in s.outs if o}
+    found: set[int] = set()
+    seen: set[str] = set()
+    todo = list(outputs)
+    while todo:
+        i = made.get(v := todo.pop(), -1)
+        if v in seen or i < 0:
+            continue
+        seen.add(v)
+        op = plan[i].ctx.op
+        if op in _AUTOCAST_FP16:
+            found.add(i)
+        elif op in _HEAD_PATH:
+            todo += [x for k, x in enumerate(plan[i].ins) if x and k not in plan[i].host]
+    return found
+
+
 def autocast_weights(plan: list[_Step], consts: dict[str, Any], outputs: Sequence[str]) -> set[str]:
     """The static fp32 values autocast casts to fp16 on every run (inside a CUDA graph, a
     recorded cast kernel each): those read only where :data:`_AUTOCAST_FP16` says autocast
-    casts. A value that any other operator, or the graph's output, reads keeps its precision."""
+    casts, by a step that runs in fp16 (not a head kept in fp32). A value that any other
+    operator, or the graph's output, reads keeps its precision."""
     cast: set[str] = set()
     keep = set(outputs)
     for s in plan:
-        where = _AUTOCAST_FP16.get(s.ctx.op, ())
+        where = () if s.fp32 else _AUTOCAST_FP16.get(s.ctx.op, ())
         for k, x in enumerate(s.ins):
             if x and x in consts and k not in s.host:
                 (cast if k in where else keep).add(x)
@@ -187,8 +237,10 @@ class TorchOnnxGraph:
             devices), ``compile`` (``torch.compile``), ``none`` (the operators one by one), or
             ``auto`` (``cuda_graph`` on CUDA, ``none`` on the CPU).
         fp16: Run the operators torch's autocast runs in half precision (convolutions, matrix
-            products) in fp16, the rest in fp32; outputs may then be fp16. CUDA devices only.
-            Otherwise every operator runs in full fp32 (no TF32).
+            products) in fp16, the rest in fp32, except the model's heads (:func:`heads`: the
+            last products before the outputs), which stay in fp32; outputs may then be fp16
+            where no head makes them. CUDA devices only. Otherwise every operator runs in full
+            fp32 (no TF32).
         weights: The device copies of the model's weights (initializers) to reuse, filled by
             the first graph given it: graphs of one model at several input shapes (batch sizes)
             given the same dict hold one copy of each weight on the device. The graphs only
@@ -429,6 +481,9 @@ class TorchOnnxGraph:
         self._consts = {
             k: self._on_device(static[k], consts.get(k), weights, k) for k in need if k in static
         }
+        if self.fp16:
+            for i in heads(plan, self.output_names):
+                plan[i].fp32 = True
         if self.fp16 and self.optimize:  # cast once what autocast would cast every run
             for name in autocast_weights(plan, self._consts, self.output_names):
                 self._consts[name] = self._half(self._consts[name], weights, name)
@@ -520,7 +575,9 @@ class TorchOnnxGraph:
         env.update(zip(self.input_names, map(self._layout, xs), strict=True))
         for s in self._plan:
             args = [None if not i or k in s.host else env[i] for k, i in enumerate(s.ins)]
-            if wrap_errors:
+            if s.fp32 and self.fp16:
+                res = self._run_fp32(s, args, wrap_errors)
+            elif wrap_errors:
                 res = self._call(s.op, s.ctx, args, s.host, s.attrs, s.what, "inference")
             else:
                 pos, kw = self._bind(s.ctx.op, args, s.host, s.attrs)
@@ -532,6 +589,17 @@ class TorchOnnxGraph:
             for name in s.last:
                 env.pop(name, None)
         return [env[o] for o in self.output_names]
+
+    def _run_fp32(self, s: _Step, args: list[Any], wrap_errors: bool) -> Any:
+        """One step in fp32 inside the fp16 run: autocast off, its fp16 inputs widened."""
+        import torch
+
+        args = [a.float() if a is not None and a.dtype == torch.float16 else a for a in args]
+        with torch.autocast("cuda", enabled=False):
+            if wrap_errors:
+                return self._call(s.op, s.ctx, args, s.host, s.attrs, s.what, "inference")
+            pos, kw = self._bind(s.ctx.op, args, s.host, s.attrs)
+            return s.op.fn(s.ctx, *pos, **kw)
 
     def _run_traced(self, *xs: Any) -> list[Any]:
         """:meth:`_run` as ``torch.compile`` traces it (no per-node error wrapping)."""
