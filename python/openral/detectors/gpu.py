@@ -235,7 +235,8 @@ class GpuZeroCopyDetector(Detector):
         engine: ``auto`` (the fastest engine for the model that runs here: the engine table's
             ``gpu_engines``, see :func:`auto_engine`), ``onnxruntime`` or ``torch``.
         fp16: Convolutions and matrix products in half precision (the torch engine, through
-            autocast; ``auto`` then means torch). ONNX Runtime's CUDA provider runs the model as
+            autocast; the model's heads, the products before its outputs, stay in fp32;
+            ``auto`` then means torch). ONNX Runtime's CUDA provider runs the model as
             exported; its TensorRT provider takes the manifest's ``fp16`` instead.
         max_batch: The most frames :meth:`detect_batch` runs in one inference (frames of
             several cameras; the model must take a batch: NanoDet-g and the RT-DETR deploy
