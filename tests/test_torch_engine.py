@@ -553,6 +553,16 @@ def test_the_bundled_nanodets_heads_are_its_three_last_convolutions() -> None:
     assert {nano._plan[i].outs[0] for i in found} == split_inputs
 
 
+def test_rtdetrs_heads_are_its_decoders_class_and_box_projections() -> None:
+    """RT-DETR (deploy format: sigmoid, top-k and gathers after the decoder): its heads are each
+    decoder layer's class projection and the last layer of its box MLP, no other product."""
+    g = T.TorchOnnxGraph(RTDETR, "cpu")
+    names = sorted(g._plan[i].what for i in T.heads(g._plan, g.output_names))
+    assert len(names) == 4, names
+    assert sum("class_embed" in n for n in names) == 2, names
+    assert sum("bbox_embed" in n and "layers.2" in n for n in names) == 2, names
+
+
 @pytest.mark.parametrize(
     ("pads", "value", "readers", "folded"),
     [

@@ -78,12 +78,15 @@ _AUTOCAST_FP16: dict[str, tuple[int, ...]] = {"Conv": (1, 2), "MatMul": (0, 1), 
 
 
 #: The operators that carry a head's result to the graph's outputs without computing features:
-#: they move, split, join or squash values element by element (a head's sigmoid or softmax, the
-#: boxes' offset added to their anchors).
+#: they move, select, split, join or squash values element by element (a head's sigmoid or
+#: softmax, the boxes' offset added to their anchors, a deploy export's top-k selection).
 _HEAD_PATH = frozenset(
     [
         "Reshape",
         "Transpose",
+        "Gather",
+        "GatherElements",
+        "TopK",
         "Split",
         "Concat",
         "Flatten",
