@@ -14,7 +14,7 @@ against ONNX Runtime on ONNX's own node test cases (``tests/test_torch_engine.py
 The graph is specialised to the input shapes it is built for: every value that does not depend
 on the pixels (weights, their casts, and all shape arithmetic: ``Shape``, ``Range``,
 ``ConstantOfShape``, ...) is computed once at load (in fp16, the weights autocast would cast
-on every run too: :func:`~openral.detectors.torch_onnx.graph.autocast_weights`), and every
+on every run too: :func:`~openral.detectors.torch_onnx.plan.autocast_weights`), and every
 shape-like operand (a ``Reshape`` target, ``Resize`` sizes, ``Slice`` bounds, ``TopK``'s k)
 becomes a Python value. What is left per
 frame is device work only, with no host read-back, so it can be captured: on a CUDA device the
@@ -26,17 +26,13 @@ operators eagerly (the CPU device's default, for checks).
 
 
 The package: :mod:`.spec` (what is implemented, without torch), :mod:`.graph` (load, specialise,
-run), and the operators by family: :mod:`.ops_math`, :mod:`.ops_nn`, :mod:`.ops_tensor`,
+run), :mod:`.plan` (the per-frame steps and what is decided about them at load: rewrites, fp16
+heads, last uses), and the operators by family: :mod:`.ops_math`, :mod:`.ops_nn`, :mod:`.ops_tensor`,
 :mod:`.ops_reduce`.
 """
 
-from openral.detectors.torch_onnx.graph import (
-    TorchOnnxGraph,
-    _ops,
-    autocast_weights,
-    full_fp32,
-    heads,
-)
+from openral.detectors.torch_onnx.graph import TorchOnnxGraph, _ops, full_fp32
+from openral.detectors.torch_onnx.plan import autocast_weights, heads
 from openral.detectors.torch_onnx.spec import (
     _HOST_FROM,
     _STATIC_ONLY,
