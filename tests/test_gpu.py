@@ -521,6 +521,36 @@ def test_kernel_equals_the_cpu_tier_preprocessing_on_photos(name: str, resize: s
     )
 
 
+@needs_gpu
+def test_host_frames_staged_under_gpu_load_are_preprocessed_from_their_own_bytes():
+    """Two 1080p host frames in turn on a non-blocking stream (the GPU tier's), while another
+    stream keeps the copy engine and the SMs busy (256 MB page-locked uploads, 4096² products):
+    every tensor is its own frame's preprocessing, never rows of the frame staged before (the
+    upload is ordered on the kernel's stream, not left to a DMA that may land after the launch)."""
+    import torch
+
+    config = _preprocess(416, 416, "RGB", 1 / 255, "stretch", 0)
+    pre = _native.GpuPreprocessor(config, "float32", 0)
+    rng = np.random.default_rng(5)
+    frames = [rng.integers(0, 256, (1080, 1920, 3), dtype=np.uint8) for _ in range(2)]
+    want = [_native.preprocess(f, config, "RGB") for f in frames]
+    stream, load = torch.cuda.Stream(), torch.cuda.Stream()
+    host = torch.empty(256 << 20, dtype=torch.uint8).pin_memory()
+    dev = torch.empty_like(host, device="cuda")
+    a = torch.randn(4096, 4096, device="cuda")
+    wrong = []
+    for i in range(40):
+        with torch.cuda.stream(load):
+            dev.copy_(host, non_blocking=True)
+            a @ a
+        got = pre.run_host(frames[i % 2], "RGB", stream).to_numpy()  # waits for the device
+        err = float(np.abs(got - want[i % 2]).max())
+        if err > 1e-5:
+            wrong.append((i, err))
+    torch.cuda.synchronize()
+    assert not wrong, wrong
+
+
 @needs_kernel
 def test_a_held_tensor_is_never_overwritten_by_later_runs():
     """Each run writes a buffer no returned tensor still holds: a tensor kept from frame 1 keeps
