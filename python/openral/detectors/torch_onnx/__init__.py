@@ -27,8 +27,8 @@ operators eagerly (the CPU device's default, for checks).
 
 The package: :mod:`.spec` (what is implemented, without torch), :mod:`.graph` (load, specialise,
 run), :mod:`.plan` (the per-frame steps and what is decided about them at load: rewrites, fp16
-heads, last uses), and the operators by family: :mod:`.ops_math`, :mod:`.ops_nn`, :mod:`.ops_tensor`,
-:mod:`.ops_reduce`.
+heads, last uses), and the operators by family: :mod:`.ops_math`, :mod:`.ops_nn`,
+:mod:`.ops_tensor`, :mod:`.ops_reduce`.
 """
 
 from openral.detectors.torch_onnx.graph import TorchOnnxGraph, _ops, full_fp32
