@@ -374,8 +374,7 @@ def test_fp16_weights_cast_at_load_give_the_numbers_of_autocast_casting_them_per
     assert convs and {w: half._consts[w].dtype for w in convs} == want_dtype
     assert all(full._consts[w].dtype == torch.float32 for w in convs)
     for i in heads(full._plan, full.output_names):
-        full._plan[i].fp32 = True
-    full.fp16 = True  # its plan, weights in fp32, run under autocast below
+        full._plan[i].fp32 = True  # its plan, weights in fp32, run under autocast below
     gen = torch.Generator(device="cuda").manual_seed(0)
     x = torch.randn(1, 3, 416, 416, device="cuda", generator=gen)
     with torch.no_grad():

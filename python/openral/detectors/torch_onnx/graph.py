@@ -435,13 +435,7 @@ class TorchOnnxGraph:
         env.update(zip(self.input_names, map(self._layout, xs), strict=True))
         for s in self._plan:
             args = [None if not i or k in s.host else env[i] for k, i in enumerate(s.ins)]
-            if s.fp32 and self.fp16:
-                res = self._run_fp32(s, args, wrap_errors)
-            elif wrap_errors:
-                res = self._call(s.op, s.ctx, args, s.host, s.attrs, s.what, "inference")
-            else:
-                pos, kw = self._bind(s.ctx.op, args, s.host, s.attrs)
-                res = s.op.fn(s.ctx, *pos, **kw)
+            res = (self._step_fp32 if s.fp32 else self._step)(s, args, wrap_errors)
             for name, v in zip(s.outs, res if isinstance(res, list) else [res], strict=False):
                 if name:
                     env[name] = v
@@ -450,16 +444,21 @@ class TorchOnnxGraph:
                 env.pop(name, None)
         return [env[o] for o in self.output_names]
 
-    def _run_fp32(self, s: _Step, args: list[Any], wrap_errors: bool) -> Any:
-        """One step in fp32 inside the fp16 run: autocast off, its fp16 inputs widened."""
+    def _step(self, s: _Step, args: list[Any], wrap_errors: bool) -> Any:
+        """One step of the plan, with or without the per-node error wrapping."""
+        if wrap_errors:
+            return self._call(s.op, s.ctx, args, s.host, s.attrs, s.what, "inference")
+        pos, kw = self._bind(s.ctx.op, args, s.host, s.attrs)
+        return s.op.fn(s.ctx, *pos, **kw)
+
+    def _step_fp32(self, s: _Step, args: list[Any], wrap_errors: bool) -> Any:
+        """A head's step in an fp16 run (only fp16 graphs mark them): autocast off, its fp16
+        inputs widened."""
         import torch
 
         args = [a.float() if a is not None and a.dtype == torch.float16 else a for a in args]
         with torch.autocast("cuda", enabled=False):
-            if wrap_errors:
-                return self._call(s.op, s.ctx, args, s.host, s.attrs, s.what, "inference")
-            pos, kw = self._bind(s.ctx.op, args, s.host, s.attrs)
-            return s.op.fn(s.ctx, *pos, **kw)
+            return self._step(s, args, wrap_errors)
 
     def _run_traced(self, *xs: Any) -> list[Any]:
         """:meth:`_run` as ``torch.compile`` traces it (no per-node error wrapping)."""
