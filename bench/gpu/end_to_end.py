@@ -186,6 +186,13 @@ def main() -> int:
             dets["torch-fp16"] = GpuZeroCopyDetector(manifest, engine="torch", fp16=True)
         except Exception as e:
             skipped["torch-fp16"] = f"{type(e).__name__}: {e}"
+        # ... and in channels-last memory (opt-in until this row and the streams bench hold it).
+        try:
+            dets["torch-fp16-cl"] = GpuZeroCopyDetector(
+                manifest, engine="torch", fp16=True, channels_last=True
+            )
+        except Exception as e:
+            skipped["torch-fp16-cl"] = f"{type(e).__name__}: {e}"
     why = "; ".join(f"{n}: {w}" for n, w in skipped.items()) or "no GPU engine installed"
     copy_baseline = rep.baseline("the copy path (system ingest)", None if dets else why)
     runs: list[dict[str, Any]] = []
