@@ -525,7 +525,9 @@ def test_host_frames_staged_under_gpu_load_are_preprocessed_from_their_own_bytes
     """Two 1080p host frames in turn on a non-blocking stream (the GPU tier's), while another
     stream keeps the copy engine and the SMs busy (256 MB page-locked uploads, 4096² products):
     every tensor is its own frame's preprocessing, never rows of the frame staged before (the
-    upload is ordered on the kernel's stream, not left to a DMA that may land after the launch)."""
+    upload is ordered on the kernel's stream, not left to a DMA that may land after the launch).
+    It guards the ordering; it did not catch the unordered copy it replaced on an H100 (passed
+    with the extension built before the fix, bench/RESULTS.md, tenth session)."""
     import torch
 
     config = _preprocess(416, 416, "RGB", 1 / 255, "stretch", 0)

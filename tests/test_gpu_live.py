@@ -121,6 +121,38 @@ def test_fifty_activations_through_the_skill_runner_release_the_gpu_detector_eac
     _memory_returns(cycles)
 
 
+def _record_in_global_mode(seconds: float) -> str | None:
+    """Records memsets into a CUDA graph in CUDA's global capture mode for ``seconds``, through the
+    driver API (as ONNX Runtime's CUDA graph records, with no torch state involved: a torch
+    ``CUDAGraph`` whose ``capture_end`` raises leaves torch's generator registered for a capture
+    that no longer exists, and every later ``torch.rand`` on the device then fails). Returns why
+    the recording was invalidated, or None where it was not."""
+    import ctypes
+
+    import torch
+
+    cu = ctypes.CDLL("libcuda.so.1")
+    buf = torch.zeros(1 << 20, dtype=torch.int32, device="cuda")  # the primary context, current
+    ptr, n = ctypes.c_uint64(buf.data_ptr()), ctypes.c_size_t(buf.numel())
+    stream, graph = ctypes.c_void_p(), ctypes.c_void_p()
+    assert cu.cuStreamCreate(ctypes.byref(stream), 1) == 0  # CU_STREAM_NON_BLOCKING
+    try:
+        assert cu.cuStreamBeginCapture_v2(stream, 0) == 0  # CU_STREAM_CAPTURE_MODE_GLOBAL
+        failed = 0
+        end = time.monotonic() + seconds  # ≈ 30 of the bus's frames while it records
+        while time.monotonic() < end and not failed:
+            failed = cu.cuMemsetD32Async(ptr, ctypes.c_uint(1), n, stream)
+            time.sleep(0.005)
+        ended = cu.cuStreamEndCapture(stream, ctypes.byref(graph))
+        if graph.value:
+            cu.cuGraphDestroy(graph)
+        codes = [c for c in (failed, ended) if c]
+        return f"CUDA error {codes[0]} while recording" if codes else None
+    finally:
+        cu.cuStreamSynchronize(stream)
+        cu.cuStreamDestroy_v2(stream)
+
+
 @needs_gpu
 @pytest.mark.timeout(120)
 def test_a_cuda_bus_recovers_when_another_thread_records_a_cuda_graph_in_global_mode():
@@ -133,22 +165,7 @@ def test_a_cuda_bus_recovers_when_another_thread_records_a_cuda_graph_in_global_
     source = Source.images([PHOTO_FILES["grace_hopper"]], fps=30, width=1920, height=1080)
     with CameraBus(source, memory="cuda", observability_fps=None) as bus:
         assert bus.policy.latest(timeout=10) is not None
-        x = torch.zeros(1 << 20, device="cuda")
-        side = torch.cuda.Stream()
-        graph = torch.cuda.CUDAGraph()
-        invalidated = None
-        with torch.cuda.stream(side):
-            try:
-                graph.capture_begin(capture_error_mode="global")
-                try:
-                    end = time.monotonic() + 1.0  # ≈ 30 of the bus's frames while it records
-                    while time.monotonic() < end:
-                        x.add_(1.0)
-                        time.sleep(0.005)
-                finally:
-                    graph.capture_end()
-            except Exception as e:  # the bus's own calls invalidated the recording
-                invalidated = f"{type(e).__name__}: {str(e)[:120]}"
+        invalidated = _record_in_global_mode(1.0)
         torch.cuda.synchronize()
         received = bus.policy.stats().received
         events: list[tuple[str, str]] = []
