@@ -386,6 +386,33 @@ def test_fp16_weights_cast_at_load_give_the_numbers_of_autocast_casting_them_per
         torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-3)
 
 
+@needs_gpu
+@pytest.mark.parametrize("fp16", [False, True])
+def test_the_decoders_rows_recorded_with_the_model_equal_them_made_after_it(fp16: bool):
+    """The torch engine records the decoder's device rows into the model's CUDA graph (its
+    epilogue): what a replay leaves equals the rows the decoder makes from the replay's own
+    outputs afterwards, and a frame's detections are the ones those rows give."""
+    import torch
+
+    from openral.detectors import GpuZeroCopyDetector
+
+    det = GpuZeroCopyDetector(_nanodet_manifest(), engine="torch", fp16=fp16)
+    try:
+        gen = torch.Generator(device="cuda").manual_seed(1)
+        x = torch.rand(1, 3, 416, 416, device="cuda", generator=gen)
+        with torch.cuda.stream(det.stream):
+            outs = det._infer(x)
+            names = det._graph.output_names
+            assert len(outs) == len(names) + 1
+            after = det._rows(dict(zip(names, outs[: len(names)], strict=True)))
+        det.stream.synchronize()
+        torch.testing.assert_close(outs[-1], after, rtol=0, atol=0)
+        img = photo("grace_hopper")
+        assert det.detect(Frame(img)).detections  # the rows' detections reach the message
+    finally:
+        det.close()
+
+
 @needs_torch
 def test_torch_engine_refuses_a_graph_it_cannot_run(tmp_path):
     import onnx

@@ -17,7 +17,8 @@ Stages per frame, p50 / p99 in ms:
 * ``tee→pulled``: the bus's capture stamp (taken at the tee, so after the upload or the decoder)
   to the frame in the consumer's hand (queue, appsink, the CUDA mapping);
 * ``kernel``, ``engine``, ``decode``: device time of each on the detector's stream (CUDA events;
-  ``decode`` ends when the detections are on the host);
+  on the torch engine ``engine`` includes the decoder's device rows, recorded into the model's
+  CUDA graph; ``decode`` ends when the detections are on the host);
 * ``message``: building ``ObjectsMetadata`` from the host rows;
 * ``tee→meta``: the whole, as a consumer of the detections sees it.
 

@@ -44,9 +44,11 @@ from openral.detectors.base import Detector, DetectorTier, RawDetection
 from openral.detectors.gpu_decode import (
     HostStaging,
     decode_nanodet_torch,
-    decode_nanodet_torch_batch,
     decode_rtdetr_torch,
-    decode_rtdetr_torch_batch,
+    finish_rows,
+    nanodet_head,
+    nanodet_rows,
+    rtdetr_rows,
 )
 from openral.detectors.gpu_session import (
     GPU_PROVIDERS,
@@ -464,7 +466,7 @@ class GpuZeroCopyDetector(Detector):
         with torch.cuda.stream(self.stream):
             self._graph = TorchOnnxGraph(
                 self.weights, dev, input_shapes=shapes, fp16=self.fp16, weights=weights,
-                graph_pool=pool, channels_last=self.channels_last,
+                graph_pool=pool, channels_last=self.channels_last, epilogue=self._rows,
             )  # fmt: skip
             self._graphs[1] = self._graph
             for b in batch_sizes(self.max_batch)[1:]:
@@ -472,7 +474,7 @@ class GpuZeroCopyDetector(Detector):
                 try:
                     self._graphs[b] = TorchOnnxGraph(
                         self.weights, dev, input_shapes=per, fp16=self.fp16, weights=weights,
-                        graph_pool=pool, channels_last=self.channels_last,
+                        graph_pool=pool, channels_last=self.channels_last, epilogue=self._rows,
                     )  # fmt: skip
                 except DetectorError as e:
                     if isinstance(e.__cause__, torch.OutOfMemoryError):
@@ -525,32 +527,39 @@ class GpuZeroCopyDetector(Detector):
         self, outputs: list[Any], sizes: Sequence[tuple[int, int]]
     ) -> list[list[RawDetection]]:
         """The detections of the first ``len(sizes)`` images of the engine's outputs (each
-        image's frame ``(width, height)``), with one device-to-host wait for all of them."""
+        image's frame ``(width, height)``), with one device-to-host wait for all of them. The
+        torch engine's outputs end with the decoder's rows (its epilogue, recorded into its
+        CUDA graph); ONNX Runtime's are decoded on the device here."""
+        names = self._ort.output_names if self._ort is not None else self._graph.output_names
+        named = dict(zip(names, outputs[: len(names)], strict=True))
+        rows = outputs[len(names)] if len(outputs) > len(names) else self._rows(named)
         if self.rtdetr:
-            names = self._ort.output_names if self._ort is not None else self._graph.output_names
-            out = dict(zip(names, outputs, strict=True))
-            return decode_rtdetr_torch_batch(
-                out["labels"],
-                out["boxes"],
-                out["scores"],
-                count=len(sizes),
-                score_threshold=self.score_threshold,
-                frame_sizes=sizes,
-                transforms=[self.pre.transform_for(w, h) if self.letterbox else None
-                            for w, h in sizes],
-                staging=self._staging,
-            )  # fmt: skip
-        return decode_nanodet_torch_batch(
-            outputs,
-            count=len(sizes),
-            input_size=(int(self.input_size[0]), int(self.input_size[1])),
-            num_classes=len(self.labels),
-            transforms=[self.pre.transform_for(w, h) for w, h in sizes],
-            frame_sizes=sizes,
+            thr, iou = self.score_threshold, None
+            transforms = [
+                self.pre.transform_for(w, h) if self.letterbox else None for w, h in sizes
+            ]
+        else:
+            _, _, thr, iou = self._head(named)
+            transforms = [self.pre.transform_for(w, h) for w, h in sizes]
+        return finish_rows(rows, len(sizes), thr, sizes, transforms, iou, self._staging)
+
+    def _head(self, outputs: dict[str, Any]) -> tuple[Any, int, float, float]:
+        """The NanoDet head the outputs' shapes give, with this detector's thresholds."""
+        return nanodet_head(
+            list(outputs.values()),
+            (int(self.input_size[0]), int(self.input_size[1])),
+            len(self.labels),
             score_threshold=self.score_threshold,
             nms_iou=self.nms_iou,
-            staging=self._staging,
         )
+
+    def _rows(self, outputs: dict[str, Any]) -> Any:
+        """The decoder's device rows of every image of the engine's outputs (by output name):
+        the torch engine's epilogue, and ONNX Runtime's decoding after its run."""
+        if self.rtdetr:
+            return rtdetr_rows(outputs["labels"], outputs["boxes"], outputs["scores"])
+        levels, reg_max, _, _ = self._head(outputs)
+        return nanodet_rows(list(outputs.values()), levels, reg_max)
 
     def _mark(self, stage: str) -> None:
         """With :attr:`profile` on, records a CUDA event for ``stage`` on our stream and the

@@ -14,6 +14,10 @@ them through the binding and keeps on the device only the work over the whole mo
 * RT-DETR / D-FINE: the deploy outputs are already a few hundred rows; they are copied to the
   host once the same way and finished by the same step (no NMS), as the CPU decoder does.
 
+The device part of each (:func:`nanodet_rows`, :func:`rtdetr_rows`: fixed shapes, no host wait)
+is what the torch engine records into the model's CUDA graph as its epilogue, so a frame's
+decoding costs no launch of its own there; :func:`finish_rows` is the host part.
+
 One wait per frame (or batch), on the caller's stream, and no pageable copy: a pageable
 device-to-host copy goes through the driver's staging buffer, which the camera buses' uploads
 from system memory also use.
@@ -39,6 +43,10 @@ __all__ = [
     "decode_nanodet_torch_batch",
     "decode_rtdetr_torch",
     "decode_rtdetr_torch_batch",
+    "finish_rows",
+    "nanodet_head",
+    "nanodet_rows",
+    "rtdetr_rows",
 ]
 
 
@@ -115,21 +123,52 @@ def decode_rtdetr_torch_batch(
     Raises:
         DetectorError: code ``model_mismatch`` when the three outputs disagree in shape.
     """
+    rows = rtdetr_rows(labels[:count], boxes[:count], scores[:count])
+    return finish_rows(rows, count, score_threshold, frame_sizes, transforms, None, staging)
+
+
+def rtdetr_rows(labels: Any, boxes: Any, scores: Any) -> Any:
+    """RT-DETR's deploy outputs of every image of a batch → ``[B, Q, 6]`` rows (label, score,
+    x1, y1, x2, y2) on their device: fixed shapes, no host wait, so a CUDA graph can record it
+    with the model (the torch engine's epilogue).
+
+    Raises:
+        DetectorError: code ``model_mismatch`` when the three outputs disagree in shape.
+    """
     import torch
 
-    lab, box, sc = labels[:count], boxes[:count], scores[:count]
-    if not (lab.shape == sc.shape and tuple(box.shape) == (*lab.shape, 4)):
+    if not (labels.shape == scores.shape and tuple(boxes.shape) == (*labels.shape, 4)):
         raise DetectorError(
-            f"RT-DETR outputs disagree: labels {tuple(lab.shape)}, scores {tuple(sc.shape)}, "
-            f"boxes {tuple(box.shape)}",
+            f"RT-DETR outputs disagree: labels {tuple(labels.shape)}, scores "
+            f"{tuple(scores.shape)}, boxes {tuple(boxes.shape)}",
             code="model_mismatch",
         )
-    rows = torch.cat([lab[..., None].float(), sc[..., None].float(), box.float()], -1)
-    host = _to_host(rows, staging)
-    return [
-        _native.finish_candidates(host[k], score_threshold, fw, fh, tr, None)
-        for k, ((fw, fh), tr) in enumerate(zip(frame_sizes, transforms, strict=True))
-    ]
+    return torch.cat([labels[..., None].float(), scores[..., None].float(), boxes.float()], -1)
+
+
+def finish_rows(
+    rows: Any,
+    count: int,
+    score_threshold: float,
+    frame_sizes: Sequence[tuple[int, int]],
+    transforms: Sequence[tuple[float, float, float, float] | None],
+    nms_iou: float | None,
+    staging: HostStaging | None = None,
+) -> list[list[RawDetection]]:
+    """The device rows (``[B, n, 6]``: class, score, box in model pixels) of the first ``count``
+    images → each image's detections in its frame's pixels: one copy to the host (into
+    ``staging``'s page-locked memory when given) and one wait, then, image by image, the rows
+    above the strict score threshold through the CPU decoder's last step
+    (``_native.finish_candidates``: to the frame, clipped, empty boxes dropped, per-class NMS
+    where ``nms_iou`` is given, sorted)."""
+    host = _to_host(rows[:count], staging)  # the one wait, every row in the decoder's order
+    found: list[list[RawDetection]] = [[] for _ in range(count)]
+    for k, ((fw, fh), tr) in enumerate(zip(frame_sizes, transforms, strict=True)):
+        keep = host[k, :, 1] > score_threshold  # the CPU decoders' strict threshold
+        if keep.any():
+            cand = np.ascontiguousarray(host[k][keep])
+            found[k] = _native.finish_candidates(cand, score_threshold, fw, fh, tr, nms_iou)
+    return found
 
 
 _ANCHORS: dict[tuple[Any, ...], Any] = {}
@@ -213,8 +252,30 @@ def decode_nanodet_torch_batch(
     Raises:
         DetectorError: code ``model_mismatch`` when the outputs do not fit the head.
     """
-    import torch
+    levels, reg_max, thr, iou = nanodet_head(
+        outputs, input_size, num_classes, strides, reg_max, score_threshold, nms_iou
+    )
+    rows = nanodet_rows([t[:count] for t in outputs], levels, reg_max)
+    return finish_rows(rows, count, thr, frame_sizes, transforms, iou, staging)
 
+
+def nanodet_head(
+    outputs: Sequence[Any],
+    input_size: tuple[int, int],
+    num_classes: int,
+    strides: Sequence[int] | None = None,
+    reg_max: int | None = None,
+    score_threshold: float | None = None,
+    nms_iou: float | None = None,
+) -> tuple[list[tuple[int, int, int, int, int]], int, float, float]:
+    """The CPU decoder's reading of a NanoDet head from its outputs' shapes (any batch): the
+    levels (stride, columns, rows, scores output, boxes output, in stride order), ``reg_max``,
+    the score threshold and the NMS IoU, each the given one or the CPU decoder's default
+    (``NanoDetParams::coco_416``).
+
+    Raises:
+        DetectorError: code ``model_mismatch`` when the outputs do not fit the head.
+    """
     iw, ih = input_size
     levels, reg_max, thr, iou = _native.nanodet_levels(
         [[1, *(int(d) for d in t.shape[1:])] for t in outputs],  # matched per image
@@ -226,23 +287,28 @@ def decode_nanodet_torch_batch(
         score_threshold,
         nms_iou,
     )
+    return levels, reg_max, thr, iou
+
+
+def nanodet_rows(
+    outputs: Sequence[Any], levels: Sequence[tuple[int, int, int, int, int]], reg_max: int
+) -> Any:
+    """NanoDet's outputs of every image of a batch (``[B, n, C]`` per level, read by
+    :func:`nanodet_head`) → ``[B, n, 6]`` rows on their device, every anchor in the CPU
+    decoder's order: best class, its score, and the DFL expectation of the box in model pixels.
+    Fixed shapes, no host wait: a CUDA graph can record it with the model (the torch engine's
+    epilogue)."""
+    import torch
+
     bins = reg_max + 1
-    sc = torch.cat([outputs[s][:count] for _, _, _, s, _ in levels], 1).float()
-    bx = torch.cat([outputs[b][:count] for _, _, _, _, b in levels], 1)
-    best, cls = sc.max(dim=2)  # [count, n]
+    sc = torch.cat([outputs[s] for _, _, _, s, _ in levels], 1).float()
+    bx = torch.cat([outputs[b] for _, _, _, _, b in levels], 1)
+    best, cls = sc.max(dim=2)  # [B, n]
     a = _nanodet_anchors(levels, bx.device)
-    prob = torch.softmax(bx.float().reshape(count, -1, 4, bins), dim=-1)
+    prob = torch.softmax(bx.float().reshape(bx.shape[0], -1, 4, bins), dim=-1)
     dist = (prob * torch.arange(bins, device=bx.device, dtype=prob.dtype)).sum(-1) * a[:, 2:3]
     ax, ay = a[:, 0], a[:, 1]
     boxes = torch.stack(
         [ax - dist[..., 0], ay - dist[..., 1], ax + dist[..., 2], ay + dist[..., 3]], -1
     )
-    rows = torch.cat([cls[..., None].float(), best[..., None], boxes], -1)  # [count, n, 6]
-    host = _to_host(rows, staging)  # the one wait, every anchor in the CPU decoder's order
-    found: list[list[RawDetection]] = [[] for _ in range(count)]
-    for k, ((fw, fh), tr) in enumerate(zip(frame_sizes, transforms, strict=True)):
-        keep = host[k, :, 1] > thr  # the CPU decoder's strict threshold, on the same floats
-        if keep.any():
-            cand = np.ascontiguousarray(host[k][keep])
-            found[k] = _native.finish_candidates(cand, thr, fw, fh, tr, iou)
-    return found
+    return torch.cat([cls[..., None].float(), best[..., None], boxes], -1)

@@ -5,7 +5,7 @@ load) and run per frame, eagerly, as a recorded CUDA graph or through ``torch.co
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -114,6 +114,10 @@ class TorchOnnxGraph:
         channels_last: Convolution weights and 4-D inputs in channels-last memory (NHWC), the
             layout tensor cores read without transposing; the same numbers up to the
             kernels' rounding. Off by default (``bench.gpu.engines`` times it).
+        epilogue: Device work on the outputs (a function of ``{output name: tensor}`` returning
+            one tensor of fixed shape, with no host wait: a decoder's rows) run after the model
+            in every call, autocast off, and recorded into the same CUDA graph: its tensor
+            follows the outputs in what a call returns, with no launch of its own per frame.
 
     Raises:
         DetectorError: ``model_invalid`` when the file doesn't parse; ``unsupported_op``,
@@ -135,6 +139,7 @@ class TorchOnnxGraph:
         graph_pool: Any = None,
         optimize: bool = True,
         channels_last: bool = False,
+        epilogue: Callable[[dict[str, Any]], Any] | None = None,
     ):
         why = torch_onnx_available()
         if why is not None:
@@ -151,6 +156,7 @@ class TorchOnnxGraph:
         self.fp16 = fp16
         self.optimize = optimize
         self.channels_last = channels_last
+        self.epilogue = epilogue
         model = self._load(path)
         g = model.graph
         ops = _ops()
@@ -491,7 +497,7 @@ class TorchOnnxGraph:
         side.wait_stream(torch.cuda.current_stream(self.device))
         with torch.no_grad(), self._math(), torch.cuda.stream(side):
             for _ in range(2):  # warm up: cuDNN picks its algorithms outside the capture
-                self._run(*self._static_in)
+                self._finish(self._run(*self._static_in))
         torch.cuda.current_stream(self.device).wait_stream(side)
         graph = torch.cuda.CUDAGraph()
         # thread_local: the camera bus's streaming threads keep using CUDA while this thread
@@ -501,7 +507,7 @@ class TorchOnnxGraph:
             self._math(),
             torch.cuda.graph(graph, pool=self._pool, capture_error_mode="thread_local"),
         ):
-            self._static_out = self._run(*self._static_in)
+            self._static_out = self._finish(self._run(*self._static_in))
         self._captured = graph
         self.capture = "cuda_graph"
 
@@ -543,14 +549,15 @@ class TorchOnnxGraph:
         with torch.no_grad(), self._math():
             if self.capture == "compile":
                 try:
-                    return list(self._compiled(*xs))
+                    outs = list(self._compiled(*xs))
                 except Exception as e:  # torch.compile compiles on the first call
                     raise DetectorError(
                         f"{self.path.name}: torch.compile (torch {torch.__version__}) failed: "
                         f"{type(e).__name__}: {str(e)[:500]}",
                         code="compile_failed",
                     ) from e
-            return self._run(*xs)
+                return self._finish(outs)
+            return self._finish(self._run(*xs))
 
     def eager(self, *xs: Any) -> list[Any]:
         """The operators one by one, whatever the capture (for checks and the benchmark)."""
@@ -558,7 +565,16 @@ class TorchOnnxGraph:
 
         self._check(xs)
         with torch.no_grad(), self._math():
-            return self._run(*xs)
+            return self._finish(self._run(*xs))
+
+    def _finish(self, outs: list[Any]) -> list[Any]:
+        """The outputs, then the epilogue's tensor where one is given (run with autocast off)."""
+        if self.epilogue is None:
+            return outs
+        import torch
+
+        with torch.autocast(self.device.type, enabled=False):
+            return [*outs, self.epilogue(dict(zip(self.output_names, outs, strict=True)))]
 
     def __repr__(self) -> str:
         return (
