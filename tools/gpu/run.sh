@@ -27,6 +27,10 @@
 # $OUT/bench, at most 8 files; the lines that matter are printed. DEADLINE (s) caps the part.
 . .gpu/prelude.sh
 export PYTHONPATH=$PWD/python:$PWD:$PYTHONPATH PYTHONUNBUFFERED=1
+# A native abort or fault prints its Python stacks (faulthandler) and its native stack
+# (tools/gpu/native_stack.c, where staged) into the log of the command it killed.
+export PYTHONFAULTHANDLER=1
+[ -f .gpu/libnative_stack.so ] && export LD_PRELOAD=$PWD/.gpu/libnative_stack.so${LD_PRELOAD:+:$LD_PRELOAD}
 export OPENRAL_TEST_PHOTOS=$PWD/.gpu/photos OPENRAL_BENCH_OUT=$OUT/bench
 PART=${PART:-suite}; RUNTIME=${RUNTIME:-machine}; SLOW=${SLOW:-1}
 T0=$(date +%s); DEADLINE=${DEADLINE:-560}

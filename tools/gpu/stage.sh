@@ -20,6 +20,8 @@ mkdir -p .gpu/nvmm .gpu/teebus .gpu/whl .gpu/photos
 bash tools/gpu/make_h264.sh
 cp "$PRELUDE" .gpu/prelude.sh
 cp tools/gpu/*.sh .gpu/
+# the native stack printer .gpu/run.sh preloads (tools/gpu/native_stack.c)
+cc -O1 -Wall -shared -fPIC -o .gpu/libnative_stack.so tools/gpu/native_stack.c
 git describe --always --dirty > .gpu/commit
 # a small H.264 file for the NVDEC probe (120 frames of 1280x720)
 [ -f .gpu/probe720.mp4 ] || gst-launch-1.0 -q videotestsrc num-buffers=120 pattern=ball \
