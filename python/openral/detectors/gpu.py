@@ -16,9 +16,8 @@ into a device tensor and hands that tensor, without a copy, to the engine:
 * torch, through DLPack (``torch.from_dlpack``), running the ONNX graph as torch operators
   (:class:`~openral.detectors.torch_onnx.TorchOnnxGraph`, captured once as a CUDA graph).
 
-Post-processing runs on the device: NanoDet's DFL decoding, thresholding and per-class NMS, or
-RT-DETR's deploy outputs (``images`` + ``orig_target_sizes`` in, ``labels``/``boxes``/``scores``
-out) thresholded and mapped to the frame; only the final detections are copied to the host.
+Decoding (:mod:`~openral.detectors.gpu_decode`): fixed-size rows on the device, in the torch
+engine's CUDA graph; one copy to the host, where the CPU tier's last step finishes them.
 
 Every choice is reported: :attr:`GpuZeroCopyDetector.engine_name` and
 :attr:`GpuZeroCopyDetector.why` say which engine runs and why; a session whose first provider
@@ -526,36 +525,28 @@ class GpuZeroCopyDetector(Detector):
     def _decode_batch(
         self, outputs: list[Any], sizes: Sequence[tuple[int, int]]
     ) -> list[list[RawDetection]]:
-        """The detections of the first ``len(sizes)`` images of the engine's outputs (each
-        image's frame ``(width, height)``), with one device-to-host wait for all of them. The
-        torch engine's outputs end with the decoder's rows (its epilogue, recorded into its
-        CUDA graph); ONNX Runtime's are decoded on the device here."""
+        """The detections of the first ``len(sizes)`` images (frame sizes) of the engine's
+        outputs, one device-to-host wait for all: the torch engine's outputs end with the
+        decoder's rows (recorded into its CUDA graph), ONNX Runtime's are decoded here."""
         names = self._ort.output_names if self._ort is not None else self._graph.output_names
         named = dict(zip(names, outputs[: len(names)], strict=True))
         rows = outputs[len(names)] if len(outputs) > len(names) else self._rows(named)
-        if self.rtdetr:
-            thr, iou = self.score_threshold, None
-            transforms = [
-                self.pre.transform_for(w, h) if self.letterbox else None for w, h in sizes
-            ]
-        else:
-            _, _, thr, iou = self._head(named)
-            transforms = [self.pre.transform_for(w, h) for w, h in sizes]
+        thr, iou = (self.score_threshold, None) if self.rtdetr else self._head(named)[2:]
+        mapped = self.letterbox or not self.rtdetr  # RT-DETR was fed each frame's own size
+        transforms = [self.pre.transform_for(w, h) if mapped else None for w, h in sizes]
         return finish_rows(rows, len(sizes), thr, sizes, transforms, iou, self._staging)
 
     def _head(self, outputs: dict[str, Any]) -> tuple[Any, int, float, float]:
         """The NanoDet head the outputs' shapes give, with this detector's thresholds."""
+        size = (int(self.input_size[0]), int(self.input_size[1]))
         return nanodet_head(
-            list(outputs.values()),
-            (int(self.input_size[0]), int(self.input_size[1])),
-            len(self.labels),
-            score_threshold=self.score_threshold,
-            nms_iou=self.nms_iou,
-        )
+            list(outputs.values()), size, len(self.labels), None, None, self.score_threshold,
+            self.nms_iou,
+        )  # fmt: skip
 
     def _rows(self, outputs: dict[str, Any]) -> Any:
-        """The decoder's device rows of every image of the engine's outputs (by output name):
-        the torch engine's epilogue, and ONNX Runtime's decoding after its run."""
+        """The decoder's device rows of every image of the outputs (by name): the torch
+        engine's epilogue; ONNX Runtime's decoding."""
         if self.rtdetr:
             return rtdetr_rows(outputs["labels"], outputs["boxes"], outputs["scores"])
         levels, reg_max, _, _ = self._head(outputs)
