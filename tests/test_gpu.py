@@ -400,6 +400,7 @@ def test_the_decoders_rows_recorded_with_the_model_equal_them_made_after_it(fp16
     try:
         gen = torch.Generator(device="cuda").manual_seed(1)
         x = torch.rand(1, 3, 416, 416, device="cuda", generator=gen)
+        det.stream.wait_stream(torch.cuda.current_stream())
         with torch.cuda.stream(det.stream):
             outs = det._infer(x)
             names = det._graph.output_names

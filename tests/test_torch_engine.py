@@ -620,34 +620,36 @@ def test_the_load_time_rewrites_and_channels_last_keep_the_numbers() -> None:
 
 
 def test_an_epilogue_runs_after_the_model_and_its_tensor_follows_the_outputs() -> None:
-    """The GPU tier's decoder rows as the graph's epilogue: every call (and ``eager``) returns
-    the model's outputs unchanged, then the epilogue's tensor, equal to the decoder's rows made
-    from those outputs afterwards; RT-DETR's likewise, from its outputs by name."""
-    from openral.detectors.gpu_decode import nanodet_head, nanodet_rows, rtdetr_rows
-
-    def rows(out: dict[str, Any]) -> Any:
-        levels, reg_max, _, _ = nanodet_head(list(out.values()), (416, 416), 80)
-        return nanodet_rows(list(out.values()), levels, reg_max)
+    """The GPU tier's decoder rows as the graph's epilogue (``device_rows``): every call (and
+    ``eager``) returns the model's outputs unchanged, then the epilogue's tensor, equal to the
+    decoder's rows made from those outputs afterwards; RT-DETR's likewise, by output name. An
+    epilogue that fails is the graph's typed error, the failure its cause."""
+    from openral.detectors.gpu_decode import device_rows, nanodet_head, nanodet_rows
 
     plain = T.TorchOnnxGraph(NANODET, "cpu")
-    fused = T.TorchOnnxGraph(NANODET, "cpu", epilogue=rows)
+    fused = T.TorchOnnxGraph(NANODET, "cpu", epilogue=device_rows(False, (416, 416), 80))
     x = torch.rand((1, 3, 416, 416), generator=torch.Generator().manual_seed(3))
     want = plain(x)
+    levels, reg_max, _, _ = nanodet_head(want, (416, 416), 80)
+    rows = nanodet_rows(want, levels, reg_max)
     for got in (fused(x), fused.eager(x)):
         assert len(got) == len(want) + 1
         for a, b in zip(got, want, strict=False):
             torch.testing.assert_close(a, b, rtol=0, atol=0)
-        r = rows(dict(zip(plain.output_names, want, strict=True)))
         assert tuple(got[-1].shape) == (1, 2704 + 676 + 169, 6)
-        torch.testing.assert_close(got[-1], r, rtol=0, atol=0)
+        torch.testing.assert_close(got[-1], rows, rtol=0, atol=0)
 
-    def det_rows(out: dict[str, Any]) -> Any:
-        return rtdetr_rows(out["labels"], out["boxes"], out["scores"])
-
-    rt = T.TorchOnnxGraph(RTDETR, "cpu", epilogue=det_rows)
+    rt = T.TorchOnnxGraph(RTDETR, "cpu", epilogue=device_rows(True, (640, 640), 80))
     sizes = torch.tensor([[640, 480]])
     got = rt(torch.rand((1, 3, 640, 640), generator=torch.Generator().manual_seed(4)), sizes)
     out = dict(zip(rt.output_names, got, strict=False))
     assert torch.equal(got[-1][..., 0], out["labels"].float())
     assert torch.equal(got[-1][..., 1], out["scores"].float())
     assert torch.equal(got[-1][..., 2:], out["boxes"].float())
+
+    def broken(out: dict[str, Any]) -> Any:
+        raise RuntimeError("no rows today")
+
+    with pytest.raises(DetectorError, match="the epilogue failed: RuntimeError") as e:
+        T.TorchOnnxGraph(NANODET, "cpu", epilogue=broken)(x)
+    assert e.value.code == "inference" and isinstance(e.value.__cause__, RuntimeError)

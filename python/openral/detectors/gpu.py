@@ -44,10 +44,9 @@ from openral.detectors.gpu_decode import (
     HostStaging,
     decode_nanodet_torch,
     decode_rtdetr_torch,
+    device_rows,
     finish_rows,
     nanodet_head,
-    nanodet_rows,
-    rtdetr_rows,
 )
 from openral.detectors.gpu_session import (
     GPU_PROVIDERS,
@@ -315,6 +314,8 @@ class GpuZeroCopyDetector(Detector):
         self.device = device
         self.rtdetr = manifest.resolved_engine == "rtdetr_onnx"
         self.letterbox = str(pre.resize) == "letterbox"
+        size = (int(self.input_size[0]), int(self.input_size[1]))
+        self._rows = device_rows(self.rtdetr, size, len(self.labels))  # holds no self
         self.pre = _native.GpuPreprocessor(pre.native(self.input_size), "float32", device)
         import torch
 
@@ -543,14 +544,6 @@ class GpuZeroCopyDetector(Detector):
             list(outputs.values()), size, len(self.labels), None, None, self.score_threshold,
             self.nms_iou,
         )  # fmt: skip
-
-    def _rows(self, outputs: dict[str, Any]) -> Any:
-        """The decoder's device rows of every image of the outputs (by name): the torch
-        engine's epilogue; ONNX Runtime's decoding."""
-        if self.rtdetr:
-            return rtdetr_rows(outputs["labels"], outputs["boxes"], outputs["scores"])
-        levels, reg_max, _, _ = self._head(outputs)
-        return nanodet_rows(list(outputs.values()), levels, reg_max)
 
     def _mark(self, stage: str) -> None:
         """With :attr:`profile` on, records a CUDA event for ``stage`` on our stream and the

@@ -43,6 +43,7 @@ __all__ = [
     "decode_nanodet_torch_batch",
     "decode_rtdetr_torch",
     "decode_rtdetr_torch_batch",
+    "device_rows",
     "finish_rows",
     "nanodet_head",
     "nanodet_rows",
@@ -188,7 +189,9 @@ def _nanodet_anchors(levels: Sequence[tuple[int, int, int, int, int]], device: A
             cx = ((i % cols).float() + 0.5) * stride
             cy = (torch.div(i, cols, rounding_mode="floor").float() + 0.5) * stride
             rows.append(torch.stack([cx, cy, torch.full_like(cx, float(stride))], 1))
-        _ANCHORS[key] = torch.cat(rows)
+        # setdefault: a CUDA graph records the first tensor stored, which must stay the one
+        # kept here (never replaced or dropped) while any graph replays it.
+        return _ANCHORS.setdefault(key, torch.cat(rows))
     return _ANCHORS[key]
 
 
@@ -257,6 +260,22 @@ def decode_nanodet_torch_batch(
     )
     rows = nanodet_rows([t[:count] for t in outputs], levels, reg_max)
     return finish_rows(rows, count, thr, frame_sizes, transforms, iou, staging)
+
+
+def device_rows(rtdetr: bool, input_size: tuple[int, int], num_classes: int) -> Any:
+    """The device half of a detector's decoder as one function of ``{output name: tensor}``
+    (every image of the batch): :func:`rtdetr_rows` by output name, or :func:`nanodet_rows`
+    with the head its outputs' shapes give. What the torch engine records as its epilogue; it
+    holds no reference to the detector."""
+
+    def rows(outputs: dict[str, Any]) -> Any:
+        if rtdetr:
+            return rtdetr_rows(outputs["labels"], outputs["boxes"], outputs["scores"])
+        out = list(outputs.values())
+        levels, reg_max, _, _ = nanodet_head(out, input_size, num_classes)
+        return nanodet_rows(out, levels, reg_max)
+
+    return rows
 
 
 def nanodet_head(

@@ -573,8 +573,16 @@ class TorchOnnxGraph:
             return outs
         import torch
 
-        with torch.autocast(self.device.type, enabled=False):
-            return [*outs, self.epilogue(dict(zip(self.output_names, outs, strict=True)))]
+        try:
+            with torch.autocast(self.device.type, enabled=False):
+                return [*outs, self.epilogue(dict(zip(self.output_names, outs, strict=True)))]
+        except DetectorError:
+            raise
+        except Exception as e:  # an out-of-memory error stays the cause, as for the model's
+            raise DetectorError(
+                f"{self.path.name}: the epilogue failed: {type(e).__name__}: {e}",
+                code="inference",
+            ) from e
 
     def __repr__(self) -> str:
         return (
