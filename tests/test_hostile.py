@@ -545,3 +545,50 @@ def test_a_huge_model_input_is_a_detector_error() -> None:
         _preprocess(10**6, 10**6, "stretch")
     with pytest.raises(openral.DetectorError, match="too large"):
         _preprocess(4097, 16, "stretch")
+
+
+_coords = st.floats(allow_nan=True, allow_infinity=True, width=32) | st.sampled_from(
+    [0.0, -0.0, 1e30, -1e30, 640.0, 480.0]
+)
+_box = st.tuples(
+    st.integers(-3, 90) | st.sampled_from(["cup", "Cups", "plate", ""]),
+    _coords,
+    _coords,
+    _coords,
+    _coords,
+    _coords,
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(boxes=st.lists(_box, max_size=12), clip=st.booleans(), min_size=st.sampled_from([0, 2]))
+def test_the_one_detection_builder_keeps_only_sound_boxes(
+    boxes: list[tuple[Any, ...]], clip: bool, min_size: float
+):
+    """Whatever rows a decoder hands the builder (NaN, infinities, inverted or empty corners,
+    unknown classes and labels): every detection it keeps has finite corners in order, inside the
+    frame when one is given, at least ``min_size`` wide and high, a confidence in 0..1, and the
+    list is best first; a sound box well inside the frame is never dropped."""
+    from openral.detectors import metadata_from_boxes
+
+    labels = ["cup", "jar"]
+    sound = (0, 0.5, 10.0, 20.0, 30.0, 60.0)
+    size = (640, 480) if clip else None
+    meta = metadata_from_boxes(
+        [*boxes, sound], labels, stamp_ns=1, sensor_id="cam0", model_id="m@1",
+        frame_size=size, min_size=min_size,
+    )  # fmt: skip
+    confs = [d.confidence for d in meta.detections]
+    assert confs == sorted(confs, reverse=True) and len(confs) <= len(boxes) + 1
+    for d in meta.detections:
+        x1, y1, x2, y2 = d.bbox.xyxy
+        assert all(math.isfinite(v) for v in (x1, y1, x2, y2)), d
+        w, h = d.bbox.width, d.bbox.height
+        assert w > 0.0 and h > 0.0 and w >= min_size and h >= min_size, d
+        assert 0.0 <= d.confidence <= 1.0 and math.copysign(1, d.confidence) == 1, d
+        if clip:
+            assert x1 >= 0.0 and y1 >= 0.0 and x2 <= 640.0 and y2 <= 480.0, d
+    assert any(
+        (d.label, d.bbox.xyxy, d.confidence) == ("cup", (10.0, 20.0, 30.0, 60.0), 0.5)
+        for d in meta.detections
+    )

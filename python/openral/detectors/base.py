@@ -100,23 +100,29 @@ def metadata_from_boxes(
         [('class_7', 7, 9.0), ('cup', 0, 8.0), ('jar', 1, 50.0)]
     """
     kept: list[tuple[float, ObjectDetection2D]] = []
-    for box in boxes:
+    isfinite = math.isfinite
+    clip = frame_size is not None
+    fw, fh = (float(frame_size[0]), float(frame_size[1])) if frame_size is not None else (0, 0)
+    for box in boxes:  # every frame of every tier: plain comparisons, no helper per value
         key, score, *corners = box
-        named = _class_of(key, labels, drop_unknown)
-        s = float(score)
-        coords = [float(v) for v in corners]
-        if named is None or len(coords) != 4 or not all(math.isfinite(v) for v in (s, *coords)):
+        if len(corners) != 4:
             continue
-        if classes is not None and named[1] not in classes:
+        named = _class_of(key, labels, drop_unknown)
+        if named is None or (classes is not None and named[1] not in classes):
+            continue
+        s = float(score)
+        a, b, c, d = float(corners[0]), float(corners[1]), float(corners[2]), float(corners[3])
+        if not (isfinite(s) and isfinite(a) and isfinite(b) and isfinite(c) and isfinite(d)):
             continue
         if s < score_threshold:
             continue
-        x1, x2 = sorted((coords[0], coords[2]))
-        y1, y2 = sorted((coords[1], coords[3]))
-        if frame_size is not None:
-            fw, fh = float(frame_size[0]), float(frame_size[1])
-            x1, x2 = min(max(x1, 0.0), fw), min(max(x2, 0.0), fw)
-            y1, y2 = min(max(y1, 0.0), fh), min(max(y2, 0.0), fh)
+        x1, x2 = (a, c) if a <= c else (c, a)
+        y1, y2 = (b, d) if b <= d else (d, b)
+        if clip:
+            x1 = 0.0 if x1 < 0.0 else fw if x1 > fw else x1
+            x2 = 0.0 if x2 < 0.0 else fw if x2 > fw else x2
+            y1 = 0.0 if y1 < 0.0 else fh if y1 > fh else y1
+            y2 = 0.0 if y2 < 0.0 else fh if y2 > fh else y2
         w, h = x2 - x1, y2 - y1
         if w <= 0.0 or h <= 0.0 or w < min_size or h < min_size:
             continue
@@ -124,8 +130,8 @@ def metadata_from_boxes(
         det = ObjectDetection2D(
             label=label,
             class_id=cid,
-            confidence=min(1.0, max(0.0, s)),
-            bbox=BBox.from_xyxy(x1, y1, x2, y2),
+            confidence=1.0 if s > 1.0 else 0.0 if s <= 0.0 else s,
+            bbox=BBox(x=x1, y=y1, width=w, height=h),
         )
         kept.append((s, det))
     kept.sort(key=lambda t: -t[0])
