@@ -20,6 +20,9 @@ Stages per frame, p50 / p99 in ms:
   on the torch engine ``engine`` includes the decoder's device rows, recorded into the model's
   CUDA graph; ``decode`` ends when the detections are on the host);
 * ``message``: building ``ObjectsMetadata`` from the host rows;
+* ``host_kernel``, ``host_engine``, ``host_decode``: the host's time in each of the three
+  (mapping the frame and launching the kernel; replaying the graph; the rows' copy and wait
+  and the last step), so the host's share of the whole can be told from the device's;
 * ``tee→meta``: the whole, as a consumer of the detections sees it.
 
 The issue-22 targets (H100, NanoDet-g 416, 1080p60) are printed as met / NOT MET / not
@@ -53,6 +56,10 @@ from openral.skills import SkillRegistry
 REPO = Path(__file__).resolve().parents[2]
 H264 = REPO / ".gpu" / "h264_1080p60.mp4"
 STAGES = ("tee_to_pulled", "kernel", "engine", "decode", "message", "tee_to_meta")
+#: The host's side of the same stages: when ``detect`` had launched the kernel, replayed the
+#: engine and had the rows back (each since the stage before it, ms): what the host spends
+#: per frame besides waiting for the device.
+HOST_STAGES = ("host_kernel", "host_engine", "host_decode")
 
 
 def _source(ingest: str, h264: Path) -> Any:
@@ -73,7 +80,7 @@ def _measure(
     ``work`` on each, which returns its stages' times; adds the tee→pulled and tee→meta ones."""
     branch = bus.attach(spec)
     pull = branch.pull_cuda if spec.memory == "cuda" else branch.pull
-    rec: dict[str, list[float]] = {k: [] for k in STAGES}
+    rec: dict[str, list[float]] = {k: [] for k in (*STAGES, *HOST_STAGES)}
     seqs: list[int] = []
     bus.policy.reset_stats()
     try:
@@ -105,7 +112,12 @@ def _zero_copy(bus: CameraBus, det: GpuZeroCopyDetector, frames: int) -> dict[st
         det.detect(f)
         t = det.timings
         stages = {k: t[f"{k}_ms"] for k in ("kernel", "engine", "decode")}
-        return {**stages, "message": t["total_host_ms"] - t["decode_host_ms"]}
+        host = {
+            "host_kernel": t["kernel_host_ms"],
+            "host_engine": t["engine_host_ms"] - t["kernel_host_ms"],
+            "host_decode": t["decode_host_ms"] - t["engine_host_ms"],
+        }
+        return {**stages, **host, "message": t["total_host_ms"] - t["decode_host_ms"]}
 
     spec = BranchSpec(name="zc", format=bus.device_format, memory="cuda", queue_depth=1)
     det.profile = True
@@ -210,17 +222,18 @@ def main() -> int:
                 r = _copy_path(bus, det, args.copy_frames)
                 runs.append({"ingest": ingest, "path": "copy", "engine": det.engine_name, **r})
     rows = []
+    cols = (*STAGES, *HOST_STAGES)
     for r in runs:
         if "skipped" in r:
-            rows.append([r["ingest"], "-", "-", *(["-"] * len(STAGES)), "-", r["skipped"]])
+            rows.append([r["ingest"], "-", "-", *(["-"] * len(cols)), "-", r["skipped"]])
             continue
         st = r["stages_ms"]
-        cells = [f"{st[k]['p50']:.3f}/{st[k]['p99']:.3f}" if k in st else "-" for k in STAGES]
+        cells = [f"{st[k]['p50']:.3f}/{st[k]['p99']:.3f}" if k in st else "-" for k in cols]
         rows.append([r["ingest"], r["path"], r["engine"], *cells, r["policy"]["gaps"], ""])
     device = torch.cuda.get_device_name()
     rep.table(
         f"GPU tier end to end, 1080p60 CUDA bus, NanoDet 416, ms p50/p99 ({device})",
-        ["ingest", "path", "engine", *STAGES, "policy gaps", "note"],
+        ["ingest", "path", "engine", *cols, "policy gaps", "note"],
         rows,
     )
 
