@@ -14,8 +14,10 @@ tier's Rust preprocessing → upload → the same engine and device decoding), i
 
 Stages per frame, p50 / p99 in ms:
 
-* ``tee→pulled``: the bus's capture stamp (taken at the tee, so after the upload or the decoder)
-  to the frame in the consumer's hand (queue, appsink, the CUDA mapping);
+* ``tee→pulled``: the bus's capture stamp to the frame in the consumer's hand (queue, appsink,
+  the CUDA mapping). A live source's stamp is the frame's scheduled capture time (teebus
+  stamper), so on the system ingest this includes the bus's work before the tee (the upload);
+  a file's is taken at the tee, after the decoder (the NVDEC ingest's decoding is not in it);
 * ``kernel``, ``engine``, ``decode``: device time of each on the detector's stream (CUDA events;
   on the torch engine ``engine`` includes the decoder's device rows, recorded into the model's
   CUDA graph; ``decode`` ends when the detections are on the host);
