@@ -28,6 +28,7 @@ Both return ``(class, score, x1, y1, x2, y2)`` rows in frame pixels, highest sco
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from typing import Any
 
@@ -295,14 +296,36 @@ def nanodet_head(
     Raises:
         DetectorError: code ``model_mismatch`` when the outputs do not fit the head.
     """
-    iw, ih = input_size
-    levels, reg_max, thr, iou = _native.nanodet_levels(
-        [[1, *(int(d) for d in t.shape[1:])] for t in outputs],  # matched per image
-        int(iw),
-        int(ih),
+    return _nanodet_head(
+        tuple(tuple(int(d) for d in t.shape[1:]) for t in outputs),  # matched per image
+        (int(input_size[0]), int(input_size[1])),
         num_classes,
         reg_max,
-        None if strides is None else [int(s) for s in strides],
+        None if strides is None else tuple(int(s) for s in strides),
+        score_threshold,
+        nms_iou,
+    )
+
+
+@functools.lru_cache(maxsize=64)
+def _nanodet_head(
+    shapes: tuple[tuple[int, ...], ...],
+    input_size: tuple[int, int],
+    num_classes: int,
+    reg_max: int | None,
+    strides: tuple[int, ...] | None,
+    score_threshold: float | None,
+    nms_iou: float | None,
+) -> tuple[list[tuple[int, int, int, int, int]], int, float, float]:
+    """:func:`nanodet_head` on hashable arguments, read once per head and thresholds: every
+    frame of a detector asks it again with the same ones."""
+    levels, reg_max, thr, iou = _native.nanodet_levels(
+        [[1, *s] for s in shapes],
+        input_size[0],
+        input_size[1],
+        num_classes,
+        reg_max,
+        None if strides is None else list(strides),
         score_threshold,
         nms_iou,
     )

@@ -60,6 +60,18 @@ def _host_value(t: Any) -> list[Any]:
 
 
 @contextlib.contextmanager
+def _typed_errors(what: str, code: str) -> Iterator[None]:
+    """An error inside as a :class:`DetectorError` naming ``what`` (``code``, or the inner
+    error's own where it is already typed), the original kept as its cause."""
+    try:
+        yield
+    except DetectorError as e:
+        raise DetectorError(f"{what}: {e}", code=e.code) from e
+    except Exception as e:
+        raise DetectorError(f"{what} failed: {type(e).__name__}: {e}", code=code) from e
+
+
+@contextlib.contextmanager
 def full_fp32() -> Iterator[None]:
     """Convolutions and matrix products in full fp32 for the block (no TF32, which cuDNN allows
     by default on Ampere and later): the engine's numbers then stay the CPU tier's, as ONNX
@@ -425,12 +437,8 @@ class TorchOnnxGraph:
         code: str,
     ) -> Any:
         pos, kw = cls._bind(ctx.op, args, hosts, attrs)
-        try:
+        with _typed_errors(what, code):
             return op.fn(ctx, *pos, **kw)
-        except DetectorError as e:
-            raise DetectorError(f"{what}: {e}", code=e.code) from e
-        except Exception as e:
-            raise DetectorError(f"{what} failed: {type(e).__name__}: {e}", code=code) from e
 
     # --- per frame -------------------------------------------------------------------------
     def _run(self, *xs: Any, wrap_errors: bool = True) -> list[Any]:
@@ -573,16 +581,12 @@ class TorchOnnxGraph:
             return outs
         import torch
 
-        try:
-            with torch.autocast(self.device.type, enabled=False):
-                return [*outs, self.epilogue(dict(zip(self.output_names, outs, strict=True)))]
-        except DetectorError:
-            raise
-        except Exception as e:  # an out-of-memory error stays the cause, as for the model's
-            raise DetectorError(
-                f"{self.path.name}: the epilogue failed: {type(e).__name__}: {e}",
-                code="inference",
-            ) from e
+        # As a step's error: typed, an out-of-memory error kept as its cause.
+        with (
+            _typed_errors(f"{self.path.name}: the epilogue", "inference"),
+            torch.autocast(self.device.type, enabled=False),
+        ):
+            return [*outs, self.epilogue(dict(zip(self.output_names, outs, strict=True)))]
 
     def __repr__(self) -> str:
         return (
