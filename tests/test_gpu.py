@@ -15,6 +15,7 @@ Three layers, each skipping with its reason where the host can't run it:
 
 from __future__ import annotations
 
+import ctypes
 import json
 import time
 import warnings
@@ -832,3 +833,47 @@ def test_detection_keeps_the_frame_mapped_until_the_engine_is_done(gpu_nanodet: 
         assert t.to_numpy().shape == (1, 3, 416, 416)
         t.release_frame()
         bus.detach(b)
+
+
+@needs_gpu
+def test_the_kernel_writes_a_models_input_in_place_as_it_writes_its_own(gpu_nanodet: Any):
+    """``run_into`` (the kernel straight into a recorded graph's input, as the torch engine
+    runs it) writes the values ``run`` writes, bit for bit, on live CUDA frames; a destination
+    of the wrong size, outside device memory or past its allocation is refused before any
+    kernel writes it."""
+    import torch
+
+    pre = gpu_nanodet.pre
+    s = torch.cuda.Stream()
+    with CameraBus(Source.test_pattern(width=1280, height=720, fps=60), memory="cuda") as bus:
+        b = bus.attach(BranchSpec(name="gpu", format=bus.device_format, memory="cuda"))
+        try:
+            for _ in range(5):
+                f = b.pull_cuda(timeout=5)
+                assert f is not None
+                own = pre.run(f, s)
+                x = torch.full(own.shape, float("nan"), device="cuda")
+                torch.cuda.synchronize()
+                pre.run_into(f, x.data_ptr(), x.nbytes, s)
+                s.synchronize()
+                assert np.array_equal(x.cpu().numpy(), own.to_numpy())
+                own.release_frame()
+            f = b.pull_cuda(timeout=5)
+            assert f is not None
+            with pytest.raises(GpuError, match="bytes"):
+                pre.run_into(f, x.data_ptr(), x.nbytes - 4, s)
+            # The end of the driver's allocation holding x (torch's allocator carves tensors out
+            # of larger segments): 4 bytes past it.
+            cuda = ctypes.CDLL("libcuda.so.1")
+            base, size = ctypes.c_uint64(), ctypes.c_size_t()
+            addr = ctypes.c_uint64(x.data_ptr())
+            assert cuda.cuMemGetAddressRange_v2(ctypes.byref(base), ctypes.byref(size), addr) == 0
+            with pytest.raises(GpuError, match="past its allocation"):
+                pre.run_into(f, base.value + size.value - x.nbytes + 4, x.nbytes, s)
+            host = np.zeros(x.numel(), np.float32)
+            with pytest.raises(GpuError, match="not device memory"):
+                pre.run_into(f, host.ctypes.data, x.nbytes, s)
+        finally:
+            bus.detach(b)
+    if gpu_nanodet.engine_name.startswith("torch"):
+        assert gpu_nanodet._inputs  # the torch engine's kernel writes its graph's input

@@ -280,6 +280,50 @@ impl Preprocessor {
     /// allocation (checked where the driver knows the allocation); [`Error::Cuda`] if the
     /// launch fails.
     pub fn run(&mut self, surface: &GpuSurface, stream: Stream) -> Result<&DeviceTensor> {
+        let (gpu, bytes) = (&self.gpu, self.output.buffer.bytes);
+        rotate_free(
+            &mut self.output.buffer,
+            &mut self.spares,
+            MAX_OUTPUTS,
+            || DeviceBuffer::alloc(gpu, bytes),
+        )?;
+        let dst = self.output.ptr();
+        self.launch_to(surface, stream, dst)?;
+        Ok(&self.output)
+    }
+
+    /// [`run`](Self::run) writing into the caller's device memory `dst` (`bytes` long: the
+    /// tensor's [`params`](Self::params) size, C-contiguous `[1, 3, H, W]` in its dtype), such as
+    /// a recorded CUDA graph's input buffer, instead of the preprocessor's own output: the model
+    /// then reads the kernel's tensor with no copy. Asynchronous as `run`: keep the surface's
+    /// memory valid and order readers of `dst` after `stream`.
+    ///
+    /// # Errors
+    /// [`Error::BadSurface`] as `run`, or when `dst .. dst + bytes` is not inside one device
+    /// allocation of this preprocessor's GPU, or `bytes` is not the tensor's size;
+    /// [`Error::Cuda`] if the launch fails.
+    pub fn run_into(
+        &mut self,
+        surface: &GpuSurface,
+        stream: Stream,
+        dst: u64,
+        bytes: usize,
+    ) -> Result<()> {
+        let want = self.params.tensor_len() * self.params.dtype.size();
+        if bytes != want {
+            return Err(Error::BadSurface(format!(
+                "the destination has {bytes} bytes; the kernel writes {want} (a {:?} {} tensor)",
+                self.params.shape(),
+                self.params.dtype.as_str()
+            )));
+        }
+        self.gpu.bind()?;
+        check_destination(dst, bytes, self.gpu.ordinal)?;
+        self.launch_to(surface, stream, dst)
+    }
+
+    /// The kernel on `surface`, writing `dst` (checked by the caller), on `stream`.
+    fn launch_to(&mut self, surface: &GpuSurface, stream: Stream, dst: u64) -> Result<()> {
         if surface.gpu_id() as usize != self.gpu.ordinal {
             return Err(Error::BadSurface(format!(
                 "the surface is on GPU {}, the preprocessor on GPU {}",
@@ -305,14 +349,7 @@ impl Preprocessor {
         if surface.format() == PixelFormat::Nv12 {
             args.src_uv = surface.plane_ptr(1);
         }
-        let (gpu, bytes) = (&self.gpu, self.output.buffer.bytes);
-        rotate_free(
-            &mut self.output.buffer,
-            &mut self.spares,
-            MAX_OUTPUTS,
-            || DeviceBuffer::alloc(gpu, bytes),
-        )?;
-        args.dst = self.output.ptr();
+        args.dst = dst;
         let mut params = [(&mut args as *mut KernelArgs).cast::<c_void>()];
         let (function, launch) = (self.module.function, self.launch);
         // SAFETY: a live function of a loaded module; one by-value argument whose layout
@@ -328,8 +365,50 @@ impl Preprocessor {
                 &mut params,
             )
         })?;
-        Ok(&self.output)
+        Ok(())
     }
+}
+
+/// Checks that `dst .. dst + bytes` lies inside one device allocation on GPU `ordinal` (the
+/// bound context's view): a made-up or host address, or memory of another device, is refused
+/// before any kernel writes it.
+fn check_destination(dst: u64, bytes: usize, ordinal: usize) -> Result<()> {
+    let (mut base, mut size) = (0 as sys::CUdeviceptr, 0usize);
+    let mut dev: i32 = -1;
+    // SAFETY: out-pointers; the driver only looks the address up.
+    let found = catch_unwind(AssertUnwindSafe(|| unsafe {
+        let r = sys::cuMemGetAddressRange_v2(&mut base, &mut size, dst);
+        if r != sys::CUresult::CUDA_SUCCESS {
+            return r;
+        }
+        sys::cuPointerGetAttribute(
+            (&mut dev as *mut i32).cast::<c_void>(),
+            sys::CUpointer_attribute::CU_POINTER_ATTRIBUTE_DEVICE_ORDINAL,
+            dst,
+        )
+    }));
+    match found {
+        Ok(sys::CUresult::CUDA_SUCCESS) => {}
+        Ok(r) => {
+            return Err(Error::BadSurface(format!(
+                "the destination {dst:#x} is not device memory of this context ({r:?})"
+            )))
+        }
+        Err(_) => return Err(Error::Cuda("the CUDA driver library is unusable".into())),
+    }
+    if dev != ordinal as i32 {
+        return Err(Error::BadSurface(format!(
+            "the destination is on GPU {dev}, the preprocessor on GPU {ordinal}"
+        )));
+    }
+    let end = dst.saturating_add(bytes as u64);
+    if end > base.saturating_add(size as u64) {
+        return Err(Error::BadSurface(format!(
+            "the destination {dst:#x}..{end:#x} runs past its allocation {base:#x}..{:#x}",
+            base + size as u64
+        )));
+    }
+    Ok(())
 }
 
 /// Checks that plane `plane` fits in the device allocation that contains its start, where the

@@ -461,6 +461,40 @@ impl GpuPreprocessor {
         })
     }
 
+    /// Launches the kernel on `frame` as `run` does, writing the caller's device memory `dst`
+    /// (a raw pointer, `nbytes` long: a C-contiguous `[1, 3, H, W]` tensor of the kernel's
+    /// dtype, e.g. `t.data_ptr()` and `t.nbytes` of a recorded CUDA graph's input) instead of
+    /// the preprocessor's own output, so the model reads the frame's tensor with no copy. The
+    /// driver is asked that `dst` is device memory of this GPU holding `nbytes`; anything else
+    /// is refused. Keep `frame` until `stream` has passed the launch (the GPU tier holds it
+    /// until the detections are back).
+    #[pyo3(signature = (frame, dst, nbytes, stream=None))]
+    fn run_into(
+        &self,
+        py: Python<'_>,
+        frame: &CudaFrame,
+        dst: u64,
+        nbytes: usize,
+        stream: Option<&Bound<'_, PyAny>>,
+    ) -> PyResult<()> {
+        crate::errors::guard(|| {
+            let stream = stream_arg(stream)?;
+            let f = &frame.frame;
+            py.detach(|| {
+                // SAFETY: the caller keeps the frame (and so its mapping) until the launch ran.
+                let surface = unsafe { f.surface() }?;
+                let mut pre = self
+                    .inner
+                    .lock()
+                    .map_err(|_| nvmm::Error::Cuda("preprocessor lock poisoned".into()))?;
+                // SAFETY: a stream handle from the caller, in the primary context.
+                let s = unsafe { nvmm::Stream::from_raw(stream) };
+                pre.run_into(&surface, s, dst, nbytes)
+            })
+            .map_err(errors::gpu)
+        })
+    }
+
     /// Runs the kernel on a host frame uploaded first (tests and the copy-path baseline):
     /// `frame` is HxWxC uint8 (RGB/BGR/RGBA/BGRA/RGBx/BGRx by `input_format`).
     #[pyo3(signature = (frame, input_format, stream=None))]

@@ -326,6 +326,9 @@ class GpuZeroCopyDetector(Detector):
         self._ort: OrtIoBinding | None = None
         self._graph: Any = None
         self._graphs: dict[int, Any] = {}  # batch size -> its torch graph (bucket 1 = _graph)
+        #: batch size -> (device address, bytes of one frame) of the input its recorded graph
+        #: reads, where the kernel writes it directly (:meth:`_launch`).
+        self._inputs: dict[int, tuple[int, int]] = {}
         self._start_engine(choice, fp16, bool(manifest.fp16))
         #: Record each frame's stages (CUDA events, host clock) into :attr:`timings`.
         self.profile = False
@@ -489,6 +492,12 @@ class GpuZeroCopyDetector(Detector):
                         "with a dynamic first dimension (tools/models/dynamic_batch.py)",
                         code="model_mismatch",
                     ) from e
+        for b, g in self._graphs.items():
+            x = (g.static_inputs or [None])[0]
+            # The kernel writes C-contiguous float32 [1, 3, H, W] frames (channels-last graphs
+            # record their layout change: their inputs are plain).
+            if x is not None and x.dtype == torch.float32 and x.is_contiguous():
+                self._inputs[b] = (int(x.data_ptr()), int(x.nbytes) // b)
         half = (", fp16" if self.fp16 else "") + (", channels-last" if self.channels_last else "")
         batches = f", batches {list(self._graphs)}" if self.max_batch > 1 else ""
         self.engine_name = f"torch {torch.__version__} (CUDA, {self._graph.capture}{half}{batches})"
@@ -555,17 +564,35 @@ class GpuZeroCopyDetector(Detector):
             ev.record(self.stream)
             self._marks.append((stage, ev, time.perf_counter_ns()))
 
-    def _run(self, tensor: _native.DeviceTensor, width: int, height: int) -> list[RawDetection]:
+    def _run(
+        self, tensor: _native.DeviceTensor | None, width: int, height: int
+    ) -> list[RawDetection]:
+        """The engine and the decoder on the kernel's ``tensor``, or, where it is ``None``, on
+        the recorded graph's input, which the kernel wrote itself (:meth:`_launch`)."""
         import torch
 
         with torch.cuda.stream(self.stream):
             self._mark("kernel")
-            outs = self._infer(torch.from_dlpack(tensor), width, height)
+            x = self._graph.static_inputs[0] if tensor is None else torch.from_dlpack(tensor)
+            outs = self._infer(x, width, height)
             self._mark("engine")
             boxes = self._decode(outs, width, height)  # copies the detections: waits on our stream
             self._mark("decode")
-        tensor.release_frame()
+        if tensor is not None:
+            tensor.release_frame()
         return boxes
+
+    def _launch(self, frame: CudaFrame, slot: int = 0, batch: int = 1) -> bool:
+        """The kernel on ``frame`` straight into slot ``slot`` of the input of the graph
+        recorded for a batch of ``batch`` (no DLPack view, no copy into the graph: the host's
+        two costliest steps per frame after the launch itself); False where the engine has no
+        such input (ONNX Runtime, an eager or compiled torch graph)."""
+        into = self._inputs.get(batch)
+        if into is None:
+            return False
+        ptr, nbytes = into
+        self.pre.run_into(frame, ptr + slot * nbytes, nbytes, self._stream())
+        return True
 
     def _stage_timings(self, t0_ns: int) -> None:
         """:attr:`timings` of the frame just detected: each stage's device time (CUDA events,
@@ -591,8 +618,10 @@ class GpuZeroCopyDetector(Detector):
         if self.profile:
             self._marks = []
             self._mark("start")
+        tensor: _native.DeviceTensor | None = None
         if isinstance(frame, CudaFrame):
-            tensor = self.pre.run(frame, self._stream())
+            if not self._launch(frame):
+                tensor = self.pre.run(frame, self._stream())
         else:
             self.source_size(frame)  # refuses a scaled frame: boxes are in the frame's pixels
             # A padded row stride (odd widths) is packed first, as the host path always did.
@@ -630,6 +659,8 @@ class GpuZeroCopyDetector(Detector):
         x = graph.static_inputs[0]  # the kernel's frames land in the recorded graph's input
         with torch.cuda.stream(self.stream):
             for i, f in enumerate(frames):
+                if isinstance(f, CudaFrame) and self._launch(f, i, b):
+                    continue  # written into its slot of the graph's input
                 if isinstance(f, CudaFrame):
                     t = self.pre.run(f, self._stream())
                 else:

@@ -386,7 +386,7 @@ class TorchOnnxGraph:
 
     def _layout(self, x: Any) -> Any:
         """A 4-D input in the graph's memory layout (channels-last where asked; a no-op for a
-        tensor already so, as the recorded graph's inputs are)."""
+        tensor already so)."""
         if not self.channels_last or x.dim() != 4:
             return x
         import torch
@@ -495,10 +495,10 @@ class TorchOnnxGraph:
 
         if self.device.type != "cuda":
             raise DetectorError("capture cuda_graph needs a CUDA device", code="bad_argument")
+        # Plain (C-contiguous) inputs, whatever the layout: a channels-last graph records its
+        # inputs' layout change, so a producer (the GPU tier's kernel) writes them in place.
         self._static_in = [
-            self._layout(
-                torch.zeros(self.input_shapes[n], dtype=self.input_dtypes[n], device=self.device)
-            )
+            torch.zeros(self.input_shapes[n], dtype=self.input_dtypes[n], device=self.device)
             for n in self.input_names
         ]
         side = torch.cuda.Stream(self.device)
