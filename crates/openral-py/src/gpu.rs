@@ -438,20 +438,10 @@ impl GpuPreprocessor {
     ) -> PyResult<DeviceTensor> {
         crate::errors::guard(|| {
             let stream = stream_arg(stream)?;
-            let f = &frame.get().frame;
-            let tensor = py
-                .detach(|| {
-                    // SAFETY: the frame stays mapped while the returned tensor holds it.
-                    let surface = unsafe { f.surface() }?;
-                    let mut pre = self
-                        .inner
-                        .lock()
-                        .map_err(|_| nvmm::Error::Cuda("preprocessor lock poisoned".into()))?;
-                    // SAFETY: a stream handle from the caller, in the primary context.
-                    let s = unsafe { nvmm::Stream::from_raw(stream) };
-                    pre.run(&surface, s).cloned()
-                })
-                .map_err(errors::gpu)?;
+            // The frame stays mapped while the returned tensor holds it.
+            let tensor = self.on_frame(py, frame.get(), stream, |pre, surface, s| {
+                pre.run(surface, s).cloned()
+            })?;
             Ok(DeviceTensor {
                 inner: tensor,
                 gpu: self.gpu.clone(),
@@ -479,19 +469,10 @@ impl GpuPreprocessor {
     ) -> PyResult<()> {
         crate::errors::guard(|| {
             let stream = stream_arg(stream)?;
-            let f = &frame.frame;
-            py.detach(|| {
-                // SAFETY: the caller keeps the frame (and so its mapping) until the launch ran.
-                let surface = unsafe { f.surface() }?;
-                let mut pre = self
-                    .inner
-                    .lock()
-                    .map_err(|_| nvmm::Error::Cuda("preprocessor lock poisoned".into()))?;
-                // SAFETY: a stream handle from the caller, in the primary context.
-                let s = unsafe { nvmm::Stream::from_raw(stream) };
-                pre.run_into(&surface, s, dst, nbytes)
+            // The caller keeps the frame (and so its mapping) until the launch ran.
+            self.on_frame(py, frame, stream, |pre, surface, s| {
+                pre.run_into(surface, s, dst, nbytes)
             })
-            .map_err(errors::gpu)
         })
     }
 
@@ -577,6 +558,32 @@ pub(crate) fn stream_arg(obj: Option<&Bound<'_, PyAny>>) -> PyResult<u64> {
 }
 
 impl GpuPreprocessor {
+    /// `work` on the preprocessor, `frame`'s surface and `stream` (a handle `stream_arg`
+    /// checked), with the GIL released; the caller keeps `frame` mapped until the work's launch
+    /// has run on `stream`.
+    fn on_frame<T: Send>(
+        &self,
+        py: Python<'_>,
+        frame: &CudaFrame,
+        stream: u64,
+        work: impl FnOnce(&mut nvmm::Preprocessor, &nvmm::GpuSurface, nvmm::Stream) -> nvmm::Result<T>
+            + Send,
+    ) -> PyResult<T> {
+        let f = &frame.frame;
+        py.detach(|| {
+            // SAFETY: the caller keeps the frame, and so its mapping, while the work reads it.
+            let surface = unsafe { f.surface() }?;
+            let mut pre = self
+                .inner
+                .lock()
+                .map_err(|_| nvmm::Error::Cuda("preprocessor lock poisoned".into()))?;
+            // SAFETY: a stream handle from the caller, in the primary context.
+            let s = unsafe { nvmm::Stream::from_raw(stream) };
+            work(&mut pre, &surface, s)
+        })
+        .map_err(errors::gpu)
+    }
+
     fn lock(&self) -> PyResult<std::sync::MutexGuard<'_, nvmm::Preprocessor>> {
         self.inner
             .lock()
