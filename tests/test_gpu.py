@@ -792,7 +792,7 @@ def test_no_frame_bytes_cross_between_host_and_device(gpu_nanodet: Any, tmp_path
     # detections: nothing near a frame (or a 416x416x3 float tensor, 2 MB) in size.
     streams = {(e.get("args") or {}).get("stream") for e in events if e.get("cat") == "kernel"}
     mine = [e for e in copies if (e.get("args") or {}).get("stream") in streams]
-    # Copies within the device (the engine's input buffer filled from the kernel's tensor, a
+    # Copies within the device (an engine's input buffer filled from the kernel's tensor, a
     # concatenation) move no byte across the bus between host and device: CUPTI names those
     # "Memcpy DtoD"; what crosses is HtoD / DtoH (and "Pageable"/"Pinned" variants of them).
     crossing = [e for e in mine if "DtoD" not in e.get("name", "")]
@@ -860,7 +860,7 @@ def test_the_kernel_writes_a_models_input_in_place_as_it_writes_its_own(gpu_nano
                 own.release_frame()
             f = b.pull_cuda(timeout=5)
             assert f is not None
-            with pytest.raises(GpuError, match="bytes"):
+            with pytest.raises(GpuError, match="the kernel writes"):
                 pre.run_into(f, x.data_ptr(), x.nbytes - 4, s)
             # The end of the driver's allocation holding x (torch's allocator carves tensors out
             # of larger segments): 4 bytes past it.

@@ -280,6 +280,7 @@ impl Preprocessor {
     /// allocation (checked where the driver knows the allocation); [`Error::Cuda`] if the
     /// launch fails.
     pub fn run(&mut self, surface: &GpuSurface, stream: Stream) -> Result<&DeviceTensor> {
+        let mut args = self.kernel_args(surface)?; // a bad surface takes no buffer
         let (gpu, bytes) = (&self.gpu, self.output.buffer.bytes);
         rotate_free(
             &mut self.output.buffer,
@@ -287,8 +288,8 @@ impl Preprocessor {
             MAX_OUTPUTS,
             || DeviceBuffer::alloc(gpu, bytes),
         )?;
-        let dst = self.output.ptr();
-        self.launch_to(surface, stream, dst)?;
+        args.dst = self.output.ptr();
+        self.launch_kernel(args, stream)?;
         Ok(&self.output)
     }
 
@@ -296,7 +297,9 @@ impl Preprocessor {
     /// tensor's [`params`](Self::params) size, C-contiguous `[1, 3, H, W]` in its dtype), such as
     /// a recorded CUDA graph's input buffer, instead of the preprocessor's own output: the model
     /// then reads the kernel's tensor with no copy. Asynchronous as `run`: keep the surface's
-    /// memory valid and order readers of `dst` after `stream`.
+    /// memory valid and order readers of `dst` after `stream`. The driver can only tell that
+    /// `dst .. dst + bytes` lies inside one of its allocations on this GPU, not which tensor of
+    /// an allocator's larger segment it is: the caller vouches for that.
     ///
     /// # Errors
     /// [`Error::BadSurface`] as `run`, or when `dst .. dst + bytes` is not inside one device
@@ -317,13 +320,15 @@ impl Preprocessor {
                 self.params.dtype.as_str()
             )));
         }
-        self.gpu.bind()?;
+        let mut args = self.kernel_args(surface)?;
         check_destination(dst, bytes, self.gpu.ordinal)?;
-        self.launch_to(surface, stream, dst)
+        args.dst = dst;
+        self.launch_kernel(args, stream)
     }
 
-    /// The kernel on `surface`, writing `dst` (checked by the caller), on `stream`.
-    fn launch_to(&mut self, surface: &GpuSurface, stream: Stream, dst: u64) -> Result<()> {
+    /// The kernel's arguments for `surface` (checked: on this GPU, inside its allocations),
+    /// with the context bound; the caller sets `dst`.
+    fn kernel_args(&self, surface: &GpuSurface) -> Result<KernelArgs> {
         if surface.gpu_id() as usize != self.gpu.ordinal {
             return Err(Error::BadSurface(format!(
                 "the surface is on GPU {}, the preprocessor on GPU {}",
@@ -349,7 +354,11 @@ impl Preprocessor {
         if surface.format() == PixelFormat::Nv12 {
             args.src_uv = surface.plane_ptr(1);
         }
-        args.dst = dst;
+        Ok(args)
+    }
+
+    /// Launches the kernel with `args` on `stream`.
+    fn launch_kernel(&self, mut args: KernelArgs, stream: Stream) -> Result<()> {
         let mut params = [(&mut args as *mut KernelArgs).cast::<c_void>()];
         let (function, launch) = (self.module.function, self.launch);
         // SAFETY: a live function of a loaded module; one by-value argument whose layout
@@ -369,9 +378,10 @@ impl Preprocessor {
     }
 }
 
-/// Checks that `dst .. dst + bytes` lies inside one device allocation on GPU `ordinal` (the
+/// Checks that `dst .. dst + bytes` lies inside one driver allocation on GPU `ordinal` (the
 /// bound context's view): a made-up or host address, or memory of another device, is refused
-/// before any kernel writes it.
+/// before any kernel writes it. (Which tensor of a larger allocation it is, the driver cannot
+/// tell.)
 fn check_destination(dst: u64, bytes: usize, ordinal: usize) -> Result<()> {
     let (mut base, mut size) = (0 as sys::CUdeviceptr, 0usize);
     let mut dev: i32 = -1;

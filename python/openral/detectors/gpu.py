@@ -13,8 +13,10 @@ into a device tensor and hands that tensor, without a copy, to the engine:
   Manifest ``runtime: tensorrt`` selects the TensorRT provider (fp16 when the manifest sets
   ``fp16: true``), its engine cached in the user cache folder keyed by model hash, GPU and
   TensorRT version (:func:`tensorrt_cache_dir`); without TensorRT such a skill is refused, or
-* torch, through DLPack (``torch.from_dlpack``), running the ONNX graph as torch operators
-  (:class:`~openral.detectors.torch_onnx.TorchOnnxGraph`, captured once as a CUDA graph).
+* torch, running the ONNX graph as torch operators
+  (:class:`~openral.detectors.torch_onnx.TorchOnnxGraph`, captured once as a CUDA graph), the
+  kernel writing each CUDA frame straight into the graph's input (``run_into``; host frames
+  and uncaptured graphs through DLPack, ``torch.from_dlpack``).
 
 Decoding (:mod:`~openral.detectors.gpu_decode`): fixed-size rows on the device, in the torch
 engine's CUDA graph; one copy to the host, where the CPU tier's last step finishes them.
@@ -55,6 +57,7 @@ from openral.detectors.gpu_session import (
     OrtIoBinding,
     ort_device_session,
     ort_gpu_providers,
+    require_tensorrt,
     tensorrt_cache_dir,
 )
 from openral.detectors.onnx import _weights_path
@@ -171,32 +174,6 @@ def auto_engine(
     raise DetectorError(
         f"no GPU engine can run here ({'; '.join(missing)})", code="engine_unavailable"
     )
-
-
-def require_tensorrt(gpu_tier_missing: str | None = None) -> None:
-    """Raises DetectorError (code ``engine_unavailable``, with the install hint) unless the
-    installed ONNX Runtime offers the TensorRT execution provider and the GPU tier can run
-    (``gpu_tier_missing``: :func:`gpu_tier_unavailable`'s reason, if any; onnxruntime-gpu lists
-    its providers whether or not a GPU is there). A ``runtime: tensorrt`` skill runs there or
-    nowhere: never silently on another provider or the CPU tier."""
-    try:
-        import onnxruntime as ort
-
-        available = list(ort.get_available_providers())
-        where = f"onnxruntime {ort.__version__} offers {', '.join(available)}"
-    except Exception as e:
-        available, where = [], f"onnxruntime does not import ({type(e).__name__}: {e})"
-    missing = []
-    if "TensorrtExecutionProvider" not in available:
-        missing.append(f"ONNX Runtime's TensorrtExecutionProvider ({where})")
-    if gpu_tier_missing is not None:
-        missing.append(f"the GPU tier, which is unavailable here ({gpu_tier_missing})")
-    if missing:
-        raise DetectorError(
-            f"runtime tensorrt needs {' and '.join(missing)}; the CPU tier would ignore it. "
-            f"Install: {TENSORRT_HINT}",
-            code="engine_unavailable",
-        )
 
 
 def _choose_engine(
@@ -326,8 +303,7 @@ class GpuZeroCopyDetector(Detector):
         self._ort: OrtIoBinding | None = None
         self._graph: Any = None
         self._graphs: dict[int, Any] = {}  # batch size -> its torch graph (bucket 1 = _graph)
-        #: batch size -> (device address, bytes of one frame) of the input its recorded graph
-        #: reads, where the kernel writes it directly (:meth:`_launch`).
+        #: batch size -> (address, bytes a frame) of its graph's input, the kernel's to write
         self._inputs: dict[int, tuple[int, int]] = {}
         self._start_engine(choice, fp16, bool(manifest.fp16))
         #: Record each frame's stages (CUDA events, host clock) into :attr:`timings`.
@@ -496,14 +472,16 @@ class GpuZeroCopyDetector(Detector):
             x = (g.static_inputs or [None])[0]
             # The kernel writes C-contiguous float32 [1, 3, H, W] frames (channels-last graphs
             # record their layout change: their inputs are plain).
-            if x is not None and x.dtype == torch.float32 and x.is_contiguous():
+            fits = x is not None and tuple(x.shape) == (b, 3, h, w)
+            if fits and x.dtype == torch.float32 and x.is_contiguous():
                 self._inputs[b] = (int(x.data_ptr()), int(x.nbytes) // b)
         half = (", fp16" if self.fp16 else "") + (", channels-last" if self.channels_last else "")
         batches = f", batches {list(self._graphs)}" if self.max_batch > 1 else ""
         self.engine_name = f"torch {torch.__version__} (CUDA, {self._graph.capture}{half}{batches})"
         self.why = (
-            "the ONNX graph runs as torch operators on the device tensor through DLPack, "
-            f"captured as a {self._graph.capture}"
+            "the ONNX graph runs as torch operators on the device tensor"
+            + (" the kernel writes into its input" if self._inputs else " through DLPack")
+            + f", captured as a {self._graph.capture}"
             + (f" for each batch size of {list(self._graphs)}" if self.max_batch > 1 else "")
         )
 
@@ -517,8 +495,9 @@ class GpuZeroCopyDetector(Detector):
         return self._batch_target_sizes(1, [(width, height)])
 
     def _infer(self, x: Any, width: int = 0, height: int = 0) -> list[Any]:
-        """The engine on the model input ``x`` (a torch tensor on our device: the kernel's
-        tensor through DLPack, or, in the copy-path bench, an uploaded one), on our stream."""
+        """The engine on the model input ``x`` (a torch tensor on our device: the recorded
+        graph's input the kernel wrote, the kernel's tensor through DLPack, or, in the copy-path
+        bench, an uploaded one), on our stream."""
         sizes = self._target_sizes(width, height) if self.rtdetr else None
         if self._graph is not None:
             return list(self._graph(x, sizes) if sizes is not None else self._graph(x))
@@ -583,16 +562,13 @@ class GpuZeroCopyDetector(Detector):
         return boxes
 
     def _launch(self, frame: CudaFrame, slot: int = 0, batch: int = 1) -> bool:
-        """The kernel on ``frame`` straight into slot ``slot`` of the input of the graph
-        recorded for a batch of ``batch`` (no DLPack view, no copy into the graph: the host's
-        two costliest steps per frame after the launch itself); False where the engine has no
-        such input (ONNX Runtime, an eager or compiled torch graph)."""
-        into = self._inputs.get(batch)
-        if into is None:
-            return False
-        ptr, nbytes = into
-        self.pre.run_into(frame, ptr + slot * nbytes, nbytes, self._stream())
-        return True
+        """The kernel on ``frame`` into slot ``slot`` of the input of the graph recorded for a
+        batch of ``batch`` (no DLPack view, no copy: the host's two costliest steps per frame
+        after the launch); False where there is no such input (ONNX Runtime, no CUDA graph)."""
+        if (into := self._inputs.get(batch)) is not None:
+            ptr, nbytes = into
+            self.pre.run_into(frame, ptr + slot * nbytes, nbytes, self._stream())
+        return into is not None
 
     def _stage_timings(self, t0_ns: int) -> None:
         """:attr:`timings` of the frame just detected: each stage's device time (CUDA events,

@@ -56,6 +56,32 @@ def ort_gpu_providers() -> list[str]:
     return [p for p in ort.get_available_providers() if p in GPU_PROVIDERS]
 
 
+def require_tensorrt(gpu_tier_missing: str | None = None) -> None:
+    """Raises DetectorError (code ``engine_unavailable``, with the install hint) unless the
+    installed ONNX Runtime offers the TensorRT execution provider and the GPU tier can run
+    (``gpu_tier_missing``: :func:`gpu_tier_unavailable`'s reason, if any; onnxruntime-gpu lists
+    its providers whether or not a GPU is there). A ``runtime: tensorrt`` skill runs there or
+    nowhere: never silently on another provider or the CPU tier."""
+    try:
+        import onnxruntime as ort
+
+        available = list(ort.get_available_providers())
+        where = f"onnxruntime {ort.__version__} offers {', '.join(available)}"
+    except Exception as e:
+        available, where = [], f"onnxruntime does not import ({type(e).__name__}: {e})"
+    missing = []
+    if "TensorrtExecutionProvider" not in available:
+        missing.append(f"ONNX Runtime's TensorrtExecutionProvider ({where})")
+    if gpu_tier_missing is not None:
+        missing.append(f"the GPU tier, which is unavailable here ({gpu_tier_missing})")
+    if missing:
+        raise DetectorError(
+            f"runtime tensorrt needs {' and '.join(missing)}; the CPU tier would ignore it. "
+            f"Install: {TENSORRT_HINT}",
+            code="engine_unavailable",
+        )
+
+
 def _tensorrt_version() -> str:
     for dist in ("tensorrt-cu13-libs", "tensorrt-cu12-libs", "tensorrt-libs", "tensorrt"):
         try:
