@@ -253,12 +253,15 @@ def main() -> int:
     rep.target(f"{nvdec} p99", p("nvdec", "zero-copy", "p99", first), 2.5, "<=", " ms")
     rep.target("system tee→meta p50", zc, 3.0, "<=", " ms")
     rep.target("copy path ÷ zero-copy (system tee→meta p50)", ratio(copy, zc), 3.0, ">=", "x")
-    if "torch-fp16" in dets:
-        half = dets["torch-fp16"].engine_name
-        rep.target(f"{nvdec} p50 (fp16)", p("nvdec", "zero-copy", "p50", half), 1.5, "<=", " ms")
-        rep.target(f"{nvdec} p99 (fp16)", p("nvdec", "zero-copy", "p99", half), 2.5, "<=", " ms")
+    # The opt-in configurations too: where the default misses, what the fastest one gives.
+    for key, tag in (("torch-fp16", "fp16"), ("torch-fp16-cl", "fp16 channels-last")):
+        if key not in dets:
+            continue
+        half = dets[key].engine_name
+        rep.target(f"{nvdec} p50 ({tag})", p("nvdec", "zero-copy", "p50", half), 1.5, "<=", " ms")
+        rep.target(f"{nvdec} p99 ({tag})", p("nvdec", "zero-copy", "p99", half), 2.5, "<=", " ms")
         half_system = p("system", "zero-copy", "p50", half)
-        rep.target("system tee→meta p50 (fp16)", half_system, 3.0, "<=", " ms")
+        rep.target(f"system tee→meta p50 ({tag})", half_system, 3.0, "<=", " ms")
     for name, why in skipped.items():
         print(f"engine {name} skipped: {why}")
     status = rep.finish(
