@@ -478,7 +478,7 @@ class GpuZeroCopyDetector(Detector):
         half = (", fp16" if self.fp16 else "") + (", channels-last" if self.channels_last else "")
         batches = f", batches {list(self._graphs)}" if self.max_batch > 1 else ""
         self.engine_name = f"torch {torch.__version__} (CUDA, {self._graph.capture}{half}{batches})"
-        into = "on the input the kernel writes each frame to" if self._inputs else "via DLPack"
+        into = "on the input the kernel writes each CUDA frame to" if self._inputs else "via DLPack"
         self.why = (
             f"the ONNX graph runs as torch operators {into}, captured as a {self._graph.capture}"
             + (f" for each batch size of {list(self._graphs)}" if self.max_batch > 1 else "")

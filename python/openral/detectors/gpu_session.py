@@ -31,6 +31,7 @@ __all__ = [
     "OrtIoBinding",
     "ort_device_session",
     "ort_gpu_providers",
+    "require_tensorrt",
     "tensorrt_cache_dir",
     "torch_dtype",
 ]
