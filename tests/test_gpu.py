@@ -875,5 +875,5 @@ def test_the_kernel_writes_a_models_input_in_place_as_it_writes_its_own(gpu_nano
                 pre.run_into(f, host.ctypes.data, x.nbytes, s)
         finally:
             bus.detach(b)
-    if gpu_nanodet.engine_name.startswith("torch"):
-        assert gpu_nanodet._inputs  # the torch engine's kernel writes its graph's input
+    if gpu_nanodet.engine_name.startswith("torch"):  # its kernel writes the graph's input
+        assert gpu_nanodet._inputs and "the kernel writes" in gpu_nanodet.why

@@ -378,70 +378,73 @@ impl Preprocessor {
     }
 }
 
-/// Checks that `dst .. dst + bytes` lies inside one driver allocation on GPU `ordinal` (the
-/// bound context's view): a made-up or host address, or memory of another device, is refused
-/// before any kernel writes it. (Which tensor of a larger allocation it is, the driver cannot
-/// tell.)
-fn check_destination(dst: u64, bytes: usize, ordinal: usize) -> Result<()> {
+/// The driver allocation (`base`, `size`) holding `ptr` in the bound context, or the driver's
+/// answer where it knows none (mapped host memory, a made-up address).
+fn allocation_of(ptr: u64) -> Result<std::result::Result<(u64, usize), sys::CUresult>> {
     let (mut base, mut size) = (0 as sys::CUdeviceptr, 0usize);
-    let mut dev: i32 = -1;
     // SAFETY: out-pointers; the driver only looks the address up.
     let found = catch_unwind(AssertUnwindSafe(|| unsafe {
-        let r = sys::cuMemGetAddressRange_v2(&mut base, &mut size, dst);
-        if r != sys::CUresult::CUDA_SUCCESS {
-            return r;
-        }
-        sys::cuPointerGetAttribute(
-            (&mut dev as *mut i32).cast::<c_void>(),
-            sys::CUpointer_attribute::CU_POINTER_ATTRIBUTE_DEVICE_ORDINAL,
-            dst,
-        )
-    }));
-    match found {
-        Ok(sys::CUresult::CUDA_SUCCESS) => {}
-        Ok(r) => {
-            return Err(Error::BadSurface(format!(
-                "the destination {dst:#x} is not device memory of this context ({r:?})"
-            )))
-        }
-        Err(_) => return Err(Error::Cuda("the CUDA driver library is unusable".into())),
-    }
-    if dev != ordinal as i32 {
-        return Err(Error::BadSurface(format!(
-            "the destination is on GPU {dev}, the preprocessor on GPU {ordinal}"
-        )));
-    }
-    let end = dst.saturating_add(bytes as u64);
+        sys::cuMemGetAddressRange_v2(&mut base, &mut size, ptr)
+    }))
+    .map_err(|_| Error::Cuda("the CUDA driver library is unusable".into()))?;
+    Ok(match found {
+        sys::CUresult::CUDA_SUCCESS => Ok((base, size)),
+        r => Err(r),
+    })
+}
+
+/// Checks that `start .. start + bytes` of `what` ends inside the allocation `base .. + size`.
+fn check_within(what: &str, start: u64, bytes: usize, (base, size): (u64, usize)) -> Result<()> {
+    let end = start.saturating_add(bytes as u64);
     if end > base.saturating_add(size as u64) {
         return Err(Error::BadSurface(format!(
-            "the destination {dst:#x}..{end:#x} runs past its allocation {base:#x}..{:#x}",
+            "{what} spans {start:#x}..{end:#x}, past its allocation {base:#x}..{:#x}",
             base + size as u64
         )));
     }
     Ok(())
 }
 
+/// Checks that `dst .. dst + bytes` lies inside one driver allocation on GPU `ordinal` (the
+/// bound context's view): a made-up or host address, or memory of another device, is refused
+/// before any kernel writes it. (Which tensor of a larger allocation it is, the driver cannot
+/// tell.)
+fn check_destination(dst: u64, bytes: usize, ordinal: usize) -> Result<()> {
+    let range = allocation_of(dst)?.map_err(|r| {
+        Error::BadSurface(format!(
+            "the destination {dst:#x} is not device memory of this context ({r:?})"
+        ))
+    })?;
+    let mut dev: i32 = -1;
+    // SAFETY: an out-pointer; the driver only looks the address up.
+    let r = catch_unwind(AssertUnwindSafe(|| unsafe {
+        sys::cuPointerGetAttribute(
+            (&mut dev as *mut i32).cast::<c_void>(),
+            sys::CUpointer_attribute::CU_POINTER_ATTRIBUTE_DEVICE_ORDINAL,
+            dst,
+        )
+    }));
+    if !matches!(r, Ok(sys::CUresult::CUDA_SUCCESS)) || dev != ordinal as i32 {
+        return Err(Error::BadSurface(format!(
+            "the destination is on GPU {dev}, the preprocessor on GPU {ordinal}"
+        )));
+    }
+    check_within("the destination", dst, bytes, range)
+}
+
 /// Checks that plane `plane` fits in the device allocation that contains its start, where the
 /// driver knows that allocation (not for mapped host memory).
 fn check_extent(surface: &GpuSurface, plane: usize) -> Result<()> {
     let start = surface.plane_ptr(plane);
-    let (mut base, mut size) = (0 as sys::CUdeviceptr, 0usize);
-    // SAFETY: out-pointers; the driver only looks the address up.
-    let found = catch_unwind(AssertUnwindSafe(|| unsafe {
-        sys::cuMemGetAddressRange_v2(&mut base, &mut size, start)
-    }));
-    let Ok(sys::CUresult::CUDA_SUCCESS) = found else {
-        return Ok(());
-    };
-    let end = start.saturating_add(surface.plane_extent(plane) as u64);
-    if end > base.saturating_add(size as u64) {
-        return Err(Error::BadSurface(format!(
-            "plane {plane} spans {:#x}..{end:#x}, past its allocation {base:#x}..{:#x}",
+    match allocation_of(start)? {
+        Ok(range) => check_within(
+            &format!("plane {plane}"),
             start,
-            base + size as u64
-        )));
+            surface.plane_extent(plane),
+            range,
+        ),
+        Err(_) => Ok(()),
     }
-    Ok(())
 }
 
 #[cfg(test)]
