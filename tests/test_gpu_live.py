@@ -251,9 +251,14 @@ def _matched(gpu: Any, cpu: Any) -> tuple[list[float], list[float], list[tuple[A
     return ious, dconf, alone
 
 
+#: The torch engine in half precision with channels-last convolutions: the fastest
+#: configuration measured (bench.gpu.end_to_end), held to the same IoU as fp32.
+HALF = "torch-fp16-channels-last"
+
+
 @needs_gpu
 @pytest.mark.parametrize("device_format", ["NV12", "RGBA"])
-@pytest.mark.parametrize("engine", ENGINES)
+@pytest.mark.parametrize("engine", [*ENGINES, HALF])
 def test_the_gpu_tier_equals_the_cpu_tier_on_the_same_live_frames(engine: str, device_format: str):
     """300 live frames of real photos on a CUDA bus: each frame is detected by the GPU tier from
     its CUDA branch and by the CPU tier from a system-memory branch of the same bus (the same
@@ -261,7 +266,8 @@ def test_the_gpu_tier_equals_the_cpu_tier_on_the_same_live_frames(engine: str, d
     see the same pixels, and the confidences agree within 0.01. On an NV12 bus the two tiers
     see two conversions of the same NV12 frame to RGB (our kernel's, in the frame's colorimetry,
     and GStreamer's videoconvert in the CPU branch, which upsamples the chroma differently), so
-    a confidence may move by up to 0.05 (0.024 measured on the H200, 2026-12-24).
+    a confidence may move by up to 0.05 (0.024 measured on the H200, 2026-12-24). In half
+    precision a confidence may move by up to 0.05 on either bus (the convolutions' rounding).
 
     (Comparing against the CPU tier on the photo file instead, as an earlier test did, compares
     two JPEG decoders: GStreamer's and the test's own differ enough to move a box near the
@@ -269,7 +275,13 @@ def test_the_gpu_tier_equals_the_cpu_tier_on_the_same_live_frames(engine: str, d
     from openral.detectors.gpu import GpuZeroCopyDetector
 
     manifest = SkillRegistry.default().get("nanodet-coco")
-    gpu = GpuZeroCopyDetector(manifest, engine=engine)  # type: ignore[arg-type]
+    half = engine == HALF
+    gpu = GpuZeroCopyDetector(
+        manifest,
+        engine="torch" if half else engine,  # type: ignore[arg-type]
+        fp16=half,
+        channels_last=half,
+    )
     cpu = OnnxCpuDetector(manifest)
     ious: list[float] = []
     dconf: list[float] = []
@@ -308,18 +320,19 @@ def test_the_gpu_tier_equals_the_cpu_tier_on_the_same_live_frames(engine: str, d
     )
     assert alone == [], alone
     assert min(ious) >= 0.95
-    assert float(np.max(dconf)) < (0.01 if device_format == "RGBA" else 0.05)
+    assert float(np.max(dconf)) < (0.01 if device_format == "RGBA" and not half else 0.05)
 
 
 @needs_gpu
-def test_fp16_on_the_torch_engine_gives_the_fp32_detections():
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_fp16_on_the_torch_engine_gives_the_fp32_detections(channels_last: bool):
     """The torch engine in half precision (autocast) against itself in fp32 on every photo:
     the same boxes (IoU >= 0.95); a box may come or go only within 0.02 of the threshold."""
     from openral.detectors.gpu import GpuZeroCopyDetector
 
     manifest = SkillRegistry.default().get("nanodet-coco")
     full = GpuZeroCopyDetector(manifest, engine="torch")
-    half = GpuZeroCopyDetector(manifest, engine="torch", fp16=True)
+    half = GpuZeroCopyDetector(manifest, engine="torch", fp16=True, channels_last=channels_last)
     assert half.fp16 and "fp16" in half.engine_name
     thr = full.score_threshold
     ious: list[tuple[str, float, Any, Any]] = []
@@ -334,6 +347,8 @@ def test_fp16_on_the_torch_engine_gives_the_fp32_detections():
     full.close()
     half.close()
     assert ious, "no boxes matched"
+    print(f"fp16{' channels-last' if channels_last else ''}: {len(ious)} box pairs, worst IoU "
+          f"{min(r[1] for r in ious):.4f}")  # fmt: skip
     low = [r for r in ious if r[1] < 0.95]  # the photo, the IoU, fp16's then fp32's boxes
     assert not low, low
 
