@@ -19,7 +19,6 @@ import ctypes
 import json
 import time
 import warnings
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -270,12 +269,17 @@ def test_runtime_tensorrt_where_the_gpu_tier_cannot_run_is_refused_naming_why():
     assert why in str(e.value)
 
 
-def test_fp16_is_a_tensorrt_setting():
-    with pytest.raises(ManifestError, match="fp16") as e:
-        _manifest_as("nanodet-coco", fp16=True)  # runtime onnx
-    assert "tensorrt" in str(e.value)
+def test_fp16_is_the_gpu_tiers_half_precision_of_the_engines_the_rust_core_runs():
+    """A manifest's ``fp16`` says its model's detections hold in half precision: the bundled
+    NanoDet says so (checked on a GPU: tests/test_gpu_live.py), on ONNX Runtime and TensorRT
+    alike; an engine with its own dtype settings (OmDet-Turbo) refuses it, naming the field."""
+    assert SkillRegistry.default().get("nanodet-coco").fp16
+    assert not _manifest_as("nanodet-coco", fp16=False).fp16
     assert _manifest_as("nanodet-coco", runtime="tensorrt", fp16=True).fp16
-    assert not _manifest_as("nanodet-coco").fp16
+    assert not SkillRegistry.default().get("rtdetr-coco-r18").fp16
+    with pytest.raises(ManifestError, match="fp16") as e:
+        _manifest_as("omdet-turbo-indoor", fp16=True)
+    assert "zeroshot_hf" in str(e.value)
 
 
 def test_the_tensorrt_engine_cache_is_keyed_by_model_gpu_and_version(tmp_path, monkeypatch):
@@ -520,9 +524,11 @@ def test_the_shared_nms_keeps_what_torchvision_keeps() -> None:
 
 @pytest.fixture(scope="module")
 def gpu_nanodet() -> Any:
+    """The GPU tier in fp32, the CPU tier's numbers (the default runs NanoDet in fp16, its
+    detections compared in tests/test_gpu_live.py)."""
     from openral.detectors import GpuZeroCopyDetector
 
-    return GpuZeroCopyDetector(_nanodet_manifest())
+    return GpuZeroCopyDetector(_nanodet_manifest(), fp16=False)
 
 
 @pytest.fixture(scope="module")
@@ -653,7 +659,7 @@ def test_the_torch_engine_in_channels_last_memory_gives_the_cpu_tier_detections(
     engine says it runs so."""
     from openral.detectors import GpuZeroCopyDetector
 
-    det = GpuZeroCopyDetector(_nanodet_manifest(), engine="torch", channels_last=True)
+    det = GpuZeroCopyDetector(_nanodet_manifest(), engine="torch", fp16=False, channels_last=True)
     try:
         assert "channels-last" in det.engine_name, det.engine_name
         _gives_the_cpu_tier_detections(det, cpu_nanodet)
@@ -746,65 +752,48 @@ def test_live_cuda_bus_runs_the_gpu_tier_end_to_end(gpu_nanodet: Any, cpu_nanode
 
 
 @needs_gpu
-def test_no_frame_bytes_cross_between_host_and_device(gpu_nanodet: Any, tmp_path: Path):
+def test_no_frame_bytes_cross_between_host_and_device():
     """N frames of a 1080p CUDA bus through the GPU tier: the profiler's memcpy records
-    (CUPTI) show no host<->device copy of frame size; only detections (bytes) come back."""
-    import torch
-    from torch.profiler import ProfilerActivity, profile
+    (CUPTI) show no host<->device copy of frame size; only detections (bytes) come back.
+    Profiled in a second process (tests/gpu_profile_copies.py: torch's CUPTI teardown)."""
+    import subprocess
+    import sys
 
-    with CameraBus(
-        Source.test_pattern(width=1920, height=1080, fps=60),
-        memory="cuda",
-        observability_fps=None,
-    ) as bus:
-        branch = bus.attach(
-            BranchSpec(name="gpu", format=bus.device_format, memory="cuda", queue_depth=2)
-        )
-        for _ in range(5):  # warm up (kernel load, cudnn autotune)
-            f = branch.pull_cuda(timeout=5)
-            assert f is not None
-            gpu_nanodet.detect(f)
-        n = 30
-        with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
-            for _ in range(n):
-                f = branch.pull_cuda(timeout=5)
-                assert f is not None
-                gpu_nanodet.detect(f)
-            torch.cuda.synchronize()
-        bus.detach(branch)
-    trace = tmp_path / "trace.json"
-    prof.export_chrome_trace(str(trace))
-    events = json.loads(trace.read_text())
-    events = events["traceEvents"] if isinstance(events, dict) else events
-    kernels = {e.get("name", "") for e in events if e.get("cat") == "kernel"}
-    copies = [e for e in events if e.get("cat") == "gpu_memcpy"]
-    moved = [(e.get("name", ""), int((e.get("args") or {}).get("bytes", 0))) for e in copies]
-    frame_bytes = 1920 * 1080 * 4
-    print(
-        f"{n} frames of {frame_bytes} bytes: {len(moved)} device memcpy records, "
-        f"{sum(b for _, b in moved)} bytes in all, largest {max((b for _, b in moved), default=0)}"
+    n = 30
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "tests" / "gpu_profile_copies.py"), "--frames", str(n)],
+        capture_output=True,
+        text=True,
+        timeout=180,
+        cwd=REPO,
+        check=False,
     )
+    lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
+    assert proc.returncode == 0 and lines, (
+        f"exit {proc.returncode}; stdout tail:\n{proc.stdout[-2000:]}\n"
+        f"stderr tail:\n{proc.stderr[-4000:]}"
+    )
+    got = json.loads(lines[-1])
+    frame_bytes = 1920 * 1080 * 4
+    mine = got["copies"]
     # Our kernel ran on every frame, in the profiled process ...
-    ours = [e for e in events if e.get("cat") == "kernel" and "openral_preprocess" in e["name"]]
-    assert len(ours) >= n, sorted(kernels)[:20]
+    assert got["ours"] >= n, got["kernel_names"]
     # ... and what crossed between host and device on the detector's streams (ours and torch's:
-    # every kernel launched; GStreamer's own upload/download copies run on its streams) is
-    # detections: nothing near a frame (or a 416x416x3 float tensor, 2 MB) in size.
-    streams = {(e.get("args") or {}).get("stream") for e in events if e.get("cat") == "kernel"}
-    mine = [e for e in copies if (e.get("args") or {}).get("stream") in streams]
-    # Copies within the device (an engine's input buffer filled from the kernel's tensor, a
-    # concatenation) move no byte across the bus between host and device: CUPTI names those
-    # "Memcpy DtoD"; what crosses is HtoD / DtoH (and "Pageable"/"Pinned" variants of them).
-    crossing = [e for e in mine if "DtoD" not in e.get("name", "")]
+    # every kernel launched) is detections: nothing near a frame (or a 416x416x3 float tensor,
+    # 2 MB) in size. Copies within the device (an engine's input buffer filled from the
+    # kernel's tensor, a concatenation) move no byte across the bus between host and device:
+    # CUPTI names those "Memcpy DtoD"; what crosses is HtoD / DtoH (and "Pageable"/"Pinned"
+    # variants of them).
+    crossing = [c for c in mine if "DtoD" not in c["name"]]
+    print(
+        f"{n} frames of {frame_bytes} bytes: {got['all_copies']} device memcpy records; on "
+        f"the detector's streams {got['streams']}: {len(mine)} copies, {len(crossing)} between "
+        f"host and device: {sorted({c['name'] for c in crossing})}"
+    )
     # The detections come back as every anchor's best class, score and box (NanoDet-g 416:
     # 3549 rows of 6 floats, 85 KB, one copy a frame): far below the model input (2 MB).
     limit = 416 * 416 * 3 * 4 // 8
-    big = [(e["name"], int(e["args"].get("bytes", 0))) for e in crossing
-           if int(e["args"].get("bytes", 0)) >= limit]  # fmt: skip
-    print(
-        f"on the detector's streams {sorted(map(str, streams))}: {len(mine)} copies, "
-        f"{len(crossing)} between host and device: {sorted({e['name'] for e in crossing})}"
-    )
+    big = [(c["name"], c["bytes"]) for c in crossing if c["bytes"] >= limit]
     assert big == [], big
 
 

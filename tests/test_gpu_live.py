@@ -251,14 +251,14 @@ def _matched(gpu: Any, cpu: Any) -> tuple[list[float], list[float], list[tuple[A
     return ious, dconf, alone
 
 
-#: The torch engine in half precision with channels-last convolutions: the fastest
-#: configuration measured (bench.gpu.end_to_end), held to the same IoU as fp32.
-HALF = "torch-fp16-channels-last"
+#: The torch engine in full fp32 (the default runs the bundled NanoDet in fp16 with
+#: channels-last convolutions: its manifest's ``fp16``), held to the same bounds.
+FP32 = "torch-fp32"
 
 
 @needs_gpu
 @pytest.mark.parametrize("device_format", ["NV12", "RGBA"])
-@pytest.mark.parametrize("engine", [*ENGINES, HALF])
+@pytest.mark.parametrize("engine", [*ENGINES, FP32])
 def test_the_gpu_tier_equals_the_cpu_tier_on_the_same_live_frames(engine: str, device_format: str):
     """300 live frames of real photos on a CUDA bus: each frame is detected by the GPU tier from
     its CUDA branch and by the CPU tier from a system-memory branch of the same bus (the same
@@ -266,8 +266,9 @@ def test_the_gpu_tier_equals_the_cpu_tier_on_the_same_live_frames(engine: str, d
     see the same pixels, and the confidences agree within 0.01. On an NV12 bus the two tiers
     see two conversions of the same NV12 frame to RGB (our kernel's, in the frame's colorimetry,
     and GStreamer's videoconvert in the CPU branch, which upsamples the chroma differently), so
-    a confidence may move by up to 0.05 (0.024 measured on the H200, 2026-12-24). In half
-    precision a confidence may move by up to 0.05 on either bus (the convolutions' rounding).
+    a confidence may move by up to 0.05 (0.024 measured on the H200, 2026-12-24). ``torch``
+    is the default configuration (NanoDet in fp16, channels-last: RGBA worst IoU 0.9997,
+    confidence 0.0003, H100 2026-12-25), ``torch-fp32`` the CPU tier's precision.
 
     (Comparing against the CPU tier on the photo file instead, as an earlier test did, compares
     two JPEG decoders: GStreamer's and the test's own differ enough to move a box near the
@@ -275,12 +276,11 @@ def test_the_gpu_tier_equals_the_cpu_tier_on_the_same_live_frames(engine: str, d
     from openral.detectors.gpu import GpuZeroCopyDetector
 
     manifest = SkillRegistry.default().get("nanodet-coco")
-    half = engine == HALF
+    fp32 = engine == FP32
     gpu = GpuZeroCopyDetector(
         manifest,
-        engine="torch" if half else engine,  # type: ignore[arg-type]
-        fp16=half,
-        channels_last=half,
+        engine="torch" if fp32 else engine,  # type: ignore[arg-type]
+        fp16=False if fp32 else None,
     )
     cpu = OnnxCpuDetector(manifest)
     ious: list[float] = []
@@ -320,7 +320,7 @@ def test_the_gpu_tier_equals_the_cpu_tier_on_the_same_live_frames(engine: str, d
     )
     assert alone == [], alone
     assert min(ious) >= 0.95
-    assert float(np.max(dconf)) < (0.01 if device_format == "RGBA" and not half else 0.05)
+    assert float(np.max(dconf)) < (0.01 if device_format == "RGBA" else 0.05)
 
 
 @needs_gpu
@@ -331,7 +331,7 @@ def test_fp16_on_the_torch_engine_gives_the_fp32_detections(channels_last: bool)
     from openral.detectors.gpu import GpuZeroCopyDetector
 
     manifest = SkillRegistry.default().get("nanodet-coco")
-    full = GpuZeroCopyDetector(manifest, engine="torch")
+    full = GpuZeroCopyDetector(manifest, engine="torch", fp16=False)
     half = GpuZeroCopyDetector(manifest, engine="torch", fp16=True, channels_last=channels_last)
     assert half.fp16 and "fp16" in half.engine_name
     thr = full.score_threshold

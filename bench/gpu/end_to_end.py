@@ -195,19 +195,14 @@ def main() -> int:
             )
         except Exception as e:
             skipped[name] = f"{type(e).__name__}: {e}"
-    if "torch" in dets:
-        # The torch engine at half precision (autocast; detections equal fp32's: test_gpu_live).
-        try:
-            dets["torch-fp16"] = GpuZeroCopyDetector(manifest, engine="torch", fp16=True)
-        except Exception as e:
-            skipped["torch-fp16"] = f"{type(e).__name__}: {e}"
-        # ... and in channels-last memory (opt-in until this row and the streams bench hold it).
-        try:
-            dets["torch-fp16-cl"] = GpuZeroCopyDetector(
-                manifest, engine="torch", fp16=True, channels_last=True
-            )
-        except Exception as e:
-            skipped["torch-fp16-cl"] = f"{type(e).__name__}: {e}"
+    if "torch" in dets and dets["torch"].fp16:
+        # The default (the manifest's fp16, channels-last) against the torch engine in fp32,
+        # the CPU tier's numbers, and in fp16 without channels-last.
+        for key, kw in (("torch-fp32", {"fp16": False}), ("torch-fp16", {"channels_last": False})):
+            try:
+                dets[key] = GpuZeroCopyDetector(manifest, engine="torch", **kw)  # type: ignore[arg-type]
+            except Exception as e:
+                skipped[key] = f"{type(e).__name__}: {e}"
     why = "; ".join(f"{n}: {w}" for n, w in skipped.items()) or "no GPU engine installed"
     copy_baseline = rep.baseline("the copy path (system ingest)", None if dets else why)
     runs: list[dict[str, Any]] = []
@@ -253,8 +248,8 @@ def main() -> int:
     rep.target(f"{nvdec} p99", p("nvdec", "zero-copy", "p99", first), 2.5, "<=", " ms")
     rep.target("system tee→meta p50", zc, 3.0, "<=", " ms")
     rep.target("copy path ÷ zero-copy (system tee→meta p50)", ratio(copy, zc), 3.0, ">=", "x")
-    # The opt-in configurations too: where the default misses, what the fastest one gives.
-    for key, tag in (("torch-fp16", "fp16"), ("torch-fp16-cl", "fp16 channels-last")):
+    # The other configurations too: fp32 (the CPU tier's numbers) and fp16 without channels-last.
+    for key, tag in (("torch-fp32", "fp32"), ("torch-fp16", "fp16, not channels-last")):
         if key not in dets:
             continue
         half = dets[key].engine_name

@@ -25,6 +25,7 @@ from openral.detectors.gpu import (
     gpu_tier_unavailable,
     require_tensorrt,
 )
+from openral.detectors.gpu_engine_choice import precision
 from openral.detectors.locateanything import LocateAnythingDetector, SidecarStatus
 from openral.detectors.omdet import OmDetTurboDetector, boxes_from_results, omdet_available
 from openral.detectors.onnx import OnnxCpuDetector, find_onnxruntime_library, load_onnxruntime
@@ -82,9 +83,11 @@ def select_tier(
         why_not = gpu_tier_unavailable(spec.name)
         if why_not is None:
             eng, reason = auto_engine(spec.gpu_engines)
+            half, cl, _ = precision(manifest, eng, None, None)
+            how = (" in fp16 (the manifest's)" if half else "") + (", channels-last" if cl else "")
             return (
                 DetectorTier.GPU_ZERO_COPY,
-                f"CUDA frames -> NVRTC preprocessing kernel -> {eng} ({reason}), no host copy",
+                f"CUDA frames -> NVRTC preprocessing kernel -> {eng}{how} ({reason}), no host copy",
             )
         if platform is not None:
             why += f" (GPU tier unavailable: {why_not})"

@@ -50,6 +50,14 @@ from openral.detectors.gpu_decode import (
     finish_rows,
     nanodet_head,
 )
+from openral.detectors.gpu_engine_choice import (
+    GPU_ENGINES,
+    Engine,
+    auto_engine,
+    choose_engine,
+    gpu_tier_unavailable,
+    precision,
+)
 from openral.detectors.gpu_session import (
     GPU_PROVIDERS,
     TENSORRT_HINT,
@@ -61,7 +69,6 @@ from openral.detectors.gpu_session import (
     tensorrt_cache_dir,
 )
 from openral.detectors.onnx import _weights_path
-from openral.engines import ENGINES, engine_spec
 from openral.errors import DetectorError, GpuError
 from openral.schemas import DetectorManifest, ObjectsMetadata
 
@@ -83,52 +90,6 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-_GPU_ENGINES = tuple(e.name for e in ENGINES if "GPU_ZERO_COPY" in e.tiers)
-
-Engine = Literal["auto", "torch", "onnxruntime"]
-
-
-def gpu_tier_unavailable(engine: str = "nanodet_onnx") -> str | None:
-    """``None`` when the zero-copy tier can run ``engine`` here, else why not (one line)."""
-    if engine not in _GPU_ENGINES:
-        have = " and ".join(e.title for e in ENGINES if e.name in _GPU_ENGINES)
-        return f"engine {engine} has no GPU post-processing ({have} have)"
-    if not _native.cuda_driver_present():
-        return "no CUDA driver (libcuda.so.1) on this host"
-    try:
-        _native.gpu_info(0)
-    except GpuError as e:
-        return str(e)
-    try:
-        _native.nvrtc_info()
-    except GpuError as e:
-        return f"NVRTC is missing ({e})"
-    if not (_native.has_element("cudaupload") and _native.has_element("cudadownload")):
-        return "GStreamer's cudaupload/cudadownload are not registered (nvcodec plugin)"
-    why = _torch_cuda_missing()
-    if why is not None:
-        return why
-    try:
-        auto_engine(engine_spec(engine).gpu_engines)
-    except DetectorError as e:
-        return str(e)
-    return None
-
-
-def _torch_cuda_missing() -> str | None:
-    """``None`` when torch with CUDA imports here (the GPU tier's stream, its device-side
-    decoding and its torch engine need it), else why not."""
-    try:
-        import torch
-    except Exception as e:
-        return (
-            f"the GPU tier needs torch with CUDA, which does not import ({type(e).__name__}: "
-            f"{e}); pip install torch"
-        )
-    if not torch.cuda.is_available():
-        return "the GPU tier needs torch with CUDA; this torch has none"
-    return None
-
 
 #: How many times the GPU tier records ONNX Runtime's CUDA graph before running without it.
 ORT_GRAPH_TRIES = 3
@@ -148,59 +109,6 @@ def batch_sizes(max_batch: int) -> list[int]:
     return [*sizes, max_batch]
 
 
-def auto_engine(
-    order: Sequence[Literal["torch", "onnxruntime"]],
-) -> tuple[Literal["torch", "onnxruntime"], str]:
-    """The engine ``engine="auto"`` runs here, and why (one line): the first of ``order`` (the
-    engine table's :attr:`~openral.engines.EngineSpec.gpu_engines`, fastest first as measured)
-    that can run on this host.
-
-    Raises:
-        DetectorError: none of them can run here (code ``engine_unavailable``, saying why).
-    """
-    from openral.detectors.torch_onnx import torch_onnx_available
-
-    missing: list[str] = []
-    for name in order:
-        if name == "torch":
-            why = torch_onnx_available() or _torch_cuda_missing()
-        else:
-            why = None if ort_gpu_providers() else "ONNX Runtime here has no CUDA provider"
-        if why is None:
-            first = "the fastest" if name == order[0] else "the next fastest"
-            skipped = f" ({'; '.join(missing)})" if missing else ""
-            return name, f"auto: {name} is {first} engine of {list(order)} here{skipped}"
-        missing.append(f"{name}: {why}")
-    raise DetectorError(
-        f"no GPU engine can run here ({'; '.join(missing)})", code="engine_unavailable"
-    )
-
-
-def _choose_engine(
-    manifest: DetectorManifest, engine: Engine, fp16: bool, max_batch: int
-) -> tuple[Literal["torch", "onnxruntime"], str]:
-    """The engine the GPU tier runs (not TensorRT) and why, before any GPU work.
-
-    Raises:
-        DetectorError: ``engine_unavailable`` for fp16 or a batch asked of ONNX Runtime, or
-            when no engine of ``auto`` can run here.
-    """
-    for wanted, what in ((fp16, "fp16"), (max_batch > 1, "a batch")):
-        if wanted and engine == "onnxruntime":
-            raise DetectorError(
-                f"{manifest.name}: {what} runs on the torch engine; ONNX Runtime's CUDA "
-                "provider runs the model as exported (fp32, one fixed shape)",
-                code="engine_unavailable",
-            )
-    if engine != "auto":
-        return engine, "asked for"
-    if fp16:
-        return "torch", "fp16 asked for (the torch engine's)"
-    if max_batch > 1:
-        return "torch", f"max_batch {max_batch} (the torch engine's)"
-    return auto_engine(manifest.engine_spec.gpu_engines)
-
-
 class GpuZeroCopyDetector(Detector):
     """A NanoDet or RT-DETR ONNX model on the GPU, fed by CUDA frames without a host copy.
 
@@ -213,8 +121,11 @@ class GpuZeroCopyDetector(Detector):
             ``gpu_engines``, see :func:`auto_engine`), ``onnxruntime`` or ``torch``.
         fp16: Convolutions and matrix products in half precision (the torch engine, through
             autocast; the model's heads, the products before its outputs, stay in fp32;
-            ``auto`` then means torch). ONNX Runtime's CUDA provider runs the model as
-            exported; its TensorRT provider takes the manifest's ``fp16`` instead.
+            ``True`` with ``auto`` means torch). ``None``: the manifest's ``fp16`` (whether
+            its model's detections hold in half precision; the bundled NanoDet's do), on the
+            torch engine (see :func:`~openral.detectors.gpu_engine_choice.precision`). ONNX
+            Runtime's CUDA provider runs the model as exported; its TensorRT provider takes
+            the manifest's ``fp16``.
         max_batch: The most frames :meth:`detect_batch` runs in one inference (frames of
             several cameras; the model must take a batch: NanoDet-g and the RT-DETR deploy
             format do). Above 1 the torch engine runs, one CUDA graph for each batch size of
@@ -225,8 +136,9 @@ class GpuZeroCopyDetector(Detector):
             it records — a CUDA camera bus streaming in the same process had its upload fail
             and stopped (H100, 2026-12-24). Ask for it only where no CUDA bus streams while
             the detector is built. (The torch engine records in thread-local mode.)
-        channels_last: The torch engine's convolutions in channels-last memory (NHWC; off
-            until measured faster: ``bench.gpu.engines``, ``bench.gpu.streams``).
+        channels_last: The torch engine's convolutions in channels-last memory (NHWC).
+            ``None``: wherever it runs fp16 (measured fastest there: ``bench.gpu.engines``,
+            ``bench.gpu.end_to_end``).
 
     Raises:
         GpuError: no GPU, driver or NVRTC.
@@ -245,14 +157,14 @@ class GpuZeroCopyDetector(Detector):
         *,
         device: int = 0,
         engine: Engine = "auto",
-        fp16: bool = False,
+        fp16: bool | None = None,
         max_batch: int = 1,
         ort_cuda_graph: bool = False,
-        channels_last: bool = False,
+        channels_last: bool | None = None,
     ):
         super().__init__(manifest)
         self.ort_cuda_graph = bool(ort_cuda_graph)
-        self.channels_last = bool(channels_last)
+        self.channels_last = False  # set with the engine
         if not 1 <= int(max_batch) <= MAX_BATCH:
             raise DetectorError(
                 f"{manifest.name}: max_batch {max_batch} is not within 1..{MAX_BATCH}",
@@ -263,7 +175,7 @@ class GpuZeroCopyDetector(Detector):
         self.fp16 = False
         self.why = ""  # which engine runs and why (set with the engine)
         self.engine_cache: Path | None = None  # the TensorRT engine folder, where TensorRT runs
-        if manifest.resolved_engine not in _GPU_ENGINES:
+        if manifest.resolved_engine not in GPU_ENGINES:
             raise DetectorError(
                 f"{manifest.name}: the GPU tier post-processes NanoDet and RT-DETR only "
                 f"(engine {manifest.resolved_engine}); use the CPU tier",
@@ -280,7 +192,7 @@ class GpuZeroCopyDetector(Detector):
                 )
             require_tensorrt()  # before any GPU work: the refusal needs no device
         else:
-            choice = _choose_engine(manifest, engine, fp16, self.max_batch)
+            choice = choose_engine(manifest, engine, fp16, self.max_batch)
         pre = manifest.preprocessing
         if pre is None:
             raise DetectorError(f"{manifest.name}: ONNX engines need a preprocessing block")
@@ -305,31 +217,35 @@ class GpuZeroCopyDetector(Detector):
         self._graphs: dict[int, Any] = {}  # batch size -> its torch graph (bucket 1 = _graph)
         #: batch size -> (address, bytes a frame) of its graph's input, the kernel's to write
         self._inputs: dict[int, tuple[int, int]] = {}
-        self._start_engine(choice, fp16, bool(manifest.fp16))
+        self._start_engine(choice, manifest, fp16, channels_last)
         #: Record each frame's stages (CUDA events, host clock) into :attr:`timings`.
         self.profile = False
         self.timings: dict[str, float] = {}
         self._marks: list[tuple[str, Any, int]] = []
 
     # --- engines -------------------------------------------------------------------------
-    def _start_engine(self, choice: tuple[str, str] | None, fp16: bool, trt_fp16: bool) -> None:
-        """Builds the engine chosen (``None``: ONNX Runtime's TensorRT provider) and says in
-        :attr:`why` why, and which options asked for do not apply to it."""
+    def _start_engine(
+        self,
+        choice: tuple[Literal["torch", "onnxruntime"], str] | None,
+        manifest: DetectorManifest,
+        fp16: bool | None,
+        channels_last: bool | None,
+    ) -> None:
+        """Builds the engine chosen (``None``: ONNX Runtime's TensorRT provider) in its
+        precision and says in :attr:`why` why, and which options asked for do not apply."""
         if choice is None:
-            self._init_ort(["TensorrtExecutionProvider"], fp16=trt_fp16)
+            self._init_ort(["TensorrtExecutionProvider"], fp16=bool(manifest.fp16))
             return
         chosen, reason = choice
-        self.fp16 = fp16
+        self.fp16, self.channels_last, notes = precision(manifest, chosen, fp16, channels_last)
         if chosen == "onnxruntime":
             providers = ort_gpu_providers()
             self._init_ort([p for p in providers if p == "CUDAExecutionProvider"] or providers)
         else:
             self._init_torch()
         if self.ort_cuda_graph and chosen != "onnxruntime":
-            self.why += "; ort_cuda_graph was asked for: it applies to ONNX Runtime only"
-        if self.channels_last and chosen == "onnxruntime":
-            self.why += "; channels_last was asked for: it applies to the torch engine only"
-        self.why = f"{reason}: {self.why}"
+            notes += "; ort_cuda_graph was asked for: it applies to ONNX Runtime only"
+        self.why = f"{reason}: {self.why}{notes}"
 
     def _init_ort(self, providers: list[str], *, fp16: bool = False) -> None:
         graph_refused: str | None = None

@@ -405,8 +405,12 @@ class DetectorManifest(WeightsManifest):
         latency_budget_ms: Per-frame inference time the skill is expected to meet.
         max_fps: Cap on frames fed to the detector (overrides the engine default).
         sidecar: Sidecar settings; only for engine ``vlm_sidecar``.
-        fp16: Whether the engine may run the model in half precision (TensorRT builds an fp16
-            engine); only for ``runtime: tensorrt``.
+        fp16: Whether the model's detections hold in half precision, so the GPU tier runs it
+            there: TensorRT builds an fp16 engine (``runtime: tensorrt``); on ``runtime:
+            onnx`` the GPU tier's torch engine runs it in fp16 (heads in fp32) with
+            channels-last convolutions. The CPU tier runs fp32 either way. Only for the
+            engines the Rust core runs (NanoDet, RT-DETR); say it where a GPU run showed the
+            same boxes as fp32 (tests/test_gpu_live.py does for the bundled NanoDet).
     """
 
     _FORBIDDEN: ClassVar[Mapping[str, str]] = {
@@ -528,10 +532,10 @@ class DetectorManifest(WeightsManifest):
     def _weights_rules(self, spec: EngineSpec) -> list[_Problem]:
         """``fp16`` against the runtime; the weights a sidecar or a native engine may load."""
         problems: list[_Problem] = []
-        if self.fp16 and self.runtime != "tensorrt":
+        if self.fp16 and not spec.native:
             why = (
-                f"fp16 selects TensorRT's half-precision engine; runtime is {self.runtime}, "
-                "not tensorrt"
+                f"fp16 is the GPU tier's half precision for the engines the Rust core runs; "
+                f"engine {spec.name} runs on {self.runtime} (its own settings choose a dtype)"
             )
             problems.append((("fp16",), "incompatible", why, True))
         sidecar = self.sidecar
