@@ -430,6 +430,42 @@ def test_after_eos_consumers_sleep_instead_of_spinning(video_file: Path):
     assert idle < 0.2, f"{idle:.2f} CPU-seconds in 2 s after EOS"
 
 
+def _cpu_seconds_of(fn: Any) -> tuple[float, Any]:
+    """CPU time this whole process uses while ``fn`` runs, and what it returned."""
+    c0 = time.process_time()
+    got = fn()
+    return time.process_time() - c0, got
+
+
+def test_a_busy_polling_pull_takes_every_frame_spinning_and_sleeps_at_end_of_stream(
+    live60: CameraBus, video_file: Path
+):
+    """``busy_poll`` waits on the core instead of asleep: the same frames in the same order as a
+    sleeping pull, a timeout still returns None, a detached branch still raises, the wait
+    spends CPU (it spins, where a sleeping pull spends next to none), and at end of stream it
+    sleeps out its timeout instead of spinning."""
+    b = live60.attach(BranchSpec(name="spin", format="RGB", queue_depth=8))
+    seqs = [f.seq for f in (b.pull(timeout=5, busy_poll=True) for _ in range(20)) if f]
+    assert len(seqs) == 20 and seqs == sorted(set(seqs)), seqs
+    live60.detach(b)
+    slow = live60.attach(BranchSpec(name="slow", format="RGB", max_fps=1, queue_depth=1))
+    assert slow.pull(timeout=5) is not None
+    spun, got = _cpu_seconds_of(lambda: slow.pull(timeout=0.3, busy_poll=True))
+    slept, _ = _cpu_seconds_of(lambda: slow.pull(timeout=0.3))
+    assert got is None  # the next frame is a second away
+    assert spun > 0.15 and slept < spun / 3, (spun, slept)
+    live60.detach(slow)
+    with pytest.raises(openral.BranchNotAttached):
+        slow.pull(timeout=0.1, busy_poll=True)
+    with CameraBus(Source.file(video_file)) as bus:
+        end = bus.attach(BranchSpec(name="end", format="RGB", queue_depth=1))
+        wait_for(lambda: bus.state == "eos", timeout=20, what="end of stream")
+        while end.pull(timeout=0.1) is not None:
+            pass
+        at_eos, got = _cpu_seconds_of(lambda: end.pull(timeout=0.5, busy_poll=True))
+        assert got is None and at_eos < 0.1, at_eos
+
+
 def test_a_branch_queue_has_a_byte_budget():
     """A 1024-deep queue of 4K frames would hold 24 GiB: refused with the numbers."""
     with CameraBus(Source.test_pattern(3840, 2160, 2)) as bus:

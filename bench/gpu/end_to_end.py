@@ -58,6 +58,12 @@ from openral.skills import SkillRegistry
 REPO = Path(__file__).resolve().parents[2]
 H264 = REPO / ".gpu" / "h264_1080p60.mp4"
 STAGES = ("tee_to_pulled", "kernel", "engine", "decode", "message", "tee_to_meta")
+#: The default detector's other runs: (the table's path, how it runs).
+PLAIN_PATHS: tuple[tuple[str, dict[str, bool]], ...] = (
+    ("zero-copy, unprofiled", {"profile": False}),
+    ("zero-copy, busy poll, unprofiled", {"profile": False, "busy_poll": True}),
+    ("zero-copy, busy poll", {"busy_poll": True}),
+)
 #: The host's side of the same stages: when ``detect`` had launched the kernel, replayed the
 #: engine and had the rows back (each since the stage before it, ms): what the host spends
 #: per frame besides waiting for the device.
@@ -76,12 +82,21 @@ def _source(ingest: str, h264: Path) -> Any:
 
 
 def _measure(
-    bus: CameraBus, spec: BranchSpec, frames: int, work: Callable[[Any], dict[str, float]]
+    bus: CameraBus,
+    spec: BranchSpec,
+    frames: int,
+    work: Callable[[Any], dict[str, float]],
+    busy_poll: bool = False,
 ) -> dict[str, Any]:
-    """Pulls ``frames`` frames (after 30 to warm up) of a branch ``spec`` attaches and runs
-    ``work`` on each, which returns its stages' times; adds the tee→pulled and tee→meta ones."""
+    """Pulls ``frames`` frames (after 30 to warm up) of a branch ``spec`` attaches (waiting
+    asleep, or spinning with ``busy_poll``) and runs ``work`` on each, which returns its stages'
+    times; adds the tee→pulled and tee→meta ones."""
     branch = bus.attach(spec)
-    pull = branch.pull_cuda if spec.memory == "cuda" else branch.pull
+    pull_any = branch.pull_cuda if spec.memory == "cuda" else branch.pull
+
+    def pull(timeout: float) -> Any:
+        return pull_any(timeout, busy_poll=busy_poll)
+
     rec: dict[str, list[float]] = {k: [] for k in (*STAGES, *HOST_STAGES)}
     seqs: list[int] = []
     bus.policy.reset_stats()
@@ -109,9 +124,21 @@ def _measure(
     return _result({k: v for k, v in rec.items() if v}, seqs, bus)
 
 
-def _zero_copy(bus: CameraBus, det: GpuZeroCopyDetector, frames: int) -> dict[str, Any]:
+def _zero_copy(
+    bus: CameraBus,
+    det: GpuZeroCopyDetector,
+    frames: int,
+    *,
+    profile: bool = True,
+    busy_poll: bool = False,
+) -> dict[str, Any]:
+    """The zero-copy path: with ``profile`` each stage's device and host times (CUDA events
+    recorded per stage, which cost host time themselves), without only the tee→meta whole."""
+
     def work(f: Any) -> dict[str, float]:
         det.detect(f)
+        if not profile:
+            return {}
         t = det.timings
         stages = {k: t[f"{k}_ms"] for k in ("kernel", "engine", "decode")}
         host = {
@@ -122,9 +149,9 @@ def _zero_copy(bus: CameraBus, det: GpuZeroCopyDetector, frames: int) -> dict[st
         return {**stages, **host, "message": t["total_host_ms"] - t["decode_host_ms"]}
 
     spec = BranchSpec(name="zc", format=bus.device_format, memory="cuda", queue_depth=1)
-    det.profile = True
+    det.profile = profile
     try:
-        return _measure(bus, spec, frames, work)
+        return _measure(bus, spec, frames, work, busy_poll)
     finally:
         det.profile = False
 
@@ -214,6 +241,12 @@ def main() -> int:
             for det in dets.values():
                 r = _zero_copy(bus, det, args.frames)
                 runs.append({"ingest": ingest, "path": "zero-copy", "engine": det.engine_name, **r})
+            # The default as a consumer runs it (no per-stage events), asleep between frames
+            # and busy-polling (a core spinning while it waits), then busy-polling profiled.
+            for path, kw in PLAIN_PATHS if dets else ():
+                default = next(iter(dets.values()))
+                r = _zero_copy(bus, default, args.frames, **kw)
+                runs.append({"ingest": ingest, "path": path, "engine": default.engine_name, **r})
             if ingest == "system" and copy_baseline:
                 det = next(iter(dets.values()))
                 r = _copy_path(bus, det, args.copy_frames)
@@ -242,21 +275,26 @@ def main() -> int:
         return None
 
     first = next(iter(dets.values())).engine_name if dets else None
-    copy, zc = p("system", "copy", "p50"), p("system", "zero-copy", "p50", first)
+    # The headline: the default engine as a consumer runs it (no per-stage events), asleep
+    # between frames; the copy path (no events either) measured in the same run.
+    plain = "zero-copy, unprofiled"
+    copy, zc = p("system", "copy", "p50"), p("system", plain, "p50", first)
     nvdec = "nvdec tee→meta"
-    rep.target(f"{nvdec} p50", p("nvdec", "zero-copy", "p50", first), 1.5, "<=", " ms")
-    rep.target(f"{nvdec} p99", p("nvdec", "zero-copy", "p99", first), 2.5, "<=", " ms")
-    rep.target("system tee→meta p50", zc, 3.0, "<=", " ms")
+
+    def targets(path: str, engine: str | None, tag: str) -> None:
+        rep.target(f"{nvdec} p50{tag}", p("nvdec", path, "p50", engine), 1.5, "<=", " ms")
+        rep.target(f"{nvdec} p99{tag}", p("nvdec", path, "p99", engine), 2.5, "<=", " ms")
+        system = p("system", path, "p50", engine)
+        rep.target(f"system tee→meta p50{tag}", system, 3.0, "<=", " ms")
+
+    targets(plain, first, "")
     rep.target("copy path ÷ zero-copy (system tee→meta p50)", ratio(copy, zc), 3.0, ">=", "x")
-    # The other configurations too: fp32 (the CPU tier's numbers) and fp16 without channels-last.
+    # The default busy-polling (a core spinning while it waits), then the other engines'
+    # profiled rows: fp32 (the CPU tier's numbers) and fp16 without channels-last.
+    targets("zero-copy, busy poll, unprofiled", first, " (busy poll)")
     for key, tag in (("torch-fp32", "fp32"), ("torch-fp16", "fp16, not channels-last")):
-        if key not in dets:
-            continue
-        half = dets[key].engine_name
-        rep.target(f"{nvdec} p50 ({tag})", p("nvdec", "zero-copy", "p50", half), 1.5, "<=", " ms")
-        rep.target(f"{nvdec} p99 ({tag})", p("nvdec", "zero-copy", "p99", half), 2.5, "<=", " ms")
-        half_system = p("system", "zero-copy", "p50", half)
-        rep.target(f"system tee→meta p50 ({tag})", half_system, 3.0, "<=", " ms")
+        if key in dets:
+            targets("zero-copy", dets[key].engine_name, f" ({tag}, profiled)")
     for name, why in skipped.items():
         print(f"engine {name} skipped: {why}")
     status = rep.finish(

@@ -79,7 +79,7 @@ fi
 b_end_to_end() {
   el "bench end to end"
   timeout $(left 240) python3 -m bench.gpu.end_to_end --frames ${E2E_FRAMES:-600} --copy-frames ${COPY_FRAMES:-300} > $L/end_to_end.txt 2>&1; echo "rc=$?"
-  grep -E "→|skipped|Error" $L/end_to_end.txt | tail -8
+  grep -E "→|skipped|Error" $L/end_to_end.txt | tail -16
   python3 - <<'PY'
 import json, os
 try:
@@ -90,7 +90,7 @@ for r in d["runs"]:
     if "skipped" in r:
         print("  ", r["ingest"], "skipped:", r["skipped"]); continue
     st = " ".join(f"{k} {v['p50']:.3f}/{v['p99']:.3f}" for k, v in r["stages_ms"].items())
-    print(f"  {r['ingest']:6} {r['path']:9} {r['engine'][:40]:40} {st} gaps {r['policy']['gaps']}")
+    print(f"  {r['ingest']:6} {r['path']:33} {r['engine'][:40]:40} {st} gaps {r['policy']['gaps']}")
 PY
 }
 b_engines() {

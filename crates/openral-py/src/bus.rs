@@ -5,7 +5,7 @@ use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 use teebus::CameraPipeline;
 
-use crate::convert::{dim, interruptible, timeout, AnyInt};
+use crate::convert::{dim, interruptible, timeout, wait, AnyInt};
 use crate::frame::{Frame, PackedRows};
 
 /// Counters of a permanent leg.
@@ -136,19 +136,27 @@ impl NativeBranch {
     fn last_error(&self) -> Option<String> {
         self.inner.last_error()
     }
-    /// The next frame, or None after `timeout` seconds. Releases the GIL while waiting.
-    fn pull(&self, py: Python<'_>, timeout: f64) -> PyResult<Option<Frame>> {
+    /// The next frame, or None after `timeout` seconds. Releases the GIL while waiting;
+    /// `busy_poll` waits spinning on the core instead of asleep (`teebus::Wait::Spin`).
+    #[pyo3(signature = (timeout, busy_poll = false))]
+    fn pull(&self, py: Python<'_>, timeout: f64, busy_poll: bool) -> PyResult<Option<Frame>> {
         crate::errors::guard(|| {
-            let b = &self.inner;
-            let f = interruptible(py, self::timeout(timeout)?, |t| b.pull(t))?;
+            let (b, how) = (&self.inner, wait(busy_poll));
+            let f = interruptible(py, self::timeout(timeout)?, |t| b.pull_waiting(t, how))?;
             Ok(f.map(Frame::new))
         })
     }
     /// The next CUDA frame of a `memory="cuda"` branch, or None after `timeout` seconds.
-    fn pull_cuda(&self, py: Python<'_>, timeout: f64) -> PyResult<Option<crate::gpu::CudaFrame>> {
+    #[pyo3(signature = (timeout, busy_poll = false))]
+    fn pull_cuda(
+        &self,
+        py: Python<'_>,
+        timeout: f64,
+        busy_poll: bool,
+    ) -> PyResult<Option<crate::gpu::CudaFrame>> {
         crate::errors::guard(|| {
-            let b = &self.inner;
-            let f = interruptible(py, self::timeout(timeout)?, |t| b.pull_cuda(t))?;
+            let (b, how) = (&self.inner, wait(busy_poll));
+            let f = interruptible(py, self::timeout(timeout)?, |t| b.pull_cuda_waiting(t, how))?;
             Ok(f.map(|f| crate::gpu::CudaFrame::new(f, self.gpu.clone())))
         })
     }

@@ -11,6 +11,15 @@ pub(crate) fn timeout(seconds: f64) -> PyResult<Duration> {
     teebus::wait_time("timeout", seconds).map_err(errors::bus)
 }
 
+/// How a pull's thread waits: spinning where the caller asked for a busy poll.
+pub(crate) fn wait(busy_poll: bool) -> teebus::Wait {
+    if busy_poll {
+        teebus::Wait::Spin
+    } else {
+        teebus::Wait::Block
+    }
+}
+
 /// How long one wait lasts before Python gets a chance to run its signal handlers (Ctrl-C).
 const SIGNAL_SLICE: Duration = Duration::from_millis(100);
 

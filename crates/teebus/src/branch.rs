@@ -6,7 +6,7 @@ use crate::element::PadProbe;
 use crate::format::Memory;
 use crate::stats::{BranchCounters, BranchStats};
 use crate::sync::lock;
-use crate::{Error, Frame, PixelFormat, Resize, Result};
+use crate::{Error, Frame, PixelFormat, Resize, Result, Wait};
 use gst::prelude::*;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -201,13 +201,19 @@ impl Branch {
     /// Errors with [`Error::BranchNotAttached`] once the branch is detached.
     /// For a [`Memory::Cuda`] branch use [`Branch::pull_cuda`].
     pub fn pull(&self, timeout: Duration) -> Result<Option<Frame>> {
+        self.pull_waiting(timeout, Wait::Block)
+    }
+
+    /// [`Branch::pull`], the thread waiting as `how` says ([`Wait::Spin`]: lowest latency, a
+    /// core busy while it waits).
+    pub fn pull_waiting(&self, timeout: Duration, how: Wait) -> Result<Option<Frame>> {
         if self.inner.spec.memory == Memory::Cuda {
             return Err(Error::Spec(format!(
                 "branch '{}' carries CUDA memory: pull CUDA frames (pull_cuda)",
                 self.inner.spec.name
             )));
         }
-        let Some(sample) = self.pull_sample(timeout)? else {
+        let Some(sample) = self.pull_sample(timeout, how)? else {
             return Ok(None);
         };
         let frame = Frame::from_sample(&sample, self.inner.sensor_id.clone())?;
@@ -218,13 +224,22 @@ impl Branch {
     /// The next frame of a [`Memory::Cuda`] branch, mapped as device pointers, waiting up to
     /// `timeout`; `Ok(None)` on timeout or end of stream.
     pub fn pull_cuda(&self, timeout: Duration) -> Result<Option<crate::CudaFrame>> {
+        self.pull_cuda_waiting(timeout, Wait::Block)
+    }
+
+    /// [`Branch::pull_cuda`], the thread waiting as `how` says.
+    pub fn pull_cuda_waiting(
+        &self,
+        timeout: Duration,
+        how: Wait,
+    ) -> Result<Option<crate::CudaFrame>> {
         if self.inner.spec.memory != Memory::Cuda {
             return Err(Error::Spec(format!(
                 "branch '{}' carries system memory: pull frames (pull), or attach it with memory cuda",
                 self.inner.spec.name
             )));
         }
-        let Some(sample) = self.pull_sample(timeout)? else {
+        let Some(sample) = self.pull_sample(timeout, how)? else {
             return Ok(None);
         };
         let frame = crate::CudaFrame::from_sample(&sample, self.inner.sensor_id.clone())?;
@@ -232,9 +247,9 @@ impl Branch {
         Ok(Some(frame))
     }
 
-    fn pull_sample(&self, timeout: Duration) -> Result<Option<gst::Sample>> {
+    fn pull_sample(&self, timeout: Duration, how: Wait) -> Result<Option<gst::Sample>> {
         self.usable()?;
-        let sample = crate::leg::pull_waiting(&self.inner.appsink, timeout);
+        let sample = crate::leg::pull_waiting(&self.inner.appsink, timeout, how);
         if sample.is_none() {
             self.usable()?;
         }

@@ -137,7 +137,7 @@ pub use format::{
     CapsColorimetry, Colorimetry, FormatError, GstFormat, Memory, PixelFormat, Resize, YuvMatrix,
 };
 pub use frame::Frame;
-pub use leg::Leg;
+pub use leg::{Leg, Wait};
 pub use limits::{raise_open_files, OpenFiles};
 pub use missing::MissingPlugin;
 pub use observe::{

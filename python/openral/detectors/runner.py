@@ -155,6 +155,9 @@ class DetectorRunner(Started):
             detector failed, its branch failed or went away) after its branch was detached;
             not when :meth:`stop` ended it. It must return quickly (hand the news to another
             thread); what it raises is logged.
+        busy_poll: The detector's thread waits for frames spinning, not asleep
+            (:meth:`openral.bus.Branch.pull`): the lowest latency from the tee to its result,
+            a core busy while it waits (``bench.gpu.end_to_end`` measures both).
     """
 
     def __init__(
@@ -169,8 +172,10 @@ class DetectorRunner(Started):
         score_threshold: float | None = None,
         classes: Iterable[str] | None = None,
         on_exit: Callable[[DetectorRunner], object] | None = None,
+        busy_poll: bool = False,
     ):
         self.bus = bus
+        self.busy_poll = bool(busy_poll)
         self.detector = detector
         self.sinks = list(sinks)
         self.frame_sinks = list(frame_sinks)
@@ -255,6 +260,7 @@ class DetectorRunner(Started):
             error_code="detector_error",
             on_end=self._ended,
             name=self.branch_name,
+            busy_poll=self.busy_poll,
         )
         return self
 
