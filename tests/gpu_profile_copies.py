@@ -1,6 +1,6 @@
 """Profiles the GPU tier on a live 1080p CUDA bus with torch.profiler (CUPTI) and prints one
 JSON line: the preprocessing kernels seen and every copy between host and device on the
-detector's streams.
+detector's streams, for the default detector (the manifest's fp16) or, with ``--fp32``, fp32.
 
 Run by tests/test_gpu.py in a second process: torch 2.11's profiler frees CUPTI activity
 buffers CUPTI may still write (fixed upstream in pytorch/pytorch#195207 and #195471), which
@@ -9,7 +9,7 @@ libcupti under `cuDevicePrimaryCtxRelease`, H100, 2026-12-25). Nothing else in t
 loads CUPTI. This process therefore leaves with ``os._exit`` once its line is printed, past
 torch's CUPTI teardown.
 
-    python tests/gpu_profile_copies.py --frames 30
+    python tests/gpu_profile_copies.py --frames 30 [--fp32]
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import tempfile
 from pathlib import Path
 
 
-def profile_copies(frames: int) -> dict[str, object]:
+def profile_copies(frames: int, fp16: bool | None) -> dict[str, object]:
     import torch
     from torch.profiler import ProfilerActivity, profile
 
@@ -30,7 +30,7 @@ def profile_copies(frames: int) -> dict[str, object]:
     from openral.detectors import GpuZeroCopyDetector
     from openral.skills import SkillRegistry
 
-    det = GpuZeroCopyDetector(SkillRegistry.default().get("nanodet-coco"))
+    det = GpuZeroCopyDetector(SkillRegistry.default().get("nanodet-coco"), fp16=fp16)
     with CameraBus(
         Source.test_pattern(width=1920, height=1080, fps=60),
         memory="cuda",
@@ -70,6 +70,7 @@ def profile_copies(frames: int) -> dict[str, object]:
         if e.get("cat") == "gpu_memcpy"
     ]
     return {
+        "engine": det.engine_name,
         "frames": frames,
         "ours": sum("openral_preprocess" in e["name"] for e in kernels),
         "kernel_names": sorted({e.get("name", "") for e in kernels})[:20],
@@ -82,8 +83,10 @@ def profile_copies(frames: int) -> dict[str, object]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--frames", type=int, default=30)
+    ap.add_argument("--fp32", action="store_true", help="the detector in fp32 (default: fp16)")
     args = ap.parse_args()
-    print(json.dumps(profile_copies(args.frames)), flush=True)
+    fp16 = False if args.fp32 else None
+    print(json.dumps(profile_copies(args.frames, fp16)), flush=True)
     sys.stderr.flush()
     os._exit(0)
 

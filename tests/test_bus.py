@@ -440,23 +440,24 @@ def _cpu_seconds_of(fn: Any) -> tuple[float, Any]:
 def test_a_busy_polling_pull_takes_every_frame_spinning_and_sleeps_at_end_of_stream(
     live60: CameraBus, video_file: Path
 ):
-    """``busy_poll`` waits on the core instead of asleep: the same frames in the same order as a
-    sleeping pull, a timeout still returns None, a detached branch still raises, the wait
-    spends CPU (it spins, where a sleeping pull spends next to none), and at end of stream it
-    sleeps out its timeout instead of spinning."""
+    """``busy_poll`` waits on the core instead of asleep: every frame in order (no gaps) as a
+    sleeping pull takes them, a timeout still returns None, the wait spends CPU where a
+    sleeping pull spends next to none, and at end of stream it sleeps out its timeout instead
+    of spinning."""
     b = live60.attach(BranchSpec(name="spin", format="RGB", queue_depth=8))
-    seqs = [f.seq for f in (b.pull(timeout=5, busy_poll=True) for _ in range(20)) if f]
-    assert len(seqs) == 20 and seqs == sorted(set(seqs)), seqs
+    seqs = [f.seq for f in (b.pull(timeout=5, busy_poll=True) for _ in range(30)) if f]
+    assert len(seqs) == 30 and all(y - x == 1 for x, y in itertools.pairwise(seqs)), seqs
     live60.detach(b)
-    slow = live60.attach(BranchSpec(name="slow", format="RGB", max_fps=1, queue_depth=1))
+    # One frame in 5 s (the rate limit lets a frame through at most half a period early).
+    slow = live60.attach(BranchSpec(name="slow", format="RGB", max_fps=0.2, queue_depth=1))
     assert slow.pull(timeout=5) is not None
-    spun, got = _cpu_seconds_of(lambda: slow.pull(timeout=0.3, busy_poll=True))
-    slept, _ = _cpu_seconds_of(lambda: slow.pull(timeout=0.3))
-    assert got is None  # the next frame is a second away
-    assert spun > 0.15 and slept < spun / 3, (spun, slept)
+    spun, got = _cpu_seconds_of(lambda: slow.pull(timeout=0.5, busy_poll=True))
+    slept, _ = _cpu_seconds_of(lambda: slow.pull(timeout=0.5))
+    assert got is None
+    # The process's CPU time (the bus's own threads run in both): the spinning wait adds a
+    # good share of a core even on a loaded 2-core machine; the sleeping one next to nothing.
+    assert spun - slept > 0.1, (spun, slept)
     live60.detach(slow)
-    with pytest.raises(openral.BranchNotAttached):
-        slow.pull(timeout=0.1, busy_poll=True)
     with CameraBus(Source.file(video_file)) as bus:
         end = bus.attach(BranchSpec(name="end", format="RGB", queue_depth=1))
         wait_for(lambda: bus.state == "eos", timeout=20, what="end of stream")

@@ -282,6 +282,32 @@ def test_fp16_is_the_gpu_tiers_half_precision_of_the_engines_the_rust_core_runs(
     assert "zeroshot_hf" in str(e.value)
 
 
+def test_the_gpu_tiers_precision_follows_the_manifest_unless_asked():
+    """``fp16=None`` / ``channels_last=None`` take the manifest's fp16 and channels-last
+    wherever the torch engine runs fp16; an explicit value wins; ONNX Runtime runs fp32 and
+    says why; fp16 asked of ONNX Runtime is refused before any GPU work (no device needed)."""
+    from openral.detectors.gpu_engine_choice import choose_engine, precision
+
+    half = _nanodet_manifest()  # fp16: true
+    full = SkillRegistry.default().get("rtdetr-coco-r18")  # fp16: false
+    assert precision(half, "torch", None, None) == (True, True, "")
+    assert precision(half, "torch", False, None) == (False, False, "")
+    assert precision(half, "torch", None, False) == (True, False, "")
+    assert precision(full, "torch", None, None) == (False, False, "")
+    assert precision(full, "torch", True, None) == (True, True, "")
+    assert precision(full, "torch", None, True) == (False, True, "")
+    fp16, cl, notes = precision(half, "onnxruntime", None, True)
+    assert (fp16, cl) == (False, False)
+    assert "manifest's fp16 applies to the torch engine only" in notes
+    assert "channels_last was asked for" in notes
+    assert precision(half, "onnxruntime", False, None) == (False, False, "")
+    assert choose_engine(half, "onnxruntime", None, 1) == ("onnxruntime", "asked for")
+    assert choose_engine(half, "auto", True, 1)[0] == "torch"
+    with pytest.raises(DetectorError, match="fp16 runs on the torch engine") as e:
+        choose_engine(half, "onnxruntime", True, 1)
+    assert e.value.code == "engine_unavailable"
+
+
 def test_the_tensorrt_engine_cache_is_keyed_by_model_gpu_and_version(tmp_path, monkeypatch):
     from openral.detectors.gpu import tensorrt_cache_dir
 
@@ -760,20 +786,20 @@ def test_no_frame_bytes_cross_between_host_and_device():
     import sys
 
     n = 30
-    proc = subprocess.run(
-        [sys.executable, str(REPO / "tests" / "gpu_profile_copies.py"), "--frames", str(n)],
-        capture_output=True,
-        text=True,
-        timeout=180,
-        cwd=REPO,
-        check=False,
-    )
-    lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
-    assert proc.returncode == 0 and lines, (
-        f"exit {proc.returncode}; stdout tail:\n{proc.stdout[-2000:]}\n"
-        f"stderr tail:\n{proc.stderr[-4000:]}"
-    )
-    got = json.loads(lines[-1])
+    child = [sys.executable, str(REPO / "tests" / "gpu_profile_copies.py"), "--frames", str(n)]
+    for extra in ([], ["--fp32"]):  # the default (fp16, channels-last), then fp32
+        proc = subprocess.run(
+            [*child, *extra], capture_output=True, text=True, timeout=180, cwd=REPO, check=False
+        )
+        lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
+        assert proc.returncode == 0 and lines, (
+            f"exit {proc.returncode}; stdout tail:\n{proc.stdout[-2000:]}\n"
+            f"stderr tail:\n{proc.stderr[-4000:]}"
+        )
+        _no_frame_bytes_crossed(json.loads(lines[-1]), n)
+
+
+def _no_frame_bytes_crossed(got: dict[str, Any], n: int) -> None:
     frame_bytes = 1920 * 1080 * 4
     mine = got["copies"]
     # Our kernel ran on every frame, in the profiled process ...
@@ -786,9 +812,9 @@ def test_no_frame_bytes_cross_between_host_and_device():
     # variants of them).
     crossing = [c for c in mine if "DtoD" not in c["name"]]
     print(
-        f"{n} frames of {frame_bytes} bytes: {got['all_copies']} device memcpy records; on "
-        f"the detector's streams {got['streams']}: {len(mine)} copies, {len(crossing)} between "
-        f"host and device: {sorted({c['name'] for c in crossing})}"
+        f"{got['engine']}: {n} frames of {frame_bytes} bytes: {got['all_copies']} device memcpy "
+        f"records; on the detector's streams {got['streams']}: {len(mine)} copies, "
+        f"{len(crossing)} between host and device: {sorted({c['name'] for c in crossing})}"
     )
     # The detections come back as every anchor's best class, score and box (NanoDet-g 416:
     # 3549 rows of 6 floats, 85 KB, one copy a frame): far below the model input (2 MB).

@@ -365,7 +365,7 @@ def test_a_batch_of_frames_from_three_cameras_gives_each_frame_its_own_detection
     from openral.detectors.gpu import GpuZeroCopyDetector
 
     manifest = SkillRegistry.default().get("nanodet-coco")
-    det = GpuZeroCopyDetector(manifest, max_batch=4)
+    det = GpuZeroCopyDetector(manifest, max_batch=4)  # the default: fp16, channels-last
     assert det.max_batch == 4 and "batches [1, 2, 4]" in det.engine_name, det.engine_name
     small = {"width": 640, "height": 480}
     cams = [("grace_hopper", {}), ("astronaut", {}), ("grace_hopper", small)]

@@ -24,7 +24,7 @@ through GStreamer's ``cudadownload``, as the runs before did). ``--buses-only`` 
 buses with no detector and no branch, once with each policy memory (CUDA first).
 
 Run on the GPU machine: ``python -m bench.gpu.streams --h264 .gpu/h264_1080p30.mp4
-[--model nanodet|rtdetr-r50] [--streams 1,2,4,...] [--max-batch 64] [--fp32] [--channels-last]
+[--model nanodet|rtdetr-r50] [--streams 1,2,4,...] [--max-batch 64] [--fp32] [--nchw]
 [--policy-memory cuda|system] [--buses-only]`` (RT-DETR-R50: seeded random weights, built there
 by :mod:`bench.gpu.rtdetr_r50`, same compute as the real one).
 """
@@ -58,7 +58,7 @@ def _cpu_s() -> float:
     return (int(fields[11]) + int(fields[12])) / TICK
 
 
-def _detector(model: str, max_batch: int, fp16: bool, channels_last: bool = False) -> Any:
+def _detector(model: str, max_batch: int, fp16: bool, channels_last: bool | None = None) -> Any:
     from openral.detectors.gpu import GpuZeroCopyDetector
     from openral.schemas import DetectorManifest
     from openral.skills import SkillRegistry
@@ -337,7 +337,9 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=6.0)
     ap.add_argument("--fp32", action="store_true", help="full precision (default: fp16)")
     ap.add_argument(
-        "--channels-last", action="store_true", help="the torch engine's convolutions in NHWC"
+        "--nchw",
+        action="store_true",
+        help="convolutions in NCHW (default: the detector's, channels-last wherever fp16 runs)",
     )
     ap.add_argument(
         "--policy-memory",
@@ -371,13 +373,14 @@ def main() -> int:
     device = torch.cuda.get_device_name()
     if args.buses_only:
         return _buses_only(rep, args, counts, deadline, device)
-    det = _detector(args.model, args.max_batch, fp16, args.channels_last)
+    cl = False if args.nchw else None
+    det = _detector(args.model, args.max_batch, fp16, cl)
     max_batch = det.max_batch  # the largest that fit
     pm = args.policy_memory
     batched = _curve(det.engine_name, counts, args.h264, det, args.seconds, deadline, pm,
                      args.start_timeout)  # fmt: skip
     det.close()
-    one = _detector(args.model, 1, fp16, args.channels_last)
+    one = _detector(args.model, 1, fp16, cl)
     base_counts = [int(c) for c in args.baseline_streams.split(",")]
     base = rep.baseline("one frame at a time (max_batch 1)")
     single = _curve(one.engine_name, base_counts, args.h264, one, args.seconds, deadline, pm,
@@ -400,7 +403,7 @@ def main() -> int:
     rep.target(f"{args.model} streams sustained (batched)", most, TARGETS[args.model], ">=")
     rep.target("batched ÷ one at a time, streams sustained", ratio(most, most_one), 1.0, ">=", "x")
     data = {"device": device, "model": args.model, "fp16": fp16, "max_batch": max_batch,
-            "channels_last": args.channels_last, "policy_memory": pm, "batched": batched,
+            "channels_last": det.channels_last, "policy_memory": pm, "batched": batched,
             "one_at_a_time": single}  # fmt: skip
     return rep.finish(data)
 

@@ -82,9 +82,15 @@ def select_tier(
     if platform is None or platform.has_cuda:
         why_not = gpu_tier_unavailable(spec.name)
         if why_not is None:
-            eng, reason = auto_engine(spec.gpu_engines)
-            half, cl, _ = precision(manifest, eng, None, None)
-            how = (" in fp16 (the manifest's)" if half else "") + (", channels-last" if cl else "")
+            if manifest.runtime == "tensorrt":
+                eng, reason = "ONNX Runtime's TensorRT provider", "runtime tensorrt"
+                how = " in fp16 (the manifest's)" if manifest.fp16 else ""
+            else:
+                eng, reason = auto_engine(spec.gpu_engines)
+                half, cl, _ = precision(manifest, eng, None, None)
+                how = (" in fp16 (the manifest's)" if half else "") + (
+                    ", channels-last" if cl else ""
+                )
             return (
                 DetectorTier.GPU_ZERO_COPY,
                 f"CUDA frames -> NVRTC preprocessing kernel -> {eng}{how} ({reason}), no host copy",

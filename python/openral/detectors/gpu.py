@@ -235,6 +235,10 @@ class GpuZeroCopyDetector(Detector):
         precision and says in :attr:`why` why, and which options asked for do not apply."""
         if choice is None:
             self._init_ort(["TensorrtExecutionProvider"], fp16=bool(manifest.fp16))
+            if fp16 is not None and fp16 != manifest.fp16:
+                self.why += "; fp16 is the manifest's on TensorRT (its engine is built for it)"
+            if channels_last:
+                self.why += "; channels_last was asked for: it applies to the torch engine only"
             return
         chosen, reason = choice
         self.fp16, self.channels_last, notes = precision(manifest, chosen, fp16, channels_last)
