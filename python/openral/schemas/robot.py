@@ -26,7 +26,10 @@ robot file); ``frame_id`` the camera's coordinate frame (its ``sensor_id`` unles
 a policy that reads ``NV12`` spares an NVDEC-fed CUDA camera the host conversion, about 0.45 of
 a core per 1080p30 stream); ``policy_memory`` what its policy leg delivers (``system`` unless
 given; ``cuda``, for a CUDA camera only, hands a GPU policy the device frame with nothing
-downloaded).
+downloaded); ``busy_poll`` (``false`` unless given) makes the camera's detectors wait for frames
+spinning on a core instead of asleep, the lowest latency from the tee to a result at the price
+of a whole core while they wait (:meth:`openral.bus.Branch.pull`; NanoDet on an NVDEC-fed 1080p60
+camera, H100: 1.63 → 1.21 ms p50, bench/RESULTS.md).
 
 Example:
     >>> robot = RobotConfig.single("test:64x48@30")
@@ -82,6 +85,7 @@ class CameraConfig(BaseModel):
     frame_id: Annotated[str, Field(min_length=1)] | None = None
     policy_format: Annotated[str, Field(min_length=1)] = _BUS.policy_format
     policy_memory: Literal["system", "cuda"] = _BUS.policy_memory
+    busy_poll: bool = False
 
     @field_validator("policy_format")
     @classmethod

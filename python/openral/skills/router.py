@@ -226,6 +226,7 @@ class SkillRouter(Closes):
             self.registry,
             [*self._sinks, *self._camera_sinks.get(cam, [])],
             frame_sinks=self._frame_sinks,
+            busy_poll=self._busy_poll(cam),
             **self._options,
         )
         with self._lock:
@@ -237,6 +238,12 @@ class SkillRouter(Closes):
             for listener in listeners:
                 made.add_listener(listener)
         return runner
+
+    def _busy_poll(self, cam: str) -> bool:
+        """Whether the robot file has ``cam``'s detectors busy-poll (a bus mapping: never)."""
+        if isinstance(self._source, Mapping):
+            return False
+        return self._source.config.camera(cam).busy_poll
 
     def _made(self) -> list[SkillRunner]:
         with self._lock:

@@ -118,6 +118,8 @@ class SkillRunner(Closes):
         max_fps: Override of the detector's engine-aware rate (a goal's ``max_fps`` wins).
         idle_release_s: Seconds a stopped skill's detector is kept before it is released
             (0: at once).
+        busy_poll: Its detectors wait for frames spinning, not asleep
+            (:class:`~openral.detectors.DetectorRunner`; a robot file's camera ``busy_poll``).
     """
 
     def __init__(
@@ -131,6 +133,7 @@ class SkillRunner(Closes):
         detector_factory: Callable[[AnyManifest], Detector] = build_manifest_detector,
         max_fps: float | None = None,
         idle_release_s: float = DEFAULT_IDLE_RELEASE_S,
+        busy_poll: bool = False,
     ):
         if not idle_release_s >= 0:  # also refuses NaN
             raise SkillError(f"idle_release_s {idle_release_s} must be >= 0", code="bad_argument")
@@ -141,6 +144,7 @@ class SkillRunner(Closes):
         self.allow_noncommercial = allow_noncommercial
         self.max_fps = max_fps
         self.idle_release_s = float(idle_release_s)
+        self.busy_poll = bool(busy_poll)
         self._factory = detector_factory
         self._detectors: dict[str, Detector] = {}
         self._idle: dict[str, _Idle] = {}
@@ -316,6 +320,7 @@ class SkillRunner(Closes):
                     ),
                     classes=parsed.classes,
                     on_exit=_report_exit(self, self._activation),
+                    busy_poll=self.busy_poll,
                 )
                 progress.runner = runner
                 runner.start()
