@@ -286,7 +286,7 @@ def test_the_gpu_tiers_precision_follows_the_manifest_unless_asked():
     """``fp16=None`` / ``channels_last=None`` take the manifest's fp16 and channels-last
     wherever the torch engine runs fp16; an explicit value wins; ONNX Runtime runs fp32 and
     says why; fp16 asked of ONNX Runtime is refused before any GPU work (no device needed)."""
-    from openral.detectors.gpu_engine_choice import choose_engine, precision
+    from openral.detectors.gpu_engine_choice import choose_engine, precision, precision_tag
 
     half = _nanodet_manifest()  # fp16: true
     full = SkillRegistry.default().get("rtdetr-coco-r18")  # fp16: false
@@ -301,6 +301,11 @@ def test_the_gpu_tiers_precision_follows_the_manifest_unless_asked():
     assert "manifest's fp16 applies to the torch engine only" in notes
     assert "channels_last was asked for" in notes
     assert precision(half, "onnxruntime", False, None) == (False, False, "")
+    fp16, cl, notes = precision(half, "tensorrt", False, True)  # the manifest's, whatever asked
+    assert (fp16, cl) == (True, False) and "fp16 is the manifest's on TensorRT" in notes
+    assert "channels_last was asked for" in notes
+    assert precision(full, "tensorrt", None, None) == (False, False, "")
+    assert precision_tag(True, True) == "fp16, channels-last" and precision_tag(False, False) == ""
     assert choose_engine(half, "onnxruntime", None, 1) == ("onnxruntime", "asked for")
     assert choose_engine(half, "auto", True, 1)[0] == "torch"
     with pytest.raises(DetectorError, match="fp16 runs on the torch engine") as e:

@@ -25,7 +25,7 @@ from openral.detectors.gpu import (
     gpu_tier_unavailable,
     require_tensorrt,
 )
-from openral.detectors.gpu_engine_choice import precision
+from openral.detectors.gpu_engine_choice import precision, precision_tag
 from openral.detectors.locateanything import LocateAnythingDetector, SidecarStatus
 from openral.detectors.omdet import OmDetTurboDetector, boxes_from_results, omdet_available
 from openral.detectors.onnx import OnnxCpuDetector, find_onnxruntime_library, load_onnxruntime
@@ -84,13 +84,12 @@ def select_tier(
         if why_not is None:
             if manifest.runtime == "tensorrt":
                 eng, reason = "ONNX Runtime's TensorRT provider", "runtime tensorrt"
-                how = " in fp16 (the manifest's)" if manifest.fp16 else ""
+                half, cl, _ = precision(manifest, "tensorrt", None, None)
             else:
                 eng, reason = auto_engine(spec.gpu_engines)
                 half, cl, _ = precision(manifest, eng, None, None)
-                how = (" in fp16 (the manifest's)" if half else "") + (
-                    ", channels-last" if cl else ""
-                )
+            tag = precision_tag(half, cl)
+            how = f" in {tag} (the manifest's)" if tag else ""
             return (
                 DetectorTier.GPU_ZERO_COPY,
                 f"CUDA frames -> NVRTC preprocessing kernel -> {eng}{how} ({reason}), no host copy",

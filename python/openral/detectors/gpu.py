@@ -57,6 +57,7 @@ from openral.detectors.gpu_engine_choice import (
     choose_engine,
     gpu_tier_unavailable,
     precision,
+    precision_tag,
 )
 from openral.detectors.gpu_session import (
     GPU_PROVIDERS,
@@ -234,11 +235,9 @@ class GpuZeroCopyDetector(Detector):
         """Builds the engine chosen (``None``: ONNX Runtime's TensorRT provider) in its
         precision and says in :attr:`why` why, and which options asked for do not apply."""
         if choice is None:
-            self._init_ort(["TensorrtExecutionProvider"], fp16=bool(manifest.fp16))
-            if fp16 is not None and fp16 != manifest.fp16:
-                self.why += "; fp16 is the manifest's on TensorRT (its engine is built for it)"
-            if channels_last:
-                self.why += "; channels_last was asked for: it applies to the torch engine only"
+            half, _, notes = precision(manifest, "tensorrt", fp16, channels_last)
+            self._init_ort(["TensorrtExecutionProvider"], fp16=half)
+            self.why += notes
             return
         chosen, reason = choice
         self.fp16, self.channels_last, notes = precision(manifest, chosen, fp16, channels_last)
@@ -395,7 +394,8 @@ class GpuZeroCopyDetector(Detector):
             fits = x is not None and tuple(x.shape) == (b, 3, h, w)
             if fits and x.dtype == torch.float32 and x.is_contiguous():
                 self._inputs[b] = (int(x.data_ptr()), int(x.nbytes) // b)
-        half = (", fp16" if self.fp16 else "") + (", channels-last" if self.channels_last else "")
+        tag = precision_tag(self.fp16, self.channels_last)
+        half = f", {tag}" if tag else ""
         batches = f", batches {list(self._graphs)}" if self.max_batch > 1 else ""
         self.engine_name = f"torch {torch.__version__} (CUDA, {self._graph.capture}{half}{batches})"
         into = "on the input the kernel writes each CUDA frame to" if self._inputs else "via DLPack"

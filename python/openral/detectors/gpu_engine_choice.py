@@ -18,7 +18,14 @@ from openral.engines import ENGINES, engine_spec
 from openral.errors import DetectorError, GpuError
 from openral.schemas import DetectorManifest
 
-__all__ = ["Engine", "auto_engine", "choose_engine", "gpu_tier_unavailable", "precision"]
+__all__ = [
+    "Engine",
+    "auto_engine",
+    "choose_engine",
+    "gpu_tier_unavailable",
+    "precision",
+    "precision_tag",
+]
 
 GPU_ENGINES = tuple(e.name for e in ENGINES if "GPU_ZERO_COPY" in e.tiers)
 """The engines with a zero-copy GPU tier (their decoders run on the device)."""
@@ -125,7 +132,7 @@ def choose_engine(
 
 def precision(
     manifest: DetectorManifest,
-    engine: Literal["torch", "onnxruntime"],
+    engine: Literal["torch", "onnxruntime", "tensorrt"],
     fp16: bool | None,
     channels_last: bool | None,
 ) -> tuple[bool, bool, str]:
@@ -137,14 +144,26 @@ def precision(
     photo, 0.9795 against the CPU tier on live NV12 frames as fp32 gives, H100 2026-12-25),
     channels-last wherever the torch engine runs fp16 (the fastest configuration measured:
     ``bench.gpu.engines``, ``bench.gpu.end_to_end``). ONNX Runtime's CUDA provider runs the
-    model as exported (fp32).
+    model as exported (fp32); its TensorRT provider builds its engine in the manifest's
+    precision, whatever ``fp16`` asks.
     """
     torch_engine = engine == "torch"
-    half = (bool(manifest.fp16) if fp16 is None else fp16) and torch_engine
+    if engine == "tensorrt":
+        half = bool(manifest.fp16)
+    else:
+        half = (bool(manifest.fp16) if fp16 is None else fp16) and torch_engine
     cl = (half if channels_last is None else channels_last) and torch_engine
     notes = []
-    if fp16 is None and manifest.fp16 and not torch_engine:
+    if engine == "tensorrt" and fp16 is not None and fp16 != manifest.fp16:
+        notes.append("fp16 is the manifest's on TensorRT (its engine is built for it)")
+    if engine == "onnxruntime" and fp16 is None and manifest.fp16:
         notes.append("the manifest's fp16 applies to the torch engine only (this runs fp32)")
     if channels_last and not torch_engine:
         notes.append("channels_last was asked for: it applies to the torch engine only")
     return half, cl, "".join(f"; {n}" for n in notes)
+
+
+def precision_tag(fp16: bool, channels_last: bool) -> str:
+    """How engine names and tier reasons say a precision: ``fp16, channels-last``, ``fp16``,
+    ``channels-last`` or nothing (fp32 NCHW)."""
+    return ", ".join(t for t, on in (("fp16", fp16), ("channels-last", channels_last)) if on)
