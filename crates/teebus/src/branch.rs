@@ -25,7 +25,8 @@ pub struct BranchSpec {
     pub height: Option<u32>,
     /// Deliver at most this many frames per second; `None` for every frame.
     pub max_fps: Option<f64>,
-    /// Frames the leaky queue holds before it drops the oldest.
+    /// Frames the branch holds before it drops the oldest (in its leaky queue; in its appsink
+    /// for a CUDA branch on a CUDA bus, which has no queue).
     pub queue_depth: u32,
     /// How to fit the frame into `width` x `height`.
     pub resize: Resize,
@@ -131,7 +132,8 @@ pub(crate) struct BranchPads {
 pub(crate) struct BranchInner {
     pub spec: BranchSpec,
     pub bin: gst::Bin,
-    pub queue: gst::Element,
+    /// Its leaky queue; `None` for a CUDA branch on a CUDA bus (its appsink holds the frames).
+    pub queue: Option<gst::Element>,
     pub appsink: gst_app::AppSink,
     pub pads: Mutex<BranchPads>,
     pub counters: Arc<BranchCounters>,
@@ -192,7 +194,11 @@ impl Branch {
 
     /// Counters of this branch.
     pub fn stats(&self) -> BranchStats {
-        let queued = self.inner.queue.property::<u32>("current-level-buffers") as u64;
+        let queued = self
+            .inner
+            .queue
+            .as_ref()
+            .map_or(0, |q| u64::from(q.property::<u32>("current-level-buffers")));
         self.inner.counters.snapshot(queued)
     }
 
@@ -252,6 +258,8 @@ impl Branch {
         let sample = crate::leg::pull_waiting(&self.inner.appsink, timeout, how);
         if sample.is_none() {
             self.usable()?;
+        } else {
+            self.inner.counters.taken.fetch_add(1, Ordering::AcqRel);
         }
         Ok(sample)
     }

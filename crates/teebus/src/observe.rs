@@ -19,6 +19,7 @@
 use crate::sync::lock;
 use crate::{Branch, Error, Result};
 use std::collections::VecDeque;
+use std::sync::atomic::Ordering;
 use std::sync::{Arc, Condvar, Mutex, Weak};
 use std::time::{Duration, Instant};
 
@@ -97,9 +98,13 @@ impl FrameRing {
                     let Ok(sample) = sink.pull_sample() else {
                         return Ok(gst::FlowSuccess::Ok); // flushing or at its end
                     };
+                    let branch = counters.upgrade();
+                    if let Some(b) = &branch {
+                        b.counters.taken.fetch_add(1, Ordering::AcqRel);
+                    }
                     if let Some(ring) = weak.upgrade() {
                         let recent = ring.push(sample);
-                        if let Some(b) = counters.upgrade() {
+                        if let Some(b) = branch {
                             let age = crate::meta::unix_now_ns().saturating_sub(recent);
                             Branch { inner: b }.delivered(age / 1000);
                         }

@@ -109,7 +109,8 @@ impl ArrivalCounter {
 pub struct BranchStats {
     /// Buffers the tee handed to the branch.
     pub received: u64,
-    /// Buffers its leaky queue dropped because the consumer side was busy.
+    /// Buffers dropped, the oldest first, because the consumer side was busy (by its leaky
+    /// queue, or by its appsink where the branch has no queue: a CUDA branch).
     pub dropped: u64,
     /// Buffers skipped to respect the branch's `max_fps`.
     pub rate_limited: u64,
@@ -126,6 +127,12 @@ pub struct BranchCounters {
     pub received: AtomicU64,
     /// Buffers that left the queue (to compute queue drops).
     pub dequeued: AtomicU64,
+    /// Buffers that reached the appsink.
+    pub passed: AtomicU64,
+    /// Samples taken from the appsink (by a pull or the branch's own callback).
+    pub taken: AtomicU64,
+    /// Buffers a queueless branch dropped from its appsink to make room for a newer one.
+    pub evicted: AtomicU64,
     /// See [`BranchStats::rate_limited`].
     pub rate_limited: AtomicU64,
     /// See [`BranchStats::delivered`].
@@ -135,17 +142,28 @@ pub struct BranchCounters {
 }
 
 impl BranchCounters {
-    /// A snapshot; `queued` is the queue's current fill level, needed to tell drops from backlog.
+    /// A snapshot; `queued` is the queue's current fill level, needed to tell drops from backlog
+    /// (0 for a branch without a queue, whose drops are its evictions).
     pub fn snapshot(&self, queued: u64) -> BranchStats {
         let received = self.received.load(Ordering::Acquire);
         let dequeued = self.dequeued.load(Ordering::Acquire);
         BranchStats {
             received,
-            dropped: received.saturating_sub(dequeued).saturating_sub(queued),
+            dropped: received.saturating_sub(dequeued).saturating_sub(queued)
+                + self.evicted.load(Ordering::Acquire),
             rate_limited: self.rate_limited.load(Ordering::Acquire),
             delivered: self.delivered.load(Ordering::Acquire),
             last_lag_us: self.last_lag_us.load(Ordering::Acquire),
         }
+    }
+
+    /// Frames a queueless branch's appsink holds, as its counters know it: never fewer than it
+    /// holds (a sample is counted taken just after it is taken, a push just before).
+    pub fn held(&self) -> u64 {
+        self.passed
+            .load(Ordering::Acquire)
+            .saturating_sub(self.taken.load(Ordering::Acquire))
+            .saturating_sub(self.evicted.load(Ordering::Acquire))
     }
 }
 
@@ -175,5 +193,18 @@ mod tests {
         c.dequeued.store(6, Ordering::Release);
         assert_eq!(c.snapshot(2).dropped, 2);
         assert_eq!(c.snapshot(9).dropped, 0);
+        c.evicted.store(3, Ordering::Release);
+        assert_eq!(c.snapshot(9).dropped, 3);
+    }
+
+    #[test]
+    fn held_counts_what_reached_the_appsink_less_what_left_it() {
+        let c = BranchCounters::default();
+        c.passed.store(10, Ordering::Release);
+        c.taken.store(6, Ordering::Release);
+        c.evicted.store(3, Ordering::Release);
+        assert_eq!(c.held(), 1);
+        c.taken.store(8, Ordering::Release);
+        assert_eq!(c.held(), 0, "saturates, never wraps");
     }
 }

@@ -13,11 +13,14 @@
 //! and unlink inside it, release the request pad, then (on the reaper thread, since it waits
 //! for the branch's streaming thread) set the bin to NULL and remove it; `settle` waits for that.
 //!
-//! Isolation: the queue is leaky, so whatever the consumer does (never pulls, pulls slowly, dies),
-//! the tee's streaming thread never waits on a branch; the queue answers serialized queries
-//! (a renegotiation's ALLOCATION, DRAIN) itself rather than queueing them behind unread frames. The appsink does not drop: when the
-//! consumer is behind, the branch thread waits in the appsink and the queue leaks the oldest
-//! frames, so every drop is counted in one place.
+//! Isolation: the queue is leaky, so whatever the consumer does (never pulls, pulls slowly,
+//! dies), the tee's streaming thread never waits on a branch; the queue answers serialized
+//! queries (a renegotiation's ALLOCATION, DRAIN) itself rather than queueing them behind unread
+//! frames. The appsink does not drop: when the consumer is behind, the branch thread waits in
+//! the appsink and the queue leaks the oldest frames, so every drop is counted in one place.
+//! A CUDA branch on a CUDA bus has no queue and no thread: its capsfilter answers those queries,
+//! and its appsink keeps the newest `queue_depth` frames, the oldest evicted and counted before
+//! each push (see `leg.rs`), so the tee's thread never waits there either.
 //!
 //! Locks: `TeeManager::topology`, `TeeManager::branches`, a branch's `pads` and the reaper's;
 //! their order is the crate's (see `# Lock order` in lib.rs).

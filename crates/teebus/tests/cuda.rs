@@ -322,6 +322,84 @@ fn gpu_branches_attach_and_detach_under_load_without_policy_gaps() {
     bus.stop().unwrap();
 }
 
+/// A CUDA branch has no queue (the tee's thread puts the device frame into its appsink): a
+/// consumer that stops pulling loses the oldest frames, each counted, keeps the newest
+/// `queue_depth`, and the policy leg loses nothing; a rate-limited one counts what its limit
+/// skips. Every frame the branch received is delivered, dropped, rate-limited or still held.
+#[test]
+fn a_cuda_branch_has_no_queue_and_a_slow_consumer_loses_its_oldest_frames_counted() {
+    use gst::prelude::*;
+    let _serial = serial();
+    let Some(gpu) = gpu_or_skip() else { return };
+    let opts = cuda_opts(&gpu);
+    let format = opts.device_format;
+    let bus = CameraPipeline::new(pattern(640, 480, 60.0), opts).unwrap();
+    bus.start().unwrap();
+    let mut spec = cuda_branch("slow", format);
+    spec.queue_depth = 3;
+    let slow = bus.attach(spec).unwrap();
+    let mut limited = cuda_branch("limited", format);
+    limited.max_fps = Some(10.0);
+    let limited = bus.attach(limited).unwrap();
+    let bin = bus
+        .gst_pipeline()
+        .children()
+        .into_iter()
+        .find(|e| e.name().starts_with(teebus::BRANCH_PREFIX) && e.name().contains("slow"))
+        .and_then(|e| e.downcast::<gst::Bin>().ok())
+        .expect("the branch's bin");
+    let factories: Vec<String> = bin
+        .children()
+        .iter()
+        .filter_map(|e| e.factory().map(|f| f.name().to_string()))
+        .collect();
+    assert!(!factories.iter().any(|f| f == "queue"), "{factories:?}");
+    let first = slow
+        .pull_cuda(Duration::from_secs(5))
+        .unwrap()
+        .expect("a frame");
+    drop(first);
+    std::thread::sleep(Duration::from_millis(600)); // ≈ 36 frames, not pulled
+    let newest = bus.policy().stats().last_seq.expect("policy frames");
+    let mut seqs = Vec::new();
+    while let Some(f) = slow.pull_cuda(Duration::from_millis(0)).unwrap() {
+        seqs.push(f.seq);
+    }
+    println!(
+        "slow CUDA branch kept {seqs:?}, policy at {newest}: {:?}",
+        slow.stats()
+    );
+    assert!(!seqs.is_empty() && seqs.len() <= 3, "{seqs:?}");
+    assert!(seqs.windows(2).all(|w| w[1] > w[0]), "in order: {seqs:?}");
+    assert!(
+        newest.saturating_sub(seqs[0]) <= 8,
+        "kept the newest: {seqs:?} vs {newest}"
+    );
+    while limited
+        .pull_cuda(Duration::from_millis(0))
+        .unwrap()
+        .is_some()
+    {}
+    for _ in 0..5 {
+        assert!(limited.pull_cuda(Duration::from_secs(2)).unwrap().is_some());
+    }
+    let (s, l) = (slow.stats(), limited.stats());
+    bus.detach(&slow).unwrap();
+    bus.detach(&limited).unwrap();
+    println!("slow {s:?}; limited {l:?}");
+    assert!(s.dropped >= 25, "{s:?}");
+    let held = s.received - s.delivered - s.dropped - s.rate_limited;
+    assert!(held <= 3, "every frame accounted for: {s:?}");
+    assert!(l.rate_limited > l.delivered, "{l:?}");
+    assert!(
+        l.received - l.delivered - l.dropped - l.rate_limited <= 2,
+        "{l:?}"
+    );
+    let policy = bus.policy().stats();
+    assert_eq!(policy.gaps, 0, "{policy:?}");
+    bus.stop().unwrap();
+}
+
 #[test]
 fn a_cuda_policy_leg_delivers_the_tee_frame_in_device_memory() {
     let _serial = serial();
