@@ -10,6 +10,7 @@ import os
 import sys
 import threading
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -158,6 +159,23 @@ def test_an_invalid_spin_in_the_environment_is_refused_by_a_detector(
     assert d.value.code == "bad_config"
 
 
+def comm(tid: int) -> str:
+    """A thread's name (what ``pthread_setname_np`` gave it), "" once it ended."""
+    try:
+        return Path(f"/proc/self/task/{tid}/comm").read_text().strip()
+    except OSError:
+        return ""
+
+
+def worker(name: str) -> str | None:
+    """Which native background thread a thread's name says it is, if one."""
+    if name == "openral-ort":
+        return "onnx runtime"
+    if name == "openral-branch" or (name.startswith("queue") and name.endswith(":src")):
+        return "branch"
+    return None
+
+
 def policies() -> dict[int, int]:
     """This process's threads: id → scheduling policy."""
     return threads(os.sched_getscheduler)
@@ -189,14 +207,14 @@ def test_idle_puts_branch_and_onnx_runtime_threads_on_sched_idle(base: int):
         consumer = Consumer(branch, look)
         wait_for(lambda: len(seen) > 2, what="consumed frames")
         det.detect(Frame(np.zeros((120, 160, 3), np.uint8)))
-        new = {t: p for t, p in policies().items() if t not in camera}
+        new = {t: (p, comm(t)) for t, p in policies().items() if t not in camera}
         consumer.stop()
         bus.detach(branch)
-        loops = {tid for tid, _, _ in seen}
-        native = {t: p for t, p in new.items() if t not in loops}
-        # The branch's worker (a new one: the idle one was made before the change) and ONNX
-        # Runtime's pool thread.
-        assert len(native) >= 2 and set(native.values()) == {os.SCHED_IDLE}, new
+        # The branch's worker (a new one: the idle one was made before the change, and is not
+        # reused; GStreamer names it after its queue's pad) and ONNX Runtime's pool thread.
+        native = [(worker(name), p) for p, name in new.values() if worker(name)]
+        assert {w for w, _ in native} == {"branch", "onnx runtime"}, new
+        assert all(p == os.SCHED_IDLE for _, p in native), new
         assert {(p, n) for _, p, n in seen} == {(os.SCHED_OTHER, expected(base))}, "the loop"
         still = {t: p for t, p in policies().items() if t in camera}
         assert os.SCHED_IDLE not in still.values(), "the camera's threads keep their policy"

@@ -72,9 +72,10 @@ pub(crate) mod workers {
 
     /// A set of workers.
     pub struct Workers {
-        /// Idle workers: (id, where to send it its next task). Tasks are handed over and
-        /// workers leave under this lock, so no task is sent to a worker that is ending.
-        idle: Mutex<Vec<(u64, Sender<Job>)>>,
+        /// Idle workers: (id, the priorities' generation it was made under, where to send it
+        /// its next task). Tasks are handed over and workers leave under this lock, so no task
+        /// is sent to a worker that is ending.
+        idle: Mutex<Vec<(u64, u64, Sender<Job>)>>,
         next_id: std::sync::atomic::AtomicU64,
     }
 
@@ -124,7 +125,13 @@ pub(crate) mod workers {
             let mut job: Job = Some((Box::new(f), done.clone()));
             {
                 let mut idle = openral_base::sync::lock(&self.idle);
-                while let Some((_, tx)) = idle.pop() {
+                let now = openral_base::priority::generation();
+                while let Some((_, made, tx)) = idle.pop() {
+                    if made != now {
+                        // Idle since before the priorities changed: it ends, a new one runs it.
+                        let _ = tx.send(None);
+                        continue;
+                    }
                     match tx.send(job) {
                         Ok(()) => return Ok(Running(done)),
                         Err(back) => job = back.0, // that worker is gone: the next one
@@ -144,7 +151,9 @@ pub(crate) mod workers {
         /// many were told. Their threads exit right after.
         pub fn release_idle(&self) -> usize {
             let idle = std::mem::take(&mut *openral_base::sync::lock(&self.idle));
-            idle.iter().filter(|(_, tx)| tx.send(None).is_ok()).count()
+            idle.iter()
+                .filter(|(_, _, tx)| tx.send(None).is_ok())
+                .count()
         }
 
         fn work(&self, id: u64, first: Job) {
@@ -161,13 +170,13 @@ pub(crate) mod workers {
                 }
                 // Idle again before the joiner is let go, so a task pushed right after the
                 // join finds this worker.
-                openral_base::sync::lock(&self.idle).push((id, tx.clone()));
+                openral_base::sync::lock(&self.idle).push((id, made, tx.clone()));
                 done.finish();
                 job = match rx.recv_timeout(IDLE_EXIT) {
                     Ok(next) => next,
                     Err(RecvTimeoutError::Timeout) => {
                         let mut idle = openral_base::sync::lock(&self.idle);
-                        idle.retain(|(i, _)| *i != id);
+                        idle.retain(|(i, _, _)| *i != id);
                         rx.try_recv().ok().flatten() // handed one just before leaving: run it
                     }
                     Err(RecvTimeoutError::Disconnected) => None,
