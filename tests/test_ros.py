@@ -622,7 +622,13 @@ def test_a_planner_in_another_process_drives_openral_run(domain: int, tmp_path: 
     assert [t["function"]["name"] for t in r["skills"]["tools"]] == ["ExecuteSkill", "CancelSkill"]
     assert r["skills"]["active"] == ""
 
-    assert r["accepted"] and r["objects_before_cancel"] >= 3
+    # What the activation did before the cancel, should it come short (once in CI: 0 objects).
+    seen = {k: r[k] for k in ("accepted", "objects_before_cancel", "listed_while_running")}
+    assert r["accepted"] and r["objects_before_cancel"] >= 3, (
+        seen,
+        r["feedback"][-3:],
+        err[-2000:],
+    )
     assert r["listed_while_running"] == "nanodet-coco"
     states = {f["state"] for f in r["feedback"]}
     assert states == {"running"} and r["feedback"][-1]["frames"] >= 1
