@@ -12,7 +12,8 @@
 #               eager preprocessing, and the NV12 bus probe (tools/gpu/nv12_probe.sh); BENCHES
 #               picks which and in what order (default "end_to_end engines torch_eager
 #               nv12_probe"; "streams": N NVDEC buses under one batched detector, the models
-#               in STREAM_MODELS, each given STREAM_S seconds).
+#               in STREAM_MODELS, each given STREAM_S seconds; "end_to_end_baseline": end to
+#               end again with the native module BASELINE_SO, for an A/B on one machine).
 #
 #   RUNTIME=machine  the machine's own onnxruntime (a CPU build there);
 #   RUNTIME=gpu      onnxruntime-gpu, joined from the pieces in /tmp/chunks that earlier calls on
@@ -92,6 +93,17 @@ for r in d["runs"]:
     st = " ".join(f"{k} {v['p50']:.3f}/{v['p99']:.3f}" for k, v in r["stages_ms"].items())
     print(f"  {r['ingest']:6} {r['path']:33} {r['engine'][:40]:40} {st} gaps {r['policy']['gaps']}")
 PY
+}
+# BENCHES=end_to_end_baseline: the same bench with another build of the native module, to
+# measure a change to it on the same warm machine: BASELINE_SO=<a _native.abi3.so> (e.g. a
+# wheel of the commit before the change, carried under .gpu), its JSON under $OUT/bench/baseline.
+b_end_to_end_baseline() {
+  [ -f "${BASELINE_SO:-}" ] || { echo "end_to_end_baseline: BASELINE_SO is not a file"; return; }
+  rm -rf /tmp/baseline && mkdir -p /tmp/baseline && cp -r python/openral /tmp/baseline/ && cp "$BASELINE_SO" /tmp/baseline/openral/_native.abi3.so
+  mkdir -p $OUT/bench/baseline
+  el "bench end to end, baseline native module ($BASELINE_SO)"
+  OPENRAL_BENCH_OUT=$OUT/bench/baseline PYTHONPATH=/tmp/baseline:$PYTHONPATH timeout $(left 240) python3 -m bench.gpu.end_to_end --frames ${E2E_FRAMES:-600} --copy-frames ${COPY_FRAMES:-300} > $L/end_to_end_baseline.txt 2>&1; echo "rc=$?"
+  grep -E "→|skipped|Error" $L/end_to_end_baseline.txt | tail -16
 }
 b_engines() {
   el "bench engines"
