@@ -423,7 +423,8 @@ class Branch:
         return Consumer(self, fn, stop_on_error)
 
     def stats(self) -> BranchStats:
-        """received, dropped (by the leaky queue), rate_limited, delivered, last_lag_us."""
+        """received, dropped (the oldest, by the leaky queue; by the appsink of a CUDA branch on a
+        CUDA bus, which has no queue), rate_limited, delivered, last_lag_us."""
         return self._native.stats()
 
     def __repr__(self) -> str:

@@ -144,7 +144,7 @@ class _Collector(Collector):
             k: CounterMetricFamily(f"openral_branch_{k}", what, labels=["sensor", "branch"])
             for k, what in (
                 ("received", "Frames that reached a branch's queue."),
-                ("dropped", "Frames a branch's leaky queue dropped (its consumer was behind)."),
+                ("dropped", "Frames a branch dropped, the oldest first (its consumer was behind)."),
                 ("rate_limited", "Frames a branch skipped to keep its max_fps."),
                 ("delivered", "Frames a branch's consumer took."),
             )
