@@ -604,6 +604,76 @@ def test_a_zero_pad_before_a_convolution_is_the_convolutions_own_padding(
     assert ("Pad" not in [s.ctx.op for s in g._plan]) is folded
 
 
+@pytest.mark.parametrize(
+    ("chain", "folded"),
+    [
+        # The transformers RT-DETR's frozen batch norm: x * scale + bias, per channel.
+        ([("Mul", [1, 3, 1, 1], 0), ("Add", [1, 3, 1, 1], 0)], 2),
+        ([("Div", [3, 1, 1], 0), ("Sub", [], 0)], 2),  # [C, 1, 1] and a scalar
+        ([("Add", [1, 3, 1, 1], 1), ("Mul", [1, 1, 1, 1], 1)], 2),  # the constant first
+        ([("BatchNormalization", [3], 0)], 1),  # an exported inference batch norm
+        ([("Mul", [8], 0)], 0),  # one number per column (the last axis), not per channel
+        ([("Add", [1, 3, 9, 8], 0)], 0),  # one number per pixel
+        ([("Sub", [1, 3, 1, 1], 1)], 0),  # c - y negates the convolution: left alone
+        ([("Mul", [1, 3, 1, 1], 0), ("Relu", None, 0), ("Add", [1, 3, 1, 1], 0)], 1),
+        ([("Mul", [1, 3, 1, 1], 0), ("Add", [1, 3, 1, 1], 0)], "read twice"),
+        ([("Mul", [1, 3, 1, 1], 0)], "an output"),
+    ],
+)
+def test_a_per_channel_affine_map_after_a_convolution_goes_into_its_weights(
+    chain: list[tuple[str, list[int] | None, int]], folded: int | str
+) -> None:
+    """Mul / Div / Add / Sub by a per-channel constant, or an inference BatchNormalization,
+    on a Conv's output (read nowhere else) is folded into that convolution's weights and bias
+    at load: those steps leave the plan, the numbers stay ONNX Runtime's. Anything else (a
+    constant that is not one number per channel, ``c - y``, a step after a non-affine one, a
+    convolution output read twice or returned) stays as it is."""
+    rng = np.random.default_rng(31)
+    w = rng.standard_normal((3, 2, 3, 3)).astype(np.float32)
+    inits = [
+        numpy_helper.from_array(w, "w"),
+        numpy_helper.from_array(rng.standard_normal(3).astype(np.float32), "b"),
+    ]
+    nodes = [helper.make_node("Conv", ["x", "w", "b"], ["y0"], pads=[1, 1, 1, 1])]
+    y = "y0"
+    for i, (op, shape, const_first) in enumerate(chain):
+        out = f"y{i + 1}"
+        if op == "Relu":
+            nodes.append(helper.make_node("Relu", [y], [out]))
+        elif op == "BatchNormalization":
+            names = [f"bn{i}_{k}" for k in range(4)]
+            vals = [rng.standard_normal(3), rng.standard_normal(3), rng.standard_normal(3),
+                    rng.uniform(0.5, 2.0, 3)]  # fmt: skip
+            inits += [
+                numpy_helper.from_array(v.astype(np.float32), n)
+                for n, v in zip(names, vals, strict=True)
+            ]
+            nodes.append(helper.make_node(op, [y, *names], [out], epsilon=1e-3))
+        else:
+            c = rng.uniform(0.5, 2.0, shape).astype(np.float32)
+            inits.append(numpy_helper.from_array(c, f"c{i}"))
+            ins = [f"c{i}", y] if const_first else [y, f"c{i}"]
+            nodes.append(helper.make_node(op, ins, [out]))
+        y = out
+    outs = [_info(y, [1, 3, 9, 8])]
+    if folded == "read twice":
+        nodes.append(helper.make_node("Relu", ["y0"], ["r"]))
+        outs.append(_info("r", [1, 3, 9, 8]))
+    if folded == "an output":
+        outs.append(_info("y0", [1, 3, 9, 8]))
+    m = _model(nodes, [_info("x", [1, 2, 9, 8])], outs, 18, inits)
+    x = rng.standard_normal((1, 2, 9, 8)).astype(np.float32)
+    want, got = _run_both(m, {"x": x})
+    assert _compare("Conv+affine", want, got, 1e-5) is None
+    g = T.TorchOnnxGraph(m, "cpu")
+    left = len(nodes) - len(g._plan)
+    assert left == (folded if isinstance(folded, int) else 0), [s.ctx.op for s in g._plan]
+    conv = next(s for s in g._plan if s.ctx.op == "Conv")
+    assert all("@fold" in x for x in conv.ins[1:]) is bool(left), conv.ins
+    # The model's own weights are not touched (another reader may share them).
+    assert np.array_equal(numpy_helper.to_array(m.graph.initializer[0]), w)
+
+
 def test_the_load_time_rewrites_and_channels_last_keep_the_numbers() -> None:
     """The bundled NanoDet as exported, node by node (``optimize=False``: its 28 pads before a
     convolution kept), with the rewrites (the default), and in channels-last memory: the same

@@ -1,5 +1,7 @@
 """The torch engine's per-frame plan: its steps, and what is decided about them at load — the
-rewrites that keep the numbers (a zero ``Pad`` into the ``Conv`` that reads it), the model's
+rewrites that keep the numbers (a zero ``Pad`` into the ``Conv`` that reads it; a per-channel
+``Mul`` / ``Add`` / ``Sub`` / ``Div`` by a constant, or an inference ``BatchNormalization``, on a
+``Conv``'s output into that convolution's weights and bias), the model's
 heads (kept in fp32 in an fp16 graph), the weights an fp16 graph casts once, and where each
 value is read last."""
 
@@ -140,6 +142,108 @@ def _fold_pads(plan: list[_Step], outputs: set[str]) -> list[_Step]:
         conv.ins = [s.ins[0], *conv.ins[1:]]
         dropped.add(id(s))
     return [s for s in plan if id(s) not in dropped]
+
+
+def _per_channel(value: Any, channels: int, rank: int) -> Any | None:
+    """``value`` as one number per output channel (a float64 tensor of ``channels``) where it
+    broadcasts against a convolution's ``[N, channels, ...]`` output of ``rank`` dimensions
+    channel by channel (a scalar, ``[1, C, 1, 1]``, ``[C, 1, 1]``; not ``[C]``, which numpy's
+    broadcasting puts on the last axis), else ``None``."""
+    import torch
+
+    if not isinstance(value, torch.Tensor) or not value.is_floating_point():
+        return None
+    if value.dim() > rank or value.numel() not in (1, channels):
+        return None
+    shape = [1] * (rank - value.dim()) + list(value.shape)
+    if shape[0] != 1 or any(d != 1 for d in shape[2:]) or shape[1] not in (1, channels):
+        return None
+    return value.reshape(-1).expand(channels).to(torch.float64)
+
+
+def _affine(s: _Step, y: str, static: dict[str, Any], channels: int, rank: int) -> Any | None:
+    """What step ``s``, reading the convolution output ``y``, does to it as ``y * scale +
+    shift`` per output channel (float64 tensors), or ``None`` where it is not such a step."""
+    import torch
+
+    op = s.ctx.op
+    if op == "BatchNormalization":
+        if s.ins[0] != y or len(s.ins) != 5 or s.attrs.get("training_mode", 0):
+            return None
+        if len([o for o in s.outs if o]) != 1:
+            return None
+        vals = [static.get(x) for x in s.ins[1:]]  # one number per channel, by definition
+        params = [v.to(torch.float64) for v in vals if isinstance(v, torch.Tensor)]
+        if len(params) != 4 or any(v.shape != (channels,) for v in params):
+            return None
+        gamma, beta, mean, var = params
+        scale = gamma / torch.sqrt(var + float(s.attrs.get("epsilon", 1e-5)))
+        return scale, beta - mean * scale
+    if op not in ("Mul", "Add", "Sub", "Div") or len(s.ins) != 2 or y not in s.ins:
+        return None
+    other = s.ins[1] if s.ins[0] == y else s.ins[0]
+    if other == y or (op in ("Sub", "Div") and s.ins[0] != y):
+        return None  # y - y, c - y, c / y: not a per-channel affine map of y
+    v = _per_channel(static.get(other), channels, rank)
+    if v is None:
+        return None
+    one, zero = torch.ones_like(v), torch.zeros_like(v)
+    return {"Mul": (v, zero), "Div": (1.0 / v, zero), "Add": (one, v), "Sub": (one, -v)}[op]
+
+
+def _fold_affine(
+    plan: list[_Step], static: dict[str, Any], consts: dict[str, Any], outputs: set[str]
+) -> list[_Step]:
+    """A per-channel affine map by constants applied to a ``Conv``'s output (and read nowhere
+    else) goes into the convolution: its weights scaled per output channel, its bias scaled
+    and shifted. The transformers RT-DETR's frozen batch norm is such a ``Mul`` then ``Add``
+    on every backbone activation (memory passes over the whole batch's activations, ≈ 70 % of
+    RT-DETR-R50's device time on an H200, bench/RESULTS.md thirteenth session); an exported
+    ``BatchNormalization`` likewise. The folded weights are new static values (the model's own
+    stay as they are, whoever else reads them), registered in ``consts`` so that graphs of the
+    same model share their device copy."""
+    import torch
+
+    readers = Counter(x for st in plan for k, x in enumerate(st.ins) if x and k not in st.host)
+    by_input: dict[str, list[_Step]] = {}
+    for st in plan:
+        for x in st.ins:
+            if x:
+                by_input.setdefault(x, []).append(st)
+    dropped: set[int] = set()
+    for conv in plan:
+        if conv.ctx.op != "Conv" or len(conv.ins) < 2 or conv.ins[1] not in static:
+            continue
+        w = static[conv.ins[1]]
+        b = static.get(conv.ins[2]) if len(conv.ins) > 2 and conv.ins[2] else None
+        if not isinstance(w, torch.Tensor) or w.dtype != torch.float32 or w.dim() < 3:
+            continue
+        if len(conv.ins) > 2 and conv.ins[2] and b is None:
+            continue  # a bias computed per run
+        scale = torch.ones(w.shape[0], dtype=torch.float64)
+        shift = torch.zeros(w.shape[0], dtype=torch.float64)
+        folded = 0
+        while True:
+            y = conv.outs[0]
+            nxt = by_input.get(y, [])
+            if readers[y] != 1 or y in outputs or len(nxt) != 1:
+                break
+            m = _affine(nxt[0], y, static, w.shape[0], w.dim())
+            if m is None:
+                break
+            scale, shift = scale * m[0], shift * m[0] + m[1]
+            conv.outs = [nxt[0].outs[0]]
+            dropped.add(id(nxt[0]))
+            folded += 1
+        if not folded:
+            continue
+        view = (-1,) + (1,) * (w.dim() - 1)
+        bias = shift if b is None else b.to(torch.float64) * scale + shift
+        names = [f"{conv.ins[1]}@fold:{conv.outs[0]}", f"{conv.outs[0]}@fold:bias"]
+        static[names[0]] = consts[names[0]] = (w.to(torch.float64) * scale.view(view)).float()
+        static[names[1]] = consts[names[1]] = bias.float()
+        conv.ins = [conv.ins[0], *names]
+    return [st for st in plan if id(st) not in dropped]
 
 
 def _mark_last_uses(plan: list[_Step], keep: set[str]) -> None:
