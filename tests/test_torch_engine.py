@@ -674,6 +674,34 @@ def test_a_per_channel_affine_map_after_a_convolution_goes_into_its_weights(
     assert np.array_equal(numpy_helper.to_array(m.graph.initializer[0]), w)
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device for torch here")
+def test_the_affine_fold_holds_in_fp16_channels_last_on_the_gpu() -> None:
+    """The frozen batch norm folded into its convolution, on the GPU in fp16 with
+    channels-last convolutions (the GPU tier's default): ONNX Runtime's fp32 numbers within
+    fp16's precision, and the Mul and Add out of the plan."""
+    rng = np.random.default_rng(37)
+    inits = [
+        numpy_helper.from_array(rng.standard_normal((16, 8, 3, 3)).astype(np.float32), "w"),
+        numpy_helper.from_array(rng.uniform(0.5, 2.0, (1, 16, 1, 1)).astype(np.float32), "s"),
+        numpy_helper.from_array(rng.standard_normal((1, 16, 1, 1)).astype(np.float32), "t"),
+    ]
+    nodes = [
+        helper.make_node("Conv", ["x", "w"], ["c"], pads=[1, 1, 1, 1]),
+        helper.make_node("Mul", ["c", "s"], ["m"]),
+        helper.make_node("Add", ["m", "t"], ["a"]),
+        helper.make_node("Relu", ["a"], ["y"]),
+    ]
+    m = _model(nodes, [_info("x", [2, 8, 32, 32])], [_info("y", [2, 16, 32, 32])], 18, inits)
+    x = rng.standard_normal((2, 8, 32, 32)).astype(np.float32)
+    want = ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"]).run(
+        None, {"x": x}
+    )
+    g = T.TorchOnnxGraph(m, "cuda:0", fp16=True, channels_last=True)
+    assert [s.ctx.op for s in g._plan] == ["Conv", "Relu"]
+    got = g(torch.from_numpy(x).cuda())
+    assert _compare("fp16 fold", want, [got[0].float().cpu()], 5e-2) is None
+
+
 def test_the_load_time_rewrites_and_channels_last_keep_the_numbers() -> None:
     """The bundled NanoDet as exported, node by node (``optimize=False``: its 28 pads before a
     convolution kept), with the rewrites (the default), and in channels-last memory: the same
