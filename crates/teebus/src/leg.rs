@@ -346,11 +346,14 @@ pub(crate) fn build_leg(bin: &gst::Bin, spec: &LegSpec) -> Result<BuiltLeg> {
     })
 }
 
-/// A queueless branch's appsink keeps at most `depth` frames: before each push, while its
-/// counters say it is full, the oldest frame is taken out and counted as dropped. The counters
-/// never say it holds fewer than it does ([`BranchCounters::held`]), so the appsink's own drop
-/// (which counts nothing) never has to act; a pull racing the push at worst drops one frame
-/// more, counted.
+/// A queueless branch's appsink keeps at most `depth` frames, and frames of at most
+/// [`BRANCH_QUEUE_BYTES`] together (the budget a queue's frames have): before each push, while
+/// its counters say it is full, the oldest frame is taken out and counted as dropped. The
+/// counters do not say it holds fewer than it does ([`BranchCounters::held`]), so the appsink's
+/// own drop (which counts nothing) does not have to act; a pull racing the push at worst drops
+/// one frame more, counted. Found empty where the counters say otherwise (the appsink discarded
+/// a buffer itself), the counters are set right (should a pull race that too, the appsink's own
+/// drop may act once, uncounted: the tee never waits either way).
 fn install_eviction(
     appsink: &gst_app::AppSink,
     depth: u32,
@@ -363,18 +366,33 @@ fn install_eviction(
     let sink = appsink.downgrade();
     Ok(PadProbe::add(
         &sinkpad,
-        gst::PadProbeType::BUFFER,
-        move |_, _| {
+        gst::PadProbeType::BUFFER | gst::PadProbeType::BUFFER_LIST,
+        move |_, info| {
             let (Some(c), Some(sink)) = (counters.upgrade(), sink.upgrade()) else {
                 return gst::PadProbeReturn::Ok;
             };
-            while c.held() >= u64::from(depth) {
-                if sink.try_pull_sample(gst::ClockTime::ZERO).is_none() {
-                    break; // a pull took it first
+            let (n, bytes) = match (info.buffer(), info.buffer_list()) {
+                (Some(b), _) => (1, b.size() as u64),
+                (None, Some(l)) => (l.len() as u64, l.calculate_size() as u64),
+                _ => return gst::PadProbeReturn::Ok,
+            };
+            let frame = (bytes / n.max(1)).max(1);
+            let room = u64::from(depth).min(BRANCH_QUEUE_BYTES / frame).max(n);
+            loop {
+                let held = c.held();
+                if held + n <= room {
+                    break;
                 }
-                c.evicted.fetch_add(1, Ordering::AcqRel);
+                if sink.try_pull_sample(gst::ClockTime::ZERO).is_some() {
+                    c.evicted.fetch_add(1, Ordering::AcqRel);
+                } else {
+                    // Empty (or a pull took the last one): what the counters still hold is
+                    // what the appsink discarded itself, or a pull about to be counted.
+                    c.vanished.fetch_add(c.held(), Ordering::AcqRel);
+                    break;
+                }
             }
-            c.passed.fetch_add(1, Ordering::AcqRel);
+            c.passed.fetch_add(n, Ordering::AcqRel);
             gst::PadProbeReturn::Ok
         },
     ))
@@ -529,9 +547,9 @@ pub(crate) fn build_permanent_leg(
             jpeg_quality: DEFAULT_JPEG_QUALITY,
             size: None,
             resize: Resize::Stretch,
-            // A device leg's frames are the decoder's own buffers: its queue holds only a few.
-            // (A host leg on a CUDA bus queues device frames too, before its download.)
-            queue_depth: if memory.out == Memory::Cuda { 2 } else { 8 },
+            // A host leg's queue (on a CUDA bus it queues device frames, before its download).
+            // A device leg has none: its appsink keeps the newest frame only.
+            queue_depth: 8,
             appsink_drops: true,
             memory,
             max_fps: fps,

@@ -14,7 +14,8 @@
 //!
 //! Locks: a ring's `frames` and the observer's `cameras` are *leaves*; the shared [`Signal`]'s
 //! mutex is taken after a ring's lock is let go. The appsink callback that fills a ring runs on
-//! the branch's streaming thread and takes only its ring's lock, then the signal's.
+//! the branch's streaming thread (the tee's, for a CUDA branch on a CUDA bus, which has no
+//! queue), never blocks, and takes only its ring's lock, then the signal's.
 
 use crate::sync::lock;
 use crate::{Branch, Error, Result};
@@ -95,18 +96,19 @@ impl FrameRing {
         branch.inner.appsink.set_callbacks(
             gst_app::AppSinkCallbacks::builder()
                 .new_sample(move |sink| {
-                    let Ok(sample) = sink.pull_sample() else {
-                        return Ok(gst::FlowSuccess::Ok); // flushing or at its end
-                    };
-                    let branch = counters.upgrade();
-                    if let Some(b) = &branch {
-                        b.counters.taken.fetch_add(1, Ordering::AcqRel);
-                    }
-                    if let Some(ring) = weak.upgrade() {
-                        let recent = ring.push(sample);
-                        if let Some(b) = branch {
-                            let age = crate::meta::unix_now_ns().saturating_sub(recent);
-                            Branch { inner: b }.delivered(age / 1000);
+                    // Every sample waiting, without blocking: on a CUDA bus this runs on the
+                    // tee's thread, and a pull of the same branch may have taken one first.
+                    while let Some(sample) = sink.try_pull_sample(gst::ClockTime::ZERO) {
+                        let branch = counters.upgrade();
+                        if let Some(b) = &branch {
+                            b.counters.taken.fetch_add(1, Ordering::AcqRel);
+                        }
+                        if let Some(ring) = weak.upgrade() {
+                            let recent = ring.push(sample);
+                            if let Some(b) = branch {
+                                let age = crate::meta::unix_now_ns().saturating_sub(recent);
+                                Branch { inner: b }.delivered(age / 1000);
+                            }
                         }
                     }
                     Ok(gst::FlowSuccess::Ok)

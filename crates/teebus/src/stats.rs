@@ -133,6 +133,9 @@ pub struct BranchCounters {
     pub taken: AtomicU64,
     /// Buffers a queueless branch dropped from its appsink to make room for a newer one.
     pub evicted: AtomicU64,
+    /// Buffers counted as passed that the appsink turned out not to hold (it discarded them
+    /// itself: flushing, outside its segment): found when an eviction finds it empty.
+    pub vanished: AtomicU64,
     /// See [`BranchStats::rate_limited`].
     pub rate_limited: AtomicU64,
     /// See [`BranchStats::delivered`].
@@ -164,6 +167,7 @@ impl BranchCounters {
             .load(Ordering::Acquire)
             .saturating_sub(self.taken.load(Ordering::Acquire))
             .saturating_sub(self.evicted.load(Ordering::Acquire))
+            .saturating_sub(self.vanished.load(Ordering::Acquire))
     }
 }
 

@@ -13,7 +13,8 @@
 //! A pool of our own, not a niceness set on `enter`: GStreamer's default pool hands its threads
 //! from one task to the next (GLib keeps idle threads for reuse), so a branch thread made nicer
 //! could later run a policy leg, and lowering a priority cannot be undone without privilege.
-//! Its threads are kept and reused from one branch task to the next (see [`workers`]).
+//! Its threads are kept and reused from one branch task to the next (see [`workers`]), never
+//! across a change of the priorities. A CUDA branch on a CUDA bus has no queue, so no task.
 
 use crate::tee::BRANCH_PREFIX;
 use gst::glib;
@@ -141,8 +142,11 @@ pub(crate) mod workers {
             let id = self
                 .next_id
                 .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            // Read before the thread takes its priorities: a change in between makes this
+            // worker look older than it is (retired early, harmless), never newer.
+            let made = openral_base::priority::generation();
             openral_base::priority::spawn_background("openral-branch", move || {
-                self.work(id, job);
+                self.work(id, made, job);
             })?;
             Ok(Running(done))
         }
@@ -156,10 +160,9 @@ pub(crate) mod workers {
                 .count()
         }
 
-        fn work(&self, id: u64, first: Job) {
+        fn work(&self, id: u64, made: u64, first: Job) {
             let (tx, rx) = channel::<Job>();
             let mut job = first;
-            let made = openral_base::priority::generation();
             while let Some((f, done)) = job.take() {
                 // A task that panics must still release whoever joins it.
                 let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f));

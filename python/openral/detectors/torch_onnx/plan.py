@@ -200,8 +200,10 @@ def _fold_affine(
     on every backbone activation (memory passes over the whole batch's activations, ≈ 70 % of
     RT-DETR-R50's device time on an H200, bench/RESULTS.md thirteenth session); an exported
     ``BatchNormalization`` likewise. The folded weights are new static values (the model's own
-    stay as they are, whoever else reads them), registered in ``consts`` so that graphs of the
-    same model share their device copy."""
+    stay as they are, whoever else reads them), registered in ``consts`` where everything folded
+    is the model's own, so that graphs of the same model share their device copy. In an fp16
+    graph the folded convolution's output stays fp16 where the product by an fp32 constant
+    used to promote what follows to fp32."""
     import torch
 
     readers = Counter(x for st in plan for k, x in enumerate(st.ins) if x and k not in st.host)
@@ -222,6 +224,9 @@ def _fold_affine(
             continue  # a bias computed per run
         scale = torch.ones(w.shape[0], dtype=torch.float64)
         shift = torch.zeros(w.shape[0], dtype=torch.float64)
+        # Shared between graphs of the model only where every value folded is the model's own
+        # (one computed at load may depend on the input shapes each graph is built for).
+        own = all(static[x] is consts.get(x) for x in conv.ins[1:] if x)
         folded = 0
         while True:
             y = conv.outs[0]
@@ -231,6 +236,7 @@ def _fold_affine(
             m = _affine(nxt[0], y, static, w.shape[0], w.dim())
             if m is None:
                 break
+            own = own and all(static[x] is consts.get(x) for x in nxt[0].ins if x in static)
             scale, shift = scale * m[0], shift * m[0] + m[1]
             conv.outs = [nxt[0].outs[0]]
             dropped.add(id(nxt[0]))
@@ -240,8 +246,10 @@ def _fold_affine(
         view = (-1,) + (1,) * (w.dim() - 1)
         bias = shift if b is None else b.to(torch.float64) * scale + shift
         names = [f"{conv.ins[1]}@fold:{conv.outs[0]}", f"{conv.outs[0]}@fold:bias"]
-        static[names[0]] = consts[names[0]] = (w.to(torch.float64) * scale.view(view)).float()
-        static[names[1]] = consts[names[1]] = bias.float()
+        static[names[0]] = (w.to(torch.float64) * scale.view(view)).float()
+        static[names[1]] = bias.float()
+        if own:  # its device copy shared by the model's graphs (`weights`), like a weight
+            consts[names[0]], consts[names[1]] = static[names[0]], static[names[1]]
         conv.ins = [conv.ins[0], *names]
     return [st for st in plan if id(st) not in dropped]
 
