@@ -75,6 +75,16 @@ fn cuda_opts(gpu: &nvmm::Gpu) -> PipelineOptions {
     }
 }
 
+/// A started CUDA bus over a 60 fps test pattern of `width` x `height` in `gpu`'s context, and
+/// the device format its CUDA branches ask for.
+fn started_cuda_bus(gpu: &nvmm::Gpu, width: u32, height: u32) -> (CameraPipeline, PixelFormat) {
+    let opts = cuda_opts(gpu);
+    let format = opts.device_format;
+    let bus = CameraPipeline::new(pattern(width, height, 60.0), opts).unwrap();
+    bus.start().unwrap();
+    (bus, format)
+}
+
 /// A context handle no CUDA call is ever made with: the bus must refuse before using it.
 const FAKE_SHARE: CudaShare = CudaShare {
     context: 0x1000,
@@ -302,10 +312,7 @@ fn gpu_branch_on_a_system_memory_bus_uploads_in_its_branch() {
 fn gpu_branches_attach_and_detach_under_load_without_policy_gaps() {
     let _serial = serial();
     let Some(gpu) = gpu_or_skip() else { return };
-    let opts = cuda_opts(&gpu);
-    let format = opts.device_format;
-    let bus = CameraPipeline::new(pattern(1280, 720, 60.0), opts).unwrap();
-    bus.start().unwrap();
+    let (bus, format) = started_cuda_bus(&gpu, 1280, 720);
     for i in 0..50 {
         let b = bus.attach(cuda_branch("gpu", format)).unwrap();
         if i % 10 == 0 {
@@ -331,10 +338,7 @@ fn a_cuda_branch_has_no_queue_and_a_slow_consumer_loses_its_oldest_frames_counte
     use gst::prelude::*;
     let _serial = serial();
     let Some(gpu) = gpu_or_skip() else { return };
-    let opts = cuda_opts(&gpu);
-    let format = opts.device_format;
-    let bus = CameraPipeline::new(pattern(640, 480, 60.0), opts).unwrap();
-    bus.start().unwrap();
+    let (bus, format) = started_cuda_bus(&gpu, 640, 480);
     let mut spec = cuda_branch("slow", format);
     spec.queue_depth = 3;
     let slow = bus.attach(spec).unwrap();

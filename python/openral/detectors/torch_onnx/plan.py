@@ -206,8 +206,7 @@ def _fold_affine(
     used to promote what follows to fp32."""
     import torch
 
-    readers = Counter(x for st in plan for k, x in enumerate(st.ins) if x and k not in st.host)
-    by_input: dict[str, list[_Step]] = {}
+    by_input: dict[str, list[_Step]] = {}  # a value -> its readers, once per operand
     for st in plan:
         for x in st.ins:
             if x:
@@ -231,7 +230,7 @@ def _fold_affine(
         while True:
             y = conv.outs[0]
             nxt = by_input.get(y, [])
-            if readers[y] != 1 or y in outputs or len(nxt) != 1:
+            if y in outputs or len(nxt) != 1:
                 break
             m = _affine(nxt[0], y, static, w.shape[0], w.dim())
             if m is None:
