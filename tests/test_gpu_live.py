@@ -294,17 +294,27 @@ def test_the_gpu_tier_equals_the_cpu_tier_on_the_same_live_frames(engine: str, d
                 BranchSpec(name="gpu", format=bus.device_format, memory="cuda", queue_depth=8)
             )
             host = bus.attach(BranchSpec(name="cpu", format="RGB", queue_depth=8))
-            waiting: dict[int, Any] = {}
+            # A merge of two streams ordered by sequence number: the branch that is behind
+            # is pulled until the two meet. The two hold different numbers of frames (the
+            # CUDA branch exactly its queue_depth; the system one its queue's, one in
+            # conversion and one in its appsink), so once both have filled (while ONNX
+            # Runtime's first runs tune its convolutions, say) pulling them in step would keep
+            # them that many frames apart for good (the ORT engine's runs of 2026-12-25: no
+            # pair for 60 s on the first photo).
+            h, f = None, None
             want, deadline = pairs + 150, time.monotonic() + 60
             while pairs < want and time.monotonic() < deadline:
-                h = host.pull(timeout=2)
-                if h is not None:
-                    waiting[h.seq] = h
-                f = cuda.pull_cuda(timeout=2)
-                if f is None or f.seq not in waiting:
+                if h is None:
+                    h = host.pull(timeout=2)
+                if f is None:
+                    f = cuda.pull_cuda(timeout=2)
+                if h is None or f is None:
                     continue
-                h = waiting.pop(f.seq)
+                if h.seq != f.seq:  # let the older one go
+                    h, f = (None, f) if h.seq < f.seq else (h, None)
+                    continue
                 a, b, c = _matched(gpu.detect(f), cpu.detect(Frame(h.array)))
+                h, f = None, None
                 ious += a
                 dconf += b
                 alone += [(name, *x) for x in c]

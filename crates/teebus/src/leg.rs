@@ -196,7 +196,11 @@ fn install_rate_limit(
             if let Some(c) = &counters {
                 c.rate_limited.fetch_add(1, Ordering::AcqRel);
             }
-            gst::PadProbeReturn::Drop
+            // `Handled`, not `Drop`: gstreamer-rs has taken the buffer out of the probe's info
+            // and unrefs it here; on `Drop` GStreamer 1.22's sink-pad chain unrefs the info's
+            // (now empty) data again, a CRITICAL per skipped frame on a queueless CUDA branch,
+            // whose limit sits on a sink pad (a queue's src pad does not).
+            gst::PadProbeReturn::Handled
         }
     })
 }

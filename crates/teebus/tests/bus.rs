@@ -7,6 +7,8 @@ use teebus::{
     SourceSpec, BRANCH_PREFIX,
 };
 
+mod common;
+
 fn pattern(width: u32, height: u32, fps: f64) -> SourceSpec {
     SourceSpec::TestPattern {
         width,
@@ -172,8 +174,11 @@ fn a_branch_nobody_reads_and_a_slow_one_cost_the_policy_nothing() {
     assert_eq!(bus.state(), BusState::Stopped);
 }
 
+/// A rate-limited branch drops frames without a word from GStreamer (see the CUDA tests'
+/// queueless branch for the case that once logged a CRITICAL on every skipped frame).
 #[test]
 fn max_fps_limits_delivery() {
+    let complaints = common::GstComplaints::collect();
     let bus = started(pattern(160, 120, 60.0));
     let mut spec = det("limited", 32, 32);
     spec.max_fps = Some(5.0);
@@ -187,6 +192,12 @@ fn max_fps_limits_delivery() {
     }
     assert!((8..=13).contains(&n), "got {n} frames in 2 s at max 5 fps");
     assert!(b.stats().rate_limited > 50);
+    bus.stop().expect("stop");
+    let complaints = complaints.finish();
+    assert!(
+        complaints.is_empty(),
+        "GStreamer complained: {complaints:?}"
+    );
 }
 
 #[test]

@@ -18,6 +18,8 @@ use teebus::{
     BranchSpec, CameraPipeline, CudaShare, Error, Memory, PipelineOptions, PixelFormat, SourceSpec,
 };
 
+mod common;
+
 fn pattern(width: u32, height: u32, fps: f64) -> SourceSpec {
     SourceSpec::TestPattern {
         width,
@@ -338,6 +340,10 @@ fn a_cuda_branch_has_no_queue_and_a_slow_consumer_loses_its_oldest_frames_counte
     use gst::prelude::*;
     let _serial = serial();
     let Some(gpu) = gpu_or_skip() else { return };
+    // A rate limit's probe that returned `Drop` on the queueless branch's first pad made
+    // GStreamer 1.22 unref a buffer gstreamer-rs had already taken: a CRITICAL on every
+    // frame the limit skipped (H200, 2026-12-25).
+    let complaints = common::GstComplaints::collect();
     let (bus, format) = started_cuda_bus(&gpu, 640, 480);
     let mut spec = cuda_branch("slow", format);
     spec.queue_depth = 3;
@@ -402,6 +408,11 @@ fn a_cuda_branch_has_no_queue_and_a_slow_consumer_loses_its_oldest_frames_counte
     let policy = bus.policy().stats();
     assert_eq!(policy.gaps, 0, "{policy:?}");
     bus.stop().unwrap();
+    let complaints = complaints.finish();
+    assert!(
+        complaints.is_empty(),
+        "GStreamer complained: {complaints:?}"
+    );
 }
 
 #[test]
