@@ -38,7 +38,8 @@ T0=$(date +%s); DEADLINE=${DEADLINE:-560}
 L=$OUT/logs; mkdir -p "$L" "$OUT/bench"
 el() { echo "[t+$(( $(date +%s) - T0 ))s] $*"; }
 left() { local l=$(( DEADLINE - ($(date +%s) - T0) )); [ $l -gt $1 ] && echo $1 || echo $(( l > 5 ? l : 5 )); }
-# torchvision (the hf extra's image ops) where the machine lacks it: carried in .gpu/opt
+# torchvision (the hf extra's image ops) where the machine lacks it: carried in .gpu/opt (stage.sh
+# with TORCHVISION=<version>)
 if ! python3 -c "import torchvision" 2>/dev/null && ls .gpu/opt/torchvision-*.whl >/dev/null 2>&1; then
   python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site-opt .gpu/opt/torchvision-*.whl
   export PYTHONPATH=$PYTHONPATH:/tmp/site-opt

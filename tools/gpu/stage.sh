@@ -48,10 +48,15 @@ python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 -
   --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 \
   -d .gpu/whl pydantic pydantic-core annotated-types typing-inspection typing_extensions rich \
   markdown-it-py mdurl pygments typer click shellingham pytest pluggy iniconfig pillow pyzmq
-# torchvision matching the machine's torch (installed there only if it lacks one)
-mkdir -p .gpu/opt
-python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
-  --platform manylinux_2_28_x86_64 -d .gpu/opt "torchvision==${TORCHVISION:-0.26.*}"
+# torchvision matching the machine's torch, for a machine that lacks one (run.sh installs it
+# only then): TORCHVISION=0.26.* (7 MiB of the carry). The lent machine has it (its timm needs
+# it: the suite passed without .gpu/opt, 2026-12-25), so by default it is not staged.
+rm -rf .gpu/opt
+if [ -n "${TORCHVISION:-}" ]; then
+  mkdir -p .gpu/opt
+  python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
+    --platform manylinux_2_28_x86_64 -d .gpu/opt "torchvision==$TORCHVISION"
+fi
 .venv/bin/python - <<'PY'
 import shutil, sys
 sys.path.insert(0, "tests")
@@ -63,7 +68,7 @@ du -sh .gpu python/openral/_native.abi3.so
 # A device call carries the tracked tree, .gpu and the extension: at most 64 MiB in all. Where
 # that is exceeded, leave out (move aside) what the call's part does not read: PART=bench
 # (end_to_end, engines, streams) needs neither .gpu/nvmm, .gpu/teebus, .gpu/photos,
-# .gpu/h264_720p.mp4 nor, where the machine has torchvision, .gpu/opt (about 16 MiB).
+# .gpu/h264_720p.mp4 (about 9 MiB).
 total=$(( $(git ls-files -z | xargs -0 stat -c %s 2>/dev/null | awk '{s+=$1} END {print s}') \
           + $(du -sb .gpu | cut -f1) + $(stat -c %s python/openral/_native.abi3.so) ))
 echo "carry with the tracked tree: $(( total / 1048576 )) MiB (limit 64)"
