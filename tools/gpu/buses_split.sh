@@ -7,9 +7,10 @@
 # GLib main context, a lock of ours or GStreamer's), not the decoders or the device.
 # On the GPU machine (tools/gpu/stage.sh staged .gpu), with the 1080p30 file carried:
 #     N=96 P=2 bash .gpu/buses_split.sh [.gpu/h264_1080p30.mp4]
+# or as a part of the proof: PART=bench BENCHES=buses_split bash .gpu/run.sh (SPLIT_N, SPLIT_P).
 # Each process's table rows are printed; logs go to $OUT/split (or /tmp/split).
 set -uo pipefail
-. .gpu/prelude.sh
+[ -n "${GST_REGISTRY:-}" ] || . .gpu/prelude.sh  # already set up when run.sh calls it
 export PYTHONPATH=$PWD/python:$PWD:$PYTHONPATH PYTHONUNBUFFERED=1
 N=${N:-96}; P=${P:-2}; S=${SECONDS_EACH:-6}; H=${1:-.gpu/h264_1080p30.mp4}
 D=${OUT:-/tmp}/split; mkdir -p "$D"

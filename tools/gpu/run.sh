@@ -13,7 +13,11 @@
 #               picks which and in what order (default "end_to_end engines torch_eager
 #               nv12_probe"; "streams": N NVDEC buses under one batched detector, the models
 #               in STREAM_MODELS, each given STREAM_S seconds; "end_to_end_baseline": end to
-#               end again with the native module BASELINE_SO, for an A/B on one machine).
+#               end again with the native module BASELINE_SO, for an A/B on one machine;
+#               "rtdetr_profile": RT-DETR-R50's batch time, kernels and traffic
+#               (tools/gpu/rtdetr_profile.py); "buses_split": SPLIT_N buses in one process,
+#               then in SPLIT_P processes (tools/gpu/buses_split.sh; any
+#               GST_PLUGIN_FEATURE_RANK given reaches it, e.g. nvh264sldec:NONE).
 #
 #   RUNTIME=machine  the machine's own onnxruntime (a CPU build there);
 #   RUNTIME=gpu      onnxruntime-gpu, joined from the pieces in /tmp/chunks that earlier calls on
@@ -123,6 +127,15 @@ b_torch_eager() {
 b_nv12_probe() {
   el "NV12 bus probe (decoder, feed, CPU cores of 1/8/32 NVDEC-fed CUDA buses)"
   timeout $(left 100) bash .gpu/nv12_probe.sh .gpu/h264_1080p30.mp4 > $L/nv12_probe.txt 2>&1; echo "rc=$?"; grep -v XDG_RUNTIME $L/nv12_probe.txt | tail -12
+}
+b_rtdetr_profile() {
+  el "RT-DETR-R50 profile (batch ${RTDETR_BATCH:-32}: replay times, kernels, traffic)"
+  timeout $(left 200) python3 tools/gpu/rtdetr_profile.py ${RTDETR_BATCH:-32} > $L/rtdetr_profile.txt 2>&1; echo "rc=$?"
+  grep -E "img/s|steps a run|^(operator|all:)|^[a-z_]+ +(float|int|bool|-)" $L/rtdetr_profile.txt | head -34
+}
+b_buses_split() {
+  el "buses split: ${SPLIT_N:-96} NVDEC buses in one process, then in ${SPLIT_P:-2}${GST_PLUGIN_FEATURE_RANK:+ (GST_PLUGIN_FEATURE_RANK=$GST_PLUGIN_FEATURE_RANK)}"
+  OUT=$L N=${SPLIT_N:-96} P=${SPLIT_P:-2} timeout $(left 330) bash .gpu/buses_split.sh .gpu/h264_1080p30.mp4
 }
 b_streams() {
   # STREAM_MODELS: which models' curves (nanodet, rtdetr-r50), each within its share of the time
