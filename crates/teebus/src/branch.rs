@@ -26,7 +26,8 @@ pub struct BranchSpec {
     /// Deliver at most this many frames per second; `None` for every frame.
     pub max_fps: Option<f64>,
     /// Frames the branch holds before it drops the oldest (in its leaky queue; in its appsink
-    /// for a CUDA branch on a CUDA bus, which has no queue).
+    /// too for a rate-limited branch, which keeps the newest admitted frames there, and for a
+    /// CUDA branch on a CUDA bus, which has no queue).
     pub queue_depth: u32,
     /// How to fit the frame into `width` x `height`.
     pub resize: Resize,

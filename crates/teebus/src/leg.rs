@@ -316,10 +316,15 @@ pub(crate) fn build_leg(bin: &gst::Bin, spec: &LegSpec) -> Result<BuiltLeg> {
         builder = builder.name(n);
     }
     // Queueless, the appsink holds the leg's frames and never makes the tee wait: it drops
-    // (a branch evicts first and counts it, see `install_eviction`). Behind a queue, a
-    // branch's appsink holds one frame and waits, so the queue counts every drop.
-    let (max_buffers, drops) = match (&queue, appsink_drops) {
-        (None, false) => (queue_depth, true),
+    // (a branch evicts first and counts it, see `install_eviction`). So does a rate-limited
+    // branch's behind its queue: it converts only what its limit admits, and a consumer
+    // slower than the limit gets the newest admitted frame. Behind a queue otherwise, a
+    // branch's appsink holds one frame and waits (an unread branch converts nothing), so the
+    // queue counts every drop, and a slow consumer's frame left the queue two of its pulls
+    // earlier (the converter holds one more, blocked in the appsink's push).
+    let newest = queue.is_none() || spec.max_fps.is_some();
+    let (max_buffers, drops) = match (newest, appsink_drops) {
+        (true, false) => (queue_depth, true),
         (_, drops) => (1, drops),
     };
     let appsink = builder
@@ -335,7 +340,7 @@ pub(crate) fn build_leg(bin: &gst::Bin, spec: &LegSpec) -> Result<BuiltLeg> {
     link_raw(&chain)?;
     let head = static_pad(&chain[0], "sink", "leg")?;
     let mut probes = leg_probes(spec, &head, queue.as_ref(), &appsink)?;
-    if queue.is_none() && !appsink_drops {
+    if newest && !appsink_drops {
         probes.extend(install_eviction(
             &appsink,
             queue_depth,
@@ -350,7 +355,7 @@ pub(crate) fn build_leg(bin: &gst::Bin, spec: &LegSpec) -> Result<BuiltLeg> {
     })
 }
 
-/// A queueless branch's appsink keeps at most `depth` frames, and frames of at most
+/// A queueless (or rate-limited) branch's appsink keeps at most `depth` frames, and frames of at most
 /// [`BRANCH_QUEUE_BYTES`] together (the budget a queue's frames have): before each push, while
 /// its counters say it is full, the oldest frame is taken out and counted as dropped. The
 /// counters do not say it holds fewer than it does ([`BranchCounters::held`]), so the appsink's

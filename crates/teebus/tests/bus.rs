@@ -193,11 +193,41 @@ fn max_fps_limits_delivery() {
     assert!((8..=13).contains(&n), "got {n} frames in 2 s at max 5 fps");
     assert!(b.stats().rate_limited > 50);
     bus.stop().expect("stop");
-    let complaints = complaints.finish();
+    complaints.assert_none();
+}
+
+/// A consumer slower than its branch's `max_fps` (a detector that cannot keep its rate) gets
+/// the newest frame the limit admitted, not one that waited in the branch behind another: at
+/// 60 fps with a 10 fps limit, at most one admitted period (6 frames) plus the pull's own
+/// moment behind the policy leg. Before, the converter held one frame more, blocked, and a
+/// consumer pulling every 250 ms got frames ≈ 30 behind (two of its pulls old).
+#[test]
+fn a_slow_consumer_of_a_rate_limited_branch_gets_the_newest_admitted_frame() {
+    let bus = started(pattern(160, 120, 60.0));
+    let mut spec = det("fresh", 32, 32);
+    spec.max_fps = Some(10.0);
+    spec.queue_depth = 1;
+    let b = bus.attach(spec).expect("attach");
+    let mut behind = Vec::new();
+    for i in 0..8 {
+        std::thread::sleep(Duration::from_millis(250));
+        let f = b
+            .pull(Duration::from_secs(1))
+            .expect("pull")
+            .expect("a frame");
+        let newest = bus.policy().stats().last_seq.expect("policy frames");
+        if i > 1 {
+            behind.push(newest.saturating_sub(f.seq));
+        }
+    }
+    let s = b.stats();
     assert!(
-        complaints.is_empty(),
-        "GStreamer complained: {complaints:?}"
+        behind.iter().all(|&n| n <= 12),
+        "frames behind the newest: {behind:?}"
     );
+    assert!(s.dropped > 0 && s.rate_limited > 0, "{s:?}");
+    let held = s.received - s.delivered - s.dropped - s.rate_limited;
+    assert!(held <= 2, "every frame accounted for: {s:?}");
 }
 
 #[test]

@@ -408,11 +408,7 @@ fn a_cuda_branch_has_no_queue_and_a_slow_consumer_loses_its_oldest_frames_counte
     let policy = bus.policy().stats();
     assert_eq!(policy.gaps, 0, "{policy:?}");
     bus.stop().unwrap();
-    let complaints = complaints.finish();
-    assert!(
-        complaints.is_empty(),
-        "GStreamer complained: {complaints:?}"
-    );
+    complaints.assert_none();
 }
 
 #[test]

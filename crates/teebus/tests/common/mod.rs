@@ -32,12 +32,13 @@ impl GstComplaints {
         }
     }
 
-    /// Stops collecting; what was logged until now.
-    pub fn finish(mut self) -> Vec<String> {
+    /// Stops collecting and fails the test where GStreamer complained meanwhile.
+    pub fn assert_none(mut self) {
         if let Some(h) = self.handler.take() {
             glib::log_remove_handler(Some("GStreamer"), h);
         }
-        std::mem::take(&mut *self.seen.lock().expect("the complaints"))
+        let seen = std::mem::take(&mut *self.seen.lock().expect("the complaints"));
+        assert!(seen.is_empty(), "GStreamer complained: {seen:?}");
     }
 }
 
