@@ -355,14 +355,15 @@ pub(crate) fn build_leg(bin: &gst::Bin, spec: &LegSpec) -> Result<BuiltLeg> {
     })
 }
 
-/// A queueless (or rate-limited) branch's appsink keeps at most `depth` frames, and frames of at most
-/// [`BRANCH_QUEUE_BYTES`] together (the budget a queue's frames have): before each push, while
-/// its counters say it is full, the oldest frame is taken out and counted as dropped. The
-/// counters do not say it holds fewer than it does ([`BranchCounters::held`]), so the appsink's
-/// own drop (which counts nothing) does not have to act; a pull racing the push at worst drops
-/// one frame more, counted. Found empty where the counters say otherwise (the appsink discarded
-/// a buffer itself), the counters are set right (should a pull race that too, the appsink's own
-/// drop may act once, uncounted: the tee never waits either way).
+/// A queueless (or rate-limited) branch's appsink keeps at most `depth` frames, and frames of
+/// at most [`BRANCH_QUEUE_BYTES`] together (the budget a queue's frames have): before each
+/// push, while its counters say it is full, the oldest frame is taken out and counted as
+/// dropped. The counters do not say it holds fewer than it does ([`BranchCounters::held`]), so
+/// the appsink's own drop (which counts nothing) does not have to act; a pull racing the push
+/// at worst drops one frame more, counted. Found empty where the counters say otherwise (the
+/// appsink discarded a buffer itself), the counters are set right (should a pull race that
+/// too, the appsink's own drop may act once, uncounted: neither the tee nor the converter
+/// ever waits).
 fn install_eviction(
     appsink: &gst_app::AppSink,
     depth: u32,

@@ -160,8 +160,9 @@ impl BranchCounters {
         }
     }
 
-    /// Frames a queueless branch's appsink holds, as its counters know it: never fewer than it
-    /// holds (a sample is counted taken just after it is taken, a push just before).
+    /// Frames a queueless (or rate-limited) branch's appsink holds, as its counters know it:
+    /// never fewer than it holds (a sample is counted taken just after it is taken, a push just
+    /// before).
     pub fn held(&self) -> u64 {
         self.passed
             .load(Ordering::Acquire)
