@@ -423,8 +423,9 @@ class Branch:
         return Consumer(self, fn, stop_on_error)
 
     def stats(self) -> BranchStats:
-        """received, dropped (the oldest, by the leaky queue; by the appsink of a CUDA branch on a
-        CUDA bus, which has no queue), rate_limited, delivered, last_lag_us."""
+        """received, dropped (the oldest, by the leaky queue; by the appsink too where it keeps
+        the newest frames: a rate-limited branch, a CUDA branch on a CUDA bus), rate_limited,
+        delivered, last_lag_us."""
         return self._native.stats()
 
     def __repr__(self) -> str:

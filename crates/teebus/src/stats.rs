@@ -110,7 +110,8 @@ pub struct BranchStats {
     /// Buffers the tee handed to the branch.
     pub received: u64,
     /// Buffers dropped, the oldest first, because the consumer side was busy (by its leaky
-    /// queue, or by its appsink where the branch has no queue: a CUDA branch).
+    /// queue, and by its appsink where that keeps the newest frames: a rate-limited branch, a
+    /// CUDA branch on a CUDA bus).
     pub dropped: u64,
     /// Buffers skipped to respect the branch's `max_fps`.
     pub rate_limited: u64,

@@ -33,11 +33,9 @@ impl GstComplaints {
     }
 
     /// Stops collecting and fails the test where GStreamer complained meanwhile.
-    pub fn assert_none(mut self) {
-        if let Some(h) = self.handler.take() {
-            glib::log_remove_handler(Some("GStreamer"), h);
-        }
+    pub fn assert_none(self) {
         let seen = std::mem::take(&mut *self.seen.lock().expect("the complaints"));
+        drop(self); // the handler goes
         assert!(seen.is_empty(), "GStreamer complained: {seen:?}");
     }
 }
