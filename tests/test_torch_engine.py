@@ -506,8 +506,9 @@ def test_xor_matches_onnxruntime() -> None:
 
 def test_fp16_casts_at_load_the_values_autocast_casts_on_every_run() -> None:
     """What an fp16 graph casts once at load (autocast would cast it on every run, inside a
-    CUDA graph a recorded kernel each): a Conv's weight and bias, a Gemm's weight; not a value
-    an fp32 operator reads too (the Add's, also a MatMul's operand here), nor Gemm's bias."""
+    CUDA graph a recorded kernel each): a Conv's weight and bias, a Gemm's weight and bias (a
+    Gemm with a constant bias runs as ``F.linear``, which autocast casts whole); not a value an
+    fp32 operator reads too (the Add's, also a MatMul's operand here)."""
     rng = np.random.default_rng(3)
 
     def init(name: str, shape: tuple[int, ...]) -> Any:
@@ -528,7 +529,7 @@ def test_fp16_casts_at_load_the_values_autocast_casts_on_every_run() -> None:
     outs = [_info("mm", [8, 4]), _info("a", [4, 4]), _info("gm", [8, 4])]
     m = _model(nodes, [_info("x", [1, 1, 4, 4])], outs, 17, inits)
     g = T.TorchOnnxGraph(m, "cpu")
-    assert T.autocast_weights(g._plan, g._consts, g.output_names) == {"wc", "bc", "g"}
+    assert T.autocast_weights(g._plan, g._consts, g.output_names) == {"wc", "bc", "g@linear", "gc"}
     # The bundled NanoDet: every convolution's weight.
     nano = T.TorchOnnxGraph(NANODET, "cpu")
     picked = T.autocast_weights(nano._plan, nano._consts, nano.output_names)
@@ -700,6 +701,90 @@ def test_the_affine_fold_holds_in_fp16_channels_last_on_the_gpu() -> None:
     assert [s.ctx.op for s in g._plan] == ["Conv", "Relu"]
     got = g(torch.from_numpy(x).cuda())
     assert _compare("fp16 fold", want, [got[0].float().cpu()], 5e-2) is None
+
+
+@pytest.mark.parametrize(
+    ("case", "folded"),
+    [
+        ("matmul+add", True),  # an exported nn.Linear
+        ("add(b, matmul)", True),  # the bias first
+        ("3-d input", True),  # [batch, tokens, features] @ W + b, as a transformer's
+        ("gemm", True),
+        ("gemm transB", True),  # torch's own export of nn.Linear at batch 1
+        ("gemm alpha", False),  # alpha * A @ B + C: not a plain linear map
+        ("bias [1, n]", False),  # may broadcast to another shape
+        ("read twice", False),
+        ("an output", False),
+    ],
+)
+def test_a_product_by_a_constant_matrix_plus_a_constant_bias_is_one_linear_step(
+    case: str, folded: bool
+) -> None:
+    """MatMul by a constant matrix then the Add of a constant vector (read nowhere else), or a
+    plain Gemm with constant operands, runs as one ``F.linear`` step (the bias in the product's
+    epilogue; in fp16 the result stays fp16): the Add leaves the plan, the numbers stay ONNX
+    Runtime's. Anything else stays as it is."""
+    rng = np.random.default_rng(41)
+    k, n = 6, 5
+    x_shape = [2, 3, k] if case == "3-d input" else [3, k]
+    out_shape = [*x_shape[:-1], n]
+    w = rng.standard_normal((n, k) if case == "gemm transB" else (k, n)).astype(np.float32)
+    b = rng.standard_normal((1, n) if case == "bias [1, n]" else (n,)).astype(np.float32)
+    inits = [numpy_helper.from_array(w, "w"), numpy_helper.from_array(b, "b")]
+    outs = [_info("y", out_shape)]
+    if case.startswith("gemm"):
+        attrs = (
+            {"transB": 1} if case == "gemm transB" else {"alpha": 2.0} if "alpha" in case else {}
+        )
+        nodes = [helper.make_node("Gemm", ["x", "w", "b"], ["y"], **attrs)]
+    else:
+        add_ins = ["b", "p"] if case == "add(b, matmul)" else ["p", "b"]
+        nodes = [
+            helper.make_node("MatMul", ["x", "w"], ["p"]),
+            helper.make_node("Add", add_ins, ["y"]),
+        ]
+        if case == "read twice":
+            nodes.append(helper.make_node("Relu", ["p"], ["r"]))
+            outs.append(_info("r", out_shape))
+        if case == "an output":
+            outs.append(_info("p", out_shape))
+    m = _model(nodes, [_info("x", x_shape)], outs, 18, inits)
+    x = rng.standard_normal(x_shape).astype(np.float32)
+    want, got = _run_both(m, {"x": x})
+    assert _compare(f"linear ({case})", want, got, 1e-5) is None
+    g = T.TorchOnnxGraph(m, "cpu")
+    ops = [s.ctx.op for s in g._plan]
+    assert (ops[0] == T.LINEAR) is folded, ops
+    assert len(ops) == (1 if folded else len(nodes)), ops
+    # The model's own weight is not touched (another reader may share it).
+    assert np.array_equal(numpy_helper.to_array(m.graph.initializer[0]), w)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device for torch here")
+def test_the_linear_fold_keeps_an_fp16_graphs_features_in_fp16_on_the_gpu() -> None:
+    """In an fp16 graph a folded nn.Linear's result is fp16 (autocast's own nn.Linear), where the
+    fp32 bias added to the fp16 product used to widen it and every step after it; the numbers
+    are ONNX Runtime's fp32 ones within fp16's precision."""
+    rng = np.random.default_rng(43)
+    inits = [
+        numpy_helper.from_array((rng.standard_normal((64, 32)) / 8).astype(np.float32), "w"),
+        numpy_helper.from_array(rng.standard_normal(32).astype(np.float32), "b"),
+    ]
+    nodes = [
+        helper.make_node("MatMul", ["x", "w"], ["p"]),
+        helper.make_node("Add", ["p", "b"], ["a"]),
+        helper.make_node("Relu", ["a"], ["y"]),
+    ]
+    m = _model(nodes, [_info("x", [2, 16, 64])], [_info("y", [2, 16, 32])], 18, inits)
+    x = rng.standard_normal((2, 16, 64)).astype(np.float32)
+    want = ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"]).run(
+        None, {"x": x}
+    )
+    g = T.TorchOnnxGraph(m, "cuda:0", fp16=True, capture="none")
+    assert [s.ctx.op for s in g._plan] == [T.LINEAR, "Relu"]
+    got = g(torch.from_numpy(x).cuda())[0]
+    assert got.dtype == torch.float16  # the Relu read an fp16 feature, no widening
+    assert _compare("fp16 linear", want, [got.float().cpu()], 5e-2) is None
 
 
 def test_the_load_time_rewrites_and_channels_last_keep_the_numbers() -> None:

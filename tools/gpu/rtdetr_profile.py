@@ -3,10 +3,11 @@
 
     python tools/gpu/rtdetr_profile.py [BATCH]
 
-Prints the time of a batch (fp16, the CUDA graph's replay) with channels-last and NCHW
-convolutions, then the kernels of one eager run under torch's profiler, most device time
-first, then that run's memory traffic by operator and dtype (:func:`traffic`: what casts and
-fp32 elementwise passes on fp16 activations cost). Leaves with ``os._exit`` once printed
+Prints the time of a batch (fp16, the CUDA graph's replay) with channels-last convolutions
+(the linear fold off, then on) and NCHW ones, the fold-off run's traffic summary, then the
+kernels of one eager run under torch's profiler, most device time first, then that run's
+memory traffic by operator and dtype (:func:`traffic`: what casts and fp32 elementwise passes
+on fp16 activations cost). Leaves with ``os._exit`` once printed
 (torch 2.11's profiler can abort at interpreter exit: pytorch/pytorch#195207)."""
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_flatten
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+import openral.detectors.torch_onnx.graph as graph_mod
 from bench.gpu.rtdetr_r50 import build
 from openral.detectors.torch_onnx import TorchOnnxGraph
 
@@ -92,7 +94,11 @@ def main() -> None:
     shapes = {"images": (b, 3, 640, 640), "orig_target_sizes": (b, 2)}
     x = torch.rand(b, 3, 640, 640, device="cuda")
     sizes = torch.tensor([[1920, 1080]] * b, device="cuda")
-    for cl in (True, False):
+    # The linear fold (MatMul + bias Add -> F.linear) off, then on (the default), in one run:
+    # the before/after of that rewrite on the same card.
+    fold = graph_mod._fold_linear
+    for cl, linear in ((True, False), (True, True), (False, True)):
+        graph_mod._fold_linear = fold if linear else (lambda plan, *_: plan)
         g = TorchOnnxGraph(path, "cuda:0", input_shapes=shapes, fp16=True, channels_last=cl)
         for _ in range(3):
             g(x, sizes)
@@ -103,9 +109,18 @@ def main() -> None:
         end.record()
         torch.cuda.synchronize()
         ms = start.elapsed_time(end) / 10
-        print(f"batch {b}, channels_last={cl}, {g.capture}: {ms:.2f} ms = {b * 1e3 / ms:.0f} img/s")
+        print(
+            f"batch {b}, channels_last={cl}, linear fold {'on' if linear else 'off'}, "
+            f"{g.capture}: {ms:.2f} ms = {b * 1e3 / ms:.0f} img/s"
+        )
         del g
         torch.cuda.empty_cache()
+    graph_mod._fold_linear = lambda plan, *_: plan
+    g = TorchOnnxGraph(path, "cuda:0", input_shapes=shapes, fp16=True, channels_last=True,
+                       capture="none")  # fmt: skip
+    print("linear fold off: " + traffic(g, x, sizes, rows=0).splitlines()[-1], flush=True)
+    del g
+    graph_mod._fold_linear = fold
     g = TorchOnnxGraph(path, "cuda:0", input_shapes=shapes, fp16=True, channels_last=True,
                        capture="none")  # fmt: skip
     print(f"{len(g._plan)} steps a run")

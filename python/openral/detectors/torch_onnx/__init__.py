@@ -32,7 +32,7 @@ heads, last uses), and the operators by family: :mod:`.ops_math`, :mod:`.ops_nn`
 """
 
 from openral.detectors.torch_onnx.graph import TorchOnnxGraph, _ops, full_fp32
-from openral.detectors.torch_onnx.plan import autocast_weights, heads
+from openral.detectors.torch_onnx.plan import LINEAR, autocast_weights, heads
 from openral.detectors.torch_onnx.spec import (
     _HOST_FROM,
     _STATIC_ONLY,
@@ -43,6 +43,7 @@ from openral.detectors.torch_onnx.spec import (
 )
 
 __all__ = [
+    "LINEAR",
     "OPSETS",
     "SUPPORTED_OPS",
     "Capture",

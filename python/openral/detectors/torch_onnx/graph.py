@@ -11,6 +11,7 @@ from typing import Any
 
 from openral.detectors.torch_onnx.plan import (
     _fold_affine,
+    _fold_linear,
     _fold_pads,
     _mark_last_uses,
     _Step,
@@ -356,6 +357,7 @@ class TorchOnnxGraph:
         if self.optimize:
             plan = _fold_pads(plan, set(self.output_names))
             plan = _fold_affine(plan, static, consts, set(self.output_names))
+            plan = _fold_linear(plan, static, consts, set(self.output_names))
         need = {x for s in plan for k, x in enumerate(s.ins) if x and k not in s.host}
         need |= {o for o in self.output_names if o in static}
         self._consts = {

@@ -7,12 +7,17 @@ value is read last."""
 
 from __future__ import annotations
 
+import functools
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 from openral.detectors.torch_onnx.spec import _Ctx, _Op, fl
+
+#: The name of the step :func:`_fold_linear` makes (not an ONNX operator: a product by a
+#: constant matrix and the constant bias added to it, ``torch.nn.functional.linear``).
+LINEAR = "Linear"
 
 
 @dataclass
@@ -34,7 +39,12 @@ class _Step:
 
 #: The operators autocast runs in fp16, by ONNX name, and the inputs it casts there (Gemm's
 #: bias is added after the product, in the product's precision, so it is not one of them).
-_AUTOCAST_FP16: dict[str, tuple[int, ...]] = {"Conv": (1, 2), "MatMul": (0, 1), "Gemm": (0, 1)}
+_AUTOCAST_FP16: dict[str, tuple[int, ...]] = {
+    "Conv": (1, 2),
+    "MatMul": (0, 1),
+    "Gemm": (0, 1),
+    LINEAR: (1, 2),  # F.linear: its bias is cast with its weight
+}
 
 
 #: The operators that carry a head's result to the graph's outputs without computing features:
@@ -251,6 +261,84 @@ def _fold_affine(
             consts[names[0]], consts[names[1]] = static[names[0]], static[names[1]]
         conv.ins = [conv.ins[0], *names]
     return [st for st in plan if id(st) not in dropped]
+
+
+def _is_vector(static: dict[str, Any], name: str, n: int) -> bool:
+    """Whether ``name`` is a static fp32 vector of ``n`` (a bias)."""
+    import torch
+
+    b = static.get(name)
+    return isinstance(b, torch.Tensor) and b.dtype == torch.float32 and tuple(b.shape) == (n,)
+
+
+def _fold_linear(
+    plan: list[_Step], static: dict[str, Any], consts: dict[str, Any], outputs: set[str]
+) -> list[_Step]:
+    """A ``MatMul`` by a constant matrix whose product only an ``Add`` of a constant vector
+    reads (an exported ``nn.Linear``), or a plain ``Gemm`` with a constant matrix and vector,
+    becomes one :data:`LINEAR` step: ``F.linear(x, W^T, b)``, the bias added in the product's
+    epilogue. In an fp16 graph that is what autocast does to the model's own ``nn.Linear``: the
+    result stays fp16, where the fp32 bias added to the fp16 product widened it, and every
+    element-wise step after, to fp32 (≈ 8 % of RT-DETR's memory traffic, bench/RESULTS.md
+    fourteenth session). The transposed weight is a new static value (the model's own stays),
+    shared by the model's graphs where both values are the model's own."""
+    import torch
+
+    readers: dict[str, list[_Step]] = {}
+    for st in plan:
+        for x in st.ins:
+            if x:
+                readers.setdefault(x, []).append(st)
+    dropped: set[int] = set()
+    for s in plan:
+        op = s.ctx.op
+        if op not in ("MatMul", "Gemm") or len(s.ins) < 2 or len(s.outs) != 1:
+            continue
+        w = static.get(s.ins[1])
+        if s.ins[0] in static or not isinstance(w, torch.Tensor) or w.dim() != 2:
+            continue
+        if w.dtype != torch.float32:
+            continue
+        if op == "Gemm":
+            a = s.attrs
+            if a.get("transA", 0) or len(s.ins) != 3:
+                continue
+            if fl(a.get("alpha", 1.0)) != 1.0 or fl(a.get("beta", 1.0)) != 1.0:
+                continue
+            weight_t = not a.get("transB", 0)
+            add, bias = None, s.ins[2]
+            n = w.shape[1] if weight_t else w.shape[0]
+        else:
+            nxt = readers.get(s.outs[0], [])
+            if s.outs[0] in outputs or len(nxt) != 1 or nxt[0].ctx.op != "Add":
+                continue
+            add, n, weight_t = nxt[0], w.shape[1], True
+            bias = add.ins[1] if add.ins[0] == s.outs[0] else add.ins[0]
+            if len(add.ins) != 2 or bias == s.outs[0]:
+                continue
+        if not _is_vector(static, bias, n):
+            continue
+        name = f"{s.ins[1]}@linear" if weight_t else s.ins[1]
+        if weight_t:
+            static[name] = w.t().contiguous()
+            if static[s.ins[1]] is consts.get(s.ins[1]):
+                consts[name] = static[name]
+        if add is not None:
+            dropped.add(id(add))
+            s.outs = [add.outs[0]]
+            s.what = f"{s.what} + {add.what}"
+        s.ins = [s.ins[0], name, bias]
+        s.attrs, s.host = {}, {}
+        s.op, s.ctx = linear_op(), _Ctx(s.ctx.opset, 1, LINEAR)
+    return [st for st in plan if id(st) not in dropped]
+
+
+@functools.cache
+def linear_op() -> _Op:
+    """The :data:`LINEAR` step's operator (imports torch)."""
+    import torch.nn.functional as F
+
+    return _Op(lambda c, x, w, b: F.linear(x, w, b))
 
 
 def _mark_last_uses(plan: list[_Step], keep: set[str]) -> None:
