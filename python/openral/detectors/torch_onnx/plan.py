@@ -201,6 +201,16 @@ def _affine(s: _Step, y: str, static: dict[str, Any], channels: int, rank: int) 
     return {"Mul": (v, zero), "Div": (1.0 / v, zero), "Add": (one, v), "Sub": (one, -v)}[op]
 
 
+def _readers(plan: list[_Step]) -> dict[str, list[_Step]]:
+    """Each value -> the steps that read it, once per operand."""
+    found: dict[str, list[_Step]] = {}
+    for st in plan:
+        for x in st.ins:
+            if x:
+                found.setdefault(x, []).append(st)
+    return found
+
+
 def _fold_affine(
     plan: list[_Step], static: dict[str, Any], consts: dict[str, Any], outputs: set[str]
 ) -> list[_Step]:
@@ -216,11 +226,7 @@ def _fold_affine(
     used to promote what follows to fp32."""
     import torch
 
-    by_input: dict[str, list[_Step]] = {}  # a value -> its readers, once per operand
-    for st in plan:
-        for x in st.ins:
-            if x:
-                by_input.setdefault(x, []).append(st)
+    by_input = _readers(plan)
     dropped: set[int] = set()
     for conv in plan:
         if conv.ctx.op != "Conv" or len(conv.ins) < 2 or conv.ins[1] not in static:
@@ -284,11 +290,7 @@ def _fold_linear(
     shared by the model's graphs where both values are the model's own."""
     import torch
 
-    readers: dict[str, list[_Step]] = {}
-    for st in plan:
-        for x in st.ins:
-            if x:
-                readers.setdefault(x, []).append(st)
+    readers = _readers(plan)
     dropped: set[int] = set()
     for s in plan:
         op = s.ctx.op
