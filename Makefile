@@ -132,6 +132,7 @@ bench: build $(BENCH_STAMP) ros hf-venv
 	$(PY) -m bench.soak
 	$(PY) -m bench.observe
 	$(PY) -m bench.many_cameras
+	$(PY) -m bench.wait
 
 # The GPU benchmarks (a host with an NVIDIA GPU, GStreamer's nvcodec plugin and torch with CUDA;
 # results in bench/RESULTS.md). The kernel's own check and timing: nvmm_selfcheck.

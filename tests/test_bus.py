@@ -21,7 +21,7 @@ import pytest
 import openral
 from helpers import can_connect, free_port, native_hook, wait_for
 from openral import _native
-from openral.bus import BranchSpec, CameraBus, Source, default_photos_dir
+from openral.bus import BranchSpec, CameraBus, Source, Wait, default_photos_dir
 
 
 def det(name: str = "det", w: int = 64, h: int = 64, **kw: object) -> BranchSpec:
@@ -437,21 +437,21 @@ def _cpu_seconds_of(fn: Any) -> tuple[float, Any]:
     return time.process_time() - c0, got
 
 
-def test_a_busy_polling_pull_takes_every_frame_spinning_and_sleeps_at_end_of_stream(
+def test_a_spinning_pull_takes_every_frame_and_sleeps_at_end_of_stream(
     live60: CameraBus, video_file: Path
 ):
-    """``busy_poll`` waits on the core instead of asleep: every frame in order (no gaps) as a
+    """``wait="spin"`` waits on the core instead of asleep: every frame in order (no gaps) as a
     sleeping pull takes them, a timeout still returns None, the wait spends CPU where a
     sleeping pull spends next to none, and at end of stream it sleeps out its timeout instead
     of spinning."""
     b = live60.attach(BranchSpec(name="spin", format="RGB", queue_depth=8))
-    seqs = [f.seq for f in (b.pull(timeout=5, busy_poll=True) for _ in range(30)) if f]
+    seqs = [f.seq for f in (b.pull(timeout=5, wait="spin") for _ in range(30)) if f]
     assert len(seqs) == 30 and all(y - x == 1 for x, y in itertools.pairwise(seqs)), seqs
     live60.detach(b)
     # One frame in 5 s (the rate limit lets a frame through at most half a period early).
     slow = live60.attach(BranchSpec(name="slow", format="RGB", max_fps=0.2, queue_depth=1))
     assert slow.pull(timeout=5) is not None
-    spun, got = _cpu_seconds_of(lambda: slow.pull(timeout=0.5, busy_poll=True))
+    spun, got = _cpu_seconds_of(lambda: slow.pull(timeout=0.5, wait="spin"))
     slept, _ = _cpu_seconds_of(lambda: slow.pull(timeout=0.5))
     assert got is None
     # The process's CPU time (the bus's own threads run in both): the spinning wait adds a
@@ -463,8 +463,41 @@ def test_a_busy_polling_pull_takes_every_frame_spinning_and_sleeps_at_end_of_str
         wait_for(lambda: bus.state == "eos", timeout=20, what="end of stream")
         while end.pull(timeout=0.1) is not None:
             pass
-        at_eos, got = _cpu_seconds_of(lambda: end.pull(timeout=0.5, busy_poll=True))
+        at_eos, got = _cpu_seconds_of(lambda: end.pull(timeout=0.5, wait="spin"))
         assert got is None and at_eos < 0.1, at_eos
+
+
+def test_a_near_pull_takes_every_frame_spinning_only_near_each_one(live60: CameraBus):
+    """``wait="near"`` sleeps until just before the next frame is due (the period its waits
+    measured), then spins: every frame in order, as a sleeping pull takes them, for little more
+    CPU time than the sleeping pull (a spinning one adds most of a core); a branch whose frames
+    stopped coming costs it nothing more; a wait that is not one of the names is refused with
+    them."""
+    near = live60.attach(BranchSpec(name="near", format="RGB", queue_depth=8))
+    assert near.pull(timeout=5) is not None
+
+    def pulls(how: Wait) -> list[int]:
+        while near.pull(timeout=0) is not None:  # every pull below waits for its frame
+            pass
+        return [f.seq for f in (near.pull(timeout=5, wait=how) for _ in range(60)) if f]
+
+    slept, slept_seqs = _cpu_seconds_of(lambda: pulls("sleep"))
+    neared, seqs = _cpu_seconds_of(lambda: pulls("near"))
+    for got in (slept_seqs, seqs):
+        assert len(got) == 60 and all(y - x == 1 for x, y in itertools.pairwise(got)), got
+    # The process's CPU time over one second of 60 fps frames (the bus's threads run in
+    # both): the near pull spins about 1 ms of each 16.7 ms period, 0.06 s in all.
+    assert neared - slept < 0.3, (neared, slept)
+    with pytest.raises(openral.SpecError, match="sleep, spin, near"):
+        near.pull(timeout=0.1, wait="busy")  # type: ignore[arg-type]
+    live60.detach(near)
+    # A frame every 5 s: a near wait that times out in between sleeps, as a sleeping one.
+    slow = live60.attach(BranchSpec(name="slow", format="RGB", max_fps=0.2, queue_depth=1))
+    assert slow.pull(timeout=5, wait="near") is not None
+    slept, _ = _cpu_seconds_of(lambda: slow.pull(timeout=0.5))
+    idle, got = _cpu_seconds_of(lambda: slow.pull(timeout=0.5, wait="near"))
+    assert got is None and idle - slept < 0.1, (idle, slept)
+    live60.detach(slow)
 
 
 def test_a_branch_queue_has_a_byte_budget():

@@ -71,21 +71,21 @@ def test_a_skill_on_each_camera_at_once_and_each_cameras_rule_is_its_own(two):
     assert status["skill"] == SKILL and status["camera"]["sensor_id"] == "head"
 
 
-def test_a_camera_the_robot_file_has_busy_poll_runs_its_detector_busy_polling():
-    """``busy_poll: true`` on one camera of the robot file: that camera's skill runner and the
+def test_a_camera_the_robot_file_has_spin_runs_its_detector_spinning():
+    """``wait: spin`` on one camera of the robot file: that camera's skill runner and the
     detector it starts wait for frames spinning; the other camera's sleep; both give results."""
     from openral.schemas.robot import parse_robot
 
     cfg = parse_robot(
         {
             "cameras": [
-                {"sensor_id": "head", "source": "test:320x240@15", "busy_poll": True},
+                {"sensor_id": "head", "source": "test:320x240@15", "wait": "spin"},
                 {"sensor_id": "wrist", "source": "test:320x240@15"},
             ]
         },
         source="test",
     )
-    assert [c.busy_poll for c in cfg.cameras] == [True, False]
+    assert [c.wait for c in cfg.cameras] == ["spin", "sleep"]
     seen: list[ObjectsMetadata] = []
     sinks = [CallbackSink(seen.append)]
     with Robot(cfg) as robot, SkillRouter(robot, SkillRegistry.default(), sinks) as router:
@@ -93,9 +93,9 @@ def test_a_camera_the_robot_file_has_busy_poll_runs_its_detector_busy_polling():
             router.activate(SKILL, camera=cam, goal={"max_fps": 5})
         wait_for(lambda: {m.sensor_id for m in seen} == {"head", "wrist"}, 30, "results of both")
         runners = {cam: router.runner(cam) for cam in ("head", "wrist")}
-        assert {c: r.busy_poll for c, r in runners.items()} == {"head": True, "wrist": False}
+        assert {c: r.wait for c, r in runners.items()} == {"head": "spin", "wrist": "sleep"}
         active = {c: r._runner for c, r in runners.items()}
-        assert {c: r.busy_poll for c, r in active.items() if r} == {"head": True, "wrist": False}
+        assert {c: r.wait for c, r in active.items() if r} == {"head": "spin", "wrist": "sleep"}
 
 
 def test_cancel_by_camera_then_on_every_camera(two):

@@ -48,7 +48,7 @@ import numpy as np
 
 from bench.common import Report, arg_parser, ratio, summary
 from openral import _native
-from openral.bus import BranchSpec, CameraBus, Source, default_photos_dir
+from openral.bus import BranchSpec, CameraBus, Source, Wait, default_photos_dir
 from openral.detectors import GpuZeroCopyDetector
 from openral.detectors.base import metadata_from_boxes
 from openral.detectors.gpu import auto_engine, ort_gpu_providers
@@ -59,10 +59,11 @@ REPO = Path(__file__).resolve().parents[2]
 H264 = REPO / ".gpu" / "h264_1080p60.mp4"
 STAGES = ("tee_to_pulled", "kernel", "engine", "decode", "message", "tee_to_meta")
 #: The default detector's other runs: (the table's path, how it runs).
-PLAIN_PATHS: tuple[tuple[str, dict[str, bool]], ...] = (
+PLAIN_PATHS: tuple[tuple[str, dict[str, Any]], ...] = (
     ("zero-copy, unprofiled", {"profile": False}),
-    ("zero-copy, busy poll, unprofiled", {"profile": False, "busy_poll": True}),
-    ("zero-copy, busy poll", {"busy_poll": True}),
+    ("zero-copy, near, unprofiled", {"profile": False, "wait": "near"}),
+    ("zero-copy, busy poll, unprofiled", {"profile": False, "wait": "spin"}),
+    ("zero-copy, busy poll", {"wait": "spin"}),
 )
 #: The host's side of the same stages: when ``detect`` had launched the kernel, replayed the
 #: engine and had the rows back (each since the stage before it, ms): what the host spends
@@ -86,16 +87,16 @@ def _measure(
     spec: BranchSpec,
     frames: int,
     work: Callable[[Any], dict[str, float]],
-    busy_poll: bool = False,
+    wait: Wait = "sleep",
 ) -> dict[str, Any]:
-    """Pulls ``frames`` frames (after 30 to warm up) of a branch ``spec`` attaches (waiting
-    asleep, or spinning with ``busy_poll``) and runs ``work`` on each, which returns its stages'
-    times; adds the tee→pulled and tee→meta ones."""
+    """Pulls ``frames`` frames (after 30 to warm up) of a branch ``spec`` attaches (waiting as
+    ``wait`` says: asleep, spinning, or asleep until just before each frame) and runs ``work``
+    on each, which returns its stages' times; adds the tee→pulled and tee→meta ones."""
     branch = bus.attach(spec)
     pull_any = branch.pull_cuda if spec.memory == "cuda" else branch.pull
 
     def pull(timeout: float) -> Any:
-        return pull_any(timeout, busy_poll=busy_poll)
+        return pull_any(timeout, wait=wait)
 
     rec: dict[str, list[float]] = {k: [] for k in (*STAGES, *HOST_STAGES)}
     seqs: list[int] = []
@@ -130,7 +131,7 @@ def _zero_copy(
     frames: int,
     *,
     profile: bool = True,
-    busy_poll: bool = False,
+    wait: Wait = "sleep",
 ) -> dict[str, Any]:
     """The zero-copy path: with ``profile`` each stage's device and host times (CUDA events
     recorded per stage, which cost host time themselves), without only the tee→meta whole."""
@@ -151,7 +152,7 @@ def _zero_copy(
     spec = BranchSpec(name="zc", format=bus.device_format, memory="cuda", queue_depth=1)
     det.profile = profile
     try:
-        return _measure(bus, spec, frames, work, busy_poll)
+        return _measure(bus, spec, frames, work, wait)
     finally:
         det.profile = False
 
@@ -241,8 +242,9 @@ def main() -> int:
             for det in dets.values():
                 r = _zero_copy(bus, det, args.frames)
                 runs.append({"ingest": ingest, "path": "zero-copy", "engine": det.engine_name, **r})
-            # The default as a consumer runs it (no per-stage events), asleep between frames
-            # and busy-polling (a core spinning while it waits), then busy-polling profiled.
+            # The default as a consumer runs it (no per-stage events), asleep between frames,
+            # asleep until just before each frame ("near"), and busy-polling (a core spinning
+            # while it waits), then busy-polling profiled.
             for path, kw in PLAIN_PATHS if dets else ():
                 default = next(iter(dets.values()))
                 r = _zero_copy(bus, default, args.frames, **kw)
@@ -291,6 +293,7 @@ def main() -> int:
     rep.target("copy path ÷ zero-copy (system tee→meta p50)", ratio(copy, zc), 3.0, ">=", "x")
     # The default busy-polling (a core spinning while it waits), then the other engines'
     # profiled rows: fp32 (the CPU tier's numbers) and fp16 without channels-last.
+    targets("zero-copy, near, unprofiled", first, " (near)")
     targets("zero-copy, busy poll, unprofiled", first, " (busy poll)")
     for key, tag in (("torch-fp32", "fp32"), ("torch-fp16", "fp16, not channels-last")):
         if key in dets:

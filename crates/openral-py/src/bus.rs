@@ -137,25 +137,25 @@ impl NativeBranch {
         self.inner.last_error()
     }
     /// The next frame, or None after `timeout` seconds. Releases the GIL while waiting;
-    /// `busy_poll` waits spinning on the core instead of asleep (`teebus::Wait::Spin`).
-    #[pyo3(signature = (timeout, busy_poll = false))]
-    fn pull(&self, py: Python<'_>, timeout: f64, busy_poll: bool) -> PyResult<Option<Frame>> {
+    /// `wait` is how (`teebus::Wait`: "sleep", "spin" or "near").
+    #[pyo3(signature = (timeout, wait = "sleep"))]
+    fn pull(&self, py: Python<'_>, timeout: f64, wait: &str) -> PyResult<Option<Frame>> {
         crate::errors::guard(|| {
-            let (b, how) = (&self.inner, wait(busy_poll));
+            let (b, how) = (&self.inner, self::wait(wait)?);
             let f = interruptible(py, self::timeout(timeout)?, |t| b.pull_waiting(t, how))?;
             Ok(f.map(Frame::new))
         })
     }
     /// The next CUDA frame of a `memory="cuda"` branch, or None after `timeout` seconds.
-    #[pyo3(signature = (timeout, busy_poll = false))]
+    #[pyo3(signature = (timeout, wait = "sleep"))]
     fn pull_cuda(
         &self,
         py: Python<'_>,
         timeout: f64,
-        busy_poll: bool,
+        wait: &str,
     ) -> PyResult<Option<crate::gpu::CudaFrame>> {
         crate::errors::guard(|| {
-            let (b, how) = (&self.inner, wait(busy_poll));
+            let (b, how) = (&self.inner, self::wait(wait)?);
             let f = interruptible(py, self::timeout(timeout)?, |t| b.pull_cuda_waiting(t, how))?;
             Ok(f.map(|f| crate::gpu::CudaFrame::new(f, self.gpu.clone())))
         })

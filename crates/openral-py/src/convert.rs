@@ -11,13 +11,15 @@ pub(crate) fn timeout(seconds: f64) -> PyResult<Duration> {
     teebus::wait_time("timeout", seconds).map_err(errors::bus)
 }
 
-/// How a pull's thread waits: spinning where the caller asked for a busy poll.
-pub(crate) fn wait(busy_poll: bool) -> teebus::Wait {
-    if busy_poll {
-        teebus::Wait::Spin
-    } else {
-        teebus::Wait::Block
-    }
+/// How a pull's thread waits, by name (`teebus::Wait::NAMES`; SpecError naming them for
+/// another).
+pub(crate) fn wait(name: &str) -> PyResult<teebus::Wait> {
+    teebus::Wait::from_name(name).ok_or_else(|| {
+        errors::bus(teebus::Error::Spec(format!(
+            "wait '{name}' is not one of: {}",
+            teebus::Wait::NAMES.join(", ")
+        )))
+    })
 }
 
 /// How long one wait lasts before Python gets a chance to run its signal handlers (Ctrl-C).

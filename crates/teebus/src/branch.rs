@@ -141,6 +141,8 @@ pub(crate) struct BranchInner {
     pub attached: AtomicBool,
     pub error: Mutex<Option<String>>,
     pub sensor_id: Arc<str>,
+    /// When its frames come, for pulls that wait [`Wait::Near`].
+    pub pace: Mutex<crate::wait::Pace>,
 }
 
 /// A handle on an attached (or formerly attached) branch. Cheap to clone.
@@ -208,11 +210,12 @@ impl Branch {
     /// Errors with [`Error::BranchNotAttached`] once the branch is detached.
     /// For a [`Memory::Cuda`] branch use [`Branch::pull_cuda`].
     pub fn pull(&self, timeout: Duration) -> Result<Option<Frame>> {
-        self.pull_waiting(timeout, Wait::Block)
+        self.pull_waiting(timeout, Wait::Sleep)
     }
 
     /// [`Branch::pull`], the thread waiting as `how` says ([`Wait::Spin`]: lowest latency, a
-    /// core busy while it waits).
+    /// core busy while it waits; [`Wait::Near`]: as low where frames come at a steady rate,
+    /// spinning only just before each is due).
     pub fn pull_waiting(&self, timeout: Duration, how: Wait) -> Result<Option<Frame>> {
         if self.inner.spec.memory == Memory::Cuda {
             return Err(Error::Spec(format!(
@@ -231,7 +234,7 @@ impl Branch {
     /// The next frame of a [`Memory::Cuda`] branch, mapped as device pointers, waiting up to
     /// `timeout`; `Ok(None)` on timeout or end of stream.
     pub fn pull_cuda(&self, timeout: Duration) -> Result<Option<crate::CudaFrame>> {
-        self.pull_cuda_waiting(timeout, Wait::Block)
+        self.pull_cuda_waiting(timeout, Wait::Sleep)
     }
 
     /// [`Branch::pull_cuda`], the thread waiting as `how` says.
@@ -256,7 +259,8 @@ impl Branch {
 
     fn pull_sample(&self, timeout: Duration, how: Wait) -> Result<Option<gst::Sample>> {
         self.usable()?;
-        let sample = crate::leg::pull_waiting(&self.inner.appsink, timeout, how);
+        let sample =
+            crate::wait::pull_waiting(&self.inner.appsink, timeout, how, Some(&self.inner.pace));
         if sample.is_none() {
             self.usable()?;
         } else {

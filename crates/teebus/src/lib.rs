@@ -126,6 +126,7 @@ pub use openral_base::sync;
 mod tee;
 mod upload;
 mod video;
+mod wait;
 
 pub use branch::{Branch, BranchSpec};
 pub use cuda::{CudaFrame, CudaShare};
@@ -137,7 +138,7 @@ pub use format::{
     CapsColorimetry, Colorimetry, FormatError, GstFormat, Memory, PixelFormat, Resize, YuvMatrix,
 };
 pub use frame::Frame;
-pub use leg::{Leg, Wait};
+pub use leg::Leg;
 pub use limits::{raise_open_files, OpenFiles};
 pub use missing::MissingPlugin;
 pub use observe::{
@@ -156,6 +157,7 @@ pub use stats::{BranchStats, LegStats};
 pub use tee::{TeeManager, BRANCH_PREFIX};
 pub use upload::Feed;
 pub use video::VideoWriter;
+pub use wait::{Wait, NEAR_GRACE, NEAR_LEAD};
 
 use std::sync::LazyLock;
 

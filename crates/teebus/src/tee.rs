@@ -283,6 +283,7 @@ impl TeeManager {
                 attached: AtomicBool::new(false),
                 error: Mutex::new(None),
                 sensor_id: self.sensor_id.clone(),
+                pace: Mutex::default(),
             }),
         };
         {

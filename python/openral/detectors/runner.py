@@ -35,6 +35,7 @@ from openral.bus import (
     Consumer,
     CudaFrame,
     Frame,
+    Wait,
     percentile_ms,
 )
 from openral.detectors.base import Detector
@@ -155,9 +156,10 @@ class DetectorRunner(Started):
             detector failed, its branch failed or went away) after its branch was detached;
             not when :meth:`stop` ended it. It must return quickly (hand the news to another
             thread); what it raises is logged.
-        busy_poll: The detector's thread waits for frames spinning, not asleep
-            (:meth:`openral.bus.Branch.pull`): the lowest latency from the tee to its result,
-            a core busy while it waits (``bench.gpu.end_to_end`` measures both).
+        wait: How the detector's thread waits for frames (:meth:`openral.bus.Branch.pull`):
+            ``"sleep"`` (the default), ``"spin"`` (the lowest latency from the tee to its
+            result, a core busy while it waits) or ``"near"`` (asleep until just before each
+            frame is due, then spinning; ``bench.gpu.end_to_end`` measures all three).
     """
 
     def __init__(
@@ -172,10 +174,10 @@ class DetectorRunner(Started):
         score_threshold: float | None = None,
         classes: Iterable[str] | None = None,
         on_exit: Callable[[DetectorRunner], object] | None = None,
-        busy_poll: bool = False,
+        wait: Wait = "sleep",
     ):
         self.bus = bus
-        self.busy_poll = bool(busy_poll)
+        self.wait: Wait = wait
         self.detector = detector
         self.sinks = list(sinks)
         self.frame_sinks = list(frame_sinks)
@@ -260,7 +262,7 @@ class DetectorRunner(Started):
             error_code="detector_error",
             on_end=self._ended,
             name=self.branch_name,
-            busy_poll=self.busy_poll,
+            wait=self.wait,
         )
         return self
 

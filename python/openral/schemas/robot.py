@@ -26,10 +26,11 @@ robot file); ``frame_id`` the camera's coordinate frame (its ``sensor_id`` unles
 a policy that reads ``NV12`` spares an NVDEC-fed CUDA camera the host conversion, about 0.45 of
 a core per 1080p30 stream); ``policy_memory`` what its policy leg delivers (``system`` unless
 given; ``cuda``, for a CUDA camera only, hands a GPU policy the device frame with nothing
-downloaded); ``busy_poll`` (``false`` unless given) makes the camera's detectors wait for frames
-spinning on a core instead of asleep, the lowest latency from the tee to a result at the price
-of a whole core while they wait (:meth:`openral.bus.Branch.pull`; NanoDet on an NVDEC-fed 1080p60
-camera, H100: 1.63 → 1.21 ms p50, bench/RESULTS.md).
+downloaded); ``wait`` how the camera's detectors wait for frames (:meth:`openral.bus.Branch.pull`):
+``sleep`` unless given; ``spin``, on a core instead of asleep, the lowest latency from the tee to
+a result at the price of a whole core while they wait (NanoDet on an NVDEC-fed 1080p60 camera,
+H100: 1.63 → 1.21 ms p50, bench/RESULTS.md); ``near``, asleep until just before each frame is
+due, then spinning, about the spin's latency at steady frame rates for a few % of a core.
 
 Example:
     >>> robot = RobotConfig.single("test:64x48@30")
@@ -46,6 +47,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from openral import _native
+from openral.bus import Wait
 from openral.calibration import CameraCalibration, load_calibration
 from openral.errors import ManifestProblem, OpenralError, RobotConfigError
 from openral.schemas.loader import load_yaml_file, problems_from_validation
@@ -85,7 +87,7 @@ class CameraConfig(BaseModel):
     frame_id: Annotated[str, Field(min_length=1)] | None = None
     policy_format: Annotated[str, Field(min_length=1)] = _BUS.policy_format
     policy_memory: Literal["system", "cuda"] = _BUS.policy_memory
-    busy_poll: bool = False
+    wait: Wait = "sleep"
 
     @field_validator("policy_format")
     @classmethod

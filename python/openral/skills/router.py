@@ -45,7 +45,7 @@ import threading
 from collections.abc import Callable, Iterable, Mapping
 from typing import TYPE_CHECKING, Any, TypeVar
 
-from openral.bus import CameraBus
+from openral.bus import CameraBus, Wait
 from openral.detectors import Detector, EngineShare, build_manifest_detector
 from openral.detectors.runner import FrameSink, Sink
 from openral.errors import OpenralError, SkillError
@@ -226,7 +226,7 @@ class SkillRouter(Closes):
             self.registry,
             [*self._sinks, *self._camera_sinks.get(cam, [])],
             frame_sinks=self._frame_sinks,
-            busy_poll=self._busy_poll(cam),
+            wait=self._wait(cam),
             **self._options,
         )
         with self._lock:
@@ -239,11 +239,11 @@ class SkillRouter(Closes):
                 made.add_listener(listener)
         return runner
 
-    def _busy_poll(self, cam: str) -> bool:
-        """Whether the robot file has ``cam``'s detectors busy-poll (a bus mapping: never)."""
+    def _wait(self, cam: str) -> Wait:
+        """How the robot file has ``cam``'s detectors wait for frames (a bus mapping: asleep)."""
         if isinstance(self._source, Mapping):
-            return False
-        return self._source.config.camera(cam).busy_poll
+            return "sleep"
+        return self._source.config.camera(cam).wait
 
     def _made(self) -> list[SkillRunner]:
         with self._lock:

@@ -46,7 +46,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
-from openral.bus import CameraBus
+from openral.bus import CameraBus, Wait
 from openral.detectors import (
     Detector,
     DetectorRunner,
@@ -118,8 +118,8 @@ class SkillRunner(Closes):
         max_fps: Override of the detector's engine-aware rate (a goal's ``max_fps`` wins).
         idle_release_s: Seconds a stopped skill's detector is kept before it is released
             (0: at once).
-        busy_poll: Its detectors wait for frames spinning, not asleep
-            (:class:`~openral.detectors.DetectorRunner`; a robot file's camera ``busy_poll``).
+        wait: How its detectors wait for frames (:class:`~openral.detectors.DetectorRunner`;
+            a robot file's camera ``wait``).
     """
 
     def __init__(
@@ -133,7 +133,7 @@ class SkillRunner(Closes):
         detector_factory: Callable[[AnyManifest], Detector] = build_manifest_detector,
         max_fps: float | None = None,
         idle_release_s: float = DEFAULT_IDLE_RELEASE_S,
-        busy_poll: bool = False,
+        wait: Wait = "sleep",
     ):
         if not idle_release_s >= 0:  # also refuses NaN
             raise SkillError(f"idle_release_s {idle_release_s} must be >= 0", code="bad_argument")
@@ -144,7 +144,7 @@ class SkillRunner(Closes):
         self.allow_noncommercial = allow_noncommercial
         self.max_fps = max_fps
         self.idle_release_s = float(idle_release_s)
-        self.busy_poll = bool(busy_poll)
+        self.wait: Wait = wait
         self._factory = detector_factory
         self._detectors: dict[str, Detector] = {}
         self._idle: dict[str, _Idle] = {}
@@ -320,7 +320,7 @@ class SkillRunner(Closes):
                     ),
                     classes=parsed.classes,
                     on_exit=_report_exit(self, self._activation),
-                    busy_poll=self.busy_poll,
+                    wait=self.wait,
                 )
                 progress.runner = runner
                 runner.start()
