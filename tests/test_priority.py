@@ -81,7 +81,15 @@ def test_a_branch_thread_is_nicer_than_the_camera_threads(base: int):
         wait_for(lambda: bus.policy.stats().received > 2, what="policy frames")
         no_idle_workers(base)
         camera = threads()
-        branch = bus.attach(BranchSpec(name="det", format="RGB", width=64, height=64))
+        # A branch with a rate limit has a queue, whose thread converts (one without converts
+        # on its consumer's thread, when it pulls: it starts none).
+        lazy = bus.attach(BranchSpec(name="lazy", format="RGB", width=64, height=64))
+        wait_for(lambda: lazy.stats().received > 0, what="frames")
+        assert lazy.pull(timeout=5) is not None
+        assert not {t for t in threads() if t not in camera}, "a branch without a queue"
+        bus.detach(lazy)
+        spec = BranchSpec(name="det", format="RGB", width=64, height=64, max_fps=30)
+        branch = bus.attach(spec)
         wait_for(lambda: branch.stats().delivered + branch.stats().received > 0, what="frames")
         new = {t: n for t, n in threads().items() if t not in camera}
         assert new, "the branch started a streaming thread"
@@ -192,13 +200,14 @@ def test_idle_puts_branch_and_onnx_runtime_threads_on_sched_idle(base: int):
     with CameraBus(Source.test_pattern(160, 120, 30)) as bus:
         wait_for(lambda: bus.policy.stats().received > 2, what="policy frames")
         # A branch before the change leaves an idle worker made under the old setting.
-        first = bus.attach(BranchSpec(name="det", format="RGB", width=64, height=64))
+        spec = BranchSpec(name="det", format="RGB", width=64, height=64, max_fps=30)
+        first = bus.attach(spec)  # rate-limited: a queue, whose thread converts
         wait_for(lambda: first.stats().received > 0, what="frames")
         bus.detach(first)
         camera = policies()
         assert _native.background_idle(True) is True
         det = OnnxCpuDetector(manifest, intra_threads=2)
-        branch = bus.attach(BranchSpec(name="det", format="RGB", width=64, height=64))
+        branch = bus.attach(spec)
 
         def look(_frame: Frame) -> None:
             tid = threading.get_native_id()

@@ -146,10 +146,10 @@ impl NativeObserver {
         for (name, f) in obs.cameras.iter().zip(obs.frames) {
             match f {
                 Ok(recent) => {
-                    let sensor = self
-                        .inner
-                        .ring(name)
-                        .map(|r| r.branch().sensor_id())
+                    let branch = self.inner.ring(name).map(|r| r.branch().clone());
+                    let sensor = branch
+                        .as_ref()
+                        .map(teebus::Branch::sensor_id)
                         .unwrap_or_else(|| Arc::from(name.as_str()));
                     let age = obs.taken_ns.saturating_sub(recent.capture_ns) as f64 / 1e6;
                     let gpu = gpus.get(name).cloned().flatten();
@@ -161,8 +161,12 @@ impl NativeObserver {
                                 .map_err(errors::bus)?;
                             Py::new(py, crate::gpu::CudaFrame::new(f, gpu))?.into_any()
                         } else {
-                            let f = teebus::Frame::from_sample(&recent.sample, sensor)
-                                .map_err(errors::bus)?;
+                            // Converted here where its branch converts on demand.
+                            let f = match &branch {
+                                Some(b) => b.frame(recent.sample.clone()),
+                                None => teebus::Frame::from_sample(&recent.sample, sensor),
+                            }
+                            .map_err(errors::bus)?;
                             Py::new(py, Frame::new(f))?.into_any()
                         };
                     frames.set_item(name, frame)?;

@@ -26,8 +26,9 @@ pub struct BranchSpec {
     /// Deliver at most this many frames per second; `None` for every frame.
     pub max_fps: Option<f64>,
     /// Frames the branch holds before it drops the oldest (in its leaky queue; in its appsink
-    /// too for a rate-limited branch, which keeps the newest admitted frames there, and for a
-    /// CUDA branch on a CUDA bus, which has no queue).
+    /// too for a rate-limited branch, which keeps the newest admitted frames there; in its
+    /// appsink only for a CUDA branch on a CUDA bus and a system branch without a rate limit on
+    /// a system bus, which have no queue: the latter converts the frame a pull takes).
     pub queue_depth: u32,
     /// How to fit the frame into `width` x `height`.
     pub resize: Resize,
@@ -133,7 +134,8 @@ pub(crate) struct BranchPads {
 pub(crate) struct BranchInner {
     pub spec: BranchSpec,
     pub bin: gst::Bin,
-    /// Its leaky queue; `None` for a CUDA branch on a CUDA bus (its appsink holds the frames).
+    /// Its leaky queue; `None` for a CUDA branch on a CUDA bus and a branch that converts on
+    /// demand (their appsinks hold the frames).
     pub queue: Option<gst::Element>,
     pub appsink: gst_app::AppSink,
     pub pads: Mutex<BranchPads>,
@@ -143,6 +145,8 @@ pub(crate) struct BranchInner {
     pub sensor_id: Arc<str>,
     /// When its frames come, for pulls that wait [`Wait::Near`].
     pub pace: Mutex<crate::wait::Pace>,
+    /// Its converter where it converts on demand (its appsink holds the tee's frames).
+    pub convert: Option<Arc<crate::ondemand::OnDemand>>,
 }
 
 /// A handle on an attached (or formerly attached) branch. Cheap to clone.
@@ -226,9 +230,27 @@ impl Branch {
         let Some(sample) = self.pull_sample(timeout, how)? else {
             return Ok(None);
         };
-        let frame = Frame::from_sample(&sample, self.inner.sensor_id.clone())?;
+        let frame = self.frame(sample)?;
         self.delivered(frame.age_us());
         Ok(Some(frame))
+    }
+
+    /// A sample this (system-memory) branch's appsink gave, as the frame it delivers:
+    /// converted where the branch converts on demand (see [`crate::ondemand`]). A converter
+    /// that fails fails the branch ([`Error::BranchFailed`], and every pull after).
+    pub fn frame(&self, sample: gst::Sample) -> Result<Frame> {
+        let sample = match &self.inner.convert {
+            None => sample,
+            Some(c) => c.convert(sample).map_err(|e| {
+                let reason = e.to_string();
+                self.set_error(reason.clone());
+                Error::BranchFailed {
+                    name: self.inner.spec.name.clone(),
+                    reason,
+                }
+            })?,
+        };
+        Frame::from_sample(&sample, self.inner.sensor_id.clone())
     }
 
     /// The next frame of a [`Memory::Cuda`] branch, mapped as device pointers, waiting up to

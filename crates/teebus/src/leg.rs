@@ -7,6 +7,10 @@
 //!
 //! a leg that hands on the tee's own device frames (CUDA bus, CUDA leg), queueless:
 //! tee src pad ─► capsfilter (answers ALLOCATION/DRAIN, rate limit probe) ─► appsink drop, N frames
+//!
+//! a system branch without a rate limit on a system bus, queueless, converting on demand
+//! (crate::ondemand: the converter runs on the puller's thread, for the frame it takes):
+//! tee src pad ─► appsink (answers ALLOCATION/DRAIN) drop, N frames as the tee carries them
 //! ```
 //!
 //! One builder, [`build_leg`], makes both kinds; they differ only in what they count (a
@@ -27,6 +31,7 @@
 use crate::defaults::{BRANCH_QUEUE_BYTES, DEFAULT_JPEG_QUALITY};
 use crate::element::{add_ghost_pad, make, static_pad, PadProbe};
 use crate::format::{raw_caps_sized, Memory};
+use crate::ondemand::{OnDemand, Target};
 use crate::rate::RateSchedule;
 use crate::stats::{ArrivalCounter, BranchCounters, LegStats};
 use crate::sync::lock;
@@ -227,6 +232,8 @@ pub(crate) struct BuiltLeg {
     pub appsink: gst_app::AppSink,
     /// Every probe the leg put on its pads; its owner keeps them and drops them at teardown.
     pub probes: Vec<PadProbe>,
+    /// The converter of a branch that converts on demand (its appsink holds the tee's frames).
+    pub convert: Option<Arc<OnDemand>>,
 }
 
 /// Builds `queue ! [cudadownload] ! convert/scale ! capsfilter ! [cudaupload ! capsfilter]
@@ -244,46 +251,48 @@ pub(crate) fn build_leg(bin: &gst::Bin, spec: &LegSpec) -> Result<BuiltLeg> {
         memory,
         ..
     } = *spec;
-    let queue = if memory.shares_device_frame() {
+    // A system branch without a rate limit on a system bus converts on demand (see
+    // `crate::ondemand`): its appsink keeps the tee's frames, and a pull converts the one it
+    // takes.
+    let on_demand = spec.counters.is_some()
+        && !appsink_drops
+        && spec.max_fps.is_none()
+        && memory.bus == Memory::System
+        && memory.out == Memory::System;
+    let queue = if memory.shares_device_frame() || on_demand {
         None
     } else {
         Some(leaky_queue(queue_depth)?)
     };
     let mut chain: Vec<gst::Element> = queue.iter().cloned().collect();
-    push_conversion(&mut chain, memory, format, size, resize)?;
-    if format == PixelFormat::Jpeg {
-        let enc = make("jpegenc", None)?;
-        enc.set_property("quality", i32::from(jpeg_quality));
-        chain.push(enc);
-    }
-    let mut builder = gst_app::AppSink::builder();
-    if let Some(n) = spec.sink_name {
-        builder = builder.name(n);
-    }
-    // Queueless, the appsink holds the leg's frames and never makes the tee wait: it drops
-    // (a branch evicts first and counts it, see `install_eviction`). So does a rate-limited
+    let convert = if on_demand {
+        Some(Arc::new(OnDemand::new(Target {
+            format,
+            size,
+            resize,
+            jpeg_quality,
+        })))
+    } else {
+        push_converter(&mut chain, memory, format, size, resize, jpeg_quality)?;
+        None
+    };
+    // Queueless (a CUDA leg on a CUDA bus, a branch that converts on demand), the appsink
+    // holds the leg's frames and never makes the tee wait: it drops (a branch evicts first and
+    // counts it, see `install_eviction`). So does a rate-limited
     // branch's behind its queue: it converts only what its limit admits, and a consumer
     // slower than the limit gets the newest admitted frame. Behind a queue otherwise, a
     // branch's appsink holds one frame and waits (an unread branch converts nothing), so the
     // queue counts every drop, and a slow consumer's frame left the queue two of its pulls
     // earlier (the converter holds one more, blocked in the appsink's push).
     let newest = queue.is_none() || spec.max_fps.is_some();
-    let (max_buffers, drops) = match (newest, appsink_drops) {
-        (true, false) => (queue_depth, true),
-        (_, drops) => (1, drops),
-    };
-    let appsink = builder
-        .sync(false)
-        .async_(false)
-        .max_buffers(max_buffers)
-        .drop(drops)
-        .wait_on_eos(false)
-        .enable_last_sample(false)
-        .build();
+    let appsink = leg_appsink(spec, newest, on_demand);
     chain.push(appsink.clone().upcast());
     bin.add_many(chain.iter())?;
     link_raw(&chain)?;
-    let head = static_pad(&chain[0], "sink", "leg")?;
+    let head = match chain.first() {
+        Some(first) => static_pad(first, "sink", "leg")?,
+        None => return Err(Error::Gst("a leg without elements".into())),
+    };
     let mut probes = leg_probes(spec, &head, queue.as_ref(), &appsink)?;
     if newest && !appsink_drops {
         probes.extend(install_eviction(
@@ -297,7 +306,51 @@ pub(crate) fn build_leg(bin: &gst::Bin, spec: &LegSpec) -> Result<BuiltLeg> {
         queue,
         appsink,
         probes,
+        convert,
     })
+}
+
+/// The leg's appsink: it keeps the `newest` `queue_depth` frames (dropping, a branch's evicted
+/// first) or holds one and waits; it takes raw video only where the leg converts `on_demand`.
+fn leg_appsink(spec: &LegSpec, newest: bool, on_demand: bool) -> gst_app::AppSink {
+    let mut builder = gst_app::AppSink::builder();
+    if let Some(n) = spec.sink_name {
+        builder = builder.name(n);
+    }
+    let (max_buffers, drops) = match (newest, spec.appsink_drops) {
+        (true, false) => (spec.queue_depth, true),
+        (_, drops) => (1, drops),
+    };
+    let appsink = builder
+        .sync(false)
+        .async_(false)
+        .max_buffers(max_buffers)
+        .drop(drops)
+        .wait_on_eos(false)
+        .enable_last_sample(false)
+        .build();
+    if on_demand {
+        appsink.set_caps(Some(&gst::Caps::new_empty_simple("video/x-raw")));
+    }
+    appsink
+}
+
+/// [`push_conversion`], then a JPEG branch's encoder (at `jpeg_quality`).
+pub(crate) fn push_converter(
+    chain: &mut Vec<gst::Element>,
+    memory: LegMemory,
+    format: PixelFormat,
+    size: Option<(u32, u32)>,
+    resize: Resize,
+    jpeg_quality: u8,
+) -> Result<()> {
+    push_conversion(chain, memory, format, size, resize)?;
+    if format == PixelFormat::Jpeg {
+        let enc = make("jpegenc", None)?;
+        enc.set_property("quality", i32::from(jpeg_quality));
+        chain.push(enc);
+    }
+    Ok(())
 }
 
 /// A queueless (or rate-limited) branch's appsink keeps at most `depth` frames, and frames of

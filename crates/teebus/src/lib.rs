@@ -102,6 +102,7 @@ mod limits;
 pub mod meta;
 mod missing;
 mod observe;
+mod ondemand;
 mod pinned;
 mod pipeline;
 mod rate;

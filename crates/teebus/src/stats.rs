@@ -111,7 +111,7 @@ pub struct BranchStats {
     pub received: u64,
     /// Buffers dropped, the oldest first, because the consumer side was busy (by its leaky
     /// queue, and by its appsink where that keeps the newest frames: a rate-limited branch, a
-    /// CUDA branch on a CUDA bus).
+    /// CUDA branch on a CUDA bus, a branch that converts on demand).
     pub dropped: u64,
     /// Buffers skipped to respect the branch's `max_fps`.
     pub rate_limited: u64,

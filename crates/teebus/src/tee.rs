@@ -284,6 +284,7 @@ impl TeeManager {
                 error: Mutex::new(None),
                 sensor_id: self.sensor_id.clone(),
                 pace: Mutex::default(),
+                convert: leg.convert,
             }),
         };
         {

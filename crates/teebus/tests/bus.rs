@@ -230,6 +230,43 @@ fn a_slow_consumer_of_a_rate_limited_branch_gets_the_newest_admitted_frame() {
     assert!(held <= 2, "every frame accounted for: {s:?}");
 }
 
+/// A branch without a rate limit converts on demand: a consumer four times slower than a
+/// 60 fps camera gets the newest frame, converted when it pulls (a queued branch's frame had
+/// left its queue at the pull before: 15 frames behind here), and every other frame is
+/// counted dropped.
+#[test]
+fn a_slow_consumer_of_a_branch_gets_the_newest_frame_converted_on_its_pull() {
+    let bus = started(pattern(160, 120, 60.0));
+    let mut spec = det("newest", 32, 32);
+    spec.queue_depth = 1;
+    let b = bus.attach(spec).expect("attach");
+    let mut behind = Vec::new();
+    for i in 0..8 {
+        std::thread::sleep(Duration::from_millis(250));
+        let f = b
+            .pull(Duration::from_secs(1))
+            .expect("pull")
+            .expect("a frame");
+        assert_eq!(
+            (f.width, f.height),
+            (32, 32),
+            "converted to the branch's size"
+        );
+        let newest = bus.policy().stats().last_seq.expect("policy frames");
+        if i > 1 {
+            behind.push(newest.saturating_sub(f.seq));
+        }
+    }
+    assert!(
+        behind.iter().all(|&n| n <= 3),
+        "frames behind the newest: {behind:?}"
+    );
+    let s = b.stats();
+    assert!(s.dropped > 0, "{s:?}");
+    let held = s.received - s.delivered - s.dropped;
+    assert!(held <= 2, "every frame accounted for: {s:?}");
+}
+
 #[test]
 fn duplicate_name_is_an_error_and_bad_specs_are_rejected() {
     let bus = started(pattern(160, 120, 30.0));

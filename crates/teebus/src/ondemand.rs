@@ -1,0 +1,192 @@
+//! Conversion on demand: a system-memory branch without a rate limit on a system-memory bus
+//! keeps the tee's frames as they are (its appsink holds the newest `queue_depth`, evicting the
+//! oldest, as a queueless CUDA branch's does) and converts only the frame a consumer takes, on
+//! the consumer's thread, when it takes it.
+//!
+//! ```text
+//! tee src pad ─► appsink (newest N raw frames, evicting)
+//!                  │ pull
+//!                  ▼
+//! our src pad ─► convert/scale ─► capsfilter ─► [jpegenc] ─► appsink   (a private pipeline,
+//!                                                                      pushed on the puller's thread)
+//! ```
+//!
+//! The converter is the same chain of GStreamer elements a queued branch links behind its
+//! queue ([`crate::leg`]), so the pixels are the same; it runs in a pipeline of its own that
+//! nothing schedules: a pull pushes the frame into it through a pad of ours and takes the
+//! result from its appsink, all on the pulling thread. Built at the first pull (an attach
+//! stays as cheap as before), torn down with the branch.
+//!
+//! What it buys: a consumer slower than the camera gets the newest frame (a queued branch's
+//! frame had left its queue a pull earlier, behind the converter's own), and a frame nobody
+//! takes is never converted (an observation ring's frames convert when a policy reads them).
+//!
+//! Locks: the converter's mutex is a *leaf*, taken by a pull (or an observation's hand-out)
+//! after the appsink gave its sample.
+
+use crate::element::static_pad;
+use crate::format::GstFormat;
+use crate::leg::{push_converter, LegMemory};
+use crate::sync::lock;
+use crate::{Error, Memory, PixelFormat, Resize, Result};
+use gst::prelude::*;
+use std::sync::Mutex;
+
+/// What a branch converts to: the spec's part that the converter reads.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Target {
+    pub format: PixelFormat,
+    pub size: Option<(u32, u32)>,
+    pub resize: Resize,
+    pub jpeg_quality: u8,
+}
+
+/// A branch's converter, built at its first use.
+pub(crate) struct OnDemand {
+    target: Target,
+    chain: Mutex<Option<Chain>>,
+}
+
+/// The private pipeline: our src pad, the converter's elements, its appsink, and the caps last
+/// sent (a new source's caps are sent again before its first frame).
+struct Chain {
+    pipeline: gst::Pipeline,
+    src: gst::Pad,
+    sink: gst_app::AppSink,
+    caps: Option<gst::Caps>,
+}
+
+impl Drop for Chain {
+    fn drop(&mut self) {
+        let _ = self.src.set_active(false);
+        let _ = self.pipeline.set_state(gst::State::Null);
+    }
+}
+
+impl OnDemand {
+    pub fn new(target: Target) -> OnDemand {
+        OnDemand {
+            target,
+            chain: Mutex::new(None),
+        }
+    }
+
+    /// `sample` (a frame as the tee carries it) converted to the branch's format and size; the
+    /// sample itself where the converter would pass it through (the same format and size).
+    pub fn convert(&self, sample: gst::Sample) -> Result<gst::Sample> {
+        let caps = sample
+            .caps_owned()
+            .ok_or_else(|| Error::Gst("sample without caps".into()))?;
+        if self.passes_through(&caps) {
+            return Ok(sample);
+        }
+        let buffer = sample
+            .buffer_owned()
+            .ok_or_else(|| Error::Gst("sample without buffer".into()))?;
+        let mut guard = lock(&self.chain);
+        if guard.is_none() {
+            *guard = Some(Chain::build(self.target)?);
+        }
+        let Some(chain) = guard.as_mut() else {
+            return Err(Error::Gst("the branch's converter is missing".into()));
+        };
+        chain.send_caps(&caps)?;
+        chain.src.push(buffer).map_err(|e| {
+            Error::Gst(format!(
+                "the branch's converter refused a frame ({e:?}) of {caps}"
+            ))
+        })?;
+        chain
+            .sink
+            .try_pull_sample(gst::ClockTime::ZERO)
+            .ok_or_else(|| Error::Gst("the branch's converter gave no frame".into()))
+    }
+
+    /// Whether frames of `caps` need no conversion: raw video of the target's format, at its
+    /// size (or any size where it keeps the source's).
+    fn passes_through(&self, caps: &gst::CapsRef) -> bool {
+        let Ok(info) = gst_video::VideoInfo::from_caps(caps) else {
+            return false;
+        };
+        let t = self.target;
+        let size_ok = t
+            .size
+            .is_none_or(|(w, h)| info.width() == w && info.height() == h);
+        let square = info.par().numer() == info.par().denom();
+        !t.format.is_encoded()
+            && PixelFormat::from_video_format(info.format()) == Some(t.format)
+            && size_ok
+            && square
+    }
+}
+
+impl Chain {
+    fn build(t: Target) -> Result<Chain> {
+        let pipeline = gst::Pipeline::with_name("openral_ondemand");
+        // Nothing watches this pipeline's bus (its errors come back from the push): it keeps
+        // no messages.
+        if let Some(bus) = pipeline.bus() {
+            bus.set_flushing(true);
+        }
+        let mut elements: Vec<gst::Element> = Vec::new();
+        let memory = LegMemory {
+            bus: Memory::System,
+            out: Memory::System,
+        };
+        push_converter(&mut elements, memory, t.format, t.size, t.resize, t.jpeg_quality)?;
+        let sink = gst_app::AppSink::builder()
+            .sync(false)
+            .async_(false)
+            .max_buffers(1)
+            .drop(true)
+            .enable_last_sample(false)
+            .build();
+        elements.push(sink.clone().upcast());
+        pipeline.add_many(elements.iter())?;
+        gst::Element::link_many(elements.iter())?;
+        let src = gst::Pad::builder(gst::PadDirection::Src)
+            .name("openral_ondemand_src")
+            .build();
+        let first = static_pad(&elements[0], "sink", "converter")?;
+        src.link(&first)
+            .map_err(|e| Error::Gst(format!("cannot link the branch's converter: {e:?}")))?;
+        src.set_active(true)?;
+        pipeline
+            .set_state(gst::State::Playing)
+            .map_err(|e| Error::Gst(format!("the branch's converter does not start: {e:?}")))?;
+        if !src.push_event(gst::event::StreamStart::new("openral-ondemand")) {
+            return Err(Error::Gst(
+                "the branch's converter refused its stream".into(),
+            ));
+        }
+        Ok(Chain {
+            pipeline,
+            src,
+            sink,
+            caps: None,
+        })
+    }
+
+    /// Sends `caps` (and, the first time, the segment) where they differ from the last sent.
+    fn send_caps(&mut self, caps: &gst::Caps) -> Result<()> {
+        if self.caps.as_ref() == Some(caps) {
+            return Ok(());
+        }
+        let first = self.caps.is_none();
+        if !self.src.push_event(gst::event::Caps::new(caps)) {
+            return Err(Error::Gst(format!(
+                "the branch's converter cannot convert {caps}"
+            )));
+        }
+        if first {
+            let segment = gst::FormattedSegment::<gst::ClockTime>::new();
+            if !self.src.push_event(gst::event::Segment::new(&segment)) {
+                return Err(Error::Gst(
+                    "the branch's converter refused its segment".into(),
+                ));
+            }
+        }
+        self.caps = Some(caps.clone());
+        Ok(())
+    }
+}
