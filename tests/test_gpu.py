@@ -758,6 +758,8 @@ def _run_live(bus: CameraBus, det: Any, n: int) -> tuple[list[ObjectsMetadata], 
         wait_for(lambda: len(got) >= n, timeout=60, what=f"{n} GPU-tier results")
         stats = runner.stats()
         spec = runner.branch.spec if runner.branch is not None else None
+        # Its thread waits near each frame where it takes the bus's CUDA frames, else asleep.
+        assert runner.wait == ("near" if spec is not None and spec.memory == "cuda" else "sleep")
     return got, (stats, spec)
 
 

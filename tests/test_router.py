@@ -85,7 +85,7 @@ def test_a_camera_the_robot_file_has_spin_runs_its_detector_spinning():
         },
         source="test",
     )
-    assert [c.wait for c in cfg.cameras] == ["spin", "sleep"]
+    assert [c.wait for c in cfg.cameras] == ["spin", None]
     seen: list[ObjectsMetadata] = []
     sinks = [CallbackSink(seen.append)]
     with Robot(cfg) as robot, SkillRouter(robot, SkillRegistry.default(), sinks) as router:
@@ -93,7 +93,7 @@ def test_a_camera_the_robot_file_has_spin_runs_its_detector_spinning():
             router.activate(SKILL, camera=cam, goal={"max_fps": 5})
         wait_for(lambda: {m.sensor_id for m in seen} == {"head", "wrist"}, 30, "results of both")
         runners = {cam: router.runner(cam) for cam in ("head", "wrist")}
-        assert {c: r.wait for c, r in runners.items()} == {"head": "spin", "wrist": "sleep"}
+        assert {c: r.wait for c, r in runners.items()} == {"head": "spin", "wrist": None}
         active = {c: r._runner for c, r in runners.items()}
         assert {c: r.wait for c, r in active.items() if r} == {"head": "spin", "wrist": "sleep"}
 

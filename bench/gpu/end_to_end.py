@@ -277,8 +277,9 @@ def main() -> int:
         return None
 
     first = next(iter(dets.values())).engine_name if dets else None
-    # The headline: the default engine as a consumer runs it (no per-stage events), asleep
-    # between frames; the copy path (no events either) measured in the same run.
+    # The headline: the default engine as a consumer runs it (no per-stage events), its
+    # thread waiting as the GPU tier's DetectorRunner does by default (near each frame); then
+    # asleep between frames; the copy path (no events either) measured in the same run.
     plain = "zero-copy, unprofiled"
     copy, zc = p("system", "copy", "p50"), p("system", plain, "p50", first)
     nvdec = "nvdec tee→meta"
@@ -289,11 +290,11 @@ def main() -> int:
         system = p("system", path, "p50", engine)
         rep.target(f"system tee→meta p50{tag}", system, 3.0, "<=", " ms")
 
-    targets(plain, first, "")
+    targets("zero-copy, near, unprofiled", first, "")
+    targets(plain, first, " (asleep)")
     rep.target("copy path ÷ zero-copy (system tee→meta p50)", ratio(copy, zc), 3.0, ">=", "x")
     # The default busy-polling (a core spinning while it waits), then the other engines'
     # profiled rows: fp32 (the CPU tier's numbers) and fp16 without channels-last.
-    targets("zero-copy, near, unprofiled", first, " (near)")
     targets("zero-copy, busy poll, unprofiled", first, " (busy poll)")
     for key, tag in (("torch-fp32", "fp32"), ("torch-fp16", "fp16, not channels-last")):
         if key in dets:

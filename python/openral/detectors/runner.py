@@ -157,9 +157,12 @@ class DetectorRunner(Started):
             not when :meth:`stop` ended it. It must return quickly (hand the news to another
             thread); what it raises is logged.
         wait: How the detector's thread waits for frames (:meth:`openral.bus.Branch.pull`):
-            ``"sleep"`` (the default), ``"spin"`` (the lowest latency from the tee to its
-            result, a core busy while it waits) or ``"near"`` (asleep until just before each
-            frame is due, then spinning; ``bench.gpu.end_to_end`` measures all three).
+            ``"sleep"``, ``"spin"`` (the lowest latency from the tee to its result, a core busy
+            while it waits) or ``"near"`` (asleep until just before each frame is due, then
+            spinning). Unless given: ``"near"`` where the detector takes the bus's CUDA frames
+            (the GPU tier, where a thread's wake-up is most of what it waits: NanoDet on an
+            NVDEC-fed 1080p60 camera, H100, tee→meta p50 1.81 ms asleep, 1.45 near, 1.10
+            spinning, bench/RESULTS.md), ``"sleep"`` otherwise.
     """
 
     def __init__(
@@ -174,10 +177,10 @@ class DetectorRunner(Started):
         score_threshold: float | None = None,
         classes: Iterable[str] | None = None,
         on_exit: Callable[[DetectorRunner], object] | None = None,
-        wait: Wait = "sleep",
+        wait: Wait | None = None,
     ):
         self.bus = bus
-        self.wait: Wait = wait
+        self._wait = wait
         self.detector = detector
         self.sinks = list(sinks)
         self.frame_sinks = list(frame_sinks)
@@ -265,6 +268,13 @@ class DetectorRunner(Started):
             wait=self.wait,
         )
         return self
+
+    @property
+    def wait(self) -> Wait:
+        """How the detector's thread waits for frames (the ``wait`` given, else the tier's)."""
+        if self._wait is not None:
+            return self._wait
+        return "near" if self._cuda_frames() else "sleep"
 
     def _on_frame(self, frame: Frame | CudaFrame) -> None:
         t0 = time.perf_counter()

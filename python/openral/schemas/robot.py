@@ -27,10 +27,11 @@ a policy that reads ``NV12`` spares an NVDEC-fed CUDA camera the host conversion
 a core per 1080p30 stream); ``policy_memory`` what its policy leg delivers (``system`` unless
 given; ``cuda``, for a CUDA camera only, hands a GPU policy the device frame with nothing
 downloaded); ``wait`` how the camera's detectors wait for frames (:meth:`openral.bus.Branch.pull`):
-``sleep`` unless given; ``spin``, on a core instead of asleep, the lowest latency from the tee to
-a result at the price of a whole core while they wait (NanoDet on an NVDEC-fed 1080p60 camera,
-H100: 1.63 → 1.21 ms p50, bench/RESULTS.md); ``near``, asleep until just before each frame is
-due, then spinning, about the spin's latency at steady frame rates for a few % of a core.
+``sleep``; ``spin``, on a core instead of asleep, the lowest latency from the tee to a result at
+the price of a whole core while they wait; ``near``, asleep until just before each frame is due,
+then spinning, about the spin's latency at steady frame rates for a tenth of a core (NanoDet on an
+NVDEC-fed 1080p60 camera, H100, tee→meta p50: 1.81 / 1.10 / 1.45 ms, bench/RESULTS.md). Unless
+given, each detector's tier decides (``near`` on the GPU tier, ``sleep`` elsewhere).
 
 Example:
     >>> robot = RobotConfig.single("test:64x48@30")
@@ -87,7 +88,7 @@ class CameraConfig(BaseModel):
     frame_id: Annotated[str, Field(min_length=1)] | None = None
     policy_format: Annotated[str, Field(min_length=1)] = _BUS.policy_format
     policy_memory: Literal["system", "cuda"] = _BUS.policy_memory
-    wait: Wait = "sleep"
+    wait: Wait | None = None
 
     @field_validator("policy_format")
     @classmethod

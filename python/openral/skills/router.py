@@ -239,10 +239,11 @@ class SkillRouter(Closes):
                 made.add_listener(listener)
         return runner
 
-    def _wait(self, cam: str) -> Wait:
-        """How the robot file has ``cam``'s detectors wait for frames (a bus mapping: asleep)."""
+    def _wait(self, cam: str) -> Wait | None:
+        """How the robot file has ``cam``'s detectors wait for frames (``None``, and for a bus
+        mapping: as each detector's tier decides)."""
         if isinstance(self._source, Mapping):
-            return "sleep"
+            return None
         return self._source.config.camera(cam).wait
 
     def _made(self) -> list[SkillRunner]:

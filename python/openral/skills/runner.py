@@ -119,7 +119,7 @@ class SkillRunner(Closes):
         idle_release_s: Seconds a stopped skill's detector is kept before it is released
             (0: at once).
         wait: How its detectors wait for frames (:class:`~openral.detectors.DetectorRunner`;
-            a robot file's camera ``wait``).
+            a robot file's camera ``wait``; ``None``: each detector's tier decides).
     """
 
     def __init__(
@@ -133,7 +133,7 @@ class SkillRunner(Closes):
         detector_factory: Callable[[AnyManifest], Detector] = build_manifest_detector,
         max_fps: float | None = None,
         idle_release_s: float = DEFAULT_IDLE_RELEASE_S,
-        wait: Wait = "sleep",
+        wait: Wait | None = None,
     ):
         if not idle_release_s >= 0:  # also refuses NaN
             raise SkillError(f"idle_release_s {idle_release_s} must be >= 0", code="bad_argument")
@@ -144,7 +144,7 @@ class SkillRunner(Closes):
         self.allow_noncommercial = allow_noncommercial
         self.max_fps = max_fps
         self.idle_release_s = float(idle_release_s)
-        self.wait: Wait = wait
+        self.wait: Wait | None = wait
         self._factory = detector_factory
         self._detectors: dict[str, Detector] = {}
         self._idle: dict[str, _Idle] = {}
