@@ -133,7 +133,14 @@ impl Chain {
             bus: Memory::System,
             out: Memory::System,
         };
-        push_converter(&mut elements, memory, t.format, t.size, t.resize, t.jpeg_quality)?;
+        push_converter(
+            &mut elements,
+            memory,
+            t.format,
+            t.size,
+            t.resize,
+            t.jpeg_quality,
+        )?;
         let sink = gst_app::AppSink::builder()
             .sync(false)
             .async_(false)

@@ -196,6 +196,26 @@ fn max_fps_limits_delivery() {
     complaints.assert_none();
 }
 
+/// Eight pulls of `b`, one every 250 ms: how many frames each was behind the policy leg's
+/// newest (the first two left out: the branch fills), and the last frame's size.
+fn pull_every_quarter_second(bus: &CameraPipeline, b: &teebus::Branch) -> (Vec<u64>, (u32, u32)) {
+    let mut behind = Vec::new();
+    let mut size = (0, 0);
+    for i in 0..8 {
+        std::thread::sleep(Duration::from_millis(250));
+        let f = b
+            .pull(Duration::from_secs(1))
+            .expect("pull")
+            .expect("a frame");
+        size = (f.width, f.height);
+        let newest = bus.policy().stats().last_seq.expect("policy frames");
+        if i > 1 {
+            behind.push(newest.saturating_sub(f.seq));
+        }
+    }
+    (behind, size)
+}
+
 /// A consumer slower than its branch's `max_fps` (a detector that cannot keep its rate) gets
 /// the newest frame the limit admitted, not one that waited in the branch behind another: at
 /// 60 fps with a 10 fps limit, at most one admitted period (6 frames) plus the pull's own
@@ -208,18 +228,7 @@ fn a_slow_consumer_of_a_rate_limited_branch_gets_the_newest_admitted_frame() {
     spec.max_fps = Some(10.0);
     spec.queue_depth = 1;
     let b = bus.attach(spec).expect("attach");
-    let mut behind = Vec::new();
-    for i in 0..8 {
-        std::thread::sleep(Duration::from_millis(250));
-        let f = b
-            .pull(Duration::from_secs(1))
-            .expect("pull")
-            .expect("a frame");
-        let newest = bus.policy().stats().last_seq.expect("policy frames");
-        if i > 1 {
-            behind.push(newest.saturating_sub(f.seq));
-        }
-    }
+    let (behind, _) = pull_every_quarter_second(&bus, &b);
     let s = b.stats();
     assert!(
         behind.iter().all(|&n| n <= 12),
@@ -240,23 +249,8 @@ fn a_slow_consumer_of_a_branch_gets_the_newest_frame_converted_on_its_pull() {
     let mut spec = det("newest", 32, 32);
     spec.queue_depth = 1;
     let b = bus.attach(spec).expect("attach");
-    let mut behind = Vec::new();
-    for i in 0..8 {
-        std::thread::sleep(Duration::from_millis(250));
-        let f = b
-            .pull(Duration::from_secs(1))
-            .expect("pull")
-            .expect("a frame");
-        assert_eq!(
-            (f.width, f.height),
-            (32, 32),
-            "converted to the branch's size"
-        );
-        let newest = bus.policy().stats().last_seq.expect("policy frames");
-        if i > 1 {
-            behind.push(newest.saturating_sub(f.seq));
-        }
-    }
+    let (behind, size) = pull_every_quarter_second(&bus, &b);
+    assert_eq!(size, (32, 32), "converted to the branch's size");
     assert!(
         behind.iter().all(|&n| n <= 3),
         "frames behind the newest: {behind:?}"
