@@ -28,9 +28,10 @@
 //!
 //! [`BranchStats::dropped`]: crate::BranchStats::dropped
 
+use crate::convert::{push_converter, LegMemory};
 use crate::defaults::{BRANCH_QUEUE_BYTES, DEFAULT_JPEG_QUALITY};
 use crate::element::{add_ghost_pad, make, static_pad, PadProbe};
-use crate::format::{raw_caps_sized, Memory};
+use crate::format::Memory;
 use crate::ondemand::{OnDemand, Target};
 use crate::rate::RateSchedule;
 use crate::stats::{ArrivalCounter, BranchCounters, LegStats};
@@ -181,23 +182,6 @@ fn link_raw(chain: &[gst::Element]) -> Result<()> {
     Ok(())
 }
 
-/// What memory a leg's input carries and what it delivers.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub(crate) struct LegMemory {
-    /// What the tee carries.
-    pub bus: Memory,
-    /// What the appsink delivers.
-    pub out: Memory,
-}
-
-impl LegMemory {
-    /// The leg hands on the tee's own device frames (a CUDA leg on a CUDA bus): nothing to
-    /// convert, so no queue and no thread of its own.
-    pub fn shares_device_frame(self) -> bool {
-        self.bus == Memory::Cuda && self.out == Memory::Cuda
-    }
-}
-
 /// What one leg is: what it delivers, how deep its queue is, what it counts.
 pub(crate) struct LegSpec {
     /// Pixel format delivered.
@@ -335,24 +319,6 @@ fn leg_appsink(spec: &LegSpec, newest: bool, on_demand: bool) -> gst_app::AppSin
     appsink
 }
 
-/// [`push_conversion`], then a JPEG branch's encoder (at `jpeg_quality`).
-pub(crate) fn push_converter(
-    chain: &mut Vec<gst::Element>,
-    memory: LegMemory,
-    format: PixelFormat,
-    size: Option<(u32, u32)>,
-    resize: Resize,
-    jpeg_quality: u8,
-) -> Result<()> {
-    push_conversion(chain, memory, format, size, resize)?;
-    if format == PixelFormat::Jpeg {
-        let enc = make("jpegenc", None)?;
-        enc.set_property("quality", i32::from(jpeg_quality));
-        chain.push(enc);
-    }
-    Ok(())
-}
-
 /// A queueless (or rate-limited) branch's appsink keeps at most `depth` frames, and frames of
 /// at most [`BRANCH_QUEUE_BYTES`] together (the budget a queue's frames have): before each
 /// push, while its counters say it is full, the oldest frame is taken out and counted as
@@ -415,59 +381,6 @@ fn leaky_queue(depth: u32) -> Result<gst::Element> {
     queue.set_property("max-size-time", 0u64);
     queue.set_property("silent", true);
     Ok(queue)
-}
-
-/// Appends `[cudadownload] ! convert/scale ! capsfilter ! [cudaupload ! capsfilter]` to
-/// `chain` (only the capsfilter where the leg shares the tee's device frame).
-fn push_conversion(
-    chain: &mut Vec<gst::Element>,
-    memory: LegMemory,
-    format: PixelFormat,
-    size: Option<(u32, u32)>,
-    resize: Resize,
-) -> Result<()> {
-    let shares_device_frame = memory.shares_device_frame();
-    if memory.bus == Memory::Cuda && memory.out == Memory::System {
-        chain.push(make("cudadownload", None)?);
-    }
-    if !shares_device_frame {
-        if let Ok(cs) = make("videoconvertscale", None) {
-            chain.push(cs);
-        } else {
-            chain.push(make("videoconvert", None)?);
-            if size.is_some() {
-                chain.push(make("videoscale", None)?);
-            }
-        }
-        if let Some(scaler) = chain.last() {
-            if scaler.find_property("add-borders").is_some() {
-                scaler.set_property("add-borders", resize == Resize::Letterbox);
-            }
-        }
-    }
-    let filter = make("capsfilter", None)?;
-    // A JPEG branch converts to I420 (what jpegenc takes without converting again) and encodes.
-    let raw = if format.is_encoded() {
-        PixelFormat::I420
-    } else {
-        format
-    };
-    let caps = raw_caps_sized(raw, size);
-    if shares_device_frame {
-        filter.set_property("caps", crate::cuda::with_cuda_feature(&caps));
-        chain.push(filter);
-    } else if memory.out == Memory::Cuda {
-        filter.set_property("caps", &caps);
-        chain.push(filter);
-        chain.push(make("cudaupload", None)?);
-        let device = make("capsfilter", None)?;
-        device.set_property("caps", crate::cuda::with_cuda_feature(&caps));
-        chain.push(device);
-    } else {
-        filter.set_property("caps", &caps);
-        chain.push(filter);
-    }
-    Ok(())
 }
 
 /// The probes of a leg, on its first element's sink pad `head` (its queue, or the capsfilter

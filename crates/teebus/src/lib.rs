@@ -89,6 +89,7 @@
 
 mod branch;
 mod busloop;
+mod convert;
 pub mod cuda;
 pub mod defaults;
 mod element;

@@ -24,9 +24,9 @@
 //! Locks: the converter's mutex is a *leaf*, taken by a pull (or an observation's hand-out)
 //! after the appsink gave its sample.
 
+use crate::convert::{push_converter, LegMemory};
 use crate::element::static_pad;
 use crate::format::GstFormat;
-use crate::leg::{push_converter, LegMemory};
 use crate::sync::lock;
 use crate::{Error, Memory, PixelFormat, Resize, Result};
 use gst::prelude::*;

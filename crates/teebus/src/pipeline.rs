@@ -19,11 +19,12 @@
 
 use crate::branch::{Branch, BranchSpec};
 use crate::busloop::bus_loop;
+use crate::convert::LegMemory;
 use crate::element::{make, static_pad};
 use crate::events::{BusEvent, BusState, EventLog};
 use crate::format::Memory;
 use crate::images::{decode_image, StillImage};
-use crate::leg::{build_permanent_leg, Leg, LegMemory};
+use crate::leg::{build_permanent_leg, Leg};
 pub use crate::leg::{OBSERVE_SINK, POLICY_SINK};
 use crate::meta::add_capture_time;
 use crate::replay::Recording;

@@ -26,10 +26,11 @@
 //! their order is the crate's (see `# Lock order` in lib.rs).
 
 use crate::branch::{Branch, BranchInner, BranchPads, BranchSpec};
+use crate::convert::LegMemory;
 use crate::defaults::BRANCH_QUEUE_BYTES;
 use crate::element::{static_pad, PadProbe};
 use crate::format::Memory;
-use crate::leg::{build_leg, LegMemory, LegSpec};
+use crate::leg::{build_leg, LegSpec};
 use crate::stats::BranchCounters;
 use crate::sync::{lock, read, wait_timeout, write};
 use crate::{Error, PixelFormat, Result};
