@@ -13,7 +13,7 @@ cameras:
     memory: system             # what its tee carries: system, or cuda
     # policy_format: NV12      # its policy leg's frames (RGB unless given)
     # policy_memory: cuda      # with memory cuda: the policy leg hands over the device frame
-    # busy_poll: true          # its detectors wait for frames spinning: lowest latency, a core
+    # wait: spin               # its detectors wait for frames spinning (near: just before each)
     frame_id: head_camera_optical
   - sensor_id: wrist
     source: test:320x240@30

@@ -21,7 +21,7 @@ import pytest
 import openral
 from helpers import can_connect, free_port, native_hook, wait_for
 from openral import _native
-from openral.bus import BranchSpec, CameraBus, Source, Wait, default_photos_dir
+from openral.bus import BranchSpec, CameraBus, Consumer, Source, Wait, default_photos_dir
 
 
 def det(name: str = "det", w: int = 64, h: int = 64, **kw: object) -> BranchSpec:
@@ -490,6 +490,8 @@ def test_a_near_pull_takes_every_frame_spinning_only_near_each_one(live60: Camer
     assert neared - slept < 0.3, (neared, slept)
     with pytest.raises(openral.SpecError, match="sleep, spin, near"):
         near.pull(timeout=0.1, wait="busy")  # type: ignore[arg-type]
+    with pytest.raises(openral.SpecError, match="sleep, spin, near"):  # before its thread
+        Consumer(near, lambda f: None, wait="busy", start=False)  # type: ignore[arg-type]
     live60.detach(near)
     # A frame every 5 s: a near wait that times out in between sleeps, as a sleeping one.
     slow = live60.attach(BranchSpec(name="slow", format="RGB", max_fps=0.2, queue_depth=1))

@@ -293,7 +293,7 @@ def main() -> int:
     targets("zero-copy, near, unprofiled", first, "")
     targets(plain, first, " (asleep)")
     rep.target("copy path ÷ zero-copy (system tee→meta p50)", ratio(copy, zc), 3.0, ">=", "x")
-    # The default busy-polling (a core spinning while it waits), then the other engines'
+    # The default engine spinning (a core busy while it waits), then the other engines'
     # profiled rows: fp32 (the CPU tier's numbers) and fp16 without channels-last.
     targets("zero-copy, busy poll, unprofiled", first, " (busy poll)")
     for key, tag in (("torch-fp32", "fp32"), ("torch-fp16", "fp16, not channels-last")):

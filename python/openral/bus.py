@@ -23,15 +23,14 @@ from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 from openral import _native
 from openral._native import BranchStats, CudaFrame, Feed, Frame, LegStats
-from openral.errors import BranchNotAttached, OpenralError
+from openral.errors import BranchNotAttached, OpenralError, SpecError
 from openral.lifecycle import Started, Stops, join_thread
 
-#: How a consumer's thread waits for frames (:meth:`Branch.pull`; the names of the Rust
-#: ``teebus::Wait``, which checks them).
+#: How a consumer's thread waits for frames (:meth:`Branch.pull`; Rust's ``teebus::Wait``).
 Wait = Literal["sleep", "spin", "near"]
 
 __all__ = [
@@ -225,6 +224,8 @@ class Consumer(Stops):
         wait: Wait = "sleep",
         start: bool = True,
     ):
+        if wait not in get_args(Wait):  # refused here, not on the loop's thread
+            raise SpecError(f"wait {wait!r} is not one of: {', '.join(get_args(Wait))}")
         self.branch = branch
         self.wait: Wait = wait
         self.calls = 0

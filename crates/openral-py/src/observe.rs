@@ -131,44 +131,77 @@ impl NativeObserver {
                 }
                 py.check_signals()?;
             };
-            self.convert(py, obs)
+            // Host frames converted with the GIL released (a camera whose branch converts on
+            // demand converts here, when a policy reads it).
+            let host = py.detach(|| self.host_frames(&obs));
+            self.convert(py, obs, host)
         })
     }
 }
 
+/// A camera's host frame as handed out: `None` for a device frame or a missing camera,
+/// `Some(Ok(None))` where its converter dropped the frame.
+type HostFrame = Option<teebus::Result<Option<teebus::Frame>>>;
+
 impl NativeObserver {
-    fn convert(&self, py: Python<'_>, obs: teebus::Observation) -> PyResult<Observation> {
+    /// Each camera's host frame of `obs` (in its order), as its branch delivers it.
+    fn host_frames(&self, obs: &teebus::Observation) -> Vec<HostFrame> {
+        let frames = obs.cameras.iter().zip(&obs.frames);
+        frames
+            .map(|(name, f)| {
+                let recent = f.as_ref().ok()?;
+                if recent
+                    .sample
+                    .caps()
+                    .is_some_and(teebus::cuda::caps_are_cuda)
+                {
+                    return None;
+                }
+                Some(match self.inner.ring(name) {
+                    Some(r) => r.branch().frame(recent.sample.clone()),
+                    None => teebus::Frame::from_sample(&recent.sample, Arc::from(name.as_str()))
+                        .map(Some),
+                })
+            })
+            .collect()
+    }
+
+    fn convert(
+        &self,
+        py: Python<'_>,
+        obs: teebus::Observation,
+        host: Vec<HostFrame>,
+    ) -> PyResult<Observation> {
         let frames = PyDict::new(py);
         let ages = PyDict::new(py);
         let missing = PyDict::new(py);
         let kinds = PyDict::new(py);
         let gpus = teebus::sync::lock(&self.gpus).clone();
-        for (name, f) in obs.cameras.iter().zip(obs.frames) {
+        for ((name, f), host) in obs.cameras.iter().zip(obs.frames).zip(host) {
             match f {
                 Ok(recent) => {
-                    let branch = self.inner.ring(name).map(|r| r.branch().clone());
-                    let sensor = branch
-                        .as_ref()
-                        .map(teebus::Branch::sensor_id)
+                    let sensor = self
+                        .inner
+                        .ring(name)
+                        .map(|r| r.branch().sensor_id())
                         .unwrap_or_else(|| Arc::from(name.as_str()));
                     let age = obs.taken_ns.saturating_sub(recent.capture_ns) as f64 / 1e6;
                     let gpu = gpus.get(name).cloned().flatten();
-                    let frame: Py<PyAny> =
-                        if teebus::cuda::caps_are_cuda(recent.sample.caps().ok_or_else(|| {
-                            errors::bus(teebus::Error::Gst("sample without caps".into()))
-                        })?) {
+                    let frame: Py<PyAny> = match host {
+                        Some(converted) => match converted.map_err(errors::bus)? {
+                            Some(f) => Py::new(py, Frame::new(f))?.into_any(),
+                            None => {
+                                missing.set_item(name, "no frame: its converter dropped it")?;
+                                kinds.set_item(name, "no_frame")?;
+                                continue;
+                            }
+                        },
+                        None => {
                             let f = teebus::CudaFrame::from_sample(&recent.sample, sensor)
                                 .map_err(errors::bus)?;
                             Py::new(py, crate::gpu::CudaFrame::new(f, gpu))?.into_any()
-                        } else {
-                            // Converted here where its branch converts on demand.
-                            let f = match &branch {
-                                Some(b) => b.frame(recent.sample.clone()),
-                                None => teebus::Frame::from_sample(&recent.sample, sensor),
-                            }
-                            .map_err(errors::bus)?;
-                            Py::new(py, Frame::new(f))?.into_any()
-                        };
+                        }
+                    };
                     frames.set_item(name, frame)?;
                     ages.set_item(name, age)?;
                 }

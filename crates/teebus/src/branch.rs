@@ -227,30 +227,41 @@ impl Branch {
                 self.inner.spec.name
             )));
         }
-        let Some(sample) = self.pull_sample(timeout, how)? else {
-            return Ok(None);
-        };
-        let frame = self.frame(sample)?;
-        self.delivered(frame.age_us());
-        Ok(Some(frame))
+        let deadline = std::time::Instant::now() + timeout;
+        loop {
+            let left = deadline.saturating_duration_since(std::time::Instant::now());
+            let Some(sample) = self.pull_sample(left, how)? else {
+                return Ok(None);
+            };
+            // A frame the on-demand converter dropped: the next one, within the timeout.
+            if let Some(frame) = self.frame(sample)? {
+                self.delivered(frame.age_us());
+                return Ok(Some(frame));
+            }
+        }
     }
 
     /// A sample this (system-memory) branch's appsink gave, as the frame it delivers:
-    /// converted where the branch converts on demand (see [`crate::ondemand`]). A converter
-    /// that fails fails the branch ([`Error::BranchFailed`], and every pull after).
-    pub fn frame(&self, sample: gst::Sample) -> Result<Frame> {
+    /// converted where the branch converts on demand (see [`crate::ondemand`]); `None` where
+    /// its converter dropped the frame. A converter that fails fails the branch
+    /// ([`Error::BranchFailed`], and every pull after).
+    pub fn frame(&self, sample: gst::Sample) -> Result<Option<Frame>> {
         let sample = match &self.inner.convert {
             None => sample,
-            Some(c) => c.convert(sample).map_err(|e| {
-                let reason = e.to_string();
-                self.set_error(reason.clone());
-                Error::BranchFailed {
-                    name: self.inner.spec.name.clone(),
-                    reason,
+            Some(c) => match c.convert(sample) {
+                Ok(Some(s)) => s,
+                Ok(None) => return Ok(None),
+                Err(e) => {
+                    let reason = e.to_string();
+                    self.set_error(reason.clone());
+                    return Err(Error::BranchFailed {
+                        name: self.inner.spec.name.clone(),
+                        reason,
+                    });
                 }
-            })?,
+            },
         };
-        Frame::from_sample(&sample, self.inner.sensor_id.clone())
+        Frame::from_sample(&sample, self.inner.sensor_id.clone()).map(Some)
     }
 
     /// The next frame of a [`Memory::Cuda`] branch, mapped as device pointers, waiting up to

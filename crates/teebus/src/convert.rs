@@ -5,7 +5,7 @@
 
 use crate::element::make;
 use crate::format::{raw_caps_sized, Memory};
-use crate::{PixelFormat, Resize, Result};
+use crate::{Error, PixelFormat, Resize, Result};
 use gst::prelude::*;
 
 /// What memory a leg's input carries and what it delivers.
@@ -23,6 +23,29 @@ impl LegMemory {
     pub fn shares_device_frame(self) -> bool {
         self.bus == Memory::Cuda && self.out == Memory::Cuda
     }
+}
+
+/// Whether the elements [`push_converter`] makes for a system-memory leg of `format` (scaled
+/// where `size` is given) are installed; [`Error::MissingElement`] names the first missing.
+pub(crate) fn check_converter(format: PixelFormat, size: Option<(u32, u32)>) -> Result<()> {
+    let scaler: &[&str] = if gst::ElementFactory::find("videoconvertscale").is_some() {
+        &["videoconvertscale"]
+    } else if size.is_some() {
+        &["videoconvert", "videoscale"]
+    } else {
+        &["videoconvert"]
+    };
+    let jpeg: &[&str] = if format == PixelFormat::Jpeg {
+        &["jpegenc"]
+    } else {
+        &[]
+    };
+    for name in scaler.iter().chain(["capsfilter"].iter()).chain(jpeg) {
+        if gst::ElementFactory::find(name).is_none() {
+            return Err(Error::MissingElement((*name).to_string()));
+        }
+    }
+    Ok(())
 }
 
 /// [`push_conversion`], then a JPEG branch's encoder (at `jpeg_quality`).

@@ -250,12 +250,14 @@ pub(crate) fn build_leg(bin: &gst::Bin, spec: &LegSpec) -> Result<BuiltLeg> {
     };
     let mut chain: Vec<gst::Element> = queue.iter().cloned().collect();
     let convert = if on_demand {
-        Some(Arc::new(OnDemand::new(Target {
+        let c = OnDemand::new(Target {
             format,
             size,
             resize,
             jpeg_quality,
-        })))
+        });
+        c.check()?;
+        Some(Arc::new(c))
     } else {
         push_converter(&mut chain, memory, format, size, resize, jpeg_quality)?;
         None

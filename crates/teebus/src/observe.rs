@@ -8,14 +8,16 @@
 //!
 //! Each camera's observation branch keeps its last few samples in a [`FrameRing`]: the samples
 //! themselves (buffer references, nothing copied), so a frame handed out later is the buffer the
-//! branch delivered. [`Observer::observe`] picks one frame per camera by capture time
+//! branch delivered; for a branch that converts on demand (a system branch without a rate limit
+//! on a system bus) that is the tee's frame, which [`Branch::frame`] converts when it is handed
+//! out. [`Observer::observe`] picks one frame per camera by capture time
 //! ([`match_times`]) and says, for every camera it leaves out, why ([`Absence`]); it waits only
 //! when asked to and never past its timeout.
 //!
 //! Locks: a ring's `frames` and the observer's `cameras` are *leaves*; the shared [`Signal`]'s
 //! mutex is taken after a ring's lock is let go. The appsink callback that fills a ring runs on
-//! the branch's streaming thread (the tee's, for a CUDA branch on a CUDA bus, which has no
-//! queue), never blocks, and takes only its ring's lock, then the signal's.
+//! the branch's streaming thread (the tee's, for a branch without a queue: a CUDA branch on a
+//! CUDA bus, a branch that converts on demand), never blocks, and takes only its ring's lock, then the signal's.
 
 use crate::sync::lock;
 use crate::{Branch, Error, Result};
@@ -64,7 +66,8 @@ impl Signal {
 /// One recent frame of a ring: the sample as the branch delivered it and its identity.
 #[derive(Clone)]
 pub struct Recent {
-    /// The sample (buffer and caps), shared, not copied.
+    /// The sample (buffer and caps), shared, not copied: as the tee carries it where the branch
+    /// converts on demand (make it the branch's frame with [`Branch::frame`]).
     pub sample: gst::Sample,
     /// Capture time, ns since the Unix epoch.
     pub capture_ns: u64,

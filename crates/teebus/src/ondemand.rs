@@ -30,7 +30,7 @@ use crate::format::GstFormat;
 use crate::sync::lock;
 use crate::{Error, Memory, PixelFormat, Resize, Result};
 use gst::prelude::*;
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 
 /// What a branch converts to: the spec's part that the converter reads.
 #[derive(Debug, Clone, Copy)]
@@ -54,6 +54,8 @@ struct Chain {
     src: gst::Pad,
     sink: gst_app::AppSink,
     caps: Option<gst::Caps>,
+    /// The last error an element of the converter posted (its bus keeps no other message).
+    error: Arc<Mutex<Option<String>>>,
 }
 
 impl Drop for Chain {
@@ -71,14 +73,22 @@ impl OnDemand {
         }
     }
 
+    /// Whether every element the converter needs is installed ([`Error::MissingElement`]
+    /// naming the first that is not): checked when the branch is attached, as a queued
+    /// branch's converter is.
+    pub fn check(&self) -> Result<()> {
+        crate::convert::check_converter(self.target.format, self.target.size)
+    }
+
     /// `sample` (a frame as the tee carries it) converted to the branch's format and size; the
-    /// sample itself where the converter would pass it through (the same format and size).
-    pub fn convert(&self, sample: gst::Sample) -> Result<gst::Sample> {
+    /// sample itself where the converter would pass it through (the same format and size);
+    /// `None` where the converter dropped the frame (a frame to skip, not a failure).
+    pub fn convert(&self, sample: gst::Sample) -> Result<Option<gst::Sample>> {
         let caps = sample
             .caps_owned()
             .ok_or_else(|| Error::Gst("sample without caps".into()))?;
         if self.passes_through(&caps) {
-            return Ok(sample);
+            return Ok(Some(sample));
         }
         let buffer = sample
             .buffer_owned()
@@ -90,16 +100,16 @@ impl OnDemand {
         let Some(chain) = guard.as_mut() else {
             return Err(Error::Gst("the branch's converter is missing".into()));
         };
-        chain.send_caps(&caps)?;
-        chain.src.push(buffer).map_err(|e| {
-            Error::Gst(format!(
-                "the branch's converter refused a frame ({e:?}) of {caps}"
-            ))
-        })?;
-        chain
-            .sink
-            .try_pull_sample(gst::ClockTime::ZERO)
-            .ok_or_else(|| Error::Gst("the branch's converter gave no frame".into()))
+        chain.send_caps(&caps);
+        if let Err(flow) = chain.src.push(buffer) {
+            let why = lock(&chain.error)
+                .take()
+                .unwrap_or_else(|| format!("{flow:?}"));
+            return Err(Error::Gst(format!(
+                "the branch's converter failed on a frame of {caps}: {why}"
+            )));
+        }
+        Ok(chain.sink.try_pull_sample(gst::ClockTime::ZERO))
     }
 
     /// Whether frames of `caps` need no conversion: raw video of the target's format, at its
@@ -123,10 +133,17 @@ impl OnDemand {
 impl Chain {
     fn build(t: Target) -> Result<Chain> {
         let pipeline = gst::Pipeline::with_name("openral_ondemand");
-        // Nothing watches this pipeline's bus (its errors come back from the push): it keeps
-        // no messages.
+        // Nothing watches this pipeline's bus (a failure comes back from the push): it keeps
+        // no messages, only the text of the last error, for the push's.
+        let error = Arc::new(Mutex::new(None));
         if let Some(bus) = pipeline.bus() {
-            bus.set_flushing(true);
+            let last = error.clone();
+            bus.set_sync_handler(move |_, msg| {
+                if let gst::MessageView::Error(e) = msg.view() {
+                    *lock(&last) = Some(e.error().to_string());
+                }
+                gst::BusSyncReply::Drop
+            });
         }
         let mut elements: Vec<gst::Element> = Vec::new();
         let memory = LegMemory {
@@ -157,43 +174,38 @@ impl Chain {
         let first = static_pad(&elements[0], "sink", "converter")?;
         src.link(&first)
             .map_err(|e| Error::Gst(format!("cannot link the branch's converter: {e:?}")))?;
-        src.set_active(true)?;
-        pipeline
-            .set_state(gst::State::Playing)
-            .map_err(|e| Error::Gst(format!("the branch's converter does not start: {e:?}")))?;
-        if !src.push_event(gst::event::StreamStart::new("openral-ondemand")) {
-            return Err(Error::Gst(
-                "the branch's converter refused its stream".into(),
-            ));
-        }
-        Ok(Chain {
+        // Made before it starts: a chain that fails from here on is set to NULL as it drops.
+        let chain = Chain {
             pipeline,
             src,
             sink,
             caps: None,
-        })
+            error,
+        };
+        chain.src.set_active(true)?;
+        chain
+            .pipeline
+            .set_state(gst::State::Playing)
+            .map_err(|e| Error::Gst(format!("the branch's converter does not start: {e:?}")))?;
+        // Sticky events: stored on the pad whatever its peer says (a peer that cannot take the
+        // caps fails the first push, not the event).
+        chain
+            .src
+            .push_event(gst::event::StreamStart::new("openral-ondemand"));
+        Ok(chain)
     }
 
     /// Sends `caps` (and, the first time, the segment) where they differ from the last sent.
-    fn send_caps(&mut self, caps: &gst::Caps) -> Result<()> {
+    fn send_caps(&mut self, caps: &gst::Caps) {
         if self.caps.as_ref() == Some(caps) {
-            return Ok(());
+            return;
         }
         let first = self.caps.is_none();
-        if !self.src.push_event(gst::event::Caps::new(caps)) {
-            return Err(Error::Gst(format!(
-                "the branch's converter cannot convert {caps}"
-            )));
-        }
+        self.src.push_event(gst::event::Caps::new(caps));
         if first {
             let segment = gst::FormattedSegment::<gst::ClockTime>::new();
-            if !self.src.push_event(gst::event::Segment::new(&segment)) {
-                return Err(Error::Gst(
-                    "the branch's converter refused its segment".into(),
-                ));
-            }
+            self.src.push_event(gst::event::Segment::new(&segment));
         }
         self.caps = Some(caps.clone());
-        Ok(())
     }
 }
