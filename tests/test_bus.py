@@ -78,6 +78,10 @@ def test_a_spec_comes_back_as_the_bus_holds_it(live60: CameraBus):
         assert b.spec == BranchSpec("spec-rt", format="BGRx")
         assert b.spec.queue_depth == BranchSpec("x").queue_depth == 2
         assert b.spec.jpeg_quality == _native.DEFAULT_JPEG_QUALITY
+        assert b.spec.convert == "on_pull"
+        assert BranchSpec("x", convert="ON_ARRIVAL").convert == "on_arrival"
+        with pytest.raises(openral.SpecError, match="on_pull or on_arrival"):
+            BranchSpec("x", convert="later")  # type: ignore[arg-type]
         assert live60.branches()[0].spec == b.spec
         assert "test pattern" in live60.source_description
     finally:

@@ -241,7 +241,10 @@ def test_an_observed_frame_is_the_kept_buffer_not_a_copy():
     bus = CameraBus(Source.appsrc(32, 24, fps=30), sensor_id="sim").start()
     try:
         obs = Observer(["sim"])
-        obs.tap("sim", bus.attach(observation_spec(bus)))
+        spec = observation_spec(bus)
+        # Converted as frames arrive: the ring holds the converter's frames, not the source's.
+        assert spec.convert == "on_arrival"
+        obs.tap("sim", bus.attach(spec))
         bus.push(np.full((24, 32, 3), 7, np.uint8))
         one = obs.observe(max_skew_ms=10, max_age_ms=60_000, timeout=5, on_missing="wait")
         two = obs.observe(max_skew_ms=10, max_age_ms=60_000)

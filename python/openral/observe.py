@@ -66,7 +66,16 @@ def observation_spec(
     bus, its device frames as the tee carries them."""
     if bus.memory == "cuda":
         return BranchSpec(name=OBSERVE_BRANCH, format=bus.device_format, memory="cuda", max_fps=fps)
-    return BranchSpec(name=OBSERVE_BRANCH, format="RGB", width=width, height=height, max_fps=fps)
+    # Converted as they arrive: the ring keeps several, and holds the converter's frames, not
+    # the source's own (a camera with a small fixed pool of buffers needs its back).
+    return BranchSpec(
+        name=OBSERVE_BRANCH,
+        format="RGB",
+        width=width,
+        height=height,
+        max_fps=fps,
+        convert="on_arrival",
+    )
 
 
 class Observer:

@@ -31,6 +31,11 @@ use teebus::{Memory, Resize};
 ///         ``cuda_device``).
 ///     jpeg_quality: JPEG quality (1..100) of a ``JPEG`` branch (``DEFAULT_JPEG_QUALITY``
 ///         unless given; ``None`` means the same).
+///     convert: When a system branch without ``max_fps`` on a system-memory bus converts:
+///         ``on_pull`` (the default: the frame a consumer takes, on its thread, when it pulls;
+///         the newest frame for a slow consumer, none converted unread; holds up to
+///         ``queue_depth`` of the source's buffers) or ``on_arrival`` (every frame, on the
+///         branch's own thread, behind its queue; holds the converter's frames only).
 ///
 /// Names are read case-insensitively and kept canonical (``format="rgb"`` reads back
 /// ``"RGB"``); a name that is none of the choices is a ``SpecError`` naming them. The rest
@@ -54,7 +59,7 @@ impl BranchSpec {
     #[new]
     #[pyo3(signature = (
         name, format = None, width = None, height = None, max_fps = None, queue_depth = None,
-        resize = None, memory = None, jpeg_quality = None,
+        resize = None, memory = None, jpeg_quality = None, convert = None,
     ))]
     #[allow(clippy::too_many_arguments)]
     fn new(
@@ -67,6 +72,7 @@ impl BranchSpec {
         resize: Option<&str>,
         memory: Option<&str>,
         jpeg_quality: Option<AnyInt>,
+        convert: Option<&str>,
     ) -> PyResult<BranchSpec> {
         let mut s = teebus::BranchSpec::new(name, format.map_or(Ok(BRANCH_FORMAT), self::format)?);
         s.width = dim("width", width)?;
@@ -88,6 +94,9 @@ impl BranchSpec {
                     s.name
                 )))
             })?;
+        }
+        if let Some(c) = convert {
+            s.convert = teebus::Convert::parse(c).map_err(errors::bus)?;
         }
         Ok(BranchSpec { inner: s })
     }
@@ -127,6 +136,10 @@ impl BranchSpec {
     #[getter]
     fn jpeg_quality(&self) -> u8 {
         self.inner.jpeg_quality
+    }
+    #[getter]
+    fn convert(&self) -> &'static str {
+        self.inner.convert.as_str()
     }
 
     /// A copy with the given fields changed (as `dataclasses.replace` does).
@@ -169,7 +182,8 @@ impl BranchSpec {
         t.hash()
     }
 
-    /// `(name, format, width, height, max_fps, queue_depth, resize, memory, jpeg_quality)`:
+    /// `(name, format, width, height, max_fps, queue_depth, resize, memory, jpeg_quality,
+    /// convert)`:
     /// what pickling rebuilds the spec from.
     fn __getnewargs__<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyTuple>> {
         PyTuple::new(py, self.fields(py)?.into_iter().map(|(_, v)| v))
@@ -190,6 +204,7 @@ impl BranchSpec {
             ("resize", s.resize.as_str().into_pyobject(py)?.into_any()),
             ("memory", s.memory.as_str().into_pyobject(py)?.into_any()),
             ("jpeg_quality", s.jpeg_quality.into_pyobject(py)?.into_any()),
+            ("convert", s.convert.as_str().into_pyobject(py)?.into_any()),
         ])
     }
 }

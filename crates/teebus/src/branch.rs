@@ -36,6 +36,44 @@ pub struct BranchSpec {
     pub memory: Memory,
     /// JPEG quality (1..=100) of a [`PixelFormat::Jpeg`] branch.
     pub jpeg_quality: u8,
+    /// When a system branch without a rate limit on a system bus converts its frames.
+    pub convert: Convert,
+}
+
+/// When a system-memory branch without a rate limit, on a system-memory bus, converts its
+/// frames (every other branch converts on arrival, behind its queue).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
+pub enum Convert {
+    /// The frame a consumer takes, on the consumer's thread, when it pulls (see
+    /// [`crate::ondemand`]): the newest frame for a slow consumer, nothing spent on frames
+    /// nobody reads. Its appsink holds up to `queue_depth` of the source's own buffers.
+    #[default]
+    OnPull,
+    /// Every frame its queue lets through, on the branch's own (nicer) thread, as it arrives:
+    /// what it holds are the converter's frames, never the source's (an observation ring
+    /// keeps several, and a camera with a small fixed pool of buffers needs its own back).
+    OnArrival,
+}
+
+impl Convert {
+    /// `"on_pull"` or `"on_arrival"`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Convert::OnPull => "on_pull",
+            Convert::OnArrival => "on_arrival",
+        }
+    }
+
+    /// Parses `on_pull` / `on_arrival` (case-insensitive); [`Error::Spec`] names both.
+    pub fn parse(name: &str) -> Result<Convert> {
+        match name.to_ascii_lowercase().as_str() {
+            "on_pull" => Ok(Convert::OnPull),
+            "on_arrival" => Ok(Convert::OnArrival),
+            _ => Err(Error::Spec(format!(
+                "convert '{name}' is invalid (on_pull or on_arrival)"
+            ))),
+        }
+    }
 }
 
 impl BranchSpec {
@@ -51,6 +89,7 @@ impl BranchSpec {
             resize: Resize::Stretch,
             memory: Memory::System,
             jpeg_quality: DEFAULT_JPEG_QUALITY,
+            convert: Convert::OnPull,
         }
     }
 

@@ -207,6 +207,9 @@ pub(crate) struct LegSpec {
     /// The appsink's name (a permanent leg's: [`crate::POLICY_SINK`], [`crate::OBSERVE_SINK`]);
     /// `None` lets GStreamer number it.
     pub sink_name: Option<&'static str>,
+    /// A system branch without a rate limit on a system bus converts when pulled (its spec's
+    /// [`crate::Convert::OnPull`]); a permanent leg never does.
+    pub convert_on_pull: bool,
 }
 
 /// A leg built inside its bin, not linked to the tee yet.
@@ -238,7 +241,8 @@ pub(crate) fn build_leg(bin: &gst::Bin, spec: &LegSpec) -> Result<BuiltLeg> {
     // A system branch without a rate limit on a system bus converts on demand (see
     // `crate::ondemand`): its appsink keeps the tee's frames, and a pull converts the one it
     // takes.
-    let on_demand = spec.counters.is_some()
+    let on_demand = spec.convert_on_pull
+        && spec.counters.is_some()
         && !appsink_drops
         && spec.max_fps.is_none()
         && memory.bus == Memory::System
@@ -479,6 +483,7 @@ pub(crate) fn build_permanent_leg(
             counters: None,
             arrivals: Some(Arc::downgrade(&counter)),
             sink_name: Some(name),
+            convert_on_pull: false,
         },
     )?;
     pipeline.add(&bin)?;

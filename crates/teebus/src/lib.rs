@@ -130,7 +130,7 @@ mod upload;
 mod video;
 mod wait;
 
-pub use branch::{Branch, BranchSpec};
+pub use branch::{Branch, BranchSpec, Convert};
 pub use cuda::{CudaFrame, CudaShare};
 pub use defaults::BRANCH_QUEUE_BYTES;
 pub use element::has_element;

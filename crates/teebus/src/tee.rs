@@ -268,6 +268,7 @@ impl TeeManager {
                 counters: Some(Arc::downgrade(&counters)),
                 arrivals: None,
                 sink_name: None,
+                convert_on_pull: spec.convert == crate::Convert::OnPull,
             },
         )?;
         let branch = Branch {

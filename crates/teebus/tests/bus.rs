@@ -242,7 +242,7 @@ fn a_slow_consumer_of_a_rate_limited_branch_gets_the_newest_admitted_frame() {
 /// A branch without a rate limit converts on demand: a consumer four times slower than a
 /// 60 fps camera gets the newest frame, converted when it pulls (a queued branch's frame had
 /// left its queue at the pull before: 15 frames behind here), and every other frame is
-/// counted dropped.
+/// counted dropped. With `Convert::OnArrival` it converts behind its queue, as before.
 #[test]
 fn a_slow_consumer_of_a_branch_gets_the_newest_frame_converted_on_its_pull() {
     let bus = started(pattern(160, 120, 60.0));
@@ -259,6 +259,18 @@ fn a_slow_consumer_of_a_branch_gets_the_newest_frame_converted_on_its_pull() {
     assert!(s.dropped > 0, "{s:?}");
     let held = s.received - s.delivered - s.dropped;
     assert!(held <= 2, "every frame accounted for: {s:?}");
+    bus.detach(&b).expect("detach");
+    // Converted on arrival instead, behind its queue: the frame a pull gets left the queue at
+    // the pull before.
+    let mut spec = det("arrival", 32, 32);
+    spec.queue_depth = 1;
+    spec.convert = teebus::Convert::OnArrival;
+    let b = bus.attach(spec).expect("attach");
+    let (behind, _) = pull_every_quarter_second(&bus, &b);
+    assert!(
+        behind.iter().all(|&n| n > 3),
+        "frames behind the newest: {behind:?}"
+    );
 }
 
 #[test]
