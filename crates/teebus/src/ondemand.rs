@@ -15,7 +15,7 @@
 //! queue ([`crate::leg`]), so the pixels are the same; it runs in a pipeline of its own that
 //! nothing schedules: a pull pushes the frame into it through a pad of ours and takes the
 //! result from its appsink, all on the pulling thread. Built at the first pull (an attach
-//! stays as cheap as before), torn down with the branch.
+//! stays as cheap as before), torn down when the branch is detached.
 //!
 //! What it buys: a consumer slower than the camera gets the newest frame (a queued branch's
 //! frame had left its queue a pull earlier, behind the converter's own), and a frame nobody
@@ -73,6 +73,13 @@ impl OnDemand {
         }
     }
 
+    /// Tears the converter down (the branch was detached): its pipeline goes to NULL now, not
+    /// when the last handle of the branch goes. A pull after it builds it again.
+    pub fn release(&self) {
+        let chain = lock(&self.chain).take();
+        drop(chain);
+    }
+
     /// Whether every element the converter needs is installed ([`Error::MissingElement`]
     /// naming the first that is not): checked when the branch is attached, as a queued
     /// branch's converter is.
@@ -113,20 +120,20 @@ impl OnDemand {
     }
 
     /// Whether frames of `caps` need no conversion: raw video of the target's format, at its
-    /// size (or any size where it keeps the source's).
+    /// size in square pixels (or any size and pixels where it keeps the source's).
     fn passes_through(&self, caps: &gst::CapsRef) -> bool {
         let Ok(info) = gst_video::VideoInfo::from_caps(caps) else {
             return false;
         };
         let t = self.target;
+        // A size asks for square pixels too (`raw_caps_sized`); without one any pass.
+        let square = info.par().numer() == info.par().denom();
         let size_ok = t
             .size
-            .is_none_or(|(w, h)| info.width() == w && info.height() == h);
-        let square = info.par().numer() == info.par().denom();
+            .is_none_or(|(w, h)| info.width() == w && info.height() == h && square);
         !t.format.is_encoded()
             && PixelFormat::from_video_format(info.format()) == Some(t.format)
             && size_ok
-            && square
     }
 }
 

@@ -411,6 +411,9 @@ impl TeeManager {
     }
 
     fn teardown(&self, branch: &Branch) {
+        if let Some(c) = &branch.inner.convert {
+            c.release();
+        }
         let bin = &branch.inner.bin;
         let pads = std::mem::take(&mut *lock(&branch.inner.pads));
         if let Some(teepad) = pads.teepad {
