@@ -271,6 +271,9 @@ class McapRecorder(Closes):
                 max_fps=self._image_fps,
                 jpeg_quality=self._jpeg_quality,
                 queue_depth=4,
+                # Every frame, converted on the branch's thread: its queue, not the source's
+                # pool, holds what the writer has not taken yet.
+                convert="on_arrival",
             )
             source: BusSource = follow if follow is not None else bus
             cam.tap = OnDemandBranch(

@@ -22,7 +22,8 @@ use teebus::{Memory, Resize};
 ///     width: Delivered width (with ``height``); ``None`` keeps the source size.
 ///     height: Delivered height.
 ///     max_fps: At most this many frames per second; ``None`` for every frame.
-///     queue_depth: Frames the branch's leaky queue holds before dropping the oldest.
+///     queue_depth: Frames the branch holds before dropping the oldest (in its leaky queue, or its
+///         appsink where it has none).
 ///     resize: ``stretch`` or ``letterbox`` (black borders, aspect kept).
 ///     memory: ``system`` (CPU memory, :class:`Frame`) or ``cuda`` (device memory,
 ///         :class:`CudaFrame`: planes as device pointers, for the GPU tier). On a CUDA bus a
@@ -35,7 +36,8 @@ use teebus::{Memory, Resize};
 ///         ``on_pull`` (the default: the frame a consumer takes, on its thread, when it pulls;
 ///         the newest frame for a slow consumer, none converted unread; holds up to
 ///         ``queue_depth`` of the source's buffers) or ``on_arrival`` (every frame, on the
-///         branch's own thread, behind its queue; holds the converter's frames only).
+///         branch's own thread, behind its queue; past the queue it holds the converter's
+///         frames, not the source's).
 ///
 /// Names are read case-insensitively and kept canonical (``format="rgb"`` reads back
 /// ``"RGB"``); a name that is none of the choices is a ``SpecError`` naming them. The rest

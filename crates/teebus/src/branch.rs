@@ -27,8 +27,8 @@ pub struct BranchSpec {
     pub max_fps: Option<f64>,
     /// Frames the branch holds before it drops the oldest (in its leaky queue; in its appsink
     /// too for a rate-limited branch, which keeps the newest admitted frames there; in its
-    /// appsink only for a CUDA branch on a CUDA bus and a system branch without a rate limit on
-    /// a system bus, which have no queue: the latter converts the frame a pull takes).
+    /// appsink only for a CUDA branch on a CUDA bus and, converting [`Convert::OnPull`], a
+    /// system branch without a rate limit on a system bus, which have no queue).
     pub queue_depth: u32,
     /// How to fit the frame into `width` x `height`.
     pub resize: Resize,
@@ -45,13 +45,14 @@ pub struct BranchSpec {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
 pub enum Convert {
     /// The frame a consumer takes, on the consumer's thread, when it pulls (see
-    /// [`crate::ondemand`]): the newest frame for a slow consumer, nothing spent on frames
+    /// `teebus::ondemand`): the newest frame for a slow consumer, nothing spent on frames
     /// nobody reads. Its appsink holds up to `queue_depth` of the source's own buffers.
     #[default]
     OnPull,
     /// Every frame its queue lets through, on the branch's own (nicer) thread, as it arrives:
-    /// what it holds are the converter's frames, never the source's (an observation ring
-    /// keeps several, and a camera with a small fixed pool of buffers needs its own back).
+    /// past its queue it holds the converter's frames, not the source's (its queue holds up
+    /// to `queue_depth` of the source's while its consumer lags). What an observation ring
+    /// needs, which keeps several frames and empties its appsink as each comes.
     OnArrival,
 }
 
@@ -281,7 +282,7 @@ impl Branch {
     }
 
     /// A sample this (system-memory) branch's appsink gave, as the frame it delivers:
-    /// converted where the branch converts on demand (see [`crate::ondemand`]); `None` where
+    /// converted where the branch converts on demand (see `teebus::ondemand`); `None` where
     /// its converter dropped the frame. A converter that fails fails the branch
     /// ([`Error::BranchFailed`], and every pull after).
     pub fn frame(&self, sample: gst::Sample) -> Result<Option<Frame>> {
@@ -289,7 +290,10 @@ impl Branch {
             None => sample,
             Some(c) => match c.convert(sample) {
                 Ok(Some(s)) => s,
-                Ok(None) => return Ok(None),
+                Ok(None) => {
+                    self.inner.counters.skipped.fetch_add(1, Ordering::AcqRel);
+                    return Ok(None);
+                }
                 Err(e) => {
                     let reason = e.to_string();
                     self.set_error(reason.clone());

@@ -8,7 +8,8 @@
 //! a leg that hands on the tee's own device frames (CUDA bus, CUDA leg), queueless:
 //! tee src pad ─► capsfilter (answers ALLOCATION/DRAIN, rate limit probe) ─► appsink drop, N frames
 //!
-//! a system branch without a rate limit on a system bus, queueless, converting on demand
+//! a system branch without a rate limit on a system bus, converting on pull (its spec's
+//! `Convert::OnPull`, the default), queueless, converting on demand
 //! (crate::ondemand: the converter runs on the puller's thread, for the frame it takes):
 //! tee src pad ─► appsink (answers ALLOCATION/DRAIN) drop, N frames as the tee carries them
 //! ```

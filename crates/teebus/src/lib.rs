@@ -78,10 +78,14 @@
 //!    attach; and `BranchInner::error` — *leaf*.
 //! 8. the reaper's `tx`, `pending` (with its condvar) and `thread` — *leaves*; its thread
 //!    takes `topology` shared, then `pending` after letting it go.
-//! 9. on streaming threads: `Stamper::state`, then `Stamper::cpu` inside it; a leg's rate
-//!    limit schedule and `ArrivalCounter::state` — *leaves*, taken in probes, never held across
-//!    anything that waits; a `PinnedPool`'s `host` and `layout` — *leaves*, taken while it is
-//!    configured or allocates a buffer.
+//! 9. a branch's on-demand converter (`OnDemand::chain`), held across one conversion on the
+//!    puller's thread (its private pipeline's push never waits: its appsink drops), then the
+//!    converter's error text (`Chain::error`, *leaf*) inside it; detach takes the converter
+//!    holding no lock above.
+//! 10. on streaming threads: `Stamper::state`, then `Stamper::cpu` inside it; a leg's rate
+//!     limit schedule and `ArrivalCounter::state` — *leaves*, taken in probes, never held across
+//!     anything that waits; a `PinnedPool`'s `host` and `layout` — *leaves*, taken while it is
+//!     configured or allocates a buffer.
 //!
 //! Never hold one of these while waiting on a GStreamer lock that a streaming thread may hold
 //! while it waits for us (the rule of gst-plugins-rs): the only GStreamer calls made under one

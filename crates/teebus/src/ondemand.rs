@@ -1,7 +1,8 @@
-//! Conversion on demand: a system-memory branch without a rate limit on a system-memory bus
-//! keeps the tee's frames as they are (its appsink holds the newest `queue_depth`, evicting the
-//! oldest, as a queueless CUDA branch's does) and converts only the frame a consumer takes, on
-//! the consumer's thread, when it takes it.
+//! Conversion on demand: a system-memory branch without a rate limit on a system-memory bus,
+//! converting [`crate::Convert::OnPull`] (the default), keeps the tee's frames as they are
+//! (its appsink holds the newest `queue_depth`, evicting the oldest, as a queueless CUDA
+//! branch's does) and converts only the frame a consumer takes, on the consumer's thread, when
+//! it takes it.
 //!
 //! ```text
 //! tee src pad ─► appsink (newest N raw frames, evicting)
@@ -30,6 +31,7 @@ use crate::format::GstFormat;
 use crate::sync::lock;
 use crate::{Error, Memory, PixelFormat, Resize, Result};
 use gst::prelude::*;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 
 /// What a branch converts to: the spec's part that the converter reads.
@@ -45,6 +47,8 @@ pub(crate) struct Target {
 pub(crate) struct OnDemand {
     target: Target,
     chain: Mutex<Option<Chain>>,
+    /// Set (under `chain`'s lock) when the branch is detached.
+    released: AtomicBool,
 }
 
 /// The private pipeline: our src pad, the converter's elements, its appsink, and the caps last
@@ -70,13 +74,19 @@ impl OnDemand {
         OnDemand {
             target,
             chain: Mutex::new(None),
+            released: AtomicBool::new(false),
         }
     }
 
     /// Tears the converter down (the branch was detached): its pipeline goes to NULL now, not
-    /// when the last handle of the branch goes. A pull after it builds it again.
+    /// when the last handle of the branch goes. A frame converted after it (taken just before
+    /// the detach) gets a chain of its own, dropped with the conversion.
     pub fn release(&self) {
-        let chain = lock(&self.chain).take();
+        let chain = {
+            let mut guard = lock(&self.chain);
+            self.released.store(true, Ordering::Release);
+            guard.take()
+        };
         drop(chain);
     }
 
@@ -101,22 +111,17 @@ impl OnDemand {
             .buffer_owned()
             .ok_or_else(|| Error::Gst("sample without buffer".into()))?;
         let mut guard = lock(&self.chain);
+        if self.released.load(Ordering::Acquire) {
+            // Detached: a frame taken just before converts once, in a chain that goes with it.
+            return Chain::build(self.target)?.convert(&caps, buffer);
+        }
         if guard.is_none() {
             *guard = Some(Chain::build(self.target)?);
         }
         let Some(chain) = guard.as_mut() else {
             return Err(Error::Gst("the branch's converter is missing".into()));
         };
-        chain.send_caps(&caps);
-        if let Err(flow) = chain.src.push(buffer) {
-            let why = lock(&chain.error)
-                .take()
-                .unwrap_or_else(|| format!("{flow:?}"));
-            return Err(Error::Gst(format!(
-                "the branch's converter failed on a frame of {caps}: {why}"
-            )));
-        }
-        Ok(chain.sink.try_pull_sample(gst::ClockTime::ZERO))
+        chain.convert(&caps, buffer)
     }
 
     /// Whether frames of `caps` need no conversion: raw video of the target's format, at its
@@ -190,16 +195,34 @@ impl Chain {
             error,
         };
         chain.src.set_active(true)?;
-        chain
-            .pipeline
-            .set_state(gst::State::Playing)
-            .map_err(|e| Error::Gst(format!("the branch's converter does not start: {e:?}")))?;
+        chain.pipeline.set_state(gst::State::Playing).map_err(|e| {
+            let why = lock(&chain.error)
+                .take()
+                .unwrap_or_else(|| format!("{e:?}"));
+            Error::Gst(format!("the branch's converter does not start: {why}"))
+        })?;
         // Sticky events: stored on the pad whatever its peer says (a peer that cannot take the
         // caps fails the first push, not the event).
         chain
             .src
             .push_event(gst::event::StreamStart::new("openral-ondemand"));
         Ok(chain)
+    }
+
+    /// `buffer` (of `caps`) through the converter: the converted sample, `None` where an
+    /// element dropped it, the error text an element posted where the push failed.
+    fn convert(&mut self, caps: &gst::Caps, buffer: gst::Buffer) -> Result<Option<gst::Sample>> {
+        self.send_caps(caps);
+        lock(&self.error).take();
+        if let Err(flow) = self.src.push(buffer) {
+            let why = lock(&self.error)
+                .take()
+                .unwrap_or_else(|| format!("{flow:?}"));
+            return Err(Error::Gst(format!(
+                "the branch's converter failed on a frame of {caps}: {why}"
+            )));
+        }
+        Ok(self.sink.try_pull_sample(gst::ClockTime::ZERO))
     }
 
     /// Sends `caps` (and, the first time, the segment) where they differ from the last sent.

@@ -137,6 +137,8 @@ pub struct BranchCounters {
     /// Buffers counted as passed that the appsink turned out not to hold (it discarded them
     /// itself: flushing, outside its segment): found when an eviction finds it empty.
     pub vanished: AtomicU64,
+    /// Frames taken from an on-demand branch's appsink that its converter dropped.
+    pub skipped: AtomicU64,
     /// See [`BranchStats::rate_limited`].
     pub rate_limited: AtomicU64,
     /// See [`BranchStats::delivered`].
@@ -154,7 +156,8 @@ impl BranchCounters {
         BranchStats {
             received,
             dropped: received.saturating_sub(dequeued).saturating_sub(queued)
-                + self.evicted.load(Ordering::Acquire),
+                + self.evicted.load(Ordering::Acquire)
+                + self.skipped.load(Ordering::Acquire),
             rate_limited: self.rate_limited.load(Ordering::Acquire),
             delivered: self.delivered.load(Ordering::Acquire),
             last_lag_us: self.last_lag_us.load(Ordering::Acquire),
