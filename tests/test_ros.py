@@ -408,7 +408,8 @@ def test_images_arrive_at_the_configured_rate_without_loss(domain: int, peer_fac
     infos = {i["stamp_ns"]: i for i in data["infos"]}
     with_info = [s for s in received if s in infos]
     assert len(with_info) >= 0.99 * len(received)
-    i = infos[g["stamp_ns"]]
+    # The newest image with its CameraInfo (the very last one's may be lost as the peer stops).
+    i = infos[max(with_info)]
     assert (i["width"], i["height"], i["frame_id"]) == (1280, 720, "front-cam")
     assert i["distortion_model"] == "" and set(i["k"]) == {0.0} and i["d"] == []
 
